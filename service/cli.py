@@ -15,7 +15,8 @@ from service.errors import RangingError
 
 # Modules that add sub-commands, in the order they appear in --help.
 COMMAND_MODULES = (
-    "service.cli_stereo",  # disparity, evaluate, measure
+    "service.cli_stereo",  # disparity, evaluate
+    "service.cli_measure",  # measure
     "service.cli_calibrate",  # calibrate stereo | regression | ros
     "calibration_tables.cli",  # table build | lookup | report | ribbon
     "service.cli_daemon",  # serve, listen, record

@@ -1,0 +1,69 @@
+"""Containers handed from stage to stage. The capture timestamp travels with the data."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class StereoPair:
+    """Two views taken together.
+
+    ``stamp_ns``: capture time, UNIX ns (mean of the two grabs); ``mono_ns``: the same instant on
+    ``time.monotonic_ns()`` (latency and serial ``t_ms``); ``frame``: index at the source;
+    ``skew_ns``: |left grab - right grab|; ``truth``: the scene's true objects (sim only).
+    """
+
+    left: np.ndarray
+    right: np.ndarray
+    stamp_ns: int
+    mono_ns: int
+    frame: int
+    skew_ns: int = 0
+    truth: tuple["TruthObject", ...] | None = None
+
+
+@dataclass(frozen=True)
+class TruthObject:
+    """A simulated object's exact geometry (world frame, cm; see ARCHITECTURE.md)."""
+
+    id: int
+    label: str
+    distance_m: float  # ground distance from the foot point of the left camera
+    x_cm: float
+    y_cm: float
+    radius_cm: float
+
+
+@dataclass(frozen=True)
+class Detection:
+    """An object found in the left rectified image (pixels)."""
+
+    label: str
+    bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 (x1, y1 exclusive)
+    u: float  # image point the distance refers to (ball: centre column)
+    v: float
+    contact_v: float  # row of the floor contact point (ball: bottom of the blob)
+    mask: np.ndarray | None = field(default=None, repr=False)  # bool, bbox-sized, optional
+    score: float = 1.0
+
+
+@dataclass(frozen=True)
+class ObjectEstimate:
+    """One object as published (metres, radians; see the objects message)."""
+
+    id: int
+    label: str
+    distance_m: float
+    bearing_rad: float
+    forward_m: float
+    lateral_m: float
+    u: float
+    v: float
+    confidence: float
+    source: str  # "stereo", "table" or "fused"
+    range_m: float | None = None
+    stereo_m: float | None = None
+    table_m: float | None = None
