@@ -19,7 +19,8 @@ COMMAND_MODULES = (
     "service.cli_measure",  # measure
     "service.cli_calibrate",  # calibrate stereo | regression | ros
     "calibration_tables.cli",  # table build | lookup | report | ribbon
-    "service.cli_daemon",  # serve, listen, record
+    "service.cli_daemon",  # serve
+    "service.cli_tools",  # listen, record
 )
 
 EXIT_USAGE = 2
