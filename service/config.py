@@ -317,8 +317,9 @@ def _cross_checks(config: Config) -> None:
         raise _Invalid("cameras.left", "must name a source")
     if c.left.startswith("v4l2:") and not c.right.startswith("v4l2:"):
         raise _Invalid("cameras.right", f"must be a v4l2: device when cameras.left is one, got {_describe(c.right)}")
-    if c.right and not c.left.startswith("v4l2:") and c.right != c.left:
-        raise _Invalid("cameras.right", f'must be "" (or the same URL) when cameras.left is {c.left!r}: one URL gives both views')
+    # file: and sim: give both views from cameras.left; a v4l2 right (the default) is then ignored.
+    if c.right and not c.left.startswith("v4l2:") and not c.right.startswith("v4l2:") and c.right != c.left:
+        raise _Invalid("cameras.right", f'must be "" when cameras.left is {c.left!r}: one URL gives both views')
     if c.left.startswith("v4l2:") and c.left == c.right:
         raise _Invalid("cameras.right", "must be a different device from cameras.left")
     labels = [k.label for k in config.detect.colours]
