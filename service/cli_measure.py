@@ -1,5 +1,126 @@
-"""Sub-commands of this group (being written)."""
+"""``ranging measure``: the distance of a region of a stereo pair, from a calibration file.
+
+    ranging measure --calibration CALIB LEFT RIGHT --roi x0,y0,x1,y1 [--method M] [--json]
+
+The pair is rectified with the calibration, the disparity computed with ``--method``, and the
+ROI measured with `service.depth.measure_roi` (the calibration's distance regression is used when
+it holds one). ``--json`` prints exactly ``{"depth_cm", "range_cm", "disparity_px",
+"confidence"}`` (``null`` where nothing was measurable). Exit 0 with a measurement, 1 when the
+ROI holds no valid disparity, 2 for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from service import depth as depth_mod
+from service import stereo
+
+log = logging.getLogger(__name__)
+
+EXIT_NO_MEASUREMENT = 1
 
 
 def register(subparsers) -> None:
     """Add this group's sub-commands to the ``ranging`` parser."""
+    parser = subparsers.add_parser(
+        "measure",
+        help="distance of an image region from a calibrated stereo pair",
+        description="Rectify a pair with a calibration, compute its disparity and measure a region "
+        "of the left view (depth along the optical axis, 3-D range, disparity, confidence).",
+    )
+    parser.add_argument("--calibration", required=True, metavar="CALIB", help="stereo calibration (OpenCV YAML)")
+    parser.add_argument("left", metavar="LEFT", help="left image (raw, as grabbed)")
+    parser.add_argument("right", metavar="RIGHT", help="right image (raw, as grabbed)")
+    parser.add_argument("--roi", required=True, metavar="x0,y0,x1,y1",
+                        help="region of the left rectified view, pixels (x1, y1 exclusive)")
+    parser.add_argument("--method", default="cbma", choices=stereo.METHODS, help="matcher (default cbma)")
+    parser.add_argument("--max-disparity", type=int, default=64, metavar="N",
+                        help="disparities searched 0..N-1 px (default 64; nearer objects need more)")
+    parser.add_argument("--window", type=int, default=None, metavar="W",
+                        help="odd matcher window in px (default: the matcher's own)")
+    parser.add_argument("--no-regression", action="store_true",
+                        help="use z = f·B/d even when the calibration holds a regression")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(func=run_measure)
+
+
+def read_image(path: str, name: str) -> np.ndarray:
+    """Read an image file as BGR uint8; `ValueError` naming the file when it cannot be read."""
+    file = Path(path)
+    if not file.is_file():
+        raise ValueError(f"{name} image {path}: no such file")
+    image = cv2.imread(str(file), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"{name} image {path}: not a readable image")
+    return image
+
+
+def run_measure(args: argparse.Namespace) -> int:
+    """Run ``ranging measure``; returns the exit code (errors raised for the CLI to print)."""
+    # Imported here: the calibration module is only needed by this command.
+    from service.calibration import load_calibration, rectify_pair
+
+    calibration = load_calibration(args.calibration)
+    roi = depth_mod.parse_roi(args.roi)
+    left = read_image(args.left, "left")
+    right = read_image(args.right, "right")
+    if left.shape != right.shape:
+        raise ValueError(
+            f"left image {args.left} is {left.shape[1]}x{left.shape[0]} but right image {args.right} is "
+            f"{right.shape[1]}x{right.shape[0]}"
+        )
+    calibration.check_image(left, name=f"left image {args.left}")
+    width, height = calibration.image_size
+    x0, y0, x1, y1 = roi
+    if not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
+        raise ValueError(
+            f"--roi {args.roi}: empty or outside the {width}x{height} image "
+            f"(need 0 <= x0 < x1 <= {width}, 0 <= y0 < y1 <= {height}; x1, y1 exclusive)"
+        )
+    rect_left, rect_right = rectify_pair(calibration, left, right)
+    rect = calibration.rectification()
+
+    options = {} if args.window is None else {"window": args.window}
+    disparity = stereo.disparity(rect_left, rect_right, method=args.method, max_disparity=args.max_disparity, **options)
+
+    regression = None
+    if calibration.regression and not args.no_regression:
+        try:
+            regression = depth_mod.DistanceRegression.from_dict(calibration.regression)
+        except ValueError as exc:
+            raise ValueError(f"{args.calibration}: bad distance regression ({exc})") from None
+    result = depth_mod.measure_roi(
+        disparity, roi, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, cx=rect.cx, cy=rect.cy,
+        regression=regression,
+    )
+    if math.isfinite(result.disparity_px) and result.disparity_px >= args.max_disparity - 1.5:
+        near_cm = depth_mod.depth_from_disparity(args.max_disparity - 1, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm)
+        log.warning(
+            "ROI disparity %.1f px is at the search limit (--max-disparity %d): the object may be nearer "
+            "than %.0f cm; rerun with a larger --max-disparity", result.disparity_px, args.max_disparity, near_cm,
+        )
+    if args.json:
+        print(json.dumps(result.to_dict()))
+    else:
+        if math.isfinite(result.depth_cm):
+            print(
+                f"depth {result.depth_cm:.1f} cm, range {result.range_cm:.1f} cm, disparity "
+                f"{result.disparity_px:.2f} px, confidence {result.confidence:.2f} "
+                f"({100 * result.valid_fraction:.0f}% of the ROI valid, spread {result.spread_px:.2f} px; "
+                f"{'regression' if regression is not None else 'z = f·B/d'})"
+            )
+        else:
+            print(f"no valid disparity in ROI {x0},{y0},{x1},{y1} ({args.method}, max disparity {args.max_disparity})")
+    if not math.isfinite(result.depth_cm):
+        print(f"ranging: no valid disparity in ROI {args.roi}", file=sys.stderr)
+        return EXIT_NO_MEASUREMENT
+    return 0
