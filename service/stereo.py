@@ -1,16 +1,53 @@
 """Disparity of a rectified stereo pair: CBMA (Canny + block SAD) and OpenCV baselines.
 
 Pure functions on arrays: nothing here opens a device or a file.
+
+CBMA (Thaher & Hussein 2015, ``../shared/papers/cbma-…txt``) in four stages:
+
+1. **Canny** edge map of the left view (Gaussian σ, T_high a fraction of the largest gradient
+   magnitude as in MATLAB's ``edge``, T_low = 0.4·T_high). A block with no edge pixel carries no
+   texture to match: it is not matched, the interpolation fills it.
+2. **Block SAD**: the window moves block by block (``step`` = window unless given); the SAD
+   minimum of the block's centre is given to the whole block. Beyond the paper: equiangular
+   sub-pixel refinement of the minimum (SAD costs are V-shaped, a parabola pixel-locks), a
+   uniqueness test and an optional left-right check mark unreliable blocks invalid.
+3. **Interpolation**: a median filter over the block grid, then bilinear (or 1st/2nd order
+   polynomial) interpolation from the block centres to every pixel, so the map is dense.
+4. NaN only where nothing can be inferred (no reliable block at all).
+
+``cbma-adaptive`` (Wang, Jia & Feng) lets the Canny map choose the window per block: a small one
+where edges are dense, a large one in low texture; every block is matched.
+
+The matching kernels are numba ``@njit(cache=True)`` (measured ~10x faster than the vectorised
+OpenCV/numpy formulation at 320×240, see bench/README.md); the compiled code is cached on disk
+so only the very first import on a machine pays the JIT.
 """
 
 from __future__ import annotations
 
+import threading
 import warnings
 
 import cv2
 import numpy as np
+from numba import njit
 
 METHODS = ("cbma", "cbma-adaptive", "bm", "sgbm")
+INTERPOLATIONS = ("linear", "poly1", "poly2")
+
+# CBMA defaults (paper: sigma 0.5-5, T_high 0.01-0.2, best 0.05 at sigma 1).
+CBMA_DEFAULTS = dict(
+    sigma=1.0,  # Gaussian σ of the Canny smoothing, px
+    t_high=0.05,  # Canny high threshold, fraction of the largest gradient magnitude
+    min_edges=1,  # edge pixels a block needs to be matched (cbma)
+    uniqueness=10.0,  # %: second-best SAD (beyond ±1 px) must exceed best·(1 + u/100)
+    lr_check=False,  # left-right consistency of each block (doubles the SAD work)
+    lr_tolerance=1.0,  # px
+    subpixel=True,  # equiangular fit of the SAD minimum
+    median=3,  # median filter over the block grid (blocks; 0/1 = off)
+    interpolation="linear",
+    poly_block=3,  # neighbourhood (blocks) of the polynomial fits
+)
 
 
 def _as_grey(image: np.ndarray, name: str) -> np.ndarray:
@@ -34,9 +71,9 @@ def validate_pair(left: np.ndarray, right: np.ndarray, *, max_disparity: int, wi
     if left_grey.shape != right_grey.shape:
         raise ValueError(f"left and right differ in size: {left_grey.shape[::-1]} vs {right_grey.shape[::-1]} (W×H)")
     height, width = left_grey.shape
-    if not isinstance(window, (int, np.integer)) or window < 3 or window % 2 == 0:
+    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 3 or window % 2 == 0:
         raise ValueError(f"window must be an odd integer ≥ 3, got {window!r}")
-    if not isinstance(max_disparity, (int, np.integer)) or max_disparity < 1:
+    if isinstance(max_disparity, bool) or not isinstance(max_disparity, (int, np.integer)) or max_disparity < 1:
         raise ValueError(f"max_disparity must be a positive integer, got {max_disparity!r}")
     if max_disparity >= width:
         raise ValueError(f"max_disparity ({max_disparity}) must be smaller than the image width ({width})")
@@ -45,6 +82,10 @@ def validate_pair(left: np.ndarray, right: np.ndarray, *, max_disparity: int, wi
     if left_grey.min() == left_grey.max():
         warnings.warn("left image is blank (one grey level): no disparity can be found", RuntimeWarning, stacklevel=3)
     return np.ascontiguousarray(left_grey), np.ascontiguousarray(right_grey)
+
+
+# --------------------------------------------------------------------------------------------
+# OpenCV baselines
 
 
 def _opencv_disparity(matcher, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -85,6 +126,391 @@ def disparity_sgbm(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 
     return _opencv_disparity(matcher, left, right)
 
 
+# --------------------------------------------------------------------------------------------
+# CBMA stage 1: Canny
+
+
+@njit(cache=True)
+def _max_sq_gradient(dx, dy):
+    best = 0
+    for y in range(dx.shape[0]):
+        for x in range(dx.shape[1]):
+            g = np.int32(dx[y, x]) * np.int32(dx[y, x]) + np.int32(dy[y, x]) * np.int32(dy[y, x])
+            if g > best:
+                best = g
+    return best
+
+
+def canny_edges(grey: np.ndarray, *, sigma: float = 1.0, t_high: float = 0.05) -> np.ndarray:
+    """Canny edge map as the paper specifies it.
+
+    Parameters
+    ----------
+    grey : numpy.ndarray
+        uint8 H×W image.
+    sigma : float
+        Standard deviation of the Gaussian smoothing, px (paper: 0.5-5).
+    t_high : float
+        High hysteresis threshold as a fraction of the largest gradient magnitude in the image
+        (paper: 0.01-0.2); the low threshold is 0.4·t_high.
+
+    Returns
+    -------
+    numpy.ndarray
+        uint8 H×W, 255 on edges, 0 elsewhere.
+    """
+    if not sigma > 0:
+        raise ValueError(f"sigma must be > 0 px, got {sigma!r}")
+    if not 0 < t_high < 1:
+        raise ValueError(f"t_high must be a fraction in (0, 1), got {t_high!r}")
+    blurred = cv2.GaussianBlur(grey, (0, 0), float(sigma))
+    dx = cv2.Sobel(blurred, cv2.CV_16S, 1, 0)
+    dy = cv2.Sobel(blurred, cv2.CV_16S, 0, 1)
+    peak = float(np.sqrt(_max_sq_gradient(dx, dy)))
+    if peak < 1.0:  # blank image: no gradient, no edge
+        return np.zeros(grey.shape, np.uint8)
+    high = t_high * peak
+    return cv2.Canny(dx, dy, 0.4 * high, high, L2gradient=True)
+
+
+# --------------------------------------------------------------------------------------------
+# CBMA stage 2: block SAD
+
+
+@njit(cache=True)
+def _reverse_pad(right, ndisp, out):
+    """out[y, k] = right[y, W-1-k] for k < W, 0 beyond (so the SAD loop over d is contiguous)."""
+    height, width = right.shape
+    for y in range(height):
+        for k in range(width):
+            out[y, k] = right[y, width - 1 - k]
+        for k in range(width, width + ndisp):
+            out[y, k] = 0
+
+
+@njit(cache=True)
+def _block_costs(left, right_rev, cx, cy, half, ndisp, cost):
+    """SAD of the (2·half+1)² window at (cx, cy) for d = 0..ndisp-1 into cost (d beyond cx-half: garbage)."""
+    width = left.shape[1]
+    cost[:] = 0
+    for y in range(cy - half, cy + half + 1):
+        for x in range(cx - half, cx + half + 1):
+            lv = left[y, x]
+            base = width - 1 - x
+            row = right_rev[y, base:base + ndisp]
+            for d in range(ndisp):
+                rv = row[d]
+                cost[d] += max(lv, rv) - min(lv, rv)
+
+
+@njit(cache=True)
+def _pick(cost, nd, uniqueness, subpixel):
+    """Best disparity of cost[:nd] (sub-pixel) or NaN when not unique / at a truncated range end."""
+    best = 0
+    best_cost = cost[0]
+    for d in range(1, nd):
+        if cost[d] < best_cost:
+            best_cost = cost[d]
+            best = d
+    second = np.inf
+    for d in range(nd):
+        if (d < best - 1 or d > best + 1) and cost[d] < second:
+            second = cost[d]
+    if second * 100.0 <= best_cost * (100.0 + uniqueness):
+        return np.nan
+    value = np.float64(best)
+    if subpixel and 0 < best < nd - 1:
+        cm = np.float64(cost[best - 1])
+        cp = np.float64(cost[best + 1])
+        c0 = np.float64(best_cost)
+        slope = max(cm, cp) - c0
+        if slope > 0:
+            value += 0.5 * (cm - cp) / slope  # equiangular (symmetric V) fit
+    return value
+
+
+@njit(cache=True)
+def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
+                 uniqueness, subpixel, lr_check, lr_tolerance, cost, cost_r, out):
+    """Block-by-block SAD: out[by, bx] = disparity of the block centred at (half0+bx·step, half0+by·step).
+
+    half_of[by, bx] is the half window of each block (0: do not match). Blocks need
+    ``min_edges`` edge pixels inside the step×step block around their centre.
+    """
+    height, width = left.shape
+    nby, nbx = out.shape
+    half0 = (step - 1) // 2
+    for by in range(nby):
+        cy = half0 + by * step
+        for bx in range(nbx):
+            out[by, bx] = np.nan
+            half = half_of[by, bx]
+            if half <= 0:
+                continue
+            cx = half0 + bx * step
+            if cy - half < 0 or cy + half >= height or cx - half < 0 or cx + half >= width:
+                continue
+            if min_edges > 0:
+                count = 0
+                for y in range(max(cy - half0, 0), min(cy + half0 + 1, height)):
+                    for x in range(max(cx - half0, 0), min(cx + half0 + 1, width)):
+                        if edges[y, x] != 0:
+                            count += 1
+                if count < min_edges:
+                    continue
+            nd = min(ndisp, cx - half + 1)  # right window stays inside the image
+            if nd < 3:
+                continue
+            _block_costs(left, right_rev, cx, cy, half, ndisp, cost)
+            value = _pick(cost, nd, uniqueness, subpixel)
+            if np.isnan(value):
+                continue
+            if nd < ndisp and value > nd - 1.5:  # minimum at a truncated range end: unknown
+                continue
+            if lr_check:
+                # match the right block at x_r back into the left view (d' = x_l - x_r)
+                xr = cx - int(value + 0.5)
+                nd_r = min(ndisp, width - half - xr)
+                if nd_r < 3:
+                    continue
+                _lr_costs(right, left, xr, cy, half, ndisp, cost_r)
+                back = _pick(cost_r, nd_r, 0.0, subpixel)
+                if np.isnan(back) or abs(back - value) > lr_tolerance:
+                    continue
+            out[by, bx] = value
+
+
+@njit(cache=True)
+def _lr_costs(right, left, xr, cy, half, ndisp, cost):
+    """SAD of the right window at (xr, cy) against left windows at xr + d."""
+    width = right.shape[1]
+    cost[:] = 0
+    for y in range(cy - half, cy + half + 1):
+        for x in range(xr - half, xr + half + 1):
+            rv = right[y, x]
+            n = min(ndisp, width - x)
+            row = left[y, x:x + n]
+            for d in range(n):
+                lv = row[d]
+                cost[d] += max(lv, rv) - min(lv, rv)
+            for d in range(n, ndisp):
+                cost[d] = 65535
+
+
+# --------------------------------------------------------------------------------------------
+# CBMA stage 3: interpolation
+
+
+@njit(cache=True)
+def _median_grid(grid, radius, out):
+    """NaN-aware median over (2r+1)² blocks; a NaN block stays NaN."""
+    nby, nbx = grid.shape
+    buf = np.empty((2 * radius + 1) ** 2, np.float32)
+    for by in range(nby):
+        for bx in range(nbx):
+            if np.isnan(grid[by, bx]):
+                out[by, bx] = np.nan
+                continue
+            n = 0
+            for y in range(max(by - radius, 0), min(by + radius + 1, nby)):
+                for x in range(max(bx - radius, 0), min(bx + radius + 1, nbx)):
+                    v = grid[y, x]
+                    if not np.isnan(v):
+                        buf[n] = v
+                        n += 1
+            s = np.sort(buf[:n])
+            if n % 2 == 1:
+                out[by, bx] = s[n // 2]
+            else:
+                out[by, bx] = 0.5 * (s[n // 2 - 1] + s[n // 2])
+
+
+@njit(cache=True)
+def _fill_grid(grid):
+    """Fill NaN blocks in place from the mean of valid 8-neighbours, ring by ring; False if none valid."""
+    nby, nbx = grid.shape
+    any_valid = False
+    for by in range(nby):
+        for bx in range(nbx):
+            if not np.isnan(grid[by, bx]):
+                any_valid = True
+    if not any_valid:
+        return False
+    work = grid.copy()
+    while True:
+        missing = 0
+        for by in range(nby):
+            for bx in range(nbx):
+                if not np.isnan(grid[by, bx]):
+                    continue
+                total = 0.0
+                n = 0
+                for y in range(max(by - 1, 0), min(by + 2, nby)):
+                    for x in range(max(bx - 1, 0), min(bx + 2, nbx)):
+                        v = grid[y, x]
+                        if not np.isnan(v):
+                            total += v
+                            n += 1
+                if n > 0:
+                    work[by, bx] = total / n
+                else:
+                    missing += 1
+        grid[:, :] = work
+        if missing == 0:
+            return True
+
+
+def _upsample_linear(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int, int]) -> np.ndarray:
+    """Bilinear interpolation from block centres (half0 + i·step) to every pixel, edges replicated."""
+    height, width = shape
+    nby, nbx = grid.shape
+    if 2 * half0 + 1 == step:
+        # cv2.resize by an integer factor puts source sample i exactly at i·step + half0
+        up = cv2.resize(grid, (nbx * step, nby * step), interpolation=cv2.INTER_LINEAR)
+        return cv2.copyMakeBorder(up, 0, height - nby * step, 0, width - nbx * step, cv2.BORDER_REPLICATE) if (
+            height > nby * step or width > nbx * step) else up[:height, :width]
+    matrix = np.array([[1.0 / step, 0.0, -half0 / step], [0.0, 1.0 / step, -half0 / step]])
+    return cv2.warpAffine(grid, matrix, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
+def _upsample_poly(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int, int], order: int, block: int) -> np.ndarray:
+    """Per block, a least-squares polynomial (order 1: plane, 2: quadric) over block×block neighbours."""
+    height, width = shape
+    r = block // 2
+    offsets = np.arange(-r, r + 1, dtype=np.float64)
+    gv, gu = np.meshgrid(offsets, offsets, indexing="ij")
+    gu, gv = gu.ravel(), gv.ravel()
+    if order == 1:
+        design = np.stack([np.ones_like(gu), gu, gv], axis=1)
+    else:
+        design = np.stack([np.ones_like(gu), gu, gv, gu * gu, gu * gv, gv * gv], axis=1)
+    pinv = np.linalg.pinv(design)  # coefficients = pinv @ neighbourhood values (a fixed filter)
+    coefs = [cv2.filter2D(grid, cv2.CV_32F, row.reshape(block, block).astype(np.float32), borderType=cv2.BORDER_REPLICATE)
+             for row in pinv]
+    ys = np.arange(height)
+    xs = np.arange(width)
+    by = np.clip((ys - half0 + step // 2) // step, 0, grid.shape[0] - 1)
+    bx = np.clip((xs - half0 + step // 2) // step, 0, grid.shape[1] - 1)
+    v = ((ys - (half0 + by * step)) / step).astype(np.float32)[:, None]
+    u = ((xs - (half0 + bx * step)) / step).astype(np.float32)[None, :]
+    pick = [c[by][:, bx] for c in coefs]
+    out = pick[0] + pick[1] * u + pick[2] * v
+    if order == 2:
+        out = out + pick[3] * u * u + pick[4] * u * v + pick[5] * v * v
+    return out.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# CBMA driver
+
+
+class _Workspace(threading.local):
+    """Per-thread buffers reused between calls of the same size (no per-frame allocation)."""
+
+    def __init__(self) -> None:
+        self.key = None
+
+    def get(self, height: int, width: int, ndisp: int, nby: int, nbx: int, wide: bool):
+        key = (height, width, ndisp, nby, nbx, wide)
+        if key != self.key:
+            self.right_rev = np.empty((height, width + ndisp), np.uint8)
+            cost_dtype = np.uint32 if wide else np.uint16
+            self.cost = np.empty(ndisp, cost_dtype)
+            self.cost_r = np.empty(ndisp, cost_dtype)
+            self.grid = np.empty((nby, nbx), np.float32)
+            self.median = np.empty((nby, nbx), np.float32)
+            self.key = key
+        return self
+
+
+_WORKSPACE = _Workspace()
+
+
+def _check_options(method: str, options: dict) -> dict:
+    known = dict(CBMA_DEFAULTS, step=None)
+    if method == "cbma-adaptive":
+        known.update(small_window=None, large_window=None, edge_fraction=0.08)
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise ValueError(f"unknown option(s) for {method}: {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    merged = {**known, **options}
+    if merged["interpolation"] not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, got {merged['interpolation']!r}")
+    for name in ("min_edges", "median", "poly_block"):
+        value = merged[name]
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+            raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+    if merged["median"] > 1 and merged["median"] % 2 == 0:
+        raise ValueError(f"median must be odd (blocks), got {merged['median']}")
+    if merged["poly_block"] < 3 or merged["poly_block"] % 2 == 0:
+        raise ValueError(f"poly_block must be an odd integer ≥ 3 (blocks), got {merged['poly_block']}")
+    if not merged["uniqueness"] >= 0:
+        raise ValueError(f"uniqueness must be ≥ 0 %, got {merged['uniqueness']!r}")
+    return merged
+
+
+def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64, window: int = 13,
+                adaptive: bool = False, **options) -> dict:
+    """Run CBMA on validated grey views and return every stage (for tests and the benchmark).
+
+    Returns a dict: ``edges`` (uint8 H×W), ``blocks`` (float32 block grid, NaN invalid, px),
+    ``filtered`` (after the median), ``disparity`` (float32 H×W, px, NaN where nothing can be
+    inferred), ``step``, ``half`` (block centre offset, px).
+    """
+    opts = _check_options("cbma-adaptive" if adaptive else "cbma", options)
+    height, width = left.shape
+    step = window if opts["step"] is None else opts["step"]
+    if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or not 1 <= step <= window:
+        raise ValueError(f"step must be an integer in 1..window ({window}), got {step!r}")
+    half0 = (step - 1) // 2
+    nby = (height - 2 * half0 - 1) // step + 1
+    nbx = (width - 2 * half0 - 1) // step + 1
+
+    edges = canny_edges(left, sigma=opts["sigma"], t_high=opts["t_high"])
+
+    if adaptive:
+        small = opts["small_window"] or max(3, (window // 2) | 1)
+        large = opts["large_window"] or 2 * window + 1
+        for name, value in (("small_window", small), ("large_window", large)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 3 or value % 2 == 0:
+                raise ValueError(f"{name} must be an odd integer ≥ 3, got {value!r}")
+        # edge density of each step×step block picks its window
+        crop = edges[: nby * step, : nbx * step].reshape(nby, step, nbx, step)
+        density = (crop != 0).mean(axis=(1, 3))
+        half_of = np.where(density >= opts["edge_fraction"], small // 2, large // 2).astype(np.int32)
+        widest = max(small, large)
+        min_edges = 0
+    else:
+        half_of = np.full((nby, nbx), window // 2, np.int32)
+        widest = window
+        min_edges = int(opts["min_edges"])
+
+    wide = widest * widest * 255 > 65535
+    ws = _WORKSPACE.get(height, width, max_disparity, nby, nbx, wide)
+    _reverse_pad(right, max_disparity, ws.right_rev)
+    _cbma_blocks(left, ws.right_rev, right, edges, half_of, step, max_disparity, min_edges,
+                 float(opts["uniqueness"]), bool(opts["subpixel"]), bool(opts["lr_check"]),
+                 float(opts["lr_tolerance"]), ws.cost, ws.cost_r, ws.grid)
+    blocks = ws.grid.copy()
+
+    if opts["median"] > 1:
+        _median_grid(blocks, opts["median"] // 2, ws.median)
+        filtered = ws.median.copy()
+    else:
+        filtered = blocks.copy()
+    dense_grid = filtered.copy()
+    if not _fill_grid(dense_grid):
+        result = np.full((height, width), np.nan, np.float32)
+    elif opts["interpolation"] == "linear":
+        result = _upsample_linear(dense_grid, step=step, half0=half0, shape=(height, width))
+    else:
+        order = 1 if opts["interpolation"] == "poly1" else 2
+        result = _upsample_poly(dense_grid, step=step, half0=half0, shape=(height, width), order=order,
+                                block=opts["poly_block"])
+    return dict(edges=edges, blocks=blocks, filtered=filtered, disparity=result, step=step, half=half0)
+
+
 def disparity(left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_disparity: int = 64, window: int = 13, **options) -> np.ndarray:
     """Disparity of the left view of a rectified pair.
 
@@ -99,7 +525,12 @@ def disparity(left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_
     window : int
         Odd SAD window side in pixels.
     **options
-        Method-specific options.
+        Method-specific options. cbma / cbma-adaptive: ``sigma`` (px, 1.0), ``t_high``
+        (fraction of the largest gradient, 0.05), ``step`` (px, = window), ``min_edges`` (1),
+        ``uniqueness`` (%, 10), ``lr_check`` (False), ``lr_tolerance`` (px, 1), ``subpixel``
+        (True), ``median`` (blocks, 3), ``interpolation`` ("linear" | "poly1" | "poly2"),
+        ``poly_block`` (3); cbma-adaptive also ``small_window``, ``large_window``,
+        ``edge_fraction``. bm / sgbm: OpenCV's own parameters.
 
     Returns
     -------
@@ -113,4 +544,6 @@ def disparity(left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_
         return disparity_bm(left_grey, right_grey, max_disparity=max_disparity, window=window, **options)
     if method == "sgbm":
         return disparity_sgbm(left_grey, right_grey, max_disparity=max_disparity, window=window, **options)
-    raise NotImplementedError(f"method {method!r} is being written")
+    stages = cbma_stages(left_grey, right_grey, max_disparity=int(max_disparity), window=int(window),
+                         adaptive=method == "cbma-adaptive", **options)
+    return stages["disparity"]
