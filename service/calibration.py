@@ -1,0 +1,504 @@
+"""The stereo calibration file (OpenCV FileStorage YAML), its cached rectification, and imports.
+
+File format (OpenCV FileStorage YAML, as ``cv2.FileStorage.write`` stores numpy arrays):
+
+``image_size``
+    1×2 integer matrix ``[width, height]`` (pixels).
+``M1``, ``D1``, ``M2``, ``D2``
+    3×3 camera matrices and 1×N distortion coefficients (N in 4, 5, 8, 12, 14) of the left (1)
+    and right (2) cameras.
+``R``, ``T``
+    OpenCV's ``stereoCalibrate`` convention: ``X_right = R @ X_left + T``; a right camera 16 cm to
+    the right of the left one has ``T = [-16, 0, 0]``. ``T`` is in ``units``.
+``units`` (optional string, default ``"cm"``)
+    The unit of ``T`` (the unit of the chessboard square): ``mm``, ``cm`` or ``m``.
+``R1``, ``R2``, ``P1``, ``P2``, ``Q`` (optional)
+    ``stereoRectify`` outputs; computed when absent (``P2[0, 3]`` and ``Q`` are in ``units``).
+``regression_*`` (optional)
+    The fitted distance–disparity model (``service.depth.DistanceRegression.to_dict()``), one node
+    per key: ``regression_<key>``. Strings, integers, reals and numeric lists/arrays are stored as
+    FileStorage scalars and matrices; anything else as JSON text in ``regression_<key>_json``.
+
+On writing, the required nodes ``M1 … T`` come after the optional ones, so a file truncated
+anywhere loses a required node (or breaks the YAML) and is refused rather than read short.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from service.errors import CalibrationError
+from service.fileio import atomic_write_text
+
+log = logging.getLogger(__name__)
+
+# Length of one unit of `units`, in cm.
+UNITS_CM = {"mm": 0.1, "cm": 1.0, "m": 100.0}
+DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
+REQUIRED_NODES = ("image_size", "M1", "D1", "M2", "D2", "R", "T")
+RECTIFY_NODES = ("R1", "R2", "P1", "P2", "Q")
+REGRESSION_PREFIX = "regression_"
+_JSON_SUFFIX = "_json"
+
+# stereoRectify's free-scaling parameter: 0 keeps only valid pixels (no black borders, which would
+# put false edges into the Canny-gated matcher), at the cost of a slight zoom.
+RECTIFY_ALPHA = 0.0
+
+_rect_lock = threading.Lock()
+
+
+@dataclass(frozen=True)
+class Rectification:
+    """Rectification of one calibration (left/right maps for ``cv2.remap`` and the rectified rig).
+
+    ``maps1``/``maps2`` are ``(map_xy CV_16SC2, map_interp CV_16UC1)`` pairs, or ``None`` when the
+    rig is already rectified and distortion-free (``identity``: images are passed through as is).
+    ``focal_px``, ``cx``, ``cy``: of the rectified left camera (``P1``), pixels; ``baseline_cm``:
+    from ``P2[0, 3] = -focal_px * B``, converted from the file's units to cm.
+    """
+
+    maps1: tuple[np.ndarray, np.ndarray] | None
+    maps2: tuple[np.ndarray, np.ndarray] | None
+    R1: np.ndarray
+    R2: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    Q: np.ndarray
+    focal_px: float
+    baseline_cm: float
+    cx: float
+    cy: float
+    identity: bool
+
+
+@dataclass(frozen=True, eq=False)
+class StereoCalibration:
+    """A stereo rig's calibration (see the module docstring for the conventions).
+
+    ``image_size`` is ``(width, height)`` in pixels; ``T`` is in ``units``; ``regression`` is the
+    optional ``DistanceRegression.to_dict()``; ``source`` is the file it was read from (messages).
+    """
+
+    image_size: tuple[int, int]
+    M1: np.ndarray
+    D1: np.ndarray
+    M2: np.ndarray
+    D2: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+    units: str = "cm"
+    R1: np.ndarray | None = None
+    R2: np.ndarray | None = None
+    P1: np.ndarray | None = None
+    P2: np.ndarray | None = None
+    Q: np.ndarray | None = None
+    regression: dict | None = None
+    source: str | None = field(default=None, repr=False)
+    _rect: Rectification | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        where = self.source or "calibration"
+        try:
+            width, height = (int(v) for v in self.image_size)
+        except (TypeError, ValueError):
+            raise CalibrationError(f"{where}: image_size must be (width, height), got {self.image_size!r}") from None
+        if width <= 0 or height <= 0:
+            raise CalibrationError(f"{where}: image_size must be positive, got {width}x{height}")
+        object.__setattr__(self, "image_size", (width, height))
+        if self.units not in UNITS_CM:
+            raise CalibrationError(f"{where}: units must be one of {sorted(UNITS_CM)}, got {self.units!r}")
+        for name, shapes in (("M1", [(3, 3)]), ("M2", [(3, 3)]), ("R", [(3, 3)]), ("T", [(3, 1), (1, 3), (3,)])):
+            arr = _as_matrix(getattr(self, name), name, where)
+            if arr.shape not in shapes:
+                raise CalibrationError(f"{where}: {name} must be {' or '.join(map(str, shapes))}, got {arr.shape}")
+            object.__setattr__(self, name, arr.reshape(3, 1) if name == "T" else arr)
+        for name in ("D1", "D2"):
+            arr = _as_matrix(getattr(self, name), name, where)
+            if arr.ndim > 2 or (arr.ndim == 2 and min(arr.shape) != 1) or arr.size not in DISTORTION_LENGTHS:
+                raise CalibrationError(
+                    f"{where}: {name} must hold {'/'.join(map(str, DISTORTION_LENGTHS))} coefficients, got shape {arr.shape}"
+                )
+            object.__setattr__(self, name, arr.reshape(1, -1))
+        for name in ("M1", "M2"):
+            m = getattr(self, name)
+            if not (m[0, 0] > 0 and m[1, 1] > 0 and np.allclose(m[2], [0.0, 0.0, 1.0]) and m[1, 0] == 0.0):
+                raise CalibrationError(f"{where}: {name} is not a camera matrix (fx, fy > 0, last row 0 0 1): {m.tolist()}")
+        r = self.R
+        if not (np.allclose(r @ r.T, np.eye(3), atol=1e-4) and np.linalg.det(r) > 0):
+            raise CalibrationError(f"{where}: R is not a rotation matrix: {r.tolist()}")
+        if not np.linalg.norm(self.T) > 0:
+            raise CalibrationError(f"{where}: T is zero (no baseline)")
+        for name, shape in (("R1", (3, 3)), ("R2", (3, 3)), ("P1", (3, 4)), ("P2", (3, 4)), ("Q", (4, 4))):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            arr = _as_matrix(value, name, where)
+            if arr.shape != shape:
+                raise CalibrationError(f"{where}: {name} must be {shape}, got {arr.shape}")
+            object.__setattr__(self, name, arr)
+        given = [getattr(self, n) is not None for n in ("R1", "R2", "P1", "P2")]
+        if any(given) and not all(given):
+            raise CalibrationError(f"{where}: R1, R2, P1 and P2 must be given together (or none of them)")
+        if self.regression is not None and not isinstance(self.regression, dict):
+            raise CalibrationError(f"{where}: regression must be a dict, got {type(self.regression).__name__}")
+
+    # -- derived -------------------------------------------------------------------------------
+    @property
+    def width(self) -> int:
+        return self.image_size[0]
+
+    @property
+    def height(self) -> int:
+        return self.image_size[1]
+
+    @property
+    def baseline(self) -> float:
+        """|T| in ``units``."""
+        return float(np.linalg.norm(self.T))
+
+    def rectification(self) -> Rectification:
+        """The rectification maps and rectified rig, computed on first use and cached."""
+        rect = self._rect
+        if rect is None:
+            with _rect_lock:
+                rect = self._rect
+                if rect is None:
+                    rect = _compute_rectification(self)
+                    object.__setattr__(self, "_rect", rect)
+        return rect
+
+    def check_image(self, image: np.ndarray, *, name: str = "image") -> None:
+        """Raise `CalibrationError` unless ``image`` (H×W or H×W×C) has this calibration's size."""
+        check_image_size(self, image, name=name)
+
+    def replace(self, **changes: Any) -> "StereoCalibration":
+        """A copy with some fields changed (the rectification is recomputed when needed)."""
+        values = {n: getattr(self, n) for n in (*REQUIRED_NODES, "units", *RECTIFY_NODES, "regression", "source")}
+        values.update(changes)
+        return StereoCalibration(**values)
+
+
+def _as_matrix(value: Any, name: str, where: str) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{where}: {name} is not numeric") from None
+    if not np.all(np.isfinite(arr)):
+        raise CalibrationError(f"{where}: {name} has non-finite values: {arr.tolist()}")
+    return arr
+
+
+def check_image_size(calibration: StereoCalibration, image: np.ndarray, *, name: str = "image") -> None:
+    """Raise `CalibrationError` unless ``image`` is ``calibration.image_size`` (width, height)."""
+    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):
+        raise ValueError(f"{name} must be an H×W or H×W×C array, got {getattr(image, 'shape', type(image).__name__)}")
+    height, width = image.shape[:2]
+    if (width, height) != calibration.image_size:
+        cw, ch = calibration.image_size
+        where = calibration.source or "the calibration"
+        raise CalibrationError(f"{name} is {width}x{height} but {where} is for {cw}x{ch} images")
+
+
+def _is_ideal(cal: StereoCalibration) -> bool:
+    """Distortion-free, identical cameras, no rotation, baseline along +x: already rectified."""
+    return (
+        not np.any(cal.D1)
+        and not np.any(cal.D2)
+        and np.array_equal(cal.M1, cal.M2)
+        and cal.M1[0, 0] == cal.M1[1, 1]
+        and cal.M1[0, 1] == 0.0
+        and np.array_equal(cal.R, np.eye(3))
+        and cal.T[1, 0] == 0.0
+        and cal.T[2, 0] == 0.0
+        and cal.T[0, 0] < 0.0
+    )
+
+
+def _q_from_projections(p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
+    """stereoRectify's Q for a horizontal rig, from P1 and P2 (Tx = P2[0,3] / P2[0,0], in units)."""
+    f, cx1, cy = p1[0, 0], p1[0, 2], p1[1, 2]
+    cx2 = p2[0, 2]
+    tx = p2[0, 3] / p2[0, 0]
+    return np.array(
+        [[1, 0, 0, -cx1], [0, 1, 0, -cy], [0, 0, 0, f], [0, 0, -1.0 / tx, (cx1 - cx2) / tx]], dtype=np.float64
+    )
+
+
+def _compute_rectification(cal: StereoCalibration) -> Rectification:
+    where = cal.source or "calibration"
+    size = cal.image_size
+    identity = False
+    if cal.R1 is not None:
+        r1, r2, p1, p2 = cal.R1, cal.R2, cal.P1, cal.P2
+        q = cal.Q if cal.Q is not None else _q_from_projections(p1, p2)
+    elif _is_ideal(cal):
+        # Exact identity: keep the rig's own geometry (no zoom, no resampling).
+        identity = True
+        r1 = r2 = np.eye(3)
+        p1 = np.hstack([cal.M1, np.zeros((3, 1))])
+        p2 = p1.copy()
+        p2[0, 3] = cal.M1[0, 0] * cal.T[0, 0]
+        q = _q_from_projections(p1, p2)
+    else:
+        if abs(cal.T[1, 0]) > abs(cal.T[0, 0]):
+            raise CalibrationError(f"{where}: vertical rig (|T_y| > |T_x|); a horizontal rig is needed")
+        r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(
+            cal.M1, cal.D1, cal.M2, cal.D2, size, cal.R, cal.T,
+            flags=cv2.CALIB_ZERO_DISPARITY, alpha=RECTIFY_ALPHA, newImageSize=size,
+        )
+    if abs(p2[1, 3]) > 1e-9 * max(1.0, abs(p2[0, 3])) or p2[0, 3] == 0.0:
+        raise CalibrationError(f"{where}: rectification is not horizontal (P2 = {p2.tolist()})")
+    focal = float(p1[0, 0])
+    baseline_units = -float(p2[0, 3]) / float(p2[0, 0])
+    if baseline_units <= 0:
+        raise CalibrationError(
+            f"{where}: the right camera is left of the left one (T[0] = {cal.T[0, 0]:g} > 0): cameras swapped?"
+        )
+    if identity:
+        maps1 = maps2 = None
+    else:
+        maps1 = cv2.initUndistortRectifyMap(cal.M1, cal.D1, r1, p1, size, cv2.CV_16SC2)
+        maps2 = cv2.initUndistortRectifyMap(cal.M2, cal.D2, r2, p2, size, cv2.CV_16SC2)
+    for arr in (r1, r2, p1, p2, q):
+        arr.setflags(write=False)
+    return Rectification(
+        maps1=maps1, maps2=maps2, R1=r1, R2=r2, P1=p1, P2=p2, Q=q,
+        focal_px=focal, baseline_cm=baseline_units * UNITS_CM[cal.units],
+        cx=float(p1[0, 2]), cy=float(p1[1, 2]), identity=identity,
+    )
+
+
+def rectify_pair(calibration: StereoCalibration, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rectify a raw pair with the calibration's cached maps.
+
+    Parameters
+    ----------
+    calibration : StereoCalibration
+    left, right : numpy.ndarray
+        Raw images, H×W or H×W×3 uint8, of the calibration's image size.
+
+    Returns
+    -------
+    (left, right) rectified, same shape and dtype; the inputs themselves for an identity rig.
+    """
+    if not isinstance(left, np.ndarray) or not isinstance(right, np.ndarray) or left.shape != right.shape:
+        raise ValueError(
+            f"left and right must be arrays of equal shape, got {getattr(left, 'shape', None)} and {getattr(right, 'shape', None)}"
+        )
+    check_image_size(calibration, left, name="left image")
+    rect = calibration.rectification()
+    if rect.identity:
+        return left, right
+    out_l = cv2.remap(left, rect.maps1[0], rect.maps1[1], cv2.INTER_LINEAR)
+    out_r = cv2.remap(right, rect.maps2[0], rect.maps2[1], cv2.INTER_LINEAR)
+    return out_l, out_r
+
+
+def ideal_calibration(
+    *, f_px: float, baseline_cm: float, width: int, height: int, cx: float | None = None, cy: float | None = None
+) -> StereoCalibration:
+    """A distortion-free, already rectified rig (its rectification is an exact identity).
+
+    Parameters
+    ----------
+    f_px : float
+        Focal length, pixels (both axes, both cameras).
+    baseline_cm : float
+        Distance between the optical centres, cm (right camera to the right: ``T = [-B, 0, 0]``).
+    width, height : int
+        Image size, pixels.
+    cx, cy : float, optional
+        Principal point, pixels; default the image centre ``((width - 1) / 2, (height - 1) / 2)``.
+    """
+    if not (math.isfinite(f_px) and f_px > 0):
+        raise ValueError(f"f_px must be > 0, got {f_px}")
+    if not (math.isfinite(baseline_cm) and baseline_cm > 0):
+        raise ValueError(f"baseline_cm must be > 0, got {baseline_cm}")
+    if int(width) != width or int(height) != height or width <= 0 or height <= 0:
+        raise ValueError(f"width and height must be positive integers, got {width}x{height}")
+    cx = (width - 1) / 2.0 if cx is None else float(cx)
+    cy = (height - 1) / 2.0 if cy is None else float(cy)
+    m = np.array([[f_px, 0.0, cx], [0.0, f_px, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+    return StereoCalibration(
+        image_size=(int(width), int(height)),
+        M1=m, D1=np.zeros((1, 5)), M2=m.copy(), D2=np.zeros((1, 5)),
+        R=np.eye(3), T=np.array([[-float(baseline_cm)], [0.0], [0.0]]), units="cm",
+    )
+
+
+# -- file I/O ------------------------------------------------------------------------------------
+def calibration_to_yaml(calibration: StereoCalibration) -> str:
+    """The calibration as OpenCV FileStorage YAML text."""
+    fs = cv2.FileStorage("", cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY | cv2.FILE_STORAGE_FORMAT_YAML)
+    cal = calibration
+    fs.write("image_size", np.array([list(cal.image_size)], dtype=np.int32))
+    fs.write("units", cal.units)
+    for name in RECTIFY_NODES:
+        value = getattr(cal, name)
+        if value is not None:
+            fs.write(name, np.asarray(value, dtype=np.float64))
+    if cal.regression:
+        for key, value in cal.regression.items():
+            _write_regression_value(fs, str(key), value)
+    for name in ("M1", "D1", "M2", "D2", "R", "T"):
+        fs.write(name, np.asarray(getattr(cal, name), dtype=np.float64))
+    return fs.releaseAndGetString()
+
+
+def _write_regression_value(fs: cv2.FileStorage, key: str, value: Any) -> None:
+    if not key.isidentifier():
+        raise ValueError(f"regression key {key!r} is not a valid node name")
+    node = REGRESSION_PREFIX + key
+    if isinstance(value, str):
+        fs.write(node, value)
+        return
+    if isinstance(value, (bool, np.bool_)):
+        fs.write(node + _JSON_SUFFIX, json.dumps(bool(value)))
+        return
+    if isinstance(value, (int, np.integer)) and -(2**31) <= int(value) < 2**31:
+        fs.write(node, int(value))
+        return
+    if isinstance(value, (float, np.floating)):
+        fs.write(node, float(value))
+        return
+    if isinstance(value, (list, tuple, np.ndarray)):
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = None
+        if arr is not None and arr.ndim in (1, 2) and arr.size > 0 and np.all(np.isfinite(arr)):
+            fs.write(node, arr.reshape(1, -1) if arr.ndim == 1 else arr)
+            return
+    fs.write(node + _JSON_SUFFIX, json.dumps(value, default=_json_default))
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"cannot store {type(value).__name__} in a calibration file")
+
+
+def _read_node(node: cv2.FileNode, name: str, where: str) -> Any:
+    if node.isString():
+        return node.string()
+    if node.isInt():
+        return int(node.real())
+    if node.isReal():
+        return float(node.real())
+    if node.isMap():
+        try:
+            mat = node.mat()
+        except cv2.error as exc:
+            raise CalibrationError(f"{where}: node {name} is a broken matrix ({_cv_reason(exc)})") from None
+        if mat is None:
+            raise CalibrationError(f"{where}: node {name} is not a matrix")
+        return mat
+    if node.isSeq():
+        return [_read_node(node.at(i), f"{name}[{i}]", where) for i in range(node.size())]
+    raise CalibrationError(f"{where}: node {name} is empty or of an unknown type")
+
+
+def _cv_reason(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[-1] if text else type(exc).__name__
+
+
+def parse_calibration(text: str, *, source: str = "calibration") -> StereoCalibration:
+    """Parse FileStorage YAML text; `CalibrationError` naming ``source`` for anything wrong."""
+    if not text.strip():
+        raise CalibrationError(f"{source}: empty file")
+    try:
+        fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+    except (cv2.error, SystemError) as exc:
+        cause = exc.__cause__ or exc
+        raise CalibrationError(f"{source}: not a readable OpenCV YAML file ({_cv_reason(cause)})") from None
+    try:
+        if not fs.isOpened():
+            raise CalibrationError(f"{source}: not a readable OpenCV YAML file")
+        root = fs.root()
+        if not root.isMap():
+            raise CalibrationError(f"{source}: not a calibration file (top level is not a map)")
+        keys = list(root.keys())
+        missing = [n for n in REQUIRED_NODES if n not in keys]
+        if missing:
+            raise CalibrationError(f"{source}: missing node(s) {', '.join(missing)} (truncated or not a calibration file?)")
+        values: dict[str, Any] = {}
+        for name in (*REQUIRED_NODES, *RECTIFY_NODES):
+            if name in keys:
+                value = _read_node(fs.getNode(name), name, source)
+                if not isinstance(value, np.ndarray):
+                    raise CalibrationError(f"{source}: node {name} must be a matrix, got {value!r}")
+                values[name] = value
+        size = values.pop("image_size")
+        if size.size != 2 or size.dtype.kind not in "iu":
+            raise CalibrationError(f"{source}: image_size must be a 1x2 integer matrix [width, height], got {size.tolist()}")
+        units = "cm"
+        if "units" in keys:
+            units = _read_node(fs.getNode("units"), "units", source)
+            if not isinstance(units, str):
+                raise CalibrationError(f"{source}: units must be a string, got {units!r}")
+        regression: dict[str, Any] = {}
+        for key in keys:
+            if not key.startswith(REGRESSION_PREFIX):
+                continue
+            value = _read_node(fs.getNode(key), key, source)
+            name = key[len(REGRESSION_PREFIX):]
+            if name.endswith(_JSON_SUFFIX) and isinstance(value, str):
+                try:
+                    value = json.loads(value)
+                except json.JSONDecodeError as exc:
+                    raise CalibrationError(f"{source}: node {key} is not valid JSON ({exc})") from None
+                name = name[: -len(_JSON_SUFFIX)]
+            elif isinstance(value, np.ndarray):
+                if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+                    raise CalibrationError(f"{source}: node {key} has non-finite values")
+                value = value.ravel().tolist() if value.shape[0] == 1 else value.tolist()
+            elif isinstance(value, float) and not math.isfinite(value):
+                raise CalibrationError(f"{source}: node {key} is not finite")
+            regression[name] = value
+    finally:
+        fs.release()
+    width, height = (int(v) for v in size.ravel())
+    return StereoCalibration(
+        image_size=(width, height), units=units, regression=regression or None, source=source, **values
+    )
+
+
+def load_calibration(path: str | os.PathLike) -> StereoCalibration:
+    """Read a calibration file; `CalibrationError` naming the file when missing, corrupt or invalid."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise CalibrationError(f"{path}: calibration file not found") from None
+    except IsADirectoryError:
+        raise CalibrationError(f"{path}: is a folder, not a calibration file") from None
+    except OSError as exc:
+        raise CalibrationError(f"{path}: cannot read calibration file ({exc.strerror or exc})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise CalibrationError(f"{path}: not a text (YAML) file") from None
+    if "\x00" in text:
+        raise CalibrationError(f"{path}: not a text (YAML) file")
+    return parse_calibration(text, source=str(path))
+
+
+def save_calibration(calibration: StereoCalibration, path: str | os.PathLike) -> Path:
+    """Write the calibration atomically (temp file in the same folder, fsync, rename)."""
+    text = calibration_to_yaml(calibration)
+    # Check it reads back before replacing anything.
+    parse_calibration(text, source=str(path))
+    return atomic_write_text(path, text)
