@@ -306,8 +306,10 @@ def fit_distance_regression(
     Returns
     -------
     DistanceRegression
-        The order with the lowest CV RMSE among those whose fit is monotone (z falls as d
-        grows), refitted on all samples. Ties within 1 % go to the lower order.
+        Among the orders whose fit is monotone (z falls as d grows), the lowest order whose CV
+        mean squared error exceeds the best one's by at most one standard error of the
+        difference (paired over held-out distances; the "one-standard-error rule": a higher
+        order must earn its extra coefficients), refitted on all samples.
 
     Raises
     ------
@@ -342,22 +344,28 @@ def fit_distance_regression(
     sample_fold = np.array([group_fold.get(float(v), -1) for v in z])
 
     cv: dict[int, float | None] = {}
+    group_mse: dict[int, np.ndarray] = {}
     feasible: list[int] = []
     for order in order_list:
         # every training set must hold more distinct distances than parameters
         ok = True
-        errors: list[np.ndarray] = []
+        squared = np.empty(z.size)
+        tested = np.zeros(z.size, dtype=bool)
         for k in range(n_folds):
-            train = sample_fold != k
+            test = sample_fold == k
+            train = ~test
             if np.unique(z[train]).size < order + 2 or np.unique(x[train]).size < order + 1:
                 ok = False
                 break
             poly = _fit_poly(x[train], z[train], order, domain)
-            errors.append(poly(x[~train]) - z[~train])
+            squared[test] = (poly(x[test]) - z[test]) ** 2
+            tested |= test
         if not ok:
             cv[order] = None
             continue
-        cv[order] = float(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
+        # per held-out distance MSE (samples of one distance are correlated; compare by distance)
+        group_mse[order] = np.array([squared[tested & (z == v)].mean() for v in interior])
+        cv[order] = float(np.sqrt(squared[tested].mean()))
         feasible.append(order)
     if not feasible:
         raise ValueError(
@@ -367,8 +375,16 @@ def fit_distance_regression(
         )
     full = {order: _fit_poly(x, z, order, domain) for order in feasible}
     candidates = [order for order in feasible if _monotone(full[order], domain)] or feasible
-    best_rmse = min(cv[order] for order in candidates)
-    best = min(order for order in candidates if cv[order] <= best_rmse * 1.01)
+    # one-standard-error rule, paired by held-out distance: the lowest order whose CV MSE exceeds
+    # the best one's by no more than the standard error of that (per-distance) difference
+    best_order = min(candidates, key=lambda k: cv[k])
+
+    def within_one_se(order: int) -> bool:
+        diff = group_mse[order] - group_mse[best_order]
+        se = diff.std(ddof=1) / np.sqrt(diff.size) if diff.size > 1 else 0.0
+        return bool(diff.mean() <= se)
+
+    best = min(order for order in candidates if within_one_se(order))
     poly = full[best]
     coefficients = tuple(float(c) for c in poly.coef)
     coefficients = coefficients + (0.0,) * (best + 1 - len(coefficients))
