@@ -270,20 +270,21 @@ def _convert(value: Any, tp: Any, key: str) -> Any:
 
 
 def _check(value: Any, meta: typing.Mapping[str, Any], key: str) -> None:
-    items = value if isinstance(value, tuple) and not meta.get("whole") else (value,)
-    for item in items:
+    many = isinstance(value, tuple)
+    for index, item in enumerate(value if many else (value,)):
+        key_i = f"{key}.{index}" if many else key
         if item is None:
             continue
         if "choices" in meta and item not in meta["choices"]:
-            raise _Invalid(key, f"must be one of {', '.join(map(repr, meta['choices']))}, got {_describe(item)}")
+            raise _Invalid(key_i, f"must be one of {', '.join(map(repr, meta['choices']))}, got {_describe(item)}")
         if "min" in meta and isinstance(item, (int, float)) and item < meta["min"]:
-            raise _Invalid(key, f"must be >= {meta['min']}, got {item}")
+            raise _Invalid(key_i, f"must be >= {meta['min']}, got {item}")
         if "max" in meta and isinstance(item, (int, float)) and item > meta["max"]:
-            raise _Invalid(key, f"must be <= {meta['max']}, got {item}")
+            raise _Invalid(key_i, f"must be <= {meta['max']}, got {item}")
         if "check" in meta:
             problem = meta["check"](item)
             if problem:
-                raise _Invalid(key, f"must be {problem}, got {_describe(item)}")
+                raise _Invalid(key_i, f"must be {problem}, got {_describe(item)}")
 
 
 def _build(cls: type, data: dict, prefix: str) -> Any:
@@ -449,8 +450,9 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (), *
     origin_of: dict[str, str] = {}
     for text in overrides:
         keys, value = parse_override(text)
-        _set_path(data, keys, value, f"--set {text}")
-        origin_of[".".join(keys)] = f"--set {text}"
+        shown = text if text.isprintable() else repr(text)
+        _set_path(data, keys, value, f"--set {shown}")
+        origin_of[".".join(keys)] = f"--set {shown}"
     try:
         config = _build(Config, data, "")
         _cross_checks(config)
@@ -460,5 +462,6 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (), *
             None,
         )
         where = where or ("the --demo defaults" if path is None and demo else source)
-        raise ConfigError(f"{exc.key}: {exc.message} ({where})") from None
+        message = f"{exc.key}: {exc.message} ({where})"
+        raise ConfigError(message.replace("\n", "\\n").replace("\r", "\\r")) from None
     return dataclasses.replace(config, source=source)
