@@ -47,6 +47,9 @@ CBMA_DEFAULTS = dict(
     median=3,  # median filter over the block grid (blocks; 0/1 = off)
     interpolation="linear",
     poly_block=3,  # neighbourhood (blocks) of the polynomial fits
+    refine=True,  # per-pixel choice among neighbour disparities where blocks disagree
+    refine_radius=2,  # px: (2r+1)² SAD window of that choice
+    refine_threshold=2.0,  # px: neighbour spread that marks a block as straddling a discontinuity
 )
 
 
@@ -131,14 +134,85 @@ def disparity_sgbm(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 
 
 
 @njit(cache=True)
-def _max_sq_gradient(dx, dy):
-    best = 0
-    for y in range(dx.shape[0]):
-        for x in range(dx.shape[1]):
+def _canny_core(dx, dy, t_high, mag, stack, edges):
+    """Canny from Sobel derivatives: L2 magnitude, non-maximum suppression, hysteresis.
+
+    Thresholds are fractions of the largest magnitude (T_low = 0.4·T_high), compared squared.
+    ``mag`` (int32 H×W) and ``stack`` (int32 H·W) are workspaces; ``edges`` gets 255/0.
+    """
+    height, width = dx.shape
+    peak = 0
+    for y in range(height):
+        for x in range(width):
             g = np.int32(dx[y, x]) * np.int32(dx[y, x]) + np.int32(dy[y, x]) * np.int32(dy[y, x])
-            if g > best:
-                best = g
-    return best
+            mag[y, x] = g
+            peak = max(peak, g)
+    edges[:, :] = 0
+    if peak < 1:
+        return 0
+    high = t_high * t_high * peak
+    low = 0.16 * high  # (0.4·T_high)²
+    top = 0
+    # tan(22.5°) and tan(67.5°) in 15-bit fixed point, as OpenCV does
+    tg22 = 13573
+    for y in range(1, height - 1):
+        for x in range(1, width - 1):
+            m = mag[y, x]
+            if m <= low:
+                continue
+            ax = abs(np.int32(dx[y, x]))
+            ay = abs(np.int32(dy[y, x]))
+            tg22x = ax * tg22
+            yy = ay << 15
+            if yy < tg22x:  # horizontal gradient: compare left/right
+                keep = m > mag[y, x - 1] and m >= mag[y, x + 1]
+            elif yy > tg22x + (ax << 16):  # vertical gradient: compare up/down
+                keep = m > mag[y - 1, x] and m >= mag[y + 1, x]
+            elif (dx[y, x] < 0) != (dy[y, x] < 0):  # anti-diagonal
+                keep = m > mag[y - 1, x + 1] and m > mag[y + 1, x - 1]
+            else:  # diagonal
+                keep = m > mag[y - 1, x - 1] and m > mag[y + 1, x + 1]
+            if not keep:
+                continue
+            if m > high:
+                edges[y, x] = 255
+                stack[top] = y * width + x
+                top += 1
+            else:
+                edges[y, x] = 1  # weak: kept only when connected to a strong one
+    count = top
+    while top > 0:
+        top -= 1
+        p = stack[top]
+        y = p // width
+        x = p - y * width
+        for j in range(max(y - 1, 0), min(y + 2, height)):
+            for i in range(max(x - 1, 0), min(x + 2, width)):
+                if edges[j, i] == 1:
+                    edges[j, i] = 255
+                    stack[top] = j * width + i
+                    top += 1
+                    count += 1
+    for y in range(height):
+        for x in range(width):
+            if edges[y, x] == 1:
+                edges[y, x] = 0
+    return count
+
+
+class _CannyWorkspace(threading.local):
+    def __init__(self) -> None:
+        self.shape = None
+
+    def get(self, shape):
+        if shape != self.shape:
+            self.mag = np.empty(shape, np.int32)
+            self.stack = np.empty(shape[0] * shape[1], np.int32)
+            self.shape = shape
+        return self
+
+
+_CANNY_WS = _CannyWorkspace()
 
 
 def canny_edges(grey: np.ndarray, *, sigma: float = 1.0, t_high: float = 0.05) -> np.ndarray:
@@ -152,7 +226,7 @@ def canny_edges(grey: np.ndarray, *, sigma: float = 1.0, t_high: float = 0.05) -
         Standard deviation of the Gaussian smoothing, px (paper: 0.5-5).
     t_high : float
         High hysteresis threshold as a fraction of the largest gradient magnitude in the image
-        (paper: 0.01-0.2); the low threshold is 0.4·t_high.
+        (MATLAB's convention, paper: 0.01-0.2); the low threshold is 0.4·t_high.
 
     Returns
     -------
@@ -166,11 +240,10 @@ def canny_edges(grey: np.ndarray, *, sigma: float = 1.0, t_high: float = 0.05) -
     blurred = cv2.GaussianBlur(grey, (0, 0), float(sigma))
     dx = cv2.Sobel(blurred, cv2.CV_16S, 1, 0)
     dy = cv2.Sobel(blurred, cv2.CV_16S, 0, 1)
-    peak = float(np.sqrt(_max_sq_gradient(dx, dy)))
-    if peak < 1.0:  # blank image: no gradient, no edge
-        return np.zeros(grey.shape, np.uint8)
-    high = t_high * peak
-    return cv2.Canny(dx, dy, 0.4 * high, high, L2gradient=True)
+    ws = _CANNY_WS.get(grey.shape)
+    edges = np.empty(grey.shape, np.uint8)
+    _canny_core(dx, dy, float(t_high), ws.mag, ws.stack, edges)
+    return edges
 
 
 # --------------------------------------------------------------------------------------------
@@ -318,11 +391,17 @@ def _median_grid(grid, radius, out):
                     if not np.isnan(v):
                         buf[n] = v
                         n += 1
-            s = np.sort(buf[:n])
+            for a in range(1, n):  # insertion sort: at most (2r+1)² values
+                v = buf[a]
+                b = a - 1
+                while b >= 0 and buf[b] > v:
+                    buf[b + 1] = buf[b]
+                    b -= 1
+                buf[b + 1] = v
             if n % 2 == 1:
-                out[by, bx] = s[n // 2]
+                out[by, bx] = buf[n // 2]
             else:
-                out[by, bx] = 0.5 * (s[n // 2 - 1] + s[n // 2])
+                out[by, bx] = 0.5 * (buf[n // 2 - 1] + buf[n // 2])
 
 
 @njit(cache=True)
@@ -401,6 +480,93 @@ def _upsample_poly(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int,
     return out.astype(np.float32)
 
 
+@njit(cache=True)
+def _refine_discontinuities(left, right, grid, dense, step, half0, radius, threshold, integral, best, out):
+    """Where the interpolation blends different depths, give each pixel the corner disparity that matches best.
+
+    The bilinear cell between four block centres spans a depth discontinuity when its corner
+    disparities differ by more than ``threshold`` px: interpolating there blends foreground and
+    background. For each pixel of such a cell, each distinct (0.5 px apart) corner disparity is
+    scored by the SAD of a (2·radius+1)² window (an integral image per candidate, so the cost per
+    pixel does not depend on the radius) and the best one is kept. Elsewhere ``dense`` is copied.
+    ``integral`` (int32) and ``best`` (int32) are workspaces of at least
+    (step + H - nby·step + 2·radius + 2) × (step + W - nbx·step + 2·radius + 2).
+    Returns the number of cells refined.
+    """
+    height, width = left.shape
+    nby, nbx = grid.shape
+    out[:, :] = dense
+    cands = np.empty(4, np.float32)
+    refined = 0
+    for j in range(-1, nby):
+        ja = max(j, 0)
+        jb = min(j + 1, nby - 1)
+        y0 = 0 if j < 0 else half0 + j * step
+        y1 = height - 1 if j + 1 >= nby else half0 + (j + 1) * step - 1
+        if y1 < y0:
+            continue
+        for i in range(-1, nbx):
+            ia = max(i, 0)
+            ib = min(i + 1, nbx - 1)
+            x0 = 0 if i < 0 else half0 + i * step
+            x1 = width - 1 if i + 1 >= nbx else half0 + (i + 1) * step - 1
+            if x1 < x0:
+                continue
+            lo = np.inf
+            hi = -np.inf
+            n = 0
+            for jj in (ja, jb):
+                for ii in (ia, ib):
+                    v = grid[jj, ii]
+                    lo = min(lo, v)
+                    hi = max(hi, v)
+                    dup = False
+                    for k in range(n):
+                        if abs(cands[k] - v) < 0.5:
+                            dup = True
+                    if not dup:
+                        cands[n] = v
+                        n += 1
+            if hi - lo <= threshold:
+                continue
+            refined += 1
+            ya = max(y0 - radius, 0)
+            yb = min(y1 + radius, height - 1)
+            xa = max(x0 - radius, 0)
+            xb = min(x1 + radius, width - 1)
+            nrow = yb - ya + 1
+            ncol = xb - xa + 1
+            for k in range(n):
+                shift = int(cands[k] + 0.5)
+                # integral image of |L - R shifted| over the cell plus a radius margin
+                for c in range(ncol + 1):
+                    integral[0, c] = 0
+                for r in range(nrow):
+                    yy = ya + r
+                    run = 0
+                    integral[r + 1, 0] = 0
+                    for c in range(ncol):
+                        xx = xa + c
+                        if xx >= shift:
+                            a = left[yy, xx]
+                            b = right[yy, xx - shift]
+                            run += max(a, b) - min(a, b)
+                        else:
+                            run += 255  # outside the right view
+                        integral[r + 1, c + 1] = integral[r, c + 1] + run
+                for y in range(y0, y1 + 1):
+                    r0 = max(y - radius, 0) - ya
+                    r1 = min(y + radius, height - 1) - ya + 1
+                    for x in range(x0, x1 + 1):
+                        c0 = max(x - radius, 0) - xa
+                        c1 = min(x + radius, width - 1) - xa + 1
+                        t = integral[r1, c1] - integral[r0, c1] - integral[r1, c0] + integral[r0, c0]
+                        if k == 0 or t < best[y - y0, x - x0]:
+                            best[y - y0, x - x0] = t
+                            out[y, x] = cands[k]
+    return refined
+
+
 # --------------------------------------------------------------------------------------------
 # CBMA driver
 
@@ -437,7 +603,7 @@ def _check_options(method: str, options: dict) -> dict:
     merged = {**known, **options}
     if merged["interpolation"] not in INTERPOLATIONS:
         raise ValueError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, got {merged['interpolation']!r}")
-    for name in ("min_edges", "median", "poly_block"):
+    for name in ("min_edges", "median", "poly_block", "refine_radius"):
         value = merged[name]
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
             raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
@@ -508,7 +674,18 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
         order = 1 if opts["interpolation"] == "poly1" else 2
         result = _upsample_poly(dense_grid, step=step, half0=half0, shape=(height, width), order=order,
                                 block=opts["poly_block"])
-    return dict(edges=edges, blocks=blocks, filtered=filtered, disparity=result, step=step, half=half0)
+    interpolated = result
+    if opts["refine"] and np.isfinite(dense_grid).all():
+        result = np.empty_like(interpolated)
+        radius = int(opts["refine_radius"])
+        # a block's footprint plus margin; the last row/column of blocks also takes the remainder
+        side = 2 * step + 2 * radius + 2
+        integral = np.empty((side + height - nby * step, side + width - nbx * step), np.int32)
+        best = np.empty_like(integral)
+        _refine_discontinuities(left, right, dense_grid, interpolated, step, half0, radius,
+                                float(opts["refine_threshold"]), integral, best, result)
+    return dict(edges=edges, blocks=blocks, filtered=filtered, grid=dense_grid, interpolated=interpolated,
+                disparity=result, step=step, half=half0)
 
 
 def disparity(left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_disparity: int = 64, window: int = 13, **options) -> np.ndarray:
