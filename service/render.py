@@ -97,6 +97,15 @@ class PinholeCamera:
         object.__setattr__(self, "width", int(self.width))
         object.__setattr__(self, "height", int(self.height))
 
+    def crop(self, u0: int, v0: int, width: int, height: int) -> "PinholeCamera":
+        """The same camera restricted to the window starting at column ``u0``, row ``v0`` (pixels).
+
+        Pixel ``(u, v)`` of the crop is pixel ``(u + u0, v + v0)`` of this camera (useful to
+        render only a strip at a high supersampling).
+        """
+        return PinholeCamera(self.f_px, self.cx - u0, self.cy - v0, width, height, self.position_cm,
+                             self.world_to_camera)
+
     @property
     def camera_to_world(self) -> np.ndarray:
         """(3, 3) rotation, camera frame → world (columns: the camera's x, y, z axes in world)."""
@@ -933,8 +942,9 @@ def _blur_shift(img: np.ndarray, blur_sigma: float, row_shift_px: float) -> np.n
         img = cv2.GaussianBlur(img, (0, 0), sigmaX=blur_sigma, sigmaY=blur_sigma, borderType=cv2.BORDER_REFLECT)
     if row_shift_px != 0.0:
         warp = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, float(row_shift_px)]])
-        img = cv2.warpAffine(img, warp, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REPLICATE)
+        # float32: OpenCV 5.1's uint8 warpAffine rounds a pure translation to whole pixels
+        img = _to_uint8(cv2.warpAffine(img.astype(np.float32), warp, (img.shape[1], img.shape[0]),
+                                       flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
     return img
 
 
