@@ -1,0 +1,374 @@
+"""Object detectors on the left rectified view: colour blobs in HSV and near obstacles from disparity.
+
+Pure functions on arrays. Each returns `service.model.Detection`s in pixels; turning them into
+distances is `service.fusion`'s job.
+
+Colour classes
+--------------
+A class is a label, one or more HSV boxes (OpenCV's HSV: H 0–179, S and V 0–255; a box whose
+hue low end is above its high end wraps around red, e.g. ``(170, 10)``), a minimum blob area and a
+kind:
+
+- ``ball``: a sphere. The blob is fitted with a circle (least squares on its contour, points on
+  the image border left out so a ball cut by the border still gets its true centre); ``u, v`` is the
+  circle's centre, the image of the sphere's centre. Its floor contact point is the point below
+  that centre; the image alone does not say where that is (it depends on the camera's height and
+  pitch), so ``contact_v`` here is the circle's lowest row (u, v + radius), and `service.fusion`
+  replaces it by the projection of the point below the 3-D centre once the rig's geometry is known.
+- ``post``: an upright object standing on the floor (a goal post): ``u`` the blob's centre column,
+  ``v`` its centroid row, ``contact_v`` its bottom row (the post's foot is on the floor there).
+- ``blob``: anything else: the centroid; ``contact_v`` the bottom row (only meaningful if it
+  rests on the floor, so fusion uses the table for it only when the class says so).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from service.model import Detection
+
+KINDS = ("ball", "post", "blob")
+
+
+@dataclass(frozen=True)
+class ColourClass:
+    """A colour class to detect (see the module docstring).
+
+    ``hsv_ranges``: tuple of ``((h_lo, s_lo, v_lo), (h_hi, s_hi, v_hi))``; ``min_area_px``: blobs
+    smaller than this (pixels) are ignored; ``radius_cm``: a ball's known radius (None: estimate it
+    from stereo); ``class_id``: the serial link's class number; ``on_floor``: whether its contact
+    point rests on the floor (the table applies).
+    """
+
+    label: str
+    hsv_ranges: tuple
+    min_area_px: int = 12
+    kind: str = "ball"
+    class_id: int = 1
+    radius_cm: float | None = None
+    on_floor: bool = True
+    max_count: int = 4
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.label, str) or not self.label:
+            raise ValueError(f"colour class label must be a non-empty string, got {self.label!r}")
+        if self.kind not in KINDS:
+            raise ValueError(f"colour class {self.label!r}: kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        ranges = tuple(self.hsv_ranges)
+        if not ranges:
+            raise ValueError(f"colour class {self.label!r}: needs at least one HSV range")
+        checked = []
+        for box in ranges:
+            try:
+                lo, hi = (tuple(int(x) for x in corner) for corner in box)
+            except (TypeError, ValueError):
+                raise ValueError(f"colour class {self.label!r}: an HSV range must be ((h,s,v), (h,s,v)), got {box!r}") from None
+            if len(lo) != 3 or len(hi) != 3:
+                raise ValueError(f"colour class {self.label!r}: an HSV range must be ((h,s,v), (h,s,v)), got {box!r}")
+            for name, a, b, top in (("H", lo[0], hi[0], 179), ("S", lo[1], hi[1], 255), ("V", lo[2], hi[2], 255)):
+                if not (0 <= a <= top and 0 <= b <= top):
+                    raise ValueError(f"colour class {self.label!r}: {name} must be within 0..{top}, got {a}..{b}")
+            if lo[1] > hi[1] or lo[2] > hi[2]:
+                raise ValueError(f"colour class {self.label!r}: S and V ranges must be low ≤ high, got {box!r}")
+            checked.append((lo, hi))
+        object.__setattr__(self, "hsv_ranges", tuple(checked))
+        if not isinstance(self.min_area_px, (int, np.integer)) or self.min_area_px < 1:
+            raise ValueError(f"colour class {self.label!r}: min_area_px must be a positive integer, got {self.min_area_px!r}")
+        if self.radius_cm is not None and not (float(self.radius_cm) > 0):
+            raise ValueError(f"colour class {self.label!r}: radius_cm must be positive, got {self.radius_cm!r}")
+        if not isinstance(self.max_count, (int, np.integer)) or self.max_count < 1:
+            raise ValueError(f"colour class {self.label!r}: max_count must be a positive integer, got {self.max_count!r}")
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ColourClass":
+        """Build from a config table (``label``, ``hsv`` = [[lo...], [hi...]] or a list of them, ...)."""
+        if not isinstance(data, dict):
+            raise ValueError(f"a colour class must be a table, got {data!r}")
+        known = {"label", "hsv", "hsv_ranges", "min_area_px", "min_area", "kind", "class_id", "radius_cm", "on_floor", "max_count"}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"colour class {data.get('label', '?')!r}: unknown keys {', '.join(sorted(unknown))}")
+        ranges = data.get("hsv_ranges", data.get("hsv"))
+        if ranges is None:
+            raise ValueError(f"colour class {data.get('label', '?')!r}: needs hsv = [[h,s,v], [h,s,v]]")
+        ranges = list(ranges)
+        if ranges and len(ranges) == 2 and all(isinstance(x, (int, float)) for x in list(ranges[0])):
+            ranges = [ranges]  # a single box given directly
+        return cls(
+            label=data.get("label", ""),
+            hsv_ranges=tuple(tuple(map(tuple, box)) for box in ranges),
+            min_area_px=int(data.get("min_area_px", data.get("min_area", 12))),
+            kind=data.get("kind", "ball"),
+            class_id=int(data.get("class_id", 1)),
+            radius_cm=None if data.get("radius_cm") is None else float(data["radius_cm"]),
+            on_floor=bool(data.get("on_floor", True)),
+            max_count=int(data.get("max_count", 4)),
+        )
+
+
+# The RoboCup classic: an orange ball. Hue 4–24 of 180 covers orange under warm and cool light;
+# S ≥ 140 keeps skin, wood and beige floors out (an oak floor is orange at S ≈ 110); V ≥ 50 keeps
+# the shaded underside of the ball.
+ORANGE_BALL = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), kind="ball", class_id=1, min_area_px=12)
+DEFAULT_CLASSES = (ORANGE_BALL,)
+
+# Class id of the obstacles found in disparity (serial link).
+OBSTACLE_CLASS_ID = 0
+
+
+def _as_bgr(image: np.ndarray) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"image must be uint8, got {image.dtype}")
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"colour detection needs an H×W×3 BGR image, got shape {image.shape}")
+    return image
+
+
+def colour_mask(hsv: np.ndarray, colour_class: ColourClass) -> np.ndarray:
+    """uint8 mask (255 inside) of the pixels of ``hsv`` (H×W×3, OpenCV HSV) in the class's ranges."""
+    mask = None
+    for lo, hi in colour_class.hsv_ranges:
+        if lo[0] <= hi[0]:
+            parts = [(lo, hi)]
+        else:  # hue wraps around 179 → 0
+            parts = [(lo, (179, hi[1], hi[2])), ((0, lo[1], lo[2]), hi)]
+        for a, b in parts:
+            m = cv2.inRange(hsv, np.array(a, np.uint8), np.array(b, np.uint8))
+            mask = m if mask is None else cv2.bitwise_or(mask, m)
+    return mask
+
+
+def fit_circle(points: np.ndarray) -> tuple[float, float, float] | None:
+    """Least-squares circle (Kåsa) through 2-D points (N×2, x, y px): (cx, cy, radius) or None."""
+    if len(points) < 5:
+        return None
+    p = points.astype(np.float64)
+    m = p.mean(axis=0)
+    x = p[:, 0] - m[0]
+    y = p[:, 1] - m[1]
+    suu, svv, suv = x @ x, y @ y, x @ y
+    zz = x * x + y * y
+    su, sv = x @ zz, y @ zz
+    det = suu * svv - suv * suv
+    if abs(det) < 1e-9:
+        return None
+    # centred normal equations of x² + y² = 2a·x + 2b·y + c (the mean terms vanish)
+    a = 0.5 * (su * svv - sv * suv) / det
+    b = 0.5 * (sv * suu - su * suv) / det
+    r2 = a * a + b * b + zz.mean()
+    if not (r2 > 0):
+        return None
+    return float(a + m[0]), float(b + m[1]), float(math.sqrt(r2))
+
+
+def _ball_geometry(contour: np.ndarray, area: float, width: int, height: int) -> tuple[float, float, float]:
+    """Centre and radius (px) of a ball blob: a circle fitted to its contour off the image border.
+
+    Contour pixels are the outermost *inside* pixels; the true silhouette lies half a pixel
+    further out, hence the +0.5 on the radius.
+    """
+    pts = contour.reshape(-1, 2)
+    inner = pts[(pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < width - 1) & (pts[:, 1] < height - 1)]
+    equivalent_r = math.sqrt(area / math.pi)
+    moments = cv2.moments(contour)
+    if moments["m00"] > 0:
+        mx, my = moments["m10"] / moments["m00"], moments["m01"] / moments["m00"]
+    else:
+        mx, my = float(pts[:, 0].mean()), float(pts[:, 1].mean())
+    fit = fit_circle(inner) if len(inner) >= max(8, 0.4 * len(pts)) else None
+    for _ in range(2):  # robust: drop contour points off the circle (a speck touching the ball)
+        if fit is None:
+            break
+        residual = np.abs(np.hypot(inner[:, 0] - fit[0], inner[:, 1] - fit[1]) - fit[2])
+        keep = residual <= max(1.0, 2.5 * float(np.median(residual)))
+        if keep.all() or keep.sum() < max(8, 0.4 * len(pts)):
+            break
+        inner = inner[keep]
+        fit = fit_circle(inner)
+    if fit is not None:
+        cx, cy, r = fit
+        # A fit wildly off the blob (a blob that is not round: several balls touching, a shadow)
+        # falls back to the area-equivalent circle at the centroid.
+        if abs(r + 0.5 - equivalent_r) < 0.5 * equivalent_r + 1.0 and math.hypot(cx - mx, cy - my) < equivalent_r:
+            return cx, cy, r + 0.5
+    return mx, my, equivalent_r
+
+
+def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray | None = None, min_fill: float = 0.55) -> list[Detection]:
+    """Colour blobs of the given classes in a BGR image.
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        H×W×3 uint8 BGR (the left rectified view).
+    classes : sequence of ColourClass
+        What to look for.
+    hsv : numpy.ndarray, optional
+        The image already converted with ``cv2.COLOR_BGR2HSV`` (saves a conversion).
+    min_fill : float
+        A ``ball`` blob must fill at least this fraction of its fitted circle (rejects streaks).
+
+    Returns
+    -------
+    list of Detection
+        Per class at most ``max_count``, largest first; ``bbox`` in pixels (x1, y1 exclusive),
+        ``u, v, contact_v`` as described in the module docstring, ``score`` = fill ratio (0–1),
+        ``mask`` the bbox-sized bool mask of the blob.
+    """
+    image = _as_bgr(image)
+    height, width = image.shape[:2]
+    if hsv is None:
+        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+    elif hsv.shape != image.shape or hsv.dtype != np.uint8:
+        raise ValueError(f"hsv must match the image ({image.shape}, uint8), got {hsv.shape} {hsv.dtype}")
+    detections: list[Detection] = []
+    for colour_class in classes:
+        mask = colour_mask(hsv, colour_class)
+        # One opening pixel removes salt noise from JPEG chroma; a closing joins a ball split by
+        # its specular highlight (desaturated) into one blob.
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _KERNEL3)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _KERNEL3)
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        # pixel area incl. the border ring; only the largest few candidates are examined further
+        # (a colour-cast floor can give hundreds of specks: the frame time must stay bounded)
+        sized = [(cv2.contourArea(c) + 0.5 * len(c), c) for c in contours]
+        sized = [item for item in sized if item[0] >= colour_class.min_area_px]
+        sized.sort(key=lambda item: -item[0])
+        found = []
+        for area, contour in sized[: 3 * colour_class.max_count]:
+            x, y, w, h = cv2.boundingRect(contour)
+            blob = np.zeros((h, w), np.uint8)
+            cv2.drawContours(blob, [contour], -1, 255, thickness=cv2.FILLED, offset=(-x, -y))
+            filled = blob.astype(bool)
+            n_px = float(filled.sum())
+            if colour_class.kind == "ball":
+                u, v, r = _ball_geometry(contour, n_px, width, height)
+                # roundness: the blob must fill its enclosing circle (streaks and specks of a
+                # colour-cast floor do not) and agree with the fitted circle
+                _, r_enc = cv2.minEnclosingCircle(contour)
+                r_enc += 0.5
+                fill = min(1.0, n_px / (math.pi * r_enc * r_enc))
+                if fill < min_fill or not (0.7 * r_enc <= r <= 1.3 * r_enc):
+                    continue
+                contact_v = v + r
+                score = fill
+            else:
+                ys, xs = np.nonzero(filled)
+                u = float(xs.mean() + x)
+                v = float(ys.mean() + y)
+                if colour_class.kind == "post":
+                    # the foot: the centre of the blob's lowest rows
+                    bottom = ys >= ys.max() - 1
+                    u = float(xs[bottom].mean() + x)
+                contact_v = float(y + h - 0.5)
+                score = min(1.0, n_px / float(w * h))
+            found.append((n_px, Detection(label=colour_class.label, bbox=(x, y, x + w, y + h), u=u, v=v, contact_v=contact_v, mask=filled, score=score)))
+        found.sort(key=lambda item: -item[0])
+        detections.extend(det for _, det in found[: colour_class.max_count])
+    return detections
+
+
+_KERNEL3 = np.ones((3, 3), np.uint8)
+
+
+def detect_obstacles(
+    disparity: np.ndarray,
+    *,
+    min_disparity: float,
+    tolerance_px: float = 1.5,
+    min_points: int = 25,
+    max_count: int = 4,
+    exclude: np.ndarray | None = None,
+    join_px: int = 5,
+) -> list[Detection]:
+    """The nearest obstacles: connected regions of similar, close disparity.
+
+    Parameters
+    ----------
+    disparity : numpy.ndarray
+        float32 H×W disparity of the left view, px, NaN where invalid (CBMA: sparse, on edges).
+    min_disparity : float
+        Only disparities ≥ this count as close (px; z = f·B/d, so this is a maximum range).
+    tolerance_px : float
+        Points of one region differ from its median disparity by at most this (px).
+    min_points : int
+        Regions with fewer valid points are noise.
+    max_count : int
+        At most this many regions, nearest (largest disparity) first.
+    exclude : numpy.ndarray, optional
+        Bool H×W mask of pixels to ignore (e.g. the floor, or objects already detected by colour).
+    join_px : int
+        Sparse edge points closer than this (px) join into one region.
+
+    Returns
+    -------
+    list of Detection
+        label ``"obstacle"``; bbox of the region's points; ``u`` its centre column, ``v`` the row of
+        its median point, ``contact_v`` its lowest row; ``mask`` the bbox-sized bool mask of the
+        points that belong to it; ``score`` the fraction of the region's points within tolerance.
+    """
+    if not isinstance(disparity, np.ndarray) or disparity.ndim != 2:
+        raise ValueError(f"disparity must be a 2-D array, got {getattr(disparity, 'shape', type(disparity).__name__)}")
+    if not np.issubdtype(disparity.dtype, np.floating):
+        raise ValueError(f"disparity must be float (NaN invalid), got {disparity.dtype}")
+    if not (min_disparity > 0):
+        raise ValueError(f"min_disparity must be positive, got {min_disparity!r}")
+    if exclude is not None and exclude.shape != disparity.shape:
+        raise ValueError(f"exclude must have the disparity's shape {disparity.shape}, got {exclude.shape}")
+    with np.errstate(invalid="ignore"):
+        close = disparity >= min_disparity
+    if exclude is not None:
+        close &= ~exclude
+    if int(close.sum()) < min_points:
+        return []
+    # Quantise disparity into overlapping bands so that regions of similar disparity connect and
+    # regions at different depths (a box in front of a wall) stay apart.
+    grown = cv2.dilate(close.view(np.uint8), np.ones((join_px, join_px), np.uint8))
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
+    found = []
+    ys_all, xs_all = np.nonzero(close)
+    lab_all = labels[ys_all, xs_all]
+    d_all = disparity[ys_all, xs_all]
+    order = np.argsort(lab_all, kind="stable")
+    lab_sorted = lab_all[order]
+    starts = np.searchsorted(lab_sorted, np.arange(1, count + 1))
+    for index in range(1, count):
+        sel = order[starts[index - 1] : starts[index]]
+        if len(sel) < min_points:
+            continue
+        d = d_all[sel]
+        # the nearest coherent layer: the median of the points within tolerance of the upper part
+        ref = float(np.percentile(d, 75))
+        layer = np.abs(d - ref) <= tolerance_px
+        if layer.sum() < min_points:
+            continue
+        ref = float(np.median(d[layer]))
+        layer = np.abs(d - ref) <= tolerance_px
+        xs = xs_all[sel][layer]
+        ys = ys_all[sel][layer]
+        x0, x1 = int(xs.min()), int(xs.max()) + 1
+        y0, y1 = int(ys.min()), int(ys.max()) + 1
+        mask = np.zeros((y1 - y0, x1 - x0), bool)
+        mask[ys - y0, xs - x0] = True
+        found.append(
+            (
+                ref,
+                Detection(
+                    label="obstacle",
+                    bbox=(x0, y0, x1, y1),
+                    u=float(0.5 * (x0 + x1 - 1)),
+                    v=float(np.median(ys)),
+                    contact_v=float(y1 - 1),
+                    mask=mask,
+                    score=float(layer.mean()),
+                ),
+            )
+        )
+    found.sort(key=lambda item: -item[0])
+    return [det for _, det in found[:max_count]]

@@ -1,0 +1,491 @@
+"""From detections to object estimates: stereo distance, table distance, fused, in floor coordinates.
+
+Pure functions on arrays (cm inside, metres and radians in `service.model.ObjectEstimate`).
+
+Geometry
+--------
+`RigGeometry` is the left rectified camera placed in the world frame of ARCHITECTURE.md (X right,
+Y forward, Z up, cm, floor Z = 0, origin the floor point below the left camera's centre, heading
++Y): height above the floor, pitch (down-tilt), roll. Stereo alone gives a 3-D point in the camera
+frame; the geometry turns it into floor coordinates. It comes from the rig (the simulator knows
+its own), or is fitted to a floor table (`fit_floor_geometry`: the table maps floor pixels to floor
+distances, which pins down height and pitch).
+
+Distances of one object
+-----------------------
+- **stereo**: a ball's disparity is measured on its rim, the only texture a uniformly coloured
+  ball has: the ball's ROI is block-matched between the two rectified views on its colour
+  membership image (soft 0..1: 1 inside the colour class, 0 outside, so the rim is the ROI's one
+  edge and the textured background cannot pull the match), SAD over the whole disparity range,
+  equiangular sub-pixel minimum. The disparity is that of the sphere's centre (both silhouettes are
+  centred on its projections), so z = f·B/d is the centre's depth. Other objects use the CBMA map's
+  robust ROI disparity (`service.depth.measure_roi`). Expected error σ_z = z²·σ_d/(f·B).
+- **table**: the floor contact point's pixel looked up in the floor table. A ball's contact point
+  is the floor point below its centre: the ray through the circle's centre meets the plane
+  Z = radius at the centre, the contact point is straight below, and it is projected back into the
+  image. The table holds only for points on the floor inside its field; its expected error is
+  |∂D/∂v|·σ_v (σ_v the contact row's uncertainty) plus the table's own relative error.
+- **fused**: inverse-variance weighting of the two; when they disagree by more than 3σ of the
+  difference the better one alone is kept and the confidence drops.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from service.model import Detection, ObjectEstimate
+
+# Expected errors (defaults; see the module docstring).
+SIGMA_D_RIM_PX = 0.2  # rim match disparity error, px (sub-pixel SAD on a silhouette)
+SIGMA_D_MAP_PX = 0.5  # CBMA map ROI disparity error, px
+SIGMA_V_CONTACT_PX = 0.4  # contact row error, px (circle fit + geometry)
+TABLE_REL_ERROR = 0.01  # the table's own relative error (interpolation between stripe edges)
+CONSISTENCY_SIGMAS = 3.0
+
+
+def _rotation_world_to_camera(pitch_deg: float, roll_deg: float) -> np.ndarray:
+    """World (X right, Y forward, Z up) → OpenCV camera (x right, y down, z forward).
+
+    Pitch tilts the optical axis down by ``pitch_deg``; roll turns the camera about its optical
+    axis (right-hand rule about camera +z: positive turns its x axis towards its y axis). The
+    convention of `service.render.rig_orientation` (yaw 0: the camera defines the heading).
+    """
+    p, r = math.radians(pitch_deg), math.radians(roll_deg)
+    rot_x = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(-p), -math.sin(-p)], [0.0, math.sin(-p), math.cos(-p)]])
+    rot_z = np.array([[math.cos(r), -math.sin(r), 0.0], [math.sin(r), math.cos(r), 0.0], [0.0, 0.0, 1.0]])
+    base = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # level camera looking along +Y
+    return (rot_x @ base @ rot_z).T
+
+
+@dataclass(frozen=True, eq=False)
+class RigGeometry:
+    """The left rectified camera in the world frame.
+
+    Parameters
+    ----------
+    focal_px, cx, cy : float
+        Rectified left camera (P1), px.
+    baseline_cm : float
+        Stereo baseline, cm.
+    height_cm : float
+        Height of the left camera's centre above the floor, cm.
+    pitch_deg, roll_deg : float
+        Down-tilt and roll of the (unrectified) left camera, degrees.
+    rect_rotation : numpy.ndarray, optional
+        R1 of the rectification (x_rect = R1·x_cam); None = identity.
+    """
+
+    focal_px: float
+    cx: float
+    cy: float
+    baseline_cm: float
+    height_cm: float
+    pitch_deg: float
+    roll_deg: float = 0.0
+    rect_rotation: np.ndarray | None = None
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for name in ("focal_px", "baseline_cm", "height_cm"):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {getattr(self, name)!r}")
+        for name in ("cx", "cy", "pitch_deg", "roll_deg"):
+            if not math.isfinite(float(getattr(self, name))):
+                raise ValueError(f"{name} must be finite, got {getattr(self, name)!r}")
+        w2c = _rotation_world_to_camera(self.pitch_deg, self.roll_deg)
+        if self.rect_rotation is not None:
+            w2c = np.asarray(self.rect_rotation, np.float64) @ w2c
+        object.__setattr__(self, "_w2c", w2c)
+        object.__setattr__(self, "_c2w", w2c.T.copy())
+
+    @classmethod
+    def from_rectification(cls, rect, *, height_cm: float, pitch_deg: float, roll_deg: float = 0.0) -> "RigGeometry":
+        """From a `service.calibration.Rectification` and the rig's pose."""
+        r1 = None if getattr(rect, "identity", False) else np.asarray(rect.R1, np.float64)
+        return cls(rect.focal_px, rect.cx, rect.cy, rect.baseline_cm, height_cm, pitch_deg, roll_deg, r1)
+
+    @property
+    def camera_to_world_rotation(self) -> np.ndarray:
+        return self._c2w
+
+    @property
+    def origin(self) -> np.ndarray:
+        """The left camera's centre in the world, cm."""
+        return np.array([0.0, 0.0, float(self.height_cm)])
+
+    def rays(self, u, v) -> np.ndarray:
+        """World directions (…×3, not normalised: camera z component 1) through pixels (u, v)."""
+        u = np.asarray(u, np.float64)
+        v = np.asarray(v, np.float64)
+        cam = np.stack([(u - self.cx) / self.focal_px, (v - self.cy) / self.focal_px, np.ones_like(u)], axis=-1)
+        return cam @ self._c2w.T
+
+    def camera_to_world(self, points_cam) -> np.ndarray:
+        """Rectified-camera points (…×3, cm) → world points (…×3, cm)."""
+        return np.asarray(points_cam, np.float64) @ self._c2w.T + self.origin
+
+    def world_to_pixel(self, points_world) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Project world points (…×3, cm): (u, v, z_cam)."""
+        cam = (np.asarray(points_world, np.float64) - self.origin) @ self._w2c.T
+        z = cam[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.focal_px * cam[..., 0] / z + self.cx
+            v = self.focal_px * cam[..., 1] / z + self.cy
+        return u, v, z
+
+    def plane_point(self, u, v, z_world: float = 0.0) -> np.ndarray:
+        """Where the rays through (u, v) meet the plane Z = ``z_world`` (…×3, cm; NaN: no hit ahead)."""
+        d = self.rays(u, v)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (z_world - self.height_cm) / d[..., 2]
+        t = np.where(t > 0, t, np.nan)
+        return self.origin + d * t[..., None]
+
+    def floor_disparity(self, shape: tuple[int, int]) -> np.ndarray:
+        """Per-pixel disparity the bare floor would have (float32 H×W, px; 0 above the horizon). Cached."""
+        key = ("floor_disparity", tuple(shape))
+        if key not in self._cache:
+            height, width = shape
+            vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
+            d = self.rays(uu, vv)
+            # floor depth along the camera's z: t with camera-z component 1 → z_cam = t
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = -self.height_cm / d[..., 2]
+                disp = np.where(t > 0, self.focal_px * self.baseline_cm / t, 0.0)
+            out = disp.astype(np.float32)
+            out.setflags(write=False)
+            self._cache[key] = out
+        return self._cache[key]
+
+    def pixel_tables(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-pixel world ray components (dx, dy, dz) with camera z = 1 (float32 H×W each). Cached."""
+        key = ("rays", tuple(shape))
+        if key not in self._cache:
+            height, width = shape
+            vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
+            d = self.rays(uu, vv).astype(np.float32)
+            tables = (d[..., 0].copy(), d[..., 1].copy(), d[..., 2].copy())
+            for t in tables:
+                t.setflags(write=False)
+            self._cache[key] = tables
+        return self._cache[key]
+
+
+# --------------------------------------------------------------------------------------------
+# Floor geometry from a table
+
+
+def fit_floor_geometry(
+    samples_uvd,
+    *,
+    focal_px: float,
+    cx: float,
+    cy: float,
+    baseline_cm: float,
+    rect_rotation: np.ndarray | None = None,
+    pitch_range_deg: tuple[float, float] = (-10.0, 80.0),
+) -> tuple[RigGeometry, float]:
+    """Fit the camera's height, pitch and roll to floor samples (pixel → ground distance).
+
+    Parameters
+    ----------
+    samples_uvd : array-like, N×3
+        ``(u, v, distance_cm)``: floor pixels and their ground distance from the camera's foot
+        point (e.g. a floor table's lookups over its field).
+    focal_px, cx, cy, baseline_cm : float
+        Rectified left camera.
+    pitch_range_deg : (float, float)
+        Pitches searched, degrees.
+
+    Returns
+    -------
+    (RigGeometry, rms_rel)
+        The geometry and the fit's RMS relative residual. Ground distance is linear in the
+        height for fixed angles, so height is solved in closed form for each (pitch, roll) of a
+        coarse-to-fine search.
+    """
+    s = np.asarray(samples_uvd, np.float64)
+    if s.ndim != 2 or s.shape[1] != 3:
+        raise ValueError(f"samples must be N×3 (u, v, distance_cm), got shape {s.shape}")
+    s = s[np.all(np.isfinite(s), axis=1) & (s[:, 2] > 0)]
+    if len(s) < 6:
+        raise ValueError(f"need at least 6 finite floor samples to fit the floor, got {len(s)}")
+    u, v, dist = s[:, 0], s[:, 1], s[:, 2]
+
+    def residual(pitch: float, roll: float) -> tuple[float, float]:
+        g = RigGeometry(focal_px, cx, cy, baseline_cm, 1.0, pitch, roll, rect_rotation)
+        p = g.plane_point(u, v, 0.0)  # for unit height: ground distance scales with the height
+        unit = np.hypot(p[:, 0], p[:, 1])
+        ok = np.isfinite(unit)
+        if ok.sum() < 0.8 * len(unit):
+            return math.inf, 1.0
+        w = 1.0 / dist[ok] ** 2  # relative residuals
+        h = float(np.sum(w * unit[ok] * dist[ok]) / np.sum(w * unit[ok] ** 2))
+        rel = (h * unit[ok] - dist[ok]) / dist[ok]
+        return float(np.sqrt(np.mean(rel**2)) + (len(unit) - ok.sum())), h
+
+    best = (math.inf, 0.0, 0.0, 1.0)
+    lo, hi = pitch_range_deg
+    for pitch in np.arange(lo, hi + 1e-9, 1.0):
+        err, h = residual(float(pitch), 0.0)
+        if err < best[0]:
+            best = (err, float(pitch), 0.0, h)
+    step = 0.5
+    for _ in range(12):  # coordinate refinement in pitch and roll
+        err0, p0, r0, _h = best
+        for dp, dr in ((step, 0), (-step, 0), (0, step), (0, -step)):
+            err, h = residual(p0 + dp, r0 + dr)
+            if err < best[0]:
+                best = (err, p0 + dp, r0 + dr, h)
+        if best[1] == p0 and best[2] == r0:
+            step /= 2.0
+    err, pitch, roll, h = best
+    return RigGeometry(focal_px, cx, cy, baseline_cm, h, pitch, roll, rect_rotation), err
+
+
+# --------------------------------------------------------------------------------------------
+# Stereo on a ball's rim
+
+
+def colour_membership(hsv: np.ndarray, colour_class) -> np.ndarray:
+    """Soft membership (float32 0..1) of HSV pixels in a colour class: 1 inside its boxes,
+    falling linearly to 0 over 8 hue steps, 40 saturation or value steps outside."""
+    h = hsv[..., 0].astype(np.float32)
+    s = hsv[..., 1].astype(np.float32)
+    val = hsv[..., 2].astype(np.float32)
+    out = np.zeros(h.shape, np.float32)
+    for lo, hi in colour_class.hsv_ranges:
+        if lo[0] <= hi[0]:
+            centre, half = 0.5 * (lo[0] + hi[0]), 0.5 * (hi[0] - lo[0])
+        else:  # wrapping hue range
+            span = hi[0] + 180 - lo[0]
+            centre, half = (lo[0] + 0.5 * span) % 180, 0.5 * span
+        dh = np.abs(h - centre)
+        dh = np.minimum(dh, 180.0 - dh) - half
+        out_h = np.maximum(dh, 0.0) / 8.0
+        out_s = (np.maximum(lo[1] - s, 0.0) + np.maximum(s - hi[1], 0.0)) / 40.0
+        out_v = (np.maximum(lo[2] - val, 0.0) + np.maximum(val - hi[2], 0.0)) / 40.0
+        np.maximum(out, np.clip(1.0 - out_h - out_s - out_v, 0.0, 1.0), out=out)
+    return out
+
+
+def rim_disparity(
+    left_hsv: np.ndarray,
+    right_hsv: np.ndarray,
+    detection: Detection,
+    colour_class,
+    *,
+    max_disparity: int,
+    min_disparity: int = 0,
+    margin_px: int = 3,
+) -> tuple[float, float]:
+    """Disparity of a colour blob measured on its rim (see the module docstring).
+
+    Parameters
+    ----------
+    left_hsv, right_hsv : numpy.ndarray
+        H×W×3 uint8 HSV of the rectified views.
+    detection : Detection
+        The blob in the left view.
+    colour_class : ColourClass
+        Its class (for the membership image).
+    max_disparity, min_disparity : int
+        Disparities searched: min_disparity .. max_disparity - 1 px.
+    margin_px : int
+        The ROI is the bbox grown by this many pixels (the rim must be inside it).
+
+    Returns
+    -------
+    (disparity_px, quality)
+        NaN when nothing matched; ``quality`` 0..1: how much better the best match is than the
+        median cost (1 = a sharp, unique minimum).
+    """
+    height, width = left_hsv.shape[:2]
+    x0, y0, x1, y1 = detection.bbox
+    x0, y0 = max(0, x0 - margin_px), max(0, y0 - margin_px)
+    x1, y1 = min(width, x1 + margin_px), min(height, y1 + margin_px)
+    d_lo = max(0, int(min_disparity) - 1)
+    d_hi = min(int(max_disparity), x0 + 1)  # the right ROI must stay in the image: x0 - d >= 0
+    if d_hi - d_lo < 3 or x1 - x0 < 3 or y1 - y0 < 3:
+        return float("nan"), 0.0
+    left_m = colour_membership(left_hsv[y0:y1, x0:x1], colour_class)
+    strip = colour_membership(right_hsv[y0:y1, x0 - d_hi + 1 : x1 - d_lo], colour_class)
+    w = x1 - x0
+    # sliding SAD: cost[k] = sum |L - R shifted by d_lo + k|
+    n = d_hi - d_lo
+    costs = np.empty(n, np.float64)
+    for k in range(n):
+        start = n - 1 - k
+        costs[k] = np.abs(left_m - strip[:, start : start + w]).sum()
+    best = int(np.argmin(costs))
+    if best == 0 or best == n - 1:
+        return float("nan"), 0.0  # minimum at a range end: not found inside the range
+    cm, c0, cp = costs[best - 1], costs[best], costs[best + 1]
+    # equiangular (V-shaped cost) sub-pixel fit
+    denom = max(cm, cp) - c0
+    offset = 0.0 if denom <= 0 else 0.5 * (cm - cp) / denom
+    median = float(np.median(costs))
+    quality = 0.0 if median <= 0 else float(np.clip(1.0 - c0 / median, 0.0, 1.0))
+    return d_lo + best + offset, quality
+
+
+# --------------------------------------------------------------------------------------------
+# One object
+
+
+def _confidence(sigma_cm: float, distance_cm: float) -> float:
+    rel = sigma_cm / max(distance_cm, 1e-6)
+    return 1.0 / (1.0 + (rel / 0.03) ** 2)
+
+
+@dataclass(frozen=True)
+class ObjectInputs:
+    """What fusion knows about one detection (cm, px)."""
+
+    detection: Detection
+    kind: str = "ball"  # ball / post / blob / obstacle
+    radius_cm: float | None = None  # ball radius
+    on_floor: bool = True
+    disparity_px: float = float("nan")  # the object's stereo disparity
+    sigma_d_px: float = SIGMA_D_MAP_PX
+    detection_quality: float = 1.0
+
+
+def estimate_object(
+    inputs: ObjectInputs,
+    *,
+    object_id: int,
+    geometry: RigGeometry | None,
+    focal_px: float,
+    baseline_cm: float,
+    cx: float,
+    cy: float,
+    table=None,
+    sigma_v_px: float = SIGMA_V_CONTACT_PX,
+    table_rel_error: float = TABLE_REL_ERROR,
+) -> ObjectEstimate | None:
+    """Stereo, table and fused distance of one detection (None when neither can be measured).
+
+    ``table``: an object with ``lookup(u, v) -> ground distance cm`` (NaN outside its field), or
+    None. Without a geometry, floor coordinates fall back to the camera frame (forward = z,
+    lateral = x, distance = hypot of both) with a lowered confidence.
+    """
+    det = inputs.detection
+    u, v = float(det.u), float(det.v)
+    d = float(inputs.disparity_px)
+    stereo_cm = table_cm = math.nan
+    sigma_s = sigma_t = math.inf
+    centre_world = None
+    range_cm = math.nan
+    lateral_s = forward_s = math.nan
+
+    # -- stereo --
+    if math.isfinite(d) and d > 0:
+        z = focal_px * baseline_cm / d
+        cam = np.array([(u - cx) * z / focal_px, (v - cy) * z / focal_px, z])
+        range_cm = float(np.linalg.norm(cam))
+        sigma_z = z * z * inputs.sigma_d_px / (focal_px * baseline_cm)
+        if geometry is not None:
+            centre_world = geometry.camera_to_world(cam)
+            forward_s, lateral_s = float(centre_world[1]), float(centre_world[0])
+        else:
+            forward_s, lateral_s = float(z), float(cam[0])
+        stereo_cm = math.hypot(forward_s, lateral_s)
+        sigma_s = stereo_cm * sigma_z / z
+        if geometry is None:
+            sigma_s *= 2.0  # the floor is not known: forward/lateral are the camera's, not the floor's
+
+    # -- table, through the floor contact point --
+    contact = None
+    if table is not None and geometry is not None and inputs.on_floor:
+        if inputs.kind == "ball":
+            radius = inputs.radius_cm
+            if radius is None or not radius > 0:
+                # from stereo: the silhouette's angular radius
+                radius = None
+                r_px = 0.5 * min(det.bbox[2] - det.bbox[0], det.bbox[3] - det.bbox[1])
+                if math.isfinite(range_cm):
+                    radius = range_cm * r_px / focal_px
+            if radius is not None:
+                centre = geometry.plane_point(u, v, float(radius))
+                if np.all(np.isfinite(centre)):
+                    contact = np.array([centre[0], centre[1], 0.0])
+        else:
+            foot = geometry.plane_point(u, det.contact_v, 0.0)
+            if np.all(np.isfinite(foot)):
+                contact = foot
+        if contact is not None:
+            cu, cv, cz = geometry.world_to_pixel(contact)
+            cu, cv = float(cu), float(cv)
+            if cz > 0:
+                table_cm = float(table.lookup(cu, cv))
+                if math.isfinite(table_cm) and table_cm > 0:
+                    above = float(table.lookup(cu, cv - 1.0))
+                    below = float(table.lookup(cu, cv + 1.0))
+                    if math.isfinite(above) and math.isfinite(below):
+                        slope = 0.5 * abs(above - below)
+                    else:
+                        slope = abs((above if math.isfinite(above) else below) - table_cm)
+                    if not math.isfinite(slope):
+                        slope = 0.05 * table_cm
+                    sigma_t = math.hypot(slope * sigma_v_px, table_rel_error * table_cm)
+                else:
+                    table_cm = math.nan
+
+    have_s, have_t = math.isfinite(stereo_cm), math.isfinite(table_cm)
+    if not have_s and not have_t:
+        return None
+
+    agreement = 1.0
+    if have_s and have_t:
+        diff = abs(stereo_cm - table_cm)
+        sigma_diff = math.hypot(sigma_s, sigma_t)
+        if diff > CONSISTENCY_SIGMAS * sigma_diff:
+            agreement = math.exp(-0.5 * (diff / sigma_diff - CONSISTENCY_SIGMAS) ** 2)
+            have_s, have_t = (True, False) if sigma_s <= sigma_t else (False, True)
+    if have_s and have_t:
+        ws, wt = 1.0 / sigma_s**2, 1.0 / sigma_t**2
+        distance = (ws * stereo_cm + wt * table_cm) / (ws + wt)
+        sigma = 1.0 / math.sqrt(ws + wt)
+        source = "fused"
+    elif have_s:
+        distance, sigma, source = stereo_cm, sigma_s, "stereo"
+    else:
+        distance, sigma, source = table_cm, sigma_t, "table"
+
+    # direction on the floor: the contact point's when known (ball: below its centre), else stereo's
+    if contact is not None:
+        bearing = math.atan2(float(contact[0]), float(contact[1]))
+    elif math.isfinite(forward_s):
+        bearing = math.atan2(lateral_s, forward_s)
+    else:
+        bearing = math.atan2((u - cx), focal_px)
+    forward = distance * math.cos(bearing)
+    lateral = distance * math.sin(bearing)
+    if not math.isfinite(range_cm) and geometry is not None:
+        height = inputs.radius_cm if (inputs.kind == "ball" and inputs.radius_cm) else 0.0
+        range_cm = math.sqrt(distance**2 + (geometry.height_cm - (height or 0.0)) ** 2)
+
+    confidence = _confidence(sigma, distance) * agreement * float(np.clip(inputs.detection_quality, 0.0, 1.0))
+    if geometry is None:
+        confidence *= 0.5
+    return ObjectEstimate(
+        id=int(object_id),
+        label=det.label,
+        distance_m=distance / 100.0,
+        bearing_rad=bearing,
+        forward_m=forward / 100.0,
+        lateral_m=lateral / 100.0,
+        u=u,
+        v=v,
+        confidence=float(np.clip(confidence, 0.0, 1.0)),
+        source=source,
+        range_m=range_cm / 100.0 if math.isfinite(range_cm) else None,
+        stereo_m=stereo_cm / 100.0 if math.isfinite(stereo_cm) else None,
+        table_m=table_cm / 100.0 if math.isfinite(table_cm) else None,
+    )
