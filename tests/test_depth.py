@@ -305,3 +305,60 @@ def test_parse_roi():
     for bad in ("1,2,3", "a,b,c,d", "1,2,3,4,5", "1.5,2,3,4"):
         with pytest.raises(ValueError, match="x0,y0,x1,y1"):
             parse_roi(bad)
+
+
+# ---------------------------------------------------------------------------------------------
+# The depth target: rendered boards under webcam conditions (see bench/bench_depth.py)
+# ---------------------------------------------------------------------------------------------
+
+from bench import bench_depth as target  # noqa: E402  (shared with the by-hand benchmark)
+
+# Distances where a board is measurable with this rig (see test_measurable_range): 34-400 cm.
+TARGET_DISTANCES = (34, 40, 50, 70, 100, 150, 200, 250, 300, 350, 400)
+
+
+def test_measurable_range_is_geometry_not_a_choice():
+    # Only the W − d leftmost... rightmost columns of the left view are seen by the right camera.
+    cases = {c.distance_cm: c for c in target.board_cases((30, 34, 400), poses=1)}
+    common = {z: target.WIDTH - target.F_PX * target.BASELINE_CM / z for z in cases}
+    assert common[30] < target.WINDOW  # 7 columns at 30 cm: less than one 13-px window
+    assert not cases[30].measurable
+    assert common[34] > target.WINDOW + 2 * 8 and cases[34].measurable
+    assert cases[400].measurable
+    # the search range covers the target and stays below the image width at every distance
+    for z in (30, 34, 50, 100, 400):
+        maxd = target.max_disparity_for(z)
+        assert maxd < target.WIDTH
+        if z >= 34:
+            assert maxd > target.F_PX * target.BASELINE_CM / z + 2
+
+
+@pytest.fixture(scope="module")
+def board_results():
+    return target.run(TARGET_DISTANCES, poses=2, methods=("cbma", "bm"), strip=True, seed=7)
+
+
+def _errors(rows, method):
+    return np.array([abs(r["error_pct"]) for r in rows if r["method"] == method])
+
+
+def test_depth_target_cbma(board_results):
+    err = _errors(board_results, "cbma")
+    assert err.size == 2 * len(TARGET_DISTANCES)
+    assert np.all(np.isfinite(err)), "CBMA gave no measurement on some boards"
+    assert np.median(err) <= 0.5
+    assert err.max() <= 2.0
+    conf = np.array([r["confidence"] for r in board_results if r["method"] == "cbma"])
+    assert conf.min() > 0.5
+
+
+def test_depth_target_no_worse_than_stereobm(board_results):
+    cbma = _errors(board_results, "cbma")
+    bm = _errors(board_results, "bm")
+    bm_ok = np.where(np.isfinite(bm), bm, np.inf)
+    # CBMA measures (within 2 %) at least every board StereoBM measures, and its median error
+    # on the boards both measure is not larger
+    assert np.count_nonzero(cbma <= 2.0) >= np.count_nonzero(bm_ok <= 2.0)
+    both = np.isfinite(bm) & (bm_ok <= 2.0)
+    assert both.sum() >= len(TARGET_DISTANCES)
+    assert np.median(cbma[both]) <= np.median(bm[both])
