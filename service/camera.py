@@ -1,0 +1,584 @@
+"""Frame sources by URL — the only module opening cameras.
+
+- ``v4l2:/dev/...`` (``cameras.left`` and ``cameras.right``): two UVC webcams through OpenCV's
+  V4L2 backend, MJPG requested explicitly, buffer size 1, paired ``grab()`` on both then
+  ``retrieve()``; every pair carries its capture time (UNIX ns and monotonic ns, the mean of the
+  two grabs) and its skew ``|t_grab_left - t_grab_right|``. Capture runs in a thread; a camera that
+  vanishes makes the source ``degraded``, it is reopened with backoff and the pairs resume.
+- ``file:DIR`` (one URL, both views): ``DIR/NNNNNN_L.png`` and ``DIR/NNNNNN_R.png`` (six-digit
+  index from 000000, colour or grey), optionally ``DIR/stamps.csv`` (``index,stamp_ns`` lines, an
+  optional header). Replayed at ``cameras.fps`` (0 = as fast as read; None = the stamps, else 30);
+  at the end it starts over (``cameras.loop``) or stays idle with state ``ended``.
+- ``sim:`` (one URL, both views): :class:`service.sim.SimRig` rendered at ``cameras.fps`` (None =
+  30), paced on the monotonic clock without drift, truth attached (``StereoPair.truth``).
+
+Frames of the wrong size (not ``cameras.width`` × ``cameras.height``) are counted and dropped.
+"""
+
+from __future__ import annotations
+
+import csv
+import inspect
+import logging
+import re
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+
+from service.config import CamerasConfig, SimConfig
+from service.errors import CameraError
+from service.model import StereoPair, TruthObject
+
+log = logging.getLogger(__name__)
+
+__all__ = ["PairSource", "FileSource", "SimSource", "V4L2Source", "open_pair_source", "scan_recording", "read_stamps"]
+
+_NAME = re.compile(r"^(\d{6})_([LR])\.png$")
+DEFAULT_FPS = 30.0
+
+
+class PairSource(Protocol):
+    def read(self, timeout_s: float) -> StereoPair | None: ...  # None: nothing within timeout
+    def status(self) -> dict: ...  # {"state": "ok"|"degraded"|"ended"|"closed", "detail": str, ...}
+    def close(self) -> None: ...
+
+
+def _check_timeout(timeout_s: float) -> float:
+    if not (timeout_s >= 0):  # also rejects NaN
+        raise ValueError(f"timeout_s must be >= 0, got {timeout_s}")
+    return float(timeout_s)
+
+
+def _as_image(image: np.ndarray) -> np.ndarray:
+    """uint8 H×W or H×W×3 BGR from whatever a PNG held (16-bit, alpha)."""
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        raise ValueError(f"unsupported pixel type {image.dtype}")
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    elif image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    return image
+
+
+def _same_layout(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # one grey and one colour view: give both three channels
+    if left.ndim != right.ndim:
+        left = left if left.ndim == 3 else cv2.cvtColor(left, cv2.COLOR_GRAY2BGR)
+        right = right if right.ndim == 3 else cv2.cvtColor(right, cv2.COLOR_GRAY2BGR)
+    return left, right
+
+
+class _Pacer:
+    """Frame k is due at ``t0 + offset_k`` on the monotonic clock (no accumulated drift)."""
+
+    def __init__(self) -> None:
+        self.t0_ns: int | None = None
+
+    def start(self, now_ns: int | None = None) -> None:
+        self.t0_ns = time.monotonic_ns() if now_ns is None else now_ns
+
+    def due_ns(self, offset_ns: int) -> int:
+        if self.t0_ns is None:
+            self.start()
+        return self.t0_ns + offset_ns  # type: ignore[operator]
+
+    @staticmethod
+    def wait_until(due_ns: int, timeout_s: float) -> bool:
+        """Sleep until ``due_ns`` if that is within ``timeout_s``; True when due now."""
+        now = time.monotonic_ns()
+        if due_ns <= now:
+            return True
+        wait_s = (due_ns - now) / 1e9
+        if wait_s > timeout_s:
+            time.sleep(timeout_s)
+            return False
+        time.sleep(wait_s)
+        return True
+
+
+# --------------------------------------------------------------------------------------------
+# file:DIR
+
+
+def scan_recording(directory: str | Path) -> list[int]:
+    """The indices having both ``NNNNNN_L.png`` and ``NNNNNN_R.png`` in ``directory``, sorted."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise CameraError(f"file:{directory}: not a directory")
+    views: dict[int, set[str]] = {}
+    for entry in directory.iterdir():
+        match = _NAME.match(entry.name)
+        if match:
+            views.setdefault(int(match.group(1)), set()).add(match.group(2))
+    indices = sorted(i for i, v in views.items() if v == {"L", "R"})
+    if not indices:
+        raise CameraError(f"file:{directory}: no NNNNNN_L.png / NNNNNN_R.png pairs")
+    return indices
+
+
+def read_stamps(path: str | Path) -> dict[int, int]:
+    """``stamps.csv``: ``index,stamp_ns`` per line (an ``index,stamp_ns`` header allowed)."""
+    path = Path(path)
+    stamps: dict[int, int] = {}
+    try:
+        with open(path, newline="") as handle:
+            for line_no, row in enumerate(csv.reader(handle), 1):
+                if not row or all(not cell.strip() for cell in row):
+                    continue
+                if line_no == 1 and [c.strip() for c in row] == ["index", "stamp_ns"]:
+                    continue
+                if len(row) != 2:
+                    raise CameraError(f"{path}:{line_no}: expected index,stamp_ns, got {','.join(row)[:40]!r}")
+                try:
+                    index, stamp = int(row[0]), int(row[1])
+                except ValueError:
+                    raise CameraError(f"{path}:{line_no}: index and stamp_ns must be integers, got {','.join(row)[:40]!r}") from None
+                if index < 0 or stamp < 0:
+                    raise CameraError(f"{path}:{line_no}: negative index or stamp")
+                stamps[index] = stamp
+    except UnicodeDecodeError:
+        raise CameraError(f"{path}: not a text file") from None
+    except OSError as exc:
+        raise CameraError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return stamps
+
+
+class FileSource:
+    """Replays a ``file:DIR`` recording (see the module docstring)."""
+
+    def __init__(self, directory: str | Path, *, fps: float | None = None, loop: bool = False,
+                 width: int = 320, height: int = 240):
+        self.directory = Path(directory)
+        self.indices = scan_recording(self.directory)
+        stamps_path = self.directory / "stamps.csv"
+        self.stamps = read_stamps(stamps_path) if stamps_path.exists() else {}
+        missing = [i for i in self.indices if i not in self.stamps]
+        if self.stamps and missing:
+            raise CameraError(f"{stamps_path}: no stamp for frame {missing[0]:06d} ({len(missing)} missing)")
+        if fps is not None and fps < 0:
+            raise ValueError(f"fps must be >= 0, got {fps}")
+        self.fps = fps
+        self.loop = loop
+        self.size = (width, height)
+        # replay schedule: offsets from the first frame (ns)
+        if fps is None and self.stamps:
+            first = self.stamps[self.indices[0]]
+            self._offsets = [max(0, self.stamps[i] - first) for i in self.indices]
+            self.pacing = "stamps"
+        else:
+            rate = DEFAULT_FPS if fps is None else fps
+            self._offsets = [0 if rate == 0 else round(k * 1e9 / rate) for k in range(len(self.indices))]
+            self.pacing = "unpaced" if rate == 0 else f"{rate:g} fps"
+        # one loop lasts the last offset plus one mean frame interval
+        span = self._offsets[-1]
+        self._period_ns = span + (span // max(1, len(self._offsets) - 1) if len(self._offsets) > 1 else round(1e9 / DEFAULT_FPS))
+        self._pacer = _Pacer()
+        self._position = 0
+        self._loops = 0
+        self._counts = {"frames": 0, "wrong_size": 0, "unreadable": 0, "late": 0}
+        # more than one frame interval (at least 50 ms) behind schedule counts as late
+        self._late_ns = max(50_000_000, self._period_ns // max(1, len(self._offsets)))
+        self._ended = False
+        self._closed = False
+        self._last_good_ns = 0
+        self._last_drop_ns = 0
+        self._last_problem = ""
+        self._lock = threading.Lock()
+
+    def _load(self, index: int) -> tuple[np.ndarray, np.ndarray] | None:
+        views = []
+        for side in "LR":
+            path = self.directory / f"{index:06d}_{side}.png"
+            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if image is None:
+                self._counts["unreadable"] += 1
+                self._last_problem = f"{path.name}: unreadable"
+                return None
+            try:
+                views.append(_as_image(image))
+            except ValueError as exc:
+                self._counts["unreadable"] += 1
+                self._last_problem = f"{path.name}: {exc}"
+                return None
+        left, right = _same_layout(*views)
+        for side, image in zip("LR", (left, right)):
+            if (image.shape[1], image.shape[0]) != self.size:
+                self._counts["wrong_size"] += 1
+                self._last_problem = (f"{index:06d}_{side}.png is {image.shape[1]}x{image.shape[0]}, "
+                                      f"expected {self.size[0]}x{self.size[1]}")
+                return None
+        return left, right
+
+    def read(self, timeout_s: float) -> StereoPair | None:
+        """The next pair when it is due (None within ``timeout_s`` otherwise, or after the end)."""
+        timeout_s = _check_timeout(timeout_s)
+        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
+        with self._lock:
+            while not self._closed:
+                if self._position >= len(self.indices):
+                    if not self.loop:
+                        self._ended = True
+                        break
+                    self._position = 0
+                    self._loops += 1
+                k = self._position
+                due = self._pacer.due_ns(self._loops * self._period_ns + self._offsets[k])
+                remaining = (deadline - time.monotonic_ns()) / 1e9
+                if not _Pacer.wait_until(due, max(0.0, remaining)):
+                    return None
+                late = time.monotonic_ns() - due
+                if late > self._late_ns:  # the reader fell behind: re-anchor, no burst of frames
+                    self._pacer.t0_ns += late  # type: ignore[operator]
+                    self._counts["late"] += 1
+                self._position += 1
+                index = self.indices[k]
+                views = self._load(index)
+                now_ns = time.monotonic_ns()
+                if views is None:
+                    self._last_drop_ns = now_ns
+                    if now_ns >= deadline:
+                        return None
+                    continue
+                self._counts["frames"] += 1
+                self._last_good_ns = now_ns
+                stamp = self.stamps.get(index) if self.stamps else None
+                return StereoPair(views[0], views[1], stamp_ns=stamp if stamp is not None else time.time_ns(),
+                                  mono_ns=now_ns, frame=index, skew_ns=0)
+        # ended (or closed): idle for the timeout so a caller's loop does not spin
+        time.sleep(max(0.0, (deadline - time.monotonic_ns()) / 1e9))
+        return None
+
+    def status(self) -> dict:
+        """State, counters and position."""
+        if self._closed:
+            state, detail = "closed", ""
+        elif self._ended:
+            state, detail = "ended", f"end of file:{self.directory} after {len(self.indices)} pairs (loop off)"
+        elif self._last_drop_ns > self._last_good_ns:
+            state, detail = "degraded", self._last_problem
+        else:
+            state, detail = "ok", f"file:{self.directory} ({self.pacing})"
+        return {"state": state, "detail": detail, "source": f"file:{self.directory}", "pairs": len(self.indices),
+                "position": self._position, "loops": self._loops, "skew_ms": 0.0, **self._counts}
+
+    def close(self) -> None:
+        """Stop replaying."""
+        self._closed = True
+
+
+# --------------------------------------------------------------------------------------------
+# sim:
+
+
+def _make_sim(sim_config: SimConfig, width: int, height: int):
+    try:
+        from service.sim import SimRig
+    except ImportError as exc:
+        raise CameraError(f"sim: the simulated rig is not available ({exc})") from None
+    wanted = {"seed": sim_config.seed, "objects": sim_config.objects, "n_objects": sim_config.objects,
+              "noise": sim_config.noise, "width": width, "height": height}
+    try:
+        parameters = inspect.signature(SimRig).parameters
+    except (TypeError, ValueError):
+        parameters = {}
+    kwargs = {k: v for k, v in wanted.items() if k in parameters}
+    return SimRig(**kwargs)
+
+
+def _truth_tuple(truth: Any) -> tuple[TruthObject, ...] | None:
+    if truth is None:
+        return None
+    return tuple(truth)
+
+
+class SimSource:
+    """The simulated rig at a fixed rate on the monotonic clock; truth attached to every pair.
+
+    Frame k is due at ``t0 + k/fps``. When the reader falls behind by more than a frame, the
+    missed indices are skipped (counted as ``skipped``), as a camera with one buffer would.
+    """
+
+    def __init__(self, sim, *, fps: float | None = None, width: int = 320, height: int = 240):
+        if not hasattr(sim, "pair"):
+            raise CameraError("sim: the rig object has no pair(index) method")
+        rate = DEFAULT_FPS if fps is None else float(fps)
+        if rate < 0:
+            raise ValueError(f"fps must be >= 0, got {fps}")
+        self.sim = sim
+        self.fps = rate
+        self.size = (width, height)
+        self._period_ns = 0 if rate == 0 else round(1e9 / rate)
+        self._pacer = _Pacer()
+        self._next = 0
+        self._counts = {"frames": 0, "skipped": 0, "wrong_size": 0}
+        self._closed = False
+        self._last_problem = ""
+        self._last_good_ns = 0
+        self._last_drop_ns = 0
+        self._wall0_ns: int | None = None
+
+    def read(self, timeout_s: float) -> StereoPair | None:
+        """The next simulated pair when due (None when not due within ``timeout_s``)."""
+        timeout_s = _check_timeout(timeout_s)
+        if self._closed:
+            time.sleep(timeout_s)
+            return None
+        if self._pacer.t0_ns is None:
+            self._pacer.start()
+            self._wall0_ns = time.time_ns()
+        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
+        while True:
+            k = self._next
+            due = self._pacer.due_ns(k * self._period_ns)
+            if not _Pacer.wait_until(due, max(0.0, (deadline - time.monotonic_ns()) / 1e9)):
+                return None
+            now = time.monotonic_ns()
+            if self._period_ns:
+                latest = (now - self._pacer.t0_ns) // self._period_ns  # type: ignore[operator]
+                if latest > k:  # behind: take the newest frame, like a camera with one buffer
+                    self._counts["skipped"] += latest - k
+                    k = int(latest)
+            self._next = k + 1
+            left, right, truth = self.sim.pair(k)
+            if (left.shape[1], left.shape[0]) != self.size or left.shape[:2] != right.shape[:2]:
+                self._counts["wrong_size"] += 1
+                self._last_drop_ns = now
+                self._last_problem = f"sim frame {k} is {left.shape[1]}x{left.shape[0]}, expected {self.size[0]}x{self.size[1]}"
+                if time.monotonic_ns() >= deadline:
+                    return None
+                continue
+            self._counts["frames"] += 1
+            self._last_good_ns = now
+            offset = k * self._period_ns if self._period_ns else now - self._pacer.t0_ns  # type: ignore[operator]
+            return StereoPair(left, right, stamp_ns=self._wall0_ns + offset, mono_ns=now, frame=k, skew_ns=0,
+                              truth=_truth_tuple(truth))
+
+    def status(self) -> dict:
+        """State and counters."""
+        if self._closed:
+            state, detail = "closed", ""
+        elif self._last_drop_ns > self._last_good_ns:
+            state, detail = "degraded", self._last_problem
+        else:
+            state, detail = "ok", f"sim: at {self.fps:g} fps" if self.fps else "sim: unpaced"
+        return {"state": state, "detail": detail, "source": "sim:", "next": self._next, "skew_ms": 0.0, **self._counts}
+
+    def close(self) -> None:
+        """Stop."""
+        self._closed = True
+
+
+# --------------------------------------------------------------------------------------------
+# v4l2:/dev/...
+
+
+@dataclass
+class _Grabbed:
+    pair: StereoPair
+
+
+class V4L2Source:
+    """Two V4L2 webcams, captured by a background thread (latest pair kept, one slot).
+
+    The thread opens both devices, grabs both (timestamps right after each grab), retrieves
+    (decodes) both, and hands the pair over; pairs whose skew exceeds ``max_skew_ms`` are dropped
+    and counted. Any failure closes both cameras, marks the source ``degraded`` and reopens them
+    with exponential backoff (0.25 s … ``max_backoff_s``); it never raises into the pipeline.
+    """
+
+    def __init__(self, left: str, right: str, *, width: int = 320, height: int = 240, fps: float | None = None,
+                 max_skew_ms: float = 20.0, exposure: float | None = None, white_balance: float | None = None,
+                 fourcc: str = "MJPG", max_backoff_s: float = 5.0, read_timeout_ms: int = 1000):
+        self.devices = (left, right)
+        self.size = (width, height)
+        self.fps = DEFAULT_FPS if not fps else float(fps)
+        self.max_skew_ns = int(max_skew_ms * 1e6)
+        self.exposure = exposure
+        self.white_balance = white_balance
+        self.fourcc = fourcc
+        self.max_backoff_s = max_backoff_s
+        self.read_timeout_ms = read_timeout_ms
+        self._cond = threading.Condition()
+        self._latest: StereoPair | None = None
+        self._stop = threading.Event()
+        self._state = "degraded"
+        self._detail = "opening"
+        self._counts = {"frames": 0, "dropped_skew": 0, "wrong_size": 0, "grab_failures": 0, "reopens": 0,
+                        "overwritten": 0}
+        self._skew_ms = 0.0
+        self._frame = 0
+        self._thread = threading.Thread(target=self._run, name="v4l2-capture", daemon=True)
+        self._thread.start()
+
+    # -- device handling ------------------------------------------------------------------------
+
+    def _open_one(self, device: str) -> cv2.VideoCapture:
+        if not Path(device).exists():
+            raise CameraError(f"{device}: no such device")
+        cap = cv2.VideoCapture(device, cv2.CAP_V4L2)
+        if not cap.isOpened():
+            cap.release()
+            raise CameraError(f"{device}: cannot open with V4L2")
+        # MJPG first: the format decides which sizes and rates the driver offers
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.fourcc))
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.size[0])
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.size[1])
+        cap.set(cv2.CAP_PROP_FPS, self.fps)
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # the newest frame, not a queue of old ones
+        cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, self.read_timeout_ms)  # a hung camera fails the grab
+        if self.exposure is not None:
+            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)  # V4L2: 1 = manual, 3 = aperture priority
+            cap.set(cv2.CAP_PROP_EXPOSURE, self.exposure)
+        else:
+            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 3)
+        if self.white_balance is not None:
+            cap.set(cv2.CAP_PROP_AUTO_WB, 0)
+            cap.set(cv2.CAP_PROP_WB_TEMPERATURE, self.white_balance)
+        else:
+            cap.set(cv2.CAP_PROP_AUTO_WB, 1)
+        got = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        code = int(cap.get(cv2.CAP_PROP_FOURCC))
+        got_fourcc = "".join(chr((code >> 8 * i) & 0xFF) for i in range(4))
+        if got != self.size or got_fourcc != self.fourcc:
+            log.warning("%s: asked %dx%d %s, driver gives %dx%d %s", device, *self.size, self.fourcc, *got, got_fourcc)
+        return cap
+
+    def _open(self) -> tuple[cv2.VideoCapture, cv2.VideoCapture]:
+        left = self._open_one(self.devices[0])
+        try:
+            right = self._open_one(self.devices[1])
+        except Exception:
+            left.release()
+            raise
+        return left, right
+
+    def _set_state(self, state: str, detail: str) -> None:
+        with self._cond:
+            if (state, detail) != (self._state, self._detail):
+                (log.info if state == "ok" else log.warning)("cameras %s: %s", state, detail)
+            self._state, self._detail = state, detail
+
+    def _run(self) -> None:
+        backoff = 0.25
+        while not self._stop.is_set():
+            try:
+                caps = self._open()
+            except CameraError as exc:
+                self._set_state("degraded", f"{exc}; retry in {backoff:.2f} s")
+                self._counts["reopens"] += 1
+                if self._stop.wait(backoff):
+                    break
+                backoff = min(backoff * 2, self.max_backoff_s)
+                continue
+            self._set_state("ok", f"{self.devices[0]} + {self.devices[1]}")
+            try:
+                self._capture(*caps)
+                backoff = 0.25
+            finally:
+                for cap in caps:
+                    cap.release()
+
+    def _capture(self, left: cv2.VideoCapture, right: cv2.VideoCapture) -> None:
+        while not self._stop.is_set():
+            ok_l = left.grab()
+            t_l, m_l = time.time_ns(), time.monotonic_ns()
+            ok_r = right.grab()
+            t_r, m_r = time.time_ns(), time.monotonic_ns()
+            if not (ok_l and ok_r):
+                self._counts["grab_failures"] += 1
+                failed = [d for d, ok in zip(self.devices, (ok_l, ok_r)) if not ok]
+                self._set_state("degraded", f"{', '.join(failed)}: grab failed (unplugged?); reopening")
+                return
+            ok_l, img_l = left.retrieve()
+            ok_r, img_r = right.retrieve()
+            if not (ok_l and ok_r) or img_l is None or img_r is None:
+                self._counts["grab_failures"] += 1
+                self._set_state("degraded", "retrieve failed; reopening")
+                return
+            skew = abs(t_l - t_r)
+            self._skew_ms = skew / 1e6
+            if skew > self.max_skew_ns:
+                self._counts["dropped_skew"] += 1
+                continue
+            if any((img.shape[1], img.shape[0]) != self.size for img in (img_l, img_r)):
+                self._counts["wrong_size"] += 1
+                self._set_state("degraded", f"frames are {img_l.shape[1]}x{img_l.shape[0]}, expected {self.size[0]}x{self.size[1]}")
+                continue
+            pair = StereoPair(img_l, img_r, stamp_ns=(t_l + t_r) // 2, mono_ns=(m_l + m_r) // 2,
+                              frame=self._frame, skew_ns=skew)
+            self._frame += 1
+            with self._cond:
+                if self._latest is not None:
+                    self._counts["overwritten"] += 1  # the pipeline was slower than the cameras
+                self._latest = pair
+                self._counts["frames"] += 1
+                if self._state != "ok":
+                    self._state, self._detail = "ok", f"{self.devices[0]} + {self.devices[1]}"
+                self._cond.notify_all()
+
+    # -- PairSource -----------------------------------------------------------------------------
+
+    def read(self, timeout_s: float) -> StereoPair | None:
+        """The newest pair not read yet, waiting up to ``timeout_s``."""
+        timeout_s = _check_timeout(timeout_s)
+        with self._cond:
+            if self._latest is None:
+                self._cond.wait(timeout_s)
+            pair, self._latest = self._latest, None
+        return pair
+
+    def status(self) -> dict:
+        """State ("ok" / "degraded"), detail, skew of the last pair, counters."""
+        with self._cond:
+            state = "closed" if self._stop.is_set() else self._state
+            return {"state": state, "detail": self._detail, "source": f"v4l2:{self.devices[0]},{self.devices[1]}",
+                    "skew_ms": round(self._skew_ms, 3), **self._counts}
+
+    def close(self) -> None:
+        """Stop the capture thread and release the cameras."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        self._thread.join(timeout=3.0)
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def _strip(url: str, scheme: str) -> str:
+    return url[len(scheme):]
+
+
+def open_pair_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig | None = None) -> PairSource:
+    """The source named by ``config.left`` (and ``config.right`` for ``v4l2:``).
+
+    ``sim``: an existing rig (anything with ``pair(index) -> (left, right, truth)``) for ``sim:``;
+    else one is built from ``sim_config``. Raises CameraError for a source that cannot exist
+    (a missing recording); a missing camera device is not an error (degraded, retried).
+    """
+    url = config.left
+    if url.startswith("file:"):
+        directory = _strip(url, "file:")
+        if not directory:
+            raise CameraError('file: needs a directory, e.g. cameras.left = "file:/data/run1"')
+        return FileSource(directory, fps=config.fps, loop=config.loop, width=config.width, height=config.height)
+    if url.startswith("sim:"):
+        rig = sim if sim is not None else _make_sim(sim_config or SimConfig(), config.width, config.height)
+        return SimSource(rig, fps=config.fps, width=config.width, height=config.height)
+    if url.startswith("v4l2:"):
+        if not config.right.startswith("v4l2:"):
+            raise CameraError(f"cameras.right must be a v4l2: device with cameras.left = {url!r}")
+        left, right = _strip(url, "v4l2:"), _strip(config.right, "v4l2:")
+        if not left.startswith("/") or not right.startswith("/"):
+            raise CameraError(f"v4l2: needs an absolute device path, got {url!r} and {config.right!r}")
+        return V4L2Source(left, right, width=config.width, height=config.height, fps=config.fps,
+                          max_skew_ms=config.max_skew_ms, exposure=config.exposure,
+                          white_balance=config.white_balance, fourcc=config.fourcc)
+    raise CameraError(f"cameras.left: unknown source URL {url!r} (v4l2:/dev/..., file:DIR, sim:)")

@@ -1,0 +1,347 @@
+"""Frame sources: file: replay (real Middlebury images), sim: pacing and truth, v4l2 without a camera."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from service.camera import FileSource, SimSource, V4L2Source, open_pair_source, read_stamps, scan_recording
+from service.config import CamerasConfig, load_config
+from service.errors import CameraError
+from service.model import TruthObject
+from tests.conftest import shared_path
+
+SCENES = ("tsukuba", "venus", "teddy", "cones", "sawtooth", "bull", "poster", "barn1")
+
+
+def real_views(count: int, *, grey: bool = False, size=(320, 240)) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Distinct real stereo pairs: Middlebury scenes cropped to ``size`` (one scene per frame)."""
+    out = []
+    for k in range(count):
+        folder = shared_path("middlebury", SCENES[k % len(SCENES)])
+        flag = cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR
+        left = cv2.imread(str(folder / "left.png"), flag)
+        right = cv2.imread(str(folder / "right.png"), flag)
+        w, h = size
+        y0 = (k // len(SCENES)) * 4  # later laps: shifted crops, still distinct
+        out.append((np.ascontiguousarray(left[y0:y0 + h, :w]), np.ascontiguousarray(right[y0:y0 + h, :w])))
+    return out
+
+
+def write_recording(directory: Path, views, *, stamps=None, start=0) -> Path:
+    directory.mkdir(parents=True, exist_ok=True)
+    for k, (left, right) in enumerate(views, start):
+        assert cv2.imwrite(str(directory / f"{k:06d}_L.png"), left)
+        assert cv2.imwrite(str(directory / f"{k:06d}_R.png"), right)
+    if stamps is not None:
+        lines = ["index,stamp_ns"] + [f"{k},{s}" for k, s in enumerate(stamps, start)]
+        (directory / "stamps.csv").write_text("\n".join(lines) + "\n")
+    return directory
+
+
+def read_n(source, n, timeout_s=2.0):
+    pairs = []
+    for _ in range(n):
+        pair = source.read(timeout_s)
+        assert pair is not None, source.status()
+        pairs.append(pair)
+    return pairs
+
+
+# --------------------------------------------------------------------------------------------
+# file:
+
+
+@pytest.mark.parametrize("grey", [False, True])
+def test_file_replay_order_content_and_stamps(tmp_path, grey):
+    views = real_views(5, grey=grey)
+    stamps = [1_700_000_000_000_000_000 + k * 33_333_333 for k in range(5)]
+    directory = write_recording(tmp_path / "rec", views, stamps=stamps)
+    source = open_pair_source(CamerasConfig(left=f"file:{directory}", right="", fps=0))
+    pairs = read_n(source, 5)
+    assert [p.frame for p in pairs] == [0, 1, 2, 3, 4]
+    assert [p.stamp_ns for p in pairs] == stamps
+    for pair, (left, right) in zip(pairs, views):
+        assert pair.left.shape == left.shape and pair.left.dtype == np.uint8
+        assert (pair.left.ndim == 2) == grey
+        np.testing.assert_array_equal(pair.left, left)  # PNG is lossless
+        np.testing.assert_array_equal(pair.right, right)
+    assert source.status()["state"] == "ok"
+    # the end without loop: idle, says so, keeps answering None
+    t0 = time.monotonic()
+    assert source.read(0.1) is None
+    assert 0.08 < time.monotonic() - t0 < 0.5  # waits the timeout instead of spinning
+    status = source.status()
+    assert status["state"] == "ended" and "loop off" in status["detail"] and status["frames"] == 5
+    source.close()
+
+
+def test_file_loop_starts_over(tmp_path):
+    directory = write_recording(tmp_path / "rec", real_views(3))
+    source = FileSource(directory, fps=0, loop=True)
+    pairs = read_n(source, 8)
+    assert [p.frame for p in pairs] == [0, 1, 2, 0, 1, 2, 0, 1]
+    np.testing.assert_array_equal(pairs[3].left, pairs[0].left)
+    assert source.status()["loops"] == 2 and source.status()["state"] == "ok"
+
+
+def test_indices_need_not_be_contiguous_and_unpaired_views_are_ignored(tmp_path):
+    views = real_views(3)
+    directory = tmp_path / "rec"
+    write_recording(directory, views[:2])
+    cv2.imwrite(str(directory / "000007_L.png"), views[2][0])
+    cv2.imwrite(str(directory / "000007_R.png"), views[2][1])
+    cv2.imwrite(str(directory / "000009_L.png"), views[2][0])  # no right view
+    (directory / "notes.txt").write_text("x")
+    assert scan_recording(directory) == [0, 1, 7]
+
+
+@pytest.mark.parametrize("fps", [10.0, 25.0])
+def test_file_fps_pacing(tmp_path, fps):
+    directory = write_recording(tmp_path / "rec", real_views(4))
+    source = FileSource(directory, fps=fps, loop=True)
+    n = 8
+    pairs = read_n(source, n)
+    gaps = np.diff([p.mono_ns for p in pairs]) / 1e9
+    # frame k due at t0 + k/fps: the mean interval is the period, no drift over the run
+    assert abs((pairs[-1].mono_ns - pairs[0].mono_ns) / 1e9 - (n - 1) / fps) < 0.3 / fps + 0.02
+    assert np.all(gaps > 0.5 / fps)
+
+
+def test_file_default_pacing_follows_the_stamps(tmp_path):
+    # irregular recorded intervals: 0, 50, 150, 200 ms
+    offsets_ms = [0, 50, 150, 200]
+    stamps = [1_000_000_000_000 + o * 1_000_000 for o in offsets_ms]
+    directory = write_recording(tmp_path / "rec", real_views(4), stamps=stamps)
+    source = FileSource(directory, fps=None)
+    assert source.pacing == "stamps"
+    pairs = read_n(source, 4)
+    got_ms = [(p.mono_ns - pairs[0].mono_ns) / 1e6 for p in pairs]
+    assert np.allclose(got_ms, offsets_ms, atol=25), got_ms
+
+
+def test_file_default_pacing_without_stamps_is_30_fps(tmp_path):
+    directory = write_recording(tmp_path / "rec", real_views(4))
+    source = FileSource(directory)
+    assert source.pacing == "30 fps"
+    pairs = read_n(source, 4)
+    assert abs((pairs[-1].mono_ns - pairs[0].mono_ns) / 1e9 - 0.1) < 0.03
+    # no stamps: the stamp is the replay's wall time
+    assert abs(pairs[0].stamp_ns - time.time_ns()) < 5e9
+
+
+def test_read_timeout_when_the_next_frame_is_not_due(tmp_path):
+    directory = write_recording(tmp_path / "rec", real_views(2))
+    source = FileSource(directory, fps=2.0)
+    assert source.read(1.0) is not None
+    t0 = time.monotonic()
+    assert source.read(0.05) is None  # next one due in 0.5 s
+    assert time.monotonic() - t0 < 0.3
+    assert source.read(1.0).frame == 1  # still delivered on time, not skipped
+
+
+def test_wrong_size_frames_are_counted_and_dropped(tmp_path):
+    good = real_views(4)
+    small = real_views(1, size=(300, 200))[0]
+    views = [good[0], small, good[1], (good[2][0], small[1]), good[3]]
+    directory = write_recording(tmp_path / "rec", views)
+    source = FileSource(directory, fps=0)
+    pairs = read_n(source, 3)
+    assert [p.frame for p in pairs] == [0, 2, 4]
+    status = source.status()
+    assert status["wrong_size"] == 2 and status["frames"] == 3
+    source2 = FileSource(directory, fps=0)
+    read_n(source2, 1)
+    source2.read(0.0)  # hits frame 1: wrong size, dropped
+    s2 = source2.status()
+    assert s2["state"] == "degraded" and "000001_L.png is 300x200, expected 320x240" in s2["detail"]
+
+
+def test_a_corrupt_png_is_counted_not_fatal(tmp_path):
+    directory = write_recording(tmp_path / "rec", real_views(3))
+    (directory / "000001_R.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    source = FileSource(directory, fps=0)
+    assert [p.frame for p in read_n(source, 2)] == [0, 2]
+    assert source.status()["unreadable"] == 1
+
+
+def test_grey_and_colour_views_mixed_become_colour(tmp_path):
+    colour = real_views(1)[0]
+    directory = write_recording(tmp_path / "rec", [(colour[0], cv2.cvtColor(colour[1], cv2.COLOR_BGR2GRAY))])
+    pair = FileSource(directory, fps=0).read(1.0)
+    assert pair.left.shape == pair.right.shape == (240, 320, 3)
+
+
+def test_bad_recordings_are_clear_errors(tmp_path):
+    with pytest.raises(CameraError, match="not a directory"):
+        FileSource(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(CameraError, match="no NNNNNN_L.png / NNNNNN_R.png pairs"):
+        FileSource(tmp_path / "empty")
+    directory = write_recording(tmp_path / "rec", real_views(2), stamps=[5, 6])
+    (directory / "stamps.csv").write_text("0,5\n1,soon\n")
+    with pytest.raises(CameraError, match=r"stamps.csv:2: index and stamp_ns must be integers"):
+        FileSource(directory)
+    (directory / "stamps.csv").write_text("0,5\n")
+    with pytest.raises(CameraError, match="no stamp for frame 000001"):
+        FileSource(directory)
+    with pytest.raises(CameraError, match="file: needs a directory"):
+        open_pair_source(CamerasConfig(left="file:", right=""))
+
+
+def test_read_stamps_formats(tmp_path):
+    path = tmp_path / "s.csv"
+    path.write_text("0,100\n\n2,300\n")
+    assert read_stamps(path) == {0: 100, 2: 300}
+    path.write_text("index,stamp_ns\n0,100\n")
+    assert read_stamps(path) == {0: 100}
+    path.write_bytes(b"\xff\xfe\xfa")
+    with pytest.raises(CameraError, match="not a text file"):
+        read_stamps(path)
+
+
+def test_config_to_file_source(tmp_path):
+    directory = write_recording(tmp_path / "rec", real_views(2))
+    config = load_config(overrides=[f"cameras.left=file:{directory}", "cameras.fps=0", "cameras.loop=true"]).cameras
+    source = open_pair_source(config)
+    assert isinstance(source, FileSource) and source.loop and source.fps == 0
+
+
+# --------------------------------------------------------------------------------------------
+# sim:
+
+
+class RenderedRig:
+    """A real rendered scene (service.render): a ball rolling towards the rig on a textured floor.
+
+    Poses are rendered once (cheap tests); ``pair(k)`` returns pose ``k % n`` with its truth.
+    """
+
+    def __init__(self, n=4, size=(320, 240)):
+        from service import render
+
+        left_cam, right_cam = render.stereo_rig(f_px=300.0, baseline_cm=6.0, width=size[0], height=size[1])
+        floor = render.Floor(seed=3)
+        self.frames = []
+        for k in range(n):
+            y = 150.0 - 20.0 * k
+            ball = render.Sphere(centre_cm=np.array([10.0, y, 6.0]), radius_cm=6.0)
+            left = render.render(left_cam, [floor, ball], supersample=1)
+            right = render.render(right_cam, [floor, ball], supersample=1)
+            truth = [TruthObject(id=1, label="ball", distance_m=float(np.hypot(10.0, y)) / 100, x_cm=10.0, y_cm=y, radius_cm=6.0)]
+            self.frames.append((left, right, truth))
+        self.calls = []
+
+    def pair(self, index):
+        self.calls.append(index)
+        return self.frames[index % len(self.frames)]
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return RenderedRig()
+
+
+def test_sim_pacing_without_drift_and_truth(rig):
+    rig.calls.clear()
+    source = SimSource(rig, fps=30.0)
+    pairs = read_n(source, 16)
+    assert [p.frame for p in pairs] == list(range(16)) == rig.calls
+    span = (pairs[-1].mono_ns - pairs[0].mono_ns) / 1e9
+    assert abs(span - 15 / 30) < 0.02, span
+    # capture stamps on the frame grid: exactly k/fps apart
+    assert np.all(np.diff([p.stamp_ns for p in pairs]) == round(1e9 / 30))
+    for pair in pairs:
+        assert pair.truth is not None and isinstance(pair.truth, tuple)
+        assert pair.truth[0].distance_m == rig.frames[pair.frame % 4][2][0].distance_m
+        assert pair.left.shape == (240, 320, 3) and pair.skew_ns == 0
+    status = source.status()
+    assert status["state"] == "ok" and status["frames"] == 16 and status["skipped"] == 0
+
+
+def test_sim_skips_frames_when_the_reader_is_slow(rig):
+    source = SimSource(rig, fps=50.0)
+    first = source.read(1.0)
+    time.sleep(0.2)  # ten frame periods without reading
+    second = source.read(1.0)
+    assert second.frame >= first.frame + 8  # the newest frame, like a camera with one buffer
+    assert source.status()["skipped"] == second.frame - first.frame - 1
+    # still on the original grid: stamp offset matches the frame index
+    assert second.stamp_ns - first.stamp_ns == (second.frame - first.frame) * round(1e9 / 50)
+
+
+def test_sim_unpaced(rig):
+    source = SimSource(rig, fps=0)
+    t0 = time.monotonic()
+    pairs = read_n(source, 20)
+    assert time.monotonic() - t0 < 0.5
+    assert [p.frame for p in pairs] == list(range(20))
+
+
+def test_sim_wrong_size_counted(rig):
+    source = SimSource(rig, fps=0, width=640, height=480)
+    assert source.read(0.05) is None
+    status = source.status()
+    assert status["wrong_size"] >= 1 and status["state"] == "degraded"
+
+
+def test_sim_url_with_a_given_rig(rig):
+    source = open_pair_source(CamerasConfig(left="sim:", right="", fps=15.0), sim=rig)
+    assert isinstance(source, SimSource) and source.fps == 15.0
+    assert source.read(1.0).truth
+
+
+def test_sim_url_builds_the_project_rig():
+    sim = pytest.importorskip("service.sim", reason="service/sim.py not written yet")
+    source = open_pair_source(load_config(demo=True).cameras)
+    pairs = read_n(source, 3)
+    assert all(p.left.shape == (240, 320, 3) and p.truth is not None for p in pairs)
+    assert [p.frame for p in pairs] == [0, 1, 2]
+    source.close()
+    del sim
+
+
+# --------------------------------------------------------------------------------------------
+# v4l2: (no camera on this machine)
+
+
+def test_v4l2_missing_device_degraded_and_retrying(tmp_path):
+    left, right = tmp_path / "video98", tmp_path / "video99"
+    source = open_pair_source(CamerasConfig(left=f"v4l2:{left}", right=f"v4l2:{right}", fps=30.0))
+    assert isinstance(source, V4L2Source)
+    try:
+        t0 = time.monotonic()
+        assert source.read(0.3) is None  # no raise, just nothing
+        assert 0.25 < time.monotonic() - t0 < 1.0
+        time.sleep(0.6)
+        status = source.status()
+        assert status["state"] == "degraded"
+        assert str(left) in status["detail"] and "no such device" in status["detail"] and "retry in" in status["detail"]
+        assert status["reopens"] >= 2  # backoff 0.25, 0.5, ...
+        # a device node that exists but is not a camera: still degraded, still retrying
+        left.write_bytes(b"")
+        right.write_bytes(b"")
+        time.sleep(1.2)
+        status = source.status()
+        assert status["state"] == "degraded" and "cannot open" in status["detail"]
+    finally:
+        t0 = time.monotonic()
+        source.close()
+        assert time.monotonic() - t0 < 3.0
+    assert source.status()["state"] == "closed"
+
+
+def test_v4l2_needs_two_absolute_devices():
+    with pytest.raises(CameraError, match="absolute device path"):
+        open_pair_source(CamerasConfig(left="v4l2:video0", right="v4l2:video1"))
+
+
+def test_bad_timeouts_are_value_errors(tmp_path, rig):
+    with pytest.raises(ValueError, match="timeout_s must be >= 0"):
+        SimSource(rig).read(-1)
+    with pytest.raises(ValueError, match="timeout_s must be >= 0"):
+        SimSource(rig).read(float("nan"))
