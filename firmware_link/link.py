@@ -333,6 +333,7 @@ class SerialLink:
         failures = 0
         while not self._stop.is_set():
             if self._port is None:
+                was_connected = self._ever_connected
                 try:
                     self._connect()
                 except (serial.SerialException, OSError, ValueError) as exc:
@@ -344,7 +345,7 @@ class SerialLink:
                     backoff = min(backoff * 2.0, self._backoff[1])
                     continue
                 with self._lock:
-                    self._counts["reconnects"] += int(self._ever_connected)
+                    self._counts["reconnects"] += int(was_connected)
                 failures = 0
             connected_at = time.monotonic()
             try:
