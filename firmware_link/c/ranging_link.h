@@ -9,7 +9,7 @@
  *
  * No dynamic allocation, no libc beyond <stdint.h>/<stddef.h>/<string.h>.  The decoder is a
  * byte-at-a-time state machine (rl_decoder_push) suited to a UART receive interrupt or a
- * DMA ring-buffer drain; one rl_decoder_t is about 1.3 KB.
+ * DMA ring-buffer drain; one rl_decoder_t is about 1 KB.
  */
 #ifndef RANGING_LINK_H
 #define RANGING_LINK_H

@@ -134,7 +134,7 @@ static const char *changed_counter(const rl_counters_t *before, const rl_counter
     return "none";
 }
 
-static rl_decoder_t decoder; /* static: ~1.3 KB, as on a controller */
+static rl_decoder_t decoder; /* static: ~1 KB, as on a controller */
 
 /* Feed one frame; return the number of good packets it produced. */
 static int feed(const uint8_t *data, size_t len)
