@@ -611,12 +611,12 @@ def calibration_from_ros(left: dict, right: dict, *, units: str = "cm", source: 
     p2 = right["P"].copy()
     p1[:, 3] *= metre
     p2[:, 3] *= metre
+    if p1[0, 3] != 0.0:
+        raise CalibrationError(f"{source}: the left camera_info has P[0,3] != 0 (it is a right camera): left and right swapped?")
     if p2[0, 3] == 0.0:
         raise CalibrationError(f"{source}: the right camera_info has no baseline (P[0,3] = 0); is it the right camera of a stereo pair?")
     if p2[0, 3] > 0.0:
-        raise CalibrationError(f"{source}: the right camera_info has P[0,3] > 0 (it is the left camera?): left and right swapped")
-    if abs(p1[0, 3]) > 1e-9 * abs(p2[0, 3]):
-        raise CalibrationError(f"{source}: the left camera_info has P[0,3] != 0; left and right swapped?")
+        raise CalibrationError(f"{source}: the right camera_info has P[0,3] > 0 (right camera left of the left one): left and right swapped?")
     r1, r2 = left["R"], right["R"]
     t_rect = np.array([[p2[0, 3] / p2[0, 0]], [p2[1, 3] / p2[1, 1]], [0.0]])
     rot = r2.T @ r1

@@ -29,8 +29,12 @@ DETECT_MAX_SIDE = 800
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.001)
 _CALIB_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-7)
 MIN_PAIRS = 5
-# The joint refinement may move a focal length by at most this fraction of the single-camera value.
-MAX_JOINT_FOCAL_CHANGE = 0.05
+# The consensus screen drops a pair only when it is off by more than this fraction of the image
+# diagonal (and 3× the median): a different pose in each view, not a slightly biased prediction.
+SCREEN_DIAGONAL_FRACTION = 0.01
+# The joint refinement may move a focal length by at most this fraction of the single-camera value
+# (a guard against divergence only: with poorly spread poses a single camera alone can be 5-10% off).
+MAX_JOINT_FOCAL_CHANGE = 0.25
 
 
 @dataclass(frozen=True)
@@ -240,6 +244,36 @@ def _fit_once(obj: np.ndarray, pairs: Sequence[PairCorners], image_size: tuple[i
     return float(rms), float(rms_l), float(rms_r), m1, d1, m2, d2, rot, t, per_view, refined
 
 
+def consensus_errors(obj: np.ndarray, pairs: Sequence[PairCorners], image_size: tuple[int, int]) -> np.ndarray:
+    """Per pair, the right view's re-projection RMS (px) when its board pose is predicted from
+    the left view's pose and the median left→right pose of all pairs.
+
+    A cheap, robust screen before the least-squares fit: a pair whose two views show different
+    poses (unsynchronised grab, a mismatched file) disagrees with the consensus by many pixels,
+    and would otherwise drag the stereo fit (and slow its convergence) before being found.
+    """
+    objs = [obj] * len(pairs)
+    _, m1, d1, rv1, tv1 = cv2.calibrateCamera(objs, [p.left.reshape(-1, 1, 2) for p in pairs], image_size, None, None,
+                                              criteria=_CALIB_CRITERIA)
+    _, m2, d2, rv2, tv2 = cv2.calibrateCamera(objs, [p.right.reshape(-1, 1, 2) for p in pairs], image_size, None, None,
+                                              criteria=_CALIB_CRITERIA)
+    rel_r, rel_t = [], []
+    for a, b, c, d in zip(rv1, tv1, rv2, tv2):
+        rl, rr = cv2.Rodrigues(a)[0], cv2.Rodrigues(c)[0]
+        r = rr @ rl.T
+        rel_r.append(cv2.Rodrigues(r)[0].ravel())
+        rel_t.append((d - r @ b).ravel())
+    r_med = cv2.Rodrigues(np.median(np.array(rel_r), axis=0))[0]
+    t_med = np.median(np.array(rel_t), axis=0).reshape(3, 1)
+    errors = np.empty(len(pairs))
+    for i, (a, b) in enumerate(zip(rv1, tv1)):
+        rl = cv2.Rodrigues(a)[0]
+        rv, tv = cv2.Rodrigues(r_med @ rl)[0], r_med @ b + t_med
+        proj, _ = cv2.projectPoints(obj, rv, tv, m2, d2)
+        errors[i] = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - pairs[i].right) ** 2, axis=1))))
+    return errors
+
+
 def gross_outlier_threshold(errors_px: np.ndarray) -> float:
     """Per-pair RMS above which a pair is a gross outlier: 3× the median, and at least 1 px."""
     return max(3.0 * float(np.median(errors_px)), 1.0)
@@ -255,8 +289,10 @@ def calibrate_stereo(
 ) -> StereoFit:
     """Calibrate each camera, then the pair (intrinsics fixed, then all refined jointly), then rectify.
 
-    Pairs whose own RMS (worse of the two views) exceeds `gross_outlier_threshold` are dropped and
-    the whole fit repeated (at most ``max_rounds`` times, never below `MIN_PAIRS` pairs).
+    Gross outliers are dropped (never below `MIN_PAIRS` pairs): first pairs whose views disagree
+    with the consensus rig (`consensus_errors` above `gross_outlier_threshold`), then, after each
+    fit, pairs whose own RMS (worse of the two views) is above the threshold, and the whole fit is
+    repeated (at most ``max_rounds`` times).
 
     Parameters
     ----------
@@ -275,6 +311,16 @@ def calibrate_stereo(
             raise ValueError(f"pair {p.name}: expected {board.n_corners} corners per view")
     obj = board.object_points()
     dropped: dict[str, float] = {}
+    screen = consensus_errors(obj, pairs, image_size)
+    # Lenient: single-camera intrinsics from poorly spread poses bias the prediction by a few px
+    # for the pairs that differ most (the informative ones); a mismatched pair is off by far more.
+    limit = max(gross_outlier_threshold(screen), SCREEN_DIAGONAL_FRACTION * math.hypot(*image_size))
+    bad = [i for i in np.argsort(-screen) if screen[i] > limit][: max(0, len(pairs) - MIN_PAIRS)]
+    for i in bad:
+        dropped[pairs[i].name] = float(screen[i])
+        log.info("pair %s dropped: its views disagree with the others' rig by %.2f px (> %.2f px)",
+                 pairs[i].name, screen[i], limit)
+    pairs = [p for i, p in enumerate(pairs) if i not in set(bad)]
     for round_ in range(max_rounds + 1):
         if progress:
             progress(f"fitting {len(pairs)} pairs (round {round_ + 1})")
@@ -328,8 +374,9 @@ class PairTaker:
     """Decides, frame by frame, when to take a pair in live mode.
 
     A pair is taken when the board is found in both views, both are still (compared with the
-    previous frame) and the board has moved since every pair already taken (so the set covers
-    poses, not one pose many times).
+    previous frame; ``still_px`` ≤ 0 turns this check off, e.g. for a recording of distinct poses)
+    and the board has moved since every pair already taken (so the set covers poses, not one pose
+    many times).
     """
 
     image_size: tuple[int, int]
@@ -344,8 +391,8 @@ class PairTaker:
             self._last = None
             return False
         last, self._last = self._last, (left, right)
-        if last is None or not (board_still(last[0], left, max_px=self.still_px)
-                                and board_still(last[1], right, max_px=self.still_px)):
+        if self.still_px > 0 and (last is None or not (board_still(last[0], left, max_px=self.still_px)
+                                                       and board_still(last[1], right, max_px=self.still_px))):
             return False
         for prev_l, _ in self.taken:
             if not board_moved(prev_l, left, min_fraction=self.min_move_fraction, image_size=self.image_size):
