@@ -138,56 +138,64 @@ def _canny_core(dx, dy, t_high, mag, stack, edges):
     """Canny from Sobel derivatives: L2 magnitude, non-maximum suppression, hysteresis.
 
     Thresholds are fractions of the largest magnitude (T_low = 0.4·T_high), compared squared.
-    ``mag`` (int32 H×W) and ``stack`` (int32 H·W) are workspaces; ``edges`` gets 255/0.
+    The suppression computes all four directions and selects one without branching (LLVM
+    vectorises it; a branch per pixel mispredicts on texture). ``mag`` (int32 H×W) and
+    ``stack`` (int32 H·W) are workspaces; ``edges`` gets 255 on edges, 0 elsewhere.
     """
     height, width = dx.shape
-    peak = 0
+    peak = np.int32(0)
     for y in range(height):
         for x in range(width):
-            g = np.int32(dx[y, x]) * np.int32(dx[y, x]) + np.int32(dy[y, x]) * np.int32(dy[y, x])
+            gx = np.int32(dx[y, x])
+            gy = np.int32(dy[y, x])
+            g = gx * gx + gy * gy
             mag[y, x] = g
             peak = max(peak, g)
     edges[:, :] = 0
     if peak < 1:
         return 0
-    high = t_high * t_high * peak
-    low = 0.16 * high  # (0.4·T_high)²
+    high = np.int32(min(t_high * t_high * peak, 2.0e9))
+    low = np.int32(min(0.16 * t_high * t_high * peak, 2.0e9))  # (0.4·T_high)²
+    tg22 = np.int32(13573)  # tan(22.5°)·2^15, as OpenCV
+    for y in range(1, height - 1):
+        above = mag[y - 1]
+        here = mag[y]
+        below = mag[y + 1]
+        gxr = dx[y]
+        gyr = dy[y]
+        out = edges[y]
+        for x in range(1, width - 1):
+            m = here[x]
+            gx = np.int32(gxr[x])
+            gy = np.int32(gyr[x])
+            ax = abs(gx)
+            ay = abs(gy)
+            horizontal = (m > here[x - 1]) & (m >= here[x + 1])
+            vertical = (m > above[x]) & (m >= below[x])
+            diagonal = (m > above[x - 1]) & (m > below[x + 1])
+            anti = (m > above[x + 1]) & (m > below[x - 1])
+            t = ax * tg22
+            is_h = (ay << 15) < t
+            is_v = (ay << 15) > t + (ax << 16)
+            same = (gx ^ gy) >= 0
+            slanted = (same & diagonal) | (~same & anti)
+            keep = (is_h & horizontal) | (~is_h & is_v & vertical) | (~is_h & ~is_v & slanted)
+            out[x] = np.uint8(keep) * (np.uint8(m > low) + np.uint8(m > high))  # 0 none, 1 weak, 2 strong
     top = 0
-    # tan(22.5°) and tan(67.5°) in 15-bit fixed point, as OpenCV does
-    tg22 = 13573
     for y in range(1, height - 1):
         for x in range(1, width - 1):
-            m = mag[y, x]
-            if m <= low:
-                continue
-            ax = abs(np.int32(dx[y, x]))
-            ay = abs(np.int32(dy[y, x]))
-            tg22x = ax * tg22
-            yy = ay << 15
-            if yy < tg22x:  # horizontal gradient: compare left/right
-                keep = m > mag[y, x - 1] and m >= mag[y, x + 1]
-            elif yy > tg22x + (ax << 16):  # vertical gradient: compare up/down
-                keep = m > mag[y - 1, x] and m >= mag[y + 1, x]
-            elif (dx[y, x] < 0) != (dy[y, x] < 0):  # anti-diagonal
-                keep = m > mag[y - 1, x + 1] and m > mag[y + 1, x - 1]
-            else:  # diagonal
-                keep = m > mag[y - 1, x - 1] and m > mag[y + 1, x + 1]
-            if not keep:
-                continue
-            if m > high:
+            if edges[y, x] == 2:
                 edges[y, x] = 255
                 stack[top] = y * width + x
                 top += 1
-            else:
-                edges[y, x] = 1  # weak: kept only when connected to a strong one
     count = top
     while top > 0:
         top -= 1
         p = stack[top]
         y = p // width
         x = p - y * width
-        for j in range(max(y - 1, 0), min(y + 2, height)):
-            for i in range(max(x - 1, 0), min(x + 2, width)):
+        for j in range(y - 1, y + 2):
+            for i in range(x - 1, x + 2):
                 if edges[j, i] == 1:
                     edges[j, i] = 255
                     stack[top] = j * width + i
@@ -195,8 +203,7 @@ def _canny_core(dx, dy, t_high, mag, stack, edges):
                     count += 1
     for y in range(height):
         for x in range(width):
-            if edges[y, x] == 1:
-                edges[y, x] = 0
+            edges[y, x] = 255 if edges[y, x] == 255 else 0
     return count
 
 
