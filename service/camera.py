@@ -161,7 +161,16 @@ class FileSource:
         self.stamps = read_stamps(stamps_path) if stamps_path.exists() else {}
         missing = [i for i in self.indices if i not in self.stamps]
         if self.stamps and missing:
-            raise CameraError(f"{stamps_path}: no stamp for frame {missing[0]:06d} ({len(missing)} missing)")
+            # a recorder killed between two stamps.csv updates leaves its last frames unstamped:
+            # replay up to the last stamped one; a gap in the middle is an error
+            last = max(self.stamps)
+            if any(i < last for i in missing):
+                first = next(i for i in missing if i < last)
+                raise CameraError(f"{stamps_path}: no stamp for frame {first:06d} ({len(missing)} missing)")
+            log.warning("%s: %d trailing frames without a stamp are not replayed", stamps_path, len(missing))
+            self.indices = [i for i in self.indices if i in self.stamps]
+            if not self.indices:
+                raise CameraError(f"{stamps_path}: no stamp for any frame")
         if fps is not None and fps < 0:
             raise ValueError(f"fps must be >= 0, got {fps}")
         self.fps = fps
@@ -277,19 +286,22 @@ class FileSource:
 # sim:
 
 
-def _make_sim(sim_config: SimConfig, width: int, height: int):
+def _make_sim(sim_config: SimConfig, width: int, height: int, fps: float | None):
     try:
         from service.sim import SimRig
     except ImportError as exc:
         raise CameraError(f"sim: the simulated rig is not available ({exc})") from None
-    wanted = {"seed": sim_config.seed, "objects": sim_config.objects, "n_objects": sim_config.objects,
-              "noise": sim_config.noise, "width": width, "height": height}
+    wanted = {"seed": sim_config.seed, "balls": sim_config.balls, "degrade": sim_config.noise,
+              "width": width, "height": height, "fps": fps if fps else DEFAULT_FPS}
     try:
         parameters = inspect.signature(SimRig).parameters
     except (TypeError, ValueError):
         parameters = {}
     kwargs = {k: v for k, v in wanted.items() if k in parameters}
-    return SimRig(**kwargs)
+    try:
+        return SimRig(**kwargs)
+    except ValueError as exc:  # e.g. more balls than fit in the view
+        raise CameraError(f"sim: {exc}") from None
 
 
 def _truth_tuple(truth: Any) -> tuple[TruthObject, ...] | None:
@@ -570,7 +582,7 @@ def open_pair_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig |
             raise CameraError('file: needs a directory, e.g. cameras.left = "file:/data/run1"')
         return FileSource(directory, fps=config.fps, loop=config.loop, width=config.width, height=config.height)
     if url.startswith("sim:"):
-        rig = sim if sim is not None else _make_sim(sim_config or SimConfig(), config.width, config.height)
+        rig = sim if sim is not None else _make_sim(sim_config or SimConfig(), config.width, config.height, config.fps)
         return SimSource(rig, fps=config.fps, width=config.width, height=config.height)
     if url.startswith("v4l2:"):
         if not config.right.startswith("v4l2:"):

@@ -1,5 +1,328 @@
-"""Sub-commands of this group (being written)."""
+"""``ranging listen`` and ``ranging record``.
+
+    ranging listen [--robot ID] [--connect ENDPOINT] [--mode peer|client] [--config FILE] [--set K=V]
+                   [--seconds S] [--count N]
+    ranging record --left URL [--right URL] --out DIR [--count N] [--seconds S] [--fps F]
+                   [--config FILE] [--set K=V]
+
+``listen`` shows a robot's objects and status live: one block refreshed in place on a terminal,
+plain lines (one per message) when the output is not a TTY. Without ``--connect`` or ``--config``
+it connects to ``ranging serve --demo`` on this machine (tcp/127.0.0.1:7448).
+
+``record`` writes the ``file:`` format (``DIR/NNNNNN_L.png``, ``DIR/NNNNNN_R.png`` from 000000,
+``DIR/stamps.csv`` with ``index,stamp_ns``; from a ``sim:`` source also ``DIR/truth.csv``) from any
+source: live cameras (``--left v4l2:/dev/ranging/left --right v4l2:/dev/ranging/right``), a
+``sim:`` rig or another recording. It stops after ``--count`` pairs, ``--seconds``, at the end of
+a recording, or on Ctrl-C (what was written stays valid).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+import cv2
+
+from service.config import DEMO_ZENOH_ENDPOINT, ZenohConfig, load_config
+from service.errors import CameraError, ConfigError
+from service.fileio import atomic_write_bytes, atomic_write_text
+
+log = logging.getLogger(__name__)
+
+STAMPS_EVERY = 30  # rewrite stamps.csv every N pairs (a killed recorder loses at most these)
 
 
 def register(subparsers) -> None:
-    """Add this group's sub-commands to the ``ranging`` parser."""
+    """Add ``listen`` and ``record`` to the ``ranging`` parser."""
+    listen = subparsers.add_parser(
+        "listen",
+        help="show a robot's objects and status live (Zenoh subscriber)",
+        description="Subscribe to ranging/<robot>/objects, /status, /sectors and the liveliness token; "
+        "one block refreshed in place on a terminal, plain lines otherwise.",
+    )
+    listen.add_argument("--robot", default="*", metavar="ID", help="robot id (default: every robot)")
+    listen.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        help=f"Zenoh endpoint to connect to (repeatable; default {DEMO_ZENOH_ENDPOINT} "
+                        "unless --config gives one)")
+    listen.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode (default peer)")
+    listen.add_argument("--config", metavar="FILE", help="take the Zenoh settings (TLS, scouting) from a ranging.toml")
+    listen.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    listen.add_argument("--seconds", type=float, default=None, help="stop after S seconds")
+    listen.add_argument("--count", type=int, default=None, help="stop after N objects messages")
+    listen.set_defaults(func=run_listen)
+
+    record = subparsers.add_parser(
+        "record",
+        help="record stereo pairs to a file: recording (NNNNNN_L.png, NNNNNN_R.png, stamps.csv)",
+        description="Record pairs from any source (v4l2:, sim:, file:) in the file: format.",
+    )
+    record.add_argument("--left", required=True, metavar="URL", help="v4l2:/dev/..., sim: or file:DIR")
+    record.add_argument("--right", default="", metavar="URL", help="the right camera (v4l2: only)")
+    record.add_argument("--out", required=True, metavar="DIR", help="output folder (new or empty)")
+    record.add_argument("--count", type=int, default=None, metavar="N", help="stop after N pairs")
+    record.add_argument("--seconds", type=float, default=None, metavar="S", help="stop after S seconds")
+    record.add_argument("--fps", type=float, default=None, help="source rate (cameras.fps; 0 = as fast as possible)")
+    record.add_argument("--config", metavar="FILE", help="a ranging.toml for the other camera settings")
+    record.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    record.set_defaults(func=run_record)
+
+
+# --------------------------------------------------------------------------------------------
+# record
+
+
+def _check_limits(count: int | None, seconds: float | None) -> None:
+    if count is not None and count < 1:
+        raise ValueError(f"--count must be >= 1, got {count}")
+    if seconds is not None and not (seconds > 0 and math.isfinite(seconds)):
+        raise ValueError(f"--seconds must be > 0, got {seconds}")
+
+
+def _stamps_text(rows: list[tuple[int, int]]) -> str:
+    return "index,stamp_ns\n" + "".join(f"{i},{s}\n" for i, s in rows)
+
+
+def _truth_text(rows: list[tuple[int, Any]]) -> str:
+    lines = ["index,id,label,distance_m,x_cm,y_cm,radius_cm"]
+    for index, truth in rows:
+        for t in truth:
+            lines.append(f"{index},{t.id},{t.label},{t.distance_m:.6f},{t.x_cm:.4f},{t.y_cm:.4f},{t.radius_cm:.4f}")
+    return "\n".join(lines) + "\n"
+
+
+def record(source, out: str | Path, *, count: int | None = None, seconds: float | None = None,
+           stop: threading.Event | None = None, read_timeout_s: float = 0.5) -> dict:
+    """Write pairs from ``source`` to ``out`` in the file: format; returns a summary dict.
+
+    Stops after ``count`` pairs, ``seconds``, when the source says ``ended``, or when ``stop`` is
+    set. Each PNG is written atomically; stamps.csv (and truth.csv) every STAMPS_EVERY pairs and
+    at the end.
+    """
+    _check_limits(count, seconds)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise CameraError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.glob("[0-9][0-9][0-9][0-9][0-9][0-9]_[LR].png")):
+        raise CameraError(f"{out}: already holds a recording (choose a new or empty folder)")
+    out.mkdir(parents=True, exist_ok=True)
+    stop = stop or threading.Event()
+    stamps: list[tuple[int, int]] = []
+    truths: list[tuple[int, Any]] = []
+    t_end = None if seconds is None else time.monotonic() + seconds
+    waits = 0
+
+    def flush() -> None:
+        if stamps:
+            atomic_write_text(out / "stamps.csv", _stamps_text(stamps))
+        if truths:
+            atomic_write_text(out / "truth.csv", _truth_text(truths))
+
+    try:
+        while not stop.is_set():
+            if count is not None and len(stamps) >= count:
+                break
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+            timeout = read_timeout_s if t_end is None else max(0.0, min(read_timeout_s, t_end - time.monotonic()))
+            pair = source.read(timeout)
+            if pair is None:
+                state = source.status().get("state")
+                if state == "ended":
+                    break
+                waits += 1
+                continue
+            index = len(stamps)
+            for side, image in (("L", pair.left), ("R", pair.right)):
+                ok, png = cv2.imencode(".png", image)
+                if not ok:
+                    raise CameraError(f"cannot encode frame {index} as PNG")
+                atomic_write_bytes(out / f"{index:06d}_{side}.png", png.tobytes())
+            stamps.append((index, int(pair.stamp_ns)))
+            if pair.truth is not None:
+                truths.append((index, pair.truth))
+            if len(stamps) % STAMPS_EVERY == 0:
+                flush()
+    finally:
+        flush()
+    return {"pairs": len(stamps), "out": str(out), "source": source.status()}
+
+
+def _record_config(args: argparse.Namespace):
+    overrides = list(args.set) + [f"cameras.left={json.dumps(args.left)}", f"cameras.right={json.dumps(args.right)}"]
+    if args.fps is not None:
+        overrides.append(f"cameras.fps={args.fps!r}")
+    return load_config(args.config, overrides)
+
+
+def run_record(args: argparse.Namespace) -> int:
+    """``ranging record``."""
+    from service.camera import open_pair_source
+
+    _check_limits(args.count, args.seconds)
+    config = _record_config(args)
+    source = open_pair_source(config.cameras, sim_config=config.sim)
+    stop = threading.Event()
+    previous = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        summary = record(source, args.out, count=args.count, seconds=args.seconds, stop=stop)
+    except KeyboardInterrupt:  # Ctrl-C: what was written is flushed by record()'s finally
+        summary = {"pairs": "?", "out": args.out, "source": source.status()}
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        source.close()
+    state = summary["source"]
+    extra = f" ({state.get('state')}: {state.get('detail')})" if state.get("state") not in ("ok", "ended") else ""
+    print(f"recorded {summary['pairs']} pairs to {summary['out']}{extra}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# listen
+
+
+def _fmt(value: Any, digits: int = 2) -> str:
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def format_object(obj: dict) -> str:
+    """One object as ``ball#1 1.23 m  -5.2°  fused 0.90``."""
+    bearing = obj.get("bearing_rad")
+    bearing_txt = f"{math.degrees(bearing):+.1f}°" if isinstance(bearing, (int, float)) else "?°"
+    distance = obj.get("distance_m")
+    distance_txt = f"{distance:.2f} m" if isinstance(distance, (int, float)) else "? m"
+    conf = obj.get("confidence")
+    conf_txt = f"{conf:.2f}" if isinstance(conf, (int, float)) else "?"
+    return f"{obj.get('label', '?')}#{obj.get('id', '?')} {distance_txt} {bearing_txt} {obj.get('source', '?')} {conf_txt}"
+
+
+def format_objects(robot: str, message: Any) -> str:
+    """An objects message on one line."""
+    if not isinstance(message, dict):
+        return f"{robot} objects: (not a map)"
+    objects = message.get("objects") if isinstance(message.get("objects"), list) else []
+    body = "; ".join(format_object(o) for o in objects if isinstance(o, dict)) or "none"
+    return f"{robot} objects seq={message.get('seq')} frame={message.get('frame')} [{len(objects)}] {body}"
+
+
+def format_status(robot: str, message: Any) -> str:
+    """A status message on one line (state first, then the other fields)."""
+    if not isinstance(message, dict):
+        return f"{robot} status: (not a map)"
+    parts = [f"{k}={_fmt(v)}" for k, v in message.items() if k != "state" and not isinstance(v, (dict, list))]
+    nested = [f"{k}={{{', '.join(f'{a}={_fmt(b)}' for a, b in v.items())}}}" for k, v in message.items() if isinstance(v, dict)]
+    return f"{robot} status {message.get('state', '?')} " + " ".join(parts + nested)
+
+
+class ListenView:
+    """What ``listen`` shows: the latest objects, sectors and status per robot."""
+
+    def __init__(self, stream: TextIO, *, tty: bool):
+        self.stream = stream
+        self.tty = tty
+        self.lock = threading.Lock()
+        self.latest: dict[str, dict[str, Any]] = {}
+        self.objects_seen = 0
+        self.dirty = False
+
+    def on_message(self, kind: str, robot: str, message: Any) -> None:
+        with self.lock:
+            self.latest.setdefault(robot, {})[kind] = message
+            if kind == "objects":
+                self.objects_seen += 1
+            self.dirty = True
+            if not self.tty:
+                line = None
+                if kind == "objects":
+                    line = format_objects(robot, message)
+                elif kind == "status":
+                    line = format_status(robot, message)
+                elif kind == "alive":
+                    line = f"{robot} {'alive' if message.get('alive') else 'gone'}"
+                if line:
+                    self.stream.write(line + "\n")
+                    self.stream.flush()
+
+    def render(self, header: str) -> str:
+        with self.lock:
+            lines = [header]
+            if not self.latest:
+                lines.append("  waiting for ranging/<robot>/… messages")
+            for robot in sorted(self.latest):
+                entry = self.latest[robot]
+                alive = entry.get("alive", {}).get("alive")
+                lines.append(f"robot {robot}" + {True: "  (alive)", False: "  (gone)", None: ""}[alive])
+                if "status" in entry:
+                    lines.append("  " + format_status(robot, entry["status"]).split(" ", 1)[1])
+                objects = entry.get("objects")
+                if isinstance(objects, dict):
+                    lines.append(f"  objects seq={objects.get('seq')} frame={objects.get('frame')}")
+                    for obj in objects.get("objects") or []:
+                        if isinstance(obj, dict):
+                            lines.append("    " + format_object(obj))
+                sectors = entry.get("sectors")
+                if isinstance(sectors, dict):
+                    values = sectors.get("distances_m") or sectors.get("sectors") or []
+                    lines.append("  sectors " + " ".join("  -- " if v is None else f"{v:5.2f}" for v in values
+                                                         if v is None or isinstance(v, (int, float))))
+            self.dirty = False
+            return "\n".join(lines)
+
+
+def _listen_zenoh(args: argparse.Namespace) -> ZenohConfig:
+    if args.config or args.set:
+        zc = load_config(args.config, args.set).zenoh
+    else:
+        zc = ZenohConfig(mode="peer", connect=(DEMO_ZENOH_ENDPOINT,), multicast_scouting=False)
+    import dataclasses
+
+    connect = tuple(args.connect) if args.connect else zc.connect
+    mode = args.mode or ("peer" if zc.mode == "router" else zc.mode)
+    try:
+        return dataclasses.replace(zc, mode=mode, connect=connect, listen=())
+    except TypeError as exc:  # pragma: no cover - dataclass misuse
+        raise ConfigError(str(exc)) from None
+
+
+def run_listen(args: argparse.Namespace) -> int:
+    """``ranging listen``."""
+    from service.config import _check_endpoint, _check_robot_id
+    from service.zenoh_io import ZenohSubscriber
+
+    if args.robot != "*" and _check_robot_id(args.robot):
+        raise ConfigError(f"--robot {args.robot!r}: {_check_robot_id(args.robot)}")
+    for endpoint in args.connect or ():
+        if _check_endpoint(endpoint):
+            raise ConfigError(f"--connect {endpoint!r}: must be {_check_endpoint(endpoint)}")
+    _check_limits(args.count, args.seconds)
+    zc = _listen_zenoh(args)
+    tty = sys.stdout.isatty()
+    view = ListenView(sys.stdout, tty=tty)
+    subscriber = ZenohSubscriber(zc, view.on_message, robot_id=args.robot)
+    header = f"ranging listen: ranging/{args.robot}/… via {', '.join(zc.connect) or 'scouting'} ({zc.mode}); Ctrl-C quits"
+    if not tty:
+        print(header, flush=True)
+    t_end = None if args.seconds is None else time.monotonic() + args.seconds
+    try:
+        while t_end is None or time.monotonic() < t_end:
+            if args.count is not None and view.objects_seen >= args.count:
+                break
+            if tty and view.dirty:
+                sys.stdout.write("\x1b[H\x1b[J" + view.render(header) + "\n")  # home, clear, block
+                sys.stdout.flush()
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        subscriber.close()
+    return 0

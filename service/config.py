@@ -176,7 +176,7 @@ class SimConfig:
     """The simulated rig of ``sim:`` sources (service/sim.py)."""
 
     seed: int = _opt(0, min=0, max=2**31 - 1)
-    objects: int = _opt(3, min=0, max=16)
+    balls: int = _opt(2, min=0, max=16)  # moving balls (all must fit in the view)
     noise: bool = True  # webcam degradation (noise, blur, JPEG)
 
 

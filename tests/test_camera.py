@@ -186,9 +186,12 @@ def test_bad_recordings_are_clear_errors(tmp_path):
     (directory / "stamps.csv").write_text("0,5\n1,soon\n")
     with pytest.raises(CameraError, match=r"stamps.csv:2: index and stamp_ns must be integers"):
         FileSource(directory)
-    (directory / "stamps.csv").write_text("0,5\n")
-    with pytest.raises(CameraError, match="no stamp for frame 000001"):
+    (directory / "stamps.csv").write_text("1,5\n")
+    with pytest.raises(CameraError, match="no stamp for frame 000000"):
         FileSource(directory)
+    # trailing frames without stamps (a recorder killed midway): replayed up to the last stamp
+    (directory / "stamps.csv").write_text("0,5\n")
+    assert FileSource(directory).indices == [0]
     with pytest.raises(CameraError, match="file: needs a directory"):
         open_pair_source(CamerasConfig(left="file:", right=""))
 
@@ -295,16 +298,6 @@ def test_sim_url_with_a_given_rig(rig):
     assert source.read(1.0).truth
 
 
-def test_sim_url_builds_the_project_rig():
-    sim = pytest.importorskip("service.sim", reason="service/sim.py not written yet")
-    source = open_pair_source(load_config(demo=True).cameras)
-    pairs = read_n(source, 3)
-    assert all(p.left.shape == (240, 320, 3) and p.truth is not None for p in pairs)
-    assert [p.frame for p in pairs] == [0, 1, 2]
-    source.close()
-    del sim
-
-
 # --------------------------------------------------------------------------------------------
 # v4l2: (no camera on this machine)
 
@@ -345,3 +338,94 @@ def test_bad_timeouts_are_value_errors(tmp_path, rig):
         SimSource(rig).read(-1)
     with pytest.raises(ValueError, match="timeout_s must be >= 0"):
         SimSource(rig).read(float("nan"))
+
+
+# --------------------------------------------------------------------------------------------
+# ranging record → file: round trip
+
+
+def run_cli(*argv, timeout=60):
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    return subprocess.run([sys.executable, "-m", "service", *argv], cwd=root, capture_output=True, text=True, timeout=timeout)
+
+
+def test_record_from_a_file_source_round_trips(tmp_path):
+    from service.cli_tools import record
+
+    views = real_views(6)
+    stamps = [1_600_000_000_000_000_000 + 40_000_000 * k for k in range(6)]
+    src_dir = write_recording(tmp_path / "src", views, stamps=stamps)
+    summary = record(FileSource(src_dir, fps=0), tmp_path / "out")
+    assert summary["pairs"] == 6 and summary["source"]["state"] == "ended"
+    replay = FileSource(tmp_path / "out", fps=0)
+    pairs = read_n(replay, 6)
+    assert [p.frame for p in pairs] == list(range(6))
+    assert [p.stamp_ns for p in pairs] == stamps  # the capture stamps travel into stamps.csv
+    for pair, (left, right) in zip(pairs, views):
+        np.testing.assert_array_equal(pair.left, left)
+        np.testing.assert_array_equal(pair.right, right)
+    # and the recording replays at its recorded rate by default
+    assert FileSource(tmp_path / "out").pacing == "stamps"
+
+
+def test_record_from_sim_keeps_truth_and_renumbers(tmp_path, rig):
+    from service.cli_tools import record
+
+    source = SimSource(rig, fps=0)
+    source.read(1.0)  # start mid-run: the recording still starts at 000000
+    summary = record(source, tmp_path / "out", count=5)
+    assert summary["pairs"] == 5
+    assert scan_recording(tmp_path / "out") == [0, 1, 2, 3, 4]
+    truth_lines = (tmp_path / "out" / "truth.csv").read_text().splitlines()
+    assert truth_lines[0] == "index,id,label,distance_m,x_cm,y_cm,radius_cm"
+    # frames 1..5 of the rig became 0..4; their truth goes with them
+    expected = [rig.frames[(k + 1) % 4][2][0].distance_m for k in range(5)]
+    got = [float(line.split(",")[3]) for line in truth_lines[1:]]
+    assert np.allclose(got, expected, atol=1e-6)
+    replay = read_n(FileSource(tmp_path / "out", fps=0), 5)
+    np.testing.assert_array_equal(replay[0].left, rig.frames[1][0])
+
+
+def test_record_seconds_limit_and_refuses_to_overwrite(tmp_path, rig):
+    from service.cli_tools import record
+
+    t0 = time.monotonic()
+    summary = record(SimSource(rig, fps=20.0), tmp_path / "out", seconds=0.5)
+    assert time.monotonic() - t0 < 1.5
+    assert 6 <= summary["pairs"] <= 12
+    with pytest.raises(CameraError, match="already holds a recording"):
+        record(SimSource(rig, fps=0), tmp_path / "out", count=1)
+    with pytest.raises(ValueError, match="--count must be >= 1"):
+        record(SimSource(rig, fps=0), tmp_path / "out2", count=0)
+
+
+def test_record_cli_round_trip(tmp_path):
+    views = real_views(4)
+    src_dir = write_recording(tmp_path / "src", views)
+    result = run_cli("record", "--left", f"file:{src_dir}", "--out", str(tmp_path / "out"), "--fps", "0")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == f"recorded 4 pairs to {tmp_path / 'out'}"
+    pairs = read_n(FileSource(tmp_path / "out", fps=0), 4)
+    for pair, (left, _) in zip(pairs, views):
+        np.testing.assert_array_equal(pair.left, left)
+    # bad input: one line, exit 2, no traceback
+    bad = run_cli("record", "--left", f"file:{tmp_path / 'nothere'}", "--out", str(tmp_path / "o2"))
+    assert bad.returncode == 2 and "not a directory" in bad.stderr and "Traceback" not in bad.stderr
+    bad = run_cli("record", "--left", "rtsp://x", "--out", str(tmp_path / "o3"))
+    assert bad.returncode == 2 and "cameras.left: must be a source URL" in bad.stderr
+
+
+def test_record_cli_from_sim(tmp_path):
+    pytest.importorskip("service.sim", reason="service/sim.py not written yet")
+    result = run_cli("record", "--left", "sim:", "--out", str(tmp_path / "out"), "--count", "3", "--fps", "0")
+    assert result.returncode == 0, result.stderr
+    # the project's rig built from the config (sim: URL, SimConfig): three pairs with their truth
+    assert scan_recording(tmp_path / "out") == [0, 1, 2]
+    pairs = read_n(FileSource(tmp_path / "out", fps=0), 3)
+    assert all(p.left.shape == (240, 320, 3) for p in pairs)
+    truth = (tmp_path / "out" / "truth.csv").read_text().splitlines()[1:]
+    assert {int(line.split(",")[0]) for line in truth} == {0, 1, 2}
+    assert all(0.3 < float(line.split(",")[3]) < 5.0 for line in truth)  # balls at 0.6-4 m
