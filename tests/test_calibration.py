@@ -459,14 +459,32 @@ def test_cli_stereo_pairs_with_skips(tmp_path):
     cal = load_calibration(out)
     assert cal.baseline == pytest.approx(result["baseline"])
     _assert_matches_reference(cal, result["rms_px"], fx_rel=0.025)
-    # the text report
-    proc = run_cli("calibrate", "stereo", "--pairs", str(folder), "--board", "7x6", "--square", "60.5",
-                   "--units", "mm", "--out", str(tmp_path / "mm.yaml"))
-    assert proc.returncode == 0, proc.stderr
-    assert "stereo RMS" in proc.stdout and "skipped: " in proc.stdout
-    mm = load_calibration(tmp_path / "mm.yaml")
-    assert mm.units == "mm" and mm.baseline == pytest.approx(10 * cal.baseline, rel=1e-6)
-    assert mm.rectification().baseline_cm == pytest.approx(cal.rectification().baseline_cm, rel=1e-6)
+
+
+def test_square_in_mm_gives_T_in_mm(rig1_corners):
+    fit_cm = calibrate_stereo(rig1_corners, BOARD, (1280, 720))
+    fit_mm = calibrate_stereo(rig1_corners, Board(7, 6, 60.5, "mm"), (1280, 720))
+    cal, mm = fit_cm.calibration, fit_mm.calibration
+    assert mm.units == "mm" and mm.baseline == pytest.approx(10 * cal.baseline, rel=1e-5)
+    assert mm.rectification().baseline_cm == pytest.approx(cal.rectification().baseline_cm, rel=1e-5)
+    assert mm.M1[0, 0] == pytest.approx(cal.M1[0, 0], rel=1e-5)
+
+
+def test_cli_stereo_text_report(tmp_path, capsys):
+    from service.cli import main
+
+    src = shared_path(*RIG1, "pairs")
+    folder = tmp_path / "pairs"
+    folder.mkdir()
+    for n in (0, 6, 13, 17, 18, 24):
+        for side in "LR":
+            (folder / f"{n}_{side}.png").symlink_to(src / f"{n}_{side}.png")
+    (folder / "7_L.png").symlink_to(src / "7_L.png")
+    assert main(["calibrate", "stereo", "--pairs", str(folder), "--board", "7x6", "--square", "6.05",
+                 "--out", str(tmp_path / "c.yaml")]) == 0
+    out = capsys.readouterr().out
+    assert "stereo RMS" in out and "per-pair RMS" in out and "skipped: 7: no right image" in out
+    assert f"wrote {tmp_path / 'c.yaml'}" in out
 
 
 def test_cli_live_mode_from_a_recording(tmp_path):
@@ -577,9 +595,10 @@ def test_ros_import_round_trip(tmp_path):
     assert a.focal_px == pytest.approx(b.focal_px) and a.baseline_cm == pytest.approx(b.baseline_cm, rel=1e-9)
     np.testing.assert_allclose(a.Q, b.Q, rtol=1e-9, atol=1e-12)
     # --units mm: T (and P2, Q) rescaled, geometry unchanged
-    proc = run_cli("calibrate", "ros", str(tmp_path / "left.yaml"), str(tmp_path / "right.yaml"), "--out",
-                   str(tmp_path / "mm.yaml"), "--units", "mm")
-    assert proc.returncode == 0, proc.stderr
+    from service.cli import main
+
+    assert main(["calibrate", "ros", str(tmp_path / "left.yaml"), str(tmp_path / "right.yaml"), "--out",
+                 str(tmp_path / "mm.yaml"), "--units", "mm"]) == 0
     mm = load_calibration(tmp_path / "mm.yaml")
     np.testing.assert_allclose(mm.T, 10 * cal.T, rtol=1e-9)
     assert mm.rectification().baseline_cm == pytest.approx(b.baseline_cm, rel=1e-9)
@@ -613,7 +632,7 @@ def test_ros_handwritten_file_in_metres(tmp_path):
 
 
 # -- ranging calibrate regression -------------------------------------------------------------------------
-def test_cli_regression_from_csv_keeps_the_rest_of_the_file(tmp_path):
+def test_cli_regression_from_csv_keeps_the_rest_of_the_file(tmp_path, capsys):
     cal, _ = reference_rig1()
     rect = cal.rectification()
     path = save_calibration(cal.replace(R1=rect.R1, R2=rect.R2, P1=rect.P1, P2=rect.P2, Q=rect.Q), tmp_path / "rig.yaml")
@@ -642,16 +661,17 @@ def test_cli_regression_from_csv_keeps_the_rest_of_the_file(tmp_path):
     assert np.max(np.abs(fb / test_d / np.array([60.0, 150.0, 300.0]) - 1)) > 0.02
     # --out writes elsewhere and leaves the input alone; --json
     text = path.read_text()
-    proc = run_cli("calibrate", "regression", "--calibration", str(path), "--samples", str(csv_path),
-                   "--out", str(tmp_path / "other.yaml"), "--json", "--orders", "1-3")
-    assert proc.returncode == 0, proc.stderr
+    from service.cli import main
+
+    assert main(["calibrate", "regression", "--calibration", str(path), "--samples", str(csv_path),
+                 "--out", str(tmp_path / "other.yaml"), "--json", "--orders", "1-3"]) == 0
     assert path.read_text() == text
-    result = json.loads(proc.stdout)
+    result = json.loads(capsys.readouterr().out)
     assert result["regression"]["order"] in (1, 2, 3) and result["report"]["rmse_cm"] < 5
     assert load_calibration(tmp_path / "other.yaml").regression["order"] == result["regression"]["order"]
 
 
-def test_cli_regression_from_image_pairs(tmp_path):
+def test_cli_regression_from_image_pairs(tmp_path, capsys):
     """A real textured image shifted by k px is a target at distance f·B/k."""
     scene = cv2.imread(str(shared_path("middlebury", "teddy", "left.png")), cv2.IMREAD_COLOR)
     h, w = 240, 320
@@ -678,6 +698,8 @@ def test_cli_regression_from_image_pairs(tmp_path):
     # a pair of the wrong size is refused naming the line
     cv2.imwrite(str(tmp_path / "big_L.png"), np.zeros((480, 640, 3), np.uint8))
     (tmp_path / "samples.csv").write_text(lines[0] + "\nbig_L.png,big_L.png,100,0,0,10,10\n")
-    proc = run_cli("calibrate", "regression", "--calibration", str(path), "--samples", str(tmp_path / "samples.csv"))
-    assert proc.returncode == 2 and "line 2" in proc.stderr and "640x480" in proc.stderr
-    _no_traceback(proc)
+    from service.cli import main
+
+    assert main(["calibrate", "regression", "--calibration", str(path), "--samples", str(tmp_path / "samples.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "line 2" in err and "640x480" in err
