@@ -100,6 +100,16 @@ def test_bad_vectors(vector):
     assert decoder.last_error.startswith(vector["expect"])
 
 
+def test_protocol_md_hex_matches_the_vectors():
+    """Every frame quoted in PROTOCOL.md is one of the checked vectors (the doc cannot drift)."""
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "firmware_link" / "PROTOCOL.md").read_text()
+    quoted = set(re.findall(r"`([0-9a-f]{20,})`", text))
+    known = {v["hex"] for v in VECTORS}
+    assert len(quoted) >= 10 and quoted <= known, quoted - known
+
+
 def test_vectors_cover_every_counter_and_type():
     bad = {v["expect"] for v in VECTORS if v["kind"] == "bad"}
     assert bad == set(fr.DECODER_COUNTERS) - {"frames"}

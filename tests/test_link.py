@@ -51,7 +51,7 @@ def test_30_objects_frames_per_second_at_115200(port, link_on):
     start = time.monotonic()
     longest_call = 0.0
     n_objects = n_heartbeats = 0
-    sectors = [0, 812, 950, 65535] * 4
+    sectors = [812, 950, 4100, 65535] * 4  # every value 3 bytes: the widest 16-sector frame
     while (now := time.monotonic()) < start + duration:
         t_ms = int((now - start) * 1000) + 10_000
         t0 = time.perf_counter()
@@ -86,7 +86,7 @@ def test_30_objects_frames_per_second_at_115200(port, link_on):
     # the line budget at 115200 baud 8N1: 11520 bytes/s
     objects_frame = len(fr.encode_frame(1, 0, 0, fr.pack_objects(WIDEST_OBJECTS)))
     sectors_frame = len(fr.encode_frame(3, 0, 0, fr.pack_sectors(-3000, 400, sectors)))
-    assert objects_frame == 65
+    assert objects_frame == 65 and sectors_frame == 70
     assert line_load(30, objects_frame, 115200) < 0.2
     measured = port.bytes_read / elapsed
     assert measured < 0.5 * 115200 / 10
