@@ -339,3 +339,65 @@ def test_demo_config_is_loopback_without_multicast():
     demo = load_config(demo=True).zenoh
     assert demo.mode == "peer" and not demo.multicast_scouting
     assert all(e.startswith("tcp/127.0.0.1:") for e in demo.listen)
+
+
+def test_ranging_listen_shows_objects_and_status_as_plain_lines(router, endpoint):
+    """The real `ranging listen` process (not a TTY: one line per message)."""
+    out = ZenohOutput(zc("peer", connect=[endpoint]), "r5")
+    proc = subprocess.Popen([sys.executable, "-m", "service", "listen", "--robot", "r5", "--connect", endpoint,
+                             "--mode", "client", "--seconds", "20", "--count", "3"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        header = proc.stdout.readline()
+        assert header.startswith(f"ranging listen: ranging/r5/… via {endpoint}")
+        obj = {"id": 2, "label": "ball", "distance_m": 1.5, "bearing_rad": 0.1, "forward_m": 1.49, "lateral_m": 0.15,
+               "u": 170.0, "v": 150.0, "confidence": 0.8, "source": "fused"}
+        deadline = time.monotonic() + 15
+        seq = 0
+        while proc.poll() is None and time.monotonic() < deadline:
+            out.publish_status({"state": "ok", "fps": 30.0, "serial": {"state": "open"}})
+            out.publish_objects({"seq": seq, "frame": seq, "stamp_ns": 1, "objects": [obj]})
+            seq += 1
+            time.sleep(0.1)
+        stdout, stderr = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        out.close()
+    assert proc.returncode == 0, stderr
+    lines = stdout.splitlines()
+    assert "r5 alive" in lines
+    assert any(line.startswith("r5 status ok fps=30.00") and "serial={state=open}" in line for line in lines)
+    objects = [line for line in lines if line.startswith("r5 objects")]
+    assert len(objects) >= 3
+    assert "[1] ball#2 1.50 m +5.7° fused 0.80" in objects[0]
+
+
+def test_ranging_listen_bad_arguments_exit_2():
+    result = subprocess.run([sys.executable, "-m", "service", "listen", "--connect", "localhost:7447", "--seconds", "1"],
+                            cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "--connect 'localhost:7447': must be a Zenoh endpoint" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_listen_view_block_for_a_terminal():
+    import io
+
+    from service.cli_tools import ListenView
+
+    stream = io.StringIO()
+    view = ListenView(stream, tty=True)
+    assert "waiting for" in view.render("hdr")
+    view.on_message("alive", "r1", {"alive": True})
+    view.on_message("status", "r1", {"state": "degraded", "fps": 12.5})
+    view.on_message("objects", "r1", {"seq": 4, "frame": 9, "objects": [
+        {"id": 1, "label": "ball", "distance_m": 2.0, "bearing_rad": -0.2, "source": "stereo", "confidence": 0.5}]})
+    view.on_message("sectors", "r1", {"distances_m": [1.0, None, 2.5]})
+    block = view.render("hdr").splitlines()
+    assert block == ["hdr", "robot r1  (alive)", "  status degraded fps=12.50", "  objects seq=4 frame=9",
+                     "    ball#1 2.00 m -11.5° stereo 0.50", "  sectors  1.00   --   2.50"]
+    assert stream.getvalue() == ""  # a terminal gets the block, not lines
+    # garbage messages do not break the view
+    view.on_message("objects", "r2", ["not", "a", "map"])
+    view.on_message("status", "r2", 7)
+    assert "robot r2" in view.render("hdr")
