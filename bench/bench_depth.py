@@ -81,14 +81,21 @@ class BoardCase:
     texel_cm: float
     row_shift_px: float  # residual row error of the right view
     measurable: bool  # a common field wide enough for a window and a ROI
+    loose: float = 0.0  # > 0: the ROI is the board's image box grown by this factor (a loose
+    #                     detector box: the wall behind bleeds into it) instead of a box inside
 
     @property
     def disparity_px(self) -> float:
         return F_PX * BASELINE_CM / self.distance_cm
 
 
-def board_cases(distances=DISTANCES_CM, *, poses: int = 3, seed: int = 0) -> list[BoardCase]:
-    """``poses`` random boards per distance, each inside the field both cameras see."""
+def board_cases(distances=DISTANCES_CM, *, poses: int = 3, seed: int = 0, loose: float = 0.0) -> list[BoardCase]:
+    """``poses`` random boards per distance, each inside the field both cameras see.
+
+    With ``loose`` > 0 the whole board is in that field and the ROI is its image box grown by
+    ``loose`` (e.g. 1.3: about 40 % of the ROI shows the wall behind); boards must then be
+    smaller than the image (distances ≳ 200 cm).
+    """
     rng = np.random.default_rng(seed)
     cases = []
     for distance in distances:
@@ -96,6 +103,20 @@ def board_cases(distances=DISTANCES_CM, *, poses: int = 3, seed: int = 0) -> lis
         lo, hi = d + MARGIN_PX, WIDTH - 1 - MARGIN_PX  # usable columns of the left view
         for k in range(poses):
             board = (float(rng.uniform(40, 70)), float(rng.uniform(30, 50)))
+            if loose:
+                hw, hh = 0.5 * F_PX * board[0] / distance, 0.5 * F_PX * board[1] / distance
+                if hi - lo < 2 * hw or HEIGHT < 2 * hh * loose + 2 * MARGIN_PX:
+                    raise ValueError(f"a {board[0]:.0f} cm board at {distance} cm does not fit a loose ROI")
+                cases.append(
+                    BoardCase(
+                        distance_cm=float(distance), seed=int(rng.integers(1 << 30)),
+                        u_c=float(rng.uniform(lo + hw, hi - hw)),
+                        v_c=float(rng.uniform(hh * loose + MARGIN_PX, HEIGHT - 1 - hh * loose - MARGIN_PX)),
+                        roi_half_px=int(hw * loose), board_cm=board, texel_cm=float(rng.uniform(0.15, 0.5)),
+                        row_shift_px=0.3 if k % 2 == 0 else -0.3, measurable=True, loose=float(loose),
+                    )
+                )
+                continue
             board_half_px = 0.5 * F_PX * board[0] / distance
             half = int(min(ROI_HALF_PX, (hi - lo) / 2, board_half_px - MARGIN_PX))
             measurable = half >= 4
@@ -128,7 +149,10 @@ def _strip_camera(camera: rd.PinholeCamera, top: int, rows: int) -> rd.PinholeCa
                             camera.position_cm, camera.world_to_camera)
 
 
-def render_case(case: BoardCase, *, strip: bool = False):
+WEBCAM = {"noise_sigma": 2.0, "blur_sigma": 0.7, "jpeg_quality": 75}  # degrade_webcam's defaults
+
+
+def render_case(case: BoardCase, *, strip: bool = False, contrast: float = 0.45, webcam: dict | None = None):
     """Render and degrade one case; returns (left, right, roi, row_offset).
 
     With ``strip`` only ``STRIP_ROWS`` rows around the ROI are rendered (top on a JPEG block
@@ -139,23 +163,27 @@ def render_case(case: BoardCase, *, strip: bool = False):
                                         camera_height_cm=50.0, pitch_deg=0.0)
     z = case.distance_cm
     offset = ((case.u_c - CX) * z / F_PX, (case.v_c - CY) * z / F_PX)
-    board = rd.board_facing(left_cam, z, case.board_cm, offset_cm=offset, seed=case.seed, texel_cm=case.texel_cm)
+    shape = (max(4, math.ceil(case.board_cm[1] / case.texel_cm)), max(4, math.ceil(case.board_cm[0] / case.texel_cm)))
+    texture = rd.procedural_texture(shape, seed=case.seed, colour_bgr=(128, 128, 128), contrast=contrast)
+    board = rd.board_facing(left_cam, z, case.board_cm, offset_cm=offset, texture=texture)
     c2w = left_cam.camera_to_world
     wall_depth = z + max(60.0, 0.5 * z)
     wall = rd.TexturedPlane(centre_cm=left_cam.position_cm + wall_depth * c2w[:, 2], normal=-c2w[:, 2],
                             axis_u=c2w[:, 0], size_cm=None, texture=_wall_texture(case.seed % 4), texel_cm=0.8)
     top = 0
-    if strip:
+    if strip and not case.loose:
         top = int(np.clip(8 * round((case.v_c - STRIP_ROWS / 2) / 8), 0, HEIGHT - STRIP_ROWS))
         left_cam, right_cam = _strip_camera(left_cam, top, STRIP_ROWS), _strip_camera(right_cam, top, STRIP_ROWS)
     rng = np.random.default_rng(case.seed)
-    left = rd.degrade_webcam(rd.render(left_cam, [board, wall], supersample=2), rng=rng)
+    webcam = {**WEBCAM, **(webcam or {})}
+    left = rd.degrade_webcam(rd.render(left_cam, [board, wall], supersample=2), rng=rng, **webcam)
     right = rd.degrade_webcam(rd.render(right_cam, [board, wall], supersample=2), rng=rng,
-                              row_shift_px=case.row_shift_px)
+                              row_shift_px=case.row_shift_px, **webcam)
+    half_v = 0.5 * F_PX * case.board_cm[1] / z * case.loose if case.loose else ROI_HALF_PX
     u0 = int(round(case.u_c - case.roi_half_px))
     u1 = int(round(case.u_c + case.roi_half_px)) + 1
-    v0 = int(round(case.v_c - ROI_HALF_PX)) - top
-    v1 = int(round(case.v_c + ROI_HALF_PX)) + 1 - top
+    v0 = int(round(case.v_c - half_v)) - top
+    v1 = int(round(case.v_c + half_v)) + 1 - top
     roi = (max(0, u0), max(0, v0), min(WIDTH, u1), min(left.shape[0], v1))
     return left, right, roi, top
 
@@ -186,11 +214,12 @@ def measure_case(case: BoardCase, pair, *, method: str, max_disparity: int) -> d
 
 
 def run(distances=DISTANCES_CM, *, poses: int = 3, methods=("cbma", "bm"), strip: bool = False,
-        fixed_bands: bool = False, seed: int = 0) -> list[dict]:
+        fixed_bands: bool = False, seed: int = 0, loose: float = 0.0, contrast: float = 0.45,
+        webcam: dict | None = None) -> list[dict]:
     """Every case × method; one dict per measurement (with the case's distance and search range)."""
     rows = []
-    for case in board_cases(distances, poses=poses, seed=seed):
-        pair = render_case(case, strip=strip)
+    for case in board_cases(distances, poses=poses, seed=seed, loose=loose):
+        pair = render_case(case, strip=strip, contrast=contrast, webcam=webcam)
         maxd = max_disparity_for(case.distance_cm, fixed_bands=fixed_bands)
         for method in methods:
             result = measure_case(case, pair, method=method, max_disparity=maxd)
@@ -245,12 +274,21 @@ def main(argv=None) -> int:
     parser.add_argument("--strip", action="store_true", help="render only 80 rows around the ROI (faster)")
     parser.add_argument("--fixed-bands", action="store_true", help="four fixed search ranges instead of 0.8·z")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--contrast", type=float, default=0.45, help="board texture contrast (default 0.45)")
+    parser.add_argument("--noise", type=float, default=2.0, help="sensor noise sigma, grey levels (default 2)")
+    parser.add_argument("--jpeg", type=int, default=75, help="JPEG quality (default 75)")
+    parser.add_argument("--loose", type=float, default=0.0,
+                        help="ROI = board box grown by this factor (background bleeding; 200-400 cm only)")
     args = parser.parse_args(argv)
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     t0 = time.perf_counter()
-    rows = run(poses=args.poses, methods=methods, strip=args.strip, fixed_bands=args.fixed_bands, seed=args.seed)
+    distances = tuple(z for z in DISTANCES_CM if z >= 200) if args.loose else DISTANCES_CM
+    rows = run(distances, poses=args.poses, methods=methods, strip=args.strip, fixed_bands=args.fixed_bands,
+               seed=args.seed, loose=args.loose, contrast=args.contrast,
+               webcam={"noise_sigma": args.noise, "jpeg_quality": args.jpeg})
     print(f"rig: f = {F_PX} px, B = {BASELINE_CM} cm, {WIDTH}x{HEIGHT}, window {WINDOW}; "
-          f"{args.poses} boards per distance; webcam degradation (blur 0.7, noise 2, JPEG 75, ±0.3 px rows)")
+          f"{args.poses} boards per distance; texture contrast {args.contrast}; webcam degradation (blur 0.7, "
+          f"noise {args.noise}, JPEG {args.jpeg}, ±0.3 px rows){'; loose ROI ×' + str(args.loose) if args.loose else ''}")
     print(summarise(rows, methods))
     print(f"({time.perf_counter() - t0:.0f} s)")
     return 0

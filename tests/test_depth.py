@@ -362,3 +362,29 @@ def test_depth_target_no_worse_than_stereobm(board_results):
     both = np.isfinite(bm) & (bm_ok <= 2.0)
     assert both.sum() >= len(TARGET_DISTANCES)
     assert np.median(cbma[both]) <= np.median(bm[both])
+
+
+def test_depth_target_loose_roi_with_background_bleeding():
+    # a detector-like box 1.3× the board: ~40 % of the ROI shows the wall 100-200 cm behind
+    rows = target.run((200, 300, 400), poses=2, methods=("cbma",), seed=11, loose=1.3)
+    err = _errors(rows, "cbma")
+    assert np.all(np.isfinite(err))
+    assert np.median(err) <= 0.5 and err.max() <= 2.0
+    conf = np.array([r["confidence"] for r in rows])
+    assert np.all((conf > 0.4) & (conf < 0.85))  # about the board's share of the ROI
+
+
+def test_regression_on_matcher_output_corrects_a_focal_error(board_results):
+    # The 2025 paper's use: fit distance against the matcher's disparity at known distances.
+    # Here the rig's calibration underestimates f by 1.5 %, so z = f·B/d is 1.5 % short at
+    # every distance; a regression fitted on one set of boards fixes it on the other set.
+    rows = [r for r in board_results if r["method"] == "cbma"]
+    fit_rows, check_rows = rows[0::2], rows[1::2]  # pose 0 / pose 1 of each distance
+    f_wrong = target.F_PX * 0.985
+    d_check = np.array([r["disparity_px"] for r in check_rows])
+    z_check = np.array([r["distance_cm"] for r in check_rows])
+    bare = np.abs(depth_from_disparity(d_check, focal_px=f_wrong, baseline_cm=B_CM) / z_check - 1)
+    assert np.median(bare) > 0.014 and np.all(bare > 0.01)
+    reg = fit_distance_regression([r["disparity_px"] for r in fit_rows], [r["distance_cm"] for r in fit_rows])
+    fitted = np.abs(reg.predict(d_check) / z_check - 1)
+    assert np.median(fitted) < 0.002 and fitted.max() < 0.01
