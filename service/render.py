@@ -38,6 +38,7 @@ __all__ = [
     "SceneRenderer",
     "degrade_webcam",
     "sphere_bbox",
+    "sphere_bboxes",
     "FastDegrader",
     "rig_orientation",
     "render_float",
@@ -329,30 +330,25 @@ def procedural_texture(
 
 
 def _bilinear(texture: np.ndarray, rows: np.ndarray, cols: np.ndarray, *, wrap: bool) -> np.ndarray:
-    """Sample ``texture`` (R×C×3) at fractional texel coordinates (texel centres at integers)."""
+    """Sample ``texture`` (R×C×3) at fractional texel coordinates (texel centres at integers).
+
+    Bilinear (OpenCV's remap, 1/32-texel weights); ``wrap`` tiles the texture, otherwise the
+    border texels extend. Returns (N, 3) float32.
+    """
+    n = rows.size
+    if n == 0:
+        return np.zeros((0, texture.shape[2]), np.float32)
     tr, tc = texture.shape[:2]
-    r0 = np.floor(rows)
-    c0 = np.floor(cols)
-    fr = (rows - r0)[:, None]
-    fc = (cols - c0)[:, None]
-    r0 = r0.astype(np.int64)
-    c0 = c0.astype(np.int64)
-    r1 = r0 + 1
-    c1 = c0 + 1
-    if wrap:
-        r0 %= tr
-        r1 %= tr
-        c0 %= tc
-        c1 %= tc
-    else:
-        r0 = np.clip(r0, 0, tr - 1)
-        r1 = np.clip(r1, 0, tr - 1)
-        c0 = np.clip(c0, 0, tc - 1)
-        c1 = np.clip(c1, 0, tc - 1)
-    tex = texture.astype(np.float32) if texture.dtype != np.float32 else texture
-    top = tex[r0, c0] * (1 - fc) + tex[r0, c1] * fc
-    bot = tex[r1, c0] * (1 - fc) + tex[r1, c1] * fc
-    return top * (1 - fr) + bot * fr
+    if wrap:  # reduce in float64 first so that float32 keeps 1e-4 texel precision
+        rows = np.mod(rows, tr)
+        cols = np.mod(cols, tc)
+    chunk = 1024  # remap maps must stay below SHRT_MAX per side: lay the points out in rows
+    pad = (-n) % chunk
+    map_x = np.pad(cols.astype(np.float32), (0, pad)).reshape(-1, chunk)
+    map_y = np.pad(rows.astype(np.float32), (0, pad)).reshape(-1, chunk)
+    border = cv2.BORDER_WRAP if wrap else cv2.BORDER_REPLICATE
+    out = cv2.remap(texture, map_x, map_y, cv2.INTER_LINEAR, borderMode=border)
+    return out.reshape(-1, texture.shape[2])[:n].astype(np.float32)
 
 
 def _as_bgr_texture(image) -> np.ndarray:
@@ -792,6 +788,41 @@ def render(camera: PinholeCamera, primitives: Sequence[Primitive], *, supersampl
     return _to_uint8(render_float(camera, primitives, supersample=supersample))
 
 
+def sphere_bboxes(camera: PinholeCamera, centres_cm, radius_cm: float) -> np.ndarray:
+    """Exact image bounding boxes of spheres' silhouettes (vectorised `sphere_bbox`).
+
+    Parameters
+    ----------
+    camera : PinholeCamera
+    centres_cm : (N, 3) array
+        Sphere centres, world cm.
+    radius_cm : float
+        Common radius, cm.
+
+    Returns
+    -------
+    (N, 4) float array of ``(u_min, u_max, v_min, v_max)`` pixels; rows of NaN where a sphere
+    is not entirely in front of the camera.
+    """
+    pc = camera.to_camera(np.atleast_2d(np.asarray(centres_cm, dtype=np.float64)))
+    z = pc[:, 2]
+    out = np.empty((len(pc), 4))
+    ok = z > radius_cm
+    for k, lateral in enumerate((pc[:, 0], pc[:, 1])):
+        # image lines u = const are planes through the optical centre containing the camera y
+        # axis; the tangent ones make angles phi +- alpha with the optical axis in the x-z plane
+        rho = np.hypot(lateral, z)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            phi = np.arctan2(lateral, z)
+            alpha = np.arcsin(np.clip(radius_cm / rho, -1.0, 1.0))
+        ok &= (rho > radius_cm) & (np.abs(phi) + alpha < math.pi / 2 - 1e-6)
+        centre = camera.cx if k == 0 else camera.cy
+        out[:, 2 * k] = centre + camera.f_px * np.tan(phi - alpha)
+        out[:, 2 * k + 1] = centre + camera.f_px * np.tan(phi + alpha)
+    out[~ok] = np.nan
+    return out
+
+
 def sphere_bbox(camera: PinholeCamera, centre_cm, radius_cm: float) -> tuple[float, float, float, float] | None:
     """Exact image bounding box of a sphere's silhouette.
 
@@ -808,20 +839,10 @@ def sphere_bbox(camera: PinholeCamera, centre_cm, radius_cm: float) -> tuple[flo
     (u_min, u_max, v_min, v_max) in pixels (continuous coordinates of the tangent lines), or
     None when the sphere is not entirely in front of the camera.
     """
-    x, y, z = camera.to_camera(centre_cm)
-    out = []
-    for lateral in (x, y):
-        rho = math.hypot(lateral, z)
-        if z <= radius_cm or rho <= radius_cm:
-            return None
-        phi = math.atan2(lateral, z)
-        alpha = math.asin(radius_cm / rho)
-        if abs(phi) + alpha >= math.pi / 2 - 1e-6:
-            return None
-        out.append((math.tan(phi - alpha), math.tan(phi + alpha)))
-    (a0, a1), (b0, b1) = out
-    f = camera.f_px
-    return camera.cx + f * a0, camera.cx + f * a1, camera.cy + f * b0, camera.cy + f * b1
+    box = sphere_bboxes(camera, _as_vec3(centre_cm, "centre_cm")[None, :], radius_cm)[0]
+    if np.isnan(box[0]):
+        return None
+    return tuple(float(b) for b in box)
 
 
 class SceneRenderer:
@@ -860,8 +881,10 @@ class SceneRenderer:
         self._margin = 1 + math.ceil(3.0 * blur_sigma)
         self.background.setflags(write=False)
         f = camera.f_px
-        self._du = (np.arange(camera.width) - camera.cx) / f
-        self._dv = (np.arange(camera.height) - camera.cy) / f
+        self._du = ((np.arange(camera.width) - camera.cx) / f).astype(np.float32)
+        self._dv = ((np.arange(camera.height) - camera.cy) / f).astype(np.float32)
+        self._du2 = self._du * self._du
+        self._dv2 = self._dv * self._dv + np.float32(1.0)
 
     def render(self, spheres: Sequence[Sphere] = ()) -> np.ndarray:
         """H×W×3 uint8 BGR: the background with ``spheres`` composited."""
@@ -875,7 +898,8 @@ class SceneRenderer:
 
     def _composite(self, out: np.ndarray, sphere: Sphere) -> None:
         cam = self.camera
-        box = sphere_bbox(cam, sphere.centre_cm, sphere.radius_cm)
+        c = cam.to_camera(sphere.centre_cm)
+        box = _bbox_camera_frame(cam, c, sphere.radius_cm)
         if box is None:
             return
         m = self._margin
@@ -885,32 +909,53 @@ class SceneRenderer:
         v1 = min(cam.height - 1, math.ceil(box[3]) + m)
         if u0 > u1 or v0 > v1:
             return
-        c = cam.to_camera(sphere.centre_cm)
-        r2 = sphere.radius_cm**2
-        k = c @ c - r2
+        cx_, cy_, cz_ = (float(x) for x in c)
+        k = cx_ * cx_ + cy_ * cy_ + cz_ * cz_ - sphere.radius_cm**2
         du = self._du[u0 : u1 + 1][None, :]
         dv = self._dv[v0 : v1 + 1][:, None]
-        dc = du * c[0] + dv * c[1] + c[2]  # d·c with d = (du, dv, 1)
-        dd = du * du + dv * dv + 1.0
-        g = dc * dc - dd * k
-        gu = (2.0 * dc * c[0] - 2.0 * du * k) / cam.f_px  # ∂g/∂u, per pixel
-        gv = (2.0 * dc * c[1] - 2.0 * dv * k) / cam.f_px
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dist = g / np.sqrt(gu * gu + gv * gv) / self._ramp
-        alpha = np.clip(0.5 + np.nan_to_num(dist, nan=1.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
-        # shading at the pixel-centre ray (clamped to the limb for edge pixels that just miss)
-        norm = np.sqrt(dd)
-        b = dc / norm
-        t = b - np.sqrt(np.maximum(b * b - k, 0.0))
-        scale = t / norm
-        light_cam = cam.world_to_camera @ sphere.light
-        n_dot_l = ((du * scale - c[0]) * light_cam[0] + (dv * scale - c[1]) * light_cam[1]
-                   + (scale - c[2]) * light_cam[2]) / sphere.radius_cm
-        shade = sphere.ambient + (1.0 - sphere.ambient) * np.clip(n_dot_l, 0.0, 1.0)
-        colour = shade[:, :, None] * np.asarray(sphere.colour_bgr, dtype=np.float64)[None, None, :]
-        a = alpha[:, :, None]
-        patch = out[v0 : v1 + 1, u0 : u1 + 1].astype(np.float64)
-        out[v0 : v1 + 1, u0 : u1 + 1] = _to_uint8(patch * (1.0 - a) + colour * a)
+        # float32 throughout: only the silhouette's 0.5 crossing needs precision, and it keeps
+        # ~1e-3 px here (|g| terms are O(|c|^2) with relative error 1e-7)
+        dc = (du * cx_ + cz_) + dv * cy_  # d·c with the pixel ray d = (du, dv, 1)
+        dd = self._du2[u0 : u1 + 1][None, :] + self._dv2[v0 : v1 + 1][:, None]  # |d|^2
+        g = dc * dc - dd * k  # >= 0 inside the silhouette
+        gu = dc * cx_ - du * k  # (f / 2) ∂g/∂u
+        gv = dc * cy_ - dv * k
+        scale = np.float32(self._ramp * 2.0 / cam.f_px)
+        alpha = g / (np.sqrt(gu * gu + gv * gv) * scale)  # signed distance / ramp width
+        alpha += 0.5
+        np.clip(alpha, 0.0, 1.0, out=alpha)
+        alpha[np.isnan(alpha)] = 1.0  # the exact centre of a head-on view (zero gradient)
+        # Lambert shading of the hit point P = s d, s = (d·c - sqrt(g)) / |d|^2 (clamped to the
+        # limb for edge pixels whose centre ray just misses)
+        s_hit = (dc - np.sqrt(np.maximum(g, 0.0))) / dd
+        light = cam.world_to_camera @ sphere.light
+        dl = (du * np.float32(light[0]) + np.float32(light[2])) + dv * np.float32(light[1])
+        n_dot_l = (s_hit * dl - np.float32(c @ light)) / np.float32(sphere.radius_cm)
+        np.clip(n_dot_l, 0.0, 1.0, out=n_dot_l)
+        shade = np.float32(sphere.ambient) + np.float32(1.0 - sphere.ambient) * n_dot_l
+        albedo = np.asarray(sphere.colour_bgr, dtype=np.float32)
+        colour = cv2.merge([shade * albedo[0], shade * albedo[1], shade * albedo[2]])
+        patch = out[v0 : v1 + 1, u0 : u1 + 1]
+        blended = cv2.blendLinear(patch.astype(np.float32), colour, 1.0 - alpha, alpha)
+        out[v0 : v1 + 1, u0 : u1 + 1] = _to_uint8(blended)
+
+
+def _bbox_camera_frame(camera: PinholeCamera, c: np.ndarray, radius_cm: float):
+    """Scalar `sphere_bbox` from the camera-frame centre ``c`` (cm); None when not in front."""
+    out = []
+    z = float(c[2])
+    for lateral in (float(c[0]), float(c[1])):
+        rho = math.hypot(lateral, z)
+        if z <= radius_cm or rho <= radius_cm:
+            return None
+        phi = math.atan2(lateral, z)
+        alpha = math.asin(radius_cm / rho)
+        if abs(phi) + alpha >= math.pi / 2 - 1e-6:
+            return None
+        out.append((math.tan(phi - alpha), math.tan(phi + alpha)))
+    (a0, a1), (b0, b1) = out
+    f = camera.f_px
+    return camera.cx + f * a0, camera.cx + f * a1, camera.cy + f * b0, camera.cy + f * b1
 
 
 # --------------------------------------------------------------------------------------------
@@ -1030,9 +1075,9 @@ class FastDegrader:
         self.noise_sigma = float(noise_sigma)
         self.blur_sigma = float(blur_sigma)
         self.jpeg_quality = jpeg_quality
-        self._pad = 32
+        self._pad = 64  # row offsets only: a block of whole rows is contiguous (no copy)
         rng = np.random.default_rng([seed, 0xD3])
-        big = (bank, self.shape[0] + self._pad, self.shape[1] + self._pad) + self.shape[2:]
+        big = (bank, self.shape[0] + self._pad) + self.shape[1:]
         noise = np.rint(rng.normal(0.0, self.noise_sigma, big)) if noise_sigma > 0 else np.zeros(big)
         noise = np.clip(noise, -127, 127)
         self._pos = np.maximum(noise, 0).astype(np.uint8)
@@ -1046,8 +1091,8 @@ class FastDegrader:
         out = _blur_shift(img, self.blur_sigma, row_shift_px)
         if self.noise_sigma > 0:
             k = int(rng.integers(len(self._pos)))
-            dy, dx = (int(v) for v in rng.integers(self._pad, size=2))
-            h, w = self.shape[:2]
-            out = cv2.add(out, np.ascontiguousarray(self._pos[k, dy : dy + h, dx : dx + w]))
-            out = cv2.subtract(out, np.ascontiguousarray(self._neg[k, dy : dy + h, dx : dx + w]))
+            dy = int(rng.integers(self._pad))
+            h = self.shape[0]
+            out = cv2.add(out, self._pos[k, dy : dy + h])
+            out = cv2.subtract(out, self._neg[k, dy : dy + h])
         return _jpeg(out, self.jpeg_quality)

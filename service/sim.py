@@ -1,0 +1,368 @@
+"""The simulated rig behind ``ranging serve --demo``: a stereo pair looking at a floor with the
+adapted-scale ribbon and orange balls rolling around, with exact truth.
+
+Pure: `SimRig.pair(index)` is a deterministic function of the frame index (the daemon's frame
+source wraps it and stamps the time). World frame and units as in ARCHITECTURE.md (X right,
+Y forward, Z up, cm; origin = the floor point below the left camera's centre).
+
+Where balls go: each ball stays entirely inside both views and within the requested ground
+distances. The visible floor is cut into depth bands and each band into lateral lanes (at least
+one ball diameter plus a gap apart), and each ball wanders smoothly (sums of sines, seeded)
+inside its own lane, so balls never interpenetrate (a near ball may still hide part of a far one
+in the image, as in real life).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.model import TruthObject
+from service.render import (
+    FastDegrader,
+    Floor,
+    PinholeCamera,
+    Ribbon,
+    SceneRenderer,
+    Sphere,
+    TexturedPlane,
+    stereo_rig,
+)
+
+__all__ = ["SimRig", "SCALE2_RIBBON"]
+
+# Adapted scale 2.0 (Zuckerman & Kolberg 2017, section VIII: 5 / 10 / 20 cm stripes for the
+# short / middle / long range, measured up to 410 cm). The same ribbon as
+# calibration_tables/scale2.toml: 26 x 5 cm from 65 to 195 cm, 11 x 10 cm to 305 cm, 6 x 20 cm
+# to 425 cm.
+SCALE2_RIBBON = {
+    "start_cm": 65.0,
+    "width_cm": 15.0,
+    "first": "white",
+    "stripes_cm": [5.0] * 26 + [10.0] * 11 + [20.0] * 6,
+}
+
+BALL_RADIUS_CM = 10.0  # a size-5 football / RoboCup ball is ~11 cm; 10 cm keeps the numbers round
+BALL_BGR = (20.0, 105.0, 235.0)  # orange (OpenCV hue ~13 of 180, saturation ~0.9)
+WALL_Y_CM = 600.0  # a far wall, seen only when the rig looks up (pitch < ~17 deg at 50 cm)
+_GAP_CM = 5.0  # minimum clearance between balls in neighbouring lanes
+_EDGE_PX = 3.0  # a ball's silhouette stays this far inside both images
+
+
+@dataclass(frozen=True)
+class _Lane:
+    y_lo: float  # ball-centre Y range, cm
+    y_hi: float
+    slot: int  # this ball's slot among the band's `slots` balls (side by side, left to right)
+    slots: int
+    x_lo: float  # the band's lateral range visible at every Y of the band, cm (shared bands)
+    x_hi: float
+
+
+class SimRig:
+    """A simulated stereo rig with moving balls and exact truth.
+
+    Parameters
+    ----------
+    f_px : float
+        Focal length, pixels (default: the CBMA paper's 320×240 webcams).
+    baseline_cm : float
+        Stereo baseline, cm.
+    width, height : int
+        Image size, pixels.
+    camera_height_cm, pitch_deg, yaw_deg, roll_deg : float
+        Pose of the rig (see `service.render.stereo_rig`).
+    ribbon : dict or None
+        Ribbon spec (``start_cm, width_cm, first, stripes_cm``, optional ``offset_cm``,
+        ``yaw_deg``); default `SCALE2_RIBBON`. None: no ribbon.
+    balls : int
+        Number of balls (0 allowed); `ValueError` if they cannot all fit in the view.
+    seed : int
+        Seeds the floor texture, the trajectories and the sensor noise.
+    degrade : bool
+        Apply webcam degradation (blur, noise, JPEG).
+    distance_range_m : (float, float)
+        Ground distances the balls keep to, metres (further limited by what the cameras see).
+    fps : float
+        Frame rate the trajectories are timed with (``t = index / fps``).
+    floor_style : {"carpet", "wood"}
+        Floor texture.
+    row_shift_px : float
+        Residual vertical misalignment of the right image, pixels (0: perfectly rectified).
+    noise_sigma, blur_sigma : float
+        Webcam degradation (grey levels, pixels).
+    jpeg_quality : int or None
+        MJPEG quality (None: no compression; it is about half of a pair's cost).
+    supersample : int
+        Rays per pixel along each axis for the one-off static background (start-up time).
+    """
+
+    def __init__(
+        self,
+        *,
+        f_px: float = 586.491,
+        baseline_cm: float = 16.0,
+        width: int = 320,
+        height: int = 240,
+        camera_height_cm: float = 50.0,
+        pitch_deg: float = 20.0,
+        yaw_deg: float = 0.0,
+        roll_deg: float = 0.0,
+        ribbon: dict | None = SCALE2_RIBBON,
+        balls: int = 2,
+        seed: int = 0,
+        degrade: bool = True,
+        distance_range_m: tuple[float, float] = (0.6, 4.0),
+        fps: float = 30.0,
+        floor_style: str = "carpet",
+        row_shift_px: float = 0.0,
+        noise_sigma: float = 2.0,
+        blur_sigma: float = 0.7,
+        jpeg_quality: int | None = 75,
+        supersample: int = 3,
+    ):
+        if int(balls) != balls or balls < 0:
+            raise ValueError(f"balls must be a non-negative integer, got {balls!r}")
+        if int(seed) != seed or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        if not (math.isfinite(fps) and fps > 0):
+            raise ValueError(f"fps must be positive, got {fps!r}")
+        d_lo, d_hi = (float(d) for d in distance_range_m)
+        if not (0 < d_lo < d_hi):
+            raise ValueError(f"distance_range_m must be (near, far) with 0 < near < far, got {distance_range_m!r}")
+        self.seed = int(seed)
+        self.fps = float(fps)
+        self.degrade = bool(degrade)
+        self.row_shift_px = float(row_shift_px)
+        self.radius_cm = BALL_RADIUS_CM
+        self.pose = dict(camera_height_cm=float(camera_height_cm), pitch_deg=float(pitch_deg),
+                         yaw_deg=float(yaw_deg), roll_deg=float(roll_deg))
+        self.left_camera, self.right_camera = stereo_rig(
+            f_px=f_px, baseline_cm=baseline_cm, width=width, height=height, **self.pose)
+        self.baseline_cm = float(baseline_cm)
+        self._ribbon = Ribbon.from_spec(ribbon) if ribbon is not None else None
+        floor = Floor(style=floor_style, seed=self.seed, ribbon=self._ribbon)
+        wall = TexturedPlane(centre_cm=[0.0, WALL_Y_CM, 100.0], normal=[0.0, -1.0, 0.0], axis_u=[1.0, 0.0, 0.0],
+                             size_cm=None, seed=self.seed + 1, texel_cm=1.0, colour_bgr=(175.0, 185.0, 195.0),
+                             contrast=0.2)
+        self._static = (floor, wall)
+        bake_blur = blur_sigma if degrade else 0.0
+        self._renderers = tuple(SceneRenderer(cam, self._static, supersample=supersample, blur_sigma=bake_blur)
+                                for cam in (self.left_camera, self.right_camera))
+        self._degrader = FastDegrader((height, width, 3), seed=self.seed, noise_sigma=noise_sigma, blur_sigma=0.0,
+                                      jpeg_quality=jpeg_quality)
+        self._x_range = self._lateral_ranges(100.0 * d_lo, 100.0 * d_hi)
+        self._lanes = self._make_lanes(int(balls))
+        rng = np.random.default_rng([self.seed, 0xBA11])
+        # per ball and axis: two sines, periods 5-14 s (a slow roll, < ~0.5 m/s)
+        self._freq = 2 * np.pi / rng.uniform(5.0, 14.0, size=(len(self._lanes), 2, 2))
+        self._phase = rng.uniform(0, 2 * np.pi, size=(len(self._lanes), 2, 2))
+        self._weight = rng.uniform(0.3, 0.7, size=(len(self._lanes), 2, 1))
+
+    # ------------------------------------------------------------------ geometry of the view
+
+    def _lateral_ranges(self, d_lo_cm: float, d_hi_cm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per ball-centre Y (cm, 1 cm grid): the X range (cm) where a ball is wholly in both views.
+
+        Exact and closed-form: a sphere lies inside image column ``u >= e`` iff its centre is at
+        least ``r`` on the inner side of the plane through the optical centre and that column's
+        line; with the ball on the floor (``z = r``) each image edge is a linear bound on X.
+        Ground distance: ``Y >= near`` (so ``hypot(X, Y) >= near``) and ``hypot(X, Y) <= far``.
+        """
+        r = self.radius_cm
+        ys = np.arange(math.ceil(d_lo_cm), math.floor(d_hi_cm) + 1.0, 1.0)
+        x_lo = np.full(len(ys), -np.inf)
+        x_hi = np.sqrt(np.maximum(d_hi_cm**2 - ys**2, 0.0))
+        x_lo = np.maximum(x_lo, -x_hi)
+        for cam in (self.left_camera, self.right_camera):
+            e = _EDGE_PX
+            w, h, f = cam.width, cam.height, cam.f_px
+            normals_cam = [  # inner side of each image edge, camera frame
+                (1.0, 0.0, -(e - cam.cx) / f),
+                (-1.0, 0.0, (w - 1 - e - cam.cx) / f),
+                (0.0, 1.0, -(e - cam.cy) / f),
+                (0.0, -1.0, (h - 1 - e - cam.cy) / f),
+            ]
+            for n_cam in normals_cam:
+                n = cam.world_to_camera.T @ (np.asarray(n_cam) / np.linalg.norm(n_cam))  # world frame
+                # n·((X, Y, r) - C) >= r  <=>  n_x X >= r - n_y (Y - C_y) - n_z (r - C_z) + n_x C_x
+                rhs = r - n[1] * (ys - cam.position_cm[1]) - n[2] * (r - cam.position_cm[2]) + n[0] * cam.position_cm[0]
+                if abs(n[0]) < 1e-12:
+                    x_hi = np.where(rhs <= 0, x_hi, -np.inf)
+                elif n[0] > 0:
+                    x_lo = np.maximum(x_lo, rhs / n[0])
+                else:
+                    x_hi = np.minimum(x_hi, rhs / n[0])
+        empty = ~(x_hi >= x_lo)
+        x_lo[empty] = np.nan
+        x_hi[empty] = np.nan
+        return ys, x_lo, x_hi
+
+    def _band_x(self, y_lo: float, y_hi: float) -> tuple[float, float]:
+        """The X range (cm) where a ball is wholly visible at every Y in [y_lo, y_hi]."""
+        ys, x_lo, x_hi = self._x_range
+        inner = (ys >= math.floor(y_lo)) & (ys <= math.ceil(y_hi))
+        inner &= (ys >= y_lo - 1.0) & (ys <= y_hi + 1.0)
+        if not inner.any() or np.isnan(x_lo[inner]).any():
+            return math.nan, math.nan
+        return float(x_lo[inner].max()), float(x_hi[inner].min())
+
+    def _make_lanes(self, n: int) -> list[_Lane]:
+        if n == 0:
+            return []
+        ys, x_lo, _ = self._x_range
+        usable = np.flatnonzero(~np.isnan(x_lo))
+        if usable.size == 0:
+            raise ValueError("no floor position keeps a ball wholly inside both views with this pose")
+        y0, y1 = ys[usable[0]], ys[usable[-1]]
+        diameter = 2 * self.radius_cm + _GAP_CM
+        best = None
+        for bands in range(1, 64):
+            edges = np.linspace(y0, y1, bands + 1)
+            if bands > 1 and edges[1] - edges[0] < 2 * diameter:
+                break
+            ranges, slots = [], []
+            for b in range(bands):
+                lo, hi = self._band_x(edges[b], edges[b + 1])
+                ranges.append((lo, hi))
+                # m balls side by side need (m - 1) diameters between the outer ones' centres
+                slots.append(0 if not hi >= lo else 1 + int((hi - lo) // diameter))
+            best = (edges, ranges, slots)
+            if sum(slots) >= n:
+                break
+        edges, ranges, slots = best
+        capacity = sum(slots)
+        if capacity < n:
+            raise ValueError(f"only {capacity} balls fit in the view with this pose, asked for {n}")
+        bands = len(slots)
+        # spread the balls over the bands (round-robin, near to far)
+        counts = [0] * bands
+        b = 0
+        for _ in range(n):
+            while counts[b] >= slots[b]:
+                b = (b + 1) % bands
+            counts[b] += 1
+            b = (b + 1) % bands
+        lanes = []
+        for b in range(bands):
+            y_lo, y_hi = float(edges[b]), float(edges[b + 1])
+            if b > 0:  # half a diameter each side of a band edge: neighbours never touch
+                y_lo += diameter / 2
+            if b < bands - 1:
+                y_hi -= diameter / 2
+            for j in range(counts[b]):
+                lanes.append(_Lane(y_lo, y_hi, j, counts[b], *ranges[b]))
+        return lanes
+
+    def _x_bounds(self, y: float) -> tuple[float, float]:
+        """Visible X range (cm) of a ball centre at ``y`` (the tighter of the two grid rows around it:
+        the bounds are linear in Y, so this stays inside)."""
+        ys, x_lo, x_hi = self._x_range
+        i = int(np.clip(np.searchsorted(ys, y), 1, len(ys) - 1))
+        return float(max(x_lo[i - 1], x_lo[i])), float(min(x_hi[i - 1], x_hi[i]))
+
+    def ball_positions(self, index: int) -> np.ndarray:
+        """(N, 2) ball-centre floor positions ``(x_cm, y_cm)`` at frame ``index``."""
+        t = index / self.fps
+        out = np.empty((len(self._lanes), 2))
+        diameter = 2 * self.radius_cm + _GAP_CM
+        for k, lane in enumerate(self._lanes):
+            waves = np.sin(self._freq[k] * t + self._phase[k])  # (axis, 2)
+            w = self._weight[k, :, 0]
+            q = 0.5 * (1.0 + w * waves[:, 0] + (1.0 - w) * waves[:, 1])  # [0, 1] per axis
+            y = lane.y_lo + (lane.y_hi - lane.y_lo) * q[1]
+            if lane.slots == 1:  # alone in its band: roam the whole visible width at this depth
+                lo, hi = self._x_bounds(y)
+            else:  # side by side: fixed slots `diameter` apart inside the band's common range
+                slack = (lane.x_hi - lane.x_lo - (lane.slots - 1) * diameter) / lane.slots
+                lo = lane.x_lo + lane.slot * (diameter + slack)
+                hi = lo + slack
+            out[k] = (lo + (hi - lo) * q[0], y)
+        return out
+
+    # ------------------------------------------------------------------ frames
+
+    def truth(self, index: int) -> tuple[TruthObject, ...]:
+        """The balls at frame ``index``: ids 1..N, ground distance from the left camera's foot point."""
+        return tuple(
+            TruthObject(id=k + 1, label="ball", distance_m=float(math.hypot(x, y)) / 100.0, x_cm=float(x),
+                        y_cm=float(y), radius_cm=self.radius_cm)
+            for k, (x, y) in enumerate(self.ball_positions(index))
+        )
+
+    def spheres(self, index: int) -> list[Sphere]:
+        """The render primitives of frame ``index``'s balls."""
+        return [Sphere(centre_cm=(x, y, self.radius_cm), radius_cm=self.radius_cm, colour_bgr=BALL_BGR)
+                for x, y in self.ball_positions(index)]
+
+    def pair(self, index: int) -> tuple[np.ndarray, np.ndarray, tuple[TruthObject, ...]]:
+        """Frame ``index`` (any integer ≥ 0): left and right H×W×3 uint8 BGR views and the truth.
+
+        Deterministic: the same index always gives the same images and truth.
+        """
+        if int(index) != index or index < 0:
+            raise ValueError(f"frame index must be a non-negative integer, got {index!r}")
+        index = int(index)
+        truth = self.truth(index)
+        spheres = [Sphere(centre_cm=(o.x_cm, o.y_cm, o.radius_cm), radius_cm=o.radius_cm, colour_bgr=BALL_BGR)
+                   for o in truth]
+        left = self._renderers[0].render(spheres)
+        right = self._renderers[1].render(spheres)
+        if self.degrade:
+            rng = np.random.default_rng([self.seed, index])
+            left = self._degrader(left, rng)
+            right = self._degrader(right, rng, row_shift_px=self.row_shift_px)
+        elif self.row_shift_px:
+            right = _shift_rows(right, self.row_shift_px)
+        return left, right, truth
+
+    def ribbon_image(self, *, degrade: bool | None = None) -> np.ndarray:
+        """The left view of the empty floor with the ribbon (H×W×3 uint8 BGR), for the table builder.
+
+        ``degrade``: apply the webcam degradation (default: as the rig's frames).
+        """
+        image = self._renderers[0].render([])
+        if self.degrade if degrade is None else degrade:
+            image = self._degrader(image, np.random.default_rng([self.seed, 0x41BB]))
+        return image
+
+    def ribbon_spec(self) -> dict:
+        """The ribbon as the table builder reads it: ``start_cm, width_cm, first, stripes_cm``."""
+        if self._ribbon is None:
+            raise ValueError("this SimRig has no ribbon")
+        spec = self._ribbon.spec()
+        return {k: spec[k] for k in ("start_cm", "width_cm", "first", "stripes_cm")}
+
+    def intrinsics(self) -> dict:
+        """``f_px, cx, cy, width, height, baseline_cm`` of the (ideal, rectified) rig."""
+        cam = self.left_camera
+        return dict(f_px=cam.f_px, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height,
+                    baseline_cm=self.baseline_cm)
+
+    def calibration(self):
+        """The rig's `service.calibration.StereoCalibration` (distortion-free, already rectified)."""
+        from service.calibration import ideal_calibration  # local: keep sim importable on its own
+
+        i = self.intrinsics()
+        return ideal_calibration(f_px=i["f_px"], baseline_cm=i["baseline_cm"], width=i["width"], height=i["height"],
+                                 cx=i["cx"], cy=i["cy"])
+
+    @property
+    def cameras(self) -> tuple[PinholeCamera, PinholeCamera]:
+        """(left, right) cameras."""
+        return self.left_camera, self.right_camera
+
+    def ball_region(self) -> dict:
+        """Where the balls roam: ``y_cm`` (min, max) of the ball centres and the number of ``bands``."""
+        if not self._lanes:
+            return {"y_cm": None, "bands": 0}
+        return {"y_cm": (min(lane.y_lo for lane in self._lanes), max(lane.y_hi for lane in self._lanes)),
+                "bands": len({lane.y_lo for lane in self._lanes})}
+
+
+def _shift_rows(image: np.ndarray, shift_px: float) -> np.ndarray:
+    from service.render import _blur_shift
+
+    return _blur_shift(image, 0.0, shift_px)
