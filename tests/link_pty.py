@@ -20,7 +20,11 @@ from tests.link_spec_decoder import SpecDecoder
 
 
 class PtyPort:
-    def __init__(self, directory: Path, *, plugged: bool = True, reading: bool = True):
+    def __init__(self, directory: Path, *, plugged: bool = True, reading: bool = True,
+                 drain_bytes_per_s: float | None = None):
+        """``drain_bytes_per_s``: read no faster than this (a UART's rate: baud / 10 for 8N1),
+        so that a link producing more than the line carries backs up as on real hardware."""
+        self.drain_bytes_per_s = drain_bytes_per_s
         self.path = str(Path(directory) / "ttyRANGING")
         self.decoder = SpecDecoder()
         self.bytes_read = 0
@@ -94,8 +98,18 @@ class PtyPort:
         return predicate()
 
     def _run(self) -> None:
+        budget, last = 0.0, time.monotonic()
         while not self._stop.is_set():
             self._reading.wait()
+            want = 65536
+            if self.drain_bytes_per_s:
+                now = time.monotonic()
+                budget = min(budget + (now - last) * self.drain_bytes_per_s, 64.0)
+                last = now
+                want = int(budget)
+                if want < 1:
+                    time.sleep(0.001)
+                    continue
             with self._lock:  # held across select+read: unplug() cannot close the fd under us
                 master = self._master
                 if master is None:
@@ -103,11 +117,12 @@ class PtyPort:
                 else:
                     try:
                         ready, _, _ = select.select([master], [], [], 0.02)
-                        data = os.read(master, 65536) if ready else b""
+                        data = os.read(master, want) if ready else b""
                     except OSError as exc:  # EIO while no slave is open
                         if exc.errno != errno.EIO:
                             raise
                         data = b""
+                budget -= len(data)
                 if data:
                     self.bytes_read += len(data)
                     self.decoder.feed(data, time.monotonic())

@@ -44,9 +44,40 @@ def _seqs(packets):
     return [p.seq for p in packets]
 
 
-def test_30_objects_frames_per_second_at_115200(port, link_on):
-    """30 objects frames/s of 4 objects + 30 sector scans/s + 1 Hz heartbeat, 2.1 s."""
-    link = link_on()
+def test_30_objects_frames_per_second_at_115200(tmp_path):
+    """30 objects frames/s of 4 objects + 30 sector scans/s + 1 Hz heartbeat for 2.1 s, the
+    pty drained at 115200 baud's 11520 bytes/s: everything arrives and nothing backs up."""
+    port = PtyPort(tmp_path, drain_bytes_per_s=115200 / 10)
+    link = SerialLink(port.path)
+    link.start()
+    try:
+        _stream_at_30_fps(port, link)
+    finally:
+        link.close()
+        port.close()
+
+
+def test_rate_check_detects_an_overloaded_line(tmp_path):
+    """Negative control for the test above: 60 frames/s of 250 bytes (15 kB/s) is more than
+    115200 baud carries, and the paced pty shows the backlog growing."""
+    port = PtyPort(tmp_path, drain_bytes_per_s=115200 / 10)
+    link = SerialLink(port.path, queue_frames=64)
+    link.start()
+    try:
+        big = [[65535 - k, 255, 60000 + k, -18000 + k, 100] for k in range(18)]  # 247-byte frames
+        start = time.monotonic()
+        for k in range(40):
+            link.send_objects(big, k)
+            time.sleep(max(0.0, start + (k + 1) / 60 - time.monotonic()))
+        assert port.wait_for(lambda: len(port.packets()) == 40, 3.0)
+        lags = [p.arrived_s - (start + p.t_ms / 60) for p in port.packets()]
+        assert lags[-1] > 0.1 and lags[-1] > 3 * lags[0], lags
+    finally:
+        link.close()
+        port.close()
+
+
+def _stream_at_30_fps(port, link):
     period, duration = 1 / 30, 2.1
     start = time.monotonic()
     longest_call = 0.0
@@ -74,6 +105,9 @@ def test_30_objects_frames_per_second_at_115200(port, link_on):
     objects = port.packets(fr.TYPE_OBJECTS)
     assert len(objects) == n_objects >= 60
     assert all(o.payload == sorted(WIDEST_OBJECTS, key=lambda o: o[2]) for o in objects)
+    # keeping up: the lag from send to arrival does not grow over the run
+    lags = [o.arrived_s - (start + (o.t_ms - 10_000) / 1000) for o in objects]
+    assert max(lags[-10:]) < 0.1 and max(lags) < 0.25, f"lag grew to {max(lags):.3f} s"
     beats = port.packets(fr.TYPE_HEARTBEAT)
     assert len(beats) == n_heartbeats == 3
     assert [b.t_ms - beats[0].t_ms for b in beats] == [0, 1000, 2000]
@@ -91,7 +125,8 @@ def test_30_objects_frames_per_second_at_115200(port, link_on):
     measured = port.bytes_read / elapsed
     assert measured < 0.5 * 115200 / 10
     print(f"objects frame {objects_frame} B, sectors frame {sectors_frame} B; "
-          f"measured {measured:.0f} B/s of 11520 B/s at 115200 baud ({measured / 11520:.0%})")
+          f"measured {measured:.0f} B/s of 11520 B/s at 115200 baud ({measured / 11520:.0%}), "
+          f"lag median {sorted(lags)[len(lags) // 2] * 1000:.1f} ms, max {max(lags) * 1000:.1f} ms")
 
 
 def test_ping_gets_pong_with_the_token(port, link_on):
@@ -248,3 +283,20 @@ def test_bad_arguments():
     link.close()  # idempotent
     link.send_heartbeat(fr.STATE_OK, 300, 0, 0)  # after close: discarded, no error
     assert link.stats()["frames_discarded"] == 1
+
+
+def test_close_returns_while_a_write_is_blocked(tmp_path):
+    port = PtyPort(tmp_path, reading=False)
+    link = SerialLink(port.path)
+    link.start()
+    try:
+        big = [[65535 - k, 255, 60000 + k, -18000 + k, 100] for k in range(18)]
+        for k in range(2000):  # far more than the pty holds: the writer is stuck in write()
+            link.send_objects(big, k)
+        assert link.stats()["queue_depth"] == 8
+        t0 = time.monotonic()
+        link.close()
+        assert time.monotonic() - t0 < 1.0
+        assert link.state == "disconnected"
+    finally:
+        port.close()
