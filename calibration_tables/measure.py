@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 
 # Edges needed in one image: 4 bootstrap the homography, more make it robust.
 MIN_EDGES = 6
-BOOTSTRAP_EDGES = 4
+BOOTSTRAP_EDGES = 5
 
 
 @dataclass(frozen=True)
@@ -69,6 +69,8 @@ class RibbonMeasurement:
         ``(X, Y)`` cm of the corners; ``corners_image`` ``(u, v)`` px of the same corners.
     skipped : list of int
         Edge indices skipped (not resolvable or not found).
+    homography : ndarray (3, 3)
+        This image's floor→image fit.
     """
 
     source: str
@@ -139,60 +141,145 @@ def _segments(gy: np.ndarray, gx: np.ndarray, threshold: float) -> list[_Segment
         count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         for i in range(1, count):
             x, y, w, h, area = stats[i]
-            if w < 4 or h > 0.35 * w + 3 or area < 0.6 * w:
+            if w < 4 or area < 0.6 * w:
                 continue
             vv, uu = np.nonzero(labels[y:y + h, x:x + w] == i)
             uu = uu + x
             vv = vv + y
-            if np.ptp(uu) == 0:
-                continue
-            b, a = np.polyfit(uu.astype(float), vv.astype(float), 1)
-            segments.append(_Segment(sign, float(uu.min()), float(uu.max()), float(a), float(b),
-                                     float(mag[vv, uu].mean())))
+            strength = mag[vv, uu]
+            # Split where the edge strength changes by 2x (a stripe edge running into a floor line).
+            col_strength = np.zeros(w)
+            np.maximum.at(col_strength, uu - x, strength)
+            if w >= 3:  # a single noisy column must not join or split runs
+                col_strength = np.maximum(col_strength, 0)
+                padded = np.concatenate([[col_strength[0]], col_strength, [col_strength[-1]]])
+                col_strength = np.where(col_strength > 0, np.median(
+                    np.stack([padded[:-2], padded[1:-1], padded[2:]]), axis=0), 0)
+            strong = col_strength >= 0.5 * col_strength.max()
+            runs = np.flatnonzero(np.diff(np.concatenate([[False], strong, [False]]).astype(int)))
+            weak = ~strong & (col_strength > 0)
+            runs_weak = np.flatnonzero(np.diff(np.concatenate([[False], weak, [False]]).astype(int)))
+            for r0, r1 in list(zip(runs[::2], runs[1::2])) + list(zip(runs_weak[::2], runs_weak[1::2])):
+                if r1 - r0 < 4:
+                    continue
+                sel = (uu - x >= r0) & (uu - x < r1)
+                us, vs_ = uu[sel].astype(float), vv[sel].astype(float)
+                if np.ptp(us) == 0 or np.ptp(vs_) > 0.35 * (r1 - r0) + 3:
+                    continue
+                b, a = np.polyfit(us, vs_, 1)
+                segments.append(_Segment(sign, float(us.min()), float(us.max()), float(a), float(b),
+                                         float(strength[sel].mean())))
+    return _merge_collinear(segments)
+
+
+def _merge_collinear(segments: list[_Segment]) -> list[_Segment]:
+    """Join same-sign segments that continue each other (an edge broken by texture or noise)."""
+    segments = sorted(segments, key=lambda s: (s.sign, s.u0))
+    merged = True
+    while merged:
+        merged = False
+        for i, s in enumerate(segments):
+            for j in range(i + 1, len(segments)):
+                t = segments[j]
+                if t.sign != s.sign or t.u0 <= s.u1 - 1 or t.u0 - s.u1 > 3.5:
+                    continue
+                if abs(s.v_at(s.u1) - t.v_at(t.u0)) > 1.2 or abs(s.b - t.b) > 0.15:
+                    continue
+                ls, lt = s.length, t.length
+                u_s, u_t = np.array([s.u0, s.u1]), np.array([t.u0, t.u1])
+                uu = np.concatenate([u_s, u_t])
+                vv = np.concatenate([s.v_at(u_s), t.v_at(u_t)])
+                b, a = np.polyfit(uu, vv, 1)
+                segments[i] = _Segment(s.sign, s.u0, t.u1, float(a), float(b),
+                                       (s.strength * ls + t.strength * lt) / (ls + lt))
+                del segments[j]
+                merged = True
+                break
+            if merged:
+                break
     return segments
 
 
 def _chains(segments: list[_Segment]) -> list[list[_Segment]]:
-    """Chains of segments going up the image with alternating polarity and overlapping columns."""
-    order = sorted(segments, key=lambda s: -s.v_at(s.uc))
+    """Chains of segments going up the image: alternating polarity, ends moving smoothly.
+
+    The longest chain (most segments) comes first: a path through a DAG whose links join a segment
+    to one above it with the opposite sign, overlapping columns, similar length and ends that
+    continue straight side lines; the ribbon's stack of stripe edges is by far the longest.
+    """
+    if not segments:
+        return []
+    order = sorted(segments, key=lambda s: s.v_at(s.uc))  # top first
     n = len(order)
-    nxt = [-1] * n
-    for i, s in enumerate(order):
-        vi = s.v_at(s.uc)
-        best, best_gap = -1, np.inf
-        for j in range(i + 1, n):
-            t = order[j]
-            if t.sign == s.sign:
-                continue
-            overlap = min(s.u1, t.u1) - max(s.u0, t.u0) + 1.0
-            if overlap < 0.5 * min(s.length, t.length):
-                continue
-            if not 0.45 * s.length <= t.length <= 1.25 * s.length + 2:
-                continue
-            u_mid = 0.5 * (max(s.u0, t.u0) + min(s.u1, t.u1))
-            gap = s.v_at(u_mid) - t.v_at(u_mid)
-            if gap < 1.0 or gap > max(6.0, 0.6 * s.length):
-                continue
-            if gap < best_gap:
-                best, best_gap = j, gap
-        nxt[i] = best
-    # Longest chain from each segment (segments are sorted bottom-up, links go up).
-    length = [1] * n
-    for i in range(n - 1, -1, -1):
-        if nxt[i] >= 0:
-            length[i] = 1 + length[nxt[i]]
+    sign = np.array([s.sign for s in order])
+    u0 = np.array([s.u0 for s in order])
+    u1 = np.array([s.u1 for s in order])
+    a = np.array([s.a for s in order])
+    b = np.array([s.b for s in order])
+    length = u1 - u0 + 1.0
+    vc = a + b * 0.5 * (u0 + u1)
+    best = np.ones(n, int)
+    link = np.full(n, -1)
+    cost = np.zeros(n)
+    for i in range(n):  # i lower than every candidate j < i (sorted top first)
+        if i == 0:
+            continue
+        j = np.arange(i)
+        u_mid = 0.5 * (np.maximum(u0[i], u0[j]) + np.minimum(u1[i], u1[j]))
+        gap = (a[i] + b[i] * u_mid) - (a[j] + b[j] * u_mid)
+        overlap = np.minimum(u1[i], u1[j]) - np.maximum(u0[i], u0[j]) + 1.0
+        ok = (
+            (sign[j] != sign[i])
+            & (gap >= 1.0) & (gap <= np.maximum(6.0, 0.8 * length[i]))
+            & (overlap >= 0.6 * np.minimum(length[i], length[j]))
+            & (np.abs(u0[j] - u0[i]) <= 2.5 + 2.0 * gap)
+            & (np.abs(u1[j] - u1[i]) <= 2.5 + 2.0 * gap)
+            & (length[j] <= length[i] + 3.0 + 0.2 * gap)
+            & (length[j] >= 0.7 * length[i] - 2.0)
+        )
+        if not ok.any():
+            continue
+        cand = j[ok]
+        score = best[cand] * 1000.0 - (cost[cand] + gap[ok])  # most segments, then the tightest
+        k = int(np.argmax(score))
+        best[i] = best[cand[k]] + 1
+        link[i] = cand[k]
+        cost[i] = cost[cand[k]] + gap[ok][k]
     chains = []
-    used = set()
-    for i in sorted(range(n), key=lambda i: (-length[i], -order[i].v_at(order[i].uc))):
-        if i in used:
+    used = np.zeros(n, bool)
+    for i in sorted(range(n), key=lambda i: (-best[i], -vc[i])):
+        if used[i]:
             continue
         chain, j = [], i
-        while j >= 0 and j not in used:
+        while j >= 0 and not used[j]:
             chain.append(order[j])
-            used.add(j)
-            j = nxt[j]
+            used[j] = True
+            j = int(link[j])
         chains.append(chain)
     return chains
+
+
+def _coarse_sides(chain: list[_Segment]) -> np.ndarray:
+    """Side lines ``u = c + d v`` through the chain's segment ends (robust)."""
+    vl = np.array([s.v_at(s.u0) for s in chain])
+    vr = np.array([s.v_at(s.u1) for s in chain])
+    left = _robust_line(vl, np.array([s.u0 - 0.5 for s in chain]))[:2]
+    right = _robust_line(vr, np.array([s.u1 + 0.5 for s in chain]))[:2]
+    return np.array([left, right])
+
+
+def _trim_bottom(chain: list[_Segment]) -> list[_Segment]:
+    """Drop segments below the ribbon (floor edges that happened to link) whose ends miss its sides."""
+    while len(chain) >= 5:
+        sides = _coarse_sides(chain[1:])
+        s = chain[0]
+        tol = 2.5 + 0.15 * s.length
+        off_l = abs(s.u0 - 0.5 - _side_u(sides[0], s.v_at(s.u0)))
+        off_r = abs(s.u1 + 0.5 - _side_u(sides[1], s.v_at(s.u1)))
+        if max(off_l, off_r) <= tol:
+            break
+        chain = chain[1:]
+    return chain
 
 
 # ---------------------------------------------------------------------------------------------
@@ -308,6 +395,58 @@ def _measure_sides(gx: np.ndarray, coarse: np.ndarray, v_lo: float, v_hi: float)
     return out
 
 
+def _centre_profile(gy: np.ndarray, sides: np.ndarray, slope: float, v_lo: float, v_hi: float,
+                    *, fraction: float = 0.6, samples: int = 9) -> tuple[np.ndarray, np.ndarray]:
+    """Mean ∂I/∂v along the ribbon's central band, following the edges' tilt ``slope`` (dv/du).
+
+    Returns rows (px, the row at the ribbon's centre line) and the profile values.
+    """
+    h, w = gy.shape
+    rows = np.arange(max(1, int(np.floor(v_lo))), min(h - 2, int(np.ceil(v_hi))) + 1, dtype=np.float64)
+    ul, ur = _side_u(sides[0], rows), _side_u(sides[1], rows)
+    uc, half = 0.5 * (ul + ur), 0.5 * fraction * (ur - ul)
+    offsets = np.linspace(-1.0, 1.0, samples)
+    map_x = (uc[:, None] + offsets[None, :] * half[:, None]).astype(np.float32)
+    map_y = (rows[:, None] + slope * (map_x - uc[:, None])).astype(np.float32)
+    sampled = cv2.remap(gy, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    return rows, np.nanmean(sampled, axis=1) if sampled.size else np.zeros(0)
+
+
+def _profile_peaks(rows: np.ndarray, profile: np.ndarray, threshold: float) -> list[tuple[float, int]]:
+    """Sub-pixel local extrema of ``|profile| ≥ threshold``, top to bottom, as (row, sign)."""
+    p = np.nan_to_num(profile)
+    mag = np.abs(p)
+    out = []
+    for i in range(1, len(p) - 1):
+        if mag[i] >= threshold and mag[i] >= mag[i - 1] and mag[i] > mag[i + 1]:
+            out.append((float(rows[i] + _subpixel(mag, i)), int(np.sign(p[i]))))
+    return out
+
+
+def _profile_edges(rows: np.ndarray, profile: np.ndarray, v_near: float, first_sign: int, threshold: float,
+                   count: int) -> list[tuple[float, int]]:
+    """The first ``count`` alternating-sign edges of the profile going up from ``v_near`` (row, sign)."""
+    p = np.nan_to_num(profile)
+    mag = np.abs(p)
+    peaks = [i for i in range(1, len(p) - 1) if mag[i] >= threshold and mag[i] >= mag[i - 1] and mag[i] > mag[i + 1]]
+    found: list[tuple[float, int]] = []
+    expected = first_sign
+    for i in sorted(peaks, key=lambda i: -rows[i]):
+        v = rows[i] + _subpixel(mag, i)
+        if not found:
+            if abs(v - v_near) > 2.5 or np.sign(p[i]) != first_sign:
+                continue
+        elif v >= found[-1][0] - 0.8:
+            continue
+        if np.sign(p[i]) != expected:
+            break  # a missed edge: stop rather than count wrongly
+        found.append((v, int(expected)))
+        expected = -expected
+        if len(found) == count:
+            break
+    return found
+
+
 def _fit_h(floor: np.ndarray, image: np.ndarray) -> np.ndarray:
     H, _ = cv2.findHomography(floor.astype(np.float64), image.astype(np.float64), 0)
     if H is None:
@@ -374,65 +513,135 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
             f"{source}: too few stripe edges found (no run of ≥ 3 alternating stripe edges; need at least "
             f"{MIN_EDGES}): is the ribbon in view, lit and in focus?"
         )
-    chain = chains[0]
-    near = chain[0]
-    v_near = near.v_at(near.uc)
+    chain = _trim_bottom(chains[0])
 
-    # Stripe levels from the first stripes' interiors (between chain segments).
-    def band_level(seg_lo: _Segment, seg_hi: _Segment) -> float:
-        u0, u1 = int(max(seg_lo.u0, seg_hi.u0)) + 1, int(min(seg_lo.u1, seg_hi.u1)) - 1
+    # Coarse side lines from the segment ends; the edges' tilt from the near segments.
+    coarse = _coarse_sides(chain)
+    slope = float(np.median([seg.b for seg in chain[:8]]))
+    v_top = min(seg.v_at(seg.uc) for seg in chain)
+    v_bottom = chain[0].v_at(chain[0].uc)
+    sides = _measure_sides(gx, coarse, v_top, v_bottom)
+    if sides is None:
+        raise CalibrationError(f"{source}: the ribbon's long sides could not be measured (ribbon at the image border?)")
+
+    def band_level(v_lo: float, v_hi: float) -> float:
+        """Median grey of the ribbon's central band strictly between rows v_lo < v_hi."""
         vals = []
-        for u in range(max(u0, 0), min(u1, w - 1) + 1):
-            v0, v1 = seg_hi.v_at(u), seg_lo.v_at(u)
-            lo, hi = int(np.ceil(v0 + 1.0)), int(np.floor(v1 - 1.0))
-            if hi >= lo:
-                vals.extend(grey[lo:hi + 1, u].tolist())
+        for v in range(int(np.ceil(v_lo + 1.0)), int(np.floor(v_hi - 1.0)) + 1):
+            ul, ur = _side_u(sides[0], v), _side_u(sides[1], v)
+            inset = max(1.5, 0.15 * (ur - ul))
+            a, b = int(np.ceil(ul + inset)), int(np.floor(ur - inset))
+            if 0 <= v < h and b >= a:
+                vals.extend(grey[v, max(a, 0):min(b, w - 1) + 1].tolist())
         return float(np.median(vals)) if vals else np.nan
 
-    first_level = band_level(chain[0], chain[1])
-    second_level = band_level(chain[1], chain[2])
-    contrast = abs(first_level - second_level) if np.isfinite(first_level + second_level) else 0.0
-    first_is_white = spec.first == "white"
-    if near.sign != edge_sign(spec, 0) or (np.isfinite(contrast) and contrast > 0 and
-                                             (first_level > second_level) != first_is_white):
+    # The profile along the ribbon's centre, from its far part down to the image bottom.
+    prof_rows, profile = _centre_profile(gy, sides, slope, v_top, h - 2)
+    peaks = _profile_peaks(prof_rows, profile, 0.4 * threshold)
+    if len(peaks) < 3:
+        raise CalibrationError(f"{source}: too few stripe edges found ({len(peaks)}; need at least {MIN_EDGES})")
+    # Stripe levels from the chain's tall stripes.
+    chain_v = np.array([seg.v_at(seg.uc) for seg in chain])
+    band = []  # the central band's pixels above the chain's two lowest edges (which may be floor)
+    for v in range(int(np.ceil(v_top)), int(np.floor(chain_v[min(2, len(chain) - 1)])) + 1):
+        ul, ur = _side_u(sides[0], v), _side_u(sides[1], v)
+        inset = max(1.5, 0.15 * (ur - ul))
+        a, b = int(np.ceil(ul + inset)), int(np.floor(ur - inset))
+        if 0 <= v < h and b >= a:
+            band.extend(grey[v, max(a, 0):min(b, w - 1) + 1].tolist())
+    if len(band) < 20:
+        raise CalibrationError(f"{source}: too few stripe edges found (the ribbon is too small in the image)")
+    white, black = float(np.percentile(band, 95)), float(np.percentile(band, 5))
+    contrast = white - black
+    if contrast < 20:
+        raise CalibrationError(f"{source}: the stripes have too little contrast ({contrast:.0f} grey levels)")
+
+    gx_abs = np.abs(gx)
+
+    def side_strength(v_lo: float, v_hi: float) -> float:
+        """Weaker side's mean |∂I/∂u| on the side lines between rows v_lo < v_hi (ribbon vs floor edge)."""
+        vs = np.arange(int(np.ceil(v_lo + 0.5)), int(np.floor(v_hi - 0.5)) + 1)
+        vs = vs[(vs >= 0) & (vs < h)]
+        if len(vs) == 0:
+            return np.nan
+        means = []
+        for side in sides:
+            us = _side_u(side, vs)
+            ui = np.clip(np.rint(us).astype(int), 1, w - 2)
+            vals = np.max(np.stack([gx_abs[vs, ui - 1], gx_abs[vs, ui], gx_abs[vs, ui + 1]]), axis=0)
+            means.append(float(np.mean(vals)))
+        return min(means)
+
+    def colour_of(level: float) -> str | None:
+        if np.isfinite(level) and abs(level - white) < 0.3 * contrast:
+            return "white"
+        if np.isfinite(level) and abs(level - black) < 0.3 * contrast:
+            return "black"
+        return None
+
+    # Walk down from a tall stripe of the chain through alternating, consistently coloured stripes:
+    # the near end is the last edge above something that is not the next stripe.
+    # Start: the lowest chain edge with two differently coloured stripes above it.
+    start_i = 0
+    for i in range(len(chain) - 2):
+        c1 = colour_of(band_level(chain_v[i + 1], chain_v[i]))
+        c2 = colour_of(band_level(chain_v[i + 2], chain_v[i + 1]))
+        if c1 is not None and c2 is not None and c1 != c2:
+            start_i = i
+            break
+    pv = np.array([p[0] for p in peaks])
+    cur = int(np.argmin(np.abs(pv - chain_v[start_i])))
+    if abs(pv[cur] - chain_v[start_i]) > 2.5:
+        raise CalibrationError(f"{source}: too few stripe edges found (the stripe edges are not sharp)")
+    reference = {}
+    for i in (start_i, start_i + 1):
+        c = colour_of(band_level(chain_v[i + 1], chain_v[i]))
+        if c is not None:
+            reference[c] = side_strength(chain_v[i + 1], chain_v[i])
+    prev_gap = None
+    while cur + 1 < len(peaks):
+        nxt = cur + 1  # peaks sorted top to bottom
+        gap = pv[nxt] - pv[cur]
+        colour = colour_of(band_level(pv[cur], pv[nxt]))
+        if peaks[nxt][1] == peaks[cur][1] or colour is None:
+            break
+        if colour in reference and not side_strength(pv[cur], pv[nxt]) >= 0.4 * reference[colour]:
+            break  # no ribbon side beside this "stripe": it is floor
+        if (peaks[cur][1] > 0) != (colour == "white"):  # brighter below the edge ⇔ white below
+            break
+        if prev_gap is not None and gap > 3.0 * prev_gap + 2.0:
+            break
+        prev_gap = gap
+        cur = nxt
+    v_near, near_sign = peaks[cur][0], peaks[cur][1]
+    above = [p for p in peaks if p[0] < v_near - 0.8]
+    first_height = v_near - above[-1][0] if above else 0.0
+    first_colour = colour_of(band_level(above[-1][0], v_near)) if above else None
+    if near_sign != edge_sign(spec, 0) or (first_colour is not None and first_colour != spec.first):
         raise CalibrationError(
-            f"{source}: near end of the ribbon not in view: the nearest stripe found (row {v_near:.0f}) is not "
-            f"{spec.first} as the ribbon file says (first = \"{spec.first}\"); lay the ribbon so that its near end "
-            f"is visible, or check 'first'"
+            f"{source}: near end of the ribbon not in view: the nearest stripe found (row {v_near:.0f}) is "
+            f"{first_colour or 'not ' + spec.first}, but the ribbon file says the first stripe is {spec.first}; "
+            f"lay the ribbon so that its near end is visible, or check 'first'"
         )
-    # Below the near end there must be floor in view, not the next stripe of a longer ribbon.
     rows_below = (h - 1) - v_near
-    first_height = v_near - chain[1].v_at(near.uc)
     if rows_below < 3:
         raise CalibrationError(
             f"{source}: near end of the ribbon not in view: the ribbon runs off the bottom of the image "
             f"(row {v_near:.1f} of {h}); tilt the camera down or lay the ribbon farther away and set start_cm"
         )
-    u0, u1 = int(np.ceil(near.u0 + 1)), int(np.floor(near.u1 - 1))
-    lo, hi = int(np.ceil(v_near + 1.5)), int(min(h - 1, np.floor(v_near + 1.5 + max(3.0, first_height))))
-    below = grey[lo:hi + 1, max(u0, 0):min(u1, w - 1) + 1]
-    below_level = float(np.median(below)) if below.size else np.nan
-    opposite_level = second_level
-    looks_like_stripe = (np.isfinite(below_level) and contrast > 0
-                         and abs(below_level - opposite_level) < 0.25 * contrast)
-    if looks_like_stripe and rows_below < 1.2 * first_height + 2:
+    below_colour = colour_of(band_level(v_near, min(h - 1.0, v_near + 2.5 + max(3.0, first_height))))
+    if below_colour == spec.colour(1) and rows_below < 1.2 * first_height + 2:
         raise CalibrationError(
             f"{source}: near end of the ribbon not in view: below the nearest edge found (row {v_near:.1f}) the "
-            f"image shows another {spec.colour(1)} stripe running off the bottom; lay the ribbon so that its "
+            f"image shows another {below_colour} stripe running off the bottom; lay the ribbon so that its "
             f"near end is visible"
         )
-
-    # Coarse side lines from the segment ends, then sub-pixel refinement.
-    vs = np.array([s.v_at(s.u0) for s in chain] + [s.v_at(s.u1) for s in chain])
-    ends_l = np.array([s.u0 - 0.5 for s in chain])
-    ends_r = np.array([s.u1 + 0.5 for s in chain])
-    vl = vs[:len(chain)]
-    vr = vs[len(chain):]
-    coarse = np.array([_robust_line(vl, ends_l)[:2], _robust_line(vr, ends_r)[:2]])
-    v_top = min(s.v_at(s.uc) for s in chain)
-    sides = _measure_sides(gx, coarse, v_top, v_near)
-    if sides is None:
-        raise CalibrationError(f"{source}: the ribbon's long sides could not be measured (ribbon at the image border?)")
+    first = _profile_edges(prof_rows, profile, v_near, edge_sign(spec, 0), 0.4 * threshold, BOOTSTRAP_EDGES)
+    if len(first) < 3:
+        raise CalibrationError(
+            f"{source}: too few stripe edges found near the near end ({len(first)}; need at least {MIN_EDGES})"
+        )
+    uc_near = 0.5 * (_side_u(sides[0], v_near) + _side_u(sides[1], v_near))
 
     floor_pts: list[tuple[float, float]] = []
     image_pts: list[tuple[float, float]] = []
@@ -449,16 +658,15 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
         image_pts.extend([pl, pr])
         rows.append([k, edges_y[k], a, b, a + b * uc, float(np.hypot(pr[0] - pl[0], pr[1] - pl[1])), n, rms])
 
-    # Bootstrap: the first edges are the chain's lowest segments (the near stripes are the tallest).
+    # Bootstrap: the first edges as found on the profile, measured column by column.
     skipped: list[int] = []
-    for k in range(min(BOOTSTRAP_EDGES, len(chain))):
-        seg = chain[k]
-        gap = abs(seg.v_at(seg.uc) - chain[k + 1].v_at(seg.uc)) if k + 1 < len(chain) else 3.0
-        if k > 0:
-            gap = min(gap, abs(chain[k - 1].v_at(seg.uc) - seg.v_at(seg.uc)))
-        result = _measure_edge(gy, sides, (seg.a, seg.b), edge_sign(spec, k), 0.4 * gap, 0.5 * threshold)
-        if result is None:
-            break
+    for k, (v_k, _) in enumerate(first):
+        gaps = [abs(v_k - first[j][0]) for j in (k - 1, k + 1) if 0 <= j < len(first)]
+        a_k = v_k - slope * uc_near
+        result = _measure_edge(gy, sides, (a_k, slope), edge_sign(spec, k), 0.4 * min(gaps), 0.5 * threshold)
+        if result is None:  # e.g. a near end of low contrast against the floor: skipped, not miscounted
+            skipped.append(k)
+            continue
         accept(k, result)
     if len(rows) < 3:
         raise CalibrationError(
@@ -466,7 +674,7 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
         )
 
     # Sequence-driven assignment: predict each edge with the current homography.
-    next_k = len(rows)
+    next_k = len(first)
     H = None
     for k in range(next_k, n_edges):
         try:
@@ -512,6 +720,7 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
             f"{source}: too few stripe edges found ({len(rows)}; need at least {MIN_EDGES}): is the ribbon "
             f"in focus and is the camera close enough to resolve its stripes?"
         )
+    H = _fit_h(np.array(floor_pts), np.array(image_pts))
     log.info("%s: %d edges assigned, %d skipped", source, len(rows), len(skipped))
     return RibbonMeasurement(
         source=source,
