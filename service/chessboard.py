@@ -188,6 +188,15 @@ class StereoFit:
     pairs_used: list[str]
     pairs_dropped: dict[str, float] = field(default_factory=dict)  # gross outliers: name → RMS when dropped
     jointly_refined: bool = False     # intrinsics refined with the pair (else fixed at the single-camera fit)
+    focal_std_px: tuple[float, float, float, float] = (math.nan,) * 4  # σ of fx, fy (left), fx, fy (right), each camera alone
+    coverage: float = math.nan        # share of the left image's 8×6 grid cells holding a corner
+
+    @property
+    def poorly_constrained(self) -> bool:
+        """True when a single camera's focal length is uncertain by more than 1% (poses too alike:
+        tilt the board more, and vary its distance)."""
+        fx = (self.calibration.M1[0, 0], self.calibration.M1[1, 1], self.calibration.M2[0, 0], self.calibration.M2[1, 1])
+        return any(s > 0.01 * f for s, f in zip(self.focal_std_px, fx))
 
     def summary(self) -> dict:
         rect = self.calibration.rectification()
@@ -199,6 +208,9 @@ class StereoFit:
             "pairs_used": list(self.pairs_used),
             "pairs_dropped": dict(self.pairs_dropped),
             "jointly_refined": self.jointly_refined,
+            "focal_std_px": list(self.focal_std_px),
+            "poorly_constrained": self.poorly_constrained,
+            "coverage": self.coverage,
             "per_pair_px": {k: list(v) for k, v in self.per_pair_px.items()},
             "baseline": cal.baseline,
             "units": cal.units,
@@ -217,8 +229,10 @@ def _fit_once(obj: np.ndarray, pairs: Sequence[PairCorners], image_size: tuple[i
     objs = [obj] * len(pairs)
     pts_l = [p.left.reshape(-1, 1, 2) for p in pairs]
     pts_r = [p.right.reshape(-1, 1, 2) for p in pairs]
-    rms_l, m1, d1, _, _ = cv2.calibrateCamera(objs, pts_l, image_size, None, None, criteria=_CALIB_CRITERIA)
-    rms_r, m2, d2, _, _ = cv2.calibrateCamera(objs, pts_r, image_size, None, None, criteria=_CALIB_CRITERIA)
+    rms_l, m1, d1, _, _, std_l = cv2.calibrateCameraExtended(objs, pts_l, image_size, None, None, criteria=_CALIB_CRITERIA)[:6]
+    rms_r, m2, d2, _, _, std_r = cv2.calibrateCameraExtended(objs, pts_r, image_size, None, None, criteria=_CALIB_CRITERIA)[:6]
+    # standard deviations of (fx, fy) of each camera alone: how well the poses pin the focal length
+    focal_std = (float(std_l.ravel()[0]), float(std_l.ravel()[1]), float(std_r.ravel()[0]), float(std_r.ravel()[1]))
     # The pair with each camera's intrinsics fixed (robust: 6 unknowns) ...
     out = cv2.stereoCalibrateExtended(
         objs, pts_l, pts_r, m1, d1, m2, d2, image_size, None, None,
@@ -241,7 +255,7 @@ def _fit_once(obj: np.ndarray, pairs: Sequence[PairCorners], image_size: tuple[i
         out = joint
     rms, m1, d1, m2, d2, rot, t = out[:7]
     per_view = np.asarray(out[-1], dtype=np.float64).reshape(len(pairs), 2)
-    return float(rms), float(rms_l), float(rms_r), m1, d1, m2, d2, rot, t, per_view, refined
+    return float(rms), float(rms_l), float(rms_r), m1, d1, m2, d2, rot, t, per_view, refined, focal_std
 
 
 def consensus_errors(obj: np.ndarray, pairs: Sequence[PairCorners], image_size: tuple[int, int]) -> np.ndarray:
@@ -324,7 +338,7 @@ def calibrate_stereo(
     for round_ in range(max_rounds + 1):
         if progress:
             progress(f"fitting {len(pairs)} pairs (round {round_ + 1})")
-        rms, rms_l, rms_r, m1, d1, m2, d2, rot, t, per_view, refined = _fit_once(obj, pairs, image_size)
+        rms, rms_l, rms_r, m1, d1, m2, d2, rot, t, per_view, refined, focal_std = _fit_once(obj, pairs, image_size)
         worst = per_view.max(axis=1)
         limit = gross_outlier_threshold(worst)
         bad = [i for i in np.argsort(-worst) if worst[i] > limit]
@@ -343,6 +357,8 @@ def calibrate_stereo(
         calibration=cal, rms_px=rms, rms_left_px=rms_l, rms_right_px=rms_r,
         per_pair_px={p.name: (float(e[0]), float(e[1])) for p, e in zip(pairs, per_view)},
         pairs_used=[p.name for p in pairs], pairs_dropped=dropped, jointly_refined=refined,
+        focal_std_px=focal_std,
+        coverage=coverage_fraction(coverage_grid([p.left for p in pairs], image_size)),
     )
 
 

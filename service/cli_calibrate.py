@@ -215,6 +215,11 @@ def _report(fit, skipped: dict[str, str], out: Path, args, progress: Progress) -
     summary = fit.summary()
     summary["pairs_skipped"] = dict(skipped)
     summary["out"] = str(out)
+    if fit.poorly_constrained:
+        log.warning("the focal length is poorly constrained (σ %.1f px > 1%%): take more views with the board "
+                    "tilted and at other distances", max(fit.focal_std_px))
+    if fit.rms_px > 0.5:
+        log.warning("stereo RMS %.3f px is above 0.5 px: check the board (flat? square size?) and the pairs", fit.rms_px)
     if args.json:
         print(json.dumps(summary))
         return
@@ -231,8 +236,7 @@ def _report(fit, skipped: dict[str, str], out: Path, args, progress: Progress) -
         print("dropped as outliers: " + ", ".join(f"{k} ({v:.2f} px)" for k, v in fit.pairs_dropped.items()))
     if skipped:
         print("skipped: " + "; ".join(f"{k}: {v}" for k, v in skipped.items()))
-    if fit.rms_px > 0.5:
-        log.warning("stereo RMS %.3f px is above 0.5 px: check the board (flat? square size?) and the pairs", fit.rms_px)
+    print(f"focal length σ (each camera alone) {fit.focal_std_px[0]:.1f} px; {fit.coverage * 100:.0f}% of the left image covered")
 
 
 def run_stereo(args: argparse.Namespace) -> int:

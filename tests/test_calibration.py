@@ -299,6 +299,7 @@ def test_rig1_stereo_calibration_meets_target(rig1_corners):
     fit = calibrate_stereo(rig1_corners, BOARD, (1280, 720))
     _assert_matches_reference(fit.calibration, fit.rms_px)
     assert len(fit.pairs_used) == 30 and not fit.pairs_dropped
+    assert not fit.poorly_constrained and fit.coverage > 0.5
     assert set(fit.per_pair_px) == {str(i) for i in range(30)}
     assert all(0 < max(e) < 0.5 for e in fit.per_pair_px.values())
     # rectification stored in the result agrees with the stereoRectify of the same R, T
@@ -313,6 +314,8 @@ def test_rig1_calibration_stable_across_pair_subsets(rig1_corners, subset):
     index = {"even": range(0, 30, 2), "odd": range(1, 30, 2), "first-half": range(15), "second-half": range(15, 30)}[subset]
     fit = calibrate_stereo([rig1_corners[i] for i in index], BOARD, (1280, 720))
     _assert_matches_reference(fit.calibration, fit.rms_px, fx_rel=0.025)
+    if subset == "first-half":  # mostly fronto-parallel sweeps: flagged for the user
+        assert fit.poorly_constrained
 
 
 def test_mismatched_pair_is_dropped_and_refit(rig1_corners):
