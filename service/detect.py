@@ -200,6 +200,112 @@ def _ball_geometry(contour: np.ndarray, area: float, width: int, height: int) ->
     return mx, my, equivalent_r
 
 
+def _disk_support(blob: np.ndarray, x: int, y: int, cx: float, cy: float, r: float, width: int, height: int):
+    """(fill, bbox, mask) of a circle against a blob mask (bbox-sized, origin x, y).
+
+    fill: share of the circle's in-image pixels that are blob pixels; mask: the circle's pixels
+    that are blob pixels, in the circle's bbox (x1, y1 exclusive).
+    """
+    x0, y0 = max(0, int(math.floor(cx - r))), max(0, int(math.floor(cy - r)))
+    x1, y1 = min(width, int(math.ceil(cx + r)) + 1), min(height, int(math.ceil(cy + r)) + 1)
+    if x1 <= x0 or y1 <= y0:
+        return 0.0, (x0, y0, x0, y0), np.zeros((0, 0), bool)
+    yy, xx = np.ogrid[y0:y1, x0:x1]
+    disk = (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
+    inside = np.zeros(disk.shape, bool)
+    bh, bw = blob.shape
+    ox0, oy0 = max(x0, x), max(y0, y)
+    ox1, oy1 = min(x1, x + bw), min(y1, y + bh)
+    if ox1 > ox0 and oy1 > oy0:
+        inside[oy0 - y0 : oy1 - y0, ox0 - x0 : ox1 - x0] = blob[oy0 - y : oy1 - y, ox0 - x : ox1 - x]
+    n_disk = int(disk.sum())
+    mask = disk & inside
+    fill = float(mask.sum()) / n_disk if n_disk else 0.0
+    return fill, (x0, y0, x1, y1), mask
+
+
+def _ransac_circles(points: np.ndarray, *, r_min: float, r_max: float, max_count: int, rng: np.random.Generator,
+                    trials: int = 64, tol: float = 1.0) -> list[tuple[float, float, float, np.ndarray]]:
+    """Circles through a contour made of several circular arcs (touching or overlapping balls).
+
+    Greedy RANSAC: the circle with the most contour points within ``tol`` px, refined by a
+    least-squares fit of those points, removed, repeated. Returns (cx, cy, r, inlier points).
+    """
+    out = []
+    pts = points.astype(np.float64)
+    for _ in range(max_count):
+        if len(pts) < 12:
+            break
+        # hypotheses are scored on at most 160 of the points (every k-th along the contour)
+        sub = pts[:: max(1, len(pts) // 160)]
+        idx = rng.integers(0, len(sub), size=(trials, 3))
+        a, b, c = sub[idx[:, 0]], sub[idx[:, 1]], sub[idx[:, 2]]
+        # circumcircle of each triple
+        d = 2.0 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1]) + c[:, 0] * (a[:, 1] - b[:, 1]))
+        ok = np.abs(d) > 1e-6
+        if not ok.any():
+            break
+        a, b, c, d = a[ok], b[ok], c[ok], d[ok]
+        sa, sb, sc = (a**2).sum(1), (b**2).sum(1), (c**2).sum(1)
+        ux = (sa * (b[:, 1] - c[:, 1]) + sb * (c[:, 1] - a[:, 1]) + sc * (a[:, 1] - b[:, 1])) / d
+        uy = (sa * (c[:, 0] - b[:, 0]) + sb * (a[:, 0] - c[:, 0]) + sc * (b[:, 0] - a[:, 0])) / d
+        rr = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
+        good = (rr >= r_min) & (rr <= r_max)
+        if not good.any():
+            break
+        ux, uy, rr = ux[good], uy[good], rr[good]
+        res = np.abs(np.hypot(sub[None, :, 0] - ux[:, None], sub[None, :, 1] - uy[:, None]) - rr[:, None])
+        counts = (res <= tol).sum(1)
+        best = int(np.argmax(counts))
+        fit = (float(ux[best]), float(uy[best]), float(rr[best]))
+        inl = np.abs(np.hypot(pts[:, 0] - fit[0], pts[:, 1] - fit[1]) - fit[2]) <= tol
+        for _ in range(2):
+            refined = fit_circle(pts[inl])
+            if refined is None:
+                break
+            fit = refined
+            inl = np.abs(np.hypot(pts[:, 0] - fit[0], pts[:, 1] - fit[1]) - fit[2]) <= tol
+        # an arc must cover a fair part of its circle to count (35 % of the circumference)
+        if inl.sum() < max(12, 0.35 * 2 * math.pi * fit[2]):
+            break
+        out.append((fit[0], fit[1], fit[2], pts[inl]))
+        pts = pts[np.abs(np.hypot(pts[:, 0] - fit[0], pts[:, 1] - fit[1]) - fit[2]) > 1.5 * tol]
+    return out
+
+
+def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, max_count):
+    """Balls in one colour blob: one circle, or several when balls touch or hide each other.
+
+    Yields (u, v, radius, score, bbox, mask); score = the share of the circle that is blob.
+    Radii get +0.5 px: contour pixels are the outermost inside pixels, the silhouette lies half
+    a pixel further out.
+    """
+    pts = contour.reshape(-1, 2)
+    n_px = float(blob.sum())
+    u, v, r = _ball_geometry(contour, n_px, width, height)
+    fill, bbox, mask = _disk_support(blob, x, y, u, v, r, width, height)
+    coverage = float(mask.sum()) / n_px if n_px else 0.0
+    if fill >= max(min_fill, 0.85) and coverage >= 0.9:
+        return [(u, v, r, fill, bbox, mask)]
+    inner = pts[(pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < width - 1) & (pts[:, 1] < height - 1)]
+    r_min = max(2.0, math.sqrt(min_area / math.pi))
+    rng = np.random.default_rng(len(pts))  # deterministic per blob
+    found = []
+    for cu, cv_, cr, _ in _ransac_circles(inner, r_min=r_min, r_max=0.75 * max(blob.shape), max_count=max_count, rng=rng):
+        cr += 0.5
+        f, bb, m = _disk_support(blob, x, y, cu, cv_, cr, width, height)
+        if f >= max(min_fill, 0.8):
+            found.append((cu, cv_, cr, f, bb, m))
+    if found:
+        return found
+    # a single, less round blob (cut by the border, a shadow): the plain fit, if it fills enough
+    _, r_enc = cv2.minEnclosingCircle(contour)
+    r_enc += 0.5
+    if n_px / (math.pi * r_enc * r_enc) >= min_fill and 0.7 * r_enc <= r <= 1.3 * r_enc and fill >= min_fill:
+        return [(u, v, r, fill, bbox, mask)]
+    return []
+
+
 def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray | None = None, min_fill: float = 0.55) -> list[Detection]:
     """Colour blobs of the given classes in a BGR image.
 
@@ -248,16 +354,12 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
             filled = blob.astype(bool)
             n_px = float(filled.sum())
             if colour_class.kind == "ball":
-                u, v, r = _ball_geometry(contour, n_px, width, height)
-                # roundness: the blob must fill its enclosing circle (streaks and specks of a
-                # colour-cast floor do not) and agree with the fitted circle
-                _, r_enc = cv2.minEnclosingCircle(contour)
-                r_enc += 0.5
-                fill = min(1.0, n_px / (math.pi * r_enc * r_enc))
-                if fill < min_fill or not (0.7 * r_enc <= r <= 1.3 * r_enc):
-                    continue
-                contact_v = v + r
-                score = fill
+                for u, v, r, score, bbox, mask in _balls_in_blob(contour, filled, x, y, width, height,
+                                                                 min_area=colour_class.min_area_px, min_fill=min_fill,
+                                                                 max_count=colour_class.max_count):
+                    found.append((math.pi * r * r, Detection(label=colour_class.label, bbox=bbox, u=u, v=v,
+                                                             contact_v=v + r, mask=mask, score=score)))
+                continue
             else:
                 ys, xs = np.nonzero(filled)
                 u = float(xs.mean() + x)

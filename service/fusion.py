@@ -16,8 +16,8 @@ Distances of one object
 - **stereo**: a ball's disparity is measured on its rim, the only texture a uniformly coloured
   ball has: the ball's ROI is block-matched between the two rectified views on its colour
   membership image (soft 0..1: 1 inside the colour class, 0 outside, so the rim is the ROI's one
-  edge and the textured background cannot pull the match), SAD over the whole disparity range,
-  equiangular sub-pixel minimum. The disparity is that of the sphere's centre (both silhouettes are
+  edge and the textured background cannot pull the match), SSD over the disparity range,
+  parabolic sub-pixel minimum. The disparity is that of the sphere's centre (both silhouettes are
   centred on its projections), so z = f·B/d is the centre's depth. Other objects use the CBMA map's
   robust ROI disparity (`service.depth.measure_roi`). Expected error σ_z = z²·σ_d/(f·B).
 - **table**: the floor contact point's pixel looked up in the floor table. A ball's contact point
@@ -315,20 +315,16 @@ def rim_disparity(
         return float("nan"), 0.0
     left_m = colour_membership(left_hsv[y0:y1, x0:x1], colour_class)
     strip = colour_membership(right_hsv[y0:y1, x0 - d_hi + 1 : x1 - d_lo], colour_class)
-    w = x1 - x0
-    # sliding SAD: cost[k] = sum |L - R shifted by d_lo + k|
-    n = d_hi - d_lo
-    costs = np.empty(n, np.float64)
-    for k in range(n):
-        start = n - 1 - k
-        costs[k] = np.abs(left_m - strip[:, start : start + w]).sum()
+    # SSD of the template at every shift (OpenCV's matchTemplate); column j ↔ disparity d_hi - 1 - j
+    costs = cv2.matchTemplate(strip, left_m, cv2.TM_SQDIFF)[0, ::-1].astype(np.float64)
+    n = costs.size
     best = int(np.argmin(costs))
     if best == 0 or best == n - 1:
         return float("nan"), 0.0  # minimum at a range end: not found inside the range
     cm, c0, cp = costs[best - 1], costs[best], costs[best + 1]
-    # equiangular (V-shaped cost) sub-pixel fit
-    denom = max(cm, cp) - c0
-    offset = 0.0 if denom <= 0 else 0.5 * (cm - cp) / denom
+    # sub-pixel: the SSD of a soft edge is parabolic near its minimum
+    denom = cm - 2.0 * c0 + cp
+    offset = 0.0 if denom <= 0 else float(np.clip(0.5 * (cm - cp) / denom, -0.5, 0.5))
     median = float(np.median(costs))
     quality = 0.0 if median <= 0 else float(np.clip(1.0 - c0 / median, 0.0, 1.0))
     return d_lo + best + offset, quality
@@ -336,6 +332,33 @@ def rim_disparity(
 
 # --------------------------------------------------------------------------------------------
 # One object
+
+
+def table_distance(table, u: float, v: float) -> float:
+    """Ground distance (cm) a floor table gives for pixel (u, v); NaN outside its field.
+
+    Accepts `calibration_tables.table.FloorTable` (``lookup`` → (forward, lateral, distance) or
+    None) and anything whose ``lookup`` returns a distance in cm.
+    """
+    value = table.lookup(float(u), float(v))
+    if value is None:
+        return math.nan
+    if isinstance(value, tuple):
+        value = value[-1]
+    value = float(value)
+    return value if math.isfinite(value) and value > 0 else math.nan
+
+
+def geometry_from_table(table, *, focal_px: float, cx: float, cy: float, baseline_cm: float,
+                        rect_rotation: np.ndarray | None = None, step_px: int = 8) -> tuple[RigGeometry, float]:
+    """Fit the rig's height, pitch and roll to a floor table's valid pixels (see `fit_floor_geometry`)."""
+    width, height = (int(x) for x in table.image_size)
+    vv, uu = np.mgrid[step_px // 2 : height : step_px, step_px // 2 : width : step_px]
+    u = uu.ravel().astype(np.float64)
+    v = vv.ravel().astype(np.float64)
+    _, _, dist = table.lookup_many(u, v)
+    return fit_floor_geometry(np.column_stack([u, v, dist]), focal_px=focal_px, cx=cx, cy=cy,
+                              baseline_cm=baseline_cm, rect_rotation=rect_rotation)
 
 
 def _confidence(sigma_cm: float, distance_cm: float) -> float:
@@ -371,8 +394,7 @@ def estimate_object(
 ) -> ObjectEstimate | None:
     """Stereo, table and fused distance of one detection (None when neither can be measured).
 
-    ``table``: an object with ``lookup(u, v) -> ground distance cm`` (NaN outside its field), or
-    None. Without a geometry, floor coordinates fall back to the camera frame (forward = z,
+    ``table``: a floor table (see `table_distance`), or None. Without a geometry, floor coordinates fall back to the camera frame (forward = z,
     lateral = x, distance = hypot of both) with a lowered confidence.
     """
     det = inputs.detection
@@ -423,10 +445,10 @@ def estimate_object(
             cu, cv, cz = geometry.world_to_pixel(contact)
             cu, cv = float(cu), float(cv)
             if cz > 0:
-                table_cm = float(table.lookup(cu, cv))
+                table_cm = table_distance(table, cu, cv)
                 if math.isfinite(table_cm) and table_cm > 0:
-                    above = float(table.lookup(cu, cv - 1.0))
-                    below = float(table.lookup(cu, cv + 1.0))
+                    above = table_distance(table, cu, cv - 1.0)
+                    below = table_distance(table, cu, cv + 1.0)
                     if math.isfinite(above) and math.isfinite(below):
                         slope = 0.5 * abs(above - below)
                     else:

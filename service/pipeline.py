@@ -222,25 +222,20 @@ class FrameProcessor:
 
     # -- per pair ---------------------------------------------------------------------------
 
-    def _disparity(self, left_grey: np.ndarray, right_grey: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Dense map plus the sparse measured points (u, v, d) of the matcher's block grid."""
+    def _disparity(self, left_grey: np.ndarray, right_grey: np.ndarray):
+        """Dense map, the matcher's block grid (measured values, NaN invalid) and its pixel layout (step, half)."""
         if self.method in ("cbma", "cbma-adaptive"):
             left_grey, right_grey = stereo.validate_pair(left_grey, right_grey, max_disparity=self.max_disparity, window=self.window)
             st = stereo.cbma_stages(
                 left_grey, right_grey, max_disparity=self.max_disparity, window=self.window,
                 adaptive=self.method == "cbma-adaptive", **self.stereo_options,
             )
-            grid = st["filtered"]
-            step, half = int(st["step"]), int(st["half"])
-            dense = st["disparity"]
-        else:
-            dense = stereo.disparity(left_grey, right_grey, method=self.method, max_disparity=self.max_disparity,
-                                     window=self.window, **self.stereo_options)
-            step = max(4, self.window // 2)
-            half = step // 2
-            grid = dense[half::step, half::step]
-        gy, gx = np.nonzero(np.isfinite(grid) & (grid > 0))
-        return dense, (half + gx * step).astype(np.float32), (half + gy * step).astype(np.float32), grid[gy, gx].astype(np.float32)
+            return st["disparity"], st["filtered"], int(st["step"]), int(st["half"])
+        dense = stereo.disparity(left_grey, right_grey, method=self.method, max_disparity=self.max_disparity,
+                                 window=self.window, **self.stereo_options)
+        step = max(4, self.window // 2)
+        half = step // 2
+        return dense, dense[half::step, half::step], step, half
 
     def _search_range(self, det: Detection, colour_class: ColourClass) -> tuple[int, int]:
         """Disparities where the object can be: around the floor model's prediction, else everything."""
@@ -253,7 +248,7 @@ class FrameProcessor:
                 z = float(z)
                 if z > 0:
                     d = g.focal_px * g.baseline_cm / z
-                    return max(0, int(d / 1.6)), min(top, int(math.ceil(d * 1.6)) + 2)
+                    return max(0, int(d / 1.35) - 1), min(top, int(math.ceil(d * 1.35)) + 2)
         return 0, top
 
     def _plausible(self, det: Detection) -> bool:
@@ -285,7 +280,11 @@ class FrameProcessor:
         else:
             left_grey, right_grey = left, right
         t1 = time.perf_counter()
-        dense, pu, pv, pd = self._disparity(left_grey, right_grey)
+        dense, grid, step, half = self._disparity(left_grey, right_grey)
+        gy, gx = np.nonzero(np.isfinite(grid) & (grid > 0))
+        pu = (half + gx * step).astype(np.float32)
+        pv = (half + gy * step).astype(np.float32)
+        pd = grid[gy, gx].astype(np.float32)
         t2 = time.perf_counter()
 
         inputs: list[fusion.ObjectInputs] = []
@@ -314,7 +313,7 @@ class FrameProcessor:
                 inputs.append(fusion.ObjectInputs(det, kind=klass.kind, radius_cm=klass.radius_cm, on_floor=klass.on_floor,
                                                   disparity_px=d, sigma_d_px=sigma_d, detection_quality=det.score))
         if self.obstacles and pd.size:
-            inputs.extend(self._obstacles(pu, pv, pd, dets))
+            inputs.extend(self._obstacles(grid, step, half, dets))
         t3 = time.perf_counter()
 
         items = [(i.detection.label, i.detection.u, i.detection.v, 0.5 * max(8, i.detection.bbox[2] - i.detection.bbox[0])) for i in inputs]
@@ -345,30 +344,38 @@ class FrameProcessor:
         self.latest = result
         return result
 
-    def _obstacles(self, pu: np.ndarray, pv: np.ndarray, pd: np.ndarray, dets: list[Detection]) -> list[fusion.ObjectInputs]:
-        """Obstacles from the matcher's measured points: above the floor, close, connected."""
+    def _obstacles(self, grid: np.ndarray, step: int, half: int, dets: list[Detection]) -> list[fusion.ObjectInputs]:
+        """Obstacles from the matcher's block grid: cells above the floor, close, connected."""
         g = self.geometry
-        shape = (self.height, self.width)
-        ui = np.clip(np.rint(pu).astype(np.intp), 0, self.width - 1)
-        vi = np.clip(np.rint(pv).astype(np.intp), 0, self.height - 1)
-        floor_d = g.floor_disparity(shape)[vi, ui]
-        above = pd > floor_d + np.maximum(0.75, 0.06 * pd)
+        nby, nbx = grid.shape
+        key = (nby, nbx, step, half)
+        if getattr(self, "_grid_floor_key", None) != key:  # floor disparity at the cell centres (cached)
+            floor = g.floor_disparity((self.height, self.width))
+            rows = np.clip(half + np.arange(nby) * step, 0, self.height - 1)
+            cols = np.clip(half + np.arange(nbx) * step, 0, self.width - 1)
+            self._grid_floor = floor[np.ix_(rows, cols)]
+            self._grid_floor_key = key
+        with np.errstate(invalid="ignore"):
+            above = grid > self._grid_floor + np.maximum(1.0, 0.08 * grid)
+        cand = np.where(above, grid, np.nan).astype(np.float32)
         for det in dets:  # colour objects are measured on their own
             x0, y0, x1, y1 = det.bbox
-            above &= ~((pu >= x0 - 2) & (pu < x1 + 2) & (pv >= y0 - 2) & (pv < y1 + 2))
-        if not above.any():
-            return []
-        # a sparse image of the candidate points at their pixels; regions connect over a block's width
-        img = np.full(shape, np.nan, np.float32)
-        img[vi[above], ui[above]] = pd[above]
-        spacing = int(np.min(np.diff(np.unique(ui)))) if np.unique(ui).size > 1 else 8
-        min_points = max(2, int(math.ceil(self.obstacle_min_area_px / float(spacing * spacing))))
-        regions = detect_mod.detect_obstacles(img, min_disparity=self.obstacle_min_disparity, tolerance_px=max(1.0, 0.1 * self.obstacle_min_disparity),
-                                              min_points=min_points, join_px=spacing + 1)
+            c0, c1 = max(0, (x0 - half) // step), min(nbx, (x1 - half) // step + 2)
+            r0, r1 = max(0, (y0 - half) // step), min(nby, (y1 - half) // step + 2)
+            cand[r0:r1, c0:c1] = np.nan
+        min_cells = max(2, int(math.ceil(self.obstacle_min_area_px / float(step * step))))
+        regions = detect_mod.detect_obstacles(cand, min_disparity=self.obstacle_min_disparity,
+                                              tolerance_px=max(1.0, 0.1 * self.obstacle_min_disparity),
+                                              min_points=min_cells, join_px=3)
         out = []
         for det in regions:
-            pts = img[det.bbox[1] : det.bbox[3], det.bbox[0] : det.bbox[2]][det.mask]
-            out.append(fusion.ObjectInputs(det, kind="obstacle", on_floor=False, disparity_px=float(np.median(pts)),
+            values = cand[det.bbox[1] : det.bbox[3], det.bbox[0] : det.bbox[2]][det.mask]
+            gx0, gy0, gx1, gy1 = det.bbox  # grid cells → pixels (cell k covers half + k·step ± step/2)
+            bbox = (max(0, half + gx0 * step - step // 2), max(0, half + gy0 * step - step // 2),
+                    min(self.width, half + (gx1 - 1) * step + step // 2 + 1), min(self.height, half + (gy1 - 1) * step + step // 2 + 1))
+            pix = Detection(label="obstacle", bbox=bbox, u=half + det.u * step, v=half + det.v * step,
+                            contact_v=float(bbox[3] - 1), mask=None, score=det.score)
+            out.append(fusion.ObjectInputs(pix, kind="obstacle", on_floor=False, disparity_px=float(np.median(values)),
                                            sigma_d_px=fusion.SIGMA_D_MAP_PX, detection_quality=det.score))
         return out
 
@@ -394,3 +401,377 @@ class FrameProcessor:
             distance={"depth_cm": m.depth_cm, "range_cm": m.range_cm, "ground_cm": ground,
                       "disparity_px": m.disparity_px, "confidence": m.confidence},
         )
+
+
+# ============================================================================================
+# The daemon
+
+
+def _cache_dir() -> "os.PathLike":
+    from pathlib import Path
+
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "ranging"
+
+
+def make_sim(config):
+    """The demo's simulated rig from ``config.sim`` and ``config.cameras`` (`service.sim.SimRig`)."""
+    from service.sim import SimRig
+
+    fps = config.cameras.fps if config.cameras.fps else 30.0
+    return SimRig(seed=config.sim.seed, balls=config.sim.objects, degrade=config.sim.noise,
+                  width=config.cameras.width, height=config.cameras.height, fps=fps)
+
+
+def sim_table(sim, *, cache: bool = True):
+    """The sim's floor table, built with the table builder from ``sim.ribbon_image()`` (cached on disk)."""
+    import hashlib
+    import json
+
+    from calibration_tables.ribbon import ribbon_from_dict
+    from calibration_tables.table import build_table, load_table, save_table
+    from service.errors import CalibrationError
+
+    spec = sim.ribbon_spec()
+    key = json.dumps({"spec": spec, "intrinsics": sim.intrinsics(), "pose": getattr(sim, "pose", None),
+                      "seed": getattr(sim, "seed", None), "degrade": getattr(sim, "degrade", None)}, sort_keys=True, default=str)
+    path = _cache_dir() / f"sim_table_{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
+    size = (sim.intrinsics()["width"], sim.intrinsics()["height"])
+    if cache and path.exists():
+        try:
+            return load_table(path, image_size=size)
+        except (CalibrationError, OSError, ValueError) as exc:
+            log.warning("cached sim table %s unusable (%s): rebuilding", path, exc)
+    table = build_table([sim.ribbon_image()], ribbon_from_dict(spec, source="sim ribbon"), camera_id="sim")
+    if cache:
+        try:
+            save_table(table, path)
+        except OSError as exc:
+            log.warning("cannot cache the sim table at %s: %s", path, exc)
+    return table
+
+
+def _percentile(values, q: float) -> float | None:
+    if not values:
+        return None
+    return float(np.percentile(np.asarray(values, np.float64), q))
+
+
+class Daemon:
+    """``ranging serve``: source → processor → Zenoh + serial, status at 1 Hz, systemd, signals.
+
+    Parameters
+    ----------
+    config : service.config.Config
+    announce : callable, optional
+        Called with lines for the user (the CLI prints them): endpoints, the demo's serial pty.
+    env : mapping, optional
+        Environment for sd_notify (default os.environ).
+    """
+
+    def __init__(self, config, *, announce=None, env=None) -> None:
+        self.config = config
+        self.announce = announce or (lambda line: log.info("%s", line))
+        self.env = env
+        self._stop = threading.Event()
+        self.source = self.zenoh = self.link = self.relay = None
+        self.sim = None
+        self.processor: FrameProcessor | None = None
+        self.counts = {"frames": 0, "dropped": 0, "bad_frames": 0, "skew_dropped": 0, "published": 0, "errors": 0}
+        self._window: list[tuple[float, float, float]] = []  # (mono_s, latency_ms, skew_ms) of the last second
+        self._window_drops = {"skew": 0, "overload": 0}
+        self._last_source_skipped = 0
+        self._last_link_dropped = 0
+        self._last_pair_s = None
+        self._started_s = time.monotonic()
+        self.seq = 0
+        self.state = "ok"
+        self.detail = "starting"
+        self._last_error = ""
+        self._last_warn_s = 0.0
+        self.status_sent = 0
+
+    # -- set-up -----------------------------------------------------------------------------
+
+    def setup(self) -> None:
+        """Load calibration and table, open the source, Zenoh and the serial link (RangingError on failure)."""
+        from calibration_tables.table import load_table
+        from firmware_link.link import SerialLink
+        from service import camera
+        from service.calibration import load_calibration
+        from service.zenoh_io import ZenohOutput
+
+        cfg = self.config
+        size = (cfg.cameras.width, cfg.cameras.height)
+        is_sim = cfg.cameras.left.startswith("sim:")
+        if is_sim:
+            self.sim = make_sim(cfg)
+        if cfg.calibration:
+            calibration = load_calibration(cfg.calibration)
+        elif self.sim is not None:
+            calibration = self.sim.calibration()
+        else:
+            from service.errors import ConfigError
+
+            raise ConfigError("calibration: a calibration file is needed for camera and file: sources "
+                              "(`ranging calibrate stereo`), e.g. --set calibration=/etc/ranging/calibration.yaml")
+        if tuple(calibration.image_size) != size:
+            from service.errors import CalibrationError
+
+            raise CalibrationError(f"{cfg.calibration or 'the sim calibration'} is for "
+                                   f"{calibration.image_size[0]}x{calibration.image_size[1]} images, "
+                                   f"cameras are {size[0]}x{size[1]}")
+        rect = calibration.rectification()
+        table = None
+        if cfg.table:
+            table = load_table(cfg.table, image_size=size)
+        elif self.sim is not None:
+            from service.errors import CalibrationError
+
+            try:
+                table = sim_table(self.sim)
+            except CalibrationError as exc:  # the demo runs on, stereo only
+                log.warning("no floor table for the sim (%s): stereo distances only", exc)
+        geometry = None
+        if table is not None:
+            geometry, rms = fusion.geometry_from_table(
+                table, focal_px=rect.focal_px, cx=rect.cx, cy=rect.cy, baseline_cm=rect.baseline_cm,
+                rect_rotation=None if rect.identity else rect.R1)
+            log.info("floor from the table: camera %.1f cm high, pitch %.2f°, roll %.2f° (rms %.2f %%)",
+                     geometry.height_cm, geometry.pitch_deg, geometry.roll_deg, 100 * rms)
+            if rms > 0.05:
+                log.warning("the table does not fit a flat floor seen by this calibration (rms %.1f %%): "
+                            "floor coordinates are approximate", 100 * rms)
+        pose = getattr(self.sim, "pose", None) if self.sim is not None else None
+        if geometry is None and pose:  # the sim knows its own pose
+            geometry = fusion.RigGeometry.from_rectification(
+                rect, height_cm=pose["camera_height_cm"], pitch_deg=pose["pitch_deg"], roll_deg=pose.get("roll_deg", 0.0))
+        classes = colour_classes_from_config(cfg.detect.colours)
+        if self.sim is not None:  # the sim knows its balls' size
+            import dataclasses
+
+            classes = tuple(dataclasses.replace(c, radius_cm=float(self.sim.radius_cm)) if c.kind == "ball" else c
+                            for c in classes)
+        self.processor = FrameProcessor(
+            calibration, classes=classes, geometry=geometry, table=table, method=cfg.stereo.method,
+            max_disparity=cfg.stereo.max_disparity, window=cfg.stereo.window,
+            obstacles=cfg.detect.obstacles.enabled, obstacle_max_distance_cm=100.0 * cfg.detect.obstacles.max_distance_m,
+            obstacle_min_area_px=cfg.detect.obstacles.min_area_px, sector_count=cfg.sectors.count,
+            sector_max_distance_cm=100.0 * cfg.sectors.max_distance_m,
+        )
+        self.has_table = table is not None
+        self.source = camera.open_pair_source(cfg.cameras, sim=self.sim, sim_config=cfg.sim)
+        self.zenoh = ZenohOutput(cfg.zenoh, cfg.robot_id, self._range_handler)
+        url = cfg.serial.url
+        if not url and cfg.demo:
+            from service.pty_relay import PtyRelay
+
+            self.relay = PtyRelay()
+            url = self.relay.service_path
+            self.announce(f"serial: {self.relay.user_path} (pseudo-terminal; frames per firmware_link/PROTOCOL.md)")
+        if url:
+            self.link = SerialLink(url, cfg.serial.baud, queue_frames=cfg.serial.queue_frames)
+            self.link.start()
+        endpoints = ", ".join(cfg.zenoh.listen) or "zenoh defaults"
+        self.announce(f"zenoh: {cfg.zenoh.mode} on {endpoints}; keys ranging/{cfg.robot_id}/objects|sectors|status"
+                      + ("|sim/truth" if self.sim is not None else ""))
+
+    def _range_handler(self, parameters: str) -> dict:
+        if self.processor is None:
+            raise ValueError("not ready")
+        return self.processor.range_query(parameters)
+
+    # -- the loop ---------------------------------------------------------------------------
+
+    def request_stop(self, *_args) -> None:
+        """Ask the loop to stop (signal handlers call this)."""
+        self._stop.set()
+
+    def run(self, *, duration_s: float | None = None, install_signals: bool = True) -> int:
+        """Run until SIGTERM/SIGINT (or ``duration_s``); returns the exit code (0)."""
+        from service import systemd
+
+        if install_signals:
+            signal.signal(signal.SIGTERM, self.request_stop)
+            signal.signal(signal.SIGINT, self.request_stop)
+        if self.processor is None:
+            self.setup()
+        notifier = systemd.Notifier(env=self.env)
+        systemd.ready(env=self.env)
+        systemd.status("running: waiting for the first pair", env=self.env)
+        end_s = None if duration_s is None else time.monotonic() + float(duration_s)
+        next_status_s = time.monotonic()
+        period_s = 1.0 / float(self.config.status_hz)
+        max_skew_ns = int(self.config.cameras.max_skew_ms * 1e6)
+        try:
+            while not self._stop.is_set():
+                now_s = time.monotonic()
+                if end_s is not None and now_s >= end_s:
+                    break
+                if now_s >= next_status_s:
+                    self._status(now_s, notify=True)
+                    next_status_s = max(next_status_s + period_s, now_s + 0.5 * period_s)
+                pair = self.source.read(timeout_s=min(0.1, max(0.0, next_status_s - now_s)))
+                if pair is None:
+                    continue
+                if max_skew_ns and pair.skew_ns > max_skew_ns:
+                    self.counts["dropped"] += 1
+                    self.counts["skew_dropped"] += 1
+                    self._window_drops["skew"] += 1
+                    continue
+                self._handle(pair)
+                if notifier.period_s is not None:
+                    notifier.ping()
+                else:
+                    systemd.watchdog(env=self.env)
+        finally:
+            self._shutdown()
+        return 0
+
+    def _handle(self, pair: StereoPair) -> None:
+        from firmware_link.link import monotonic_ms
+        from service import messages
+
+        try:
+            result = self.processor.process(pair)
+        except Exception as exc:  # one bad frame never stops the service: count, log (rate-limited), go on
+            self.counts["bad_frames"] += 1
+            self.counts["dropped"] += 1
+            self._last_error = f"frame {pair.frame}: {exc}"
+            now = time.monotonic()
+            if now - self._last_warn_s > 5.0:
+                self._last_warn_s = now
+                log.warning("dropped a bad pair: %s", self._last_error, exc_info=log.isEnabledFor(logging.DEBUG))
+            return
+        seq = self.seq
+        self.seq += 1
+        objects = messages.objects_message(seq=seq, frame=pair.frame, stamp_ns=pair.stamp_ns, objects=result.estimates)
+        self.zenoh.publish_objects(objects)
+        if result.scan is not None:
+            self.zenoh.publish_sectors(messages.sectors_message(
+                seq=seq, frame=pair.frame, stamp_ns=pair.stamp_ns, first_bearing_rad=result.scan.first_bearing_rad,
+                step_rad=result.scan.step_rad, distances_cm=result.scan.distances_cm.tolist()))
+        if pair.truth is not None:
+            self.zenoh.publish_truth(messages.truth_message(seq=seq, truth=pair.truth))
+        if self.link is not None:
+            t_ms = (pair.mono_ns // 1_000_000) & 0xFFFFFFFF
+            self.link.send_objects(messages.serial_objects(result.estimates, self.processor.class_ids), t_ms)
+            if result.scan is not None:
+                self.link.send_sectors(*messages.serial_sectors(result.scan.first_bearing_rad, result.scan.step_rad,
+                                                                result.scan.distances_cm.tolist()), t_ms)
+        done_ns = time.monotonic_ns()
+        self.counts["frames"] += 1
+        self.counts["published"] += 1
+        self._last_pair_s = done_ns / 1e9
+        self._window.append((done_ns / 1e9, (done_ns - pair.mono_ns) / 1e6, pair.skew_ns / 1e6))
+
+    # -- status -----------------------------------------------------------------------------
+
+    def _health(self, source_status: dict, zenoh_stats: dict, link_stats: dict | None) -> tuple[str, str, int]:
+        from firmware_link import framing as fr
+
+        bits = 0
+        problems = []
+        src_state = source_status.get("state", "ok")
+        if src_state not in ("ok",):
+            problems.append(f"cameras {src_state}: {source_status.get('detail', '')}".strip())
+            if src_state in ("degraded", "failed", "closed"):
+                left_bad = source_status.get("left", "missing") != "ok"
+                right_bad = source_status.get("right", "missing") != "ok"
+                bits |= (fr.HEALTH_LEFT_CAMERA if left_bad else 0) | (fr.HEALTH_RIGHT_CAMERA if right_bad else 0)
+        now = time.monotonic()
+        if src_state == "ok" and (self._last_pair_s is None or now - self._last_pair_s > 1.0):
+            if now - self._started_s > 1.0:
+                problems.append("no pair processed in the last second")
+                bits |= fr.HEALTH_LEFT_CAMERA | fr.HEALTH_RIGHT_CAMERA
+        if self._window_drops["skew"]:
+            bits |= fr.HEALTH_SKEW
+            problems.append(f"{self._window_drops['skew']} pairs dropped for skew")
+        if self._window_drops["overload"]:
+            bits |= fr.HEALTH_OVERLOAD
+        if not self.has_table:
+            bits |= fr.HEALTH_NO_TABLE
+        if zenoh_stats.get("state") not in ("connected", "alone"):
+            bits |= fr.HEALTH_ZENOH
+            problems.append(f"zenoh {zenoh_stats.get('state')}")
+        if link_stats is not None:
+            if link_stats.get("frames_dropped", 0) > self._last_link_dropped:
+                bits |= fr.HEALTH_SERIAL_DROPS
+            self._last_link_dropped = link_stats.get("frames_dropped", 0)
+            if link_stats.get("state") != "connected":
+                problems.append(f"serial {link_stats.get('state')}")
+        if not self.config.cameras.left.startswith("v4l2:"):
+            bits |= fr.HEALTH_SIMULATED
+        recent_bad = self._last_error and self.counts["frames"] == 0 and self.counts["bad_frames"] > 0
+        if recent_bad and now - self._started_s > 2.0:
+            return "failed", f"every pair fails: {self._last_error}", bits
+        if problems:
+            return "degraded", "; ".join(problems), bits
+        return "ok", "running", bits
+
+    def _status(self, now_s: float, *, notify: bool, final: bool = False) -> dict:
+        from firmware_link import framing as fr
+        from firmware_link.link import monotonic_ms
+        from service import messages, systemd
+
+        cutoff = now_s - 1.0
+        self._window = [w for w in self._window if w[0] >= cutoff]
+        source_status = self.source.status() if self.source is not None else {"state": "closed"}
+        skipped = int(source_status.get("skipped", 0)) + int(source_status.get("late", 0))
+        if skipped > self._last_source_skipped:
+            self.counts["dropped"] += skipped - self._last_source_skipped
+            self._window_drops["overload"] += skipped - self._last_source_skipped
+        self._last_source_skipped = skipped
+        zenoh_stats = self.zenoh.stats() if self.zenoh is not None else {"state": "closed"}
+        link_stats = self.link.stats() if self.link is not None else None
+        state, detail, bits = self._health(source_status, zenoh_stats, link_stats)
+        if final:
+            detail = f"stopping ({detail})"
+        self.state, self.detail = state, detail
+        fps = float(len(self._window))  # pairs published in the last second
+        lat = [w[1] for w in self._window]
+        skew = [w[2] for w in self._window]
+        serial_info = {"state": "none"} if link_stats is None else {
+            k: link_stats.get(k) for k in ("state", "url", "frames_sent", "frames_dropped", "bad_frames", "pings", "selection")}
+        counters = dict(self.counts, bad_serial_frames=int(link_stats.get("bad_frames", 0)) if link_stats else 0)
+        message = messages.status_message(
+            stamp_ns=time.time_ns(), state=state, detail=detail, fps=fps,
+            latency_ms=_percentile(lat, 50), latency_p95_ms=_percentile(lat, 95), skew_ms=_percentile(skew, 50),
+            serial=serial_info, cameras={k: v for k, v in source_status.items() if isinstance(v, (int, float, str, bool))},
+            counters=counters, zenoh={k: v for k, v in zenoh_stats.items() if isinstance(v, (int, float, str, bool))},
+        )
+        if self.zenoh is not None:
+            self.zenoh.publish_status(message)
+        if self.link is not None:
+            code = {"ok": fr.STATE_OK, "degraded": fr.STATE_DEGRADED, "failed": fr.STATE_FAILED}[state]
+            if final:
+                code = fr.STATE_STOPPING
+            elif self.counts["frames"] == 0:
+                code = fr.STATE_STARTING if state != "failed" else code
+            self.link.send_heartbeat(*messages.serial_heartbeat(code, fps, bits), monotonic_ms() & 0xFFFFFFFF)
+        if notify:
+            lat_text = f"{message['latency_ms']:.1f} ms" if message["latency_ms"] is not None else "-"
+            systemd.status(f"{state}: {fps:.0f} fps, latency {lat_text}, {self.counts['frames']} pairs, "
+                           f"{self.counts['dropped']} dropped; {detail}", env=self.env)
+        self._window_drops = {"skew": 0, "overload": 0}
+        self.status_sent += 1
+        return message
+
+    def _shutdown(self) -> None:
+        from service import systemd
+
+        systemd.stopping(env=self.env)
+        try:
+            if self.zenoh is not None or self.link is not None:
+                self._status(time.monotonic(), notify=True, final=True)
+        except Exception as exc:  # the final status is best effort; closing must still happen
+            log.warning("final status not sent: %s", exc)
+        for name in ("link", "zenoh", "source", "relay"):
+            part = getattr(self, name)
+            if part is None:
+                continue
+            try:
+                part.close()
+            except Exception as exc:
+                log.warning("closing %s: %s", name, exc)
+            setattr(self, name, None)
