@@ -468,6 +468,18 @@ def _check_roi(roi: Sequence, shape: tuple[int, int]) -> tuple[int, int, int, in
     return x0, y0, x1, y1
 
 
+def _clip_roi(roi: Sequence, shape: tuple[int, int]) -> tuple:
+    try:
+        x0, y0, x1, y1 = (float(v) for v in roi)
+    except (TypeError, ValueError):
+        raise ValueError(f"roi must be four numbers (x0, y0, x1, y1), got {roi!r}") from None
+    height, width = shape
+    return (min(max(x0, 0), width), min(max(y0, 0), height), min(max(x1, 0), width), min(max(y1, 0), height))
+
+
+_MODE_CANDIDATES = 2048
+
+
 def _band(d: float | np.ndarray, abs_tol_px: float, rel_tol: float):
     return np.maximum(abs_tol_px, rel_tol * d)
 
@@ -483,6 +495,7 @@ def measure_roi(
     regression: DistanceRegression | dict | None = None,
     abs_tol_px: float = 1.0,
     rel_tol: float = 0.03,
+    clip: bool = False,
 ) -> RoiMeasurement:
     """Measure the distance of what a ROI of the left rectified view shows.
 
@@ -508,6 +521,9 @@ def measure_roi(
         instead of z = f·B/d.
     abs_tol_px, rel_tol : float
         Half-width of the agreement band: max(abs_tol_px, rel_tol·d) px.
+    clip : bool
+        Clip a ROI that reaches outside the image to the image (a detection box at the border)
+        instead of raising; a ROI with nothing left inside still raises.
 
     Returns
     -------
@@ -530,11 +546,13 @@ def measure_roi(
     rel_tol = _positive_finite(rel_tol, "rel_tol")
     if isinstance(regression, dict):
         regression = DistanceRegression.from_dict(regression)
+    if clip:
+        roi = _clip_roi(roi, disparity.shape)
     x0, y0, x1, y1 = _check_roi(roi, disparity.shape)
 
     patch = disparity[y0:y1, x0:x1]
     n_roi = patch.size
-    values = patch[np.isfinite(patch) & (patch > 0)].astype(np.float64)
+    values = patch[np.isfinite(patch) & (patch > 0)].astype(np.float32)
     valid_fraction = values.size / n_roi
     # ray through the ROI centre (pixel centres at integers)
     uc, vc = 0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1)
@@ -544,11 +562,13 @@ def measure_roi(
         return RoiMeasurement(nan, nan, nan, 0.0, valid_fraction, nan, 0.0)
 
     values.sort()
-    # mode: the sample with the most neighbours inside its band
-    half = _band(values, abs_tol_px, rel_tol)
-    counts = np.searchsorted(values, values + half, side="right") - np.searchsorted(values, values - half, side="left")
+    # mode: the sample with the most neighbours inside its band (candidates: every sample, or
+    # evenly spaced order statistics of a large ROI — the band is far wider than their spacing)
+    candidates = values[:: max(1, values.size // _MODE_CANDIDATES)]
+    half = _band(candidates, abs_tol_px, rel_tol)
+    counts = np.searchsorted(values, candidates + half, side="right") - np.searchsorted(values, candidates - half, side="left")
     best = np.flatnonzero(counts == counts.max())
-    centre = float(np.median(values[best]))  # several equal modes: their middle (plateau centre)
+    centre = float(np.median(candidates[best]))  # several equal modes: their middle (plateau centre)
     for _ in range(3):
         h = float(_band(centre, abs_tol_px, rel_tol))
         lo, hi = np.searchsorted(values, centre - h, side="left"), np.searchsorted(values, centre + h, side="right")

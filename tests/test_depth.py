@@ -293,6 +293,14 @@ def test_measure_roi_bad_roi(roi):
         _measure(np.zeros((H, W), np.float32), roi)
 
 
+def test_measure_roi_clip_at_the_border():
+    disp = np.full((H, W), 30.0, np.float32)
+    m = _measure(disp, (W - 20, -10, W + 15, 30), clip=True)
+    assert m.disparity_px == 30.0 and m.valid_fraction == 1.0
+    with pytest.raises(ValueError, match="roi"):
+        _measure(disp, (W + 5, 0, W + 15, 30), clip=True)  # nothing left inside
+
+
 def test_measure_roi_bad_disparity():
     with pytest.raises(ValueError, match="2-D"):
         _measure(np.zeros((H, W, 3), np.float32), (0, 0, 10, 10))
