@@ -57,7 +57,7 @@ RECTIFY_ALPHA = 0.0
 _rect_lock = threading.Lock()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Rectification:
     """Rectification of one calibration (left/right maps for ``cv2.remap`` and the rectified rig).
 
@@ -438,11 +438,14 @@ def parse_calibration(text: str, *, source: str = "calibration") -> StereoCalibr
         for name in (*REQUIRED_NODES, *RECTIFY_NODES):
             if name in keys:
                 value = _read_node(fs.getNode(name), name, source)
+                if name == "image_size" and isinstance(value, list):
+                    value = np.array(value) if all(isinstance(v, (int, float)) for v in value) else None
                 if not isinstance(value, np.ndarray):
                     raise CalibrationError(f"{source}: node {name} must be a matrix, got {value!r}")
                 values[name] = value
         size = values.pop("image_size")
-        if size.size != 2 or size.dtype.kind not in "iu":
+        # written as a 1x2 integer matrix; a [w, h] sequence or integral reals are accepted too
+        if size.size != 2 or size.dtype.kind not in "iuf" or not np.all(np.isfinite(size)) or np.any(size != np.round(size)):
             raise CalibrationError(f"{source}: image_size must be a 1x2 integer matrix [width, height], got {size.tolist()}")
         units = "cm"
         if "units" in keys:

@@ -223,6 +223,14 @@ def test_column_distortion_vector_accepted(tmp_path):
     assert load_calibration(tmp_path / "c.yaml").D1.shape == (1, 5)
 
 
+@pytest.mark.parametrize("size_text", ["image_size: [ 320, 240 ]", "image_size: !!opencv-matrix\n   rows: 1\n   cols: 2\n   dt: d\n   data: [ 320., 240. ]"])
+def test_image_size_as_sequence_or_integral_reals(tmp_path, size_text):
+    text = _good_text().replace("image_size: !!opencv-matrix\n   rows: 1\n   cols: 2\n   dt: i\n   data: [ 320, 240 ]", size_text)
+    assert size_text in text
+    (tmp_path / "c.yaml").write_text(text)
+    assert load_calibration(tmp_path / "c.yaml").image_size == (320, 240)
+
+
 def test_swapped_cameras_refused():
     cal = ideal_calibration(f_px=300, baseline_cm=16, width=320, height=240)
     swapped = cal.replace(T=np.array([16.0, 0, 0]))
