@@ -15,6 +15,7 @@ Line noise never raises: :class:`FrameDecoder` counts what it drops.
 
 from __future__ import annotations
 
+import binascii
 import numbers
 import struct
 from dataclasses import dataclass
@@ -149,29 +150,13 @@ class PacketError(ValueError):
 # --------------------------------------------------------------------------- CRC and COBS
 
 
-def _crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
-
-
 def crc16_ccitt_false(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
     """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, MSB first, no final XOR.
 
     The check value of ``b"123456789"`` is 0x29B1.  Pass a previous result as ``crc`` to
-    continue over more data.
+    continue over more data.  (``binascii.crc_hqx`` is this CRC with a caller-given init.)
     """
-    table = _CRC_TABLE
-    for byte in bytes(data):
-        crc = ((crc << 8) & 0xFFFF) ^ table[((crc >> 8) ^ byte) & 0xFF]
-    return crc
+    return binascii.crc_hqx(bytes(data), crc)
 
 
 def cobs_encode(data: bytes | bytearray | memoryview) -> bytes:
@@ -180,26 +165,18 @@ def cobs_encode(data: bytes | bytearray | memoryview) -> bytes:
     Canonical form: a block of 254 non-zero bytes at the very end of the input is not
     followed by an empty block (so ``n`` <= 254 input bytes always become ``n + 1``).
     """
-    data = bytes(data)
+    parts = bytes(data).split(b"\x00")
     out = bytearray()
-    block = bytearray()
-    ended_on_full_block = False
-    for byte in data:
-        ended_on_full_block = False
-        if byte == 0:
-            out.append(len(block) + 1)
-            out += block
-            block.clear()
-        else:
-            block.append(byte)
-            if len(block) == 254:  # code 0xFF: 254 data bytes, no implied zero
-                out.append(0xFF)
-                out += block
-                block.clear()
-                ended_on_full_block = True
-    if not ended_on_full_block:
-        out.append(len(block) + 1)
-        out += block
+    for index, part in enumerate(parts):
+        last = index == len(parts) - 1
+        while len(part) >= 254:  # code 0xFF: 254 data bytes, no implied zero
+            out.append(0xFF)
+            out += part[:254]
+            part = part[254:]
+            if not part and last:
+                return bytes(out)
+        out.append(len(part) + 1)
+        out += part
     return bytes(out)
 
 

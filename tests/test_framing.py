@@ -290,6 +290,8 @@ def test_cobs_roundtrip(data):
     assert 0 not in encoded
     assert fr.cobs_decode(encoded) == data
     assert len(encoded) <= len(data) + 1 + len(data) // 254
+    if len(data) <= 254:
+        assert len(encoded) == len(data) + 1  # what keeps a 254-byte packet in a 256-byte frame
 
 
 @settings(max_examples=300, deadline=None)
