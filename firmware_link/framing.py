@@ -16,6 +16,7 @@ Line noise never raises: :class:`FrameDecoder` counts what it drops.
 from __future__ import annotations
 
 import binascii
+import math
 import numbers
 import struct
 from dataclasses import dataclass
@@ -311,6 +312,40 @@ pack_pong = pack_ping
 def pack_select(mask: int) -> bytes:
     """Payload of a select (0x83): ``[mask]``, bit 0 objects, bit 1 sectors (others reserved)."""
     return _pack([_check_int("mask", mask, 0, 0xFF)])
+
+
+def distance_to_mm(distance_m: float) -> int:
+    """Metres -> the wire's mm: rounded, saturated to 0..65535; NaN/inf/negative -> 0 (unknown)."""
+    if not math.isfinite(distance_m) or distance_m <= 0:
+        return 0
+    return min(int(round(distance_m * 1000.0)), 0xFFFF)
+
+
+def bearing_to_cdeg(bearing_rad: float) -> int:
+    """Radians -> the wire's 0.01 degree, wrapped to [-18000, 18000]."""
+    if not math.isfinite(bearing_rad):
+        raise ValueError(f"bearing_rad must be finite, got {bearing_rad}")
+    cdeg = int(round(math.degrees(bearing_rad) * 100.0))
+    return (cdeg + 18000) % 36000 - 18000 if not -18000 <= cdeg <= 18000 else cdeg
+
+
+def object_row(obj_id: int, class_id: int, distance_m: float, bearing_rad: float, confidence: float) -> list[int]:
+    """One objects-frame row from the objects message's units.
+
+    Parameters
+    ----------
+    obj_id, class_id
+        Track id (taken modulo 65536) and class index (0..255).
+    distance_m
+        Ground distance, m (see ``distance_to_mm``).
+    bearing_rad
+        Bearing, rad, the objects message's convention.
+    confidence
+        0..1 (clipped), sent as a percentage.
+    """
+    pct = 0 if not math.isfinite(confidence) else int(round(min(max(confidence, 0.0), 1.0) * 100.0))
+    return [int(obj_id) & 0xFFFF, _check_int("class_id", class_id, 0, 0xFF),
+            distance_to_mm(distance_m), bearing_to_cdeg(bearing_rad), pct]
 
 
 # --------------------------------------------------------------------------- packets and frames

@@ -166,6 +166,20 @@ def test_distance_saturates_and_values_validated():
         fr.encode_frame(fr.TYPE_HEARTBEAT, 0, 0, b"\x00" * 245)
 
 
+def test_unit_conversions():
+    import math
+
+    assert fr.object_row(70000, 2, 1.2345, math.radians(-12.5), 0.876) == [70000 - 65536, 2, 1234, -1250, 88]
+    assert fr.distance_to_mm(float("nan")) == 0 and fr.distance_to_mm(-1.0) == 0
+    assert fr.distance_to_mm(99.0) == 65535
+    assert fr.bearing_to_cdeg(math.pi) == 18000 and fr.bearing_to_cdeg(math.radians(190)) == -17000
+    assert fr.object_row(1, 0, 2.0, 0.0, 1.7)[4] == 100
+    with pytest.raises(ValueError, match="class_id"):
+        fr.object_row(1, 256, 2.0, 0.0, 0.5)
+    # every row it makes is a valid one
+    assert fr.pack_objects([fr.object_row(k, 1, 0.3 * k, 0.7 * k - 3, 0.1 * k) for k in range(12)])
+
+
 def test_numpy_ints_accepted():
     np = pytest.importorskip("numpy")
     payload = fr.pack_objects([[np.int64(1), np.uint8(2), np.int32(900), np.int16(-5), np.int64(7)]])
