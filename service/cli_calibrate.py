@@ -19,8 +19,6 @@ import logging
 import math
 import re
 import sys
-import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -280,6 +278,11 @@ def open_capture(url: str, *, width: int | None = None, height: int | None = Non
         raise ValueError(f"camera {url!r}: expected v4l2:/dev/videoN or file:PATH")
     if not cap.isOpened():
         raise CameraError(f"camera {url}: cannot open")
+    if url.startswith("v4l2:"):
+        # MJPEG: two USB webcams on one bus do not both fit uncompressed; one frame buffered so a
+        # slow detection does not fall behind the live view
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*"MJPG"))
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
     if width:
         cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
     if height:

@@ -6,7 +6,6 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -698,7 +697,9 @@ def test_cli_regression_from_image_pairs(tmp_path, capsys):
         cv2.imwrite(str(tmp_path / f"{k}_R.png"), right)
         lines.append(f"{k}_L.png,{k}_R.png,{f_px * baseline / k:.4f},100,60,220,180")
     (tmp_path / "samples.csv").write_text("\n".join(lines) + "\n")
-    proc = run_cli("calibrate", "regression", "--calibration", str(path), "--samples", str(tmp_path), "--json")
+    # (StereoBM: this tests the regression path, not the matcher; CBMA pays a JIT compile per process)
+    proc = run_cli("calibrate", "regression", "--calibration", str(path), "--samples", str(tmp_path), "--json",
+                   "--method", "bm")
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert len(result["report"]["rows"]) == 9
