@@ -21,6 +21,15 @@ nearest working distance of 0.8·z would use — ``ceil16(f·B / (0.8 z))``, cap
 printed per distance. ``--fixed-bands`` uses four fixed settings instead (64 for z ≥ 160 cm,
 128 for 80–160, 256 for 40–80, 319 below).
 
+Measured (this 2-core machine, ``--poses 6``, full frames, 78 boards at 34–400 cm): CBMA median
+|error| 0.017 %, worst 0.18 % (all 78 measured, confidence 1.0); StereoBM on the same pairs median
+0.072 %, worst 0.24 % where it measures, nothing at 34–40 cm (OpenCV's StereoBM leaves the first
+numDisparities columns invalid, and 34 cm needs numDisparities = 320 = the width). BM's errors sit
+on its 1/16-px output grid. At 30 cm both return garbage (CBMA 77 % median error *with*
+confidence ≈ 0.6: its interpolation fills the unmatched strip with block values, see the report).
+Harder: ``--contrast 0.12 --noise 4 --jpeg 50`` CBMA worst 0.44 %; ``--loose 1.3`` (background
+in ~40 % of the ROI, 200–400 cm) CBMA worst 0.24 %, confidence ≈ 0.6.
+
 The test (tests/test_depth.py) imports `board_cases`, `render_case` and `measure_case` from here,
 so the by-hand table and the asserted targets measure the same thing.
 """
