@@ -419,8 +419,10 @@ def make_sim(config):
     from service.sim import SimRig
 
     fps = config.cameras.fps if config.cameras.fps else 30.0
-    return SimRig(seed=config.sim.seed, balls=config.sim.objects, degrade=config.sim.noise,
-                  width=config.cameras.width, height=config.cameras.height, fps=fps)
+    sc = config.sim
+    balls = getattr(sc, "balls", getattr(sc, "objects", 2))
+    return SimRig(seed=sc.seed, balls=balls, degrade=sc.noise, width=config.cameras.width,
+                  height=config.cameras.height, fps=fps)
 
 
 def sim_table(sim, *, cache: bool = True):

@@ -1,0 +1,88 @@
+"""Rendered rigs and ball scenes for the daemon's tests (service/render.py; no recorded data needed).
+
+Each rig gets what a real one has after set-up: its calibration (ideal, as `ranging calibrate`
+would give for a distortion-free pair), a floor table built with the table builder from a
+rendered view of the ribbon, and the floor geometry fitted to that table.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+
+from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
+from calibration_tables.table import build_table
+from service import fusion, render
+from service.calibration import ideal_calibration
+from service.detect import ColourClass
+
+# Several heights, pitches, baselines and focal lengths (the paper's 586 px / 16 cm among them).
+RIGS = (
+    dict(f_px=300.0, baseline_cm=6.0, camera_height_cm=30.0, pitch_deg=10.0),
+    dict(f_px=420.0, baseline_cm=10.0, camera_height_cm=50.0, pitch_deg=18.0),
+    dict(f_px=586.491, baseline_cm=16.0, camera_height_cm=75.0, pitch_deg=24.0),
+)
+RADIUS_CM = 8.0
+BALL_BGR = (20.0, 105.0, 235.0)
+WIDTH, HEIGHT = 320, 240
+# An orange ball class with the detector's default colour ranges and the test balls' radius.
+BALL_CLASS = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), radius_cm=RADIUS_CM)
+
+
+@functools.lru_cache(maxsize=None)
+def rig(index: int, floor_style: str = "carpet") -> dict:
+    """Cameras, calibration, table, fitted geometry and fast renderers of rig ``index``."""
+    params = RIGS[index]
+    left, right = render.stereo_rig(width=WIDTH, height=HEIGHT, **params)
+    spec = load_ribbon(PACKAGE_DIR / "scale2.toml")
+    start = max(spec.start_cm, nearest_floor_cm(left) + 5.0)  # the near end must be in view
+    ribbon = render.Ribbon.from_spec(spec.to_dict(), start_cm=start)
+    ribbon_view = render.render(left, [render.Floor(style=floor_style, seed=11, ribbon=ribbon)], supersample=3)
+    table = build_table([ribbon_view], spec, starts_cm=[start], camera_id=f"rig{index}")
+    calibration = ideal_calibration(f_px=params["f_px"], baseline_cm=params["baseline_cm"], width=WIDTH, height=HEIGHT)
+    rect = calibration.rectification()
+    geometry, rms = fusion.geometry_from_table(table, focal_px=rect.focal_px, cx=rect.cx, cy=rect.cy,
+                                               baseline_cm=rect.baseline_cm)
+    floor = render.Floor(style=floor_style, seed=5 + index)
+    renderers = tuple(render.SceneRenderer(cam, [floor], supersample=2, blur_sigma=0.7) for cam in (left, right))
+    return dict(params=params, left=left, right=right, table=table, calibration=calibration, geometry=geometry,
+                fit_rms=rms, renderers=renderers, ribbon_view=ribbon_view)
+
+
+def nearest_floor_cm(camera) -> float:
+    """Ground distance of the floor seen at the bottom row's centre."""
+    ray = camera.pixel_rays(np.array([camera.cx]), np.array([camera.height - 1.0]))[0]
+    return camera.position_cm[2] / -ray[2] * math.hypot(ray[0], ray[1])
+
+
+def ball_positions(camera, rng: np.random.Generator, n: int, *, d_range_cm=(60.0, 400.0), radius_cm=RADIUS_CM,
+                   margin_px: float = 3.0) -> list[np.ndarray]:
+    """``n`` ball centres (world cm, on the floor) entirely inside the view, ground distance in range."""
+    out = []
+    lo, hi = d_range_cm
+    for _ in range(20000):
+        if len(out) == n:
+            break
+        d = rng.uniform(lo, hi)
+        bearing = rng.uniform(-0.45, 0.45)
+        centre = np.array([d * math.sin(bearing), d * math.cos(bearing), radius_cm])
+        box = render.sphere_bbox(camera, centre, radius_cm)
+        if box and box[0] > margin_px and box[1] < camera.width - 1 - margin_px and box[2] > margin_px \
+                and box[3] < camera.height - 1 - margin_px:
+            out.append(centre)
+    if len(out) < n:
+        raise RuntimeError("could not place the balls in view")
+    return out
+
+
+def render_pair(setup: dict, centres, rng: np.random.Generator, *, radius_cm=RADIUS_CM) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right webcam-like views of balls at ``centres``."""
+    spheres = [render.Sphere(c, radius_cm, colour_bgr=BALL_BGR) for c in centres]
+    views = [r.render(spheres) for r in setup["renderers"]]
+    return tuple(render.degrade_webcam(v, rng=rng, blur_sigma=0.0) for v in views)
+
+
+def ground_distance_cm(centre) -> float:
+    return float(math.hypot(centre[0], centre[1]))
