@@ -407,7 +407,11 @@ class V4L2Source:
 
     def __init__(self, left: str, right: str, *, width: int = 320, height: int = 240, fps: float | None = None,
                  max_skew_ms: float = 20.0, exposure: float | None = None, white_balance: float | None = None,
-                 fourcc: str = "MJPG", max_backoff_s: float = 5.0, read_timeout_ms: int = 1000):
+                 fourcc: str = "MJPG", max_backoff_s: float = 5.0, read_timeout_ms: int = 1000,
+                 capture_factory=None):
+        # capture_factory(device) -> an opened cv2.VideoCapture-like object, instead of the V4L2
+        # backend (replaying video files through the same grab/retrieve/reopen path)
+        self._factory = capture_factory
         self.devices = (left, right)
         self.size = (width, height)
         self.fps = DEFAULT_FPS if not fps else float(fps)
@@ -434,6 +438,11 @@ class V4L2Source:
     def _open_one(self, device: str) -> cv2.VideoCapture:
         if not Path(device).exists():
             raise CameraError(f"{device}: no such device")
+        if self._factory is not None:
+            cap = self._factory(device)
+            if cap is None or not cap.isOpened():
+                raise CameraError(f"{device}: cannot open")
+            return cap
         cap = cv2.VideoCapture(device, cv2.CAP_V4L2)
         if not cap.isOpened():
             cap.release()

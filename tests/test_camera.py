@@ -429,3 +429,79 @@ def test_record_cli_from_sim(tmp_path):
     truth = (tmp_path / "out" / "truth.csv").read_text().splitlines()[1:]
     assert {int(line.split(",")[0]) for line in truth} == {0, 1, 2}
     assert all(0.3 < float(line.split(",")[3]) < 5.0 for line in truth)  # balls at 0.6-4 m
+
+
+def write_mjpg_video(path: Path, frames) -> Path:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (320, 240))
+    assert writer.isOpened()
+    for frame in frames:
+        writer.write(frame)
+    writer.release()
+    return path
+
+
+def test_capture_path_grabs_pairs_and_resumes_after_the_devices_vanish(tmp_path):
+    """The V4L2 source's grab/retrieve/reopen loop on real captures: MJPG video files opened with
+    cv2.VideoCapture stand in for the two cameras. The end of a file is a failed grab (a camera
+    unplugged): degraded, reopened with backoff, frames resume; files removed = devices gone."""
+    views = real_views(8)
+    left = write_mjpg_video(tmp_path / "left.avi", [l for l, _ in views])
+    right = write_mjpg_video(tmp_path / "right.avi", [r for _, r in views])
+    source = V4L2Source(str(left), str(right), max_skew_ms=1000.0, capture_factory=lambda d: cv2.VideoCapture(d))
+    try:
+        pairs = []
+        deadline = time.monotonic() + 8
+        while len(pairs) < 3 and time.monotonic() < deadline:
+            pair = source.read(0.5)
+            if pair is not None:
+                pairs.append(pair)
+        assert len(pairs) == 3, source.status()
+        for pair in pairs:
+            assert pair.left.shape == (240, 320, 3) and pair.right.shape == (240, 320, 3)
+            assert 0 <= pair.skew_ns < 1e9  # measured between the two grabs
+            assert abs(pair.stamp_ns - time.time_ns()) < 10e9
+        assert [p.frame for p in pairs] == sorted({p.frame for p in pairs})  # increasing, never repeated
+        # the files ended at least once in between: grab failed → reopened → frames again
+        assert wait_status(source, lambda s: s["grab_failures"] >= 1, 5.0)
+        # devices gone: degraded, retrying, no exception
+        left.rename(tmp_path / "left.gone")
+        right.rename(tmp_path / "right.gone")
+        assert wait_status(source, lambda s: s["state"] == "degraded" and "no such device" in s["detail"], 5.0)
+        retries = source.status()["reopens"]
+        while source.read(0.0) is not None:
+            pass
+        assert source.read(0.3) is None
+        assert wait_status(source, lambda s: s["reopens"] > retries, 3.0)
+        # back: resumes
+        (tmp_path / "left.gone").rename(left)
+        (tmp_path / "right.gone").rename(right)
+        pair = None
+        deadline = time.monotonic() + 10
+        while pair is None and time.monotonic() < deadline:
+            pair = source.read(0.5)
+        assert pair is not None and pair.frame > pairs[-1].frame
+        assert source.status()["state"] == "ok"
+    finally:
+        source.close()
+
+
+def wait_status(source, predicate, timeout_s):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate(source.status()):
+            return True
+        time.sleep(0.05)
+    return predicate(source.status())
+
+
+def test_capture_path_drops_pairs_over_the_skew_bound(tmp_path):
+    views = real_views(4)
+    left = write_mjpg_video(tmp_path / "left.avi", [l for l, _ in views])
+    right = write_mjpg_video(tmp_path / "right.avi", [r for _, r in views])
+    source = V4L2Source(str(left), str(right), max_skew_ms=0.0, capture_factory=lambda d: cv2.VideoCapture(d))
+    try:
+        # no two grabs happen at the same nanosecond: every pair is over a 0 ms bound
+        assert wait_status(source, lambda s: s["dropped_skew"] >= 3, 8.0), source.status()
+        assert source.status()["frames"] == 0 and source.status()["skew_ms"] > 0
+    finally:
+        source.close()
