@@ -647,7 +647,7 @@ class Floor:
             raise ValueError(f"texel_cm must be positive, got {self.texel_cm!r}")
         colour = self.colour_bgr
         if colour is None:
-            colour = (78.0, 118.0, 88.0) if self.style == "carpet" else (105.0, 150.0, 185.0)
+            colour = (78.0, 118.0, 88.0) if self.style == "carpet" else (130.0, 158.0, 178.0)  # pale oak, S ~ 0.27
         object.__setattr__(self, "colour_bgr", tuple(float(c) for c in colour))
         tex = procedural_texture((1024, 1024), seed=self.seed, kind=self.style, colour_bgr=self.colour_bgr,
                                  contrast=self.contrast)

@@ -49,6 +49,7 @@ BALL_BGR = (20.0, 105.0, 235.0)  # orange (OpenCV hue ~13 of 180, saturation ~0.
 WALL_Y_CM = 600.0  # a far wall, seen only when the rig looks up (pitch < ~17 deg at 50 cm)
 _GAP_CM = 5.0  # minimum clearance between balls in neighbouring lanes
 _EDGE_PX = 3.0  # a ball's silhouette stays this far inside both images
+_SPEED_CM_S = 25.0  # per-axis speed limit of the trajectories
 
 
 @dataclass(frozen=True)
@@ -156,8 +157,15 @@ class SimRig:
         self._x_range = self._lateral_ranges(100.0 * d_lo, 100.0 * d_hi)
         self._lanes = self._make_lanes(int(balls))
         rng = np.random.default_rng([self.seed, 0xBA11])
-        # per ball and axis: two sines, periods 5-14 s (a slow roll, < ~0.5 m/s)
+        # per ball and axis: two sines, periods 5-14 s, slowed down where the lane is wide so that
+        # each axis stays below _SPEED_CM_S (a slow roll)
         self._freq = 2 * np.pi / rng.uniform(5.0, 14.0, size=(len(self._lanes), 2, 2))
+        for k, lane in enumerate(self._lanes):
+            spans = (self._lane_x_span(lane), lane.y_hi - lane.y_lo)
+            for axis, span in enumerate(spans):
+                # q in [0, 1] maps to `span` cm: |dx/dt| <= span / 2 * max(omega)
+                limit = 2.0 * _SPEED_CM_S / max(span, 1e-6)
+                self._freq[k, axis] = np.minimum(self._freq[k, axis], limit)
         self._phase = rng.uniform(0, 2 * np.pi, size=(len(self._lanes), 2, 2))
         self._weight = rng.uniform(0.3, 0.7, size=(len(self._lanes), 2, 1))
 
@@ -172,7 +180,8 @@ class SimRig:
         Ground distance: ``Y >= near`` (so ``hypot(X, Y) >= near``) and ``hypot(X, Y) <= far``.
         """
         r = self.radius_cm
-        ys = np.arange(math.ceil(d_lo_cm), math.floor(d_hi_cm) + 1.0, 1.0)
+        # Y <= 0.95 far: the far circle's steep tip (where its width collapses) stays out
+        ys = np.arange(math.ceil(d_lo_cm), math.floor(0.95 * d_hi_cm) + 1.0, 1.0)
         x_lo = np.full(len(ys), -np.inf)
         x_hi = np.sqrt(np.maximum(d_hi_cm**2 - ys**2, 0.0))
         x_lo = np.maximum(x_lo, -x_hi)
@@ -195,7 +204,10 @@ class SimRig:
                     x_lo = np.maximum(x_lo, rhs / n[0])
                 else:
                     x_hi = np.minimum(x_hi, rhs / n[0])
-        empty = ~(x_hi >= x_lo)
+        # drop the sharp tips of the region (less than 10 cm, or a third of its widest, across):
+        # there the bounds swing fast with Y and a ball squeezed between them would dart sideways
+        width = np.where(x_hi >= x_lo, x_hi - x_lo, -1.0)
+        empty = width < min(10.0, width.max() / 3.0)
         x_lo[empty] = np.nan
         x_hi[empty] = np.nan
         return ys, x_lo, x_hi
@@ -210,6 +222,8 @@ class SimRig:
         return float(x_lo[inner].max()), float(x_hi[inner].min())
 
     def _make_lanes(self, n: int) -> list[_Lane]:
+        """Lanes for ``n`` balls: of the band layouts that fit them, the one whose most cramped
+        ball has the most room to roam."""
         if n == 0:
             return []
         ys, x_lo, _ = self._x_range
@@ -218,25 +232,35 @@ class SimRig:
             raise ValueError("no floor position keeps a ball wholly inside both views with this pose")
         y0, y1 = ys[usable[0]], ys[usable[-1]]
         diameter = 2 * self.radius_cm + _GAP_CM
-        best = None
-        for bands in range(1, 64):
-            edges = np.linspace(y0, y1, bands + 1)
-            if bands > 1 and edges[1] - edges[0] < 2 * diameter:
+        best, best_room, capacity = None, -1.0, 0
+        for bands in range(1, 32):
+            if bands > 1 and (y1 - y0) / bands < 2 * diameter:
                 break
-            ranges, slots = [], []
-            for b in range(bands):
-                lo, hi = self._band_x(edges[b], edges[b + 1])
-                ranges.append((lo, hi))
-                # m balls side by side need (m - 1) diameters between the outer ones' centres
-                slots.append(0 if not hi >= lo else 1 + int((hi - lo) // diameter))
-            best = (edges, ranges, slots)
-            if sum(slots) >= n:
-                break
-        edges, ranges, slots = best
-        capacity = sum(slots)
-        if capacity < n:
+            lanes, cap = self._band_layout(n, np.linspace(y0, y1, bands + 1), diameter)
+            capacity = max(capacity, cap)
+            if lanes is None:
+                continue
+            room = min(min(self._lane_x_span(lane), lane.y_hi - lane.y_lo) for lane in lanes)
+            if room > best_room:
+                best, best_room = lanes, room
+        if best is None:
             raise ValueError(f"only {capacity} balls fit in the view with this pose, asked for {n}")
-        bands = len(slots)
+        return best
+
+    def _band_layout(self, n: int, edges: np.ndarray, diameter: float) -> tuple[list[_Lane] | None, int]:
+        """Lanes for ``n`` balls over the depth bands ``edges`` (None if they do not fit), capacity."""
+        ys, x_lo, _ = self._x_range
+        bands = len(edges) - 1
+        ranges, slots = [], []
+        for b in range(bands):
+            lo, hi = self._band_x(edges[b], edges[b + 1])
+            ranges.append((lo, hi))
+            inner = (ys >= edges[b]) & (ys <= edges[b + 1])
+            alone = 1 if inner.any() and not np.isnan(x_lo[inner]).any() else 0  # roams x_bounds(y)
+            # m balls side by side need (m - 1) diameters between the outer ones' centres
+            slots.append(max(alone, 1 + int((hi - lo) // diameter)) if hi >= lo else alone)
+        if sum(slots) < n:
+            return None, sum(slots)
         # spread the balls over the bands (round-robin, near to far)
         counts = [0] * bands
         b = 0
@@ -254,14 +278,31 @@ class SimRig:
                 y_hi -= diameter / 2
             for j in range(counts[b]):
                 lanes.append(_Lane(y_lo, y_hi, j, counts[b], *ranges[b]))
-        return lanes
+        return lanes, sum(slots)
+
+    def _lane_x_span(self, lane: _Lane) -> float:
+        """Largest lateral travel (cm) of a lane's ball."""
+        if lane.slots > 1:
+            return max(0.0, (lane.x_hi - lane.x_lo - (lane.slots - 1) * (2 * self.radius_cm + _GAP_CM)) / lane.slots)
+        ys, x_lo, x_hi = self._x_range
+        inner = (ys >= lane.y_lo - 1.0) & (ys <= lane.y_hi + 1.0) & ~np.isnan(x_lo)
+        return float(np.max(x_hi[inner] - x_lo[inner])) if inner.any() else 0.0
 
     def _x_bounds(self, y: float) -> tuple[float, float]:
-        """Visible X range (cm) of a ball centre at ``y`` (the tighter of the two grid rows around it:
-        the bounds are linear in Y, so this stays inside)."""
+        """Visible X range (cm) of a ball centre at ``y``, interpolated between the 1 cm grid rows.
+
+        The upper bound is a minimum of linear functions and a concave circle (the lower one the
+        mirror image), so the chord between two rows stays inside the true range.
+        """
         ys, x_lo, x_hi = self._x_range
         i = int(np.clip(np.searchsorted(ys, y), 1, len(ys) - 1))
-        return float(max(x_lo[i - 1], x_lo[i])), float(min(x_hi[i - 1], x_hi[i]))
+        w = float(np.clip((y - ys[i - 1]) / (ys[i] - ys[i - 1]), 0.0, 1.0))
+        lo0, lo1, hi0, hi1 = x_lo[i - 1], x_lo[i], x_hi[i - 1], x_hi[i]
+        if np.isnan(lo0):  # a lane may end exactly on the first/last visible row
+            lo0, hi0 = lo1, hi1
+        if np.isnan(lo1):
+            lo1, hi1 = lo0, hi0
+        return float(lo0 + w * (lo1 - lo0)), float(hi0 + w * (hi1 - hi0))
 
     def ball_positions(self, index: int) -> np.ndarray:
         """(N, 2) ball-centre floor positions ``(x_cm, y_cm)`` at frame ``index``."""
