@@ -174,30 +174,35 @@ def _segments(gy: np.ndarray, gx: np.ndarray, threshold: float) -> list[_Segment
 
 def _merge_collinear(segments: list[_Segment]) -> list[_Segment]:
     """Join same-sign segments that continue each other (an edge broken by texture or noise)."""
-    segments = sorted(segments, key=lambda s: (s.sign, s.u0))
-    merged = True
-    while merged:
-        merged = False
-        for i, s in enumerate(segments):
-            for j in range(i + 1, len(segments)):
-                t = segments[j]
-                if t.sign != s.sign or t.u0 <= s.u1 - 1 or t.u0 - s.u1 > 3.5:
-                    continue
-                if abs(s.v_at(s.u1) - t.v_at(t.u0)) > 1.2 or abs(s.b - t.b) > 0.15:
-                    continue
-                ls, lt = s.length, t.length
-                u_s, u_t = np.array([s.u0, s.u1]), np.array([t.u0, t.u1])
-                uu = np.concatenate([u_s, u_t])
-                vv = np.concatenate([s.v_at(u_s), t.v_at(u_t)])
-                b, a = np.polyfit(uu, vv, 1)
-                segments[i] = _Segment(s.sign, s.u0, t.u1, float(a), float(b),
-                                       (s.strength * ls + t.strength * lt) / (ls + lt))
-                del segments[j]
-                merged = True
+    out: list[_Segment] = []
+    ends: dict[tuple[int, int], list[int]] = {}  # (sign, row of the right end) -> indices into out
+    for s in sorted(segments, key=lambda s: s.u0):
+        v0 = s.v_at(s.u0)
+        target = None
+        for row in (int(round(v0)) - 1, int(round(v0)), int(round(v0)) + 1):
+            for idx in ends.get((s.sign, row), []):
+                t = out[idx]
+                if s.u1 - 1 >= t.u1 and s.u0 - t.u1 <= 3.5 and s.u0 > t.u1 - 1 \
+                        and abs(t.v_at(t.u1) - v0) <= 1.2 and abs(s.b - t.b) <= 0.15:
+                    target = idx
+                    break
+            if target is not None:
                 break
-            if merged:
-                break
-    return segments
+        if target is None:
+            out.append(s)
+            ends.setdefault((s.sign, int(round(s.v_at(s.u1)))), []).append(len(out) - 1)
+            continue
+        t = out[target]
+        key = (t.sign, int(round(t.v_at(t.u1))))
+        ends[key].remove(target)
+        uu = np.array([t.u0, t.u1, s.u0, s.u1])
+        vv = np.array([t.v_at(t.u0), t.v_at(t.u1), s.v_at(s.u0), s.v_at(s.u1)])
+        b, a = np.polyfit(uu, vv, 1)
+        merged = _Segment(s.sign, t.u0, s.u1, float(a), float(b),
+                          (t.strength * t.length + s.strength * s.length) / (t.length + s.length))
+        out[target] = merged
+        ends.setdefault((merged.sign, int(round(merged.v_at(merged.u1)))), []).append(target)
+    return out
 
 
 def _chains(segments: list[_Segment]) -> list[list[_Segment]]:
@@ -221,16 +226,18 @@ def _chains(segments: list[_Segment]) -> list[list[_Segment]]:
     best = np.ones(n, int)
     link = np.full(n, -1)
     cost = np.zeros(n)
+    max_gap = np.maximum(6.0, 0.8 * length)
     for i in range(n):  # i lower than every candidate j < i (sorted top first)
-        if i == 0:
+        lo = int(np.searchsorted(vc, vc[i] - max_gap[i] - 3.0))
+        if lo >= i:
             continue
-        j = np.arange(i)
+        j = np.arange(lo, i)
         u_mid = 0.5 * (np.maximum(u0[i], u0[j]) + np.minimum(u1[i], u1[j]))
         gap = (a[i] + b[i] * u_mid) - (a[j] + b[j] * u_mid)
         overlap = np.minimum(u1[i], u1[j]) - np.maximum(u0[i], u0[j]) + 1.0
         ok = (
             (sign[j] != sign[i])
-            & (gap >= 1.0) & (gap <= np.maximum(6.0, 0.8 * length[i]))
+            & (gap >= 1.0) & (gap <= max_gap[i])
             & (overlap >= 0.6 * np.minimum(length[i], length[j]))
             & (np.abs(u0[j] - u0[i]) <= 2.5 + 2.0 * gap)
             & (np.abs(u1[j] - u1[i]) <= 2.5 + 2.0 * gap)
@@ -581,23 +588,18 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
 
     # Walk down from a tall stripe of the chain through alternating, consistently coloured stripes:
     # the near end is the last edge above something that is not the next stripe.
-    # Start: the lowest chain edge with two differently coloured stripes above it.
-    start_i = 0
-    for i in range(len(chain) - 2):
-        c1 = colour_of(band_level(chain_v[i + 1], chain_v[i]))
-        c2 = colour_of(band_level(chain_v[i + 2], chain_v[i + 1]))
-        if c1 is not None and c2 is not None and c1 != c2:
-            start_i = i
-            break
+    # Start at the chain's lowest edge (floor segments below the ribbon were trimmed off).
     pv = np.array([p[0] for p in peaks])
-    cur = int(np.argmin(np.abs(pv - chain_v[start_i])))
-    if abs(pv[cur] - chain_v[start_i]) > 2.5:
+    cur = int(np.argmin(np.abs(pv - chain_v[0])))
+    if abs(pv[cur] - chain_v[0]) > 2.5:
         raise CalibrationError(f"{source}: too few stripe edges found (the stripe edges are not sharp)")
-    reference = {}
-    for i in (start_i, start_i + 1):
-        c = colour_of(band_level(chain_v[i + 1], chain_v[i]))
-        if c is not None:
-            reference[c] = side_strength(chain_v[i + 1], chain_v[i])
+    # Side-edge strength of the ribbon's stripes just above the start, per colour.
+    reference: dict[str, float] = {}
+    for j in (cur - 1, cur - 2):
+        if j >= 0:
+            c = colour_of(band_level(pv[j], pv[j + 1]))
+            if c is not None:
+                reference.setdefault(c, side_strength(pv[j], pv[j + 1]))
     prev_gap = None
     while cur + 1 < len(peaks):
         nxt = cur + 1  # peaks sorted top to bottom

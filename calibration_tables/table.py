@@ -200,30 +200,126 @@ def _fit_homography(floor: np.ndarray, image: np.ndarray) -> tuple[np.ndarray, n
     return H, np.hypot(u - image[:, 0], v - image[:, 1]), keep
 
 
-def predicted_error(H: np.ndarray, floor: np.ndarray, image: np.ndarray, image_size: tuple[int, int],
-                    *, sigma_px: float) -> np.ndarray:
+def _h_general(p: np.ndarray) -> np.ndarray:
+    return np.append(p, 1.0).reshape(3, 3)
+
+
+def _h_pinhole(p: np.ndarray) -> np.ndarray:
+    """Floor→image homography of a pinhole camera above the foot point.
+
+    ``p`` = f, cx, cy (px), world→camera rotation vector (3), camera height (cm): the camera centre
+    is ``(0, 0, height)``, as the world frame defines (origin below the camera).
+    """
+    f, cx, cy = p[:3]
+    R, _ = cv2.Rodrigues(np.asarray(p[3:6], dtype=np.float64))
+    t = -R @ np.array([0.0, 0.0, p[6]])
+    K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+    H = K @ np.column_stack([R[:, 0], R[:, 1], t])
+    return H / H[2, 2]
+
+
+def _residuals(h_of, p, floor, image) -> np.ndarray:
+    u, v = project(h_of(p), floor[:, 0], floor[:, 1])
+    return np.concatenate([u - image[:, 0], v - image[:, 1]])
+
+
+def _steps(p: np.ndarray) -> np.ndarray:
+    return 1e-6 * (np.abs(p) + 1e-3)
+
+
+def _jacobian(h_of, p, floor, image) -> np.ndarray:
+    steps = _steps(p)
+    J = np.empty((2 * len(floor), len(p)))
+    for i in range(len(p)):
+        dp = np.zeros(len(p))
+        dp[i] = steps[i]
+        J[:, i] = (_residuals(h_of, p + dp, floor, image) - _residuals(h_of, p - dp, floor, image)) / (2 * steps[i])
+    return J
+
+
+def _pinhole_init(H: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """Pinhole parameters from a general floor homography (principal point at the image centre)."""
+    w, h = image_size
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    T = np.array([[1.0, 0.0, -cx], [0.0, 1.0, -cy], [0.0, 0.0, 1.0]])
+    G = T @ H
+    (a1, b1, c1), (a2, b2, c2) = G[:, 0], G[:, 1]
+    # Orthonormal columns of K⁻¹H: two linear equations in x = 1/f².
+    A = np.array([a1 * a2 + b1 * b2, a1 ** 2 + b1 ** 2 - a2 ** 2 - b2 ** 2])
+    B = np.array([c1 * c2, c1 ** 2 - c2 ** 2])
+    x = -float(A @ B) / float(A @ A) if float(A @ A) > 0 else -1.0
+    f = 1.0 / math.sqrt(x) if x > 0 else 0.8 * w
+    K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+    M = np.linalg.inv(K) @ H
+    lam = 2.0 / (np.linalg.norm(M[:, 0]) + np.linalg.norm(M[:, 1]))
+    r1, r2, t = lam * M[:, 0], lam * M[:, 1], lam * M[:, 2]
+    R = np.column_stack([r1, r2, np.cross(r1, r2)])
+    U, _, Vt = np.linalg.svd(R)
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        R = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
+    C = -R.T @ t
+    if C[2] < 0:  # the other sign of the scale puts the camera above the floor
+        R = np.column_stack([-R[:, 0], -R[:, 1], R[:, 2]])
+        C = -R.T @ (-t)
+    rvec, _ = cv2.Rodrigues(R)
+    return np.concatenate([[f, cx, cy], rvec.ravel(), [C[2]]])
+
+
+def _levenberg_marquardt(h_of, p0, floor, image, *, iterations: int = 50) -> np.ndarray:
+    p = np.asarray(p0, dtype=np.float64).copy()
+    r = _residuals(h_of, p, floor, image)
+    cost = float(r @ r)
+    lam = 1e-3
+    for _ in range(iterations):
+        J = _jacobian(h_of, p, floor, image)
+        JtJ, Jtr = J.T @ J, J.T @ r
+        improved = False
+        for _ in range(10):
+            step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -Jtr)
+            p_new = p + step
+            r_new = _residuals(h_of, p_new, floor, image)
+            c_new = float(r_new @ r_new)
+            if np.isfinite(c_new) and c_new < cost:
+                p, r, lam, improved = p_new, r_new, max(lam / 10, 1e-9), True
+                break
+            lam *= 10
+        if not improved or abs(cost - c_new) < 1e-12 * max(cost, 1e-12):
+            cost = min(cost, c_new) if improved else cost
+            break
+        cost = c_new
+    return p
+
+
+def fit_pinhole(floor: np.ndarray, image: np.ndarray, image_size: tuple[int, int],
+                H_general: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares pinhole camera (square pixels, no skew) over the floor corners.
+
+    Returns the parameters (f px, cx, cy px, rotation vector, height cm) and the floor→image
+    homography they imply.
+    """
+    p = _levenberg_marquardt(_h_pinhole, _pinhole_init(H_general, image_size), floor, image)
+    return p, _h_pinhole(p)
+
+
+def predicted_error(h_of, params: np.ndarray, floor: np.ndarray, image: np.ndarray,
+                    image_size: tuple[int, int], *, sigma_px: float) -> np.ndarray:
     """Predicted 1-sigma error of the ground distance at every pixel, cm (H×W float64).
 
-    Propagates image noise of ``sigma_px`` on the corners through the least-squares homography
-    fit (Gauss–Newton covariance of the 8 parameters) to ``hypot(X, Y)`` of each pixel's floor point:
-    small where the ribbon was measured, growing with extrapolation.
+    Propagates image noise of ``sigma_px`` on the corners through the least-squares fit
+    (Gauss–Newton covariance of the model's parameters; ``h_of(params)`` gives the floor→image
+    homography) to ``hypot(X, Y)`` of each pixel's floor point: small where the ribbon was
+    measured, growing with extrapolation.
     """
-    p0 = (H / H[2, 2]).ravel()[:8]
-
-    def residuals(p: np.ndarray) -> np.ndarray:
-        Hp = np.append(p, 1.0).reshape(3, 3)
-        u, v = project(Hp, floor[:, 0], floor[:, 1])
-        return np.concatenate([u - image[:, 0], v - image[:, 1]])
-
-    steps = 1e-6 * (np.abs(p0) + 1e-9)
-    J = np.empty((2 * len(floor), 8))
+    p0 = np.asarray(params, dtype=np.float64)
+    J = _jacobian(h_of, p0, floor, image)
+    steps = _steps(p0)
     grads = []
-    for i in range(8):
-        dp = np.zeros(8)
+    for i in range(len(p0)):
+        dp = np.zeros(len(p0))
         dp[i] = steps[i]
-        J[:, i] = (residuals(p0 + dp) - residuals(p0 - dp)) / (2 * steps[i])
-        fp, lp = _dense_floor64(np.append(p0 + dp, 1.0).reshape(3, 3), image_size)
-        fm, lm = _dense_floor64(np.append(p0 - dp, 1.0).reshape(3, 3), image_size)
+        fp, lp = _dense_floor64(h_of(p0 + dp), image_size)
+        fm, lm = _dense_floor64(h_of(p0 - dp), image_size)
         grads.append((np.hypot(fp, lp) - np.hypot(fm, lm)) / (2 * steps[i]))
     cov = sigma_px ** 2 * np.linalg.pinv(J.T @ J)
     g = np.stack(grads, axis=-1)  # H×W×8
@@ -273,6 +369,7 @@ def build_table(
     lateral_margin_cm: float = DEFAULT_LATERAL_MARGIN_CM,
     min_stripe_px: float = 1.8,
     max_rel_sigma: float = DEFAULT_MAX_REL_SIGMA,
+    model_name: str = "auto",
 ) -> FloorTable:
     """Build the floor table from one or more images of the ribbon taken by one fixed camera.
 
@@ -297,6 +394,9 @@ def build_table(
     max_rel_sigma : float
         A pixel is valid only where the fit's predicted 1-sigma distance error (see
         `predicted_error`) is at most this fraction of the distance.
+    model_name : {"auto", "pinhole", "homography"}
+        Floor model: a pinhole camera above the foot point (square pixels, no skew; 7 parameters +
+        its position), a general homography (8), or ``auto``: the pinhole unless it fits clearly worse.
 
     Returns
     -------
@@ -316,6 +416,8 @@ def build_table(
     names = [f"image {i + 1}" for i in range(n)] if sources is None else [str(s) for s in sources]
     if not (len(offsets) == len(starts) == len(names) == n):
         raise ValueError(f"offsets_cm, starts_cm and sources must have one entry per image ({n})")
+    if model_name not in ("auto", "pinhole", "homography"):
+        raise ValueError(f"model_name must be 'auto', 'pinhole' or 'homography', got {model_name!r}")
     if not (math.isfinite(lateral_margin_cm) and lateral_margin_cm >= 0):
         raise ValueError(f"lateral_margin_cm must be >= 0, got {lateral_margin_cm!r}")
     size = None
@@ -334,7 +436,26 @@ def build_table(
         )
     floor = np.concatenate([m.corners_floor for m in measurements])
     img = np.concatenate([m.corners_image for m in measurements])
-    H, residuals, keep = _fit_homography(floor, img)
+    H_general, residuals, keep = _fit_homography(floor, img)
+    rms_general = float(np.sqrt(np.mean(residuals[keep] ** 2)))
+    model = "homography"
+    H, h_of, params = H_general, _h_general, (H_general / H_general[2, 2]).ravel()[:8]
+    camera = None
+    if model_name in ("pinhole", "auto"):
+        p_pin, H_pin = fit_pinhole(floor[keep], img[keep], size, H_general)
+        u, v = project(H_pin, floor[:, 0], floor[:, 1])
+        res_pin = np.hypot(u - img[:, 0], v - img[:, 1])
+        rms_pin = float(np.sqrt(np.mean(res_pin[keep] ** 2)))
+        # The pinhole model (square pixels, no skew, camera above the foot point) is used unless it
+        # fits clearly worse than the general homography (a non-rectified image, a misplaced start_cm).
+        if model_name == "pinhole" or rms_pin <= 1.5 * rms_general + 0.05:
+            model, H, h_of, params, residuals = "pinhole", H_pin, _h_pinhole, p_pin, res_pin
+            camera = {"f_px": float(p_pin[0]), "cx": float(p_pin[1]), "cy": float(p_pin[2]),
+                      "height_cm": float(p_pin[6]), "rotation_vector": [float(x) for x in p_pin[3:6]]}
+        else:
+            log.warning("pinhole model fits the stripe corners with %.2f px rms against %.2f px for a general "
+                        "homography: using the homography (are the images rectified? is start_cm measured from "
+                        "the camera's foot point?)", rms_pin, rms_general)
     rms = float(np.sqrt(np.mean(residuals[keep] ** 2)))
     if rms > 1.0:
         log.warning("floor homography fits the stripe corners with %.2f px rms: are the images rectified, and "
@@ -346,7 +467,7 @@ def build_table(
     x_lo = min(m.layout_offset_cm for m in measurements) - ribbon.width_cm / 2 - lateral_margin_cm
     x_hi = max(m.layout_offset_cm for m in measurements) + ribbon.width_cm / 2 + lateral_margin_cm
     distance = np.hypot(forward, lateral).astype(np.float32)
-    sigma = predicted_error(H, floor[keep], img[keep], size, sigma_px=max(rms, SIGMA_FLOOR_PX))
+    sigma = predicted_error(h_of, params, floor[keep], img[keep], size, sigma_px=max(rms, SIGMA_FLOOR_PX))
     with np.errstate(invalid="ignore"):
         rel_sigma = sigma / distance
         valid = ((forward >= y_near) & (forward <= y_far) & (lateral >= x_lo) & (lateral <= x_hi)
@@ -368,7 +489,8 @@ def build_table(
              "last_edge_cm": float(m.edges[:, 1].max())}
             for m in measurements
         ],
-        "fit": {"model": "homography", "rms_px": round(rms, 4), "corners": int(len(floor)),
+        "fit": {"model": model, "rms_px": round(rms, 4), "rms_homography_px": round(rms_general, 4),
+                "camera": camera, "corners": int(len(floor)),
                 "outliers": int((~keep).sum()), "max_residual_px": round(float(residuals[keep].max()), 4)},
         "field": {"forward_cm": [y_near, y_far], "lateral_cm": [x_lo, x_hi], "lateral_margin_cm": lateral_margin_cm,
                   "max_rel_sigma": max_rel_sigma, "valid_pixels": int(valid.sum())},
