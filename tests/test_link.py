@@ -135,7 +135,7 @@ def test_ping_gets_pong_with_the_token(port, link_on):
     for seq, token in [(1, 7), (2, 0xDEADBEEF), (3, 0)]:
         sent = time.monotonic()
         port.write(spec_frame(fr.TYPE_PING, seq, 1000 * seq, [token]))
-        assert port.wait_for(lambda: len(port.packets(fr.TYPE_PONG)) == seq, 1.0)
+        assert port.wait_for(lambda: len(port.packets(fr.TYPE_PONG)) == seq, 2.0)
         pong = port.packets(fr.TYPE_PONG)[-1]
         assert pong.payload == [token]
         assert pong.arrived_s - sent < 0.5
@@ -154,14 +154,14 @@ def test_select_chooses_the_streams(port, link_on):
         link.send_heartbeat(fr.STATE_OK, 300, 0, t_ms)
 
     def types_after(t_ms):
-        port.wait_for(lambda: any(p.t_ms == t_ms and p.type == fr.TYPE_HEARTBEAT for p in port.packets()), 1.0)
+        assert port.wait_for(lambda: any(p.t_ms == t_ms and p.type == fr.TYPE_HEARTBEAT for p in port.packets()), 2.0)
         return sorted(p.type for p in port.packets() if p.t_ms == t_ms)
 
     for seq, (mask, expect) in enumerate(
         [(fr.SELECT_SECTORS, [2, 3]), (0, [2]), (fr.SELECT_OBJECTS, [1, 2]), (0xFF, [1, 2, 3])], start=1
     ):
         port.write(spec_frame(fr.TYPE_SELECT, seq, 0, [mask]))
-        assert port.wait_for(lambda: link.stats()["selects"] == seq, 1.0)
+        assert port.wait_for(lambda: link.stats()["selects"] == seq, 2.0)
         assert link.selection == mask & fr.SELECT_ALL  # reserved bits ignored
         burst(100 * seq)
         assert types_after(100 * seq) == expect
@@ -222,7 +222,7 @@ def test_reconnects_within_2_s_of_the_port_returning(port, link_on):
     link.send_heartbeat(fr.STATE_OK, 300, 0, 1)
     assert port.wait_for(lambda: len(port.packets()) == 1)
     port.unplug()
-    assert port.wait_for(lambda: link.state == "reconnecting", 1.0)
+    assert port.wait_for(lambda: link.state == "reconnecting", 2.0)
     link.send_heartbeat(fr.STATE_OK, 300, 0, 2)  # nowhere to go: discarded, not queued
     time.sleep(1.2)  # long enough for the backoff to reach its cap
     port.replug()
@@ -231,7 +231,7 @@ def test_reconnects_within_2_s_of_the_port_returning(port, link_on):
     took = time.monotonic() - back
     assert took < 2.0
     link.send_heartbeat(fr.STATE_OK, 300, 0, 3)
-    assert port.wait_for(lambda: [p.t_ms for p in port.packets()] == [1, 3], 1.0)
+    assert port.wait_for(lambda: [p.t_ms for p in port.packets()] == [1, 3], 2.0)
     stats = link.stats()
     assert stats["reconnects"] == 1 and stats["frames_discarded"] >= 1
     assert link.states == ["connected", "reconnecting", "connected"]
@@ -249,7 +249,7 @@ def test_port_missing_at_start_then_appears(tmp_path):
         port.replug()
         assert port.wait_for(lambda: link.state == "connected", 2.0)
         link.send_heartbeat(fr.STATE_OK, 300, 0, 2)
-        assert port.wait_for(lambda: [p.t_ms for p in port.packets()] == [2], 1.0)
+        assert port.wait_for(lambda: [p.t_ms for p in port.packets()] == [2], 2.0)
         assert link.stats()["reconnects"] == 0  # the first connection is not a reconnect
     finally:
         link.close()

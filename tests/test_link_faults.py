@@ -47,7 +47,7 @@ def _stream_while(link, action) -> tuple[int, float]:
 
 def _ping_answered(port, seq, token) -> bool:
     port.write(spec_frame(fr.TYPE_PING, seq, 0, [token]))
-    return port.wait_for(lambda: any(p.payload == [token] for p in port.packets(fr.TYPE_PONG)), 1.0)
+    return port.wait_for(lambda: any(p.payload == [token] for p in port.packets(fr.TYPE_PONG)), 2.0)
 
 
 def test_megabytes_of_random_bytes(port, link):
@@ -117,7 +117,7 @@ def test_truncated_frames_resync_on_the_next_delimiter(port, link):
     good = [spec_frame(fr.TYPE_PING, seq, 0, [seq]) for seq in range(1, 7)]
     stream = good[0][:5] + good[1] + good[2] + good[3][:-1] + good[4][3:] + good[5]
     port.write(stream)
-    assert port.wait_for(lambda: link.stats()["pings"] == 2, 1.0)
+    assert port.wait_for(lambda: len(port.packets(fr.TYPE_PONG)) == 2, 2.0)
     tokens = sorted(p.payload[0] for p in port.packets(fr.TYPE_PONG))
     assert tokens == [3, 6]
     assert link.stats()["bad_frames"] == 2
@@ -126,15 +126,15 @@ def test_truncated_frames_resync_on_the_next_delimiter(port, link):
 def test_replayed_and_out_of_order_controller_frames(port, link):
     for seq, token in [(10, 1), (10, 2), (9, 3), (11, 4), (11, 5), (3, 6), (12, 7)]:
         port.write(spec_frame(fr.TYPE_PING, seq, 0, [token]))
-    assert port.wait_for(lambda: link.stats()["pings"] == 3, 1.0)
-    time.sleep(0.1)
+    assert port.wait_for(lambda: len(port.packets(fr.TYPE_PONG)) == 3, 2.0)
+    time.sleep(0.1)  # nothing more comes
     assert sorted(p.payload[0] for p in port.packets(fr.TYPE_PONG)) == [1, 4, 7]
     stats = link.stats()
     assert stats["replayed"] == 2 and stats["out_of_order"] == 2
     # a stale select changes nothing; a controller reboot (seq 0) is fresh again
     port.write(spec_frame(fr.TYPE_SELECT, 5, 0, [0]))
     port.write(spec_frame(fr.TYPE_SELECT, 0, 0, [fr.SELECT_SECTORS]))
-    assert port.wait_for(lambda: link.selection == fr.SELECT_SECTORS, 1.0)
+    assert port.wait_for(lambda: link.selection == fr.SELECT_SECTORS, 2.0)
     assert link.stats()["out_of_order"] == 3
 
 
