@@ -281,9 +281,9 @@ def _noise_field(shape: tuple[int, int], seed: int, kind: str) -> np.ndarray:
     elif kind == "carpet":  # fine pile (2-6 texels) plus a faint mottling (~60 texels)
         f = np.hypot(fx, fy)
         amp = np.exp(-(((f - 0.22) / 0.12) ** 2)) + 1.2 * np.exp(-((f / 0.02) ** 2)) * (f > 0)
-    elif kind == "wood":  # grain stretched along the columns: low freq along x, high along y
-        f = np.hypot(fx * 12.0, fy)
-        amp = np.where(f > 0, 1.0 / np.maximum(f, 1e-3) ** 0.9, 0.0) * (np.abs(fy) < 0.25)
+    elif kind == "wood":  # grain along the rows: slow along y (rows), fast across (columns)
+        f = np.hypot(fx, fy * 12.0)
+        amp = np.where(f > 0, 1.0 / np.maximum(f, 1e-3) ** 0.9, 0.0) * (np.abs(fx) < 0.25)
     else:
         raise ValueError(f"unknown texture kind {kind!r}")
     field_ = np.fft.irfft2(np.fft.rfft2(white) * amp, s=shape)
@@ -305,7 +305,8 @@ def procedural_texture(
         Random seed (the same seed gives the same texture).
     kind : {"pink", "carpet", "wood"}
         ``pink``: 1/f noise with detail from 2 to 80 texels (boards); ``carpet``: fine pile with
-        faint mottling; ``wood``: grain along the columns plus planks 24 texels wide.
+        faint mottling; ``wood``: planks 24 texels wide whose length runs down the texture's
+        rows (on the `Floor`: along world Y, away from the camera), grain along them.
     colour_bgr : 3 numbers
         Mean colour, BGR 0-255.
     contrast : float
@@ -319,11 +320,11 @@ def procedural_texture(
     if rows < 4 or cols < 4:
         raise ValueError(f"texture shape must be at least 4x4, got {shape!r}")
     g = _noise_field((rows, cols), int(seed), kind).astype(np.float64)
-    if kind == "wood":  # planks: a brightness offset per plank of 24 texels, joints darker
-        plank = np.arange(rows) // 24
-        offsets = np.random.default_rng([seed, 1]).normal(0.0, 0.8, plank.max() + 1)
-        g = g + offsets[plank][:, None]
-        g[(np.arange(rows) % 24) == 0, :] -= 2.5
+    if kind == "wood":  # planks 24 columns wide, each a brightness offset, dark joints between
+        plank = np.arange(cols) // 24
+        offsets = np.random.default_rng([seed, 1]).normal(0.0, 0.6, plank.max() + 1)
+        g = 0.7 * g + offsets[plank][None, :]
+        g[:, (np.arange(cols) % 24) == 0] -= 2.5
     mod = 1.0 + contrast * np.clip(g, -2.8, 2.8)
     tex = np.asarray(colour_bgr, dtype=np.float64)[None, None, :] * mod[:, :, None]
     return np.clip(np.rint(tex), 0, 255).astype(np.uint8)
