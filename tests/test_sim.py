@@ -79,8 +79,15 @@ def test_truth_matches_the_images(rigs, name):
                 box = sphere_bboxes(cam, centre[None, :], o.radius_cm)[0]
                 assert box[0] >= 0 and box[1] <= cam.width - 1 and box[2] >= 0 and box[3] <= cam.height - 1
             found = _orange(image)
+            # away from a 2 px band around the silhouettes (blur, JPEG chroma bleeding), the
+            # orange pixels are exactly the balls' pixels
+            kernel = np.ones((5, 5), np.uint8)
+            grown = cv2.dilate(expected.astype(np.uint8), kernel) > 0
+            core = cv2.erode(expected.astype(np.uint8), kernel) > 0
+            assert (found & ~grown).sum() < 0.01 * expected.sum(), (name, index, "orange outside the balls")
+            assert (core & ~found).sum() < 0.01 * expected.sum(), (name, index, "ball pixels missed")
             iou = (found & expected).sum() / (found | expected).sum()
-            assert iou > 0.95, (name, index, iou)
+            assert iou > 0.9, (name, index, iou)
         for o in truth:
             assert math.isclose(o.distance_m, math.hypot(o.x_cm, o.y_cm) / 100.0)
             assert 0.6 <= o.distance_m <= 4.0
