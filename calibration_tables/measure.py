@@ -416,7 +416,12 @@ def _centre_profile(gy: np.ndarray, sides: np.ndarray, slope: float, v_lo: float
     map_x = (uc[:, None] + offsets[None, :] * half[:, None]).astype(np.float32)
     map_y = (rows[:, None] + slope * (map_x - uc[:, None])).astype(np.float32)
     sampled = cv2.remap(gy, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
-    return rows, np.nanmean(sampled, axis=1) if sampled.size else np.zeros(0)
+    if not sampled.size:
+        return rows, np.zeros(0)
+    with np.errstate(invalid="ignore"):
+        counts = np.isfinite(sampled).sum(axis=1)
+        sums = np.nansum(sampled, axis=1)
+    return rows, np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
 
 
 def _profile_peaks(rows: np.ndarray, profile: np.ndarray, threshold: float) -> list[tuple[float, int]]:
