@@ -26,6 +26,7 @@ so only the very first import on a machine pays the JIT.
 from __future__ import annotations
 
 import threading
+import time
 import warnings
 
 import cv2
@@ -82,7 +83,8 @@ def validate_pair(left: np.ndarray, right: np.ndarray, *, max_disparity: int, wi
         raise ValueError(f"max_disparity ({max_disparity}) must be smaller than the image width ({width})")
     if window > min(height, width):
         raise ValueError(f"window ({window}) is larger than the image ({width}×{height})")
-    if left_grey.min() == left_grey.max():
+    low, high, _, _ = cv2.minMaxLoc(left_grey)
+    if low == high:
         warnings.warn("left image is blank (one grey level): no disparity can be found", RuntimeWarning, stacklevel=3)
     return np.ascontiguousarray(left_grey), np.ascontiguousarray(right_grey)
 
@@ -258,29 +260,40 @@ def canny_edges(grey: np.ndarray, *, sigma: float = 1.0, t_high: float = 0.05) -
 
 
 @njit(cache=True)
-def _reverse_pad(right, ndisp, out):
-    """out[y, k] = right[y, W-1-k] for k < W, 0 beyond (so the SAD loop over d is contiguous)."""
-    height, width = right.shape
-    for y in range(height):
-        for k in range(width):
-            out[y, k] = right[y, width - 1 - k]
-        for k in range(width, width + ndisp):
-            out[y, k] = 0
-
-
-@njit(cache=True)
 def _block_costs(left, right_rev, cx, cy, half, ndisp, cost):
-    """SAD of the (2·half+1)² window at (cx, cy) for d = 0..ndisp-1 into cost (d beyond cx-half: garbage)."""
+    """SAD of the (2·half+1)² window at (cx, cy) for d = 0..ndisp-1 into cost (d beyond cx-half: garbage).
+
+    ``right_rev`` is the right view mirrored (column W-1-x) with ≥ ndisp + 3 spare columns, so
+    the loop over d reads forward and vectorises; four pixels per pass halve the cost traffic.
+    """
     width = left.shape[1]
     cost[:] = 0
     for y in range(cy - half, cy + half + 1):
-        for x in range(cx - half, cx + half + 1):
+        x = cx - half
+        end = cx + half + 1
+        while x + 4 <= end:
+            l0 = left[y, x]
+            l1 = left[y, x + 1]
+            l2 = left[y, x + 2]
+            l3 = left[y, x + 3]
+            base = width - 4 - x  # mirrored column of x + 3
+            row = right_rev[y, base:base + ndisp + 3]
+            for d in range(ndisp):
+                r3 = row[d]
+                r2 = row[d + 1]
+                r1 = row[d + 2]
+                r0 = row[d + 3]
+                cost[d] += ((max(l0, r0) - min(l0, r0)) + (max(l1, r1) - min(l1, r1))
+                            + (max(l2, r2) - min(l2, r2)) + (max(l3, r3) - min(l3, r3)))
+            x += 4
+        while x < end:
             lv = left[y, x]
             base = width - 1 - x
             row = right_rev[y, base:base + ndisp]
             for d in range(ndisp):
                 rv = row[d]
                 cost[d] += max(lv, rv) - min(lv, rv)
+            x += 1
 
 
 @njit(cache=True)
@@ -488,16 +501,16 @@ def _upsample_poly(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int,
 
 
 @njit(cache=True)
-def _refine_discontinuities(left, right, grid, dense, step, half0, radius, threshold, integral, best, out):
+def _refine_discontinuities(left, right, grid, dense, step, half0, radius, threshold, absd, hsum, best, out):
     """Where the interpolation blends different depths, give each pixel the corner disparity that matches best.
 
     The bilinear cell between four block centres spans a depth discontinuity when its corner
     disparities differ by more than ``threshold`` px: interpolating there blends foreground and
     background. For each pixel of such a cell, each distinct (0.5 px apart) corner disparity is
-    scored by the SAD of a (2·radius+1)² window (an integral image per candidate, so the cost per
-    pixel does not depend on the radius) and the best one is kept. Elsewhere ``dense`` is copied.
-    ``integral`` (int32) and ``best`` (int32) are workspaces of at least
-    (step + H - nby·step + 2·radius + 2) × (step + W - nbx·step + 2·radius + 2).
+    scored by the SAD of a (2·radius+1)² window (an integral image over the cell, so the cost
+    per pixel does not depend on the radius; pixels outside the image count 0 for every
+    candidate alike, outside the right view 255) and the best one is kept. Elsewhere ``dense`` is copied. ``absd``, ``hsum``, ``best`` (int32) are
+    workspaces of at least (2·step + 2·radius) rows and columns plus the grid's remainder.
     Returns the number of cells refined.
     """
     height, width = left.shape
@@ -512,6 +525,7 @@ def _refine_discontinuities(left, right, grid, dense, step, half0, radius, thres
         y1 = height - 1 if j + 1 >= nby else half0 + (j + 1) * step - 1
         if y1 < y0:
             continue
+        ny = y1 - y0 + 1
         for i in range(-1, nbx):
             ia = max(i, 0)
             ib = min(i + 1, nbx - 1)
@@ -519,6 +533,7 @@ def _refine_discontinuities(left, right, grid, dense, step, half0, radius, thres
             x1 = width - 1 if i + 1 >= nbx else half0 + (i + 1) * step - 1
             if x1 < x0:
                 continue
+            nx = x1 - x0 + 1
             lo = np.inf
             hi = -np.inf
             n = 0
@@ -537,40 +552,45 @@ def _refine_discontinuities(left, right, grid, dense, step, half0, radius, thres
             if hi - lo <= threshold:
                 continue
             refined += 1
-            ya = max(y0 - radius, 0)
-            yb = min(y1 + radius, height - 1)
-            xa = max(x0 - radius, 0)
-            xb = min(x1 + radius, width - 1)
-            nrow = yb - ya + 1
-            ncol = xb - xa + 1
+            rows = ny + 2 * radius
+            cols = nx + 2 * radius
+            xa = x0 - radius
+            ya = y0 - radius
+            c_in0 = max(0, -xa)  # first column inside the image
+            c_in1 = min(cols, width - xa)  # end of the columns inside
+            r_in0 = max(0, -ya)
+            r_in1 = min(rows, height - ya)
             for k in range(n):
                 shift = int(cands[k] + 0.5)
-                # integral image of |L - R shifted| over the cell plus a radius margin
-                for c in range(ncol + 1):
-                    integral[0, c] = 0
-                for r in range(nrow):
+                c_r0 = min(max(c_in0, shift - xa), c_in1)  # first column the right view sees
+                # |L - R(x - shift)| over the cell and a radius margin; outside the image 0
+                for r in range(rows):
+                    for c in range(cols):
+                        absd[r, c] = 0
+                for r in range(r_in0, r_in1):
                     yy = ya + r
+                    for c in range(c_in0, c_r0):
+                        absd[r, c] = 255  # outside the right view
+                    for c in range(c_r0, c_in1):
+                        a = left[yy, xa + c]
+                        b = right[yy, xa + c - shift]
+                        absd[r, c] = max(a, b) - min(a, b)
+                # integral image of absd (row 0 and column 0 zero), then one box sum per pixel
+                for c in range(cols + 1):
+                    hsum[0, c] = 0
+                for r in range(rows):
                     run = 0
-                    integral[r + 1, 0] = 0
-                    for c in range(ncol):
-                        xx = xa + c
-                        if xx >= shift:
-                            a = left[yy, xx]
-                            b = right[yy, xx - shift]
-                            run += max(a, b) - min(a, b)
-                        else:
-                            run += 255  # outside the right view
-                        integral[r + 1, c + 1] = integral[r, c + 1] + run
-                for y in range(y0, y1 + 1):
-                    r0 = max(y - radius, 0) - ya
-                    r1 = min(y + radius, height - 1) - ya + 1
-                    for x in range(x0, x1 + 1):
-                        c0 = max(x - radius, 0) - xa
-                        c1 = min(x + radius, width - 1) - xa + 1
-                        t = integral[r1, c1] - integral[r0, c1] - integral[r1, c0] + integral[r0, c0]
-                        if k == 0 or t < best[y - y0, x - x0]:
-                            best[y - y0, x - x0] = t
-                            out[y, x] = cands[k]
+                    hsum[r + 1, 0] = 0
+                    for c in range(cols):
+                        run += absd[r, c]
+                        hsum[r + 1, c + 1] = hsum[r, c + 1] + run
+                side = 2 * radius + 1
+                for y in range(ny):
+                    for c in range(nx):
+                        t = hsum[y + side, c + side] - hsum[y, c + side] - hsum[y + side, c] + hsum[y, c]
+                        if k == 0 or t < best[y, c]:
+                            best[y, c] = t
+                            out[y0 + y, x0 + c] = cands[k]
     return refined
 
 
@@ -587,14 +607,28 @@ class _Workspace(threading.local):
     def get(self, height: int, width: int, ndisp: int, nby: int, nbx: int, wide: bool):
         key = (height, width, ndisp, nby, nbx, wide)
         if key != self.key:
-            self.right_rev = np.empty((height, width + ndisp), np.uint8)
+            self.right_rev = np.zeros((height, width + ndisp + 4), np.uint8)  # zero tail: d beyond x
             cost_dtype = np.uint32 if wide else np.uint16
             self.cost = np.empty(ndisp, cost_dtype)
             self.cost_r = np.empty(ndisp, cost_dtype)
             self.grid = np.empty((nby, nbx), np.float32)
-            self.median = np.empty((nby, nbx), np.float32)
+            self.refine_key = None
             self.key = key
         return self
+
+    def refine_buffers(self, step: int, radius: int):
+        """Integral-image and best-cost buffers of the refinement (a cell plus margins)."""
+        height, width, _, nby, nbx, _ = self.key
+        key = (step, radius)
+        if key != self.refine_key:
+            # a cell spans step px, the last row/column of cells also takes the remainder
+            side = 2 * step + 2 * radius + 2
+            shape = (side + height - nby * step + 2 * radius + 2, side + width - nbx * step)
+            self.absd = np.empty(shape, np.int32)
+            self.hsum = np.empty(shape, np.int32)
+            self.best = np.empty(shape, np.int32)
+            self.refine_key = key
+        return self.absd, self.hsum, self.best
 
 
 _WORKSPACE = _Workspace()
@@ -624,13 +658,19 @@ def _check_options(method: str, options: dict) -> dict:
 
 
 def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64, window: int = 13,
-                adaptive: bool = False, **options) -> dict:
+                adaptive: bool = False, keep: bool = True, timings: dict | None = None, **options) -> dict:
     """Run CBMA on validated grey views and return every stage (for tests and the benchmark).
 
     Returns a dict: ``edges`` (uint8 H×W), ``blocks`` (float32 block grid, NaN invalid, px),
     ``filtered`` (after the median), ``disparity`` (float32 H×W, px, NaN where nothing can be
-    inferred), ``step``, ``half`` (block centre offset, px).
+    inferred), ``step``, ``half`` (block centre offset, px). ``keep=False``: only
+    ``disparity`` (the fast path of `disparity`). ``timings``: a dict that receives the CPU time
+    (s, this thread) of the stages ``canny``, ``sad``, ``interpolation`` (median, fill,
+    bilinear/polynomial) and ``refine``.
     """
+    clock = time.thread_time if timings is not None else None
+    if clock:
+        t0 = clock()
     opts = _check_options("cbma-adaptive" if adaptive else "cbma", options)
     height, width = left.shape
     step = window if opts["step"] is None else opts["step"]
@@ -641,6 +681,9 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
     nbx = (width - 2 * half0 - 1) // step + 1
 
     edges = canny_edges(left, sigma=opts["sigma"], t_high=opts["t_high"])
+    if clock:
+        t1 = clock()
+        timings["canny"] = t1 - t0
 
     if adaptive:
         small = opts["small_window"] or max(3, (window // 2) | 1)
@@ -661,17 +704,19 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
 
     wide = widest * widest * 255 > 65535
     ws = _WORKSPACE.get(height, width, max_disparity, nby, nbx, wide)
-    _reverse_pad(right, max_disparity, ws.right_rev)
+    cv2.flip(right, 1, dst=ws.right_rev[:, :width])  # mirrored: the SAD loop over d reads forward
     _cbma_blocks(left, ws.right_rev, right, edges, half_of, step, max_disparity, min_edges,
                  float(opts["uniqueness"]), bool(opts["subpixel"]), bool(opts["lr_check"]),
                  float(opts["lr_tolerance"]), ws.cost, ws.cost_r, ws.grid)
-    blocks = ws.grid.copy()
-
+    blocks = ws.grid
+    if clock:
+        t2 = clock()
+        timings["sad"] = t2 - t1
     if opts["median"] > 1:
-        _median_grid(blocks, opts["median"] // 2, ws.median)
-        filtered = ws.median.copy()
+        filtered = np.empty_like(blocks)
+        _median_grid(blocks, opts["median"] // 2, filtered)
     else:
-        filtered = blocks.copy()
+        filtered = blocks
     dense_grid = filtered.copy()
     if not _fill_grid(dense_grid):
         result = np.full((height, width), np.nan, np.float32)
@@ -682,17 +727,21 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
         result = _upsample_poly(dense_grid, step=step, half0=half0, shape=(height, width), order=order,
                                 block=opts["poly_block"])
     interpolated = result
-    if opts["refine"] and np.isfinite(dense_grid).all():
-        result = np.empty_like(interpolated)
+    if clock:
+        t3 = clock()
+        timings["interpolation"] = t3 - t2
+    if opts["refine"] and not np.isnan(result[0, 0]):
         radius = int(opts["refine_radius"])
-        # a block's footprint plus margin; the last row/column of blocks also takes the remainder
-        side = 2 * step + 2 * radius + 2
-        integral = np.empty((side + height - nby * step, side + width - nbx * step), np.int32)
-        best = np.empty_like(integral)
+        absd, hsum, best = ws.refine_buffers(step, radius)
+        result = np.empty_like(interpolated)
         _refine_discontinuities(left, right, dense_grid, interpolated, step, half0, radius,
-                                float(opts["refine_threshold"]), integral, best, result)
-    return dict(edges=edges, blocks=blocks, filtered=filtered, grid=dense_grid, interpolated=interpolated,
-                disparity=result, step=step, half=half0)
+                                float(opts["refine_threshold"]), absd, hsum, best, result)
+    if clock:
+        timings["refine"] = clock() - t3
+    if not keep:
+        return dict(disparity=result)
+    return dict(edges=edges, blocks=blocks.copy(), filtered=filtered.copy(), grid=dense_grid,
+                interpolated=interpolated, disparity=result, step=step, half=half0)
 
 
 def disparity(left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_disparity: int = 64, window: int = 13, **options) -> np.ndarray:
@@ -729,5 +778,5 @@ def disparity(left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_
     if method == "sgbm":
         return disparity_sgbm(left_grey, right_grey, max_disparity=max_disparity, window=window, **options)
     stages = cbma_stages(left_grey, right_grey, max_disparity=int(max_disparity), window=int(window),
-                         adaptive=method == "cbma-adaptive", **options)
+                         adaptive=method == "cbma-adaptive", keep=False, **options)
     return stages["disparity"]

@@ -1,0 +1,112 @@
+"""Matcher benchmark: CBMA per stage against StereoBM(13) and StereoSGBM(5), same run, one thread.
+
+    .venv/bin/python bench/bench_matcher.py [--scenes teddy,cones,...] [--repeat 30] [--batches 5]
+
+Real Middlebury scenes (../shared/data/middlebury, else the vendored Tsukuba) resized to 320×240
+(64 disparities) and 640×480 (128 disparities). Times are CPU time of this thread
+(`time.thread_time`: the daemon's budget is CPU, and other processes on a shared machine do not
+inflate it as much as wall time), the best of ``--batches`` batches of ``--repeat`` calls per
+scene, then the mean over the scenes. Ratios are against StereoBM(13) measured in the same run;
+the CBMA stages come from `service.stereo.cbma_stages(timings=...)`, the totals from
+`service.stereo.disparity` (validation included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from service import evaluation, stereo  # noqa: E402
+
+SIZES = ((320, 240, 64), (640, 480, 128))
+STAGES = ("canny", "sad", "interpolation", "refine")
+
+
+def best_time(function, repeat: int, batches: int) -> float:
+    """Best mean CPU time (s) of one call over ``batches`` batches of ``repeat`` calls."""
+    function()  # warm-up: JIT cache load, OpenCV lazy init
+    best = np.inf
+    for _ in range(batches):
+        start = time.thread_time()
+        for _ in range(repeat):
+            function()
+        best = min(best, (time.thread_time() - start) / repeat)
+    return best
+
+
+def stage_times(left, right, ndisp: int, repeat: int, batches: int) -> dict:
+    """Best-of-batches CPU time (s) of each CBMA stage."""
+    best = {name: np.inf for name in STAGES}
+    stereo.cbma_stages(left, right, max_disparity=ndisp, window=13, keep=False)
+    for _ in range(batches):
+        sums = dict.fromkeys(STAGES, 0.0)
+        for _ in range(repeat):
+            timings: dict = {}
+            stereo.cbma_stages(left, right, max_disparity=ndisp, window=13, keep=False, timings=timings)
+            for name in STAGES:
+                sums[name] += timings.get(name, 0.0)
+        for name in STAGES:
+            best[name] = min(best[name], sums[name] / repeat)
+    return best
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
+    parser.add_argument("--repeat", type=int, default=20, help="calls per batch (default 20)")
+    parser.add_argument("--batches", type=int, default=5, help="batches; the best counts (default 5)")
+    args = parser.parse_args(argv)
+    cv2.setNumThreads(1)
+    folders = evaluation.default_scene_dirs()
+    if args.scenes:
+        wanted = set(args.scenes.split(","))
+        folders = [f for f in folders if f.name in wanted]
+        if not folders:
+            parser.error(f"no scene among {args.scenes}")
+    print(f"{len(folders)} scene(s): {', '.join(f.name for f in folders)}; one thread; CPU time, best of "
+          f"{args.batches}×{args.repeat} calls; numba {__import__('numba').__version__}, OpenCV {cv2.__version__}")
+    for width, height, ndisp in SIZES:
+        rows: dict[str, list[float]] = {}
+        for folder in folders:
+            scene = evaluation.load_scene(folder)
+            left = cv2.resize(scene.left, (width, height), interpolation=cv2.INTER_AREA)
+            right = cv2.resize(scene.right, (width, height), interpolation=cv2.INTER_AREA)
+            print(f"  {width}x{height} {folder.name} ...", file=sys.stderr, flush=True)
+            measured = {
+                "StereoBM(13)": best_time(lambda: stereo.disparity(left, right, method="bm", max_disparity=ndisp, window=13),
+                                          args.repeat, args.batches),
+                "StereoSGBM(5)": best_time(lambda: stereo.disparity(left, right, method="sgbm", max_disparity=ndisp, window=5),
+                                           max(1, args.repeat // 4), args.batches),
+                "CBMA(13) total": best_time(lambda: stereo.disparity(left, right, method="cbma", max_disparity=ndisp, window=13),
+                                            args.repeat, args.batches),
+                "CBMA-adaptive total": best_time(
+                    lambda: stereo.disparity(left, right, method="cbma-adaptive", max_disparity=ndisp, window=13),
+                    args.repeat, args.batches),
+            }
+            for name, seconds in stage_times(left, right, ndisp, args.repeat, args.batches).items():
+                measured[f"  CBMA {name}"] = seconds
+            for name, seconds in measured.items():
+                rows.setdefault(name, []).append(seconds)
+        reference = float(np.mean(rows["StereoBM(13)"]))
+        print(f"\n{width}x{height}, {ndisp} disparities (mean over {len(folders)} scenes)")
+        print(f"{'':<22} {'ms/pair':>8} {'× StereoBM':>11} {'BM / this':>10}")
+        order = ["StereoBM(13)", "StereoSGBM(5)", "CBMA(13) total"] + [f"  CBMA {s}" for s in STAGES] + ["CBMA-adaptive total"]
+        for name in order:
+            value = float(np.mean(rows[name]))
+            print(f"{name:<22} {1000 * value:>8.3f} {value / reference:>11.3f} {reference / value:>10.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
