@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/ranging evaluate
+	$(BIN)/ranging serve --demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
