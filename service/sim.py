@@ -98,6 +98,11 @@ class SimRig:
         MJPEG quality (None: no compression; it is about half of a pair's cost).
     supersample : int
         Rays per pixel along each axis for the one-off static background (start-up time).
+    ribbon_start : {"auto", "spec"}
+        ``auto``: if the spec's near end would lie below the bottom of the left view, the ribbon
+        is laid further out (near end on the next multiple of 5 cm that is at least 4 px inside
+        the image), because the table builder must see the near end; `ribbon_spec` reports
+        where it lies. ``spec``: lay it exactly at ``start_cm``.
     """
 
     def __init__(
@@ -123,6 +128,7 @@ class SimRig:
         blur_sigma: float = 0.7,
         jpeg_quality: int | None = 75,
         supersample: int = 3,
+        ribbon_start: str = "auto",
     ):
         if int(balls) != balls or balls < 0:
             raise ValueError(f"balls must be a non-negative integer, got {balls!r}")
@@ -143,7 +149,7 @@ class SimRig:
         self.left_camera, self.right_camera = stereo_rig(
             f_px=f_px, baseline_cm=baseline_cm, width=width, height=height, **self.pose)
         self.baseline_cm = float(baseline_cm)
-        self._ribbon = Ribbon.from_spec(ribbon) if ribbon is not None else None
+        self._ribbon = self._lay_ribbon(ribbon, ribbon_start) if ribbon is not None else None
         floor = Floor(style=floor_style, seed=self.seed, ribbon=self._ribbon)
         wall = TexturedPlane(centre_cm=[0.0, WALL_Y_CM, 100.0], normal=[0.0, -1.0, 0.0], axis_u=[1.0, 0.0, 0.0],
                              size_cm=None, seed=self.seed + 1, texel_cm=1.0, colour_bgr=(175.0, 185.0, 195.0),
@@ -170,6 +176,23 @@ class SimRig:
         self._weight = rng.uniform(0.3, 0.7, size=(len(self._lanes), 2, 1))
 
     # ------------------------------------------------------------------ geometry of the view
+
+    def _lay_ribbon(self, spec: dict, mode: str) -> Ribbon:
+        if mode not in ("auto", "spec"):
+            raise ValueError(f"ribbon_start must be 'auto' or 'spec', got {mode!r}")
+        ribbon = Ribbon.from_spec(spec)
+        if mode == "spec":
+            return ribbon
+        cam = self.left_camera
+        start = ribbon.start_cm
+        for _ in range(400):  # 5 cm steps, up to 20 m
+            laid = Ribbon.from_spec({**ribbon.spec(), "start_cm": start})
+            near_end = np.vstack([laid.edge_points_cm(across_cm=a)[:1] for a in (-laid.width_cm / 2, laid.width_cm / 2)])
+            _, v, z = cam.project(near_end)
+            if np.all(z > 0) and np.all(v <= cam.height - 1 - 4.0):
+                return laid
+            start = 5.0 * (math.floor(start / 5.0) + 1)
+        raise ValueError("the ribbon's near end is nowhere in the left view with this pose")
 
     def _lateral_ranges(self, d_lo_cm: float, d_hi_cm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per ball-centre Y (cm, 1 cm grid): the X range (cm) where a ball is wholly in both views.

@@ -124,12 +124,19 @@ def test_ball_distance_range_follows_the_pose(rigs):
 def test_ribbon_image_and_spec(rigs):
     rig = rigs["default"]
     spec = rig.ribbon_spec()
-    assert spec == {k: SCALE2_RIBBON[k] for k in ("start_cm", "width_cm", "first", "stripes_cm")}
+    assert set(spec) == {"start_cm", "width_cm", "first", "stripes_cm"}
+    assert {k: spec[k] for k in ("width_cm", "first", "stripes_cm")} == {
+        k: SCALE2_RIBBON[k] for k in ("width_cm", "first", "stripes_cm")}
+    # laid where the left camera sees its near end (65 cm is below the default view's bottom row)
+    cam = rig.left_camera
+    assert spec["start_cm"] >= SCALE2_RIBBON["start_cm"] and spec["start_cm"] % 5 == 0
+    near_v = cam.project(np.array([0.0, spec["start_cm"], 0.0]))[1]
+    assert cam.height - 1 - 4 - 60 < near_v <= cam.height - 1 - 4  # in view, and not far from the bottom
+    assert SimRig(supersample=1, balls=0, ribbon_start="spec").ribbon_spec()["start_cm"] == 65.0
     image = rig.ribbon_image()
     assert image.shape == (240, 320, 3) and image.dtype == np.uint8
     assert _orange(image).sum() == 0  # no objects
     # the stripes are where projection puts them: sample the centre line between stripe edges
-    cam = rig.left_camera
     edges = spec["start_cm"] + np.concatenate([[0.0], np.cumsum(spec["stripes_cm"])])
     mids = 0.5 * (edges[:-1] + edges[1:])
     u, v, _ = cam.project(np.column_stack([np.zeros_like(mids), mids, np.zeros_like(mids)]))
@@ -194,3 +201,21 @@ def test_pair_time_is_reported(rigs, capsys):
         print(f"\nsim pair: {pair_ms:.2f} ms median (3 balls, degraded); StereoBM 64x15 on it: {bm_ms:.2f} ms; "
               f"ratio {pair_ms / bm_ms:.2f}")
     assert pair_ms < 100.0  # only a gross regression fails
+
+
+@pytest.mark.parametrize("name", ["default", "low-wide"])
+def test_table_built_from_the_ribbon_image_gives_the_truth(rigs, name):
+    # end to end: the table builder measures the sim's ribbon image; looking up the image point
+    # below each ball's centre gives its ground distance
+    table_mod = pytest.importorskip("calibration_tables.table")
+    ribbon_mod = pytest.importorskip("calibration_tables.ribbon")
+    rig = rigs[name]
+    table = table_mod.build_table([rig.ribbon_image()], ribbon_mod.ribbon_from_dict(rig.ribbon_spec()), camera_id="sim")
+    errors = []
+    for index in range(0, 3000, 100):
+        for o in rig.truth(index):
+            u, v, _ = rig.left_camera.project(np.array([o.x_cm, o.y_cm, 0.0]))
+            found = table.lookup(float(u), float(v))
+            assert found is not None, (index, o)
+            errors.append(abs(found[2] / 100.0 - o.distance_m) / o.distance_m)
+    assert np.median(errors) < 0.005 and max(errors) < 0.02, (np.median(errors), max(errors))
