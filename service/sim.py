@@ -103,6 +103,11 @@ class SimRig:
         is laid further out (near end on the next multiple of 5 cm that is at least 4 px inside
         the image), because the table builder must see the near end; `ribbon_spec` reports
         where it lies. ``spec``: lay it exactly at ``start_cm``.
+    ball_view : {"whole", "lower-half"}
+        ``whole``: every ball is wholly inside both images (at the default pose this confines
+        balls to about 0.86-1.93 m, because the 20° down-tilt cuts the top of farther balls);
+        ``lower-half``: the top of a far ball may be cut off by the image's top edge, but its
+        centre and everything below stay in view (about 0.86-2.7 m at the default pose).
     """
 
     def __init__(
@@ -129,6 +134,7 @@ class SimRig:
         jpeg_quality: int | None = 75,
         supersample: int = 3,
         ribbon_start: str = "auto",
+        ball_view: str = "whole",
     ):
         if int(balls) != balls or balls < 0:
             raise ValueError(f"balls must be a non-negative integer, got {balls!r}")
@@ -160,6 +166,9 @@ class SimRig:
                                 for cam in (self.left_camera, self.right_camera))
         self._degrader = FastDegrader((height, width, 3), seed=self.seed, noise_sigma=noise_sigma, blur_sigma=0.0,
                                       jpeg_quality=jpeg_quality)
+        if ball_view not in ("whole", "lower-half"):
+            raise ValueError(f"ball_view must be 'whole' or 'lower-half', got {ball_view!r}")
+        self.ball_view = ball_view
         self._x_range = self._lateral_ranges(100.0 * d_lo, 100.0 * d_hi)
         self._lanes = self._make_lanes(int(balls))
         rng = np.random.default_rng([self.seed, 0xBA11])
@@ -217,10 +226,12 @@ class SimRig:
                 (0.0, 1.0, -(e - cam.cy) / f),
                 (0.0, -1.0, (h - 1 - e - cam.cy) / f),
             ]
-            for n_cam in normals_cam:
+            for edge, n_cam in enumerate(normals_cam):
                 n = cam.world_to_camera.T @ (np.asarray(n_cam) / np.linalg.norm(n_cam))  # world frame
-                # n·((X, Y, r) - C) >= r  <=>  n_x X >= r - n_y (Y - C_y) - n_z (r - C_z) + n_x C_x
-                rhs = r - n[1] * (ys - cam.position_cm[1]) - n[2] * (r - cam.position_cm[2]) + n[0] * cam.position_cm[0]
+                # n·((X, Y, r) - C) >= m  <=>  n_x X >= m - n_y (Y - C_y) - n_z (r - C_z) + n_x C_x,
+                # m = r (the whole sphere inside) or 0 at the top edge for "lower-half" (the centre)
+                m = 0.0 if (edge == 2 and self.ball_view == "lower-half") else r
+                rhs = m - n[1] * (ys - cam.position_cm[1]) - n[2] * (r - cam.position_cm[2]) + n[0] * cam.position_cm[0]
                 if abs(n[0]) < 1e-12:
                     x_hi = np.where(rhs <= 0, x_hi, -np.inf)
                 elif n[0] > 0:

@@ -25,6 +25,7 @@ RIGS = {
     "low-wide": dict(camera_height_cm=40.0, pitch_deg=15.0, yaw_deg=2.0, roll_deg=-2.0, balls=3, seed=4),
     "high-steep": dict(camera_height_cm=60.0, pitch_deg=25.0, yaw_deg=-2.0, roll_deg=2.0, balls=1, seed=9),
     "level-far": dict(camera_height_cm=50.0, pitch_deg=12.0, balls=4, seed=2, floor_style="wood"),
+    "cut-top": dict(ball_view="lower-half", balls=2, seed=3),
 }
 
 
@@ -75,9 +76,12 @@ def test_truth_matches_the_images(rigs, name):
             for o in truth:
                 centre = np.array([o.x_cm, o.y_cm, o.radius_cm])
                 expected |= _silhouette_mask(cam, centre, o.radius_cm)
-                # wholly inside the image
                 box = sphere_bboxes(cam, centre[None, :], o.radius_cm)[0]
-                assert box[0] >= 0 and box[1] <= cam.width - 1 and box[2] >= 0 and box[3] <= cam.height - 1
+                assert box[0] >= 0 and box[1] <= cam.width - 1 and box[3] <= cam.height - 1
+                if rig.ball_view == "whole":  # wholly inside the image
+                    assert box[2] >= 0
+                else:  # the centre row at least
+                    assert cam.project(centre)[1] >= 0
             found = _orange(image)
             # away from a 2 px band around the silhouettes (blur, JPEG chroma bleeding), the
             # orange pixels are exactly the balls' pixels
@@ -105,6 +109,15 @@ def test_balls_move_smoothly_and_never_touch(rigs, name):
         gaps = np.linalg.norm(pos[:, :, None] - pos[:, None, :], axis=3)
         gaps[:, range(pos.shape[1]), range(pos.shape[1])] = np.inf
         assert gaps.min() >= 2 * rig.radius_cm, gaps.min()
+
+
+def test_lower_half_view_lets_balls_go_further(rigs):
+    whole, cut = rigs["default"].ball_region()["y_cm"], rigs["cut-top"].ball_region()["y_cm"]
+    assert cut[1] > whole[1] + 40
+    cam = rigs["cut-top"].left_camera
+    tops = [sphere_bboxes(cam, np.array([[o.x_cm, o.y_cm, o.radius_cm]]), o.radius_cm)[0, 2]
+            for i in range(0, 30 * 120, 30) for o in rigs["cut-top"].truth(i)]
+    assert min(tops) < 0  # some frames do show a ball cut by the top edge
 
 
 def test_ball_distance_range_follows_the_pose(rigs):
