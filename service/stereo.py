@@ -159,6 +159,7 @@ def _canny_core(dx, dy, t_high, mag, stack, edges):
     high = np.int32(min(t_high * t_high * peak, 2.0e9))
     low = np.int32(min(0.16 * t_high * t_high * peak, 2.0e9))  # (0.4·T_high)²
     tg22 = np.int32(13573)  # tan(22.5°)·2^15, as OpenCV
+    top = 0
     for y in range(1, height - 1):
         above = mag[y - 1]
         here = mag[y]
@@ -182,11 +183,22 @@ def _canny_core(dx, dy, t_high, mag, stack, edges):
             same = (gx ^ gy) >= 0
             slanted = (same & diagonal) | (~same & anti)
             keep = (is_h & horizontal) | (~is_h & is_v & vertical) | (~is_h & ~is_v & slanted)
-            out[x] = np.uint8(keep) * (np.uint8(m > low) + np.uint8(m > high))  # 0 none, 1 weak, 2 strong
+            out[x] = np.uint8(keep) * (np.uint8(m > low) + np.uint8(m > high) * np.uint8(253))  # 0, 1 weak, 254 strong
+    # hysteresis: weak pixels touching a strong one (a vectorisable 3×3 test into ``mag``, free
+    # now), then a flood from those through weak pixels (few: most edge pixels are strong)
+    for y in range(1, height - 1):
+        above = edges[y - 1]
+        here = edges[y]
+        below = edges[y + 1]
+        flag = mag[y]
+        for x in range(1, width - 1):
+            near = max(max(max(above[x - 1], above[x]), max(above[x + 1], here[x - 1])),
+                       max(max(here[x + 1], below[x - 1]), max(below[x], below[x + 1])))
+            flag[x] = np.int32((here[x] == 1) & (near == 254))
     top = 0
     for y in range(1, height - 1):
         for x in range(1, width - 1):
-            if edges[y, x] == 2:
+            if mag[y, x] == 1:
                 edges[y, x] = 255
                 stack[top] = y * width + x
                 top += 1
@@ -205,7 +217,7 @@ def _canny_core(dx, dy, t_high, mag, stack, edges):
                     count += 1
     for y in range(height):
         for x in range(width):
-            edges[y, x] = 255 if edges[y, x] == 255 else 0
+            edges[y, x] = 255 if edges[y, x] >= 254 else 0
     return count
 
 
