@@ -349,6 +349,14 @@ def table_distance(table, u: float, v: float) -> float:
     return value if math.isfinite(value) and value > 0 else math.nan
 
 
+def table_distances(table, u, v) -> list[float]:
+    """`table_distance` of several pixels (one ``lookup_many`` call when the table has it)."""
+    if hasattr(table, "lookup_many"):
+        _, _, dist = table.lookup_many(np.asarray(u, np.float64), np.asarray(v, np.float64))
+        return [float(d) if np.isfinite(d) and d > 0 else math.nan for d in dist]
+    return [table_distance(table, a, b) for a, b in zip(u, v)]
+
+
 def geometry_from_table(table, *, focal_px: float, cx: float, cy: float, baseline_cm: float,
                         rect_rotation: np.ndarray | None = None, step_px: int = 8) -> tuple[RigGeometry, float]:
     """Fit the rig's height, pitch and roll to a floor table's valid pixels (see `fit_floor_geometry`)."""
@@ -445,10 +453,8 @@ def estimate_object(
             cu, cv, cz = geometry.world_to_pixel(contact)
             cu, cv = float(cu), float(cv)
             if cz > 0:
-                table_cm = table_distance(table, cu, cv)
+                table_cm, above, below = table_distances(table, [cu, cu, cu], [cv, cv - 1.0, cv + 1.0])
                 if math.isfinite(table_cm) and table_cm > 0:
-                    above = table_distance(table, cu, cv - 1.0)
-                    below = table_distance(table, cu, cv + 1.0)
                     if math.isfinite(above) and math.isfinite(below):
                         slope = 0.5 * abs(above - below)
                     else:

@@ -68,6 +68,8 @@ class FrameResult:
     disparity: np.ndarray  # float32 H×W, px, NaN invalid (left rectified view)
     detections: tuple[Detection, ...] = ()
     timings_ms: dict = field(default_factory=dict)
+    left_grey: np.ndarray | None = field(default=None, repr=False)  # rectified views (range queries)
+    right_grey: np.ndarray | None = field(default=None, repr=False)
 
 
 class _Tracker:
@@ -205,6 +207,16 @@ class FrameProcessor:
         self.max_disparity = int(min(max_disparity, self.width - 1))
         self.window = int(window)
         self.stereo_options = dict(stereo_options or {})
+        # Per pair only the block grid feeds obstacles and sectors, so CBMA's per-pixel refinement
+        # of discontinuities (an addition to the paper, ~1/3 of its time) is left to the range
+        # queries, which recompute the latest pair's dense map with it on demand.
+        self._hot_options = dict(self.stereo_options)
+        self._query_options = dict(self.stereo_options)
+        if method in ("cbma", "cbma-adaptive") and "refine" in getattr(stereo, "CBMA_DEFAULTS", {}) \
+                and "refine" not in self.stereo_options:
+            self._hot_options["refine"] = False
+        self._query_cache: tuple[FrameResult, np.ndarray] | None = None
+        self._query_lock = threading.Lock()
         self.obstacles = bool(obstacles) and geometry is not None
         self.obstacle_min_disparity = self.rect.focal_px * self.rect.baseline_cm / float(obstacle_max_distance_cm)
         self.obstacle_min_area_px = int(obstacle_min_area_px)
@@ -228,11 +240,11 @@ class FrameProcessor:
             left_grey, right_grey = stereo.validate_pair(left_grey, right_grey, max_disparity=self.max_disparity, window=self.window)
             st = stereo.cbma_stages(
                 left_grey, right_grey, max_disparity=self.max_disparity, window=self.window,
-                adaptive=self.method == "cbma-adaptive", **self.stereo_options,
+                adaptive=self.method == "cbma-adaptive", **self._hot_options,
             )
             return st["disparity"], st["filtered"], int(st["step"]), int(st["half"])
         dense = stereo.disparity(left_grey, right_grey, method=self.method, max_disparity=self.max_disparity,
-                                 window=self.window, **self.stereo_options)
+                                 window=self.window, **self._hot_options)
         step = max(4, self.window // 2)
         half = step // 2
         return dense, dense[half::step, half::step], step, half
@@ -339,6 +351,7 @@ class FrameProcessor:
         t4 = time.perf_counter()
         result = FrameResult(
             pair=pair, estimates=tuple(estimates), scan=scan, disparity=dense, detections=tuple(dets),
+            left_grey=left_grey, right_grey=right_grey,
             timings_ms={"rectify": 1e3 * (t1 - t0), "disparity": 1e3 * (t2 - t1), "detect": 1e3 * (t3 - t2), "fuse": 1e3 * (t4 - t3)},
         )
         self.latest = result
@@ -381,6 +394,19 @@ class FrameProcessor:
 
     # -- the range queryable ---------------------------------------------------------------
 
+    def _query_map(self, result: FrameResult) -> np.ndarray:
+        """The dense disparity of ``result``'s pair with the full options (computed once per pair)."""
+        if self._hot_options == self._query_options or result.left_grey is None:
+            return result.disparity
+        with self._query_lock:
+            cached = self._query_cache
+            if cached is not None and cached[0] is result:
+                return cached[1]
+            dense = stereo.disparity(result.left_grey, result.right_grey, method=self.method,
+                                     max_disparity=self.max_disparity, window=self.window, **self._query_options)
+            self._query_cache = (result, dense)
+            return dense
+
     def range_query(self, parameters: str) -> dict:
         """Answer ``u=…;v=…`` or ``roi=x0,y0,x1,y1`` on the latest frame (ValueError if malformed)."""
         from service.messages import range_reply
@@ -389,7 +415,7 @@ class FrameProcessor:
         if result is None:
             raise ValueError("no frame processed yet")
         kind, roi, u, v = parse_range_parameters(parameters, result.disparity.shape)
-        m = measure_roi(result.disparity, roi, focal_px=self.rect.focal_px, baseline_cm=self.rect.baseline_cm,
+        m = measure_roi(self._query_map(result), roi, focal_px=self.rect.focal_px, baseline_cm=self.rect.baseline_cm,
                         cx=self.rect.cx, cy=self.rect.cy)
         ground = math.nan
         if self.geometry is not None and math.isfinite(m.depth_cm):
@@ -451,6 +477,17 @@ def sim_table(sim, *, cache: bool = True):
         except OSError as exc:
             log.warning("cannot cache the sim table at %s: %s", path, exc)
     return table
+
+
+def release_heap() -> None:
+    """Give freed heap pages back to the OS (glibc ``malloc_trim``): set-up renders and fits leave
+    large freed temporaries that would otherwise stay in the RSS. No-op elsewhere."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def _percentile(values, q: float) -> float | None:
@@ -574,6 +611,7 @@ class Daemon:
         if url:
             self.link = SerialLink(url, cfg.serial.baud, queue_frames=cfg.serial.queue_frames)
             self.link.start()
+        release_heap()
         endpoints = ", ".join(cfg.zenoh.listen) or "zenoh defaults"
         self.announce(f"zenoh: {cfg.zenoh.mode} on {endpoints}; keys ranging/{cfg.robot_id}/objects|sectors|status"
                       + ("|sim/truth" if self.sim is not None else ""))
@@ -662,6 +700,8 @@ class Daemon:
                 self.link.send_sectors(*messages.serial_sectors(result.scan.first_bearing_rad, result.scan.step_rad,
                                                                 result.scan.distances_cm.tolist()), t_ms)
         done_ns = time.monotonic_ns()
+        if self.counts["frames"] == 0:
+            release_heap()  # after the first pair's one-off allocations (JIT code load, caches)
         self.counts["frames"] += 1
         self.counts["published"] += 1
         self._last_pair_s = done_ns / 1e9

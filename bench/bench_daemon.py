@@ -1,0 +1,192 @@
+"""Measure the demo's targets: run ``ranging serve --demo`` and watch it over Zenoh and /proc.
+
+    .venv/bin/python bench/bench_daemon.py [--seconds 20] [--warmup 5]
+
+Prints: objects messages/s received on Zenoh, pairs dropped (the status counters), the daemon's
+capture→publish latency (median / p95, from its status messages: monotonic capture stamp to after
+the publish calls), the distance error of the balls against the sim's truth (matched by seq),
+CPU of the daemon process (% of one core, from /proc/PID/stat) and its RSS (from
+/proc/PID/status). Targets (issue 4): ≥ 25 msg/s at 30 fps with no dropped pair, latency median
+≤ 10 ms, error median ≤ 2 %, CPU ≤ 30 % of one core, RSS ≤ 200 MB. The CPU figure includes the
+simulator rendering the frames in the same process. Timings depend on the machine's load: the
+same run also reports the time of one OpenCV StereoBM call on a demo frame for scale.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zenoh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cpu_ticks(pid: int) -> int:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])  # utime + stime
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _wait_for(proc, text: str, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    buf = b""
+    while time.monotonic() < deadline and proc.poll() is None:
+        r, _, _ = select.select([proc.stdout], [], [], 0.2)
+        if r:
+            buf += os.read(proc.stdout.fileno(), 4096)
+            if text.encode() in buf:
+                return
+    raise SystemExit(f"the demo did not print {text!r}: {buf.decode(errors='replace')}")
+
+
+def _bm_reference_ms() -> float:
+    import cv2
+
+    from service.sim import SimRig
+
+    left, right, _ = SimRig(balls=2).pair(0)
+    gl, gr = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
+    bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
+    bm.compute(gl, gr)
+    t = time.perf_counter()
+    for _ in range(20):
+        bm.compute(gl, gr)
+    return (time.perf_counter() - t) / 20 * 1000
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float, default=20.0, help="measurement window after warm-up (s)")
+    parser.add_argument("--warmup", type=float, default=5.0, help="seconds ignored after the demo is serving")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], help="extra --set for the demo")
+    args = parser.parse_args()
+
+    port = _free_port()
+    cache = tempfile.mkdtemp(prefix="ranging-bench-")
+    env = dict(os.environ, PYTHONPATH=str(ROOT), XDG_CACHE_HOME=cache)
+    cmd = [sys.executable, "-m", "service", "serve", "--demo", "--set", f'zenoh.listen=["tcp/127.0.0.1:{port}"]',
+           "--set", "robot_id=bench"]
+    for o in args.overrides:
+        cmd += ["--set", o]
+    log = open(Path(cache) / "stderr.txt", "wb")
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=log)
+    received = {"objects": [], "truth": {}, "status": []}
+    session = None
+    try:
+        _wait_for(proc, "ranging: serving", 90.0)
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        session = zenoh.open(conf)
+        recording = {"on": False}
+
+        def on_objects(sample):
+            if recording["on"]:
+                received["objects"].append((time.time_ns(), msgpack.unpackb(sample.payload.to_bytes())))
+
+        def on_truth(sample):
+            m = msgpack.unpackb(sample.payload.to_bytes())
+            received["truth"][m["seq"]] = m
+
+        def on_status(sample):
+            if recording["on"]:
+                received["status"].append(msgpack.unpackb(sample.payload.to_bytes()))
+
+        subs = [session.declare_subscriber("ranging/bench/objects", on_objects),
+                session.declare_subscriber("ranging/bench/sim/truth", on_truth),
+                session.declare_subscriber("ranging/bench/status", on_status)]
+        time.sleep(args.warmup)
+        tick = os.sysconf("SC_CLK_TCK")
+        cpu0, t0 = _cpu_ticks(proc.pid), time.monotonic()
+        recording["on"] = True
+        rss = []
+        while time.monotonic() - t0 < args.seconds:
+            time.sleep(1.0)
+            rss.append(_rss_mb(proc.pid))
+        recording["on"] = False
+        cpu_pct = 100.0 * (_cpu_ticks(proc.pid) - cpu0) / tick / (time.monotonic() - t0)
+        elapsed = time.monotonic() - t0
+        for s in subs:
+            s.undeclare()
+        proc.send_signal(signal.SIGTERM)
+        t_stop = time.monotonic()
+        code = proc.wait(timeout=10)
+        stop_s = time.monotonic() - t_stop
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        if session is not None:
+            session.close()
+        log.close()
+
+    objects = received["objects"]
+    rate = len(objects) / elapsed
+    errors, found, total = [], 0, 0
+    for _, m in objects:
+        truth = received["truth"].get(m["seq"])
+        if truth is None:
+            continue
+        balls = [o for o in m["objects"] if o["label"] == "ball"]
+        for t in truth["objects"]:
+            total += 1
+            if not balls:
+                continue
+            best = min(balls, key=lambda o: abs(o["distance_m"] - t["distance_m"]))
+            if abs(best["distance_m"] - t["distance_m"]) / t["distance_m"] < 0.2:
+                found += 1
+            errors.append(abs(best["distance_m"] - t["distance_m"]) / t["distance_m"] * 100)
+    statuses = received["status"]
+    lat = [s["latency_ms"] for s in statuses if s.get("latency_ms") is not None]
+    p95 = [s["latency_p95_ms"] for s in statuses if s.get("latency_p95_ms") is not None]
+    dropped = (statuses[-1]["counters"]["dropped"] - statuses[0]["counters"]["dropped"]) if len(statuses) > 1 else None
+    seqs = [m["seq"] for _, m in objects]
+    gaps = sum(1 for a, b in zip(seqs, seqs[1:]) if b != a + 1)
+    sources = {}
+    for _, m in objects:
+        for o in m["objects"]:
+            if o["label"] == "ball":
+                sources[o["source"]] = sources.get(o["source"], 0) + 1
+    print(f"window            {elapsed:.1f} s after {args.warmup:.0f} s warm-up")
+    print(f"objects msg/s     {rate:.1f}   (target >= 25 at 30 fps)")
+    print(f"dropped pairs     {dropped}   (status counters over the window); seq gaps seen {gaps}")
+    if lat:
+        print(f"latency ms        median {np.median(lat):.2f}, p95 {np.median(p95):.2f}   (per-second status values, median over the window; target median <= 10)")
+    if errors:
+        print(f"distance error %  median {np.median(errors):.2f}, p90 {np.percentile(errors, 90):.2f}   over {len(errors)} ball sightings; "
+              f"found {found}/{total} ({100.0 * found / max(1, total):.1f} %) (target median <= 2)")
+    print(f"ball sources      {sources}")
+    print(f"CPU               {cpu_pct:.1f} % of one core (daemon + in-process sim; target <= 30)")
+    print(f"RSS               {max(rss):.0f} MB max   (target <= 200)")
+    print(f"SIGTERM → exit    {stop_s:.2f} s, code {code}")
+    print(f"reference         OpenCV StereoBM 320x240/64 px: {_bm_reference_ms():.2f} ms per call on this machine now")
+    print(f"load average      {os.getloadavg()[0]:.2f} (2-core machine shared with others: timings inflate with load)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
