@@ -9,7 +9,7 @@ Two paths:
 * `render` casts one ray per sub-sample against every primitive (nearest hit wins). It is exact
   but slow (tens to hundreds of ms at 320×240).
 * `SceneRenderer` renders the static part of a scene once and composites spheres analytically
-  inside their (exact) bounding boxes with anti-aliased edges; a frame costs well under 1 ms.
+  inside their (exact) bounding boxes with anti-aliased edges; a ball costs 0.1-0.5 ms per view.
 
 `degrade_webcam` turns a clean rendering into something that looks like a cheap USB webcam's
 MJPEG frame (soft optics, sensor noise, JPEG blocks, a residual vertical misalignment).
@@ -934,11 +934,12 @@ class SceneRenderer:
         n_dot_l = (s_hit * dl - np.float32(c @ light)) / np.float32(sphere.radius_cm)
         np.clip(n_dot_l, 0.0, 1.0, out=n_dot_l)
         shade = np.float32(sphere.ambient) + np.float32(1.0 - sphere.ambient) * n_dot_l
-        albedo = np.asarray(sphere.colour_bgr, dtype=np.float32)
-        colour = cv2.merge([shade * albedo[0], shade * albedo[1], shade * albedo[2]])
+        albedo = sphere.colour_bgr
+        # convertScaleAbs: round and saturate to uint8 (values are >= 0); blendLinear: the
+        # per-pixel weighted sum in uint8, rounded
+        colour = cv2.convertScaleAbs(cv2.merge([shade * np.float32(a) for a in albedo]))
         patch = out[v0 : v1 + 1, u0 : u1 + 1]
-        blended = cv2.blendLinear(patch.astype(np.float32), colour, 1.0 - alpha, alpha)
-        out[v0 : v1 + 1, u0 : u1 + 1] = _to_uint8(blended)
+        out[v0 : v1 + 1, u0 : u1 + 1] = cv2.blendLinear(np.ascontiguousarray(patch), colour, 1.0 - alpha, alpha)
 
 
 def _bbox_camera_frame(camera: PinholeCamera, c: np.ndarray, radius_cm: float):
