@@ -308,10 +308,10 @@ def run_listen(args: argparse.Namespace) -> int:
     zc = _listen_zenoh(args)
     tty = sys.stdout.isatty()
     view = ListenView(sys.stdout, tty=tty)
-    subscriber = ZenohSubscriber(zc, view.on_message, robot_id=args.robot)
     header = f"ranging listen: ranging/{args.robot}/… via {', '.join(zc.connect) or 'scouting'} ({zc.mode}); Ctrl-C quits"
     if not tty:
         print(header, flush=True)
+    subscriber = ZenohSubscriber(zc, view.on_message, robot_id=args.robot)
     t_end = None if args.seconds is None else time.monotonic() + args.seconds
     try:
         while t_end is None or time.monotonic() < t_end:

@@ -327,6 +327,11 @@ class ZenohSubscriber:
             self._session.liveliness().declare_subscriber(f"{base}/alive", self._on_alive, history=True),
         ]
         self.errors = 0
+        # the history above can miss a token declared just before (seen through a router): ask too
+        try:
+            self._session.liveliness().get(f"{base}/alive", self._on_alive_reply, timeout=5.0)
+        except zenoh.ZError as exc:
+            log.debug("liveliness query failed: %s", exc)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         parts = str(sample.key_expr).split("/")
@@ -344,6 +349,10 @@ class ZenohSubscriber:
     def _on_alive(self, sample: zenoh.Sample) -> None:
         parts = str(sample.key_expr).split("/")
         self._on_message("alive", parts[1] if len(parts) > 1 else "?", {"alive": sample.kind == zenoh.SampleKind.PUT})
+
+    def _on_alive_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None:
+            self._on_alive(reply.ok)
 
     def close(self) -> None:
         """Undeclare and close."""

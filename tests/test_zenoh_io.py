@@ -216,8 +216,11 @@ def test_liveliness_token_seen_and_withdrawn(router, endpoint):
     try:
         assert wait_for(lambda: ("alive", "r1", {"alive": True}) in events, 5.0)
         # and a liveliness query sees it too
-        replies = list(watcher._session.liveliness().get("ranging/*/alive", timeout=2.0))
-        assert [str(r.ok.key_expr) for r in replies if r.ok is not None] == ["ranging/r1/alive"]
+        def tokens():
+            replies = watcher._session.liveliness().get("ranging/*/alive", timeout=1.0)
+            return [str(r.ok.key_expr) for r in replies if r.ok is not None]
+
+        assert wait_for(lambda: tokens() == ["ranging/r1/alive"], 5.0)
         out.close()
         assert wait_for(lambda: ("alive", "r1", {"alive": False}) in events, 5.0)
     finally:
