@@ -1,0 +1,90 @@
+"""Signals against the real ``ranging serve`` process: SIGTERM / SIGINT → exit 0 within 2 s with a
+final status published; after SIGKILL a restarted process (same config: the same listen port and
+serial port) is healthy — status ok, objects flowing — within 3 s of its start."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import pytest
+
+from tests import faultkit as fk
+from tests.link_pty import PtyPort
+
+
+@pytest.fixture
+def zenoh_router():
+    port = fk.free_port()
+    session = fk.router(port)
+    yield port, session
+    session.close()
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_stop_signal_exits_0_within_2s_with_a_final_status(tmp_path, zenoh_router, signum):
+    port, session = zenoh_router
+    robot = f"sig{int(signum)}"
+    notify = fk.NotifySocket()
+    collector = fk.Collector(session, robot)
+    serve = fk.Serve(tmp_path, fk.sim_settings(robot, port), notify=notify)
+    try:
+        serve.wait_serving()
+        assert fk.wait_until(lambda: len(collector.messages("objects")) >= 10, 15.0), serve.logs()
+        t0 = time.monotonic()
+        serve.signal(signum)
+        code = serve.wait(5.0)
+        stop_s = time.monotonic() - t0
+        time.sleep(0.3)  # the final status is in flight when the process ends
+    finally:
+        serve.stop()
+        collector.close()
+        notify.close()
+    assert code == 0, serve.logs()
+    assert stop_s < 2.0, f"stopped {stop_s:.2f} s after the signal"
+    finals = [(t, m) for t, m in collector.of("status", since=t0) if "stopping" in m["detail"]]
+    assert finals, f"no final status after the signal: {[m['detail'] for m in collector.messages('status')]}"
+    assert finals[0][0] - t0 < 2.0
+    assert finals[0][1]["counters"]["frames"] >= 10
+    assert notify.times("STOPPING=1", since=t0), notify.items[-5:]
+    assert "Traceback" not in serve.stderr()
+
+
+@pytest.mark.slow
+def test_restart_after_sigkill_is_healthy_within_3s(tmp_path, zenoh_router):
+    """The service as deployed: a peer listening on a fixed port, the serial port opened exclusively.
+    SIGKILL cleans nothing up; the new process must get the same port and device at once."""
+    port, session = zenoh_router
+    listen_port = fk.free_port()
+    pty = PtyPort(tmp_path)
+    collector = fk.Collector(session, "killed")
+    settings = fk.sim_settings("killed", port, mode="peer", **{
+        "zenoh.listen": [f"tcp/127.0.0.1:{listen_port}"], "serial.url": pty.path})
+    first = fk.Serve(tmp_path / "first", settings)
+    second = None
+    try:
+        first.wait_serving()
+        assert collector.wait_status(lambda m: m["state"] == "ok" and m["serial"]["state"] == "connected", 15.0), first.logs()
+        first.signal(signal.SIGKILL)
+        first.wait(5.0)
+        t_start = time.monotonic()
+        second = fk.Serve(tmp_path / "second", settings)
+        healthy = collector.wait_status(
+            lambda m: m["state"] == "ok" and m["counters"]["frames"] > 0 and m["serial"]["state"] == "connected",
+            20.0, since=t_start)
+        assert healthy, second.logs()
+        t_healthy = healthy[0]
+        # objects flowing: from the new process (its seq restarts at 0), at the sim's rate
+        assert fk.wait_until(lambda: len(collector.of("objects", since=t_healthy)) >= 15, 5.0), second.logs()
+        new_objects = collector.of("objects", since=t_start)
+        first_new = next(t for t, m in new_objects if m["seq"] < 30)
+        ready_s = max(first_new, t_healthy) - t_start
+        assert second.alive()
+    finally:
+        first.stop()
+        if second is not None:
+            second.stop()
+        collector.close()
+        pty.close()
+    print(f"restart after SIGKILL: healthy {ready_s:.2f} s after the new process started")
+    assert ready_s <= 3.0, f"healthy only {ready_s:.2f} s after the restart"
