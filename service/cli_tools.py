@@ -22,6 +22,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import signal
 import sys
 import threading
@@ -234,10 +235,14 @@ class ListenView:
         self.latest: dict[str, dict[str, Any]] = {}
         self.objects_seen = 0
         self.dirty = False
+        self.broken = False  # the output went away (a closed pipe)
 
     def on_message(self, kind: str, robot: str, message: Any) -> None:
         with self.lock:
-            self.latest.setdefault(robot, {})[kind] = message
+            entry = self.latest.setdefault(robot, {})
+            if kind == "alive" and entry.get("alive") == message:
+                return  # the same token seen twice (subscriber history and query)
+            entry[kind] = message
             if kind == "objects":
                 self.objects_seen += 1
             self.dirty = True
@@ -249,9 +254,12 @@ class ListenView:
                     line = format_status(robot, message)
                 elif kind == "alive":
                     line = f"{robot} {'alive' if message.get('alive') else 'gone'}"
-                if line:
-                    self.stream.write(line + "\n")
-                    self.stream.flush()
+                if line and not self.broken:
+                    try:
+                        self.stream.write(line + "\n")
+                        self.stream.flush()
+                    except (BrokenPipeError, ValueError, OSError):  # `ranging listen | head`: stop quietly
+                        self.broken = True
 
     def render(self, header: str) -> str:
         with self.lock:
@@ -314,15 +322,23 @@ def run_listen(args: argparse.Namespace) -> int:
     subscriber = ZenohSubscriber(zc, view.on_message, robot_id=args.robot)
     t_end = None if args.seconds is None else time.monotonic() + args.seconds
     try:
-        while t_end is None or time.monotonic() < t_end:
+        while (t_end is None or time.monotonic() < t_end) and not view.broken:
             if args.count is not None and view.objects_seen >= args.count:
                 break
             if tty and view.dirty:
-                sys.stdout.write("\x1b[H\x1b[J" + view.render(header) + "\n")  # home, clear, block
-                sys.stdout.flush()
+                try:
+                    sys.stdout.write("\x1b[H\x1b[J" + view.render(header) + "\n")  # home, clear, block
+                    sys.stdout.flush()
+                except (BrokenPipeError, OSError):
+                    break
             time.sleep(0.1)
     except KeyboardInterrupt:
         pass
     finally:
         subscriber.close()
+    if view.broken:
+        try:  # keep Python from complaining about the closed pipe at exit
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
     return 0

@@ -320,6 +320,7 @@ class ZenohSubscriber:
 
     def __init__(self, zenoh_config: ZenohConfig, on_message: Callable[[str, str, Any], None], *, robot_id: str = "*", **overrides: Any):
         self._on_message = on_message
+        self._warned = False
         self._session = open_session(zenoh_config, **overrides)
         base = f"ranging/{robot_id}"
         self._entities = [
@@ -344,11 +345,19 @@ class ZenohSubscriber:
         except Exception:  # a foreign or corrupt payload is counted, not fatal
             self.errors += 1
             return
-        self._on_message(kind, parts[1], message)
+        self._deliver(kind, parts[1], message)
+
+    def _deliver(self, kind: str, robot: str, message: Any) -> None:
+        try:
+            self._on_message(kind, robot, message)
+        except Exception:  # the consumer's bug: log once, keep receiving
+            if not self._warned:
+                log.exception("on_message failed for %s from %s", kind, robot)
+                self._warned = True
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         parts = str(sample.key_expr).split("/")
-        self._on_message("alive", parts[1] if len(parts) > 1 else "?", {"alive": sample.kind == zenoh.SampleKind.PUT})
+        self._deliver("alive", parts[1] if len(parts) > 1 else "?", {"alive": sample.kind == zenoh.SampleKind.PUT})
 
     def _on_alive_reply(self, reply: zenoh.Reply) -> None:
         if reply.ok is not None:
