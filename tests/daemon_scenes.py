@@ -57,9 +57,17 @@ def nearest_floor_cm(camera) -> float:
     return camera.position_cm[2] / -ray[2] * math.hypot(ray[0], ray[1])
 
 
+def _inside(camera, centre, radius_cm, margin_px) -> bool:
+    box = render.sphere_bbox(camera, centre, radius_cm)
+    return bool(box) and box[0] > margin_px and box[1] < camera.width - 1 - margin_px and box[2] > margin_px \
+        and box[3] < camera.height - 1 - margin_px
+
+
 def ball_positions(camera, rng: np.random.Generator, n: int, *, d_range_cm=(60.0, 400.0), radius_cm=RADIUS_CM,
-                   margin_px: float = 3.0) -> list[np.ndarray]:
-    """``n`` ball centres (world cm, on the floor) entirely inside the view, ground distance in range."""
+                   margin_px: float = 3.0, right=None) -> list[np.ndarray]:
+    """``n`` ball centres (world cm, on the floor) entirely inside the view (and ``right``'s, when
+    given: a stereo pair sees the ball in both), ground distance in range."""
+    cameras = [camera] if right is None else [camera, right]
     out = []
     lo, hi = d_range_cm
     for _ in range(20000):
@@ -68,9 +76,7 @@ def ball_positions(camera, rng: np.random.Generator, n: int, *, d_range_cm=(60.0
         d = rng.uniform(lo, hi)
         bearing = rng.uniform(-0.45, 0.45)
         centre = np.array([d * math.sin(bearing), d * math.cos(bearing), radius_cm])
-        box = render.sphere_bbox(camera, centre, radius_cm)
-        if box and box[0] > margin_px and box[1] < camera.width - 1 - margin_px and box[2] > margin_px \
-                and box[3] < camera.height - 1 - margin_px:
+        if all(_inside(cam, centre, radius_cm, margin_px) for cam in cameras):
             out.append(centre)
     if len(out) < n:
         raise RuntimeError("could not place the balls in view")

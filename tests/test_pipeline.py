@@ -30,7 +30,7 @@ def _write_recording(directory, setup: dict, rng, n: int) -> list[float]:
     """``n`` pairs of one ball rolling across the rig's floor (0.6–4 m where visible); true distances."""
     directory.mkdir(parents=True, exist_ok=True)
     truth = []
-    centres = scenes.ball_positions(setup["left"], rng, n)
+    centres = scenes.ball_positions(setup["left"], rng, right=setup["right"], n=n)
     centres.sort(key=lambda c: c[1])  # a ball moving away, frame by frame
     for k, centre in enumerate(centres):
         left, right = scenes.render_pair(setup, [centre], rng)
@@ -103,7 +103,7 @@ def test_range_query_refuses_malformed_or_out_of_range_parameters(query):
     setup = scenes.rig(1)
     proc = _processor(setup["calibration"], setup["table"])
     rng = np.random.default_rng(3)
-    left, right = scenes.render_pair(setup, scenes.ball_positions(setup["left"], rng, 1), rng)
+    left, right = scenes.render_pair(setup, scenes.ball_positions(setup["left"], rng, right=setup["right"], n=1), rng)
     proc.process(StereoPair(left, right, 0, 0, 0))
     with pytest.raises(ValueError):
         proc.range_query(query)
