@@ -371,3 +371,46 @@ def file_settings(robot_id: str, port: int, recording: Path, calibration: Path, 
                                                "calibration": str(calibration)})
     settings.update(extra)
     return settings
+
+
+_ROUTER_SCRIPT = """
+import sys, time, zenoh
+conf = zenoh.Config()
+conf.insert_json5("mode", '"router"')
+conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:%d"]' % int(sys.argv[1]))
+conf.insert_json5("scouting/multicast/enabled", "false")
+session = zenoh.open(conf)
+print("router ready", flush=True)
+while True:
+    time.sleep(3600)
+"""
+
+
+class RouterProcess:
+    """A Zenoh router in its own process (so that the test can SIGKILL it: no goodbye on the wire)."""
+
+    def __init__(self, port: int, timeout_s: float = 20.0):
+        self.port = port
+        self.proc = subprocess.Popen([PYTHON, "-c", _ROUTER_SCRIPT, str(port)], stdout=subprocess.PIPE,
+                                     stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+        line = b""
+        deadline = time.monotonic() + timeout_s
+        import select
+
+        while b"router ready" not in line and time.monotonic() < deadline:
+            ready, _, _ = select.select([self.proc.stdout], [], [], 0.1)
+            if ready:
+                line += os.read(self.proc.stdout.fileno(), 100)
+            if self.proc.poll() is not None:
+                break
+        if b"router ready" not in line:
+            self.kill()
+            raise AssertionError(f"router on port {port} did not start")
+        self.ready_s = time.monotonic()
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait()
+        if self.proc.stdout:
+            self.proc.stdout.close()
