@@ -21,13 +21,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from service.sim import SimRig  # noqa: E402
 
 
-def median_ms(fn, n: int) -> float:
-    times = []
+def interleaved_medians_ms(fns: dict, n: int) -> dict:
+    """Median time (ms) of each callable, calls interleaved so that load changes hit all alike."""
+    times = {name: [] for name in fns}
     for i in range(n):
-        t0 = time.perf_counter()
-        fn(i)
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn(i)
+            times[name].append(time.perf_counter() - t0)
+    return {name: 1e3 * float(np.median(t)) for name, t in times.items()}
 
 
 def main(argv=None) -> int:
@@ -46,15 +48,19 @@ def main(argv=None) -> int:
     bm = cv2.StereoBM_create(numDisparities=64, blockSize=15)
     n = args.frames
 
-    pair = median_ms(rig.pair, n)
-    pair_clean = median_ms(clean.pair, n)
     no_jpeg = SimRig(balls=args.balls, jpeg_quality=None)
-    pair_no_jpeg = median_ms(no_jpeg.pair, n)
-    stereo_bm = median_ms(lambda i: bm.compute(gl, gr), n)
+    no_shadow = SimRig(balls=args.balls, contact_shadows=0.0)
+    ms = interleaved_medians_ms({
+        "pair": rig.pair, "clean": clean.pair, "no_jpeg": no_jpeg.pair, "no_shadow": no_shadow.pair,
+        "bm": lambda i: bm.compute(gl, gr),
+    }, n)
+    pair, pair_clean, pair_no_jpeg, pair_no_shadow, stereo_bm = (
+        ms[k] for k in ("pair", "clean", "no_jpeg", "no_shadow", "bm"))
     fps = 30.0
     print(f"SimRig start-up: {start_s:.2f} s (static background at 3x3 rays per pixel, both cameras)")
-    print(f"pair, {args.balls} balls, degraded (blur baked in, noise bank, JPEG q75): {pair:.2f} ms median")
-    print(f"pair without JPEG: {pair_no_jpeg:.2f} ms; without any degradation: {pair_clean:.2f} ms")
+    print(f"pair, {args.balls} balls, shadows, degraded (blur baked in, noise bank, JPEG q75): {pair:.2f} ms median")
+    print(f"pair without JPEG: {pair_no_jpeg:.2f} ms; without any degradation: {pair_clean:.2f} ms; "
+          f"without contact shadows: {pair_no_shadow:.2f} ms")
     print(f"OpenCV StereoBM 64 disparities, 15x15, same pair: {stereo_bm:.2f} ms")
     print(f"ratio pair / StereoBM: {pair / stereo_bm:.2f}")
     print(f"CPU share at {fps:.0f} fps: {pair * fps / 10:.1f} % of one core")

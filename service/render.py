@@ -42,6 +42,7 @@ __all__ = [
     "FastDegrader",
     "rig_orientation",
     "render_float",
+    "contact_shadow",
 ]
 
 _INF = np.inf
@@ -745,9 +746,54 @@ def _to_uint8(image: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(image), 0, 255).astype(np.uint8)
 
 
-def render_float(camera: PinholeCamera, primitives: Sequence[Primitive], *, supersample: int = 2) -> np.ndarray:
+def contact_shadow(points_cm: np.ndarray, spheres: Sequence["Sphere"], *, strength: float) -> np.ndarray:
+    """Brightness factor of floor points darkened by nearby spheres (ambient occlusion).
+
+    Parameters
+    ----------
+    points_cm : (N, 3) array
+        Points on the floor (Z = 0), world cm.
+    spheres : sequence of Sphere
+        Occluders above the floor.
+    strength : float
+        Fraction of the ambient light the floor gets from the sky (0: no shadows, 1: all of it).
+
+    Returns
+    -------
+    (N,) float32 factors in (0, 1].
+
+    Notes
+    -----
+    A sphere of radius ``r`` whose centre is ``D`` away from a floor point, at height ``h``,
+    hides the fraction ``h r² / D³`` of that point's cosine-weighted sky (exact for a sphere
+    wholly above the plane); the darkening is ``strength`` times that, less 0.03 (so it ends
+    smoothly a few radii out); the factors of several spheres multiply.
+    """
+    factor = np.ones(len(points_cm), dtype=np.float32)
+    for sphere in spheres:
+        d = points_cm - sphere.centre_cm
+        dist2 = np.einsum("ij,ij->i", d, d)
+        h = max(float(sphere.centre_cm[2]), 0.0)
+        occlusion = h * sphere.radius_cm**2 / np.maximum(dist2, sphere.radius_cm**2) ** 1.5
+        factor *= (1.0 - _shadow_term(strength * np.clip(occlusion, 0.0, 1.0))).astype(np.float32)
+    return factor
+
+
+_SHADOW_FLOOR = 0.03  # shadow terms below this are dropped (smoothly): keeps the fast path's region small
+
+
+def _shadow_term(darkening):
+    """Darkening minus a small floor, clipped at 0 (continuous, so no visible rim)."""
+    return np.maximum(darkening - _SHADOW_FLOOR, 0.0) / (1.0 - _SHADOW_FLOOR)
+
+
+def render_float(camera: PinholeCamera, primitives: Sequence[Primitive], *, supersample: int = 2,
+                 contact_shadows: float = 0.0) -> np.ndarray:
     """Like `render` but returns the H×W×3 float32 BGR image before quantisation."""
     s = _check_supersample(supersample)
+    if not 0.0 <= contact_shadows <= 1.0:
+        raise ValueError(f"contact_shadows must be in [0, 1], got {contact_shadows!r}")
+    spheres = [p for p in primitives if isinstance(p, Sphere)]
     dirs = camera.rays(supersample=s).reshape(-1, 3)
     origin = camera.position_cm
     nearest = np.full(len(dirs), _INF)
@@ -765,11 +811,14 @@ def render_float(camera: PinholeCamera, primitives: Sequence[Primitive], *, supe
         if sel.size:
             pts = origin[None, :] + nearest[sel, None] * dirs[sel]
             colours[sel] = prim.shade(pts, dirs[sel])
+            if contact_shadows > 0 and spheres and isinstance(prim, Floor):
+                colours[sel] *= contact_shadow(pts, spheres, strength=contact_shadows)[:, None]
     img = colours.reshape(camera.height, s, camera.width, s, 3).mean(axis=(1, 3))
     return img.astype(np.float32)
 
 
-def render(camera: PinholeCamera, primitives: Sequence[Primitive], *, supersample: int = 2) -> np.ndarray:
+def render(camera: PinholeCamera, primitives: Sequence[Primitive], *, supersample: int = 2,
+           contact_shadows: float = 0.0) -> np.ndarray:
     """Ray-cast a scene.
 
     Parameters
@@ -781,12 +830,15 @@ def render(camera: PinholeCamera, primitives: Sequence[Primitive], *, supersampl
         nearest hit along each ray wins; rays that hit nothing see a pale far background.
     supersample : int
         Rays per pixel along each axis (``s × s`` rays averaged: area anti-aliasing).
+    contact_shadows : float
+        Strength (0-1) of the soft shadow spheres cast on the `Floor` (see `contact_shadow`);
+        0: none.
 
     Returns
     -------
     (H, W, 3) uint8 BGR image.
     """
-    return _to_uint8(render_float(camera, primitives, supersample=supersample))
+    return _to_uint8(render_float(camera, primitives, supersample=supersample, contact_shadows=contact_shadows))
 
 
 def sphere_bboxes(camera: PinholeCamera, centres_cm, radius_cm: float) -> np.ndarray:
@@ -859,6 +911,9 @@ class SceneRenderer:
     blur_sigma : float
         Optical blur baked into the frame, pixels: the background is Gaussian-blurred once and
         sphere edges get the matching wider ramp, so a stream needs no per-frame blur.
+    contact_shadows : float
+        Strength (0-1) of the soft shadows spheres cast on the floor (Z = 0) behind them, as in
+        `render`; 0: none.
 
     Notes
     -----
@@ -871,9 +926,13 @@ class SceneRenderer:
     """
 
     def __init__(self, camera: PinholeCamera, static_primitives: Sequence[Primitive], *, supersample: int = 4,
-                 blur_sigma: float = 0.0):
+                 blur_sigma: float = 0.0, contact_shadows: float = 0.0):
         if not (math.isfinite(blur_sigma) and blur_sigma >= 0):
             raise ValueError(f"blur_sigma must be >= 0, got {blur_sigma!r}")
+        if not 0.0 <= contact_shadows <= 1.0:
+            raise ValueError(f"contact_shadows must be in [0, 1], got {contact_shadows!r}")
+        self.contact_shadows = float(contact_shadows)
+        self._floor_cache = None
         self.camera = camera
         self.blur_sigma = float(blur_sigma)
         self.background = _blur_shift(render(camera, static_primitives, supersample=supersample), blur_sigma, 0.0)
@@ -892,10 +951,67 @@ class SceneRenderer:
         out = self.background.copy()
         if not spheres:
             return out
+        if self.contact_shadows > 0:
+            for sphere in spheres:
+                self._shadow(out, sphere)
         order = sorted(spheres, key=lambda s: -float(np.linalg.norm(s.centre_cm - self.camera.position_cm)))
         for sphere in order:
             self._composite(out, sphere)
         return out
+
+    def _shadow(self, out: np.ndarray, sphere: Sphere) -> None:
+        """Darken the floor around ``sphere``'s foot (where it changes by more than ~1 level)."""
+        cam = self.camera
+        h = float(sphere.centre_cm[2])
+        if h <= 0:
+            return
+        # the darkening strength h r^2 / D^3 ends at _SHADOW_FLOOR: D_max, then the square around the foot
+        d_max = (self.contact_shadows * h * sphere.radius_cm**2 / _SHADOW_FLOOR) ** (1.0 / 3.0)
+        rho = math.sqrt(max(d_max**2 - h**2, 0.0))
+        if rho <= 0:
+            return
+        x0, y0 = float(sphere.centre_cm[0]), float(sphere.centre_cm[1])
+        square = np.array([[x0 + a, y0 + b, 0.0] for a in (-rho, rho) for b in (-rho, rho)])
+        u, v, z = cam.project(square)
+        if np.any(z <= 1.0):  # part of the square behind the camera: the whole image
+            u0, u1, v0, v1 = 0, cam.width - 1, 0, cam.height - 1
+        else:
+            u0, u1 = max(0, math.floor(u.min())), min(cam.width - 1, math.ceil(u.max()))
+            v0, v1 = max(0, math.floor(v.min())), min(cam.height - 1, math.ceil(v.max()))
+        if u0 > u1 or v0 > v1:
+            return
+        # the shadow is smooth: evaluate it on every 2nd pixel, interpolate bilinearly
+        fx, fy = self._floor_xy()
+        px = fx[v0 : v1 + 2 : 2, u0 : u1 + 2 : 2] - np.float32(x0)
+        py = fy[v0 : v1 + 2 : 2, u0 : u1 + 2 : 2] - np.float32(y0)
+        dist2 = px * px + py * py + np.float32(h * h)
+        dist3 = np.maximum(dist2 * np.sqrt(dist2), np.float32(sphere.radius_cm**3))
+        darkening = np.float32(self.contact_shadows * h * sphere.radius_cm**2) / dist3
+        np.minimum(darkening, np.float32(self.contact_shadows), out=darkening)
+        factor = 1.0 - _shadow_term(darkening)  # several spheres' factors multiply
+        # coarse sample j sits on pixel u0 + 2j: stretch so that those line up exactly
+        nh, nw = v1 - v0 + 1, u1 - u0 + 1
+        if factor.shape != (nh, nw):
+            scale = np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]], np.float32)  # dst -> src
+            factor = cv2.warpAffine(factor.astype(np.float32), scale, (nw, nh),
+                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        patch = np.ascontiguousarray(out[v0 : v1 + 1, u0 : u1 + 1])
+        # patch * factor in one uint8 pass: blendLinear(patch, black, factor, 1 - factor)
+        out[v0 : v1 + 1, u0 : u1 + 1] = cv2.blendLinear(patch, np.zeros_like(patch), factor, 1.0 - factor)
+
+    def _floor_xy(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per pixel: the floor point (X, Y) its centre ray hits, cm (far away where it misses)."""
+        if self._floor_cache is None:
+            cam = self.camera
+            uu, vv = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64))
+            rays = cam.pixel_rays(uu, vv)
+            down = rays[..., 2] < -1e-9
+            t = np.where(down, -cam.position_cm[2] / np.where(down, rays[..., 2], -1.0), 0.0)
+            far = 1e6  # no floor: a point so far away that no shadow reaches it
+            fx = np.where(down, cam.position_cm[0] + t * rays[..., 0], far).astype(np.float32)
+            fy = np.where(down, cam.position_cm[1] + t * rays[..., 1], far).astype(np.float32)
+            self._floor_cache = (fx, fy)
+        return self._floor_cache
 
     def _composite(self, out: np.ndarray, sphere: Sphere) -> None:
         cam = self.camera

@@ -108,6 +108,9 @@ class SimRig:
         balls to about 0.86-1.93 m, because the 20° down-tilt cuts the top of farther balls);
         ``lower-half``: the top of a far ball may be cut off by the image's top edge, but its
         centre and everything below stay in view (about 0.86-2.7 m at the default pose).
+    contact_shadows : float
+        Strength (0-1) of the soft shadow each ball casts on the floor around its foot (diffuse
+        room light; `service.render.contact_shadow`); 0: none (slightly cheaper).
     """
 
     def __init__(
@@ -135,6 +138,7 @@ class SimRig:
         supersample: int = 3,
         ribbon_start: str = "auto",
         ball_view: str = "whole",
+        contact_shadows: float = 0.4,
     ):
         if int(balls) != balls or balls < 0:
             raise ValueError(f"balls must be a non-negative integer, got {balls!r}")
@@ -162,7 +166,8 @@ class SimRig:
                              contrast=0.2)
         self._static = (floor, wall)
         bake_blur = blur_sigma if degrade else 0.0
-        self._renderers = tuple(SceneRenderer(cam, self._static, supersample=supersample, blur_sigma=bake_blur)
+        self._renderers = tuple(SceneRenderer(cam, self._static, supersample=supersample, blur_sigma=bake_blur,
+                                              contact_shadows=contact_shadows)
                                 for cam in (self.left_camera, self.right_camera))
         self._degrader = FastDegrader((height, width, 3), seed=self.seed, noise_sigma=noise_sigma, blur_sigma=0.0,
                                       jpeg_quality=jpeg_quality)

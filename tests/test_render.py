@@ -16,6 +16,7 @@ from service.render import (
     Sphere,
     TexturedPlane,
     board_facing,
+    contact_shadow,
     degrade_webcam,
     render,
     render_float,
@@ -398,3 +399,39 @@ def test_row_shift_moves_content_down(shift):
     phase_out = np.angle((out[inner, 100, 0] * basis).sum())
     measured = -(phase_out - phase_in) * period / (2 * np.pi)
     assert abs(measured - shift) < 0.02, measured
+
+
+# ------------------------------------------------------------------------------- contact shadows
+
+
+@pytest.mark.parametrize("rho", [0.0, 8.0, 15.0, 30.0])
+def test_contact_shadow_is_the_occluded_sky_fraction(rho):
+    # Monte Carlo: cosine-weighted directions from a floor point, the fraction hitting the sphere
+    sphere = Sphere(centre_cm=[rho, 0.0, 10.0], radius_cm=10.0)
+    rng = np.random.default_rng(0)
+    n = 400_000
+    a, b = rng.random(n), rng.random(n)
+    r, phi = np.sqrt(a), 2 * np.pi * b
+    dirs = np.column_stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(1 - a)])
+    hit = np.isfinite(sphere.intersect(np.array([0.0, 0.0, 1e-9]), dirs))
+    strength = 0.8
+    factor = float(contact_shadow(np.zeros((1, 3)), [sphere], strength=strength)[0])
+    # the documented model: strength x fraction, less the 0.03 cut-off, rescaled
+    expected = 1.0 - max(strength * hit.mean() - 0.03, 0.0) / 0.97
+    assert abs(factor - expected) < 0.01, (factor, expected, hit.mean())
+
+
+def test_fast_contact_shadows_match_ray_casting():
+    left, _ = _rig(POSES[0])
+    floor = Floor(seed=2, ribbon=Ribbon.from_spec(SCALE2, start_cm=85.0))
+    balls = [Sphere(centre_cm=[-15.0, 100.0, 10.0], radius_cm=10.0), Sphere(centre_cm=[20.0, 170.0, 10.0], radius_cm=10.0)]
+    crop = left.crop(0, 60, left.width, 180)  # rows that hold the balls and their shadows
+    slow = render(crop, [floor, *balls], supersample=2, contact_shadows=0.45).astype(float)
+    fast = SceneRenderer(crop, [floor], supersample=2, contact_shadows=0.45).render(balls).astype(float)
+    plain = SceneRenderer(crop, [floor], supersample=2).render(balls).astype(float)
+    diff = np.abs(slow - fast).max(axis=2)
+    assert np.percentile(diff, 99) <= 2 and np.median(diff) == 0
+    darker = (plain - fast).max(axis=2)
+    assert darker.max() > 20  # a visible shadow next to the balls ...
+    u, v, _ = crop.project(np.array([[-15.0, 160.0, 0.0]]))  # ... and none 50 cm from both
+    assert darker[int(v[0]) - 3 : int(v[0]) + 4, int(u[0]) - 3 : int(u[0]) + 4].max() <= 1
