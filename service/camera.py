@@ -405,6 +405,8 @@ class V4L2Source:
     with exponential backoff (0.25 s … ``max_backoff_s``); it never raises into the pipeline.
     """
 
+    STALL_S = 0.5  # open but no pair for this long: "degraded" (reported within 1 s)
+
     def __init__(self, left: str, right: str, *, width: int = 320, height: int = 240, fps: float | None = None,
                  max_skew_ms: float = 20.0, exposure: float | None = None, white_balance: float | None = None,
                  fourcc: str = "MJPG", max_backoff_s: float = 5.0, read_timeout_ms: int = 1000,
@@ -430,6 +432,7 @@ class V4L2Source:
                         "overwritten": 0}
         self._skew_ms = 0.0
         self._frame = 0
+        self._last_pair_ns = time.monotonic_ns()
         self._thread = threading.Thread(target=self._run, name="v4l2-capture", daemon=True)
         self._thread.start()
 
@@ -499,6 +502,8 @@ class V4L2Source:
                 backoff = min(backoff * 2, self.max_backoff_s)
                 continue
             self._set_state("ok", f"{self.devices[0]} + {self.devices[1]}")
+            with self._cond:
+                self._last_pair_ns = time.monotonic_ns()  # the stall clock starts at the open
             try:
                 self._capture(*caps)
                 backoff = 0.25
@@ -539,6 +544,7 @@ class V4L2Source:
                 if self._latest is not None:
                     self._counts["overwritten"] += 1  # the pipeline was slower than the cameras
                 self._latest = pair
+                self._last_pair_ns = time.monotonic_ns()
                 self._counts["frames"] += 1
                 if self._state != "ok":
                     self._state, self._detail = "ok", f"{self.devices[0]} + {self.devices[1]}"
@@ -556,10 +562,17 @@ class V4L2Source:
         return pair
 
     def status(self) -> dict:
-        """State ("ok" / "degraded"), detail, skew of the last pair, counters."""
+        """State ("ok" / "degraded"), detail, skew of the last pair, counters.
+
+        Open cameras that delivered no pair for STALL_S (a stalled camera, or every pair over the
+        skew bound) report "degraded" before the grab's own timeout fires.
+        """
         with self._cond:
-            state = "closed" if self._stop.is_set() else self._state
-            return {"state": state, "detail": self._detail, "source": f"v4l2:{self.devices[0]},{self.devices[1]}",
+            state, detail = ("closed", "") if self._stop.is_set() else (self._state, self._detail)
+            silent_s = (time.monotonic_ns() - self._last_pair_ns) / 1e9
+            if state == "ok" and silent_s > self.STALL_S:
+                state, detail = "degraded", f"no pair for {silent_s:.1f} s"
+            return {"state": state, "detail": detail, "source": f"v4l2:{self.devices[0]},{self.devices[1]}",
                     "skew_ms": round(self._skew_ms, 3), **self._counts}
 
     def close(self) -> None:

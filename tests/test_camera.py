@@ -505,3 +505,51 @@ def test_capture_path_drops_pairs_over_the_skew_bound(tmp_path):
         assert source.status()["frames"] == 0 and source.status()["skew_ms"] > 0
     finally:
         source.close()
+
+
+class StallingCapture:
+    """A real capture (an MJPG file) whose grab() blocks like a hung camera after a few frames."""
+
+    def __init__(self, path, frames_before_stall, release_event):
+        self.cap = cv2.VideoCapture(path)
+        self.left = frames_before_stall
+        self.release_event = release_event
+
+    def isOpened(self):
+        return self.cap.isOpened()
+
+    def grab(self):
+        if self.left <= 0:
+            self.release_event.wait(5.0)  # hung in the driver
+            return False
+        self.left -= 1
+        return self.cap.grab()
+
+    def retrieve(self):
+        return self.cap.retrieve()
+
+    def release(self):
+        self.cap.release()
+
+
+def test_a_stalled_camera_is_degraded_within_a_second(tmp_path):
+    import threading
+
+    views = real_views(6)
+    left = write_mjpg_video(tmp_path / "left.avi", [l for l, _ in views])
+    right = write_mjpg_video(tmp_path / "right.avi", [r for _, r in views])
+    unblock = threading.Event()
+    source = V4L2Source(str(left), str(right), max_skew_ms=1000.0,
+                        capture_factory=lambda d: StallingCapture(d, 3, unblock))
+    try:
+        assert source.read(3.0) is not None
+        # frames stop; grab() hangs: degraded, reported within 1 s of the last pair
+        t_stall = time.monotonic()
+        assert wait_status(source, lambda s: s["state"] == "degraded", 1.5)
+        assert time.monotonic() - t_stall < 1.2
+        assert "no pair for" in source.status()["detail"]
+        source.read(0.0)  # the last pair grabbed before the stall, if not read yet
+        assert source.read(0.2) is None
+    finally:
+        unblock.set()
+        source.close()
