@@ -5,11 +5,22 @@ Pure: `SimRig.pair(index)` is a deterministic function of the frame index (the d
 source wraps it and stamps the time). World frame and units as in ARCHITECTURE.md (X right,
 Y forward, Z up, cm; origin = the floor point below the left camera's centre).
 
-Where balls go: each ball stays entirely inside both views and within the requested ground
-distances. The visible floor is cut into depth bands and each band into lateral lanes (at least
-one ball diameter plus a gap apart), and each ball wanders smoothly (sums of sines, seeded)
-inside its own lane, so balls never interpenetrate (a near ball may still hide part of a far one
-in the image, as in real life).
+Where balls go: each ball stays entirely inside both views (``ball_view="whole"``; or with
+its centre and lower half in view, ``"lower-half"``) and within the requested ground distances.
+The region where that holds is computed in closed form from the pose; it is cut into depth
+bands and each band into lateral slots (one ball diameter plus a gap apart), and each ball
+wanders smoothly (sums of sines, seeded, under ~0.5 m/s) in its own slot, so balls never
+interpenetrate (a near ball may still hide part of a far one in the image, as in real life).
+What the pose allows: at the default 50 cm / 20° down-tilt a whole ball is seen from 0.86 m to
+1.93 m (the top image row meets the floor at 3.4 m, but a farther ball's top is cut off); with
+``pitch_deg=15`` balls roam 1.0-3.8 m.
+
+The ribbon is laid where the left view sees its near end (`SimRig` ``ribbon_start``), since
+the table builder needs it: the 65 cm of the spec is below the default view's bottom row
+(81 cm), so it goes to 85 cm there. Balls cast soft contact shadows.
+
+Cost: one pair (2 views, 3 balls, degraded) ≈ 1.2× OpenCV StereoBM (64 disparities, 15×15) on
+the same pair, single-threaded (``bench/bench_sim.py``).
 """
 
 from __future__ import annotations
@@ -22,6 +33,7 @@ import numpy as np
 from service.model import TruthObject
 from service.render import (
     FastDegrader,
+    _blur_shift,
     Floor,
     PinholeCamera,
     Ribbon,
@@ -443,6 +455,4 @@ class SimRig:
 
 
 def _shift_rows(image: np.ndarray, shift_px: float) -> np.ndarray:
-    from service.render import _blur_shift
-
     return _blur_shift(image, 0.0, shift_px)

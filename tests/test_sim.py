@@ -232,3 +232,14 @@ def test_table_built_from_the_ribbon_image_gives_the_truth(rigs, name):
             assert found is not None, (index, o)
             errors.append(abs(found[2] / 100.0 - o.distance_m) / o.distance_m)
     assert np.median(errors) < 0.005 and max(errors) < 0.02, (np.median(errors), max(errors))
+
+
+def test_right_view_row_shift():
+    # a residual vertical misalignment of the right camera, sub-pixel, content moving down
+    plain = SimRig(supersample=1, degrade=False, balls=1)
+    shifted = SimRig(supersample=1, degrade=False, balls=1, row_shift_px=0.5)
+    l0, r0, t0 = plain.pair(12)
+    l1, r1, t1 = shifted.pair(12)
+    assert np.array_equal(l0, l1) and t0 == t1
+    expected = (r0[:-1].astype(float) + r0[1:]) / 2  # row v + 1 now holds (v + (v+1)) / 2
+    assert np.abs(r1[1:].astype(float) - expected).max() <= 1.0
