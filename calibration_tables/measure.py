@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 # Edges needed in one image: 4 bootstrap the homography, more make it robust.
 MIN_EDGES = 6
 BOOTSTRAP_EDGES = 5
+_INTERIOR = True
 
 
 @dataclass(frozen=True)
@@ -208,9 +209,9 @@ def _merge_collinear(segments: list[_Segment]) -> list[_Segment]:
 def _chains(segments: list[_Segment]) -> list[list[_Segment]]:
     """Chains of segments going up the image: alternating polarity, ends moving smoothly.
 
-    The longest chain (most segments) comes first: a path through a DAG whose links join a segment
-    to one above it with the opposite sign, overlapping columns, similar length and ends that
-    continue straight side lines; the ribbon's stack of stripe edges is by far the longest.
+    The strongest chain (largest summed edge strength) comes first: a path through a DAG whose links
+    join a segment to one above it with the opposite sign, overlapping columns, similar length and
+    ends that continue straight side lines; the ribbon's stack of black/white edges wins.
     """
     if not segments:
         return []
@@ -223,7 +224,8 @@ def _chains(segments: list[_Segment]) -> list[list[_Segment]]:
     b = np.array([s.b for s in order])
     length = u1 - u0 + 1.0
     vc = a + b * 0.5 * (u0 + u1)
-    best = np.ones(n, int)
+    strength = np.array([s.strength for s in order])
+    best = strength.copy()  # total edge strength of the best chain from each segment upward
     link = np.full(n, -1)
     cost = np.zeros(n)
     max_gap = np.maximum(6.0, 0.8 * length)
@@ -247,9 +249,10 @@ def _chains(segments: list[_Segment]) -> list[list[_Segment]]:
         if not ok.any():
             continue
         cand = j[ok]
-        score = best[cand] * 1000.0 - (cost[cand] + gap[ok])  # most segments, then the tightest
+        # The strongest chain (the ribbon's black/white edges outweigh floor texture), then the tightest.
+        score = best[cand] * 1000.0 - (cost[cand] + gap[ok])
         k = int(np.argmax(score))
-        best[i] = best[cand[k]] + 1
+        best[i] = best[cand[k]] + strength[i]
         link[i] = cand[k]
         cost[i] = cost[cand[k]] + gap[ok][k]
     chains = []
@@ -372,33 +375,61 @@ def _measure_edge(gy: np.ndarray, sides: np.ndarray, line_ab: tuple[float, float
     return a, b, int(keep.sum()), rms
 
 
-def _measure_sides(gx: np.ndarray, coarse: np.ndarray, v_lo: float, v_hi: float) -> np.ndarray | None:
-    """Refine both side lines ``u = c + d v`` from per-row sub-pixel |∂I/∂u| peaks near the coarse lines."""
+def _measure_sides(gx: np.ndarray, coarse: np.ndarray, v_lo: float, v_hi: float,
+                   rows: np.ndarray | None = None) -> np.ndarray | None:
+    """Refine both side lines ``u = c + d v`` from per-row sub-pixel |∂I/∂u| peaks near the coarse lines.
+
+    ``rows``: the image rows to use (default every row from v_lo to v_hi); rows inside stripes, away
+    from the transverse edges, give clean steps.
+    """
     h, w = gx.shape
     mag = np.abs(gx)
-    rows = np.arange(max(1, int(np.ceil(v_lo))), min(h - 1, int(np.floor(v_hi)) + 1))
+    if rows is None:
+        rows = np.arange(max(1, int(np.ceil(v_lo))), min(h - 1, int(np.floor(v_hi)) + 1))
+    rows = rows[(rows >= 1) & (rows <= h - 2)]
     out = np.zeros((2, 2))
     for s in range(2):
-        us, vs, strength = [], [], []
+        # Per row, the strongest rising and the strongest falling step near the coarse line: white
+        # and black stripes meet the floor with opposite polarity.
+        groups = {1: ([], [], []), -1: ([], [], [])}
         for v in rows:
             u_pred = _side_u(coarse[s], v)
             lo, hi = int(np.floor(u_pred - 3)), int(np.ceil(u_pred + 3))
             if lo < 1 or hi > w - 2:
                 continue
-            seg = mag[v, lo - 1:hi + 2]
-            i = int(np.argmax(seg[1:-1]))
-            off = _subpixel(seg, i + 1)
-            us.append(lo + i + off)
-            vs.append(float(v))
-            strength.append(seg[i + 1])
-        if len(us) < 4:
+            for sign in (1, -1):
+                seg = np.maximum(sign * gx[v, lo - 1:hi + 2], 0.0)
+                i = int(np.argmax(seg[1:-1]))
+                if seg[i + 1] <= 0:
+                    continue
+                us, vs, st = groups[sign]
+                us.append(lo + i + _subpixel(seg, i + 1))
+                vs.append(float(v))
+                st.append(float(seg[i + 1]))
+        fits = []
+        for sign, (us, vs, st) in groups.items():
+            if len(us) < 6:
+                continue
+            us, vs, st = np.array(us), np.array(vs), np.array(st)
+            good = st >= 0.5 * np.percentile(st, 90)
+            if good.sum() < 6:
+                continue
+            c, d, rms, keep = _robust_line(vs[good], us[good])
+            fits.append({"c": c, "d": d, "strength": float(np.mean(st[good][keep])), "v": vs[good]})
+        if not fits:
             return None
-        us, vs, strength = np.array(us), np.array(vs), np.array(strength)
-        good = strength >= 0.35 * np.percentile(strength, 90)
-        if good.sum() < 4:
-            return None
-        c, d, _, _ = _robust_line(vs[good], us[good])
-        out[s] = (c, d)
+        # A floor feature beside the ribbon (a joint, a shadow) biases the weaker step: when the two
+        # polarities disagree, keep the stronger (higher-contrast) one; else average them.
+        best = max(fits, key=lambda f: f["strength"])
+        if len(fits) == 2:
+            span = np.array([min(f["v"].min() for f in fits), max(f["v"].max() for f in fits)])
+            lines = [f["c"] + f["d"] * span for f in fits]
+            if np.max(np.abs(lines[0] - lines[1])) <= 0.3:
+                wsum = sum(f["strength"] for f in fits)
+                out[s] = (sum(f["c"] * f["strength"] for f in fits) / wsum,
+                          sum(f["d"] * f["strength"] for f in fits) / wsum)
+                continue
+        out[s] = (best["c"], best["d"])
     return out
 
 
@@ -482,7 +513,7 @@ def _line_intersect_side(a: float, b: float, side: np.ndarray) -> tuple[float, f
 
 
 def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout = RibbonLayout(),
-                   source: str = "image", min_stripe_px: float = 2.5) -> RibbonMeasurement:
+                   source: str = "image", min_stripe_px: float = 1.8) -> RibbonMeasurement:
     """Find and measure the ribbon's stripe edges in one image.
 
     Parameters
@@ -532,7 +563,12 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
     slope = float(np.median([seg.b for seg in chain[:8]]))
     v_top = min(seg.v_at(seg.uc) for seg in chain)
     v_bottom = chain[0].v_at(chain[0].uc)
-    sides = _measure_sides(gx, coarse, v_top, v_bottom)
+    # Sides from the rows inside stripes (no transverse edge within a pixel: clean side steps).
+    c_rows, c_prof = _centre_profile(gy, coarse, slope, v_top, v_bottom)
+    quiet = np.abs(np.nan_to_num(c_prof)) < 0.3 * threshold
+    quiet &= np.concatenate([[False], quiet[:-1]]) & np.concatenate([quiet[1:], [False]])
+    interior = c_rows[quiet].astype(int)
+    sides = _measure_sides(gx, coarse, v_top, v_bottom, rows=interior if len(interior) >= 8 and _INTERIOR else None)
     if sides is None:
         raise CalibrationError(f"{source}: the ribbon's long sides could not be measured (ribbon at the image border?)")
 
@@ -540,6 +576,13 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
         """Median grey of the ribbon's central band strictly between rows v_lo < v_hi."""
         vals = []
         for v in range(int(np.ceil(v_lo + 1.0)), int(np.floor(v_hi - 1.0)) + 1):
+            ul, ur = _side_u(sides[0], v), _side_u(sides[1], v)
+            inset = max(1.5, 0.15 * (ur - ul))
+            a, b = int(np.ceil(ul + inset)), int(np.floor(ur - inset))
+            if 0 <= v < h and b >= a:
+                vals.extend(grey[v, max(a, 0):min(b, w - 1) + 1].tolist())
+        if not vals and v_hi - v_lo >= 1.8:  # a thin stripe: its middle row
+            v = int(round(0.5 * (v_lo + v_hi)))
             ul, ur = _side_u(sides[0], v), _side_u(sides[1], v)
             inset = max(1.5, 0.15 * (ur - ul))
             a, b = int(np.ceil(ul + inset)), int(np.floor(ur - inset))
@@ -565,8 +608,21 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
         raise CalibrationError(f"{source}: too few stripe edges found (the ribbon is too small in the image)")
     white, black = float(np.percentile(band, 95)), float(np.percentile(band, 5))
     contrast = white - black
-    if contrast < 20:
-        raise CalibrationError(f"{source}: the stripes have too little contrast ({contrast:.0f} grey levels)")
+    # The floor beside the ribbon over the same rows: black/white stripes must stand out from it.
+    beside = []
+    for v in range(int(np.ceil(v_top)), int(np.floor(chain_v[min(2, len(chain) - 1)])) + 1):
+        ul, ur = _side_u(sides[0], v), _side_u(sides[1], v)
+        wpx = max(3.0, ur - ul)
+        for a, b in ((ul - 1.5 - wpx, ul - 1.5), (ur + 1.5, ur + 1.5 + wpx)):
+            a, b = int(np.ceil(max(a, 0))), int(np.floor(min(b, w - 1)))
+            if 0 <= v < h and b >= a:
+                beside.extend(grey[v, a:b + 1].tolist())
+    floor_contrast = float(np.percentile(beside, 95) - np.percentile(beside, 5)) if len(beside) >= 20 else 0.0
+    if contrast < 20 or contrast < 1.5 * floor_contrast:
+        raise CalibrationError(
+            f"{source}: too few stripe edges found (no black and white ribbon standing out from the floor: "
+            f"contrast {contrast:.0f} against the floor's {floor_contrast:.0f} grey levels)"
+        )
 
     gx_abs = np.abs(gx)
 
@@ -605,15 +661,15 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
             c = colour_of(band_level(pv[j], pv[j + 1]))
             if c is not None:
                 reference.setdefault(c, side_strength(pv[j], pv[j + 1]))
-    prev_gap = None
+    prev_gap = pv[cur] - pv[cur - 1] if cur >= 1 else None
     while cur + 1 < len(peaks):
         nxt = cur + 1  # peaks sorted top to bottom
         gap = pv[nxt] - pv[cur]
         colour = colour_of(band_level(pv[cur], pv[nxt]))
         if peaks[nxt][1] == peaks[cur][1] or colour is None:
             break
-        if colour in reference and not side_strength(pv[cur], pv[nxt]) >= 0.4 * reference[colour]:
-            break  # no ribbon side beside this "stripe": it is floor
+        if colour not in reference or not side_strength(pv[cur], pv[nxt]) >= 0.4 * reference[colour]:
+            break  # no ribbon side beside this "stripe" (as strong as beside the stripes above): floor
         if (peaks[cur][1] > 0) != (colour == "white"):  # brighter below the edge ⇔ white below
             break
         if prev_gap is not None and gap > 3.0 * prev_gap + 2.0:
@@ -624,10 +680,23 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
     above = [p for p in peaks if p[0] < v_near - 0.8]
     first_height = v_near - above[-1][0] if above else 0.0
     first_colour = colour_of(band_level(above[-1][0], v_near)) if above else None
-    if near_sign != edge_sign(spec, 0) or (first_colour is not None and first_colour != spec.first):
+    # A ribbon shows a run of alternating black/white stripes above its near end; floor texture does not.
+    confirmed, expected = 1, ("black" if first_colour == "white" else "white")
+    for j in range(len(above) - 1, 0, -1):  # the stripes above the first one, nearest first
+        c = colour_of(band_level(above[j - 1][0], above[j][0]))
+        if c is None or c != expected or above[j][1] == above[j - 1][1]:
+            break
+        confirmed += 1
+        expected = "black" if c == "white" else "white"
+    if first_colour is None or confirmed < 3:
+        raise CalibrationError(
+            f"{source}: too few stripe edges found (no run of black and white stripes; need at least "
+            f"{MIN_EDGES} edges): is the ribbon in view, lit and in focus?"
+        )
+    if near_sign != edge_sign(spec, 0) or first_colour != spec.first:
         raise CalibrationError(
             f"{source}: near end of the ribbon not in view: the nearest stripe found (row {v_near:.0f}) is "
-            f"{first_colour or 'not ' + spec.first}, but the ribbon file says the first stripe is {spec.first}; "
+            f"{first_colour}, but the ribbon file says the first stripe is {spec.first}; "
             f"lay the ribbon so that its near end is visible, or check 'first'"
         )
     rows_below = (h - 1) - v_near
