@@ -273,6 +273,74 @@ def _ransac_circles(points: np.ndarray, *, r_min: float, r_max: float, max_count
     return out
 
 
+def refine_circle(image: np.ndarray, u: float, v: float, r: float, *, blob=None) -> tuple[float, float, float] | None:
+    """Sub-pixel circle of a uniformly coloured disc: the 50 % crossings of a linear colour feature.
+
+    A threshold mask is biased where the ball is shaded (its dark underside mixes with the floor
+    into pixels the threshold drops first). Mixing is linear in BGR, so along radial profiles of
+    the feature f = pixel · (ball colour − background colour) the silhouette is where f crosses
+    half-way between the local inside and outside values, whatever the shading. Profiles whose
+    outside looks like the inside (another ball, the border) are skipped. Returns (u, v, r) or
+    None when too few profiles are usable.
+    """
+    height, width = image.shape[:2]
+    if r < 3.0:
+        return None
+    reach = 3.0
+    x0, y0 = max(0, int(math.floor(u - r - reach - 1))), max(0, int(math.floor(v - r - reach - 1)))
+    x1, y1 = min(width, int(math.ceil(u + r + reach + 2))), min(height, int(math.ceil(v + r + reach + 2)))
+    roi = image[y0:y1, x0:x1].astype(np.float32)
+    n = int(np.clip(2 * math.pi * r / 2.0, 24, 64))  # profiles ~2 px apart, at most 64
+    angles = np.linspace(0, 2 * math.pi, n, endpoint=False)
+    t = np.arange(-reach, reach + 1e-9, 0.25)
+    ca, sa = np.cos(angles)[:, None], np.sin(angles)[:, None]
+    px = (u + (r + t)[None, :] * ca - x0).astype(np.float32)
+    py = (v + (r + t)[None, :] * sa - y0).astype(np.float32)
+    # BGR along the radial profiles (NaN off the image), then the feature along the colour contrast
+    prof_bgr = cv2.remap(roi, px, py, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(np.nan,) * 3)
+    inner = prof_bgr[:, :3].reshape(-1, 3)
+    outer = prof_bgr[:, -3:].reshape(-1, 3)
+    inner, outer = inner[np.all(np.isfinite(inner), 1)], outer[np.all(np.isfinite(outer), 1)]
+    if len(inner) < 8 or len(outer) < 8:
+        return None
+    w = inner.mean(axis=0) - np.median(outer, axis=0)
+    norm = float(np.linalg.norm(w))
+    if norm < 10.0:
+        return None
+    prof = prof_bgr @ (w / norm)
+    f_in = prof[:, :3].mean(axis=1)  # t = -3 .. -2.5
+    f_out = prof[:, -3:].mean(axis=1)  # t = +2.5 .. +3
+    contrast = f_in - f_out
+    good = np.all(np.isfinite(prof), axis=1)
+    if good.sum() < max(8, n // 3):
+        return None
+    good &= contrast > 0.5 * np.median(contrast[good])
+    level = 0.5 * (f_in + f_out)
+    above = prof >= level[:, None]
+    crossing = above[:, :-1] & ~above[:, 1:]  # inside sample j, outside sample j + 1
+    score = np.where(crossing, np.abs(t[:-1])[None, :], np.inf)
+    j = score.argmin(axis=1)
+    good &= np.isfinite(score[np.arange(n), j])
+    if good.sum() < max(8, n // 3):
+        return None
+    rows = np.flatnonzero(good)
+    j = j[rows]
+    a, b = prof[rows, j], prof[rows, j + 1]
+    tc = t[j] + 0.25 * (a - level[rows]) / np.where(a != b, a - b, 1.0)
+    points = np.column_stack([u + (r + tc) * ca[rows, 0], v + (r + tc) * sa[rows, 0]])
+    pts = points
+    fit = fit_circle(pts)
+    if fit is None:
+        return None
+    res = np.abs(np.hypot(pts[:, 0] - fit[0], pts[:, 1] - fit[1]) - fit[2])
+    keep = res <= max(0.5, 3.0 * float(np.median(res)))
+    if keep.sum() >= 8 and not keep.all():
+        fit = fit_circle(pts[keep]) or fit
+    if math.hypot(fit[0] - u, fit[1] - v) > 1.5 or abs(fit[2] - r) > 1.5:
+        return None  # not the same circle: keep the mask's
+    return fit
+
+
 def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, max_count):
     """Balls in one colour blob: one circle, or several when balls touch or hide each other.
 
@@ -306,7 +374,8 @@ def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, ma
     return []
 
 
-def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray | None = None, min_fill: float = 0.55) -> list[Detection]:
+def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray | None = None, min_fill: float = 0.55,
+                  refine: bool = True) -> list[Detection]:
     """Colour blobs of the given classes in a BGR image.
 
     Parameters
@@ -319,6 +388,8 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
         The image already converted with ``cv2.COLOR_BGR2HSV`` (saves a conversion).
     min_fill : float
         A ``ball`` blob must fill at least this fraction of its fitted circle (rejects streaks).
+    refine : bool
+        Refine a ball's circle to sub-pixel on a linear colour feature (`refine_circle`).
 
     Returns
     -------
@@ -357,6 +428,9 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
                 for u, v, r, score, bbox, mask in _balls_in_blob(contour, filled, x, y, width, height,
                                                                  min_area=colour_class.min_area_px, min_fill=min_fill,
                                                                  max_count=colour_class.max_count):
+                    refined = refine_circle(image, u, v, r) if refine else None
+                    if refined is not None:
+                        u, v, r = refined
                     found.append((math.pi * r * r, Detection(label=colour_class.label, bbox=bbox, u=u, v=v,
                                                              contact_v=v + r, mask=mask, score=score)))
                 continue

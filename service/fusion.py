@@ -252,25 +252,42 @@ def fit_floor_geometry(
 # Stereo on a ball's rim
 
 
+_LUT_CACHE: dict = {}
+
+
+def _membership_luts(colour_class) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per HSV box, uint8 penalty tables (255 = one whole unit) for H, S and V (cached per class)."""
+    key = colour_class.hsv_ranges
+    luts = _LUT_CACHE.get(key)
+    if luts is None:
+        luts = []
+        h = np.arange(256, dtype=np.float64)
+        for lo, hi in colour_class.hsv_ranges:
+            if lo[0] <= hi[0]:
+                centre, half = 0.5 * (lo[0] + hi[0]), 0.5 * (hi[0] - lo[0])
+            else:  # wrapping hue range
+                span = hi[0] + 180 - lo[0]
+                centre, half = (lo[0] + 0.5 * span) % 180, 0.5 * span
+            dh = np.abs(h - centre)
+            dh = np.minimum(dh, 180.0 - dh) - half
+            pen_h = np.maximum(dh, 0.0) / 8.0
+            pen_s = (np.maximum(lo[1] - h, 0.0) + np.maximum(h - hi[1], 0.0)) / 40.0
+            pen_v = (np.maximum(lo[2] - h, 0.0) + np.maximum(h - hi[2], 0.0)) / 40.0
+            luts.append(tuple(np.clip(np.rint(255.0 * p), 0, 255).astype(np.uint8) for p in (pen_h, pen_s, pen_v)))
+        _LUT_CACHE[key] = luts
+    return luts
+
+
 def colour_membership(hsv: np.ndarray, colour_class) -> np.ndarray:
-    """Soft membership (float32 0..1) of HSV pixels in a colour class: 1 inside its boxes,
+    """Soft membership (uint8, 255 = inside) of HSV pixels in a colour class: full inside its boxes,
     falling linearly to 0 over 8 hue steps, 40 saturation or value steps outside."""
-    h = hsv[..., 0].astype(np.float32)
-    s = hsv[..., 1].astype(np.float32)
-    val = hsv[..., 2].astype(np.float32)
-    out = np.zeros(h.shape, np.float32)
-    for lo, hi in colour_class.hsv_ranges:
-        if lo[0] <= hi[0]:
-            centre, half = 0.5 * (lo[0] + hi[0]), 0.5 * (hi[0] - lo[0])
-        else:  # wrapping hue range
-            span = hi[0] + 180 - lo[0]
-            centre, half = (lo[0] + 0.5 * span) % 180, 0.5 * span
-        dh = np.abs(h - centre)
-        dh = np.minimum(dh, 180.0 - dh) - half
-        out_h = np.maximum(dh, 0.0) / 8.0
-        out_s = (np.maximum(lo[1] - s, 0.0) + np.maximum(s - hi[1], 0.0)) / 40.0
-        out_v = (np.maximum(lo[2] - val, 0.0) + np.maximum(val - hi[2], 0.0)) / 40.0
-        np.maximum(out, np.clip(1.0 - out_h - out_s - out_v, 0.0, 1.0), out=out)
+    hsv = np.ascontiguousarray(hsv)
+    h, s_, v = cv2.split(hsv)
+    out = None
+    for lut_h, lut_s, lut_v in _membership_luts(colour_class):
+        penalty = cv2.add(cv2.add(cv2.LUT(h, lut_h), cv2.LUT(s_, lut_s)), cv2.LUT(v, lut_v))  # saturating
+        member = cv2.subtract(np.full_like(penalty, 255), penalty)
+        out = member if out is None else cv2.max(out, member)
     return out
 
 

@@ -31,24 +31,40 @@ WIDTH, HEIGHT = 320, 240
 BALL_CLASS = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), radius_cm=RADIUS_CM)
 
 
-@functools.lru_cache(maxsize=None)
-def rig(index: int, floor_style: str = "carpet") -> dict:
-    """Cameras, calibration, table, fitted geometry and fast renderers of rig ``index``."""
-    params = RIGS[index]
-    left, right = render.stereo_rig(width=WIDTH, height=HEIGHT, **params)
+class _Rig(dict):
+    """A rig's parts; the table and the geometry fitted to it are built on first use."""
+
+    def __missing__(self, key):
+        if key in ("table", "geometry", "fit_rms", "ribbon_view"):
+            self.update(_table_parts(self))
+            return self[key]
+        raise KeyError(key)
+
+
+def _table_parts(setup: dict) -> dict:
+    left = setup["left"]
     spec = load_ribbon(PACKAGE_DIR / "scale2.toml")
     start = max(spec.start_cm, nearest_floor_cm(left) + 5.0)  # the near end must be in view
     ribbon = render.Ribbon.from_spec(spec.to_dict(), start_cm=start)
-    ribbon_view = render.render(left, [render.Floor(style=floor_style, seed=11, ribbon=ribbon)], supersample=3)
-    table = build_table([ribbon_view], spec, starts_cm=[start], camera_id=f"rig{index}")
-    calibration = ideal_calibration(f_px=params["f_px"], baseline_cm=params["baseline_cm"], width=WIDTH, height=HEIGHT)
-    rect = calibration.rectification()
+    ribbon_view = render.render(left, [render.Floor(style=setup["floor_style"], seed=11, ribbon=ribbon)], supersample=3)
+    table = build_table([ribbon_view], spec, starts_cm=[start], camera_id=f"rig{setup['index']}")
+    rect = setup["calibration"].rectification()
     geometry, rms = fusion.geometry_from_table(table, focal_px=rect.focal_px, cx=rect.cx, cy=rect.cy,
                                                baseline_cm=rect.baseline_cm)
+    return dict(table=table, geometry=geometry, fit_rms=rms, ribbon_view=ribbon_view)
+
+
+@functools.lru_cache(maxsize=None)
+def rig(index: int, floor_style: str = "carpet") -> dict:
+    """Cameras, calibration, fast renderers of rig ``index``; ``table``, ``geometry`` (fitted to the
+    table) and ``fit_rms`` on first use."""
+    params = RIGS[index]
+    left, right = render.stereo_rig(width=WIDTH, height=HEIGHT, **params)
+    calibration = ideal_calibration(f_px=params["f_px"], baseline_cm=params["baseline_cm"], width=WIDTH, height=HEIGHT)
     floor = render.Floor(style=floor_style, seed=5 + index)
     renderers = tuple(render.SceneRenderer(cam, [floor], supersample=2, blur_sigma=0.7) for cam in (left, right))
-    return dict(params=params, left=left, right=right, table=table, calibration=calibration, geometry=geometry,
-                fit_rms=rms, renderers=renderers, ribbon_view=ribbon_view)
+    return _Rig(index=index, floor_style=floor_style, params=params, left=left, right=right, calibration=calibration,
+                renderers=renderers)
 
 
 def nearest_floor_cm(camera) -> float:

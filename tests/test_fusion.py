@@ -101,7 +101,8 @@ def test_confidence_falls_with_distance_and_without_a_floor():
 
 def test_a_table_that_disagrees_is_outvoted():
     # a table built before the camera was remounted 12 cm higher: it no longer fits, stereo must win
-    setup = dict(scenes.rig(1))
+    base = scenes.rig(1)
+    setup = dict(base, table=base["table"], geometry=base["geometry"])
     p = dict(setup["params"], camera_height_cm=setup["params"]["camera_height_cm"] + 12.0)
     moved, _ = render.stereo_rig(width=scenes.WIDTH, height=scenes.HEIGHT, **p)
     spec = load_ribbon(PACKAGE_DIR / "scale2.toml")
