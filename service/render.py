@@ -315,11 +315,18 @@ def procedural_texture(
 
     Returns
     -------
-    (rows, cols, 3) uint8 BGR texture.
+    (rows, cols, 3) uint8 BGR texture, read-only (cached and shared: copy it to edit it).
     """
     rows, cols = (int(shape[0]), int(shape[1]))
     if rows < 4 or cols < 4:
         raise ValueError(f"texture shape must be at least 4x4, got {shape!r}")
+    return _procedural_texture((rows, cols), int(seed), kind, tuple(float(c) for c in colour_bgr), float(contrast))
+
+
+@functools.lru_cache(maxsize=16)
+def _procedural_texture(shape, seed, kind, colour_bgr, contrast) -> np.ndarray:
+    """Cached body of `procedural_texture` (read-only result: textures are shared)."""
+    rows, cols = shape
     g = _noise_field((rows, cols), int(seed), kind).astype(np.float64)
     if kind == "wood":  # planks 24 columns wide, each a brightness offset, dark joints between
         plank = np.arange(cols) // 24
@@ -328,7 +335,9 @@ def procedural_texture(
         g[:, (np.arange(cols) % 24) == 0] -= 2.5
     mod = 1.0 + contrast * np.clip(g, -2.8, 2.8)
     tex = np.asarray(colour_bgr, dtype=np.float64)[None, None, :] * mod[:, :, None]
-    return np.clip(np.rint(tex), 0, 255).astype(np.uint8)
+    tex = np.clip(np.rint(tex), 0, 255).astype(np.uint8)
+    tex.setflags(write=False)
+    return tex
 
 
 def _bilinear(texture: np.ndarray, rows: np.ndarray, cols: np.ndarray, *, wrap: bool) -> np.ndarray:
