@@ -43,7 +43,11 @@ from service.render import (
     stereo_rig,
 )
 
-__all__ = ["SimRig", "SCALE2_RIBBON"]
+__all__ = ["SimRig", "SCALE2_RIBBON", "SIM_VERSION"]
+
+# Bumped whenever the same parameters render different images (e.g. for on-disk caches of the
+# sim's floor table): 1 = textures, lanes, ribbon placement and contact shadows of this version.
+SIM_VERSION = 1
 
 # Adapted scale 2.0 (Zuckerman & Kolberg 2017, section VIII: 5 / 10 / 20 cm stripes for the
 # short / middle / long range, measured up to 410 cm). The same ribbon as
@@ -161,6 +165,7 @@ class SimRig:
         d_lo, d_hi = (float(d) for d in distance_range_m)
         if not (0 < d_lo < d_hi):
             raise ValueError(f"distance_range_m must be (near, far) with 0 < near < far, got {distance_range_m!r}")
+        self.version = SIM_VERSION
         self.seed = int(seed)
         self.fps = float(fps)
         self.degrade = bool(degrade)
