@@ -71,6 +71,7 @@ POSES += [
     dict(f_px=200.0, height=60.0, pitch=15.0, yaw=-2.0, roll=2.0, seed=12, style="wood"),
 ]
 _cache: dict[int, tuple] = {}
+_cache_plain: dict[str, np.ndarray] = {}
 
 
 def _pose_table(i: int):
@@ -365,7 +366,9 @@ def test_cli_build_lookup_report(tmp_path):
     ],
 )
 def test_cli_bad_input_exits_2_with_one_line(tmp_path, args, needle):
-    cv2.imwrite(str(tmp_path / "plain.png"), _scene(_camera(), spec=None, seed=45))
+    if "plain" not in _cache_plain:
+        _cache_plain["plain"] = _scene(_camera(), spec=None, seed=45)
+    cv2.imwrite(str(tmp_path / "plain.png"), _cache_plain["plain"])
     (tmp_path / "garbage.npz").write_bytes(b"PK\x03\x04 truncated")
     result = _run(*[a.format(tmp=tmp_path) for a in args])
     assert result.returncode == 2, result.stdout + result.stderr

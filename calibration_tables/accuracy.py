@@ -1,0 +1,92 @@
+"""Measure the table's accuracy on rendered floor scenes (the figures of README "Check it").
+
+    python -m calibration_tables.accuracy [--poses N] [--seed S] [--images 1|3]
+
+Random poses (camera 40-60 cm high, pitched 15-25°, yaw and roll ±2°, f 195-215 px, 320×240),
+webcam degradation, the scale 2.0 ribbon from 65 cm on carpet and wood floors; truth: random floor
+points within ±150 cm projected with the camera. Prints the paper's Table 8 over all poses
+(mean relative error of the points inside the valid field), the worst pose's mean per range, and
+how many poses' valid field reaches each range.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from calibration_tables.report import RANGES
+from calibration_tables.ribbon import load_ribbon
+from calibration_tables.table import build_table
+from service.errors import CalibrationError
+from service.render import Floor, Ribbon, degrade_webcam, render, stereo_rig
+
+DARK_WOOD_BGR = (60.0, 90.0, 120.0)
+
+
+def _scene(camera, spec, *, seed, style, offset_cm=0.0, start_cm=None):
+    d = spec.to_dict()
+    if start_cm is not None:
+        d["start_cm"] = start_cm
+    floor = Floor(style=style, seed=seed, ribbon=Ribbon.from_spec(d, offset_cm=offset_cm),
+                  colour_bgr=DARK_WOOD_BGR if style == "wood" else None)
+    return degrade_webcam(render(camera, [floor], supersample=2), rng=np.random.default_rng(seed))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--poses", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--images", type=int, choices=(1, 3), default=1,
+                        help="1: the ribbon straight ahead; 3: also at ±70 cm from 120 cm")
+    args = parser.parse_args(argv)
+    spec = load_ribbon("scale2")
+    rng = np.random.default_rng(args.seed)
+    rel_all = {name: [] for name, _, _ in RANGES}
+    worst = {name: 0.0 for name, _, _ in RANGES}
+    covered = {name: 0 for name, _, _ in RANGES}
+    refused = 0
+    t0 = time.perf_counter()
+    for i in range(args.poses):
+        pose = dict(f_px=rng.uniform(195, 215), camera_height_cm=rng.uniform(40, 60), pitch_deg=rng.uniform(15, 25),
+                    yaw_deg=rng.uniform(-2, 2), roll_deg=rng.uniform(-2, 2))
+        style = ("carpet", "wood")[i % 2]
+        cam, _ = stereo_rig(baseline_cm=6.0, **pose)
+        images = [_scene(cam, spec, seed=1000 + i, style=style)]
+        offsets, starts = [0.0], [None]
+        if args.images == 3:
+            images += [_scene(cam, spec, seed=2000 + i, style=style, offset_cm=-70.0, start_cm=120.0),
+                       _scene(cam, spec, seed=3000 + i, style=style, offset_cm=70.0, start_cm=120.0)]
+            offsets, starts = [0.0, -70.0, 70.0], [None, 120.0, 120.0]
+        try:
+            table = build_table(images, spec, offsets_cm=offsets, starts_cm=starts)
+        except CalibrationError as exc:
+            refused += 1
+            print(f"pose {i}: refused: {exc}")
+            continue
+        n = 3000
+        X = rng.uniform(-150, 150, n)
+        Y = rng.uniform(70, 420, n)
+        u, v, z = cam.project(np.column_stack([X, Y, np.zeros(n)]))
+        _, _, d = table.lookup_many(u, v)
+        true = np.hypot(X, Y)
+        rel = np.abs(d - true) / true
+        for name, lo, hi in RANGES:
+            sel = np.isfinite(d) & (true >= lo) & (true <= hi)
+            if sel.sum() >= 10:
+                rel_all[name].extend(rel[sel].tolist())
+                worst[name] = max(worst[name], float(rel[sel].mean()))
+                covered[name] += 1
+    print(f"{args.poses} poses ({args.images} image(s) each), {refused} refused, "
+          f"{time.perf_counter() - t0:.0f} s")
+    print(f"{'range':<8} {'distance':<12} {'mean error':>10} {'worst pose':>11} {'poses covered':>14}")
+    for name, lo, hi in RANGES:
+        mean = 100 * np.mean(rel_all[name]) if rel_all[name] else float("nan")
+        print(f"{name:<8} {f'{lo:g}-{hi:g} cm':<12} {mean:>9.2f}% {100 * worst[name]:>10.2f}% "
+              f"{covered[name]:>8}/{args.poses - refused}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
