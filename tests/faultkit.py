@@ -19,6 +19,7 @@ is asserted as measured from the message arrival times, not from sleeps.
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import signal
@@ -340,14 +341,20 @@ def one_clear_error(result: subprocess.CompletedProcess, *, names: Iterable[str]
 # -- recordings -------------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=None)
+def sim_rig(seed: int = 3, balls: int = 2, width: int = 320, height: int = 240):
+    """A simulated rig (built once per test session: set-up takes a couple of seconds)."""
+    from service.sim import SimRig
+
+    return SimRig(seed=seed, balls=balls, degrade=True, width=width, height=height)
+
+
 def write_sim_recording(directory: Path, n: int, *, seed: int = 3, start: int = 0, size=None) -> Path:
     """``n`` pairs of the simulated rig as a ``file:`` recording (``size``: resize to (w, h))."""
     import cv2
 
-    from service.sim import SimRig
-
     directory.mkdir(parents=True, exist_ok=True)
-    rig = SimRig(seed=seed, balls=2, degrade=True)
+    rig = sim_rig(seed)
     for k in range(n):
         left, right, _ = rig.pair(start + k)
         if size is not None:
@@ -360,9 +367,8 @@ def write_sim_recording(directory: Path, n: int, *, seed: int = 3, start: int = 
 def write_sim_calibration(path: Path, *, seed: int = 3) -> Path:
     """The simulated rig's calibration as a calibration file."""
     from service.calibration import save_calibration
-    from service.sim import SimRig
 
-    save_calibration(SimRig(seed=seed, balls=2, degrade=True).calibration(), path)
+    save_calibration(sim_rig(seed).calibration(), path)
     return path
 
 
