@@ -404,3 +404,35 @@ def test_listen_view_block_for_a_terminal():
     view.on_message("objects", "r2", ["not", "a", "map"])
     view.on_message("status", "r2", 7)
     assert "robot r2" in view.render("hdr")
+
+
+def test_close_while_another_thread_publishes(router, endpoint):
+    """SIGTERM path: the pipeline thread may still publish while close() runs; nothing raises."""
+    out = ZenohOutput(zc("peer", connect=[endpoint]), "r1")
+    errors = []
+    results = []
+
+    done = threading.Event()
+
+    def publisher():
+        try:
+            i = 0
+            while not done.is_set():
+                results.append(out.publish_objects({"seq": i, "objects": []}))
+                i += 1
+        except Exception as exc:  # noqa: BLE001 - the test reports any exception
+            errors.append(exc)
+
+    thread = threading.Thread(target=publisher)
+    thread.start()
+    time.sleep(0.02)
+    t0 = time.monotonic()
+    out.close()
+    closed_in = time.monotonic() - t0
+    time.sleep(0.05)
+    done.set()
+    thread.join(10)
+    assert errors == [] and closed_in < 2.0
+    assert results and results[-1] is False  # after close: dropped, not raised
+    assert out.stats()["state"] == "closed"
+    out.close()  # idempotent
