@@ -35,17 +35,19 @@ from numba import njit
 
 METHODS = ("cbma", "cbma-adaptive", "bm", "sgbm")
 INTERPOLATIONS = ("linear", "poly1", "poly2")
+SUBPIXEL = {"none": 0, "equiangular": 1, "parabola": 2, False: 0, True: 1}
 
 # CBMA defaults (paper: sigma 0.5-5, T_high 0.01-0.2, best 0.05 at sigma 1).
 CBMA_DEFAULTS = dict(
     sigma=1.0,  # Gaussian σ of the Canny smoothing, px
-    t_high=0.05,  # Canny high threshold, fraction of the largest gradient magnitude
+    t_high=0.02,  # Canny high threshold, fraction of the largest gradient magnitude (paper: 0.01-0.2)
     min_edges=1,  # edge pixels a block needs to be matched (cbma)
     uniqueness=10.0,  # %: second-best SAD (beyond ±1 px) must exceed best·(1 + u/100)
     lr_check=False,  # left-right consistency of each block (doubles the SAD work)
     lr_tolerance=1.0,  # px
-    subpixel=True,  # equiangular fit of the SAD minimum
+    subpixel="equiangular",  # fit of the SAD minimum: "equiangular" | "parabola" | "none"
     median=3,  # median filter over the block grid (blocks; 0/1 = off)
+    median_threshold=4.0,  # px: > 0 replaces only blocks this far from the median (outliers)
     interpolation="linear",
     poly_block=3,  # neighbourhood (blocks) of the polynomial fits
     refine=True,  # per-pixel choice among neighbour disparities where blocks disagree
@@ -310,7 +312,11 @@ def _block_costs(left, right_rev, cx, cy, half, ndisp, cost):
 
 @njit(cache=True)
 def _pick(cost, nd, uniqueness, subpixel):
-    """Best disparity of cost[:nd] (sub-pixel) or NaN when not unique / at a truncated range end."""
+    """Best disparity of cost[:nd] or NaN when not unique.
+
+    ``subpixel``: 0 integer, 1 equiangular fit (SAD costs are V-shaped near the minimum; a
+    parabola pulls estimates towards integers), 2 parabola.
+    """
     best = 0
     best_cost = cost[0]
     for d in range(1, nd):
@@ -324,13 +330,18 @@ def _pick(cost, nd, uniqueness, subpixel):
     if second * 100.0 <= best_cost * (100.0 + uniqueness):
         return np.nan
     value = np.float64(best)
-    if subpixel and 0 < best < nd - 1:
+    if subpixel > 0 and 0 < best < nd - 1:
         cm = np.float64(cost[best - 1])
         cp = np.float64(cost[best + 1])
         c0 = np.float64(best_cost)
-        slope = max(cm, cp) - c0
-        if slope > 0:
-            value += 0.5 * (cm - cp) / slope  # equiangular (symmetric V) fit
+        if subpixel == 1:
+            slope = max(cm, cp) - c0
+            if slope > 0:
+                value += 0.5 * (cm - cp) / slope  # equiangular (symmetric V) fit
+        else:
+            curve = cm + cp - 2.0 * c0
+            if curve > 0:
+                value += 0.5 * (cm - cp) / curve  # parabola
     return value
 
 
@@ -407,8 +418,13 @@ def _lr_costs(right, left, xr, cy, half, ndisp, cost):
 
 
 @njit(cache=True)
-def _median_grid(grid, radius, out):
-    """NaN-aware median over (2r+1)² blocks; a NaN block stays NaN."""
+def _median_grid(grid, radius, threshold, out):
+    """NaN-aware median over (2r+1)² blocks; a NaN block stays NaN.
+
+    With ``threshold`` > 0 (px) a block keeps its own value unless it differs from the median
+    by more than that (an outlier): the filter then removes isolated mismatches without
+    rounding off the corners of objects a few blocks wide.
+    """
     nby, nbx = grid.shape
     buf = np.empty((2 * radius + 1) ** 2, np.float32)
     for by in range(nby):
@@ -431,9 +447,13 @@ def _median_grid(grid, radius, out):
                     b -= 1
                 buf[b + 1] = v
             if n % 2 == 1:
-                out[by, bx] = buf[n // 2]
+                med = buf[n // 2]
             else:
-                out[by, bx] = 0.5 * (buf[n // 2 - 1] + buf[n // 2])
+                med = 0.5 * (buf[n // 2 - 1] + buf[n // 2])
+            if threshold > 0 and abs(grid[by, bx] - med) <= threshold:
+                out[by, bx] = grid[by, bx]
+            else:
+                out[by, bx] = med
 
 
 @njit(cache=True)
@@ -519,10 +539,11 @@ def _refine_discontinuities(left, right, grid, dense, step, half0, radius, thres
     The bilinear cell between four block centres spans a depth discontinuity when its corner
     disparities differ by more than ``threshold`` px: interpolating there blends foreground and
     background. For each pixel of such a cell, each distinct (0.5 px apart) corner disparity is
-    scored by the SAD of a (2·radius+1)² window (an integral image over the cell, so the cost
-    per pixel does not depend on the radius; pixels outside the image count 0 for every
-    candidate alike, outside the right view 255) and the best one is kept. Elsewhere ``dense`` is copied. ``absd``, ``hsum``, ``best`` (int32) are
-    workspaces of at least (2·step + 2·radius) rows and columns plus the grid's remainder.
+    scored by the SAD of a (2·radius+1)² window (running box sums over the cell, so the cost
+    per pixel barely depends on the radius; pixels outside the image count 0 for every
+    candidate alike, outside the right view 255) and the best one is kept. Elsewhere ``dense``
+    is copied. ``absd``, ``hsum``, ``best`` (int32) are workspaces of at least
+    (2·step + 2·radius) rows and columns plus the grid's remainder.
     Returns the number of cells refined.
     """
     height, width = left.shape
@@ -530,79 +551,86 @@ def _refine_discontinuities(left, right, grid, dense, step, half0, radius, thres
     out[:, :] = dense
     cands = np.empty(4, np.float32)
     refined = 0
+    side = 2 * radius + 1
     for j in range(-1, nby):
-        ja = max(j, 0)
-        jb = min(j + 1, nby - 1)
+        ja = max(j, 0); jb = min(j + 1, nby - 1)
         y0 = 0 if j < 0 else half0 + j * step
         y1 = height - 1 if j + 1 >= nby else half0 + (j + 1) * step - 1
         if y1 < y0:
             continue
         ny = y1 - y0 + 1
         for i in range(-1, nbx):
-            ia = max(i, 0)
-            ib = min(i + 1, nbx - 1)
+            ia = max(i, 0); ib = min(i + 1, nbx - 1)
             x0 = 0 if i < 0 else half0 + i * step
             x1 = width - 1 if i + 1 >= nbx else half0 + (i + 1) * step - 1
             if x1 < x0:
                 continue
             nx = x1 - x0 + 1
-            lo = np.inf
-            hi = -np.inf
-            n = 0
-            for jj in (ja, jb):
-                for ii in (ia, ib):
-                    v = grid[jj, ii]
-                    lo = min(lo, v)
-                    hi = max(hi, v)
-                    dup = False
-                    for k in range(n):
-                        if abs(cands[k] - v) < 0.5:
-                            dup = True
-                    if not dup:
-                        cands[n] = v
-                        n += 1
+            v00 = grid[ja, ia]; v01 = grid[ja, ib]; v10 = grid[jb, ia]; v11 = grid[jb, ib]
+            lo = min(min(v00, v01), min(v10, v11)); hi = max(max(v00, v01), max(v10, v11))
             if hi - lo <= threshold:
                 continue
+            n = 0
+            for v in (v00, v01, v10, v11):
+                dup = False
+                for k in range(n):
+                    if abs(cands[k] - v) < 0.5:
+                        dup = True
+                if not dup:
+                    cands[n] = v
+                    n += 1
             refined += 1
             rows = ny + 2 * radius
             cols = nx + 2 * radius
             xa = x0 - radius
             ya = y0 - radius
-            c_in0 = max(0, -xa)  # first column inside the image
-            c_in1 = min(cols, width - xa)  # end of the columns inside
+            c_in0 = max(0, -xa)
+            c_in1 = min(cols, width - xa)
             r_in0 = max(0, -ya)
             r_in1 = min(rows, height - ya)
+            border = r_in0 > 0 or r_in1 < rows or c_in0 > 0 or c_in1 < cols  # window leaves the image
             for k in range(n):
                 shift = int(cands[k] + 0.5)
                 c_r0 = min(max(c_in0, shift - xa), c_in1)  # first column the right view sees
-                # |L - R(x - shift)| over the cell and a radius margin; outside the image 0
-                for r in range(rows):
-                    for c in range(cols):
-                        absd[r, c] = 0
+                if border or c_r0 > c_in0:
+                    for r in range(rows):
+                        for c in range(cols):
+                            absd[r, c] = 0
                 for r in range(r_in0, r_in1):
                     yy = ya + r
                     for c in range(c_in0, c_r0):
-                        absd[r, c] = 255  # outside the right view
-                    for c in range(c_r0, c_in1):
-                        a = left[yy, xa + c]
-                        b = right[yy, xa + c - shift]
-                        absd[r, c] = max(a, b) - min(a, b)
-                # integral image of absd (row 0 and column 0 zero), then one box sum per pixel
-                for c in range(cols + 1):
-                    hsum[0, c] = 0
-                for r in range(rows):
-                    run = 0
-                    hsum[r + 1, 0] = 0
+                        absd[r, c] = 255
+                    lrow = left[yy]
+                    rrow = right[yy]
+                    off = np.uint64(xa + c_r0)  # unsigned: no negative-index wraparound test
+                    offr = np.uint64(xa + c_r0 - shift)
+                    for c in range(c_in1 - c_r0):
+                        a = lrow[off + np.uint64(c)]
+                        b = rrow[offr + np.uint64(c)]
+                        absd[r, c_r0 + c] = max(a, b) - min(a, b)
+                # |L - R(x - shift)| is in absd (0 outside the image, 255 outside the right view);
+                # vertical sums over side rows, incrementally down the cell
+                for c in range(cols):
+                    t = 0
+                    for q in range(side):
+                        t += absd[q, c]
+                    hsum[0, c] = t
+                for y in range(1, ny):
                     for c in range(cols):
-                        run += absd[r, c]
-                        hsum[r + 1, c + 1] = hsum[r, c + 1] + run
-                side = 2 * radius + 1
-                for y in range(ny):
+                        hsum[y, c] = hsum[y - 1, c] + absd[y + side - 1, c] - absd[y - 1, c]
+                value = cands[k]
+                first = k == 0
+                for y in range(ny):  # horizontal running sums, best candidate so far
+                    t = 0
+                    for q in range(side - 1):
+                        t += hsum[y, q]
                     for c in range(nx):
-                        t = hsum[y + side, c + side] - hsum[y, c + side] - hsum[y + side, c] + hsum[y, c]
-                        if k == 0 or t < best[y, c]:
+                        t += hsum[y, c + side - 1]
+                        better = first or t < best[y, c]
+                        if better:
                             best[y, c] = t
-                            out[y0 + y, x0 + c] = cands[k]
+                            out[y0 + y, x0 + c] = value
+                        t -= hsum[y, c]
     return refined
 
 
@@ -654,6 +682,8 @@ def _check_options(method: str, options: dict) -> dict:
     if unknown:
         raise ValueError(f"unknown option(s) for {method}: {', '.join(unknown)}; known: {', '.join(sorted(known))}")
     merged = {**known, **options}
+    if not isinstance(merged["subpixel"], (str, bool)) or merged["subpixel"] not in SUBPIXEL:
+        raise ValueError(f"subpixel must be one of 'equiangular', 'parabola', 'none', got {merged['subpixel']!r}")
     if merged["interpolation"] not in INTERPOLATIONS:
         raise ValueError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, got {merged['interpolation']!r}")
     for name in ("min_edges", "median", "poly_block", "refine_radius"):
@@ -718,7 +748,7 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
     ws = _WORKSPACE.get(height, width, max_disparity, nby, nbx, wide)
     cv2.flip(right, 1, dst=ws.right_rev[:, :width])  # mirrored: the SAD loop over d reads forward
     _cbma_blocks(left, ws.right_rev, right, edges, half_of, step, max_disparity, min_edges,
-                 float(opts["uniqueness"]), bool(opts["subpixel"]), bool(opts["lr_check"]),
+                 float(opts["uniqueness"]), SUBPIXEL[opts["subpixel"]], bool(opts["lr_check"]),
                  float(opts["lr_tolerance"]), ws.cost, ws.cost_r, ws.grid)
     blocks = ws.grid
     if clock:
@@ -726,7 +756,7 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
         timings["sad"] = t2 - t1
     if opts["median"] > 1:
         filtered = np.empty_like(blocks)
-        _median_grid(blocks, opts["median"] // 2, filtered)
+        _median_grid(blocks, opts["median"] // 2, float(opts["median_threshold"]), filtered)
     else:
         filtered = blocks
     dense_grid = filtered.copy()
@@ -773,7 +803,7 @@ def disparity(left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_
         Method-specific options. cbma / cbma-adaptive: ``sigma`` (px, 1.0), ``t_high``
         (fraction of the largest gradient, 0.05), ``step`` (px, = window), ``min_edges`` (1),
         ``uniqueness`` (%, 10), ``lr_check`` (False), ``lr_tolerance`` (px, 1), ``subpixel``
-        (True), ``median`` (blocks, 3), ``interpolation`` ("linear" | "poly1" | "poly2"),
+        ("equiangular" | "parabola" | "none"), ``median`` (blocks, 3), ``interpolation`` ("linear" | "poly1" | "poly2"),
         ``poly_block`` (3); cbma-adaptive also ``small_window``, ``large_window``,
         ``edge_fraction``. bm / sgbm: OpenCV's own parameters.
 

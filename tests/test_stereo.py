@@ -1,0 +1,234 @@
+"""The matcher: known answers on Middlebury, shifted real images, stages, bad input.
+
+Real data only: the vendored Tsukuba (tests/data/middlebury, always there) and the other
+Middlebury scenes of ../shared/data (skipped when absent). Targets from issue 2.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+
+from service import evaluation, stereo
+from tests.conftest import VENDORED, shared_path
+
+TSUKUBA = VENDORED / "middlebury" / "tsukuba"
+PAPER_TSUKUBA_13 = 11.24  # CBMA paper, Table 1, 13×13 (bad > 1 px, %)
+
+
+@pytest.fixture(scope="module")
+def tsukuba():
+    return evaluation.load_scene(TSUKUBA)
+
+
+@pytest.fixture(scope="module")
+def texture():
+    """A real textured grey image: Tsukuba's left view at 320×240."""
+    grey = cv2.imread(str(TSUKUBA / "left.png"), cv2.IMREAD_GRAYSCALE)
+    return cv2.resize(grey, (320, 240), interpolation=cv2.INTER_AREA)
+
+
+def fourier_shift(image: np.ndarray, d: float) -> np.ndarray:
+    """Grey ``out(x) = image(x + d)`` along rows: a band-limited (sinc) shift, exact for fractional d.
+
+    The rows are mirror-extended first so the periodic FFT sees no jump at the ends (no ringing).
+    """
+    f = image.astype(np.float64)
+    width = f.shape[1]
+    ext = np.concatenate([f, f[:, ::-1]], axis=1)
+    freq = np.fft.rfftfreq(2 * width)
+    out = np.fft.irfft(np.fft.rfft(ext, axis=1) * np.exp(2j * np.pi * freq * d), n=2 * width, axis=1)[:, :width]
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def integer_pair(image: np.ndarray, k: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right views of a scene k px away: a point at column X is at X (left), X - k (right)."""
+    return image[:, :width], image[:, k:k + width]
+
+
+# -- known answers on Middlebury ---------------------------------------------------------------
+
+
+def test_tsukuba_13_beats_the_paper_and_stereobm(tsukuba):
+    cbma = stereo.disparity(tsukuba.left, tsukuba.right, max_disparity=tsukuba.max_disparity)
+    bm = stereo.disparity(tsukuba.left, tsukuba.right, method="bm", max_disparity=tsukuba.max_disparity)
+    ours = evaluation.metrics(cbma, tsukuba.truth, tsukuba.mask)
+    theirs = evaluation.metrics(bm, tsukuba.truth, tsukuba.mask)
+    assert cbma.dtype == np.float32 and cbma.shape == tsukuba.truth.shape
+    assert ours["density"] == 100.0  # dense after the interpolation
+    assert theirs["bad1"] == pytest.approx(12.40, abs=0.05)  # the shared README's reference figure
+    assert ours["bad1"] <= PAPER_TSUKUBA_13
+    assert ours["bad1"] < theirs["bad1"]
+
+
+@pytest.mark.parametrize("method", ["cbma-adaptive"])
+def test_tsukuba_other_methods_beat_stereobm(tsukuba, method):
+    result = stereo.disparity(tsukuba.left, tsukuba.right, method=method, max_disparity=tsukuba.max_disparity)
+    assert evaluation.metrics(result, tsukuba.truth, tsukuba.mask)["bad1"] < 12.40
+
+
+@pytest.mark.parametrize("interpolation", ["poly1", "poly2"])
+def test_tsukuba_polynomial_interpolations_are_dense_and_sound(tsukuba, interpolation):
+    result = stereo.disparity(tsukuba.left, tsukuba.right, max_disparity=tsukuba.max_disparity,
+                              interpolation=interpolation)
+    m = evaluation.metrics(result, tsukuba.truth, tsukuba.mask)
+    assert m["density"] == 100.0 and m["bad1"] < 15.0 and m["mae"] < 1.0
+
+
+@pytest.mark.shared
+def test_all_middlebury_scenes_beat_stereobm_on_average():
+    folders = evaluation.find_scenes([shared_path("middlebury")])
+    assert len(folders) == 11
+    ours, theirs = [], []
+    for folder in folders:
+        scene = evaluation.load_scene(folder)
+        for method, out in (("cbma", ours), ("bm", theirs)):
+            result = stereo.disparity(scene.left, scene.right, method=method, max_disparity=scene.max_disparity)
+            out.append(evaluation.metrics(result, scene.truth, scene.mask)["bad1"])
+    assert np.mean(theirs) == pytest.approx(20.41, abs=0.05)  # the shared README's reference figure
+    assert np.mean(ours) <= 15.0
+    assert np.mean(ours) < np.mean(theirs)
+    # looser, per scene: never far behind StereoBM
+    for scene_bad, bm_bad, folder in zip(ours, theirs, folders):
+        assert scene_bad <= bm_bad + 10.0, folder.name
+
+
+# -- shifted real images ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("window", [5, 9, 13, 17, 21])
+@pytest.mark.parametrize("k", [3, 11, 23])
+def test_integer_shift_gives_k(texture, window, k):
+    left, right = integer_pair(texture, k, 280)
+    result = stereo.disparity(left, right, max_disparity=32, window=window)
+    inner = result[window:-window, 40:-window]  # columns < max_disparity see past the right view
+    assert np.isfinite(inner).all()
+    assert np.median(inner) == pytest.approx(k, abs=0.05)
+    assert np.mean(np.abs(inner - k) <= 0.5) >= 0.97
+
+
+@pytest.mark.parametrize("colour", [False, True])
+def test_colour_and_grey_input_agree(tsukuba, colour):
+    k = 7
+    image = cv2.imread(str(TSUKUBA / "left.png"), cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
+    left, right = integer_pair(image, k, 340)
+    result = stereo.disparity(left, right, max_disparity=24)
+    grey = stereo.disparity(*(cv2.cvtColor(v, cv2.COLOR_BGR2GRAY) for v in (left, right)), max_disparity=24) if colour \
+        else result
+    np.testing.assert_array_equal(result, grey)
+    assert np.median(result[20:-20, 40:-20]) == pytest.approx(k, abs=0.05)
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.2, 0.5, 0.7])
+def test_fractional_shift_without_pixel_locking(texture, fraction):
+    """Sub-pixel: block disparities of a band-limited fractional shift, both fits compared."""
+    d = 20.0 + fraction
+    right = fourier_shift(texture, d)  # right(x) = left(x + d): disparity d
+    errors = {}
+    for fit in ("equiangular", "parabola"):
+        stages = stereo.cbma_stages(texture, right, max_disparity=40, window=13, subpixel=fit)
+        blocks = stages["blocks"][:, 4:-2]  # blocks whose window sees the right view
+        values = blocks[np.isfinite(blocks)]
+        assert values.size > 200
+        errors[fit] = float(np.median(values) - d)
+        if fit == "equiangular":
+            assert abs(errors[fit]) <= 0.05  # 0.1 px is 0.5 % at 23 px (4 m on the paper's rig)
+            assert np.mean(np.abs(values - d) <= 0.15) >= 0.85
+    assert abs(errors["equiangular"]) <= abs(errors["parabola"]) + 0.01
+
+
+def test_step_smaller_than_window_gives_a_finer_grid(texture):
+    left, right = integer_pair(texture, 9, 280)
+    coarse = stereo.cbma_stages(left, right, max_disparity=24, window=13)
+    fine = stereo.cbma_stages(left, right, max_disparity=24, window=13, step=7)
+    assert fine["blocks"].size > 3 * coarse["blocks"].size
+    assert np.nanmedian(fine["disparity"][20:-20, 40:-20]) == pytest.approx(9, abs=0.05)
+
+
+def test_left_right_check_marks_more_blocks_invalid(tsukuba):
+    plain = stereo.cbma_stages(tsukuba.left, tsukuba.right, max_disparity=16, window=13)
+    checked = stereo.cbma_stages(tsukuba.left, tsukuba.right, max_disparity=16, window=13, lr_check=True)
+    assert np.isfinite(checked["blocks"]).sum() <= np.isfinite(plain["blocks"]).sum()
+    assert evaluation.metrics(checked["disparity"], tsukuba.truth, tsukuba.mask)["bad1"] <= PAPER_TSUKUBA_13
+
+
+# -- stages ------------------------------------------------------------------------------------
+
+
+def test_canny_matches_opencv_canny(texture):
+    """Our Canny (σ, T_high fraction of the largest gradient, T_low = 0.4 T_high) vs cv2.Canny."""
+    edges = stereo.canny_edges(texture, sigma=1.0, t_high=0.05)
+    blurred = cv2.GaussianBlur(texture, (0, 0), 1.0)
+    dx = cv2.Sobel(blurred, cv2.CV_16S, 1, 0)
+    dy = cv2.Sobel(blurred, cv2.CV_16S, 0, 1)
+    peak = float(np.sqrt((dx.astype(np.float64) ** 2 + dy.astype(np.float64) ** 2).max()))
+    reference = cv2.Canny(dx, dy, 0.4 * 0.05 * peak, 0.05 * peak, L2gradient=True)
+    assert set(np.unique(edges)) <= {0, 255}
+    assert 0.05 < (edges > 0).mean() < 0.5
+    assert np.mean(edges == reference) >= 0.995
+    # a higher threshold keeps fewer edges
+    assert (stereo.canny_edges(texture, t_high=0.2) > 0).sum() < (edges > 0).sum()
+
+
+def test_blocks_without_edges_are_not_matched_but_filled(texture):
+    left, right = integer_pair(texture, 6, 280)
+    left = left.copy()
+    right = right.copy()
+    left[100:160, 100:180] = 128  # a flat patch: no edge, nothing to match
+    right[100:160, 94:174] = 128
+    stages = stereo.cbma_stages(left, right, max_disparity=24, window=13)
+    assert not stages["edges"][106:154, 106:174].any()
+    assert np.isnan(stages["blocks"][8:11, 9:12]).all()  # blocks inside the patch
+    assert np.isfinite(stages["disparity"]).all()  # filled by the interpolation
+    assert np.median(stages["disparity"][110:150, 110:170]) == pytest.approx(6, abs=0.5)
+
+
+def test_blank_pair_warns_and_returns_nan():
+    blank = np.full((120, 160), 90, np.uint8)
+    with pytest.warns(RuntimeWarning, match="blank"):
+        result = stereo.disparity(blank, blank, max_disparity=16)
+    assert result.shape == (120, 160) and np.isnan(result).all()
+
+
+def test_repeated_calls_do_not_share_output_buffers(texture):
+    a_left, a_right = integer_pair(texture, 5, 280)
+    b_left, b_right = integer_pair(texture, 12, 280)
+    first = stereo.disparity(a_left, a_right, max_disparity=24)
+    kept = first.copy()
+    stereo.disparity(b_left, b_right, max_disparity=24)
+    np.testing.assert_array_equal(first, kept)
+
+
+# -- bad input ---------------------------------------------------------------------------------
+
+GOOD = np.zeros((60, 80), np.uint8)
+
+
+@pytest.mark.parametrize("left, right, kwargs, message", [
+    (GOOD, np.zeros((60, 81), np.uint8), {}, r"differ in size: \(80, 60\) vs \(81, 60\)"),
+    (GOOD, GOOD, {"window": 12}, "window must be an odd integer ≥ 3, got 12"),
+    (GOOD, GOOD, {"window": 1}, "window must be an odd integer ≥ 3, got 1"),
+    (GOOD, GOOD, {"window": 61}, r"window \(61\) is larger than the image \(80×60\)"),
+    (GOOD, GOOD, {"max_disparity": 80}, r"max_disparity \(80\) must be smaller than the image width \(80\)"),
+    (GOOD, GOOD, {"max_disparity": 0}, "max_disparity must be a positive integer, got 0"),
+    (GOOD.astype(np.float32), GOOD, {}, "left must be uint8, got float32"),
+    (GOOD, GOOD.astype(np.uint16), {}, "right must be uint8, got uint16"),
+    (np.zeros((60, 80, 4), np.uint8), GOOD, {}, r"left must be H×W grey or H×W×3 colour, got shape \(60, 80, 4\)"),
+    ([[0]], GOOD, {}, "left must be a numpy array, got list"),
+    (GOOD, GOOD, {"method": "census"}, "unknown method 'census'"),
+    (GOOD, GOOD, {"step": 14}, r"step must be an integer in 1..window \(13\), got 14"),
+    (GOOD, GOOD, {"interpolation": "cubic"}, "interpolation must be one of linear, poly1, poly2, got 'cubic'"),
+    (GOOD, GOOD, {"subpixel": "gauss"}, "subpixel must be one of"),
+    (GOOD, GOOD, {"sigma": 0}, "sigma must be > 0 px, got 0"),
+    (GOOD, GOOD, {"t_high": 1.5}, r"t_high must be a fraction in \(0, 1\), got 1.5"),
+    (GOOD, GOOD, {"median": 4}, r"median must be odd \(blocks\), got 4"),
+    (GOOD, GOOD, {"windw": 3}, "unknown option.*windw"),
+])
+def test_bad_input_is_a_precise_value_error(left, right, kwargs, message):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the zero images are blank
+        with pytest.raises(ValueError, match=message):
+            stereo.disparity(left, right, max_disparity=kwargs.pop("max_disparity", 16), **kwargs)
