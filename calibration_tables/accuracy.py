@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     parser.add_argument("--poses", type=int, default=30)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--images", type=int, choices=(1, 3), default=1,
-                        help="1: the ribbon straight ahead; 3: also at ±70 cm from 120 cm")
+                        help="1: the ribbon straight ahead; 3: also at ±50 cm from 100 cm")
     args = parser.parse_args(argv)
     spec = load_ribbon("scale2")
     rng = np.random.default_rng(args.seed)
@@ -56,9 +56,9 @@ def main(argv=None) -> int:
         images = [_scene(cam, spec, seed=1000 + i, style=style)]
         offsets, starts = [0.0], [None]
         if args.images == 3:
-            images += [_scene(cam, spec, seed=2000 + i, style=style, offset_cm=-70.0, start_cm=120.0),
-                       _scene(cam, spec, seed=3000 + i, style=style, offset_cm=70.0, start_cm=120.0)]
-            offsets, starts = [0.0, -70.0, 70.0], [None, 120.0, 120.0]
+            images += [_scene(cam, spec, seed=2000 + i, style=style, offset_cm=-50.0, start_cm=100.0),
+                       _scene(cam, spec, seed=3000 + i, style=style, offset_cm=50.0, start_cm=100.0)]
+            offsets, starts = [0.0, -50.0, 50.0], [None, 100.0, 100.0]
         try:
             table = build_table(images, spec, offsets_cm=offsets, starts_cm=starts)
         except CalibrationError as exc:

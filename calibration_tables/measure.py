@@ -29,10 +29,13 @@ from service.errors import CalibrationError
 
 log = logging.getLogger(__name__)
 
+class _NotRibbon(CalibrationError):
+    """A candidate chain that is not the ribbon (the next candidate is tried)."""
+
+
 # Edges needed in one image: 4 bootstrap the homography, more make it robust.
 MIN_EDGES = 6
 BOOTSTRAP_EDGES = 5
-_INTERIOR = True
 
 
 @dataclass(frozen=True)
@@ -556,168 +559,185 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
             f"{source}: too few stripe edges found (no run of ≥ 3 alternating stripe edges; need at least "
             f"{MIN_EDGES}): is the ribbon in view, lit and in focus?"
         )
-    chain = _trim_bottom(chains[0])
 
-    # Coarse side lines from the segment ends; the edges' tilt from the near segments.
-    coarse = _coarse_sides(chain)
-    slope = float(np.median([seg.b for seg in chain[:8]]))
-    v_top = min(seg.v_at(seg.uc) for seg in chain)
-    v_bottom = chain[0].v_at(chain[0].uc)
-    # Sides from the rows inside stripes (no transverse edge within a pixel: clean side steps).
-    c_rows, c_prof = _centre_profile(gy, coarse, slope, v_top, v_bottom)
-    quiet = np.abs(np.nan_to_num(c_prof)) < 0.3 * threshold
-    quiet &= np.concatenate([[False], quiet[:-1]]) & np.concatenate([quiet[1:], [False]])
-    interior = c_rows[quiet].astype(int)
-    sides = _measure_sides(gx, coarse, v_top, v_bottom, rows=interior if len(interior) >= 8 and _INTERIOR else None)
-    if sides is None:
-        raise CalibrationError(f"{source}: the ribbon's long sides could not be measured (ribbon at the image border?)")
+    def locate(chain: list[_Segment]):
+        """Sides, edge tilt, first edges and near end of the ribbon along one chain."""
+        chain = _trim_bottom(chain)
 
-    def band_level(v_lo: float, v_hi: float) -> float:
-        """Median grey of the ribbon's central band strictly between rows v_lo < v_hi."""
-        vals = []
-        for v in range(int(np.ceil(v_lo + 1.0)), int(np.floor(v_hi - 1.0)) + 1):
+        # Coarse side lines from the segment ends; the edges' tilt from the near segments.
+        coarse = _coarse_sides(chain)
+        slope = float(np.median([seg.b for seg in chain[:8]]))
+        v_top = min(seg.v_at(seg.uc) for seg in chain)
+        v_bottom = chain[0].v_at(chain[0].uc)
+        # Sides from the rows inside stripes (no transverse edge within a pixel: clean side steps).
+        c_rows, c_prof = _centre_profile(gy, coarse, slope, v_top, v_bottom)
+        quiet = np.abs(np.nan_to_num(c_prof)) < 0.3 * threshold
+        quiet &= np.concatenate([[False], quiet[:-1]]) & np.concatenate([quiet[1:], [False]])
+        interior = c_rows[quiet].astype(int)
+        sides = _measure_sides(gx, coarse, v_top, v_bottom, rows=interior) if len(interior) >= 12 else None
+        if sides is None:  # thin stripes: few quiet rows; use every row
+            sides = _measure_sides(gx, coarse, v_top, v_bottom)
+        if sides is None:
+            raise _NotRibbon(f"{source}: the ribbon's long sides could not be measured (ribbon at the image border?)")
+
+        def band_level(v_lo: float, v_hi: float) -> float:
+            """Median grey of the ribbon's central band strictly between rows v_lo < v_hi."""
+            vals = []
+            for v in range(int(np.ceil(v_lo + 1.0)), int(np.floor(v_hi - 1.0)) + 1):
+                ul, ur = _side_u(sides[0], v), _side_u(sides[1], v)
+                inset = max(1.5, 0.15 * (ur - ul))
+                a, b = int(np.ceil(ul + inset)), int(np.floor(ur - inset))
+                if 0 <= v < h and b >= a:
+                    vals.extend(grey[v, max(a, 0):min(b, w - 1) + 1].tolist())
+            if not vals and v_hi - v_lo >= 1.8:  # a thin stripe: its middle row
+                v = int(round(0.5 * (v_lo + v_hi)))
+                ul, ur = _side_u(sides[0], v), _side_u(sides[1], v)
+                inset = max(1.5, 0.15 * (ur - ul))
+                a, b = int(np.ceil(ul + inset)), int(np.floor(ur - inset))
+                if 0 <= v < h and b >= a:
+                    vals.extend(grey[v, max(a, 0):min(b, w - 1) + 1].tolist())
+            return float(np.median(vals)) if vals else np.nan
+
+        # The profile along the ribbon's centre, from its far part down to the image bottom.
+        prof_rows, profile = _centre_profile(gy, sides, slope, v_top, h - 2)
+        peaks = _profile_peaks(prof_rows, profile, 0.4 * threshold)
+        if len(peaks) < 3:
+            raise _NotRibbon(f"{source}: too few stripe edges found ({len(peaks)}; need at least {MIN_EDGES})")
+        # Stripe levels from the chain's tall stripes.
+        chain_v = np.array([seg.v_at(seg.uc) for seg in chain])
+        band = []  # the central band's pixels above the chain's two lowest edges (which may be floor)
+        for v in range(int(np.ceil(v_top)), int(np.floor(chain_v[min(2, len(chain) - 1)])) + 1):
             ul, ur = _side_u(sides[0], v), _side_u(sides[1], v)
             inset = max(1.5, 0.15 * (ur - ul))
             a, b = int(np.ceil(ul + inset)), int(np.floor(ur - inset))
             if 0 <= v < h and b >= a:
-                vals.extend(grey[v, max(a, 0):min(b, w - 1) + 1].tolist())
-        if not vals and v_hi - v_lo >= 1.8:  # a thin stripe: its middle row
-            v = int(round(0.5 * (v_lo + v_hi)))
+                band.extend(grey[v, max(a, 0):min(b, w - 1) + 1].tolist())
+        if len(band) < 20:
+            raise _NotRibbon(f"{source}: too few stripe edges found (the ribbon is too small in the image)")
+        white, black = float(np.percentile(band, 95)), float(np.percentile(band, 5))
+        contrast = white - black
+        # The floor beside the ribbon over the same rows: black/white stripes must stand out from it.
+        beside = []
+        for v in range(int(np.ceil(v_top)), int(np.floor(chain_v[min(2, len(chain) - 1)])) + 1):
             ul, ur = _side_u(sides[0], v), _side_u(sides[1], v)
-            inset = max(1.5, 0.15 * (ur - ul))
-            a, b = int(np.ceil(ul + inset)), int(np.floor(ur - inset))
-            if 0 <= v < h and b >= a:
-                vals.extend(grey[v, max(a, 0):min(b, w - 1) + 1].tolist())
-        return float(np.median(vals)) if vals else np.nan
+            wpx = max(3.0, ur - ul)
+            for a, b in ((ul - 1.5 - wpx, ul - 1.5), (ur + 1.5, ur + 1.5 + wpx)):
+                a, b = int(np.ceil(max(a, 0))), int(np.floor(min(b, w - 1)))
+                if 0 <= v < h and b >= a:
+                    beside.extend(grey[v, a:b + 1].tolist())
+        floor_contrast = float(np.percentile(beside, 95) - np.percentile(beside, 5)) if len(beside) >= 20 else 0.0
+        if contrast < 20 or contrast < 1.5 * floor_contrast:
+            raise _NotRibbon(
+                f"{source}: too few stripe edges found (no black and white ribbon standing out from the floor: "
+                f"contrast {contrast:.0f} against the floor's {floor_contrast:.0f} grey levels)"
+            )
 
-    # The profile along the ribbon's centre, from its far part down to the image bottom.
-    prof_rows, profile = _centre_profile(gy, sides, slope, v_top, h - 2)
-    peaks = _profile_peaks(prof_rows, profile, 0.4 * threshold)
-    if len(peaks) < 3:
-        raise CalibrationError(f"{source}: too few stripe edges found ({len(peaks)}; need at least {MIN_EDGES})")
-    # Stripe levels from the chain's tall stripes.
-    chain_v = np.array([seg.v_at(seg.uc) for seg in chain])
-    band = []  # the central band's pixels above the chain's two lowest edges (which may be floor)
-    for v in range(int(np.ceil(v_top)), int(np.floor(chain_v[min(2, len(chain) - 1)])) + 1):
-        ul, ur = _side_u(sides[0], v), _side_u(sides[1], v)
-        inset = max(1.5, 0.15 * (ur - ul))
-        a, b = int(np.ceil(ul + inset)), int(np.floor(ur - inset))
-        if 0 <= v < h and b >= a:
-            band.extend(grey[v, max(a, 0):min(b, w - 1) + 1].tolist())
-    if len(band) < 20:
-        raise CalibrationError(f"{source}: too few stripe edges found (the ribbon is too small in the image)")
-    white, black = float(np.percentile(band, 95)), float(np.percentile(band, 5))
-    contrast = white - black
-    # The floor beside the ribbon over the same rows: black/white stripes must stand out from it.
-    beside = []
-    for v in range(int(np.ceil(v_top)), int(np.floor(chain_v[min(2, len(chain) - 1)])) + 1):
-        ul, ur = _side_u(sides[0], v), _side_u(sides[1], v)
-        wpx = max(3.0, ur - ul)
-        for a, b in ((ul - 1.5 - wpx, ul - 1.5), (ur + 1.5, ur + 1.5 + wpx)):
-            a, b = int(np.ceil(max(a, 0))), int(np.floor(min(b, w - 1)))
-            if 0 <= v < h and b >= a:
-                beside.extend(grey[v, a:b + 1].tolist())
-    floor_contrast = float(np.percentile(beside, 95) - np.percentile(beside, 5)) if len(beside) >= 20 else 0.0
-    if contrast < 20 or contrast < 1.5 * floor_contrast:
-        raise CalibrationError(
-            f"{source}: too few stripe edges found (no black and white ribbon standing out from the floor: "
-            f"contrast {contrast:.0f} against the floor's {floor_contrast:.0f} grey levels)"
-        )
+        gx_abs = np.abs(gx)
 
-    gx_abs = np.abs(gx)
+        def side_strength(v_lo: float, v_hi: float) -> float:
+            """Weaker side's mean |∂I/∂u| on the side lines between rows v_lo < v_hi (ribbon vs floor edge)."""
+            vs = np.arange(int(np.ceil(v_lo + 0.5)), int(np.floor(v_hi - 0.5)) + 1)
+            vs = vs[(vs >= 0) & (vs < h)]
+            if len(vs) == 0:
+                return np.nan
+            means = []
+            for side in sides:
+                us = _side_u(side, vs)
+                ui = np.clip(np.rint(us).astype(int), 1, w - 2)
+                vals = np.max(np.stack([gx_abs[vs, ui - 1], gx_abs[vs, ui], gx_abs[vs, ui + 1]]), axis=0)
+                means.append(float(np.mean(vals)))
+            return min(means)
 
-    def side_strength(v_lo: float, v_hi: float) -> float:
-        """Weaker side's mean |∂I/∂u| on the side lines between rows v_lo < v_hi (ribbon vs floor edge)."""
-        vs = np.arange(int(np.ceil(v_lo + 0.5)), int(np.floor(v_hi - 0.5)) + 1)
-        vs = vs[(vs >= 0) & (vs < h)]
-        if len(vs) == 0:
-            return np.nan
-        means = []
-        for side in sides:
-            us = _side_u(side, vs)
-            ui = np.clip(np.rint(us).astype(int), 1, w - 2)
-            vals = np.max(np.stack([gx_abs[vs, ui - 1], gx_abs[vs, ui], gx_abs[vs, ui + 1]]), axis=0)
-            means.append(float(np.mean(vals)))
-        return min(means)
+        def colour_of(level: float) -> str | None:
+            if np.isfinite(level) and abs(level - white) < 0.3 * contrast:
+                return "white"
+            if np.isfinite(level) and abs(level - black) < 0.3 * contrast:
+                return "black"
+            return None
 
-    def colour_of(level: float) -> str | None:
-        if np.isfinite(level) and abs(level - white) < 0.3 * contrast:
-            return "white"
-        if np.isfinite(level) and abs(level - black) < 0.3 * contrast:
-            return "black"
-        return None
+        # Walk down from a tall stripe of the chain through alternating, consistently coloured stripes:
+        # the near end is the last edge above something that is not the next stripe.
+        # Start at the chain's lowest edge (floor segments below the ribbon were trimmed off).
+        pv = np.array([p[0] for p in peaks])
+        cur = int(np.argmin(np.abs(pv - chain_v[0])))
+        if abs(pv[cur] - chain_v[0]) > 2.5:
+            raise _NotRibbon(f"{source}: too few stripe edges found (the stripe edges are not sharp)")
+        # Side-edge strength of the ribbon's stripes just above the start, per colour.
+        reference: dict[str, float] = {}
+        for j in (cur - 1, cur - 2):
+            if j >= 0:
+                c = colour_of(band_level(pv[j], pv[j + 1]))
+                if c is not None:
+                    reference.setdefault(c, side_strength(pv[j], pv[j + 1]))
+        prev_gap = pv[cur] - pv[cur - 1] if cur >= 1 else None
+        while cur + 1 < len(peaks):
+            nxt = cur + 1  # peaks sorted top to bottom
+            gap = pv[nxt] - pv[cur]
+            colour = colour_of(band_level(pv[cur], pv[nxt]))
+            if peaks[nxt][1] == peaks[cur][1] or colour is None:
+                break
+            if colour not in reference or not side_strength(pv[cur], pv[nxt]) >= 0.4 * reference[colour]:
+                break  # no ribbon side beside this "stripe" (as strong as beside the stripes above): floor
+            if (peaks[cur][1] > 0) != (colour == "white"):  # brighter below the edge ⇔ white below
+                break
+            if prev_gap is not None and gap > 3.0 * prev_gap + 2.0:
+                break
+            prev_gap = gap
+            cur = nxt
+        v_near, near_sign = peaks[cur][0], peaks[cur][1]
+        above = [p for p in peaks if p[0] < v_near - 0.8]
+        first_height = v_near - above[-1][0] if above else 0.0
+        first_colour = colour_of(band_level(above[-1][0], v_near)) if above else None
+        # A ribbon shows a run of alternating black/white stripes above its near end; floor texture does not.
+        confirmed, expected = 1, ("black" if first_colour == "white" else "white")
+        for j in range(len(above) - 1, 0, -1):  # the stripes above the first one, nearest first
+            c = colour_of(band_level(above[j - 1][0], above[j][0]))
+            if c is None or c != expected or above[j][1] == above[j - 1][1]:
+                break
+            confirmed += 1
+            expected = "black" if c == "white" else "white"
+        if first_colour is None or confirmed < 3:
+            raise _NotRibbon(
+                f"{source}: too few stripe edges found (no run of black and white stripes; need at least "
+                f"{MIN_EDGES} edges): is the ribbon in view, lit and in focus?"
+            )
+        if near_sign != edge_sign(spec, 0) or first_colour != spec.first:
+            raise CalibrationError(
+                f"{source}: near end of the ribbon not in view: the nearest stripe found (row {v_near:.0f}) is "
+                f"{first_colour}, but the ribbon file says the first stripe is {spec.first}; "
+                f"lay the ribbon so that its near end is visible, or check 'first'"
+            )
+        rows_below = (h - 1) - v_near
+        if rows_below < 3:
+            raise CalibrationError(
+                f"{source}: near end of the ribbon not in view: the ribbon runs off the bottom of the image "
+                f"(row {v_near:.1f} of {h}); tilt the camera down or lay the ribbon farther away and set start_cm"
+            )
+        below_colour = colour_of(band_level(v_near, min(h - 1.0, v_near + 2.5 + max(3.0, first_height))))
+        if below_colour == spec.colour(1) and rows_below < 1.2 * first_height + 2:
+            raise CalibrationError(
+                f"{source}: near end of the ribbon not in view: below the nearest edge found (row {v_near:.1f}) the "
+                f"image shows another {below_colour} stripe running off the bottom; lay the ribbon so that its "
+                f"near end is visible"
+            )
+        first = _profile_edges(prof_rows, profile, v_near, edge_sign(spec, 0), 0.4 * threshold, BOOTSTRAP_EDGES)
+        if len(first) < 3:
+            raise CalibrationError(
+                f"{source}: too few stripe edges found near the near end ({len(first)}; need at least {MIN_EDGES})"
+            )
+        uc_near = 0.5 * (_side_u(sides[0], v_near) + _side_u(sides[1], v_near))
+        return sides, slope, first, v_near, uc_near
 
-    # Walk down from a tall stripe of the chain through alternating, consistently coloured stripes:
-    # the near end is the last edge above something that is not the next stripe.
-    # Start at the chain's lowest edge (floor segments below the ribbon were trimmed off).
-    pv = np.array([p[0] for p in peaks])
-    cur = int(np.argmin(np.abs(pv - chain_v[0])))
-    if abs(pv[cur] - chain_v[0]) > 2.5:
-        raise CalibrationError(f"{source}: too few stripe edges found (the stripe edges are not sharp)")
-    # Side-edge strength of the ribbon's stripes just above the start, per colour.
-    reference: dict[str, float] = {}
-    for j in (cur - 1, cur - 2):
-        if j >= 0:
-            c = colour_of(band_level(pv[j], pv[j + 1]))
-            if c is not None:
-                reference.setdefault(c, side_strength(pv[j], pv[j + 1]))
-    prev_gap = pv[cur] - pv[cur - 1] if cur >= 1 else None
-    while cur + 1 < len(peaks):
-        nxt = cur + 1  # peaks sorted top to bottom
-        gap = pv[nxt] - pv[cur]
-        colour = colour_of(band_level(pv[cur], pv[nxt]))
-        if peaks[nxt][1] == peaks[cur][1] or colour is None:
+    # The strongest chains first: the first that proves to be a black/white ribbon is used.
+    not_ribbon: CalibrationError | None = None
+    for candidate in chains[:6]:
+        try:
+            sides, slope, first, v_near, uc_near = locate(candidate)
             break
-        if colour not in reference or not side_strength(pv[cur], pv[nxt]) >= 0.4 * reference[colour]:
-            break  # no ribbon side beside this "stripe" (as strong as beside the stripes above): floor
-        if (peaks[cur][1] > 0) != (colour == "white"):  # brighter below the edge ⇔ white below
-            break
-        if prev_gap is not None and gap > 3.0 * prev_gap + 2.0:
-            break
-        prev_gap = gap
-        cur = nxt
-    v_near, near_sign = peaks[cur][0], peaks[cur][1]
-    above = [p for p in peaks if p[0] < v_near - 0.8]
-    first_height = v_near - above[-1][0] if above else 0.0
-    first_colour = colour_of(band_level(above[-1][0], v_near)) if above else None
-    # A ribbon shows a run of alternating black/white stripes above its near end; floor texture does not.
-    confirmed, expected = 1, ("black" if first_colour == "white" else "white")
-    for j in range(len(above) - 1, 0, -1):  # the stripes above the first one, nearest first
-        c = colour_of(band_level(above[j - 1][0], above[j][0]))
-        if c is None or c != expected or above[j][1] == above[j - 1][1]:
-            break
-        confirmed += 1
-        expected = "black" if c == "white" else "white"
-    if first_colour is None or confirmed < 3:
-        raise CalibrationError(
-            f"{source}: too few stripe edges found (no run of black and white stripes; need at least "
-            f"{MIN_EDGES} edges): is the ribbon in view, lit and in focus?"
-        )
-    if near_sign != edge_sign(spec, 0) or first_colour != spec.first:
-        raise CalibrationError(
-            f"{source}: near end of the ribbon not in view: the nearest stripe found (row {v_near:.0f}) is "
-            f"{first_colour}, but the ribbon file says the first stripe is {spec.first}; "
-            f"lay the ribbon so that its near end is visible, or check 'first'"
-        )
-    rows_below = (h - 1) - v_near
-    if rows_below < 3:
-        raise CalibrationError(
-            f"{source}: near end of the ribbon not in view: the ribbon runs off the bottom of the image "
-            f"(row {v_near:.1f} of {h}); tilt the camera down or lay the ribbon farther away and set start_cm"
-        )
-    below_colour = colour_of(band_level(v_near, min(h - 1.0, v_near + 2.5 + max(3.0, first_height))))
-    if below_colour == spec.colour(1) and rows_below < 1.2 * first_height + 2:
-        raise CalibrationError(
-            f"{source}: near end of the ribbon not in view: below the nearest edge found (row {v_near:.1f}) the "
-            f"image shows another {below_colour} stripe running off the bottom; lay the ribbon so that its "
-            f"near end is visible"
-        )
-    first = _profile_edges(prof_rows, profile, v_near, edge_sign(spec, 0), 0.4 * threshold, BOOTSTRAP_EDGES)
-    if len(first) < 3:
-        raise CalibrationError(
-            f"{source}: too few stripe edges found near the near end ({len(first)}; need at least {MIN_EDGES})"
-        )
-    uc_near = 0.5 * (_side_u(sides[0], v_near) + _side_u(sides[1], v_near))
+        except _NotRibbon as exc:
+            not_ribbon = not_ribbon or exc
+    else:
+        raise CalibrationError(str(not_ribbon)) from None
 
     floor_pts: list[tuple[float, float]] = []
     image_pts: list[tuple[float, float]] = []
