@@ -263,6 +263,16 @@ class FrameProcessor:
                     return max(0, int(d / 1.35) - 1), min(top, int(math.ceil(d * 1.35)) + 2)
         return 0, top
 
+    def warm_up(self) -> None:
+        """Process one synthetic pair so one-off costs (the matcher's JIT code load, caches) are paid
+        before the daemon reports ready, not on the first camera frame."""
+        rng = np.random.default_rng(0)
+        left = cv2.GaussianBlur(rng.integers(0, 256, (self.height, self.width, 3), dtype=np.uint8), (5, 5), 1.0)
+        right = np.roll(left, -4, axis=1)
+        self.process(StereoPair(left, right, 0, 0, 0))
+        self.latest = None
+        self.tracker = _Tracker()
+
     def _plausible(self, det: Detection) -> bool:
         """A ball of known radius on the floor must look its size where it is (rejects specks of a
         colour-cast floor, and reflections): image radius within 0.6–1.6× the expected."""
@@ -520,6 +530,8 @@ class Daemon:
         self._window: list[tuple[float, float, float]] = []  # (mono_s, latency_ms, skew_ms) of the last second
         self._window_drops = {"skew": 0, "overload": 0}
         self._last_source_skipped = 0
+        self._last_overload = 0
+        self._last_skew_lost = 0
         self._last_link_dropped = 0
         self._last_pair_s = None
         self._started_s = time.monotonic()
@@ -599,6 +611,7 @@ class Daemon:
             sector_max_distance_cm=100.0 * cfg.sectors.max_distance_m,
         )
         self.has_table = table is not None
+        self.processor.warm_up()
         self.source = camera.open_pair_source(cfg.cameras, sim=self.sim, sim_config=cfg.sim)
         self.zenoh = ZenohOutput(cfg.zenoh, cfg.robot_id, self._range_handler)
         url = cfg.serial.url
@@ -636,6 +649,7 @@ class Daemon:
             signal.signal(signal.SIGINT, self.request_stop)
         if self.processor is None:
             self.setup()
+        self._started_s = time.monotonic()
         notifier = systemd.Notifier(env=self.env)
         systemd.ready(env=self.env)
         systemd.status("running: waiting for the first pair", env=self.env)
@@ -653,6 +667,11 @@ class Daemon:
                     next_status_s = max(next_status_s + period_s, now_s + 0.5 * period_s)
                 pair = self.source.read(timeout_s=min(0.1, max(0.0, next_status_s - now_s)))
                 if pair is None:
+                    # no pair for 0.7 s while reported ok: say so now, not at the next tick
+                    last = self._last_pair_s if self._last_pair_s is not None else self._started_s
+                    if self.state == "ok" and time.monotonic() - last > 0.7 and time.monotonic() - self._started_s > 1.5:
+                        self._status(time.monotonic(), notify=True)
+                        next_status_s = time.monotonic() + period_s
                     continue
                 if max_skew_ns and pair.skew_ns > max_skew_ns:
                     self.counts["dropped"] += 1
@@ -722,9 +741,9 @@ class Daemon:
                 right_bad = source_status.get("right", "missing") != "ok"
                 bits |= (fr.HEALTH_LEFT_CAMERA if left_bad else 0) | (fr.HEALTH_RIGHT_CAMERA if right_bad else 0)
         now = time.monotonic()
-        if src_state == "ok" and (self._last_pair_s is None or now - self._last_pair_s > 1.0):
-            if now - self._started_s > 1.0:
-                problems.append("no pair processed in the last second")
+        if src_state == "ok" and (self._last_pair_s is None or now - self._last_pair_s > 0.7):
+            if now - self._started_s > 1.5:
+                problems.append("no pair processed for %.1f s" % (now - (self._last_pair_s or self._started_s)))
                 bits |= fr.HEALTH_LEFT_CAMERA | fr.HEALTH_RIGHT_CAMERA
         if self._window_drops["skew"]:
             bits |= fr.HEALTH_SKEW
@@ -759,11 +778,21 @@ class Daemon:
         cutoff = now_s - 1.0
         self._window = [w for w in self._window if w[0] >= cutoff]
         source_status = self.source.status() if self.source is not None else {"state": "closed"}
-        skipped = int(source_status.get("skipped", 0)) + int(source_status.get("late", 0))
-        if skipped > self._last_source_skipped:
-            self.counts["dropped"] += skipped - self._last_source_skipped
-            self._window_drops["overload"] += skipped - self._last_source_skipped
-        self._last_source_skipped = skipped
+        # pairs the source dropped before the pipeline saw them: too slow (skipped, late,
+        # overwritten), skew above the bound, wrong size or unreadable
+        def total(keys):
+            return sum(int(source_status.get(k, 0) or 0) for k in keys)
+
+        overload = total(("skipped", "late", "overwritten"))
+        lost = overload + total(("dropped_skew", "wrong_size", "unreadable"))
+        skew_lost = total(("dropped_skew",))
+        if lost > self._last_source_skipped:
+            self.counts["dropped"] += lost - self._last_source_skipped
+        if overload > self._last_overload:
+            self._window_drops["overload"] += overload - self._last_overload
+        if skew_lost > self._last_skew_lost:
+            self._window_drops["skew"] += skew_lost - self._last_skew_lost
+        self._last_source_skipped, self._last_overload, self._last_skew_lost = lost, overload, skew_lost
         zenoh_stats = self.zenoh.stats() if self.zenoh is not None else {"state": "closed"}
         link_stats = self.link.stats() if self.link is not None else None
         state, detail, bits = self._health(source_status, zenoh_stats, link_stats)
