@@ -1,0 +1,220 @@
+"""Camera faults against the real ``ranging serve`` process, on ``file:`` recordings of the
+simulated rig (real rendered PNGs, the rig's calibration file) changed on disk while it runs:
+
+- the source stalls (a 3 s gap in ``stamps.csv``: nothing is due),
+- the source returns nothing (every PNG gone),
+- frames of the wrong size (every PNG replaced by a 160×120 one),
+- only one camera (the right views gone),
+- the cameras missing at start (``v4l2:`` devices that do not exist),
+
+each → ``degraded`` on ``ranging/<id>/status`` within about a status period, no ``WATCHDOG=1``
+while no pair is processed (a real AF_UNIX socket as NOTIFY_SOCKET), recovery when the frames
+return. (Pairs over the skew bound: tests/test_faults_pending.py until the daemon counts them.)
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import pytest
+
+from tests import faultkit as fk
+
+FRAME_S = 1 / 30
+DEGRADED_WITHIN_S = 1.25  # one status period (1 Hz) plus scheduling slack on a loaded machine
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cam")
+    fk.write_sim_recording(d / "pairs", 4)
+    fk.write_sim_calibration(d / "calibration.yaml")
+    small = d / "small"
+    small.mkdir()
+    for p in (d / "pairs").glob("*.png"):
+        cv2.imwrite(str(small / p.name), cv2.resize(cv2.imread(str(p)), (160, 120), interpolation=cv2.INTER_AREA))
+    port = fk.free_port()
+    router = fk.router(port)
+    yield dict(dir=d, port=port, router=router)
+    router.close()
+
+
+def make_recording(base: dict, directory: Path, n: int, stamps_ns: list[int] | None = None) -> Path:
+    """``n`` pairs (the 4 rendered ones repeated); optional stamps.csv."""
+    directory.mkdir(parents=True)
+    pairs = base["dir"] / "pairs"
+    for k in range(n):
+        for side in "LR":
+            os.link(pairs / f"{k % 4:06d}_{side}.png", directory / f"{k:06d}_{side}.png")
+    if stamps_ns is not None:
+        (directory / "stamps.csv").write_text("index,stamp_ns\n" + "".join(f"{k},{s}\n" for k, s in enumerate(stamps_ns)))
+    return directory
+
+
+def _degraded(m: dict) -> bool:
+    return m["state"] == "degraded"
+
+
+def _ok(m: dict) -> bool:
+    return m["state"] == "ok"
+
+
+class Running:
+    def __init__(self, base, directory: Path, robot: str, recording: Path, **extra):
+        self.notify = fk.NotifySocket()
+        self.collector = fk.Collector(base["router"], robot)
+        settings = fk.file_settings(robot, base["port"], recording, base["dir"] / "calibration.yaml", **extra)
+        self.serve = fk.Serve(directory, settings, notify=self.notify)
+
+    def close(self):
+        code = self.serve.stop()
+        self.collector.close()
+        self.notify.close()
+        return code
+
+
+def _fault_cycle(run: Running, inject, restore, what: str, hold_s: float = 2.0) -> dict:
+    """Inject a fault, hold it, restore; assert degraded in time, no watchdog meanwhile, recovery."""
+    assert run.collector.wait_status(_ok, 10.0, since=time.monotonic()), f"not ok before {what}: {run.collector.last_status()}"
+    inject()
+    t_fault = time.monotonic()
+    got = run.collector.wait_status(_degraded, 4.0, since=t_fault)
+    assert got, f"{what}: never degraded; statuses {[m['detail'] for m in run.collector.messages('status', t_fault)]}"
+    degraded_s = got[0] - t_fault
+    time.sleep(max(0.0, hold_s - (time.monotonic() - t_fault)))
+    t_restore = time.monotonic()
+    dog = run.notify.times("WATCHDOG=1", since=t_fault + 0.2, until=t_restore)
+    objects = run.collector.of("objects", since=t_fault + 0.2, until=t_restore)
+    restore()
+    again = run.collector.wait_status(lambda m: _ok(m) and m["fps"] > 10, 6.0, since=t_restore)
+    assert again, f"{what}: no recovery; statuses {[m['detail'] for m in run.collector.messages('status', t_restore)]}"
+    first_pair = run.collector.of("objects", since=t_restore)
+    assert first_pair and run.notify.times("WATCHDOG=1", since=t_restore)
+    out = dict(degraded_s=degraded_s, detail=got[1]["detail"], watchdog=len(dog), objects=len(objects),
+               pairs_back_s=first_pair[0][0] - t_restore, ok_back_s=again[0] - t_restore, status=got[1])
+    print(f"{what}: degraded after {degraded_s:.2f} s ({out['detail'][:90]!r}); {out['watchdog']} WATCHDOG=1 and "
+          f"{out['objects']} objects while faulty; pairs back {out['pairs_back_s']:.2f} s, ok {out['ok_back_s']:.2f} s after the fix")
+    assert dog == [], f"{what}: WATCHDOG=1 sent while no pair was processed"
+    assert objects == []
+    assert degraded_s <= DEGRADED_WITHIN_S, f"{what}: degraded only after {degraded_s:.2f} s"
+    return out
+
+
+# -- faults injected into one running service -----------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def running(base, tmp_path_factory):
+    d = tmp_path_factory.mktemp("running")
+    recording = make_recording(base, d / "rec", 12)
+    run = Running(base, d, "camfaults", recording, **{"cameras.fps": 30.0})
+    run.recording = recording
+    try:
+        run.serve.wait_serving()
+        assert run.collector.wait_status(lambda m: _ok(m) and m["counters"]["frames"] > 10, 20.0), run.serve.logs()
+        yield run
+    finally:
+        code = run.close()
+    assert code == 0, run.serve.logs()
+
+
+def _move(paths, into: Path):
+    into.mkdir(exist_ok=True)
+    for p in paths:
+        os.replace(p, into / p.name)
+
+
+def _back(frm: Path, to: Path):
+    for p in sorted(frm.iterdir()):
+        os.replace(p, to / p.name)
+
+
+def test_source_returns_nothing(running):
+    rec, gone = running.recording, running.recording.parent / "gone"
+    out = _fault_cycle(running, lambda: _move(sorted(rec.glob("*.png")), gone), lambda: _back(gone, rec), "all frames gone")
+    assert "unreadable" in out["detail"]
+    assert out["status"]["cameras"]["unreadable"] > 0
+
+
+def test_frames_of_the_wrong_size(running, base):
+    rec, keep = running.recording, running.recording.parent / "keep"
+    small = base["dir"] / "small"
+
+    def inject():
+        keep.mkdir(exist_ok=True)
+        for p in sorted(rec.glob("*.png")):
+            os.link(p, keep / p.name)
+            tmp = rec / f".{p.name}.small"
+            shutil.copy(small / f"{int(p.name[:6]) % 4:06d}_{p.name[7]}.png", tmp)
+            os.replace(tmp, p)
+
+    out = _fault_cycle(running, inject, lambda: _back(keep, rec), "wrong-size frames")
+    assert "160x120" in out["detail"] and "320x240" in out["detail"]
+    assert out["status"]["cameras"]["wrong_size"] > 0
+
+
+def test_only_one_camera(running):
+    rec, gone = running.recording, running.recording.parent / "gone_right"
+    out = _fault_cycle(running, lambda: _move(sorted(rec.glob("*_R.png")), gone), lambda: _back(gone, rec), "right views gone")
+    assert "_R.png" in out["detail"]
+
+
+# -- faults of their own ---------------------------------------------------------------------------
+
+
+def test_source_stalls(base, tmp_path):
+    """A recording that stops delivering for 3 s (its stamps jump): nothing is due, nothing fails."""
+    period = round(FRAME_S * 1e9)
+    stamps = [k * period for k in range(15)] + [15 * period + 3_000_000_000 + k * period for k in range(30)]
+    recording = make_recording(base, tmp_path / "rec", 45, stamps)
+    run = Running(base, tmp_path, "camstall", recording, **{"cameras.fps": "auto", "cameras.loop": False})
+    try:
+        run.serve.wait_serving()
+        assert fk.wait_until(lambda: len(run.collector.of("objects")) >= 15, 20.0), run.serve.logs()
+        msgs = run.collector.of("objects")
+        t_last = next(t for t, m in msgs if m["frame"] == 14)
+        t_stall = t_last + FRAME_S  # when frame 15 would have been due without the gap
+        got = run.collector.wait_status(_degraded, 5.0, since=t_last)
+        assert got, [m["detail"] for m in run.collector.messages("status")]
+        assert fk.wait_until(lambda: any(m["frame"] == 15 for m in run.collector.messages("objects")), 6.0)
+        t_resume = next(t for t, m in run.collector.of("objects") if m["frame"] == 15)
+        dog = run.notify.times("WATCHDOG=1", since=t_last + 0.1, until=t_resume - 0.05)
+        again = run.collector.wait_status(lambda m: _ok(m) and m["fps"] > 10, 3.0, since=t_resume)
+    finally:
+        code = run.close()
+    degraded_s = got[0] - t_stall
+    print(f"stall: degraded {degraded_s:.2f} s after the first missing frame ({got[1]['detail']!r}); "
+          f"{len(dog)} WATCHDOG=1 during the {t_resume - t_last:.1f} s gap; ok again "
+          f"{(again[0] - t_resume) if again else float('nan'):.2f} s after frames resumed")
+    assert code == 0
+    assert dog == []
+    assert again, "no recovery after the stall"
+    # a stall is only known once a pair is overdue: the daemon's threshold is 1 s without a pair,
+    # then the next 1 Hz status reports it
+    assert degraded_s <= 1.0 + DEGRADED_WITHIN_S, f"degraded only {degraded_s:.2f} s after the stall began"
+
+
+def test_cameras_missing_at_start(base, tmp_path):
+    """Two v4l2 devices that do not exist: the service runs degraded, retrying; the watchdog is never fed."""
+    missing = tmp_path / "dev"
+    run = Running(base, tmp_path, "camgone", tmp_path, **{
+        "cameras.left": f"v4l2:{missing / 'left'}", "cameras.right": f"v4l2:{missing / 'right'}", "cameras.fps": 30.0})
+    try:
+        t0 = run.serve.wait_serving()
+        got = run.collector.wait_status(_degraded, 5.0)
+        time.sleep(2.0)
+        alive = run.serve.alive()
+        statuses = run.collector.messages("status")
+    finally:
+        code = run.close()
+    assert got, run.serve.logs()
+    assert got[0] - t0 <= DEGRADED_WITHIN_S
+    assert "no such device" in got[1]["detail"], got[1]["detail"]
+    assert alive and code == 0
+    assert len(statuses) >= 2 and all(m["state"] == "degraded" for m in statuses)
+    assert statuses[-1]["cameras"]["reopens"] >= 2  # retrying with backoff
+    assert run.notify.times("WATCHDOG=1") == []
