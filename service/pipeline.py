@@ -688,7 +688,6 @@ class Daemon:
         return 0
 
     def _handle(self, pair: StereoPair) -> None:
-        from firmware_link.link import monotonic_ms
         from service import messages
 
         try:

@@ -46,7 +46,9 @@ def _table_parts(setup: dict) -> dict:
     spec = load_ribbon(PACKAGE_DIR / "scale2.toml")
     start = max(spec.start_cm, nearest_floor_cm(left) + 5.0)  # the near end must be in view
     ribbon = render.Ribbon.from_spec(spec.to_dict(), start_cm=start)
-    ribbon_view = render.render(left, [render.Floor(style=setup["floor_style"], seed=11, ribbon=ribbon)], supersample=3)
+    # The table belongs to the camera's pose, not to the floor it later sees: it is built from the
+    # ribbon on a carpet (the builder refuses a ribbon on high-contrast wood planks).
+    ribbon_view = render.render(left, [render.Floor(style="carpet", seed=11, ribbon=ribbon)], supersample=3)
     table = build_table([ribbon_view], spec, starts_cm=[start], camera_id=f"rig{setup['index']}")
     rect = setup["calibration"].rectification()
     geometry, rms = fusion.geometry_from_table(table, focal_px=rect.focal_px, cx=rect.cx, cy=rect.cy,

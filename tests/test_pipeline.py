@@ -49,9 +49,9 @@ def _processor(calibration, table) -> pipeline.FrameProcessor:
                                    max_disparity=max_d)
 
 
-@pytest.mark.parametrize("rig_index", range(len(scenes.RIGS)))
-def test_recording_of_each_rig_meets_the_distance_targets(tmp_path, rig_index):
-    setup = scenes.rig(rig_index)
+@pytest.mark.parametrize("rig_index, floor", [(i, "carpet") for i in range(len(scenes.RIGS))] + [(1, "wood")])
+def test_recording_of_each_rig_meets_the_distance_targets(tmp_path, rig_index, floor):
+    setup = scenes.rig(rig_index, floor)
     rng = np.random.default_rng(100 + rig_index)
     truth = _write_recording(tmp_path / "rec", setup, rng, 24)
     save_calibration(setup["calibration"], tmp_path / "calibration.yaml")

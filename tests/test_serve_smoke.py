@@ -6,7 +6,6 @@ CRC-16/CCITT-FALSE, the packet header), independent of firmware_link/framing.py.
 
 from __future__ import annotations
 
-import math
 import os
 import select
 import signal
