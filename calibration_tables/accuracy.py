@@ -40,6 +40,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--images", type=int, choices=(1, 3), default=1,
                         help="1: the ribbon straight ahead; 3: also at ±50 cm from 100 cm")
+    parser.add_argument("--intrinsics", action="store_true",
+                        help="give the builder the camera's f, cx, cy (as from a stereo calibration)")
     args = parser.parse_args(argv)
     spec = load_ribbon("scale2")
     rng = np.random.default_rng(args.seed)
@@ -60,7 +62,8 @@ def main(argv=None) -> int:
                        _scene(cam, spec, seed=3000 + i, style=style, offset_cm=50.0, start_cm=100.0)]
             offsets, starts = [0.0, -50.0, 50.0], [None, 100.0, 100.0]
         try:
-            table = build_table(images, spec, offsets_cm=offsets, starts_cm=starts)
+            known = {"f_px": cam.f_px, "cx": cam.cx, "cy": cam.cy} if args.intrinsics else None
+            table = build_table(images, spec, offsets_cm=offsets, starts_cm=starts, intrinsics=known)
         except CalibrationError as exc:
             refused += 1
             print(f"pose {i}: refused: {exc}")

@@ -2,6 +2,7 @@
 
     ranging table ribbon RIBBON.toml --out DIR
     ranging table build IMAGE[@OFFSET[,START]] [...] --ribbon RIBBON.toml [--out TABLE] [--camera-id ID]
+                        [--calibration CALIB.yaml | --intrinsics F,CX,CY]
     ranging table lookup TABLE --point u,v [--point u,v ...] [--json]
     ranging table report TABLE [IMAGE ...] --truth FILE [--plot PNG] [--json]
 
@@ -61,6 +62,10 @@ def register(subparsers) -> None:
                    help=f"valid this far beside the ribbons, cm (default {DEFAULT_LATERAL_MARGIN_CM:g})")
     p.add_argument("--model", default="auto", choices=("auto", "pinhole", "homography"),
                    help="floor model (default auto: pinhole unless it fits clearly worse)")
+    known = p.add_mutually_exclusive_group()
+    known.add_argument("--calibration", metavar="CALIB.yaml",
+                       help="stereo calibration: use its rectified left camera's f, cx, cy (better lateral and far field)")
+    known.add_argument("--intrinsics", metavar="F,CX,CY", help="the rectified camera's focal length and principal point, px")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=run_build)
 
@@ -133,10 +138,28 @@ def run_build(args: argparse.Namespace) -> int:
     spec = load_ribbon(args.ribbon)
     layouts = [parse_image_arg(a) for a in args.images]
     images = [read_image(path) for path, _, _ in layouts]
+    intrinsics = None
+    if args.calibration:
+        from service.calibration import load_calibration
+
+        calibration = load_calibration(args.calibration)
+        size = (images[0].shape[1], images[0].shape[0])
+        if tuple(calibration.image_size) != size:
+            raise ValueError(f"calibration {args.calibration} is for {calibration.image_size[0]}x"
+                             f"{calibration.image_size[1]} images, not {size[0]}x{size[1]}")
+        rect = calibration.rectification()
+        intrinsics = {"f_px": rect.focal_px, "cx": rect.cx, "cy": rect.cy}
+    elif args.intrinsics:
+        parts = args.intrinsics.split(",")
+        try:
+            f_px, cx, cy = (float(x) for x in parts)
+        except ValueError:
+            raise ValueError(f"--intrinsics {args.intrinsics!r}: expected F,CX,CY (three numbers, px)") from None
+        intrinsics = {"f_px": f_px, "cx": cx, "cy": cy}
     table = build_table(
         images, spec, offsets_cm=[o for _, o, _ in layouts], starts_cm=[s for _, _, s in layouts],
         camera_id=args.camera_id, sources=[f"image {path}" for path, _, _ in layouts],
-        lateral_margin_cm=args.lateral_margin, model_name=args.model,
+        lateral_margin_cm=args.lateral_margin, model_name=args.model, intrinsics=intrinsics,
     )
     out = Path(args.out) if args.out else default_table_path(args.camera_id, table.image_size)
     save_table(table, out)

@@ -370,6 +370,7 @@ def build_table(
     min_stripe_px: float = 1.8,
     max_rel_sigma: float = DEFAULT_MAX_REL_SIGMA,
     model_name: str = "auto",
+    intrinsics: dict | None = None,
 ) -> FloorTable:
     """Build the floor table from one or more images of the ribbon taken by one fixed camera.
 
@@ -397,6 +398,10 @@ def build_table(
     model_name : {"auto", "pinhole", "homography"}
         Floor model: a pinhole camera above the foot point (square pixels, no skew; 7 parameters +
         its position), a general homography (8), or ``auto``: the pinhole unless it fits clearly worse.
+    intrinsics : dict, optional
+        ``{"f_px", "cx", "cy"}`` of the rectified camera (e.g. from the stereo calibration's P1): the
+        pinhole model then fits only the camera's rotation and height, which pins down the lateral
+        scale and the far field much better than one narrow ribbon can.
 
     Returns
     -------
@@ -416,6 +421,13 @@ def build_table(
     names = [f"image {i + 1}" for i in range(n)] if sources is None else [str(s) for s in sources]
     if not (len(offsets) == len(starts) == len(names) == n):
         raise ValueError(f"offsets_cm, starts_cm and sources must have one entry per image ({n})")
+    if intrinsics is not None:
+        try:
+            intrinsics = {k: float(intrinsics[k]) for k in ("f_px", "cx", "cy")}
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"intrinsics must hold numbers f_px, cx, cy, got {intrinsics!r}") from None
+        if not all(math.isfinite(x) for x in intrinsics.values()) or intrinsics["f_px"] <= 0:
+            raise ValueError(f"intrinsics must be finite with f_px > 0, got {intrinsics!r}")
     if model_name not in ("auto", "pinhole", "homography"):
         raise ValueError(f"model_name must be 'auto', 'pinhole' or 'homography', got {model_name!r}")
     if not (math.isfinite(lateral_margin_cm) and lateral_margin_cm >= 0):
@@ -450,6 +462,25 @@ def build_table(
         # fits clearly worse than the general homography (a non-rectified image, a misplaced start_cm).
         if model_name == "pinhole" or rms_pin <= 1.5 * rms_general + 0.05:
             model, H, h_of, params, residuals = "pinhole", H_pin, _h_pinhole, p_pin, res_pin
+            if intrinsics is not None:
+                # Known (rectified) intrinsics: only the pose is fitted, 4 parameters.
+                k = np.array([intrinsics["f_px"], intrinsics["cx"], intrinsics["cy"]], dtype=np.float64)
+
+                def h_of(p, k=k):  # noqa: E306
+                    return _h_pinhole(np.concatenate([k, p]))
+
+                p_pose = _levenberg_marquardt(h_of, p_pin[3:7], floor[keep], img[keep])
+                H_k = h_of(p_pose)
+                u, v = project(H_k, floor[:, 0], floor[:, 1])
+                res_k = np.hypot(u - img[:, 0], v - img[:, 1])
+                rms_k = float(np.sqrt(np.mean(res_k[keep] ** 2)))
+                if rms_k <= 1.5 * rms_pin + 0.05:
+                    model, H, params, residuals, p_pin = "pinhole-known-intrinsics", H_k, p_pose, res_k, \
+                        np.concatenate([k, p_pose])
+                else:
+                    log.warning("the given intrinsics fit the stripe corners with %.2f px rms against %.2f px when "
+                                "fitted: ignoring them (another camera or image size?)", rms_k, rms_pin)
+                    h_of = _h_pinhole
             camera = {"f_px": float(p_pin[0]), "cx": float(p_pin[1]), "cy": float(p_pin[2]),
                       "height_cm": float(p_pin[6]), "rotation_vector": [float(x) for x in p_pin[3:6]]}
         else:

@@ -383,3 +383,35 @@ def test_report_counts_errors_per_range():
     for r in result["ranges"]:
         sel = (np.hypot(X, Y) >= r["from_cm"]) & (np.hypot(X, Y) <= r["to_cm"])
         assert r["points"] + r["outside"] == sel.sum()
+
+
+def test_known_intrinsics_pin_down_the_far_field():
+    # A pose whose one-ribbon fit alone stops short of the long range (see the coverage test).
+    cam, image, alone = _pose_table(4)
+    known = build_table([image], SPEC, intrinsics={"f_px": cam.f_px, "cx": cam.cx, "cy": cam.cy})
+    assert known.header["fit"]["model"] == "pinhole-known-intrinsics"
+    assert known.valid.sum() > alone.valid.sum()
+    X, true, d, rel = _errors(known, cam, seed=104)
+    on = np.abs(X) <= SPEC.width_cm / 2
+    for name, lo, hi in RANGES:
+        sel = np.isfinite(d) & (true >= lo) & (true <= hi)
+        assert sel.sum() >= 20, name
+        for mask in (sel & on, sel & ~on):
+            if mask.sum() >= 10:
+                assert 100 * rel[mask].mean() <= 1.0, name
+
+
+def test_cli_build_with_a_stereo_calibration(tmp_path):
+    from service.calibration import ideal_calibration, save_calibration
+
+    cam, image, _ = _pose_table(4)
+    calib = tmp_path / "rig.yaml"
+    save_calibration(ideal_calibration(f_px=cam.f_px, baseline_cm=6.0, width=WIDTH, height=HEIGHT, cx=cam.cx,
+                                       cy=cam.cy), calib)
+    cv2.imwrite(str(tmp_path / "ribbon.png"), image)
+    out = tmp_path / "t.npz"
+    result = _run("table", "build", str(tmp_path / "ribbon.png"), "--ribbon", "scale2", "--out", str(out),
+                  "--calibration", str(calib), "--json")
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["model"] == "pinhole-known-intrinsics"
+    assert load_table(out).header["fit"]["camera"]["f_px"] == pytest.approx(cam.f_px)
