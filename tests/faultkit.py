@@ -42,10 +42,13 @@ _CACHE_DIR: str | None = None
 
 
 def cache_dir() -> str:
-    """One XDG cache for the whole test session (the sim table is built once, then loaded)."""
+    """The services' XDG cache: one folder under the temp dir, kept between runs (the sim's floor
+    table, keyed by its inputs' hash, is built once and then loaded; a stale one is rebuilt)."""
     global _CACHE_DIR
     if _CACHE_DIR is None:
-        _CACHE_DIR = tempfile.mkdtemp(prefix="faultkit-cache-")
+        path = Path(tempfile.gettempdir()) / f"ranging-faultkit-cache-{os.getuid()}"
+        path.mkdir(mode=0o700, exist_ok=True)
+        _CACHE_DIR = str(path)
     return _CACHE_DIR
 
 
