@@ -63,19 +63,44 @@ def _wait_for(proc, text: str, timeout_s: float) -> None:
     raise SystemExit(f"the demo did not print {text!r}: {buf.decode(errors='replace')}")
 
 
-def _bm_reference_ms() -> float:
+def _cpu_breakdown(n: int = 60) -> dict:
+    """CPU ms per frame (process time, this process) of the demo's parts, with StereoBM for scale."""
     import cv2
 
-    from service.sim import SimRig
+    from service.config import load_config
+    from service.model import StereoPair
+    from service.pipeline import Daemon
 
-    left, right, _ = SimRig(balls=2).pair(0)
-    gl, gr = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
-    bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
-    bm.compute(gl, gr)
-    t = time.perf_counter()
-    for _ in range(20):
+    cv2.setNumThreads(1)  # one core, like the per-core figures
+    config = load_config(None, ['zenoh.listen=["tcp/127.0.0.1:%d"]' % _free_port(), "serial.url=loop://"], demo=True)
+    daemon = Daemon(config, announce=lambda line: None)
+    daemon.setup()
+    try:
+        sim, proc = daemon.sim, daemon.processor
+        pairs = []
+        t = time.process_time()
+        for i in range(n):
+            pairs.append(sim.pair(i))
+        sim_ms = (time.process_time() - t) / n * 1000
+        t = time.process_time()
+        for i, (left, right, truth) in enumerate(pairs):
+            daemon._handle(StereoPair(left, right, time.time_ns(), time.monotonic_ns(), i, truth=truth))
+        handle_ms = (time.process_time() - t) / n * 1000
+        gl, gr = cv2.cvtColor(pairs[0][0], cv2.COLOR_BGR2GRAY), cv2.cvtColor(pairs[0][1], cv2.COLOR_BGR2GRAY)
+        bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
         bm.compute(gl, gr)
-    return (time.perf_counter() - t) / 20 * 1000
+        t = time.process_time()
+        for _ in range(n):
+            bm.compute(gl, gr)
+        bm_ms = (time.process_time() - t) / n * 1000
+        stages = {}
+        for i, (left, right, _) in enumerate(pairs[:20]):
+            for k, v in proc.process(StereoPair(left, right, 0, 0, i)).timings_ms.items():
+                stages.setdefault(k, []).append(v)
+    finally:
+        daemon._shutdown()
+    return {"sim": sim_ms, "pipeline": handle_ms, "bm": bm_ms,
+            "stages": {k: float(np.median(v)) for k, v in stages.items()}}
 
 
 def main() -> int:
@@ -183,7 +208,11 @@ def main() -> int:
     print(f"CPU               {cpu_pct:.1f} % of one core (daemon + in-process sim; target <= 30)")
     print(f"RSS               {max(rss):.0f} MB max   (target <= 200)")
     print(f"SIGTERM → exit    {stop_s:.2f} s, code {code}")
-    print(f"reference         OpenCV StereoBM 320x240/64 px: {_bm_reference_ms():.2f} ms per call on this machine now")
+    cpu = _cpu_breakdown()
+    print(f"CPU per frame     sim render {cpu['sim']:.2f} ms + pipeline (process + publish) {cpu['pipeline']:.2f} ms "
+          f"= {30 * (cpu['sim'] + cpu['pipeline']) / 10:.0f} % of a core at 30 fps; OpenCV StereoBM 320x240/64 "
+          f"{cpu['bm']:.2f} ms in the same run (pipeline/BM = {cpu['pipeline'] / cpu['bm']:.2f})")
+    print("pipeline stages   " + ", ".join(f"{k} {v:.2f} ms" for k, v in cpu["stages"].items()) + " (wall, median)")
     print(f"load average      {os.getloadavg()[0]:.2f} (2-core machine shared with others: timings inflate with load)")
     return 0
 

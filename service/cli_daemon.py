@@ -7,6 +7,8 @@ serial link on a pseudo-terminal it creates and prints (unless ``serial.url`` is
 
 from __future__ import annotations
 
+import logging
+import os
 import sys
 
 
@@ -48,4 +50,9 @@ def run_serve(args) -> int:
     print(f"ranging: serving robot {config.robot_id} from {config.cameras.left} (Ctrl-C to stop)", flush=True)
     code = daemon.run(duration_s=args.duration)
     print(f"ranging: stopped after {daemon.counts['frames']} pairs ({daemon.counts['dropped']} dropped)", file=sys.stderr, flush=True)
-    return code
+    # Everything is closed; the interpreter's own teardown (the Zenoh runtime's threads, JIT
+    # modules) can take seconds on a loaded machine, past systemd's and the 2 s. Leave now.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

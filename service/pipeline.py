@@ -841,7 +841,9 @@ class Daemon:
             if part is None:
                 continue
             try:
+                t_close = time.monotonic()
                 part.close()
+                log.debug("closed %s in %.3f s", name, time.monotonic() - t_close)
             except Exception as exc:
                 log.warning("closing %s: %s", name, exc)
             setattr(self, name, None)
