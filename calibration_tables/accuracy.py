@@ -40,6 +40,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--images", type=int, choices=(1, 3), default=1,
                         help="1: the ribbon straight ahead; 3: also at ±50 cm from 100 cm")
+    parser.add_argument("--verbose", action="store_true", help="print every pose")
     parser.add_argument("--intrinsics", action="store_true",
                         help="give the builder the camera's f, cx, cy (as from a stereo calibration)")
     args = parser.parse_args(argv)
@@ -75,6 +76,14 @@ def main(argv=None) -> int:
         _, _, d = table.lookup_many(u, v)
         true = np.hypot(X, Y)
         rel = np.abs(d - true) / true
+        if args.verbose:
+            means = []
+            for _, lo, hi in RANGES:
+                sel = np.isfinite(d) & (true >= lo) & (true <= hi)
+                means.append(f"{100 * rel[sel].mean():.2f}%" if sel.sum() >= 10 else "-")
+            print(f"pose {i}: " + " ".join(f"{k}={v:.1f}" for k, v in pose.items()) + f" {style}: "
+                  + " / ".join(means) + f" (last edge {max(x['last_edge_cm'] for x in table.header['images']):g} cm, "
+                  f"rms {table.header['fit']['rms_px']:.2f} px)")
         for name, lo, hi in RANGES:
             sel = np.isfinite(d) & (true >= lo) & (true <= hi)
             if sel.sum() >= 10:
