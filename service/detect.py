@@ -116,6 +116,9 @@ class ColourClass:
 ORANGE_BALL = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), kind="ball", class_id=1, min_area_px=12)
 DEFAULT_CLASSES = (ORANGE_BALL,)
 
+# Balls up to this radius (px) get the sub-pixel circle refinement (see detect_colour).
+REFINE_MAX_RADIUS_PX = 20.0
+
 # Class id of the obstacles found in disparity (serial link).
 OBSTACLE_CLASS_ID = 0
 
@@ -389,7 +392,8 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
     min_fill : float
         A ``ball`` blob must fill at least this fraction of its fitted circle (rejects streaks).
     refine : bool
-        Refine a ball's circle to sub-pixel on a linear colour feature (`refine_circle`).
+        Refine the circle of balls up to `REFINE_MAX_RADIUS_PX` to sub-pixel on a linear colour
+        feature (`refine_circle`).
 
     Returns
     -------
@@ -428,7 +432,9 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
                 for u, v, r, score, bbox, mask in _balls_in_blob(contour, filled, x, y, width, height,
                                                                  min_area=colour_class.min_area_px, min_fill=min_fill,
                                                                  max_count=colour_class.max_count):
-                    refined = refine_circle(image, u, v, r) if refine else None
+                    # the mask's shading bias (~0.4 px) matters for small, far balls (the floor
+                    # table's slope is steep there); a near ball's large radius makes it negligible
+                    refined = refine_circle(image, u, v, r) if refine and r <= REFINE_MAX_RADIUS_PX else None
                     if refined is not None:
                         u, v, r = refined
                     found.append((math.pi * r * r, Detection(label=colour_class.label, bbox=bbox, u=u, v=v,

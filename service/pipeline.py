@@ -628,6 +628,8 @@ class Daemon:
         endpoints = ", ".join(cfg.zenoh.listen) or "zenoh defaults"
         self.announce(f"zenoh: {cfg.zenoh.mode} on {endpoints}; keys ranging/{cfg.robot_id}/objects|sectors|status"
                       + ("|sim/truth" if self.sim is not None else ""))
+        if cfg.zenoh.listen:
+            self.announce(f"watch: ranging listen --robot {cfg.robot_id} --connect {cfg.zenoh.listen[0]}")
 
     def _range_handler(self, parameters: str) -> dict:
         if self.processor is None:
