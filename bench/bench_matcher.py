@@ -33,39 +33,41 @@ SIZES = ((320, 240, 64), (640, 480, 128))
 STAGES = ("canny", "sad", "interpolation", "refine")
 
 
-def best_time(function, repeat: int, batches: int) -> float:
-    """Best mean CPU time (s) of one call over ``batches`` batches of ``repeat`` calls."""
-    function()  # warm-up: JIT cache load, OpenCV lazy init
-    best = np.inf
+def interleaved_times(functions: dict, repeat: int, batches: int) -> dict:
+    """Best mean CPU time (s) of one call of each function; the batches alternate between them.
+
+    Alternating (BM, SGBM, CBMA, BM, …) makes every matcher see the same machine load, which on
+    a shared machine changes from second to second; the best batch is the least disturbed.
+    """
+    best = {name: np.inf for name in functions}
+    for function in functions.values():
+        function()  # warm-up: JIT cache load, OpenCV lazy init
     for _ in range(batches):
-        start = time.thread_time()
-        for _ in range(repeat):
-            function()
-        best = min(best, (time.thread_time() - start) / repeat)
+        for name, function in functions.items():
+            calls = max(1, repeat // 4) if name.startswith("StereoSGBM") else repeat
+            start = time.thread_time()
+            for _ in range(calls):
+                function()
+            best[name] = min(best[name], (time.thread_time() - start) / calls)
     return best
 
 
-def stage_times(left, right, ndisp: int, repeat: int, batches: int) -> dict:
-    """Best-of-batches CPU time (s) of each CBMA stage."""
-    best = {name: np.inf for name in STAGES}
-    stereo.cbma_stages(left, right, max_disparity=ndisp, window=13, keep=False)
-    for _ in range(batches):
-        sums = dict.fromkeys(STAGES, 0.0)
-        for _ in range(repeat):
-            timings: dict = {}
-            stereo.cbma_stages(left, right, max_disparity=ndisp, window=13, keep=False, timings=timings)
-            for name in STAGES:
-                sums[name] += timings.get(name, 0.0)
+def stage_times(left, right, ndisp: int, repeat: int) -> dict:
+    """Mean CPU time (s) of each CBMA stage over ``repeat`` calls."""
+    sums = dict.fromkeys(STAGES, 0.0)
+    for _ in range(repeat):
+        timings: dict = {}
+        stereo.cbma_stages(left, right, max_disparity=ndisp, window=13, keep=False, timings=timings)
         for name in STAGES:
-            best[name] = min(best[name], sums[name] / repeat)
-    return best
+            sums[name] += timings.get(name, 0.0)
+    return {name: total / repeat for name, total in sums.items()}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     parser.add_argument("--repeat", type=int, default=20, help="calls per batch (default 20)")
-    parser.add_argument("--batches", type=int, default=5, help="batches; the best counts (default 5)")
+    parser.add_argument("--batches", type=int, default=7, help="interleaved batches; the best counts (default 7)")
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)
     folders = evaluation.default_scene_dirs()
@@ -75,7 +77,7 @@ def main(argv=None) -> int:
         if not folders:
             parser.error(f"no scene among {args.scenes}")
     print(f"{len(folders)} scene(s): {', '.join(f.name for f in folders)}; one thread; CPU time, best of "
-          f"{args.batches}×{args.repeat} calls; numba {__import__('numba').__version__}, OpenCV {cv2.__version__}")
+          f"{args.batches} interleaved batches of {args.repeat} calls; numba {__import__('numba').__version__}, OpenCV {cv2.__version__}")
     for width, height, ndisp in SIZES:
         rows: dict[str, list[float]] = {}
         for folder in folders:
@@ -83,18 +85,27 @@ def main(argv=None) -> int:
             left = cv2.resize(scene.left, (width, height), interpolation=cv2.INTER_AREA)
             right = cv2.resize(scene.right, (width, height), interpolation=cv2.INTER_AREA)
             print(f"  {width}x{height} {folder.name} ...", file=sys.stderr, flush=True)
-            measured = {
-                "StereoBM(13)": best_time(lambda: stereo.disparity(left, right, method="bm", max_disparity=ndisp, window=13),
-                                          args.repeat, args.batches),
-                "StereoSGBM(5)": best_time(lambda: stereo.disparity(left, right, method="sgbm", max_disparity=ndisp, window=5),
-                                           max(1, args.repeat // 4), args.batches),
-                "CBMA(13) total": best_time(lambda: stereo.disparity(left, right, method="cbma", max_disparity=ndisp, window=13),
-                                            args.repeat, args.batches),
-                "CBMA-adaptive total": best_time(
-                    lambda: stereo.disparity(left, right, method="cbma-adaptive", max_disparity=ndisp, window=13),
-                    args.repeat, args.batches),
+            functions = {
+                "StereoBM(13)": lambda: stereo.disparity(left, right, method="bm", max_disparity=ndisp, window=13),
+                "StereoSGBM(5)": lambda: stereo.disparity(left, right, method="sgbm", max_disparity=ndisp, window=5),
+                "CBMA(13) total": lambda: stereo.disparity(left, right, method="cbma", max_disparity=ndisp, window=13),
+                "CBMA-adaptive total": lambda: stereo.disparity(left, right, method="cbma-adaptive",
+                                                                max_disparity=ndisp, window=13),
             }
-            for name, seconds in stage_times(left, right, ndisp, args.repeat, args.batches).items():
+            stages = {}
+
+            def staged():
+                for name, seconds in stage_times(left, right, ndisp, 1).items():
+                    stages.setdefault(name, []).append(seconds)
+
+            functions["stages"] = staged
+            measured = interleaved_times(functions, args.repeat, args.batches)
+            del measured["stages"]
+            # stage times: the mean of the least disturbed batch (first call: warm-up)
+            raw = {name: float(np.min(np.reshape(values[1:][: args.batches * args.repeat],
+                                                 (args.batches, -1)).mean(axis=1)))
+                   for name, values in stages.items()}
+            for name, seconds in raw.items():
                 measured[f"  CBMA {name}"] = seconds
             for name, seconds in measured.items():
                 rows.setdefault(name, []).append(seconds)

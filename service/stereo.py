@@ -224,13 +224,19 @@ def _canny_core(dx, dy, t_high, mag, stack, edges):
 
 
 class _CannyWorkspace(threading.local):
+    """Per-thread Canny buffers (arrays this size would be mmap'ed and page-faulted per call)."""
+
     def __init__(self) -> None:
         self.shape = None
 
     def get(self, shape):
         if shape != self.shape:
+            self.blurred = np.empty(shape, np.uint8)
+            self.dx = np.empty(shape, np.int16)
+            self.dy = np.empty(shape, np.int16)
             self.mag = np.empty(shape, np.int32)
             self.stack = np.empty(shape[0] * shape[1], np.int32)
+            self.edges = np.empty(shape, np.uint8)
             self.shape = shape
         return self
 
@@ -260,13 +266,18 @@ def canny_edges(grey: np.ndarray, *, sigma: float = 1.0, t_high: float = 0.05) -
         raise ValueError(f"sigma must be > 0 px, got {sigma!r}")
     if not 0 < t_high < 1:
         raise ValueError(f"t_high must be a fraction in (0, 1), got {t_high!r}")
-    blurred = cv2.GaussianBlur(grey, (0, 0), float(sigma))
-    dx = cv2.Sobel(blurred, cv2.CV_16S, 1, 0)
-    dy = cv2.Sobel(blurred, cv2.CV_16S, 0, 1)
+    return _canny_into(grey, float(sigma), float(t_high)).copy()
+
+
+def _canny_into(grey: np.ndarray, sigma: float, t_high: float) -> np.ndarray:
+    """`canny_edges` into this thread's workspace (valid until the next call of the thread)."""
     ws = _CANNY_WS.get(grey.shape)
-    edges = np.empty(grey.shape, np.uint8)
-    _canny_core(dx, dy, float(t_high), ws.mag, ws.stack, edges)
-    return edges
+    size = 2 * int(np.ceil(2.0 * sigma)) + 1  # ±2σ (OpenCV's default for 8-bit is ±3σ: 2x the work)
+    cv2.GaussianBlur(grey, (size, size), sigma, dst=ws.blurred)
+    cv2.Sobel(ws.blurred, cv2.CV_16S, 1, 0, dst=ws.dx)
+    cv2.Sobel(ws.blurred, cv2.CV_16S, 0, 1, dst=ws.dy)
+    _canny_core(ws.dx, ws.dy, t_high, ws.mag, ws.stack, ws.edges)
+    return ws.edges
 
 
 # --------------------------------------------------------------------------------------------
@@ -367,12 +378,11 @@ def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
             if cy - half < 0 or cy + half >= height or cx - half < 0 or cx + half >= width:
                 continue
             if min_edges > 0:
-                count = 0
+                count = 0  # edges are 0/255: a branch-free sum (a branch per pixel mispredicts)
                 for y in range(max(cy - half0, 0), min(cy + half0 + 1, height)):
                     for x in range(max(cx - half0, 0), min(cx + half0 + 1, width)):
-                        if edges[y, x] != 0:
-                            count += 1
-                if count < min_edges:
+                        count += edges[y, x]
+                if count < 255 * min_edges:
                     continue
             nd = min(ndisp, cx - half + 1)  # right window stays inside the image
             if nd < 3:
@@ -491,15 +501,22 @@ def _fill_grid(grid):
             return True
 
 
-def _upsample_linear(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int, int]) -> np.ndarray:
-    """Bilinear interpolation from block centres (half0 + i·step) to every pixel, edges replicated."""
+def _upsample_linear(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int, int], ws=None) -> np.ndarray:
+    """Bilinear interpolation from block centres (half0 + i·step) to every pixel, edges replicated.
+
+    With a workspace ``ws`` the result is in its buffer (valid until the thread's next call).
+    """
     height, width = shape
     nby, nbx = grid.shape
     if 2 * half0 + 1 == step:
         # cv2.resize by an integer factor puts source sample i exactly at i·step + half0
-        up = cv2.resize(grid, (nbx * step, nby * step), interpolation=cv2.INTER_LINEAR)
-        return cv2.copyMakeBorder(up, 0, height - nby * step, 0, width - nbx * step, cv2.BORDER_REPLICATE) if (
-            height > nby * step or width > nbx * step) else up[:height, :width]
+        if ws is None:
+            up = cv2.resize(grid, (nbx * step, nby * step), interpolation=cv2.INTER_LINEAR)
+            return cv2.copyMakeBorder(up, 0, height - nby * step, 0, width - nbx * step, cv2.BORDER_REPLICATE)
+        up, full = ws.upsample_buffers(nby * step, nbx * step)
+        cv2.resize(grid, (nbx * step, nby * step), dst=up, interpolation=cv2.INTER_LINEAR)
+        cv2.copyMakeBorder(up, 0, height - nby * step, 0, width - nbx * step, cv2.BORDER_REPLICATE, dst=full)
+        return full
     matrix = np.array([[1.0 / step, 0.0, -half0 / step], [0.0, 1.0 / step, -half0 / step]])
     return cv2.warpAffine(grid, matrix, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_REPLICATE)
@@ -533,7 +550,7 @@ def _upsample_poly(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int,
 
 
 @njit(cache=True)
-def _refine_discontinuities(left, right, grid, dense, step, half0, radius, threshold, absd, hsum, best, out):
+def _refine_discontinuities(left, right, edges, grid, dense, step, half0, radius, threshold, absd, hsum, best, out):
     """Where the interpolation blends different depths, give each pixel the corner disparity that matches best.
 
     The bilinear cell between four block centres spans a depth discontinuity when its corner
@@ -569,6 +586,16 @@ def _refine_discontinuities(left, right, grid, dense, step, half0, radius, thres
             v00 = grid[ja, ia]; v01 = grid[ja, ib]; v10 = grid[jb, ia]; v11 = grid[jb, ib]
             lo = min(min(v00, v01), min(v10, v11)); hi = max(max(v00, v01), max(v10, v11))
             if hi - lo <= threshold:
+                continue
+            found = False  # a depth edge shows as an intensity edge: without one, a smooth blend
+            for y in range(y0, y1 + 1):
+                for x in range(x0, x1 + 1):
+                    if edges[y, x] != 0:
+                        found = True
+                        break
+                if found:
+                    break
+            if not found:
                 continue
             n = 0
             for v in (v00, v01, v10, v11):
@@ -653,8 +680,18 @@ class _Workspace(threading.local):
             self.cost_r = np.empty(ndisp, cost_dtype)
             self.grid = np.empty((nby, nbx), np.float32)
             self.refine_key = None
+            self.up_key = None
             self.key = key
         return self
+
+    def upsample_buffers(self, up_height: int, up_width: int):
+        """The block-grid upsampling's buffers: the resized grid and the full-size map."""
+        height, width = self.key[:2]
+        if getattr(self, "up_key", None) != (up_height, up_width):
+            self.up = np.empty((up_height, up_width), np.float32)
+            self.full = np.empty((height, width), np.float32)
+            self.up_key = (up_height, up_width)
+        return self.up, self.full
 
     def refine_buffers(self, step: int, radius: int):
         """Integral-image and best-cost buffers of the refinement (a cell plus margins)."""
@@ -722,7 +759,11 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
     nby = (height - 2 * half0 - 1) // step + 1
     nbx = (width - 2 * half0 - 1) // step + 1
 
-    edges = canny_edges(left, sigma=opts["sigma"], t_high=opts["t_high"])
+    if not opts["sigma"] > 0:
+        raise ValueError(f"sigma must be > 0 px, got {opts['sigma']!r}")
+    if not 0 < opts["t_high"] < 1:
+        raise ValueError(f"t_high must be a fraction in (0, 1), got {opts['t_high']!r}")
+    edges = _canny_into(left, float(opts["sigma"]), float(opts["t_high"]))
     if clock:
         t1 = clock()
         timings["canny"] = t1 - t0
@@ -763,7 +804,7 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
     if not _fill_grid(dense_grid):
         result = np.full((height, width), np.nan, np.float32)
     elif opts["interpolation"] == "linear":
-        result = _upsample_linear(dense_grid, step=step, half0=half0, shape=(height, width))
+        result = _upsample_linear(dense_grid, step=step, half0=half0, shape=(height, width), ws=ws)
     else:
         order = 1 if opts["interpolation"] == "poly1" else 2
         result = _upsample_poly(dense_grid, step=step, half0=half0, shape=(height, width), order=order,
@@ -776,13 +817,17 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
         radius = int(opts["refine_radius"])
         absd, hsum, best = ws.refine_buffers(step, radius)
         result = np.empty_like(interpolated)
-        _refine_discontinuities(left, right, dense_grid, interpolated, step, half0, radius,
+        _refine_discontinuities(left, right, edges, dense_grid, interpolated, step, half0, radius,
                                 float(opts["refine_threshold"]), absd, hsum, best, result)
+    elif result is getattr(ws, "full", None):
+        result = result.copy()  # the workspace buffer is reused by the next call
     if clock:
         timings["refine"] = clock() - t3
     if not keep:
         return dict(disparity=result)
-    return dict(edges=edges, blocks=blocks.copy(), filtered=filtered.copy(), grid=dense_grid,
+    if interpolated is getattr(ws, "full", None):
+        interpolated = interpolated.copy()
+    return dict(edges=edges.copy(), blocks=blocks.copy(), filtered=filtered.copy(), grid=dense_grid,
                 interpolated=interpolated, disparity=result, step=step, half=half0)
 
 

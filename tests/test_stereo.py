@@ -161,7 +161,7 @@ def test_left_right_check_marks_more_blocks_invalid(tsukuba):
 def test_canny_matches_opencv_canny(texture):
     """Our Canny (σ, T_high fraction of the largest gradient, T_low = 0.4 T_high) vs cv2.Canny."""
     edges = stereo.canny_edges(texture, sigma=1.0, t_high=0.05)
-    blurred = cv2.GaussianBlur(texture, (0, 0), 1.0)
+    blurred = cv2.GaussianBlur(texture, (5, 5), 1.0)  # the same ±2σ Gaussian
     dx = cv2.Sobel(blurred, cv2.CV_16S, 1, 0)
     dy = cv2.Sobel(blurred, cv2.CV_16S, 0, 1)
     peak = float(np.sqrt((dx.astype(np.float64) ** 2 + dy.astype(np.float64) ** 2).max()))
