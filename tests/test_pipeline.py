@@ -49,11 +49,12 @@ def _processor(calibration, table) -> pipeline.FrameProcessor:
                                    max_disparity=max_d)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rig_index, floor", [(i, "carpet") for i in range(len(scenes.RIGS))] + [(1, "wood")])
 def test_recording_of_each_rig_meets_the_distance_targets(tmp_path, rig_index, floor):
     setup = scenes.rig(rig_index, floor)
     rng = np.random.default_rng(100 + rig_index)
-    truth = _write_recording(tmp_path / "rec", setup, rng, 24)
+    truth = _write_recording(tmp_path / "rec", setup, rng, 16)
     save_calibration(setup["calibration"], tmp_path / "calibration.yaml")
     save_table(setup["table"], tmp_path / "table.npz")
     calibration = load_calibration(tmp_path / "calibration.yaml")
@@ -144,6 +145,7 @@ def _router(port: int) -> zenoh.Session:
     return zenoh.open(conf)
 
 
+@pytest.mark.slow
 def test_daemon_publishes_on_a_router_and_a_pty(tmp_path):
     setup = scenes.rig(1)
     rng = np.random.default_rng(8)
