@@ -195,18 +195,21 @@ class ZenohOutput:
 
     def _publish(self, name: str, message: dict) -> bool:
         payload = pack(message)  # encoding errors are programming errors: raise
-        publisher = self._publishers.get(name)
-        if publisher is None:
-            self._counts["dropped"] += 1
-            return False
-        try:
-            publisher.put(payload)
-        except zenoh.ZError as exc:
-            self._counts["dropped"] += 1
-            self._last_error = str(exc)
-            return False
-        self._counts["published"] += 1
-        return True
+        # under the lock: a put must not race close()'s undeclare (zenoh objects are not
+        # re-entrant: "Already borrowed"); puts drop rather than block (CongestionControl.DROP)
+        with self._lock:
+            publisher = self._publishers.get(name)
+            if publisher is None:
+                self._counts["dropped"] += 1
+                return False
+            try:
+                publisher.put(payload)
+            except (zenoh.ZError, RuntimeError) as exc:
+                self._counts["dropped"] += 1
+                self._last_error = str(exc)
+                return False
+            self._counts["published"] += 1
+            return True
 
     def publish_objects(self, message: dict) -> bool:
         """Publish on ``ranging/<id>/objects``; False when dropped (no session yet)."""
@@ -267,20 +270,20 @@ class ZenohOutput:
 
     def stats(self) -> dict:
         """Counters and connection state: ``state`` "connected", "connecting" or "closed"."""
-        with self._lock:
+        with self._lock:  # session calls under the lock: close() must not run meanwhile
             session = self._session
             out: dict[str, Any] = dict(self._counts)
-        if self._closed.is_set():
-            out["state"] = "closed"
-        elif session is None:
-            out["state"] = "connecting"
-        else:
-            try:
-                out["routers"] = len(list(session.info.routers_zid()))
-                out["peers"] = len(list(session.info.peers_zid()))
-            except zenoh.ZError:
-                out["routers"] = out["peers"] = 0
-            out["state"] = "connected" if out["routers"] or out["peers"] or self._zc.mode == "router" else "alone"
+            if self._closed.is_set():
+                out["state"] = "closed"
+            elif session is None:
+                out["state"] = "connecting"
+            else:
+                try:
+                    out["routers"] = len(list(session.info.routers_zid()))
+                    out["peers"] = len(list(session.info.peers_zid()))
+                except (zenoh.ZError, RuntimeError):
+                    out["routers"] = out["peers"] = 0
+                out["state"] = "connected" if out["routers"] or out["peers"] or self._zc.mode == "router" else "alone"
         if self._last_error:
             out["error"] = self._last_error
         return out

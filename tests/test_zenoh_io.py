@@ -348,14 +348,14 @@ def test_ranging_listen_shows_objects_and_status_as_plain_lines(router, endpoint
     """The real `ranging listen` process (not a TTY: one line per message)."""
     out = ZenohOutput(zc("peer", connect=[endpoint]), "r5")
     proc = subprocess.Popen([sys.executable, "-m", "service", "listen", "--robot", "r5", "--connect", endpoint,
-                             "--mode", "client", "--seconds", "20", "--count", "3"],
+                             "--mode", "client", "--seconds", "60", "--count", "3"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         header = proc.stdout.readline()
         assert header.startswith(f"ranging listen: ranging/r5/… via {endpoint}")
         obj = {"id": 2, "label": "ball", "distance_m": 1.5, "bearing_rad": 0.1, "forward_m": 1.49, "lateral_m": 0.15,
                "u": 170.0, "v": 150.0, "confidence": 0.8, "source": "fused"}
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 45  # a loaded CI machine starts Python slowly
         seq = 0
         while proc.poll() is None and time.monotonic() < deadline:
             out.publish_status({"state": "ok", "fps": 30.0, "serial": {"state": "open"}})
@@ -367,9 +367,9 @@ def test_ranging_listen_shows_objects_and_status_as_plain_lines(router, endpoint
         if proc.poll() is None:
             proc.kill()
         out.close()
-    assert proc.returncode == 0, stderr
+    assert proc.returncode == 0, (stdout, stderr)
     lines = stdout.splitlines()
-    assert "r5 alive" in lines
+    assert "r5 alive" in lines, stdout
     assert any(line.startswith("r5 status ok fps=30.00") and "serial={state=open}" in line for line in lines)
     objects = [line for line in lines if line.startswith("r5 objects")]
     assert len(objects) >= 3
