@@ -593,6 +593,11 @@ class Daemon:
             if rms > 0.05:
                 log.warning("the table does not fit a flat floor seen by this calibration (rms %.1f %%): "
                             "floor coordinates are approximate", 100 * rms)
+        rig = getattr(cfg, "rig", None)  # optional config keys rig.height_cm / rig.pitch_deg / rig.roll_deg
+        if rig is not None and getattr(rig, "height_cm", 0) and getattr(rig, "height_cm", 0) > 0:
+            geometry = fusion.RigGeometry.from_rectification(
+                rect, height_cm=float(rig.height_cm), pitch_deg=float(getattr(rig, "pitch_deg", 0.0)),
+                roll_deg=float(getattr(rig, "roll_deg", 0.0)))
         pose = getattr(self.sim, "pose", None) if self.sim is not None else None
         if geometry is None and pose:  # the sim knows its own pose
             geometry = fusion.RigGeometry.from_rectification(
