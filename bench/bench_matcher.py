@@ -63,6 +63,25 @@ def stage_times(left, right, ndisp: int, repeat: int) -> dict:
     return {name: total / repeat for name, total in sums.items()}
 
 
+def sad_vectorised(left: np.ndarray, right: np.ndarray, ndisp: int, window: int = 13) -> np.ndarray:
+    """The block SAD stage written with whole-image OpenCV/numpy operations, for comparison.
+
+    Per disparity one ``cv2.absdiff`` of the shifted views and one ``cv2.resize(INTER_AREA)``
+    that averages each window×window block: the same costs as the numba kernel (block grid,
+    argmin over d), without gating, sub-pixel or uniqueness.
+    """
+    height, width = left.shape
+    nby, nbx = height // window, width // window
+    crop = (nbx * window, nby * window)
+    costs = np.full((ndisp, nby, nbx), np.inf, np.float32)
+    diff = np.empty_like(left)
+    for d in range(ndisp):
+        diff[:, :d] = 255
+        cv2.absdiff(left[:, d:], right[:, : width - d], dst=diff[:, d:])
+        costs[d] = cv2.resize(diff[: crop[1], : crop[0]], (nbx, nby), interpolation=cv2.INTER_AREA)
+    return costs.argmin(axis=0)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
@@ -99,6 +118,7 @@ def main(argv=None) -> int:
                     stages.setdefault(name, []).append(seconds)
 
             functions["stages"] = staged
+            functions["SAD vectorised (OpenCV)"] = lambda: sad_vectorised(left, right, ndisp)
             measured = interleaved_times(functions, args.repeat, args.batches)
             del measured["stages"]
             # stage times: the mean of the least disturbed batch (first call: warm-up)
@@ -112,7 +132,8 @@ def main(argv=None) -> int:
         reference = float(np.mean(rows["StereoBM(13)"]))
         print(f"\n{width}x{height}, {ndisp} disparities (mean over {len(folders)} scenes)")
         print(f"{'':<22} {'ms/pair':>8} {'× StereoBM':>11} {'BM / this':>10}")
-        order = ["StereoBM(13)", "StereoSGBM(5)", "CBMA(13) total"] + [f"  CBMA {s}" for s in STAGES] + ["CBMA-adaptive total"]
+        order = (["StereoBM(13)", "StereoSGBM(5)", "CBMA(13) total"] + [f"  CBMA {s}" for s in STAGES]
+                 + ["CBMA-adaptive total", "SAD vectorised (OpenCV)"])
         for name in order:
             value = float(np.mean(rows[name]))
             print(f"{name:<22} {1000 * value:>8.3f} {value / reference:>11.3f} {reference / value:>10.2f}")

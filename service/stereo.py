@@ -831,6 +831,21 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
                 interpolated=interpolated, disparity=result, step=step, half=half0)
 
 
+def warm_up() -> None:
+    """Load (or, on a fresh install, compile: ~20 s) every CBMA kernel now, not on the first frame.
+
+    numba's ``cache=True`` keeps the compiled code on disk, so after the first run on a
+    machine this takes well under a second. Both SAD cost widths (uint16 for windows up to 15,
+    uint32 above) and the adaptive path are exercised.
+    """
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.integers(0, 256, (64, 112), dtype=np.uint8), (3, 3), 0)
+    left, right = base[:, :96], base[:, 4:100]
+    for window in (13, 17):
+        disparity(left, right, method="cbma", max_disparity=16, window=window, lr_check=True)
+    disparity(left, right, method="cbma-adaptive", max_disparity=16, window=13)
+
+
 def disparity(left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_disparity: int = 64, window: int = 13, **options) -> np.ndarray:
     """Disparity of the left view of a rectified pair.
 
