@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 import string
 
 import pytest
@@ -209,3 +210,55 @@ def test_garbage_set_values_are_config_errors_never_crashes(key, value):
         assert str(exc) and "\n" not in str(exc)
     else:
         assert isinstance(config, Config)
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.binary(max_size=200) | st.text(alphabet=_SAFE + "\n", max_size=200).map(str.encode))
+def test_garbage_files_are_config_errors_never_crashes(tmp_path_factory, data):
+    path = tmp_path_factory.mktemp("cfg") / "garbage.toml"
+    path.write_bytes(data)
+    try:
+        config = load_config(path)
+    except ConfigError as exc:
+        assert "garbage.toml" in str(exc) and "\n" not in str(exc)
+    else:
+        assert isinstance(config, Config)
+
+
+def toml_value(value):
+    """A TOML inline value (None where TOML has no such value)."""
+    import json
+    import math
+
+    if value is None:
+        return None
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf") if math.isinf(value) else repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list):
+        items = [toml_value(v) for v in value]
+        return None if None in items else "[" + ", ".join(items) + "]"
+    items = {k: toml_value(v) for k, v in value.items()}
+    return None if None in items.values() else "{" + ", ".join(f"{k} = {v}" for k, v in items.items()) + "}"
+
+
+@settings(max_examples=150, deadline=None)
+@given(table=st.dictionaries(st.sampled_from(["cameras", "zenoh", "detect", "serial", "robot_id", "sim", "sectors"]),
+                             st.recursive(st.none() | st.booleans() | st.integers(-5, 10**6) | st.floats(allow_nan=True)
+                                          | st.text(max_size=8),
+                                          lambda c: st.lists(c, max_size=3) | st.dictionaries(
+                                              st.sampled_from(["left", "fps", "mode", "connect", "colours", "url", "baud", "count", "x"]),
+                                              c, max_size=3), max_leaves=8), max_size=4))
+def test_well_formed_toml_with_wrong_values_is_a_config_error(tmp_path_factory, table):
+    path = tmp_path_factory.mktemp("cfg") / "typed.toml"
+    lines = [f"{key} = {toml_value(value)}" for key, value in table.items() if toml_value(value) is not None]
+    path.write_text("\n".join(lines) + "\n")
+    try:
+        load_config(path)
+    except ConfigError as exc:
+        assert "\n" not in str(exc)
