@@ -9,13 +9,16 @@ simulated rig (real rendered PNGs, the rig's calibration file) changed on disk w
 
 each → ``degraded`` on ``ranging/<id>/status`` within about a status period, no ``WATCHDOG=1``
 while no pair is processed (a real AF_UNIX socket as NOTIFY_SOCKET), recovery when the frames
-return. (Pairs over the skew bound: tests/test_faults_pending.py until the daemon counts them.)
+return. Pairs whose skew exceeds ``cameras.max_skew_ms`` come only from two real cameras; that
+case runs the daemon in-process with the V4L2 source's capture path on MJPG captures, the right
+camera's grab delayed every other frame.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
+import threading
 import time
 from pathlib import Path
 
@@ -218,3 +221,70 @@ def test_cameras_missing_at_start(base, tmp_path):
     assert len(statuses) >= 2 and all(m["state"] == "degraded" for m in statuses)
     assert statuses[-1]["cameras"]["reopens"] >= 2  # retrying with backoff
     assert run.notify.times("WATCHDOG=1") == []
+
+
+# -- skew (two real cameras' capture path, in-process) ----------------------------------------------
+
+
+class _SlowGrab:
+    """A capture whose grab() is late by ``delay_s`` every other frame (a camera on a busy hub)."""
+
+    def __init__(self, path: str, delay_s: float):
+        self._cap = cv2.VideoCapture(path)
+        self._delay = delay_s
+        self._n = 0
+
+    def grab(self):
+        self._n += 1
+        if self._n % 2 == 0:
+            time.sleep(self._delay)
+        return self._cap.grab()
+
+    def __getattr__(self, name):
+        return getattr(self._cap, name)
+
+
+def run_skewed_daemon(base, tmp_path) -> dict:
+    """The daemon in-process on two MJPG captures, the right one late by 50 ms every other grab; its status."""
+    from service import pipeline
+    from service.camera import V4L2Source
+    from service.config import load_config
+
+    frames = [cv2.imread(str(base["dir"] / "pairs" / f"{k % 4:06d}_{s}.png")) for k in range(60) for s in "LR"]
+    paths = {}
+    for side, offset in (("left", 0), ("right", 1)):
+        path = tmp_path / f"{side}.avi"
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (320, 240))
+        for frame in frames[offset::2]:
+            writer.write(frame)
+        writer.release()
+        paths[side] = str(path)
+    robot = "camskew"
+    collector = fk.Collector(base["router"], robot)
+    config = load_config(None, [
+        f"robot_id={robot}", f"cameras.left=v4l2:{paths['left']}", f"cameras.right=v4l2:{paths['right']}",
+        f"calibration={base['dir'] / 'calibration.yaml'}", "cameras.max_skew_ms=20", "zenoh.mode=client",
+        f'zenoh.connect=["tcp/127.0.0.1:{base["port"]}"]', "zenoh.multicast_scouting=false"])
+    daemon = pipeline.Daemon(config, env={})
+    daemon.setup()
+    daemon.source.close()
+    daemon.source = V4L2Source(paths["left"], paths["right"], max_skew_ms=config.cameras.max_skew_ms,
+                               capture_factory=lambda d: _SlowGrab(d, 0.05 if d == paths["right"] else 0.0))
+    thread = threading.Thread(target=daemon.run, kwargs={"install_signals": False}, daemon=True)
+    thread.start()
+    try:
+        got = collector.wait_status(lambda m: m["cameras"].get("dropped_skew", 0) >= 10 and m["counters"]["frames"] >= 5, 12.0)
+    finally:
+        daemon.request_stop()
+        thread.join(5.0)
+        collector.close()
+    assert got, collector.last_status()
+    return got[1]
+
+
+def test_pairs_over_the_skew_bound_are_dropped_and_counted(base, tmp_path):
+    status = run_skewed_daemon(base, tmp_path)
+    print(f"skew: {status['cameras']['dropped_skew']} pairs dropped over the 20 ms bound, counters {status['counters']}")
+    assert status["cameras"]["dropped_skew"] >= 10  # counted, on the status
+    assert status["counters"]["frames"] >= 5  # the pairs within the bound go through
+    assert status["skew_ms"] is not None and status["skew_ms"] <= 20.0  # and only those

@@ -6,8 +6,9 @@ decoder written from the spec (tests/link_spec_decoder.py). One service runs for
 test measures its own deltas of the status counters on Zenoh and the publishing rate before and
 during its fault.
 
-Faults: megabytes of random bytes, truncated frames, wrong CRCs, replayed and out-of-order
-controller frames, the port vanishing and reappearing (reconnected within 2 s of its return).
+Faults: megabytes of random bytes, truncated frames, wrong CRCs, unknown types, replayed and
+out-of-order controller frames, the port vanishing and reappearing (reconnected within 2 s of
+its return).
 """
 
 from __future__ import annotations
@@ -185,6 +186,22 @@ def _cobs(packet: bytes) -> bytes:
         else:
             block.append(byte)
     return bytes(out + bytes([len(block) + 1]) + block)
+
+
+def test_unknown_types_are_dropped_without_effect(rig):
+    """Good CRC, wrong type (the service's own types echoed back, reserved ones): nothing answered,
+    the selection unchanged, full rate. (Their count is not on the status yet: see
+    tests/test_faults_pending.py.)"""
+    base = _baseline(rig, 1.0)
+    pings_before = rig.settled_status()["serial"]["pings"]
+    frames = [rig.frame(ptype, [0]) for _ in range(40) for ptype in (0x00, 0x01, 0x02, 0x03, 0x42, 0x82, 0x84, 0xFF)]
+    t0, t1 = _flood(rig, frames)
+    _assert_full_rate(rig, base, t0, t1, "unknown-type frames")
+    after = rig.settled_status()
+    assert after["serial"]["pings"] == pings_before
+    assert after["serial"]["selection"] == 3  # a [0] payload under an unknown type deselects nothing
+    assert after["serial"]["state"] == "connected"
+    assert _ping_answered(rig)
 
 
 def test_replayed_and_out_of_order_controller_frames_are_not_acted_on(rig):
