@@ -456,7 +456,9 @@ class V4L2Source:
         cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.size[1])
         cap.set(cv2.CAP_PROP_FPS, self.fps)
         cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # the newest frame, not a queue of old ones
-        cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, self.read_timeout_ms)  # a hung camera fails the grab
+        # a hung camera should fail the grab; where the backend ignores this, the stall is still
+        # reported ("degraded" after STALL_S) and the systemd watchdog restarts the service
+        cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, self.read_timeout_ms)
         if self.exposure is not None:
             cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)  # V4L2: 1 = manual, 3 = aperture priority
             cap.set(cv2.CAP_PROP_EXPOSURE, self.exposure)
