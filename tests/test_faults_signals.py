@@ -88,3 +88,24 @@ def test_restart_after_sigkill_is_healthy_within_3s(tmp_path, zenoh_router):
         pty.close()
     print(f"restart after SIGKILL: healthy {ready_s:.2f} s after the new process started")
     assert ready_s <= 3.0, f"healthy only {ready_s:.2f} s after the restart"
+
+
+def test_sigterm_with_the_serial_line_blocked(tmp_path, zenoh_router):
+    """The controller stopped reading (the pty full, a write may be blocked): still exit 0 < 2 s."""
+    port, session = zenoh_router
+    pty = PtyPort(tmp_path, reading=False)
+    collector = fk.Collector(session, "sigblocked")
+    serve = fk.Serve(tmp_path, fk.sim_settings("sigblocked", port, **{"serial.url": pty.path}))
+    try:
+        serve.wait_serving()
+        assert collector.wait_status(lambda m: m["serial"]["frames_dropped"] > 0, 15.0), serve.logs()
+        t0 = time.monotonic()
+        serve.signal(signal.SIGTERM)
+        code = serve.wait(5.0)
+        stop_s = time.monotonic() - t0
+    finally:
+        serve.stop()
+        collector.close()
+        pty.close()
+    assert code == 0, serve.logs()
+    assert stop_s < 2.0, f"stopped {stop_s:.2f} s after SIGTERM with the line blocked"
