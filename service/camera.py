@@ -366,10 +366,13 @@ class SimSource:
                 if time.monotonic_ns() >= deadline:
                     return None
                 continue
+            # The capture instant is when the frame is available, as a camera's grab: after the
+            # render (the sim's exposure and read-out), so latency measures the pipeline only.
+            captured = time.monotonic_ns()
             self._counts["frames"] += 1
-            self._last_good_ns = now
-            offset = k * self._period_ns if self._period_ns else now - self._pacer.t0_ns  # type: ignore[operator]
-            return StereoPair(left, right, stamp_ns=self._wall0_ns + offset, mono_ns=now, frame=k, skew_ns=0,
+            self._last_good_ns = captured
+            offset = captured - self._pacer.t0_ns  # type: ignore[operator]
+            return StereoPair(left, right, stamp_ns=self._wall0_ns + offset, mono_ns=captured, frame=k, skew_ns=0,
                               truth=_truth_tuple(truth))
 
     def status(self) -> dict:

@@ -256,8 +256,13 @@ def test_sim_pacing_without_drift_and_truth(rig):
     assert [p.frame for p in pairs] == list(range(16)) == rig.calls
     span = (pairs[-1].mono_ns - pairs[0].mono_ns) / 1e9
     assert abs(span - 15 / 30) < 0.02, span
-    # capture stamps on the frame grid: exactly k/fps apart
-    assert np.all(np.diff([p.stamp_ns for p in pairs]) == round(1e9 / 30))
+    # capture stamps: when each frame became available (after its render, as a camera's grab),
+    # wall and monotonic stamps moving together, on average exactly 1/fps apart
+    stamps = np.array([p.stamp_ns for p in pairs])
+    monos = np.array([p.mono_ns for p in pairs])
+    assert np.all(np.diff(stamps) > 0)
+    assert np.array_equal(np.diff(stamps), np.diff(monos))
+    assert abs((stamps[-1] - stamps[0]) / 15 - 1e9 / 30) < 2e6
     for pair in pairs:
         assert pair.truth is not None and isinstance(pair.truth, tuple)
         assert pair.truth[0].distance_m == rig.frames[pair.frame % 4][2][0].distance_m
