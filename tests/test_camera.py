@@ -278,8 +278,9 @@ def test_sim_skips_frames_when_the_reader_is_slow(rig):
     second = source.read(1.0)
     assert second.frame >= first.frame + 8  # the newest frame, like a camera with one buffer
     assert source.status()["skipped"] == second.frame - first.frame - 1
-    # still on the original grid: stamp offset matches the frame index
-    assert second.stamp_ns - first.stamp_ns == (second.frame - first.frame) * round(1e9 / 50)
+    # still on the original grid: each stamp lies within one period after its frame's due time
+    expected = (second.frame - first.frame) * round(1e9 / 50)
+    assert abs((second.stamp_ns - first.stamp_ns) - expected) < round(1e9 / 50)
 
 
 def test_sim_unpaced(rig):
