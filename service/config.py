@@ -143,7 +143,7 @@ class ColourClass:
 
 def _default_colours() -> tuple[ColourClass, ...]:
     # An orange ball (the RoboCup classic); radius of a size-1 / mini ball.
-    return (ColourClass("ball", (5, 120, 90), (22, 255, 255), 30, "ball", 6.0),)
+    return (ColourClass("ball", (4, 140, 50), (24, 255, 255), 30, "ball", 6.0),)
 
 
 @dataclass(frozen=True)
