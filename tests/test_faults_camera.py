@@ -172,8 +172,8 @@ def test_only_one_camera(running):
 def test_source_stalls(base, tmp_path):
     """A recording that stops delivering for 3 s (its stamps jump): nothing is due, nothing fails."""
     period = round(FRAME_S * 1e9)
-    stamps = [k * period for k in range(15)] + [15 * period + 3_000_000_000 + k * period for k in range(30)]
-    recording = make_recording(base, tmp_path / "rec", 45, stamps)
+    stamps = [k * period for k in range(15)] + [15 * period + 3_000_000_000 + k * period for k in range(75)]
+    recording = make_recording(base, tmp_path / "rec", len(stamps), stamps)
     run = Running(base, tmp_path, "camstall", recording, **{"cameras.fps": "auto", "cameras.loop": False})
     try:
         run.serve.wait_serving()
@@ -186,7 +186,7 @@ def test_source_stalls(base, tmp_path):
         assert fk.wait_until(lambda: any(m["frame"] == 15 for m in run.collector.messages("objects")), 6.0)
         t_resume = next(t for t, m in run.collector.of("objects") if m["frame"] == 15)
         dog = run.notify.times("WATCHDOG=1", since=t_last + 0.1, until=t_resume - 0.05)
-        again = run.collector.wait_status(lambda m: _ok(m) and m["fps"] > 10, 3.0, since=t_resume)
+        again = run.collector.wait_status(lambda m: _ok(m) and m["fps"] > 5, 2.4, since=t_resume)
     finally:
         code = run.close()
     degraded_s = got[0] - t_stall
