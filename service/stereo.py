@@ -11,16 +11,23 @@ CBMA (Thaher & Hussein 2015, ``../shared/papers/cbma-…txt``) in four stages:
    minimum of the block's centre is given to the whole block. Beyond the paper: equiangular
    sub-pixel refinement of the minimum (SAD costs are V-shaped, a parabola pixel-locks), a
    uniqueness test and an optional left-right check mark unreliable blocks invalid.
-3. **Interpolation**: a median filter over the block grid, then bilinear (or 1st/2nd order
+3. **Interpolation**: a median filter over the block grid (by default replacing only blocks
+   more than 4 px from their neighbourhood's median: outliers), then bilinear (or 1st/2nd order
    polynomial) interpolation from the block centres to every pixel, so the map is dense.
 4. NaN only where nothing can be inferred (no reliable block at all).
 
 ``cbma-adaptive`` (Wang, Jia & Feng) lets the Canny map choose the window per block: a small one
 where edges are dense, a large one in low texture; every block is matched.
 
-The matching kernels are numba ``@njit(cache=True)`` (measured ~10x faster than the vectorised
-OpenCV/numpy formulation at 320×240, see bench/README.md); the compiled code is cached on disk
-so only the very first import on a machine pays the JIT.
+Where the interpolation blends blocks of different depth (a cell whose four block centres
+differ by more than 2 px and holds a Canny edge), each pixel takes the corner disparity whose
+5×5 SAD is lowest (``refine``): block matching's resolution is a block, discontinuities need a
+pixel.
+
+The kernels are numba ``@njit(cache=True)``, single-threaded: the block SAD measured 5.3× faster
+than the same costs with whole-image OpenCV operations, the Canny 3.5× faster than cv2.Canny
+(bench/README.md). The machine code is cached on disk: a fresh install compiles once (~20 s),
+later imports load it in well under a second; `warm_up` does that before the first frame.
 """
 
 from __future__ import annotations
@@ -37,7 +44,8 @@ METHODS = ("cbma", "cbma-adaptive", "bm", "sgbm")
 INTERPOLATIONS = ("linear", "poly1", "poly2")
 SUBPIXEL = {"none": 0, "equiangular": 1, "parabola": 2, False: 0, True: 1}
 
-# CBMA defaults (paper: sigma 0.5-5, T_high 0.01-0.2, best 0.05 at sigma 1).
+# CBMA defaults (paper: sigma 0.5-5, T_high 0.01-0.2, its best 0.05 at sigma 1; T_high 0.02 and
+# the outlier-only median were chosen on the mean over the 11 Middlebury scenes, bench/README.md).
 CBMA_DEFAULTS = dict(
     sigma=1.0,  # Gaussian σ of the Canny smoothing, px
     t_high=0.02,  # Canny high threshold, fraction of the largest gradient magnitude (paper: 0.01-0.2)
@@ -714,6 +722,8 @@ _WORKSPACE = _Workspace()
 def _check_options(method: str, options: dict) -> dict:
     known = dict(CBMA_DEFAULTS, step=None)
     if method == "cbma-adaptive":
+        # edge_fraction: Canny edge pixels per block pixel that make an "edge region" block
+        # (None: the frame's mean density)
         known.update(small_window=None, large_window=None, edge_fraction=0.08)
     unknown = sorted(set(options) - set(known))
     if unknown:
@@ -769,15 +779,18 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
         timings["canny"] = t1 - t0
 
     if adaptive:
-        small = opts["small_window"] or max(3, (window // 2) | 1)
-        large = opts["large_window"] or 2 * window + 1
+        # defaults chosen on the 11 Middlebury scenes (mean bad > 1 px: (11, 19) 9.75 %,
+        # (9, 17) 10.7 %, (7, 27) 11.9 % at window 13)
+        small = opts["small_window"] or max(3, window - 2)
+        large = opts["large_window"] or window + 6
         for name, value in (("small_window", small), ("large_window", large)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 3 or value % 2 == 0:
                 raise ValueError(f"{name} must be an odd integer ≥ 3, got {value!r}")
         # edge density of each step×step block picks its window
         crop = edges[: nby * step, : nbx * step].reshape(nby, step, nbx, step)
         density = (crop != 0).mean(axis=(1, 3))
-        half_of = np.where(density >= opts["edge_fraction"], small // 2, large // 2).astype(np.int32)
+        threshold = density.mean() if opts["edge_fraction"] is None else opts["edge_fraction"]
+        half_of = np.where(density >= threshold, small // 2, large // 2).astype(np.int32)
         widest = max(small, large)
         min_edges = 0
     else:
@@ -861,11 +874,13 @@ def disparity(left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_
         Odd SAD window side in pixels.
     **options
         Method-specific options. cbma / cbma-adaptive: ``sigma`` (px, 1.0), ``t_high``
-        (fraction of the largest gradient, 0.05), ``step`` (px, = window), ``min_edges`` (1),
+        (fraction of the largest gradient, 0.02), ``step`` (px, = window), ``min_edges`` (1),
         ``uniqueness`` (%, 10), ``lr_check`` (False), ``lr_tolerance`` (px, 1), ``subpixel``
         ("equiangular" | "parabola" | "none"), ``median`` (blocks, 3), ``interpolation`` ("linear" | "poly1" | "poly2"),
-        ``poly_block`` (3); cbma-adaptive also ``small_window``, ``large_window``,
-        ``edge_fraction``. bm / sgbm: OpenCV's own parameters.
+        ``poly_block`` (3), ``refine`` (True), ``refine_radius`` (px, 2),
+        ``refine_threshold`` (px, 2), ``median_threshold`` (px, 4); cbma-adaptive also
+        ``small_window`` (window - 2), ``large_window`` (window + 6), ``edge_fraction`` (0.08 of
+        a block's pixels on Canny edges picks the small window; None: the frame's mean). bm / sgbm: OpenCV's own parameters.
 
     Returns
     -------
