@@ -223,7 +223,7 @@ def evaluate(scenes: Sequence[Scene], *, method: str = "cbma", windows: Sequence
     for window in windows:
         if isinstance(window, bool) or not isinstance(window, int) or window < 3 or window % 2 == 0:
             raise ValueError(f"windows must be odd integers ≥ 3, got {window!r}")
-    jobs: list[tuple[str, int]] = [(method, w) for w in windows]
+    jobs: list[tuple[str, int]] = [(method, w) for w in dict.fromkeys(effective_window(method, w) for w in windows)]
     if "bm" in baselines and method != "bm":
         jobs += [("bm", w) for w in dict.fromkeys(effective_window("bm", w) for w in windows)]
     if "sgbm" in baselines and method != "sgbm":

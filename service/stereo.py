@@ -834,6 +834,7 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
                                 float(opts["refine_threshold"]), absd, hsum, best, result)
     elif result is getattr(ws, "full", None):
         result = result.copy()  # the workspace buffer is reused by the next call
+        interpolated = result
     if clock:
         timings["refine"] = clock() - t3
     if not keep:
