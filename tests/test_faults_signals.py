@@ -52,14 +52,24 @@ def test_stop_signal_exits_0_within_2s_with_a_final_status(tmp_path, zenoh_route
 
 @pytest.mark.slow
 def test_restart_after_sigkill_is_healthy_within_3s(tmp_path, zenoh_router):
-    """The service as deployed: a peer listening on a fixed port, the serial port opened exclusively.
-    SIGKILL cleans nothing up; the new process must get the same port and device at once."""
+    """The service as deployed: cameras (a file: recording here), a calibration and a table file, a
+    peer listening on a fixed port, the serial port opened exclusively. SIGKILL cleans nothing up;
+    the new process must get the same port and device at once."""
+    from calibration_tables.ribbon import ribbon_from_dict
+    from calibration_tables.table import build_table, save_table
+
     port, session = zenoh_router
     listen_port = fk.free_port()
     pty = PtyPort(tmp_path)
     collector = fk.Collector(session, "killed")
-    settings = fk.sim_settings("killed", port, mode="peer", **{
-        "zenoh.listen": [f"tcp/127.0.0.1:{listen_port}"], "serial.url": pty.path})
+    rig = fk.sim_rig()
+    recording = fk.write_sim_recording(tmp_path / "rec", 4)
+    calibration = fk.write_sim_calibration(tmp_path / "calibration.yaml")
+    table = save_table(build_table([rig.ribbon_image()], ribbon_from_dict(rig.ribbon_spec(), source="sim ribbon")),
+                       tmp_path / "table.npz")
+    settings = fk.file_settings("killed", port, recording, calibration, **{
+        "zenoh.mode": "peer", "zenoh.listen": [f"tcp/127.0.0.1:{listen_port}"], "serial.url": pty.path,
+        "table": str(table), "cameras.fps": 30.0})
     first = fk.Serve(tmp_path / "first", settings)
     second = None
     try:
@@ -70,14 +80,13 @@ def test_restart_after_sigkill_is_healthy_within_3s(tmp_path, zenoh_router):
         t_start = time.monotonic()
         second = fk.Serve(tmp_path / "second", settings)
         healthy = collector.wait_status(
-            lambda m: m["state"] == "ok" and m["counters"]["frames"] > 0 and m["serial"]["state"] == "connected",
+            lambda m: m["state"] == "ok" and 0 < m["counters"]["frames"] < 200 and m["serial"]["state"] == "connected",
             20.0, since=t_start)
         assert healthy, second.logs()
         t_healthy = healthy[0]
-        # objects flowing: from the new process (its seq restarts at 0), at the sim's rate
+        # objects flowing from the new process, at the recording's rate
         assert fk.wait_until(lambda: len(collector.of("objects", since=t_healthy)) >= 15, 5.0), second.logs()
-        new_objects = collector.of("objects", since=t_start)
-        first_new = next(t for t, m in new_objects if m["seq"] < 30)
+        first_new = collector.of("objects", since=t_start)[0][0]
         ready_s = max(first_new, t_healthy) - t_start
         assert second.alive()
     finally:

@@ -41,6 +41,12 @@ def service(tmp_path_factory):
     try:
         serve.wait_serving()
         assert fk.wait_until(lambda: len(collector.of("objects")) >= 5, 20.0), serve.logs()
+        # the first answered query compiles the on-demand refinement (numba; seconds on a cold
+        # cache) and queries queue behind it: take that one out of the fuzzing's timeouts
+        t0 = time.monotonic()
+        first = list(router.get(f"ranging/{ROBOT}/range?u=160;v=200", timeout=30.0))
+        print(f"first range query answered in {time.monotonic() - t0:.2f} s")
+        assert first and first[0].ok is not None, serve.logs()
         yield dict(router=router, serve=serve, collector=collector, replies=[])
     finally:
         code = serve.stop()
