@@ -206,3 +206,17 @@ def test_cli_disparity_bad_input(tmp_path, capsys):
             err = capsys.readouterr().err
             assert_one_line_error(subprocess.CompletedProcess(args, code, "", err), *fragments)
     assert not (tmp_path / "o.npy").exists() and not (tmp_path / "o.jpg").exists()
+
+
+def test_default_scenes_fall_back_to_the_vendored_ones(monkeypatch, tmp_path):
+    """In a user's clone (no ../shared) `ranging evaluate` with no SCENE_DIR runs on tests/data."""
+    monkeypatch.setattr(evaluation, "SHARED_MIDDLEBURY", tmp_path / "absent")
+    assert evaluation.default_scene_dirs() == [TSUKUBA]
+    monkeypatch.setattr(evaluation, "VENDORED_MIDDLEBURY", tmp_path / "absent-too")
+    with pytest.raises(FileNotFoundError, match="no scenes in"):
+        evaluation.default_scene_dirs()
+
+
+@pytest.mark.shared
+def test_default_scenes_are_all_of_shared_middlebury():
+    assert len(evaluation.default_scene_dirs()) == len(evaluation.find_scenes([shared_path("middlebury")])) == 11
