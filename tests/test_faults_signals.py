@@ -40,6 +40,7 @@ def test_stop_signal_exits_0_within_2s_with_a_final_status(tmp_path, zenoh_route
         serve.stop()
         collector.close()
         notify.close()
+    print(f"{signal.Signals(signum).name}: exit {code} {stop_s:.2f} s after the signal")
     assert code == 0, serve.logs()
     assert stop_s < 2.0, f"stopped {stop_s:.2f} s after the signal"
     finals = [(t, m) for t, m in collector.of("status", since=t0) if "stopping" in m["detail"]]
@@ -116,5 +117,6 @@ def test_sigterm_with_the_serial_line_blocked(tmp_path, zenoh_router):
         serve.stop()
         collector.close()
         pty.close()
+    print(f"SIGTERM with the serial line blocked: exit {code} {stop_s:.2f} s after the signal")
     assert code == 0, serve.logs()
     assert stop_s < 2.0, f"stopped {stop_s:.2f} s after SIGTERM with the line blocked"
