@@ -450,15 +450,64 @@ def _cache_dir() -> "os.PathLike":
     return Path(base) / "ranging"
 
 
-def make_sim(config):
-    """The demo's simulated rig from ``config.sim`` and ``config.cameras`` (`service.sim.SimRig`)."""
+class BackgroundCache:
+    """The sim's rendered static backgrounds on disk (``SimRig(background_store=...)``): one
+    ``.npz`` per key, named by a hash of the key and of the renderer's and the sim's source code
+    (a changed renderer never reuses old images). Unreadable files are re-rendered; write
+    failures are logged (the demo runs on)."""
+
+    def __init__(self, directory) -> None:
+        from pathlib import Path
+
+        self.directory = Path(directory)
+
+    def _path(self, key: str):
+        import hashlib
+
+        from service import render, sim
+
+        digest = hashlib.sha256(key.encode())
+        for module in (render, sim):
+            with open(module.__file__, "rb") as handle:
+                digest.update(handle.read())
+        return self.directory / f"sim_background_{digest.hexdigest()[:16]}.npz"
+
+    def load(self, key: str):
+        """``[left, right]`` or None."""
+        path = self._path(key)
+        if not path.exists():
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                return [data["left"], data["right"]]
+        except (OSError, ValueError, KeyError) as exc:
+            log.warning("cached sim background %s unusable (%s): rendering", path, exc)
+            return None
+
+    def save(self, key: str, images) -> None:
+        """Store ``[left, right]`` (atomically)."""
+        import io
+
+        from service.fileio import atomic_write_bytes
+
+        buf = io.BytesIO()
+        np.savez(buf, left=images[0], right=images[1])
+        try:
+            atomic_write_bytes(self._path(key), buf.getvalue())
+        except OSError as exc:
+            log.warning("cannot cache the sim background in %s: %s", self.directory, exc)
+
+
+def make_sim(config, *, cache: bool = True):
+    """The demo's simulated rig from ``config.sim`` and ``config.cameras`` (`service.sim.SimRig`);
+    ``cache``: keep its rendered backgrounds in the user's cache folder (start-up time)."""
     from service.sim import SimRig
 
     fps = config.cameras.fps if config.cameras.fps else 30.0
     sc = config.sim
     balls = getattr(sc, "balls", getattr(sc, "objects", 2))
     return SimRig(seed=sc.seed, balls=balls, degrade=sc.noise, width=config.cameras.width,
-                  height=config.cameras.height, fps=fps)
+                  height=config.cameras.height, fps=fps, background_store=BackgroundCache(_cache_dir()) if cache else None)
 
 
 def sim_table(sim, *, cache: bool = True):
@@ -541,6 +590,7 @@ class Daemon:
         self._last_error = ""
         self._last_warn_s = 0.0
         self.status_sent = 0
+        self.setup_timings_s: dict[str, float] = {}
 
     # -- set-up -----------------------------------------------------------------------------
 
@@ -555,8 +605,17 @@ class Daemon:
         cfg = self.config
         size = (cfg.cameras.width, cfg.cameras.height)
         is_sim = cfg.cameras.left.startswith("sim:")
+        phases = self.setup_timings_s  # phase → seconds (logged; the benchmark reports them)
+        clock = [time.perf_counter()]
+
+        def phase(name: str) -> None:
+            now = time.perf_counter()
+            phases[name] = now - clock[0]
+            clock[0] = now
+
         if is_sim:
             self.sim = make_sim(cfg)
+            phase("sim")
         if cfg.calibration:
             calibration = load_calibration(cfg.calibration)
         elif self.sim is not None:
@@ -583,6 +642,7 @@ class Daemon:
                 table = sim_table(self.sim)
             except CalibrationError as exc:  # the demo runs on, stereo only
                 log.warning("no floor table for the sim (%s): stereo distances only", exc)
+        phase("calibration+table")
         geometry = None
         if table is not None:
             geometry, rms = fusion.geometry_from_table(
@@ -616,9 +676,13 @@ class Daemon:
             sector_max_distance_cm=100.0 * cfg.sectors.max_distance_m,
         )
         self.has_table = table is not None
+        phase("processor")
         self.processor.warm_up()
+        phase("warm-up")
         self.source = camera.open_pair_source(cfg.cameras, sim=self.sim, sim_config=cfg.sim)
+        phase("source")
         self.zenoh = ZenohOutput(cfg.zenoh, cfg.robot_id, self._range_handler)
+        phase("zenoh")
         url = cfg.serial.url
         if not url and cfg.demo:
             from service.pty_relay import PtyRelay
@@ -629,7 +693,9 @@ class Daemon:
         if url:
             self.link = SerialLink(url, cfg.serial.baud, queue_frames=cfg.serial.queue_frames)
             self.link.start()
+        phase("serial")
         release_heap()
+        log.info("set-up: %s", ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in phases.items()))
         endpoints = ", ".join(cfg.zenoh.listen) or "zenoh defaults"
         self.announce(f"zenoh: {cfg.zenoh.mode} on {endpoints}; keys ranging/{cfg.robot_id}/objects|sectors|status"
                       + ("|sim/truth" if self.sim is not None else ""))

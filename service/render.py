@@ -935,7 +935,7 @@ class SceneRenderer:
     """
 
     def __init__(self, camera: PinholeCamera, static_primitives: Sequence[Primitive], *, supersample: int = 4,
-                 blur_sigma: float = 0.0, contact_shadows: float = 0.0):
+                 blur_sigma: float = 0.0, contact_shadows: float = 0.0, background: np.ndarray | None = None):
         if not (math.isfinite(blur_sigma) and blur_sigma >= 0):
             raise ValueError(f"blur_sigma must be >= 0, got {blur_sigma!r}")
         if not 0.0 <= contact_shadows <= 1.0:
@@ -944,7 +944,14 @@ class SceneRenderer:
         self._floor_cache = None
         self.camera = camera
         self.blur_sigma = float(blur_sigma)
-        self.background = _blur_shift(render(camera, static_primitives, supersample=supersample), blur_sigma, 0.0)
+        if background is None:
+            self.background = _blur_shift(render(camera, static_primitives, supersample=supersample), blur_sigma, 0.0)
+        else:  # rendered before (e.g. cached on disk): the blurred static scene, as made above
+            background = np.asarray(background)
+            if background.dtype != np.uint8 or background.shape != (camera.height, camera.width, 3):
+                raise ValueError(f"background must be a {camera.height}x{camera.width}x3 uint8 image, "
+                                 f"got {background.dtype} {background.shape}")
+            self.background = background.copy()
         # edge ramp width, px: the pixel box (1) widened by the blur (slope of a Gaussian edge)
         self._ramp = math.sqrt(1.0 + 2.0 * math.pi * blur_sigma**2)
         self._margin = 1 + math.ceil(3.0 * blur_sigma)
@@ -957,62 +964,74 @@ class SceneRenderer:
 
     def render(self, spheres: Sequence[Sphere] = ()) -> np.ndarray:
         """H×W×3 uint8 BGR: the background with ``spheres`` composited."""
+        return self.render_regions(spheres)[0]
+
+    def render_regions(self, spheres: Sequence[Sphere] = ()) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
+        """`render`, plus the rectangles ``(u0, v0, u1, v1)`` (end-exclusive, px) outside which
+        the image is the background, unchanged (`StreamDegrader` re-encodes only those)."""
         out = self.background.copy()
+        regions: list[tuple[int, int, int, int]] = []
         if not spheres:
-            return out
+            return out, regions
         if self.contact_shadows > 0:
             for sphere in spheres:
-                self._shadow(out, sphere)
+                regions.append(self._shadow(out, sphere))
         order = sorted(spheres, key=lambda s: -float(np.linalg.norm(s.centre_cm - self.camera.position_cm)))
         for sphere in order:
-            self._composite(out, sphere)
-        return out
+            regions.append(self._composite(out, sphere))
+        return out, [r for r in regions if r is not None]
 
-    def _shadow(self, out: np.ndarray, sphere: Sphere) -> None:
+    def _shadow(self, out: np.ndarray, sphere: Sphere) -> tuple[int, int, int, int] | None:
         """Darken the floor around ``sphere``'s foot (where it changes by more than ~1 level)."""
         cam = self.camera
         h = float(sphere.centre_cm[2])
         if h <= 0:
-            return
-        # the darkening strength h r^2 / D^3 ends at _SHADOW_FLOOR: D_max, then the square around the foot
+            return None
+        # the darkening strength h r^2 / D^3 ends at _SHADOW_FLOOR: D_max, then the disc around the foot
         d_max = (self.contact_shadows * h * sphere.radius_cm**2 / _SHADOW_FLOOR) ** (1.0 / 3.0)
         rho = math.sqrt(max(d_max**2 - h**2, 0.0))
         if rho <= 0:
-            return
+            return None
         x0, y0 = float(sphere.centre_cm[0]), float(sphere.centre_cm[1])
-        square = np.array([[x0 + a, y0 + b, 0.0] for a in (-rho, rho) for b in (-rho, rho)])
-        u, v, z = cam.project(square)
-        if np.any(z <= 1.0):  # part of the square behind the camera: the whole image
+        # the disc of radius rho around the foot, bounded by a circumscribed 24-gon
+        angles = np.arange(24) * (2.0 * math.pi / 24)
+        r_out = rho / math.cos(math.pi / 24)
+        polygon = np.stack([x0 + r_out * np.cos(angles), y0 + r_out * np.sin(angles), np.zeros(24)], axis=1)
+        u, v, z = cam.project(polygon)
+        if np.any(z <= 1.0):  # part of the disc behind the camera: the whole image
             u0, u1, v0, v1 = 0, cam.width - 1, 0, cam.height - 1
         else:
             u0, u1 = max(0, math.floor(u.min())), min(cam.width - 1, math.ceil(u.max()))
             v0, v1 = max(0, math.floor(v.min())), min(cam.height - 1, math.ceil(v.max()))
         if u0 > u1 or v0 > v1:
-            return
-        # the shadow is smooth: evaluate it on every 2nd pixel, interpolate bilinearly
+            return None
+        # the shadow is smooth: evaluate it on a grid of every 2nd pixel, shifted by half a pixel
+        # (sample j at u0 + 2j + 0.5), so that a plain 2x bilinear resize puts pixel u0 + x
+        # exactly at x (cv2.resize maps dst x to src (x + 0.5) / 2 - 0.5)
         fx, fy = self._floor_xy()
-        px = fx[v0 : v1 + 2 : 2, u0 : u1 + 2 : 2] - np.float32(x0)
-        py = fy[v0 : v1 + 2 : 2, u0 : u1 + 2 : 2] - np.float32(y0)
+        px = fx[v0 : v1 + 1 : 2, u0 : u1 + 1 : 2] - np.float32(x0)
+        py = fy[v0 : v1 + 1 : 2, u0 : u1 + 1 : 2] - np.float32(y0)
         dist2 = px * px + py * py + np.float32(h * h)
         dist3 = np.maximum(dist2 * np.sqrt(dist2), np.float32(sphere.radius_cm**3))
         darkening = np.float32(self.contact_shadows * h * sphere.radius_cm**2) / dist3
         np.minimum(darkening, np.float32(self.contact_shadows), out=darkening)
-        factor = 1.0 - _shadow_term(darkening)  # several spheres' factors multiply
-        # coarse sample j sits on pixel u0 + 2j: stretch so that those line up exactly
+        factor = (1.0 - _shadow_term(darkening)).astype(np.float32)  # several spheres' factors multiply
         nh, nw = v1 - v0 + 1, u1 - u0 + 1
         if factor.shape != (nh, nw):
-            scale = np.array([[0.5, 0.0, 0.0], [0.0, 0.5, 0.0]], np.float32)  # dst -> src
-            factor = cv2.warpAffine(factor.astype(np.float32), scale, (nw, nh),
-                                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+            full = cv2.resize(factor, (2 * factor.shape[1], 2 * factor.shape[0]), interpolation=cv2.INTER_LINEAR)
+            factor = np.ascontiguousarray(full[:nh, :nw])
         patch = np.ascontiguousarray(out[v0 : v1 + 1, u0 : u1 + 1])
         # patch * factor in one uint8 pass: blendLinear(patch, black, factor, 1 - factor)
         out[v0 : v1 + 1, u0 : u1 + 1] = cv2.blendLinear(patch, np.zeros_like(patch), factor, 1.0 - factor)
+        return u0, v0, u1 + 1, v1 + 1
 
     def _floor_xy(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per pixel: the floor point (X, Y) its centre ray hits, cm (far away where it misses)."""
+        """Per pixel (u, v): the floor point (X, Y) that the ray through (u + 0.5, v + 0.5) hits,
+        cm (far away where it misses); the shadow's coarse grid samples these."""
         if self._floor_cache is None:
             cam = self.camera
-            uu, vv = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64))
+            uu, vv = np.meshgrid(np.arange(cam.width, dtype=np.float64) + 0.5,
+                                 np.arange(cam.height, dtype=np.float64) + 0.5)
             rays = cam.pixel_rays(uu, vv)
             down = rays[..., 2] < -1e-9
             t = np.where(down, -cam.position_cm[2] / np.where(down, rays[..., 2], -1.0), 0.0)
@@ -1022,19 +1041,19 @@ class SceneRenderer:
             self._floor_cache = (fx, fy)
         return self._floor_cache
 
-    def _composite(self, out: np.ndarray, sphere: Sphere) -> None:
+    def _composite(self, out: np.ndarray, sphere: Sphere) -> tuple[int, int, int, int] | None:
         cam = self.camera
         c = cam.to_camera(sphere.centre_cm)
         box = _bbox_camera_frame(cam, c, sphere.radius_cm)
         if box is None:
-            return
+            return None
         m = self._margin
         u0 = max(0, math.floor(box[0]) - m)
         u1 = min(cam.width - 1, math.ceil(box[1]) + m)
         v0 = max(0, math.floor(box[2]) - m)
         v1 = min(cam.height - 1, math.ceil(box[3]) + m)
         if u0 > u1 or v0 > v1:
-            return
+            return None
         cx_, cy_, cz_ = (float(x) for x in c)
         k = cx_ * cx_ + cy_ * cy_ + cz_ * cz_ - sphere.radius_cm**2
         du = self._du[u0 : u1 + 1][None, :]
@@ -1065,6 +1084,7 @@ class SceneRenderer:
         colour = cv2.convertScaleAbs(cv2.merge([shade * np.float32(a) for a in albedo]))
         patch = out[v0 : v1 + 1, u0 : u1 + 1]
         out[v0 : v1 + 1, u0 : u1 + 1] = cv2.blendLinear(np.ascontiguousarray(patch), colour, 1.0 - alpha, alpha)
+        return u0, v0, u1 + 1, v1 + 1
 
 
 def _bbox_camera_frame(camera: PinholeCamera, c: np.ndarray, radius_cm: float):
@@ -1223,3 +1243,115 @@ class FastDegrader:
             out = cv2.add(out, self._pos[k, dy : dy + h])
             out = cv2.subtract(out, self._neg[k, dy : dy + h])
         return _jpeg(out, self.jpeg_quality)
+
+
+class StreamDegrader:
+    """`degrade_webcam` for a stream over a static background: only what changed is re-encoded.
+
+    A frame of a fixed camera is the static background except inside a few rectangles (the
+    moving balls and their shadows, `SceneRenderer.render_regions`). This degrader holds a bank
+    of fully degraded backgrounds (sensor noise + JPEG, each its own noise draw); a frame takes
+    one of them and, inside each changed rectangle grown to JPEG's 16×16 macroblock grid (so the
+    blocks coincide with those of a whole-frame encoding; blocks are quantised independently),
+    the freshly rendered pixels with fresh noise, JPEG-encoded and decoded as that patch.
+
+    Parameters
+    ----------
+    background : (H, W, 3) uint8
+        The clean static image (blur already applied, as `SceneRenderer.background`).
+    seed : int
+        Seed of the noise bank and of the degraded backgrounds.
+    noise_sigma : float
+        Sensor noise, grey levels.
+    jpeg_quality : int or None
+        JPEG quality 1-100; None: no compression.
+    bank : int
+        Number of degraded backgrounds (and noise images).
+
+    Notes
+    -----
+    Against `degrade_webcam` on every whole frame: identical inside the changed blocks up to
+    JPEG's chroma upsampling at a patch's border; the background's noise repeats among ``bank``
+    draws instead of being new every frame (left and right views take independent draws).
+    """
+
+    _BLOCK = 16  # JPEG macroblock with 4:2:0 chroma subsampling, px
+
+    def __init__(self, background: np.ndarray, *, seed: int = 0, noise_sigma: float = 2.0,
+                 jpeg_quality: int | None = 75, bank: int = 4, noise: "FastDegrader | None" = None):
+        img = _check_image(background)
+        _degrade_params(noise_sigma, 0.0, jpeg_quality, 0.0)
+        if int(bank) != bank or bank < 1:
+            raise ValueError(f"bank must be a positive integer, got {bank!r}")
+        if noise is None:
+            noise = FastDegrader(img.shape, seed=seed, noise_sigma=noise_sigma, blur_sigma=0.0, jpeg_quality=None, bank=int(bank))
+        elif noise.shape != img.shape or noise.noise_sigma != noise_sigma:
+            raise ValueError(f"noise bank is for {noise.shape} at sigma {noise.noise_sigma}, "
+                             f"the background is {img.shape} at sigma {noise_sigma}")
+        self.shape = img.shape
+        self.background = img
+        self.jpeg_quality = jpeg_quality
+        self._noise = noise  # its noise images only (shared, e.g. by both views of a rig)
+        rng = np.random.default_rng([seed, 0x5D])
+        self._bank = np.stack([_jpeg(self._noisy(img, rng, 0, 0, img.shape[1], img.shape[0]), jpeg_quality)
+                               for _ in range(int(bank))])
+        self._bank.setflags(write=False)
+
+    def _noisy(self, img: np.ndarray, rng: np.random.Generator, u0: int, v0: int, u1: int, v1: int,
+               pick: tuple[int, int] | None = None) -> np.ndarray:
+        """``img`` (the rectangle u0..u1 × v0..v1 of a frame) plus sensor noise from the bank."""
+        noise = self._noise
+        if noise.noise_sigma <= 0:
+            return img
+        k, dy = pick if pick is not None else (int(rng.integers(len(noise._pos))), int(rng.integers(noise._pad)))
+        img = cv2.add(img, noise._pos[k, dy + v0 : dy + v1, u0:u1])
+        return cv2.subtract(img, noise._neg[k, dy + v0 : dy + v1, u0:u1])
+
+    def _blocks(self, regions) -> list[tuple[int, int, int, int]]:
+        """The macroblocks that ``regions`` touch, as few disjoint rectangles ``(u0, v0, u1, v1)``:
+        runs of blocks per block row, runs spanning the same columns in consecutive rows joined."""
+        b = self._BLOCK
+        h, w = self.shape[:2]
+        rows, cols = -(-h // b), -(-w // b)
+        mask = np.zeros((rows, cols), bool)
+        for u0, v0, u1, v1 in regions:
+            mask[max(0, v0 // b) : max(0, -(-v1 // b)), max(0, u0 // b) : max(0, -(-u1 // b))] = True
+        rects: list[list[int]] = []
+        open_runs: dict[tuple[int, int], list[int]] = {}  # (c0, c1) → the rectangle growing down
+        for r in range(rows):
+            runs = []
+            line = mask[r]
+            c = 0
+            while c < cols:
+                if line[c]:
+                    c1 = c
+                    while c1 < cols and line[c1]:
+                        c1 += 1
+                    runs.append((c, c1))
+                    c = c1
+                else:
+                    c += 1
+            grown = {}
+            for run in runs:
+                rect = open_runs.get(run)
+                if rect is not None and rect[3] == r * b:
+                    rect[3] = min(h, (r + 1) * b)
+                else:
+                    rect = [run[0] * b, r * b, min(w, run[1] * b), min(h, (r + 1) * b)]
+                    rects.append(rect)
+                grown[run] = rect
+            open_runs = grown
+        return [tuple(rect) for rect in rects]
+
+    def __call__(self, image: np.ndarray, regions, rng: np.random.Generator) -> np.ndarray:
+        """Degrade ``image`` (the background changed only inside ``regions``, ``(u0, v0, u1, v1)``
+        end-exclusive px); ``rng`` picks the background draw and the patches' noise."""
+        img = _check_image(image)
+        if img.shape != self.shape:
+            raise ValueError(f"image shape {img.shape} does not match the degrader's {self.shape}")
+        out = self._bank[int(rng.integers(len(self._bank)))].copy()
+        pick = (int(rng.integers(len(self._noise._pos))), int(rng.integers(self._noise._pad)))  # one draw per frame
+        for u0, v0, u1, v1 in self._blocks(regions):
+            patch = self._noisy(np.ascontiguousarray(img[v0:v1, u0:u1]), rng, u0, v0, u1, v1, pick)
+            out[v0:v1, u0:u1] = _jpeg(patch, self.jpeg_quality)
+        return out

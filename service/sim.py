@@ -33,6 +33,7 @@ import numpy as np
 from service.model import TruthObject
 from service.render import (
     FastDegrader,
+    StreamDegrader,
     _blur_shift,
     Floor,
     PinholeCamera,
@@ -47,7 +48,7 @@ __all__ = ["SimRig", "SCALE2_RIBBON", "SIM_VERSION"]
 
 # Bumped whenever the same parameters render different images (e.g. for on-disk caches of the
 # sim's floor table): 1 = textures, lanes, ribbon placement and contact shadows of this version.
-SIM_VERSION = 1
+SIM_VERSION = 2  # 2: per-frame degradation re-encodes only the changed blocks (StreamDegrader)
 
 # Adapted scale 2.0 (Zuckerman & Kolberg 2017, section VIII: 5 / 10 / 20 cm stripes for the
 # short / middle / long range, measured up to 410 cm). The same ribbon as
@@ -127,6 +128,11 @@ class SimRig:
     contact_shadows : float
         Strength (0-1) of the soft shadow each ball casts on the floor around its foot (diffuse
         room light; `service.render.contact_shadow`); 0: none (slightly cheaper).
+    background_store : optional
+        Keeps the rendered static backgrounds between runs (start-up time): an object with
+        ``load(key) -> [left, right] | None`` and ``save(key, [left, right])``, ``key`` a string
+        naming every parameter the images depend on (the caller adds the renderer's code
+        version); see ``service.pipeline.BackgroundCache``. None: render at every start.
     """
 
     def __init__(
@@ -155,6 +161,7 @@ class SimRig:
         ribbon_start: str = "auto",
         ball_view: str = "whole",
         contact_shadows: float = 0.4,
+        background_store=None,
     ):
         if int(balls) != balls or balls < 0:
             raise ValueError(f"balls must be a non-negative integer, got {balls!r}")
@@ -177,17 +184,29 @@ class SimRig:
             f_px=f_px, baseline_cm=baseline_cm, width=width, height=height, **self.pose)
         self.baseline_cm = float(baseline_cm)
         self._ribbon = self._lay_ribbon(ribbon, ribbon_start) if ribbon is not None else None
-        floor = Floor(style=floor_style, seed=self.seed, ribbon=self._ribbon)
-        wall = TexturedPlane(centre_cm=[0.0, WALL_Y_CM, 100.0], normal=[0.0, -1.0, 0.0], axis_u=[1.0, 0.0, 0.0],
-                             size_cm=None, seed=self.seed + 1, texel_cm=1.0, colour_bgr=(175.0, 185.0, 195.0),
-                             contrast=0.2)
-        self._static = (floor, wall)
+        if floor_style not in ("carpet", "wood"):
+            raise ValueError(f"floor_style must be 'carpet' or 'wood', got {floor_style!r}")
         bake_blur = blur_sigma if degrade else 0.0
-        self._renderers = tuple(SceneRenderer(cam, self._static, supersample=supersample, blur_sigma=bake_blur,
-                                              contact_shadows=contact_shadows)
-                                for cam in (self.left_camera, self.right_camera))
+        # the static scene's two images: from the store when it has them (they are a pure
+        # function of these parameters and the renderer's code), else rendered (~1 s) and offered
+        key = self._background_key(floor_style=floor_style, supersample=supersample, blur_sigma=bake_blur)
+        backgrounds = background_store.load(key) if background_store is not None else None
+        if backgrounds is not None and (len(backgrounds) != 2 or any(
+                np.asarray(b).dtype != np.uint8 or np.asarray(b).shape != (height, width, 3) for b in backgrounds)):
+            backgrounds = None
+        static = () if backgrounds is not None else self._static_scene(floor_style)
+        self._renderers = tuple(SceneRenderer(cam, static, supersample=supersample, blur_sigma=bake_blur,
+                                              contact_shadows=contact_shadows, background=bg)
+                                for cam, bg in zip((self.left_camera, self.right_camera), backgrounds or (None, None)))
+        if backgrounds is None and background_store is not None:
+            background_store.save(key, [r.background for r in self._renderers])
+        del static  # the textures (~25 MB) are not needed once the backgrounds exist
         self._degrader = FastDegrader((height, width, 3), seed=self.seed, noise_sigma=noise_sigma, blur_sigma=0.0,
                                       jpeg_quality=jpeg_quality)
+        # per frame only the balls' blocks are degraded afresh (the static rest from a bank)
+        self._streams = tuple(StreamDegrader(r.background, seed=2 * self.seed + view, noise_sigma=noise_sigma,
+                                             jpeg_quality=jpeg_quality, noise=self._degrader)
+                              for view, r in enumerate(self._renderers)) if self.degrade else ()
         if ball_view not in ("whole", "lower-half"):
             raise ValueError(f"ball_view must be 'whole' or 'lower-half', got {ball_view!r}")
         self.ball_view = ball_view
@@ -205,6 +224,26 @@ class SimRig:
                 self._freq[k, axis] = np.minimum(self._freq[k, axis], limit)
         self._phase = rng.uniform(0, 2 * np.pi, size=(len(self._lanes), 2, 2))
         self._weight = rng.uniform(0.3, 0.7, size=(len(self._lanes), 2, 1))
+
+    def _static_scene(self, floor_style: str) -> tuple:
+        floor = Floor(style=floor_style, seed=self.seed, ribbon=self._ribbon)
+        wall = TexturedPlane(centre_cm=[0.0, WALL_Y_CM, 100.0], normal=[0.0, -1.0, 0.0], axis_u=[1.0, 0.0, 0.0],
+                             size_cm=None, seed=self.seed + 1, texel_cm=1.0, colour_bgr=(175.0, 185.0, 195.0),
+                             contrast=0.2)
+        return floor, wall
+
+    def _background_key(self, *, floor_style: str, supersample: int, blur_sigma: float) -> str:
+        """Every parameter the static backgrounds depend on, as canonical JSON."""
+        import json
+
+        cams = [dict(f_px=c.f_px, cx=c.cx, cy=c.cy, width=c.width, height=c.height,
+                     position_cm=[float(x) for x in c.position_cm],
+                     world_to_camera=[float(x) for x in np.asarray(c.world_to_camera).ravel()])
+                for c in (self.left_camera, self.right_camera)]
+        ribbon = self._ribbon.spec() if self._ribbon is not None else None
+        return json.dumps(dict(version=SIM_VERSION, cameras=cams, ribbon=ribbon, floor_style=floor_style, seed=self.seed,
+                               supersample=int(supersample), blur_sigma=float(blur_sigma), wall_y_cm=WALL_Y_CM),
+                          sort_keys=True, default=repr)
 
     # ------------------------------------------------------------------ geometry of the view
 
@@ -405,12 +444,15 @@ class SimRig:
         truth = self.truth(index)
         spheres = [Sphere(centre_cm=(o.x_cm, o.y_cm, o.radius_cm), radius_cm=o.radius_cm, colour_bgr=BALL_BGR)
                    for o in truth]
-        left = self._renderers[0].render(spheres)
-        right = self._renderers[1].render(spheres)
+        left, left_regions = self._renderers[0].render_regions(spheres)
+        right, right_regions = self._renderers[1].render_regions(spheres)
         if self.degrade:
             rng = np.random.default_rng([self.seed, index])
-            left = self._degrader(left, rng)
-            right = self._degrader(right, rng, row_shift_px=self.row_shift_px)
+            left = self._streams[0](left, left_regions, rng)
+            if self.row_shift_px:  # the whole view moves: degrade all of it
+                right = self._degrader(right, rng, row_shift_px=self.row_shift_px)
+            else:
+                right = self._streams[1](right, right_regions, rng)
         elif self.row_shift_px:
             right = _shift_rows(right, self.row_shift_px)
         return left, right, truth

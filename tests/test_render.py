@@ -14,6 +14,7 @@ from service.render import (
     Ribbon,
     SceneRenderer,
     Sphere,
+    StreamDegrader,
     TexturedPlane,
     board_facing,
     contact_shadow,
@@ -367,6 +368,45 @@ def test_noise_magnitude(sigma):
     fast = FastDegrader((240, 320, 3), seed=0, noise_sigma=sigma, blur_sigma=0.0, jpeg_quality=None)
     out = fast(_mid_grey(), np.random.default_rng(1))
     assert abs((out.astype(float) - 128).std() - sigma) < 0.05 * sigma + 0.05
+
+
+@pytest.mark.parametrize("pose", POSES[:3])
+def test_stream_degrader_reencodes_only_the_changed_blocks(pose):
+    """Outside the balls' and shadows' macroblocks a frame is one of the degraded backgrounds;
+    inside, the fresh pixels with noise and JPEG: as close to the clean frame as a whole-frame
+    `degrade_webcam` is, and block for block like a whole-frame encoding of the same pixels."""
+    left, _ = _rig(pose)
+    floor = Floor(seed=3, ribbon=Ribbon.from_spec(SCALE2))
+    renderer = SceneRenderer(left, [floor], supersample=1, blur_sigma=0.7, contact_shadows=0.4)
+    stream = StreamDegrader(renderer.background, seed=1, noise_sigma=2.0, jpeg_quality=75)
+    rng = np.random.default_rng(5)
+    for k, (x, y) in enumerate([(-20.0, 120.0), (25.0, 160.0), (0.0, 100.0)]):
+        balls = [Sphere(centre_cm=(x, y, 10.0), radius_cm=10.0), Sphere(centre_cm=(x + 35.0, y + 40.0, 10.0), radius_cm=10.0)]
+        clean, regions = renderer.render_regions(balls)
+        changed = np.any(clean != renderer.background, axis=2)
+        out = stream(clean, regions, rng)
+        assert out.shape == clean.shape and out.dtype == np.uint8
+        blocks = np.zeros(clean.shape[:2], bool)
+        for u0, v0, u1, v1 in stream._blocks(regions):
+            assert u0 % 16 == 0 and v0 % 16 == 0 and (u1 % 16 == 0 or u1 == clean.shape[1])
+            blocks[v0:v1, u0:u1] = True
+        assert blocks[changed].all()  # every changed pixel is re-encoded
+        rest = ~blocks
+        assert any(np.array_equal(out[rest], bank[rest]) for bank in stream._bank)
+        whole = degrade_webcam(clean, rng=np.random.default_rng(k), noise_sigma=2.0, blur_sigma=0.0, jpeg_quality=75)
+        err_stream = np.abs(out[blocks].astype(float) - clean[blocks]).mean()
+        err_whole = np.abs(whole[blocks].astype(float) - clean[blocks]).mean()
+        assert abs(err_stream - err_whole) < 0.25 * err_whole, (err_stream, err_whole)
+        # the same noisy pixels encoded as one whole frame: the same blocks (JPEG quantises each
+        # block on its own), up to the decoder's chroma upsampling at the patches' borders
+        out = stream(clean, regions, np.random.default_rng(9))
+        replay = np.random.default_rng(9)  # the draws the stream made: background, noise image, offset
+        replay.integers(len(stream._bank))
+        pick = (int(replay.integers(len(stream._noise._pos))), int(replay.integers(stream._noise._pad)))
+        noisy = stream._noisy(clean, replay, 0, 0, clean.shape[1], clean.shape[0], pick)
+        ref = cv2.imdecode(cv2.imencode(".jpg", noisy, [cv2.IMWRITE_JPEG_QUALITY, 75])[1], cv2.IMREAD_COLOR)
+        diff = np.abs(out[blocks].astype(float) - ref[blocks])
+        assert diff.mean() < 0.3 and np.percentile(diff, 99) <= 3, (diff.mean(), np.percentile(diff, 99))
 
 
 def test_blur_and_jpeg_magnitude():

@@ -184,7 +184,8 @@ def test_serve_demo_end_to_end(tmp_path):
     assert bad == 0
     assert len(packets) > 100
     seqs = [p[1] for p in packets]
-    assert all((b - a) % 65536 == 1 for a, b in zip(seqs, seqs[1:])), "seq must increase by one per frame"
+    jumps = [(i, a, b) for i, (a, b) in enumerate(zip(seqs, seqs[1:])) if (b - a) % 65536 != 1]
+    assert not jumps, f"seq must increase by one per frame: (index, seq, next) {jumps[:5]} of {len(seqs)} frames"
     beats = [p[2] for p in packets if p[0] == 0x02]
     assert len(beats) >= 3
     gaps = [(b - a) % 2**32 for a, b in zip(beats, beats[1:])]
