@@ -24,7 +24,7 @@ differ by more than 2 px and holds a Canny edge), each pixel takes the corner di
 5×5 SAD is lowest (``refine``): block matching's resolution is a block, discontinuities need a
 pixel.
 
-The kernels are numba ``@njit(cache=True)``, single-threaded: the block SAD measured 5.3× faster
+The kernels are numba ``@njit(cache=True)``, single-threaded: the block SAD measured 5.2× faster
 than the same costs with whole-image OpenCV operations, the Canny 3.5× faster than cv2.Canny
 (bench/README.md). The machine code is cached on disk: a fresh install compiles once (~20 s),
 later imports load it in well under a second; `warm_up` does that before the first frame.
