@@ -232,3 +232,17 @@ def test_bad_input_is_a_precise_value_error(left, right, kwargs, message):
         warnings.simplefilter("ignore", RuntimeWarning)  # the zero images are blank
         with pytest.raises(ValueError, match=message):
             stereo.disparity(left, right, max_disparity=kwargs.pop("max_disparity", 16), **kwargs)
+
+
+def test_opencv_search_range_never_reaches_the_image_width():
+    """max_disparity 319 in a 320-px image: OpenCV's multiple of 16 must stay below the width."""
+    rng = np.random.default_rng(3)
+    texture = cv2.GaussianBlur((rng.random((60, 440)) * 255).astype(np.uint8), (3, 3), 0.8)
+    left, right = texture[:, 80:400], texture[:, 120:440]  # a left x shows in the right at x - 40
+    assert left.shape == right.shape == (60, 320)
+    for method in ("bm", "sgbm"):
+        with pytest.warns(RuntimeWarning, match="searches disparities below 304"):
+            disp = stereo.disparity(left, right, method=method, max_disparity=319, window=9)
+        found = disp[10:50][np.isfinite(disp[10:50])]  # BM leaves x < numDisparities invalid
+        assert found.size >= 50, method
+        assert np.median(found) == pytest.approx(40, abs=0.5), method
