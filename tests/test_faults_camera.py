@@ -4,6 +4,7 @@ simulated rig (real rendered PNGs, the rig's calibration file) changed on disk w
 - the source stalls (a 3 s gap in ``stamps.csv``: nothing is due),
 - the source returns nothing (every PNG gone),
 - frames of the wrong size (every PNG replaced by a 160×120 one),
+- corrupt frames (every PNG cut to its first half),
 - only one camera (the right views gone),
 - the cameras missing at start (``v4l2:`` devices that do not exist),
 
@@ -158,6 +159,23 @@ def test_frames_of_the_wrong_size(running, base):
     out = _fault_cycle(running, inject, lambda: _back(keep, rec), "wrong-size frames")
     assert "160x120" in out["detail"] and "320x240" in out["detail"]
     assert out["status"]["cameras"]["wrong_size"] > 0
+
+
+def test_corrupt_frames(running):
+    """Every PNG replaced by its first half (a recorder killed mid-write): counted unreadable, degraded."""
+    rec, keep = running.recording, running.recording.parent / "keep_corrupt"
+
+    def inject():
+        keep.mkdir(exist_ok=True)
+        for p in sorted(rec.glob("*.png")):
+            os.link(p, keep / p.name)
+            data = p.read_bytes()
+            tmp = rec / f".{p.name}.half"
+            tmp.write_bytes(data[: len(data) // 2])
+            os.replace(tmp, p)
+
+    out = _fault_cycle(running, inject, lambda: _back(keep, rec), "truncated PNGs")
+    assert out["status"]["cameras"]["unreadable"] > 0
 
 
 def test_only_one_camera(running):

@@ -277,3 +277,35 @@ def test_unplugged_port_reconnects_within_2s_of_its_return(rig):
     assert reconnect_s <= 2.0
     assert rig.serve.alive()
     assert os.path.islink(rig.pty.path)
+
+
+def test_port_absent_at_start_then_plugged(tmp_path):
+    """No device behind the configured path at start: the service serves anyway (Zenoh at its rate,
+    serial ``reconnecting``) and takes the port within 2 s of its appearance."""
+    port = fk.free_port()
+    router = fk.router(port)
+    collector = fk.Collector(router, "serialabsent")
+    pty = PtyPort(tmp_path, plugged=False)
+    serve = fk.Serve(tmp_path, fk.sim_settings("serialabsent", port, **{"serial.url": pty.path}))
+    try:
+        serve.wait_serving()
+        waiting = collector.wait_status(lambda m: m["serial"]["state"] != "connected" and m["counters"]["frames"] > 10, 15.0)
+        assert waiting, serve.logs()
+        t0 = time.monotonic()
+        time.sleep(1.0)
+        zen = collector.rate("objects", t0, time.monotonic())
+        pty.replug()
+        t_back = time.monotonic()
+        assert pty.wait_for(lambda: pty.packets(), 5.0), serve.logs()
+        took = pty.packets()[0].arrived_s - t_back
+        back = collector.wait_status(lambda m: m["serial"]["state"] == "connected", 4.0, since=t_back)
+    finally:
+        code = serve.stop()
+        collector.close()
+        pty.close()
+        router.close()
+    print(f"serial port absent at start ({waiting[1]['serial']['state']}): Zenoh {zen:.1f}/s meanwhile; "
+          f"first frame {took:.2f} s after the device appeared")
+    assert zen >= 20
+    assert back and took <= 2.0
+    assert code == 0

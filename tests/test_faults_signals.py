@@ -120,3 +120,29 @@ def test_sigterm_with_the_serial_line_blocked(tmp_path, zenoh_router):
     print(f"SIGTERM with the serial line blocked: exit {code} {stop_s:.2f} s after the signal")
     assert code == 0, serve.logs()
     assert stop_s < 2.0, f"stopped {stop_s:.2f} s after SIGTERM with the line blocked"
+
+
+def test_notify_socket_gone_mid_run(tmp_path, zenoh_router):
+    """systemd's socket vanishes (or was never there): notifications fail, the service does not care."""
+    port, session = zenoh_router
+    notify = fk.NotifySocket()
+    collector = fk.Collector(session, "nosocket")
+    serve = fk.Serve(tmp_path, fk.sim_settings("nosocket", port), notify=notify)
+    try:
+        serve.wait_serving()
+        assert fk.wait_until(lambda: len(notify.times("WATCHDOG=1")) > 10, 10.0), serve.logs()
+        notify.close()  # socket file removed: every sd_notify now fails (ENOENT)
+        t0 = time.monotonic()
+        time.sleep(2.0)
+        rate = collector.rate("objects", t0 + 0.2, time.monotonic())
+        status = collector.wait_status(lambda m: True, 3.0, since=time.monotonic())
+        alive = serve.alive()
+        serve.signal(signal.SIGTERM)
+        code = serve.wait(5.0)
+    finally:
+        serve.stop()
+        collector.close()
+    assert alive and code == 0, serve.logs()
+    assert rate >= 20, f"{rate:.1f} objects/s after the notify socket went away"
+    assert status and status[1]["state"] == "ok"
+    assert serve.stderr().count("sd_notify") <= 1  # logged once, not per frame
