@@ -197,12 +197,17 @@ def render_case(case: BoardCase, *, strip: bool = False, contrast: float = 0.45,
     return left, right, roi, top
 
 
-def measure_case(case: BoardCase, pair, *, method: str, max_disparity: int) -> dict:
-    """Disparity with ``method``, ROI measurement, error against the true depth."""
+def measure_case(case: BoardCase, pair, *, method: str, max_disparity: int, dense: bool = False) -> dict:
+    """Disparity with ``method``, ROI measurement, error against the true depth.
+
+    CBMA's map is taken with ``fill=False`` (only matched blocks, as ``ranging measure`` does)
+    unless ``dense``: then the interpolated map, where unmatched blocks carry neighbours' values.
+    """
     left, right, roi, top = pair
+    options = {"fill": False} if method.startswith("cbma") and not dense else {}
     t0 = time.perf_counter()
     try:
-        disp = stereo.disparity(left, right, method=method, max_disparity=max_disparity, window=WINDOW)
+        disp = stereo.disparity(left, right, method=method, max_disparity=max_disparity, window=WINDOW, **options)
     except ValueError as exc:  # e.g. a search range the OpenCV matcher refuses
         return {"method": method, "error_pct": math.nan, "confidence": 0.0, "valid": 0.0, "note": str(exc),
                 "time_ms": 0.0, "disparity_px": math.nan}
@@ -224,14 +229,14 @@ def measure_case(case: BoardCase, pair, *, method: str, max_disparity: int) -> d
 
 def run(distances=DISTANCES_CM, *, poses: int = 3, methods=("cbma", "bm"), strip: bool = False,
         fixed_bands: bool = False, seed: int = 0, loose: float = 0.0, contrast: float = 0.45,
-        webcam: dict | None = None) -> list[dict]:
+        webcam: dict | None = None, dense: bool = False) -> list[dict]:
     """Every case × method; one dict per measurement (with the case's distance and search range)."""
     rows = []
     for case in board_cases(distances, poses=poses, seed=seed, loose=loose):
         pair = render_case(case, strip=strip, contrast=contrast, webcam=webcam)
         maxd = max_disparity_for(case.distance_cm, fixed_bands=fixed_bands)
         for method in methods:
-            result = measure_case(case, pair, method=method, max_disparity=maxd)
+            result = measure_case(case, pair, method=method, max_disparity=maxd, dense=dense)
             result.update(distance_cm=case.distance_cm, max_disparity=maxd, measurable=case.measurable,
                           roi_width=pair[2][2] - pair[2][0])
             rows.append(result)
@@ -286,6 +291,8 @@ def main(argv=None) -> int:
     parser.add_argument("--contrast", type=float, default=0.45, help="board texture contrast (default 0.45)")
     parser.add_argument("--noise", type=float, default=2.0, help="sensor noise sigma, grey levels (default 2)")
     parser.add_argument("--jpeg", type=int, default=75, help="JPEG quality (default 75)")
+    parser.add_argument("--dense", action="store_true",
+                        help="measure CBMA's interpolated map (filled blocks included), not only matched blocks")
     parser.add_argument("--loose", type=float, default=0.0,
                         help="ROI = board box grown by this factor (background bleeding; 200-400 cm only)")
     args = parser.parse_args(argv)
@@ -294,10 +301,11 @@ def main(argv=None) -> int:
     distances = tuple(z for z in DISTANCES_CM if z >= 200) if args.loose else DISTANCES_CM
     rows = run(distances, poses=args.poses, methods=methods, strip=args.strip, fixed_bands=args.fixed_bands,
                seed=args.seed, loose=args.loose, contrast=args.contrast,
-               webcam={"noise_sigma": args.noise, "jpeg_quality": args.jpeg})
+               webcam={"noise_sigma": args.noise, "jpeg_quality": args.jpeg}, dense=args.dense)
     print(f"rig: f = {F_PX} px, B = {BASELINE_CM} cm, {WIDTH}x{HEIGHT}, window {WINDOW}; "
           f"{args.poses} boards per distance; texture contrast {args.contrast}; webcam degradation (blur 0.7, "
-          f"noise {args.noise}, JPEG {args.jpeg}, ±0.3 px rows){'; loose ROI ×' + str(args.loose) if args.loose else ''}")
+          f"noise {args.noise}, JPEG {args.jpeg}, ±0.3 px rows){'; loose ROI ×' + str(args.loose) if args.loose else ''}; "
+          f"CBMA {'dense (interpolated) map' if args.dense else 'matched blocks only (fill=False)'}")
     print(summarise(rows, methods))
     print(f"({time.perf_counter() - t0:.0f} s)")
     return 0

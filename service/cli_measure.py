@@ -4,9 +4,16 @@
 
 The pair is rectified with the calibration, the disparity computed with ``--method``, and the
 ROI measured with `service.depth.measure_roi` (the calibration's distance regression is used when
-it holds one). ``--json`` prints exactly ``{"depth_cm", "range_cm", "disparity_px",
-"confidence"}`` (``null`` where nothing was measurable). Exit 0 with a measurement, 1 when the
-ROI holds no valid disparity, 2 for bad input.
+it holds one). CBMA's map is taken with ``fill=False``: only pixels in the cells of blocks that
+really matched count, so a ROI where nothing matched (an untextured surface, a target nearer
+than the search range or than the common field of view allows) gets no measurement instead of
+its neighbours' interpolated values, and the confidence falls with the matched share of the ROI.
+``--dense`` measures the interpolated map instead (every pixel has a value; not recommended).
+
+``--json`` prints exactly ``{"depth_cm", "range_cm", "disparity_px", "confidence"}`` (``null``
+where nothing was measurable, then ``"confidence": 0.0``). Exit 0 with a measurement (check its
+confidence: below ~0.2 little of the ROI agrees), 1 when the ROI holds no matched disparity
+(the JSON is still printed, with nulls), 2 for bad input.
 """
 
 from __future__ import annotations
@@ -47,6 +54,8 @@ def register(subparsers) -> None:
                         help="disparities searched 0..N-1 px (default 64; nearer objects need more)")
     parser.add_argument("--window", type=int, default=None, metavar="W",
                         help="odd matcher window in px (default: the matcher's own)")
+    parser.add_argument("--dense", action="store_true",
+                        help="cbma: measure the interpolated (filled) map, not only the matched blocks")
     parser.add_argument("--no-regression", action="store_true",
                         help="use z = f·B/d even when the calibration holds a regression")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -90,6 +99,8 @@ def run_measure(args: argparse.Namespace) -> int:
     rect = calibration.rectification()
 
     options = {} if args.window is None else {"window": args.window}
+    if args.method in ("cbma", "cbma-adaptive") and not args.dense:
+        options["fill"] = False  # NaN where no block matched: measure only what was measured
     disparity = stereo.disparity(rect_left, rect_right, method=args.method, max_disparity=args.max_disparity, **options)
 
     regression = None
@@ -119,8 +130,9 @@ def run_measure(args: argparse.Namespace) -> int:
                 f"{'regression' if regression is not None else 'z = f·B/d'})"
             )
         else:
-            print(f"no valid disparity in ROI {x0},{y0},{x1},{y1} ({args.method}, max disparity {args.max_disparity})")
+            print(f"no valid disparity in ROI {x0},{y0},{x1},{y1} ({args.method}, max disparity {args.max_disparity}): "
+                  f"no block matched there (untextured, or nearer than the search range or the common field allow)")
     if not math.isfinite(result.depth_cm):
-        print(f"ranging: no valid disparity in ROI {args.roi}", file=sys.stderr)
+        print(f"ranging: no valid disparity in ROI {args.roi} (nothing in it was matched)", file=sys.stderr)
         return EXIT_NO_MEASUREMENT
     return 0

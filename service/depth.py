@@ -496,6 +496,7 @@ def measure_roi(
     abs_tol_px: float = 1.0,
     rel_tol: float = 0.03,
     clip: bool = False,
+    measured_mask: np.ndarray | None = None,
 ) -> RoiMeasurement:
     """Measure the distance of what a ROI of the left rectified view shows.
 
@@ -524,6 +525,12 @@ def measure_roi(
     clip : bool
         Clip a ROI that reaches outside the image to the image (a detection box at the border)
         instead of raising; a ROI with nothing left inside still raises.
+    measured_mask : numpy.ndarray, optional
+        bool H×W: pixels whose disparity was measured (`service.stereo.measured_mask`, or the
+        ``measured`` stage of `service.stereo.cbma_stages`). Other pixels count as invalid, so
+        a dense (interpolated) map measures only what the matcher matched, and the confidence
+        falls with the matched share of the ROI. Same as passing the map with NaN there
+        (``stereo.disparity(..., fill=False)``).
 
     Returns
     -------
@@ -550,9 +557,20 @@ def measure_roi(
         roi = _clip_roi(roi, disparity.shape)
     x0, y0, x1, y1 = _check_roi(roi, disparity.shape)
 
+    if measured_mask is not None:
+        if not isinstance(measured_mask, np.ndarray) or measured_mask.shape != disparity.shape:
+            raise ValueError(f"measured_mask must be a bool array of the disparity's shape {disparity.shape}, "
+                             f"got {getattr(measured_mask, 'shape', type(measured_mask).__name__)}")
+        if measured_mask.dtype != np.bool_:
+            raise ValueError(f"measured_mask must be bool, got {measured_mask.dtype}")
+
     patch = disparity[y0:y1, x0:x1]
     n_roi = patch.size
-    values = patch[np.isfinite(patch) & (patch > 0)].astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(patch) & (patch > 0)
+    if measured_mask is not None:
+        ok &= measured_mask[y0:y1, x0:x1]
+    values = patch[ok].astype(np.float32)
     valid_fraction = values.size / n_roi
     # ray through the ROI centre (pixel centres at integers)
     uc, vc = 0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1)

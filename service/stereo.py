@@ -16,6 +16,11 @@ CBMA (Thaher & Hussein 2015, ``../shared/papers/cbma-…txt``) in four stages:
    polynomial) interpolation from the block centres to every pixel, so the map is dense.
 4. NaN only where nothing can be inferred (no reliable block at all).
 
+The dense map cannot tell a matched pixel from a filled one. ``fill=False`` (or the ``measured``
+mask of `cbma_stages`, or `measured_mask`) keeps only the step×step cells of matched blocks, the
+rest NaN: a ROI with no matched block then measures nothing instead of its neighbours' values
+(e.g. a board nearer than the rig can see, or an untextured wall).
+
 ``cbma-adaptive`` (Wang, Jia & Feng) lets the Canny map choose the window per block: a small one
 where edges are dense, a large one in low texture; every block is matched.
 
@@ -61,6 +66,7 @@ CBMA_DEFAULTS = dict(
     refine=True,  # per-pixel choice among neighbour disparities where blocks disagree
     refine_radius=2,  # px: (2r+1)² SAD window of that choice
     refine_threshold=2.0,  # px: neighbour spread that marks a block as straddling a discontinuity
+    fill=True,  # False: NaN outside the cells of matched blocks (no value filled from neighbours)
 )
 
 
@@ -686,6 +692,44 @@ def _refine_discontinuities(left, right, edges, grid, dense, step, half0, radius
     return refined
 
 
+def measured_mask(grid: np.ndarray, *, step: int, half: int, shape: tuple[int, int]) -> np.ndarray:
+    """Pixels whose disparity comes from a matched block, not from the interpolation's filling.
+
+    Parameters
+    ----------
+    grid : numpy.ndarray
+        The block grid (nby × nbx, px), NaN (or ≤ 0) where the block was not matched: the
+        ``blocks`` or ``filtered`` stage of `cbma_stages` (the median keeps NaN blocks NaN).
+    step : int
+        Block pitch, px; block (by, bx) is centred at (half + by·step, half + bx·step).
+    half : int
+        Offset of the first block centre, px (``(step - 1) // 2`` in CBMA).
+    shape : tuple of int
+        (H, W) of the disparity map.
+
+    Returns
+    -------
+    numpy.ndarray
+        bool H×W: True inside the step×step cell (rows/columns k·step .. k·step + step - 1) of a
+        matched block. Pixels past the last cell (the right and bottom remainder, fewer than
+        ``step`` px, which the dense map extrapolates) are False.
+    """
+    grid = np.asarray(grid)
+    if grid.ndim != 2:
+        raise ValueError(f"grid must be a 2-D block grid, got shape {grid.shape}")
+    if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 1:
+        raise ValueError(f"step must be a positive integer (px), got {step!r}")
+    height, width = (int(n) for n in shape)
+    nby, nbx = grid.shape
+    if nby * step > height or nbx * step > width:
+        raise ValueError(f"a {nbx}×{nby} block grid at step {step} px does not fit a {width}×{height} map")
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(grid) & (grid > 0)
+    mask = np.zeros((height, width), bool)
+    mask[: nby * step, : nbx * step] = np.repeat(np.repeat(valid, step, axis=0), step, axis=1)
+    return mask
+
+
 # --------------------------------------------------------------------------------------------
 # CBMA driver
 
@@ -756,6 +800,8 @@ def _check_options(method: str, options: dict) -> dict:
             raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
     if merged["median"] > 1 and merged["median"] % 2 == 0:
         raise ValueError(f"median must be odd (blocks), got {merged['median']}")
+    if not isinstance(merged["fill"], (bool, np.bool_)):
+        raise ValueError(f"fill must be True or False, got {merged['fill']!r}")
     if merged["poly_block"] < 3 or merged["poly_block"] % 2 == 0:
         raise ValueError(f"poly_block must be an odd integer ≥ 3 (blocks), got {merged['poly_block']}")
     if not merged["uniqueness"] >= 0:
@@ -769,8 +815,9 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
 
     Returns a dict: ``edges`` (uint8 H×W), ``blocks`` (float32 block grid, NaN invalid, px),
     ``filtered`` (after the median), ``disparity`` (float32 H×W, px, NaN where nothing can be
-    inferred), ``step``, ``half`` (block centre offset, px). ``keep=False``: only
-    ``disparity`` (the fast path of `disparity`). ``timings``: a dict that receives the CPU time
+    inferred; with ``fill=False`` NaN outside matched blocks' cells), ``measured`` (bool H×W,
+    `measured_mask`: pixels in the cell of a matched block), ``step``, ``half`` (block centre
+    offset, px). ``keep=False``: only ``disparity`` (the fast path of `disparity`). ``timings``: a dict that receives the CPU time
     (s, this thread) of the stages ``canny``, ``sad``, ``interpolation`` (median, fill,
     bilinear/polynomial) and ``refine``.
     """
@@ -854,12 +901,17 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
         interpolated = result
     if clock:
         timings["refine"] = clock() - t3
+    measured = None
+    if keep or not opts["fill"]:
+        measured = measured_mask(filtered, step=step, half=half0, shape=(height, width))
+    if not opts["fill"]:
+        result = np.where(measured, result, np.float32(np.nan))  # a new array: the buffers stay intact
     if not keep:
         return dict(disparity=result)
     if interpolated is getattr(ws, "full", None):
         interpolated = interpolated.copy()
     return dict(edges=edges.copy(), blocks=blocks.copy(), filtered=filtered.copy(), grid=dense_grid,
-                interpolated=interpolated, disparity=result, step=step, half=half0)
+                interpolated=interpolated, disparity=result, measured=measured, step=step, half=half0)
 
 
 def warm_up() -> None:
@@ -896,7 +948,8 @@ def disparity(left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_
         ``uniqueness`` (%, 10), ``lr_check`` (False), ``lr_tolerance`` (px, 1), ``subpixel``
         ("equiangular" | "parabola" | "none"), ``median`` (blocks, 3), ``interpolation`` ("linear" | "poly1" | "poly2"),
         ``poly_block`` (3), ``refine`` (True), ``refine_radius`` (px, 2),
-        ``refine_threshold`` (px, 2), ``median_threshold`` (px, 4); cbma-adaptive also
+        ``refine_threshold`` (px, 2), ``median_threshold`` (px, 4), ``fill`` (True: dense;
+        False: NaN outside the cells of matched blocks, see `measured_mask`); cbma-adaptive also
         ``small_window`` (window - 2), ``large_window`` (window + 6), ``edge_fraction`` (0.08 of
         a block's pixels on Canny edges picks the small window; None: the frame's mean). bm / sgbm: OpenCV's own parameters.
 
