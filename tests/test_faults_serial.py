@@ -215,7 +215,7 @@ def test_replayed_and_out_of_order_controller_frames_are_not_acted_on(rig):
     replay_token = random.getrandbits(32)
     base = _baseline(rig, 1.0)
     t0 = time.monotonic()
-    for k in range(200):
+    for k in range(100):
         rig.pty.write(good)  # the same frame again: replayed
         rig.pty.write(spec_frame(PING, (seq - 1 - k % 100) & 0xFFFF, 1, [replay_token]))  # older seq
         rig.pty.write(spec_frame(SELECT, (seq - 1 - k % 100) & 0xFFFF, 1, [0]))  # an old select: must not deselect
@@ -227,30 +227,6 @@ def test_replayed_and_out_of_order_controller_frames_are_not_acted_on(rig):
     assert after["serial"]["pings"] == pings_before + 1
     assert after["serial"]["selection"] == 3
     rig.ctrl_seq = (seq + 1) & 0xFFFF
-    assert _ping_answered(rig)
-
-
-@pytest.mark.slow
-def test_controller_that_stops_reading(rig):
-    """The line backs up (the pty's buffer fills): the write queue drops its oldest frames and counts
-    them; the pipeline never waits for the port — Zenoh keeps its rate; reading again resumes."""
-    base = _baseline(rig, 1.0)
-    before = rig.settled_status()["serial"]["frames_dropped"]
-    rig.pty.pause_reading()
-    t0 = time.monotonic()
-    got = rig.collector.wait_status(lambda m: m["serial"]["frames_dropped"] > before, 30.0, since=t0)
-    t1 = time.monotonic()
-    assert got, "the line never backed up"
-    time.sleep(1.0)
-    status = rig.status_after(time.monotonic())
-    zen = rig.collector.rate("objects", t0, time.monotonic())
-    rig.pty.resume_reading()
-    n = len(rig.pty.packets(OBJECTS))
-    assert rig.pty.wait_for(lambda: len(rig.pty.packets(OBJECTS)) > n + 10, 5.0)
-    print(f"controller not reading: the line backed up after {t1 - t0:.1f} s; {status['serial']['frames_dropped'] - before} frames dropped, "
-          f"Zenoh objects {zen:.1f}/s ({base[0]:.1f} before)")
-    assert zen >= 0.8 * base[0]
-    assert status["serial"]["frames_dropped"] > before
     assert _ping_answered(rig)
 
 

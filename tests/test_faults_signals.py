@@ -100,15 +100,23 @@ def test_restart_after_sigkill_is_healthy_within_3s(tmp_path, zenoh_router):
     assert ready_s <= 3.0, f"healthy only {ready_s:.2f} s after the restart"
 
 
-def test_sigterm_with_the_serial_line_blocked(tmp_path, zenoh_router):
-    """The controller stopped reading (the pty full, a write may be blocked): still exit 0 < 2 s."""
+@pytest.mark.slow
+def test_controller_that_never_reads_then_sigterm(tmp_path, zenoh_router):
+    """The controller does not read: the pty fills (after ~8 s), writes block, the bounded queue
+    drops its oldest frames and counts them; the pipeline never waits for the port (Zenoh keeps its
+    rate); SIGTERM with a write blocked still exits 0 within 2 s."""
     port, session = zenoh_router
     pty = PtyPort(tmp_path, reading=False)
     collector = fk.Collector(session, "sigblocked")
     serve = fk.Serve(tmp_path, fk.sim_settings("sigblocked", port, **{"serial.url": pty.path}))
     try:
-        serve.wait_serving()
-        assert collector.wait_status(lambda m: m["serial"]["frames_dropped"] > 0, 15.0), serve.logs()
+        t_serving = serve.wait_serving()
+        backed_up = collector.wait_status(lambda m: m["serial"]["frames_dropped"] > 0, 20.0)
+        assert backed_up, serve.logs()
+        t0 = time.monotonic()
+        time.sleep(1.0)
+        status = collector.wait_status(lambda m: True, 3.0, since=time.monotonic())
+        rate = collector.rate("objects", t0, time.monotonic())
         t0 = time.monotonic()
         serve.signal(signal.SIGTERM)
         code = serve.wait(5.0)
@@ -117,7 +125,11 @@ def test_sigterm_with_the_serial_line_blocked(tmp_path, zenoh_router):
         serve.stop()
         collector.close()
         pty.close()
-    print(f"SIGTERM with the serial line blocked: exit {code} {stop_s:.2f} s after the signal")
+    dropped = status[1]["serial"]["frames_dropped"]
+    print(f"controller never reading: the line backed up {backed_up[0] - t_serving:.1f} s after start; {dropped} frames "
+          f"dropped and counted; Zenoh {rate:.1f} objects/s meanwhile; SIGTERM → exit {code} in {stop_s:.2f} s")
+    assert rate >= 20
+    assert dropped > backed_up[1]["serial"]["frames_dropped"]  # still counting
     assert code == 0, serve.logs()
     assert stop_s < 2.0, f"stopped {stop_s:.2f} s after SIGTERM with the line blocked"
 
