@@ -19,6 +19,8 @@ import time
 
 import msgpack
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from tests import faultkit as fk
 from tests.link_pty import PtyPort
@@ -285,3 +287,65 @@ def test_port_absent_at_start_then_plugged(tmp_path):
     assert zen >= 20
     assert back and took <= 2.0
     assert code == 0
+
+
+# -- well-framed controller packets with fuzzed contents (hypothesis), against a model ---------------
+
+PAYLOADS = st.recursive(
+    st.one_of(st.integers(-2**63, 2**64 - 1), st.booleans(), st.none(), st.floats(allow_nan=False), st.text(max_size=6),
+              st.binary(max_size=6)),
+    lambda children: st.one_of(st.lists(children, max_size=3), st.dictionaries(st.text(max_size=3), children, max_size=2)),
+    max_leaves=4,
+).filter(lambda p: len(msgpack.packb(p)) <= 200)
+VALID = st.one_of(st.tuples(st.just(PING), st.integers(0, 2**32 - 1).map(lambda t: [t])),
+                  st.tuples(st.just(SELECT), st.integers(0, 255).map(lambda m: [m])))
+PACKETS = st.tuples(
+    st.sampled_from([1, 1, 1, 1, 0, 2]),  # version
+    st.one_of(VALID, st.tuples(st.sampled_from([PING, SELECT, 0x80, 0x84, 0x01, 0x42]), PAYLOADS)),
+    st.one_of(st.just("next"), st.just("next"), st.just("replay"), st.integers(0, 0xFFFF)),  # seq
+)
+
+
+def _valid_payload(ptype: int, payload) -> bool:
+    top = 2**32 - 1 if ptype == PING else 255
+    return (isinstance(payload, list) and len(payload) == 1 and isinstance(payload[0], int)
+            and not isinstance(payload[0], bool) and 0 <= payload[0] <= top)
+
+
+@settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck))
+@given(packets=st.lists(PACKETS, min_size=40, max_size=120))
+def test_fuzzed_controller_packets_change_nothing_but_the_selection(rig, packets):
+    """Good framing and CRC, fuzzed version / type / payload / seq. A model written from the spec says
+    which ones count (version 1, a ping ``[u32]`` or a select ``[u8]``, a fresh seq); the service must
+    answer exactly those pings, take exactly the last such select, and keep streaming."""
+    status0 = rig.settled_status()
+    frames, last, expected_pongs, selection = [spec_frame(PING, 0, 0, [1])], 0, [], status0["serial"]["selection"]
+    fresh_pings = 1  # the seq-0 ping that anchors the model's seq window (seq 0 is always fresh)
+    seq = 0
+    for version, (ptype, payload), seq_kind in packets:
+        seq = (seq + 1) & 0xFFFF if seq_kind == "next" else seq if seq_kind == "replay" else seq_kind
+        frames.append(spec_frame(ptype, seq, 0, payload, version=version))
+        if version != 1 or ptype not in (PING, SELECT) or not _valid_payload(ptype, payload):
+            continue
+        ahead = (seq - last) & 0xFFFF
+        if not (seq == 0 or 0 < ahead < 0x8000):
+            continue  # replayed or out of order
+        last = seq
+        if ptype == PING:
+            fresh_pings += 1
+            expected_pongs.append(payload[0])
+        else:
+            selection = payload[0] & 0x03
+    rig.pty.write(b"".join(frames))
+    status = rig.settled_status()
+    try:
+        assert status["serial"]["state"] == "connected"
+        assert status["serial"]["pings"] - status0["serial"]["pings"] == fresh_pings
+        assert status["serial"]["selection"] == selection
+        for token in set(expected_pongs):
+            assert rig.pongs(token), f"ping {token} not answered"
+        assert rig.serve.alive()
+    finally:  # back to streaming everything, from a fresh seq window, for the next example and tests
+        rig.ctrl_seq = 1
+        rig.pty.write(spec_frame(SELECT, 0, 0, [3]))
+        assert rig.collector.wait_status(lambda m: m["serial"]["selection"] == 3, 4.0, since=time.monotonic())
