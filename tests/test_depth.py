@@ -273,6 +273,29 @@ def test_measure_roi_nothing_valid():
     assert m.to_dict() == {"depth_cm": None, "range_cm": None, "disparity_px": None, "confidence": 0.0}
 
 
+def test_measure_roi_measured_mask_counts_only_matched_pixels():
+    # a dense map whose left part of the ROI was filled (not matched): the mask drops it, the
+    # estimate is the matched value and the confidence is the matched share of the ROI
+    disp = np.full((H, W), 20.0, np.float32)
+    roi = (100, 80, 200, 160)
+    disp[80:160, 100:160] = 55.0  # filled from a neighbour: the majority of the ROI
+    mask = np.zeros((H, W), bool)
+    mask[:, 160:] = True
+    dense = _measure(disp, roi)
+    assert dense.disparity_px == 55.0 and dense.confidence == pytest.approx(0.6)
+    m = _measure(disp, roi, measured_mask=mask)
+    assert m.disparity_px == 20.0 and m.valid_fraction == pytest.approx(0.4)
+    assert m.confidence == pytest.approx(0.4)
+    same = _measure(np.where(mask, disp, np.nan).astype(np.float32), roi)  # = the NaN (fill=False) form
+    assert (same.disparity_px, same.confidence, same.valid_fraction) == (m.disparity_px, m.confidence, m.valid_fraction)
+    nothing = _measure(disp, (100, 80, 150, 160), measured_mask=mask)
+    assert math.isnan(nothing.depth_cm) and nothing.confidence == 0.0
+    with pytest.raises(ValueError, match="measured_mask must be a bool array"):
+        _measure(disp, roi, measured_mask=mask[:, :100])
+    with pytest.raises(ValueError, match="measured_mask must be bool"):
+        _measure(disp, roi, measured_mask=mask.astype(np.uint8))
+
+
 def test_measure_roi_uses_regression():
     d, z = _samples(5, offset_px=2.0)
     reg = fit_distance_regression(d, z)
@@ -380,6 +403,47 @@ def test_depth_target_loose_roi_with_background_bleeding():
     assert np.median(err) <= 0.5 and err.max() <= 2.0
     conf = np.array([r["confidence"] for r in rows])
     assert np.all((conf > 0.4) & (conf < 0.85))  # about the board's share of the ROI
+
+
+def test_board_at_30_cm_gives_no_measurement():
+    # 30 cm: d ≈ 313 px in a 320-px image, 7 common columns — no block can match. The dense map
+    # fills that strip from neighbouring blocks and reports a wrong distance with confidence;
+    # matched blocks only (what measure_case and `ranging measure` use) report nothing.
+    rows = target.run((30,), poses=3, methods=("cbma",), strip=True, seed=7)
+    dense = target.run((30,), poses=3, methods=("cbma",), strip=True, seed=7, dense=True)
+    for row in rows:
+        assert not math.isfinite(row["error_pct"]) or row["confidence"] < 0.2, row
+    assert all(r["confidence"] < 0.2 for r in rows)
+    # why: the interpolated map is confidently wrong on the same pairs
+    assert max(abs(r["error_pct"]) for r in dense) > 50 and max(r["confidence"] for r in dense) > 0.3
+
+
+def _untextured_cases(n: int, seed: int) -> list:
+    """Uniform grey boards (no texture at all) in front of the textured wall, ROI well inside."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    for z in np.geomspace(50, 350, n):
+        d = target.F_PX * target.BASELINE_CM / z
+        cases.append(target.BoardCase(
+            distance_cm=float(z), seed=int(rng.integers(1 << 30)), u_c=float(rng.uniform(min(d + 60, 250), 260)),
+            v_c=float(rng.uniform(70, 170)), roi_half_px=20, board_cm=(0.2 * z, 0.16 * z), texel_cm=0.3,
+            row_shift_px=0.3, measurable=True))
+    return cases
+
+
+def test_untextured_roi_gives_low_confidence():
+    # Canny finds little but sensor noise and JPEG blocking on a uniform board: few blocks
+    # match, and those that do disagree; the confidence (matched, agreeing share) must say so.
+    measured, dense = [], []
+    for case in _untextured_cases(8, seed=5):
+        pair = target.render_case(case, strip=True, contrast=0.0)
+        maxd = target.max_disparity_for(case.distance_cm)
+        measured.append(target.measure_case(case, pair, method="cbma", max_disparity=maxd))
+        dense.append(target.measure_case(case, pair, method="cbma", max_disparity=maxd, dense=True))
+    conf = np.array([r["confidence"] for r in measured])
+    assert np.all(conf < 0.3) and np.median(conf) < 0.15, conf
+    # the interpolated map claims far more on some of the same pairs
+    assert max(r["confidence"] for r in dense) > 0.5
 
 
 def test_regression_on_matcher_output_corrects_a_focal_error(board_results):

@@ -186,6 +186,44 @@ def test_blocks_without_edges_are_not_matched_but_filled(texture):
     assert np.median(stages["disparity"][110:150, 110:170]) == pytest.approx(6, abs=0.5)
 
 
+def test_fill_false_keeps_only_matched_blocks(texture):
+    # the same flat patch: the dense map fills it, fill=False leaves it NaN; elsewhere identical
+    left, right = integer_pair(texture, 6, 280)
+    left, right = left.copy(), right.copy()
+    left[100:160, 100:180] = 128
+    right[100:160, 94:174] = 128
+    stages = stereo.cbma_stages(left, right, max_disparity=24, window=13)
+    dense = stereo.disparity(left, right, max_disparity=24)
+    sparse = stereo.disparity(left, right, max_disparity=24, fill=False)
+    np.testing.assert_array_equal(dense, stages["disparity"])  # the default stays the dense map
+    np.testing.assert_array_equal(dense, stereo.disparity(left, right, max_disparity=24, fill=True))
+    measured = stages["measured"]
+    assert measured.dtype == bool and measured.shape == dense.shape
+    np.testing.assert_array_equal(np.isfinite(sparse), measured & np.isfinite(dense))
+    np.testing.assert_array_equal(sparse[measured], dense[measured])
+    assert np.isnan(sparse[104:143, 117:156]).all()  # the cells of the blocks inside the patch (8..10, 9..11)
+    assert measured.mean() > 0.7  # the textured rest is measured
+    assert np.median(sparse[np.isfinite(sparse)]) == pytest.approx(6, abs=0.05)
+    # the mask is the block grid's cells: block (by, bx) covers rows/columns k·step .. k·step + 12
+    step, grid = stages["step"], stages["filtered"]
+    assert step == 13
+    np.testing.assert_array_equal(measured[6::13, 6::13][: grid.shape[0], : grid.shape[1]], np.isfinite(grid))
+    assert not measured[grid.shape[0] * step:].any() and not measured[:, grid.shape[1] * step:].any()
+
+
+def test_measured_mask_of_a_grid():
+    grid = np.array([[1.0, np.nan, 0.0], [np.nan, 2.5, 3.0]], np.float32)
+    mask = stereo.measured_mask(grid, step=4, half=1, shape=(10, 13))
+    expected = np.zeros((10, 13), bool)
+    expected[0:4, 0:4] = True
+    expected[4:8, 4:12] = True  # d = 0 is not a measurement (≤ 0 is invalid everywhere)
+    np.testing.assert_array_equal(mask, expected)
+    with pytest.raises(ValueError, match="does not fit"):
+        stereo.measured_mask(grid, step=4, half=1, shape=(7, 13))
+    with pytest.raises(ValueError, match="2-D"):
+        stereo.measured_mask(grid.ravel(), step=4, half=1, shape=(10, 13))
+
+
 def test_blank_pair_warns_and_returns_nan():
     blank = np.full((120, 160), 90, np.uint8)
     with pytest.warns(RuntimeWarning, match="blank"):
@@ -226,6 +264,7 @@ GOOD = np.zeros((60, 80), np.uint8)
     (GOOD, GOOD, {"t_high": 1.5}, r"t_high must be a fraction in \(0, 1\), got 1.5"),
     (GOOD, GOOD, {"median": 4}, r"median must be odd \(blocks\), got 4"),
     (GOOD, GOOD, {"windw": 3}, "unknown option.*windw"),
+    (GOOD, GOOD, {"fill": "no"}, "fill must be True or False, got 'no'"),
 ])
 def test_bad_input_is_a_precise_value_error(left, right, kwargs, message):
     with warnings.catch_warnings():
