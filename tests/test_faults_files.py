@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 import shutil
 import signal
+import stat
 import subprocess
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -275,3 +276,24 @@ def test_calibration_killed_at_spread_times_leaves_a_whole_file(tmp_path, jobs):
         assert _visible(target.parent) == {target.name}
         outcomes.append("old" if data == previous else "new")
     print(f"{kind}: build {duration:.1f} s; kills at 50/80/95 % left {outcomes}")
+
+
+@pytest.mark.parametrize("kind", ["calibration", "table"])
+def test_written_files_get_the_umask_permissions(tmp_path, kind):
+    """A calibration or table saved atomically gets the umask's mode like any file (0644 under 022),
+    not mkstemp's 0600: written by root or the installer, the service user can still read it."""
+    old = os.umask(0o022)
+    try:
+        if kind == "calibration":
+            path = fk.write_sim_calibration(tmp_path / "calibration.yaml")
+        else:
+            from calibration_tables.ribbon import ribbon_from_dict
+            from calibration_tables.table import build_table, save_table
+
+            rig_ = fk.sim_rig()
+            path = save_table(build_table([rig_.ribbon_image()], ribbon_from_dict(rig_.ribbon_spec(), source="sim")),
+                              tmp_path / "table.npz")
+    finally:
+        os.umask(old)
+    mode = stat.S_IMODE(os.stat(path).st_mode)
+    assert mode == 0o644, f"{path} written with mode {mode:o} (the service user cannot read it)"
