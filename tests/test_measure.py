@@ -127,6 +127,26 @@ def test_measure_nothing_valid_exits_1(tmp_path):
     assert "no valid disparity" in out.stderr and "Traceback" not in out.stderr
 
 
+def test_measure_board_at_30_cm_exits_1_with_nulls(tmp_path):
+    # 30 cm: d ≈ 313 px, only 7 columns common to both 320-px views: no block can match there.
+    # Exit 1 and all-null JSON (confidence 0); --dense shows the interpolated map's wrong answer.
+    case = target.board_cases((30,), poses=1, seed=7)[0]
+    assert not case.measurable
+    left, right, roi, top = target.render_case(case)
+    cv2.imwrite(str(tmp_path / "l.png"), left)
+    cv2.imwrite(str(tmp_path / "r.png"), right)
+    save_calibration(ideal_calibration(f_px=F_PX, baseline_cm=B_CM, width=W, height=H), tmp_path / "c.yaml")
+    common = ["measure", "--calibration", tmp_path / "c.yaml", tmp_path / "l.png", tmp_path / "r.png",
+              "--roi", ",".join(map(str, roi)), "--max-disparity", "319", "--json"]
+    out = ranging(*common)
+    assert out.returncode == 1, out.stderr
+    assert json.loads(out.stdout) == {"depth_cm": None, "range_cm": None, "disparity_px": None, "confidence": 0.0}
+    assert "nothing in it was matched" in out.stderr and "Traceback" not in out.stderr
+    dense = ranging(*common, "--dense")
+    assert dense.returncode == 0, dense.stderr
+    assert abs(json.loads(dense.stdout)["depth_cm"] / 30.0 - 1) > 0.1  # the fault fill=False removes
+
+
 @pytest.fixture(scope="module")
 def bad_files(tmp_path_factory, scene):
     folder = tmp_path_factory.mktemp("bad")
