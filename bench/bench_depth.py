@@ -1,6 +1,6 @@
 """Depth on rendered fronto-parallel boards under webcam conditions: the depth target.
 
-    .venv/bin/python bench/bench_depth.py [--poses N] [--methods cbma,bm] [--strip] [--fixed-bands]
+    .venv/bin/python bench/bench_depth.py [--poses N] [--methods cbma,bm] [--strip] [--fixed-bands] [--dense]
 
 The CBMA paper's rig: 16 cm baseline, f = 586.491 px, 320×240. A textured board (40–70 cm wide,
 random 1/f texture, 0.15–0.5 cm texels) faces the rig at a known depth in front of a textured
@@ -21,14 +21,19 @@ nearest working distance of 0.8·z would use — ``ceil16(f·B / (0.8 z))``, cap
 printed per distance. ``--fixed-bands`` uses four fixed settings instead (64 for z ≥ 160 cm,
 128 for 80–160, 256 for 40–80, 319 below).
 
-Measured (this 2-core machine, ``--poses 6``, full frames, 78 boards at 34–400 cm): CBMA median
-|error| 0.017 %, worst 0.18 % (all 78 measured, confidence 1.0); StereoBM on the same pairs median
-0.072 %, worst 0.24 % where it measures, nothing at 34–40 cm (OpenCV's StereoBM leaves the first
-numDisparities columns invalid, and 34 cm needs numDisparities = 320 = the width). BM's errors sit
-on its 1/16-px output grid. At 30 cm both return garbage (CBMA 77 % median error *with*
-confidence ≈ 0.6: its interpolation fills the unmatched strip with block values, see the report).
-Harder: ``--contrast 0.12 --noise 4 --jpeg 50`` CBMA worst 0.44 %; ``--loose 1.3`` (background
-in ~40 % of the ROI, 200–400 cm) CBMA worst 0.24 %, confidence ≈ 0.6.
+CBMA is measured on its matched blocks only (``stereo.disparity(..., fill=False)``, as ``ranging
+measure`` does): the dense map's interpolation fills blocks that matched nothing with their
+neighbours' values, which a ROI cannot tell from measurements. ``--dense`` measures the dense map.
+
+Measured (this 2-core machine, ``--poses 6``, full frames, 78 boards at 34–400 cm, seed 1): CBMA
+median |error| 0.021 %, worst 0.19 % (all 78 measured, confidence ≥ 0.97; the dense map gives the
+same errors); StereoBM on the same pairs median 0.052 %, worst 0.24 % where it measures, nothing
+at 40 cm (OpenCV's StereoBM leaves the first numDisparities columns invalid). BM's errors sit on
+its 1/16-px output grid. At 30 cm (nothing can match): CBMA gives no measurement on 6 of 6
+boards (``--dense``: 77 % median error, up to 527 %, *with* confidence 0.57); StereoBM 60 %
+median error with confidence 0.04. Harder: ``--contrast 0.12 --noise 4 --jpeg 50`` CBMA worst
+0.51 %, median 0.042 % (``--strip``; 0.44 % full-frame before fill=False); ``--loose 1.3`` (background in ~40 % of the ROI, 200–400 cm) CBMA
+worst 0.14 %, confidence ≈ 0.6.
 
 The test (tests/test_depth.py) imports `board_cases`, `render_case` and `measure_case` from here,
 so the by-hand table and the asserted targets measure the same thing.
