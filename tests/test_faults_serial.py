@@ -19,7 +19,7 @@ import time
 
 import msgpack
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from tests import faultkit as fk
@@ -312,14 +312,16 @@ def _valid_payload(ptype: int, payload) -> bool:
             and not isinstance(payload[0], bool) and 0 <= payload[0] <= top)
 
 
-@settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck),
+          phases=(Phase.explicit, Phase.reuse, Phase.generate))  # no shrinking: an example costs seconds
 @given(packets=st.lists(PACKETS, min_size=40, max_size=120))
 def test_fuzzed_controller_packets_change_nothing_but_the_selection(rig, packets):
     """Good framing and CRC, fuzzed version / type / payload / seq. A model written from the spec says
     which ones count (version 1, a ping ``[u32]`` or a select ``[u8]``, a fresh seq); the service must
     answer exactly those pings, take exactly the last such select, and keep streaming."""
     status0 = rig.settled_status()
-    frames, last, expected_pongs, selection = [spec_frame(PING, 0, 0, [1])], 0, [], status0["serial"]["selection"]
+    frames, last, expected_pongs, selection = [spec_frame(PING, 0, 0, [1])], 0, [1], status0["serial"]["selection"]
+    ignored_pongs = set()  # tokens of pings the model says must not be answered
     fresh_pings = 1  # the seq-0 ping that anchors the model's seq window (seq 0 is always fresh)
     seq = 0
     for version, (ptype, payload), seq_kind in packets:
@@ -328,22 +330,29 @@ def test_fuzzed_controller_packets_change_nothing_but_the_selection(rig, packets
         if version != 1 or ptype not in (PING, SELECT) or not _valid_payload(ptype, payload):
             continue
         ahead = (seq - last) & 0xFFFF
-        if not (seq == 0 or 0 < ahead < 0x8000):
-            continue  # replayed or out of order
+        if not (seq == 0 or 0 < ahead < 0x8000):  # replayed or out of order
+            if ptype == PING:
+                ignored_pongs.add(payload[0])
+            continue
         last = seq
         if ptype == PING:
             fresh_pings += 1
             expected_pongs.append(payload[0])
         else:
             selection = payload[0] & 0x03
+    n_before = len(rig.pty.packets(PONG))
     rig.pty.write(b"".join(frames))
     status = rig.settled_status()
     try:
         assert status["serial"]["state"] == "connected"
         assert status["serial"]["pings"] - status0["serial"]["pings"] == fresh_pings
         assert status["serial"]["selection"] == selection
-        for token in set(expected_pongs):
-            assert rig.pongs(token), f"ping {token} not answered"
+        answered = [p.payload[0] for p in rig.pty.packets(PONG)[n_before:]]
+        assert not (set(answered) & (ignored_pongs - set(expected_pongs))), "a replayed or out-of-order ping was answered"
+        assert set(answered) <= set(expected_pongs)
+        # a burst of pings overflows the bounded write queue: a missing pong must be a counted drop
+        missing = len(expected_pongs) - len(answered)
+        assert missing <= status["serial"]["frames_dropped"] - status0["serial"]["frames_dropped"], (answered, expected_pongs)
         assert rig.serve.alive()
     finally:  # back to streaming everything, from a fresh seq window, for the next example and tests
         rig.ctrl_seq = 1
