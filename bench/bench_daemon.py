@@ -10,18 +10,27 @@ CPU of the daemon process (% of one core, from /proc/PID/stat) and its RSS (from
 ≤ 10 ms, error median ≤ 2 %, CPU ≤ 30 % of one core, RSS ≤ 200 MB. The CPU figure includes the
 simulator rendering the frames in the same process. Timings depend on the machine's load: the
 same run also reports the time of one OpenCV StereoBM call on a demo frame for scale.
+
+Start-up: the demo is started twice, first with an empty cache folder (``XDG_CACHE_HOME``: the
+sim's floor table and backgrounds are built), then with that cache (the measured run; a restart
+of an installed service). For each: seconds from the process's spawn to ``READY=1`` (a real
+AF_UNIX datagram socket as ``NOTIFY_SOCKET``), to the first objects message received on Zenoh
+(this script's peer session, which the demo connects to), and to the first status saying
+``ok`` with frames processed (what the restart-after-SIGKILL test waits for), plus the set-up
+phases the daemon logs. numba's on-disk cache of the matcher is warm in both runs (compiling it
+takes ~30 s once after every change of service/stereo.py).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import select
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -49,18 +58,6 @@ def _rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024.0
     return float("nan")
-
-
-def _wait_for(proc, text: str, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    buf = b""
-    while time.monotonic() < deadline and proc.poll() is None:
-        r, _, _ = select.select([proc.stdout], [], [], 0.2)
-        if r:
-            buf += os.read(proc.stdout.fileno(), 4096)
-            if text.encode() in buf:
-                return
-    raise SystemExit(f"the demo did not print {text!r}: {buf.decode(errors='replace')}")
 
 
 def _cpu_breakdown(n: int = 60) -> dict:
@@ -103,6 +100,76 @@ def _cpu_breakdown(n: int = 60) -> dict:
             "stages": {k: float(np.median(v)) for k, v in stages.items()}}
 
 
+class _Notify:
+    """``NOTIFY_SOCKET`` for the demo, drained by a thread (a full socket would block the
+    daemon's sd_notify): arrival times of its lines."""
+
+    def __init__(self, directory: str) -> None:
+        self.path = os.path.join(directory, "notify.sock")
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(self.path)
+        self.sock.settimeout(0.1)
+        self.items: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(65536)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            now = time.monotonic()
+            self.items.extend((now, line) for line in data.decode(errors="replace").split("\n") if line)
+
+    def first(self, text: str) -> float | None:
+        return next((t for t, line in list(self.items) if line == text), None)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self.sock.close()
+
+
+def _start(cmd, env, received, robot: str) -> tuple[subprocess.Popen, dict]:
+    """Spawn the demo, wait for READY=1, the first objects message and the first healthy status."""
+    scratch = tempfile.mkdtemp(prefix="ranging-bench-notify-")
+    notify = _Notify(scratch)
+    log = open(Path(env["XDG_CACHE_HOME"]) / f"stderr-{robot}.txt", "wb")
+    received["objects"].clear()
+    received["status"].clear()
+    t0 = time.monotonic()
+    proc = subprocess.Popen(cmd + ["--set", f"robot_id={robot}"], cwd=ROOT, env=dict(env, NOTIFY_SOCKET=notify.path),
+                            stdout=subprocess.DEVNULL, stderr=log)
+    times = {"ready": None, "objects": None, "healthy": None}
+    deadline = t0 + 120.0
+    while time.monotonic() < deadline and proc.poll() is None and None in times.values():
+        time.sleep(0.005)
+        if times["ready"] is None and (t := notify.first("READY=1")) is not None:
+            times["ready"] = t - t0
+        if times["objects"] is None and received["objects"]:
+            times["objects"] = received["objects"][0][0] - t0
+        if times["healthy"] is None:
+            ok = [t for t, m in list(received["status"]) if m["state"] == "ok" and m["counters"]["frames"] > 0]
+            if ok:
+                times["healthy"] = ok[0] - t0
+    log.close()
+    proc.notify = notify  # drained until the process ends (closed by the caller)
+    if None in times.values():
+        proc.kill()
+        notify.close()
+        raise SystemExit(f"the demo did not start: {times}, exit {proc.poll()}; statuses {[(m['state'], m['detail']) for _, m in received['status']][:3]}; {Path(log.name).read_text(errors='replace')[-2000:]}")
+    phases = ""
+    for line in Path(log.name).read_text(errors="replace").splitlines():
+        if "set-up:" in line:
+            phases = line.split("set-up:", 1)[1].strip()
+    times["phases"] = phases
+    return proc, times
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="measurement window after warm-up (s)")
@@ -110,42 +177,47 @@ def main() -> int:
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="extra --set for the demo")
     args = parser.parse_args()
 
-    port = _free_port()
+    port, peer_port = _free_port(), _free_port()
     cache = tempfile.mkdtemp(prefix="ranging-bench-")
-    env = dict(os.environ, PYTHONPATH=str(ROOT), XDG_CACHE_HOME=cache)
-    cmd = [sys.executable, "-m", "service", "serve", "--demo", "--set", f'zenoh.listen=["tcp/127.0.0.1:{port}"]',
-           "--set", "robot_id=bench"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT), XDG_CACHE_HOME=cache, PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "service", "-v", "serve", "--demo", "--set", f'zenoh.listen=["tcp/127.0.0.1:{port}"]',
+           "--set", f'zenoh.connect=["tcp/127.0.0.1:{peer_port}"]']
     for o in args.overrides:
         cmd += ["--set", o]
-    log = open(Path(cache) / "stderr.txt", "wb")
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=log)
     received = {"objects": [], "truth": {}, "status": []}
-    session = None
+    recording = {"on": True}
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{peer_port}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+
+    def on_objects(sample):
+        if recording["on"]:
+            received["objects"].append((time.monotonic(), msgpack.unpackb(sample.payload.to_bytes())))
+
+    def on_truth(sample):
+        m = msgpack.unpackb(sample.payload.to_bytes())
+        received["truth"][m["seq"]] = m
+
+    def on_status(sample):
+        if recording["on"]:
+            received["status"].append((time.monotonic(), msgpack.unpackb(sample.payload.to_bytes())))
+
+    subs = [session.declare_subscriber("ranging/*/objects", on_objects),
+            session.declare_subscriber("ranging/bench/sim/truth", on_truth),
+            session.declare_subscriber("ranging/*/status", on_status)]
+    proc = cold_proc = None
     try:
-        _wait_for(proc, "ranging: serving", 90.0)
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        session = zenoh.open(conf)
-        recording = {"on": False}
-
-        def on_objects(sample):
-            if recording["on"]:
-                received["objects"].append((time.time_ns(), msgpack.unpackb(sample.payload.to_bytes())))
-
-        def on_truth(sample):
-            m = msgpack.unpackb(sample.payload.to_bytes())
-            received["truth"][m["seq"]] = m
-
-        def on_status(sample):
-            if recording["on"]:
-                received["status"].append(msgpack.unpackb(sample.payload.to_bytes()))
-
-        subs = [session.declare_subscriber("ranging/bench/objects", on_objects),
-                session.declare_subscriber("ranging/bench/sim/truth", on_truth),
-                session.declare_subscriber("ranging/bench/status", on_status)]
+        cold_proc, cold = _start(cmd, env, received, "benchcold")  # empty cache: table and backgrounds built
+        cold_proc.send_signal(signal.SIGTERM)
+        cold_proc.wait(timeout=10)
+        cold_proc.notify.close()
+        proc, warm = _start(cmd, env, received, "bench")  # the cache of the first run: a restart
+        recording["on"] = False
         time.sleep(args.warmup)
+        received["objects"].clear()
+        received["status"].clear()
         tick = os.sysconf("SC_CLK_TCK")
         cpu0, t0 = _cpu_ticks(proc.pid), time.monotonic()
         recording["on"] = True
@@ -156,18 +228,20 @@ def main() -> int:
         recording["on"] = False
         cpu_pct = 100.0 * (_cpu_ticks(proc.pid) - cpu0) / tick / (time.monotonic() - t0)
         elapsed = time.monotonic() - t0
-        for s in subs:
-            s.undeclare()
         proc.send_signal(signal.SIGTERM)
         t_stop = time.monotonic()
         code = proc.wait(timeout=10)
         stop_s = time.monotonic() - t_stop
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        if session is not None:
-            session.close()
-        log.close()
+        for p_ in (cold_proc, proc):
+            if p_ is not None and p_.poll() is None:
+                p_.kill()
+            if p_ is not None and hasattr(p_, "notify"):
+                p_.notify.close()
+        for s_ in subs:
+            s_.undeclare()
+        session.close()
+    received["status"] = [m for _, m in received["status"]]
 
     objects = received["objects"]
     rate = len(objects) / elapsed
@@ -208,6 +282,9 @@ def main() -> int:
     print(f"CPU               {cpu_pct:.1f} % of one core (daemon + in-process sim; target <= 30)")
     print(f"RSS               {max(rss):.0f} MB max   (target <= 200)")
     print(f"SIGTERM → exit    {stop_s:.2f} s, code {code}")
+    for name, t in (("cold", cold), ("warm", warm)):
+        print(f"start-up ({name})    READY=1 {t['ready']:.2f} s, first objects {t['objects']:.2f} s, first ok status with "
+              f"frames {t['healthy']:.2f} s after spawn   (restart test: healthy <= 3 s); set-up: {t['phases']}")
     cpu = _cpu_breakdown()
     print(f"CPU per frame     sim render {cpu['sim']:.2f} ms + pipeline (process + publish) {cpu['pipeline']:.2f} ms "
           f"= {30 * (cpu['sim'] + cpu['pipeline']) / 10:.0f} % of a core at 30 fps; OpenCV StereoBM 320x240/64 "

@@ -751,11 +751,16 @@ class Daemon:
                     self.counts["skew_dropped"] += 1
                     self._window_drops["skew"] += 1
                     continue
+                first = self.counts["frames"] == 0
                 self._handle(pair)
                 if notifier.period_s is not None:
                     notifier.ping()
                 else:
                     systemd.watchdog(env=self.env)
+                if first and self.counts["frames"] == 1:
+                    # the first pair is through: say so now (healthy), not up to a second later
+                    self._status(time.monotonic(), notify=True)
+                    next_status_s = time.monotonic() + period_s
         finally:
             self._shutdown()
         return 0

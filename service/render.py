@@ -1021,8 +1021,8 @@ class SceneRenderer:
             full = cv2.resize(factor, (2 * factor.shape[1], 2 * factor.shape[0]), interpolation=cv2.INTER_LINEAR)
             factor = np.ascontiguousarray(full[:nh, :nw])
         patch = np.ascontiguousarray(out[v0 : v1 + 1, u0 : u1 + 1])
-        # patch * factor in one uint8 pass: blendLinear(patch, black, factor, 1 - factor)
-        out[v0 : v1 + 1, u0 : u1 + 1] = cv2.blendLinear(patch, np.zeros_like(patch), factor, 1.0 - factor)
+        # patch * factor, rounded and saturated to uint8 in one pass
+        out[v0 : v1 + 1, u0 : u1 + 1] = cv2.multiply(patch, cv2.merge([factor, factor, factor]), dtype=cv2.CV_8U)
         return u0, v0, u1 + 1, v1 + 1
 
     def _floor_xy(self) -> tuple[np.ndarray, np.ndarray]:
