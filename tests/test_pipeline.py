@@ -200,7 +200,9 @@ def test_daemon_publishes_on_a_router_and_a_pty(tmp_path):
     assert len(with_ball) >= 0.9 * len(got["objects"])
     obj = with_ball[0]["objects"][0]
     assert set(obj) == {"id", "label", "distance_m", "bearing_rad", "forward_m", "lateral_m", "u", "v", "confidence", "source", "range_m"}
-    assert 3 <= len(got["status"]) <= 6
+    # 1 Hz over ~4 s, one more right after the first pair (frames == 1), and the final one
+    assert 4 <= len(got["status"]) <= 7
+    assert [m["counters"]["frames"] for m in got["status"][:2]] == [0, 1]
     status = got["status"][-1]
     assert status["state"] in ("ok", "degraded", "failed")
     assert {"frames", "dropped", "bad_serial_frames"} <= set(status["counters"])
