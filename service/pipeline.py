@@ -549,6 +549,46 @@ def release_heap() -> None:
         pass
 
 
+_MADV_PAGEOUT = 21  # Linux >= 5.4: reclaim these pages now (clean file pages are just dropped)
+
+
+def page_out_jit_compiler() -> int:
+    """Drop the JIT compiler's code pages (numba's ``libllvmlite``) from the resident set.
+
+    LLVM runs only while the matcher's kernels are loaded (before READY=1; a range query's
+    first refined map may load one more): afterwards its ~65 MB of touched library pages are
+    clean, file-backed and idle, yet counted in the RSS until the kernel needs the memory.
+    ``madvise(MADV_PAGEOUT)`` hands them back now; pages that are used again are simply read in
+    again from the page cache (and show in the RSS). Returns the MB no longer resident (0 where
+    unsupported: other OSes, kernels before 5.4).
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        madvise = libc.madvise
+        madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+        madvise.restype = ctypes.c_int
+        before = _rss_file_kb()
+        with open("/proc/self/maps") as maps:
+            ranges = [line.split()[0] for line in maps if line.rstrip().endswith(".so") and "libllvmlite" in line]
+        for text in ranges:
+            start, end = (int(x, 16) for x in text.split("-"))
+            if madvise(start, end - start, _MADV_PAGEOUT) != 0:
+                return 0
+        return max(0, before - _rss_file_kb()) // 1024
+    except (OSError, AttributeError, ValueError):
+        return 0
+
+
+def _rss_file_kb() -> int:
+    with open("/proc/self/status") as status:
+        for line in status:
+            if line.startswith("RssFile:"):
+                return int(line.split()[1])
+    return 0
+
+
 def _percentile(values, q: float) -> float | None:
     if not values:
         return None
@@ -695,6 +735,8 @@ class Daemon:
             self.link.start()
         phase("serial")
         release_heap()
+        freed = page_out_jit_compiler()  # the kernels are loaded (warm-up): LLVM is idle from now on
+        log.info("JIT compiler pages handed back: %d MB", freed)
         log.info("set-up: %s", ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in phases.items()))
         endpoints = ", ".join(cfg.zenoh.listen) or "zenoh defaults"
         self.announce(f"zenoh: {cfg.zenoh.mode} on {endpoints}; keys ranging/{cfg.robot_id}/objects|sectors|status"
@@ -798,6 +840,7 @@ class Daemon:
         done_ns = time.monotonic_ns()
         if self.counts["frames"] == 0:
             release_heap()  # after the first pair's one-off allocations (JIT code load, caches)
+            page_out_jit_compiler()
         self.counts["frames"] += 1
         self.counts["published"] += 1
         self._last_pair_s = done_ns / 1e9

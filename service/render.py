@@ -9,7 +9,8 @@ Two paths:
 * `render` casts one ray per sub-sample against every primitive (nearest hit wins). It is exact
   but slow (tens to hundreds of ms at 320×240).
 * `SceneRenderer` renders the static part of a scene once and composites spheres analytically
-  inside their (exact) bounding boxes with anti-aliased edges; a ball costs 0.1-0.5 ms per view.
+  inside their (exact) bounding boxes with anti-aliased edges, and their contact shadows, in two
+  small numba kernels (one pass over the pixels each; a ball and its shadow cost ~0.05 ms per view).
 
 `degrade_webcam` turns a clean rendering into something that looks like a cheap USB webcam's
 MJPEG frame (soft optics, sensor noise, JPEG blocks, a residual vertical misalignment).
@@ -24,6 +25,7 @@ from typing import Protocol, Sequence
 
 import cv2
 import numpy as np
+from numba import njit
 
 __all__ = [
     "PinholeCamera",
@@ -40,6 +42,7 @@ __all__ = [
     "sphere_bbox",
     "sphere_bboxes",
     "FastDegrader",
+    "StreamDegrader",
     "rig_orientation",
     "render_float",
     "contact_shadow",
@@ -957,41 +960,39 @@ class SceneRenderer:
         self._margin = 1 + math.ceil(3.0 * blur_sigma)
         self.background.setflags(write=False)
         f = camera.f_px
-        self._du = ((np.arange(camera.width) - camera.cx) / f).astype(np.float32)
-        self._dv = ((np.arange(camera.height) - camera.cy) / f).astype(np.float32)
-        self._du2 = self._du * self._du
-        self._dv2 = self._dv * self._dv + np.float32(1.0)
+        self._du = (np.arange(camera.width) - camera.cx) / f  # pixel ray (du, dv, 1), camera frame
+        self._dv = (np.arange(camera.height) - camera.cy) / f
 
     def render(self, spheres: Sequence[Sphere] = ()) -> np.ndarray:
         """H×W×3 uint8 BGR: the background with ``spheres`` composited."""
         return self.render_regions(spheres)[0]
 
-    def render_regions(self, spheres: Sequence[Sphere] = ()) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
-        """`render`, plus the rectangles ``(u0, v0, u1, v1)`` (end-exclusive, px) outside which
-        the image is the background, unchanged (`StreamDegrader` re-encodes only those)."""
+    def render_regions(self, spheres: Sequence[Sphere] = (), *, block: int = 16) -> tuple[np.ndarray, np.ndarray]:
+        """`render`, plus which ``block``×``block`` tiles of the image differ from the background
+        (bool, ceil(H/block) × ceil(W/block); `StreamDegrader` re-encodes only those)."""
         out = self.background.copy()
-        regions: list[tuple[int, int, int, int]] = []
-        if not spheres:
-            return out, regions
-        if self.contact_shadows > 0:
-            for sphere in spheres:
-                regions.append(self._shadow(out, sphere))
-        order = sorted(spheres, key=lambda s: -float(np.linalg.norm(s.centre_cm - self.camera.position_cm)))
-        for sphere in order:
-            regions.append(self._composite(out, sphere))
-        return out, [r for r in regions if r is not None]
+        cam = self.camera
+        changed = np.zeros((-(-cam.height // block), -(-cam.width // block)), np.uint8)
+        if spheres:
+            if self.contact_shadows > 0:
+                for sphere in spheres:
+                    self._shadow(out, sphere, changed, block)
+            order = sorted(spheres, key=lambda s: -float(np.linalg.norm(s.centre_cm - self.camera.position_cm)))
+            for sphere in order:
+                self._composite(out, sphere, changed, block)
+        return out, changed.view(bool)
 
-    def _shadow(self, out: np.ndarray, sphere: Sphere) -> tuple[int, int, int, int] | None:
+    def _shadow(self, out: np.ndarray, sphere: Sphere, changed: np.ndarray, block: int) -> None:
         """Darken the floor around ``sphere``'s foot (where it changes by more than ~1 level)."""
         cam = self.camera
         h = float(sphere.centre_cm[2])
         if h <= 0:
-            return None
+            return
         # the darkening strength h r^2 / D^3 ends at _SHADOW_FLOOR: D_max, then the disc around the foot
         d_max = (self.contact_shadows * h * sphere.radius_cm**2 / _SHADOW_FLOOR) ** (1.0 / 3.0)
         rho = math.sqrt(max(d_max**2 - h**2, 0.0))
         if rho <= 0:
-            return None
+            return
         x0, y0 = float(sphere.centre_cm[0]), float(sphere.centre_cm[1])
         # the disc of radius rho around the foot, bounded by a circumscribed 24-gon
         angles = np.arange(24) * (2.0 * math.pi / 24)
@@ -1004,34 +1005,16 @@ class SceneRenderer:
             u0, u1 = max(0, math.floor(u.min())), min(cam.width - 1, math.ceil(u.max()))
             v0, v1 = max(0, math.floor(v.min())), min(cam.height - 1, math.ceil(v.max()))
         if u0 > u1 or v0 > v1:
-            return None
-        # the shadow is smooth: evaluate it on a grid of every 2nd pixel, shifted by half a pixel
-        # (sample j at u0 + 2j + 0.5), so that a plain 2x bilinear resize puts pixel u0 + x
-        # exactly at x (cv2.resize maps dst x to src (x + 0.5) / 2 - 0.5)
+            return
         fx, fy = self._floor_xy()
-        px = fx[v0 : v1 + 1 : 2, u0 : u1 + 1 : 2] - np.float32(x0)
-        py = fy[v0 : v1 + 1 : 2, u0 : u1 + 1 : 2] - np.float32(y0)
-        dist2 = px * px + py * py + np.float32(h * h)
-        dist3 = np.maximum(dist2 * np.sqrt(dist2), np.float32(sphere.radius_cm**3))
-        darkening = np.float32(self.contact_shadows * h * sphere.radius_cm**2) / dist3
-        np.minimum(darkening, np.float32(self.contact_shadows), out=darkening)
-        factor = (1.0 - _shadow_term(darkening)).astype(np.float32)  # several spheres' factors multiply
-        nh, nw = v1 - v0 + 1, u1 - u0 + 1
-        if factor.shape != (nh, nw):
-            full = cv2.resize(factor, (2 * factor.shape[1], 2 * factor.shape[0]), interpolation=cv2.INTER_LINEAR)
-            factor = np.ascontiguousarray(full[:nh, :nw])
-        patch = np.ascontiguousarray(out[v0 : v1 + 1, u0 : u1 + 1])
-        # patch * factor, rounded and saturated to uint8 in one pass
-        out[v0 : v1 + 1, u0 : u1 + 1] = cv2.multiply(patch, cv2.merge([factor, factor, factor]), dtype=cv2.CV_8U)
-        return u0, v0, u1 + 1, v1 + 1
+        _shadow_kernel(out, fx, fy, u0, v0, u1, v1, x0, y0, h * h, self.contact_shadows * h * sphere.radius_cm**2,
+                       self.contact_shadows, _SHADOW_FLOOR, sphere.radius_cm**3, changed, block)
 
     def _floor_xy(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per pixel (u, v): the floor point (X, Y) that the ray through (u + 0.5, v + 0.5) hits,
-        cm (far away where it misses); the shadow's coarse grid samples these."""
+        """Per pixel: the floor point (X, Y) its centre ray hits, cm (far away where it misses)."""
         if self._floor_cache is None:
             cam = self.camera
-            uu, vv = np.meshgrid(np.arange(cam.width, dtype=np.float64) + 0.5,
-                                 np.arange(cam.height, dtype=np.float64) + 0.5)
+            uu, vv = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64))
             rays = cam.pixel_rays(uu, vv)
             down = rays[..., 2] < -1e-9
             t = np.where(down, -cam.position_cm[2] / np.where(down, rays[..., 2], -1.0), 0.0)
@@ -1041,50 +1024,100 @@ class SceneRenderer:
             self._floor_cache = (fx, fy)
         return self._floor_cache
 
-    def _composite(self, out: np.ndarray, sphere: Sphere) -> tuple[int, int, int, int] | None:
+    def _composite(self, out: np.ndarray, sphere: Sphere, changed: np.ndarray, block: int) -> None:
         cam = self.camera
         c = cam.to_camera(sphere.centre_cm)
         box = _bbox_camera_frame(cam, c, sphere.radius_cm)
         if box is None:
-            return None
+            return
         m = self._margin
         u0 = max(0, math.floor(box[0]) - m)
         u1 = min(cam.width - 1, math.ceil(box[1]) + m)
         v0 = max(0, math.floor(box[2]) - m)
         v1 = min(cam.height - 1, math.ceil(box[3]) + m)
         if u0 > u1 or v0 > v1:
-            return None
+            return
         cx_, cy_, cz_ = (float(x) for x in c)
         k = cx_ * cx_ + cy_ * cy_ + cz_ * cz_ - sphere.radius_cm**2
-        du = self._du[u0 : u1 + 1][None, :]
-        dv = self._dv[v0 : v1 + 1][:, None]
-        # float32 throughout: only the silhouette's 0.5 crossing needs precision, and it keeps
-        # ~1e-3 px here (|g| terms are O(|c|^2) with relative error 1e-7)
-        dc = (du * cx_ + cz_) + dv * cy_  # d·c with the pixel ray d = (du, dv, 1)
-        dd = self._du2[u0 : u1 + 1][None, :] + self._dv2[v0 : v1 + 1][:, None]  # |d|^2
-        g = dc * dc - dd * k  # >= 0 inside the silhouette
-        gu = dc * cx_ - du * k  # (f / 2) ∂g/∂u
-        gv = dc * cy_ - dv * k
-        scale = np.float32(self._ramp * 2.0 / cam.f_px)
-        alpha = g / (np.sqrt(gu * gu + gv * gv) * scale)  # signed distance / ramp width
-        alpha += 0.5
-        np.clip(alpha, 0.0, 1.0, out=alpha)
-        alpha[np.isnan(alpha)] = 1.0  # the exact centre of a head-on view (zero gradient)
-        # Lambert shading of the hit point P = s d, s = (d·c - sqrt(g)) / |d|^2 (clamped to the
-        # limb for edge pixels whose centre ray just misses)
-        s_hit = (dc - np.sqrt(np.maximum(g, 0.0))) / dd
         light = cam.world_to_camera @ sphere.light
-        dl = (du * np.float32(light[0]) + np.float32(light[2])) + dv * np.float32(light[1])
-        n_dot_l = (s_hit * dl - np.float32(c @ light)) / np.float32(sphere.radius_cm)
-        np.clip(n_dot_l, 0.0, 1.0, out=n_dot_l)
-        shade = np.float32(sphere.ambient) + np.float32(1.0 - sphere.ambient) * n_dot_l
-        albedo = sphere.colour_bgr
-        # convertScaleAbs: round and saturate to uint8 (values are >= 0); blendLinear: the
-        # per-pixel weighted sum in uint8, rounded
-        colour = cv2.convertScaleAbs(cv2.merge([shade * np.float32(a) for a in albedo]))
-        patch = out[v0 : v1 + 1, u0 : u1 + 1]
-        out[v0 : v1 + 1, u0 : u1 + 1] = cv2.blendLinear(np.ascontiguousarray(patch), colour, 1.0 - alpha, alpha)
-        return u0, v0, u1 + 1, v1 + 1
+        b, g, r = (float(a) for a in sphere.colour_bgr)
+        _composite_kernel(out, u0, v0, u1, v1, self._du, self._dv, cx_, cy_, cz_, k, self._ramp * 2.0 / cam.f_px,
+                          float(light[0]), float(light[1]), float(light[2]), float(c @ light), float(sphere.radius_cm),
+                          float(sphere.ambient), b, g, r, changed, block)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _shadow_kernel(out, fx, fy, u0, v0, u1, v1, x0, y0, h2, coef, strength, floor, r3, changed, block):  # pragma: no cover - numba
+    """Contact shadow of one sphere (see `contact_shadow`): out *= 1 - term, per pixel, rounded."""
+    inv = 1.0 / (1.0 - floor)
+    for v in range(v0, v1 + 1):
+        row = v // block
+        for u in range(u0, u1 + 1):
+            px = fx[v, u] - x0
+            py = fy[v, u] - y0
+            dist2 = px * px + py * py + h2
+            dist3 = max(dist2 * math.sqrt(dist2), r3)
+            darkening = min(coef / dist3, strength)
+            term = (darkening - floor) * inv
+            if term <= 0.0:
+                continue
+            factor = 1.0 - term
+            hit = 0
+            for ch in range(3):
+                p = out[v, u, ch]
+                q = np.uint8(p * factor + 0.5)  # >= 0: truncation rounds
+                hit |= q != p
+                out[v, u, ch] = q
+            if hit:
+                changed[row, u // block] = 1
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _composite_kernel(out, u0, v0, u1, v1, du, dv, cx, cy, cz, k, scale, lx, ly, lz, cl, radius, ambient,
+                      b, g, r, changed, block):  # pragma: no cover - numba
+    """One sphere over ``out`` (see `SceneRenderer`'s notes): per pixel with camera ray
+    d = (du, dv, 1), the silhouette function g = (d·c)² - |d|²(|c|² - r²) over its gradient is
+    the signed distance to the edge (coverage alpha), the Lambert shade of the hit point colours
+    it; out = out·(1 - alpha) + colour·alpha, rounded."""
+    inv_radius = 1.0 / radius
+    for v in range(v0, v1 + 1):
+        dvv = dv[v]
+        row = v // block
+        dc_row = cz + dvv * cy
+        dd_row = dvv * dvv + 1.0
+        dl_row = lz + dvv * ly
+        for u in range(u0, u1 + 1):
+            duu = du[u]
+            dc = duu * cx + dc_row  # d·c
+            dd = duu * duu + dd_row  # |d|^2
+            gg = dc * dc - dd * k  # >= 0 inside the silhouette
+            gu = dc * cx - duu * k  # (f / 2) dg/du
+            gv = dc * cy - dvv * k
+            norm = math.sqrt(gu * gu + gv * gv) * scale
+            if norm > 0.0:
+                alpha = gg / norm + 0.5
+            else:  # the exact centre of a head-on view (zero gradient)
+                alpha = 1.0 if gg >= 0.0 else 0.0
+            if alpha <= 0.0:
+                continue
+            if alpha > 1.0:
+                alpha = 1.0
+            # hit point P = s d, s = (d·c - sqrt(g)) / |d|^2 (the limb for edge pixels that just miss)
+            s_hit = (dc - math.sqrt(max(gg, 0.0))) / dd
+            dl = duu * lx + dl_row
+            n_dot_l = min(max((s_hit * dl - cl) * inv_radius, 0.0), 1.0)
+            shade = ambient + (1.0 - ambient) * n_dot_l
+            # the colour is quantised first (as a uint8 image would be), then blended, rounded
+            cb = float(min(np.uint16(shade * b + 0.5), 255))
+            cg = float(min(np.uint16(shade * g + 0.5), 255))
+            cr = float(min(np.uint16(shade * r + 0.5), 255))
+            pb, pg, pr = out[v, u, 0], out[v, u, 1], out[v, u, 2]
+            qb = np.uint8(pb + (cb - pb) * alpha + 0.5)
+            qg = np.uint8(pg + (cg - pg) * alpha + 0.5)
+            qr = np.uint8(pr + (cr - pr) * alpha + 0.5)
+            if qb != pb or qg != pg or qr != pr:
+                out[v, u, 0], out[v, u, 1], out[v, u, 2] = qb, qg, qr
+                changed[row, u // block] = 1
 
 
 def _bbox_camera_frame(camera: PinholeCamera, c: np.ndarray, radius_cm: float):
@@ -1248,12 +1281,12 @@ class FastDegrader:
 class StreamDegrader:
     """`degrade_webcam` for a stream over a static background: only what changed is re-encoded.
 
-    A frame of a fixed camera is the static background except inside a few rectangles (the
-    moving balls and their shadows, `SceneRenderer.render_regions`). This degrader holds a bank
+    A frame of a fixed camera is the static background except in a few blocks (the moving balls
+    and their shadows, `SceneRenderer.render_regions`). This degrader holds a bank
     of fully degraded backgrounds (sensor noise + JPEG, each its own noise draw); a frame takes
-    one of them and, inside each changed rectangle grown to JPEG's 16×16 macroblock grid (so the
-    blocks coincide with those of a whole-frame encoding; blocks are quantised independently),
-    the freshly rendered pixels with fresh noise, JPEG-encoded and decoded as that patch.
+    one of them and, in the changed blocks of JPEG's 16×16 macroblock grid (they coincide with
+    those of a whole-frame encoding; blocks are quantised independently), the freshly rendered
+    pixels with fresh noise, JPEG-encoded and decoded as patches.
 
     Parameters
     ----------
@@ -1307,51 +1340,46 @@ class StreamDegrader:
         img = cv2.add(img, noise._pos[k, dy + v0 : dy + v1, u0:u1])
         return cv2.subtract(img, noise._neg[k, dy + v0 : dy + v1, u0:u1])
 
-    def _blocks(self, regions) -> list[tuple[int, int, int, int]]:
-        """The macroblocks that ``regions`` touch, as few disjoint rectangles ``(u0, v0, u1, v1)``:
-        runs of blocks per block row, runs spanning the same columns in consecutive rows joined."""
+    def _blocks(self, changed: np.ndarray) -> list[tuple[int, int, int, int]]:
+        """The changed macroblocks as few disjoint rectangles ``(u0, v0, u1, v1)`` (px, end
+        exclusive): runs of blocks per block row, runs over the same columns in consecutive rows
+        joined."""
         b = self._BLOCK
         h, w = self.shape[:2]
         rows, cols = -(-h // b), -(-w // b)
-        mask = np.zeros((rows, cols), bool)
-        for u0, v0, u1, v1 in regions:
-            mask[max(0, v0 // b) : max(0, -(-v1 // b)), max(0, u0 // b) : max(0, -(-u1 // b))] = True
+        mask = np.asarray(changed, bool)
+        if mask.shape != (rows, cols):
+            raise ValueError(f"changed must be the {rows}x{cols} block mask of a {w}x{h} image, got {mask.shape}")
+        # runs of marked blocks per row, from the edges of the row-padded mask
+        padded = np.zeros((rows, cols + 2), np.int8)
+        padded[:, 1:-1] = mask
+        rr, cc = np.nonzero(np.diff(padded, axis=1))
         rects: list[list[int]] = []
         open_runs: dict[tuple[int, int], list[int]] = {}  # (c0, c1) → the rectangle growing down
-        for r in range(rows):
-            runs = []
-            line = mask[r]
-            c = 0
-            while c < cols:
-                if line[c]:
-                    c1 = c
-                    while c1 < cols and line[c1]:
-                        c1 += 1
-                    runs.append((c, c1))
-                    c = c1
-                else:
-                    c += 1
-            grown = {}
-            for run in runs:
-                rect = open_runs.get(run)
-                if rect is not None and rect[3] == r * b:
-                    rect[3] = min(h, (r + 1) * b)
-                else:
-                    rect = [run[0] * b, r * b, min(w, run[1] * b), min(h, (r + 1) * b)]
-                    rects.append(rect)
-                grown[run] = rect
-            open_runs = grown
+        grown: dict[tuple[int, int], list[int]] = {}
+        last_row = -1
+        for r, c0, c1 in zip(rr[::2].tolist(), cc[::2].tolist(), cc[1::2].tolist()):
+            if r != last_row:
+                open_runs, grown, last_row = (grown if r == last_row + 1 else {}), {}, r
+            rect = open_runs.get((c0, c1))
+            if rect is not None:
+                rect[3] = min(h, (r + 1) * b)
+            else:
+                rect = [c0 * b, r * b, min(w, c1 * b), min(h, (r + 1) * b)]
+                rects.append(rect)
+            grown[(c0, c1)] = rect
         return [tuple(rect) for rect in rects]
 
-    def __call__(self, image: np.ndarray, regions, rng: np.random.Generator) -> np.ndarray:
-        """Degrade ``image`` (the background changed only inside ``regions``, ``(u0, v0, u1, v1)``
-        end-exclusive px); ``rng`` picks the background draw and the patches' noise."""
+    def __call__(self, image: np.ndarray, changed: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Degrade ``image``, which differs from the background only in the 16×16 blocks marked in
+        ``changed`` (bool, ceil(H/16) × ceil(W/16), `SceneRenderer.render_regions`); ``rng``
+        picks the background draw and the blocks' noise."""
         img = _check_image(image)
         if img.shape != self.shape:
             raise ValueError(f"image shape {img.shape} does not match the degrader's {self.shape}")
         out = self._bank[int(rng.integers(len(self._bank)))].copy()
         pick = (int(rng.integers(len(self._noise._pos))), int(rng.integers(self._noise._pad)))  # one draw per frame
-        for u0, v0, u1, v1 in self._blocks(regions):
+        for u0, v0, u1, v1 in self._blocks(changed):
             patch = self._noisy(np.ascontiguousarray(img[v0:v1, u0:u1]), rng, u0, v0, u1, v1, pick)
             out[v0:v1, u0:u1] = _jpeg(patch, self.jpeg_quality)
         return out

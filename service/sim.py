@@ -444,15 +444,15 @@ class SimRig:
         truth = self.truth(index)
         spheres = [Sphere(centre_cm=(o.x_cm, o.y_cm, o.radius_cm), radius_cm=o.radius_cm, colour_bgr=BALL_BGR)
                    for o in truth]
-        left, left_regions = self._renderers[0].render_regions(spheres)
-        right, right_regions = self._renderers[1].render_regions(spheres)
+        left, left_changed = self._renderers[0].render_regions(spheres)
+        right, right_changed = self._renderers[1].render_regions(spheres)
         if self.degrade:
             rng = np.random.default_rng([self.seed, index])
-            left = self._streams[0](left, left_regions, rng)
+            left = self._streams[0](left, left_changed, rng)
             if self.row_shift_px:  # the whole view moves: degrade all of it
                 right = self._degrader(right, rng, row_shift_px=self.row_shift_px)
             else:
-                right = self._streams[1](right, right_regions, rng)
+                right = self._streams[1](right, right_changed, rng)
         elif self.row_shift_px:
             right = _shift_rows(right, self.row_shift_px)
         return left, right, truth

@@ -384,6 +384,7 @@ def test_stream_degrader_reencodes_only_the_changed_blocks(pose):
         balls = [Sphere(centre_cm=(x, y, 10.0), radius_cm=10.0), Sphere(centre_cm=(x + 35.0, y + 40.0, 10.0), radius_cm=10.0)]
         clean, regions = renderer.render_regions(balls)
         changed = np.any(clean != renderer.background, axis=2)
+        assert np.array_equal(regions, changed.reshape(15, 16, 20, 16).any(axis=(1, 3)))  # exactly the changed blocks
         out = stream(clean, regions, rng)
         assert out.shape == clean.shape and out.dtype == np.uint8
         blocks = np.zeros(clean.shape[:2], bool)
