@@ -322,7 +322,7 @@ class FrameProcessor:
                 sigma_d = fusion.SIGMA_D_MAP_PX
                 if klass.kind == "ball":
                     if right_hsv is None:
-                        right_hsv = cv2.cvtColor(right, cv2.COLOR_BGR2HSV)
+                        right_hsv = self._right_hsv(right, dets)
                     lo, hi = self._search_range(det, klass)
                     d, quality = fusion.rim_disparity(left_hsv, right_hsv, det, klass, min_disparity=lo, max_disparity=hi)
                     rows = max(1.0, det.bbox[3] - det.bbox[1])
@@ -366,6 +366,21 @@ class FrameProcessor:
         )
         self.latest = result
         return result
+
+    def _right_hsv(self, right: np.ndarray, dets: list[Detection]) -> np.ndarray:
+        """HSV of the right view, converted only in the rows the balls' epipolar strips read
+        (their bboxes plus `fusion.rim_disparity`'s margin); other rows are stale. A buffer
+        reused every pair: valid until the next call."""
+        balls = [d for d in dets if self.class_by_label[d.label].kind == "ball"]
+        margin = 4  # rim_disparity's margin_px (3) + 1
+        lo = max(0, min(d.bbox[1] for d in balls) - margin)
+        hi = min(self.height, max(d.bbox[3] for d in balls) + margin)
+        buf = getattr(self, "_right_hsv_buf", None)
+        if buf is None or buf.shape != right.shape:
+            buf = self._right_hsv_buf = np.empty_like(right)
+        if hi > lo:
+            cv2.cvtColor(right[lo:hi], cv2.COLOR_BGR2HSV, dst=buf[lo:hi])
+        return buf
 
     def _obstacles(self, grid: np.ndarray, step: int, half: int, dets: list[Detection]) -> list[fusion.ObjectInputs]:
         """Obstacles from the matcher's block grid: cells above the floor, close, connected."""
