@@ -30,6 +30,7 @@ import numpy as np
 
 from service import depth as depth_mod
 from service import stereo
+from service.cli_stereo import read_image
 
 log = logging.getLogger(__name__)
 
@@ -60,17 +61,6 @@ def register(subparsers) -> None:
                         help="use z = f·B/d even when the calibration holds a regression")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run_measure)
-
-
-def read_image(path: str, name: str) -> np.ndarray:
-    """Read an image file as BGR uint8; `ValueError` naming the file when it cannot be read."""
-    file = Path(path)
-    if not file.is_file():
-        raise ValueError(f"{name} image {path}: no such file")
-    image = cv2.imread(str(file), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ValueError(f"{name} image {path}: not a readable image")
-    return image
 
 
 def run_measure(args: argparse.Namespace) -> int:
