@@ -23,9 +23,7 @@ import json
 import logging
 import math
 import sys
-from pathlib import Path
 
-import cv2
 import numpy as np
 
 from service import depth as depth_mod
