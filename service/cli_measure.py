@@ -24,7 +24,6 @@ import logging
 import math
 import sys
 
-import numpy as np
 
 from service import depth as depth_mod
 from service import stereo
