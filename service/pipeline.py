@@ -427,9 +427,12 @@ class FrameProcessor:
             cached = self._query_cache
             if cached is not None and cached[0] is result:
                 return cached[1]
+            first = self._query_cache is None
             dense = stereo.disparity(result.left_grey, result.right_grey, method=self.method,
                                      max_disparity=self.max_disparity, window=self.window, **self._query_options)
             self._query_cache = (result, dense)
+            if first:  # the refinement kernel was loaded just now (LLVM ran again)
+                page_out_jit_compiler()
             return dense
 
     def range_query(self, parameters: str) -> dict:
