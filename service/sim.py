@@ -19,8 +19,10 @@ The ribbon is laid where the left view sees its near end (`SimRig` ``ribbon_star
 the table builder needs it: the 65 cm of the spec is below the default view's bottom row
 (81 cm), so it goes to 85 cm there. Balls cast soft contact shadows.
 
-Cost: one pair (2 views, 3 balls, degraded) ≈ 1.2× OpenCV StereoBM (64 disparities, 15×15) on
-the same pair, single-threaded (``bench/bench_sim.py``).
+Cost: one pair (2 views, 3 balls, degraded) ≈ 0.8-1.0× OpenCV StereoBM (64 disparities, 15×15)
+on the same pair, single-threaded (``bench/bench_sim.py``): the static scene is rendered once
+(and cached by the daemon, `background_store`), per frame only the balls and their shadows are
+composited and only their 16×16 blocks get fresh noise and JPEG (`service.render.StreamDegrader`).
 """
 
 from __future__ import annotations
