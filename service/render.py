@@ -1341,34 +1341,23 @@ class StreamDegrader:
         return cv2.subtract(img, noise._neg[k, dy + v0 : dy + v1, u0:u1])
 
     def _blocks(self, changed: np.ndarray) -> list[tuple[int, int, int, int]]:
-        """The changed macroblocks as few disjoint rectangles ``(u0, v0, u1, v1)`` (px, end
-        exclusive): runs of blocks per block row, runs over the same columns in consecutive rows
-        joined."""
+        """Rectangles ``(u0, v0, u1, v1)`` (px, end exclusive) covering the changed macroblocks:
+        one per band of consecutive block rows with changes, over the columns changed in it.
+        Fewer, larger patches: a JPEG call costs as much as ~6 blocks, the Python around it more."""
         b = self._BLOCK
         h, w = self.shape[:2]
         rows, cols = -(-h // b), -(-w // b)
         mask = np.asarray(changed, bool)
         if mask.shape != (rows, cols):
             raise ValueError(f"changed must be the {rows}x{cols} block mask of a {w}x{h} image, got {mask.shape}")
-        # runs of marked blocks per row, from the edges of the row-padded mask
-        padded = np.zeros((rows, cols + 2), np.int8)
-        padded[:, 1:-1] = mask
-        rr, cc = np.nonzero(np.diff(padded, axis=1))
-        rects: list[list[int]] = []
-        open_runs: dict[tuple[int, int], list[int]] = {}  # (c0, c1) → the rectangle growing down
-        grown: dict[tuple[int, int], list[int]] = {}
-        last_row = -1
-        for r, c0, c1 in zip(rr[::2].tolist(), cc[::2].tolist(), cc[1::2].tolist()):
-            if r != last_row:
-                open_runs, grown, last_row = (grown if r == last_row + 1 else {}), {}, r
-            rect = open_runs.get((c0, c1))
-            if rect is not None:
-                rect[3] = min(h, (r + 1) * b)
-            else:
-                rect = [c0 * b, r * b, min(w, c1 * b), min(h, (r + 1) * b)]
-                rects.append(rect)
-            grown[(c0, c1)] = rect
-        return [tuple(rect) for rect in rects]
+        marked = np.zeros(rows + 2, np.int8)
+        marked[1:-1] = mask.any(axis=1)
+        edges = np.flatnonzero(np.diff(marked))
+        rects = []
+        for r0, r1 in zip(edges[::2].tolist(), edges[1::2].tolist()):
+            used = np.flatnonzero(mask[r0:r1].any(axis=0))
+            rects.append((int(used[0]) * b, r0 * b, min(w, (int(used[-1]) + 1) * b), min(h, r1 * b)))
+        return rects
 
     def __call__(self, image: np.ndarray, changed: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Degrade ``image``, which differs from the background only in the 16×16 blocks marked in
