@@ -70,6 +70,18 @@ class FrameResult:
     timings_ms: dict = field(default_factory=dict)
     left_grey: np.ndarray | None = field(default=None, repr=False)  # rectified views (range queries)
     right_grey: np.ndarray | None = field(default=None, repr=False)
+    # the matcher's block grid (NaN: no match) and its layout; range queries measure only the
+    # cells of matched blocks (CBMA's dense map is filled in between them)
+    block_grid: np.ndarray | None = field(default=None, repr=False)
+    block_step: int = 0
+    block_half: int = 0
+
+    def measured(self) -> np.ndarray | None:
+        """Bool H×W: pixels inside the cell of a matched block (None: every valid pixel counts)."""
+        if self.block_grid is None:
+            return None
+        return stereo.measured_mask(self.block_grid, step=self.block_step, half=self.block_half,
+                                    shape=self.disparity.shape)
 
 
 class _Tracker:
@@ -269,7 +281,8 @@ class FrameProcessor:
         rng = np.random.default_rng(0)
         left = cv2.GaussianBlur(rng.integers(0, 256, (self.height, self.width, 3), dtype=np.uint8), (5, 5), 1.0)
         right = np.roll(left, -4, axis=1)
-        self.process(StereoPair(left, right, 0, 0, 0))
+        result = self.process(StereoPair(left, right, 0, 0, 0))
+        self._query_map(result)  # the range query's kernels too (a first query took seconds on a cold cache)
         self.latest = None
         self.tracker = _Tracker()
 
@@ -362,6 +375,7 @@ class FrameProcessor:
         result = FrameResult(
             pair=pair, estimates=tuple(estimates), scan=scan, disparity=dense, detections=tuple(dets),
             left_grey=left_grey, right_grey=right_grey,
+            block_grid=grid if self.method in ("cbma", "cbma-adaptive") else None, block_step=step, block_half=half,
             timings_ms={"rectify": 1e3 * (t1 - t0), "disparity": 1e3 * (t2 - t1), "detect": 1e3 * (t3 - t2), "fuse": 1e3 * (t4 - t3)},
         )
         self.latest = result
@@ -443,8 +457,10 @@ class FrameProcessor:
         if result is None:
             raise ValueError("no frame processed yet")
         kind, roi, u, v = parse_range_parameters(parameters, result.disparity.shape)
+        # the hot-path grid is the query map's too: the two option sets differ only in `refine`,
+        # which changes values near discontinuities, not which blocks matched
         m = measure_roi(self._query_map(result), roi, focal_px=self.rect.focal_px, baseline_cm=self.rect.baseline_cm,
-                        cx=self.rect.cx, cy=self.rect.cy)
+                        cx=self.rect.cx, cy=self.rect.cy, measured_mask=result.measured())
         ground = math.nan
         if self.geometry is not None and math.isfinite(m.depth_cm):
             cam = np.array([(u - self.rect.cx) * m.depth_cm / self.rect.focal_px, (v - self.rect.cy) * m.depth_cm / self.rect.focal_px, m.depth_cm])
@@ -930,6 +946,7 @@ class Daemon:
             self._window_drops["overload"] += overload - self._last_overload
         if skew_lost > self._last_skew_lost:
             self._window_drops["skew"] += skew_lost - self._last_skew_lost
+            self.counts["skew_dropped"] += skew_lost - self._last_skew_lost
         self._last_source_skipped, self._last_overload, self._last_skew_lost = lost, overload, skew_lost
         zenoh_stats = self.zenoh.stats() if self.zenoh is not None else {"state": "closed"}
         link_stats = self.link.stats() if self.link is not None else None
@@ -941,7 +958,9 @@ class Daemon:
         lat = [w[1] for w in self._window]
         skew = [w[2] for w in self._window]
         serial_info = {"state": "none"} if link_stats is None else {
-            k: link_stats.get(k) for k in ("state", "url", "frames_sent", "frames_dropped", "bad_frames", "pings", "selection")}
+            k: link_stats.get(k) for k in ("state", "url", "frames_sent", "frames_dropped", "bad_frames", "unknown_frames",
+                                           "replayed", "out_of_order", "pings", "selection", "reconnects")
+            if k in link_stats}
         counters = dict(self.counts, bad_serial_frames=int(link_stats.get("bad_frames", 0)) if link_stats else 0)
         message = messages.status_message(
             stamp_ns=time.time_ns(), state=state, detail=detail, fps=fps,

@@ -24,7 +24,7 @@ log = logging.getLogger(__name__)
 class PtyRelay:
     """Create the pair and start relaying; ``close()`` stops and closes everything."""
 
-    def __init__(self, *, stale_bytes: int = 1024) -> None:
+    def __init__(self, *, stale_bytes: int = 8192) -> None:
         self._stale = int(stale_bytes)
         self._service_master, service_slave = os.openpty()
         self._user_master, self._user_slave = os.openpty()
