@@ -21,34 +21,15 @@ import pytest
 import serial
 import zenoh
 
+from tests.link_spec_decoder import crc_ccitt_false_bitwise as crc16_ccitt_false
+from tests.link_spec_decoder import unstuff as cobs_decode
+
 ROOT = Path(__file__).resolve().parents[1]
 OBJECT_KEYS = {"id", "label", "distance_m", "bearing_rad", "forward_m", "lateral_m", "u", "v", "confidence", "source", "range_m"}
 
 
-# -- an independent decoder of the wire format ---------------------------------------------------
-
-
-def crc16_ccitt_false(data: bytes) -> int:
-    crc = 0xFFFF
-    for byte in data:
-        crc ^= byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
-    return crc
-
-
-def cobs_decode(frame: bytes) -> bytes | None:
-    out = bytearray()
-    i = 0
-    while i < len(frame):
-        code = frame[i]
-        if code == 0 or i + code > len(frame):
-            return None
-        out += frame[i + 1 : i + code]
-        i += code
-        if code < 0xFF and i < len(frame):
-            out.append(0)
-    return bytes(out)
+# -- an independent decoder of the wire format (tests/link_spec_decoder.py: written from the spec,
+# it does not import firmware_link) ----------------------------------------------------------------
 
 
 def decode_stream(data: bytes) -> tuple[list[tuple[int, int, int, object]], int]:
