@@ -280,6 +280,20 @@ def main() -> int:
               f"found {found}/{total} ({100.0 * found / max(1, total):.1f} %) (target median <= 2)")
     print(f"ball sources      {sources}")
     print(f"CPU               {cpu_pct:.1f} % of one core (daemon + in-process sim; target <= 30)")
+    if len(statuses) > 1:
+        import inspect
+
+        from service.sim import SimRig
+
+        loop_s = inspect.signature(SimRig).parameters["loop_s"].default
+        f0, f1 = statuses[0]["counters"].get("frames", 0), statuses[-1]["counters"].get("frames", 0)
+        if loop_s:
+            n = round(loop_s * 30)  # frames at the demo's 30 fps
+            part = ("first pass of the loop (every frame rendered, then kept as JPEG)" if f1 <= n else
+                    "past the first loop (frames decoded from the JPEG cache)" if f0 >= n else
+                    "straddling the end of the first loop (part rendered, part cached)")
+            print(f"sim loop          {n} frames ({loop_s:g} s); window at frames {f0}..{f1}: {part}; "
+                  f"--warmup {loop_s + 5:g} or more measures the cached passes")
     print(f"RSS               {max(rss):.0f} MB max   (target <= 200)")
     print(f"SIGTERM → exit    {stop_s:.2f} s, code {code}")
     for name, t in (("cold", cold), ("warm", warm)):

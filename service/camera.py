@@ -315,9 +315,16 @@ class SimSource:
 
     Frame k is due at ``t0 + k/fps``. When the reader falls behind by more than a frame, the
     missed indices are skipped (counted as ``skipped``), as a camera with one buffer would.
+
+    When the rig is periodic (``sim.loop_frames``, e.g. `service.sim.SimRig`'s ``loop_s``), each
+    loop frame is rendered once and kept as two JPEG images at ``cache_quality`` (what a UVC
+    webcam delivers in MJPG mode; ~20 KB a view at 90, ~25 MB for a 600-frame loop); later
+    passes only decode them (~0.45 ms a view instead of ~2.5 ms of rendering). Counters
+    ``rendered`` and ``cached`` say which. ``cache_quality`` None: render every frame.
     """
 
-    def __init__(self, sim, *, fps: float | None = None, width: int = 320, height: int = 240):
+    def __init__(self, sim, *, fps: float | None = None, width: int = 320, height: int = 240,
+                 cache_quality: int | None = 90):
         if not hasattr(sim, "pair"):
             raise CameraError("sim: the rig object has no pair(index) method")
         rate = DEFAULT_FPS if fps is None else float(fps)
@@ -335,6 +342,35 @@ class SimSource:
         self._last_good_ns = 0
         self._last_drop_ns = 0
         self._wall0_ns: int | None = None
+        if cache_quality is not None and not (int(cache_quality) == cache_quality and 1 <= cache_quality <= 100):
+            raise ValueError(f"cache_quality must be an integer 1-100 or None, got {cache_quality!r}")
+        loop = getattr(sim, "loop_frames", None)
+        self._loop = int(loop) if cache_quality is not None and isinstance(loop, (int, np.integer)) and loop > 0 else 0
+        self._quality = None if cache_quality is None else int(cache_quality)
+        self._cache: dict[int, tuple[bytes, bytes, Any]] = {}  # loop index -> (left JPEG, right JPEG, truth)
+        self._counts.update(rendered=0, cached=0)
+
+    def _pair(self, k: int) -> tuple[np.ndarray, np.ndarray, Any]:
+        """Frame ``k``: from the loop cache when held, else rendered (and kept when periodic)."""
+        if not self._loop:
+            self._counts["rendered"] += 1
+            return self.sim.pair(k)
+        j = k % self._loop
+        held = self._cache.get(j)
+        if held is not None:
+            self._counts["cached"] += 1
+            return cv2.imdecode(np.frombuffer(held[0], np.uint8), cv2.IMREAD_COLOR), \
+                cv2.imdecode(np.frombuffer(held[1], np.uint8), cv2.IMREAD_COLOR), held[2]
+        left, right, truth = self.sim.pair(k)
+        self._counts["rendered"] += 1
+        params = [cv2.IMWRITE_JPEG_QUALITY, self._quality]
+        ok_l, jl = cv2.imencode(".jpg", left, params)
+        ok_r, jr = cv2.imencode(".jpg", right, params)
+        if not (ok_l and ok_r):
+            return left, right, truth
+        # what the pipeline sees is the same on every pass: the decoded JPEG
+        self._cache[j] = (jl.tobytes(), jr.tobytes(), truth)
+        return cv2.imdecode(jl, cv2.IMREAD_COLOR), cv2.imdecode(jr, cv2.IMREAD_COLOR), truth
 
     def read(self, timeout_s: float) -> StereoPair | None:
         """The next simulated pair when due (None when not due within ``timeout_s``)."""
@@ -358,7 +394,7 @@ class SimSource:
                     self._counts["skipped"] += latest - k
                     k = int(latest)
             self._next = k + 1
-            left, right, truth = self.sim.pair(k)
+            left, right, truth = self._pair(k)
             if (left.shape[1], left.shape[0]) != self.size or left.shape[:2] != right.shape[:2]:
                 self._counts["wrong_size"] += 1
                 self._last_drop_ns = now

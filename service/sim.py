@@ -130,6 +130,12 @@ class SimRig:
     contact_shadows : float
         Strength (0-1) of the soft shadow each ball casts on the floor around its foot (diffuse
         room light; `service.render.contact_shadow`); 0: none (slightly cheaper).
+    loop_s : float or None
+        The motion repeats every ``loop_s`` seconds (rounded to whole frames, `loop_frames`):
+        each sine's frequency is rounded down to a whole number of cycles per loop (at least
+        one), so paths are smooth across the wrap and frame ``k`` equals frame ``k + loop_frames``
+        (images, noise and truth), which lets a source render each loop frame once.
+        None: aperiodic (the sines' free periods).
     background_store : optional
         Keeps the rendered static backgrounds between runs (start-up time): an object with
         ``load(key) -> [left, right] | None`` and ``save(key, [left, right])``, ``key`` a string
@@ -164,6 +170,7 @@ class SimRig:
         ball_view: str = "whole",
         contact_shadows: float = 0.4,
         background_store=None,
+        loop_s: float | None = 20.0,
     ):
         if int(balls) != balls or balls < 0:
             raise ValueError(f"balls must be a non-negative integer, got {balls!r}")
@@ -225,6 +232,15 @@ class SimRig:
                 limit = 2.0 * _SPEED_CM_S / max(span, 1e-6)
                 self._freq[k, axis] = np.minimum(self._freq[k, axis], limit)
         self._phase = rng.uniform(0, 2 * np.pi, size=(len(self._lanes), 2, 2))
+        self.loop_frames: int | None = None
+        if loop_s is not None:
+            if not (math.isfinite(loop_s) and loop_s > 0):
+                raise ValueError(f"loop_s must be positive or None, got {loop_s!r}")
+            self.loop_frames = max(1, round(loop_s * self.fps))
+            loop_t = self.loop_frames / self.fps  # s
+            # whole cycles per loop, rounded down (keeps the speed limit), at least one
+            cycles = np.maximum(1.0, np.floor(self._freq * loop_t / (2 * np.pi)))
+            self._freq = 2 * np.pi * cycles / loop_t
         self._weight = rng.uniform(0.3, 0.7, size=(len(self._lanes), 2, 1))
 
     def _static_scene(self, floor_style: str) -> tuple:
@@ -443,6 +459,8 @@ class SimRig:
         if int(index) != index or index < 0:
             raise ValueError(f"frame index must be a non-negative integer, got {index!r}")
         index = int(index)
+        if self.loop_frames:  # periodic: the same scene and noise one loop later
+            index %= self.loop_frames
         truth = self.truth(index)
         spheres = [Sphere(centre_cm=(o.x_cm, o.y_cm, o.radius_cm), radius_cm=o.radius_cm, colour_bgr=BALL_BGR)
                    for o in truth]

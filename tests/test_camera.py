@@ -559,3 +559,29 @@ def test_a_stalled_camera_is_degraded_within_a_second(tmp_path):
     finally:
         unblock.set()
         source.close()
+
+
+def test_sim_loop_cache_renders_each_loop_frame_once():
+    from service.sim import SimRig
+
+    sim = SimRig(supersample=1, loop_s=0.2, fps=30.0)  # a 6-frame loop
+    assert sim.loop_frames == 6
+    source = SimSource(sim, fps=0)
+    pairs = [source.read(1.0) for _ in range(13)]
+    counts = source.status()
+    assert counts["rendered"] == 6 and counts["cached"] == 7 and counts["frames"] == 13
+    for p in pairs[6:]:
+        first = pairs[p.frame % 6]
+        assert np.array_equal(p.left, first.left) and np.array_equal(p.right, first.right)  # the same every pass
+        assert p.truth == first.truth
+    # the JPEG (quality 90) adds little to the sim's own degradation (noise sigma 2, MJPEG 75)
+    left, right, truth = sim.pair(3)
+    assert np.abs(pairs[3].left.astype(int) - left).mean() < 1.5
+    assert np.abs(pairs[3].right.astype(int) - right).mean() < 1.5
+    assert pairs[3].truth == tuple(truth)
+    plain = SimSource(sim, fps=0, cache_quality=None)
+    for _ in range(8):
+        plain.read(1.0)
+    assert plain.status()["rendered"] == 8 and plain.status()["cached"] == 0
+    with pytest.raises(ValueError, match="cache_quality"):
+        SimSource(sim, cache_quality=0)

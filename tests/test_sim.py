@@ -243,3 +243,28 @@ def test_right_view_row_shift():
     assert np.array_equal(l0, l1) and t0 == t1
     expected = (r0[:-1].astype(float) + r0[1:]) / 2  # row v + 1 now holds (v + (v+1)) / 2
     assert np.abs(r1[1:].astype(float) - expected).max() <= 1.0
+
+
+@pytest.mark.parametrize("name", ["default", "low-wide"])
+def test_motion_is_periodic_over_the_loop(rigs, name):
+    rig = rigs[name]
+    n = rig.loop_frames
+    assert n == 600  # 20 s at 30 fps
+    k = 137
+    left, right, truth = rig.pair(k)
+    left2, right2, truth2 = rig.pair(k + 2 * n)
+    assert np.array_equal(left, left2) and np.array_equal(right, right2)
+    assert [o.distance_m for o in truth] == pytest.approx([o.distance_m for o in truth2], abs=1e-9)
+    # nothing jumps at the wrap: the step from the loop's last frame to its first is an ordinary one
+    pos = np.array([rig.ball_positions(i) for i in range(n - 3, n + 3)])
+    steps = np.linalg.norm(np.diff(pos, axis=0), axis=2)
+    ordinary = np.linalg.norm(rig.ball_positions(n // 2 + 1) - rig.ball_positions(n // 2), axis=1)
+    assert steps.max() * rig.fps < 60.0 and steps.max() < ordinary.max() + 1.0
+
+
+def test_aperiodic_without_a_loop():
+    rig = SimRig(supersample=1, loop_s=None, degrade=False)
+    assert rig.loop_frames is None
+    assert not np.allclose(rig.ball_positions(600), rig.ball_positions(0))
+    with pytest.raises(ValueError, match="loop_s"):
+        SimRig(supersample=1, loop_s=0.0)
