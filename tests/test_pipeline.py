@@ -24,6 +24,8 @@ from service.camera import FileSource
 from service.config import load_config
 from service.model import StereoPair
 from tests import daemon_scenes as scenes
+from tests.faultkit import free_port as _free_port
+from tests.faultkit import router as _router
 
 
 def _write_recording(directory, setup: dict, rng, n: int) -> list[float]:
@@ -129,20 +131,6 @@ def test_range_query_measures_the_ball():
 
 
 # -- integration: real router, real pty, the real daemon loop --------------------------------
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _router(port: int) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
 
 
 @pytest.mark.slow

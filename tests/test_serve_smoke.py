@@ -9,7 +9,6 @@ from __future__ import annotations
 import os
 import select
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -21,6 +20,7 @@ import pytest
 import serial
 import zenoh
 
+from tests.faultkit import free_port as _free_port
 from tests.link_spec_decoder import crc_ccitt_false_bitwise as crc16_ccitt_false
 from tests.link_spec_decoder import unstuff as cobs_decode
 
@@ -64,12 +64,6 @@ def test_independent_decoder_reads_a_hand_made_frame():
 
 
 # -- the demo process --------------------------------------------------------------------------
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _read_line(proc: subprocess.Popen, prefix: str, timeout_s: float) -> str:
