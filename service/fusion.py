@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from service.fusion_kernels import pick_minimum, rim_costs
 from service.model import Detection, ObjectEstimate
 
 # Expected errors (defaults; see the module docstring).
@@ -102,6 +103,11 @@ class RigGeometry:
             w2c = np.asarray(self.rect_rotation, np.float64) @ w2c
         object.__setattr__(self, "_w2c", w2c)
         object.__setattr__(self, "_c2w", w2c.T.copy())
+        # the same matrices as plain floats, row-major: the one-point methods below work on
+        # Python floats (a 3-element numpy operation costs microseconds, a float one nanoseconds)
+        object.__setattr__(self, "_w2c_f", tuple(float(x) for x in w2c.ravel()))
+        object.__setattr__(self, "_c2w_f", tuple(float(x) for x in w2c.T.ravel()))
+        object.__setattr__(self, "_scalars", (float(self.focal_px), float(self.cx), float(self.cy), float(self.height_cm)))
 
     @classmethod
     def from_rectification(cls, rect, *, height_cm: float, pitch_deg: float, roll_deg: float = 0.0) -> "RigGeometry":
@@ -145,6 +151,52 @@ class RigGeometry:
             t = (z_world - self.height_cm) / d[..., 2]
         t = np.where(t > 0, t, np.nan)
         return self.origin + d * t[..., None]
+
+    # -- one point, plain floats (the per-object hot path; same results as the array methods
+    #    above up to float rounding, see tests/test_fusion.py)
+
+    def ray_point(self, u: float, v: float) -> tuple[float, float, float]:
+        """World direction (camera z component 1) through one pixel: `rays` for one point."""
+        f, cx, cy, _ = self._scalars
+        a = (u - cx) / f
+        b = (v - cy) / f
+        m = self._c2w_f
+        return (m[0] * a + m[1] * b + m[2], m[3] * a + m[4] * b + m[5], m[6] * a + m[7] * b + m[8])
+
+    def camera_to_world_point(self, x: float, y: float, z: float) -> tuple[float, float, float]:
+        """One rectified-camera point (cm) → world (cm): `camera_to_world` for one point."""
+        m = self._c2w_f
+        return (m[0] * x + m[1] * y + m[2] * z, m[3] * x + m[4] * y + m[5] * z,
+                m[6] * x + m[7] * y + m[8] * z + self._scalars[3])
+
+    def world_to_pixel_point(self, x: float, y: float, z: float) -> tuple[float, float, float]:
+        """Project one world point (cm): (u, v, z_cam); u, v NaN when z_cam is 0."""
+        f, cx, cy, height = self._scalars
+        m = self._w2c_f
+        z -= height
+        xc = m[0] * x + m[1] * y + m[2] * z
+        yc = m[3] * x + m[4] * y + m[5] * z
+        zc = m[6] * x + m[7] * y + m[8] * z
+        if zc == 0.0:
+            return math.nan, math.nan, zc
+        return f * xc / zc + cx, f * yc / zc + cy, zc
+
+    def plane_point_at(self, u: float, v: float, z_world: float = 0.0) -> tuple[float, float, float] | None:
+        """Where the ray through one pixel meets the plane Z = ``z_world`` (cm); None: no hit ahead.
+
+        `plane_point` for one point (whose NaN result is None here).
+        """
+        dx, dy, dz = self.ray_point(u, v)
+        if dz == 0.0:
+            return None
+        height = self._scalars[3]
+        t = (z_world - height) / dz
+        if not t > 0:
+            return None
+        p = (dx * t, dy * t, height + dz * t)
+        if not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])):
+            return None
+        return p
 
     def floor_disparity(self, shape: tuple[int, int]) -> np.ndarray:
         """Per-pixel disparity the bare floor would have (float32 H×W, px; 0 above the horizon). Cached."""
@@ -291,6 +343,33 @@ def colour_membership(hsv: np.ndarray, colour_class) -> np.ndarray:
     return out
 
 
+def _lut_array(colour_class) -> np.ndarray:
+    """`_membership_luts` of a class stacked as uint8 (boxes, 3, 256) for the kernel (cached)."""
+    key = ("array", colour_class.hsv_ranges)
+    arr = _LUT_CACHE.get(key)
+    if arr is None:
+        # writable like `warm_kernels`' tables: numba compiles read-only arrays separately
+        arr = np.ascontiguousarray(np.stack([np.stack(box) for box in _membership_luts(colour_class)]), np.uint8)
+        _LUT_CACHE[key] = arr
+    return arr
+
+
+def _check_hsv_pair(left_hsv: np.ndarray, right_hsv: np.ndarray) -> None:
+    for name, a in (("left_hsv", left_hsv), ("right_hsv", right_hsv)):
+        if not isinstance(a, np.ndarray) or a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
+            raise ValueError(f"{name} must be an H×W×3 uint8 HSV image, got "
+                             f"{getattr(a, 'shape', type(a).__name__)} {getattr(a, 'dtype', '')}")
+    if left_hsv.shape != right_hsv.shape:
+        raise ValueError(f"left_hsv and right_hsv must have one shape, got {left_hsv.shape} and {right_hsv.shape}")
+
+
+def warm_kernels() -> None:
+    """Load (or compile, once) the compiled rim kernels now, not on the first ball."""
+    hsv = np.zeros((8, 8, 3), np.uint8)
+    luts = np.zeros((1, 3, 256), np.uint8)
+    pick_minimum(rim_costs(hsv, hsv, luts, 0, 4, 4, 8, 0, 4))
+
+
 def rim_disparity(
     left_hsv: np.ndarray,
     right_hsv: np.ndarray,
@@ -321,30 +400,28 @@ def rim_disparity(
     (disparity_px, quality)
         NaN when nothing matched; ``quality`` 0..1: how much better the best match is than the
         median cost (1 = a sharp, unique minimum).
+
+    Notes
+    -----
+    One compiled pass (`service.fusion_kernels.rim_costs`): memberships and exact integer SSD.
+    tests/fusion_reference.py keeps the OpenCV version it replaced (float32 SSD), the reference
+    it is tested against.
     """
+    _check_hsv_pair(left_hsv, right_hsv)
     height, width = left_hsv.shape[:2]
-    x0, y0, x1, y1 = detection.bbox
+    x0, y0, x1, y1 = (int(c) for c in detection.bbox)
     x0, y0 = max(0, x0 - margin_px), max(0, y0 - margin_px)
     x1, y1 = min(width, x1 + margin_px), min(height, y1 + margin_px)
     d_lo = max(0, int(min_disparity) - 1)
     d_hi = min(int(max_disparity), x0 + 1)  # the right ROI must stay in the image: x0 - d >= 0
     if d_hi - d_lo < 3 or x1 - x0 < 3 or y1 - y0 < 3:
         return float("nan"), 0.0
-    left_m = colour_membership(left_hsv[y0:y1, x0:x1], colour_class)
-    strip = colour_membership(right_hsv[y0:y1, x0 - d_hi + 1 : x1 - d_lo], colour_class)
-    # SSD of the template at every shift (OpenCV's matchTemplate); column j ↔ disparity d_hi - 1 - j
-    costs = cv2.matchTemplate(strip, left_m, cv2.TM_SQDIFF)[0, ::-1].astype(np.float64)
-    n = costs.size
-    best = int(np.argmin(costs))
-    if best == 0 or best == n - 1:
+    costs = rim_costs(np.ascontiguousarray(left_hsv), np.ascontiguousarray(right_hsv), _lut_array(colour_class),
+                      y0, y1, x0, x1, d_lo, d_hi)
+    index, quality = pick_minimum(costs)
+    if not math.isfinite(index):
         return float("nan"), 0.0  # minimum at a range end: not found inside the range
-    cm, c0, cp = costs[best - 1], costs[best], costs[best + 1]
-    # sub-pixel: the SSD of a soft edge is parabolic near its minimum
-    denom = cm - 2.0 * c0 + cp
-    offset = 0.0 if denom <= 0 else float(np.clip(0.5 * (cm - cp) / denom, -0.5, 0.5))
-    median = float(np.median(costs))
-    quality = 0.0 if median <= 0 else float(np.clip(1.0 - c0 / median, 0.0, 1.0))
-    return d_lo + best + offset, quality
+    return d_lo + float(index), float(quality)
 
 
 # --------------------------------------------------------------------------------------------
@@ -366,8 +443,51 @@ def table_distance(table, u: float, v: float) -> float:
     return value if math.isfinite(value) and value > 0 else math.nan
 
 
+def _floor_table_class():
+    try:
+        from calibration_tables.table import FloorTable
+    except ImportError:  # pragma: no cover - the package is part of the repo
+        return None
+    return FloorTable
+
+
+def _bilinear_distance(table, u: float, v: float) -> float:
+    """`FloorTable.lookup_many`'s distance of one point in plain floats (NaN outside the field).
+
+    The same rule: bilinear between pixel centres of ``forward_cm`` and ``lateral_cm``, valid
+    where the nearest pixel is; tests/test_fusion.py checks it against ``lookup_many``.
+    """
+    w, h = table.image_size
+    if not (0.0 <= u <= w - 1 and 0.0 <= v <= h - 1):  # also False for NaN
+        return math.nan
+    if not table.valid[round(v), round(u)]:  # round: half to even, like np.rint
+        return math.nan
+    u0 = min(math.floor(u), w - 2) if w > 1 else 0
+    v0 = min(math.floor(v), h - 2) if h > 1 else 0
+    fu, fv = u - u0, v - v0
+    u1, v1 = min(u0 + 1, w - 1), min(v0 + 1, h - 1)
+    gu, gv = 1 - fu, 1 - fv
+    fwd, lat = table.forward_cm, table.lateral_cm
+    f = (float(fwd[v0, u0]) * gu * gv + float(fwd[v0, u1]) * fu * gv + float(fwd[v1, u0]) * gu * fv
+         + float(fwd[v1, u1]) * fu * fv)
+    lat_ = (float(lat[v0, u0]) * gu * gv + float(lat[v0, u1]) * fu * gv + float(lat[v1, u0]) * gu * fv
+            + float(lat[v1, u1]) * fu * fv)
+    if not (math.isfinite(f) and math.isfinite(lat_)):
+        return math.nan
+    return math.hypot(f, lat_)
+
+
 def table_distances(table, u, v) -> list[float]:
-    """`table_distance` of several pixels (one ``lookup_many`` call when the table has it)."""
+    """`table_distance` of several pixels (one ``lookup_many`` call when the table has it;
+    a `calibration_tables.table.FloorTable` is read directly, point by point in plain floats:
+    ``lookup_many``'s array set-up costs ~50 µs, a few points read directly ~5 µs)."""
+    floor_table = _floor_table_class()
+    if floor_table is not None and type(table) is floor_table:
+        out = []
+        for a, b in zip(u, v):
+            d = _bilinear_distance(table, float(a), float(b))
+            out.append(d if d > 0 else math.nan)  # NaN > 0 is False
+        return out
     if hasattr(table, "lookup_many"):
         _, _, dist = table.lookup_many(np.asarray(u, np.float64), np.asarray(v, np.float64))
         return [float(d) if np.isfinite(d) and d > 0 else math.nan for d in dist]
@@ -404,6 +524,11 @@ class ObjectInputs:
     detection_quality: float = 1.0
 
 
+def _clip01(x: float) -> float:
+    """np.clip(x, 0, 1) for a float (NaN stays NaN)."""
+    return x if x != x else (0.0 if x < 0.0 else 1.0 if x > 1.0 else x)
+
+
 def estimate_object(
     inputs: ObjectInputs,
     *,
@@ -419,36 +544,37 @@ def estimate_object(
 ) -> ObjectEstimate | None:
     """Stereo, table and fused distance of one detection (None when neither can be measured).
 
-    ``table``: a floor table (see `table_distance`), or None. Without a geometry, floor coordinates fall back to the camera frame (forward = z,
-    lateral = x, distance = hypot of both) with a lowered confidence.
+    ``table``: a floor table (see `table_distance`), or None. Without a geometry, floor coordinates
+    fall back to the camera frame (forward = z, lateral = x, distance = hypot of both) with a
+    lowered confidence. Plain float arithmetic throughout (one object: numpy's per-call cost
+    would dominate).
     """
     det = inputs.detection
     u, v = float(det.u), float(det.v)
     d = float(inputs.disparity_px)
+    focal_px, baseline_cm, cx, cy = float(focal_px), float(baseline_cm), float(cx), float(cy)
     stereo_cm = table_cm = math.nan
     sigma_s = sigma_t = math.inf
-    centre_world = None
     range_cm = math.nan
     lateral_s = forward_s = math.nan
 
     # -- stereo --
     if math.isfinite(d) and d > 0:
         z = focal_px * baseline_cm / d
-        cam = np.array([(u - cx) * z / focal_px, (v - cy) * z / focal_px, z])
-        range_cm = float(np.linalg.norm(cam))
+        x_cam, y_cam = (u - cx) * z / focal_px, (v - cy) * z / focal_px
+        range_cm = math.sqrt(x_cam * x_cam + y_cam * y_cam + z * z)
         sigma_z = z * z * inputs.sigma_d_px / (focal_px * baseline_cm)
         if geometry is not None:
-            centre_world = geometry.camera_to_world(cam)
-            forward_s, lateral_s = float(centre_world[1]), float(centre_world[0])
+            lateral_s, forward_s, _ = geometry.camera_to_world_point(x_cam, y_cam, z)
         else:
-            forward_s, lateral_s = float(z), float(cam[0])
+            forward_s, lateral_s = z, x_cam
         stereo_cm = math.hypot(forward_s, lateral_s)
         sigma_s = stereo_cm * sigma_z / z
         if geometry is None:
             sigma_s *= 2.0  # the floor is not known: forward/lateral are the camera's, not the floor's
 
     # -- table, through the floor contact point --
-    contact = None
+    contact = None  # world (X, Y, 0), cm
     if table is not None and geometry is not None and inputs.on_floor:
         if inputs.kind == "ball":
             radius = inputs.radius_cm
@@ -459,18 +585,15 @@ def estimate_object(
                 if math.isfinite(range_cm):
                     radius = range_cm * r_px / focal_px
             if radius is not None:
-                centre = geometry.plane_point(u, v, float(radius))
-                if np.all(np.isfinite(centre)):
-                    contact = np.array([centre[0], centre[1], 0.0])
+                centre = geometry.plane_point_at(u, v, float(radius))
+                if centre is not None:
+                    contact = (centre[0], centre[1], 0.0)
         else:
-            foot = geometry.plane_point(u, det.contact_v, 0.0)
-            if np.all(np.isfinite(foot)):
-                contact = foot
+            contact = geometry.plane_point_at(u, float(det.contact_v), 0.0)
         if contact is not None:
-            cu, cv, cz = geometry.world_to_pixel(contact)
-            cu, cv = float(cu), float(cv)
+            cu, cv, cz = geometry.world_to_pixel_point(*contact)
             if cz > 0:
-                table_cm, above, below = table_distances(table, [cu, cu, cu], [cv, cv - 1.0, cv + 1.0])
+                table_cm, above, below = table_distances(table, (cu, cu, cu), (cv, cv - 1.0, cv + 1.0))
                 if math.isfinite(table_cm) and table_cm > 0:
                     if math.isfinite(above) and math.isfinite(below):
                         slope = 0.5 * abs(above - below)
@@ -505,7 +628,7 @@ def estimate_object(
 
     # direction on the floor: the contact point's when known (ball: below its centre), else stereo's
     if contact is not None:
-        bearing = math.atan2(float(contact[0]), float(contact[1]))
+        bearing = math.atan2(contact[0], contact[1])
     elif math.isfinite(forward_s):
         bearing = math.atan2(lateral_s, forward_s)
     else:
@@ -516,7 +639,7 @@ def estimate_object(
         height = inputs.radius_cm if (inputs.kind == "ball" and inputs.radius_cm) else 0.0
         range_cm = math.sqrt(distance**2 + (geometry.height_cm - (height or 0.0)) ** 2)
 
-    confidence = _confidence(sigma, distance) * agreement * float(np.clip(inputs.detection_quality, 0.0, 1.0))
+    confidence = _confidence(sigma, distance) * agreement * _clip01(float(inputs.detection_quality))
     if geometry is None:
         confidence *= 0.5
     return ObjectEstimate(
@@ -528,7 +651,7 @@ def estimate_object(
         lateral_m=lateral / 100.0,
         u=u,
         v=v,
-        confidence=float(np.clip(confidence, 0.0, 1.0)),
+        confidence=_clip01(confidence),
         source=source,
         range_m=range_cm / 100.0 if math.isfinite(range_cm) else None,
         stereo_m=stereo_cm / 100.0 if math.isfinite(stereo_cm) else None,

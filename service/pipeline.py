@@ -266,10 +266,9 @@ class FrameProcessor:
         top = self.width // 2
         g = self.geometry
         if g is not None and colour_class.kind == "ball" and colour_class.radius_cm:
-            centre = g.plane_point(det.u, det.v, float(colour_class.radius_cm))
-            if np.all(np.isfinite(centre)):
-                _, _, z = g.world_to_pixel(centre)
-                z = float(z)
+            centre = g.plane_point_at(float(det.u), float(det.v), float(colour_class.radius_cm))
+            if centre is not None:
+                _, _, z = g.world_to_pixel_point(*centre)
                 if z > 0:
                     d = g.focal_px * g.baseline_cm / z
                     return max(0, int(d / 1.35) - 1), min(top, int(math.ceil(d * 1.35)) + 2)
@@ -278,6 +277,7 @@ class FrameProcessor:
     def warm_up(self) -> None:
         """Process one synthetic pair so one-off costs (the matcher's JIT code load, caches) are paid
         before the daemon reports ready, not on the first camera frame."""
+        fusion.warm_kernels()  # the rim match's kernels (the synthetic pair below has no ball)
         rng = np.random.default_rng(0)
         left = cv2.GaussianBlur(rng.integers(0, 256, (self.height, self.width, 3), dtype=np.uint8), (5, 5), 1.0)
         right = np.roll(left, -4, axis=1)
@@ -294,10 +294,11 @@ class FrameProcessor:
         if g is None or klass.kind != "ball" or not klass.radius_cm:
             return True
         r = float(klass.radius_cm)
-        centre = g.plane_point(det.u, det.v, r)
-        if not np.all(np.isfinite(centre)):
+        centre = g.plane_point_at(float(det.u), float(det.v), r)
+        if centre is None:
             return False
-        dist = float(np.linalg.norm(centre - g.origin))
+        dz = centre[2] - float(g.height_cm)  # from the camera's centre
+        dist = math.sqrt(centre[0] * centre[0] + centre[1] * centre[1] + dz * dz)
         if dist <= r:
             return False
         expected = g.focal_px * r / math.sqrt(dist * dist - r * r)
@@ -495,7 +496,7 @@ class BackgroundCache:
 
         self.directory = Path(directory)
 
-    def _path(self, key: str):
+    def _path(self, key: str, prefix: str = "sim_background"):
         import hashlib
 
         from service import render, sim
@@ -504,32 +505,45 @@ class BackgroundCache:
         for module in (render, sim):
             with open(module.__file__, "rb") as handle:
                 digest.update(handle.read())
-        return self.directory / f"sim_background_{digest.hexdigest()[:16]}.npz"
+        return self.directory / f"{prefix}_{digest.hexdigest()[:16]}.npz"
 
     def load(self, key: str):
         """``[left, right]`` or None."""
-        path = self._path(key)
+        data = self.load_arrays(key)
+        if data is None or not {"left", "right"} <= set(data):
+            return None
+        return [data["left"], data["right"]]
+
+    def save(self, key: str, images) -> None:
+        """Store ``[left, right]`` (atomically)."""
+        self.save_arrays(key, {"left": images[0], "right": images[1]})
+
+    def load_arrays(self, key: str, *, prefix: str = "sim_background") -> dict | None:
+        """The named arrays stored under ``key``, or None (missing or unreadable: logged)."""
+        import zipfile
+
+        path = self._path(key, prefix)
         if not path.exists():
             return None
         try:
             with np.load(path, allow_pickle=False) as data:
-                return [data["left"], data["right"]]
-        except (OSError, ValueError, KeyError) as exc:
-            log.warning("cached sim background %s unusable (%s): rendering", path, exc)
+                return {name: data[name] for name in data.files}
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            log.warning("cached sim data %s unusable (%s): rendering", path, exc)
             return None
 
-    def save(self, key: str, images) -> None:
-        """Store ``[left, right]`` (atomically)."""
+    def save_arrays(self, key: str, arrays: dict, *, prefix: str = "sim_background") -> None:
+        """Store named arrays under ``key`` (atomically; a failure is logged, not raised)."""
         import io
 
         from service.fileio import atomic_write_bytes
 
         buf = io.BytesIO()
-        np.savez(buf, left=images[0], right=images[1])
+        np.savez(buf, **arrays)
         try:
-            atomic_write_bytes(self._path(key), buf.getvalue())
+            atomic_write_bytes(self._path(key, prefix), buf.getvalue())
         except OSError as exc:
-            log.warning("cannot cache the sim background in %s: %s", self.directory, exc)
+            log.warning("cannot cache sim data in %s: %s", self.directory, exc)
 
 
 def make_sim(config, *, cache: bool = True):
@@ -540,8 +554,12 @@ def make_sim(config, *, cache: bool = True):
     fps = config.cameras.fps if config.cameras.fps else 30.0
     sc = config.sim
     balls = getattr(sc, "balls", getattr(sc, "objects", 2))
-    return SimRig(seed=sc.seed, balls=balls, degrade=sc.noise, width=config.cameras.width,
-                  height=config.cameras.height, fps=fps, background_store=BackgroundCache(_cache_dir()) if cache else None)
+    from service.memory import release_free_memory
+
+    rig = SimRig(seed=sc.seed, balls=balls, degrade=sc.noise, width=config.cameras.width,
+                 height=config.cameras.height, fps=fps, background_store=BackgroundCache(_cache_dir()) if cache else None)
+    release_free_memory()  # rendering the backgrounds freed ~100 MB that glibc would keep (RSS)
+    return rig
 
 
 def sim_table(sim, *, cache: bool = True):
