@@ -1,6 +1,6 @@
 """Measure the demo's targets: run ``ranging serve --demo`` and watch it over Zenoh and /proc.
 
-    .venv/bin/python bench/bench_daemon.py [--seconds 20] [--warmup 5]
+    .venv/bin/python bench/bench_daemon.py [--seconds 20] [--warmup 5] [--skip-first-pass]
 
 Prints: objects messages/s received on Zenoh, pairs dropped (the status counters), the daemon's
 capture→publish latency (median / p95, from its status messages: monotonic capture stamp to after
@@ -12,8 +12,9 @@ simulator rendering the frames in the same process. Timings depend on the machin
 same run also reports the time of one OpenCV StereoBM call on a demo frame for scale.
 
 Start-up: the demo is started twice, first with an empty cache folder (``XDG_CACHE_HOME``: the
-sim's floor table and backgrounds are built), then with that cache (the measured run; a restart
-of an installed service). For each: seconds from the process's spawn to ``READY=1`` (a real
+sim's floor table and backgrounds are built, and every frame of the sim's 20 s loop is rendered
+once: its CPU is printed as "first pass"; the run lasts until the loop is stored), then with that
+cache (the measured run; a restart of an installed service, which renders nothing). For each: seconds from the process's spawn to ``READY=1`` (a real
 AF_UNIX datagram socket as ``NOTIFY_SOCKET``), to the first objects message received on Zenoh
 (this script's peer session, which the demo connects to), and to the first status saying
 ``ok`` with frames processed (what the restart-after-SIGKILL test waits for), plus the set-up
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -132,6 +134,7 @@ class _Notify:
         self._stop.set()
         self._thread.join(timeout=1.0)
         self.sock.close()
+        shutil.rmtree(os.path.dirname(self.path), ignore_errors=True)
 
 
 def _start(cmd, env, received, robot: str) -> tuple[subprocess.Popen, dict]:
@@ -174,6 +177,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="measurement window after warm-up (s)")
     parser.add_argument("--warmup", type=float, default=5.0, help="seconds ignored after the demo is serving")
+    parser.add_argument("--skip-first-pass", action="store_true",
+                        help="do not measure the cold run's first pass of the sim loop (saves ~25 s)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="extra --set for the demo")
     args = parser.parse_args()
 
@@ -207,32 +212,60 @@ def main() -> int:
     subs = [session.declare_subscriber("ranging/*/objects", on_objects),
             session.declare_subscriber("ranging/bench/sim/truth", on_truth),
             session.declare_subscriber("ranging/*/status", on_status)]
+    import inspect
+
+    from service.sim import SimRig
+
+    loop_s = inspect.signature(SimRig).parameters["loop_s"].default or 0.0
+    loop_frames = round(loop_s * 30)  # at the demo's 30 fps
+    tick = os.sysconf("SC_CLK_TCK")
+
+    def window(p_, seconds):
+        """(CPU % of one core, RSS samples MB, elapsed s) of process ``p_`` over ``seconds``."""
+        cpu0, t0 = _cpu_ticks(p_.pid), time.monotonic()
+        rss_ = []
+        while time.monotonic() - t0 < seconds:
+            time.sleep(min(1.0, max(0.01, seconds - (time.monotonic() - t0))))
+            rss_.append(_rss_mb(p_.pid))
+        elapsed_ = time.monotonic() - t0
+        return 100.0 * (_cpu_ticks(p_.pid) - cpu0) / tick / elapsed_, rss_, elapsed_
+
+    def frames_seen() -> int:
+        st = list(received["status"])
+        return st[-1][1]["counters"].get("frames", 0) if st else 0
+
     proc = cold_proc = None
+    first_pass = None
     try:
-        cold_proc, cold = _start(cmd, env, received, "benchcold")  # empty cache: table and backgrounds built
+        # empty cache: table and backgrounds built at start, every loop frame rendered once
+        cold_proc, cold = _start(cmd, env, received, "benchcold")
+        if loop_frames and not args.skip_first_pass:
+            time.sleep(2.0)
+            first_pass, cold_rss, _ = window(cold_proc, max(1.0, loop_s - 2.0 - cold["healthy"] - 1.0))
+            deadline = time.monotonic() + loop_s + 10.0  # until the whole loop is rendered and stored
+            while time.monotonic() < deadline and not (frames_seen() > loop_frames + 15 and
+                                                       list(Path(cache, "ranging").glob("sim_loop_*.npz"))):
+                time.sleep(0.2)
+                cold_rss.append(_rss_mb(cold_proc.pid))
+            time.sleep(1.0)
+            cold_rss_after = _rss_mb(cold_proc.pid)
         cold_proc.send_signal(signal.SIGTERM)
         cold_proc.wait(timeout=10)
         cold_proc.notify.close()
-        proc, warm = _start(cmd, env, received, "bench")  # the cache of the first run: a restart
+        proc, warm = _start(cmd, env, received, "bench")  # with the first run's cache: a restart
         recording["on"] = False
         time.sleep(args.warmup)
         received["objects"].clear()
         received["status"].clear()
-        tick = os.sysconf("SC_CLK_TCK")
-        cpu0, t0 = _cpu_ticks(proc.pid), time.monotonic()
         recording["on"] = True
-        rss = []
-        while time.monotonic() - t0 < args.seconds:
-            time.sleep(1.0)
-            rss.append(_rss_mb(proc.pid))
+        cpu_pct, rss, elapsed = window(proc, args.seconds)
         recording["on"] = False
-        cpu_pct = 100.0 * (_cpu_ticks(proc.pid) - cpu0) / tick / (time.monotonic() - t0)
-        elapsed = time.monotonic() - t0
         proc.send_signal(signal.SIGTERM)
         t_stop = time.monotonic()
         code = proc.wait(timeout=10)
         stop_s = time.monotonic() - t_stop
     finally:
+        shutil.rmtree(cache, ignore_errors=True)
         for p_ in (cold_proc, proc):
             if p_ is not None and p_.poll() is None:
                 p_.kill()
@@ -280,20 +313,15 @@ def main() -> int:
               f"found {found}/{total} ({100.0 * found / max(1, total):.1f} %) (target median <= 2)")
     print(f"ball sources      {sources}")
     print(f"CPU               {cpu_pct:.1f} % of one core (daemon + in-process sim; target <= 30)")
-    if len(statuses) > 1:
-        import inspect
-
-        from service.sim import SimRig
-
-        loop_s = inspect.signature(SimRig).parameters["loop_s"].default
-        f0, f1 = statuses[0]["counters"].get("frames", 0), statuses[-1]["counters"].get("frames", 0)
-        if loop_s:
-            n = round(loop_s * 30)  # frames at the demo's 30 fps
-            part = ("first pass of the loop (every frame rendered, then kept as JPEG)" if f1 <= n else
-                    "past the first loop (frames decoded from the JPEG cache)" if f0 >= n else
-                    "straddling the end of the first loop (part rendered, part cached)")
-            print(f"sim loop          {n} frames ({loop_s:g} s); window at frames {f0}..{f1}: {part}; "
-                  f"--warmup {loop_s + 5:g} or more measures the cached passes")
+    if first_pass is not None:
+        print(f"CPU first pass    {first_pass:.1f} % of one core: the first run on an empty cache, while the sim renders "
+              f"each frame of its {loop_s:g} s loop once (kept as JPEG and stored; later runs read it); "
+              f"RSS {max(cold_rss):.0f} MB max, {cold_rss_after:.0f} MB after the pass")
+    if len(statuses) > 1 and loop_frames:
+        cams0, cams1 = statuses[0].get("cameras", {}), statuses[-1].get("cameras", {})
+        rendered = cams1.get("rendered", 0) - cams0.get("rendered", 0)
+        print(f"sim loop          {loop_frames} frames ({loop_s:g} s); {cams1.get('stored', 0)} read from the store at start; "
+              f"frames rendered in the window: {rendered} (0: every frame decoded from the loop's JPEG)")
     print(f"RSS               {max(rss):.0f} MB max   (target <= 200)")
     print(f"SIGTERM → exit    {stop_s:.2f} s, code {code}")
     for name, t in (("cold", cold), ("warm", warm)):

@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import inspect
 import logging
+import os
 import re
 import threading
 import time
@@ -32,6 +33,7 @@ import numpy as np
 
 from service.config import CamerasConfig, SimConfig
 from service.errors import CameraError
+from service.memory import release_free_memory
 from service.model import StereoPair, TruthObject
 
 log = logging.getLogger(__name__)
@@ -310,6 +312,21 @@ def _truth_tuple(truth: Any) -> tuple[TruthObject, ...] | None:
     return tuple(truth)
 
 
+def _render_loop_frames(rig_type, rig_args: dict, store, quality: int, indices: list[int]) -> list[tuple[int, bytes, bytes]]:
+    """In a worker process: frames ``indices`` of the rig ``rig_type(**rig_args)`` as JPEG at ``quality``."""
+    rig = rig_type(**rig_args, background_store=store)
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+    out = []
+    for j in indices:
+        left, right, _ = rig.pair(j)
+        ok_l, jl = cv2.imencode(".jpg", left, params)
+        ok_r, jr = cv2.imencode(".jpg", right, params)
+        if not (ok_l and ok_r):
+            raise CameraError(f"sim loop frame {j}: JPEG encoding failed")
+        out.append((j, jl.tobytes(), jr.tobytes()))
+    return out
+
+
 class SimSource:
     """The simulated rig at a fixed rate on the monotonic clock; truth attached to every pair.
 
@@ -321,10 +338,26 @@ class SimSource:
     webcam delivers in MJPG mode; ~20 KB a view at 90, ~25 MB for a 600-frame loop); later
     passes only decode them (~0.45 ms a view instead of ~2.5 ms of rendering). Counters
     ``rendered`` and ``cached`` say which. ``cache_quality`` None: render every frame.
+
+    ``store`` (default: the rig's ``background_store``) keeps the whole loop between runs: an
+    object with ``load_arrays(key, prefix=...)`` and ``save_arrays(key, arrays, prefix=...)``
+    (`service.pipeline.BackgroundCache`), used when the rig names its frames (``frames_key``)
+    and can say its truth (``truth(index)``). A stored loop is read at start (counter
+    ``stored``: its frames; a restart renders nothing); a loop rendered in full is saved once,
+    from a background thread. A stored image that does not decode is rendered again.
+
+    ``prerender``: when no stored loop exists, render the whole loop at construction in
+    ``prerender`` worker processes (True: one per core, at most 4) and store it, so that this
+    process never renders while serving (the render kernels and their temporaries stay out of
+    its CPU and RSS; a first start takes a few seconds longer, once). Needs a rig that can be
+    rebuilt in another process (``rebuild_args``) and a picklable store; on any failure the
+    loop is rendered on demand as without it. Counter ``prerendered``: frames rendered so.
     """
 
+    _STORE_PREFIX = "sim_loop"
+
     def __init__(self, sim, *, fps: float | None = None, width: int = 320, height: int = 240,
-                 cache_quality: int | None = 90):
+                 cache_quality: int | None = 90, store: Any = "rig", prerender: bool | int = False):
         if not hasattr(sim, "pair"):
             raise CameraError("sim: the rig object has no pair(index) method")
         rate = DEFAULT_FPS if fps is None else float(fps)
@@ -347,8 +380,91 @@ class SimSource:
         loop = getattr(sim, "loop_frames", None)
         self._loop = int(loop) if cache_quality is not None and isinstance(loop, (int, np.integer)) and loop > 0 else 0
         self._quality = None if cache_quality is None else int(cache_quality)
-        self._cache: dict[int, tuple[bytes, bytes, Any]] = {}  # loop index -> (left JPEG, right JPEG, truth)
-        self._counts.update(rendered=0, cached=0)
+        self._cache: dict[int, tuple[Any, Any, Any]] = {}  # loop index -> (left JPEG, right JPEG, truth); bytes or uint8 arrays
+        self._counts.update(rendered=0, cached=0, stored=0, prerendered=0)
+        if store == "rig":
+            store = getattr(sim, "background_store", None)
+        key = getattr(sim, "frames_key", None)
+        usable = (self._loop and store is not None and isinstance(key, str) and callable(getattr(sim, "truth", None))
+                  and hasattr(store, "load_arrays") and hasattr(store, "save_arrays"))
+        self._store = store if usable else None
+        self._store_key = f"{key}|jpeg{self._quality}|{width}x{height}" if usable else ""
+        self._saved = False
+        self._complete = False  # every loop frame held
+        self._saver: threading.Thread | None = None
+        if self._store is not None:
+            self._load_loop()
+            if prerender and not self._complete and isinstance(getattr(sim, "rebuild_args", None), dict):
+                workers = min(4, os.cpu_count() or 1) if prerender is True else int(prerender)
+                self._prerender(max(1, workers))
+
+    def _prerender(self, workers: int) -> None:
+        """Render the whole loop in worker processes, keep it and store it (failures: logged)."""
+        import concurrent.futures
+        import multiprocessing
+
+        t0 = time.monotonic()
+        chunks = [list(range(i, self._loop, 4 * workers)) for i in range(4 * workers)]  # interleaved: even load
+        args = (type(self.sim), self.sim.rebuild_args, self._store, self._quality)
+        log.info("sim: rendering its %d-frame loop once in %d processes (first start; later starts read it)",
+                 self._loop, workers)
+        done = 0
+        try:
+            with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                for frames in pool.map(_render_loop_frames, *zip(*[(*args, c) for c in chunks if c])):
+                    for j, left, right in frames:
+                        self._cache[j] = (left, right, self.sim.truth(j))
+                    done += len(frames)
+                    log.debug("sim: %d/%d loop frames rendered", done, self._loop)
+        except Exception as exc:  # a cache: without it the frames are rendered on demand
+            log.warning("sim: rendering the loop in worker processes failed (%s): rendering on demand", exc)
+            self._cache.clear()
+            return
+        self._counts["prerendered"] = done
+        self._complete = len(self._cache) == self._loop
+        if self._complete:
+            self._save_loop()
+            self._saver.join()  # at start-up: stored before the first frame (and no thread left writing)
+        log.info("sim: loop rendered in %.1f s", time.monotonic() - t0)
+        release_free_memory()
+
+    def _load_loop(self) -> None:
+        """Fill the cache from the store (a missing or malformed entry: nothing, logged)."""
+        data = self._store.load_arrays(self._store_key, prefix=self._STORE_PREFIX)
+        if data is None:
+            return
+        try:
+            blob, offsets = data["jpeg"], data["offsets"]
+            if (blob.dtype != np.uint8 or blob.ndim != 1 or offsets.ndim != 1 or offsets.size != 2 * self._loop + 1
+                    or offsets[0] != 0 or offsets[-1] != blob.size or np.any(np.diff(offsets) <= 0)):
+                raise ValueError("sizes do not match the loop")
+        except (KeyError, ValueError) as exc:
+            log.warning("stored sim loop unusable (%s): rendering it", exc)
+            return
+        cuts = offsets.tolist()
+        for j in range(self._loop):  # views into the one loaded array (no copies: RSS)
+            self._cache[j] = (blob[cuts[2 * j]:cuts[2 * j + 1]], blob[cuts[2 * j + 1]:cuts[2 * j + 2]],
+                              self.sim.truth(j))
+        self._saved = self._complete = True
+        self._counts["stored"] = self._loop
+
+    def _save_loop(self) -> None:
+        """Once every loop frame is held: hand a snapshot to a background thread that stores it."""
+        self._saved = True
+        views = [self._cache[j][v] for j in range(self._loop) for v in (0, 1)]
+        store, key = self._store, self._store_key
+
+        def save() -> None:
+            offsets = np.zeros(len(views) + 1, np.int64)
+            np.cumsum([len(b) for b in views], out=offsets[1:])
+            try:
+                store.save_arrays(key, {"jpeg": np.frombuffer(b"".join(views), np.uint8), "offsets": offsets},
+                                  prefix=self._STORE_PREFIX)
+            except Exception as exc:  # a cache: the frames are still served from memory
+                log.warning("cannot store the sim loop: %s", exc)
+
+        self._saver = threading.Thread(target=save, name="sim-loop-store", daemon=True)
+        self._saver.start()
 
     def _pair(self, k: int) -> tuple[np.ndarray, np.ndarray, Any]:
         """Frame ``k``: from the loop cache when held, else rendered (and kept when periodic)."""
@@ -358,9 +474,13 @@ class SimSource:
         j = k % self._loop
         held = self._cache.get(j)
         if held is not None:
-            self._counts["cached"] += 1
-            return cv2.imdecode(np.frombuffer(held[0], np.uint8), cv2.IMREAD_COLOR), \
-                cv2.imdecode(np.frombuffer(held[1], np.uint8), cv2.IMREAD_COLOR), held[2]
+            left = cv2.imdecode(np.frombuffer(held[0], np.uint8), cv2.IMREAD_COLOR)
+            right = cv2.imdecode(np.frombuffer(held[1], np.uint8), cv2.IMREAD_COLOR)
+            if left is not None and right is not None:
+                self._counts["cached"] += 1
+                return left, right, held[2]
+            log.warning("sim loop frame %d does not decode: rendering it again", j)
+            del self._cache[j]
         left, right, truth = self.sim.pair(k)
         self._counts["rendered"] += 1
         params = [cv2.IMWRITE_JPEG_QUALITY, self._quality]
@@ -370,6 +490,11 @@ class SimSource:
             return left, right, truth
         # what the pipeline sees is the same on every pass: the decoded JPEG
         self._cache[j] = (jl.tobytes(), jr.tobytes(), truth)
+        if len(self._cache) == self._loop and not self._complete:  # the first pass is over
+            self._complete = True
+            if self._store is not None and not self._saved:
+                self._save_loop()
+            release_free_memory()  # the render pass's temporaries (~90 MB glibc would keep: RSS)
         return cv2.imdecode(jl, cv2.IMREAD_COLOR), cv2.imdecode(jr, cv2.IMREAD_COLOR), truth
 
     def read(self, timeout_s: float) -> StereoPair | None:
@@ -422,8 +547,10 @@ class SimSource:
         return {"state": state, "detail": detail, "source": "sim:", "next": self._next, "skew_ms": 0.0, **self._counts}
 
     def close(self) -> None:
-        """Stop."""
+        """Stop (waits up to 1 s for a loop being stored, so no temporary file is left)."""
         self._closed = True
+        if self._saver is not None:
+            self._saver.join(timeout=1.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -646,7 +773,7 @@ def open_pair_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig |
         return FileSource(directory, fps=config.fps, loop=config.loop, width=config.width, height=config.height)
     if url.startswith("sim:"):
         rig = sim if sim is not None else _make_sim(sim_config or SimConfig(), config.width, config.height, config.fps)
-        return SimSource(rig, fps=config.fps, width=config.width, height=config.height)
+        return SimSource(rig, fps=config.fps, width=config.width, height=config.height, prerender=True)
     if url.startswith("v4l2:"):
         if not config.right.startswith("v4l2:"):
             raise CameraError(f"cameras.right must be a v4l2: device with cameras.left = {url!r}")

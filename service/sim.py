@@ -141,6 +141,9 @@ class SimRig:
         ``load(key) -> [left, right] | None`` and ``save(key, [left, right])``, ``key`` a string
         naming every parameter the images depend on (the caller adds the renderer's code
         version); see ``service.pipeline.BackgroundCache``. None: render at every start.
+        Kept as ``self.background_store``: `service.camera.SimSource` also keeps a periodic
+        rig's rendered loop there (under `frames_key`) when the store has ``load_arrays`` and
+        ``save_arrays``.
     """
 
     def __init__(
@@ -182,6 +185,14 @@ class SimRig:
         if not (0 < d_lo < d_hi):
             raise ValueError(f"distance_range_m must be (near, far) with 0 < near < far, got {distance_range_m!r}")
         self.version = SIM_VERSION
+        # every argument the frames depend on (the key of a stored loop, `frames_key`)
+        self._params = dict(f_px=f_px, baseline_cm=baseline_cm, width=width, height=height,
+                            camera_height_cm=camera_height_cm, pitch_deg=pitch_deg, yaw_deg=yaw_deg, roll_deg=roll_deg,
+                            ribbon=ribbon, balls=balls, seed=seed, degrade=degrade, distance_range_m=distance_range_m,
+                            fps=fps, floor_style=floor_style, row_shift_px=row_shift_px, noise_sigma=noise_sigma,
+                            blur_sigma=blur_sigma, jpeg_quality=jpeg_quality, supersample=supersample,
+                            ribbon_start=ribbon_start, ball_view=ball_view, contact_shadows=contact_shadows, loop_s=loop_s)
+        self.background_store = background_store
         self.seed = int(seed)
         self.fps = float(fps)
         self.degrade = bool(degrade)
@@ -262,6 +273,20 @@ class SimRig:
         return json.dumps(dict(version=SIM_VERSION, cameras=cams, ribbon=ribbon, floor_style=floor_style, seed=self.seed,
                                supersample=int(supersample), blur_sigma=float(blur_sigma), wall_y_cm=WALL_Y_CM),
                           sort_keys=True, default=repr)
+
+    @property
+    def rebuild_args(self) -> dict:
+        """The constructor's arguments except ``background_store``: ``SimRig(**rig.rebuild_args)``
+        is the same rig (another process can render its frames, `service.camera.SimSource`)."""
+        return dict(self._params)
+
+    @property
+    def frames_key(self) -> str:
+        """Every parameter the frames and the truth depend on, as canonical JSON (with
+        `SIM_VERSION`; a store adds the renderer's code): the key of a stored loop."""
+        import json
+
+        return json.dumps(dict(version=SIM_VERSION, frames=self._params), sort_keys=True, default=repr)
 
     # ------------------------------------------------------------------ geometry of the view
 

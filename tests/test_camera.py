@@ -585,3 +585,72 @@ def test_sim_loop_cache_renders_each_loop_frame_once():
     assert plain.status()["rendered"] == 8 and plain.status()["cached"] == 0
     with pytest.raises(ValueError, match="cache_quality"):
         SimSource(sim, cache_quality=0)
+
+
+def _read_loop(sim, n):
+    source = SimSource(sim, fps=0)
+    pairs = [source.read(1.0) for _ in range(n)]
+    source.close()
+    return source, pairs
+
+
+def test_sim_loop_is_stored_and_a_restart_renders_nothing(tmp_path):
+    from service.pipeline import BackgroundCache
+    from service.sim import SimRig
+
+    store = BackgroundCache(tmp_path)
+    first, pairs = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 7)
+    assert first.status()["rendered"] == 6 and first.status()["stored"] == 0
+    assert len(list(tmp_path.glob("sim_loop_*.npz"))) == 1 and not list(tmp_path.glob(".*.tmp"))
+    again, replayed = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 7)
+    status = again.status()
+    assert status["rendered"] == 0 and status["stored"] == 6 and status["cached"] == 7
+    for a, b in zip(pairs, replayed):  # the same frames and truth as the run that rendered them
+        assert a.frame == b.frame and a.truth == b.truth
+        assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
+    # another rig (another seed) is another loop: rendered, not taken from the store
+    other, _ = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=5, background_store=store), 2)
+    assert other.status()["stored"] == 0 and other.status()["rendered"] == 2
+
+
+def test_a_damaged_stored_sim_loop_is_rendered_again(tmp_path):
+    from service.pipeline import BackgroundCache
+    from service.sim import SimRig
+
+    store = BackgroundCache(tmp_path)
+    _, pairs = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 6)
+    (path,) = tmp_path.glob("sim_loop_*.npz")
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # a truncated file
+    source, again = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 6)
+    assert source.status()["stored"] == 0 and source.status()["rendered"] == 6
+    assert all(np.array_equal(a.left, b.left) for a, b in zip(pairs, again))
+    # a stored image that does not decode: that frame alone is rendered again
+    with np.load(path) as stored:
+        data = {name: stored[name] for name in stored.files}
+    blob = data["jpeg"].copy()
+    blob[data["offsets"][2]: data["offsets"][3]] = 0  # frame 1's left view
+    store.save_arrays(source._store_key, {"jpeg": blob, "offsets": data["offsets"]}, prefix="sim_loop")
+    source, again = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 6)
+    assert source.status()["stored"] == 6 and source.status()["rendered"] == 1
+    assert all(np.array_equal(a.left, b.left) and a.truth == b.truth for a, b in zip(pairs, again))
+
+
+def test_sim_loop_prerendered_in_worker_processes_matches_the_in_process_render(tmp_path):
+    from service.pipeline import BackgroundCache
+    from service.sim import SimRig
+
+    store = BackgroundCache(tmp_path)
+    rig = SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3, background_store=store)
+    source = SimSource(rig, fps=0, prerender=2)
+    status = source.status()
+    assert status["prerendered"] == 6 and status["rendered"] == 0  # this process rendered nothing
+    assert len(list(tmp_path.glob("sim_loop_*.npz"))) == 1  # stored before the first frame
+    pairs = [source.read(1.0) for _ in range(8)]
+    assert source.status()["rendered"] == 0 and source.status()["cached"] == 8
+    _, reference = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3), 8)  # no store: rendered here
+    for a, b in zip(pairs, reference):
+        assert a.frame == b.frame and a.truth == b.truth
+        assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
+    # a restart reads the stored loop: no workers, nothing rendered
+    again = SimSource(SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3, background_store=store), fps=0, prerender=2)
+    assert again.status()["stored"] == 6 and again.status()["prerendered"] == 0
