@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from service import detect_kernels as _kernels
 from service.model import Detection
 
 KINDS = ("ball", "post", "blob")
@@ -151,56 +152,46 @@ def fit_circle(points: np.ndarray) -> tuple[float, float, float] | None:
     """Least-squares circle (Kåsa) through 2-D points (N×2, x, y px): (cx, cy, radius) or None."""
     if len(points) < 5:
         return None
-    p = points.astype(np.float64)
-    m = p.mean(axis=0)
-    x = p[:, 0] - m[0]
-    y = p[:, 1] - m[1]
-    suu, svv, suv = x @ x, y @ y, x @ y
-    zz = x * x + y * y
-    su, sv = x @ zz, y @ zz
-    det = suu * svv - suv * suv
-    if abs(det) < 1e-9:
-        return None
-    # centred normal equations of x² + y² = 2a·x + 2b·y + c (the mean terms vanish)
-    a = 0.5 * (su * svv - sv * suv) / det
-    b = 0.5 * (sv * suu - su * suv) / det
-    r2 = a * a + b * b + zz.mean()
-    if not (r2 > 0):
-        return None
-    return float(a + m[0]), float(b + m[1]), float(math.sqrt(r2))
+    p = np.asarray(points, dtype=np.float64)
+    ok, cx, cy, r = _kernels.kasa_fit(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), len(p))
+    return (cx, cy, r) if ok else None
+
+
+def _contour_points(contour: np.ndarray) -> np.ndarray:
+    """A cv2 contour (N×1×2) as C-contiguous int32 N×2 (x, y px): the kernels' one point type."""
+    return np.ascontiguousarray(contour.reshape(-1, 2), dtype=np.int32)
 
 
 def _ball_geometry(contour: np.ndarray, area: float, width: int, height: int) -> tuple[float, float, float]:
     """Centre and radius (px) of a ball blob: a circle fitted to its contour off the image border.
 
     Contour pixels are the outermost *inside* pixels; the true silhouette lies half a pixel
-    further out, hence the +0.5 on the radius.
+    further out, hence the +0.5 on the radius. Points off the circle (a speck touching the ball)
+    are dropped in two robust re-fits; a fit wildly off the blob (several balls touching, a
+    shadow) falls back to the area-equivalent circle at the centroid (`detect_kernels.ball_geometry`).
     """
-    pts = contour.reshape(-1, 2)
-    inner = pts[(pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < width - 1) & (pts[:, 1] < height - 1)]
-    equivalent_r = math.sqrt(area / math.pi)
+    pts = _contour_points(contour)
     moments = cv2.moments(contour)
     if moments["m00"] > 0:
         mx, my = moments["m10"] / moments["m00"], moments["m01"] / moments["m00"]
     else:
         mx, my = float(pts[:, 0].mean()), float(pts[:, 1].mean())
-    fit = fit_circle(inner) if len(inner) >= max(8, 0.4 * len(pts)) else None
-    for _ in range(2):  # robust: drop contour points off the circle (a speck touching the ball)
-        if fit is None:
-            break
-        residual = np.abs(np.hypot(inner[:, 0] - fit[0], inner[:, 1] - fit[1]) - fit[2])
-        keep = residual <= max(1.0, 2.5 * float(np.median(residual)))
-        if keep.all() or keep.sum() < max(8, 0.4 * len(pts)):
-            break
-        inner = inner[keep]
-        fit = fit_circle(inner)
-    if fit is not None:
-        cx, cy, r = fit
-        # A fit wildly off the blob (a blob that is not round: several balls touching, a shadow)
-        # falls back to the area-equivalent circle at the centroid.
-        if abs(r + 0.5 - equivalent_r) < 0.5 * equivalent_r + 1.0 and math.hypot(cx - mx, cy - my) < equivalent_r:
-            return cx, cy, r + 0.5
-    return mx, my, equivalent_r
+    cx, cy, r, _ = _kernels.ball_geometry(pts, float(area), float(mx), float(my), int(width), int(height))
+    return cx, cy, r
+
+
+def _disk_support_counts(blob: np.ndarray, x: int, y: int, cx: float, cy: float, r: float, width: int, height: int):
+    """(fill, bbox, mask, n_in) of a circle against a blob mask (uint8 or bool, bbox-sized, origin x, y).
+
+    fill: share of the circle's in-image pixels that are blob pixels; mask: the circle's pixels
+    that are blob pixels, in the circle's bbox (x1, y1 exclusive); n_in: their count.
+    """
+    if blob.dtype != np.uint8:
+        blob = blob.view(np.uint8) if blob.dtype == np.bool_ else blob.astype(np.uint8)
+    n_disk, n_in, x0, y0, x1, y1, mask = _kernels.disk_support(np.ascontiguousarray(blob), int(x), int(y), float(cx),
+                                                               float(cy), float(r), int(width), int(height))
+    fill = n_in / n_disk if n_disk else 0.0
+    return fill, (x0, y0, x1, y1), mask, n_in
 
 
 def _disk_support(blob: np.ndarray, x: int, y: int, cx: float, cy: float, r: float, width: int, height: int):
@@ -209,22 +200,8 @@ def _disk_support(blob: np.ndarray, x: int, y: int, cx: float, cy: float, r: flo
     fill: share of the circle's in-image pixels that are blob pixels; mask: the circle's pixels
     that are blob pixels, in the circle's bbox (x1, y1 exclusive).
     """
-    x0, y0 = max(0, int(math.floor(cx - r))), max(0, int(math.floor(cy - r)))
-    x1, y1 = min(width, int(math.ceil(cx + r)) + 1), min(height, int(math.ceil(cy + r)) + 1)
-    if x1 <= x0 or y1 <= y0:
-        return 0.0, (x0, y0, x0, y0), np.zeros((0, 0), bool)
-    yy, xx = np.ogrid[y0:y1, x0:x1]
-    disk = (xx - cx) ** 2 + (yy - cy) ** 2 <= r * r
-    inside = np.zeros(disk.shape, bool)
-    bh, bw = blob.shape
-    ox0, oy0 = max(x0, x), max(y0, y)
-    ox1, oy1 = min(x1, x + bw), min(y1, y + bh)
-    if ox1 > ox0 and oy1 > oy0:
-        inside[oy0 - y0 : oy1 - y0, ox0 - x0 : ox1 - x0] = blob[oy0 - y : oy1 - y, ox0 - x : ox1 - x]
-    n_disk = int(disk.sum())
-    mask = disk & inside
-    fill = float(mask.sum()) / n_disk if n_disk else 0.0
-    return fill, (x0, y0, x1, y1), mask
+    fill, bbox, mask, _ = _disk_support_counts(blob, x, y, cx, cy, r, width, height)
+    return fill, bbox, mask
 
 
 def _ransac_circles(points: np.ndarray, *, r_min: float, r_max: float, max_count: int, rng: np.random.Generator,
@@ -233,46 +210,23 @@ def _ransac_circles(points: np.ndarray, *, r_min: float, r_max: float, max_count
 
     Greedy RANSAC: the circle with the most contour points within ``tol`` px, refined by a
     least-squares fit of those points, removed, repeated. Returns (cx, cy, r, inlier points).
+    The triples are drawn here from ``rng`` (so a seed gives the same circles as ever); each
+    round's scoring and refinement is `detect_kernels.ransac_step`.
     """
     out = []
-    pts = points.astype(np.float64)
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
     for _ in range(max_count):
         if len(pts) < 12:
             break
         # hypotheses are scored on at most 160 of the points (every k-th along the contour)
-        sub = pts[:: max(1, len(pts) // 160)]
-        idx = rng.integers(0, len(sub), size=(trials, 3))
-        a, b, c = sub[idx[:, 0]], sub[idx[:, 1]], sub[idx[:, 2]]
-        # circumcircle of each triple
-        d = 2.0 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1]) + c[:, 0] * (a[:, 1] - b[:, 1]))
-        ok = np.abs(d) > 1e-6
-        if not ok.any():
+        step = max(1, len(pts) // 160)
+        n_sub = (len(pts) + step - 1) // step
+        idx = rng.integers(0, n_sub, size=(trials, 3))
+        status, cx, cy, r, inl, rest = _kernels.ransac_step(pts, step, idx, float(r_min), float(r_max), float(tol))
+        if not status:
             break
-        a, b, c, d = a[ok], b[ok], c[ok], d[ok]
-        sa, sb, sc = (a**2).sum(1), (b**2).sum(1), (c**2).sum(1)
-        ux = (sa * (b[:, 1] - c[:, 1]) + sb * (c[:, 1] - a[:, 1]) + sc * (a[:, 1] - b[:, 1])) / d
-        uy = (sa * (c[:, 0] - b[:, 0]) + sb * (a[:, 0] - c[:, 0]) + sc * (b[:, 0] - a[:, 0])) / d
-        rr = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
-        good = (rr >= r_min) & (rr <= r_max)
-        if not good.any():
-            break
-        ux, uy, rr = ux[good], uy[good], rr[good]
-        res = np.abs(np.hypot(sub[None, :, 0] - ux[:, None], sub[None, :, 1] - uy[:, None]) - rr[:, None])
-        counts = (res <= tol).sum(1)
-        best = int(np.argmax(counts))
-        fit = (float(ux[best]), float(uy[best]), float(rr[best]))
-        inl = np.abs(np.hypot(pts[:, 0] - fit[0], pts[:, 1] - fit[1]) - fit[2]) <= tol
-        for _ in range(2):
-            refined = fit_circle(pts[inl])
-            if refined is None:
-                break
-            fit = refined
-            inl = np.abs(np.hypot(pts[:, 0] - fit[0], pts[:, 1] - fit[1]) - fit[2]) <= tol
-        # an arc must cover a fair part of its circle to count (35 % of the circumference)
-        if inl.sum() < max(12, 0.35 * 2 * math.pi * fit[2]):
-            break
-        out.append((fit[0], fit[1], fit[2], pts[inl]))
-        pts = pts[np.abs(np.hypot(pts[:, 0] - fit[0], pts[:, 1] - fit[1]) - fit[2]) > 1.5 * tol]
+        out.append((cx, cy, r, pts[inl]))
+        pts = np.ascontiguousarray(pts[rest])
     return out
 
 
@@ -344,18 +298,26 @@ def refine_circle(image: np.ndarray, u: float, v: float, r: float, *, blob=None)
     return fit
 
 
-def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, max_count):
+def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, max_count, n_px=None):
     """Balls in one colour blob: one circle, or several when balls touch or hide each other.
 
-    Yields (u, v, radius, score, bbox, mask); score = the share of the circle that is blob.
-    Radii get +0.5 px: contour pixels are the outermost inside pixels, the silhouette lies half
-    a pixel further out.
+    ``blob``: the blob's bbox-sized mask (bool, or uint8 nonzero inside) at origin ``x, y``;
+    ``n_px``: its pixel count when the caller has it. Yields (u, v, radius, score, bbox, mask);
+    score = the share of the circle that is blob. Radii get +0.5 px: contour pixels are the
+    outermost inside pixels, the silhouette lies half a pixel further out.
     """
-    pts = contour.reshape(-1, 2)
-    n_px = float(blob.sum())
+    if blob.dtype != np.uint8:
+        blob = blob.view(np.uint8) if blob.dtype == np.bool_ else blob.astype(np.uint8)
+    if n_px is None:
+        n_px = cv2.countNonZero(blob)
+    n_px = float(n_px)
+    pts = _contour_points(contour)
     u, v, r = _ball_geometry(contour, n_px, width, height)
-    fill, bbox, mask = _disk_support(blob, x, y, u, v, r, width, height)
-    coverage = float(mask.sum()) / n_px if n_px else 0.0
+    fill, bbox, mask, n_in = _disk_support_counts(blob, x, y, u, v, r, width, height)
+    coverage = n_in / n_px if n_px else 0.0
+    # One round blob: the circle is mostly blob and holds nearly all of it. Touching or
+    # overlapping balls fail this (fill ~0.7 and coverage ~0.8 for two overlapping balls in the
+    # demo) and go to the RANSAC split below.
     if fill >= max(min_fill, 0.85) and coverage >= 0.9:
         return [(u, v, r, fill, bbox, mask)]
     inner = pts[(pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < width - 1) & (pts[:, 1] < height - 1)]
@@ -364,7 +326,7 @@ def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, ma
     found = []
     for cu, cv_, cr, _ in _ransac_circles(inner, r_min=r_min, r_max=0.75 * max(blob.shape), max_count=max_count, rng=rng):
         cr += 0.5
-        f, bb, m = _disk_support(blob, x, y, cu, cv_, cr, width, height)
+        f, bb, m, _ = _disk_support_counts(blob, x, y, cu, cv_, cr, width, height)
         if f >= max(min_fill, 0.8):
             found.append((cu, cv_, cr, f, bb, m))
     if found:
@@ -411,11 +373,7 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
     detections: list[Detection] = []
     for colour_class in classes:
         mask = colour_mask(hsv, colour_class)
-        # One opening pixel removes salt noise from JPEG chroma; a closing joins a ball split by
-        # its specular highlight (desaturated) into one blob.
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _KERNEL3)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _KERNEL3)
-        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        contours = _blob_contours(mask)
         # pixel area incl. the border ring; only the largest few candidates are examined further
         # (a colour-cast floor can give hundreds of specks: the frame time must stay bounded)
         sized = [(cv2.contourArea(c) + 0.5 * len(c), c) for c in contours]
@@ -426,12 +384,11 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
             x, y, w, h = cv2.boundingRect(contour)
             blob = np.zeros((h, w), np.uint8)
             cv2.drawContours(blob, [contour], -1, 255, thickness=cv2.FILLED, offset=(-x, -y))
-            filled = blob.astype(bool)
-            n_px = float(filled.sum())
+            n_px = float(cv2.countNonZero(blob))
             if colour_class.kind == "ball":
-                for u, v, r, score, bbox, mask in _balls_in_blob(contour, filled, x, y, width, height,
+                for u, v, r, score, bbox, mask in _balls_in_blob(contour, blob, x, y, width, height,
                                                                  min_area=colour_class.min_area_px, min_fill=min_fill,
-                                                                 max_count=colour_class.max_count):
+                                                                 max_count=colour_class.max_count, n_px=n_px):
                     # the mask's shading bias (~0.4 px) matters for small, far balls (the floor
                     # table's slope is steep there); a near ball's large radius makes it negligible
                     refined = refine_circle(image, u, v, r) if refine and r <= REFINE_MAX_RADIUS_PX else None
@@ -441,6 +398,7 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
                                                              contact_v=v + r, mask=mask, score=score)))
                 continue
             else:
+                filled = blob.astype(bool)
                 ys, xs = np.nonzero(filled)
                 u = float(xs.mean() + x)
                 v = float(ys.mean() + y)
@@ -457,6 +415,30 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
 
 
 _KERNEL3 = np.ones((3, 3), np.uint8)
+# Margin (px) around the mask's nonzero pixels inside which the opening and closing run: both
+# reach 1 px per step, so beyond 3 px the result is zero either way (see `_blob_contours`).
+_MORPH_PAD = 4
+
+
+def _blob_contours(mask: np.ndarray) -> tuple:
+    """Outer contours (image coordinates) of ``mask`` after a 3×3 opening and closing.
+
+    One opening pixel removes salt noise from JPEG chroma; a closing joins a ball split by its
+    specular highlight (desaturated) into one blob. Both run on the bbox of the mask's nonzero
+    pixels grown by `_MORPH_PAD` only: the opening never grows the mask and the closing grows it
+    by at most 1 px before it erodes, so the pixels the crop leaves out are zero either way and
+    the contours are those of the whole-image operations (tests/test_detect_kernels.py checks).
+    """
+    bx, by, bw, bh = cv2.boundingRect(mask)
+    if bw == 0 or bh == 0:
+        return ()
+    height, width = mask.shape
+    x0, y0 = max(0, bx - _MORPH_PAD), max(0, by - _MORPH_PAD)
+    x1, y1 = min(width, bx + bw + _MORPH_PAD), min(height, by + bh + _MORPH_PAD)
+    sub = cv2.morphologyEx(mask[y0:y1, x0:x1], cv2.MORPH_OPEN, _KERNEL3)
+    sub = cv2.morphologyEx(sub, cv2.MORPH_CLOSE, _KERNEL3)
+    contours, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
+    return contours
 
 
 def detect_obstacles(
