@@ -116,6 +116,8 @@ class ColourClass:
 # the shaded underside of the ball.
 ORANGE_BALL = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), kind="ball", class_id=1, min_area_px=12)
 DEFAULT_CLASSES = (ORANGE_BALL,)
+# An orange (BGR) inside ORANGE_BALL's ranges (hue ≈ 14, S ≈ 234, V = 235): `warm_kernels`' discs.
+ORANGE_BGR = (20, 120, 235)
 
 # Balls up to this radius (px) get the sub-pixel circle refinement (see detect_colour).
 REFINE_MAX_RADIUS_PX = 20.0
@@ -439,6 +441,21 @@ def _blob_contours(mask: np.ndarray) -> tuple:
     sub = cv2.morphologyEx(sub, cv2.MORPH_CLOSE, _KERNEL3)
     contours, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
     return contours
+
+
+def warm_kernels() -> list[Detection]:
+    """Load (or, on a fresh install, compile: ~10 s) the ball kernels of `service.detect_kernels` now.
+
+    numba's ``cache=True`` keeps the machine code on disk, yet loading it still takes ~0.2 s on
+    the first ball; a daemon calls this before it reports ready. Two overlapping discs exercise
+    every kernel (the single-circle fit, the disk support, the RANSAC split, the Kåsa fit).
+    Returns the two discs' detections (r = 15 px, centres (30, 30) and (52, 30)).
+    """
+    image = np.zeros((60, 90, 3), np.uint8)
+    for cx in (30, 52):
+        cv2.circle(image, (cx, 30), 15, ORANGE_BGR, thickness=-1)
+    fit_circle(np.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0], [0.7, 0.7]]))
+    return detect_colour(image, DEFAULT_CLASSES, refine=True)
 
 
 def detect_obstacles(
