@@ -19,6 +19,10 @@ kind:
   ``v`` its centroid row, ``contact_v`` its bottom row (the post's foot is on the floor there).
 - ``blob``: anything else: the centroid; ``contact_v`` the bottom row (only meaningful if it
   rests on the floor, so fusion uses the table for it only when the class says so).
+
+Speed: a ball blob's circle work (contour fit, disk support, the RANSAC split of touching balls)
+runs in numba kernels (`service.detect_kernels`, ~0.7 ms per demo pair for the whole detector,
+2.7× less than the numpy code it replaced); `warm_kernels` loads them before the first frame.
 """
 
 from __future__ import annotations
@@ -444,7 +448,7 @@ def _blob_contours(mask: np.ndarray) -> tuple:
 
 
 def warm_kernels() -> list[Detection]:
-    """Load (or, on a fresh install, compile: ~10 s) the ball kernels of `service.detect_kernels` now.
+    """Load (or, on a fresh install, compile: ~6 s) the ball kernels of `service.detect_kernels` now.
 
     numba's ``cache=True`` keeps the machine code on disk, yet loading it still takes ~0.2 s on
     the first ball; a daemon calls this before it reports ready. Two overlapping discs exercise
