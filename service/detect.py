@@ -156,9 +156,11 @@ def colour_mask(hsv: np.ndarray, colour_class: ColourClass) -> np.ndarray:
 
 def fit_circle(points: np.ndarray) -> tuple[float, float, float] | None:
     """Least-squares circle (Kåsa) through 2-D points (N×2, x, y px): (cx, cy, radius) or None."""
-    if len(points) < 5:
-        return None
     p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"fit_circle needs N×2 points (x, y), got shape {p.shape}")
+    if len(p) < 5:
+        return None
     ok, cx, cy, r = _kernels.kasa_fit(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]), len(p))
     return (cx, cy, r) if ok else None
 
@@ -450,8 +452,10 @@ def _blob_contours(mask: np.ndarray) -> tuple:
 def warm_kernels() -> list[Detection]:
     """Load (or, on a fresh install, compile: ~6 s) the ball kernels of `service.detect_kernels` now.
 
-    numba's ``cache=True`` keeps the machine code on disk, yet loading it still takes ~0.2 s on
-    the first ball; a daemon calls this before it reports ready. Two overlapping discs exercise
+    numba's ``cache=True`` keeps the machine code on disk, yet loading it costs the first ball
+    pair ~20 ms in the daemon and the first touching pair ~10 ms more (measured on the demo; in a
+    bare process with OpenCV cold too, the first call took ~0.2 s); a daemon calls this before it
+    reports ready. Two overlapping discs exercise
     every kernel (the single-circle fit, the disk support, the RANSAC split, the Kåsa fit).
     Returns the two discs' detections (r = 15 px, centres (30, 30) and (52, 30)).
     """

@@ -275,3 +275,9 @@ def test_kernels_take_contour_and_mask_types_as_given():
     b = detect._disk_support(blob.astype(bool), 5, 5, 15.0, 15.0, 8.0, WIDTH, HEIGHT)
     assert a[1] / a[0] == b[0] and a[2:6] == b[1]
     np.testing.assert_array_equal(a[6], b[2])
+
+
+@pytest.mark.parametrize("points", [np.zeros(10), np.zeros((10, 3)), np.zeros((2, 5, 2))])
+def test_fit_circle_refuses_points_that_are_not_n_by_2(points):
+    with pytest.raises(ValueError, match="N×2"):
+        detect.fit_circle(points)
