@@ -12,8 +12,8 @@ simulator rendering the frames in the same process. Timings depend on the machin
 same run also reports the time of one OpenCV StereoBM call on a demo frame for scale.
 
 Start-up: the demo is started twice, first with an empty cache folder (``XDG_CACHE_HOME``: the
-sim's floor table and backgrounds are built, and every frame of the sim's 20 s loop is rendered
-once: its CPU is printed as "first pass"; the run lasts until the loop is stored), then with that
+sim's floor table and backgrounds are built, and its 20 s loop is rendered once in worker
+processes and stored; CPU and RSS of 10 s of that run are printed as "first run"), then with that
 cache (the measured run; a restart of an installed service, which renders nothing). For each: seconds from the process's spawn to ``READY=1`` (a real
 AF_UNIX datagram socket as ``NOTIFY_SOCKET``), to the first objects message received on Zenoh
 (this script's peer session, which the demo connects to), and to the first status saying
@@ -178,7 +178,7 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=20.0, help="measurement window after warm-up (s)")
     parser.add_argument("--warmup", type=float, default=5.0, help="seconds ignored after the demo is serving")
     parser.add_argument("--skip-first-pass", action="store_true",
-                        help="do not measure the cold run's first pass of the sim loop (saves ~25 s)")
+                        help="do not measure CPU and RSS of the run on an empty cache (saves ~12 s)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="extra --set for the demo")
     args = parser.parse_args()
 
@@ -230,25 +230,15 @@ def main() -> int:
         elapsed_ = time.monotonic() - t0
         return 100.0 * (_cpu_ticks(p_.pid) - cpu0) / tick / elapsed_, rss_, elapsed_
 
-    def frames_seen() -> int:
-        st = list(received["status"])
-        return st[-1][1]["counters"].get("frames", 0) if st else 0
-
     proc = cold_proc = None
     first_pass = None
     try:
         # empty cache: table and backgrounds built at start, every loop frame rendered once
         cold_proc, cold = _start(cmd, env, received, "benchcold")
-        if loop_frames and not args.skip_first_pass:
+        if not args.skip_first_pass:
             time.sleep(2.0)
-            first_pass, cold_rss, _ = window(cold_proc, max(1.0, loop_s - 2.0 - cold["healthy"] - 1.0))
-            deadline = time.monotonic() + loop_s + 10.0  # until the whole loop is rendered and stored
-            while time.monotonic() < deadline and not (frames_seen() > loop_frames + 15 and
-                                                       list(Path(cache, "ranging").glob("sim_loop_*.npz"))):
-                time.sleep(0.2)
-                cold_rss.append(_rss_mb(cold_proc.pid))
-            time.sleep(1.0)
-            cold_rss_after = _rss_mb(cold_proc.pid)
+            first_pass, cold_rss, _ = window(cold_proc, 10.0)
+            cold_cams = list(received["status"])[-1][1].get("cameras", {}) if received["status"] else {}
         cold_proc.send_signal(signal.SIGTERM)
         cold_proc.wait(timeout=10)
         cold_proc.notify.close()
@@ -314,9 +304,9 @@ def main() -> int:
     print(f"ball sources      {sources}")
     print(f"CPU               {cpu_pct:.1f} % of one core (daemon + in-process sim; target <= 30)")
     if first_pass is not None:
-        print(f"CPU first pass    {first_pass:.1f} % of one core: the first run on an empty cache, while the sim renders "
-              f"each frame of its {loop_s:g} s loop once (kept as JPEG and stored; later runs read it); "
-              f"RSS {max(cold_rss):.0f} MB max, {cold_rss_after:.0f} MB after the pass")
+        print(f"first run         CPU {first_pass:.1f} % of one core, RSS {max(cold_rss):.0f} MB max (10 s window of the run on an "
+              f"empty cache; frames prerendered at its start {cold_cams.get('prerendered', '?')}, rendered while serving "
+              f"{cold_cams.get('rendered', '?')})")
     if len(statuses) > 1 and loop_frames:
         cams0, cams1 = statuses[0].get("cameras", {}), statuses[-1].get("cameras", {})
         rendered = cams1.get("rendered", 0) - cams0.get("rendered", 0)
