@@ -60,7 +60,9 @@ class SerialLink:
     reconnect_min_s, reconnect_max_s
         Backoff between attempts to reopen a lost port (doubling from min to max, s).
     read_timeout_s
-        How long one read waits (s); bounds how fast the reader notices ``close()``.
+        How long one read waits (s): how fast the reader notices ``close()`` or a failed write
+        on ports that cannot cancel a read (both cancel it where the port can: posix, loop://).
+        Each timeout wakes the reader thread (20 wake-ups/s at 0.05 s cost ~3 ms of CPU a second).
     """
 
     def __init__(
@@ -72,7 +74,7 @@ class SerialLink:
         on_state_change: Callable[[str], None] | None = None,
         reconnect_min_s: float = 0.05,
         reconnect_max_s: float = 0.5,
-        read_timeout_s: float = 0.05,
+        read_timeout_s: float = 0.25,
     ):
         if not isinstance(url, str) or not url:
             raise ValueError(f"url must be a non-empty string, got {url!r}")
@@ -396,22 +398,31 @@ class SerialLink:
                     self._queue_ready.wait()
                 if self._stop.is_set():
                     return
-                frame = self._queue.popleft()
+                # everything queued goes out in one write (the same bytes: frames are
+                # self-delimited): the pipeline queues objects and sectors back to back, and one
+                # wake-up and one write per pair cost half of two
+                frames = list(self._queue)
+                self._queue.clear()
                 self._queue_ready.notify_all()  # close() waits for an empty queue
             with self._write_lock:
                 port = self._port
                 if port is None:
                     with self._lock:
-                        self._counts["frames_discarded"] += 1
+                        self._counts["frames_discarded"] += len(frames)
                     continue
+                data = frames[0] if len(frames) == 1 else b"".join(frames)
                 try:
-                    port.write(frame)
+                    port.write(data)
                 except Exception as exc:  # SerialException, OSError, or a URL handler's own
                     with self._lock:
-                        self._counts["frames_dropped"] += 1
+                        self._counts["frames_dropped"] += len(frames)
                     self._note_error(f"write {self.url}: {exc}")
                     self._write_failed.set()
+                    try:  # wake the reader now (it reconnects), not at its read timeout
+                        getattr(port, "cancel_read", lambda: None)()
+                    except Exception:  # best effort: the reader's timeout catches it anyway
+                        pass
                     continue
             with self._lock:
-                self._counts["frames_sent"] += 1
-                self._counts["bytes_sent"] += len(frame)
+                self._counts["frames_sent"] += len(frames)
+                self._counts["bytes_sent"] += len(data)

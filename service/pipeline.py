@@ -695,6 +695,10 @@ class Daemon:
         from service.zenoh_io import ZenohOutput
 
         cfg = self.config
+        # One OpenCV thread: its worker pool busy-waits (sched_yield) between parallel jobs, which on
+        # 320×240 images cost ~0.4 ms of CPU per pair (~30k yields/s, the demo) and saved the main
+        # thread nothing measurable. The pipeline is single-threaded by design (numba kernels too).
+        cv2.setNumThreads(1)
         size = (cfg.cameras.width, cfg.cameras.height)
         is_sim = cfg.cameras.left.startswith("sim:")
         phases = self.setup_timings_s  # phase → seconds (logged; the benchmark reports them)
