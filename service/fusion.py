@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from service.fusion_kernels import pick_minimum, rim_costs
+from service.fusion_kernels import floor_table_distance, pick_minimum, rim_costs
 from service.model import Detection, ObjectEstimate
 
 # Expected errors (defaults; see the module docstring).
@@ -363,11 +363,14 @@ def _check_hsv_pair(left_hsv: np.ndarray, right_hsv: np.ndarray) -> None:
         raise ValueError(f"left_hsv and right_hsv must have one shape, got {left_hsv.shape} and {right_hsv.shape}")
 
 
-def warm_kernels() -> None:
-    """Load (or compile, once) the compiled rim kernels now, not on the first ball."""
+def warm_kernels(table=None) -> None:
+    """Load (or compile, once) the compiled kernels now, not on the first ball: the rim match's
+    and, given the floor table, its point lookup (for the table's own array types)."""
     hsv = np.zeros((8, 8, 3), np.uint8)
     luts = np.zeros((1, 3, 256), np.uint8)
     pick_minimum(rim_costs(hsv, hsv, luts, 0, 4, 4, 8, 0, 4))
+    if table is not None:
+        table_distances(table, [0.0], [0.0])
 
 
 def rim_disparity(
@@ -451,41 +454,16 @@ def _floor_table_class():
     return FloorTable
 
 
-def _bilinear_distance(table, u: float, v: float) -> float:
-    """`FloorTable.lookup_many`'s distance of one point in plain floats (NaN outside the field).
-
-    The same rule: bilinear between pixel centres of ``forward_cm`` and ``lateral_cm``, valid
-    where the nearest pixel is; tests/test_fusion.py checks it against ``lookup_many``.
-    """
-    w, h = table.image_size
-    if not (0.0 <= u <= w - 1 and 0.0 <= v <= h - 1):  # also False for NaN
-        return math.nan
-    if not table.valid[round(v), round(u)]:  # round: half to even, like np.rint
-        return math.nan
-    u0 = min(math.floor(u), w - 2) if w > 1 else 0
-    v0 = min(math.floor(v), h - 2) if h > 1 else 0
-    fu, fv = u - u0, v - v0
-    u1, v1 = min(u0 + 1, w - 1), min(v0 + 1, h - 1)
-    gu, gv = 1 - fu, 1 - fv
-    fwd, lat = table.forward_cm, table.lateral_cm
-    f = (float(fwd[v0, u0]) * gu * gv + float(fwd[v0, u1]) * fu * gv + float(fwd[v1, u0]) * gu * fv
-         + float(fwd[v1, u1]) * fu * fv)
-    lat_ = (float(lat[v0, u0]) * gu * gv + float(lat[v0, u1]) * fu * gv + float(lat[v1, u0]) * gu * fv
-            + float(lat[v1, u1]) * fu * fv)
-    if not (math.isfinite(f) and math.isfinite(lat_)):
-        return math.nan
-    return math.hypot(f, lat_)
-
-
 def table_distances(table, u, v) -> list[float]:
     """`table_distance` of several pixels (one ``lookup_many`` call when the table has it;
-    a `calibration_tables.table.FloorTable` is read directly, point by point in plain floats:
-    ``lookup_many``'s array set-up costs ~50 µs, a few points read directly ~5 µs)."""
+    a `calibration_tables.table.FloorTable` is read point by point by a compiled kernel with
+    ``lookup_many``'s rule: its array set-up costs ~50 µs for three points, the kernel ~1 µs)."""
     floor_table = _floor_table_class()
     if floor_table is not None and type(table) is floor_table:
+        fwd, lat, valid = table.forward_cm, table.lateral_cm, table.valid
         out = []
         for a, b in zip(u, v):
-            d = _bilinear_distance(table, float(a), float(b))
+            d = floor_table_distance(fwd, lat, valid, float(a), float(b))
             out.append(d if d > 0 else math.nan)  # NaN > 0 is False
         return out
     if hasattr(table, "lookup_many"):

@@ -7,11 +7,14 @@
   ``matchTemplate(TM_SQDIFF)`` that it replaces rounds in float32).
 - `pick_minimum`: the sub-pixel minimum and the match quality of a cost curve (the rules of
   `fusion.rim_disparity`).
+- `floor_table_distance`: one point of a floor table (`fusion.table_distances`' fast path).
 
 Kept apart from fusion.py so that editing fusion.py does not invalidate numba's on-disk cache.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numba import njit
@@ -118,3 +121,33 @@ def pick_minimum(costs):
     if median > 0:
         quality = min(1.0, max(0.0, 1.0 - c0 / median))
     return best + offset, quality
+
+
+@njit(cache=True)
+def floor_table_distance(forward, lateral, valid, u, v):
+    """Ground distance (cm) of one image point in a floor table's arrays; NaN outside its field.
+
+    `calibration_tables.table.FloorTable.lookup_many`'s rule for one point, in the same float64
+    arithmetic: bilinear between pixel centres of ``forward`` and ``lateral`` (H×W), valid where
+    the nearest pixel (rounded half to even) is.
+    """
+    h, w = forward.shape
+    if not (u >= 0.0 and u <= w - 1 and v >= 0.0 and v <= h - 1):  # also False for NaN
+        return np.nan
+    if not valid[int(np.rint(v)), int(np.rint(u))]:
+        return np.nan
+    u0 = min(int(math.floor(u)), w - 2) if w > 1 else 0
+    v0 = min(int(math.floor(v)), h - 2) if h > 1 else 0
+    fu = u - u0
+    fv = v - v0
+    u1 = min(u0 + 1, w - 1)
+    v1 = min(v0 + 1, h - 1)
+    gu = 1 - fu
+    gv = 1 - fv
+    f = (np.float64(forward[v0, u0]) * gu * gv + np.float64(forward[v0, u1]) * fu * gv
+         + np.float64(forward[v1, u0]) * gu * fv + np.float64(forward[v1, u1]) * fu * fv)
+    lat = (np.float64(lateral[v0, u0]) * gu * gv + np.float64(lateral[v0, u1]) * fu * gv
+           + np.float64(lateral[v1, u0]) * gu * fv + np.float64(lateral[v1, u1]) * fu * fv)
+    if not (math.isfinite(f) and math.isfinite(lat)):
+        return np.nan
+    return math.hypot(f, lat)

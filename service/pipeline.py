@@ -277,7 +277,7 @@ class FrameProcessor:
     def warm_up(self) -> None:
         """Process one synthetic pair so one-off costs (the matcher's JIT code load, caches) are paid
         before the daemon reports ready, not on the first camera frame."""
-        fusion.warm_kernels()  # the rim match's kernels (the synthetic pair below has no ball)
+        fusion.warm_kernels(self.table)  # the rim match's kernels (the synthetic pair below has no ball)
         rng = np.random.default_rng(0)
         left = cv2.GaussianBlur(rng.integers(0, 256, (self.height, self.width, 3), dtype=np.uint8), (5, 5), 1.0)
         right = np.roll(left, -4, axis=1)
@@ -328,16 +328,17 @@ class FrameProcessor:
         if colour and self.classes:
             left_hsv = cv2.cvtColor(left, cv2.COLOR_BGR2HSV)
             dets = detect_mod.detect_colour(left, self.classes, hsv=left_hsv)
-            right_hsv = None
             dets = [det for det in dets if self._plausible(det)]
-            for det in dets:
+            # balls: disparity search ranges first, then the right view's HSV where they read it
+            ranges = [self._search_range(det, self.class_by_label[det.label])
+                      if self.class_by_label[det.label].kind == "ball" else None for det in dets]
+            right_hsv = self._right_hsv(right, dets, ranges) if any(r is not None for r in ranges) else None
+            for det, search in zip(dets, ranges):
                 klass = self.class_by_label[det.label]
                 d = math.nan
                 sigma_d = fusion.SIGMA_D_MAP_PX
                 if klass.kind == "ball":
-                    if right_hsv is None:
-                        right_hsv = self._right_hsv(right, dets)
-                    lo, hi = self._search_range(det, klass)
+                    lo, hi = search
                     d, quality = fusion.rim_disparity(left_hsv, right_hsv, det, klass, min_disparity=lo, max_disparity=hi)
                     rows = max(1.0, det.bbox[3] - det.bbox[1])
                     sigma_d = max(0.12, 1.2 / math.sqrt(2.0 * rows))
@@ -382,19 +383,24 @@ class FrameProcessor:
         self.latest = result
         return result
 
-    def _right_hsv(self, right: np.ndarray, dets: list[Detection]) -> np.ndarray:
-        """HSV of the right view, converted only in the rows the balls' epipolar strips read
-        (their bboxes plus `fusion.rim_disparity`'s margin); other rows are stale. A buffer
-        reused every pair: valid until the next call."""
-        balls = [d for d in dets if self.class_by_label[d.label].kind == "ball"]
+    def _right_hsv(self, right: np.ndarray, dets: list[Detection], ranges) -> np.ndarray:
+        """HSV of the right view, converted only in the rectangle the balls' epipolar strips read
+        (rows: their bboxes plus `fusion.rim_disparity`'s margin; columns: from the leftmost
+        bbox less the margin and its largest searched disparity to the rightmost bbox plus the
+        margin); elsewhere stale. ``ranges``: (min, max) disparity per detection, None for
+        non-balls. A buffer reused every pair: valid until the next call."""
         margin = 4  # rim_disparity's margin_px (3) + 1
-        lo = max(0, min(d.bbox[1] for d in balls) - margin)
-        hi = min(self.height, max(d.bbox[3] for d in balls) + margin)
+        balls = [(d.bbox, r[1]) for d, r in zip(dets, ranges) if r is not None]
+        lo = max(0, min(b[1] for b, _ in balls) - margin)
+        hi = min(self.height, max(b[3] for b, _ in balls) + margin)
+        # rim_disparity reads right columns x0 - d_hi + 1 .. x1 - d_lo with d_hi <= max disparity
+        c0 = max(0, min(b[0] - margin - int(d_max) for b, d_max in balls))
+        c1 = min(self.width, max(b[2] for b, _ in balls) + margin)
         buf = getattr(self, "_right_hsv_buf", None)
         if buf is None or buf.shape != right.shape:
             buf = self._right_hsv_buf = np.empty_like(right)
-        if hi > lo:
-            cv2.cvtColor(right[lo:hi], cv2.COLOR_BGR2HSV, dst=buf[lo:hi])
+        if hi > lo and c1 > c0:
+            cv2.cvtColor(right[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
         return buf
 
     def _obstacles(self, grid: np.ndarray, step: int, half: int, dets: list[Detection]) -> list[fusion.ObjectInputs]:

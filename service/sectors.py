@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from service import sector_kernels as _kernels
 from service.fusion import RigGeometry
 
 
@@ -72,23 +73,12 @@ def obstacle_points(
     d = np.asarray(d, np.float32)
     if not (u.shape == v.shape == d.shape):
         raise ValueError(f"u, v and d must have one shape, got {u.shape}, {v.shape}, {d.shape}")
-    height, width = shape
-    ui = np.clip(np.rint(u).astype(np.intp), 0, width - 1)
-    vi = np.clip(np.rint(v).astype(np.intp), 0, height - 1)
-    floor_d = geometry.floor_disparity(shape)[vi, ui]
-    with np.errstate(invalid="ignore"):
-        keep = np.isfinite(d) & (d > 0) & (d > floor_d + np.maximum(floor_margin_px, floor_margin_rel * d))
-    if not keep.any():
-        empty = np.empty(0, np.float64)
-        return empty, empty, empty
     dx, dy, dz = geometry.pixel_tables(shape)
-    ui, vi, dk = ui[keep], vi[keep], d[keep].astype(np.float64)
-    z = geometry.focal_px * geometry.baseline_cm / dk  # camera z, cm
-    X = z * dx[vi, ui]
-    Y = z * dy[vi, ui]
-    Z = geometry.height_cm + z * dz[vi, ui]
-    ok = (Z >= min_height_cm) & (Z <= max_height_cm)
-    return X[ok], Y[ok], Z[ok]
+    return _kernels.obstacle_points(
+        np.ascontiguousarray(u, np.float64).ravel(), np.ascontiguousarray(v, np.float64).ravel(),
+        np.ascontiguousarray(d).ravel(), geometry.floor_disparity(shape), dx, dy, dz,
+        float(geometry.focal_px * geometry.baseline_cm), float(geometry.height_cm), np.float32(floor_margin_px),
+        np.float32(floor_margin_rel), float(min_height_cm), float(max_height_cm))
 
 
 def sector_scan(
@@ -130,23 +120,12 @@ def sector_scan(
         raise ValueError(f"step_rad must be positive, got {step_rad!r}")
     if min_points < 1:
         raise ValueError(f"min_points must be ≥ 1, got {min_points!r}")
-    X = np.asarray(X, np.float64)
-    Y = np.asarray(Y, np.float64)
-    out = np.full(count, np.nan)
+    X = np.ascontiguousarray(X, np.float64).ravel()
+    Y = np.ascontiguousarray(Y, np.float64).ravel()
+    if X.shape != Y.shape:
+        raise ValueError(f"X and Y must have one shape, got {X.shape} and {Y.shape}")
     lo = first_bearing_rad - 0.5 * step_rad
-    if X.size:
-        dist = np.hypot(X, Y)
-        bearing = np.arctan2(X, Y)
-        index = np.floor((bearing - lo) / step_rad).astype(np.intp)
-        ok = (index >= 0) & (index < count) & (dist <= max_distance_cm) & (Y > 0)
-        index, dist = index[ok], dist[ok]
-        if index.size:
-            order = np.lexsort((dist, index))
-            index, dist = index[order], dist[order]
-            starts = np.searchsorted(index, np.arange(count), side="left")
-            ends = np.searchsorted(index, np.arange(count), side="right")
-            enough = ends - starts >= min_points
-            out[enough] = dist[starts[enough] + min_points - 1]
+    out = _kernels.nearest_per_sector(X, Y, float(lo), float(step_rad), int(count), float(max_distance_cm), int(min_points))
     for distance_cm, bearing in extra or ():
         if not (math.isfinite(distance_cm) and distance_cm <= max_distance_cm):
             continue

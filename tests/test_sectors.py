@@ -83,3 +83,67 @@ def setup_geometry():
     from service.fusion import RigGeometry
 
     return RigGeometry.from_rectification(cal.rectification(), height_cm=30, pitch_deg=10)
+
+
+# --------------------------------------------------------------------------------------------
+# The compiled kernels against the numpy code they replaced (tests/sectors_reference.py)
+
+
+def _geometries():
+    from service.fusion import RigGeometry
+
+    return [scenes.rig(i)["geometry"] for i in range(len(scenes.RIGS))] + [RigGeometry(350.0, 161.0, 118.5, 8.0, 40.0, 5.0, 3.0)]
+
+
+@pytest.mark.parametrize("gi", range(4))
+def test_obstacle_points_equal_the_reference(gi):
+    from tests.sectors_reference import obstacle_points_reference
+
+    g = _geometries()[gi]
+    shape = (240, 320)
+    floor = g.floor_disparity(shape)
+    rng = np.random.default_rng(60 + gi)
+    kept = 0
+    for trial in range(30):
+        n = int(rng.integers(0, 600))
+        u = rng.uniform(-5, 325, n)
+        v = rng.uniform(-5, 245, n)
+        if trial % 3 == 0:  # the pipeline's grid: float32 pixel centres
+            u, v = np.rint(u).astype(np.float32), np.rint(v).astype(np.float32)
+        ui = np.clip(np.rint(u).astype(int), 0, 319)
+        vi = np.clip(np.rint(v).astype(int), 0, 239)
+        # around the floor's disparity (the margin's edge), well above it, and invalid values
+        d = (floor[vi, ui] * rng.uniform(0.8, 1.6, n) + rng.uniform(-1, 3, n)).astype(np.float32)
+        d[rng.random(n) < 0.05] = np.nan
+        d[rng.random(n) < 0.03] = 0.0
+        kwargs = {} if trial % 2 else dict(floor_margin_px=0.5, floor_margin_rel=0.1, min_height_cm=1.0, max_height_cm=60.0)
+        fast = sectors.obstacle_points(u, v, d, g, shape, **kwargs)
+        ref = obstacle_points_reference(u, v, d, g, shape, **kwargs)
+        for a, b in zip(fast, ref):
+            assert a.dtype == b.dtype == np.float64
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
+        kept += ref[0].size
+    assert kept > 500
+
+
+def test_sector_scan_equals_the_reference():
+    from tests.sectors_reference import sector_scan_reference
+
+    rng = np.random.default_rng(61)
+    known = 0
+    for trial in range(200):
+        n = int(rng.integers(0, 400))
+        X = rng.uniform(-300, 300, n)
+        Y = rng.uniform(-50, 500, n)
+        count = int(rng.integers(1, 40))
+        step = float(rng.uniform(0.01, 0.2))
+        first = float(rng.uniform(-1.2, 0.2))
+        extra = [(float(rng.uniform(20, 700)), float(rng.uniform(-1.5, 1.5))) for _ in range(int(rng.integers(0, 4)))]
+        kwargs = dict(first_bearing_rad=first, step_rad=step, count=count, max_distance_cm=float(rng.uniform(100, 600)),
+                      min_points=int(rng.integers(1, 5)), extra=extra)
+        fast = sectors.sector_scan(X, Y, **kwargs)
+        ref = sector_scan_reference(X, Y, **kwargs)
+        assert (fast.first_bearing_rad, fast.step_rad, fast.count) == (ref.first_bearing_rad, ref.step_rad, ref.count)
+        np.testing.assert_allclose(fast.distances_cm, ref.distances_cm, rtol=1e-12, equal_nan=True)
+        known += int(np.isfinite(ref.distances_cm).sum())
+    assert known > 1000
