@@ -10,8 +10,11 @@ Two parts:
   threads (the queryable is answered from the latest result, an immutable snapshot).
 
 Hot path: one colour conversion per view (grey for the matcher, HSV of the left view for the
-colour classes; the right view's HSV only inside the objects' epipolar strips), maps computed
-once, per-pixel ray and floor-disparity tables cached in the geometry.
+colour classes; the right view's HSV only in the rectangle the balls' epipolar strips cover), maps
+computed once, per-pixel ray and floor-disparity tables cached in the geometry; the rim match,
+the floor-table lookups and the sector scan are compiled kernels (`service.fusion_kernels`,
+`service.sector_kernels`), loaded in `FrameProcessor.warm_up`; per-object geometry is plain float
+arithmetic. The daemon runs OpenCV single-threaded (see `Daemon.setup`).
 """
 
 from __future__ import annotations

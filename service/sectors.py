@@ -7,6 +7,9 @@ centred on ``first_bearing + i·step`` (the serial link's 0x03 convention).
 What counts as an obstacle: a stereo point clearly above the floor, i.e. whose disparity exceeds
 the bare floor's at its pixel by more than the matcher's error (the floor itself is not an
 obstacle), below ``max_height_cm`` and within ``max_distance_cm`` on the floor.
+
+The per-point loops are compiled (`service.sector_kernels`; tests/sectors_reference.py keeps the
+numpy code they replaced, which the tests compare them with).
 """
 
 from __future__ import annotations
