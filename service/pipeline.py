@@ -35,6 +35,7 @@ from service import detect as detect_mod
 from service import fusion, sectors, stereo
 from service.calibration import StereoCalibration, rectify_pair
 from service.depth import measure_roi
+from service.memory import drop_library_text, release_free_memory
 from service.detect import ColourClass
 from service.model import Detection, ObjectEstimate, StereoPair
 
@@ -456,7 +457,7 @@ class FrameProcessor:
                                      max_disparity=self.max_disparity, window=self.window, **self._query_options)
             self._query_cache = (result, dense)
             if first:  # the refinement kernel was loaded just now (LLVM ran again)
-                page_out_jit_compiler()
+                drop_library_text("libllvmlite")
             return dense
 
     def range_query(self, parameters: str) -> dict:
@@ -563,8 +564,6 @@ def make_sim(config, *, cache: bool = True):
     fps = config.cameras.fps if config.cameras.fps else 30.0
     sc = config.sim
     balls = getattr(sc, "balls", getattr(sc, "objects", 2))
-    from service.memory import release_free_memory
-
     rig = SimRig(seed=sc.seed, balls=balls, degrade=sc.noise, width=config.cameras.width,
                  height=config.cameras.height, fps=fps, background_store=BackgroundCache(_cache_dir()) if cache else None)
     release_free_memory()  # rendering the backgrounds freed ~100 MB that glibc would keep (RSS)
@@ -597,57 +596,6 @@ def sim_table(sim, *, cache: bool = True):
         except OSError as exc:
             log.warning("cannot cache the sim table at %s: %s", path, exc)
     return table
-
-
-def release_heap() -> None:
-    """Give freed heap pages back to the OS (glibc ``malloc_trim``): set-up renders and fits leave
-    large freed temporaries that would otherwise stay in the RSS. No-op elsewhere."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
-
-
-_MADV_PAGEOUT = 21  # Linux >= 5.4: reclaim these pages now (clean file pages are just dropped)
-
-
-def page_out_jit_compiler() -> int:
-    """Drop the JIT compiler's code pages (numba's ``libllvmlite``) from the resident set.
-
-    LLVM runs only while the matcher's kernels are loaded (before READY=1; a range query's
-    first refined map may load one more): afterwards its ~65 MB of touched library pages are
-    clean, file-backed and idle, yet counted in the RSS until the kernel needs the memory.
-    ``madvise(MADV_PAGEOUT)`` hands them back now; pages that are used again are simply read in
-    again from the page cache (and show in the RSS). Returns the MB no longer resident (0 where
-    unsupported: other OSes, kernels before 5.4).
-    """
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        madvise = libc.madvise
-        madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-        madvise.restype = ctypes.c_int
-        before = _rss_file_kb()
-        with open("/proc/self/maps") as maps:
-            ranges = [line.split()[0] for line in maps if line.rstrip().endswith(".so") and "libllvmlite" in line]
-        for text in ranges:
-            start, end = (int(x, 16) for x in text.split("-"))
-            if madvise(start, end - start, _MADV_PAGEOUT) != 0:
-                return 0
-        return max(0, before - _rss_file_kb()) // 1024
-    except (OSError, AttributeError, ValueError):
-        return 0
-
-
-def _rss_file_kb() -> int:
-    with open("/proc/self/status") as status:
-        for line in status:
-            if line.startswith("RssFile:"):
-                return int(line.split()[1])
-    return 0
 
 
 def _percentile(values, q: float) -> float | None:
@@ -799,8 +747,8 @@ class Daemon:
             self.link = SerialLink(url, cfg.serial.baud, queue_frames=cfg.serial.queue_frames)
             self.link.start()
         phase("serial")
-        release_heap()
-        freed = page_out_jit_compiler()  # the kernels are loaded (warm-up): LLVM is idle from now on
+        release_free_memory()
+        freed = drop_library_text("libllvmlite")  # the kernels are loaded (warm-up): LLVM is idle from now on
         log.info("JIT compiler pages handed back: %d MB", freed)
         log.info("set-up: %s", ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in phases.items()))
         endpoints = ", ".join(cfg.zenoh.listen) or "zenoh defaults"
@@ -904,8 +852,8 @@ class Daemon:
                                                                 result.scan.distances_cm.tolist()), t_ms)
         done_ns = time.monotonic_ns()
         if self.counts["frames"] == 0:
-            release_heap()  # after the first pair's one-off allocations (JIT code load, caches)
-            page_out_jit_compiler()
+            release_free_memory()  # after the first pair's one-off allocations (JIT code load, caches)
+            drop_library_text("libllvmlite")
         self.counts["frames"] += 1
         self.counts["published"] += 1
         self._last_pair_s = done_ns / 1e9
