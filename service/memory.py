@@ -41,35 +41,54 @@ _MADV_DONTNEED = 4  # Linux: drop these pages from the process (file-backed text
 
 
 def drop_library_text(name: str) -> int:
-    """Drop the resident code pages of the shared libraries whose path contains ``name``.
+    """Drop the resident, unmodified pages of the shared libraries whose path contains ``name``.
 
-    Only their executable mappings (``r-xp``): code is never written, so its pages are the
-    file's and ``madvise(MADV_DONTNEED)`` just unmaps them; code that runs again is paged back in
-    from the page cache (a minor fault). Data and relocated read-only segments are left alone
-    (dropping those would lose their contents). Used for numba's LLVM (``libllvmlite``), which
-    runs while kernels load at start-up (~50 MB of code pages) and idles afterwards.
+    Only read-only mappings whose pages are all clean (``Private_Dirty: 0 kB`` in
+    ``/proc/self/smaps``): the code and constant data, which are the file's bytes, so
+    ``madvise(MADV_DONTNEED)`` just unmaps them and a later use pages them back in from the page
+    cache (a minor fault). Writable data and relocated read-only segments (RELRO: written once
+    at load, so dirty) are left alone: dropping those would lose their contents. Used for numba's
+    LLVM (``libllvmlite``), which runs while kernels load at start-up (~55 MB of pages) and idles
+    afterwards.
 
     Returns
     -------
     int
-        MB of code no longer resident (0 where unsupported: not Linux, no such library).
+        MB no longer resident (0 where unsupported: not Linux, no such library).
     """
     try:
+        spans = _clean_read_only_mappings(name)
+        if not spans:
+            return 0
         libc = ctypes.CDLL(None, use_errno=True)
         madvise = libc.madvise
         madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
         madvise.restype = ctypes.c_int
-        with open("/proc/self/maps") as maps:
-            spans = [line.split() for line in maps]
         before = _rss_file_kb()
-        for fields in spans:
-            if len(fields) >= 6 and fields[1] == "r-xp" and name in fields[5]:
-                start, end = (int(x, 16) for x in fields[0].split("-"))
-                if madvise(start, end - start, _MADV_DONTNEED) != 0:
-                    log.debug("madvise(%s) failed: errno %d", fields[5], ctypes.get_errno())
+        for start, end in spans:
+            if madvise(start, end - start, _MADV_DONTNEED) != 0:
+                log.debug("madvise(%#x, %d) failed: errno %d", start, end - start, ctypes.get_errno())
         return max(0, before - _rss_file_kb()) // 1024
     except (OSError, AttributeError, ValueError):
         return 0
+
+
+def _clean_read_only_mappings(name: str) -> list[tuple[int, int]]:
+    """(start, end) of the file mappings of ``name`` that are read-only and have no dirty page."""
+    spans = []
+    current = None
+    with open("/proc/self/smaps") as smaps:
+        for line in smaps:
+            head = line.split()
+            if head and "-" in head[0] and len(head) >= 5 and not head[0].endswith(":"):
+                current = None
+                if len(head) >= 6 and name in head[5] and "w" not in head[1]:
+                    start, end = (int(x, 16) for x in head[0].split("-"))
+                    current = [start, end, None]
+                    spans.append(current)
+            elif current is not None and head and head[0] == "Private_Dirty:":
+                current[2] = int(head[1])
+    return [(start, end) for start, end, dirty in spans if dirty == 0]
 
 
 def _rss_file_kb() -> int:
