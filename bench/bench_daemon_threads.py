@@ -1,0 +1,140 @@
+"""Where the demo daemon's CPU goes: per thread, and the main thread's loop split up.
+
+    .venv/bin/python bench/bench_daemon_threads.py [--warmup 22] [--seconds 12] [--set key=value ...]
+
+Runs the `ranging serve --demo` daemon in this process (`Daemon.setup` + `Daemon.run`, the
+demo's pseudo-terminal serial link, Zenoh peer on a free loopback port) with a Zenoh subscriber
+to ``ranging/**`` in a child process (so the daemon's Zenoh threads do the work they do when
+someone listens). After ``--warmup`` s it measures ``--seconds`` s: CPU of every thread from
+``/proc/self/task/*/schedstat`` (ns on CPU, kernel time included) in ms per processed pair, named
+by Python's thread names (native threads by their ``comm``: Zenoh's ``tx-0``/``net-0``; an
+unnamed ``python`` one is a library's pool), and in the main thread the CPU of ``_handle``,
+``FrameProcessor.process``, the source's ``read`` (the sim's JPEG decode) and ``_status``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+SUBSCRIBER = """
+import os, sys, time, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"peer"')
+c.insert_json5("connect/endpoints", '["tcp/127.0.0.1:%s"]' % sys.argv[1])
+c.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(c)
+n = [0]
+sub = s.declare_subscriber("ranging/**", lambda sample: n.__setitem__(0, n[0] + 1))
+time.sleep(float(sys.argv[2]))
+print("subscriber received", n[0], "samples", flush=True)
+os._exit(0)  # zenoh's runtime can take seconds to tear down
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cpu_ns() -> dict[int, int]:
+    out = {}
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            out[int(task.name)] = int((task / "schedstat").read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--warmup", type=float, default=22.0, help="seconds before the window (past the sim's first loop pass)")
+    parser.add_argument("--seconds", type=float, default=12.0, help="measurement window")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], help="extra --set for the daemon")
+    args = parser.parse_args()
+
+    from service.config import load_config
+    from service.pipeline import Daemon
+
+    port = _free_port()
+    config = load_config(None, [f'zenoh.listen=["tcp/127.0.0.1:{port}"]'] + args.overrides, demo=True)
+    daemon = Daemon(config, announce=lambda line: None)
+    daemon.setup()
+    acc: dict[str, float] = collections.defaultdict(float)
+    calls: collections.Counter = collections.Counter()
+    measuring = threading.Event()
+
+    def wrap(obj, name: str, key: str) -> None:
+        f = getattr(obj, name)
+
+        def timed(*a, **k):
+            if not measuring.is_set():
+                return f(*a, **k)
+            t = time.thread_time()
+            try:
+                return f(*a, **k)
+            finally:
+                acc[key] += time.thread_time() - t
+                calls[key] += 1
+
+        setattr(obj, name, timed)
+
+    wrap(daemon, "_handle", "_handle")
+    wrap(daemon, "_status", "_status")
+    wrap(daemon.processor, "process", "process")
+    wrap(daemon.source, "read", "source.read")
+    result: dict = {}
+
+    def controller() -> None:
+        time.sleep(args.warmup)
+        result.update(a=_cpu_ns(), t0=time.monotonic(), f0=daemon.counts["frames"])
+        measuring.set()
+        time.sleep(args.seconds)
+        measuring.clear()
+        result.update(b=_cpu_ns(), t1=time.monotonic(), f1=daemon.counts["frames"],
+                      names={t.native_id: t.name for t in threading.enumerate()})
+        daemon.request_stop()
+
+    sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, str(port), str(args.warmup + args.seconds + 2)])
+    threading.Thread(target=controller, name="bench-controller", daemon=True).start()
+    main_tid = threading.get_native_id()
+    daemon.run(install_signals=False)
+    frames = result["f1"] - result["f0"]
+    elapsed = result["t1"] - result["t0"]
+    print(f"window {elapsed:.1f} s, {frames} pairs ({frames / elapsed:.1f} per s)")
+    rows, total = [], 0.0
+    for tid, ns in result["b"].items():
+        ms = (ns - result["a"].get(tid, 0)) / 1e6 / max(frames, 1)
+        total += ms
+        try:
+            comm = (Path("/proc/self/task") / str(tid) / "comm").read_text().strip()
+        except OSError:
+            comm = "?"
+        name = "main" if tid == main_tid else result["names"].get(tid, f"native:{comm}")
+        if name != "bench-controller" and ms >= 0.005:
+            rows.append((ms, name))
+    for ms, name in sorted(rows, reverse=True):
+        print(f"  {name:30s} {ms:6.3f} ms/pair")
+    print(f"  all threads                    {total:6.3f} ms/pair = {100 * total * frames / elapsed / 1e3:.1f} % of a core")
+    for key in ("_handle", "process", "source.read", "_status"):
+        print(f"  main: {key:12s} {1e3 * acc[key] / max(frames, 1):6.3f} ms/pair ({calls[key]} calls)")
+    print(f"  main: _handle - process {1e3 * (acc['_handle'] - acc['process']) / max(frames, 1):6.3f} ms/pair")
+    sys.stdout.flush()
+    sub.wait(timeout=30)
+    os._exit(0)  # Zenoh's and numba's teardown is slow; everything is closed
+
+
+if __name__ == "__main__":
+    main()
