@@ -392,6 +392,7 @@ class SimSource:
         self._saved = False
         self._complete = False  # every loop frame held
         self._saver: threading.Thread | None = None
+        self._reader = None  # the stored loop's images, read when due (StoredBytes)
         if self._store is not None:
             self._load_loop()
             if prerender and not self._complete and isinstance(getattr(sim, "rebuild_args", None), dict):
@@ -425,28 +426,54 @@ class SimSource:
         if self._complete:
             self._save_loop()
             self._saver.join()  # at start-up: stored before the first frame (and no thread left writing)
+            rendered = dict(self._cache)
+            if not self._load_loop():  # serve from the file from now on (RSS); else from memory
+                self._cache = rendered
+            self._counts["stored"] = 0  # this run rendered them
         log.info("sim: loop rendered in %.1f s", time.monotonic() - t0)
         release_free_memory()
 
-    def _load_loop(self) -> None:
-        """Fill the cache from the store (a missing or malformed entry: nothing, logged)."""
-        data = self._store.load_arrays(self._store_key, prefix=self._STORE_PREFIX)
+    def _load_loop(self) -> bool:
+        """Fill the cache from the store (a missing or malformed entry: nothing, logged). With a
+        store that can read a stored array piecewise (``open_bytes``), the JPEG images stay in
+        the file and each is read when due (the page cache holds the loop, not this process)."""
+        prefix = self._STORE_PREFIX
+        reader = self._store.open_bytes(self._store_key, "jpeg", prefix=prefix) if hasattr(self._store, "open_bytes") else None
+        data = self._store.load_arrays(self._store_key, prefix=prefix, **({"names": ("offsets",)} if reader else {}))
         if data is None:
-            return
+            if reader is not None:
+                reader.close()
+            return False
         try:
-            blob, offsets = data["jpeg"], data["offsets"]
-            if (blob.dtype != np.uint8 or blob.ndim != 1 or offsets.ndim != 1 or offsets.size != 2 * self._loop + 1
-                    or offsets[0] != 0 or offsets[-1] != blob.size or np.any(np.diff(offsets) <= 0)):
+            offsets = data["offsets"]
+            if reader is None:
+                blob = data["jpeg"]
+                if blob.dtype != np.uint8 or blob.ndim != 1:
+                    raise ValueError("the images are not a byte array")
+            size = reader.size if reader is not None else blob.size
+            if (offsets.ndim != 1 or offsets.size != 2 * self._loop + 1 or offsets[0] != 0 or offsets[-1] != size
+                    or np.any(np.diff(offsets) <= 0)):
                 raise ValueError("sizes do not match the loop")
         except (KeyError, ValueError) as exc:
             log.warning("stored sim loop unusable (%s): rendering it", exc)
-            return
+            if reader is not None:
+                reader.close()
+            return False
         cuts = offsets.tolist()
-        for j in range(self._loop):  # views into the one loaded array (no copies: RSS)
-            self._cache[j] = (blob[cuts[2 * j]:cuts[2 * j + 1]], blob[cuts[2 * j + 1]:cuts[2 * j + 2]],
-                              self.sim.truth(j))
+        for j in range(self._loop):  # file ranges, or views into the one loaded array (no copies: RSS)
+            a, b, c = cuts[2 * j], cuts[2 * j + 1], cuts[2 * j + 2]
+            views = (slice(a, b), slice(b, c)) if reader is not None else (blob[a:b], blob[b:c])
+            self._cache[j] = (*views, self.sim.truth(j))
+        if self._reader is not None:
+            self._reader.close()
+        self._reader = reader
         self._saved = self._complete = True
         self._counts["stored"] = self._loop
+        return True
+
+    def _jpeg(self, held) -> Any:
+        """A cache entry's image: bytes or an array in memory, or a slice of the stored file."""
+        return self._reader.read(held.start, held.stop) if isinstance(held, slice) else held
 
     def _save_loop(self) -> None:
         """Once every loop frame is held: hand a snapshot to a background thread that stores it."""
@@ -474,8 +501,12 @@ class SimSource:
         j = k % self._loop
         held = self._cache.get(j)
         if held is not None:
-            left = cv2.imdecode(np.frombuffer(held[0], np.uint8), cv2.IMREAD_COLOR)
-            right = cv2.imdecode(np.frombuffer(held[1], np.uint8), cv2.IMREAD_COLOR)
+            try:
+                left = cv2.imdecode(np.frombuffer(self._jpeg(held[0]), np.uint8), cv2.IMREAD_COLOR)
+                right = cv2.imdecode(np.frombuffer(self._jpeg(held[1]), np.uint8), cv2.IMREAD_COLOR)
+            except OSError as exc:  # the stored file went away or cannot be read: render instead
+                log.warning("sim loop frame %d unreadable (%s): rendering it again", j, exc)
+                left = right = None
             if left is not None and right is not None:
                 self._counts["cached"] += 1
                 return left, right, held[2]
@@ -551,6 +582,8 @@ class SimSource:
         self._closed = True
         if self._saver is not None:
             self._saver.join(timeout=1.0)
+        if self._reader is not None:
+            self._reader.close()
 
 
 # --------------------------------------------------------------------------------------------

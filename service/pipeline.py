@@ -36,6 +36,7 @@ from service import fusion, sectors, stereo
 from service.calibration import StereoCalibration, rectify_pair
 from service.depth import measure_roi
 from service.memory import drop_library_text, release_free_memory
+from service.sim_cache import BackgroundCache  # noqa: F401  (the store the demo's sim uses; re-exported)
 from service.detect import ColourClass
 from service.model import Detection, ObjectEstimate, StereoPair
 
@@ -493,67 +494,6 @@ def _cache_dir() -> "os.PathLike":
 
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "ranging"
-
-
-class BackgroundCache:
-    """The sim's rendered static backgrounds on disk (``SimRig(background_store=...)``): one
-    ``.npz`` per key, named by a hash of the key and of the renderer's and the sim's source code
-    (a changed renderer never reuses old images). Unreadable files are re-rendered; write
-    failures are logged (the demo runs on)."""
-
-    def __init__(self, directory) -> None:
-        from pathlib import Path
-
-        self.directory = Path(directory)
-
-    def _path(self, key: str, prefix: str = "sim_background"):
-        import hashlib
-
-        from service import render, sim
-
-        digest = hashlib.sha256(key.encode())
-        for module in (render, sim):
-            with open(module.__file__, "rb") as handle:
-                digest.update(handle.read())
-        return self.directory / f"{prefix}_{digest.hexdigest()[:16]}.npz"
-
-    def load(self, key: str):
-        """``[left, right]`` or None."""
-        data = self.load_arrays(key)
-        if data is None or not {"left", "right"} <= set(data):
-            return None
-        return [data["left"], data["right"]]
-
-    def save(self, key: str, images) -> None:
-        """Store ``[left, right]`` (atomically)."""
-        self.save_arrays(key, {"left": images[0], "right": images[1]})
-
-    def load_arrays(self, key: str, *, prefix: str = "sim_background") -> dict | None:
-        """The named arrays stored under ``key``, or None (missing or unreadable: logged)."""
-        import zipfile
-
-        path = self._path(key, prefix)
-        if not path.exists():
-            return None
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                return {name: data[name] for name in data.files}
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-            log.warning("cached sim data %s unusable (%s): rendering", path, exc)
-            return None
-
-    def save_arrays(self, key: str, arrays: dict, *, prefix: str = "sim_background") -> None:
-        """Store named arrays under ``key`` (atomically; a failure is logged, not raised)."""
-        import io
-
-        from service.fileio import atomic_write_bytes
-
-        buf = io.BytesIO()
-        np.savez(buf, **arrays)
-        try:
-            atomic_write_bytes(self._path(key, prefix), buf.getvalue())
-        except OSError as exc:
-            log.warning("cannot cache sim data in %s: %s", self.directory, exc)
 
 
 def make_sim(config, *, cache: bool = True):

@@ -595,7 +595,7 @@ def _read_loop(sim, n):
 
 
 def test_sim_loop_is_stored_and_a_restart_renders_nothing(tmp_path):
-    from service.pipeline import BackgroundCache
+    from service.sim_cache import BackgroundCache
     from service.sim import SimRig
 
     store = BackgroundCache(tmp_path)
@@ -614,7 +614,7 @@ def test_sim_loop_is_stored_and_a_restart_renders_nothing(tmp_path):
 
 
 def test_a_damaged_stored_sim_loop_is_rendered_again(tmp_path):
-    from service.pipeline import BackgroundCache
+    from service.sim_cache import BackgroundCache
     from service.sim import SimRig
 
     store = BackgroundCache(tmp_path)
@@ -636,7 +636,7 @@ def test_a_damaged_stored_sim_loop_is_rendered_again(tmp_path):
 
 
 def test_sim_loop_prerendered_in_worker_processes_matches_the_in_process_render(tmp_path):
-    from service.pipeline import BackgroundCache
+    from service.sim_cache import BackgroundCache
     from service.sim import SimRig
 
     store = BackgroundCache(tmp_path)
@@ -654,3 +654,25 @@ def test_sim_loop_prerendered_in_worker_processes_matches_the_in_process_render(
     # a restart reads the stored loop: no workers, nothing rendered
     again = SimSource(SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3, background_store=store), fps=0, prerender=2)
     assert again.status()["stored"] == 6 and again.status()["prerendered"] == 0
+
+
+def test_stored_sim_loop_is_read_from_its_file_and_survives_the_file_shrinking(tmp_path):
+    from service.sim_cache import BackgroundCache
+    from service.sim import SimRig
+
+    store = BackgroundCache(tmp_path)
+    _, pairs = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 6)
+    (path,) = tmp_path.glob("sim_loop_*.npz")
+    source = SimSource(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), fps=0)
+    assert source.status()["stored"] == 6
+    first = source.read(1.0)  # frame 0, read from the file
+    assert np.array_equal(first.left, pairs[0].left)
+    with open(path, "r+b") as handle:  # the file loses its second half while the source runs
+        handle.truncate(path.stat().st_size // 2)
+    again = [source.read(1.0) for _ in range(5)]
+    source.close()
+    status = source.status()
+    assert status["rendered"] >= 1 and status["cached"] + status["rendered"] == 6  # unreadable frames rendered
+    for a, b in zip(pairs[1:], again):
+        assert a.frame == b.frame and a.truth == b.truth
+        assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
