@@ -318,9 +318,10 @@ def main() -> int:
         print(f"start-up ({name})    READY=1 {t['ready']:.2f} s, first objects {t['objects']:.2f} s, first ok status with "
               f"frames {t['healthy']:.2f} s after spawn   (restart test: healthy <= 3 s); set-up: {t['phases']}")
     cpu = _cpu_breakdown()
-    print(f"CPU per frame     sim render {cpu['sim']:.2f} ms + pipeline (process + publish) {cpu['pipeline']:.2f} ms "
-          f"= {30 * (cpu['sim'] + cpu['pipeline']) / 10:.0f} % of a core at 30 fps; OpenCV StereoBM 320x240/64 "
-          f"{cpu['bm']:.2f} ms in the same run (pipeline/BM = {cpu['pipeline'] / cpu['bm']:.2f})")
+    print(f"CPU per frame     pipeline (process + publish) {cpu['pipeline']:.2f} ms = {3 * cpu['pipeline']:.0f} % of a core "
+          f"at 30 fps; OpenCV StereoBM 320x240/64 {cpu['bm']:.2f} ms in the same run (pipeline/BM = "
+          f"{cpu['pipeline'] / cpu['bm']:.2f}); rendering a sim pair {cpu['sim']:.2f} ms (done once per loop frame, in "
+          f"worker processes at a first start, never while serving)")
     print("pipeline stages   " + ", ".join(f"{k} {v:.2f} ms" for k, v in cpu["stages"].items()) + " (wall, median)")
     print(f"load average      {os.getloadavg()[0]:.2f} (2-core machine shared with others: timings inflate with load)")
     return 0
