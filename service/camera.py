@@ -312,9 +312,14 @@ def _truth_tuple(truth: Any) -> tuple[TruthObject, ...] | None:
     return tuple(truth)
 
 
+_WORKER_RIGS: dict = {}  # in a prerender process: its rig, built once
+
+
 def _render_loop_frames(rig_type, rig_args: dict, store, quality: int, indices: list[int]) -> list[tuple[int, bytes, bytes]]:
     """In a worker process: frames ``indices`` of the rig ``rig_type(**rig_args)`` as JPEG at ``quality``."""
-    rig = rig_type(**rig_args, background_store=store)
+    rig = _WORKER_RIGS.get("rig")
+    if rig is None:
+        rig = _WORKER_RIGS["rig"] = rig_type(**rig_args, background_store=store)
     params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
     out = []
     for j in indices:
@@ -325,6 +330,20 @@ def _render_loop_frames(rig_type, rig_args: dict, store, quality: int, indices: 
             raise CameraError(f"sim loop frame {j}: JPEG encoding failed")
         out.append((j, jl.tobytes(), jr.tobytes()))
     return out
+
+
+def _prerender_worker(conn, rig_type, rig_args: dict, store, quality: int, indices: list[int]) -> None:
+    """A prerender process: sends ``("frames", [(j, left JPEG, right JPEG), ...])`` in batches,
+    then ``("done", None)``; ``("error", text)`` when it fails."""
+    try:
+        for start in range(0, len(indices), 25):
+            batch = _render_loop_frames(rig_type, rig_args, store, quality, indices[start:start + 25])
+            conn.send(("frames", batch))
+        conn.send(("done", None))
+    except Exception as exc:  # reported to the parent, which falls back to rendering on demand
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        conn.close()
 
 
 class SimSource:
@@ -400,27 +419,59 @@ class SimSource:
                 self._prerender(max(1, workers))
 
     def _prerender(self, workers: int) -> None:
-        """Render the whole loop in worker processes, keep it and store it (failures: logged)."""
-        import concurrent.futures
+        """Render the whole loop in worker processes, keep it and store it (failures: logged).
+
+        The results are received in this (the calling) thread: images unpickled by a helper
+        thread would sit in that thread's malloc arena, which glibc does not give back (RSS)."""
         import multiprocessing
+        import multiprocessing.connection
 
         t0 = time.monotonic()
-        chunks = [list(range(i, self._loop, 4 * workers)) for i in range(4 * workers)]  # interleaved: even load
+        context = multiprocessing.get_context("spawn")
         args = (type(self.sim), self.sim.rebuild_args, self._store, self._quality)
         log.info("sim: rendering its %d-frame loop once in %d processes (first start; later starts read it)",
                  self._loop, workers)
-        done = 0
+        procs, pending, done = [], [], 0
         try:
-            with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-                for frames in pool.map(_render_loop_frames, *zip(*[(*args, c) for c in chunks if c])):
-                    for j, left, right in frames:
+            for k in range(workers):  # interleaved frames: even load
+                receiver, sender = context.Pipe(duplex=False)
+                proc = context.Process(target=_prerender_worker, args=(sender, *args, list(range(k, self._loop, workers))),
+                                       name=f"sim-prerender-{k}", daemon=True)
+                proc.start()
+                sender.close()
+                procs.append(proc)
+                pending.append(receiver)
+            deadline = time.monotonic() + 600.0
+            while pending:
+                ready = multiprocessing.connection.wait(pending, timeout=max(0.0, deadline - time.monotonic()))
+                if not ready:
+                    raise TimeoutError("no frame from the workers for too long")
+                for conn in ready:
+                    try:
+                        kind, body = conn.recv()
+                    except EOFError:
+                        raise RuntimeError("a worker process ended without its frames") from None
+                    if kind == "error":
+                        raise RuntimeError(body)
+                    if kind == "done":
+                        pending.remove(conn)
+                        continue
+                    for j, left, right in body:
                         self._cache[j] = (left, right, self.sim.truth(j))
-                    done += len(frames)
+                    done += len(body)
                     log.debug("sim: %d/%d loop frames rendered", done, self._loop)
         except Exception as exc:  # a cache: without it the frames are rendered on demand
             log.warning("sim: rendering the loop in worker processes failed (%s): rendering on demand", exc)
             self._cache.clear()
             return
+        finally:
+            for conn in pending:
+                conn.close()
+            for proc in procs:
+                proc.join(timeout=5.0)
+                if proc.is_alive():
+                    proc.kill()
+                    proc.join(timeout=1.0)
         self._counts["prerendered"] = done
         self._complete = len(self._cache) == self._loop
         if self._complete:

@@ -283,6 +283,7 @@ class FrameProcessor:
         """Process one synthetic pair so one-off costs (the matcher's JIT code load, caches) are paid
         before the daemon reports ready, not on the first camera frame."""
         fusion.warm_kernels(self.table)  # the rim match's kernels (the synthetic pair below has no ball)
+        detect_mod.warm_kernels()  # the ball geometry's kernels, likewise (else loaded on the first balls, after READY)
         rng = np.random.default_rng(0)
         left = cv2.GaussianBlur(rng.integers(0, 256, (self.height, self.width, 3), dtype=np.uint8), (5, 5), 1.0)
         right = np.roll(left, -4, axis=1)

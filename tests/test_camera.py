@@ -13,6 +13,7 @@ from service.camera import FileSource, SimSource, V4L2Source, open_pair_source, 
 from service.config import CamerasConfig, load_config
 from service.errors import CameraError
 from service.model import TruthObject
+from service.sim import SimRig
 from tests.conftest import shared_path
 
 SCENES = ("tsukuba", "venus", "teddy", "cones", "sawtooth", "bull", "poster", "barn1")
@@ -676,3 +677,26 @@ def test_stored_sim_loop_is_read_from_its_file_and_survives_the_file_shrinking(t
     for a, b in zip(pairs[1:], again):
         assert a.frame == b.frame and a.truth == b.truth
         assert np.array_equal(a.left, b.left) and np.array_equal(a.right, b.right)
+
+
+class _UnrebuildableRig(SimRig):
+    """A rig whose copy in a worker process cannot be built (its constructor gets an unknown argument)."""
+
+    @property
+    def rebuild_args(self) -> dict:
+        return {**super().rebuild_args, "no_such_argument": 1}
+
+
+def test_sim_prerender_failing_in_the_workers_falls_back_to_rendering_on_demand(tmp_path, caplog):
+    from service.sim_cache import BackgroundCache
+
+    store = BackgroundCache(tmp_path)
+    rig = _UnrebuildableRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store)
+    with caplog.at_level("WARNING", logger="service.camera"):
+        source = SimSource(rig, fps=0, prerender=2)
+    assert "rendering on demand" in caplog.text and "no_such_argument" in caplog.text  # the worker's error
+    assert source.status()["prerendered"] == 0
+    pairs = [source.read(1.0) for _ in range(7)]
+    source.close()
+    assert source.status()["rendered"] == 6 and source.status()["cached"] == 1
+    assert all(p is not None and p.left.shape == (240, 320, 3) for p in pairs)
