@@ -175,6 +175,8 @@ class SimRig:
         background_store=None,
         loop_s: float | None = 20.0,
     ):
+        # every argument the frames depend on, first thing (the key of a stored loop, `frames_key`)
+        self._params = {k: v for k, v in locals().items() if k not in ("self", "background_store")}
         if int(balls) != balls or balls < 0:
             raise ValueError(f"balls must be a non-negative integer, got {balls!r}")
         if int(seed) != seed or seed < 0:
@@ -185,13 +187,6 @@ class SimRig:
         if not (0 < d_lo < d_hi):
             raise ValueError(f"distance_range_m must be (near, far) with 0 < near < far, got {distance_range_m!r}")
         self.version = SIM_VERSION
-        # every argument the frames depend on (the key of a stored loop, `frames_key`)
-        self._params = dict(f_px=f_px, baseline_cm=baseline_cm, width=width, height=height,
-                            camera_height_cm=camera_height_cm, pitch_deg=pitch_deg, yaw_deg=yaw_deg, roll_deg=roll_deg,
-                            ribbon=ribbon, balls=balls, seed=seed, degrade=degrade, distance_range_m=distance_range_m,
-                            fps=fps, floor_style=floor_style, row_shift_px=row_shift_px, noise_sigma=noise_sigma,
-                            blur_sigma=blur_sigma, jpeg_quality=jpeg_quality, supersample=supersample,
-                            ribbon_start=ribbon_start, ball_view=ball_view, contact_shadows=contact_shadows, loop_s=loop_s)
         self.background_store = background_store
         self.seed = int(seed)
         self.fps = float(fps)
