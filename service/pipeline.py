@@ -545,6 +545,12 @@ def _percentile(values, q: float) -> float | None:
     return float(np.percentile(np.asarray(values, np.float64), q))
 
 
+# systemd start timeout granted to each set-up step (EXTEND_TIMEOUT_USEC): the unit's
+# TimeoutStartSec covers a normal start; a first start compiles the kernels (~25 s on a 2-core
+# x86, several times that on a small ARM board) or renders the sim's loop.
+STEP_ALLOWANCE_S = 300.0
+
+
 class Daemon:
     """``ranging serve``: source → processor → Zenoh + serial, status at 1 Hz, systemd, signals.
 
@@ -588,7 +594,7 @@ class Daemon:
         """Load calibration and table, open the source, Zenoh and the serial link (RangingError on failure)."""
         from calibration_tables.table import load_table
         from firmware_link.link import SerialLink
-        from service import camera
+        from service import camera, systemd
         from service.calibration import load_calibration
         from service.zenoh_io import ZenohOutput
 
@@ -607,9 +613,14 @@ class Daemon:
             phases[name] = now - clock[0]
             clock[0] = now
 
+        def next_step(text: str) -> None:  # systemd: more time for this step, and what it is
+            systemd.starting(text, allow_s=STEP_ALLOWANCE_S, env=self.env)
+
         if is_sim:
+            next_step("building the simulated rig")
             self.sim = make_sim(cfg)
             phase("sim")
+        next_step("loading the calibration and the floor table")
         if cfg.calibration:
             calibration = load_calibration(cfg.calibration)
         elif self.sim is not None:
@@ -671,10 +682,13 @@ class Daemon:
         )
         self.has_table = table is not None
         phase("processor")
+        next_step("loading the matcher's kernels (compiled once on a first start)")
         self.processor.warm_up()
         phase("warm-up")
+        next_step("opening the frame source (the sim renders its loop once on a first start)")
         self.source = camera.open_pair_source(cfg.cameras, sim=self.sim, sim_config=cfg.sim)
         phase("source")
+        next_step("opening the Zenoh session")
         self.zenoh = ZenohOutput(cfg.zenoh, cfg.robot_id, self._range_handler)
         phase("zenoh")
         url = cfg.serial.url

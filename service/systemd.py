@@ -67,6 +67,17 @@ def status(text: str, *, env: Mapping[str, str] | None = None) -> bool:
     return notify(f"STATUS={one_line}", env=env)
 
 
+def starting(step: str, *, allow_s: float, env: Mapping[str, str] | None = None) -> bool:
+    """``EXTEND_TIMEOUT_USEC`` + ``STATUS=starting: <step>``: the next start-up step may take up
+    to ``allow_s`` seconds from now (systemd ≥ 236 extends ``TimeoutStartSec`` to at least that;
+    a first start compiles numba's kernels, ~25 s here and several times that on a small ARM
+    board), and what it is doing shows in ``systemctl status``."""
+    if not (allow_s > 0):
+        raise ValueError(f"allow_s must be positive, got {allow_s!r}")
+    one_line = " ".join(str(step).split())
+    return notify(f"EXTEND_TIMEOUT_USEC={int(allow_s * 1e6)}\nSTATUS=starting: {one_line}", env=env)
+
+
 def stopping(*, env: Mapping[str, str] | None = None) -> bool:
     """``STOPPING=1``: shutting down."""
     return notify("STOPPING=1", env=env)

@@ -247,6 +247,12 @@ def test_a_stalled_source_is_reported_degraded_and_starves_the_watchdog(tmp_path
     notify.close()
     texts = [d for _, d in datagrams]
     assert "READY=1" in texts
+    # each set-up step first asked systemd for time (a first start compiles kernels) and said what it does
+    steps = [d.split("\n") for d in texts[: texts.index("READY=1")] if d.startswith("EXTEND_TIMEOUT_USEC=")]
+    assert len(steps) >= 4, texts
+    assert all(head == f"EXTEND_TIMEOUT_USEC={int(pipeline.STEP_ALLOWANCE_S * 1e6)}" and body.startswith("STATUS=starting: ")
+               for head, body in steps)
+    assert any("kernels" in body for _, body in steps)
     watchdogs = [t for t, d in datagrams if d == "WATCHDOG=1"]
     assert len(watchdogs) == 6, (texts, daemon.counts, daemon._last_error)  # one per processed pair, none while the source has nothing
     assert any(d.startswith("STATUS=") for d in texts) and "STOPPING=1" in texts

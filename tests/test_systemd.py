@@ -53,6 +53,16 @@ def test_messages_arrive_on_a_real_socket(notify_socket):
                                  "READY=1\nSTATUS=both"]
 
 
+def test_starting_extends_the_start_timeout_and_says_the_step(notify_socket):
+    path, sock = notify_socket
+    env = {"NOTIFY_SOCKET": path}
+    assert systemd.starting("loading the\nkernels", allow_s=90.5, env=env)
+    assert receive_all(sock) == ["EXTEND_TIMEOUT_USEC=90500000\nSTATUS=starting: loading the kernels"]
+    for bad in (0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="allow_s"):
+            systemd.starting("x", allow_s=bad, env=env)
+
+
 def test_environment_is_read_when_no_env_given(notify_socket, monkeypatch):
     path, sock = notify_socket
     monkeypatch.setenv("NOTIFY_SOCKET", path)
