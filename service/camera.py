@@ -408,7 +408,6 @@ class SimSource:
                   and hasattr(store, "load_arrays") and hasattr(store, "save_arrays"))
         self._store = store if usable else None
         self._store_key = f"{key}|jpeg{self._quality}|{width}x{height}" if usable else ""
-        self._saved = False
         self._complete = False  # every loop frame held
         self._saver: threading.Thread | None = None
         self._reader = None  # the stored loop's images, read when due (StoredBytes)
@@ -518,7 +517,7 @@ class SimSource:
         if self._reader is not None:
             self._reader.close()
         self._reader = reader
-        self._saved = self._complete = True
+        self._complete = True
         self._counts["stored"] = self._loop
         return True
 
@@ -528,7 +527,6 @@ class SimSource:
 
     def _save_loop(self) -> None:
         """Once every loop frame is held: hand a snapshot to a background thread that stores it."""
-        self._saved = True
         views = [self._cache[j][v] for j in range(self._loop) for v in (0, 1)]
         store, key = self._store, self._store_key
 
@@ -574,7 +572,7 @@ class SimSource:
         self._cache[j] = (jl.tobytes(), jr.tobytes(), truth)
         if len(self._cache) == self._loop and not self._complete:  # the first pass is over
             self._complete = True
-            if self._store is not None and not self._saved:
+            if self._store is not None:
                 self._save_loop()
             release_free_memory()  # the render pass's temporaries (~90 MB glibc would keep: RSS)
         return cv2.imdecode(jl, cv2.IMREAD_COLOR), cv2.imdecode(jr, cv2.IMREAD_COLOR), truth
