@@ -312,32 +312,28 @@ def _truth_tuple(truth: Any) -> tuple[TruthObject, ...] | None:
     return tuple(truth)
 
 
-_WORKER_RIGS: dict = {}  # in a prerender process: its rig, built once
-
-
-def _render_loop_frames(rig_type, rig_args: dict, store, quality: int, indices: list[int]) -> list[tuple[int, bytes, bytes]]:
-    """In a worker process: frames ``indices`` of the rig ``rig_type(**rig_args)`` as JPEG at ``quality``."""
-    rig = _WORKER_RIGS.get("rig")
-    if rig is None:
-        rig = _WORKER_RIGS["rig"] = rig_type(**rig_args, background_store=store)
+def _encode_views(left: np.ndarray, right: np.ndarray, quality: int) -> tuple[bytes, bytes] | None:
+    """Both views as JPEG at ``quality`` (None when OpenCV cannot encode them)."""
     params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
-    out = []
-    for j in indices:
-        left, right, _ = rig.pair(j)
-        ok_l, jl = cv2.imencode(".jpg", left, params)
-        ok_r, jr = cv2.imencode(".jpg", right, params)
-        if not (ok_l and ok_r):
-            raise CameraError(f"sim loop frame {j}: JPEG encoding failed")
-        out.append((j, jl.tobytes(), jr.tobytes()))
-    return out
+    ok_l, jl = cv2.imencode(".jpg", left, params)
+    ok_r, jr = cv2.imencode(".jpg", right, params)
+    return (jl.tobytes(), jr.tobytes()) if ok_l and ok_r else None
 
 
 def _prerender_worker(conn, rig_type, rig_args: dict, store, quality: int, indices: list[int]) -> None:
-    """A prerender process: sends ``("frames", [(j, left JPEG, right JPEG), ...])`` in batches,
-    then ``("done", None)``; ``("error", text)`` when it fails."""
+    """A prerender process: renders frames ``indices`` of ``rig_type(**rig_args)`` and sends
+    ``("frames", [(j, left JPEG, right JPEG), ...])`` in batches, then ``("done", None)``;
+    ``("error", text)`` when it fails."""
     try:
+        rig = rig_type(**rig_args, background_store=store)
         for start in range(0, len(indices), 25):
-            batch = _render_loop_frames(rig_type, rig_args, store, quality, indices[start:start + 25])
+            batch = []
+            for j in indices[start:start + 25]:
+                left, right, _ = rig.pair(j)
+                views = _encode_views(left, right, quality)
+                if views is None:
+                    raise CameraError(f"sim loop frame {j}: JPEG encoding failed")
+                batch.append((j, *views))
             conn.send(("frames", batch))
         conn.send(("done", None))
     except Exception as exc:  # reported to the parent, which falls back to rendering on demand
@@ -563,19 +559,18 @@ class SimSource:
             del self._cache[j]
         left, right, truth = self.sim.pair(k)
         self._counts["rendered"] += 1
-        params = [cv2.IMWRITE_JPEG_QUALITY, self._quality]
-        ok_l, jl = cv2.imencode(".jpg", left, params)
-        ok_r, jr = cv2.imencode(".jpg", right, params)
-        if not (ok_l and ok_r):
+        views = _encode_views(left, right, self._quality)
+        if views is None:
             return left, right, truth
         # what the pipeline sees is the same on every pass: the decoded JPEG
-        self._cache[j] = (jl.tobytes(), jr.tobytes(), truth)
+        self._cache[j] = (*views, truth)
         if len(self._cache) == self._loop and not self._complete:  # the first pass is over
             self._complete = True
             if self._store is not None:
                 self._save_loop()
             release_free_memory()  # the render pass's temporaries (~90 MB glibc would keep: RSS)
-        return cv2.imdecode(jl, cv2.IMREAD_COLOR), cv2.imdecode(jr, cv2.IMREAD_COLOR), truth
+        return cv2.imdecode(np.frombuffer(views[0], np.uint8), cv2.IMREAD_COLOR), \
+            cv2.imdecode(np.frombuffer(views[1], np.uint8), cv2.IMREAD_COLOR), truth
 
     def read(self, timeout_s: float) -> StereoPair | None:
         """The next simulated pair when due (None when not due within ``timeout_s``)."""
