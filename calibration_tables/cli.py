@@ -2,7 +2,7 @@
 
     ranging table ribbon RIBBON.toml --out DIR
     ranging table build IMAGE[@OFFSET[,START]] [...] --ribbon RIBBON.toml [--out TABLE] [--camera-id ID]
-                        [--calibration CALIB.yaml | --intrinsics F,CX,CY]
+                        [--calibration CALIB.yaml [--rectified] | --intrinsics F,CX,CY]
     ranging table lookup TABLE --point u,v [--point u,v ...] [--json]
     ranging table report TABLE [IMAGE ...] --truth FILE [--plot PNG] [--json]
 
@@ -10,7 +10,9 @@
 right (negative: left) of the robot's heading, and (optionally) its near end ``START`` cm in
 front of the camera's foot point instead of the ribbon file's ``start_cm``; e.g.
 ``left.png@-60,120``. Without ``@`` the offset is 0. Every image must come from the same camera
-in the same pose.
+in the same pose. With ``--calibration`` the images are the left camera's frames as grabbed: they are
+rectified through the calibration (``--rectified``: they already are), and the table is in the
+rectified left camera's pixel frame, the one the daemon measures in.
 """
 
 from __future__ import annotations
@@ -51,7 +53,8 @@ def register(subparsers) -> None:
     p.set_defaults(func=run_ribbon)
 
     p = sub.add_parser("build", help="build a floor table from images of the ribbon",
-                       description="Build the floor table from rectified images of the ribbon (near end in view). "
+                       description="Build the floor table from photos of the ribbon (near end in view): as grabbed by "
+                       "the left camera with --calibration (rectified through it), else rectified photos. "
                        "IMAGE@OFFSET[,START]: ribbon centre line OFFSET cm right of the heading, near end START cm "
                        "from the camera's foot point (default: the ribbon file's start_cm).")
     p.add_argument("images", nargs="+", metavar="IMAGE[@OFFSET[,START]]")
@@ -64,8 +67,13 @@ def register(subparsers) -> None:
                    help="floor model (default auto: pinhole unless it fits clearly worse)")
     known = p.add_mutually_exclusive_group()
     known.add_argument("--calibration", metavar="CALIB.yaml",
-                       help="stereo calibration: use its rectified left camera's f, cx, cy (better lateral and far field)")
+                       help="the rig's stereo calibration: the photos are taken as grabbed by the left camera and "
+                       "rectified through it; the table is in the rectified left frame the daemon measures in, fitted "
+                       "with its f, cx, cy (better lateral and far field)")
     known.add_argument("--intrinsics", metavar="F,CX,CY", help="the rectified camera's focal length and principal point, px")
+    p.add_argument("--rectified", action="store_true",
+                   help="the photos are already rectified (with --calibration: only its f, cx, cy are used); "
+                   "without --calibration the photos must be rectified anyway")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=run_build)
 
@@ -135,20 +143,27 @@ def run_ribbon(args: argparse.Namespace) -> int:
 
 
 def run_build(args: argparse.Namespace) -> int:
+    if args.out:
+        _check_writable(Path(args.out))
     spec = load_ribbon(args.ribbon)
     layouts = [parse_image_arg(a) for a in args.images]
     images = [read_image(path) for path, _, _ in layouts]
     intrinsics = None
+    rectified_by = None
     if args.calibration:
-        from service.calibration import load_calibration
+        from service.calibration import load_calibration, rectify_left
 
         calibration = load_calibration(args.calibration)
-        size = (images[0].shape[1], images[0].shape[0])
-        if tuple(calibration.image_size) != size:
-            raise ValueError(f"calibration {args.calibration} is for {calibration.image_size[0]}x"
-                             f"{calibration.image_size[1]} images, not {size[0]}x{size[1]}")
+        for (path, _, _), image in zip(layouts, images):
+            size = (image.shape[1], image.shape[0])
+            if tuple(calibration.image_size) != size:
+                raise ValueError(f"image {path} is {size[0]}x{size[1]} but calibration {args.calibration} is for "
+                                 f"{calibration.image_size[0]}x{calibration.image_size[1]} images")
         rect = calibration.rectification()
         intrinsics = {"f_px": rect.focal_px, "cx": rect.cx, "cy": rect.cy}
+        if not args.rectified:
+            images = [rectify_left(calibration, image) for image in images]
+            rectified_by = str(args.calibration)
     elif args.intrinsics:
         parts = args.intrinsics.split(",")
         try:
@@ -161,13 +176,14 @@ def run_build(args: argparse.Namespace) -> int:
         camera_id=args.camera_id, sources=[f"image {path}" for path, _, _ in layouts],
         lateral_margin_cm=args.lateral_margin, model_name=args.model, intrinsics=intrinsics,
     )
+    table.header["rectified_by"] = rectified_by  # None: the photos were given rectified
     out = Path(args.out) if args.out else default_table_path(args.camera_id, table.image_size)
     save_table(table, out)
     fit, field = table.header["fit"], table.header["field"]
     summary = {
         "table": str(out), "image_size": list(table.image_size), "camera_id": table.camera_id,
         "model": fit["model"], "rms_px": fit["rms_px"], "corners": fit["corners"], "outliers": fit["outliers"],
-        "images": table.header["images"], "field": field,
+        "images": table.header["images"], "field": field, "rectified_by": rectified_by,
     }
     if args.json:
         print(json.dumps(summary))
@@ -178,6 +194,15 @@ def run_build(args: argparse.Namespace) -> int:
               f"{field['forward_cm'][1]:g} cm forward, {field['lateral_cm'][0]:g} to {field['lateral_cm'][1]:g} cm "
               f"lateral ({field['valid_pixels']} pixels)")
     return 0
+
+
+def _check_writable(path) -> None:
+    """``service.fileio.check_writable`` when that helper exists (an early, clear refusal)."""
+    from service import fileio
+
+    check = getattr(fileio, "check_writable", None)
+    if check is not None:
+        check(path)
 
 
 def run_lookup(args: argparse.Namespace) -> int:

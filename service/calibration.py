@@ -304,6 +304,38 @@ def rectify_pair(calibration: StereoCalibration, left: np.ndarray, right: np.nda
     return out_l, out_r
 
 
+def rectify_left(calibration: StereoCalibration, image: np.ndarray) -> np.ndarray:
+    """Rectify one raw image of the left camera with the calibration's cached left map.
+
+    The result is in the rectified left camera's pixel frame (``P1``: ``focal_px``, ``cx``, ``cy`` of
+    `Rectification`), the frame the daemon measures in: a floor table built from it matches the
+    rectified pairs. ``image``: H×W or H×W×3 uint8 of the calibration's size; returned as is for an
+    identity rig.
+    """
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"image must be an array, got {type(image).__name__}")
+    check_image_size(calibration, image, name="left image")
+    rect = calibration.rectification()
+    if rect.identity:
+        return image
+    return cv2.remap(image, rect.maps1[0], rect.maps1[1], cv2.INTER_LINEAR)
+
+
+def rectify_left_points(calibration: StereoCalibration, points) -> np.ndarray:
+    """Raw left-camera pixel coordinates (N×2, u = column, v = row) → rectified left pixels (N×2)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    rect = calibration.rectification()
+    if rect.identity or len(pts) == 0:
+        return pts.copy()
+    # iterated to convergence: OpenCV's default (5 fixed steps) is visibly off in the corners of a
+    # strongly distorting lens
+    out = cv2.undistortPoints(
+        pts.reshape(-1, 1, 2), calibration.M1, calibration.D1, None, rect.R1, rect.P1,
+        (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10),
+    )
+    return out.reshape(-1, 2)
+
+
 def ideal_calibration(
     *, f_px: float, baseline_cm: float, width: int, height: int, cx: float | None = None, cy: float | None = None
 ) -> StereoCalibration:
