@@ -58,6 +58,8 @@ def register(subparsers) -> None:
     listen.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     listen.add_argument("--seconds", type=float, default=None, help="stop after S seconds")
     listen.add_argument("--count", type=int, default=None, help="stop after N objects messages")
+    listen.add_argument("--wait", type=float, default=NOTHING_WAIT_S, metavar="S",
+                        help=f"exit 1 when nothing arrives within S seconds (default {NOTHING_WAIT_S:g}; 0 = wait forever)")
     listen.set_defaults(func=run_listen)
 
     record = subparsers.add_parser(
@@ -190,21 +192,23 @@ def run_record(args: argparse.Namespace) -> int:
 # listen
 
 
-def _fmt(value: Any, digits: int = 2) -> str:
-    if isinstance(value, float):
-        return f"{value:.{digits}f}"
-    return str(value)
+WIDTH = 80  # the terminal block is laid out for this many columns (wider terminals: as is)
+STALE_S = 3.0  # a status or objects message older than this is marked as old in the block
+NOTHING_WAIT_S = 10.0  # --wait default: give up (exit 1) when nothing arrives within this
+
+
+def _num(value: Any, digits: int = 1) -> str:
+    return f"{value:.{digits}f}" if isinstance(value, (int, float)) and not isinstance(value, bool) else "?"
 
 
 def format_object(obj: dict) -> str:
-    """One object as ``ball#1 1.23 m  -5.2°  fused 0.90``."""
+    """One object as ``ball#1 1.23 m -5.2° fused conf 0.90`` (source, then the confidence)."""
     bearing = obj.get("bearing_rad")
     bearing_txt = f"{math.degrees(bearing):+.1f}°" if isinstance(bearing, (int, float)) else "?°"
     distance = obj.get("distance_m")
     distance_txt = f"{distance:.2f} m" if isinstance(distance, (int, float)) else "? m"
-    conf = obj.get("confidence")
-    conf_txt = f"{conf:.2f}" if isinstance(conf, (int, float)) else "?"
-    return f"{obj.get('label', '?')}#{obj.get('id', '?')} {distance_txt} {bearing_txt} {obj.get('source', '?')} {conf_txt}"
+    return (f"{obj.get('label', '?')}#{obj.get('id', '?')} {distance_txt} {bearing_txt} "
+            f"{obj.get('source', '?')} conf {_num(obj.get('confidence'), 2)}")
 
 
 def format_objects(robot: str, message: Any) -> str:
@@ -216,24 +220,63 @@ def format_objects(robot: str, message: Any) -> str:
     return f"{robot} objects seq={message.get('seq')} frame={message.get('frame')} [{len(objects)}] {body}"
 
 
+def _part_state(message: dict, key: str) -> str | None:
+    part = message.get(key)
+    if isinstance(part, dict):
+        return str(part.get("state", "?"))
+    return None
+
+
 def format_status(robot: str, message: Any) -> str:
-    """A status message on one line (state first, then the other fields)."""
+    """A status message on one line: state, rate, latency, the parts' states, counters, detail."""
     if not isinstance(message, dict):
         return f"{robot} status: (not a map)"
-    parts = [f"{k}={_fmt(v)}" for k, v in message.items() if k != "state" and not isinstance(v, (dict, list))]
-    nested = [f"{k}={{{', '.join(f'{a}={_fmt(b)}' for a, b in v.items())}}}" for k, v in message.items() if isinstance(v, dict)]
-    return f"{robot} status {message.get('state', '?')} " + " ".join(parts + nested)
+    fields = [f"fps={_num(message.get('fps'))}"] if "fps" in message else []
+    for key in ("latency_ms", "skew_ms"):
+        if message.get(key) is not None:
+            fields.append(f"{key}={_num(message.get(key))}")
+    for key in ("cameras", "serial", "zenoh"):
+        state = _part_state(message, key)
+        if state is not None:
+            fields.append(f"{key}={state}")
+    counters = message.get("counters")
+    if isinstance(counters, dict):
+        fields += [f"{k}={counters[k]}" for k in ("frames", "dropped", "errors") if k in counters]
+    detail = message.get("detail")
+    text = f"{robot} status {message.get('state', '?')} " + " ".join(fields)
+    if detail and detail not in ("running", message.get("state")):
+        text += f" ({detail})"
+    return text.rstrip()
+
+
+def _fit(line: str, width: int) -> str:
+    return line if len(line) <= width else line[: width - 1] + "…"
+
+
+def _wrap(prefix: str, items: list[str], width: int) -> list[str]:
+    """``prefix`` then the items, continued on indented lines within ``width``."""
+    lines, current = [], prefix
+    for item in items:
+        if len(current) + 1 + len(item) > width and current.strip():
+            lines.append(current)
+            current = " " * len(prefix)
+        current += " " + item
+    lines.append(current)
+    return lines
 
 
 class ListenView:
     """What ``listen`` shows: the latest objects, sectors and status per robot."""
 
-    def __init__(self, stream: TextIO, *, tty: bool):
+    def __init__(self, stream: TextIO, *, tty: bool, width: int = WIDTH):
         self.stream = stream
         self.tty = tty
+        self.width = max(40, width)
         self.lock = threading.Lock()
         self.latest: dict[str, dict[str, Any]] = {}
+        self.arrived: dict[str, dict[str, float]] = {}  # robot -> kind -> monotonic s
         self.objects_seen = 0
+        self.received = 0  # every message, of any kind
         self.dirty = False
         self.broken = False  # the output went away (a closed pipe)
 
@@ -243,6 +286,8 @@ class ListenView:
             if kind == "alive" and entry.get("alive") == message:
                 return  # the same token seen twice (subscriber history and query)
             entry[kind] = message
+            self.arrived.setdefault(robot, {})[kind] = time.monotonic()
+            self.received += 1
             if kind == "objects":
                 self.objects_seen += 1
             self.dirty = True
@@ -261,30 +306,62 @@ class ListenView:
                     except (BrokenPipeError, ValueError, OSError):  # `ranging listen | head`: stop quietly
                         self.broken = True
 
-    def render(self, header: str) -> str:
+    def _age(self, robot: str, kind: str, now: float) -> float | None:
+        t = self.arrived.get(robot, {}).get(kind)
+        return None if t is None else now - t
+
+    def _robot_lines(self, robot: str, entry: dict, now: float) -> list[str]:
+        alive = entry.get("alive", {}).get("alive") if isinstance(entry.get("alive"), dict) else None
+        head = f"robot {robot}" + {True: " (alive)", False: " (gone)", None: ""}[alive]
+        lines = []
+        status = entry.get("status")
+        if isinstance(status, dict):
+            head += f"  {status.get('state', '?')}: {status.get('detail', '')}".rstrip(": ")
+            age = self._age(robot, "status", now)
+            if age is not None and age > STALE_S:
+                head += f"  [status {age:.0f} s old]"
+            latency = f"latency {_num(status.get('latency_ms'))} ms"
+            if status.get("latency_p95_ms") is not None:
+                latency += f" (p95 {_num(status.get('latency_p95_ms'))})"
+            counters = status.get("counters") if isinstance(status.get("counters"), dict) else {}
+            rate = [f"{_num(status.get('fps'))} fps", latency, f"skew {_num(status.get('skew_ms'))} ms",
+                    f"pairs {counters.get('frames', '?')}", f"dropped {counters.get('dropped', '?')}"]
+            lines.append("  " + "  ".join(rate))
+            parts = [f"{key} {_part_state(status, key)}" for key in ("cameras", "serial", "zenoh")
+                     if _part_state(status, key) is not None]
+            if parts:
+                lines.append("  " + "  ".join(parts))
+        elif status is not None:
+            lines.append("  status: (not a map)")
+        objects = entry.get("objects")
+        if isinstance(objects, dict):
+            items = [o for o in objects.get("objects") or [] if isinstance(o, dict)]
+            title = f"  objects seq {objects.get('seq')}: {len(items) or 'none'}"
+            age = self._age(robot, "objects", now)
+            if age is not None and age > STALE_S:
+                title += f"  [{age:.0f} s old]"
+            lines.append(title)
+            for obj in items:
+                lines.append("    " + format_object(obj))
+        elif objects is not None:
+            lines.append("  objects: (not a map)")
+        sectors = entry.get("sectors")
+        if isinstance(sectors, dict):
+            values = sectors.get("distances_m") or sectors.get("sectors") or []
+            cells = ["--" if v is None else f"{v:.2f}" for v in values if v is None or isinstance(v, (int, float))]
+            lines += _wrap("  sectors m", cells, self.width)
+        return [head] + lines
+
+    def render(self, header: str, now: float | None = None) -> str:
+        now = time.monotonic() if now is None else now
         with self.lock:
             lines = [header]
             if not self.latest:
                 lines.append("  waiting for ranging/<robot>/… messages")
             for robot in sorted(self.latest):
-                entry = self.latest[robot]
-                alive = entry.get("alive", {}).get("alive")
-                lines.append(f"robot {robot}" + {True: "  (alive)", False: "  (gone)", None: ""}[alive])
-                if "status" in entry:
-                    lines.append("  " + format_status(robot, entry["status"]).split(" ", 1)[1])
-                objects = entry.get("objects")
-                if isinstance(objects, dict):
-                    lines.append(f"  objects seq={objects.get('seq')} frame={objects.get('frame')}")
-                    for obj in objects.get("objects") or []:
-                        if isinstance(obj, dict):
-                            lines.append("    " + format_object(obj))
-                sectors = entry.get("sectors")
-                if isinstance(sectors, dict):
-                    values = sectors.get("distances_m") or sectors.get("sectors") or []
-                    lines.append("  sectors " + " ".join("  -- " if v is None else f"{v:5.2f}" for v in values
-                                                         if v is None or isinstance(v, (int, float))))
+                lines += self._robot_lines(robot, self.latest[robot], now)
             self.dirty = False
-            return "\n".join(lines)
+            return "\n".join(_fit(line, self.width) for line in lines)
 
 
 def _listen_zenoh(args: argparse.Namespace) -> ZenohConfig:
@@ -302,8 +379,16 @@ def _listen_zenoh(args: argparse.Namespace) -> ZenohConfig:
         raise ConfigError(str(exc)) from None
 
 
+def nothing_received(robot: str, endpoints: tuple[str, ...], seconds: float) -> str:
+    """The one line ``listen`` prints when nothing arrived (exit 1)."""
+    who = "any robot" if robot == "*" else robot
+    where = ", ".join(endpoints) or "multicast scouting"
+    return (f"ranging listen: nothing received from {who} at {where} in {seconds:.0f} s "
+            f"(is `ranging serve` running there, listening on that port? see zenoh.listen in ranging.toml)")
+
+
 def run_listen(args: argparse.Namespace) -> int:
-    """``ranging listen``."""
+    """``ranging listen``: 0 after a normal end, 1 when nothing arrived."""
     from service.config import _check_endpoint, _check_robot_id
     from service.zenoh_io import ZenohSubscriber
 
@@ -313,25 +398,34 @@ def run_listen(args: argparse.Namespace) -> int:
         if _check_endpoint(endpoint):
             raise ConfigError(f"--connect {endpoint!r}: must be {_check_endpoint(endpoint)}")
     _check_limits(args.count, args.seconds)
+    if not (args.wait >= 0 and math.isfinite(args.wait)):
+        raise ValueError(f"--wait must be >= 0 seconds, got {args.wait}")
     zc = _listen_zenoh(args)
     tty = sys.stdout.isatty()
-    view = ListenView(sys.stdout, tty=tty)
+    import shutil
+
+    view = ListenView(sys.stdout, tty=tty, width=shutil.get_terminal_size((WIDTH, 24)).columns if tty else WIDTH)
     header = f"ranging listen: ranging/{args.robot}/… via {', '.join(zc.connect) or 'scouting'} ({zc.mode}); Ctrl-C quits"
     if not tty:
         print(header, flush=True)
+    started = time.monotonic()
     subscriber = ZenohSubscriber(zc, view.on_message, robot_id=args.robot)
-    t_end = None if args.seconds is None else time.monotonic() + args.seconds
+    t_end = None if args.seconds is None else started + args.seconds
+    gave_up = False
     try:
         while (t_end is None or time.monotonic() < t_end) and not view.broken:
             if args.count is not None and view.objects_seen >= args.count:
                 break
-            if tty and view.dirty:
+            if args.wait and view.received == 0 and time.monotonic() - started >= args.wait:
+                gave_up = True
+                break
+            if tty and (view.dirty or view.latest):  # redraw for the ages too
                 try:
                     sys.stdout.write("\x1b[H\x1b[J" + view.render(header) + "\n")  # home, clear, block
                     sys.stdout.flush()
                 except (BrokenPipeError, OSError):
                     break
-            time.sleep(0.1)
+            time.sleep(0.1 if view.dirty or not tty else 0.5)
     except KeyboardInterrupt:
         pass
     finally:
@@ -341,4 +435,7 @@ def run_listen(args: argparse.Namespace) -> int:
             sys.stdout = open(os.devnull, "w")
         except OSError:
             pass
+    if view.received == 0 and (gave_up or t_end is not None):
+        print(nothing_received(args.robot, zc.connect, time.monotonic() - started), file=sys.stderr, flush=True)
+        return 1
     return 0

@@ -41,6 +41,7 @@ __all__ = [
     "StereoConfig",
     "ZenohConfig",
     "DEFAULT_CONFIG_PATH",
+    "DEFAULT_ZENOH_LISTEN",
     "DEMO_ZENOH_ENDPOINT",
     "load_config",
     "parse_override",
@@ -51,6 +52,10 @@ __all__ = [
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[1] / "deploy" / "ranging.toml"
 # Where `ranging serve --demo` listens and `ranging listen` connects by default (loopback only).
 DEMO_ZENOH_ENDPOINT = "tcp/127.0.0.1:7448"
+# Where the daemon listens by default (peer and router mode): Zenoh's well-known port on every
+# interface, so `ranging listen --connect tcp/<robot>:7447` reaches a robot on the default config
+# (zenoh's own default would be a random port). A client does not listen (it goes through its router).
+DEFAULT_ZENOH_LISTEN = "tcp/0.0.0.0:7447"
 
 _ROBOT_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # one Zenoh key chunk: no '/', '*', '$', '?', '#'
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|serial)/.+")
@@ -63,8 +68,32 @@ def _opt(default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MISSI
     return field(default=default, metadata=checks)
 
 
+_PORTED = ("tcp", "udp", "tls", "quic", "ws")  # protocols whose address is host:port
+
+
+def _endpoint_problem(value: str, *, min_port: int) -> str | None:
+    if not _ENDPOINT.match(value):
+        return "a Zenoh endpoint like tcp/127.0.0.1:7447"
+    proto, address = value.split("/", 1)
+    if proto not in _PORTED:
+        return None
+    address = re.split(r"[?#]", address, maxsplit=1)[0]
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return f"{proto}/HOST:PORT, like {proto}/127.0.0.1:7447"
+    if not min_port <= int(port) <= 65535:
+        return f"a port within {min_port}-65535 (got {int(port)}), like {proto}/{host}:7447"
+    return None
+
+
 def _check_endpoint(value: str) -> str | None:
-    return None if _ENDPOINT.match(value) else "a Zenoh endpoint like tcp/127.0.0.1:7447"
+    """A connect endpoint: ``proto/host:port`` with port 1-65535."""
+    return _endpoint_problem(value, min_port=1)
+
+
+def _check_listen_endpoint(value: str) -> str | None:
+    """A listen endpoint: port 0 (any free port) allowed."""
+    return _endpoint_problem(value, min_port=0)
 
 
 def _check_robot_id(value: str) -> str | None:
@@ -83,7 +112,8 @@ class ZenohConfig:
 
     mode: str = _opt("peer", choices=("peer", "client", "router"))
     connect: tuple[str, ...] = _opt((), check=_check_endpoint)
-    listen: tuple[str, ...] = _opt((), check=_check_endpoint)
+    # peer and router mode only (a client is reached through its router); [] = zenoh's default
+    listen: tuple[str, ...] = _opt((DEFAULT_ZENOH_LISTEN,), check=_check_listen_endpoint)
     multicast_scouting: bool = True
     # Base zenoh json5 config (TLS certificates, access control); the keys above are applied on top.
     config_file: str = ""
@@ -118,6 +148,9 @@ class CamerasConfig:
     exposure: float | None = _opt(None, min=1.0, max=100_000.0)  # V4L2 exposure_absolute, 100 µs units
     white_balance: float | None = _opt(None, min=1000.0, max=12_000.0)  # kelvin
     fourcc: str = _opt("MJPG", choices=("MJPG", "YUYV"))
+    # a v4l2 camera that has not opened for this long makes the source (and the status) "failed";
+    # it is still retried. 0 = never fail, stay "degraded".
+    fail_after_s: float = _opt(30.0, min=0.0, max=86_400.0)
 
 
 @dataclass(frozen=True)
@@ -195,7 +228,7 @@ class Config:
     sectors: SectorsConfig = _opt(factory=SectorsConfig)
     status_hz: float = _opt(1.0, min=0.1, max=100.0)
     sim: SimConfig = _opt(factory=SimConfig)
-    demo: bool = False  # set by --demo: serial.url "" then means "create a pseudo-terminal"
+    demo: bool = _opt(False, internal=True)  # set by --demo only: serial.url "" then means "create a pseudo-terminal"
     source: str = field(default="<defaults>", compare=False)  # where it came from (messages)
 
 
@@ -293,7 +326,7 @@ def _build(cls: type, data: dict, prefix: str) -> Any:
     for name in data:
         if name not in names:
             full = f"{prefix}.{name}" if prefix else name
-            known = ", ".join(sorted(names))
+            known = ", ".join(sorted(n for n in names if not names[n].metadata.get("internal")))
             raise _Invalid(full, f"unknown key (known here: {known})")
     kwargs = {}
     for name, f in names.items():
@@ -313,6 +346,8 @@ def _cross_checks(config: Config) -> None:
         raise _Invalid("zenoh.retry_min_ms", f"must be <= zenoh.retry_max_ms ({z.retry_max_ms}), got {z.retry_min_ms}")
     if z.mode == "client" and not z.connect and not z.multicast_scouting:
         raise _Invalid("zenoh.connect", "client mode needs a connect endpoint when multicast scouting is off")
+    if config.stereo.window % 2 == 0:
+        raise _Invalid("stereo.window", f"must be odd (3, 5, ... 63; 13 is the default), got {config.stereo.window}")
     c = config.cameras
     if c.left == "":
         raise _Invalid("cameras.left", "must name a source")
@@ -445,12 +480,16 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (), *
             raise ConfigError(f"{path}: not valid TOML: {exc}") from None
         except OSError as exc:
             raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+        if "demo" in layer:
+            raise ConfigError(f"demo: not a config key, use `ranging serve --demo` ({path})")
         # A table replaces the whole default list of colour classes (not merged element-wise).
         data = _merge(data, layer)
     origin_of: dict[str, str] = {}
     for text in overrides:
         keys, value = parse_override(text)
         shown = text if text.isprintable() else repr(text)
+        if keys == ["demo"]:
+            raise ConfigError(f"demo: not a config key, use `ranging serve --demo` (--set {shown})")
         _set_path(data, keys, value, f"--set {shown}")
         origin_of[".".join(keys)] = f"--set {shown}"
     try:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import threading
 import time
 from typing import Any, Callable
@@ -76,6 +77,8 @@ def build_zenoh_config(zc: ZenohConfig, *, mode: str | None = None, connect=None
 
     ``mode``/``connect``/``listen`` override the config's (used by ``ranging listen`` and tests).
     Empty ``connect``/``listen`` lists leave the file's (or zenoh's default) endpoints alone.
+    A client does not listen (it is reached through its router): ``listen`` applies to peer and
+    router mode only, so the default ``tcp/0.0.0.0:7447`` does not get in a client's way.
     """
     if zc.config_file:
         try:
@@ -103,7 +106,7 @@ def build_zenoh_config(zc: ZenohConfig, *, mode: str | None = None, connect=None
         settings.append(("connect/timeout_ms", max(zc.retry_max_ms, 100)))
     if connect:
         settings.append(("connect/endpoints", connect))
-    if listen:
+    if listen and mode != "client":
         settings.append(("listen/endpoints", listen))
     for key, value in settings:
         try:
@@ -113,13 +116,30 @@ def build_zenoh_config(zc: ZenohConfig, *, mode: str | None = None, connect=None
     return conf
 
 
+_RUST_SOURCE = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")  # " at /root/.cargo/.../tcp.rs:61."
+_IN_USE = re.compile(r"bound to (\w+/\S+?):?\s*\[.*(?:Address already in use|os error 98)", re.S)
+
+
+def explain_open_error(text: str, mode: str) -> str:
+    """Zenoh's reason for a failed open as one line for a person: no Rust source paths, and a
+    port in use named with what to do about it."""
+    text = " ".join(_RUST_SOURCE.sub("", str(text)).split())
+    busy = _IN_USE.search(text)
+    if busy:
+        endpoint = busy.group(1)
+        port = endpoint.rpartition(":")[2]
+        return (f"zenoh.listen: {endpoint}: port {port} is already in use, probably by another `ranging serve` "
+                f"(stop it, or give this one another port: --set 'zenoh.listen=[\"tcp/0.0.0.0:7450\"]')")
+    return f"zenoh: cannot open a {mode} session: {text}"
+
+
 def open_session(zc: ZenohConfig, **overrides: Any) -> zenoh.Session:
-    """Open a session (raises RangingError with zenoh's reason when it cannot)."""
+    """Open a session (raises RangingError with zenoh's reason, made readable, when it cannot)."""
     conf = build_zenoh_config(zc, **overrides)
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
-        raise RangingError(f"zenoh: cannot open a {overrides.get('mode') or zc.mode} session: {exc}") from None
+        raise RangingError(explain_open_error(str(exc), overrides.get("mode") or zc.mode)) from None
 
 
 def _parameters_text(query: zenoh.Query) -> str:
