@@ -4,7 +4,10 @@
   V4L2 backend, MJPG requested explicitly, buffer size 1, paired ``grab()`` on both then
   ``retrieve()``; every pair carries its capture time (UNIX ns and monotonic ns, the mean of the
   two grabs) and its skew ``|t_grab_left - t_grab_right|``. Capture runs in a thread; a camera that
-  vanishes makes the source ``degraded``, it is reopened with backoff and the pairs resume.
+  vanishes makes the source ``degraded``, it is reopened with backoff and the pairs resume. Both
+  devices are tried at each attempt and each one that cannot open is named (``left``/``right`` in
+  the status: "ok" or the reason); when the cameras have not opened for ``cameras.fail_after_s``
+  the state is ``failed`` (still retried: a camera plugged in later resumes the pairs).
 - ``file:DIR`` (one URL, both views): ``DIR/NNNNNN_L.png`` and ``DIR/NNNNNN_R.png`` (six-digit
   index from 000000, colour or grey), optionally ``DIR/stamps.csv`` (``index,stamp_ns`` lines, an
   optional header). Replayed at ``cameras.fps`` (0 = as fast as read; None = the stamps, else 30);
@@ -653,7 +656,7 @@ class V4L2Source:
     def __init__(self, left: str, right: str, *, width: int = 320, height: int = 240, fps: float | None = None,
                  max_skew_ms: float = 20.0, exposure: float | None = None, white_balance: float | None = None,
                  fourcc: str = "MJPG", max_backoff_s: float = 5.0, read_timeout_ms: int = 1000,
-                 capture_factory=None):
+                 fail_after_s: float = 30.0, capture_factory=None):
         # capture_factory(device) -> an opened cv2.VideoCapture-like object, instead of the V4L2
         # backend (replaying video files through the same grab/retrieve/reopen path)
         self._factory = capture_factory
@@ -666,6 +669,9 @@ class V4L2Source:
         self.fourcc = fourcc
         self.max_backoff_s = max_backoff_s
         self.read_timeout_ms = read_timeout_ms
+        if not fail_after_s >= 0:
+            raise ValueError(f"fail_after_s must be >= 0, got {fail_after_s}")
+        self.fail_after_s = float(fail_after_s)  # 0: never "failed"
         self._cond = threading.Condition()
         self._latest: StereoPair | None = None
         self._stop = threading.Event()
@@ -676,6 +682,8 @@ class V4L2Source:
         self._skew_ms = 0.0
         self._frame = 0
         self._last_pair_ns = time.monotonic_ns()
+        self._closed_since_ns: int | None = time.monotonic_ns()  # not open since (None: open)
+        self._sides = {"left": "opening", "right": "opening"}  # per camera: "ok" or why not
         self._thread = threading.Thread(target=self._run, name="v4l2-capture", daemon=True)
         self._thread.start()
 
@@ -720,41 +728,61 @@ class V4L2Source:
         return cap
 
     def _open(self) -> tuple[cv2.VideoCapture, cv2.VideoCapture]:
-        left = self._open_one(self.devices[0])
-        try:
-            right = self._open_one(self.devices[1])
-        except Exception:
-            left.release()
-            raise
-        return left, right
+        """Both cameras, or CameraError naming each one that cannot open (both if both)."""
+        caps, problems = [], []
+        for side, device in zip(("left", "right"), self.devices):
+            try:
+                caps.append(self._open_one(device))
+                self._sides[side] = "ok"
+            except CameraError as exc:
+                self._sides[side] = str(exc)
+                problems.append(f"{side} camera {exc}")
+        if problems:
+            for cap in caps:
+                cap.release()
+            raise CameraError("; ".join(problems))
+        return caps[0], caps[1]
 
     def _set_state(self, state: str, detail: str) -> None:
         with self._cond:
-            if (state, detail) != (self._state, self._detail):
+            # one log line per new problem, not per retry ("...; retry in 0.50 s")
+            if (state, detail.split("; retry in")[0]) != (self._state, self._detail.split("; retry in")[0]):
                 (log.info if state == "ok" else log.warning)("cameras %s: %s", state, detail)
             self._state, self._detail = state, detail
 
     def _run(self) -> None:
         backoff = 0.25
+        failed_logged = False
         while not self._stop.is_set():
             try:
                 caps = self._open()
             except CameraError as exc:
                 self._set_state("degraded", f"{exc}; retry in {backoff:.2f} s")
                 self._counts["reopens"] += 1
+                with self._cond:
+                    since = self._closed_since_ns
+                if (not failed_logged and self.fail_after_s and since is not None
+                        and time.monotonic_ns() - since >= self.fail_after_s * 1e9):
+                    log.error("cameras failed: %s (not open for %g s; still retrying every %g s at most)",
+                              exc, self.fail_after_s, self.max_backoff_s)
+                    failed_logged = True
                 if self._stop.wait(backoff):
                     break
                 backoff = min(backoff * 2, self.max_backoff_s)
                 continue
             self._set_state("ok", f"{self.devices[0]} + {self.devices[1]}")
+            failed_logged = False
             with self._cond:
                 self._last_pair_ns = time.monotonic_ns()  # the stall clock starts at the open
+                self._closed_since_ns = None
             try:
                 self._capture(*caps)
                 backoff = 0.25
             finally:
                 for cap in caps:
                     cap.release()
+                with self._cond:
+                    self._closed_since_ns = time.monotonic_ns()
 
     def _capture(self, left: cv2.VideoCapture, right: cv2.VideoCapture) -> None:
         while not self._stop.is_set():
@@ -765,6 +793,9 @@ class V4L2Source:
             if not (ok_l and ok_r):
                 self._counts["grab_failures"] += 1
                 failed = [d for d, ok in zip(self.devices, (ok_l, ok_r)) if not ok]
+                for side, ok in zip(("left", "right"), (ok_l, ok_r)):
+                    if not ok:
+                        self._sides[side] = "grab failed"
                 self._set_state("degraded", f"{', '.join(failed)}: grab failed (unplugged?); reopening")
                 return
             ok_l, img_l = left.retrieve()
@@ -814,10 +845,17 @@ class V4L2Source:
         """
         with self._cond:
             state, detail = ("closed", "") if self._stop.is_set() else (self._state, self._detail)
-            silent_s = (time.monotonic_ns() - self._last_pair_ns) / 1e9
+            now = time.monotonic_ns()
+            silent_s = (now - self._last_pair_ns) / 1e9
             if state == "ok" and silent_s > self.STALL_S:
                 state, detail = "degraded", f"no pair for {silent_s:.1f} s"
+            unopened_s = 0.0 if self._closed_since_ns is None else (now - self._closed_since_ns) / 1e9
+            if state == "degraded" and self.fail_after_s and unopened_s >= self.fail_after_s:
+                state = "failed"
+                detail = (f"{detail.split('; retry in')[0]}: not open for {unopened_s:.0f} s "
+                          f"(cameras.fail_after_s = {self.fail_after_s:g}), still retrying")
             return {"state": state, "detail": detail, "source": f"v4l2:{self.devices[0]},{self.devices[1]}",
+                    "left": self._sides["left"], "right": self._sides["right"],
                     "skew_ms": round(self._skew_ms, 3), **self._counts}
 
     def close(self) -> None:
@@ -859,5 +897,6 @@ def open_pair_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig |
             raise CameraError(f"v4l2: needs an absolute device path, got {url!r} and {config.right!r}")
         return V4L2Source(left, right, width=config.width, height=config.height, fps=config.fps,
                           max_skew_ms=config.max_skew_ms, exposure=config.exposure,
-                          white_balance=config.white_balance, fourcc=config.fourcc)
+                          white_balance=config.white_balance, fourcc=config.fourcc,
+                          fail_after_s=config.fail_after_s)
     raise CameraError(f"cameras.left: unknown source URL {url!r} (v4l2:/dev/..., file:DIR, sim:)")

@@ -13,7 +13,11 @@ it connects to ``ranging serve --demo`` on this machine (tcp/127.0.0.1:7448).
 ``DIR/stamps.csv`` with ``index,stamp_ns``; from a ``sim:`` source also ``DIR/truth.csv``) from any
 source: live cameras (``--left v4l2:/dev/ranging/left --right v4l2:/dev/ranging/right``), a
 ``sim:`` rig or another recording. It stops after ``--count`` pairs, ``--seconds``, at the end of
-a recording, or on Ctrl-C (what was written stays valid).
+a recording, when the cameras have not opened for ``cameras.fail_after_s``, or on Ctrl-C (what
+was written stays valid). It exits 1 when no pair was recorded, naming the source's problem.
+
+``listen`` exits 1 with one line ("nothing received from <robot> at <endpoint> in N s") when no
+message at all arrives within ``--wait`` seconds (or within ``--seconds``).
 """
 
 from __future__ import annotations
@@ -138,7 +142,7 @@ def record(source, out: str | Path, *, count: int | None = None, seconds: float 
             pair = source.read(timeout)
             if pair is None:
                 state = source.status().get("state")
-                if state == "ended":
+                if state in ("ended", "failed"):  # failed: cameras not open for cameras.fail_after_s
                     break
                 waits += 1
                 continue
@@ -184,6 +188,12 @@ def run_record(args: argparse.Namespace) -> int:
         source.close()
     state = summary["source"]
     extra = f" ({state.get('state')}: {state.get('detail')})" if state.get("state") not in ("ok", "ended") else ""
+    if summary["pairs"] == 0:
+        extra = extra.replace(", still retrying", "")
+        print(f"ranging record: 0 pairs recorded to {summary['out']}{extra or ' (the source gave none)'}; "
+              f"check the sources ({args.left}{' ' + args.right if args.right else ''}, e.g. ls -l /dev/v4l/by-path/)",
+              file=sys.stderr, flush=True)
+        return 1
     print(f"recorded {summary['pairs']} pairs to {summary['out']}{extra}")
     return 0
 

@@ -700,3 +700,84 @@ def test_sim_prerender_failing_in_the_workers_falls_back_to_rendering_on_demand(
     source.close()
     assert source.status()["rendered"] == 6 and source.status()["cached"] == 1
     assert all(p is not None and p.left.shape == (240, 320, 3) for p in pairs)
+
+
+# --------------------------------------------------------------------------------------------
+# a camera that cannot open: named (both if both), failed after cameras.fail_after_s
+
+
+def test_both_missing_cameras_are_named_and_fail_after_the_configured_time(tmp_path):
+    left, right = tmp_path / "video9", tmp_path / "video8"
+    source = open_pair_source(CamerasConfig(left=f"v4l2:{left}", right=f"v4l2:{right}", fail_after_s=1.0))
+    try:
+        assert wait_status(source, lambda s: s["reopens"] >= 1, 2.0)
+        status = source.status()
+        assert status["state"] == "degraded"  # not yet failed
+        assert f"left camera {left}: no such device" in status["detail"]
+        assert f"right camera {right}: no such device" in status["detail"]
+        assert status["left"] == f"{left}: no such device" and status["right"] == f"{right}: no such device"
+        t0 = time.monotonic()
+        assert wait_status(source, lambda s: s["state"] == "failed", 3.0), source.status()
+        status = source.status()
+        assert str(left) in status["detail"] and str(right) in status["detail"]
+        assert "cameras.fail_after_s = 1" in status["detail"] and "still retrying" in status["detail"]
+        reopens = status["reopens"]
+        assert wait_status(source, lambda s: s["reopens"] > reopens, 3.0)  # still retried
+    finally:
+        source.close()
+    assert time.monotonic() - t0 < 3.0
+
+
+def test_one_missing_camera_is_named_alone_and_a_late_camera_resumes(tmp_path):
+    views = real_views(6)
+    left = write_mjpg_video(tmp_path / "left.avi", [l for l, _ in views])
+    right = tmp_path / "right.avi"  # not there yet
+    source = V4L2Source(str(left), str(right), max_skew_ms=1000.0, fail_after_s=0.8, max_backoff_s=0.3,
+                        capture_factory=lambda d: cv2.VideoCapture(d))
+    try:
+        assert wait_status(source, lambda s: s["state"] == "failed", 3.0), source.status()
+        status = source.status()
+        assert status["left"] == "ok" and status["right"] == f"{right}: no such device"
+        assert f"right camera {right}: no such device" in status["detail"] and "left camera" not in status["detail"]
+        write_mjpg_video(right, [r for _, r in views])  # plugged in later
+        pair = None
+        deadline = time.monotonic() + 8
+        while pair is None and time.monotonic() < deadline:
+            pair = source.read(0.5)
+        assert pair is not None, source.status()
+        assert source.status()["state"] == "ok" and source.status()["right"] == "ok"
+    finally:
+        source.close()
+
+
+def test_fail_after_zero_never_fails(tmp_path):
+    source = V4L2Source(str(tmp_path / "a"), str(tmp_path / "b"), fail_after_s=0.0, max_backoff_s=0.2)
+    try:
+        time.sleep(1.0)
+        assert source.status()["state"] == "degraded"
+    finally:
+        source.close()
+    with pytest.raises(ValueError, match="fail_after_s must be >= 0"):
+        V4L2Source("/dev/null", "/dev/zero", fail_after_s=-1)
+
+
+def test_record_on_missing_cameras_exits_1_with_0_pairs_naming_both(tmp_path):
+    left, right = tmp_path / "video9", tmp_path / "video8"
+    t0 = time.monotonic()
+    result = run_cli("record", "--left", f"v4l2:{left}", "--right", f"v4l2:{right}", "--out", str(tmp_path / "out"),
+                     "--set", "cameras.fail_after_s=1")
+    assert result.returncode == 1, result
+    assert time.monotonic() - t0 < 30
+    lines = [line for line in result.stderr.splitlines() if line.startswith("ranging record:")]
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith(f"ranging record: 0 pairs recorded to {tmp_path / 'out'} (failed: left camera {left}: "
+                               f"no such device; right camera {right}: no such device")
+    assert "Traceback" not in result.stderr and "recorded 0 pairs" not in result.stdout
+
+
+def test_fail_after_is_a_checked_config_key():
+    assert CamerasConfig().fail_after_s == 30.0
+    result = run_cli("record", "--left", "v4l2:/dev/video9", "--right", "v4l2:/dev/video8", "--out", "/tmp/x",
+                     "--set", "cameras.fail_after_s=-1")
+    assert result.returncode == 2
+    assert result.stderr.strip() == "ranging: error: cameras.fail_after_s: must be >= 0.0, got -1.0 (--set cameras.fail_after_s=-1)"
