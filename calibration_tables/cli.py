@@ -4,7 +4,7 @@
     ranging table build IMAGE[@OFFSET[,START]] [...] --ribbon RIBBON.toml [--out TABLE] [--camera-id ID]
                         [--calibration CALIB.yaml [--rectified] | --intrinsics F,CX,CY]
     ranging table lookup TABLE --point u,v [--point u,v ...] [--json]
-    ranging table report TABLE [IMAGE ...] --truth FILE [--plot PNG] [--json]
+    ranging table report TABLE [IMAGE ...] --truth FILE [--calibration CALIB.yaml] [--plot PNG] [--json]
 
 ``IMAGE@OFFSET[,START]``: the ribbon in that image lay with its centre line ``OFFSET`` cm to the
 right (negative: left) of the robot's heading, and (optionally) its near end ``START`` cm in
@@ -90,6 +90,9 @@ def register(subparsers) -> None:
     p.add_argument("table", metavar="TABLE")
     p.add_argument("images", nargs="*", metavar="IMAGE", help="images the truth points come from (size-checked)")
     p.add_argument("--truth", required=True, metavar="FILE")
+    p.add_argument("--calibration", metavar="CALIB.yaml",
+                   help="the truth points (and IMAGEs) are in the left camera's frames as grabbed: they are mapped "
+                   "into the table's rectified frame through this calibration")
     p.add_argument("--plot", metavar="PNG", help="error plot (default: TABLE with _errors.png)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=run_report)
@@ -235,6 +238,17 @@ def run_report(args: argparse.Namespace) -> int:
         image = read_image(path)
         table.check_image_size((image.shape[1], image.shape[0]), source=f"image {path} against table {args.table}")
     truth = load_truth(args.truth)
+    if args.calibration:
+        import dataclasses
+
+        import numpy as np
+
+        from service.calibration import load_calibration, rectify_left_points
+
+        calibration = load_calibration(args.calibration)
+        table.check_image_size(tuple(calibration.image_size), source=f"calibration {args.calibration} against table {args.table}")
+        uv = rectify_left_points(calibration, np.column_stack([truth.u, truth.v]))
+        truth = dataclasses.replace(truth, u=uv[:, 0], v=uv[:, 1])
     result = evaluate(table, truth)
     plot = Path(args.plot) if args.plot else Path(args.table).with_name(Path(args.table).stem + "_errors.png")
     write_plot(result, plot)
