@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 from service import evaluation, stereo  # noqa: E402
 
 SIZES = ((320, 240, 64), (640, 480, 128))
-STAGES = ("canny", "sad", "interpolation", "refine")
+STAGES = ("canny", "cost", "sad", "interpolation", "refine")
 
 
 def interleaved_times(functions: dict, repeat: int, batches: int) -> dict:
@@ -87,6 +87,7 @@ def main(argv=None) -> int:
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     parser.add_argument("--repeat", type=int, default=20, help="calls per batch (default 20)")
     parser.add_argument("--batches", type=int, default=7, help="interleaved batches; the best counts (default 7)")
+    parser.add_argument("--small", action="store_true", help="320×240 only")
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)
     folders = evaluation.default_scene_dirs()
@@ -97,8 +98,9 @@ def main(argv=None) -> int:
             parser.error(f"no scene among {args.scenes}")
     print(f"{len(folders)} scene(s): {', '.join(f.name for f in folders)}; one thread; CPU time, best of "
           f"{args.batches} interleaved batches of {args.repeat} calls; numba {__import__('numba').__version__}, OpenCV {cv2.__version__}")
-    for width, height, ndisp in SIZES:
+    for width, height, ndisp in SIZES[:1] if args.small else SIZES:
         rows: dict[str, list[float]] = {}
+        per_scene = []
         for folder in folders:
             scene = evaluation.load_scene(folder)
             left = cv2.resize(scene.left, (width, height), interpolation=cv2.INTER_AREA)
@@ -108,6 +110,10 @@ def main(argv=None) -> int:
                 "StereoBM(13)": lambda: stereo.disparity(left, right, method="bm", max_disparity=ndisp, window=13),
                 "StereoSGBM(5)": lambda: stereo.disparity(left, right, method="sgbm", max_disparity=ndisp, window=5),
                 "CBMA(13) total": lambda: stereo.disparity(left, right, method="cbma", max_disparity=ndisp, window=13),
+                "CBMA(13) cost=xsobel": lambda: stereo.disparity(left, right, method="cbma", max_disparity=ndisp,
+                                                                 window=13, cost="xsobel"),
+                "CBMA(13) cost=sad": lambda: stereo.disparity(left, right, method="cbma", max_disparity=ndisp,
+                                                              window=13, cost="sad"),
                 "CBMA-adaptive total": lambda: stereo.disparity(left, right, method="cbma-adaptive",
                                                                 max_disparity=ndisp, window=13),
             }
@@ -129,10 +135,16 @@ def main(argv=None) -> int:
                 measured[f"  CBMA {name}"] = seconds
             for name, seconds in measured.items():
                 rows.setdefault(name, []).append(seconds)
+            per_scene.append((folder.name, measured["StereoBM(13)"] / measured["CBMA(13) total"],
+                              measured["StereoBM(13)"] / measured["CBMA(13) cost=sad"]))
+        print(f"\n{width}x{height}: StereoBM(13) / CBMA(13) per scene (rank cost, the default; plain SAD)")
+        for name, ratio, ratio_sad in per_scene:
+            print(f"  {name:<20} {ratio:5.2f}  {ratio_sad:5.2f}")
         reference = float(np.mean(rows["StereoBM(13)"]))
         print(f"\n{width}x{height}, {ndisp} disparities (mean over {len(folders)} scenes)")
         print(f"{'':<22} {'ms/pair':>8} {'× StereoBM':>11} {'BM / this':>10}")
         order = (["StereoBM(13)", "StereoSGBM(5)", "CBMA(13) total"] + [f"  CBMA {s}" for s in STAGES]
+                 + ["CBMA(13) cost=xsobel", "CBMA(13) cost=sad"]
                  + ["CBMA-adaptive total", "SAD vectorised (OpenCV)"])
         for name in order:
             value = float(np.mean(rows[name]))

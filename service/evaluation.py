@@ -187,10 +187,21 @@ def metrics(disparity: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = 
                 density=100.0 * int(valid.sum()) / total, pixels=total)
 
 
+def search_range(scene: Scene, method: str) -> int:
+    """Disparities a matcher searches on a scene: its stated bound, and for CBMA two more.
+
+    CBMA reports a minimum at its last disparity as "too close" (the cost may still fall
+    beyond), so it must search past the largest disparity it is to measure; OpenCV's matchers
+    round their range up to a multiple of 16 anyway.
+    """
+    extra = 2 if method.startswith("cbma") else 0
+    return min(scene.max_disparity + extra, scene.left.shape[1] - 1)
+
+
 def run_matcher(scene: Scene, method: str, window: int, **options) -> tuple[np.ndarray, float]:
     """Disparity of a scene and the time it took (s)."""
     start = time.perf_counter()
-    result = stereo.disparity(scene.left, scene.right, method=method, max_disparity=scene.max_disparity,
+    result = stereo.disparity(scene.left, scene.right, method=method, max_disparity=search_range(scene, method),
                               window=window, **options)
     return result, time.perf_counter() - start
 

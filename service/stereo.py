@@ -43,7 +43,8 @@ import warnings
 
 import cv2
 import numpy as np
-from numba import njit
+from service.stereo_kernels import (_canny_core, _block_costs, _pick, _cbma_blocks, _lr_costs,
+                                     _median_grid, _fill_grid, _refine_discontinuities, _rank_padded)
 
 METHODS = ("cbma", "cbma-adaptive", "bm", "sgbm")
 INTERPOLATIONS = ("linear", "poly1", "poly2")
@@ -67,7 +68,11 @@ CBMA_DEFAULTS = dict(
     refine_radius=2,  # px: (2r+1)² SAD window of that choice
     refine_threshold=2.0,  # px: neighbour spread that marks a block as straddling a discontinuity
     fill=True,  # False: NaN outside the cells of matched blocks (no value filled from neighbours)
+    cost="xsobel",  # "xsobel" (StereoBM's prefilter) | "rank" (7×7 rank transform) | "sad" (the paper's)
 )
+COSTS = ("xsobel", "rank", "sad")
+RANK_RADIUS, RANK_STRIDE = 3, 2  # 7×7 window sampled every 2 px: 16 neighbours (bench/README.md)
+XSOBEL_CAP = 31  # StereoBM's preFilterCap
 
 
 def _as_grey(image: np.ndarray, name: str) -> np.ndarray:
@@ -168,90 +173,6 @@ def disparity_sgbm(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 
 # CBMA stage 1: Canny
 
 
-@njit(cache=True)
-def _canny_core(dx, dy, t_high, mag, stack, edges):
-    """Canny from Sobel derivatives: L2 magnitude, non-maximum suppression, hysteresis.
-
-    Thresholds are fractions of the largest magnitude (T_low = 0.4·T_high), compared squared.
-    The suppression computes all four directions and selects one without branching (LLVM
-    vectorises it; a branch per pixel mispredicts on texture). ``mag`` (int32 H×W) and
-    ``stack`` (int32 H·W) are workspaces; ``edges`` gets 255 on edges, 0 elsewhere.
-    """
-    height, width = dx.shape
-    peak = np.int32(0)
-    for y in range(height):
-        for x in range(width):
-            gx = np.int32(dx[y, x])
-            gy = np.int32(dy[y, x])
-            g = gx * gx + gy * gy
-            mag[y, x] = g
-            peak = max(peak, g)
-    edges[:, :] = 0
-    if peak < 1:
-        return 0
-    high = np.int32(min(t_high * t_high * peak, 2.0e9))
-    low = np.int32(min(0.16 * t_high * t_high * peak, 2.0e9))  # (0.4·T_high)²
-    tg22 = np.int32(13573)  # tan(22.5°)·2^15, as OpenCV
-    top = 0
-    for y in range(1, height - 1):
-        above = mag[y - 1]
-        here = mag[y]
-        below = mag[y + 1]
-        gxr = dx[y]
-        gyr = dy[y]
-        out = edges[y]
-        for x in range(1, width - 1):
-            m = here[x]
-            gx = np.int32(gxr[x])
-            gy = np.int32(gyr[x])
-            ax = abs(gx)
-            ay = abs(gy)
-            horizontal = (m > here[x - 1]) & (m >= here[x + 1])
-            vertical = (m > above[x]) & (m >= below[x])
-            diagonal = (m > above[x - 1]) & (m > below[x + 1])
-            anti = (m > above[x + 1]) & (m > below[x - 1])
-            t = ax * tg22
-            is_h = (ay << 15) < t
-            is_v = (ay << 15) > t + (ax << 16)
-            same = (gx ^ gy) >= 0
-            slanted = (same & diagonal) | (~same & anti)
-            keep = (is_h & horizontal) | (~is_h & is_v & vertical) | (~is_h & ~is_v & slanted)
-            out[x] = np.uint8(keep) * (np.uint8(m > low) + np.uint8(m > high) * np.uint8(253))  # 0, 1 weak, 254 strong
-    # hysteresis: weak pixels touching a strong one (a vectorisable 3×3 test into ``mag``, free
-    # now), then a flood from those through weak pixels (few: most edge pixels are strong)
-    for y in range(1, height - 1):
-        above = edges[y - 1]
-        here = edges[y]
-        below = edges[y + 1]
-        flag = mag[y]
-        for x in range(1, width - 1):
-            near = max(max(max(above[x - 1], above[x]), max(above[x + 1], here[x - 1])),
-                       max(max(here[x + 1], below[x - 1]), max(below[x], below[x + 1])))
-            flag[x] = np.int32((here[x] == 1) & (near == 254))
-    top = 0
-    for y in range(1, height - 1):
-        for x in range(1, width - 1):
-            if mag[y, x] == 1:
-                edges[y, x] = 255
-                stack[top] = y * width + x
-                top += 1
-    count = top
-    while top > 0:
-        top -= 1
-        p = stack[top]
-        y = p // width
-        x = p - y * width
-        for j in range(y - 1, y + 2):
-            for i in range(x - 1, x + 2):
-                if edges[j, i] == 1:
-                    edges[j, i] = 255
-                    stack[top] = j * width + i
-                    top += 1
-                    count += 1
-    for y in range(height):
-        for x in range(width):
-            edges[y, x] = 255 if edges[y, x] >= 254 else 0
-    return count
 
 
 class _CannyWorkspace(threading.local):
@@ -315,221 +236,20 @@ def _canny_into(grey: np.ndarray, sigma: float, t_high: float) -> np.ndarray:
 # CBMA stage 2: block SAD
 
 
-@njit(cache=True)
-def _block_costs(left, right_rev, cx, cy, half, ndisp, cost):
-    """SAD of the (2·half+1)² window at (cx, cy) for d = 0..ndisp-1 into cost (d beyond cx-half: garbage).
-
-    ``right_rev`` is the right view mirrored (column W-1-x) with ≥ ndisp + 3 spare columns, so
-    the loop over d reads forward and vectorises; four pixels per pass halve the cost traffic.
-    """
-    width = left.shape[1]
-    cost[:] = 0
-    for y in range(cy - half, cy + half + 1):
-        x = cx - half
-        end = cx + half + 1
-        while x + 4 <= end:
-            l0 = left[y, x]
-            l1 = left[y, x + 1]
-            l2 = left[y, x + 2]
-            l3 = left[y, x + 3]
-            base = width - 4 - x  # mirrored column of x + 3
-            row = right_rev[y, base:base + ndisp + 3]
-            for d in range(ndisp):
-                r3 = row[d]
-                r2 = row[d + 1]
-                r1 = row[d + 2]
-                r0 = row[d + 3]
-                cost[d] += ((max(l0, r0) - min(l0, r0)) + (max(l1, r1) - min(l1, r1))
-                            + (max(l2, r2) - min(l2, r2)) + (max(l3, r3) - min(l3, r3)))
-            x += 4
-        while x < end:
-            lv = left[y, x]
-            base = width - 1 - x
-            row = right_rev[y, base:base + ndisp]
-            for d in range(ndisp):
-                rv = row[d]
-                cost[d] += max(lv, rv) - min(lv, rv)
-            x += 1
 
 
-@njit(cache=True)
-def _pick(cost, nd, uniqueness, subpixel):
-    """Best disparity of cost[:nd] or NaN when not unique.
-
-    ``subpixel``: 0 integer, 1 equiangular fit (SAD costs are V-shaped near the minimum; a
-    parabola pulls estimates towards integers), 2 parabola.
-    """
-    best = 0
-    best_cost = cost[0]
-    for d in range(1, nd):
-        if cost[d] < best_cost:
-            best_cost = cost[d]
-            best = d
-    second = np.inf
-    for d in range(nd):
-        if (d < best - 1 or d > best + 1) and cost[d] < second:
-            second = cost[d]
-    if second * 100.0 <= best_cost * (100.0 + uniqueness):
-        return np.nan
-    value = np.float64(best)
-    if subpixel > 0 and 0 < best < nd - 1:
-        cm = np.float64(cost[best - 1])
-        cp = np.float64(cost[best + 1])
-        c0 = np.float64(best_cost)
-        if subpixel == 1:
-            slope = max(cm, cp) - c0
-            if slope > 0:
-                value += 0.5 * (cm - cp) / slope  # equiangular (symmetric V) fit
-        else:
-            curve = cm + cp - 2.0 * c0
-            if curve > 0:
-                value += 0.5 * (cm - cp) / curve  # parabola
-    return value
 
 
-@njit(cache=True)
-def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
-                 uniqueness, subpixel, lr_check, lr_tolerance, cost, cost_r, out):
-    """Block-by-block SAD: out[by, bx] = disparity of the block centred at (half0+bx·step, half0+by·step).
-
-    half_of[by, bx] is the half window of each block (0: do not match). Blocks need
-    ``min_edges`` edge pixels inside the step×step block around their centre.
-    """
-    height, width = left.shape
-    nby, nbx = out.shape
-    half0 = (step - 1) // 2
-    for by in range(nby):
-        cy = half0 + by * step
-        for bx in range(nbx):
-            out[by, bx] = np.nan
-            half = half_of[by, bx]
-            if half <= 0:
-                continue
-            cx = half0 + bx * step
-            if cy - half < 0 or cy + half >= height or cx - half < 0 or cx + half >= width:
-                continue
-            if min_edges > 0:
-                count = 0  # edges are 0/255: a branch-free sum (a branch per pixel mispredicts)
-                for y in range(max(cy - half0, 0), min(cy + half0 + 1, height)):
-                    for x in range(max(cx - half0, 0), min(cx + half0 + 1, width)):
-                        count += edges[y, x]
-                if count < 255 * min_edges:
-                    continue
-            nd = min(ndisp, cx - half + 1)  # right window stays inside the image
-            if nd < 3:
-                continue
-            _block_costs(left, right_rev, cx, cy, half, ndisp, cost)
-            value = _pick(cost, nd, uniqueness, subpixel)
-            if np.isnan(value):
-                continue
-            if nd < ndisp and value > nd - 1.5:  # minimum at a truncated range end: unknown
-                continue
-            if lr_check:
-                # match the right block at x_r back into the left view (d' = x_l - x_r)
-                xr = cx - int(value + 0.5)
-                nd_r = min(ndisp, width - half - xr)
-                if nd_r < 3:
-                    continue
-                _lr_costs(right, left, xr, cy, half, ndisp, cost_r)
-                back = _pick(cost_r, nd_r, 0.0, subpixel)
-                if np.isnan(back) or abs(back - value) > lr_tolerance:
-                    continue
-            out[by, bx] = value
 
 
-@njit(cache=True)
-def _lr_costs(right, left, xr, cy, half, ndisp, cost):
-    """SAD of the right window at (xr, cy) against left windows at xr + d."""
-    width = right.shape[1]
-    cost[:] = 0
-    for y in range(cy - half, cy + half + 1):
-        for x in range(xr - half, xr + half + 1):
-            rv = right[y, x]
-            n = min(ndisp, width - x)
-            row = left[y, x:x + n]
-            for d in range(n):
-                lv = row[d]
-                cost[d] += max(lv, rv) - min(lv, rv)
-            for d in range(n, ndisp):
-                cost[d] = 65535
 
 
 # --------------------------------------------------------------------------------------------
 # CBMA stage 3: interpolation
 
 
-@njit(cache=True)
-def _median_grid(grid, radius, threshold, out):
-    """NaN-aware median over (2r+1)² blocks; a NaN block stays NaN.
-
-    With ``threshold`` > 0 (px) a block keeps its own value unless it differs from the median
-    by more than that (an outlier): the filter then removes isolated mismatches without
-    rounding off the corners of objects a few blocks wide.
-    """
-    nby, nbx = grid.shape
-    buf = np.empty((2 * radius + 1) ** 2, np.float32)
-    for by in range(nby):
-        for bx in range(nbx):
-            if np.isnan(grid[by, bx]):
-                out[by, bx] = np.nan
-                continue
-            n = 0
-            for y in range(max(by - radius, 0), min(by + radius + 1, nby)):
-                for x in range(max(bx - radius, 0), min(bx + radius + 1, nbx)):
-                    v = grid[y, x]
-                    if not np.isnan(v):
-                        buf[n] = v
-                        n += 1
-            for a in range(1, n):  # insertion sort: at most (2r+1)² values
-                v = buf[a]
-                b = a - 1
-                while b >= 0 and buf[b] > v:
-                    buf[b + 1] = buf[b]
-                    b -= 1
-                buf[b + 1] = v
-            if n % 2 == 1:
-                med = buf[n // 2]
-            else:
-                med = 0.5 * (buf[n // 2 - 1] + buf[n // 2])
-            if threshold > 0 and abs(grid[by, bx] - med) <= threshold:
-                out[by, bx] = grid[by, bx]
-            else:
-                out[by, bx] = med
 
 
-@njit(cache=True)
-def _fill_grid(grid):
-    """Fill NaN blocks in place from the mean of valid 8-neighbours, ring by ring; False if none valid."""
-    nby, nbx = grid.shape
-    any_valid = False
-    for by in range(nby):
-        for bx in range(nbx):
-            if not np.isnan(grid[by, bx]):
-                any_valid = True
-    if not any_valid:
-        return False
-    work = grid.copy()
-    while True:
-        missing = 0
-        for by in range(nby):
-            for bx in range(nbx):
-                if not np.isnan(grid[by, bx]):
-                    continue
-                total = 0.0
-                n = 0
-                for y in range(max(by - 1, 0), min(by + 2, nby)):
-                    for x in range(max(bx - 1, 0), min(bx + 2, nbx)):
-                        v = grid[y, x]
-                        if not np.isnan(v):
-                            total += v
-                            n += 1
-                if n > 0:
-                    work[by, bx] = total / n
-                else:
-                    missing += 1
-        grid[:, :] = work
-        if missing == 0:
-            return True
 
 
 def _upsample_linear(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int, int], ws=None) -> np.ndarray:
@@ -580,116 +300,6 @@ def _upsample_poly(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int,
     return out.astype(np.float32)
 
 
-@njit(cache=True)
-def _refine_discontinuities(left, right, edges, grid, dense, step, half0, radius, threshold, absd, hsum, best, out):
-    """Where the interpolation blends different depths, give each pixel the corner disparity that matches best.
-
-    The bilinear cell between four block centres spans a depth discontinuity when its corner
-    disparities differ by more than ``threshold`` px: interpolating there blends foreground and
-    background. For each pixel of such a cell, each distinct (0.5 px apart) corner disparity is
-    scored by the SAD of a (2·radius+1)² window (running box sums over the cell, so the cost
-    per pixel barely depends on the radius; pixels outside the image count 0 for every
-    candidate alike, outside the right view 255) and the best one is kept. Elsewhere ``dense``
-    is copied. ``absd``, ``hsum``, ``best`` (int32) are workspaces of at least
-    (2·step + 2·radius) rows and columns plus the grid's remainder.
-    Returns the number of cells refined.
-    """
-    height, width = left.shape
-    nby, nbx = grid.shape
-    out[:, :] = dense
-    cands = np.empty(4, np.float32)
-    refined = 0
-    side = 2 * radius + 1
-    for j in range(-1, nby):
-        ja = max(j, 0); jb = min(j + 1, nby - 1)
-        y0 = 0 if j < 0 else half0 + j * step
-        y1 = height - 1 if j + 1 >= nby else half0 + (j + 1) * step - 1
-        if y1 < y0:
-            continue
-        ny = y1 - y0 + 1
-        for i in range(-1, nbx):
-            ia = max(i, 0); ib = min(i + 1, nbx - 1)
-            x0 = 0 if i < 0 else half0 + i * step
-            x1 = width - 1 if i + 1 >= nbx else half0 + (i + 1) * step - 1
-            if x1 < x0:
-                continue
-            nx = x1 - x0 + 1
-            v00 = grid[ja, ia]; v01 = grid[ja, ib]; v10 = grid[jb, ia]; v11 = grid[jb, ib]
-            lo = min(min(v00, v01), min(v10, v11)); hi = max(max(v00, v01), max(v10, v11))
-            if hi - lo <= threshold:
-                continue
-            found = False  # a depth edge shows as an intensity edge: without one, a smooth blend
-            for y in range(y0, y1 + 1):
-                for x in range(x0, x1 + 1):
-                    if edges[y, x] != 0:
-                        found = True
-                        break
-                if found:
-                    break
-            if not found:
-                continue
-            n = 0
-            for v in (v00, v01, v10, v11):
-                dup = False
-                for k in range(n):
-                    if abs(cands[k] - v) < 0.5:
-                        dup = True
-                if not dup:
-                    cands[n] = v
-                    n += 1
-            refined += 1
-            rows = ny + 2 * radius
-            cols = nx + 2 * radius
-            xa = x0 - radius
-            ya = y0 - radius
-            c_in0 = max(0, -xa)
-            c_in1 = min(cols, width - xa)
-            r_in0 = max(0, -ya)
-            r_in1 = min(rows, height - ya)
-            border = r_in0 > 0 or r_in1 < rows or c_in0 > 0 or c_in1 < cols  # window leaves the image
-            for k in range(n):
-                shift = int(cands[k] + 0.5)
-                c_r0 = min(max(c_in0, shift - xa), c_in1)  # first column the right view sees
-                if border or c_r0 > c_in0:
-                    for r in range(rows):
-                        for c in range(cols):
-                            absd[r, c] = 0
-                for r in range(r_in0, r_in1):
-                    yy = ya + r
-                    for c in range(c_in0, c_r0):
-                        absd[r, c] = 255
-                    lrow = left[yy]
-                    rrow = right[yy]
-                    off = np.uint64(xa + c_r0)  # unsigned: no negative-index wraparound test
-                    offr = np.uint64(xa + c_r0 - shift)
-                    for c in range(c_in1 - c_r0):
-                        a = lrow[off + np.uint64(c)]
-                        b = rrow[offr + np.uint64(c)]
-                        absd[r, c_r0 + c] = max(a, b) - min(a, b)
-                # |L - R(x - shift)| is in absd (0 outside the image, 255 outside the right view);
-                # vertical sums over side rows, incrementally down the cell
-                for c in range(cols):
-                    t = 0
-                    for q in range(side):
-                        t += absd[q, c]
-                    hsum[0, c] = t
-                for y in range(1, ny):
-                    for c in range(cols):
-                        hsum[y, c] = hsum[y - 1, c] + absd[y + side - 1, c] - absd[y - 1, c]
-                value = cands[k]
-                first = k == 0
-                for y in range(ny):  # horizontal running sums, best candidate so far
-                    t = 0
-                    for q in range(side - 1):
-                        t += hsum[y, q]
-                    for c in range(nx):
-                        t += hsum[y, c + side - 1]
-                        better = first or t < best[y, c]
-                        if better:
-                            best[y, c] = t
-                            out[y0 + y, x0 + c] = value
-                        t -= hsum[y, c]
-    return refined
 
 
 def measured_mask(grid: np.ndarray, *, step: int, half: int, shape: tuple[int, int]) -> np.ndarray:
@@ -780,6 +390,45 @@ class _Workspace(threading.local):
 _WORKSPACE = _Workspace()
 
 
+def _cost_views(left: np.ndarray, right: np.ndarray, cost: str) -> tuple[np.ndarray, np.ndarray]:
+    """Both views as the block SAD compares them (this thread's buffers for "rank")."""
+    if cost == "sad":
+        return left, right
+    if cost == "xsobel":
+        return _xsobel(left), _xsobel(right)
+    ws = _COST_WS.get(left.shape)
+    for view, padded, out in ((left, ws.padded_left, ws.rank_left), (right, ws.padded_right, ws.rank_right)):
+        cv2.copyMakeBorder(view, RANK_RADIUS, RANK_RADIUS, RANK_RADIUS, RANK_RADIUS, cv2.BORDER_REPLICATE, dst=padded)
+        _rank_padded(padded, RANK_RADIUS, RANK_STRIDE, out)
+    return ws.rank_left, ws.rank_right
+
+
+def _xsobel(view: np.ndarray) -> np.ndarray:
+    """StereoBM's x-Sobel prefilter: the horizontal derivative clipped to ±cap, offset by cap (uint8)."""
+    dx = cv2.Sobel(view, cv2.CV_16S, 1, 0)
+    return cv2.convertScaleAbs(np.clip(dx, -XSOBEL_CAP, XSOBEL_CAP) + XSOBEL_CAP)
+
+
+class _CostWorkspace(threading.local):
+    """Per-thread buffers of the rank transform."""
+
+    def __init__(self) -> None:
+        self.shape = None
+
+    def get(self, shape: tuple[int, int]):
+        if shape != self.shape:
+            padded = (shape[0] + 2 * RANK_RADIUS, shape[1] + 2 * RANK_RADIUS)
+            self.padded_left = np.empty(padded, np.uint8)
+            self.padded_right = np.empty(padded, np.uint8)
+            self.rank_left = np.empty(shape, np.uint8)
+            self.rank_right = np.empty(shape, np.uint8)
+            self.shape = shape
+        return self
+
+
+_COST_WS = _CostWorkspace()
+
+
 def _check_options(method: str, options: dict) -> dict:
     known = dict(CBMA_DEFAULTS, step=None)
     if method == "cbma-adaptive":
@@ -792,6 +441,8 @@ def _check_options(method: str, options: dict) -> dict:
     merged = {**known, **options}
     if not isinstance(merged["subpixel"], (str, bool)) or merged["subpixel"] not in SUBPIXEL:
         raise ValueError(f"subpixel must be one of 'equiangular', 'parabola', 'none', got {merged['subpixel']!r}")
+    if merged["cost"] not in COSTS:
+        raise ValueError(f"cost must be one of {', '.join(COSTS)}, got {merged['cost']!r}")
     if merged["interpolation"] not in INTERPOLATIONS:
         raise ValueError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, got {merged['interpolation']!r}")
     for name in ("min_edges", "median", "poly_block", "refine_radius"):
@@ -818,7 +469,7 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
     inferred; with ``fill=False`` NaN outside matched blocks' cells), ``measured`` (bool H×W,
     `measured_mask`: pixels in the cell of a matched block), ``step``, ``half`` (block centre
     offset, px). ``keep=False``: only ``disparity`` (the fast path of `disparity`). ``timings``: a dict that receives the CPU time
-    (s, this thread) of the stages ``canny``, ``sad``, ``interpolation`` (median, fill,
+    (s, this thread) of the stages ``canny``, ``cost`` (the views' transform), ``sad``, ``interpolation`` (median, fill,
     bilinear/polynomial) and ``refine``.
     """
     clock = time.thread_time if timings is not None else None
@@ -864,11 +515,19 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
 
     wide = widest * widest * 255 > 65535
     ws = _WORKSPACE.get(height, width, max_disparity, nby, nbx, wide)
+    left, right = _cost_views(left, right, opts["cost"])
+    if clock:
+        t_cost = clock()
+        timings["cost"] = t_cost - t1
+        t1 = t_cost
     cv2.flip(right, 1, dst=ws.right_rev[:, :width])  # mirrored: the SAD loop over d reads forward
     _cbma_blocks(left, ws.right_rev, right, edges, half_of, step, max_disparity, min_edges,
                  float(opts["uniqueness"]), SUBPIXEL[opts["subpixel"]], bool(opts["lr_check"]),
-                 float(opts["lr_tolerance"]), ws.cost, ws.cost_r, ws.grid)
+                 float(opts["lr_tolerance"]), opts["cost"] != "sad", ws.cost, ws.cost_r, ws.grid)
+    near = np.isposinf(ws.grid)  # blocks whose cost still falls at the last disparity
     blocks = ws.grid
+    if near.any():
+        blocks[near] = np.nan
     if clock:
         t2 = clock()
         timings["sad"] = t2 - t1
@@ -908,12 +567,14 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
         sparse = np.full((height, width), np.nan, np.float32)  # a new array: the buffers stay intact
         cv2.copyTo(result, measured.view(np.uint8), sparse)  # 3x faster than np.where here
         result = sparse
+    if near.any():  # too close: +inf in the blocks' cells, whatever the filling put there
+        result[measured_mask(near.view(np.uint8), step=step, half=half0, shape=(height, width))] = np.inf
     if not keep:
-        return dict(disparity=result)
+        return dict(disparity=result, near=near)
     if interpolated is getattr(ws, "full", None):
         interpolated = interpolated.copy()
     return dict(edges=edges.copy(), blocks=blocks.copy(), filtered=filtered.copy(), grid=dense_grid,
-                interpolated=interpolated, disparity=result, measured=measured, step=step, half=half0)
+                interpolated=interpolated, disparity=result, measured=measured, near=near, step=step, half=half0)
 
 
 def warm_up() -> None:

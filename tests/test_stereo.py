@@ -53,7 +53,8 @@ def integer_pair(image: np.ndarray, k: int, width: int) -> tuple[np.ndarray, np.
 
 
 def test_tsukuba_13_beats_the_paper_and_stereobm(tsukuba):
-    cbma = stereo.disparity(tsukuba.left, tsukuba.right, max_disparity=tsukuba.max_disparity)
+    # CBMA searches two past the scene's bound: its last disparity means "too close" (search_range)
+    cbma = stereo.disparity(tsukuba.left, tsukuba.right, max_disparity=evaluation.search_range(tsukuba, "cbma"))
     bm = stereo.disparity(tsukuba.left, tsukuba.right, method="bm", max_disparity=tsukuba.max_disparity)
     ours = evaluation.metrics(cbma, tsukuba.truth, tsukuba.mask)
     theirs = evaluation.metrics(bm, tsukuba.truth, tsukuba.mask)
@@ -66,13 +67,14 @@ def test_tsukuba_13_beats_the_paper_and_stereobm(tsukuba):
 
 @pytest.mark.parametrize("method", ["cbma-adaptive"])
 def test_tsukuba_other_methods_beat_stereobm(tsukuba, method):
-    result = stereo.disparity(tsukuba.left, tsukuba.right, method=method, max_disparity=tsukuba.max_disparity)
+    result = stereo.disparity(tsukuba.left, tsukuba.right, method=method,
+                              max_disparity=evaluation.search_range(tsukuba, method))
     assert evaluation.metrics(result, tsukuba.truth, tsukuba.mask)["bad1"] < 12.40
 
 
 @pytest.mark.parametrize("interpolation", ["poly1", "poly2"])
 def test_tsukuba_polynomial_interpolations_are_dense_and_sound(tsukuba, interpolation):
-    result = stereo.disparity(tsukuba.left, tsukuba.right, max_disparity=tsukuba.max_disparity,
+    result = stereo.disparity(tsukuba.left, tsukuba.right, max_disparity=evaluation.search_range(tsukuba, "cbma"),
                               interpolation=interpolation)
     m = evaluation.metrics(result, tsukuba.truth, tsukuba.mask)
     assert m["density"] == 100.0 and m["bad1"] < 15.0 and m["mae"] < 1.0
