@@ -590,6 +590,14 @@ def save_table(table: FloorTable, path: str | os.PathLike) -> Path:
 
 def table_from_bytes(data: bytes, *, source: str = "table", image_size: tuple[int, int] | None = None) -> FloorTable:
     """Parse the ``.npz`` format; `CalibrationError` naming ``source`` when corrupt, truncated or mismatched."""
+    if not data.startswith(b"PK"):  # every .npz is a zip; anything else is another kind of file
+        head = data[:4096].lstrip(b"\xef\xbb\xbf").lstrip()
+        if head.startswith(b"%YAML") or b"!!opencv-matrix" in head:
+            raise CalibrationError(f"{source}: is a calibration file (YAML), not a floor table; tables are the .npz "
+                                   "files `ranging table build` writes")
+        if not data:
+            raise CalibrationError(f"{source}: empty file, not a floor table (the .npz `ranging table build` writes)")
+        raise CalibrationError(f"{source}: not a floor table (the .npz `ranging table build` writes)")
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             contents = {name: npz[name] for name in npz.files}

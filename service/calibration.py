@@ -368,6 +368,113 @@ def ideal_calibration(
     )
 
 
+def rectified_calibration(
+    *, f_px: float, baseline_cm: float, width: int, height: int, cx: float | None = None, cy: float | None = None,
+    cx_right: float | None = None,
+) -> StereoCalibration:
+    """An already rectified rig whose right camera may have its own principal point column.
+
+    With ``cx_right`` equal to ``cx`` (or None) this is `ideal_calibration` (identity rectification).
+    Otherwise (Middlebury's ``doffs = cx_right - cx``) the rectification keeps the left view as is and
+    shifts the right one by ``doffs`` columns, so that disparity is ``f·B/z`` as everywhere else in
+    this project (``R1 = R2 = I``, ``P1 = P2`` but for the baseline column).
+    """
+    cal = ideal_calibration(f_px=f_px, baseline_cm=baseline_cm, width=width, height=height, cx=cx, cy=cy)
+    if cx_right is None or float(cx_right) == float(cal.M1[0, 2]):
+        return cal
+    if not math.isfinite(cx_right):
+        raise ValueError(f"cx_right must be finite, got {cx_right}")
+    m2 = cal.M1.copy()
+    m2[0, 2] = float(cx_right)
+    p1 = np.hstack([cal.M1, np.zeros((3, 1))])
+    p2 = p1.copy()
+    p2[0, 3] = -cal.M1[0, 0] * float(baseline_cm)
+    return cal.replace(M2=m2, R1=np.eye(3), R2=np.eye(3), P1=p1, P2=p2, Q=_q_from_projections(p1, p2))
+
+
+# -- dataset calibration files (already rectified pairs) ----------------------------------------
+_NUMBER = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
+
+
+def _numbers(text: str) -> list[float]:
+    import re
+
+    return [float(x) for x in re.findall(_NUMBER, text)]
+
+
+def parse_dataset_calibration(text: str, *, source: str = "calib.txt") -> dict:
+    """A rectified dataset's calibration file → ``{"format", "f_px", "cx", "cy", "cx_right",
+    "baseline_cm", "width", "height"}`` (``width``/``height`` None when the file does not say).
+
+    Formats:
+
+    * Middlebury 2014 / ETH3D two-view ``calib.txt``: ``cam0=[f 0 cx; 0 f cy; 0 0 1]``, ``cam1=[…]``,
+      ``baseline=`` (mm), ``width=``, ``height=`` (``doffs`` = cam1's cx − cam0's).
+    * KITTI (``calib_cam_to_cam.txt`` or the per-frame ``calib.txt``): ``P_rect_02``, ``P_rect_03``
+      (3×4, the baseline from their last columns: ``B = (P2[0,3] − P3[0,3]) / f``, metres), the
+      size from ``S_rect_02`` when present.
+
+    `CalibrationError` naming ``source`` and what is missing.
+    """
+    import re
+
+    body = text.lstrip("\ufeff")
+    entries: dict[str, str] = {}
+    current = None
+    for line in body.splitlines():
+        match = re.match(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*[=:](.*)$", line)
+        if match:
+            current = match.group(1)
+            entries[current] = match.group(2)
+        elif current is not None and line.strip():
+            entries[current] += " " + line  # KITTI values continued on the next lines
+    if "cam0" in entries:
+        def camera(name: str) -> np.ndarray:
+            values = _numbers(entries.get(name, ""))
+            if len(values) != 9:
+                raise CalibrationError(f"{source}: {name} must be a 3x3 matrix [f 0 cx; 0 f cy; 0 0 1], got {len(values)} numbers")
+            return np.array(values).reshape(3, 3)
+
+        k0 = camera("cam0")
+        k1 = camera("cam1") if "cam1" in entries else k0
+        if "baseline" not in entries or len(_numbers(entries["baseline"])) != 1:
+            raise CalibrationError(f"{source}: no baseline= line (mm)")
+        baseline_mm = _numbers(entries["baseline"])[0]
+        size = []
+        for key in ("width", "height"):
+            values = _numbers(entries.get(key, ""))
+            size.append(int(values[0]) if len(values) == 1 and values[0] == int(values[0]) and values[0] > 0 else None)
+        if abs(k0[0, 0] - k0[1, 1]) > 1e-6 * k0[0, 0] or abs(k1[0, 0] - k0[0, 0]) > 1e-6 * k0[0, 0] or abs(k1[1, 2] - k0[1, 2]) > 1e-6:
+            raise CalibrationError(f"{source}: cam0 and cam1 differ in focal length or cy (not a rectified pair)")
+        info = {"format": "middlebury", "f_px": float(k0[0, 0]), "cx": float(k0[0, 2]), "cy": float(k0[1, 2]),
+                "cx_right": float(k1[0, 2]), "baseline_cm": baseline_mm / 10.0, "width": size[0], "height": size[1]}
+    elif "P_rect_02" in entries or "P2" in entries:
+        left_key, right_key = ("P_rect_02", "P_rect_03") if "P_rect_02" in entries else ("P2", "P3")
+        if right_key not in entries:
+            raise CalibrationError(f"{source}: {left_key} but no {right_key} (the right colour camera)")
+        p2, p3 = (np.array(_numbers(entries[k])) for k in (left_key, right_key))
+        for key, p in ((left_key, p2), (right_key, p3)):
+            if p.size != 12:
+                raise CalibrationError(f"{source}: {key} must hold 12 numbers (3x4), got {p.size}")
+        p2, p3 = p2.reshape(3, 4), p3.reshape(3, 4)
+        if abs(p2[0, 0] - p3[0, 0]) > 1e-6 * p2[0, 0] or abs(p2[1, 2] - p3[1, 2]) > 1e-6:
+            raise CalibrationError(f"{source}: {left_key} and {right_key} differ in focal length or cy (not rectified)")
+        baseline_m = (p2[0, 3] - p3[0, 3]) / p2[0, 0]
+        size = [None, None]
+        if "S_rect_02" in entries and len(_numbers(entries["S_rect_02"])) == 2:
+            size = [int(round(x)) for x in _numbers(entries["S_rect_02"])]
+        info = {"format": "kitti", "f_px": float(p2[0, 0]), "cx": float(p2[0, 2]), "cy": float(p2[1, 2]),
+                "cx_right": float(p3[0, 2]), "baseline_cm": float(baseline_m * 100.0), "width": size[0], "height": size[1]}
+    else:
+        raise CalibrationError(f"{source}: not a Middlebury/ETH3D calib.txt (cam0=, cam1=, baseline=) nor a KITTI "
+                               "calibration (P_rect_02, P_rect_03)")
+    if not (math.isfinite(info["f_px"]) and info["f_px"] > 0):
+        raise CalibrationError(f"{source}: focal length must be > 0, got {info['f_px']:g}")
+    if not (math.isfinite(info["baseline_cm"]) and info["baseline_cm"] > 0):
+        raise CalibrationError(f"{source}: baseline must be > 0 (right camera to the right), got {info['baseline_cm']:g} cm")
+    return info
+
+
 # -- file I/O ------------------------------------------------------------------------------------
 def calibration_to_yaml(calibration: StereoCalibration) -> str:
     """The calibration as OpenCV FileStorage YAML text."""
@@ -443,8 +550,19 @@ def _read_node(node: cv2.FileNode, name: str, where: str) -> Any:
 
 
 def _cv_reason(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[-1] if text else type(exc).__name__
+    """What OpenCV's parser found, without its source paths: "line 13: missing , between the elements"."""
+    import re
+
+    text = " ".join(str(exc).split())
+    match = re.search(r"in function '\((\d+)\): (.*)'\s*$", text)
+    if match:
+        what = match.group(2).strip().rstrip(".")
+        return f"line {match.group(1)}: {what[:1].lower() + what[1:]}"
+    match = re.search(r"error: \([-\d]+:[^)]*\) (.*)$", text)
+    if match:
+        text = match.group(1)
+    text = re.sub(r"\s*in function '[^']*'", "", text).strip()
+    return text or type(exc).__name__
 
 
 def parse_calibration(text: str, *, source: str = "calibration") -> StereoCalibration:
@@ -455,7 +573,8 @@ def parse_calibration(text: str, *, source: str = "calibration") -> StereoCalibr
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
     except (cv2.error, SystemError) as exc:
         cause = exc.__cause__ or exc
-        raise CalibrationError(f"{source}: not a readable OpenCV YAML file ({_cv_reason(cause)})") from None
+        raise CalibrationError(f"{source}: broken calibration file ({_cv_reason(cause)}; truncated? write it again "
+                               "with `ranging calibrate`)") from None
     try:
         if not fs.isOpened():
             raise CalibrationError(f"{source}: not a readable OpenCV YAML file")
@@ -465,7 +584,8 @@ def parse_calibration(text: str, *, source: str = "calibration") -> StereoCalibr
         keys = list(root.keys())
         missing = [n for n in REQUIRED_NODES if n not in keys]
         if missing:
-            raise CalibrationError(f"{source}: missing node(s) {', '.join(missing)} (truncated or not a calibration file?)")
+            raise CalibrationError(f"{source}: missing node(s) {', '.join(missing)} (truncated, or not a calibration "
+                                   "file? write it again with `ranging calibrate`)")
         values: dict[str, Any] = {}
         for name in (*REQUIRED_NODES, *RECTIFY_NODES):
             if name in keys:
@@ -473,7 +593,8 @@ def parse_calibration(text: str, *, source: str = "calibration") -> StereoCalibr
                 if name == "image_size" and isinstance(value, list):
                     value = np.array(value) if all(isinstance(v, (int, float)) for v in value) else None
                 if not isinstance(value, np.ndarray):
-                    raise CalibrationError(f"{source}: node {name} must be a matrix, got {value!r}")
+                    raise CalibrationError(f"{source}: node {name} must be a matrix, got {value!r} (truncated? write "
+                                           "it again with `ranging calibrate`)")
                 values[name] = value
         size = values.pop("image_size")
         # written as a 1x2 integer matrix; a [w, h] sequence or integral reals are accepted too
@@ -522,12 +643,16 @@ def load_calibration(path: str | os.PathLike) -> StereoCalibration:
         raise CalibrationError(f"{path}: is a folder, not a calibration file") from None
     except OSError as exc:
         raise CalibrationError(f"{path}: cannot read calibration file ({exc.strerror or exc})") from None
+    expected = "expected the YAML file `ranging calibrate` writes"
+    if data.startswith(b"PK"):  # a zip: a floor table (.npz) given as the calibration
+        kind = "a floor table (.npz)" if b"header.npy" in data[:4096] else "a zip archive"
+        raise CalibrationError(f"{path}: is {kind}, not a calibration file ({expected})")
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
-        raise CalibrationError(f"{path}: not a text (YAML) file") from None
+        raise CalibrationError(f"{path}: not a calibration file (binary data; {expected})") from None
     if "\x00" in text:
-        raise CalibrationError(f"{path}: not a text (YAML) file")
+        raise CalibrationError(f"{path}: not a calibration file (binary data; {expected})")
     return parse_calibration(text, source=str(path))
 
 

@@ -1,7 +1,9 @@
-"""``ranging calibrate …``: stereo chessboard calibration, ROS import, distance regression.
+"""``ranging calibrate …``: stereo chessboard calibration, rectified pairs, ROS import, distance regression.
 
     ranging calibrate stereo --pairs DIR --board COLSxROWS --square SIZE --out CALIB.yaml [--json]
     ranging calibrate stereo --left v4l2:/dev/video0 --right v4l2:/dev/video1 --board 7x6 --square 2.5 --out CALIB.yaml
+    ranging calibrate ideal --size 320x240 --focal-px F --baseline-cm B [--cx CX --cy CY] --out CALIB.yaml
+    ranging calibrate ideal --from calib.txt [--size WxH] --out CALIB.yaml   (Middlebury/ETH3D, KITTI)
     ranging calibrate ros LEFT.yaml RIGHT.yaml --out CALIB.yaml [--units cm]
     ranging calibrate regression --calibration CALIB --samples FILE [--out CALIB2.yaml]
 
@@ -29,6 +31,10 @@ from service.errors import CalibrationError, CameraError
 
 log = logging.getLogger(__name__)
 
+# A printed chessboard's square, cm: outside this range the number is almost surely in another unit
+# (60.5 mm typed where cm are expected gives a 60 cm square and a baseline ten times too long).
+SQUARE_MIN_CM = 0.5
+SQUARE_MAX_CM = 20.0
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 _PAIR_PATTERNS = (
     (re.compile(r"^(\d+)_([LR])$", re.IGNORECASE), lambda m: (m.group(1), m.group(2).upper())),
@@ -59,6 +65,7 @@ def register(subparsers) -> None:
     st.add_argument("--units", default="cm", choices=("mm", "cm", "m"), help="unit of --square (default cm)")
     st.add_argument("--out", required=True, metavar="CALIB.yaml", help="calibration file to write")
     st.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    st.add_argument("--force", action="store_true", help=f"accept a --square outside {SQUARE_MIN_CM:g}-{SQUARE_MAX_CM:g} cm")
     live = st.add_argument_group("live mode")
     live.add_argument("--count", type=int, default=20, metavar="N", help="pairs to take before calibrating (default 20)")
     live.add_argument("--min-move", type=float, default=0.05, metavar="F",
@@ -70,6 +77,23 @@ def register(subparsers) -> None:
     live.add_argument("--save-pairs", metavar="DIR", help="also write the pairs taken as DIR/N_L.png, DIR/N_R.png")
     live.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames (default: no limit)")
     st.set_defaults(func=run_stereo)
+
+    ideal = sub.add_parser(
+        "ideal", help="calibration file for a pair that is already rectified (known f and baseline, or a dataset's calib file)",
+        description="Write the calibration of a rectified, distortion-free pair: from --size, --focal-px and "
+        "--baseline-cm (a known rig, a simulator), or --from a dataset's calibration file: Middlebury 2014 / ETH3D "
+        "calib.txt (cam0=[f 0 cx; ...], cam1=..., baseline= in mm, width=, height=) or KITTI (P_rect_02 and "
+        "P_rect_03, or P2 and P3). With --size other than the file's, the intrinsics are scaled (a resized pair).",
+    )
+    ideal.add_argument("--size", metavar="WxH", help="image size, px (e.g. 320x240); with --from: optional unless the file lacks it")
+    ideal.add_argument("--focal-px", type=float, metavar="F", help="focal length, px")
+    ideal.add_argument("--baseline-cm", type=float, metavar="B", help="distance between the optical centres, cm")
+    ideal.add_argument("--cx", type=float, help="principal point column, px (default (W-1)/2)")
+    ideal.add_argument("--cy", type=float, help="principal point row, px (default (H-1)/2)")
+    ideal.add_argument("--from", dest="from_file", metavar="FILE", help="Middlebury/ETH3D calib.txt or a KITTI calibration file")
+    ideal.add_argument("--out", required=True, metavar="CALIB.yaml")
+    ideal.add_argument("--json", action="store_true")
+    ideal.set_defaults(func=run_ideal)
 
     ros = sub.add_parser("ros", help="import a ROS camera_info YAML pair",
                          description="Convert a left/right pair of ROS camera_info YAML files into a calibration file.")
@@ -171,10 +195,11 @@ def _read_grey(path: Path) -> np.ndarray | None:
     return image
 
 
-def detect_pairs(files, pattern_size, *, progress: Progress | None = None):
+def detect_pairs(files, pattern_size, *, progress: Progress | None = None, unreadable: list | None = None):
     """Corners of each pair (both views) and the image size; pairs without the board are skipped.
 
-    Returns ``(pairs: list[PairCorners], skipped: {name: reason}, image_size)``.
+    Returns ``(pairs: list[PairCorners], skipped: {name: reason}, image_size)``; the paths of files
+    that are not readable images are appended to ``unreadable`` when given.
     """
     from service.chessboard import PairCorners, find_corners, match_orientation
 
@@ -183,7 +208,10 @@ def detect_pairs(files, pattern_size, *, progress: Progress | None = None):
     for i, (name, left_path, right_path) in enumerate(files):
         left, right = _read_grey(left_path), _read_grey(right_path)
         if left is None or right is None:
-            skipped[name] = f"unreadable image {(left_path if left is None else right_path).name}"
+            bad = [p for p, img in ((left_path, left), (right_path, right)) if img is None]
+            if unreadable is not None:
+                unreadable.extend(bad)
+            skipped[name] = "unreadable image " + ", ".join(p.name for p in bad)
         elif left.shape != right.shape:
             skipped[name] = f"left is {left.shape[1]}x{left.shape[0]}, right {right.shape[1]}x{right.shape[0]}"
         elif image_size is not None and (left.shape[1], left.shape[0]) != image_size:
@@ -202,9 +230,28 @@ def detect_pairs(files, pattern_size, *, progress: Progress | None = None):
     return pairs, skipped, image_size
 
 
+def check_square(square: float, units: str, *, force: bool = False) -> None:
+    """`ValueError` (one line naming --square and its unit) for a non-positive or implausible square."""
+    from service.calibration import UNITS_CM
+
+    if not (math.isfinite(square) and square > 0):
+        raise ValueError(f"--square {square:g}: must be a positive length in {units}")
+    square_cm = square * UNITS_CM[units]
+    if force:
+        return
+    if square_cm > SQUARE_MAX_CM:
+        hint = f"--square {square / 10:g} or --units mm" if units == "cm" else "--units mm"
+        raise ValueError(f"--square {square:g} {units}: a chessboard square over {SQUARE_MAX_CM:g} cm is implausible "
+                         f"(mm typed as {units}? then {hint}); --force if the board really is that big")
+    if square_cm < SQUARE_MIN_CM:
+        raise ValueError(f"--square {square:g} {units}: a chessboard square under {SQUARE_MIN_CM * 10:g} mm is implausible "
+                         f"(--square is in --units, here {units}); --force if it really is that small")
+
+
 def _board_from_args(args):
     from service.chessboard import Board, parse_board
 
+    check_square(float(args.square), args.units, force=getattr(args, "force", False))
     cols, rows = parse_board(args.board)
     return Board(cols, rows, float(args.square), args.units)
 
@@ -243,10 +290,12 @@ def run_stereo(args: argparse.Namespace) -> int:
     from service.chessboard import calibrate_stereo
 
     board = _board_from_args(args)
+    _check_writable(args.out)
     progress = Progress()
+    unreadable: list[Path] = []
     if args.pairs is not None:
         files, skipped = find_pair_files(args.pairs)
-        pairs, not_found, image_size = detect_pairs(files, board.pattern_size, progress=progress)
+        pairs, not_found, image_size = detect_pairs(files, board.pattern_size, progress=progress, unreadable=unreadable)
         skipped.update(not_found)
     else:
         if not args.right:
@@ -255,7 +304,17 @@ def run_stereo(args: argparse.Namespace) -> int:
         skipped = {}
     progress.done()
     if image_size is None:
+        if unreadable:
+            readable = 2 * len(files) - len(unreadable)
+            raise CalibrationError(
+                f"{len(unreadable)} files in {args.pairs} could not be read as images (e.g. {unreadable[0].name})"
+                + (f"; in the {readable} others the board ({args.board} inner corners) was not found in both views"
+                   if readable else "")
+            )
         raise CalibrationError(f"the board ({args.board} inner corners) was not found in both views of any pair")
+    if unreadable:
+        log.warning("%d files in %s could not be read as images (e.g. %s): their pairs are skipped",
+                    len(unreadable), args.pairs, unreadable[0].name)
     fit = calibrate_stereo(pairs, board, image_size, progress=lambda text: progress.update("calibrate: " + text, force=True))
     progress.done()
     out = save_calibration(fit.calibration, args.out)
@@ -391,6 +450,94 @@ def run_live(args, board, progress: Progress):
     if image_size is None:
         raise CameraError(f"no frames from {args.left} and {args.right}")
     return taken, image_size
+
+
+# -- already rectified pairs ---------------------------------------------------------------------------
+def _check_writable(path) -> None:
+    """``service.fileio.check_writable`` on the output's folder when that helper exists."""
+    from service import fileio
+
+    check = getattr(fileio, "check_writable", None)
+    if check is not None:
+        check(Path(path))
+
+
+def parse_size(text: str, flag: str = "--size") -> tuple[int, int]:
+    match = re.fullmatch(r"\s*(\d+)\s*[xX×]\s*(\d+)\s*", text or "")
+    if not match or int(match.group(1)) <= 0 or int(match.group(2)) <= 0:
+        raise ValueError(f"{flag} {text!r}: expected WIDTHxHEIGHT in pixels, e.g. 320x240")
+    return int(match.group(1)), int(match.group(2))
+
+
+def _finite_positive(value: float, flag: str, unit: str) -> float:
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{flag} {value:g}: must be a positive number ({unit})")
+    return float(value)
+
+
+def run_ideal(args: argparse.Namespace) -> int:
+    """``ranging calibrate ideal``."""
+    from service.calibration import parse_dataset_calibration, rectified_calibration, save_calibration
+
+    size = parse_size(args.size) if args.size else None
+    cx_right = None
+    if args.from_file:
+        given = [flag for flag, value in (("--focal-px", args.focal_px), ("--baseline-cm", args.baseline_cm),
+                                          ("--cx", args.cx), ("--cy", args.cy)) if value is not None]
+        if given:
+            raise ValueError(f"--from {args.from_file} gives the focal length, principal point and baseline: drop {', '.join(given)}")
+        path = Path(args.from_file)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise ValueError(f"--from {path}: no such file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ValueError(f"--from {path}: not a readable text file ({getattr(exc, 'strerror', None) or exc})") from None
+        info = parse_dataset_calibration(text, source=str(path))
+        f_px, cx, cy, cx_right, baseline_cm = (info[k] for k in ("f_px", "cx", "cy", "cx_right", "baseline_cm"))
+        file_size = (info["width"], info["height"]) if info["width"] and info["height"] else None
+        if size is None and file_size is None:
+            raise ValueError(f"--from {path}: the file does not state the image size: give --size WxH (that of the left image)")
+        if size is None:
+            size = file_size
+        elif file_size is not None and size != file_size:
+            sx, sy = size[0] / file_size[0], size[1] / file_size[1]
+            if abs(sx - sy) > 0.01 * sx:
+                raise ValueError(f"--size {size[0]}x{size[1]} is not a uniform scaling of {path}'s "
+                                 f"{file_size[0]}x{file_size[1]} (x {sx:.4g}, y {sy:.4g})")
+            # pixel centres at integers: x' = (x + 0.5)·s − 0.5
+            f_px, cx, cy, cx_right = f_px * sx, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sx - 0.5, (cx_right + 0.5) * sx - 0.5
+        source = f"{info['format']} {path}"
+    else:
+        missing = [flag for flag, value in (("--size", size), ("--focal-px", args.focal_px),
+                                            ("--baseline-cm", args.baseline_cm)) if value is None]
+        if missing:
+            raise ValueError(f"calibrate ideal needs {', '.join(missing)} (or --from a dataset's calibration file)")
+        f_px = _finite_positive(args.focal_px, "--focal-px", "px")
+        baseline_cm = _finite_positive(args.baseline_cm, "--baseline-cm", "cm")
+        cx, cy = args.cx, args.cy
+        source = "given values"
+    width, height = size
+    for flag, value, limit in (("--cx", cx, width), ("--cy", cy, height)):
+        if value is not None and not (math.isfinite(value) and 0 <= value <= limit - 1):
+            raise ValueError(f"{flag} {value:g}: must lie inside the image (0 to {limit - 1} px)")
+    _check_writable(args.out)
+    cal = rectified_calibration(f_px=f_px, baseline_cm=baseline_cm, width=width, height=height, cx=cx, cy=cy,
+                                cx_right=cx_right)
+    rect = cal.rectification()
+    out = save_calibration(cal, args.out)
+    doffs = float(cal.M2[0, 2] - cal.M1[0, 2])
+    summary = {"out": str(out), "image_size": [width, height], "focal_px": rect.focal_px, "cx": rect.cx, "cy": rect.cy,
+               "baseline_cm": rect.baseline_cm, "doffs_px": doffs, "identity": rect.identity, "from": source}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"wrote {out}: {width}x{height}, f {rect.focal_px:.3f} px, principal point ({rect.cx:.3f}, {rect.cy:.3f}), "
+              f"baseline {rect.baseline_cm:.4g} cm ({source})")
+        if doffs:
+            print(f"the right camera's principal point is {doffs:+.3f} px off the left's: rectifying shifts the right "
+                  "view by that many columns, so disparity = f·B/z")
+    return 0
 
 
 # -- ROS import ---------------------------------------------------------------------------------------

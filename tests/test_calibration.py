@@ -198,7 +198,7 @@ def test_every_truncation_is_refused(tmp_path):
         (lambda t: t.replace("D1: !!opencv-matrix\n   rows: 1\n   cols: 5", "D1: !!opencv-matrix\n   rows: 2\n   cols: 3").replace("data: [ 0., 0., 0., 0., 0. ]", "data: [ 0., 0., 0., 0., 0., 0. ]", 1), "D1 must hold"),
         (lambda t: t.replace("   rows: 3\n   cols: 3\n   dt: d\n   data: [ 300.", "   rows: 1\n   cols: 9\n   dt: d\n   data: [ 300.", 1), "M1 must be"),
         (lambda t: t.replace("M2: !!opencv-matrix\n   rows: 3", "M2: !!opencv-matrix\nrows: 3"), "corrupt.yaml"),
-        (lambda t: t + "garbage: [ 1, 2\n", "not a readable"),
+        (lambda t: t + "garbage: [ 1, 2\n", "broken calibration file \\(line 4[0-9]: "),
         (lambda t: "%YAML:1.0\n---\n- 1\n- 2\n", "corrupt.yaml"),
         (lambda t: "just some words\n", "corrupt.yaml"),
         (lambda t: t.replace("R: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ 1.", "R: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ 2."), "R is not a rotation"),
