@@ -1,11 +1,13 @@
 """``ranging disparity`` and ``ranging evaluate``.
 
-    ranging disparity LEFT RIGHT [--method M] [--max-disparity N] [--window W] --out OUT
+    ranging disparity LEFT RIGHT [--method M] [--max-disparity N] [--window W] [--range LO,HI] --out OUT
     ranging evaluate [SCENE_DIR ...] [--method M] [--windows 3,5,…,27] [--json]
 
 ``disparity`` writes OUT by its extension: ``.npy`` (float32 px, NaN invalid), ``.pfm``
 (float32 px, little-endian, bottom row first, +inf invalid as Middlebury stores unknowns) or
-``.png`` (a colour-mapped preview, invalid black). ``evaluate`` runs the matcher at each window
+``.png`` (a colour-mapped preview, invalid black, scaled to the map's own range of valid
+disparities or to ``--range LO,HI``, with a colour bar and its LO/HI labels in the bottom-left
+corner; the image keeps the input's size). ``evaluate`` runs the matcher at each window
 and StereoBM/SGBM on the same scenes in the same run; with no SCENE_DIR it uses every scene of
 ../shared/data/middlebury when present, else the vendored tests/data/middlebury. Progress goes
 to stderr, the report to stdout.
@@ -25,7 +27,7 @@ import cv2
 import numpy as np
 
 from service import evaluation, stereo
-from service.fileio import atomic_write_bytes, atomic_write_text
+from service.fileio import atomic_write_bytes, atomic_write_text, check_writable
 
 OUT_FORMATS = (".npy", ".pfm", ".png")
 DEFAULT_WINDOWS = tuple(range(3, 28, 2))  # the paper's Table 1: 3×3 .. 27×27
@@ -44,7 +46,9 @@ def register(subparsers) -> None:
     p.add_argument("--max-disparity", type=int, default=64, metavar="N", help="disparities searched 0..N-1 px (default 64)")
     p.add_argument("--window", type=int, default=None, metavar="W",
                    help="odd window side, px (default 13; sgbm 5)")
-    p.add_argument("--out", required=True, metavar="OUT", help="output file: .npy, .pfm or .png (colour preview)")
+    p.add_argument("--range", default=None, metavar="LO,HI",
+                   help="PNG colour scale in px (default: the map's own min..max of valid disparities)")
+    p.add_argument("--out", required=True, metavar="OUT", help="output file: .npy, .pfm or .png (colour preview with a colour bar)")
     p.set_defaults(func=run_disparity)
 
     e = subparsers.add_parser(
@@ -115,13 +119,79 @@ def decode_pfm(data: bytes) -> np.ndarray:
     return values[::-1].astype(np.float32)
 
 
-def preview_png(disparity: np.ndarray, max_disparity: int) -> bytes:
-    """A colour-mapped preview (turbo, 0 .. max_disparity px), invalid pixels black."""
+def parse_range(text: str | None) -> tuple[float, float] | None:
+    """``"0,15"`` → (0.0, 15.0); `ValueError` (one line, naming --range) otherwise."""
+    if text is None:
+        return None
+    parts = text.split(",")
+    try:
+        lo, hi = (float(v) for v in parts)
+    except ValueError:
+        raise ValueError(f"--range {text!r}: expected LO,HI in px, e.g. --range 0,16") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo >= hi:
+        raise ValueError(f"--range {text!r}: LO must be below HI (both finite px), e.g. --range 0,16")
+    return lo, hi
+
+
+def map_range(disparity: np.ndarray, given: tuple[float, float] | None = None) -> tuple[float, float] | None:
+    """The colour scale: ``given``, else the valid disparities' min..max (None: nothing valid)."""
+    if given is not None:
+        return given
     valid = np.isfinite(disparity)
+    if not valid.any():
+        return None
+    lo, hi = float(disparity[valid].min()), float(disparity[valid].max())
+    return (lo, hi) if hi > lo else (lo, lo + 1.0)
+
+
+def _label(value: float) -> str:
+    return f"{value:.0f}" if abs(value - round(value)) < 1e-6 else f"{value:.1f}"
+
+
+def _draw_colour_bar(image: np.ndarray, lo: float | None, hi: float | None) -> None:
+    """The legend in the bottom-left corner: the turbo bar from LO to HI with both labels (px)."""
+    height, width = image.shape[:2]
+    font, scale, thick = cv2.FONT_HERSHEY_SIMPLEX, 0.35, 1
+    if lo is None:
+        texts = ["no valid disparity"]
+    else:
+        texts = [_label(lo), f"{_label(hi)} px"]
+    sizes = [cv2.getTextSize(t, font, scale, thick)[0] for t in texts]
+    text_h = max(h for _, h in sizes)
+    bar_w = max(16, min(128, width // 3))
+    bar_h = max(4, min(8, height // 30))
+    pad = 3
+    box_w = min(width, pad + sizes[0][0] + pad + (bar_w + pad + sizes[1][0] + pad if lo is not None else 0))
+    box_h = min(height, max(text_h, bar_h) + 2 * pad + 2)
+    y0 = height - box_h
+    image[y0:, :box_w] = (image[y0:, :box_w] * 0.25).astype(np.uint8)  # darkened, map still faintly visible
+    baseline = height - pad - 1
+    cv2.putText(image, texts[0], (pad, baseline), font, scale, (255, 255, 255), thick, cv2.LINE_AA)
+    if lo is None:
+        return
+    x = pad + sizes[0][0] + pad
+    ramp = np.linspace(0, 255, bar_w).astype(np.uint8)[None, :].repeat(bar_h, axis=0)
+    bar = cv2.applyColorMap(ramp, cv2.COLORMAP_TURBO)
+    y_bar = baseline - (text_h + bar_h) // 2 - (bar_h % 2)
+    y_bar = max(y0 + 1, min(y_bar, height - bar_h - 1))
+    x_end = min(width, x + bar_w)
+    image[y_bar:y_bar + bar_h, x:x_end] = bar[:, : x_end - x]
+    cv2.putText(image, texts[1], (x_end + pad, baseline), font, scale, (255, 255, 255), thick, cv2.LINE_AA)
+
+
+def preview_png(disparity: np.ndarray, value_range: tuple[float, float] | None = None, *, legend: bool = True) -> bytes:
+    """A colour-mapped preview (turbo over ``value_range``, default the map's own min..max),
+    invalid pixels black, values outside the range clipped, a colour bar in a corner."""
+    valid = np.isfinite(disparity)
+    span = map_range(disparity, value_range)
     scaled = np.zeros(disparity.shape, np.uint8)
-    scaled[valid] = np.clip(disparity[valid] * (255.0 / max(max_disparity - 1, 1)), 0, 255).astype(np.uint8)
+    if span is not None:
+        lo, hi = span
+        scaled[valid] = np.clip((disparity[valid] - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
     colour = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)
     colour[~valid] = 0
+    if legend:
+        _draw_colour_bar(colour, *(span if span is not None else (None, None)))
     ok, buffer = cv2.imencode(".png", colour)
     if not ok:
         raise ValueError("could not encode the PNG preview")
@@ -134,6 +204,10 @@ def run_disparity(args: argparse.Namespace) -> int:
     suffix = out.suffix.lower()
     if suffix not in OUT_FORMATS:
         raise ValueError(f"--out {args.out}: unknown format {suffix or '(none)'}; use one of {', '.join(OUT_FORMATS)}")
+    value_range = parse_range(args.range)
+    if value_range is not None and suffix != ".png":
+        raise ValueError(f"--range applies to a .png preview only (--out {args.out} stores the values themselves)")
+    check_writable(out)  # before the work
     left = read_image(args.left, "left")
     right = read_image(args.right, "right")
     if left.shape[:2] != right.shape[:2]:
@@ -155,9 +229,12 @@ def run_disparity(args: argparse.Namespace) -> int:
     elif suffix == ".pfm":
         atomic_write_bytes(out, encode_pfm(result))
     else:
-        atomic_write_bytes(out, preview_png(result, args.max_disparity))
+        atomic_write_bytes(out, preview_png(result, value_range))
     valid = np.isfinite(result)
-    span = f"{np.nanmin(result):.2f}-{np.nanmax(result):.2f} px" if valid.any() else "no valid disparity"
+    span = f"{result[valid].min():.2f}-{result[valid].max():.2f} px" if valid.any() else "no valid disparity"
+    if suffix == ".png" and valid.any():
+        lo, hi = map_range(result, value_range)
+        span += f", colours {_label(lo)}-{_label(hi)} px"
     print(f"wrote {out} ({result.shape[1]}x{result.shape[0]}, {args.method} window {window}, "
           f"density {100.0 * valid.mean():.1f}%, {span}, {elapsed_ms:.1f} ms)")
     return 0

@@ -38,7 +38,7 @@ import cv2
 
 from service.config import DEMO_ZENOH_ENDPOINT, ZenohConfig, load_config
 from service.errors import CameraError, ConfigError
-from service.fileio import atomic_write_bytes, atomic_write_text
+from service.fileio import atomic_write_bytes, atomic_write_text, check_writable
 
 log = logging.getLogger(__name__)
 
@@ -175,6 +175,7 @@ def run_record(args: argparse.Namespace) -> int:
 
     _check_limits(args.count, args.seconds)
     config = _record_config(args)
+    check_writable(args.out, is_dir=True)  # before the cameras are opened
     source = open_pair_source(config.cameras, sim_config=config.sim)
     stop = threading.Event()
     previous = signal.getsignal(signal.SIGTERM)
