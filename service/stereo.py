@@ -68,9 +68,14 @@ CBMA_DEFAULTS = dict(
     refine_radius=2,  # px: (2r+1)² SAD window of that choice
     refine_threshold=2.0,  # px: neighbour spread that marks a block as straddling a discontinuity
     fill=True,  # False: NaN outside the cells of matched blocks (no value filled from neighbours)
+    near_check=True,  # look up to 2·max_disparity for blocks nearer than the range (too close)
     cost="xsobel",  # "xsobel" (StereoBM's prefilter) | "rank" (7×7 rank transform) | "sad" (the paper's)
 )
 COSTS = ("xsobel", "rank", "sad")
+# A block's best cost above this fraction of its curve's mean is not clearly a match: look past
+# the range for a lower one (too close). True matches on the 14 shared real scenes have a median
+# ratio of 0.29, random minima of targets beyond the range 0.7 (bench/README.md).
+NEAR_CHECK_RATIO = 0.3
 RANK_RADIUS, RANK_STRIDE = 3, 2  # 7×7 window sampled every 2 px: 16 neighbours (bench/README.md)
 XSOBEL_CAP = 31  # StereoBM's preFilterCap
 
@@ -350,12 +355,13 @@ class _Workspace(threading.local):
     def __init__(self) -> None:
         self.key = None
 
-    def get(self, height: int, width: int, ndisp: int, nby: int, nbx: int, wide: bool):
-        key = (height, width, ndisp, nby, nbx, wide)
+    def get(self, height: int, width: int, ndisp: int, nby: int, nbx: int, wide: bool, beyond: int = 0):
+        key = (height, width, ndisp, nby, nbx, wide, beyond)
         if key != self.key:
-            self.right_rev = np.zeros((height, width + ndisp + 4), np.uint8)  # zero tail: d beyond x
+            reach = max(ndisp, beyond)
+            self.right_rev = np.zeros((height, width + reach + 4), np.uint8)  # zero tail: d beyond x
             cost_dtype = np.uint32 if wide else np.uint16
-            self.cost = np.empty(ndisp, cost_dtype)
+            self.cost = np.empty(reach, cost_dtype)
             self.cost_r = np.empty(ndisp, cost_dtype)
             self.grid = np.empty((nby, nbx), np.float32)
             self.refine_key = None
@@ -374,7 +380,7 @@ class _Workspace(threading.local):
 
     def refine_buffers(self, step: int, radius: int):
         """Integral-image and best-cost buffers of the refinement (a cell plus margins)."""
-        height, width, _, nby, nbx, _ = self.key
+        height, width, _, nby, nbx = self.key[:5]
         key = (step, radius)
         if key != self.refine_key:
             # a cell spans step px, the last row/column of cells also takes the remainder
@@ -451,6 +457,8 @@ def _check_options(method: str, options: dict) -> dict:
             raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
     if merged["median"] > 1 and merged["median"] % 2 == 0:
         raise ValueError(f"median must be odd (blocks), got {merged['median']}")
+    if not isinstance(merged["near_check"], (bool, np.bool_)):
+        raise ValueError(f"near_check must be True or False, got {merged['near_check']!r}")
     if not isinstance(merged["fill"], (bool, np.bool_)):
         raise ValueError(f"fill must be True or False, got {merged['fill']!r}")
     if merged["poly_block"] < 3 or merged["poly_block"] % 2 == 0:
@@ -514,7 +522,9 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
         min_edges = int(opts["min_edges"])
 
     wide = widest * widest * 255 > 65535
-    ws = _WORKSPACE.get(height, width, max_disparity, nby, nbx, wide)
+    # too-close look past the range: up to twice it (a target down to half the minimum range)
+    beyond = min(2 * max_disparity, width - 1) if opts["near_check"] else 0
+    ws = _WORKSPACE.get(height, width, max_disparity, nby, nbx, wide, beyond)
     left, right = _cost_views(left, right, opts["cost"])
     if clock:
         t_cost = clock()
@@ -523,7 +533,8 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
     cv2.flip(right, 1, dst=ws.right_rev[:, :width])  # mirrored: the SAD loop over d reads forward
     _cbma_blocks(left, ws.right_rev, right, edges, half_of, step, max_disparity, min_edges,
                  float(opts["uniqueness"]), SUBPIXEL[opts["subpixel"]], bool(opts["lr_check"]),
-                 float(opts["lr_tolerance"]), opts["cost"] != "sad", ws.cost, ws.cost_r, ws.grid)
+                 float(opts["lr_tolerance"]), opts["cost"] != "sad", beyond, NEAR_CHECK_RATIO, ws.cost, ws.cost_r,
+                 ws.grid)
     near = np.isposinf(ws.grid)  # blocks whose cost still falls at the last disparity
     blocks = ws.grid
     if near.any():

@@ -94,14 +94,14 @@ def _canny_core(dx, dy, t_high, mag, stack, edges):
 
 
 @njit(cache=True)
-def _block_costs(left, right_rev, cx, cy, half, ndisp, cost):
-    """SAD of the (2·half+1)² window at (cx, cy) for d = 0..ndisp-1 into cost (d beyond cx-half: garbage).
+def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost):
+    """SAD of the (2·half+1)² window at (cx, cy) for d = d0..d1-1 into cost[d] (d beyond cx-half: garbage).
 
-    ``right_rev`` is the right view mirrored (column W-1-x) with ≥ ndisp + 3 spare columns, so
+    ``right_rev`` is the right view mirrored (column W-1-x) with ≥ d1 + 3 spare columns, so
     the loop over d reads forward and vectorises; four pixels per pass halve the cost traffic.
     """
     width = left.shape[1]
-    cost[:] = 0
+    cost[d0:d1] = 0
     for y in range(cy - half, cy + half + 1):
         x = cx - half
         end = cx + half + 1
@@ -111,8 +111,8 @@ def _block_costs(left, right_rev, cx, cy, half, ndisp, cost):
             l2 = left[y, x + 2]
             l3 = left[y, x + 3]
             base = width - 4 - x  # mirrored column of x + 3
-            row = right_rev[y, base:base + ndisp + 3]
-            for d in range(ndisp):
+            row = right_rev[y, base:base + d1 + 3]
+            for d in range(d0, d1):
                 r3 = row[d]
                 r2 = row[d + 1]
                 r1 = row[d + 2]
@@ -123,20 +123,20 @@ def _block_costs(left, right_rev, cx, cy, half, ndisp, cost):
         while x < end:
             lv = left[y, x]
             base = width - 1 - x
-            row = right_rev[y, base:base + ndisp]
-            for d in range(ndisp):
+            row = right_rev[y, base:base + d1]
+            for d in range(d0, d1):
                 rv = row[d]
                 cost[d] += max(lv, rv) - min(lv, rv)
             x += 1
 
 
 @njit(cache=True)
-def _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, cost):
+def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost):
     """`_block_costs` for views whose values differ by at most 63 (the x-Sobel and rank
     transforms): the four differences of a pass (≤ 4·63 = 252) are summed in uint8, twice the
     SIMD lanes of uint16, before they are added to ``cost``."""
     width = left.shape[1]
-    cost[:] = 0
+    cost[d0:d1] = 0
     for y in range(cy - half, cy + half + 1):
         x = cx - half
         end = cx + half + 1
@@ -146,8 +146,8 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, cost):
             l2 = left[y, x + 2]
             l3 = left[y, x + 3]
             base = width - 4 - x  # mirrored column of x + 3
-            rights = right_rev[y, base:base + ndisp + 3]
-            for d in range(ndisp):
+            rights = right_rev[y, base:base + d1 + 3]
+            for d in range(d0, d1):
                 r3 = rights[d]
                 r2 = rights[d + 1]
                 r1 = rights[d + 2]
@@ -158,8 +158,8 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, cost):
         while x < end:
             lv = left[y, x]
             base = width - 1 - x
-            rights = right_rev[y, base:base + ndisp]
-            for d in range(ndisp):
+            rights = right_rev[y, base:base + d1]
+            for d in range(d0, d1):
                 rv = rights[d]
                 cost[d] += max(lv, rv) - min(lv, rv)
             x += 1
@@ -206,13 +206,17 @@ def _pick(cost, nd, uniqueness, subpixel):
 
 @njit(cache=True)
 def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
-                 uniqueness, subpixel, lr_check, lr_tolerance, narrow, cost, cost_r, out):
+                 uniqueness, subpixel, lr_check, lr_tolerance, narrow, beyond, beyond_ratio, cost, cost_r, out):
     """Block-by-block SAD: out[by, bx] = disparity of the block centred at (half0+bx·step, half0+by·step).
 
     half_of[by, bx] is the half window of each block (0: do not match). Blocks need
     ``min_edges`` edge pixels inside the step×step block around their centre; ``narrow``:
     the views differ by at most 63 per pixel (`_block_costs_narrow`). NaN: no
-    match; +inf: the cost still falls at the last disparity searched (too close).
+    match; +inf: too close, the cost still falls at the last disparity searched or, looking
+    up to ``beyond`` (> ndisp) px, is lower past the range. That look is taken where the best
+    cost is not clearly a match (above ``beyond_ratio`` of the curve's mean): random minima of
+    a target nearer than the range would otherwise be reported as far. ``cost`` holds
+    max(ndisp, beyond) values.
     """
     height, width = left.shape
     nby, nbx = out.shape
@@ -238,9 +242,9 @@ def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
             if nd < 3:
                 continue
             if narrow:
-                _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, cost)
+                _block_costs_narrow(left, right_rev, cx, cy, half, 0, ndisp, cost)
             else:
-                _block_costs(left, right_rev, cx, cy, half, ndisp, cost)
+                _block_costs(left, right_rev, cx, cy, half, 0, ndisp, cost)
             value = _pick(cost, nd, uniqueness, subpixel)
             if np.isnan(value):
                 continue
@@ -248,6 +252,23 @@ def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
                 if nd == ndisp:  # beyond the search range: nearer than the rig is set to see
                     out[by, bx] = np.inf
                 continue  # beyond a range cut short by the image border: unknown
+            far = min(beyond, cx - half + 1)
+            if nd == ndisp and far > ndisp:
+                total = 0.0
+                for d in range(nd):
+                    total += cost[d]
+                best_cost = cost[int(value + 0.5)]
+                if best_cost > beyond_ratio * total / nd:
+                    if narrow:
+                        _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost)
+                    else:
+                        _block_costs(left, right_rev, cx, cy, half, ndisp, far, cost)
+                    lower = False
+                    for d in range(ndisp, far):
+                        lower |= cost[d] < best_cost
+                    if lower:
+                        out[by, bx] = np.inf
+                        continue
             if lr_check:
                 # match the right block at x_r back into the left view (d' = x_l - x_r)
                 xr = cx - int(value + 0.5)
