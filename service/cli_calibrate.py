@@ -104,6 +104,27 @@ def register(subparsers) -> None:
     ros.add_argument("--json", action="store_true")
     ros.set_defaults(func=run_ros)
 
+    setup = subparsers.add_parser(
+        "setup", help="a robot's set-up from files: calibrate stereo -> table build -> table report (resumable)",
+        description="Chain the set-up steps from files into --out-dir: 1. the stereo calibration from --pairs "
+        "(rig.yaml), 2. the floor table from the ribbon photo(s) as grabbed by the left camera, rectified through "
+        "it (left_WxH.npz), 3. with --truth, the table's report (report.txt, errors.png). Each step writes its file "
+        "atomically and is skipped when that file exists (delete it to redo), so an interrupted set-up resumes. "
+        "Live cameras: take the pairs with `ranging calibrate stereo --left ... --right ... --save-pairs DIR` first.",
+    )
+    setup.add_argument("--pairs", required=True, metavar="DIR", help="chessboard pairs N_L.png/N_R.png")
+    setup.add_argument("--board", default="7x6", metavar="COLSxROWS", help="inner corners (default 7x6)")
+    setup.add_argument("--square", type=float, metavar="SIZE", help="square side in --units (needed unless rig.yaml exists)")
+    setup.add_argument("--units", default="cm", choices=("mm", "cm", "m"))
+    setup.add_argument("--force", action="store_true", help="accept an unusual --square")
+    setup.add_argument("--ribbon-photo", required=True, nargs="+", metavar="PHOTO[@OFFSET[,START]]",
+                       help="the ribbon as the left camera grabs it (see `ranging table build`)")
+    setup.add_argument("--ribbon", default="scale2", metavar="RIBBON.toml", help="the ribbon laid (default scale2)")
+    setup.add_argument("--truth", metavar="FILE", help="floor points u,v,distance_cm in the raw photos, for the report")
+    setup.add_argument("--camera-id", default="left", metavar="ID")
+    setup.add_argument("--out-dir", required=True, metavar="DIR")
+    setup.set_defaults(func=run_setup)
+
     reg = sub.add_parser(
         "regression", help="fit the distance–disparity regression and store it in a calibration file",
         description="Fit distance = poly(1/disparity), order by cross-validated RMSE, from samples: a CSV "
@@ -537,6 +558,69 @@ def run_ideal(args: argparse.Namespace) -> int:
         if doffs:
             print(f"the right camera's principal point is {doffs:+.3f} px off the left's: rectifying shifts the right "
                   "view by that many columns, so disparity = f·B/z")
+    return 0
+
+
+# -- set-up from files -------------------------------------------------------------------------------
+def run_setup(args: argparse.Namespace) -> int:
+    """``ranging setup``: calibrate stereo -> table build -> table report, each skipped when done."""
+    import contextlib
+    import io
+
+    from calibration_tables import cli as table_cli
+    from calibration_tables.table import DEFAULT_LATERAL_MARGIN_CM, load_table
+    from service.calibration import load_calibration
+    from service.fileio import atomic_write_text
+
+    out_dir = Path(args.out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out-dir {out_dir}: exists and is not a folder")
+    calib = out_dir / "rig.yaml"
+    _check_writable(calib)
+    steps = 3 if args.truth else 2
+
+    def say(text: str) -> None:
+        print(text, flush=True)
+
+    # 1. stereo calibration
+    if calib.exists():
+        cal = load_calibration(calib)  # a broken file stops here, named
+        say(f"1/{steps} calibration: {calib} exists, skipped (delete it to calibrate again)")
+    else:
+        if args.square is None:
+            raise ValueError("--square is needed to calibrate (the side of one chessboard square, in --units)")
+        say(f"1/{steps} calibration: chessboard pairs in {args.pairs}")
+        ns = argparse.Namespace(pairs=args.pairs, left=None, right=None, board=args.board, square=args.square,
+                                units=args.units, out=str(calib), json=False, force=args.force)
+        run_stereo(ns)
+        cal = load_calibration(calib)
+    width, height = cal.image_size
+    # 2. floor table
+    table_path = out_dir / f"{args.camera_id or 'camera'}_{width}x{height}.npz"
+    if table_path.exists():
+        load_table(table_path, image_size=(width, height))
+        say(f"2/{steps} table: {table_path} exists, skipped (delete it to build again)")
+    else:
+        say(f"2/{steps} table: ribbon photo(s) {', '.join(args.ribbon_photo)} rectified through {calib}")
+        ns = argparse.Namespace(images=args.ribbon_photo, ribbon=args.ribbon, out=str(table_path),
+                                camera_id=args.camera_id, lateral_margin=DEFAULT_LATERAL_MARGIN_CM, model="auto",
+                                calibration=str(calib), intrinsics=None, rectified=False, json=False)
+        table_cli.run_build(ns)
+    # 3. report
+    if args.truth:
+        report = out_dir / "report.txt"
+        if report.exists():
+            say(f"3/{steps} report: {report} exists, skipped")
+        else:
+            photos = [table_cli.parse_image_arg(a)[0] for a in args.ribbon_photo]
+            ns = argparse.Namespace(table=str(table_path), images=photos, truth=args.truth, calibration=str(calib),
+                                    plot=str(out_dir / "errors.png"), json=False)
+            buffer = io.StringIO()
+            with contextlib.redirect_stdout(buffer):
+                table_cli.run_report(ns)
+            atomic_write_text(report, buffer.getvalue())
+            say(f"3/{steps} report: {report}\n{buffer.getvalue().rstrip()}")
+    say(f"set-up files in {out_dir}: calibration = \"{calib}\", table = \"{table_path}\" (for ranging.toml)")
     return 0
 
 
