@@ -1,7 +1,7 @@
 """``ranging listen`` and ``ranging record``.
 
     ranging listen [--robot ID] [--connect ENDPOINT] [--mode peer|client] [--config FILE] [--set K=V]
-                   [--seconds S] [--count N]
+                   [--seconds S] [--count N] [--wait S]
     ranging record --left URL [--right URL] --out DIR [--count N] [--seconds S] [--fps F]
                    [--config FILE] [--set K=V]
 
