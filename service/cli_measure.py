@@ -10,10 +10,16 @@ than the search range or than the common field of view allows) gets no measureme
 its neighbours' interpolated values, and the confidence falls with the matched share of the ROI.
 ``--dense`` measures the interpolated map instead (every pixel has a value; not recommended).
 
-``--json`` prints exactly ``{"depth_cm", "range_cm", "disparity_px", "confidence"}`` (``null``
-where nothing was measurable, then ``"confidence": 0.0``). Exit 0 with a measurement (check its
-confidence: below ~0.2 little of the ROI agrees), 1 when the ROI holds no matched disparity
-(the JSON is still printed, with nulls), 2 for bad input.
+The search range follows from ``--min-range`` (default 0.3 m) and the calibration
+(`service.depth.search_range_px`), unless ``--max-disparity`` fixes it. A ROI nearer than that
+range is *too close*: the matcher flags blocks whose cost still falls at the last disparity, or
+is lower past it, and such a ROI gets no distance — one line saying so, exit 1.
+
+``--json`` prints exactly ``{"depth_cm", "range_cm", "disparity_px", "confidence", "too_close",
+"nearest_cm"}`` (``null`` where nothing was measurable, then ``"confidence": 0.0``;
+``nearest_cm``: the nearest depth the search measures). Exit 0 with a measurement (check its
+confidence: below ~0.2 little of the ROI agrees), 1 when the ROI holds no matched disparity or
+is too close (the JSON is still printed, with nulls), 2 for bad input.
 """
 
 from __future__ import annotations
@@ -48,8 +54,10 @@ def register(subparsers) -> None:
     parser.add_argument("--roi", required=True, metavar="x0,y0,x1,y1",
                         help="region of the left rectified view, pixels (x1, y1 exclusive)")
     parser.add_argument("--method", default="cbma", choices=stereo.METHODS, help="matcher (default cbma)")
-    parser.add_argument("--max-disparity", type=int, default=64, metavar="N",
-                        help="disparities searched 0..N-1 px (default 64; nearer objects need more)")
+    parser.add_argument("--min-range", type=float, default=0.3, metavar="M",
+                        help="nearest distance to measure, m (default 0.3): sets the search range")
+    parser.add_argument("--max-disparity", type=int, default=None, metavar="N",
+                        help="disparities searched 0..N-1 px (default: from --min-range and the calibration)")
     parser.add_argument("--window", type=int, default=None, metavar="W",
                         help="odd matcher window in px (default: the matcher's own)")
     parser.add_argument("--dense", action="store_true",
@@ -84,6 +92,13 @@ def run_measure(args: argparse.Namespace) -> int:
         )
     rect_left, rect_right = rectify_pair(calibration, left, right)
     rect = calibration.rectification()
+    if args.max_disparity is None:
+        if not (math.isfinite(args.min_range) and args.min_range > 0):
+            raise ValueError(f"--min-range {args.min_range}: must be a positive distance in metres")
+        args.max_disparity = depth_mod.search_range_px(focal_px=rect.focal_px, baseline_cm=rect.baseline_cm,
+                                                       min_range_cm=100.0 * args.min_range, width=width)
+    nearest_cm = depth_mod.nearest_measurable_cm(args.max_disparity, focal_px=rect.focal_px,
+                                                 baseline_cm=rect.baseline_cm) if args.max_disparity >= 3 else math.nan
 
     options = {} if args.window is None else {"window": args.window}
     if args.method in ("cbma", "cbma-adaptive") and not args.dense:
@@ -100,14 +115,11 @@ def run_measure(args: argparse.Namespace) -> int:
         disparity, roi, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, cx=rect.cx, cy=rect.cy,
         regression=regression,
     )
-    if math.isfinite(result.disparity_px) and result.disparity_px >= args.max_disparity - 1.5:
-        near_cm = depth_mod.depth_from_disparity(args.max_disparity - 1, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm)
-        log.warning(
-            "ROI disparity %.1f px is at the search limit (--max-disparity %d): the object may be nearer "
-            "than %.0f cm; rerun with a larger --max-disparity", result.disparity_px, args.max_disparity, near_cm,
-        )
     if args.json:
-        print(json.dumps(result.to_dict()))
+        print(json.dumps(dict(result.to_dict(), nearest_cm=round(nearest_cm, 1) if math.isfinite(nearest_cm) else None)))
+    elif result.too_close:
+        print(f"too close: ROI {x0},{y0},{x1},{y1} is nearer than {nearest_cm:.0f} cm, the nearest this search measures "
+              f"({args.max_disparity} disparities); lower --min-range to measure nearer")
     else:
         if math.isfinite(result.depth_cm):
             print(
@@ -119,6 +131,9 @@ def run_measure(args: argparse.Namespace) -> int:
         else:
             print(f"no valid disparity in ROI {x0},{y0},{x1},{y1} ({args.method}, max disparity {args.max_disparity}): "
                   f"no block matched there (untextured, or nearer than the search range or the common field allow)")
+    if result.too_close:
+        print(f"ranging: too close: ROI {args.roi} is nearer than {nearest_cm:.0f} cm (no distance)", file=sys.stderr)
+        return EXIT_NO_MEASUREMENT
     if not math.isfinite(result.depth_cm):
         print(f"ranging: no valid disparity in ROI {args.roi} (nothing in it was matched)", file=sys.stderr)
         return EXIT_NO_MEASUREMENT

@@ -80,6 +80,40 @@ def depth_from_disparity(disparity_px, *, focal_px: float, baseline_cm: float):
     return float(z) if scalar else z
 
 
+def search_range_px(*, focal_px: float, baseline_cm: float, min_range_cm: float, width: int) -> int:
+    """Disparities to search so that a target at ``min_range_cm`` is measured.
+
+    Parameters
+    ----------
+    focal_px, baseline_cm : float
+        Rectified focal length (px) and baseline (cm).
+    min_range_cm : float
+        Nearest depth to measure, cm.
+    width : int
+        Image width, px: the search is cut to ``width - 1``.
+
+    Returns
+    -------
+    int
+        ``ceil(f·B / z_min) + 2``, at most ``width - 1``: CBMA's last disparity means "still
+        falling, nearer than this" (too close), so the search runs two past the one it must
+        measure. `nearest_measurable_cm` tells how near the result reaches.
+    """
+    focal = _positive_finite(focal_px, "focal_px")
+    baseline = _positive_finite(baseline_cm, "baseline_cm")
+    nearest = _positive_finite(min_range_cm, "min_range_cm")
+    if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < 16:
+        raise ValueError(f"width must be an integer ≥ 16 px, got {width!r}")
+    return int(min(math.ceil(focal * baseline / nearest) + 2, width - 1))
+
+
+def nearest_measurable_cm(max_disparity: int, *, focal_px: float, baseline_cm: float) -> float:
+    """Depth (cm) of the largest disparity a search of ``max_disparity`` measures (max_disparity - 2 px)."""
+    if isinstance(max_disparity, bool) or not isinstance(max_disparity, (int, np.integer)) or max_disparity < 3:
+        raise ValueError(f"max_disparity must be an integer ≥ 3, got {max_disparity!r}")
+    return float(depth_from_disparity(max_disparity - 2, focal_px=focal_px, baseline_cm=baseline_cm))
+
+
 # ----------------------------------------------------------------------------------------------
 # Distance–disparity regression
 # ----------------------------------------------------------------------------------------------
@@ -424,14 +458,21 @@ class RoiMeasurement:
     valid_fraction: float
     spread_px: float
     inlier_fraction: float = 0.0  # share of ROI pixels agreeing with the estimate
+    too_close_fraction: float = 0.0  # share of ROI pixels the matcher flagged too close (+inf)
+
+    @property
+    def too_close(self) -> bool:
+        """More of the ROI is nearer than the search range than agrees with any distance."""
+        return self.too_close_fraction > 0.0 and self.too_close_fraction >= self.inlier_fraction
 
     def to_dict(self) -> dict:
-        """The four published fields (the ``ranging measure --json`` form)."""
+        """The published fields (the ``ranging measure --json`` form)."""
         return {
             "depth_cm": _json_float(self.depth_cm),
             "range_cm": _json_float(self.range_cm),
             "disparity_px": _json_float(self.disparity_px),
             "confidence": _json_float(self.confidence),
+            "too_close": bool(self.too_close),
         }
 
 
@@ -537,7 +578,9 @@ def measure_roi(
     RoiMeasurement
         ``confidence`` = support × sharpness: support = inliers / ROI pixels (the share of the ROI
         that agrees), sharpness = 1 / (1 + (spread_px / (band / 2))²); 0 with NaN distances when
-        fewer than 3 valid disparities are in the ROI.
+        fewer than 3 valid disparities are in the ROI. Pixels at +inf (the matcher's "too close",
+        nearer than its search range) are counted apart: when they are at least as many as the
+        inliers the result is ``too_close``, with NaN distances (never a distance).
     """
     if not isinstance(disparity, np.ndarray) or disparity.ndim != 2:
         shape = getattr(disparity, "shape", None)
@@ -566,6 +609,7 @@ def measure_roi(
 
     patch = disparity[y0:y1, x0:x1]
     n_roi = patch.size
+    too_close_fraction = float(np.count_nonzero(np.isposinf(patch))) / n_roi
     with np.errstate(invalid="ignore"):
         ok = np.isfinite(patch) & (patch > 0)
     if measured_mask is not None:
@@ -575,9 +619,9 @@ def measure_roi(
     # ray through the ROI centre (pixel centres at integers)
     uc, vc = 0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1)
     ray_scale = math.sqrt(1.0 + ((uc - cx) / focal) ** 2 + ((vc - cy) / focal) ** 2)
+    nan = float("nan")
     if values.size < 3:
-        nan = float("nan")
-        return RoiMeasurement(nan, nan, nan, 0.0, valid_fraction, nan, 0.0)
+        return RoiMeasurement(nan, nan, nan, 0.0, valid_fraction, nan, 0.0, too_close_fraction)
 
     values.sort()
     # mode: the sample with the most neighbours inside its band (candidates: every sample, or
@@ -600,6 +644,8 @@ def measure_roi(
     estimate = float(np.median(inliers))
     spread = float(1.4826 * np.median(np.abs(inliers - estimate)))
     inlier_fraction = inliers.size / n_roi
+    if too_close_fraction >= inlier_fraction:
+        return RoiMeasurement(nan, nan, nan, 0.0, valid_fraction, nan, inlier_fraction, too_close_fraction)
     sharpness = 1.0 / (1.0 + (spread / (0.5 * h)) ** 2)
     confidence = float(np.clip(inlier_fraction * sharpness, 0.0, 1.0))
 
@@ -615,4 +661,5 @@ def measure_roi(
         valid_fraction=float(valid_fraction),
         spread_px=spread,
         inlier_fraction=float(inlier_fraction),
+        too_close_fraction=too_close_fraction,
     )

@@ -1183,6 +1183,45 @@ def _jpeg(img: np.ndarray, jpeg_quality: int | None) -> np.ndarray:
     return cv2.imdecode(buf, flag)
 
 
+@dataclass(frozen=True)
+class Exposure:
+    """How a second camera sees the same light differently (applied to a view in [0, 255]).
+
+    out = gain · white_balance[c] · vignette(r) · 255·(in/255)^gamma + offset, with
+    vignette(r) = 1 - vignetting·r², r the distance from the image centre over the half-diagonal.
+    ``white_balance``: per-channel gains (B, G, R); a grey view takes their mean.
+    """
+
+    gain: float = 1.0
+    gamma: float = 1.0
+    offset: float = 0.0  # grey levels
+    vignetting: float = 0.0  # fall-off at the corners, fraction
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+
+def random_exposure(rng: np.random.Generator) -> Exposure:
+    """A plausible second webcam: gain 0.7–1.4, gamma 0.8–1.25, offset ±20, vignetting 0–0.35,
+    white balance 0.85–1.15 per channel (the ranges of the real-webcam issue)."""
+    return Exposure(gain=float(rng.uniform(0.7, 1.4)), gamma=float(np.exp(rng.uniform(np.log(0.8), np.log(1.25)))),
+                    offset=float(rng.uniform(-20.0, 20.0)), vignetting=float(rng.uniform(0.0, 0.35)),
+                    white_balance=tuple(float(g) for g in rng.uniform(0.85, 1.15, 3)))
+
+
+def apply_exposure(image: np.ndarray, exposure: Exposure) -> np.ndarray:
+    """``image`` (H×W grey or H×W×3 BGR uint8) as seen with ``exposure``; uint8, same shape."""
+    img = _check_image(image)
+    height, width = img.shape[:2]
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    r2 = ((xx - (width - 1) / 2.0) ** 2 + (yy - (height - 1) / 2.0) ** 2) / (((width - 1) / 2.0) ** 2 + ((height - 1) / 2.0) ** 2)
+    scale = exposure.gain * (1.0 - exposure.vignetting * r2)
+    linear = 255.0 * np.power(img.astype(np.float32) / 255.0, exposure.gamma)
+    if img.ndim == 3:
+        out = linear * scale[:, :, None] * np.asarray(exposure.white_balance, np.float32)[None, None, :]
+    else:
+        out = linear * scale * float(np.mean(exposure.white_balance))
+    return _to_uint8(out + exposure.offset)
+
+
 def degrade_webcam(
     image,
     *,

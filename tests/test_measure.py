@@ -19,7 +19,7 @@ from service.depth import fit_distance_regression
 
 ROOT = Path(__file__).resolve().parents[1]
 F_PX, B_CM, W, H = target.F_PX, target.BASELINE_CM, target.WIDTH, target.HEIGHT
-KEYS = {"depth_cm", "range_cm", "disparity_px", "confidence"}
+KEYS = {"depth_cm", "range_cm", "disparity_px", "confidence", "too_close", "nearest_cm"}
 
 
 def ranging(*args: str) -> subprocess.CompletedProcess:
@@ -123,7 +123,9 @@ def test_measure_nothing_valid_exits_1(tmp_path):
     out = ranging("measure", "--calibration", tmp_path / "c.yaml", tmp_path / "l.png", tmp_path / "r.png",
                   "--roi", "100,100,140,140", "--method", "bm", "--json")
     assert out.returncode == 1
-    assert json.loads(out.stdout) == {"depth_cm": None, "range_cm": None, "disparity_px": None, "confidence": 0.0}
+    result = json.loads(out.stdout)
+    assert result.pop("nearest_cm") > 0
+    assert result == {"depth_cm": None, "range_cm": None, "disparity_px": None, "confidence": 0.0, "too_close": False}
     assert "no valid disparity" in out.stderr and "Traceback" not in out.stderr
 
 
@@ -140,7 +142,9 @@ def test_measure_board_at_30_cm_exits_1_with_nulls(tmp_path):
               "--roi", ",".join(map(str, roi)), "--max-disparity", "319", "--json"]
     out = ranging(*common)
     assert out.returncode == 1, out.stderr
-    assert json.loads(out.stdout) == {"depth_cm": None, "range_cm": None, "disparity_px": None, "confidence": 0.0}
+    result = json.loads(out.stdout)
+    assert result.pop("nearest_cm") > 0
+    assert result == {"depth_cm": None, "range_cm": None, "disparity_px": None, "confidence": 0.0, "too_close": False}
     assert "nothing in it was matched" in out.stderr and "Traceback" not in out.stderr
     dense = ranging(*common, "--dense")
     assert dense.returncode == 0, dense.stderr
@@ -211,3 +215,54 @@ def test_measure_usage_errors_exit_2(scene):
     out = ranging("measure", "--calibration", d / "rig.yaml", d / "left.png", d / "right.png", "--roi", "0,0,10,10",
                   "--method", "magic")
     assert out.returncode == 2 and "invalid choice" in out.stderr
+
+
+# -- near targets (issue 9): never reported far ------------------------------------------------
+
+NEAR_F_PX = 293.0  # the issue's rig: f ≈ 293 px, B = 16 cm, 320×240; 0.3 m ↔ 156 px
+
+
+def _near_board_pair(tmp_path: Path, distance_cm: float, *, u_c: float, seed: int) -> tuple[Path, Path, str]:
+    """A textured board at ``distance_cm`` in front of a wall, both views webcam-degraded; the ROI inside it."""
+    left_cam, right_cam = rd.stereo_rig(f_px=NEAR_F_PX, baseline_cm=B_CM, width=W, height=H, pitch_deg=0.0)
+    cx, cy = left_cam.cx, left_cam.cy
+    z = distance_cm
+    board = rd.board_facing(left_cam, z, (40.0, 30.0), offset_cm=((u_c - cx) * z / NEAR_F_PX, 0.0), seed=seed,
+                            texel_cm=0.2)
+    c2w = left_cam.camera_to_world
+    wall = rd.TexturedPlane(centre_cm=left_cam.position_cm + 300.0 * c2w[:, 2], normal=-c2w[:, 2], axis_u=c2w[:, 0],
+                            size_cm=None, texture=rd.procedural_texture((256, 256), seed=seed + 1), texel_cm=1.0)
+    rng = np.random.default_rng(seed)
+    left = rd.degrade_webcam(rd.render(left_cam, [board, wall]), rng=rng)
+    right = rd.degrade_webcam(rd.render(right_cam, [board, wall]), rng=rng, row_shift_px=0.3)
+    cv2.imwrite(str(tmp_path / f"l{distance_cm:.0f}.png"), left)
+    cv2.imwrite(str(tmp_path / f"r{distance_cm:.0f}.png"), right)
+    calib = tmp_path / "near.yaml"
+    save_calibration(ideal_calibration(f_px=NEAR_F_PX, baseline_cm=B_CM, width=W, height=H), calib)
+    roi = f"{int(u_c) - 12},{int(cy) - 12},{int(u_c) + 13},{int(cy) + 13}"
+    return tmp_path / f"l{distance_cm:.0f}.png", tmp_path / f"r{distance_cm:.0f}.png", roi
+
+
+@pytest.mark.parametrize("distance_cm", [20.0, 24.0, 28.0])
+def test_measure_board_nearer_than_the_range_is_too_close(tmp_path, distance_cm):
+    # the default search covers 0.3 m (159 disparities here); a nearer board gets no distance
+    left, right, roi = _near_board_pair(tmp_path, distance_cm, u_c=270.0, seed=int(distance_cm))
+    out = ranging("measure", "--calibration", tmp_path / "near.yaml", left, right, "--roi", roi, "--json")
+    assert out.returncode == 1, out.stderr
+    result = json.loads(out.stdout)
+    assert result["too_close"] is True and result["depth_cm"] is None and result["range_cm"] is None
+    assert result["nearest_cm"] == pytest.approx(NEAR_F_PX * B_CM / 157, abs=0.1)
+    assert "too close" in out.stderr and "Traceback" not in out.stderr
+    text = ranging("measure", "--calibration", tmp_path / "near.yaml", left, right, "--roi", roi)
+    assert text.returncode == 1 and text.stdout.startswith("too close:")
+
+
+@pytest.mark.parametrize("distance_cm", [30.0, 45.0, 74.0])
+def test_measure_near_board_within_the_default_range(tmp_path, distance_cm):
+    # the issue's failures: 30 cm answered 74 cm, 45 cm answered 170 cm with a bare 64-disparity search
+    left, right, roi = _near_board_pair(tmp_path, distance_cm, u_c=250.0, seed=int(distance_cm))
+    out = ranging("measure", "--calibration", tmp_path / "near.yaml", left, right, "--roi", roi, "--json")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["too_close"] is False
+    assert result["depth_cm"] == pytest.approx(distance_cm, rel=0.01)
