@@ -158,8 +158,18 @@ class StereoConfig:
     """Disparity method and its main parameters (service/stereo.py)."""
 
     method: str = _opt("cbma", choices=("cbma", "cbma-adaptive", "bm", "sgbm"))
-    max_disparity: int = _opt(64, min=1, max=512)
+    # The search range: disparities that reach min_range_m with this rig's calibration
+    # (service.depth.search_range_px); nearer objects are reported "too close". max_disparity > 0
+    # fixes the range instead.
+    min_range_m: float = _opt(0.3, min=0.05, max=20.0)
+    max_disparity: int = _opt(0, min=0, max=512)
     window: int = _opt(13, min=3, max=63)
+    cost: str = _opt("xsobel", choices=("xsobel", "rank", "sad"))  # CBMA's matching cost (sad: the paper's)
+    # Rectification drift watch: every row_check_frames pairs, the vertical misalignment is
+    # measured on textured blocks; above row_error_max_px the status goes degraded.
+    row_check_frames: int = _opt(30, min=0, max=100_000)  # 0: off
+    row_error_max_px: float = _opt(1.0, min=0.1, max=10.0)
+    row_compensation: bool = False  # shift the right view by the measured whole-row offset
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ the status, the sim truth); units are in the names (``_m``, ``_rad``, ``_ns``, `
 
 Serial payloads (firmware_link/PROTOCOL.md): objects ``[id, class_id, distance_mm, bearing_cdeg,
 confidence_pct]`` nearest first; heartbeat ``[state, fps_x10, health_bits]``; sectors
-``[first_bearing_cdeg, step_cdeg, [distance_mm or 0 for unknown, …]]``. Bearings: 0 straight
+``[first_bearing_cdeg, step_cdeg, [distance_mm (0 unknown, 1 too close), …]]``. Bearings: 0 straight
 ahead, positive to the right (clockwise seen from above), as the world X axis.
 """
 
@@ -16,10 +16,14 @@ from typing import Iterable, Sequence
 
 from service.model import ObjectEstimate, TruthObject
 
-OBJECT_KEYS = ("id", "label", "distance_m", "bearing_rad", "forward_m", "lateral_m", "u", "v", "confidence", "source", "range_m")
+OBJECT_KEYS = ("id", "label", "distance_m", "bearing_rad", "forward_m", "lateral_m", "u", "v", "confidence", "source",
+               "range_m", "too_close")
 STATES = ("ok", "degraded", "failed")
 
 U16_MAX = 0xFFFF
+# Serial distances (mm): 0 = unknown, 1 = too close (nearer than the search range), else ≥ 2.
+SERIAL_UNKNOWN_MM = 0
+SERIAL_TOO_CLOSE_MM = 1
 
 
 def _f(value: float | None, digits: int = 4) -> float | None:
@@ -44,6 +48,7 @@ def object_entry(estimate: ObjectEstimate) -> dict:
         "confidence": _f(min(1.0, max(0.0, estimate.confidence)), 3),
         "source": str(estimate.source),
         "range_m": _f(estimate.range_m),
+        "too_close": bool(estimate.too_close),
     }
 
 
@@ -54,15 +59,24 @@ def objects_message(*, seq: int, frame: int, stamp_ns: int, objects: Iterable[Ob
 
 
 def sectors_message(*, seq: int, frame: int, stamp_ns: int, first_bearing_rad: float, step_rad: float, distances_cm: Sequence[float]) -> dict:
-    """``ranging/<robot_id>/sectors``: nearest distance per sector (m, None unknown); sector i at first + i·step."""
+    """``ranging/<robot_id>/sectors``: nearest distance per sector (m; None unknown, -inf too close,
+    REP 117's value for "nearer than the sensor measures"); sector i at first + i·step."""
     return {
         "seq": int(seq),
         "frame": int(frame),
         "stamp_ns": int(stamp_ns),
         "first_bearing_rad": _f(first_bearing_rad, 5),
         "step_rad": _f(step_rad, 5),
-        "distances_m": [_f(d / 100.0) if d is not None and math.isfinite(d) else None for d in distances_cm],
+        "distances_m": [_sector_m(d) for d in distances_cm],
     }
+
+
+def _sector_m(distance_cm: float | None) -> float | None:
+    if distance_cm is None or math.isnan(distance_cm) or distance_cm == math.inf:
+        return None
+    if distance_cm == -math.inf:
+        return -math.inf
+    return _f(distance_cm / 100.0)
 
 
 def status_message(
@@ -164,7 +178,8 @@ def bearing_cdeg(bearing_rad: float) -> int:
 def serial_objects(estimates: Iterable[ObjectEstimate], class_ids: dict[str, int], *, max_objects: int = 40) -> list[list[int]]:
     """``[id, class_id, distance_mm, bearing_cdeg, confidence_pct]`` rows, nearest first.
 
-    Distances saturate at 65535 mm; ids wrap at 16 bits; unknown labels get class 255.
+    Distances saturate at 65535 mm; a too-close object is sent as 1 mm (`SERIAL_TOO_CLOSE_MM`),
+    other distances are at least 2 mm; ids wrap at 16 bits; unknown labels get class 255.
     The link truncates further to fit one packet.
     """
     rows = []
@@ -175,7 +190,7 @@ def serial_objects(estimates: Iterable[ObjectEstimate], class_ids: dict[str, int
             [
                 int(e.id) & U16_MAX,
                 _clamp(int(class_ids.get(e.label, 255)), 0, 255),
-                _clamp(int(round(e.distance_m * 1000.0)), 0, U16_MAX),
+                SERIAL_TOO_CLOSE_MM if e.too_close else _clamp(int(round(e.distance_m * 1000.0)), 2, U16_MAX),
                 bearing_cdeg(e.bearing_rad),
                 _clamp(int(round(e.confidence * 100.0)), 0, 100),
             ]
@@ -190,12 +205,14 @@ def serial_heartbeat(state_code: int, fps: float, health_bits: int) -> tuple[int
 
 
 def serial_sectors(first_bearing_rad: float, step_rad: float, distances_cm: Sequence[float]) -> tuple[int, int, list[int]]:
-    """``(first_bearing_cdeg, step_cdeg, [distance_mm or 0 unknown, …])`` for the 0x03 scan."""
+    """``(first_bearing_cdeg, step_cdeg, [distance_mm, …])`` for the 0x03 scan: 0 unknown, 1 too close."""
     step = _clamp(int(round(math.degrees(step_rad) * 100.0)), 1, 36000)
     out = []
     for d in distances_cm:
-        if d is None or not math.isfinite(d) or d <= 0:
-            out.append(0)
+        if d is not None and d == -math.inf:
+            out.append(SERIAL_TOO_CLOSE_MM)
+        elif d is None or not math.isfinite(d) or d <= 0:
+            out.append(SERIAL_UNKNOWN_MM)
         else:
-            out.append(_clamp(int(round(d * 10.0)), 1, U16_MAX))
+            out.append(_clamp(int(round(d * 10.0)), 2, U16_MAX))
     return bearing_cdeg(first_bearing_rad), step, out

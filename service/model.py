@@ -67,3 +67,4 @@ class ObjectEstimate:
     range_m: float | None = None
     stereo_m: float | None = None
     table_m: float | None = None
+    too_close: bool = False  # nearer than the matcher's search range: distance_m is an upper bound

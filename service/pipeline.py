@@ -19,6 +19,7 @@ arithmetic. The daemon runs OpenCV single-threaded (see `Daemon.setup`).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -172,6 +173,27 @@ def parse_range_parameters(text: str, shape: tuple[int, int]) -> tuple[str, tupl
     raise ValueError(f"range query takes u=…;v=… or roi=x0,y0,x1,y1, got keys {', '.join(sorted(keys)) or 'none'}")
 
 
+def search_range(stereo_config, rect, width: int) -> int:
+    """Disparities the daemon searches: ``stereo.max_disparity`` when set, else what reaches
+    ``stereo.min_range_m`` with this calibration (logged, with a warning when the image is too
+    narrow for it: nearer objects are then reported too close from a larger distance)."""
+    from service import depth
+
+    if stereo_config.max_disparity:
+        max_disparity = int(min(stereo_config.max_disparity, width - 1))
+    else:
+        max_disparity = depth.search_range_px(focal_px=rect.focal_px, baseline_cm=rect.baseline_cm,
+                                              min_range_cm=100.0 * stereo_config.min_range_m, width=width)
+    nearest_m = depth.nearest_measurable_cm(max_disparity, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm) / 100.0
+    log.info("stereo search: %d disparities, nearest distance measured %.2f m; nearer is reported too close",
+             max_disparity, nearest_m)
+    if nearest_m > stereo_config.min_range_m * 1.01:
+        log.warning("stereo.min_range_m = %.2f m is out of reach of this rig at %d px wide (f·B = %.0f px·cm): "
+                    "objects nearer than %.2f m are reported too close", stereo_config.min_range_m, width,
+                    rect.focal_px * rect.baseline_cm, nearest_m)
+    return max_disparity
+
+
 class FrameProcessor:
     """Per-pair processing on arrays (see the module docstring).
 
@@ -252,19 +274,21 @@ class FrameProcessor:
     # -- per pair ---------------------------------------------------------------------------
 
     def _disparity(self, left_grey: np.ndarray, right_grey: np.ndarray):
-        """Dense map, the matcher's block grid (measured values, NaN invalid) and its pixel layout (step, half)."""
+        """Dense map, the matcher's block grid (measured values, NaN invalid), its too-close blocks and
+        its pixel layout (step, half)."""
         if self.method in ("cbma", "cbma-adaptive"):
             left_grey, right_grey = stereo.validate_pair(left_grey, right_grey, max_disparity=self.max_disparity, window=self.window)
             st = stereo.cbma_stages(
                 left_grey, right_grey, max_disparity=self.max_disparity, window=self.window,
                 adaptive=self.method == "cbma-adaptive", **self._hot_options,
             )
-            return st["disparity"], st["filtered"], int(st["step"]), int(st["half"])
+            return st["disparity"], st["filtered"], st["near"], int(st["step"]), int(st["half"])
         dense = stereo.disparity(left_grey, right_grey, method=self.method, max_disparity=self.max_disparity,
                                  window=self.window, **self._hot_options)
         step = max(4, self.window // 2)
         half = step // 2
-        return dense, dense[half::step, half::step], step, half
+        grid = dense[half::step, half::step]
+        return dense, grid, np.zeros(grid.shape, bool), step, half  # OpenCV's matchers cannot tell "too close"
 
     def _search_range(self, det: Detection, colour_class: ColourClass) -> tuple[int, int]:
         """Disparities where the object can be: around the floor model's prediction, else everything."""
@@ -322,7 +346,8 @@ class FrameProcessor:
         else:
             left_grey, right_grey = left, right
         t1 = time.perf_counter()
-        dense, grid, step, half = self._disparity(left_grey, right_grey)
+        dense, grid, near, step, half = self._disparity(left_grey, right_grey)
+        near_cells = self._too_close_cells(near, step, half)
         gy, gx = np.nonzero(np.isfinite(grid) & (grid > 0))
         pu = (half + gx * step).astype(np.float32)
         pv = (half + gy * step).astype(np.float32)
@@ -357,27 +382,36 @@ class FrameProcessor:
                                                   disparity_px=d, sigma_d_px=sigma_d, detection_quality=det.score))
         if self.obstacles and pd.size:
             inputs.extend(self._obstacles(grid, step, half, dets))
+        near_inputs = self._too_close_objects(near_cells, step, half) if self.obstacles else []
         t3 = time.perf_counter()
 
+        inputs += near_inputs
         items = [(i.detection.label, i.detection.u, i.detection.v, 0.5 * max(8, i.detection.bbox[2] - i.detection.bbox[0])) for i in inputs]
         ids = self.tracker.assign(items)
         estimates = []
-        for object_id, inp in zip(ids, inputs):
+        first_near = len(inputs) - len(near_inputs)
+        for index, (object_id, inp) in enumerate(zip(ids, inputs)):
             est = fusion.estimate_object(
                 inp, object_id=object_id, geometry=self.geometry, focal_px=self.rect.focal_px,
                 baseline_cm=self.rect.baseline_cm, cx=self.rect.cx, cy=self.rect.cy, table=self.table,
             )
             if est is not None:
-                estimates.append(est)
+                estimates.append(dataclasses.replace(est, too_close=True, source="stereo") if index >= first_near else est)
         estimates.sort(key=lambda e: e.distance_m)
 
         scan = None
         if self.geometry is not None:
             X, Y, _ = sectors.obstacle_points(pu, pv, pd, self.geometry, (self.height, self.width))
+            near_bearings = None
+            if near_cells[0].size:
+                dx, dy, _ = self.geometry.pixel_tables((self.height, self.width))
+                rows, cols = half + near_cells[0] * step, half + near_cells[1] * step
+                near_bearings = np.arctan2(dx[rows, cols], dy[rows, cols])
             scan = sectors.sector_scan(
                 X, Y, first_bearing_rad=self.sector_first, step_rad=self.sector_step, count=self.sector_count,
                 max_distance_cm=self.sector_max_distance_cm,
-                extra=[(e.distance_m * 100.0, e.bearing_rad) for e in estimates],
+                extra=[(e.distance_m * 100.0, e.bearing_rad) for e in estimates if not e.too_close],
+                too_close_bearings=near_bearings,
             )
         t4 = time.perf_counter()
         result = FrameResult(
@@ -408,6 +442,44 @@ class FrameProcessor:
         if hi > lo and c1 > c0:
             cv2.cvtColor(right[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
         return buf
+
+    def _too_close_cells(self, near: np.ndarray, step: int, half: int) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of the blocks nearer than the search range, less those where the bare floor
+        itself is that near (a steeply pitched camera sees the floor at its feet nearer than the range)."""
+        if not near.any():
+            return np.empty(0, np.int64), np.empty(0, np.int64)
+        rows, cols = np.nonzero(near)
+        if self.geometry is not None:
+            floor = self.geometry.floor_disparity((self.height, self.width))
+            v = np.clip(half + rows * step, 0, self.height - 1)
+            u = np.clip(half + cols * step, 0, self.width - 1)
+            with np.errstate(invalid="ignore"):
+                keep = ~(floor[v, u] >= self.max_disparity - 2)
+            rows, cols = rows[keep], cols[keep]
+        return rows, cols
+
+    def _too_close_objects(self, cells: tuple[np.ndarray, np.ndarray], step: int, half: int) -> list[fusion.ObjectInputs]:
+        """One obstacle per 8-connected group of ≥ 2 too-close blocks, at the nearest measured
+        distance (an upper bound: the estimates are flagged ``too_close``)."""
+        rows, cols = cells
+        if rows.size < 2:
+            return []
+        grid = np.zeros((rows.max() + 1, cols.max() + 1), np.uint8)
+        grid[rows, cols] = 1
+        count, labels, stats, centroids = cv2.connectedComponentsWithStats(grid, connectivity=8)
+        out = []
+        for k in range(1, count):
+            gx0, gy0, gw, gh, area = (int(x) for x in stats[k])
+            if area < 2:
+                continue
+            bbox = (max(0, half + gx0 * step - step // 2), max(0, half + gy0 * step - step // 2),
+                    min(self.width, half + (gx0 + gw - 1) * step + step // 2 + 1),
+                    min(self.height, half + (gy0 + gh - 1) * step + step // 2 + 1))
+            det = Detection(label="obstacle", bbox=bbox, u=half + float(centroids[k][0]) * step,
+                            v=half + float(centroids[k][1]) * step, contact_v=float(bbox[3] - 1), mask=None, score=1.0)
+            out.append(fusion.ObjectInputs(det, kind="obstacle", on_floor=False, disparity_px=float(self.max_disparity - 2),
+                                           sigma_d_px=fusion.SIGMA_D_MAP_PX, detection_quality=1.0))
+        return out
 
     def _obstacles(self, grid: np.ndarray, step: int, half: int, dets: list[Detection]) -> list[fusion.ObjectInputs]:
         """Obstacles from the matcher's block grid: cells above the floor, close, connected."""
@@ -673,9 +745,11 @@ class Daemon:
 
             classes = tuple(dataclasses.replace(c, radius_cm=float(self.sim.radius_cm)) if c.kind == "ball" else c
                             for c in classes)
+        max_disparity = search_range(cfg.stereo, rect, size[0])
         self.processor = FrameProcessor(
             calibration, classes=classes, geometry=geometry, table=table, method=cfg.stereo.method,
-            max_disparity=cfg.stereo.max_disparity, window=cfg.stereo.window,
+            max_disparity=max_disparity, window=cfg.stereo.window,
+            stereo_options={"cost": cfg.stereo.cost} if cfg.stereo.method.startswith("cbma") else None,
             obstacles=cfg.detect.obstacles.enabled, obstacle_max_distance_cm=100.0 * cfg.detect.obstacles.max_distance_m,
             obstacle_min_area_px=cfg.detect.obstacles.min_area_px, sector_count=cfg.sectors.count,
             sector_max_distance_cm=100.0 * cfg.sectors.max_distance_m,

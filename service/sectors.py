@@ -25,7 +25,7 @@ from service.fusion import RigGeometry
 
 @dataclass(frozen=True)
 class SectorScan:
-    """Nearest distance per sector (cm, NaN unknown), sector ``i`` centred on first + i·step (rad)."""
+    """Nearest distance per sector (cm; NaN unknown, -inf too close), sector ``i`` centred on first + i·step (rad)."""
 
     first_bearing_rad: float
     step_rad: float
@@ -94,6 +94,7 @@ def sector_scan(
     max_distance_cm: float,
     min_points: int = 2,
     extra: list[tuple[float, float]] | None = None,
+    too_close_bearings: np.ndarray | None = None,
 ) -> SectorScan:
     """Nearest distance per sector from obstacle floor positions.
 
@@ -112,6 +113,9 @@ def sector_scan(
         obstacle); fewer points → unknown (NaN).
     extra : list of (distance_cm, bearing_rad), optional
         Objects found by the detectors, always counted (one is enough).
+    too_close_bearings : numpy.ndarray, optional
+        Bearings (rad) of stereo points nearer than the matcher's search range: a sector with
+        ``min_points`` of them is too close (-inf), whatever else it holds.
 
     Returns
     -------
@@ -135,4 +139,8 @@ def sector_scan(
         i = int(math.floor((bearing - lo) / step_rad))
         if 0 <= i < count and not (out[i] <= distance_cm):
             out[i] = distance_cm
+    if too_close_bearings is not None and np.size(too_close_bearings):
+        index = np.floor((np.asarray(too_close_bearings, np.float64) - lo) / step_rad).astype(np.int64)
+        index = index[(index >= 0) & (index < count)]
+        out[np.bincount(index, minlength=count)[:count] >= min_points] = -np.inf
     return SectorScan(float(first_bearing_rad), float(step_rad), out)

@@ -72,10 +72,15 @@ CBMA_DEFAULTS = dict(
     cost="xsobel",  # "xsobel" (StereoBM's prefilter) | "rank" (7×7 rank transform) | "sad" (the paper's)
 )
 COSTS = ("xsobel", "rank", "sad")
+# Canny's T_high is at least this Sobel magnitude (a 3-grey-level step; the 3×3 Sobel gains 4):
+# the relative threshold alone lets a webcam's noise in a flat region through as edges (σ = 2
+# noise, blurred as here: gradient magnitude p99.9 ≈ 9.5, largest 12 on a 320×240 frame).
+CANNY_MIN_GRADIENT = 12.0
 # A block's best cost above this fraction of its curve's mean is not clearly a match: look past
 # the range for a lower one (too close). True matches on the 14 shared real scenes have a median
 # ratio of 0.29, random minima of targets beyond the range 0.7 (bench/README.md).
 NEAR_CHECK_RATIO = 0.3
+CLEAR_MATCH_RATIO = 0.5  # a cost this far below the curve's mean is a match (~90 % of true ones, ~1 % of random minima)
 RANK_RADIUS, RANK_STRIDE = 3, 2  # 7×7 window sampled every 2 px: 16 neighbours (bench/README.md)
 XSOBEL_CAP = 31  # StereoBM's preFilterCap
 
@@ -233,7 +238,7 @@ def _canny_into(grey: np.ndarray, sigma: float, t_high: float) -> np.ndarray:
     cv2.GaussianBlur(grey, (size, size), sigma, dst=ws.blurred)
     cv2.Sobel(ws.blurred, cv2.CV_16S, 1, 0, dst=ws.dx)
     cv2.Sobel(ws.blurred, cv2.CV_16S, 0, 1, dst=ws.dy)
-    _canny_core(ws.dx, ws.dy, t_high, ws.mag, ws.stack, ws.edges)
+    _canny_core(ws.dx, ws.dy, t_high, CANNY_MIN_GRADIENT, ws.mag, ws.stack, ws.edges)
     return ws.edges
 
 
@@ -533,7 +538,7 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
     cv2.flip(right, 1, dst=ws.right_rev[:, :width])  # mirrored: the SAD loop over d reads forward
     _cbma_blocks(left, ws.right_rev, right, edges, half_of, step, max_disparity, min_edges,
                  float(opts["uniqueness"]), SUBPIXEL[opts["subpixel"]], bool(opts["lr_check"]),
-                 float(opts["lr_tolerance"]), opts["cost"] != "sad", beyond, NEAR_CHECK_RATIO, ws.cost, ws.cost_r,
+                 float(opts["lr_tolerance"]), opts["cost"] != "sad", beyond, NEAR_CHECK_RATIO, CLEAR_MATCH_RATIO, ws.cost, ws.cost_r,
                  ws.grid)
     near = np.isposinf(ws.grid)  # blocks whose cost still falls at the last disparity
     blocks = ws.grid

@@ -8,10 +8,11 @@ from numba import njit
 
 
 @njit(cache=True)
-def _canny_core(dx, dy, t_high, mag, stack, edges):
+def _canny_core(dx, dy, t_high, min_gradient, mag, stack, edges):
     """Canny from Sobel derivatives: L2 magnitude, non-maximum suppression, hysteresis.
 
-    Thresholds are fractions of the largest magnitude (T_low = 0.4·T_high), compared squared.
+    Thresholds are fractions of the largest magnitude (T_low = 0.4·T_high), compared squared;
+    T_high is at least ``min_gradient`` (Sobel units), so sensor noise in a flat region is no edge.
     The suppression computes all four directions and selects one without branching (LLVM
     vectorises it; a branch per pixel mispredicts on texture). ``mag`` (int32 H×W) and
     ``stack`` (int32 H·W) are workspaces; ``edges`` gets 255 on edges, 0 elsewhere.
@@ -28,8 +29,9 @@ def _canny_core(dx, dy, t_high, mag, stack, edges):
     edges[:, :] = 0
     if peak < 1:
         return 0
-    high = np.int32(min(t_high * t_high * peak, 2.0e9))
-    low = np.int32(min(0.16 * t_high * t_high * peak, 2.0e9))  # (0.4·T_high)²
+    high_sq = max(t_high * t_high * peak, min_gradient * min_gradient)
+    high = np.int32(min(high_sq, 2.0e9))
+    low = np.int32(min(0.16 * high_sq, 2.0e9))  # (0.4·T_high)²
     tg22 = np.int32(13573)  # tan(22.5°)·2^15, as OpenCV
     top = 0
     for y in range(1, height - 1):
@@ -206,16 +208,19 @@ def _pick(cost, nd, uniqueness, subpixel):
 
 @njit(cache=True)
 def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
-                 uniqueness, subpixel, lr_check, lr_tolerance, narrow, beyond, beyond_ratio, cost, cost_r, out):
+                 uniqueness, subpixel, lr_check, lr_tolerance, narrow, beyond, beyond_ratio, clear_ratio, cost, cost_r,
+                 out):
     """Block-by-block SAD: out[by, bx] = disparity of the block centred at (half0+bx·step, half0+by·step).
 
     half_of[by, bx] is the half window of each block (0: do not match). Blocks need
     ``min_edges`` edge pixels inside the step×step block around their centre; ``narrow``:
-    the views differ by at most 63 per pixel (`_block_costs_narrow`). NaN: no
-    match; +inf: too close, the cost still falls at the last disparity searched or, looking
-    up to ``beyond`` (> ndisp) px, is lower past the range. That look is taken where the best
-    cost is not clearly a match (above ``beyond_ratio`` of the curve's mean): random minima of
-    a target nearer than the range would otherwise be reported as far. ``cost`` holds
+    the views differ by at most 63 per pixel (`_block_costs_narrow`). NaN: no match; +inf: too
+    close. Where the best cost is not clearly a match (above ``beyond_ratio`` of the curve's
+    mean) or still falls at the last disparity, the search looks past the range up to
+    ``beyond`` px: a lower cost there that is clearly a match (at most ``clear_ratio`` of the
+    mean) means too close; a lower one that is not, or none after a still-falling end, means
+    unknown (random minima of a target nearer than the range would otherwise read as far).
+    Without that look (``beyond`` ≤ ndisp), a still-falling end is too close. ``cost`` holds
     max(ndisp, beyond) values.
     """
     height, width = left.shape
@@ -248,27 +253,31 @@ def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
             value = _pick(cost, nd, uniqueness, subpixel)
             if np.isnan(value):
                 continue
-            if np.isinf(value):
-                if nd == ndisp:  # beyond the search range: nearer than the rig is set to see
-                    out[by, bx] = np.inf
-                continue  # beyond a range cut short by the image border: unknown
+            at_end = np.isinf(value)  # the cost still falls at the last disparity
             far = min(beyond, cx - half + 1)
             if nd == ndisp and far > ndisp:
                 total = 0.0
                 for d in range(nd):
                     total += cost[d]
-                best_cost = cost[int(value + 0.5)]
-                if best_cost > beyond_ratio * total / nd:
+                mean = total / nd
+                best_cost = cost[nd - 1] if at_end else cost[int(value + 0.5)]
+                if at_end or best_cost > beyond_ratio * mean:  # not clearly a match: look past the range
                     if narrow:
                         _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost)
                     else:
                         _block_costs(left, right_rev, cx, cy, half, ndisp, far, cost)
-                    lower = False
-                    for d in range(ndisp, far):
-                        lower |= cost[d] < best_cost
-                    if lower:
-                        out[by, bx] = np.inf
+                    past = cost[ndisp]
+                    for d in range(ndisp + 1, far):
+                        past = min(past, cost[d])
+                    if past < best_cost and past <= clear_ratio * mean:
+                        out[by, bx] = np.inf  # a clear match nearer than the range
                         continue
+                    if at_end or past < best_cost:
+                        continue  # neither a measurement nor evidence of a near target: unknown
+            elif at_end:
+                if nd == ndisp:  # beyond the search range: nearer than the rig is set to see
+                    out[by, bx] = np.inf
+                continue  # beyond a range cut short by the image border: unknown
             if lr_check:
                 # match the right block at x_r back into the left view (d' = x_l - x_r)
                 xr = cx - int(value + 0.5)

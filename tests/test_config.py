@@ -39,7 +39,9 @@ def test_the_deploy_file_is_the_builtin_defaults():
 def test_defaults_are_the_documented_values():
     c = load_config()
     assert (c.cameras.width, c.cameras.height) == (320, 240)
-    assert (c.stereo.method, c.stereo.max_disparity, c.stereo.window) == ("cbma", 64, 13)
+    assert (c.stereo.method, c.stereo.max_disparity, c.stereo.window) == ("cbma", 0, 13)  # 0: from min_range_m
+    assert (c.stereo.min_range_m, c.stereo.cost, c.stereo.row_check_frames) == (0.3, "xsobel", 30)
+    assert (c.stereo.row_error_max_px, c.stereo.row_compensation) == (1.0, False)
     assert c.sectors.count == 16 and c.status_hz == 1.0
     ball = c.detect.colours[0]
     assert (ball.label, ball.kind) == ("ball", "ball") and ball.radius_cm > 0
@@ -119,7 +121,9 @@ def test_colour_classes_from_a_file_replace_the_default(tmp_path):
         ("robot_id=", "robot_id: must be 1-64 characters"),
         ("nosuch.key=1", "nosuch: unknown key"),
         ("cameras.colour=1", "cameras.colour: unknown key (known here:"),
-        ("stereo.max_disparity=0", "stereo.max_disparity: must be >= 1"),
+        ("stereo.max_disparity=-1", "stereo.max_disparity: must be >= 0"),
+        ("stereo.min_range_m=0", "stereo.min_range_m: must be >= 0.05"),
+        ("stereo.cost=census", "stereo.cost: must be one of"),
         ("detect.colours.0.hsv_low=[5, 120]", "detect.colours.0.hsv_low: expected a list of 3 values"),
         ("detect.colours.0.hsv_high=[200, 255, 255]", "H must be within 0..179"),
         ("detect.colours.0.radius_cm=0", "detect.colours.0.radius_cm: a ball needs its radius"),

@@ -187,7 +187,7 @@ def test_daemon_publishes_on_a_router_and_a_pty(tmp_path):
     with_ball = [m for m in got["objects"] if any(o["label"] == "ball" for o in m["objects"])]
     assert len(with_ball) >= 0.9 * len(got["objects"])
     obj = with_ball[0]["objects"][0]
-    assert set(obj) == {"id", "label", "distance_m", "bearing_rad", "forward_m", "lateral_m", "u", "v", "confidence", "source", "range_m"}
+    assert set(obj) == {"id", "label", "distance_m", "bearing_rad", "forward_m", "lateral_m", "u", "v", "confidence", "source", "range_m", "too_close"}
     # 1 Hz over ~4 s, one more right after the first pair (frames == 1), and the final one
     assert 4 <= len(got["status"]) <= 7
     assert [m["counters"]["frames"] for m in got["status"][:2]] == [0, 1]

@@ -25,7 +25,7 @@ from tests.link_spec_decoder import crc_ccitt_false_bitwise as crc16_ccitt_false
 from tests.link_spec_decoder import unstuff as cobs_decode
 
 ROOT = Path(__file__).resolve().parents[1]
-OBJECT_KEYS = {"id", "label", "distance_m", "bearing_rad", "forward_m", "lateral_m", "u", "v", "confidence", "source", "range_m"}
+OBJECT_KEYS = {"id", "label", "distance_m", "bearing_rad", "forward_m", "lateral_m", "u", "v", "confidence", "source", "range_m", "too_close"}
 
 
 # -- an independent decoder of the wire format (tests/link_spec_decoder.py: written from the spec,
