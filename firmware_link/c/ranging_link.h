@@ -76,7 +76,7 @@ typedef enum {
 typedef struct {
     uint16_t id;
     uint8_t class_id;
-    uint16_t distance_mm;
+    uint16_t distance_mm; /* 1 = too close (nearer than the minimum range) */
     int16_t bearing_cdeg; /* 0.01 degree, [-18000, 18000] */
     uint8_t confidence_pct;
 } rl_object_t;
@@ -100,7 +100,7 @@ typedef struct {
             int16_t first_bearing_cdeg; /* centre of sector 0 */
             uint16_t step_cdeg;
             uint16_t count;
-            uint16_t distance_mm[RL_MAX_SECTORS]; /* 0 = unknown */
+            uint16_t distance_mm[RL_MAX_SECTORS]; /* 0 = unknown, 1 = too close (nearer than the minimum range) */
         } sectors;
         struct {
             uint32_t token;
