@@ -90,12 +90,14 @@ def search_range_px(*, focal_px: float, baseline_cm: float, min_range_cm: float,
     min_range_cm : float
         Nearest depth to measure, cm.
     width : int
-        Image width, px: the search is cut to ``width - 1``.
+        Image width, px: the search is cut to half of it. Past that, less than half of the
+        image is seen by both cameras, and a search over most of a row finds "clear" matches
+        in random texture (a target nearer than the rig can see would read far).
 
     Returns
     -------
     int
-        ``ceil(f·B / z_min) + 2``, at most ``width - 1``: CBMA's last disparity means "still
+        ``ceil(f·B / z_min) + 2``, at most ``width // 2``: CBMA's last disparity means "still
         falling, nearer than this" (too close), so the search runs two past the one it must
         measure. `nearest_measurable_cm` tells how near the result reaches.
     """
@@ -104,7 +106,7 @@ def search_range_px(*, focal_px: float, baseline_cm: float, min_range_cm: float,
     nearest = _positive_finite(min_range_cm, "min_range_cm")
     if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < 16:
         raise ValueError(f"width must be an integer ≥ 16 px, got {width!r}")
-    return int(min(math.ceil(focal * baseline / nearest) + 2, width - 1))
+    return int(min(math.ceil(focal * baseline / nearest) + 2, width // 2))
 
 
 def nearest_measurable_cm(max_disparity: int, *, focal_px: float, baseline_cm: float) -> float:

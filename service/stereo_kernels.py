@@ -220,8 +220,9 @@ def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
     ``beyond`` px: a lower cost there that is clearly a match (at most ``clear_ratio`` of the
     mean) means too close; a lower one that is not, or none after a still-falling end, means
     unknown (random minima of a target nearer than the range would otherwise read as far).
-    Without that look (``beyond`` ≤ ndisp), a still-falling end is too close. ``cost`` holds
-    max(ndisp, beyond) values.
+    Where the image border cuts that look short, only a clear match counts. Without the look
+    (``beyond`` ≤ ndisp), a still-falling end is too close. ``cost`` holds max(ndisp, beyond)
+    values.
     """
     height, width = left.shape
     nby, nbx = out.shape
@@ -255,12 +256,12 @@ def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
                 continue
             at_end = np.isinf(value)  # the cost still falls at the last disparity
             far = min(beyond, cx - half + 1)
+            total = 0.0
+            for d in range(nd):
+                total += cost[d]
+            mean = total / nd
+            best_cost = cost[nd - 1] if at_end else cost[int(value + 0.5)]
             if nd == ndisp and far > ndisp:
-                total = 0.0
-                for d in range(nd):
-                    total += cost[d]
-                mean = total / nd
-                best_cost = cost[nd - 1] if at_end else cost[int(value + 0.5)]
                 if at_end or best_cost > beyond_ratio * mean:  # not clearly a match: look past the range
                     if narrow:
                         _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost)
@@ -275,9 +276,13 @@ def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
                     if at_end or past < best_cost:
                         continue  # neither a measurement nor evidence of a near target: unknown
             elif at_end:
-                if nd == ndisp:  # beyond the search range: nearer than the rig is set to see
+                if nd == ndisp and beyond <= ndisp:  # no look past the range: a still-falling end is too close
                     out[by, bx] = np.inf
                 continue  # beyond a range cut short by the image border: unknown
+            elif beyond > ndisp and best_cost > clear_ratio * mean:
+                # the match may lie past what this block can search (a near target's left strip,
+                # which the right camera does not see): only a clear match counts here
+                continue
             if lr_check:
                 # match the right block at x_r back into the left view (d' = x_l - x_r)
                 xr = cx - int(value + 0.5)
