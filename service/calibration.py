@@ -304,6 +304,21 @@ def rectify_pair(calibration: StereoCalibration, left: np.ndarray, right: np.nda
     return out_l, out_r
 
 
+def right_maps_with_row_offset(calibration: StereoCalibration, offset_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """The right view's rectification maps (``cv2.remap`` form) moved by ``offset_px`` rows.
+
+    A right camera knocked since calibration sees a left point at row y at y + offset; these
+    maps read each rectified row that much lower (or higher), so the pair is aligned again.
+    """
+    rect = calibration.rectification()
+    width, height = calibration.image_size
+    if rect.identity:
+        map_x, map_y = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    else:
+        map_x, map_y = cv2.convertMaps(rect.maps2[0], rect.maps2[1], cv2.CV_32FC1)
+    return cv2.convertMaps(map_x, map_y + np.float32(offset_px), cv2.CV_16SC2)
+
+
 def rectify_left(calibration: StereoCalibration, image: np.ndarray) -> np.ndarray:
     """Rectify one raw image of the left camera with the calibration's cached left map.
 

@@ -92,13 +92,18 @@ def status_message(
     cameras: dict,
     counters: dict,
     zenoh: dict | None = None,
+    stereo: dict | None = None,
 ) -> dict:
     """``ranging/<robot_id>/status`` at 1 Hz.
 
     ``latency_ms``: median capture→publish latency over the last second (``latency_p95_ms`` its
     95th percentile); ``skew_ms``: median |left − right| grab time; ``counters``: at least
     ``frames`` (pairs processed), ``dropped`` (pairs not processed: skew, overload, bad frames)
-    and ``bad_serial_frames`` (inbound frames dropped by the decoder).
+    and ``bad_serial_frames`` (inbound frames dropped by the decoder). ``stereo``: the matcher's
+    ``row_error_px`` (measured vertical misalignment of the rectified pair, px; None before the
+    first check), ``row_compensation_px`` (the shift applied to the right view), ``max_disparity``
+    and ``nearest_m`` (the nearest distance measured: nearer is too close); ``row_error_px`` is
+    also at the top level.
     """
     if state not in STATES:
         raise ValueError(f"state must be one of {', '.join(STATES)}, got {state!r}")
@@ -119,6 +124,9 @@ def status_message(
     }
     if zenoh is not None:
         message["zenoh"] = dict(zenoh)
+    if stereo is not None:
+        message["stereo"] = {k: (_f(v, 3) if isinstance(v, float) else v) for k, v in stereo.items()}
+        message["row_error_px"] = message["stereo"].get("row_error_px")
     return message
 
 

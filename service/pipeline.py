@@ -34,7 +34,7 @@ import numpy as np
 
 from service import detect as detect_mod
 from service import fusion, sectors, stereo
-from service.calibration import StereoCalibration, rectify_pair
+from service.calibration import StereoCalibration, rectify_left, rectify_pair, right_maps_with_row_offset
 from service.depth import measure_roi
 from service.memory import drop_library_text, release_free_memory
 from service.sim_cache import BackgroundCache  # noqa: F401  (the store the demo's sim uses; re-exported)
@@ -173,6 +173,9 @@ def parse_range_parameters(text: str, shape: tuple[int, int]) -> tuple[str, tupl
     raise ValueError(f"range query takes u=…;v=… or roi=x0,y0,x1,y1, got keys {', '.join(sorted(keys)) or 'none'}")
 
 
+ROW_CHECK_MIN_BLOCKS = 8  # fewer blocks with a distinct row minimum: too little texture to tell
+
+
 def search_range(stereo_config, rect, width: int) -> int:
     """Disparities the daemon searches: ``stereo.max_disparity`` when set, else what reaches
     ``stereo.min_range_m`` with this calibration (logged, with a warning when the image is too
@@ -232,6 +235,8 @@ class FrameProcessor:
         sector_count: int = 16,
         sector_max_distance_cm: float = 500.0,
         stereo_options: dict | None = None,
+        row_check_frames: int = 30,
+        row_compensation: bool = False,
     ) -> None:
         self.calibration = calibration
         self.rect = calibration.rectification()
@@ -270,8 +275,44 @@ class FrameProcessor:
         else:
             self.sector_first = self.sector_step = None
         self.latest: FrameResult | None = None
+        # rectification drift watch: rows measured every row_check_frames pairs (0: never)
+        self.row_check_frames = int(row_check_frames)
+        self.row_compensation = bool(row_compensation)
+        self.row_error_px: float | None = None  # smoothed total vertical misalignment, px
+        self.row_compensation_px = 0.0  # applied to the right view's maps
+        self._right_maps = None
+        self._pairs_since_row_check = None
 
     # -- per pair ---------------------------------------------------------------------------
+
+    def _rectify(self, pair: StereoPair) -> tuple[np.ndarray, np.ndarray]:
+        if self._right_maps is None:
+            return rectify_pair(self.calibration, pair.left, pair.right)
+        if pair.left.shape != pair.right.shape:
+            raise ValueError(f"left and right differ in shape: {pair.left.shape} vs {pair.right.shape}")
+        return rectify_left(self.calibration, pair.left), cv2.remap(pair.right, *self._right_maps, cv2.INTER_LINEAR)
+
+    def _watch_rows(self, left_grey: np.ndarray, right_grey: np.ndarray, grid: np.ndarray, step: int, half: int) -> None:
+        """Every ``row_check_frames`` pairs (and on the first), measure the rows' misalignment on
+        the matched blocks, smooth it (half the old value, half the new) and, with
+        ``row_compensation``, move the right view's maps by it (whole rows and fractions)."""
+        if self.row_check_frames <= 0:
+            return
+        if self._pairs_since_row_check is not None and self._pairs_since_row_check + 1 < self.row_check_frames:
+            self._pairs_since_row_check += 1
+            return
+        self._pairs_since_row_check = 0
+        residual, blocks = stereo.row_misalignment(left_grey, right_grey, grid, step=step, half=half,
+                                                   window=max(5, self.window | 1))
+        if blocks < ROW_CHECK_MIN_BLOCKS:
+            return  # too little texture to tell: keep the last estimate
+        total = self.row_compensation_px + residual
+        self.row_error_px = total if self.row_error_px is None else 0.5 * (self.row_error_px + total)
+        if self.row_compensation:
+            target = round(self.row_error_px, 1)
+            if abs(target - self.row_compensation_px) >= 0.1:
+                self.row_compensation_px = target
+                self._right_maps = right_maps_with_row_offset(self.calibration, target) if target else None
 
     def _disparity(self, left_grey: np.ndarray, right_grey: np.ndarray):
         """Dense map, the matcher's block grid (measured values, NaN invalid), its too-close blocks and
@@ -315,6 +356,7 @@ class FrameProcessor:
         self._query_map(result)  # the range query's kernels too (a first query took seconds on a cold cache)
         self.latest = None
         self.tracker = _Tracker()
+        self.row_error_px, self._pairs_since_row_check = None, None  # the synthetic pair's rows say nothing
 
     def _plausible(self, det: Detection) -> bool:
         """A ball of known radius on the floor must look its size where it is (rejects specks of a
@@ -338,7 +380,7 @@ class FrameProcessor:
     def process(self, pair: StereoPair) -> FrameResult:
         """Rectify, match, detect, measure one pair (raises ValueError for a malformed pair)."""
         t0 = time.perf_counter()
-        left, right = rectify_pair(self.calibration, pair.left, pair.right)
+        left, right = self._rectify(pair)
         colour = left.ndim == 3
         if colour:
             left_grey = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY)
@@ -347,6 +389,7 @@ class FrameProcessor:
             left_grey, right_grey = left, right
         t1 = time.perf_counter()
         dense, grid, near, step, half = self._disparity(left_grey, right_grey)
+        self._watch_rows(left_grey, right_grey, grid, step, half)
         near_cells = self._too_close_cells(near, step, half)
         gy, gx = np.nonzero(np.isfinite(grid) & (grid > 0))
         pu = (half + gx * step).astype(np.float32)
@@ -750,6 +793,7 @@ class Daemon:
             calibration, classes=classes, geometry=geometry, table=table, method=cfg.stereo.method,
             max_disparity=max_disparity, window=cfg.stereo.window,
             stereo_options={"cost": cfg.stereo.cost} if cfg.stereo.method.startswith("cbma") else None,
+            row_check_frames=cfg.stereo.row_check_frames, row_compensation=cfg.stereo.row_compensation,
             obstacles=cfg.detect.obstacles.enabled, obstacle_max_distance_cm=100.0 * cfg.detect.obstacles.max_distance_m,
             obstacle_min_area_px=cfg.detect.obstacles.min_area_px, sector_count=cfg.sectors.count,
             sector_max_distance_cm=100.0 * cfg.sectors.max_distance_m,
@@ -923,6 +967,12 @@ class Daemon:
             self._last_link_dropped = link_stats.get("frames_dropped", 0)
             if link_stats.get("state") != "connected":
                 problems.append(f"serial {link_stats.get('state')}")
+        row_error = self.processor.row_error_px if self.processor is not None else None
+        if row_error is not None and abs(row_error) > self.config.stereo.row_error_max_px:
+            fix = (f"compensated by {self.processor.row_compensation_px:+.1f} px" if self.processor.row_compensation_px
+                   else "set stereo.row_compensation = true to shift the right view meanwhile")
+            problems.append(f"rows misaligned by {row_error:+.2f} px (a camera moved since calibration?): "
+                            f"recalibrate; {fix}")
         if not self.config.cameras.left.startswith("v4l2:"):
             bits |= fr.HEALTH_SIMULATED
         recent_bad = self._last_error and self.counts["frames"] == 0 and self.counts["bad_frames"] > 0
@@ -975,6 +1025,7 @@ class Daemon:
             latency_ms=_percentile(lat, 50), latency_p95_ms=_percentile(lat, 95), skew_ms=_percentile(skew, 50),
             serial=serial_info, cameras={k: v for k, v in source_status.items() if isinstance(v, (int, float, str, bool))},
             counters=counters, zenoh={k: v for k, v in zenoh_stats.items() if isinstance(v, (int, float, str, bool))},
+            stereo=self._stereo_status(),
         )
         if self.zenoh is not None:
             self.zenoh.publish_status(message)
@@ -992,6 +1043,18 @@ class Daemon:
         self._window_drops = {"skew": 0, "overload": 0}
         self.status_sent += 1
         return message
+
+    def _stereo_status(self) -> dict | None:
+        """The matcher's part of the status: the rows' misalignment, its compensation, the range."""
+        p = self.processor
+        if p is None:
+            return None
+        from service import depth
+
+        nearest_cm = depth.nearest_measurable_cm(p.max_disparity, focal_px=p.rect.focal_px, baseline_cm=p.rect.baseline_cm)
+        return {"row_error_px": None if p.row_error_px is None else float(p.row_error_px),
+                "row_compensation_px": float(p.row_compensation_px), "max_disparity": int(p.max_disparity),
+                "nearest_m": round(nearest_cm / 100.0, 3)}
 
     def _shutdown(self) -> None:
         from service import systemd
