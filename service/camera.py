@@ -642,6 +642,41 @@ class _Grabbed:
     pair: StereoPair
 
 
+def lock_controls(cap, *, exposure: float | None, gain: float | None, white_balance: float | None) -> dict[str, str]:
+    """Set a V4L2 camera's exposure, gain and white balance (None: the camera's automatic mode)
+    and read them back: ``{"exposure": "locked 150" | "auto" | "refused (reads 312)", ...}``.
+
+    Both cameras get the same values, so that they expose alike where the driver allows; many
+    UVC webcams ignore some of these (the read-back tells). ``cap``: an opened
+    ``cv2.VideoCapture`` (anything with its ``set``/``get``).
+    """
+    out = {}
+    for name, value, auto_prop, auto_on, auto_off, prop in (
+        ("exposure", exposure, cv2.CAP_PROP_AUTO_EXPOSURE, 3, 1, cv2.CAP_PROP_EXPOSURE),  # V4L2: 1 manual, 3 auto
+        ("gain", gain, None, None, None, cv2.CAP_PROP_GAIN),
+        ("white_balance", white_balance, cv2.CAP_PROP_AUTO_WB, 1, 0, cv2.CAP_PROP_WB_TEMPERATURE),
+    ):
+        if value is None:
+            if auto_prop is not None:
+                cap.set(auto_prop, auto_on)
+            out[name] = "auto"
+            continue
+        if auto_prop is not None:
+            cap.set(auto_prop, auto_off)
+        accepted = cap.set(prop, float(value))
+        reads = cap.get(prop)
+        if accepted and abs(float(reads) - float(value)) <= max(1.0, 0.02 * abs(float(value))):
+            out[name] = f"locked {float(value):g}"
+        else:
+            out[name] = f"refused (reads {float(reads):g})"
+    return out
+
+
+def _controls_text(controls: dict[str, str]) -> str:
+    """``exposure locked 150, gain auto, …`` for the status (empty before the camera opened)."""
+    return ", ".join(f"{name} {state}" for name, state in controls.items())
+
+
 class V4L2Source:
     """Two V4L2 webcams, captured by a background thread (latest pair kept, one slot).
 
@@ -655,6 +690,7 @@ class V4L2Source:
 
     def __init__(self, left: str, right: str, *, width: int = 320, height: int = 240, fps: float | None = None,
                  max_skew_ms: float = 20.0, exposure: float | None = None, white_balance: float | None = None,
+                 gain: float | None = None,
                  fourcc: str = "MJPG", max_backoff_s: float = 5.0, read_timeout_ms: int = 1000,
                  fail_after_s: float = 30.0, capture_factory=None):
         # capture_factory(device) -> an opened cv2.VideoCapture-like object, instead of the V4L2
@@ -665,7 +701,9 @@ class V4L2Source:
         self.fps = DEFAULT_FPS if not fps else float(fps)
         self.max_skew_ns = int(max_skew_ms * 1e6)
         self.exposure = exposure
+        self.gain = gain
         self.white_balance = white_balance
+        self._controls: dict[str, dict] = {"left": {}, "right": {}}  # per camera: control -> "locked …" / "auto" / "refused …"
         self.fourcc = fourcc
         self.max_backoff_s = max_backoff_s
         self.read_timeout_ms = read_timeout_ms
@@ -710,16 +748,13 @@ class V4L2Source:
         # a hung camera should fail the grab; where the backend ignores this, the stall is still
         # reported ("degraded" after STALL_S) and the systemd watchdog restarts the service
         cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, self.read_timeout_ms)
-        if self.exposure is not None:
-            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)  # V4L2: 1 = manual, 3 = aperture priority
-            cap.set(cv2.CAP_PROP_EXPOSURE, self.exposure)
-        else:
-            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 3)
-        if self.white_balance is not None:
-            cap.set(cv2.CAP_PROP_AUTO_WB, 0)
-            cap.set(cv2.CAP_PROP_WB_TEMPERATURE, self.white_balance)
-        else:
-            cap.set(cv2.CAP_PROP_AUTO_WB, 1)
+        controls = lock_controls(cap, exposure=self.exposure, gain=self.gain, white_balance=self.white_balance)
+        side = "left" if device == self.devices[0] else "right"
+        self._controls[side] = controls
+        refused = {k: v for k, v in controls.items() if v.startswith("refused")}
+        if refused:
+            log.warning("%s: the driver does not hold %s: the two cameras may expose differently (the "
+                        "matcher's cost does not depend on it)", device, ", ".join(f"{k} ({v})" for k, v in refused.items()))
         got = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         code = int(cap.get(cv2.CAP_PROP_FOURCC))
         got_fourcc = "".join(chr((code >> 8 * i) & 0xFF) for i in range(4))
@@ -856,6 +891,8 @@ class V4L2Source:
                           f"(cameras.fail_after_s = {self.fail_after_s:g}), still retrying")
             return {"state": state, "detail": detail, "source": f"v4l2:{self.devices[0]},{self.devices[1]}",
                     "left": self._sides["left"], "right": self._sides["right"],
+                    "controls_left": _controls_text(self._controls["left"]),
+                    "controls_right": _controls_text(self._controls["right"]),
                     "skew_ms": round(self._skew_ms, 3), **self._counts}
 
     def close(self) -> None:
@@ -897,6 +934,6 @@ def open_pair_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig |
             raise CameraError(f"v4l2: needs an absolute device path, got {url!r} and {config.right!r}")
         return V4L2Source(left, right, width=config.width, height=config.height, fps=config.fps,
                           max_skew_ms=config.max_skew_ms, exposure=config.exposure,
-                          white_balance=config.white_balance, fourcc=config.fourcc,
+                          white_balance=config.white_balance, gain=config.gain, fourcc=config.fourcc,
                           fail_after_s=config.fail_after_s)
     raise CameraError(f"cameras.left: unknown source URL {url!r} (v4l2:/dev/..., file:DIR, sim:)")

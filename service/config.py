@@ -145,7 +145,10 @@ class CamerasConfig:
     height: int = _opt(240, min=16, max=4096)
     max_skew_ms: float = _opt(20.0, min=0.0, max=1000.0)
     # None ("auto" in TOML) = the camera's automatic mode; a number locks it.
+    # Both cameras get the same values (locked where the driver allows: the status's
+    # cameras.controls_left/right tell); the matcher does not depend on it (stereo.cost).
     exposure: float | None = _opt(None, min=1.0, max=100_000.0)  # V4L2 exposure_absolute, 100 µs units
+    gain: float | None = _opt(None, min=0.0, max=10_000.0)  # V4L2 gain, the driver's units
     white_balance: float | None = _opt(None, min=1000.0, max=12_000.0)  # kelvin
     fourcc: str = _opt("MJPG", choices=("MJPG", "YUYV"))
     # a v4l2 camera that has not opened for this long makes the source (and the status) "failed";
@@ -250,7 +253,7 @@ _DEMO_LAYER: dict[str, Any] = {
     "serial": {"url": ""},
 }
 
-_AUTO_KEYS = {"fps", "exposure", "white_balance"}  # "auto" in TOML → None
+_AUTO_KEYS = {"fps", "exposure", "gain", "white_balance"}  # "auto" in TOML → None
 
 
 # --------------------------------------------------------------------------------------------

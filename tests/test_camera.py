@@ -781,3 +781,35 @@ def test_fail_after_is_a_checked_config_key():
                      "--set", "cameras.fail_after_s=-1")
     assert result.returncode == 2
     assert result.stderr.strip() == "ranging: error: cameras.fail_after_s: must be >= 0.0, got -1.0 (--set cameras.fail_after_s=-1)"
+
+
+class _Controls:
+    """The property side of a V4L2 capture whose driver holds only some controls (no camera
+    hardware on the build machine: the real backend is exercised on a robot)."""
+
+    def __init__(self, holds: set[int]):
+        self.holds = holds
+        self.values: dict[int, float] = {}
+
+    def set(self, prop: int, value: float) -> bool:
+        if prop in self.holds:
+            self.values[prop] = float(value)
+            return True
+        return False
+
+    def get(self, prop: int) -> float:
+        return self.values.get(prop, -1.0)
+
+
+def test_lock_controls_reports_what_the_driver_holds():
+    import cv2
+
+    from service.camera import lock_controls
+
+    cap = _Controls({cv2.CAP_PROP_AUTO_EXPOSURE, cv2.CAP_PROP_EXPOSURE, cv2.CAP_PROP_AUTO_WB})
+    got = lock_controls(cap, exposure=150.0, gain=20.0, white_balance=4500.0)
+    assert got == {"exposure": "locked 150", "gain": "refused (reads -1)", "white_balance": "refused (reads -1)"}
+    assert cap.values[cv2.CAP_PROP_AUTO_EXPOSURE] == 1  # V4L2's manual mode
+    assert lock_controls(cap, exposure=None, gain=None, white_balance=None) == {
+        "exposure": "auto", "gain": "auto", "white_balance": "auto"}
+    assert cap.values[cv2.CAP_PROP_AUTO_EXPOSURE] == 3 and cap.values[cv2.CAP_PROP_AUTO_WB] == 1

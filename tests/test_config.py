@@ -29,7 +29,7 @@ def test_the_deploy_file_is_the_builtin_defaults():
 
     documented = tomllib.loads(DEFAULT_CONFIG_PATH.read_text())
     expected = to_dict(Config())
-    for none_key in ("fps", "exposure", "white_balance"):
+    for none_key in ("fps", "exposure", "gain", "white_balance"):
         assert documented["cameras"][none_key] == "auto"
         documented["cameras"][none_key] = None
     expected.pop("demo")
