@@ -43,6 +43,7 @@ class Scene:
     max_disparity: int
     masked: bool  # True when a non-occlusion mask restricted the evaluation
     cite: str = ""
+    bad_px: float = 1.0  # error threshold of the "bad" share: 1 px (Middlebury, ETH3D), 3 px (KITTI)
 
 
 def _read_png(path: Path, flags: int) -> np.ndarray:
@@ -136,11 +137,16 @@ def load_scene(path: str | Path) -> Scene:
         mask &= occ == 255
     if max_disparity >= left.shape[1]:
         raise ValueError(f"{toml_path}: max_disparity {max_disparity} is not below the width {left.shape[1]}")
+    cite = str(meta.get("cite", ""))
+    # KITTI's own metric counts errors over 3 px (its LiDAR truth is sparse and less exact)
+    bad_px = meta.get("bad_px", 3.0 if "KITTI" in cite else 1.0)
+    if isinstance(bad_px, bool) or not isinstance(bad_px, (int, float)) or not bad_px > 0:
+        raise ValueError(f"{toml_path}: bad_px must be a positive number, got {bad_px!r}")
     return Scene(name=folder.name, left=left, right=right, truth=truth, mask=mask,
-                 max_disparity=int(max_disparity), masked=masked, cite=str(meta.get("cite", "")))
+                 max_disparity=int(max_disparity), masked=masked, cite=cite, bad_px=float(bad_px))
 
 
-def metrics(disparity: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None) -> dict:
+def metrics(disparity: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None, *, bad_px: float = 1.0) -> dict:
     """Error of a disparity map against ground truth.
 
     Parameters
@@ -155,7 +161,7 @@ def metrics(disparity: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = 
     Returns
     -------
     dict
-        ``bad1`` (% of evaluated pixels with error > 1 px or invalid), ``mae`` (px), ``mse``
+        ``bad1`` (% of evaluated pixels with error > ``bad_px`` (1 px) or invalid), ``mae`` (px), ``mse``
         (px²), ``mad`` (px, median absolute deviation of the signed error), ``density`` (% of
         evaluated pixels with a valid disparity), ``pixels`` (evaluated). MAE/MSE/MAD are over
         the valid evaluated pixels (NaN when there are none).
@@ -176,7 +182,7 @@ def metrics(disparity: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = 
     t = truth[evaluated].astype(np.float64)
     valid = np.isfinite(d)
     error = d[valid] - t[valid]
-    bad = total - int(np.count_nonzero(np.abs(error) <= 1.0))
+    bad = total - int(np.count_nonzero(np.abs(error) <= bad_px))
     if error.size:
         mae = float(np.mean(np.abs(error)))
         mse = float(np.mean(error * error))
@@ -250,7 +256,7 @@ def evaluate(scenes: Sequence[Scene], *, method: str = "cbma", windows: Sequence
             if progress is not None:
                 progress(f"[{index}/{len(jobs)}] {name} window {window}: {scene.name}", number == 0)
             result, seconds = run_matcher(scene, name, window)
-            entry = metrics(result, scene.truth, scene.mask)
+            entry = metrics(result, scene.truth, scene.mask, bad_px=scene.bad_px)
             entry.update(scene=scene.name, ms=1000.0 * seconds)
             per_scene.append(entry)
         row = dict(method=name, window=window)
@@ -270,7 +276,7 @@ def format_report(report: dict) -> str:
     lines = []
     names = [s["name"] for s in report["scenes"]]
     masked = sum(1 for s in report["scenes"] if s["masked"])
-    lines.append(f"{len(names)} scene(s); bad > 1 px on non-occluded pixels for {masked} with a mask, "
+    lines.append(f"{len(names)} scene(s); bad > 1 px (KITTI: > 3 px, its own metric) on non-occluded pixels for {masked} with a mask, "
                  f"on all pixels with ground truth for the others; invalid counts as bad; "
                  f"MAE/MSE/MAD over valid pixels; means over the scenes.")
     lines.append("")
@@ -282,7 +288,7 @@ def format_report(report: dict) -> str:
                      f"{row['mse']:>9.3f} {row['mad']:>7.3f} {row['density']:>10.1f} {row['ms_per_pair']:>8.2f}")
     if len(names) > 1:
         lines.append("")
-        lines.append("bad > 1 px % per scene")
+        lines.append("bad % per scene (> 1 px; KITTI > 3 px)")
         width = max(len(n) for n in names)
         labels = [f"{row['method']}({row['window']})" for row in report["rows"]]
         col = max(9, *(len(label) for label in labels))

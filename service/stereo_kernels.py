@@ -101,9 +101,13 @@ def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost):
 
     ``right_rev`` is the right view mirrored (column W-1-x) with ≥ d1 + 3 spare columns, so
     the loop over d reads forward and vectorises; four pixels per pass halve the cost traffic.
+    The loops index slices that start at d0 (indices from 0: no negative-index test, which
+    would stop LLVM from vectorising).
     """
     width = left.shape[1]
-    cost[d0:d1] = 0
+    n = d1 - d0
+    out = cost[d0:d1]
+    out[:] = 0
     for y in range(cy - half, cy + half + 1):
         x = cx - half
         end = cx + half + 1
@@ -112,23 +116,23 @@ def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost):
             l1 = left[y, x + 1]
             l2 = left[y, x + 2]
             l3 = left[y, x + 3]
-            base = width - 4 - x  # mirrored column of x + 3
-            row = right_rev[y, base:base + d1 + 3]
-            for d in range(d0, d1):
-                r3 = row[d]
-                r2 = row[d + 1]
-                r1 = row[d + 2]
-                r0 = row[d + 3]
-                cost[d] += ((max(l0, r0) - min(l0, r0)) + (max(l1, r1) - min(l1, r1))
-                            + (max(l2, r2) - min(l2, r2)) + (max(l3, r3) - min(l3, r3)))
+            base = width - 4 - x + d0  # mirrored column of x + 3, at d0
+            row = right_rev[y, base:base + n + 3]
+            for j in range(n):
+                r3 = row[j]
+                r2 = row[j + 1]
+                r1 = row[j + 2]
+                r0 = row[j + 3]
+                out[j] += ((max(l0, r0) - min(l0, r0)) + (max(l1, r1) - min(l1, r1))
+                           + (max(l2, r2) - min(l2, r2)) + (max(l3, r3) - min(l3, r3)))
             x += 4
         while x < end:
             lv = left[y, x]
-            base = width - 1 - x
-            row = right_rev[y, base:base + d1]
-            for d in range(d0, d1):
-                rv = row[d]
-                cost[d] += max(lv, rv) - min(lv, rv)
+            base = width - 1 - x + d0
+            row = right_rev[y, base:base + n]
+            for j in range(n):
+                rv = row[j]
+                out[j] += max(lv, rv) - min(lv, rv)
             x += 1
 
 
@@ -138,7 +142,9 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost):
     transforms): the four differences of a pass (≤ 4·63 = 252) are summed in uint8, twice the
     SIMD lanes of uint16, before they are added to ``cost``."""
     width = left.shape[1]
-    cost[d0:d1] = 0
+    n = d1 - d0
+    out = cost[d0:d1]
+    out[:] = 0
     for y in range(cy - half, cy + half + 1):
         x = cx - half
         end = cx + half + 1
@@ -147,23 +153,23 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost):
             l1 = left[y, x + 1]
             l2 = left[y, x + 2]
             l3 = left[y, x + 3]
-            base = width - 4 - x  # mirrored column of x + 3
-            rights = right_rev[y, base:base + d1 + 3]
-            for d in range(d0, d1):
-                r3 = rights[d]
-                r2 = rights[d + 1]
-                r1 = rights[d + 2]
-                r0 = rights[d + 3]
-                cost[d] += np.uint8((max(l0, r0) - min(l0, r0)) + (max(l1, r1) - min(l1, r1))
-                                    + (max(l2, r2) - min(l2, r2)) + (max(l3, r3) - min(l3, r3)))
+            base = width - 4 - x + d0  # mirrored column of x + 3, at d0
+            rights = right_rev[y, base:base + n + 3]
+            for j in range(n):
+                r3 = rights[j]
+                r2 = rights[j + 1]
+                r1 = rights[j + 2]
+                r0 = rights[j + 3]
+                out[j] += np.uint8((max(l0, r0) - min(l0, r0)) + (max(l1, r1) - min(l1, r1))
+                                   + (max(l2, r2) - min(l2, r2)) + (max(l3, r3) - min(l3, r3)))
             x += 4
         while x < end:
             lv = left[y, x]
-            base = width - 1 - x
-            rights = right_rev[y, base:base + d1]
-            for d in range(d0, d1):
-                rv = rights[d]
-                cost[d] += max(lv, rv) - min(lv, rv)
+            base = width - 1 - x + d0
+            rights = right_rev[y, base:base + n]
+            for j in range(n):
+                rv = rights[j]
+                out[j] += max(lv, rv) - min(lv, rv)
             x += 1
 
 
