@@ -46,7 +46,7 @@ import cv2
 import numpy as np
 from service.stereo_kernels import (_canny_core, _block_costs, _pick, _cbma_blocks, _lr_costs,
                                      _median_grid, _fill_grid, _refine_discontinuities, _rank_padded,
-                                     _row_offset_costs)
+                                     _row_offset_costs, _xsobel)
 
 METHODS = ("cbma", "cbma-adaptive", "bm", "sgbm")
 INTERPOLATIONS = ("linear", "poly1", "poly2")
@@ -404,26 +404,22 @@ _WORKSPACE = _Workspace()
 
 
 def _cost_views(left: np.ndarray, right: np.ndarray, cost: str) -> tuple[np.ndarray, np.ndarray]:
-    """Both views as the block SAD compares them (this thread's buffers for "rank")."""
+    """Both views as the block SAD compares them (in this thread's buffers, valid until its next call)."""
     if cost == "sad":
         return left, right
-    if cost == "xsobel":
-        return _xsobel(left), _xsobel(right)
     ws = _COST_WS.get(left.shape)
-    for view, padded, out in ((left, ws.padded_left, ws.rank_left), (right, ws.padded_right, ws.rank_right)):
+    if cost == "xsobel":
+        _xsobel(left, XSOBEL_CAP, ws.view_left)
+        _xsobel(right, XSOBEL_CAP, ws.view_right)
+        return ws.view_left, ws.view_right
+    for view, padded, out in ((left, ws.padded_left, ws.view_left), (right, ws.padded_right, ws.view_right)):
         cv2.copyMakeBorder(view, RANK_RADIUS, RANK_RADIUS, RANK_RADIUS, RANK_RADIUS, cv2.BORDER_REPLICATE, dst=padded)
         _rank_padded(padded, RANK_RADIUS, RANK_STRIDE, out)
-    return ws.rank_left, ws.rank_right
-
-
-def _xsobel(view: np.ndarray) -> np.ndarray:
-    """StereoBM's x-Sobel prefilter: the horizontal derivative clipped to ±cap, offset by cap (uint8)."""
-    dx = cv2.Sobel(view, cv2.CV_16S, 1, 0)
-    return cv2.convertScaleAbs(np.clip(dx, -XSOBEL_CAP, XSOBEL_CAP) + XSOBEL_CAP)
+    return ws.view_left, ws.view_right
 
 
 class _CostWorkspace(threading.local):
-    """Per-thread buffers of the rank transform."""
+    """Per-thread buffers of the cost transforms."""
 
     def __init__(self) -> None:
         self.shape = None
@@ -433,8 +429,8 @@ class _CostWorkspace(threading.local):
             padded = (shape[0] + 2 * RANK_RADIUS, shape[1] + 2 * RANK_RADIUS)
             self.padded_left = np.empty(padded, np.uint8)
             self.padded_right = np.empty(padded, np.uint8)
-            self.rank_left = np.empty(shape, np.uint8)
-            self.rank_right = np.empty(shape, np.uint8)
+            self.view_left = np.empty(shape, np.uint8)
+            self.view_right = np.empty(shape, np.uint8)
             self.shape = shape
         return self
 

@@ -253,10 +253,10 @@ def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
             nd = min(ndisp, cx - half + 1)  # right window stays inside the image
             if nd < 3:
                 continue
-            if narrow:
-                _block_costs_narrow(left, right_rev, cx, cy, half, 0, ndisp, cost)
+            if narrow:  # only the disparities this block can see (fewer near the left border)
+                _block_costs_narrow(left, right_rev, cx, cy, half, 0, nd, cost)
             else:
-                _block_costs(left, right_rev, cx, cy, half, 0, ndisp, cost)
+                _block_costs(left, right_rev, cx, cy, half, 0, nd, cost)
             value = _pick(cost, nd, uniqueness, subpixel)
             if np.isnan(value):
                 continue
@@ -588,3 +588,27 @@ def _row_offset_costs(left, right, cys, cxs, ds, half, radius, out):
                         total += abs(a - b)
                 best = min(best, total)
             out[i, k] = best
+
+
+@njit(cache=True)
+def _xsobel(image, cap, out):
+    """StereoBM's x-Sobel prefilter in one pass: out = clip(Sobel_x(image), -cap, cap) + cap (uint8).
+
+    3×3 Sobel (1 2 1 rows), the border replicated (row and column 0 / last read themselves).
+    """
+    height, width = image.shape
+    for y in range(height):
+        above = image[max(y - 1, 0)]
+        here = image[y]
+        below = image[min(y + 1, height - 1)]
+        row = out[y]
+        for x in range(1, width - 1):
+            g = (np.int32(above[x + 1]) - np.int32(above[x - 1]) + 2 * (np.int32(here[x + 1]) - np.int32(here[x - 1]))
+                 + np.int32(below[x + 1]) - np.int32(below[x - 1]))
+            row[x] = np.uint8(min(max(g, -cap), cap) + cap)
+        for x in (0, width - 1):
+            xl = max(x - 1, 0)
+            xr = min(x + 1, width - 1)
+            g = (np.int32(above[xr]) - np.int32(above[xl]) + 2 * (np.int32(here[xr]) - np.int32(here[xl]))
+                 + np.int32(below[xr]) - np.int32(below[xl]))
+            row[x] = np.uint8(min(max(g, -cap), cap) + cap)
