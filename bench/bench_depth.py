@@ -1,6 +1,8 @@
 """Depth on rendered fronto-parallel boards under webcam conditions: the depth target.
 
     .venv/bin/python bench/bench_depth.py [--poses N] [--methods cbma,bm] [--strip] [--fixed-bands] [--dense]
+    .venv/bin/python bench/bench_depth.py --rig issue9 --min-range 0.3 [--contrast C] [--blur S] [--noise N]
+        [--jpeg Q] [--right-exposure SEED] [--methods cbma,bm,cbma:sad] [--strip]
 
 The CBMA paper's rig: 16 cm baseline, f = 586.491 px, 320×240. A textured board (40–70 cm wide,
 random 1/f texture, 0.15–0.5 cm texels) faces the rig at a known depth in front of a textured
@@ -33,10 +35,39 @@ its 1/16-px output grid. At 30 cm (nothing can match): CBMA gives no measurement
 boards (``--dense``: 77 % median error, up to 527 %, *with* confidence 0.57); StereoBM 60 %
 median error with confidence 0.04. Harder: ``--contrast 0.12 --noise 4 --jpeg 50`` CBMA worst
 0.51 %, median 0.042 % (``--strip``; 0.44 % full-frame before fill=False); ``--loose 1.3`` (background in ~40 % of the ROI, 200–400 cm) CBMA
-worst 0.14 %, confidence ≈ 0.6.
+worst 0.14 %, confidence ≈ 0.6. (Measured before issue 9's matcher changes — cost, Canny floor,
+too-close look; on stereo as of fff4730 the same ``--poses 6`` gives CBMA 0.023 % / 0.35 %,
+StereoBM 0.052 % / 0.24 %.)
 
 The test (tests/test_depth.py) imports `board_cases`, `render_case` and `measure_case` from here,
 so the by-hand table and the asserted targets measure the same thing.
+
+**Issue 9's rig and target** (``--rig issue9``: f = 293 px, B = 16 cm, 320×240; ``--focal-px`` /
+``--baseline-cm`` set any rig). ``--min-range 0.3`` searches ONE range for every distance, as the
+daemon does: ``service.depth.search_range_px(min_range_cm=30)`` = ceil(f·B/30 cm) + 2 = 159 px
+for this rig (StereoBM: numDisparities 160), instead of the per-distance 0.8·z range. Distances
+30–400 cm, plus boards nearer than the range (20, 25, 28 cm: d = 234, 188, 167 px > 157 px, the
+largest the search measures). The ROI then also stays ``MARGIN_PX`` inside the board's rows
+(``roi_inside``: at f = 293 a 30 cm board at 400 cm is 22 px tall, less than the 41-row ROI of
+the old mode). Each board's outcome is one of *a distance* / *too close* (`RoiMeasurement.too_close`,
+CBMA's +inf blocks) / *nothing*; below the range a distance is a failure (counted), at or beyond
+the minimum range *too close* or nothing is a miss (counted). StereoBM cannot say too close:
+what it gives below the range is printed as it is.
+
+Conditions: ``--contrast`` (board texture, default 0.45), ``--blur`` (px, default 0.7),
+``--noise`` (grey levels, default 2), ``--jpeg`` (quality, default 75), ``--right-exposure SEED``:
+the right view of case *i* is seen by another camera, ``service.render.random_exposure(
+np.random.default_rng(SEED + i))`` (gain 0.7–1.4, gamma 0.8–1.25, offset ±20, vignetting, white
+balance). It is applied where a camera applies it: after the optics and the sensor (blur, row
+error, noise) and before the MJPEG encoder (JPEG) — the ISP's gain, gamma, black level and white
+balance act on the sensor's values, and the encoder compresses what the ISP gives it (so the
+JPEG error is that of the exposed image, and the noise is scaled with the gain). Vignetting is
+optical (before the noise in a camera); applied here with the rest it also scales the σ = 2 noise down by
+up to 35 % in the corners, a second-order difference.
+``--methods`` takes ``cbma:COST`` (``cbma:sad``, ``cbma:rank``, ``cbma:xsobel``) for CBMA with
+another matching cost. Per distance band and overall: each method's median / worst |error| over
+the boards at or beyond the minimum range, and the outcome counts; all methods on the same pairs
+in the same run. Figures: bench/README.md, "Depth on boards, issue 9 rig".
 """
 
 from __future__ import annotations
@@ -46,7 +77,7 @@ import functools
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -55,21 +86,59 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from service import render as rd  # noqa: E402
 from service import stereo  # noqa: E402
-from service.depth import measure_roi  # noqa: E402
+from service.depth import measure_roi, nearest_measurable_cm, search_range_px  # noqa: E402
 
-F_PX = 586.491
-BASELINE_CM = 16.0
-WIDTH, HEIGHT = 320, 240
-CX, CY = (WIDTH - 1) / 2.0, (HEIGHT - 1) / 2.0
+
+@dataclass(frozen=True)
+class Rig:
+    """A rectified stereo rig: focal length (px), baseline (cm), image size (px)."""
+
+    focal_px: float = 586.491
+    baseline_cm: float = 16.0
+    width: int = 320
+    height: int = 240
+
+    @property
+    def cx(self) -> float:
+        return (self.width - 1) / 2.0
+
+    @property
+    def cy(self) -> float:
+        return (self.height - 1) / 2.0
+
+    def disparity_px(self, distance_cm: float) -> float:
+        return self.focal_px * self.baseline_cm / distance_cm
+
+
+PAPER_RIG = Rig()  # the CBMA paper's webcams: the old table
+ISSUE9_RIG = Rig(focal_px=293.0)  # issue 9's target rig
+RIGS = {"paper": PAPER_RIG, "issue9": ISSUE9_RIG}
+
+F_PX = PAPER_RIG.focal_px
+BASELINE_CM = PAPER_RIG.baseline_cm
+WIDTH, HEIGHT = PAPER_RIG.width, PAPER_RIG.height
+CX, CY = PAPER_RIG.cx, PAPER_RIG.cy
 WINDOW = 13
 MARGIN_PX = WINDOW // 2 + 2  # keep the ROI this far inside the common field
 ROI_HALF_PX = 20
 DISTANCES_CM = (30, 34, 40, 50, 60, 80, 100, 125, 150, 200, 250, 300, 350, 400)
+# --min-range: the issue's 30-400 cm and boards nearer than a 0.3 m range (f = 293 px: 157 px is
+# the largest disparity a 159-px search measures, 29.9 cm)
+BELOW_RANGE_CM = (20, 25, 28)
+RANGE_DISTANCES_CM = (30, 35, 40, 50, 60, 80, 100, 125, 150, 200, 250, 300, 350, 400)
+BANDS_CM = ((30, 60), (60, 150), (150, 400.5))  # [lo, hi) per distance band of the summary
 STRIP_ROWS = 80  # --strip / the test: render only rows around the ROI (the matchers are local)
 
 
-def max_disparity_for(distance_cm: float, *, fixed_bands: bool = False) -> int:
-    """Search range for a target at ``distance_cm`` (see the module docstring)."""
+def max_disparity_for(distance_cm: float, *, fixed_bands: bool = False, rig: Rig = PAPER_RIG,
+                      min_range_cm: float | None = None) -> int:
+    """Search range for a target at ``distance_cm`` (see the module docstring).
+
+    ``min_range_cm``: the daemon's one range for every distance (`search_range_px`).
+    """
+    if min_range_cm is not None:
+        return search_range_px(focal_px=rig.focal_px, baseline_cm=rig.baseline_cm, min_range_cm=min_range_cm,
+                               width=rig.width)
     if fixed_bands:
         if distance_cm >= 160:
             return 64
@@ -77,9 +146,9 @@ def max_disparity_for(distance_cm: float, *, fixed_bands: bool = False) -> int:
             return 128
         if distance_cm >= 40:
             return 256
-        return WIDTH - 1
-    d_near = F_PX * BASELINE_CM / (0.8 * distance_cm)
-    return int(min(WIDTH - 1, 16 * math.ceil(d_near / 16)))
+        return rig.width - 1
+    d_near = rig.disparity_px(0.8 * distance_cm)
+    return int(min(rig.width - 1, 16 * math.ceil(d_near / 16)))
 
 
 @dataclass(frozen=True)
@@ -90,62 +159,73 @@ class BoardCase:
     seed: int
     u_c: float  # ROI centre, left image, px
     v_c: float
-    roi_half_px: int  # ROI half-width (half-height is ROI_HALF_PX)
+    roi_half_px: int  # ROI half-width (half-height is roi_half_v_px)
     board_cm: tuple[float, float]
     texel_cm: float
     row_shift_px: float  # residual row error of the right view
     measurable: bool  # a common field wide enough for a window and a ROI
     loose: float = 0.0  # > 0: the ROI is the board's image box grown by this factor (a loose
     #                     detector box: the wall behind bleeds into it) instead of a box inside
+    rig: Rig = field(default=PAPER_RIG)
+    roi_half_v_px: int = ROI_HALF_PX
 
     @property
     def disparity_px(self) -> float:
-        return F_PX * BASELINE_CM / self.distance_cm
+        return self.rig.disparity_px(self.distance_cm)
 
 
-def board_cases(distances=DISTANCES_CM, *, poses: int = 3, seed: int = 0, loose: float = 0.0) -> list[BoardCase]:
+def board_cases(distances=DISTANCES_CM, *, poses: int = 3, seed: int = 0, loose: float = 0.0,
+                rig: Rig = PAPER_RIG, roi_inside: bool = False) -> list[BoardCase]:
     """``poses`` random boards per distance, each inside the field both cameras see.
 
     With ``loose`` > 0 the whole board is in that field and the ROI is its image box grown by
     ``loose`` (e.g. 1.3: about 40 % of the ROI shows the wall behind); boards must then be
-    smaller than the image (distances ≳ 200 cm).
+    smaller than the image (distances ≳ 200 cm). ``roi_inside``: the ROI's rows also stay
+    ``MARGIN_PX`` inside the board (the old mode keeps 41 rows, the paper rig's boards are that
+    tall); the random draws are the same either way.
     """
+    f, width, height = rig.focal_px, rig.width, rig.height
     rng = np.random.default_rng(seed)
     cases = []
     for distance in distances:
-        d = F_PX * BASELINE_CM / distance
-        lo, hi = d + MARGIN_PX, WIDTH - 1 - MARGIN_PX  # usable columns of the left view
+        d = rig.disparity_px(distance)
+        lo, hi = d + MARGIN_PX, width - 1 - MARGIN_PX  # usable columns of the left view
         for k in range(poses):
             board = (float(rng.uniform(40, 70)), float(rng.uniform(30, 50)))
             if loose:
-                hw, hh = 0.5 * F_PX * board[0] / distance, 0.5 * F_PX * board[1] / distance
-                if hi - lo < 2 * hw or HEIGHT < 2 * hh * loose + 2 * MARGIN_PX:
+                hw, hh = 0.5 * f * board[0] / distance, 0.5 * f * board[1] / distance
+                if hi - lo < 2 * hw or height < 2 * hh * loose + 2 * MARGIN_PX:
                     raise ValueError(f"a {board[0]:.0f} cm board at {distance} cm does not fit a loose ROI")
                 cases.append(
                     BoardCase(
                         distance_cm=float(distance), seed=int(rng.integers(1 << 30)),
                         u_c=float(rng.uniform(lo + hw, hi - hw)),
-                        v_c=float(rng.uniform(hh * loose + MARGIN_PX, HEIGHT - 1 - hh * loose - MARGIN_PX)),
+                        v_c=float(rng.uniform(hh * loose + MARGIN_PX, height - 1 - hh * loose - MARGIN_PX)),
                         roi_half_px=int(hw * loose), board_cm=board, texel_cm=float(rng.uniform(0.15, 0.5)),
-                        row_shift_px=0.3 if k % 2 == 0 else -0.3, measurable=True, loose=float(loose),
+                        row_shift_px=0.3 if k % 2 == 0 else -0.3, measurable=True, loose=float(loose), rig=rig,
                     )
                 )
                 continue
-            board_half_px = 0.5 * F_PX * board[0] / distance
+            board_half_px = 0.5 * f * board[0] / distance
             half = int(min(ROI_HALF_PX, (hi - lo) / 2, board_half_px - MARGIN_PX))
+            half_v = ROI_HALF_PX
             measurable = half >= 4
+            if roi_inside:  # rows inside the board too: MARGIN_PX, or a 9-row ROI a half window inside
+                board_half_v = 0.5 * f * board[1] / distance
+                half_v = int(min(ROI_HALF_PX, max(4.0, board_half_v - MARGIN_PX)))
+                measurable = measurable and board_half_v - half_v >= WINDOW // 2
             if measurable:
                 u_c = float(rng.uniform(lo + half, hi - half))
             else:  # everything both views see: a strip narrower than one window
-                half = max(1, int((WIDTH - d) / 2))
-                u_c = WIDTH - 1 - (WIDTH - d) / 2
-            v_c = float(rng.uniform(ROI_HALF_PX + STRIP_ROWS // 2 - 8, HEIGHT - ROI_HALF_PX - STRIP_ROWS // 2 + 8))
-            v_c = float(np.clip(v_c, ROI_HALF_PX + MARGIN_PX, HEIGHT - 1 - ROI_HALF_PX - MARGIN_PX))
+                half = max(1, int((width - d) / 2))
+                u_c = width - 1 - (width - d) / 2
+            v_c = float(rng.uniform(ROI_HALF_PX + STRIP_ROWS // 2 - 8, height - ROI_HALF_PX - STRIP_ROWS // 2 + 8))
+            v_c = float(np.clip(v_c, ROI_HALF_PX + MARGIN_PX, height - 1 - ROI_HALF_PX - MARGIN_PX))
             cases.append(
                 BoardCase(
                     distance_cm=float(distance), seed=int(rng.integers(1 << 30)), u_c=u_c, v_c=v_c,
                     roi_half_px=half, board_cm=board, texel_cm=float(rng.uniform(0.15, 0.5)),
-                    row_shift_px=0.3 if k % 2 == 0 else -0.3, measurable=measurable,
+                    row_shift_px=0.3 if k % 2 == 0 else -0.3, measurable=measurable, rig=rig, roi_half_v_px=half_v,
                 )
             )
     return cases
@@ -166,17 +246,22 @@ def _strip_camera(camera: rd.PinholeCamera, top: int, rows: int) -> rd.PinholeCa
 WEBCAM = {"noise_sigma": 2.0, "blur_sigma": 0.7, "jpeg_quality": 75}  # degrade_webcam's defaults
 
 
-def render_case(case: BoardCase, *, strip: bool = False, contrast: float = 0.45, webcam: dict | None = None):
+def render_case(case: BoardCase, *, strip: bool = False, contrast: float = 0.45, webcam: dict | None = None,
+                right_exposure: rd.Exposure | None = None):
     """Render and degrade one case; returns (left, right, roi, row_offset).
 
     With ``strip`` only ``STRIP_ROWS`` rows around the ROI are rendered (top on a JPEG block
     boundary); ``roi`` is in the rendered image's coordinates and ``row_offset`` is the first
-    rendered row of the full 320×240 image (add it to ``cy`` handling: cy_strip = CY - offset).
+    rendered row of the full image (add it to ``cy`` handling: cy_strip = CY - offset).
+    ``right_exposure``: the right camera's exposure (`service.render.apply_exposure`), applied
+    after blur, row error and noise and before JPEG (where a webcam's ISP sits). The full
+    frame's geometry is kept for the vignetting in strip mode (the strip's rows of it).
     """
-    left_cam, right_cam = rd.stereo_rig(f_px=F_PX, baseline_cm=BASELINE_CM, width=WIDTH, height=HEIGHT,
-                                        camera_height_cm=50.0, pitch_deg=0.0)
+    rig = case.rig
+    left_cam, right_cam = rd.stereo_rig(f_px=rig.focal_px, baseline_cm=rig.baseline_cm, width=rig.width,
+                                        height=rig.height, camera_height_cm=50.0, pitch_deg=0.0)
     z = case.distance_cm
-    offset = ((case.u_c - CX) * z / F_PX, (case.v_c - CY) * z / F_PX)
+    offset = ((case.u_c - rig.cx) * z / rig.focal_px, (case.v_c - rig.cy) * z / rig.focal_px)
     shape = (max(4, math.ceil(case.board_cm[1] / case.texel_cm)), max(4, math.ceil(case.board_cm[0] / case.texel_cm)))
     texture = rd.procedural_texture(shape, seed=case.seed, colour_bgr=(128, 128, 128), contrast=contrast)
     board = rd.board_facing(left_cam, z, case.board_cm, offset_cm=offset, texture=texture)
@@ -185,21 +270,43 @@ def render_case(case: BoardCase, *, strip: bool = False, contrast: float = 0.45,
     wall = rd.TexturedPlane(centre_cm=left_cam.position_cm + wall_depth * c2w[:, 2], normal=-c2w[:, 2],
                             axis_u=c2w[:, 0], size_cm=None, texture=_wall_texture(case.seed % 4), texel_cm=0.8)
     top = 0
+    rows = rig.height
     if strip and not case.loose:
-        top = int(np.clip(8 * round((case.v_c - STRIP_ROWS / 2) / 8), 0, HEIGHT - STRIP_ROWS))
+        rows = STRIP_ROWS
+        top = int(np.clip(8 * round((case.v_c - STRIP_ROWS / 2) / 8), 0, rig.height - STRIP_ROWS))
         left_cam, right_cam = _strip_camera(left_cam, top, STRIP_ROWS), _strip_camera(right_cam, top, STRIP_ROWS)
     rng = np.random.default_rng(case.seed)
     webcam = {**WEBCAM, **(webcam or {})}
     left = rd.degrade_webcam(rd.render(left_cam, [board, wall], supersample=2), rng=rng, **webcam)
-    right = rd.degrade_webcam(rd.render(right_cam, [board, wall], supersample=2), rng=rng,
-                              row_shift_px=case.row_shift_px, **webcam)
-    half_v = 0.5 * F_PX * case.board_cm[1] / z * case.loose if case.loose else ROI_HALF_PX
+    right_clean = rd.render(right_cam, [board, wall], supersample=2)
+    if right_exposure is None:
+        right = rd.degrade_webcam(right_clean, rng=rng, row_shift_px=case.row_shift_px, **webcam)
+    else:
+        sensor = rd.degrade_webcam(right_clean, rng=rng, row_shift_px=case.row_shift_px,
+                                   **{**webcam, "jpeg_quality": None})
+        if rows != rig.height:  # expose the full frame (vignetting is centred on it), keep the strip
+            frame = np.zeros((rig.height,) + sensor.shape[1:], np.uint8)
+            frame[top:top + rows] = sensor
+            exposed = rd.apply_exposure(frame, right_exposure)[top:top + rows]
+        else:
+            exposed = rd.apply_exposure(sensor, right_exposure)
+        right = rd.degrade_webcam(np.ascontiguousarray(exposed), rng=rng, noise_sigma=0.0, blur_sigma=0.0,
+                                  jpeg_quality=webcam["jpeg_quality"])
+    half_v = 0.5 * rig.focal_px * case.board_cm[1] / z * case.loose if case.loose else case.roi_half_v_px
     u0 = int(round(case.u_c - case.roi_half_px))
     u1 = int(round(case.u_c + case.roi_half_px)) + 1
     v0 = int(round(case.v_c - half_v)) - top
     v1 = int(round(case.v_c + half_v)) + 1 - top
-    roi = (max(0, u0), max(0, v0), min(WIDTH, u1), min(left.shape[0], v1))
+    roi = (max(0, u0), max(0, v0), min(rig.width, u1), min(left.shape[0], v1))
     return left, right, roi, top
+
+
+def parse_method(method: str) -> tuple[str, dict]:
+    """``"cbma:sad"`` → ("cbma", {"cost": "sad"}); ``"bm"`` → ("bm", {})."""
+    base, _, cost = method.partition(":")
+    if cost and not base.startswith("cbma"):
+        raise ValueError(f"{method!r}: only CBMA takes a cost (cbma:xsobel, cbma:rank, cbma:sad)")
+    return base, ({"cost": cost} if cost else {})
 
 
 def measure_case(case: BoardCase, pair, *, method: str, max_disparity: int, dense: bool = False) -> dict:
@@ -207,17 +314,23 @@ def measure_case(case: BoardCase, pair, *, method: str, max_disparity: int, dens
 
     CBMA's map is taken with ``fill=False`` (only matched blocks, as ``ranging measure`` does)
     unless ``dense``: then the interpolated map, where unmatched blocks carry neighbours' values.
+    ``method`` may carry a CBMA cost: ``cbma:sad``. ``outcome``: "distance", "too_close" or "nothing".
     """
     left, right, roi, top = pair
-    options = {"fill": False} if method.startswith("cbma") and not dense else {}
+    rig = case.rig
+    base, options = parse_method(method)
+    if base.startswith("cbma") and not dense:
+        options["fill"] = False
     t0 = time.perf_counter()
     try:
-        disp = stereo.disparity(left, right, method=method, max_disparity=max_disparity, window=WINDOW, **options)
+        disp = stereo.disparity(left, right, method=base, max_disparity=max_disparity, window=WINDOW, **options)
     except ValueError as exc:  # e.g. a search range the OpenCV matcher refuses
         return {"method": method, "error_pct": math.nan, "confidence": 0.0, "valid": 0.0, "note": str(exc),
-                "time_ms": 0.0, "disparity_px": math.nan}
+                "time_ms": 0.0, "disparity_px": math.nan, "depth_cm": math.nan, "too_close": False,
+                "too_close_fraction": 0.0, "outcome": "nothing"}
     elapsed = time.perf_counter() - t0
-    m = measure_roi(disp, roi, focal_px=F_PX, baseline_cm=BASELINE_CM, cx=CX, cy=CY - top)
+    m = measure_roi(disp, roi, focal_px=rig.focal_px, baseline_cm=rig.baseline_cm, cx=rig.cx, cy=rig.cy - top)
+    outcome = "too_close" if m.too_close else ("distance" if math.isfinite(m.depth_cm) else "nothing")
     return {
         "method": method,
         "depth_cm": m.depth_cm,
@@ -227,6 +340,9 @@ def measure_case(case: BoardCase, pair, *, method: str, max_disparity: int, dens
         "confidence": m.confidence,
         "valid": m.valid_fraction,
         "spread_px": m.spread_px,
+        "too_close": bool(m.too_close),
+        "too_close_fraction": m.too_close_fraction,
+        "outcome": outcome,
         "time_ms": 1000.0 * elapsed,
         "note": "",
     }
@@ -234,16 +350,32 @@ def measure_case(case: BoardCase, pair, *, method: str, max_disparity: int, dens
 
 def run(distances=DISTANCES_CM, *, poses: int = 3, methods=("cbma", "bm"), strip: bool = False,
         fixed_bands: bool = False, seed: int = 0, loose: float = 0.0, contrast: float = 0.45,
-        webcam: dict | None = None, dense: bool = False) -> list[dict]:
-    """Every case × method; one dict per measurement (with the case's distance and search range)."""
+        webcam: dict | None = None, dense: bool = False, rig: Rig = PAPER_RIG,
+        min_range_cm: float | None = None, right_exposure_seed: int | None = None,
+        roi_inside: bool | None = None) -> list[dict]:
+    """Every case × method; one dict per measurement (with the case's distance and search range).
+
+    ``min_range_cm``: one search range for all distances (`search_range_px`, the daemon's);
+    ``right_exposure_seed``: case i's right view under ``random_exposure(default_rng(seed + i))``;
+    ``roi_inside`` (default: on with ``min_range_cm``): ROI rows inside the board too.
+    """
+    if roi_inside is None:
+        roi_inside = min_range_cm is not None
     rows = []
-    for case in board_cases(distances, poses=poses, seed=seed, loose=loose):
-        pair = render_case(case, strip=strip, contrast=contrast, webcam=webcam)
-        maxd = max_disparity_for(case.distance_cm, fixed_bands=fixed_bands)
+    cases = board_cases(distances, poses=poses, seed=seed, loose=loose, rig=rig, roi_inside=roi_inside)
+    for i, case in enumerate(cases):
+        exposure = None
+        if right_exposure_seed is not None:
+            exposure = rd.random_exposure(np.random.default_rng(right_exposure_seed + i))
+        pair = render_case(case, strip=strip, contrast=contrast, webcam=webcam, right_exposure=exposure)
+        maxd = max_disparity_for(case.distance_cm, fixed_bands=fixed_bands, rig=rig, min_range_cm=min_range_cm)
+        below = case.disparity_px > maxd - 2  # nearer than the search measures
         for method in methods:
             result = measure_case(case, pair, method=method, max_disparity=maxd, dense=dense)
             result.update(distance_cm=case.distance_cm, max_disparity=maxd, measurable=case.measurable,
-                          roi_width=pair[2][2] - pair[2][0])
+                          roi_width=pair[2][2] - pair[2][0], roi_height=pair[2][3] - pair[2][1],
+                          true_disparity_px=case.disparity_px, below_range=bool(below), case=i,
+                          exposure=exposure)
             rows.append(result)
     return rows
 
@@ -260,7 +392,7 @@ def summarise(rows: list[dict], methods) -> str:
     lines.append(header)
     for distance in sorted({r["distance_cm"] for r in rows}):
         sel = [r for r in rows if r["distance_cm"] == distance]
-        line = f"{distance:>7.0f} {F_PX * BASELINE_CM / distance:>6.1f} {sel[0]['max_disparity']:>4d} {sel[0]['roi_width']:>4d} "
+        line = f"{distance:>7.0f} {sel[0]['true_disparity_px']:>6.1f} {sel[0]['max_disparity']:>4d} {sel[0]['roi_width']:>4d} "
         for m in methods:
             err = np.array([abs(r["error_pct"]) for r in sel if r["method"] == m])
             conf = np.array([r["confidence"] for r in sel if r["method"] == m])
@@ -268,13 +400,16 @@ def summarise(rows: list[dict], methods) -> str:
             med = float(np.median(finite)) if finite.size == err.size and err.size else math.nan
             worst = float(np.max(finite)) if finite.size == err.size and err.size else math.nan
             missing = err.size - finite.size
+            too_close = sum(r.get("outcome") == "too_close" for r in sel if r["method"] == m)
             line += f"{_fmt(med, '10.3f')} {_fmt(worst, '10.3f')} {float(np.mean(conf)):>9.2f}"
-            if missing:
-                line += f"({missing} none)"
+            if too_close:
+                line += f"({too_close} too close)"
+            if missing - too_close:
+                line += f"({missing - too_close} none)"
             line += " "
         lines.append(line.rstrip())
     for m in methods:
-        meas = [r for r in rows if r["method"] == m and r["measurable"]]
+        meas = [r for r in rows if r["method"] == m and r["measurable"] and not r["below_range"]]
         err = np.array([abs(r["error_pct"]) for r in meas])
         ok = np.isfinite(err)
         t = np.median([r["time_ms"] for r in meas])
@@ -286,32 +421,185 @@ def summarise(rows: list[dict], methods) -> str:
     return "\n".join(lines)
 
 
+def range_stats(rows: list[dict], method: str, lo: float = 0.0, hi: float = math.inf) -> dict:
+    """One method's boards at or beyond the minimum range with lo ≤ z < hi: errors and outcomes.
+
+    ``median``/``worst`` are over every board (a board without a distance counts as an infinite
+    error, so a miss fails a worst ≤ 2 % check instead of hiding); ``median_measured`` /
+    ``worst_measured`` over the boards that gave a distance.
+    """
+    sel = [r for r in rows if r["method"] == method and not r["below_range"] and lo <= r["distance_cm"] < hi]
+    err = np.array([abs(r["error_pct"]) if r["outcome"] == "distance" else math.inf for r in sel])
+    got = err[np.isfinite(err)]
+    return {
+        "boards": len(sel),
+        "distance": int(got.size),
+        "too_close": sum(r["outcome"] == "too_close" for r in sel),
+        "nothing": sum(r["outcome"] == "nothing" for r in sel),
+        "median": float(np.median(err)) if err.size else math.nan,
+        "worst": float(np.max(err)) if err.size else math.nan,
+        "median_measured": float(np.median(got)) if got.size else math.nan,
+        "worst_measured": float(np.max(got)) if got.size else math.nan,
+    }
+
+
+def paired_stats(rows: list[dict], method: str, other: str, lo: float = 0.0, hi: float = math.inf) -> dict:
+    """``method`` and ``other`` on the boards (at or beyond the minimum range, lo ≤ z < hi) where
+    both gave a distance: median / worst |error| of each."""
+    key = lambda r: (r["case"],)  # noqa: E731
+    a = {key(r): r for r in rows if r["method"] == method}
+    b = {key(r): r for r in rows if r["method"] == other}
+    both = [k for k, r in a.items() if k in b and not r["below_range"] and lo <= r["distance_cm"] < hi
+            and r["outcome"] == "distance" and b[k]["outcome"] == "distance"]
+    ea = np.array([abs(a[k]["error_pct"]) for k in both])
+    eb = np.array([abs(b[k]["error_pct"]) for k in both])
+    nan = math.nan
+    return {"boards": len(both),
+            "median": float(np.median(ea)) if ea.size else nan, "worst": float(np.max(ea)) if ea.size else nan,
+            "other_median": float(np.median(eb)) if eb.size else nan,
+            "other_worst": float(np.max(eb)) if eb.size else nan}
+
+
+def below_range_stats(rows: list[dict], method: str) -> dict:
+    """One method's boards nearer than the search range: too close / a distance / nothing."""
+    sel = [r for r in rows if r["method"] == method and r["below_range"]]
+    dist = [r for r in sel if r["outcome"] == "distance"]
+    return {
+        "boards": len(sel),
+        "too_close": sum(r["outcome"] == "too_close" for r in sel),
+        "distance": len(dist),
+        "nothing": sum(r["outcome"] == "nothing" for r in sel),
+        "distances_cm": [(r["distance_cm"], round(r["depth_cm"], 1), round(r["confidence"], 2)) for r in dist],
+    }
+
+
+def _err(value: float) -> str:
+    return "  none" if math.isinf(value) else _fmt(value, "6.3f")
+
+
+def summarise_range(rows: list[dict], methods) -> str:
+    """Per band and overall median/worst |error| (at or beyond the minimum range) and outcomes."""
+    lines = [f"{'band cm':>9} " + " ".join(f"{m:>24}" for m in methods),
+             f"{'':>9} " + " ".join(f"{'med%':>6} {'worst%':>6} {'dist/tc/none':>10}" for m in methods)]
+    bands = list(BANDS_CM) + [(0.0, math.inf)]
+    for lo, hi in bands:
+        name = "overall" if hi == math.inf else f"{lo:.0f}-{hi:.0f}"
+        line = f"{name:>9} "
+        for m in methods:
+            st = range_stats(rows, m, lo, hi)
+            line += f"{_err(st['median'])} {_err(st['worst'])} {st['distance']:>4}/{st['too_close']}/{st['nothing']} "
+        lines.append(line.rstrip())
+    if "bm" in methods:
+        lines.append("")
+        lines.append("on the boards StereoBM also measured (med% / worst%):")
+        for m in methods:
+            if m == "bm":
+                continue
+            for lo, hi in bands:
+                name = "overall" if hi == math.inf else f"{lo:.0f}-{hi:.0f}"
+                st = paired_stats(rows, m, "bm", lo, hi)
+                lines.append(f"{name:>9} {st['boards']:>3} boards: {m} {_err(st['median'])} / {_err(st['worst'])}"
+                             f"   bm {_err(st['other_median'])} / {_err(st['other_worst'])}")
+    lines.append("")
+    for m in methods:
+        st = below_range_stats(rows, m)
+        if not st["boards"]:
+            continue
+        shown = ", ".join(f"{z:.0f} cm → {d} cm (conf {c})" for z, d, c in st["distances_cm"][:8])
+        more = " …" if len(st["distances_cm"]) > 8 else ""
+        lines.append(f"{m}: below the range ({st['boards']} boards): too close {st['too_close']}, "
+                     f"a distance {st['distance']}{' [FAIL]' if st['distance'] and m.startswith('cbma') else ''}, "
+                     f"nothing {st['nothing']}" + (f": {shown}{more}" if shown else ""))
+    return "\n".join(lines)
+
+
+def library_state() -> str:
+    """The commit and whether service/ has uncommitted changes (figures depend on the matcher)."""
+    import hashlib
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+        diff = subprocess.run(["git", "diff", "HEAD", "--", "service"], cwd=root, capture_output=True,
+                              timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    if not head:
+        return "unknown"
+    return head + (f" + uncommitted service/ diff {hashlib.sha1(diff).hexdigest()[:8]}" if diff else "")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--poses", type=int, default=6, help="boards per distance (default 6)")
-    parser.add_argument("--methods", default="cbma,bm", help="comma-separated matchers (default cbma,bm)")
+    parser.add_argument("--methods", default="cbma,bm",
+                        help="comma-separated matchers, cbma:COST for another CBMA cost (default cbma,bm)")
     parser.add_argument("--strip", action="store_true", help="render only 80 rows around the ROI (faster)")
     parser.add_argument("--fixed-bands", action="store_true", help="four fixed search ranges instead of 0.8·z")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--rig", choices=sorted(RIGS), default="paper",
+                        help="paper: f = 586.491 px (the old table); issue9: f = 293 px (issue 9's target)")
+    parser.add_argument("--focal-px", type=float, default=None, help="focal length, px (overrides --rig's)")
+    parser.add_argument("--baseline-cm", type=float, default=None, help="baseline, cm (overrides --rig's, 16)")
+    parser.add_argument("--min-range", type=float, default=None, metavar="M",
+                        help="one search range for every distance, from this minimum range in metres (the "
+                             "daemon's search_range_px); distances 30-400 cm plus boards nearer than the range")
+    parser.add_argument("--distances", default=None, help="comma-separated distances, cm (default: the mode's)")
     parser.add_argument("--contrast", type=float, default=0.45, help="board texture contrast (default 0.45)")
+    parser.add_argument("--blur", type=float, default=0.7, help="optical blur sigma, px (default 0.7)")
     parser.add_argument("--noise", type=float, default=2.0, help="sensor noise sigma, grey levels (default 2)")
     parser.add_argument("--jpeg", type=int, default=75, help="JPEG quality (default 75)")
+    parser.add_argument("--right-exposure", type=int, default=None, metavar="SEED",
+                        help="right view under random_exposure(default_rng(SEED + case)), before JPEG")
     parser.add_argument("--dense", action="store_true",
                         help="measure CBMA's interpolated map (filled blocks included), not only matched blocks")
     parser.add_argument("--loose", type=float, default=0.0,
                         help="ROI = board box grown by this factor (background bleeding; 200-400 cm only)")
+    parser.add_argument("--near-check-ratio", type=float, default=None, metavar="R",
+                        help="diagnostic: override service.stereo.NEAR_CHECK_RATIO (CBMA looks past the range "
+                             "for blocks whose best cost is above R of the curve's mean; 0: every block)")
     args = parser.parse_args(argv)
+    if args.near_check_ratio is not None:
+        stereo.NEAR_CHECK_RATIO = args.near_check_ratio
     methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    for m in methods:
+        parse_method(m)
+    rig = RIGS[args.rig]
+    rig = Rig(focal_px=args.focal_px or rig.focal_px, baseline_cm=args.baseline_cm or rig.baseline_cm,
+              width=rig.width, height=rig.height)
+    min_range_cm = None if args.min_range is None else 100.0 * args.min_range
+    if args.distances:
+        distances = tuple(float(z) for z in args.distances.split(","))
+    elif args.loose:
+        distances = tuple(z for z in DISTANCES_CM if z >= 200)
+    elif min_range_cm is not None:
+        distances = tuple(z for z in BELOW_RANGE_CM if z < min_range_cm) + RANGE_DISTANCES_CM
+    else:
+        distances = DISTANCES_CM
     t0 = time.perf_counter()
-    distances = tuple(z for z in DISTANCES_CM if z >= 200) if args.loose else DISTANCES_CM
     rows = run(distances, poses=args.poses, methods=methods, strip=args.strip, fixed_bands=args.fixed_bands,
                seed=args.seed, loose=args.loose, contrast=args.contrast,
-               webcam={"noise_sigma": args.noise, "jpeg_quality": args.jpeg}, dense=args.dense)
-    print(f"rig: f = {F_PX} px, B = {BASELINE_CM} cm, {WIDTH}x{HEIGHT}, window {WINDOW}; "
-          f"{args.poses} boards per distance; texture contrast {args.contrast}; webcam degradation (blur 0.7, "
-          f"noise {args.noise}, JPEG {args.jpeg}, ±0.3 px rows){'; loose ROI ×' + str(args.loose) if args.loose else ''}; "
+               webcam={"noise_sigma": args.noise, "blur_sigma": args.blur, "jpeg_quality": args.jpeg},
+               dense=args.dense, rig=rig, min_range_cm=min_range_cm, right_exposure_seed=args.right_exposure)
+    search = ""
+    if min_range_cm is not None:
+        maxd = max_disparity_for(distances[0], rig=rig, min_range_cm=min_range_cm)
+        search = (f"; ONE search range {maxd} px for all distances (min range {args.min_range} m, nearest "
+                  f"measurable {nearest_measurable_cm(maxd, focal_px=rig.focal_px, baseline_cm=rig.baseline_cm):.1f} cm)")
+    print(f"rig: f = {rig.focal_px} px, B = {rig.baseline_cm} cm, {rig.width}x{rig.height}, window {WINDOW}; "
+          f"{args.poses} boards per distance, seed {args.seed}; texture contrast {args.contrast}; webcam degradation "
+          f"(blur {args.blur}, noise {args.noise}, JPEG {args.jpeg}, ±0.3 px rows)"
+          f"{'; right view exposure seed ' + str(args.right_exposure) if args.right_exposure is not None else ''}"
+          f"{'; loose ROI ×' + str(args.loose) if args.loose else ''}{search}; "
           f"CBMA {'dense (interpolated) map' if args.dense else 'matched blocks only (fill=False)'}")
+    print(f"library: {library_state()}"
+          + (f"; NEAR_CHECK_RATIO overridden: {args.near_check_ratio}" if args.near_check_ratio is not None else ""))
     print(summarise(rows, methods))
+    if min_range_cm is not None:
+        print()
+        print(summarise_range(rows, methods))
     print(f"({time.perf_counter() - t0:.0f} s)")
     return 0
 

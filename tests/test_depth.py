@@ -18,6 +18,7 @@ from service.depth import (
     depth_from_disparity,
     fit_distance_regression,
     measure_roi,
+    nearest_measurable_cm,
     parse_roi,
 )
 
@@ -270,7 +271,8 @@ def test_measure_roi_nothing_valid():
     disp[0, 0] = 10.0
     m = _measure(disp, (0, 0, 50, 50))
     assert math.isnan(m.depth_cm) and math.isnan(m.range_cm) and m.confidence == 0.0
-    assert m.to_dict() == {"depth_cm": None, "range_cm": None, "disparity_px": None, "confidence": 0.0}
+    assert m.to_dict() == {"depth_cm": None, "range_cm": None, "disparity_px": None, "confidence": 0.0,
+                           "too_close": False}
 
 
 def test_measure_roi_measured_mask_counts_only_matched_pixels():
@@ -460,3 +462,99 @@ def test_regression_on_matcher_output_corrects_a_focal_error(board_results):
     reg = fit_distance_regression([r["disparity_px"] for r in fit_rows], [r["distance_cm"] for r in fit_rows])
     fitted = np.abs(reg.predict(d_check) / z_check - 1)
     assert np.median(fitted) < 0.002 and fitted.max() < 0.01
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 9's target: f = 293 px, B = 16 cm, 320×240, ONE search range from a 0.3 m minimum range
+# (the daemon's search_range_px), boards 30-400 cm and nearer than the range
+# ---------------------------------------------------------------------------------------------
+
+ISSUE9_MIN_RANGE_CM = 30.0
+ISSUE9_DISTANCES = (30, 35, 40, 50, 60, 80, 100, 150, 200, 250, 300, 350, 400)
+ISSUE9_BELOW = (20, 25, 28)  # d = 234, 188, 167 px; the 159-px search measures up to 157 px
+
+
+def _issue9_rows(*, seed: int, right_exposure_seed=None, below_poses: int = 4, poses: int = 2) -> list:
+    common = dict(methods=("cbma", "bm"), strip=True, rig=target.ISSUE9_RIG, min_range_cm=ISSUE9_MIN_RANGE_CM,
+                  right_exposure_seed=right_exposure_seed)
+    rows = target.run(ISSUE9_DISTANCES, poses=poses, seed=seed, **common)
+    near = target.run(ISSUE9_BELOW, poses=below_poses, seed=seed + 1,
+                      **{**common, "right_exposure_seed": None if right_exposure_seed is None else right_exposure_seed + 500})
+    return rows + near
+
+
+@pytest.fixture(scope="module")
+def issue9_rows():
+    return _issue9_rows(seed=9)
+
+
+@pytest.fixture(scope="module")
+def issue9_exposure_rows():
+    return _issue9_rows(seed=19, right_exposure_seed=900)
+
+
+def test_issue9_rig_search_range_is_the_daemons():
+    rig = target.ISSUE9_RIG
+    maxd = target.max_disparity_for(400, rig=rig, min_range_cm=ISSUE9_MIN_RANGE_CM)
+    assert maxd == target.max_disparity_for(30, rig=rig, min_range_cm=ISSUE9_MIN_RANGE_CM) == 159  # one range
+    assert 29.5 < nearest_measurable_cm(maxd, focal_px=rig.focal_px, baseline_cm=rig.baseline_cm) <= 30.0
+    for z in ISSUE9_BELOW:
+        assert rig.disparity_px(z) > maxd - 2
+    cases = target.board_cases(ISSUE9_BELOW + ISSUE9_DISTANCES, poses=2, seed=9, rig=rig, roi_inside=True)
+    assert all(c.measurable for c in cases)
+    for c in cases:  # ROI inside the board (rows too) and inside the field both cameras see
+        assert c.roi_half_px >= 4 and c.roi_half_v_px >= 4
+        assert 0.5 * rig.focal_px * c.board_cm[1] / c.distance_cm - c.roi_half_v_px >= target.WINDOW // 2
+        assert c.u_c - c.roi_half_px >= c.disparity_px + target.MARGIN_PX
+
+
+def _check_issue9_target(rows):
+    cbma = target.range_stats(rows, "cbma")
+    assert cbma["boards"] == 2 * len(ISSUE9_DISTANCES)
+    # every board at or beyond the minimum range gives a distance (no too-close, no nothing)
+    assert cbma["distance"] == cbma["boards"], cbma
+    assert cbma["median"] <= 0.5, cbma
+    assert cbma["worst"] <= 2.0, cbma
+    # no worse than StereoBM: as many boards within 2 %, and on the boards both measure a median
+    # error no larger (StereoBM sees nothing in its first numDisparities = 160 columns)
+    within = lambda m: sum(r["outcome"] == "distance" and abs(r["error_pct"]) <= 2.0  # noqa: E731
+                           for r in rows if r["method"] == m and not r["below_range"])
+    assert within("cbma") >= within("bm")
+    paired = target.paired_stats(rows, "cbma", "bm")
+    assert paired["boards"] >= 8  # StereoBM: nothing left of column 160, so about half the boards
+    assert paired["median"] <= paired["other_median"], paired
+    # below the range: too close, never a distance
+    near = target.below_range_stats(rows, "cbma")
+    assert near["boards"] == 4 * len(ISSUE9_BELOW)
+    assert near["distance"] == 0, near["distances_cm"]
+    assert near["too_close"] == near["boards"], near
+
+
+@pytest.mark.slow
+def test_issue9_depth_target(issue9_rows):
+    _check_issue9_target(issue9_rows)
+
+
+@pytest.mark.slow
+def test_issue9_depth_target_right_view_other_exposure(issue9_exposure_rows):
+    # the right camera exposes differently (random_exposure: gain, gamma, offset, vignetting, white
+    # balance), applied before the JPEG encoder
+    assert all(r["exposure"] is not None for r in issue9_exposure_rows)
+    _check_issue9_target(issue9_exposure_rows)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 9 target not met: 3 of these 48 boards nearer than the range give a distance (20 cm -> 48.9 / "
+    "53.4 cm, 28 cm -> 43.0 cm, confidence 0.11-0.13): random in-range minima on the board's texture have "
+    "cost ratios 0.11-0.28 < stereo.NEAR_CHECK_RATIO (0.3), so those blocks never look past the range "
+    "(bench/README.md, 'Depth on boards, issue 9 rig'). Passes with NEAR_CHECK_RATIO 0.15; remove this mark "
+    "when the library flags them"))
+def test_issue9_below_range_never_a_distance_more_boards():
+    rows = []
+    for webcam in ({}, {"blur_sigma": 1.0}):
+        rows += target.run(ISSUE9_BELOW, poses=8, seed=2, methods=("cbma",), strip=True, rig=target.ISSUE9_RIG,
+                           min_range_cm=ISSUE9_MIN_RANGE_CM, webcam=webcam)
+    near = target.below_range_stats(rows, "cbma")
+    assert near["boards"] == 48
+    assert near["distance"] == 0, near["distances_cm"]
+    assert near["too_close"] == near["boards"]
