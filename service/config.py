@@ -251,6 +251,8 @@ _DEMO_LAYER: dict[str, Any] = {
     "cameras": {"left": "sim:", "right": "", "fps": 30.0, "loop": True},
     "zenoh": {"mode": "peer", "listen": [DEMO_ZENOH_ENDPOINT], "connect": [], "multicast_scouting": False},
     "serial": {"url": ""},
+    # the sim is the paper's rig (f = 586 px, B = 16 cm): at 320 px wide it measures from 0.59 m
+    "stereo": {"min_range_m": 0.6},
 }
 
 _AUTO_KEYS = {"fps", "exposure", "gain", "white_balance"}  # "auto" in TOML → None

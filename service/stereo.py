@@ -79,9 +79,10 @@ COSTS = ("xsobel", "rank", "sad")
 # noise, blurred as here: gradient magnitude p99.9 ≈ 9.5, largest 12 on a 320×240 frame).
 CANNY_MIN_GRADIENT = 12.0
 # A block's best cost above this fraction of its curve's mean is not clearly a match: look past
-# the range for a lower one (too close). True matches on the 14 shared real scenes have a median
-# ratio of 0.29, random minima of targets beyond the range 0.7 (bench/README.md).
-NEAR_CHECK_RATIO = 0.3
+# the range for a lower one (too close). True matches on the 14 shared scenes have a median ratio
+# of 0.29, random minima of targets beyond the range 0.7, but some as low as 0.11 (boards at
+# 20-28 cm before a 30 cm range, bench/README.md): the look is taken below the median too.
+NEAR_CHECK_RATIO = 0.15
 CLEAR_MATCH_RATIO = 0.5  # a cost this far below the curve's mean is a match (~90 % of true ones, ~1 % of random minima)
 RANK_RADIUS, RANK_STRIDE = 3, 2  # 7×7 window sampled every 2 px: 16 neighbours (bench/README.md)
 XSOBEL_CAP = 31  # StereoBM's preFilterCap

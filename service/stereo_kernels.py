@@ -222,7 +222,7 @@ def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
     ``min_edges`` edge pixels inside the step×step block around their centre; ``narrow``:
     the views differ by at most 63 per pixel (`_block_costs_narrow`). NaN: no match; +inf: too
     close. Where the best cost is not clearly a match (above ``beyond_ratio`` of the curve's
-    mean) or still falls at the last disparity, the search looks past the range up to
+    mean), not unique, or still falls at the last disparity, the search looks past the range up to
     ``beyond`` px: a lower cost there that is clearly a match (at most ``clear_ratio`` of the
     mean) means too close; a lower one that is not, or none after a still-falling end, means
     unknown (random minima of a target nearer than the range would otherwise read as far).
@@ -258,17 +258,17 @@ def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
             else:
                 _block_costs(left, right_rev, cx, cy, half, 0, nd, cost)
             value = _pick(cost, nd, uniqueness, subpixel)
-            if np.isnan(value):
-                continue
+            ambiguous = np.isnan(value)  # no unique minimum in the range
             at_end = np.isinf(value)  # the cost still falls at the last disparity
             far = min(beyond, cx - half + 1)
             total = 0.0
+            best_cost = cost[0]
             for d in range(nd):
                 total += cost[d]
+                best_cost = min(best_cost, cost[d])
             mean = total / nd
-            best_cost = cost[nd - 1] if at_end else cost[int(value + 0.5)]
             if nd == ndisp and far > ndisp:
-                if at_end or best_cost > beyond_ratio * mean:  # not clearly a match: look past the range
+                if ambiguous or at_end or best_cost > beyond_ratio * mean:  # not clearly a match: look past the range
                     if narrow:
                         _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost)
                     else:
@@ -279,8 +279,10 @@ def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
                     if past < best_cost and past <= clear_ratio * mean:
                         out[by, bx] = np.inf  # a clear match nearer than the range
                         continue
-                    if at_end or past < best_cost:
+                    if ambiguous or at_end or past < best_cost:
                         continue  # neither a measurement nor evidence of a near target: unknown
+            elif ambiguous:
+                continue
             elif at_end:
                 if nd == ndisp and beyond <= ndisp:  # no look past the range: a still-falling end is too close
                     out[by, bx] = np.inf

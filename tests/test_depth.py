@@ -543,13 +543,9 @@ def test_issue9_depth_target_right_view_other_exposure(issue9_exposure_rows):
     _check_issue9_target(issue9_exposure_rows)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 9 target not met: 3 of these 48 boards nearer than the range give a distance (20 cm -> 48.9 / "
-    "53.4 cm, 28 cm -> 43.0 cm, confidence 0.11-0.13): random in-range minima on the board's texture have "
-    "cost ratios 0.11-0.28 < stereo.NEAR_CHECK_RATIO (0.3), so those blocks never look past the range "
-    "(bench/README.md, 'Depth on boards, issue 9 rig'). Passes with NEAR_CHECK_RATIO 0.15; remove this mark "
-    "when the library flags them"))
 def test_issue9_below_range_never_a_distance_more_boards():
+    # boards at 20-28 cm before the 30 cm range, two seeds' worth of poses, sharp and blurred: every
+    # one too close (random in-range minima as cheap as 0.11 of the curve's mean once read far)
     rows = []
     for webcam in ({}, {"blur_sigma": 1.0}):
         rows += target.run(ISSUE9_BELOW, poses=8, seed=2, methods=("cbma",), strip=True, rig=target.ISSUE9_RIG,
