@@ -96,19 +96,20 @@ def _canny_core(dx, dy, t_high, min_gradient, mag, stack, edges):
 
 
 @njit(cache=True)
-def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost):
+def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1):
     """SAD of the (2·half+1)² window at (cx, cy) for d = d0..d1-1 into cost[d] (d beyond cx-half: garbage).
 
     ``right_rev`` is the right view mirrored (column W-1-x) with ≥ d1 + 3 spare columns, so
     the loop over d reads forward and vectorises; four pixels per pass halve the cost traffic.
     The loops index slices that start at d0 (indices from 0: no negative-index test, which
-    would stop LLVM from vectorising).
+    would stop LLVM from vectorising). ``row_step`` 2 sums every other row of the window (about
+    half the cost: the look past the range only needs to tell a clear match).
     """
     width = left.shape[1]
     n = d1 - d0
     out = cost[d0:d1]
     out[:] = 0
-    for y in range(cy - half, cy + half + 1):
+    for y in range(cy - half, cy + half + 1, row_step):
         x = cx - half
         end = cx + half + 1
         while x + 4 <= end:
@@ -137,7 +138,7 @@ def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost):
 
 
 @njit(cache=True)
-def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost):
+def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1):
     """`_block_costs` for views whose values differ by at most 63 (the x-Sobel and rank
     transforms): the four differences of a pass (≤ 4·63 = 252) are summed in uint8, twice the
     SIMD lanes of uint16, before they are added to ``cost``."""
@@ -145,7 +146,7 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost):
     n = d1 - d0
     out = cost[d0:d1]
     out[:] = 0
-    for y in range(cy - half, cy + half + 1):
+    for y in range(cy - half, cy + half + 1, row_step):
         x = cx - half
         end = cx + half + 1
         while x + 4 <= end:
@@ -269,13 +270,15 @@ def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
             mean = total / nd
             if nd == ndisp and far > ndisp:
                 if ambiguous or at_end or best_cost > beyond_ratio * mean:  # not clearly a match: look past the range
+                    # every other row of the window: rows cy-half, cy-half+2, … (half + 1 of 2·half + 1)
                     if narrow:
-                        _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost)
+                        _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost, 2)
                     else:
-                        _block_costs(left, right_rev, cx, cy, half, ndisp, far, cost)
+                        _block_costs(left, right_rev, cx, cy, half, ndisp, far, cost, 2)
                     past = cost[ndisp]
                     for d in range(ndisp + 1, far):
                         past = min(past, cost[d])
+                    past = past * (2.0 * half + 1.0) / (half + 1.0)  # to the full window's scale
                     if past < best_cost and past <= clear_ratio * mean:
                         out[by, bx] = np.inf  # a clear match nearer than the range
                         continue
