@@ -176,6 +176,18 @@ def parse_range_parameters(text: str, shape: tuple[int, int]) -> tuple[str, tupl
 ROW_CHECK_MIN_BLOCKS = 8  # fewer blocks with a distinct row minimum: too little texture to tell
 
 
+def _ranging_command() -> str:
+    """How to call ``ranging`` from a shell: the bare name when it is on PATH, else this venv's."""
+    import shutil
+    import sys
+
+    here = os.path.join(os.path.dirname(sys.executable), "ranging")
+    on_path = shutil.which("ranging")
+    if on_path and os.path.realpath(on_path) == os.path.realpath(here):
+        return "ranging"
+    return os.path.relpath(here) if os.path.exists(here) else "ranging"
+
+
 def search_range(stereo_config, rect, width: int) -> int:
     """Disparities the daemon searches: ``stereo.max_disparity`` when set, else what reaches
     ``stereo.min_range_m`` with this calibration (logged, with a warning when the image is too
@@ -828,7 +840,7 @@ class Daemon:
         self.announce(f"zenoh: {cfg.zenoh.mode} on {endpoints}; keys ranging/{cfg.robot_id}/objects|sectors|status"
                       + ("|sim/truth" if self.sim is not None else ""))
         if cfg.zenoh.listen:
-            self.announce(f"watch: ranging listen --robot {cfg.robot_id} --connect {cfg.zenoh.listen[0]}")
+            self.announce(f"watch: {_ranging_command()} listen --robot {cfg.robot_id} --connect {cfg.zenoh.listen[0]}")
 
     def _range_handler(self, parameters: str) -> dict:
         if self.processor is None:
@@ -978,6 +990,8 @@ class Daemon:
         recent_bad = self._last_error and self.counts["frames"] == 0 and self.counts["bad_frames"] > 0
         if recent_bad and now - self._started_s > 2.0:
             return "failed", f"every pair fails: {self._last_error}", bits
+        if src_state == "failed":  # the cameras gave up (cameras.fail_after_s): no distances at all
+            return "failed", "; ".join(problems), bits
         if problems:
             return "degraded", "; ".join(problems), bits
         return "ok", "running", bits

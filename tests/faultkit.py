@@ -234,6 +234,8 @@ def sim_settings(robot_id: str, port: int | None, *, mode: str = "client", **ext
     }
     if port is not None:
         settings["zenoh.connect"] = [f"tcp/127.0.0.1:{port}"]
+    if mode != "client":  # a peer or router listens: on a free loopback port, not the default 0.0.0.0:7447
+        settings["zenoh.listen"] = [f"tcp/127.0.0.1:{free_port()}"]
     settings.update(extra)
     return settings
 

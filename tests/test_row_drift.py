@@ -133,3 +133,4 @@ def test_daemon_reports_a_shifted_right_camera(tmp_path, compensate):
         assert "compensated" in last["detail"]
     else:
         assert last["stereo"]["row_compensation_px"] == 0.0 and "row_compensation" in last["detail"]
+
