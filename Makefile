@@ -18,7 +18,7 @@ demo: $(STAMP)
 	$(BIN)/ranging serve --demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -rs
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_matcher.py
