@@ -70,8 +70,9 @@ def matchers() -> dict:
 
 
 def bad(scene, right: np.ndarray, method: str, window: int, options: dict) -> float:
-    result = stereo.disparity(scene.left, right, method=method, max_disparity=evaluation.search_range(scene, method),
-                              window=window, **options)
+    result = stereo.disparity(
+        scene.left, right, method=method, max_disparity=evaluation.search_range(scene, method), window=window, **options
+    )
     return evaluation.metrics(result, scene.truth, scene.mask, bad_px=scene.bad_px)["bad1"]
 
 
@@ -88,9 +89,10 @@ def accuracy(folders: list[Path], seeds: int) -> dict:
         views["exposure"] = [cv2.cvtColor(render.apply_exposure(colour, e), cv2.COLOR_BGR2GRAY) for e in draws]
         for name, exposure in EXTREMES.items():
             views[name] = [cv2.cvtColor(render.apply_exposure(colour, exposure), cv2.COLOR_BGR2GRAY)]
-        table[folder.name] = {label: {cond: float(np.mean([bad(scene, r, *spec) for r in rights]))
-                                      for cond, rights in views.items()}
-                              for label, spec in matchers().items()}
+        table[folder.name] = {
+            label: {cond: float(np.mean([bad(scene, r, *spec) for r in rights])) for cond, rights in views.items()}
+            for label, spec in matchers().items()
+        }
     return table
 
 
@@ -126,31 +128,45 @@ def report(table: dict, times: dict) -> str:
     real = [n for n in names if n not in middlebury]
     width = max(len(n) for n in names) + 1
     for condition in conditions:
-        lines.append(f"\nbad % ({condition}{': right view through random_exposure, mean of the draws' if condition == 'exposure' else ''})")
+        lines.append(
+            f"\nbad % ({condition}{': right view through random_exposure, mean of the draws' if condition == 'exposure' else ''})"
+        )
         lines.append(f"{'scene':<{width}}" + "".join(f"{label:>15}" for label in labels))
         for name in names:
             lines.append(f"{name:<{width}}" + "".join(f"{table[name][label][condition]:>15.2f}" for label in labels))
-        lines.append(f"{'Middlebury mean':<{width}}" + "".join(
-            f"{np.mean([table[n][label][condition] for n in middlebury]):>15.2f}" for label in labels))
-    lines.append(f"\nMiddlebury mean: rise from captured to another exposure (points)")
+        lines.append(
+            f"{'Middlebury mean':<{width}}"
+            + "".join(f"{np.mean([table[n][label][condition] for n in middlebury]):>15.2f}" for label in labels)
+        )
+    lines.append("\nMiddlebury mean: rise from captured to another exposure (points)")
     for label in labels:
         captured = np.mean([table[n][label]["captured"] for n in middlebury])
         rises = {c: np.mean([table[n][label][c] for n in middlebury]) - captured for c in conditions[1:]}
         lines.append(f"  {label:<14}" + "  ".join(f"{c} {v:+.2f}" for c, v in rises.items()))
     if real:
-        lines.append("\ncamera-captured scenes, CBMA (default cost) vs StereoBM, as captured: "
-                     + ", ".join(f"{n} {table[n]['CBMA xsobel']['captured']:.1f} vs {table[n]['StereoBM(13)']['captured']:.1f}"
-                                 for n in real))
+        lines.append(
+            "\ncamera-captured scenes, CBMA (default cost) vs StereoBM, as captured: "
+            + ", ".join(
+                f"{n} {table[n]['CBMA xsobel']['captured']:.1f} vs {table[n]['StereoBM(13)']['captured']:.1f}"
+                for n in real
+            )
+        )
     lines.append("\nspeed, 320×240, 64 disparities, one thread: StereoBM(13) ms / CBMA ms per scene")
     lines.append(f"{'scene':<{width}}{'BM ms':>8}" + "".join(f"{'x ' + c:>12}" for c in COSTS))
     for name, row in times.items():
-        lines.append(f"{name:<{width}}{row['StereoBM(13)']:>8.2f}" + "".join(
-            f"{row['StereoBM(13)'] / row['CBMA ' + c]:>12.2f}" for c in COSTS))
+        lines.append(
+            f"{name:<{width}}{row['StereoBM(13)']:>8.2f}"
+            + "".join(f"{row['StereoBM(13)'] / row['CBMA ' + c]:>12.2f}" for c in COSTS)
+        )
     mean_bm = np.mean([r["StereoBM(13)"] for r in times.values()])
-    lines.append(f"{'mean':<{width}}{mean_bm:>8.2f}" + "".join(
-        f"{mean_bm / np.mean([r['CBMA ' + c] for r in times.values()]):>12.2f}" for c in COSTS))
-    lines.append(f"{'worst scene':<{width}}{'':>8}" + "".join(
-        f"{min(r['StereoBM(13)'] / r['CBMA ' + c] for r in times.values()):>12.2f}" for c in COSTS))
+    lines.append(
+        f"{'mean':<{width}}{mean_bm:>8.2f}"
+        + "".join(f"{mean_bm / np.mean([r['CBMA ' + c] for r in times.values()]):>12.2f}" for c in COSTS)
+    )
+    lines.append(
+        f"{'worst scene':<{width}}{'':>8}"
+        + "".join(f"{min(r['StereoBM(13)'] / r['CBMA ' + c] for r in times.values()):>12.2f}" for c in COSTS)
+    )
     return "\n".join(lines)
 
 

@@ -98,8 +98,12 @@ def _cpu_breakdown(n: int = 60) -> dict:
                 stages.setdefault(k, []).append(v)
     finally:
         daemon._shutdown()
-    return {"sim": sim_ms, "pipeline": handle_ms, "bm": bm_ms,
-            "stages": {k: float(np.median(v)) for k, v in stages.items()}}
+    return {
+        "sim": sim_ms,
+        "pipeline": handle_ms,
+        "bm": bm_ms,
+        "stages": {k: float(np.median(v)) for k, v in stages.items()},
+    }
 
 
 class _Notify:
@@ -145,8 +149,13 @@ def _start(cmd, env, received, robot: str) -> tuple[subprocess.Popen, dict]:
     received["objects"].clear()
     received["status"].clear()
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd + ["--set", f"robot_id={robot}"], cwd=ROOT, env=dict(env, NOTIFY_SOCKET=notify.path),
-                            stdout=subprocess.DEVNULL, stderr=log)
+    proc = subprocess.Popen(
+        cmd + ["--set", f"robot_id={robot}"],
+        cwd=ROOT,
+        env=dict(env, NOTIFY_SOCKET=notify.path),
+        stdout=subprocess.DEVNULL,
+        stderr=log,
+    )
     times = {"ready": None, "objects": None, "healthy": None}
     deadline = t0 + 120.0
     while time.monotonic() < deadline and proc.poll() is None and None in times.values():
@@ -164,7 +173,9 @@ def _start(cmd, env, received, robot: str) -> tuple[subprocess.Popen, dict]:
     if None in times.values():
         proc.kill()
         notify.close()
-        raise SystemExit(f"the demo did not start: {times}, exit {proc.poll()}; statuses {[(m['state'], m['detail']) for _, m in received['status']][:3]}; {Path(log.name).read_text(errors='replace')[-2000:]}")
+        raise SystemExit(
+            f"the demo did not start: {times}, exit {proc.poll()}; statuses {[(m['state'], m['detail']) for _, m in received['status']][:3]}; {Path(log.name).read_text(errors='replace')[-2000:]}"
+        )
     phases = ""
     for line in Path(log.name).read_text(errors="replace").splitlines():
         if "set-up:" in line:
@@ -177,16 +188,29 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="measurement window after warm-up (s)")
     parser.add_argument("--warmup", type=float, default=5.0, help="seconds ignored after the demo is serving")
-    parser.add_argument("--skip-first-pass", action="store_true",
-                        help="do not measure CPU and RSS of the run on an empty cache (saves ~12 s)")
+    parser.add_argument(
+        "--skip-first-pass",
+        action="store_true",
+        help="do not measure CPU and RSS of the run on an empty cache (saves ~12 s)",
+    )
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="extra --set for the demo")
     args = parser.parse_args()
 
     port, peer_port = _free_port(), _free_port()
     cache = tempfile.mkdtemp(prefix="ranging-bench-")
     env = dict(os.environ, PYTHONPATH=str(ROOT), XDG_CACHE_HOME=cache, PYTHONUNBUFFERED="1")
-    cmd = [sys.executable, "-m", "service", "-v", "serve", "--demo", "--set", f'zenoh.listen=["tcp/127.0.0.1:{port}"]',
-           "--set", f'zenoh.connect=["tcp/127.0.0.1:{peer_port}"]']
+    cmd = [
+        sys.executable,
+        "-m",
+        "service",
+        "-v",
+        "serve",
+        "--demo",
+        "--set",
+        f'zenoh.listen=["tcp/127.0.0.1:{port}"]',
+        "--set",
+        f'zenoh.connect=["tcp/127.0.0.1:{peer_port}"]',
+    ]
     for o in args.overrides:
         cmd += ["--set", o]
     received = {"objects": [], "truth": {}, "status": []}
@@ -209,9 +233,11 @@ def main() -> int:
         if recording["on"]:
             received["status"].append((time.monotonic(), msgpack.unpackb(sample.payload.to_bytes())))
 
-    subs = [session.declare_subscriber("ranging/*/objects", on_objects),
-            session.declare_subscriber("ranging/bench/sim/truth", on_truth),
-            session.declare_subscriber("ranging/*/status", on_status)]
+    subs = [
+        session.declare_subscriber("ranging/*/objects", on_objects),
+        session.declare_subscriber("ranging/bench/sim/truth", on_truth),
+        session.declare_subscriber("ranging/*/status", on_status),
+    ]
     import inspect
 
     from service.sim import SimRig
@@ -297,31 +323,43 @@ def main() -> int:
     print(f"objects msg/s     {rate:.1f}   (target >= 25 at 30 fps)")
     print(f"dropped pairs     {dropped}   (status counters over the window); seq gaps seen {gaps}")
     if lat:
-        print(f"latency ms        median {np.median(lat):.2f}, p95 {np.median(p95):.2f}   (per-second status values, median over the window; target median <= 10)")
+        print(
+            f"latency ms        median {np.median(lat):.2f}, p95 {np.median(p95):.2f}   (per-second status values, median over the window; target median <= 10)"
+        )
     if errors:
-        print(f"distance error %  median {np.median(errors):.2f}, p90 {np.percentile(errors, 90):.2f}   over {len(errors)} ball sightings; "
-              f"found {found}/{total} ({100.0 * found / max(1, total):.1f} %) (target median <= 2)")
+        print(
+            f"distance error %  median {np.median(errors):.2f}, p90 {np.percentile(errors, 90):.2f}   over {len(errors)} ball sightings; "
+            f"found {found}/{total} ({100.0 * found / max(1, total):.1f} %) (target median <= 2)"
+        )
     print(f"ball sources      {sources}")
     print(f"CPU               {cpu_pct:.1f} % of one core (daemon + in-process sim; target <= 30)")
     if first_pass is not None:
-        print(f"first run         CPU {first_pass:.1f} % of one core, RSS {max(cold_rss):.0f} MB max (10 s window of the run on an "
-              f"empty cache; frames prerendered at its start {cold_cams.get('prerendered', '?')}, rendered while serving "
-              f"{cold_cams.get('rendered', '?')})")
+        print(
+            f"first run         CPU {first_pass:.1f} % of one core, RSS {max(cold_rss):.0f} MB max (10 s window of the run on an "
+            f"empty cache; frames prerendered at its start {cold_cams.get('prerendered', '?')}, rendered while serving "
+            f"{cold_cams.get('rendered', '?')})"
+        )
     if len(statuses) > 1 and loop_frames:
         cams0, cams1 = statuses[0].get("cameras", {}), statuses[-1].get("cameras", {})
         rendered = cams1.get("rendered", 0) - cams0.get("rendered", 0)
-        print(f"sim loop          {loop_frames} frames ({loop_s:g} s); {cams1.get('stored', 0)} read from the store at start; "
-              f"frames rendered in the window: {rendered} (0: every frame decoded from the loop's JPEG)")
+        print(
+            f"sim loop          {loop_frames} frames ({loop_s:g} s); {cams1.get('stored', 0)} read from the store at start; "
+            f"frames rendered in the window: {rendered} (0: every frame decoded from the loop's JPEG)"
+        )
     print(f"RSS               {max(rss):.0f} MB max   (target <= 200)")
     print(f"SIGTERM → exit    {stop_s:.2f} s, code {code}")
     for name, t in (("cold", cold), ("warm", warm)):
-        print(f"start-up ({name})    READY=1 {t['ready']:.2f} s, first objects {t['objects']:.2f} s, first ok status with "
-              f"frames {t['healthy']:.2f} s after spawn   (restart test: healthy <= 3 s); set-up: {t['phases']}")
+        print(
+            f"start-up ({name})    READY=1 {t['ready']:.2f} s, first objects {t['objects']:.2f} s, first ok status with "
+            f"frames {t['healthy']:.2f} s after spawn   (restart test: healthy <= 3 s); set-up: {t['phases']}"
+        )
     cpu = _cpu_breakdown()
-    print(f"CPU per frame     pipeline (process + publish) {cpu['pipeline']:.2f} ms = {3 * cpu['pipeline']:.0f} % of a core "
-          f"at 30 fps; OpenCV StereoBM 320x240/64 {cpu['bm']:.2f} ms in the same run (pipeline/BM = "
-          f"{cpu['pipeline'] / cpu['bm']:.2f}); rendering a sim pair {cpu['sim']:.2f} ms (done once per loop frame, in "
-          f"worker processes at a first start, never while serving)")
+    print(
+        f"CPU per frame     pipeline (process + publish) {cpu['pipeline']:.2f} ms = {3 * cpu['pipeline']:.0f} % of a core "
+        f"at 30 fps; OpenCV StereoBM 320x240/64 {cpu['bm']:.2f} ms in the same run (pipeline/BM = "
+        f"{cpu['pipeline'] / cpu['bm']:.2f}); rendering a sim pair {cpu['sim']:.2f} ms (done once per loop frame, in "
+        f"worker processes at a first start, never while serving)"
+    )
     print("pipeline stages   " + ", ".join(f"{k} {v:.2f} ms" for k, v in cpu["stages"].items()) + " (wall, median)")
     print(f"load average      {os.getloadavg()[0]:.2f} (2-core machine shared with others: timings inflate with load)")
     return 0

@@ -60,7 +60,9 @@ def _cpu_ns() -> dict[int, int]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--warmup", type=float, default=22.0, help="seconds before the window (past the sim's first loop pass)")
+    parser.add_argument(
+        "--warmup", type=float, default=22.0, help="seconds before the window (past the sim's first loop pass)"
+    )
     parser.add_argument("--seconds", type=float, default=12.0, help="measurement window")
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="extra --set for the daemon")
     args = parser.parse_args()
@@ -103,8 +105,12 @@ def main() -> int:
         measuring.set()
         time.sleep(args.seconds)
         measuring.clear()
-        result.update(b=_cpu_ns(), t1=time.monotonic(), f1=daemon.counts["frames"],
-                      names={t.native_id: t.name for t in threading.enumerate()})
+        result.update(
+            b=_cpu_ns(),
+            t1=time.monotonic(),
+            f1=daemon.counts["frames"],
+            names={t.native_id: t.name for t in threading.enumerate()},
+        )
         daemon.request_stop()
 
     sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, str(port), str(args.warmup + args.seconds + 2)])
@@ -127,7 +133,9 @@ def main() -> int:
             rows.append((ms, name))
     for ms, name in sorted(rows, reverse=True):
         print(f"  {name:30s} {ms:6.3f} ms/pair")
-    print(f"  all threads                    {total:6.3f} ms/pair = {100 * total * frames / elapsed / 1e3:.1f} % of a core")
+    print(
+        f"  all threads                    {total:6.3f} ms/pair = {100 * total * frames / elapsed / 1e3:.1f} % of a core"
+    )
     for key in ("_handle", "process", "source.read", "_status"):
         print(f"  main: {key:12s} {1e3 * acc[key] / max(frames, 1):6.3f} ms/pair ({calls[key]} calls)")
     print(f"  main: _handle - process {1e3 * (acc['_handle'] - acc['process']) / max(frames, 1):6.3f} ms/pair")

@@ -130,15 +130,17 @@ BANDS_CM = ((30, 60), (60, 150), (150, 400.5))  # [lo, hi) per distance band of 
 STRIP_ROWS = 80  # --strip / the test: render only rows around the ROI (the matchers are local)
 
 
-def max_disparity_for(distance_cm: float, *, fixed_bands: bool = False, rig: Rig = PAPER_RIG,
-                      min_range_cm: float | None = None) -> int:
+def max_disparity_for(
+    distance_cm: float, *, fixed_bands: bool = False, rig: Rig = PAPER_RIG, min_range_cm: float | None = None
+) -> int:
     """Search range for a target at ``distance_cm`` (see the module docstring).
 
     ``min_range_cm``: the daemon's one range for every distance (`search_range_px`).
     """
     if min_range_cm is not None:
-        return search_range_px(focal_px=rig.focal_px, baseline_cm=rig.baseline_cm, min_range_cm=min_range_cm,
-                               width=rig.width)
+        return search_range_px(
+            focal_px=rig.focal_px, baseline_cm=rig.baseline_cm, min_range_cm=min_range_cm, width=rig.width
+        )
     if fixed_bands:
         if distance_cm >= 160:
             return 64
@@ -174,8 +176,15 @@ class BoardCase:
         return self.rig.disparity_px(self.distance_cm)
 
 
-def board_cases(distances=DISTANCES_CM, *, poses: int = 3, seed: int = 0, loose: float = 0.0,
-                rig: Rig = PAPER_RIG, roi_inside: bool = False) -> list[BoardCase]:
+def board_cases(
+    distances=DISTANCES_CM,
+    *,
+    poses: int = 3,
+    seed: int = 0,
+    loose: float = 0.0,
+    rig: Rig = PAPER_RIG,
+    roi_inside: bool = False,
+) -> list[BoardCase]:
     """``poses`` random boards per distance, each inside the field both cameras see.
 
     With ``loose`` > 0 the whole board is in that field and the ROI is its image box grown by
@@ -198,11 +207,17 @@ def board_cases(distances=DISTANCES_CM, *, poses: int = 3, seed: int = 0, loose:
                     raise ValueError(f"a {board[0]:.0f} cm board at {distance} cm does not fit a loose ROI")
                 cases.append(
                     BoardCase(
-                        distance_cm=float(distance), seed=int(rng.integers(1 << 30)),
+                        distance_cm=float(distance),
+                        seed=int(rng.integers(1 << 30)),
                         u_c=float(rng.uniform(lo + hw, hi - hw)),
                         v_c=float(rng.uniform(hh * loose + MARGIN_PX, height - 1 - hh * loose - MARGIN_PX)),
-                        roi_half_px=int(hw * loose), board_cm=board, texel_cm=float(rng.uniform(0.15, 0.5)),
-                        row_shift_px=0.3 if k % 2 == 0 else -0.3, measurable=True, loose=float(loose), rig=rig,
+                        roi_half_px=int(hw * loose),
+                        board_cm=board,
+                        texel_cm=float(rng.uniform(0.15, 0.5)),
+                        row_shift_px=0.3 if k % 2 == 0 else -0.3,
+                        measurable=True,
+                        loose=float(loose),
+                        rig=rig,
                     )
                 )
                 continue
@@ -223,9 +238,17 @@ def board_cases(distances=DISTANCES_CM, *, poses: int = 3, seed: int = 0, loose:
             v_c = float(np.clip(v_c, ROI_HALF_PX + MARGIN_PX, height - 1 - ROI_HALF_PX - MARGIN_PX))
             cases.append(
                 BoardCase(
-                    distance_cm=float(distance), seed=int(rng.integers(1 << 30)), u_c=u_c, v_c=v_c,
-                    roi_half_px=half, board_cm=board, texel_cm=float(rng.uniform(0.15, 0.5)),
-                    row_shift_px=0.3 if k % 2 == 0 else -0.3, measurable=measurable, rig=rig, roi_half_v_px=half_v,
+                    distance_cm=float(distance),
+                    seed=int(rng.integers(1 << 30)),
+                    u_c=u_c,
+                    v_c=v_c,
+                    roi_half_px=half,
+                    board_cm=board,
+                    texel_cm=float(rng.uniform(0.15, 0.5)),
+                    row_shift_px=0.3 if k % 2 == 0 else -0.3,
+                    measurable=measurable,
+                    rig=rig,
+                    roi_half_v_px=half_v,
                 )
             )
     return cases
@@ -239,15 +262,22 @@ def _wall_texture(variant: int) -> np.ndarray:
 
 def _strip_camera(camera: rd.PinholeCamera, top: int, rows: int) -> rd.PinholeCamera:
     """The same camera cropped to image rows top .. top + rows - 1 (same pixels, fewer rays)."""
-    return rd.PinholeCamera(camera.f_px, camera.cx, camera.cy - top, camera.width, rows,
-                            camera.position_cm, camera.world_to_camera)
+    return rd.PinholeCamera(
+        camera.f_px, camera.cx, camera.cy - top, camera.width, rows, camera.position_cm, camera.world_to_camera
+    )
 
 
 WEBCAM = {"noise_sigma": 2.0, "blur_sigma": 0.7, "jpeg_quality": 75}  # degrade_webcam's defaults
 
 
-def render_case(case: BoardCase, *, strip: bool = False, contrast: float = 0.45, webcam: dict | None = None,
-                right_exposure: rd.Exposure | None = None):
+def render_case(
+    case: BoardCase,
+    *,
+    strip: bool = False,
+    contrast: float = 0.45,
+    webcam: dict | None = None,
+    right_exposure: rd.Exposure | None = None,
+):
     """Render and degrade one case; returns (left, right, roi, row_offset).
 
     With ``strip`` only ``STRIP_ROWS`` rows around the ROI are rendered (top on a JPEG block
@@ -258,8 +288,14 @@ def render_case(case: BoardCase, *, strip: bool = False, contrast: float = 0.45,
     frame's geometry is kept for the vignetting in strip mode (the strip's rows of it).
     """
     rig = case.rig
-    left_cam, right_cam = rd.stereo_rig(f_px=rig.focal_px, baseline_cm=rig.baseline_cm, width=rig.width,
-                                        height=rig.height, camera_height_cm=50.0, pitch_deg=0.0)
+    left_cam, right_cam = rd.stereo_rig(
+        f_px=rig.focal_px,
+        baseline_cm=rig.baseline_cm,
+        width=rig.width,
+        height=rig.height,
+        camera_height_cm=50.0,
+        pitch_deg=0.0,
+    )
     z = case.distance_cm
     offset = ((case.u_c - rig.cx) * z / rig.focal_px, (case.v_c - rig.cy) * z / rig.focal_px)
     shape = (max(4, math.ceil(case.board_cm[1] / case.texel_cm)), max(4, math.ceil(case.board_cm[0] / case.texel_cm)))
@@ -267,8 +303,14 @@ def render_case(case: BoardCase, *, strip: bool = False, contrast: float = 0.45,
     board = rd.board_facing(left_cam, z, case.board_cm, offset_cm=offset, texture=texture)
     c2w = left_cam.camera_to_world
     wall_depth = z + max(60.0, 0.5 * z)
-    wall = rd.TexturedPlane(centre_cm=left_cam.position_cm + wall_depth * c2w[:, 2], normal=-c2w[:, 2],
-                            axis_u=c2w[:, 0], size_cm=None, texture=_wall_texture(case.seed % 4), texel_cm=0.8)
+    wall = rd.TexturedPlane(
+        centre_cm=left_cam.position_cm + wall_depth * c2w[:, 2],
+        normal=-c2w[:, 2],
+        axis_u=c2w[:, 0],
+        size_cm=None,
+        texture=_wall_texture(case.seed % 4),
+        texel_cm=0.8,
+    )
     top = 0
     rows = rig.height
     if strip and not case.loose:
@@ -282,16 +324,18 @@ def render_case(case: BoardCase, *, strip: bool = False, contrast: float = 0.45,
     if right_exposure is None:
         right = rd.degrade_webcam(right_clean, rng=rng, row_shift_px=case.row_shift_px, **webcam)
     else:
-        sensor = rd.degrade_webcam(right_clean, rng=rng, row_shift_px=case.row_shift_px,
-                                   **{**webcam, "jpeg_quality": None})
+        sensor = rd.degrade_webcam(
+            right_clean, rng=rng, row_shift_px=case.row_shift_px, **{**webcam, "jpeg_quality": None}
+        )
         if rows != rig.height:  # expose the full frame (vignetting is centred on it), keep the strip
             frame = np.zeros((rig.height,) + sensor.shape[1:], np.uint8)
-            frame[top:top + rows] = sensor
-            exposed = rd.apply_exposure(frame, right_exposure)[top:top + rows]
+            frame[top : top + rows] = sensor
+            exposed = rd.apply_exposure(frame, right_exposure)[top : top + rows]
         else:
             exposed = rd.apply_exposure(sensor, right_exposure)
-        right = rd.degrade_webcam(np.ascontiguousarray(exposed), rng=rng, noise_sigma=0.0, blur_sigma=0.0,
-                                  jpeg_quality=webcam["jpeg_quality"])
+        right = rd.degrade_webcam(
+            np.ascontiguousarray(exposed), rng=rng, noise_sigma=0.0, blur_sigma=0.0, jpeg_quality=webcam["jpeg_quality"]
+        )
     half_v = 0.5 * rig.focal_px * case.board_cm[1] / z * case.loose if case.loose else case.roi_half_v_px
     u0 = int(round(case.u_c - case.roi_half_px))
     u1 = int(round(case.u_c + case.roi_half_px)) + 1
@@ -325,9 +369,19 @@ def measure_case(case: BoardCase, pair, *, method: str, max_disparity: int, dens
     try:
         disp = stereo.disparity(left, right, method=base, max_disparity=max_disparity, window=WINDOW, **options)
     except ValueError as exc:  # e.g. a search range the OpenCV matcher refuses
-        return {"method": method, "error_pct": math.nan, "confidence": 0.0, "valid": 0.0, "note": str(exc),
-                "time_ms": 0.0, "disparity_px": math.nan, "depth_cm": math.nan, "too_close": False,
-                "too_close_fraction": 0.0, "outcome": "nothing"}
+        return {
+            "method": method,
+            "error_pct": math.nan,
+            "confidence": 0.0,
+            "valid": 0.0,
+            "note": str(exc),
+            "time_ms": 0.0,
+            "disparity_px": math.nan,
+            "depth_cm": math.nan,
+            "too_close": False,
+            "too_close_fraction": 0.0,
+            "outcome": "nothing",
+        }
     elapsed = time.perf_counter() - t0
     m = measure_roi(disp, roi, focal_px=rig.focal_px, baseline_cm=rig.baseline_cm, cx=rig.cx, cy=rig.cy - top)
     outcome = "too_close" if m.too_close else ("distance" if math.isfinite(m.depth_cm) else "nothing")
@@ -348,11 +402,23 @@ def measure_case(case: BoardCase, pair, *, method: str, max_disparity: int, dens
     }
 
 
-def run(distances=DISTANCES_CM, *, poses: int = 3, methods=("cbma", "bm"), strip: bool = False,
-        fixed_bands: bool = False, seed: int = 0, loose: float = 0.0, contrast: float = 0.45,
-        webcam: dict | None = None, dense: bool = False, rig: Rig = PAPER_RIG,
-        min_range_cm: float | None = None, right_exposure_seed: int | None = None,
-        roi_inside: bool | None = None) -> list[dict]:
+def run(
+    distances=DISTANCES_CM,
+    *,
+    poses: int = 3,
+    methods=("cbma", "bm"),
+    strip: bool = False,
+    fixed_bands: bool = False,
+    seed: int = 0,
+    loose: float = 0.0,
+    contrast: float = 0.45,
+    webcam: dict | None = None,
+    dense: bool = False,
+    rig: Rig = PAPER_RIG,
+    min_range_cm: float | None = None,
+    right_exposure_seed: int | None = None,
+    roi_inside: bool | None = None,
+) -> list[dict]:
     """Every case × method; one dict per measurement (with the case's distance and search range).
 
     ``min_range_cm``: one search range for all distances (`search_range_px`, the daemon's);
@@ -372,10 +438,17 @@ def run(distances=DISTANCES_CM, *, poses: int = 3, methods=("cbma", "bm"), strip
         below = case.disparity_px > maxd - 2  # nearer than the search measures
         for method in methods:
             result = measure_case(case, pair, method=method, max_disparity=maxd, dense=dense)
-            result.update(distance_cm=case.distance_cm, max_disparity=maxd, measurable=case.measurable,
-                          roi_width=pair[2][2] - pair[2][0], roi_height=pair[2][3] - pair[2][1],
-                          true_disparity_px=case.disparity_px, below_range=bool(below), case=i,
-                          exposure=exposure)
+            result.update(
+                distance_cm=case.distance_cm,
+                max_disparity=maxd,
+                measurable=case.measurable,
+                roi_width=pair[2][2] - pair[2][0],
+                roi_height=pair[2][3] - pair[2][1],
+                true_disparity_px=case.disparity_px,
+                below_range=bool(below),
+                case=i,
+                exposure=exposure,
+            )
             rows.append(result)
     return rows
 
@@ -449,15 +522,25 @@ def paired_stats(rows: list[dict], method: str, other: str, lo: float = 0.0, hi:
     key = lambda r: (r["case"],)  # noqa: E731
     a = {key(r): r for r in rows if r["method"] == method}
     b = {key(r): r for r in rows if r["method"] == other}
-    both = [k for k, r in a.items() if k in b and not r["below_range"] and lo <= r["distance_cm"] < hi
-            and r["outcome"] == "distance" and b[k]["outcome"] == "distance"]
+    both = [
+        k
+        for k, r in a.items()
+        if k in b
+        and not r["below_range"]
+        and lo <= r["distance_cm"] < hi
+        and r["outcome"] == "distance"
+        and b[k]["outcome"] == "distance"
+    ]
     ea = np.array([abs(a[k]["error_pct"]) for k in both])
     eb = np.array([abs(b[k]["error_pct"]) for k in both])
     nan = math.nan
-    return {"boards": len(both),
-            "median": float(np.median(ea)) if ea.size else nan, "worst": float(np.max(ea)) if ea.size else nan,
-            "other_median": float(np.median(eb)) if eb.size else nan,
-            "other_worst": float(np.max(eb)) if eb.size else nan}
+    return {
+        "boards": len(both),
+        "median": float(np.median(ea)) if ea.size else nan,
+        "worst": float(np.max(ea)) if ea.size else nan,
+        "other_median": float(np.median(eb)) if eb.size else nan,
+        "other_worst": float(np.max(eb)) if eb.size else nan,
+    }
 
 
 def below_range_stats(rows: list[dict], method: str) -> dict:
@@ -479,8 +562,10 @@ def _err(value: float) -> str:
 
 def summarise_range(rows: list[dict], methods) -> str:
     """Per band and overall median/worst |error| (at or beyond the minimum range) and outcomes."""
-    lines = [f"{'band cm':>9} " + " ".join(f"{m:>24}" for m in methods),
-             f"{'':>9} " + " ".join(f"{'med%':>6} {'worst%':>6} {'dist/tc/none':>10}" for m in methods)]
+    lines = [
+        f"{'band cm':>9} " + " ".join(f"{m:>24}" for m in methods),
+        f"{'':>9} " + " ".join(f"{'med%':>6} {'worst%':>6} {'dist/tc/none':>10}" for m in methods),
+    ]
     bands = list(BANDS_CM) + [(0.0, math.inf)]
     for lo, hi in bands:
         name = "overall" if hi == math.inf else f"{lo:.0f}-{hi:.0f}"
@@ -498,8 +583,10 @@ def summarise_range(rows: list[dict], methods) -> str:
             for lo, hi in bands:
                 name = "overall" if hi == math.inf else f"{lo:.0f}-{hi:.0f}"
                 st = paired_stats(rows, m, "bm", lo, hi)
-                lines.append(f"{name:>9} {st['boards']:>3} boards: {m} {_err(st['median'])} / {_err(st['worst'])}"
-                             f"   bm {_err(st['other_median'])} / {_err(st['other_worst'])}")
+                lines.append(
+                    f"{name:>9} {st['boards']:>3} boards: {m} {_err(st['median'])} / {_err(st['worst'])}"
+                    f"   bm {_err(st['other_median'])} / {_err(st['other_worst'])}"
+                )
     lines.append("")
     for m in methods:
         st = below_range_stats(rows, m)
@@ -507,9 +594,11 @@ def summarise_range(rows: list[dict], methods) -> str:
             continue
         shown = ", ".join(f"{z:.0f} cm → {d} cm (conf {c})" for z, d, c in st["distances_cm"][:8])
         more = " …" if len(st["distances_cm"]) > 8 else ""
-        lines.append(f"{m}: below the range ({st['boards']} boards): too close {st['too_close']}, "
-                     f"a distance {st['distance']}{' [FAIL]' if st['distance'] and m.startswith('cbma') else ''}, "
-                     f"nothing {st['nothing']}" + (f": {shown}{more}" if shown else ""))
+        lines.append(
+            f"{m}: below the range ({st['boards']} boards): too close {st['too_close']}, "
+            f"a distance {st['distance']}{' [FAIL]' if st['distance'] and m.startswith('cbma') else ''}, "
+            f"nothing {st['nothing']}" + (f": {shown}{more}" if shown else "")
+        )
     return "\n".join(lines)
 
 
@@ -520,10 +609,12 @@ def library_state() -> str:
 
     root = Path(__file__).resolve().parents[1]
     try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
-                              timeout=10).stdout.strip()
-        diff = subprocess.run(["git", "diff", "HEAD", "--", "service"], cwd=root, capture_output=True,
-                              timeout=10).stdout
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10
+        ).stdout.strip()
+        diff = subprocess.run(
+            ["git", "diff", "HEAD", "--", "service"], cwd=root, capture_output=True, timeout=10
+        ).stdout
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     if not head:
@@ -534,32 +625,61 @@ def library_state() -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--poses", type=int, default=6, help="boards per distance (default 6)")
-    parser.add_argument("--methods", default="cbma,bm",
-                        help="comma-separated matchers, cbma:COST for another CBMA cost (default cbma,bm)")
+    parser.add_argument(
+        "--methods",
+        default="cbma,bm",
+        help="comma-separated matchers, cbma:COST for another CBMA cost (default cbma,bm)",
+    )
     parser.add_argument("--strip", action="store_true", help="render only 80 rows around the ROI (faster)")
     parser.add_argument("--fixed-bands", action="store_true", help="four fixed search ranges instead of 0.8·z")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--rig", choices=sorted(RIGS), default="paper",
-                        help="paper: f = 586.491 px (the old table); issue9: f = 293 px (issue 9's target)")
+    parser.add_argument(
+        "--rig",
+        choices=sorted(RIGS),
+        default="paper",
+        help="paper: f = 586.491 px (the old table); issue9: f = 293 px (issue 9's target)",
+    )
     parser.add_argument("--focal-px", type=float, default=None, help="focal length, px (overrides --rig's)")
     parser.add_argument("--baseline-cm", type=float, default=None, help="baseline, cm (overrides --rig's, 16)")
-    parser.add_argument("--min-range", type=float, default=None, metavar="M",
-                        help="one search range for every distance, from this minimum range in metres (the "
-                             "daemon's search_range_px); distances 30-400 cm plus boards nearer than the range")
+    parser.add_argument(
+        "--min-range",
+        type=float,
+        default=None,
+        metavar="M",
+        help="one search range for every distance, from this minimum range in metres (the "
+        "daemon's search_range_px); distances 30-400 cm plus boards nearer than the range",
+    )
     parser.add_argument("--distances", default=None, help="comma-separated distances, cm (default: the mode's)")
     parser.add_argument("--contrast", type=float, default=0.45, help="board texture contrast (default 0.45)")
     parser.add_argument("--blur", type=float, default=0.7, help="optical blur sigma, px (default 0.7)")
     parser.add_argument("--noise", type=float, default=2.0, help="sensor noise sigma, grey levels (default 2)")
     parser.add_argument("--jpeg", type=int, default=75, help="JPEG quality (default 75)")
-    parser.add_argument("--right-exposure", type=int, default=None, metavar="SEED",
-                        help="right view under random_exposure(default_rng(SEED + case)), before JPEG")
-    parser.add_argument("--dense", action="store_true",
-                        help="measure CBMA's interpolated map (filled blocks included), not only matched blocks")
-    parser.add_argument("--loose", type=float, default=0.0,
-                        help="ROI = board box grown by this factor (background bleeding; 200-400 cm only)")
-    parser.add_argument("--near-check-ratio", type=float, default=None, metavar="R",
-                        help="diagnostic: override service.stereo.NEAR_CHECK_RATIO (CBMA looks past the range "
-                             "for blocks whose best cost is above R of the curve's mean; 0: every block)")
+    parser.add_argument(
+        "--right-exposure",
+        type=int,
+        default=None,
+        metavar="SEED",
+        help="right view under random_exposure(default_rng(SEED + case)), before JPEG",
+    )
+    parser.add_argument(
+        "--dense",
+        action="store_true",
+        help="measure CBMA's interpolated map (filled blocks included), not only matched blocks",
+    )
+    parser.add_argument(
+        "--loose",
+        type=float,
+        default=0.0,
+        help="ROI = board box grown by this factor (background bleeding; 200-400 cm only)",
+    )
+    parser.add_argument(
+        "--near-check-ratio",
+        type=float,
+        default=None,
+        metavar="R",
+        help="diagnostic: override service.stereo.NEAR_CHECK_RATIO (CBMA looks past the range "
+        "for blocks whose best cost is above R of the curve's mean; 0: every block)",
+    )
     args = parser.parse_args(argv)
     if args.near_check_ratio is not None:
         stereo.NEAR_CHECK_RATIO = args.near_check_ratio
@@ -567,8 +687,12 @@ def main(argv=None) -> int:
     for m in methods:
         parse_method(m)
     rig = RIGS[args.rig]
-    rig = Rig(focal_px=args.focal_px or rig.focal_px, baseline_cm=args.baseline_cm or rig.baseline_cm,
-              width=rig.width, height=rig.height)
+    rig = Rig(
+        focal_px=args.focal_px or rig.focal_px,
+        baseline_cm=args.baseline_cm or rig.baseline_cm,
+        width=rig.width,
+        height=rig.height,
+    )
     min_range_cm = None if args.min_range is None else 100.0 * args.min_range
     if args.distances:
         distances = tuple(float(z) for z in args.distances.split(","))
@@ -579,23 +703,40 @@ def main(argv=None) -> int:
     else:
         distances = DISTANCES_CM
     t0 = time.perf_counter()
-    rows = run(distances, poses=args.poses, methods=methods, strip=args.strip, fixed_bands=args.fixed_bands,
-               seed=args.seed, loose=args.loose, contrast=args.contrast,
-               webcam={"noise_sigma": args.noise, "blur_sigma": args.blur, "jpeg_quality": args.jpeg},
-               dense=args.dense, rig=rig, min_range_cm=min_range_cm, right_exposure_seed=args.right_exposure)
+    rows = run(
+        distances,
+        poses=args.poses,
+        methods=methods,
+        strip=args.strip,
+        fixed_bands=args.fixed_bands,
+        seed=args.seed,
+        loose=args.loose,
+        contrast=args.contrast,
+        webcam={"noise_sigma": args.noise, "blur_sigma": args.blur, "jpeg_quality": args.jpeg},
+        dense=args.dense,
+        rig=rig,
+        min_range_cm=min_range_cm,
+        right_exposure_seed=args.right_exposure,
+    )
     search = ""
     if min_range_cm is not None:
         maxd = max_disparity_for(distances[0], rig=rig, min_range_cm=min_range_cm)
-        search = (f"; ONE search range {maxd} px for all distances (min range {args.min_range} m, nearest "
-                  f"measurable {nearest_measurable_cm(maxd, focal_px=rig.focal_px, baseline_cm=rig.baseline_cm):.1f} cm)")
-    print(f"rig: f = {rig.focal_px} px, B = {rig.baseline_cm} cm, {rig.width}x{rig.height}, window {WINDOW}; "
-          f"{args.poses} boards per distance, seed {args.seed}; texture contrast {args.contrast}; webcam degradation "
-          f"(blur {args.blur}, noise {args.noise}, JPEG {args.jpeg}, ±0.3 px rows)"
-          f"{'; right view exposure seed ' + str(args.right_exposure) if args.right_exposure is not None else ''}"
-          f"{'; loose ROI ×' + str(args.loose) if args.loose else ''}{search}; "
-          f"CBMA {'dense (interpolated) map' if args.dense else 'matched blocks only (fill=False)'}")
-    print(f"library: {library_state()}"
-          + (f"; NEAR_CHECK_RATIO overridden: {args.near_check_ratio}" if args.near_check_ratio is not None else ""))
+        search = (
+            f"; ONE search range {maxd} px for all distances (min range {args.min_range} m, nearest "
+            f"measurable {nearest_measurable_cm(maxd, focal_px=rig.focal_px, baseline_cm=rig.baseline_cm):.1f} cm)"
+        )
+    print(
+        f"rig: f = {rig.focal_px} px, B = {rig.baseline_cm} cm, {rig.width}x{rig.height}, window {WINDOW}; "
+        f"{args.poses} boards per distance, seed {args.seed}; texture contrast {args.contrast}; webcam degradation "
+        f"(blur {args.blur}, noise {args.noise}, JPEG {args.jpeg}, ±0.3 px rows)"
+        f"{'; right view exposure seed ' + str(args.right_exposure) if args.right_exposure is not None else ''}"
+        f"{'; loose ROI ×' + str(args.loose) if args.loose else ''}{search}; "
+        f"CBMA {'dense (interpolated) map' if args.dense else 'matched blocks only (fill=False)'}"
+    )
+    print(
+        f"library: {library_state()}"
+        + (f"; NEAR_CHECK_RATIO overridden: {args.near_check_ratio}" if args.near_check_ratio is not None else "")
+    )
     print(summarise(rows, methods))
     if min_range_cm is not None:
         print()

@@ -66,8 +66,9 @@ def main(argv=None) -> int:
     slow = [reference.detect_colour(left, classes, hsv=hsv) for left, hsv in zip(lefts, hsvs)]
     worst, mismatched = 0.0, 0
     for a, b in zip(fast, slow):
-        if len(a) != len(b) or any(x.bbox != y.bbox or x.mask.shape != y.mask.shape or (x.mask != y.mask).any()
-                                   for x, y in zip(a, b)):
+        if len(a) != len(b) or any(
+            x.bbox != y.bbox or x.mask.shape != y.mask.shape or (x.mask != y.mask).any() for x, y in zip(a, b)
+        ):
             mismatched += 1
             continue
         for x, y in zip(a, b):
@@ -91,12 +92,20 @@ def main(argv=None) -> int:
     ms = {k: 1e3 * float(np.mean(v)) for k, v in times.items() if k != "bm"}
     ms["bm"] = 1e3 * float(np.median(times["bm"]))
     n_det = sum(len(d) for d in fast)
-    print(f"{args.frames} demo pairs (loop frames 0, {args.step}, {2 * args.step}, ...), {n_det} detections, "
-          f"blobs: {paths['single circle']} single circle, {paths['RANSAC split']} RANSAC split")
-    print(f"detect_colour  {ms['kernels']:.3f} ms/pair (CPU)   numpy reference {ms['numpy']:.3f} ms/pair   "
-          f"ratio {ms['numpy'] / ms['kernels']:.2f}x")
-    print(f"OpenCV StereoBM 320x240/64 on a demo pair: {ms['bm']:.2f} ms   (detect_colour / BM = {ms['kernels'] / ms['bm']:.3f})")
-    print(f"agreement: {mismatched} pairs differ in count/bbox/mask; largest |u, v, contact_v| difference {worst:.2e} px")
+    print(
+        f"{args.frames} demo pairs (loop frames 0, {args.step}, {2 * args.step}, ...), {n_det} detections, "
+        f"blobs: {paths['single circle']} single circle, {paths['RANSAC split']} RANSAC split"
+    )
+    print(
+        f"detect_colour  {ms['kernels']:.3f} ms/pair (CPU)   numpy reference {ms['numpy']:.3f} ms/pair   "
+        f"ratio {ms['numpy'] / ms['kernels']:.2f}x"
+    )
+    print(
+        f"OpenCV StereoBM 320x240/64 on a demo pair: {ms['bm']:.2f} ms   (detect_colour / BM = {ms['kernels'] / ms['bm']:.3f})"
+    )
+    print(
+        f"agreement: {mismatched} pairs differ in count/bbox/mask; largest |u, v, contact_v| difference {worst:.2e} px"
+    )
     return 0
 
 

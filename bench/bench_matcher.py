@@ -96,8 +96,10 @@ def main(argv=None) -> int:
         folders = [f for f in folders if f.name in wanted]
         if not folders:
             parser.error(f"no scene among {args.scenes}")
-    print(f"{len(folders)} scene(s): {', '.join(f.name for f in folders)}; one thread; CPU time, best of "
-          f"{args.batches} interleaved batches of {args.repeat} calls; numba {__import__('numba').__version__}, OpenCV {cv2.__version__}")
+    print(
+        f"{len(folders)} scene(s): {', '.join(f.name for f in folders)}; one thread; CPU time, best of "
+        f"{args.batches} interleaved batches of {args.repeat} calls; numba {__import__('numba').__version__}, OpenCV {cv2.__version__}"
+    )
     for width, height, ndisp in SIZES[:1] if args.small else SIZES:
         rows: dict[str, list[float]] = {}
         per_scene = []
@@ -110,12 +112,15 @@ def main(argv=None) -> int:
                 "StereoBM(13)": lambda: stereo.disparity(left, right, method="bm", max_disparity=ndisp, window=13),
                 "StereoSGBM(5)": lambda: stereo.disparity(left, right, method="sgbm", max_disparity=ndisp, window=5),
                 "CBMA(13) total": lambda: stereo.disparity(left, right, method="cbma", max_disparity=ndisp, window=13),
-                "CBMA(13) cost=xsobel": lambda: stereo.disparity(left, right, method="cbma", max_disparity=ndisp,
-                                                                 window=13, cost="xsobel"),
-                "CBMA(13) cost=sad": lambda: stereo.disparity(left, right, method="cbma", max_disparity=ndisp,
-                                                              window=13, cost="sad"),
-                "CBMA-adaptive total": lambda: stereo.disparity(left, right, method="cbma-adaptive",
-                                                                max_disparity=ndisp, window=13),
+                "CBMA(13) cost=xsobel": lambda: stereo.disparity(
+                    left, right, method="cbma", max_disparity=ndisp, window=13, cost="xsobel"
+                ),
+                "CBMA(13) cost=sad": lambda: stereo.disparity(
+                    left, right, method="cbma", max_disparity=ndisp, window=13, cost="sad"
+                ),
+                "CBMA-adaptive total": lambda: stereo.disparity(
+                    left, right, method="cbma-adaptive", max_disparity=ndisp, window=13
+                ),
             }
             stages = {}
 
@@ -128,24 +133,35 @@ def main(argv=None) -> int:
             measured = interleaved_times(functions, args.repeat, args.batches)
             del measured["stages"]
             # stage times: the mean of the least disturbed batch (first call: warm-up)
-            raw = {name: float(np.min(np.reshape(values[1:][: args.batches * args.repeat],
-                                                 (args.batches, -1)).mean(axis=1)))
-                   for name, values in stages.items()}
+            raw = {
+                name: float(
+                    np.min(np.reshape(values[1:][: args.batches * args.repeat], (args.batches, -1)).mean(axis=1))
+                )
+                for name, values in stages.items()
+            }
             for name, seconds in raw.items():
                 measured[f"  CBMA {name}"] = seconds
             for name, seconds in measured.items():
                 rows.setdefault(name, []).append(seconds)
-            per_scene.append((folder.name, measured["StereoBM(13)"] / measured["CBMA(13) total"],
-                              measured["StereoBM(13)"] / measured["CBMA(13) cost=sad"]))
+            per_scene.append(
+                (
+                    folder.name,
+                    measured["StereoBM(13)"] / measured["CBMA(13) total"],
+                    measured["StereoBM(13)"] / measured["CBMA(13) cost=sad"],
+                )
+            )
         print(f"\n{width}x{height}: StereoBM(13) / CBMA(13) per scene (rank cost, the default; plain SAD)")
         for name, ratio, ratio_sad in per_scene:
             print(f"  {name:<20} {ratio:5.2f}  {ratio_sad:5.2f}")
         reference = float(np.mean(rows["StereoBM(13)"]))
         print(f"\n{width}x{height}, {ndisp} disparities (mean over {len(folders)} scenes)")
         print(f"{'':<22} {'ms/pair':>8} {'× StereoBM':>11} {'BM / this':>10}")
-        order = (["StereoBM(13)", "StereoSGBM(5)", "CBMA(13) total"] + [f"  CBMA {s}" for s in STAGES]
-                 + ["CBMA(13) cost=xsobel", "CBMA(13) cost=sad"]
-                 + ["CBMA-adaptive total", "SAD vectorised (OpenCV)"])
+        order = (
+            ["StereoBM(13)", "StereoSGBM(5)", "CBMA(13) total"]
+            + [f"  CBMA {s}" for s in STAGES]
+            + ["CBMA(13) cost=xsobel", "CBMA(13) cost=sad"]
+            + ["CBMA-adaptive total", "SAD vectorised (OpenCV)"]
+        )
         for name in order:
             value = float(np.mean(rows[name]))
             print(f"{name:<22} {1000 * value:>8.3f} {value / reference:>11.3f} {reference / value:>10.2f}")

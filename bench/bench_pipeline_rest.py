@@ -62,10 +62,13 @@ def main() -> int:
 
             setattr(owner, name, timed)
 
-        for owner, names in ((detect, ["detect_colour"]), (fusion, ["rim_disparity", "estimate_object"]),
-                             (sectors, ["obstacle_points", "sector_scan"]),
-                             (type(proc), ["_disparity", "process", "_obstacles", "_right_hsv", "_plausible", "_search_range"]),
-                             (type(daemon), ["_handle"])):
+        for owner, names in (
+            (detect, ["detect_colour"]),
+            (fusion, ["rim_disparity", "estimate_object"]),
+            (sectors, ["obstacle_points", "sector_scan"]),
+            (type(proc), ["_disparity", "process", "_obstacles", "_right_hsv", "_plausible", "_search_range"]),
+            (type(daemon), ["_handle"]),
+        ):
             for name in names:
                 wrap(owner, name)
         n = len(pairs)
@@ -74,11 +77,17 @@ def main() -> int:
             for i, (left, right, truth) in enumerate(pairs):
                 daemon._handle(StereoPair(left, right, time.time_ns(), time.monotonic_ns(), i, truth=truth))
             rest = acc["process"] - acc["detect_colour"] - acc["_disparity"]
-            print(f"run {rep}: process {1e3 * acc['process'] / n:.3f}, detect_colour {1e3 * acc['detect_colour'] / n:.3f}, "
-                  f"matcher {1e3 * acc['_disparity'] / n:.3f}, REST {1e3 * rest / n:.3f}, "
-                  f"_handle - process {1e3 * (acc['_handle'] - acc['process']) / n:.3f} ms/pair")
+            print(
+                f"run {rep}: process {1e3 * acc['process'] / n:.3f}, detect_colour {1e3 * acc['detect_colour'] / n:.3f}, "
+                f"matcher {1e3 * acc['_disparity'] / n:.3f}, REST {1e3 * rest / n:.3f}, "
+                f"_handle - process {1e3 * (acc['_handle'] - acc['process']) / n:.3f} ms/pair"
+            )
         inner = [k for k in acc if k not in ("process", "_handle", "detect_colour", "_disparity")]
-        print("inside REST (last run): " + ", ".join(f"{k} {1e3 * acc[k] / n:.3f}" for k in sorted(inner, key=lambda k: -acc[k])) + " ms/pair")
+        print(
+            "inside REST (last run): "
+            + ", ".join(f"{k} {1e3 * acc[k] / n:.3f}" for k in sorted(inner, key=lambda k: -acc[k]))
+            + " ms/pair"
+        )
     finally:
         daemon._shutdown()
     return 0

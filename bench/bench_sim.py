@@ -50,17 +50,26 @@ def main(argv=None) -> int:
 
     no_jpeg = SimRig(balls=args.balls, jpeg_quality=None)
     no_shadow = SimRig(balls=args.balls, contact_shadows=0.0)
-    ms = interleaved_medians_ms({
-        "pair": rig.pair, "clean": clean.pair, "no_jpeg": no_jpeg.pair, "no_shadow": no_shadow.pair,
-        "bm": lambda i: bm.compute(gl, gr),
-    }, n)
+    ms = interleaved_medians_ms(
+        {
+            "pair": rig.pair,
+            "clean": clean.pair,
+            "no_jpeg": no_jpeg.pair,
+            "no_shadow": no_shadow.pair,
+            "bm": lambda i: bm.compute(gl, gr),
+        },
+        n,
+    )
     pair, pair_clean, pair_no_jpeg, pair_no_shadow, stereo_bm = (
-        ms[k] for k in ("pair", "clean", "no_jpeg", "no_shadow", "bm"))
+        ms[k] for k in ("pair", "clean", "no_jpeg", "no_shadow", "bm")
+    )
     fps = 30.0
     print(f"SimRig start-up: {start_s:.2f} s (static background at 3x3 rays per pixel, both cameras)")
     print(f"pair, {args.balls} balls, shadows, degraded (blur baked in, noise bank, JPEG q75): {pair:.2f} ms median")
-    print(f"pair without JPEG: {pair_no_jpeg:.2f} ms; without any degradation: {pair_clean:.2f} ms; "
-          f"without contact shadows: {pair_no_shadow:.2f} ms")
+    print(
+        f"pair without JPEG: {pair_no_jpeg:.2f} ms; without any degradation: {pair_clean:.2f} ms; "
+        f"without contact shadows: {pair_no_shadow:.2f} ms"
+    )
     print(f"OpenCV StereoBM 64 disparities, 15x15, same pair: {stereo_bm:.2f} ms")
     print(f"ratio pair / StereoBM: {pair / stereo_bm:.2f}")
     print(f"CPU share at {fps:.0f} fps: {pair * fps / 10:.1f} % of one core")

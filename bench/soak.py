@@ -135,7 +135,9 @@ def drain(path: str, stop: threading.Event, counter: list[int]) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=600.0, help="seconds of soak after start-up (default 600)")
-    parser.add_argument("--warmup", type=float, default=None, help="seconds ignored for growth (default 10%% of the duration, 30..60)")
+    parser.add_argument(
+        "--warmup", type=float, default=None, help="seconds ignored for growth (default 10%% of the duration, 30..60)"
+    )
     parser.add_argument("--every", type=float, default=5.0, help="sample period, s (default 5)")
     parser.add_argument("--fps", type=float, default=0.0, help="cameras.fps (default 0: as fast as the pipeline goes)")
     parser.add_argument("--max-rss-growth-mb", type=float, default=10.0)
@@ -150,8 +152,19 @@ def main(argv=None) -> int:
     port = free_port()
     cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
     env = dict(os.environ, PYTHONPATH=str(ROOT), XDG_CACHE_HOME=str(cache))
-    cmd = [sys.executable, "-m", "service", "serve", "--demo", "--set", f"robot_id={robot}",
-           "--set", f"cameras.fps={args.fps:g}", "--set", f'zenoh.listen=["tcp/127.0.0.1:{port}"]']
+    cmd = [
+        sys.executable,
+        "-m",
+        "service",
+        "serve",
+        "--demo",
+        "--set",
+        f"robot_id={robot}",
+        "--set",
+        f"cameras.fps={args.fps:g}",
+        "--set",
+        f'zenoh.listen=["tcp/127.0.0.1:{port}"]',
+    ]
     log_path = Path(os.environ.get("TMPDIR", "/tmp")) / f"soak-{os.getpid()}.log"
     log = open(log_path, "wb")
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=log, stdin=subprocess.DEVNULL)
@@ -176,9 +189,13 @@ def main(argv=None) -> int:
         listener = Listener(port, robot)
         t0 = time.monotonic()
         cpu0 = cpu_s(proc.pid)
-        print(f"soak: pid {proc.pid}, {args.duration:g} s at cameras.fps={args.fps:g}, warm-up {warmup:g} s, "
-              f"sample every {args.every:g} s; log {log_path}")
-        print(f"{'t_s':>6} {'rss_MB':>7} {'cpu_%':>6} {'pairs/s':>7} {'lat_med':>7} {'lat_p95':>7} {'arr_med':>7} {'state':>9} {'load1':>6}")
+        print(
+            f"soak: pid {proc.pid}, {args.duration:g} s at cameras.fps={args.fps:g}, warm-up {warmup:g} s, "
+            f"sample every {args.every:g} s; log {log_path}"
+        )
+        print(
+            f"{'t_s':>6} {'rss_MB':>7} {'cpu_%':>6} {'pairs/s':>7} {'lat_med':>7} {'lat_p95':>7} {'arr_med':>7} {'state':>9} {'load1':>6}"
+        )
         last_t, last_cpu, last_objects = t0, cpu0, 0
         while time.monotonic() - t0 < args.duration:
             time.sleep(args.every - ((time.monotonic() - t0) % args.every))
@@ -187,7 +204,8 @@ def main(argv=None) -> int:
             now, cpu = time.monotonic(), cpu_s(proc.pid)
             arrival, status_lat, fps, objects = listener.take()
             sample = {
-                "t_s": round(now - t0, 2), "rss_mb": round(rss_mb(proc.pid), 2),
+                "t_s": round(now - t0, 2),
+                "rss_mb": round(rss_mb(proc.pid), 2),
                 "cpu_pct": round(100.0 * (cpu - last_cpu) / (now - last_t), 1),
                 "pairs_per_s": round((objects - last_objects) / (now - last_t), 1),
                 "latency_ms": round(statistics.median(status_lat), 3) if status_lat else None,
@@ -199,11 +217,13 @@ def main(argv=None) -> int:
             }
             samples.append(sample)
             last_t, last_cpu, last_objects = now, cpu, objects
-            print(f"{sample['t_s']:6.0f} {sample['rss_mb']:7.1f} {sample['cpu_pct']:6.1f} {sample['pairs_per_s']:7.1f} "
-                  f"{sample['latency_ms'] if sample['latency_ms'] is not None else float('nan'):7.2f} "
-                  f"{sample['latency_p95_ms'] if sample['latency_p95_ms'] is not None else float('nan'):7.2f} "
-                  f"{sample['arrival_ms'] if sample['arrival_ms'] is not None else float('nan'):7.2f} {sample['state']:>9} {sample['load1']:6.2f}",
-                  flush=True)
+            print(
+                f"{sample['t_s']:6.0f} {sample['rss_mb']:7.1f} {sample['cpu_pct']:6.1f} {sample['pairs_per_s']:7.1f} "
+                f"{sample['latency_ms'] if sample['latency_ms'] is not None else float('nan'):7.2f} "
+                f"{sample['latency_p95_ms'] if sample['latency_p95_ms'] is not None else float('nan'):7.2f} "
+                f"{sample['arrival_ms'] if sample['arrival_ms'] is not None else float('nan'):7.2f} {sample['state']:>9} {sample['load1']:6.2f}",
+                flush=True,
+            )
     finally:
         stop.set()
         if listener is not None:
@@ -236,28 +256,47 @@ def main(argv=None) -> int:
     lat_slope = slope_per_min([s["t_s"] for s in lat_rows], [s["latency_ms"] for s in lat_rows])
     rate = statistics.median(s["pairs_per_s"] for s in after)
     summary = {
-        "duration_s": args.duration, "warmup_s": warmup, "fps_setting": args.fps, "pairs_per_s_median": rate,
+        "duration_s": args.duration,
+        "warmup_s": warmup,
+        "fps_setting": args.fps,
+        "pairs_per_s_median": rate,
         "cpu_pct_median": statistics.median(s["cpu_pct"] for s in after),
-        "rss_mb_at_warmup": base["rss_mb"], "rss_mb_end": samples[-1]["rss_mb"], "rss_growth_mb": round(growth, 2),
-        "rss_peak_growth_mb": round(peak, 2), "rss_slope_mb_per_min": round(rss_slope, 3),
-        "latency_ms_first_quarter": lat_first, "latency_ms_last_quarter": lat_last,
-        "latency_drift_ms": round(lat_last - lat_first, 3), "latency_slope_ms_per_min": round(lat_slope, 4),
-        "arrival_ms_first_quarter": arr_first, "arrival_ms_last_quarter": arr_last,
-        "arrival_drift_ms": round(arr_last - arr_first, 3), "serial_bytes_read": serial_bytes[0],
+        "rss_mb_at_warmup": base["rss_mb"],
+        "rss_mb_end": samples[-1]["rss_mb"],
+        "rss_growth_mb": round(growth, 2),
+        "rss_peak_growth_mb": round(peak, 2),
+        "rss_slope_mb_per_min": round(rss_slope, 3),
+        "latency_ms_first_quarter": lat_first,
+        "latency_ms_last_quarter": lat_last,
+        "latency_drift_ms": round(lat_last - lat_first, 3),
+        "latency_slope_ms_per_min": round(lat_slope, 4),
+        "arrival_ms_first_quarter": arr_first,
+        "arrival_ms_last_quarter": arr_last,
+        "arrival_drift_ms": round(arr_last - arr_first, 3),
+        "serial_bytes_read": serial_bytes[0],
         "final_dropped": samples[-1]["dropped"],
-        "load1_first_quarter": med(after[:quarter], "load1"), "load1_last_quarter": med(after[-quarter:], "load1"),
+        "load1_first_quarter": med(after[:quarter], "load1"),
+        "load1_last_quarter": med(after[-quarter:], "load1"),
     }
     ok_rss = growth <= args.max_rss_growth_mb
     ok_lat = abs(lat_last - lat_first) <= args.max_drift_ms
-    print(f"\npairs/s (median) {rate:.1f}; CPU {summary['cpu_pct_median']:.0f} % of one core; serial bytes read {serial_bytes[0]}")
-    print(f"RSS {base['rss_mb']:.1f} MB at the end of the warm-up ({warmup:g} s) → {samples[-1]['rss_mb']:.1f} MB at "
-          f"{samples[-1]['t_s']:.0f} s: growth {growth:+.2f} MB (peak {peak:+.2f} MB, slope {rss_slope:+.3f} MB/min) "
-          f"{'PASS' if ok_rss else 'FAIL'} (target <= {args.max_rss_growth_mb:g} MB)")
-    print(f"latency (service, capture→publish, median): {lat_first:.2f} ms in the first quarter after warm-up, "
-          f"{lat_last:.2f} ms in the last: drift {lat_last - lat_first:+.2f} ms (slope {lat_slope:+.4f} ms/min) "
-          f"{'PASS' if ok_lat else 'FAIL'} (|drift| <= {args.max_drift_ms:g} ms)")
-    print(f"latency (capture→arrival here, median): {arr_first:.2f} → {arr_last:.2f} ms (drift {arr_last - arr_first:+.2f} ms); "
-          f"machine load {summary['load1_first_quarter']:.1f} → {summary['load1_last_quarter']:.1f}")
+    print(
+        f"\npairs/s (median) {rate:.1f}; CPU {summary['cpu_pct_median']:.0f} % of one core; serial bytes read {serial_bytes[0]}"
+    )
+    print(
+        f"RSS {base['rss_mb']:.1f} MB at the end of the warm-up ({warmup:g} s) → {samples[-1]['rss_mb']:.1f} MB at "
+        f"{samples[-1]['t_s']:.0f} s: growth {growth:+.2f} MB (peak {peak:+.2f} MB, slope {rss_slope:+.3f} MB/min) "
+        f"{'PASS' if ok_rss else 'FAIL'} (target <= {args.max_rss_growth_mb:g} MB)"
+    )
+    print(
+        f"latency (service, capture→publish, median): {lat_first:.2f} ms in the first quarter after warm-up, "
+        f"{lat_last:.2f} ms in the last: drift {lat_last - lat_first:+.2f} ms (slope {lat_slope:+.4f} ms/min) "
+        f"{'PASS' if ok_lat else 'FAIL'} (|drift| <= {args.max_drift_ms:g} ms)"
+    )
+    print(
+        f"latency (capture→arrival here, median): {arr_first:.2f} → {arr_last:.2f} ms (drift {arr_last - arr_first:+.2f} ms); "
+        f"machine load {summary['load1_first_quarter']:.1f} → {summary['load1_last_quarter']:.1f}"
+    )
     if args.json:
         Path(args.json).write_text(json.dumps({"summary": summary, "samples": samples}, indent=1))
     return 0 if ok_rss and ok_lat else 1

@@ -29,8 +29,12 @@ def _scene(camera, spec, *, seed, style, offset_cm=0.0, start_cm=None):
     d = spec.to_dict()
     if start_cm is not None:
         d["start_cm"] = start_cm
-    floor = Floor(style=style, seed=seed, ribbon=Ribbon.from_spec(d, offset_cm=offset_cm),
-                  colour_bgr=DARK_WOOD_BGR if style == "wood" else None)
+    floor = Floor(
+        style=style,
+        seed=seed,
+        ribbon=Ribbon.from_spec(d, offset_cm=offset_cm),
+        colour_bgr=DARK_WOOD_BGR if style == "wood" else None,
+    )
     return degrade_webcam(render(camera, [floor], supersample=2), rng=np.random.default_rng(seed))
 
 
@@ -38,11 +42,19 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--poses", type=int, default=30)
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--images", type=int, choices=(1, 3), default=1,
-                        help="1: the ribbon straight ahead; 3: also at ±50 cm from 100 cm")
+    parser.add_argument(
+        "--images",
+        type=int,
+        choices=(1, 3),
+        default=1,
+        help="1: the ribbon straight ahead; 3: also at ±50 cm from 100 cm",
+    )
     parser.add_argument("--verbose", action="store_true", help="print every pose")
-    parser.add_argument("--intrinsics", action="store_true",
-                        help="give the builder the camera's f, cx, cy (as from a stereo calibration)")
+    parser.add_argument(
+        "--intrinsics",
+        action="store_true",
+        help="give the builder the camera's f, cx, cy (as from a stereo calibration)",
+    )
     args = parser.parse_args(argv)
     spec = load_ribbon("scale2")
     rng = np.random.default_rng(args.seed)
@@ -52,15 +64,22 @@ def main(argv=None) -> int:
     refused = 0
     t0 = time.perf_counter()
     for i in range(args.poses):
-        pose = dict(f_px=rng.uniform(195, 215), camera_height_cm=rng.uniform(40, 60), pitch_deg=rng.uniform(15, 25),
-                    yaw_deg=rng.uniform(-2, 2), roll_deg=rng.uniform(-2, 2))
+        pose = dict(
+            f_px=rng.uniform(195, 215),
+            camera_height_cm=rng.uniform(40, 60),
+            pitch_deg=rng.uniform(15, 25),
+            yaw_deg=rng.uniform(-2, 2),
+            roll_deg=rng.uniform(-2, 2),
+        )
         style = ("carpet", "wood")[i % 2]
         cam, _ = stereo_rig(baseline_cm=6.0, **pose)
         images = [_scene(cam, spec, seed=1000 + i, style=style)]
         offsets, starts = [0.0], [None]
         if args.images == 3:
-            images += [_scene(cam, spec, seed=2000 + i, style=style, offset_cm=-50.0, start_cm=100.0),
-                       _scene(cam, spec, seed=3000 + i, style=style, offset_cm=50.0, start_cm=100.0)]
+            images += [
+                _scene(cam, spec, seed=2000 + i, style=style, offset_cm=-50.0, start_cm=100.0),
+                _scene(cam, spec, seed=3000 + i, style=style, offset_cm=50.0, start_cm=100.0),
+            ]
             offsets, starts = [0.0, -50.0, 50.0], [None, 100.0, 100.0]
         try:
             known = {"f_px": cam.f_px, "cx": cam.cx, "cy": cam.cy} if args.intrinsics else None
@@ -81,22 +100,28 @@ def main(argv=None) -> int:
             for _, lo, hi in RANGES:
                 sel = np.isfinite(d) & (true >= lo) & (true <= hi)
                 means.append(f"{100 * rel[sel].mean():.2f}%" if sel.sum() >= 10 else "-")
-            print(f"pose {i}: " + " ".join(f"{k}={v:.1f}" for k, v in pose.items()) + f" {style}: "
-                  + " / ".join(means) + f" (last edge {max(x['last_edge_cm'] for x in table.header['images']):g} cm, "
-                  f"rms {table.header['fit']['rms_px']:.2f} px)")
+            print(
+                f"pose {i}: "
+                + " ".join(f"{k}={v:.1f}" for k, v in pose.items())
+                + f" {style}: "
+                + " / ".join(means)
+                + f" (last edge {max(x['last_edge_cm'] for x in table.header['images']):g} cm, "
+                f"rms {table.header['fit']['rms_px']:.2f} px)"
+            )
         for name, lo, hi in RANGES:
             sel = np.isfinite(d) & (true >= lo) & (true <= hi)
             if sel.sum() >= 10:
                 rel_all[name].extend(rel[sel].tolist())
                 worst[name] = max(worst[name], float(rel[sel].mean()))
                 covered[name] += 1
-    print(f"{args.poses} poses ({args.images} image(s) each), {refused} refused, "
-          f"{time.perf_counter() - t0:.0f} s")
+    print(f"{args.poses} poses ({args.images} image(s) each), {refused} refused, {time.perf_counter() - t0:.0f} s")
     print(f"{'range':<8} {'distance':<12} {'mean error':>10} {'worst pose':>11} {'poses covered':>14}")
     for name, lo, hi in RANGES:
         mean = 100 * np.mean(rel_all[name]) if rel_all[name] else float("nan")
-        print(f"{name:<8} {f'{lo:g}-{hi:g} cm':<12} {mean:>9.2f}% {100 * worst[name]:>10.2f}% "
-              f"{covered[name]:>8}/{args.poses - refused}")
+        print(
+            f"{name:<8} {f'{lo:g}-{hi:g} cm':<12} {mean:>9.2f}% {100 * worst[name]:>10.2f}% "
+            f"{covered[name]:>8}/{args.poses - refused}"
+        )
     return 0
 
 

@@ -42,8 +42,11 @@ _LAYOUT = re.compile(rf"^(?P<path>.+)@(?P<offset>{_NUM})(?:,(?P<start>{_NUM}))?$
 
 def register(subparsers) -> None:
     """Add this group's sub-commands to the ``ranging`` parser."""
-    parser = subparsers.add_parser("table", help="adapted-scale floor table: ribbon, build, lookup, report",
-                                   description="The adapted-scale floor lookup table (Zuckerman & Kolberg 2017).")
+    parser = subparsers.add_parser(
+        "table",
+        help="adapted-scale floor table: ribbon, build, lookup, report",
+        description="The adapted-scale floor lookup table (Zuckerman & Kolberg 2017).",
+    )
     sub = parser.add_subparsers(dest="table_command", metavar="SUBCOMMAND", parser_class=type(parser))
     sub.required = True
 
@@ -52,28 +55,48 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="folder for the SVG pages")
     p.set_defaults(func=run_ribbon)
 
-    p = sub.add_parser("build", help="build a floor table from images of the ribbon",
-                       description="Build the floor table from photos of the ribbon (near end in view): as grabbed by "
-                       "the left camera with --calibration (rectified through it), else rectified photos. "
-                       "IMAGE@OFFSET[,START]: ribbon centre line OFFSET cm right of the heading, near end START cm "
-                       "from the camera's foot point (default: the ribbon file's start_cm).")
+    p = sub.add_parser(
+        "build",
+        help="build a floor table from images of the ribbon",
+        description="Build the floor table from photos of the ribbon (near end in view): as grabbed by "
+        "the left camera with --calibration (rectified through it), else rectified photos. "
+        "IMAGE@OFFSET[,START]: ribbon centre line OFFSET cm right of the heading, near end START cm "
+        "from the camera's foot point (default: the ribbon file's start_cm).",
+    )
     p.add_argument("images", nargs="+", metavar="IMAGE[@OFFSET[,START]]")
     p.add_argument("--ribbon", required=True, metavar="RIBBON.toml")
     p.add_argument("--out", metavar="TABLE", help="table file (default calibration_tables/<camera-id>_<W>x<H>.npz)")
     p.add_argument("--camera-id", default="", metavar="ID", help="recorded in the table")
-    p.add_argument("--lateral-margin", type=float, default=DEFAULT_LATERAL_MARGIN_CM, metavar="CM",
-                   help=f"valid this far beside the ribbons, cm (default {DEFAULT_LATERAL_MARGIN_CM:g})")
-    p.add_argument("--model", default="auto", choices=("auto", "pinhole", "homography"),
-                   help="floor model (default auto: pinhole unless it fits clearly worse)")
+    p.add_argument(
+        "--lateral-margin",
+        type=float,
+        default=DEFAULT_LATERAL_MARGIN_CM,
+        metavar="CM",
+        help=f"valid this far beside the ribbons, cm (default {DEFAULT_LATERAL_MARGIN_CM:g})",
+    )
+    p.add_argument(
+        "--model",
+        default="auto",
+        choices=("auto", "pinhole", "homography"),
+        help="floor model (default auto: pinhole unless it fits clearly worse)",
+    )
     known = p.add_mutually_exclusive_group()
-    known.add_argument("--calibration", metavar="CALIB.yaml",
-                       help="the rig's stereo calibration: the photos are taken as grabbed by the left camera and "
-                       "rectified through it; the table is in the rectified left frame the daemon measures in, fitted "
-                       "with its f, cx, cy (better lateral and far field)")
-    known.add_argument("--intrinsics", metavar="F,CX,CY", help="the rectified camera's focal length and principal point, px")
-    p.add_argument("--rectified", action="store_true",
-                   help="the photos are already rectified (with --calibration: only its f, cx, cy are used); "
-                   "without --calibration the photos must be rectified anyway")
+    known.add_argument(
+        "--calibration",
+        metavar="CALIB.yaml",
+        help="the rig's stereo calibration: the photos are taken as grabbed by the left camera and "
+        "rectified through it; the table is in the rectified left frame the daemon measures in, fitted "
+        "with its f, cx, cy (better lateral and far field)",
+    )
+    known.add_argument(
+        "--intrinsics", metavar="F,CX,CY", help="the rectified camera's focal length and principal point, px"
+    )
+    p.add_argument(
+        "--rectified",
+        action="store_true",
+        help="the photos are already rectified (with --calibration: only its f, cx, cy are used); "
+        "without --calibration the photos must be rectified anyway",
+    )
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=run_build)
 
@@ -83,16 +106,22 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help='print {"points": [...]}')
     p.set_defaults(func=run_lookup)
 
-    p = sub.add_parser("report", help="accuracy against ground truth (Table 8, Figure 12)",
-                       description="Mean relative error per range (80-190, 200-300, 310-410 cm) of the table's "
-                       "distances at ground-truth image points, and a PNG plot of error against distance. "
-                       "TRUTH: CSV with header u,v,distance_cm[,image] or JSON {\"points\": [{u, v, distance_cm}]}.")
+    p = sub.add_parser(
+        "report",
+        help="accuracy against ground truth (Table 8, Figure 12)",
+        description="Mean relative error per range (80-190, 200-300, 310-410 cm) of the table's "
+        "distances at ground-truth image points, and a PNG plot of error against distance. "
+        'TRUTH: CSV with header u,v,distance_cm[,image] or JSON {"points": [{u, v, distance_cm}]}.',
+    )
     p.add_argument("table", metavar="TABLE")
     p.add_argument("images", nargs="*", metavar="IMAGE", help="images the truth points come from (size-checked)")
     p.add_argument("--truth", required=True, metavar="FILE")
-    p.add_argument("--calibration", metavar="CALIB.yaml",
-                   help="the truth points (and IMAGEs) are in the left camera's frames as grabbed: they are mapped "
-                   "into the table's rectified frame through this calibration")
+    p.add_argument(
+        "--calibration",
+        metavar="CALIB.yaml",
+        help="the truth points (and IMAGEs) are in the left camera's frames as grabbed: they are mapped "
+        "into the table's rectified frame through this calibration",
+    )
     p.add_argument("--plot", metavar="PNG", help="error plot (default: TABLE with _errors.png)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=run_report)
@@ -140,8 +169,10 @@ def run_ribbon(args: argparse.Namespace) -> int:
     spec = load_ribbon(args.ribbon)
     name = Path(args.ribbon).stem or "ribbon"
     paths = write_ribbon_svgs(spec, args.out, name=name)
-    print(f"wrote {len(paths)} A4 pages to {args.out} ({spec.length_cm:g} cm of ribbon, {spec.width_cm:g} cm wide, "
-          f"{spec.start_cm:g}-{spec.end_cm:g} cm); print at 100 % and check the 100 mm bar")
+    print(
+        f"wrote {len(paths)} A4 pages to {args.out} ({spec.length_cm:g} cm of ribbon, {spec.width_cm:g} cm wide, "
+        f"{spec.start_cm:g}-{spec.end_cm:g} cm); print at 100 % and check the 100 mm bar"
+    )
     return 0
 
 
@@ -160,8 +191,10 @@ def run_build(args: argparse.Namespace) -> int:
         for (path, _, _), image in zip(layouts, images):
             size = (image.shape[1], image.shape[0])
             if tuple(calibration.image_size) != size:
-                raise ValueError(f"image {path} is {size[0]}x{size[1]} but calibration {args.calibration} is for "
-                                 f"{calibration.image_size[0]}x{calibration.image_size[1]} images")
+                raise ValueError(
+                    f"image {path} is {size[0]}x{size[1]} but calibration {args.calibration} is for "
+                    f"{calibration.image_size[0]}x{calibration.image_size[1]} images"
+                )
         rect = calibration.rectification()
         intrinsics = {"f_px": rect.focal_px, "cx": rect.cx, "cy": rect.cy}
         if not args.rectified:
@@ -175,27 +208,42 @@ def run_build(args: argparse.Namespace) -> int:
             raise ValueError(f"--intrinsics {args.intrinsics!r}: expected F,CX,CY (three numbers, px)") from None
         intrinsics = {"f_px": f_px, "cx": cx, "cy": cy}
     table = build_table(
-        images, spec, offsets_cm=[o for _, o, _ in layouts], starts_cm=[s for _, _, s in layouts],
-        camera_id=args.camera_id, sources=[f"image {path}" for path, _, _ in layouts],
-        lateral_margin_cm=args.lateral_margin, model_name=args.model, intrinsics=intrinsics,
+        images,
+        spec,
+        offsets_cm=[o for _, o, _ in layouts],
+        starts_cm=[s for _, _, s in layouts],
+        camera_id=args.camera_id,
+        sources=[f"image {path}" for path, _, _ in layouts],
+        lateral_margin_cm=args.lateral_margin,
+        model_name=args.model,
+        intrinsics=intrinsics,
     )
     table.header["rectified_by"] = rectified_by  # None: the photos were given rectified
     out = Path(args.out) if args.out else default_table_path(args.camera_id, table.image_size)
     save_table(table, out)
     fit, field = table.header["fit"], table.header["field"]
     summary = {
-        "table": str(out), "image_size": list(table.image_size), "camera_id": table.camera_id,
-        "model": fit["model"], "rms_px": fit["rms_px"], "corners": fit["corners"], "outliers": fit["outliers"],
-        "images": table.header["images"], "field": field, "rectified_by": rectified_by,
+        "table": str(out),
+        "image_size": list(table.image_size),
+        "camera_id": table.camera_id,
+        "model": fit["model"],
+        "rms_px": fit["rms_px"],
+        "corners": fit["corners"],
+        "outliers": fit["outliers"],
+        "images": table.header["images"],
+        "field": field,
+        "rectified_by": rectified_by,
     }
     if args.json:
         print(json.dumps(summary))
     else:
         used = sum(i["edges_used"] for i in table.header["images"])
-        print(f"wrote {out}: {table.width}x{table.height}, {used} stripe edges from {len(images)} image(s), "
-              f"{fit['model']} fit {fit['rms_px']:.2f} px rms; valid {field['forward_cm'][0]:g}-"
-              f"{field['forward_cm'][1]:g} cm forward, {field['lateral_cm'][0]:g} to {field['lateral_cm'][1]:g} cm "
-              f"lateral ({field['valid_pixels']} pixels)")
+        print(
+            f"wrote {out}: {table.width}x{table.height}, {used} stripe edges from {len(images)} image(s), "
+            f"{fit['model']} fit {fit['rms_px']:.2f} px rms; valid {field['forward_cm'][0]:g}-"
+            f"{field['forward_cm'][1]:g} cm forward, {field['lateral_cm'][0]:g} to {field['lateral_cm'][1]:g} cm "
+            f"lateral ({field['valid_pixels']} pixels)"
+        )
     return 0
 
 
@@ -218,8 +266,16 @@ def run_lookup(args: argparse.Namespace) -> int:
             out.append({"u": u, "v": v, "distance_cm": None, "forward_cm": None, "lateral_cm": None, "outside": True})
         else:
             f, l, d = hit
-            out.append({"u": u, "v": v, "distance_cm": round(d, 2), "forward_cm": round(f, 2),
-                        "lateral_cm": round(l, 2), "outside": False})
+            out.append(
+                {
+                    "u": u,
+                    "v": v,
+                    "distance_cm": round(d, 2),
+                    "forward_cm": round(f, 2),
+                    "lateral_cm": round(l, 2),
+                    "outside": False,
+                }
+            )
     if args.json:
         print(json.dumps({"points": out}))
     else:
@@ -227,8 +283,10 @@ def run_lookup(args: argparse.Namespace) -> int:
             if p["outside"]:
                 print(f"({p['u']:g}, {p['v']:g}): outside the table's field")
             else:
-                print(f"({p['u']:g}, {p['v']:g}): {p['distance_cm']:.1f} cm (forward {p['forward_cm']:.1f}, "
-                      f"lateral {p['lateral_cm']:+.1f})")
+                print(
+                    f"({p['u']:g}, {p['v']:g}): {p['distance_cm']:.1f} cm (forward {p['forward_cm']:.1f}, "
+                    f"lateral {p['lateral_cm']:+.1f})"
+                )
     return 0
 
 
@@ -246,7 +304,9 @@ def run_report(args: argparse.Namespace) -> int:
         from service.calibration import load_calibration, rectify_left_points
 
         calibration = load_calibration(args.calibration)
-        table.check_image_size(tuple(calibration.image_size), source=f"calibration {args.calibration} against table {args.table}")
+        table.check_image_size(
+            tuple(calibration.image_size), source=f"calibration {args.calibration} against table {args.table}"
+        )
         uv = rectify_left_points(calibration, np.column_stack([truth.u, truth.v]))
         truth = dataclasses.replace(truth, u=uv[:, 0], v=uv[:, 1])
     result = evaluate(table, truth)

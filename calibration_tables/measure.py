@@ -29,6 +29,7 @@ from service.errors import CalibrationError
 
 log = logging.getLogger(__name__)
 
+
 class _NotRibbon(CalibrationError):
     """A candidate chain that is not the ribbon (the next candidate is tried)."""
 
@@ -147,7 +148,7 @@ def _segments(gy: np.ndarray, gx: np.ndarray, threshold: float) -> list[_Segment
             x, y, w, h, area = stats[i]
             if w < 4 or area < 0.6 * w:
                 continue
-            vv, uu = np.nonzero(labels[y:y + h, x:x + w] == i)
+            vv, uu = np.nonzero(labels[y : y + h, x : x + w] == i)
             uu = uu + x
             vv = vv + y
             strength = mag[vv, uu]
@@ -157,8 +158,9 @@ def _segments(gy: np.ndarray, gx: np.ndarray, threshold: float) -> list[_Segment
             if w >= 3:  # a single noisy column must not join or split runs
                 col_strength = np.maximum(col_strength, 0)
                 padded = np.concatenate([[col_strength[0]], col_strength, [col_strength[-1]]])
-                col_strength = np.where(col_strength > 0, np.median(
-                    np.stack([padded[:-2], padded[1:-1], padded[2:]]), axis=0), 0)
+                col_strength = np.where(
+                    col_strength > 0, np.median(np.stack([padded[:-2], padded[1:-1], padded[2:]]), axis=0), 0
+                )
             strong = col_strength >= 0.5 * col_strength.max()
             runs = np.flatnonzero(np.diff(np.concatenate([[False], strong, [False]]).astype(int)))
             weak = ~strong & (col_strength > 0)
@@ -171,8 +173,9 @@ def _segments(gy: np.ndarray, gx: np.ndarray, threshold: float) -> list[_Segment
                 if np.ptp(us) == 0 or np.ptp(vs_) > 0.35 * (r1 - r0) + 3:
                     continue
                 b, a = np.polyfit(us, vs_, 1)
-                segments.append(_Segment(sign, float(us.min()), float(us.max()), float(a), float(b),
-                                         float(strength[sel].mean())))
+                segments.append(
+                    _Segment(sign, float(us.min()), float(us.max()), float(a), float(b), float(strength[sel].mean()))
+                )
     return _merge_collinear(segments)
 
 
@@ -186,8 +189,13 @@ def _merge_collinear(segments: list[_Segment]) -> list[_Segment]:
         for row in (int(round(v0)) - 1, int(round(v0)), int(round(v0)) + 1):
             for idx in ends.get((s.sign, row), []):
                 t = out[idx]
-                if s.u1 - 1 >= t.u1 and s.u0 - t.u1 <= 3.5 and s.u0 > t.u1 - 1 \
-                        and abs(t.v_at(t.u1) - v0) <= 1.2 and abs(s.b - t.b) <= 0.15:
+                if (
+                    s.u1 - 1 >= t.u1
+                    and s.u0 - t.u1 <= 3.5
+                    and s.u0 > t.u1 - 1
+                    and abs(t.v_at(t.u1) - v0) <= 1.2
+                    and abs(s.b - t.b) <= 0.15
+                ):
                     target = idx
                     break
             if target is not None:
@@ -202,8 +210,14 @@ def _merge_collinear(segments: list[_Segment]) -> list[_Segment]:
         uu = np.array([t.u0, t.u1, s.u0, s.u1])
         vv = np.array([t.v_at(t.u0), t.v_at(t.u1), s.v_at(s.u0), s.v_at(s.u1)])
         b, a = np.polyfit(uu, vv, 1)
-        merged = _Segment(s.sign, t.u0, s.u1, float(a), float(b),
-                          (t.strength * t.length + s.strength * s.length) / (t.length + s.length))
+        merged = _Segment(
+            s.sign,
+            t.u0,
+            s.u1,
+            float(a),
+            float(b),
+            (t.strength * t.length + s.strength * s.length) / (t.length + s.length),
+        )
         out[target] = merged
         ends.setdefault((merged.sign, int(round(merged.v_at(merged.u1)))), []).append(target)
     return out
@@ -242,7 +256,8 @@ def _chains(segments: list[_Segment]) -> list[list[_Segment]]:
         overlap = np.minimum(u1[i], u1[j]) - np.maximum(u0[i], u0[j]) + 1.0
         ok = (
             (sign[j] != sign[i])
-            & (gap >= 1.0) & (gap <= max_gap[i])
+            & (gap >= 1.0)
+            & (gap <= max_gap[i])
             & (overlap >= 0.6 * np.minimum(length[i], length[j]))
             & (np.abs(u0[j] - u0[i]) <= 2.5 + 2.0 * gap)
             & (np.abs(u1[j] - u1[i]) <= 2.5 + 2.0 * gap)
@@ -330,15 +345,16 @@ def _robust_line(x: np.ndarray, y: np.ndarray, *, iterations: int = 3) -> tuple[
             break
         keep = new
     res = y[keep] - (a + b * x[keep])
-    return float(a), float(b), float(np.sqrt(np.mean(res ** 2))) if keep.any() else np.inf, keep
+    return float(a), float(b), float(np.sqrt(np.mean(res**2))) if keep.any() else np.inf, keep
 
 
 def _side_u(side: np.ndarray, v):
     return side[0] + side[1] * v
 
 
-def _measure_edge(gy: np.ndarray, sides: np.ndarray, line_ab: tuple[float, float], sign: int,
-                  radius: float, threshold: float) -> tuple[float, float, int, float] | None:
+def _measure_edge(
+    gy: np.ndarray, sides: np.ndarray, line_ab: tuple[float, float], sign: int, radius: float, threshold: float
+) -> tuple[float, float, int, float] | None:
     """Sub-pixel edge line near the predicted line ``v = a + b u`` between the side lines."""
     h, w = gy.shape
     a0, b0 = line_ab
@@ -359,7 +375,7 @@ def _measure_edge(gy: np.ndarray, sides: np.ndarray, line_ab: tuple[float, float
         lo, hi = max(lo, 1), min(hi, h - 2)
         if hi < lo:
             continue
-        profile = sign * gy[lo - 1:hi + 2, u]
+        profile = sign * gy[lo - 1 : hi + 2, u]
         inner = profile[1:-1]
         i = int(np.argmax(inner))
         if inner[i] < threshold:
@@ -378,8 +394,9 @@ def _measure_edge(gy: np.ndarray, sides: np.ndarray, line_ab: tuple[float, float
     return a, b, int(keep.sum()), rms
 
 
-def _measure_sides(gx: np.ndarray, coarse: np.ndarray, v_lo: float, v_hi: float,
-                   rows: np.ndarray | None = None) -> np.ndarray | None:
+def _measure_sides(
+    gx: np.ndarray, coarse: np.ndarray, v_lo: float, v_hi: float, rows: np.ndarray | None = None
+) -> np.ndarray | None:
     """Refine both side lines ``u = c + d v`` from per-row sub-pixel |∂I/∂u| peaks near the coarse lines.
 
     ``rows``: the image rows to use (default every row from v_lo to v_hi); rows inside stripes, away
@@ -401,7 +418,7 @@ def _measure_sides(gx: np.ndarray, coarse: np.ndarray, v_lo: float, v_hi: float,
             if lo < 1 or hi > w - 2:
                 continue
             for sign in (1, -1):
-                seg = np.maximum(sign * gx[v, lo - 1:hi + 2], 0.0)
+                seg = np.maximum(sign * gx[v, lo - 1 : hi + 2], 0.0)
                 i = int(np.argmax(seg[1:-1]))
                 if seg[i + 1] <= 0:
                     continue
@@ -429,15 +446,25 @@ def _measure_sides(gx: np.ndarray, coarse: np.ndarray, v_lo: float, v_hi: float,
             lines = [f["c"] + f["d"] * span for f in fits]
             if np.max(np.abs(lines[0] - lines[1])) <= 0.3:
                 wsum = sum(f["strength"] for f in fits)
-                out[s] = (sum(f["c"] * f["strength"] for f in fits) / wsum,
-                          sum(f["d"] * f["strength"] for f in fits) / wsum)
+                out[s] = (
+                    sum(f["c"] * f["strength"] for f in fits) / wsum,
+                    sum(f["d"] * f["strength"] for f in fits) / wsum,
+                )
                 continue
         out[s] = (best["c"], best["d"])
     return out
 
 
-def _centre_profile(gy: np.ndarray, sides: np.ndarray, slope: float, v_lo: float, v_hi: float,
-                    *, fraction: float = 0.6, samples: int = 9) -> tuple[np.ndarray, np.ndarray]:
+def _centre_profile(
+    gy: np.ndarray,
+    sides: np.ndarray,
+    slope: float,
+    v_lo: float,
+    v_hi: float,
+    *,
+    fraction: float = 0.6,
+    samples: int = 9,
+) -> tuple[np.ndarray, np.ndarray]:
     """Mean ∂I/∂v along the ribbon's central band, following the edges' tilt ``slope`` (dv/du).
 
     Returns rows (px, the row at the ribbon's centre line) and the profile values.
@@ -469,8 +496,9 @@ def _profile_peaks(rows: np.ndarray, profile: np.ndarray, threshold: float) -> l
     return out
 
 
-def _profile_edges(rows: np.ndarray, profile: np.ndarray, v_near: float, first_sign: int, threshold: float,
-                   count: int) -> list[tuple[float, int]]:
+def _profile_edges(
+    rows: np.ndarray, profile: np.ndarray, v_near: float, first_sign: int, threshold: float, count: int
+) -> list[tuple[float, int]]:
     """The first ``count`` alternating-sign edges of the profile going up from ``v_near`` (row, sign)."""
     p = np.nan_to_num(profile)
     mag = np.abs(p)
@@ -515,8 +543,14 @@ def _line_intersect_side(a: float, b: float, side: np.ndarray) -> tuple[float, f
     return c + d * v, v
 
 
-def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout = RibbonLayout(),
-                   source: str = "image", min_stripe_px: float = 1.8) -> RibbonMeasurement:
+def measure_ribbon(
+    image: np.ndarray,
+    spec: RibbonSpec,
+    *,
+    layout: RibbonLayout = RibbonLayout(),
+    source: str = "image",
+    min_stripe_px: float = 1.8,
+) -> RibbonMeasurement:
     """Find and measure the ribbon's stripe edges in one image.
 
     Parameters
@@ -588,14 +622,14 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
                 inset = max(1.5, 0.15 * (ur - ul))
                 a, b = int(np.ceil(ul + inset)), int(np.floor(ur - inset))
                 if 0 <= v < h and b >= a:
-                    vals.extend(grey[v, max(a, 0):min(b, w - 1) + 1].tolist())
+                    vals.extend(grey[v, max(a, 0) : min(b, w - 1) + 1].tolist())
             if not vals and v_hi - v_lo >= 1.8:  # a thin stripe: its middle row
                 v = int(round(0.5 * (v_lo + v_hi)))
                 ul, ur = _side_u(sides[0], v), _side_u(sides[1], v)
                 inset = max(1.5, 0.15 * (ur - ul))
                 a, b = int(np.ceil(ul + inset)), int(np.floor(ur - inset))
                 if 0 <= v < h and b >= a:
-                    vals.extend(grey[v, max(a, 0):min(b, w - 1) + 1].tolist())
+                    vals.extend(grey[v, max(a, 0) : min(b, w - 1) + 1].tolist())
             return float(np.median(vals)) if vals else np.nan
 
         # The profile along the ribbon's centre, from its far part down to the image bottom.
@@ -611,7 +645,7 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
             inset = max(1.5, 0.15 * (ur - ul))
             a, b = int(np.ceil(ul + inset)), int(np.floor(ur - inset))
             if 0 <= v < h and b >= a:
-                band.extend(grey[v, max(a, 0):min(b, w - 1) + 1].tolist())
+                band.extend(grey[v, max(a, 0) : min(b, w - 1) + 1].tolist())
         if len(band) < 20:
             raise _NotRibbon(f"{source}: too few stripe edges found (the ribbon is too small in the image)")
         white, black = float(np.percentile(band, 95)), float(np.percentile(band, 5))
@@ -624,7 +658,7 @@ def measure_ribbon(image: np.ndarray, spec: RibbonSpec, *, layout: RibbonLayout 
             for a, b in ((ul - 1.5 - wpx, ul - 1.5), (ur + 1.5, ur + 1.5 + wpx)):
                 a, b = int(np.ceil(max(a, 0))), int(np.floor(min(b, w - 1)))
                 if 0 <= v < h and b >= a:
-                    beside.extend(grey[v, a:b + 1].tolist())
+                    beside.extend(grey[v, a : b + 1].tolist())
         floor_contrast = float(np.percentile(beside, 95) - np.percentile(beside, 5)) if len(beside) >= 20 else 0.0
         if contrast < 20 or contrast < 1.5 * floor_contrast:
             raise _NotRibbon(

@@ -57,7 +57,9 @@ class _BallFrames:
         sphere = render.Sphere(np.asarray(centre, float), radius_cm, colour_bgr=sim_raw.BALL_BGR)
         # the ball and its contact shadow (≈ 2.6 radii on the floor at strength 0.5)
         a = np.linspace(0, 2 * math.pi, 24, endpoint=False)
-        ring = np.column_stack([centre[0] + 2.8 * radius_cm * np.cos(a), centre[1] + 2.8 * radius_cm * np.sin(a), np.zeros_like(a)])
+        ring = np.column_stack(
+            [centre[0] + 2.8 * radius_cm * np.cos(a), centre[1] + 2.8 * radius_cm * np.sin(a), np.zeros_like(a)]
+        )
         pts = np.vstack([ring, sim_raw._sphere_points(np.asarray(centre, float), radius_cm)])
         u, v, z = cam.project(pts)
         ok = z > 0
@@ -92,7 +94,10 @@ def write_scene(directory: Path, *, frames: int = 24, seed: int = 1, rig: sim_ra
         photo = sim_raw.ribbon_photo(cam, spec.to_dict(), start_cm=start, rng=np.random.default_rng(seed + 1000))
         cv2.imwrite(str(paths[key]), photo)
     centres = sim_raw.ball_positions([rig.left, rig.right, rig.rectified_left, rig.rectified_right], rng, frames)
-    for key, cams in (("recording_raw", (rig.left, rig.right)), ("recording_rectified", (rig.rectified_left, rig.rectified_right))):
+    for key, cams in (
+        ("recording_raw", (rig.left, rig.right)),
+        ("recording_rectified", (rig.rectified_left, rig.rectified_right)),
+    ):
         out = paths[key]
         out.mkdir(exist_ok=True)
         renderers = [_BallFrames(c) for c in cams]
@@ -115,8 +120,21 @@ def build_table_cli(photo: Path, calibration: Path, out: Path, *, extra: tuple[s
 
     buffer = io.StringIO()
     with contextlib.redirect_stdout(buffer):
-        code = main(["table", "build", str(photo), "--ribbon", "scale2", "--calibration", str(calibration),
-                     "--out", str(out), "--json", *extra])
+        code = main(
+            [
+                "table",
+                "build",
+                str(photo),
+                "--ribbon",
+                "scale2",
+                "--calibration",
+                str(calibration),
+                "--out",
+                str(out),
+                "--json",
+                *extra,
+            ]
+        )
     if code != 0:
         raise RuntimeError(f"table build failed ({code})")
     return json.loads(buffer.getvalue())
@@ -127,11 +145,18 @@ def ball_errors(calibration_path: Path, table_path: Path, recording: Path, truth
     calibration = load_calibration(calibration_path)
     table = load_table(table_path, image_size=calibration.image_size)
     rect = calibration.rectification()
-    geometry, rms = fusion.geometry_from_table(table, focal_px=rect.focal_px, cx=rect.cx, cy=rect.cy,
-                                               baseline_cm=rect.baseline_cm,
-                                               rect_rotation=None if rect.identity else rect.R1)
+    geometry, rms = fusion.geometry_from_table(
+        table,
+        focal_px=rect.focal_px,
+        cx=rect.cx,
+        cy=rect.cy,
+        baseline_cm=rect.baseline_cm,
+        rect_rotation=None if rect.identity else rect.R1,
+    )
     max_d = min(160, int(rect.focal_px * rect.baseline_cm / 50.0) + 2)
-    proc = pipeline.FrameProcessor(calibration, classes=(BALL_CLASS,), geometry=geometry, table=table, max_disparity=max_d)
+    proc = pipeline.FrameProcessor(
+        calibration, classes=(BALL_CLASS,), geometry=geometry, table=table, max_disparity=max_d
+    )
     source = FileSource(recording, fps=0)
     errors, detected = [], 0
     try:
@@ -149,9 +174,14 @@ def ball_errors(calibration_path: Path, table_path: Path, recording: Path, truth
     finally:
         source.close()
     e = np.array(errors)
-    return {"frames": len(truth), "detected": detected, "median_pct": float(100 * np.median(e)) if len(e) else math.nan,
-            "p90_pct": float(100 * np.percentile(e, 90)) if len(e) else math.nan,
-            "max_pct": float(100 * e.max()) if len(e) else math.nan, "floor_fit_rms_pct": float(100 * rms)}
+    return {
+        "frames": len(truth),
+        "detected": detected,
+        "median_pct": float(100 * np.median(e)) if len(e) else math.nan,
+        "p90_pct": float(100 * np.percentile(e, 90)) if len(e) else math.nan,
+        "max_pct": float(100 * e.max()) if len(e) else math.nan,
+        "floor_fit_rms_pct": float(100 * rms),
+    }
 
 
 def measure(directory: Path, *, frames: int = 24, seed: int = 1, legacy: bool = True) -> dict:
@@ -160,17 +190,27 @@ def measure(directory: Path, *, frames: int = 24, seed: int = 1, legacy: bool = 
     out = {"frames": frames, "seed": seed, "start_cm": scene["start_cm"]}
     raw = build_table_cli(p["ribbon_raw"], p["calibration_raw"], directory / "table_raw.npz")
     out["raw"] = ball_errors(p["calibration_raw"], directory / "table_raw.npz", p["recording_raw"], scene["truth"])
-    out["raw"]["table"] = {"model": raw["model"], "rms_px": raw["rms_px"], "edges": sum(i["edges_used"] for i in raw["images"])}
+    out["raw"]["table"] = {
+        "model": raw["model"],
+        "rms_px": raw["rms_px"],
+        "edges": sum(i["edges_used"] for i in raw["images"]),
+    }
     rect = build_table_cli(p["ribbon_rectified"], p["calibration_rectified"], directory / "table_rectified.npz")
-    out["rectified"] = ball_errors(p["calibration_rectified"], directory / "table_rectified.npz",
-                                   p["recording_rectified"], scene["truth"])
-    out["rectified"]["table"] = {"model": rect["model"], "rms_px": rect["rms_px"],
-                                 "edges": sum(i["edges_used"] for i in rect["images"])}
+    out["rectified"] = ball_errors(
+        p["calibration_rectified"], directory / "table_rectified.npz", p["recording_rectified"], scene["truth"]
+    )
+    out["rectified"]["table"] = {
+        "model": rect["model"],
+        "rms_px": rect["rms_px"],
+        "edges": sum(i["edges_used"] for i in rect["images"]),
+    }
     if legacy:
-        old = build_table_cli(p["ribbon_raw"], p["calibration_raw"], directory / "table_unrectified.npz",
-                              extra=("--rectified",))
-        out["raw_photo_not_rectified"] = ball_errors(p["calibration_raw"], directory / "table_unrectified.npz",
-                                                     p["recording_raw"], scene["truth"])
+        old = build_table_cli(
+            p["ribbon_raw"], p["calibration_raw"], directory / "table_unrectified.npz", extra=("--rectified",)
+        )
+        out["raw_photo_not_rectified"] = ball_errors(
+            p["calibration_raw"], directory / "table_unrectified.npz", p["recording_raw"], scene["truth"]
+        )
         out["raw_photo_not_rectified"]["table"] = {"model": old["model"], "rms_px": old["rms_px"]}
     return out
 
@@ -188,12 +228,16 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(result))
         return 0
     print(f"{args.frames} frames, seed {args.seed}: ball distance error, median / p90 / max (detected)")
-    for key, label in (("raw", "raw frames, photo rectified through the calibration"),
-                       ("rectified", "fully rectified"),
-                       ("raw_photo_not_rectified", "raw frames, photo not rectified (--rectified on a raw photo)")):
+    for key, label in (
+        ("raw", "raw frames, photo rectified through the calibration"),
+        ("rectified", "fully rectified"),
+        ("raw_photo_not_rectified", "raw frames, photo not rectified (--rectified on a raw photo)"),
+    ):
         r = result[key]
-        print(f"  {label:62s} {r['median_pct']:5.2f} % / {r['p90_pct']:5.2f} % / {r['max_pct']:5.2f} % "
-              f"({r['detected']}/{r['frames']}); table {r['table']['model']} {r['table']['rms_px']:.2f} px")
+        print(
+            f"  {label:62s} {r['median_pct']:5.2f} % / {r['p90_pct']:5.2f} % / {r['max_pct']:5.2f} % "
+            f"({r['detected']}/{r['frames']}); table {r['table']['model']} {r['table']['rms_px']:.2f} px"
+        )
     return 0
 
 

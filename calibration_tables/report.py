@@ -63,7 +63,9 @@ def load_truth(path: str | os.PathLike) -> Truth:
         reader = csv.DictReader(io.StringIO("\n".join(lines)))
         if reader.fieldnames is None or not {"u", "v", "distance_cm"} <= {f.strip() for f in reader.fieldnames}:
             raise ValueError(f"truth {path}: the CSV header must name u, v, distance_cm (got {reader.fieldnames})")
-        rows = [{k.strip(): (val.strip() if isinstance(val, str) else val) for k, val in r.items() if k} for r in reader]
+        rows = [
+            {k.strip(): (val.strip() if isinstance(val, str) else val) for k, val in r.items() if k} for r in reader
+        ]
         where = lambda i: f"data row {i + 1}"  # noqa: E731
     u, v, d, names = [], [], [], []
     for i, row in enumerate(rows):
@@ -99,22 +101,34 @@ def evaluate(table: FloorTable, truth: Truth) -> dict:
     for name, lo, hi in RANGES:
         sel = (truth.distance_cm >= lo) & (truth.distance_cm <= hi)
         used = sel & inside
-        ranges.append({
-            "range": name, "from_cm": lo, "to_cm": hi,
-            "mean_rel_error_pct": float(100 * rel[used].mean()) if used.any() else None,
-            "max_rel_error_pct": float(100 * rel[used].max()) if used.any() else None,
-            "points": int(used.sum()), "outside": int((sel & ~inside).sum()),
-        })
+        ranges.append(
+            {
+                "range": name,
+                "from_cm": lo,
+                "to_cm": hi,
+                "mean_rel_error_pct": float(100 * rel[used].mean()) if used.any() else None,
+                "max_rel_error_pct": float(100 * rel[used].max()) if used.any() else None,
+                "points": int(used.sum()),
+                "outside": int((sel & ~inside).sum()),
+            }
+        )
     points = [
-        {"u": float(a), "v": float(b), "true_cm": float(t),
-         "distance_cm": float(e) if np.isfinite(e) else None,
-         "rel_error_pct": float(100 * r) if np.isfinite(r) else None}
+        {
+            "u": float(a),
+            "v": float(b),
+            "true_cm": float(t),
+            "distance_cm": float(e) if np.isfinite(e) else None,
+            "rel_error_pct": float(100 * r) if np.isfinite(r) else None,
+        }
         for a, b, t, e, r in zip(truth.u, truth.v, truth.distance_cm, est, rel)
     ]
     return {
         "ranges": ranges,
-        "overall": {"mean_rel_error_pct": float(100 * rel[inside].mean()) if inside.any() else None,
-                    "points": int(inside.sum()), "outside": int((~inside).sum())},
+        "overall": {
+            "mean_rel_error_pct": float(100 * rel[inside].mean()) if inside.any() else None,
+            "points": int(inside.sum()),
+            "outside": int((~inside).sum()),
+        },
         "points": points,
     }
 
@@ -169,8 +183,9 @@ def plot_errors(result: dict, *, width: int = 720, height: int = 420) -> np.ndar
         if r["mean_rel_error_pct"] is not None:
             a, b = px(r["from_cm"], r["mean_rel_error_pct"]), px(r["to_cm"], r["mean_rel_error_pct"])
             cv2.line(img, a, b, (0, 0, 220), 2, cv2.LINE_AA)
-            cv2.putText(img, f"{r['mean_rel_error_pct']:.2f}%", (a[0] + 4, a[1] - 6), font, 0.45, (0, 0, 220), 1,
-                        cv2.LINE_AA)
+            cv2.putText(
+                img, f"{r['mean_rel_error_pct']:.2f}%", (a[0] + 4, a[1] - 6), font, 0.45, (0, 0, 220), 1, cv2.LINE_AA
+            )
     cv2.putText(img, "error % against distance (cm)", (left, top - 10), font, 0.5, black, 1, cv2.LINE_AA)
     cv2.putText(img, "DISTANCE [CM]", (width // 2 - 50, height - 12), font, 0.45, black, 1, cv2.LINE_AA)
     return img

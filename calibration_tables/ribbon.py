@@ -197,16 +197,21 @@ def _tiles(spec: RibbonSpec, *, usable_w_mm: float, usable_h_mm: float) -> list[
         for c in range(ncol):
             tiles.append(
                 _Tile(
-                    number=len(tiles) + 1, row=r, column=c,
-                    y0_cm=spec.start_cm + r * row_h, y1_cm=spec.start_cm + (r + 1) * row_h,
-                    x0_cm=c * col_w, x1_cm=(c + 1) * col_w,
+                    number=len(tiles) + 1,
+                    row=r,
+                    column=c,
+                    y0_cm=spec.start_cm + r * row_h,
+                    y1_cm=spec.start_cm + (r + 1) * row_h,
+                    x0_cm=c * col_w,
+                    x1_cm=(c + 1) * col_w,
                 )
             )
     return tiles
 
 
-def ribbon_svg_pages(spec: RibbonSpec, *, margin_mm: float = 12.0, label_mm: float = 26.0,
-                     name: str = "ribbon") -> list[str]:
+def ribbon_svg_pages(
+    spec: RibbonSpec, *, margin_mm: float = 12.0, label_mm: float = 26.0, name: str = "ribbon"
+) -> list[str]:
     """SVG pages (A4 portrait, 1 user unit = 1 mm) that print the ribbon at true scale.
 
     Parameters
@@ -288,16 +293,24 @@ def ribbon_svg_pages(spec: RibbonSpec, *, margin_mm: float = 12.0, label_mm: flo
             if tile.column > 0:
                 body.append(_text(x_left + 1, y_top + piece_h / 2, f"◀ join page {tile.number - 1}", size=2.6))
             if tile.column < ncol - 1:
-                body.append(_text(x_left + piece_w - 1, y_top + piece_h / 2, f"join page {tile.number + 1} ▶",
-                                  size=2.6, anchor="end"))
+                body.append(
+                    _text(
+                        x_left + piece_w - 1,
+                        y_top + piece_h / 2,
+                        f"join page {tile.number + 1} ▶",
+                        size=2.6,
+                        anchor="end",
+                    )
+                )
         # Caption and a check bar: print at 100 % (no "fit to page"); the bar must measure 100 mm.
-        caption = (f"{name}: page {tile.number}/{len(tiles)} — {tile.y0_cm:.1f}–{tile.y1_cm:.1f} cm from the "
-                   f"camera's foot point; width {spec.width_cm:g} cm; far end at the top")
+        caption = (
+            f"{name}: page {tile.number}/{len(tiles)} — {tile.y0_cm:.1f}–{tile.y1_cm:.1f} cm from the "
+            f"camera's foot point; width {spec.width_cm:g} cm; far end at the top"
+        )
         body.append(_text(margin_mm, margin_mm + 3.0, caption, size=3.0))
         bar_y = page_h - margin_mm - 4.0
         body.append(f'<rect x="{margin_mm:.3f}" y="{bar_y:.3f}" width="100" height="2" fill="#000000"/>')
-        body.append(_text(margin_mm + 102.0, bar_y + 2.0, "check: this bar is 100 mm long (print at 100 %)",
-                          size=2.6))
+        body.append(_text(margin_mm + 102.0, bar_y + 2.0, "check: this bar is 100 mm long (print at 100 %)", size=2.6))
         pages.append(
             '<?xml version="1.0" encoding="UTF-8"?>\n'
             f'<svg xmlns="http://www.w3.org/2000/svg" width="{page_w:g}mm" height="{page_h:g}mm" '
@@ -310,14 +323,15 @@ def ribbon_svg_pages(spec: RibbonSpec, *, margin_mm: float = 12.0, label_mm: flo
 
 
 def _line(x0, y0, x1, y1, *, width: float = 0.25) -> str:
-    return (f'<line x1="{x0:.3f}" y1="{y0:.3f}" x2="{x1:.3f}" y2="{y1:.3f}" stroke="#000000" '
-            f'stroke-width="{width}"/>')
+    return f'<line x1="{x0:.3f}" y1="{y0:.3f}" x2="{x1:.3f}" y2="{y1:.3f}" stroke="#000000" stroke-width="{width}"/>'
 
 
 def _text(x, y, text, *, size: float, anchor: str = "start") -> str:
     text = text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
-    return (f'<text x="{x:.3f}" y="{y:.3f}" font-family="sans-serif" font-size="{size}" '
-            f'text-anchor="{anchor}" fill="#000000">{text}</text>')
+    return (
+        f'<text x="{x:.3f}" y="{y:.3f}" font-family="sans-serif" font-size="{size}" '
+        f'text-anchor="{anchor}" fill="#000000">{text}</text>'
+    )
 
 
 def write_ribbon_svgs(spec: RibbonSpec, out_dir: str | os.PathLike, *, name: str = "ribbon") -> list[Path]:

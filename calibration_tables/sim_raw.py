@@ -27,7 +27,11 @@ from service.calibration import StereoCalibration, ideal_calibration
 # The held-out rig: 320x240 webcams of ~70° HFOV, strong barrel distortion, slightly different
 # lenses, the right camera turned by a fraction of a degree (as two webcams on a bracket are).
 RAW_RIG = dict(
-    width=320, height=240, camera_height_cm=42.0, pitch_deg=18.0, baseline_cm=8.0,
+    width=320,
+    height=240,
+    camera_height_cm=42.0,
+    pitch_deg=18.0,
+    baseline_cm=8.0,
     left=dict(f_px=230.0, cx=163.2, cy=117.6, distortion=(-0.27, 0.075, 0.0008, -0.0006, 0.0)),
     right=dict(f_px=233.5, cx=157.9, cy=121.9, distortion=(-0.262, 0.068, -0.0005, 0.0004, 0.0)),
     right_rotation_deg=(0.35, -0.6, 0.25),  # Rodrigues vector, degrees: right camera relative to the left
@@ -51,16 +55,25 @@ class DistortedCamera(render.PinholeCamera):
         return np.array(self.distortion, dtype=np.float64).reshape(1, -1)
 
     def crop(self, u0: int, v0: int, width: int, height: int) -> "DistortedCamera":
-        return DistortedCamera(self.f_px, self.cx - u0, self.cy - v0, width, height, self.position_cm,
-                               self.world_to_camera, self.distortion)
+        return DistortedCamera(
+            self.f_px,
+            self.cx - u0,
+            self.cy - v0,
+            width,
+            height,
+            self.position_cm,
+            self.world_to_camera,
+            self.distortion,
+        )
 
     def pixel_rays(self, u, v) -> np.ndarray:
         u = np.asarray(u, dtype=np.float64)
         v = np.asarray(v, dtype=np.float64)
         u, v = np.broadcast_arrays(u, v)
         pts = np.stack([u.ravel(), v.ravel()], -1).reshape(-1, 1, 2)
-        norm = cv2.undistortPoints(pts, self.K, self.D, None, None, None,
-                                   (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)).reshape(-1, 2)
+        norm = cv2.undistortPoints(
+            pts, self.K, self.D, None, None, None, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+        ).reshape(-1, 2)
         d = np.column_stack([norm, np.ones(len(norm))]).reshape(*u.shape, 3)
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         return d @ self.world_to_camera
@@ -82,8 +95,8 @@ class RawRig:
 
     left: DistortedCamera
     right: DistortedCamera
-    calibration: StereoCalibration          # true M, D, R, T (what a perfect chessboard calibration gives)
-    rectified_left: render.PinholeCamera    # the rectified views the daemon measures on
+    calibration: StereoCalibration  # true M, D, R, T (what a perfect chessboard calibration gives)
+    rectified_left: render.PinholeCamera  # the rectified views the daemon measures on
     rectified_right: render.PinholeCamera
     rectified_calibration: StereoCalibration  # ideal calibration of the rectified rig
     params: dict = field(default_factory=dict)
@@ -98,23 +111,39 @@ def raw_rig(params: dict | None = None) -> RawRig:
     c_right = c_left + p["baseline_cm"] * w_left[0]
     delta, _ = cv2.Rodrigues(np.radians(np.array(p["right_rotation_deg"], dtype=np.float64)))
     w_right = delta @ w_left
-    left = DistortedCamera(width=width, height=height, position_cm=c_left, world_to_camera=w_left,
-                           **{k: p["left"][k] for k in ("f_px", "cx", "cy")}, distortion=tuple(p["left"]["distortion"]))
-    right = DistortedCamera(width=width, height=height, position_cm=c_right, world_to_camera=w_right,
-                            **{k: p["right"][k] for k in ("f_px", "cx", "cy")}, distortion=tuple(p["right"]["distortion"]))
+    left = DistortedCamera(
+        width=width,
+        height=height,
+        position_cm=c_left,
+        world_to_camera=w_left,
+        **{k: p["left"][k] for k in ("f_px", "cx", "cy")},
+        distortion=tuple(p["left"]["distortion"]),
+    )
+    right = DistortedCamera(
+        width=width,
+        height=height,
+        position_cm=c_right,
+        world_to_camera=w_right,
+        **{k: p["right"][k] for k in ("f_px", "cx", "cy")},
+        distortion=tuple(p["right"]["distortion"]),
+    )
     # X_right = R X_left + T  with  X = W (p - c)
     R = w_right @ w_left.T
     T = w_right @ (c_left - c_right)
-    calibration = StereoCalibration(image_size=(width, height), M1=left.K, D1=left.D, M2=right.K, D2=right.D,
-                                    R=R, T=T.reshape(3, 1), units="cm")
+    calibration = StereoCalibration(
+        image_size=(width, height), M1=left.K, D1=left.D, M2=right.K, D2=right.D, R=R, T=T.reshape(3, 1), units="cm"
+    )
     rect = calibration.rectification()
-    rect_left = render.PinholeCamera(float(rect.P1[0, 0]), float(rect.P1[0, 2]), float(rect.P1[1, 2]), width, height,
-                                     c_left, rect.R1 @ w_left)
+    rect_left = render.PinholeCamera(
+        float(rect.P1[0, 0]), float(rect.P1[0, 2]), float(rect.P1[1, 2]), width, height, c_left, rect.R1 @ w_left
+    )
     w_rect_right = rect.R2 @ w_right
-    rect_right = render.PinholeCamera(float(rect.P2[0, 0]), float(rect.P2[0, 2]), float(rect.P2[1, 2]), width, height,
-                                      c_right, w_rect_right)
-    ideal = ideal_calibration(f_px=rect.focal_px, baseline_cm=rect.baseline_cm, width=width, height=height,
-                              cx=rect.cx, cy=rect.cy)
+    rect_right = render.PinholeCamera(
+        float(rect.P2[0, 0]), float(rect.P2[0, 2]), float(rect.P2[1, 2]), width, height, c_right, w_rect_right
+    )
+    ideal = ideal_calibration(
+        f_px=rect.focal_px, baseline_cm=rect.baseline_cm, width=width, height=height, cx=rect.cx, cy=rect.cy
+    )
     return RawRig(left, right, calibration, rect_left, rect_right, ideal, p)
 
 
@@ -125,11 +154,20 @@ def nearest_floor_cm(camera: render.PinholeCamera) -> float:
     return float(max(camera.position_cm[2] / -r[2] * math.hypot(r[0], r[1]) for r in rays))
 
 
-def ribbon_photo(camera: render.PinholeCamera, spec: dict, *, start_cm: float, rng: np.random.Generator,
-                 floor_seed: int = 11, supersample: int = 3) -> np.ndarray:
+def ribbon_photo(
+    camera: render.PinholeCamera,
+    spec: dict,
+    *,
+    start_cm: float,
+    rng: np.random.Generator,
+    floor_seed: int = 11,
+    supersample: int = 3,
+) -> np.ndarray:
     """The ribbon (a ribbon spec dict, near end ``start_cm`` ahead) on a carpet, as a webcam grabs it."""
     ribbon = render.Ribbon.from_spec(spec, start_cm=start_cm)
-    clean = render.render(camera, [render.Floor(style="carpet", seed=floor_seed, ribbon=ribbon)], supersample=supersample)
+    clean = render.render(
+        camera, [render.Floor(style="carpet", seed=floor_seed, ribbon=ribbon)], supersample=supersample
+    )
     return render.degrade_webcam(clean, rng=rng)
 
 
@@ -137,18 +175,26 @@ def _sphere_points(centre: np.ndarray, radius_cm: float) -> np.ndarray:
     g = np.linspace(0, math.pi, 9)
     a = np.linspace(0, 2 * math.pi, 16, endpoint=False)
     th, ph = np.meshgrid(g, a)
-    return centre + radius_cm * np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1).reshape(-1, 3)
+    return centre + radius_cm * np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1).reshape(
+        -1, 3
+    )
 
 
 def in_view(camera: render.PinholeCamera, centre, radius_cm: float = BALL_RADIUS_CM, margin_px: float = 4.0) -> bool:
     """The whole ball is inside the image with a margin (sampled silhouette; any camera model)."""
     u, v, z = camera.project(_sphere_points(np.asarray(centre, float), radius_cm))
-    return bool(np.all(z > 0) and u.min() > margin_px and u.max() < camera.width - 1 - margin_px
-                and v.min() > margin_px and v.max() < camera.height - 1 - margin_px)
+    return bool(
+        np.all(z > 0)
+        and u.min() > margin_px
+        and u.max() < camera.width - 1 - margin_px
+        and v.min() > margin_px
+        and v.max() < camera.height - 1 - margin_px
+    )
 
 
-def ball_positions(cameras, rng: np.random.Generator, n: int, *, d_range_cm=(60.0, 400.0),
-                   radius_cm: float = BALL_RADIUS_CM) -> list[np.ndarray]:
+def ball_positions(
+    cameras, rng: np.random.Generator, n: int, *, d_range_cm=(60.0, 400.0), radius_cm: float = BALL_RADIUS_CM
+) -> list[np.ndarray]:
     """``n`` ball centres on the floor, wholly in view of every camera in ``cameras``, sorted by distance."""
     out = []
     lo, hi = d_range_cm
@@ -166,12 +212,22 @@ def ball_positions(cameras, rng: np.random.Generator, n: int, *, d_range_cm=(60.
     return out
 
 
-def ball_pair(left: render.PinholeCamera, right: render.PinholeCamera, centres, rng: np.random.Generator, *,
-              floor_seed: int = 6, radius_cm: float = BALL_RADIUS_CM, supersample: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def ball_pair(
+    left: render.PinholeCamera,
+    right: render.PinholeCamera,
+    centres,
+    rng: np.random.Generator,
+    *,
+    floor_seed: int = 6,
+    radius_cm: float = BALL_RADIUS_CM,
+    supersample: int = 2,
+) -> tuple[np.ndarray, np.ndarray]:
     """Left and right webcam frames of balls at ``centres`` on a carpet (any camera model)."""
     floor = render.Floor(style="carpet", seed=floor_seed)
     spheres = [render.Sphere(np.asarray(c, float), radius_cm, colour_bgr=BALL_BGR) for c in centres]
-    views = [render.render(cam, [floor, *spheres], supersample=supersample, contact_shadows=0.5) for cam in (left, right)]
+    views = [
+        render.render(cam, [floor, *spheres], supersample=supersample, contact_shadows=0.5) for cam in (left, right)
+    ]
     return tuple(render.degrade_webcam(v, rng=rng) for v in views)
 
 

@@ -147,7 +147,7 @@ class FloorTable:
             def interp(a: np.ndarray) -> np.ndarray:
                 a00, a01 = a[v0, u0].astype(np.float64), a[v0, u1].astype(np.float64)
                 a10, a11 = a[v1, u0].astype(np.float64), a[v1, u1].astype(np.float64)
-                return (a00 * (1 - fu) * (1 - fv) + a01 * fu * (1 - fv) + a10 * (1 - fu) * fv + a11 * fu * fv)
+                return a00 * (1 - fu) * (1 - fv) + a01 * fu * (1 - fv) + a10 * (1 - fu) * fv + a11 * fu * fv
 
             f, l = interp(self.forward_cm), interp(self.lateral_cm)
             ok = nearest_ok & np.isfinite(f) & np.isfinite(l)
@@ -245,8 +245,8 @@ def _pinhole_init(H: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
     G = T @ H
     (a1, b1, c1), (a2, b2, c2) = G[:, 0], G[:, 1]
     # Orthonormal columns of K⁻¹H: two linear equations in x = 1/f².
-    A = np.array([a1 * a2 + b1 * b2, a1 ** 2 + b1 ** 2 - a2 ** 2 - b2 ** 2])
-    B = np.array([c1 * c2, c1 ** 2 - c2 ** 2])
+    A = np.array([a1 * a2 + b1 * b2, a1**2 + b1**2 - a2**2 - b2**2])
+    B = np.array([c1 * c2, c1**2 - c2**2])
     x = -float(A @ B) / float(A @ A) if float(A @ A) > 0 else -1.0
     f = 1.0 / math.sqrt(x) if x > 0 else 0.8 * w
     K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
@@ -291,8 +291,9 @@ def _levenberg_marquardt(h_of, p0, floor, image, *, iterations: int = 50) -> np.
     return p
 
 
-def fit_pinhole(floor: np.ndarray, image: np.ndarray, image_size: tuple[int, int],
-                H_general: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def fit_pinhole(
+    floor: np.ndarray, image: np.ndarray, image_size: tuple[int, int], H_general: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares pinhole camera (square pixels, no skew) over the floor corners.
 
     Returns the parameters (f px, cx, cy px, rotation vector, height cm) and the floor→image
@@ -302,8 +303,9 @@ def fit_pinhole(floor: np.ndarray, image: np.ndarray, image_size: tuple[int, int
     return p, _h_pinhole(p)
 
 
-def predicted_error(h_of, params: np.ndarray, floor: np.ndarray, image: np.ndarray,
-                    image_size: tuple[int, int], *, sigma_px: float) -> np.ndarray:
+def predicted_error(
+    h_of, params: np.ndarray, floor: np.ndarray, image: np.ndarray, image_size: tuple[int, int], *, sigma_px: float
+) -> np.ndarray:
     """Predicted 1-sigma error of the ground distance at every pixel, cm (H×W float64).
 
     Propagates image noise of ``sigma_px`` on the corners through the least-squares fit
@@ -321,7 +323,7 @@ def predicted_error(h_of, params: np.ndarray, floor: np.ndarray, image: np.ndarr
         fp, lp = _dense_floor64(h_of(p0 + dp), image_size)
         fm, lm = _dense_floor64(h_of(p0 - dp), image_size)
         grads.append((np.hypot(fp, lp) - np.hypot(fm, lm)) / (2 * steps[i]))
-    cov = sigma_px ** 2 * np.linalg.pinv(J.T @ J)
+    cov = sigma_px**2 * np.linalg.pinv(J.T @ J)
     g = np.stack(grads, axis=-1)  # H×W×8
     var = np.einsum("...i,ij,...j->...", g, cov, g)
     return np.sqrt(np.maximum(var, 0.0))
@@ -443,8 +445,13 @@ def build_table(
         elif this != size:
             raise CalibrationError(f"{name} is {this[0]}x{this[1]} but the first image is {size[0]}x{size[1]}")
         measurements.append(
-            measure_ribbon(image, ribbon, layout=RibbonLayout(offset_cm=offset, start_cm=start), source=name,
-                           min_stripe_px=min_stripe_px)
+            measure_ribbon(
+                image,
+                ribbon,
+                layout=RibbonLayout(offset_cm=offset, start_cm=start),
+                source=name,
+                min_stripe_px=min_stripe_px,
+            )
         )
     floor = np.concatenate([m.corners_floor for m in measurements])
     img = np.concatenate([m.corners_image for m in measurements])
@@ -475,22 +482,43 @@ def build_table(
                 res_k = np.hypot(u - img[:, 0], v - img[:, 1])
                 rms_k = float(np.sqrt(np.mean(res_k[keep] ** 2)))
                 if rms_k <= 1.5 * rms_pin + 0.05:
-                    model, H, params, residuals, p_pin = "pinhole-known-intrinsics", H_k, p_pose, res_k, \
-                        np.concatenate([k, p_pose])
+                    model, H, params, residuals, p_pin = (
+                        "pinhole-known-intrinsics",
+                        H_k,
+                        p_pose,
+                        res_k,
+                        np.concatenate([k, p_pose]),
+                    )
                 else:
-                    log.warning("the given intrinsics fit the stripe corners with %.2f px rms against %.2f px when "
-                                "fitted: ignoring them (another camera or image size?)", rms_k, rms_pin)
+                    log.warning(
+                        "the given intrinsics fit the stripe corners with %.2f px rms against %.2f px when "
+                        "fitted: ignoring them (another camera or image size?)",
+                        rms_k,
+                        rms_pin,
+                    )
                     h_of = _h_pinhole
-            camera = {"f_px": float(p_pin[0]), "cx": float(p_pin[1]), "cy": float(p_pin[2]),
-                      "height_cm": float(p_pin[6]), "rotation_vector": [float(x) for x in p_pin[3:6]]}
+            camera = {
+                "f_px": float(p_pin[0]),
+                "cx": float(p_pin[1]),
+                "cy": float(p_pin[2]),
+                "height_cm": float(p_pin[6]),
+                "rotation_vector": [float(x) for x in p_pin[3:6]],
+            }
         else:
-            log.warning("pinhole model fits the stripe corners with %.2f px rms against %.2f px for a general "
-                        "homography: using the homography (are the images rectified? is start_cm measured from "
-                        "the camera's foot point?)", rms_pin, rms_general)
+            log.warning(
+                "pinhole model fits the stripe corners with %.2f px rms against %.2f px for a general "
+                "homography: using the homography (are the images rectified? is start_cm measured from "
+                "the camera's foot point?)",
+                rms_pin,
+                rms_general,
+            )
     rms = float(np.sqrt(np.mean(residuals[keep] ** 2)))
     if rms > 1.0:
-        log.warning("floor homography fits the stripe corners with %.2f px rms: are the images rectified, and "
-                    "did the camera stay put?", rms)
+        log.warning(
+            "floor homography fits the stripe corners with %.2f px rms: are the images rectified, and "
+            "did the camera stay put?",
+            rms,
+        )
     forward, lateral = dense_floor(H, size)
     # The measured field.
     y_near = min(m.start_cm for m in measurements)
@@ -501,8 +529,13 @@ def build_table(
     sigma = predicted_error(h_of, params, floor[keep], img[keep], size, sigma_px=max(rms, SIGMA_FLOOR_PX))
     with np.errstate(invalid="ignore"):
         rel_sigma = sigma / distance
-        valid = ((forward >= y_near) & (forward <= y_far) & (lateral >= x_lo) & (lateral <= x_hi)
-                 & (rel_sigma <= max_rel_sigma))
+        valid = (
+            (forward >= y_near)
+            & (forward <= y_far)
+            & (lateral >= x_lo)
+            & (lateral <= x_hi)
+            & (rel_sigma <= max_rel_sigma)
+        )
 
     edges = np.concatenate([np.column_stack([np.full(len(m.edges), i), m.edges]) for i, m in enumerate(measurements)])
     corner_img = np.concatenate([np.full(len(m.corners_floor), i) for i, m in enumerate(measurements)])
@@ -515,22 +548,47 @@ def build_table(
         "ribbon": ribbon.to_dict(),
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "images": [
-            {"name": m.source, "offset_cm": m.layout_offset_cm, "start_cm": m.start_cm,
-             "edges_used": int(len(m.edges)), "edges_skipped": [int(k) for k in m.skipped],
-             "last_edge_cm": float(m.edges[:, 1].max())}
+            {
+                "name": m.source,
+                "offset_cm": m.layout_offset_cm,
+                "start_cm": m.start_cm,
+                "edges_used": int(len(m.edges)),
+                "edges_skipped": [int(k) for k in m.skipped],
+                "last_edge_cm": float(m.edges[:, 1].max()),
+            }
             for m in measurements
         ],
-        "fit": {"model": model, "rms_px": round(rms, 4), "rms_homography_px": round(rms_general, 4),
-                "camera": camera, "corners": int(len(floor)),
-                "outliers": int((~keep).sum()), "max_residual_px": round(float(residuals[keep].max()), 4)},
-        "field": {"forward_cm": [y_near, y_far], "lateral_cm": [x_lo, x_hi], "lateral_margin_cm": lateral_margin_cm,
-                  "max_rel_sigma": max_rel_sigma, "valid_pixels": int(valid.sum())},
+        "fit": {
+            "model": model,
+            "rms_px": round(rms, 4),
+            "rms_homography_px": round(rms_general, 4),
+            "camera": camera,
+            "corners": int(len(floor)),
+            "outliers": int((~keep).sum()),
+            "max_residual_px": round(float(residuals[keep].max()), 4),
+        },
+        "field": {
+            "forward_cm": [y_near, y_far],
+            "lateral_cm": [x_lo, x_hi],
+            "lateral_margin_cm": lateral_margin_cm,
+            "max_rel_sigma": max_rel_sigma,
+            "valid_pixels": int(valid.sum()),
+        },
         "edge_columns": list(EDGE_COLUMNS),
         "corner_columns": list(CORNER_COLUMNS),
     }
     return FloorTable(
-        image_size=size, forward_cm=forward, lateral_cm=lateral, distance_cm=distance, valid=valid,
-        homography=H, ribbon=ribbon, camera_id=str(camera_id), header=header, edges=edges, corners=corners,
+        image_size=size,
+        forward_cm=forward,
+        lateral_cm=lateral,
+        distance_cm=distance,
+        valid=valid,
+        homography=H,
+        ribbon=ribbon,
+        camera_id=str(camera_id),
+        header=header,
+        edges=edges,
+        corners=corners,
         sides=np.stack([m.sides for m in measurements]),
     )
 
@@ -572,14 +630,21 @@ def table_to_bytes(table: FloorTable) -> bytes:
     """The table in the ``.npz`` file format (header with checksum)."""
     arrays = _arrays(table)
     header = dict(table.header)
-    header.update({
-        "format": FORMAT_NAME, "version": FORMAT_VERSION, "image_size": list(table.image_size),
-        "camera_id": table.camera_id, "ribbon": table.ribbon.to_dict(), "sha256": _checksum(arrays),
-    })
+    header.update(
+        {
+            "format": FORMAT_NAME,
+            "version": FORMAT_VERSION,
+            "image_size": list(table.image_size),
+            "camera_id": table.camera_id,
+            "ribbon": table.ribbon.to_dict(),
+            "sha256": _checksum(arrays),
+        }
+    )
     header.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, header=np.frombuffer(json.dumps(header, sort_keys=True).encode(), dtype=np.uint8),
-                        **arrays)
+    np.savez_compressed(
+        buffer, header=np.frombuffer(json.dumps(header, sort_keys=True).encode(), dtype=np.uint8), **arrays
+    )
     return buffer.getvalue()
 
 
@@ -593,8 +658,10 @@ def table_from_bytes(data: bytes, *, source: str = "table", image_size: tuple[in
     if not data.startswith(b"PK"):  # every .npz is a zip; anything else is another kind of file
         head = data[:4096].lstrip(b"\xef\xbb\xbf").lstrip()
         if head.startswith(b"%YAML") or b"!!opencv-matrix" in head:
-            raise CalibrationError(f"{source}: is a calibration file (YAML), not a floor table; tables are the .npz "
-                                   "files `ranging table build` writes")
+            raise CalibrationError(
+                f"{source}: is a calibration file (YAML), not a floor table; tables are the .npz "
+                "files `ranging table build` writes"
+            )
         if not data:
             raise CalibrationError(f"{source}: empty file, not a floor table (the .npz `ranging table build` writes)")
         raise CalibrationError(f"{source}: not a floor table (the .npz `ranging table build` writes)")
@@ -610,7 +677,9 @@ def table_from_bytes(data: bytes, *, source: str = "table", image_size: tuple[in
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CalibrationError(f"{source}: corrupt table header ({exc})") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-        raise CalibrationError(f"{source}: not a floor table (format {header.get('format') if isinstance(header, dict) else None!r})")
+        raise CalibrationError(
+            f"{source}: not a floor table (format {header.get('format') if isinstance(header, dict) else None!r})"
+        )
     if header.get("version") != FORMAT_VERSION:
         raise CalibrationError(
             f"{source}: table format version {header.get('version')!r} is not supported (this build reads {FORMAT_VERSION})"
@@ -632,10 +701,18 @@ def table_from_bytes(data: bytes, *, source: str = "table", image_size: tuple[in
     if arrays["homography"].shape != (3, 3):
         raise CalibrationError(f"{source}: homography is {arrays['homography'].shape}, not 3x3")
     table = FloorTable(
-        image_size=size, forward_cm=arrays["forward_cm"], lateral_cm=arrays["lateral_cm"],
-        distance_cm=arrays["distance_cm"], valid=arrays["valid"].astype(bool), homography=arrays["homography"],
-        ribbon=ribbon, camera_id=str(header.get("camera_id", "")), header=header, edges=arrays["edges"],
-        corners=arrays["corners"], sides=arrays["sides"],
+        image_size=size,
+        forward_cm=arrays["forward_cm"],
+        lateral_cm=arrays["lateral_cm"],
+        distance_cm=arrays["distance_cm"],
+        valid=arrays["valid"].astype(bool),
+        homography=arrays["homography"],
+        ribbon=ribbon,
+        camera_id=str(header.get("camera_id", "")),
+        header=header,
+        edges=arrays["edges"],
+        corners=arrays["corners"],
+        sides=arrays["sides"],
     )
     if image_size is not None:
         table.check_image_size(image_size, source=source)

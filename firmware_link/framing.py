@@ -289,10 +289,7 @@ def pack_sectors(first_bearing_cdeg: int, step_cdeg: int, distances_mm: Sequence
     """
     first = _check_int("first_bearing_cdeg", first_bearing_cdeg, *BEARING_RANGE)
     step = _check_int("step_cdeg", step_cdeg, *STEP_RANGE)
-    distances = [
-        min(_check_int(f"distances_mm[{i}]", d, 0, 1 << 62), 0xFFFF)
-        for i, d in enumerate(distances_mm)
-    ]
+    distances = [min(_check_int(f"distances_mm[{i}]", d, 0, 1 << 62), 0xFFFF) for i, d in enumerate(distances_mm)]
     if len(distances) > MAX_SECTORS:
         raise ValueError(f"{len(distances)} sectors: at most {MAX_SECTORS}")
     payload = _pack([first, step, distances])
@@ -344,8 +341,13 @@ def object_row(obj_id: int, class_id: int, distance_m: float, bearing_rad: float
         0..1 (clipped), sent as a percentage.
     """
     pct = 0 if not math.isfinite(confidence) else int(round(min(max(confidence, 0.0), 1.0) * 100.0))
-    return [int(obj_id) & 0xFFFF, _check_int("class_id", class_id, 0, 0xFF),
-            distance_to_mm(distance_m), bearing_to_cdeg(bearing_rad), pct]
+    return [
+        int(obj_id) & 0xFFFF,
+        _check_int("class_id", class_id, 0, 0xFF),
+        distance_to_mm(distance_m),
+        bearing_to_cdeg(bearing_rad),
+        pct,
+    ]
 
 
 # --------------------------------------------------------------------------- packets and frames
@@ -425,9 +427,7 @@ def decode_packet(packet: bytes, *, accept: Iterable[int] = KNOWN_TYPES) -> Pack
     if ptype not in accept or ptype not in KNOWN_TYPES:
         raise PacketError("unknown_type", f"type 0x{ptype:02x}")
     try:
-        value = msgpack.unpackb(
-            packet[HEADER_LEN:-CRC_LEN], use_list=False, raw=True, strict_map_key=False
-        )
+        value = msgpack.unpackb(packet[HEADER_LEN:-CRC_LEN], use_list=False, raw=True, strict_map_key=False)
     except Exception as exc:  # untrusted bytes: msgpack raises several unrelated types
         raise PacketError("bad_payload", f"msgpack: {exc}") from None
     return Packet(ptype, seq, t_ms, _check_payload(ptype, value), version)

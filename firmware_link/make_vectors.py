@@ -73,39 +73,73 @@ def vectors() -> list[dict[str, str]]:
 
     # Good frames (the service's and the controller's), each with the canonical description
     good = [
-        ("objects_two_sorted", f.TYPE_OBJECTS, 7, 123456,
-         f.pack_objects([[1, 2, 2400, 3000, 75], [3, 1, 850, -1250, 92]])),
+        (
+            "objects_two_sorted",
+            f.TYPE_OBJECTS,
+            7,
+            123456,
+            f.pack_objects([[1, 2, 2400, 3000, 75], [3, 1, 850, -1250, 92]]),
+        ),
         ("objects_none", f.TYPE_OBJECTS, 8, 123490, f.pack_objects([])),
-        ("objects_four_widest", f.TYPE_OBJECTS, 9, 123523,
-         f.pack_objects([[65535 - k, 255, 60000 + k, -18000 + k, 100] for k in range(4)])),
-        ("objects_truncated_to_fit", f.TYPE_OBJECTS, 10, 123556,
-         f.pack_objects([[k, 1, 1000 + 997 * k, -17000 + 1111 * k, 50 + k] for k in range(30)])),
+        (
+            "objects_four_widest",
+            f.TYPE_OBJECTS,
+            9,
+            123523,
+            f.pack_objects([[65535 - k, 255, 60000 + k, -18000 + k, 100] for k in range(4)]),
+        ),
+        (
+            "objects_truncated_to_fit",
+            f.TYPE_OBJECTS,
+            10,
+            123556,
+            f.pack_objects([[k, 1, 1000 + 997 * k, -17000 + 1111 * k, 50 + k] for k in range(30)]),
+        ),
         ("heartbeat_ok", f.TYPE_HEARTBEAT, 11, 124000, f.pack_heartbeat(f.STATE_OK, 300, 0)),
-        ("heartbeat_degraded", f.TYPE_HEARTBEAT, 12, 125000,
-         f.pack_heartbeat(f.STATE_DEGRADED, 152,
-                          f.HEALTH_LEFT_CAMERA | f.HEALTH_NO_TABLE | f.HEALTH_SIMULATED)),
-        ("sectors_16", f.TYPE_SECTORS, 13, 125033,
-         f.pack_sectors(-3000, 400, [0, 0, 3999, 2500, 1200, 800, 812, 950, 0, 4100, 65535,
-                                      300, 299, 1, 0, 128])),
+        (
+            "heartbeat_degraded",
+            f.TYPE_HEARTBEAT,
+            12,
+            125000,
+            f.pack_heartbeat(f.STATE_DEGRADED, 152, f.HEALTH_LEFT_CAMERA | f.HEALTH_NO_TABLE | f.HEALTH_SIMULATED),
+        ),
+        (
+            "sectors_16",
+            f.TYPE_SECTORS,
+            13,
+            125033,
+            f.pack_sectors(-3000, 400, [0, 0, 3999, 2500, 1200, 800, 812, 950, 0, 4100, 65535, 300, 299, 1, 0, 128]),
+        ),
         ("sectors_none", f.TYPE_SECTORS, 14, 125066, f.pack_sectors(0, 1, [])),
         ("pong", f.TYPE_PONG, 15, 125100, f.pack_pong(0xDEADBEEF)),
-        ("heartbeat_wraps", f.TYPE_HEARTBEAT, 0xFFFF, 0xFFFFFFFF,
-         f.pack_heartbeat(f.STATE_STOPPING, 0, 0xFFFF)),
+        ("heartbeat_wraps", f.TYPE_HEARTBEAT, 0xFFFF, 0xFFFFFFFF, f.pack_heartbeat(f.STATE_STOPPING, 0, 0xFFFF)),
         ("ping", f.TYPE_PING, 1, 5000, f.pack_ping(42)),
         ("ping_token_max", f.TYPE_PING, 2, 6000, f.pack_ping(0xFFFFFFFF)),
         ("select_objects", f.TYPE_SELECT, 3, 7000, f.pack_select(f.SELECT_OBJECTS)),
         ("select_all", f.TYPE_SELECT, 4, 7001, f.pack_select(f.SELECT_ALL)),
         # a decoder must take any msgpack int width and array form, not only the shortest
-        ("objects_wide_ints", f.TYPE_OBJECTS, 16, 130000,
-         bytes([0xDC, 0x00, 0x01, 0x95, 0xCE, 0, 0, 0, 5, 0xD3] + [0] * 7 + [2]
-               + [0xCF] + [0] * 6 + [0x03, 0xE8] + [0xD1, 0xFB, 0x2E] + [0xD0, 0x32])),
+        (
+            "objects_wide_ints",
+            f.TYPE_OBJECTS,
+            16,
+            130000,
+            bytes(
+                [0xDC, 0x00, 0x01, 0x95, 0xCE, 0, 0, 0, 5, 0xD3]
+                + [0] * 7
+                + [2]
+                + [0xCF]
+                + [0] * 6
+                + [0x03, 0xE8]
+                + [0xD1, 0xFB, 0x2E]
+                + [0xD0, 0x32]
+            ),
+        ),
     ]
     for name, ptype, seq, t_ms, payload in good:
         frame = f.encode_frame(ptype, seq, t_ms, payload)
         add("frame", name, frame, f.describe(f.FrameDecoder().feed(frame)[0]))
 
-    objects_two = f.encode_packet(f.TYPE_OBJECTS, 7, 123456,
-                                  f.pack_objects([[3, 1, 850, -1250, 92]]))
+    objects_two = f.encode_packet(f.TYPE_OBJECTS, 7, 123456, f.pack_objects([[3, 1, 850, -1250, 92]]))
     flipped = bytearray(objects_two)
     flipped[10] ^= 0x04
     swapped = objects_two[:-2] + objects_two[-2:][::-1]
@@ -123,37 +157,42 @@ def vectors() -> list[dict[str, str]]:
         ("type_0x04", _frame_from_packet(_packet(1, 0x04, 1, 2, hb)), "unknown_type"),
         ("type_0x00", _frame_from_packet(_packet(1, 0x00, 1, 2, hb)), "unknown_type"),
         ("type_0xff", _frame_from_packet(_packet(1, 0xFF, 1, 2, b"")), "unknown_type"),
-        ("heartbeat_two_fields", _frame_from_packet(
-            _packet(1, 2, 1, 2, msgpack.packb([1, 300]))), "bad_payload"),
-        ("heartbeat_bool", _frame_from_packet(
-            _packet(1, 2, 1, 2, msgpack.packb([True, 300, 0]))), "bad_payload"),
-        ("heartbeat_float", _frame_from_packet(
-            _packet(1, 2, 1, 2, msgpack.packb([1, 30.0, 0]))), "bad_payload"),
-        ("heartbeat_trailing_byte", _frame_from_packet(_packet(1, 2, 1, 2, hb + b"\x00")),
-         "bad_payload"),
-        ("heartbeat_map", _frame_from_packet(
-            _packet(1, 2, 1, 2, msgpack.packb({"state": 1}))), "bad_payload"),
+        ("heartbeat_two_fields", _frame_from_packet(_packet(1, 2, 1, 2, msgpack.packb([1, 300]))), "bad_payload"),
+        ("heartbeat_bool", _frame_from_packet(_packet(1, 2, 1, 2, msgpack.packb([True, 300, 0]))), "bad_payload"),
+        ("heartbeat_float", _frame_from_packet(_packet(1, 2, 1, 2, msgpack.packb([1, 30.0, 0]))), "bad_payload"),
+        ("heartbeat_trailing_byte", _frame_from_packet(_packet(1, 2, 1, 2, hb + b"\x00")), "bad_payload"),
+        ("heartbeat_map", _frame_from_packet(_packet(1, 2, 1, 2, msgpack.packb({"state": 1}))), "bad_payload"),
         ("empty_payload", _frame_from_packet(_packet(1, 2, 1, 2, b"")), "bad_payload"),
-        ("object_confidence_101", _frame_from_packet(
-            _packet(1, 1, 1, 2, msgpack.packb([[1, 1, 1000, 0, 101]]))), "bad_payload"),
-        ("object_bearing_18001", _frame_from_packet(
-            _packet(1, 1, 1, 2, msgpack.packb([[1, 1, 1000, 18001, 50]]))), "bad_payload"),
-        ("object_distance_negative", _frame_from_packet(
-            _packet(1, 1, 1, 2, msgpack.packb([[1, 1, -1, 0, 50]]))), "bad_payload"),
-        ("object_four_fields", _frame_from_packet(
-            _packet(1, 1, 1, 2, msgpack.packb([[1, 1, 1000, 0]]))), "bad_payload"),
-        ("objects_array32_huge", _frame_from_packet(
-            _packet(1, 1, 1, 2, bytes([0xDD, 0xFF, 0xFF, 0xFF, 0xFF]))), "bad_payload"),
-        ("sectors_step_0", _frame_from_packet(
-            _packet(1, 3, 1, 2, msgpack.packb([0, 0, [100]]))), "bad_payload"),
-        ("sectors_string", _frame_from_packet(
-            _packet(1, 3, 1, 2, msgpack.packb([0, 100, "far"]))), "bad_payload"),
-        ("ping_negative_token", _frame_from_packet(
-            _packet(1, 0x81, 1, 2, msgpack.packb([-1]))), "bad_payload"),
-        ("ping_token_2_32", _frame_from_packet(
-            _packet(1, 0x81, 1, 2, msgpack.packb([1 << 32]))), "bad_payload"),
-        ("select_256", _frame_from_packet(
-            _packet(1, 0x83, 1, 2, msgpack.packb([256]))), "bad_payload"),
+        (
+            "object_confidence_101",
+            _frame_from_packet(_packet(1, 1, 1, 2, msgpack.packb([[1, 1, 1000, 0, 101]]))),
+            "bad_payload",
+        ),
+        (
+            "object_bearing_18001",
+            _frame_from_packet(_packet(1, 1, 1, 2, msgpack.packb([[1, 1, 1000, 18001, 50]]))),
+            "bad_payload",
+        ),
+        (
+            "object_distance_negative",
+            _frame_from_packet(_packet(1, 1, 1, 2, msgpack.packb([[1, 1, -1, 0, 50]]))),
+            "bad_payload",
+        ),
+        (
+            "object_four_fields",
+            _frame_from_packet(_packet(1, 1, 1, 2, msgpack.packb([[1, 1, 1000, 0]]))),
+            "bad_payload",
+        ),
+        (
+            "objects_array32_huge",
+            _frame_from_packet(_packet(1, 1, 1, 2, bytes([0xDD, 0xFF, 0xFF, 0xFF, 0xFF]))),
+            "bad_payload",
+        ),
+        ("sectors_step_0", _frame_from_packet(_packet(1, 3, 1, 2, msgpack.packb([0, 0, [100]]))), "bad_payload"),
+        ("sectors_string", _frame_from_packet(_packet(1, 3, 1, 2, msgpack.packb([0, 100, "far"]))), "bad_payload"),
+        ("ping_negative_token", _frame_from_packet(_packet(1, 0x81, 1, 2, msgpack.packb([-1]))), "bad_payload"),
+        ("ping_token_2_32", _frame_from_packet(_packet(1, 0x81, 1, 2, msgpack.packb([1 << 32]))), "bad_payload"),
+        ("select_256", _frame_from_packet(_packet(1, 0x83, 1, 2, msgpack.packb([256]))), "bad_payload"),
         ("msgpack_truncated", _frame_from_packet(_packet(1, 2, 1, 2, hb[:-1])), "bad_payload"),
     ]
     for name, frame, expect in bad:

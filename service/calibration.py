@@ -132,7 +132,9 @@ class StereoCalibration:
         for name in ("M1", "M2"):
             m = getattr(self, name)
             if not (m[0, 0] > 0 and m[1, 1] > 0 and np.allclose(m[2], [0.0, 0.0, 1.0]) and m[1, 0] == 0.0):
-                raise CalibrationError(f"{where}: {name} is not a camera matrix (fx, fy > 0, last row 0 0 1): {m.tolist()}")
+                raise CalibrationError(
+                    f"{where}: {name} is not a camera matrix (fx, fy > 0, last row 0 0 1): {m.tolist()}"
+                )
         r = self.R
         if not (np.allclose(r @ r.T, np.eye(3), atol=1e-4) and np.linalg.det(r) > 0):
             raise CalibrationError(f"{where}: R is not a rotation matrix: {r.tolist()}")
@@ -253,8 +255,16 @@ def _compute_rectification(cal: StereoCalibration) -> Rectification:
         if abs(cal.T[1, 0]) > abs(cal.T[0, 0]):
             raise CalibrationError(f"{where}: vertical rig (|T_y| > |T_x|); a horizontal rig is needed")
         r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(
-            cal.M1, cal.D1, cal.M2, cal.D2, size, cal.R, cal.T,
-            flags=cv2.CALIB_ZERO_DISPARITY, alpha=RECTIFY_ALPHA, newImageSize=size,
+            cal.M1,
+            cal.D1,
+            cal.M2,
+            cal.D2,
+            size,
+            cal.R,
+            cal.T,
+            flags=cv2.CALIB_ZERO_DISPARITY,
+            alpha=RECTIFY_ALPHA,
+            newImageSize=size,
         )
     if abs(p2[1, 3]) > 1e-9 * max(1.0, abs(p2[0, 3])) or p2[0, 3] == 0.0:
         raise CalibrationError(f"{where}: rectification is not horizontal (P2 = {p2.tolist()})")
@@ -272,9 +282,18 @@ def _compute_rectification(cal: StereoCalibration) -> Rectification:
     for arr in (r1, r2, p1, p2, q):
         arr.setflags(write=False)
     return Rectification(
-        maps1=maps1, maps2=maps2, R1=r1, R2=r2, P1=p1, P2=p2, Q=q,
-        focal_px=focal, baseline_cm=baseline_units * UNITS_CM[cal.units],
-        cx=float(p1[0, 2]), cy=float(p1[1, 2]), identity=identity,
+        maps1=maps1,
+        maps2=maps2,
+        R1=r1,
+        R2=r2,
+        P1=p1,
+        P2=p2,
+        Q=q,
+        focal_px=focal,
+        baseline_cm=baseline_units * UNITS_CM[cal.units],
+        cx=float(p1[0, 2]),
+        cy=float(p1[1, 2]),
+        identity=identity,
     )
 
 
@@ -345,7 +364,12 @@ def rectify_left_points(calibration: StereoCalibration, points) -> np.ndarray:
     # iterated to convergence: OpenCV's default (5 fixed steps) is visibly off in the corners of a
     # strongly distorting lens
     out = cv2.undistortPoints(
-        pts.reshape(-1, 1, 2), calibration.M1, calibration.D1, None, rect.R1, rect.P1,
+        pts.reshape(-1, 1, 2),
+        calibration.M1,
+        calibration.D1,
+        None,
+        rect.R1,
+        rect.P1,
         (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10),
     )
     return out.reshape(-1, 2)
@@ -378,13 +402,24 @@ def ideal_calibration(
     m = np.array([[f_px, 0.0, cx], [0.0, f_px, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
     return StereoCalibration(
         image_size=(int(width), int(height)),
-        M1=m, D1=np.zeros((1, 5)), M2=m.copy(), D2=np.zeros((1, 5)),
-        R=np.eye(3), T=np.array([[-float(baseline_cm)], [0.0], [0.0]]), units="cm",
+        M1=m,
+        D1=np.zeros((1, 5)),
+        M2=m.copy(),
+        D2=np.zeros((1, 5)),
+        R=np.eye(3),
+        T=np.array([[-float(baseline_cm)], [0.0], [0.0]]),
+        units="cm",
     )
 
 
 def rectified_calibration(
-    *, f_px: float, baseline_cm: float, width: int, height: int, cx: float | None = None, cy: float | None = None,
+    *,
+    f_px: float,
+    baseline_cm: float,
+    width: int,
+    height: int,
+    cx: float | None = None,
+    cy: float | None = None,
     cx_right: float | None = None,
 ) -> StereoCalibration:
     """An already rectified rig whose right camera may have its own principal point column.
@@ -444,10 +479,13 @@ def parse_dataset_calibration(text: str, *, source: str = "calib.txt") -> dict:
         elif current is not None and line.strip():
             entries[current] += " " + line  # KITTI values continued on the next lines
     if "cam0" in entries:
+
         def camera(name: str) -> np.ndarray:
             values = _numbers(entries.get(name, ""))
             if len(values) != 9:
-                raise CalibrationError(f"{source}: {name} must be a 3x3 matrix [f 0 cx; 0 f cy; 0 0 1], got {len(values)} numbers")
+                raise CalibrationError(
+                    f"{source}: {name} must be a 3x3 matrix [f 0 cx; 0 f cy; 0 0 1], got {len(values)} numbers"
+                )
             return np.array(values).reshape(3, 3)
 
         k0 = camera("cam0")
@@ -459,10 +497,22 @@ def parse_dataset_calibration(text: str, *, source: str = "calib.txt") -> dict:
         for key in ("width", "height"):
             values = _numbers(entries.get(key, ""))
             size.append(int(values[0]) if len(values) == 1 and values[0] == int(values[0]) and values[0] > 0 else None)
-        if abs(k0[0, 0] - k0[1, 1]) > 1e-6 * k0[0, 0] or abs(k1[0, 0] - k0[0, 0]) > 1e-6 * k0[0, 0] or abs(k1[1, 2] - k0[1, 2]) > 1e-6:
+        if (
+            abs(k0[0, 0] - k0[1, 1]) > 1e-6 * k0[0, 0]
+            or abs(k1[0, 0] - k0[0, 0]) > 1e-6 * k0[0, 0]
+            or abs(k1[1, 2] - k0[1, 2]) > 1e-6
+        ):
             raise CalibrationError(f"{source}: cam0 and cam1 differ in focal length or cy (not a rectified pair)")
-        info = {"format": "middlebury", "f_px": float(k0[0, 0]), "cx": float(k0[0, 2]), "cy": float(k0[1, 2]),
-                "cx_right": float(k1[0, 2]), "baseline_cm": baseline_mm / 10.0, "width": size[0], "height": size[1]}
+        info = {
+            "format": "middlebury",
+            "f_px": float(k0[0, 0]),
+            "cx": float(k0[0, 2]),
+            "cy": float(k0[1, 2]),
+            "cx_right": float(k1[0, 2]),
+            "baseline_cm": baseline_mm / 10.0,
+            "width": size[0],
+            "height": size[1],
+        }
     elif "P_rect_02" in entries or "P2" in entries:
         left_key, right_key = ("P_rect_02", "P_rect_03") if "P_rect_02" in entries else ("P2", "P3")
         if right_key not in entries:
@@ -478,15 +528,27 @@ def parse_dataset_calibration(text: str, *, source: str = "calib.txt") -> dict:
         size = [None, None]
         if "S_rect_02" in entries and len(_numbers(entries["S_rect_02"])) == 2:
             size = [int(round(x)) for x in _numbers(entries["S_rect_02"])]
-        info = {"format": "kitti", "f_px": float(p2[0, 0]), "cx": float(p2[0, 2]), "cy": float(p2[1, 2]),
-                "cx_right": float(p3[0, 2]), "baseline_cm": float(baseline_m * 100.0), "width": size[0], "height": size[1]}
+        info = {
+            "format": "kitti",
+            "f_px": float(p2[0, 0]),
+            "cx": float(p2[0, 2]),
+            "cy": float(p2[1, 2]),
+            "cx_right": float(p3[0, 2]),
+            "baseline_cm": float(baseline_m * 100.0),
+            "width": size[0],
+            "height": size[1],
+        }
     else:
-        raise CalibrationError(f"{source}: not a Middlebury/ETH3D calib.txt (cam0=, cam1=, baseline=) nor a KITTI "
-                               "calibration (P_rect_02, P_rect_03)")
+        raise CalibrationError(
+            f"{source}: not a Middlebury/ETH3D calib.txt (cam0=, cam1=, baseline=) nor a KITTI "
+            "calibration (P_rect_02, P_rect_03)"
+        )
     if not (math.isfinite(info["f_px"]) and info["f_px"] > 0):
         raise CalibrationError(f"{source}: focal length must be > 0, got {info['f_px']:g}")
     if not (math.isfinite(info["baseline_cm"]) and info["baseline_cm"] > 0):
-        raise CalibrationError(f"{source}: baseline must be > 0 (right camera to the right), got {info['baseline_cm']:g} cm")
+        raise CalibrationError(
+            f"{source}: baseline must be > 0 (right camera to the right), got {info['baseline_cm']:g} cm"
+        )
     return info
 
 
@@ -588,8 +650,10 @@ def parse_calibration(text: str, *, source: str = "calibration") -> StereoCalibr
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
     except (cv2.error, SystemError) as exc:
         cause = exc.__cause__ or exc
-        raise CalibrationError(f"{source}: broken calibration file ({_cv_reason(cause)}; truncated? write it again "
-                               "with `ranging calibrate`)") from None
+        raise CalibrationError(
+            f"{source}: broken calibration file ({_cv_reason(cause)}; truncated? write it again "
+            "with `ranging calibrate`)"
+        ) from None
     try:
         if not fs.isOpened():
             raise CalibrationError(f"{source}: not a readable OpenCV YAML file")
@@ -599,8 +663,10 @@ def parse_calibration(text: str, *, source: str = "calibration") -> StereoCalibr
         keys = list(root.keys())
         missing = [n for n in REQUIRED_NODES if n not in keys]
         if missing:
-            raise CalibrationError(f"{source}: missing node(s) {', '.join(missing)} (truncated, or not a calibration "
-                                   "file? write it again with `ranging calibrate`)")
+            raise CalibrationError(
+                f"{source}: missing node(s) {', '.join(missing)} (truncated, or not a calibration "
+                "file? write it again with `ranging calibrate`)"
+            )
         values: dict[str, Any] = {}
         for name in (*REQUIRED_NODES, *RECTIFY_NODES):
             if name in keys:
@@ -608,13 +674,22 @@ def parse_calibration(text: str, *, source: str = "calibration") -> StereoCalibr
                 if name == "image_size" and isinstance(value, list):
                     value = np.array(value) if all(isinstance(v, (int, float)) for v in value) else None
                 if not isinstance(value, np.ndarray):
-                    raise CalibrationError(f"{source}: node {name} must be a matrix, got {value!r} (truncated? write "
-                                           "it again with `ranging calibrate`)")
+                    raise CalibrationError(
+                        f"{source}: node {name} must be a matrix, got {value!r} (truncated? write "
+                        "it again with `ranging calibrate`)"
+                    )
                 values[name] = value
         size = values.pop("image_size")
         # written as a 1x2 integer matrix; a [w, h] sequence or integral reals are accepted too
-        if size.size != 2 or size.dtype.kind not in "iuf" or not np.all(np.isfinite(size)) or np.any(size != np.round(size)):
-            raise CalibrationError(f"{source}: image_size must be a 1x2 integer matrix [width, height], got {size.tolist()}")
+        if (
+            size.size != 2
+            or size.dtype.kind not in "iuf"
+            or not np.all(np.isfinite(size))
+            or np.any(size != np.round(size))
+        ):
+            raise CalibrationError(
+                f"{source}: image_size must be a 1x2 integer matrix [width, height], got {size.tolist()}"
+            )
         units = "cm"
         if "units" in keys:
             units = _read_node(fs.getNode("units"), "units", source)
@@ -625,7 +700,7 @@ def parse_calibration(text: str, *, source: str = "calibration") -> StereoCalibr
             if not key.startswith(REGRESSION_PREFIX):
                 continue
             value = _read_node(fs.getNode(key), key, source)
-            name = key[len(REGRESSION_PREFIX):]
+            name = key[len(REGRESSION_PREFIX) :]
             if name.endswith(_JSON_SUFFIX) and isinstance(value, str):
                 try:
                     value = json.loads(value)
@@ -702,7 +777,9 @@ def _ros_matrix(fs: cv2.FileStorage, key: str, shape: tuple[int, int] | None, wh
     if shape is None:
         return arr
     if arr.size != shape[0] * shape[1]:
-        raise CalibrationError(f"{where}: {key} must have {shape[0] * shape[1]} values ({shape[0]}x{shape[1]}), got {arr.size}")
+        raise CalibrationError(
+            f"{where}: {key} must have {shape[0] * shape[1]} values ({shape[0]}x{shape[1]}), got {arr.size}"
+        )
     return arr.reshape(shape)
 
 
@@ -767,7 +844,9 @@ def load_ros_camera_info(path: str | os.PathLike) -> dict:
     return parse_ros_camera_info(text, source=str(path))
 
 
-def calibration_from_ros(left: dict, right: dict, *, units: str = "cm", source: str = "camera_info") -> StereoCalibration:
+def calibration_from_ros(
+    left: dict, right: dict, *, units: str = "cm", source: str = "camera_info"
+) -> StereoCalibration:
     """A `StereoCalibration` from a left/right pair of parsed ROS camera_info dicts.
 
     ROS's projection matrices are in metres: ``P2[0, 3] = -fx' · B``. The rig's ``R``, ``T``
@@ -787,19 +866,36 @@ def calibration_from_ros(left: dict, right: dict, *, units: str = "cm", source: 
     p1[:, 3] *= metre
     p2[:, 3] *= metre
     if p1[0, 3] != 0.0:
-        raise CalibrationError(f"{source}: the left camera_info has P[0,3] != 0 (it is a right camera): left and right swapped?")
+        raise CalibrationError(
+            f"{source}: the left camera_info has P[0,3] != 0 (it is a right camera): left and right swapped?"
+        )
     if p2[0, 3] == 0.0:
-        raise CalibrationError(f"{source}: the right camera_info has no baseline (P[0,3] = 0); is it the right camera of a stereo pair?")
+        raise CalibrationError(
+            f"{source}: the right camera_info has no baseline (P[0,3] = 0); is it the right camera of a stereo pair?"
+        )
     if p2[0, 3] > 0.0:
-        raise CalibrationError(f"{source}: the right camera_info has P[0,3] > 0 (right camera left of the left one): left and right swapped?")
+        raise CalibrationError(
+            f"{source}: the right camera_info has P[0,3] > 0 (right camera left of the left one): left and right swapped?"
+        )
     r1, r2 = left["R"], right["R"]
     t_rect = np.array([[p2[0, 3] / p2[0, 0]], [p2[1, 3] / p2[1, 1]], [0.0]])
     rot = r2.T @ r1
     t = r2.T @ t_rect
     return StereoCalibration(
         image_size=(left["width"], left["height"]),
-        M1=left["K"], D1=left["D"], M2=right["K"], D2=right["D"], R=rot, T=t, units=units,
-        R1=r1, R2=r2, P1=p1, P2=p2, Q=_q_from_projections(p1, p2), source=source,
+        M1=left["K"],
+        D1=left["D"],
+        M2=right["K"],
+        D2=right["D"],
+        R=rot,
+        T=t,
+        units=units,
+        R1=r1,
+        R2=r2,
+        P1=p1,
+        P2=p2,
+        Q=_q_from_projections(p1, p2),
+        source=source,
     )
 
 
@@ -810,8 +906,11 @@ def ros_camera_info_yaml(calibration: StereoCalibration, side: str, *, camera_na
         raise ValueError(f"side must be 'left' or 'right', got {side!r}")
     rect = calibration.rectification()
     metre = 100.0 / UNITS_CM[calibration.units]
-    k, d, r, p = (calibration.M1, calibration.D1, rect.R1, rect.P1) if side == "left" else (
-        calibration.M2, calibration.D2, rect.R2, rect.P2)
+    k, d, r, p = (
+        (calibration.M1, calibration.D1, rect.R1, rect.P1)
+        if side == "left"
+        else (calibration.M2, calibration.D2, rect.R2, rect.P2)
+    )
     p = np.array(p, dtype=np.float64)
     p[:, 3] /= metre
     model = "plumb_bob" if d.size in (4, 5) else "rational_polynomial"

@@ -144,7 +144,9 @@ def read_stamps(path: str | Path) -> dict[int, int]:
                 try:
                     index, stamp = int(row[0]), int(row[1])
                 except ValueError:
-                    raise CameraError(f"{path}:{line_no}: index and stamp_ns must be integers, got {','.join(row)[:40]!r}") from None
+                    raise CameraError(
+                        f"{path}:{line_no}: index and stamp_ns must be integers, got {','.join(row)[:40]!r}"
+                    ) from None
                 if index < 0 or stamp < 0:
                     raise CameraError(f"{path}:{line_no}: negative index or stamp")
                 stamps[index] = stamp
@@ -158,8 +160,15 @@ def read_stamps(path: str | Path) -> dict[int, int]:
 class FileSource:
     """Replays a ``file:DIR`` recording (see the module docstring)."""
 
-    def __init__(self, directory: str | Path, *, fps: float | None = None, loop: bool = False,
-                 width: int = 320, height: int = 240):
+    def __init__(
+        self,
+        directory: str | Path,
+        *,
+        fps: float | None = None,
+        loop: bool = False,
+        width: int = 320,
+        height: int = 240,
+    ):
         self.directory = Path(directory)
         self.indices = scan_recording(self.directory)
         stamps_path = self.directory / "stamps.csv"
@@ -192,7 +201,9 @@ class FileSource:
             self.pacing = "unpaced" if rate == 0 else f"{rate:g} fps"
         # one loop lasts the last offset plus one mean frame interval
         span = self._offsets[-1]
-        self._period_ns = span + (span // max(1, len(self._offsets) - 1) if len(self._offsets) > 1 else round(1e9 / DEFAULT_FPS))
+        self._period_ns = span + (
+            span // max(1, len(self._offsets) - 1) if len(self._offsets) > 1 else round(1e9 / DEFAULT_FPS)
+        )
         self._pacer = _Pacer()
         self._position = 0
         self._loops = 0
@@ -225,8 +236,10 @@ class FileSource:
         for side, image in zip("LR", (left, right)):
             if (image.shape[1], image.shape[0]) != self.size:
                 self._counts["wrong_size"] += 1
-                self._last_problem = (f"{index:06d}_{side}.png is {image.shape[1]}x{image.shape[0]}, "
-                                      f"expected {self.size[0]}x{self.size[1]}")
+                self._last_problem = (
+                    f"{index:06d}_{side}.png is {image.shape[1]}x{image.shape[0]}, "
+                    f"expected {self.size[0]}x{self.size[1]}"
+                )
                 return None
         return left, right
 
@@ -263,8 +276,14 @@ class FileSource:
                 self._counts["frames"] += 1
                 self._last_good_ns = now_ns
                 stamp = self.stamps.get(index) if self.stamps else None
-                return StereoPair(views[0], views[1], stamp_ns=stamp if stamp is not None else time.time_ns(),
-                                  mono_ns=now_ns, frame=index, skew_ns=0)
+                return StereoPair(
+                    views[0],
+                    views[1],
+                    stamp_ns=stamp if stamp is not None else time.time_ns(),
+                    mono_ns=now_ns,
+                    frame=index,
+                    skew_ns=0,
+                )
         # ended (or closed): idle for the timeout so a caller's loop does not spin
         time.sleep(max(0.0, (deadline - time.monotonic_ns()) / 1e9))
         return None
@@ -279,8 +298,16 @@ class FileSource:
             state, detail = "degraded", self._last_problem
         else:
             state, detail = "ok", f"file:{self.directory} ({self.pacing})"
-        return {"state": state, "detail": detail, "source": f"file:{self.directory}", "pairs": len(self.indices),
-                "position": self._position, "loops": self._loops, "skew_ms": 0.0, **self._counts}
+        return {
+            "state": state,
+            "detail": detail,
+            "source": f"file:{self.directory}",
+            "pairs": len(self.indices),
+            "position": self._position,
+            "loops": self._loops,
+            "skew_ms": 0.0,
+            **self._counts,
+        }
 
     def close(self) -> None:
         """Stop replaying."""
@@ -296,8 +323,14 @@ def _make_sim(sim_config: SimConfig, width: int, height: int, fps: float | None)
         from service.sim import SimRig
     except ImportError as exc:
         raise CameraError(f"sim: the simulated rig is not available ({exc})") from None
-    wanted = {"seed": sim_config.seed, "balls": sim_config.balls, "degrade": sim_config.noise,
-              "width": width, "height": height, "fps": fps if fps else DEFAULT_FPS}
+    wanted = {
+        "seed": sim_config.seed,
+        "balls": sim_config.balls,
+        "degrade": sim_config.noise,
+        "width": width,
+        "height": height,
+        "fps": fps if fps else DEFAULT_FPS,
+    }
     try:
         parameters = inspect.signature(SimRig).parameters
     except (TypeError, ValueError):
@@ -331,7 +364,7 @@ def _prerender_worker(conn, rig_type, rig_args: dict, store, quality: int, indic
         rig = rig_type(**rig_args, background_store=store)
         for start in range(0, len(indices), 25):
             batch = []
-            for j in indices[start:start + 25]:
+            for j in indices[start : start + 25]:
                 left, right, _ = rig.pair(j)
                 views = _encode_views(left, right, quality)
                 if views is None:
@@ -374,8 +407,17 @@ class SimSource:
 
     _STORE_PREFIX = "sim_loop"
 
-    def __init__(self, sim, *, fps: float | None = None, width: int = 320, height: int = 240,
-                 cache_quality: int | None = 90, store: Any = "rig", prerender: bool | int = False):
+    def __init__(
+        self,
+        sim,
+        *,
+        fps: float | None = None,
+        width: int = 320,
+        height: int = 240,
+        cache_quality: int | None = 90,
+        store: Any = "rig",
+        prerender: bool | int = False,
+    ):
         if not hasattr(sim, "pair"):
             raise CameraError("sim: the rig object has no pair(index) method")
         rate = DEFAULT_FPS if fps is None else float(fps)
@@ -398,13 +440,21 @@ class SimSource:
         loop = getattr(sim, "loop_frames", None)
         self._loop = int(loop) if cache_quality is not None and isinstance(loop, (int, np.integer)) and loop > 0 else 0
         self._quality = None if cache_quality is None else int(cache_quality)
-        self._cache: dict[int, tuple[Any, Any, Any]] = {}  # loop index -> (left JPEG, right JPEG, truth); bytes or uint8 arrays
+        self._cache: dict[
+            int, tuple[Any, Any, Any]
+        ] = {}  # loop index -> (left JPEG, right JPEG, truth); bytes or uint8 arrays
         self._counts.update(rendered=0, cached=0, stored=0, prerendered=0)
         if store == "rig":
             store = getattr(sim, "background_store", None)
         key = getattr(sim, "frames_key", None)
-        usable = (self._loop and store is not None and isinstance(key, str) and callable(getattr(sim, "truth", None))
-                  and hasattr(store, "load_arrays") and hasattr(store, "save_arrays"))
+        usable = (
+            self._loop
+            and store is not None
+            and isinstance(key, str)
+            and callable(getattr(sim, "truth", None))
+            and hasattr(store, "load_arrays")
+            and hasattr(store, "save_arrays")
+        )
         self._store = store if usable else None
         self._store_key = f"{key}|jpeg{self._quality}|{width}x{height}" if usable else ""
         self._complete = False  # every loop frame held
@@ -427,14 +477,21 @@ class SimSource:
         t0 = time.monotonic()
         context = multiprocessing.get_context("spawn")
         args = (type(self.sim), self.sim.rebuild_args, self._store, self._quality)
-        log.info("sim: rendering its %d-frame loop once in %d processes (first start; later starts read it)",
-                 self._loop, workers)
+        log.info(
+            "sim: rendering its %d-frame loop once in %d processes (first start; later starts read it)",
+            self._loop,
+            workers,
+        )
         procs, pending, done = [], [], 0
         try:
             for k in range(workers):  # interleaved frames: even load
                 receiver, sender = context.Pipe(duplex=False)
-                proc = context.Process(target=_prerender_worker, args=(sender, *args, list(range(k, self._loop, workers))),
-                                       name=f"sim-prerender-{k}", daemon=True)
+                proc = context.Process(
+                    target=_prerender_worker,
+                    args=(sender, *args, list(range(k, self._loop, workers))),
+                    name=f"sim-prerender-{k}",
+                    daemon=True,
+                )
                 proc.start()
                 sender.close()
                 procs.append(proc)
@@ -487,7 +544,11 @@ class SimSource:
         store that can read a stored array piecewise (``open_bytes``), the JPEG images stay in
         the file and each is read when due (the page cache holds the loop, not this process)."""
         prefix = self._STORE_PREFIX
-        reader = self._store.open_bytes(self._store_key, "jpeg", prefix=prefix) if hasattr(self._store, "open_bytes") else None
+        reader = (
+            self._store.open_bytes(self._store_key, "jpeg", prefix=prefix)
+            if hasattr(self._store, "open_bytes")
+            else None
+        )
         data = self._store.load_arrays(self._store_key, prefix=prefix, **({"names": ("offsets",)} if reader else {}))
         if data is None:
             if reader is not None:
@@ -500,8 +561,13 @@ class SimSource:
                 if blob.dtype != np.uint8 or blob.ndim != 1:
                     raise ValueError("the images are not a byte array")
             size = reader.size if reader is not None else blob.size
-            if (offsets.ndim != 1 or offsets.size != 2 * self._loop + 1 or offsets[0] != 0 or offsets[-1] != size
-                    or np.any(np.diff(offsets) <= 0)):
+            if (
+                offsets.ndim != 1
+                or offsets.size != 2 * self._loop + 1
+                or offsets[0] != 0
+                or offsets[-1] != size
+                or np.any(np.diff(offsets) <= 0)
+            ):
                 raise ValueError("sizes do not match the loop")
         except (KeyError, ValueError) as exc:
             log.warning("stored sim loop unusable (%s): rendering it", exc)
@@ -533,8 +599,11 @@ class SimSource:
             offsets = np.zeros(len(views) + 1, np.int64)
             np.cumsum([len(b) for b in views], out=offsets[1:])
             try:
-                store.save_arrays(key, {"jpeg": np.frombuffer(b"".join(views), np.uint8), "offsets": offsets},
-                                  prefix=self._STORE_PREFIX)
+                store.save_arrays(
+                    key,
+                    {"jpeg": np.frombuffer(b"".join(views), np.uint8), "offsets": offsets},
+                    prefix=self._STORE_PREFIX,
+                )
             except Exception as exc:  # a cache: the frames are still served from memory
                 log.warning("cannot store the sim loop: %s", exc)
 
@@ -572,8 +641,11 @@ class SimSource:
             if self._store is not None:
                 self._save_loop()
             release_free_memory()  # the render pass's temporaries (~90 MB glibc would keep: RSS)
-        return cv2.imdecode(np.frombuffer(views[0], np.uint8), cv2.IMREAD_COLOR), \
-            cv2.imdecode(np.frombuffer(views[1], np.uint8), cv2.IMREAD_COLOR), truth
+        return (
+            cv2.imdecode(np.frombuffer(views[0], np.uint8), cv2.IMREAD_COLOR),
+            cv2.imdecode(np.frombuffer(views[1], np.uint8), cv2.IMREAD_COLOR),
+            truth,
+        )
 
     def read(self, timeout_s: float) -> StereoPair | None:
         """The next simulated pair when due (None when not due within ``timeout_s``)."""
@@ -601,7 +673,9 @@ class SimSource:
             if (left.shape[1], left.shape[0]) != self.size or left.shape[:2] != right.shape[:2]:
                 self._counts["wrong_size"] += 1
                 self._last_drop_ns = now
-                self._last_problem = f"sim frame {k} is {left.shape[1]}x{left.shape[0]}, expected {self.size[0]}x{self.size[1]}"
+                self._last_problem = (
+                    f"sim frame {k} is {left.shape[1]}x{left.shape[0]}, expected {self.size[0]}x{self.size[1]}"
+                )
                 if time.monotonic_ns() >= deadline:
                     return None
                 continue
@@ -611,8 +685,15 @@ class SimSource:
             self._counts["frames"] += 1
             self._last_good_ns = captured
             offset = captured - self._pacer.t0_ns  # type: ignore[operator]
-            return StereoPair(left, right, stamp_ns=self._wall0_ns + offset, mono_ns=captured, frame=k, skew_ns=0,
-                              truth=_truth_tuple(truth))
+            return StereoPair(
+                left,
+                right,
+                stamp_ns=self._wall0_ns + offset,
+                mono_ns=captured,
+                frame=k,
+                skew_ns=0,
+                truth=_truth_tuple(truth),
+            )
 
     def status(self) -> dict:
         """State and counters."""
@@ -688,11 +769,24 @@ class V4L2Source:
 
     STALL_S = 0.5  # open but no pair for this long: "degraded" (reported within 1 s)
 
-    def __init__(self, left: str, right: str, *, width: int = 320, height: int = 240, fps: float | None = None,
-                 max_skew_ms: float = 20.0, exposure: float | None = None, white_balance: float | None = None,
-                 gain: float | None = None,
-                 fourcc: str = "MJPG", max_backoff_s: float = 5.0, read_timeout_ms: int = 1000,
-                 fail_after_s: float = 30.0, capture_factory=None):
+    def __init__(
+        self,
+        left: str,
+        right: str,
+        *,
+        width: int = 320,
+        height: int = 240,
+        fps: float | None = None,
+        max_skew_ms: float = 20.0,
+        exposure: float | None = None,
+        white_balance: float | None = None,
+        gain: float | None = None,
+        fourcc: str = "MJPG",
+        max_backoff_s: float = 5.0,
+        read_timeout_ms: int = 1000,
+        fail_after_s: float = 30.0,
+        capture_factory=None,
+    ):
         # capture_factory(device) -> an opened cv2.VideoCapture-like object, instead of the V4L2
         # backend (replaying video files through the same grab/retrieve/reopen path)
         self._factory = capture_factory
@@ -703,7 +797,10 @@ class V4L2Source:
         self.exposure = exposure
         self.gain = gain
         self.white_balance = white_balance
-        self._controls: dict[str, dict] = {"left": {}, "right": {}}  # per camera: control -> "locked …" / "auto" / "refused …"
+        self._controls: dict[str, dict] = {
+            "left": {},
+            "right": {},
+        }  # per camera: control -> "locked …" / "auto" / "refused …"
         self.fourcc = fourcc
         self.max_backoff_s = max_backoff_s
         self.read_timeout_ms = read_timeout_ms
@@ -715,8 +812,14 @@ class V4L2Source:
         self._stop = threading.Event()
         self._state = "degraded"
         self._detail = "opening"
-        self._counts = {"frames": 0, "dropped_skew": 0, "wrong_size": 0, "grab_failures": 0, "reopens": 0,
-                        "overwritten": 0}
+        self._counts = {
+            "frames": 0,
+            "dropped_skew": 0,
+            "wrong_size": 0,
+            "grab_failures": 0,
+            "reopens": 0,
+            "overwritten": 0,
+        }
         self._skew_ms = 0.0
         self._frame = 0
         self._last_pair_ns = time.monotonic_ns()
@@ -753,8 +856,12 @@ class V4L2Source:
         self._controls[side] = controls
         refused = {k: v for k, v in controls.items() if v.startswith("refused")}
         if refused:
-            log.warning("%s: the driver does not hold %s: the two cameras may expose differently (the "
-                        "matcher's cost does not depend on it)", device, ", ".join(f"{k} ({v})" for k, v in refused.items()))
+            log.warning(
+                "%s: the driver does not hold %s: the two cameras may expose differently (the "
+                "matcher's cost does not depend on it)",
+                device,
+                ", ".join(f"{k} ({v})" for k, v in refused.items()),
+            )
         got = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         code = int(cap.get(cv2.CAP_PROP_FOURCC))
         got_fourcc = "".join(chr((code >> 8 * i) & 0xFF) for i in range(4))
@@ -796,10 +903,18 @@ class V4L2Source:
                 self._counts["reopens"] += 1
                 with self._cond:
                     since = self._closed_since_ns
-                if (not failed_logged and self.fail_after_s and since is not None
-                        and time.monotonic_ns() - since >= self.fail_after_s * 1e9):
-                    log.error("cameras failed: %s (not open for %g s; still retrying every %g s at most)",
-                              exc, self.fail_after_s, self.max_backoff_s)
+                if (
+                    not failed_logged
+                    and self.fail_after_s
+                    and since is not None
+                    and time.monotonic_ns() - since >= self.fail_after_s * 1e9
+                ):
+                    log.error(
+                        "cameras failed: %s (not open for %g s; still retrying every %g s at most)",
+                        exc,
+                        self.fail_after_s,
+                        self.max_backoff_s,
+                    )
                     failed_logged = True
                 if self._stop.wait(backoff):
                     break
@@ -846,10 +961,13 @@ class V4L2Source:
                 continue
             if any((img.shape[1], img.shape[0]) != self.size for img in (img_l, img_r)):
                 self._counts["wrong_size"] += 1
-                self._set_state("degraded", f"frames are {img_l.shape[1]}x{img_l.shape[0]}, expected {self.size[0]}x{self.size[1]}")
+                self._set_state(
+                    "degraded", f"frames are {img_l.shape[1]}x{img_l.shape[0]}, expected {self.size[0]}x{self.size[1]}"
+                )
                 continue
-            pair = StereoPair(img_l, img_r, stamp_ns=(t_l + t_r) // 2, mono_ns=(m_l + m_r) // 2,
-                              frame=self._frame, skew_ns=skew)
+            pair = StereoPair(
+                img_l, img_r, stamp_ns=(t_l + t_r) // 2, mono_ns=(m_l + m_r) // 2, frame=self._frame, skew_ns=skew
+            )
             self._frame += 1
             with self._cond:
                 if self._latest is not None:
@@ -887,13 +1005,21 @@ class V4L2Source:
             unopened_s = 0.0 if self._closed_since_ns is None else (now - self._closed_since_ns) / 1e9
             if state == "degraded" and self.fail_after_s and unopened_s >= self.fail_after_s:
                 state = "failed"
-                detail = (f"{detail.split('; retry in')[0]}: not open for {unopened_s:.0f} s "
-                          f"(cameras.fail_after_s = {self.fail_after_s:g}), still retrying")
-            return {"state": state, "detail": detail, "source": f"v4l2:{self.devices[0]},{self.devices[1]}",
-                    "left": self._sides["left"], "right": self._sides["right"],
-                    "controls_left": _controls_text(self._controls["left"]),
-                    "controls_right": _controls_text(self._controls["right"]),
-                    "skew_ms": round(self._skew_ms, 3), **self._counts}
+                detail = (
+                    f"{detail.split('; retry in')[0]}: not open for {unopened_s:.0f} s "
+                    f"(cameras.fail_after_s = {self.fail_after_s:g}), still retrying"
+                )
+            return {
+                "state": state,
+                "detail": detail,
+                "source": f"v4l2:{self.devices[0]},{self.devices[1]}",
+                "left": self._sides["left"],
+                "right": self._sides["right"],
+                "controls_left": _controls_text(self._controls["left"]),
+                "controls_right": _controls_text(self._controls["right"]),
+                "skew_ms": round(self._skew_ms, 3),
+                **self._counts,
+            }
 
     def close(self) -> None:
         """Stop the capture thread and release the cameras."""
@@ -907,7 +1033,7 @@ class V4L2Source:
 
 
 def _strip(url: str, scheme: str) -> str:
-    return url[len(scheme):]
+    return url[len(scheme) :]
 
 
 def open_pair_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig | None = None) -> PairSource:
@@ -932,8 +1058,17 @@ def open_pair_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig |
         left, right = _strip(url, "v4l2:"), _strip(config.right, "v4l2:")
         if not left.startswith("/") or not right.startswith("/"):
             raise CameraError(f"v4l2: needs an absolute device path, got {url!r} and {config.right!r}")
-        return V4L2Source(left, right, width=config.width, height=config.height, fps=config.fps,
-                          max_skew_ms=config.max_skew_ms, exposure=config.exposure,
-                          white_balance=config.white_balance, gain=config.gain, fourcc=config.fourcc,
-                          fail_after_s=config.fail_after_s)
+        return V4L2Source(
+            left,
+            right,
+            width=config.width,
+            height=config.height,
+            fps=config.fps,
+            max_skew_ms=config.max_skew_ms,
+            exposure=config.exposure,
+            white_balance=config.white_balance,
+            gain=config.gain,
+            fourcc=config.fourcc,
+            fail_after_s=config.fail_after_s,
+        )
     raise CameraError(f"cameras.left: unknown source URL {url!r} (v4l2:/dev/..., file:DIR, sim:)")

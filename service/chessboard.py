@@ -104,7 +104,9 @@ def _corner_spacing(corners: np.ndarray, pattern_size: tuple[int, int]) -> float
     return float(min(dx.min(), dy.min()))
 
 
-def find_corners(image: np.ndarray, pattern_size: tuple[int, int], *, max_side: int = DETECT_MAX_SIDE) -> np.ndarray | None:
+def find_corners(
+    image: np.ndarray, pattern_size: tuple[int, int], *, max_side: int = DETECT_MAX_SIDE
+) -> np.ndarray | None:
     """Find a chessboard's inner corners with sub-pixel accuracy.
 
     Parameters
@@ -181,21 +183,28 @@ class StereoFit:
     """Result of `calibrate_stereo`."""
 
     calibration: StereoCalibration
-    rms_px: float                     # stereo re-projection RMS over the used pairs (both views)
-    rms_left_px: float                # single-camera RMS
+    rms_px: float  # stereo re-projection RMS over the used pairs (both views)
+    rms_left_px: float  # single-camera RMS
     rms_right_px: float
-    per_pair_px: dict[str, tuple[float, float]]   # used pairs: (left, right) RMS of the final fit
+    per_pair_px: dict[str, tuple[float, float]]  # used pairs: (left, right) RMS of the final fit
     pairs_used: list[str]
     pairs_dropped: dict[str, float] = field(default_factory=dict)  # gross outliers: name → RMS when dropped
-    jointly_refined: bool = False     # intrinsics refined with the pair (else fixed at the single-camera fit)
-    focal_std_px: tuple[float, float, float, float] = (math.nan,) * 4  # σ of fx, fy (left), fx, fy (right), each camera alone
-    coverage: float = math.nan        # share of the left image's 8×6 grid cells holding a corner
+    jointly_refined: bool = False  # intrinsics refined with the pair (else fixed at the single-camera fit)
+    focal_std_px: tuple[float, float, float, float] = (
+        math.nan,
+    ) * 4  # σ of fx, fy (left), fx, fy (right), each camera alone
+    coverage: float = math.nan  # share of the left image's 8×6 grid cells holding a corner
 
     @property
     def poorly_constrained(self) -> bool:
         """True when a single camera's focal length is uncertain by more than 1% (poses too alike:
         tilt the board more, and vary its distance)."""
-        fx = (self.calibration.M1[0, 0], self.calibration.M1[1, 1], self.calibration.M2[0, 0], self.calibration.M2[1, 1])
+        fx = (
+            self.calibration.M1[0, 0],
+            self.calibration.M1[1, 1],
+            self.calibration.M2[0, 0],
+            self.calibration.M2[1, 1],
+        )
         return any(s > 0.01 * f for s, f in zip(self.focal_std_px, fx))
 
     def summary(self) -> dict:
@@ -229,28 +238,55 @@ def _fit_once(obj: np.ndarray, pairs: Sequence[PairCorners], image_size: tuple[i
     objs = [obj] * len(pairs)
     pts_l = [p.left.reshape(-1, 1, 2) for p in pairs]
     pts_r = [p.right.reshape(-1, 1, 2) for p in pairs]
-    rms_l, m1, d1, _, _, std_l = cv2.calibrateCameraExtended(objs, pts_l, image_size, None, None, criteria=_CALIB_CRITERIA)[:6]
-    rms_r, m2, d2, _, _, std_r = cv2.calibrateCameraExtended(objs, pts_r, image_size, None, None, criteria=_CALIB_CRITERIA)[:6]
+    rms_l, m1, d1, _, _, std_l = cv2.calibrateCameraExtended(
+        objs, pts_l, image_size, None, None, criteria=_CALIB_CRITERIA
+    )[:6]
+    rms_r, m2, d2, _, _, std_r = cv2.calibrateCameraExtended(
+        objs, pts_r, image_size, None, None, criteria=_CALIB_CRITERIA
+    )[:6]
     # standard deviations of (fx, fy) of each camera alone: how well the poses pin the focal length
     focal_std = (float(std_l.ravel()[0]), float(std_l.ravel()[1]), float(std_r.ravel()[0]), float(std_r.ravel()[1]))
     # The pair with each camera's intrinsics fixed (robust: 6 unknowns) ...
     out = cv2.stereoCalibrateExtended(
-        objs, pts_l, pts_r, m1, d1, m2, d2, image_size, None, None,
-        flags=cv2.CALIB_FIX_INTRINSIC, criteria=_CALIB_CRITERIA,
+        objs,
+        pts_l,
+        pts_r,
+        m1,
+        d1,
+        m2,
+        d2,
+        image_size,
+        None,
+        None,
+        flags=cv2.CALIB_FIX_INTRINSIC,
+        criteria=_CALIB_CRITERIA,
     )
     # ... then everything refined jointly from there: the stereo constraint pins down what one
     # camera alone leaves loose (focal length against distance), which moves T_z and hence the
     # rectification. Kept only when it lowers the RMS and the focal lengths stay near the
     # single-camera ones (no divergence).
     joint = cv2.stereoCalibrateExtended(
-        objs, pts_l, pts_r, out[1].copy(), out[2].copy(), out[3].copy(), out[4].copy(), image_size,
-        out[5].copy(), out[6].copy(),
-        flags=cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_USE_EXTRINSIC_GUESS, criteria=_CALIB_CRITERIA,
+        objs,
+        pts_l,
+        pts_r,
+        out[1].copy(),
+        out[2].copy(),
+        out[3].copy(),
+        out[4].copy(),
+        image_size,
+        out[5].copy(),
+        out[6].copy(),
+        flags=cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_USE_EXTRINSIC_GUESS,
+        criteria=_CALIB_CRITERIA,
     )
     f_mono = np.array([m1[0, 0], m1[1, 1], m2[0, 0], m2[1, 1]])
     f_joint = np.array([joint[1][0, 0], joint[1][1, 1], joint[3][0, 0], joint[3][1, 1]])
-    refined = bool(joint[0] <= out[0] and np.all(np.abs(f_joint / f_mono - 1.0) < MAX_JOINT_FOCAL_CHANGE)
-                   and np.all(np.isfinite(joint[2])) and np.all(np.isfinite(joint[4])))
+    refined = bool(
+        joint[0] <= out[0]
+        and np.all(np.abs(f_joint / f_mono - 1.0) < MAX_JOINT_FOCAL_CHANGE)
+        and np.all(np.isfinite(joint[2]))
+        and np.all(np.isfinite(joint[4]))
+    )
     if refined:
         out = joint
     rms, m1, d1, m2, d2, rot, t = out[:7]
@@ -267,10 +303,12 @@ def consensus_errors(obj: np.ndarray, pairs: Sequence[PairCorners], image_size: 
     and would otherwise drag the stereo fit (and slow its convergence) before being found.
     """
     objs = [obj] * len(pairs)
-    _, m1, d1, rv1, tv1 = cv2.calibrateCamera(objs, [p.left.reshape(-1, 1, 2) for p in pairs], image_size, None, None,
-                                              criteria=_CALIB_CRITERIA)
-    _, m2, d2, rv2, tv2 = cv2.calibrateCamera(objs, [p.right.reshape(-1, 1, 2) for p in pairs], image_size, None, None,
-                                              criteria=_CALIB_CRITERIA)
+    _, m1, d1, rv1, tv1 = cv2.calibrateCamera(
+        objs, [p.left.reshape(-1, 1, 2) for p in pairs], image_size, None, None, criteria=_CALIB_CRITERIA
+    )
+    _, m2, d2, rv2, tv2 = cv2.calibrateCamera(
+        objs, [p.right.reshape(-1, 1, 2) for p in pairs], image_size, None, None, criteria=_CALIB_CRITERIA
+    )
     rel_r, rel_t = [], []
     for a, b, c, d in zip(rv1, tv1, rv2, tv2):
         rl, rr = cv2.Rodrigues(a)[0], cv2.Rodrigues(c)[0]
@@ -319,7 +357,9 @@ def calibrate_stereo(
     """
     pairs = list(pairs)
     if len(pairs) < MIN_PAIRS:
-        raise CalibrationError(f"only {len(pairs)} pair(s) with the board in both views; at least {MIN_PAIRS} are needed")
+        raise CalibrationError(
+            f"only {len(pairs)} pair(s) with the board in both views; at least {MIN_PAIRS} are needed"
+        )
     for p in pairs:
         if p.left.shape != (board.n_corners, 2) or p.right.shape != (board.n_corners, 2):
             raise ValueError(f"pair {p.name}: expected {board.n_corners} corners per view")
@@ -332,8 +372,12 @@ def calibrate_stereo(
     bad = [i for i in np.argsort(-screen) if screen[i] > limit][: max(0, len(pairs) - MIN_PAIRS)]
     for i in bad:
         dropped[pairs[i].name] = float(screen[i])
-        log.info("pair %s dropped: its views disagree with the others' rig by %.2f px (> %.2f px)",
-                 pairs[i].name, screen[i], limit)
+        log.info(
+            "pair %s dropped: its views disagree with the others' rig by %.2f px (> %.2f px)",
+            pairs[i].name,
+            screen[i],
+            limit,
+        )
     pairs = [p for i, p in enumerate(pairs) if i not in set(bad)]
     for round_ in range(max_rounds + 1):
         if progress:
@@ -354,17 +398,23 @@ def calibrate_stereo(
     rect = cal.rectification()
     cal = cal.replace(R1=rect.R1.copy(), R2=rect.R2.copy(), P1=rect.P1.copy(), P2=rect.P2.copy(), Q=rect.Q.copy())
     return StereoFit(
-        calibration=cal, rms_px=rms, rms_left_px=rms_l, rms_right_px=rms_r,
+        calibration=cal,
+        rms_px=rms,
+        rms_left_px=rms_l,
+        rms_right_px=rms_r,
         per_pair_px={p.name: (float(e[0]), float(e[1])) for p, e in zip(pairs, per_view)},
-        pairs_used=[p.name for p in pairs], pairs_dropped=dropped, jointly_refined=refined,
+        pairs_used=[p.name for p in pairs],
+        pairs_dropped=dropped,
+        jointly_refined=refined,
         focal_std_px=focal_std,
         coverage=coverage_fraction(coverage_grid([p.left for p in pairs], image_size)),
     )
 
 
 # -- live capture: the pure parts ------------------------------------------------------------------
-def board_moved(previous: np.ndarray | None, current: np.ndarray, *, min_fraction: float = 0.05,
-                image_size: tuple[int, int]) -> bool:
+def board_moved(
+    previous: np.ndarray | None, current: np.ndarray, *, min_fraction: float = 0.05, image_size: tuple[int, int]
+) -> bool:
     """True when the board has moved since ``previous`` (a taken view) by more than
     ``min_fraction`` of the image diagonal, as the mean corner displacement, or changed its
     apparent size (tilt, distance) by more than that fraction."""
@@ -407,8 +457,12 @@ class PairTaker:
             self._last = None
             return False
         last, self._last = self._last, (left, right)
-        if self.still_px > 0 and (last is None or not (board_still(last[0], left, max_px=self.still_px)
-                                                       and board_still(last[1], right, max_px=self.still_px))):
+        if self.still_px > 0 and (
+            last is None
+            or not (
+                board_still(last[0], left, max_px=self.still_px) and board_still(last[1], right, max_px=self.still_px)
+            )
+        ):
             return False
         for prev_l, _ in self.taken:
             if not board_moved(prev_l, left, min_fraction=self.min_move_fraction, image_size=self.image_size):
@@ -417,7 +471,9 @@ class PairTaker:
         return True
 
 
-def coverage_grid(corner_sets: Sequence[np.ndarray], image_size: tuple[int, int], *, cols: int = 8, rows: int = 6) -> np.ndarray:
+def coverage_grid(
+    corner_sets: Sequence[np.ndarray], image_size: tuple[int, int], *, cols: int = 8, rows: int = 6
+) -> np.ndarray:
     """How many corners fell in each cell of a ``rows`` × ``cols`` grid over the image.
 
     Parameters

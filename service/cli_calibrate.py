@@ -45,58 +45,88 @@ _PAIR_PATTERNS = (
 def register(subparsers) -> None:
     """Add this group's sub-commands to the ``ranging`` parser."""
     parser = subparsers.add_parser(
-        "calibrate", help="stereo calibration: chessboard pairs, ROS import, distance regression",
+        "calibrate",
+        help="stereo calibration: chessboard pairs, ROS import, distance regression",
         description="Calibrate a stereo rig and store the result as an OpenCV YAML calibration file.",
     )
     sub = parser.add_subparsers(dest="calibrate_command", metavar="KIND", parser_class=type(parser))
     sub.required = True
 
     st = sub.add_parser(
-        "stereo", help="chessboard stereo calibration from image pairs or two cameras",
+        "stereo",
+        help="chessboard stereo calibration from image pairs or two cameras",
         description="Find a chessboard in pairs of images (N_L.png/N_R.png or left_N/right_N in --pairs DIR, "
         "or live from --left/--right cameras), calibrate each camera, then the pair, then rectify.",
     )
     src = st.add_mutually_exclusive_group(required=True)
     src.add_argument("--pairs", metavar="DIR", help="folder of image pairs N_L.png/N_R.png (or left_N/right_N)")
-    src.add_argument("--left", metavar="URL", help="live mode: left camera (v4l2:/dev/videoN, or file:PATTERN for a recording)")
+    src.add_argument(
+        "--left", metavar="URL", help="live mode: left camera (v4l2:/dev/videoN, or file:PATTERN for a recording)"
+    )
     st.add_argument("--right", metavar="URL", help="live mode: right camera")
     st.add_argument("--board", required=True, metavar="COLSxROWS", help="inner corners of the board, e.g. 7x6")
-    st.add_argument("--square", required=True, type=float, metavar="SIZE", help="square side, in --units (T is in this unit)")
+    st.add_argument(
+        "--square", required=True, type=float, metavar="SIZE", help="square side, in --units (T is in this unit)"
+    )
     st.add_argument("--units", default="cm", choices=("mm", "cm", "m"), help="unit of --square (default cm)")
     st.add_argument("--out", required=True, metavar="CALIB.yaml", help="calibration file to write")
     st.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    st.add_argument("--force", action="store_true", help=f"accept a --square outside {SQUARE_MIN_CM:g}-{SQUARE_MAX_CM:g} cm")
+    st.add_argument(
+        "--force", action="store_true", help=f"accept a --square outside {SQUARE_MIN_CM:g}-{SQUARE_MAX_CM:g} cm"
+    )
     live = st.add_argument_group("live mode")
-    live.add_argument("--count", type=int, default=20, metavar="N", help="pairs to take before calibrating (default 20)")
-    live.add_argument("--min-move", type=float, default=0.05, metavar="F",
-                      help="take a pair only when the board moved by this fraction of the image diagonal (default 0.05)")
-    live.add_argument("--still-px", type=float, default=2.0, metavar="PX",
-                      help="...and moved less than this between consecutive frames (default 2; 0: no check)")
+    live.add_argument(
+        "--count", type=int, default=20, metavar="N", help="pairs to take before calibrating (default 20)"
+    )
+    live.add_argument(
+        "--min-move",
+        type=float,
+        default=0.05,
+        metavar="F",
+        help="take a pair only when the board moved by this fraction of the image diagonal (default 0.05)",
+    )
+    live.add_argument(
+        "--still-px",
+        type=float,
+        default=2.0,
+        metavar="PX",
+        help="...and moved less than this between consecutive frames (default 2; 0: no check)",
+    )
     live.add_argument("--width", type=int, default=None, help="camera frame width to request")
     live.add_argument("--height", type=int, default=None, help="camera frame height to request")
     live.add_argument("--save-pairs", metavar="DIR", help="also write the pairs taken as DIR/N_L.png, DIR/N_R.png")
-    live.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames (default: no limit)")
+    live.add_argument(
+        "--max-frames", type=int, default=None, metavar="N", help="stop after N frames (default: no limit)"
+    )
     st.set_defaults(func=run_stereo)
 
     ideal = sub.add_parser(
-        "ideal", help="calibration file for a pair that is already rectified (known f and baseline, or a dataset's calib file)",
+        "ideal",
+        help="calibration file for a pair that is already rectified (known f and baseline, or a dataset's calib file)",
         description="Write the calibration of a rectified, distortion-free pair: from --size, --focal-px and "
         "--baseline-cm (a known rig, a simulator), or --from a dataset's calibration file: Middlebury 2014 / ETH3D "
         "calib.txt (cam0=[f 0 cx; ...], cam1=..., baseline= in mm, width=, height=) or KITTI (P_rect_02 and "
         "P_rect_03, or P2 and P3). With --size other than the file's, the intrinsics are scaled (a resized pair).",
     )
-    ideal.add_argument("--size", metavar="WxH", help="image size, px (e.g. 320x240); with --from: optional unless the file lacks it")
+    ideal.add_argument(
+        "--size", metavar="WxH", help="image size, px (e.g. 320x240); with --from: optional unless the file lacks it"
+    )
     ideal.add_argument("--focal-px", type=float, metavar="F", help="focal length, px")
     ideal.add_argument("--baseline-cm", type=float, metavar="B", help="distance between the optical centres, cm")
     ideal.add_argument("--cx", type=float, help="principal point column, px (default (W-1)/2)")
     ideal.add_argument("--cy", type=float, help="principal point row, px (default (H-1)/2)")
-    ideal.add_argument("--from", dest="from_file", metavar="FILE", help="Middlebury/ETH3D calib.txt or a KITTI calibration file")
+    ideal.add_argument(
+        "--from", dest="from_file", metavar="FILE", help="Middlebury/ETH3D calib.txt or a KITTI calibration file"
+    )
     ideal.add_argument("--out", required=True, metavar="CALIB.yaml")
     ideal.add_argument("--json", action="store_true")
     ideal.set_defaults(func=run_ideal)
 
-    ros = sub.add_parser("ros", help="import a ROS camera_info YAML pair",
-                         description="Convert a left/right pair of ROS camera_info YAML files into a calibration file.")
+    ros = sub.add_parser(
+        "ros",
+        help="import a ROS camera_info YAML pair",
+        description="Convert a left/right pair of ROS camera_info YAML files into a calibration file.",
+    )
     ros.add_argument("left_info", metavar="LEFT.yaml")
     ros.add_argument("right_info", metavar="RIGHT.yaml")
     ros.add_argument("--out", required=True, metavar="CALIB.yaml")
@@ -105,7 +135,8 @@ def register(subparsers) -> None:
     ros.set_defaults(func=run_ros)
 
     setup = subparsers.add_parser(
-        "setup", help="a robot's set-up from files: calibrate stereo -> table build -> table report (resumable)",
+        "setup",
+        help="a robot's set-up from files: calibrate stereo -> table build -> table report (resumable)",
         description="Chain the set-up steps from files into --out-dir: 1. the stereo calibration from --pairs "
         "(rig.yaml), 2. the floor table from the ribbon photo(s) as grabbed by the left camera, rectified through "
         "it (left_WxH.npz), 3. with --truth, the table's report (report.txt, errors.png). Each step writes its file "
@@ -114,11 +145,18 @@ def register(subparsers) -> None:
     )
     setup.add_argument("--pairs", required=True, metavar="DIR", help="chessboard pairs N_L.png/N_R.png")
     setup.add_argument("--board", default="7x6", metavar="COLSxROWS", help="inner corners (default 7x6)")
-    setup.add_argument("--square", type=float, metavar="SIZE", help="square side in --units (needed unless rig.yaml exists)")
+    setup.add_argument(
+        "--square", type=float, metavar="SIZE", help="square side in --units (needed unless rig.yaml exists)"
+    )
     setup.add_argument("--units", default="cm", choices=("mm", "cm", "m"))
     setup.add_argument("--force", action="store_true", help="accept an unusual --square")
-    setup.add_argument("--ribbon-photo", required=True, nargs="+", metavar="PHOTO[@OFFSET[,START]]",
-                       help="the ribbon as the left camera grabs it (see `ranging table build`)")
+    setup.add_argument(
+        "--ribbon-photo",
+        required=True,
+        nargs="+",
+        metavar="PHOTO[@OFFSET[,START]]",
+        help="the ribbon as the left camera grabs it (see `ranging table build`)",
+    )
     setup.add_argument("--ribbon", default="scale2", metavar="RIBBON.toml", help="the ribbon laid (default scale2)")
     setup.add_argument("--truth", metavar="FILE", help="floor points u,v,distance_cm in the raw photos, for the report")
     setup.add_argument("--camera-id", default="left", metavar="ID")
@@ -126,7 +164,8 @@ def register(subparsers) -> None:
     setup.set_defaults(func=run_setup)
 
     reg = sub.add_parser(
-        "regression", help="fit the distance–disparity regression and store it in a calibration file",
+        "regression",
+        help="fit the distance–disparity regression and store it in a calibration file",
         description="Fit distance = poly(1/disparity), order by cross-validated RMSE, from samples: a CSV "
         "disparity_px,distance_cm, or a CSV left,right,distance_cm,x0,y0,x1,y1 of image pairs of a target "
         "at known distances (paths relative to the CSV; a folder means its samples.csv).",
@@ -196,7 +235,9 @@ def find_pair_files(folder: str | Path) -> tuple[list[tuple[str, Path, Path]], d
                 name, side = parts(match)
                 slot = sides.setdefault(name, {})
                 if side in slot:
-                    raise ValueError(f"--pairs {folder}: two {side} images for pair {name} ({slot[side].name}, {path.name})")
+                    raise ValueError(
+                        f"--pairs {folder}: two {side} images for pair {name} ({slot[side].name}, {path.name})"
+                    )
                 slot[side] = path
                 break
     pairs, unmatched = [], {}
@@ -246,8 +287,10 @@ def detect_pairs(files, pattern_size, *, progress: Progress | None = None, unrea
                 image_size = image_size or (left.shape[1], left.shape[0])
                 pairs.append(PairCorners(name, cl, match_orientation(cl, cr)))
         if progress:
-            progress.update(f"calibrate: {i + 1}/{len(files)} pairs read, board in both views in {len(pairs)}",
-                            force=i + 1 == len(files))
+            progress.update(
+                f"calibrate: {i + 1}/{len(files)} pairs read, board in both views in {len(pairs)}",
+                force=i + 1 == len(files),
+            )
     return pairs, skipped, image_size
 
 
@@ -262,11 +305,15 @@ def check_square(square: float, units: str, *, force: bool = False) -> None:
         return
     if square_cm > SQUARE_MAX_CM:
         hint = f"--square {square / 10:g} or --units mm" if units == "cm" else "--units mm"
-        raise ValueError(f"--square {square:g} {units}: a chessboard square over {SQUARE_MAX_CM:g} cm is implausible "
-                         f"(mm typed as {units}? then {hint}); --force if the board really is that big")
+        raise ValueError(
+            f"--square {square:g} {units}: a chessboard square over {SQUARE_MAX_CM:g} cm is implausible "
+            f"(mm typed as {units}? then {hint}); --force if the board really is that big"
+        )
     if square_cm < SQUARE_MIN_CM:
-        raise ValueError(f"--square {square:g} {units}: a chessboard square under {SQUARE_MIN_CM * 10:g} mm is implausible "
-                         f"(--square is in --units, here {units}); --force if it really is that small")
+        raise ValueError(
+            f"--square {square:g} {units}: a chessboard square under {SQUARE_MIN_CM * 10:g} mm is implausible "
+            f"(--square is in --units, here {units}); --force if it really is that small"
+        )
 
 
 def _board_from_args(args):
@@ -282,27 +329,40 @@ def _report(fit, skipped: dict[str, str], out: Path, args, progress: Progress) -
     summary["pairs_skipped"] = dict(skipped)
     summary["out"] = str(out)
     if fit.poorly_constrained:
-        log.warning("the focal length is poorly constrained (σ %.1f px > 1%%): take more views with the board "
-                    "tilted and at other distances", max(fit.focal_std_px))
+        log.warning(
+            "the focal length is poorly constrained (σ %.1f px > 1%%): take more views with the board "
+            "tilted and at other distances",
+            max(fit.focal_std_px),
+        )
     if fit.rms_px > 0.5:
-        log.warning("stereo RMS %.3f px is above 0.5 px: check the board (flat? square size?) and the pairs", fit.rms_px)
+        log.warning(
+            "stereo RMS %.3f px is above 0.5 px: check the board (flat? square size?) and the pairs", fit.rms_px
+        )
     if args.json:
         print(json.dumps(summary))
         return
     cal = fit.calibration
     rect = cal.rectification()
     print(f"wrote {out}")
-    print(f"stereo RMS {fit.rms_px:.3f} px (left {fit.rms_left_px:.3f}, right {fit.rms_right_px:.3f} px alone); "
-          f"{len(fit.pairs_used)} pairs used" + (", intrinsics refined jointly" if fit.jointly_refined else ""))
-    print(f"baseline {cal.baseline:.4g} {cal.units} (T = {', '.join(f'{v:.4g}' for v in cal.T.ravel())}); "
-          f"fx {cal.M1[0, 0]:.2f}, fy {cal.M1[1, 1]:.2f} px (right {cal.M2[0, 0]:.2f}, {cal.M2[1, 1]:.2f}); "
-          f"rectified f {rect.focal_px:.2f} px")
-    print("per-pair RMS px (left, right): " + ", ".join(f"{k}: {v[0]:.2f}/{v[1]:.2f}" for k, v in fit.per_pair_px.items()))
+    print(
+        f"stereo RMS {fit.rms_px:.3f} px (left {fit.rms_left_px:.3f}, right {fit.rms_right_px:.3f} px alone); "
+        f"{len(fit.pairs_used)} pairs used" + (", intrinsics refined jointly" if fit.jointly_refined else "")
+    )
+    print(
+        f"baseline {cal.baseline:.4g} {cal.units} (T = {', '.join(f'{v:.4g}' for v in cal.T.ravel())}); "
+        f"fx {cal.M1[0, 0]:.2f}, fy {cal.M1[1, 1]:.2f} px (right {cal.M2[0, 0]:.2f}, {cal.M2[1, 1]:.2f}); "
+        f"rectified f {rect.focal_px:.2f} px"
+    )
+    print(
+        "per-pair RMS px (left, right): " + ", ".join(f"{k}: {v[0]:.2f}/{v[1]:.2f}" for k, v in fit.per_pair_px.items())
+    )
     if fit.pairs_dropped:
         print("dropped as outliers: " + ", ".join(f"{k} ({v:.2f} px)" for k, v in fit.pairs_dropped.items()))
     if skipped:
         print("skipped: " + "; ".join(f"{k}: {v}" for k, v in skipped.items()))
-    print(f"focal length σ (each camera alone) {fit.focal_std_px[0]:.1f} px; {fit.coverage * 100:.0f}% of the left image covered")
+    print(
+        f"focal length σ (each camera alone) {fit.focal_std_px[0]:.1f} px; {fit.coverage * 100:.0f}% of the left image covered"
+    )
 
 
 def run_stereo(args: argparse.Namespace) -> int:
@@ -329,14 +389,23 @@ def run_stereo(args: argparse.Namespace) -> int:
             readable = 2 * len(files) - len(unreadable)
             raise CalibrationError(
                 f"{len(unreadable)} files in {args.pairs} could not be read as images (e.g. {unreadable[0].name})"
-                + (f"; in the {readable} others the board ({args.board} inner corners) was not found in both views"
-                   if readable else "")
+                + (
+                    f"; in the {readable} others the board ({args.board} inner corners) was not found in both views"
+                    if readable
+                    else ""
+                )
             )
         raise CalibrationError(f"the board ({args.board} inner corners) was not found in both views of any pair")
     if unreadable:
-        log.warning("%d files in %s could not be read as images (e.g. %s): their pairs are skipped",
-                    len(unreadable), args.pairs, unreadable[0].name)
-    fit = calibrate_stereo(pairs, board, image_size, progress=lambda text: progress.update("calibrate: " + text, force=True))
+        log.warning(
+            "%d files in %s could not be read as images (e.g. %s): their pairs are skipped",
+            len(unreadable),
+            args.pairs,
+            unreadable[0].name,
+        )
+    fit = calibrate_stereo(
+        pairs, board, image_size, progress=lambda text: progress.update("calibrate: " + text, force=True)
+    )
     progress.done()
     out = save_calibration(fit.calibration, args.out)
     _report(fit, skipped, out, args, progress)
@@ -348,11 +417,11 @@ def open_capture(url: str, *, width: int | None = None, height: int | None = Non
     """A cv2.VideoCapture for ``v4l2:/dev/videoN`` (or ``v4l2:N``), or ``file:PATH`` (a video or an
     image sequence pattern such as ``pairs/%d_L.png``); `CameraError` when it cannot be opened."""
     if url.startswith("v4l2:"):
-        device = url[len("v4l2:"):]
+        device = url[len("v4l2:") :]
         target: int | str = int(device) if device.isdigit() else device
         cap = cv2.VideoCapture(target, cv2.CAP_V4L2)
     elif url.startswith("file:"):
-        target = url[len("file:"):]
+        target = url[len("file:") :]
         cap = cv2.VideoCapture(target)
     else:
         raise ValueError(f"camera {url!r}: expected v4l2:/dev/videoN or file:PATH")
@@ -393,11 +462,27 @@ def side_by_side(*blocks: str, gap: str = "   ") -> str:
     return "\n".join(rows)
 
 
-def take_pairs(pair_iter, board, *, count: int, min_move: float, still_px: float,
-               on_take: Callable | None = None, progress: Progress | None = None, max_frames: int | None = None):
+def take_pairs(
+    pair_iter,
+    board,
+    *,
+    count: int,
+    min_move: float,
+    still_px: float,
+    on_take: Callable | None = None,
+    progress: Progress | None = None,
+    max_frames: int | None = None,
+):
     """Run the pair-taking loop over ``pair_iter`` (frames); stops at ``count`` pairs, the end of the
     frames, ``max_frames`` or Ctrl-C. Returns ``(taken: list[PairCorners], image_size)``."""
-    from service.chessboard import PairCorners, PairTaker, coverage_grid, find_corners, format_coverage, match_orientation
+    from service.chessboard import (
+        PairCorners,
+        PairTaker,
+        coverage_grid,
+        find_corners,
+        format_coverage,
+        match_orientation,
+    )
 
     taker = None
     taken: list[PairCorners] = []
@@ -407,7 +492,9 @@ def take_pairs(pair_iter, board, *, count: int, min_move: float, still_px: float
         for frame_l, frame_r in pair_iter:
             n += 1
             if frame_l.shape[:2] != frame_r.shape[:2]:
-                raise CameraError(f"left frames are {frame_l.shape[1]}x{frame_l.shape[0]}, right {frame_r.shape[1]}x{frame_r.shape[0]}")
+                raise CameraError(
+                    f"left frames are {frame_l.shape[1]}x{frame_l.shape[0]}, right {frame_r.shape[1]}x{frame_r.shape[0]}"
+                )
             if image_size is None:
                 image_size = (frame_l.shape[1], frame_l.shape[0])
                 taker = PairTaker(image_size, min_move_fraction=min_move, still_px=still_px)
@@ -422,12 +509,18 @@ def take_pairs(pair_iter, board, *, count: int, min_move: float, still_px: float
                 if progress:
                     grid_l = coverage_grid([p.left for p in taken], image_size)
                     grid_r = coverage_grid([p.right for p in taken], image_size)
-                    progress.line(f"pair {len(taken)}/{count} taken (frame {n})\n" + side_by_side(
-                        format_coverage(grid_l, title="left"), format_coverage(grid_r, title="right")))
+                    progress.line(
+                        f"pair {len(taken)}/{count} taken (frame {n})\n"
+                        + side_by_side(format_coverage(grid_l, title="left"), format_coverage(grid_r, title="right"))
+                    )
                 if len(taken) >= count:
                     break
             elif progress:
-                state = "board in both views" if cr is not None else ("board in the left view only" if cl is not None else "no board")
+                state = (
+                    "board in both views"
+                    if cr is not None
+                    else ("board in the left view only" if cl is not None else "no board")
+                )
                 progress.update(f"frame {n}: {state}; {len(taken)}/{count} pairs taken", force=False)
             if max_frames is not None and n >= max_frames:
                 break
@@ -462,8 +555,14 @@ def run_live(args, board, progress: Progress):
 
     try:
         taken, image_size = take_pairs(
-            frames(left, right), board, count=args.count, min_move=args.min_move, still_px=args.still_px,
-            on_take=save, progress=progress, max_frames=args.max_frames,
+            frames(left, right),
+            board,
+            count=args.count,
+            min_move=args.min_move,
+            still_px=args.still_px,
+            on_take=save,
+            progress=progress,
+            max_frames=args.max_frames,
         )
     finally:
         left.release()
@@ -503,35 +602,59 @@ def run_ideal(args: argparse.Namespace) -> int:
     size = parse_size(args.size) if args.size else None
     cx_right = None
     if args.from_file:
-        given = [flag for flag, value in (("--focal-px", args.focal_px), ("--baseline-cm", args.baseline_cm),
-                                          ("--cx", args.cx), ("--cy", args.cy)) if value is not None]
+        given = [
+            flag
+            for flag, value in (
+                ("--focal-px", args.focal_px),
+                ("--baseline-cm", args.baseline_cm),
+                ("--cx", args.cx),
+                ("--cy", args.cy),
+            )
+            if value is not None
+        ]
         if given:
-            raise ValueError(f"--from {args.from_file} gives the focal length, principal point and baseline: drop {', '.join(given)}")
+            raise ValueError(
+                f"--from {args.from_file} gives the focal length, principal point and baseline: drop {', '.join(given)}"
+            )
         path = Path(args.from_file)
         try:
             text = path.read_text(encoding="utf-8")
         except FileNotFoundError:
             raise ValueError(f"--from {path}: no such file") from None
         except (OSError, UnicodeDecodeError) as exc:
-            raise ValueError(f"--from {path}: not a readable text file ({getattr(exc, 'strerror', None) or exc})") from None
+            raise ValueError(
+                f"--from {path}: not a readable text file ({getattr(exc, 'strerror', None) or exc})"
+            ) from None
         info = parse_dataset_calibration(text, source=str(path))
         f_px, cx, cy, cx_right, baseline_cm = (info[k] for k in ("f_px", "cx", "cy", "cx_right", "baseline_cm"))
         file_size = (info["width"], info["height"]) if info["width"] and info["height"] else None
         if size is None and file_size is None:
-            raise ValueError(f"--from {path}: the file does not state the image size: give --size WxH (that of the left image)")
+            raise ValueError(
+                f"--from {path}: the file does not state the image size: give --size WxH (that of the left image)"
+            )
         if size is None:
             size = file_size
         elif file_size is not None and size != file_size:
             sx, sy = size[0] / file_size[0], size[1] / file_size[1]
             if abs(sx - sy) > 0.01 * sx:
-                raise ValueError(f"--size {size[0]}x{size[1]} is not a uniform scaling of {path}'s "
-                                 f"{file_size[0]}x{file_size[1]} (x {sx:.4g}, y {sy:.4g})")
+                raise ValueError(
+                    f"--size {size[0]}x{size[1]} is not a uniform scaling of {path}'s "
+                    f"{file_size[0]}x{file_size[1]} (x {sx:.4g}, y {sy:.4g})"
+                )
             # pixel centres at integers: x' = (x + 0.5)·s − 0.5
-            f_px, cx, cy, cx_right = f_px * sx, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sx - 0.5, (cx_right + 0.5) * sx - 0.5
+            f_px, cx, cy, cx_right = (
+                f_px * sx,
+                (cx + 0.5) * sx - 0.5,
+                (cy + 0.5) * sx - 0.5,
+                (cx_right + 0.5) * sx - 0.5,
+            )
         source = f"{info['format']} {path}"
     else:
-        missing = [flag for flag, value in (("--size", size), ("--focal-px", args.focal_px),
-                                            ("--baseline-cm", args.baseline_cm)) if value is None]
+        missing = [
+            flag
+            for flag, value in (("--size", size), ("--focal-px", args.focal_px), ("--baseline-cm", args.baseline_cm))
+            if value is None
+        ]
         if missing:
             raise ValueError(f"calibrate ideal needs {', '.join(missing)} (or --from a dataset's calibration file)")
         f_px = _finite_positive(args.focal_px, "--focal-px", "px")
@@ -543,21 +666,35 @@ def run_ideal(args: argparse.Namespace) -> int:
         if value is not None and not (math.isfinite(value) and 0 <= value <= limit - 1):
             raise ValueError(f"{flag} {value:g}: must lie inside the image (0 to {limit - 1} px)")
     _check_writable(args.out)
-    cal = rectified_calibration(f_px=f_px, baseline_cm=baseline_cm, width=width, height=height, cx=cx, cy=cy,
-                                cx_right=cx_right)
+    cal = rectified_calibration(
+        f_px=f_px, baseline_cm=baseline_cm, width=width, height=height, cx=cx, cy=cy, cx_right=cx_right
+    )
     rect = cal.rectification()
     out = save_calibration(cal, args.out)
     doffs = float(cal.M2[0, 2] - cal.M1[0, 2])
-    summary = {"out": str(out), "image_size": [width, height], "focal_px": rect.focal_px, "cx": rect.cx, "cy": rect.cy,
-               "baseline_cm": rect.baseline_cm, "doffs_px": doffs, "identity": rect.identity, "from": source}
+    summary = {
+        "out": str(out),
+        "image_size": [width, height],
+        "focal_px": rect.focal_px,
+        "cx": rect.cx,
+        "cy": rect.cy,
+        "baseline_cm": rect.baseline_cm,
+        "doffs_px": doffs,
+        "identity": rect.identity,
+        "from": source,
+    }
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"wrote {out}: {width}x{height}, f {rect.focal_px:.3f} px, principal point ({rect.cx:.3f}, {rect.cy:.3f}), "
-              f"baseline {rect.baseline_cm:.4g} cm ({source})")
+        print(
+            f"wrote {out}: {width}x{height}, f {rect.focal_px:.3f} px, principal point ({rect.cx:.3f}, {rect.cy:.3f}), "
+            f"baseline {rect.baseline_cm:.4g} cm ({source})"
+        )
         if doffs:
-            print(f"the right camera's principal point is {doffs:+.3f} px off the left's: rectifying shifts the right "
-                  "view by that many columns, so disparity = f·B/z")
+            print(
+                f"the right camera's principal point is {doffs:+.3f} px off the left's: rectifying shifts the right "
+                "view by that many columns, so disparity = f·B/z"
+            )
     return 0
 
 
@@ -590,8 +727,17 @@ def run_setup(args: argparse.Namespace) -> int:
         if args.square is None:
             raise ValueError("--square is needed to calibrate (the side of one chessboard square, in --units)")
         say(f"1/{steps} calibration: chessboard pairs in {args.pairs}")
-        ns = argparse.Namespace(pairs=args.pairs, left=None, right=None, board=args.board, square=args.square,
-                                units=args.units, out=str(calib), json=False, force=args.force)
+        ns = argparse.Namespace(
+            pairs=args.pairs,
+            left=None,
+            right=None,
+            board=args.board,
+            square=args.square,
+            units=args.units,
+            out=str(calib),
+            json=False,
+            force=args.force,
+        )
         run_stereo(ns)
         cal = load_calibration(calib)
     width, height = cal.image_size
@@ -602,9 +748,18 @@ def run_setup(args: argparse.Namespace) -> int:
         say(f"2/{steps} table: {table_path} exists, skipped (delete it to build again)")
     else:
         say(f"2/{steps} table: ribbon photo(s) {', '.join(args.ribbon_photo)} rectified through {calib}")
-        ns = argparse.Namespace(images=args.ribbon_photo, ribbon=args.ribbon, out=str(table_path),
-                                camera_id=args.camera_id, lateral_margin=DEFAULT_LATERAL_MARGIN_CM, model="auto",
-                                calibration=str(calib), intrinsics=None, rectified=False, json=False)
+        ns = argparse.Namespace(
+            images=args.ribbon_photo,
+            ribbon=args.ribbon,
+            out=str(table_path),
+            camera_id=args.camera_id,
+            lateral_margin=DEFAULT_LATERAL_MARGIN_CM,
+            model="auto",
+            calibration=str(calib),
+            intrinsics=None,
+            rectified=False,
+            json=False,
+        )
         table_cli.run_build(ns)
     # 3. report
     if args.truth:
@@ -613,14 +768,20 @@ def run_setup(args: argparse.Namespace) -> int:
             say(f"3/{steps} report: {report} exists, skipped")
         else:
             photos = [table_cli.parse_image_arg(a)[0] for a in args.ribbon_photo]
-            ns = argparse.Namespace(table=str(table_path), images=photos, truth=args.truth, calibration=str(calib),
-                                    plot=str(out_dir / "errors.png"), json=False)
+            ns = argparse.Namespace(
+                table=str(table_path),
+                images=photos,
+                truth=args.truth,
+                calibration=str(calib),
+                plot=str(out_dir / "errors.png"),
+                json=False,
+            )
             buffer = io.StringIO()
             with contextlib.redirect_stdout(buffer):
                 table_cli.run_report(ns)
             atomic_write_text(report, buffer.getvalue())
             say(f"3/{steps} report: {report}\n{buffer.getvalue().rstrip()}")
-    say(f"set-up files in {out_dir}: calibration = \"{calib}\", table = \"{table_path}\" (for ranging.toml)")
+    say(f'set-up files in {out_dir}: calibration = "{calib}", table = "{table_path}" (for ranging.toml)')
     return 0
 
 
@@ -635,15 +796,23 @@ def run_ros(args: argparse.Namespace) -> int:
     rect = cal.rectification()
     out = save_calibration(cal.replace(source=None), args.out)
     summary = {
-        "out": str(out), "image_size": list(cal.image_size), "baseline": cal.baseline, "units": cal.units,
-        "baseline_cm": rect.baseline_cm, "fx": float(cal.M1[0, 0]), "fy": float(cal.M1[1, 1]),
-        "rectified_focal_px": rect.focal_px, "T": cal.T.ravel().tolist(),
+        "out": str(out),
+        "image_size": list(cal.image_size),
+        "baseline": cal.baseline,
+        "units": cal.units,
+        "baseline_cm": rect.baseline_cm,
+        "fx": float(cal.M1[0, 0]),
+        "fy": float(cal.M1[1, 1]),
+        "rectified_focal_px": rect.focal_px,
+        "T": cal.T.ravel().tolist(),
     }
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"wrote {out}: {cal.image_size[0]}x{cal.image_size[1]}, baseline {cal.baseline:.4g} {cal.units}, "
-              f"rectified f {rect.focal_px:.2f} px")
+        print(
+            f"wrote {out}: {cal.image_size[0]}x{cal.image_size[1]}, baseline {cal.baseline:.4g} {cal.units}, "
+            f"rectified f {rect.focal_px:.2f} px"
+        )
     return 0
 
 
@@ -674,8 +843,9 @@ def _float(value: str, where: str, column: str) -> float:
     return out
 
 
-def read_samples(path: str | Path, calibration, *, method: str, max_disparity: int,
-                 progress: Progress | None = None) -> tuple[np.ndarray, np.ndarray]:
+def read_samples(
+    path: str | Path, calibration, *, method: str, max_disparity: int, progress: Progress | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Samples (disparity px, distance cm) from a CSV of numbers or of image pairs (see the help)."""
     path = Path(path)
     if path.is_dir():
@@ -684,7 +854,9 @@ def read_samples(path: str | Path, calibration, *, method: str, max_disparity: i
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ValueError(f"--samples {path}: no such file") from None
-    rows = [r for r in csv.reader(line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#"))]
+    rows = [
+        r for r in csv.reader(line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#"))
+    ]
     if not rows:
         raise ValueError(f"{path}: no samples")
     header = [h.strip().lower() for h in rows[0]]
@@ -701,7 +873,9 @@ def read_samples(path: str | Path, calibration, *, method: str, max_disparity: i
         return np.array(d), np.array(z)
     needed = ["left", "right", "distance_cm", "x0", "y0", "x1", "y1"]
     if header[: len(needed)] != needed:
-        raise ValueError(f"{path}: header must be 'disparity_px,distance_cm' or '{','.join(needed)}', got {','.join(header)!r}")
+        raise ValueError(
+            f"{path}: header must be 'disparity_px,distance_cm' or '{','.join(needed)}', got {','.join(header)!r}"
+        )
     from service import depth, stereo
     from service.calibration import rectify_pair
 
@@ -713,7 +887,7 @@ def read_samples(path: str | Path, calibration, *, method: str, max_disparity: i
             raise ValueError(f"{where}: expected {','.join(needed)}")
         images = []
         for column in (0, 1):
-            image_path = (path.parent / row[column].strip())
+            image_path = path.parent / row[column].strip()
             image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
             if image is None:
                 raise ValueError(f"{where}: cannot read image {image_path}")
@@ -723,10 +897,14 @@ def read_samples(path: str | Path, calibration, *, method: str, max_disparity: i
         roi = tuple(int(_float(v, where, "roi")) for v in row[3:7])
         left, right = rectify_pair(calibration, images[0], images[1])
         disparity = stereo.disparity(left, right, method=method, max_disparity=max_disparity)
-        m = depth.measure_roi(disparity, roi, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, cx=rect.cx, cy=rect.cy)
+        m = depth.measure_roi(
+            disparity, roi, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, cx=rect.cx, cy=rect.cy
+        )
         if progress:
-            progress.update(f"regression: sample {i - 1}/{len(body)}: {distance:g} cm, disparity {m.disparity_px:.2f} px",
-                            force=i - 1 == len(body))
+            progress.update(
+                f"regression: sample {i - 1}/{len(body)}: {distance:g} cm, disparity {m.disparity_px:.2f} px",
+                force=i - 1 == len(body),
+            )
         if not math.isfinite(m.disparity_px):
             log.warning("%s: no valid disparity in the ROI; sample skipped", where)
             continue
@@ -743,7 +921,9 @@ def run_regression(args: argparse.Namespace) -> int:
     calibration = load_calibration(args.calibration)
     orders = _parse_orders(args.orders)
     progress = Progress()
-    d, z = read_samples(args.samples, calibration, method=args.method, max_disparity=args.max_disparity, progress=progress)
+    d, z = read_samples(
+        args.samples, calibration, method=args.method, max_disparity=args.max_disparity, progress=progress
+    )
     progress.done()
     model = depth.fit_distance_regression(d, z, orders=orders, folds=args.folds)
     report = model.report(d, z)

@@ -20,11 +20,22 @@ def register(subparsers) -> None:
         description="Run the ranging daemon until SIGTERM or SIGINT (exit 0). "
         "Without --config the built-in defaults apply (deploy/ranging.toml).",
     )
-    p.add_argument("--config", metavar="FILE", help="TOML configuration (default: built-in defaults = deploy/ranging.toml)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config key (repeatable), e.g. --set cameras.fps=15 --set 'zenoh.connect=[\"tcp/10.0.0.1:7447\"]'")
-    p.add_argument("--demo", action="store_true",
-                   help="simulated rig, its own calibration and table, Zenoh peer on loopback, serial on a new pty")
+    p.add_argument(
+        "--config", metavar="FILE", help="TOML configuration (default: built-in defaults = deploy/ranging.toml)"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key (repeatable), e.g. --set cameras.fps=15 --set 'zenoh.connect=[\"tcp/10.0.0.1:7447\"]'",
+    )
+    p.add_argument(
+        "--demo",
+        action="store_true",
+        help="simulated rig, its own calibration and table, Zenoh peer on loopback, serial on a new pty",
+    )
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (tests, benchmarks)")
     p.set_defaults(func=run_serve)
 
@@ -49,7 +60,11 @@ def run_serve(args) -> int:
         raise
     print(f"ranging: serving robot {config.robot_id} from {config.cameras.left} (Ctrl-C to stop)", flush=True)
     code = daemon.run(duration_s=args.duration)
-    print(f"ranging: stopped after {daemon.counts['frames']} pairs ({daemon.counts['dropped']} dropped)", file=sys.stderr, flush=True)
+    print(
+        f"ranging: stopped after {daemon.counts['frames']} pairs ({daemon.counts['dropped']} dropped)",
+        file=sys.stderr,
+        flush=True,
+    )
     # Everything is closed; the interpreter's own teardown (the Zenoh runtime's threads, JIT
     # modules) can take seconds on a loaded machine, past systemd's and the 2 s. Leave now.
     logging.shutdown()

@@ -30,7 +30,6 @@ import logging
 import math
 import sys
 
-
 from service import depth as depth_mod
 from service import stereo
 from service.cli_stereo import read_image
@@ -51,19 +50,36 @@ def register(subparsers) -> None:
     parser.add_argument("--calibration", required=True, metavar="CALIB", help="stereo calibration (OpenCV YAML)")
     parser.add_argument("left", metavar="LEFT", help="left image (raw, as grabbed)")
     parser.add_argument("right", metavar="RIGHT", help="right image (raw, as grabbed)")
-    parser.add_argument("--roi", required=True, metavar="x0,y0,x1,y1",
-                        help="region of the left rectified view, pixels (x1, y1 exclusive)")
+    parser.add_argument(
+        "--roi",
+        required=True,
+        metavar="x0,y0,x1,y1",
+        help="region of the left rectified view, pixels (x1, y1 exclusive)",
+    )
     parser.add_argument("--method", default="cbma", choices=stereo.METHODS, help="matcher (default cbma)")
-    parser.add_argument("--min-range", type=float, default=0.3, metavar="M",
-                        help="nearest distance to measure, m (default 0.3): sets the search range")
-    parser.add_argument("--max-disparity", type=int, default=None, metavar="N",
-                        help="disparities searched 0..N-1 px (default: from --min-range and the calibration)")
-    parser.add_argument("--window", type=int, default=None, metavar="W",
-                        help="odd matcher window in px (default: the matcher's own)")
-    parser.add_argument("--dense", action="store_true",
-                        help="cbma: measure the interpolated (filled) map, not only the matched blocks")
-    parser.add_argument("--no-regression", action="store_true",
-                        help="use z = f·B/d even when the calibration holds a regression")
+    parser.add_argument(
+        "--min-range",
+        type=float,
+        default=0.3,
+        metavar="M",
+        help="nearest distance to measure, m (default 0.3): sets the search range",
+    )
+    parser.add_argument(
+        "--max-disparity",
+        type=int,
+        default=None,
+        metavar="N",
+        help="disparities searched 0..N-1 px (default: from --min-range and the calibration)",
+    )
+    parser.add_argument(
+        "--window", type=int, default=None, metavar="W", help="odd matcher window in px (default: the matcher's own)"
+    )
+    parser.add_argument(
+        "--dense", action="store_true", help="cbma: measure the interpolated (filled) map, not only the matched blocks"
+    )
+    parser.add_argument(
+        "--no-regression", action="store_true", help="use z = f·B/d even when the calibration holds a regression"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run_measure)
 
@@ -95,10 +111,14 @@ def run_measure(args: argparse.Namespace) -> int:
     if args.max_disparity is None:
         if not (math.isfinite(args.min_range) and args.min_range > 0):
             raise ValueError(f"--min-range {args.min_range}: must be a positive distance in metres")
-        args.max_disparity = depth_mod.search_range_px(focal_px=rect.focal_px, baseline_cm=rect.baseline_cm,
-                                                       min_range_cm=100.0 * args.min_range, width=width)
-    nearest_cm = depth_mod.nearest_measurable_cm(args.max_disparity, focal_px=rect.focal_px,
-                                                 baseline_cm=rect.baseline_cm) if args.max_disparity >= 3 else math.nan
+        args.max_disparity = depth_mod.search_range_px(
+            focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, min_range_cm=100.0 * args.min_range, width=width
+        )
+    nearest_cm = (
+        depth_mod.nearest_measurable_cm(args.max_disparity, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm)
+        if args.max_disparity >= 3
+        else math.nan
+    )
 
     options = {} if args.window is None else {"window": args.window}
     if args.method in ("cbma", "cbma-adaptive") and not args.dense:
@@ -112,14 +132,23 @@ def run_measure(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise ValueError(f"{args.calibration}: bad distance regression ({exc})") from None
     result = depth_mod.measure_roi(
-        disparity, roi, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, cx=rect.cx, cy=rect.cy,
+        disparity,
+        roi,
+        focal_px=rect.focal_px,
+        baseline_cm=rect.baseline_cm,
+        cx=rect.cx,
+        cy=rect.cy,
         regression=regression,
     )
     if args.json:
-        print(json.dumps(dict(result.to_dict(), nearest_cm=round(nearest_cm, 1) if math.isfinite(nearest_cm) else None)))
+        print(
+            json.dumps(dict(result.to_dict(), nearest_cm=round(nearest_cm, 1) if math.isfinite(nearest_cm) else None))
+        )
     elif result.too_close:
-        print(f"too close: ROI {x0},{y0},{x1},{y1} is nearer than {nearest_cm:.0f} cm, the nearest this search measures "
-              f"({args.max_disparity} disparities); lower --min-range to measure nearer")
+        print(
+            f"too close: ROI {x0},{y0},{x1},{y1} is nearer than {nearest_cm:.0f} cm, the nearest this search measures "
+            f"({args.max_disparity} disparities); lower --min-range to measure nearer"
+        )
     else:
         if math.isfinite(result.depth_cm):
             print(
@@ -129,8 +158,10 @@ def run_measure(args: argparse.Namespace) -> int:
                 f"{'regression' if regression is not None else 'z = f·B/d'})"
             )
         else:
-            print(f"no valid disparity in ROI {x0},{y0},{x1},{y1} ({args.method}, max disparity {args.max_disparity}): "
-                  f"no block matched there (untextured, or nearer than the search range or the common field allow)")
+            print(
+                f"no valid disparity in ROI {x0},{y0},{x1},{y1} ({args.method}, max disparity {args.max_disparity}): "
+                f"no block matched there (untextured, or nearer than the search range or the common field allow)"
+            )
     if result.too_close:
         print(f"ranging: too close: ROI {args.roi} is nearer than {nearest_cm:.0f} cm (no distance)", file=sys.stderr)
         return EXIT_NO_MEASUREMENT

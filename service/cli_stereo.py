@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from service import evaluation, stereo
-from service.fileio import atomic_write_bytes, atomic_write_text, check_writable
+from service.fileio import atomic_write_bytes, check_writable
 
 OUT_FORMATS = (".npy", ".pfm", ".png")
 DEFAULT_WINDOWS = tuple(range(3, 28, 2))  # the paper's Table 1: 3×3 .. 27×27
@@ -43,12 +43,19 @@ def register(subparsers) -> None:
     p.add_argument("left", metavar="LEFT", help="left rectified image")
     p.add_argument("right", metavar="RIGHT", help="right rectified image")
     p.add_argument("--method", default="cbma", choices=stereo.METHODS, help="matcher (default cbma)")
-    p.add_argument("--max-disparity", type=int, default=64, metavar="N", help="disparities searched 0..N-1 px (default 64)")
-    p.add_argument("--window", type=int, default=None, metavar="W",
-                   help="odd window side, px (default 13; sgbm 5)")
-    p.add_argument("--range", default=None, metavar="LO,HI",
-                   help="PNG colour scale in px (default: the map's own min..max of valid disparities)")
-    p.add_argument("--out", required=True, metavar="OUT", help="output file: .npy, .pfm or .png (colour preview with a colour bar)")
+    p.add_argument(
+        "--max-disparity", type=int, default=64, metavar="N", help="disparities searched 0..N-1 px (default 64)"
+    )
+    p.add_argument("--window", type=int, default=None, metavar="W", help="odd window side, px (default 13; sgbm 5)")
+    p.add_argument(
+        "--range",
+        default=None,
+        metavar="LO,HI",
+        help="PNG colour scale in px (default: the map's own min..max of valid disparities)",
+    )
+    p.add_argument(
+        "--out", required=True, metavar="OUT", help="output file: .npy, .pfm or .png (colour preview with a colour bar)"
+    )
     p.set_defaults(func=run_disparity)
 
     e = subparsers.add_parser(
@@ -57,11 +64,16 @@ def register(subparsers) -> None:
         description="Evaluate a matcher per window against ground-truth scenes, with StereoBM and "
         "StereoSGBM on the same scenes in the same run (tables like the CBMA paper's 1 and 2).",
     )
-    e.add_argument("scenes", nargs="*", metavar="SCENE_DIR",
-                   help="scene folders (or folders of them); default: ../shared/data/middlebury, else the vendored scenes")
+    e.add_argument(
+        "scenes",
+        nargs="*",
+        metavar="SCENE_DIR",
+        help="scene folders (or folders of them); default: ../shared/data/middlebury, else the vendored scenes",
+    )
     e.add_argument("--method", default="cbma", choices=stereo.METHODS, help="matcher under test (default cbma)")
-    e.add_argument("--windows", default=None, metavar="3,5,…,27",
-                   help="comma-separated odd window sizes (default 3,5,…,27)")
+    e.add_argument(
+        "--windows", default=None, metavar="3,5,…,27", help="comma-separated odd window sizes (default 3,5,…,27)"
+    )
     e.add_argument("--json", action="store_true", help="print the report as JSON")
     e.set_defaults(func=run_evaluate)
 
@@ -175,7 +187,7 @@ def _draw_colour_bar(image: np.ndarray, lo: float | None, hi: float | None) -> N
     y_bar = baseline - (text_h + bar_h) // 2 - (bar_h % 2)
     y_bar = max(y0 + 1, min(y_bar, height - bar_h - 1))
     x_end = min(width, x + bar_w)
-    image[y_bar:y_bar + bar_h, x:x_end] = bar[:, : x_end - x]
+    image[y_bar : y_bar + bar_h, x:x_end] = bar[:, : x_end - x]
     cv2.putText(image, texts[1], (x_end + pad, baseline), font, scale, (255, 255, 255), thick, cv2.LINE_AA)
 
 
@@ -211,8 +223,10 @@ def run_disparity(args: argparse.Namespace) -> int:
     left = read_image(args.left, "left")
     right = read_image(args.right, "right")
     if left.shape[:2] != right.shape[:2]:
-        raise ValueError(f"left image {args.left} is {left.shape[1]}x{left.shape[0]} but right image "
-                         f"{args.right} is {right.shape[1]}x{right.shape[0]}")
+        raise ValueError(
+            f"left image {args.left} is {left.shape[1]}x{left.shape[0]} but right image "
+            f"{args.right} is {right.shape[1]}x{right.shape[0]}"
+        )
     if (left.ndim == 3) != (right.ndim == 3):  # one grey, one colour: match them
         if left.ndim == 3:
             left = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY)
@@ -235,8 +249,10 @@ def run_disparity(args: argparse.Namespace) -> int:
     if suffix == ".png" and valid.any():
         lo, hi = map_range(result, value_range)
         span += f", colours {_label(lo)}-{_label(hi)} px"
-    print(f"wrote {out} ({result.shape[1]}x{result.shape[0]}, {args.method} window {window}, "
-          f"density {100.0 * valid.mean():.1f}%, {span}, {elapsed_ms:.1f} ms)")
+    print(
+        f"wrote {out} ({result.shape[1]}x{result.shape[0]}, {args.method} window {window}, "
+        f"density {100.0 * valid.mean():.1f}%, {span}, {elapsed_ms:.1f} ms)"
+    )
     return 0
 
 

@@ -54,16 +54,25 @@ def register(subparsers) -> None:
         "one block refreshed in place on a terminal, plain lines otherwise.",
     )
     listen.add_argument("--robot", default="*", metavar="ID", help="robot id (default: every robot)")
-    listen.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                        help=f"Zenoh endpoint to connect to (repeatable; default {DEMO_ZENOH_ENDPOINT} "
-                        "unless --config gives one)")
+    listen.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to (repeatable; default {DEMO_ZENOH_ENDPOINT} unless --config gives one)",
+    )
     listen.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode (default peer)")
     listen.add_argument("--config", metavar="FILE", help="take the Zenoh settings (TLS, scouting) from a ranging.toml")
     listen.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     listen.add_argument("--seconds", type=float, default=None, help="stop after S seconds")
     listen.add_argument("--count", type=int, default=None, help="stop after N objects messages")
-    listen.add_argument("--wait", type=float, default=NOTHING_WAIT_S, metavar="S",
-                        help=f"exit 1 when nothing arrives within S seconds (default {NOTHING_WAIT_S:g}; 0 = wait forever)")
+    listen.add_argument(
+        "--wait",
+        type=float,
+        default=NOTHING_WAIT_S,
+        metavar="S",
+        help=f"exit 1 when nothing arrives within S seconds (default {NOTHING_WAIT_S:g}; 0 = wait forever)",
+    )
     listen.set_defaults(func=run_listen)
 
     record = subparsers.add_parser(
@@ -105,8 +114,15 @@ def _truth_text(rows: list[tuple[int, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def record(source, out: str | Path, *, count: int | None = None, seconds: float | None = None,
-           stop: threading.Event | None = None, read_timeout_s: float = 0.5) -> dict:
+def record(
+    source,
+    out: str | Path,
+    *,
+    count: int | None = None,
+    seconds: float | None = None,
+    stop: threading.Event | None = None,
+    read_timeout_s: float = 0.5,
+) -> dict:
     """Write pairs from ``source`` to ``out`` in the file: format; returns a summary dict.
 
     Stops after ``count`` pairs, ``seconds``, when the source says ``ended``, or when ``stop`` is
@@ -191,9 +207,12 @@ def run_record(args: argparse.Namespace) -> int:
     extra = f" ({state.get('state')}: {state.get('detail')})" if state.get("state") not in ("ok", "ended") else ""
     if summary["pairs"] == 0:
         extra = extra.replace(", still retrying", "")
-        print(f"ranging record: 0 pairs recorded to {summary['out']}{extra or ' (the source gave none)'}; "
-              f"check the sources ({args.left}{' ' + args.right if args.right else ''}, e.g. ls -l /dev/v4l/by-path/)",
-              file=sys.stderr, flush=True)
+        print(
+            f"ranging record: 0 pairs recorded to {summary['out']}{extra or ' (the source gave none)'}; "
+            f"check the sources ({args.left}{' ' + args.right if args.right else ''}, e.g. ls -l /dev/v4l/by-path/)",
+            file=sys.stderr,
+            flush=True,
+        )
         return 1
     print(f"recorded {summary['pairs']} pairs to {summary['out']}{extra}")
     return 0
@@ -218,8 +237,10 @@ def format_object(obj: dict) -> str:
     bearing_txt = f"{math.degrees(bearing):+.1f}°" if isinstance(bearing, (int, float)) else "?°"
     distance = obj.get("distance_m")
     distance_txt = f"{distance:.2f} m" if isinstance(distance, (int, float)) else "? m"
-    return (f"{obj.get('label', '?')}#{obj.get('id', '?')} {distance_txt} {bearing_txt} "
-            f"{obj.get('source', '?')} conf {_num(obj.get('confidence'), 2)}")
+    return (
+        f"{obj.get('label', '?')}#{obj.get('id', '?')} {distance_txt} {bearing_txt} "
+        f"{obj.get('source', '?')} conf {_num(obj.get('confidence'), 2)}"
+    )
 
 
 def format_objects(robot: str, message: Any) -> str:
@@ -335,11 +356,19 @@ class ListenView:
             if status.get("latency_p95_ms") is not None:
                 latency += f" (p95 {_num(status.get('latency_p95_ms'))})"
             counters = status.get("counters") if isinstance(status.get("counters"), dict) else {}
-            rate = [f"{_num(status.get('fps'))} fps", latency, f"skew {_num(status.get('skew_ms'))} ms",
-                    f"pairs {counters.get('frames', '?')}", f"dropped {counters.get('dropped', '?')}"]
+            rate = [
+                f"{_num(status.get('fps'))} fps",
+                latency,
+                f"skew {_num(status.get('skew_ms'))} ms",
+                f"pairs {counters.get('frames', '?')}",
+                f"dropped {counters.get('dropped', '?')}",
+            ]
             lines.append("  " + "  ".join(rate))
-            parts = [f"{key} {_part_state(status, key)}" for key in ("cameras", "serial", "zenoh")
-                     if _part_state(status, key) is not None]
+            parts = [
+                f"{key} {_part_state(status, key)}"
+                for key in ("cameras", "serial", "zenoh")
+                if _part_state(status, key) is not None
+            ]
             if parts:
                 lines.append("  " + "  ".join(parts))
         elif status is not None:
@@ -394,8 +423,10 @@ def nothing_received(robot: str, endpoints: tuple[str, ...], seconds: float) -> 
     """The one line ``listen`` prints when nothing arrived (exit 1)."""
     who = "any robot" if robot == "*" else robot
     where = ", ".join(endpoints) or "multicast scouting"
-    return (f"ranging listen: nothing received from {who} at {where} in {seconds:.0f} s "
-            f"(is `ranging serve` running there, listening on that port? see zenoh.listen in ranging.toml)")
+    return (
+        f"ranging listen: nothing received from {who} at {where} in {seconds:.0f} s "
+        f"(is `ranging serve` running there, listening on that port? see zenoh.listen in ranging.toml)"
+    )
 
 
 def run_listen(args: argparse.Namespace) -> int:
@@ -416,7 +447,9 @@ def run_listen(args: argparse.Namespace) -> int:
     import shutil
 
     view = ListenView(sys.stdout, tty=tty, width=shutil.get_terminal_size((WIDTH, 24)).columns if tty else WIDTH)
-    header = f"ranging listen: ranging/{args.robot}/… via {', '.join(zc.connect) or 'scouting'} ({zc.mode}); Ctrl-C quits"
+    header = (
+        f"ranging listen: ranging/{args.robot}/… via {', '.join(zc.connect) or 'scouting'} ({zc.mode}); Ctrl-C quits"
+    )
     if not tty:
         print(header, flush=True)
     started = time.monotonic()

@@ -280,7 +280,9 @@ def _convert(value: Any, tp: Any, key: str) -> Any:
     args = typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
         non_none = [a for a in args if a is not type(None)]
-        if value is None or (isinstance(value, str) and value.lower() == "auto" and key.rsplit(".", 1)[-1] in _AUTO_KEYS):
+        if value is None or (
+            isinstance(value, str) and value.lower() == "auto" and key.rsplit(".", 1)[-1] in _AUTO_KEYS
+        ):
             if type(None) in args:
                 return None
         return _convert(value, non_none[0], key)
@@ -423,7 +425,7 @@ def _set_path(data: dict, path: list[str], value: Any, origin: str) -> None:
         if child is None:
             child = node[part] = {}
         elif not isinstance(child, (dict, list)):
-            raise ConfigError(f"{'.'.join(path[:depth + 1])}: is a value, not a table ({origin})")
+            raise ConfigError(f"{'.'.join(path[: depth + 1])}: is a value, not a table ({origin})")
         node = child
     last = path[-1]
     if isinstance(node, list):
@@ -512,7 +514,11 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (), *
         _cross_checks(config)
     except _Invalid as exc:
         where = next(
-            (o for k, o in reversed(origin_of.items()) if exc.key == k or exc.key.startswith(k + ".") or k.startswith(exc.key + ".")),
+            (
+                o
+                for k, o in reversed(origin_of.items())
+                if exc.key == k or exc.key.startswith(k + ".") or k.startswith(exc.key + ".")
+            ),
             None,
         )
         where = where or ("the --demo defaults" if path is None and demo else source)

@@ -604,8 +604,10 @@ def measure_roi(
 
     if measured_mask is not None:
         if not isinstance(measured_mask, np.ndarray) or measured_mask.shape != disparity.shape:
-            raise ValueError(f"measured_mask must be a bool array of the disparity's shape {disparity.shape}, "
-                             f"got {getattr(measured_mask, 'shape', type(measured_mask).__name__)}")
+            raise ValueError(
+                f"measured_mask must be a bool array of the disparity's shape {disparity.shape}, "
+                f"got {getattr(measured_mask, 'shape', type(measured_mask).__name__)}"
+            )
         if measured_mask.dtype != np.bool_:
             raise ValueError(f"measured_mask must be bool, got {measured_mask.dtype}")
 
@@ -630,7 +632,9 @@ def measure_roi(
     # evenly spaced order statistics of a large ROI — the band is far wider than their spacing)
     candidates = values[:: max(1, values.size // _MODE_CANDIDATES)]
     half = _band(candidates, abs_tol_px, rel_tol)
-    counts = np.searchsorted(values, candidates + half, side="right") - np.searchsorted(values, candidates - half, side="left")
+    counts = np.searchsorted(values, candidates + half, side="right") - np.searchsorted(
+        values, candidates - half, side="left"
+    )
     best = np.flatnonzero(counts == counts.max())
     centre = float(np.median(candidates[best]))  # several equal modes: their middle (plateau centre)
     for _ in range(3):

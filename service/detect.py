@@ -71,7 +71,9 @@ class ColourClass:
             try:
                 lo, hi = (tuple(int(x) for x in corner) for corner in box)
             except (TypeError, ValueError):
-                raise ValueError(f"colour class {self.label!r}: an HSV range must be ((h,s,v), (h,s,v)), got {box!r}") from None
+                raise ValueError(
+                    f"colour class {self.label!r}: an HSV range must be ((h,s,v), (h,s,v)), got {box!r}"
+                ) from None
             if len(lo) != 3 or len(hi) != 3:
                 raise ValueError(f"colour class {self.label!r}: an HSV range must be ((h,s,v), (h,s,v)), got {box!r}")
             for name, a, b, top in (("H", lo[0], hi[0], 179), ("S", lo[1], hi[1], 255), ("V", lo[2], hi[2], 255)):
@@ -82,18 +84,33 @@ class ColourClass:
             checked.append((lo, hi))
         object.__setattr__(self, "hsv_ranges", tuple(checked))
         if not isinstance(self.min_area_px, (int, np.integer)) or self.min_area_px < 1:
-            raise ValueError(f"colour class {self.label!r}: min_area_px must be a positive integer, got {self.min_area_px!r}")
+            raise ValueError(
+                f"colour class {self.label!r}: min_area_px must be a positive integer, got {self.min_area_px!r}"
+            )
         if self.radius_cm is not None and not (float(self.radius_cm) > 0):
             raise ValueError(f"colour class {self.label!r}: radius_cm must be positive, got {self.radius_cm!r}")
         if not isinstance(self.max_count, (int, np.integer)) or self.max_count < 1:
-            raise ValueError(f"colour class {self.label!r}: max_count must be a positive integer, got {self.max_count!r}")
+            raise ValueError(
+                f"colour class {self.label!r}: max_count must be a positive integer, got {self.max_count!r}"
+            )
 
     @classmethod
     def from_dict(cls, data: dict) -> "ColourClass":
         """Build from a config table (``label``, ``hsv`` = [[lo...], [hi...]] or a list of them, ...)."""
         if not isinstance(data, dict):
             raise ValueError(f"a colour class must be a table, got {data!r}")
-        known = {"label", "hsv", "hsv_ranges", "min_area_px", "min_area", "kind", "class_id", "radius_cm", "on_floor", "max_count"}
+        known = {
+            "label",
+            "hsv",
+            "hsv_ranges",
+            "min_area_px",
+            "min_area",
+            "kind",
+            "class_id",
+            "radius_cm",
+            "on_floor",
+            "max_count",
+        }
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"colour class {data.get('label', '?')!r}: unknown keys {', '.join(sorted(unknown))}")
@@ -118,7 +135,9 @@ class ColourClass:
 # The RoboCup classic: an orange ball. Hue 4–24 of 180 covers orange under warm and cool light;
 # S ≥ 140 keeps skin, wood and beige floors out (an oak floor is orange at S ≈ 110); V ≥ 50 keeps
 # the shaded underside of the ball.
-ORANGE_BALL = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), kind="ball", class_id=1, min_area_px=12)
+ORANGE_BALL = ColourClass(
+    label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), kind="ball", class_id=1, min_area_px=12
+)
 DEFAULT_CLASSES = (ORANGE_BALL,)
 # An orange (BGR) inside ORANGE_BALL's ranges (hue ≈ 14, S ≈ 234, V = 235): `warm_kernels`' discs.
 ORANGE_BGR = (20, 120, 235)
@@ -196,8 +215,9 @@ def _disk_support_counts(blob: np.ndarray, x: int, y: int, cx: float, cy: float,
     """
     if blob.dtype != np.uint8:
         blob = blob.view(np.uint8) if blob.dtype == np.bool_ else blob.astype(np.uint8)
-    n_disk, n_in, x0, y0, x1, y1, mask = _kernels.disk_support(np.ascontiguousarray(blob), int(x), int(y), float(cx),
-                                                               float(cy), float(r), int(width), int(height))
+    n_disk, n_in, x0, y0, x1, y1, mask = _kernels.disk_support(
+        np.ascontiguousarray(blob), int(x), int(y), float(cx), float(cy), float(r), int(width), int(height)
+    )
     fill = n_in / n_disk if n_disk else 0.0
     return fill, (x0, y0, x1, y1), mask, n_in
 
@@ -212,8 +232,16 @@ def _disk_support(blob: np.ndarray, x: int, y: int, cx: float, cy: float, r: flo
     return fill, bbox, mask
 
 
-def _ransac_circles(points: np.ndarray, *, r_min: float, r_max: float, max_count: int, rng: np.random.Generator,
-                    trials: int = 64, tol: float = 1.0) -> list[tuple[float, float, float, np.ndarray]]:
+def _ransac_circles(
+    points: np.ndarray,
+    *,
+    r_min: float,
+    r_max: float,
+    max_count: int,
+    rng: np.random.Generator,
+    trials: int = 64,
+    tol: float = 1.0,
+) -> list[tuple[float, float, float, np.ndarray]]:
     """Circles through a contour made of several circular arcs (touching or overlapping balls).
 
     Greedy RANSAC: the circle with the most contour points within ``tol`` px, refined by a
@@ -332,7 +360,9 @@ def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, ma
     r_min = max(2.0, math.sqrt(min_area / math.pi))
     rng = np.random.default_rng(len(pts))  # deterministic per blob
     found = []
-    for cu, cv_, cr, _ in _ransac_circles(inner, r_min=r_min, r_max=0.75 * max(blob.shape), max_count=max_count, rng=rng):
+    for cu, cv_, cr, _ in _ransac_circles(
+        inner, r_min=r_min, r_max=0.75 * max(blob.shape), max_count=max_count, rng=rng
+    ):
         cr += 0.5
         f, bb, m, _ = _disk_support_counts(blob, x, y, cu, cv_, cr, width, height)
         if f >= max(min_fill, 0.8):
@@ -347,8 +377,14 @@ def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, ma
     return []
 
 
-def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray | None = None, min_fill: float = 0.55,
-                  refine: bool = True) -> list[Detection]:
+def detect_colour(
+    image: np.ndarray,
+    classes=DEFAULT_CLASSES,
+    *,
+    hsv: np.ndarray | None = None,
+    min_fill: float = 0.55,
+    refine: bool = True,
+) -> list[Detection]:
     """Colour blobs of the given classes in a BGR image.
 
     Parameters
@@ -394,16 +430,31 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
             cv2.drawContours(blob, [contour], -1, 255, thickness=cv2.FILLED, offset=(-x, -y))
             n_px = float(cv2.countNonZero(blob))
             if colour_class.kind == "ball":
-                for u, v, r, score, bbox, mask in _balls_in_blob(contour, blob, x, y, width, height,
-                                                                 min_area=colour_class.min_area_px, min_fill=min_fill,
-                                                                 max_count=colour_class.max_count, n_px=n_px):
+                for u, v, r, score, bbox, mask in _balls_in_blob(
+                    contour,
+                    blob,
+                    x,
+                    y,
+                    width,
+                    height,
+                    min_area=colour_class.min_area_px,
+                    min_fill=min_fill,
+                    max_count=colour_class.max_count,
+                    n_px=n_px,
+                ):
                     # the mask's shading bias (~0.4 px) matters for small, far balls (the floor
                     # table's slope is steep there); a near ball's large radius makes it negligible
                     refined = refine_circle(image, u, v, r) if refine and r <= REFINE_MAX_RADIUS_PX else None
                     if refined is not None:
                         u, v, r = refined
-                    found.append((math.pi * r * r, Detection(label=colour_class.label, bbox=bbox, u=u, v=v,
-                                                             contact_v=v + r, mask=mask, score=score)))
+                    found.append(
+                        (
+                            math.pi * r * r,
+                            Detection(
+                                label=colour_class.label, bbox=bbox, u=u, v=v, contact_v=v + r, mask=mask, score=score
+                            ),
+                        )
+                    )
                 continue
             else:
                 filled = blob.astype(bool)
@@ -416,7 +467,20 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
                     u = float(xs[bottom].mean() + x)
                 contact_v = float(y + h - 0.5)
                 score = min(1.0, n_px / float(w * h))
-            found.append((n_px, Detection(label=colour_class.label, bbox=(x, y, x + w, y + h), u=u, v=v, contact_v=contact_v, mask=filled, score=score)))
+            found.append(
+                (
+                    n_px,
+                    Detection(
+                        label=colour_class.label,
+                        bbox=(x, y, x + w, y + h),
+                        u=u,
+                        v=v,
+                        contact_v=contact_v,
+                        mask=filled,
+                        score=score,
+                    ),
+                )
+            )
         found.sort(key=lambda item: -item[0])
         detections.extend(det for _, det in found[: colour_class.max_count])
     return detections

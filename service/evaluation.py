@@ -111,7 +111,9 @@ def load_scene(path: str | Path) -> Scene:
     left = _read_png(folder / "left.png", cv2.IMREAD_GRAYSCALE)
     right = _read_png(folder / "right.png", cv2.IMREAD_GRAYSCALE)
     if left.shape != right.shape:
-        raise ValueError(f"{folder}: left.png is {left.shape[1]}x{left.shape[0]} but right.png is {right.shape[1]}x{right.shape[0]}")
+        raise ValueError(
+            f"{folder}: left.png is {left.shape[1]}x{left.shape[0]} but right.png is {right.shape[1]}x{right.shape[0]}"
+        )
 
     npy = folder / "disp.npy"
     if npy.is_file():
@@ -125,7 +127,9 @@ def load_scene(path: str | Path) -> Scene:
         truth[raw == 0] = np.nan
         truth_name = folder / "disp.png"
     if truth.shape != left.shape[:2]:
-        raise ValueError(f"{truth_name}: ground truth is {truth.shape[1]}x{truth.shape[0]} but the images are {left.shape[1]}x{left.shape[0]}")
+        raise ValueError(
+            f"{truth_name}: ground truth is {truth.shape[1]}x{truth.shape[0]} but the images are {left.shape[1]}x{left.shape[0]}"
+        )
 
     mask = np.isfinite(truth)
     nonocc = folder / "nonocc.png"
@@ -133,7 +137,9 @@ def load_scene(path: str | Path) -> Scene:
     if masked:
         occ = _read_png(nonocc, cv2.IMREAD_GRAYSCALE)
         if occ.shape != truth.shape:
-            raise ValueError(f"{nonocc}: mask is {occ.shape[1]}x{occ.shape[0]} but the images are {left.shape[1]}x{left.shape[0]}")
+            raise ValueError(
+                f"{nonocc}: mask is {occ.shape[1]}x{occ.shape[0]} but the images are {left.shape[1]}x{left.shape[0]}"
+            )
         mask &= occ == 255
     if max_disparity >= left.shape[1]:
         raise ValueError(f"{toml_path}: max_disparity {max_disparity} is not below the width {left.shape[1]}")
@@ -142,8 +148,17 @@ def load_scene(path: str | Path) -> Scene:
     bad_px = meta.get("bad_px", 3.0 if "KITTI" in cite else 1.0)
     if isinstance(bad_px, bool) or not isinstance(bad_px, (int, float)) or not bad_px > 0:
         raise ValueError(f"{toml_path}: bad_px must be a positive number, got {bad_px!r}")
-    return Scene(name=folder.name, left=left, right=right, truth=truth, mask=mask,
-                 max_disparity=int(max_disparity), masked=masked, cite=cite, bad_px=float(bad_px))
+    return Scene(
+        name=folder.name,
+        left=left,
+        right=right,
+        truth=truth,
+        mask=mask,
+        max_disparity=int(max_disparity),
+        masked=masked,
+        cite=cite,
+        bad_px=float(bad_px),
+    )
 
 
 def metrics(disparity: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None, *, bad_px: float = 1.0) -> dict:
@@ -189,8 +204,9 @@ def metrics(disparity: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = 
         mad = float(np.median(np.abs(error - np.median(error))))
     else:
         mae = mse = mad = math.nan
-    return dict(bad1=100.0 * bad / total, mae=mae, mse=mse, mad=mad,
-                density=100.0 * int(valid.sum()) / total, pixels=total)
+    return dict(
+        bad1=100.0 * bad / total, mae=mae, mse=mse, mad=mad, density=100.0 * int(valid.sum()) / total, pixels=total
+    )
 
 
 def search_range(scene: Scene, method: str) -> int:
@@ -207,8 +223,9 @@ def search_range(scene: Scene, method: str) -> int:
 def run_matcher(scene: Scene, method: str, window: int, **options) -> tuple[np.ndarray, float]:
     """Disparity of a scene and the time it took (s)."""
     start = time.perf_counter()
-    result = stereo.disparity(scene.left, scene.right, method=method, max_disparity=search_range(scene, method),
-                              window=window, **options)
+    result = stereo.disparity(
+        scene.left, scene.right, method=method, max_disparity=search_range(scene, method), window=window, **options
+    )
     return result, time.perf_counter() - start
 
 
@@ -217,9 +234,14 @@ def effective_window(method: str, window: int) -> int:
     return max(5, window) if method == "bm" else window
 
 
-def evaluate(scenes: Sequence[Scene], *, method: str = "cbma", windows: Sequence[int] = (13,),
-             baselines: Sequence[str] = BASELINES,
-             progress: Callable[[str, bool], None] | None = None) -> dict:
+def evaluate(
+    scenes: Sequence[Scene],
+    *,
+    method: str = "cbma",
+    windows: Sequence[int] = (13,),
+    baselines: Sequence[str] = BASELINES,
+    progress: Callable[[str, bool], None] | None = None,
+) -> dict:
     """Evaluate ``method`` at each window, and the OpenCV baselines, on every scene in one run.
 
     StereoBM runs at each window like ``method``; SGBM at its usual 5 px block. Each matcher
@@ -261,14 +283,27 @@ def evaluate(scenes: Sequence[Scene], *, method: str = "cbma", windows: Sequence
             per_scene.append(entry)
         row = dict(method=name, window=window)
         for key in ("bad1", "mae", "mse", "mad", "density"):
-            row[key] = float(np.nanmean([entry[key] for entry in per_scene])) if any(
-                np.isfinite(entry[key]) for entry in per_scene) else math.nan
+            row[key] = (
+                float(np.nanmean([entry[key] for entry in per_scene]))
+                if any(np.isfinite(entry[key]) for entry in per_scene)
+                else math.nan
+            )
         row["ms_per_pair"] = float(np.mean([entry["ms"] for entry in per_scene]))
         row["scenes"] = per_scene
         rows.append(row)
-    return dict(rows=rows, scenes=[dict(name=s.name, masked=s.masked, cite=s.cite,
-                                        size=[int(s.left.shape[1]), int(s.left.shape[0])],
-                                        max_disparity=s.max_disparity) for s in scenes])
+    return dict(
+        rows=rows,
+        scenes=[
+            dict(
+                name=s.name,
+                masked=s.masked,
+                cite=s.cite,
+                size=[int(s.left.shape[1]), int(s.left.shape[0])],
+                max_disparity=s.max_disparity,
+            )
+            for s in scenes
+        ],
+    )
 
 
 def format_report(report: dict) -> str:
@@ -276,16 +311,20 @@ def format_report(report: dict) -> str:
     lines = []
     names = [s["name"] for s in report["scenes"]]
     masked = sum(1 for s in report["scenes"] if s["masked"])
-    lines.append(f"{len(names)} scene(s); bad > 1 px (KITTI: > 3 px, its own metric) on non-occluded pixels for {masked} with a mask, "
-                 f"on all pixels with ground truth for the others; invalid counts as bad; "
-                 f"MAE/MSE/MAD over valid pixels; means over the scenes.")
+    lines.append(
+        f"{len(names)} scene(s); bad > 1 px (KITTI: > 3 px, its own metric) on non-occluded pixels for {masked} with a mask, "
+        f"on all pixels with ground truth for the others; invalid counts as bad; "
+        f"MAE/MSE/MAD over valid pixels; means over the scenes."
+    )
     lines.append("")
     header = f"{'method':<14} {'window':>6} {'bad>1px %':>10} {'MAE px':>8} {'MSE px²':>9} {'MAD px':>7} {'density %':>10} {'ms/pair':>8}"
     lines.append(header)
     lines.append("-" * len(header))
     for row in report["rows"]:
-        lines.append(f"{row['method']:<14} {row['window']:>6} {row['bad1']:>10.2f} {row['mae']:>8.3f} "
-                     f"{row['mse']:>9.3f} {row['mad']:>7.3f} {row['density']:>10.1f} {row['ms_per_pair']:>8.2f}")
+        lines.append(
+            f"{row['method']:<14} {row['window']:>6} {row['bad1']:>10.2f} {row['mae']:>8.3f} "
+            f"{row['mse']:>9.3f} {row['mad']:>7.3f} {row['density']:>10.1f} {row['ms_per_pair']:>8.2f}"
+        )
     if len(names) > 1:
         lines.append("")
         lines.append("bad % per scene (> 1 px; KITTI > 3 px)")
@@ -294,6 +333,8 @@ def format_report(report: dict) -> str:
         col = max(9, *(len(label) for label in labels))
         lines.append(f"{'scene':<{width}} " + " ".join(f"{label:>{col}}" for label in labels))
         for i, name in enumerate(names):
-            lines.append(f"{name:<{width}} " + " ".join(f"{row['scenes'][i]['bad1']:>{col}.2f}" for row in report["rows"]))
+            lines.append(
+                f"{name:<{width}} " + " ".join(f"{row['scenes'][i]['bad1']:>{col}.2f}" for row in report["rows"])
+            )
         lines.append(f"{'mean':<{width}} " + " ".join(f"{row['bad1']:>{col}.2f}" for row in report["rows"]))
     return "\n".join(lines)

@@ -44,7 +44,9 @@ def _not_writable(folder: Path, name: str, exc: OSError) -> NotWritableError:
     reason = exc.strerror or str(exc)
     return NotWritableError(
         f"{folder}: cannot write {name} in this folder ({reason}); choose a folder you can write, "
-        f"e.g. --out ~/ranging/{name}", exc.errno)
+        f"e.g. --out ~/ranging/{name}",
+        exc.errno,
+    )
 
 
 def check_writable(path: str | os.PathLike, *, is_dir: bool = False) -> Path:

@@ -107,7 +107,9 @@ class RigGeometry:
         # Python floats (a 3-element numpy operation costs microseconds, a float one nanoseconds)
         object.__setattr__(self, "_w2c_f", tuple(float(x) for x in w2c.ravel()))
         object.__setattr__(self, "_c2w_f", tuple(float(x) for x in w2c.T.ravel()))
-        object.__setattr__(self, "_scalars", (float(self.focal_px), float(self.cx), float(self.cy), float(self.height_cm)))
+        object.__setattr__(
+            self, "_scalars", (float(self.focal_px), float(self.cx), float(self.cy), float(self.height_cm))
+        )
 
     @classmethod
     def from_rectification(cls, rect, *, height_cm: float, pitch_deg: float, roll_deg: float = 0.0) -> "RigGeometry":
@@ -166,8 +168,11 @@ class RigGeometry:
     def camera_to_world_point(self, x: float, y: float, z: float) -> tuple[float, float, float]:
         """One rectified-camera point (cm) → world (cm): `camera_to_world` for one point."""
         m = self._c2w_f
-        return (m[0] * x + m[1] * y + m[2] * z, m[3] * x + m[4] * y + m[5] * z,
-                m[6] * x + m[7] * y + m[8] * z + self._scalars[3])
+        return (
+            m[0] * x + m[1] * y + m[2] * z,
+            m[3] * x + m[4] * y + m[5] * z,
+            m[6] * x + m[7] * y + m[8] * z + self._scalars[3],
+        )
 
     def world_to_pixel_point(self, x: float, y: float, z: float) -> tuple[float, float, float]:
         """Project one world point (cm): (u, v, z_cam); u, v NaN when z_cam is 0."""
@@ -357,8 +362,10 @@ def _lut_array(colour_class) -> np.ndarray:
 def _check_hsv_pair(left_hsv: np.ndarray, right_hsv: np.ndarray) -> None:
     for name, a in (("left_hsv", left_hsv), ("right_hsv", right_hsv)):
         if not isinstance(a, np.ndarray) or a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
-            raise ValueError(f"{name} must be an H×W×3 uint8 HSV image, got "
-                             f"{getattr(a, 'shape', type(a).__name__)} {getattr(a, 'dtype', '')}")
+            raise ValueError(
+                f"{name} must be an H×W×3 uint8 HSV image, got "
+                f"{getattr(a, 'shape', type(a).__name__)} {getattr(a, 'dtype', '')}"
+            )
     if left_hsv.shape != right_hsv.shape:
         raise ValueError(f"left_hsv and right_hsv must have one shape, got {left_hsv.shape} and {right_hsv.shape}")
 
@@ -419,8 +426,17 @@ def rim_disparity(
     d_hi = min(int(max_disparity), x0 + 1)  # the right ROI must stay in the image: x0 - d >= 0
     if d_hi - d_lo < 3 or x1 - x0 < 3 or y1 - y0 < 3:
         return float("nan"), 0.0
-    costs = rim_costs(np.ascontiguousarray(left_hsv), np.ascontiguousarray(right_hsv), _lut_array(colour_class),
-                      y0, y1, x0, x1, d_lo, d_hi)
+    costs = rim_costs(
+        np.ascontiguousarray(left_hsv),
+        np.ascontiguousarray(right_hsv),
+        _lut_array(colour_class),
+        y0,
+        y1,
+        x0,
+        x1,
+        d_lo,
+        d_hi,
+    )
     index, quality = pick_minimum(costs)
     if not math.isfinite(index):
         return float("nan"), 0.0  # minimum at a range end: not found inside the range
@@ -472,16 +488,30 @@ def table_distances(table, u, v) -> list[float]:
     return [table_distance(table, a, b) for a, b in zip(u, v)]
 
 
-def geometry_from_table(table, *, focal_px: float, cx: float, cy: float, baseline_cm: float,
-                        rect_rotation: np.ndarray | None = None, step_px: int = 8) -> tuple[RigGeometry, float]:
+def geometry_from_table(
+    table,
+    *,
+    focal_px: float,
+    cx: float,
+    cy: float,
+    baseline_cm: float,
+    rect_rotation: np.ndarray | None = None,
+    step_px: int = 8,
+) -> tuple[RigGeometry, float]:
     """Fit the rig's height, pitch and roll to a floor table's valid pixels (see `fit_floor_geometry`)."""
     width, height = (int(x) for x in table.image_size)
     vv, uu = np.mgrid[step_px // 2 : height : step_px, step_px // 2 : width : step_px]
     u = uu.ravel().astype(np.float64)
     v = vv.ravel().astype(np.float64)
     _, _, dist = table.lookup_many(u, v)
-    return fit_floor_geometry(np.column_stack([u, v, dist]), focal_px=focal_px, cx=cx, cy=cy,
-                              baseline_cm=baseline_cm, rect_rotation=rect_rotation)
+    return fit_floor_geometry(
+        np.column_stack([u, v, dist]),
+        focal_px=focal_px,
+        cx=cx,
+        cy=cy,
+        baseline_cm=baseline_cm,
+        rect_rotation=rect_rotation,
+    )
 
 
 def _confidence(sigma_cm: float, distance_cm: float) -> float:

@@ -35,8 +35,11 @@ def _membership(hsv, luts, y0, y1, x0, x1, out):
             lut_s = luts[b, 1]
             lut_v = luts[b, 2]
             for c in range(w):
-                p = (np.int32(lut_h[hsv[y0 + r, x0 + c, 0]]) + np.int32(lut_s[hsv[y0 + r, x0 + c, 1]])
-                     + np.int32(lut_v[hsv[y0 + r, x0 + c, 2]]))
+                p = (
+                    np.int32(lut_h[hsv[y0 + r, x0 + c, 0]])
+                    + np.int32(lut_s[hsv[y0 + r, x0 + c, 1]])
+                    + np.int32(lut_v[hsv[y0 + r, x0 + c, 2]])
+                )
                 m = np.float32(255 - min(p, 255))
                 if m > o[c]:
                     o[c] = m
@@ -144,10 +147,18 @@ def floor_table_distance(forward, lateral, valid, u, v):
     v1 = min(v0 + 1, h - 1)
     gu = 1 - fu
     gv = 1 - fv
-    f = (np.float64(forward[v0, u0]) * gu * gv + np.float64(forward[v0, u1]) * fu * gv
-         + np.float64(forward[v1, u0]) * gu * fv + np.float64(forward[v1, u1]) * fu * fv)
-    lat = (np.float64(lateral[v0, u0]) * gu * gv + np.float64(lateral[v0, u1]) * fu * gv
-           + np.float64(lateral[v1, u0]) * gu * fv + np.float64(lateral[v1, u1]) * fu * fv)
+    f = (
+        np.float64(forward[v0, u0]) * gu * gv
+        + np.float64(forward[v0, u1]) * fu * gv
+        + np.float64(forward[v1, u0]) * gu * fv
+        + np.float64(forward[v1, u1]) * fu * fv
+    )
+    lat = (
+        np.float64(lateral[v0, u0]) * gu * gv
+        + np.float64(lateral[v0, u1]) * fu * gv
+        + np.float64(lateral[v1, u0]) * gu * fv
+        + np.float64(lateral[v1, u1]) * fu * fv
+    )
     if not (math.isfinite(f) and math.isfinite(lat)):
         return np.nan
     return math.hypot(f, lat)

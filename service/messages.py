@@ -16,8 +16,20 @@ from typing import Iterable, Sequence
 
 from service.model import ObjectEstimate, TruthObject
 
-OBJECT_KEYS = ("id", "label", "distance_m", "bearing_rad", "forward_m", "lateral_m", "u", "v", "confidence", "source",
-               "range_m", "too_close")
+OBJECT_KEYS = (
+    "id",
+    "label",
+    "distance_m",
+    "bearing_rad",
+    "forward_m",
+    "lateral_m",
+    "u",
+    "v",
+    "confidence",
+    "source",
+    "range_m",
+    "too_close",
+)
 STATES = ("ok", "degraded", "failed")
 
 U16_MAX = 0xFFFF
@@ -58,7 +70,9 @@ def objects_message(*, seq: int, frame: int, stamp_ns: int, objects: Iterable[Ob
     return {"seq": int(seq), "frame": int(frame), "stamp_ns": int(stamp_ns), "objects": entries}
 
 
-def sectors_message(*, seq: int, frame: int, stamp_ns: int, first_bearing_rad: float, step_rad: float, distances_cm: Sequence[float]) -> dict:
+def sectors_message(
+    *, seq: int, frame: int, stamp_ns: int, first_bearing_rad: float, step_rad: float, distances_cm: Sequence[float]
+) -> dict:
     """``ranging/<robot_id>/sectors``: nearest distance per sector (m; None unknown, -inf too close,
     REP 117's value for "nearer than the sensor measures"); sector i at first + i·step."""
     return {
@@ -151,6 +165,7 @@ def truth_message(*, seq: int, truth: Iterable[TruthObject]) -> dict:
 
 def range_reply(*, frame: int, stamp_ns: int, query: str, u: float, v: float, distance: dict) -> dict:
     """Reply of the ``range`` queryable (``distance``: depth_cm, range_cm, disparity_px, confidence)."""
+
     def m(key):
         value = distance.get(key)
         return None if value is None or not math.isfinite(value) else round(value / 100.0, 4)
@@ -183,7 +198,9 @@ def bearing_cdeg(bearing_rad: float) -> int:
     return cdeg
 
 
-def serial_objects(estimates: Iterable[ObjectEstimate], class_ids: dict[str, int], *, max_objects: int = 40) -> list[list[int]]:
+def serial_objects(
+    estimates: Iterable[ObjectEstimate], class_ids: dict[str, int], *, max_objects: int = 40
+) -> list[list[int]]:
     """``[id, class_id, distance_mm, bearing_cdeg, confidence_pct]`` rows, nearest first.
 
     Distances saturate at 65535 mm; a too-close object is sent as 1 mm (`SERIAL_TOO_CLOSE_MM`),
@@ -212,7 +229,9 @@ def serial_heartbeat(state_code: int, fps: float, health_bits: int) -> tuple[int
     return int(state_code) & 0xFF, fps_x10, int(health_bits) & U16_MAX
 
 
-def serial_sectors(first_bearing_rad: float, step_rad: float, distances_cm: Sequence[float]) -> tuple[int, int, list[int]]:
+def serial_sectors(
+    first_bearing_rad: float, step_rad: float, distances_cm: Sequence[float]
+) -> tuple[int, int, list[int]]:
     """``(first_bearing_cdeg, step_cdeg, [distance_mm, …])`` for the 0x03 scan: 0 unknown, 1 too close."""
     step = _clamp(int(round(math.degrees(step_rad) * 100.0)), 1, 36000)
     out = []

@@ -36,10 +36,10 @@ from service import detect as detect_mod
 from service import fusion, sectors, stereo
 from service.calibration import StereoCalibration, rectify_left, rectify_pair, right_maps_with_row_offset
 from service.depth import measure_roi
-from service.memory import drop_library_text, release_free_memory
-from service.sim_cache import BackgroundCache  # noqa: F401  (the store the demo's sim uses; re-exported)
 from service.detect import ColourClass
+from service.memory import drop_library_text, release_free_memory
 from service.model import Detection, ObjectEstimate, StereoPair
+from service.sim_cache import BackgroundCache  # noqa: F401  (the store the demo's sim uses; re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -86,8 +86,9 @@ class FrameResult:
         """Bool H×W: pixels inside the cell of a matched block (None: every valid pixel counts)."""
         if self.block_grid is None:
             return None
-        return stereo.measured_mask(self.block_grid, step=self.block_step, half=self.block_half,
-                                    shape=self.disparity.shape)
+        return stereo.measured_mask(
+            self.block_grid, step=self.block_step, half=self.block_half, shape=self.disparity.shape
+        )
 
 
 class _Tracker:
@@ -153,7 +154,9 @@ def parse_range_parameters(text: str, shape: tuple[int, int]) -> tuple[str, tupl
         if not (math.isfinite(u) and math.isfinite(v)):
             raise ValueError(f"u and v must be finite, got u={params['u']!r}, v={params['v']!r}")
         if not (0 <= u <= width - 1 and 0 <= v <= height - 1):
-            raise ValueError(f"pixel u={u:g}, v={v:g} is outside the {width}×{height} image (0 ≤ u ≤ {width - 1}, 0 ≤ v ≤ {height - 1})")
+            raise ValueError(
+                f"pixel u={u:g}, v={v:g} is outside the {width}×{height} image (0 ≤ u ≤ {width - 1}, 0 ≤ v ≤ {height - 1})"
+            )
         ui, vi = int(round(u)), int(round(v))
         roi = (max(0, ui - 2), max(0, vi - 2), min(width, ui + 3), min(height, vi + 3))
         return "pixel", roi, u, v
@@ -197,15 +200,27 @@ def search_range(stereo_config, rect, width: int) -> int:
     if stereo_config.max_disparity:
         max_disparity = int(min(stereo_config.max_disparity, width - 1))
     else:
-        max_disparity = depth.search_range_px(focal_px=rect.focal_px, baseline_cm=rect.baseline_cm,
-                                              min_range_cm=100.0 * stereo_config.min_range_m, width=width)
+        max_disparity = depth.search_range_px(
+            focal_px=rect.focal_px,
+            baseline_cm=rect.baseline_cm,
+            min_range_cm=100.0 * stereo_config.min_range_m,
+            width=width,
+        )
     nearest_m = depth.nearest_measurable_cm(max_disparity, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm) / 100.0
-    log.info("stereo search: %d disparities, nearest distance measured %.2f m; nearer is reported too close",
-             max_disparity, nearest_m)
+    log.info(
+        "stereo search: %d disparities, nearest distance measured %.2f m; nearer is reported too close",
+        max_disparity,
+        nearest_m,
+    )
     if nearest_m > stereo_config.min_range_m * 1.01:
-        log.warning("stereo.min_range_m = %.2f m is out of reach of this rig at %d px wide (f·B = %.0f px·cm): "
-                    "objects nearer than %.2f m are reported too close", stereo_config.min_range_m, width,
-                    rect.focal_px * rect.baseline_cm, nearest_m)
+        log.warning(
+            "stereo.min_range_m = %.2f m is out of reach of this rig at %d px wide (f·B = %.0f px·cm): "
+            "objects nearer than %.2f m are reported too close",
+            stereo_config.min_range_m,
+            width,
+            rect.focal_px * rect.baseline_cm,
+            nearest_m,
+        )
     return max_disparity
 
 
@@ -268,8 +283,11 @@ class FrameProcessor:
         # queries, which recompute the latest pair's dense map with it on demand.
         self._hot_options = dict(self.stereo_options)
         self._query_options = dict(self.stereo_options)
-        if method in ("cbma", "cbma-adaptive") and "refine" in getattr(stereo, "CBMA_DEFAULTS", {}) \
-                and "refine" not in self.stereo_options:
+        if (
+            method in ("cbma", "cbma-adaptive")
+            and "refine" in getattr(stereo, "CBMA_DEFAULTS", {})
+            and "refine" not in self.stereo_options
+        ):
             self._hot_options["refine"] = False
         self._query_cache: tuple[FrameResult, np.ndarray] | None = None
         self._query_lock = threading.Lock()
@@ -304,7 +322,9 @@ class FrameProcessor:
             raise ValueError(f"left and right differ in shape: {pair.left.shape} vs {pair.right.shape}")
         return rectify_left(self.calibration, pair.left), cv2.remap(pair.right, *self._right_maps, cv2.INTER_LINEAR)
 
-    def _watch_rows(self, left_grey: np.ndarray, right_grey: np.ndarray, grid: np.ndarray, step: int, half: int) -> None:
+    def _watch_rows(
+        self, left_grey: np.ndarray, right_grey: np.ndarray, grid: np.ndarray, step: int, half: int
+    ) -> None:
         """Every ``row_check_frames`` pairs (and on the first), measure the rows' misalignment on
         the matched blocks, smooth it (half the old value, half the new) and, with
         ``row_compensation``, move the right view's maps by it (whole rows and fractions)."""
@@ -314,8 +334,9 @@ class FrameProcessor:
             self._pairs_since_row_check += 1
             return
         self._pairs_since_row_check = 0
-        residual, blocks = stereo.row_misalignment(left_grey, right_grey, grid, step=step, half=half,
-                                                   window=max(5, self.window | 1))
+        residual, blocks = stereo.row_misalignment(
+            left_grey, right_grey, grid, step=step, half=half, window=max(5, self.window | 1)
+        )
         if blocks < ROW_CHECK_MIN_BLOCKS:
             return  # too little texture to tell: keep the last estimate
         total = self.row_compensation_px + residual
@@ -330,14 +351,26 @@ class FrameProcessor:
         """Dense map, the matcher's block grid (measured values, NaN invalid), its too-close blocks and
         its pixel layout (step, half)."""
         if self.method in ("cbma", "cbma-adaptive"):
-            left_grey, right_grey = stereo.validate_pair(left_grey, right_grey, max_disparity=self.max_disparity, window=self.window)
+            left_grey, right_grey = stereo.validate_pair(
+                left_grey, right_grey, max_disparity=self.max_disparity, window=self.window
+            )
             st = stereo.cbma_stages(
-                left_grey, right_grey, max_disparity=self.max_disparity, window=self.window,
-                adaptive=self.method == "cbma-adaptive", **self._hot_options,
+                left_grey,
+                right_grey,
+                max_disparity=self.max_disparity,
+                window=self.window,
+                adaptive=self.method == "cbma-adaptive",
+                **self._hot_options,
             )
             return st["disparity"], st["filtered"], st["near"], int(st["step"]), int(st["half"])
-        dense = stereo.disparity(left_grey, right_grey, method=self.method, max_disparity=self.max_disparity,
-                                 window=self.window, **self._hot_options)
+        dense = stereo.disparity(
+            left_grey,
+            right_grey,
+            method=self.method,
+            max_disparity=self.max_disparity,
+            window=self.window,
+            **self._hot_options,
+        )
         step = max(4, self.window // 2)
         half = step // 2
         grid = dense[half::step, half::step]
@@ -416,8 +449,12 @@ class FrameProcessor:
             dets = detect_mod.detect_colour(left, self.classes, hsv=left_hsv)
             dets = [det for det in dets if self._plausible(det)]
             # balls: disparity search ranges first, then the right view's HSV where they read it
-            ranges = [self._search_range(det, self.class_by_label[det.label])
-                      if self.class_by_label[det.label].kind == "ball" else None for det in dets]
+            ranges = [
+                self._search_range(det, self.class_by_label[det.label])
+                if self.class_by_label[det.label].kind == "ball"
+                else None
+                for det in dets
+            ]
             right_hsv = self._right_hsv(right, dets, ranges) if any(r is not None for r in ranges) else None
             for det, search in zip(dets, ranges):
                 klass = self.class_by_label[det.label]
@@ -425,33 +462,61 @@ class FrameProcessor:
                 sigma_d = fusion.SIGMA_D_MAP_PX
                 if klass.kind == "ball":
                     lo, hi = search
-                    d, quality = fusion.rim_disparity(left_hsv, right_hsv, det, klass, min_disparity=lo, max_disparity=hi)
+                    d, quality = fusion.rim_disparity(
+                        left_hsv, right_hsv, det, klass, min_disparity=lo, max_disparity=hi
+                    )
                     rows = max(1.0, det.bbox[3] - det.bbox[1])
                     sigma_d = max(0.12, 1.2 / math.sqrt(2.0 * rows))
                 if not math.isfinite(d):
-                    m = measure_roi(dense, det.bbox, focal_px=self.rect.focal_px, baseline_cm=self.rect.baseline_cm,
-                                    cx=self.rect.cx, cy=self.rect.cy)
+                    m = measure_roi(
+                        dense,
+                        det.bbox,
+                        focal_px=self.rect.focal_px,
+                        baseline_cm=self.rect.baseline_cm,
+                        cx=self.rect.cx,
+                        cy=self.rect.cy,
+                    )
                     d = m.disparity_px
                     sigma_d = max(fusion.SIGMA_D_MAP_PX, m.spread_px)
-                inputs.append(fusion.ObjectInputs(det, kind=klass.kind, radius_cm=klass.radius_cm, on_floor=klass.on_floor,
-                                                  disparity_px=d, sigma_d_px=sigma_d, detection_quality=det.score))
+                inputs.append(
+                    fusion.ObjectInputs(
+                        det,
+                        kind=klass.kind,
+                        radius_cm=klass.radius_cm,
+                        on_floor=klass.on_floor,
+                        disparity_px=d,
+                        sigma_d_px=sigma_d,
+                        detection_quality=det.score,
+                    )
+                )
         if self.obstacles and pd.size:
             inputs.extend(self._obstacles(grid, step, half, dets))
         near_inputs = self._too_close_objects(near_cells, step, half) if self.obstacles else []
         t3 = time.perf_counter()
 
         inputs += near_inputs
-        items = [(i.detection.label, i.detection.u, i.detection.v, 0.5 * max(8, i.detection.bbox[2] - i.detection.bbox[0])) for i in inputs]
+        items = [
+            (i.detection.label, i.detection.u, i.detection.v, 0.5 * max(8, i.detection.bbox[2] - i.detection.bbox[0]))
+            for i in inputs
+        ]
         ids = self.tracker.assign(items)
         estimates = []
         first_near = len(inputs) - len(near_inputs)
         for index, (object_id, inp) in enumerate(zip(ids, inputs)):
             est = fusion.estimate_object(
-                inp, object_id=object_id, geometry=self.geometry, focal_px=self.rect.focal_px,
-                baseline_cm=self.rect.baseline_cm, cx=self.rect.cx, cy=self.rect.cy, table=self.table,
+                inp,
+                object_id=object_id,
+                geometry=self.geometry,
+                focal_px=self.rect.focal_px,
+                baseline_cm=self.rect.baseline_cm,
+                cx=self.rect.cx,
+                cy=self.rect.cy,
+                table=self.table,
             )
             if est is not None:
-                estimates.append(dataclasses.replace(est, too_close=True, source="stereo") if index >= first_near else est)
+                estimates.append(
+                    dataclasses.replace(est, too_close=True, source="stereo") if index >= first_near else est
+                )
         estimates.sort(key=lambda e: e.distance_m)
 
         scan = None
@@ -463,17 +528,33 @@ class FrameProcessor:
                 rows, cols = half + near_cells[0] * step, half + near_cells[1] * step
                 near_bearings = np.arctan2(dx[rows, cols], dy[rows, cols])
             scan = sectors.sector_scan(
-                X, Y, first_bearing_rad=self.sector_first, step_rad=self.sector_step, count=self.sector_count,
+                X,
+                Y,
+                first_bearing_rad=self.sector_first,
+                step_rad=self.sector_step,
+                count=self.sector_count,
                 max_distance_cm=self.sector_max_distance_cm,
                 extra=[(e.distance_m * 100.0, e.bearing_rad) for e in estimates if not e.too_close],
                 too_close_bearings=near_bearings,
             )
         t4 = time.perf_counter()
         result = FrameResult(
-            pair=pair, estimates=tuple(estimates), scan=scan, disparity=dense, detections=tuple(dets),
-            left_grey=left_grey, right_grey=right_grey,
-            block_grid=grid if self.method in ("cbma", "cbma-adaptive") else None, block_step=step, block_half=half,
-            timings_ms={"rectify": 1e3 * (t1 - t0), "disparity": 1e3 * (t2 - t1), "detect": 1e3 * (t3 - t2), "fuse": 1e3 * (t4 - t3)},
+            pair=pair,
+            estimates=tuple(estimates),
+            scan=scan,
+            disparity=dense,
+            detections=tuple(dets),
+            left_grey=left_grey,
+            right_grey=right_grey,
+            block_grid=grid if self.method in ("cbma", "cbma-adaptive") else None,
+            block_step=step,
+            block_half=half,
+            timings_ms={
+                "rectify": 1e3 * (t1 - t0),
+                "disparity": 1e3 * (t2 - t1),
+                "detect": 1e3 * (t3 - t2),
+                "fuse": 1e3 * (t4 - t3),
+            },
         )
         self.latest = result
         return result
@@ -513,7 +594,9 @@ class FrameProcessor:
             rows, cols = rows[keep], cols[keep]
         return rows, cols
 
-    def _too_close_objects(self, cells: tuple[np.ndarray, np.ndarray], step: int, half: int) -> list[fusion.ObjectInputs]:
+    def _too_close_objects(
+        self, cells: tuple[np.ndarray, np.ndarray], step: int, half: int
+    ) -> list[fusion.ObjectInputs]:
         """One obstacle per 8-connected group of ≥ 2 too-close blocks, at the nearest measured
         distance (an upper bound: the estimates are flagged ``too_close``)."""
         rows, cols = cells
@@ -527,13 +610,31 @@ class FrameProcessor:
             gx0, gy0, gw, gh, area = (int(x) for x in stats[k])
             if area < 2:
                 continue
-            bbox = (max(0, half + gx0 * step - step // 2), max(0, half + gy0 * step - step // 2),
-                    min(self.width, half + (gx0 + gw - 1) * step + step // 2 + 1),
-                    min(self.height, half + (gy0 + gh - 1) * step + step // 2 + 1))
-            det = Detection(label="obstacle", bbox=bbox, u=half + float(centroids[k][0]) * step,
-                            v=half + float(centroids[k][1]) * step, contact_v=float(bbox[3] - 1), mask=None, score=1.0)
-            out.append(fusion.ObjectInputs(det, kind="obstacle", on_floor=False, disparity_px=float(self.max_disparity - 2),
-                                           sigma_d_px=fusion.SIGMA_D_MAP_PX, detection_quality=1.0))
+            bbox = (
+                max(0, half + gx0 * step - step // 2),
+                max(0, half + gy0 * step - step // 2),
+                min(self.width, half + (gx0 + gw - 1) * step + step // 2 + 1),
+                min(self.height, half + (gy0 + gh - 1) * step + step // 2 + 1),
+            )
+            det = Detection(
+                label="obstacle",
+                bbox=bbox,
+                u=half + float(centroids[k][0]) * step,
+                v=half + float(centroids[k][1]) * step,
+                contact_v=float(bbox[3] - 1),
+                mask=None,
+                score=1.0,
+            )
+            out.append(
+                fusion.ObjectInputs(
+                    det,
+                    kind="obstacle",
+                    on_floor=False,
+                    disparity_px=float(self.max_disparity - 2),
+                    sigma_d_px=fusion.SIGMA_D_MAP_PX,
+                    detection_quality=1.0,
+                )
+            )
         return out
 
     def _obstacles(self, grid: np.ndarray, step: int, half: int, dets: list[Detection]) -> list[fusion.ObjectInputs]:
@@ -556,19 +657,42 @@ class FrameProcessor:
             r0, r1 = max(0, (y0 - half) // step), min(nby, (y1 - half) // step + 2)
             cand[r0:r1, c0:c1] = np.nan
         min_cells = max(2, int(math.ceil(self.obstacle_min_area_px / float(step * step))))
-        regions = detect_mod.detect_obstacles(cand, min_disparity=self.obstacle_min_disparity,
-                                              tolerance_px=max(1.0, 0.1 * self.obstacle_min_disparity),
-                                              min_points=min_cells, join_px=3)
+        regions = detect_mod.detect_obstacles(
+            cand,
+            min_disparity=self.obstacle_min_disparity,
+            tolerance_px=max(1.0, 0.1 * self.obstacle_min_disparity),
+            min_points=min_cells,
+            join_px=3,
+        )
         out = []
         for det in regions:
             values = cand[det.bbox[1] : det.bbox[3], det.bbox[0] : det.bbox[2]][det.mask]
             gx0, gy0, gx1, gy1 = det.bbox  # grid cells → pixels (cell k covers half + k·step ± step/2)
-            bbox = (max(0, half + gx0 * step - step // 2), max(0, half + gy0 * step - step // 2),
-                    min(self.width, half + (gx1 - 1) * step + step // 2 + 1), min(self.height, half + (gy1 - 1) * step + step // 2 + 1))
-            pix = Detection(label="obstacle", bbox=bbox, u=half + det.u * step, v=half + det.v * step,
-                            contact_v=float(bbox[3] - 1), mask=None, score=det.score)
-            out.append(fusion.ObjectInputs(pix, kind="obstacle", on_floor=False, disparity_px=float(np.median(values)),
-                                           sigma_d_px=fusion.SIGMA_D_MAP_PX, detection_quality=det.score))
+            bbox = (
+                max(0, half + gx0 * step - step // 2),
+                max(0, half + gy0 * step - step // 2),
+                min(self.width, half + (gx1 - 1) * step + step // 2 + 1),
+                min(self.height, half + (gy1 - 1) * step + step // 2 + 1),
+            )
+            pix = Detection(
+                label="obstacle",
+                bbox=bbox,
+                u=half + det.u * step,
+                v=half + det.v * step,
+                contact_v=float(bbox[3] - 1),
+                mask=None,
+                score=det.score,
+            )
+            out.append(
+                fusion.ObjectInputs(
+                    pix,
+                    kind="obstacle",
+                    on_floor=False,
+                    disparity_px=float(np.median(values)),
+                    sigma_d_px=fusion.SIGMA_D_MAP_PX,
+                    detection_quality=det.score,
+                )
+            )
         return out
 
     # -- the range queryable ---------------------------------------------------------------
@@ -582,8 +706,14 @@ class FrameProcessor:
             if cached is not None and cached[0] is result:
                 return cached[1]
             first = self._query_cache is None
-            dense = stereo.disparity(result.left_grey, result.right_grey, method=self.method,
-                                     max_disparity=self.max_disparity, window=self.window, **self._query_options)
+            dense = stereo.disparity(
+                result.left_grey,
+                result.right_grey,
+                method=self.method,
+                max_disparity=self.max_disparity,
+                window=self.window,
+                **self._query_options,
+            )
             self._query_cache = (result, dense)
             if first:  # the refinement kernel was loaded just now (LLVM ran again)
                 drop_library_text("libllvmlite")
@@ -599,17 +729,39 @@ class FrameProcessor:
         kind, roi, u, v = parse_range_parameters(parameters, result.disparity.shape)
         # the hot-path grid is the query map's too: the two option sets differ only in `refine`,
         # which changes values near discontinuities, not which blocks matched
-        m = measure_roi(self._query_map(result), roi, focal_px=self.rect.focal_px, baseline_cm=self.rect.baseline_cm,
-                        cx=self.rect.cx, cy=self.rect.cy, measured_mask=result.measured())
+        m = measure_roi(
+            self._query_map(result),
+            roi,
+            focal_px=self.rect.focal_px,
+            baseline_cm=self.rect.baseline_cm,
+            cx=self.rect.cx,
+            cy=self.rect.cy,
+            measured_mask=result.measured(),
+        )
         ground = math.nan
         if self.geometry is not None and math.isfinite(m.depth_cm):
-            cam = np.array([(u - self.rect.cx) * m.depth_cm / self.rect.focal_px, (v - self.rect.cy) * m.depth_cm / self.rect.focal_px, m.depth_cm])
+            cam = np.array(
+                [
+                    (u - self.rect.cx) * m.depth_cm / self.rect.focal_px,
+                    (v - self.rect.cy) * m.depth_cm / self.rect.focal_px,
+                    m.depth_cm,
+                ]
+            )
             p = self.geometry.camera_to_world(cam)
             ground = math.hypot(float(p[0]), float(p[1]))
         return range_reply(
-            frame=result.pair.frame, stamp_ns=result.pair.stamp_ns, query=parameters, u=u, v=v,
-            distance={"depth_cm": m.depth_cm, "range_cm": m.range_cm, "ground_cm": ground,
-                      "disparity_px": m.disparity_px, "confidence": m.confidence},
+            frame=result.pair.frame,
+            stamp_ns=result.pair.stamp_ns,
+            query=parameters,
+            u=u,
+            v=v,
+            distance={
+                "depth_cm": m.depth_cm,
+                "range_cm": m.range_cm,
+                "ground_cm": ground,
+                "disparity_px": m.disparity_px,
+                "confidence": m.confidence,
+            },
         )
 
 
@@ -632,8 +784,15 @@ def make_sim(config, *, cache: bool = True):
     fps = config.cameras.fps if config.cameras.fps else 30.0
     sc = config.sim
     balls = getattr(sc, "balls", getattr(sc, "objects", 2))
-    rig = SimRig(seed=sc.seed, balls=balls, degrade=sc.noise, width=config.cameras.width,
-                 height=config.cameras.height, fps=fps, background_store=BackgroundCache(_cache_dir()) if cache else None)
+    rig = SimRig(
+        seed=sc.seed,
+        balls=balls,
+        degrade=sc.noise,
+        width=config.cameras.width,
+        height=config.cameras.height,
+        fps=fps,
+        background_store=BackgroundCache(_cache_dir()) if cache else None,
+    )
     release_free_memory()  # rendering the backgrounds freed ~100 MB that glibc would keep (RSS)
     return rig
 
@@ -648,8 +807,17 @@ def sim_table(sim, *, cache: bool = True):
     from service.errors import CalibrationError
 
     spec = sim.ribbon_spec()
-    key = json.dumps({"spec": spec, "intrinsics": sim.intrinsics(), "pose": getattr(sim, "pose", None),
-                      "seed": getattr(sim, "seed", None), "degrade": getattr(sim, "degrade", None)}, sort_keys=True, default=str)
+    key = json.dumps(
+        {
+            "spec": spec,
+            "intrinsics": sim.intrinsics(),
+            "pose": getattr(sim, "pose", None),
+            "seed": getattr(sim, "seed", None),
+            "degrade": getattr(sim, "degrade", None),
+        },
+        sort_keys=True,
+        default=str,
+    )
     path = _cache_dir() / f"sim_table_{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
     size = (sim.intrinsics()["width"], sim.intrinsics()["height"])
     if cache and path.exists():
@@ -755,14 +923,18 @@ class Daemon:
         else:
             from service.errors import ConfigError
 
-            raise ConfigError("calibration: a calibration file is needed for camera and file: sources "
-                              "(`ranging calibrate stereo`), e.g. --set calibration=/etc/ranging/calibration.yaml")
+            raise ConfigError(
+                "calibration: a calibration file is needed for camera and file: sources "
+                "(`ranging calibrate stereo`), e.g. --set calibration=/etc/ranging/calibration.yaml"
+            )
         if tuple(calibration.image_size) != size:
             from service.errors import CalibrationError
 
-            raise CalibrationError(f"{cfg.calibration or 'the sim calibration'} is for "
-                                   f"{calibration.image_size[0]}x{calibration.image_size[1]} images, "
-                                   f"cameras are {size[0]}x{size[1]}")
+            raise CalibrationError(
+                f"{cfg.calibration or 'the sim calibration'} is for "
+                f"{calibration.image_size[0]}x{calibration.image_size[1]} images, "
+                f"cameras are {size[0]}x{size[1]}"
+            )
         rect = calibration.rectification()
         table = None
         if cfg.table:
@@ -778,36 +950,65 @@ class Daemon:
         geometry = None
         if table is not None:
             geometry, rms = fusion.geometry_from_table(
-                table, focal_px=rect.focal_px, cx=rect.cx, cy=rect.cy, baseline_cm=rect.baseline_cm,
-                rect_rotation=None if rect.identity else rect.R1)
-            log.info("floor from the table: camera %.1f cm high, pitch %.2f°, roll %.2f° (rms %.2f %%)",
-                     geometry.height_cm, geometry.pitch_deg, geometry.roll_deg, 100 * rms)
+                table,
+                focal_px=rect.focal_px,
+                cx=rect.cx,
+                cy=rect.cy,
+                baseline_cm=rect.baseline_cm,
+                rect_rotation=None if rect.identity else rect.R1,
+            )
+            log.info(
+                "floor from the table: camera %.1f cm high, pitch %.2f°, roll %.2f° (rms %.2f %%)",
+                geometry.height_cm,
+                geometry.pitch_deg,
+                geometry.roll_deg,
+                100 * rms,
+            )
             if rms > 0.05:
-                log.warning("the table does not fit a flat floor seen by this calibration (rms %.1f %%): "
-                            "floor coordinates are approximate", 100 * rms)
+                log.warning(
+                    "the table does not fit a flat floor seen by this calibration (rms %.1f %%): "
+                    "floor coordinates are approximate",
+                    100 * rms,
+                )
         rig = getattr(cfg, "rig", None)  # optional config keys rig.height_cm / rig.pitch_deg / rig.roll_deg
         if rig is not None and getattr(rig, "height_cm", 0) and getattr(rig, "height_cm", 0) > 0:
             geometry = fusion.RigGeometry.from_rectification(
-                rect, height_cm=float(rig.height_cm), pitch_deg=float(getattr(rig, "pitch_deg", 0.0)),
-                roll_deg=float(getattr(rig, "roll_deg", 0.0)))
+                rect,
+                height_cm=float(rig.height_cm),
+                pitch_deg=float(getattr(rig, "pitch_deg", 0.0)),
+                roll_deg=float(getattr(rig, "roll_deg", 0.0)),
+            )
         pose = getattr(self.sim, "pose", None) if self.sim is not None else None
         if geometry is None and pose:  # the sim knows its own pose
             geometry = fusion.RigGeometry.from_rectification(
-                rect, height_cm=pose["camera_height_cm"], pitch_deg=pose["pitch_deg"], roll_deg=pose.get("roll_deg", 0.0))
+                rect,
+                height_cm=pose["camera_height_cm"],
+                pitch_deg=pose["pitch_deg"],
+                roll_deg=pose.get("roll_deg", 0.0),
+            )
         classes = colour_classes_from_config(cfg.detect.colours)
         if self.sim is not None:  # the sim knows its balls' size
             import dataclasses
 
-            classes = tuple(dataclasses.replace(c, radius_cm=float(self.sim.radius_cm)) if c.kind == "ball" else c
-                            for c in classes)
+            classes = tuple(
+                dataclasses.replace(c, radius_cm=float(self.sim.radius_cm)) if c.kind == "ball" else c for c in classes
+            )
         max_disparity = search_range(cfg.stereo, rect, size[0])
         self.processor = FrameProcessor(
-            calibration, classes=classes, geometry=geometry, table=table, method=cfg.stereo.method,
-            max_disparity=max_disparity, window=cfg.stereo.window,
+            calibration,
+            classes=classes,
+            geometry=geometry,
+            table=table,
+            method=cfg.stereo.method,
+            max_disparity=max_disparity,
+            window=cfg.stereo.window,
             stereo_options={"cost": cfg.stereo.cost} if cfg.stereo.method.startswith("cbma") else None,
-            row_check_frames=cfg.stereo.row_check_frames, row_compensation=cfg.stereo.row_compensation,
-            obstacles=cfg.detect.obstacles.enabled, obstacle_max_distance_cm=100.0 * cfg.detect.obstacles.max_distance_m,
-            obstacle_min_area_px=cfg.detect.obstacles.min_area_px, sector_count=cfg.sectors.count,
+            row_check_frames=cfg.stereo.row_check_frames,
+            row_compensation=cfg.stereo.row_compensation,
+            obstacles=cfg.detect.obstacles.enabled,
+            obstacle_max_distance_cm=100.0 * cfg.detect.obstacles.max_distance_m,
+            obstacle_min_area_px=cfg.detect.obstacles.min_area_px,
+            sector_count=cfg.sectors.count,
             sector_max_distance_cm=100.0 * cfg.sectors.max_distance_m,
         )
         self.has_table = table is not None
@@ -837,8 +1038,10 @@ class Daemon:
         log.info("JIT compiler pages handed back: %d MB", freed)
         log.info("set-up: %s", ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in phases.items()))
         endpoints = ", ".join(cfg.zenoh.listen) or "zenoh defaults"
-        self.announce(f"zenoh: {cfg.zenoh.mode} on {endpoints}; keys ranging/{cfg.robot_id}/objects|sectors|status"
-                      + ("|sim/truth" if self.sim is not None else ""))
+        self.announce(
+            f"zenoh: {cfg.zenoh.mode} on {endpoints}; keys ranging/{cfg.robot_id}/objects|sectors|status"
+            + ("|sim/truth" if self.sim is not None else "")
+        )
         if cfg.zenoh.listen:
             self.announce(f"watch: {_ranging_command()} listen --robot {cfg.robot_id} --connect {cfg.zenoh.listen[0]}")
 
@@ -882,7 +1085,11 @@ class Daemon:
                 if pair is None:
                     # no pair for 0.7 s while reported ok: say so now, not at the next tick
                     last = self._last_pair_s if self._last_pair_s is not None else self._started_s
-                    if self.state == "ok" and time.monotonic() - last > 0.7 and time.monotonic() - self._started_s > 1.5:
+                    if (
+                        self.state == "ok"
+                        and time.monotonic() - last > 0.7
+                        and time.monotonic() - self._started_s > 1.5
+                    ):
                         self._status(time.monotonic(), notify=True)
                         next_status_s = time.monotonic() + period_s
                     continue
@@ -924,17 +1131,28 @@ class Daemon:
         objects = messages.objects_message(seq=seq, frame=pair.frame, stamp_ns=pair.stamp_ns, objects=result.estimates)
         self.zenoh.publish_objects(objects)
         if result.scan is not None:
-            self.zenoh.publish_sectors(messages.sectors_message(
-                seq=seq, frame=pair.frame, stamp_ns=pair.stamp_ns, first_bearing_rad=result.scan.first_bearing_rad,
-                step_rad=result.scan.step_rad, distances_cm=result.scan.distances_cm.tolist()))
+            self.zenoh.publish_sectors(
+                messages.sectors_message(
+                    seq=seq,
+                    frame=pair.frame,
+                    stamp_ns=pair.stamp_ns,
+                    first_bearing_rad=result.scan.first_bearing_rad,
+                    step_rad=result.scan.step_rad,
+                    distances_cm=result.scan.distances_cm.tolist(),
+                )
+            )
         if pair.truth is not None:
             self.zenoh.publish_truth(messages.truth_message(seq=seq, truth=pair.truth))
         if self.link is not None:
             t_ms = (pair.mono_ns // 1_000_000) & 0xFFFFFFFF
             self.link.send_objects(messages.serial_objects(result.estimates, self.processor.class_ids), t_ms)
             if result.scan is not None:
-                self.link.send_sectors(*messages.serial_sectors(result.scan.first_bearing_rad, result.scan.step_rad,
-                                                                result.scan.distances_cm.tolist()), t_ms)
+                self.link.send_sectors(
+                    *messages.serial_sectors(
+                        result.scan.first_bearing_rad, result.scan.step_rad, result.scan.distances_cm.tolist()
+                    ),
+                    t_ms,
+                )
         done_ns = time.monotonic_ns()
         if self.counts["frames"] == 0:
             release_free_memory()  # after the first pair's one-off allocations (JIT code load, caches)
@@ -981,10 +1199,14 @@ class Daemon:
                 problems.append(f"serial {link_stats.get('state')}")
         row_error = self.processor.row_error_px if self.processor is not None else None
         if row_error is not None and abs(row_error) > self.config.stereo.row_error_max_px:
-            fix = (f"compensated by {self.processor.row_compensation_px:+.1f} px" if self.processor.row_compensation_px
-                   else "set stereo.row_compensation = true to shift the right view meanwhile")
-            problems.append(f"rows misaligned by {row_error:+.2f} px (a camera moved since calibration?): "
-                            f"recalibrate; {fix}")
+            fix = (
+                f"compensated by {self.processor.row_compensation_px:+.1f} px"
+                if self.processor.row_compensation_px
+                else "set stereo.row_compensation = true to shift the right view meanwhile"
+            )
+            problems.append(
+                f"rows misaligned by {row_error:+.2f} px (a camera moved since calibration?): recalibrate; {fix}"
+            )
         if not self.config.cameras.left.startswith("v4l2:"):
             bits |= fr.HEALTH_SIMULATED
         recent_bad = self._last_error and self.counts["frames"] == 0 and self.counts["bad_frames"] > 0
@@ -1004,6 +1226,7 @@ class Daemon:
         cutoff = now_s - 1.0
         self._window = [w for w in self._window if w[0] >= cutoff]
         source_status = self.source.status() if self.source is not None else {"state": "closed"}
+
         # pairs the source dropped before the pipeline saw them: too slow (skipped, late,
         # overwritten), skew above the bound, wrong size or unreadable
         def total(keys):
@@ -1029,16 +1252,40 @@ class Daemon:
         fps = float(len(self._window))  # pairs published in the last second
         lat = [w[1] for w in self._window]
         skew = [w[2] for w in self._window]
-        serial_info = {"state": "none"} if link_stats is None else {
-            k: link_stats.get(k) for k in ("state", "url", "frames_sent", "frames_dropped", "bad_frames", "unknown_frames",
-                                           "replayed", "out_of_order", "pings", "selection", "reconnects")
-            if k in link_stats}
+        serial_info = (
+            {"state": "none"}
+            if link_stats is None
+            else {
+                k: link_stats.get(k)
+                for k in (
+                    "state",
+                    "url",
+                    "frames_sent",
+                    "frames_dropped",
+                    "bad_frames",
+                    "unknown_frames",
+                    "replayed",
+                    "out_of_order",
+                    "pings",
+                    "selection",
+                    "reconnects",
+                )
+                if k in link_stats
+            }
+        )
         counters = dict(self.counts, bad_serial_frames=int(link_stats.get("bad_frames", 0)) if link_stats else 0)
         message = messages.status_message(
-            stamp_ns=time.time_ns(), state=state, detail=detail, fps=fps,
-            latency_ms=_percentile(lat, 50), latency_p95_ms=_percentile(lat, 95), skew_ms=_percentile(skew, 50),
-            serial=serial_info, cameras={k: v for k, v in source_status.items() if isinstance(v, (int, float, str, bool))},
-            counters=counters, zenoh={k: v for k, v in zenoh_stats.items() if isinstance(v, (int, float, str, bool))},
+            stamp_ns=time.time_ns(),
+            state=state,
+            detail=detail,
+            fps=fps,
+            latency_ms=_percentile(lat, 50),
+            latency_p95_ms=_percentile(lat, 95),
+            skew_ms=_percentile(skew, 50),
+            serial=serial_info,
+            cameras={k: v for k, v in source_status.items() if isinstance(v, (int, float, str, bool))},
+            counters=counters,
+            zenoh={k: v for k, v in zenoh_stats.items() if isinstance(v, (int, float, str, bool))},
             stereo=self._stereo_status(),
         )
         if self.zenoh is not None:
@@ -1052,8 +1299,11 @@ class Daemon:
             self.link.send_heartbeat(*messages.serial_heartbeat(code, fps, bits), monotonic_ms() & 0xFFFFFFFF)
         if notify:
             lat_text = f"{message['latency_ms']:.1f} ms" if message["latency_ms"] is not None else "-"
-            systemd.status(f"{state}: {fps:.0f} fps, latency {lat_text}, {self.counts['frames']} pairs, "
-                           f"{self.counts['dropped']} dropped; {detail}", env=self.env)
+            systemd.status(
+                f"{state}: {fps:.0f} fps, latency {lat_text}, {self.counts['frames']} pairs, "
+                f"{self.counts['dropped']} dropped; {detail}",
+                env=self.env,
+            )
         self._window_drops = {"skew": 0, "overload": 0}
         self.status_sent += 1
         return message
@@ -1065,10 +1315,15 @@ class Daemon:
             return None
         from service import depth
 
-        nearest_cm = depth.nearest_measurable_cm(p.max_disparity, focal_px=p.rect.focal_px, baseline_cm=p.rect.baseline_cm)
-        return {"row_error_px": None if p.row_error_px is None else float(p.row_error_px),
-                "row_compensation_px": float(p.row_compensation_px), "max_disparity": int(p.max_disparity),
-                "nearest_m": round(nearest_cm / 100.0, 3)}
+        nearest_cm = depth.nearest_measurable_cm(
+            p.max_disparity, focal_px=p.rect.focal_px, baseline_cm=p.rect.baseline_cm
+        )
+        return {
+            "row_error_px": None if p.row_error_px is None else float(p.row_error_px),
+            "row_compensation_px": float(p.row_compensation_px),
+            "max_disparity": int(p.max_disparity),
+            "nearest_m": round(nearest_cm / 100.0, 3),
+        }
 
     def _shutdown(self) -> None:
         from service import systemd

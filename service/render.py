@@ -108,8 +108,9 @@ class PinholeCamera:
         Pixel ``(u, v)`` of the crop is pixel ``(u + u0, v + v0)`` of this camera (useful to
         render only a strip at a high supersampling).
         """
-        return PinholeCamera(self.f_px, self.cx - u0, self.cy - v0, width, height, self.position_cm,
-                             self.world_to_camera)
+        return PinholeCamera(
+            self.f_px, self.cx - u0, self.cy - v0, width, height, self.position_cm, self.world_to_camera
+        )
 
     @property
     def camera_to_world(self) -> np.ndarray:
@@ -526,8 +527,13 @@ def board_facing(
     c2w = camera.camera_to_world
     centre = camera.position_cm + depth_cm * c2w[:, 2] + offset_cm[0] * c2w[:, 0] + offset_cm[1] * c2w[:, 1]
     return TexturedPlane(
-        centre_cm=centre, normal=-c2w[:, 2], axis_u=c2w[:, 0], size_cm=tuple(size_cm), texture=texture,
-        seed=seed, texel_cm=texel_cm,
+        centre_cm=centre,
+        normal=-c2w[:, 2],
+        axis_u=c2w[:, 0],
+        size_cm=tuple(size_cm),
+        texture=texture,
+        seed=seed,
+        texel_cm=texel_cm,
     )
 
 
@@ -590,8 +596,12 @@ class Ribbon:
     def spec(self) -> dict:
         """The spec dict (start_cm, width_cm, first, stripes_cm, offset_cm, yaw_deg)."""
         return {
-            "start_cm": self.start_cm, "width_cm": self.width_cm, "first": self.first,
-            "stripes_cm": list(self.stripes_cm), "offset_cm": self.offset_cm, "yaw_deg": self.yaw_deg,
+            "start_cm": self.start_cm,
+            "width_cm": self.width_cm,
+            "first": self.first,
+            "stripes_cm": list(self.stripes_cm),
+            "offset_cm": self.offset_cm,
+            "yaw_deg": self.yaw_deg,
         }
 
     def edges_along_cm(self) -> np.ndarray:
@@ -663,8 +673,9 @@ class Floor:
         if colour is None:
             colour = (78.0, 118.0, 88.0) if self.style == "carpet" else (130.0, 158.0, 178.0)  # pale oak, S ~ 0.27
         object.__setattr__(self, "colour_bgr", tuple(float(c) for c in colour))
-        tex = procedural_texture((1024, 1024), seed=self.seed, kind=self.style, colour_bgr=self.colour_bgr,
-                                 contrast=self.contrast)
+        tex = procedural_texture(
+            (1024, 1024), seed=self.seed, kind=self.style, colour_bgr=self.colour_bgr, contrast=self.contrast
+        )
         object.__setattr__(self, "_tex", tex)
 
     def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
@@ -799,8 +810,9 @@ def _shadow_term(darkening):
     return np.maximum(darkening - _SHADOW_FLOOR, 0.0) / (1.0 - _SHADOW_FLOOR)
 
 
-def render_float(camera: PinholeCamera, primitives: Sequence[Primitive], *, supersample: int = 2,
-                 contact_shadows: float = 0.0) -> np.ndarray:
+def render_float(
+    camera: PinholeCamera, primitives: Sequence[Primitive], *, supersample: int = 2, contact_shadows: float = 0.0
+) -> np.ndarray:
     """Like `render` but returns the H×W×3 float32 BGR image before quantisation."""
     s = _check_supersample(supersample)
     if not 0.0 <= contact_shadows <= 1.0:
@@ -829,8 +841,9 @@ def render_float(camera: PinholeCamera, primitives: Sequence[Primitive], *, supe
     return img.astype(np.float32)
 
 
-def render(camera: PinholeCamera, primitives: Sequence[Primitive], *, supersample: int = 2,
-           contact_shadows: float = 0.0) -> np.ndarray:
+def render(
+    camera: PinholeCamera, primitives: Sequence[Primitive], *, supersample: int = 2, contact_shadows: float = 0.0
+) -> np.ndarray:
     """Ray-cast a scene.
 
     Parameters
@@ -937,8 +950,16 @@ class SceneRenderer:
     to near, so nearer ones occlude farther ones.
     """
 
-    def __init__(self, camera: PinholeCamera, static_primitives: Sequence[Primitive], *, supersample: int = 4,
-                 blur_sigma: float = 0.0, contact_shadows: float = 0.0, background: np.ndarray | None = None):
+    def __init__(
+        self,
+        camera: PinholeCamera,
+        static_primitives: Sequence[Primitive],
+        *,
+        supersample: int = 4,
+        blur_sigma: float = 0.0,
+        contact_shadows: float = 0.0,
+        background: np.ndarray | None = None,
+    ):
         if not (math.isfinite(blur_sigma) and blur_sigma >= 0):
             raise ValueError(f"blur_sigma must be >= 0, got {blur_sigma!r}")
         if not 0.0 <= contact_shadows <= 1.0:
@@ -952,8 +973,10 @@ class SceneRenderer:
         else:  # rendered before (e.g. cached on disk): the blurred static scene, as made above
             background = np.asarray(background)
             if background.dtype != np.uint8 or background.shape != (camera.height, camera.width, 3):
-                raise ValueError(f"background must be a {camera.height}x{camera.width}x3 uint8 image, "
-                                 f"got {background.dtype} {background.shape}")
+                raise ValueError(
+                    f"background must be a {camera.height}x{camera.width}x3 uint8 image, "
+                    f"got {background.dtype} {background.shape}"
+                )
             self.background = background.copy()
         # edge ramp width, px: the pixel box (1) widened by the blur (slope of a Gaussian edge)
         self._ramp = math.sqrt(1.0 + 2.0 * math.pi * blur_sigma**2)
@@ -1007,8 +1030,24 @@ class SceneRenderer:
         if u0 > u1 or v0 > v1:
             return
         fx, fy = self._floor_xy()
-        _shadow_kernel(out, fx, fy, u0, v0, u1, v1, x0, y0, h * h, self.contact_shadows * h * sphere.radius_cm**2,
-                       self.contact_shadows, _SHADOW_FLOOR, sphere.radius_cm**3, changed, block)
+        _shadow_kernel(
+            out,
+            fx,
+            fy,
+            u0,
+            v0,
+            u1,
+            v1,
+            x0,
+            y0,
+            h * h,
+            self.contact_shadows * h * sphere.radius_cm**2,
+            self.contact_shadows,
+            _SHADOW_FLOOR,
+            sphere.radius_cm**3,
+            changed,
+            block,
+        )
 
     def _floor_xy(self) -> tuple[np.ndarray, np.ndarray]:
         """Per pixel: the floor point (X, Y) its centre ray hits, cm (far away where it misses)."""
@@ -1041,13 +1080,37 @@ class SceneRenderer:
         k = cx_ * cx_ + cy_ * cy_ + cz_ * cz_ - sphere.radius_cm**2
         light = cam.world_to_camera @ sphere.light
         b, g, r = (float(a) for a in sphere.colour_bgr)
-        _composite_kernel(out, u0, v0, u1, v1, self._du, self._dv, cx_, cy_, cz_, k, self._ramp * 2.0 / cam.f_px,
-                          float(light[0]), float(light[1]), float(light[2]), float(c @ light), float(sphere.radius_cm),
-                          float(sphere.ambient), b, g, r, changed, block)
+        _composite_kernel(
+            out,
+            u0,
+            v0,
+            u1,
+            v1,
+            self._du,
+            self._dv,
+            cx_,
+            cy_,
+            cz_,
+            k,
+            self._ramp * 2.0 / cam.f_px,
+            float(light[0]),
+            float(light[1]),
+            float(light[2]),
+            float(c @ light),
+            float(sphere.radius_cm),
+            float(sphere.ambient),
+            b,
+            g,
+            r,
+            changed,
+            block,
+        )
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _shadow_kernel(out, fx, fy, u0, v0, u1, v1, x0, y0, h2, coef, strength, floor, r3, changed, block):  # pragma: no cover - numba
+def _shadow_kernel(
+    out, fx, fy, u0, v0, u1, v1, x0, y0, h2, coef, strength, floor, r3, changed, block
+):  # pragma: no cover - numba
     """Contact shadow of one sphere (see `contact_shadow`): out *= 1 - term, per pixel, rounded."""
     inv = 1.0 / (1.0 - floor)
     for v in range(v0, v1 + 1):
@@ -1073,8 +1136,9 @@ def _shadow_kernel(out, fx, fy, u0, v0, u1, v1, x0, y0, h2, coef, strength, floo
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _composite_kernel(out, u0, v0, u1, v1, du, dv, cx, cy, cz, k, scale, lx, ly, lz, cl, radius, ambient,
-                      b, g, r, changed, block):  # pragma: no cover - numba
+def _composite_kernel(
+    out, u0, v0, u1, v1, du, dv, cx, cy, cz, k, scale, lx, ly, lz, cl, radius, ambient, b, g, r, changed, block
+):  # pragma: no cover - numba
     """One sphere over ``out`` (see `SceneRenderer`'s notes): per pixel with camera ray
     d = (du, dv, 1), the silhouette function g = (d·c)² - |d|²(|c|² - r²) over its gradient is
     the signed distance to the edge (coverage alpha), the Lambert shade of the hit point colours
@@ -1168,8 +1232,15 @@ def _blur_shift(img: np.ndarray, blur_sigma: float, row_shift_px: float) -> np.n
     if row_shift_px != 0.0:
         warp = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, float(row_shift_px)]])
         # float32: OpenCV 5.1's uint8 warpAffine rounds a pure translation to whole pixels
-        img = _to_uint8(cv2.warpAffine(img.astype(np.float32), warp, (img.shape[1], img.shape[0]),
-                                       flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+        img = _to_uint8(
+            cv2.warpAffine(
+                img.astype(np.float32),
+                warp,
+                (img.shape[1], img.shape[0]),
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REPLICATE,
+            )
+        )
     return img
 
 
@@ -1202,9 +1273,13 @@ class Exposure:
 def random_exposure(rng: np.random.Generator) -> Exposure:
     """A plausible second webcam: gain 0.7–1.4, gamma 0.8–1.25, offset ±20, vignetting 0–0.35,
     white balance 0.85–1.15 per channel (the ranges of the real-webcam issue)."""
-    return Exposure(gain=float(rng.uniform(0.7, 1.4)), gamma=float(np.exp(rng.uniform(np.log(0.8), np.log(1.25)))),
-                    offset=float(rng.uniform(-20.0, 20.0)), vignetting=float(rng.uniform(0.0, 0.35)),
-                    white_balance=tuple(float(g) for g in rng.uniform(0.85, 1.15, 3)))
+    return Exposure(
+        gain=float(rng.uniform(0.7, 1.4)),
+        gamma=float(np.exp(rng.uniform(np.log(0.8), np.log(1.25)))),
+        offset=float(rng.uniform(-20.0, 20.0)),
+        vignetting=float(rng.uniform(0.0, 0.35)),
+        white_balance=tuple(float(g) for g in rng.uniform(0.85, 1.15, 3)),
+    )
 
 
 def apply_exposure(image: np.ndarray, exposure: Exposure) -> np.ndarray:
@@ -1212,7 +1287,9 @@ def apply_exposure(image: np.ndarray, exposure: Exposure) -> np.ndarray:
     img = _check_image(image)
     height, width = img.shape[:2]
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-    r2 = ((xx - (width - 1) / 2.0) ** 2 + (yy - (height - 1) / 2.0) ** 2) / (((width - 1) / 2.0) ** 2 + ((height - 1) / 2.0) ** 2)
+    r2 = ((xx - (width - 1) / 2.0) ** 2 + (yy - (height - 1) / 2.0) ** 2) / (
+        ((width - 1) / 2.0) ** 2 + ((height - 1) / 2.0) ** 2
+    )
     scale = exposure.gain * (1.0 - exposure.vignetting * r2)
     linear = 255.0 * np.power(img.astype(np.float32) / 255.0, exposure.gamma)
     if img.ndim == 3:
@@ -1287,8 +1364,16 @@ class FastDegrader:
     matched within a few percent for sigma >= 1.
     """
 
-    def __init__(self, shape, *, seed: int = 0, noise_sigma: float = 2.0, blur_sigma: float = 0.7,
-                 jpeg_quality: int | None = 75, bank: int = 4):
+    def __init__(
+        self,
+        shape,
+        *,
+        seed: int = 0,
+        noise_sigma: float = 2.0,
+        blur_sigma: float = 0.7,
+        jpeg_quality: int | None = 75,
+        bank: int = 4,
+    ):
         _degrade_params(noise_sigma, blur_sigma, jpeg_quality, 0.0)
         self.shape = tuple(int(s) for s in shape)
         self.noise_sigma = float(noise_sigma)
@@ -1349,28 +1434,49 @@ class StreamDegrader:
 
     _BLOCK = 16  # JPEG macroblock with 4:2:0 chroma subsampling, px
 
-    def __init__(self, background: np.ndarray, *, seed: int = 0, noise_sigma: float = 2.0,
-                 jpeg_quality: int | None = 75, bank: int = 4, noise: "FastDegrader | None" = None):
+    def __init__(
+        self,
+        background: np.ndarray,
+        *,
+        seed: int = 0,
+        noise_sigma: float = 2.0,
+        jpeg_quality: int | None = 75,
+        bank: int = 4,
+        noise: "FastDegrader | None" = None,
+    ):
         img = _check_image(background)
         _degrade_params(noise_sigma, 0.0, jpeg_quality, 0.0)
         if int(bank) != bank or bank < 1:
             raise ValueError(f"bank must be a positive integer, got {bank!r}")
         if noise is None:
-            noise = FastDegrader(img.shape, seed=seed, noise_sigma=noise_sigma, blur_sigma=0.0, jpeg_quality=None, bank=int(bank))
+            noise = FastDegrader(
+                img.shape, seed=seed, noise_sigma=noise_sigma, blur_sigma=0.0, jpeg_quality=None, bank=int(bank)
+            )
         elif noise.shape != img.shape or noise.noise_sigma != noise_sigma:
-            raise ValueError(f"noise bank is for {noise.shape} at sigma {noise.noise_sigma}, "
-                             f"the background is {img.shape} at sigma {noise_sigma}")
+            raise ValueError(
+                f"noise bank is for {noise.shape} at sigma {noise.noise_sigma}, "
+                f"the background is {img.shape} at sigma {noise_sigma}"
+            )
         self.shape = img.shape
         self.background = img
         self.jpeg_quality = jpeg_quality
         self._noise = noise  # its noise images only (shared, e.g. by both views of a rig)
         rng = np.random.default_rng([seed, 0x5D])
-        self._bank = np.stack([_jpeg(self._noisy(img, rng, 0, 0, img.shape[1], img.shape[0]), jpeg_quality)
-                               for _ in range(int(bank))])
+        self._bank = np.stack(
+            [_jpeg(self._noisy(img, rng, 0, 0, img.shape[1], img.shape[0]), jpeg_quality) for _ in range(int(bank))]
+        )
         self._bank.setflags(write=False)
 
-    def _noisy(self, img: np.ndarray, rng: np.random.Generator, u0: int, v0: int, u1: int, v1: int,
-               pick: tuple[int, int] | None = None) -> np.ndarray:
+    def _noisy(
+        self,
+        img: np.ndarray,
+        rng: np.random.Generator,
+        u0: int,
+        v0: int,
+        u1: int,
+        v1: int,
+        pick: tuple[int, int] | None = None,
+    ) -> np.ndarray:
         """``img`` (the rectangle u0..u1 × v0..v1 of a frame) plus sensor noise from the bank."""
         noise = self._noise
         if noise.noise_sigma <= 0:

@@ -15,8 +15,9 @@ from numba import njit
 
 
 @njit(cache=True)
-def obstacle_points(u, v, d, floor, dx, dy, dz, focal_baseline, height_cm, margin_px, margin_rel,
-                    min_height_cm, max_height_cm):
+def obstacle_points(
+    u, v, d, floor, dx, dy, dz, focal_baseline, height_cm, margin_px, margin_rel, min_height_cm, max_height_cm
+):
     """`service.sectors.obstacle_points` on arrays: (X, Y, Z) world cm of the points kept.
 
     ``u``, ``v``: float64 pixels; ``d``: float32 disparities; ``floor``: float32 H×W floor

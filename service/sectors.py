@@ -78,10 +78,20 @@ def obstacle_points(
         raise ValueError(f"u, v and d must have one shape, got {u.shape}, {v.shape}, {d.shape}")
     dx, dy, dz = geometry.pixel_tables(shape)
     return _kernels.obstacle_points(
-        np.ascontiguousarray(u, np.float64).ravel(), np.ascontiguousarray(v, np.float64).ravel(),
-        np.ascontiguousarray(d).ravel(), geometry.floor_disparity(shape), dx, dy, dz,
-        float(geometry.focal_px * geometry.baseline_cm), float(geometry.height_cm), np.float32(floor_margin_px),
-        np.float32(floor_margin_rel), float(min_height_cm), float(max_height_cm))
+        np.ascontiguousarray(u, np.float64).ravel(),
+        np.ascontiguousarray(v, np.float64).ravel(),
+        np.ascontiguousarray(d).ravel(),
+        geometry.floor_disparity(shape),
+        dx,
+        dy,
+        dz,
+        float(geometry.focal_px * geometry.baseline_cm),
+        float(geometry.height_cm),
+        np.float32(floor_margin_px),
+        np.float32(floor_margin_rel),
+        float(min_height_cm),
+        float(max_height_cm),
+    )
 
 
 def sector_scan(
@@ -132,7 +142,9 @@ def sector_scan(
     if X.shape != Y.shape:
         raise ValueError(f"X and Y must have one shape, got {X.shape} and {Y.shape}")
     lo = first_bearing_rad - 0.5 * step_rad
-    out = _kernels.nearest_per_sector(X, Y, float(lo), float(step_rad), int(count), float(max_distance_cm), int(min_points))
+    out = _kernels.nearest_per_sector(
+        X, Y, float(lo), float(step_rad), int(count), float(max_distance_cm), int(min_points)
+    )
     for distance_cm, bearing in extra or ():
         if not (math.isfinite(distance_cm) and distance_cm <= max_distance_cm):
             continue

@@ -35,14 +35,14 @@ import numpy as np
 from service.model import TruthObject
 from service.render import (
     FastDegrader,
-    StreamDegrader,
-    _blur_shift,
     Floor,
     PinholeCamera,
     Ribbon,
     SceneRenderer,
     Sphere,
+    StreamDegrader,
     TexturedPlane,
+    _blur_shift,
     stereo_rig,
 )
 
@@ -193,10 +193,15 @@ class SimRig:
         self.degrade = bool(degrade)
         self.row_shift_px = float(row_shift_px)
         self.radius_cm = BALL_RADIUS_CM
-        self.pose = dict(camera_height_cm=float(camera_height_cm), pitch_deg=float(pitch_deg),
-                         yaw_deg=float(yaw_deg), roll_deg=float(roll_deg))
+        self.pose = dict(
+            camera_height_cm=float(camera_height_cm),
+            pitch_deg=float(pitch_deg),
+            yaw_deg=float(yaw_deg),
+            roll_deg=float(roll_deg),
+        )
         self.left_camera, self.right_camera = stereo_rig(
-            f_px=f_px, baseline_cm=baseline_cm, width=width, height=height, **self.pose)
+            f_px=f_px, baseline_cm=baseline_cm, width=width, height=height, **self.pose
+        )
         self.baseline_cm = float(baseline_cm)
         self._ribbon = self._lay_ribbon(ribbon, ribbon_start) if ribbon is not None else None
         if floor_style not in ("carpet", "wood"):
@@ -206,22 +211,44 @@ class SimRig:
         # function of these parameters and the renderer's code), else rendered (~1 s) and offered
         key = self._background_key(floor_style=floor_style, supersample=supersample, blur_sigma=bake_blur)
         backgrounds = background_store.load(key) if background_store is not None else None
-        if backgrounds is not None and (len(backgrounds) != 2 or any(
-                np.asarray(b).dtype != np.uint8 or np.asarray(b).shape != (height, width, 3) for b in backgrounds)):
+        if backgrounds is not None and (
+            len(backgrounds) != 2
+            or any(np.asarray(b).dtype != np.uint8 or np.asarray(b).shape != (height, width, 3) for b in backgrounds)
+        ):
             backgrounds = None
         static = () if backgrounds is not None else self._static_scene(floor_style)
-        self._renderers = tuple(SceneRenderer(cam, static, supersample=supersample, blur_sigma=bake_blur,
-                                              contact_shadows=contact_shadows, background=bg)
-                                for cam, bg in zip((self.left_camera, self.right_camera), backgrounds or (None, None)))
+        self._renderers = tuple(
+            SceneRenderer(
+                cam,
+                static,
+                supersample=supersample,
+                blur_sigma=bake_blur,
+                contact_shadows=contact_shadows,
+                background=bg,
+            )
+            for cam, bg in zip((self.left_camera, self.right_camera), backgrounds or (None, None))
+        )
         if backgrounds is None and background_store is not None:
             background_store.save(key, [r.background for r in self._renderers])
         del static  # the textures (~25 MB) are not needed once the backgrounds exist
-        self._degrader = FastDegrader((height, width, 3), seed=self.seed, noise_sigma=noise_sigma, blur_sigma=0.0,
-                                      jpeg_quality=jpeg_quality)
+        self._degrader = FastDegrader(
+            (height, width, 3), seed=self.seed, noise_sigma=noise_sigma, blur_sigma=0.0, jpeg_quality=jpeg_quality
+        )
         # per frame only the balls' blocks are degraded afresh (the static rest from a bank)
-        self._streams = tuple(StreamDegrader(r.background, seed=2 * self.seed + view, noise_sigma=noise_sigma,
-                                             jpeg_quality=jpeg_quality, noise=self._degrader)
-                              for view, r in enumerate(self._renderers)) if self.degrade else ()
+        self._streams = (
+            tuple(
+                StreamDegrader(
+                    r.background,
+                    seed=2 * self.seed + view,
+                    noise_sigma=noise_sigma,
+                    jpeg_quality=jpeg_quality,
+                    noise=self._degrader,
+                )
+                for view, r in enumerate(self._renderers)
+            )
+            if self.degrade
+            else ()
+        )
         if ball_view not in ("whole", "lower-half"):
             raise ValueError(f"ball_view must be 'whole' or 'lower-half', got {ball_view!r}")
         self.ball_view = ball_view
@@ -251,23 +278,49 @@ class SimRig:
 
     def _static_scene(self, floor_style: str) -> tuple:
         floor = Floor(style=floor_style, seed=self.seed, ribbon=self._ribbon)
-        wall = TexturedPlane(centre_cm=[0.0, WALL_Y_CM, 100.0], normal=[0.0, -1.0, 0.0], axis_u=[1.0, 0.0, 0.0],
-                             size_cm=None, seed=self.seed + 1, texel_cm=1.0, colour_bgr=(175.0, 185.0, 195.0),
-                             contrast=0.2)
+        wall = TexturedPlane(
+            centre_cm=[0.0, WALL_Y_CM, 100.0],
+            normal=[0.0, -1.0, 0.0],
+            axis_u=[1.0, 0.0, 0.0],
+            size_cm=None,
+            seed=self.seed + 1,
+            texel_cm=1.0,
+            colour_bgr=(175.0, 185.0, 195.0),
+            contrast=0.2,
+        )
         return floor, wall
 
     def _background_key(self, *, floor_style: str, supersample: int, blur_sigma: float) -> str:
         """Every parameter the static backgrounds depend on, as canonical JSON."""
         import json
 
-        cams = [dict(f_px=c.f_px, cx=c.cx, cy=c.cy, width=c.width, height=c.height,
-                     position_cm=[float(x) for x in c.position_cm],
-                     world_to_camera=[float(x) for x in np.asarray(c.world_to_camera).ravel()])
-                for c in (self.left_camera, self.right_camera)]
+        cams = [
+            dict(
+                f_px=c.f_px,
+                cx=c.cx,
+                cy=c.cy,
+                width=c.width,
+                height=c.height,
+                position_cm=[float(x) for x in c.position_cm],
+                world_to_camera=[float(x) for x in np.asarray(c.world_to_camera).ravel()],
+            )
+            for c in (self.left_camera, self.right_camera)
+        ]
         ribbon = self._ribbon.spec() if self._ribbon is not None else None
-        return json.dumps(dict(version=SIM_VERSION, cameras=cams, ribbon=ribbon, floor_style=floor_style, seed=self.seed,
-                               supersample=int(supersample), blur_sigma=float(blur_sigma), wall_y_cm=WALL_Y_CM),
-                          sort_keys=True, default=repr)
+        return json.dumps(
+            dict(
+                version=SIM_VERSION,
+                cameras=cams,
+                ribbon=ribbon,
+                floor_style=floor_style,
+                seed=self.seed,
+                supersample=int(supersample),
+                blur_sigma=float(blur_sigma),
+                wall_y_cm=WALL_Y_CM,
+            ),
+            sort_keys=True,
+            default=repr,
+        )
 
     @property
     def rebuild_args(self) -> dict:
@@ -295,7 +348,9 @@ class SimRig:
         start = ribbon.start_cm
         for _ in range(400):  # 5 cm steps, up to 20 m
             laid = Ribbon.from_spec({**ribbon.spec(), "start_cm": start})
-            near_end = np.vstack([laid.edge_points_cm(across_cm=a)[:1] for a in (-laid.width_cm / 2, laid.width_cm / 2)])
+            near_end = np.vstack(
+                [laid.edge_points_cm(across_cm=a)[:1] for a in (-laid.width_cm / 2, laid.width_cm / 2)]
+            )
             _, v, z = cam.project(near_end)
             if np.all(z > 0) and np.all(v <= cam.height - 1 - 4.0):
                 return laid
@@ -461,15 +516,23 @@ class SimRig:
     def truth(self, index: int) -> tuple[TruthObject, ...]:
         """The balls at frame ``index``: ids 1..N, ground distance from the left camera's foot point."""
         return tuple(
-            TruthObject(id=k + 1, label="ball", distance_m=float(math.hypot(x, y)) / 100.0, x_cm=float(x),
-                        y_cm=float(y), radius_cm=self.radius_cm)
+            TruthObject(
+                id=k + 1,
+                label="ball",
+                distance_m=float(math.hypot(x, y)) / 100.0,
+                x_cm=float(x),
+                y_cm=float(y),
+                radius_cm=self.radius_cm,
+            )
             for k, (x, y) in enumerate(self.ball_positions(index))
         )
 
     def spheres(self, index: int) -> list[Sphere]:
         """The render primitives of frame ``index``'s balls."""
-        return [Sphere(centre_cm=(x, y, self.radius_cm), radius_cm=self.radius_cm, colour_bgr=BALL_BGR)
-                for x, y in self.ball_positions(index)]
+        return [
+            Sphere(centre_cm=(x, y, self.radius_cm), radius_cm=self.radius_cm, colour_bgr=BALL_BGR)
+            for x, y in self.ball_positions(index)
+        ]
 
     def pair(self, index: int) -> tuple[np.ndarray, np.ndarray, tuple[TruthObject, ...]]:
         """Frame ``index`` (any integer ≥ 0): left and right H×W×3 uint8 BGR views and the truth.
@@ -482,8 +545,9 @@ class SimRig:
         if self.loop_frames:  # periodic: the same scene and noise one loop later
             index %= self.loop_frames
         truth = self.truth(index)
-        spheres = [Sphere(centre_cm=(o.x_cm, o.y_cm, o.radius_cm), radius_cm=o.radius_cm, colour_bgr=BALL_BGR)
-                   for o in truth]
+        spheres = [
+            Sphere(centre_cm=(o.x_cm, o.y_cm, o.radius_cm), radius_cm=o.radius_cm, colour_bgr=BALL_BGR) for o in truth
+        ]
         left, left_changed = self._renderers[0].render_regions(spheres)
         right, right_changed = self._renderers[1].render_regions(spheres)
         if self.degrade:
@@ -517,16 +581,18 @@ class SimRig:
     def intrinsics(self) -> dict:
         """``f_px, cx, cy, width, height, baseline_cm`` of the (ideal, rectified) rig."""
         cam = self.left_camera
-        return dict(f_px=cam.f_px, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height,
-                    baseline_cm=self.baseline_cm)
+        return dict(
+            f_px=cam.f_px, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height, baseline_cm=self.baseline_cm
+        )
 
     def calibration(self):
         """The rig's `service.calibration.StereoCalibration` (distortion-free, already rectified)."""
         from service.calibration import ideal_calibration  # local: keep sim importable on its own
 
         i = self.intrinsics()
-        return ideal_calibration(f_px=i["f_px"], baseline_cm=i["baseline_cm"], width=i["width"], height=i["height"],
-                                 cx=i["cx"], cy=i["cy"])
+        return ideal_calibration(
+            f_px=i["f_px"], baseline_cm=i["baseline_cm"], width=i["width"], height=i["height"], cx=i["cx"], cy=i["cy"]
+        )
 
     @property
     def cameras(self) -> tuple[PinholeCamera, PinholeCamera]:
@@ -537,8 +603,10 @@ class SimRig:
         """Where the balls roam: ``y_cm`` (min, max) of the ball centres and the number of ``bands``."""
         if not self._lanes:
             return {"y_cm": None, "bands": 0}
-        return {"y_cm": (min(lane.y_lo for lane in self._lanes), max(lane.y_hi for lane in self._lanes)),
-                "bands": len({lane.y_lo for lane in self._lanes})}
+        return {
+            "y_cm": (min(lane.y_lo for lane in self._lanes), max(lane.y_hi for lane in self._lanes)),
+            "bands": len({lane.y_lo for lane in self._lanes}),
+        }
 
 
 def _shift_rows(image: np.ndarray, shift_px: float) -> np.ndarray:

@@ -106,7 +106,9 @@ class StoredBytes:
                 raise ValueError(f"{name} is compressed in {self.path}")
             with archive.open(info) as member:
                 version = np.lib.format.read_magic(member)
-                read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                read_header = (
+                    np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                )
                 shape, _, dtype = read_header(member)
                 npy_header = member.tell()
         if dtype != np.uint8 or len(shape) != 1:

@@ -44,9 +44,17 @@ import warnings
 
 import cv2
 import numpy as np
-from service.stereo_kernels import (_canny_core, _block_costs, _pick, _cbma_blocks, _lr_costs,
-                                     _median_grid, _fill_grid, _refine_discontinuities, _rank_padded,
-                                     _row_offset_costs, _xsobel)
+
+from service.stereo_kernels import (
+    _canny_core,
+    _cbma_blocks,
+    _fill_grid,
+    _median_grid,
+    _rank_padded,
+    _refine_discontinuities,
+    _row_offset_costs,
+    _xsobel,
+)
 
 METHODS = ("cbma", "cbma-adaptive", "bm", "sgbm")
 INTERPOLATIONS = ("linear", "poly1", "poly2")
@@ -102,7 +110,9 @@ def _as_grey(image: np.ndarray, name: str) -> np.ndarray:
     return image
 
 
-def validate_pair(left: np.ndarray, right: np.ndarray, *, max_disparity: int, window: int) -> tuple[np.ndarray, np.ndarray]:
+def validate_pair(
+    left: np.ndarray, right: np.ndarray, *, max_disparity: int, window: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Check a pair and the matcher's parameters; return both views as contiguous grey uint8."""
     left_grey = _as_grey(left, "left")
     right_grey = _as_grey(right, "right")
@@ -147,12 +157,17 @@ def _opencv_num_disparities(max_disparity: int, width: int) -> int:
         if num < 16:
             raise ValueError(f"OpenCV's matchers need an image wider than 16 px, got {width}")
         if num < max_disparity:
-            warnings.warn(f"OpenCV searches disparities below {num} px only ({max_disparity} asked, image {width} px wide)",
-                          RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                f"OpenCV searches disparities below {num} px only ({max_disparity} asked, image {width} px wide)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
     return num
 
 
-def disparity_bm(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64, window: int = 13, **options) -> np.ndarray:
+def disparity_bm(
+    left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64, window: int = 13, **options
+) -> np.ndarray:
     """OpenCV StereoBM behind this module's interface (float32 px, NaN invalid)."""
     num = _opencv_num_disparities(max_disparity, left.shape[1])
     matcher = cv2.StereoBM_create(numDisparities=num, blockSize=max(5, window))
@@ -161,7 +176,9 @@ def disparity_bm(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64
     return _opencv_disparity(matcher, left, right)
 
 
-def disparity_sgbm(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64, window: int = 5, **options) -> np.ndarray:
+def disparity_sgbm(
+    left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64, window: int = 5, **options
+) -> np.ndarray:
     """OpenCV StereoSGBM behind this module's interface (float32 px, NaN invalid)."""
     num = _opencv_num_disparities(max_disparity, left.shape[1])
     channels = 1
@@ -184,8 +201,6 @@ def disparity_sgbm(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 
 
 # --------------------------------------------------------------------------------------------
 # CBMA stage 1: Canny
-
-
 
 
 class _CannyWorkspace(threading.local):
@@ -249,20 +264,8 @@ def _canny_into(grey: np.ndarray, sigma: float, t_high: float) -> np.ndarray:
 # CBMA stage 2: block SAD
 
 
-
-
-
-
-
-
-
-
 # --------------------------------------------------------------------------------------------
 # CBMA stage 3: interpolation
-
-
-
-
 
 
 def _upsample_linear(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int, int], ws=None) -> np.ndarray:
@@ -282,11 +285,14 @@ def _upsample_linear(grid: np.ndarray, *, step: int, half0: int, shape: tuple[in
         cv2.copyMakeBorder(up, 0, height - nby * step, 0, width - nbx * step, cv2.BORDER_REPLICATE, dst=full)
         return full
     matrix = np.array([[1.0 / step, 0.0, -half0 / step], [0.0, 1.0 / step, -half0 / step]])
-    return cv2.warpAffine(grid, matrix, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_REPLICATE)
+    return cv2.warpAffine(
+        grid, matrix, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
+    )
 
 
-def _upsample_poly(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int, int], order: int, block: int) -> np.ndarray:
+def _upsample_poly(
+    grid: np.ndarray, *, step: int, half0: int, shape: tuple[int, int], order: int, block: int
+) -> np.ndarray:
     """Per block, a least-squares polynomial (order 1: plane, 2: quadric) over block×block neighbours."""
     height, width = shape
     r = block // 2
@@ -298,8 +304,10 @@ def _upsample_poly(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int,
     else:
         design = np.stack([np.ones_like(gu), gu, gv, gu * gu, gu * gv, gv * gv], axis=1)
     pinv = np.linalg.pinv(design)  # coefficients = pinv @ neighbourhood values (a fixed filter)
-    coefs = [cv2.filter2D(grid, cv2.CV_32F, row.reshape(block, block).astype(np.float32), borderType=cv2.BORDER_REPLICATE)
-             for row in pinv]
+    coefs = [
+        cv2.filter2D(grid, cv2.CV_32F, row.reshape(block, block).astype(np.float32), borderType=cv2.BORDER_REPLICATE)
+        for row in pinv
+    ]
     ys = np.arange(height)
     xs = np.arange(width)
     by = np.clip((ys - half0 + step // 2) // step, 0, grid.shape[0] - 1)
@@ -311,8 +319,6 @@ def _upsample_poly(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int,
     if order == 2:
         out = out + pick[3] * u * u + pick[4] * u * v + pick[5] * v * v
     return out.astype(np.float32)
-
-
 
 
 def measured_mask(grid: np.ndarray, *, step: int, half: int, shape: tuple[int, int]) -> np.ndarray:
@@ -472,8 +478,17 @@ def _check_options(method: str, options: dict) -> dict:
     return merged
 
 
-def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64, window: int = 13,
-                adaptive: bool = False, keep: bool = True, timings: dict | None = None, **options) -> dict:
+def cbma_stages(
+    left: np.ndarray,
+    right: np.ndarray,
+    *,
+    max_disparity: int = 64,
+    window: int = 13,
+    adaptive: bool = False,
+    keep: bool = True,
+    timings: dict | None = None,
+    **options,
+) -> dict:
     """Run CBMA on validated grey views and return every stage (for tests and the benchmark).
 
     Returns a dict: ``edges`` (uint8 H×W), ``blocks`` (float32 block grid, NaN invalid, px),
@@ -535,10 +550,27 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
         timings["cost"] = t_cost - t1
         t1 = t_cost
     cv2.flip(right, 1, dst=ws.right_rev[:, :width])  # mirrored: the SAD loop over d reads forward
-    _cbma_blocks(left, ws.right_rev, right, edges, half_of, step, max_disparity, min_edges,
-                 float(opts["uniqueness"]), SUBPIXEL[opts["subpixel"]], bool(opts["lr_check"]),
-                 float(opts["lr_tolerance"]), opts["cost"] != "sad", beyond, NEAR_CHECK_RATIO, CLEAR_MATCH_RATIO, ws.cost, ws.cost_r,
-                 ws.grid)
+    _cbma_blocks(
+        left,
+        ws.right_rev,
+        right,
+        edges,
+        half_of,
+        step,
+        max_disparity,
+        min_edges,
+        float(opts["uniqueness"]),
+        SUBPIXEL[opts["subpixel"]],
+        bool(opts["lr_check"]),
+        float(opts["lr_tolerance"]),
+        opts["cost"] != "sad",
+        beyond,
+        NEAR_CHECK_RATIO,
+        CLEAR_MATCH_RATIO,
+        ws.cost,
+        ws.cost_r,
+        ws.grid,
+    )
     near = np.isposinf(ws.grid)  # blocks whose cost still falls at the last disparity
     blocks = ws.grid
     if near.any():
@@ -558,8 +590,9 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
         result = _upsample_linear(dense_grid, step=step, half0=half0, shape=(height, width), ws=ws)
     else:
         order = 1 if opts["interpolation"] == "poly1" else 2
-        result = _upsample_poly(dense_grid, step=step, half0=half0, shape=(height, width), order=order,
-                                block=opts["poly_block"])
+        result = _upsample_poly(
+            dense_grid, step=step, half0=half0, shape=(height, width), order=order, block=opts["poly_block"]
+        )
     interpolated = result
     if clock:
         t3 = clock()
@@ -568,8 +601,21 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
         radius = int(opts["refine_radius"])
         absd, hsum, best = ws.refine_buffers(step, radius)
         result = np.empty_like(interpolated)
-        _refine_discontinuities(left, right, edges, dense_grid, interpolated, step, half0, radius,
-                                float(opts["refine_threshold"]), absd, hsum, best, result)
+        _refine_discontinuities(
+            left,
+            right,
+            edges,
+            dense_grid,
+            interpolated,
+            step,
+            half0,
+            radius,
+            float(opts["refine_threshold"]),
+            absd,
+            hsum,
+            best,
+            result,
+        )
     elif result is getattr(ws, "full", None):
         result = result.copy()  # the workspace buffer is reused by the next call
         interpolated = result
@@ -588,12 +634,32 @@ def cbma_stages(left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64,
         return dict(disparity=result, near=near)
     if interpolated is getattr(ws, "full", None):
         interpolated = interpolated.copy()
-    return dict(edges=edges.copy(), blocks=blocks.copy(), filtered=filtered.copy(), grid=dense_grid,
-                interpolated=interpolated, disparity=result, measured=measured, near=near, step=step, half=half0)
+    return dict(
+        edges=edges.copy(),
+        blocks=blocks.copy(),
+        filtered=filtered.copy(),
+        grid=dense_grid,
+        interpolated=interpolated,
+        disparity=result,
+        measured=measured,
+        near=near,
+        step=step,
+        half=half0,
+    )
 
 
-def row_misalignment(left: np.ndarray, right: np.ndarray, grid: np.ndarray, *, step: int, half: int,
-                     radius: int = 3, window: int = 13, max_blocks: int = 64, iterations: int = 2) -> tuple[float, int]:
+def row_misalignment(
+    left: np.ndarray,
+    right: np.ndarray,
+    grid: np.ndarray,
+    *,
+    step: int,
+    half: int,
+    radius: int = 3,
+    window: int = 13,
+    max_blocks: int = 64,
+    iterations: int = 2,
+) -> tuple[float, int]:
     """Vertical misalignment of a rectified pair, measured on matched blocks.
 
     Parameters
@@ -634,8 +700,12 @@ def row_misalignment(left: np.ndarray, right: np.ndarray, grid: np.ndarray, *, s
     cys = (half + rows * step).astype(np.int64)
     cxs = (half + cols * step).astype(np.int64)
     ds = np.rint(grid[rows, cols]).astype(np.int64)
-    inside = (cys - wh - radius >= 0) & (cys + wh + radius < left_grey.shape[0]) & (cxs - wh >= 0) & \
-             (cxs + wh < left_grey.shape[1])
+    inside = (
+        (cys - wh - radius >= 0)
+        & (cys + wh + radius < left_grey.shape[0])
+        & (cxs - wh >= 0)
+        & (cxs + wh < left_grey.shape[1])
+    )
     cys, cxs, ds = cys[inside], cxs[inside], ds[inside]
     left_f = left_grey.astype(np.float32)
     right_f = right_grey.astype(np.float32)
@@ -645,9 +715,13 @@ def row_misalignment(left: np.ndarray, right: np.ndarray, grid: np.ndarray, *, s
         if count == 0:
             return (math.nan, 0) if total == 0.0 else (total, count)
         total += offset
-        right_f = cv2.warpAffine(right_grey.astype(np.float32), np.float32([[1, 0, 0], [0, 1, -total]]),
-                                 (right_grey.shape[1], right_grey.shape[0]), flags=cv2.INTER_LINEAR,
-                                 borderMode=cv2.BORDER_REPLICATE)
+        right_f = cv2.warpAffine(
+            right_grey.astype(np.float32),
+            np.float32([[1, 0, 0], [0, 1, -total]]),
+            (right_grey.shape[1], right_grey.shape[0]),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
     return total, count
 
 
@@ -690,7 +764,9 @@ def warm_up() -> None:
     disparity(left, right, method="cbma-adaptive", max_disparity=16, window=13)
 
 
-def disparity(left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_disparity: int = 64, window: int = 13, **options) -> np.ndarray:
+def disparity(
+    left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_disparity: int = 64, window: int = 13, **options
+) -> np.ndarray:
     """Disparity of the left view of a rectified pair.
 
     Parameters
@@ -726,6 +802,13 @@ def disparity(left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_
         return disparity_bm(left_grey, right_grey, max_disparity=max_disparity, window=window, **options)
     if method == "sgbm":
         return disparity_sgbm(left_grey, right_grey, max_disparity=max_disparity, window=window, **options)
-    stages = cbma_stages(left_grey, right_grey, max_disparity=int(max_disparity), window=int(window),
-                         adaptive=method == "cbma-adaptive", keep=False, **options)
+    stages = cbma_stages(
+        left_grey,
+        right_grey,
+        max_disparity=int(max_disparity),
+        window=int(window),
+        adaptive=method == "cbma-adaptive",
+        keep=False,
+        **options,
+    )
     return stages["disparity"]

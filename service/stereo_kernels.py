@@ -66,8 +66,10 @@ def _canny_core(dx, dy, t_high, min_gradient, mag, stack, edges):
         below = edges[y + 1]
         flag = mag[y]
         for x in range(1, width - 1):
-            near = max(max(max(above[x - 1], above[x]), max(above[x + 1], here[x - 1])),
-                       max(max(here[x + 1], below[x - 1]), max(below[x], below[x + 1])))
+            near = max(
+                max(max(above[x - 1], above[x]), max(above[x + 1], here[x - 1])),
+                max(max(here[x + 1], below[x - 1]), max(below[x], below[x + 1])),
+            )
             flag[x] = np.int32((here[x] == 1) & (near == 254))
     top = 0
     for y in range(1, height - 1):
@@ -118,19 +120,23 @@ def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1):
             l2 = left[y, x + 2]
             l3 = left[y, x + 3]
             base = width - 4 - x + d0  # mirrored column of x + 3, at d0
-            row = right_rev[y, base:base + n + 3]
+            row = right_rev[y, base : base + n + 3]
             for j in range(n):
                 r3 = row[j]
                 r2 = row[j + 1]
                 r1 = row[j + 2]
                 r0 = row[j + 3]
-                out[j] += ((max(l0, r0) - min(l0, r0)) + (max(l1, r1) - min(l1, r1))
-                           + (max(l2, r2) - min(l2, r2)) + (max(l3, r3) - min(l3, r3)))
+                out[j] += (
+                    (max(l0, r0) - min(l0, r0))
+                    + (max(l1, r1) - min(l1, r1))
+                    + (max(l2, r2) - min(l2, r2))
+                    + (max(l3, r3) - min(l3, r3))
+                )
             x += 4
         while x < end:
             lv = left[y, x]
             base = width - 1 - x + d0
-            row = right_rev[y, base:base + n]
+            row = right_rev[y, base : base + n]
             for j in range(n):
                 rv = row[j]
                 out[j] += max(lv, rv) - min(lv, rv)
@@ -155,19 +161,23 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1)
             l2 = left[y, x + 2]
             l3 = left[y, x + 3]
             base = width - 4 - x + d0  # mirrored column of x + 3, at d0
-            rights = right_rev[y, base:base + n + 3]
+            rights = right_rev[y, base : base + n + 3]
             for j in range(n):
                 r3 = rights[j]
                 r2 = rights[j + 1]
                 r1 = rights[j + 2]
                 r0 = rights[j + 3]
-                out[j] += np.uint8((max(l0, r0) - min(l0, r0)) + (max(l1, r1) - min(l1, r1))
-                                   + (max(l2, r2) - min(l2, r2)) + (max(l3, r3) - min(l3, r3)))
+                out[j] += np.uint8(
+                    (max(l0, r0) - min(l0, r0))
+                    + (max(l1, r1) - min(l1, r1))
+                    + (max(l2, r2) - min(l2, r2))
+                    + (max(l3, r3) - min(l3, r3))
+                )
             x += 4
         while x < end:
             lv = left[y, x]
             base = width - 1 - x + d0
-            rights = right_rev[y, base:base + n]
+            rights = right_rev[y, base : base + n]
             for j in range(n):
                 rv = rights[j]
                 out[j] += max(lv, rv) - min(lv, rv)
@@ -214,9 +224,27 @@ def _pick(cost, nd, uniqueness, subpixel):
 
 
 @njit(cache=True)
-def _cbma_blocks(left, right_rev, right, edges, half_of, step, ndisp, min_edges,
-                 uniqueness, subpixel, lr_check, lr_tolerance, narrow, beyond, beyond_ratio, clear_ratio, cost, cost_r,
-                 out):
+def _cbma_blocks(
+    left,
+    right_rev,
+    right,
+    edges,
+    half_of,
+    step,
+    ndisp,
+    min_edges,
+    uniqueness,
+    subpixel,
+    lr_check,
+    lr_tolerance,
+    narrow,
+    beyond,
+    beyond_ratio,
+    clear_ratio,
+    cost,
+    cost_r,
+    out,
+):
     """Block-by-block SAD: out[by, bx] = disparity of the block centred at (half0+bx·step, half0+by·step).
 
     half_of[by, bx] is the half window of each block (0: do not match). Blocks need
@@ -316,7 +344,7 @@ def _lr_costs(right, left, xr, cy, half, ndisp, cost):
         for x in range(xr - half, xr + half + 1):
             rv = right[y, x]
             n = min(ndisp, width - x)
-            row = left[y, x:x + n]
+            row = left[y, x : x + n]
             for d in range(n):
                 lv = row[d]
                 cost[d] += max(lv, rv) - min(lv, rv)
@@ -419,21 +447,27 @@ def _refine_discontinuities(left, right, edges, grid, dense, step, half0, radius
     refined = 0
     side = 2 * radius + 1
     for j in range(-1, nby):
-        ja = max(j, 0); jb = min(j + 1, nby - 1)
+        ja = max(j, 0)
+        jb = min(j + 1, nby - 1)
         y0 = 0 if j < 0 else half0 + j * step
         y1 = height - 1 if j + 1 >= nby else half0 + (j + 1) * step - 1
         if y1 < y0:
             continue
         ny = y1 - y0 + 1
         for i in range(-1, nbx):
-            ia = max(i, 0); ib = min(i + 1, nbx - 1)
+            ia = max(i, 0)
+            ib = min(i + 1, nbx - 1)
             x0 = 0 if i < 0 else half0 + i * step
             x1 = width - 1 if i + 1 >= nbx else half0 + (i + 1) * step - 1
             if x1 < x0:
                 continue
             nx = x1 - x0 + 1
-            v00 = grid[ja, ia]; v01 = grid[ja, ib]; v10 = grid[jb, ia]; v11 = grid[jb, ib]
-            lo = min(min(v00, v01), min(v10, v11)); hi = max(max(v00, v01), max(v10, v11))
+            v00 = grid[ja, ia]
+            v01 = grid[ja, ib]
+            v10 = grid[jb, ia]
+            v11 = grid[jb, ib]
+            lo = min(min(v00, v01), min(v10, v11))
+            hi = max(max(v00, v01), max(v10, v11))
             if hi - lo <= threshold:
                 continue
             found = False  # a depth edge shows as an intensity edge: without one, a smooth blend
@@ -468,8 +502,22 @@ def _refine_discontinuities(left, right, edges, grid, dense, step, half0, radius
             for k in range(n):
                 shift = int(cands[k] + 0.5)
                 c_r0 = min(max(c_in0, shift - xa), c_in1)  # first column the right view sees
-                _cell_absdiff(left, right, absd, rows, cols, xa, ya, shift, r_in0, r_in1, c_in0, c_r0, c_in1,
-                              border or c_r0 > c_in0)
+                _cell_absdiff(
+                    left,
+                    right,
+                    absd,
+                    rows,
+                    cols,
+                    xa,
+                    ya,
+                    shift,
+                    r_in0,
+                    r_in1,
+                    c_in0,
+                    c_r0,
+                    c_in1,
+                    border or c_r0 > c_in0,
+                )
                 # |L - R(x - shift)| is in absd (0 outside the image, 255 outside the right view);
                 # vertical sums over side rows, incrementally down the cell
                 h0 = hsum[0]
@@ -491,7 +539,7 @@ def _refine_discontinuities(left, right, edges, grid, dense, step, half0, radius
                 for y in range(ny):  # horizontal sums of side columns, best candidate so far
                     h = hsum[y]
                     b = best[y]
-                    o = out[y0 + y, x0:x0 + nx]
+                    o = out[y0 + y, x0 : x0 + nx]
                     for c in range(nx):
                         t = h[c] + h[c + 1] + h[c + 2] + h[c + 3] + h[c + 4] if side == 5 else h[c]
                         if side != 5:
@@ -521,8 +569,8 @@ def _rank_padded(padded, radius, stride, out):
             if dy == 0 and dx == 0:
                 continue
             for y in range(height):
-                centre = padded[y + radius, radius:radius + width]
-                other = padded[y + radius + dy, radius + dx:radius + dx + width]
+                centre = padded[y + radius, radius : radius + width]
+                other = padded[y + radius + dy, radius + dx : radius + dx + width]
                 row = out[y]
                 for x in range(width):
                     row[x] += np.uint8(other[x] < centre[x])
@@ -542,9 +590,9 @@ def _cell_absdiff(left, right, absd, rows, cols, xa, ya, shift, r_in0, r_in1, c_
         a = absd[r]
         for c in range(c_in0, c_r0):
             a[c] = 255
-        lrow = left[ya + r, xa + c_r0:xa + c_r0 + n]
-        rrow = right[ya + r, xa + c_r0 - shift:xa + c_r0 - shift + n]
-        dst = a[c_r0:c_r0 + n]
+        lrow = left[ya + r, xa + c_r0 : xa + c_r0 + n]
+        rrow = right[ya + r, xa + c_r0 - shift : xa + c_r0 - shift + n]
+        dst = a[c_r0 : c_r0 + n]
         for c in range(n):
             p = lrow[c]
             q = rrow[c]
@@ -608,12 +656,22 @@ def _xsobel(image, cap, out):
         below = image[min(y + 1, height - 1)]
         row = out[y]
         for x in range(1, width - 1):
-            g = (np.int32(above[x + 1]) - np.int32(above[x - 1]) + 2 * (np.int32(here[x + 1]) - np.int32(here[x - 1]))
-                 + np.int32(below[x + 1]) - np.int32(below[x - 1]))
+            g = (
+                np.int32(above[x + 1])
+                - np.int32(above[x - 1])
+                + 2 * (np.int32(here[x + 1]) - np.int32(here[x - 1]))
+                + np.int32(below[x + 1])
+                - np.int32(below[x - 1])
+            )
             row[x] = np.uint8(min(max(g, -cap), cap) + cap)
         for x in (0, width - 1):
             xl = max(x - 1, 0)
             xr = min(x + 1, width - 1)
-            g = (np.int32(above[xr]) - np.int32(above[xl]) + 2 * (np.int32(here[xr]) - np.int32(here[xl]))
-                 + np.int32(below[xr]) - np.int32(below[xl]))
+            g = (
+                np.int32(above[xr])
+                - np.int32(above[xl])
+                + 2 * (np.int32(here[xr]) - np.int32(here[xl]))
+                + np.int32(below[xr])
+                - np.int32(below[xl])
+            )
             row[x] = np.uint8(min(max(g, -cap), cap) + cap)

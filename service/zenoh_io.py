@@ -128,8 +128,10 @@ def explain_open_error(text: str, mode: str) -> str:
     if busy:
         endpoint = busy.group(1)
         port = endpoint.rpartition(":")[2]
-        return (f"zenoh.listen: {endpoint}: port {port} is already in use, probably by another `ranging serve` "
-                f"(stop it, or give this one another port: --set 'zenoh.listen=[\"tcp/0.0.0.0:7450\"]')")
+        return (
+            f"zenoh.listen: {endpoint}: port {port} is already in use, probably by another `ranging serve` "
+            f"(stop it, or give this one another port: --set 'zenoh.listen=[\"tcp/0.0.0.0:7450\"]')"
+        )
     return f"zenoh: cannot open a {mode} session: {text}"
 
 
@@ -198,7 +200,12 @@ class ZenohOutput:
             self._declared = [token, queryable]
             self._counts["opens"] += 1
             self._last_error = ""
-        log.info("zenoh %s session %s open (keys %s/…)", self._zc.mode, session.zid(), self._keys["objects"].rsplit("/", 1)[0])
+        log.info(
+            "zenoh %s session %s open (keys %s/…)",
+            self._zc.mode,
+            session.zid(),
+            self._keys["objects"].rsplit("/", 1)[0],
+        )
 
     def _reopen_loop(self) -> None:
         delay = self._zc.retry_min_ms / 1000.0
@@ -341,7 +348,14 @@ class ZenohSubscriber:
     "alive" (message ``{"alive": bool}``); called from zenoh's threads.
     """
 
-    def __init__(self, zenoh_config: ZenohConfig, on_message: Callable[[str, str, Any], None], *, robot_id: str = "*", **overrides: Any):
+    def __init__(
+        self,
+        zenoh_config: ZenohConfig,
+        on_message: Callable[[str, str, Any], None],
+        *,
+        robot_id: str = "*",
+        **overrides: Any,
+    ):
         self._on_message = on_message
         self._warned = False
         self._session = open_session(zenoh_config, **overrides)
@@ -399,7 +413,9 @@ class ZenohSubscriber:
             pass
 
 
-def query_range(session: zenoh.Session, robot_id: str, parameters: str, *, timeout_s: float = 2.0) -> list[tuple[bool, Any]]:
+def query_range(
+    session: zenoh.Session, robot_id: str, parameters: str, *, timeout_s: float = 2.0
+) -> list[tuple[bool, Any]]:
     """Ask ``ranging/<id>/range?<parameters>``; returns [(ok, decoded payload), ...]."""
     out = []
     for reply in session.get(f"{keys(robot_id)['range']}?{parameters}", timeout=timeout_s):

@@ -51,8 +51,9 @@ def _table_parts(setup: dict) -> dict:
     ribbon_view = render.render(left, [render.Floor(style="carpet", seed=11, ribbon=ribbon)], supersample=3)
     table = build_table([ribbon_view], spec, starts_cm=[start], camera_id=f"rig{setup['index']}")
     rect = setup["calibration"].rectification()
-    geometry, rms = fusion.geometry_from_table(table, focal_px=rect.focal_px, cx=rect.cx, cy=rect.cy,
-                                               baseline_cm=rect.baseline_cm)
+    geometry, rms = fusion.geometry_from_table(
+        table, focal_px=rect.focal_px, cx=rect.cx, cy=rect.cy, baseline_cm=rect.baseline_cm
+    )
     return dict(table=table, geometry=geometry, fit_rms=rms, ribbon_view=ribbon_view)
 
 
@@ -65,8 +66,15 @@ def rig(index: int, floor_style: str = "carpet") -> dict:
     calibration = ideal_calibration(f_px=params["f_px"], baseline_cm=params["baseline_cm"], width=WIDTH, height=HEIGHT)
     floor = render.Floor(style=floor_style, seed=5 + index)
     renderers = tuple(render.SceneRenderer(cam, [floor], supersample=2, blur_sigma=0.7) for cam in (left, right))
-    return _Rig(index=index, floor_style=floor_style, params=params, left=left, right=right, calibration=calibration,
-                renderers=renderers)
+    return _Rig(
+        index=index,
+        floor_style=floor_style,
+        params=params,
+        left=left,
+        right=right,
+        calibration=calibration,
+        renderers=renderers,
+    )
 
 
 def nearest_floor_cm(camera) -> float:
@@ -77,12 +85,25 @@ def nearest_floor_cm(camera) -> float:
 
 def _inside(camera, centre, radius_cm, margin_px) -> bool:
     box = render.sphere_bbox(camera, centre, radius_cm)
-    return bool(box) and box[0] > margin_px and box[1] < camera.width - 1 - margin_px and box[2] > margin_px \
+    return (
+        bool(box)
+        and box[0] > margin_px
+        and box[1] < camera.width - 1 - margin_px
+        and box[2] > margin_px
         and box[3] < camera.height - 1 - margin_px
+    )
 
 
-def ball_positions(camera, rng: np.random.Generator, n: int, *, d_range_cm=(60.0, 400.0), radius_cm=RADIUS_CM,
-                   margin_px: float = 3.0, right=None) -> list[np.ndarray]:
+def ball_positions(
+    camera,
+    rng: np.random.Generator,
+    n: int,
+    *,
+    d_range_cm=(60.0, 400.0),
+    radius_cm=RADIUS_CM,
+    margin_px: float = 3.0,
+    right=None,
+) -> list[np.ndarray]:
     """``n`` ball centres (world cm, on the floor) entirely inside the view (and ``right``'s, when
     given: a stereo pair sees the ball in both), ground distance in range."""
     cameras = [camera] if right is None else [camera, right]
@@ -101,7 +122,9 @@ def ball_positions(camera, rng: np.random.Generator, n: int, *, d_range_cm=(60.0
     return out
 
 
-def render_pair(setup: dict, centres, rng: np.random.Generator, *, radius_cm=RADIUS_CM) -> tuple[np.ndarray, np.ndarray]:
+def render_pair(
+    setup: dict, centres, rng: np.random.Generator, *, radius_cm=RADIUS_CM
+) -> tuple[np.ndarray, np.ndarray]:
     """Left and right webcam-like views of balls at ``centres``."""
     spheres = [render.Sphere(c, radius_cm, colour_bgr=BALL_BGR) for c in centres]
     views = [r.render(spheres) for r in setup["renderers"]]

@@ -99,8 +99,16 @@ def _disk_support(blob: np.ndarray, x: int, y: int, cx: float, cy: float, r: flo
     return fill, (x0, y0, x1, y1), mask
 
 
-def _ransac_circles(points: np.ndarray, *, r_min: float, r_max: float, max_count: int, rng: np.random.Generator,
-                    trials: int = 64, tol: float = 1.0) -> list[tuple[float, float, float, np.ndarray]]:
+def _ransac_circles(
+    points: np.ndarray,
+    *,
+    r_min: float,
+    r_max: float,
+    max_count: int,
+    rng: np.random.Generator,
+    trials: int = 64,
+    tol: float = 1.0,
+) -> list[tuple[float, float, float, np.ndarray]]:
     """Circles through a contour made of several circular arcs (touching or overlapping balls).
 
     Greedy RANSAC: the circle with the most contour points within ``tol`` px, refined by a
@@ -148,7 +156,6 @@ def _ransac_circles(points: np.ndarray, *, r_min: float, r_max: float, max_count
     return out
 
 
-
 def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, max_count):
     """Balls in one colour blob: one circle, or several when balls touch or hide each other.
 
@@ -167,7 +174,9 @@ def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, ma
     r_min = max(2.0, math.sqrt(min_area / math.pi))
     rng = np.random.default_rng(len(pts))  # deterministic per blob
     found = []
-    for cu, cv_, cr, _ in _ransac_circles(inner, r_min=r_min, r_max=0.75 * max(blob.shape), max_count=max_count, rng=rng):
+    for cu, cv_, cr, _ in _ransac_circles(
+        inner, r_min=r_min, r_max=0.75 * max(blob.shape), max_count=max_count, rng=rng
+    ):
         cr += 0.5
         f, bb, m = _disk_support(blob, x, y, cu, cv_, cr, width, height)
         if f >= max(min_fill, 0.8):
@@ -182,9 +191,14 @@ def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, ma
     return []
 
 
-
-def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray | None = None, min_fill: float = 0.55,
-                  refine: bool = True) -> list[Detection]:
+def detect_colour(
+    image: np.ndarray,
+    classes=DEFAULT_CLASSES,
+    *,
+    hsv: np.ndarray | None = None,
+    min_fill: float = 0.55,
+    refine: bool = True,
+) -> list[Detection]:
     """Colour blobs of the given classes in a BGR image.
 
     Parameters
@@ -235,16 +249,30 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
             filled = blob.astype(bool)
             n_px = float(filled.sum())
             if colour_class.kind == "ball":
-                for u, v, r, score, bbox, mask in _balls_in_blob(contour, filled, x, y, width, height,
-                                                                 min_area=colour_class.min_area_px, min_fill=min_fill,
-                                                                 max_count=colour_class.max_count):
+                for u, v, r, score, bbox, mask in _balls_in_blob(
+                    contour,
+                    filled,
+                    x,
+                    y,
+                    width,
+                    height,
+                    min_area=colour_class.min_area_px,
+                    min_fill=min_fill,
+                    max_count=colour_class.max_count,
+                ):
                     # the mask's shading bias (~0.4 px) matters for small, far balls (the floor
                     # table's slope is steep there); a near ball's large radius makes it negligible
                     refined = refine_circle(image, u, v, r) if refine and r <= REFINE_MAX_RADIUS_PX else None
                     if refined is not None:
                         u, v, r = refined
-                    found.append((math.pi * r * r, Detection(label=colour_class.label, bbox=bbox, u=u, v=v,
-                                                             contact_v=v + r, mask=mask, score=score)))
+                    found.append(
+                        (
+                            math.pi * r * r,
+                            Detection(
+                                label=colour_class.label, bbox=bbox, u=u, v=v, contact_v=v + r, mask=mask, score=score
+                            ),
+                        )
+                    )
                 continue
             else:
                 ys, xs = np.nonzero(filled)
@@ -256,7 +284,20 @@ def detect_colour(image: np.ndarray, classes=DEFAULT_CLASSES, *, hsv: np.ndarray
                     u = float(xs[bottom].mean() + x)
                 contact_v = float(y + h - 0.5)
                 score = min(1.0, n_px / float(w * h))
-            found.append((n_px, Detection(label=colour_class.label, bbox=(x, y, x + w, y + h), u=u, v=v, contact_v=contact_v, mask=filled, score=score)))
+            found.append(
+                (
+                    n_px,
+                    Detection(
+                        label=colour_class.label,
+                        bbox=(x, y, x + w, y + h),
+                        u=u,
+                        v=v,
+                        contact_v=contact_v,
+                        mask=filled,
+                        score=score,
+                    ),
+                )
+            )
         found.sort(key=lambda item: -item[0])
         detections.extend(det for _, det in found[: colour_class.max_count])
     return detections

@@ -102,7 +102,7 @@ class Collector:
 
     def _on_sample(self, sample) -> None:
         now = time.monotonic()
-        kind = str(sample.key_expr)[len(self._prefix):]
+        kind = str(sample.key_expr)[len(self._prefix) :]
         try:
             message = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
         except Exception:
@@ -122,7 +122,9 @@ class Collector:
         statuses = self.of("status")
         return statuses[-1][1] if statuses else None
 
-    def wait_status(self, predicate: Callable[[dict], bool], timeout_s: float, since: float = float("-inf")) -> tuple[float, dict] | None:
+    def wait_status(
+        self, predicate: Callable[[dict], bool], timeout_s: float, since: float = float("-inf")
+    ) -> tuple[float, dict] | None:
         """The first status (arrival time, message) after ``since`` satisfying ``predicate``."""
         deadline = time.monotonic() + timeout_s
         while True:
@@ -179,8 +181,11 @@ class NotifySocket:
     def times(self, text: str, since: float = float("-inf"), until: float = float("inf")) -> list[float]:
         """Arrival times of notifications equal to ``text`` (or starting with it when it ends in '=')."""
         with self._lock:
-            return [t for t, line in self.items
-                    if since <= t < until and (line == text or (text.endswith("=") and line.startswith(text)))]
+            return [
+                t
+                for t, line in self.items
+                if since <= t < until and (line == text or (text.endswith("=") and line.startswith(text)))
+            ]
 
     def close(self) -> None:
         self._stop.set()
@@ -243,8 +248,16 @@ def sim_settings(robot_id: str, port: int | None, *, mode: str = "client", **ext
 class Serve:
     """The real ``python -m service serve`` process (see the module docstring)."""
 
-    def __init__(self, directory: Path, settings: dict | None = None, overrides: Iterable[str] = (), *,
-                 args: Iterable[str] = (), notify: NotifySocket | None = None, env: dict | None = None):
+    def __init__(
+        self,
+        directory: Path,
+        settings: dict | None = None,
+        overrides: Iterable[str] = (),
+        *,
+        args: Iterable[str] = (),
+        notify: NotifySocket | None = None,
+        env: dict | None = None,
+    ):
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.stdout_path = self.directory / f"serve-{id(self)}.out"
@@ -266,8 +279,9 @@ class Serve:
         self._out = open(self.stdout_path, "wb")
         self._err = open(self.stderr_path, "wb")
         self.started_s = time.monotonic()
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=full_env, stdout=self._out, stderr=self._err,
-                                     stdin=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(
+            cmd, cwd=ROOT, env=full_env, stdout=self._out, stderr=self._err, stdin=subprocess.DEVNULL
+        )
 
     @property
     def pid(self) -> int:
@@ -289,7 +303,9 @@ class Serve:
             if self.proc.poll() is not None:
                 break
             time.sleep(0.05)
-        raise AssertionError(f"no {prefix!r} line (exit {self.proc.poll()}); stdout:\n{self.stdout()}\nstderr:\n{self.stderr()[-3000:]}")
+        raise AssertionError(
+            f"no {prefix!r} line (exit {self.proc.poll()}); stdout:\n{self.stdout()}\nstderr:\n{self.stderr()[-3000:]}"
+        )
 
     def wait_serving(self, timeout_s: float = 60.0) -> float:
         """Wait for the 'serving' line; its time (monotonic s)."""
@@ -322,13 +338,22 @@ class Serve:
         return f"cmd: {' '.join(self.cmd)}\nstdout:\n{self.stdout()[-2000:]}\nstderr:\n{self.stderr()[-4000:]}"
 
 
-def run_cli(args: list[str], *, timeout_s: float = 60.0, env: dict | None = None, cwd: Path | None = None) -> subprocess.CompletedProcess:
+def run_cli(
+    args: list[str], *, timeout_s: float = 60.0, env: dict | None = None, cwd: Path | None = None
+) -> subprocess.CompletedProcess:
     """``python -m service ARGS`` to completion (text output)."""
     full_env = dict(os.environ, PYTHONPATH=str(ROOT), XDG_CACHE_HOME=cache_dir())
     full_env.pop("NOTIFY_SOCKET", None)
     full_env.update(env or {})
-    return subprocess.run([PYTHON, "-m", "service", *args], cwd=cwd or ROOT, env=full_env, capture_output=True,
-                          text=True, timeout=timeout_s, stdin=subprocess.DEVNULL)
+    return subprocess.run(
+        [PYTHON, "-m", "service", *args],
+        cwd=cwd or ROOT,
+        env=full_env,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        stdin=subprocess.DEVNULL,
+    )
 
 
 def one_clear_error(result: subprocess.CompletedProcess, *, names: Iterable[str] = ()) -> str:
@@ -378,8 +403,9 @@ def write_sim_calibration(path: Path, *, seed: int = 3) -> Path:
 
 
 def file_settings(robot_id: str, port: int, recording: Path, calibration: Path, **extra) -> dict:
-    settings = sim_settings(robot_id, port, **{"cameras.left": f"file:{recording}", "cameras.loop": True,
-                                               "calibration": str(calibration)})
+    settings = sim_settings(
+        robot_id, port, **{"cameras.left": f"file:{recording}", "cameras.loop": True, "calibration": str(calibration)}
+    )
     settings.update(extra)
     return settings
 
@@ -402,8 +428,12 @@ class RouterProcess:
 
     def __init__(self, port: int, timeout_s: float = 20.0):
         self.port = port
-        self.proc = subprocess.Popen([PYTHON, "-c", _ROUTER_SCRIPT, str(port)], stdout=subprocess.PIPE,
-                                     stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(
+            [PYTHON, "-c", _ROUTER_SCRIPT, str(port)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            stdin=subprocess.DEVNULL,
+        )
         line = b""
         deadline = time.monotonic() + timeout_s
         import select

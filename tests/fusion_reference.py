@@ -14,8 +14,16 @@ import math
 import cv2
 import numpy as np
 
-from service.fusion import CONSISTENCY_SIGMAS, SIGMA_V_CONTACT_PX, TABLE_REL_ERROR, ObjectInputs, RigGeometry, \
-    _confidence, colour_membership, table_distance
+from service.fusion import (
+    CONSISTENCY_SIGMAS,
+    SIGMA_V_CONTACT_PX,
+    TABLE_REL_ERROR,
+    ObjectInputs,
+    RigGeometry,
+    _confidence,
+    colour_membership,
+    table_distance,
+)
 from service.model import Detection, ObjectEstimate
 
 

@@ -20,8 +20,9 @@ from tests.link_spec_decoder import SpecDecoder
 
 
 class PtyPort:
-    def __init__(self, directory: Path, *, plugged: bool = True, reading: bool = True,
-                 drain_bytes_per_s: float | None = None):
+    def __init__(
+        self, directory: Path, *, plugged: bool = True, reading: bool = True, drain_bytes_per_s: float | None = None
+    ):
         """``drain_bytes_per_s``: read no faster than this (a UART's rate: baud / 10 for 8N1),
         so that a link producing more than the line carries backs up as on real hardware."""
         self.drain_bytes_per_s = drain_bytes_per_s

@@ -35,7 +35,9 @@ def one_error_line(proc: subprocess.CompletedProcess) -> str:
 
 def test_from_numbers_gives_an_identity_rig(tmp_path):
     out = tmp_path / "rig.yaml"
-    proc = ranging("calibrate", "ideal", "--size", "320x240", "--focal-px", "420", "--baseline-cm", "10", "--out", out, "--json")
+    proc = ranging(
+        "calibrate", "ideal", "--size", "320x240", "--focal-px", "420", "--baseline-cm", "10", "--out", out, "--json"
+    )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     assert summary["identity"] and summary["doffs_px"] == 0
@@ -50,24 +52,47 @@ def test_from_numbers_gives_an_identity_rig(tmp_path):
 
 def test_principal_point_is_kept(tmp_path):
     out = tmp_path / "rig.yaml"
-    proc = ranging("calibrate", "ideal", "--size", "320x240", "--focal-px", "300", "--baseline-cm", "6", "--cx", "158.25",
-                   "--cy", "121", "--out", out)
+    proc = ranging(
+        "calibrate",
+        "ideal",
+        "--size",
+        "320x240",
+        "--focal-px",
+        "300",
+        "--baseline-cm",
+        "6",
+        "--cx",
+        "158.25",
+        "--cy",
+        "121",
+        "--out",
+        out,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "wrote" in proc.stdout and "baseline 6 cm" in proc.stdout
     rect = load_calibration(out).rectification()
     assert (rect.cx, rect.cy) == (158.25, 121.0)
 
 
-@pytest.mark.parametrize("args, words", [
-    (["--size", "320", "--focal-px", "300", "--baseline-cm", "6"], ["--size '320'", "WIDTHxHEIGHT"]),
-    (["--size", "320x240", "--focal-px", "-3", "--baseline-cm", "6"], ["--focal-px -3", "positive"]),
-    (["--size", "320x240", "--focal-px", "300", "--baseline-cm", "0"], ["--baseline-cm 0", "positive"]),
-    (["--size", "320x240", "--focal-px", "300"], ["needs --baseline-cm"]),
-    (["--size", "320x240", "--focal-px", "300", "--baseline-cm", "6", "--cx", "400"], ["--cx 400", "inside the image"]),
-    (["--from", "nonexistent.txt"], ["--from nonexistent.txt", "no such file"]),
-    (["--from", str(CALIBS / "eth3d_terrace_calib.txt"), "--focal-px", "3"], ["drop --focal-px"]),
-    (["--from", str(CALIBS / "eth3d_terrace_calib.txt"), "--size", "320x240"], ["not a uniform scaling", "713x434"]),
-])
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--size", "320", "--focal-px", "300", "--baseline-cm", "6"], ["--size '320'", "WIDTHxHEIGHT"]),
+        (["--size", "320x240", "--focal-px", "-3", "--baseline-cm", "6"], ["--focal-px -3", "positive"]),
+        (["--size", "320x240", "--focal-px", "300", "--baseline-cm", "0"], ["--baseline-cm 0", "positive"]),
+        (["--size", "320x240", "--focal-px", "300"], ["needs --baseline-cm"]),
+        (
+            ["--size", "320x240", "--focal-px", "300", "--baseline-cm", "6", "--cx", "400"],
+            ["--cx 400", "inside the image"],
+        ),
+        (["--from", "nonexistent.txt"], ["--from nonexistent.txt", "no such file"]),
+        (["--from", str(CALIBS / "eth3d_terrace_calib.txt"), "--focal-px", "3"], ["drop --focal-px"]),
+        (
+            ["--from", str(CALIBS / "eth3d_terrace_calib.txt"), "--size", "320x240"],
+            ["not a uniform scaling", "713x434"],
+        ),
+    ],
+)
 def test_bad_values_get_one_line(tmp_path, args, words):
     line = one_error_line(ranging("calibrate", "ideal", *args, "--out", tmp_path / "x.yaml"))
     for w in words:
@@ -104,8 +129,12 @@ def test_middlebury_calib_txt_with_doffs_shifts_the_right_view(tmp_path):
     assert rect.baseline_cm == pytest.approx(16.9748)
     # the rectified right view is the raw one moved left by doffs columns (whole number here: 515 -> 515.172)
     small = tmp_path / "small.yaml"
-    assert ranging("calibrate", "ideal", "--from", CALIBS / "middlebury_sword_calib.txt", "--size", "721x489",
-                   "--out", small).returncode == 0
+    assert (
+        ranging(
+            "calibrate", "ideal", "--from", CALIBS / "middlebury_sword_calib.txt", "--size", "721x489", "--out", small
+        ).returncode
+        == 0
+    )
     cal = load_calibration(small)
     doffs = cal.M2[0, 2] - cal.M1[0, 2]
     assert doffs == pytest.approx((2805.938 + 0.5) / 4 - (2290.766 + 0.5) / 4)
@@ -128,7 +157,8 @@ def test_middlebury_disparity_after_rectification_is_f_b_over_z(tmp_path):
     f, cx, doffs = info["focal_px"], info["cx_left"], info["doffs_px"]
     (tmp_path / "calib.txt").write_text(
         f"cam0=[{f} 0 {cx}; 0 {f} {(h - 1) / 2}; 0 0 1]\ncam1=[{f} 0 {cx + doffs}; 0 {f} {(h - 1) / 2}; 0 0 1]\n"
-        f"doffs={doffs}\nbaseline={info['baseline_mm']}\nwidth={w}\nheight={h}\n")
+        f"doffs={doffs}\nbaseline={info['baseline_mm']}\nwidth={w}\nheight={h}\n"
+    )
     out = tmp_path / "moto.yaml"
     assert ranging("calibrate", "ideal", "--from", tmp_path / "calib.txt", "--out", out).returncode == 0
     cal = load_calibration(out)
@@ -151,7 +181,9 @@ def test_kitti_calib(tmp_path):
     line = one_error_line(ranging("calibrate", "ideal", "--from", calib, "--out", tmp_path / "k.yaml"))
     assert "does not state the image size" in line and "--size" in line
     height, width = cv2.imread(str(scene / "left.png")).shape[:2]
-    proc = ranging("calibrate", "ideal", "--from", calib, "--size", f"{width}x{height}", "--out", tmp_path / "k.yaml", "--json")
+    proc = ranging(
+        "calibrate", "ideal", "--from", calib, "--size", f"{width}x{height}", "--out", tmp_path / "k.yaml", "--json"
+    )
     assert proc.returncode == 0, proc.stderr
     rect = load_calibration(tmp_path / "k.yaml").rectification()
     assert rect.identity
@@ -160,17 +192,34 @@ def test_kitti_calib(tmp_path):
 
 
 # -- calibrate stereo: the square's unit ---------------------------------------------------------------
-@pytest.mark.parametrize("square, units, words", [
-    ("60.5", "cm", ["--square 60.5 cm", "over 20 cm", "--square 6.05", "--units mm", "--force"]),
-    ("6.05", "m", ["--square 6.05 m", "over 20 cm", "--units mm"]),
-    ("0.0605", "cm", ["--square 0.0605 cm", "under 5 mm", "--force"]),
-    ("-2", "cm", ["--square -2", "positive"]),
-])
+@pytest.mark.parametrize(
+    "square, units, words",
+    [
+        ("60.5", "cm", ["--square 60.5 cm", "over 20 cm", "--square 6.05", "--units mm", "--force"]),
+        ("6.05", "m", ["--square 6.05 m", "over 20 cm", "--units mm"]),
+        ("0.0605", "cm", ["--square 0.0605 cm", "under 5 mm", "--force"]),
+        ("-2", "cm", ["--square -2", "positive"]),
+    ],
+)
 def test_implausible_square_is_refused_before_any_work(tmp_path, square, units, words):
     pairs = tmp_path / "pairs"
     pairs.mkdir()
-    line = one_error_line(ranging("calibrate", "stereo", "--pairs", pairs, "--board", "7x6", "--square", square,
-                                  "--units", units, "--out", tmp_path / "o.yaml"))
+    line = one_error_line(
+        ranging(
+            "calibrate",
+            "stereo",
+            "--pairs",
+            pairs,
+            "--board",
+            "7x6",
+            "--square",
+            square,
+            "--units",
+            units,
+            "--out",
+            tmp_path / "o.yaml",
+        )
+    )
     for w in words:
         assert w in line, line
 
@@ -180,7 +229,10 @@ def test_square_in_mm_typed_as_cm_on_real_pairs(tmp_path):
     """rig1's squares are 60.5 mm: typed as 60.5 with the default unit (cm) the command stops at once,
     before reading the 60 images, instead of writing a baseline ten times too long."""
     pairs = shared_path("calibration", "rig1", "pairs")
-    line = one_error_line(ranging("calibrate", "stereo", "--pairs", pairs, "--board", "7x6", "--square", "60.5",
-                                  "--out", tmp_path / "o.yaml"))
+    line = one_error_line(
+        ranging(
+            "calibrate", "stereo", "--pairs", pairs, "--board", "7x6", "--square", "60.5", "--out", tmp_path / "o.yaml"
+        )
+    )
     assert "--square 60.5 cm" in line and "--units mm" in line
     assert not (tmp_path / "o.yaml").exists()

@@ -32,15 +32,24 @@ def reference_rig1() -> tuple[StereoCalibration, dict]:
     ref = json.loads((shared_path(*RIG1) / "reference-rig.json").read_text())
     cal = StereoCalibration(
         image_size=tuple(ref["res1"]),
-        M1=ref["intrinsic1"], D1=ref["distCoeffs1"], M2=ref["intrinsic2"], D2=ref["distCoeffs2"],
-        R=ref["R"], T=ref["T"], units="mm",
+        M1=ref["intrinsic1"],
+        D1=ref["distCoeffs1"],
+        M2=ref["intrinsic2"],
+        D2=ref["distCoeffs2"],
+        R=ref["R"],
+        T=ref["T"],
+        units="mm",
     )
     return cal, ref
 
 
 def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "service", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+        [sys.executable, "-m", "service", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
 
@@ -65,8 +74,14 @@ def test_ideal_round_trip_exact(tmp_path):
 def test_real_rig_round_trip_with_rectification_and_regression(tmp_path):
     cal, _ = reference_rig1()
     rect = cal.rectification()
-    regression = {"kind": "polynomial", "order": 3, "coefficients": [1e-3, -0.25, 31.5, 7.0], "rmse_cm": 1.75,
-                  "cv_rmse_cm": {"1": 4.0, "2": 2.0}, "n_samples": 12}
+    regression = {
+        "kind": "polynomial",
+        "order": 3,
+        "coefficients": [1e-3, -0.25, 31.5, 7.0],
+        "rmse_cm": 1.75,
+        "cv_rmse_cm": {"1": 4.0, "2": 2.0},
+        "n_samples": 12,
+    }
     full = cal.replace(R1=rect.R1, R2=rect.R2, P1=rect.P1, P2=rect.P2, Q=rect.Q, regression=regression)
     back = load_calibration(save_calibration(full, tmp_path / "rig.yaml"))
     assert back.units == "mm"
@@ -141,8 +156,9 @@ def test_reference_rig1_rectification():
 
 
 def test_image_size_mismatch_is_refused(tmp_path):
-    cal = load_calibration(save_calibration(ideal_calibration(f_px=300, baseline_cm=16, width=320, height=240),
-                                            tmp_path / "c.yaml"))
+    cal = load_calibration(
+        save_calibration(ideal_calibration(f_px=300, baseline_cm=16, width=320, height=240), tmp_path / "c.yaml")
+    )
     image = np.zeros((480, 640), np.uint8)
     with pytest.raises(CalibrationError, match=r"640x480 .*c\.yaml is for 320x240"):
         check_image_size(cal, image)
@@ -153,8 +169,11 @@ def test_image_size_mismatch_is_refused(tmp_path):
 
 
 def _good_text() -> str:
-    return calibration_to_yaml(ideal_calibration(f_px=300, baseline_cm=16, width=320, height=240).replace(
-        regression={"kind": "polynomial", "coefficients": [1.0, 2.0]}))
+    return calibration_to_yaml(
+        ideal_calibration(f_px=300, baseline_cm=16, width=320, height=240).replace(
+            regression={"kind": "polynomial", "coefficients": [1.0, 2.0]}
+        )
+    )
 
 
 def test_missing_and_empty_and_binary_files_named(tmp_path):
@@ -195,13 +214,31 @@ def test_every_truncation_is_refused(tmp_path):
         (lambda t: t.replace("dt: i", "dt: d").replace("data: [ 320, 240 ]", "data: [ 320.5, 240. ]"), "image_size"),
         (lambda t: t.replace("units: cm", "units: furlong"), "units"),
         (lambda t: t.replace("units: cm", "units: 3"), "units"),
-        (lambda t: t.replace("D1: !!opencv-matrix\n   rows: 1\n   cols: 5", "D1: !!opencv-matrix\n   rows: 2\n   cols: 3").replace("data: [ 0., 0., 0., 0., 0. ]", "data: [ 0., 0., 0., 0., 0., 0. ]", 1), "D1 must hold"),
-        (lambda t: t.replace("   rows: 3\n   cols: 3\n   dt: d\n   data: [ 300.", "   rows: 1\n   cols: 9\n   dt: d\n   data: [ 300.", 1), "M1 must be"),
+        (
+            lambda t: t.replace(
+                "D1: !!opencv-matrix\n   rows: 1\n   cols: 5", "D1: !!opencv-matrix\n   rows: 2\n   cols: 3"
+            ).replace("data: [ 0., 0., 0., 0., 0. ]", "data: [ 0., 0., 0., 0., 0., 0. ]", 1),
+            "D1 must hold",
+        ),
+        (
+            lambda t: t.replace(
+                "   rows: 3\n   cols: 3\n   dt: d\n   data: [ 300.",
+                "   rows: 1\n   cols: 9\n   dt: d\n   data: [ 300.",
+                1,
+            ),
+            "M1 must be",
+        ),
         (lambda t: t.replace("M2: !!opencv-matrix\n   rows: 3", "M2: !!opencv-matrix\nrows: 3"), "corrupt.yaml"),
         (lambda t: t + "garbage: [ 1, 2\n", "broken calibration file \\(line 4[0-9]: "),
         (lambda t: "%YAML:1.0\n---\n- 1\n- 2\n", "corrupt.yaml"),
         (lambda t: "just some words\n", "corrupt.yaml"),
-        (lambda t: t.replace("R: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ 1.", "R: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ 2."), "R is not a rotation"),
+        (
+            lambda t: t.replace(
+                "R: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ 1.",
+                "R: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ 2.",
+            ),
+            "R is not a rotation",
+        ),
         (lambda t: t.replace("data: [ -16., 0., 0. ]", "data: [ 0., 0., 0. ]"), "T is zero"),
     ],
 )
@@ -217,14 +254,24 @@ def test_corrupt_files_refused_naming_the_file(tmp_path, edit, message):
 
 
 def test_column_distortion_vector_accepted(tmp_path):
-    text = _good_text().replace("D1: !!opencv-matrix\n   rows: 1\n   cols: 5", "D1: !!opencv-matrix\n   rows: 5\n   cols: 1")
+    text = _good_text().replace(
+        "D1: !!opencv-matrix\n   rows: 1\n   cols: 5", "D1: !!opencv-matrix\n   rows: 5\n   cols: 1"
+    )
     (tmp_path / "c.yaml").write_text(text)
     assert load_calibration(tmp_path / "c.yaml").D1.shape == (1, 5)
 
 
-@pytest.mark.parametrize("size_text", ["image_size: [ 320, 240 ]", "image_size: !!opencv-matrix\n   rows: 1\n   cols: 2\n   dt: d\n   data: [ 320., 240. ]"])
+@pytest.mark.parametrize(
+    "size_text",
+    [
+        "image_size: [ 320, 240 ]",
+        "image_size: !!opencv-matrix\n   rows: 1\n   cols: 2\n   dt: d\n   data: [ 320., 240. ]",
+    ],
+)
 def test_image_size_as_sequence_or_integral_reals(tmp_path, size_text):
-    text = _good_text().replace("image_size: !!opencv-matrix\n   rows: 1\n   cols: 2\n   dt: i\n   data: [ 320, 240 ]", size_text)
+    text = _good_text().replace(
+        "image_size: !!opencv-matrix\n   rows: 1\n   cols: 2\n   dt: i\n   data: [ 320, 240 ]", size_text
+    )
     assert size_text in text
     (tmp_path / "c.yaml").write_text(text)
     assert load_calibration(tmp_path / "c.yaml").image_size == (320, 240)
@@ -318,7 +365,9 @@ def test_rig1_stereo_calibration_meets_target(rig1_corners):
 def test_rig1_calibration_stable_across_pair_subsets(rig1_corners, subset):
     """Half of the poses give the same rig: the baseline within 1%; fx, which half the poses
     constrain less (pairs 0-11 are near-parallel sweeps), within 2.5%."""
-    index = {"even": range(0, 30, 2), "odd": range(1, 30, 2), "first-half": range(15), "second-half": range(15, 30)}[subset]
+    index = {"even": range(0, 30, 2), "odd": range(1, 30, 2), "first-half": range(15), "second-half": range(15, 30)}[
+        subset
+    ]
     fit = calibrate_stereo([rig1_corners[i] for i in index], BOARD, (1280, 720))
     _assert_matches_reference(fit.calibration, fit.rms_px, fx_rel=0.025)
     if subset == "first-half":  # mostly fronto-parallel sweeps: flagged for the user
@@ -356,7 +405,9 @@ def test_no_board_found_and_colour_input():
     blank = np.full_like(image, 128)
     assert find_corners(blank, BOARD.pattern_size) is None
     colour = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-    np.testing.assert_allclose(find_corners(colour, BOARD.pattern_size), find_corners(image, BOARD.pattern_size), atol=1e-4)
+    np.testing.assert_allclose(
+        find_corners(colour, BOARD.pattern_size), find_corners(image, BOARD.pattern_size), atol=1e-4
+    )
     with pytest.raises(ValueError, match="uint8"):
         find_corners(image.astype(np.float32), BOARD.pattern_size)
 
@@ -384,13 +435,13 @@ def test_match_orientation_reverses_a_flipped_view(rig1_corners):
 def test_pair_taker_needs_still_board_and_new_pose(rig1_corners):
     taker = PairTaker((1280, 720))
     p0, p1 = rig1_corners[0], rig1_corners[1]
-    assert not taker.offer(p0.left, p0.right)          # first sight: not yet known to be still
+    assert not taker.offer(p0.left, p0.right)  # first sight: not yet known to be still
     assert taker.offer(p0.left + 0.3, p0.right - 0.3)  # still → taken
-    assert not taker.offer(p0.left, p0.right)          # same pose again: not taken
-    assert not taker.offer(p1.left, p1.right)          # new pose but moving (jumped since last frame)
-    assert not taker.offer(p1.left, None)              # lost in the right view
+    assert not taker.offer(p0.left, p0.right)  # same pose again: not taken
+    assert not taker.offer(p1.left, p1.right)  # new pose but moving (jumped since last frame)
+    assert not taker.offer(p1.left, None)  # lost in the right view
     assert not taker.offer(p1.left, p1.right)
-    assert taker.offer(p1.left, p1.right)              # still now, and moved since pair 0
+    assert taker.offer(p1.left, p1.right)  # still now, and moved since pair 0
     assert len(taker.taken) == 2
 
 
@@ -410,8 +461,11 @@ def test_pair_taker_over_a_sequence(rig1_corners):
             assert board_moved(b, a, min_fraction=0.05, image_size=(1280, 720))
     for pair in rig1_corners:  # a pose not taken is near one that was
         if pair.name not in taken_names:
-            assert any(np.mean(np.linalg.norm(pair.left - t, axis=1)) <= 0.05 * diag
-                       or np.mean(np.linalg.norm(pair.left - t[::-1], axis=1)) <= 0.05 * diag for t in taken)
+            assert any(
+                np.mean(np.linalg.norm(pair.left - t, axis=1)) <= 0.05 * diag
+                or np.mean(np.linalg.norm(pair.left - t[::-1], axis=1)) <= 0.05 * diag
+                for t in taken
+            )
 
 
 def test_coverage_grid_counts_corners(rig1_corners):
@@ -455,8 +509,9 @@ def test_cli_stereo_pairs_with_skips(tmp_path):
     (folder / "100_L.png").symlink_to(src / "1_L.png")  # no right image
     (folder / "notes.txt").write_text("not an image\n")
     out = tmp_path / "rig1.yaml"
-    proc = run_cli("calibrate", "stereo", "--pairs", str(folder), "--board", "7x6", "--square", "6.05",
-                   "--out", str(out), "--json")
+    proc = run_cli(
+        "calibrate", "stereo", "--pairs", str(folder), "--board", "7x6", "--square", "6.05", "--out", str(out), "--json"
+    )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     for key in ("rms_px", "pairs_used", "pairs_skipped", "baseline", "units", "fx", "fy"):
@@ -490,8 +545,23 @@ def test_cli_stereo_text_report(tmp_path, capsys):
         for side in "LR":
             (folder / f"{n}_{side}.png").symlink_to(src / f"{n}_{side}.png")
     (folder / "7_L.png").symlink_to(src / "7_L.png")
-    assert main(["calibrate", "stereo", "--pairs", str(folder), "--board", "7x6", "--square", "6.05",
-                 "--out", str(tmp_path / "c.yaml")]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "stereo",
+                "--pairs",
+                str(folder),
+                "--board",
+                "7x6",
+                "--square",
+                "6.05",
+                "--out",
+                str(tmp_path / "c.yaml"),
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "stereo RMS" in out and "per-pair RMS" in out and "skipped: 7: no right image" in out
     assert f"wrote {tmp_path / 'c.yaml'}" in out
@@ -502,9 +572,27 @@ def test_cli_live_mode_from_a_recording(tmp_path):
     src = shared_path(*RIG1, "pairs")
     saved = tmp_path / "taken"
     out = tmp_path / "live.yaml"
-    proc = run_cli("calibrate", "stereo", "--left", f"file:{src}/%d_L.png", "--right", f"file:{src}/%d_R.png",
-                   "--board", "7x6", "--square", "6.05", "--still-px", "0", "--count", "12",
-                   "--save-pairs", str(saved), "--out", str(out), "--json")
+    proc = run_cli(
+        "calibrate",
+        "stereo",
+        "--left",
+        f"file:{src}/%d_L.png",
+        "--right",
+        f"file:{src}/%d_R.png",
+        "--board",
+        "7x6",
+        "--square",
+        "6.05",
+        "--still-px",
+        "0",
+        "--count",
+        "12",
+        "--save-pairs",
+        str(saved),
+        "--out",
+        str(out),
+        "--json",
+    )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert len(result["pairs_used"]) + len(result["pairs_dropped"]) == 12
@@ -515,21 +603,78 @@ def test_cli_live_mode_from_a_recording(tmp_path):
 
 
 BAD_INPUT = [
-        (["calibrate", "stereo", "--pairs", "/nonexistent/dir", "--board", "7x6", "--square", "2", "--out", "x.yaml"], "not a folder"),
-        (["calibrate", "stereo", "--pairs", "{tmp}", "--board", "7by6", "--square", "2", "--out", "{tmp}/x.yaml"], "COLSxROWS"),
-        (["calibrate", "stereo", "--pairs", "{tmp}", "--board", "7x6", "--square", "0", "--out", "{tmp}/x.yaml"], "square"),
-        (["calibrate", "stereo", "--pairs", "{tmp}", "--board", "7x6", "--square", "2", "--out", "{tmp}/x.yaml"], "no image pairs"),
-        (["calibrate", "stereo", "--pairs", "{blank}", "--board", "7x6", "--square", "2", "--out", "{tmp}/x.yaml"], "not found"),
-        (["calibrate", "stereo", "--left", "v4l2:/dev/video99", "--right", "v4l2:/dev/video98", "--board", "7x6",
-          "--square", "2", "--out", "{tmp}/x.yaml"], "cannot open"),
-        (["calibrate", "stereo", "--left", "v4l2:/dev/video99", "--board", "7x6", "--square", "2", "--out", "{tmp}/x.yaml"], "--right"),
-        (["calibrate", "stereo", "--left", "usb:3", "--right", "usb:4", "--board", "7x6", "--square", "2", "--out", "{tmp}/x.yaml"], "v4l2"),
-        (["calibrate", "ros", "{tmp}/none_l.yaml", "{tmp}/none_r.yaml", "--out", "{tmp}/x.yaml"], "not found"),
-        (["calibrate", "regression", "--calibration", "{tmp}/none.yaml", "--samples", "{tmp}/s.csv"], "none.yaml"),
-        (["calibrate", "regression", "--calibration", "{calib}", "--samples", "{tmp}/s.csv"], "s.csv"),
-        (["calibrate", "regression", "--calibration", "{calib}", "--samples", "{badcsv}"], "bad.csv line 3"),
-        (["calibrate", "regression", "--calibration", "{calib}", "--samples", "{badcsv}", "--orders", "x"], "--orders"),
-        (["calibrate", "regression", "--calibration", "{corrupt}", "--samples", "{badcsv}"], "corrupt.yaml"),
+    (
+        ["calibrate", "stereo", "--pairs", "/nonexistent/dir", "--board", "7x6", "--square", "2", "--out", "x.yaml"],
+        "not a folder",
+    ),
+    (
+        ["calibrate", "stereo", "--pairs", "{tmp}", "--board", "7by6", "--square", "2", "--out", "{tmp}/x.yaml"],
+        "COLSxROWS",
+    ),
+    (["calibrate", "stereo", "--pairs", "{tmp}", "--board", "7x6", "--square", "0", "--out", "{tmp}/x.yaml"], "square"),
+    (
+        ["calibrate", "stereo", "--pairs", "{tmp}", "--board", "7x6", "--square", "2", "--out", "{tmp}/x.yaml"],
+        "no image pairs",
+    ),
+    (
+        ["calibrate", "stereo", "--pairs", "{blank}", "--board", "7x6", "--square", "2", "--out", "{tmp}/x.yaml"],
+        "not found",
+    ),
+    (
+        [
+            "calibrate",
+            "stereo",
+            "--left",
+            "v4l2:/dev/video99",
+            "--right",
+            "v4l2:/dev/video98",
+            "--board",
+            "7x6",
+            "--square",
+            "2",
+            "--out",
+            "{tmp}/x.yaml",
+        ],
+        "cannot open",
+    ),
+    (
+        [
+            "calibrate",
+            "stereo",
+            "--left",
+            "v4l2:/dev/video99",
+            "--board",
+            "7x6",
+            "--square",
+            "2",
+            "--out",
+            "{tmp}/x.yaml",
+        ],
+        "--right",
+    ),
+    (
+        [
+            "calibrate",
+            "stereo",
+            "--left",
+            "usb:3",
+            "--right",
+            "usb:4",
+            "--board",
+            "7x6",
+            "--square",
+            "2",
+            "--out",
+            "{tmp}/x.yaml",
+        ],
+        "v4l2",
+    ),
+    (["calibrate", "ros", "{tmp}/none_l.yaml", "{tmp}/none_r.yaml", "--out", "{tmp}/x.yaml"], "not found"),
+    (["calibrate", "regression", "--calibration", "{tmp}/none.yaml", "--samples", "{tmp}/s.csv"], "none.yaml"),
+    (["calibrate", "regression", "--calibration", "{calib}", "--samples", "{tmp}/s.csv"], "s.csv"),
+    (["calibrate", "regression", "--calibration", "{calib}", "--samples", "{badcsv}"], "bad.csv line 3"),
+    (["calibrate", "regression", "--calibration", "{calib}", "--samples", "{badcsv}", "--orders", "x"], "--orders"),
+    (["calibrate", "regression", "--calibration", "{corrupt}", "--samples", "{badcsv}"], "corrupt.yaml"),
 ]
 
 
@@ -565,8 +710,13 @@ def _bad_input_files(tmp_path) -> dict:
     calib = save_calibration(ideal_calibration(f_px=300, baseline_cm=16, width=320, height=240), tmp_path / "c.yaml")
     (tmp_path / "bad.csv").write_text("disparity_px,distance_cm\n10,100\n5,abc\n")
     (tmp_path / "corrupt.yaml").write_text(calib.read_text()[:200])
-    return {"tmp": str(tmp_path), "blank": str(blank), "calib": str(calib), "badcsv": str(tmp_path / "bad.csv"),
-            "corrupt": str(tmp_path / "corrupt.yaml")}
+    return {
+        "tmp": str(tmp_path),
+        "blank": str(blank),
+        "calib": str(calib),
+        "badcsv": str(tmp_path / "bad.csv"),
+        "corrupt": str(tmp_path / "corrupt.yaml"),
+    }
 
 
 # -- ROS camera_info import ---------------------------------------------------------------------------
@@ -579,10 +729,21 @@ def _ros_pair_of_known_rig() -> tuple[StereoCalibration, str, str]:
     m2 = np.array([[421.5, 0, 158.0], [0, 420.5, 121.0], [0, 0, 1]])
     rot = cv2.Rodrigues(np.array([0.002, np.radians(1.0), -0.003]))[0]
     t = -rot @ np.array([[12.0], [0.1], [0.05]])
-    cal = StereoCalibration(image_size=(320, 240), M1=m1, D1=[[-0.12, 0.05, 0.001, -0.0005, 0.0]],
-                            M2=m2, D2=[[-0.11, 0.04, -0.0007, 0.0003, 0.0]], R=rot, T=t, units="cm")
-    return cal, ros_camera_info_yaml(cal, "left", camera_name="narrow_stereo/left"), \
-        ros_camera_info_yaml(cal, "right", camera_name="narrow_stereo/right")
+    cal = StereoCalibration(
+        image_size=(320, 240),
+        M1=m1,
+        D1=[[-0.12, 0.05, 0.001, -0.0005, 0.0]],
+        M2=m2,
+        D2=[[-0.11, 0.04, -0.0007, 0.0003, 0.0]],
+        R=rot,
+        T=t,
+        units="cm",
+    )
+    return (
+        cal,
+        ros_camera_info_yaml(cal, "left", camera_name="narrow_stereo/left"),
+        ros_camera_info_yaml(cal, "right", camera_name="narrow_stereo/right"),
+    )
 
 
 def test_ros_import_round_trip(tmp_path):
@@ -592,7 +753,9 @@ def test_ros_import_round_trip(tmp_path):
     (tmp_path / "left.yaml").write_text(left_text)
     (tmp_path / "right.yaml").write_text(right_text)
     out = tmp_path / "calib.yaml"
-    proc = run_cli("calibrate", "ros", str(tmp_path / "left.yaml"), str(tmp_path / "right.yaml"), "--out", str(out), "--json")
+    proc = run_cli(
+        "calibrate", "ros", str(tmp_path / "left.yaml"), str(tmp_path / "right.yaml"), "--out", str(out), "--json"
+    )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     assert summary["units"] == "cm" and summary["baseline"] == pytest.approx(cal.baseline, rel=1e-9)
@@ -607,8 +770,21 @@ def test_ros_import_round_trip(tmp_path):
     # --units mm: T (and P2, Q) rescaled, geometry unchanged
     from service.cli import main
 
-    assert main(["calibrate", "ros", str(tmp_path / "left.yaml"), str(tmp_path / "right.yaml"), "--out",
-                 str(tmp_path / "mm.yaml"), "--units", "mm"]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "ros",
+                str(tmp_path / "left.yaml"),
+                str(tmp_path / "right.yaml"),
+                "--out",
+                str(tmp_path / "mm.yaml"),
+                "--units",
+                "mm",
+            ]
+        )
+        == 0
+    )
     mm = load_calibration(tmp_path / "mm.yaml")
     np.testing.assert_allclose(mm.T, 10 * cal.T, rtol=1e-9)
     assert mm.rectification().baseline_cm == pytest.approx(b.baseline_cm, rel=1e-9)
@@ -619,12 +795,14 @@ def test_ros_handwritten_file_in_metres(tmp_path):
     from service.calibration import calibration_from_ros, parse_ros_camera_info
 
     def info(name, tx):
-        return (f"image_width: 640\nimage_height: 480\ncamera_name: {name}\n"
-                "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [500, 0, 320, 0, 500, 240, 0, 0, 1]\n"
-                "distortion_model: plumb_bob\n"
-                "distortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [0, 0, 0, 0, 0]\n"
-                "rectification_matrix:\n  rows: 3\n  cols: 3\n  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]\n"
-                f"projection_matrix:\n  rows: 3\n  cols: 4\n  data: [500, 0, 320, {tx}, 0, 500, 240, 0, 0, 0, 1, 0]\n")
+        return (
+            f"image_width: 640\nimage_height: 480\ncamera_name: {name}\n"
+            "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [500, 0, 320, 0, 500, 240, 0, 0, 1]\n"
+            "distortion_model: plumb_bob\n"
+            "distortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [0, 0, 0, 0, 0]\n"
+            "rectification_matrix:\n  rows: 3\n  cols: 3\n  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]\n"
+            f"projection_matrix:\n  rows: 3\n  cols: 4\n  data: [500, 0, 320, {tx}, 0, 500, 240, 0, 0, 0, 1, 0]\n"
+        )
 
     cal = calibration_from_ros(parse_ros_camera_info(info("l", 0)), parse_ros_camera_info(info("r", -80.0)))
     np.testing.assert_allclose(cal.T.ravel(), [-16.0, 0.0, 0.0])  # 0.16 m → cm, stereoCalibrate sign
@@ -645,7 +823,9 @@ def test_ros_handwritten_file_in_metres(tmp_path):
 def test_cli_regression_from_csv_keeps_the_rest_of_the_file(tmp_path, capsys):
     cal, _ = reference_rig1()
     rect = cal.rectification()
-    path = save_calibration(cal.replace(R1=rect.R1, R2=rect.R2, P1=rect.P1, P2=rect.P2, Q=rect.Q), tmp_path / "rig.yaml")
+    path = save_calibration(
+        cal.replace(R1=rect.R1, R2=rect.R2, P1=rect.P1, P2=rect.P2, Q=rect.Q), tmp_path / "rig.yaml"
+    )
     before = load_calibration(path)
     # samples: a rig whose true depth law is z = fB/(d - 1.5) (a disparity offset, as a small
     # residual rotation gives), measured with 0.05 px noise, several samples per distance
@@ -654,7 +834,9 @@ def test_cli_regression_from_csv_keeps_the_rest_of_the_file(tmp_path, capsys):
     distances = np.repeat(np.arange(50.0, 401.0, 25.0), 3)
     disparity = fb / distances + 1.5 + rng.normal(0, 0.05, distances.size)
     csv_path = tmp_path / "samples.csv"
-    csv_path.write_text("disparity_px,distance_cm\n" + "".join(f"{d:.4f},{z:g}\n" for d, z in zip(disparity, distances)))
+    csv_path.write_text(
+        "disparity_px,distance_cm\n" + "".join(f"{d:.4f},{z:g}\n" for d, z in zip(disparity, distances))
+    )
     proc = run_cli("calibrate", "regression", "--calibration", str(path), "--samples", str(csv_path))
     assert proc.returncode == 0, proc.stderr
     assert "RMSE" in proc.stdout and "stored in" in proc.stdout
@@ -673,8 +855,24 @@ def test_cli_regression_from_csv_keeps_the_rest_of_the_file(tmp_path, capsys):
     text = path.read_text()
     from service.cli import main
 
-    assert main(["calibrate", "regression", "--calibration", str(path), "--samples", str(csv_path),
-                 "--out", str(tmp_path / "other.yaml"), "--json", "--orders", "1-3"]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "regression",
+                "--calibration",
+                str(path),
+                "--samples",
+                str(csv_path),
+                "--out",
+                str(tmp_path / "other.yaml"),
+                "--json",
+                "--orders",
+                "1-3",
+            ]
+        )
+        == 0
+    )
     assert path.read_text() == text
     result = json.loads(capsys.readouterr().out)
     assert result["regression"]["order"] in (1, 2, 3) and result["report"]["rmse_cm"] < 5
@@ -691,15 +889,16 @@ def test_cli_regression_from_image_pairs(tmp_path, capsys):
     path = save_calibration(cal, tmp_path / "c.yaml")
     lines = ["left,right,distance_cm,x0,y0,x1,y1"]
     for k in (8, 10, 13, 16, 20, 25, 30, 36, 42):
-        left = scene[:, 40:40 + w]            # a view where the scene is k px left of the left one's
-        right = scene[:, 40 + k:40 + k + w]
+        left = scene[:, 40 : 40 + w]  # a view where the scene is k px left of the left one's
+        right = scene[:, 40 + k : 40 + k + w]
         cv2.imwrite(str(tmp_path / f"{k}_L.png"), left)
         cv2.imwrite(str(tmp_path / f"{k}_R.png"), right)
         lines.append(f"{k}_L.png,{k}_R.png,{f_px * baseline / k:.4f},100,60,220,180")
     (tmp_path / "samples.csv").write_text("\n".join(lines) + "\n")
     # (StereoBM: this tests the regression path, not the matcher; CBMA pays a JIT compile per process)
-    proc = run_cli("calibrate", "regression", "--calibration", str(path), "--samples", str(tmp_path), "--json",
-                   "--method", "bm")
+    proc = run_cli(
+        "calibrate", "regression", "--calibration", str(path), "--samples", str(tmp_path), "--json", "--method", "bm"
+    )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert len(result["report"]["rows"]) == 9
@@ -712,6 +911,8 @@ def test_cli_regression_from_image_pairs(tmp_path, capsys):
     (tmp_path / "samples.csv").write_text(lines[0] + "\nbig_L.png,big_L.png,100,0,0,10,10\n")
     from service.cli import main
 
-    assert main(["calibrate", "regression", "--calibration", str(path), "--samples", str(tmp_path / "samples.csv")]) == 2
+    assert (
+        main(["calibrate", "regression", "--calibration", str(path), "--samples", str(tmp_path / "samples.csv")]) == 2
+    )
     err = capsys.readouterr().err
     assert "line 2" in err and "640x480" in err

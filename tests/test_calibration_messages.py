@@ -33,10 +33,32 @@ def one_line(proc: subprocess.CompletedProcess) -> str:
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     d = tmp_path_factory.mktemp("files")
-    assert ranging("calibrate", "ideal", "--size", "320x240", "--focal-px", "220", "--baseline-cm", "8",
-                   "--out", d / "rig.yaml").returncode == 0
-    proc = ranging("table", "build", EXAMPLES / "ribbon_left_raw.png", "--ribbon", "scale2", "--calibration",
-                   EXAMPLES / "rig.yaml", "--out", d / "table.npz")
+    assert (
+        ranging(
+            "calibrate",
+            "ideal",
+            "--size",
+            "320x240",
+            "--focal-px",
+            "220",
+            "--baseline-cm",
+            "8",
+            "--out",
+            d / "rig.yaml",
+        ).returncode
+        == 0
+    )
+    proc = ranging(
+        "table",
+        "build",
+        EXAMPLES / "ribbon_left_raw.png",
+        "--ribbon",
+        "scale2",
+        "--calibration",
+        EXAMPLES / "rig.yaml",
+        "--out",
+        d / "table.npz",
+    )
     assert proc.returncode == 0, proc.stderr
     return d
 
@@ -48,12 +70,32 @@ def test_a_calibration_yaml_given_as_the_table(files):
 
 
 def test_a_table_given_as_the_calibration(files):
-    line = one_line(ranging("table", "build", EXAMPLES / "ribbon_left_raw.png", "--ribbon", "scale2",
-                            "--calibration", files / "table.npz", "--out", files / "other.npz"))
+    line = one_line(
+        ranging(
+            "table",
+            "build",
+            EXAMPLES / "ribbon_left_raw.png",
+            "--ribbon",
+            "scale2",
+            "--calibration",
+            files / "table.npz",
+            "--out",
+            files / "other.npz",
+        )
+    )
     assert str(files / "table.npz") in line
     assert "not a calibration file" in line and "YAML file `ranging calibrate` writes" in line
-    line = one_line(ranging("measure", "--calibration", files / "table.npz", EXAMPLES / "ribbon_left_raw.png",
-                            EXAMPLES / "ribbon_left_raw.png", "--roi", "1,1,5,5"))
+    line = one_line(
+        ranging(
+            "measure",
+            "--calibration",
+            files / "table.npz",
+            EXAMPLES / "ribbon_left_raw.png",
+            EXAMPLES / "ribbon_left_raw.png",
+            "--roi",
+            "1,1,5,5",
+        )
+    )
     assert str(files / "table.npz") in line and "not a calibration file" in line
 
 
@@ -62,8 +104,19 @@ def test_a_truncated_calibration_names_the_file_not_the_parser(files, tmp_path, 
     data = (files / "rig.yaml").read_bytes()
     cut = tmp_path / "cut.yaml"
     cut.write_bytes(data[: int(len(data) * fraction)])
-    line = one_line(ranging("table", "build", EXAMPLES / "ribbon_left_raw.png", "--ribbon", "scale2",
-                            "--calibration", cut, "--out", tmp_path / "t.npz"))
+    line = one_line(
+        ranging(
+            "table",
+            "build",
+            EXAMPLES / "ribbon_left_raw.png",
+            "--ribbon",
+            "scale2",
+            "--calibration",
+            cut,
+            "--out",
+            tmp_path / "t.npz",
+        )
+    )
     assert str(cut) in line
     assert "truncated" in line and "ranging calibrate" in line, line
 
@@ -74,8 +127,11 @@ def test_a_folder_of_unreadable_pairs(tmp_path):
     for n in range(3):
         for side in "LR":
             (pairs / f"{n}_{side}.png").write_bytes(b"not a png at all\n" * n)
-    line = one_line(ranging("calibrate", "stereo", "--pairs", pairs, "--board", "7x6", "--square", "2.5",
-                            "--out", tmp_path / "o.yaml"))
+    line = one_line(
+        ranging(
+            "calibrate", "stereo", "--pairs", pairs, "--board", "7x6", "--square", "2.5", "--out", tmp_path / "o.yaml"
+        )
+    )
     assert f"6 files in {pairs} could not be read as images" in line, line
     assert "board not found" not in line and "was not found" not in line
 
@@ -91,7 +147,10 @@ def test_some_unreadable_and_the_rest_without_a_board(tmp_path):
     cv2.imwrite(str(pairs / "0_R.png"), blank)
     (pairs / "1_L.png").write_bytes(b"")
     (pairs / "1_R.png").write_bytes(b"")
-    line = one_line(ranging("calibrate", "stereo", "--pairs", pairs, "--board", "7x6", "--square", "2.5",
-                            "--out", tmp_path / "o.yaml"))
+    line = one_line(
+        ranging(
+            "calibrate", "stereo", "--pairs", pairs, "--board", "7x6", "--square", "2.5", "--out", tmp_path / "o.yaml"
+        )
+    )
     assert "2 files in" in line and "could not be read as images" in line
     assert "in the 2 others the board (7x6 inner corners) was not found" in line

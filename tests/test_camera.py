@@ -29,7 +29,7 @@ def real_views(count: int, *, grey: bool = False, size=(320, 240)) -> list[tuple
         right = cv2.imread(str(folder / "right.png"), flag)
         w, h = size
         y0 = (k // len(SCENES)) * 4  # later laps: shifted crops, still distinct
-        out.append((np.ascontiguousarray(left[y0:y0 + h, :w]), np.ascontiguousarray(right[y0:y0 + h, :w])))
+        out.append((np.ascontiguousarray(left[y0 : y0 + h, :w]), np.ascontiguousarray(right[y0 : y0 + h, :w])))
     return out
 
 
@@ -236,7 +236,11 @@ class RenderedRig:
             ball = render.Sphere(centre_cm=np.array([10.0, y, 6.0]), radius_cm=6.0)
             left = render.render(left_cam, [floor, ball], supersample=1)
             right = render.render(right_cam, [floor, ball], supersample=1)
-            truth = [TruthObject(id=1, label="ball", distance_m=float(np.hypot(10.0, y)) / 100, x_cm=10.0, y_cm=y, radius_cm=6.0)]
+            truth = [
+                TruthObject(
+                    id=1, label="ball", distance_m=float(np.hypot(10.0, y)) / 100, x_cm=10.0, y_cm=y, radius_cm=6.0
+                )
+            ]
             self.frames.append((left, right, truth))
         self.calls = []
 
@@ -356,7 +360,9 @@ def run_cli(*argv, timeout=60):
     import sys
 
     root = Path(__file__).resolve().parents[1]
-    return subprocess.run([sys.executable, "-m", "service", *argv], cwd=root, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "service", *argv], cwd=root, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def test_record_from_a_file_source_round_trips(tmp_path):
@@ -546,8 +552,9 @@ def test_a_stalled_camera_is_degraded_within_a_second(tmp_path):
     left = write_mjpg_video(tmp_path / "left.avi", [l for l, _ in views])
     right = write_mjpg_video(tmp_path / "right.avi", [r for _, r in views])
     unblock = threading.Event()
-    source = V4L2Source(str(left), str(right), max_skew_ms=1000.0,
-                        capture_factory=lambda d: StallingCapture(d, 3, unblock))
+    source = V4L2Source(
+        str(left), str(right), max_skew_ms=1000.0, capture_factory=lambda d: StallingCapture(d, 3, unblock)
+    )
     try:
         assert source.read(3.0) is not None
         # frames stop; grab() hangs: degraded, reported within 1 s of the last pair
@@ -596,8 +603,8 @@ def _read_loop(sim, n):
 
 
 def test_sim_loop_is_stored_and_a_restart_renders_nothing(tmp_path):
-    from service.sim_cache import BackgroundCache
     from service.sim import SimRig
+    from service.sim_cache import BackgroundCache
 
     store = BackgroundCache(tmp_path)
     first, pairs = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 7)
@@ -615,8 +622,8 @@ def test_sim_loop_is_stored_and_a_restart_renders_nothing(tmp_path):
 
 
 def test_a_damaged_stored_sim_loop_is_rendered_again(tmp_path):
-    from service.sim_cache import BackgroundCache
     from service.sim import SimRig
+    from service.sim_cache import BackgroundCache
 
     store = BackgroundCache(tmp_path)
     _, pairs = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 6)
@@ -629,7 +636,7 @@ def test_a_damaged_stored_sim_loop_is_rendered_again(tmp_path):
     with np.load(path) as stored:
         data = {name: stored[name] for name in stored.files}
     blob = data["jpeg"].copy()
-    blob[data["offsets"][2]: data["offsets"][3]] = 0  # frame 1's left view
+    blob[data["offsets"][2] : data["offsets"][3]] = 0  # frame 1's left view
     store.save_arrays(source._store_key, {"jpeg": blob, "offsets": data["offsets"]}, prefix="sim_loop")
     source, again = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 6)
     assert source.status()["stored"] == 6 and source.status()["rendered"] == 1
@@ -637,8 +644,8 @@ def test_a_damaged_stored_sim_loop_is_rendered_again(tmp_path):
 
 
 def test_sim_loop_prerendered_in_worker_processes_matches_the_in_process_render(tmp_path):
-    from service.sim_cache import BackgroundCache
     from service.sim import SimRig
+    from service.sim_cache import BackgroundCache
 
     store = BackgroundCache(tmp_path)
     rig = SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3, background_store=store)
@@ -658,8 +665,8 @@ def test_sim_loop_prerendered_in_worker_processes_matches_the_in_process_render(
 
 
 def test_stored_sim_loop_is_read_from_its_file_and_survives_the_file_shrinking(tmp_path):
-    from service.sim_cache import BackgroundCache
     from service.sim import SimRig
+    from service.sim_cache import BackgroundCache
 
     store = BackgroundCache(tmp_path)
     _, pairs = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 6)
@@ -732,8 +739,14 @@ def test_one_missing_camera_is_named_alone_and_a_late_camera_resumes(tmp_path):
     views = real_views(6)
     left = write_mjpg_video(tmp_path / "left.avi", [l for l, _ in views])
     right = tmp_path / "right.avi"  # not there yet
-    source = V4L2Source(str(left), str(right), max_skew_ms=1000.0, fail_after_s=0.8, max_backoff_s=0.3,
-                        capture_factory=lambda d: cv2.VideoCapture(d))
+    source = V4L2Source(
+        str(left),
+        str(right),
+        max_skew_ms=1000.0,
+        fail_after_s=0.8,
+        max_backoff_s=0.3,
+        capture_factory=lambda d: cv2.VideoCapture(d),
+    )
     try:
         assert wait_status(source, lambda s: s["state"] == "failed", 3.0), source.status()
         status = source.status()
@@ -764,23 +777,46 @@ def test_fail_after_zero_never_fails(tmp_path):
 def test_record_on_missing_cameras_exits_1_with_0_pairs_naming_both(tmp_path):
     left, right = tmp_path / "video9", tmp_path / "video8"
     t0 = time.monotonic()
-    result = run_cli("record", "--left", f"v4l2:{left}", "--right", f"v4l2:{right}", "--out", str(tmp_path / "out"),
-                     "--set", "cameras.fail_after_s=1")
+    result = run_cli(
+        "record",
+        "--left",
+        f"v4l2:{left}",
+        "--right",
+        f"v4l2:{right}",
+        "--out",
+        str(tmp_path / "out"),
+        "--set",
+        "cameras.fail_after_s=1",
+    )
     assert result.returncode == 1, result
     assert time.monotonic() - t0 < 30
     lines = [line for line in result.stderr.splitlines() if line.startswith("ranging record:")]
     assert len(lines) == 1, result.stderr
-    assert lines[0].startswith(f"ranging record: 0 pairs recorded to {tmp_path / 'out'} (failed: left camera {left}: "
-                               f"no such device; right camera {right}: no such device")
+    assert lines[0].startswith(
+        f"ranging record: 0 pairs recorded to {tmp_path / 'out'} (failed: left camera {left}: "
+        f"no such device; right camera {right}: no such device"
+    )
     assert "Traceback" not in result.stderr and "recorded 0 pairs" not in result.stdout
 
 
 def test_fail_after_is_a_checked_config_key():
     assert CamerasConfig().fail_after_s == 30.0
-    result = run_cli("record", "--left", "v4l2:/dev/video9", "--right", "v4l2:/dev/video8", "--out", "/tmp/x",
-                     "--set", "cameras.fail_after_s=-1")
+    result = run_cli(
+        "record",
+        "--left",
+        "v4l2:/dev/video9",
+        "--right",
+        "v4l2:/dev/video8",
+        "--out",
+        "/tmp/x",
+        "--set",
+        "cameras.fail_after_s=-1",
+    )
     assert result.returncode == 2
-    assert result.stderr.strip() == "ranging: error: cameras.fail_after_s: must be >= 0.0, got -1.0 (--set cameras.fail_after_s=-1)"
+    assert (
+        result.stderr.strip()
+        == "ranging: error: cameras.fail_after_s: must be >= 0.0, got -1.0 (--set cameras.fail_after_s=-1)"
+    )
 
 
 class _Controls:
@@ -811,5 +847,8 @@ def test_lock_controls_reports_what_the_driver_holds():
     assert got == {"exposure": "locked 150", "gain": "refused (reads -1)", "white_balance": "refused (reads -1)"}
     assert cap.values[cv2.CAP_PROP_AUTO_EXPOSURE] == 1  # V4L2's manual mode
     assert lock_controls(cap, exposure=None, gain=None, white_balance=None) == {
-        "exposure": "auto", "gain": "auto", "white_balance": "auto"}
+        "exposure": "auto",
+        "gain": "auto",
+        "white_balance": "auto",
+    }
     assert cap.values[cv2.CAP_PROP_AUTO_EXPOSURE] == 3 and cap.values[cv2.CAP_PROP_AUTO_WB] == 1

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import re
 import string
 
 import pytest
@@ -57,7 +56,9 @@ def test_config_is_frozen():
 
 
 def test_file_then_overrides_in_order(tmp_path):
-    path = write(tmp_path, 'robot_id = "alpha"\n[zenoh]\nmode = "client"\nconnect = ["tcp/10.1.2.3:7447"]\n[cameras]\nfps = 15\n')
+    path = write(
+        tmp_path, 'robot_id = "alpha"\n[zenoh]\nmode = "client"\nconnect = ["tcp/10.1.2.3:7447"]\n[cameras]\nfps = 15\n'
+    )
     c = load_config(path, ["cameras.fps=0", "robot_id=beta", "robot_id=gamma", 'zenoh.listen=["tcp/0.0.0.0:7447"]'])
     assert c.robot_id == "gamma"
     assert c.cameras.fps == 0.0 and isinstance(c.cameras.fps, float)
@@ -71,7 +72,11 @@ def test_file_then_overrides_in_order(tmp_path):
     "text, key, value",
     [
         ('zenoh.connect=["tcp/127.0.0.1:7447"]', "zenoh.connect", ("tcp/127.0.0.1:7447",)),
-        ("zenoh.connect=['tcp/127.0.0.1:7447', 'udp/1.2.3.4:1']", "zenoh.connect", ("tcp/127.0.0.1:7447", "udp/1.2.3.4:1")),
+        (
+            "zenoh.connect=['tcp/127.0.0.1:7447', 'udp/1.2.3.4:1']",
+            "zenoh.connect",
+            ("tcp/127.0.0.1:7447", "udp/1.2.3.4:1"),
+        ),
         ("cameras.loop=true", "cameras.loop", True),
         ("cameras.fps=12.5", "cameras.fps", 12.5),
         ("cameras.fps=auto", "cameras.fps", None),
@@ -95,15 +100,20 @@ def test_set_values(text, key, value):
 
 
 def test_set_a_whole_list_of_colour_classes_as_json():
-    colours = '[{"label": "post", "hsv_low": [20, 100, 100], "hsv_high": [35, 255, 255], "kind": "post"}, ' \
-              '{"label": "red", "hsv_low": [170, 80, 80], "hsv_high": [8, 255, 255], "kind": "blob"}]'
+    colours = (
+        '[{"label": "post", "hsv_low": [20, 100, 100], "hsv_high": [35, 255, 255], "kind": "post"}, '
+        '{"label": "red", "hsv_low": [170, 80, 80], "hsv_high": [8, 255, 255], "kind": "blob"}]'
+    )
     c = load_config(overrides=[f"detect.colours={colours}"])
     assert [k.label for k in c.detect.colours] == ["post", "red"]
     assert c.detect.colours[1].hsv_low == (170, 80, 80)  # a wrapping hue range is allowed
 
 
 def test_colour_classes_from_a_file_replace_the_default(tmp_path):
-    path = write(tmp_path, '[[detect.colours]]\nlabel = "goal"\nhsv_low = [20, 90, 90]\nhsv_high = [35, 255, 255]\nkind = "post"\n')
+    path = write(
+        tmp_path,
+        '[[detect.colours]]\nlabel = "goal"\nhsv_low = [20, 90, 90]\nhsv_high = [35, 255, 255]\nkind = "post"\n',
+    )
     assert [k.label for k in load_config(path).detect.colours] == ["goal"]
 
 
@@ -144,13 +154,13 @@ def test_bad_overrides_name_the_key_and_the_origin(override, message):
 
 
 def test_bad_file_values_name_the_key_and_the_file(tmp_path):
-    path = write(tmp_path, '[cameras]\nheight = 5\n')
+    path = write(tmp_path, "[cameras]\nheight = 5\n")
     with pytest.raises(ConfigError, match=r"cameras.height: must be >= 16, got 5 \(.*r.toml\)"):
         load_config(path)
-    path = write(tmp_path, '[camera]\nheight = 240\n')
+    path = write(tmp_path, "[camera]\nheight = 240\n")
     with pytest.raises(ConfigError, match=r"camera: unknown key .*r.toml"):
         load_config(path)
-    path = write(tmp_path, 'cameras = 3\n')
+    path = write(tmp_path, "cameras = 3\n")
     with pytest.raises(ConfigError, match=r"cameras: expected a table, got 3"):
         load_config(path)
 
@@ -175,7 +185,7 @@ def test_demo_defaults_and_their_overrides(tmp_path):
     assert d.zenoh.listen and all(e.startswith("tcp/127.0.0.1:") for e in d.zenoh.listen)
     assert d.serial.url == ""  # the pipeline creates a pseudo-terminal
     assert d.cameras.fps == 30.0
-    d2 = load_config(demo=True, overrides=["serial.url=loop://", "zenoh.listen=[\"tcp/127.0.0.1:0\"]"])
+    d2 = load_config(demo=True, overrides=["serial.url=loop://", 'zenoh.listen=["tcp/127.0.0.1:0"]'])
     assert d2.serial.url == "loop://" and d2.zenoh.listen == ("tcp/127.0.0.1:0",) and d2.demo
     # a file on top of the demo defaults: its keys win, the rest stays demo
     path = write(tmp_path, 'robot_id = "sim7"\n')
@@ -204,9 +214,25 @@ _SAFE = string.ascii_letters + string.digits + "._-=[]{}\"', :/\\#"
 
 
 @settings(max_examples=300, deadline=None)
-@given(key=st.sampled_from(["robot_id", "a\nb", "cameras.fps", "zenoh.connect", "detect.colours", "detect.colours.0.hsv_low",
-                            "serial.baud", "sectors.count", "zenoh", "x", "cameras.left", "detect.colours.0"]),
-       value=st.text(alphabet=_SAFE, max_size=40) | st.text(max_size=20))
+@given(
+    key=st.sampled_from(
+        [
+            "robot_id",
+            "a\nb",
+            "cameras.fps",
+            "zenoh.connect",
+            "detect.colours",
+            "detect.colours.0.hsv_low",
+            "serial.baud",
+            "sectors.count",
+            "zenoh",
+            "x",
+            "cameras.left",
+            "detect.colours.0",
+        ]
+    ),
+    value=st.text(alphabet=_SAFE, max_size=40) | st.text(max_size=20),
+)
 def test_garbage_set_values_are_config_errors_never_crashes(key, value):
     try:
         config = load_config(overrides=[f"{key}={value}"])
@@ -252,12 +278,24 @@ def toml_value(value):
 
 
 @settings(max_examples=150, deadline=None)
-@given(table=st.dictionaries(st.sampled_from(["cameras", "zenoh", "detect", "serial", "robot_id", "sim", "sectors"]),
-                             st.recursive(st.none() | st.booleans() | st.integers(-5, 10**6) | st.floats(allow_nan=True)
-                                          | st.text(max_size=8),
-                                          lambda c: st.lists(c, max_size=3) | st.dictionaries(
-                                              st.sampled_from(["left", "fps", "mode", "connect", "colours", "url", "baud", "count", "x"]),
-                                              c, max_size=3), max_leaves=8), max_size=4))
+@given(
+    table=st.dictionaries(
+        st.sampled_from(["cameras", "zenoh", "detect", "serial", "robot_id", "sim", "sectors"]),
+        st.recursive(
+            st.none() | st.booleans() | st.integers(-5, 10**6) | st.floats(allow_nan=True) | st.text(max_size=8),
+            lambda c: (
+                st.lists(c, max_size=3)
+                | st.dictionaries(
+                    st.sampled_from(["left", "fps", "mode", "connect", "colours", "url", "baud", "count", "x"]),
+                    c,
+                    max_size=3,
+                )
+            ),
+            max_leaves=8,
+        ),
+        max_size=4,
+    )
+)
 def test_well_formed_toml_with_wrong_values_is_a_config_error(tmp_path_factory, table):
     path = tmp_path_factory.mktemp("cfg") / "typed.toml"
     lines = [f"{key} = {toml_value(value)}" for key, value in table.items() if toml_value(value) is not None]

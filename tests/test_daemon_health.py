@@ -13,7 +13,6 @@ from service.config import load_config
 from tests.faultkit import free_port, router
 
 
-
 def test_daemon_goes_failed_when_the_cameras_never_open(tmp_path):
     """Both V4L2 devices missing: the status names both and, after cameras.fail_after_s, the
     service's state is *failed* (not just degraded): no distances will come."""
@@ -22,12 +21,22 @@ def test_daemon_goes_failed_when_the_cameras_never_open(tmp_path):
     statuses: list[dict] = []
     session = router(port)
     try:
-        sub = session.declare_subscriber("ranging/nocam/status", lambda s: statuses.append(msgpack.unpackb(s.payload.to_bytes())))
-        config = load_config(None, [
-            "robot_id=nocam", f"cameras.left=v4l2:{tmp_path / 'video9'}", f"cameras.right=v4l2:{tmp_path / 'video8'}",
-            "cameras.fail_after_s=1", f"calibration={tmp_path / 'cal.yaml'}", "zenoh.mode=client",
-            f'zenoh.connect=["tcp/127.0.0.1:{port}"]', "zenoh.multicast_scouting=false",
-        ])
+        sub = session.declare_subscriber(
+            "ranging/nocam/status", lambda s: statuses.append(msgpack.unpackb(s.payload.to_bytes()))
+        )
+        config = load_config(
+            None,
+            [
+                "robot_id=nocam",
+                f"cameras.left=v4l2:{tmp_path / 'video9'}",
+                f"cameras.right=v4l2:{tmp_path / 'video8'}",
+                "cameras.fail_after_s=1",
+                f"calibration={tmp_path / 'cal.yaml'}",
+                "zenoh.mode=client",
+                f'zenoh.connect=["tcp/127.0.0.1:{port}"]',
+                "zenoh.multicast_scouting=false",
+            ],
+        )
         daemon = pipeline.Daemon(config)
         daemon.setup()
         thread = threading.Thread(target=daemon.run, kwargs={"install_signals": False}, daemon=True)

@@ -50,7 +50,9 @@ def test_unit_has_the_required_settings():
     assert one["DevicePolicy"] == "closed" and one["PrivateDevices"] == "no"
     allowed = [v.split()[0] for v in service["DeviceAllow"]]
     assert "char-video4linux" in allowed and "/dev/ranging/serial" in allowed
-    assert all(a.startswith(("char-video4linux", "char-tty", "/dev/ranging/", "/dev/video", "/dev/v4l/")) for a in allowed)
+    assert all(
+        a.startswith(("char-video4linux", "char-tty", "/dev/ranging/", "/dev/video", "/dev/v4l/")) for a in allowed
+    )
     assert one["ProtectSystem"] == "strict" and one["ProtectHome"] == "yes" and one["NoNewPrivileges"] == "yes"
     assert "/var/lib/ranging/tables" in one["ReadWritePaths"]
     assert one["CapabilityBoundingSet"] == ""
@@ -88,8 +90,11 @@ def test_default_config_loads_and_matches_the_builtin_defaults():
 
 
 def test_udev_rules_give_stable_names():
-    rules = [line for line in (DEPLOY / "99-ranging-cameras.rules").read_text().splitlines()
-             if line.strip() and not line.lstrip().startswith("#")]
+    rules = [
+        line
+        for line in (DEPLOY / "99-ranging-cameras.rules").read_text().splitlines()
+        if line.strip() and not line.lstrip().startswith("#")
+    ]
     symlinks = set()
     for rule in rules:
         pairs = [p.strip() for p in rule.split(",")]
@@ -111,8 +116,9 @@ def test_install_script_is_valid_bash():
 
 
 def run_install(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run(["bash", str(DEPLOY / "install.sh"), *args], capture_output=True, text=True, timeout=60,
-                          env=env)
+    return subprocess.run(
+        ["bash", str(DEPLOY / "install.sh"), *args], capture_output=True, text=True, timeout=60, env=env
+    )
 
 
 EXPECTED = [
@@ -194,8 +200,11 @@ def test_install_twice_keeps_every_edited_file(tmp_path):
         path = root / rel
         # what a user does: the udev rules get their ports, the unit a changed setting, ...
         text = path.read_text()
-        text = text.replace("platform-xhci-hcd.0-usb-0:1.1:1.0", "pci-0000:00:14.0-usb-0:2:1.0") \
-                   .replace("RestartSec=2", "RestartSec=7").replace('robot_id = "robot1"', 'robot_id = "rover7"')
+        text = (
+            text.replace("platform-xhci-hcd.0-usb-0:1.1:1.0", "pci-0000:00:14.0-usb-0:2:1.0")
+            .replace("RestartSec=2", "RestartSec=7")
+            .replace('robot_id = "robot1"', 'robot_id = "rover7"')
+        )
         text += "\n# edited by the user\n" if not rel.endswith(".json5") else "\n// edited by the user\n"
         path.write_text(text)
         edited[rel] = path.read_bytes()
@@ -230,8 +239,12 @@ def test_install_updates_a_file_the_user_did_not_edit(tmp_path):
     import hashlib
 
     lines = manifest.read_text().splitlines()
-    lines = [f"{hashlib.sha256(old_default.encode()).hexdigest()}  /etc/systemd/system/ranging.service"
-             if line.endswith(" /etc/systemd/system/ranging.service") else line for line in lines]
+    lines = [
+        f"{hashlib.sha256(old_default.encode()).hexdigest()}  /etc/systemd/system/ranging.service"
+        if line.endswith(" /etc/systemd/system/ranging.service")
+        else line
+        for line in lines
+    ]
     manifest.write_text("\n".join(lines) + "\n")
     rules.write_text(rules.read_text() + "# mine\n")
     result = run_install("--root", str(root), "--no-venv")
@@ -253,9 +266,12 @@ def test_install_puts_ranging_on_path_and_prints_the_steps_in_order(tmp_path):
     link = tmp_path / "usr/local/bin/ranging"
     assert link.is_symlink() and os.readlink(link) == "/opt/ranging/venv/bin/ranging"
     out = result.stdout
-    steps = [out.index(f"  {n}. {word}") for n, word in enumerate(["cameras", "calibrate", "table", "configure", "enable"], 1)]
+    steps = [
+        out.index(f"  {n}. {word}")
+        for n, word in enumerate(["cameras", "calibrate", "table", "configure", "enable"], 1)
+    ]
     assert steps == sorted(steps), out
-    assert "sudo systemctl stop ranging" in out[steps[1]:steps[2]]  # before a live calibration
+    assert "sudo systemctl stop ranging" in out[steps[1] : steps[2]]  # before a live calibration
     assert "--width 320 --height 240" in out and "--square 6.05" in out
     assert out.index("systemctl enable --now ranging") > steps[4]
     # a file of the user's at the link's place is kept
@@ -283,7 +299,9 @@ def test_install_checks_prerequisites_before_changing_anything(tmp_path):
     assert list(root.iterdir()) == []
     # an old python
     old = tmp_path / "python-old"
-    old.write_text('#!/bin/sh\ncase "$*" in *version_info*">="*) exit 1;; *version_info*) echo 3.9; exit 0;; esac\nexit 0\n')
+    old.write_text(
+        '#!/bin/sh\ncase "$*" in *version_info*">="*) exit 1;; *version_info*) echo 3.9; exit 0;; esac\nexit 0\n'
+    )
     old.chmod(0o755)
     result = run_install("--root", str(root), "--python", str(old))
     assert result.returncode == 1 and "needs >= 3.11" in result.stderr, result.stderr

@@ -223,7 +223,7 @@ def test_measure_roi_background_bleeding(background_share):
     disp = np.full((H, W), 12.0, np.float32) + rng.normal(0, 0.3, (H, W)).astype(np.float32)
     x0, y0, x1, y1 = 100, 60, 200, 180
     cols = int(round((x1 - x0) * (1 - background_share)))
-    disp[y0:y1, x0:x0 + cols] = 30.0 + rng.normal(0, 0.3, (y1 - y0, cols))
+    disp[y0:y1, x0 : x0 + cols] = 30.0 + rng.normal(0, 0.3, (y1 - y0, cols))
     m = _measure(disp, (x0, y0, x1, y1))
     assert m.disparity_px == pytest.approx(30.0, abs=0.05)
     assert m.spread_px == pytest.approx(0.3, rel=0.25)
@@ -271,8 +271,13 @@ def test_measure_roi_nothing_valid():
     disp[0, 0] = 10.0
     m = _measure(disp, (0, 0, 50, 50))
     assert math.isnan(m.depth_cm) and math.isnan(m.range_cm) and m.confidence == 0.0
-    assert m.to_dict() == {"depth_cm": None, "range_cm": None, "disparity_px": None, "confidence": 0.0,
-                           "too_close": False}
+    assert m.to_dict() == {
+        "depth_cm": None,
+        "range_cm": None,
+        "disparity_px": None,
+        "confidence": 0.0,
+        "too_close": False,
+    }
 
 
 def test_measure_roi_measured_mask_counts_only_matched_pixels():
@@ -311,7 +316,16 @@ def test_measure_roi_uses_regression():
 
 
 @pytest.mark.parametrize(
-    "roi", [(0, 0, 0, 10), (10, 10, 5, 20), (-1, 0, 10, 10), (0, 0, W + 1, 10), (0, 0, 10, H + 1), (0, 0, 10), (0.5, 0, 10, 10)]
+    "roi",
+    [
+        (0, 0, 0, 10),
+        (10, 10, 5, 20),
+        (-1, 0, 10, 10),
+        (0, 0, W + 1, 10),
+        (0, 0, 10, H + 1),
+        (0, 0, 10),
+        (0.5, 0, 10, 10),
+    ],
 )
 def test_measure_roi_bad_roi(roi):
     with pytest.raises(ValueError, match="roi"):
@@ -426,10 +440,19 @@ def _untextured_cases(n: int, seed: int) -> list:
     cases = []
     for z in np.geomspace(50, 350, n):
         d = target.F_PX * target.BASELINE_CM / z
-        cases.append(target.BoardCase(
-            distance_cm=float(z), seed=int(rng.integers(1 << 30)), u_c=float(rng.uniform(min(d + 60, 250), 260)),
-            v_c=float(rng.uniform(70, 170)), roi_half_px=20, board_cm=(0.2 * z, 0.16 * z), texel_cm=0.3,
-            row_shift_px=0.3, measurable=True))
+        cases.append(
+            target.BoardCase(
+                distance_cm=float(z),
+                seed=int(rng.integers(1 << 30)),
+                u_c=float(rng.uniform(min(d + 60, 250), 260)),
+                v_c=float(rng.uniform(70, 170)),
+                roi_half_px=20,
+                board_cm=(0.2 * z, 0.16 * z),
+                texel_cm=0.3,
+                row_shift_px=0.3,
+                measurable=True,
+            )
+        )
     return cases
 
 
@@ -475,11 +498,20 @@ ISSUE9_BELOW = (20, 25, 28)  # d = 234, 188, 167 px; the 159-px search measures 
 
 
 def _issue9_rows(*, seed: int, right_exposure_seed=None, below_poses: int = 4, poses: int = 2) -> list:
-    common = dict(methods=("cbma", "bm"), strip=True, rig=target.ISSUE9_RIG, min_range_cm=ISSUE9_MIN_RANGE_CM,
-                  right_exposure_seed=right_exposure_seed)
+    common = dict(
+        methods=("cbma", "bm"),
+        strip=True,
+        rig=target.ISSUE9_RIG,
+        min_range_cm=ISSUE9_MIN_RANGE_CM,
+        right_exposure_seed=right_exposure_seed,
+    )
     rows = target.run(ISSUE9_DISTANCES, poses=poses, seed=seed, **common)
-    near = target.run(ISSUE9_BELOW, poses=below_poses, seed=seed + 1,
-                      **{**common, "right_exposure_seed": None if right_exposure_seed is None else right_exposure_seed + 500})
+    near = target.run(
+        ISSUE9_BELOW,
+        poses=below_poses,
+        seed=seed + 1,
+        **{**common, "right_exposure_seed": None if right_exposure_seed is None else right_exposure_seed + 500},
+    )
     return rows + near
 
 
@@ -517,8 +549,11 @@ def _check_issue9_target(rows):
     assert cbma["worst"] <= 2.0, cbma
     # no worse than StereoBM: as many boards within 2 %, and on the boards both measure a median
     # error no larger (StereoBM sees nothing in its first numDisparities = 160 columns)
-    within = lambda m: sum(r["outcome"] == "distance" and abs(r["error_pct"]) <= 2.0  # noqa: E731
-                           for r in rows if r["method"] == m and not r["below_range"])
+    within = lambda m: sum(
+        r["outcome"] == "distance" and abs(r["error_pct"]) <= 2.0  # noqa: E731
+        for r in rows
+        if r["method"] == m and not r["below_range"]
+    )
     assert within("cbma") >= within("bm")
     paired = target.paired_stats(rows, "cbma", "bm")
     assert paired["boards"] >= 8  # StereoBM: nothing left of column 160, so about half the boards
@@ -548,8 +583,16 @@ def test_issue9_below_range_never_a_distance_more_boards():
     # one too close (random in-range minima as cheap as 0.11 of the curve's mean once read far)
     rows = []
     for webcam in ({}, {"blur_sigma": 1.0}):
-        rows += target.run(ISSUE9_BELOW, poses=8, seed=2, methods=("cbma",), strip=True, rig=target.ISSUE9_RIG,
-                           min_range_cm=ISSUE9_MIN_RANGE_CM, webcam=webcam)
+        rows += target.run(
+            ISSUE9_BELOW,
+            poses=8,
+            seed=2,
+            methods=("cbma",),
+            strip=True,
+            rig=target.ISSUE9_RIG,
+            min_range_cm=ISSUE9_MIN_RANGE_CM,
+            webcam=webcam,
+        )
     near = target.below_range_stats(rows, "cbma")
     assert near["boards"] == 48
     assert near["distance"] == 0, near["distances_cm"]

@@ -79,8 +79,15 @@ def test_posts_report_their_foot():
     cam, _ = render.stereo_rig(f_px=420, baseline_cm=10, camera_height_cm=50, pitch_deg=20)
     floor = render.Floor(style="carpet", seed=2)
     # a yellow post: an upright board standing on the floor, 150 cm ahead
-    post = render.TexturedPlane(centre_cm=[20.0, 150.0, 30.0], normal=[0.0, -1.0, 0.0], axis_u=[1.0, 0.0, 0.0],
-                                size_cm=(8.0, 60.0), colour_bgr=(30.0, 220.0, 230.0), contrast=0.05, seed=1)
+    post = render.TexturedPlane(
+        centre_cm=[20.0, 150.0, 30.0],
+        normal=[0.0, -1.0, 0.0],
+        axis_u=[1.0, 0.0, 0.0],
+        size_cm=(8.0, 60.0),
+        colour_bgr=(30.0, 220.0, 230.0),
+        contrast=0.05,
+        seed=1,
+    )
     image = render.render(cam, [floor, post], supersample=2)
     klass = ColourClass("post", (((22, 120, 80), (38, 255, 255)),), kind="post", min_area_px=30)
     dets = detect.detect_colour(image, [klass])

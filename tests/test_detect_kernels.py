@@ -201,8 +201,14 @@ def test_ball_geometry_and_disk_support_equal_the_reference(scenes_all):
             got = detect._ball_geometry(contour, area, WIDTH, HEIGHT)
             np.testing.assert_allclose(got, expected, rtol=0, atol=TOL_PX)
             # the fitted circle, and circles shifted off the blob, partly or wholly out of the image
-            circles = [expected] + [(expected[0] + rng.normal(0, 0.6 * expected[2]), expected[1] + rng.normal(0, 0.6 * expected[2]),
-                                     expected[2] * rng.uniform(0.3, 1.6)) for _ in range(3)]
+            circles = [expected] + [
+                (
+                    expected[0] + rng.normal(0, 0.6 * expected[2]),
+                    expected[1] + rng.normal(0, 0.6 * expected[2]),
+                    expected[2] * rng.uniform(0.3, 1.6),
+                )
+                for _ in range(3)
+            ]
             circles.append((-3.0 - expected[2], expected[1], expected[2]))
             for cx, cy, r in circles:
                 f0, bb0, m0 = ref._disk_support(blob, x, y, cx, cy, r, WIDTH, HEIGHT)
@@ -248,13 +254,18 @@ def test_detect_colour_equals_the_reference(scenes_all):
     n_dets = 0
     for image, _ in scenes_all:
         hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
-        for klass in (scenes.BALL_CLASS, detect.ColourClass(label="blob", hsv_ranges=scenes.BALL_CLASS.hsv_ranges, kind="blob")):
+        for klass in (
+            scenes.BALL_CLASS,
+            detect.ColourClass(label="blob", hsv_ranges=scenes.BALL_CLASS.hsv_ranges, kind="blob"),
+        ):
             expected = ref.detect_colour(image, [klass], hsv=hsv)
             got = detect.detect_colour(image, [klass], hsv=hsv)
             assert len(got) == len(expected)
             for a, b in zip(got, expected):
                 assert a.label == b.label and a.bbox == b.bbox
-                np.testing.assert_allclose((a.u, a.v, a.contact_v, a.score), (b.u, b.v, b.contact_v, b.score), rtol=0, atol=TOL_PX)
+                np.testing.assert_allclose(
+                    (a.u, a.v, a.contact_v, a.score), (b.u, b.v, b.contact_v, b.score), rtol=0, atol=TOL_PX
+                )
                 np.testing.assert_array_equal(a.mask, b.mask)
                 n_dets += 1
     assert n_dets > 150

@@ -20,8 +20,9 @@ TSUKUBA = VENDORED / "middlebury" / "tsukuba"
 
 
 def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "service", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "service", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def assert_one_line_error(proc: subprocess.CompletedProcess, *fragments: str) -> None:
@@ -47,7 +48,7 @@ def test_metrics_by_hand():
     assert m["density"] == pytest.approx(100 * 6 / 7)
     errors = np.array([0.5, 2.0, -1.0, 0.0, -3.0, 1.0])  # the valid evaluated ones
     assert m["mae"] == pytest.approx(np.mean(np.abs(errors)))
-    assert m["mse"] == pytest.approx(np.mean(errors ** 2))
+    assert m["mse"] == pytest.approx(np.mean(errors**2))
     assert m["mad"] == pytest.approx(np.median(np.abs(errors - np.median(errors))))
     masked = evaluation.metrics(disp, truth, np.array([[True, False, False, False], [True, False, False, False]]))
     assert masked["pixels"] == 2 and masked["bad1"] == 0.0
@@ -162,8 +163,9 @@ def test_cli_evaluate_text_table():
 @pytest.mark.parametrize("suffix", [".npy", ".pfm", ".png"])
 def test_cli_disparity_writes_each_format(tmp_path, suffix):
     out = tmp_path / f"d{suffix}"
-    proc = run_cli("disparity", str(TSUKUBA / "left.png"), str(TSUKUBA / "right.png"), "--max-disparity", "16",
-                   "--out", str(out))
+    proc = run_cli(
+        "disparity", str(TSUKUBA / "left.png"), str(TSUKUBA / "right.png"), "--max-disparity", "16", "--out", str(out)
+    )
     assert proc.returncode == 0, proc.stderr
     assert "wrote" in proc.stdout and out.is_file()
     if suffix == ".npy":
@@ -186,12 +188,18 @@ def test_cli_disparity_bad_input(tmp_path, capsys):
     deep = tmp_path / "deep.png"
     cv2.imwrite(str(deep), np.zeros((288, 384), np.uint16))
     cases = [
-        (("disparity", left, str(tmp_path / "none.png"), "--out", str(tmp_path / "o.npy")), ["none.png", "no such file"]),
+        (
+            ("disparity", left, str(tmp_path / "none.png"), "--out", str(tmp_path / "o.npy")),
+            ["none.png", "no such file"],
+        ),
         (("disparity", left, right, "--out", str(tmp_path / "o.jpg")), ["o.jpg", "unknown format .jpg"]),
         (("disparity", left, str(small), "--out", str(tmp_path / "o.npy")), ["384x288", "30x20"]),
         (("disparity", left, str(deep), "--out", str(tmp_path / "o.npy")), ["deep.png", "must be 8-bit"]),
         (("disparity", left, right, "--window", "12", "--out", str(tmp_path / "o.npy")), ["window must be an odd"]),
-        (("disparity", left, right, "--max-disparity", "384", "--out", str(tmp_path / "o.npy")), ["max_disparity (384)"]),
+        (
+            ("disparity", left, right, "--max-disparity", "384", "--out", str(tmp_path / "o.npy")),
+            ["max_disparity (384)"],
+        ),
         (("evaluate", str(tmp_path)), ["not a scene folder"]),
         (("evaluate", str(tmp_path / "missing")), ["missing", "no such scene folder"]),
         (("evaluate", str(TSUKUBA), "--windows", "4"), ["--windows: 4 is not an odd window"]),

@@ -55,7 +55,9 @@ def make_recording(base: dict, directory: Path, n: int, stamps_ns: list[int] | N
         for side in "LR":
             os.link(pairs / f"{k % 4:06d}_{side}.png", directory / f"{k:06d}_{side}.png")
     if stamps_ns is not None:
-        (directory / "stamps.csv").write_text("index,stamp_ns\n" + "".join(f"{k},{s}\n" for k, s in enumerate(stamps_ns)))
+        (directory / "stamps.csv").write_text(
+            "index,stamp_ns\n" + "".join(f"{k},{s}\n" for k, s in enumerate(stamps_ns))
+        )
     return directory
 
 
@@ -83,7 +85,9 @@ class Running:
 
 def _fault_cycle(run: Running, inject, restore, what: str, hold_s: float = 2.0) -> dict:
     """Inject a fault, hold it, restore; assert degraded in time, no watchdog meanwhile, recovery."""
-    assert run.collector.wait_status(_ok, 10.0, since=time.monotonic()), f"not ok before {what}: {run.collector.last_status()}"
+    assert run.collector.wait_status(_ok, 10.0, since=time.monotonic()), (
+        f"not ok before {what}: {run.collector.last_status()}"
+    )
     inject()
     t_fault = time.monotonic()
     got = run.collector.wait_status(_degraded, 4.0, since=t_fault)
@@ -98,10 +102,19 @@ def _fault_cycle(run: Running, inject, restore, what: str, hold_s: float = 2.0) 
     assert again, f"{what}: no recovery; statuses {[m['detail'] for m in run.collector.messages('status', t_restore)]}"
     first_pair = run.collector.of("objects", since=t_restore)
     assert first_pair and run.notify.times("WATCHDOG=1", since=t_restore)
-    out = dict(degraded_s=degraded_s, detail=got[1]["detail"], watchdog=len(dog), objects=len(objects),
-               pairs_back_s=first_pair[0][0] - t_restore, ok_back_s=again[0] - t_restore, status=got[1])
-    print(f"{what}: degraded after {degraded_s:.2f} s ({out['detail'][:90]!r}); {out['watchdog']} WATCHDOG=1 and "
-          f"{out['objects']} objects while faulty; pairs back {out['pairs_back_s']:.2f} s, ok {out['ok_back_s']:.2f} s after the fix")
+    out = dict(
+        degraded_s=degraded_s,
+        detail=got[1]["detail"],
+        watchdog=len(dog),
+        objects=len(objects),
+        pairs_back_s=first_pair[0][0] - t_restore,
+        ok_back_s=again[0] - t_restore,
+        status=got[1],
+    )
+    print(
+        f"{what}: degraded after {degraded_s:.2f} s ({out['detail'][:90]!r}); {out['watchdog']} WATCHDOG=1 and "
+        f"{out['objects']} objects while faulty; pairs back {out['pairs_back_s']:.2f} s, ok {out['ok_back_s']:.2f} s after the fix"
+    )
     assert dog == [], f"{what}: WATCHDOG=1 sent while no pair was processed"
     assert objects == []
     assert degraded_s <= DEGRADED_WITHIN_S, f"{what}: degraded only after {degraded_s:.2f} s"
@@ -139,7 +152,9 @@ def _back(frm: Path, to: Path):
 
 def test_source_returns_nothing(running):
     rec, gone = running.recording, running.recording.parent / "gone"
-    out = _fault_cycle(running, lambda: _move(sorted(rec.glob("*.png")), gone), lambda: _back(gone, rec), "all frames gone")
+    out = _fault_cycle(
+        running, lambda: _move(sorted(rec.glob("*.png")), gone), lambda: _back(gone, rec), "all frames gone"
+    )
     assert "unreadable" in out["detail"]
     assert out["status"]["cameras"]["unreadable"] > 0
 
@@ -180,7 +195,9 @@ def test_corrupt_frames(running):
 
 def test_only_one_camera(running):
     rec, gone = running.recording, running.recording.parent / "gone_right"
-    out = _fault_cycle(running, lambda: _move(sorted(rec.glob("*_R.png")), gone), lambda: _back(gone, rec), "right views gone")
+    out = _fault_cycle(
+        running, lambda: _move(sorted(rec.glob("*_R.png")), gone), lambda: _back(gone, rec), "right views gone"
+    )
     assert "_R.png" in out["detail"]
 
 
@@ -208,9 +225,11 @@ def test_source_stalls(base, tmp_path):
     finally:
         code = run.close()
     degraded_s = got[0] - t_stall
-    print(f"stall: degraded {degraded_s:.2f} s after the first missing frame ({got[1]['detail']!r}); "
-          f"{len(dog)} WATCHDOG=1 during the {t_resume - t_last:.1f} s gap; ok again "
-          f"{(again[0] - t_resume) if again else float('nan'):.2f} s after frames resumed")
+    print(
+        f"stall: degraded {degraded_s:.2f} s after the first missing frame ({got[1]['detail']!r}); "
+        f"{len(dog)} WATCHDOG=1 during the {t_resume - t_last:.1f} s gap; ok again "
+        f"{(again[0] - t_resume) if again else float('nan'):.2f} s after frames resumed"
+    )
     assert code == 0
     assert dog == []
     assert again, "no recovery after the stall"
@@ -222,8 +241,17 @@ def test_source_stalls(base, tmp_path):
 def test_cameras_missing_at_start(base, tmp_path):
     """Two v4l2 devices that do not exist: the service runs degraded, retrying; the watchdog is never fed."""
     missing = tmp_path / "dev"
-    run = Running(base, tmp_path, "camgone", tmp_path, **{
-        "cameras.left": f"v4l2:{missing / 'left'}", "cameras.right": f"v4l2:{missing / 'right'}", "cameras.fps": 30.0})
+    run = Running(
+        base,
+        tmp_path,
+        "camgone",
+        tmp_path,
+        **{
+            "cameras.left": f"v4l2:{missing / 'left'}",
+            "cameras.right": f"v4l2:{missing / 'right'}",
+            "cameras.fps": 30.0,
+        },
+    )
     try:
         t0 = run.serve.wait_serving()
         got = run.collector.wait_status(_degraded, 5.0)
@@ -279,19 +307,34 @@ def run_skewed_daemon(base, tmp_path) -> dict:
         paths[side] = str(path)
     robot = "camskew"
     collector = fk.Collector(base["router"], robot)
-    config = load_config(None, [
-        f"robot_id={robot}", f"cameras.left=v4l2:{paths['left']}", f"cameras.right=v4l2:{paths['right']}",
-        f"calibration={base['dir'] / 'calibration.yaml'}", "cameras.max_skew_ms=20", "zenoh.mode=client",
-        f'zenoh.connect=["tcp/127.0.0.1:{base["port"]}"]', "zenoh.multicast_scouting=false"])
+    config = load_config(
+        None,
+        [
+            f"robot_id={robot}",
+            f"cameras.left=v4l2:{paths['left']}",
+            f"cameras.right=v4l2:{paths['right']}",
+            f"calibration={base['dir'] / 'calibration.yaml'}",
+            "cameras.max_skew_ms=20",
+            "zenoh.mode=client",
+            f'zenoh.connect=["tcp/127.0.0.1:{base["port"]}"]',
+            "zenoh.multicast_scouting=false",
+        ],
+    )
     daemon = pipeline.Daemon(config, env={})
     daemon.setup()
     daemon.source.close()
-    daemon.source = V4L2Source(paths["left"], paths["right"], max_skew_ms=config.cameras.max_skew_ms,
-                               capture_factory=lambda d: _SlowGrab(d, 0.05 if d == paths["right"] else 0.0))
+    daemon.source = V4L2Source(
+        paths["left"],
+        paths["right"],
+        max_skew_ms=config.cameras.max_skew_ms,
+        capture_factory=lambda d: _SlowGrab(d, 0.05 if d == paths["right"] else 0.0),
+    )
     thread = threading.Thread(target=daemon.run, kwargs={"install_signals": False}, daemon=True)
     thread.start()
     try:
-        got = collector.wait_status(lambda m: m["cameras"].get("dropped_skew", 0) >= 10 and m["counters"]["frames"] >= 5, 12.0)
+        got = collector.wait_status(
+            lambda m: m["cameras"].get("dropped_skew", 0) >= 10 and m["counters"]["frames"] >= 5, 12.0
+        )
     finally:
         daemon.request_stop()
         thread.join(5.0)
@@ -302,7 +345,9 @@ def run_skewed_daemon(base, tmp_path) -> dict:
 
 def test_pairs_over_the_skew_bound_are_dropped_and_counted(base, tmp_path):
     status = run_skewed_daemon(base, tmp_path)
-    print(f"skew: {status['cameras']['dropped_skew']} pairs dropped over the 20 ms bound, counters {status['counters']}")
+    print(
+        f"skew: {status['cameras']['dropped_skew']} pairs dropped over the 20 ms bound, counters {status['counters']}"
+    )
     assert status["cameras"]["dropped_skew"] >= 10  # counted, on the status
     assert status["counters"]["frames"] >= 5  # the pairs within the bound go through
     assert status["skew_ms"] is not None and status["skew_ms"] <= 20.0  # and only those

@@ -25,8 +25,8 @@ from pathlib import Path
 import cv2
 import pytest
 
-from calibration_tables.table import build_table, load_table, save_table
 from calibration_tables.ribbon import ribbon_from_dict
+from calibration_tables.table import build_table, load_table, save_table
 from service.calibration import ideal_calibration, load_calibration, save_calibration
 from tests import faultkit as fk
 from tests.conftest import shared_path
@@ -46,8 +46,10 @@ def files(tmp_path_factory):
     table = build_table([rig.ribbon_image()], ribbon_from_dict(rig.ribbon_spec(), source="sim ribbon"), camera_id="sim")
     save_table(table, d / "good.npz")
     big = fk.sim_rig(3, 0, 160, 120)
-    save_table(build_table([big.ribbon_image()], ribbon_from_dict(big.ribbon_spec(), source="sim ribbon"), camera_id="big"),
-               d / "other_size.npz")
+    save_table(
+        build_table([big.ribbon_image()], ribbon_from_dict(big.ribbon_spec(), source="sim ribbon"), camera_id="big"),
+        d / "other_size.npz",
+    )
     save_calibration(ideal_calibration(f_px=150.0, baseline_cm=8.0, width=160, height=120), d / "other_size.yaml")
     cal, tab = (d / "good.yaml").read_bytes(), (d / "good.npz").read_bytes()
     rng = __import__("random").Random(11)
@@ -84,13 +86,19 @@ CASES = {
 
 # These also run as real processes (the rest in-process through service.cli.main, the same code
 # path from argv to exit code, to keep the suite fast).
-PROCESS_CASES = ("calibration-garbage-bytes", "calibration-other-image-size", "table-truncated", "table-other-image-size")
+PROCESS_CASES = (
+    "calibration-garbage-bytes",
+    "calibration-other-image-size",
+    "table-truncated",
+    "table-other-image-size",
+)
 
 
 def _config(files, name):
     cal, tab = CASES[name]
-    settings = fk.file_settings(f"files{sorted(CASES).index(name)}", fk.free_port(), files / "rec", files / cal,
-                                **{"table": str(files / tab)})
+    settings = fk.file_settings(
+        f"files{sorted(CASES).index(name)}", fk.free_port(), files / "rec", files / cal, **{"table": str(files / tab)}
+    )
     return fk.write_config(files / f"{name}.toml", settings)
 
 
@@ -200,12 +208,18 @@ def jobs(tmp_path_factory, files):
     cv2.imwrite(str(d / "ribbon.png"), rig.ribbon_image())
     fk.write_config(d / "ribbon.toml", rig.ribbon_spec())
     return {
-        "calibration": dict(args=["calibrate", "stereo", "--pairs", str(pairs), "--board", "7x6", "--square", "6.05"],
-                            previous=files / "good.yaml", name="calibration.yaml",
-                            load=lambda p: load_calibration(p)),
-        "table": dict(args=["table", "build", str(d / "ribbon.png"), "--ribbon", str(d / "ribbon.toml")],
-                      previous=files / "good.npz", name="table.npz",
-                      load=lambda p: load_table(p, image_size=SIZE)),
+        "calibration": dict(
+            args=["calibrate", "stereo", "--pairs", str(pairs), "--board", "7x6", "--square", "6.05"],
+            previous=files / "good.yaml",
+            name="calibration.yaml",
+            load=lambda p: load_calibration(p),
+        ),
+        "table": dict(
+            args=["table", "build", str(d / "ribbon.png"), "--ribbon", str(d / "ribbon.toml")],
+            previous=files / "good.npz",
+            name="table.npz",
+            load=lambda p: load_table(p, image_size=SIZE),
+        ),
     }
 
 
@@ -230,8 +244,13 @@ def test_build_killed_inside_the_write_leaves_the_previous_file(tmp_path, jobs, 
     job = jobs[kind]
     target, previous = _fresh_target(tmp_path, job)
     env = dict(os.environ, PYTHONPATH=str(fk.ROOT), FK_PAUSE=point, XDG_CACHE_HOME=fk.cache_dir())
-    proc = subprocess.Popen([fk.PYTHON, "-c", LAUNCHER, *job["args"], "--out", str(target)], cwd=fk.ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [fk.PYTHON, "-c", LAUNCHER, *job["args"], "--out", str(target)],
+        cwd=fk.ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         assert fk.wait_until(lambda: _stopped(proc.pid) or proc.poll() is not None, 60.0, step_s=0.01)
         assert proc.poll() is None, f"exited {proc.returncode} before the pause: {proc.stderr.read().decode()[-2000:]}"
@@ -265,8 +284,13 @@ def test_calibration_killed_at_spread_times_leaves_a_whole_file(tmp_path, jobs):
     for fraction in (0.5, 0.8, 0.95):
         target.write_bytes(previous)
         env = dict(os.environ, PYTHONPATH=str(fk.ROOT), XDG_CACHE_HOME=fk.cache_dir())
-        proc = subprocess.Popen([fk.PYTHON, "-m", "service", *job["args"], "--out", str(target)], cwd=fk.ROOT, env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            [fk.PYTHON, "-m", "service", *job["args"], "--out", str(target)],
+            cwd=fk.ROOT,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         time.sleep(fraction * duration)
         proc.kill()
         proc.wait()
@@ -291,8 +315,10 @@ def test_written_files_get_the_umask_permissions(tmp_path, kind):
             from calibration_tables.table import build_table, save_table
 
             rig_ = fk.sim_rig()
-            path = save_table(build_table([rig_.ribbon_image()], ribbon_from_dict(rig_.ribbon_spec(), source="sim")),
-                              tmp_path / "table.npz")
+            path = save_table(
+                build_table([rig_.ribbon_image()], ribbon_from_dict(rig_.ribbon_spec(), source="sim")),
+                tmp_path / "table.npz",
+            )
     finally:
         os.umask(old)
     mode = stat.S_IMODE(os.stat(path).st_mode)

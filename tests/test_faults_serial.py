@@ -70,7 +70,9 @@ def rig(tmp_path_factory):
     r = Rig(tmp_path_factory.mktemp("serial"))
     try:
         r.serve.wait_serving()
-        ok = r.collector.wait_status(lambda m: m["serial"]["state"] == "connected" and m["counters"]["frames"] > 0, 20.0)
+        ok = r.collector.wait_status(
+            lambda m: m["serial"]["state"] == "connected" and m["counters"]["frames"] > 0, 20.0
+        )
         assert ok, r.serve.logs()
         assert fk.wait_until(lambda: len(r.pty.packets(OBJECTS)) > 10, 5.0), r.serve.logs()
         yield r
@@ -122,9 +124,11 @@ def test_megabytes_of_random_bytes_are_counted_and_publishing_keeps_its_rate(rig
     assert after["counters"]["bad_serial_frames"] - before >= 0.5 * frames, (before, after["counters"])
     assert after["serial"]["state"] == "connected"
     assert _ping_answered(rig), "no pong after the noise"
-    print(f"noise {total / 2**20:.1f} MiB at {total / 2**20 / (t1 - t0):.2f} MiB/s: "
-          f"{after['counters']['bad_serial_frames'] - before} bad frames counted; objects {zen:.1f}/s on Zenoh "
-          f"({base[0]:.1f} before), {ser:.1f}/s on serial ({base[1]:.1f} before)")
+    print(
+        f"noise {total / 2**20:.1f} MiB at {total / 2**20 / (t1 - t0):.2f} MiB/s: "
+        f"{after['counters']['bad_serial_frames'] - before} bad frames counted; objects {zen:.1f}/s on Zenoh "
+        f"({base[0]:.1f} before), {ser:.1f}/s on serial ({base[1]:.1f} before)"
+    )
 
 
 def _flood(rig, frames: list[bytes], seconds: float = 1.5) -> tuple[float, float]:
@@ -251,7 +255,9 @@ def test_unplugged_port_reconnects_within_2s_of_its_return(rig):
     back = rig.collector.wait_status(lambda m: m["serial"]["state"] == "connected", 4.0, since=t_back)
     assert back and back[1]["state"] in ("ok", "degraded")
     assert _ping_answered(rig)
-    print(f"serial reconnected {reconnect_s:.2f} s after the port returned (status {lost[1]['serial']['state']} while gone)")
+    print(
+        f"serial reconnected {reconnect_s:.2f} s after the port returned (status {lost[1]['serial']['state']} while gone)"
+    )
     assert reconnect_s <= 2.0
     assert rig.serve.alive()
     assert os.path.islink(rig.pty.path)
@@ -267,7 +273,9 @@ def test_port_absent_at_start_then_plugged(tmp_path):
     serve = fk.Serve(tmp_path, fk.sim_settings("serialabsent", port, **{"serial.url": pty.path}))
     try:
         serve.wait_serving()
-        waiting = collector.wait_status(lambda m: m["serial"]["state"] != "connected" and m["counters"]["frames"] > 10, 15.0)
+        waiting = collector.wait_status(
+            lambda m: m["serial"]["state"] != "connected" and m["counters"]["frames"] > 10, 15.0
+        )
         assert waiting, serve.logs()
         t0 = time.monotonic()
         time.sleep(1.0)
@@ -282,8 +290,10 @@ def test_port_absent_at_start_then_plugged(tmp_path):
         collector.close()
         pty.close()
         router.close()
-    print(f"serial port absent at start ({waiting[1]['serial']['state']}): Zenoh {zen:.1f}/s meanwhile; "
-          f"first frame {took:.2f} s after the device appeared")
+    print(
+        f"serial port absent at start ({waiting[1]['serial']['state']}): Zenoh {zen:.1f}/s meanwhile; "
+        f"first frame {took:.2f} s after the device appeared"
+    )
     assert zen >= 20
     assert back and took <= 2.0
     assert code == 0
@@ -292,13 +302,23 @@ def test_port_absent_at_start_then_plugged(tmp_path):
 # -- well-framed controller packets with fuzzed contents (hypothesis), against a model ---------------
 
 PAYLOADS = st.recursive(
-    st.one_of(st.integers(-2**63, 2**64 - 1), st.booleans(), st.none(), st.floats(allow_nan=False), st.text(max_size=6),
-              st.binary(max_size=6)),
-    lambda children: st.one_of(st.lists(children, max_size=3), st.dictionaries(st.text(max_size=3), children, max_size=2)),
+    st.one_of(
+        st.integers(-(2**63), 2**64 - 1),
+        st.booleans(),
+        st.none(),
+        st.floats(allow_nan=False),
+        st.text(max_size=6),
+        st.binary(max_size=6),
+    ),
+    lambda children: st.one_of(
+        st.lists(children, max_size=3), st.dictionaries(st.text(max_size=3), children, max_size=2)
+    ),
     max_leaves=4,
 ).filter(lambda p: len(msgpack.packb(p)) <= 200)
-VALID = st.one_of(st.tuples(st.just(PING), st.integers(0, 2**32 - 1).map(lambda t: [t])),
-                  st.tuples(st.just(SELECT), st.integers(0, 255).map(lambda m: [m])))
+VALID = st.one_of(
+    st.tuples(st.just(PING), st.integers(0, 2**32 - 1).map(lambda t: [t])),
+    st.tuples(st.just(SELECT), st.integers(0, 255).map(lambda m: [m])),
+)
 PACKETS = st.tuples(
     st.sampled_from([1, 1, 1, 1, 0, 2]),  # version
     st.one_of(VALID, st.tuples(st.sampled_from([PING, SELECT, 0x80, 0x84, 0x01, 0x42]), PAYLOADS)),
@@ -308,12 +328,21 @@ PACKETS = st.tuples(
 
 def _valid_payload(ptype: int, payload) -> bool:
     top = 2**32 - 1 if ptype == PING else 255
-    return (isinstance(payload, list) and len(payload) == 1 and isinstance(payload[0], int)
-            and not isinstance(payload[0], bool) and 0 <= payload[0] <= top)
+    return (
+        isinstance(payload, list)
+        and len(payload) == 1
+        and isinstance(payload[0], int)
+        and not isinstance(payload[0], bool)
+        and 0 <= payload[0] <= top
+    )
 
 
-@settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck),
-          phases=(Phase.explicit, Phase.reuse, Phase.generate))  # no shrinking: an example costs seconds
+@settings(
+    max_examples=4,
+    deadline=None,
+    suppress_health_check=list(HealthCheck),
+    phases=(Phase.explicit, Phase.reuse, Phase.generate),
+)  # no shrinking: an example costs seconds
 @given(packets=st.lists(PACKETS, min_size=40, max_size=120))
 def test_fuzzed_controller_packets_change_nothing_but_the_selection(rig, packets):
     """Good framing and CRC, fuzzed version / type / payload / seq. A model written from the spec says
@@ -348,11 +377,16 @@ def test_fuzzed_controller_packets_change_nothing_but_the_selection(rig, packets
         assert status["serial"]["pings"] - status0["serial"]["pings"] == fresh_pings
         assert status["serial"]["selection"] == selection
         answered = [p.payload[0] for p in rig.pty.packets(PONG)[n_before:]]
-        assert not (set(answered) & (ignored_pongs - set(expected_pongs))), "a replayed or out-of-order ping was answered"
+        assert not (set(answered) & (ignored_pongs - set(expected_pongs))), (
+            "a replayed or out-of-order ping was answered"
+        )
         assert set(answered) <= set(expected_pongs)
         # a burst of pings overflows the bounded write queue: a missing pong must be a counted drop
         missing = len(expected_pongs) - len(answered)
-        assert missing <= status["serial"]["frames_dropped"] - status0["serial"]["frames_dropped"], (answered, expected_pongs)
+        assert missing <= status["serial"]["frames_dropped"] - status0["serial"]["frames_dropped"], (
+            answered,
+            expected_pongs,
+        )
         assert rig.serve.alive()
     finally:  # back to streaming everything, from a fresh seq window, for the next example and tests
         rig.ctrl_seq = 1

@@ -66,23 +66,39 @@ def test_restart_after_sigkill_is_healthy_within_3s(tmp_path, zenoh_router):
     rig = fk.sim_rig()
     recording = fk.write_sim_recording(tmp_path / "rec", 4)
     calibration = fk.write_sim_calibration(tmp_path / "calibration.yaml")
-    table = save_table(build_table([rig.ribbon_image()], ribbon_from_dict(rig.ribbon_spec(), source="sim ribbon")),
-                       tmp_path / "table.npz")
-    settings = fk.file_settings("killed", port, recording, calibration, **{
-        "zenoh.mode": "peer", "zenoh.listen": [f"tcp/127.0.0.1:{listen_port}"], "serial.url": pty.path,
-        "table": str(table), "cameras.fps": 30.0})
+    table = save_table(
+        build_table([rig.ribbon_image()], ribbon_from_dict(rig.ribbon_spec(), source="sim ribbon")),
+        tmp_path / "table.npz",
+    )
+    settings = fk.file_settings(
+        "killed",
+        port,
+        recording,
+        calibration,
+        **{
+            "zenoh.mode": "peer",
+            "zenoh.listen": [f"tcp/127.0.0.1:{listen_port}"],
+            "serial.url": pty.path,
+            "table": str(table),
+            "cameras.fps": 30.0,
+        },
+    )
     first = fk.Serve(tmp_path / "first", settings)
     second = None
     try:
         first.wait_serving()
-        assert collector.wait_status(lambda m: m["state"] == "ok" and m["serial"]["state"] == "connected", 15.0), first.logs()
+        assert collector.wait_status(lambda m: m["state"] == "ok" and m["serial"]["state"] == "connected", 15.0), (
+            first.logs()
+        )
         first.signal(signal.SIGKILL)
         first.wait(5.0)
         t_start = time.monotonic()
         second = fk.Serve(tmp_path / "second", settings)
         healthy = collector.wait_status(
             lambda m: m["state"] == "ok" and 0 < m["counters"]["frames"] < 200 and m["serial"]["state"] == "connected",
-            20.0, since=t_start)
+            20.0,
+            since=t_start,
+        )
         assert healthy, second.logs()
         t_healthy = healthy[0]
         # objects flowing from the new process, at the recording's rate
@@ -126,8 +142,10 @@ def test_controller_that_never_reads_then_sigterm(tmp_path, zenoh_router):
         collector.close()
         pty.close()
     dropped = status[1]["serial"]["frames_dropped"]
-    print(f"controller never reading: the line backed up {backed_up[0] - t_serving:.1f} s after start; {dropped} frames "
-          f"dropped and counted; Zenoh {rate:.1f} objects/s meanwhile; SIGTERM → exit {code} in {stop_s:.2f} s")
+    print(
+        f"controller never reading: the line backed up {backed_up[0] - t_serving:.1f} s after start; {dropped} frames "
+        f"dropped and counted; Zenoh {rate:.1f} objects/s meanwhile; SIGTERM → exit {code} in {stop_s:.2f} s"
+    )
     assert rate >= 20
     assert dropped > backed_up[1]["serial"]["frames_dropped"]  # still counting
     assert code == 0, serve.logs()

@@ -5,12 +5,9 @@ daemon's own ``counters.skew_dropped``)."""
 
 from __future__ import annotations
 
-import pytest
-
-from tests import faultkit as fk
 from tests.link_spec_decoder import spec_frame
-from tests.test_faults_serial import PING, rig  # noqa: F401  (the module-scoped serial rig)
 from tests.test_faults_camera import base, run_skewed_daemon  # noqa: F401
+from tests.test_faults_serial import PING, rig  # noqa: F401  (the module-scoped serial rig)
 
 
 def test_unknown_type_frames_are_counted_on_status(rig):  # noqa: F811
@@ -18,10 +15,15 @@ def test_unknown_type_frames_are_counted_on_status(rig):  # noqa: F811
     frames = [rig.frame(ptype, [1]) for ptype in (0x00, 0x04, 0x42, 0x80, 0x84, 0xFF) for _ in range(20)]
     rig.pty.write(b"".join(frames))
     after = rig.settled_status()
-    counted = {k: after["serial"].get(k, 0) - before["serial"].get(k, 0) for k in after["serial"]
-               if isinstance(after["serial"].get(k), int)}
+    counted = {
+        k: after["serial"].get(k, 0) - before["serial"].get(k, 0)
+        for k in after["serial"]
+        if isinstance(after["serial"].get(k), int)
+    }
     counted["bad_serial_frames"] = after["counters"]["bad_serial_frames"] - before["counters"]["bad_serial_frames"]
-    assert any(v == len(frames) for v in counted.values()), f"{len(frames)} unknown-type frames; status deltas {counted}"
+    assert any(v == len(frames) for v in counted.values()), (
+        f"{len(frames)} unknown-type frames; status deltas {counted}"
+    )
 
 
 def test_replayed_and_out_of_order_frames_are_counted_on_status(rig):  # noqa: F811
@@ -38,6 +40,8 @@ def test_replayed_and_out_of_order_frames_are_counted_on_status(rig):  # noqa: F
     assert "replayed" in text and "out_of_order" in text, f"status carries no replay counters: {text}"
     assert after["serial"]["replayed"] - before["serial"].get("replayed", 0) == 30
     assert after["serial"]["out_of_order"] - before["serial"].get("out_of_order", 0) == 30
+
+
 # -- skew counters ---------------------------------------------------------------------------------
 
 

@@ -80,8 +80,10 @@ def test_router_killed_and_restarted(tmp_path, mode):
         router.kill()
         code = serve.stop()
         notify.close()
-    print(f"{mode}: router killed, back after 2 s → objects again {delay:.2f} s after its return; "
-          f"{pairs_while_down} pairs processed while it was down")
+    print(
+        f"{mode}: router killed, back after 2 s → objects again {delay:.2f} s after its return; "
+        f"{pairs_while_down} pairs processed while it was down"
+    )
     assert delay <= 5.0
     assert pairs_while_down >= 20  # the pipeline never waited for Zenoh
     assert code == 0, serve.logs()

@@ -65,18 +65,31 @@ def _python_stream(rng: random.Random, n_frames: int) -> bytes:
         t_ms = rng.randrange(1 << 32)
         if kind < 0.4:
             objects = [
-                [rng.randrange(65536), rng.randrange(256), rng.randrange(65536),
-                 rng.randrange(-18000, 18001), rng.randrange(101)]
+                [
+                    rng.randrange(65536),
+                    rng.randrange(256),
+                    rng.randrange(65536),
+                    rng.randrange(-18000, 18001),
+                    rng.randrange(101),
+                ]
                 for _ in range(rng.randrange(0, 25))
             ]
             frame = fr.encode_frame(fr.TYPE_OBJECTS, seq, t_ms, fr.pack_objects(objects))
         elif kind < 0.6:
             distances = [rng.choice([0, rng.randrange(65536)]) for _ in range(rng.randrange(0, 70))]
-            frame = fr.encode_frame(fr.TYPE_SECTORS, seq, t_ms, fr.pack_sectors(
-                rng.randrange(-18000, 18001), rng.randrange(1, 36001), distances))
+            frame = fr.encode_frame(
+                fr.TYPE_SECTORS,
+                seq,
+                t_ms,
+                fr.pack_sectors(rng.randrange(-18000, 18001), rng.randrange(1, 36001), distances),
+            )
         elif kind < 0.75:
-            frame = fr.encode_frame(fr.TYPE_HEARTBEAT, seq, t_ms, fr.pack_heartbeat(
-                rng.randrange(5), rng.randrange(65536), rng.randrange(65536)))
+            frame = fr.encode_frame(
+                fr.TYPE_HEARTBEAT,
+                seq,
+                t_ms,
+                fr.pack_heartbeat(rng.randrange(5), rng.randrange(65536), rng.randrange(65536)),
+            )
         elif kind < 0.85:
             frame = fr.encode_frame(fr.TYPE_PONG, seq, t_ms, fr.pack_pong(rng.randrange(1 << 32)))
         elif kind < 0.93:
@@ -144,7 +157,9 @@ def test_libfuzzer_short_run(tmp_path):
             (corpus / v["name"]).write_bytes(bytes.fromhex(v["hex"]))
     run = subprocess.run(
         [tmp_path / "fuzz_libfuzzer", "-max_total_time=2", "-max_len=1024", "-print_final_stats=1", corpus],
-        capture_output=True, text=True, timeout=90,
+        capture_output=True,
+        text=True,
+        timeout=90,
     )
     assert run.returncode == 0, run.stderr[-2000:]
     assert "stat::number_of_executed_units" in run.stderr

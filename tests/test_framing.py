@@ -15,9 +15,9 @@ from firmware_link import framing as fr
 from firmware_link import make_vectors
 from tests.link_spec_decoder import SpecDecoder, crc_ccitt_false_bitwise
 
-VECTORS = json.loads(
-    (Path(__file__).resolve().parents[1] / "firmware_link" / "test_vectors.json").read_text()
-)["vectors"]
+VECTORS = json.loads((Path(__file__).resolve().parents[1] / "firmware_link" / "test_vectors.json").read_text())[
+    "vectors"
+]
 
 
 def by_kind(kind):
@@ -195,7 +195,14 @@ def test_seq_and_t_ms_wrap():
 def test_seq_window():
     window = fr.SeqWindow()
     assert [window.check(s) for s in (10, 11, 11, 9, 12, 65535 & 0, 1)] == [
-        "fresh", "fresh", "replayed", "out_of_order", "fresh", "fresh", "fresh"]
+        "fresh",
+        "fresh",
+        "replayed",
+        "out_of_order",
+        "fresh",
+        "fresh",
+        "fresh",
+    ]
     window.reset()
     assert [window.check(s) for s in (65534, 65535, 1, 65535)] == ["fresh", "fresh", "fresh", "out_of_order"]
 

@@ -61,12 +61,20 @@ def _estimate(setup, centre, rng, *, table=True, geometry=True):
     hsv_l, hsv_r = cv2.cvtColor(left, cv2.COLOR_BGR2HSV), cv2.cvtColor(right, cv2.COLOR_BGR2HSV)
     d, _ = fusion.rim_disparity(hsv_l, hsv_r, det, scenes.BALL_CLASS, max_disparity=160)
     rows = det.bbox[3] - det.bbox[1]
-    inputs = fusion.ObjectInputs(det, kind="ball", radius_cm=scenes.RADIUS_CM, disparity_px=d,
-                                 sigma_d_px=max(0.12, 1.2 / math.sqrt(2 * rows)))
+    inputs = fusion.ObjectInputs(
+        det, kind="ball", radius_cm=scenes.RADIUS_CM, disparity_px=d, sigma_d_px=max(0.12, 1.2 / math.sqrt(2 * rows))
+    )
     p = setup["params"]
-    return fusion.estimate_object(inputs, object_id=1, geometry=setup["geometry"] if geometry else None,
-                                  focal_px=p["f_px"], baseline_cm=p["baseline_cm"], cx=setup["left"].cx,
-                                  cy=setup["left"].cy, table=setup["table"] if table else None)
+    return fusion.estimate_object(
+        inputs,
+        object_id=1,
+        geometry=setup["geometry"] if geometry else None,
+        focal_px=p["f_px"],
+        baseline_cm=p["baseline_cm"],
+        cx=setup["left"].cx,
+        cy=setup["left"].cy,
+        table=setup["table"] if table else None,
+    )
 
 
 @pytest.mark.parametrize("rig_index", range(len(scenes.RIGS)))
@@ -108,8 +116,9 @@ def test_a_table_that_disagrees_is_outvoted():
     moved, _ = render.stereo_rig(width=scenes.WIDTH, height=scenes.HEIGHT, **p)
     spec = load_ribbon(PACKAGE_DIR / "scale2.toml")
     start = max(spec.start_cm, scenes.nearest_floor_cm(moved) + 5.0)
-    view = render.render(moved, [render.Floor(seed=11, ribbon=render.Ribbon.from_spec(spec.to_dict(), start_cm=start))],
-                         supersample=2)
+    view = render.render(
+        moved, [render.Floor(seed=11, ribbon=render.Ribbon.from_spec(spec.to_dict(), start_cm=start))], supersample=2
+    )
     stale = dict(setup, table=build_table([view], spec, starts_cm=[start]))
     centre = np.array([5.0, 180.0, scenes.RADIUS_CM])
     good = _estimate(setup, centre, np.random.default_rng(2))
@@ -138,7 +147,9 @@ def test_fit_floor_geometry_refuses_too_few_samples():
 _CLASSES = (
     scenes.BALL_CLASS,
     detect.ColourClass(label="red", hsv_ranges=(((170, 100, 60), (8, 255, 255)),), kind="ball"),
-    detect.ColourClass(label="duo", hsv_ranges=(((4, 140, 50), (14, 255, 255)), ((22, 90, 80), (34, 220, 255))), kind="ball"),
+    detect.ColourClass(
+        label="duo", hsv_ranges=(((4, 140, 50), (14, 255, 255)), ((22, 90, 80), (34, 220, 255))), kind="ball"
+    ),
     detect.ColourClass(label="narrow", hsv_ranges=(((100, 200, 200), (101, 210, 210)),), kind="post"),
 )
 
@@ -185,8 +196,13 @@ def test_rim_costs_equal_match_template():
         costs = fusion_kernels.rim_costs(hsv_l, hsv_r, fusion._lut_array(klass), y0, y0 + h, x0, x0 + w, d_lo, d_hi)
         left_m = fusion.colour_membership(hsv_l[y0 : y0 + h, x0 : x0 + w], klass)
         strip = fusion.colour_membership(hsv_r[y0 : y0 + h, x0 - d_hi + 1 : x0 + w - d_lo], klass)
-        exact = np.array([np.sum((strip[:, d_hi - 1 - d : d_hi - 1 - d + w].astype(np.int64) - left_m) ** 2)
-                          for d in range(d_lo, d_hi)], np.float64)
+        exact = np.array(
+            [
+                np.sum((strip[:, d_hi - 1 - d : d_hi - 1 - d + w].astype(np.int64) - left_m) ** 2)
+                for d in range(d_lo, d_hi)
+            ],
+            np.float64,
+        )
         np.testing.assert_array_equal(costs, exact)
         ref = cv2.matchTemplate(strip, left_m, cv2.TM_SQDIFF)[0, ::-1].astype(np.float64)
         np.testing.assert_allclose(costs, ref, rtol=1e-5, atol=1e-5 * max(1.0, float(ref.max())))
@@ -208,8 +224,12 @@ def test_rim_disparity_equals_the_reference(rig_index):
         assert dets
         hsv_l, hsv_r = cv2.cvtColor(left, cv2.COLOR_BGR2HSV), cv2.cvtColor(right, cv2.COLOR_BGR2HSV)
         true_d = f * b / setup["left"].to_camera(centre)[2]
-        ranges = [(0, 160), (int(true_d / 1.35) - 1, int(math.ceil(true_d * 1.35)) + 2),
-                  (int(true_d) - 2, int(true_d) + 3), (int(true_d) + 2, int(true_d) + 9)]  # the last misses
+        ranges = [
+            (0, 160),
+            (int(true_d / 1.35) - 1, int(math.ceil(true_d * 1.35)) + 2),
+            (int(true_d) - 2, int(true_d) + 3),
+            (int(true_d) + 2, int(true_d) + 9),
+        ]  # the last misses
         for lo, hi in ranges:
             for margin in (3, 0, 6):
                 kwargs = dict(min_disparity=max(0, lo), max_disparity=hi, margin_px=margin)
@@ -236,10 +256,12 @@ def test_rim_disparity_checks_its_images():
 
 def _geometries():
     rect_rotation = cv2.Rodrigues(np.array([0.01, -0.02, 0.015]))[0]
-    return [fusion.RigGeometry(300.0, 160.0, 120.0, 6.0, 30.0, 10.0),
-            fusion.RigGeometry(420.0, 158.3, 121.7, 10.0, 50.0, 18.0, 3.0),
-            fusion.RigGeometry(586.491, 161.2, 118.9, 16.0, 75.0, 24.0, -5.0, rect_rotation),
-            fusion.RigGeometry(350.0, 160.0, 120.0, 8.0, 40.0, -4.0)]  # looking up a little
+    return [
+        fusion.RigGeometry(300.0, 160.0, 120.0, 6.0, 30.0, 10.0),
+        fusion.RigGeometry(420.0, 158.3, 121.7, 10.0, 50.0, 18.0, 3.0),
+        fusion.RigGeometry(586.491, 161.2, 118.9, 16.0, 75.0, 24.0, -5.0, rect_rotation),
+        fusion.RigGeometry(350.0, 160.0, 120.0, 8.0, 40.0, -4.0),
+    ]  # looking up a little
 
 
 @pytest.mark.parametrize("g", _geometries(), ids=lambda g: f"pitch{g.pitch_deg:g}")
@@ -289,12 +311,21 @@ def _random_inputs(rng, setup):
     u, v = rng.uniform(-10, 330), rng.uniform(-10, 250)
     r = rng.uniform(3, 60)
     bbox = (int(u - r), int(v - r), int(u + r) + 1, int(v + r) + 1)
-    det = Detection(label=kind, bbox=bbox, u=float(u), v=float(v), contact_v=float(v + r), score=float(rng.uniform(0, 1.2)))
+    det = Detection(
+        label=kind, bbox=bbox, u=float(u), v=float(v), contact_v=float(v + r), score=float(rng.uniform(0, 1.2))
+    )
     z = rng.uniform(40, 600)
     d = f * b / z if rng.random() > 0.15 else (math.nan if rng.random() > 0.5 else -1.0)
     radius = [None, scenes.RADIUS_CM, 0.0][int(rng.integers(0, 3))] if kind == "ball" else None
-    return fusion.ObjectInputs(det, kind=kind, radius_cm=radius, on_floor=bool(rng.random() > 0.1), disparity_px=d,
-                               sigma_d_px=float(rng.uniform(0.1, 1.0)), detection_quality=det.score)
+    return fusion.ObjectInputs(
+        det,
+        kind=kind,
+        radius_cm=radius,
+        on_floor=bool(rng.random() > 0.1),
+        disparity_px=d,
+        sigma_d_px=float(rng.uniform(0.1, 1.0)),
+        detection_quality=det.score,
+    )
 
 
 @pytest.mark.parametrize("rig_index", range(len(scenes.RIGS)))
@@ -309,8 +340,15 @@ def test_estimate_object_equals_the_reference(rig_index):
         inputs = _random_inputs(rng, setup)
         geometry = setup["geometry"] if trial % 7 else None
         table = setup["table"] if trial % 5 else None
-        kwargs = dict(object_id=trial, geometry=geometry, focal_px=p["f_px"], baseline_cm=p["baseline_cm"],
-                      cx=setup["left"].cx, cy=setup["left"].cy, table=table)
+        kwargs = dict(
+            object_id=trial,
+            geometry=geometry,
+            focal_px=p["f_px"],
+            baseline_cm=p["baseline_cm"],
+            cx=setup["left"].cx,
+            cy=setup["left"].cy,
+            table=table,
+        )
         fast = fusion.estimate_object(inputs, **kwargs)
         ref = estimate_object_reference(inputs, **kwargs)
         assert (fast is None) == (ref is None)
@@ -318,8 +356,18 @@ def test_estimate_object_equals_the_reference(rig_index):
             continue
         sources.add(ref.source)
         assert (fast.id, fast.label, fast.source) == (ref.id, ref.label, ref.source)
-        for name in ("distance_m", "bearing_rad", "forward_m", "lateral_m", "u", "v", "confidence", "range_m",
-                     "stereo_m", "table_m"):
+        for name in (
+            "distance_m",
+            "bearing_rad",
+            "forward_m",
+            "lateral_m",
+            "u",
+            "v",
+            "confidence",
+            "range_m",
+            "stereo_m",
+            "table_m",
+        ):
             a, b = getattr(fast, name), getattr(ref, name)
             assert (a is None) == (b is None), name
             if b is not None:

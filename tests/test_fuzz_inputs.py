@@ -57,7 +57,7 @@ def service(tmp_path_factory):
 
 
 NUMBERS = st.one_of(
-    st.integers(-10**30, 10**30).map(str),
+    st.integers(-(10**30), 10**30).map(str),
     st.floats(allow_nan=True, allow_infinity=True).map(repr),
     st.sampled_from(["nan", "inf", "-inf", "1e309", "0x10", "1_0", "٣", "", " ", "1,2", "--1", "+", "1e-400", "0"]),
 )
@@ -163,16 +163,49 @@ def assert_one_error(code: int, err: str, what) -> None:
 
 
 # Keys of the real config, for values of the wrong type or range.
-KEYS = ["robot_id", "zenoh.mode", "zenoh.connect", "zenoh.listen", "zenoh.multicast_scouting", "zenoh.config_file",
-        "zenoh.retry_min_ms", "serial.url", "serial.baud", "serial.queue_frames", "cameras.left", "cameras.right",
-        "cameras.fps", "cameras.loop", "cameras.width", "cameras.max_skew_ms", "cameras.exposure", "cameras.fourcc",
-        "calibration", "table", "stereo.method", "stereo.max_disparity", "stereo.window", "detect.colours",
-        "detect.colours.0.hsv_low", "detect.colours.0.label", "detect.obstacles.enabled", "sectors.count",
-        "status_hz", "sim.balls", "sim.seed", "nope", "cameras.nope", "cameras", "zenoh.connect.0"]
+KEYS = [
+    "robot_id",
+    "zenoh.mode",
+    "zenoh.connect",
+    "zenoh.listen",
+    "zenoh.multicast_scouting",
+    "zenoh.config_file",
+    "zenoh.retry_min_ms",
+    "serial.url",
+    "serial.baud",
+    "serial.queue_frames",
+    "cameras.left",
+    "cameras.right",
+    "cameras.fps",
+    "cameras.loop",
+    "cameras.width",
+    "cameras.max_skew_ms",
+    "cameras.exposure",
+    "cameras.fourcc",
+    "calibration",
+    "table",
+    "stereo.method",
+    "stereo.max_disparity",
+    "stereo.window",
+    "detect.colours",
+    "detect.colours.0.hsv_low",
+    "detect.colours.0.label",
+    "detect.obstacles.enabled",
+    "sectors.count",
+    "status_hz",
+    "sim.balls",
+    "sim.seed",
+    "nope",
+    "cameras.nope",
+    "cameras",
+    "zenoh.connect.0",
+]
 SAFE_TEXT = st.text(max_size=30).filter(lambda s: "sim:" not in s)  # never a config that runs the sim
 TOML_VALUES = st.recursive(
-    st.one_of(st.integers(-2**70, 2**70), st.floats(allow_nan=False), st.booleans(), SAFE_TEXT),
-    lambda children: st.lists(children, max_size=4), max_leaves=8)
+    st.one_of(st.integers(-(2**70), 2**70), st.floats(allow_nan=False), st.booleans(), SAFE_TEXT),
+    lambda children: st.lists(children, max_size=4),
+    max_leaves=8,
+)
 
 
 def _toml(value) -> str:
@@ -189,10 +222,13 @@ CONFIG_TEXT = st.one_of(
     st.text(max_size=300),
     st.binary(max_size=300).map(lambda b: b.decode("latin-1")),
     st.lists(st.tuples(st.sampled_from(KEYS), TOML_VALUES), min_size=1, max_size=5).map(
-        lambda kvs: "\n".join(f"{k} = {_toml(v)}" for k, v in kvs)),
-    st.lists(st.tuples(st.sampled_from(["cameras", "zenoh", "serial", "stereo", "x"]), st.sampled_from(KEYS), TOML_VALUES),
-             min_size=1, max_size=4).map(
-        lambda t: "\n".join(f"[{s}]\n{k.rsplit('.', 1)[-1]} = {_toml(v)}" for s, k, v in t)),
+        lambda kvs: "\n".join(f"{k} = {_toml(v)}" for k, v in kvs)
+    ),
+    st.lists(
+        st.tuples(st.sampled_from(["cameras", "zenoh", "serial", "stereo", "x"]), st.sampled_from(KEYS), TOML_VALUES),
+        min_size=1,
+        max_size=4,
+    ).map(lambda t: "\n".join(f"[{s}]\n{k.rsplit('.', 1)[-1]} = {_toml(v)}" for s, k, v in t)),
 )
 
 
@@ -205,13 +241,20 @@ def test_garbage_config_file(tmp_path, text):
     assert_one_error(code, err, text)
 
 
-SET_VALUES = st.one_of(SAFE_TEXT, TOML_VALUES.map(_toml), st.sampled_from(['["tcp/1.2.3.4:1"', "{", "[[]]", "1e999", "-0",
-                                                                          "true false", "'", '"', "\x00", "\n"]))
+SET_VALUES = st.one_of(
+    SAFE_TEXT,
+    TOML_VALUES.map(_toml),
+    st.sampled_from(['["tcp/1.2.3.4:1"', "{", "[[]]", "1e999", "-0", "true false", "'", '"', "\x00", "\n"]),
+)
 
 
 @settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
-@given(items=st.lists(st.tuples(st.one_of(st.sampled_from(KEYS), st.text(max_size=12)), SET_VALUES), min_size=1, max_size=3),
-       raw=st.booleans())
+@given(
+    items=st.lists(
+        st.tuples(st.one_of(st.sampled_from(KEYS), st.text(max_size=12)), SET_VALUES), min_size=1, max_size=3
+    ),
+    raw=st.booleans(),
+)
 def test_garbage_set_values(tmp_path, items, raw):
     argv = ["serve", "--duration", "0.1"]
     for key, value in items:
@@ -242,8 +285,10 @@ def _commands():
 
 
 COMMANDS = _commands()
-TOKENS = st.one_of(st.text(max_size=20).filter(lambda s: "sim:" not in s and not s.startswith("-h") and s != "--help"),
-                   st.sampled_from(["-1", "0", "nan", "1e999", "7x6", "x", "..", "/", "/dev/null", "--", "-", "@", "u,v", "1,2,3"]))
+TOKENS = st.one_of(
+    st.text(max_size=20).filter(lambda s: "sim:" not in s and not s.startswith("-h") and s != "--help"),
+    st.sampled_from(["-1", "0", "nan", "1e999", "7x6", "x", "..", "/", "/dev/null", "--", "-", "@", "u,v", "1,2,3"]),
+)
 
 
 @settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
@@ -261,13 +306,17 @@ def test_garbage_cli_arguments(tmp_path, data):
     assert_one_error(code, err, argv)
 
 
-@pytest.mark.parametrize("argv", [
-    ["serve", "--set", "cameras.fps=-3"],
-    ["serve", "--set", "zenoh.connect=[\"tcp/1.2.3.4:1\""],
-    ["serve", "--config", "/dev/null/nope.toml"],
-    ["table", "lookup", "/dev/null", "--point", "1,2"],
-    ["calibrate", "stereo", "--pairs", "/nonexistent", "--board", "7x", "--square", "nan", "--out", "x.yaml"],
-], ids=["set-range", "set-json", "config-missing", "table-lookup", "calibrate-board"])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["serve", "--set", "cameras.fps=-3"],
+        ["serve", "--set", 'zenoh.connect=["tcp/1.2.3.4:1"'],
+        ["serve", "--config", "/dev/null/nope.toml"],
+        ["table", "lookup", "/dev/null", "--point", "1,2"],
+        ["calibrate", "stereo", "--pairs", "/nonexistent", "--board", "7x", "--square", "nan", "--out", "x.yaml"],
+    ],
+    ids=["set-range", "set-json", "config-missing", "table-lookup", "calibrate-board"],
+)
 def test_garbage_as_a_real_process(tmp_path, argv):
     result = fk.run_cli(argv, cwd=tmp_path, timeout_s=60.0)
     assert_one_error(result.returncode, result.stderr, argv)

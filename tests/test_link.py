@@ -124,9 +124,11 @@ def _stream_at_30_fps(port, link):
     assert line_load(30, objects_frame, 115200) < 0.2
     measured = port.bytes_read / elapsed
     assert measured < 0.5 * 115200 / 10
-    print(f"objects frame {objects_frame} B, sectors frame {sectors_frame} B; "
-          f"measured {measured:.0f} B/s of 11520 B/s at 115200 baud ({measured / 11520:.0%}), "
-          f"lag median {sorted(lags)[len(lags) // 2] * 1000:.1f} ms, max {max(lags) * 1000:.1f} ms")
+    print(
+        f"objects frame {objects_frame} B, sectors frame {sectors_frame} B; "
+        f"measured {measured:.0f} B/s of 11520 B/s at 115200 baud ({measured / 11520:.0%}), "
+        f"lag median {sorted(lags)[len(lags) // 2] * 1000:.1f} ms, max {max(lags) * 1000:.1f} ms"
+    )
 
 
 def test_ping_gets_pong_with_the_token(port, link_on):

@@ -23,16 +23,26 @@ KEYS = {"depth_cm", "range_cm", "disparity_px", "confidence", "too_close", "near
 
 
 def ranging(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "service", *map(str, args)], cwd=ROOT, capture_output=True,
-                          text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "service", *map(str, args)], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     """A board at 150 cm, right of centre, rendered full-frame and degraded like a webcam."""
     folder = tmp_path_factory.mktemp("measure")
-    case = target.BoardCase(distance_cm=150.0, seed=4242, u_c=210.0, v_c=100.0, roi_half_px=20,
-                            board_cm=(50.0, 40.0), texel_cm=0.3, row_shift_px=0.3, measurable=True)
+    case = target.BoardCase(
+        distance_cm=150.0,
+        seed=4242,
+        u_c=210.0,
+        v_c=100.0,
+        roi_half_px=20,
+        board_cm=(50.0, 40.0),
+        texel_cm=0.3,
+        row_shift_px=0.3,
+        measurable=True,
+    )
     left, right, roi, top = target.render_case(case)
     assert top == 0
     cv2.imwrite(str(folder / "left.png"), left)
@@ -44,8 +54,20 @@ def scene(tmp_path_factory):
 
 def test_measure_json_on_rendered_board(scene):
     d = scene["dir"]
-    out = ranging("measure", "--calibration", d / "rig.yaml", d / "left.png", d / "right.png",
-                  "--roi", scene["roi"], "--method", "cbma", "--max-disparity", "80", "--json")
+    out = ranging(
+        "measure",
+        "--calibration",
+        d / "rig.yaml",
+        d / "left.png",
+        d / "right.png",
+        "--roi",
+        scene["roi"],
+        "--method",
+        "cbma",
+        "--max-disparity",
+        "80",
+        "--json",
+    )
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     assert set(result) == KEYS
@@ -62,8 +84,19 @@ def test_measure_json_on_rendered_board(scene):
 
 def test_measure_text_output_and_bm(scene):
     d = scene["dir"]
-    out = ranging("measure", "--calibration", d / "rig.yaml", d / "left.png", d / "right.png",
-                  "--roi", scene["roi"], "--method", "bm", "--max-disparity", "80")
+    out = ranging(
+        "measure",
+        "--calibration",
+        d / "rig.yaml",
+        d / "left.png",
+        d / "right.png",
+        "--roi",
+        scene["roi"],
+        "--method",
+        "bm",
+        "--max-disparity",
+        "80",
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("depth ") and "z = f·B/d" in out.stdout
     depth = float(out.stdout.split()[1])
@@ -78,8 +111,18 @@ def test_measure_uses_the_stored_regression(scene, tmp_path):
     reg = fit_distance_regression(disp, z)
     cal = load_calibration(d / "rig.yaml").replace(regression=reg.to_dict())
     save_calibration(cal, tmp_path / "rig-reg.yaml")
-    common = ["measure", d / "left.png", d / "right.png", "--roi", scene["roi"], "--max-disparity", "80", "--json",
-              "--method", "bm"]
+    common = [
+        "measure",
+        d / "left.png",
+        d / "right.png",
+        "--roi",
+        scene["roi"],
+        "--max-disparity",
+        "80",
+        "--json",
+        "--method",
+        "bm",
+    ]
     with_reg = json.loads(ranging(*common, "--calibration", tmp_path / "rig-reg.yaml").stdout)
     bare = json.loads(ranging(*common, "--calibration", tmp_path / "rig-reg.yaml", "--no-regression").stdout)
     assert with_reg["disparity_px"] == bare["disparity_px"]
@@ -107,8 +150,18 @@ def test_measure_rectifies_a_rotated_rig(tmp_path):
     base = ideal_calibration(f_px=F_PX, baseline_cm=B_CM, width=W, height=H)
     cal = base.replace(M1=k, M2=k.copy(), R=rot, T=t.reshape(3, 1))
     save_calibration(cal, tmp_path / "rot.yaml")
-    common = ["measure", "--calibration", tmp_path / "rot.yaml", tmp_path / "l.png", tmp_path / "r.png",
-              "--roi", "170,90,230,150", "--max-disparity", "112", "--json"]
+    common = [
+        "measure",
+        "--calibration",
+        tmp_path / "rot.yaml",
+        tmp_path / "l.png",
+        tmp_path / "r.png",
+        "--roi",
+        "170,90,230,150",
+        "--max-disparity",
+        "112",
+        "--json",
+    ]
     result = json.loads(ranging(*common).stdout)
     # depth of the board plane along the *rectified* axis, which is turned by < 1° from the left one
     assert result["depth_cm"] == pytest.approx(distance, rel=0.01)
@@ -120,8 +173,18 @@ def test_measure_nothing_valid_exits_1(tmp_path):
     cv2.imwrite(str(tmp_path / "l.png"), grey)
     cv2.imwrite(str(tmp_path / "r.png"), grey)
     save_calibration(ideal_calibration(f_px=F_PX, baseline_cm=B_CM, width=W, height=H), tmp_path / "c.yaml")
-    out = ranging("measure", "--calibration", tmp_path / "c.yaml", tmp_path / "l.png", tmp_path / "r.png",
-                  "--roi", "100,100,140,140", "--method", "bm", "--json")
+    out = ranging(
+        "measure",
+        "--calibration",
+        tmp_path / "c.yaml",
+        tmp_path / "l.png",
+        tmp_path / "r.png",
+        "--roi",
+        "100,100,140,140",
+        "--method",
+        "bm",
+        "--json",
+    )
     assert out.returncode == 1
     result = json.loads(out.stdout)
     assert result.pop("nearest_cm") > 0
@@ -138,8 +201,18 @@ def test_measure_board_at_30_cm_exits_1_with_nulls(tmp_path):
     cv2.imwrite(str(tmp_path / "l.png"), left)
     cv2.imwrite(str(tmp_path / "r.png"), right)
     save_calibration(ideal_calibration(f_px=F_PX, baseline_cm=B_CM, width=W, height=H), tmp_path / "c.yaml")
-    common = ["measure", "--calibration", tmp_path / "c.yaml", tmp_path / "l.png", tmp_path / "r.png",
-              "--roi", ",".join(map(str, roi)), "--max-disparity", "319", "--json"]
+    common = [
+        "measure",
+        "--calibration",
+        tmp_path / "c.yaml",
+        tmp_path / "l.png",
+        tmp_path / "r.png",
+        "--roi",
+        ",".join(map(str, roi)),
+        "--max-disparity",
+        "319",
+        "--json",
+    ]
     out = ranging(*common)
     assert out.returncode == 1, out.stderr
     result = json.loads(out.stdout)
@@ -183,12 +256,29 @@ def test_measure_bad_input_one_message_exit_2(scene, bad_files, change, message,
     # in-process through service.cli.main (the same dispatcher and error handling as the console
     # script; the subprocess tests below check the no-traceback behaviour of the real process)
     d = scene["dir"]
-    args = {"--calibration": str(d / "rig.yaml"), "left": str(d / "left.png"), "right": str(d / "right.png"),
-            "--roi": scene["roi"], "--max-disparity": "64"}
+    args = {
+        "--calibration": str(d / "rig.yaml"),
+        "left": str(d / "left.png"),
+        "right": str(d / "right.png"),
+        "--roi": scene["roi"],
+        "--max-disparity": "64",
+    }
     for key, value in change.items():
         args[key] = value.replace("BAD", str(bad_files)) if "BAD" in value else value
-    argv = ["measure", "--calibration", args["--calibration"], args["left"], args["right"], "--roi", args["--roi"],
-            "--max-disparity", args["--max-disparity"], "--method", "bm", "--json"]
+    argv = [
+        "measure",
+        "--calibration",
+        args["--calibration"],
+        args["left"],
+        args["right"],
+        "--roi",
+        args["--roi"],
+        "--max-disparity",
+        args["--max-disparity"],
+        "--method",
+        "bm",
+        "--json",
+    ]
     assert cli.main(argv) == 2
     out = capsys.readouterr()
     assert out.out == ""
@@ -201,8 +291,18 @@ def test_measure_bad_input_one_message_exit_2(scene, bad_files, change, message,
 def test_measure_bad_input_subprocess_no_traceback(scene, bad_files, roi, calibration):
     d = scene["dir"]
     calibration = calibration.replace("BAD", str(bad_files)) if "BAD" in calibration else d / calibration
-    out = ranging("measure", "--calibration", calibration, d / "left.png", d / "right.png", "--roi", roi,
-                  "--method", "bm", "--json")
+    out = ranging(
+        "measure",
+        "--calibration",
+        calibration,
+        d / "left.png",
+        d / "right.png",
+        "--roi",
+        roi,
+        "--method",
+        "bm",
+        "--json",
+    )
     assert out.returncode == 2 and out.stdout == ""
     assert "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and out.stderr.startswith("ranging: error:")
@@ -212,8 +312,17 @@ def test_measure_usage_errors_exit_2(scene):
     d = scene["dir"]
     out = ranging("measure", d / "left.png", d / "right.png", "--roi", "0,0,10,10")  # no --calibration
     assert out.returncode == 2 and "--calibration" in out.stderr and "Traceback" not in out.stderr
-    out = ranging("measure", "--calibration", d / "rig.yaml", d / "left.png", d / "right.png", "--roi", "0,0,10,10",
-                  "--method", "magic")
+    out = ranging(
+        "measure",
+        "--calibration",
+        d / "rig.yaml",
+        d / "left.png",
+        d / "right.png",
+        "--roi",
+        "0,0,10,10",
+        "--method",
+        "magic",
+    )
     assert out.returncode == 2 and "invalid choice" in out.stderr
 
 
@@ -227,11 +336,18 @@ def _near_board_pair(tmp_path: Path, distance_cm: float, *, u_c: float, seed: in
     left_cam, right_cam = rd.stereo_rig(f_px=NEAR_F_PX, baseline_cm=B_CM, width=W, height=H, pitch_deg=0.0)
     cx, cy = left_cam.cx, left_cam.cy
     z = distance_cm
-    board = rd.board_facing(left_cam, z, (40.0, 30.0), offset_cm=((u_c - cx) * z / NEAR_F_PX, 0.0), seed=seed,
-                            texel_cm=0.2)
+    board = rd.board_facing(
+        left_cam, z, (40.0, 30.0), offset_cm=((u_c - cx) * z / NEAR_F_PX, 0.0), seed=seed, texel_cm=0.2
+    )
     c2w = left_cam.camera_to_world
-    wall = rd.TexturedPlane(centre_cm=left_cam.position_cm + 300.0 * c2w[:, 2], normal=-c2w[:, 2], axis_u=c2w[:, 0],
-                            size_cm=None, texture=rd.procedural_texture((256, 256), seed=seed + 1), texel_cm=1.0)
+    wall = rd.TexturedPlane(
+        centre_cm=left_cam.position_cm + 300.0 * c2w[:, 2],
+        normal=-c2w[:, 2],
+        axis_u=c2w[:, 0],
+        size_cm=None,
+        texture=rd.procedural_texture((256, 256), seed=seed + 1),
+        texel_cm=1.0,
+    )
     rng = np.random.default_rng(seed)
     left = rd.degrade_webcam(rd.render(left_cam, [board, wall]), rng=rng)
     right = rd.degrade_webcam(rd.render(right_cam, [board, wall]), rng=rng, row_shift_px=0.3)

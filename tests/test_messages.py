@@ -13,12 +13,25 @@ from service.model import ObjectEstimate, TruthObject
 
 
 def _est(i, d, bearing=0.1, conf=0.8, label="ball"):
-    return ObjectEstimate(id=i, label=label, distance_m=d, bearing_rad=bearing, forward_m=d * math.cos(bearing),
-                          lateral_m=d * math.sin(bearing), u=100.0, v=50.0, confidence=conf, source="fused", range_m=d * 1.05)
+    return ObjectEstimate(
+        id=i,
+        label=label,
+        distance_m=d,
+        bearing_rad=bearing,
+        forward_m=d * math.cos(bearing),
+        lateral_m=d * math.sin(bearing),
+        u=100.0,
+        v=50.0,
+        confidence=conf,
+        source="fused",
+        range_m=d * 1.05,
+    )
 
 
 def test_objects_message_has_exactly_the_documented_keys_nearest_first():
-    m = messages.objects_message(seq=3, frame=12, stamp_ns=1_700_000_000_000_000_000, objects=[_est(1, 2.0), _est(2, 0.7)])
+    m = messages.objects_message(
+        seq=3, frame=12, stamp_ns=1_700_000_000_000_000_000, objects=[_est(1, 2.0), _est(2, 0.7)]
+    )
     assert set(m) == {"seq", "frame", "stamp_ns", "objects"}
     assert [o["id"] for o in m["objects"]] == [2, 1]
     assert set(m["objects"][0]) == set(messages.OBJECT_KEYS)
@@ -27,22 +40,52 @@ def test_objects_message_has_exactly_the_documented_keys_nearest_first():
 
 
 def test_sectors_truth_and_status_messages():
-    s = messages.sectors_message(seq=1, frame=2, stamp_ns=3, first_bearing_rad=-0.5, step_rad=0.0625,
-                                 distances_cm=[120.0, float("nan"), 80.0])
+    s = messages.sectors_message(
+        seq=1, frame=2, stamp_ns=3, first_bearing_rad=-0.5, step_rad=0.0625, distances_cm=[120.0, float("nan"), 80.0]
+    )
     assert s["distances_m"] == [1.2, None, 0.8]
     t = messages.truth_message(seq=9, truth=[TruthObject(1, "ball", 1.5, 30.0, 147.0, 10.0)])
     assert t["seq"] == 9 and t["objects"][0]["id"] == 1 and t["objects"][0]["distance_m"] == 1.5
     assert t["objects"][0]["bearing_rad"] == pytest.approx(math.atan2(30.0, 147.0), abs=1e-5)
-    st = messages.status_message(stamp_ns=1, state="degraded", detail="x", fps=29.9, latency_ms=4.2, latency_p95_ms=6.0,
-                                 skew_ms=0.0, serial={"state": "connected"}, cameras={"state": "ok"},
-                                 counters={"frames": 10, "dropped": 1, "bad_serial_frames": 2})
+    st = messages.status_message(
+        stamp_ns=1,
+        state="degraded",
+        detail="x",
+        fps=29.9,
+        latency_ms=4.2,
+        latency_p95_ms=6.0,
+        skew_ms=0.0,
+        serial={"state": "connected"},
+        cameras={"state": "ok"},
+        counters={"frames": 10, "dropped": 1, "bad_serial_frames": 2},
+    )
     assert st["state"] == "degraded" and st["counters"]["bad_serial_frames"] == 2 and st["fps"] == 29.9
     with pytest.raises(ValueError):
-        messages.status_message(stamp_ns=1, state="fine", detail="", fps=0, latency_ms=None, latency_p95_ms=None,
-                                skew_ms=None, serial={}, cameras={}, counters={"frames": 0, "dropped": 0, "bad_serial_frames": 0})
+        messages.status_message(
+            stamp_ns=1,
+            state="fine",
+            detail="",
+            fps=0,
+            latency_ms=None,
+            latency_p95_ms=None,
+            skew_ms=None,
+            serial={},
+            cameras={},
+            counters={"frames": 0, "dropped": 0, "bad_serial_frames": 0},
+        )
     with pytest.raises(ValueError):
-        messages.status_message(stamp_ns=1, state="ok", detail="", fps=0, latency_ms=None, latency_p95_ms=None,
-                                skew_ms=None, serial={}, cameras={}, counters={"frames": 0})
+        messages.status_message(
+            stamp_ns=1,
+            state="ok",
+            detail="",
+            fps=0,
+            latency_ms=None,
+            latency_p95_ms=None,
+            skew_ms=None,
+            serial={},
+            cameras={},
+            counters={"frames": 0},
+        )
 
 
 def test_serial_rows_are_in_range_and_nearest_first():
@@ -78,7 +121,18 @@ def test_serial_heartbeat_and_sectors():
 
 
 def test_range_reply_converts_to_metres():
-    r = messages.range_reply(frame=4, stamp_ns=5, query="u=1;v=2", u=1.0, v=2.0,
-                             distance={"depth_cm": 150.0, "range_cm": 155.0, "ground_cm": float("nan"),
-                                       "disparity_px": 10.0, "confidence": 0.5})
+    r = messages.range_reply(
+        frame=4,
+        stamp_ns=5,
+        query="u=1;v=2",
+        u=1.0,
+        v=2.0,
+        distance={
+            "depth_cm": 150.0,
+            "range_cm": 155.0,
+            "ground_cm": float("nan"),
+            "disparity_px": 10.0,
+            "confidence": 0.5,
+        },
+    )
     assert r["depth_m"] == 1.5 and r["range_m"] == 1.55 and r["distance_m"] is None and r["frame"] == 4

@@ -14,7 +14,6 @@ import cv2
 import msgpack
 import numpy as np
 import pytest
-import zenoh
 
 from calibration_tables.table import load_table, save_table
 from firmware_link import framing as fr
@@ -44,11 +43,13 @@ def _write_recording(directory, setup: dict, rng, n: int) -> list[float]:
 
 def _processor(calibration, table) -> pipeline.FrameProcessor:
     rect = calibration.rectification()
-    geometry, _ = fusion.geometry_from_table(table, focal_px=rect.focal_px, cx=rect.cx, cy=rect.cy,
-                                             baseline_cm=rect.baseline_cm)
+    geometry, _ = fusion.geometry_from_table(
+        table, focal_px=rect.focal_px, cx=rect.cx, cy=rect.cy, baseline_cm=rect.baseline_cm
+    )
     max_d = min(160, int(rect.focal_px * rect.baseline_cm / 60.0) + 2)
-    return pipeline.FrameProcessor(calibration, classes=(scenes.BALL_CLASS,), geometry=geometry, table=table,
-                                   max_disparity=max_d)
+    return pipeline.FrameProcessor(
+        calibration, classes=(scenes.BALL_CLASS,), geometry=geometry, table=table, max_disparity=max_d
+    )
 
 
 @pytest.mark.slow
@@ -93,14 +94,27 @@ def test_bad_pairs_are_counted_and_survived():
     daemon.processor = proc
     small = np.zeros((100, 100, 3), np.uint8)
     daemon._handle(StereoPair(small, small, 0, time.monotonic_ns(), 0))  # wrong size: CalibrationError inside
-    grey_vs_colour = StereoPair(np.zeros((240, 320), np.uint8), np.zeros((240, 320, 3), np.uint8), 0, time.monotonic_ns(), 1)
+    grey_vs_colour = StereoPair(
+        np.zeros((240, 320), np.uint8), np.zeros((240, 320, 3), np.uint8), 0, time.monotonic_ns(), 1
+    )
     daemon._handle(grey_vs_colour)
     assert daemon.counts["bad_frames"] == 2 and daemon.counts["dropped"] == 2 and daemon.counts["frames"] == 0
 
 
 @pytest.mark.parametrize(
     "query",
-    ["", "u=5", "u=a;v=3", "u=400;v=10", "u=-1;v=10", "roi=1,2,3", "roi=10,10,5,20", "roi=0,0,321,10", "x=1;v=2", "u=nan;v=2"],
+    [
+        "",
+        "u=5",
+        "u=a;v=3",
+        "u=400;v=10",
+        "u=-1;v=10",
+        "roi=1,2,3",
+        "roi=10,10,5,20",
+        "roi=0,0,321,10",
+        "x=1;v=2",
+        "u=nan;v=2",
+    ],
 )
 def test_range_query_refuses_malformed_or_out_of_range_parameters(query):
     setup = scenes.rig(1)
@@ -145,14 +159,29 @@ def test_daemon_publishes_on_a_router_and_a_pty(tmp_path):
     port = _free_port()
     router = _router(port)
     got: dict[str, list] = {"objects": [], "status": [], "sectors": []}
-    subs = [router.declare_subscriber(f"ranging/r7/{name}", lambda s, n=name: got[n].append(msgpack.unpackb(s.payload.to_bytes())))
-            for name in got]
-    config = load_config(None, [
-        "robot_id=r7", f"cameras.left=file:{tmp_path / 'rec'}", "cameras.right=", "cameras.fps=30", "cameras.loop=true",
-        f"calibration={tmp_path / 'cal.yaml'}", f"table={tmp_path / 'table.npz'}", "zenoh.mode=client",
-        f'zenoh.connect=["tcp/127.0.0.1:{port}"]', "zenoh.multicast_scouting=false",
-        f"serial.url={os.ttyname(slave)}", "stereo.max_disparity=96",
-    ])
+    subs = [
+        router.declare_subscriber(
+            f"ranging/r7/{name}", lambda s, n=name: got[n].append(msgpack.unpackb(s.payload.to_bytes()))
+        )
+        for name in got
+    ]
+    config = load_config(
+        None,
+        [
+            "robot_id=r7",
+            f"cameras.left=file:{tmp_path / 'rec'}",
+            "cameras.right=",
+            "cameras.fps=30",
+            "cameras.loop=true",
+            f"calibration={tmp_path / 'cal.yaml'}",
+            f"table={tmp_path / 'table.npz'}",
+            "zenoh.mode=client",
+            f'zenoh.connect=["tcp/127.0.0.1:{port}"]',
+            "zenoh.multicast_scouting=false",
+            f"serial.url={os.ttyname(slave)}",
+            "stereo.max_disparity=96",
+        ],
+    )
     daemon = pipeline.Daemon(config)
     daemon.setup()
     thread = threading.Thread(target=daemon.run, kwargs={"install_signals": False}, daemon=True)
@@ -187,7 +216,20 @@ def test_daemon_publishes_on_a_router_and_a_pty(tmp_path):
     with_ball = [m for m in got["objects"] if any(o["label"] == "ball" for o in m["objects"])]
     assert len(with_ball) >= 0.9 * len(got["objects"])
     obj = with_ball[0]["objects"][0]
-    assert set(obj) == {"id", "label", "distance_m", "bearing_rad", "forward_m", "lateral_m", "u", "v", "confidence", "source", "range_m", "too_close"}
+    assert set(obj) == {
+        "id",
+        "label",
+        "distance_m",
+        "bearing_rad",
+        "forward_m",
+        "lateral_m",
+        "u",
+        "v",
+        "confidence",
+        "source",
+        "range_m",
+        "too_close",
+    }
     # 1 Hz over ~4 s, one more right after the first pair (frames == 1), and the final one
     assert 4 <= len(got["status"]) <= 7
     assert [m["counters"]["frames"] for m in got["status"][:2]] == [0, 1]
@@ -218,12 +260,24 @@ def test_a_stalled_source_is_reported_degraded_and_starves_the_watchdog(tmp_path
     port = _free_port()
     router = _router(port)
     statuses = []
-    sub = router.declare_subscriber("ranging/r8/status", lambda s: statuses.append((time.monotonic(), msgpack.unpackb(s.payload.to_bytes()))))
-    config = load_config(None, [
-        "robot_id=r8", f"cameras.left=file:{tmp_path / 'rec'}", "cameras.right=", "cameras.fps=30", "cameras.loop=false",
-        f"calibration={tmp_path / 'cal.yaml'}", "zenoh.mode=client", f'zenoh.connect=["tcp/127.0.0.1:{port}"]',
-        "zenoh.multicast_scouting=false", "stereo.max_disparity=96",
-    ])
+    sub = router.declare_subscriber(
+        "ranging/r8/status", lambda s: statuses.append((time.monotonic(), msgpack.unpackb(s.payload.to_bytes())))
+    )
+    config = load_config(
+        None,
+        [
+            "robot_id=r8",
+            f"cameras.left=file:{tmp_path / 'rec'}",
+            "cameras.right=",
+            "cameras.fps=30",
+            "cameras.loop=false",
+            f"calibration={tmp_path / 'cal.yaml'}",
+            "zenoh.mode=client",
+            f'zenoh.connect=["tcp/127.0.0.1:{port}"]',
+            "zenoh.multicast_scouting=false",
+            "stereo.max_disparity=96",
+        ],
+    )
     daemon = pipeline.Daemon(config, env={"NOTIFY_SOCKET": str(tmp_path / "notify.sock")})
     daemon.setup()
     thread = threading.Thread(target=daemon.run, kwargs={"install_signals": False}, daemon=True)
@@ -250,11 +304,17 @@ def test_a_stalled_source_is_reported_degraded_and_starves_the_watchdog(tmp_path
     # each set-up step first asked systemd for time (a first start compiles kernels) and said what it does
     steps = [d.split("\n") for d in texts[: texts.index("READY=1")] if d.startswith("EXTEND_TIMEOUT_USEC=")]
     assert len(steps) >= 4, texts
-    assert all(head == f"EXTEND_TIMEOUT_USEC={int(pipeline.STEP_ALLOWANCE_S * 1e6)}" and body.startswith("STATUS=starting: ")
-               for head, body in steps)
+    assert all(
+        head == f"EXTEND_TIMEOUT_USEC={int(pipeline.STEP_ALLOWANCE_S * 1e6)}" and body.startswith("STATUS=starting: ")
+        for head, body in steps
+    )
     assert any("kernels" in body for _, body in steps)
     watchdogs = [t for t, d in datagrams if d == "WATCHDOG=1"]
-    assert len(watchdogs) == 6, (texts, daemon.counts, daemon._last_error)  # one per processed pair, none while the source has nothing
+    assert len(watchdogs) == 6, (
+        texts,
+        daemon.counts,
+        daemon._last_error,
+    )  # one per processed pair, none while the source has nothing
     assert any(d.startswith("STATUS=") for d in texts) and "STOPPING=1" in texts
     last_pair = watchdogs[-1]
     degraded = [t for t, m in statuses if m["state"] == "degraded" and t > last_pair]

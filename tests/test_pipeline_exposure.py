@@ -23,16 +23,29 @@ pytestmark = pytest.mark.slow
 
 def _processor(setup: dict, *, cost: str = "xsobel", min_range_cm: float = 30.0, **options) -> pipeline.FrameProcessor:
     rect = setup["calibration"].rectification()
-    max_disparity = depth.search_range_px(focal_px=rect.focal_px, baseline_cm=rect.baseline_cm,
-                                          min_range_cm=min_range_cm, width=scenes.WIDTH)
-    return pipeline.FrameProcessor(setup["calibration"], classes=(scenes.BALL_CLASS,), geometry=setup["geometry"],
-                                   table=setup["table"], max_disparity=max_disparity, stereo_options={"cost": cost, **options})
+    max_disparity = depth.search_range_px(
+        focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, min_range_cm=min_range_cm, width=scenes.WIDTH
+    )
+    return pipeline.FrameProcessor(
+        setup["calibration"],
+        classes=(scenes.BALL_CLASS,),
+        geometry=setup["geometry"],
+        table=setup["table"],
+        max_disparity=max_disparity,
+        stereo_options={"cost": cost, **options},
+    )
 
 
 def _box(x_cm: float, y_cm: float, *, seed: int, size_cm: float = 30.0) -> render.TexturedPlane:
     """An upright textured board standing on the floor, facing the robot."""
-    return render.TexturedPlane(centre_cm=np.array([x_cm, y_cm, size_cm / 2]), normal=np.array([0.0, -1.0, 0.0]),
-                                axis_u=np.array([1.0, 0.0, 0.0]), size_cm=(size_cm, size_cm), seed=seed, texel_cm=0.5)
+    return render.TexturedPlane(
+        centre_cm=np.array([x_cm, y_cm, size_cm / 2]),
+        normal=np.array([0.0, -1.0, 0.0]),
+        axis_u=np.array([1.0, 0.0, 0.0]),
+        size_cm=(size_cm, size_cm),
+        seed=seed,
+        texel_cm=0.5,
+    )
 
 
 def _pair(setup: dict, boxes, rng: np.random.Generator, *, exposure: bool) -> StereoPair:
@@ -92,8 +105,9 @@ def test_plain_sad_is_what_breaks_under_the_exposure_change():
             pair = _pair(setup, [_box(x, forward, seed=frame)], rng, exposure=True)
             for cost, processor in processors.items():
                 obstacles = [e for e in processor.process(pair).estimates if e.label == "obstacle"]
-                phantoms[cost] += sum(1 for e in obstacles
-                                      if abs(e.distance_m * 100.0 / math.hypot(x, forward) - 1.0) >= 0.2)
+                phantoms[cost] += sum(
+                    1 for e in obstacles if abs(e.distance_m * 100.0 / math.hypot(x, forward) - 1.0) >= 0.2
+                )
     assert phantoms["xsobel"] == 0
     assert phantoms["sad"] > 0, phantoms
 
@@ -108,12 +122,20 @@ def test_a_box_nearer_than_the_minimum_range_is_too_close(rig_index):
     setup = scenes.rig(rig_index)
     processor = _processor(setup)
     rect = setup["calibration"].rectification()
-    nearest_m = depth.nearest_measurable_cm(processor.max_disparity, focal_px=rect.focal_px,
-                                            baseline_cm=rect.baseline_cm) / 100.0
+    nearest_m = (
+        depth.nearest_measurable_cm(processor.max_disparity, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm)
+        / 100.0
+    )
     rng = np.random.default_rng(rig_index)
     forward = 22.0  # a board 80 cm tall standing on the floor: its upper part is in view
-    board = render.TexturedPlane(centre_cm=np.array([0.0, forward, 40.0]), normal=np.array([0.0, -1.0, 0.0]),
-                                 axis_u=np.array([1.0, 0.0, 0.0]), size_cm=(30.0, 80.0), seed=3, texel_cm=0.25)
+    board = render.TexturedPlane(
+        centre_cm=np.array([0.0, forward, 40.0]),
+        normal=np.array([0.0, -1.0, 0.0]),
+        axis_u=np.array([1.0, 0.0, 0.0]),
+        size_cm=(30.0, 80.0),
+        seed=3,
+        texel_cm=0.25,
+    )
     result = processor.process(_pair(setup, [board], rng, exposure=True))
     close = [e for e in result.estimates if e.too_close]
     assert close, [(e.label, e.distance_m) for e in result.estimates]
@@ -128,6 +150,12 @@ def test_a_box_nearer_than_the_minimum_range_is_too_close(rig_index):
     assert wire[centre] == messages.SERIAL_TOO_CLOSE_MM
     rows = messages.serial_objects(close, processor.class_ids)
     assert all(row[2] == messages.SERIAL_TOO_CLOSE_MM for row in rows)
-    published = messages.sectors_message(seq=0, frame=0, stamp_ns=0, first_bearing_rad=scan.first_bearing_rad,
-                                         step_rad=scan.step_rad, distances_cm=scan.distances_cm.tolist())
+    published = messages.sectors_message(
+        seq=0,
+        frame=0,
+        stamp_ns=0,
+        first_bearing_rad=scan.first_bearing_rad,
+        step_rad=scan.step_rad,
+        distances_cm=scan.distances_cm.tolist(),
+    )
     assert published["distances_m"][centre] == -math.inf

@@ -17,8 +17,13 @@ from tests import daemon_scenes as scenes
 
 def _processor(setup):
     p = setup["params"]
-    return FrameProcessor(setup["calibration"], classes=(scenes.BALL_CLASS,), geometry=setup["geometry"],
-                          table=setup["table"], max_disparity=min(160, int(p["f_px"] * p["baseline_cm"] / 60.0) + 2))
+    return FrameProcessor(
+        setup["calibration"],
+        classes=(scenes.BALL_CLASS,),
+        geometry=setup["geometry"],
+        table=setup["table"],
+        max_disparity=min(160, int(p["f_px"] * p["baseline_cm"] / 60.0) + 2),
+    )
 
 
 @pytest.mark.parametrize("rig_index", range(len(scenes.RIGS)))
@@ -53,7 +58,9 @@ def test_right_hsv_covers_what_the_rim_match_reads():
         for _ in range(int(rng.integers(1, 4))):
             x0, y0 = int(rng.integers(0, 300)), int(rng.integers(0, 220))
             x1, y1 = min(320, x0 + int(rng.integers(3, 120))), min(240, y0 + int(rng.integers(3, 120)))
-            dets.append(Detection(label="ball", bbox=(x0, y0, x1, y1), u=0.5 * (x0 + x1), v=0.5 * (y0 + y1), contact_v=y1))
+            dets.append(
+                Detection(label="ball", bbox=(x0, y0, x1, y1), u=0.5 * (x0 + x1), v=0.5 * (y0 + y1), contact_v=y1)
+            )
             lo = int(rng.integers(0, 60))
             ranges.append((lo, lo + int(rng.integers(3, 100))))
         buf = proc._right_hsv(right, dets, ranges).copy()

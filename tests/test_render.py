@@ -15,7 +15,6 @@ from service.render import (
     SceneRenderer,
     Sphere,
     StreamDegrader,
-    TexturedPlane,
     board_facing,
     contact_shadow,
     degrade_webcam,
@@ -148,8 +147,13 @@ def _edge_position(profile: np.ndarray, near: float, half: int = 2) -> float:
 def test_board_disparity_at_edges_and_centre(pose, depth):
     left, right = _rig(pose)
     width_cm = 0.25 * depth  # ~150 px wide at any depth, centred between the two cameras
-    board = board_facing(left, depth, (width_cm, 0.25 * depth), offset_cm=(BASELINE / 2, 0.0),
-                         texture=_uniform_board_texture(60, mark=False))
+    board = board_facing(
+        left,
+        depth,
+        (width_cm, 0.25 * depth),
+        offset_cm=(BASELINE / 2, 0.0),
+        texture=_uniform_board_texture(60, mark=False),
+    )
     expected = F_PX * BASELINE / depth
     corners = board.corners_cm()
     edges = {}
@@ -170,8 +174,13 @@ def test_board_disparity_at_edges_and_centre(pose, depth):
     assert np.allclose(disparities, expected, atol=0.1), (disparities, expected)
 
     # centre: the centroid of a dark mark printed at the board centre
-    marked = board_facing(left, depth, (width_cm, 0.25 * depth), offset_cm=(BASELINE / 2, 0.0),
-                          texture=_uniform_board_texture(230, mark=True))
+    marked = board_facing(
+        left,
+        depth,
+        (width_cm, 0.25 * depth),
+        offset_cm=(BASELINE / 2, 0.0),
+        texture=_uniform_board_texture(230, mark=True),
+    )
     centroids = []
     for cam in (left, right):
         u_p, v_p, _ = cam.project(marked.centre_cm)
@@ -324,7 +333,10 @@ def test_fast_path_matches_ray_casting_over_the_floor():
 def test_ball_colour_is_found_by_an_hsv_threshold():
     left, _ = _rig(POSES[0])
     floor = Floor(seed=3, ribbon=Ribbon.from_spec(SCALE2))
-    balls = [Sphere(centre_cm=[-30.0, 140.0, 10.0], radius_cm=10.0), Sphere(centre_cm=[25.0, 230.0, 10.0], radius_cm=10.0)]
+    balls = [
+        Sphere(centre_cm=[-30.0, 140.0, 10.0], radius_cm=10.0),
+        Sphere(centre_cm=[25.0, 230.0, 10.0], radius_cm=10.0),
+    ]
     renderer = SceneRenderer(left, [floor], supersample=2, blur_sigma=0.7)
     img = degrade_webcam(renderer.render(balls), rng=np.random.default_rng(0), blur_sigma=0.0)
     hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
@@ -362,8 +374,9 @@ def test_degrade_keeps_shape_dtype_and_is_seeded():
 
 @pytest.mark.parametrize("sigma", [1.0, 2.0, 5.0])
 def test_noise_magnitude(sigma):
-    out = degrade_webcam(_mid_grey(), rng=np.random.default_rng(0), noise_sigma=sigma, blur_sigma=0.0,
-                         jpeg_quality=None)
+    out = degrade_webcam(
+        _mid_grey(), rng=np.random.default_rng(0), noise_sigma=sigma, blur_sigma=0.0, jpeg_quality=None
+    )
     assert abs((out.astype(float) - 128).std() - sigma) < 0.05 * sigma + 0.05
     fast = FastDegrader((240, 320, 3), seed=0, noise_sigma=sigma, blur_sigma=0.0, jpeg_quality=None)
     out = fast(_mid_grey(), np.random.default_rng(1))
@@ -381,7 +394,10 @@ def test_stream_degrader_reencodes_only_the_changed_blocks(pose):
     stream = StreamDegrader(renderer.background, seed=1, noise_sigma=2.0, jpeg_quality=75)
     rng = np.random.default_rng(5)
     for k, (x, y) in enumerate([(-20.0, 120.0), (25.0, 160.0), (0.0, 100.0)]):
-        balls = [Sphere(centre_cm=(x, y, 10.0), radius_cm=10.0), Sphere(centre_cm=(x + 35.0, y + 40.0, 10.0), radius_cm=10.0)]
+        balls = [
+            Sphere(centre_cm=(x, y, 10.0), radius_cm=10.0),
+            Sphere(centre_cm=(x + 35.0, y + 40.0, 10.0), radius_cm=10.0),
+        ]
         clean, regions = renderer.render_regions(balls)
         changed = np.any(clean != renderer.background, axis=2)
         assert np.array_equal(regions, changed.reshape(15, 16, 20, 16).any(axis=(1, 3)))  # exactly the changed blocks
@@ -431,8 +447,9 @@ def test_row_shift_moves_content_down(shift):
     rows = np.arange(240.0)
     wave = np.rint(128 + 100 * np.sin(2 * np.pi * rows / period)).astype(np.uint8)
     image = np.repeat(np.repeat(wave[:, None], 320, axis=1)[:, :, None], 3, axis=2)
-    out = degrade_webcam(image, rng=np.random.default_rng(0), noise_sigma=0.0, blur_sigma=0.0,
-                         jpeg_quality=None, row_shift_px=shift)
+    out = degrade_webcam(
+        image, rng=np.random.default_rng(0), noise_sigma=0.0, blur_sigma=0.0, jpeg_quality=None, row_shift_px=shift
+    )
     # content moves down by `shift` rows: the phase of the wave lags by 2 pi shift / period
     inner = slice(24, 216)
     basis = np.exp(-2j * np.pi * rows[inner] / period)
@@ -465,7 +482,10 @@ def test_contact_shadow_is_the_occluded_sky_fraction(rho):
 def test_fast_contact_shadows_match_ray_casting():
     left, _ = _rig(POSES[0])
     floor = Floor(seed=2, ribbon=Ribbon.from_spec(SCALE2, start_cm=85.0))
-    balls = [Sphere(centre_cm=[-15.0, 100.0, 10.0], radius_cm=10.0), Sphere(centre_cm=[20.0, 170.0, 10.0], radius_cm=10.0)]
+    balls = [
+        Sphere(centre_cm=[-15.0, 100.0, 10.0], radius_cm=10.0),
+        Sphere(centre_cm=[20.0, 170.0, 10.0], radius_cm=10.0),
+    ]
     crop = left.crop(0, 60, left.width, 180)  # rows that hold the balls and their shadows
     slow = render(crop, [floor, *balls], supersample=2, contact_shadows=0.45).astype(float)
     fast = SceneRenderer(crop, [floor], supersample=2, contact_shadows=0.45).render(balls).astype(float)

@@ -68,7 +68,9 @@ def test_missing_ribbon_file_is_refused(tmp_path):
 
 def _rects(svg: str):
     root = ET.fromstring(svg)
-    return root, [r for r in root.iter(f"{SVG}rect") if r.get("fill") in ("#000000", "#ffffff") and r.get("height") != "2"]
+    return root, [
+        r for r in root.iter(f"{SVG}rect") if r.get("fill") in ("#000000", "#ffffff") and r.get("height") != "2"
+    ]
 
 
 @pytest.mark.parametrize("name", ["scale1", "scale2"])

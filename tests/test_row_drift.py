@@ -24,14 +24,16 @@ from tests.faultkit import free_port, router
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 SCENES = [ROOT / "tests" / "data" / "middlebury" / "tsukuba"] + [
-    SHARED / name for name in ("middlebury/cones", "middlebury/venus", "eth3d/playground", "kitti/2012-000000_10")]
+    SHARED / name for name in ("middlebury/cones", "middlebury/venus", "eth3d/playground", "kitti/2012-000000_10")
+]
 
 
 def _shift_rows(image: np.ndarray, offset_px: float) -> np.ndarray:
     """``image`` moved down by ``offset_px`` rows (bilinear): a point at row y goes to y + offset."""
     matrix = np.float32([[1, 0, 0], [0, 1, offset_px]])
-    return cv2.warpAffine(image, matrix, (image.shape[1], image.shape[0]), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_REPLICATE)
+    return cv2.warpAffine(
+        image, matrix, (image.shape[1], image.shape[0]), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
 
 
 def _scene(path: Path):
@@ -42,8 +44,9 @@ def _scene(path: Path):
 
 def _measure(scene, right: np.ndarray) -> float:
     stages = stereo.cbma_stages(scene.left, right, max_disparity=evaluation.search_range(scene, "cbma"), window=13)
-    offset, blocks = stereo.row_misalignment(scene.left, right, stages["filtered"], step=stages["step"],
-                                             half=stages["half"])
+    offset, blocks = stereo.row_misalignment(
+        scene.left, right, stages["filtered"], step=stages["step"], half=stages["half"]
+    )
     assert blocks >= 8
     return offset
 
@@ -69,16 +72,20 @@ def test_compensation_brings_the_bad_pixels_back(path):
     calibration = ideal_calibration(f_px=500.0, baseline_cm=10.0, width=width, height=height)
     shifted = _shift_rows(scene.right, 1.5)
     ndisp = evaluation.search_range(scene, "cbma")
-    reference = evaluation.metrics(stereo.disparity(scene.left, scene.right, max_disparity=ndisp), scene.truth,
-                                   scene.mask)["bad1"]
-    broken = evaluation.metrics(stereo.disparity(scene.left, shifted, max_disparity=ndisp), scene.truth,
-                                scene.mask)["bad1"]
+    reference = evaluation.metrics(
+        stereo.disparity(scene.left, scene.right, max_disparity=ndisp), scene.truth, scene.mask
+    )["bad1"]
+    broken = evaluation.metrics(stereo.disparity(scene.left, shifted, max_disparity=ndisp), scene.truth, scene.mask)[
+        "bad1"
+    ]
     compensation = 0.0
     right = shifted
     for _ in range(2):
         compensation += _measure(scene, right)
         right = cv2.remap(shifted, *right_maps_with_row_offset(calibration, round(compensation, 1)), cv2.INTER_LINEAR)
-    fixed = evaluation.metrics(stereo.disparity(scene.left, right, max_disparity=ndisp), scene.truth, scene.mask)["bad1"]
+    fixed = evaluation.metrics(stereo.disparity(scene.left, right, max_disparity=ndisp), scene.truth, scene.mask)[
+        "bad1"
+    ]
     assert compensation == pytest.approx(1.5, abs=0.2)
     assert fixed <= reference + 1.0, (reference, broken, fixed)
     assert broken > reference + 1.0  # the shift did matter: the check is not vacuous
@@ -102,13 +109,25 @@ def test_daemon_reports_a_shifted_right_camera(tmp_path, compensate):
     statuses: list[tuple[float, dict]] = []
     session = router(port)
     try:
-        sub = session.declare_subscriber("ranging/rd/status",
-                                        lambda s: statuses.append((time.monotonic(), msgpack.unpackb(s.payload.to_bytes()))))
-        config = load_config(None, [
-            "robot_id=rd", f"cameras.left=file:{rec}", "cameras.right=", "cameras.fps=30", "cameras.loop=true",
-            f"calibration={tmp_path / 'cal.yaml'}", "zenoh.mode=client", f'zenoh.connect=["tcp/127.0.0.1:{port}"]',
-            "zenoh.multicast_scouting=false", "stereo.max_disparity=64", f"stereo.row_compensation={str(compensate).lower()}",
-        ])
+        sub = session.declare_subscriber(
+            "ranging/rd/status", lambda s: statuses.append((time.monotonic(), msgpack.unpackb(s.payload.to_bytes())))
+        )
+        config = load_config(
+            None,
+            [
+                "robot_id=rd",
+                f"cameras.left=file:{rec}",
+                "cameras.right=",
+                "cameras.fps=30",
+                "cameras.loop=true",
+                f"calibration={tmp_path / 'cal.yaml'}",
+                "zenoh.mode=client",
+                f'zenoh.connect=["tcp/127.0.0.1:{port}"]',
+                "zenoh.multicast_scouting=false",
+                "stereo.max_disparity=64",
+                f"stereo.row_compensation={str(compensate).lower()}",
+            ],
+        )
         daemon = pipeline.Daemon(config)
         daemon.setup()
         thread = threading.Thread(target=daemon.run, kwargs={"install_signals": False}, daemon=True)
@@ -133,4 +152,3 @@ def test_daemon_reports_a_shifted_right_camera(tmp_path, compensate):
         assert "compensated" in last["detail"]
     else:
         assert last["stereo"]["row_compensation_px"] == 0.0 and "row_compensation" in last["detail"]
-

@@ -16,19 +16,34 @@ from tests import daemon_scenes as scenes
 
 def _processor(setup, count=16):
     p = setup["params"]
-    return FrameProcessor(setup["calibration"], classes=(), geometry=setup["geometry"], table=setup["table"],
-                          max_disparity=min(160, int(p["f_px"] * p["baseline_cm"] / 60.0) + 2), sector_count=count)
+    return FrameProcessor(
+        setup["calibration"],
+        classes=(),
+        geometry=setup["geometry"],
+        table=setup["table"],
+        max_disparity=min(160, int(p["f_px"] * p["baseline_cm"] / 60.0) + 2),
+        sector_count=count,
+    )
 
 
 def _board(x_cm, y_cm, width_cm=40.0, height_cm=40.0, seed=3):
     """A textured box face standing on the floor, facing the camera."""
-    return render.TexturedPlane(centre_cm=[x_cm, y_cm, height_cm / 2], normal=[0.0, -1.0, 0.0], axis_u=[1.0, 0.0, 0.0],
-                                size_cm=(width_cm, height_cm), seed=seed, texel_cm=0.4, contrast=0.45)
+    return render.TexturedPlane(
+        centre_cm=[x_cm, y_cm, height_cm / 2],
+        normal=[0.0, -1.0, 0.0],
+        axis_u=[1.0, 0.0, 0.0],
+        size_cm=(width_cm, height_cm),
+        seed=seed,
+        texel_cm=0.4,
+        contrast=0.45,
+    )
 
 
 def _scan(setup, primitives, rng):
-    views = [render.degrade_webcam(render.render(cam, primitives, supersample=2), rng=rng)
-             for cam in (setup["left"], setup["right"])]
+    views = [
+        render.degrade_webcam(render.render(cam, primitives, supersample=2), rng=rng)
+        for cam in (setup["left"], setup["right"])
+    ]
     return _processor(setup).process(StereoPair(views[0], views[1], 0, 0, 0)).scan
 
 
@@ -66,12 +81,22 @@ def test_layout_spans_the_field_of_view():
 def test_sector_scan_takes_the_kth_nearest_and_the_detected_objects():
     X = np.array([0.0, 0.0, 0.0, 50.0])
     Y = np.array([100.0, 120.0, 400.0, 100.0])
-    scan = sectors.sector_scan(X, Y, first_bearing_rad=-0.3, step_rad=0.2, count=4, max_distance_cm=300.0, min_points=2,
-                               extra=[(90.0, 0.3), (500.0, 0.0), (80.0, 0.5)])
+    scan = sectors.sector_scan(
+        X,
+        Y,
+        first_bearing_rad=-0.3,
+        step_rad=0.2,
+        count=4,
+        max_distance_cm=300.0,
+        min_points=2,
+        extra=[(90.0, 0.3), (500.0, 0.0), (80.0, 0.5)],
+    )
     # sectors: [-0.4, -0.2), [-0.2, 0), [0, 0.2), [0.2, 0.4) rad
     assert scan.distances_cm[2] == pytest.approx(120.0)  # second nearest of 100, 120 (400 is too far)
     assert math.isnan(scan.distances_cm[0]) and math.isnan(scan.distances_cm[1])
-    assert scan.distances_cm[3] == pytest.approx(90.0)  # a detected object counts alone; beyond the view (0.46, 0.5 rad) nothing
+    assert scan.distances_cm[3] == pytest.approx(
+        90.0
+    )  # a detected object counts alone; beyond the view (0.46, 0.5 rad) nothing
     with pytest.raises(ValueError):
         sectors.sector_scan(X, Y, first_bearing_rad=0, step_rad=0, count=4, max_distance_cm=1)
     with pytest.raises(ValueError):
@@ -92,7 +117,9 @@ def setup_geometry():
 def _geometries():
     from service.fusion import RigGeometry
 
-    return [scenes.rig(i)["geometry"] for i in range(len(scenes.RIGS))] + [RigGeometry(350.0, 161.0, 118.5, 8.0, 40.0, 5.0, 3.0)]
+    return [scenes.rig(i)["geometry"] for i in range(len(scenes.RIGS))] + [
+        RigGeometry(350.0, 161.0, 118.5, 8.0, 40.0, 5.0, 3.0)
+    ]
 
 
 @pytest.mark.parametrize("gi", range(4))
@@ -116,7 +143,9 @@ def test_obstacle_points_equal_the_reference(gi):
         d = (floor[vi, ui] * rng.uniform(0.8, 1.6, n) + rng.uniform(-1, 3, n)).astype(np.float32)
         d[rng.random(n) < 0.05] = np.nan
         d[rng.random(n) < 0.03] = 0.0
-        kwargs = {} if trial % 2 else dict(floor_margin_px=0.5, floor_margin_rel=0.1, min_height_cm=1.0, max_height_cm=60.0)
+        kwargs = (
+            {} if trial % 2 else dict(floor_margin_px=0.5, floor_margin_rel=0.1, min_height_cm=1.0, max_height_cm=60.0)
+        )
         fast = sectors.obstacle_points(u, v, d, g, shape, **kwargs)
         ref = obstacle_points_reference(u, v, d, g, shape, **kwargs)
         for a, b in zip(fast, ref):
@@ -139,8 +168,14 @@ def test_sector_scan_equals_the_reference():
         step = float(rng.uniform(0.01, 0.2))
         first = float(rng.uniform(-1.2, 0.2))
         extra = [(float(rng.uniform(20, 700)), float(rng.uniform(-1.5, 1.5))) for _ in range(int(rng.integers(0, 4)))]
-        kwargs = dict(first_bearing_rad=first, step_rad=step, count=count, max_distance_cm=float(rng.uniform(100, 600)),
-                      min_points=int(rng.integers(1, 5)), extra=extra)
+        kwargs = dict(
+            first_bearing_rad=first,
+            step_rad=step,
+            count=count,
+            max_distance_cm=float(rng.uniform(100, 600)),
+            min_points=int(rng.integers(1, 5)),
+            extra=extra,
+        )
         fast = sectors.sector_scan(X, Y, **kwargs)
         ref = sector_scan_reference(X, Y, **kwargs)
         assert (fast.first_bearing_rad, fast.step_rad, fast.count) == (ref.first_bearing_rad, ref.step_rad, ref.count)

@@ -25,7 +25,20 @@ from tests.link_spec_decoder import crc_ccitt_false_bitwise as crc16_ccitt_false
 from tests.link_spec_decoder import unstuff as cobs_decode
 
 ROOT = Path(__file__).resolve().parents[1]
-OBJECT_KEYS = {"id", "label", "distance_m", "bearing_rad", "forward_m", "lateral_m", "u", "v", "confidence", "source", "range_m", "too_close"}
+OBJECT_KEYS = {
+    "id",
+    "label",
+    "distance_m",
+    "bearing_rad",
+    "forward_m",
+    "lateral_m",
+    "u",
+    "v",
+    "confidence",
+    "source",
+    "range_m",
+    "too_close",
+}
 
 
 # -- an independent decoder of the wire format (tests/link_spec_decoder.py: written from the spec,
@@ -91,9 +104,21 @@ def test_serve_demo_end_to_end(tmp_path):
     log_path = tmp_path / "stderr.txt"
     log_file = open(log_path, "wb")  # a file, not a pipe nobody drains
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service", "serve", "--demo", "--set", f'zenoh.listen=["tcp/127.0.0.1:{port}"]',
-         "--set", "robot_id=smoke"],
-        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=log_file,
+        [
+            sys.executable,
+            "-m",
+            "service",
+            "serve",
+            "--demo",
+            "--set",
+            f'zenoh.listen=["tcp/127.0.0.1:{port}"]',
+            "--set",
+            "robot_id=smoke",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=log_file,
     )
     got: dict[str, list] = {"objects": [], "status": [], "sim/truth": [], "sectors": []}
     session = None
@@ -106,8 +131,12 @@ def test_serve_demo_end_to_end(tmp_path):
         conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
         conf.insert_json5("scouting/multicast/enabled", "false")
         session = zenoh.open(conf)
-        subs = [session.declare_subscriber(f"ranging/smoke/{k}", lambda s, k=k: got[k].append(msgpack.unpackb(s.payload.to_bytes())))
-                for k in got]
+        subs = [
+            session.declare_subscriber(
+                f"ranging/smoke/{k}", lambda s, k=k: got[k].append(msgpack.unpackb(s.payload.to_bytes()))
+            )
+            for k in got
+        ]
         _read_line(proc, "ranging: serving", 30.0)
         port_handle.reset_input_buffer()
         raw = bytearray()

@@ -27,8 +27,17 @@ def test_setup_resumes_and_skips_done_steps(tmp_path):
     out = tmp_path / "robot"
     out.mkdir()
     shutil.copy(EXAMPLES / "rig.yaml", out / "rig.yaml")  # step 1 already done (e.g. an earlier run)
-    args = ("setup", "--pairs", tmp_path / "no-pairs-needed", "--ribbon-photo", EXAMPLES / "ribbon_left_raw.png",
-            "--truth", EXAMPLES / "truth_raw.csv", "--out-dir", out)
+    args = (
+        "setup",
+        "--pairs",
+        tmp_path / "no-pairs-needed",
+        "--ribbon-photo",
+        EXAMPLES / "ribbon_left_raw.png",
+        "--truth",
+        EXAMPLES / "truth_raw.csv",
+        "--out-dir",
+        out,
+    )
     first = ranging(*args)
     assert first.returncode == 0, first.stderr
     assert "1/3 calibration: " in first.stdout and "exists, skipped" in first.stdout
@@ -46,11 +55,19 @@ def test_setup_resumes_and_skips_done_steps(tmp_path):
 
 
 def test_setup_without_square_when_calibration_is_needed(tmp_path):
-    proc = ranging("setup", "--pairs", tmp_path, "--ribbon-photo", EXAMPLES / "ribbon_left_raw.png",
-                   "--out-dir", tmp_path / "robot")
+    proc = ranging(
+        "setup",
+        "--pairs",
+        tmp_path,
+        "--ribbon-photo",
+        EXAMPLES / "ribbon_left_raw.png",
+        "--out-dir",
+        tmp_path / "robot",
+    )
     assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines() == ["ranging: error: --square is needed to calibrate (the side of one "
-                                                "chessboard square, in --units)"]
+    assert proc.stderr.strip().splitlines() == [
+        "ranging: error: --square is needed to calibrate (the side of one chessboard square, in --units)"
+    ]
 
 
 @pytest.mark.slow
@@ -60,8 +77,19 @@ def test_setup_calibrates_then_stops_on_a_photo_of_another_camera_and_resumes(tm
     line, and the calibration is kept: the next run skips it."""
     pairs = shared_path("calibration", "rig1", "pairs")
     out = tmp_path / "robot"
-    args = ("setup", "--pairs", pairs, "--board", "7x6", "--square", "6.05", "--ribbon-photo",
-            EXAMPLES / "ribbon_left_raw.png", "--out-dir", out)
+    args = (
+        "setup",
+        "--pairs",
+        pairs,
+        "--board",
+        "7x6",
+        "--square",
+        "6.05",
+        "--ribbon-photo",
+        EXAMPLES / "ribbon_left_raw.png",
+        "--out-dir",
+        out,
+    )
     first = ranging(*args)
     assert first.returncode == 2
     errors = [ln for ln in first.stderr.splitlines() if ln.startswith("ranging: error:")]

@@ -4,10 +4,10 @@ with a colour bar; real `python -m service disparity` runs on the vendored Tsuku
 from __future__ import annotations
 
 import cv2
+import faultkit as fk
 import numpy as np
 import pytest
 
-import faultkit as fk
 from service.cli_stereo import map_range, parse_range, preview_png
 
 TSUKUBA = fk.ROOT / "tests" / "data" / "middlebury" / "tsukuba"
@@ -50,8 +50,12 @@ def test_the_colour_bar_shows_the_map_low_to_high(tmp_path):
     image = _decode(preview_png(disp))
     corner = image[-20:, :200]
     # the bar: a run of pixels going from turbo's low end (dark blue) to its high end (dark red)
-    row = next(r for r in range(corner.shape[0]) if (np.abs(corner[r].astype(int) - _turbo([0])[0]).max(axis=1) < 25).any()
-               and (np.abs(corner[r].astype(int) - _turbo([255])[0]).max(axis=1) < 25).any())
+    row = next(
+        r
+        for r in range(corner.shape[0])
+        if (np.abs(corner[r].astype(int) - _turbo([0])[0]).max(axis=1) < 25).any()
+        and (np.abs(corner[r].astype(int) - _turbo([255])[0]).max(axis=1) < 25).any()
+    )
     line = corner[row].astype(int)
     first_low = np.argmax(np.abs(line - _turbo([0])[0]).max(axis=1) < 25)
     last_high = len(line) - 1 - np.argmax((np.abs(line - _turbo([255])[0]).max(axis=1) < 25)[::-1])
@@ -84,12 +88,15 @@ def test_no_valid_disparity_is_black_with_a_note():
     assert map_range(np.full((4, 4), 5.0, np.float32)) == (5.0, 6.0)
 
 
-@pytest.mark.parametrize("value, says", [
-    ("5,3", "--range '5,3': LO must be below HI (both finite px), e.g. --range 0,16"),
-    ("a,b", "--range 'a,b': expected LO,HI in px, e.g. --range 0,16"),
-    ("1,2,3", "--range '1,2,3': expected LO,HI in px"),
-    ("0,inf", "--range '0,inf': LO must be below HI (both finite px)"),
-])
+@pytest.mark.parametrize(
+    "value, says",
+    [
+        ("5,3", "--range '5,3': LO must be below HI (both finite px), e.g. --range 0,16"),
+        ("a,b", "--range 'a,b': expected LO,HI in px, e.g. --range 0,16"),
+        ("1,2,3", "--range '1,2,3': expected LO,HI in px"),
+        ("0,inf", "--range '0,inf': LO must be below HI (both finite px)"),
+    ],
+)
 def test_bad_range_is_one_line_exit_2(tmp_path, value, says):
     line = fk.one_clear_error(fk.run_cli(["disparity", *PAIR, "--range", value, "--out", str(tmp_path / "x.png")]))
     assert line.startswith(f"ranging: error: {says}")

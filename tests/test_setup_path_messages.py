@@ -9,15 +9,14 @@ from __future__ import annotations
 
 import os
 import shutil
-import stat
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
+import faultkit as fk
 import pytest
 
-import faultkit as fk
 from service.config import load_config
 from service.errors import ConfigError
 from service.fileio import NotWritableError, atomic_write_text, check_writable
@@ -30,8 +29,9 @@ TSUKUBA = fk.ROOT / "tests" / "data" / "middlebury" / "tsukuba"
 
 def test_an_even_window_names_the_key_and_the_set_origin():
     line = fk.one_clear_error(fk.run_cli(["serve", "--demo", "--set", "stereo.window=4", "--duration", "1"]))
-    assert line == ("ranging: error: stereo.window: must be odd (3, 5, ... 63; 13 is the default), got 4 "
-                    "(--set stereo.window=4)")
+    assert line == (
+        "ranging: error: stereo.window: must be odd (3, 5, ... 63; 13 is the default), got 4 (--set stereo.window=4)"
+    )
 
 
 def test_an_even_window_in_a_file_names_the_file(tmp_path):
@@ -107,16 +107,29 @@ def test_a_state_folder_of_another_user_fails_before_the_work_naming_it():
     state = Path(tempfile.mkdtemp(prefix="ranging-state-"))  # root-owned 0700, as a service's folder
     state.chmod(0o750)
     try:
-        cmd = _as_nobody([sys.executable, "-m", "service", "disparity", str(TSUKUBA / "left.png"),
-                          str(TSUKUBA / "right.png"), "--out", str(state / "d.png")])
+        cmd = _as_nobody(
+            [
+                sys.executable,
+                "-m",
+                "service",
+                "disparity",
+                str(TSUKUBA / "left.png"),
+                str(TSUKUBA / "right.png"),
+                "--out",
+                str(state / "d.png"),
+            ]
+        )
         if cmd is None:
             pytest.skip("root without setpriv")
         env = dict(os.environ, PYTHONPATH=str(fk.ROOT), NUMBA_CACHE_DIR=tempfile.gettempdir(), HOME="/nonexistent")
-        result = subprocess.run(cmd, cwd="/", env=env, capture_output=True, text=True, timeout=120,
-                                stdin=subprocess.DEVNULL)
+        result = subprocess.run(
+            cmd, cwd="/", env=env, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL
+        )
         line = fk.one_clear_error(result)
-        assert line == (f"ranging: error: {state}: cannot write d.png in this folder (Permission denied); "
-                        f"choose a folder you can write, e.g. --out ~/ranging/d.png")
+        assert line == (
+            f"ranging: error: {state}: cannot write d.png in this folder (Permission denied); "
+            f"choose a folder you can write, e.g. --out ~/ranging/d.png"
+        )
         assert "wrote" not in result.stdout  # the disparity was not computed
     finally:
         shutil.rmtree(state)

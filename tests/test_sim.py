@@ -115,8 +115,11 @@ def test_lower_half_view_lets_balls_go_further(rigs):
     whole, cut = rigs["default"].ball_region()["y_cm"], rigs["cut-top"].ball_region()["y_cm"]
     assert cut[1] > whole[1] + 40
     cam = rigs["cut-top"].left_camera
-    tops = [sphere_bboxes(cam, np.array([[o.x_cm, o.y_cm, o.radius_cm]]), o.radius_cm)[0, 2]
-            for i in range(0, 30 * 120, 30) for o in rigs["cut-top"].truth(i)]
+    tops = [
+        sphere_bboxes(cam, np.array([[o.x_cm, o.y_cm, o.radius_cm]]), o.radius_cm)[0, 2]
+        for i in range(0, 30 * 120, 30)
+        for o in rigs["cut-top"].truth(i)
+    ]
     assert min(tops) < 0  # some frames do show a ball cut by the top edge
 
 
@@ -139,7 +142,8 @@ def test_ribbon_image_and_spec(rigs):
     spec = rig.ribbon_spec()
     assert set(spec) == {"start_cm", "width_cm", "first", "stripes_cm"}
     assert {k: spec[k] for k in ("width_cm", "first", "stripes_cm")} == {
-        k: SCALE2_RIBBON[k] for k in ("width_cm", "first", "stripes_cm")}
+        k: SCALE2_RIBBON[k] for k in ("width_cm", "first", "stripes_cm")
+    }
     # laid where the left camera sees its near end (65 cm is below the default view's bottom row)
     cam = rig.left_camera
     assert spec["start_cm"] >= SCALE2_RIBBON["start_cm"] and spec["start_cm"] % 5 == 0
@@ -211,8 +215,10 @@ def test_pair_time_is_reported(rigs, capsys):
     pair_ms = median_ms(rig.pair)
     bm_ms = median_ms(lambda i: bm.compute(gl, gr))
     with capsys.disabled():
-        print(f"\nsim pair: {pair_ms:.2f} ms median (3 balls, degraded); StereoBM 64x15 on it: {bm_ms:.2f} ms; "
-              f"ratio {pair_ms / bm_ms:.2f}")
+        print(
+            f"\nsim pair: {pair_ms:.2f} ms median (3 balls, degraded); StereoBM 64x15 on it: {bm_ms:.2f} ms; "
+            f"ratio {pair_ms / bm_ms:.2f}"
+        )
     assert pair_ms < 100.0  # only a gross regression fails
 
 

@@ -46,7 +46,7 @@ def fourier_shift(image: np.ndarray, d: float) -> np.ndarray:
 
 def integer_pair(image: np.ndarray, k: int, width: int) -> tuple[np.ndarray, np.ndarray]:
     """Left and right views of a scene k px away: a point at column X is at X (left), X - k (right)."""
-    return image[:, :width], image[:, k:k + width]
+    return image[:, :width], image[:, k : k + width]
 
 
 # -- known answers on Middlebury ---------------------------------------------------------------
@@ -67,15 +67,17 @@ def test_tsukuba_13_beats_the_paper_and_stereobm(tsukuba):
 
 @pytest.mark.parametrize("method", ["cbma-adaptive"])
 def test_tsukuba_other_methods_beat_stereobm(tsukuba, method):
-    result = stereo.disparity(tsukuba.left, tsukuba.right, method=method,
-                              max_disparity=evaluation.search_range(tsukuba, method))
+    result = stereo.disparity(
+        tsukuba.left, tsukuba.right, method=method, max_disparity=evaluation.search_range(tsukuba, method)
+    )
     assert evaluation.metrics(result, tsukuba.truth, tsukuba.mask)["bad1"] < 12.40
 
 
 @pytest.mark.parametrize("interpolation", ["poly1", "poly2"])
 def test_tsukuba_polynomial_interpolations_are_dense_and_sound(tsukuba, interpolation):
-    result = stereo.disparity(tsukuba.left, tsukuba.right, max_disparity=evaluation.search_range(tsukuba, "cbma"),
-                              interpolation=interpolation)
+    result = stereo.disparity(
+        tsukuba.left, tsukuba.right, max_disparity=evaluation.search_range(tsukuba, "cbma"), interpolation=interpolation
+    )
     m = evaluation.metrics(result, tsukuba.truth, tsukuba.mask)
     assert m["density"] == 100.0 and m["bad1"] < 15.0 and m["mae"] < 1.0
 
@@ -118,8 +120,11 @@ def test_colour_and_grey_input_agree(tsukuba, colour):
     image = cv2.imread(str(TSUKUBA / "left.png"), cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
     left, right = integer_pair(image, k, 340)
     result = stereo.disparity(left, right, max_disparity=24)
-    grey = stereo.disparity(*(cv2.cvtColor(v, cv2.COLOR_BGR2GRAY) for v in (left, right)), max_disparity=24) if colour \
+    grey = (
+        stereo.disparity(*(cv2.cvtColor(v, cv2.COLOR_BGR2GRAY) for v in (left, right)), max_disparity=24)
+        if colour
         else result
+    )
     np.testing.assert_array_equal(result, grey)
     assert np.median(result[20:-20, 40:-20]) == pytest.approx(k, abs=0.05)
 
@@ -210,7 +215,7 @@ def test_fill_false_keeps_only_matched_blocks(texture):
     step, grid = stages["step"], stages["filtered"]
     assert step == 13
     np.testing.assert_array_equal(measured[6::13, 6::13][: grid.shape[0], : grid.shape[1]], np.isfinite(grid))
-    assert not measured[grid.shape[0] * step:].any() and not measured[:, grid.shape[1] * step:].any()
+    assert not measured[grid.shape[0] * step :].any() and not measured[:, grid.shape[1] * step :].any()
 
 
 def test_measured_mask_of_a_grid():
@@ -247,27 +252,30 @@ def test_repeated_calls_do_not_share_output_buffers(texture):
 GOOD = np.zeros((60, 80), np.uint8)
 
 
-@pytest.mark.parametrize("left, right, kwargs, message", [
-    (GOOD, np.zeros((60, 81), np.uint8), {}, r"differ in size: \(80, 60\) vs \(81, 60\)"),
-    (GOOD, GOOD, {"window": 12}, "window must be an odd integer ≥ 3, got 12"),
-    (GOOD, GOOD, {"window": 1}, "window must be an odd integer ≥ 3, got 1"),
-    (GOOD, GOOD, {"window": 61}, r"window \(61\) is larger than the image \(80×60\)"),
-    (GOOD, GOOD, {"max_disparity": 80}, r"max_disparity \(80\) must be smaller than the image width \(80\)"),
-    (GOOD, GOOD, {"max_disparity": 0}, "max_disparity must be a positive integer, got 0"),
-    (GOOD.astype(np.float32), GOOD, {}, "left must be uint8, got float32"),
-    (GOOD, GOOD.astype(np.uint16), {}, "right must be uint8, got uint16"),
-    (np.zeros((60, 80, 4), np.uint8), GOOD, {}, r"left must be H×W grey or H×W×3 colour, got shape \(60, 80, 4\)"),
-    ([[0]], GOOD, {}, "left must be a numpy array, got list"),
-    (GOOD, GOOD, {"method": "census"}, "unknown method 'census'"),
-    (GOOD, GOOD, {"step": 14}, r"step must be an integer in 1..window \(13\), got 14"),
-    (GOOD, GOOD, {"interpolation": "cubic"}, "interpolation must be one of linear, poly1, poly2, got 'cubic'"),
-    (GOOD, GOOD, {"subpixel": "gauss"}, "subpixel must be one of"),
-    (GOOD, GOOD, {"sigma": 0}, "sigma must be > 0 px, got 0"),
-    (GOOD, GOOD, {"t_high": 1.5}, r"t_high must be a fraction in \(0, 1\), got 1.5"),
-    (GOOD, GOOD, {"median": 4}, r"median must be odd \(blocks\), got 4"),
-    (GOOD, GOOD, {"windw": 3}, "unknown option.*windw"),
-    (GOOD, GOOD, {"fill": "no"}, "fill must be True or False, got 'no'"),
-])
+@pytest.mark.parametrize(
+    "left, right, kwargs, message",
+    [
+        (GOOD, np.zeros((60, 81), np.uint8), {}, r"differ in size: \(80, 60\) vs \(81, 60\)"),
+        (GOOD, GOOD, {"window": 12}, "window must be an odd integer ≥ 3, got 12"),
+        (GOOD, GOOD, {"window": 1}, "window must be an odd integer ≥ 3, got 1"),
+        (GOOD, GOOD, {"window": 61}, r"window \(61\) is larger than the image \(80×60\)"),
+        (GOOD, GOOD, {"max_disparity": 80}, r"max_disparity \(80\) must be smaller than the image width \(80\)"),
+        (GOOD, GOOD, {"max_disparity": 0}, "max_disparity must be a positive integer, got 0"),
+        (GOOD.astype(np.float32), GOOD, {}, "left must be uint8, got float32"),
+        (GOOD, GOOD.astype(np.uint16), {}, "right must be uint8, got uint16"),
+        (np.zeros((60, 80, 4), np.uint8), GOOD, {}, r"left must be H×W grey or H×W×3 colour, got shape \(60, 80, 4\)"),
+        ([[0]], GOOD, {}, "left must be a numpy array, got list"),
+        (GOOD, GOOD, {"method": "census"}, "unknown method 'census'"),
+        (GOOD, GOOD, {"step": 14}, r"step must be an integer in 1..window \(13\), got 14"),
+        (GOOD, GOOD, {"interpolation": "cubic"}, "interpolation must be one of linear, poly1, poly2, got 'cubic'"),
+        (GOOD, GOOD, {"subpixel": "gauss"}, "subpixel must be one of"),
+        (GOOD, GOOD, {"sigma": 0}, "sigma must be > 0 px, got 0"),
+        (GOOD, GOOD, {"t_high": 1.5}, r"t_high must be a fraction in \(0, 1\), got 1.5"),
+        (GOOD, GOOD, {"median": 4}, r"median must be odd \(blocks\), got 4"),
+        (GOOD, GOOD, {"windw": 3}, "unknown option.*windw"),
+        (GOOD, GOOD, {"fill": "no"}, "fill must be True or False, got 'no'"),
+    ],
+)
 def test_bad_input_is_a_precise_value_error(left, right, kwargs, message):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the zero images are blank

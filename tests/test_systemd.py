@@ -49,8 +49,13 @@ def test_messages_arrive_on_a_real_socket(notify_socket):
     assert systemd.watchdog(env=env)
     assert systemd.stopping(env=env)
     assert systemd.notify("READY=1\nSTATUS=both", env=env)
-    assert receive_all(sock) == ["READY=1", "STATUS=ok: 30.0 fps, 2 objects", "WATCHDOG=1", "STOPPING=1",
-                                 "READY=1\nSTATUS=both"]
+    assert receive_all(sock) == [
+        "READY=1",
+        "STATUS=ok: 30.0 fps, 2 objects",
+        "WATCHDOG=1",
+        "STOPPING=1",
+        "READY=1\nSTATUS=both",
+    ]
 
 
 def test_starting_extends_the_start_timeout_and_says_the_step(notify_socket):

@@ -31,13 +31,20 @@ DARK_WOOD_BGR = (60.0, 90.0, 120.0)  # the ribbon's white first stripe must cont
 
 
 def _camera(*, f_px=205.0, height=50.0, pitch=20.0, yaw=0.0, roll=0.0):
-    left, _ = stereo_rig(f_px=f_px, baseline_cm=6.0, width=WIDTH, height=HEIGHT, camera_height_cm=height,
-                         pitch_deg=pitch, yaw_deg=yaw, roll_deg=roll)
+    left, _ = stereo_rig(
+        f_px=f_px,
+        baseline_cm=6.0,
+        width=WIDTH,
+        height=HEIGHT,
+        camera_height_cm=height,
+        pitch_deg=pitch,
+        yaw_deg=yaw,
+        roll_deg=roll,
+    )
     return left
 
 
-def _scene(camera, *, spec: RibbonSpec | None = SPEC, offset_cm=0.0, start_cm=None, seed=0, style="carpet",
-           extra=()):
+def _scene(camera, *, spec: RibbonSpec | None = SPEC, offset_cm=0.0, start_cm=None, seed=0, style="carpet", extra=()):
     ribbon = None
     if spec is not None:
         d = spec.to_dict()
@@ -61,8 +68,15 @@ def _truth_points(camera, *, seed, n=3000, lateral_cm=150.0):
 # Fixed-seed random poses over the whole range of the target.
 _rng = np.random.default_rng(20260514)
 POSES = [
-    dict(f_px=float(_rng.uniform(195, 215)), height=float(_rng.uniform(40, 60)), pitch=float(_rng.uniform(15, 25)),
-         yaw=float(_rng.uniform(-2, 2)), roll=float(_rng.uniform(-2, 2)), seed=i, style=("carpet", "wood")[i % 2])
+    dict(
+        f_px=float(_rng.uniform(195, 215)),
+        height=float(_rng.uniform(40, 60)),
+        pitch=float(_rng.uniform(15, 25)),
+        yaw=float(_rng.uniform(-2, 2)),
+        roll=float(_rng.uniform(-2, 2)),
+        seed=i,
+        style=("carpet", "wood")[i % 2],
+    )
     for i in range(8)
 ]
 # Plus the corners of the pose box (extreme height/pitch with the most yaw and roll).
@@ -90,7 +104,11 @@ def _errors(table: FloorTable, camera, *, seed: int):
     return X, true, d, np.abs(d - true) / true
 
 
-@pytest.mark.parametrize("i", range(len(POSES)), ids=lambda i: "pose{}-h{height:.0f}-p{pitch:.0f}-y{yaw:+.1f}-r{roll:+.1f}-{style}".format(i, **POSES[i]))
+@pytest.mark.parametrize(
+    "i",
+    range(len(POSES)),
+    ids=lambda i: "pose{}-h{height:.0f}-p{pitch:.0f}-y{yaw:+.1f}-r{roll:+.1f}-{style}".format(i, **POSES[i]),
+)
 def test_mean_relative_error_below_1pct_per_range_on_and_off_the_ribbon(i):
     cam, _, table = _pose_table(i)
     X, true, d, rel = _errors(table, cam, seed=100 + i)
@@ -122,7 +140,13 @@ def test_points_outside_the_field_are_reported_outside_not_extrapolated():
     # Far beside the ribbon, nearer than the ribbon's near end, above the horizon, outside the image.
     far_side = cam.project(np.array([[table.header["field"]["lateral_cm"][1] + 40.0, 150.0, 0.0]]))
     near = cam.project(np.array([[0.0, SPEC.start_cm - 8.0, 0.0]]))
-    for u, v in ((far_side[0][0], far_side[1][0]), (near[0][0], near[1][0]), (160.0, 2.0), (-3.0, 120.0), (160.0, 250.0)):
+    for u, v in (
+        (far_side[0][0], far_side[1][0]),
+        (near[0][0], near[1][0]),
+        (160.0, 2.0),
+        (-3.0, 120.0),
+        (160.0, 250.0),
+    ):
         assert table.lookup(float(u), float(v)) is None
         f, l, d = table.lookup_many(np.array([u]), np.array([v]))
         assert np.isnan(d[0]) and np.isnan(f[0]) and np.isnan(l[0])
@@ -170,9 +194,13 @@ def test_more_images_widen_the_field_and_keep_it_accurate():
 def _cover_stripe(index: int) -> TexturedPlane:
     """White paper lying on stripe ``index`` (merging it with its white neighbours)."""
     y0, y1 = SPEC.edges_cm[index], SPEC.edges_cm[index + 1]
-    return TexturedPlane(centre_cm=np.array([0.0, (y0 + y1) / 2, 0.05]), normal=np.array([0.0, 0.0, 1.0]),
-                         axis_u=np.array([1.0, 0.0, 0.0]), size_cm=(SPEC.width_cm + 0.5, y1 - y0),
-                         texture=np.full((4, 4, 3), 235, np.uint8))
+    return TexturedPlane(
+        centre_cm=np.array([0.0, (y0 + y1) / 2, 0.05]),
+        normal=np.array([0.0, 0.0, 1.0]),
+        axis_u=np.array([1.0, 0.0, 0.0]),
+        size_cm=(SPEC.width_cm + 0.5, y1 - y0),
+        texture=np.full((4, 4, 3), 235, np.uint8),
+    )
 
 
 @pytest.mark.parametrize("index", [15, 29])  # a 5 cm stripe at 140 cm, a 10 cm stripe at 225 cm
@@ -315,8 +343,9 @@ def test_a_failed_write_leaves_the_previous_table_intact(tmp_path):
 
 
 def _run(*args):
-    return subprocess.run([sys.executable, "-m", "service", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "service", *args], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
 
 
 def test_cli_build_lookup_report(tmp_path):
@@ -324,15 +353,24 @@ def test_cli_build_lookup_report(tmp_path):
     img_path = tmp_path / "ribbon.png"
     cv2.imwrite(str(img_path), image)
     table_path = tmp_path / "floor.npz"
-    result = _run("table", "build", f"{img_path}@0", "--ribbon", "scale2", "--out", str(table_path),
-                  "--camera-id", "left", "--json")
+    result = _run(
+        "table",
+        "build",
+        f"{img_path}@0",
+        "--ribbon",
+        "scale2",
+        "--out",
+        str(table_path),
+        "--camera-id",
+        "left",
+        "--json",
+    )
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
     assert summary["table"] == str(table_path) and summary["image_size"] == [WIDTH, HEIGHT]
     # lookup: a point on the floor 200 cm ahead, one above the horizon.
     u, v, _ = cam.project(np.array([[10.0, 200.0, 0.0]]))
-    result = _run("table", "lookup", str(table_path), "--point", f"{u[0]:.3f},{v[0]:.3f}", "--point", "160,1",
-                  "--json")
+    result = _run("table", "lookup", str(table_path), "--point", f"{u[0]:.3f},{v[0]:.3f}", "--point", "160,1", "--json")
     assert result.returncode == 0, result.stderr
     points = json.loads(result.stdout)["points"]
     assert set(points[0]) >= {"u", "v", "distance_cm", "forward_cm", "lateral_cm"}
@@ -341,11 +379,13 @@ def test_cli_build_lookup_report(tmp_path):
     # report: truth CSV of projected floor points.
     X, Y, tu, tv = _truth_points(cam, seed=9, n=400, lateral_cm=60.0)
     truth = tmp_path / "truth.csv"
-    truth.write_text("u,v,distance_cm\n" + "".join(f"{a:.3f},{b:.3f},{np.hypot(x, y):.3f}\n"
-                                                   for a, b, x, y in zip(tu, tv, X, Y)))
+    truth.write_text(
+        "u,v,distance_cm\n" + "".join(f"{a:.3f},{b:.3f},{np.hypot(x, y):.3f}\n" for a, b, x, y in zip(tu, tv, X, Y))
+    )
     plot = tmp_path / "errors.png"
-    result = _run("table", "report", str(table_path), str(img_path), "--truth", str(truth), "--plot", str(plot),
-                  "--json")
+    result = _run(
+        "table", "report", str(table_path), str(img_path), "--truth", str(truth), "--plot", str(plot), "--json"
+    )
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert [r["range"] for r in report["ranges"]] == ["short", "middle", "long"]
@@ -406,12 +446,23 @@ def test_cli_build_with_a_stereo_calibration(tmp_path):
 
     cam, image, _ = _pose_table(4)
     calib = tmp_path / "rig.yaml"
-    save_calibration(ideal_calibration(f_px=cam.f_px, baseline_cm=6.0, width=WIDTH, height=HEIGHT, cx=cam.cx,
-                                       cy=cam.cy), calib)
+    save_calibration(
+        ideal_calibration(f_px=cam.f_px, baseline_cm=6.0, width=WIDTH, height=HEIGHT, cx=cam.cx, cy=cam.cy), calib
+    )
     cv2.imwrite(str(tmp_path / "ribbon.png"), image)
     out = tmp_path / "t.npz"
-    result = _run("table", "build", str(tmp_path / "ribbon.png"), "--ribbon", "scale2", "--out", str(out),
-                  "--calibration", str(calib), "--json")
+    result = _run(
+        "table",
+        "build",
+        str(tmp_path / "ribbon.png"),
+        "--ribbon",
+        "scale2",
+        "--out",
+        str(out),
+        "--calibration",
+        str(calib),
+        "--json",
+    )
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["model"] == "pinhole-known-intrinsics"
     assert load_table(out).header["fit"]["camera"]["f_px"] == pytest.approx(cam.f_px)

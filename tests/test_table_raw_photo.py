@@ -69,8 +69,18 @@ def test_rectified_points_match_the_rectified_camera(rig):
 def test_build_from_the_raw_photo_rectifies_it(rig, photos, tmp_path):
     folder, raw, start = photos
     out = tmp_path / "t.npz"
-    proc = ranging("table", "build", folder / "raw.png", "--ribbon", "scale2", "--calibration", folder / "rig.yaml",
-                   "--out", out, "--json")
+    proc = ranging(
+        "table",
+        "build",
+        folder / "raw.png",
+        "--ribbon",
+        "scale2",
+        "--calibration",
+        folder / "rig.yaml",
+        "--out",
+        out,
+        "--json",
+    )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     assert summary["rectified_by"] == str(folder / "rig.yaml")
@@ -86,16 +96,31 @@ def test_build_from_the_raw_photo_rectifies_it(rig, photos, tmp_path):
     from calibration_tables.table import build_table
 
     r = rig.calibration.rectification()
-    direct = build_table([rectify_left(rig.calibration, raw)], load_ribbon(PACKAGE_DIR / "scale2.toml"),
-                         intrinsics={"f_px": r.focal_px, "cx": r.cx, "cy": r.cy})
-    np.testing.assert_allclose(table.homography / table.homography[2, 2], direct.homography / direct.homography[2, 2],
-                               rtol=1e-9, atol=1e-9)
+    direct = build_table(
+        [rectify_left(rig.calibration, raw)],
+        load_ribbon(PACKAGE_DIR / "scale2.toml"),
+        intrinsics={"f_px": r.focal_px, "cx": r.cx, "cy": r.cy},
+    )
+    np.testing.assert_allclose(
+        table.homography / table.homography[2, 2], direct.homography / direct.homography[2, 2], rtol=1e-9, atol=1e-9
+    )
 
 
 def test_rectified_flag_keeps_the_photo_as_is_and_the_fit_says_it_does_not_match(rig, photos, tmp_path):
     folder, _, _ = photos
-    proc = ranging("table", "build", folder / "raw.png", "--ribbon", "scale2", "--calibration", folder / "rig.yaml",
-                   "--rectified", "--out", tmp_path / "t.npz", "--json")
+    proc = ranging(
+        "table",
+        "build",
+        folder / "raw.png",
+        "--ribbon",
+        "scale2",
+        "--calibration",
+        folder / "rig.yaml",
+        "--rectified",
+        "--out",
+        tmp_path / "t.npz",
+        "--json",
+    )
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["rectified_by"] is None
     # a raw photo is not in the rectified frame: the known intrinsics do not fit it, and the builder says so
@@ -105,8 +130,17 @@ def test_rectified_flag_keeps_the_photo_as_is_and_the_fit_says_it_does_not_match
 def test_photo_of_another_size_than_the_calibration_is_refused(photos, tmp_path):
     folder, raw, _ = photos
     cv2.imwrite(str(tmp_path / "small.png"), cv2.resize(raw, (160, 120)))
-    proc = ranging("table", "build", tmp_path / "small.png", "--ribbon", "scale2", "--calibration", folder / "rig.yaml",
-                   "--out", tmp_path / "t.npz")
+    proc = ranging(
+        "table",
+        "build",
+        tmp_path / "small.png",
+        "--ribbon",
+        "scale2",
+        "--calibration",
+        folder / "rig.yaml",
+        "--out",
+        tmp_path / "t.npz",
+    )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "small.png is 160x120" in lines[0] and "rig.yaml is for 320x240" in lines[0]
@@ -115,19 +149,48 @@ def test_photo_of_another_size_than_the_calibration_is_refused(photos, tmp_path)
 
 def test_report_maps_raw_truth_points_through_the_calibration(rig, photos, tmp_path):
     folder, _, _ = photos
-    ranging("table", "build", folder / "raw.png", "--ribbon", "scale2", "--calibration", folder / "rig.yaml",
-            "--out", tmp_path / "t.npz")
+    ranging(
+        "table",
+        "build",
+        folder / "raw.png",
+        "--ribbon",
+        "scale2",
+        "--calibration",
+        folder / "rig.yaml",
+        "--out",
+        tmp_path / "t.npz",
+    )
     truth = _truth_rectified(rig)
     pts = np.array([[x, y, 0.0] for y in np.arange(80.0, 411.0, 10.0) for x in (-60.0, -30.0, 0.0, 30.0, 60.0)])
     u, v, z = rig.left.project(pts)
     ok = (z > 0) & (u > 1) & (u < 318) & (v > 1) & (v < 238)
-    rows = ["u,v,distance_cm"] + [f"{a:.4f},{b:.4f},{np.hypot(p[0], p[1]):.4f}" for a, b, p in zip(u[ok], v[ok], pts[ok])]
+    rows = ["u,v,distance_cm"] + [
+        f"{a:.4f},{b:.4f},{np.hypot(p[0], p[1]):.4f}" for a, b, p in zip(u[ok], v[ok], pts[ok])
+    ]
     (tmp_path / "truth.csv").write_text("\n".join(rows) + "\n")
-    raw_report = ranging("table", "report", tmp_path / "t.npz", "--truth", tmp_path / "truth.csv", "--calibration",
-                         folder / "rig.yaml", "--plot", tmp_path / "e.png", "--json")
+    raw_report = ranging(
+        "table",
+        "report",
+        tmp_path / "t.npz",
+        "--truth",
+        tmp_path / "truth.csv",
+        "--calibration",
+        folder / "rig.yaml",
+        "--plot",
+        tmp_path / "e.png",
+        "--json",
+    )
     assert raw_report.returncode == 0, raw_report.stderr
-    plain = ranging("table", "report", tmp_path / "t.npz", "--truth", tmp_path / "truth.csv", "--plot",
-                    tmp_path / "e2.png", "--json")
+    plain = ranging(
+        "table",
+        "report",
+        tmp_path / "t.npz",
+        "--truth",
+        tmp_path / "truth.csv",
+        "--plot",
+        tmp_path / "e2.png",
+        "--json",
+    )
     mapped = json.loads(raw_report.stdout)["overall"]["mean_rel_error_pct"]
     unmapped = json.loads(plain.stdout)["overall"]["mean_rel_error_pct"]
     direct = evaluate(load_table(tmp_path / "t.npz"), truth)["overall"]["mean_rel_error_pct"]
@@ -137,8 +200,20 @@ def test_report_maps_raw_truth_points_through_the_calibration(rig, photos, tmp_p
 
 def test_the_shipped_example_builds_with_its_expected_figures(tmp_path):
     expected = json.loads((EXAMPLES / "expected.json").read_text())
-    proc = ranging("table", "build", EXAMPLES / "ribbon_left_raw.png", "--ribbon", "scale2", "--calibration",
-                   EXAMPLES / "rig.yaml", "--camera-id", "left", "--out", tmp_path / "left_320x240.npz", "--json")
+    proc = ranging(
+        "table",
+        "build",
+        EXAMPLES / "ribbon_left_raw.png",
+        "--ribbon",
+        "scale2",
+        "--calibration",
+        EXAMPLES / "rig.yaml",
+        "--camera-id",
+        "left",
+        "--out",
+        tmp_path / "left_320x240.npz",
+        "--json",
+    )
     assert proc.returncode == 0, proc.stderr
     got = json.loads(proc.stdout)
     build = expected["build"]
@@ -147,9 +222,19 @@ def test_the_shipped_example_builds_with_its_expected_figures(tmp_path):
     assert got["rms_px"] == pytest.approx(build["rms_px"], abs=0.02)
     assert got["field"]["forward_cm"] == build["field"]["forward_cm"]
     assert abs(got["field"]["valid_pixels"] - build["field"]["valid_pixels"]) <= 0.01 * build["field"]["valid_pixels"]
-    report = ranging("table", "report", tmp_path / "left_320x240.npz", EXAMPLES / "ribbon_left_raw.png", "--truth",
-                     EXAMPLES / "truth_raw.csv", "--calibration", EXAMPLES / "rig.yaml", "--plot", tmp_path / "e.png",
-                     "--json")
+    report = ranging(
+        "table",
+        "report",
+        tmp_path / "left_320x240.npz",
+        EXAMPLES / "ribbon_left_raw.png",
+        "--truth",
+        EXAMPLES / "truth_raw.csv",
+        "--calibration",
+        EXAMPLES / "rig.yaml",
+        "--plot",
+        tmp_path / "e.png",
+        "--json",
+    )
     assert report.returncode == 0, report.stderr
     ranges = json.loads(report.stdout)["ranges"]
     for got_r, exp_r in zip(ranges, expected["report"]["ranges"]):
@@ -166,8 +251,10 @@ def test_raw_frame_path_meets_the_targets_and_matches_the_rectified_path(tmp_pat
     scene = raw_accuracy.write_scene(tmp_path, frames=16, seed=1)
     p = scene["paths"]
     results = {}
-    for key, photo, calib, rec in (("raw", p["ribbon_raw"], p["calibration_raw"], p["recording_raw"]),
-                                   ("rectified", p["ribbon_rectified"], p["calibration_rectified"], p["recording_rectified"])):
+    for key, photo, calib, rec in (
+        ("raw", p["ribbon_raw"], p["calibration_raw"], p["recording_raw"]),
+        ("rectified", p["ribbon_rectified"], p["calibration_rectified"], p["recording_rectified"]),
+    ):
         table = tmp_path / f"table_{key}.npz"
         proc = ranging("table", "build", photo, "--ribbon", "scale2", "--calibration", calib, "--out", table, "--json")
         assert proc.returncode == 0, proc.stderr

@@ -40,15 +40,70 @@ def make_certificates(folder: Path) -> None:
         "subjectAltName=DNS:localhost,IP:127.0.0.1\n"
         "[client]\nbasicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=clientAuth\n"
     )
-    openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout", "ca-key.pem",
-            "-out", "ca.pem", "-days", "2", "-subj", "/CN=ranging-test-ca", "-extensions", "ca", "-config", str(ext),
-            cwd=folder)
-    for name, cn, kind in [("router", "localhost", "server"), ("service", "ranging-robot1", "client"),
-                           ("viewer", "viewer", "client")]:
-        openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout", f"{name}-key.pem",
-                "-out", f"{name}.csr", "-subj", f"/CN={cn}", "-config", str(ext), cwd=folder)
-        openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-CAcreateserial",
-                "-out", f"{name}.pem", "-days", "2", "-extfile", str(ext), "-extensions", kind, cwd=folder)
+    openssl(
+        "req",
+        "-x509",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:P-256",
+        "-nodes",
+        "-keyout",
+        "ca-key.pem",
+        "-out",
+        "ca.pem",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=ranging-test-ca",
+        "-extensions",
+        "ca",
+        "-config",
+        str(ext),
+        cwd=folder,
+    )
+    for name, cn, kind in [
+        ("router", "localhost", "server"),
+        ("service", "ranging-robot1", "client"),
+        ("viewer", "viewer", "client"),
+    ]:
+        openssl(
+            "req",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:P-256",
+            "-nodes",
+            "-keyout",
+            f"{name}-key.pem",
+            "-out",
+            f"{name}.csr",
+            "-subj",
+            f"/CN={cn}",
+            "-config",
+            str(ext),
+            cwd=folder,
+        )
+        openssl(
+            "x509",
+            "-req",
+            "-in",
+            f"{name}.csr",
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca-key.pem",
+            "-CAcreateserial",
+            "-out",
+            f"{name}.pem",
+            "-days",
+            "2",
+            "-extfile",
+            str(ext),
+            "-extensions",
+            kind,
+            cwd=folder,
+        )
 
 
 def free_port() -> int:
@@ -79,8 +134,12 @@ def tls_router(tmp_path_factory):
 
 
 def client_config(folder: Path, endpoint: str, who: str) -> ZenohConfig:
-    return ZenohConfig(mode="client", connect=(endpoint,), multicast_scouting=False,
-                       config_file=str(deploy_file("service-client.json5", folder, client_cert=who)))
+    return ZenohConfig(
+        mode="client",
+        connect=(endpoint,),
+        multicast_scouting=False,
+        config_file=str(deploy_file("service-client.json5", folder, client_cert=who)),
+    )
 
 
 class Received:
@@ -117,7 +176,9 @@ def test_service_publishes_viewer_reads_but_cannot_publish(tls_router):
         service.publish_status({"state": "ok"})
         assert wait_for(lambda: "ranging/robot1/status" in received.keys(), 3.0)
         # the viewer may query the service's queryable
-        assert wait_for(lambda: query_range(viewer, "robot1", "u=1;v=2", timeout_s=1.0) == [(True, {"distance_m": 1.0})], 5.0)
+        assert wait_for(
+            lambda: query_range(viewer, "robot1", "u=1;v=2", timeout_s=1.0) == [(True, {"distance_m": 1.0})], 5.0
+        )
 
         # the viewer may not publish under the service's prefix (nor anywhere under ranging/)
         # (a session of its own: a session delivers its own puts to its own subscribers locally)
@@ -169,12 +230,18 @@ def test_a_client_without_a_certificate_cannot_connect(tls_router):
     only_ca = folder / "only-ca.json5"
     only_ca.write_text(f'{{ transport: {{ link: {{ tls: {{ root_ca_certificate: "{folder}/ca.pem" }} }} }} }}')
     with pytest.raises(RangingError, match="cannot open a client session"):
-        open_session(ZenohConfig(mode="client", connect=(endpoint,), multicast_scouting=False,
-                                 config_file=str(only_ca), retry_max_ms=500))
+        open_session(
+            ZenohConfig(
+                mode="client", connect=(endpoint,), multicast_scouting=False, config_file=str(only_ca), retry_max_ms=500
+            )
+        )
     # and TCP to a TLS port is no way in either
     with pytest.raises(RangingError):
-        open_session(ZenohConfig(mode="client", connect=(endpoint.replace("tls/", "tcp/"),), multicast_scouting=False,
-                                 retry_max_ms=500))
+        open_session(
+            ZenohConfig(
+                mode="client", connect=(endpoint.replace("tls/", "tcp/"),), multicast_scouting=False, retry_max_ms=500
+            )
+        )
     del plain
 
 

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import msgpack
 import pytest
-import zenoh
 
 from service.config import ZenohConfig, load_config
 from service.zenoh_io import ZenohOutput, ZenohSubscriber, build_zenoh_config, keys, open_session, query_range, wait_for
@@ -102,8 +101,20 @@ def test_publish_reaches_a_subscriber_as_msgpack(router, endpoint, mode):
             "seq": 3,
             "frame": 12,
             "stamp_ns": 1_700_000_000_123_456_789,
-            "objects": [{"id": 1, "label": "ball", "distance_m": 1.25, "bearing_rad": -0.1, "forward_m": 1.24,
-                         "lateral_m": -0.12, "u": 160.5, "v": 200.0, "confidence": 0.9, "source": "fused"}],
+            "objects": [
+                {
+                    "id": 1,
+                    "label": "ball",
+                    "distance_m": 1.25,
+                    "bearing_rad": -0.1,
+                    "forward_m": 1.24,
+                    "lateral_m": -0.12,
+                    "u": 160.5,
+                    "v": 200.0,
+                    "confidence": 0.9,
+                    "source": "fused",
+                }
+            ],
         }
         assert publish_until(out, collector, "ranging/r1/objects", 5.0) is not None
         collector.clear()
@@ -211,10 +222,13 @@ def test_a_handler_bug_is_an_error_reply_not_a_dead_queryable(router, endpoint):
 
 def test_liveliness_token_seen_and_withdrawn(router, endpoint):
     events = []
-    watcher = ZenohSubscriber(zc("client", connect=[endpoint]), lambda kind, robot, msg: events.append((kind, robot, msg)), robot_id="r1")
+    watcher = ZenohSubscriber(
+        zc("client", connect=[endpoint]), lambda kind, robot, msg: events.append((kind, robot, msg)), robot_id="r1"
+    )
     out = ZenohOutput(zc("peer", connect=[endpoint]), "r1")
     try:
         assert wait_for(lambda: ("alive", "r1", {"alive": True}) in events, 5.0)
+
         # and a liveliness query sees it too
         def tokens():
             replies = watcher._session.liveliness().get("ranging/*/alive", timeout=1.0)
@@ -230,9 +244,12 @@ def test_liveliness_token_seen_and_withdrawn(router, endpoint):
 
 def test_subscriber_decodes_kinds(router, endpoint):
     events = []
-    watcher = ZenohSubscriber(zc("client", connect=[endpoint]), lambda kind, robot, msg: events.append((kind, robot, msg)))
+    watcher = ZenohSubscriber(
+        zc("client", connect=[endpoint]), lambda kind, robot, msg: events.append((kind, robot, msg))
+    )
     out = ZenohOutput(zc("client", connect=[endpoint]), "r9")
     try:
+
         def flowing():
             out.publish_status({"state": "ok"})
             return any(k == "status" for k, _, _ in events)
@@ -315,7 +332,9 @@ def test_router_down_at_start_then_up_then_killed_and_restarted(endpoint, mode):
 def test_build_config_applies_our_keys_on_a_base_file(tmp_path):
     base = tmp_path / "z.json5"
     base.write_text('{ mode: "client", connect: { endpoints: ["tcp/10.0.0.1:7447"] }, metadata: { name: "x" } }')
-    conf = build_zenoh_config(ZenohConfig(mode="peer", multicast_scouting=False, config_file=str(base), retry_max_ms=700))
+    conf = build_zenoh_config(
+        ZenohConfig(mode="peer", multicast_scouting=False, config_file=str(base), retry_max_ms=700)
+    )
     assert conf.get_json("mode") == '"peer"'
     assert conf.get_json("connect/endpoints") == '["tcp/10.0.0.1:7447"]'  # empty list: the file's kept
     assert conf.get_json("scouting/multicast/enabled") == "false"
@@ -336,14 +355,43 @@ def test_demo_config_is_loopback_without_multicast():
 def test_ranging_listen_shows_objects_and_status_as_plain_lines(router, endpoint):
     """The real `ranging listen` process (not a TTY: one line per message)."""
     out = ZenohOutput(zc("peer", connect=[endpoint]), "r5")
-    proc = subprocess.Popen([sys.executable, "-m", "service", "listen", "--robot", "r5", "--connect", endpoint,
-                             "--mode", "client", "--seconds", "60", "--count", "3"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "service",
+            "listen",
+            "--robot",
+            "r5",
+            "--connect",
+            endpoint,
+            "--mode",
+            "client",
+            "--seconds",
+            "60",
+            "--count",
+            "3",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         header = proc.stdout.readline()
         assert header.startswith(f"ranging listen: ranging/r5/… via {endpoint}")
-        obj = {"id": 2, "label": "ball", "distance_m": 1.5, "bearing_rad": 0.1, "forward_m": 1.49, "lateral_m": 0.15,
-               "u": 170.0, "v": 150.0, "confidence": 0.8, "source": "fused"}
+        obj = {
+            "id": 2,
+            "label": "ball",
+            "distance_m": 1.5,
+            "bearing_rad": 0.1,
+            "forward_m": 1.49,
+            "lateral_m": 0.15,
+            "u": 170.0,
+            "v": 150.0,
+            "confidence": 0.8,
+            "source": "fused",
+        }
         deadline = time.monotonic() + 45  # a loaded CI machine starts Python slowly
         seq = 0
         while proc.poll() is None and time.monotonic() < deadline:
@@ -366,8 +414,14 @@ def test_ranging_listen_shows_objects_and_status_as_plain_lines(router, endpoint
 
 
 def run_listen(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "service", "listen", *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=timeout, stdin=subprocess.DEVNULL)
+    return subprocess.run(
+        [sys.executable, "-m", "service", "listen", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        stdin=subprocess.DEVNULL,
+    )
 
 
 def test_ranging_listen_bad_arguments_exit_2():
@@ -376,12 +430,15 @@ def test_ranging_listen_bad_arguments_exit_2():
     assert "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("endpoint, says", [
-    ("tcp/127.0.0.1:99999", "must be a port within 1-65535 (got 99999), like tcp/127.0.0.1:7447"),
-    ("tcp/127.0.0.1:0", "must be a port within 1-65535 (got 0)"),
-    ("tcp/127.0.0.1", "must be tcp/HOST:PORT, like tcp/127.0.0.1:7447"),
-    ("tcp/robot.local:port", "must be tcp/HOST:PORT"),
-])
+@pytest.mark.parametrize(
+    "endpoint, says",
+    [
+        ("tcp/127.0.0.1:99999", "must be a port within 1-65535 (got 99999), like tcp/127.0.0.1:7447"),
+        ("tcp/127.0.0.1:0", "must be a port within 1-65535 (got 0)"),
+        ("tcp/127.0.0.1", "must be tcp/HOST:PORT, like tcp/127.0.0.1:7447"),
+        ("tcp/robot.local:port", "must be tcp/HOST:PORT"),
+    ],
+)
 def test_ranging_listen_refuses_a_bad_port_in_one_line(endpoint, says):
     result = run_listen("--connect", endpoint, "--seconds", "1")
     assert result.returncode == 2, result
@@ -408,7 +465,9 @@ def test_ranging_listen_says_nothing_was_received_and_exits_1():
     took = time.monotonic() - started
     assert result.returncode == 1, result
     lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"ranging listen: nothing received from robot1 at {endpoint} in 2 s"), result.stderr
+    assert len(lines) == 1 and lines[0].startswith(
+        f"ranging listen: nothing received from robot1 at {endpoint} in 2 s"
+    ), result.stderr
     assert "Traceback" not in result.stderr and took < 30
     # --seconds shorter than --wait: the same, after those seconds
     result = run_listen("--connect", endpoint, "--seconds", "1")
@@ -421,7 +480,10 @@ def test_default_listen_endpoint_is_fixed_and_a_client_does_not_listen():
     assert DEFAULT_ZENOH_LISTEN == "tcp/0.0.0.0:7447"
     assert load_config().zenoh.listen == (DEFAULT_ZENOH_LISTEN,)
     peer = build_zenoh_config(load_config().zenoh)
-    assert peer.get_json("listen/endpoints").replace(" ", "") in ('["tcp/0.0.0.0:7447"]', '{"peer":["tcp/0.0.0.0:7447"]}')
+    assert peer.get_json("listen/endpoints").replace(" ", "") in (
+        '["tcp/0.0.0.0:7447"]',
+        '{"peer":["tcp/0.0.0.0:7447"]}',
+    )
     # a client is reached through its router: our listen endpoints are not applied, so a client
     # starts even when the default port is taken (here: a port held by a plain socket)
     with socket.socket() as held:
@@ -448,7 +510,9 @@ def test_a_port_in_use_is_one_line_naming_the_port_without_rust_paths(endpoint):
     finally:
         holder.close()
     text = str(caught.value)
-    assert text.startswith(f"zenoh.listen: {endpoint}: port {port} is already in use, probably by another `ranging serve`")
+    assert text.startswith(
+        f"zenoh.listen: {endpoint}: port {port} is already in use, probably by another `ranging serve`"
+    )
     assert ".rs" not in text and ".cargo" not in text and "\n" not in text
 
 
@@ -459,16 +523,36 @@ def test_a_second_demo_on_the_same_port_stops_with_one_line(tmp_path):
     try:
         env = dict(os.environ, XDG_CACHE_HOME=str(Path(os.environ.get("XDG_CACHE_HOME", tmp_path / "cache"))))
         env.pop("NOTIFY_SOCKET", None)
-        result = subprocess.run([sys.executable, "-m", "service", "serve", "--demo", "--duration", "5",
-                                 "--set", f'zenoh.listen=["tcp/127.0.0.1:{port}"]', "--set", "serial.url=loop://"],
-                                cwd=ROOT, capture_output=True, text=True, timeout=240, env=env, stdin=subprocess.DEVNULL)
+        result = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "service",
+                "serve",
+                "--demo",
+                "--duration",
+                "5",
+                "--set",
+                f'zenoh.listen=["tcp/127.0.0.1:{port}"]',
+                "--set",
+                "serial.url=loop://",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=240,
+            env=env,
+            stdin=subprocess.DEVNULL,
+        )
     finally:
         holder.close()
     assert result.returncode == 2, result
     errors = [line for line in result.stderr.splitlines() if line.strip()]
-    assert errors == [f"ranging: error: zenoh.listen: tcp/127.0.0.1:{port}: port {port} is already in use, probably by "
-                      f"another `ranging serve` (stop it, or give this one another port: "
-                      f"--set 'zenoh.listen=[\"tcp/0.0.0.0:7450\"]')"], result.stderr
+    assert errors == [
+        f"ranging: error: zenoh.listen: tcp/127.0.0.1:{port}: port {port} is already in use, probably by "
+        f"another `ranging serve` (stop it, or give this one another port: "
+        f"--set 'zenoh.listen=[\"tcp/0.0.0.0:7450\"]')"
+    ], result.stderr
 
 
 def test_listen_view_block_for_a_terminal():
@@ -481,12 +565,34 @@ def test_listen_view_block_for_a_terminal():
     assert "waiting for" in view.render("hdr")
     view.on_message("alive", "r1", {"alive": True})
     view.on_message("status", "r1", {"state": "degraded", "fps": 12.5})
-    view.on_message("objects", "r1", {"seq": 4, "frame": 9, "objects": [
-        {"id": 1, "label": "ball", "distance_m": 2.0, "bearing_rad": -0.2, "source": "stereo", "confidence": 0.5}]})
+    view.on_message(
+        "objects",
+        "r1",
+        {
+            "seq": 4,
+            "frame": 9,
+            "objects": [
+                {
+                    "id": 1,
+                    "label": "ball",
+                    "distance_m": 2.0,
+                    "bearing_rad": -0.2,
+                    "source": "stereo",
+                    "confidence": 0.5,
+                }
+            ],
+        },
+    )
     view.on_message("sectors", "r1", {"distances_m": [1.0, None, 2.5]})
     block = view.render("hdr").splitlines()
-    assert block == ["hdr", "robot r1 (alive)  degraded", "  12.5 fps  latency ? ms  skew ? ms  pairs ?  dropped ?",
-                     "  objects seq 4: 1", "    ball#1 2.00 m -11.5° stereo conf 0.50", "  sectors m 1.00 -- 2.50"]
+    assert block == [
+        "hdr",
+        "robot r1 (alive)  degraded",
+        "  12.5 fps  latency ? ms  skew ? ms  pairs ?  dropped ?",
+        "  objects seq 4: 1",
+        "    ball#1 2.00 m -11.5° stereo conf 0.50",
+        "  sectors m 1.00 -- 2.50",
+    ]
     assert stream.getvalue() == ""  # a terminal gets the block, not lines
     # garbage messages do not break the view
     view.on_message("objects", "r2", ["not", "a", "map"])
@@ -499,18 +605,48 @@ def test_listen_block_fits_80_columns_and_marks_old_messages():
 
     from service.cli_tools import ListenView
 
-    status = {"stamp_ns": 1797522386973835433, "state": "ok", "detail": "running", "fps": 30.0, "latency_ms": 6.76,
-              "latency_p95_ms": 14.91, "skew_ms": 0.0,
-              "serial": {"state": "connected", "url": "/dev/pts/0", "frames_sent": 1406, "frames_dropped": 0},
-              "cameras": {"state": "ok", "detail": "sim: at 30 fps", "source": "sim:", "frames": 691, "cached": 691},
-              "counters": {"frames": 691, "dropped": 0, "bad_frames": 0, "errors": 0, "bad_serial_frames": 0},
-              "zenoh": {"published": 2097, "dropped": 0, "peers": 1, "state": "connected"}}
+    status = {
+        "stamp_ns": 1797522386973835433,
+        "state": "ok",
+        "detail": "running",
+        "fps": 30.0,
+        "latency_ms": 6.76,
+        "latency_p95_ms": 14.91,
+        "skew_ms": 0.0,
+        "serial": {"state": "connected", "url": "/dev/pts/0", "frames_sent": 1406, "frames_dropped": 0},
+        "cameras": {"state": "ok", "detail": "sim: at 30 fps", "source": "sim:", "frames": 691, "cached": 691},
+        "counters": {"frames": 691, "dropped": 0, "bad_frames": 0, "errors": 0, "bad_serial_frames": 0},
+        "zenoh": {"published": 2097, "dropped": 0, "peers": 1, "state": "connected"},
+    }
     view = ListenView(io.StringIO(), tty=True, width=80)
     view.on_message("alive", "robot1", {"alive": True})
     view.on_message("status", "robot1", status)
-    view.on_message("objects", "robot1", {"seq": 691, "frame": 691, "objects": [
-        {"id": 1, "label": "ball", "distance_m": 1.04, "bearing_rad": 0.054, "source": "fused", "confidence": 0.99},
-        {"id": 2, "label": "ball", "distance_m": 1.75, "bearing_rad": 0.026, "source": "fused", "confidence": 0.98}]})
+    view.on_message(
+        "objects",
+        "robot1",
+        {
+            "seq": 691,
+            "frame": 691,
+            "objects": [
+                {
+                    "id": 1,
+                    "label": "ball",
+                    "distance_m": 1.04,
+                    "bearing_rad": 0.054,
+                    "source": "fused",
+                    "confidence": 0.99,
+                },
+                {
+                    "id": 2,
+                    "label": "ball",
+                    "distance_m": 1.75,
+                    "bearing_rad": 0.026,
+                    "source": "fused",
+                    "confidence": 0.98,
+                },
+            ],
+        },
+    )
     view.on_message("sectors", "robot1", {"distances_m": [1.0, None] * 8})
     now = time.monotonic()
     block = view.render("ranging listen: ranging/*/… via tcp/127.0.0.1:7448 (peer); Ctrl-C quits", now=now).splitlines()

@@ -50,12 +50,40 @@ def _cli(argv: list[str]) -> dict:
 def figures(folder: Path, out_dir: Path) -> dict:
     """Build the table from the folder's photo and report it against its truth."""
     table = out_dir / "left_320x240.npz"
-    build = _cli(["table", "build", str(folder / "ribbon_left_raw.png"), "--ribbon", "scale2", "--calibration",
-                  str(folder / "rig.yaml"), "--camera-id", "left", "--out", str(table), "--json"])
-    report = _cli(["table", "report", str(table), str(folder / "ribbon_left_raw.png"), "--truth",
-                   str(folder / "truth_raw.csv"), "--calibration", str(folder / "rig.yaml"), "--plot",
-                   str(out_dir / "errors.png"), "--json"])
-    lookup = _cli(["table", "lookup", str(table), *sum((["--point", f"{u:g},{v:g}"] for u, v in LOOKUPS), []), "--json"])
+    build = _cli(
+        [
+            "table",
+            "build",
+            str(folder / "ribbon_left_raw.png"),
+            "--ribbon",
+            "scale2",
+            "--calibration",
+            str(folder / "rig.yaml"),
+            "--camera-id",
+            "left",
+            "--out",
+            str(table),
+            "--json",
+        ]
+    )
+    report = _cli(
+        [
+            "table",
+            "report",
+            str(table),
+            str(folder / "ribbon_left_raw.png"),
+            "--truth",
+            str(folder / "truth_raw.csv"),
+            "--calibration",
+            str(folder / "rig.yaml"),
+            "--plot",
+            str(out_dir / "errors.png"),
+            "--json",
+        ]
+    )
+    lookup = _cli(
+        ["table", "lookup", str(table), *sum((["--point", f"{u:g},{v:g}"] for u, v in LOOKUPS), []), "--json"]
+    )
     return {
         "build": {k: build[k] for k in ("model", "rms_px", "corners", "outliers", "field")}
         | {"edges_used": sum(i["edges_used"] for i in build["images"])},
