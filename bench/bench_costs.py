@@ -129,7 +129,8 @@ def report(table: dict, times: dict) -> str:
     width = max(len(n) for n in names) + 1
     for condition in conditions:
         lines.append(
-            f"\nbad % ({condition}{': right view through random_exposure, mean of the draws' if condition == 'exposure' else ''})"
+            f"\nbad % ({condition}"
+            f"{': right view through random_exposure, mean of the draws' if condition == 'exposure' else ''})"
         )
         lines.append(f"{'scene':<{width}}" + "".join(f"{label:>15}" for label in labels))
         for name in names:

@@ -14,7 +14,8 @@ same run also reports the time of one OpenCV StereoBM call on a demo frame for s
 Start-up: the demo is started twice, first with an empty cache folder (``XDG_CACHE_HOME``: the
 sim's floor table and backgrounds are built, and its 20 s loop is rendered once in worker
 processes and stored; CPU and RSS of 10 s of that run are printed as "first run"), then with that
-cache (the measured run; a restart of an installed service, which renders nothing). For each: seconds from the process's spawn to ``READY=1`` (a real
+cache (the measured run; a restart of an installed service, which renders nothing). For each:
+seconds from the process's spawn to ``READY=1`` (a real
 AF_UNIX datagram socket as ``NOTIFY_SOCKET``), to the first objects message received on Zenoh
 (this script's peer session, which the demo connects to), and to the first status saying
 ``ok`` with frames processed (what the restart-after-SIGKILL test waits for), plus the set-up
@@ -174,7 +175,9 @@ def _start(cmd, env, received, robot: str) -> tuple[subprocess.Popen, dict]:
         proc.kill()
         notify.close()
         raise SystemExit(
-            f"the demo did not start: {times}, exit {proc.poll()}; statuses {[(m['state'], m['detail']) for _, m in received['status']][:3]}; {Path(log.name).read_text(errors='replace')[-2000:]}"
+            f"the demo did not start: {times}, exit {proc.poll()}; "
+            f"statuses {[(m['state'], m['detail']) for _, m in received['status']][:3]}; "
+            f"{Path(log.name).read_text(errors='replace')[-2000:]}"
         )
     phases = ""
     for line in Path(log.name).read_text(errors="replace").splitlines():
@@ -324,18 +327,21 @@ def main() -> int:
     print(f"dropped pairs     {dropped}   (status counters over the window); seq gaps seen {gaps}")
     if lat:
         print(
-            f"latency ms        median {np.median(lat):.2f}, p95 {np.median(p95):.2f}   (per-second status values, median over the window; target median <= 10)"
+            f"latency ms        median {np.median(lat):.2f}, p95 {np.median(p95):.2f}   "
+            "(per-second status values, median over the window; target median <= 10)"
         )
     if errors:
         print(
-            f"distance error %  median {np.median(errors):.2f}, p90 {np.percentile(errors, 90):.2f}   over {len(errors)} ball sightings; "
+            f"distance error %  median {np.median(errors):.2f}, p90 {np.percentile(errors, 90):.2f}   "
+            f"over {len(errors)} ball sightings; "
             f"found {found}/{total} ({100.0 * found / max(1, total):.1f} %) (target median <= 2)"
         )
     print(f"ball sources      {sources}")
     print(f"CPU               {cpu_pct:.1f} % of one core (daemon + in-process sim; target <= 30)")
     if first_pass is not None:
         print(
-            f"first run         CPU {first_pass:.1f} % of one core, RSS {max(cold_rss):.0f} MB max (10 s window of the run on an "
+            f"first run         CPU {first_pass:.1f} % of one core, RSS {max(cold_rss):.0f} MB max "
+            "(10 s window of the run on an "
             f"empty cache; frames prerendered at its start {cold_cams.get('prerendered', '?')}, rendered while serving "
             f"{cold_cams.get('rendered', '?')})"
         )
@@ -343,19 +349,22 @@ def main() -> int:
         cams0, cams1 = statuses[0].get("cameras", {}), statuses[-1].get("cameras", {})
         rendered = cams1.get("rendered", 0) - cams0.get("rendered", 0)
         print(
-            f"sim loop          {loop_frames} frames ({loop_s:g} s); {cams1.get('stored', 0)} read from the store at start; "
+            f"sim loop          {loop_frames} frames ({loop_s:g} s); "
+            f"{cams1.get('stored', 0)} read from the store at start; "
             f"frames rendered in the window: {rendered} (0: every frame decoded from the loop's JPEG)"
         )
     print(f"RSS               {max(rss):.0f} MB max   (target <= 200)")
     print(f"SIGTERM → exit    {stop_s:.2f} s, code {code}")
     for name, t in (("cold", cold), ("warm", warm)):
         print(
-            f"start-up ({name})    READY=1 {t['ready']:.2f} s, first objects {t['objects']:.2f} s, first ok status with "
+            f"start-up ({name})    READY=1 {t['ready']:.2f} s, first objects {t['objects']:.2f} s, "
+            "first ok status with "
             f"frames {t['healthy']:.2f} s after spawn   (restart test: healthy <= 3 s); set-up: {t['phases']}"
         )
     cpu = _cpu_breakdown()
     print(
-        f"CPU per frame     pipeline (process + publish) {cpu['pipeline']:.2f} ms = {3 * cpu['pipeline']:.0f} % of a core "
+        f"CPU per frame     pipeline (process + publish) {cpu['pipeline']:.2f} ms = "
+        f"{3 * cpu['pipeline']:.0f} % of a core "
         f"at 30 fps; OpenCV StereoBM 320x240/64 {cpu['bm']:.2f} ms in the same run (pipeline/BM = "
         f"{cpu['pipeline'] / cpu['bm']:.2f}); rendering a sim pair {cpu['sim']:.2f} ms (done once per loop frame, in "
         f"worker processes at a first start, never while serving)"

@@ -134,7 +134,8 @@ def main() -> int:
     for ms, name in sorted(rows, reverse=True):
         print(f"  {name:30s} {ms:6.3f} ms/pair")
     print(
-        f"  all threads                    {total:6.3f} ms/pair = {100 * total * frames / elapsed / 1e3:.1f} % of a core"
+        f"  all threads                    {total:6.3f} ms/pair = "
+        f"{100 * total * frames / elapsed / 1e3:.1f} % of a core"
     )
     for key in ("_handle", "process", "source.read", "_status"):
         print(f"  main: {key:12s} {1e3 * acc[key] / max(frames, 1):6.3f} ms/pair ({calls[key]} calls)")

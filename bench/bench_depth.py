@@ -34,7 +34,8 @@ at 40 cm (OpenCV's StereoBM leaves the first numDisparities columns invalid). BM
 its 1/16-px output grid. At 30 cm (nothing can match): CBMA gives no measurement on 6 of 6
 boards (``--dense``: 77 % median error, up to 527 %, *with* confidence 0.57); StereoBM 60 %
 median error with confidence 0.04. Harder: ``--contrast 0.12 --noise 4 --jpeg 50`` CBMA worst
-0.51 %, median 0.042 % (``--strip``; 0.44 % full-frame before fill=False); ``--loose 1.3`` (background in ~40 % of the ROI, 200–400 cm) CBMA
+0.51 %, median 0.042 % (``--strip``; 0.44 % full-frame before fill=False); ``--loose 1.3``
+(background in ~40 % of the ROI, 200–400 cm) CBMA
 worst 0.14 %, confidence ≈ 0.6. (Measured before issue 9's matcher changes — cost, Canny floor,
 too-close look; on stereo as of fff4730 the same ``--poses 6`` gives CBMA 0.023 % / 0.35 %,
 StereoBM 0.052 % / 0.24 %.)
@@ -465,7 +466,10 @@ def summarise(rows: list[dict], methods) -> str:
     lines.append(header)
     for distance in sorted({r["distance_cm"] for r in rows}):
         sel = [r for r in rows if r["distance_cm"] == distance]
-        line = f"{distance:>7.0f} {sel[0]['true_disparity_px']:>6.1f} {sel[0]['max_disparity']:>4d} {sel[0]['roi_width']:>4d} "
+        line = (
+            f"{distance:>7.0f} {sel[0]['true_disparity_px']:>6.1f} "
+            f"{sel[0]['max_disparity']:>4d} {sel[0]['roi_width']:>4d} "
+        )
         for m in methods:
             err = np.array([abs(r["error_pct"]) for r in sel if r["method"] == m])
             conf = np.array([r["confidence"] for r in sel if r["method"] == m])

@@ -101,7 +101,8 @@ def main(argv=None) -> int:
         f"ratio {ms['numpy'] / ms['kernels']:.2f}x"
     )
     print(
-        f"OpenCV StereoBM 320x240/64 on a demo pair: {ms['bm']:.2f} ms   (detect_colour / BM = {ms['kernels'] / ms['bm']:.3f})"
+        f"OpenCV StereoBM 320x240/64 on a demo pair: {ms['bm']:.2f} ms   "
+        f"(detect_colour / BM = {ms['kernels'] / ms['bm']:.3f})"
     )
     print(
         f"agreement: {mismatched} pairs differ in count/bbox/mask; largest |u, v, contact_v| difference {worst:.2e} px"

@@ -98,7 +98,8 @@ def main(argv=None) -> int:
             parser.error(f"no scene among {args.scenes}")
     print(
         f"{len(folders)} scene(s): {', '.join(f.name for f in folders)}; one thread; CPU time, best of "
-        f"{args.batches} interleaved batches of {args.repeat} calls; numba {__import__('numba').__version__}, OpenCV {cv2.__version__}"
+        f"{args.batches} interleaved batches of {args.repeat} calls; "
+        f"numba {__import__('numba').__version__}, OpenCV {cv2.__version__}"
     )
     for width, height, ndisp in SIZES[:1] if args.small else SIZES:
         rows: dict[str, list[float]] = {}

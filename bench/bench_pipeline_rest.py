@@ -78,7 +78,8 @@ def main() -> int:
                 daemon._handle(StereoPair(left, right, time.time_ns(), time.monotonic_ns(), i, truth=truth))
             rest = acc["process"] - acc["detect_colour"] - acc["_disparity"]
             print(
-                f"run {rep}: process {1e3 * acc['process'] / n:.3f}, detect_colour {1e3 * acc['detect_colour'] / n:.3f}, "
+                f"run {rep}: process {1e3 * acc['process'] / n:.3f}, "
+                f"detect_colour {1e3 * acc['detect_colour'] / n:.3f}, "
                 f"matcher {1e3 * acc['_disparity'] / n:.3f}, REST {1e3 * rest / n:.3f}, "
                 f"_handle - process {1e3 * (acc['_handle'] - acc['process']) / n:.3f} ms/pair"
             )

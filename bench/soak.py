@@ -194,7 +194,8 @@ def main(argv=None) -> int:
             f"sample every {args.every:g} s; log {log_path}"
         )
         print(
-            f"{'t_s':>6} {'rss_MB':>7} {'cpu_%':>6} {'pairs/s':>7} {'lat_med':>7} {'lat_p95':>7} {'arr_med':>7} {'state':>9} {'load1':>6}"
+            f"{'t_s':>6} {'rss_MB':>7} {'cpu_%':>6} {'pairs/s':>7} {'lat_med':>7} "
+            f"{'lat_p95':>7} {'arr_med':>7} {'state':>9} {'load1':>6}"
         )
         last_t, last_cpu, last_objects = t0, cpu0, 0
         while time.monotonic() - t0 < args.duration:
@@ -221,7 +222,8 @@ def main(argv=None) -> int:
                 f"{sample['t_s']:6.0f} {sample['rss_mb']:7.1f} {sample['cpu_pct']:6.1f} {sample['pairs_per_s']:7.1f} "
                 f"{sample['latency_ms'] if sample['latency_ms'] is not None else float('nan'):7.2f} "
                 f"{sample['latency_p95_ms'] if sample['latency_p95_ms'] is not None else float('nan'):7.2f} "
-                f"{sample['arrival_ms'] if sample['arrival_ms'] is not None else float('nan'):7.2f} {sample['state']:>9} {sample['load1']:6.2f}",
+                f"{sample['arrival_ms'] if sample['arrival_ms'] is not None else float('nan'):7.2f} "
+                f"{sample['state']:>9} {sample['load1']:6.2f}",
                 flush=True,
             )
     finally:
@@ -281,7 +283,8 @@ def main(argv=None) -> int:
     ok_rss = growth <= args.max_rss_growth_mb
     ok_lat = abs(lat_last - lat_first) <= args.max_drift_ms
     print(
-        f"\npairs/s (median) {rate:.1f}; CPU {summary['cpu_pct_median']:.0f} % of one core; serial bytes read {serial_bytes[0]}"
+        f"\npairs/s (median) {rate:.1f}; CPU {summary['cpu_pct_median']:.0f} % of one core; "
+        f"serial bytes read {serial_bytes[0]}"
     )
     print(
         f"RSS {base['rss_mb']:.1f} MB at the end of the warm-up ({warmup:g} s) → {samples[-1]['rss_mb']:.1f} MB at "
@@ -294,7 +297,8 @@ def main(argv=None) -> int:
         f"{'PASS' if ok_lat else 'FAIL'} (|drift| <= {args.max_drift_ms:g} ms)"
     )
     print(
-        f"latency (capture→arrival here, median): {arr_first:.2f} → {arr_last:.2f} ms (drift {arr_last - arr_first:+.2f} ms); "
+        f"latency (capture→arrival here, median): {arr_first:.2f} → {arr_last:.2f} ms "
+        f"(drift {arr_last - arr_first:+.2f} ms); "
         f"machine load {summary['load1_first_quarter']:.1f} → {summary['load1_last_quarter']:.1f}"
     )
     if args.json:

@@ -265,14 +265,14 @@ def run_lookup(args: argparse.Namespace) -> int:
         if hit is None:
             out.append({"u": u, "v": v, "distance_cm": None, "forward_cm": None, "lateral_cm": None, "outside": True})
         else:
-            f, l, d = hit
+            forward, lateral, distance = hit
             out.append(
                 {
                     "u": u,
                     "v": v,
-                    "distance_cm": round(d, 2),
-                    "forward_cm": round(f, 2),
-                    "lateral_cm": round(l, 2),
+                    "distance_cm": round(distance, 2),
+                    "forward_cm": round(forward, 2),
+                    "lateral_cm": round(lateral, 2),
                     "outside": False,
                 }
             )

@@ -317,15 +317,15 @@ def _trim_bottom(chain: list[_Segment]) -> list[_Segment]:
 
 def _subpixel(values: np.ndarray, i: int) -> float:
     """Offset (−0.5..0.5) of a peak at ``i`` of positive ``values`` (Gaussian fit, parabola fallback)."""
-    l, c, r = values[i - 1], values[i], values[i + 1]
-    if l > 0 and c > 0 and r > 0:
-        ll, lc, lr = np.log(l), np.log(c), np.log(r)
+    left, centre, right = values[i - 1], values[i], values[i + 1]
+    if left > 0 and centre > 0 and right > 0:
+        ll, lc, lr = np.log(left), np.log(centre), np.log(right)
         den = ll - 2 * lc + lr
         if den < 0:
             return float(np.clip(0.5 * (ll - lr) / den, -0.5, 0.5))
-    den = l - 2 * c + r
+    den = left - 2 * centre + right
     if den < 0:
-        return float(np.clip(0.5 * (l - r) / den, -0.5, 0.5))
+        return float(np.clip(0.5 * (left - right) / den, -0.5, 0.5))
     return 0.0
 
 
@@ -403,7 +403,6 @@ def _measure_sides(
     from the transverse edges, give clean steps.
     """
     h, w = gx.shape
-    mag = np.abs(gx)
     if rows is None:
         rows = np.arange(max(1, int(np.ceil(v_lo))), min(h - 1, int(np.floor(v_hi)) + 1))
     rows = rows[(rows >= 1) & (rows <= h - 2)]

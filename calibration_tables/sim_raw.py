@@ -9,8 +9,8 @@ against the fully rectified one. Used by ``calibration_tables/examples/make_exam
 tests; nothing in the daemon imports it.
 
 `DistortedCamera` is `service.render.PinholeCamera` with OpenCV's (k1, k2, p1, p2, k3) lens model:
-``pixel_rays`` undistorts (iterated to convergence, not OpenCV's default 5 steps) before casting, ``project`` distorts, so
-`service.render.render` draws a raw frame unchanged.
+``pixel_rays`` undistorts (iterated to convergence, not OpenCV's default 5 steps) before casting, ``project``
+distorts, so `service.render.render` draws a raw frame unchanged.
 """
 
 from __future__ import annotations

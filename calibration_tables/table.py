@@ -149,18 +149,18 @@ class FloorTable:
                 a10, a11 = a[v1, u0].astype(np.float64), a[v1, u1].astype(np.float64)
                 return a00 * (1 - fu) * (1 - fv) + a01 * fu * (1 - fv) + a10 * (1 - fu) * fv + a11 * fu * fv
 
-            f, l = interp(self.forward_cm), interp(self.lateral_cm)
-            ok = nearest_ok & np.isfinite(f) & np.isfinite(l)
-            out_f[np.flatnonzero(inside)[ok]] = f[ok]
-            out_l[np.flatnonzero(inside)[ok]] = l[ok]
+            forward, lateral = interp(self.forward_cm), interp(self.lateral_cm)
+            ok = nearest_ok & np.isfinite(forward) & np.isfinite(lateral)
+            out_f[np.flatnonzero(inside)[ok]] = forward[ok]
+            out_l[np.flatnonzero(inside)[ok]] = lateral[ok]
         return out_f.reshape(shape), out_l.reshape(shape), np.hypot(out_f, out_l).reshape(shape)
 
     def lookup(self, u: float, v: float) -> tuple[float, float, float] | None:
         """``(forward_cm, lateral_cm, distance_cm)`` of one image point (sub-pixel), or None outside the field."""
-        f, l, d = self.lookup_many(np.array([u], float), np.array([v], float))
-        if not np.isfinite(d[0]):
+        forward, lateral, distance = self.lookup_many(np.array([u], float), np.array([v], float))
+        if not np.isfinite(distance[0]):
             return None
-        return float(f[0]), float(l[0]), float(d[0])
+        return float(forward[0]), float(lateral[0]), float(distance[0])
 
     def check_image_size(self, image_size: tuple[int, int], *, source: str = "table") -> None:
         """`CalibrationError` naming ``source`` unless the table is for ``image_size`` (width, height)."""
@@ -682,7 +682,8 @@ def table_from_bytes(data: bytes, *, source: str = "table", image_size: tuple[in
         )
     if header.get("version") != FORMAT_VERSION:
         raise CalibrationError(
-            f"{source}: table format version {header.get('version')!r} is not supported (this build reads {FORMAT_VERSION})"
+            f"{source}: table format version {header.get('version')!r} is not supported "
+            f"(this build reads {FORMAT_VERSION})"
         )
     missing = [name for name in ARRAY_NAMES if name not in contents]
     if missing:

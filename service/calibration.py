@@ -126,7 +126,8 @@ class StereoCalibration:
             arr = _as_matrix(getattr(self, name), name, where)
             if arr.ndim > 2 or (arr.ndim == 2 and min(arr.shape) != 1) or arr.size not in DISTORTION_LENGTHS:
                 raise CalibrationError(
-                    f"{where}: {name} must hold {'/'.join(map(str, DISTORTION_LENGTHS))} coefficients, got shape {arr.shape}"
+                    f"{where}: {name} must hold {'/'.join(map(str, DISTORTION_LENGTHS))} coefficients, "
+                    f"got shape {arr.shape}"
                 )
             object.__setattr__(self, name, arr.reshape(1, -1))
         for name in ("M1", "M2"):
@@ -312,7 +313,8 @@ def rectify_pair(calibration: StereoCalibration, left: np.ndarray, right: np.nda
     """
     if not isinstance(left, np.ndarray) or not isinstance(right, np.ndarray) or left.shape != right.shape:
         raise ValueError(
-            f"left and right must be arrays of equal shape, got {getattr(left, 'shape', None)} and {getattr(right, 'shape', None)}"
+            "left and right must be arrays of equal shape, "
+            f"got {getattr(left, 'shape', None)} and {getattr(right, 'shape', None)}"
         )
     check_image_size(calibration, left, name="left image")
     rect = calibration.rectification()
@@ -875,7 +877,8 @@ def calibration_from_ros(
         )
     if p2[0, 3] > 0.0:
         raise CalibrationError(
-            f"{source}: the right camera_info has P[0,3] > 0 (right camera left of the left one): left and right swapped?"
+            f"{source}: the right camera_info has P[0,3] > 0 (right camera left of the left one): "
+            "left and right swapped?"
         )
     r1, r2 = left["R"], right["R"]
     t_rect = np.array([[p2[0, 3] / p2[0, 0]], [p2[1, 3] / p2[1, 1]], [0.0]])

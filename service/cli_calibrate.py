@@ -361,7 +361,8 @@ def _report(fit, skipped: dict[str, str], out: Path, args, progress: Progress) -
     if skipped:
         print("skipped: " + "; ".join(f"{k}: {v}" for k, v in skipped.items()))
     print(
-        f"focal length σ (each camera alone) {fit.focal_std_px[0]:.1f} px; {fit.coverage * 100:.0f}% of the left image covered"
+        f"focal length σ (each camera alone) {fit.focal_std_px[0]:.1f} px; "
+        f"{fit.coverage * 100:.0f}% of the left image covered"
     )
 
 
@@ -493,7 +494,8 @@ def take_pairs(
             n += 1
             if frame_l.shape[:2] != frame_r.shape[:2]:
                 raise CameraError(
-                    f"left frames are {frame_l.shape[1]}x{frame_l.shape[0]}, right {frame_r.shape[1]}x{frame_r.shape[0]}"
+                    f"left frames are {frame_l.shape[1]}x{frame_l.shape[0]}, "
+                    f"right {frame_r.shape[1]}x{frame_r.shape[0]}"
                 )
             if image_size is None:
                 image_size = (frame_l.shape[1], frame_l.shape[0])

@@ -29,7 +29,10 @@ def register(subparsers) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a config key (repeatable), e.g. --set cameras.fps=15 --set 'zenoh.connect=[\"tcp/10.0.0.1:7447\"]'",
+        help=(
+            "override a config key (repeatable), e.g. --set cameras.fps=15 "
+            "--set 'zenoh.connect=[\"tcp/10.0.0.1:7447\"]'"
+        ),
     )
     p.add_argument(
         "--demo",

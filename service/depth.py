@@ -147,7 +147,8 @@ class RegressionReport:
     def format_table(self) -> str:
         """The per-distance table as text (cm, %)."""
         lines = [
-            f"{'actual cm':>10} {'disparity px':>13} {'estimated cm':>13} {'abs err cm':>11} {'rel err %':>10} {'n':>5}",
+            f"{'actual cm':>10} {'disparity px':>13} {'estimated cm':>13} "
+            f"{'abs err cm':>11} {'rel err %':>10} {'n':>5}",
         ]
         for row in self.rows:
             lines.append(

@@ -128,7 +128,8 @@ def load_scene(path: str | Path) -> Scene:
         truth_name = folder / "disp.png"
     if truth.shape != left.shape[:2]:
         raise ValueError(
-            f"{truth_name}: ground truth is {truth.shape[1]}x{truth.shape[0]} but the images are {left.shape[1]}x{left.shape[0]}"
+            f"{truth_name}: ground truth is {truth.shape[1]}x{truth.shape[0]} "
+            f"but the images are {left.shape[1]}x{left.shape[0]}"
         )
 
     mask = np.isfinite(truth)
@@ -312,12 +313,16 @@ def format_report(report: dict) -> str:
     names = [s["name"] for s in report["scenes"]]
     masked = sum(1 for s in report["scenes"] if s["masked"])
     lines.append(
-        f"{len(names)} scene(s); bad > 1 px (KITTI: > 3 px, its own metric) on non-occluded pixels for {masked} with a mask, "
+        f"{len(names)} scene(s); bad > 1 px (KITTI: > 3 px, its own metric) "
+        f"on non-occluded pixels for {masked} with a mask, "
         f"on all pixels with ground truth for the others; invalid counts as bad; "
         f"MAE/MSE/MAD over valid pixels; means over the scenes."
     )
     lines.append("")
-    header = f"{'method':<14} {'window':>6} {'bad>1px %':>10} {'MAE px':>8} {'MSE px²':>9} {'MAD px':>7} {'density %':>10} {'ms/pair':>8}"
+    header = (
+        f"{'method':<14} {'window':>6} {'bad>1px %':>10} {'MAE px':>8} {'MSE px²':>9} "
+        f"{'MAD px':>7} {'density %':>10} {'ms/pair':>8}"
+    )
     lines.append(header)
     lines.append("-" * len(header))
     for row in report["rows"]:

@@ -155,7 +155,8 @@ def parse_range_parameters(text: str, shape: tuple[int, int]) -> tuple[str, tupl
             raise ValueError(f"u and v must be finite, got u={params['u']!r}, v={params['v']!r}")
         if not (0 <= u <= width - 1 and 0 <= v <= height - 1):
             raise ValueError(
-                f"pixel u={u:g}, v={v:g} is outside the {width}×{height} image (0 ≤ u ≤ {width - 1}, 0 ≤ v ≤ {height - 1})"
+                f"pixel u={u:g}, v={v:g} is outside the {width}×{height} image "
+                f"(0 ≤ u ≤ {width - 1}, 0 ≤ v ≤ {height - 1})"
             )
         ui, vi = int(round(u)), int(round(v))
         roi = (max(0, ui - 2), max(0, vi - 2), min(width, ui + 3), min(height, vi + 3))
@@ -170,7 +171,8 @@ def parse_range_parameters(text: str, shape: tuple[int, int]) -> tuple[str, tupl
             raise ValueError(f"roi must be x0,y0,x1,y1 (four integers), got {params['roi']!r}") from None
         if not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
             raise ValueError(
-                f"roi {x0},{y0},{x1},{y1} is empty or outside the {width}×{height} image (0 ≤ x0 < x1 ≤ {width}, 0 ≤ y0 < y1 ≤ {height})"
+                f"roi {x0},{y0},{x1},{y1} is empty or outside the {width}×{height} image "
+                f"(0 ≤ x0 < x1 ≤ {width}, 0 ≤ y0 < y1 ≤ {height})"
             )
         return "roi", (x0, y0, x1, y1), 0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1)
     raise ValueError(f"range query takes u=…;v=… or roi=x0,y0,x1,y1, got keys {', '.join(sorted(keys)) or 'none'}")

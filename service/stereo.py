@@ -495,9 +495,9 @@ def cbma_stages(
     ``filtered`` (after the median), ``disparity`` (float32 H×W, px, NaN where nothing can be
     inferred; with ``fill=False`` NaN outside matched blocks' cells), ``measured`` (bool H×W,
     `measured_mask`: pixels in the cell of a matched block), ``step``, ``half`` (block centre
-    offset, px). ``keep=False``: only ``disparity`` (the fast path of `disparity`). ``timings``: a dict that receives the CPU time
-    (s, this thread) of the stages ``canny``, ``cost`` (the views' transform), ``sad``, ``interpolation`` (median, fill,
-    bilinear/polynomial) and ``refine``.
+    offset, px). ``keep=False``: only ``disparity`` (the fast path of `disparity`). ``timings``: a
+    dict that receives the CPU time (s, this thread) of the stages ``canny``, ``cost`` (the views'
+    transform), ``sad``, ``interpolation`` (median, fill, bilinear/polynomial) and ``refine``.
     """
     clock = time.thread_time if timings is not None else None
     if clock:
@@ -788,7 +788,8 @@ def disparity(
         ``refine_threshold`` (px, 2), ``median_threshold`` (px, 4), ``fill`` (True: dense;
         False: NaN outside the cells of matched blocks, see `measured_mask`); cbma-adaptive also
         ``small_window`` (window - 2), ``large_window`` (window + 6), ``edge_fraction`` (0.08 of
-        a block's pixels on Canny edges picks the small window; None: the frame's mean). bm / sgbm: OpenCV's own parameters.
+        a block's pixels on Canny edges picks the small window; None: the frame's mean). bm / sgbm:
+        OpenCV's own parameters.
 
     Returns
     -------

@@ -106,8 +106,9 @@ def estimate_object_reference(
 ) -> ObjectEstimate | None:
     """Stereo, table and fused distance of one detection (None when neither can be measured).
 
-    ``table``: a floor table (see `table_distance`), or None. Without a geometry, floor coordinates fall back to the camera frame (forward = z,
-    lateral = x, distance = hypot of both) with a lowered confidence.
+    ``table``: a floor table (see `table_distance`), or None. Without a geometry, floor coordinates
+    fall back to the camera frame (forward = z, lateral = x, distance = hypot of both) with a
+    lowered confidence.
     """
     det = inputs.detection
     u, v = float(det.u), float(det.v)

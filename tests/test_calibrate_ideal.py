@@ -165,9 +165,9 @@ def test_middlebury_disparity_after_rectification_is_f_b_over_z(tmp_path):
     rect = cal.rectification()
     assert rect.baseline_cm == pytest.approx(info["baseline_mm"] / 10)
     gt = np.load(scene / "disp.npy")
-    l, r = rectify_pair(cal, left, right)
+    left_rect, right_rect = rectify_pair(cal, left, right)
     grey = lambda im: cv2.cvtColor(im, cv2.COLOR_BGR2GRAY)  # noqa: E731
-    d = stereo.disparity(grey(l), grey(r), method="sgbm", max_disparity=128, window=5)
+    d = stereo.disparity(grey(left_rect), grey(right_rect), method="sgbm", max_disparity=128, window=5)
     ok = np.isfinite(gt) & np.isfinite(d)
     assert np.median(np.abs(d[ok] - (gt[ok] + doffs))) < 0.5
     assert np.median(np.abs(d[ok] - gt[ok])) > 0.8 * doffs  # without the shift it would be doffs off

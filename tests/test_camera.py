@@ -458,8 +458,8 @@ def test_capture_path_grabs_pairs_and_resumes_after_the_devices_vanish(tmp_path)
     cv2.VideoCapture stand in for the two cameras. The end of a file is a failed grab (a camera
     unplugged): degraded, reopened with backoff, frames resume; files removed = devices gone."""
     views = real_views(8)
-    left = write_mjpg_video(tmp_path / "left.avi", [l for l, _ in views])
-    right = write_mjpg_video(tmp_path / "right.avi", [r for _, r in views])
+    left = write_mjpg_video(tmp_path / "left.avi", [left_view for left_view, _ in views])
+    right = write_mjpg_video(tmp_path / "right.avi", [right_view for _, right_view in views])
     source = V4L2Source(str(left), str(right), max_skew_ms=1000.0, capture_factory=lambda d: cv2.VideoCapture(d))
     try:
         pairs = []
@@ -509,8 +509,8 @@ def wait_status(source, predicate, timeout_s):
 
 def test_capture_path_drops_pairs_over_the_skew_bound(tmp_path):
     views = real_views(4)
-    left = write_mjpg_video(tmp_path / "left.avi", [l for l, _ in views])
-    right = write_mjpg_video(tmp_path / "right.avi", [r for _, r in views])
+    left = write_mjpg_video(tmp_path / "left.avi", [left_view for left_view, _ in views])
+    right = write_mjpg_video(tmp_path / "right.avi", [right_view for _, right_view in views])
     source = V4L2Source(str(left), str(right), max_skew_ms=0.0, capture_factory=lambda d: cv2.VideoCapture(d))
     try:
         # no two grabs happen at the same nanosecond: every pair is over a 0 ms bound
@@ -549,8 +549,8 @@ def test_a_stalled_camera_is_degraded_within_a_second(tmp_path):
     import threading
 
     views = real_views(6)
-    left = write_mjpg_video(tmp_path / "left.avi", [l for l, _ in views])
-    right = write_mjpg_video(tmp_path / "right.avi", [r for _, r in views])
+    left = write_mjpg_video(tmp_path / "left.avi", [left_view for left_view, _ in views])
+    right = write_mjpg_video(tmp_path / "right.avi", [right_view for _, right_view in views])
     unblock = threading.Event()
     source = V4L2Source(
         str(left), str(right), max_skew_ms=1000.0, capture_factory=lambda d: StallingCapture(d, 3, unblock)
@@ -737,7 +737,7 @@ def test_both_missing_cameras_are_named_and_fail_after_the_configured_time(tmp_p
 
 def test_one_missing_camera_is_named_alone_and_a_late_camera_resumes(tmp_path):
     views = real_views(6)
-    left = write_mjpg_video(tmp_path / "left.avi", [l for l, _ in views])
+    left = write_mjpg_video(tmp_path / "left.avi", [left_view for left_view, _ in views])
     right = tmp_path / "right.avi"  # not there yet
     source = V4L2Source(
         str(left),
@@ -752,7 +752,7 @@ def test_one_missing_camera_is_named_alone_and_a_late_camera_resumes(tmp_path):
         status = source.status()
         assert status["left"] == "ok" and status["right"] == f"{right}: no such device"
         assert f"right camera {right}: no such device" in status["detail"] and "left camera" not in status["detail"]
-        write_mjpg_video(right, [r for _, r in views])  # plugged in later
+        write_mjpg_video(right, [right_view for _, right_view in views])  # plugged in later
         pair = None
         deadline = time.monotonic() + 8
         while pair is None and time.monotonic() < deadline:

@@ -547,13 +547,16 @@ def _check_issue9_target(rows):
     assert cbma["distance"] == cbma["boards"], cbma
     assert cbma["median"] <= 0.5, cbma
     assert cbma["worst"] <= 2.0, cbma
+
     # no worse than StereoBM: as many boards within 2 %, and on the boards both measure a median
     # error no larger (StereoBM sees nothing in its first numDisparities = 160 columns)
-    within = lambda m: sum(
-        r["outcome"] == "distance" and abs(r["error_pct"]) <= 2.0  # noqa: E731
-        for r in rows
-        if r["method"] == m and not r["below_range"]
-    )
+    def within(m):
+        return sum(
+            r["outcome"] == "distance" and abs(r["error_pct"]) <= 2.0
+            for r in rows
+            if r["method"] == m and not r["below_range"]
+        )
+
     assert within("cbma") >= within("bm")
     paired = target.paired_stats(rows, "cbma", "bm")
     assert paired["boards"] >= 8  # StereoBM: nothing left of column 160, so about half the boards

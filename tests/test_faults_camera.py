@@ -113,7 +113,8 @@ def _fault_cycle(run: Running, inject, restore, what: str, hold_s: float = 2.0) 
     )
     print(
         f"{what}: degraded after {degraded_s:.2f} s ({out['detail'][:90]!r}); {out['watchdog']} WATCHDOG=1 and "
-        f"{out['objects']} objects while faulty; pairs back {out['pairs_back_s']:.2f} s, ok {out['ok_back_s']:.2f} s after the fix"
+        f"{out['objects']} objects while faulty; pairs back {out['pairs_back_s']:.2f} s, "
+        f"ok {out['ok_back_s']:.2f} s after the fix"
     )
     assert dog == [], f"{what}: WATCHDOG=1 sent while no pair was processed"
     assert objects == []

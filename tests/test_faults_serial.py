@@ -256,7 +256,8 @@ def test_unplugged_port_reconnects_within_2s_of_its_return(rig):
     assert back and back[1]["state"] in ("ok", "degraded")
     assert _ping_answered(rig)
     print(
-        f"serial reconnected {reconnect_s:.2f} s after the port returned (status {lost[1]['serial']['state']} while gone)"
+        f"serial reconnected {reconnect_s:.2f} s after the port returned "
+        f"(status {lost[1]['serial']['state']} while gone)"
     )
     assert reconnect_s <= 2.0
     assert rig.serve.alive()

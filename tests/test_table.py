@@ -148,18 +148,18 @@ def test_points_outside_the_field_are_reported_outside_not_extrapolated():
         (160.0, 250.0),
     ):
         assert table.lookup(float(u), float(v)) is None
-        f, l, d = table.lookup_many(np.array([u]), np.array([v]))
-        assert np.isnan(d[0]) and np.isnan(f[0]) and np.isnan(l[0])
+        forward, lateral, distance = table.lookup_many(np.array([u]), np.array([v]))
+        assert np.isnan(distance[0]) and np.isnan(forward[0]) and np.isnan(lateral[0])
 
 
 def test_lookup_is_sub_pixel_and_matches_lookup_many():
     cam, _, table = _pose_table(0)
     X, Y, u, v = _truth_points(cam, seed=5, n=200, lateral_cm=20.0)
-    f, l, d = table.lookup_many(u, v)
+    forward, lateral, distance = table.lookup_many(u, v)
     for k in range(0, len(u), 17):
         hit = table.lookup(float(u[k]), float(v[k]))
-        if np.isfinite(d[k]):
-            assert hit == pytest.approx((f[k], l[k], d[k]))
+        if np.isfinite(distance[k]):
+            assert hit == pytest.approx((forward[k], lateral[k], distance[k]))
     # Sub-pixel: half a row nearer the horizon reads a larger forward distance than the pixel centre.
     fu, _, _ = table.lookup(160.0, 150.0)
     fh, _, _ = table.lookup(160.0, 149.5)
