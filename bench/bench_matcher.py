@@ -151,7 +151,7 @@ def main(argv=None) -> int:
                     measured["StereoBM(13)"] / measured["CBMA(13) cost=sad"],
                 )
             )
-        print(f"\n{width}x{height}: StereoBM(13) / CBMA(13) per scene (rank cost, the default; plain SAD)")
+        print(f"\n{width}x{height}: StereoBM(13) / CBMA(13) per scene (x-Sobel cost, the default; plain SAD)")
         for name, ratio, ratio_sad in per_scene:
             print(f"  {name:<20} {ratio:5.2f}  {ratio_sad:5.2f}")
         reference = float(np.mean(rows["StereoBM(13)"]))
