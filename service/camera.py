@@ -392,7 +392,7 @@ class SimSource:
 
     ``store`` (default: the rig's ``background_store``) keeps the whole loop between runs: an
     object with ``load_arrays(key, prefix=...)`` and ``save_arrays(key, arrays, prefix=...)``
-    (`service.pipeline.BackgroundCache`), used when the rig names its frames (``frames_key``)
+    (`service.sim_cache.BackgroundCache`), used when the rig names its frames (``frames_key``)
     and can say its truth (``truth(index)``). A stored loop is read at start (counter
     ``stored``: its frames; a restart renders nothing); a loop rendered in full is saved once,
     from a background thread. A stored image that does not decode is rendered again.

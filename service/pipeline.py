@@ -35,11 +35,11 @@ import numpy as np
 from service import detect as detect_mod
 from service import fusion, sectors, stereo
 from service.calibration import StereoCalibration, rectify_left, rectify_pair, right_maps_with_row_offset
-from service.depth import measure_roi
+from service.depth import measure_roi, parse_roi
 from service.detect import ColourClass
 from service.memory import drop_library_text, release_free_memory
 from service.model import Detection, ObjectEstimate, StereoPair
-from service.sim_cache import BackgroundCache  # noqa: F401  (the store the demo's sim uses; re-exported)
+from service.sim_cache import BackgroundCache
 
 log = logging.getLogger(__name__)
 
@@ -162,13 +162,7 @@ def parse_range_parameters(text: str, shape: tuple[int, int]) -> tuple[str, tupl
         roi = (max(0, ui - 2), max(0, vi - 2), min(width, ui + 3), min(height, vi + 3))
         return "pixel", roi, u, v
     if keys == {"roi"}:
-        parts = params["roi"].split(",")
-        if len(parts) != 4:
-            raise ValueError(f"roi must be x0,y0,x1,y1 (four integers), got {params['roi']!r}")
-        try:
-            x0, y0, x1, y1 = (int(p.strip()) for p in parts)
-        except ValueError:
-            raise ValueError(f"roi must be x0,y0,x1,y1 (four integers), got {params['roi']!r}") from None
+        x0, y0, x1, y1 = parse_roi(params["roi"])
         if not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
             raise ValueError(
                 f"roi {x0},{y0},{x1},{y1} is empty or outside the {width}×{height} image "
@@ -972,14 +966,6 @@ class Daemon:
                     "floor coordinates are approximate",
                     100 * rms,
                 )
-        rig = getattr(cfg, "rig", None)  # optional config keys rig.height_cm / rig.pitch_deg / rig.roll_deg
-        if rig is not None and getattr(rig, "height_cm", 0) and getattr(rig, "height_cm", 0) > 0:
-            geometry = fusion.RigGeometry.from_rectification(
-                rect,
-                height_cm=float(rig.height_cm),
-                pitch_deg=float(getattr(rig, "pitch_deg", 0.0)),
-                roll_deg=float(getattr(rig, "roll_deg", 0.0)),
-            )
         pose = getattr(self.sim, "pose", None) if self.sim is not None else None
         if geometry is None and pose:  # the sim knows its own pose
             geometry = fusion.RigGeometry.from_rectification(
