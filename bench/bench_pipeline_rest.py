@@ -66,7 +66,7 @@ def main() -> int:
             (detect, ["detect_colour"]),
             (fusion, ["rim_disparity", "estimate_object"]),
             (sectors, ["obstacle_points", "sector_scan"]),
-            (type(proc), ["_disparity", "process", "_obstacles", "_right_hsv", "_plausible", "_search_range"]),
+            (type(proc), ["_disparity", "process", "_obstacles", "_right_hsv", "_plausible", "_ball_disparity_range"]),
             (type(daemon), ["_handle"]),
         ):
             for name in names:

@@ -187,7 +187,7 @@ def _ranging_command() -> str:
     return os.path.relpath(here) if os.path.exists(here) else "ranging"
 
 
-def search_range(stereo_config, rect, width: int) -> int:
+def stereo_search_range(stereo_config, rect, width: int) -> int:
     """Disparities the daemon searches: ``stereo.max_disparity`` when set, else what reaches
     ``stereo.min_range_m`` with this calibration (logged, with a warning when the image is too
     narrow for it: nearer objects are then reported too close from a larger distance)."""
@@ -372,7 +372,7 @@ class FrameProcessor:
         grid = dense[half::step, half::step]
         return dense, grid, np.zeros(grid.shape, bool), step, half  # OpenCV's matchers cannot tell "too close"
 
-    def _search_range(self, det: Detection, colour_class: ColourClass) -> tuple[int, int]:
+    def _ball_disparity_range(self, det: Detection, colour_class: ColourClass) -> tuple[int, int]:
         """Disparities where the object can be: around the floor model's prediction, else everything."""
         top = self.width // 2
         g = self.geometry
@@ -446,7 +446,7 @@ class FrameProcessor:
             dets = [det for det in dets if self._plausible(det)]
             # balls: disparity search ranges first, then the right view's HSV where they read it
             ranges = [
-                self._search_range(det, self.class_by_label[det.label])
+                self._ball_disparity_range(det, self.class_by_label[det.label])
                 if self.class_by_label[det.label].kind == "ball"
                 else None
                 for det in dets
@@ -981,7 +981,7 @@ class Daemon:
             classes = tuple(
                 dataclasses.replace(c, radius_cm=float(self.sim.radius_cm)) if c.kind == "ball" else c for c in classes
             )
-        max_disparity = search_range(cfg.stereo, rect, size[0])
+        max_disparity = stereo_search_range(cfg.stereo, rect, size[0])
         self.processor = FrameProcessor(
             calibration,
             classes=classes,
