@@ -21,7 +21,7 @@ from typing import Callable, Sequence
 import serial
 
 from firmware_link import framing as fr
-from service.errors import LinkError
+from firmware_link.errors import LinkError
 
 log = logging.getLogger(__name__)
 

@@ -19,8 +19,10 @@ object per line with the string fields ``kind``, ``name``, ``hex``, ``expect``:
 from __future__ import annotations
 
 import json
+import os
 import struct
 import sys
+import tempfile
 from pathlib import Path
 
 import msgpack
@@ -210,6 +212,32 @@ def render() -> str:
     )
 
 
+def _write_atomically(path: Path, text: str) -> None:
+    """Write UTF-8 ``text`` to ``path`` via a temporary file and a rename (the old file stays intact
+    until then), with the mode the old file had (else 0666 less the umask). Kept here rather than
+    using `service.fileio`: firmware_link imports nothing from service."""
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        try:
+            mode = os.stat(path).st_mode & 0o7777
+        except FileNotFoundError:
+            umask = os.umask(0)
+            os.umask(umask)
+            mode = 0o666 & ~umask
+        os.fchmod(fd, mode)
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(text.encode("utf-8"))
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        try:
+            os.unlink(tmp_name)
+        except FileNotFoundError:
+            pass
+        raise
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     text = render()
@@ -219,9 +247,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{PATH} is out of date", file=sys.stderr)
             return 1
         return 0
-    from service.fileio import atomic_write_text
-
-    atomic_write_text(PATH, text)
+    _write_atomically(PATH, text)
     print(f"wrote {PATH} ({len(vectors())} vectors)")
     return 0
 

@@ -1,4 +1,15 @@
-"""The error family raised at the edges; the CLI and the daemon catch `RangingError` once."""
+"""The error family raised at the edges; the CLI and the daemon catch `RangingError` once.
+
+`LinkError` is the serial link's own error, defined in `firmware_link.errors` (firmware_link
+imports nothing from service) and re-exported here: an `OSError`, not a `RangingError`; the CLI
+reports both the same way (one line, exit code 2).
+"""
+
+from __future__ import annotations
+
+from firmware_link.errors import LinkError
+
+__all__ = ["RangingError", "ConfigError", "CalibrationError", "CameraError", "LinkError"]
 
 
 class RangingError(Exception):
@@ -15,7 +26,3 @@ class CalibrationError(RangingError):
 
 class CameraError(RangingError):
     """A camera or frame source that cannot be opened or read."""
-
-
-class LinkError(RangingError):
-    """A serial link that cannot be opened or written."""
