@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from service.model import TruthObject
 from service.render import (
     FastDegrader,
@@ -53,15 +54,9 @@ __all__ = ["SimRig", "SCALE2_RIBBON", "SIM_VERSION"]
 SIM_VERSION = 2  # 2: per-frame degradation re-encodes only the changed blocks (StreamDegrader)
 
 # Adapted scale 2.0 (Zuckerman & Kolberg 2017, section VIII: 5 / 10 / 20 cm stripes for the
-# short / middle / long range, measured up to 410 cm). The same ribbon as
-# calibration_tables/scale2.toml: 26 x 5 cm from 65 to 195 cm, 11 x 10 cm to 305 cm, 6 x 20 cm
-# to 425 cm.
-SCALE2_RIBBON = {
-    "start_cm": 65.0,
-    "width_cm": 15.0,
-    "first": "white",
-    "stripes_cm": [5.0] * 26 + [10.0] * 11 + [20.0] * 6,
-}
+# short / middle / long range), read from the shipped calibration_tables/scale2.toml (the ribbon
+# users print): 26 x 5 cm from 65 to 195 cm, 11 x 10 cm to 305 cm, 6 x 20 cm to 425 cm.
+SCALE2_RIBBON = load_ribbon(PACKAGE_DIR / "scale2.toml").to_dict()
 
 BALL_RADIUS_CM = 10.0  # a size-5 football / RoboCup ball is ~11 cm; 10 cm keeps the numbers round
 BALL_BGR = (20.0, 105.0, 235.0)  # orange (OpenCV hue ~13 of 180, saturation ~0.9)
