@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 LINT_PATHS := service calibration_tables firmware_link tests bench
 
-.PHONY: demo test lint bench venv clean
+.PHONY: demo test test-fast lint bench venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,11 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -rs
+
+# The inner loop: no real service/ranging processes, no pipeline.Daemon (marker 'system'), no slow
+# tests. `make test` (the whole suite) stays the CI gate.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -rs -m "not system and not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check $(LINT_PATHS)

@@ -18,6 +18,8 @@ from service import stereo
 from service.calibration import load_calibration, rectify_pair
 from tests.conftest import VENDORED, shared_path
 
+pytestmark = pytest.mark.system
+
 RANGING = str(Path(sys.executable).with_name("ranging"))
 CALIBS = VENDORED / "dataset_calib"
 

@@ -489,6 +489,7 @@ def _no_traceback(proc: subprocess.CompletedProcess) -> None:
     assert "Traceback" not in proc.stderr, proc.stderr
 
 
+@pytest.mark.system
 def test_cli_stereo_pairs_with_skips(tmp_path):
     """A folder mixing both naming schemes, a pair without the board, an unmatched image."""
     src = shared_path(*RIG1, "pairs")
@@ -567,6 +568,7 @@ def test_cli_stereo_text_report(tmp_path, capsys):
     assert f"wrote {tmp_path / 'c.yaml'}" in out
 
 
+@pytest.mark.system
 def test_cli_live_mode_from_a_recording(tmp_path):
     """Live mode end to end, its cameras replaced by rig1 played as an image sequence."""
     src = shared_path(*RIG1, "pairs")
@@ -691,6 +693,7 @@ def test_cli_bad_input_exit_2_with_one_message(tmp_path, capsys, args, message):
     assert not (tmp_path / "x.yaml").exists()
 
 
+@pytest.mark.system
 @pytest.mark.parametrize("case", [0, 4, 11])
 def test_cli_bad_input_exit_2_without_traceback_subprocess(tmp_path, case):
     args, message = BAD_INPUT[case]
@@ -746,6 +749,7 @@ def _ros_pair_of_known_rig() -> tuple[StereoCalibration, str, str]:
     )
 
 
+@pytest.mark.system
 def test_ros_import_round_trip(tmp_path):
     cal, left_text, right_text = _ros_pair_of_known_rig()
     assert "projection_matrix:\n  rows: 3\n  cols: 4\n  data: [" in right_text
@@ -820,6 +824,7 @@ def test_ros_handwritten_file_in_metres(tmp_path):
 
 
 # -- ranging calibrate regression -------------------------------------------------------------------------
+@pytest.mark.system
 def test_cli_regression_from_csv_keeps_the_rest_of_the_file(tmp_path, capsys):
     cal, _ = reference_rig1()
     rect = cal.rectification()
@@ -879,6 +884,7 @@ def test_cli_regression_from_csv_keeps_the_rest_of_the_file(tmp_path, capsys):
     assert load_calibration(tmp_path / "other.yaml").regression["order"] == result["regression"]["order"]
 
 
+@pytest.mark.system
 def test_cli_regression_from_image_pairs(tmp_path, capsys):
     """A real textured image shifted by k px is a target at distance f·B/k."""
     scene = cv2.imread(str(shared_path("middlebury", "teddy", "left.png")), cv2.IMREAD_COLOR)

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.system
+
 ROOT = Path(__file__).resolve().parents[1]
 RANGING = str(Path(sys.executable).with_name("ranging"))
 EXAMPLES = ROOT / "calibration_tables" / "examples"

@@ -415,6 +415,7 @@ def test_record_seconds_limit_and_refuses_to_overwrite(tmp_path, rig):
         record(SimSource(rig, fps=0), tmp_path / "out2", count=0)
 
 
+@pytest.mark.system
 def test_record_cli_round_trip(tmp_path):
     views = real_views(4)
     src_dir = write_recording(tmp_path / "src", views)
@@ -431,6 +432,7 @@ def test_record_cli_round_trip(tmp_path):
     assert bad.returncode == 2 and "cameras.left: must be a source URL" in bad.stderr
 
 
+@pytest.mark.system
 def test_record_cli_from_sim(tmp_path):
     pytest.importorskip("service.sim", reason="service/sim.py not written yet")
     result = run_cli("record", "--left", "sim:", "--out", str(tmp_path / "out"), "--count", "3", "--fps", "0")
@@ -774,6 +776,7 @@ def test_fail_after_zero_never_fails(tmp_path):
         V4L2Source("/dev/null", "/dev/zero", fail_after_s=-1)
 
 
+@pytest.mark.system
 def test_record_on_missing_cameras_exits_1_with_0_pairs_naming_both(tmp_path):
     left, right = tmp_path / "video9", tmp_path / "video8"
     t0 = time.monotonic()
@@ -799,6 +802,7 @@ def test_record_on_missing_cameras_exits_1_with_0_pairs_naming_both(tmp_path):
     assert "Traceback" not in result.stderr and "recorded 0 pairs" not in result.stdout
 
 
+@pytest.mark.system
 def test_fail_after_is_a_checked_config_key():
     assert CamerasConfig().fail_after_s == 30.0
     result = run_cli(

@@ -6,11 +6,14 @@ import threading
 import time
 
 import msgpack
+import pytest
 
 from service import pipeline
 from service.calibration import ideal_calibration, save_calibration
 from service.config import load_config
 from tests.faultkit import free_port, router
+
+pytestmark = pytest.mark.system
 
 
 def test_daemon_goes_failed_when_the_cameras_never_open(tmp_path):

@@ -144,6 +144,7 @@ def test_pfm_round_trip():
 # -- CLI ---------------------------------------------------------------------------------------
 
 
+@pytest.mark.system
 def test_cli_evaluate_json_on_the_vendored_scene():
     proc = run_cli("evaluate", str(VENDORED / "middlebury"), "--windows", "13", "--json")
     assert proc.returncode == 0, proc.stderr
@@ -154,12 +155,14 @@ def test_cli_evaluate_json_on_the_vendored_scene():
     assert "evaluate:" in proc.stderr  # progress on stderr, the report alone on stdout
 
 
+@pytest.mark.system
 def test_cli_evaluate_text_table():
     proc = run_cli("evaluate", str(TSUKUBA), "--windows", "11,13", "--method", "cbma-adaptive")
     assert proc.returncode == 0, proc.stderr
     assert "bad>1px %" in proc.stdout and "cbma-adaptive" in proc.stdout and "sgbm" in proc.stdout
 
 
+@pytest.mark.system
 @pytest.mark.parametrize("suffix", [".npy", ".pfm", ".png"])
 def test_cli_disparity_writes_each_format(tmp_path, suffix):
     out = tmp_path / f"d{suffix}"
@@ -181,6 +184,7 @@ def test_cli_disparity_writes_each_format(tmp_path, suffix):
         assert image.shape == (288, 384, 3) and image.std() > 10
 
 
+@pytest.mark.system
 def test_cli_disparity_bad_input(tmp_path, capsys):
     left, right = str(TSUKUBA / "left.png"), str(TSUKUBA / "right.png")
     small = tmp_path / "small.png"

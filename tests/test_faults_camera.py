@@ -28,6 +28,8 @@ import pytest
 
 from tests import faultkit as fk
 
+pytestmark = pytest.mark.system
+
 FRAME_S = 1 / 30
 DEGRADED_WITHIN_S = 1.25  # one status period (1 Hz) plus scheduling slack on a loaded machine
 

@@ -139,6 +139,7 @@ def test_bad_file_at_start_exits_2_naming_it(files, name, capsys):
     print(f"{name}: {line[:150]}")
 
 
+@pytest.mark.system
 @pytest.mark.parametrize("name", PROCESS_CASES)
 def test_bad_file_at_start_exits_2_naming_it_process(files, process_results, name):
     _check_bad_start(files, name, process_results[name])
@@ -238,6 +239,7 @@ def _check_intact(target: Path, previous: bytes, job: dict) -> None:
     assert _visible(target.parent) == {target.name}, sorted(target.parent.iterdir())
 
 
+@pytest.mark.system
 @pytest.mark.parametrize("point", ["write", "fsync", "replace"])
 @pytest.mark.parametrize("kind", ["calibration", "table"])
 def test_build_killed_inside_the_write_leaves_the_previous_file(tmp_path, jobs, kind, point):
@@ -267,6 +269,7 @@ def test_build_killed_inside_the_write_leaves_the_previous_file(tmp_path, jobs, 
     _check_intact(target, previous, job)
 
 
+@pytest.mark.system
 @pytest.mark.slow
 def test_calibration_killed_at_spread_times_leaves_a_whole_file(tmp_path, jobs):
     """Plain SIGKILLs at 50 %, 80 % and 95 % of the build's own duration (measured here):

@@ -26,6 +26,8 @@ from tests import faultkit as fk
 from tests.link_pty import PtyPort
 from tests.link_spec_decoder import crc_ccitt_false_bitwise, spec_frame
 
+pytestmark = pytest.mark.system
+
 ROBOT = "serialfaults"
 PING, PONG, SELECT = 0x81, 0x82, 0x83
 OBJECTS, HEARTBEAT, SECTORS = 0x01, 0x02, 0x03

@@ -12,6 +12,8 @@ import pytest
 from tests import faultkit as fk
 from tests.link_pty import PtyPort
 
+pytestmark = pytest.mark.system
+
 
 @pytest.fixture
 def zenoh_router():

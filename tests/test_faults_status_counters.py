@@ -5,9 +5,13 @@ daemon's own ``counters.skew_dropped``)."""
 
 from __future__ import annotations
 
+import pytest
+
 from tests.link_spec_decoder import spec_frame
 from tests.test_faults_camera import base, run_skewed_daemon  # noqa: F401
 from tests.test_faults_serial import PING, rig  # noqa: F401  (the module-scoped serial rig)
+
+pytestmark = pytest.mark.system
 
 
 def test_unknown_type_frames_are_counted_on_status(rig):  # noqa: F811

@@ -11,6 +11,8 @@ import pytest
 
 from tests import faultkit as fk
 
+pytestmark = pytest.mark.system
+
 
 def _wait_objects_via(port: int, robot: str, t_from: float, timeout_s: float = 12.0):
     """Open a client of the router on ``port``; arrival time of the first objects message (None if none)."""

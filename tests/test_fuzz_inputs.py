@@ -92,6 +92,7 @@ def _query(router, parameters: str):
     return out
 
 
+@pytest.mark.system
 @settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck))
 @given(parameters=PARAMETERS)
 def test_range_query_with_garbage_parameters(service, parameters):
@@ -110,6 +111,7 @@ def test_range_query_with_garbage_parameters(service, parameters):
         assert "internal error" not in body["error"], f"{parameters!r}: {body['error']}"
 
 
+@pytest.mark.system
 def test_service_survived_the_queries(service):
     """Runs after the fuzzing (file order): alive, still publishing at its rate, queries answered."""
     assert len(service["replies"]) >= 50
@@ -306,6 +308,7 @@ def test_garbage_cli_arguments(tmp_path, data):
     assert_one_error(code, err, argv)
 
 
+@pytest.mark.system
 @pytest.mark.parametrize(
     "argv",
     [

@@ -52,6 +52,7 @@ def scene(tmp_path_factory):
     return {"dir": folder, "case": case, "roi": ",".join(map(str, roi)), "roi_tuple": roi}
 
 
+@pytest.mark.system
 def test_measure_json_on_rendered_board(scene):
     d = scene["dir"]
     out = ranging(
@@ -82,6 +83,7 @@ def test_measure_json_on_rendered_board(scene):
     assert 0.5 < result["confidence"] <= 1.0
 
 
+@pytest.mark.system
 def test_measure_text_output_and_bm(scene):
     d = scene["dir"]
     out = ranging(
@@ -103,6 +105,7 @@ def test_measure_text_output_and_bm(scene):
     assert depth == pytest.approx(150.0, rel=0.01)
 
 
+@pytest.mark.system
 def test_measure_uses_the_stored_regression(scene, tmp_path):
     d = scene["dir"]
     # a regression fitted to a rig whose matcher reads 1.5 px too much
@@ -130,6 +133,7 @@ def test_measure_uses_the_stored_regression(scene, tmp_path):
     assert with_reg["depth_cm"] > bare["depth_cm"] * 1.015  # the 1.5 px offset taken out (~2.4 % at 150 cm)
 
 
+@pytest.mark.system
 def test_measure_rectifies_a_rotated_rig(tmp_path):
     # right camera yawed 1.5° and rolled 0.5° relative to the left: raw rows do not match;
     # the calibration's rectification must bring the board back to its true distance
@@ -168,6 +172,7 @@ def test_measure_rectifies_a_rotated_rig(tmp_path):
     assert result["confidence"] > 0.5
 
 
+@pytest.mark.system
 def test_measure_nothing_valid_exits_1(tmp_path):
     grey = np.full((H, W, 3), 128, np.uint8)
     cv2.imwrite(str(tmp_path / "l.png"), grey)
@@ -192,6 +197,7 @@ def test_measure_nothing_valid_exits_1(tmp_path):
     assert "no valid disparity" in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.system
 def test_measure_board_at_30_cm_exits_1_with_nulls(tmp_path):
     # 30 cm: d ≈ 313 px, only 7 columns common to both 320-px views: no block can match there.
     # Exit 1 and all-null JSON (confidence 0); --dense shows the interpolated map's wrong answer.
@@ -287,6 +293,7 @@ def test_measure_bad_input_one_message_exit_2(scene, bad_files, change, message,
     assert message in lines[0]
 
 
+@pytest.mark.system
 @pytest.mark.parametrize("roi, calibration", [("0,0,400,100", "rig.yaml"), ("10,10,50,50", "BAD/truncated.yaml")])
 def test_measure_bad_input_subprocess_no_traceback(scene, bad_files, roi, calibration):
     d = scene["dir"]
@@ -308,6 +315,7 @@ def test_measure_bad_input_subprocess_no_traceback(scene, bad_files, roi, calibr
     assert len(out.stderr.strip().splitlines()) == 1 and out.stderr.startswith("ranging: error:")
 
 
+@pytest.mark.system
 def test_measure_usage_errors_exit_2(scene):
     d = scene["dir"]
     out = ranging("measure", d / "left.png", d / "right.png", "--roi", "0,0,10,10")  # no --calibration
@@ -359,6 +367,7 @@ def _near_board_pair(tmp_path: Path, distance_cm: float, *, u_c: float, seed: in
     return tmp_path / f"l{distance_cm:.0f}.png", tmp_path / f"r{distance_cm:.0f}.png", roi
 
 
+@pytest.mark.system
 @pytest.mark.parametrize("distance_cm", [20.0, 24.0, 28.0])
 def test_measure_board_nearer_than_the_range_is_too_close(tmp_path, distance_cm):
     # the default search covers 0.3 m (159 disparities here); a nearer board gets no distance
@@ -373,6 +382,7 @@ def test_measure_board_nearer_than_the_range_is_too_close(tmp_path, distance_cm)
     assert text.returncode == 1 and text.stdout.startswith("too close:")
 
 
+@pytest.mark.system
 @pytest.mark.parametrize("distance_cm", [30.0, 45.0, 74.0])
 def test_measure_near_board_within_the_default_range(tmp_path, distance_cm):
     # the failures: 30 cm answered 74 cm, 45 cm answered 170 cm with a bare 64-disparity search

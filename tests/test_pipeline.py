@@ -23,7 +23,7 @@ from service.camera import FileSource
 from service.config import load_config
 from service.model import StereoPair
 from tests import daemon_scenes as scenes
-from tests.faultkit import free_port as _free_port
+from tests.faultkit import free_port
 from tests.faultkit import router as _router
 
 
@@ -86,6 +86,7 @@ def test_recording_of_each_rig_meets_the_distance_targets(tmp_path, rig_index, f
     assert np.percentile(errors, 90) <= 0.05, f"90th percentile {100 * np.percentile(errors, 90):.2f} %"
 
 
+@pytest.mark.system
 def test_bad_pairs_are_counted_and_survived():
     setup = scenes.rig(1)
     proc = _processor(setup["calibration"], setup["table"])
@@ -147,6 +148,7 @@ def test_range_query_measures_the_ball():
 # -- integration: real router, real pty, the real daemon loop --------------------------------
 
 
+@pytest.mark.system
 @pytest.mark.slow
 def test_daemon_publishes_on_a_router_and_a_pty(tmp_path):
     setup = scenes.rig(1)
@@ -156,7 +158,7 @@ def test_daemon_publishes_on_a_router_and_a_pty(tmp_path):
     save_table(setup["table"], tmp_path / "table.npz")
     master, slave = os.openpty()
     tty.setraw(slave)
-    port = _free_port()
+    port = free_port()
     router = _router(port)
     got: dict[str, list] = {"objects": [], "status": [], "sectors": []}
     subs = [
@@ -249,6 +251,7 @@ def test_daemon_publishes_on_a_router_and_a_pty(tmp_path):
     assert nearest.payload[0][1] == 1  # class id of the first colour class
 
 
+@pytest.mark.system
 def test_a_stalled_source_is_reported_degraded_and_starves_the_watchdog(tmp_path):
     setup = scenes.rig(1)
     rng = np.random.default_rng(9)
@@ -257,7 +260,7 @@ def test_a_stalled_source_is_reported_degraded_and_starves_the_watchdog(tmp_path
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(tmp_path / "notify.sock"))
     notify.settimeout(0.05)
-    port = _free_port()
+    port = free_port()
     router = _router(port)
     statuses = []
     sub = router.declare_subscriber(

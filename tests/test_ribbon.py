@@ -112,6 +112,7 @@ def _run(*args, cwd=ROOT):
     return subprocess.run([sys.executable, "-m", "service", *args], cwd=cwd, capture_output=True, text=True, timeout=60)
 
 
+@pytest.mark.system
 def test_cli_writes_the_pages(tmp_path):
     result = _run("table", "ribbon", str(PACKAGE_DIR / "scale2.toml"), "--out", str(tmp_path / "pages"))
     assert result.returncode == 0, result.stderr
@@ -120,6 +121,7 @@ def test_cli_writes_the_pages(tmp_path):
     ET.parse(pages[0])
 
 
+@pytest.mark.system
 def test_cli_bad_ribbon_exits_2_with_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('start_cm = 65\nfirst = "white"\n')

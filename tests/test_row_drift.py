@@ -91,6 +91,7 @@ def test_compensation_brings_the_bad_pixels_back(path):
     assert broken > reference + 1.0  # the shift did matter: the check is not vacuous
 
 
+@pytest.mark.system
 @pytest.mark.slow
 @pytest.mark.parametrize("compensate", [False, True])
 def test_daemon_reports_a_shifted_right_camera(tmp_path, compensate):

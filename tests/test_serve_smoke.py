@@ -20,7 +20,7 @@ import pytest
 import serial
 import zenoh
 
-from tests.faultkit import free_port as _free_port
+from tests.faultkit import free_port
 from tests.link_spec_decoder import crc_ccitt_false_bitwise as crc16_ccitt_false
 from tests.link_spec_decoder import unstuff as cobs_decode
 
@@ -97,9 +97,10 @@ def _read_line(proc: subprocess.Popen, prefix: str, timeout_s: float) -> str:
     raise AssertionError(f"no {prefix!r} line from the demo; got {buffer.decode(errors='replace')!r}")
 
 
+@pytest.mark.system
 @pytest.mark.slow
 def test_serve_demo_end_to_end(tmp_path):
-    port = _free_port()
+    port = free_port()
     env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache"), PYTHONPATH=str(ROOT))
     log_path = tmp_path / "stderr.txt"
     log_file = open(log_path, "wb")  # a file, not a pipe nobody drains

@@ -14,6 +14,8 @@ from calibration_tables.table import load_table
 from service.calibration import load_calibration
 from tests.conftest import shared_path
 
+pytestmark = pytest.mark.system
+
 ROOT = Path(__file__).resolve().parents[1]
 RANGING = str(Path(sys.executable).with_name("ranging"))
 EXAMPLES = ROOT / "calibration_tables" / "examples"

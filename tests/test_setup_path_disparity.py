@@ -22,6 +22,7 @@ def _turbo(values) -> np.ndarray:
     return cv2.applyColorMap(np.asarray(values, np.uint8).reshape(1, -1), cv2.COLORMAP_TURBO)[0]
 
 
+@pytest.mark.system
 def test_a_small_disparity_range_spans_the_whole_colour_map(tmp_path):
     """Tsukuba (<= 15 px) with --max-disparity 64: no longer uniformly blue."""
     out = tmp_path / "d.png"
@@ -67,6 +68,7 @@ def test_the_colour_bar_shows_the_map_low_to_high(tmp_path):
     assert (corner.min(axis=2) > 200).sum() > 20
 
 
+@pytest.mark.system
 def test_range_option_fixes_the_scale_and_clips(tmp_path):
     disp = np.tile(np.linspace(0.0, 30.0, 300, dtype=np.float32), (100, 1))
     image = _decode(preview_png(disp, (10.0, 20.0)))
@@ -88,6 +90,7 @@ def test_no_valid_disparity_is_black_with_a_note():
     assert map_range(np.full((4, 4), 5.0, np.float32)) == (5.0, 6.0)
 
 
+@pytest.mark.system
 @pytest.mark.parametrize(
     "value, says",
     [
@@ -104,6 +107,7 @@ def test_bad_range_is_one_line_exit_2(tmp_path, value, says):
         parse_range(value)
 
 
+@pytest.mark.system
 def test_range_with_a_value_format_is_refused(tmp_path):
     line = fk.one_clear_error(fk.run_cli(["disparity", *PAIR, "--range", "0,16", "--out", str(tmp_path / "x.npy")]))
     assert "--range applies to a .png preview only" in line

@@ -27,6 +27,7 @@ TSUKUBA = fk.ROOT / "tests" / "data" / "middlebury" / "tsukuba"
 # -- config keys: named, with their origin ----------------------------------------------------
 
 
+@pytest.mark.system
 def test_an_even_window_names_the_key_and_the_set_origin():
     line = fk.one_clear_error(fk.run_cli(["serve", "--demo", "--set", "stereo.window=4", "--duration", "1"]))
     assert line == (
@@ -34,6 +35,7 @@ def test_an_even_window_names_the_key_and_the_set_origin():
     )
 
 
+@pytest.mark.system
 def test_an_even_window_in_a_file_names_the_file(tmp_path):
     config = tmp_path / "ranging.toml"
     config.write_text("[stereo]\nwindow = 12\n")
@@ -41,12 +43,14 @@ def test_an_even_window_in_a_file_names_the_file(tmp_path):
     assert line == f"ranging: error: stereo.window: must be odd (3, 5, ... 63; 13 is the default), got 12 ({config})"
 
 
+@pytest.mark.system
 def test_the_unknown_key_list_does_not_offer_demo():
     line = fk.one_clear_error(fk.run_cli(["serve", "--set", "foo=4", "--duration", "1"]))
     assert line.startswith("ranging: error: foo: unknown key (known here: calibration, cameras, detect, robot_id,")
     assert "demo" not in line and line.endswith("(--set foo=4)")
 
 
+@pytest.mark.system
 def test_demo_is_not_a_config_key(tmp_path):
     line = fk.one_clear_error(fk.run_cli(["serve", "--set", "demo=true", "--duration", "1"]))
     assert line == "ranging: error: demo: not a config key, use `ranging serve --demo` (--set demo=true)"
@@ -102,6 +106,7 @@ def _as_nobody(cmd: list[str]) -> list[str] | None:
     return ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", *cmd]
 
 
+@pytest.mark.system
 def test_a_state_folder_of_another_user_fails_before_the_work_naming_it():
     """/var/lib/ranging is ranging:ranging 0750: a user's --out there fails at once, naming it."""
     state = Path(tempfile.mkdtemp(prefix="ranging-state-"))  # root-owned 0700, as a service's folder
@@ -135,6 +140,7 @@ def test_a_state_folder_of_another_user_fails_before_the_work_naming_it():
         shutil.rmtree(state)
 
 
+@pytest.mark.system
 def test_record_to_an_unwritable_folder_fails_before_opening_the_cameras():
     result = fk.run_cli(["record", "--left", "v4l2:/dev/video9", "--right", "v4l2:/dev/video8", "--out", "/proc/rec"])
     line = fk.one_clear_error(result)
@@ -142,6 +148,7 @@ def test_record_to_an_unwritable_folder_fails_before_opening_the_cameras():
     assert "video9" not in result.stderr  # the cameras were never tried
 
 
+@pytest.mark.system
 def test_disparity_to_an_unwritable_folder_fails_before_the_work():
     result = fk.run_cli(["disparity", str(TSUKUBA / "left.png"), str(TSUKUBA / "right.png"), "--out", "/proc/d.png"])
     line = fk.one_clear_error(result)

@@ -348,6 +348,7 @@ def _run(*args):
     )
 
 
+@pytest.mark.system
 def test_cli_build_lookup_report(tmp_path):
     cam, image, _ = _pose_table(0)
     img_path = tmp_path / "ribbon.png"
@@ -394,6 +395,7 @@ def test_cli_build_lookup_report(tmp_path):
     assert png is not None and png.shape[0] > 100 and png.std() > 10
 
 
+@pytest.mark.system
 @pytest.mark.parametrize(
     "args, needle",
     [
@@ -441,6 +443,7 @@ def test_known_intrinsics_pin_down_the_far_field():
                 assert 100 * rel[mask].mean() <= 1.0, name
 
 
+@pytest.mark.system
 def test_cli_build_with_a_stereo_calibration(tmp_path):
     from service.calibration import ideal_calibration, save_calibration
 

@@ -66,6 +66,7 @@ def test_rectified_points_match_the_rectified_camera(rig):
     np.testing.assert_allclose(got, np.column_stack([u2, v2]), atol=1e-4)
 
 
+@pytest.mark.system
 def test_build_from_the_raw_photo_rectifies_it(rig, photos, tmp_path):
     folder, raw, start = photos
     out = tmp_path / "t.npz"
@@ -106,6 +107,7 @@ def test_build_from_the_raw_photo_rectifies_it(rig, photos, tmp_path):
     )
 
 
+@pytest.mark.system
 def test_rectified_flag_keeps_the_photo_as_is_and_the_fit_says_it_does_not_match(rig, photos, tmp_path):
     folder, _, _ = photos
     proc = ranging(
@@ -127,6 +129,7 @@ def test_rectified_flag_keeps_the_photo_as_is_and_the_fit_says_it_does_not_match
     assert "ignoring them" in proc.stderr
 
 
+@pytest.mark.system
 def test_photo_of_another_size_than_the_calibration_is_refused(photos, tmp_path):
     folder, raw, _ = photos
     cv2.imwrite(str(tmp_path / "small.png"), cv2.resize(raw, (160, 120)))
@@ -147,6 +150,7 @@ def test_photo_of_another_size_than_the_calibration_is_refused(photos, tmp_path)
     assert "Traceback" not in proc.stderr
 
 
+@pytest.mark.system
 def test_report_maps_raw_truth_points_through_the_calibration(rig, photos, tmp_path):
     folder, _, _ = photos
     ranging(
@@ -198,6 +202,7 @@ def test_report_maps_raw_truth_points_through_the_calibration(rig, photos, tmp_p
     assert unmapped > 2 * mapped  # raw pixels read in the rectified frame are off
 
 
+@pytest.mark.system
 def test_the_shipped_example_builds_with_its_expected_figures(tmp_path):
     expected = json.loads((EXAMPLES / "expected.json").read_text())
     proc = ranging(
@@ -243,6 +248,7 @@ def test_the_shipped_example_builds_with_its_expected_figures(tmp_path):
         assert got_r["mean_rel_error_pct"] < 1.0  # and the figures themselves are good
 
 
+@pytest.mark.system
 @pytest.mark.slow
 def test_raw_frame_path_meets_the_targets_and_matches_the_rectified_path(tmp_path):
     """Issue 13's target: raw ribbon photo + raw recording through the calibration: median ≤ 2 %,

@@ -7,7 +7,6 @@ The service (certificate CN "ranging-robot1") publishes under ranging/robot1/**;
 from __future__ import annotations
 
 import shutil
-import socket
 import subprocess
 import threading
 import time
@@ -20,6 +19,7 @@ import zenoh
 from service.config import ZenohConfig
 from service.errors import RangingError
 from service.zenoh_io import ZenohOutput, open_session, query_range, wait_for
+from tests.faultkit import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy" / "zenoh"
@@ -104,12 +104,6 @@ def make_certificates(folder: Path) -> None:
             kind,
             cwd=folder,
         )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def deploy_file(name: str, folder: Path, *, client_cert: str = "service") -> Path:

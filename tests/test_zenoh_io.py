@@ -17,14 +17,9 @@ import pytest
 
 from service.config import ZenohConfig, load_config
 from service.zenoh_io import ZenohOutput, ZenohSubscriber, build_zenoh_config, keys, open_session, query_range, wait_for
+from tests.faultkit import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def zc(mode: str, connect=(), listen=(), **kw) -> ZenohConfig:
@@ -352,6 +347,7 @@ def test_demo_config_is_loopback_without_multicast():
     assert all(e.startswith("tcp/127.0.0.1:") for e in demo.listen)
 
 
+@pytest.mark.system
 def test_ranging_listen_shows_objects_and_status_as_plain_lines(router, endpoint):
     """The real `ranging listen` process (not a TTY: one line per message)."""
     out = ZenohOutput(zc("peer", connect=[endpoint]), "r5")
@@ -424,12 +420,14 @@ def run_listen(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.system
 def test_ranging_listen_bad_arguments_exit_2():
     result = run_listen("--connect", "localhost:7447", "--seconds", "1")
     assert result.returncode == 2 and "--connect 'localhost:7447': must be a Zenoh endpoint" in result.stderr
     assert "Traceback" not in result.stderr
 
 
+@pytest.mark.system
 @pytest.mark.parametrize(
     "endpoint, says",
     [
@@ -457,6 +455,7 @@ def test_endpoint_ports_are_checked_in_the_config_too():
     assert load_config(None, ['zenoh.connect=["tcp/[::1]:7447", "udp/10.0.0.1:7447#iface=eth0"]']).zenoh.connect
 
 
+@pytest.mark.system
 def test_ranging_listen_says_nothing_was_received_and_exits_1():
     """Nobody at the endpoint: one line naming the robot, the endpoint and the wait; exit 1."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -516,6 +515,7 @@ def test_a_port_in_use_is_one_line_naming_the_port_without_rust_paths(endpoint):
     assert ".rs" not in text and ".cargo" not in text and "\n" not in text
 
 
+@pytest.mark.system
 def test_a_second_demo_on_the_same_port_stops_with_one_line(tmp_path):
     """`make demo` twice: the second `ranging serve --demo` exits 2 naming the port."""
     port = free_port()
