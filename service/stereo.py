@@ -786,7 +786,10 @@ def disparity(
         ("equiangular" | "parabola" | "none"), ``median`` (blocks, 3), ``interpolation`` ("linear" | "poly1" | "poly2"),
         ``poly_block`` (3), ``refine`` (True), ``refine_radius`` (px, 2),
         ``refine_threshold`` (px, 2), ``median_threshold`` (px, 4), ``fill`` (True: dense;
-        False: NaN outside the cells of matched blocks, see `measured_mask`); cbma-adaptive also
+        False: NaN outside the cells of matched blocks, see `measured_mask`), ``cost`` ("xsobel":
+        StereoBM's x-Sobel prefilter, blind to an exposure offset; "rank"; "sad": the paper's plain
+        SAD), ``near_check`` (True: blocks whose minimum is not clearly a match look up to
+        2·max_disparity for a nearer one); cbma-adaptive also
         ``small_window`` (window - 2), ``large_window`` (window + 6), ``edge_fraction`` (0.08 of
         a block's pixels on Canny edges picks the small window; None: the frame's mean). bm / sgbm:
         OpenCV's own parameters.
@@ -794,7 +797,9 @@ def disparity(
     Returns
     -------
     numpy.ndarray
-        float32, H×W, disparity in pixels (left x minus right x), NaN where invalid.
+        float32, H×W, disparity in pixels (left x minus right x), NaN where invalid; for CBMA
+        +inf where too close (the match lies past the search: nearer than ``max_disparity - 2``
+        reaches, so the last disparity searched is never reported).
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
