@@ -141,9 +141,18 @@ def register(subparsers) -> None:
         "(rig.yaml), 2. the floor table from the ribbon photo(s) as grabbed by the left camera, rectified through "
         "it (left_WxH.npz), 3. with --truth, the table's report (report.txt, errors.png). Each step writes its file "
         "atomically and is skipped when that file exists (delete it to redo), so an interrupted set-up resumes. "
-        "Live cameras: take the pairs with `ranging calibrate stereo --left ... --right ... --save-pairs DIR` first.",
+        "With --left/--right instead of --pairs the steps run on the cameras: 0. a check of the pair (sizes, "
+        "rates, which camera is left: cameras.txt), 1. the chessboard taken live (pairs/ kept), 2. without "
+        "--ribbon-photo, the ribbon grabbed through the left camera (ribbon_left_raw.png).",
     )
-    setup.add_argument("--pairs", required=True, metavar="DIR", help="chessboard pairs N_L.png/N_R.png")
+    source = setup.add_mutually_exclusive_group()
+    source.add_argument("--pairs", metavar="DIR", help="chessboard pairs N_L.png/N_R.png")
+    source.add_argument("--left", metavar="URL", help="live: the left camera (v4l2:/dev/videoN, or file:PATTERN)")
+    setup.add_argument("--right", metavar="URL", help="live: the right camera")
+    setup.add_argument("--width", type=int, default=None, help="live: frame width to request (e.g. 320)")
+    setup.add_argument("--height", type=int, default=None, help="live: frame height to request (e.g. 240)")
+    setup.add_argument("--count", type=int, default=20, metavar="N", help="live: chessboard pairs to take (default 20)")
+    setup.add_argument("--max-frames", type=int, default=None, metavar="N", help="live: give up after N frames")
     setup.add_argument("--board", default="7x6", metavar="COLSxROWS", help="inner corners (default 7x6)")
     setup.add_argument(
         "--square", type=float, metavar="SIZE", help="square side in --units (needed unless rig.yaml exists)"
@@ -152,10 +161,9 @@ def register(subparsers) -> None:
     setup.add_argument("--force", action="store_true", help="accept an unusual --square")
     setup.add_argument(
         "--ribbon-photo",
-        required=True,
         nargs="+",
         metavar="PHOTO[@OFFSET[,START]]",
-        help="the ribbon as the left camera grabs it (see `ranging table build`)",
+        help="the ribbon as the left camera grabs it (see `ranging table build`); live: grabbed when not given",
     )
     setup.add_argument("--ribbon", default="scale2", metavar="RIBBON.toml", help="the ribbon laid (default scale2)")
     setup.add_argument("--truth", metavar="FILE", help="floor points u,v,distance_cm in the raw photos, for the report")
@@ -716,11 +724,21 @@ def run_setup(args: argparse.Namespace) -> int:
         raise ValueError(f"--out-dir {out_dir}: exists and is not a folder")
     calib = out_dir / "rig.yaml"
     _check_writable(calib)
+    live = args.left is not None
+    if live and not args.right:
+        raise ValueError("--left needs --right: the set-up runs on both cameras")
+    if not live and args.pairs is None and not calib.exists():
+        raise ValueError("give the chessboard pairs (--pairs DIR) or the cameras (--left URL --right URL)")
+    if not live and not args.ribbon_photo:
+        raise ValueError("--ribbon-photo is needed without cameras (--left/--right grab it)")
     steps = 3 if args.truth else 2
 
     def say(text: str) -> None:
         print(text, flush=True)
 
+    # 0. the cameras: sizes, rates, which is left (live only)
+    if live:
+        _setup_check_cameras(args, out_dir, say)
     # 1. stereo calibration
     if calib.exists():
         cal = load_calibration(calib)  # a broken file stops here, named
@@ -728,20 +746,41 @@ def run_setup(args: argparse.Namespace) -> int:
     else:
         if args.square is None:
             raise ValueError("--square is needed to calibrate (the side of one chessboard square, in --units)")
-        say(f"1/{steps} calibration: chessboard pairs in {args.pairs}")
+        where = f"chessboard pairs in {args.pairs}"
+        if live:
+            where = f"the chessboard live from {args.left} and {args.right} (20-30 poses over the whole view)"
+        say(f"1/{steps} calibration: {where}")
         ns = argparse.Namespace(
-            pairs=args.pairs,
-            left=None,
-            right=None,
+            pairs=None if live else args.pairs,
+            left=args.left,
+            right=args.right,
             board=args.board,
             square=args.square,
             units=args.units,
             out=str(calib),
             json=False,
             force=args.force,
+            count=args.count,
+            min_move=0.05,
+            still_px=0.0 if args.left and args.left.startswith("file:") else 2.0,  # a recording: poses, not a stream
+            width=args.width,
+            height=args.height,
+            save_pairs=str(out_dir / "pairs") if live else None,
+            max_frames=args.max_frames,
         )
         run_stereo(ns)
         cal = load_calibration(calib)
+        if live:
+            from service.setup_live import swapped_by_calibration
+
+            if swapped_by_calibration(cal.T):
+                calib.unlink()
+                raise CameraError(
+                    f"the calibration puts {args.right} to the left of {args.left}: the cameras are exchanged; "
+                    "swap --left and --right (or the udev names) and run again"
+                )
+    if live and not args.ribbon_photo:
+        args.ribbon_photo = [str(_setup_grab_ribbon(args, out_dir, say))]
     width, height = cal.image_size
     # 2. floor table
     table_path = out_dir / f"{args.camera_id or 'camera'}_{width}x{height}.npz"
@@ -785,6 +824,56 @@ def run_setup(args: argparse.Namespace) -> int:
             say(f"3/{steps} report: {report}\n{buffer.getvalue().rstrip()}")
     say(f'set-up files in {out_dir}: calibration = "{calib}", table = "{table_path}" (for ranging.toml)')
     return 0
+
+
+def _setup_check_cameras(args: argparse.Namespace, out_dir: Path, say) -> None:
+    """Step 0 of a live set-up: both cameras open, give one size, and are the right way round."""
+    from service.chessboard import parse_board
+    from service.fileio import atomic_write_text
+    from service.setup_live import camera_report
+
+    left = open_capture(args.left, width=args.width, height=args.height)
+    try:
+        right = open_capture(args.right, width=args.width, height=args.height)
+        try:
+            lines = camera_report(left, right, args.left, args.right, parse_board(args.board))
+        finally:
+            right.release()
+    finally:
+        left.release()
+    atomic_write_text(out_dir / "cameras.txt", "\n".join(lines) + "\n")
+    say("0 cameras: " + "; ".join(lines))
+
+
+def _setup_grab_ribbon(args: argparse.Namespace, out_dir: Path, say) -> Path:
+    """Step 2 of a live set-up without --ribbon-photo: the ribbon as the left camera sees it."""
+    from service.fileio import atomic_write_bytes
+    from service.setup_live import read_pair
+
+    photo = out_dir / "ribbon_left_raw.png"
+    if photo.exists():
+        say(f"   ribbon photo: {photo} exists, used (delete it to grab again)")
+        return photo
+    if sys.stdin.isatty():
+        input(
+            "Lay the ribbon straight ahead from the camera's foot point (README: Set up a robot, 2b), "
+            "clear the view, then press Enter "
+        )
+    left = open_capture(args.left, width=args.width, height=args.height)
+    try:
+        right = open_capture(args.right, width=args.width, height=args.height)
+        try:
+            frame, _ = read_pair(left, right, skip=5 if args.left.startswith("v4l2:") else 0)  # let exposure settle
+        finally:
+            right.release()
+    finally:
+        left.release()
+    ok, data = cv2.imencode(".png", frame)
+    if not ok:
+        raise OSError(f"{photo}: cannot encode the grabbed frame")
+    atomic_write_bytes(photo, data.tobytes())
+    say(f"   ribbon photo: grabbed from {args.left} into {photo}")
+    return photo
 
 
 # -- ROS import ---------------------------------------------------------------------------------------
