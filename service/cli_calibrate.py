@@ -169,6 +169,16 @@ def register(subparsers) -> None:
     setup.add_argument("--truth", metavar="FILE", help="floor points u,v,distance_cm in the raw photos, for the report")
     setup.add_argument("--camera-id", default="left", metavar="ID")
     setup.add_argument("--out-dir", required=True, metavar="DIR")
+    setup.add_argument(
+        "--check-distance-cm",
+        type=float,
+        metavar="CM",
+        help="live, last step: a textured target this far ahead (depth along the view) is measured through the "
+        "new calibration; more than 5 %% off fails the set-up",
+    )
+    setup.add_argument(
+        "--check-roi", default=None, metavar="x0,y0,x1,y1", help="where the target is (default: the central 40x40 px)"
+    )
     setup.set_defaults(func=run_setup)
 
     reg = sub.add_parser(
@@ -731,6 +741,8 @@ def run_setup(args: argparse.Namespace) -> int:
         raise ValueError("give the chessboard pairs (--pairs DIR) or the cameras (--left URL --right URL)")
     if not live and not args.ribbon_photo:
         raise ValueError("--ribbon-photo is needed without cameras (--left/--right grab it)")
+    if not live and args.check_distance_cm is not None:
+        raise ValueError("--check-distance-cm needs the cameras (--left URL --right URL)")
     steps = 3 if args.truth else 2
 
     def say(text: str) -> None:
@@ -779,11 +791,11 @@ def run_setup(args: argparse.Namespace) -> int:
                     f"the calibration puts {args.right} to the left of {args.left}: the cameras are exchanged; "
                     "swap --left and --right (or the udev names) and run again"
                 )
-    if live and not args.ribbon_photo:
-        args.ribbon_photo = [str(_setup_grab_ribbon(args, out_dir, say))]
     width, height = cal.image_size
     # 2. floor table
     table_path = out_dir / f"{args.camera_id or 'camera'}_{width}x{height}.npz"
+    if live and not args.ribbon_photo and not table_path.exists():
+        args.ribbon_photo = [str(_setup_grab_ribbon(args, out_dir, say))]
     if table_path.exists():
         load_table(table_path, image_size=(width, height))
         say(f"2/{steps} table: {table_path} exists, skipped (delete it to build again)")
@@ -823,6 +835,64 @@ def run_setup(args: argparse.Namespace) -> int:
             atomic_write_text(report, buffer.getvalue())
             say(f"3/{steps} report: {report}\n{buffer.getvalue().rstrip()}")
     say(f'set-up files in {out_dir}: calibration = "{calib}", table = "{table_path}" (for ranging.toml)')
+    if live and args.check_distance_cm is not None:
+        return _setup_check_distance(args, cal, say)
+    return 0
+
+
+CHECK_TOLERANCE_PCT = 5.0  # a set-up whose known-distance check is further off than this fails
+
+
+def _setup_check_distance(args: argparse.Namespace, cal, say) -> int:
+    """Last step of a live set-up: a target at a known distance measured through the new calibration."""
+    from service import depth, stereo
+    from service.calibration import rectify_pair
+    from service.setup_live import known_distance_error, read_pair
+
+    if not args.check_distance_cm > 0:
+        raise ValueError(f"--check-distance-cm {args.check_distance_cm}: must be a positive distance")
+    if sys.stdin.isatty():
+        input(f"Put a textured target {args.check_distance_cm:g} cm ahead of the cameras, then press Enter ")
+    left_cap = open_capture(args.left, width=args.width, height=args.height)
+    try:
+        right_cap = open_capture(args.right, width=args.width, height=args.height)
+        try:
+            left, right = read_pair(
+                right_cap=right_cap, left_cap=left_cap, skip=5 if args.left.startswith("v4l2:") else 0
+            )
+        finally:
+            right_cap.release()
+    finally:
+        left_cap.release()
+    width, height = cal.image_size
+    roi = (
+        depth.parse_roi(args.check_roi)
+        if args.check_roi
+        else (width // 2 - 20, height // 2 - 20, width // 2 + 20, height // 2 + 20)
+    )
+    rect = cal.rectification()
+    rect_left, rect_right = rectify_pair(cal, left, right)
+    max_disparity = depth.search_range_px(
+        focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, min_range_cm=0.8 * args.check_distance_cm, width=width
+    )
+    disparity = stereo.disparity(rect_left, rect_right, max_disparity=max_disparity, fill=False)
+    result = depth.measure_roi(
+        disparity, roi, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, cx=rect.cx, cy=rect.cy, clip=True
+    )
+    error = known_distance_error(result.depth_cm, args.check_distance_cm)
+    if not math.isfinite(error):
+        raise CalibrationError(f"check: nothing measured in ROI {roi} (a textured target there, in both views?)")
+    say(
+        f"check: the target measures {result.depth_cm:.1f} cm, {error:+.2f} % from {args.check_distance_cm:g} cm "
+        f"(confidence {result.confidence:.2f})"
+    )
+    if abs(error) > CHECK_TOLERANCE_PCT:
+        print(
+            f"ranging: check failed: {error:+.1f} % off (more than {CHECK_TOLERANCE_PCT:g} %): calibrate again "
+            "(more poses, the board flat and sharp) or check the distance",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

@@ -9,6 +9,7 @@ photo of ``calibration_tables/examples`` with its exact calibration.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -132,3 +133,57 @@ def test_live_setup_grabs_the_ribbon_through_the_left_camera(tmp_path):
     assert lookup.returncode == 0, lookup.stderr
     expected = json.loads((EXAMPLES / "expected.json").read_text())["lookup_rectified_px"][0]
     assert json.loads(lookup.stdout)["points"][0]["distance_cm"] == pytest.approx(expected["distance_cm"], abs=0.05)
+
+
+@pytest.mark.parametrize("told_cm, fails", [(120.0, False), (100.0, True)])
+def test_live_setup_ends_with_a_known_distance_check(tmp_path, told_cm, fails):
+    """The last step measures a target the user puts at a known distance: a rendered textured
+    board 120 cm ahead of an ideal rig (f = 293 px, B = 16 cm); told 120 cm the set-up passes, told
+    100 cm (20 % off) it fails with exit 1 and says so. Calibration and table exist: skipped."""
+    from service import render as rd
+    from service.calibration import ideal_calibration, save_calibration
+
+    left_cam, right_cam = rd.stereo_rig(f_px=293.0, baseline_cm=16.0, width=320, height=240, pitch_deg=0.0)
+    board = rd.board_facing(left_cam, 120.0, (80.0, 60.0), seed=5, texel_cm=0.4)
+    rng = np.random.default_rng(5)
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    left = rd.degrade_webcam(rd.render(left_cam, [board]), rng=rng)
+    right = rd.degrade_webcam(rd.render(right_cam, [board]), rng=rng)
+    for k in range(2):
+        cv2.imwrite(str(rec / f"{k}_L.png"), left)
+        cv2.imwrite(str(rec / f"{k}_R.png"), right)
+    out = tmp_path / "robot"
+    out.mkdir()
+    save_calibration(ideal_calibration(f_px=293.0, baseline_cm=16.0, width=320, height=240), out / "rig.yaml")
+    build = ranging(
+        "table",
+        "build",
+        EXAMPLES / "ribbon_left_raw.png",
+        "--ribbon",
+        "scale2",
+        "--calibration",
+        EXAMPLES / "rig.yaml",
+        "--out",
+        out / "left_320x240.npz",
+    )
+    assert build.returncode == 0, build.stderr
+    run = ranging(
+        "setup",
+        "--left",
+        f"file:{rec}/%d_L.png",
+        "--right",
+        f"file:{rec}/%d_R.png",
+        "--out-dir",
+        out,
+        "--check-distance-cm",
+        told_cm,
+    )
+    assert "table: " in run.stdout and "exists, skipped" in run.stdout
+    measured = re.search(r"check: the target measures ([0-9.]+) cm", run.stdout)
+    assert measured, run.stdout + run.stderr
+    assert float(measured.group(1)) == pytest.approx(120.0, rel=0.01)
+    if fails:
+        assert run.returncode == 1 and "check failed" in run.stderr and "Traceback" not in run.stderr
+    else:
+        assert run.returncode == 0, run.stderr
