@@ -64,7 +64,11 @@ def camera_report(left_cap, right_cap, left_url: str, right_url: str, pattern_si
     for url, cap, size in ((left_url, left_cap, size_l), (right_url, right_cap, size_r)):
         fps = cap.get(cv2.CAP_PROP_FPS)
         rate = f"{fps:.0f} fps" if math.isfinite(fps) and fps > 0 else "rate unknown"
-        lines.append(f"{url}: {size[0]}x{size[1]}, {rate}")
+        line = f"{url}: {size[0]}x{size[1]}, {rate}"
+        if url.startswith("v4l2:"):  # what the driver reports; the service locks them (cameras.exposure, gain)
+            mode = "auto" if cap.get(cv2.CAP_PROP_AUTO_EXPOSURE) == 3 else "manual"
+            line += f", exposure {cap.get(cv2.CAP_PROP_EXPOSURE):g} ({mode}), gain {cap.get(cv2.CAP_PROP_GAIN):g}"
+        lines.append(line)
     shift = board_disparity(frame_l, frame_r, pattern_size)
     if shift is None:
         lines.append("left/right: not checked yet (no chessboard in both views; the calibration checks it)")
