@@ -15,6 +15,7 @@ atomically. Bad input: one message, exit 2 (raised as RangingError/ValueError/OS
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import logging
@@ -718,10 +719,9 @@ def run_ideal(args: argparse.Namespace) -> int:
     return 0
 
 
-# -- set-up from files -------------------------------------------------------------------------------
+# -- set-up: from files or on the cameras -------------------------------------------------------------
 def run_setup(args: argparse.Namespace) -> int:
-    """``ranging setup``: calibrate stereo -> table build -> table report, each skipped when done."""
-    import contextlib
+    """``ranging setup``: [cameras ->] calibrate stereo -> table build -> report [-> check], each skipped when done."""
     import io
 
     from calibration_tables import cli as table_cli
@@ -853,17 +853,8 @@ def _setup_check_distance(args: argparse.Namespace, cal, say) -> int:
         raise ValueError(f"--check-distance-cm {args.check_distance_cm}: must be a positive distance")
     if sys.stdin.isatty():
         input(f"Put a textured target {args.check_distance_cm:g} cm ahead of the cameras, then press Enter ")
-    left_cap = open_capture(args.left, width=args.width, height=args.height)
-    try:
-        right_cap = open_capture(args.right, width=args.width, height=args.height)
-        try:
-            left, right = read_pair(
-                right_cap=right_cap, left_cap=left_cap, skip=5 if args.left.startswith("v4l2:") else 0
-            )
-        finally:
-            right_cap.release()
-    finally:
-        left_cap.release()
+    with _opened_pair(args) as (left_cap, right_cap):
+        left, right = read_pair(left_cap, right_cap, skip=_settle_frames(args))
     width, height = cal.image_size
     roi = (
         depth.parse_roi(args.check_roi)
@@ -896,21 +887,33 @@ def _setup_check_distance(args: argparse.Namespace, cal, say) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _opened_pair(args: argparse.Namespace):
+    """Both cameras of a live set-up, opened for one step and released after it."""
+    left = open_capture(args.left, width=args.width, height=args.height)
+    try:
+        right = open_capture(args.right, width=args.width, height=args.height)
+        try:
+            yield left, right
+        finally:
+            right.release()
+    finally:
+        left.release()
+
+
+def _settle_frames(args: argparse.Namespace) -> int:
+    """Frames to skip after opening: a webcam's first ones are still setting their exposure."""
+    return 5 if args.left.startswith("v4l2:") else 0
+
+
 def _setup_check_cameras(args: argparse.Namespace, out_dir: Path, say) -> None:
     """Step 0 of a live set-up: both cameras open, give one size, and are the right way round."""
     from service.chessboard import parse_board
     from service.fileio import atomic_write_text
     from service.setup_live import camera_report
 
-    left = open_capture(args.left, width=args.width, height=args.height)
-    try:
-        right = open_capture(args.right, width=args.width, height=args.height)
-        try:
-            lines = camera_report(left, right, args.left, args.right, parse_board(args.board))
-        finally:
-            right.release()
-    finally:
-        left.release()
+    with _opened_pair(args) as (left, right):
+        lines = camera_report(left, right, args.left, args.right, parse_board(args.board))
     atomic_write_text(out_dir / "cameras.txt", "\n".join(lines) + "\n")
     say("0 cameras: " + "; ".join(lines))
 
@@ -929,15 +932,8 @@ def _setup_grab_ribbon(args: argparse.Namespace, out_dir: Path, say) -> Path:
             "Lay the ribbon straight ahead from the camera's foot point (README: Set up a robot, 2b), "
             "clear the view, then press Enter "
         )
-    left = open_capture(args.left, width=args.width, height=args.height)
-    try:
-        right = open_capture(args.right, width=args.width, height=args.height)
-        try:
-            frame, _ = read_pair(left, right, skip=5 if args.left.startswith("v4l2:") else 0)  # let exposure settle
-        finally:
-            right.release()
-    finally:
-        left.release()
+    with _opened_pair(args) as (left, right):
+        frame, _ = read_pair(left, right, skip=_settle_frames(args))
     ok, data = cv2.imencode(".png", frame)
     if not ok:
         raise OSError(f"{photo}: cannot encode the grabbed frame")
