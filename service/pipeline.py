@@ -976,8 +976,6 @@ class Daemon:
             )
         classes = colour_classes_from_config(cfg.detect.colours)
         if self.sim is not None:  # the sim knows its balls' size
-            import dataclasses
-
             classes = tuple(
                 dataclasses.replace(c, radius_cm=float(self.sim.radius_cm)) if c.kind == "ball" else c for c in classes
             )
