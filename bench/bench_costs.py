@@ -5,7 +5,7 @@
 Every scene of ../shared/data (11 Middlebury, ETH3D playground, KITTI 2012 and 2015; else the
 vendored Tsukuba) is matched by StereoBM(13), StereoSGBM(5) and CBMA(13) with each cost
 (``xsobel``, ``rank``, ``sad``): once as captured, then with the right view passed through
-another camera (`service.render.random_exposure`: gain 0.7–1.4, gamma 0.8–1.25, offset ±20,
+another camera (`service.sim.render.random_exposure`: gain 0.7–1.4, gamma 0.8–1.25, offset ±20,
 vignetting 0–35 %, white balance 0.85–1.15 per channel; applied to the colour view, then grey),
 ``--seeds`` draws per scene, and through four fixed extremes (the gain × gamma corners, offset
 ∓20 with them). Bad pixels as in ``ranging evaluate``: > 1 px (KITTI > 3 px), invalid counts as
@@ -34,7 +34,9 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service import evaluation, render, stereo  # noqa: E402
+from service.sim import render  # noqa: E402
+from service.stereo import evaluation  # noqa: E402
+from service.stereo import matcher as stereo  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data"
 COSTS = ("xsobel", "rank", "sad")

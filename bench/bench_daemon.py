@@ -20,7 +20,7 @@ AF_UNIX datagram socket as ``NOTIFY_SOCKET``), to the first objects message rece
 (this script's peer session, which the demo connects to), and to the first status saying
 ``ok`` with frames processed (what the restart-after-SIGKILL test waits for), plus the set-up
 phases the daemon logs. numba's on-disk cache of the matcher is warm in both runs (compiling it
-takes ~30 s once after every change of service/stereo.py).
+takes ~30 s once after every change of service/stereo/matcher.py).
 """
 
 from __future__ import annotations
@@ -67,9 +67,9 @@ def _cpu_breakdown(n: int = 60) -> dict:
     """CPU ms per frame (process time, this process) of the demo's parts, with StereoBM for scale."""
     import cv2
 
-    from service.config import load_config
-    from service.model import StereoPair
-    from service.pipeline import Daemon
+    from service.core.config import load_config
+    from service.core.model import StereoPair
+    from service.daemon.pipeline import Daemon
 
     cv2.setNumThreads(1)  # one core, like the per-core figures
     config = load_config(None, ['zenoh.listen=["tcp/127.0.0.1:%d"]' % _free_port(), "serial.url=loop://"], demo=True)
@@ -243,7 +243,7 @@ def main() -> int:
     ]
     import inspect
 
-    from service.sim import SimRig
+    from service.sim.rig import SimRig
 
     loop_s = inspect.signature(SimRig).parameters["loop_s"].default or 0.0
     loop_frames = round(loop_s * 30)  # at the demo's 30 fps

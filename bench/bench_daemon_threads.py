@@ -67,8 +67,8 @@ def main() -> int:
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="extra --set for the daemon")
     args = parser.parse_args()
 
-    from service.config import load_config
-    from service.pipeline import Daemon
+    from service.core.config import load_config
+    from service.daemon.pipeline import Daemon
 
     port = _free_port()
     config = load_config(None, [f'zenoh.listen=["tcp/127.0.0.1:{port}"]'] + args.overrides, demo=True)

@@ -7,9 +7,9 @@
 The CBMA paper's rig: 16 cm baseline, f = 586.491 px, 320×240. A textured board (40–70 cm wide,
 random 1/f texture, 0.15–0.5 cm texels) faces the rig at a known depth in front of a textured
 wall, at a random position inside the field both cameras see; both views are ray-cast
-(`service.render`) and degraded like an MJPEG webcam (`degrade_webcam`: blur 0.7 px, noise
+(`service.sim.render`) and degraded like an MJPEG webcam (`degrade_webcam`: blur 0.7 px, noise
 2 grey levels, JPEG 75, and a ±0.3 px residual row error on the right view). The ROI (up to
-40×40 px, inside the board) is measured with `service.depth.measure_roi` on the matcher's
+40×40 px, inside the board) is measured with `service.fusion.depth.measure_roi` on the matcher's
 disparity and compared with the true depth.
 
 **What is physically measurable.** A point at depth z has disparity d = f·B/z; the left view's
@@ -45,7 +45,7 @@ so the by-hand table and the asserted targets measure the same thing.
 
 **Issue 9's rig and target** (``--rig issue9``: f = 293 px, B = 16 cm, 320×240; ``--focal-px`` /
 ``--baseline-cm`` set any rig). ``--min-range 0.3`` searches ONE range for every distance, as the
-daemon does: ``service.depth.search_range_px(min_range_cm=30)`` = ceil(f·B/30 cm) + 2 = 159 px
+daemon does: ``service.fusion.depth.search_range_px(min_range_cm=30)`` = ceil(f·B/30 cm) + 2 = 159 px
 for this rig (StereoBM: numDisparities 160), instead of the per-distance 0.8·z range. Distances
 30–400 cm, plus boards nearer than the range (20, 25, 28 cm: d = 234, 188, 167 px > 157 px, the
 largest the search measures). The ROI then also stays ``MARGIN_PX`` inside the board's rows
@@ -57,7 +57,7 @@ what it gives below the range is printed as it is.
 
 Conditions: ``--contrast`` (board texture, default 0.45), ``--blur`` (px, default 0.7),
 ``--noise`` (grey levels, default 2), ``--jpeg`` (quality, default 75), ``--right-exposure SEED``:
-the right view of case *i* is seen by another camera, ``service.render.random_exposure(
+the right view of case *i* is seen by another camera, ``service.sim.render.random_exposure(
 np.random.default_rng(SEED + i))`` (gain 0.7–1.4, gamma 0.8–1.25, offset ±20, vignetting, white
 balance). It is applied where a camera applies it: after the optics and the sensor (blur, row
 error, noise) and before the MJPEG encoder (JPEG) — the ISP's gain, gamma, black level and white
@@ -85,9 +85,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service import render as rd  # noqa: E402
-from service import stereo  # noqa: E402
-from service.depth import measure_roi, nearest_measurable_cm, search_range_px  # noqa: E402
+from service.fusion.depth import measure_roi, nearest_measurable_cm, search_range_px  # noqa: E402
+from service.sim import render as rd  # noqa: E402
+from service.stereo import matcher as stereo  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -284,7 +284,7 @@ def render_case(
     With ``strip`` only ``STRIP_ROWS`` rows around the ROI are rendered (top on a JPEG block
     boundary); ``roi`` is in the rendered image's coordinates and ``row_offset`` is the first
     rendered row of the full image (add it to ``cy`` handling: cy_strip = CY - offset).
-    ``right_exposure``: the right camera's exposure (`service.render.apply_exposure`), applied
+    ``right_exposure``: the right camera's exposure (`service.sim.render.apply_exposure`), applied
     after blur, row error and noise and before JPEG (where a webcam's ISP sits). The full
     frame's geometry is kept for the vignetting in strip mode (the strip's rows of it).
     """
@@ -681,7 +681,7 @@ def main(argv=None) -> int:
         type=float,
         default=None,
         metavar="R",
-        help="diagnostic: override service.stereo.NEAR_CHECK_RATIO (CBMA looks past the range "
+        help="diagnostic: override service.stereo.matcher.NEAR_CHECK_RATIO (CBMA looks past the range "
         "for blocks whose best cost is above R of the curve's mean; 0: every block)",
     )
     args = parser.parse_args(argv)

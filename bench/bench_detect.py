@@ -1,4 +1,4 @@
-"""Cost of the colour detector on the demo's pairs: `service.detect.detect_colour` against the
+"""Cost of the colour detector on the demo's pairs: `service.detect.colour.detect_colour` against the
 pure-numpy code it replaced (tests/detect_reference.py) and OpenCV's StereoBM, in the same run.
 
     .venv/bin/python bench/bench_detect.py [--frames 200] [--step 1]
@@ -23,9 +23,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service import detect  # noqa: E402
-from service.config import load_config  # noqa: E402
-from service.pipeline import colour_classes_from_config, make_sim  # noqa: E402
+from service.core.config import load_config  # noqa: E402
+from service.daemon.pipeline import colour_classes_from_config, make_sim  # noqa: E402
+from service.detect import colour as detect  # noqa: E402
 from tests import detect_reference as reference  # noqa: E402
 
 

@@ -7,8 +7,8 @@ Real Middlebury scenes (../shared/data/middlebury, else the vendored Tsukuba) re
 (`time.thread_time`: the daemon's budget is CPU, and other processes on a shared machine do not
 inflate it as much as wall time), the best of ``--batches`` batches of ``--repeat`` calls per
 scene, then the mean over the scenes. Ratios are against StereoBM(13) measured in the same run;
-the CBMA stages come from `service.stereo.cbma_stages(timings=...)`, the totals from
-`service.stereo.disparity` (validation included).
+the CBMA stages come from `service.stereo.matcher.cbma_stages(timings=...)`, the totals from
+`service.stereo.matcher.disparity` (validation included).
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service import evaluation, stereo  # noqa: E402
+from service.stereo import evaluation  # noqa: E402
+from service.stereo import matcher as stereo  # noqa: E402
 
 SIZES = ((320, 240, 64), (640, 480, 128))
 STAGES = ("canny", "cost", "sad", "interpolation", "refine")

@@ -32,10 +32,12 @@ def main() -> int:
 
     import cv2
 
-    from service import detect, fusion, sectors
-    from service.config import load_config
-    from service.model import StereoPair
-    from service.pipeline import Daemon
+    from service.core.config import load_config
+    from service.core.model import StereoPair
+    from service.daemon.pipeline import Daemon
+    from service.detect import colour as detect
+    from service.fusion import estimate as fusion
+    from service.fusion import sectors
 
     cv2.setNumThreads(1)
     with socket.socket() as s:

@@ -1,4 +1,4 @@
-"""Cost of one simulated stereo pair (service.sim.SimRig.pair), against OpenCV in the same run.
+"""Cost of one simulated stereo pair (service.sim.rig.SimRig.pair), against OpenCV in the same run.
 
 Timings on a shared machine are noisy: each figure is the median of many calls, and the ratio to
 OpenCV's StereoBM on the same pair (single-threaded) is the number to compare across machines.
@@ -18,7 +18,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.sim import SimRig  # noqa: E402
+from service.sim.rig import SimRig  # noqa: E402
 
 
 def interleaved_medians_ms(fns: dict, n: int) -> dict:

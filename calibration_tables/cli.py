@@ -185,7 +185,7 @@ def run_build(args: argparse.Namespace) -> int:
     intrinsics = None
     rectified_by = None
     if args.calibration:
-        from service.calibration import load_calibration, rectify_left
+        from service.calib.calibration import load_calibration, rectify_left
 
         calibration = load_calibration(args.calibration)
         for (path, _, _), image in zip(layouts, images):
@@ -248,8 +248,8 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def _check_writable(path) -> None:
-    """``service.fileio.check_writable`` when that helper exists (an early, clear refusal)."""
-    from service import fileio
+    """``service.core.fileio.check_writable`` when that helper exists (an early, clear refusal)."""
+    from service.core import fileio
 
     check = getattr(fileio, "check_writable", None)
     if check is not None:
@@ -301,7 +301,7 @@ def run_report(args: argparse.Namespace) -> int:
 
         import numpy as np
 
-        from service.calibration import load_calibration, rectify_left_points
+        from service.calib.calibration import load_calibration, rectify_left_points
 
         calibration = load_calibration(args.calibration)
         table.check_image_size(

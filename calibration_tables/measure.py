@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from calibration_tables.ribbon import RibbonSpec
-from service.errors import CalibrationError
+from service.core.errors import CalibrationError
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ camera turned by < 1°) and an orange ball at known distances (60–400 cm) on a
   comparison.
 
 Prints the median and 90th percentile of the ball distance errors of each path. The table is
-built by the real CLI (``service.cli.main``), the recording is read by the real `FileSource`.
+built by the real CLI (``service.cli.main.main``), the recording is read by the real `FileSource`.
 """
 
 from __future__ import annotations
@@ -35,10 +35,12 @@ import numpy as np
 from calibration_tables import sim_raw
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from calibration_tables.table import load_table
-from service import fusion, pipeline, render
-from service.calibration import load_calibration, save_calibration
-from service.camera import FileSource
-from service.detect import ColourClass
+from service.calib.calibration import load_calibration, save_calibration
+from service.daemon import pipeline
+from service.detect.colour import ColourClass
+from service.fusion import estimate as fusion
+from service.io.cameras import FileSource
+from service.sim import render
 
 BALL_CLASS = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), radius_cm=sim_raw.BALL_RADIUS_CM)
 
@@ -116,7 +118,7 @@ def write_scene(directory: Path, *, frames: int = 24, seed: int = 1, rig: sim_ra
 
 def build_table_cli(photo: Path, calibration: Path, out: Path, *, extra: tuple[str, ...] = ()) -> dict:
     """``ranging table build PHOTO --ribbon scale2 --calibration CALIB --out OUT --json`` in this process."""
-    from service.cli import main
+    from service.cli.main import main
 
     buffer = io.StringIO()
     with contextlib.redirect_stdout(buffer):

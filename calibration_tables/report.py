@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from calibration_tables.table import FloorTable
-from service.fileio import atomic_write_bytes
+from service.core.fileio import atomic_write_bytes
 
 # The paper's ranges (Table 8), cm, inclusive.
 RANGES = (("short", 80.0, 190.0), ("middle", 200.0, 300.0), ("long", 310.0, 410.0))

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from service.errors import ConfigError
-from service.fileio import atomic_write_text
+from service.core.errors import ConfigError
+from service.core.fileio import atomic_write_text
 
 RIBBON_KEYS = ("start_cm", "width_cm", "first", "stripes_cm")
 COLOURS = ("white", "black")

@@ -8,9 +8,9 @@ barrel distortion (k1 ≈ −0.27), two cameras not quite parallel — so that t
 against the fully rectified one. Used by ``calibration_tables/examples/make_example.py`` and the
 tests; nothing in the daemon imports it.
 
-`DistortedCamera` is `service.render.PinholeCamera` with OpenCV's (k1, k2, p1, p2, k3) lens model:
+`DistortedCamera` is `service.sim.render.PinholeCamera` with OpenCV's (k1, k2, p1, p2, k3) lens model:
 ``pixel_rays`` undistorts (iterated to convergence, not OpenCV's default 5 steps) before casting, ``project``
-distorts, so `service.render.render` draws a raw frame unchanged.
+distorts, so `service.sim.render.render` draws a raw frame unchanged.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from service import render
-from service.calibration import StereoCalibration, ideal_calibration
+from service.calib.calibration import StereoCalibration, ideal_calibration
+from service.sim import render
 
 # The held-out rig: 320x240 webcams of ~70° HFOV, strong barrel distortion, slightly different
 # lenses, the right camera turned by a fraction of a degree (as two webcams on a bracket are).

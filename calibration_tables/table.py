@@ -50,8 +50,8 @@ from calibration_tables.measure import (
     project,
 )
 from calibration_tables.ribbon import PACKAGE_DIR, RibbonSpec, ribbon_from_dict
-from service.errors import CalibrationError, ConfigError
-from service.fileio import atomic_write_bytes
+from service.core.errors import CalibrationError, ConfigError
+from service.core.fileio import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 

@@ -215,7 +215,7 @@ def render() -> str:
 def _write_atomically(path: Path, text: str) -> None:
     """Write UTF-8 ``text`` to ``path`` via a temporary file and a rename (the old file stays intact
     until then), with the mode the old file had (else 0666 less the umask). Kept here rather than
-    using `service.fileio`: firmware_link imports nothing from service."""
+    using `service.core.fileio`: firmware_link imports nothing from service."""
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         try:

@@ -1,4 +1,4 @@
-"""Rendered rigs and ball scenes for the daemon's tests (service/render.py; no recorded data needed).
+"""Rendered rigs and ball scenes for the daemon's tests (service/sim/render.py; no recorded data needed).
 
 Each rig gets what a real one has after set-up: its calibration (ideal, as `ranging calibrate`
 would give for a distortion-free pair), a floor table built with the table builder from a
@@ -14,9 +14,10 @@ import numpy as np
 
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from calibration_tables.table import build_table
-from service import fusion, render
-from service.calibration import ideal_calibration
-from service.detect import ColourClass
+from service.calib.calibration import ideal_calibration
+from service.detect.colour import ColourClass
+from service.fusion import estimate as fusion
+from service.sim import render
 
 # Several heights, pitches, baselines and focal lengths (the paper's 586 px / 16 cm among them).
 RIGS = (

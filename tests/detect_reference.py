@@ -1,6 +1,6 @@
-"""The colour detector's ball path as it was before its kernels (service/detect_kernels.py): pure numpy.
+"""The colour detector's ball path as it was before its kernels (service/detect/kernels.py): pure numpy.
 
-Copied unchanged from service/detect.py at commit 706561b (nothing renamed) so that
+Copied unchanged from service/detect/colour.py at commit 706561b (nothing renamed) so that
 tests/test_detect_kernels.py can compare the compiled kernels and the bbox-only morphology
 against the computations they replace (refine_circle, unchanged, is imported: its Kåsa fit is now
 the kernel). Not used by the service.
@@ -13,8 +13,8 @@ import math
 import cv2
 import numpy as np
 
-from service.detect import DEFAULT_CLASSES, REFINE_MAX_RADIUS_PX, _as_bgr, colour_mask, refine_circle
-from service.model import Detection
+from service.core.model import Detection
+from service.detect.colour import DEFAULT_CLASSES, REFINE_MAX_RADIUS_PX, _as_bgr, colour_mask, refine_circle
 
 _KERNEL3 = np.ones((3, 3), np.uint8)
 

@@ -374,7 +374,7 @@ def one_clear_error(result: subprocess.CompletedProcess, *, names: Iterable[str]
 @functools.lru_cache(maxsize=None)
 def sim_rig(seed: int = 3, balls: int = 2, width: int = 320, height: int = 240):
     """A simulated rig (built once per test session: set-up takes a couple of seconds)."""
-    from service.sim import SimRig
+    from service.sim.rig import SimRig
 
     return SimRig(seed=seed, balls=balls, degrade=True, width=width, height=height)
 
@@ -396,7 +396,7 @@ def write_sim_recording(directory: Path, n: int, *, seed: int = 3, start: int = 
 
 def write_sim_calibration(path: Path, *, seed: int = 3) -> Path:
     """The simulated rig's calibration as a calibration file."""
-    from service.calibration import save_calibration
+    from service.calib.calibration import save_calibration
 
     save_calibration(sim_rig(seed).calibration(), path)
     return path

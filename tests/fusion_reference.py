@@ -1,8 +1,8 @@
 """The fusion hot path as it was before its fast versions: the references the tests compare with.
 
 `rim_disparity_reference`: OpenCV LUTs per channel and ``matchTemplate(TM_SQDIFF)`` (float32)
-where `service.fusion.rim_disparity` runs one compiled kernel; `estimate_object_reference`:
-numpy 3-vectors and ``FloorTable.lookup_many`` where `service.fusion.estimate_object` works on
+where `service.fusion.estimate.rim_disparity` runs one compiled kernel; `estimate_object_reference`:
+numpy 3-vectors and ``FloorTable.lookup_many`` where `service.fusion.estimate.estimate_object` works on
 plain floats. Kept verbatim (only renamed), so a change to the fast versions is checked against
 the computation they replaced.
 """
@@ -14,7 +14,8 @@ import math
 import cv2
 import numpy as np
 
-from service.fusion import (
+from service.core.model import Detection, ObjectEstimate
+from service.fusion.estimate import (
     CONSISTENCY_SIGMAS,
     SIGMA_V_CONTACT_PX,
     TABLE_REL_ERROR,
@@ -24,7 +25,6 @@ from service.fusion import (
     colour_membership,
     table_distance,
 )
-from service.model import Detection, ObjectEstimate
 
 
 def _table_distances_reference(table, u, v) -> list[float]:

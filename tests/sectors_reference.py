@@ -1,4 +1,4 @@
-"""`service.sectors`' per-pair functions as they were before their compiled kernels (numpy), the
+"""`service.fusion.sectors`' per-pair functions as they were before their compiled kernels (numpy), the
 references tests/test_sectors.py compares the kernels with. Verbatim, only renamed."""
 
 from __future__ import annotations
@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from service.fusion import RigGeometry
-from service.sectors import SectorScan
+from service.fusion.estimate import RigGeometry
+from service.fusion.sectors import SectorScan
 
 
 def obstacle_points_reference(

@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service import stereo
-from service.calibration import load_calibration, rectify_pair
+from service.calib.calibration import load_calibration, rectify_pair
+from service.stereo import matcher as stereo
 from tests.conftest import VENDORED, shared_path
 
 pytestmark = pytest.mark.system

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service.calibration import (
+from service.calib.calibration import (
     StereoCalibration,
     calibration_to_yaml,
     check_image_size,
@@ -21,7 +21,7 @@ from service.calibration import (
     rectify_pair,
     save_calibration,
 )
-from service.errors import CalibrationError
+from service.core.errors import CalibrationError
 from tests.conftest import ROOT, shared_path
 
 RIG1 = ("calibration", "rig1")
@@ -301,7 +301,7 @@ def test_parse_from_text_names_source():
 
 
 # -- chessboard stereo calibration on rig1 ----------------------------------------------------------
-from service.chessboard import (  # noqa: E402
+from service.calib.chessboard import (  # noqa: E402
     Board,
     PairCorners,
     PairTaker,
@@ -537,7 +537,7 @@ def test_square_in_mm_gives_T_in_mm(rig1_corners):
 
 
 def test_cli_stereo_text_report(tmp_path, capsys):
-    from service.cli import main
+    from service.cli.main import main
 
     src = shared_path(*RIG1, "pairs")
     folder = tmp_path / "pairs"
@@ -682,8 +682,8 @@ BAD_INPUT = [
 
 @pytest.mark.parametrize("args, message", BAD_INPUT)
 def test_cli_bad_input_exit_2_with_one_message(tmp_path, capsys, args, message):
-    """In-process through service.cli.main (the same code path as the console script)."""
-    from service.cli import main
+    """In-process through service.cli.main.main (the same code path as the console script)."""
+    from service.cli.main import main
 
     subs = _bad_input_files(tmp_path)
     code = main([a.format(**subs) for a in args])
@@ -726,7 +726,7 @@ def _bad_input_files(tmp_path) -> dict:
 # A camera_info pair as ROS's camera_calibration writes it (values of a known rig: f = 420 px,
 # 320x240, baseline 0.12 m, distortion, right camera turned 1° about y; rectified P from OpenCV).
 def _ros_pair_of_known_rig() -> tuple[StereoCalibration, str, str]:
-    from service.calibration import ros_camera_info_yaml
+    from service.calib.calibration import ros_camera_info_yaml
 
     m1 = np.array([[420.0, 0, 161.5], [0, 419.0, 118.25], [0, 0, 1]])
     m2 = np.array([[421.5, 0, 158.0], [0, 420.5, 121.0], [0, 0, 1]])
@@ -772,7 +772,7 @@ def test_ros_import_round_trip(tmp_path):
     assert a.focal_px == pytest.approx(b.focal_px) and a.baseline_cm == pytest.approx(b.baseline_cm, rel=1e-9)
     np.testing.assert_allclose(a.Q, b.Q, rtol=1e-9, atol=1e-12)
     # --units mm: T (and P2, Q) rescaled, geometry unchanged
-    from service.cli import main
+    from service.cli.main import main
 
     assert (
         main(
@@ -796,7 +796,7 @@ def test_ros_import_round_trip(tmp_path):
 
 def test_ros_handwritten_file_in_metres(tmp_path):
     """A rectified camera_info pair (identity R, no distortion): baseline from P2[0,3] = -fx·B."""
-    from service.calibration import calibration_from_ros, parse_ros_camera_info
+    from service.calib.calibration import calibration_from_ros, parse_ros_camera_info
 
     def info(name, tx):
         return (
@@ -849,7 +849,7 @@ def test_cli_regression_from_csv_keeps_the_rest_of_the_file(tmp_path, capsys):
     for name in ("M1", "D1", "M2", "D2", "R", "T", "R1", "R2", "P1", "P2", "Q"):
         np.testing.assert_array_equal(getattr(after, name), getattr(before, name))
     assert after.units == before.units and after.image_size == before.image_size
-    from service.depth import DistanceRegression
+    from service.fusion.depth import DistanceRegression
 
     model = DistanceRegression.from_dict(after.regression)
     # the fitted model recovers the true law better than z = fB/d does
@@ -858,7 +858,7 @@ def test_cli_regression_from_csv_keeps_the_rest_of_the_file(tmp_path, capsys):
     assert np.max(np.abs(fb / test_d / np.array([60.0, 150.0, 300.0]) - 1)) > 0.02
     # --out writes elsewhere and leaves the input alone; --json
     text = path.read_text()
-    from service.cli import main
+    from service.cli.main import main
 
     assert (
         main(
@@ -915,7 +915,7 @@ def test_cli_regression_from_image_pairs(tmp_path, capsys):
     # a pair of the wrong size is refused naming the line
     cv2.imwrite(str(tmp_path / "big_L.png"), np.zeros((480, 640, 3), np.uint8))
     (tmp_path / "samples.csv").write_text(lines[0] + "\nbig_L.png,big_L.png,100,0,0,10,10\n")
-    from service.cli import main
+    from service.cli.main import main
 
     assert (
         main(["calibrate", "regression", "--calibration", str(path), "--samples", str(tmp_path / "samples.csv")]) == 2

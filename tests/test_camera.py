@@ -9,11 +9,11 @@ import cv2
 import numpy as np
 import pytest
 
-from service.camera import FileSource, SimSource, V4L2Source, open_pair_source, read_stamps, scan_recording
-from service.config import CamerasConfig, load_config
-from service.errors import CameraError
-from service.model import TruthObject
-from service.sim import SimRig
+from service.core.config import CamerasConfig, load_config
+from service.core.errors import CameraError
+from service.core.model import TruthObject
+from service.io.cameras import FileSource, SimSource, V4L2Source, open_pair_source, read_stamps, scan_recording
+from service.sim.rig import SimRig
 from tests.conftest import shared_path
 
 SCENES = ("tsukuba", "venus", "teddy", "cones", "sawtooth", "bull", "poster", "barn1")
@@ -220,13 +220,13 @@ def test_config_to_file_source(tmp_path):
 
 
 class RenderedRig:
-    """A real rendered scene (service.render): a ball rolling towards the rig on a textured floor.
+    """A real rendered scene (service.sim.render): a ball rolling towards the rig on a textured floor.
 
     Poses are rendered once (cheap tests); ``pair(k)`` returns pose ``k % n`` with its truth.
     """
 
     def __init__(self, n=4, size=(320, 240)):
-        from service import render
+        from service.sim import render
 
         left_cam, right_cam = render.stereo_rig(f_px=300.0, baseline_cm=6.0, width=size[0], height=size[1])
         floor = render.Floor(seed=3)
@@ -366,7 +366,7 @@ def run_cli(*argv, timeout=60):
 
 
 def test_record_from_a_file_source_round_trips(tmp_path):
-    from service.cli_tools import record
+    from service.cli.tools import record
 
     views = real_views(6)
     stamps = [1_600_000_000_000_000_000 + 40_000_000 * k for k in range(6)]
@@ -385,7 +385,7 @@ def test_record_from_a_file_source_round_trips(tmp_path):
 
 
 def test_record_from_sim_keeps_truth_and_renumbers(tmp_path, rig):
-    from service.cli_tools import record
+    from service.cli.tools import record
 
     source = SimSource(rig, fps=0)
     source.read(1.0)  # start mid-run: the recording still starts at 000000
@@ -403,7 +403,7 @@ def test_record_from_sim_keeps_truth_and_renumbers(tmp_path, rig):
 
 
 def test_record_seconds_limit_and_refuses_to_overwrite(tmp_path, rig):
-    from service.cli_tools import record
+    from service.cli.tools import record
 
     t0 = time.monotonic()
     summary = record(SimSource(rig, fps=20.0), tmp_path / "out", seconds=0.5)
@@ -434,7 +434,7 @@ def test_record_cli_round_trip(tmp_path):
 
 @pytest.mark.system
 def test_record_cli_from_sim(tmp_path):
-    pytest.importorskip("service.sim", reason="service/sim.py not written yet")
+    pytest.importorskip("service.sim.rig", reason="service/sim/rig.py not written yet")
     result = run_cli("record", "--left", "sim:", "--out", str(tmp_path / "out"), "--count", "3", "--fps", "0")
     assert result.returncode == 0, result.stderr
     # the project's rig built from the config (sim: URL, SimConfig): three pairs with their truth
@@ -572,7 +572,7 @@ def test_a_stalled_camera_is_degraded_within_a_second(tmp_path):
 
 
 def test_sim_loop_cache_renders_each_loop_frame_once():
-    from service.sim import SimRig
+    from service.sim.rig import SimRig
 
     sim = SimRig(supersample=1, loop_s=0.2, fps=30.0)  # a 6-frame loop
     assert sim.loop_frames == 6
@@ -605,8 +605,8 @@ def _read_loop(sim, n):
 
 
 def test_sim_loop_is_stored_and_a_restart_renders_nothing(tmp_path):
-    from service.sim import SimRig
-    from service.sim_cache import BackgroundCache
+    from service.sim.cache import BackgroundCache
+    from service.sim.rig import SimRig
 
     store = BackgroundCache(tmp_path)
     first, pairs = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 7)
@@ -624,8 +624,8 @@ def test_sim_loop_is_stored_and_a_restart_renders_nothing(tmp_path):
 
 
 def test_a_damaged_stored_sim_loop_is_rendered_again(tmp_path):
-    from service.sim import SimRig
-    from service.sim_cache import BackgroundCache
+    from service.sim.cache import BackgroundCache
+    from service.sim.rig import SimRig
 
     store = BackgroundCache(tmp_path)
     _, pairs = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 6)
@@ -646,8 +646,8 @@ def test_a_damaged_stored_sim_loop_is_rendered_again(tmp_path):
 
 
 def test_sim_loop_prerendered_in_worker_processes_matches_the_in_process_render(tmp_path):
-    from service.sim import SimRig
-    from service.sim_cache import BackgroundCache
+    from service.sim.cache import BackgroundCache
+    from service.sim.rig import SimRig
 
     store = BackgroundCache(tmp_path)
     rig = SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3, background_store=store)
@@ -667,8 +667,8 @@ def test_sim_loop_prerendered_in_worker_processes_matches_the_in_process_render(
 
 
 def test_stored_sim_loop_is_read_from_its_file_and_survives_the_file_shrinking(tmp_path):
-    from service.sim import SimRig
-    from service.sim_cache import BackgroundCache
+    from service.sim.cache import BackgroundCache
+    from service.sim.rig import SimRig
 
     store = BackgroundCache(tmp_path)
     _, pairs = _read_loop(SimRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store), 6)
@@ -697,11 +697,11 @@ class _UnrebuildableRig(SimRig):
 
 
 def test_sim_prerender_failing_in_the_workers_falls_back_to_rendering_on_demand(tmp_path, caplog):
-    from service.sim_cache import BackgroundCache
+    from service.sim.cache import BackgroundCache
 
     store = BackgroundCache(tmp_path)
     rig = _UnrebuildableRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store)
-    with caplog.at_level("WARNING", logger="service.camera"):
+    with caplog.at_level("WARNING", logger="service.io.cameras"):
         source = SimSource(rig, fps=0, prerender=2)
     assert "rendering on demand" in caplog.text and "no_such_argument" in caplog.text  # the worker's error
     assert source.status()["prerendered"] == 0
@@ -844,7 +844,7 @@ class _Controls:
 def test_lock_controls_reports_what_the_driver_holds():
     import cv2
 
-    from service.camera import lock_controls
+    from service.io.cameras import lock_controls
 
     cap = _Controls({cv2.CAP_PROP_AUTO_EXPOSURE, cv2.CAP_PROP_EXPOSURE, cv2.CAP_PROP_AUTO_WB})
     got = lock_controls(cap, exposure=150.0, gain=20.0, white_balance=4500.0)

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.config import DEFAULT_CONFIG_PATH, Config, load_config, parse_override, to_dict
-from service.errors import ConfigError
+from service.core.config import DEFAULT_CONFIG_PATH, Config, load_config, parse_override, to_dict
+from service.core.errors import ConfigError
 
 
 def write(tmp_path, text, name="r.toml"):

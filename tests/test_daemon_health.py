@@ -8,9 +8,9 @@ import time
 import msgpack
 import pytest
 
-from service import pipeline
-from service.calibration import ideal_calibration, save_calibration
-from service.config import load_config
+from service.calib.calibration import ideal_calibration, save_calibration
+from service.core.config import load_config
+from service.daemon import pipeline
 from tests.faultkit import free_port, router
 
 pytestmark = pytest.mark.system

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from service.config import load_config
+from service.core.config import load_config
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 UNIT = DEPLOY / "ranging.service"

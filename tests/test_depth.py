@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from service.depth import (
+from service.fusion.depth import (
     DistanceRegression,
     RoiMeasurement,
     depth_from_disparity,
@@ -140,7 +140,7 @@ def test_regression_round_trip_and_report():
 
 
 def test_regression_stored_in_calibration_file(tmp_path):
-    calibration = pytest.importorskip("service.calibration")
+    calibration = pytest.importorskip("service.calib.calibration")
     d, z = _samples(2, offset_px=1.5)
     reg = fit_distance_regression(d, z)
     cal = calibration.ideal_calibration(f_px=F_PX, baseline_cm=B_CM, width=W, height=H)

@@ -8,8 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from service import detect, render
-from service.detect import ColourClass
+from service.detect import colour as detect
+from service.detect.colour import ColourClass
+from service.sim import render
 from tests import daemon_scenes as scenes
 
 

@@ -1,4 +1,4 @@
-"""The colour detector's compiled ball kernels (service/detect_kernels.py) and its bbox-only
+"""The colour detector's compiled ball kernels (service/detect/kernels.py) and its bbox-only
 morphology against the pure-numpy code they replaced (tests/detect_reference.py).
 
 Scenes: rendered rigs (tests/daemon_scenes.py: three heights/pitches/focal lengths, carpet and
@@ -20,8 +20,9 @@ import cv2
 import numpy as np
 import pytest
 
-from service import detect, render
-from service import detect_kernels as kernels
+from service.detect import colour as detect
+from service.detect import kernels
+from service.sim import render
 from tests import daemon_scenes as scenes
 from tests import detect_reference as ref
 

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service import evaluation
-from service.cli_stereo import decode_pfm, encode_pfm, parse_windows
+from service.cli.stereo import decode_pfm, encode_pfm, parse_windows
+from service.stereo import evaluation
 from tests.conftest import ROOT, VENDORED, shared_path
 
 TSUKUBA = VENDORED / "middlebury" / "tsukuba"
@@ -208,7 +208,7 @@ def test_cli_disparity_bad_input(tmp_path, capsys):
         (("evaluate", str(tmp_path / "missing")), ["missing", "no such scene folder"]),
         (("evaluate", str(TSUKUBA), "--windows", "4"), ["--windows: 4 is not an odd window"]),
     ]
-    from service.cli import main
+    from service.cli.main import main
 
     for number, (args, fragments) in enumerate(cases):
         if number in (0, 4, 6):  # through the console entry point: exit code, stderr, no traceback

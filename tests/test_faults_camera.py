@@ -295,9 +295,9 @@ class _SlowGrab:
 
 def run_skewed_daemon(base, tmp_path) -> dict:
     """The daemon in-process on two MJPG captures, the right one late by 50 ms every other grab; its status."""
-    from service import pipeline
-    from service.camera import V4L2Source
-    from service.config import load_config
+    from service.core.config import load_config
+    from service.daemon import pipeline
+    from service.io.cameras import V4L2Source
 
     frames = [cv2.imread(str(base["dir"] / "pairs" / f"{k % 4:06d}_{s}.png")) for k in range(60) for s in "LR"]
     paths = {}

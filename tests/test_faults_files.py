@@ -27,7 +27,7 @@ import pytest
 
 from calibration_tables.ribbon import ribbon_from_dict
 from calibration_tables.table import build_table, load_table, save_table
-from service.calibration import ideal_calibration, load_calibration, save_calibration
+from service.calib.calibration import ideal_calibration, load_calibration, save_calibration
 from tests import faultkit as fk
 from tests.conftest import shared_path
 
@@ -84,7 +84,7 @@ CASES = {
 }
 
 
-# These also run as real processes (the rest in-process through service.cli.main, the same code
+# These also run as real processes (the rest in-process through service.cli.main.main, the same code
 # path from argv to exit code, to keep the suite fast).
 PROCESS_CASES = (
     "calibration-garbage-bytes",
@@ -131,7 +131,7 @@ def _check_bad_start(files, name, result):
 
 @pytest.mark.parametrize("name", list(CASES))
 def test_bad_file_at_start_exits_2_naming_it(files, name, capsys):
-    from service.cli import main
+    from service.cli.main import main
 
     code = main(["serve", "--config", str(_config(files, name))])
     out, err = capsys.readouterr()
@@ -147,7 +147,7 @@ def test_bad_file_at_start_exits_2_naming_it_process(files, process_results, nam
 
 # -- 2. killed midway -----------------------------------------------------------------------------
 
-# The real CLI, paused (SIGSTOP to itself) at one point of service.fileio's write path.
+# The real CLI, paused (SIGSTOP to itself) at one point of service.core.fileio's write path.
 LAUNCHER = r"""
 import os, signal, sys
 point = os.environ["FK_PAUSE"]
@@ -178,7 +178,7 @@ elif point == "replace":
     def replace(src, dst, *a, **k):
         pause(); return real_replace(src, dst, *a, **k)
     os.replace = replace
-from service.cli import main
+from service.cli.main import main
 sys.exit(main(sys.argv[1:]))
 """
 

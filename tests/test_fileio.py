@@ -5,7 +5,7 @@ import stat
 
 import pytest
 
-from service.fileio import atomic_write_bytes, atomic_write_text
+from service.core.fileio import atomic_write_bytes, atomic_write_text
 
 
 def test_new_file_gets_the_umask_mode_and_no_temp_files(tmp_path):

@@ -10,8 +10,10 @@ import pytest
 
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from calibration_tables.table import build_table
-from service import detect, fusion, render
-from service.model import Detection
+from service.core.model import Detection
+from service.detect import colour as detect
+from service.fusion import estimate as fusion
+from service.sim import render
 from tests import daemon_scenes as scenes
 
 
@@ -165,7 +167,7 @@ def _random_hsv(rng, shape=(240, 320)):
 
 @pytest.mark.parametrize("klass", _CLASSES, ids=lambda c: c.label)
 def test_membership_kernel_equals_colour_membership(klass):
-    from service import fusion_kernels
+    from service.fusion import kernels as fusion_kernels
 
     rng = np.random.default_rng(7)
     luts = fusion._lut_array(klass)
@@ -180,7 +182,7 @@ def test_membership_kernel_equals_colour_membership(klass):
 
 def test_rim_costs_equal_match_template():
     # the kernel's SSD is exact; matchTemplate's float32 result agrees to its rounding
-    from service import fusion_kernels
+    from service.fusion import kernels as fusion_kernels
 
     rng = np.random.default_rng(8)
     for trial in range(40):

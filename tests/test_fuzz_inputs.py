@@ -3,7 +3,7 @@
 - The queryable ``ranging/<id>/range`` of the real ``ranging serve`` process, asked with garbage
   parameters: every query gets an error reply (or, for the rare well-formed one, a real answer),
   never an internal error, no timeout; the service stays alive and keeps publishing.
-- Config files, ``--set`` values and CLI arguments through ``service.cli.main`` in-process (the
+- Config files, ``--set`` values and CLI arguments through ``service.cli.main.main`` in-process (the
   same path from argv to exit code as the process; a few cases also as real processes): exit 2
   with one ``error:`` line, never a traceback, never a hang.
 """
@@ -136,8 +136,8 @@ def _alarm(*_):
 
 
 def run_main(argv: list[str], cwd) -> tuple[int, str, str]:
-    """``service.cli.main(argv)`` in-process: (exit code, stdout, stderr); _Hang after 20 s."""
-    from service.cli import main
+    """``service.cli.main.main(argv)`` in-process: (exit code, stdout, stderr); _Hang after 20 s."""
+    from service.cli.main import main
 
     out, err = io.StringIO(), io.StringIO()
     previous = signal.signal(signal.SIGALRM, _alarm)
@@ -270,7 +270,7 @@ def test_garbage_set_values(tmp_path, items, raw):
 def _commands():
     """(command words, option strings) of every sub-command that ends quickly on its own (no daemon,
     no listener, not ``evaluate`` whose defaults are a benchmark over all the shared scenes)."""
-    from service.cli import build_parser
+    from service.cli.main import build_parser
 
     parser = build_parser()
     out = []

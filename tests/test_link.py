@@ -9,7 +9,7 @@ import pytest
 
 from firmware_link import framing as fr
 from firmware_link.link import SerialLink, line_load
-from service.errors import LinkError
+from service.core.errors import LinkError
 from tests.link_pty import PtyPort
 from tests.link_spec_decoder import spec_frame
 

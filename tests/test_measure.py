@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from bench import bench_depth as target
-from service import cli
-from service import render as rd
-from service.calibration import ideal_calibration, load_calibration, save_calibration
-from service.depth import fit_distance_regression
+from service.calib.calibration import ideal_calibration, load_calibration, save_calibration
+from service.cli import main as cli
+from service.fusion.depth import fit_distance_regression
+from service.sim import render as rd
 
 ROOT = Path(__file__).resolve().parents[1]
 F_PX, B_CM, W, H = target.F_PX, target.BASELINE_CM, target.WIDTH, target.HEIGHT
@@ -259,7 +259,7 @@ def bad_files(tmp_path_factory, scene):
     ],
 )
 def test_measure_bad_input_one_message_exit_2(scene, bad_files, change, message, capsys):
-    # in-process through service.cli.main (the same dispatcher and error handling as the console
+    # in-process through service.cli.main.main (the same dispatcher and error handling as the console
     # script; the subprocess tests below check the no-traceback behaviour of the real process)
     d = scene["dir"]
     args = {

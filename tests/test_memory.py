@@ -1,4 +1,4 @@
-"""service.memory: heap trim and dropping idle library code from the resident set (real process memory)."""
+"""service.io.memory: heap trim and dropping idle library code from the resident set (real process memory)."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ _CHILD = r"""
 import sys
 sys.path.insert(0, sys.argv[1])
 import numpy as np
-from service import stereo
-from service.memory import drop_library_text, release_free_memory
+from service.stereo import matcher as stereo
+from service.io.memory import drop_library_text, release_free_memory
 
 def rss_file_kb():
     return int(open('/proc/self/status').read().split('RssFile:')[1].split()[0])

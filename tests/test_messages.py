@@ -8,8 +8,8 @@ import msgpack
 import pytest
 
 from firmware_link import framing as fr
-from service import messages
-from service.model import ObjectEstimate, TruthObject
+from service.core.model import ObjectEstimate, TruthObject
+from service.daemon import messages
 
 
 def _est(i, d, bearing=0.1, conf=0.8, label="ball"):

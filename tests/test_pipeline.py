@@ -17,11 +17,12 @@ import pytest
 
 from calibration_tables.table import load_table, save_table
 from firmware_link import framing as fr
-from service import fusion, pipeline
-from service.calibration import load_calibration, save_calibration
-from service.camera import FileSource
-from service.config import load_config
-from service.model import StereoPair
+from service.calib.calibration import load_calibration, save_calibration
+from service.core.config import load_config
+from service.core.model import StereoPair
+from service.daemon import pipeline
+from service.fusion import estimate as fusion
+from service.io.cameras import FileSource
 from tests import daemon_scenes as scenes
 from tests.faultkit import free_port
 from tests.faultkit import router as _router

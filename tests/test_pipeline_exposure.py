@@ -14,8 +14,10 @@ import math
 import numpy as np
 import pytest
 
-from service import depth, messages, pipeline, render
-from service.model import StereoPair
+from service.core.model import StereoPair
+from service.daemon import messages, pipeline
+from service.fusion import depth
+from service.sim import render
 from tests import daemon_scenes as scenes
 
 pytestmark = pytest.mark.slow

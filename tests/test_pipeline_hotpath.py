@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service.model import StereoPair
-from service.pipeline import FrameProcessor
+from service.core.model import StereoPair
+from service.daemon.pipeline import FrameProcessor
 from tests import daemon_scenes as scenes
 
 
@@ -51,7 +51,7 @@ def test_right_hsv_covers_what_the_rim_match_reads():
     rng = np.random.default_rng(71)
     right = rng.integers(0, 256, (scenes.HEIGHT, scenes.WIDTH, 3), dtype=np.uint8)
     full = cv2.cvtColor(right, cv2.COLOR_BGR2HSV)
-    from service.model import Detection
+    from service.core.model import Detection
 
     for _ in range(50):
         dets, ranges = [], []

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service.render import (
+from service.sim.render import (
     FastDegrader,
     Floor,
     Ribbon,

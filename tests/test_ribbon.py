@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from calibration_tables.ribbon import A4_MM, PACKAGE_DIR, load_ribbon, parse_ribbon, ribbon_svg_pages
-from service.errors import ConfigError
+from service.core.errors import ConfigError
 from tests.conftest import ROOT
 
 SVG = "{http://www.w3.org/2000/svg}"

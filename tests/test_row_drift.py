@@ -16,9 +16,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from service import evaluation, pipeline, stereo
-from service.calibration import ideal_calibration, right_maps_with_row_offset, save_calibration
-from service.config import load_config
+from service.calib.calibration import ideal_calibration, right_maps_with_row_offset, save_calibration
+from service.core.config import load_config
+from service.daemon import pipeline
+from service.stereo import evaluation
+from service.stereo import matcher as stereo
 from tests.faultkit import free_port, router
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,10 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from service import render, sectors
-from service.calibration import ideal_calibration
-from service.model import StereoPair
-from service.pipeline import FrameProcessor
+from service.calib.calibration import ideal_calibration
+from service.core.model import StereoPair
+from service.daemon.pipeline import FrameProcessor
+from service.fusion import sectors
+from service.sim import render
 from tests import daemon_scenes as scenes
 
 
@@ -105,7 +106,7 @@ def test_sector_scan_takes_the_kth_nearest_and_the_detected_objects():
 
 def setup_geometry():
     cal = ideal_calibration(f_px=300, baseline_cm=6, width=320, height=240)
-    from service.fusion import RigGeometry
+    from service.fusion.estimate import RigGeometry
 
     return RigGeometry.from_rectification(cal.rectification(), height_cm=30, pitch_deg=10)
 
@@ -115,7 +116,7 @@ def setup_geometry():
 
 
 def _geometries():
-    from service.fusion import RigGeometry
+    from service.fusion.estimate import RigGeometry
 
     return [scenes.rig(i)["geometry"] for i in range(len(scenes.RIGS))] + [
         RigGeometry(350.0, 161.0, 118.5, 8.0, 40.0, 5.0, 3.0)

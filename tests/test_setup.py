@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from calibration_tables.table import load_table
-from service.calibration import load_calibration
+from service.calib.calibration import load_calibration
 from tests.conftest import shared_path
 
 pytestmark = pytest.mark.system

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service.setup_live import board_disparity, swapped_by_calibration
+from service.cli.setup_live import board_disparity, swapped_by_calibration
 
 ROOT = Path(__file__).resolve().parents[1]
 RIG1 = ROOT.parent / "shared" / "data" / "calibration" / "rig1" / "pairs"
@@ -67,7 +67,7 @@ def test_live_setup_on_a_recording_checks_the_cameras_calibrates_and_resumes(tmp
     cameras = (out / "cameras.txt").read_text()
     assert "1280x720" in cameras and "left/right: as given" in cameras
     assert len(list((out / "pairs").glob("*_L.png"))) == 10 and len(list((out / "pairs").glob("*_R.png"))) == 10
-    from service.calibration import load_calibration
+    from service.calib.calibration import load_calibration
 
     cal = load_calibration(out / "rig.yaml")
     assert cal.rectification().baseline_cm == pytest.approx(8.0, rel=0.03)  # rig1: 80.2 mm published
@@ -140,8 +140,8 @@ def test_live_setup_ends_with_a_known_distance_check(tmp_path, told_cm, fails):
     """The last step measures a target the user puts at a known distance: a rendered textured
     board 120 cm ahead of an ideal rig (f = 293 px, B = 16 cm); told 120 cm the set-up passes, told
     100 cm (20 % off) it fails with exit 1 and says so. Calibration and table exist: skipped."""
-    from service import render as rd
-    from service.calibration import ideal_calibration, save_calibration
+    from service.calib.calibration import ideal_calibration, save_calibration
+    from service.sim import render as rd
 
     left_cam, right_cam = rd.stereo_rig(f_px=293.0, baseline_cm=16.0, width=320, height=240, pitch_deg=0.0)
     board = rd.board_facing(left_cam, 120.0, (80.0, 60.0), seed=5, texel_cm=0.4)

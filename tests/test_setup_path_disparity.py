@@ -8,7 +8,7 @@ import faultkit as fk
 import numpy as np
 import pytest
 
-from service.cli_stereo import map_range, parse_range, preview_png
+from service.cli.stereo import map_range, parse_range, preview_png
 
 TSUKUBA = fk.ROOT / "tests" / "data" / "middlebury" / "tsukuba"
 PAIR = [str(TSUKUBA / "left.png"), str(TSUKUBA / "right.png")]

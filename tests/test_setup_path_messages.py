@@ -17,9 +17,9 @@ from pathlib import Path
 import faultkit as fk
 import pytest
 
-from service.config import load_config
-from service.errors import ConfigError
-from service.fileio import NotWritableError, atomic_write_text, check_writable
+from service.core.config import load_config
+from service.core.errors import ConfigError
+from service.core.fileio import NotWritableError, atomic_write_text, check_writable
 
 TSUKUBA = fk.ROOT / "tests" / "data" / "middlebury" / "tsukuba"
 

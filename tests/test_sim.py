@@ -12,9 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
-from service.model import TruthObject
-from service.render import sphere_bboxes
-from service.sim import SCALE2_RIBBON, SimRig
+from service.core.model import TruthObject
+from service.sim.render import sphere_bboxes
+from service.sim.rig import SCALE2_RIBBON, SimRig
 
 ROOT = Path(__file__).resolve().parents[1]
 LOG = logging.getLogger(__name__)
@@ -188,9 +188,9 @@ def test_intrinsics_and_calibration(rigs):
     (ul, vl, zl), (ur, vr, _) = (cam.project(centre) for cam in rig.cameras)
     assert math.isclose(ul - ur, info["f_px"] * info["baseline_cm"] / zl) and math.isclose(vl, vr)
     try:
-        from service.calibration import ideal_calibration  # noqa: F401
+        from service.calib.calibration import ideal_calibration  # noqa: F401
     except ImportError:
-        pytest.skip("service.calibration.ideal_calibration not available")
+        pytest.skip("service.calib.calibration.ideal_calibration not available")
     cal = rig.calibration()
     assert tuple(cal.image_size) == (320, 240)
     assert np.allclose(cal.M1, [[586.491, 0, 159.5], [0, 586.491, 119.5], [0, 0, 1]])

@@ -12,7 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service import evaluation, stereo
+from service.stereo import evaluation
+from service.stereo import matcher as stereo
 from tests.conftest import VENDORED, shared_path
 
 TSUKUBA = VENDORED / "middlebury" / "tsukuba"

@@ -10,7 +10,7 @@ import uuid
 
 import pytest
 
-from service import systemd
+from service.io import systemd
 
 
 @pytest.fixture
@@ -95,7 +95,7 @@ def test_a_dead_socket_returns_false_without_raising(tmp_path):
 def test_from_a_child_process_like_systemd_runs_us(notify_socket):
     """The real service process: its environment carries NOTIFY_SOCKET, as under systemd."""
     path, sock = notify_socket
-    code = "from service import systemd; import sys; sys.exit(0 if systemd.ready() and systemd.status('up') else 1)"
+    code = "from service.io import systemd; import sys; sys.exit(0 if systemd.ready() and systemd.status('up') else 1)"
     env = dict(os.environ, NOTIFY_SOCKET=path, PYTHONPATH=os.getcwd())
     result = subprocess.run([sys.executable, "-c", code], env=env, cwd=os.path.dirname(os.path.dirname(__file__)))
     assert result.returncode == 0

@@ -1,4 +1,4 @@
-"""The adapted-scale floor table on rendered floor scenes (service/render.py) with exact truth.
+"""The adapted-scale floor table on rendered floor scenes (service/sim/render.py) with exact truth.
 
 Scenes: 320×240 pinhole cameras 40-60 cm above the floor, pitched 15-25° down, up to ±2° of yaw
 and roll, f 195-215 px (a ~75° webcam), webcam degradation (blur, noise, JPEG); the scale 2.0
@@ -21,8 +21,8 @@ import pytest
 from calibration_tables.report import RANGES, Truth, evaluate
 from calibration_tables.ribbon import RibbonSpec, load_ribbon
 from calibration_tables.table import FloorTable, build_table, load_table, save_table, table_to_bytes
-from service.errors import CalibrationError
-from service.render import Floor, Ribbon, TexturedPlane, degrade_webcam, render, stereo_rig
+from service.core.errors import CalibrationError
+from service.sim.render import Floor, Ribbon, TexturedPlane, degrade_webcam, render, stereo_rig
 from tests.conftest import ROOT
 
 SPEC = load_ribbon("scale2")
@@ -445,7 +445,7 @@ def test_known_intrinsics_pin_down_the_far_field():
 
 @pytest.mark.system
 def test_cli_build_with_a_stereo_calibration(tmp_path):
-    from service.calibration import ideal_calibration, save_calibration
+    from service.calib.calibration import ideal_calibration, save_calibration
 
     cam, image, _ = _pose_table(4)
     calib = tmp_path / "rig.yaml"

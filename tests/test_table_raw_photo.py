@@ -22,7 +22,7 @@ from calibration_tables import raw_accuracy, sim_raw
 from calibration_tables.report import Truth, evaluate
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from calibration_tables.table import load_table
-from service.calibration import rectify_left, rectify_left_points, save_calibration
+from service.calib.calibration import rectify_left, rectify_left_points, save_calibration
 
 ROOT = Path(__file__).resolve().parents[1]
 RANGING = str(Path(sys.executable).with_name("ranging"))

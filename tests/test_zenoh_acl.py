@@ -16,9 +16,9 @@ import msgpack
 import pytest
 import zenoh
 
-from service.config import ZenohConfig
-from service.errors import RangingError
-from service.zenoh_io import ZenohOutput, open_session, query_range, wait_for
+from service.core.config import ZenohConfig
+from service.core.errors import RangingError
+from service.io.zenoh_io import ZenohOutput, open_session, query_range, wait_for
 from tests.faultkit import free_port
 
 ROOT = Path(__file__).resolve().parents[1]

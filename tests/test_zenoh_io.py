@@ -15,8 +15,16 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from service.config import ZenohConfig, load_config
-from service.zenoh_io import ZenohOutput, ZenohSubscriber, build_zenoh_config, keys, open_session, query_range, wait_for
+from service.core.config import ZenohConfig, load_config
+from service.io.zenoh_io import (
+    ZenohOutput,
+    ZenohSubscriber,
+    build_zenoh_config,
+    keys,
+    open_session,
+    query_range,
+    wait_for,
+)
 from tests.faultkit import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -334,7 +342,7 @@ def test_build_config_applies_our_keys_on_a_base_file(tmp_path):
     assert conf.get_json("connect/endpoints") == '["tcp/10.0.0.1:7447"]'  # empty list: the file's kept
     assert conf.get_json("scouting/multicast/enabled") == "false"
     assert '"period_max_ms":700' in conf.get_json("connect/retry").replace(" ", "")
-    from service.errors import ConfigError
+    from service.core.errors import ConfigError
 
     (tmp_path / "bad.json5").write_text("{ mode: ")
     with pytest.raises(ConfigError, match="bad.json5"):
@@ -446,7 +454,7 @@ def test_ranging_listen_refuses_a_bad_port_in_one_line(endpoint, says):
 
 
 def test_endpoint_ports_are_checked_in_the_config_too():
-    from service.errors import ConfigError
+    from service.core.errors import ConfigError
 
     with pytest.raises(ConfigError, match=r"zenoh.connect.0: must be a port within 1-65535 \(got 99999\).*\(--set"):
         load_config(None, ['zenoh.connect=["tcp/127.0.0.1:99999"]'])
@@ -474,7 +482,7 @@ def test_ranging_listen_says_nothing_was_received_and_exits_1():
 
 
 def test_default_listen_endpoint_is_fixed_and_a_client_does_not_listen():
-    from service.config import DEFAULT_ZENOH_LISTEN
+    from service.core.config import DEFAULT_ZENOH_LISTEN
 
     assert DEFAULT_ZENOH_LISTEN == "tcp/0.0.0.0:7447"
     assert load_config().zenoh.listen == (DEFAULT_ZENOH_LISTEN,)
@@ -499,7 +507,7 @@ def test_default_listen_endpoint_is_fixed_and_a_client_does_not_listen():
 
 
 def test_a_port_in_use_is_one_line_naming_the_port_without_rust_paths(endpoint):
-    from service.errors import RangingError
+    from service.core.errors import RangingError
 
     holder = open_session(zc("peer", listen=[endpoint]))
     port = endpoint.rsplit(":", 1)[1]
@@ -558,7 +566,7 @@ def test_a_second_demo_on_the_same_port_stops_with_one_line(tmp_path):
 def test_listen_view_block_for_a_terminal():
     import io
 
-    from service.cli_tools import ListenView
+    from service.cli.tools import ListenView
 
     stream = io.StringIO()
     view = ListenView(stream, tty=True)
@@ -603,7 +611,7 @@ def test_listen_view_block_for_a_terminal():
 def test_listen_block_fits_80_columns_and_marks_old_messages():
     import io
 
-    from service.cli_tools import ListenView
+    from service.cli.tools import ListenView
 
     status = {
         "stamp_ns": 1797522386973835433,

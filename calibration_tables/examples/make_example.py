@@ -29,7 +29,7 @@ import numpy as np
 
 from calibration_tables import sim_raw
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
-from service.calibration import save_calibration
+from service.calib.calibration import save_calibration
 
 HERE = Path(__file__).resolve().parent
 SEED = 2026
@@ -37,7 +37,7 @@ LOOKUPS = ((160.0, 150.0), (160.0, 100.0), (100.0, 80.0), (230.0, 70.0), (160.0,
 
 
 def _cli(argv: list[str]) -> dict:
-    from service.cli import main
+    from service.cli.main import main
 
     buffer = io.StringIO()
     with contextlib.redirect_stdout(buffer), contextlib.redirect_stderr(io.StringIO()):

@@ -1,0 +1,667 @@
+"""From detections to object estimates: stereo distance, table distance, fused, in floor coordinates.
+
+Pure functions on arrays (cm inside, metres and radians in `service.core.model.ObjectEstimate`).
+
+Geometry
+--------
+`RigGeometry` is the left rectified camera placed in the world frame of ARCHITECTURE.md (X right,
+Y forward, Z up, cm, floor Z = 0, origin the floor point below the left camera's centre, heading
++Y): height above the floor, pitch (down-tilt), roll. Stereo alone gives a 3-D point in the camera
+frame; the geometry turns it into floor coordinates. It comes from the rig (the simulator knows
+its own), or is fitted to a floor table (`fit_floor_geometry`: the table maps floor pixels to floor
+distances, which pins down height and pitch).
+
+Distances of one object
+-----------------------
+- **stereo**: a ball's disparity is measured on its rim, the only texture a uniformly coloured
+  ball has: the ball's ROI is block-matched between the two rectified views on its colour
+  membership image (soft 0..1: 1 inside the colour class, 0 outside, so the rim is the ROI's one
+  edge and the textured background cannot pull the match), SSD over the disparity range,
+  parabolic sub-pixel minimum. The disparity is that of the sphere's centre (both silhouettes are
+  centred on its projections), so z = f·B/d is the centre's depth. Other objects use the CBMA map's
+  robust ROI disparity (`service.fusion.depth.measure_roi`). Expected error σ_z = z²·σ_d/(f·B).
+- **table**: the floor contact point's pixel looked up in the floor table. A ball's contact point
+  is the floor point below its centre: the ray through the circle's centre meets the plane
+  Z = radius at the centre, the contact point is straight below, and it is projected back into the
+  image. The table holds only for points on the floor inside its field; its expected error is
+  |∂D/∂v|·σ_v (σ_v the contact row's uncertainty) plus the table's own relative error.
+- **fused**: inverse-variance weighting of the two; when they disagree by more than 3σ of the
+  difference the better one alone is kept and the confidence drops.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from service.core.model import Detection, ObjectEstimate
+from service.fusion.kernels import floor_table_distance, pick_minimum, rim_costs
+
+# Expected errors (defaults; see the module docstring).
+SIGMA_D_RIM_PX = 0.2  # rim match disparity error, px (sub-pixel SAD on a silhouette)
+SIGMA_D_MAP_PX = 0.5  # CBMA map ROI disparity error, px
+SIGMA_V_CONTACT_PX = 0.4  # contact row error, px (circle fit + geometry)
+TABLE_REL_ERROR = 0.01  # the table's own relative error (interpolation between stripe edges)
+CONSISTENCY_SIGMAS = 3.0
+
+
+def _rotation_world_to_camera(pitch_deg: float, roll_deg: float) -> np.ndarray:
+    """World (X right, Y forward, Z up) → OpenCV camera (x right, y down, z forward).
+
+    Pitch tilts the optical axis down by ``pitch_deg``; roll turns the camera about its optical
+    axis (right-hand rule about camera +z: positive turns its x axis towards its y axis). The
+    convention of `service.sim.render.rig_orientation` (yaw 0: the camera defines the heading).
+    """
+    p, r = math.radians(pitch_deg), math.radians(roll_deg)
+    rot_x = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(-p), -math.sin(-p)], [0.0, math.sin(-p), math.cos(-p)]])
+    rot_z = np.array([[math.cos(r), -math.sin(r), 0.0], [math.sin(r), math.cos(r), 0.0], [0.0, 0.0, 1.0]])
+    base = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # level camera looking along +Y
+    return (rot_x @ base @ rot_z).T
+
+
+@dataclass(frozen=True, eq=False)
+class RigGeometry:
+    """The left rectified camera in the world frame.
+
+    Parameters
+    ----------
+    focal_px, cx, cy : float
+        Rectified left camera (P1), px.
+    baseline_cm : float
+        Stereo baseline, cm.
+    height_cm : float
+        Height of the left camera's centre above the floor, cm.
+    pitch_deg, roll_deg : float
+        Down-tilt and roll of the (unrectified) left camera, degrees.
+    rect_rotation : numpy.ndarray, optional
+        R1 of the rectification (x_rect = R1·x_cam); None = identity.
+    """
+
+    focal_px: float
+    cx: float
+    cy: float
+    baseline_cm: float
+    height_cm: float
+    pitch_deg: float
+    roll_deg: float = 0.0
+    rect_rotation: np.ndarray | None = None
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for name in ("focal_px", "baseline_cm", "height_cm"):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {getattr(self, name)!r}")
+        for name in ("cx", "cy", "pitch_deg", "roll_deg"):
+            if not math.isfinite(float(getattr(self, name))):
+                raise ValueError(f"{name} must be finite, got {getattr(self, name)!r}")
+        w2c = _rotation_world_to_camera(self.pitch_deg, self.roll_deg)
+        if self.rect_rotation is not None:
+            w2c = np.asarray(self.rect_rotation, np.float64) @ w2c
+        object.__setattr__(self, "_w2c", w2c)
+        object.__setattr__(self, "_c2w", w2c.T.copy())
+        # the same matrices as plain floats, row-major: the one-point methods below work on
+        # Python floats (a 3-element numpy operation costs microseconds, a float one nanoseconds)
+        object.__setattr__(self, "_w2c_f", tuple(float(x) for x in w2c.ravel()))
+        object.__setattr__(self, "_c2w_f", tuple(float(x) for x in w2c.T.ravel()))
+        object.__setattr__(
+            self, "_scalars", (float(self.focal_px), float(self.cx), float(self.cy), float(self.height_cm))
+        )
+
+    @classmethod
+    def from_rectification(cls, rect, *, height_cm: float, pitch_deg: float, roll_deg: float = 0.0) -> "RigGeometry":
+        """From a `service.calib.calibration.Rectification` and the rig's pose."""
+        r1 = None if getattr(rect, "identity", False) else np.asarray(rect.R1, np.float64)
+        return cls(rect.focal_px, rect.cx, rect.cy, rect.baseline_cm, height_cm, pitch_deg, roll_deg, r1)
+
+    @property
+    def camera_to_world_rotation(self) -> np.ndarray:
+        return self._c2w
+
+    @property
+    def origin(self) -> np.ndarray:
+        """The left camera's centre in the world, cm."""
+        return np.array([0.0, 0.0, float(self.height_cm)])
+
+    def rays(self, u, v) -> np.ndarray:
+        """World directions (…×3, not normalised: camera z component 1) through pixels (u, v)."""
+        u = np.asarray(u, np.float64)
+        v = np.asarray(v, np.float64)
+        cam = np.stack([(u - self.cx) / self.focal_px, (v - self.cy) / self.focal_px, np.ones_like(u)], axis=-1)
+        return cam @ self._c2w.T
+
+    def camera_to_world(self, points_cam) -> np.ndarray:
+        """Rectified-camera points (…×3, cm) → world points (…×3, cm)."""
+        return np.asarray(points_cam, np.float64) @ self._c2w.T + self.origin
+
+    def world_to_pixel(self, points_world) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Project world points (…×3, cm): (u, v, z_cam)."""
+        cam = (np.asarray(points_world, np.float64) - self.origin) @ self._w2c.T
+        z = cam[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.focal_px * cam[..., 0] / z + self.cx
+            v = self.focal_px * cam[..., 1] / z + self.cy
+        return u, v, z
+
+    def plane_point(self, u, v, z_world: float = 0.0) -> np.ndarray:
+        """Where the rays through (u, v) meet the plane Z = ``z_world`` (…×3, cm; NaN: no hit ahead)."""
+        d = self.rays(u, v)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (z_world - self.height_cm) / d[..., 2]
+        t = np.where(t > 0, t, np.nan)
+        return self.origin + d * t[..., None]
+
+    # -- one point, plain floats (the per-object hot path; same results as the array methods
+    #    above up to float rounding, see tests/test_fusion.py)
+
+    def ray_point(self, u: float, v: float) -> tuple[float, float, float]:
+        """World direction (camera z component 1) through one pixel: `rays` for one point."""
+        f, cx, cy, _ = self._scalars
+        a = (u - cx) / f
+        b = (v - cy) / f
+        m = self._c2w_f
+        return (m[0] * a + m[1] * b + m[2], m[3] * a + m[4] * b + m[5], m[6] * a + m[7] * b + m[8])
+
+    def camera_to_world_point(self, x: float, y: float, z: float) -> tuple[float, float, float]:
+        """One rectified-camera point (cm) → world (cm): `camera_to_world` for one point."""
+        m = self._c2w_f
+        return (
+            m[0] * x + m[1] * y + m[2] * z,
+            m[3] * x + m[4] * y + m[5] * z,
+            m[6] * x + m[7] * y + m[8] * z + self._scalars[3],
+        )
+
+    def world_to_pixel_point(self, x: float, y: float, z: float) -> tuple[float, float, float]:
+        """Project one world point (cm): (u, v, z_cam); u, v NaN when z_cam is 0."""
+        f, cx, cy, height = self._scalars
+        m = self._w2c_f
+        z -= height
+        xc = m[0] * x + m[1] * y + m[2] * z
+        yc = m[3] * x + m[4] * y + m[5] * z
+        zc = m[6] * x + m[7] * y + m[8] * z
+        if zc == 0.0:
+            return math.nan, math.nan, zc
+        return f * xc / zc + cx, f * yc / zc + cy, zc
+
+    def plane_point_at(self, u: float, v: float, z_world: float = 0.0) -> tuple[float, float, float] | None:
+        """Where the ray through one pixel meets the plane Z = ``z_world`` (cm); None: no hit ahead.
+
+        `plane_point` for one point (whose NaN result is None here).
+        """
+        dx, dy, dz = self.ray_point(u, v)
+        if dz == 0.0:
+            return None
+        height = self._scalars[3]
+        t = (z_world - height) / dz
+        if not t > 0:
+            return None
+        p = (dx * t, dy * t, height + dz * t)
+        if not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])):
+            return None
+        return p
+
+    def floor_disparity(self, shape: tuple[int, int]) -> np.ndarray:
+        """Per-pixel disparity the bare floor would have (float32 H×W, px; 0 above the horizon). Cached."""
+        key = ("floor_disparity", tuple(shape))
+        if key not in self._cache:
+            height, width = shape
+            vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
+            d = self.rays(uu, vv)
+            # floor depth along the camera's z: t with camera-z component 1 → z_cam = t
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = -self.height_cm / d[..., 2]
+                disp = np.where(t > 0, self.focal_px * self.baseline_cm / t, 0.0)
+            out = disp.astype(np.float32)
+            out.setflags(write=False)
+            self._cache[key] = out
+        return self._cache[key]
+
+    def pixel_tables(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-pixel world ray components (dx, dy, dz) with camera z = 1 (float32 H×W each). Cached."""
+        key = ("rays", tuple(shape))
+        if key not in self._cache:
+            height, width = shape
+            vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
+            d = self.rays(uu, vv).astype(np.float32)
+            tables = (d[..., 0].copy(), d[..., 1].copy(), d[..., 2].copy())
+            for t in tables:
+                t.setflags(write=False)
+            self._cache[key] = tables
+        return self._cache[key]
+
+
+# --------------------------------------------------------------------------------------------
+# Floor geometry from a table
+
+
+def fit_floor_geometry(
+    samples_uvd,
+    *,
+    focal_px: float,
+    cx: float,
+    cy: float,
+    baseline_cm: float,
+    rect_rotation: np.ndarray | None = None,
+    pitch_range_deg: tuple[float, float] = (-10.0, 80.0),
+) -> tuple[RigGeometry, float]:
+    """Fit the camera's height, pitch and roll to floor samples (pixel → ground distance).
+
+    Parameters
+    ----------
+    samples_uvd : array-like, N×3
+        ``(u, v, distance_cm)``: floor pixels and their ground distance from the camera's foot
+        point (e.g. a floor table's lookups over its field).
+    focal_px, cx, cy, baseline_cm : float
+        Rectified left camera.
+    pitch_range_deg : (float, float)
+        Pitches searched, degrees.
+
+    Returns
+    -------
+    (RigGeometry, rms_rel)
+        The geometry and the fit's RMS relative residual. Ground distance is linear in the
+        height for fixed angles, so height is solved in closed form for each (pitch, roll) of a
+        coarse-to-fine search.
+    """
+    s = np.asarray(samples_uvd, np.float64)
+    if s.ndim != 2 or s.shape[1] != 3:
+        raise ValueError(f"samples must be N×3 (u, v, distance_cm), got shape {s.shape}")
+    s = s[np.all(np.isfinite(s), axis=1) & (s[:, 2] > 0)]
+    if len(s) < 6:
+        raise ValueError(f"need at least 6 finite floor samples to fit the floor, got {len(s)}")
+    u, v, dist = s[:, 0], s[:, 1], s[:, 2]
+
+    def residual(pitch: float, roll: float) -> tuple[float, float]:
+        g = RigGeometry(focal_px, cx, cy, baseline_cm, 1.0, pitch, roll, rect_rotation)
+        p = g.plane_point(u, v, 0.0)  # for unit height: ground distance scales with the height
+        unit = np.hypot(p[:, 0], p[:, 1])
+        ok = np.isfinite(unit)
+        if ok.sum() < 0.8 * len(unit):
+            return math.inf, 1.0
+        w = 1.0 / dist[ok] ** 2  # relative residuals
+        h = float(np.sum(w * unit[ok] * dist[ok]) / np.sum(w * unit[ok] ** 2))
+        rel = (h * unit[ok] - dist[ok]) / dist[ok]
+        return float(np.sqrt(np.mean(rel**2)) + (len(unit) - ok.sum())), h
+
+    best = (math.inf, 0.0, 0.0, 1.0)
+    lo, hi = pitch_range_deg
+    for pitch in np.arange(lo, hi + 1e-9, 1.0):
+        err, h = residual(float(pitch), 0.0)
+        if err < best[0]:
+            best = (err, float(pitch), 0.0, h)
+    step = 0.5
+    for _ in range(12):  # coordinate refinement in pitch and roll
+        err0, p0, r0, _h = best
+        for dp, dr in ((step, 0), (-step, 0), (0, step), (0, -step)):
+            err, h = residual(p0 + dp, r0 + dr)
+            if err < best[0]:
+                best = (err, p0 + dp, r0 + dr, h)
+        if best[1] == p0 and best[2] == r0:
+            step /= 2.0
+    err, pitch, roll, h = best
+    return RigGeometry(focal_px, cx, cy, baseline_cm, h, pitch, roll, rect_rotation), err
+
+
+# --------------------------------------------------------------------------------------------
+# Stereo on a ball's rim
+
+
+_LUT_CACHE: dict = {}
+
+
+def _membership_luts(colour_class) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per HSV box, uint8 penalty tables (255 = one whole unit) for H, S and V (cached per class)."""
+    key = colour_class.hsv_ranges
+    luts = _LUT_CACHE.get(key)
+    if luts is None:
+        luts = []
+        h = np.arange(256, dtype=np.float64)
+        for lo, hi in colour_class.hsv_ranges:
+            if lo[0] <= hi[0]:
+                centre, half = 0.5 * (lo[0] + hi[0]), 0.5 * (hi[0] - lo[0])
+            else:  # wrapping hue range
+                span = hi[0] + 180 - lo[0]
+                centre, half = (lo[0] + 0.5 * span) % 180, 0.5 * span
+            dh = np.abs(h - centre)
+            dh = np.minimum(dh, 180.0 - dh) - half
+            pen_h = np.maximum(dh, 0.0) / 8.0
+            pen_s = (np.maximum(lo[1] - h, 0.0) + np.maximum(h - hi[1], 0.0)) / 40.0
+            pen_v = (np.maximum(lo[2] - h, 0.0) + np.maximum(h - hi[2], 0.0)) / 40.0
+            luts.append(tuple(np.clip(np.rint(255.0 * p), 0, 255).astype(np.uint8) for p in (pen_h, pen_s, pen_v)))
+        _LUT_CACHE[key] = luts
+    return luts
+
+
+def colour_membership(hsv: np.ndarray, colour_class) -> np.ndarray:
+    """Soft membership (uint8, 255 = inside) of HSV pixels in a colour class: full inside its boxes,
+    falling linearly to 0 over 8 hue steps, 40 saturation or value steps outside."""
+    hsv = np.ascontiguousarray(hsv)
+    h, s_, v = cv2.split(hsv)
+    out = None
+    for lut_h, lut_s, lut_v in _membership_luts(colour_class):
+        penalty = cv2.add(cv2.add(cv2.LUT(h, lut_h), cv2.LUT(s_, lut_s)), cv2.LUT(v, lut_v))  # saturating
+        member = cv2.subtract(np.full_like(penalty, 255), penalty)
+        out = member if out is None else cv2.max(out, member)
+    return out
+
+
+def _lut_array(colour_class) -> np.ndarray:
+    """`_membership_luts` of a class stacked as uint8 (boxes, 3, 256) for the kernel (cached)."""
+    key = ("array", colour_class.hsv_ranges)
+    arr = _LUT_CACHE.get(key)
+    if arr is None:
+        # writable like `warm_kernels`' tables: numba compiles read-only arrays separately
+        arr = np.ascontiguousarray(np.stack([np.stack(box) for box in _membership_luts(colour_class)]), np.uint8)
+        _LUT_CACHE[key] = arr
+    return arr
+
+
+def _check_hsv_pair(left_hsv: np.ndarray, right_hsv: np.ndarray) -> None:
+    for name, a in (("left_hsv", left_hsv), ("right_hsv", right_hsv)):
+        if not isinstance(a, np.ndarray) or a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
+            raise ValueError(
+                f"{name} must be an H×W×3 uint8 HSV image, got "
+                f"{getattr(a, 'shape', type(a).__name__)} {getattr(a, 'dtype', '')}"
+            )
+    if left_hsv.shape != right_hsv.shape:
+        raise ValueError(f"left_hsv and right_hsv must have one shape, got {left_hsv.shape} and {right_hsv.shape}")
+
+
+def warm_kernels(table=None) -> None:
+    """Load (or compile, once) the compiled kernels now, not on the first ball: the rim match's
+    and, given the floor table, its point lookup (for the table's own array types)."""
+    hsv = np.zeros((8, 8, 3), np.uint8)
+    luts = np.zeros((1, 3, 256), np.uint8)
+    pick_minimum(rim_costs(hsv, hsv, luts, 0, 4, 4, 8, 0, 4))
+    if table is not None:
+        table_distances(table, [0.0], [0.0])
+
+
+def rim_disparity(
+    left_hsv: np.ndarray,
+    right_hsv: np.ndarray,
+    detection: Detection,
+    colour_class,
+    *,
+    max_disparity: int,
+    min_disparity: int = 0,
+    margin_px: int = 3,
+) -> tuple[float, float]:
+    """Disparity of a colour blob measured on its rim (see the module docstring).
+
+    Parameters
+    ----------
+    left_hsv, right_hsv : numpy.ndarray
+        H×W×3 uint8 HSV of the rectified views.
+    detection : Detection
+        The blob in the left view.
+    colour_class : ColourClass
+        Its class (for the membership image).
+    max_disparity, min_disparity : int
+        Disparities searched: min_disparity .. max_disparity - 1 px.
+    margin_px : int
+        The ROI is the bbox grown by this many pixels (the rim must be inside it).
+
+    Returns
+    -------
+    (disparity_px, quality)
+        NaN when nothing matched; ``quality`` 0..1: how much better the best match is than the
+        median cost (1 = a sharp, unique minimum).
+
+    Notes
+    -----
+    One compiled pass (`service.fusion.kernels.rim_costs`): memberships and exact integer SSD.
+    tests/fusion_reference.py keeps the OpenCV version it replaced (float32 SSD), the reference
+    it is tested against.
+    """
+    _check_hsv_pair(left_hsv, right_hsv)
+    height, width = left_hsv.shape[:2]
+    x0, y0, x1, y1 = (int(c) for c in detection.bbox)
+    x0, y0 = max(0, x0 - margin_px), max(0, y0 - margin_px)
+    x1, y1 = min(width, x1 + margin_px), min(height, y1 + margin_px)
+    d_lo = max(0, int(min_disparity) - 1)
+    d_hi = min(int(max_disparity), x0 + 1)  # the right ROI must stay in the image: x0 - d >= 0
+    if d_hi - d_lo < 3 or x1 - x0 < 3 or y1 - y0 < 3:
+        return float("nan"), 0.0
+    costs = rim_costs(
+        np.ascontiguousarray(left_hsv),
+        np.ascontiguousarray(right_hsv),
+        _lut_array(colour_class),
+        y0,
+        y1,
+        x0,
+        x1,
+        d_lo,
+        d_hi,
+    )
+    index, quality = pick_minimum(costs)
+    if not math.isfinite(index):
+        return float("nan"), 0.0  # minimum at a range end: not found inside the range
+    return d_lo + float(index), float(quality)
+
+
+# --------------------------------------------------------------------------------------------
+# One object
+
+
+def table_distance(table, u: float, v: float) -> float:
+    """Ground distance (cm) a floor table gives for pixel (u, v); NaN outside its field.
+
+    Accepts `calibration_tables.table.FloorTable` (``lookup`` → (forward, lateral, distance) or
+    None) and anything whose ``lookup`` returns a distance in cm.
+    """
+    value = table.lookup(float(u), float(v))
+    if value is None:
+        return math.nan
+    if isinstance(value, tuple):
+        value = value[-1]
+    value = float(value)
+    return value if math.isfinite(value) and value > 0 else math.nan
+
+
+def _floor_table_class():
+    try:
+        from calibration_tables.table import FloorTable
+    except ImportError:  # pragma: no cover - the package is part of the repo
+        return None
+    return FloorTable
+
+
+def table_distances(table, u, v) -> list[float]:
+    """`table_distance` of several pixels (one ``lookup_many`` call when the table has it;
+    a `calibration_tables.table.FloorTable` is read point by point by a compiled kernel with
+    ``lookup_many``'s rule: its array set-up costs ~50 µs for three points, the kernel ~1 µs)."""
+    floor_table = _floor_table_class()
+    if floor_table is not None and type(table) is floor_table:
+        fwd, lat, valid = table.forward_cm, table.lateral_cm, table.valid
+        out = []
+        for a, b in zip(u, v):
+            d = floor_table_distance(fwd, lat, valid, float(a), float(b))
+            out.append(d if d > 0 else math.nan)  # NaN > 0 is False
+        return out
+    if hasattr(table, "lookup_many"):
+        _, _, dist = table.lookup_many(np.asarray(u, np.float64), np.asarray(v, np.float64))
+        return [float(d) if np.isfinite(d) and d > 0 else math.nan for d in dist]
+    return [table_distance(table, a, b) for a, b in zip(u, v)]
+
+
+def geometry_from_table(
+    table,
+    *,
+    focal_px: float,
+    cx: float,
+    cy: float,
+    baseline_cm: float,
+    rect_rotation: np.ndarray | None = None,
+    step_px: int = 8,
+) -> tuple[RigGeometry, float]:
+    """Fit the rig's height, pitch and roll to a floor table's valid pixels (see `fit_floor_geometry`)."""
+    width, height = (int(x) for x in table.image_size)
+    vv, uu = np.mgrid[step_px // 2 : height : step_px, step_px // 2 : width : step_px]
+    u = uu.ravel().astype(np.float64)
+    v = vv.ravel().astype(np.float64)
+    _, _, dist = table.lookup_many(u, v)
+    return fit_floor_geometry(
+        np.column_stack([u, v, dist]),
+        focal_px=focal_px,
+        cx=cx,
+        cy=cy,
+        baseline_cm=baseline_cm,
+        rect_rotation=rect_rotation,
+    )
+
+
+def _confidence(sigma_cm: float, distance_cm: float) -> float:
+    rel = sigma_cm / max(distance_cm, 1e-6)
+    return 1.0 / (1.0 + (rel / 0.03) ** 2)
+
+
+@dataclass(frozen=True)
+class ObjectInputs:
+    """What fusion knows about one detection (cm, px)."""
+
+    detection: Detection
+    kind: str = "ball"  # ball / post / blob / obstacle
+    radius_cm: float | None = None  # ball radius
+    on_floor: bool = True
+    disparity_px: float = float("nan")  # the object's stereo disparity
+    sigma_d_px: float = SIGMA_D_MAP_PX
+    detection_quality: float = 1.0
+
+
+def _clip01(x: float) -> float:
+    """np.clip(x, 0, 1) for a float (NaN stays NaN)."""
+    return x if x != x else (0.0 if x < 0.0 else 1.0 if x > 1.0 else x)
+
+
+def estimate_object(
+    inputs: ObjectInputs,
+    *,
+    object_id: int,
+    geometry: RigGeometry | None,
+    focal_px: float,
+    baseline_cm: float,
+    cx: float,
+    cy: float,
+    table=None,
+    sigma_v_px: float = SIGMA_V_CONTACT_PX,
+    table_rel_error: float = TABLE_REL_ERROR,
+) -> ObjectEstimate | None:
+    """Stereo, table and fused distance of one detection (None when neither can be measured).
+
+    ``table``: a floor table (see `table_distance`), or None. Without a geometry, floor coordinates
+    fall back to the camera frame (forward = z, lateral = x, distance = hypot of both) with a
+    lowered confidence. Plain float arithmetic throughout (one object: numpy's per-call cost
+    would dominate).
+    """
+    det = inputs.detection
+    u, v = float(det.u), float(det.v)
+    d = float(inputs.disparity_px)
+    focal_px, baseline_cm, cx, cy = float(focal_px), float(baseline_cm), float(cx), float(cy)
+    stereo_cm = table_cm = math.nan
+    sigma_s = sigma_t = math.inf
+    range_cm = math.nan
+    lateral_s = forward_s = math.nan
+
+    # -- stereo --
+    if math.isfinite(d) and d > 0:
+        z = focal_px * baseline_cm / d
+        x_cam, y_cam = (u - cx) * z / focal_px, (v - cy) * z / focal_px
+        range_cm = math.sqrt(x_cam * x_cam + y_cam * y_cam + z * z)
+        sigma_z = z * z * inputs.sigma_d_px / (focal_px * baseline_cm)
+        if geometry is not None:
+            lateral_s, forward_s, _ = geometry.camera_to_world_point(x_cam, y_cam, z)
+        else:
+            forward_s, lateral_s = z, x_cam
+        stereo_cm = math.hypot(forward_s, lateral_s)
+        sigma_s = stereo_cm * sigma_z / z
+        if geometry is None:
+            sigma_s *= 2.0  # the floor is not known: forward/lateral are the camera's, not the floor's
+
+    # -- table, through the floor contact point --
+    contact = None  # world (X, Y, 0), cm
+    if table is not None and geometry is not None and inputs.on_floor:
+        if inputs.kind == "ball":
+            radius = inputs.radius_cm
+            if radius is None or not radius > 0:
+                # from stereo: the silhouette's angular radius
+                radius = None
+                r_px = 0.5 * min(det.bbox[2] - det.bbox[0], det.bbox[3] - det.bbox[1])
+                if math.isfinite(range_cm):
+                    radius = range_cm * r_px / focal_px
+            if radius is not None:
+                centre = geometry.plane_point_at(u, v, float(radius))
+                if centre is not None:
+                    contact = (centre[0], centre[1], 0.0)
+        else:
+            contact = geometry.plane_point_at(u, float(det.contact_v), 0.0)
+        if contact is not None:
+            cu, cv, cz = geometry.world_to_pixel_point(*contact)
+            if cz > 0:
+                table_cm, above, below = table_distances(table, (cu, cu, cu), (cv, cv - 1.0, cv + 1.0))
+                if math.isfinite(table_cm) and table_cm > 0:
+                    if math.isfinite(above) and math.isfinite(below):
+                        slope = 0.5 * abs(above - below)
+                    else:
+                        slope = abs((above if math.isfinite(above) else below) - table_cm)
+                    if not math.isfinite(slope):
+                        slope = 0.05 * table_cm
+                    sigma_t = math.hypot(slope * sigma_v_px, table_rel_error * table_cm)
+                else:
+                    table_cm = math.nan
+
+    have_s, have_t = math.isfinite(stereo_cm), math.isfinite(table_cm)
+    if not have_s and not have_t:
+        return None
+
+    agreement = 1.0
+    if have_s and have_t:
+        diff = abs(stereo_cm - table_cm)
+        sigma_diff = math.hypot(sigma_s, sigma_t)
+        if diff > CONSISTENCY_SIGMAS * sigma_diff:
+            agreement = math.exp(-0.5 * (diff / sigma_diff - CONSISTENCY_SIGMAS) ** 2)
+            have_s, have_t = (True, False) if sigma_s <= sigma_t else (False, True)
+    if have_s and have_t:
+        ws, wt = 1.0 / sigma_s**2, 1.0 / sigma_t**2
+        distance = (ws * stereo_cm + wt * table_cm) / (ws + wt)
+        sigma = 1.0 / math.sqrt(ws + wt)
+        source = "fused"
+    elif have_s:
+        distance, sigma, source = stereo_cm, sigma_s, "stereo"
+    else:
+        distance, sigma, source = table_cm, sigma_t, "table"
+
+    # direction on the floor: the contact point's when known (ball: below its centre), else stereo's
+    if contact is not None:
+        bearing = math.atan2(contact[0], contact[1])
+    elif math.isfinite(forward_s):
+        bearing = math.atan2(lateral_s, forward_s)
+    else:
+        bearing = math.atan2((u - cx), focal_px)
+    forward = distance * math.cos(bearing)
+    lateral = distance * math.sin(bearing)
+    if not math.isfinite(range_cm) and geometry is not None:
+        height = inputs.radius_cm if (inputs.kind == "ball" and inputs.radius_cm) else 0.0
+        range_cm = math.sqrt(distance**2 + (geometry.height_cm - (height or 0.0)) ** 2)
+
+    confidence = _confidence(sigma, distance) * agreement * _clip01(float(inputs.detection_quality))
+    if geometry is None:
+        confidence *= 0.5
+    return ObjectEstimate(
+        id=int(object_id),
+        label=det.label,
+        distance_m=distance / 100.0,
+        bearing_rad=bearing,
+        forward_m=forward / 100.0,
+        lateral_m=lateral / 100.0,
+        u=u,
+        v=v,
+        confidence=_clip01(confidence),
+        source=source,
+        range_m=range_cm / 100.0 if math.isfinite(range_cm) else None,
+        stereo_m=stereo_cm / 100.0 if math.isfinite(stereo_cm) else None,
+        table_m=table_cm / 100.0 if math.isfinite(table_cm) else None,
+    )

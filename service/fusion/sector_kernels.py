@@ -1,0 +1,82 @@
+"""Compiled kernels of `service.fusion.sectors` (numba ``@njit(cache=True)``, single-threaded).
+
+The per-pair sector scan works on a few hundred stereo points; as numpy it is ~30 small array
+operations of a few microseconds each. These loops do the same arithmetic in the same types
+(float32 for the floor test, as numpy does it on float32 disparities; float64 for positions).
+Kept apart from sectors.py so that editing it does not invalidate numba's on-disk cache.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def obstacle_points(
+    u, v, d, floor, dx, dy, dz, focal_baseline, height_cm, margin_px, margin_rel, min_height_cm, max_height_cm
+):
+    """`service.fusion.sectors.obstacle_points` on arrays: (X, Y, Z) world cm of the points kept.
+
+    ``u``, ``v``: float64 pixels; ``d``: float32 disparities; ``floor``: float32 H×W floor
+    disparity; ``dx``, ``dy``, ``dz``: float32 H×W world ray components (camera z = 1);
+    ``margin_px``, ``margin_rel``: float32 (the floor margin, in float32 like numpy's).
+    """
+    height, width = floor.shape
+    n = d.size
+    X = np.empty(n, np.float64)
+    Y = np.empty(n, np.float64)
+    Z = np.empty(n, np.float64)
+    m = 0
+    for i in range(n):
+        di = d[i]
+        if not (math.isfinite(di) and di > 0):
+            continue
+        ui = int(np.rint(u[i]))
+        vi = int(np.rint(v[i]))
+        ui = 0 if ui < 0 else (width - 1 if ui > width - 1 else ui)
+        vi = 0 if vi < 0 else (height - 1 if vi > height - 1 else vi)
+        rel = margin_rel * di  # float32
+        margin = margin_px if margin_px >= rel else rel
+        if not di > floor[vi, ui] + margin:
+            continue
+        z = focal_baseline / np.float64(di)  # camera z, cm
+        zw = height_cm + z * np.float64(dz[vi, ui])
+        if zw >= min_height_cm and zw <= max_height_cm:
+            X[m] = z * np.float64(dx[vi, ui])
+            Y[m] = z * np.float64(dy[vi, ui])
+            Z[m] = zw
+            m += 1
+    return X[:m], Y[:m], Z[:m]
+
+
+@njit(cache=True)
+def nearest_per_sector(X, Y, lo, step_rad, count, max_distance_cm, min_points):
+    """Per sector the ``min_points``-th nearest point's floor distance (NaN: fewer points).
+
+    Sector of a point: floor((atan2(X, Y) - lo) / step); points farther than
+    ``max_distance_cm`` or behind (Y <= 0) are ignored.
+    """
+    out = np.full(count, np.nan)
+    best = np.full((count, min_points), np.inf)  # the min_points nearest, ascending
+    seen = np.zeros(count, np.int64)
+    for i in range(X.size):
+        dist = math.hypot(X[i], Y[i])
+        b = (math.atan2(X[i], Y[i]) - lo) / step_rad  # 0 <= b < count ⟺ 0 <= floor(b) < count
+        if not (b >= 0 and b < count and dist <= max_distance_cm and Y[i] > 0):
+            continue
+        k = int(math.floor(b))
+        seen[k] += 1
+        row = best[k]
+        if dist < row[min_points - 1]:
+            j = min_points - 1
+            while j > 0 and row[j - 1] > dist:
+                row[j] = row[j - 1]
+                j -= 1
+            row[j] = dist
+    for k in range(count):
+        if seen[k] >= min_points:
+            out[k] = best[k, min_points - 1]
+    return out

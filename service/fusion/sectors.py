@@ -1,0 +1,158 @@
+"""Sector scan: the nearest valid obstacle distance per angular sector over the field of view.
+
+Pure functions on arrays. Bearings are on the floor, from the robot's origin (the point below the
+left camera's centre), 0 straight ahead (+Y), positive to the right (+X), radians; sector ``i`` is
+centred on ``first_bearing + i·step`` (the serial link's 0x03 convention).
+
+What counts as an obstacle: a stereo point clearly above the floor, i.e. whose disparity exceeds
+the bare floor's at its pixel by more than the matcher's error (the floor itself is not an
+obstacle), below ``max_height_cm`` and within ``max_distance_cm`` on the floor.
+
+The per-point loops are compiled (`service.fusion.sector_kernels`; tests/sectors_reference.py keeps the
+numpy code they replaced, which the tests compare them with).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.fusion import sector_kernels as _kernels
+from service.fusion.estimate import RigGeometry
+
+
+@dataclass(frozen=True)
+class SectorScan:
+    """Nearest distance per sector (cm; NaN unknown, -inf too close), sector ``i`` centred on first + i·step (rad)."""
+
+    first_bearing_rad: float
+    step_rad: float
+    distances_cm: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return int(self.distances_cm.size)
+
+
+def field_of_view(geometry: RigGeometry, shape: tuple[int, int]) -> tuple[float, float]:
+    """Bearings (rad) of the image's left and right edges on the floor (outer pixel borders, at the centre row)."""
+    height, width = shape
+    d = geometry.rays(np.array([-0.5, width - 0.5]), np.array([geometry.cy, geometry.cy]))
+    left = math.atan2(d[0, 0], d[0, 1])
+    right = math.atan2(d[1, 0], d[1, 1])
+    return min(left, right), max(left, right)
+
+
+def sector_layout(geometry: RigGeometry, shape: tuple[int, int], count: int) -> tuple[float, float]:
+    """(first_bearing_rad, step_rad) of ``count`` equal sectors spanning the field of view."""
+    if not isinstance(count, (int, np.integer)) or count < 1:
+        raise ValueError(f"sector count must be a positive integer, got {count!r}")
+    lo, hi = field_of_view(geometry, shape)
+    step = (hi - lo) / count
+    return lo + 0.5 * step, step
+
+
+def obstacle_points(
+    u: np.ndarray,
+    v: np.ndarray,
+    d: np.ndarray,
+    geometry: RigGeometry,
+    shape: tuple[int, int],
+    *,
+    floor_margin_px: float = 0.75,
+    floor_margin_rel: float = 0.06,
+    min_height_cm: float = 3.0,
+    max_height_cm: float = 150.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stereo points (pixels u, v with disparity d, px) that are obstacles → (X, Y, Z) world cm.
+
+    A point is kept when its disparity exceeds the floor's at its pixel by more than
+    max(floor_margin_px, floor_margin_rel·d) and it stands min_height_cm..max_height_cm above the floor.
+    """
+    u = np.asarray(u)
+    v = np.asarray(v)
+    d = np.asarray(d, np.float32)
+    if not (u.shape == v.shape == d.shape):
+        raise ValueError(f"u, v and d must have one shape, got {u.shape}, {v.shape}, {d.shape}")
+    dx, dy, dz = geometry.pixel_tables(shape)
+    return _kernels.obstacle_points(
+        np.ascontiguousarray(u, np.float64).ravel(),
+        np.ascontiguousarray(v, np.float64).ravel(),
+        np.ascontiguousarray(d).ravel(),
+        geometry.floor_disparity(shape),
+        dx,
+        dy,
+        dz,
+        float(geometry.focal_px * geometry.baseline_cm),
+        float(geometry.height_cm),
+        np.float32(floor_margin_px),
+        np.float32(floor_margin_rel),
+        float(min_height_cm),
+        float(max_height_cm),
+    )
+
+
+def sector_scan(
+    X: np.ndarray,
+    Y: np.ndarray,
+    *,
+    first_bearing_rad: float,
+    step_rad: float,
+    count: int,
+    max_distance_cm: float,
+    min_points: int = 2,
+    extra: list[tuple[float, float]] | None = None,
+    too_close_bearings: np.ndarray | None = None,
+) -> SectorScan:
+    """Nearest distance per sector from obstacle floor positions.
+
+    Parameters
+    ----------
+    X, Y : numpy.ndarray
+        Obstacle points on the floor (world cm: lateral, forward).
+    first_bearing_rad, step_rad : float
+        Sector ``i`` is centred on first + i·step (rad, positive right).
+    count : int
+        Number of sectors.
+    max_distance_cm : float
+        Points farther away are ignored.
+    min_points : int
+        A sector's distance is its ``min_points``-th nearest point (one stray match is not an
+        obstacle); fewer points → unknown (NaN).
+    extra : list of (distance_cm, bearing_rad), optional
+        Objects found by the detectors, always counted (one is enough).
+    too_close_bearings : numpy.ndarray, optional
+        Bearings (rad) of stereo points nearer than the matcher's search range: a sector with
+        ``min_points`` of them is too close (-inf), whatever else it holds.
+
+    Returns
+    -------
+    SectorScan
+    """
+    if not isinstance(count, (int, np.integer)) or count < 1:
+        raise ValueError(f"sector count must be a positive integer, got {count!r}")
+    if not (step_rad > 0):
+        raise ValueError(f"step_rad must be positive, got {step_rad!r}")
+    if min_points < 1:
+        raise ValueError(f"min_points must be ≥ 1, got {min_points!r}")
+    X = np.ascontiguousarray(X, np.float64).ravel()
+    Y = np.ascontiguousarray(Y, np.float64).ravel()
+    if X.shape != Y.shape:
+        raise ValueError(f"X and Y must have one shape, got {X.shape} and {Y.shape}")
+    lo = first_bearing_rad - 0.5 * step_rad
+    out = _kernels.nearest_per_sector(
+        X, Y, float(lo), float(step_rad), int(count), float(max_distance_cm), int(min_points)
+    )
+    for distance_cm, bearing in extra or ():
+        if not (math.isfinite(distance_cm) and distance_cm <= max_distance_cm):
+            continue
+        i = int(math.floor((bearing - lo) / step_rad))
+        if 0 <= i < count and not (out[i] <= distance_cm):
+            out[i] = distance_cm
+    if too_close_bearings is not None and np.size(too_close_bearings):
+        index = np.floor((np.asarray(too_close_bearings, np.float64) - lo) / step_rad).astype(np.int64)
+        index = index[(index >= 0) & (index < count)]
+        out[np.bincount(index, minlength=count)[:count] >= min_points] = -np.inf
+    return SectorScan(float(first_bearing_rad), float(step_rad), out)

@@ -1,0 +1,820 @@
+"""Disparity of a rectified stereo pair: CBMA (Canny + block SAD) and OpenCV baselines.
+
+Pure functions on arrays: nothing here opens a device or a file.
+
+CBMA (Thaher & Hussein 2015, ``../shared/papers/cbma-…txt``) in four stages:
+
+1. **Canny** edge map of the left view (Gaussian σ, T_high a fraction of the largest gradient
+   magnitude as in MATLAB's ``edge``, T_low = 0.4·T_high). A block with no edge pixel carries no
+   texture to match: it is not matched, the interpolation fills it.
+2. **Block SAD**: the window moves block by block (``step`` = window unless given); the SAD
+   minimum of the block's centre is given to the whole block. Beyond the paper: equiangular
+   sub-pixel refinement of the minimum (SAD costs are V-shaped, a parabola pixel-locks), a
+   uniqueness test and an optional left-right check mark unreliable blocks invalid.
+3. **Interpolation**: a median filter over the block grid (by default replacing only blocks
+   more than 4 px from their neighbourhood's median: outliers), then bilinear (or 1st/2nd order
+   polynomial) interpolation from the block centres to every pixel, so the map is dense.
+4. NaN only where nothing can be inferred (no reliable block at all).
+
+The dense map cannot tell a matched pixel from a filled one. ``fill=False`` (or the ``measured``
+mask of `cbma_stages`, or `measured_mask`) keeps only the step×step cells of matched blocks, the
+rest NaN: a ROI with no matched block then measures nothing instead of its neighbours' values
+(e.g. a board nearer than the rig can see, or an untextured wall).
+
+``cbma-adaptive`` (Wang, Jia & Feng) lets the Canny map choose the window per block: a small one
+where edges are dense, a large one in low texture; every block is matched.
+
+Where the interpolation blends blocks of different depth (a cell whose four block centres
+differ by more than 2 px and holds a Canny edge), each pixel takes the corner disparity whose
+5×5 SAD is lowest (``refine``): block matching's resolution is a block, discontinuities need a
+pixel.
+
+The kernels are numba ``@njit(cache=True)``, single-threaded: the block SAD measured 5.2× faster
+than the same costs with whole-image OpenCV operations, the Canny 3.5× faster than cv2.Canny
+(bench/README.md). The machine code is cached on disk: a fresh install compiles once (~20 s),
+later imports load it in well under a second; `warm_up` does that before the first frame.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import warnings
+
+import cv2
+import numpy as np
+
+from service.stereo.kernels import (
+    _canny_core,
+    _cbma_blocks,
+    _fill_grid,
+    _median_grid,
+    _rank_padded,
+    _refine_discontinuities,
+    _row_offset_costs,
+    _xsobel,
+)
+
+METHODS = ("cbma", "cbma-adaptive", "bm", "sgbm")
+INTERPOLATIONS = ("linear", "poly1", "poly2")
+SUBPIXEL = {"none": 0, "equiangular": 1, "parabola": 2, False: 0, True: 1}
+
+# CBMA defaults (paper: sigma 0.5-5, T_high 0.01-0.2, its best 0.05 at sigma 1; T_high 0.02 and
+# the outlier-only median were chosen on the mean over the 11 Middlebury scenes, bench/README.md).
+CBMA_DEFAULTS = dict(
+    sigma=1.0,  # Gaussian σ of the Canny smoothing, px
+    t_high=0.02,  # Canny high threshold, fraction of the largest gradient magnitude (paper: 0.01-0.2)
+    min_edges=1,  # edge pixels a block needs to be matched (cbma)
+    uniqueness=10.0,  # %: second-best SAD (beyond ±1 px) must exceed best·(1 + u/100)
+    lr_check=False,  # left-right consistency of each block (doubles the SAD work)
+    lr_tolerance=1.0,  # px
+    subpixel="equiangular",  # fit of the SAD minimum: "equiangular" | "parabola" | "none"
+    median=3,  # median filter over the block grid (blocks; 0/1 = off)
+    median_threshold=4.0,  # px: > 0 replaces only blocks this far from the median (outliers)
+    interpolation="linear",
+    poly_block=3,  # neighbourhood (blocks) of the polynomial fits
+    refine=True,  # per-pixel choice among neighbour disparities where blocks disagree
+    refine_radius=2,  # px: (2r+1)² SAD window of that choice
+    refine_threshold=2.0,  # px: neighbour spread that marks a block as straddling a discontinuity
+    fill=True,  # False: NaN outside the cells of matched blocks (no value filled from neighbours)
+    near_check=True,  # look up to 2·max_disparity for blocks nearer than the range (too close)
+    cost="xsobel",  # "xsobel" (StereoBM's prefilter) | "rank" (7×7 rank transform) | "sad" (the paper's)
+)
+COSTS = ("xsobel", "rank", "sad")
+# Canny's T_high is at least this Sobel magnitude (a 3-grey-level step; the 3×3 Sobel gains 4):
+# the relative threshold alone lets a webcam's noise in a flat region through as edges (σ = 2
+# noise, blurred as here: gradient magnitude p99.9 ≈ 9.5, largest 12 on a 320×240 frame).
+CANNY_MIN_GRADIENT = 12.0
+# A block's best cost above this fraction of its curve's mean is not clearly a match: look past
+# the range for a lower one (too close). True matches on the 14 shared scenes have a median ratio
+# of 0.29, random minima of targets beyond the range 0.7, but some as low as 0.11 (boards at
+# 20-28 cm before a 30 cm range, bench/README.md): the look is taken below the median too.
+NEAR_CHECK_RATIO = 0.15
+CLEAR_MATCH_RATIO = 0.5  # a cost this far below the curve's mean is a match (~90 % of true ones, ~1 % of random minima)
+RANK_RADIUS, RANK_STRIDE = 3, 2  # 7×7 window sampled every 2 px: 16 neighbours (bench/README.md)
+XSOBEL_CAP = 31  # StereoBM's preFilterCap
+
+
+def _as_grey(image: np.ndarray, name: str) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"{name} must be a numpy array, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"{name} must be uint8, got {image.dtype}")
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.ndim == 3 and image.shape[2] == 1:
+        return image[:, :, 0]
+    if image.ndim != 2:
+        raise ValueError(f"{name} must be H×W grey or H×W×3 colour, got shape {image.shape}")
+    return image
+
+
+def validate_pair(
+    left: np.ndarray, right: np.ndarray, *, max_disparity: int, window: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Check a pair and the matcher's parameters; return both views as contiguous grey uint8."""
+    left_grey = _as_grey(left, "left")
+    right_grey = _as_grey(right, "right")
+    if left_grey.shape != right_grey.shape:
+        raise ValueError(f"left and right differ in size: {left_grey.shape[::-1]} vs {right_grey.shape[::-1]} (W×H)")
+    height, width = left_grey.shape
+    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 3 or window % 2 == 0:
+        raise ValueError(f"window must be an odd integer ≥ 3, got {window!r}")
+    if isinstance(max_disparity, bool) or not isinstance(max_disparity, (int, np.integer)) or max_disparity < 1:
+        raise ValueError(f"max_disparity must be a positive integer, got {max_disparity!r}")
+    if max_disparity >= width:
+        raise ValueError(f"max_disparity ({max_disparity}) must be smaller than the image width ({width})")
+    if window > min(height, width):
+        raise ValueError(f"window ({window}) is larger than the image ({width}×{height})")
+    low, high, _, _ = cv2.minMaxLoc(left_grey)
+    if low == high:
+        warnings.warn("left image is blank (one grey level): no disparity can be found", RuntimeWarning, stacklevel=3)
+    return np.ascontiguousarray(left_grey), np.ascontiguousarray(right_grey)
+
+
+# --------------------------------------------------------------------------------------------
+# OpenCV baselines
+
+
+def _opencv_disparity(matcher, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    raw = matcher.compute(left, right)  # int16, 4 fractional bits
+    disparity = raw.astype(np.float32) / 16.0
+    disparity[raw <= matcher.getMinDisparity() * 16 - 1] = np.nan
+    disparity[raw < 0] = np.nan
+    return disparity
+
+
+def _opencv_num_disparities(max_disparity: int, width: int) -> int:
+    """OpenCV's numDisparities: a multiple of 16 covering ``max_disparity``, but below the width.
+
+    Rounding 319 up to 320 in a 320-px image makes StereoBM return garbage, so the search is cut
+    to the largest multiple of 16 that fits (with a warning when that is short of the request).
+    """
+    num = int(np.ceil(max_disparity / 16.0) * 16)
+    if num >= width:
+        num = (width - 1) // 16 * 16
+        if num < 16:
+            raise ValueError(f"OpenCV's matchers need an image wider than 16 px, got {width}")
+        if num < max_disparity:
+            warnings.warn(
+                f"OpenCV searches disparities below {num} px only ({max_disparity} asked, image {width} px wide)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+    return num
+
+
+def disparity_bm(
+    left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64, window: int = 13, **options
+) -> np.ndarray:
+    """OpenCV StereoBM behind this module's interface (float32 px, NaN invalid)."""
+    num = _opencv_num_disparities(max_disparity, left.shape[1])
+    matcher = cv2.StereoBM_create(numDisparities=num, blockSize=max(5, window))
+    for key, value in options.items():
+        getattr(matcher, "set" + key[0].upper() + key[1:])(value)
+    return _opencv_disparity(matcher, left, right)
+
+
+def disparity_sgbm(
+    left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64, window: int = 5, **options
+) -> np.ndarray:
+    """OpenCV StereoSGBM behind this module's interface (float32 px, NaN invalid)."""
+    num = _opencv_num_disparities(max_disparity, left.shape[1])
+    channels = 1
+    params = dict(
+        minDisparity=0,
+        numDisparities=num,
+        blockSize=window,
+        P1=8 * channels * window * window,
+        P2=32 * channels * window * window,
+        uniquenessRatio=10,
+        speckleWindowSize=100,
+        speckleRange=2,
+        disp12MaxDiff=1,
+        mode=cv2.STEREO_SGBM_MODE_SGBM,
+    )
+    params.update(options)
+    matcher = cv2.StereoSGBM_create(**params)
+    return _opencv_disparity(matcher, left, right)
+
+
+# --------------------------------------------------------------------------------------------
+# CBMA stage 1: Canny
+
+
+class _CannyWorkspace(threading.local):
+    """Per-thread Canny buffers (arrays this size would be mmap'ed and page-faulted per call)."""
+
+    def __init__(self) -> None:
+        self.shape = None
+
+    def get(self, shape):
+        if shape != self.shape:
+            self.blurred = np.empty(shape, np.uint8)
+            self.dx = np.empty(shape, np.int16)
+            self.dy = np.empty(shape, np.int16)
+            self.mag = np.empty(shape, np.int32)
+            self.stack = np.empty(shape[0] * shape[1], np.int32)
+            self.edges = np.empty(shape, np.uint8)
+            self.shape = shape
+        return self
+
+
+_CANNY_WS = _CannyWorkspace()
+
+
+def canny_edges(grey: np.ndarray, *, sigma: float = 1.0, t_high: float = 0.05) -> np.ndarray:
+    """Canny edge map as the paper specifies it.
+
+    Parameters
+    ----------
+    grey : numpy.ndarray
+        uint8 H×W image.
+    sigma : float
+        Standard deviation of the Gaussian smoothing, px (paper: 0.5-5).
+    t_high : float
+        High hysteresis threshold as a fraction of the largest gradient magnitude in the image
+        (MATLAB's convention, paper: 0.01-0.2); the low threshold is 0.4·t_high.
+
+    Returns
+    -------
+    numpy.ndarray
+        uint8 H×W, 255 on edges, 0 elsewhere.
+    """
+    if not sigma > 0:
+        raise ValueError(f"sigma must be > 0 px, got {sigma!r}")
+    if not 0 < t_high < 1:
+        raise ValueError(f"t_high must be a fraction in (0, 1), got {t_high!r}")
+    return _canny_into(grey, float(sigma), float(t_high)).copy()
+
+
+def _canny_into(grey: np.ndarray, sigma: float, t_high: float) -> np.ndarray:
+    """`canny_edges` into this thread's workspace (valid until the next call of the thread)."""
+    ws = _CANNY_WS.get(grey.shape)
+    size = 2 * int(np.ceil(2.0 * sigma)) + 1  # ±2σ (OpenCV's default for 8-bit is ±3σ: 2x the work)
+    cv2.GaussianBlur(grey, (size, size), sigma, dst=ws.blurred)
+    cv2.Sobel(ws.blurred, cv2.CV_16S, 1, 0, dst=ws.dx)
+    cv2.Sobel(ws.blurred, cv2.CV_16S, 0, 1, dst=ws.dy)
+    _canny_core(ws.dx, ws.dy, t_high, CANNY_MIN_GRADIENT, ws.mag, ws.stack, ws.edges)
+    return ws.edges
+
+
+# --------------------------------------------------------------------------------------------
+# CBMA stage 2: block SAD
+
+
+# --------------------------------------------------------------------------------------------
+# CBMA stage 3: interpolation
+
+
+def _upsample_linear(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int, int], ws=None) -> np.ndarray:
+    """Bilinear interpolation from block centres (half0 + i·step) to every pixel, edges replicated.
+
+    With a workspace ``ws`` the result is in its buffer (valid until the thread's next call).
+    """
+    height, width = shape
+    nby, nbx = grid.shape
+    if 2 * half0 + 1 == step:
+        # cv2.resize by an integer factor puts source sample i exactly at i·step + half0
+        if ws is None:
+            up = cv2.resize(grid, (nbx * step, nby * step), interpolation=cv2.INTER_LINEAR)
+            return cv2.copyMakeBorder(up, 0, height - nby * step, 0, width - nbx * step, cv2.BORDER_REPLICATE)
+        up, full = ws.upsample_buffers(nby * step, nbx * step)
+        cv2.resize(grid, (nbx * step, nby * step), dst=up, interpolation=cv2.INTER_LINEAR)
+        cv2.copyMakeBorder(up, 0, height - nby * step, 0, width - nbx * step, cv2.BORDER_REPLICATE, dst=full)
+        return full
+    matrix = np.array([[1.0 / step, 0.0, -half0 / step], [0.0, 1.0 / step, -half0 / step]])
+    return cv2.warpAffine(
+        grid, matrix, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
+    )
+
+
+def _upsample_poly(
+    grid: np.ndarray, *, step: int, half0: int, shape: tuple[int, int], order: int, block: int
+) -> np.ndarray:
+    """Per block, a least-squares polynomial (order 1: plane, 2: quadric) over block×block neighbours."""
+    height, width = shape
+    r = block // 2
+    offsets = np.arange(-r, r + 1, dtype=np.float64)
+    gv, gu = np.meshgrid(offsets, offsets, indexing="ij")
+    gu, gv = gu.ravel(), gv.ravel()
+    if order == 1:
+        design = np.stack([np.ones_like(gu), gu, gv], axis=1)
+    else:
+        design = np.stack([np.ones_like(gu), gu, gv, gu * gu, gu * gv, gv * gv], axis=1)
+    pinv = np.linalg.pinv(design)  # coefficients = pinv @ neighbourhood values (a fixed filter)
+    coefs = [
+        cv2.filter2D(grid, cv2.CV_32F, row.reshape(block, block).astype(np.float32), borderType=cv2.BORDER_REPLICATE)
+        for row in pinv
+    ]
+    ys = np.arange(height)
+    xs = np.arange(width)
+    by = np.clip((ys - half0 + step // 2) // step, 0, grid.shape[0] - 1)
+    bx = np.clip((xs - half0 + step // 2) // step, 0, grid.shape[1] - 1)
+    v = ((ys - (half0 + by * step)) / step).astype(np.float32)[:, None]
+    u = ((xs - (half0 + bx * step)) / step).astype(np.float32)[None, :]
+    pick = [c[by][:, bx] for c in coefs]
+    out = pick[0] + pick[1] * u + pick[2] * v
+    if order == 2:
+        out = out + pick[3] * u * u + pick[4] * u * v + pick[5] * v * v
+    return out.astype(np.float32)
+
+
+def measured_mask(grid: np.ndarray, *, step: int, half: int, shape: tuple[int, int]) -> np.ndarray:
+    """Pixels whose disparity comes from a matched block, not from the interpolation's filling.
+
+    Parameters
+    ----------
+    grid : numpy.ndarray
+        The block grid (nby × nbx, px), NaN (or ≤ 0) where the block was not matched: the
+        ``blocks`` or ``filtered`` stage of `cbma_stages` (the median keeps NaN blocks NaN).
+    step : int
+        Block pitch, px; block (by, bx) is centred at (half + by·step, half + bx·step).
+    half : int
+        Offset of the first block centre, px (``(step - 1) // 2`` in CBMA).
+    shape : tuple of int
+        (H, W) of the disparity map.
+
+    Returns
+    -------
+    numpy.ndarray
+        bool H×W: True inside the step×step cell (rows/columns k·step .. k·step + step - 1) of a
+        matched block. Pixels past the last cell (the right and bottom remainder, fewer than
+        ``step`` px, which the dense map extrapolates) are False.
+    """
+    grid = np.asarray(grid)
+    if grid.ndim != 2:
+        raise ValueError(f"grid must be a 2-D block grid, got shape {grid.shape}")
+    if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 1:
+        raise ValueError(f"step must be a positive integer (px), got {step!r}")
+    height, width = (int(n) for n in shape)
+    nby, nbx = grid.shape
+    if nby * step > height or nbx * step > width:
+        raise ValueError(f"a {nbx}×{nby} block grid at step {step} px does not fit a {width}×{height} map")
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(grid) & (grid > 0)
+    mask = np.zeros((height, width), bool)
+    mask[: nby * step, : nbx * step] = np.repeat(np.repeat(valid, step, axis=0), step, axis=1)
+    return mask
+
+
+# --------------------------------------------------------------------------------------------
+# CBMA driver
+
+
+class _Workspace(threading.local):
+    """Per-thread buffers reused between calls of the same size (no per-frame allocation)."""
+
+    def __init__(self) -> None:
+        self.key = None
+
+    def get(self, height: int, width: int, ndisp: int, nby: int, nbx: int, wide: bool, beyond: int = 0):
+        key = (height, width, ndisp, nby, nbx, wide, beyond)
+        if key != self.key:
+            reach = max(ndisp, beyond)
+            self.right_rev = np.zeros((height, width + reach + 4), np.uint8)  # zero tail: d beyond x
+            cost_dtype = np.uint32 if wide else np.uint16
+            self.cost = np.empty(reach, cost_dtype)
+            self.cost_r = np.empty(ndisp, cost_dtype)
+            self.grid = np.empty((nby, nbx), np.float32)
+            self.refine_key = None
+            self.up_key = None
+            self.key = key
+        return self
+
+    def upsample_buffers(self, up_height: int, up_width: int):
+        """The block-grid upsampling's buffers: the resized grid and the full-size map."""
+        height, width = self.key[:2]
+        if getattr(self, "up_key", None) != (up_height, up_width):
+            self.up = np.empty((up_height, up_width), np.float32)
+            self.full = np.empty((height, width), np.float32)
+            self.up_key = (up_height, up_width)
+        return self.up, self.full
+
+    def refine_buffers(self, step: int, radius: int):
+        """Integral-image and best-cost buffers of the refinement (a cell plus margins)."""
+        height, width, _, nby, nbx = self.key[:5]
+        key = (step, radius)
+        if key != self.refine_key:
+            # a cell spans step px, the last row/column of cells also takes the remainder
+            side = 2 * step + 2 * radius + 2
+            shape = (side + height - nby * step + 2 * radius + 2, side + width - nbx * step)
+            self.absd = np.empty(shape, np.int32)
+            self.hsum = np.empty(shape, np.int32)
+            self.best = np.empty(shape, np.int32)
+            self.refine_key = key
+        return self.absd, self.hsum, self.best
+
+
+_WORKSPACE = _Workspace()
+
+
+def _cost_views(left: np.ndarray, right: np.ndarray, cost: str) -> tuple[np.ndarray, np.ndarray]:
+    """Both views as the block SAD compares them (in this thread's buffers, valid until its next call)."""
+    if cost == "sad":
+        return left, right
+    ws = _COST_WS.get(left.shape)
+    if cost == "xsobel":
+        _xsobel(left, XSOBEL_CAP, ws.view_left)
+        _xsobel(right, XSOBEL_CAP, ws.view_right)
+        return ws.view_left, ws.view_right
+    for view, padded, out in ((left, ws.padded_left, ws.view_left), (right, ws.padded_right, ws.view_right)):
+        cv2.copyMakeBorder(view, RANK_RADIUS, RANK_RADIUS, RANK_RADIUS, RANK_RADIUS, cv2.BORDER_REPLICATE, dst=padded)
+        _rank_padded(padded, RANK_RADIUS, RANK_STRIDE, out)
+    return ws.view_left, ws.view_right
+
+
+class _CostWorkspace(threading.local):
+    """Per-thread buffers of the cost transforms."""
+
+    def __init__(self) -> None:
+        self.shape = None
+
+    def get(self, shape: tuple[int, int]):
+        if shape != self.shape:
+            padded = (shape[0] + 2 * RANK_RADIUS, shape[1] + 2 * RANK_RADIUS)
+            self.padded_left = np.empty(padded, np.uint8)
+            self.padded_right = np.empty(padded, np.uint8)
+            self.view_left = np.empty(shape, np.uint8)
+            self.view_right = np.empty(shape, np.uint8)
+            self.shape = shape
+        return self
+
+
+_COST_WS = _CostWorkspace()
+
+
+def _check_options(method: str, options: dict) -> dict:
+    known = dict(CBMA_DEFAULTS, step=None)
+    if method == "cbma-adaptive":
+        # edge_fraction: Canny edge pixels per block pixel that make an "edge region" block
+        # (None: the frame's mean density)
+        known.update(small_window=None, large_window=None, edge_fraction=0.08)
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise ValueError(f"unknown option(s) for {method}: {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    merged = {**known, **options}
+    if not isinstance(merged["subpixel"], (str, bool)) or merged["subpixel"] not in SUBPIXEL:
+        raise ValueError(f"subpixel must be one of 'equiangular', 'parabola', 'none', got {merged['subpixel']!r}")
+    if merged["cost"] not in COSTS:
+        raise ValueError(f"cost must be one of {', '.join(COSTS)}, got {merged['cost']!r}")
+    if merged["interpolation"] not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, got {merged['interpolation']!r}")
+    for name in ("min_edges", "median", "poly_block", "refine_radius"):
+        value = merged[name]
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+            raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+    if merged["median"] > 1 and merged["median"] % 2 == 0:
+        raise ValueError(f"median must be odd (blocks), got {merged['median']}")
+    if not isinstance(merged["near_check"], (bool, np.bool_)):
+        raise ValueError(f"near_check must be True or False, got {merged['near_check']!r}")
+    if not isinstance(merged["fill"], (bool, np.bool_)):
+        raise ValueError(f"fill must be True or False, got {merged['fill']!r}")
+    if merged["poly_block"] < 3 or merged["poly_block"] % 2 == 0:
+        raise ValueError(f"poly_block must be an odd integer ≥ 3 (blocks), got {merged['poly_block']}")
+    if not merged["uniqueness"] >= 0:
+        raise ValueError(f"uniqueness must be ≥ 0 %, got {merged['uniqueness']!r}")
+    return merged
+
+
+def cbma_stages(
+    left: np.ndarray,
+    right: np.ndarray,
+    *,
+    max_disparity: int = 64,
+    window: int = 13,
+    adaptive: bool = False,
+    keep: bool = True,
+    timings: dict | None = None,
+    **options,
+) -> dict:
+    """Run CBMA on validated grey views and return every stage (for tests and the benchmark).
+
+    Returns a dict: ``edges`` (uint8 H×W), ``blocks`` (float32 block grid, NaN invalid, px),
+    ``filtered`` (after the median), ``disparity`` (float32 H×W, px, NaN where nothing can be
+    inferred; with ``fill=False`` NaN outside matched blocks' cells), ``measured`` (bool H×W,
+    `measured_mask`: pixels in the cell of a matched block), ``step``, ``half`` (block centre
+    offset, px). ``keep=False``: only ``disparity`` (the fast path of `disparity`). ``timings``: a
+    dict that receives the CPU time (s, this thread) of the stages ``canny``, ``cost`` (the views'
+    transform), ``sad``, ``interpolation`` (median, fill, bilinear/polynomial) and ``refine``.
+    """
+    clock = time.thread_time if timings is not None else None
+    if clock:
+        t0 = clock()
+    opts = _check_options("cbma-adaptive" if adaptive else "cbma", options)
+    height, width = left.shape
+    step = window if opts["step"] is None else opts["step"]
+    if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or not 1 <= step <= window:
+        raise ValueError(f"step must be an integer in 1..window ({window}), got {step!r}")
+    half0 = (step - 1) // 2
+    nby = (height - 2 * half0 - 1) // step + 1
+    nbx = (width - 2 * half0 - 1) // step + 1
+
+    if not opts["sigma"] > 0:
+        raise ValueError(f"sigma must be > 0 px, got {opts['sigma']!r}")
+    if not 0 < opts["t_high"] < 1:
+        raise ValueError(f"t_high must be a fraction in (0, 1), got {opts['t_high']!r}")
+    edges = _canny_into(left, float(opts["sigma"]), float(opts["t_high"]))
+    if clock:
+        t1 = clock()
+        timings["canny"] = t1 - t0
+
+    if adaptive:
+        # defaults chosen on the 11 Middlebury scenes (mean bad > 1 px: (11, 19) 9.75 %,
+        # (9, 17) 10.7 %, (7, 27) 11.9 % at window 13)
+        small = opts["small_window"] or max(3, window - 2)
+        large = opts["large_window"] or window + 6
+        for name, value in (("small_window", small), ("large_window", large)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 3 or value % 2 == 0:
+                raise ValueError(f"{name} must be an odd integer ≥ 3, got {value!r}")
+        # edge density of each step×step block picks its window
+        crop = edges[: nby * step, : nbx * step].reshape(nby, step, nbx, step)
+        density = (crop != 0).mean(axis=(1, 3))
+        threshold = density.mean() if opts["edge_fraction"] is None else opts["edge_fraction"]
+        half_of = np.where(density >= threshold, small // 2, large // 2).astype(np.int32)
+        widest = max(small, large)
+        min_edges = 0
+    else:
+        half_of = np.full((nby, nbx), window // 2, np.int32)
+        widest = window
+        min_edges = int(opts["min_edges"])
+
+    wide = widest * widest * 255 > 65535
+    # too-close look past the range: up to twice it (a target down to half the minimum range)
+    beyond = min(2 * max_disparity, width - 1) if opts["near_check"] else 0
+    ws = _WORKSPACE.get(height, width, max_disparity, nby, nbx, wide, beyond)
+    left, right = _cost_views(left, right, opts["cost"])
+    if clock:
+        t_cost = clock()
+        timings["cost"] = t_cost - t1
+        t1 = t_cost
+    cv2.flip(right, 1, dst=ws.right_rev[:, :width])  # mirrored: the SAD loop over d reads forward
+    _cbma_blocks(
+        left,
+        ws.right_rev,
+        right,
+        edges,
+        half_of,
+        step,
+        max_disparity,
+        min_edges,
+        float(opts["uniqueness"]),
+        SUBPIXEL[opts["subpixel"]],
+        bool(opts["lr_check"]),
+        float(opts["lr_tolerance"]),
+        opts["cost"] != "sad",
+        beyond,
+        NEAR_CHECK_RATIO,
+        CLEAR_MATCH_RATIO,
+        ws.cost,
+        ws.cost_r,
+        ws.grid,
+    )
+    near = np.isposinf(ws.grid)  # blocks whose cost still falls at the last disparity
+    blocks = ws.grid
+    if near.any():
+        blocks[near] = np.nan
+    if clock:
+        t2 = clock()
+        timings["sad"] = t2 - t1
+    if opts["median"] > 1:
+        filtered = np.empty_like(blocks)
+        _median_grid(blocks, opts["median"] // 2, float(opts["median_threshold"]), filtered)
+    else:
+        filtered = blocks
+    dense_grid = filtered.copy()
+    if not _fill_grid(dense_grid):
+        result = np.full((height, width), np.nan, np.float32)
+    elif opts["interpolation"] == "linear":
+        result = _upsample_linear(dense_grid, step=step, half0=half0, shape=(height, width), ws=ws)
+    else:
+        order = 1 if opts["interpolation"] == "poly1" else 2
+        result = _upsample_poly(
+            dense_grid, step=step, half0=half0, shape=(height, width), order=order, block=opts["poly_block"]
+        )
+    interpolated = result
+    if clock:
+        t3 = clock()
+        timings["interpolation"] = t3 - t2
+    if opts["refine"] and not np.isnan(result[0, 0]):
+        radius = int(opts["refine_radius"])
+        absd, hsum, best = ws.refine_buffers(step, radius)
+        result = np.empty_like(interpolated)
+        _refine_discontinuities(
+            left,
+            right,
+            edges,
+            dense_grid,
+            interpolated,
+            step,
+            half0,
+            radius,
+            float(opts["refine_threshold"]),
+            absd,
+            hsum,
+            best,
+            result,
+        )
+    elif result is getattr(ws, "full", None):
+        result = result.copy()  # the workspace buffer is reused by the next call
+        interpolated = result
+    if clock:
+        timings["refine"] = clock() - t3
+    measured = None
+    if keep or not opts["fill"]:
+        measured = measured_mask(filtered, step=step, half=half0, shape=(height, width))
+    if not opts["fill"]:
+        sparse = np.full((height, width), np.nan, np.float32)  # a new array: the buffers stay intact
+        cv2.copyTo(result, measured.view(np.uint8), sparse)  # 3x faster than np.where here
+        result = sparse
+    if near.any():  # too close: +inf in the blocks' cells, whatever the filling put there
+        result[measured_mask(near.view(np.uint8), step=step, half=half0, shape=(height, width))] = np.inf
+    if not keep:
+        return dict(disparity=result, near=near)
+    if interpolated is getattr(ws, "full", None):
+        interpolated = interpolated.copy()
+    return dict(
+        edges=edges.copy(),
+        blocks=blocks.copy(),
+        filtered=filtered.copy(),
+        grid=dense_grid,
+        interpolated=interpolated,
+        disparity=result,
+        measured=measured,
+        near=near,
+        step=step,
+        half=half0,
+    )
+
+
+def row_misalignment(
+    left: np.ndarray,
+    right: np.ndarray,
+    grid: np.ndarray,
+    *,
+    step: int,
+    half: int,
+    radius: int = 3,
+    window: int = 13,
+    max_blocks: int = 64,
+    iterations: int = 2,
+) -> tuple[float, int]:
+    """Vertical misalignment of a rectified pair, measured on matched blocks.
+
+    Parameters
+    ----------
+    left, right : numpy.ndarray
+        Rectified views (uint8, grey or BGR), the pair ``grid`` was matched on.
+    grid : numpy.ndarray
+        The matcher's block grid (px, NaN invalid; `cbma_stages`' ``filtered``): blocks with a
+        disparity are the ones searched.
+    step, half : int
+        The grid's layout: block (by, bx) is centred at (half + by·step, half + bx·step).
+    radius : int
+        Rows searched either way, px.
+    window : int
+        Odd window side, px.
+    max_blocks : int
+        At most this many blocks, evenly spread over the valid ones.
+    iterations : int
+        Measurements: each after moving the right view back by the offset found so far (a
+        1.5-row offset reads about 1.3 at first; the sub-pixel fit is exact near zero).
+
+    Returns
+    -------
+    (float, int)
+        The median row offset (px: a left point at row y is seen by the right camera at row
+        y + offset; equiangular sub-pixel fit per block) and the number of blocks that gave a
+        distinct minimum; (NaN, 0) without any. A correct rectification gives 0; a camera that
+        was knocked since calibration shows as a steady offset.
+    """
+    left_grey, right_grey = validate_pair(left, right, max_disparity=1, window=window)
+    rows, cols = np.nonzero(np.isfinite(grid) & (grid > 0))
+    if rows.size == 0:
+        return math.nan, 0
+    if rows.size > max_blocks:
+        pick = np.linspace(0, rows.size - 1, max_blocks).round().astype(np.int64)
+        rows, cols = rows[pick], cols[pick]
+    wh = window // 2
+    cys = (half + rows * step).astype(np.int64)
+    cxs = (half + cols * step).astype(np.int64)
+    ds = np.rint(grid[rows, cols]).astype(np.int64)
+    inside = (
+        (cys - wh - radius >= 0)
+        & (cys + wh + radius < left_grey.shape[0])
+        & (cxs - wh >= 0)
+        & (cxs + wh < left_grey.shape[1])
+    )
+    cys, cxs, ds = cys[inside], cxs[inside], ds[inside]
+    left_f = left_grey.astype(np.float32)
+    right_f = right_grey.astype(np.float32)
+    total, count = 0.0, 0
+    for _ in range(iterations):  # re-measured on the right view moved back: the fit is exact near 0
+        offset, count = _row_offset(left_f, right_f, cys, cxs, ds, wh, radius)
+        if count == 0:
+            return (math.nan, 0) if total == 0.0 else (total, count)
+        total += offset
+        right_f = cv2.warpAffine(
+            right_grey.astype(np.float32),
+            np.float32([[1, 0, 0], [0, 1, -total]]),
+            (right_grey.shape[1], right_grey.shape[0]),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+    return total, count
+
+
+def _row_offset(left_f, right_f, cys, cxs, ds, wh: int, radius: int) -> tuple[float, int]:
+    """Median row offset of the blocks with a distinct minimum, and their number."""
+    costs = np.empty((cys.size, 2 * radius + 1), np.float64)
+    _row_offset_costs(left_f, right_f, cys, cxs, ds, wh, radius, costs)
+    k = np.argmin(costs, axis=1)
+    rows = np.arange(costs.shape[0])
+    inner = (k > 0) & (k < costs.shape[1] - 1) & np.isfinite(costs[rows, k])
+    k, rows = k[inner], rows[inner]  # a minimum at the search's edge gives no estimate
+    if rows.size == 0:
+        return math.nan, 0
+    c0, cm, cp = costs[rows, k], costs[rows, k - 1], costs[rows, k + 1]
+    others = costs[rows].copy()
+    for j in (-1, 0, 1):
+        others[np.arange(rows.size), k + j] = np.inf
+    distinct = others.min(axis=1) > c0 * 1.05  # else a block free of horizontal edges slides along its rows
+    slope = np.maximum(cm, cp) - c0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fraction = np.where(slope > 0, 0.5 * (cm - cp) / slope, 0.0)
+    offsets = (k - radius + fraction)[distinct]
+    if offsets.size == 0:
+        return math.nan, 0
+    return float(np.median(offsets)), int(offsets.size)
+
+
+def warm_up() -> None:
+    """Load (or, on a fresh install, compile: ~20 s) every CBMA kernel now, not on the first frame.
+
+    numba's ``cache=True`` keeps the compiled code on disk, so after the first run on a
+    machine this takes well under a second. Both SAD cost widths (uint16 for windows up to 15,
+    uint32 above) and the adaptive path are exercised.
+    """
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.integers(0, 256, (64, 112), dtype=np.uint8), (3, 3), 0)
+    left, right = base[:, :96], base[:, 4:100]
+    for window in (13, 17):
+        disparity(left, right, method="cbma", max_disparity=16, window=window, lr_check=True)
+    disparity(left, right, method="cbma-adaptive", max_disparity=16, window=13)
+
+
+def disparity(
+    left: np.ndarray, right: np.ndarray, *, method: str = "cbma", max_disparity: int = 64, window: int = 13, **options
+) -> np.ndarray:
+    """Disparity of the left view of a rectified pair.
+
+    Parameters
+    ----------
+    left, right : numpy.ndarray
+        Rectified views, uint8, H×W grey or H×W×3 BGR, of equal shape.
+    method : {"cbma", "cbma-adaptive", "bm", "sgbm"}
+        Matcher.
+    max_disparity : int
+        Disparities searched are 0 .. max_disparity - 1 px; must be below the width.
+    window : int
+        Odd SAD window side in pixels.
+    **options
+        Method-specific options. cbma / cbma-adaptive: ``sigma`` (px, 1.0), ``t_high``
+        (fraction of the largest gradient, 0.02), ``step`` (px, = window), ``min_edges`` (1),
+        ``uniqueness`` (%, 10), ``lr_check`` (False), ``lr_tolerance`` (px, 1), ``subpixel``
+        ("equiangular" | "parabola" | "none"), ``median`` (blocks, 3), ``interpolation`` ("linear" | "poly1" | "poly2"),
+        ``poly_block`` (3), ``refine`` (True), ``refine_radius`` (px, 2),
+        ``refine_threshold`` (px, 2), ``median_threshold`` (px, 4), ``fill`` (True: dense;
+        False: NaN outside the cells of matched blocks, see `measured_mask`), ``cost`` ("xsobel":
+        StereoBM's x-Sobel prefilter, blind to an exposure offset; "rank"; "sad": the paper's plain
+        SAD), ``near_check`` (True: blocks whose minimum is not clearly a match look up to
+        2·max_disparity for a nearer one); cbma-adaptive also
+        ``small_window`` (window - 2), ``large_window`` (window + 6), ``edge_fraction`` (0.08 of
+        a block's pixels on Canny edges picks the small window; None: the frame's mean). bm / sgbm:
+        OpenCV's own parameters.
+
+    Returns
+    -------
+    numpy.ndarray
+        float32, H×W, disparity in pixels (left x minus right x), NaN where invalid; for CBMA
+        +inf where too close (the match lies past the search: nearer than ``max_disparity - 2``
+        reaches, so the last disparity searched is never reported).
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    left_grey, right_grey = validate_pair(left, right, max_disparity=max_disparity, window=window)
+    if method == "bm":
+        return disparity_bm(left_grey, right_grey, max_disparity=max_disparity, window=window, **options)
+    if method == "sgbm":
+        return disparity_sgbm(left_grey, right_grey, max_disparity=max_disparity, window=window, **options)
+    stages = cbma_stages(
+        left_grey,
+        right_grey,
+        max_disparity=int(max_disparity),
+        window=int(window),
+        adaptive=method == "cbma-adaptive",
+        keep=False,
+        **options,
+    )
+    return stages["disparity"]
