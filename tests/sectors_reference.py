@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from service.fusion.estimate import RigGeometry
+from service.core.geometry import RigGeometry
 from service.fusion.sectors import SectorScan
 
 

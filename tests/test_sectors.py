@@ -106,7 +106,7 @@ def test_sector_scan_takes_the_kth_nearest_and_the_detected_objects():
 
 def setup_geometry():
     cal = ideal_calibration(f_px=300, baseline_cm=6, width=320, height=240)
-    from service.fusion.estimate import RigGeometry
+    from service.core.geometry import RigGeometry
 
     return RigGeometry.from_rectification(cal.rectification(), height_cm=30, pitch_deg=10)
 
@@ -116,7 +116,7 @@ def setup_geometry():
 
 
 def _geometries():
-    from service.fusion.estimate import RigGeometry
+    from service.core.geometry import RigGeometry
 
     return [scenes.rig(i)["geometry"] for i in range(len(scenes.RIGS))] + [
         RigGeometry(350.0, 161.0, 118.5, 8.0, 40.0, 5.0, 3.0)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.fusion import sector_kernels as _kernels
-from service.fusion.estimate import RigGeometry
+from service.core.geometry import RigGeometry
 
 
 @dataclass(frozen=True)
