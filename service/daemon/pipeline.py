@@ -40,7 +40,7 @@ from service.fusion import estimate as fusion
 from service.fusion import sectors
 from service.fusion.depth import measure_roi, parse_roi
 from service.io.memory import drop_library_text, release_free_memory
-from service.sim.cache import BackgroundCache
+from service.sim.build import make_sim, sim_table
 from service.stereo import matcher as stereo
 
 log = logging.getLogger(__name__)
@@ -765,71 +765,6 @@ class FrameProcessor:
 
 # ============================================================================================
 # The daemon
-
-
-def _cache_dir() -> "os.PathLike":
-    from pathlib import Path
-
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "ranging"
-
-
-def make_sim(config, *, cache: bool = True):
-    """The demo's simulated rig from ``config.sim`` and ``config.cameras`` (`service.sim.rig.SimRig`);
-    ``cache``: keep its rendered backgrounds in the user's cache folder (start-up time)."""
-    from service.sim.rig import SimRig
-
-    fps = config.cameras.fps if config.cameras.fps else 30.0
-    sc = config.sim
-    balls = getattr(sc, "balls", getattr(sc, "objects", 2))
-    rig = SimRig(
-        seed=sc.seed,
-        balls=balls,
-        degrade=sc.noise,
-        width=config.cameras.width,
-        height=config.cameras.height,
-        fps=fps,
-        background_store=BackgroundCache(_cache_dir()) if cache else None,
-    )
-    release_free_memory()  # rendering the backgrounds freed ~100 MB that glibc would keep (RSS)
-    return rig
-
-
-def sim_table(sim, *, cache: bool = True):
-    """The sim's floor table, built with the table builder from ``sim.ribbon_image()`` (cached on disk)."""
-    import hashlib
-    import json
-
-    from calibration_tables.ribbon import ribbon_from_dict
-    from calibration_tables.table import build_table, load_table, save_table
-    from service.core.errors import CalibrationError
-
-    spec = sim.ribbon_spec()
-    key = json.dumps(
-        {
-            "spec": spec,
-            "intrinsics": sim.intrinsics(),
-            "pose": getattr(sim, "pose", None),
-            "seed": getattr(sim, "seed", None),
-            "degrade": getattr(sim, "degrade", None),
-        },
-        sort_keys=True,
-        default=str,
-    )
-    path = _cache_dir() / f"sim_table_{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
-    size = (sim.intrinsics()["width"], sim.intrinsics()["height"])
-    if cache and path.exists():
-        try:
-            return load_table(path, image_size=size)
-        except (CalibrationError, OSError, ValueError) as exc:
-            log.warning("cached sim table %s unusable (%s): rebuilding", path, exc)
-    table = build_table([sim.ribbon_image()], ribbon_from_dict(spec, source="sim ribbon"), camera_id="sim")
-    if cache:
-        try:
-            save_table(table, path)
-        except OSError as exc:
-            log.warning("cannot cache the sim table at %s: %s", path, exc)
-    return table
 
 
 def _percentile(values, q: float) -> float | None:

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.fusion import sector_kernels as _kernels
 from service.core.geometry import RigGeometry
+from service.fusion import sector_kernels as _kernels
 
 
 @dataclass(frozen=True)

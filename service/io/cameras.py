@@ -21,7 +21,6 @@ Frames of the wrong size (not ``cameras.width`` × ``cameras.height``) are count
 from __future__ import annotations
 
 import csv
-import inspect
 import logging
 import os
 import re
@@ -319,25 +318,10 @@ class FileSource:
 
 
 def _make_sim(sim_config: SimConfig, width: int, height: int, fps: float | None):
+    from service.sim.build import make_sim_rig
+
     try:
-        from service.sim.rig import SimRig
-    except ImportError as exc:
-        raise CameraError(f"sim: the simulated rig is not available ({exc})") from None
-    wanted = {
-        "seed": sim_config.seed,
-        "balls": sim_config.balls,
-        "degrade": sim_config.noise,
-        "width": width,
-        "height": height,
-        "fps": fps if fps else DEFAULT_FPS,
-    }
-    try:
-        parameters = inspect.signature(SimRig).parameters
-    except (TypeError, ValueError):
-        parameters = {}
-    kwargs = {k: v for k, v in wanted.items() if k in parameters}
-    try:
-        return SimRig(**kwargs)
+        return make_sim_rig(sim_config, width=width, height=height, fps=fps if fps else DEFAULT_FPS, cache=False)
     except ValueError as exc:  # e.g. more balls than fit in the view
         raise CameraError(f"sim: {exc}") from None
 
