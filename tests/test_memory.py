@@ -1,4 +1,4 @@
-"""service.io.memory: heap trim and dropping idle library code from the resident set (real process memory)."""
+"""service.core.memory: heap trim and dropping idle library code from the resident set (real process memory)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import sys
 sys.path.insert(0, sys.argv[1])
 import numpy as np
 from service.stereo import matcher as stereo
-from service.io.memory import drop_library_text, release_free_memory
+from service.core.memory import drop_library_text, release_free_memory
 
 def rss_file_kb():
     return int(open('/proc/self/status').read().split('RssFile:')[1].split()[0])

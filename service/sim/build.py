@@ -11,7 +11,7 @@ from pathlib import Path
 from calibration_tables.ribbon import ribbon_from_dict
 from calibration_tables.table import build_table, load_table, save_table
 from service.core.errors import CalibrationError
-from service.io.memory import release_free_memory
+from service.core.memory import release_free_memory
 from service.sim.cache import BackgroundCache
 
 log = logging.getLogger(__name__)
