@@ -701,7 +701,7 @@ def test_sim_prerender_failing_in_the_workers_falls_back_to_rendering_on_demand(
 
     store = BackgroundCache(tmp_path)
     rig = _UnrebuildableRig(supersample=1, loop_s=0.2, fps=30.0, background_store=store)
-    with caplog.at_level("WARNING", logger="service.io.cameras"):
+    with caplog.at_level("WARNING", logger="service.sim.source"):
         source = SimSource(rig, fps=0, prerender=2)
     assert "rendering on demand" in caplog.text and "no_such_argument" in caplog.text  # the worker's error
     assert source.status()["prerendered"] == 0

@@ -2,7 +2,7 @@
 
 `BackgroundCache` keeps named arrays in ``.npz`` files named by a hash of a key and of the
 renderer's and the sim's source code (a changed renderer never reuses old images): the static
-backgrounds (`service.sim.rig.SimRig`) and the rendered loop (`service.io.cameras.SimSource`).
+backgrounds (`service.sim.rig.SimRig`) and the rendered loop (`service.sim.source.SimSource`).
 `StoredBytes` reads a large stored byte array piecewise with ``os.pread`` instead of loading
 it: the kernel's page cache holds it, not the process (RSS).
 """

@@ -136,7 +136,7 @@ class SimRig:
         ``load(key) -> [left, right] | None`` and ``save(key, [left, right])``, ``key`` a string
         naming every parameter the images depend on (the caller adds the renderer's code
         version); see ``service.daemon.pipeline.BackgroundCache``. None: render at every start.
-        Kept as ``self.background_store``: `service.io.cameras.SimSource` also keeps a periodic
+        Kept as ``self.background_store``: `service.sim.source.SimSource` also keeps a periodic
         rig's rendered loop there (under `frames_key`) when the store has ``load_arrays`` and
         ``save_arrays``.
     """
@@ -320,7 +320,7 @@ class SimRig:
     @property
     def rebuild_args(self) -> dict:
         """The constructor's arguments except ``background_store``: ``SimRig(**rig.rebuild_args)``
-        is the same rig (another process can render its frames, `service.io.cameras.SimSource`)."""
+        is the same rig (another process can render its frames, `service.sim.source.SimSource`)."""
         return dict(self._params)
 
     @property

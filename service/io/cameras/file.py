@@ -1,0 +1,262 @@
+"""``file:DIR``: a recording replayed as a frame source (one URL, both views).
+
+``DIR/NNNNNN_L.png`` and ``DIR/NNNNNN_R.png`` (six-digit index from 000000, colour or grey),
+optionally ``DIR/stamps.csv`` (``index,stamp_ns`` lines, an optional header). Replayed at
+``cameras.fps`` (0 = as fast as read; None = the stamps, else 30); at the end it starts over
+(``cameras.loop``) or stays idle with state ``ended``.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import re
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from service.core.config import CamerasConfig, SimConfig
+from service.core.errors import CameraError
+from service.core.model import StereoPair
+from service.io.cameras.base import DEFAULT_FPS, Pacer, check_timeout, strip_scheme
+
+log = logging.getLogger(__name__)
+
+__all__ = ["URL_FORM", "FileSource", "open_source", "read_stamps", "scan_recording"]
+
+URL_FORM = "file:DIR"
+_NAME = re.compile(r"^(\d{6})_([LR])\.png$")
+
+
+def _as_image(image: np.ndarray) -> np.ndarray:
+    """uint8 H×W or H×W×3 BGR from whatever a PNG held (16-bit, alpha)."""
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        raise ValueError(f"unsupported pixel type {image.dtype}")
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    elif image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    return image
+
+
+def _same_layout(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # one grey and one colour view: give both three channels
+    if left.ndim != right.ndim:
+        left = left if left.ndim == 3 else cv2.cvtColor(left, cv2.COLOR_GRAY2BGR)
+        right = right if right.ndim == 3 else cv2.cvtColor(right, cv2.COLOR_GRAY2BGR)
+    return left, right
+
+
+def scan_recording(directory: str | Path) -> list[int]:
+    """The indices having both ``NNNNNN_L.png`` and ``NNNNNN_R.png`` in ``directory``, sorted."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise CameraError(f"file:{directory}: not a directory")
+    views: dict[int, set[str]] = {}
+    for entry in directory.iterdir():
+        match = _NAME.match(entry.name)
+        if match:
+            views.setdefault(int(match.group(1)), set()).add(match.group(2))
+    indices = sorted(i for i, v in views.items() if v == {"L", "R"})
+    if not indices:
+        raise CameraError(f"file:{directory}: no NNNNNN_L.png / NNNNNN_R.png pairs")
+    return indices
+
+
+def read_stamps(path: str | Path) -> dict[int, int]:
+    """``stamps.csv``: ``index,stamp_ns`` per line (an ``index,stamp_ns`` header allowed)."""
+    path = Path(path)
+    stamps: dict[int, int] = {}
+    try:
+        with open(path, newline="") as handle:
+            for line_no, row in enumerate(csv.reader(handle), 1):
+                if not row or all(not cell.strip() for cell in row):
+                    continue
+                if line_no == 1 and [c.strip() for c in row] == ["index", "stamp_ns"]:
+                    continue
+                if len(row) != 2:
+                    raise CameraError(f"{path}:{line_no}: expected index,stamp_ns, got {','.join(row)[:40]!r}")
+                try:
+                    index, stamp = int(row[0]), int(row[1])
+                except ValueError:
+                    raise CameraError(
+                        f"{path}:{line_no}: index and stamp_ns must be integers, got {','.join(row)[:40]!r}"
+                    ) from None
+                if index < 0 or stamp < 0:
+                    raise CameraError(f"{path}:{line_no}: negative index or stamp")
+                stamps[index] = stamp
+    except UnicodeDecodeError:
+        raise CameraError(f"{path}: not a text file") from None
+    except OSError as exc:
+        raise CameraError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return stamps
+
+
+class FileSource:
+    """Replays a ``file:DIR`` recording (see the module docstring)."""
+
+    def __init__(
+        self,
+        directory: str | Path,
+        *,
+        fps: float | None = None,
+        loop: bool = False,
+        width: int = 320,
+        height: int = 240,
+    ):
+        self.directory = Path(directory)
+        self.indices = scan_recording(self.directory)
+        stamps_path = self.directory / "stamps.csv"
+        self.stamps = read_stamps(stamps_path) if stamps_path.exists() else {}
+        missing = [i for i in self.indices if i not in self.stamps]
+        if self.stamps and missing:
+            # a recorder killed between two stamps.csv updates leaves its last frames unstamped:
+            # replay up to the last stamped one; a gap in the middle is an error
+            last = max(self.stamps)
+            if any(i < last for i in missing):
+                first = next(i for i in missing if i < last)
+                raise CameraError(f"{stamps_path}: no stamp for frame {first:06d} ({len(missing)} missing)")
+            log.warning("%s: %d trailing frames without a stamp are not replayed", stamps_path, len(missing))
+            self.indices = [i for i in self.indices if i in self.stamps]
+            if not self.indices:
+                raise CameraError(f"{stamps_path}: no stamp for any frame")
+        if fps is not None and fps < 0:
+            raise ValueError(f"fps must be >= 0, got {fps}")
+        self.fps = fps
+        self.loop = loop
+        self.size = (width, height)
+        # replay schedule: offsets from the first frame (ns)
+        if fps is None and self.stamps:
+            first = self.stamps[self.indices[0]]
+            self._offsets = [max(0, self.stamps[i] - first) for i in self.indices]
+            self.pacing = "stamps"
+        else:
+            rate = DEFAULT_FPS if fps is None else fps
+            self._offsets = [0 if rate == 0 else round(k * 1e9 / rate) for k in range(len(self.indices))]
+            self.pacing = "unpaced" if rate == 0 else f"{rate:g} fps"
+        # one loop lasts the last offset plus one mean frame interval
+        span = self._offsets[-1]
+        self._period_ns = span + (
+            span // max(1, len(self._offsets) - 1) if len(self._offsets) > 1 else round(1e9 / DEFAULT_FPS)
+        )
+        self._pacer = Pacer()
+        self._position = 0
+        self._loops = 0
+        self._counts = {"frames": 0, "wrong_size": 0, "unreadable": 0, "late": 0}
+        # more than one frame interval (at least 50 ms) behind schedule counts as late
+        self._late_ns = max(50_000_000, self._period_ns // max(1, len(self._offsets)))
+        self._ended = False
+        self._closed = False
+        self._last_good_ns = 0
+        self._last_drop_ns = 0
+        self._last_problem = ""
+        self._lock = threading.Lock()
+
+    def _load(self, index: int) -> tuple[np.ndarray, np.ndarray] | None:
+        views = []
+        for side in "LR":
+            path = self.directory / f"{index:06d}_{side}.png"
+            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if image is None:
+                self._counts["unreadable"] += 1
+                self._last_problem = f"{path.name}: unreadable"
+                return None
+            try:
+                views.append(_as_image(image))
+            except ValueError as exc:
+                self._counts["unreadable"] += 1
+                self._last_problem = f"{path.name}: {exc}"
+                return None
+        left, right = _same_layout(*views)
+        for side, image in zip("LR", (left, right)):
+            if (image.shape[1], image.shape[0]) != self.size:
+                self._counts["wrong_size"] += 1
+                self._last_problem = (
+                    f"{index:06d}_{side}.png is {image.shape[1]}x{image.shape[0]}, "
+                    f"expected {self.size[0]}x{self.size[1]}"
+                )
+                return None
+        return left, right
+
+    def read(self, timeout_s: float) -> StereoPair | None:
+        """The next pair when it is due (None within ``timeout_s`` otherwise, or after the end)."""
+        timeout_s = check_timeout(timeout_s)
+        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
+        with self._lock:
+            while not self._closed:
+                if self._position >= len(self.indices):
+                    if not self.loop:
+                        self._ended = True
+                        break
+                    self._position = 0
+                    self._loops += 1
+                k = self._position
+                due = self._pacer.due_ns(self._loops * self._period_ns + self._offsets[k])
+                remaining = (deadline - time.monotonic_ns()) / 1e9
+                if not Pacer.wait_until(due, max(0.0, remaining)):
+                    return None
+                late = time.monotonic_ns() - due
+                if late > self._late_ns:  # the reader fell behind: re-anchor, no burst of frames
+                    self._pacer.t0_ns += late  # type: ignore[operator]
+                    self._counts["late"] += 1
+                self._position += 1
+                index = self.indices[k]
+                views = self._load(index)
+                now_ns = time.monotonic_ns()
+                if views is None:
+                    self._last_drop_ns = now_ns
+                    if now_ns >= deadline:
+                        return None
+                    continue
+                self._counts["frames"] += 1
+                self._last_good_ns = now_ns
+                stamp = self.stamps.get(index) if self.stamps else None
+                return StereoPair(
+                    views[0],
+                    views[1],
+                    stamp_ns=stamp if stamp is not None else time.time_ns(),
+                    mono_ns=now_ns,
+                    frame=index,
+                    skew_ns=0,
+                )
+        # ended (or closed): idle for the timeout so a caller's loop does not spin
+        time.sleep(max(0.0, (deadline - time.monotonic_ns()) / 1e9))
+        return None
+
+    def status(self) -> dict:
+        """State, counters and position."""
+        if self._closed:
+            state, detail = "closed", ""
+        elif self._ended:
+            state, detail = "ended", f"end of file:{self.directory} after {len(self.indices)} pairs (loop off)"
+        elif self._last_drop_ns > self._last_good_ns:
+            state, detail = "degraded", self._last_problem
+        else:
+            state, detail = "ok", f"file:{self.directory} ({self.pacing})"
+        return {
+            "state": state,
+            "detail": detail,
+            "source": f"file:{self.directory}",
+            "pairs": len(self.indices),
+            "position": self._position,
+            "loops": self._loops,
+            "skew_ms": 0.0,
+            **self._counts,
+        }
+
+    def close(self) -> None:
+        """Stop replaying."""
+        self._closed = True
+
+
+def open_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig | None = None) -> FileSource:
+    """The recording named by ``config.left`` (``sim``, ``sim_config``: unused)."""
+    directory = strip_scheme(config.left, "file")
+    if not directory:
+        raise CameraError('file: needs a directory, e.g. cameras.left = "file:/data/run1"')
+    return FileSource(directory, fps=config.fps, loop=config.loop, width=config.width, height=config.height)

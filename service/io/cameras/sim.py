@@ -1,0 +1,33 @@
+"""``sim:``: the simulated rig as a frame source (one URL, both views).
+
+The rig (`service.sim.rig.SimRig`, built by `service.sim.build.make_sim_rig` unless the caller
+passes one) is played by `service.sim.source.SimSource` at ``cameras.fps`` (None = 30), paced on
+the monotonic clock without drift, truth attached (``StereoPair.truth``); its loop is rendered
+once in worker processes at a first start and stored in the user's cache folder.
+"""
+
+from __future__ import annotations
+
+from service.core.config import CamerasConfig, SimConfig
+from service.core.errors import CameraError
+from service.io.cameras.base import DEFAULT_FPS
+from service.sim.source import SimSource
+
+__all__ = ["URL_FORM", "SimSource", "open_source"]
+
+URL_FORM = "sim:"
+
+
+def _make_sim(sim_config: SimConfig, width: int, height: int, fps: float | None):
+    from service.sim.build import make_sim_rig
+
+    try:
+        return make_sim_rig(sim_config, width=width, height=height, fps=fps if fps else DEFAULT_FPS, cache=False)
+    except ValueError as exc:  # e.g. more balls than fit in the view
+        raise CameraError(f"sim: {exc}") from None
+
+
+def open_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig | None = None) -> SimSource:
+    """``sim`` (anything with ``pair(index) -> (left, right, truth)``) or the rig of ``sim_config``."""
+    rig = sim if sim is not None else _make_sim(sim_config or SimConfig(), config.width, config.height, config.fps)
+    return SimSource(rig, fps=config.fps, width=config.width, height=config.height, prerender=True)

@@ -1,0 +1,360 @@
+"""``v4l2:/dev/...``: two UVC webcams as a frame source (``cameras.left`` and ``cameras.right``).
+
+Through OpenCV's V4L2 backend, MJPG requested explicitly, buffer size 1, paired ``grab()`` on
+both then ``retrieve()``; every pair carries its capture time (UNIX ns and monotonic ns, the mean
+of the two grabs) and its skew ``|t_grab_left - t_grab_right|``. Capture runs in a thread; a
+camera that vanishes makes the source ``degraded``, it is reopened with backoff and the pairs
+resume. Both devices are tried at each attempt and each one that cannot open is named
+(``left``/``right`` in the status: "ok" or the reason); when the cameras have not opened for
+``cameras.fail_after_s`` the state is ``failed`` (still retried: a camera plugged in later resumes
+the pairs). Exposure, gain and white balance are locked and read back (`lock_controls`).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+import cv2
+
+from service.core.config import CamerasConfig, SimConfig
+from service.core.errors import CameraError
+from service.core.model import StereoPair
+from service.io.cameras.base import DEFAULT_FPS, check_timeout, strip_scheme
+
+log = logging.getLogger(__name__)
+
+__all__ = ["URL_FORM", "V4L2Source", "lock_controls", "open_source"]
+
+URL_FORM = "v4l2:/dev/..."
+
+
+def lock_controls(cap, *, exposure: float | None, gain: float | None, white_balance: float | None) -> dict[str, str]:
+    """Set a V4L2 camera's exposure, gain and white balance (None: the camera's automatic mode)
+    and read them back: ``{"exposure": "locked 150" | "auto" | "refused (reads 312)", ...}``.
+
+    Both cameras get the same values, so that they expose alike where the driver allows; many
+    UVC webcams ignore some of these (the read-back tells). ``cap``: an opened
+    ``cv2.VideoCapture`` (anything with its ``set``/``get``).
+    """
+    out = {}
+    for name, value, auto_prop, auto_on, auto_off, prop in (
+        ("exposure", exposure, cv2.CAP_PROP_AUTO_EXPOSURE, 3, 1, cv2.CAP_PROP_EXPOSURE),  # V4L2: 1 manual, 3 auto
+        ("gain", gain, None, None, None, cv2.CAP_PROP_GAIN),
+        ("white_balance", white_balance, cv2.CAP_PROP_AUTO_WB, 1, 0, cv2.CAP_PROP_WB_TEMPERATURE),
+    ):
+        if value is None:
+            if auto_prop is not None:
+                cap.set(auto_prop, auto_on)
+            out[name] = "auto"
+            continue
+        if auto_prop is not None:
+            cap.set(auto_prop, auto_off)
+        accepted = cap.set(prop, float(value))
+        reads = cap.get(prop)
+        if accepted and abs(float(reads) - float(value)) <= max(1.0, 0.02 * abs(float(value))):
+            out[name] = f"locked {float(value):g}"
+        else:
+            out[name] = f"refused (reads {float(reads):g})"
+    return out
+
+
+def _controls_text(controls: dict[str, str]) -> str:
+    """``exposure locked 150, gain auto, …`` for the status (empty before the camera opened)."""
+    return ", ".join(f"{name} {state}" for name, state in controls.items())
+
+
+class V4L2Source:
+    """Two V4L2 webcams, captured by a background thread (latest pair kept, one slot).
+
+    The thread opens both devices, grabs both (timestamps right after each grab), retrieves
+    (decodes) both, and hands the pair over; pairs whose skew exceeds ``max_skew_ms`` are dropped
+    and counted. Any failure closes both cameras, marks the source ``degraded`` and reopens them
+    with exponential backoff (0.25 s … ``max_backoff_s``); it never raises into the pipeline.
+    """
+
+    STALL_S = 0.5  # open but no pair for this long: "degraded" (reported within 1 s)
+
+    def __init__(
+        self,
+        left: str,
+        right: str,
+        *,
+        width: int = 320,
+        height: int = 240,
+        fps: float | None = None,
+        max_skew_ms: float = 20.0,
+        exposure: float | None = None,
+        white_balance: float | None = None,
+        gain: float | None = None,
+        fourcc: str = "MJPG",
+        max_backoff_s: float = 5.0,
+        read_timeout_ms: int = 1000,
+        fail_after_s: float = 30.0,
+        capture_factory=None,
+    ):
+        # capture_factory(device) -> an opened cv2.VideoCapture-like object, instead of the V4L2
+        # backend (replaying video files through the same grab/retrieve/reopen path)
+        self._factory = capture_factory
+        self.devices = (left, right)
+        self.size = (width, height)
+        self.fps = DEFAULT_FPS if not fps else float(fps)
+        self.max_skew_ns = int(max_skew_ms * 1e6)
+        self.exposure = exposure
+        self.gain = gain
+        self.white_balance = white_balance
+        self._controls: dict[str, dict] = {
+            "left": {},
+            "right": {},
+        }  # per camera: control -> "locked …" / "auto" / "refused …"
+        self.fourcc = fourcc
+        self.max_backoff_s = max_backoff_s
+        self.read_timeout_ms = read_timeout_ms
+        if not fail_after_s >= 0:
+            raise ValueError(f"fail_after_s must be >= 0, got {fail_after_s}")
+        self.fail_after_s = float(fail_after_s)  # 0: never "failed"
+        self._cond = threading.Condition()
+        self._latest: StereoPair | None = None
+        self._stop = threading.Event()
+        self._state = "degraded"
+        self._detail = "opening"
+        self._counts = {
+            "frames": 0,
+            "dropped_skew": 0,
+            "wrong_size": 0,
+            "grab_failures": 0,
+            "reopens": 0,
+            "overwritten": 0,
+        }
+        self._skew_ms = 0.0
+        self._frame = 0
+        self._last_pair_ns = time.monotonic_ns()
+        self._closed_since_ns: int | None = time.monotonic_ns()  # not open since (None: open)
+        self._sides = {"left": "opening", "right": "opening"}  # per camera: "ok" or why not
+        self._thread = threading.Thread(target=self._run, name="v4l2-capture", daemon=True)
+        self._thread.start()
+
+    # -- device handling ------------------------------------------------------------------------
+
+    def _open_one(self, device: str) -> cv2.VideoCapture:
+        if not Path(device).exists():
+            raise CameraError(f"{device}: no such device")
+        if self._factory is not None:
+            cap = self._factory(device)
+            if cap is None or not cap.isOpened():
+                raise CameraError(f"{device}: cannot open")
+            return cap
+        cap = cv2.VideoCapture(device, cv2.CAP_V4L2)
+        if not cap.isOpened():
+            cap.release()
+            raise CameraError(f"{device}: cannot open with V4L2")
+        # MJPG first: the format decides which sizes and rates the driver offers
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.fourcc))
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.size[0])
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.size[1])
+        cap.set(cv2.CAP_PROP_FPS, self.fps)
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # the newest frame, not a queue of old ones
+        # a hung camera should fail the grab; where the backend ignores this, the stall is still
+        # reported ("degraded" after STALL_S) and the systemd watchdog restarts the service
+        cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, self.read_timeout_ms)
+        controls = lock_controls(cap, exposure=self.exposure, gain=self.gain, white_balance=self.white_balance)
+        side = "left" if device == self.devices[0] else "right"
+        self._controls[side] = controls
+        refused = {k: v for k, v in controls.items() if v.startswith("refused")}
+        if refused:
+            log.warning(
+                "%s: the driver does not hold %s: the two cameras may expose differently (the "
+                "matcher's cost does not depend on it)",
+                device,
+                ", ".join(f"{k} ({v})" for k, v in refused.items()),
+            )
+        got = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        code = int(cap.get(cv2.CAP_PROP_FOURCC))
+        got_fourcc = "".join(chr((code >> 8 * i) & 0xFF) for i in range(4))
+        if got != self.size or got_fourcc != self.fourcc:
+            log.warning("%s: asked %dx%d %s, driver gives %dx%d %s", device, *self.size, self.fourcc, *got, got_fourcc)
+        return cap
+
+    def _open(self) -> tuple[cv2.VideoCapture, cv2.VideoCapture]:
+        """Both cameras, or CameraError naming each one that cannot open (both if both)."""
+        caps, problems = [], []
+        for side, device in zip(("left", "right"), self.devices):
+            try:
+                caps.append(self._open_one(device))
+                self._sides[side] = "ok"
+            except CameraError as exc:
+                self._sides[side] = str(exc)
+                problems.append(f"{side} camera {exc}")
+        if problems:
+            for cap in caps:
+                cap.release()
+            raise CameraError("; ".join(problems))
+        return caps[0], caps[1]
+
+    def _set_state(self, state: str, detail: str) -> None:
+        with self._cond:
+            # one log line per new problem, not per retry ("...; retry in 0.50 s")
+            if (state, detail.split("; retry in")[0]) != (self._state, self._detail.split("; retry in")[0]):
+                (log.info if state == "ok" else log.warning)("cameras %s: %s", state, detail)
+            self._state, self._detail = state, detail
+
+    def _run(self) -> None:
+        backoff = 0.25
+        failed_logged = False
+        while not self._stop.is_set():
+            try:
+                caps = self._open()
+            except CameraError as exc:
+                self._set_state("degraded", f"{exc}; retry in {backoff:.2f} s")
+                self._counts["reopens"] += 1
+                with self._cond:
+                    since = self._closed_since_ns
+                if (
+                    not failed_logged
+                    and self.fail_after_s
+                    and since is not None
+                    and time.monotonic_ns() - since >= self.fail_after_s * 1e9
+                ):
+                    log.error(
+                        "cameras failed: %s (not open for %g s; still retrying every %g s at most)",
+                        exc,
+                        self.fail_after_s,
+                        self.max_backoff_s,
+                    )
+                    failed_logged = True
+                if self._stop.wait(backoff):
+                    break
+                backoff = min(backoff * 2, self.max_backoff_s)
+                continue
+            self._set_state("ok", f"{self.devices[0]} + {self.devices[1]}")
+            failed_logged = False
+            with self._cond:
+                self._last_pair_ns = time.monotonic_ns()  # the stall clock starts at the open
+                self._closed_since_ns = None
+            try:
+                self._capture(*caps)
+                backoff = 0.25
+            finally:
+                for cap in caps:
+                    cap.release()
+                with self._cond:
+                    self._closed_since_ns = time.monotonic_ns()
+
+    def _capture(self, left: cv2.VideoCapture, right: cv2.VideoCapture) -> None:
+        while not self._stop.is_set():
+            ok_l = left.grab()
+            t_l, m_l = time.time_ns(), time.monotonic_ns()
+            ok_r = right.grab()
+            t_r, m_r = time.time_ns(), time.monotonic_ns()
+            if not (ok_l and ok_r):
+                self._counts["grab_failures"] += 1
+                failed = [d for d, ok in zip(self.devices, (ok_l, ok_r)) if not ok]
+                for side, ok in zip(("left", "right"), (ok_l, ok_r)):
+                    if not ok:
+                        self._sides[side] = "grab failed"
+                self._set_state("degraded", f"{', '.join(failed)}: grab failed (unplugged?); reopening")
+                return
+            ok_l, img_l = left.retrieve()
+            ok_r, img_r = right.retrieve()
+            if not (ok_l and ok_r) or img_l is None or img_r is None:
+                self._counts["grab_failures"] += 1
+                self._set_state("degraded", "retrieve failed; reopening")
+                return
+            skew = abs(t_l - t_r)
+            self._skew_ms = skew / 1e6
+            if skew > self.max_skew_ns:
+                self._counts["dropped_skew"] += 1
+                continue
+            if any((img.shape[1], img.shape[0]) != self.size for img in (img_l, img_r)):
+                self._counts["wrong_size"] += 1
+                self._set_state(
+                    "degraded", f"frames are {img_l.shape[1]}x{img_l.shape[0]}, expected {self.size[0]}x{self.size[1]}"
+                )
+                continue
+            pair = StereoPair(
+                img_l, img_r, stamp_ns=(t_l + t_r) // 2, mono_ns=(m_l + m_r) // 2, frame=self._frame, skew_ns=skew
+            )
+            self._frame += 1
+            with self._cond:
+                if self._latest is not None:
+                    self._counts["overwritten"] += 1  # the pipeline was slower than the cameras
+                self._latest = pair
+                self._last_pair_ns = time.monotonic_ns()
+                self._counts["frames"] += 1
+                if self._state != "ok":
+                    self._state, self._detail = "ok", f"{self.devices[0]} + {self.devices[1]}"
+                self._cond.notify_all()
+
+    # -- PairSource -----------------------------------------------------------------------------
+
+    def read(self, timeout_s: float) -> StereoPair | None:
+        """The newest pair not read yet, waiting up to ``timeout_s``."""
+        timeout_s = check_timeout(timeout_s)
+        with self._cond:
+            if self._latest is None:
+                self._cond.wait(timeout_s)
+            pair, self._latest = self._latest, None
+        return pair
+
+    def status(self) -> dict:
+        """State ("ok" / "degraded"), detail, skew of the last pair, counters.
+
+        Open cameras that delivered no pair for STALL_S (a stalled camera, or every pair over the
+        skew bound) report "degraded" before the grab's own timeout fires.
+        """
+        with self._cond:
+            state, detail = ("closed", "") if self._stop.is_set() else (self._state, self._detail)
+            now = time.monotonic_ns()
+            silent_s = (now - self._last_pair_ns) / 1e9
+            if state == "ok" and silent_s > self.STALL_S:
+                state, detail = "degraded", f"no pair for {silent_s:.1f} s"
+            unopened_s = 0.0 if self._closed_since_ns is None else (now - self._closed_since_ns) / 1e9
+            if state == "degraded" and self.fail_after_s and unopened_s >= self.fail_after_s:
+                state = "failed"
+                detail = (
+                    f"{detail.split('; retry in')[0]}: not open for {unopened_s:.0f} s "
+                    f"(cameras.fail_after_s = {self.fail_after_s:g}), still retrying"
+                )
+            return {
+                "state": state,
+                "detail": detail,
+                "source": f"v4l2:{self.devices[0]},{self.devices[1]}",
+                "left": self._sides["left"],
+                "right": self._sides["right"],
+                "controls_left": _controls_text(self._controls["left"]),
+                "controls_right": _controls_text(self._controls["right"]),
+                "skew_ms": round(self._skew_ms, 3),
+                **self._counts,
+            }
+
+    def close(self) -> None:
+        """Stop the capture thread and release the cameras."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        self._thread.join(timeout=3.0)
+
+
+def open_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig | None = None) -> V4L2Source:
+    """The two devices of ``config.left`` and ``config.right`` (``sim``, ``sim_config``: unused)."""
+    url = config.left
+    if not config.right.startswith("v4l2:"):
+        raise CameraError(f"cameras.right must be a v4l2: device with cameras.left = {url!r}")
+    left, right = strip_scheme(url, "v4l2"), strip_scheme(config.right, "v4l2")
+    if not left.startswith("/") or not right.startswith("/"):
+        raise CameraError(f"v4l2: needs an absolute device path, got {url!r} and {config.right!r}")
+    return V4L2Source(
+        left,
+        right,
+        width=config.width,
+        height=config.height,
+        fps=config.fps,
+        max_skew_ms=config.max_skew_ms,
+        exposure=config.exposure,
+        white_balance=config.white_balance,
+        gain=config.gain,
+        fourcc=config.fourcc,
+        fail_after_s=config.fail_after_s,
+    )
