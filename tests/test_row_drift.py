@@ -1,6 +1,6 @@
 """Rectification drift watch (issue 9): a knocked camera shows as a row offset between the views.
 
-`stereo.row_misalignment` on real pairs whose right view is shifted by known fractions of a row,
+`service.stereo.rows.row_misalignment` on real pairs whose right view is shifted by known fractions of a row,
 the compensation through `calibration.right_maps_with_row_offset`, and the real daemon on a
 ``file:`` recording of a shifted rig: its status goes degraded with ``row_error_px``.
 """
@@ -21,6 +21,7 @@ from service.core.config import load_config
 from service.daemon import pipeline
 from service.stereo import evaluation
 from service.stereo import matcher as stereo
+from service.stereo.rows import row_misalignment
 from tests.faultkit import free_port, router
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,9 +47,7 @@ def _scene(path: Path):
 
 def _measure(scene, right: np.ndarray) -> float:
     stages = stereo.cbma_stages(scene.left, right, max_disparity=evaluation.search_range(scene, "cbma"), window=13)
-    offset, blocks = stereo.row_misalignment(
-        scene.left, right, stages["filtered"], step=stages["step"], half=stages["half"]
-    )
+    offset, blocks = row_misalignment(scene.left, right, stages.filtered, step=stages.step, half=stages.half)
     assert blocks >= 8
     return offset
 

@@ -14,6 +14,8 @@ import pytest
 
 from service.stereo import evaluation
 from service.stereo import matcher as stereo
+from service.stereo.interpolation import measured_mask
+from service.stereo.prefilters import canny_edges
 from tests.conftest import VENDORED, shared_path
 
 TSUKUBA = VENDORED / "middlebury" / "tsukuba"
@@ -138,7 +140,7 @@ def test_fractional_shift_without_pixel_locking(texture, fraction):
     errors = {}
     for fit in ("equiangular", "parabola"):
         stages = stereo.cbma_stages(texture, right, max_disparity=40, window=13, subpixel=fit)
-        blocks = stages["blocks"][:, 4:-2]  # blocks whose window sees the right view
+        blocks = stages.blocks[:, 4:-2]  # blocks whose window sees the right view
         values = blocks[np.isfinite(blocks)]
         assert values.size > 200
         errors[fit] = float(np.median(values) - d)
@@ -152,15 +154,15 @@ def test_step_smaller_than_window_gives_a_finer_grid(texture):
     left, right = integer_pair(texture, 9, 280)
     coarse = stereo.cbma_stages(left, right, max_disparity=24, window=13)
     fine = stereo.cbma_stages(left, right, max_disparity=24, window=13, step=7)
-    assert fine["blocks"].size > 3 * coarse["blocks"].size
-    assert np.nanmedian(fine["disparity"][20:-20, 40:-20]) == pytest.approx(9, abs=0.05)
+    assert fine.blocks.size > 3 * coarse.blocks.size
+    assert np.nanmedian(fine.disparity[20:-20, 40:-20]) == pytest.approx(9, abs=0.05)
 
 
 def test_left_right_check_marks_more_blocks_invalid(tsukuba):
     plain = stereo.cbma_stages(tsukuba.left, tsukuba.right, max_disparity=16, window=13)
     checked = stereo.cbma_stages(tsukuba.left, tsukuba.right, max_disparity=16, window=13, lr_check=True)
-    assert np.isfinite(checked["blocks"]).sum() <= np.isfinite(plain["blocks"]).sum()
-    assert evaluation.metrics(checked["disparity"], tsukuba.truth, tsukuba.mask)["bad1"] <= PAPER_TSUKUBA_13
+    assert np.isfinite(checked.blocks).sum() <= np.isfinite(plain.blocks).sum()
+    assert evaluation.metrics(checked.disparity, tsukuba.truth, tsukuba.mask)["bad1"] <= PAPER_TSUKUBA_13
 
 
 # -- stages ------------------------------------------------------------------------------------
@@ -168,7 +170,7 @@ def test_left_right_check_marks_more_blocks_invalid(tsukuba):
 
 def test_canny_matches_opencv_canny(texture):
     """Our Canny (σ, T_high fraction of the largest gradient, T_low = 0.4 T_high) vs cv2.Canny."""
-    edges = stereo.canny_edges(texture, sigma=1.0, t_high=0.05)
+    edges = canny_edges(texture, sigma=1.0, t_high=0.05)
     blurred = cv2.GaussianBlur(texture, (5, 5), 1.0)  # the same ±2σ Gaussian
     dx = cv2.Sobel(blurred, cv2.CV_16S, 1, 0)
     dy = cv2.Sobel(blurred, cv2.CV_16S, 0, 1)
@@ -178,7 +180,7 @@ def test_canny_matches_opencv_canny(texture):
     assert 0.05 < (edges > 0).mean() < 0.5
     assert np.mean(edges == reference) >= 0.995
     # a higher threshold keeps fewer edges
-    assert (stereo.canny_edges(texture, t_high=0.2) > 0).sum() < (edges > 0).sum()
+    assert (canny_edges(texture, t_high=0.2) > 0).sum() < (edges > 0).sum()
 
 
 def test_blocks_without_edges_are_not_matched_but_filled(texture):
@@ -188,10 +190,10 @@ def test_blocks_without_edges_are_not_matched_but_filled(texture):
     left[100:160, 100:180] = 128  # a flat patch: no edge, nothing to match
     right[100:160, 94:174] = 128
     stages = stereo.cbma_stages(left, right, max_disparity=24, window=13)
-    assert not stages["edges"][106:154, 106:174].any()
-    assert np.isnan(stages["blocks"][8:11, 9:12]).all()  # blocks inside the patch
-    assert np.isfinite(stages["disparity"]).all()  # filled by the interpolation
-    assert np.median(stages["disparity"][110:150, 110:170]) == pytest.approx(6, abs=0.5)
+    assert not stages.edges[106:154, 106:174].any()
+    assert np.isnan(stages.blocks[8:11, 9:12]).all()  # blocks inside the patch
+    assert np.isfinite(stages.disparity).all()  # filled by the interpolation
+    assert np.median(stages.disparity[110:150, 110:170]) == pytest.approx(6, abs=0.5)
 
 
 def test_fill_false_keeps_only_matched_blocks(texture):
@@ -203,9 +205,9 @@ def test_fill_false_keeps_only_matched_blocks(texture):
     stages = stereo.cbma_stages(left, right, max_disparity=24, window=13)
     dense = stereo.disparity(left, right, max_disparity=24)
     sparse = stereo.disparity(left, right, max_disparity=24, fill=False)
-    np.testing.assert_array_equal(dense, stages["disparity"])  # the default stays the dense map
+    np.testing.assert_array_equal(dense, stages.disparity)  # the default stays the dense map
     np.testing.assert_array_equal(dense, stereo.disparity(left, right, max_disparity=24, fill=True))
-    measured = stages["measured"]
+    measured = stages.measured
     assert measured.dtype == bool and measured.shape == dense.shape
     np.testing.assert_array_equal(np.isfinite(sparse), measured & np.isfinite(dense))
     np.testing.assert_array_equal(sparse[measured], dense[measured])
@@ -213,7 +215,7 @@ def test_fill_false_keeps_only_matched_blocks(texture):
     assert measured.mean() > 0.7  # the textured rest is measured
     assert np.median(sparse[np.isfinite(sparse)]) == pytest.approx(6, abs=0.05)
     # the mask is the block grid's cells: block (by, bx) covers rows/columns k·step .. k·step + 12
-    step, grid = stages["step"], stages["filtered"]
+    step, grid = stages.step, stages.filtered
     assert step == 13
     np.testing.assert_array_equal(measured[6::13, 6::13][: grid.shape[0], : grid.shape[1]], np.isfinite(grid))
     assert not measured[grid.shape[0] * step :].any() and not measured[:, grid.shape[1] * step :].any()
@@ -221,15 +223,15 @@ def test_fill_false_keeps_only_matched_blocks(texture):
 
 def test_measured_mask_of_a_grid():
     grid = np.array([[1.0, np.nan, 0.0], [np.nan, 2.5, 3.0]], np.float32)
-    mask = stereo.measured_mask(grid, step=4, half=1, shape=(10, 13))
+    mask = measured_mask(grid, step=4, half=1, shape=(10, 13))
     expected = np.zeros((10, 13), bool)
     expected[0:4, 0:4] = True
     expected[4:8, 4:12] = True  # d = 0 is not a measurement (≤ 0 is invalid everywhere)
     np.testing.assert_array_equal(mask, expected)
     with pytest.raises(ValueError, match="does not fit"):
-        stereo.measured_mask(grid, step=4, half=1, shape=(7, 13))
+        measured_mask(grid, step=4, half=1, shape=(7, 13))
     with pytest.raises(ValueError, match="2-D"):
-        stereo.measured_mask(grid.ravel(), step=4, half=1, shape=(10, 13))
+        measured_mask(grid.ravel(), step=4, half=1, shape=(10, 13))
 
 
 def test_blank_pair_warns_and_returns_nan():

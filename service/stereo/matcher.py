@@ -1,6 +1,11 @@
-"""Disparity of a rectified stereo pair: CBMA (Canny + block SAD) and OpenCV baselines.
+"""Disparity of a rectified stereo pair: CBMA (Canny + block SAD) and the OpenCV baselines.
 
-Pure functions on arrays: nothing here opens a device or a file.
+Pure functions on arrays: nothing here opens a device or a file. This module is the matcher's
+interface (`disparity`, `cbma_stages`, `validate_pair`) and CBMA's driver; the stages live beside
+it: `service.stereo.prefilters` (Canny, the cost views), `service.stereo.sad_kernels` (block SAD),
+`service.stereo.interpolation` (block grid to pixels, `measured_mask`), `service.stereo.kernels`
+(the other numba kernels), `service.stereo.baselines` (StereoBM / SGBM) and
+`service.stereo.rows` (the rectification drift watch, `row_misalignment`).
 
 CBMA (Thaher & Hussein 2015, ``../shared/papers/cbma-…txt``) in four stages:
 
@@ -17,9 +22,9 @@ CBMA (Thaher & Hussein 2015, ``../shared/papers/cbma-…txt``) in four stages:
 4. NaN only where nothing can be inferred (no reliable block at all).
 
 The dense map cannot tell a matched pixel from a filled one. ``fill=False`` (or the ``measured``
-mask of `cbma_stages`, or `measured_mask`) keeps only the step×step cells of matched blocks, the
-rest NaN: a ROI with no matched block then measures nothing instead of its neighbours' values
-(e.g. a board nearer than the rig can see, or an untextured wall).
+field of `cbma_stages`' `CbmaResult`, or `measured_mask`) keeps only the step×step cells of
+matched blocks, the rest NaN: a ROI with no matched block then measures nothing instead of its
+neighbours' values (e.g. a board nearer than the rig can see, or an untextured wall).
 
 ``cbma-adaptive`` (Wang, Jia & Feng) lets the Canny map choose the window per block: a small one
 where edges are dense, a large one in low texture; every block is matched.
@@ -29,32 +34,26 @@ differ by more than 2 px and holds a Canny edge), each pixel takes the corner di
 5×5 SAD is lowest (``refine``): block matching's resolution is a block, discontinuities need a
 pixel.
 
-The kernels are numba ``@njit(cache=True)``, single-threaded: the block SAD measured 5.2× faster
-than the same costs with whole-image OpenCV operations, the Canny 3.5× faster than cv2.Canny
-(bench/README.md). The machine code is cached on disk: a fresh install compiles once (~20 s),
-later imports load it in well under a second; `warm_up` does that before the first frame.
+The kernels are numba ``@njit(cache=True)``, single-threaded (their measurements against
+whole-image OpenCV operations and cv2.Canny: bench/README.md). The machine code is cached on disk:
+a fresh install compiles once, later imports load it; `warm_up` does that before the first frame.
 """
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 import warnings
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from service.stereo.kernels import (
-    _canny_core,
-    _cbma_blocks,
-    _fill_grid,
-    _median_grid,
-    _rank_padded,
-    _refine_discontinuities,
-    _row_offset_costs,
-    _xsobel,
-)
+from service.stereo.baselines import disparity_bm, disparity_sgbm
+from service.stereo.interpolation import _upsample_linear, _upsample_poly, measured_mask
+from service.stereo.kernels import _fill_grid, _median_grid, _refine_discontinuities
+from service.stereo.prefilters import COSTS, _canny_into, _cost_views
+from service.stereo.sad_kernels import _cbma_blocks
 
 METHODS = ("cbma", "cbma-adaptive", "bm", "sgbm")
 INTERPOLATIONS = ("linear", "poly1", "poly2")
@@ -81,19 +80,12 @@ CBMA_DEFAULTS = dict(
     near_check=True,  # look up to 2·max_disparity for blocks nearer than the range (too close)
     cost="xsobel",  # "xsobel" (StereoBM's prefilter) | "rank" (7×7 rank transform) | "sad" (the paper's)
 )
-COSTS = ("xsobel", "rank", "sad")
-# Canny's T_high is at least this Sobel magnitude (a 3-grey-level step; the 3×3 Sobel gains 4):
-# the relative threshold alone lets a webcam's noise in a flat region through as edges (σ = 2
-# noise, blurred as here: gradient magnitude p99.9 ≈ 9.5, largest 12 on a 320×240 frame).
-CANNY_MIN_GRADIENT = 12.0
 # A block's best cost above this fraction of its curve's mean is not clearly a match: look past
 # the range for a lower one (too close). True matches on the 14 shared scenes have a median ratio
 # of 0.29, random minima of targets beyond the range 0.7, but some as low as 0.11 (boards at
 # 20-28 cm before a 30 cm range, bench/README.md): the look is taken below the median too.
 NEAR_CHECK_RATIO = 0.15
 CLEAR_MATCH_RATIO = 0.5  # a cost this far below the curve's mean is a match (~90 % of true ones, ~1 % of random minima)
-RANK_RADIUS, RANK_STRIDE = 3, 2  # 7×7 window sampled every 2 px: 16 neighbours (bench/README.md)
-XSOBEL_CAP = 31  # StereoBM's preFilterCap
 
 
 def _as_grey(image: np.ndarray, name: str) -> np.ndarray:
@@ -134,233 +126,53 @@ def validate_pair(
 
 
 # --------------------------------------------------------------------------------------------
-# OpenCV baselines
-
-
-def _opencv_disparity(matcher, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-    raw = matcher.compute(left, right)  # int16, 4 fractional bits
-    disparity = raw.astype(np.float32) / 16.0
-    disparity[raw <= matcher.getMinDisparity() * 16 - 1] = np.nan
-    disparity[raw < 0] = np.nan
-    return disparity
-
-
-def _opencv_num_disparities(max_disparity: int, width: int) -> int:
-    """OpenCV's numDisparities: a multiple of 16 covering ``max_disparity``, but below the width.
-
-    Rounding 319 up to 320 in a 320-px image makes StereoBM return garbage, so the search is cut
-    to the largest multiple of 16 that fits (with a warning when that is short of the request).
-    """
-    num = int(np.ceil(max_disparity / 16.0) * 16)
-    if num >= width:
-        num = (width - 1) // 16 * 16
-        if num < 16:
-            raise ValueError(f"OpenCV's matchers need an image wider than 16 px, got {width}")
-        if num < max_disparity:
-            warnings.warn(
-                f"OpenCV searches disparities below {num} px only ({max_disparity} asked, image {width} px wide)",
-                RuntimeWarning,
-                stacklevel=3,
-            )
-    return num
-
-
-def disparity_bm(
-    left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64, window: int = 13, **options
-) -> np.ndarray:
-    """OpenCV StereoBM behind this module's interface (float32 px, NaN invalid)."""
-    num = _opencv_num_disparities(max_disparity, left.shape[1])
-    matcher = cv2.StereoBM_create(numDisparities=num, blockSize=max(5, window))
-    for key, value in options.items():
-        getattr(matcher, "set" + key[0].upper() + key[1:])(value)
-    return _opencv_disparity(matcher, left, right)
-
-
-def disparity_sgbm(
-    left: np.ndarray, right: np.ndarray, *, max_disparity: int = 64, window: int = 5, **options
-) -> np.ndarray:
-    """OpenCV StereoSGBM behind this module's interface (float32 px, NaN invalid)."""
-    num = _opencv_num_disparities(max_disparity, left.shape[1])
-    channels = 1
-    params = dict(
-        minDisparity=0,
-        numDisparities=num,
-        blockSize=window,
-        P1=8 * channels * window * window,
-        P2=32 * channels * window * window,
-        uniquenessRatio=10,
-        speckleWindowSize=100,
-        speckleRange=2,
-        disp12MaxDiff=1,
-        mode=cv2.STEREO_SGBM_MODE_SGBM,
-    )
-    params.update(options)
-    matcher = cv2.StereoSGBM_create(**params)
-    return _opencv_disparity(matcher, left, right)
-
-
-# --------------------------------------------------------------------------------------------
-# CBMA stage 1: Canny
-
-
-class _CannyWorkspace(threading.local):
-    """Per-thread Canny buffers (arrays this size would be mmap'ed and page-faulted per call)."""
-
-    def __init__(self) -> None:
-        self.shape = None
-
-    def get(self, shape):
-        if shape != self.shape:
-            self.blurred = np.empty(shape, np.uint8)
-            self.dx = np.empty(shape, np.int16)
-            self.dy = np.empty(shape, np.int16)
-            self.mag = np.empty(shape, np.int32)
-            self.stack = np.empty(shape[0] * shape[1], np.int32)
-            self.edges = np.empty(shape, np.uint8)
-            self.shape = shape
-        return self
-
-
-_CANNY_WS = _CannyWorkspace()
-
-
-def canny_edges(grey: np.ndarray, *, sigma: float = 1.0, t_high: float = 0.05) -> np.ndarray:
-    """Canny edge map as the paper specifies it.
-
-    Parameters
-    ----------
-    grey : numpy.ndarray
-        uint8 H×W image.
-    sigma : float
-        Standard deviation of the Gaussian smoothing, px (paper: 0.5-5).
-    t_high : float
-        High hysteresis threshold as a fraction of the largest gradient magnitude in the image
-        (MATLAB's convention, paper: 0.01-0.2); the low threshold is 0.4·t_high.
-
-    Returns
-    -------
-    numpy.ndarray
-        uint8 H×W, 255 on edges, 0 elsewhere.
-    """
-    if not sigma > 0:
-        raise ValueError(f"sigma must be > 0 px, got {sigma!r}")
-    if not 0 < t_high < 1:
-        raise ValueError(f"t_high must be a fraction in (0, 1), got {t_high!r}")
-    return _canny_into(grey, float(sigma), float(t_high)).copy()
-
-
-def _canny_into(grey: np.ndarray, sigma: float, t_high: float) -> np.ndarray:
-    """`canny_edges` into this thread's workspace (valid until the next call of the thread)."""
-    ws = _CANNY_WS.get(grey.shape)
-    size = 2 * int(np.ceil(2.0 * sigma)) + 1  # ±2σ (OpenCV's default for 8-bit is ±3σ: 2x the work)
-    cv2.GaussianBlur(grey, (size, size), sigma, dst=ws.blurred)
-    cv2.Sobel(ws.blurred, cv2.CV_16S, 1, 0, dst=ws.dx)
-    cv2.Sobel(ws.blurred, cv2.CV_16S, 0, 1, dst=ws.dy)
-    _canny_core(ws.dx, ws.dy, t_high, CANNY_MIN_GRADIENT, ws.mag, ws.stack, ws.edges)
-    return ws.edges
-
-
-# --------------------------------------------------------------------------------------------
-# CBMA stage 2: block SAD
-
-
-# --------------------------------------------------------------------------------------------
-# CBMA stage 3: interpolation
-
-
-def _upsample_linear(grid: np.ndarray, *, step: int, half0: int, shape: tuple[int, int], ws=None) -> np.ndarray:
-    """Bilinear interpolation from block centres (half0 + i·step) to every pixel, edges replicated.
-
-    With a workspace ``ws`` the result is in its buffer (valid until the thread's next call).
-    """
-    height, width = shape
-    nby, nbx = grid.shape
-    if 2 * half0 + 1 == step:
-        # cv2.resize by an integer factor puts source sample i exactly at i·step + half0
-        if ws is None:
-            up = cv2.resize(grid, (nbx * step, nby * step), interpolation=cv2.INTER_LINEAR)
-            return cv2.copyMakeBorder(up, 0, height - nby * step, 0, width - nbx * step, cv2.BORDER_REPLICATE)
-        up, full = ws.upsample_buffers(nby * step, nbx * step)
-        cv2.resize(grid, (nbx * step, nby * step), dst=up, interpolation=cv2.INTER_LINEAR)
-        cv2.copyMakeBorder(up, 0, height - nby * step, 0, width - nbx * step, cv2.BORDER_REPLICATE, dst=full)
-        return full
-    matrix = np.array([[1.0 / step, 0.0, -half0 / step], [0.0, 1.0 / step, -half0 / step]])
-    return cv2.warpAffine(
-        grid, matrix, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
-    )
-
-
-def _upsample_poly(
-    grid: np.ndarray, *, step: int, half0: int, shape: tuple[int, int], order: int, block: int
-) -> np.ndarray:
-    """Per block, a least-squares polynomial (order 1: plane, 2: quadric) over block×block neighbours."""
-    height, width = shape
-    r = block // 2
-    offsets = np.arange(-r, r + 1, dtype=np.float64)
-    gv, gu = np.meshgrid(offsets, offsets, indexing="ij")
-    gu, gv = gu.ravel(), gv.ravel()
-    if order == 1:
-        design = np.stack([np.ones_like(gu), gu, gv], axis=1)
-    else:
-        design = np.stack([np.ones_like(gu), gu, gv, gu * gu, gu * gv, gv * gv], axis=1)
-    pinv = np.linalg.pinv(design)  # coefficients = pinv @ neighbourhood values (a fixed filter)
-    coefs = [
-        cv2.filter2D(grid, cv2.CV_32F, row.reshape(block, block).astype(np.float32), borderType=cv2.BORDER_REPLICATE)
-        for row in pinv
-    ]
-    ys = np.arange(height)
-    xs = np.arange(width)
-    by = np.clip((ys - half0 + step // 2) // step, 0, grid.shape[0] - 1)
-    bx = np.clip((xs - half0 + step // 2) // step, 0, grid.shape[1] - 1)
-    v = ((ys - (half0 + by * step)) / step).astype(np.float32)[:, None]
-    u = ((xs - (half0 + bx * step)) / step).astype(np.float32)[None, :]
-    pick = [c[by][:, bx] for c in coefs]
-    out = pick[0] + pick[1] * u + pick[2] * v
-    if order == 2:
-        out = out + pick[3] * u * u + pick[4] * u * v + pick[5] * v * v
-    return out.astype(np.float32)
-
-
-def measured_mask(grid: np.ndarray, *, step: int, half: int, shape: tuple[int, int]) -> np.ndarray:
-    """Pixels whose disparity comes from a matched block, not from the interpolation's filling.
-
-    Parameters
-    ----------
-    grid : numpy.ndarray
-        The block grid (nby × nbx, px), NaN (or ≤ 0) where the block was not matched: the
-        ``blocks`` or ``filtered`` stage of `cbma_stages` (the median keeps NaN blocks NaN).
-    step : int
-        Block pitch, px; block (by, bx) is centred at (half + by·step, half + bx·step).
-    half : int
-        Offset of the first block centre, px (``(step - 1) // 2`` in CBMA).
-    shape : tuple of int
-        (H, W) of the disparity map.
-
-    Returns
-    -------
-    numpy.ndarray
-        bool H×W: True inside the step×step cell (rows/columns k·step .. k·step + step - 1) of a
-        matched block. Pixels past the last cell (the right and bottom remainder, fewer than
-        ``step`` px, which the dense map extrapolates) are False.
-    """
-    grid = np.asarray(grid)
-    if grid.ndim != 2:
-        raise ValueError(f"grid must be a 2-D block grid, got shape {grid.shape}")
-    if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 1:
-        raise ValueError(f"step must be a positive integer (px), got {step!r}")
-    height, width = (int(n) for n in shape)
-    nby, nbx = grid.shape
-    if nby * step > height or nbx * step > width:
-        raise ValueError(f"a {nbx}×{nby} block grid at step {step} px does not fit a {width}×{height} map")
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(grid) & (grid > 0)
-    mask = np.zeros((height, width), bool)
-    mask[: nby * step, : nbx * step] = np.repeat(np.repeat(valid, step, axis=0), step, axis=1)
-    return mask
-
-
-# --------------------------------------------------------------------------------------------
 # CBMA driver
+
+
+@dataclass(frozen=True, slots=True)
+class CbmaResult:
+    """What one CBMA run gives (`cbma_stages`): the map, its block layout and every stage.
+
+    Disparities are float32 px (left x minus right x). Block (by, bx) of the nby × nbx grids is
+    centred at pixel (``half`` + bx·``step``, ``half`` + by·``step``) and was matched on its
+    ``step`` × ``step`` cell. With ``keep=False`` the stage fields are None.
+
+    Attributes
+    ----------
+    disparity : numpy.ndarray
+        H×W, the final map: NaN where nothing can be inferred (with ``fill=False`` also outside
+        matched blocks' cells), +inf in the cells of too-close blocks.
+    near : numpy.ndarray
+        bool nby × nbx: blocks whose match lies past the search range (too close).
+    step : int
+        Block pitch, px.
+    half : int
+        Offset of the first block centre, px (``(step - 1) // 2``).
+    edges : numpy.ndarray or None
+        uint8 H×W Canny edge map of the left view, 255 on edges.
+    blocks : numpy.ndarray or None
+        nby × nbx block disparities, px, NaN where not matched (too-close blocks included).
+    filtered : numpy.ndarray or None
+        ``blocks`` after the median filter over the grid (a NaN block stays NaN): the measured
+        values (`measured_mask`, `service.stereo.rows.row_misalignment`).
+    grid : numpy.ndarray or None
+        ``filtered`` with every NaN block filled from its neighbours: what the interpolation reads.
+    interpolated : numpy.ndarray or None
+        H×W map interpolated from ``grid``, before the discontinuity refinement.
+    measured : numpy.ndarray or None
+        bool H×W: pixels in the cell of a matched block (`measured_mask` of ``filtered``).
+    """
+
+    disparity: np.ndarray
+    near: np.ndarray
+    step: int
+    half: int
+    edges: np.ndarray | None = None
+    blocks: np.ndarray | None = None
+    filtered: np.ndarray | None = None
+    grid: np.ndarray | None = None
+    interpolated: np.ndarray | None = None
+    measured: np.ndarray | None = None
 
 
 class _Workspace(threading.local):
@@ -410,41 +222,6 @@ class _Workspace(threading.local):
 _WORKSPACE = _Workspace()
 
 
-def _cost_views(left: np.ndarray, right: np.ndarray, cost: str) -> tuple[np.ndarray, np.ndarray]:
-    """Both views as the block SAD compares them (in this thread's buffers, valid until its next call)."""
-    if cost == "sad":
-        return left, right
-    ws = _COST_WS.get(left.shape)
-    if cost == "xsobel":
-        _xsobel(left, XSOBEL_CAP, ws.view_left)
-        _xsobel(right, XSOBEL_CAP, ws.view_right)
-        return ws.view_left, ws.view_right
-    for view, padded, out in ((left, ws.padded_left, ws.view_left), (right, ws.padded_right, ws.view_right)):
-        cv2.copyMakeBorder(view, RANK_RADIUS, RANK_RADIUS, RANK_RADIUS, RANK_RADIUS, cv2.BORDER_REPLICATE, dst=padded)
-        _rank_padded(padded, RANK_RADIUS, RANK_STRIDE, out)
-    return ws.view_left, ws.view_right
-
-
-class _CostWorkspace(threading.local):
-    """Per-thread buffers of the cost transforms."""
-
-    def __init__(self) -> None:
-        self.shape = None
-
-    def get(self, shape: tuple[int, int]):
-        if shape != self.shape:
-            padded = (shape[0] + 2 * RANK_RADIUS, shape[1] + 2 * RANK_RADIUS)
-            self.padded_left = np.empty(padded, np.uint8)
-            self.padded_right = np.empty(padded, np.uint8)
-            self.view_left = np.empty(shape, np.uint8)
-            self.view_right = np.empty(shape, np.uint8)
-            self.shape = shape
-        return self
-
-
-_COST_WS = _CostWorkspace()
-
-
 def _check_options(method: str, options: dict) -> dict:
     known = dict(CBMA_DEFAULTS, step=None)
     if method == "cbma-adaptive":
@@ -488,16 +265,29 @@ def cbma_stages(
     keep: bool = True,
     timings: dict | None = None,
     **options,
-) -> dict:
-    """Run CBMA on validated grey views and return every stage (for tests and the benchmark).
+) -> CbmaResult:
+    """Run CBMA on validated grey views and return every stage (the daemon, tests, the benchmark).
 
-    Returns a dict: ``edges`` (uint8 H×W), ``blocks`` (float32 block grid, NaN invalid, px),
-    ``filtered`` (after the median), ``disparity`` (float32 H×W, px, NaN where nothing can be
-    inferred; with ``fill=False`` NaN outside matched blocks' cells), ``measured`` (bool H×W,
-    `measured_mask`: pixels in the cell of a matched block), ``step``, ``half`` (block centre
-    offset, px). ``keep=False``: only ``disparity`` (the fast path of `disparity`). ``timings``: a
-    dict that receives the CPU time (s, this thread) of the stages ``canny``, ``cost`` (the views'
-    transform), ``sad``, ``interpolation`` (median, fill, bilinear/polynomial) and ``refine``.
+    Parameters
+    ----------
+    left, right : numpy.ndarray
+        Grey uint8 H×W views as `validate_pair` returns them.
+    max_disparity, window : int
+        As in `disparity`.
+    adaptive : bool
+        ``cbma-adaptive``: the Canny map picks each block's window.
+    keep : bool
+        False: only the fields `disparity` needs are set (its fast path), the stages are None.
+    timings : dict, optional
+        Receives the CPU time (s, this thread) of the stages ``canny``, ``cost`` (the views'
+        transform), ``sad``, ``interpolation`` (median, fill, bilinear/polynomial) and ``refine``.
+    **options
+        The CBMA options of `disparity`.
+
+    Returns
+    -------
+    CbmaResult
+        The final map, the too-close blocks, the block layout and (``keep``) every stage.
     """
     clock = time.thread_time if timings is not None else None
     if clock:
@@ -631,122 +421,21 @@ def cbma_stages(
     if near.any():  # too close: +inf in the blocks' cells, whatever the filling put there
         result[measured_mask(near.view(np.uint8), step=step, half=half0, shape=(height, width))] = np.inf
     if not keep:
-        return dict(disparity=result, near=near)
+        return CbmaResult(disparity=result, near=near, step=step, half=half0)
     if interpolated is getattr(ws, "full", None):
         interpolated = interpolated.copy()
-    return dict(
+    return CbmaResult(
+        disparity=result,
+        near=near,
+        step=step,
+        half=half0,
         edges=edges.copy(),
         blocks=blocks.copy(),
         filtered=filtered.copy(),
         grid=dense_grid,
         interpolated=interpolated,
-        disparity=result,
         measured=measured,
-        near=near,
-        step=step,
-        half=half0,
     )
-
-
-def row_misalignment(
-    left: np.ndarray,
-    right: np.ndarray,
-    grid: np.ndarray,
-    *,
-    step: int,
-    half: int,
-    radius: int = 3,
-    window: int = 13,
-    max_blocks: int = 64,
-    iterations: int = 2,
-) -> tuple[float, int]:
-    """Vertical misalignment of a rectified pair, measured on matched blocks.
-
-    Parameters
-    ----------
-    left, right : numpy.ndarray
-        Rectified views (uint8, grey or BGR), the pair ``grid`` was matched on.
-    grid : numpy.ndarray
-        The matcher's block grid (px, NaN invalid; `cbma_stages`' ``filtered``): blocks with a
-        disparity are the ones searched.
-    step, half : int
-        The grid's layout: block (by, bx) is centred at (half + by·step, half + bx·step).
-    radius : int
-        Rows searched either way, px.
-    window : int
-        Odd window side, px.
-    max_blocks : int
-        At most this many blocks, evenly spread over the valid ones.
-    iterations : int
-        Measurements: each after moving the right view back by the offset found so far (a
-        1.5-row offset reads about 1.3 at first; the sub-pixel fit is exact near zero).
-
-    Returns
-    -------
-    (float, int)
-        The median row offset (px: a left point at row y is seen by the right camera at row
-        y + offset; equiangular sub-pixel fit per block) and the number of blocks that gave a
-        distinct minimum; (NaN, 0) without any. A correct rectification gives 0; a camera that
-        was knocked since calibration shows as a steady offset.
-    """
-    left_grey, right_grey = validate_pair(left, right, max_disparity=1, window=window)
-    rows, cols = np.nonzero(np.isfinite(grid) & (grid > 0))
-    if rows.size == 0:
-        return math.nan, 0
-    if rows.size > max_blocks:
-        pick = np.linspace(0, rows.size - 1, max_blocks).round().astype(np.int64)
-        rows, cols = rows[pick], cols[pick]
-    wh = window // 2
-    cys = (half + rows * step).astype(np.int64)
-    cxs = (half + cols * step).astype(np.int64)
-    ds = np.rint(grid[rows, cols]).astype(np.int64)
-    inside = (
-        (cys - wh - radius >= 0)
-        & (cys + wh + radius < left_grey.shape[0])
-        & (cxs - wh >= 0)
-        & (cxs + wh < left_grey.shape[1])
-    )
-    cys, cxs, ds = cys[inside], cxs[inside], ds[inside]
-    left_f = left_grey.astype(np.float32)
-    right_f = right_grey.astype(np.float32)
-    total, count = 0.0, 0
-    for _ in range(iterations):  # re-measured on the right view moved back: the fit is exact near 0
-        offset, count = _row_offset(left_f, right_f, cys, cxs, ds, wh, radius)
-        if count == 0:
-            return (math.nan, 0) if total == 0.0 else (total, count)
-        total += offset
-        right_f = cv2.warpAffine(
-            right_grey.astype(np.float32),
-            np.float32([[1, 0, 0], [0, 1, -total]]),
-            (right_grey.shape[1], right_grey.shape[0]),
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_REPLICATE,
-        )
-    return total, count
-
-
-def _row_offset(left_f, right_f, cys, cxs, ds, wh: int, radius: int) -> tuple[float, int]:
-    """Median row offset of the blocks with a distinct minimum, and their number."""
-    costs = np.empty((cys.size, 2 * radius + 1), np.float64)
-    _row_offset_costs(left_f, right_f, cys, cxs, ds, wh, radius, costs)
-    k = np.argmin(costs, axis=1)
-    rows = np.arange(costs.shape[0])
-    inner = (k > 0) & (k < costs.shape[1] - 1) & np.isfinite(costs[rows, k])
-    k, rows = k[inner], rows[inner]  # a minimum at the search's edge gives no estimate
-    if rows.size == 0:
-        return math.nan, 0
-    c0, cm, cp = costs[rows, k], costs[rows, k - 1], costs[rows, k + 1]
-    others = costs[rows].copy()
-    for j in (-1, 0, 1):
-        others[np.arange(rows.size), k + j] = np.inf
-    distinct = others.min(axis=1) > c0 * 1.05  # else a block free of horizontal edges slides along its rows
-    slope = np.maximum(cm, cp) - c0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        fraction = np.where(slope > 0, 0.5 * (cm - cp) / slope, 0.0)
-    offsets = (k - radius + fraction)[distinct]
-    if offsets.size == 0:
-        return math.nan, 0
-    return float(np.median(offsets)), int(offsets.size)
 
 
 def warm_up() -> None:
@@ -817,4 +506,4 @@ def disparity(
         keep=False,
         **options,
     )
-    return stages["disparity"]
+    return stages.disparity

@@ -1,0 +1,263 @@
+"""CBMA's block SAD kernels (numba, single-threaded): the window costs over the disparities, the
+pick of the minimum (sub-pixel fit, uniqueness, the look past the range) and the left-right check.
+Their own file, so that editing the Python around them keeps numba's on-disk cache;
+`service.stereo.matcher` is their one caller.
+"""
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1):
+    """SAD of the (2·half+1)² window at (cx, cy) for d = d0..d1-1 into cost[d] (d beyond cx-half: garbage).
+
+    ``right_rev`` is the right view mirrored (column W-1-x) with ≥ d1 + 3 spare columns, so
+    the loop over d reads forward and vectorises; four pixels per pass halve the cost traffic.
+    The loops index slices that start at d0 (indices from 0: no negative-index test, which
+    would stop LLVM from vectorising). ``row_step`` 2 sums every other row of the window (about
+    half the cost: the look past the range only needs to tell a clear match).
+    """
+    width = left.shape[1]
+    n = d1 - d0
+    out = cost[d0:d1]
+    out[:] = 0
+    for y in range(cy - half, cy + half + 1, row_step):
+        x = cx - half
+        end = cx + half + 1
+        while x + 4 <= end:
+            l0 = left[y, x]
+            l1 = left[y, x + 1]
+            l2 = left[y, x + 2]
+            l3 = left[y, x + 3]
+            base = width - 4 - x + d0  # mirrored column of x + 3, at d0
+            row = right_rev[y, base : base + n + 3]
+            for j in range(n):
+                r3 = row[j]
+                r2 = row[j + 1]
+                r1 = row[j + 2]
+                r0 = row[j + 3]
+                out[j] += (
+                    (max(l0, r0) - min(l0, r0))
+                    + (max(l1, r1) - min(l1, r1))
+                    + (max(l2, r2) - min(l2, r2))
+                    + (max(l3, r3) - min(l3, r3))
+                )
+            x += 4
+        while x < end:
+            lv = left[y, x]
+            base = width - 1 - x + d0
+            row = right_rev[y, base : base + n]
+            for j in range(n):
+                rv = row[j]
+                out[j] += max(lv, rv) - min(lv, rv)
+            x += 1
+
+
+@njit(cache=True)
+def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1):
+    """`_block_costs` for views whose values differ by at most 63 (the x-Sobel and rank
+    transforms): the four differences of a pass (≤ 4·63 = 252) are summed in uint8, twice the
+    SIMD lanes of uint16, before they are added to ``cost``."""
+    width = left.shape[1]
+    n = d1 - d0
+    out = cost[d0:d1]
+    out[:] = 0
+    for y in range(cy - half, cy + half + 1, row_step):
+        x = cx - half
+        end = cx + half + 1
+        while x + 4 <= end:
+            l0 = left[y, x]
+            l1 = left[y, x + 1]
+            l2 = left[y, x + 2]
+            l3 = left[y, x + 3]
+            base = width - 4 - x + d0  # mirrored column of x + 3, at d0
+            rights = right_rev[y, base : base + n + 3]
+            for j in range(n):
+                r3 = rights[j]
+                r2 = rights[j + 1]
+                r1 = rights[j + 2]
+                r0 = rights[j + 3]
+                out[j] += np.uint8(
+                    (max(l0, r0) - min(l0, r0))
+                    + (max(l1, r1) - min(l1, r1))
+                    + (max(l2, r2) - min(l2, r2))
+                    + (max(l3, r3) - min(l3, r3))
+                )
+            x += 4
+        while x < end:
+            lv = left[y, x]
+            base = width - 1 - x + d0
+            rights = right_rev[y, base : base + n]
+            for j in range(n):
+                rv = rights[j]
+                out[j] += max(lv, rv) - min(lv, rv)
+            x += 1
+
+
+@njit(cache=True)
+def _pick(cost, nd, uniqueness, subpixel):
+    """Best disparity of cost[:nd]; NaN when not unique, +inf when the minimum is the last one.
+
+    A minimum at d = nd - 1 is where the cost is still falling: the match lies beyond the
+    search (a target nearer than the range covers), not at it. ``subpixel``: 0 integer,
+    1 equiangular fit (SAD costs are V-shaped near the minimum; a parabola pulls estimates
+    towards integers), 2 parabola.
+    """
+    best = 0
+    best_cost = cost[0]
+    for d in range(1, nd):
+        if cost[d] < best_cost:  # ties keep the smaller d: a flat tail is not "still falling"
+            best_cost = cost[d]
+            best = d
+    if best == nd - 1:
+        return np.inf
+    second = np.inf
+    for d in range(nd):
+        if (d < best - 1 or d > best + 1) and cost[d] < second:
+            second = cost[d]
+    if second * 100.0 <= best_cost * (100.0 + uniqueness):
+        return np.nan
+    value = np.float64(best)
+    if subpixel > 0 and 0 < best < nd - 1:
+        cm = np.float64(cost[best - 1])
+        cp = np.float64(cost[best + 1])
+        c0 = np.float64(best_cost)
+        if subpixel == 1:
+            slope = max(cm, cp) - c0
+            if slope > 0:
+                value += 0.5 * (cm - cp) / slope  # equiangular (symmetric V) fit
+        else:
+            curve = cm + cp - 2.0 * c0
+            if curve > 0:
+                value += 0.5 * (cm - cp) / curve  # parabola
+    return value
+
+
+@njit(cache=True)
+def _cbma_blocks(
+    left,
+    right_rev,
+    right,
+    edges,
+    half_of,
+    step,
+    ndisp,
+    min_edges,
+    uniqueness,
+    subpixel,
+    lr_check,
+    lr_tolerance,
+    narrow,
+    beyond,
+    beyond_ratio,
+    clear_ratio,
+    cost,
+    cost_r,
+    out,
+):
+    """Block-by-block SAD: out[by, bx] = disparity of the block centred at (half0+bx·step, half0+by·step).
+
+    half_of[by, bx] is the half window of each block (0: do not match). Blocks need
+    ``min_edges`` edge pixels inside the step×step block around their centre; ``narrow``:
+    the views differ by at most 63 per pixel (`_block_costs_narrow`). NaN: no match; +inf: too
+    close. Where the best cost is not clearly a match (above ``beyond_ratio`` of the curve's
+    mean), not unique, or still falls at the last disparity, the search looks past the range up to
+    ``beyond`` px: a lower cost there that is clearly a match (at most ``clear_ratio`` of the
+    mean) means too close; a lower one that is not, or none after a still-falling end, means
+    unknown (random minima of a target nearer than the range would otherwise read as far).
+    Where the image border cuts that look short, only a clear match counts. Without the look
+    (``beyond`` ≤ ndisp), a still-falling end is too close. ``cost`` holds max(ndisp, beyond)
+    values.
+    """
+    height, width = left.shape
+    nby, nbx = out.shape
+    half0 = (step - 1) // 2
+    for by in range(nby):
+        cy = half0 + by * step
+        for bx in range(nbx):
+            out[by, bx] = np.nan
+            half = half_of[by, bx]
+            if half <= 0:
+                continue
+            cx = half0 + bx * step
+            if cy - half < 0 or cy + half >= height or cx - half < 0 or cx + half >= width:
+                continue
+            if min_edges > 0:
+                count = 0  # edges are 0/255: a branch-free sum (a branch per pixel mispredicts)
+                for y in range(max(cy - half0, 0), min(cy + half0 + 1, height)):
+                    for x in range(max(cx - half0, 0), min(cx + half0 + 1, width)):
+                        count += edges[y, x]
+                if count < 255 * min_edges:
+                    continue
+            nd = min(ndisp, cx - half + 1)  # right window stays inside the image
+            if nd < 3:
+                continue
+            if narrow:  # only the disparities this block can see (fewer near the left border)
+                _block_costs_narrow(left, right_rev, cx, cy, half, 0, nd, cost)
+            else:
+                _block_costs(left, right_rev, cx, cy, half, 0, nd, cost)
+            value = _pick(cost, nd, uniqueness, subpixel)
+            ambiguous = np.isnan(value)  # no unique minimum in the range
+            at_end = np.isinf(value)  # the cost still falls at the last disparity
+            far = min(beyond, cx - half + 1)
+            total = 0.0
+            best_cost = cost[0]
+            for d in range(nd):
+                total += cost[d]
+                best_cost = min(best_cost, cost[d])
+            mean = total / nd
+            if nd == ndisp and far > ndisp:
+                if ambiguous or at_end or best_cost > beyond_ratio * mean:  # not clearly a match: look past the range
+                    # every other row of the window: rows cy-half, cy-half+2, … (half + 1 of 2·half + 1)
+                    if narrow:
+                        _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost, 2)
+                    else:
+                        _block_costs(left, right_rev, cx, cy, half, ndisp, far, cost, 2)
+                    past = cost[ndisp]
+                    for d in range(ndisp + 1, far):
+                        past = min(past, cost[d])
+                    past = past * (2.0 * half + 1.0) / (half + 1.0)  # to the full window's scale
+                    if past < best_cost and past <= clear_ratio * mean:
+                        out[by, bx] = np.inf  # a clear match nearer than the range
+                        continue
+                    if ambiguous or at_end or past < best_cost:
+                        continue  # neither a measurement nor evidence of a near target: unknown
+            elif ambiguous:
+                continue
+            elif at_end:
+                if nd == ndisp and beyond <= ndisp:  # no look past the range: a still-falling end is too close
+                    out[by, bx] = np.inf
+                continue  # beyond a range cut short by the image border: unknown
+            elif beyond > ndisp and best_cost > clear_ratio * mean:
+                # the match may lie past what this block can search (a near target's left strip,
+                # which the right camera does not see): only a clear match counts here
+                continue
+            if lr_check:
+                # match the right block at x_r back into the left view (d' = x_l - x_r)
+                xr = cx - int(value + 0.5)
+                nd_r = min(ndisp, width - half - xr)
+                if nd_r < 3:
+                    continue
+                _lr_costs(right, left, xr, cy, half, ndisp, cost_r)
+                back = _pick(cost_r, nd_r, 0.0, subpixel)
+                if not np.isfinite(back) or abs(back - value) > lr_tolerance:
+                    continue
+            out[by, bx] = value
+
+
+@njit(cache=True)
+def _lr_costs(right, left, xr, cy, half, ndisp, cost):
+    """SAD of the right window at (xr, cy) against left windows at xr + d."""
+    width = right.shape[1]
+    cost[:] = 0
+    for y in range(cy - half, cy + half + 1):
+        for x in range(xr - half, xr + half + 1):
+            rv = right[y, x]
+            n = min(ndisp, width - x)
+            row = left[y, x : x + n]
+            for d in range(n):
+                lv = row[d]
+                cost[d] += max(lv, rv) - min(lv, rv)
+            for d in range(n, ndisp):
+                cost[d] = 65535
