@@ -5,7 +5,7 @@
 Every scene of ../shared/data (11 Middlebury, ETH3D playground, KITTI 2012 and 2015; else the
 vendored Tsukuba) is matched by StereoBM(13), StereoSGBM(5) and CBMA(13) with each cost
 (``xsobel``, ``rank``, ``sad``): once as captured, then with the right view passed through
-another camera (`service.sim.render.random_exposure`: gain 0.7–1.4, gamma 0.8–1.25, offset ±20,
+another camera (`service.sim.degrade.random_exposure`: gain 0.7–1.4, gamma 0.8–1.25, offset ±20,
 vignetting 0–35 %, white balance 0.85–1.15 per channel; applied to the colour view, then grey),
 ``--seeds`` draws per scene, and through four fixed extremes (the gain × gamma corners, offset
 ∓20 with them). Bad pixels as in ``ranging evaluate``: > 1 px (KITTI > 3 px), invalid counts as
@@ -34,17 +34,17 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.sim import render  # noqa: E402
+from service.sim.degrade import Exposure, apply_exposure, random_exposure  # noqa: E402
 from service.stereo import evaluation  # noqa: E402
 from service.stereo import matcher as stereo  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data"
 COSTS = ("xsobel", "rank", "sad")
 EXTREMES = {  # (gain, gamma, offset): the corners of the ranges
-    "dark": render.Exposure(gain=0.7, gamma=1.25, offset=-20.0, vignetting=0.3),
-    "bright": render.Exposure(gain=1.4, gamma=0.8, offset=20.0, vignetting=0.3),
-    "flat": render.Exposure(gain=0.7, gamma=0.8, offset=20.0, vignetting=0.3),
-    "contrasty": render.Exposure(gain=1.4, gamma=1.25, offset=-20.0, vignetting=0.3),
+    "dark": Exposure(gain=0.7, gamma=1.25, offset=-20.0, vignetting=0.3),
+    "bright": Exposure(gain=1.4, gamma=0.8, offset=20.0, vignetting=0.3),
+    "flat": Exposure(gain=0.7, gamma=0.8, offset=20.0, vignetting=0.3),
+    "contrasty": Exposure(gain=1.4, gamma=1.25, offset=-20.0, vignetting=0.3),
 }
 
 
@@ -86,11 +86,11 @@ def accuracy(folders: list[Path], seeds: int) -> dict:
         scene = evaluation.load_scene(folder)
         colour = right_colour(folder)
         rng = np.random.default_rng(zlib.crc32(folder.name.encode()))
-        draws = [render.random_exposure(rng) for _ in range(seeds)]
+        draws = [random_exposure(rng) for _ in range(seeds)]
         views = {"captured": [scene.right]}
-        views["exposure"] = [cv2.cvtColor(render.apply_exposure(colour, e), cv2.COLOR_BGR2GRAY) for e in draws]
+        views["exposure"] = [cv2.cvtColor(apply_exposure(colour, e), cv2.COLOR_BGR2GRAY) for e in draws]
         for name, exposure in EXTREMES.items():
-            views[name] = [cv2.cvtColor(render.apply_exposure(colour, exposure), cv2.COLOR_BGR2GRAY)]
+            views[name] = [cv2.cvtColor(apply_exposure(colour, exposure), cv2.COLOR_BGR2GRAY)]
         table[folder.name] = {
             label: {cond: float(np.mean([bad(scene, r, *spec) for r in rights])) for cond, rights in views.items()}
             for label, spec in matchers().items()

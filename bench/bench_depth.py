@@ -57,7 +57,7 @@ what it gives below the range is printed as it is.
 
 Conditions: ``--contrast`` (board texture, default 0.45), ``--blur`` (px, default 0.7),
 ``--noise`` (grey levels, default 2), ``--jpeg`` (quality, default 75), ``--right-exposure SEED``:
-the right view of case *i* is seen by another camera, ``service.sim.render.random_exposure(
+the right view of case *i* is seen by another camera, ``service.sim.degrade.random_exposure(
 np.random.default_rng(SEED + i))`` (gain 0.7–1.4, gamma 0.8–1.25, offset ±20, vignetting, white
 balance). It is applied where a camera applies it: after the optics and the sensor (blur, row
 error, noise) and before the MJPEG encoder (JPEG) — the ISP's gain, gamma, black level and white
@@ -85,8 +85,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from service.core.geometry import PinholeCamera  # noqa: E402
 from service.fusion.depth import measure_roi, nearest_measurable_cm, search_range_px  # noqa: E402
 from service.sim import render as rd  # noqa: E402
+from service.sim.degrade import Exposure, apply_exposure, degrade_webcam, random_exposure  # noqa: E402
+from service.sim.textures import procedural_texture  # noqa: E402
 from service.stereo import matcher as stereo  # noqa: E402
 
 
@@ -258,12 +261,12 @@ def board_cases(
 @functools.lru_cache(maxsize=8)
 def _wall_texture(variant: int) -> np.ndarray:
     """A tiled background texture (built once per variant: the FFT is the slow part)."""
-    return rd.procedural_texture((512, 512), seed=101 + variant, colour_bgr=(110, 120, 135), contrast=0.3)
+    return procedural_texture((512, 512), seed=101 + variant, colour_bgr=(110, 120, 135), contrast=0.3)
 
 
-def _strip_camera(camera: rd.PinholeCamera, top: int, rows: int) -> rd.PinholeCamera:
+def _strip_camera(camera: PinholeCamera, top: int, rows: int) -> PinholeCamera:
     """The same camera cropped to image rows top .. top + rows - 1 (same pixels, fewer rays)."""
-    return rd.PinholeCamera(
+    return PinholeCamera(
         camera.f_px, camera.cx, camera.cy - top, camera.width, rows, camera.position_cm, camera.world_to_camera
     )
 
@@ -277,14 +280,14 @@ def render_case(
     strip: bool = False,
     contrast: float = 0.45,
     webcam: dict | None = None,
-    right_exposure: rd.Exposure | None = None,
+    right_exposure: Exposure | None = None,
 ):
     """Render and degrade one case; returns (left, right, roi, row_offset).
 
     With ``strip`` only ``STRIP_ROWS`` rows around the ROI are rendered (top on a JPEG block
     boundary); ``roi`` is in the rendered image's coordinates and ``row_offset`` is the first
     rendered row of the full image (add it to ``cy`` handling: cy_strip = CY - offset).
-    ``right_exposure``: the right camera's exposure (`service.sim.render.apply_exposure`), applied
+    ``right_exposure``: the right camera's exposure (`service.sim.degrade.apply_exposure`), applied
     after blur, row error and noise and before JPEG (where a webcam's ISP sits). The full
     frame's geometry is kept for the vignetting in strip mode (the strip's rows of it).
     """
@@ -300,7 +303,7 @@ def render_case(
     z = case.distance_cm
     offset = ((case.u_c - rig.cx) * z / rig.focal_px, (case.v_c - rig.cy) * z / rig.focal_px)
     shape = (max(4, math.ceil(case.board_cm[1] / case.texel_cm)), max(4, math.ceil(case.board_cm[0] / case.texel_cm)))
-    texture = rd.procedural_texture(shape, seed=case.seed, colour_bgr=(128, 128, 128), contrast=contrast)
+    texture = procedural_texture(shape, seed=case.seed, colour_bgr=(128, 128, 128), contrast=contrast)
     board = rd.board_facing(left_cam, z, case.board_cm, offset_cm=offset, texture=texture)
     c2w = left_cam.camera_to_world
     wall_depth = z + max(60.0, 0.5 * z)
@@ -320,21 +323,21 @@ def render_case(
         left_cam, right_cam = _strip_camera(left_cam, top, STRIP_ROWS), _strip_camera(right_cam, top, STRIP_ROWS)
     rng = np.random.default_rng(case.seed)
     webcam = {**WEBCAM, **(webcam or {})}
-    left = rd.degrade_webcam(rd.render(left_cam, [board, wall], supersample=2), rng=rng, **webcam)
+    left = degrade_webcam(rd.render(left_cam, [board, wall], supersample=2), rng=rng, **webcam)
     right_clean = rd.render(right_cam, [board, wall], supersample=2)
     if right_exposure is None:
-        right = rd.degrade_webcam(right_clean, rng=rng, row_shift_px=case.row_shift_px, **webcam)
+        right = degrade_webcam(right_clean, rng=rng, row_shift_px=case.row_shift_px, **webcam)
     else:
-        sensor = rd.degrade_webcam(
+        sensor = degrade_webcam(
             right_clean, rng=rng, row_shift_px=case.row_shift_px, **{**webcam, "jpeg_quality": None}
         )
         if rows != rig.height:  # expose the full frame (vignetting is centred on it), keep the strip
             frame = np.zeros((rig.height,) + sensor.shape[1:], np.uint8)
             frame[top : top + rows] = sensor
-            exposed = rd.apply_exposure(frame, right_exposure)[top : top + rows]
+            exposed = apply_exposure(frame, right_exposure)[top : top + rows]
         else:
-            exposed = rd.apply_exposure(sensor, right_exposure)
-        right = rd.degrade_webcam(
+            exposed = apply_exposure(sensor, right_exposure)
+        right = degrade_webcam(
             np.ascontiguousarray(exposed), rng=rng, noise_sigma=0.0, blur_sigma=0.0, jpeg_quality=webcam["jpeg_quality"]
         )
     half_v = 0.5 * rig.focal_px * case.board_cm[1] / z * case.loose if case.loose else case.roi_half_v_px
@@ -433,7 +436,7 @@ def run(
     for i, case in enumerate(cases):
         exposure = None
         if right_exposure_seed is not None:
-            exposure = rd.random_exposure(np.random.default_rng(right_exposure_seed + i))
+            exposure = random_exposure(np.random.default_rng(right_exposure_seed + i))
         pair = render_case(case, strip=strip, contrast=contrast, webcam=webcam, right_exposure=exposure)
         maxd = max_disparity_for(case.distance_cm, fixed_bands=fixed_bands, rig=rig, min_range_cm=min_range_cm)
         below = case.disparity_px > maxd - 2  # nearer than the search measures

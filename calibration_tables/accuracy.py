@@ -20,7 +20,8 @@ from calibration_tables.report import RANGES
 from calibration_tables.ribbon import load_ribbon
 from calibration_tables.table import build_table
 from service.core.errors import CalibrationError
-from service.sim.render import Floor, Ribbon, degrade_webcam, render, stereo_rig
+from service.sim.degrade import degrade_webcam
+from service.sim.render import Floor, Ribbon, render, stereo_rig
 
 DARK_WOOD_BGR = (60.0, 90.0, 120.0)
 

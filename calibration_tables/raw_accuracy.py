@@ -36,11 +36,13 @@ from calibration_tables import sim_raw
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from calibration_tables.table import load_table
 from service.calib.calibration import load_calibration, save_calibration
+from service.core.geometry import PinholeCamera
 from service.daemon import pipeline
 from service.detect.colour import ColourClass
 from service.fusion import estimate as fusion
 from service.io.cameras import FileSource
 from service.sim import render
+from service.sim.degrade import degrade_webcam
 
 BALL_CLASS = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), radius_cm=sim_raw.BALL_RADIUS_CM)
 
@@ -48,7 +50,7 @@ BALL_CLASS = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)
 class _BallFrames:
     """Frames of one ball on a carpet: the background once per camera, the ball's region per frame."""
 
-    def __init__(self, camera: render.PinholeCamera, *, floor_seed: int = 6, supersample: int = 2) -> None:
+    def __init__(self, camera: PinholeCamera, *, floor_seed: int = 6, supersample: int = 2) -> None:
         self.camera = camera
         self.floor = render.Floor(style="carpet", seed=floor_seed)
         self.s = supersample
@@ -106,7 +108,7 @@ def write_scene(directory: Path, *, frames: int = 24, seed: int = 1, rig: sim_ra
         noise = np.random.default_rng(seed + 7)
         for k, centre in enumerate(centres):
             for side, r in zip("LR", renderers):
-                cv2.imwrite(str(out / f"{k:06d}_{side}.png"), render.degrade_webcam(r.render(centre), rng=noise))
+                cv2.imwrite(str(out / f"{k:06d}_{side}.png"), degrade_webcam(r.render(centre), rng=noise))
     truth = [sim_raw.ground_distance_cm(c) for c in centres]
     with open(directory / "truth.csv", "w", newline="") as f:
         w = csv.writer(f)

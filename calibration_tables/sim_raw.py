@@ -8,7 +8,7 @@ barrel distortion (k1 ≈ −0.27), two cameras not quite parallel — so that t
 against the fully rectified one. Used by ``calibration_tables/examples/make_example.py`` and the
 tests; nothing in the daemon imports it.
 
-`DistortedCamera` is `service.sim.render.PinholeCamera` with OpenCV's (k1, k2, p1, p2, k3) lens model:
+`DistortedCamera` is `service.core.geometry.PinholeCamera` with OpenCV's (k1, k2, p1, p2, k3) lens model:
 ``pixel_rays`` undistorts (iterated to convergence, not OpenCV's default 5 steps) before casting, ``project``
 distorts, so `service.sim.render.render` draws a raw frame unchanged.
 """
@@ -22,7 +22,9 @@ import cv2
 import numpy as np
 
 from service.calib.calibration import StereoCalibration, ideal_calibration
+from service.core.geometry import PinholeCamera, rig_orientation
 from service.sim import render
+from service.sim.degrade import degrade_webcam
 
 # The held-out rig: 320x240 webcams of ~70° HFOV, strong barrel distortion, slightly different
 # lenses, the right camera turned by a fraction of a degree (as two webcams on a bracket are).
@@ -41,7 +43,7 @@ BALL_BGR = (20.0, 105.0, 235.0)
 
 
 @dataclass(frozen=True, eq=False)
-class DistortedCamera(render.PinholeCamera):
+class DistortedCamera(PinholeCamera):
     """A pinhole camera behind a lens with OpenCV's distortion ``(k1, k2, p1, p2, k3)`` (square pixels)."""
 
     distortion: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
@@ -96,8 +98,8 @@ class RawRig:
     left: DistortedCamera
     right: DistortedCamera
     calibration: StereoCalibration  # true M, D, R, T (what a perfect chessboard calibration gives)
-    rectified_left: render.PinholeCamera  # the rectified views the daemon measures on
-    rectified_right: render.PinholeCamera
+    rectified_left: PinholeCamera  # the rectified views the daemon measures on
+    rectified_right: PinholeCamera
     rectified_calibration: StereoCalibration  # ideal calibration of the rectified rig
     params: dict = field(default_factory=dict)
 
@@ -106,7 +108,7 @@ def raw_rig(params: dict | None = None) -> RawRig:
     """Build the rig (`RAW_RIG` unless ``params`` is given)."""
     p = dict(RAW_RIG if params is None else params)
     width, height = p["width"], p["height"]
-    w_left = render.rig_orientation(pitch_deg=p["pitch_deg"])
+    w_left = rig_orientation(pitch_deg=p["pitch_deg"])
     c_left = np.array([0.0, 0.0, p["camera_height_cm"]])
     c_right = c_left + p["baseline_cm"] * w_left[0]
     delta, _ = cv2.Rodrigues(np.radians(np.array(p["right_rotation_deg"], dtype=np.float64)))
@@ -134,11 +136,11 @@ def raw_rig(params: dict | None = None) -> RawRig:
         image_size=(width, height), M1=left.K, D1=left.D, M2=right.K, D2=right.D, R=R, T=T.reshape(3, 1), units="cm"
     )
     rect = calibration.rectification()
-    rect_left = render.PinholeCamera(
+    rect_left = PinholeCamera(
         float(rect.P1[0, 0]), float(rect.P1[0, 2]), float(rect.P1[1, 2]), width, height, c_left, rect.R1 @ w_left
     )
     w_rect_right = rect.R2 @ w_right
-    rect_right = render.PinholeCamera(
+    rect_right = PinholeCamera(
         float(rect.P2[0, 0]), float(rect.P2[0, 2]), float(rect.P2[1, 2]), width, height, c_right, w_rect_right
     )
     ideal = ideal_calibration(
@@ -147,7 +149,7 @@ def raw_rig(params: dict | None = None) -> RawRig:
     return RawRig(left, right, calibration, rect_left, rect_right, ideal, p)
 
 
-def nearest_floor_cm(camera: render.PinholeCamera) -> float:
+def nearest_floor_cm(camera: PinholeCamera) -> float:
     """Ground distance of the floor seen at the bottom row's centre (largest over the bottom row)."""
     u = np.linspace(0, camera.width - 1, 9)
     rays = camera.pixel_rays(u, np.full_like(u, camera.height - 1.0))
@@ -155,7 +157,7 @@ def nearest_floor_cm(camera: render.PinholeCamera) -> float:
 
 
 def ribbon_photo(
-    camera: render.PinholeCamera,
+    camera: PinholeCamera,
     spec: dict,
     *,
     start_cm: float,
@@ -168,7 +170,7 @@ def ribbon_photo(
     clean = render.render(
         camera, [render.Floor(style="carpet", seed=floor_seed, ribbon=ribbon)], supersample=supersample
     )
-    return render.degrade_webcam(clean, rng=rng)
+    return degrade_webcam(clean, rng=rng)
 
 
 def _sphere_points(centre: np.ndarray, radius_cm: float) -> np.ndarray:
@@ -180,7 +182,7 @@ def _sphere_points(centre: np.ndarray, radius_cm: float) -> np.ndarray:
     )
 
 
-def in_view(camera: render.PinholeCamera, centre, radius_cm: float = BALL_RADIUS_CM, margin_px: float = 4.0) -> bool:
+def in_view(camera: PinholeCamera, centre, radius_cm: float = BALL_RADIUS_CM, margin_px: float = 4.0) -> bool:
     """The whole ball is inside the image with a margin (sampled silhouette; any camera model)."""
     u, v, z = camera.project(_sphere_points(np.asarray(centre, float), radius_cm))
     return bool(
@@ -213,8 +215,8 @@ def ball_positions(
 
 
 def ball_pair(
-    left: render.PinholeCamera,
-    right: render.PinholeCamera,
+    left: PinholeCamera,
+    right: PinholeCamera,
     centres,
     rng: np.random.Generator,
     *,
@@ -228,7 +230,7 @@ def ball_pair(
     views = [
         render.render(cam, [floor, *spheres], supersample=supersample, contact_shadows=0.5) for cam in (left, right)
     ]
-    return tuple(render.degrade_webcam(v, rng=rng) for v in views)
+    return tuple(degrade_webcam(v, rng=rng) for v in views)
 
 
 def ground_distance_cm(centre) -> float:

@@ -18,6 +18,8 @@ from service.calib.calibration import ideal_calibration
 from service.detect.colour import ColourClass
 from service.fusion import estimate as fusion
 from service.sim import render
+from service.sim.degrade import degrade_webcam
+from service.sim.scene_renderer import SceneRenderer, sphere_bbox
 
 # Several heights, pitches, baselines and focal lengths (the paper's 586 px / 16 cm among them).
 RIGS = (
@@ -66,7 +68,7 @@ def rig(index: int, floor_style: str = "carpet") -> dict:
     left, right = render.stereo_rig(width=WIDTH, height=HEIGHT, **params)
     calibration = ideal_calibration(f_px=params["f_px"], baseline_cm=params["baseline_cm"], width=WIDTH, height=HEIGHT)
     floor = render.Floor(style=floor_style, seed=5 + index)
-    renderers = tuple(render.SceneRenderer(cam, [floor], supersample=2, blur_sigma=0.7) for cam in (left, right))
+    renderers = tuple(SceneRenderer(cam, [floor], supersample=2, blur_sigma=0.7) for cam in (left, right))
     return _Rig(
         index=index,
         floor_style=floor_style,
@@ -85,7 +87,7 @@ def nearest_floor_cm(camera) -> float:
 
 
 def _inside(camera, centre, radius_cm, margin_px) -> bool:
-    box = render.sphere_bbox(camera, centre, radius_cm)
+    box = sphere_bbox(camera, centre, radius_cm)
     return (
         bool(box)
         and box[0] > margin_px
@@ -129,7 +131,7 @@ def render_pair(
     """Left and right webcam-like views of balls at ``centres``."""
     spheres = [render.Sphere(c, radius_cm, colour_bgr=BALL_BGR) for c in centres]
     views = [r.render(spheres) for r in setup["renderers"]]
-    return tuple(render.degrade_webcam(v, rng=rng, blur_sigma=0.0) for v in views)
+    return tuple(degrade_webcam(v, rng=rng, blur_sigma=0.0) for v in views)
 
 
 def ground_distance_cm(centre) -> float:

@@ -11,6 +11,8 @@ import pytest
 from service.detect import colour as detect
 from service.detect.colour import ColourClass
 from service.sim import render
+from service.sim.degrade import degrade_webcam
+from service.sim.scene_renderer import SceneRenderer
 from tests import daemon_scenes as scenes
 
 
@@ -58,7 +60,7 @@ def test_hue_range_wraps_around_red():
     floor = render.Floor(style="carpet", seed=2)
     crimson = render.Sphere(np.array([-30.0, 150.0, 8.0]), 8.0, colour_bgr=(40.0, 30.0, 215.0))  # hue ≈ 178
     scarlet = render.Sphere(np.array([30.0, 150.0, 8.0]), 8.0, colour_bgr=(30.0, 40.0, 215.0))  # hue ≈ 2
-    image = render.SceneRenderer(cam, [floor], supersample=2).render([crimson, scarlet])
+    image = SceneRenderer(cam, [floor], supersample=2).render([crimson, scarlet])
     hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
     centres = []
     for ball in (crimson, scarlet):
@@ -100,8 +102,8 @@ def test_posts_report_their_foot():
 def test_empty_floors_give_no_balls():
     for style in ("carpet", "wood"):
         cam, _ = render.stereo_rig(f_px=420, baseline_cm=10, camera_height_cm=50, pitch_deg=20)
-        image = render.SceneRenderer(cam, [render.Floor(style=style, seed=4)], supersample=2).render([])
-        image = render.degrade_webcam(image, rng=np.random.default_rng(1))
+        image = SceneRenderer(cam, [render.Floor(style=style, seed=4)], supersample=2).render([])
+        image = degrade_webcam(image, rng=np.random.default_rng(1))
         assert detect.detect_colour(image, detect.DEFAULT_CLASSES) == []
 
 

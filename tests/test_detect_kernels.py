@@ -23,6 +23,9 @@ import pytest
 from service.detect import colour as detect
 from service.detect import kernels
 from service.sim import render
+from service.sim.degrade import degrade_webcam
+from service.sim.scene_renderer import sphere_bbox
+from service.sim.textures import procedural_texture
 from tests import daemon_scenes as scenes
 from tests import detect_reference as ref
 
@@ -72,11 +75,11 @@ def _rendered_scenes():
                 image = renderer.render(spheres)
                 if k % 3 == 2:
                     u, v, _ = cam.project(centre[None])
-                    box = render.sphere_bbox(cam, centre, scenes.RADIUS_CM)
+                    box = sphere_bbox(cam, centre, scenes.RADIUS_CM)
                     if box is not None:
                         _highlight(image, float(u[0]), float(v[0]), 0.25 * (box[1] - box[0] + box[3] - box[2]), rng)
                         kind = "highlight"
-                out.append((render.degrade_webcam(image, rng=rng, blur_sigma=0.0), kind))
+                out.append((degrade_webcam(image, rng=rng, blur_sigma=0.0), kind))
     return out
 
 
@@ -85,7 +88,7 @@ def _drawn_scenes():
     single, cut by the border, touching pairs, with highlight holes."""
     out = []
     rng = np.random.default_rng(77)
-    floor = render.procedural_texture((HEIGHT, WIDTH), seed=3, kind="carpet", colour_bgr=(120, 120, 110), contrast=0.5)
+    floor = procedural_texture((HEIGHT, WIDTH), seed=3, kind="carpet", colour_bgr=(120, 120, 110), contrast=0.5)
     s = 4  # drawn at 4× and averaged down: partial pixels on the rim like a camera's
     for i in range(48):
         kind = ("single", "border", "pair", "highlight")[i % 4]

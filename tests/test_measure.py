@@ -14,8 +14,11 @@ import pytest
 from bench import bench_depth as target
 from service.calib.calibration import ideal_calibration, load_calibration, save_calibration
 from service.cli import main as cli
+from service.core.geometry import PinholeCamera
 from service.fusion.depth import fit_distance_regression
 from service.sim import render as rd
+from service.sim.degrade import degrade_webcam
+from service.sim.textures import procedural_texture
 
 ROOT = Path(__file__).resolve().parents[1]
 F_PX, B_CM, W, H = target.F_PX, target.BASELINE_CM, target.WIDTH, target.HEIGHT
@@ -140,12 +143,12 @@ def test_measure_rectifies_a_rotated_rig(tmp_path):
     left_cam, right_cam = rd.stereo_rig(f_px=F_PX, baseline_cm=B_CM, width=W, height=H, pitch_deg=0.0)
     turn = cv2.Rodrigues(np.radians([0.0, 1.5, 0.5]))[0]  # in the right camera's own frame
     w2c_right = turn @ right_cam.world_to_camera
-    right_cam = rd.PinholeCamera(F_PX, right_cam.cx, right_cam.cy, W, H, right_cam.position_cm, w2c_right)
+    right_cam = PinholeCamera(F_PX, right_cam.cx, right_cam.cy, W, H, right_cam.position_cm, w2c_right)
     distance = 120.0
     board = rd.board_facing(left_cam, distance, (80.0, 60.0), offset_cm=(12.0, 0.0), seed=99, texel_cm=0.3)
     rng = np.random.default_rng(3)
-    left = rd.degrade_webcam(rd.render(left_cam, [board]), rng=rng)
-    right = rd.degrade_webcam(rd.render(right_cam, [board]), rng=rng)
+    left = degrade_webcam(rd.render(left_cam, [board]), rng=rng)
+    right = degrade_webcam(rd.render(right_cam, [board]), rng=rng)
     cv2.imwrite(str(tmp_path / "l.png"), left)
     cv2.imwrite(str(tmp_path / "r.png"), right)
     k = np.array([[F_PX, 0, left_cam.cx], [0, F_PX, left_cam.cy], [0, 0, 1.0]])
@@ -353,12 +356,12 @@ def _near_board_pair(tmp_path: Path, distance_cm: float, *, u_c: float, seed: in
         normal=-c2w[:, 2],
         axis_u=c2w[:, 0],
         size_cm=None,
-        texture=rd.procedural_texture((256, 256), seed=seed + 1),
+        texture=procedural_texture((256, 256), seed=seed + 1),
         texel_cm=1.0,
     )
     rng = np.random.default_rng(seed)
-    left = rd.degrade_webcam(rd.render(left_cam, [board, wall]), rng=rng)
-    right = rd.degrade_webcam(rd.render(right_cam, [board, wall]), rng=rng, row_shift_px=0.3)
+    left = degrade_webcam(rd.render(left_cam, [board, wall]), rng=rng)
+    right = degrade_webcam(rd.render(right_cam, [board, wall]), rng=rng, row_shift_px=0.3)
     cv2.imwrite(str(tmp_path / f"l{distance_cm:.0f}.png"), left)
     cv2.imwrite(str(tmp_path / f"r{distance_cm:.0f}.png"), right)
     calib = tmp_path / "near.yaml"

@@ -2,7 +2,7 @@
 
 Rendered floors of the three test rigs (tests/daemon_scenes.py: their calibration, table and the
 floor fitted to it), upright textured boxes, the right view passed through another camera's gain,
-gamma, offset, vignetting and white balance (`render.random_exposure`), both views degraded like
+gamma, offset, vignetting and white balance (`random_exposure`), both views degraded like
 MJPEG webcams; processed by the daemon's `FrameProcessor` with the search range the daemon
 derives from ``stereo.min_range_m``.
 """
@@ -18,6 +18,7 @@ from service.core.model import StereoPair
 from service.daemon import messages, pipeline
 from service.fusion import depth
 from service.sim import render
+from service.sim.degrade import apply_exposure, degrade_webcam, random_exposure
 from tests import daemon_scenes as scenes
 
 pytestmark = pytest.mark.slow
@@ -55,8 +56,8 @@ def _pair(setup: dict, boxes, rng: np.random.Generator, *, exposure: bool) -> St
     left = render.render(setup["left"], [floor, *boxes])
     right = render.render(setup["right"], [floor, *boxes])
     if exposure:
-        right = render.apply_exposure(right, render.random_exposure(rng))
-    return StereoPair(render.degrade_webcam(left, rng=rng), render.degrade_webcam(right, rng=rng), 0, 0, 0)
+        right = apply_exposure(right, random_exposure(rng))
+    return StereoPair(degrade_webcam(left, rng=rng), degrade_webcam(right, rng=rng), 0, 0, 0)
 
 
 @pytest.mark.parametrize("rig_index", [0, 1, 2])

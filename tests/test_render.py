@@ -8,21 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from service.sim.render import (
-    FastDegrader,
-    Floor,
-    Ribbon,
-    SceneRenderer,
-    Sphere,
-    StreamDegrader,
-    board_facing,
-    contact_shadow,
-    degrade_webcam,
-    render,
-    render_float,
-    sphere_bbox,
-    stereo_rig,
-)
+from service.sim.degrade import FastDegrader, StreamDegrader, degrade_webcam
+from service.sim.render import Floor, Ribbon, Sphere, board_facing, contact_shadow, render, render_float, stereo_rig
+from service.sim.scene_renderer import SceneRenderer, sphere_bbox
 
 F_PX = 586.491
 BASELINE = 16.0

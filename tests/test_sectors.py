@@ -12,6 +12,7 @@ from service.core.model import StereoPair
 from service.daemon.pipeline import FrameProcessor
 from service.fusion import sectors
 from service.sim import render
+from service.sim.degrade import degrade_webcam
 from tests import daemon_scenes as scenes
 
 
@@ -42,7 +43,7 @@ def _board(x_cm, y_cm, width_cm=40.0, height_cm=40.0, seed=3):
 
 def _scan(setup, primitives, rng):
     views = [
-        render.degrade_webcam(render.render(cam, primitives, supersample=2), rng=rng)
+        degrade_webcam(render.render(cam, primitives, supersample=2), rng=rng)
         for cam in (setup["left"], setup["right"])
     ]
     return _processor(setup).process(StereoPair(views[0], views[1], 0, 0, 0)).scan

@@ -142,14 +142,15 @@ def test_live_setup_ends_with_a_known_distance_check(tmp_path, told_cm, fails):
     100 cm (20 % off) it fails with exit 1 and says so. Calibration and table exist: skipped."""
     from service.calib.calibration import ideal_calibration, save_calibration
     from service.sim import render as rd
+    from service.sim.degrade import degrade_webcam
 
     left_cam, right_cam = rd.stereo_rig(f_px=293.0, baseline_cm=16.0, width=320, height=240, pitch_deg=0.0)
     board = rd.board_facing(left_cam, 120.0, (80.0, 60.0), seed=5, texel_cm=0.4)
     rng = np.random.default_rng(5)
     rec = tmp_path / "rec"
     rec.mkdir()
-    left = rd.degrade_webcam(rd.render(left_cam, [board]), rng=rng)
-    right = rd.degrade_webcam(rd.render(right_cam, [board]), rng=rng)
+    left = degrade_webcam(rd.render(left_cam, [board]), rng=rng)
+    right = degrade_webcam(rd.render(right_cam, [board]), rng=rng)
     for k in range(2):
         cv2.imwrite(str(rec / f"{k}_L.png"), left)
         cv2.imwrite(str(rec / f"{k}_R.png"), right)

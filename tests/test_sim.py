@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from service.core.model import TruthObject
-from service.sim.render import sphere_bboxes
 from service.sim.rig import SCALE2_RIBBON, SimRig
+from service.sim.scene_renderer import sphere_bboxes
 
 ROOT = Path(__file__).resolve().parents[1]
 LOG = logging.getLogger(__name__)

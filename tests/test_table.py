@@ -22,7 +22,8 @@ from calibration_tables.report import RANGES, Truth, evaluate
 from calibration_tables.ribbon import RibbonSpec, load_ribbon
 from calibration_tables.table import FloorTable, build_table, load_table, save_table, table_to_bytes
 from service.core.errors import CalibrationError
-from service.sim.render import Floor, Ribbon, TexturedPlane, degrade_webcam, render, stereo_rig
+from service.sim.degrade import degrade_webcam
+from service.sim.render import Floor, Ribbon, TexturedPlane, render, stereo_rig
 from tests.conftest import ROOT
 
 SPEC = load_ribbon("scale2")

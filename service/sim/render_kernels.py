@@ -1,11 +1,11 @@
-"""Compiled kernels of `service.sim.render.SceneRenderer` (numba ``@njit(cache=True)``, single-threaded).
+"""Compiled kernels of `service.sim.scene_renderer.SceneRenderer` (numba ``@njit(cache=True)``, single-threaded).
 
 - `shadow_kernel`: the contact shadow of one sphere on the floor, multiplied into the image.
 - `composite_kernel`: one sphere composited analytically over the image (anti-aliased edge,
   Lambert shade).
 
 Both round to uint8 per channel and mark the ``block``-sized tiles they changed.
-Kept apart from render.py so that editing render.py does not invalidate numba's on-disk cache.
+Kept apart from scene_renderer.py so that editing it does not invalidate numba's on-disk cache.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def shadow_kernel(
 def composite_kernel(
     out, u0, v0, u1, v1, du, dv, cx, cy, cz, k, scale, lx, ly, lz, cl, radius, ambient, b, g, r, changed, block
 ):  # pragma: no cover - numba
-    """One sphere over ``out`` (see `service.sim.render.SceneRenderer`'s notes): per pixel with camera ray
+    """One sphere over ``out`` (see `service.sim.scene_renderer.SceneRenderer`'s notes): per pixel with camera ray
     d = (du, dv, 1), the silhouette function g = (d·c)² - |d|²(|c|² - r²) over its gradient is
     the signed distance to the edge (coverage alpha), the Lambert shade of the hit point colours
     it; out = out·(1 - alpha) + colour·alpha, rounded."""

@@ -22,7 +22,7 @@ the table builder needs it: the 65 cm of the spec is below the default view's bo
 Cost: one pair (2 views, 3 balls, degraded) ≈ 0.8-1.0× OpenCV StereoBM (64 disparities, 15×15)
 on the same pair, single-threaded (``bench/bench_sim.py``): the static scene is rendered once
 (and cached by the daemon, `background_store`), per frame only the balls and their shadows are
-composited and only their 16×16 blocks get fresh noise and JPEG (`service.sim.render.StreamDegrader`).
+composited and only their 16×16 blocks get fresh noise and JPEG (`service.sim.degrade.StreamDegrader`).
 """
 
 from __future__ import annotations
@@ -33,19 +33,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
+from service.core.geometry import PinholeCamera
 from service.core.model import TruthObject
-from service.sim.render import (
-    FastDegrader,
-    Floor,
-    PinholeCamera,
-    Ribbon,
-    SceneRenderer,
-    Sphere,
-    StreamDegrader,
-    TexturedPlane,
-    _blur_shift,
-    stereo_rig,
-)
+from service.sim.degrade import FastDegrader, StreamDegrader, _blur_shift
+from service.sim.render import Floor, Ribbon, Sphere, TexturedPlane, stereo_rig
+from service.sim.scene_renderer import SceneRenderer
 
 __all__ = ["SimRig", "SCALE2_RIBBON", "SIM_VERSION"]
 
