@@ -849,7 +849,7 @@ def test_cli_regression_from_csv_keeps_the_rest_of_the_file(tmp_path, capsys):
     for name in ("M1", "D1", "M2", "D2", "R", "T", "R1", "R2", "P1", "P2", "Q"):
         np.testing.assert_array_equal(getattr(after, name), getattr(before, name))
     assert after.units == before.units and after.image_size == before.image_size
-    from service.fusion.depth import DistanceRegression
+    from service.fusion.regression import DistanceRegression
 
     model = DistanceRegression.from_dict(after.regression)
     # the fitted model recovers the true law better than z = fB/d does

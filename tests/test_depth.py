@@ -13,14 +13,13 @@ import numpy as np
 import pytest
 
 from service.fusion.depth import (
-    DistanceRegression,
     RoiMeasurement,
     depth_from_disparity,
-    fit_distance_regression,
     measure_roi,
     nearest_measurable_cm,
     parse_roi,
 )
+from service.fusion.regression import DistanceRegression, fit_distance_regression
 
 F_PX = 586.491  # the CBMA paper's webcams (Table 3)
 B_CM = 16.0

@@ -15,7 +15,7 @@ File format (OpenCV FileStorage YAML, as ``cv2.FileStorage.write`` stores numpy 
 ``R1``, ``R2``, ``P1``, ``P2``, ``Q`` (optional)
     ``stereoRectify`` outputs; computed when absent (``P2[0, 3]`` and ``Q`` are in ``units``).
 ``regression_*`` (optional)
-    The fitted distance–disparity model (``service.fusion.depth.DistanceRegression.to_dict()``), one node
+    The fitted distance–disparity model (``service.fusion.regression.DistanceRegression.to_dict()``), one node
     per key: ``regression_<key>``. Strings, integers, reals and numeric lists/arrays are stored as
     FileStorage scalars and matrices; anything else as JSON text in ``regression_<key>_json``.
 

@@ -32,6 +32,7 @@ import sys
 
 from service.cli.stereo import read_image
 from service.fusion import depth as depth_mod
+from service.fusion.regression import DistanceRegression
 from service.stereo import matcher as stereo
 
 log = logging.getLogger(__name__)
@@ -128,7 +129,7 @@ def run_measure(args: argparse.Namespace) -> int:
     regression = None
     if calibration.regression and not args.no_regression:
         try:
-            regression = depth_mod.DistanceRegression.from_dict(calibration.regression)
+            regression = DistanceRegression.from_dict(calibration.regression)
         except ValueError as exc:
             raise ValueError(f"{args.calibration}: bad distance regression ({exc})") from None
     result = depth_mod.measure_roi(

@@ -353,6 +353,125 @@ def _clip01(x: float) -> float:
     return x if x != x else (0.0 if x < 0.0 else 1.0 if x > 1.0 else x)
 
 
+def _stereo_position(
+    inputs: ObjectInputs,
+    u: float,
+    v: float,
+    geometry: RigGeometry | None,
+    focal_px: float,
+    baseline_cm: float,
+    cx: float,
+    cy: float,
+) -> tuple[float, float, float, float, float]:
+    """The object's position from its disparity: z = f·B/d, then on the floor.
+
+    Returns
+    -------
+    (float, float, float, float, float)
+        ``stereo_cm`` (ground distance), ``sigma_cm`` (its expected error: σ_z = z²·σ_d/(f·B)
+        scaled to the ground distance, doubled without a geometry), ``range_cm`` (3-D distance
+        from the left camera), ``forward_cm``, ``lateral_cm`` (floor coordinates, or the camera
+        frame's z and x without a geometry); NaN distances and an infinite σ without a disparity.
+    """
+    d = float(inputs.disparity_px)
+    if not (math.isfinite(d) and d > 0):
+        return math.nan, math.inf, math.nan, math.nan, math.nan
+    z = focal_px * baseline_cm / d
+    x_cam, y_cam = (u - cx) * z / focal_px, (v - cy) * z / focal_px
+    range_cm = math.sqrt(x_cam * x_cam + y_cam * y_cam + z * z)
+    sigma_z = z * z * inputs.sigma_d_px / (focal_px * baseline_cm)
+    if geometry is not None:
+        lateral_s, forward_s, _ = geometry.camera_to_world_point(x_cam, y_cam, z)
+    else:
+        forward_s, lateral_s = z, x_cam
+    stereo_cm = math.hypot(forward_s, lateral_s)
+    sigma_s = stereo_cm * sigma_z / z
+    if geometry is None:
+        sigma_s *= 2.0  # the floor is not known: forward/lateral are the camera's, not the floor's
+    return stereo_cm, sigma_s, range_cm, forward_s, lateral_s
+
+
+def _contact_point(
+    inputs: ObjectInputs, u: float, v: float, geometry: RigGeometry, range_cm: float, focal_px: float
+) -> tuple[float, float, float] | None:
+    """The object's floor contact point, world (X, Y, 0) cm; None when it cannot be placed.
+
+    A ball's is the floor point below its centre (the ray through the circle's centre meets the
+    plane Z = radius; a radius not given comes from the stereo range and the silhouette's
+    angular radius); any other object's is the ray through its contact row meeting the floor.
+    """
+    det = inputs.detection
+    if inputs.kind != "ball":
+        return geometry.plane_point_at(u, float(det.contact_v), 0.0)
+    radius = inputs.radius_cm
+    if radius is None or not radius > 0:
+        # from stereo: the silhouette's angular radius
+        radius = None
+        r_px = 0.5 * min(det.bbox[2] - det.bbox[0], det.bbox[3] - det.bbox[1])
+        if math.isfinite(range_cm):
+            radius = range_cm * r_px / focal_px
+    if radius is None:
+        return None
+    centre = geometry.plane_point_at(u, v, float(radius))
+    if centre is None:
+        return None
+    return (centre[0], centre[1], 0.0)
+
+
+def _table_at_contact(
+    table, geometry: RigGeometry, contact: tuple[float, float, float], sigma_v_px: float, table_rel_error: float
+) -> tuple[float, float]:
+    """The floor table's distance at a contact point and its expected error, cm.
+
+    The error is the table's slope across the contact row (|∂D/∂v|, from the rows above and
+    below) times ``sigma_v_px``, combined with ``table_rel_error`` of the distance; (NaN, inf)
+    when the point is behind the camera or outside the table.
+    """
+    cu, cv, cz = geometry.world_to_pixel_point(*contact)
+    if not cz > 0:
+        return math.nan, math.inf
+    table_cm, above, below = table_distances(table, (cu, cu, cu), (cv, cv - 1.0, cv + 1.0))
+    if not (math.isfinite(table_cm) and table_cm > 0):
+        return math.nan, math.inf
+    if math.isfinite(above) and math.isfinite(below):
+        slope = 0.5 * abs(above - below)
+    else:
+        slope = abs((above if math.isfinite(above) else below) - table_cm)
+    if not math.isfinite(slope):
+        slope = 0.05 * table_cm
+    return table_cm, math.hypot(slope * sigma_v_px, table_rel_error * table_cm)
+
+
+def _fuse(stereo_cm: float, sigma_s: float, table_cm: float, sigma_t: float) -> tuple[float, float, str, float] | None:
+    """Inverse-variance fusion of the stereo and table distances (cm).
+
+    When they disagree by more than `CONSISTENCY_SIGMAS` σ of their difference, the one with the
+    smaller σ is kept alone and the agreement (0..1) falls with the excess.
+
+    Returns
+    -------
+    (float, float, str, float) or None
+        Distance (cm), its σ (cm), the source ("fused", "stereo", "table") and the agreement;
+        None when neither distance is finite.
+    """
+    have_s, have_t = math.isfinite(stereo_cm), math.isfinite(table_cm)
+    if not have_s and not have_t:
+        return None
+    agreement = 1.0
+    if have_s and have_t:
+        diff = abs(stereo_cm - table_cm)
+        sigma_diff = math.hypot(sigma_s, sigma_t)
+        if diff > CONSISTENCY_SIGMAS * sigma_diff:
+            agreement = math.exp(-0.5 * (diff / sigma_diff - CONSISTENCY_SIGMAS) ** 2)
+            have_s, have_t = (True, False) if sigma_s <= sigma_t else (False, True)
+    if have_s and have_t:
+        ws, wt = 1.0 / sigma_s**2, 1.0 / sigma_t**2
+        return (ws * stereo_cm + wt * table_cm) / (ws + wt), 1.0 / math.sqrt(ws + wt), "fused", agreement
+    if have_s:
+        return stereo_cm, sigma_s, "stereo", agreement
+    return table_cm, sigma_t, "table", agreement
+
+
 def estimate_object(
     inputs: ObjectInputs,
     *,
@@ -371,84 +490,25 @@ def estimate_object(
     ``table``: a floor table (see `table_distance`), or None. Without a geometry, floor coordinates
     fall back to the camera frame (forward = z, lateral = x, distance = hypot of both) with a
     lowered confidence. Plain float arithmetic throughout (one object: numpy's per-call cost
-    would dominate).
+    would dominate). The steps: `_stereo_position`, `_contact_point` and `_table_at_contact`
+    (the table's distance through the floor contact point), `_fuse`, then the direction on the floor.
     """
     det = inputs.detection
     u, v = float(det.u), float(det.v)
-    d = float(inputs.disparity_px)
     focal_px, baseline_cm, cx, cy = float(focal_px), float(baseline_cm), float(cx), float(cy)
-    stereo_cm = table_cm = math.nan
-    sigma_s = sigma_t = math.inf
-    range_cm = math.nan
-    lateral_s = forward_s = math.nan
-
-    # -- stereo --
-    if math.isfinite(d) and d > 0:
-        z = focal_px * baseline_cm / d
-        x_cam, y_cam = (u - cx) * z / focal_px, (v - cy) * z / focal_px
-        range_cm = math.sqrt(x_cam * x_cam + y_cam * y_cam + z * z)
-        sigma_z = z * z * inputs.sigma_d_px / (focal_px * baseline_cm)
-        if geometry is not None:
-            lateral_s, forward_s, _ = geometry.camera_to_world_point(x_cam, y_cam, z)
-        else:
-            forward_s, lateral_s = z, x_cam
-        stereo_cm = math.hypot(forward_s, lateral_s)
-        sigma_s = stereo_cm * sigma_z / z
-        if geometry is None:
-            sigma_s *= 2.0  # the floor is not known: forward/lateral are the camera's, not the floor's
-
-    # -- table, through the floor contact point --
+    stereo_cm, sigma_s, range_cm, forward_s, lateral_s = _stereo_position(
+        inputs, u, v, geometry, focal_px, baseline_cm, cx, cy
+    )
     contact = None  # world (X, Y, 0), cm
+    table_cm, sigma_t = math.nan, math.inf
     if table is not None and geometry is not None and inputs.on_floor:
-        if inputs.kind == "ball":
-            radius = inputs.radius_cm
-            if radius is None or not radius > 0:
-                # from stereo: the silhouette's angular radius
-                radius = None
-                r_px = 0.5 * min(det.bbox[2] - det.bbox[0], det.bbox[3] - det.bbox[1])
-                if math.isfinite(range_cm):
-                    radius = range_cm * r_px / focal_px
-            if radius is not None:
-                centre = geometry.plane_point_at(u, v, float(radius))
-                if centre is not None:
-                    contact = (centre[0], centre[1], 0.0)
-        else:
-            contact = geometry.plane_point_at(u, float(det.contact_v), 0.0)
+        contact = _contact_point(inputs, u, v, geometry, range_cm, focal_px)
         if contact is not None:
-            cu, cv, cz = geometry.world_to_pixel_point(*contact)
-            if cz > 0:
-                table_cm, above, below = table_distances(table, (cu, cu, cu), (cv, cv - 1.0, cv + 1.0))
-                if math.isfinite(table_cm) and table_cm > 0:
-                    if math.isfinite(above) and math.isfinite(below):
-                        slope = 0.5 * abs(above - below)
-                    else:
-                        slope = abs((above if math.isfinite(above) else below) - table_cm)
-                    if not math.isfinite(slope):
-                        slope = 0.05 * table_cm
-                    sigma_t = math.hypot(slope * sigma_v_px, table_rel_error * table_cm)
-                else:
-                    table_cm = math.nan
-
-    have_s, have_t = math.isfinite(stereo_cm), math.isfinite(table_cm)
-    if not have_s and not have_t:
+            table_cm, sigma_t = _table_at_contact(table, geometry, contact, sigma_v_px, table_rel_error)
+    fused = _fuse(stereo_cm, sigma_s, table_cm, sigma_t)
+    if fused is None:
         return None
-
-    agreement = 1.0
-    if have_s and have_t:
-        diff = abs(stereo_cm - table_cm)
-        sigma_diff = math.hypot(sigma_s, sigma_t)
-        if diff > CONSISTENCY_SIGMAS * sigma_diff:
-            agreement = math.exp(-0.5 * (diff / sigma_diff - CONSISTENCY_SIGMAS) ** 2)
-            have_s, have_t = (True, False) if sigma_s <= sigma_t else (False, True)
-    if have_s and have_t:
-        ws, wt = 1.0 / sigma_s**2, 1.0 / sigma_t**2
-        distance = (ws * stereo_cm + wt * table_cm) / (ws + wt)
-        sigma = 1.0 / math.sqrt(ws + wt)
-        source = "fused"
-    elif have_s:
-        distance, sigma, source = stereo_cm, sigma_s, "stereo"
-    else:
-        distance, sigma, source = table_cm, sigma_t, "table"
+    distance, sigma, source, agreement = fused
 
     # direction on the floor: the contact point's when known (ball: below its centre), else stereo's
     if contact is not None:
