@@ -2,7 +2,7 @@
 --calibration CALIB`` rectifies the photo through the calibration, so the table is in the rectified
 left frame the daemon measures in.
 
-Rendered rig of two distorting webcams (calibration_tables/sim_raw.py: k1 ≈ −0.27, right camera
+Rendered rig of two distorting webcams (service/sim/raw_rig.py: k1 ≈ −0.27, right camera
 turned < 1°); the CLI runs as a real subprocess, the recording is read by the real FileSource and
 processed by the daemon's FrameProcessor.
 """
@@ -18,11 +18,12 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration_tables import raw_accuracy, sim_raw
 from calibration_tables.report import Truth, evaluate
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from calibration_tables.table import load_table
 from service.calib.calibration import rectify_left, rectify_left_points, save_calibration
+from service.sim import raw_rig as sim_raw
+from service.sim import table_accuracy_raw as raw_accuracy
 
 ROOT = Path(__file__).resolve().parents[1]
 RANGING = str(Path(sys.executable).with_name("ranging"))

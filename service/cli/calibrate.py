@@ -724,7 +724,7 @@ def run_setup(args: argparse.Namespace) -> int:
     """``ranging setup``: [cameras ->] calibrate stereo -> table build -> report [-> check], each skipped when done."""
     import io
 
-    from calibration_tables import cli as table_cli
+    from service.cli import table as table_cli
     from calibration_tables.table import DEFAULT_LATERAL_MARGIN_CM, load_table
     from service.calib.calibration import load_calibration
     from service.core.fileio import atomic_write_text
@@ -1075,7 +1075,7 @@ def read_samples(
 def run_regression(args: argparse.Namespace) -> int:
     """``ranging calibrate regression``."""
     from service.calib.calibration import load_calibration, save_calibration
-    from service.fusion import depth
+    from service.fusion import regression
 
     calibration = load_calibration(args.calibration)
     orders = _parse_orders(args.orders)
@@ -1084,7 +1084,7 @@ def run_regression(args: argparse.Namespace) -> int:
         args.samples, calibration, method=args.method, max_disparity=args.max_disparity, progress=progress
     )
     progress.done()
-    model = depth.fit_distance_regression(d, z, orders=orders, folds=args.folds)
+    model = regression.fit_distance_regression(d, z, orders=orders, folds=args.folds)
     report = model.report(d, z)
     out = Path(args.out) if args.out else Path(args.calibration)
     save_calibration(calibration.replace(regression=model.to_dict()), out)

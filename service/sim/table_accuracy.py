@@ -1,6 +1,6 @@
-"""Measure the table's accuracy on rendered floor scenes (the figures of README "Check it").
+"""Measure the floor table's accuracy on rendered floor scenes (the figures of README "Check it").
 
-    python -m calibration_tables.accuracy [--poses N] [--seed S] [--images 1|3]
+    python -m service.sim.table_accuracy [--poses N] [--seed S] [--images 1|3]
 
 Random poses (camera 40-60 cm high, pitched 15-25°, yaw and roll ±2°, f 195-215 px, 320×240),
 webcam degradation, the scale 2.0 ribbon from 65 cm on carpet and wood floors; truth: random floor

@@ -5,8 +5,9 @@ The daemon measures on rectified frames, so a floor table must be in the rectifi
 pixel frame. This module renders what a user actually has — raw frames through lenses with strong
 barrel distortion (k1 ≈ −0.27), two cameras not quite parallel — so that the raw-photo path
 (``ranging table build PHOTO --calibration CALIB``, then the daemon on raw frames) can be measured
-against the fully rectified one. Used by ``calibration_tables/examples/make_example.py`` and the
-tests; nothing in the daemon imports it.
+against the fully rectified one. Used by `service.sim.raw_rig_example` (the sample photo in
+``calibration_tables/examples``), `service.sim.table_accuracy_raw` and the tests; nothing in the daemon
+imports it.
 
 `DistortedCamera` is `service.core.geometry.PinholeCamera` with OpenCV's (k1, k2, p1, p2, k3) lens model:
 ``pixel_rays`` undistorts (iterated to convergence, not OpenCV's default 5 steps) before casting, ``project``
@@ -173,7 +174,8 @@ def ribbon_photo(
     return degrade_webcam(clean, rng=rng)
 
 
-def _sphere_points(centre: np.ndarray, radius_cm: float) -> np.ndarray:
+def sphere_points(centre: np.ndarray, radius_cm: float) -> np.ndarray:
+    """Points on a ball's surface (9 latitudes × 16 longitudes), for silhouettes and crop boxes, cm."""
     g = np.linspace(0, math.pi, 9)
     a = np.linspace(0, 2 * math.pi, 16, endpoint=False)
     th, ph = np.meshgrid(g, a)
@@ -184,7 +186,7 @@ def _sphere_points(centre: np.ndarray, radius_cm: float) -> np.ndarray:
 
 def in_view(camera: PinholeCamera, centre, radius_cm: float = BALL_RADIUS_CM, margin_px: float = 4.0) -> bool:
     """The whole ball is inside the image with a margin (sampled silhouette; any camera model)."""
-    u, v, z = camera.project(_sphere_points(np.asarray(centre, float), radius_cm))
+    u, v, z = camera.project(sphere_points(np.asarray(centre, float), radius_cm))
     return bool(
         np.all(z > 0)
         and u.min() > margin_px
@@ -234,4 +236,5 @@ def ball_pair(
 
 
 def ground_distance_cm(centre) -> float:
+    """Ground distance of a ball centre from the origin (the floor point below the left camera), cm."""
     return float(math.hypot(centre[0], centre[1]))

@@ -1,8 +1,8 @@
 """The held-out raw-frame path against the fully rectified one (issue 13's target).
 
-    python -m calibration_tables.raw_accuracy [--frames 24] [--seed 1] [--keep DIR] [--json]
+    python -m service.sim.table_accuracy_raw [--frames 24] [--seed 1] [--keep DIR] [--json]
 
-One rendered rig of two distorting webcams (`calibration_tables.sim_raw`: k1 ≈ −0.27, the right
+One rendered rig of two distorting webcams (`service.sim.raw_rig`: k1 ≈ −0.27, the right
 camera turned by < 1°) and an orange ball at known distances (60–400 cm) on a carpet:
 
 * **raw**: the ribbon photo as the left camera grabs it → ``ranging table build PHOTO --calibration
@@ -14,7 +14,9 @@ camera turned by < 1°) and an orange ball at known distances (60–400 cm) on a
   comparison.
 
 Prints the median and 90th percentile of the ball distance errors of each path. The table is
-built by the real CLI (``service.cli.main.main``), the recording is read by the real `FileSource`.
+built by the real CLI (``service.cli.main.main``), the recording is read by the real `FileSource`
+and measured by the daemon's `FrameProcessor`: those are imported where they run, so that
+``service.sim`` does not depend on the daemon's modules when it is imported.
 """
 
 from __future__ import annotations
@@ -32,19 +34,26 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibration_tables import sim_raw
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from calibration_tables.table import load_table
 from service.calib.calibration import load_calibration, save_calibration
 from service.core.geometry import PinholeCamera
-from service.daemon import pipeline
-from service.detect.colour import ColourClass
-from service.fusion import estimate as fusion
-from service.io.cameras import FileSource
+from service.detect.classes import ColourClass
 from service.sim import render
 from service.sim.degrade import degrade_webcam
+from service.sim.raw_rig import (
+    BALL_BGR,
+    BALL_RADIUS_CM,
+    RawRig,
+    ball_positions,
+    ground_distance_cm,
+    nearest_floor_cm,
+    raw_rig,
+    ribbon_photo,
+    sphere_points,
+)
 
-BALL_CLASS = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), radius_cm=sim_raw.BALL_RADIUS_CM)
+BALL_CLASS = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), radius_cm=BALL_RADIUS_CM)
 
 
 class _BallFrames:
@@ -56,15 +65,15 @@ class _BallFrames:
         self.s = supersample
         self.background = render.render_float(camera, [self.floor], supersample=supersample)
 
-    def render(self, centre: np.ndarray, radius_cm: float = sim_raw.BALL_RADIUS_CM) -> np.ndarray:
+    def render(self, centre: np.ndarray, radius_cm: float = BALL_RADIUS_CM) -> np.ndarray:
         cam = self.camera
-        sphere = render.Sphere(np.asarray(centre, float), radius_cm, colour_bgr=sim_raw.BALL_BGR)
+        sphere = render.Sphere(np.asarray(centre, float), radius_cm, colour_bgr=BALL_BGR)
         # the ball and its contact shadow (≈ 2.6 radii on the floor at strength 0.5)
         a = np.linspace(0, 2 * math.pi, 24, endpoint=False)
         ring = np.column_stack(
             [centre[0] + 2.8 * radius_cm * np.cos(a), centre[1] + 2.8 * radius_cm * np.sin(a), np.zeros_like(a)]
         )
-        pts = np.vstack([ring, sim_raw._sphere_points(np.asarray(centre, float), radius_cm)])
+        pts = np.vstack([ring, sphere_points(np.asarray(centre, float), radius_cm)])
         u, v, z = cam.project(pts)
         ok = z > 0
         u0 = int(max(0, math.floor(u[ok].min()) - 2))
@@ -77,13 +86,13 @@ class _BallFrames:
         return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
-def write_scene(directory: Path, *, frames: int = 24, seed: int = 1, rig: sim_raw.RawRig | None = None) -> dict:
+def write_scene(directory: Path, *, frames: int = 24, seed: int = 1, rig: RawRig | None = None) -> dict:
     """Render everything both paths need into ``directory``; returns the paths and the truth."""
-    rig = rig or sim_raw.raw_rig()
+    rig = rig or raw_rig()
     rng = np.random.default_rng(seed)
     directory.mkdir(parents=True, exist_ok=True)
     spec = load_ribbon(PACKAGE_DIR / "scale2.toml")
-    start = max(spec.start_cm, sim_raw.nearest_floor_cm(rig.rectified_left) + 5.0)
+    start = max(spec.start_cm, nearest_floor_cm(rig.rectified_left) + 5.0)
     paths = {
         "calibration_raw": directory / "calibration_raw.yaml",
         "calibration_rectified": directory / "calibration_rectified.yaml",
@@ -95,9 +104,9 @@ def write_scene(directory: Path, *, frames: int = 24, seed: int = 1, rig: sim_ra
     save_calibration(rig.calibration, paths["calibration_raw"])
     save_calibration(rig.rectified_calibration, paths["calibration_rectified"])
     for key, cam in (("ribbon_raw", rig.left), ("ribbon_rectified", rig.rectified_left)):
-        photo = sim_raw.ribbon_photo(cam, spec.to_dict(), start_cm=start, rng=np.random.default_rng(seed + 1000))
+        photo = ribbon_photo(cam, spec.to_dict(), start_cm=start, rng=np.random.default_rng(seed + 1000))
         cv2.imwrite(str(paths[key]), photo)
-    centres = sim_raw.ball_positions([rig.left, rig.right, rig.rectified_left, rig.rectified_right], rng, frames)
+    centres = ball_positions([rig.left, rig.right, rig.rectified_left, rig.rectified_right], rng, frames)
     for key, cams in (
         ("recording_raw", (rig.left, rig.right)),
         ("recording_rectified", (rig.rectified_left, rig.rectified_right)),
@@ -109,7 +118,7 @@ def write_scene(directory: Path, *, frames: int = 24, seed: int = 1, rig: sim_ra
         for k, centre in enumerate(centres):
             for side, r in zip("LR", renderers):
                 cv2.imwrite(str(out / f"{k:06d}_{side}.png"), degrade_webcam(r.render(centre), rng=noise))
-    truth = [sim_raw.ground_distance_cm(c) for c in centres]
+    truth = [ground_distance_cm(c) for c in centres]
     with open(directory / "truth.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["frame", "distance_cm", "x_cm", "y_cm"])
@@ -146,6 +155,10 @@ def build_table_cli(photo: Path, calibration: Path, out: Path, *, extra: tuple[s
 
 def ball_errors(calibration_path: Path, table_path: Path, recording: Path, truth: list[float]) -> dict:
     """Run the daemon's per-pair processing over a ``file:`` recording; relative ball distance errors."""
+    from service.daemon.processor import FrameProcessor
+    from service.fusion import estimate as fusion
+    from service.io.cameras import FileSource
+
     calibration = load_calibration(calibration_path)
     table = load_table(table_path, image_size=calibration.image_size)
     rect = calibration.rectification()
@@ -158,7 +171,7 @@ def ball_errors(calibration_path: Path, table_path: Path, recording: Path, truth
         rect_rotation=None if rect.identity else rect.R1,
     )
     max_d = min(160, int(rect.focal_px * rect.baseline_cm / 50.0) + 2)
-    proc = pipeline.FrameProcessor(
+    proc = FrameProcessor(
         calibration, classes=(BALL_CLASS,), geometry=geometry, table=table, max_disparity=max_d
     )
     source = FileSource(recording, fps=0)
@@ -189,6 +202,10 @@ def ball_errors(calibration_path: Path, table_path: Path, recording: Path, truth
 
 
 def measure(directory: Path, *, frames: int = 24, seed: int = 1, legacy: bool = True) -> dict:
+    """Render the scene into ``directory``, build each path's table and measure its ball errors.
+
+    ``legacy``: also the raw path with the photo not rectified (``--rectified`` on a raw photo).
+    """
     scene = write_scene(directory, frames=frames, seed=seed)
     p = scene["paths"]
     out = {"frames": frames, "seed": seed, "start_cm": scene["start_cm"]}

@@ -18,23 +18,29 @@ rectified left camera's pixel frame, the one the daemon measures in.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import re
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from calibration_tables.report import evaluate, format_table8, load_truth, write_plot
 from calibration_tables.ribbon import load_ribbon, write_ribbon_svgs
 from calibration_tables.table import (
     DEFAULT_LATERAL_MARGIN_CM,
+    FloorTable,
     build_table,
     default_table_path,
     load_table,
     save_table,
 )
+from service.calib.calibration import load_calibration, rectify_left, rectify_left_points
+from service.core.fileio import check_writable
 
 _NUM = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
 _LAYOUT = re.compile(rf"^(?P<path>.+)@(?P<offset>{_NUM})(?:,(?P<start>{_NUM}))?$")
@@ -49,12 +55,20 @@ def register(subparsers) -> None:
     )
     sub = parser.add_subparsers(dest="table_command", metavar="SUBCOMMAND", parser_class=type(parser))
     sub.required = True
+    _add_ribbon(sub)
+    _add_build(sub)
+    _add_lookup(sub)
+    _add_report(sub)
 
+
+def _add_ribbon(sub) -> None:
     p = sub.add_parser("ribbon", help="write a printable ribbon (SVG pages at true scale, A4)")
     p.add_argument("ribbon", metavar="RIBBON.toml", help="ribbon file (or a shipped name: scale1, scale2)")
     p.add_argument("--out", required=True, metavar="DIR", help="folder for the SVG pages")
     p.set_defaults(func=run_ribbon)
 
+
+def _add_build(sub) -> None:
     p = sub.add_parser(
         "build",
         help="build a floor table from images of the ribbon",
@@ -100,12 +114,16 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=run_build)
 
+
+def _add_lookup(sub) -> None:
     p = sub.add_parser("lookup", help="floor distance of image points")
     p.add_argument("table", metavar="TABLE")
     p.add_argument("--point", action="append", required=True, metavar="u,v", help="image point, px (repeatable)")
     p.add_argument("--json", action="store_true", help='print {"points": [...]}')
     p.set_defaults(func=run_lookup)
 
+
+def _add_report(sub) -> None:
     p = sub.add_parser(
         "report",
         help="accuracy against ground truth (Table 8, Figure 12)",
@@ -176,19 +194,35 @@ def run_ribbon(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_build(args: argparse.Namespace) -> int:
-    if args.out:
-        _check_writable(Path(args.out))
-    spec = load_ribbon(args.ribbon)
-    layouts = [parse_image_arg(a) for a in args.images]
-    images = [read_image(path) for path, _, _ in layouts]
-    intrinsics = None
-    rectified_by = None
-    if args.calibration:
-        from service.calib.calibration import load_calibration, rectify_left
+@dataclass
+class BuildInputs:
+    """What ``table build`` fits: the photos (rectified), where each ribbon lay, the known intrinsics.
 
+    Attributes
+    ----------
+    layouts : list of (str, float, float or None)
+        Per photo: path, offset_cm, start_cm (None: the ribbon file's).
+    images : list of ndarray
+        The photos in the rectified left frame (rectified here unless given so).
+    intrinsics : dict or None
+        ``{"f_px", "cx", "cy"}`` of the rectified left camera, px, when known.
+    rectified_by : str or None
+        The calibration the photos were rectified through (None: given rectified).
+    """
+
+    layouts: list[tuple[str, float, float | None]]
+    images: list[np.ndarray]
+    intrinsics: dict | None = None
+    rectified_by: str | None = None
+
+
+def read_build_inputs(args: argparse.Namespace) -> BuildInputs:
+    """Read the photos of ``table build`` and, with ``--calibration``, rectify them through it."""
+    layouts = [parse_image_arg(a) for a in args.images]
+    inputs = BuildInputs(layouts, [read_image(path) for path, _, _ in layouts])
+    if args.calibration:
         calibration = load_calibration(args.calibration)
-        for (path, _, _), image in zip(layouts, images):
+        for (path, _, _), image in zip(layouts, inputs.images):
             size = (image.shape[1], image.shape[0])
             if tuple(calibration.image_size) != size:
                 raise ValueError(
@@ -196,33 +230,55 @@ def run_build(args: argparse.Namespace) -> int:
                     f"{calibration.image_size[0]}x{calibration.image_size[1]} images"
                 )
         rect = calibration.rectification()
-        intrinsics = {"f_px": rect.focal_px, "cx": rect.cx, "cy": rect.cy}
+        inputs.intrinsics = {"f_px": rect.focal_px, "cx": rect.cx, "cy": rect.cy}
         if not args.rectified:
-            images = [rectify_left(calibration, image) for image in images]
-            rectified_by = str(args.calibration)
+            inputs.images = [rectify_left(calibration, image) for image in inputs.images]
+            inputs.rectified_by = str(args.calibration)
     elif args.intrinsics:
-        parts = args.intrinsics.split(",")
-        try:
-            f_px, cx, cy = (float(x) for x in parts)
-        except ValueError:
-            raise ValueError(f"--intrinsics {args.intrinsics!r}: expected F,CX,CY (three numbers, px)") from None
-        intrinsics = {"f_px": f_px, "cx": cx, "cy": cy}
+        inputs.intrinsics = parse_intrinsics(args.intrinsics)
+    return inputs
+
+
+def parse_intrinsics(text: str) -> dict:
+    """``F,CX,CY`` → ``{"f_px", "cx", "cy"}``; `ValueError` naming ``--intrinsics``."""
+    parts = text.split(",")
+    try:
+        f_px, cx, cy = (float(x) for x in parts)
+    except ValueError:
+        raise ValueError(f"--intrinsics {text!r}: expected F,CX,CY (three numbers, px)") from None
+    return {"f_px": f_px, "cx": cx, "cy": cy}
+
+
+def run_build(args: argparse.Namespace) -> int:
+    if args.out:
+        check_writable(Path(args.out))
+    spec = load_ribbon(args.ribbon)
+    inputs = read_build_inputs(args)
     table = build_table(
-        images,
+        inputs.images,
         spec,
-        offsets_cm=[o for _, o, _ in layouts],
-        starts_cm=[s for _, _, s in layouts],
+        offsets_cm=[o for _, o, _ in inputs.layouts],
+        starts_cm=[s for _, _, s in inputs.layouts],
         camera_id=args.camera_id,
-        sources=[f"image {path}" for path, _, _ in layouts],
+        sources=[f"image {path}" for path, _, _ in inputs.layouts],
         lateral_margin_cm=args.lateral_margin,
         model_name=args.model,
-        intrinsics=intrinsics,
+        intrinsics=inputs.intrinsics,
     )
-    table.header["rectified_by"] = rectified_by  # None: the photos were given rectified
+    table.header["rectified_by"] = inputs.rectified_by  # None: the photos were given rectified
     out = Path(args.out) if args.out else default_table_path(args.camera_id, table.image_size)
     save_table(table, out)
+    if args.json:
+        print(json.dumps(build_summary(table, out)))
+    else:
+        print(build_line(table, out))
+    return 0
+
+
+def build_summary(table: FloorTable, out: Path) -> dict:
+    """The ``table build --json`` object."""
     fit, field = table.header["fit"], table.header["field"]
-    summary = {
+    return {
         "table": str(out),
         "image_size": list(table.image_size),
         "camera_id": table.camera_id,
@@ -232,28 +288,20 @@ def run_build(args: argparse.Namespace) -> int:
         "outliers": fit["outliers"],
         "images": table.header["images"],
         "field": field,
-        "rectified_by": rectified_by,
+        "rectified_by": table.header["rectified_by"],
     }
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        used = sum(i["edges_used"] for i in table.header["images"])
-        print(
-            f"wrote {out}: {table.width}x{table.height}, {used} stripe edges from {len(images)} image(s), "
-            f"{fit['model']} fit {fit['rms_px']:.2f} px rms; valid {field['forward_cm'][0]:g}-"
-            f"{field['forward_cm'][1]:g} cm forward, {field['lateral_cm'][0]:g} to {field['lateral_cm'][1]:g} cm "
-            f"lateral ({field['valid_pixels']} pixels)"
-        )
-    return 0
 
 
-def _check_writable(path) -> None:
-    """``service.core.fileio.check_writable`` when that helper exists (an early, clear refusal)."""
-    from service.core import fileio
-
-    check = getattr(fileio, "check_writable", None)
-    if check is not None:
-        check(path)
+def build_line(table: FloorTable, out: Path) -> str:
+    """The one line ``table build`` prints without ``--json``."""
+    fit, field = table.header["fit"], table.header["field"]
+    used = sum(i["edges_used"] for i in table.header["images"])
+    return (
+        f"wrote {out}: {table.width}x{table.height}, {used} stripe edges from {len(table.header['images'])} "
+        f"image(s), {fit['model']} fit {fit['rms_px']:.2f} px rms; valid {field['forward_cm'][0]:g}-"
+        f"{field['forward_cm'][1]:g} cm forward, {field['lateral_cm'][0]:g} to {field['lateral_cm'][1]:g} cm "
+        f"lateral ({field['valid_pixels']} pixels)"
+    )
 
 
 def run_lookup(args: argparse.Namespace) -> int:
@@ -297,18 +345,7 @@ def run_report(args: argparse.Namespace) -> int:
         table.check_image_size((image.shape[1], image.shape[0]), source=f"image {path} against table {args.table}")
     truth = load_truth(args.truth)
     if args.calibration:
-        import dataclasses
-
-        import numpy as np
-
-        from service.calib.calibration import load_calibration, rectify_left_points
-
-        calibration = load_calibration(args.calibration)
-        table.check_image_size(
-            tuple(calibration.image_size), source=f"calibration {args.calibration} against table {args.table}"
-        )
-        uv = rectify_left_points(calibration, np.column_stack([truth.u, truth.v]))
-        truth = dataclasses.replace(truth, u=uv[:, 0], v=uv[:, 1])
+        truth = _rectified_truth(truth, table, args)
     result = evaluate(table, truth)
     plot = Path(args.plot) if args.plot else Path(args.table).with_name(Path(args.table).stem + "_errors.png")
     write_plot(result, plot)
@@ -318,3 +355,13 @@ def run_report(args: argparse.Namespace) -> int:
         print(format_table8(result))
         print(f"plot: {plot}", file=sys.stderr)
     return 0
+
+
+def _rectified_truth(truth, table: FloorTable, args: argparse.Namespace):
+    """Truth points given in the raw left frame, mapped into the table's rectified frame."""
+    calibration = load_calibration(args.calibration)
+    table.check_image_size(
+        tuple(calibration.image_size), source=f"calibration {args.calibration} against table {args.table}"
+    )
+    uv = rectify_left_points(calibration, np.column_stack([truth.u, truth.v]))
+    return dataclasses.replace(truth, u=uv[:, 0], v=uv[:, 1])

@@ -1,8 +1,8 @@
-"""Regenerate the sample ribbon photo of this folder and its expected figures.
+"""Regenerate the sample ribbon photo of ``calibration_tables/examples`` and its expected figures.
 
-    python -m calibration_tables.examples.make_example [--check]
+    python -m service.sim.raw_rig_example [--check]
 
-Writes, from the rendered rig of two distorting webcams (`calibration_tables.sim_raw`):
+Writes into that folder, from the rendered rig of two distorting webcams (`service.sim.raw_rig`):
 
 * ``ribbon_left_raw.png`` — the scale-2 ribbon as the left camera grabs it (320×240, k1 = −0.27,
   webcam blur/noise/JPEG), near end ``start_cm`` ahead of the camera's foot point;
@@ -22,16 +22,17 @@ import csv
 import io
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from calibration_tables import sim_raw
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from service.calib.calibration import save_calibration
+from service.sim.raw_rig import RawRig, nearest_floor_cm, raw_rig, ribbon_photo
 
-HERE = Path(__file__).resolve().parent
+EXAMPLES = PACKAGE_DIR / "examples"
 SEED = 2026
 LOOKUPS = ((160.0, 150.0), (160.0, 100.0), (100.0, 80.0), (230.0, 70.0), (160.0, 60.0))
 
@@ -92,7 +93,7 @@ def figures(folder: Path, out_dir: Path) -> dict:
     }
 
 
-def truth_points(rig: sim_raw.RawRig) -> list[tuple[float, float, float]]:
+def truth_points(rig: RawRig) -> list[tuple[float, float, float]]:
     """Floor points 80–410 cm ahead, ±60 cm beside, that the raw photo shows: raw (u, v), distance."""
     out = []
     for y in np.arange(80.0, 411.0, 10.0):
@@ -104,10 +105,11 @@ def truth_points(rig: sim_raw.RawRig) -> list[tuple[float, float, float]]:
 
 
 def write(folder: Path) -> dict:
-    rig = sim_raw.raw_rig()
+    """Render the photo, write it with the rig's calibration and truth, then its expected figures."""
+    rig = raw_rig()
     spec = load_ribbon(PACKAGE_DIR / "scale2.toml")
-    start = max(spec.start_cm, sim_raw.nearest_floor_cm(rig.rectified_left) + 5.0)
-    photo = sim_raw.ribbon_photo(rig.left, spec.to_dict(), start_cm=start, rng=np.random.default_rng(SEED))
+    start = max(spec.start_cm, nearest_floor_cm(rig.rectified_left) + 5.0)
+    photo = ribbon_photo(rig.left, spec.to_dict(), start_cm=start, rng=np.random.default_rng(SEED))
     if not cv2.imwrite(str(folder / "ribbon_left_raw.png"), photo):
         raise OSError("cannot write the photo")
     save_calibration(rig.calibration, folder / "rig.yaml")
@@ -117,8 +119,6 @@ def write(folder: Path) -> dict:
         w.writerow(["u", "v", "distance_cm"])
         for u, v, d in truth_points(rig):
             w.writerow([f"{u:.3f}", f"{v:.3f}", f"{d:.3f}"])
-    import tempfile
-
     with tempfile.TemporaryDirectory() as tmp:
         result = figures(folder, Path(tmp))
     result["start_cm"] = start
@@ -131,13 +131,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--check", action="store_true", help="compare a fresh build with expected.json")
     args = ap.parse_args(argv)
     if args.check:
-        import tempfile
-
         with tempfile.TemporaryDirectory() as tmp:
-            got = figures(HERE, Path(tmp))
+            got = figures(EXAMPLES, Path(tmp))
         print(json.dumps(got, indent=1, sort_keys=True))
         return 0
-    print(json.dumps(write(HERE), indent=1, sort_keys=True))
+    print(json.dumps(write(EXAMPLES), indent=1, sort_keys=True))
     return 0
 
 
