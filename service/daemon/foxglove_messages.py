@@ -1,0 +1,218 @@
+"""The daemon's outputs as foxglove schema messages (the live view and MCAP recordings): pure.
+
+Frames: REP 103 (x forward, y left, z up, metres, angles counter-clockwise from x) in ``frame_id``
+(the robot's floor frame: origin on the floor below the left camera). The project's bearings are
+positive to the right, so a bearing b is the angle −b; an object at (forward_m, lateral_m) is at
+x = forward, y = −lateral. Scans follow REP 117: NaN unknown, −inf too close.
+
+Disparity colours (`disparity_image`): turbo from blue (far, 0 px) to red (``max_disparity``),
+NaN (unknown) black, +inf (too close) magenta. `layout` is the Foxglove layout of
+``deploy/foxglove/ranging-layout.json``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Iterable
+
+import cv2
+import numpy as np
+from foxglove.messages import (
+    Color,
+    KeyValuePair,
+    LaserScan,
+    Pose,
+    Quaternion,
+    SceneEntity,
+    SceneEntityDeletion,
+    SceneEntityDeletionType,
+    SceneUpdate,
+    SpherePrimitive,
+    TextPrimitive,
+    Vector3,
+)
+
+from service.io.foxglove_view import timestamp
+
+INVALID_BGR = (0, 0, 0)
+TOO_CLOSE_BGR = (255, 0, 255)
+OBJECT_RGBA = (1.0, 0.55, 0.0, 0.85)  # orange; a too-close object red
+TOO_CLOSE_RGBA = (1.0, 0.1, 0.1, 0.85)
+
+
+def disparity_image(disparity: np.ndarray, max_disparity: float = 64.0) -> np.ndarray:
+    """H×W×3 BGR uint8 view of a disparity map (px; NaN unknown, +inf too close)."""
+    d = np.asarray(disparity, np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"disparity must be H×W, got {d.shape}")
+    if not max_disparity > 0:
+        raise ValueError(f"max_disparity must be > 0, got {max_disparity!r}")
+    scaled = np.clip(np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0), 0.0, max_disparity)
+    out = cv2.applyColorMap(np.rint(scaled * (255.0 / max_disparity)).astype(np.uint8), cv2.COLORMAP_TURBO)
+    out[np.isnan(d)] = INVALID_BGR
+    out[np.isposinf(d)] = TOO_CLOSE_BGR
+    return out
+
+
+def _identity_pose(x: float = 0.0, y: float = 0.0, z: float = 0.0) -> Pose:
+    return Pose(position=Vector3(x=x, y=y, z=z), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+
+
+def _range_m(value: Any, scale: float) -> float:
+    if value is None:
+        return math.nan
+    value = float(value)
+    if math.isnan(value) or value == -math.inf:
+        return value
+    return value * scale
+
+
+def laser_scan(scan: Any, *, stamp_ns: int, frame_id: str = "base_link") -> LaserScan:
+    """foxglove.LaserScan of a sector scan, ranges in m at increasing REP 103 angles.
+
+    ``scan``: a `service.fusion.sectors.SectorScan` (cm) or the sectors message dict (m, None
+    unknown). Sector i (bearing first + i·step) is range n−1−i (angle −bearing).
+    """
+    if isinstance(scan, dict):
+        first, step, values, scale = scan["first_bearing_rad"], scan["step_rad"], scan["distances_m"], 1.0
+    else:
+        first, step, values, scale = scan.first_bearing_rad, scan.step_rad, list(scan.distances_cm), 0.01
+    ranges = [_range_m(v, scale) for v in values][::-1]
+    last = first + (len(ranges) - 1) * step
+    return LaserScan(
+        timestamp=timestamp(stamp_ns),
+        frame_id=frame_id,
+        pose=_identity_pose(),
+        start_angle=-float(last),
+        end_angle=-float(first),
+        ranges=ranges,
+        intensities=[],
+    )
+
+
+def _field(obj: Any, key: str, default: Any = None) -> Any:
+    return obj.get(key, default) if isinstance(obj, dict) else getattr(obj, key, default)
+
+
+def object_label(obj: Any) -> str:
+    """``"ball 1.23 m"``; a too-close object (its distance an upper bound) ``"ball <0.30 m"``."""
+    label, distance = _field(obj, "label", "object"), _field(obj, "distance_m")
+    if distance is None or not math.isfinite(distance):
+        return f"{label} ? m"
+    return f"{label} {'<' if _field(obj, 'too_close', False) else ''}{distance:.2f} m"
+
+
+def scene_update(
+    objects: Iterable[Any], *, stamp_ns: int, frame_id: str = "base_link", size_m: float = 0.1
+) -> SceneUpdate:
+    """foxglove.SceneUpdate: all previous entities deleted, then one per object.
+
+    ``objects``: `ObjectEstimate`s or the objects message's entries (dicts). Each entity (id = the
+    object's id) has a sphere of diameter ``size_m`` resting on the floor at its position and a
+    billboard text `object_label` above it (orange; red when too close); metadata: confidence,
+    source, distance_m.
+    """
+    stamp = timestamp(stamp_ns)
+    entities = []
+    for obj in objects:
+        forward, lateral = _field(obj, "forward_m"), _field(obj, "lateral_m")
+        if forward is None or lateral is None or not (math.isfinite(forward) and math.isfinite(lateral)):
+            continue
+        x, y, r = float(forward), -float(lateral), 0.5 * size_m
+        red, green, blue, alpha = TOO_CLOSE_RGBA if _field(obj, "too_close", False) else OBJECT_RGBA
+        metadata = [
+            KeyValuePair(key=key, value=str(_field(obj, key)))
+            for key in ("confidence", "source", "distance_m")
+            if _field(obj, key) is not None
+        ]
+        entities.append(
+            SceneEntity(
+                timestamp=stamp,
+                frame_id=frame_id,
+                id=str(_field(obj, "id")),
+                metadata=metadata,
+                spheres=[
+                    SpherePrimitive(
+                        pose=_identity_pose(x, y, r),
+                        size=Vector3(x=size_m, y=size_m, z=size_m),
+                        color=Color(r=red, g=green, b=blue, a=alpha),
+                    )
+                ],
+                texts=[
+                    TextPrimitive(
+                        pose=_identity_pose(x, y, 2 * r + 0.05),
+                        billboard=True,
+                        font_size=14.0,
+                        scale_invariant=True,
+                        color=Color(r=1.0, g=1.0, b=1.0, a=1.0),
+                        text=object_label(obj),
+                    )
+                ],
+            )
+        )
+    deletion = SceneEntityDeletion(timestamp=stamp, type=SceneEntityDeletionType.All)
+    return SceneUpdate(deletions=[deletion], entities=entities)
+
+
+def layout(robot_id: str = "robot1", frame_id: str = "base_link") -> dict:
+    """The Foxglove layout (the app's "Import from file" format): images left, 3D and status right."""
+    prefix = f"/{robot_id}"
+    images = {
+        f"Image!{name}": {"imageMode": {"imageTopic": f"{prefix}/{name}"}, "topics": {}, "layers": {}}
+        for name in ("left", "disparity")
+    }
+    three_d = {
+        "followTf": frame_id,
+        "followMode": "follow-pose",
+        "cameraState": {
+            "distance": 4.0,
+            "perspective": True,
+            "phi": 50.0,
+            "thetaOffset": 0.0,
+            "targetOffset": [1.0, 0.0, 0.0],
+            "target": [0, 0, 0],
+            "targetOrientation": [0, 0, 0, 1],
+            "fovy": 45,
+            "near": 0.01,
+            "far": 100,
+        },
+        "topics": {
+            f"{prefix}/scan": {"visible": True, "pointSize": 6, "colorMode": "flat", "flatColor": "#ff3b30ff"},
+            f"{prefix}/objects": {"visible": True},
+        },
+        "layers": {
+            "grid": {
+                "visible": True,
+                "layerId": "foxglove.Grid",
+                "frameId": frame_id,
+                "size": 4,
+                "divisions": 8,
+                "lineWidth": 1,
+                "color": "#248eff",
+                "position": [2, 0, 0],
+                "rotation": [0, 0, 0],
+                "order": 1,
+            }
+        },
+    }
+    return {
+        "configById": {
+            **images,
+            "3D!scene": three_d,
+            "RawMessages!status": {"topicPath": f"{prefix}/status", "diffEnabled": False, "expansion": "all"},
+        },
+        "globalVariables": {},
+        "userNodes": {},
+        "playbackConfig": {"speed": 1},
+        "layout": {
+            "direction": "row",
+            "splitPercentage": 45,
+            "first": {"direction": "column", "first": "Image!left", "second": "Image!disparity", "splitPercentage": 50},
+            "second": {
+                "direction": "column",
+                "first": "3D!scene",
+                "second": "RawMessages!status",
+                "splitPercentage": 65,
+            },
+        },
+    }
