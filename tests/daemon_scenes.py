@@ -15,7 +15,7 @@ import numpy as np
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from calibration_tables.table import build_table
 from service.calib.calibration import ideal_calibration
-from service.detect.colour import ColourClass
+from service.detect.classes import ColourClass
 from service.fusion import estimate as fusion
 from service.sim import render
 from service.sim.degrade import degrade_webcam

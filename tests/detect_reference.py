@@ -14,7 +14,8 @@ import cv2
 import numpy as np
 
 from service.core.model import Detection
-from service.detect.colour import DEFAULT_CLASSES, REFINE_MAX_RADIUS_PX, _as_bgr, colour_mask, refine_circle
+from service.detect.classes import DEFAULT_CLASSES, colour_mask
+from service.detect.colour import REFINE_MAX_RADIUS_PX, _as_bgr, refine_circle
 
 _KERNEL3 = np.ones((3, 3), np.uint8)
 

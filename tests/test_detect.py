@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from service.detect import colour as detect
-from service.detect.colour import ColourClass
+from service.detect.classes import DEFAULT_CLASSES, ORANGE_BALL, ColourClass
 from service.sim import render
 from service.sim.degrade import degrade_webcam
 from service.sim.scene_renderer import SceneRenderer
@@ -75,7 +75,7 @@ def test_hue_range_wraps_around_red():
     assert found(ColourClass("red", (((170, 120, 60), (8, 255, 255)),))) == [0, 1]  # low > high: wraps
     assert found(ColourClass("red", (((170, 120, 60), (179, 255, 255)),))) == [0]
     assert found(ColourClass("red", (((0, 120, 60), (8, 255, 255)),))) == [1]
-    assert found(detect.ORANGE_BALL) == []
+    assert found(ORANGE_BALL) == []
 
 
 def test_posts_report_their_foot():
@@ -104,7 +104,7 @@ def test_empty_floors_give_no_balls():
         cam, _ = render.stereo_rig(f_px=420, baseline_cm=10, camera_height_cm=50, pitch_deg=20)
         image = SceneRenderer(cam, [render.Floor(style=style, seed=4)], supersample=2).render([])
         image = degrade_webcam(image, rng=np.random.default_rng(1))
-        assert detect.detect_colour(image, detect.DEFAULT_CLASSES) == []
+        assert detect.detect_colour(image, DEFAULT_CLASSES) == []
 
 
 def test_obstacles_are_regions_of_similar_close_disparity():

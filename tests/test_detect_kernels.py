@@ -22,6 +22,7 @@ import pytest
 
 from service.detect import colour as detect
 from service.detect import kernels
+from service.detect.classes import ColourClass, colour_mask
 from service.sim import render
 from service.sim.degrade import degrade_webcam
 from service.sim.scene_renderer import sphere_bbox
@@ -132,7 +133,7 @@ def _blobs(image: np.ndarray, klass=scenes.BALL_CLASS):
     """The candidate blobs detect_colour examines: (contour, bool blob, x, y)."""
     hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
     out = []
-    for contour in detect._blob_contours(detect.colour_mask(hsv, klass)):
+    for contour in detect._blob_contours(colour_mask(hsv, klass)):
         if cv2.contourArea(contour) + 0.5 * len(contour) < klass.min_area_px:
             continue
         x, y, w, h = cv2.boundingRect(contour)
@@ -154,7 +155,7 @@ def test_scenes_cover_the_hard_cases(scenes_all):
             n_split += not (fill >= 0.85 and mask.sum() >= 0.9 * blob.sum())
         if kind == "highlight":
             hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
-            raw = detect.colour_mask(hsv, scenes.BALL_CLASS)
+            raw = colour_mask(hsv, scenes.BALL_CLASS)
             filled = cv2.morphologyEx(raw, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
             n_holes += int((filled > raw).sum() > 0)
     assert n_border >= 8 and n_split >= 12 and n_holes >= 10, (n_border, n_split, n_holes)
@@ -162,7 +163,7 @@ def test_scenes_cover_the_hard_cases(scenes_all):
 
 def test_blob_contours_equal_whole_image_morphology(scenes_all):
     rng = np.random.default_rng(5)
-    masks = [detect.colour_mask(cv2.cvtColor(image, cv2.COLOR_BGR2HSV), scenes.BALL_CLASS) for image, _ in scenes_all]
+    masks = [colour_mask(cv2.cvtColor(image, cv2.COLOR_BGR2HSV), scenes.BALL_CLASS) for image, _ in scenes_all]
     # and salt-and-pepper masks touching every border, and empty / full ones
     for p in (0.01, 0.2, 0.6):
         masks.append(np.where(rng.random((HEIGHT, WIDTH)) < p, 255, 0).astype(np.uint8))
@@ -260,7 +261,7 @@ def test_detect_colour_equals_the_reference(scenes_all):
         hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
         for klass in (
             scenes.BALL_CLASS,
-            detect.ColourClass(label="blob", hsv_ranges=scenes.BALL_CLASS.hsv_ranges, kind="blob"),
+            ColourClass(label="blob", hsv_ranges=scenes.BALL_CLASS.hsv_ranges, kind="blob"),
         ):
             expected = ref.detect_colour(image, [klass], hsv=hsv)
             got = detect.detect_colour(image, [klass], hsv=hsv)

@@ -12,6 +12,7 @@ from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from calibration_tables.table import build_table
 from service.core.model import Detection
 from service.detect import colour as detect
+from service.detect.classes import ColourClass
 from service.fusion import estimate as fusion
 from service.sim import render
 from tests import daemon_scenes as scenes
@@ -148,11 +149,9 @@ def test_fit_floor_geometry_refuses_too_few_samples():
 # (red), two boxes (orange or yellow), a narrow one.
 _CLASSES = (
     scenes.BALL_CLASS,
-    detect.ColourClass(label="red", hsv_ranges=(((170, 100, 60), (8, 255, 255)),), kind="ball"),
-    detect.ColourClass(
-        label="duo", hsv_ranges=(((4, 140, 50), (14, 255, 255)), ((22, 90, 80), (34, 220, 255))), kind="ball"
-    ),
-    detect.ColourClass(label="narrow", hsv_ranges=(((100, 200, 200), (101, 210, 210)),), kind="post"),
+    ColourClass(label="red", hsv_ranges=(((170, 100, 60), (8, 255, 255)),), kind="ball"),
+    ColourClass(label="duo", hsv_ranges=(((4, 140, 50), (14, 255, 255)), ((22, 90, 80), (34, 220, 255))), kind="ball"),
+    ColourClass(label="narrow", hsv_ranges=(((100, 200, 200), (101, 210, 210)),), kind="post"),
 )
 
 

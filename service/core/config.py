@@ -31,7 +31,7 @@ from service.core.errors import ConfigError
 
 __all__ = [
     "CamerasConfig",
-    "ColourClass",
+    "ColourConfig",
     "Config",
     "DetectConfig",
     "ObstaclesConfig",
@@ -176,8 +176,11 @@ class StereoConfig:
 
 
 @dataclass(frozen=True)
-class ColourClass:
-    """One colour detector class; HSV in OpenCV's ranges (H 0-179, S and V 0-255)."""
+class ColourConfig:
+    """One ``[[detect.colours]]`` entry; HSV in OpenCV's ranges (H 0-179, S and V 0-255).
+
+    The detector's class is built from it by `service.detect.classes.classes_from_config`.
+    """
 
     label: str
     hsv_low: tuple[int, int, int]
@@ -187,9 +190,9 @@ class ColourClass:
     radius_cm: float = _opt(0.0, min=0.0, max=1000.0)  # balls: their radius (0 = unknown)
 
 
-def _default_colours() -> tuple[ColourClass, ...]:
+def _default_colours() -> tuple[ColourConfig, ...]:
     # An orange ball (the RoboCup classic); radius of a size-1 / mini ball.
-    return (ColourClass("ball", (4, 140, 50), (24, 255, 255), 30, "ball", 6.0),)
+    return (ColourConfig("ball", (4, 140, 50), (24, 255, 255), 30, "ball", 6.0),)
 
 
 @dataclass(frozen=True)
@@ -205,7 +208,7 @@ class ObstaclesConfig:
 class DetectConfig:
     """Detectors: colour classes and the disparity obstacle detector."""
 
-    colours: tuple[ColourClass, ...] = _opt(factory=_default_colours)
+    colours: tuple[ColourConfig, ...] = _opt(factory=_default_colours)
     obstacles: ObstaclesConfig = _opt(factory=ObstaclesConfig)
 
 

@@ -5,9 +5,8 @@ distances is `service.fusion.estimate`'s job.
 
 Colour classes
 --------------
-A class is a label, one or more HSV boxes (OpenCV's HSV: H 0–179, S and V 0–255; a box whose
-hue low end is above its high end wraps around red, e.g. ``(170, 10)``), a minimum blob area and a
-kind:
+A class (`service.detect.classes.ColourClass`) is a label, one or more HSV boxes, a minimum blob
+area and a kind:
 
 - ``ball``: a sphere. The blob is fitted with a circle (least squares on its contour, points on
   the image border left out so a ball cut by the border still gets its true centre); ``u, v`` is the
@@ -20,127 +19,20 @@ kind:
 - ``blob``: anything else: the centroid; ``contact_v`` the bottom row (only meaningful if it
   rests on the floor, so fusion uses the table for it only when the class says so).
 
-Speed: a ball blob's circle work (contour fit, disk support, the RANSAC split of touching balls)
-runs in numba kernels (`service.detect.kernels`, ~0.7 ms per demo pair for the whole detector,
-2.7× less than the numpy code it replaced); `warm_kernels` loads them before the first frame.
+A ball blob's circle work (contour fit, disk support, the RANSAC split of touching balls) runs in
+numba kernels (`service.detect.kernels`); `warm_kernels` loads them before the first frame.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from service.core.model import Detection
 from service.detect import kernels as _kernels
-
-KINDS = ("ball", "post", "blob")
-
-
-@dataclass(frozen=True)
-class ColourClass:
-    """A colour class to detect (see the module docstring).
-
-    ``hsv_ranges``: tuple of ``((h_lo, s_lo, v_lo), (h_hi, s_hi, v_hi))``; ``min_area_px``: blobs
-    smaller than this (pixels) are ignored; ``radius_cm``: a ball's known radius (None: estimate it
-    from stereo); ``class_id``: the serial link's class number; ``on_floor``: whether its contact
-    point rests on the floor (the table applies).
-    """
-
-    label: str
-    hsv_ranges: tuple
-    min_area_px: int = 12
-    kind: str = "ball"
-    class_id: int = 1
-    radius_cm: float | None = None
-    on_floor: bool = True
-    max_count: int = 4
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.label, str) or not self.label:
-            raise ValueError(f"colour class label must be a non-empty string, got {self.label!r}")
-        if self.kind not in KINDS:
-            raise ValueError(f"colour class {self.label!r}: kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
-        ranges = tuple(self.hsv_ranges)
-        if not ranges:
-            raise ValueError(f"colour class {self.label!r}: needs at least one HSV range")
-        checked = []
-        for box in ranges:
-            try:
-                lo, hi = (tuple(int(x) for x in corner) for corner in box)
-            except (TypeError, ValueError):
-                raise ValueError(
-                    f"colour class {self.label!r}: an HSV range must be ((h,s,v), (h,s,v)), got {box!r}"
-                ) from None
-            if len(lo) != 3 or len(hi) != 3:
-                raise ValueError(f"colour class {self.label!r}: an HSV range must be ((h,s,v), (h,s,v)), got {box!r}")
-            for name, a, b, top in (("H", lo[0], hi[0], 179), ("S", lo[1], hi[1], 255), ("V", lo[2], hi[2], 255)):
-                if not (0 <= a <= top and 0 <= b <= top):
-                    raise ValueError(f"colour class {self.label!r}: {name} must be within 0..{top}, got {a}..{b}")
-            if lo[1] > hi[1] or lo[2] > hi[2]:
-                raise ValueError(f"colour class {self.label!r}: S and V ranges must be low ≤ high, got {box!r}")
-            checked.append((lo, hi))
-        object.__setattr__(self, "hsv_ranges", tuple(checked))
-        if not isinstance(self.min_area_px, (int, np.integer)) or self.min_area_px < 1:
-            raise ValueError(
-                f"colour class {self.label!r}: min_area_px must be a positive integer, got {self.min_area_px!r}"
-            )
-        if self.radius_cm is not None and not (float(self.radius_cm) > 0):
-            raise ValueError(f"colour class {self.label!r}: radius_cm must be positive, got {self.radius_cm!r}")
-        if not isinstance(self.max_count, (int, np.integer)) or self.max_count < 1:
-            raise ValueError(
-                f"colour class {self.label!r}: max_count must be a positive integer, got {self.max_count!r}"
-            )
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "ColourClass":
-        """Build from a config table (``label``, ``hsv`` = [[lo...], [hi...]] or a list of them, ...)."""
-        if not isinstance(data, dict):
-            raise ValueError(f"a colour class must be a table, got {data!r}")
-        known = {
-            "label",
-            "hsv",
-            "hsv_ranges",
-            "min_area_px",
-            "min_area",
-            "kind",
-            "class_id",
-            "radius_cm",
-            "on_floor",
-            "max_count",
-        }
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"colour class {data.get('label', '?')!r}: unknown keys {', '.join(sorted(unknown))}")
-        ranges = data.get("hsv_ranges", data.get("hsv"))
-        if ranges is None:
-            raise ValueError(f"colour class {data.get('label', '?')!r}: needs hsv = [[h,s,v], [h,s,v]]")
-        ranges = list(ranges)
-        if ranges and len(ranges) == 2 and all(isinstance(x, (int, float)) for x in list(ranges[0])):
-            ranges = [ranges]  # a single box given directly
-        return cls(
-            label=data.get("label", ""),
-            hsv_ranges=tuple(tuple(map(tuple, box)) for box in ranges),
-            min_area_px=int(data.get("min_area_px", data.get("min_area", 12))),
-            kind=data.get("kind", "ball"),
-            class_id=int(data.get("class_id", 1)),
-            radius_cm=None if data.get("radius_cm") is None else float(data["radius_cm"]),
-            on_floor=bool(data.get("on_floor", True)),
-            max_count=int(data.get("max_count", 4)),
-        )
-
-
-# The RoboCup classic: an orange ball. Hue 4–24 of 180 covers orange under warm and cool light;
-# S ≥ 140 keeps skin, wood and beige floors out (an oak floor is orange at S ≈ 110); V ≥ 50 keeps
-# the shaded underside of the ball.
-ORANGE_BALL = ColourClass(
-    label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), kind="ball", class_id=1, min_area_px=12
-)
-DEFAULT_CLASSES = (ORANGE_BALL,)
-# An orange (BGR) inside ORANGE_BALL's ranges (hue ≈ 14, S ≈ 234, V = 235): `warm_kernels`' discs.
-ORANGE_BGR = (20, 120, 235)
+from service.detect.classes import DEFAULT_CLASSES, ORANGE_BGR, colour_mask
 
 # Balls up to this radius (px) get the sub-pixel circle refinement (see detect_colour).
 REFINE_MAX_RADIUS_PX = 20.0
@@ -157,20 +49,6 @@ def _as_bgr(image: np.ndarray) -> np.ndarray:
     if image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"colour detection needs an H×W×3 BGR image, got shape {image.shape}")
     return image
-
-
-def colour_mask(hsv: np.ndarray, colour_class: ColourClass) -> np.ndarray:
-    """uint8 mask (255 inside) of the pixels of ``hsv`` (H×W×3, OpenCV HSV) in the class's ranges."""
-    mask = None
-    for lo, hi in colour_class.hsv_ranges:
-        if lo[0] <= hi[0]:
-            parts = [(lo, hi)]
-        else:  # hue wraps around 179 → 0
-            parts = [(lo, (179, hi[1], hi[2])), ((0, lo[1], lo[2]), hi)]
-        for a, b in parts:
-            m = cv2.inRange(hsv, np.array(a, np.uint8), np.array(b, np.uint8))
-            mask = m if mask is None else cv2.bitwise_or(mask, m)
-    return mask
 
 
 def fit_circle(points: np.ndarray) -> tuple[float, float, float] | None:
