@@ -15,7 +15,7 @@ from bench import bench_depth as target
 from service.calib.calibration import ideal_calibration, load_calibration, save_calibration
 from service.cli import main as cli
 from service.core.geometry import PinholeCamera
-from service.fusion.depth import fit_distance_regression
+from service.fusion.regression import fit_distance_regression
 from service.sim import render as rd
 from service.sim.degrade import degrade_webcam
 from service.sim.textures import procedural_texture
