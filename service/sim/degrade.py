@@ -92,8 +92,19 @@ class Exposure:
 
 
 def random_exposure(rng: np.random.Generator) -> Exposure:
-    """A plausible second webcam: gain 0.7–1.4, gamma 0.8–1.25, offset ±20, vignetting 0–0.35,
-    white balance 0.85–1.15 per channel (the ranges of the real-webcam issue)."""
+    """A plausible second webcam's exposure, drawn from ``rng``.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        Source of the draw (seed it for a reproducible camera).
+
+    Returns
+    -------
+    Exposure
+        Gain 0.7–1.4, gamma 0.8–1.25 (log-uniform), offset ±20 grey levels, vignetting 0–0.35,
+        white balance 0.85–1.15 per channel: how far two cheap webcams differ.
+    """
     return Exposure(
         gain=float(rng.uniform(0.7, 1.4)),
         gamma=float(np.exp(rng.uniform(np.log(0.8), np.log(1.25)))),
@@ -104,7 +115,19 @@ def random_exposure(rng: np.random.Generator) -> Exposure:
 
 
 def apply_exposure(image: np.ndarray, exposure: Exposure) -> np.ndarray:
-    """``image`` (H×W grey or H×W×3 BGR uint8) as seen with ``exposure``; uint8, same shape."""
+    """``image`` as a camera with ``exposure`` sees it (the matcher's costs must withstand this).
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3) uint8
+        Grey or BGR view.
+    exposure : Exposure
+        Gain, gamma, offset, vignetting and white balance (see `Exposure`).
+
+    Returns
+    -------
+    uint8 array of the input's shape.
+    """
     img = _check_image(image)
     height, width = img.shape[:2]
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)

@@ -6,29 +6,27 @@ source wraps it and stamps the time). World frame and units as in ARCHITECTURE.m
 Y forward, Z up, cm; origin = the floor point below the left camera's centre).
 
 Where balls go: each ball stays entirely inside both views (``ball_view="whole"``; or with
-its centre and lower half in view, ``"lower-half"``) and within the requested ground distances.
-The region where that holds is computed in closed form from the pose; it is cut into depth
-bands and each band into lateral slots (one ball diameter plus a gap apart), and each ball
-wanders smoothly (sums of sines, seeded, under ~0.5 m/s) in its own slot, so balls never
-interpenetrate (a near ball may still hide part of a far one in the image, as in real life).
-What the pose allows: at the default 50 cm / 20° down-tilt a whole ball is seen from 0.86 m to
-1.93 m (the top image row meets the floor at 3.4 m, but a farther ball's top is cut off); with
-``pitch_deg=15`` balls roam 1.0-3.8 m.
+its centre and lower half in view, ``"lower-half"``) and within the requested ground distances,
+in its own lane (`service.sim.lanes`: the region where that holds, in closed form from the pose,
+cut into depth bands and lateral slots), wandering smoothly (sums of sines, seeded, under
+~0.5 m/s), so balls never interpenetrate (a near ball may still hide part of a far one in the
+image, as in real life). What the pose allows: at the default 50 cm / 20° down-tilt a whole ball
+is seen from 0.86 m to 1.93 m (the top image row meets the floor at 3.4 m, but a farther ball's
+top is cut off); with ``pitch_deg=15`` balls roam 1.0-3.8 m.
 
 The ribbon is laid where the left view sees its near end (`SimRig` ``ribbon_start``), since
 the table builder needs it: the 65 cm of the spec is below the default view's bottom row
 (81 cm), so it goes to 85 cm there. Balls cast soft contact shadows.
 
-Cost: one pair (2 views, 3 balls, degraded) ≈ 0.8-1.0× OpenCV StereoBM (64 disparities, 15×15)
-on the same pair, single-threaded (``bench/bench_sim.py``): the static scene is rendered once
-(and cached by the daemon, `background_store`), per frame only the balls and their shadows are
-composited and only their 16×16 blocks get fresh noise and JPEG (`service.sim.degrade.StreamDegrader`).
+The static scene is rendered once (and kept by the daemon, `background_store`); per frame only
+the balls and their shadows are composited (`service.sim.scene_renderer.SceneRenderer`) and only
+their 16×16 blocks get fresh noise and JPEG (`service.sim.degrade.StreamDegrader`).
 """
 
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -36,36 +34,25 @@ from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from service.core.geometry import PinholeCamera
 from service.core.model import TruthObject
 from service.sim.degrade import FastDegrader, StreamDegrader, _blur_shift
+from service.sim.lanes import GAP_CM, BallRoom
 from service.sim.render import Floor, Ribbon, Sphere, TexturedPlane, stereo_rig
 from service.sim.scene_renderer import SceneRenderer
 
 __all__ = ["SimRig", "SCALE2_RIBBON", "SIM_VERSION"]
 
-# Bumped whenever the same parameters render different images (e.g. for on-disk caches of the
-# sim's floor table): 1 = textures, lanes, ribbon placement and contact shadows of this version.
-SIM_VERSION = 2  # 2: per-frame degradation re-encodes only the changed blocks (StreamDegrader)
+# Bumped whenever the same parameters render different images (the sim's on-disk caches and the
+# key of a stored loop, `SimRig.frames_key`, include it).
+SIM_VERSION = 2
 
 # Adapted scale 2.0 (Zuckerman & Kolberg 2017, section VIII: 5 / 10 / 20 cm stripes for the
 # short / middle / long range), read from the shipped calibration_tables/scale2.toml (the ribbon
-# users print): 26 x 5 cm from 65 to 195 cm, 11 x 10 cm to 305 cm, 6 x 20 cm to 425 cm.
+# users print).
 SCALE2_RIBBON = load_ribbon(PACKAGE_DIR / "scale2.toml").to_dict()
 
 BALL_RADIUS_CM = 10.0  # a size-5 football / RoboCup ball is ~11 cm; 10 cm keeps the numbers round
 BALL_BGR = (20.0, 105.0, 235.0)  # orange (OpenCV hue ~13 of 180, saturation ~0.9)
 WALL_Y_CM = 600.0  # a far wall, seen only when the rig looks up (pitch < ~17 deg at 50 cm)
-_GAP_CM = 5.0  # minimum clearance between balls in neighbouring lanes
-_EDGE_PX = 3.0  # a ball's silhouette stays this far inside both images
 _SPEED_CM_S = 25.0  # per-axis speed limit of the trajectories
-
-
-@dataclass(frozen=True)
-class _Lane:
-    y_lo: float  # ball-centre Y range, cm
-    y_hi: float
-    slot: int  # this ball's slot among the band's `slots` balls (side by side, left to right)
-    slots: int
-    x_lo: float  # the band's lateral range visible at every Y of the band, cm (shared bands)
-    x_hi: float
 
 
 class SimRig:
@@ -127,7 +114,7 @@ class SimRig:
         Keeps the rendered static backgrounds between runs (start-up time): an object with
         ``load(key) -> [left, right] | None`` and ``save(key, [left, right])``, ``key`` a string
         naming every parameter the images depend on (the caller adds the renderer's code
-        version); see ``service.daemon.pipeline.BackgroundCache``. None: render at every start.
+        version); see `service.sim.cache.BackgroundCache`. None: render at every start.
         Kept as ``self.background_store``: `service.sim.source.SimSource` also keeps a periodic
         rig's rendered loop there (under `frames_key`) when the store has ``load_arrays`` and
         ``save_arrays``.
@@ -164,15 +151,7 @@ class SimRig:
     ):
         # every argument the frames depend on, first thing (the key of a stored loop, `frames_key`)
         self._params = {k: v for k, v in locals().items() if k not in ("self", "background_store")}
-        if int(balls) != balls or balls < 0:
-            raise ValueError(f"balls must be a non-negative integer, got {balls!r}")
-        if int(seed) != seed or seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-        if not (math.isfinite(fps) and fps > 0):
-            raise ValueError(f"fps must be positive, got {fps!r}")
-        d_lo, d_hi = (float(d) for d in distance_range_m)
-        if not (0 < d_lo < d_hi):
-            raise ValueError(f"distance_range_m must be (near, far) with 0 < near < far, got {distance_range_m!r}")
+        d_lo, d_hi = _check_counts_and_range(balls, seed, fps, distance_range_m)
         self.version = SIM_VERSION
         self.background_store = background_store
         self.seed = int(seed)
@@ -180,6 +159,26 @@ class SimRig:
         self.degrade = bool(degrade)
         self.row_shift_px = float(row_shift_px)
         self.radius_cm = BALL_RADIUS_CM
+        self._place_cameras(f_px, baseline_cm, width, height, camera_height_cm, pitch_deg, yaw_deg, roll_deg)
+        self._ribbon = self._lay_ribbon(ribbon, ribbon_start) if ribbon is not None else None
+        if floor_style not in ("carpet", "wood"):
+            raise ValueError(f"floor_style must be 'carpet' or 'wood', got {floor_style!r}")
+        bake_blur = blur_sigma if degrade else 0.0
+        self._renderers = self._scene_renderers(floor_style, supersample, bake_blur, contact_shadows)
+        self._degraders(noise_sigma, jpeg_quality)
+        if ball_view not in ("whole", "lower-half"):
+            raise ValueError(f"ball_view must be 'whole' or 'lower-half', got {ball_view!r}")
+        self.ball_view = ball_view
+        self._room = BallRoom(
+            self.cameras, radius_cm=self.radius_cm, ball_view=ball_view, d_lo_cm=100.0 * d_lo, d_hi_cm=100.0 * d_hi
+        )
+        self._lanes = self._room.make_lanes(int(balls))
+        self._plan_paths(loop_s)
+
+    # ------------------------------------------------------------------ set-up steps
+
+    def _place_cameras(self, f_px, baseline_cm, width, height, camera_height_cm, pitch_deg, yaw_deg, roll_deg) -> None:
+        """The rectified pair (`service.sim.render.stereo_rig`) at the pose, kept in `pose`."""
         self.pose = dict(
             camera_height_cm=float(camera_height_cm),
             pitch_deg=float(pitch_deg),
@@ -190,21 +189,24 @@ class SimRig:
             f_px=f_px, baseline_cm=baseline_cm, width=width, height=height, **self.pose
         )
         self.baseline_cm = float(baseline_cm)
-        self._ribbon = self._lay_ribbon(ribbon, ribbon_start) if ribbon is not None else None
-        if floor_style not in ("carpet", "wood"):
-            raise ValueError(f"floor_style must be 'carpet' or 'wood', got {floor_style!r}")
-        bake_blur = blur_sigma if degrade else 0.0
-        # the static scene's two images: from the store when it has them (they are a pure
-        # function of these parameters and the renderer's code), else rendered (~1 s) and offered
+
+    def _scene_renderers(
+        self, floor_style: str, supersample: int, bake_blur: float, contact_shadows: float
+    ) -> tuple[SceneRenderer, SceneRenderer]:
+        """One `SceneRenderer` per view over the static scene's two images: from the store when it
+        has them (a pure function of these parameters and the renderer's code), else rendered and
+        offered to it."""
+        store = self.background_store
+        height, width = self.left_camera.height, self.left_camera.width
         key = self._background_key(floor_style=floor_style, supersample=supersample, blur_sigma=bake_blur)
-        backgrounds = background_store.load(key) if background_store is not None else None
+        backgrounds = store.load(key) if store is not None else None
         if backgrounds is not None and (
             len(backgrounds) != 2
             or any(np.asarray(b).dtype != np.uint8 or np.asarray(b).shape != (height, width, 3) for b in backgrounds)
         ):
             backgrounds = None
         static = () if backgrounds is not None else self._static_scene(floor_style)
-        self._renderers = tuple(
+        renderers = tuple(
             SceneRenderer(
                 cam,
                 static,
@@ -215,13 +217,17 @@ class SimRig:
             )
             for cam, bg in zip((self.left_camera, self.right_camera), backgrounds or (None, None))
         )
-        if backgrounds is None and background_store is not None:
-            background_store.save(key, [r.background for r in self._renderers])
-        del static  # the textures (~25 MB) are not needed once the backgrounds exist
+        if backgrounds is None and store is not None:
+            store.save(key, [r.background for r in renderers])
+        return renderers  # the static scene's textures go with `static`: only the backgrounds stay
+
+    def _degraders(self, noise_sigma: float, jpeg_quality: int | None) -> None:
+        """The webcam degradation: a noise bank (whole views) and, per view, a `StreamDegrader`
+        that degrades afresh only the blocks the balls change (the static rest from a bank)."""
+        height, width = self.left_camera.height, self.left_camera.width
         self._degrader = FastDegrader(
             (height, width, 3), seed=self.seed, noise_sigma=noise_sigma, blur_sigma=0.0, jpeg_quality=jpeg_quality
         )
-        # per frame only the balls' blocks are degraded afresh (the static rest from a bank)
         self._streams = (
             tuple(
                 StreamDegrader(
@@ -236,17 +242,15 @@ class SimRig:
             if self.degrade
             else ()
         )
-        if ball_view not in ("whole", "lower-half"):
-            raise ValueError(f"ball_view must be 'whole' or 'lower-half', got {ball_view!r}")
-        self.ball_view = ball_view
-        self._x_range = self._lateral_ranges(100.0 * d_lo, 100.0 * d_hi)
-        self._lanes = self._make_lanes(int(balls))
+
+    def _plan_paths(self, loop_s: float | None) -> None:
+        """Each ball's path: per axis two sines, periods 5-14 s, slowed down where the lane is wide so
+        that each axis stays below `_SPEED_CM_S` (a slow roll); with ``loop_s``, whole cycles per
+        loop so that the motion repeats every `loop_frames` frames."""
         rng = np.random.default_rng([self.seed, 0xBA11])
-        # per ball and axis: two sines, periods 5-14 s, slowed down where the lane is wide so that
-        # each axis stays below _SPEED_CM_S (a slow roll)
         self._freq = 2 * np.pi / rng.uniform(5.0, 14.0, size=(len(self._lanes), 2, 2))
         for k, lane in enumerate(self._lanes):
-            spans = (self._lane_x_span(lane), lane.y_hi - lane.y_lo)
+            spans = (self._room.lane_x_span(lane), lane.y_hi - lane.y_lo)
             for axis, span in enumerate(spans):
                 # q in [0, 1] maps to `span` cm: |dx/dt| <= span / 2 * max(omega)
                 limit = 2.0 * _SPEED_CM_S / max(span, 1e-6)
@@ -279,8 +283,6 @@ class SimRig:
 
     def _background_key(self, *, floor_style: str, supersample: int, blur_sigma: float) -> str:
         """Every parameter the static backgrounds depend on, as canonical JSON."""
-        import json
-
         cams = [
             dict(
                 f_px=c.f_px,
@@ -319,8 +321,6 @@ class SimRig:
     def frames_key(self) -> str:
         """Every parameter the frames and the truth depend on, as canonical JSON (with
         `SIM_VERSION`; a store adds the renderer's code): the key of a stored loop."""
-        import json
-
         return json.dumps(dict(version=SIM_VERSION, frames=self._params), sort_keys=True, default=repr)
 
     # ------------------------------------------------------------------ geometry of the view
@@ -344,153 +344,18 @@ class SimRig:
             start = 5.0 * (math.floor(start / 5.0) + 1)
         raise ValueError("the ribbon's near end is nowhere in the left view with this pose")
 
-    def _lateral_ranges(self, d_lo_cm: float, d_hi_cm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per ball-centre Y (cm, 1 cm grid): the X range (cm) where a ball is wholly in both views.
-
-        Exact and closed-form: a sphere lies inside image column ``u >= e`` iff its centre is at
-        least ``r`` on the inner side of the plane through the optical centre and that column's
-        line; with the ball on the floor (``z = r``) each image edge is a linear bound on X.
-        Ground distance: ``Y >= near`` (so ``hypot(X, Y) >= near``) and ``hypot(X, Y) <= far``.
-        """
-        r = self.radius_cm
-        # Y <= 0.95 far: the far circle's steep tip (where its width collapses) stays out
-        ys = np.arange(math.ceil(d_lo_cm), math.floor(0.95 * d_hi_cm) + 1.0, 1.0)
-        x_lo = np.full(len(ys), -np.inf)
-        x_hi = np.sqrt(np.maximum(d_hi_cm**2 - ys**2, 0.0))
-        x_lo = np.maximum(x_lo, -x_hi)
-        for cam in (self.left_camera, self.right_camera):
-            e = _EDGE_PX
-            w, h, f = cam.width, cam.height, cam.f_px
-            normals_cam = [  # inner side of each image edge, camera frame
-                (1.0, 0.0, -(e - cam.cx) / f),
-                (-1.0, 0.0, (w - 1 - e - cam.cx) / f),
-                (0.0, 1.0, -(e - cam.cy) / f),
-                (0.0, -1.0, (h - 1 - e - cam.cy) / f),
-            ]
-            for edge, n_cam in enumerate(normals_cam):
-                n = cam.world_to_camera.T @ (np.asarray(n_cam) / np.linalg.norm(n_cam))  # world frame
-                # n·((X, Y, r) - C) >= m  <=>  n_x X >= m - n_y (Y - C_y) - n_z (r - C_z) + n_x C_x,
-                # m = r (the whole sphere inside) or 0 at the top edge for "lower-half" (the centre)
-                m = 0.0 if (edge == 2 and self.ball_view == "lower-half") else r
-                rhs = m - n[1] * (ys - cam.position_cm[1]) - n[2] * (r - cam.position_cm[2]) + n[0] * cam.position_cm[0]
-                if abs(n[0]) < 1e-12:
-                    x_hi = np.where(rhs <= 0, x_hi, -np.inf)
-                elif n[0] > 0:
-                    x_lo = np.maximum(x_lo, rhs / n[0])
-                else:
-                    x_hi = np.minimum(x_hi, rhs / n[0])
-        # drop the sharp tips of the region (less than 10 cm, or a third of its widest, across):
-        # there the bounds swing fast with Y and a ball squeezed between them would dart sideways
-        width = np.where(x_hi >= x_lo, x_hi - x_lo, -1.0)
-        empty = width < min(10.0, width.max() / 3.0)
-        x_lo[empty] = np.nan
-        x_hi[empty] = np.nan
-        return ys, x_lo, x_hi
-
-    def _band_x(self, y_lo: float, y_hi: float) -> tuple[float, float]:
-        """The X range (cm) where a ball is wholly visible at every Y in [y_lo, y_hi]."""
-        ys, x_lo, x_hi = self._x_range
-        inner = (ys >= math.floor(y_lo)) & (ys <= math.ceil(y_hi))
-        inner &= (ys >= y_lo - 1.0) & (ys <= y_hi + 1.0)
-        if not inner.any() or np.isnan(x_lo[inner]).any():
-            return math.nan, math.nan
-        return float(x_lo[inner].max()), float(x_hi[inner].min())
-
-    def _make_lanes(self, n: int) -> list[_Lane]:
-        """Lanes for ``n`` balls: of the band layouts that fit them, the one whose most cramped
-        ball has the most room to roam."""
-        if n == 0:
-            return []
-        ys, x_lo, _ = self._x_range
-        usable = np.flatnonzero(~np.isnan(x_lo))
-        if usable.size == 0:
-            raise ValueError("no floor position keeps a ball wholly inside both views with this pose")
-        y0, y1 = ys[usable[0]], ys[usable[-1]]
-        diameter = 2 * self.radius_cm + _GAP_CM
-        best, best_room, capacity = None, -1.0, 0
-        for bands in range(1, 32):
-            if bands > 1 and (y1 - y0) / bands < 2 * diameter:
-                break
-            lanes, cap = self._band_layout(n, np.linspace(y0, y1, bands + 1), diameter)
-            capacity = max(capacity, cap)
-            if lanes is None:
-                continue
-            room = min(min(self._lane_x_span(lane), lane.y_hi - lane.y_lo) for lane in lanes)
-            if room > best_room:
-                best, best_room = lanes, room
-        if best is None:
-            raise ValueError(f"only {capacity} balls fit in the view with this pose, asked for {n}")
-        return best
-
-    def _band_layout(self, n: int, edges: np.ndarray, diameter: float) -> tuple[list[_Lane] | None, int]:
-        """Lanes for ``n`` balls over the depth bands ``edges`` (None if they do not fit), capacity."""
-        ys, x_lo, _ = self._x_range
-        bands = len(edges) - 1
-        ranges, slots = [], []
-        for b in range(bands):
-            lo, hi = self._band_x(edges[b], edges[b + 1])
-            ranges.append((lo, hi))
-            inner = (ys >= edges[b]) & (ys <= edges[b + 1])
-            alone = 1 if inner.any() and not np.isnan(x_lo[inner]).any() else 0  # roams x_bounds(y)
-            # m balls side by side need (m - 1) diameters between the outer ones' centres
-            slots.append(max(alone, 1 + int((hi - lo) // diameter)) if hi >= lo else alone)
-        if sum(slots) < n:
-            return None, sum(slots)
-        # spread the balls over the bands (round-robin, near to far)
-        counts = [0] * bands
-        b = 0
-        for _ in range(n):
-            while counts[b] >= slots[b]:
-                b = (b + 1) % bands
-            counts[b] += 1
-            b = (b + 1) % bands
-        lanes = []
-        for b in range(bands):
-            y_lo, y_hi = float(edges[b]), float(edges[b + 1])
-            if b > 0:  # half a diameter each side of a band edge: neighbours never touch
-                y_lo += diameter / 2
-            if b < bands - 1:
-                y_hi -= diameter / 2
-            for j in range(counts[b]):
-                lanes.append(_Lane(y_lo, y_hi, j, counts[b], *ranges[b]))
-        return lanes, sum(slots)
-
-    def _lane_x_span(self, lane: _Lane) -> float:
-        """Largest lateral travel (cm) of a lane's ball."""
-        if lane.slots > 1:
-            return max(0.0, (lane.x_hi - lane.x_lo - (lane.slots - 1) * (2 * self.radius_cm + _GAP_CM)) / lane.slots)
-        ys, x_lo, x_hi = self._x_range
-        inner = (ys >= lane.y_lo - 1.0) & (ys <= lane.y_hi + 1.0) & ~np.isnan(x_lo)
-        return float(np.max(x_hi[inner] - x_lo[inner])) if inner.any() else 0.0
-
-    def _x_bounds(self, y: float) -> tuple[float, float]:
-        """Visible X range (cm) of a ball centre at ``y``, interpolated between the 1 cm grid rows.
-
-        The upper bound is a minimum of linear functions and a concave circle (the lower one the
-        mirror image), so the chord between two rows stays inside the true range.
-        """
-        ys, x_lo, x_hi = self._x_range
-        i = int(np.clip(np.searchsorted(ys, y), 1, len(ys) - 1))
-        w = float(np.clip((y - ys[i - 1]) / (ys[i] - ys[i - 1]), 0.0, 1.0))
-        lo0, lo1, hi0, hi1 = x_lo[i - 1], x_lo[i], x_hi[i - 1], x_hi[i]
-        if np.isnan(lo0):  # a lane may end exactly on the first/last visible row
-            lo0, hi0 = lo1, hi1
-        if np.isnan(lo1):
-            lo1, hi1 = lo0, hi0
-        return float(lo0 + w * (lo1 - lo0)), float(hi0 + w * (hi1 - hi0))
-
     def ball_positions(self, index: int) -> np.ndarray:
         """(N, 2) ball-centre floor positions ``(x_cm, y_cm)`` at frame ``index``."""
         t = index / self.fps
         out = np.empty((len(self._lanes), 2))
-        diameter = 2 * self.radius_cm + _GAP_CM
+        diameter = 2 * self.radius_cm + GAP_CM
         for k, lane in enumerate(self._lanes):
             waves = np.sin(self._freq[k] * t + self._phase[k])  # (axis, 2)
             w = self._weight[k, :, 0]
             q = 0.5 * (1.0 + w * waves[:, 0] + (1.0 - w) * waves[:, 1])  # [0, 1] per axis
             y = lane.y_lo + (lane.y_hi - lane.y_lo) * q[1]
             if lane.slots == 1:  # alone in its band: roam the whole visible width at this depth
-                lo, hi = self._x_bounds(y)
+                lo, hi = self._room.x_bounds(y)
             else:  # side by side: fixed slots `diameter` apart inside the band's common range
                 slack = (lane.x_hi - lane.x_lo - (lane.slots - 1) * diameter) / lane.slots
                 lo = lane.x_lo + lane.slot * (diameter + slack)
@@ -594,6 +459,20 @@ class SimRig:
             "y_cm": (min(lane.y_lo for lane in self._lanes), max(lane.y_hi for lane in self._lanes)),
             "bands": len({lane.y_lo for lane in self._lanes}),
         }
+
+
+def _check_counts_and_range(balls, seed, fps, distance_range_m) -> tuple[float, float]:
+    """ValueError for a bad ball count, seed, frame rate or distance range; the range (near, far), m."""
+    if int(balls) != balls or balls < 0:
+        raise ValueError(f"balls must be a non-negative integer, got {balls!r}")
+    if int(seed) != seed or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be positive, got {fps!r}")
+    d_lo, d_hi = (float(d) for d in distance_range_m)
+    if not (0 < d_lo < d_hi):
+        raise ValueError(f"distance_range_m must be (near, far) with 0 < near < far, got {distance_range_m!r}")
+    return d_lo, d_hi
 
 
 def _shift_rows(image: np.ndarray, shift_px: float) -> np.ndarray:
