@@ -36,11 +36,11 @@ class BackgroundCache:
         self.directory = Path(directory)
 
     def _path(self, key: str, prefix: str = "sim_background"):
-        from service.sim import degrade, render, scene_renderer, textures
+        from service.sim import degrade, lanes, render, scene_renderer, textures
         from service.sim import rig as sim
 
         digest = hashlib.sha256(key.encode())
-        for module in (textures, render, scene_renderer, degrade, sim):
+        for module in (textures, render, scene_renderer, degrade, lanes, sim):
             with open(module.__file__, "rb") as handle:
                 digest.update(handle.read())
         return self.directory / f"{prefix}_{digest.hexdigest()[:16]}.npz"
