@@ -133,7 +133,7 @@ class SerialConfig:
 
 @dataclass(frozen=True)
 class CamerasConfig:
-    """Frame sources by URL (see service/io/cameras.py). ``fps``: None = the source's own rate."""
+    """Frame sources by URL (see service/io/cameras/). ``fps``: None = the source's own rate."""
 
     left: str = _opt("v4l2:/dev/ranging/left", check=_check_camera_url)
     right: str = _opt("v4l2:/dev/ranging/right", check=_check_camera_url)
