@@ -9,10 +9,15 @@ A ribbon file holds exactly four keys::
 
 Stripes alternate in colour from ``first``. Stripe edge ``k`` (``k = 0`` the near end, ``k = N``
 the far end) lies ``start_cm + sum(stripes_cm[:k])`` cm in front of the camera's foot point.
+
+`RibbonSpec` is the one ribbon type of the table library: the file's ribbon, laid straight ahead,
+and (`RibbonSpec.laid`) the same ribbon where it lay in one photo: its centre line ``offset_cm``
+beside the heading, its near end at another ``start_cm``. The file holds the four keys only.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import tomllib
@@ -43,17 +48,39 @@ class RibbonSpec:
         Colour of the nearest stripe, ``"white"`` or ``"black"``.
     stripes_cm : tuple of float
         Stripe widths (along the ribbon) from near to far, cm.
+    offset_cm : float
+        Lateral position of the ribbon's centre line, cm (+ right of the heading); not in the file
+        (a photo's ``IMAGE@OFFSET``), 0 for a ribbon read from one.
     """
 
     start_cm: float
     width_cm: float
     first: str
     stripes_cm: tuple[float, ...]
+    offset_cm: float = 0.0
 
     def __post_init__(self) -> None:
         problems = _problems(self.start_cm, self.width_cm, self.first, self.stripes_cm)
+        if not _is_number(self.offset_cm):
+            problems.append(f"offset_cm must be a finite number (got {self.offset_cm!r})")
         if problems:
             raise ValueError("bad ribbon: " + "; ".join(problems))
+
+    def laid(self, *, offset_cm: float = 0.0, start_cm: float | None = None) -> "RibbonSpec":
+        """This ribbon where it lay in one photo: centre line ``offset_cm`` right of the heading, near
+        end ``start_cm`` ahead (None: this ribbon's ``start_cm``)."""
+        start = self.start_cm if start_cm is None else float(start_cm)
+        return dataclasses.replace(self, offset_cm=float(offset_cm), start_cm=start)
+
+    @property
+    def x_left_cm(self) -> float:
+        """Lateral position of the ribbon's left side (seen from the camera), cm."""
+        return self.offset_cm - self.width_cm / 2.0
+
+    @property
+    def x_right_cm(self) -> float:
+        """Lateral position of the ribbon's right side, cm."""
+        return self.offset_cm + self.width_cm / 2.0
 
     @property
     def edges_cm(self) -> np.ndarray:
@@ -75,7 +102,7 @@ class RibbonSpec:
         return self.first if index % 2 == 0 else COLOURS[1 - COLOURS.index(self.first)]
 
     def to_dict(self) -> dict:
-        """The four keys of the file format (JSON/TOML-serialisable)."""
+        """The four keys of the file format (JSON/TOML-serialisable; ``offset_cm`` is not one)."""
         return {
             "start_cm": self.start_cm,
             "width_cm": self.width_cm,
@@ -240,77 +267,15 @@ def ribbon_svg_pages(
     tiles = _tiles(spec, usable_w_mm=usable_w, usable_h_mm=usable_h)
     ncol = max(t.column for t in tiles) + 1
     nrow = max(t.row for t in tiles) + 1
-    edges = spec.edges_cm
     pages = []
     for tile in tiles:
         # Page layout: the far end of the piece at the top, as the ribbon is seen from the camera.
-        x_left = margin_mm + label_mm  # mm, page x of the piece's left edge
-        y_top = margin_mm + 12.0  # mm, page y of the piece's far end
-        piece_w = (tile.x1_cm - tile.x0_cm) * 10.0
-        piece_h = (tile.y1_cm - tile.y0_cm) * 10.0
-
-        def page_y(y_cm: float) -> float:
-            return y_top + (tile.y1_cm - y_cm) * 10.0
-
-        body = []
-        # Stripes clipped to this piece.
-        for i in range(len(spec.stripes_cm)):
-            a, b = max(edges[i], tile.y0_cm), min(edges[i + 1], tile.y1_cm)
-            if b <= a:
-                continue
-            fill = "#000000" if spec.colour(i) == "black" else "#ffffff"
-            body.append(
-                f'<rect x="{x_left:.3f}" y="{page_y(b):.3f}" width="{piece_w:.3f}" height="{(b - a) * 10:.3f}" '
-                f'fill="{fill}" stroke="none"/>'
-            )
-        # Thin grey outline so white stripes at the piece's border stay visible for cutting.
-        body.append(
-            f'<rect x="{x_left:.3f}" y="{y_top:.3f}" width="{piece_w:.3f}" height="{piece_h:.3f}" '
-            'fill="none" stroke="#b0b0b0" stroke-width="0.1"/>'
-        )
-        # Cut marks: short lines outside each corner, continuing the piece's borders.
-        for cx in (x_left, x_left + piece_w):
-            for cy, direction in ((y_top, -1), (y_top + piece_h, 1)):
-                body.append(_line(cx, cy + direction * 2, cx, cy + direction * 8))
-                side = -1 if cx == x_left else 1
-                body.append(_line(cx + side * 2, cy, cx + side * 8, cy))
-        # Distance labels at every edge inside this piece (only on the leftmost column).
-        if tile.column == 0:
-            for k, e in enumerate(edges):
-                if tile.y0_cm - 1e-9 <= e <= tile.y1_cm + 1e-9:
-                    y = page_y(e)
-                    body.append(_line(x_left - 4, y, x_left - 1, y, width=0.2))
-                    body.append(_text(x_left - 5, y + 1.0, f"{e:g} cm", size=2.6, anchor="end"))
-        # Join marks naming the neighbouring pieces.
-        joins = []
-        if tile.row > 0:
-            joins.append((y_top + piece_h + 4.5, f"near cut: join to page {tile.number - ncol} at {tile.y0_cm:.1f} cm"))
-        if tile.row < nrow - 1:
-            joins.append((y_top - 3.0, f"far cut: join to page {tile.number + ncol} at {tile.y1_cm:.1f} cm"))
-        for y, label in joins:
-            body.append(_text(x_left + piece_w / 2, y, label, size=2.8, anchor="middle"))
-        if ncol > 1:
-            if tile.column > 0:
-                body.append(_text(x_left + 1, y_top + piece_h / 2, f"◀ join page {tile.number - 1}", size=2.6))
-            if tile.column < ncol - 1:
-                body.append(
-                    _text(
-                        x_left + piece_w - 1,
-                        y_top + piece_h / 2,
-                        f"join page {tile.number + 1} ▶",
-                        size=2.6,
-                        anchor="end",
-                    )
-                )
-        # Caption and a check bar: print at 100 % (no "fit to page"); the bar must measure 100 mm.
-        caption = (
-            f"{name}: page {tile.number}/{len(tiles)} — {tile.y0_cm:.1f}–{tile.y1_cm:.1f} cm from the "
-            f"camera's foot point; width {spec.width_cm:g} cm; far end at the top"
-        )
-        body.append(_text(margin_mm, margin_mm + 3.0, caption, size=3.0))
-        bar_y = page_h - margin_mm - 4.0
-        body.append(f'<rect x="{margin_mm:.3f}" y="{bar_y:.3f}" width="100" height="2" fill="#000000"/>')
-        body.append(_text(margin_mm + 102.0, bar_y + 2.0, "check: this bar is 100 mm long (print at 100 %)", size=2.6))
+        piece = _Piece(tile, x_left=margin_mm + label_mm, y_top=margin_mm + 12.0)
+        body = _stripe_rects(piece, spec) + _cut_marks(piece)
+        if tile.column == 0:  # distance labels only on the leftmost column
+            body += _edge_labels(piece, spec.edges_cm)
+        body += _join_marks(piece, ncol=ncol, nrow=nrow)
+        body += _caption_and_bar(tile, spec, len(tiles), name=name, margin_mm=margin_mm, page_h=page_h)
         pages.append(
             '<?xml version="1.0" encoding="UTF-8"?>\n'
             f'<svg xmlns="http://www.w3.org/2000/svg" width="{page_w:g}mm" height="{page_h:g}mm" '
@@ -320,6 +285,112 @@ def ribbon_svg_pages(
             + "\n</svg>\n"
         )
     return pages
+
+
+@dataclass(frozen=True)
+class _Piece:
+    """Where one tile's piece of the ribbon sits on its page (mm; page y grows downwards)."""
+
+    tile: _Tile
+    x_left: float  # page x of the piece's left edge
+    y_top: float  # page y of the piece's far end
+
+    @property
+    def width(self) -> float:
+        return (self.tile.x1_cm - self.tile.x0_cm) * 10.0
+
+    @property
+    def height(self) -> float:
+        return (self.tile.y1_cm - self.tile.y0_cm) * 10.0
+
+    def page_y(self, y_cm: float) -> float:
+        """Page y of the ribbon's forward distance ``y_cm``."""
+        return self.y_top + (self.tile.y1_cm - y_cm) * 10.0
+
+
+def _stripe_rects(piece: _Piece, spec: RibbonSpec) -> list[str]:
+    """The stripes clipped to the piece, and a thin grey outline (white stripes stay visible for cutting)."""
+    tile, edges = piece.tile, spec.edges_cm
+    out = []
+    for i in range(len(spec.stripes_cm)):
+        a, b = max(edges[i], tile.y0_cm), min(edges[i + 1], tile.y1_cm)
+        if b <= a:
+            continue
+        fill = "#000000" if spec.colour(i) == "black" else "#ffffff"
+        out.append(
+            f'<rect x="{piece.x_left:.3f}" y="{piece.page_y(b):.3f}" width="{piece.width:.3f}" '
+            f'height="{(b - a) * 10:.3f}" fill="{fill}" stroke="none"/>'
+        )
+    out.append(
+        f'<rect x="{piece.x_left:.3f}" y="{piece.y_top:.3f}" width="{piece.width:.3f}" height="{piece.height:.3f}" '
+        'fill="none" stroke="#b0b0b0" stroke-width="0.1"/>'
+    )
+    return out
+
+
+def _cut_marks(piece: _Piece) -> list[str]:
+    """Short lines outside each corner, continuing the piece's borders."""
+    out = []
+    for cx in (piece.x_left, piece.x_left + piece.width):
+        for cy, direction in ((piece.y_top, -1), (piece.y_top + piece.height, 1)):
+            out.append(_line(cx, cy + direction * 2, cx, cy + direction * 8))
+            side = -1 if cx == piece.x_left else 1
+            out.append(_line(cx + side * 2, cy, cx + side * 8, cy))
+    return out
+
+
+def _edge_labels(piece: _Piece, edges: np.ndarray) -> list[str]:
+    """A tick and the forward distance at every stripe edge inside the piece."""
+    tile, x_left = piece.tile, piece.x_left
+    out = []
+    for e in edges:
+        if tile.y0_cm - 1e-9 <= e <= tile.y1_cm + 1e-9:
+            y = piece.page_y(e)
+            out.append(_line(x_left - 4, y, x_left - 1, y, width=0.2))
+            out.append(_text(x_left - 5, y + 1.0, f"{e:g} cm", size=2.6, anchor="end"))
+    return out
+
+
+def _join_marks(piece: _Piece, *, ncol: int, nrow: int) -> list[str]:
+    """Labels naming the neighbouring pages at the piece's cut sides."""
+    tile, x_left, y_top = piece.tile, piece.x_left, piece.y_top
+    joins = []
+    if tile.row > 0:
+        near = f"near cut: join to page {tile.number - ncol} at {tile.y0_cm:.1f} cm"
+        joins.append((y_top + piece.height + 4.5, near))
+    if tile.row < nrow - 1:
+        joins.append((y_top - 3.0, f"far cut: join to page {tile.number + ncol} at {tile.y1_cm:.1f} cm"))
+    out = [_text(x_left + piece.width / 2, y, label, size=2.8, anchor="middle") for y, label in joins]
+    if ncol > 1:
+        if tile.column > 0:
+            out.append(_text(x_left + 1, y_top + piece.height / 2, f"◀ join page {tile.number - 1}", size=2.6))
+        if tile.column < ncol - 1:
+            out.append(
+                _text(
+                    x_left + piece.width - 1,
+                    y_top + piece.height / 2,
+                    f"join page {tile.number + 1} ▶",
+                    size=2.6,
+                    anchor="end",
+                )
+            )
+    return out
+
+
+def _caption_and_bar(
+    tile: _Tile, spec: RibbonSpec, n_pages: int, *, name: str, margin_mm: float, page_h: float
+) -> list[str]:
+    """The page's caption and a check bar: print at 100 % (no "fit to page"); the bar must measure 100 mm."""
+    caption = (
+        f"{name}: page {tile.number}/{n_pages} — {tile.y0_cm:.1f}–{tile.y1_cm:.1f} cm from the "
+        f"camera's foot point; width {spec.width_cm:g} cm; far end at the top"
+    )
+    bar_y = page_h - margin_mm - 4.0
+    return [
+        _text(margin_mm, margin_mm + 3.0, caption, size=3.0),
+        f'<rect x="{margin_mm:.3f}" y="{bar_y:.3f}" width="100" height="2" fill="#000000"/>',
+        _text(margin_mm + 102.0, bar_y + 2.0, "check: this bar is 100 mm long (print at 100 %)", size=2.6),
+    ]
 
 
 def _line(x0, y0, x1, y1, *, width: float = 0.25) -> str:

@@ -1,15 +1,8 @@
 """The adapted-scale floor table: build from ribbon images, dense per-pixel lookup, versioned file.
 
-Model. The paper (Zuckerman & Kolberg 2017) counts stripe pixels per image row and interpolates
-distance per row; a lateral scale per row comes from the ribbon's (or field's) pixel width. We
-keep those per-row measurements as the data (stripe edges found along the ribbon, the ribbon's
-pixel width at each edge, its two sides) but fit them with the geometry they obey: for a pinhole
-camera (rectified/undistorted images) the floor→image map is a homography. Fitted by least
-squares on image reprojection error to every edge × side corner (known floor coordinates), it
-stays exact under yaw and roll (where a per-row table breaks: a row is then not a line of constant
-distance), interpolates between edges without the per-row piecewise-linear error, and keeps the
-far range on the scale even where the far stripes are too thin to resolve. The result is stored
-as a dense per-pixel table, so the daemon's lookup is a bilinear read.
+Model (`calibration_tables.floor_fit`): the stripe corners measured in the images fitted with the
+floor→image homography of a pinhole camera (or a general one). The result is stored as a dense
+per-pixel table, so the daemon's lookup is a bilinear read.
 
 Validity. A pixel is *valid* when its floor point lies within the measured field: forward between
 the nearest ribbon start and the farthest edge measured, laterally within the ribbons' lateral
@@ -40,15 +33,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
-import cv2
 import numpy as np
 
-from calibration_tables.measure import (
-    RibbonLayout,
-    RibbonMeasurement,
-    measure_ribbon,
-    project,
-)
+from calibration_tables.floor_fit import FloorFit, dense_floor, fit_floor, predicted_error
+from calibration_tables.measure import ImageMeasurement, measure_ribbon
 from calibration_tables.ribbon import PACKAGE_DIR, RibbonSpec, ribbon_from_dict
 from service.core.errors import CalibrationError, ConfigError
 from service.core.fileio import atomic_write_bytes
@@ -65,8 +53,6 @@ DEFAULT_LATERAL_MARGIN_CM = 100.0
 # corner noise assumed at least this (the fit's rms can be optimistic on clean images), px.
 DEFAULT_MAX_REL_SIGMA = 0.004
 SIGMA_FLOOR_PX = 0.1
-# Corners farther than this from the fit (and than 4 robust sigma) are dropped as outliers, px.
-OUTLIER_FLOOR_PX = 0.75
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,191 +161,6 @@ class FloorTable:
 # ---------------------------------------------------------------------------------------------
 
 
-def _fit_homography(floor: np.ndarray, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Least-squares homography (reprojection error in the image) with outlier rejection.
-
-    Returns H, residuals (px, all points) and the inlier mask.
-    """
-    keep = np.ones(len(floor), bool)
-    H = None
-    for _ in range(4):
-        H_new, _ = cv2.findHomography(floor[keep], image[keep], 0)
-        if H_new is None:
-            break
-        H = H_new / H_new[2, 2]
-        u, v = project(H, floor[:, 0], floor[:, 1])
-        res = np.hypot(u - image[:, 0], v - image[:, 1])
-        sigma = 1.4826 * np.median(res[keep])
-        new = res <= max(4.0 * sigma, OUTLIER_FLOOR_PX)
-        if new.sum() < 8 or np.array_equal(new, keep):
-            break
-        keep = new
-    if H is None:
-        raise CalibrationError("the stripe corners do not determine a floor homography (degenerate layout)")
-    u, v = project(H, floor[:, 0], floor[:, 1])
-    return H, np.hypot(u - image[:, 0], v - image[:, 1]), keep
-
-
-def _h_general(p: np.ndarray) -> np.ndarray:
-    return np.append(p, 1.0).reshape(3, 3)
-
-
-def _h_pinhole(p: np.ndarray) -> np.ndarray:
-    """Floor→image homography of a pinhole camera above the foot point.
-
-    ``p`` = f, cx, cy (px), world→camera rotation vector (3), camera height (cm): the camera centre
-    is ``(0, 0, height)``, as the world frame defines (origin below the camera).
-    """
-    f, cx, cy = p[:3]
-    R, _ = cv2.Rodrigues(np.asarray(p[3:6], dtype=np.float64))
-    t = -R @ np.array([0.0, 0.0, p[6]])
-    K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
-    H = K @ np.column_stack([R[:, 0], R[:, 1], t])
-    return H / H[2, 2]
-
-
-def _residuals(h_of, p, floor, image) -> np.ndarray:
-    u, v = project(h_of(p), floor[:, 0], floor[:, 1])
-    return np.concatenate([u - image[:, 0], v - image[:, 1]])
-
-
-def _steps(p: np.ndarray) -> np.ndarray:
-    return 1e-6 * (np.abs(p) + 1e-3)
-
-
-def _jacobian(h_of, p, floor, image) -> np.ndarray:
-    steps = _steps(p)
-    J = np.empty((2 * len(floor), len(p)))
-    for i in range(len(p)):
-        dp = np.zeros(len(p))
-        dp[i] = steps[i]
-        J[:, i] = (_residuals(h_of, p + dp, floor, image) - _residuals(h_of, p - dp, floor, image)) / (2 * steps[i])
-    return J
-
-
-def _pinhole_init(H: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
-    """Pinhole parameters from a general floor homography (principal point at the image centre)."""
-    w, h = image_size
-    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
-    T = np.array([[1.0, 0.0, -cx], [0.0, 1.0, -cy], [0.0, 0.0, 1.0]])
-    G = T @ H
-    (a1, b1, c1), (a2, b2, c2) = G[:, 0], G[:, 1]
-    # Orthonormal columns of K⁻¹H: two linear equations in x = 1/f².
-    A = np.array([a1 * a2 + b1 * b2, a1**2 + b1**2 - a2**2 - b2**2])
-    B = np.array([c1 * c2, c1**2 - c2**2])
-    x = -float(A @ B) / float(A @ A) if float(A @ A) > 0 else -1.0
-    f = 1.0 / math.sqrt(x) if x > 0 else 0.8 * w
-    K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
-    M = np.linalg.inv(K) @ H
-    lam = 2.0 / (np.linalg.norm(M[:, 0]) + np.linalg.norm(M[:, 1]))
-    r1, r2, t = lam * M[:, 0], lam * M[:, 1], lam * M[:, 2]
-    R = np.column_stack([r1, r2, np.cross(r1, r2)])
-    U, _, Vt = np.linalg.svd(R)
-    R = U @ Vt
-    if np.linalg.det(R) < 0:
-        R = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
-    C = -R.T @ t
-    if C[2] < 0:  # the other sign of the scale puts the camera above the floor
-        R = np.column_stack([-R[:, 0], -R[:, 1], R[:, 2]])
-        C = -R.T @ (-t)
-    rvec, _ = cv2.Rodrigues(R)
-    return np.concatenate([[f, cx, cy], rvec.ravel(), [C[2]]])
-
-
-def _levenberg_marquardt(h_of, p0, floor, image, *, iterations: int = 50) -> np.ndarray:
-    p = np.asarray(p0, dtype=np.float64).copy()
-    r = _residuals(h_of, p, floor, image)
-    cost = float(r @ r)
-    lam = 1e-3
-    for _ in range(iterations):
-        J = _jacobian(h_of, p, floor, image)
-        JtJ, Jtr = J.T @ J, J.T @ r
-        improved = False
-        for _ in range(10):
-            step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -Jtr)
-            p_new = p + step
-            r_new = _residuals(h_of, p_new, floor, image)
-            c_new = float(r_new @ r_new)
-            if np.isfinite(c_new) and c_new < cost:
-                p, r, lam, improved = p_new, r_new, max(lam / 10, 1e-9), True
-                break
-            lam *= 10
-        if not improved or abs(cost - c_new) < 1e-12 * max(cost, 1e-12):
-            cost = min(cost, c_new) if improved else cost
-            break
-        cost = c_new
-    return p
-
-
-def fit_pinhole(
-    floor: np.ndarray, image: np.ndarray, image_size: tuple[int, int], H_general: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares pinhole camera (square pixels, no skew) over the floor corners.
-
-    Returns the parameters (f px, cx, cy px, rotation vector, height cm) and the floor→image
-    homography they imply.
-    """
-    p = _levenberg_marquardt(_h_pinhole, _pinhole_init(H_general, image_size), floor, image)
-    return p, _h_pinhole(p)
-
-
-def predicted_error(
-    h_of, params: np.ndarray, floor: np.ndarray, image: np.ndarray, image_size: tuple[int, int], *, sigma_px: float
-) -> np.ndarray:
-    """Predicted 1-sigma error of the ground distance at every pixel, cm (H×W float64).
-
-    Propagates image noise of ``sigma_px`` on the corners through the least-squares fit
-    (Gauss–Newton covariance of the model's parameters; ``h_of(params)`` gives the floor→image
-    homography) to ``hypot(X, Y)`` of each pixel's floor point: small where the ribbon was
-    measured, growing with extrapolation.
-    """
-    p0 = np.asarray(params, dtype=np.float64)
-    J = _jacobian(h_of, p0, floor, image)
-    steps = _steps(p0)
-    grads = []
-    for i in range(len(p0)):
-        dp = np.zeros(len(p0))
-        dp[i] = steps[i]
-        fp, lp = _dense_floor64(h_of(p0 + dp), image_size)
-        fm, lm = _dense_floor64(h_of(p0 - dp), image_size)
-        grads.append((np.hypot(fp, lp) - np.hypot(fm, lm)) / (2 * steps[i]))
-    cov = sigma_px**2 * np.linalg.pinv(J.T @ J)
-    g = np.stack(grads, axis=-1)  # H×W×8
-    var = np.einsum("...i,ij,...j->...", g, cov, g)
-    return np.sqrt(np.maximum(var, 0.0))
-
-
-def _dense_floor64(H: np.ndarray, image_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    w, h = image_size
-    Hi = np.linalg.inv(H)
-    uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    W = Hi[2, 0] * uu + Hi[2, 1] * vv + Hi[2, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return ((Hi[1, 0] * uu + Hi[1, 1] * vv + Hi[1, 2]) / W, (Hi[0, 0] * uu + Hi[0, 1] * vv + Hi[0, 2]) / W)
-
-
-def dense_floor(H: np.ndarray, image_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Floor coordinates (forward Y, lateral X) cm of every pixel centre through ``H`` (floor → image).
-
-    Returns float32 H×W arrays, NaN for pixels at or above the horizon.
-    """
-    w, h = image_size
-    Hi = np.linalg.inv(H)
-    uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    X = Hi[0, 0] * uu + Hi[0, 1] * vv + Hi[0, 2]
-    Y = Hi[1, 0] * uu + Hi[1, 1] * vv + Hi[1, 2]
-    W = Hi[2, 0] * uu + Hi[2, 1] * vv + Hi[2, 2]
-    # Floor side of the horizon: the sign W has at a point on the floor in front of the camera.
-    ref = Hi @ (H @ np.array([0.0, 100.0, 1.0]))
-    side = np.sign(ref[2])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        Xf, Yf = X / W, Y / W
-    on_floor = (W * side > 1e-12) & (Yf > 0)
-    Xf[~on_floor] = np.nan
-    Yf[~on_floor] = np.nan
-    return Yf.astype(np.float32), Xf.astype(np.float32)
-
-
 def build_table(
     images: Sequence[np.ndarray],
     ribbon: RibbonSpec,
@@ -417,25 +218,93 @@ def build_table(
     images = list(images)
     if not images:
         raise ValueError("build_table needs at least one image")
-    n = len(images)
+    offsets, starts, names = _per_image(len(images), offsets_cm, starts_cm, sources)
+    intrinsics = _checked_intrinsics(intrinsics)
+    if model_name not in ("auto", "pinhole", "homography"):
+        raise ValueError(f"model_name must be 'auto', 'pinhole' or 'homography', got {model_name!r}")
+    if not (math.isfinite(lateral_margin_cm) and lateral_margin_cm >= 0):
+        raise ValueError(f"lateral_margin_cm must be >= 0, got {lateral_margin_cm!r}")
+    measurements, size = _measure_images(images, ribbon, offsets, starts, names, min_stripe_px=min_stripe_px)
+    floor = np.concatenate([m.corners_floor for m in measurements])
+    img = np.concatenate([m.corners_image for m in measurements])
+    fit = fit_floor(floor, img, size, model_name=model_name, intrinsics=intrinsics)
+    if fit.rms > 1.0:
+        log.warning(
+            "floor homography fits the stripe corners with %.2f px rms: are the images rectified, and "
+            "did the camera stay put?",
+            fit.rms,
+        )
+    forward, lateral = dense_floor(fit.H, size)
+    extent = FieldExtent.of(measurements, ribbon, lateral_margin_cm=lateral_margin_cm)
+    distance = np.hypot(forward, lateral).astype(np.float32)
+    keep = fit.keep
+    sigma = predicted_error(fit.h_of, fit.params, floor[keep], img[keep], size, sigma_px=max(fit.rms, SIGMA_FLOOR_PX))
+    with np.errstate(invalid="ignore"):
+        valid = extent.contains(forward, lateral) & (sigma / distance <= max_rel_sigma)
+    edges = np.concatenate([np.column_stack([np.full(len(m.edges), i), m.edges]) for i, m in enumerate(measurements)])
+    corner_img = np.concatenate([np.full(len(m.corners_floor), i) for i, m in enumerate(measurements)])
+    corners = np.column_stack([corner_img, floor, img, np.where(keep, fit.residuals, -fit.residuals)])
+    return FloorTable(
+        image_size=size,
+        forward_cm=forward,
+        lateral_cm=lateral,
+        distance_cm=distance,
+        valid=valid,
+        homography=fit.H,
+        ribbon=ribbon,
+        camera_id=str(camera_id),
+        header=_build_header(
+            ribbon, camera_id, size, measurements, fit, extent, max_rel_sigma=max_rel_sigma, valid=valid
+        ),
+        edges=edges,
+        corners=corners,
+        sides=np.stack([m.sides for m in measurements]),
+    )
+
+
+def _per_image(
+    n: int,
+    offsets_cm: Sequence[float] | None,
+    starts_cm: Sequence[float | None] | None,
+    sources: Sequence[str] | None,
+) -> tuple[list[float], list[float | None], list[str]]:
+    """Offsets, near-end starts and names, one per image (defaults filled in); `ValueError` on a count mismatch."""
     offsets = [0.0] * n if offsets_cm is None else [float(x) for x in offsets_cm]
     starts = [None] * n if starts_cm is None else list(starts_cm)
     names = [f"image {i + 1}" for i in range(n)] if sources is None else [str(s) for s in sources]
     if not (len(offsets) == len(starts) == len(names) == n):
         raise ValueError(f"offsets_cm, starts_cm and sources must have one entry per image ({n})")
-    if intrinsics is not None:
-        try:
-            intrinsics = {k: float(intrinsics[k]) for k in ("f_px", "cx", "cy")}
-        except (KeyError, TypeError, ValueError):
-            raise ValueError(f"intrinsics must hold numbers f_px, cx, cy, got {intrinsics!r}") from None
-        if not all(math.isfinite(x) for x in intrinsics.values()) or intrinsics["f_px"] <= 0:
-            raise ValueError(f"intrinsics must be finite with f_px > 0, got {intrinsics!r}")
-    if model_name not in ("auto", "pinhole", "homography"):
-        raise ValueError(f"model_name must be 'auto', 'pinhole' or 'homography', got {model_name!r}")
-    if not (math.isfinite(lateral_margin_cm) and lateral_margin_cm >= 0):
-        raise ValueError(f"lateral_margin_cm must be >= 0, got {lateral_margin_cm!r}")
+    return offsets, starts, names
+
+
+def _checked_intrinsics(intrinsics: dict | None) -> dict | None:
+    """``{"f_px", "cx", "cy"}`` as floats; `ValueError` unless finite with f_px > 0."""
+    if intrinsics is None:
+        return None
+    try:
+        intrinsics = {k: float(intrinsics[k]) for k in ("f_px", "cx", "cy")}
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"intrinsics must hold numbers f_px, cx, cy, got {intrinsics!r}") from None
+    if not all(math.isfinite(x) for x in intrinsics.values()) or intrinsics["f_px"] <= 0:
+        raise ValueError(f"intrinsics must be finite with f_px > 0, got {intrinsics!r}")
+    return intrinsics
+
+
+def _measure_images(
+    images: list,
+    ribbon: RibbonSpec,
+    offsets: list[float],
+    starts: list[float | None],
+    names: list[str],
+    *,
+    min_stripe_px: float,
+) -> tuple[list[ImageMeasurement], tuple[int, int]]:
+    """Each image's stripe edges, in order, and the images' common (width, height).
+
+    An image of another size than the first raises `CalibrationError` naming it (when it is reached).
+    """
     size = None
-    measurements: list[RibbonMeasurement] = []
+    measurements: list[ImageMeasurement] = []
     for image, offset, start, name in zip(images, offsets, starts, names):
         if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):
             raise ValueError(f"{name}: expected an image array")
@@ -446,101 +315,62 @@ def build_table(
             raise CalibrationError(f"{name} is {this[0]}x{this[1]} but the first image is {size[0]}x{size[1]}")
         measurements.append(
             measure_ribbon(
-                image,
-                ribbon,
-                layout=RibbonLayout(offset_cm=offset, start_cm=start),
-                source=name,
-                min_stripe_px=min_stripe_px,
+                image, ribbon.laid(offset_cm=offset, start_cm=start), source=name, min_stripe_px=min_stripe_px
             )
         )
-    floor = np.concatenate([m.corners_floor for m in measurements])
-    img = np.concatenate([m.corners_image for m in measurements])
-    H_general, residuals, keep = _fit_homography(floor, img)
-    rms_general = float(np.sqrt(np.mean(residuals[keep] ** 2)))
-    model = "homography"
-    H, h_of, params = H_general, _h_general, (H_general / H_general[2, 2]).ravel()[:8]
-    camera = None
-    if model_name in ("pinhole", "auto"):
-        p_pin, H_pin = fit_pinhole(floor[keep], img[keep], size, H_general)
-        u, v = project(H_pin, floor[:, 0], floor[:, 1])
-        res_pin = np.hypot(u - img[:, 0], v - img[:, 1])
-        rms_pin = float(np.sqrt(np.mean(res_pin[keep] ** 2)))
-        # The pinhole model (square pixels, no skew, camera above the foot point) is used unless it
-        # fits clearly worse than the general homography (a non-rectified image, a misplaced start_cm).
-        if model_name == "pinhole" or rms_pin <= 1.5 * rms_general + 0.05:
-            model, H, h_of, params, residuals = "pinhole", H_pin, _h_pinhole, p_pin, res_pin
-            if intrinsics is not None:
-                # Known (rectified) intrinsics: only the pose is fitted, 4 parameters.
-                k = np.array([intrinsics["f_px"], intrinsics["cx"], intrinsics["cy"]], dtype=np.float64)
+    return measurements, size
 
-                def h_of(p, k=k):  # noqa: E306
-                    return _h_pinhole(np.concatenate([k, p]))
 
-                p_pose = _levenberg_marquardt(h_of, p_pin[3:7], floor[keep], img[keep])
-                H_k = h_of(p_pose)
-                u, v = project(H_k, floor[:, 0], floor[:, 1])
-                res_k = np.hypot(u - img[:, 0], v - img[:, 1])
-                rms_k = float(np.sqrt(np.mean(res_k[keep] ** 2)))
-                if rms_k <= 1.5 * rms_pin + 0.05:
-                    model, H, params, residuals, p_pin = (
-                        "pinhole-known-intrinsics",
-                        H_k,
-                        p_pose,
-                        res_k,
-                        np.concatenate([k, p_pose]),
-                    )
-                else:
-                    log.warning(
-                        "the given intrinsics fit the stripe corners with %.2f px rms against %.2f px when "
-                        "fitted: ignoring them (another camera or image size?)",
-                        rms_k,
-                        rms_pin,
-                    )
-                    h_of = _h_pinhole
-            camera = {
-                "f_px": float(p_pin[0]),
-                "cx": float(p_pin[1]),
-                "cy": float(p_pin[2]),
-                "height_cm": float(p_pin[6]),
-                "rotation_vector": [float(x) for x in p_pin[3:6]],
-            }
-        else:
-            log.warning(
-                "pinhole model fits the stripe corners with %.2f px rms against %.2f px for a general "
-                "homography: using the homography (are the images rectified? is start_cm measured from "
-                "the camera's foot point?)",
-                rms_pin,
-                rms_general,
-            )
-    rms = float(np.sqrt(np.mean(residuals[keep] ** 2)))
-    if rms > 1.0:
-        log.warning(
-            "floor homography fits the stripe corners with %.2f px rms: are the images rectified, and "
-            "did the camera stay put?",
-            rms,
-        )
-    forward, lateral = dense_floor(H, size)
-    # The measured field.
-    y_near = min(m.start_cm for m in measurements)
-    y_far = max(m.start_cm + ribbon.length_cm for m in measurements)  # the far end of the farthest ribbon
-    x_lo = min(m.layout_offset_cm for m in measurements) - ribbon.width_cm / 2 - lateral_margin_cm
-    x_hi = max(m.layout_offset_cm for m in measurements) + ribbon.width_cm / 2 + lateral_margin_cm
-    distance = np.hypot(forward, lateral).astype(np.float32)
-    sigma = predicted_error(h_of, params, floor[keep], img[keep], size, sigma_px=max(rms, SIGMA_FLOOR_PX))
-    with np.errstate(invalid="ignore"):
-        rel_sigma = sigma / distance
-        valid = (
-            (forward >= y_near)
-            & (forward <= y_far)
-            & (lateral >= x_lo)
-            & (lateral <= x_hi)
-            & (rel_sigma <= max_rel_sigma)
+@dataclass(frozen=True)
+class FieldExtent:
+    """The measured field on the floor: where the table is valid (world frame, cm).
+
+    Attributes
+    ----------
+    y_near, y_far : float
+        Forward span: the nearest ribbon start to the far end of the farthest ribbon, cm.
+    x_lo, x_hi : float
+        Lateral span: the ribbons' span widened by the lateral margin on each side, cm.
+    lateral_margin_cm : float
+        That margin, cm.
+    """
+
+    y_near: float
+    y_far: float
+    x_lo: float
+    x_hi: float
+    lateral_margin_cm: float
+
+    @classmethod
+    def of(cls, measurements: list[ImageMeasurement], ribbon: RibbonSpec, *, lateral_margin_cm: float) -> "FieldExtent":
+        """The field the ribbons of ``measurements`` cover."""
+        return cls(
+            y_near=min(m.ribbon.start_cm for m in measurements),
+            y_far=max(m.ribbon.start_cm + ribbon.length_cm for m in measurements),
+            x_lo=min(m.ribbon.offset_cm for m in measurements) - ribbon.width_cm / 2 - lateral_margin_cm,
+            x_hi=max(m.ribbon.offset_cm for m in measurements) + ribbon.width_cm / 2 + lateral_margin_cm,
+            lateral_margin_cm=lateral_margin_cm,
         )
 
-    edges = np.concatenate([np.column_stack([np.full(len(m.edges), i), m.edges]) for i, m in enumerate(measurements)])
-    corner_img = np.concatenate([np.full(len(m.corners_floor), i) for i, m in enumerate(measurements)])
-    corners = np.column_stack([corner_img, floor, img, np.where(keep, residuals, -residuals)])
-    header = {
+    def contains(self, forward: np.ndarray, lateral: np.ndarray) -> np.ndarray:
+        """Floor points (forward, lateral cm) inside the field (False for NaN)."""
+        with np.errstate(invalid="ignore"):
+            return (forward >= self.y_near) & (forward <= self.y_far) & (lateral >= self.x_lo) & (lateral <= self.x_hi)
+
+
+def _build_header(
+    ribbon: RibbonSpec,
+    camera_id: str,
+    size: tuple[int, int],
+    measurements: list[ImageMeasurement],
+    fit: FloorFit,
+    extent: FieldExtent,
+    *,
+    max_rel_sigma: float,
+    valid: np.ndarray,
+) -> dict:
+    """The table file's header of a fresh build (see the module docstring)."""
+    return {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
         "image_size": list(size),
@@ -550,8 +380,8 @@ def build_table(
         "images": [
             {
                 "name": m.source,
-                "offset_cm": m.layout_offset_cm,
-                "start_cm": m.start_cm,
+                "offset_cm": m.ribbon.offset_cm,
+                "start_cm": m.ribbon.start_cm,
                 "edges_used": int(len(m.edges)),
                 "edges_skipped": [int(k) for k in m.skipped],
                 "last_edge_cm": float(m.edges[:, 1].max()),
@@ -559,38 +389,24 @@ def build_table(
             for m in measurements
         ],
         "fit": {
-            "model": model,
-            "rms_px": round(rms, 4),
-            "rms_homography_px": round(rms_general, 4),
-            "camera": camera,
-            "corners": int(len(floor)),
-            "outliers": int((~keep).sum()),
-            "max_residual_px": round(float(residuals[keep].max()), 4),
+            "model": fit.model,
+            "rms_px": round(fit.rms, 4),
+            "rms_homography_px": round(fit.rms_general, 4),
+            "camera": fit.camera,
+            "corners": int(len(fit.keep)),
+            "outliers": int((~fit.keep).sum()),
+            "max_residual_px": round(float(fit.residuals[fit.keep].max()), 4),
         },
         "field": {
-            "forward_cm": [y_near, y_far],
-            "lateral_cm": [x_lo, x_hi],
-            "lateral_margin_cm": lateral_margin_cm,
+            "forward_cm": [extent.y_near, extent.y_far],
+            "lateral_cm": [extent.x_lo, extent.x_hi],
+            "lateral_margin_cm": extent.lateral_margin_cm,
             "max_rel_sigma": max_rel_sigma,
             "valid_pixels": int(valid.sum()),
         },
         "edge_columns": list(EDGE_COLUMNS),
         "corner_columns": list(CORNER_COLUMNS),
     }
-    return FloorTable(
-        image_size=size,
-        forward_cm=forward,
-        lateral_cm=lateral,
-        distance_cm=distance,
-        valid=valid,
-        homography=H,
-        ribbon=ribbon,
-        camera_id=str(camera_id),
-        header=header,
-        edges=edges,
-        corners=corners,
-        sides=np.stack([m.sides for m in measurements]),
-    )
 
 
 # ---------------------------------------------------------------------------------------------
