@@ -21,7 +21,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -rs
 
-# The inner loop: no real service/ranging processes, no pipeline.Daemon (marker 'system'), no slow
+# The inner loop: no real service/ranging processes, no service.daemon.loop.Daemon (marker 'system'), no slow
 # tests. `make test` (the whole suite) stays the CI gate.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -rs -m "not system and not slow"

@@ -69,7 +69,7 @@ def _cpu_breakdown(n: int = 60) -> dict:
 
     from service.core.config import load_config
     from service.core.model import StereoPair
-    from service.daemon.pipeline import Daemon
+    from service.daemon.loop import Daemon
 
     cv2.setNumThreads(1)  # one core, like the per-core figures
     config = load_config(None, ['zenoh.listen=["tcp/127.0.0.1:%d"]' % _free_port(), "serial.url=loop://"], demo=True)

@@ -68,7 +68,7 @@ def main() -> int:
     args = parser.parse_args()
 
     from service.core.config import load_config
-    from service.daemon.pipeline import Daemon
+    from service.daemon.loop import Daemon
 
     port = _free_port()
     config = load_config(None, [f'zenoh.listen=["tcp/127.0.0.1:{port}"]'] + args.overrides, demo=True)

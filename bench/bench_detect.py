@@ -24,8 +24,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from service.core.config import load_config  # noqa: E402
-from service.daemon.pipeline import colour_classes_from_config, make_sim  # noqa: E402
 from service.detect import colour as detect  # noqa: E402
+from service.detect.classes import classes_from_config  # noqa: E402
+from service.sim.build import make_sim  # noqa: E402
 from tests import detect_reference as reference  # noqa: E402
 
 
@@ -39,7 +40,7 @@ def main(argv=None) -> int:
         return 2
     cv2.setNumThreads(1)
     config = load_config(None, demo=True)
-    classes = colour_classes_from_config(config.detect.colours)
+    classes = classes_from_config(config.detect.colours)
     sim = make_sim(config)
     views = [sim.pair(i * args.step)[:2] for i in range(args.frames)]
     lefts = [left for left, _ in views]

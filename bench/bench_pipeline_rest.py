@@ -34,7 +34,7 @@ def main() -> int:
 
     from service.core.config import load_config
     from service.core.model import StereoPair
-    from service.daemon.pipeline import Daemon
+    from service.daemon.loop import Daemon
     from service.detect import colour as detect
     from service.fusion import estimate as fusion
     from service.fusion import sectors

@@ -10,7 +10,7 @@ import pytest
 
 from service.calib.calibration import ideal_calibration, save_calibration
 from service.core.config import load_config
-from service.daemon import pipeline
+from service.daemon.loop import Daemon
 from tests.faultkit import free_port, router
 
 pytestmark = pytest.mark.system
@@ -40,7 +40,7 @@ def test_daemon_goes_failed_when_the_cameras_never_open(tmp_path):
                 "zenoh.multicast_scouting=false",
             ],
         )
-        daemon = pipeline.Daemon(config)
+        daemon = Daemon(config)
         daemon.setup()
         thread = threading.Thread(target=daemon.run, kwargs={"install_signals": False}, daemon=True)
         thread.start()

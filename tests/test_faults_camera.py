@@ -296,7 +296,7 @@ class _SlowGrab:
 def run_skewed_daemon(base, tmp_path) -> dict:
     """The daemon in-process on two MJPG captures, the right one late by 50 ms every other grab; its status."""
     from service.core.config import load_config
-    from service.daemon import pipeline
+    from service.daemon.loop import Daemon
     from service.io.cameras import V4L2Source
 
     frames = [cv2.imread(str(base["dir"] / "pairs" / f"{k % 4:06d}_{s}.png")) for k in range(60) for s in "LR"]
@@ -323,7 +323,7 @@ def run_skewed_daemon(base, tmp_path) -> dict:
             "zenoh.multicast_scouting=false",
         ],
     )
-    daemon = pipeline.Daemon(config, env={})
+    daemon = Daemon(config, env={})
     daemon.setup()
     daemon.source.close()
     daemon.source = V4L2Source(

@@ -20,7 +20,8 @@ from firmware_link import framing as fr
 from service.calib.calibration import load_calibration, save_calibration
 from service.core.config import load_config
 from service.core.model import StereoPair
-from service.daemon import pipeline
+from service.daemon.loop import STEP_ALLOWANCE_S, Daemon
+from service.daemon.processor import FrameProcessor
 from service.fusion import estimate as fusion
 from service.io.cameras import FileSource
 from tests import daemon_scenes as scenes
@@ -42,13 +43,13 @@ def _write_recording(directory, setup: dict, rng, n: int) -> list[float]:
     return truth
 
 
-def _processor(calibration, table) -> pipeline.FrameProcessor:
+def _processor(calibration, table) -> FrameProcessor:
     rect = calibration.rectification()
     geometry, _ = fusion.geometry_from_table(
         table, focal_px=rect.focal_px, cx=rect.cx, cy=rect.cy, baseline_cm=rect.baseline_cm
     )
     max_d = min(160, int(rect.focal_px * rect.baseline_cm / 60.0) + 2)
-    return pipeline.FrameProcessor(
+    return FrameProcessor(
         calibration, classes=(scenes.BALL_CLASS,), geometry=geometry, table=table, max_disparity=max_d
     )
 
@@ -92,7 +93,7 @@ def test_bad_pairs_are_counted_and_survived():
     setup = scenes.rig(1)
     proc = _processor(setup["calibration"], setup["table"])
     config = load_config(None, ["cameras.left=file:/nonexistent", "cameras.right="])
-    daemon = pipeline.Daemon(config)
+    daemon = Daemon(config)
     daemon.processor = proc
     small = np.zeros((100, 100, 3), np.uint8)
     daemon._handle(StereoPair(small, small, 0, time.monotonic_ns(), 0))  # wrong size: CalibrationError inside
@@ -185,7 +186,7 @@ def test_daemon_publishes_on_a_router_and_a_pty(tmp_path):
             "stereo.max_disparity=96",
         ],
     )
-    daemon = pipeline.Daemon(config)
+    daemon = Daemon(config)
     daemon.setup()
     thread = threading.Thread(target=daemon.run, kwargs={"install_signals": False}, daemon=True)
     thread.start()
@@ -282,7 +283,7 @@ def test_a_stalled_source_is_reported_degraded_and_starves_the_watchdog(tmp_path
             "stereo.max_disparity=96",
         ],
     )
-    daemon = pipeline.Daemon(config, env={"NOTIFY_SOCKET": str(tmp_path / "notify.sock")})
+    daemon = Daemon(config, env={"NOTIFY_SOCKET": str(tmp_path / "notify.sock")})
     daemon.setup()
     thread = threading.Thread(target=daemon.run, kwargs={"install_signals": False}, daemon=True)
     thread.start()
@@ -309,7 +310,7 @@ def test_a_stalled_source_is_reported_degraded_and_starves_the_watchdog(tmp_path
     steps = [d.split("\n") for d in texts[: texts.index("READY=1")] if d.startswith("EXTEND_TIMEOUT_USEC=")]
     assert len(steps) >= 4, texts
     assert all(
-        head == f"EXTEND_TIMEOUT_USEC={int(pipeline.STEP_ALLOWANCE_S * 1e6)}" and body.startswith("STATUS=starting: ")
+        head == f"EXTEND_TIMEOUT_USEC={int(STEP_ALLOWANCE_S * 1e6)}" and body.startswith("STATUS=starting: ")
         for head, body in steps
     )
     assert any("kernels" in body for _, body in steps)

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from service.core.model import StereoPair
-from service.daemon import messages, pipeline
+from service.daemon import messages
+from service.daemon.processor import FrameProcessor
 from service.fusion import depth
 from service.sim import render
 from service.sim.degrade import apply_exposure, degrade_webcam, random_exposure
@@ -24,12 +25,12 @@ from tests import daemon_scenes as scenes
 pytestmark = pytest.mark.slow
 
 
-def _processor(setup: dict, *, cost: str = "xsobel", min_range_cm: float = 30.0, **options) -> pipeline.FrameProcessor:
+def _processor(setup: dict, *, cost: str = "xsobel", min_range_cm: float = 30.0, **options) -> FrameProcessor:
     rect = setup["calibration"].rectification()
     max_disparity = depth.search_range_px(
         focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, min_range_cm=min_range_cm, width=scenes.WIDTH
     )
-    return pipeline.FrameProcessor(
+    return FrameProcessor(
         setup["calibration"],
         classes=(scenes.BALL_CLASS,),
         geometry=setup["geometry"],

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from service.core.model import StereoPair
-from service.daemon.pipeline import FrameProcessor
+from service.daemon.processor import FrameProcessor
 from tests import daemon_scenes as scenes
 
 

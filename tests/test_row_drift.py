@@ -18,7 +18,7 @@ import pytest
 
 from service.calib.calibration import ideal_calibration, right_maps_with_row_offset, save_calibration
 from service.core.config import load_config
-from service.daemon import pipeline
+from service.daemon.loop import Daemon
 from service.stereo import evaluation
 from service.stereo import matcher as stereo
 from service.stereo.rows import row_misalignment
@@ -130,7 +130,7 @@ def test_daemon_reports_a_shifted_right_camera(tmp_path, compensate):
                 f"stereo.row_compensation={str(compensate).lower()}",
             ],
         )
-        daemon = pipeline.Daemon(config)
+        daemon = Daemon(config)
         daemon.setup()
         thread = threading.Thread(target=daemon.run, kwargs={"install_signals": False}, daemon=True)
         started = time.monotonic()

@@ -9,7 +9,7 @@ import pytest
 
 from service.calib.calibration import ideal_calibration
 from service.core.model import StereoPair
-from service.daemon.pipeline import FrameProcessor
+from service.daemon.processor import FrameProcessor
 from service.fusion import sectors
 from service.sim import render
 from service.sim.degrade import degrade_webcam

@@ -1,4 +1,4 @@
-"""``ranging serve``: the daemon (see service/daemon/pipeline.py).
+"""``ranging serve``: the daemon (see service/daemon/loop.py).
 
 ``ranging serve --demo`` runs anywhere without hardware: the simulated rig, its own calibration and
 floor table (built with the table builder at start, cached), Zenoh as a peer on loopback, the
@@ -46,7 +46,7 @@ def register(subparsers) -> None:
 def run_serve(args) -> int:
     """Build the config, set the daemon up and run it."""
     from service.core.config import load_config
-    from service.daemon.pipeline import Daemon
+    from service.daemon.loop import Daemon
 
     if args.duration is not None and not args.duration > 0:
         raise ValueError(f"--duration must be a positive number of seconds, got {args.duration}")

@@ -1,0 +1,497 @@
+"""`FrameProcessor`: the per-pair work on arrays (no I/O), and its `FrameResult`.
+
+Per pair: rectification with the calibration's cached maps, the disparity (CBMA by default),
+colour detections, obstacles from the block grid, stereo/table fusion, the sector scan; the
+``range`` query is answered on the latest result.
+
+Hot path: one colour conversion per view (grey for the matcher, HSV of the left view for the
+colour classes; the right view's HSV only in the rectangle the balls' epipolar strips cover), maps
+computed once, per-pixel ray and floor-disparity tables cached in the geometry; the rim match,
+the floor-table lookups and the sector scan are compiled kernels (`service.fusion.kernels`,
+`service.fusion.sector_kernels`), loaded in `FrameProcessor.warm_up`; per-object geometry is plain
+float arithmetic.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from service.calib.calibration import StereoCalibration, rectify_left, rectify_pair, right_maps_with_row_offset
+from service.core.model import Detection, ObjectEstimate, StereoPair
+from service.daemon import obstacles as obstacles_mod
+from service.daemon import query
+from service.daemon.tracker import Tracker
+from service.detect import colour as detect_mod
+from service.detect.classes import DEFAULT_CLASSES, ColourClass
+from service.fusion import estimate as fusion
+from service.fusion import sectors
+from service.fusion.depth import measure_roi
+from service.stereo import matcher as stereo
+from service.stereo.interpolation import measured_mask
+from service.stereo.rows import row_misalignment
+
+# Obstacle class id on the serial link; colour classes are numbered from 1 in config order.
+OBSTACLE_CLASS_ID = detect_mod.OBSTACLE_CLASS_ID
+ROW_CHECK_MIN_BLOCKS = 8  # fewer blocks with a distinct row minimum: too little texture to tell
+CBMA_METHODS = ("cbma", "cbma-adaptive")
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """What one pair gave (an immutable snapshot; the queryable reads the latest one)."""
+
+    pair: StereoPair
+    estimates: tuple[ObjectEstimate, ...]
+    scan: sectors.SectorScan | None
+    disparity: np.ndarray  # float32 H×W, px, NaN invalid (left rectified view)
+    detections: tuple[Detection, ...] = ()
+    timings_ms: dict = field(default_factory=dict)
+    left_grey: np.ndarray | None = field(default=None, repr=False)  # rectified views (range queries)
+    right_grey: np.ndarray | None = field(default=None, repr=False)
+    # the matcher's block grid (NaN: no match) and its layout; range queries measure only the
+    # cells of matched blocks (CBMA's dense map is filled in between them)
+    block_grid: np.ndarray | None = field(default=None, repr=False)
+    block_step: int = 0
+    block_half: int = 0
+
+    def measured(self) -> np.ndarray | None:
+        """Bool H×W: pixels inside the cell of a matched block (None: every valid pixel counts)."""
+        if self.block_grid is None:
+            return None
+        return measured_mask(self.block_grid, step=self.block_step, half=self.block_half, shape=self.disparity.shape)
+
+
+class FrameProcessor:
+    """Per-pair processing on arrays (see the module docstring).
+
+    Parameters
+    ----------
+    calibration : StereoCalibration
+        The rig's calibration (rectification maps are computed once and cached there).
+    classes : sequence of ColourClass
+        Colour classes to detect.
+    geometry : RigGeometry, optional
+        The left rectified camera's pose over the floor (needed for floor coordinates, the table
+        path, obstacles and sectors).
+    table : optional
+        A floor table with ``lookup(u, v) -> cm`` (NaN outside its field).
+    method, max_disparity, window : matcher settings (`service.stereo.matcher.disparity`).
+    obstacles : bool
+        Run the disparity obstacle detector.
+    obstacle_max_distance_cm, obstacle_min_area_px : float, int
+    sector_count : int
+    sector_max_distance_cm : float
+    stereo_options : dict, optional
+        Further matcher options (`service.stereo.matcher.disparity`).
+    row_check_frames : int
+        Measure the rows' misalignment every this many pairs (0: never).
+    row_compensation : bool
+        Shift the right view's maps by the measured misalignment.
+    """
+
+    def __init__(
+        self,
+        calibration: StereoCalibration,
+        *,
+        classes=DEFAULT_CLASSES,
+        geometry: fusion.RigGeometry | None = None,
+        table=None,
+        method: str = "cbma",
+        max_disparity: int = 64,
+        window: int = 13,
+        obstacles: bool = True,
+        obstacle_max_distance_cm: float = 200.0,
+        obstacle_min_area_px: int = 150,
+        sector_count: int = 16,
+        sector_max_distance_cm: float = 500.0,
+        stereo_options: dict | None = None,
+        row_check_frames: int = 30,
+        row_compensation: bool = False,
+    ) -> None:
+        self.calibration = calibration
+        self.rect = calibration.rectification()
+        self.width, self.height = calibration.image_size
+        self.shape = (self.height, self.width)
+        self.classes = tuple(classes)
+        self.class_by_label = {c.label: c for c in self.classes}
+        self.class_ids = {c.label: int(c.class_id) for c in self.classes}
+        self.class_ids["obstacle"] = OBSTACLE_CLASS_ID
+        self.geometry = geometry
+        self.table = table
+        self.method = method
+        self.max_disparity = int(min(max_disparity, self.width - 1))
+        self.window = int(window)
+        self.stereo_options = dict(stereo_options or {})
+        # Per pair only the block grid feeds obstacles and sectors, so CBMA's per-pixel refinement
+        # of discontinuities is left to the range queries, which recompute the latest pair's dense
+        # map with it on demand.
+        self._hot_options = dict(self.stereo_options)
+        if method in CBMA_METHODS and "refine" not in self.stereo_options:
+            self._hot_options["refine"] = False
+        self._queries = query.QueryMaps(
+            method=method,
+            max_disparity=self.max_disparity,
+            window=self.window,
+            hot_options=self._hot_options,
+            query_options=dict(self.stereo_options),
+        )
+        self.obstacles = bool(obstacles) and geometry is not None
+        self.obstacle_min_disparity = self.rect.focal_px * self.rect.baseline_cm / float(obstacle_max_distance_cm)
+        self.obstacle_min_area_px = int(obstacle_min_area_px)
+        self.sector_count = int(sector_count)
+        self.sector_max_distance_cm = float(sector_max_distance_cm)
+        self.tracker = Tracker()
+        if geometry is not None:
+            self.sector_first, self.sector_step = sectors.sector_layout(geometry, self.shape, self.sector_count)
+            geometry.floor_disparity(self.shape)  # warm the caches now, not on the first frame
+            geometry.pixel_tables(self.shape)
+        else:
+            self.sector_first = self.sector_step = None
+        self.latest: FrameResult | None = None
+        self._grid_floor_key = None  # (grid shape, step, half) of the cached floor disparity at the cells
+        self._right_hsv_buf = None
+        # rectification drift watch: rows measured every row_check_frames pairs (0: never)
+        self.row_check_frames = int(row_check_frames)
+        self.row_compensation = bool(row_compensation)
+        self.row_error_px: float | None = None  # smoothed total vertical misalignment, px
+        self.row_compensation_px = 0.0  # applied to the right view's maps
+        self._right_maps = None
+        self._pairs_since_row_check = None
+
+    # -- set-up -----------------------------------------------------------------------------
+
+    def warm_up(self) -> None:
+        """Process one synthetic pair so one-off costs (the matcher's JIT code load, caches) are paid
+        before the daemon reports ready, not on the first camera frame."""
+        fusion.warm_kernels(self.table)  # the rim match's kernels (the synthetic pair below has no ball)
+        detect_mod.warm_kernels()  # the ball geometry's kernels, likewise (else loaded on the first balls, after READY)
+        rng = np.random.default_rng(0)
+        left = cv2.GaussianBlur(rng.integers(0, 256, (self.height, self.width, 3), dtype=np.uint8), (5, 5), 1.0)
+        right = np.roll(left, -4, axis=1)
+        result = self.process(StereoPair(left, right, 0, 0, 0))
+        self._query_map(result)  # the range query's kernels too (a first query took seconds on a cold cache)
+        self.latest = None
+        self.tracker = Tracker()
+        self.row_error_px, self._pairs_since_row_check = None, None  # the synthetic pair's rows say nothing
+
+    # -- per pair ---------------------------------------------------------------------------
+
+    def process(self, pair: StereoPair) -> FrameResult:
+        """Rectify, match, detect, measure one pair (raises ValueError for a malformed pair)."""
+        t0 = time.perf_counter()
+        left, right = self._rectify(pair)
+        colour = left.ndim == 3
+        if colour:
+            left_grey = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY)
+            right_grey = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
+        else:
+            left_grey, right_grey = left, right
+        t1 = time.perf_counter()
+        dense, grid, near, step, half = self._disparity(left_grey, right_grey)
+        self._watch_rows(left_grey, right_grey, grid, step, half)
+        near_cells = self._too_close_cells(near, step, half)
+        gy, gx = np.nonzero(np.isfinite(grid) & (grid > 0))
+        pu = (half + gx * step).astype(np.float32)
+        pv = (half + gy * step).astype(np.float32)
+        pd = grid[gy, gx].astype(np.float32)
+        t2 = time.perf_counter()
+
+        dets, inputs = self._colour_inputs(left, right, dense) if colour and self.classes else ([], [])
+        if self.obstacles and pd.size:
+            inputs.extend(self._obstacles(grid, step, half, dets))
+        near_inputs = self._too_close_objects(near_cells, step, half) if self.obstacles else []
+        t3 = time.perf_counter()
+
+        estimates = self._estimates(inputs, near_inputs)
+        scan = self._sector_scan(pu, pv, pd, near_cells, step, half, estimates)
+        t4 = time.perf_counter()
+        result = FrameResult(
+            pair=pair,
+            estimates=tuple(estimates),
+            scan=scan,
+            disparity=dense,
+            detections=tuple(dets),
+            left_grey=left_grey,
+            right_grey=right_grey,
+            block_grid=grid if self.method in CBMA_METHODS else None,
+            block_step=step,
+            block_half=half,
+            timings_ms={
+                "rectify": 1e3 * (t1 - t0),
+                "disparity": 1e3 * (t2 - t1),
+                "detect": 1e3 * (t3 - t2),
+                "fuse": 1e3 * (t4 - t3),
+            },
+        )
+        self.latest = result
+        return result
+
+    def _rectify(self, pair: StereoPair) -> tuple[np.ndarray, np.ndarray]:
+        if self._right_maps is None:
+            return rectify_pair(self.calibration, pair.left, pair.right)
+        if pair.left.shape != pair.right.shape:
+            raise ValueError(f"left and right differ in shape: {pair.left.shape} vs {pair.right.shape}")
+        return rectify_left(self.calibration, pair.left), cv2.remap(pair.right, *self._right_maps, cv2.INTER_LINEAR)
+
+    def _disparity(self, left_grey: np.ndarray, right_grey: np.ndarray):
+        """Dense map, the matcher's block grid (measured values, NaN invalid), its too-close blocks and
+        its pixel layout (step, half).
+
+        CBMA gives its own grid (`service.stereo.matcher.CbmaResult`); OpenCV's matchers give a map
+        only: it is sampled on a grid, and they cannot tell "too close".
+        """
+        if self.method in CBMA_METHODS:
+            left_grey, right_grey = stereo.validate_pair(
+                left_grey, right_grey, max_disparity=self.max_disparity, window=self.window
+            )
+            st = stereo.cbma_stages(
+                left_grey,
+                right_grey,
+                max_disparity=self.max_disparity,
+                window=self.window,
+                adaptive=self.method == "cbma-adaptive",
+                **self._hot_options,
+            )
+            return st.disparity, st.filtered, st.near, int(st.step), int(st.half)
+        dense = stereo.disparity(
+            left_grey,
+            right_grey,
+            method=self.method,
+            max_disparity=self.max_disparity,
+            window=self.window,
+            **self._hot_options,
+        )
+        step = max(4, self.window // 2)
+        half = step // 2
+        grid = dense[half::step, half::step]
+        return dense, grid, np.zeros(grid.shape, bool), step, half
+
+    def _watch_rows(
+        self, left_grey: np.ndarray, right_grey: np.ndarray, grid: np.ndarray, step: int, half: int
+    ) -> None:
+        """Every ``row_check_frames`` pairs (and on the first), measure the rows' misalignment on
+        the matched blocks, smooth it (half the old value, half the new) and, with
+        ``row_compensation``, move the right view's maps by it (whole rows and fractions)."""
+        if self.row_check_frames <= 0:
+            return
+        if self._pairs_since_row_check is not None and self._pairs_since_row_check + 1 < self.row_check_frames:
+            self._pairs_since_row_check += 1
+            return
+        self._pairs_since_row_check = 0
+        residual, blocks = row_misalignment(
+            left_grey, right_grey, grid, step=step, half=half, window=max(5, self.window | 1)
+        )
+        if blocks < ROW_CHECK_MIN_BLOCKS:
+            return  # too little texture to tell: keep the last estimate
+        total = self.row_compensation_px + residual
+        self.row_error_px = total if self.row_error_px is None else 0.5 * (self.row_error_px + total)
+        if self.row_compensation:
+            target = round(self.row_error_px, 1)
+            if abs(target - self.row_compensation_px) >= 0.1:
+                self.row_compensation_px = target
+                self._right_maps = right_maps_with_row_offset(self.calibration, target) if target else None
+
+    # -- colour objects ----------------------------------------------------------------------
+
+    def _colour_inputs(
+        self, left: np.ndarray, right: np.ndarray, dense: np.ndarray
+    ) -> tuple[list[Detection], list[fusion.ObjectInputs]]:
+        """The colour detections of the left view (plausible ones) and their fusion inputs: a ball's
+        disparity from its rim in both views, else (and for other kinds) from the dense map."""
+        left_hsv = cv2.cvtColor(left, cv2.COLOR_BGR2HSV)
+        dets = detect_mod.detect_colour(left, self.classes, hsv=left_hsv)
+        dets = [det for det in dets if self._plausible(det)]
+        # balls: disparity search ranges first, then the right view's HSV where they read it
+        ranges = [
+            self._ball_disparity_range(det, self.class_by_label[det.label])
+            if self.class_by_label[det.label].kind == "ball"
+            else None
+            for det in dets
+        ]
+        right_hsv = self._right_hsv(right, dets, ranges) if any(r is not None for r in ranges) else None
+        inputs: list[fusion.ObjectInputs] = []
+        for det, search in zip(dets, ranges):
+            klass = self.class_by_label[det.label]
+            d = math.nan
+            sigma_d = fusion.SIGMA_D_MAP_PX
+            if klass.kind == "ball":
+                lo, hi = search
+                d, quality = fusion.rim_disparity(left_hsv, right_hsv, det, klass, min_disparity=lo, max_disparity=hi)
+                rows = max(1.0, det.bbox[3] - det.bbox[1])
+                sigma_d = max(0.12, 1.2 / math.sqrt(2.0 * rows))
+            if not math.isfinite(d):
+                m = measure_roi(
+                    dense,
+                    det.bbox,
+                    focal_px=self.rect.focal_px,
+                    baseline_cm=self.rect.baseline_cm,
+                    cx=self.rect.cx,
+                    cy=self.rect.cy,
+                )
+                d = m.disparity_px
+                sigma_d = max(fusion.SIGMA_D_MAP_PX, m.spread_px)
+            inputs.append(
+                fusion.ObjectInputs(
+                    det,
+                    kind=klass.kind,
+                    radius_cm=klass.radius_cm,
+                    on_floor=klass.on_floor,
+                    disparity_px=d,
+                    sigma_d_px=sigma_d,
+                    detection_quality=det.score,
+                )
+            )
+        return dets, inputs
+
+    def _plausible(self, det: Detection) -> bool:
+        """A ball of known radius on the floor must look its size where it is (rejects specks of a
+        colour-cast floor, and reflections): image radius within 0.6–1.6× the expected."""
+        klass = self.class_by_label[det.label]
+        g = self.geometry
+        if g is None or klass.kind != "ball" or not klass.radius_cm:
+            return True
+        r = float(klass.radius_cm)
+        centre = g.plane_point_at(float(det.u), float(det.v), r)
+        if centre is None:
+            return False
+        dz = centre[2] - float(g.height_cm)  # from the camera's centre
+        dist = math.sqrt(centre[0] * centre[0] + centre[1] * centre[1] + dz * dz)
+        if dist <= r:
+            return False
+        expected = g.focal_px * r / math.sqrt(dist * dist - r * r)
+        measured = det.contact_v - det.v  # detect_colour: a ball's contact_v is v + its radius
+        return 0.6 * expected <= measured <= 1.6 * expected
+
+    def _ball_disparity_range(self, det: Detection, colour_class: ColourClass) -> tuple[int, int]:
+        """Disparities where the object can be: around the floor model's prediction, else everything."""
+        top = self.width // 2
+        g = self.geometry
+        if g is not None and colour_class.kind == "ball" and colour_class.radius_cm:
+            centre = g.plane_point_at(float(det.u), float(det.v), float(colour_class.radius_cm))
+            if centre is not None:
+                _, _, z = g.world_to_pixel_point(*centre)
+                if z > 0:
+                    d = g.focal_px * g.baseline_cm / z
+                    return max(0, int(d / 1.35) - 1), min(top, int(math.ceil(d * 1.35)) + 2)
+        return 0, top
+
+    def _right_hsv(self, right: np.ndarray, dets: list[Detection], ranges) -> np.ndarray:
+        """HSV of the right view, converted only in the rectangle the balls' epipolar strips read
+        (rows: their bboxes plus `fusion.rim_disparity`'s margin; columns: from the leftmost
+        bbox less the margin and its largest searched disparity to the rightmost bbox plus the
+        margin); elsewhere stale. ``ranges``: (min, max) disparity per detection, None for
+        non-balls. A buffer reused every pair: valid until the next call."""
+        margin = 4  # rim_disparity's margin_px (3) + 1
+        balls = [(d.bbox, r[1]) for d, r in zip(dets, ranges) if r is not None]
+        lo = max(0, min(b[1] for b, _ in balls) - margin)
+        hi = min(self.height, max(b[3] for b, _ in balls) + margin)
+        # rim_disparity reads right columns x0 - d_hi + 1 .. x1 - d_lo with d_hi <= max disparity
+        c0 = max(0, min(b[0] - margin - int(d_max) for b, d_max in balls))
+        c1 = min(self.width, max(b[2] for b, _ in balls) + margin)
+        buf = self._right_hsv_buf
+        if buf is None or buf.shape != right.shape:
+            buf = self._right_hsv_buf = np.empty_like(right)
+        if hi > lo and c1 > c0:
+            cv2.cvtColor(right[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
+        return buf
+
+    # -- obstacles (service.daemon.obstacles) -------------------------------------------------
+
+    def _too_close_cells(self, near: np.ndarray, step: int, half: int) -> tuple[np.ndarray, np.ndarray]:
+        return obstacles_mod.too_close_cells(
+            near, step, half, geometry=self.geometry, shape=self.shape, max_disparity=self.max_disparity
+        )
+
+    def _too_close_objects(
+        self, cells: tuple[np.ndarray, np.ndarray], step: int, half: int
+    ) -> list[fusion.ObjectInputs]:
+        return obstacles_mod.too_close_objects(cells, step, half, shape=self.shape, max_disparity=self.max_disparity)
+
+    def _obstacles(self, grid: np.ndarray, step: int, half: int, dets: list[Detection]) -> list[fusion.ObjectInputs]:
+        """Obstacles from the matcher's block grid (`obstacles.grid_obstacles`)."""
+        key = (grid.shape, step, half)
+        if self._grid_floor_key != key:  # floor disparity at the cell centres (cached)
+            self._grid_floor = obstacles_mod.floor_at_cells(
+                self.geometry.floor_disparity(self.shape), grid.shape, step, half
+            )
+            self._grid_floor_key = key
+        return obstacles_mod.grid_obstacles(
+            grid,
+            step,
+            half,
+            dets,
+            grid_floor=self._grid_floor,
+            min_disparity=self.obstacle_min_disparity,
+            min_area_px=self.obstacle_min_area_px,
+            shape=self.shape,
+        )
+
+    # -- estimates and the sector scan ----------------------------------------------------------
+
+    def _estimates(self, inputs: list, near_inputs: list) -> list[ObjectEstimate]:
+        """Ids from the tracker, then each object's estimate (the too-close ones flagged), nearest first."""
+        inputs = inputs + near_inputs
+        items = [
+            (i.detection.label, i.detection.u, i.detection.v, 0.5 * max(8, i.detection.bbox[2] - i.detection.bbox[0]))
+            for i in inputs
+        ]
+        ids = self.tracker.assign(items)
+        estimates = []
+        first_near = len(inputs) - len(near_inputs)
+        for index, (object_id, inp) in enumerate(zip(ids, inputs)):
+            est = fusion.estimate_object(
+                inp,
+                object_id=object_id,
+                geometry=self.geometry,
+                focal_px=self.rect.focal_px,
+                baseline_cm=self.rect.baseline_cm,
+                cx=self.rect.cx,
+                cy=self.rect.cy,
+                table=self.table,
+            )
+            if est is not None:
+                estimates.append(
+                    dataclasses.replace(est, too_close=True, source="stereo") if index >= first_near else est
+                )
+        estimates.sort(key=lambda e: e.distance_m)
+        return estimates
+
+    def _sector_scan(self, pu, pv, pd, near_cells, step: int, half: int, estimates) -> sectors.SectorScan | None:
+        """The sector scan of the matched blocks, the objects and the too-close blocks (None: no floor model)."""
+        if self.geometry is None:
+            return None
+        X, Y, _ = sectors.obstacle_points(pu, pv, pd, self.geometry, self.shape)
+        near_bearings = None
+        if near_cells[0].size:
+            dx, dy, _ = self.geometry.pixel_tables(self.shape)
+            rows, cols = half + near_cells[0] * step, half + near_cells[1] * step
+            near_bearings = np.arctan2(dx[rows, cols], dy[rows, cols])
+        return sectors.sector_scan(
+            X,
+            Y,
+            first_bearing_rad=self.sector_first,
+            step_rad=self.sector_step,
+            count=self.sector_count,
+            max_distance_cm=self.sector_max_distance_cm,
+            extra=[(e.distance_m * 100.0, e.bearing_rad) for e in estimates if not e.too_close],
+            too_close_bearings=near_bearings,
+        )
+
+    # -- the range queryable (service.daemon.query) --------------------------------------------
+
+    def _query_map(self, result: FrameResult) -> np.ndarray:
+        """The dense disparity of ``result``'s pair with the full options (computed once per pair)."""
+        return self._queries.dense(result)
+
+    def range_query(self, parameters: str) -> dict:
+        """Answer ``u=…;v=…`` or ``roi=x0,y0,x1,y1`` on the latest frame (ValueError if malformed)."""
+        result = self.latest
+        if result is None:
+            raise ValueError("no frame processed yet")
+        return query.answer(result, parameters, self._query_map, rect=self.rect, geometry=self.geometry)

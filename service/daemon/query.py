@@ -1,0 +1,172 @@
+"""The ``range`` queryable: distance at a pixel or in a rectangle of the latest pair.
+
+`parse_range_parameters` reads the query; `QueryMaps` keeps the latest pair's dense disparity with
+the matcher's full options (the hot path leaves out CBMA's per-pixel refinement, a query puts it
+back, once per pair); `answer` measures the rectangle and builds the reply message.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import threading
+
+import numpy as np
+
+from service.core.memory import drop_library_text
+from service.daemon.messages import range_reply
+from service.fusion.depth import measure_roi, parse_roi
+from service.stereo import matcher as stereo
+
+
+def parse_range_parameters(text: str, shape: tuple[int, int]) -> tuple[str, tuple[int, int, int, int], float, float]:
+    """Parse the ``range`` query: ``u=…;v=…`` (a pixel) or ``roi=x0,y0,x1,y1``.
+
+    Returns ``(kind, roi, u, v)`` with the ROI clipped to a 5×5 window around a pixel query.
+    Raises ValueError naming the problem (malformed, unknown key, out of the image).
+    """
+    height, width = shape
+    if not isinstance(text, str) or not text.strip():
+        raise ValueError("range query needs parameters: u=…;v=… or roi=x0,y0,x1,y1")
+    params: dict[str, str] = {}
+    for part in re.split(r"[;&]", text.strip()):
+        if not part:
+            continue
+        if "=" not in part:
+            raise ValueError(f"malformed range parameter {part!r}: expected key=value")
+        key, value = part.split("=", 1)
+        key = key.strip()
+        if key in params:
+            raise ValueError(f"range parameter {key!r} given twice")
+        params[key] = value.strip()
+    keys = set(params)
+    if keys == {"u", "v"}:
+        try:
+            u, v = float(params["u"]), float(params["v"])
+        except ValueError:
+            raise ValueError(f"u and v must be numbers, got u={params['u']!r}, v={params['v']!r}") from None
+        if not (math.isfinite(u) and math.isfinite(v)):
+            raise ValueError(f"u and v must be finite, got u={params['u']!r}, v={params['v']!r}")
+        if not (0 <= u <= width - 1 and 0 <= v <= height - 1):
+            raise ValueError(
+                f"pixel u={u:g}, v={v:g} is outside the {width}×{height} image "
+                f"(0 ≤ u ≤ {width - 1}, 0 ≤ v ≤ {height - 1})"
+            )
+        ui, vi = int(round(u)), int(round(v))
+        roi = (max(0, ui - 2), max(0, vi - 2), min(width, ui + 3), min(height, vi + 3))
+        return "pixel", roi, u, v
+    if keys == {"roi"}:
+        x0, y0, x1, y1 = parse_roi(params["roi"])
+        if not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
+            raise ValueError(
+                f"roi {x0},{y0},{x1},{y1} is empty or outside the {width}×{height} image "
+                f"(0 ≤ x0 < x1 ≤ {width}, 0 ≤ y0 < y1 ≤ {height})"
+            )
+        return "roi", (x0, y0, x1, y1), 0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1)
+    raise ValueError(f"range query takes u=…;v=… or roi=x0,y0,x1,y1, got keys {', '.join(sorted(keys)) or 'none'}")
+
+
+class QueryMaps:
+    """The dense disparity of the latest pair with the query's options, computed once per pair.
+
+    The queryable runs in Zenoh's thread while the main thread processes the next pairs: the map
+    is computed from the result's own rectified views, under a lock, and kept with its result.
+
+    Parameters
+    ----------
+    method, max_disparity, window : matcher settings (`service.stereo.matcher.disparity`).
+    hot_options, query_options : dict
+        The matcher options of the hot path and of the queries; equal: the hot path's map serves.
+    """
+
+    def __init__(self, *, method: str, max_disparity: int, window: int, hot_options: dict, query_options: dict):
+        self.method = method
+        self.max_disparity = max_disparity
+        self.window = window
+        self.hot_options = hot_options
+        self.query_options = query_options
+        self._cache = None  # (result, dense) of the last pair asked for
+        self._lock = threading.Lock()
+
+    def dense(self, result) -> np.ndarray:
+        """The dense disparity (float32 H×W, px) of ``result``'s pair with the query's options."""
+        if self.hot_options == self.query_options or result.left_grey is None:
+            return result.disparity
+        with self._lock:
+            cached = self._cache
+            if cached is not None and cached[0] is result:
+                return cached[1]
+            first = self._cache is None
+            dense = stereo.disparity(
+                result.left_grey,
+                result.right_grey,
+                method=self.method,
+                max_disparity=self.max_disparity,
+                window=self.window,
+                **self.query_options,
+            )
+            self._cache = (result, dense)
+            if first:  # the refinement kernel was loaded just now (LLVM ran again)
+                drop_library_text("libllvmlite")
+            return dense
+
+
+def answer(result, parameters: str, dense_of, *, rect, geometry) -> dict:
+    """The reply to a ``range`` query on ``result`` (a `FrameResult`); ValueError if malformed.
+
+    Parameters
+    ----------
+    result : FrameResult
+        The pair to measure.
+    parameters : str
+        ``u=…;v=…`` or ``roi=x0,y0,x1,y1`` (`parse_range_parameters`).
+    dense_of : callable
+        ``result -> dense disparity`` (`QueryMaps.dense`), called once the query is valid.
+    rect : Rectification
+        The rectified camera (focal length, principal point, baseline).
+    geometry : RigGeometry or None
+        The floor model; None: no ground distance.
+
+    Returns
+    -------
+    dict
+        `service.daemon.messages.range_reply`: depth, 3-D range and ground distance of the
+        rectangle (a pixel: its 5×5 neighbourhood), its disparity and confidence.
+    """
+    kind, roi, u, v = parse_range_parameters(parameters, result.disparity.shape)
+    # the hot-path grid is the query map's too: the two option sets differ only in `refine`,
+    # which changes values near discontinuities, not which blocks matched
+    m = measure_roi(
+        dense_of(result),
+        roi,
+        focal_px=rect.focal_px,
+        baseline_cm=rect.baseline_cm,
+        cx=rect.cx,
+        cy=rect.cy,
+        measured_mask=result.measured(),
+    )
+    ground = math.nan
+    if geometry is not None and math.isfinite(m.depth_cm):
+        cam = np.array(
+            [
+                (u - rect.cx) * m.depth_cm / rect.focal_px,
+                (v - rect.cy) * m.depth_cm / rect.focal_px,
+                m.depth_cm,
+            ]
+        )
+        p = geometry.camera_to_world(cam)
+        ground = math.hypot(float(p[0]), float(p[1]))
+    return range_reply(
+        frame=result.pair.frame,
+        stamp_ns=result.pair.stamp_ns,
+        query=parameters,
+        u=u,
+        v=v,
+        distance={
+            "depth_cm": m.depth_cm,
+            "range_cm": m.range_cm,
+            "ground_cm": ground,
+            "disparity_px": m.disparity_px,
+            "confidence": m.confidence,
+        },
+    )
