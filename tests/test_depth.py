@@ -12,13 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from service.fusion.depth import (
-    RoiMeasurement,
-    depth_from_disparity,
-    measure_roi,
-    nearest_measurable_cm,
-    parse_roi,
-)
+from service.fusion.depth import RoiMeasurement, depth_from_disparity, measure_roi, nearest_measurable_cm, parse_roi
 from service.fusion.regression import DistanceRegression, fit_distance_regression
 
 F_PX = 586.491  # the CBMA paper's webcams (Table 3)

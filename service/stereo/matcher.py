@@ -34,7 +34,7 @@ differ by more than 2 px and holds a Canny edge), each pixel takes the corner di
 5×5 SAD is lowest (``refine``): block matching's resolution is a block, discontinuities need a
 pixel.
 
-The kernels are numba ``@njit(cache=True)``, single-threaded (their measurements against
+The kernels are compiled by numba (``cache=True``), single-threaded (their measurements against
 whole-image OpenCV operations and cv2.Canny: bench/README.md). The machine code is cached on disk:
 a fresh install compiles once, later imports load it; `warm_up` does that before the first frame.
 """
