@@ -29,6 +29,7 @@ from service.daemon.processor import FrameProcessor
 from service.fusion import depth
 from service.io import cameras as camera
 from service.io import systemd
+from service.io.pty_relay import PtyRelay
 from service.io.zenoh_io import ZenohOutput
 
 log = logging.getLogger(__name__)
@@ -155,8 +156,6 @@ class Daemon:
         cfg = self.config
         url = cfg.serial.url
         if not url and cfg.demo:
-            from service.io.pty_relay import PtyRelay
-
             self.relay = PtyRelay()
             url = self.relay.service_path
             self.announce(f"serial: {self.relay.user_path} (pseudo-terminal; frames per firmware_link/PROTOCOL.md)")

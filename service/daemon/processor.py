@@ -175,7 +175,7 @@ class FrameProcessor:
         left = cv2.GaussianBlur(rng.integers(0, 256, (self.height, self.width, 3), dtype=np.uint8), (5, 5), 1.0)
         right = np.roll(left, -4, axis=1)
         result = self.process(StereoPair(left, right, 0, 0, 0))
-        self._query_map(result)  # the range query's kernels too (a first query took seconds on a cold cache)
+        self._query_map(result)  # the range query's kernels too (else loaded by the first query)
         self.latest = None
         self.tracker = Tracker()
         self.row_error_px, self._pairs_since_row_check = None, None  # the synthetic pair's rows say nothing
