@@ -471,36 +471,8 @@ def save_table(table: FloorTable, path: str | os.PathLike) -> Path:
 
 def table_from_bytes(data: bytes, *, source: str = "table", image_size: tuple[int, int] | None = None) -> FloorTable:
     """Parse the ``.npz`` format; `CalibrationError` naming ``source`` when corrupt, truncated or mismatched."""
-    if not data.startswith(b"PK"):  # every .npz is a zip; anything else is another kind of file
-        head = data[:4096].lstrip(b"\xef\xbb\xbf").lstrip()
-        if head.startswith(b"%YAML") or b"!!opencv-matrix" in head:
-            raise CalibrationError(
-                f"{source}: is a calibration file (YAML), not a floor table; tables are the .npz "
-                "files `ranging table build` writes"
-            )
-        if not data:
-            raise CalibrationError(f"{source}: empty file, not a floor table (the .npz `ranging table build` writes)")
-        raise CalibrationError(f"{source}: not a floor table (the .npz `ranging table build` writes)")
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            contents = {name: npz[name] for name in npz.files}
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, zipfile.LargeZipFile) as exc:
-        raise CalibrationError(f"{source}: not a readable floor table (corrupt or truncated: {exc})") from None
-    if "header" not in contents:
-        raise CalibrationError(f"{source}: not a floor table (no header)")
-    try:
-        header = json.loads(contents["header"].tobytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CalibrationError(f"{source}: corrupt table header ({exc})") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
-        raise CalibrationError(
-            f"{source}: not a floor table (format {header.get('format') if isinstance(header, dict) else None!r})"
-        )
-    if header.get("version") != FORMAT_VERSION:
-        raise CalibrationError(
-            f"{source}: table format version {header.get('version')!r} is not supported "
-            f"(this build reads {FORMAT_VERSION})"
-        )
+    contents = _npz_contents(data, source)
+    header = _header_of(contents, source)
     missing = [name for name in ARRAY_NAMES if name not in contents]
     if missing:
         raise CalibrationError(f"{source}: table is missing {', '.join(missing)}")
@@ -534,6 +506,46 @@ def table_from_bytes(data: bytes, *, source: str = "table", image_size: tuple[in
     if image_size is not None:
         table.check_image_size(image_size, source=source)
     return table
+
+
+def _npz_contents(data: bytes, source: str) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz``; `CalibrationError` for another kind of file or a broken one."""
+    if not data.startswith(b"PK"):  # every .npz is a zip; anything else is another kind of file
+        head = data[:4096].lstrip(b"\xef\xbb\xbf").lstrip()
+        if head.startswith(b"%YAML") or b"!!opencv-matrix" in head:
+            raise CalibrationError(
+                f"{source}: is a calibration file (YAML), not a floor table; tables are the .npz "
+                "files `ranging table build` writes"
+            )
+        if not data:
+            raise CalibrationError(f"{source}: empty file, not a floor table (the .npz `ranging table build` writes)")
+        raise CalibrationError(f"{source}: not a floor table (the .npz `ranging table build` writes)")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            contents = {name: npz[name] for name in npz.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, zipfile.LargeZipFile) as exc:
+        raise CalibrationError(f"{source}: not a readable floor table (corrupt or truncated: {exc})") from None
+    return contents
+
+
+def _header_of(contents: dict[str, np.ndarray], source: str) -> dict:
+    """The table's JSON header; `CalibrationError` unless it is a floor table of this format version."""
+    if "header" not in contents:
+        raise CalibrationError(f"{source}: not a floor table (no header)")
+    try:
+        header = json.loads(contents["header"].tobytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CalibrationError(f"{source}: corrupt table header ({exc})") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
+        raise CalibrationError(
+            f"{source}: not a floor table (format {header.get('format') if isinstance(header, dict) else None!r})"
+        )
+    if header.get("version") != FORMAT_VERSION:
+        raise CalibrationError(
+            f"{source}: table format version {header.get('version')!r} is not supported "
+            f"(this build reads {FORMAT_VERSION})"
+        )
+    return header
 
 
 def load_table(path: str | os.PathLike, *, image_size: tuple[int, int] | None = None) -> FloorTable:

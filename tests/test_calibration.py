@@ -726,7 +726,7 @@ def _bad_input_files(tmp_path) -> dict:
 # A camera_info pair as ROS's camera_calibration writes it (values of a known rig: f = 420 px,
 # 320x240, baseline 0.12 m, distortion, right camera turned 1° about y; rectified P from OpenCV).
 def _ros_pair_of_known_rig() -> tuple[StereoCalibration, str, str]:
-    from service.calib.calibration import ros_camera_info_yaml
+    from service.calib.ros import ros_camera_info_yaml
 
     m1 = np.array([[420.0, 0, 161.5], [0, 419.0, 118.25], [0, 0, 1]])
     m2 = np.array([[421.5, 0, 158.0], [0, 420.5, 121.0], [0, 0, 1]])
@@ -796,7 +796,7 @@ def test_ros_import_round_trip(tmp_path):
 
 def test_ros_handwritten_file_in_metres(tmp_path):
     """A rectified camera_info pair (identity R, no distortion): baseline from P2[0,3] = -fx·B."""
-    from service.calib.calibration import calibration_from_ros, parse_ros_camera_info
+    from service.calib.ros import calibration_from_ros, parse_ros_camera_info
 
     def info(name, tx):
         return (

@@ -22,8 +22,8 @@ from calibration_tables.report import Truth, evaluate
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from calibration_tables.table import load_table
 from service.calib.calibration import rectify_left, rectify_left_points, save_calibration
+from service.cli import table_accuracy_raw as raw_accuracy
 from service.sim import raw_rig as sim_raw
-from service.sim import table_accuracy_raw as raw_accuracy
 
 ROOT = Path(__file__).resolve().parents[1]
 RANGING = str(Path(sys.executable).with_name("ranging"))

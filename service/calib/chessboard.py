@@ -2,8 +2,9 @@
 pure parts of live capture (when to take a pair, image coverage).
 
 Everything here is a function of arrays; reading image files and cameras is done by
-``service/cli/calibrate.py``. Conventions as in ``service/calib/calibration.py`` (OpenCV's
-``stereoCalibrate``: ``X_right = R @ X_left + T``, T in the unit of the square).
+``service/cli/calibrate.py`` and ``service/cli/calibrate_live.py``. Conventions as in
+``service/calib/calibration.py`` (OpenCV's ``stereoCalibrate``: ``X_right = R @ X_left + T``, T in
+the unit of the square).
 """
 
 from __future__ import annotations
@@ -234,7 +235,26 @@ class StereoFit:
         }
 
 
-def _fit_once(obj: np.ndarray, pairs: Sequence[PairCorners], image_size: tuple[int, int]):
+@dataclass(frozen=True, eq=False)
+class _PairFit:
+    """One stereo fit: the RMS (stereo, each camera alone, px), the rig, per-pair (left, right) RMS."""
+
+    rms: float
+    rms_left: float
+    rms_right: float
+    m1: np.ndarray
+    d1: np.ndarray
+    m2: np.ndarray
+    d2: np.ndarray
+    rot: np.ndarray
+    t: np.ndarray
+    per_view: np.ndarray
+    refined: bool  # the joint refinement was kept
+    focal_std: tuple[float, float, float, float]  # σ of (fx, fy) left, then right, each camera alone
+
+
+def _fit_once(obj: np.ndarray, pairs: Sequence[PairCorners], image_size: tuple[int, int]) -> _PairFit:
+    """Each camera alone, then the pair with those intrinsics fixed, then (when it helps) all refined jointly."""
     objs = [obj] * len(pairs)
     pts_l = [p.left.reshape(-1, 1, 2) for p in pairs]
     pts_r = [p.right.reshape(-1, 1, 2) for p in pairs]
@@ -261,37 +281,42 @@ def _fit_once(obj: np.ndarray, pairs: Sequence[PairCorners], image_size: tuple[i
         flags=cv2.CALIB_FIX_INTRINSIC,
         criteria=_CALIB_CRITERIA,
     )
-    # ... then everything refined jointly from there: the stereo constraint pins down what one
-    # camera alone leaves loose (focal length against distance), which moves T_z and hence the
-    # rectification. Kept only when it lowers the RMS and the focal lengths stay near the
-    # single-camera ones (no divergence).
+    out, refined = _refine_jointly(objs, pts_l, pts_r, image_size, out, m1, m2)
+    rms, m1, d1, m2, d2, rot, t = out[:7]
+    per_view = np.asarray(out[-1], dtype=np.float64).reshape(len(pairs), 2)
+    return _PairFit(float(rms), float(rms_l), float(rms_r), m1, d1, m2, d2, rot, t, per_view, refined, focal_std)
+
+
+def _refine_jointly(objs, pts_l, pts_r, image_size, fixed, m1_mono: np.ndarray, m2_mono: np.ndarray) -> tuple:
+    """``stereoCalibrateExtended``'s result refined from the fixed-intrinsics fit ``fixed``, or ``fixed``.
+
+    The stereo constraint pins down what one camera alone leaves loose (focal length against
+    distance), which moves T_z and hence the rectification. Kept only when it lowers the RMS and
+    the focal lengths stay near the single-camera ones (no divergence). Returns (result, refined).
+    """
     joint = cv2.stereoCalibrateExtended(
         objs,
         pts_l,
         pts_r,
-        out[1].copy(),
-        out[2].copy(),
-        out[3].copy(),
-        out[4].copy(),
+        fixed[1].copy(),
+        fixed[2].copy(),
+        fixed[3].copy(),
+        fixed[4].copy(),
         image_size,
-        out[5].copy(),
-        out[6].copy(),
+        fixed[5].copy(),
+        fixed[6].copy(),
         flags=cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_USE_EXTRINSIC_GUESS,
         criteria=_CALIB_CRITERIA,
     )
-    f_mono = np.array([m1[0, 0], m1[1, 1], m2[0, 0], m2[1, 1]])
+    f_mono = np.array([m1_mono[0, 0], m1_mono[1, 1], m2_mono[0, 0], m2_mono[1, 1]])
     f_joint = np.array([joint[1][0, 0], joint[1][1, 1], joint[3][0, 0], joint[3][1, 1]])
     refined = bool(
-        joint[0] <= out[0]
+        joint[0] <= fixed[0]
         and np.all(np.abs(f_joint / f_mono - 1.0) < MAX_JOINT_FOCAL_CHANGE)
         and np.all(np.isfinite(joint[2]))
         and np.all(np.isfinite(joint[4]))
     )
-    if refined:
-        out = joint
-    rms, m1, d1, m2, d2, rot, t = out[:7]
-    per_view = np.asarray(out[-1], dtype=np.float64).reshape(len(pairs), 2)
-    return float(rms), float(rms_l), float(rms_r), m1, d1, m2, d2, rot, t, per_view, refined, focal_std
+    return (joint, True) if refined else (fixed, False)
 
 
 def consensus_errors(obj: np.ndarray, pairs: Sequence[PairCorners], image_size: tuple[int, int]) -> np.ndarray:
@@ -365,6 +390,30 @@ def calibrate_stereo(
             raise ValueError(f"pair {p.name}: expected {board.n_corners} corners per view")
     obj = board.object_points()
     dropped: dict[str, float] = {}
+    pairs = _screen_pairs(obj, pairs, image_size, dropped)
+    fit, pairs = _fit_dropping_outliers(obj, pairs, image_size, dropped, max_rounds=max_rounds, progress=progress)
+    m1, d1, m2, d2, rot, t = fit.m1, fit.d1, fit.m2, fit.d2, fit.rot, fit.t
+    cal = StereoCalibration(image_size=tuple(image_size), M1=m1, D1=d1, M2=m2, D2=d2, R=rot, T=t, units=board.units)
+    rect = cal.rectification()
+    cal = cal.replace(R1=rect.R1.copy(), R2=rect.R2.copy(), P1=rect.P1.copy(), P2=rect.P2.copy(), Q=rect.Q.copy())
+    return StereoFit(
+        calibration=cal,
+        rms_px=fit.rms,
+        rms_left_px=fit.rms_left,
+        rms_right_px=fit.rms_right,
+        per_pair_px={p.name: (float(e[0]), float(e[1])) for p, e in zip(pairs, fit.per_view)},
+        pairs_used=[p.name for p in pairs],
+        pairs_dropped=dropped,
+        jointly_refined=fit.refined,
+        focal_std_px=fit.focal_std,
+        coverage=coverage_fraction(coverage_grid([p.left for p in pairs], image_size)),
+    )
+
+
+def _screen_pairs(
+    obj: np.ndarray, pairs: list[PairCorners], image_size: tuple[int, int], dropped: dict[str, float]
+) -> list[PairCorners]:
+    """The pairs without those whose views disagree with the consensus rig (noted in ``dropped``)."""
     screen = consensus_errors(obj, pairs, image_size)
     # Lenient: single-camera intrinsics from poorly spread poses bias the prediction by a few px
     # for the pairs that differ most (the informative ones); a mismatched pair is off by far more.
@@ -378,12 +427,24 @@ def calibrate_stereo(
             screen[i],
             limit,
         )
-    pairs = [p for i, p in enumerate(pairs) if i not in set(bad)]
+    return [p for i, p in enumerate(pairs) if i not in set(bad)]
+
+
+def _fit_dropping_outliers(
+    obj: np.ndarray,
+    pairs: list[PairCorners],
+    image_size: tuple[int, int],
+    dropped: dict[str, float],
+    *,
+    max_rounds: int,
+    progress: Callable[[str], None] | None,
+) -> tuple[_PairFit, list[PairCorners]]:
+    """The stereo fit, repeated without the pairs whose own RMS is a gross outlier (noted in ``dropped``)."""
     for round_ in range(max_rounds + 1):
         if progress:
             progress(f"fitting {len(pairs)} pairs (round {round_ + 1})")
-        rms, rms_l, rms_r, m1, d1, m2, d2, rot, t, per_view, refined, focal_std = _fit_once(obj, pairs, image_size)
-        worst = per_view.max(axis=1)
+        fit = _fit_once(obj, pairs, image_size)
+        worst = fit.per_view.max(axis=1)
         limit = gross_outlier_threshold(worst)
         bad = [i for i in np.argsort(-worst) if worst[i] > limit]
         bad = bad[: max(0, len(pairs) - MIN_PAIRS)]
@@ -394,21 +455,7 @@ def calibrate_stereo(
             log.info("pair %s dropped: RMS %.3f px > %.3f px", pairs[i].name, worst[i], limit)
         keep = set(range(len(pairs))) - set(bad)
         pairs = [p for i, p in enumerate(pairs) if i in keep]
-    cal = StereoCalibration(image_size=tuple(image_size), M1=m1, D1=d1, M2=m2, D2=d2, R=rot, T=t, units=board.units)
-    rect = cal.rectification()
-    cal = cal.replace(R1=rect.R1.copy(), R2=rect.R2.copy(), P1=rect.P1.copy(), P2=rect.P2.copy(), Q=rect.Q.copy())
-    return StereoFit(
-        calibration=cal,
-        rms_px=rms,
-        rms_left_px=rms_l,
-        rms_right_px=rms_r,
-        per_pair_px={p.name: (float(e[0]), float(e[1])) for p, e in zip(pairs, per_view)},
-        pairs_used=[p.name for p in pairs],
-        pairs_dropped=dropped,
-        jointly_refined=refined,
-        focal_std_px=focal_std,
-        coverage=coverage_fraction(coverage_grid([p.left for p in pairs], image_size)),
-    )
+    return fit, pairs
 
 
 # -- live capture: the pure parts ------------------------------------------------------------------

@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "service.cli.stereo",  # disparity, evaluate
     "service.cli.measure",  # measure
     "service.cli.calibrate",  # calibrate stereo | regression | ros
+    "service.cli.setup",  # setup
     "service.cli.table",  # table build | lookup | report | ribbon
     "service.cli.daemon",  # serve
     "service.cli.tools",  # listen, record

@@ -1,18 +1,27 @@
 """The camera steps of ``ranging setup --left URL --right URL``: what the pair gives, which is left,
 a ribbon photo grabbed through the left camera, a known-distance check at the end.
 
-The captures come from `service.cli.calibrate.open_capture` (``v4l2:/dev/videoN``, or ``file:PATTERN``
-for a recording such as ``pairs/%d_L.png``); the checks are functions on the frames.
+The captures come from `service.cli.calibrate_live.open_capture` (``v4l2:/dev/videoN``, or
+``file:PATTERN`` for a recording such as ``pairs/%d_L.png``); the checks are functions on the frames,
+the steps (`check_cameras`, `grab_ribbon`, `check_distance`) open the pair for as long as they need it.
 """
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import math
+import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from service.core.errors import CameraError
+from service.calib.calibration import rectify_pair
+from service.calib.chessboard import parse_board
+from service.cli.calibrate_live import open_capture
+from service.core.errors import CalibrationError, CameraError
+from service.core.fileio import atomic_write_bytes, atomic_write_text
 
 
 def board_disparity(left: np.ndarray, right: np.ndarray, pattern_size: tuple[int, int]) -> float | None:
@@ -93,3 +102,98 @@ def known_distance_error(measured_cm: float, true_cm: float) -> float:
     if not (math.isfinite(measured_cm) and true_cm > 0):
         return math.nan
     return 100.0 * (measured_cm / true_cm - 1.0)
+
+
+# -- the steps ----------------------------------------------------------------------------------------
+CHECK_TOLERANCE_PCT = 5.0  # a set-up whose known-distance check is further off than this fails
+
+
+def check_distance(args: argparse.Namespace, cal, say) -> int:
+    """Last step of a live set-up: a target at a known distance measured through the new calibration."""
+    from service.fusion import depth
+    from service.stereo import matcher as stereo
+
+    if not args.check_distance_cm > 0:
+        raise ValueError(f"--check-distance-cm {args.check_distance_cm}: must be a positive distance")
+    if sys.stdin.isatty():
+        input(f"Put a textured target {args.check_distance_cm:g} cm ahead of the cameras, then press Enter ")
+    with opened_pair(args) as (left_cap, right_cap):
+        left, right = read_pair(left_cap, right_cap, skip=settle_frames(args))
+    width, height = cal.image_size
+    roi = (
+        depth.parse_roi(args.check_roi)
+        if args.check_roi
+        else (width // 2 - 20, height // 2 - 20, width // 2 + 20, height // 2 + 20)
+    )
+    rect = cal.rectification()
+    rect_left, rect_right = rectify_pair(cal, left, right)
+    max_disparity = depth.search_range_px(
+        focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, min_range_cm=0.8 * args.check_distance_cm, width=width
+    )
+    disparity = stereo.disparity(rect_left, rect_right, max_disparity=max_disparity, fill=False)
+    result = depth.measure_roi(
+        disparity, roi, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, cx=rect.cx, cy=rect.cy, clip=True
+    )
+    error = known_distance_error(result.depth_cm, args.check_distance_cm)
+    if not math.isfinite(error):
+        raise CalibrationError(f"check: nothing measured in ROI {roi} (a textured target there, in both views?)")
+    say(
+        f"check: the target measures {result.depth_cm:.1f} cm, {error:+.2f} % from {args.check_distance_cm:g} cm "
+        f"(confidence {result.confidence:.2f})"
+    )
+    if abs(error) > CHECK_TOLERANCE_PCT:
+        print(
+            f"ranging: check failed: {error:+.1f} % off (more than {CHECK_TOLERANCE_PCT:g} %): calibrate again "
+            "(more poses, the board flat and sharp) or check the distance",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
+@contextlib.contextmanager
+def opened_pair(args: argparse.Namespace):
+    """Both cameras of a live set-up, opened for one step and released after it."""
+    left = open_capture(args.left, width=args.width, height=args.height)
+    try:
+        right = open_capture(args.right, width=args.width, height=args.height)
+        try:
+            yield left, right
+        finally:
+            right.release()
+    finally:
+        left.release()
+
+
+def settle_frames(args: argparse.Namespace) -> int:
+    """Frames to skip after opening: a webcam's first ones are still setting their exposure."""
+    return 5 if args.left.startswith("v4l2:") else 0
+
+
+def check_cameras(args: argparse.Namespace, out_dir: Path, say) -> None:
+    """Step 0 of a live set-up: both cameras open, give one size, and are the right way round."""
+    with opened_pair(args) as (left, right):
+        lines = camera_report(left, right, args.left, args.right, parse_board(args.board))
+    atomic_write_text(out_dir / "cameras.txt", "\n".join(lines) + "\n")
+    say("0 cameras: " + "; ".join(lines))
+
+
+def grab_ribbon(args: argparse.Namespace, out_dir: Path, say) -> Path:
+    """Step 2 of a live set-up without --ribbon-photo: the ribbon as the left camera sees it."""
+    photo = out_dir / "ribbon_left_raw.png"
+    if photo.exists():
+        say(f"   ribbon photo: {photo} exists, used (delete it to grab again)")
+        return photo
+    if sys.stdin.isatty():
+        input(
+            "Lay the ribbon straight ahead from the camera's foot point (README: Set up a robot, 2b), "
+            "clear the view, then press Enter "
+        )
+    with opened_pair(args) as (left, right):
+        frame, _ = read_pair(left, right, skip=settle_frames(args))
+    ok, data = cv2.imencode(".png", frame)
+    if not ok:
+        raise OSError(f"{photo}: cannot encode the grabbed frame")
+    atomic_write_bytes(photo, data.tobytes())
+    say(f"   ribbon photo: grabbed from {args.left} into {photo}")
+    return photo

@@ -5,8 +5,8 @@ The daemon measures on rectified frames, so a floor table must be in the rectifi
 pixel frame. This module renders what a user actually has — raw frames through lenses with strong
 barrel distortion (k1 ≈ −0.27), two cameras not quite parallel — so that the raw-photo path
 (``ranging table build PHOTO --calibration CALIB``, then the daemon on raw frames) can be measured
-against the fully rectified one. Used by `service.sim.raw_rig_example` (the sample photo in
-``calibration_tables/examples``), `service.sim.table_accuracy_raw` and the tests; nothing in the daemon
+against the fully rectified one. Used by `service.cli.raw_rig_example` (the sample photo in
+``calibration_tables/examples``), `service.cli.table_accuracy_raw` and the tests; nothing in the daemon
 imports it.
 
 `DistortedCamera` is `service.core.geometry.PinholeCamera` with OpenCV's (k1, k2, p1, p2, k3) lens model:

@@ -1,6 +1,6 @@
 """Regenerate the sample ribbon photo of ``calibration_tables/examples`` and its expected figures.
 
-    python -m service.sim.raw_rig_example [--check]
+    python -m service.cli.raw_rig_example [--check]
 
 Writes into that folder, from the rendered rig of two distorting webcams (`service.sim.raw_rig`):
 
@@ -30,6 +30,7 @@ import numpy as np
 
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from service.calib.calibration import save_calibration
+from service.cli.main import main as ranging_main
 from service.sim.raw_rig import RawRig, nearest_floor_cm, raw_rig, ribbon_photo
 
 EXAMPLES = PACKAGE_DIR / "examples"
@@ -38,11 +39,9 @@ LOOKUPS = ((160.0, 150.0), (160.0, 100.0), (100.0, 80.0), (230.0, 70.0), (160.0,
 
 
 def _cli(argv: list[str]) -> dict:
-    from service.cli.main import main
-
     buffer = io.StringIO()
     with contextlib.redirect_stdout(buffer), contextlib.redirect_stderr(io.StringIO()):
-        code = main(argv)
+        code = ranging_main(argv)
     if code != 0:
         raise RuntimeError(f"ranging {' '.join(argv)}: exit {code}")
     return json.loads(buffer.getvalue())

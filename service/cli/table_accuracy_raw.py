@@ -1,6 +1,6 @@
 """The held-out raw-frame path against the fully rectified one (issue 13's target).
 
-    python -m service.sim.table_accuracy_raw [--frames 24] [--seed 1] [--keep DIR] [--json]
+    python -m service.cli.table_accuracy_raw [--frames 24] [--seed 1] [--keep DIR] [--json]
 
 One rendered rig of two distorting webcams (`service.sim.raw_rig`: k1 ≈ −0.27, the right
 camera turned by < 1°) and an orange ball at known distances (60–400 cm) on a carpet:
@@ -15,8 +15,8 @@ camera turned by < 1°) and an orange ball at known distances (60–400 cm) on a
 
 Prints the median and 90th percentile of the ball distance errors of each path. The table is
 built by the real CLI (``service.cli.main.main``), the recording is read by the real `FileSource`
-and measured by the daemon's `FrameProcessor`: those are imported where they run, so that
-``service.sim`` does not depend on the daemon's modules when it is imported.
+and measured by the daemon's `FrameProcessor` (hence a module of the command line, which may use
+every part of the service; the rig itself is `service.sim.raw_rig`).
 """
 
 from __future__ import annotations
@@ -37,8 +37,12 @@ import numpy as np
 from calibration_tables.ribbon import PACKAGE_DIR, load_ribbon
 from calibration_tables.table import load_table
 from service.calib.calibration import load_calibration, save_calibration
+from service.cli.main import main as ranging_main
 from service.core.geometry import PinholeCamera
+from service.daemon.processor import FrameProcessor
 from service.detect.classes import ColourClass
+from service.fusion import estimate as fusion
+from service.io.cameras import FileSource
 from service.sim import render
 from service.sim.degrade import degrade_webcam
 from service.sim.raw_rig import (
@@ -129,11 +133,9 @@ def write_scene(directory: Path, *, frames: int = 24, seed: int = 1, rig: RawRig
 
 def build_table_cli(photo: Path, calibration: Path, out: Path, *, extra: tuple[str, ...] = ()) -> dict:
     """``ranging table build PHOTO --ribbon scale2 --calibration CALIB --out OUT --json`` in this process."""
-    from service.cli.main import main
-
     buffer = io.StringIO()
     with contextlib.redirect_stdout(buffer):
-        code = main(
+        code = ranging_main(
             [
                 "table",
                 "build",
@@ -155,10 +157,6 @@ def build_table_cli(photo: Path, calibration: Path, out: Path, *, extra: tuple[s
 
 def ball_errors(calibration_path: Path, table_path: Path, recording: Path, truth: list[float]) -> dict:
     """Run the daemon's per-pair processing over a ``file:`` recording; relative ball distance errors."""
-    from service.daemon.processor import FrameProcessor
-    from service.fusion import estimate as fusion
-    from service.io.cameras import FileSource
-
     calibration = load_calibration(calibration_path)
     table = load_table(table_path, image_size=calibration.image_size)
     rect = calibration.rectification()
@@ -171,9 +169,7 @@ def ball_errors(calibration_path: Path, table_path: Path, recording: Path, truth
         rect_rotation=None if rect.identity else rect.R1,
     )
     max_d = min(160, int(rect.focal_px * rect.baseline_cm / 50.0) + 2)
-    proc = FrameProcessor(
-        calibration, classes=(BALL_CLASS,), geometry=geometry, table=table, max_disparity=max_d
-    )
+    proc = FrameProcessor(calibration, classes=(BALL_CLASS,), geometry=geometry, table=table, max_disparity=max_d)
     source = FileSource(recording, fps=0)
     errors, detected = [], 0
     try:
