@@ -23,10 +23,9 @@ import pytest
 
 from service.core.errors import ConfigError
 from service.core.model import ObjectEstimate
-from service.daemon import foxglove_messages as fm
 from service.fusion.sectors import SectorScan
-from service.io import foxglove_view
 from service.io.foxglove_view import FoxgloveView, parse_listen
+from service.wire import foxglove as fm
 
 ROOT = Path(__file__).resolve().parents[1]
 W, H = 320, 240
@@ -367,8 +366,8 @@ def test_a_subscribed_disparity_shows_unknown_black_and_too_close_magenta(dispar
 
 def test_without_a_client_nothing_is_built_or_encoded(view, monkeypatch):
     encodes = []
-    real = foxglove_view.cv2.imencode
-    monkeypatch.setattr(foxglove_view.cv2, "imencode", lambda *a, **k: encodes.append(1) or real(*a, **k))
+    real = cv2.imencode
+    monkeypatch.setattr(cv2, "imencode", lambda *a, **k: encodes.append(1) or real(*a, **k))
     built = []
 
     def lazy(value):

@@ -29,7 +29,8 @@ ALLOWED = {
         "service.calib",
         "calibration_tables",
     },
-    "service.io": {"service.core", "service.calib", "service.sim", "firmware_link"},
+    "service.wire": {"service.core", "service.fusion"},  # message formats: msgpack, ROS 2 CDR, Foxglove
+    "service.io": {"service.core", "service.calib", "service.sim", "service.wire", "firmware_link"},
     "service.daemon": {
         "service.core",
         "service.stereo",
@@ -38,6 +39,7 @@ ALLOWED = {
         "service.calib",
         "service.io",
         "service.sim",
+        "service.wire",
         "calibration_tables",
         "firmware_link",
     },
@@ -50,7 +52,8 @@ def _unit(module: str) -> str | None:
     """The layering unit of a dotted module name (service.<stage>, or a top-level package)."""
     parts = module.split(".")
     if parts[0] == "service":
-        return ".".join(parts[:2]) if len(parts) > 1 else "service"
+        # service/__init__.py and service/__main__.py: the package's entry (like the CLI)
+        return ".".join(parts[:2]) if len(parts) > 1 and not parts[1].startswith("__") else "service"
     return parts[0] if parts[0] in SOURCE_PACKAGES else None
 
 
@@ -64,6 +67,9 @@ def _module_name(path: Path) -> str:
 
 def _imports(path: Path) -> set[str]:
     tree = ast.parse(path.read_text(), filename=str(path))
+    for node in ast.walk(tree):  # `if TYPE_CHECKING:` imports are for annotations only
+        if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING":
+            node.body = []
     found = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):

@@ -18,9 +18,9 @@ from mcap.stream_reader import StreamReader
 from service.calib.calibration import load_calibration
 from service.core.errors import CameraError
 from service.core.model import ObjectEstimate, StereoPair
-from service.daemon import foxglove_messages as fm
 from service.fusion.sectors import SectorScan
 from service.io.mcap_files import McapRecorder, McapReplay
+from service.wire import foxglove as fm
 from tests.test_foxglove import decode, message_types
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -9,7 +9,7 @@ import pytest
 
 from firmware_link import framing as fr
 from service.core.model import ObjectEstimate, TruthObject
-from service.daemon import messages
+from service.wire import messages
 
 
 def _est(i, d, bearing=0.1, conf=0.8, label="ball"):

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 from service.core.model import StereoPair
-from service.daemon import messages
 from service.daemon.processor import FrameProcessor
 from service.fusion import depth
 from service.sim import render
 from service.sim.degrade import apply_exposure, degrade_webcam, random_exposure
+from service.wire import messages
 from tests import daemon_scenes as scenes
 
 pytestmark = pytest.mark.slow

@@ -23,11 +23,11 @@ from zenoh.ext import Int64, z_deserialize, z_serialize
 
 from service.core.config import ZenohConfig
 from service.core.model import ObjectEstimate
-from service.daemon import messages
-from service.daemon import ros2_messages as rm
 from service.fusion.sectors import SectorScan
 from service.io.ros2 import Ros2Output
 from service.io.zenoh_io import open_session, wait_for
+from service.wire import messages
+from service.wire import ros2 as rm
 from tests.faultkit import free_port
 
 # The exact key of the issue (robot1, domain 0); its hash is Jazzy's sensor_msgs/msg/LaserScan.

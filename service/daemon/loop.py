@@ -22,7 +22,6 @@ import cv2
 from firmware_link.link import SerialLink, monotonic_ms
 from service.core.memory import drop_library_text, release_free_memory
 from service.core.model import StereoPair
-from service.daemon import messages
 from service.daemon.assemble import assemble
 from service.daemon.health import Health, heartbeat_state, serial_summary
 from service.daemon.processor import FrameProcessor
@@ -31,6 +30,7 @@ from service.io import cameras as camera
 from service.io import systemd
 from service.io.pty_relay import PtyRelay
 from service.io.zenoh_io import ZenohOutput
+from service.wire import messages
 
 log = logging.getLogger(__name__)
 

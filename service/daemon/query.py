@@ -14,9 +14,9 @@ import threading
 import numpy as np
 
 from service.core.memory import drop_library_text
-from service.daemon.messages import range_reply
 from service.fusion.depth import measure_roi, parse_roi
 from service.stereo import matcher as stereo
+from service.wire.messages import range_reply
 
 
 def parse_range_parameters(text: str, shape: tuple[int, int]) -> tuple[str, tuple[int, int, int, int], float, float]:
@@ -130,7 +130,7 @@ def answer(result, parameters: str, dense_of, *, rect, geometry) -> dict:
     Returns
     -------
     dict
-        `service.daemon.messages.range_reply`: depth, 3-D range and ground distance of the
+        `service.wire.messages.range_reply`: depth, 3-D range and ground distance of the
         rectangle (a pixel: its 5×5 neighbourhood), its disparity and confidence.
     """
     kind, roi, u, v = parse_range_parameters(parameters, result.disparity.shape)

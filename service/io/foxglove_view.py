@@ -14,83 +14,26 @@ topic                      schema                     what
 
 Nothing is built or encoded for a channel no client subscribes to: every ``publish_*`` argument
 may be a zero-argument callable, called only when the channel has a subscriber (the daemon passes
-``lambda: foxglove_messages.laser_scan(...)``), and images are JPEG/PNG-encoded only then.
-The messages themselves are built by `service.daemon.foxglove_messages` (pure); this module holds
+``lambda: service.wire.foxglove.laser_scan(...)``), and images are JPEG/PNG-encoded only then.
+The messages themselves are built by `service.wire.foxglove` (pure); this module holds
 the encoding helpers that the MCAP recorder shares (`compressed_image`, `json_payload`).
 The server speaks the ``foxglove.sdk.v1`` WebSocket subprotocol.
 """
 
 from __future__ import annotations
 
-import json
-import math
 import threading
 from typing import Any
 
-import cv2
 import foxglove
 import numpy as np
 from foxglove.channels import CompressedImageChannel, LaserScanChannel, SceneUpdateChannel
-from foxglove.messages import CompressedImage, Timestamp
+from foxglove.messages import CompressedImage
 
 from service.core.errors import ConfigError
+from service.wire.foxglove import IMAGE_FORMATS, STATUS_SCHEMA, compressed_image, json_payload
 
 CHANNELS = ("left", "disparity", "scan", "objects", "status")
-STATUS_SCHEMA = {"title": "ranging.Status", "type": "object"}
-IMAGE_FORMATS = ("jpeg", "png")
-
-
-def timestamp(stamp_ns: int) -> Timestamp:
-    """A foxglove ``Timestamp`` of a UNIX time in ns."""
-    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    return Timestamp(sec, nsec)
-
-
-def encode_image(image: np.ndarray, image_format: str = "jpeg", quality: int = 90) -> bytes:
-    """JPEG or PNG bytes of an H×W or H×W×3 (BGR) uint8 image."""
-    if image_format not in IMAGE_FORMATS:
-        raise ValueError(f"image format must be one of {', '.join(IMAGE_FORMATS)}, got {image_format!r}")
-    image = np.asarray(image)
-    if image.dtype != np.uint8 or image.ndim not in (2, 3):
-        raise ValueError(f"expected an H×W or H×W×3 uint8 image, got {image.dtype} {image.shape}")
-    if image_format == "jpeg":
-        ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    else:
-        ok, data = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise ValueError(f"cannot encode a {image.shape} image as {image_format}")
-    return data.tobytes()
-
-
-def compressed_image(
-    image: np.ndarray, *, stamp_ns: int, frame_id: str, image_format: str = "jpeg", quality: int = 90
-) -> CompressedImage:
-    """A foxglove.CompressedImage of ``image`` (encoded here), stamped ``stamp_ns``."""
-    data = encode_image(image, image_format, quality)
-    return CompressedImage(timestamp=timestamp(stamp_ns), frame_id=frame_id, data=data, format=image_format)
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if value is None or isinstance(value, str):
-        return value
-    return str(value)
-
-
-def json_payload(value: Any) -> bytes:
-    """UTF-8 JSON of ``value``: non-finite floats become null, numpy values plain numbers."""
-    return json.dumps(_json_safe(value), allow_nan=False, separators=(",", ":")).encode("utf-8")
 
 
 def parse_listen(listen: str) -> tuple[str, int]:
@@ -199,7 +142,7 @@ class FoxgloveView:
             The left rectified view (H×W or H×W×3 BGR uint8), or a pair (its ``left``; its
             ``stamp_ns`` when ``timestamp_ns`` is None). May be a zero-argument callable.
         disparity : numpy.ndarray or callable, optional
-            The colour-mapped disparity image (`service.daemon.foxglove_messages.disparity_image`)
+            The colour-mapped disparity image (`service.wire.foxglove.disparity_image`)
             or a zero-argument callable returning it.
         timestamp_ns : int, optional
             Capture time, UNIX ns.

@@ -38,7 +38,7 @@ from foxglove.messages import CameraCalibration
 
 from service.calib.calibration import load_calibration
 from service.core.errors import CameraError
-from service.io.foxglove_view import STATUS_SCHEMA, compressed_image, json_payload, timestamp
+from service.wire.foxglove import STATUS_SCHEMA, compressed_image, json_payload, timestamp
 
 FORMAT = "ranging-mcap 1"
 METADATA_NAME = "ranging"
@@ -214,12 +214,12 @@ class McapRecorder:
         self.pairs += 1
 
     def write_objects(self, update: Any, stamp_ns: int) -> None:
-        """Write a foxglove.SceneUpdate (`service.daemon.foxglove_messages.scene_update`)."""
+        """Write a foxglove.SceneUpdate (`service.wire.foxglove.scene_update`)."""
         self._check_open()
         self._channel("objects").log(update, log_time=int(stamp_ns))
 
     def write_scan(self, scan: Any, stamp_ns: int) -> None:
-        """Write a foxglove.LaserScan (`service.daemon.foxglove_messages.laser_scan`)."""
+        """Write a foxglove.LaserScan (`service.wire.foxglove.laser_scan`)."""
         self._check_open()
         self._channel("scan").log(scan, log_time=int(stamp_ns))
 

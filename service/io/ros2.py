@@ -1,7 +1,7 @@
 """ROS 2 without a bridge: the service as an rmw_zenoh node on an open Zenoh session.
 
 On the caller's session (``service.io.zenoh_io.open_session``) `Ros2Output` declares what an
-rmw_zenoh_cpp node publishing two topics would (see `service.daemon.ros2_messages` for the
+rmw_zenoh_cpp node publishing two topics would (see `service.wire.ros2` for the
 contract): a node ``/<robot_id>/ranging`` with its ``NN`` liveliness token, and for each of
 ``/<robot_id>/ranging/scan`` (sensor_msgs/msg/LaserScan) and ``/<robot_id>/ranging/objects``
 (vision_msgs/msg/Detection3DArray) a Zenoh publisher on rmw_zenoh's key and an ``MP`` token.
@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Iterable, Mapping
 
 import zenoh
 
-from service.daemon import ros2_messages as rm
+from service.wire import ros2 as rm
 
 if TYPE_CHECKING:
     from service.core.model import ObjectEstimate
