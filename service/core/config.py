@@ -34,7 +34,10 @@ __all__ = [
     "ColourConfig",
     "Config",
     "DetectConfig",
+    "FoxgloveConfig",
     "ObstaclesConfig",
+    "RecordConfig",
+    "Ros2Config",
     "SectorsConfig",
     "SerialConfig",
     "SimConfig",
@@ -101,9 +104,22 @@ def _check_robot_id(value: str) -> str | None:
 
 
 def _check_camera_url(value: str) -> str | None:
-    if value == "" or value.startswith(("v4l2:", "file:", "sim:")):
+    if value == "" or value.startswith(("v4l2:", "file:", "sim:", "mcap:")):
         return None
-    return 'a source URL: "v4l2:/dev/...", "file:DIR", "sim:" (or "" for the right view of file:/sim:)'
+    return (
+        'a source URL: "v4l2:/dev/...", "file:DIR", "mcap:FILE", "sim:" '
+        '(or "" for the right view of file:/mcap:/sim:)'
+    )
+
+
+_ROS_TOKEN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")  # one ROS 2 name token (rcl's rules)
+
+
+def _check_host_port(value: str) -> str | None:
+    host, sep, port = value.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        return 'HOST:PORT (port 0-65535), like "127.0.0.1:8765"'
+    return None
 
 
 @dataclass(frozen=True)
@@ -129,6 +145,13 @@ class SerialConfig:
     url: str = ""
     baud: int = _opt(115200, min=1200, max=4_000_000)
     queue_frames: int = _opt(8, min=1, max=1024)
+    # "ranging": the COBS frames of firmware_link/PROTOCOL.md; "mavlink": MAVLink 2 for a flight
+    # controller (firmware_link/MAVLINK.md): HEARTBEAT 1 Hz, OBSTACLE_DISTANCE per sector scan
+    protocol: str = _opt("ranging", choices=("ranging", "mavlink"))
+    mavlink_sysid: int = _opt(1, min=1, max=255)  # the vehicle's SYSID_THISMAV
+    mavlink_compid: int = _opt(196, min=1, max=255)  # MAV_COMP_ID_OBSTACLE_AVOIDANCE
+    # OBSTACLE_DISTANCE layout: 0 = one element per sector (ArduPilot); 5 = a 5° grid (PX4)
+    mavlink_grid_deg: float = _opt(0.0, min=0.0, max=120.0)
 
 
 @dataclass(frozen=True)
@@ -230,6 +253,31 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
+class Ros2Config:
+    """ROS 2 topics over rmw_zenoh on the service's Zenoh session (service/io/ros2.py, docs/ros2.md)."""
+
+    enabled: bool = False
+    domain_id: int = _opt(0, min=0, max=232)  # ROS_DOMAIN_ID of the ROS side
+    frame_id: str = ""  # header frame; "" = <robot_id>/ranging_floor
+
+
+@dataclass(frozen=True)
+class FoxgloveConfig:
+    """The Foxglove live view: a WebSocket server (service/io/foxglove_view.py)."""
+
+    enabled: bool = False
+    listen: str = _opt("127.0.0.1:8765", check=_check_host_port)
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """``ranging serve --record FILE.mcap``: both views, objects, scan and status to an MCAP file."""
+
+    mcap: str = ""  # "" = no recording; the file must not exist yet
+    image_format: str = _opt("jpeg", choices=("jpeg", "png"))
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole service configuration (frozen; build it with :func:`load_config`)."""
 
@@ -244,6 +292,9 @@ class Config:
     sectors: SectorsConfig = _opt(factory=SectorsConfig)
     status_hz: float = _opt(1.0, min=0.1, max=100.0)
     sim: SimConfig = _opt(factory=SimConfig)
+    ros2: Ros2Config = _opt(factory=Ros2Config)
+    foxglove: FoxgloveConfig = _opt(factory=FoxgloveConfig)
+    record: RecordConfig = _opt(factory=RecordConfig)
     demo: bool = _opt(False, internal=True)  # set by --demo only: serial.url "" then means "create a pseudo-terminal"
     source: str = field(default="<defaults>", compare=False)  # where it came from (messages)
 
@@ -378,6 +429,12 @@ def _cross_checks(config: Config) -> None:
         raise _Invalid("cameras.right", f'must be "" when cameras.left is {c.left!r}: one URL gives both views')
     if c.left.startswith("v4l2:") and c.left == c.right:
         raise _Invalid("cameras.right", "must be a different device from cameras.left")
+    if config.ros2.enabled and not _ROS_TOKEN.match(config.robot_id):
+        raise _Invalid(
+            "robot_id",
+            f"must be a ROS name token with ros2.enabled (letters, digits and _, not starting with a digit; "
+            f"it names /<robot_id>/ranging/scan), got {_describe(config.robot_id)}",
+        )
     labels = [k.label for k in config.detect.colours]
     for i, klass in enumerate(config.detect.colours):
         key = f"detect.colours.{i}"
