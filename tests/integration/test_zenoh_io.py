@@ -1,0 +1,704 @@
+"""ZenohOutput against real Zenoh sessions: a router on 127.0.0.1 inside the test, scouting off."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from service.core.config import ZenohConfig, load_config
+from service.io.zenoh_io import (
+    ZenohOutput,
+    ZenohSubscriber,
+    build_zenoh_config,
+    keys,
+    open_session,
+    query_range,
+    wait_for,
+)
+from tests.support.faultkit import free_port
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def zc(mode: str, connect=(), listen=(), **kw) -> ZenohConfig:
+    return ZenohConfig(mode=mode, connect=tuple(connect), listen=tuple(listen), multicast_scouting=False, **kw)
+
+
+@pytest.fixture
+def endpoint():
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def router(endpoint):
+    session = open_session(zc("router", listen=[endpoint]))
+    yield session
+    session.close()
+
+
+class Collector:
+    """A plain subscriber session (not ours) recording raw samples by key."""
+
+    def __init__(self, endpoint: str, key: str = "ranging/**"):
+        self.samples: list[tuple[str, bytes]] = []
+        self.lock = threading.Lock()
+        self.session = open_session(zc("client", connect=[endpoint]))
+        self.sub = self.session.declare_subscriber(key, self._on)
+
+    def _on(self, sample):
+        with self.lock:
+            self.samples.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def by_key(self, key):
+        with self.lock:
+            return [msgpack.unpackb(p, raw=False) for k, p in self.samples if k == key]
+
+    def clear(self):
+        with self.lock:
+            self.samples.clear()
+
+    def close(self):
+        self.session.close()
+
+
+def publish_until(out: ZenohOutput, collector: Collector, key: str, timeout_s: float) -> float | None:
+    """Publish objects messages every 50 ms until one arrives; seconds it took, or None."""
+    start = time.monotonic()
+    seq = 0
+    while time.monotonic() - start < timeout_s:
+        out.publish_objects({"seq": seq, "frame": seq, "stamp_ns": time.time_ns(), "objects": []})
+        seq += 1
+        if collector.by_key(key):
+            return time.monotonic() - start
+        time.sleep(0.05)
+    return None
+
+
+def test_keys_are_exact():
+    assert keys("r7") == {
+        "objects": "ranging/r7/objects",
+        "sectors": "ranging/r7/sectors",
+        "status": "ranging/r7/status",
+        "truth": "ranging/r7/sim/truth",
+        "alive": "ranging/r7/alive",
+        "range": "ranging/r7/range",
+    }
+
+
+@pytest.mark.parametrize("mode", ["peer", "client"])
+def test_publish_reaches_a_subscriber_as_msgpack(router, endpoint, mode):
+    collector = Collector(endpoint)
+    out = ZenohOutput(zc(mode, connect=[endpoint]), "r1", lambda p: {})
+    try:
+        objects = {
+            "seq": 3,
+            "frame": 12,
+            "stamp_ns": 1_700_000_000_123_456_789,
+            "objects": [
+                {
+                    "id": 1,
+                    "label": "ball",
+                    "distance_m": 1.25,
+                    "bearing_rad": -0.1,
+                    "forward_m": 1.24,
+                    "lateral_m": -0.12,
+                    "u": 160.5,
+                    "v": 200.0,
+                    "confidence": 0.9,
+                    "source": "fused",
+                }
+            ],
+        }
+        assert publish_until(out, collector, "ranging/r1/objects", 5.0) is not None
+        collector.clear()
+        # the real messages, once the route is there; each on its exact key
+        out.publish_objects(objects)
+        out.publish_sectors({"seq": 3, "first_bearing_rad": -0.5, "step_rad": 0.0625, "distances_m": [None, 1.5]})
+        out.publish_status({"state": "ok", "fps": 30.0})
+        out.publish_truth({"seq": 3, "objects": [{"id": 1, "distance_m": 1.26}]})
+        assert wait_for(lambda: collector.by_key("ranging/r1/sim/truth"), 3.0)
+        assert collector.by_key("ranging/r1/objects")[-1] == objects  # (a late probe may precede it)
+        assert collector.by_key("ranging/r1/sectors")[0]["distances_m"] == [None, 1.5]
+        assert collector.by_key("ranging/r1/status") == [{"state": "ok", "fps": 30.0}]
+        assert collector.by_key("ranging/r1/sim/truth")[0]["objects"][0]["distance_m"] == 1.26
+        # publishers are declared once: the counters show every put went through them
+        assert out.stats()["published"] >= 5 and out.stats()["state"] == "connected"
+        # use_bin_type: bytes stay bytes, str stays str
+        out.publish_status({"blob": b"\x00\x01", "text": "é"})
+        assert wait_for(lambda: any("blob" in m for m in collector.by_key("ranging/r1/status")), 3.0)
+        raw = [p for k, p in collector.samples if k == "ranging/r1/status"][-1]
+        assert msgpack.unpackb(raw, raw=False) == {"blob": b"\x00\x01", "text": "é"}
+    finally:
+        out.close()
+        collector.close()
+
+
+def test_numpy_values_are_sent_as_plain_numbers(router, endpoint):
+    import numpy as np
+
+    collector = Collector(endpoint)
+    out = ZenohOutput(zc("peer", connect=[endpoint]), "r1")
+    try:
+        assert publish_until(out, collector, "ranging/r1/objects", 5.0) is not None
+        out.publish_status({"fps": np.float32(29.5), "n": np.int64(4), "skew": np.array([1, 2])})
+        assert wait_for(lambda: collector.by_key("ranging/r1/status"), 3.0)
+        assert collector.by_key("ranging/r1/status")[0] == {"fps": 29.5, "n": 4, "skew": [1, 2]}
+    finally:
+        out.close()
+        collector.close()
+
+
+def _range_handler(parameters: str) -> dict:
+    """A handler as the pipeline writes it: parses u=…;v=… or roi=…, ValueError on bad input."""
+    fields = dict(item.split("=", 1) for item in parameters.split(";") if "=" in item)
+    if "roi" in fields:
+        x0, y0, x1, y1 = (int(v) for v in fields["roi"].split(","))
+        if not (0 <= x0 < x1 <= 320 and 0 <= y0 < y1 <= 240):
+            raise ValueError(f"roi {fields['roi']} outside the 320x240 image")
+        return {"roi": [x0, y0, x1, y1], "distance_m": 1.5}
+    if "u" in fields and "v" in fields:
+        u, v = float(fields["u"]), float(fields["v"])
+        if not (0 <= u < 320 and 0 <= v < 240):
+            raise ValueError(f"pixel ({u}, {v}) outside the 320x240 image")
+        return {"u": u, "v": v, "distance_m": 2.0}
+    raise ValueError(f"expected u=…;v=… or roi=x0,y0,x1,y1, got {parameters!r}")
+
+
+def test_queryable_replies_and_error_replies(router, endpoint):
+    seen = []
+
+    def handler(parameters):
+        seen.append(parameters)
+        return _range_handler(parameters)
+
+    out = ZenohOutput(zc("peer", connect=[endpoint]), "r1", handler)
+    asker = open_session(zc("client", connect=[endpoint]))
+    try:
+        # the queryable's declaration travels to the router: ask until it answers
+        assert wait_for(lambda: query_range(asker, "r1", "u=10;v=20", timeout_s=0.5), 5.0)
+        assert query_range(asker, "r1", "u=10;v=20") == [(True, {"u": 10.0, "v": 20.0, "distance_m": 2.0})]
+        assert query_range(asker, "r1", "roi=1,2,30,40") == [(True, {"roi": [1, 2, 30, 40], "distance_m": 1.5})]
+        assert "u=10;v=20" in seen and "roi=1,2,30,40" in seen
+        for bad in ["u=999;v=1", "roi=5,5,1,1", "nonsense", "u=abc;v=1", "roi=1,2"]:
+            replies = query_range(asker, "r1", bad)
+            assert len(replies) == 1 and replies[0][0] is False, bad
+            assert replies[0][1]["parameters"] == bad and replies[0][1]["error"]
+        stats = out.stats()
+        assert stats["queries"] >= 7 and stats["query_errors"] == 5
+    finally:
+        asker.close()
+        out.close()
+
+
+def test_a_handler_bug_is_an_error_reply_not_a_dead_queryable(router, endpoint):
+    calls = []
+
+    def handler(parameters):
+        calls.append(parameters)
+        if parameters == "boom=1":
+            raise KeyError("bug")
+        return {"ok": True}
+
+    out = ZenohOutput(zc("peer", connect=[endpoint]), "r1", handler)
+    asker = open_session(zc("client", connect=[endpoint]))
+    try:
+        assert wait_for(lambda: query_range(asker, "r1", "x=1", timeout_s=0.5), 5.0)
+        replies = query_range(asker, "r1", "boom=1")
+        assert len(replies) == 1, replies  # one reply, no timeout
+        ok, payload = replies[0]
+        assert not ok and "KeyError" in payload["error"]
+        assert query_range(asker, "r1", "x=2") == [(True, {"ok": True})]
+    finally:
+        asker.close()
+        out.close()
+
+
+def test_liveliness_token_seen_and_withdrawn(router, endpoint):
+    events = []
+    watcher = ZenohSubscriber(
+        zc("client", connect=[endpoint]), lambda kind, robot, msg: events.append((kind, robot, msg)), robot_id="r1"
+    )
+    out = ZenohOutput(zc("peer", connect=[endpoint]), "r1")
+    try:
+        assert wait_for(lambda: ("alive", "r1", {"alive": True}) in events, 5.0)
+
+        # and a liveliness query sees it too
+        def tokens():
+            replies = watcher._session.liveliness().get("ranging/*/alive", timeout=1.0)
+            return [str(r.ok.key_expr) for r in replies if r.ok is not None]
+
+        assert wait_for(lambda: tokens() == ["ranging/r1/alive"], 5.0)
+        out.close()
+        assert wait_for(lambda: ("alive", "r1", {"alive": False}) in events, 5.0)
+    finally:
+        out.close()
+        watcher.close()
+
+
+def test_subscriber_decodes_kinds(router, endpoint):
+    events = []
+    watcher = ZenohSubscriber(
+        zc("client", connect=[endpoint]), lambda kind, robot, msg: events.append((kind, robot, msg))
+    )
+    out = ZenohOutput(zc("client", connect=[endpoint]), "r9")
+    try:
+
+        def flowing():
+            out.publish_status({"state": "ok"})
+            return any(k == "status" for k, _, _ in events)
+
+        assert wait_for(flowing, 5.0, step_s=0.05)
+        out.publish_truth({"seq": 1, "objects": []})
+        out.publish_sectors({"seq": 1})
+        assert wait_for(lambda: {"truth", "sectors"} <= {k for k, _, _ in events}, 3.0)
+        assert all(robot == "r9" for kind, robot, _ in events)
+        # a foreign, non-msgpack payload is counted, not fatal
+        raw = open_session(zc("client", connect=[endpoint]))
+        raw.put("ranging/r9/status", b"\xc1\xc1 not msgpack")
+        assert wait_for(lambda: watcher.errors == 1, 3.0)
+        raw.close()
+    finally:
+        out.close()
+        watcher.close()
+
+
+ROUTER_SCRIPT = textwrap.dedent(
+    """
+    import signal, sys, time, zenoh, json
+    c = zenoh.Config()
+    c.insert_json5("mode", '"router"')
+    c.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    s = zenoh.open(c)
+    print("up", flush=True)
+    signal.sigwait({signal.SIGTERM})
+    """
+)
+
+
+def start_router_process(endpoint: str) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-c", ROUTER_SCRIPT, endpoint], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "up"
+    return proc
+
+
+@pytest.mark.parametrize("mode", ["peer", "client"])
+def test_router_down_at_start_then_up_then_killed_and_restarted(endpoint, mode):
+    """The service outlives its router: down at start, up later, SIGKILLed, restarted."""
+    t0 = time.monotonic()
+    out = ZenohOutput(zc(mode, connect=[endpoint]), "r1")
+    opened_in = time.monotonic() - t0
+    collector = None
+    proc = None
+    try:
+        assert opened_in < 3.0  # never blocks the service's start for long
+        if mode == "client":
+            assert out.stats()["state"] == "connecting"
+            assert out.publish_objects({"seq": 0}) is False  # dropped and counted, not raised
+            assert out.stats()["dropped"] == 1
+        time.sleep(0.5)
+        proc = start_router_process(endpoint)
+        collector = Collector(endpoint)
+        took = publish_until(out, collector, "ranging/r1/objects", 5.0)
+        assert took is not None, "no message within 5 s of the router's start"
+        # the router dies hard; the service keeps publishing (puts dropped, no exception)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        collector.close()
+        for i in range(10):
+            out.publish_objects({"seq": i})
+            time.sleep(0.02)
+        proc = start_router_process(endpoint)
+        collector = Collector(endpoint)
+        took = publish_until(out, collector, "ranging/r1/objects", 5.0)
+        assert took is not None, "no message within 5 s of the router's restart"
+        assert out.stats()["state"] == "connected"
+    finally:
+        out.close()
+        if collector:
+            collector.close()
+        if proc and proc.poll() is None:
+            proc.terminate()
+            proc.wait()
+
+
+def test_build_config_applies_our_keys_on_a_base_file(tmp_path):
+    base = tmp_path / "z.json5"
+    base.write_text('{ mode: "client", connect: { endpoints: ["tcp/10.0.0.1:7447"] }, metadata: { name: "x" } }')
+    conf = build_zenoh_config(
+        ZenohConfig(mode="peer", multicast_scouting=False, config_file=str(base), retry_max_ms=700)
+    )
+    assert conf.get_json("mode") == '"peer"'
+    assert conf.get_json("connect/endpoints") == '["tcp/10.0.0.1:7447"]'  # empty list: the file's kept
+    assert conf.get_json("scouting/multicast/enabled") == "false"
+    assert '"period_max_ms":700' in conf.get_json("connect/retry").replace(" ", "")
+    from service.core.errors import ConfigError
+
+    (tmp_path / "bad.json5").write_text("{ mode: ")
+    with pytest.raises(ConfigError, match="bad.json5"):
+        build_zenoh_config(ZenohConfig(config_file=str(tmp_path / "bad.json5")))
+
+
+def test_demo_config_is_loopback_without_multicast():
+    demo = load_config(demo=True).zenoh
+    assert demo.mode == "peer" and not demo.multicast_scouting
+    assert all(e.startswith("tcp/127.0.0.1:") for e in demo.listen)
+
+
+@pytest.mark.system
+def test_ranging_listen_shows_objects_and_status_as_plain_lines(router, endpoint):
+    """The real `ranging listen` process (not a TTY: one line per message)."""
+    out = ZenohOutput(zc("peer", connect=[endpoint]), "r5")
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "service",
+            "listen",
+            "--robot",
+            "r5",
+            "--connect",
+            endpoint,
+            "--mode",
+            "client",
+            "--seconds",
+            "60",
+            "--count",
+            "3",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        header = proc.stdout.readline()
+        assert header.startswith(f"ranging listen: ranging/r5/… via {endpoint}")
+        obj = {
+            "id": 2,
+            "label": "ball",
+            "distance_m": 1.5,
+            "bearing_rad": 0.1,
+            "forward_m": 1.49,
+            "lateral_m": 0.15,
+            "u": 170.0,
+            "v": 150.0,
+            "confidence": 0.8,
+            "source": "fused",
+        }
+        deadline = time.monotonic() + 45  # a loaded CI machine starts Python slowly
+        seq = 0
+        while proc.poll() is None and time.monotonic() < deadline:
+            out.publish_status({"state": "ok", "fps": 30.0, "serial": {"state": "open"}})
+            out.publish_objects({"seq": seq, "frame": seq, "stamp_ns": 1, "objects": [obj]})
+            seq += 1
+            time.sleep(0.1)
+        stdout, stderr = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        out.close()
+    assert proc.returncode == 0, (stdout, stderr)
+    lines = stdout.splitlines()
+    assert "r5 alive" in lines, stdout
+    assert any(line.startswith("r5 status ok fps=30.0") and "serial=open" in line for line in lines), stdout
+    objects = [line for line in lines if line.startswith("r5 objects")]
+    assert len(objects) >= 3
+    assert "[1] ball#2 1.50 m +5.7° fused conf 0.80" in objects[0]
+
+
+def run_listen(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "service", "listen", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        stdin=subprocess.DEVNULL,
+    )
+
+
+@pytest.mark.system
+def test_ranging_listen_bad_arguments_exit_2():
+    result = run_listen("--connect", "localhost:7447", "--seconds", "1")
+    assert result.returncode == 2 and "--connect 'localhost:7447': must be a Zenoh endpoint" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+@pytest.mark.system
+@pytest.mark.parametrize(
+    "endpoint, says",
+    [
+        ("tcp/127.0.0.1:99999", "must be a port within 1-65535 (got 99999), like tcp/127.0.0.1:7447"),
+        ("tcp/127.0.0.1:0", "must be a port within 1-65535 (got 0)"),
+        ("tcp/127.0.0.1", "must be tcp/HOST:PORT, like tcp/127.0.0.1:7447"),
+        ("tcp/robot.local:port", "must be tcp/HOST:PORT"),
+    ],
+)
+def test_ranging_listen_refuses_a_bad_port_in_one_line(endpoint, says):
+    result = run_listen("--connect", endpoint, "--seconds", "1")
+    assert result.returncode == 2, result
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"ranging: error: --connect {endpoint!r}: {says}"), result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_endpoint_ports_are_checked_in_the_config_too():
+    from service.core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"zenoh.connect.0: must be a port within 1-65535 \(got 99999\).*\(--set"):
+        load_config(None, ['zenoh.connect=["tcp/127.0.0.1:99999"]'])
+    # listening on port 0 (any free port) is allowed; connecting to it is not
+    assert load_config(None, ['zenoh.listen=["tcp/127.0.0.1:0"]']).zenoh.listen == ("tcp/127.0.0.1:0",)
+    assert load_config(None, ['zenoh.connect=["tcp/[::1]:7447", "udp/10.0.0.1:7447#iface=eth0"]']).zenoh.connect
+
+
+@pytest.mark.system
+def test_ranging_listen_says_nothing_was_received_and_exits_1():
+    """Nobody at the endpoint: one line naming the robot, the endpoint and the wait; exit 1."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    started = time.monotonic()
+    result = run_listen("--robot", "robot1", "--connect", endpoint, "--wait", "2")
+    took = time.monotonic() - started
+    assert result.returncode == 1, result
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        f"ranging listen: nothing received from robot1 at {endpoint} in 2 s"
+    ), result.stderr
+    assert "Traceback" not in result.stderr and took < 30
+    # --seconds shorter than --wait: the same, after those seconds
+    result = run_listen("--connect", endpoint, "--seconds", "1")
+    assert result.returncode == 1 and f"nothing received from any robot at {endpoint} in 1 s" in result.stderr
+
+
+def test_default_listen_endpoint_is_fixed_and_a_client_does_not_listen():
+    from service.core.config import DEFAULT_ZENOH_LISTEN
+
+    assert DEFAULT_ZENOH_LISTEN == "tcp/0.0.0.0:7447"
+    assert load_config().zenoh.listen == (DEFAULT_ZENOH_LISTEN,)
+    peer = build_zenoh_config(load_config().zenoh)
+    assert peer.get_json("listen/endpoints").replace(" ", "") in (
+        '["tcp/0.0.0.0:7447"]',
+        '{"peer":["tcp/0.0.0.0:7447"]}',
+    )
+    # a client is reached through its router: our listen endpoints are not applied, so a client
+    # starts even when the default port is taken (here: a port held by a plain socket)
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        busy = f"tcp/127.0.0.1:{held.getsockname()[1]}"
+        router_ep = f"tcp/127.0.0.1:{free_port()}"
+        router = open_session(zc("router", listen=[router_ep]))
+        try:
+            out = ZenohOutput(zc("client", connect=[router_ep], listen=[busy]), "r1")
+            out.close()
+        finally:
+            router.close()
+
+
+def test_a_port_in_use_is_one_line_naming_the_port_without_rust_paths(endpoint):
+    from service.core.errors import RangingError
+
+    holder = open_session(zc("peer", listen=[endpoint]))
+    port = endpoint.rsplit(":", 1)[1]
+    try:
+        with pytest.raises(RangingError) as caught:
+            ZenohOutput(zc("peer", listen=[endpoint]), "r1")
+    finally:
+        holder.close()
+    text = str(caught.value)
+    assert text.startswith(
+        f"zenoh.listen: {endpoint}: port {port} is already in use, probably by another `ranging serve`"
+    )
+    assert ".rs" not in text and ".cargo" not in text and "\n" not in text
+
+
+@pytest.mark.system
+def test_a_second_demo_on_the_same_port_stops_with_one_line(tmp_path):
+    """`make demo` twice: the second `ranging serve --demo` exits 2 naming the port."""
+    port = free_port()
+    holder = open_session(zc("peer", listen=[f"tcp/127.0.0.1:{port}"]))  # the first demo's session
+    try:
+        env = dict(os.environ, XDG_CACHE_HOME=str(Path(os.environ.get("XDG_CACHE_HOME", tmp_path / "cache"))))
+        env.pop("NOTIFY_SOCKET", None)
+        result = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "service",
+                "serve",
+                "--demo",
+                "--duration",
+                "5",
+                "--set",
+                f'zenoh.listen=["tcp/127.0.0.1:{port}"]',
+                "--set",
+                "serial.url=loop://",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=240,
+            env=env,
+            stdin=subprocess.DEVNULL,
+        )
+    finally:
+        holder.close()
+    assert result.returncode == 2, result
+    errors = [line for line in result.stderr.splitlines() if line.strip()]
+    assert errors == [
+        f"ranging: error: zenoh.listen: tcp/127.0.0.1:{port}: port {port} is already in use, probably by "
+        f"another `ranging serve` (stop it, or give this one another port: "
+        f"--set 'zenoh.listen=[\"tcp/0.0.0.0:7450\"]')"
+    ], result.stderr
+
+
+def test_listen_view_block_for_a_terminal():
+    import io
+
+    from service.cli.tools import ListenView
+
+    stream = io.StringIO()
+    view = ListenView(stream, tty=True)
+    assert "waiting for" in view.render("hdr")
+    view.on_message("alive", "r1", {"alive": True})
+    view.on_message("status", "r1", {"state": "degraded", "fps": 12.5})
+    view.on_message(
+        "objects",
+        "r1",
+        {
+            "seq": 4,
+            "frame": 9,
+            "objects": [
+                {
+                    "id": 1,
+                    "label": "ball",
+                    "distance_m": 2.0,
+                    "bearing_rad": -0.2,
+                    "source": "stereo",
+                    "confidence": 0.5,
+                }
+            ],
+        },
+    )
+    view.on_message("sectors", "r1", {"distances_m": [1.0, None, 2.5]})
+    block = view.render("hdr").splitlines()
+    assert block == [
+        "hdr",
+        "robot r1 (alive)  degraded",
+        "  12.5 fps  latency ? ms  skew ? ms  pairs ?  dropped ?",
+        "  objects seq 4: 1",
+        "    ball#1 2.00 m -11.5° stereo conf 0.50",
+        "  sectors m 1.00 -- 2.50",
+    ]
+    assert stream.getvalue() == ""  # a terminal gets the block, not lines
+    # garbage messages do not break the view
+    view.on_message("objects", "r2", ["not", "a", "map"])
+    view.on_message("status", "r2", 7)
+    assert "robot r2" in view.render("hdr")
+
+
+def test_listen_block_fits_80_columns_and_marks_old_messages():
+    import io
+
+    from service.cli.tools import ListenView
+
+    status = {
+        "stamp_ns": 1797522386973835433,
+        "state": "ok",
+        "detail": "running",
+        "fps": 30.0,
+        "latency_ms": 6.76,
+        "latency_p95_ms": 14.91,
+        "skew_ms": 0.0,
+        "serial": {"state": "connected", "url": "/dev/pts/0", "frames_sent": 1406, "frames_dropped": 0},
+        "cameras": {"state": "ok", "detail": "sim: at 30 fps", "source": "sim:", "frames": 691, "cached": 691},
+        "counters": {"frames": 691, "dropped": 0, "bad_frames": 0, "errors": 0, "bad_serial_frames": 0},
+        "zenoh": {"published": 2097, "dropped": 0, "peers": 1, "state": "connected"},
+    }
+    view = ListenView(io.StringIO(), tty=True, width=80)
+    view.on_message("alive", "robot1", {"alive": True})
+    view.on_message("status", "robot1", status)
+    view.on_message(
+        "objects",
+        "robot1",
+        {
+            "seq": 691,
+            "frame": 691,
+            "objects": [
+                {
+                    "id": 1,
+                    "label": "ball",
+                    "distance_m": 1.04,
+                    "bearing_rad": 0.054,
+                    "source": "fused",
+                    "confidence": 0.99,
+                },
+                {
+                    "id": 2,
+                    "label": "ball",
+                    "distance_m": 1.75,
+                    "bearing_rad": 0.026,
+                    "source": "fused",
+                    "confidence": 0.98,
+                },
+            ],
+        },
+    )
+    view.on_message("sectors", "robot1", {"distances_m": [1.0, None] * 8})
+    now = time.monotonic()
+    block = view.render("ranging listen: ranging/*/… via tcp/127.0.0.1:7448 (peer); Ctrl-C quits", now=now).splitlines()
+    assert all(len(line) <= 80 for line in block), block
+    assert len(block) <= 9
+    assert block[1] == "robot robot1 (alive)  ok: running"
+    assert block[2] == "  30.0 fps  latency 6.8 ms (p95 14.9)  skew 0.0 ms  pairs 691  dropped 0"
+    assert block[3] == "  cameras ok  serial connected  zenoh connected"
+    assert "    ball#1 1.04 m +3.1° fused conf 0.99" in block
+    assert not any("old" in line for line in block)
+    # the service stopped (Ctrl-C): its token goes, the last status and objects are shown as old
+    view.on_message("alive", "robot1", {"alive": False})
+    later = view.render("hdr", now=now + 12).splitlines()
+    assert later[1].startswith("robot robot1 (gone)  ok: running  [status 12 s old]")
+    assert any(line.startswith("  objects seq 691: 2  [12 s old]") for line in later)
+
+
+def test_close_while_another_thread_publishes(router, endpoint):
+    """SIGTERM path: the pipeline thread may still publish while close() runs; nothing raises."""
+    out = ZenohOutput(zc("peer", connect=[endpoint]), "r1")
+    errors = []
+    results = []
+
+    done = threading.Event()
+
+    def publisher():
+        try:
+            i = 0
+            while not done.is_set():
+                results.append(out.publish_objects({"seq": i, "objects": []}))
+                i += 1
+        except Exception as exc:  # noqa: BLE001 - the test reports any exception
+            errors.append(exc)
+
+    thread = threading.Thread(target=publisher)
+    thread.start()
+    time.sleep(0.02)
+    t0 = time.monotonic()
+    out.close()
+    closed_in = time.monotonic() - t0
+    time.sleep(0.05)
+    done.set()
+    thread.join(10)
+    assert errors == [] and closed_in < 2.0
+    assert results and results[-1] is False  # after close: dropped, not raised
+    assert out.stats()["state"] == "closed"
+    out.close()  # idempotent
