@@ -40,7 +40,7 @@ worst 0.14 %, confidence ≈ 0.6. (Measured before issue 9's matcher changes —
 too-close look; on stereo as of fff4730 the same ``--poses 6`` gives CBMA 0.023 % / 0.35 %,
 StereoBM 0.052 % / 0.24 %.)
 
-The test (tests/test_depth.py) imports `board_cases`, `render_case` and `measure_case` from here,
+The test (tests/unit/fusion/test_depth.py) imports `board_cases`, `render_case` and `measure_case` from here,
 so the by-hand table and the asserted targets measure the same thing.
 
 **Issue 9's rig and target** (``--rig issue9``: f = 293 px, B = 16 cm, 320×240; ``--focal-px`` /

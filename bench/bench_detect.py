@@ -1,5 +1,5 @@
 """Cost of the colour detector on the demo's pairs: `service.detect.colour.detect_colour` against the
-pure-numpy code it replaced (tests/detect_reference.py) and OpenCV's StereoBM, in the same run.
+pure-numpy code it replaced (tests/oracles/detect_reference.py) and OpenCV's StereoBM, in the same run.
 
     .venv/bin/python bench/bench_detect.py [--frames 200] [--step 1]
 
@@ -27,7 +27,7 @@ from service.core.config import load_config  # noqa: E402
 from service.detect import colour as detect  # noqa: E402
 from service.detect.classes import classes_from_config  # noqa: E402
 from service.sim.build import make_sim  # noqa: E402
-from tests import detect_reference as reference  # noqa: E402
+from tests.oracles import detect_reference as reference  # noqa: E402
 
 
 def main(argv=None) -> int:

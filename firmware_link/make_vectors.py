@@ -2,9 +2,9 @@
 
     python -m firmware_link.make_vectors [--check]
 
-The vectors are a contract: the Python implementation (tests/test_framing.py), the C
+The vectors are a contract: the Python implementation (tests/unit/firmware_link/test_framing.py), the C
 reference (firmware_link/c/test_host.c) and a decoder written from PROTOCOL.md alone
-(tests/link_spec_decoder.py) must all agree with the file.  ``--check`` exits 1 when the file
+(tests/oracles/link_spec_decoder.py) must all agree with the file.  ``--check`` exits 1 when the file
 differs from what this script would write (the format changed under the vectors).
 
 Layout (the C host test relies on it): a JSON object whose ``"vectors"`` list holds one

@@ -9,7 +9,7 @@ Writes into that folder, from the rendered rig of two distorting webcams (`servi
 * ``rig.yaml`` — that rig's stereo calibration (exact: the renderer's own cameras);
 * ``truth_raw.csv`` — floor points of the photo in its raw pixels with their true ground distance;
 * ``expected.json`` — what ``ranging table build`` / ``table report`` give on them (the README's
-  figures; ``tests/test_table_raw_photo.py`` checks the build still gives them).
+  figures; ``tests/unit/calibration_tables/test_table_raw_photo.py`` checks the build still gives them).
 
 ``--check`` builds from the files present and compares with ``expected.json`` instead of writing.
 """

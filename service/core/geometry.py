@@ -286,7 +286,7 @@ class RigGeometry:
         return self.origin + d * t[..., None]
 
     # -- one point, plain floats (the per-object hot path; same results as the array methods
-    #    above up to float rounding, see tests/test_fusion.py)
+    #    above up to float rounding, see tests/unit/fusion/test_fusion.py)
 
     def ray_point(self, u: float, v: float) -> tuple[float, float, float]:
         """World direction (camera z component 1) through one pixel: `rays` for one point."""

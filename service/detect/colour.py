@@ -377,7 +377,7 @@ def _blob_contours(mask: np.ndarray) -> tuple:
     specular highlight (desaturated) into one blob. Both run on the bbox of the mask's nonzero
     pixels grown by `_MORPH_PAD` only: the opening never grows the mask and the closing grows it
     by at most 1 px before it erodes, so the pixels the crop leaves out are zero either way and
-    the contours are those of the whole-image operations (tests/test_detect_kernels.py checks).
+    the contours are those of the whole-image operations (tests/unit/detect/test_detect_kernels.py checks).
     """
     bx, by, bw, bh = cv2.boundingRect(mask)
     if bw == 0 or bh == 0:

@@ -14,7 +14,8 @@ pass each:
   caller's generator, refine the best twice, accept or stop).
 
 Sums run in a plain loop rather than numpy's pairwise/BLAS order: results agree with the numpy
-versions to ~1e-12 px (tests/test_detect_kernels.py compares them against tests/detect_reference.py).
+versions to ~1e-12 px (tests/unit/detect/test_detect_kernels.py compares them against
+tests/oracles/detect_reference.py).
 Kept apart from detect.py so that editing detect.py does not invalidate numba's on-disk cache.
 """
 

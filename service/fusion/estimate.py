@@ -230,7 +230,7 @@ def rim_disparity(
     Notes
     -----
     One compiled pass (`service.fusion.kernels.rim_costs`): memberships and exact integer SSD.
-    tests/fusion_reference.py keeps the OpenCV version it replaced (float32 SSD), the reference
+    tests/oracles/fusion_reference.py keeps the OpenCV version it replaced (float32 SSD), the reference
     it is tested against.
     """
     _check_hsv_pair(left_hsv, right_hsv)

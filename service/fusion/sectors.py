@@ -8,7 +8,7 @@ What counts as an obstacle: a stereo point clearly above the floor, i.e. whose d
 the bare floor's at its pixel by more than the matcher's error (the floor itself is not an
 obstacle), below ``max_height_cm`` and within ``max_distance_cm`` on the floor.
 
-The per-point loops are compiled (`service.fusion.sector_kernels`; tests/sectors_reference.py keeps the
+The per-point loops are compiled (`service.fusion.sector_kernels`; tests/oracles/sectors_reference.py keeps the
 numpy code they replaced, which the tests compare them with).
 """
 
