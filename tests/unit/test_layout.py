@@ -12,39 +12,23 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 MAX_LINES = 600
 
-# service's stages and what each may import (besides itself); calibration_tables and
-# firmware_link are the two other top-level packages. A DAG: the test below checks it too.
-ALLOWED = {
-    "service.core": {"firmware_link"},  # errors re-exports firmware_link.errors.LinkError
-    "service.stereo": {"service.core"},
-    "service.calib": {"service.core"},
-    "calibration_tables": {"service.core"},
-    "service.detect": {"service.core", "service.stereo"},
-    "service.fusion": {"service.core", "service.stereo", "service.detect", "service.calib", "calibration_tables"},
-    "service.sim": {
-        "service.core",
-        "service.stereo",
-        "service.detect",
-        "service.fusion",
-        "service.calib",
-        "calibration_tables",
-    },
-    "service.wire": {"service.core", "service.fusion"},  # message formats: msgpack, ROS 2 CDR, Foxglove
-    "service.io": {"service.core", "service.calib", "service.sim", "service.wire", "firmware_link"},
-    "service.daemon": {
-        "service.core",
-        "service.stereo",
-        "service.detect",
-        "service.fusion",
-        "service.calib",
-        "service.io",
-        "service.sim",
-        "service.wire",
-        "calibration_tables",
-        "firmware_link",
-    },
-    "firmware_link": set(),
-}
+# The layers, bottom up (ARCHITECTURE.md, "Who may import whom"): a stage may import the stages of
+# the layers below its own; the layer of stereo, calib and calibration_tables sees only core.
+LAYERS = [
+    ["firmware_link"],
+    ["service.core"],
+    ["service.stereo", "service.calib", "calibration_tables"],
+    ["service.detect"],
+    ["service.fusion"],
+    ["service.wire"],
+    ["service.sim"],
+    ["service.io"],
+    ["service.daemon"],
+]
+ALLOWED = {stage: {s for lower in LAYERS[:k] for s in lower} for k, layer in enumerate(LAYERS) for stage in layer}
+ALLOWED["firmware_link"] = set()  # a standalone package: nothing of the project
+for stage in ("service.stereo", "service.calib", "calibration_tables"):
+    ALLOWED[stage] = {"service.core"}
 SOURCE_PACKAGES = ("service", "calibration_tables", "firmware_link")
 
 
