@@ -63,6 +63,14 @@ class SerialLink:
         How long one read waits (s): how fast the reader notices ``close()`` or a failed write
         on ports that cannot cancel a read (both cancel it where the port can: posix, loop://).
         Each timeout wakes the reader thread (20 wake-ups/s at 0.05 s cost ~3 ms of CPU a second).
+    preamble
+        Bytes written first on every (re)connect: ``b"\\x00"`` ends whatever partial COBS frame
+        the controller holds; ``b""`` for another protocol on the line (MAVLink).
+    on_receive
+        For another protocol on the line: called with every chunk of bytes read (from the link's
+        thread; exceptions it raises are logged and ignored) instead of the COBS decoder. The
+        ``send_*`` frames of PROTOCOL.md are then not used: the caller sends its own bytes with
+        `send_raw`.
     """
 
     def __init__(
@@ -75,6 +83,8 @@ class SerialLink:
         reconnect_min_s: float = 0.05,
         reconnect_max_s: float = 0.5,
         read_timeout_s: float = 0.25,
+        preamble: bytes = b"\x00",
+        on_receive: Callable[[bytes], None] | None = None,
     ):
         if not isinstance(url, str) or not url:
             raise ValueError(f"url must be a non-empty string, got {url!r}")
@@ -90,6 +100,8 @@ class SerialLink:
         self.on_state_change = on_state_change
         self._backoff = (float(reconnect_min_s), float(reconnect_max_s))
         self._read_timeout_s = float(read_timeout_s)
+        self._preamble = bytes(preamble)
+        self._on_receive = on_receive
 
         self._lock = threading.Lock()  # counters, queue, selection, seq
         self._queue_ready = threading.Condition(self._lock)
@@ -204,6 +216,18 @@ class SerialLink:
         if self._selected(fr.SELECT_SECTORS):
             self._enqueue(fr.TYPE_SECTORS, t_ms, fr.pack_sectors(first_bearing_cdeg, step_cdeg, distances_mm))
 
+    def send_raw(self, data: bytes) -> None:
+        """Queue ready bytes as one item (another protocol's whole frames: sent as they are, or
+        dropped whole when the queue is full)."""
+        data = bytes(data)
+        if not data:
+            return
+        with self._lock:
+            if self._port is None:
+                self._counts["frames_discarded"] += 1
+                return
+            self._push(data)
+
     @property
     def selection(self) -> int:
         """The stream mask the controller selected (framing.SELECT_*; all after a (re)connect)."""
@@ -251,11 +275,15 @@ class SerialLink:
                 return
             frame = fr.encode_frame(ptype, self._seq, t_ms, payload)
             self._seq = (self._seq + 1) & 0xFFFF
-            if len(self._queue) >= self.queue_frames:
-                self._queue.popleft()
-                self._counts["frames_dropped"] += 1
-            self._queue.append(frame)
-            self._queue_ready.notify_all()
+            self._push(frame)
+
+    def _push(self, frame: bytes) -> None:
+        # under self._lock
+        if len(self._queue) >= self.queue_frames:
+            self._queue.popleft()
+            self._counts["frames_dropped"] += 1
+        self._queue.append(frame)
+        self._queue_ready.notify_all()
 
     def _set_state(self, state: str) -> None:
         with self._lock:
@@ -299,7 +327,8 @@ class SerialLink:
     def _connect(self) -> None:
         port = self._open_port()
         try:
-            port.write(b"\x00")  # ends whatever partial frame the controller holds
+            if self._preamble:
+                port.write(self._preamble)  # b"\x00" ends whatever partial frame the controller holds
         except (serial.SerialException, OSError):
             port.close()
             raise
@@ -371,7 +400,12 @@ class SerialLink:
                 raise serial.SerialException("write failed")
             waiting = port.in_waiting
             data = port.read(waiting if waiting else 1)
-            if data:
+            if data and self._on_receive is not None:
+                try:
+                    self._on_receive(data)
+                except Exception:  # a caller's callback must not kill the link's thread
+                    log.exception("serial link on_receive callback failed")
+            elif data:
                 for packet in self._decoder.feed(data):
                     self._handle(packet)
 

@@ -106,10 +106,7 @@ def _check_robot_id(value: str) -> str | None:
 def _check_camera_url(value: str) -> str | None:
     if value == "" or value.startswith(("v4l2:", "file:", "sim:", "mcap:")):
         return None
-    return (
-        'a source URL: "v4l2:/dev/...", "file:DIR", "mcap:FILE", "sim:" '
-        '(or "" for the right view of file:/mcap:/sim:)'
-    )
+    return 'a source URL: "v4l2:/dev/...", "file:DIR", "mcap:FILE", "sim:" (or "" for the right view of the others)'
 
 
 _ROS_TOKEN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")  # one ROS 2 name token (rcl's rules)

@@ -13,7 +13,7 @@ import dataclasses
 import logging
 from dataclasses import dataclass
 
-from calibration_tables.table import load_table
+from calibration_tables.table import load_table, table_from_bytes
 from service.calib.calibration import Rectification, StereoCalibration, load_calibration
 from service.core.errors import CalibrationError, ConfigError
 from service.core.geometry import RigGeometry
@@ -132,12 +132,15 @@ def assemble(config, *, sim=None, progress=None) -> Parts:
 
 
 def load_rig_calibration(config, sim=None) -> StereoCalibration:
-    """The calibration file of ``config``, else the sim's own; checked against the cameras' size."""
+    """The calibration file of ``config``, else the sim's own (or an ``mcap:`` recording's attached
+    one); checked against the cameras' size."""
     size = (config.cameras.width, config.cameras.height)
     if config.calibration:
         calibration = load_calibration(config.calibration)
     elif sim is not None:
         calibration = sim.calibration()
+    elif (recorded := _recorded(config, "calibration")) is not None:
+        calibration = recorded
     else:
         raise ConfigError(
             "calibration: a calibration file is needed for camera and file: sources "
@@ -152,10 +155,25 @@ def load_rig_calibration(config, sim=None) -> StereoCalibration:
     return calibration
 
 
+def _recorded(config, what: str):
+    """An ``mcap:`` recording's attached calibration (parsed) or table (name, bytes); None without."""
+    if not config.cameras.left.startswith("mcap:"):
+        return None
+    # imported here: reading a recording's attachments opens no device, and the other sources
+    # assemble without any service.io module
+    from service.io.cameras import mcap
+
+    return (mcap.recorded_calibration if what == "calibration" else mcap.recorded_table)(config.cameras)
+
+
 def load_floor_table(config, sim=None):
-    """The floor table file of ``config``, else the sim's (None: none, or the sim's cannot be built)."""
+    """The floor table file of ``config``, else the sim's or an ``mcap:`` recording's attached one
+    (None: none, or the sim's cannot be built)."""
     if config.table:
         return load_table(config.table, image_size=(config.cameras.width, config.cameras.height))
+    if (recorded := _recorded(config, "table")) is not None:
+        name, data = recorded
+        return table_from_bytes(data, source=name, image_size=(config.cameras.width, config.cameras.height))
     if sim is not None:
         try:
             return sim_table(sim)

@@ -1,7 +1,9 @@
 """`Daemon`: ``ranging serve`` — source → processor → Zenoh + serial, status at 1 Hz, systemd, signals.
 
 `Daemon.setup` assembles the parts that need no device (`service.daemon.assemble`), then opens
-the devices in named steps: the frame source, the Zenoh session, the serial link. `Daemon.run`
+the devices in named steps: the frame source, the Zenoh session, the serial link, and the optional
+outputs the configuration enables (`service.daemon.outputs`: ROS 2, Foxglove, the MCAP recording,
+MAVLink on the serial link; all off by default). `Daemon.run`
 runs the processor on each pair in the main thread; Zenoh and the serial link have their own
 threads (the queryable is answered from the latest result, an immutable snapshot). The daemon runs
 OpenCV single-threaded (see `Daemon.setup`).
@@ -24,6 +26,7 @@ from service.core.memory import drop_library_text, release_free_memory
 from service.core.model import StereoPair
 from service.daemon.assemble import assemble
 from service.daemon.health import Health, heartbeat_state, serial_summary
+from service.daemon.outputs import Outputs
 from service.daemon.processor import FrameProcessor
 from service.fusion import depth
 from service.io import cameras as camera
@@ -86,6 +89,7 @@ class Daemon:
         self.source = self.zenoh = self.link = self.relay = None
         self.sim = None
         self.processor: FrameProcessor | None = None
+        self.outputs = Outputs(config)  # opens nothing until setup
         self.health = Health(
             row_error_max_px=config.stereo.row_error_max_px, simulated=not config.cameras.left.startswith("v4l2:")
         )
@@ -134,6 +138,7 @@ class Daemon:
         self._open_source(steps)
         self._open_zenoh(steps)
         self._open_serial(steps)
+        self._open_outputs(steps, parts)
         release_free_memory()
         freed = drop_library_text("libllvmlite")  # the kernels are loaded (warm-up): LLVM is idle from now on
         log.info("JIT compiler pages handed back: %d MB", freed)
@@ -160,9 +165,18 @@ class Daemon:
             url = self.relay.service_path
             self.announce(f"serial: {self.relay.user_path} (pseudo-terminal; frames per firmware_link/PROTOCOL.md)")
         if url:
-            self.link = SerialLink(url, cfg.serial.baud, queue_frames=cfg.serial.queue_frames)
+            options = self.outputs.serial_options()  # MAVLink: no COBS preamble, inbound bytes read raw
+            self.link = SerialLink(url, cfg.serial.baud, queue_frames=cfg.serial.queue_frames, **options)
             self.link.start()
         steps.done("serial")
+
+    def _open_outputs(self, steps: _SetupSteps, parts) -> None:
+        """ROS 2, Foxglove, the MCAP recording, MAVLink: those the configuration enables."""
+        if not self.outputs.enabled:
+            return
+        steps.step("opening the outputs (ROS 2, Foxglove, recording, MAVLink)")
+        self.outputs.open(parts, self.processor, zenoh=self.zenoh, link=self.link, announce=self.announce)
+        steps.done("outputs")
 
     def _announce_endpoints(self) -> None:
         cfg = self.config
@@ -205,6 +219,7 @@ class Daemon:
                 now_s = time.monotonic()
                 if end_s is not None and now_s >= end_s:
                     break
+                self.outputs.tick(now_s)
                 if now_s >= next_status_s:
                     self._status(now_s, notify=True)
                     next_status_s = max(next_status_s + period_s, now_s + 0.5 * period_s)
@@ -233,6 +248,7 @@ class Daemon:
 
     def _handle(self, pair: StereoPair) -> None:
         """Process one pair and publish its objects and sectors (Zenoh, serial); a bad pair is counted."""
+        self.outputs.pair(pair)
         try:
             result = self.processor.process(pair)
         except Exception as exc:  # one bad frame never stops the service: count, log (rate-limited), go on
@@ -265,7 +281,8 @@ class Daemon:
             )
         if pair.truth is not None:
             self.zenoh.publish_truth(messages.truth_message(seq=seq, truth=pair.truth))
-        if self.link is not None:
+        self.outputs.frame(seq, pair, result)
+        if self.link is not None and self.outputs.mavlink is None:
             t_ms = (pair.mono_ns // 1_000_000) & 0xFFFFFFFF
             self.link.send_objects(messages.serial_objects(result.estimates, self.processor.class_ids), t_ms)
             if scan is not None:
@@ -309,9 +326,13 @@ class Daemon:
             zenoh={k: v for k, v in zenoh_stats.items() if isinstance(v, (int, float, str, bool))},
             stereo=self._stereo_status(),
         )
+        if self.outputs.enabled:
+            message["serial"].update(self.outputs.serial_summary())
+            message["outputs"] = self.outputs.stats()
         if self.zenoh is not None:
             self.zenoh.publish_status(message)
-        if self.link is not None:
+        self.outputs.status(message, state=state, final=final, frames=self.counts["frames"])
+        if self.link is not None and self.outputs.mavlink is None:
             code = heartbeat_state(state, final=final, frames=self.counts["frames"])
             self.link.send_heartbeat(*messages.serial_heartbeat(code, fps, bits), monotonic_ms() & 0xFFFFFFFF)
         if notify:
@@ -347,6 +368,7 @@ class Daemon:
                 self._status(time.monotonic(), notify=True, final=True)
         except Exception as exc:  # the final status is best effort; closing must still happen
             log.warning("final status not sent: %s", exc)
+        self.outputs.close()  # before the link and the Zenoh session they write to
         for name in ("link", "zenoh", "source", "relay"):
             part = getattr(self, name)
             if part is None:

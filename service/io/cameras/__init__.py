@@ -6,6 +6,8 @@ One module per URL scheme, found by the scheme's name (``cameras.left = "<scheme
 - `service.io.cameras.v4l2` — ``v4l2:/dev/...`` (``cameras.left`` and ``cameras.right``): two
   UVC webcams, captured in a thread, reopened with backoff when one vanishes.
 - `service.io.cameras.file` — ``file:DIR`` (one URL, both views): a recording replayed.
+- `service.io.cameras.mcap` — ``mcap:FILE`` (one URL, both views): an MCAP recording replayed,
+  its attached calibration and table used when the config names none.
 - `service.io.cameras.sim` — ``sim:`` (one URL, both views): the simulated rig
   (`service.sim.source.SimSource`), truth attached.
 
@@ -36,7 +38,7 @@ __all__ = [
     "read_stamps",
 ]
 
-SCHEMES = ("v4l2", "file", "sim")  # the scheme modules of this package, in the order messages list them
+SCHEMES = ("v4l2", "file", "mcap", "sim")  # the scheme modules of this package, in the order messages list them
 
 
 def _scheme_module(url: str):
