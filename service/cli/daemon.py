@@ -3,10 +3,15 @@
 ``ranging serve --demo`` runs anywhere without hardware: the simulated rig, its own calibration and
 floor table (built with the table builder at start, cached), Zenoh as a peer on loopback, the
 serial link on a pseudo-terminal it creates and prints (unless ``serial.url`` is set).
+
+``ranging serve --record FILE.mcap`` (``record.mcap``) also records an MCAP file: both views as
+captured, the objects, the scan and the status, the calibration and the table attached; replay it
+with ``--set cameras.left=mcap:FILE.mcap`` (no other file needed).
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import sys
@@ -40,6 +45,13 @@ def register(subparsers) -> None:
         help="simulated rig, its own calibration and table, Zenoh peer on loopback, serial on a new pty",
     )
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds (tests, benchmarks)")
+    p.add_argument(
+        "--record",
+        metavar="FILE.mcap",
+        default=None,
+        help="also record an MCAP file (a new file): both views, objects, scan, status, calibration and table "
+        "(= --set record.mcap=FILE.mcap); replay with --set cameras.left=mcap:FILE.mcap",
+    )
     p.set_defaults(func=run_serve)
 
 
@@ -50,7 +62,12 @@ def run_serve(args) -> int:
 
     if args.duration is not None and not args.duration > 0:
         raise ValueError(f"--duration must be a positive number of seconds, got {args.duration}")
-    config = load_config(args.config, args.overrides, demo=args.demo)
+    overrides = list(args.overrides)
+    if args.record is not None:
+        if not args.record.endswith(".mcap"):
+            raise ValueError(f"--record {args.record!r}: an MCAP file name ending in .mcap")
+        overrides.append(f"record.mcap={json.dumps(args.record)}")
+    config = load_config(args.config, overrides, demo=args.demo)
 
     def announce(line: str) -> None:
         print(line, flush=True)

@@ -2,7 +2,7 @@
 
     ranging listen [--robot ID] [--connect ENDPOINT] [--mode peer|client] [--config FILE] [--set K=V]
                    [--seconds S] [--count N] [--wait S]
-    ranging record --left URL [--right URL] --out DIR [--count N] [--seconds S] [--fps F]
+    ranging record --left URL [--right URL] --out DIR|FILE.mcap [--count N] [--seconds S] [--fps F]
                    [--config FILE] [--set K=V]
 
 ``listen`` shows a robot's objects and status live: one block refreshed in place on a terminal,
@@ -15,6 +15,11 @@ source: live cameras (``--left v4l2:/dev/ranging/left --right v4l2:/dev/ranging/
 ``sim:`` rig or another recording. It stops after ``--count`` pairs, ``--seconds``, at the end of
 a recording, when the cameras have not opened for ``cameras.fail_after_s``, or on Ctrl-C (what
 was written stays valid). It exits 1 when no pair was recorded, naming the source's problem.
+With ``--out FILE.mcap`` (a name ending in ``.mcap``) it writes one MCAP file instead (`service.cli.record_mcap`;
+`service.io.mcap_files.McapRecorder`: both views as foxglove.CompressedImage, capture times as log
+times; the calibration attached, and CameraCalibration channels, when there is one: the config's
+``calibration``, the sim's own or an ``mcap:`` source's; the floor table likewise), which
+``cameras.left = "mcap:FILE"`` replays with no other file and Foxglove opens as it is.
 
 ``listen`` exits 1 with one line ("nothing received from <robot> at <endpoint> in N s") when no
 message at all arrives within ``--wait`` seconds (or within ``--seconds``).
@@ -77,12 +82,15 @@ def register(subparsers) -> None:
 
     record = subparsers.add_parser(
         "record",
-        help="record stereo pairs to a file: recording (NNNNNN_L.png, NNNNNN_R.png, stamps.csv)",
-        description="Record pairs from any source (v4l2:, sim:, file:) in the file: format.",
+        help="record stereo pairs: a file: folder (NNNNNN_L.png, NNNNNN_R.png, stamps.csv) or FILE.mcap",
+        description="Record pairs from any source (v4l2:, sim:, file:, mcap:) in the file: format, "
+        "or as one MCAP file when --out ends in .mcap (with the calibration and table attached).",
     )
-    record.add_argument("--left", required=True, metavar="URL", help="v4l2:/dev/..., sim: or file:DIR")
+    record.add_argument("--left", required=True, metavar="URL", help="v4l2:/dev/..., sim:, file:DIR or mcap:FILE")
     record.add_argument("--right", default="", metavar="URL", help="the right camera (v4l2: only)")
-    record.add_argument("--out", required=True, metavar="DIR", help="output folder (new or empty)")
+    record.add_argument(
+        "--out", required=True, metavar="DIR|FILE.mcap", help="output folder (new or empty), or a new .mcap file"
+    )
     record.add_argument("--count", type=int, default=None, metavar="N", help="stop after N pairs")
     record.add_argument("--seconds", type=float, default=None, metavar="S", help="stop after S seconds")
     record.add_argument("--fps", type=float, default=None, help="source rate (cameras.fps; 0 = as fast as possible)")
@@ -187,13 +195,22 @@ def _record_config(args: argparse.Namespace):
 
 def run_record(args: argparse.Namespace) -> int:
     """``ranging record``."""
+    from service.cli.record_mcap import run_record_mcap
     from service.io.cameras import open_pair_source
 
     _check_limits(args.count, args.seconds)
     config = _record_config(args)
+    stop = threading.Event()
+    if str(args.out).endswith(".mcap"):
+        previous = signal.getsignal(signal.SIGTERM)
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        try:
+            summary = run_record_mcap(args, config, stop)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+        return _record_report(args, summary)
     check_writable(args.out, is_dir=True)  # before the cameras are opened
     source = open_pair_source(config.cameras, sim_config=config.sim)
-    stop = threading.Event()
     previous = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
@@ -203,6 +220,11 @@ def run_record(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
         source.close()
+    return _record_report(args, summary)
+
+
+def _record_report(args: argparse.Namespace, summary: dict) -> int:
+    """The line ``record`` ends with; 1 when no pair was recorded."""
     state = summary["source"]
     extra = f" ({state.get('state')}: {state.get('detail')})" if state.get("state") not in ("ok", "ended") else ""
     if summary["pairs"] == 0:
