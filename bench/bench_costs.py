@@ -1,6 +1,6 @@
 """CBMA's matching costs compared: accuracy as captured and with a second camera's exposure, and speed.
 
-    .venv/bin/python bench/bench_costs.py [--seeds 3] [--speed-repeat 20]
+    .venv/bin/python -m bench.bench_costs [--seeds 3] [--speed-repeat 20]
 
 Every scene of ../shared/data (11 Middlebury, ETH3D playground, KITTI 2012 and 2015; else the
 vendored Tsukuba) is matched by StereoBM(13), StereoSGBM(5) and CBMA(13) with each cost
@@ -32,7 +32,6 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 from service.sim.degrade import Exposure, apply_exposure, random_exposure  # noqa: E402
 from service.stereo import evaluation  # noqa: E402

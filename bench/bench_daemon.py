@@ -1,6 +1,6 @@
 """Measure the demo's targets: run ``ranging serve --demo`` and watch it over Zenoh and /proc.
 
-    .venv/bin/python bench/bench_daemon.py [--seconds 20] [--warmup 5] [--skip-first-pass]
+    .venv/bin/python -m bench.bench_daemon [--seconds 20] [--warmup 5] [--skip-first-pass]
 
 Prints: objects messages/s received on Zenoh, pairs dropped (the status counters), the daemon's
 capture→publish latency (median / p95, from its status messages: monotonic capture stamp to after
@@ -42,7 +42,6 @@ import numpy as np
 import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def _free_port() -> int:
@@ -64,9 +63,13 @@ def _rss_mb(pid: int) -> float:
 
 
 def _cpu_breakdown(n: int = 60) -> dict:
-    """CPU ms per frame (process time, this process) of the demo's parts, with StereoBM for scale."""
+    """CPU ms per frame (process time, this process) of the demo's parts, with StereoBM for scale.
+
+    The pipeline: the daemon's loop (`Daemon.run`) on ``n`` prepared sim pairs (`bench.timing.ReplaySource`).
+    """
     import cv2
 
+    from bench.timing import ReplaySource
     from service.core.config import load_config
     from service.core.model import StereoPair
     from service.daemon.loop import Daemon
@@ -75,30 +78,31 @@ def _cpu_breakdown(n: int = 60) -> dict:
     config = load_config(None, ['zenoh.listen=["tcp/127.0.0.1:%d"]' % _free_port(), "serial.url=loop://"], demo=True)
     daemon = Daemon(config, announce=lambda line: None)
     daemon.setup()
-    try:
-        sim, proc = daemon.sim, daemon.processor
-        pairs = []
-        t = time.process_time()
-        for i in range(n):
-            pairs.append(sim.pair(i))
-        sim_ms = (time.process_time() - t) / n * 1000
-        t = time.process_time()
-        for i, (left, right, truth) in enumerate(pairs):
-            daemon._handle(StereoPair(left, right, time.time_ns(), time.monotonic_ns(), i, truth=truth))
-        handle_ms = (time.process_time() - t) / n * 1000
-        gl, gr = cv2.cvtColor(pairs[0][0], cv2.COLOR_BGR2GRAY), cv2.cvtColor(pairs[0][1], cv2.COLOR_BGR2GRAY)
-        bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
+    sim, proc = daemon.sim, daemon.processor
+    pairs = []
+    t = time.process_time()
+    for i in range(n):
+        pairs.append(sim.pair(i))
+    sim_ms = (time.process_time() - t) / n * 1000
+    done = {}
+    daemon.source.close()  # the prepared pairs replace the sim source
+    daemon.source = ReplaySource(
+        pairs, stop=daemon.request_stop, on_pass=lambda _: done.setdefault("t", time.process_time())
+    )
+    t = time.process_time()
+    daemon.run(install_signals=False)  # closes the daemon's parts when the pairs are through
+    handle_ms = (done["t"] - t) / n * 1000
+    gl, gr = cv2.cvtColor(pairs[0][0], cv2.COLOR_BGR2GRAY), cv2.cvtColor(pairs[0][1], cv2.COLOR_BGR2GRAY)
+    bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
+    bm.compute(gl, gr)
+    t = time.process_time()
+    for _ in range(n):
         bm.compute(gl, gr)
-        t = time.process_time()
-        for _ in range(n):
-            bm.compute(gl, gr)
-        bm_ms = (time.process_time() - t) / n * 1000
-        stages = {}
-        for i, (left, right, _) in enumerate(pairs[:20]):
-            for k, v in proc.process(StereoPair(left, right, 0, 0, i)).timings_ms.items():
-                stages.setdefault(k, []).append(v)
-    finally:
-        daemon._shutdown()
+    bm_ms = (time.process_time() - t) / n * 1000
+    stages = {}
+    for i, (left, right, _) in enumerate(pairs[:20]):
+        for k, v in proc.process(StereoPair(left, right, 0, 0, i)).timings_ms.items():
+            stages.setdefault(k, []).append(v)
     return {
         "sim": sim_ms,
         "pipeline": handle_ms,

@@ -1,6 +1,6 @@
 """Where the demo daemon's CPU goes: per thread, and the main thread's loop split up.
 
-    .venv/bin/python bench/bench_daemon_threads.py [--warmup 22] [--seconds 12] [--set key=value ...]
+    .venv/bin/python -m bench.bench_daemon_threads [--warmup 22] [--seconds 12] [--set key=value ...]
 
 Runs the `ranging serve --demo` daemon in this process (`Daemon.setup` + `Daemon.run`, the
 demo's pseudo-terminal serial link, Zenoh peer on a free loopback port) with a Zenoh subscriber
@@ -8,14 +8,15 @@ to ``ranging/**`` in a child process (so the daemon's Zenoh threads do the work 
 someone listens). After ``--warmup`` s it measures ``--seconds`` s: CPU of every thread from
 ``/proc/self/task/*/schedstat`` (ns on CPU, kernel time included) in ms per processed pair, named
 by Python's thread names (native threads by their ``comm``: Zenoh's ``tx-0``/``net-0``; an
-unnamed ``python`` one is a library's pool), and in the main thread the CPU of ``_handle``,
-``FrameProcessor.process``, the source's ``read`` (the sim's JPEG decode) and ``_status``.
+unnamed ``python`` one is a library's pool), and in the main thread the CPU of
+``FrameProcessor.process``, the source's ``read`` (the sim's JPEG decode) and the loop's work on
+each pair between two reads (the processor, messages, Zenoh puts and serial frames, the 1 Hz
+status: `bench.timing.CpuTimers.time_loop`).
 """
 
 from __future__ import annotations
 
 import argparse
-import collections
 import os
 import socket
 import subprocess
@@ -24,8 +25,7 @@ import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from bench.timing import CpuTimers
 
 SUBSCRIBER = """
 import os, sys, time, zenoh
@@ -74,37 +74,18 @@ def main() -> int:
     config = load_config(None, [f'zenoh.listen=["tcp/127.0.0.1:{port}"]'] + args.overrides, demo=True)
     daemon = Daemon(config, announce=lambda line: None)
     daemon.setup()
-    acc: dict[str, float] = collections.defaultdict(float)
-    calls: collections.Counter = collections.Counter()
-    measuring = threading.Event()
-
-    def wrap(obj, name: str, key: str) -> None:
-        f = getattr(obj, name)
-
-        def timed(*a, **k):
-            if not measuring.is_set():
-                return f(*a, **k)
-            t = time.thread_time()
-            try:
-                return f(*a, **k)
-            finally:
-                acc[key] += time.thread_time() - t
-                calls[key] += 1
-
-        setattr(obj, name, timed)
-
-    wrap(daemon, "_handle", "_handle")
-    wrap(daemon, "_status", "_status")
-    wrap(daemon.processor, "process", "process")
-    wrap(daemon.source, "read", "source.read")
+    timers = CpuTimers()
+    timers.enabled = False  # on in the measurement window only
+    timers.wrap(daemon.processor, "process")
+    timers.time_loop(daemon.source)
     result: dict = {}
 
     def controller() -> None:
         time.sleep(args.warmup)
         result.update(a=_cpu_ns(), t0=time.monotonic(), f0=daemon.counts["frames"])
-        measuring.set()
+        timers.enabled = True
         time.sleep(args.seconds)
-        measuring.clear()
+        timers.enabled = False
         result.update(
             b=_cpu_ns(),
             t1=time.monotonic(),
@@ -137,9 +118,10 @@ def main() -> int:
         f"  all threads                    {total:6.3f} ms/pair = "
         f"{100 * total * frames / elapsed / 1e3:.1f} % of a core"
     )
-    for key in ("_handle", "process", "source.read", "_status"):
+    acc, calls = timers.seconds, timers.calls
+    for key in ("loop", "process", "source.read"):
         print(f"  main: {key:12s} {1e3 * acc[key] / max(frames, 1):6.3f} ms/pair ({calls[key]} calls)")
-    print(f"  main: _handle - process {1e3 * (acc['_handle'] - acc['process']) / max(frames, 1):6.3f} ms/pair")
+    print(f"  main: loop - process {1e3 * (acc['loop'] - acc['process']) / max(frames, 1):6.3f} ms/pair")
     sys.stdout.flush()
     sub.wait(timeout=30)
     os._exit(0)  # Zenoh's and numba's teardown is slow; everything is closed

@@ -1,7 +1,7 @@
 """Cost of the colour detector on the demo's pairs: `service.detect.colour.detect_colour` against the
 pure-numpy code it replaced (tests/oracles/detect_reference.py) and OpenCV's StereoBM, in the same run.
 
-    .venv/bin/python bench/bench_detect.py [--frames 200] [--step 1]
+    .venv/bin/python -m bench.bench_detect [--frames 200] [--step 1]
 
 The demo's simulated rig (``ranging serve --demo``'s config: two orange balls) renders
 ``--frames`` left views (every ``--step``-th of its 20 s loop; the sim's views are already
@@ -16,18 +16,37 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from service.core.config import load_config
+from service.detect import colour as detect
+from service.detect.classes import classes_from_config
+from service.sim.build import make_sim
+from tests.oracles import detect_reference as reference
 
-from service.core.config import load_config  # noqa: E402
-from service.detect import colour as detect  # noqa: E402
-from service.detect.classes import classes_from_config  # noqa: E402
-from service.sim.build import make_sim  # noqa: E402
-from tests.oracles import detect_reference as reference  # noqa: E402
+
+def count_blob_paths(run):
+    """``run()`` and how many ball blobs took the single-circle path and how many the RANSAC split.
+
+    Counted with `sys.setprofile` (an observer: the detector runs unchanged, only slower, so this
+    pass is not timed): every blob is one call of the detector's per-blob circle search, and a
+    blob that fails the single-circle test calls the RANSAC split once.
+    """
+    per_blob, split = detect._balls_in_blob.__code__, detect._ransac_circles.__code__
+    calls = {per_blob: 0, split: 0}
+
+    def profile(frame, event, arg):
+        if event == "call" and frame.f_code in calls:
+            calls[frame.f_code] += 1
+
+    sys.setprofile(profile)
+    try:
+        result = run()
+    finally:
+        sys.setprofile(None)
+    return result, {"single circle": calls[per_blob] - calls[split], "RANSAC split": calls[split]}
 
 
 def main(argv=None) -> int:
@@ -49,21 +68,9 @@ def main(argv=None) -> int:
     bm = cv2.StereoBM_create(numDisparities=64, blockSize=15)
     grey = [cv2.cvtColor(v, cv2.COLOR_BGR2GRAY) for v in views[0]]
 
-    # which path each blob takes (the single-circle test of detect._balls_in_blob)
-    paths = {"single circle": 0, "RANSAC split": 0}
-    inner = detect._balls_in_blob
-
-    def counting(contour, blob, x, y, width, height, **kw):
-        found = inner(contour, blob, x, y, width, height, **kw)
-        n_px = float(kw.get("n_px") or cv2.countNonZero(blob.view(np.uint8)))
-        u, v, r = detect._ball_geometry(contour, n_px, width, height)
-        fill, _, _, n_in = detect._disk_support_counts(blob, x, y, u, v, r, width, height)
-        paths["single circle" if fill >= max(kw["min_fill"], 0.85) and n_in >= 0.9 * n_px else "RANSAC split"] += 1
-        return found
-
-    detect._balls_in_blob = counting
-    fast = [detect.detect_colour(left, classes, hsv=hsv) for left, hsv in zip(lefts, hsvs)]
-    detect._balls_in_blob = inner
+    fast, paths = count_blob_paths(
+        lambda: [detect.detect_colour(left, classes, hsv=hsv) for left, hsv in zip(lefts, hsvs)]
+    )
     slow = [reference.detect_colour(left, classes, hsv=hsv) for left, hsv in zip(lefts, hsvs)]
     worst, mismatched = 0.0, 0
     for a, b in zip(fast, slow):

@@ -1,6 +1,6 @@
 """Matcher benchmark: CBMA per stage against StereoBM(13) and StereoSGBM(5), same run, one thread.
 
-    .venv/bin/python bench/bench_matcher.py [--scenes teddy,cones,...] [--repeat 30] [--batches 5]
+    .venv/bin/python -m bench.bench_matcher [--scenes teddy,cones,...] [--repeat 30] [--batches 5]
 
 Real Middlebury scenes (../shared/data/middlebury, else the vendored Tsukuba) resized to 320×240
 (64 disparities) and 640×480 (128 disparities). Times are CPU time of this thread
@@ -17,15 +17,11 @@ import argparse
 import os
 import sys
 import time
-from pathlib import Path
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 from service.stereo import evaluation  # noqa: E402
 from service.stereo import matcher as stereo  # noqa: E402

@@ -1,27 +1,28 @@
 """CPU per demo pair of the daemon's per-pair work outside colour detection and the matcher.
 
-    .venv/bin/python bench/bench_pipeline_rest.py [--pairs 200] [--repeats 3]
+    .venv/bin/python -m bench.bench_pipeline_rest [--pairs 200] [--repeats 3]
 
-Sets the demo daemon up (``serial.url=loop://``, Zenoh on a free loopback port), renders/decodes
-``--pairs`` sim pairs first, then calls ``Daemon._handle`` on them ``--repeats`` times with
-per-function CPU timers (``time.thread_time``). Prints per pair: ``FrameProcessor.process``,
-``detect.detect_colour``, the matcher (``FrameProcessor._disparity``), REST = process minus those
-two (rectify, colour conversions, rim match, fusion, obstacles, sectors), ``_handle`` minus
-``process`` (messages, Zenoh puts, serial frames), and the functions inside REST. Timings
-depend on the machine's load: compare runs made one after the other.
+Sets the demo daemon up (``serial.url=loop://``, Zenoh on a free loopback port), renders
+``--pairs`` sim pairs first, then runs the daemon's loop (`Daemon.run`) on them ``--repeats``
+times over (`bench.timing.ReplaySource`, as fast as it reads them) with CPU timers
+(``time.thread_time``) on public calls (`bench.timing.CpuTimers`). Prints per pair:
+``FrameProcessor.process``, ``detect.detect_colour``, the matcher (`service.stereo.matcher`'s
+``validate_pair`` + ``cbma_stages``, or ``disparity`` for OpenCV's), REST = process minus those
+two (rectify, colour conversions, rim match, fusion, obstacles, sectors), the loop minus
+``process`` (messages, Zenoh puts, serial frames; the 1 Hz status), and the functions inside
+REST ("other": the rest of it — rectification, colour conversions, the plausibility and
+disparity-range checks, the tracker). Timings depend on the machine's load: compare runs made
+one after the other.
 """
 
 from __future__ import annotations
 
 import argparse
-import collections
-import functools
 import socket
-import sys
-import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.timing import CpuTimers, ReplaySource
+
+INSIDE_REST = ("grid_obstacles", "rim_disparity", "estimate_object", "obstacle_points", "sector_scan")
 
 
 def main() -> int:
@@ -33,11 +34,13 @@ def main() -> int:
     import cv2
 
     from service.core.config import load_config
-    from service.core.model import StereoPair
+    from service.daemon import obstacles
     from service.daemon.loop import Daemon
+    from service.daemon.processor import FrameProcessor
     from service.detect import colour as detect
     from service.fusion import estimate as fusion
     from service.fusion import sectors
+    from service.stereo import matcher as stereo
 
     cv2.setNumThreads(1)
     with socket.socket() as s:
@@ -46,53 +49,44 @@ def main() -> int:
     config = load_config(None, [f'zenoh.listen=["tcp/127.0.0.1:{port}"]', "serial.url=loop://"], demo=True)
     daemon = Daemon(config, announce=lambda line: None)
     daemon.setup()
-    try:
-        proc = daemon.processor
-        pairs = [daemon.sim.pair(i) for i in range(args.pairs)]
-        acc: dict[str, float] = collections.defaultdict(float)
+    pairs = [daemon.sim.pair(i) for i in range(args.pairs)]
+    timers = CpuTimers()
+    for owner, names in (
+        (detect, ["detect_colour"]),
+        (fusion, ["rim_disparity", "estimate_object"]),
+        (sectors, ["obstacle_points", "sector_scan"]),
+        (obstacles, ["grid_obstacles"]),
+        (FrameProcessor, ["process"]),
+    ):
+        for name in names:
+            timers.wrap(owner, name)
+    for name in ("validate_pair", "cbma_stages", "disparity"):
+        timers.wrap(stereo, name, key="matcher")
+    n = len(pairs)
+    acc = timers.seconds
 
-        def wrap(owner, name):
-            f = getattr(owner, name)
-
-            @functools.wraps(f)
-            def timed(*a, **k):
-                t = time.thread_time()
-                try:
-                    return f(*a, **k)
-                finally:
-                    acc[name] += time.thread_time() - t
-
-            setattr(owner, name, timed)
-
-        for owner, names in (
-            (detect, ["detect_colour"]),
-            (fusion, ["rim_disparity", "estimate_object"]),
-            (sectors, ["obstacle_points", "sector_scan"]),
-            (type(proc), ["_disparity", "process", "_obstacles", "_right_hsv", "_plausible", "_ball_disparity_range"]),
-            (type(daemon), ["_handle"]),
-        ):
-            for name in names:
-                wrap(owner, name)
-        n = len(pairs)
-        for rep in range(args.repeats):
-            acc.clear()
-            for i, (left, right, truth) in enumerate(pairs):
-                daemon._handle(StereoPair(left, right, time.time_ns(), time.monotonic_ns(), i, truth=truth))
-            rest = acc["process"] - acc["detect_colour"] - acc["_disparity"]
-            print(
-                f"run {rep}: process {1e3 * acc['process'] / n:.3f}, "
-                f"detect_colour {1e3 * acc['detect_colour'] / n:.3f}, "
-                f"matcher {1e3 * acc['_disparity'] / n:.3f}, REST {1e3 * rest / n:.3f}, "
-                f"_handle - process {1e3 * (acc['_handle'] - acc['process']) / n:.3f} ms/pair"
-            )
-        inner = [k for k in acc if k not in ("process", "_handle", "detect_colour", "_disparity")]
+    def report(rep: int) -> None:
+        rest = acc["process"] - acc["detect_colour"] - acc["matcher"]
         print(
-            "inside REST (last run): "
-            + ", ".join(f"{k} {1e3 * acc[k] / n:.3f}" for k in sorted(inner, key=lambda k: -acc[k]))
-            + " ms/pair"
+            f"run {rep}: process {1e3 * acc['process'] / n:.3f}, "
+            f"detect_colour {1e3 * acc['detect_colour'] / n:.3f}, "
+            f"matcher {1e3 * acc['matcher'] / n:.3f}, REST {1e3 * rest / n:.3f}, "
+            f"loop - process {1e3 * (acc['loop'] - acc['process']) / n:.3f} ms/pair"
         )
-    finally:
-        daemon._shutdown()
+        if rep == args.repeats - 1:
+            inner = {k: acc[k] for k in INSIDE_REST}
+            inner["other"] = rest - sum(inner.values())
+            print(
+                "inside REST (last run): "
+                + ", ".join(f"{k} {1e3 * v / n:.3f}" for k, v in sorted(inner.items(), key=lambda kv: -kv[1]))
+                + " ms/pair"
+            )
+        timers.clear()
+
+    daemon.source.close()  # the sim source set-up opened: the prepared pairs replace it
+    daemon.source = ReplaySource(pairs, repeats=args.repeats, stop=daemon.request_stop, on_pass=report)
+    timers.time_loop(daemon.source)
+    daemon.run(install_signals=False)  # closes the daemon's parts when the replay ends
     return 0
 
 

@@ -3,22 +3,18 @@
 Timings on a shared machine are noisy: each figure is the median of many calls, and the ratio to
 OpenCV's StereoBM on the same pair (single-threaded) is the number to compare across machines.
 
-    .venv/bin/python bench/bench_sim.py [--balls 3] [--frames 300]
+    .venv/bin/python -m bench.bench_sim [--balls 3] [--frames 300]
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from service.sim.rig import SimRig  # noqa: E402
+from service.sim.rig import SimRig
 
 
 def interleaved_medians_ms(fns: dict, n: int) -> dict:

@@ -16,8 +16,8 @@ Prints the samples, then the figures the reliability issue asks for:
 Exit status 1 when the RSS target is missed or the latency drifts by more than
 ``--max-drift-ms``. Usage::
 
-    .venv/bin/python bench/soak.py                    # 600 s, warm-up 60 s
-    .venv/bin/python bench/soak.py --duration 180 --warmup 30 --json soak.json
+    .venv/bin/python -m bench.soak                    # 600 s, warm-up 60 s
+    .venv/bin/python -m bench.soak --duration 180 --warmup 30 --json soak.json
 """
 
 from __future__ import annotations

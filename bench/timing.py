@@ -1,0 +1,118 @@
+"""CPU timers for the daemon benches, through the service's public calls only.
+
+`CpuTimers.wrap(owner, name)` replaces the public function or method ``owner.name`` (a module's
+function, a class's or an instance's method) with one that adds the calling thread's CPU time
+(`time.thread_time`) to ``timers.seconds[key]``; a call nested in another timed call of the same
+key counts once. Private names (a leading underscore) are refused: the benches time what the
+service exposes.
+
+`CpuTimers.time_loop(source)` times a `Daemon.run` loop from its source's side (``read`` is the
+`PairSource` protocol, service.io.cameras.base): ``source.read`` is the reads themselves, ``loop``
+the main thread's CPU from a read's return to the next read — per pair the processor, the
+messages, the Zenoh puts and serial frames, and the 1 Hz status when it falls due.
+
+`ReplaySource` is a `PairSource` handing out prepared pairs as fast as the loop asks, then asking
+the daemon to stop.
+"""
+
+from __future__ import annotations
+
+import collections
+import functools
+import threading
+import time
+
+from service.core.model import StereoPair
+
+
+class CpuTimers:
+    """Thread-CPU seconds and call counts per key (``enabled`` False: the wrappers only pass through)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = collections.defaultdict(float)
+        self.calls: collections.Counter = collections.Counter()
+        self.enabled = True
+        self._active = threading.local()
+
+    def clear(self) -> None:
+        self.seconds.clear()
+        self.calls.clear()
+
+    def add(self, key: str, seconds: float) -> None:
+        self.seconds[key] += seconds
+        self.calls[key] += 1
+
+    def wrap(self, owner, name: str, key: str | None = None) -> None:
+        """Time every call of the public ``owner.name`` under ``key`` (default: the name)."""
+        if name.startswith("_"):
+            raise ValueError(f"{name}: a private name; time the public call that reaches it")
+        key = key or name
+        inner = getattr(owner, name)
+        active = self._active.__dict__  # per thread: the keys being timed, for nested calls
+
+        @functools.wraps(inner)
+        def timed(*args, **kwargs):
+            if not self.enabled or active.get(key):
+                return inner(*args, **kwargs)
+            active[key] = True
+            start = time.thread_time()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                self.add(key, time.thread_time() - start)
+                active[key] = False
+
+        setattr(owner, name, timed)
+
+    def time_loop(self, source) -> None:
+        """Time the loop reading ``source``: ``source.read`` and, after each pair read, ``loop``."""
+        read = source.read
+        since = [None]  # thread CPU when the last pair was handed out
+
+        @functools.wraps(read)
+        def timed_read(*args, **kwargs):
+            start = time.thread_time()
+            if since[0] is not None and self.enabled:
+                self.add("loop", start - since[0])
+            since[0] = None
+            pair = read(*args, **kwargs)
+            end = time.thread_time()
+            if self.enabled:
+                self.add("source.read", end - start)
+            if pair is not None:
+                since[0] = end
+            return pair
+
+        source.read = timed_read
+
+
+class ReplaySource:
+    """``(left, right, truth)`` triples handed out in order ``repeats`` times (frame numbers from 0 in
+    each pass, capture stamps when read), then ``stop()`` is called and reads give None.
+    ``on_pass(k)`` is called when pass k (from 0) is done, before the next pair is read."""
+
+    def __init__(self, pairs, *, repeats: int = 1, stop, on_pass=None) -> None:
+        self.pairs = list(pairs)
+        self.repeats = int(repeats)
+        self.stop = stop
+        self.on_pass = on_pass
+        self.index = 0
+
+    def read(self, timeout_s: float) -> StereoPair | None:
+        n = len(self.pairs)
+        if self.index and self.index % n == 0 and self.on_pass is not None:
+            self.on_pass(self.index // n - 1)
+        if self.index >= n * self.repeats:
+            self.on_pass = None
+            self.stop()
+            return None
+        left, right, truth = self.pairs[self.index % n]
+        pair = StereoPair(left, right, time.time_ns(), time.monotonic_ns(), self.index % n, truth=truth)
+        self.index += 1
+        return pair
+
+    def status(self) -> dict:
+        return {"state": "ok", "detail": "replay of prepared pairs", "frames": self.index}
+
+    def close(self) -> None:
+        pass
