@@ -31,7 +31,7 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check $(LINT_PATHS)
 
 bench: $(STAMP)
-	$(BIN)/python bench/bench_matcher.py
+	$(BIN)/python -m bench.bench_matcher
 
 clean:
 	rm -rf $(VENV) build *.egg-info
