@@ -163,7 +163,8 @@ class Daemon:
         if not url and cfg.demo:
             self.relay = PtyRelay()
             url = self.relay.service_path
-            self.announce(f"serial: {self.relay.user_path} (pseudo-terminal; frames per firmware_link/PROTOCOL.md)")
+            spec = "MAVLINK.md" if cfg.serial.protocol == "mavlink" else "PROTOCOL.md"
+            self.announce(f"serial: {self.relay.user_path} (pseudo-terminal; frames per firmware_link/{spec})")
         if url:
             options = self.outputs.serial_options()  # MAVLink: no COBS preamble, inbound bytes read raw
             self.link = SerialLink(url, cfg.serial.baud, queue_frames=cfg.serial.queue_frames, **options)
