@@ -1,0 +1,547 @@
+"""Obstacles as separate objects: stereo points above the floor, clustered on the floor plane.
+
+Pure functions on arrays (cm, px, degrees), issue 11.
+
+Points
+------
+`obstacle_points`: a stereo point (pixel ``(u, v)``, disparity ``d``) is an obstacle point when
+its disparity exceeds the bare floor's at its pixel by more than ``max(floor_margin_px,
+floor_margin_rel·d)`` (the floor itself, and anything the matcher puts below it, is not an
+obstacle), its 3-D point (`RigGeometry`: z = f·B/d along the pixel's ray) stands
+``min_height_m``..``max_height_m`` above the floor, and its ground distance is within
+``max_range_m``. The rule and its float32 arithmetic are `service.fusion.sectors.obstacle_points`'
+(the sector scan's points), plus the range limit; here the points' indices are kept too.
+
+Objects
+-------
+`cluster_obstacles` links two points when they are close on the floor plane, separately across
+and along the line of sight (floor positions from the robot's origin, ARCHITECTURE.md)::
+
+    across: r̄·|Δθ| ≤ max(gap_cm, lateral_cells · spacing_px · z̄ / f)
+    along:  |Δr|   ≤ max(gap_cm, depth_tol_px · z̄² / (f·B))
+
+(r ground distance, θ bearing, z̄ the pair's mean camera depth, ``spacing_px`` the image spacing of
+the points: the matcher's block step). ``gap_cm`` is the gap that separates two objects; the
+other terms let the samples of one face stay linked where they lie farther apart (one block at
+2 m is ~10 cm at f = 250 px) and where the depth noise spreads them (a disparity error of
+``depth_tol_px`` moves a point by z²·δd/(f·B)). Links are made between *core* points — points
+with at least ``min_support`` of their 8 neighbouring sample cells holding obstacle points of a
+consistent disparity; the others join the nearest core point they link to but link nothing
+(DBSCAN's border points), so a few matches in the gap between two boxes (the background there
+taking a box's disparity near its edge) do not join the boxes. An object is a connected
+component with at least ``min_points`` points holding a ``min_cells`` × ``min_cells`` square of
+neighbouring samples of consistent disparity: a real surface shows an area of matched blocks,
+the matcher's errors along an occluding edge line up in one row or column, its wild matches of
+a repeated or blurred texture lie scattered — in 3-D both can fall close together. So two boxes
+side by side are two objects when the gap between them, less the matcher's spill from each
+side (about half a block), exceeds ``gap_cm`` and one sample column; one behind the other when
+the gap along the line of sight exceeds the along-term (at 2 m with f·B = 1500 px·cm: 20 cm).
+
+Per object (`Obstacle`):
+
+- ``distance_cm``: ground distance (hypot(forward, lateral) on the floor from the origin below the
+  left camera, the project's "ground distance") of its nearest face: the ``nearest_rank``-th
+  nearest of its points (0 = the nearest; default the second nearest when it has ≥ 4 points, so
+  one stray match does not pull it in);
+- ``bearing_deg``: the middle of its points' bearings, atan2(lateral, forward), 0 straight ahead,
+  **positive to the right (+X)** like `service.fusion.sectors` and the objects message;
+- ``width_cm``: extent across the bearing plus one sample cell (each point stands for a block);
+  ``height_cm``: its highest point above the floor plus half a cell; both approximate to a cell;
+- ``points``: how many obstacle points it holds; ``bbox``, ``u``, ``v``: the image box of its
+  points and the pixel of its floor point (distance, bearing).
+
+`ObstacleTracker` gives stable ids across frames (nearest neighbour on the floor, greedy).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from service.core.geometry import RigGeometry
+
+__all__ = [
+    "Obstacle",
+    "ObstaclePoints",
+    "ObstacleTrack",
+    "ObstacleTracker",
+    "ObstacleTracks",
+    "cluster_obstacles",
+    "find_obstacles",
+    "obstacle_points",
+]
+
+
+@dataclass(frozen=True)
+class ObstaclePoints:
+    """Obstacle points: ``index`` into the inputs (flattened), world ``X``, ``Y``, ``Z`` (cm), camera
+    depth ``z_cm``, pixels ``u``, ``v``."""
+
+    index: np.ndarray
+    X: np.ndarray
+    Y: np.ndarray
+    Z: np.ndarray
+    z_cm: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return int(self.index.size)
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One obstacle on the floor (cm, degrees; see the module docstring for each field's meaning)."""
+
+    distance_cm: float
+    bearing_deg: float
+    forward_cm: float
+    lateral_cm: float
+    width_cm: float
+    height_cm: float
+    points: int
+    bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 (x1, y1 exclusive), left rectified image, px
+    u: float  # column of the floor point at (distance, bearing), px
+    v: float  # its row, px
+    id: int = 0  # 0 until a tracker gives one
+
+    @property
+    def bearing_rad(self) -> float:
+        """Bearing in radians (positive to the right), as in `service.core.model.ObjectEstimate`."""
+        return math.radians(self.bearing_deg)
+
+
+def obstacle_points(
+    u,
+    v,
+    d,
+    geometry: RigGeometry,
+    shape: tuple[int, int],
+    *,
+    min_height_m: float = 0.05,
+    max_height_m: float = 1.5,
+    max_range_m: float = 2.5,
+    floor_margin_px: float = 0.75,
+    floor_margin_rel: float = 0.06,
+) -> ObstaclePoints:
+    """The stereo points that are obstacles (see the module docstring).
+
+    Parameters
+    ----------
+    u, v, d : array_like
+        Pixels (column, row) and disparities (px) of the stereo points, one shape; non-finite or
+        non-positive disparities (NaN unknown, +inf too close) are never obstacle points.
+    geometry : RigGeometry
+        The rig over the floor (from a table, or `service.fusion.floor.FloorEstimate.geometry`).
+    shape : (H, W)
+        Image size, px.
+    min_height_m, max_height_m : float
+        Height band above the floor, m.
+    max_range_m : float
+        Largest ground distance kept, m.
+    floor_margin_px, floor_margin_rel : float
+        A point's disparity must exceed the floor's by max(floor_margin_px, floor_margin_rel·d).
+
+    Returns
+    -------
+    ObstaclePoints
+    """
+    if not (0 <= min_height_m < max_height_m):
+        raise ValueError(f"need 0 ≤ min_height_m < max_height_m, got {min_height_m!r}, {max_height_m!r}")
+    if not max_range_m > 0:
+        raise ValueError(f"max_range_m must be positive, got {max_range_m!r}")
+    u = np.asarray(u, np.float64).ravel()
+    v = np.asarray(v, np.float64).ravel()
+    d32 = np.asarray(d, np.float32).ravel()
+    if not (u.shape == v.shape == d32.shape):
+        raise ValueError(f"u, v and d must have one size, got {u.size}, {v.size}, {d32.size}")
+    height, width = (int(x) for x in shape)
+    ok = np.isfinite(d32) & (d32 > 0) & np.isfinite(u) & np.isfinite(v)
+    index = np.flatnonzero(ok)
+    dd = d32[index]
+    ui = np.clip(np.rint(u[index]).astype(np.int64), 0, width - 1)
+    vi = np.clip(np.rint(v[index]).astype(np.int64), 0, height - 1)
+    # the rays and the bare floor's disparity at the points' (rounded) pixels: what
+    # `RigGeometry.pixel_tables` / `floor_disparity` hold there, without building H×W maps for a
+    # geometry that may change every frame (the floor estimate)
+    rays = geometry.rays(ui.astype(np.float64), vi.astype(np.float64))
+    fb = float(geometry.focal_px) * float(geometry.baseline_cm)
+    h_cm = float(geometry.height_cm)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        floor = np.where(rays[:, 2] < 0, -fb * rays[:, 2] / h_cm, 0.0).astype(np.float32)
+    margin = np.maximum(np.float32(floor_margin_px), np.float32(floor_margin_rel) * dd)  # float32, as the sector scan
+    above = dd > floor + margin
+    index, dd, rays = index[above], dd[above], rays[above]
+    z = fb / dd.astype(np.float64)
+    X = z * rays[:, 0]
+    Y = z * rays[:, 1]
+    Z = h_cm + z * rays[:, 2]
+    keep = (Z >= 100.0 * min_height_m) & (Z <= 100.0 * max_height_m) & (np.hypot(X, Y) <= 100.0 * max_range_m)
+    keep &= Y > 0
+    index = index[keep]
+    return ObstaclePoints(index, X[keep], Y[keep], Z[keep], z[keep], u[index], v[index])
+
+
+def _components(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Connected components of ``n`` nodes joined by the edges (i, j): a label per node (the
+    smallest node index of its component)."""
+    label = np.arange(n)
+    if not i.size:
+        return label
+    while True:
+        m = np.minimum(label[i], label[j])
+        new = label.copy()
+        np.minimum.at(new, i, m)
+        np.minimum.at(new, j, m)
+        new = new[new[new]]  # pointer jumping: labels are node indices of the same component, never larger
+        if np.array_equal(new, label):
+            return label
+        label = new
+
+
+def _has_square(col: np.ndarray, row: np.ndarray, disp: np.ndarray, k: int, tol_px: float, tol_rel: float) -> bool:
+    """Whether the sample cells (col, row) hold a k × k square of neighbours whose disparities
+    ``disp`` (px) agree within max(tol_px, tol_rel·d)."""
+    if k <= 1:
+        return col.size > 0
+    c0, r0 = int(col.min()), int(row.min())
+    shape = (int(row.max()) - r0 + 1, int(col.max()) - c0 + 1)
+    if shape[0] < k or shape[1] < k:
+        return False
+    grid = np.full(shape, np.nan)
+    grid[row - r0, col - c0] = disp
+    rows, cols = shape[0] - k + 1, shape[1] - k + 1
+    windows = np.stack([grid[i : i + rows, j : j + cols] for i in range(k) for j in range(k)])
+    full = np.all(np.isfinite(windows), axis=0)
+    if not full.any():
+        return False
+    windows = np.where(full[None], windows, 0.0)
+    lo, hi = windows.min(axis=0), windows.max(axis=0)
+    return bool(np.any(full & ((hi - lo) <= np.maximum(tol_px, tol_rel * hi))))
+
+
+def _spacing(points: ObstaclePoints, spacing_px: float | None) -> float:
+    if spacing_px is None:
+        cols = np.unique(np.rint(points.u))
+        spacing_px = float(np.median(np.diff(cols))) if cols.size > 1 else 1.0
+    return max(1.0, float(spacing_px))
+
+
+def cluster_labels(
+    points: ObstaclePoints,
+    geometry: RigGeometry,
+    *,
+    spacing_px: float | None = None,
+    gap_cm: float = 8.0,
+    lateral_cells: float = 1.5,
+    depth_tol_px: float = 0.75,
+    min_support: int = 2,
+) -> np.ndarray:
+    """The component of each obstacle point (int array: the smallest point index of its
+    component; parameters as in `cluster_obstacles`).
+
+    Single linkage on the floor plane among *core* points: points with at least ``min_support``
+    image neighbours (the 8 neighbouring sample cells) holding obstacle points of a consistent
+    disparity. Other points join the component of the nearest core point they link to, and link
+    nothing themselves (DBSCAN's border points): a few stray matches between two boxes — the
+    background between them taking a box's disparity near its edge — do not join the boxes.
+    ``min_support=0``: plain single linkage.
+    """
+    if not (gap_cm > 0 and lateral_cells > 0 and depth_tol_px >= 0):
+        raise ValueError("gap_cm and lateral_cells must be positive, depth_tol_px ≥ 0")
+    n = points.count
+    f = float(geometry.focal_px)
+    fb = f * float(geometry.baseline_cm)
+    spacing_px = _spacing(points, spacing_px)
+    r = np.hypot(points.X, points.Y)
+    theta = np.arctan2(points.X, points.Y)
+    z = points.z_cm
+    # all pairs (the daemon's block grid gives at most a few hundred obstacle points)
+    iu, ju = np.triu_indices(n, 1)
+    zbar = 0.5 * (z[iu] + z[ju])
+    across = 0.5 * (r[iu] + r[ju]) * np.abs(theta[iu] - theta[ju])
+    along = np.abs(r[iu] - r[ju])
+    linked = (across <= np.maximum(gap_cm, lateral_cells * spacing_px * zbar / f)) & (
+        along <= np.maximum(gap_cm, depth_tol_px * zbar * zbar / fb)
+    )
+    if min_support <= 0:
+        return _components(n, iu[linked], ju[linked])
+    # image support: neighbouring sample cells (8-neighbourhood) of a consistent disparity
+    col = np.rint(points.u / spacing_px).astype(np.int64)
+    row = np.rint(points.v / spacing_px).astype(np.int64)
+    disp = fb / z
+    hi = np.maximum(disp[iu], disp[ju])
+    adjacent = (
+        (np.abs(col[iu] - col[ju]) <= 1)
+        & (np.abs(row[iu] - row[ju]) <= 1)
+        & (np.abs(disp[iu] - disp[ju]) <= np.maximum(1.0, 0.1 * hi))
+    )
+    support = np.bincount(iu[adjacent], minlength=n) + np.bincount(ju[adjacent], minlength=n)
+    core = support >= min_support
+    iu, ju = iu[linked], ju[linked]
+    both = core[iu] & core[ju]
+    label = _components(n, iu[both], ju[both])
+    # border points: the component of the nearest core point they link to
+    one = core[iu] != core[ju]
+    bi = np.where(core[iu[one]], ju[one], iu[one])  # the border point of each pair
+    ci = np.where(core[iu[one]], iu[one], ju[one])  # its core partner
+    if bi.size:
+        dist = np.hypot(points.X[bi] - points.X[ci], points.Y[bi] - points.Y[ci])
+        order = np.lexsort((dist, bi))
+        first = np.ones(order.size, bool)
+        first[1:] = bi[order][1:] != bi[order][:-1]
+        label[bi[order][first]] = label[ci[order][first]]
+    return label
+
+
+def cluster_obstacles(
+    points: ObstaclePoints,
+    geometry: RigGeometry,
+    *,
+    spacing_px: float | None = None,
+    gap_cm: float = 8.0,
+    lateral_cells: float = 1.5,
+    depth_tol_px: float = 0.75,
+    min_points: int = 4,
+    min_cells: int = 2,
+    min_support: int = 2,
+    nearest_rank: int | None = None,
+    shape: tuple[int, int] | None = None,
+) -> list[Obstacle]:
+    """Group obstacle points into objects on the floor plane (see the module docstring).
+
+    Parameters
+    ----------
+    points : ObstaclePoints
+        From `obstacle_points`.
+    geometry : RigGeometry
+        The rig (focal length, baseline, the floor's projection).
+    spacing_px : float, optional
+        Image spacing of the points, px (the matcher's block step); default: the median gap
+        between the distinct columns of the points (at least 1).
+    gap_cm : float
+        Smallest gap that separates two objects, cm.
+    lateral_cells : float
+        Samples this many spacings apart across the line of sight still link.
+    depth_tol_px : float
+        Disparity difference along the line of sight that still links, px.
+    min_points : int
+        Smaller groups are dropped (noise).
+    min_cells : int
+        A group must also hold a ``min_cells`` × ``min_cells`` square of neighbouring samples
+        (sample cells: the points' pixels divided by ``spacing_px``) whose disparities agree
+        (within max(1 px, 10 %)): a real surface shows an area of consistently matched blocks,
+        while the matcher's errors line up along an occluding edge (a block straddling a box's
+        edge against the background takes a disparity between the two) or lie scattered with
+        disparities all over (a repeated or blurred texture matched at the wrong place) — in
+        3-D such points can still fall close together. 1 turns the test off.
+    min_support : int
+        Image neighbours of consistent disparity a point needs to link others (see
+        `cluster_labels`); 0: plain single linkage.
+    nearest_rank : int, optional
+        The distance is the ``nearest_rank``-th nearest point's (0 = nearest); default 1 for
+        objects of ≥ 4 points, else 0.
+    shape : (H, W), optional
+        Image size for clipping the boxes, px.
+
+    Returns
+    -------
+    list of Obstacle
+        Nearest first; ids 0.
+    """
+    if min_points < 1:
+        raise ValueError(f"min_points must be ≥ 1, got {min_points!r}")
+    n = points.count
+    if n < min_points:
+        return []
+    f = float(geometry.focal_px)
+    fb = f * float(geometry.baseline_cm)
+    spacing_px = _spacing(points, spacing_px)
+    label = cluster_labels(
+        points,
+        geometry,
+        spacing_px=spacing_px,
+        gap_cm=gap_cm,
+        lateral_cells=lateral_cells,
+        depth_tol_px=depth_tol_px,
+        min_support=min_support,
+    )
+    r = np.hypot(points.X, points.Y)
+    theta = np.arctan2(points.X, points.Y)
+    z = points.z_cm
+    groups = np.unique(label, return_inverse=True, return_counts=True)
+    col = np.rint(points.u / spacing_px).astype(np.int64)
+    row = np.rint(points.v / spacing_px).astype(np.int64)
+    out = []
+    cell = spacing_px / f  # one sample cell at depth z spans cell·z cm
+    for g, count in enumerate(groups[2]):
+        if count < min_points:
+            continue
+        sel = np.flatnonzero(groups[1] == g)
+        if not _has_square(col[sel], row[sel], fb / z[sel], min_cells, 1.0, 0.1):
+            continue
+        rs = r[sel]
+        rank = (1 if count >= 4 else 0) if nearest_rank is None else min(int(nearest_rank), count - 1)
+        distance = float(np.partition(rs, rank)[rank])
+        th = theta[sel]
+        bearing = 0.5 * float(th.min() + th.max())
+        cb, sb = math.cos(bearing), math.sin(bearing)
+        t = points.X[sel] * cb - points.Y[sel] * sb
+        zmean = float(np.mean(z[sel]))
+        width_cm = float(t.max() - t.min()) + cell * zmean
+        top = int(np.argmax(points.Z[sel]))
+        height_cm = float(points.Z[sel][top]) + 0.5 * cell * float(z[sel][top])
+        forward, lateral = distance * cb, distance * sb
+        fu, fv, fz = geometry.world_to_pixel_point(lateral, forward, 0.0)
+        us, vs = points.u[sel], points.v[sel]
+        half = 0.5 * spacing_px
+        x0, y0 = int(math.floor(us.min() - half)), int(math.floor(vs.min() - half))
+        x1, y1 = int(math.ceil(us.max() + half)) + 1, int(math.ceil(vs.max() + half)) + 1
+        if shape is not None:
+            x0, y0 = max(0, x0), max(0, y0)
+            x1, y1 = min(int(shape[1]), x1), min(int(shape[0]), y1)
+        out.append(
+            Obstacle(
+                distance_cm=distance,
+                bearing_deg=math.degrees(bearing),
+                forward_cm=forward,
+                lateral_cm=lateral,
+                width_cm=width_cm,
+                height_cm=height_cm,
+                points=int(count),
+                bbox=(x0, y0, x1, y1),
+                u=float(fu) if fz > 0 else float(np.mean(us)),
+                v=float(fv) if fz > 0 else float(vs.max()),
+            )
+        )
+    out.sort(key=lambda o: o.distance_cm)
+    return out
+
+
+def find_obstacles(
+    u,
+    v,
+    d,
+    geometry: RigGeometry,
+    shape: tuple[int, int],
+    *,
+    min_height_m: float = 0.05,
+    max_height_m: float = 1.5,
+    max_range_m: float = 2.5,
+    floor_margin_px: float = 0.75,
+    floor_margin_rel: float = 0.06,
+    spacing_px: float | None = None,
+    gap_cm: float = 8.0,
+    lateral_cells: float = 1.5,
+    depth_tol_px: float = 0.75,
+    min_points: int = 4,
+    min_cells: int = 2,
+    min_support: int = 2,
+) -> list[Obstacle]:
+    """Obstacles from stereo points: `obstacle_points` then `cluster_obstacles` (parameters there).
+
+    Returns
+    -------
+    list of Obstacle
+        Nearest first; an empty floor gives none.
+    """
+    pts = obstacle_points(
+        u,
+        v,
+        d,
+        geometry,
+        shape,
+        min_height_m=min_height_m,
+        max_height_m=max_height_m,
+        max_range_m=max_range_m,
+        floor_margin_px=floor_margin_px,
+        floor_margin_rel=floor_margin_rel,
+    )
+    return cluster_obstacles(
+        pts,
+        geometry,
+        spacing_px=spacing_px,
+        gap_cm=gap_cm,
+        lateral_cells=lateral_cells,
+        depth_tol_px=depth_tol_px,
+        min_points=min_points,
+        min_cells=min_cells,
+        min_support=min_support,
+        shape=shape,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# ids across frames
+
+
+@dataclass(frozen=True)
+class ObstacleTrack:
+    """One tracked obstacle: its id, last floor position (lateral, forward cm) and frames unseen."""
+
+    id: int
+    lateral_cm: float
+    forward_cm: float
+    missed: int = 0
+
+
+@dataclass(frozen=True)
+class ObstacleTracks:
+    """The tracker's state: the tracks and the next id to give (1 … 65535, then around again)."""
+
+    tracks: tuple[ObstacleTrack, ...] = ()
+    next_id: int = 1
+
+
+@dataclass(frozen=True)
+class ObstacleTracker:
+    """Stable obstacle ids by nearest-neighbour association on the floor (pure: state in `ObstacleTracks`).
+
+    An obstacle takes the id of the nearest track whose last floor point is within
+    max(``gate_cm``, ``gate_rel`` × its distance) of its own (pairs taken nearest first, each
+    track and obstacle once), else a new id. A track unseen for more than ``max_missed`` frames
+    is dropped.
+    """
+
+    gate_cm: float = 25.0
+    gate_rel: float = 0.15
+    max_missed: int = 5
+
+    def update(self, state: ObstacleTracks | None, obstacles: list[Obstacle]) -> tuple[ObstacleTracks, list[Obstacle]]:
+        """Ids for this frame's ``obstacles`` → (next state, the obstacles with ``id`` set, same order)."""
+        state = ObstacleTracks() if state is None else state
+        tracks = list(state.tracks)
+        pairs = []
+        for i, ob in enumerate(obstacles):
+            gate = max(self.gate_cm, self.gate_rel * ob.distance_cm)
+            for j, tr in enumerate(tracks):
+                dist = math.hypot(ob.lateral_cm - tr.lateral_cm, ob.forward_cm - tr.forward_cm)
+                if dist <= gate:
+                    pairs.append((dist, i, j))
+        pairs.sort()
+        ids = [0] * len(obstacles)
+        used = set()
+        for _, i, j in pairs:
+            if ids[i] or j in used:
+                continue
+            ids[i] = tracks[j].id
+            used.add(j)
+        next_id = state.next_id
+        taken = {t.id for t in tracks}
+        for i in range(len(obstacles)):
+            if not ids[i]:
+                while next_id in taken:
+                    next_id = next_id % 0xFFFF + 1
+                ids[i] = next_id
+                taken.add(next_id)
+                next_id = next_id % 0xFFFF + 1
+        new_tracks = [ObstacleTrack(ids[i], ob.lateral_cm, ob.forward_cm, 0) for i, ob in enumerate(obstacles)] + [
+            replace(t, missed=t.missed + 1)
+            for j, t in enumerate(tracks)
+            if j not in used and t.missed < self.max_missed
+        ]
+        labelled = [replace(ob, id=ids[i]) for i, ob in enumerate(obstacles)]
+        return ObstacleTracks(tuple(new_tracks), next_id), labelled
