@@ -50,8 +50,10 @@ PEER_LOST_S = 3.0  # no autopilot heartbeat for this long: the MAVLink peer is "
 class InboundMavlink:
     """The autopilot's HEARTBEATs in the bytes read from the serial link (MAVLink 1 or 2).
 
-    Only HEARTBEAT (id 0) is decoded, its CRC checked (CRC_EXTRA 50); other messages are skipped
-    by their length. Heartbeats of our own system and component (a loopback) are ignored.
+    Only HEARTBEAT (id 0) is decoded, its CRC checked (CRC_EXTRA 50); anything else moves the scan
+    on by one byte (other messages cannot be checked without their CRC_EXTRA, so their length is not
+    trusted: a false start byte never swallows a heartbeat). Heartbeats of our own system and
+    component (a loopback) are ignored.
     Thread-safe: `feed` runs on the link's reader thread, `summary` on the daemon's.
     """
 
@@ -60,7 +62,6 @@ class InboundMavlink:
         self._buf = bytearray()
         self._lock = threading.Lock()
         self.heartbeats = 0
-        self.other_messages = 0
         self.last: dict | None = None  # sysid, compid, type, autopilot, system_status of the last
         self.last_s: float | None = None
 
@@ -68,18 +69,18 @@ class InboundMavlink:
         """Bytes from the link (any chunking)."""
         buf = self._buf
         buf += data
+        if len(buf) > 4096:  # never grows without bound (a frame is at most 280 bytes)
+            del buf[:-512]
         while buf:
-            start = next((i for i, b in enumerate(buf) if b in (0xFD, 0xFE)), None)
-            if start is None:
+            starts = [i for i in (buf.find(0xFD), buf.find(0xFE)) if i >= 0]
+            if not starts:
                 buf.clear()
                 return
-            del buf[:start]
+            del buf[: min(starts)]
             parsed = self._frame(buf)
             if parsed is None:
                 return  # incomplete: wait for more bytes
             del buf[: max(1, parsed)]
-        if len(buf) > 4096:  # never grows without bound on noise
-            buf.clear()
 
     def _frame(self, buf: bytearray) -> int | None:
         """Bytes to drop at the head of ``buf`` (a whole frame, or 1 to resync); None: incomplete."""
@@ -87,16 +88,14 @@ class InboundMavlink:
         head = 10 if v2 else 6
         if len(buf) < head:
             return None
+        msgid = (buf[7] | buf[8] << 8 | buf[9] << 16) if v2 else buf[5]
+        if msgid != mavlink.MSG_ID_HEARTBEAT:
+            return 1
         length = buf[1]
         signed = v2 and bool(buf[2] & 0x01)
         total = head + length + 2 + (13 if signed else 0)
         if len(buf) < total:
             return None
-        msgid = (buf[7] | buf[8] << 8 | buf[9] << 16) if v2 else buf[5]
-        if msgid != mavlink.MSG_ID_HEARTBEAT:
-            with self._lock:
-                self.other_messages += 1
-            return total
         crc = mavlink.crc16_mcrf4xx(bytes([mavlink.CRC_EXTRA[0]]), mavlink.crc16_mcrf4xx(bytes(buf[1 : head + length])))
         if struct.unpack_from("<H", buf, head + length)[0] != crc:
             return 1  # not a frame after all (or damaged): look further
@@ -122,7 +121,7 @@ class InboundMavlink:
         with self._lock:
             age = None if self.last_s is None else now_s - self.last_s
             peer = "none" if age is None else ("seen" if age <= PEER_LOST_S else "lost")
-            out = {"peer": peer, "peer_heartbeats": self.heartbeats, "peer_other_messages": self.other_messages}
+            out = {"peer": peer, "peer_heartbeats": self.heartbeats}
             if self.last is not None:
                 out["peer_last"] = dict(self.last, age_s=round(age, 2))
         return out

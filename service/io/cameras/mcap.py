@@ -51,15 +51,17 @@ class McapSource:
         self.size = (width, height)
         self.count = self._replay.count
         span = max(0, self._replay.end_ns - self._replay.start_ns)
+        recorded = span // max(1, self.count - 1) if self.count > 1 else round(1e9 / DEFAULT_FPS)
+        # one loop of the recording lasts its span plus one mean frame interval (as file:): later
+        # loops' stamps move on by that
+        self._loop_ns = span + recorded
         if fps is None:
-            self.pacing = "recorded rate"
-            interval = span // max(1, self.count - 1) if self.count > 1 else round(1e9 / DEFAULT_FPS)
+            self.pacing, interval = "recorded rate", recorded
         else:
             self.pacing = "unpaced" if fps == 0 else f"{fps:g} fps"
             interval = 0 if fps == 0 else round(1e9 / fps)
-        # one loop lasts the recording plus one mean frame interval (as file:)
-        self._loop_ns = span + interval if fps is None else interval * self.count
         self._late_ns = max(50_000_000, interval)  # more than a frame (≥ 50 ms) behind counts as late
+        self._taken = 0  # pairs taken over all loops (the schedule at cameras.fps)
         self._pacer = Pacer()
         self._pairs = None  # the replay's iterator of the current loop
         self._pending: tuple | None = None  # (left, right, stamp_ns) read, not yet due
@@ -85,13 +87,12 @@ class McapSource:
         return item
 
     def _offset_ns(self, stamp_ns: int) -> int:
+        """When the pair is due, from the first one: its recorded time, or its place at ``fps``."""
         if self._first_ns is None:
             self._first_ns = stamp_ns
         if self.fps is None:
-            within = max(0, stamp_ns - self._first_ns)
-        else:
-            within = 0 if self.fps == 0 else round(self._position * 1e9 / self.fps)
-        return self._loops * self._loop_ns + within
+            return self._loops * self._loop_ns + max(0, stamp_ns - self._first_ns)
+        return 0 if self.fps == 0 else round(self._taken * 1e9 / self.fps)
 
     def read(self, timeout_s: float) -> StereoPair | None:
         """The next pair when it is due (None within ``timeout_s`` otherwise, or after the end)."""
@@ -116,6 +117,7 @@ class McapSource:
                 self._pending = None
                 index = self._position
                 self._position += 1
+                self._taken += 1
                 now_ns = time.monotonic_ns()
                 if any((view.shape[1], view.shape[0]) != self.size for view in (left, right)):
                     self._counts["wrong_size"] += 1
