@@ -21,10 +21,10 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -rs
 
-# The inner loop: no real service/ranging processes, no service.daemon.loop.Daemon (marker 'system'), no slow
+# The inner loop: no real service/ranging processes (marker `system`: tests/system and the daemon runs),
 # tests. `make test` (the whole suite) stays the CI gate.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -rs -m "not system and not slow"
+	$(BIN)/python -m pytest -q -rs -m "not system" -n 2
 
 lint: $(STAMP)
 	$(BIN)/ruff check $(LINT_PATHS)

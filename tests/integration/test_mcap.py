@@ -21,7 +21,7 @@ from service.core.model import ObjectEstimate, StereoPair
 from service.fusion.sectors import SectorScan
 from service.io.mcap_files import McapRecorder, McapReplay
 from service.wire import foxglove as fm
-from tests.integration.test_foxglove import decode, message_types
+from tests.support.foxglove_client import decode, message_types
 
 ROOT = Path(__file__).resolve().parents[2]
 RIG = ROOT / "calibration_tables" / "examples" / "rig.yaml"

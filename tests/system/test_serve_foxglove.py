@@ -18,8 +18,8 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.integration.test_foxglove import FoxgloveClient, decode
 from tests.support import faultkit as fk
+from tests.support.foxglove_client import FoxgloveClient, decode
 
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
