@@ -21,8 +21,8 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -rs
 
-# The inner loop: no real service/ranging processes (marker `system`: tests/system and the daemon runs),
-# tests. `make test` (the whole suite) stays the CI gate.
+# The inner loop, on both cores: everything but the tests that start real processes (marker
+# `system`). `make test` (the whole suite, one process) stays the CI gate.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -rs -m "not system" -n 2
 
