@@ -2,7 +2,7 @@
 
     .venv/bin/python -m bench.bench_floor [--rigs 8] [--batches 7]
 
-The frames are tests/test_floor.py's rendered scenes (its first ``--rigs`` rigs, six frames each:
+The frames are tests/support/floor_scenes.py's rendered scenes (its first ``--rigs`` rigs, six frames each:
 one to three boxes at 0.6–2 m, an empty floor), matched with CBMA as the daemon does; the inputs
 are the matcher's block centres with a valid disparity (the daemon's block grid: ~250–330 points
 per frame). Per frame, as the daemon would run them:
@@ -30,8 +30,9 @@ import numpy as np
 
 from service.detect import obstacles as ob
 from service.fusion import floor as fl
+from service.fusion import floor_track as ft
 from service.stereo import matcher
-from tests import test_floor as scenes
+from tests.support import floor_scenes as scenes
 
 
 def _frames(rigs: int) -> list[dict]:
@@ -48,7 +49,7 @@ def _run(frames: list[dict]) -> dict[str, np.ndarray]:
     """One pass over the frames (the trackers restart with each rig): CPU seconds per step and frame."""
     clock = time.thread_time
     times = {k: np.zeros(len(frames)) for k in ("fit", "track", "obstacles", "ids")}
-    floor_tracker, id_tracker = fl.FloorTracker(), ob.ObstacleTracker()
+    floor_tracker, id_tracker = ft.FloorTracker(), ob.ObstacleTracker()
     track = ids = None
     last_rig = None
     for k, fr in enumerate(frames):
@@ -124,7 +125,7 @@ def main(argv=None) -> int:
     print(f"CBMA disparity of one pair (daemon settings), for scale: {1e3 * min(cbma):.2f} ms")
     print(f"at 30 fps the floor + obstacles cost {frame_ms * 30 / 10:.1f} % of one core ({frame_ms:.2f} ms per frame)")
     # with FloorTracker.due: the fit every frame until converged, then every converged_every-th
-    every = fl.FloorTracker().converged_every
+    every = ft.FloorTracker().converged_every
     lean = 1e3 * (batches[best]["fit"].mean() / every + batches[best]["track"].mean() / every)
     lean += 1e3 * (batches[best]["obstacles"].mean() + batches[best]["ids"].mean())
     print(f"fitting every {every}th frame once converged: {lean:.2f} ms per frame ({lean * 3:.1f} % at 30 fps)")

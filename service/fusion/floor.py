@@ -18,7 +18,7 @@ about the optical axis), ``n = (sin r·cos p, cos r·cos p, sin p)`` in the *unr
 camera, which is ``R1ᵀ·n`` when the rectification rotates it (``rect_rotation`` = R1, as in
 `RigGeometry`): ``pitch = asin(n_z)``, ``roll = atan2(n_x, n_y)``. Yaw is not observable (the
 floor is the same under any heading), as in `RigGeometry` where it is 0. The model is exact for
-`RigGeometry.floor_disparity` (tests/test_floor.py).
+`RigGeometry.floor_disparity` (tests/unit/fusion/test_floor.py).
 
 Fit
 ---
@@ -41,9 +41,10 @@ Limits: the floor must be matchable. Its disparity grows by ``B·cos(pitch)/h`` 
 about 0.5 px/row a 13-px block sees a range of disparities of more than 6 px and CBMA finds
 almost no floor (a camera 10 cm up needs a baseline under 5 cm): the fit then reports no floor.
 
-`FloorTracker` refines the fits slowly over frames (a gated running mean), holds the last good
-floor while the floor is hidden, and says when it has converged; `floors_disagree` compares two
-floors (this one and a table's: *degraded: floor moved*).
+`service.fusion.floor_track.FloorTracker` refines the fits slowly over frames (a gated running
+mean), holds the last good floor while the floor is hidden, and says when it has converged;
+`service.fusion.floor_track.floors_disagree` compares two floors (this one and a table's:
+*degraded: floor moved*).
 
 Cost: the scoring and the refinement are compiled (`service.fusion.floor_kernels`); about a
 millisecond per fit on the daemon's block grid of a 320×240 pair (bench/bench_floor.py).
@@ -52,7 +53,7 @@ millisecond per fit on the daemon's block grid of a 320×240 pair (bench/bench_f
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -61,12 +62,9 @@ from service.fusion import floor_kernels as _kernels
 
 __all__ = [
     "FloorEstimate",
-    "FloorTrack",
-    "FloorTracker",
     "fit_floor",
     "fit_floor_map",
     "floor_plane",
-    "floors_disagree",
     "points_from_disparity",
     "pose_from_plane",
 ]
@@ -512,157 +510,3 @@ def fit_floor_map(
     return fit_floor(
         u, v, d, focal_px=focal_px, cx=cx, cy=cy, baseline_cm=baseline_cm, rect_rotation=rect_rotation, **options
     )
-
-
-# --------------------------------------------------------------------------------------------
-# over frames
-
-
-@dataclass(frozen=True)
-class FloorTrack:
-    """The tracker's state (immutable; `FloorTracker.update` returns the next one).
-
-    ``estimate``: the smoothed floor (None before the first good fit); ``good_frames``: fits
-    accepted since the (re)start; ``held_frames``: consecutive frames with no usable fit (the
-    floor hidden: the estimate is held); ``rejected_frames``: consecutive fits refused as too far
-    from the estimate; ``recent``: the last accepted fits' (height_cm, pitch_deg, roll_deg);
-    ``rejected``: the refused ones since the last accepted (a restart starts from them);
-    ``converged``: the estimate is settled (see `FloorTracker`).
-    """
-
-    estimate: FloorEstimate | None = None
-    good_frames: int = 0
-    held_frames: int = 0
-    rejected_frames: int = 0
-    recent: tuple[tuple[float, float, float], ...] = ()
-    rejected: tuple[tuple[float, float, float], ...] = ()
-    converged: bool = False
-
-    @property
-    def state(self) -> str:
-        """``"none"`` (no floor yet), ``"held"`` (floor hidden now), ``"converged"`` or ``"settling"``."""
-        if self.estimate is None:
-            return "none"
-        if self.held_frames:
-            return "held"
-        return "converged" if self.converged else "settling"
-
-
-def _median3(rows) -> tuple[float, float, float]:
-    arr = np.asarray(rows, np.float64)
-    return tuple(float(x) for x in np.median(arr, axis=0))
-
-
-def _mad(values) -> float:
-    arr = np.asarray(values, np.float64)
-    return float(np.median(np.abs(arr - np.median(arr))))
-
-
-@dataclass(frozen=True)
-class FloorTracker:
-    """Slow, robust refinement of per-frame floor fits (pure: the state is a `FloorTrack`).
-
-    The first ``warmup_frames`` good fits give the component-wise median; after that a fit within
-    the gate (height ``gate_height_cm``, pitch and roll ``gate_angle_deg`` of the estimate, or
-    ``gate_sigmas`` × the recent spread when that is wider) moves the estimate by a gain of
-    1/(accepted fits), never below ``min_gain`` (a running mean that turns into a slow exponential
-    average). A fit outside the gate is refused; ``restart_frames`` refusals in a row restart the
-    estimate from them (the camera moved). A frame without a usable fit (``fit.ok`` False, or
-    None) holds the estimate. Converged: at least ``warmup_frames`` fits accepted and the
-    median absolute deviation of the last ``window`` of them within ``converged_height_cm`` and
-    ``converged_angle_deg``. `due` says when to fit: every frame until converged, then every
-    ``converged_every``-th.
-    """
-
-    warmup_frames: int = 5
-    window: int = 15
-    min_gain: float = 0.05
-    gate_height_cm: float = 4.0
-    gate_angle_deg: float = 1.5
-    gate_sigmas: float = 4.0
-    restart_frames: int = 15
-    converged_height_cm: float = 1.0
-    converged_angle_deg: float = 0.3
-    converged_every: int = 10
-
-    def __post_init__(self) -> None:
-        if self.warmup_frames < 1 or self.window < self.warmup_frames:
-            raise ValueError("warmup_frames must be ≥ 1 and window ≥ warmup_frames")
-        if not 0 < self.min_gain <= 1:
-            raise ValueError(f"min_gain must be in (0, 1], got {self.min_gain!r}")
-        if self.restart_frames < 1:
-            raise ValueError(f"restart_frames must be ≥ 1, got {self.restart_frames!r}")
-        if self.converged_every < 1:
-            raise ValueError(f"converged_every must be ≥ 1, got {self.converged_every!r}")
-
-    def due(self, track: FloorTrack | None, frames_since_fit: int) -> bool:
-        """Whether to fit this frame: every frame until converged (and while the floor is hidden or
-        fits are refused), then every ``converged_every``-th (the fit costs about a millisecond;
-        a converged floor moves only when the camera is knocked)."""
-        if track is None or not track.converged or track.held_frames or track.rejected_frames:
-            return True
-        return frames_since_fit >= self.converged_every
-
-    def update(self, track: FloorTrack | None, fit: FloorEstimate | None) -> FloorTrack:
-        """The state after one frame's fit (None or ``fit.ok`` False: no floor seen this frame)."""
-        track = FloorTrack() if track is None else track
-        if fit is None or not fit.ok:
-            return replace(track, held_frames=track.held_frames + 1)
-        m = (float(fit.height_cm), float(fit.pitch_deg), float(fit.roll_deg))
-        if track.estimate is None or track.good_frames < self.warmup_frames:
-            recent = (*track.recent, m)[-self.window :]
-            return self._with(track, fit, _median3(recent), recent, len(recent), rejected=())
-        est = track.estimate
-        dev = (m[0] - est.height_cm, m[1] - est.pitch_deg, m[2] - est.roll_deg)
-        spread_h = _mad([r[0] for r in track.recent]) * 1.4826
-        spread_p = _mad([r[1] for r in track.recent]) * 1.4826
-        spread_r = _mad([r[2] for r in track.recent]) * 1.4826
-        inside = (
-            abs(dev[0]) <= max(self.gate_height_cm, self.gate_sigmas * spread_h)
-            and abs(dev[1]) <= max(self.gate_angle_deg, self.gate_sigmas * spread_p)
-            and abs(dev[2]) <= max(self.gate_angle_deg, self.gate_sigmas * spread_r)
-        )
-        if not inside:
-            rejected = (*track.rejected, m)[-self.window :]
-            if track.rejected_frames + 1 >= self.restart_frames:  # the floor moved: start again from those
-                recent = rejected[-self.warmup_frames :]
-                return self._with(track, fit, _median3(recent), recent, len(recent), rejected=())
-            return replace(track, held_frames=0, rejected_frames=track.rejected_frames + 1, rejected=rejected)
-        good = track.good_frames + 1
-        gain = max(1.0 / good, self.min_gain)
-        pose = tuple(e + gain * dv for e, dv in zip((est.height_cm, est.pitch_deg, est.roll_deg), dev))
-        recent = (*track.recent, m)[-self.window :]
-        return self._with(track, fit, pose, recent, good, rejected=())
-
-    def _with(self, track: FloorTrack, fit: FloorEstimate, pose, recent, good: int, *, rejected) -> FloorTrack:
-        height, pitch, roll = pose
-        plane = floor_plane(
-            height, pitch, roll, focal_px=fit.focal_px, baseline_cm=fit.baseline_cm, rect_rotation=fit.rect_rotation
-        )
-        estimate = replace(fit, height_cm=height, pitch_deg=pitch, roll_deg=roll, plane=plane)
-        converged = (
-            good >= self.warmup_frames
-            and len(recent) >= self.warmup_frames
-            and _mad([r[0] for r in recent]) <= self.converged_height_cm
-            and _mad([r[1] for r in recent]) <= self.converged_angle_deg
-            and _mad([r[2] for r in recent]) <= self.converged_angle_deg
-        )
-        return FloorTrack(estimate, good, 0, 0, tuple(recent), tuple(rejected), bool(converged))
-
-
-def floors_disagree(
-    a, b, height_tol_cm: float = 4.0, pitch_tol_deg: float = 1.5, *, roll_tol_deg: float | None = None
-) -> bool:
-    """Whether two floors differ beyond the tolerances (e.g. this estimate vs a table's: the camera moved).
-
-    ``a``, ``b``: anything with ``height_cm``, ``pitch_deg`` and ``roll_deg`` (a `FloorEstimate`,
-    a `RigGeometry`); ``roll_tol_deg`` defaults to ``pitch_tol_deg``. A floor with a NaN field
-    (none seen) never disagrees: there is nothing to compare.
-    """
-    roll_tol = pitch_tol_deg if roll_tol_deg is None else roll_tol_deg
-    dh = abs(float(a.height_cm) - float(b.height_cm))
-    dp = abs(float(a.pitch_deg) - float(b.pitch_deg))
-    dr = abs(float(a.roll_deg) - float(b.roll_deg))
-    if not all(math.isfinite(x) for x in (dh, dp, dr)):
-        return False
-    return dh > height_tol_cm or dp > pitch_tol_deg or dr > roll_tol

@@ -3,14 +3,14 @@
 - exact geometry: boxes ray-cast at the matcher's block centres (exact disparities) — side by side,
   one behind another, left and right of the axis, an empty floor, scattered wild matches;
 - the id tracker;
-- rendered scenes (slow): the test set of tests/test_floor.py (24 rigs, six frames each, one to
+- rendered scenes (slow): the test set of tests/support/floor_scenes.py (24 rigs, six frames each, one to
   three upright textured boxes at 0.6–2 m, side by side and one behind another, an empty floor
   per rig), CBMA disparities of webcam-degraded pairs, with the true floor (what a table gives)
   and with the floor estimated from the frames themselves (`FloorTracker`, no table).
 
 A box counts as *found* when an obstacle lies within 15 % of its nearest visible face's ground
 distance and within its visible bearings (±2°); boxes the block grid cannot see (visible part
-under two blocks high or wide, `tests.test_floor.detectable`) are not counted. A *phantom* is an
+under two blocks high or wide, `tests.support.floor_scenes.detectable`) are not counted. A *phantom* is an
 obstacle farther than max(20 cm, 10 %) from every box's footprint; a *duplicate* an extra obstacle
 on a box.
 """
@@ -27,7 +27,7 @@ from service.core.geometry import RigGeometry
 from service.detect import obstacles as ob
 from service.fusion import sectors
 from service.sim import render
-from tests.test_floor import (
+from tests.support.floor_scenes import (
     HALF,
     RIGS,
     STEP,
