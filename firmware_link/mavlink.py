@@ -35,8 +35,9 @@ UINT16_MAX = 0xFFFF
 
 MSG_ID_HEARTBEAT = 0
 MSG_ID_OBSTACLE_DISTANCE = 330
+MSG_ID_DISTANCE_SENSOR = 132
 # CRC_EXTRA: from the message definitions (pymavlink common.py: crc_extra = 50 and 23)
-CRC_EXTRA = {MSG_ID_HEARTBEAT: 50, MSG_ID_OBSTACLE_DISTANCE: 23}
+CRC_EXTRA = {MSG_ID_HEARTBEAT: 50, MSG_ID_OBSTACLE_DISTANCE: 23, MSG_ID_DISTANCE_SENSOR: 85}
 
 # Enum values (common.xml / minimal.xml).
 MAV_TYPE_ONBOARD_CONTROLLER = 18
@@ -59,6 +60,8 @@ OBSTACLE_DISTANCE_LEN = 72  # distances[72]
 #                      sensor_type u8, increment u8 | extensions: increment_f f32, angle_offset f32, frame u8
 HEARTBEAT_STRUCT = struct.Struct("<IBBBBB")
 OBSTACLE_DISTANCE_STRUCT = struct.Struct(f"<Q{OBSTACLE_DISTANCE_LEN}HHHBBffB")
+DISTANCE_SENSOR_STRUCT = struct.Struct("<IHHHBBBBff4fB")  # time_boot_ms .. covariance; extensions
+MAV_SENSOR_ROTATION_NONE = 0  # DISTANCE_SENSOR.orientation: facing forward
 
 MAX_RANGE_CM = UINT16_MAX - 2  # max_distance + 1 ("clear") must stay below UINT16_MAX ("unknown")
 
@@ -324,6 +327,64 @@ def _obstacle_frame(payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
     return encode_frame(MSG_ID_OBSTACLE_DISTANCE, payload, seq=seq, sysid=sysid, compid=compid, crc_extra=crc_extra)
 
 
+# --------------------------------------------------------------------------- DISTANCE_SENSOR
+
+
+def ahead_cm(first_bearing_rad: float, step_rad: float, distances_cm) -> float:
+    """The nearest sector value straight ahead (bearing 0): the sector whose span holds 0, both
+    when 0 is their shared edge; NaN when no sector covers it.  Same value convention as the
+    scan: measured cm, ``+inf`` clear, ``-inf`` too close, NaN unknown."""
+    values = [float("nan") if d is None else float(d) for d in distances_cm]
+    half = abs(step_rad) / 2.0
+    covering = [d for k, d in enumerate(values) if abs(first_bearing_rad + k * step_rad) <= half + 1e-9]
+    if not covering:
+        return math.nan
+    if any(d == -math.inf for d in covering):
+        return -math.inf  # anything too close ahead is what the autopilot must hear
+    measured = [d for d in covering if math.isfinite(d) and d >= 0]
+    if measured:
+        return min(measured)
+    return math.inf if all(d == math.inf for d in covering) else math.nan
+
+
+def distance_sensor_payload(
+    *,
+    time_boot_ms: int,
+    min_distance_cm: int,
+    max_distance_cm: int,
+    current_cm: int,
+    sensor_type: int = MAV_DISTANCE_SENSOR_UNKNOWN,
+    sensor_id: int = 0,
+    orientation: int = MAV_SENSOR_ROTATION_NONE,
+    horizontal_fov_rad: float = 0.0,
+) -> bytes:
+    """The DISTANCE_SENSOR payload (before truncation): covariance 255 (unknown), no quaternion."""
+    return DISTANCE_SENSOR_STRUCT.pack(
+        _check_int("time_boot_ms", time_boot_ms, 0, 0xFFFFFFFF),
+        _check_int("min_distance_cm", min_distance_cm, 0, UINT16_MAX),
+        _check_int("max_distance_cm", max_distance_cm, 0, UINT16_MAX),
+        _check_int("current_cm", current_cm, 0, UINT16_MAX),
+        _check_int("sensor_type", sensor_type, 0, 255),
+        _check_int("sensor_id", sensor_id, 0, 255),
+        _check_int("orientation", orientation, 0, 255),
+        255,
+        _f32(horizontal_fov_rad),
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0,
+    )
+
+
+def distance_sensor(seq: int, sysid: int, compid: int, *, time_boot_ms: int, **fields) -> bytes:
+    """A DISTANCE_SENSOR frame (fields as :func:`distance_sensor_payload` takes them)."""
+    payload = distance_sensor_payload(time_boot_ms=time_boot_ms, **fields)
+    crc_extra = CRC_EXTRA[MSG_ID_DISTANCE_SENSOR]
+    return encode_frame(MSG_ID_DISTANCE_SENSOR, payload, seq=seq, sysid=sysid, compid=compid, crc_extra=crc_extra)
+
+
 # --------------------------------------------------------------------------- scheduling
 
 
@@ -358,7 +419,7 @@ class MavlinkSender:
         self.system_status = MAV_STATE_ACTIVE
         self.seq = 0  # the next frame's
         self._next_heartbeat: float | None = None  # None: due at once
-        self.counts = {"heartbeats": 0, "obstacle_distance": 0}
+        self.counts = {"heartbeats": 0, "obstacle_distance": 0, "distance_sensor": 0}
 
     def _take_seq(self) -> int:
         seq = self.seq
@@ -384,7 +445,8 @@ class MavlinkSender:
         return self.heartbeat(now_s) if self.heartbeat_due(now_s) else b""
 
     def scan(self, now_s: float, time_usec: int, *, first_bearing_rad: float, step_rad: float, distances_cm) -> bytes:
-        """The due heartbeat (if any) and the OBSTACLE_DISTANCE of one sector scan.
+        """The due heartbeat (if any), the OBSTACLE_DISTANCE of one sector scan and the
+        DISTANCE_SENSOR of what lies straight ahead (:func:`ahead_cm`).
 
         Raises ValueError (and sends nothing, the sequence unchanged) on a scan it cannot encode.
         """
@@ -398,7 +460,24 @@ class MavlinkSender:
             **self.scan_options,
         )
         payload = obstacle_distance_payload(fields)
+        ahead = sector_code(
+            ahead_cm(first_bearing_rad, step_rad, distances_cm), self.min_distance_cm, self.max_distance_cm
+        )
         out = self.poll(now_s)
         frame = _obstacle_frame(payload, self._take_seq(), self.sysid, self.compid)
         self.counts["obstacle_distance"] += 1
+        # DISTANCE_SENSOR: the nearest thing straight ahead, as a forward rangefinder (ArduPilot's
+        # RNGFND_TYPE = 10); UINT16_MAX when the sector ahead is unknown, max + 1 when clear.
+        frame += distance_sensor(
+            self._take_seq(),
+            self.sysid,
+            self.compid,
+            time_boot_ms=int(now_s * 1000) & 0xFFFFFFFF,
+            min_distance_cm=self.min_distance_cm,
+            max_distance_cm=self.max_distance_cm,
+            current_cm=ahead,
+            sensor_type=self.scan_options.get("sensor_type", MAV_DISTANCE_SENSOR_UNKNOWN),
+            horizontal_fov_rad=abs(step_rad),
+        )
+        self.counts["distance_sensor"] += 1
         return out + frame

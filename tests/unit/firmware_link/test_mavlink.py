@@ -89,10 +89,13 @@ def test_crc_check_value_and_pymavlink():
 
 def test_wire_layout_and_crc_extra_are_the_generated_dialects():
     hb, od = m2.MAVLink_heartbeat_message, m2.MAVLink_obstacle_distance_message
+    ds = m2.MAVLink_distance_sensor_message
     assert ml.HEARTBEAT_STRUCT.format == hb.unpacker.format
     assert ml.OBSTACLE_DISTANCE_STRUCT.format == od.unpacker.format
+    assert ml.DISTANCE_SENSOR_STRUCT.format == ds.unpacker.format
     assert ml.OBSTACLE_DISTANCE_STRUCT.size == 167
-    assert ml.CRC_EXTRA == {hb.id: hb.crc_extra, od.id: od.crc_extra}
+    assert ml.CRC_EXTRA == {hb.id: hb.crc_extra, od.id: od.crc_extra, ds.id: ds.crc_extra}
+    assert ml.MSG_ID_DISTANCE_SENSOR == m2.MAVLINK_MSG_ID_DISTANCE_SENSOR
     assert (ml.MSG_ID_HEARTBEAT, ml.MSG_ID_OBSTACLE_DISTANCE) == (m2.MAVLINK_MSG_ID_HEARTBEAT, 330)
     assert od.ordered_fieldnames == [
         "time_usec", "distances", "min_distance", "max_distance", "sensor_type", "increment",
@@ -283,7 +286,7 @@ def test_sequence_rolls_over_at_255():
     data = b"".join(sender.scan(0.01 * k, k, **_layout(_values(k))) for k in range(600))
     msgs = parse(data)
     assert [m.get_seq() for m in msgs] == [i % 256 for i in range(len(msgs))]
-    assert len(msgs) == 600 + 6  # a heartbeat at t = 0, 1, …, 5 s
+    assert len(msgs) == 2 * 600 + 6  # OBSTACLE_DISTANCE + DISTANCE_SENSOR per scan, a heartbeat at t = 0, 1, …, 5 s
     assert sender.seq == len(msgs) % 256
 
 
@@ -302,6 +305,7 @@ def test_ten_seconds_at_10_hz_with_1_hz_heartbeats_parse_completely():
     msgs = parse(bytes(stream), chunks=1)  # fed in random slices, as a UART delivers it
     kinds = [m.get_type() for m in msgs]
     assert kinds.count("OBSTACLE_DISTANCE") == 100 and kinds.count("HEARTBEAT") == 10
+    assert kinds.count("DISTANCE_SENSOR") == 100
     assert all(m.get_srcComponent() == 196 and m.get_srcSystem() == 1 for m in msgs)
     scans = [m for m in msgs if m.get_type() == "OBSTACLE_DISTANCE"]
     for k, m in enumerate(scans):
@@ -310,7 +314,7 @@ def test_ten_seconds_at_10_hz_with_1_hz_heartbeats_parse_completely():
     # heartbeats come first in their scan's bytes, on the 1 s grid
     beats = [i for i, kind in enumerate(kinds) if kind == "HEARTBEAT"]
     assert [kinds[i + 1] for i in beats] == ["OBSTACLE_DISTANCE"] * 10
-    assert sender.counts == {"heartbeats": 10, "obstacle_distance": 100}
+    assert sender.counts == {"heartbeats": 10, "obstacle_distance": 100, "distance_sensor": 100}
 
 
 def test_heartbeat_schedule_without_scans_and_after_a_stall():
@@ -408,3 +412,34 @@ def test_property_any_mix_of_frames_parses_as_a_stream(frames):
     got = [m.get_type() for m in parse(data, chunks=len(data))]
     assert [w for w in got if w == "OBSTACLE_DISTANCE"] == [w for w in want if w == "OBSTACLE_DISTANCE"]
     assert sender.seq == len(got) % 256
+
+
+@pytest.mark.parametrize(
+    "ahead, expected",
+    [
+        ((130.0, 95.4), 95),  # both sectors meeting at bearing 0: the nearer
+        ((INF, INF), 501),  # clear ahead: max + 1
+        ((-INF, 80.0), 20),  # too close ahead: min_distance, never clear
+        ((NAN, NAN), 65535),  # nothing known ahead: UINT16_MAX
+        ((NAN, 240.0), 240),  # one of the two measured
+    ],
+)
+def test_distance_sensor_reports_the_nearest_thing_straight_ahead(ahead, expected):
+    # 8 sectors of 0.1 rad from -0.4 rad: sectors 3 and 4 meet at bearing 0 (centres -0.05, +0.05)
+    distances = [300.0, 310.0, 320.0, ahead[0], ahead[1], 330.0, 340.0, 350.0]
+    sender = ml.MavlinkSender(1, 196, min_distance_cm=20, max_distance_cm=500)
+    data = sender.scan(12.5, 99, first_bearing_rad=-0.35, step_rad=0.1, distances_cm=distances)
+    msgs = parse(data)
+    (ds,) = [m for m in msgs if m.get_type() == "DISTANCE_SENSOR"]
+    assert ds.current_distance == expected
+    assert (ds.min_distance, ds.max_distance, ds.orientation, ds.covariance) == (20, 500, 0, 255)
+    assert ds.time_boot_ms == 12500
+    assert ds.horizontal_fov == pytest.approx(0.1, rel=1e-6)
+
+
+def test_distance_sensor_frame_is_pymavlinks_own():
+    frame = ml.distance_sensor(
+        7, 1, 196, time_boot_ms=4242, min_distance_cm=20, max_distance_cm=500, current_cm=123, horizontal_fov_rad=0.1
+    )
+    msg = m2.MAVLink_distance_sensor_message(4242, 20, 500, 123, 4, 0, 0, 255, ml._f32(0.1), 0.0, [0.0] * 4, 0)
+    assert frame == pymavlink_pack(msg, 7, 1, 196)
