@@ -37,6 +37,7 @@ __all__ = [
     "FoxgloveConfig",
     "ObstaclesConfig",
     "RecordConfig",
+    "RigConfig",
     "Ros2Config",
     "SectorsConfig",
     "SerialConfig",
@@ -217,11 +218,15 @@ def _default_colours() -> tuple[ColourConfig, ...]:
 
 @dataclass(frozen=True)
 class ObstaclesConfig:
-    """Nearest obstacles from disparity: connected regions of similar, close disparity."""
+    """Obstacles from disparity: stereo points above the floor, clustered on the floor plane into
+    separate objects (service/detect/obstacles.py); the height band also selects the sectors' points."""
 
     enabled: bool = True
     max_distance_m: float = _opt(2.0, min=0.05, max=100.0)
     min_area_px: int = _opt(150, min=1, max=1_000_000)
+    # what stands this high above the floor is an obstacle (objects and sectors), m
+    min_height_m: float = _opt(0.05, min=0.0, max=5.0)
+    max_height_m: float = _opt(1.5, min=0.01, max=10.0)
 
 
 @dataclass(frozen=True)
@@ -238,6 +243,20 @@ class SectorsConfig:
 
     count: int = _opt(16, min=1, max=360)
     max_distance_m: float = _opt(5.0, min=0.05, max=100.0)
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """A known mount of the left camera over the floor; ``height_m`` 0 = not known (the floor is
+    then the table's, else estimated from the pair). Whatever gives the floor, the pair's own
+    estimate checks it: beyond ``moved_height_m`` / ``moved_angle_deg`` the status is degraded
+    ("floor moved")."""
+
+    height_m: float = _opt(0.0, min=0.0, max=10.0)
+    pitch_deg: float = _opt(0.0, min=-30.0, max=89.0)  # down-tilt
+    roll_deg: float = _opt(0.0, min=-45.0, max=45.0)
+    moved_height_m: float = _opt(0.04, min=0.001, max=1.0)
+    moved_angle_deg: float = _opt(1.5, min=0.05, max=45.0)
 
 
 @dataclass(frozen=True)
@@ -287,6 +306,7 @@ class Config:
     stereo: StereoConfig = _opt(factory=StereoConfig)
     detect: DetectConfig = _opt(factory=DetectConfig)
     sectors: SectorsConfig = _opt(factory=SectorsConfig)
+    rig: RigConfig = _opt(factory=RigConfig)
     status_hz: float = _opt(1.0, min=0.1, max=100.0)
     sim: SimConfig = _opt(factory=SimConfig)
     ros2: Ros2Config = _opt(factory=Ros2Config)
@@ -447,6 +467,15 @@ def _cross_checks(config: Config) -> None:
                 raise _Invalid(f"{key}.hsv_low", f"{name.upper()} low {lo} above high {hi}")
         if klass.kind == "ball" and klass.radius_cm <= 0:
             raise _Invalid(f"{key}.radius_cm", "a ball needs its radius (> 0 cm)")
+    o = config.detect.obstacles
+    if o.min_height_m >= o.max_height_m:
+        raise _Invalid(
+            "detect.obstacles.min_height_m", f"must be below max_height_m ({o.max_height_m}), got {o.min_height_m}"
+        )
+    rig = config.rig
+    for name in ("pitch_deg", "roll_deg"):
+        if rig.height_m == 0 and getattr(rig, name):
+            raise _Invalid(f"rig.{name}", "a known mount needs rig.height_m too (0: not known)")
 
 
 # --------------------------------------------------------------------------------------------

@@ -61,6 +61,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from service.core.geometry import RigGeometry
+from service.detect import obstacle_kernels as _kernels
 
 __all__ = [
     "Obstacle",
@@ -68,9 +69,11 @@ __all__ = [
     "ObstacleTrack",
     "ObstacleTracker",
     "ObstacleTracks",
+    "cluster_labels",
     "cluster_obstacles",
     "find_obstacles",
     "obstacle_points",
+    "warm_kernels",
 ]
 
 
@@ -248,53 +251,34 @@ def cluster_labels(
     disparity. Other points join the component of the nearest core point they link to, and link
     nothing themselves (DBSCAN's border points): a few stray matches between two boxes — the
     background between them taking a box's disparity near its edge — do not join the boxes.
-    ``min_support=0``: plain single linkage.
+    ``min_support=0``: plain single linkage. Compiled (`service.detect.obstacle_kernels`).
     """
     if not (gap_cm > 0 and lateral_cells > 0 and depth_tol_px >= 0):
         raise ValueError("gap_cm and lateral_cells must be positive, depth_tol_px ≥ 0")
-    n = points.count
     f = float(geometry.focal_px)
     fb = f * float(geometry.baseline_cm)
     spacing_px = _spacing(points, spacing_px)
-    r = np.hypot(points.X, points.Y)
-    theta = np.arctan2(points.X, points.Y)
-    z = points.z_cm
-    # all pairs (the daemon's block grid gives at most a few hundred obstacle points)
-    iu, ju = np.triu_indices(n, 1)
-    zbar = 0.5 * (z[iu] + z[ju])
-    across = 0.5 * (r[iu] + r[ju]) * np.abs(theta[iu] - theta[ju])
-    along = np.abs(r[iu] - r[ju])
-    linked = (across <= np.maximum(gap_cm, lateral_cells * spacing_px * zbar / f)) & (
-        along <= np.maximum(gap_cm, depth_tol_px * zbar * zbar / fb)
+    return _kernels.cluster_labels(
+        np.ascontiguousarray(points.X, np.float64),
+        np.ascontiguousarray(points.Y, np.float64),
+        np.ascontiguousarray(points.z_cm, np.float64),
+        np.rint(points.u / spacing_px).astype(np.int64),
+        np.rint(points.v / spacing_px).astype(np.int64),
+        f,
+        fb,
+        float(spacing_px),
+        float(gap_cm),
+        float(lateral_cells),
+        float(depth_tol_px),
+        int(min_support),
     )
-    if min_support <= 0:
-        return _components(n, iu[linked], ju[linked])
-    # image support: neighbouring sample cells (8-neighbourhood) of a consistent disparity
-    col = np.rint(points.u / spacing_px).astype(np.int64)
-    row = np.rint(points.v / spacing_px).astype(np.int64)
-    disp = fb / z
-    hi = np.maximum(disp[iu], disp[ju])
-    adjacent = (
-        (np.abs(col[iu] - col[ju]) <= 1)
-        & (np.abs(row[iu] - row[ju]) <= 1)
-        & (np.abs(disp[iu] - disp[ju]) <= np.maximum(1.0, 0.1 * hi))
-    )
-    support = np.bincount(iu[adjacent], minlength=n) + np.bincount(ju[adjacent], minlength=n)
-    core = support >= min_support
-    iu, ju = iu[linked], ju[linked]
-    both = core[iu] & core[ju]
-    label = _components(n, iu[both], ju[both])
-    # border points: the component of the nearest core point they link to
-    one = core[iu] != core[ju]
-    bi = np.where(core[iu[one]], ju[one], iu[one])  # the border point of each pair
-    ci = np.where(core[iu[one]], iu[one], ju[one])  # its core partner
-    if bi.size:
-        dist = np.hypot(points.X[bi] - points.X[ci], points.Y[bi] - points.Y[ci])
-        order = np.lexsort((dist, bi))
-        first = np.ones(order.size, bool)
-        first[1:] = bi[order][1:] != bi[order][:-1]
-        label[bi[order][first]] = label[ci[order][first]]
-    return label
+
+
+def warm_kernels() -> None:
+    """Load the clustering kernel (compiled once, then from numba's cache) before the first frame."""
+    z = np.array([100.0, 101.0, 102.0])
+    cells = np.array([0, 1, 2], np.int64)
+    _kernels.cluster_labels(z * 0.0, z, z, cells, cells, 300.0, 3000.0, 13.0, 8.0, 1.5, 0.75, 2)
 
 
 def cluster_obstacles(

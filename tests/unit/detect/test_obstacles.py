@@ -169,6 +169,43 @@ def test_bad_arguments_are_refused():
 
 
 # --------------------------------------------------------------------------------------------
+# the compiled clustering against the numpy code it replaced (tests/oracles/obstacles_reference.py)
+
+
+def _random_points(rng: np.random.Generator) -> ob.ObstaclePoints:
+    """Clumps and scatter of obstacle points on a coarse pixel grid (ties in distance included)."""
+    n = int(rng.integers(0, 120))
+    u = HALF + STEP * rng.integers(0, 24, n).astype(np.float64)
+    v = HALF + STEP * rng.integers(0, 18, n).astype(np.float64)
+    X = np.round(rng.normal(0.0, 40.0, n), 0)
+    Y = np.round(rng.uniform(40.0, 260.0, n), 0)
+    z = np.round(Y * rng.uniform(0.9, 1.1, n), 1)
+    return ob.ObstaclePoints(np.arange(n), X, Y, np.full(n, 20.0), z, u, v)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_compiled_clustering_equals_the_reference(seed):
+    from tests.oracles.obstacles_reference import cluster_labels_reference
+
+    rng = np.random.default_rng(seed)
+    g = geometry()
+    compared = 0
+    for _ in range(25):
+        pts = _random_points(rng)
+        for support in (0, 2, 3):
+            kwargs = dict(spacing_px=float(STEP), min_support=support, gap_cm=float(rng.uniform(4.0, 12.0)))
+            np.testing.assert_array_equal(
+                ob.cluster_labels(pts, g, **kwargs), cluster_labels_reference(pts, g, **kwargs)
+            )
+            compared += pts.count
+    # and on the exact scenes above
+    for boxes in ([Box(-35.0, 120.0, 30.0, 25.0, 30.0, 1), Box(25.0, 130.0, 30.0, 25.0, 35.0, 2)], []):
+        pts = ob.obstacle_points(*exact_points(RIG, boxes), g, (H, W))
+        np.testing.assert_array_equal(ob.cluster_labels(pts, g), cluster_labels_reference(pts, g))
+    assert compared > 1000
+
+
+# --------------------------------------------------------------------------------------------
 # ids
 
 
