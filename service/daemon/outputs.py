@@ -24,6 +24,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from calibration_tables.table import save_table
 from firmware_link import mavlink
@@ -31,10 +32,11 @@ from service.calib.calibration import rectify_left, save_calibration
 from service.core.errors import ConfigError
 from service.core.fileio import check_writable
 from service.fusion import depth
-from service.io.foxglove_view import FoxgloveView
-from service.io.mcap_files import McapRecorder
-from service.io.ros2 import Ros2Output
-from service.wire import foxglove as fm
+
+if TYPE_CHECKING:  # the outputs' libraries (foxglove-sdk ~14 MB resident) load only when switched on
+    from service.io.foxglove_view import FoxgloveView
+    from service.io.mcap_files import McapRecorder
+    from service.io.ros2 import Ros2Output
 
 log = logging.getLogger(__name__)
 
@@ -264,6 +266,8 @@ class Outputs:
                 + ("" if self.ros2 is not None else " (once the Zenoh session is open)")
             )
         if cfg.foxglove.enabled:
+            from service.io.foxglove_view import FoxgloveView
+
             self.foxglove = FoxgloveView(cfg.robot_id, cfg.foxglove.listen, frame_id="left_camera")
             host = cfg.foxglove.listen.rpartition(":")[0]
             announce(
@@ -294,9 +298,13 @@ class Outputs:
         if session is None or self._ros2_kwargs is None:
             return
         kwargs, self._ros2_kwargs = self._ros2_kwargs, None
+        from service.io.ros2 import Ros2Output
+
         self.ros2 = Ros2Output(session, self.config.robot_id, **kwargs)
 
     def _open_recorder(self, parts) -> McapRecorder:
+        from service.io.mcap_files import McapRecorder
+
         cfg = self.config
         path = Path(cfg.record.mcap)
         if path.exists():
@@ -334,6 +342,8 @@ class Outputs:
         view, recorder = self.foxglove, self.recorder
         if view is None and recorder is None:
             return
+        from service.wire import foxglove as fm  # loaded once an output that needs it is on
+
         objects = result.estimates
         size_m = self._size_m
         if view is not None:  # each part built only when a client subscribes to it
