@@ -13,7 +13,9 @@ class StereoPair:
 
     ``stamp_ns``: capture time, UNIX ns (mean of the two grabs); ``mono_ns``: the same instant on
     ``time.monotonic_ns()`` (latency and serial ``t_ms``); ``frame``: index at the source;
-    ``skew_ns``: |left grab - right grab|; ``truth``: the scene's true objects (sim only).
+    ``skew_ns``: |left grab - right grab|; ``truth``: the scene's true objects (sim only);
+    ``encoded``: the two views as the source delivered them (JPEG bytes) when it had them, so a
+    recording keeps exactly what the pipeline saw instead of encoding the pixels again.
     """
 
     left: np.ndarray
@@ -23,6 +25,7 @@ class StereoPair:
     frame: int
     skew_ns: int = 0
     truth: tuple["TruthObject", ...] | None = None
+    encoded: tuple[bytes, bytes] | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass(frozen=True)

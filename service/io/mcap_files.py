@@ -34,7 +34,7 @@ import foxglove
 import numpy as np
 from foxglove.channels import CameraCalibrationChannel, CompressedImageChannel, LaserScanChannel, SceneUpdateChannel
 from foxglove.mcap import MCAPWriteOptions
-from foxglove.messages import CameraCalibration
+from foxglove.messages import CameraCalibration, CompressedImage
 
 from service.calib.calibration import load_calibration
 from service.core.errors import CameraError
@@ -194,7 +194,9 @@ class McapRecorder:
     def write_pair(self, left: Any, right: np.ndarray | None = None, stamp_ns: int | None = None) -> None:
         """Write both views of a pair (a `StereoPair`, or ``left, right, stamp_ns``), encoded here."""
         self._check_open()
+        encoded = None
         if right is None:
+            encoded = getattr(left, "encoded", None)  # the source's own JPEG: kept as it came
             left, right, stamp_ns = left.left, left.right, left.stamp_ns
         if stamp_ns is None:
             raise ValueError("write_pair needs stamp_ns (or a StereoPair)")
@@ -206,10 +208,22 @@ class McapRecorder:
             for side, message in zip(("left", "right"), messages):
                 self._channels[f"{side}_calibration"].log(message, log_time=stamp_ns)
             self._next_calibration_ns = stamp_ns + CALIBRATION_EVERY_NS
-        for side, image, frame_id in (("left", left, self.frame_ids[0]), ("right", right, self.frame_ids[1])):
-            message = compressed_image(
-                image, stamp_ns=stamp_ns, frame_id=frame_id, image_format=self.image_format, quality=self.jpeg_quality
-            )
+        as_delivered = encoded if self.image_format == "jpeg" else None
+        for k, (side, image, frame_id) in enumerate(
+            (("left", left, self.frame_ids[0]), ("right", right, self.frame_ids[1]))
+        ):
+            if as_delivered is not None:
+                message = CompressedImage(
+                    timestamp=timestamp(stamp_ns), frame_id=frame_id, data=as_delivered[k], format="jpeg"
+                )
+            else:
+                message = compressed_image(
+                    image,
+                    stamp_ns=stamp_ns,
+                    frame_id=frame_id,
+                    image_format=self.image_format,
+                    quality=self.jpeg_quality,
+                )
             self._channels[side].log(message, log_time=stamp_ns)
         self.pairs += 1
 

@@ -33,6 +33,11 @@ def _truth_tuple(truth: Any) -> tuple[TruthObject, ...] | None:
     return tuple(truth)
 
 
+def _as_bytes(view) -> bytes:
+    """A stored JPEG view (bytes, a memoryview or a uint8 array) as bytes."""
+    return view if isinstance(view, bytes) else np.asarray(view, np.uint8).tobytes()
+
+
 def _encode_views(left: np.ndarray, right: np.ndarray, quality: int) -> tuple[bytes, bytes] | None:
     """Both views as JPEG at ``quality`` (None when OpenCV cannot encode them)."""
     params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
@@ -295,30 +300,32 @@ class SimSource:
         self._saver = threading.Thread(target=save, name="sim-loop-store", daemon=True)
         self._saver.start()
 
-    def _pair(self, k: int) -> tuple[np.ndarray, np.ndarray, Any]:
-        """Frame ``k``: from the loop cache when held, else rendered (and kept when periodic)."""
+    def _pair(self, k: int) -> tuple[np.ndarray, np.ndarray, Any, tuple[bytes, bytes] | None]:
+        """Frame ``k``: from the loop cache when held, else rendered (and kept when periodic);
+        with its two JPEG views when the pixels are their decoding."""
         if not self._loop:
             self._counts["rendered"] += 1
-            return self.sim.pair(k)
+            return (*self.sim.pair(k), None)
         j = k % self._loop
         held = self._cache.get(j)
         if held is not None:
             try:
-                left = cv2.imdecode(np.frombuffer(self._jpeg(held[0]), np.uint8), cv2.IMREAD_COLOR)
-                right = cv2.imdecode(np.frombuffer(self._jpeg(held[1]), np.uint8), cv2.IMREAD_COLOR)
+                encoded = (_as_bytes(self._jpeg(held[0])), _as_bytes(self._jpeg(held[1])))
+                left = cv2.imdecode(np.frombuffer(encoded[0], np.uint8), cv2.IMREAD_COLOR)
+                right = cv2.imdecode(np.frombuffer(encoded[1], np.uint8), cv2.IMREAD_COLOR)
             except OSError as exc:  # the stored file went away or cannot be read: render instead
                 log.warning("sim loop frame %d unreadable (%s): rendering it again", j, exc)
                 left = right = None
             if left is not None and right is not None:
                 self._counts["cached"] += 1
-                return left, right, held[2]
+                return left, right, held[2], encoded
             log.warning("sim loop frame %d does not decode: rendering it again", j)
             del self._cache[j]
         left, right, truth = self.sim.pair(k)
         self._counts["rendered"] += 1
         views = _encode_views(left, right, self._quality)
         if views is None:
-            return left, right, truth
+            return left, right, truth, None
         # what the pipeline sees is the same on every pass: the decoded JPEG
         self._cache[j] = (*views, truth)
         if len(self._cache) == self._loop and not self._complete:  # the first pass is over
@@ -330,6 +337,7 @@ class SimSource:
             cv2.imdecode(np.frombuffer(views[0], np.uint8), cv2.IMREAD_COLOR),
             cv2.imdecode(np.frombuffer(views[1], np.uint8), cv2.IMREAD_COLOR),
             truth,
+            views,
         )
 
     def read(self, timeout_s: float) -> StereoPair | None:
@@ -354,7 +362,7 @@ class SimSource:
                     self._counts["skipped"] += latest - k
                     k = int(latest)
             self._next = k + 1
-            left, right, truth = self._pair(k)
+            left, right, truth, encoded = self._pair(k)
             if (left.shape[1], left.shape[0]) != self.size or left.shape[:2] != right.shape[:2]:
                 self._counts["wrong_size"] += 1
                 self._last_drop_ns = now
@@ -378,6 +386,7 @@ class SimSource:
                 frame=k,
                 skew_ns=0,
                 truth=_truth_tuple(truth),
+                encoded=encoded,
             )
 
     def status(self) -> dict:

@@ -3,11 +3,10 @@
 A 10 s ``ranging serve --record FILE.mcap`` of the sim replays through ``ranging serve`` with
 ``cameras.left = "mcap:FILE"`` and no other file (calibration and table from the recording's
 attachments) at the recorded rate, giving the same objects as the live run (distances within
-0.5 %, matched by capture stamp). With ``record.image_format = "png"`` (lossless) that holds for
-every object; with the default JPEG (quality 90) for the colour objects (the balls: within
-0.25 % here), while the disparity obstacles change in a few frames (JPEG's losses move the
-disparities at their edges): they are counted and printed, not compared. The files are read with
-the ``mcap`` library's own reader.
+0.5 %, matched by capture stamp), for every object: with ``record.image_format = "png"``
+(lossless) and with the default JPEG, which keeps the views as the source delivered them (the
+sim's own JPEG frames, ``StereoPair.encoded``) rather than encoding the pixels again. The files
+are read with the ``mcap`` library's own reader.
 The sim's balls are 10 cm: the live run knows it from the sim, the replay from the config's
 ``detect.colours`` (a setting, not a file).
 """
@@ -55,7 +54,7 @@ def test_a_10_s_recording_of_the_sim_replays_with_the_same_objects(tmp_path, ima
     port = fk.free_port()
     router = fk.router(port)
     live, replay = fk.Collector(router, "mcaplive"), fk.Collector(router, "mcapreplay")
-    compared_labels = None if image_format == "png" else {"ball"}  # JPEG: the colour objects
+    compared_labels = None  # every object, in both formats
     try:
         settings = fk.sim_settings("mcaplive", port, **{"record.image_format": image_format})
         serve = fk.Serve(tmp_path / "live", settings, args=["--record", str(recording)])
