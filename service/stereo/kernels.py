@@ -21,11 +21,14 @@ def _canny_core(dx, dy, t_high, min_gradient, mag, stack, edges):
     height, width = dx.shape
     peak = np.int32(0)
     for y in range(height):
+        gxr = dx[y]
+        gyr = dy[y]
+        mr = mag[y]
         for x in range(width):
-            gx = np.int32(dx[y, x])
-            gy = np.int32(dy[y, x])
-            g = gx * gx + gy * gy
-            mag[y, x] = g
+            gx = np.int32(gxr[x])
+            gy = np.int32(gyr[x])
+            g = np.int32(gx * gx + gy * gy)  # int32, not numba's int64: twice the SIMD lanes
+            mr[x] = g
             peak = max(peak, g)
     edges[:, :] = 0
     if peak < 1:

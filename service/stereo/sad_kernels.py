@@ -63,6 +63,9 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1)
     n = d1 - d0
     out = cost[d0:d1]
     out[:] = 0
+    if half == 6:
+        _row_costs_13(left, right_rev, cx, cy, d0, n, out, row_step)
+        return
     for y in range(cy - half, cy + half + 1, row_step):
         x = cx - half
         end = cx + half + 1
@@ -93,6 +96,53 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1)
                 rv = rights[j]
                 out[j] += max(lv, rv) - min(lv, rv)
             x += 1
+
+
+@njit(cache=True)
+def _row_costs_13(left, right_rev, cx, cy, d0, n, out, row_step):
+    """`_block_costs_narrow` of a 13×13 window (the default) with a whole window row per pass over d:
+    three 4-pixel sums in uint8 and the 13th difference are added to ``out`` once per row
+    instead of four times (the same sums: ≤ 169·63 fits uint16)."""
+    width = left.shape[1]
+    for y in range(cy - 6, cy + 7, row_step):
+        x = cx - 6
+        lrow = left[y, x : x + 13]
+        l0 = lrow[0]
+        l1 = lrow[1]
+        l2 = lrow[2]
+        l3 = lrow[3]
+        l4 = lrow[4]
+        l5 = lrow[5]
+        l6 = lrow[6]
+        l7 = lrow[7]
+        l8 = lrow[8]
+        l9 = lrow[9]
+        l10 = lrow[10]
+        l11 = lrow[11]
+        l12 = lrow[12]
+        base = width - 13 - x + d0  # mirrored column of x + 12, at d0
+        rights = right_rev[y, base : base + n + 12]
+        for j in range(n):
+            q0 = np.uint8(
+                (max(l0, rights[j + 12]) - min(l0, rights[j + 12]))
+                + (max(l1, rights[j + 11]) - min(l1, rights[j + 11]))
+                + (max(l2, rights[j + 10]) - min(l2, rights[j + 10]))
+                + (max(l3, rights[j + 9]) - min(l3, rights[j + 9]))
+            )
+            q1 = np.uint8(
+                (max(l4, rights[j + 8]) - min(l4, rights[j + 8]))
+                + (max(l5, rights[j + 7]) - min(l5, rights[j + 7]))
+                + (max(l6, rights[j + 6]) - min(l6, rights[j + 6]))
+                + (max(l7, rights[j + 5]) - min(l7, rights[j + 5]))
+            )
+            q2 = np.uint8(
+                (max(l8, rights[j + 4]) - min(l8, rights[j + 4]))
+                + (max(l9, rights[j + 3]) - min(l9, rights[j + 3]))
+                + (max(l10, rights[j + 2]) - min(l10, rights[j + 2]))
+                + (max(l11, rights[j + 1]) - min(l11, rights[j + 1]))
+            )
+            q3 = np.uint8(max(l12, rights[j]) - min(l12, rights[j]))
+            out[j] += np.uint16(q0) + np.uint16(q1) + np.uint16(q2) + np.uint16(q3)
 
 
 @njit(cache=True)
