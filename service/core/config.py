@@ -37,7 +37,6 @@ __all__ = [
     "FoxgloveConfig",
     "ObstaclesConfig",
     "RecordConfig",
-    "RigConfig",
     "Ros2Config",
     "SectorsConfig",
     "SerialConfig",
@@ -218,14 +217,12 @@ def _default_colours() -> tuple[ColourConfig, ...]:
 
 @dataclass(frozen=True)
 class ObstaclesConfig:
-    """Obstacles from disparity: stereo points above the floor, clustered on the floor plane into
-    separate objects (service/detect/obstacles.py); the height band also selects the sectors' points."""
+    """Obstacles: stereo points above the floor in a height band, clustered into objects (also the sectors' points)."""
 
     enabled: bool = True
     max_distance_m: float = _opt(2.0, min=0.05, max=100.0)
     min_area_px: int = _opt(150, min=1, max=1_000_000)
-    # what stands this high above the floor is an obstacle (objects and sectors), m
-    min_height_m: float = _opt(0.05, min=0.0, max=5.0)
+    min_height_m: float = _opt(0.05, min=0.0, max=5.0)  # the band above the floor that is an obstacle, m
     max_height_m: float = _opt(1.5, min=0.01, max=10.0)
 
 
@@ -247,10 +244,7 @@ class SectorsConfig:
 
 @dataclass(frozen=True)
 class RigConfig:
-    """A known mount of the left camera over the floor; ``height_m`` 0 = not known (the floor is
-    then the table's, else estimated from the pair). Whatever gives the floor, the pair's own
-    estimate checks it: beyond ``moved_height_m`` / ``moved_angle_deg`` the status is degraded
-    ("floor moved")."""
+    """A known mount of the left camera (height_m 0: not known); moved_*: the floor check's tolerances."""
 
     height_m: float = _opt(0.0, min=0.0, max=10.0)
     pitch_deg: float = _opt(0.0, min=-30.0, max=89.0)  # down-tilt
@@ -467,15 +461,6 @@ def _cross_checks(config: Config) -> None:
                 raise _Invalid(f"{key}.hsv_low", f"{name.upper()} low {lo} above high {hi}")
         if klass.kind == "ball" and klass.radius_cm <= 0:
             raise _Invalid(f"{key}.radius_cm", "a ball needs its radius (> 0 cm)")
-    o = config.detect.obstacles
-    if o.min_height_m >= o.max_height_m:
-        raise _Invalid(
-            "detect.obstacles.min_height_m", f"must be below max_height_m ({o.max_height_m}), got {o.min_height_m}"
-        )
-    rig = config.rig
-    for name in ("pitch_deg", "roll_deg"):
-        if rig.height_m == 0 and getattr(rig, name):
-            raise _Invalid(f"rig.{name}", "a known mount needs rig.height_m too (0: not known)")
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,8 +1,9 @@
 """What the daemon is made of, from its configuration and files alone: `assemble(config) -> Parts`.
 
-The calibration and its rectification, the floor table and the floor model derived from it, the
-colour classes, the stereo search range and the processor's settings; for a ``sim:`` source the
-simulated rig too (it supplies the calibration, the table and its own pose). No device is opened
+The calibration and its rectification, the floor table and the floor model (the table's, else a
+known mount's, ``[rig]``, else the sim's pose; none: the processor estimates it from the pairs),
+the colour classes, the stereo search range and the processor's settings; for a ``sim:`` source
+the simulated rig too (it supplies the calibration, the table and its own pose). No device is opened
 here (no camera, no Zenoh session, no serial port): `service.daemon.loop.Daemon.setup` opens
 those after this.
 """
@@ -39,8 +40,13 @@ class ProcessorSettings:
     obstacles: bool
     obstacle_max_distance_cm: float
     obstacle_min_area_px: int
+    obstacle_min_height_m: float
+    obstacle_max_height_m: float
     sector_count: int
     sector_max_distance_cm: float
+    floor_moved_height_cm: float
+    floor_moved_angle_deg: float
+    floor_source: str | None = None  # where Parts.geometry came from (table, mount, sim; None: none)
 
     def kwargs(self) -> dict:
         """The settings as keyword arguments of `FrameProcessor`."""
@@ -54,7 +60,7 @@ class Parts:
     calibration: StereoCalibration
     rect: Rectification
     table: object | None  # calibration_tables.table.FloorTable
-    geometry: RigGeometry | None
+    geometry: RigGeometry | None  # None: estimated from the pairs by the processor
     classes: tuple[ColourClass, ...]
     settings: ProcessorSettings
     sim: object | None = None  # service.sim.rig.SimRig for a sim: source
@@ -110,6 +116,7 @@ def assemble(config, *, sim=None, progress=None) -> Parts:
         The calibration or the table cannot be read, or is for another image size.
     """
     progress = progress or _Quiet()
+    check_floor_settings(config)
     size = (config.cameras.width, config.cameras.height)
     if sim is None and config.cameras.left.startswith("sim:"):
         progress.step("building the simulated rig")
@@ -120,15 +127,32 @@ def assemble(config, *, sim=None, progress=None) -> Parts:
     rect = calibration.rectification()
     table = load_floor_table(config, sim)
     progress.done("calibration+table")
+    geometry, source = floor_geometry(table, rect, sim, mount=config.rig)
+    settings = processor_settings(config, stereo_search_range(config.stereo, rect, size[0]))
     return Parts(
         calibration=calibration,
         rect=rect,
         table=table,
-        geometry=floor_geometry(table, rect, sim),
+        geometry=geometry,
         classes=detector_classes(config.detect.colours, sim),
-        settings=processor_settings(config, stereo_search_range(config.stereo, rect, size[0])),
+        settings=dataclasses.replace(settings, floor_source=source),
         sim=sim,
     )
+
+
+def check_floor_settings(config) -> None:
+    """The floor and obstacle keys that only make sense together (ConfigError naming the key)."""
+    o, rig = config.detect.obstacles, config.rig
+    if o.min_height_m >= o.max_height_m:
+        raise ConfigError(
+            f"detect.obstacles.min_height_m: must be below detect.obstacles.max_height_m ({o.max_height_m} m), "
+            f"got {o.min_height_m} ({config.source})"
+        )
+    if rig.height_m == 0 and (rig.pitch_deg or rig.roll_deg):
+        name = "pitch_deg" if rig.pitch_deg else "roll_deg"
+        raise ConfigError(
+            f"rig.{name}: a known mount needs rig.height_m too (0: not known, the floor is estimated) ({config.source})"
+        )
 
 
 def load_rig_calibration(config, sim=None) -> StereoCalibration:
@@ -182,8 +206,9 @@ def load_floor_table(config, sim=None):
     return None
 
 
-def floor_geometry(table, rect: Rectification, sim=None) -> RigGeometry | None:
-    """The left rectified camera's pose over the floor: fitted to the table, else the sim's own pose.
+def floor_geometry(table, rect: Rectification, sim=None, *, mount=None) -> tuple[RigGeometry | None, str | None]:
+    """The left rectified camera's pose over the floor: fitted to the table, else a known mount,
+    else the sim's own pose.
 
     Parameters
     ----------
@@ -193,14 +218,16 @@ def floor_geometry(table, rect: Rectification, sim=None) -> RigGeometry | None:
         The rectified rig (focal length, principal point, baseline, the left rotation).
     sim : SimRig, optional
         The simulated rig: its pose when there is no table.
+    mount : service.core.config.RigConfig, optional
+        A known mount (``height_m`` > 0): the pose when there is no table.
 
     Returns
     -------
-    RigGeometry or None
-        None without a table or a sim pose. A fit worse than 5 % rms is logged as a warning
-        (floor coordinates are then approximate).
+    (RigGeometry or None, str or None)
+        The pose and where it came from (``table``, ``mount``, ``sim``); (None, None) without any
+        (the processor then estimates the floor from the pairs). A table fit worse than 5 % rms is
+        logged as a warning (floor coordinates are then approximate).
     """
-    geometry = None
     if table is not None:
         geometry, rms = fusion.geometry_from_table(
             table,
@@ -223,15 +250,31 @@ def floor_geometry(table, rect: Rectification, sim=None) -> RigGeometry | None:
                 "floor coordinates are approximate",
                 100 * rms,
             )
+        if mount is not None and mount.height_m > 0:
+            log.warning("[rig] height_m / pitch_deg / roll_deg ignored: the floor table gives the floor")
+        return geometry, "table"
+    if mount is not None and mount.height_m > 0:
+        geometry = RigGeometry.from_rectification(
+            rect, height_cm=100.0 * mount.height_m, pitch_deg=mount.pitch_deg, roll_deg=mount.roll_deg
+        )
+        log.info(
+            "floor from the known mount ([rig]): camera %.1f cm high, pitch %.2f°, roll %.2f°",
+            geometry.height_cm,
+            geometry.pitch_deg,
+            geometry.roll_deg,
+        )
+        return geometry, "mount"
     pose = getattr(sim, "pose", None) if sim is not None else None
-    if geometry is None and pose:  # the sim knows its own pose
+    if pose:  # the sim knows its own pose
         geometry = RigGeometry.from_rectification(
             rect,
             height_cm=pose["camera_height_cm"],
             pitch_deg=pose["pitch_deg"],
             roll_deg=pose.get("roll_deg", 0.0),
         )
-    return geometry
+        return geometry, "sim"
+    log.info("no floor table nor known mount ([rig] height_m): the floor is estimated from the pairs")
+    return None, None
 
 
 def detector_classes(colours, sim=None) -> tuple[ColourClass, ...]:
@@ -304,6 +347,10 @@ def processor_settings(config, max_disparity: int) -> ProcessorSettings:
         obstacles=cfg.detect.obstacles.enabled,
         obstacle_max_distance_cm=100.0 * cfg.detect.obstacles.max_distance_m,
         obstacle_min_area_px=cfg.detect.obstacles.min_area_px,
+        obstacle_min_height_m=cfg.detect.obstacles.min_height_m,
+        obstacle_max_height_m=cfg.detect.obstacles.max_height_m,
         sector_count=cfg.sectors.count,
         sector_max_distance_cm=100.0 * cfg.sectors.max_distance_m,
+        floor_moved_height_cm=100.0 * cfg.rig.moved_height_m,
+        floor_moved_angle_deg=cfg.rig.moved_angle_deg,
     )

@@ -2,7 +2,8 @@
 
 `Health` keeps the pair counters, the last second's latencies and skews, the drops the source
 reported, and decides the state from the parts' own reports (cameras, Zenoh, the serial link, the
-rows' alignment); the health bits are those of the heartbeat (firmware_link/PROTOCOL.md).
+rows' alignment, the floor's check); the health bits are those of the heartbeat
+(firmware_link/PROTOCOL.md).
 """
 
 from __future__ import annotations
@@ -51,6 +52,22 @@ def heartbeat_state(state: str, *, final: bool, frames: int) -> int:
     if frames == 0:
         return fr.STATE_STARTING if state != "failed" else code
     return code
+
+
+def floor_moved_text(floor: dict) -> str:
+    """What the status says when the pair's floor disagrees with the table's or the mount's."""
+    est = floor.get("estimate") or {}
+
+    def pose(p: dict) -> str:
+        h, pitch, roll = (float(p.get(k) or 0.0) for k in ("height_cm", "pitch_deg", "roll_deg"))
+        return f"{h:.1f} cm high, pitch {pitch:.1f}°, roll {roll:.1f}°"
+
+    source = floor.get("source")
+    fix = {
+        "table": "the table says {}: a camera moved since the table was built? rebuild it (`ranging table build`)",
+        "mount": "[rig] says {}: correct rig.height_m / pitch_deg / roll_deg (or a camera moved)",
+    }.get(source, "the " + str(source) + " says {}")
+    return f"floor moved: the pair shows the camera {pose(est)}; " + fix.format(pose(floor))
 
 
 class Health:
@@ -163,12 +180,13 @@ class Health:
         *,
         row_error_px: float | None = None,
         row_compensation_px: float = 0.0,
+        floor: dict | None = None,
     ) -> tuple[str, str, int]:
         """The state (ok, degraded, failed), what is wrong, and the heartbeat's health bits.
 
         Failed: every pair fails (past the first 2 s) or the cameras gave up; degraded: any part
         reports a problem (cameras, no pair for 0.7 s, skew drops, Zenoh, the serial link, the rows'
-        misalignment).
+        misalignment, the floor moved: ``floor`` is `service.daemon.floor_watch.FloorWatch.status`).
         """
         bits = 0
         problems = []
@@ -209,6 +227,8 @@ class Health:
             problems.append(
                 f"rows misaligned by {row_error_px:+.2f} px (a camera moved since calibration?): recalibrate; {fix}"
             )
+        if floor and floor.get("moved"):
+            problems.append(floor_moved_text(floor))
         if self.simulated:
             bits |= fr.HEALTH_SIMULATED
         recent_bad = self.last_error and self.counts["frames"] == 0 and self.counts["bad_frames"] > 0

@@ -302,12 +302,14 @@ class Daemon:
         zenoh_stats = self.zenoh.stats() if self.zenoh is not None else {"state": "closed"}
         link_stats = self.link.stats() if self.link is not None else None
         p = self.processor
+        parts = p.status() if p is not None else {}  # floor, colour counters (issue 11)
         state, detail, bits = health.assess(
             source_status,
             zenoh_stats,
             link_stats,
             row_error_px=p.row_error_px if p is not None else None,
             row_compensation_px=p.row_compensation_px if p is not None else 0.0,
+            floor=parts.get("floor"),
         )
         if final:
             detail = f"stopping ({detail})"
@@ -326,6 +328,7 @@ class Daemon:
             counters=counters,
             zenoh={k: v for k, v in zenoh_stats.items() if isinstance(v, (int, float, str, bool))},
             stereo=self._stereo_status(),
+            **parts,
         )
         if self.outputs.enabled:
             message["serial"].update(self.outputs.serial_summary())

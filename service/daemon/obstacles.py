@@ -1,20 +1,34 @@
-"""Obstacles from the matcher's block grid: cells above the floor, and blocks nearer than the range.
+"""Obstacles from the matcher's block grid: separate objects above the floor, and blocks nearer
+than the range; the sector scan from the same points (issue 11).
 
 Pure functions on the block grid (cell ``k`` of a row or column covers the pixels ``half + k·step ±
-step/2``); the results are `service.fusion.estimate.ObjectInputs` of kind ``obstacle`` for the
-fusion, in pixel coordinates of the left rectified view.
+step/2``), pixel coordinates of the left rectified view.
+
+- `grid_points`: the grid's obstacle points (`service.detect.obstacles.obstacle_points`: above
+  the floor, in the height band, within range) — what both the objects and the sectors are made of;
+- `grid_obstacles`: those points clustered on the floor plane into separate objects
+  (`service.detect.obstacles.cluster_obstacles`; the colour detections' blocks left out, they are
+  measured on their own), each published as an `ObstacleEstimate` (`obstacle_estimate`: distance
+  to its nearest face, bearing, width and height);
+- `too_close_cells` / `too_close_objects`: blocks nearer than the search range (the matcher
+  flags them), one too-close obstacle per group (through the fusion, ``too_close``);
+- `scan`: the sector scan of the points — measured, clear (+inf: matched texture, no obstacle),
+  too close (−inf) or unknown (NaN).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from service.core.model import Detection
-from service.detect import colour as detect_mod
+from service.core.geometry import RigGeometry
+from service.core.model import Detection, ObjectEstimate
+from service.detect import obstacles as detect_obstacles
 from service.fusion import estimate as fusion
+from service.fusion import sectors
 
 
 def _cells_bbox(
@@ -46,10 +60,12 @@ def _obstacle(bbox, u: float, v: float, score: float, disparity_px: float) -> fu
 def too_close_cells(
     near: np.ndarray, step: int, half: int, *, geometry, shape: tuple[int, int], max_disparity: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Grid cells nearer than the search range, less those where the bare floor itself is that near.
+    """Grid cells nearer than the search range in 8-connected groups of at least two, less those
+    where the bare floor itself is that near.
 
     A steeply pitched camera sees the floor at its feet nearer than the range: those blocks are
-    the floor, not an obstacle.
+    the floor, not an obstacle. A lone too-close block is the matcher's error more often than an
+    obstacle's edge: neither the sectors nor the objects take it.
 
     Parameters
     ----------
@@ -74,13 +90,32 @@ def too_close_cells(
     height, width = shape
     rows, cols = np.nonzero(near)
     if geometry is not None:
-        floor = geometry.floor_disparity(shape)
         v = np.clip(half + rows * step, 0, height - 1)
         u = np.clip(half + cols * step, 0, width - 1)
-        with np.errstate(invalid="ignore"):
-            keep = ~(floor[v, u] >= max_disparity - 2)
+        keep = ~(floor_disparity_at(geometry, u, v) >= max_disparity - 2)
         rows, cols = rows[keep], cols[keep]
-    return rows, cols
+    if rows.size < 2:
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    grid = np.zeros((rows.max() + 1, cols.max() + 1), np.uint8)
+    grid[rows, cols] = 1
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=8)
+    keep = stats[labels[rows, cols], cv2.CC_STAT_AREA] >= 2
+    return rows[keep].astype(np.int64), cols[keep].astype(np.int64)
+
+
+def floor_disparity_at(geometry: RigGeometry, u, v) -> np.ndarray:
+    """The bare floor's disparity (px, 0 above the horizon) at pixels (u, v): what
+    `RigGeometry.floor_disparity` holds there, without its H×W table (the floor estimate changes)."""
+    rays = geometry.rays(np.asarray(u, np.float64), np.asarray(v, np.float64))
+    fb = float(geometry.focal_px) * float(geometry.baseline_cm)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(rays[..., 2] < 0, -fb * rays[..., 2] / float(geometry.height_cm), 0.0)
+
+
+def bearings_at(geometry: RigGeometry, u, v) -> np.ndarray:
+    """Bearings (rad, positive right) on the floor of the rays through pixels (u, v)."""
+    rays = geometry.rays(np.asarray(u, np.float64), np.asarray(v, np.float64))
+    return np.arctan2(rays[..., 0], rays[..., 1])
 
 
 def too_close_objects(
@@ -124,90 +159,204 @@ def too_close_objects(
     return out
 
 
-def floor_at_cells(floor: np.ndarray, grid_shape: tuple[int, int], step: int, half: int) -> np.ndarray:
-    """The floor's disparity (px) at the centres of a block grid's cells.
+@dataclass(frozen=True)
+class ObstacleEstimate(ObjectEstimate):
+    """An obstacle as published: an `ObjectEstimate` plus its size (m; see `obstacle_estimate`)."""
 
-    Parameters
-    ----------
-    floor : numpy.ndarray
-        Per-pixel floor disparity (H×W, NaN above the horizon).
-    grid_shape : (int, int)
-        Cells (rows, columns) of the block grid.
-    step, half : int
-        The grid's layout (px).
+    width_m: float | None = None
+    height_m: float | None = None
 
-    Returns
-    -------
-    numpy.ndarray
-        The floor disparity sampled at each cell's centre pixel (clipped to the image).
-    """
-    height, width = floor.shape
-    nby, nbx = grid_shape
-    rows = np.clip(half + np.arange(nby) * step, 0, height - 1)
-    cols = np.clip(half + np.arange(nbx) * step, 0, width - 1)
-    return floor[np.ix_(rows, cols)]
+
+@dataclass(frozen=True)
+class ObstacleSettings:
+    """The obstacles' and sectors' settings (m, cm, px; the config's detect.obstacles and sectors)."""
+
+    min_height_m: float = 0.05
+    max_height_m: float = 1.5
+    max_distance_cm: float = 200.0  # farthest obstacle object
+    sector_max_distance_cm: float = 500.0  # farthest sector value
+    min_points: int = 4  # smallest object, matched blocks
+
+    @property
+    def max_range_m(self) -> float:
+        return max(self.max_distance_cm, self.sector_max_distance_cm) / 100.0
+
+
+def grid_points(
+    pu, pv, pd, geometry: RigGeometry, shape: tuple[int, int], settings: ObstacleSettings
+) -> detect_obstacles.ObstaclePoints:
+    """The obstacle points among the matched blocks (pixels pu, pv, disparities pd): above the floor,
+    within the height band, out to the farther of the obstacles' and the sectors' range."""
+    return detect_obstacles.obstacle_points(
+        pu,
+        pv,
+        pd,
+        geometry,
+        shape,
+        min_height_m=settings.min_height_m,
+        max_height_m=settings.max_height_m,
+        max_range_m=settings.max_range_m,
+    )
+
+
+def cluster(points: detect_obstacles.ObstaclePoints, geometry: RigGeometry, *, step: int) -> np.ndarray:
+    """The grid's obstacle points clustered on the floor plane (`service.detect.obstacles.cluster_labels`,
+    the block step as the sample spacing): a component label per point."""
+    return detect_obstacles.cluster_labels(points, geometry, spacing_px=float(step))
+
+
+def surface_points(
+    points: detect_obstacles.ObstaclePoints,
+    labels: np.ndarray,
+    geometry: RigGeometry,
+    *,
+    step: int,
+    settings: ObstacleSettings,
+) -> detect_obstacles.ObstaclePoints:
+    """The points of the components that are surfaces (`service.detect.obstacles.surface_groups`:
+    enough points, a square of consistent blocks): what the sectors measure. Scattered wild
+    matches — a far floor's texture matched at the wrong place floats above the floor — are not."""
+    groups = detect_obstacles.surface_groups(
+        points, labels, geometry, spacing_px=float(step), min_points=settings.min_points
+    )
+    keep = np.concatenate(groups) if groups else np.empty(0, np.int64)
+    return _subset(points, keep)
+
+
+def _subset(points: detect_obstacles.ObstaclePoints, keep) -> detect_obstacles.ObstaclePoints:
+    return detect_obstacles.ObstaclePoints(
+        *(getattr(points, f)[keep] for f in ("index", "X", "Y", "Z", "z_cm", "u", "v"))
+    )
 
 
 def grid_obstacles(
-    grid: np.ndarray,
+    points: detect_obstacles.ObstaclePoints,
+    labels: np.ndarray,
+    dets,
+    geometry: RigGeometry,
+    *,
+    step: int,
+    shape: tuple[int, int],
+    settings: ObstacleSettings,
+) -> list[detect_obstacles.Obstacle]:
+    """Separate obstacles from the grid's obstacle points (`grid_points`) and their components
+    (`cluster`), nearest first.
+
+    The points in a colour detection's box grown by one block (the detections are measured on
+    their own) are left out; the components of the rest that are surfaces are the obstacles
+    (`service.detect.obstacles.obstacles_from_labels`), those whose nearest face is within
+    ``settings.max_distance_cm`` are reported (an obstacle keeps its points beyond).
+    """
+    if not points.count:
+        return []
+    keep = np.ones(points.count, bool)
+    for det in dets:
+        x0, y0, x1, y1 = det.bbox
+        keep &= ~((points.u >= x0 - step) & (points.u < x1 + step) & (points.v >= y0 - step) & (points.v < y1 + step))
+    if int(keep.sum()) < settings.min_points:
+        return []
+    found = detect_obstacles.obstacles_from_labels(
+        _subset(points, keep),
+        labels[keep],
+        geometry,
+        spacing_px=float(step),
+        min_points=settings.min_points,
+        shape=shape,
+    )
+    return [ob for ob in found if ob.distance_cm <= settings.max_distance_cm]
+
+
+def obstacle_estimate(ob: detect_obstacles.Obstacle, geometry: RigGeometry, *, object_id: int) -> ObstacleEstimate:
+    """One obstacle as published: distance to its nearest face, bearing, its floor point and size.
+
+    ``u``, ``v``: the pixel of its floor point at (distance, bearing), kept inside its image box;
+    ``range_m``: from the camera's centre to its nearest face (at the camera's height, or its top
+    when lower); confidence from the depth error of one block at that distance (0.5 px) and how
+    many blocks it holds.
+    """
+    fb = float(geometry.focal_px) * float(geometry.baseline_cm)
+    distance = float(ob.distance_cm)
+    z = max(distance, 1.0)
+    sigma_cm = z * z * fusion.SIGMA_D_MAP_PX / fb
+    confidence = (1.0 / (1.0 + (sigma_cm / z / 0.03) ** 2)) * min(1.0, ob.points / 8.0)
+    dz = float(geometry.height_cm) - min(float(geometry.height_cm), float(ob.height_cm))
+    x0, y0, x1, y1 = ob.bbox
+    return ObstacleEstimate(
+        id=int(object_id),
+        label="obstacle",
+        distance_m=distance / 100.0,
+        bearing_rad=ob.bearing_rad,
+        forward_m=ob.forward_cm / 100.0,
+        lateral_m=ob.lateral_cm / 100.0,
+        u=float(min(max(ob.u, x0), x1 - 1)) if math.isfinite(ob.u) else 0.5 * (x0 + x1),
+        v=float(min(max(ob.v, y0), y1 - 1)) if math.isfinite(ob.v) else float(y1 - 1),
+        confidence=min(1.0, max(0.0, confidence)),
+        source="stereo",
+        range_m=math.hypot(distance, dz) / 100.0,
+        stereo_m=distance / 100.0,
+        width_m=float(ob.width_cm) / 100.0,
+        height_m=float(ob.height_cm) / 100.0,
+    )
+
+
+def scan(
+    points: detect_obstacles.ObstaclePoints,
+    pu,
+    pv,
+    near_cells: tuple[np.ndarray, np.ndarray],
+    *,
+    geometry: RigGeometry,
     step: int,
     half: int,
-    dets,
-    *,
-    grid_floor: np.ndarray,
-    min_disparity: float,
-    min_area_px: int,
-    shape: tuple[int, int],
-) -> list[fusion.ObjectInputs]:
-    """Obstacles from the block grid: cells above the floor and near enough, connected.
-
-    Cells more than max(1 px, 8 %) above the floor's disparity are candidates; the colour
-    detections' cells are left out (they are measured on their own); connected groups of at least
-    ``min_area_px`` pixels (two cells at least) nearer than ``min_disparity`` become obstacles at
-    their median disparity.
-
-    Parameters
-    ----------
-    grid : numpy.ndarray
-        The matcher's block grid (px, NaN no match).
-    step, half : int
-        The grid's layout (px).
-    dets : sequence of Detection
-        The colour detections of the pair.
-    grid_floor : numpy.ndarray
-        The floor's disparity at the cells (`floor_at_cells`).
-    min_disparity : float
-        Disparity (px) of the farthest obstacle reported.
-    min_area_px : int
-        Smallest obstacle, in image pixels.
-    shape : (int, int)
-        Image (H, W).
-
-    Returns
-    -------
-    list of ObjectInputs
-    """
-    nby, nbx = grid.shape
-    with np.errstate(invalid="ignore"):
-        above = grid > grid_floor + np.maximum(1.0, 0.08 * grid)
-    cand = np.where(above, grid, np.nan).astype(np.float32)
-    for det in dets:  # colour objects are measured on their own
-        x0, y0, x1, y1 = det.bbox
-        c0, c1 = max(0, (x0 - half) // step), min(nbx, (x1 - half) // step + 2)
-        r0, r1 = max(0, (y0 - half) // step), min(nby, (y1 - half) // step + 2)
-        cand[r0:r1, c0:c1] = np.nan
-    min_cells = max(2, int(math.ceil(min_area_px / float(step * step))))
-    regions = detect_mod.detect_obstacles(
-        cand,
-        min_disparity=min_disparity,
-        tolerance_px=max(1.0, 0.1 * min_disparity),
-        min_points=min_cells,
-        join_px=3,
+    first_bearing_rad: float,
+    step_rad: float,
+    count: int,
+    max_distance_cm: float,
+    extra: list[tuple[float, float]],
+) -> sectors.SectorScan:
+    """The sector scan of the obstacle points (`surface_points`), the matched blocks (pu, pv: what the
+    matcher saw), the too-close cells and the colour objects ``extra`` ((distance_cm, bearing_rad))."""
+    near_bearings = None
+    if near_cells[0].size:
+        near_bearings = bearings_at(geometry, half + near_cells[1] * step, half + near_cells[0] * step)
+    return sectors.sector_scan(
+        points.X,
+        points.Y,
+        first_bearing_rad=first_bearing_rad,
+        step_rad=step_rad,
+        count=count,
+        max_distance_cm=max_distance_cm,
+        extra=extra,
+        too_close_bearings=near_bearings,
+        seen_bearings=bearings_at(geometry, pu, pv) if np.size(pu) else None,
     )
-    out = []
-    for det in regions:
-        values = cand[det.bbox[1] : det.bbox[3], det.bbox[0] : det.bbox[2]][det.mask]
-        gx0, gy0, gx1, gy1 = det.bbox  # grid cells
-        bbox = _cells_bbox(gx0, gy0, gx1, gy1, step, half, shape)
-        out.append(_obstacle(bbox, half + det.u * step, half + det.v * step, det.score, float(np.median(values))))
-    return out
+
+
+class PublishedIds:
+    """Published object ids over two trackers' ids (the colour objects' `Tracker`, the obstacles'
+    `ObstacleTracker`): the same while a track lives, never two alike in one pair (1 … 65535). An
+    id unseen for ``memory`` pairs is free again (a track that returns within them keeps it)."""
+
+    def __init__(self, memory: int = 10) -> None:
+        self.memory = int(memory)
+        self._ids: dict = {}  # (kind, track id) -> [published id, last pair seen]
+        self._next = 1
+        self._pair = 0
+
+    def get(self, kind: str, track_id: int) -> int:
+        """The published id of track ``track_id`` of ``kind`` (e.g. ``"t"``, ``"o"``) in this pair."""
+        key = (kind, int(track_id))
+        entry = self._ids.get(key)
+        if entry is None:
+            taken = {e[0] for e in self._ids.values()}
+            while self._next in taken:
+                self._next = self._next % 0xFFFF + 1
+            entry = self._ids[key] = [self._next, self._pair]
+            self._next = self._next % 0xFFFF + 1
+        entry[1] = self._pair
+        return entry[0]
+
+    def next_pair(self) -> None:
+        """The pair is done: ids unseen for ``memory`` pairs are forgotten."""
+        self._pair += 1
+        self._ids = {k: e for k, e in self._ids.items() if self._pair - e[1] <= self.memory}

@@ -1,15 +1,19 @@
 """`FrameProcessor`: the per-pair work on arrays (no I/O), and its `FrameResult`.
 
-Per pair: rectification with the calibration's cached maps, the disparity (CBMA by default),
-colour detections, obstacles from the block grid, stereo/table fusion, the sector scan; the
-``range`` query is answered on the latest result.
+Per pair: rectification with the calibration's cached maps, the disparity (CBMA by default), the
+floor (`service.daemon.floor_watch`: the table's, a known mount's or the sim's, checked against
+the pair's own estimate from the block grid, or that estimate alone), colour detections (counted
+per class: `service.daemon.colour_counts`), separate obstacles from the block grid's points above
+the floor (`service.daemon.obstacles`), stereo/table fusion, the sector scan of the same points;
+the ``range`` query is answered on the latest result.
 
 Hot path: one colour conversion per view (grey for the matcher, HSV of the left view for the
 colour classes; the right view's HSV only in the rectangle the balls' epipolar strips cover), maps
-computed once, per-pixel ray and floor-disparity tables cached in the geometry; the rim match,
-the floor-table lookups and the sector scan are compiled kernels (`service.fusion.kernels`,
-`service.fusion.sector_kernels`), loaded in `FrameProcessor.warm_up`; per-object geometry is plain
-float arithmetic.
+computed once; the floor's disparity and rays are computed at the matched blocks only (the
+estimated floor changes, an H×W table would be rebuilt each time); the rim match, the floor-table
+lookups, the floor fit, the obstacle clustering and the sector scan are compiled kernels
+(`service.fusion.kernels`, `floor_kernels`, `sector_kernels`, `service.detect.obstacle_kernels`),
+loaded in `FrameProcessor.warm_up`; per-object geometry is plain float arithmetic.
 """
 
 from __future__ import annotations
@@ -26,8 +30,11 @@ from service.calib.calibration import StereoCalibration, rectify_left, rectify_p
 from service.core.model import Detection, ObjectEstimate, StereoPair
 from service.daemon import obstacles as obstacles_mod
 from service.daemon import query
+from service.daemon.colour_counts import ColourCounts, expected_radius_px, implied_radius_cm
+from service.daemon.floor_watch import FloorWatch
 from service.daemon.tracker import Tracker
 from service.detect import colour as detect_mod
+from service.detect import obstacles as detect_obstacles
 from service.detect.classes import DEFAULT_CLASSES, ColourClass
 from service.fusion import estimate as fusion
 from service.fusion import sectors
@@ -77,16 +84,27 @@ class FrameProcessor:
     classes : sequence of ColourClass
         Colour classes to detect.
     geometry : RigGeometry, optional
-        The left rectified camera's pose over the floor (needed for floor coordinates, the table
-        path, obstacles and sectors).
+        The left rectified camera's pose over the floor, when known (from the table, a known
+        mount or the sim); without, the floor is estimated from the pairs (`floor_estimate`).
+        Needed for floor coordinates, the table path, obstacles and sectors.
     table : optional
         A floor table with ``lookup(u, v) -> cm`` (NaN outside its field).
     method, max_disparity, window : matcher settings (`service.stereo.matcher.disparity`).
     obstacles : bool
-        Run the disparity obstacle detector.
+        Run the disparity obstacle detector (once a floor is known).
     obstacle_max_distance_cm, obstacle_min_area_px : float, int
+        Farthest obstacle (its nearest face, cm) and smallest (image px; at least four blocks).
+    obstacle_min_height_m, obstacle_max_height_m : float
+        The height band above the floor of obstacles and of the sectors' points, m.
     sector_count : int
     sector_max_distance_cm : float
+    floor_source : str, optional
+        Where ``geometry`` comes from: ``table``, ``mount`` or ``sim`` (default: ``table`` with a
+        table, else ``mount``); the status says so.
+    floor_estimate : bool
+        Estimate the floor from the pairs (the floor itself without ``geometry``, its check with).
+    floor_moved_height_cm, floor_moved_angle_deg : float
+        The check's tolerances: beyond, ``floor.moved`` (the status goes degraded).
     stereo_options : dict, optional
         Further matcher options (`service.stereo.matcher.disparity`).
     row_check_frames : int
@@ -108,11 +126,17 @@ class FrameProcessor:
         obstacles: bool = True,
         obstacle_max_distance_cm: float = 200.0,
         obstacle_min_area_px: int = 150,
+        obstacle_min_height_m: float = 0.05,
+        obstacle_max_height_m: float = 1.5,
         sector_count: int = 16,
         sector_max_distance_cm: float = 500.0,
         stereo_options: dict | None = None,
         row_check_frames: int = 30,
         row_compensation: bool = False,
+        floor_source: str | None = None,
+        floor_estimate: bool = True,
+        floor_moved_height_cm: float = 4.0,
+        floor_moved_angle_deg: float = 1.5,
     ) -> None:
         self.calibration = calibration
         self.rect = calibration.rectification()
@@ -122,7 +146,15 @@ class FrameProcessor:
         self.class_by_label = {c.label: c for c in self.classes}
         self.class_ids = {c.label: int(c.class_id) for c in self.classes}
         self.class_ids["obstacle"] = OBSTACLE_CLASS_ID
-        self.geometry = geometry
+        self.floor = FloorWatch(
+            self.rect,
+            self.shape,
+            fixed=geometry,
+            source=floor_source or ("table" if table is not None else "mount"),
+            estimate=floor_estimate,
+            moved_height_cm=floor_moved_height_cm,
+            moved_angle_deg=floor_moved_angle_deg,
+        )
         self.table = table
         self.method = method
         self.max_disparity = int(min(max_disparity, self.width - 1))
@@ -141,20 +173,27 @@ class FrameProcessor:
             hot_options=self._hot_options,
             query_options=dict(self.stereo_options),
         )
-        self.obstacles = bool(obstacles) and geometry is not None
-        self.obstacle_min_disparity = self.rect.focal_px * self.rect.baseline_cm / float(obstacle_max_distance_cm)
+        self._obstacles_on = bool(obstacles)
         self.obstacle_min_area_px = int(obstacle_min_area_px)
         self.sector_count = int(sector_count)
         self.sector_max_distance_cm = float(sector_max_distance_cm)
+        step = max(4, self.window if method in CBMA_METHODS else self.window // 2)  # the block grid's spacing
+        self.obstacle_settings = obstacles_mod.ObstacleSettings(
+            min_height_m=float(obstacle_min_height_m),
+            max_height_m=float(obstacle_max_height_m),
+            max_distance_cm=float(obstacle_max_distance_cm),
+            sector_max_distance_cm=self.sector_max_distance_cm,
+            min_points=max(4, math.ceil(self.obstacle_min_area_px / float(step * step))),
+        )
         self.tracker = Tracker()
-        if geometry is not None:
-            self.sector_first, self.sector_step = sectors.sector_layout(geometry, self.shape, self.sector_count)
-            geometry.floor_disparity(self.shape)  # warm the caches now, not on the first frame
-            geometry.pixel_tables(self.shape)
-        else:
-            self.sector_first = self.sector_step = None
+        self.obstacle_tracker = detect_obstacles.ObstacleTracker()
+        self._obstacle_tracks = None
+        self._ids = obstacles_mod.PublishedIds()
+        self.colour_counts = ColourCounts(self.classes)
+        self.sector_first = self.sector_step = None
+        self._layout_geometry = None
+        self._sector_layout()
         self.latest: FrameResult | None = None
-        self._grid_floor_key = None  # (grid shape, step, half) of the cached floor disparity at the cells
         self._right_hsv_buf = None
         # rectification drift watch: rows measured every row_check_frames pairs (0: never)
         self.row_check_frames = int(row_check_frames)
@@ -164,6 +203,31 @@ class FrameProcessor:
         self._right_maps = None
         self._pairs_since_row_check = None
 
+    @property
+    def geometry(self):
+        """The floor in use (`FloorWatch.geometry`: fixed, or the latest estimate; None: none yet)."""
+        return self.floor.geometry
+
+    @property
+    def obstacles(self) -> bool:
+        """Whether obstacles are detected now: switched on, and a floor is known."""
+        return self._obstacles_on and self.floor.geometry is not None
+
+    def _sector_layout(self) -> None:
+        """The sectors' (first bearing, step) of the floor in use, recomputed when it changes."""
+        g = self.floor.geometry
+        if g is not self._layout_geometry:
+            self._layout_geometry = g
+            if g is None:
+                self.sector_first = self.sector_step = None
+            else:
+                self.sector_first, self.sector_step = sectors.sector_layout(g, self.shape, self.sector_count)
+
+    def status(self) -> dict:
+        """The processor's parts of the status message: ``floor`` (`FloorWatch.status`) and
+        ``colours`` (`ColourCounts.status`)."""
+        return {"floor": self.floor.status(), "colours": self.colour_counts.status()}
+
     # -- set-up -----------------------------------------------------------------------------
 
     def warm_up(self) -> None:
@@ -171,6 +235,8 @@ class FrameProcessor:
         before the daemon reports ready, not on the first camera frame."""
         fusion.warm_kernels(self.table)  # the rim match's kernels (the synthetic pair below has no ball)
         detect_mod.warm_kernels()  # the ball geometry's kernels, likewise (else loaded on the first balls, after READY)
+        detect_obstacles.warm_kernels()  # the clustering's (the synthetic pair below has no obstacle)
+        self.floor.warm_up()  # the floor fit's (the synthetic pair below is a wall)
         rng = np.random.default_rng(0)
         left = cv2.GaussianBlur(rng.integers(0, 256, (self.height, self.width, 3), dtype=np.uint8), (5, 5), 1.0)
         right = np.roll(left, -4, axis=1)
@@ -178,6 +244,10 @@ class FrameProcessor:
         self._query_map(result)  # the range query's kernels too (else loaded by the first query)
         self.latest = None
         self.tracker = Tracker()
+        self._obstacle_tracks, self._ids = None, obstacles_mod.PublishedIds()
+        self.colour_counts.reset()
+        self.floor.reset()
+        self._sector_layout()
         self.row_error_px, self._pairs_since_row_check = None, None  # the synthetic pair's rows say nothing
 
     # -- per pair ---------------------------------------------------------------------------
@@ -195,21 +265,33 @@ class FrameProcessor:
         t1 = time.perf_counter()
         dense, grid, near, step, half = self._disparity(left_grey, right_grey)
         self._watch_rows(left_grey, right_grey, grid, step, half)
-        near_cells = self._too_close_cells(near, step, half)
         gy, gx = np.nonzero(np.isfinite(grid) & (grid > 0))
         pu = (half + gx * step).astype(np.float32)
         pv = (half + gy * step).astype(np.float32)
         pd = grid[gy, gx].astype(np.float32)
         t2 = time.perf_counter()
+        if self.floor.update(pu, pv, pd):
+            self._sector_layout()
+        geometry = self.floor.geometry
+        near_cells = self._too_close_cells(near, step, half)
+        t_floor = time.perf_counter()
 
+        self.colour_counts.start()
         dets, inputs = self._colour_inputs(left, right, dense) if colour and self.classes else ([], [])
-        if self.obstacles and pd.size:
-            inputs.extend(self._obstacles(grid, step, half, dets))
+        found, points = [], None
+        if geometry is not None:  # the obstacle points, their components, the objects and the sectors' points
+            points = obstacles_mod.grid_points(pu, pv, pd, geometry, self.shape, self.obstacle_settings)
+            labels = obstacles_mod.cluster(points, geometry, step=step)
+            if self.obstacles:
+                found = obstacles_mod.grid_obstacles(
+                    points, labels, dets, geometry, step=step, shape=self.shape, settings=self.obstacle_settings
+                )
+            points = obstacles_mod.surface_points(points, labels, geometry, step=step, settings=self.obstacle_settings)
         near_inputs = self._too_close_objects(near_cells, step, half) if self.obstacles else []
         t3 = time.perf_counter()
 
-        estimates = self._estimates(inputs, near_inputs)
-        scan = self._sector_scan(pu, pv, pd, near_cells, step, half, estimates)
+        estimates = self._estimates(inputs, near_inputs, found)
+        scan = self._sector_scan(points, pu, pv, near_cells, step, half, estimates)
         t4 = time.perf_counter()
         result = FrameResult(
             pair=pair,
@@ -225,7 +307,8 @@ class FrameProcessor:
             timings_ms={
                 "rectify": 1e3 * (t1 - t0),
                 "disparity": 1e3 * (t2 - t1),
-                "detect": 1e3 * (t3 - t2),
+                "floor": 1e3 * (t_floor - t2),
+                "detect": 1e3 * (t3 - t_floor),
                 "fuse": 1e3 * (t4 - t3),
             },
         )
@@ -305,8 +388,14 @@ class FrameProcessor:
         """The colour detections of the left view (plausible ones) and their fusion inputs: a ball's
         disparity from its rim in both views, else (and for other kinds) from the dense map."""
         left_hsv = cv2.cvtColor(left, cv2.COLOR_BGR2HSV)
-        dets = detect_mod.detect_colour(left, self.classes, hsv=left_hsv)
-        dets = [det for det in dets if self._plausible(det)]
+        found = detect_mod.detect_colour(left, self.classes, hsv=left_hsv)
+        dets = []
+        for det in found:
+            self.colour_counts.add(det.label, "blobs")
+            if self._plausible(det):
+                dets.append(det)
+            else:
+                self.colour_counts.add(det.label, "implausible", self._implied_radius(det))
         # balls: disparity search ranges first, then the right view's HSV where they read it
         ranges = [
             self._ball_disparity_range(det, self.class_by_label[det.label])
@@ -336,6 +425,8 @@ class FrameProcessor:
                 )
                 d = m.disparity_px
                 sigma_d = max(fusion.SIGMA_D_MAP_PX, m.spread_px)
+            if not math.isfinite(d):
+                self.colour_counts.add(det.label, "no_stereo")
             inputs.append(
                 fusion.ObjectInputs(
                     det,
@@ -356,17 +447,16 @@ class FrameProcessor:
         g = self.geometry
         if g is None or klass.kind != "ball" or not klass.radius_cm:
             return True
-        r = float(klass.radius_cm)
-        centre = g.plane_point_at(float(det.u), float(det.v), r)
-        if centre is None:
+        expected = expected_radius_px(g, det.u, det.v, float(klass.radius_cm))
+        if expected is None:
             return False
-        dz = centre[2] - float(g.height_cm)  # from the camera's centre
-        dist = math.sqrt(centre[0] * centre[0] + centre[1] * centre[1] + dz * dz)
-        if dist <= r:
-            return False
-        expected = g.focal_px * r / math.sqrt(dist * dist - r * r)
         measured = det.contact_v - det.v  # detect_colour: a ball's contact_v is v + its radius
         return 0.6 * expected <= measured <= 1.6 * expected
+
+    def _implied_radius(self, det: Detection) -> float | None:
+        """The radius (cm) of a ball on the floor that would look like this implausible blob (a hint)."""
+        g = self.geometry
+        return None if g is None else implied_radius_cm(g, det.u, det.v, det.contact_v - det.v)
 
     def _ball_disparity_range(self, det: Detection, colour_class: ColourClass) -> tuple[int, int]:
         """Disparities where the object can be: around the floor model's prediction, else everything."""
@@ -401,7 +491,7 @@ class FrameProcessor:
             cv2.cvtColor(right[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
         return buf
 
-    # -- obstacles (service.daemon.obstacles) -------------------------------------------------
+    # -- too-close blocks (service.daemon.obstacles) --------------------------------------------
 
     def _too_close_cells(self, near: np.ndarray, step: int, half: int) -> tuple[np.ndarray, np.ndarray]:
         return obstacles_mod.too_close_cells(
@@ -413,29 +503,13 @@ class FrameProcessor:
     ) -> list[fusion.ObjectInputs]:
         return obstacles_mod.too_close_objects(cells, step, half, shape=self.shape, max_disparity=self.max_disparity)
 
-    def _obstacles(self, grid: np.ndarray, step: int, half: int, dets: list[Detection]) -> list[fusion.ObjectInputs]:
-        """Obstacles from the matcher's block grid (`obstacles.grid_obstacles`)."""
-        key = (grid.shape, step, half)
-        if self._grid_floor_key != key:  # floor disparity at the cell centres (cached)
-            self._grid_floor = obstacles_mod.floor_at_cells(
-                self.geometry.floor_disparity(self.shape), grid.shape, step, half
-            )
-            self._grid_floor_key = key
-        return obstacles_mod.grid_obstacles(
-            grid,
-            step,
-            half,
-            dets,
-            grid_floor=self._grid_floor,
-            min_disparity=self.obstacle_min_disparity,
-            min_area_px=self.obstacle_min_area_px,
-            shape=self.shape,
-        )
-
     # -- estimates and the sector scan ----------------------------------------------------------
 
-    def _estimates(self, inputs: list, near_inputs: list) -> list[ObjectEstimate]:
-        """Ids from the tracker, then each object's estimate (the too-close ones flagged), nearest first."""
+    def _estimates(self, inputs: list, near_inputs: list, found: list) -> list[ObjectEstimate]:
+        """Each object's estimate, nearest first: the colour objects' and the too-close obstacles'
+        through the fusion (ids from `Tracker`, the too-close ones flagged), the obstacles'
+        (`found`, `service.detect.obstacles.Obstacle`) from their points (ids from
+        `ObstacleTracker`); published ids unique over both (`obstacles.PublishedIds`)."""
         inputs = inputs + near_inputs
         items = [
             (i.detection.label, i.detection.u, i.detection.v, 0.5 * max(8, i.detection.bbox[2] - i.detection.bbox[0]))
@@ -447,7 +521,7 @@ class FrameProcessor:
         for index, (object_id, inp) in enumerate(zip(ids, inputs)):
             est = fusion.estimate_object(
                 inp,
-                object_id=object_id,
+                object_id=self._ids.get("t", object_id),
                 geometry=self.geometry,
                 focal_px=self.rect.focal_px,
                 baseline_cm=self.rect.baseline_cm,
@@ -455,32 +529,44 @@ class FrameProcessor:
                 cy=self.rect.cy,
                 table=self.table,
             )
-            if est is not None:
+            if est is None:
+                continue
+            if index >= first_near:
+                est = dataclasses.replace(est, too_close=True, source="stereo")
+            else:
+                self.colour_counts.add(est.label, "published")
+            estimates.append(est)
+        self.colour_counts.finish()
+        if found or self._obstacle_tracks is not None:
+            self._obstacle_tracks, found = self.obstacle_tracker.update(self._obstacle_tracks, found)
+            for ob in found:
                 estimates.append(
-                    dataclasses.replace(est, too_close=True, source="stereo") if index >= first_near else est
+                    obstacles_mod.obstacle_estimate(ob, self.geometry, object_id=self._ids.get("o", ob.id))
                 )
+        self._ids.next_pair()
         estimates.sort(key=lambda e: e.distance_m)
         return estimates
 
-    def _sector_scan(self, pu, pv, pd, near_cells, step: int, half: int, estimates) -> sectors.SectorScan | None:
-        """The sector scan of the matched blocks, the objects and the too-close blocks (None: no floor model)."""
-        if self.geometry is None:
+    def _sector_scan(self, points, pu, pv, near_cells, step: int, half: int, estimates) -> sectors.SectorScan | None:
+        """The sector scan of the obstacle points, the matched blocks, the too-close blocks and the
+        colour objects (None: no floor yet)."""
+        if self.geometry is None or points is None:
             return None
-        X, Y, _ = sectors.obstacle_points(pu, pv, pd, self.geometry, self.shape)
-        near_bearings = None
-        if near_cells[0].size:
-            dx, dy, _ = self.geometry.pixel_tables(self.shape)
-            rows, cols = half + near_cells[0] * step, half + near_cells[1] * step
-            near_bearings = np.arctan2(dx[rows, cols], dy[rows, cols])
-        return sectors.sector_scan(
-            X,
-            Y,
+        return obstacles_mod.scan(
+            points,
+            pu,
+            pv,
+            near_cells,
+            geometry=self.geometry,
+            step=step,
+            half=half,
             first_bearing_rad=self.sector_first,
             step_rad=self.sector_step,
             count=self.sector_count,
             max_distance_cm=self.sector_max_distance_cm,
-            extra=[(e.distance_m * 100.0, e.bearing_rad) for e in estimates if not e.too_close],
-            too_close_bearings=near_bearings,
+            extra=[
+                (e.distance_m * 100.0, e.bearing_rad) for e in estimates if not e.too_close and e.label != "obstacle"
+            ],
         )
 
     # -- the range queryable (service.daemon.query) --------------------------------------------

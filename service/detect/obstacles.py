@@ -73,6 +73,8 @@ __all__ = [
     "cluster_obstacles",
     "find_obstacles",
     "obstacle_points",
+    "obstacles_from_labels",
+    "surface_groups",
     "warm_kernels",
 ]
 
@@ -338,11 +340,8 @@ def cluster_obstacles(
     """
     if min_points < 1:
         raise ValueError(f"min_points must be ≥ 1, got {min_points!r}")
-    n = points.count
-    if n < min_points:
+    if points.count < min_points:
         return []
-    f = float(geometry.focal_px)
-    fb = f * float(geometry.baseline_cm)
     spacing_px = _spacing(points, spacing_px)
     label = cluster_labels(
         points,
@@ -353,20 +352,68 @@ def cluster_obstacles(
         depth_tol_px=depth_tol_px,
         min_support=min_support,
     )
-    r = np.hypot(points.X, points.Y)
-    theta = np.arctan2(points.X, points.Y)
-    z = points.z_cm
-    groups = np.unique(label, return_inverse=True, return_counts=True)
+    return obstacles_from_labels(
+        points,
+        label,
+        geometry,
+        spacing_px=spacing_px,
+        min_points=min_points,
+        min_cells=min_cells,
+        nearest_rank=nearest_rank,
+        shape=shape,
+    )
+
+
+def surface_groups(
+    points: ObstaclePoints,
+    label: np.ndarray,
+    geometry: RigGeometry,
+    *,
+    spacing_px: float | None = None,
+    min_points: int = 4,
+    min_cells: int = 2,
+) -> list[np.ndarray]:
+    """The components of ``label`` (`cluster_labels`) that are objects: at least ``min_points``
+    points holding a ``min_cells`` × ``min_cells`` square of neighbouring samples of consistent
+    disparity (see `cluster_obstacles`); each as the indices of its points."""
+    if points.count < min_points:
+        return []
+    fb = float(geometry.focal_px) * float(geometry.baseline_cm)
+    spacing_px = _spacing(points, spacing_px)
+    _, inverse, counts = np.unique(label, return_inverse=True, return_counts=True)
     col = np.rint(points.u / spacing_px).astype(np.int64)
     row = np.rint(points.v / spacing_px).astype(np.int64)
     out = []
+    for g in np.flatnonzero(counts >= min_points):
+        sel = np.flatnonzero(inverse == g)
+        if _has_square(col[sel], row[sel], fb / points.z_cm[sel], min_cells, 1.0, 0.1):
+            out.append(sel)
+    return out
+
+
+def obstacles_from_labels(
+    points: ObstaclePoints,
+    label: np.ndarray,
+    geometry: RigGeometry,
+    *,
+    spacing_px: float | None = None,
+    min_points: int = 4,
+    min_cells: int = 2,
+    nearest_rank: int | None = None,
+    shape: tuple[int, int] | None = None,
+) -> list[Obstacle]:
+    """The obstacles of the components ``label`` (`cluster_labels`) that are objects
+    (`surface_groups`), nearest first (parameters as in `cluster_obstacles`)."""
+    f = float(geometry.focal_px)
+    spacing_px = _spacing(points, spacing_px)
+    groups = surface_groups(points, label, geometry, spacing_px=spacing_px, min_points=min_points, min_cells=min_cells)
+    r = np.hypot(points.X, points.Y)
+    theta = np.arctan2(points.X, points.Y)
+    z = points.z_cm
+    out = []
     cell = spacing_px / f  # one sample cell at depth z spans cell·z cm
-    for g, count in enumerate(groups[2]):
-        if count < min_points:
-            continue
-        sel = np.flatnonzero(groups[1] == g)
-        if not _has_square(col[sel], row[sel], fb / z[sel], min_cells, 1.0, 0.1):
-            continue
+    for sel in groups:
+        count = sel.size
         rs = r[sel]
         rank = (1 if count >= 4 else 0) if nearest_rank is None else min(int(nearest_rank), count - 1)
         distance = float(np.partition(rs, rank)[rank])

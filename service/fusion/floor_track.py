@@ -75,6 +75,12 @@ class FloorTracker:
     median absolute deviation of the last ``window`` of them within ``converged_height_cm`` and
     ``converged_angle_deg``. `due` says when to fit: every frame until converged, then every
     ``converged_every``-th.
+
+    ``confirm_frames`` > 1 asks for that many good fits agreeing within the gate (height
+    ``gate_height_cm``, angles ``gate_angle_deg``) before a first estimate, and before a restart
+    (the unconfirmed ones wait in ``rejected``); the warm-up's fits are then gated too. Where the
+    matcher finds little floor (a camera low over it, a floor at a grazing angle), a single
+    plausible plane through a wall and a box top can pass for the floor; it does not recur.
     """
 
     warmup_frames: int = 5
@@ -87,6 +93,7 @@ class FloorTracker:
     converged_height_cm: float = 1.0
     converged_angle_deg: float = 0.3
     converged_every: int = 10
+    confirm_frames: int = 1
 
     def __post_init__(self) -> None:
         if self.warmup_frames < 1 or self.window < self.warmup_frames:
@@ -97,6 +104,16 @@ class FloorTracker:
             raise ValueError(f"restart_frames must be ≥ 1, got {self.restart_frames!r}")
         if self.converged_every < 1:
             raise ValueError(f"converged_every must be ≥ 1, got {self.converged_every!r}")
+        if not 1 <= self.confirm_frames <= self.window:
+            raise ValueError(f"confirm_frames must be within 1..window, got {self.confirm_frames!r}")
+
+    def _near(self, a, b) -> bool:
+        """Two poses (height_cm, pitch_deg, roll_deg) within the gate."""
+        return (
+            abs(a[0] - b[0]) <= self.gate_height_cm
+            and abs(a[1] - b[1]) <= self.gate_angle_deg
+            and abs(a[2] - b[2]) <= self.gate_angle_deg
+        )
 
     def due(self, track: FloorTrack | None, frames_since_fit: int) -> bool:
         """Whether to fit this frame: every frame until converged (and while the floor is hidden or
@@ -112,10 +129,18 @@ class FloorTracker:
         if fit is None or not fit.ok:
             return replace(track, held_frames=track.held_frames + 1)
         m = (float(fit.height_cm), float(fit.pitch_deg), float(fit.roll_deg))
-        if track.estimate is None or track.good_frames < self.warmup_frames:
-            recent = (*track.recent, m)[-self.window :]
-            return self._with(track, fit, _median3(recent), recent, len(recent), rejected=())
+        confirm = self.confirm_frames > 1
+        if track.estimate is None and confirm:
+            waiting = (*track.rejected, m)[-self.window :]
+            agree = tuple(c for c in waiting if self._near(c, m))
+            if len(agree) < self.confirm_frames:
+                return replace(track, held_frames=0, rejected=waiting)
+            return self._with(track, fit, _median3(agree), agree, len(agree), rejected=())
         est = track.estimate
+        if est is None or track.good_frames < self.warmup_frames:
+            if not confirm or self._near(m, (est.height_cm, est.pitch_deg, est.roll_deg)):
+                recent = (*track.recent, m)[-self.window :]
+                return self._with(track, fit, _median3(recent), recent, len(recent), rejected=())
         dev = (m[0] - est.height_cm, m[1] - est.pitch_deg, m[2] - est.roll_deg)
         spread_h = _mad([r[0] for r in track.recent]) * 1.4826
         spread_p = _mad([r[1] for r in track.recent]) * 1.4826
@@ -128,8 +153,9 @@ class FloorTracker:
         if not inside:
             rejected = (*track.rejected, m)[-self.window :]
             if track.rejected_frames + 1 >= self.restart_frames:  # the floor moved: start again from those
-                recent = rejected[-self.warmup_frames :]
-                return self._with(track, fit, _median3(recent), recent, len(recent), rejected=())
+                recent = tuple(c for c in rejected if not confirm or self._near(c, m))[-self.warmup_frames :]
+                if len(recent) >= self.confirm_frames:
+                    return self._with(track, fit, _median3(recent), recent, len(recent), rejected=())
             return replace(track, held_frames=0, rejected_frames=track.rejected_frames + 1, rejected=rejected)
         good = track.good_frames + 1
         gain = max(1.0 / good, self.min_gain)

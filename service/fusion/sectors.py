@@ -6,7 +6,13 @@ centred on ``first_bearing + i·step`` (the serial link's 0x03 convention).
 
 What counts as an obstacle: a stereo point clearly above the floor, i.e. whose disparity exceeds
 the bare floor's at its pixel by more than the matcher's error (the floor itself is not an
-obstacle), below ``max_height_cm`` and within ``max_distance_cm`` on the floor.
+obstacle), within a height band above it and within ``max_distance_cm`` on the floor (the daemon
+takes its points from `service.detect.obstacles.obstacle_points`, the obstacles' own).
+
+A sector is *measured* (its nearest obstacle, cm), *clear* (+inf: no obstacle up to the maximum
+distance, and the matcher saw texture there — the floor, or anything outside the height band),
+*too close* (−inf: something nearer than the matcher's search range) or *unknown* (NaN: too few
+matched points to tell, e.g. a blank floor). REP 117's values.
 
 The per-point loops are compiled (`service.fusion.sector_kernels`; tests/oracles/sectors_reference.py keeps the
 numpy code they replaced, which the tests compare them with).
@@ -25,7 +31,8 @@ from service.fusion import sector_kernels as _kernels
 
 @dataclass(frozen=True)
 class SectorScan:
-    """Nearest distance per sector (cm; NaN unknown, -inf too close), sector ``i`` centred on first + i·step (rad)."""
+    """Nearest distance per sector (cm; +inf clear, NaN unknown, -inf too close), sector ``i``
+    centred on first + i·step (rad)."""
 
     first_bearing_rad: float
     step_rad: float
@@ -105,6 +112,7 @@ def sector_scan(
     min_points: int = 2,
     extra: list[tuple[float, float]] | None = None,
     too_close_bearings: np.ndarray | None = None,
+    seen_bearings: np.ndarray | None = None,
 ) -> SectorScan:
     """Nearest distance per sector from obstacle floor positions.
 
@@ -126,6 +134,9 @@ def sector_scan(
     too_close_bearings : numpy.ndarray, optional
         Bearings (rad) of stereo points nearer than the matcher's search range: a sector with
         ``min_points`` of them is too close (-inf), whatever else it holds.
+    seen_bearings : numpy.ndarray, optional
+        Bearings (rad) of every matched stereo point (floor, obstacle or beyond): a sector with
+        ``min_points`` of them and no obstacle is clear (+inf); without, such sectors stay NaN.
 
     Returns
     -------
@@ -151,8 +162,15 @@ def sector_scan(
         i = int(math.floor((bearing - lo) / step_rad))
         if 0 <= i < count and not (out[i] <= distance_cm):
             out[i] = distance_cm
+    if seen_bearings is not None and np.size(seen_bearings):
+        out[np.isnan(out) & (_per_sector(seen_bearings, lo, step_rad, count) >= min_points)] = np.inf
     if too_close_bearings is not None and np.size(too_close_bearings):
-        index = np.floor((np.asarray(too_close_bearings, np.float64) - lo) / step_rad).astype(np.int64)
-        index = index[(index >= 0) & (index < count)]
-        out[np.bincount(index, minlength=count)[:count] >= min_points] = -np.inf
+        out[_per_sector(too_close_bearings, lo, step_rad, count) >= min_points] = -np.inf
     return SectorScan(float(first_bearing_rad), float(step_rad), out)
+
+
+def _per_sector(bearings, lo: float, step_rad: float, count: int) -> np.ndarray:
+    """How many of ``bearings`` (rad) fall in each sector."""
+    index = np.floor((np.asarray(bearings, np.float64).ravel() - lo) / step_rad)
+    index = index[(index >= 0) & (index < count)].astype(np.int64)
+    return np.bincount(index, minlength=count)[:count]

@@ -5,8 +5,8 @@ the status, the sim truth); units are in the names (``_m``, ``_rad``, ``_ns``, `
 
 Serial payloads (firmware_link/PROTOCOL.md): objects ``[id, class_id, distance_mm, bearing_cdeg,
 confidence_pct]`` nearest first; heartbeat ``[state, fps_x10, health_bits]``; sectors
-``[first_bearing_cdeg, step_cdeg, [distance_mm (0 unknown, 1 too close), …]]``. Bearings: 0 straight
-ahead, positive to the right (clockwise seen from above), as the world X axis.
+``[first_bearing_cdeg, step_cdeg, [distance_mm (0 unknown, 1 too close, 65535 clear), …]]``.
+Bearings: 0 straight ahead, positive to the right (clockwise seen from above), as the world X axis.
 """
 
 from __future__ import annotations
@@ -33,9 +33,15 @@ OBJECT_KEYS = (
 STATES = ("ok", "degraded", "failed")
 
 U16_MAX = 0xFFFF
-# Serial distances (mm): 0 = unknown, 1 = too close (nearer than the search range), else ≥ 2.
+# Serial distances (mm): 0 = unknown, 1 = too close (nearer than the search range), else ≥ 2;
+# a sector's 65535 = clear (nothing up to the scan's range; a measured distance saturates there too:
+# either way nothing nearer than 65.5 m)
 SERIAL_UNKNOWN_MM = 0
 SERIAL_TOO_CLOSE_MM = 1
+SERIAL_CLEAR_MM = U16_MAX
+# An obstacle's size (objects message, obstacles only): width across the line of sight and height
+# above the floor, m
+OBSTACLE_SIZE_KEYS = ("width_m", "height_m")
 
 
 def _f(value: float | None, digits: int = 4) -> float | None:
@@ -47,8 +53,9 @@ def _f(value: float | None, digits: int = 4) -> float | None:
 
 
 def object_entry(estimate: ObjectEstimate) -> dict:
-    """One object of the objects message."""
-    return {
+    """One object of the objects message (`OBJECT_KEYS`; an obstacle with its size also
+    `OBSTACLE_SIZE_KEYS`)."""
+    entry = {
         "id": int(estimate.id),
         "label": str(estimate.label),
         "distance_m": _f(estimate.distance_m),
@@ -62,6 +69,11 @@ def object_entry(estimate: ObjectEstimate) -> dict:
         "range_m": _f(estimate.range_m),
         "too_close": bool(estimate.too_close),
     }
+    for key in OBSTACLE_SIZE_KEYS:
+        value = getattr(estimate, key, None)
+        if value is not None:
+            entry[key] = _f(value, 3)
+    return entry
 
 
 def objects_message(*, seq: int, frame: int, stamp_ns: int, objects: Iterable[ObjectEstimate]) -> dict:
@@ -73,8 +85,9 @@ def objects_message(*, seq: int, frame: int, stamp_ns: int, objects: Iterable[Ob
 def sectors_message(
     *, seq: int, frame: int, stamp_ns: int, first_bearing_rad: float, step_rad: float, distances_cm: Sequence[float]
 ) -> dict:
-    """``ranging/<robot_id>/sectors``: nearest distance per sector (m; None unknown, -inf too close,
-    REP 117's value for "nearer than the sensor measures"); sector i at first + i·step."""
+    """``ranging/<robot_id>/sectors``: nearest obstacle per sector (m; +inf clear — nothing up to the
+    scan's range —, None unknown — no texture —, -inf too close, REP 117's values); sector i at
+    first + i·step."""
     return {
         "seq": int(seq),
         "frame": int(frame),
@@ -86,10 +99,10 @@ def sectors_message(
 
 
 def _sector_m(distance_cm: float | None) -> float | None:
-    if distance_cm is None or math.isnan(distance_cm) or distance_cm == math.inf:
+    if distance_cm is None or math.isnan(distance_cm):
         return None
-    if distance_cm == -math.inf:
-        return -math.inf
+    if math.isinf(distance_cm):
+        return float(distance_cm)
     return _f(distance_cm / 100.0)
 
 
@@ -107,6 +120,8 @@ def status_message(
     counters: dict,
     zenoh: dict | None = None,
     stereo: dict | None = None,
+    floor: dict | None = None,
+    colours: dict | None = None,
 ) -> dict:
     """``ranging/<robot_id>/status`` at 1 Hz.
 
@@ -117,7 +132,10 @@ def status_message(
     ``row_error_px`` (measured vertical misalignment of the rectified pair, px; None before the
     first check), ``row_compensation_px`` (the shift applied to the right view), ``max_disparity``
     and ``nearest_m`` (the nearest distance measured: nearer is too close); ``row_error_px`` is
-    also at the top level.
+    also at the top level. ``floor``: the floor in use and the pair's estimate of it
+    (`service.daemon.floor_watch.FloorWatch.status`: source, state, height_cm, pitch_deg,
+    roll_deg, residual_px, inlier_fraction, moved, fits, estimate); ``colours``: per colour class
+    its counters since the start (blobs, implausible, no_stereo, published).
     """
     if state not in STATES:
         raise ValueError(f"state must be one of {', '.join(STATES)}, got {state!r}")
@@ -141,6 +159,10 @@ def status_message(
     if stereo is not None:
         message["stereo"] = {k: (_f(v, 3) if isinstance(v, float) else v) for k, v in stereo.items()}
         message["row_error_px"] = message["stereo"].get("row_error_px")
+    if floor is not None:
+        message["floor"] = dict(floor)
+    if colours is not None:
+        message["colours"] = {str(k): {n: int(v) for n, v in c.items()} for k, c in colours.items()}
     return message
 
 
@@ -232,12 +254,15 @@ def serial_heartbeat(state_code: int, fps: float, health_bits: int) -> tuple[int
 def serial_sectors(
     first_bearing_rad: float, step_rad: float, distances_cm: Sequence[float]
 ) -> tuple[int, int, list[int]]:
-    """``(first_bearing_cdeg, step_cdeg, [distance_mm, …])`` for the 0x03 scan: 0 unknown, 1 too close."""
+    """``(first_bearing_cdeg, step_cdeg, [distance_mm, …])`` for the 0x03 scan: 0 unknown, 1 too
+    close, 65535 clear (+inf; measured distances saturate there too)."""
     step = _clamp(int(round(math.degrees(step_rad) * 100.0)), 1, 36000)
     out = []
     for d in distances_cm:
         if d is not None and d == -math.inf:
             out.append(SERIAL_TOO_CLOSE_MM)
+        elif d is not None and d == math.inf:
+            out.append(SERIAL_CLEAR_MM)
         elif d is None or not math.isfinite(d) or d <= 0:
             out.append(SERIAL_UNKNOWN_MM)
         else:

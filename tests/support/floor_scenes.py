@@ -143,7 +143,11 @@ def box_faces(box: Box) -> tuple:
 @functools.lru_cache(maxsize=None)
 def rig_setup(index: int) -> dict:
     """Cameras, background (floor, a far wall on two rigs in three) and its rendered views."""
-    params = rig_params(index)
+    return setup_for(rig_params(index), index)
+
+
+def setup_for(params: dict, index: int) -> dict:
+    """`rig_setup` of rig ``index``'s scene seen from a camera at ``params`` (e.g. one knocked)."""
     left, right = render.stereo_rig(width=W, height=H, **params)
     background = [render.Floor(style="carpet" if index % 2 == 0 else "wood", seed=index)]
     if index % 3:
@@ -352,3 +356,126 @@ def tracked_floors(index: int) -> tuple[tuple[fl.FloorEstimate, ft.FloorTrack], 
     return tuple(out)
 
 
+# --------------------------------------------------------------------------------------------
+# the daemon's view: published objects and sectors against the truth (tests/unit/daemon/test_floor_obstacles.py)
+
+
+def object_matches(e, t: dict) -> bool:
+    """An object estimate (m, rad) is box truth ``t``'s: within 15 % of its nearest visible face and
+    within its visible bearings ±2° (as tests/unit/detect/test_obstacles.py counts a box found)."""
+    bearing = math.degrees(e.bearing_rad)
+    return (
+        abs(100.0 * e.distance_m / t["distance_cm"] - 1) < 0.15
+        and t["bearing_lo"] - 2 <= bearing <= t["bearing_hi"] + 2
+    )
+
+
+def object_near_a_box(e, boxes) -> bool:
+    """An object estimate lies within max(20 cm, 10 %) of a box's footprint (else: a phantom)."""
+    x, y = 100.0 * e.lateral_m, 100.0 * e.forward_m
+    for b in boxes:
+        dx = max(b.x_cm - b.width_cm / 2 - x, 0.0, x - b.x_cm - b.width_cm / 2)
+        dy = max(b.y_cm - y, 0.0, y - b.y_cm - b.depth_cm)
+        if math.hypot(dx, dy) <= max(20.0, 10.0 * e.distance_m):
+            return True
+    return False
+
+
+def holds_a_box(truth: dict) -> np.ndarray:
+    """Sectors that hold a box (`sector_truth`): one box fills the sector across, two blocks high,
+    and is its nearest obstacle (no nearer sliver of another at its edge)."""
+    return (
+        (truth["box_cover"] >= 1.0)
+        & (truth["box_rows"] >= 2 * STEP)
+        & (truth["box_nearest_cm"] <= truth["nearest_cm"] * 1.001)
+    )
+
+
+def sector_truth(
+    setup: dict,
+    boxes,
+    *,
+    first_rad: float,
+    step_rad: float,
+    count: int,
+    min_height_cm: float = 5.0,
+    max_height_cm: float = 150.0,
+    max_distance_cm: float = 500.0,
+    bins: int = 8,
+) -> dict:
+    """What each sector holds, from an exact ray cast of the whole left view (obstacle points: the
+    boxes' and the far wall's within the height band and the range, seen by the right camera too
+    — not hidden from it behind a nearer box, nor outside its view: what stereo can measure):
+
+    - ``nearest_cm``: the ground distance of the sector's nearest obstacle point (inf: none);
+    - ``box``: that point is a box's; ``box_cover``: the largest fraction of the sector's ``bins``
+      bearing bins in which one box shows; ``box_rows``: the image rows that box spans in the sector,
+      ``box_nearest_cm``: its nearest point there;
+    - ``clear``: no obstacle point in the sector nor within one block (`STEP` px) of its edges
+      (a block straddling an edge takes the nearer side's disparity);
+    - ``stereo``: the fraction of the sector's pixels whose point the right camera sees too (the
+      left view's first columns near the floor it does not: nothing to match there, unknown).
+    """
+    cam = setup["left"]
+    prims = [*setup["background"], *(f for b in boxes for f in box_faces(b))]
+    vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
+    dirs = cam.pixel_rays(uu, vv).reshape(-1, 3)
+    nearest = np.full(len(dirs), np.inf)
+    owner = np.full(len(dirs), -1)
+    for k, prim in enumerate(prims):
+        t = prim.intersect(cam.position_cm, dirs)
+        closer = t < nearest
+        nearest = np.where(closer, t, nearest)
+        owner = np.where(closer, k, owner)
+    pts = cam.position_cm + dirs * np.where(np.isfinite(nearest), nearest, 0.0)[:, None]
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    obstacle = (owner >= 1) & (pts[:, 2] >= min_height_cm) & (pts[:, 2] <= max_height_cm) & (r <= max_distance_cm)
+    is_box = obstacle & (owner >= len(setup["background"]))
+    pos = (np.arctan2(pts[:, 0], pts[:, 1]) - (first_rad - 0.5 * step_rad)) / step_rad
+    sector = np.floor(pos).astype(np.int64)
+    sub = np.floor((pos - sector) * bins).astype(np.int64)
+    margin = (STEP / cam.f_px) / step_rad  # one block, in sectors
+    rows = vv.ravel()
+    right = setup["right"]
+    ur, vr, zr = right.project(np.where(np.isfinite(nearest)[:, None], pts, np.nan))
+    in_right = np.isfinite(nearest) & (zr > 0) & (ur >= 0) & (ur <= cam.width - 1) & (vr >= 0) & (vr <= cam.height - 1)
+    # the obstacle points the right camera sees: its ray to the point meets nothing nearer
+    check = np.flatnonzero(obstacle & in_right)
+    to = pts[check] - right.position_cm
+    length = np.linalg.norm(to, axis=1)
+    first = np.full(check.size, np.inf)
+    for prim in prims:
+        first = np.minimum(first, prim.intersect(right.position_cm, to / length[:, None]))
+    obstacle &= in_right
+    obstacle[check[first < length - 0.5]] = False
+    is_box &= obstacle
+    box_of = np.array([-1] * len(setup["background"]) + [i for i, b in enumerate(boxes) for _ in box_faces(b)])[
+        np.maximum(owner, 0)
+    ]
+    out = dict(
+        stereo=np.zeros(count),
+        nearest_cm=np.full(count, np.inf),
+        box=np.zeros(count, bool),
+        box_cover=np.zeros(count),
+        box_rows=np.zeros(count, int),
+        box_nearest_cm=np.full(count, np.inf),
+        clear=np.ones(count, bool),
+    )
+    for k in range(count):
+        out["clear"][k] = not np.any(obstacle & (pos >= k - margin) & (pos < k + 1 + margin))
+        here = sector == k
+        out["stereo"][k] = float(np.mean(in_right[here])) if here.any() else 0.0
+        sel = obstacle & here
+        if not sel.any():
+            continue
+        j = int(np.argmin(np.where(sel, r, np.inf)))
+        out["nearest_cm"][k] = r[j]
+        out["box"][k] = bool(is_box[j])
+        for b in np.unique(box_of[sel & is_box]):
+            mine = sel & is_box & (box_of == b)
+            cover = np.unique(sub[mine]).size / bins
+            if cover > out["box_cover"][k]:
+                out["box_cover"][k] = cover
+                out["box_rows"][k] = np.unique(rows[mine]).size
+                out["box_nearest_cm"][k] = float(r[mine].min())
+    return out

@@ -6,6 +6,7 @@ import pytest
 
 from service.core.config import load_config
 from service.core.errors import ConfigError
+from service.daemon.assemble import check_floor_settings
 
 
 def test_no_mount_is_known_by_default_and_the_band_is_5_cm_to_1_5_m():
@@ -32,5 +33,6 @@ def test_a_known_mount_is_typed_in():
     ],
 )
 def test_bad_floor_keys_are_refused_naming_the_key(overrides, key):
+    """Refused at load (one key) or when the daemon assembles its parts (two keys together)."""
     with pytest.raises(ConfigError, match=key.replace(".", r"\.").replace("(", r"\(")):
-        load_config(None, overrides)
+        check_floor_settings(load_config(None, overrides))

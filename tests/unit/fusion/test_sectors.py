@@ -54,7 +54,8 @@ def test_the_bare_floor_is_not_an_obstacle(rig_index):
     setup = scenes.rig(rig_index)
     scan = _scan(setup, [render.Floor(style="carpet", seed=8)], np.random.default_rng(1))
     assert scan.count == 16
-    assert np.isnan(scan.distances_cm).mean() >= 14 / 16  # at most a stray sector
+    # the textured floor seen, nothing on it: clear (+inf; NaN was "nothing seen" before issue 11)
+    assert np.isposinf(scan.distances_cm).mean() >= 14 / 16  # at most a stray sector
 
 
 @pytest.mark.parametrize("rig_index, x, y", [(1, 0.0, 150.0), (1, 40.0, 200.0), (2, -30.0, 180.0)])
@@ -66,9 +67,9 @@ def test_a_box_shows_in_the_sectors_it_covers(rig_index, x, y):
     nearest = np.nanmin(scan.distances_cm[max(0, k - 1) : k + 2])
     true = math.hypot(x, y)
     assert nearest == pytest.approx(true, rel=0.08)
-    # far from the box the sectors see nothing
+    # far from the box the sectors see the bare floor: clear
     away = [i for i in range(scan.count) if abs(i - k) > 3]
-    assert np.isnan(scan.distances_cm[away]).mean() >= 0.8
+    assert np.isposinf(scan.distances_cm[away]).mean() >= 0.8
 
 
 def test_layout_spans_the_field_of_view():
