@@ -54,8 +54,10 @@ def parse(chunks) -> tuple[list[tuple[float, object]], m2.MAVLink]:
 
 def expected_element(value_m, lo: int, hi: int) -> set[int]:
     """The OBSTACLE_DISTANCE values a msgpack sector value allows (MAVLINK.md's table)."""
-    if value_m is None:  # unknown or clear: msgpack sends both as None
-        return {UINT16_MAX, hi + 1}
+    if value_m is None:  # unknown (no texture)
+        return {UINT16_MAX}
+    if value_m == math.inf:  # clear to the scan's range
+        return {hi + 1}
     if value_m == -math.inf:
         return {lo}
     cm = value_m * 100.0
@@ -105,7 +107,7 @@ def test_pymavlink_reads_obstacle_distance_at_frame_rate_and_heartbeats_at_1_hz(
     assert not bad and mav.total_receive_errors == 0, (bad[:3], mav.total_receive_errors)
     assert messages, serve.logs()
     kinds = {m.get_type() for _, m in messages}
-    assert kinds == {"HEARTBEAT", "OBSTACLE_DISTANCE"}, kinds
+    assert kinds == {"HEARTBEAT", "OBSTACLE_DISTANCE", "DISTANCE_SENSOR"}, kinds
     for _, m in messages:
         assert (m.get_srcSystem(), m.get_srcComponent()) == (SYSID, COMPID)
     # rates over the last 6 s (past the start)
@@ -114,8 +116,13 @@ def test_pymavlink_reads_obstacle_distance_at_frame_rate_and_heartbeats_at_1_hz(
     window = [(t, m) for t, m in messages if t >= t0]
     obstacle = [m for _, m in window if m.get_type() == "OBSTACLE_DISTANCE"]
     beats = [(t, m) for t, m in window if m.get_type() == "HEARTBEAT"]
+    ahead = [m for _, m in window if m.get_type() == "DISTANCE_SENSOR"]
     obstacle_hz, heartbeat_hz = len(obstacle) / 6.0, len(beats) / 6.0
     assert obstacle_hz >= 10.0, obstacle_hz
+    assert len(ahead) / 6.0 >= 10.0, len(ahead)  # the nearest thing straight ahead, with every scan
+    first_ahead, first_scan = ahead[0], obstacle[0]
+    assert first_ahead.orientation == 0  # MAV_SENSOR_ROTATION_NONE: facing forward
+    assert (first_ahead.min_distance, first_ahead.max_distance) == (first_scan.min_distance, 500)
     assert 0.8 <= heartbeat_hz <= 1.2, heartbeat_hz
     gaps = [b[0] - a[0] for a, b in zip(beats, beats[1:])]
     assert all(0.7 <= g <= 1.3 for g in gaps), gaps
