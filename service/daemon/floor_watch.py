@@ -8,7 +8,7 @@ runs in every case: it *is* the floor without the others, and it checks them whe
 a converged estimate off by more than the tolerances (`floors_disagree`) means the camera moved
 since the table was built or the mount measured: the status says *degraded: floor moved*
 (`service.daemon.health`). The fit runs on every pair until the estimate has converged, then on
-every `FloorTracker.converged_every`-th (about a millisecond per fit).
+every 10th (every 30th when it only checks a table or a mount; about a millisecond per fit).
 
 Pure apart from its own state; no device.
 """
@@ -29,6 +29,10 @@ SOURCES = ("table", "mount", "sim", "estimate")
 FIT_MIN_ROW_FRACTION = 0.4
 # good fits that must agree before the first estimate is used (`FloorTracker.confirm_frames`)
 CONFIRM_FRAMES = 2
+# once converged, the estimate that *is* the floor is refitted every 10th pair (FloorTracker's
+# default); one that only checks a table or a mount every 30th (1 s at 30 fps: a knocked camera's
+# first refused fit brings back a fit on every pair until it is settled again)
+CHECK_EVERY = 30
 
 
 def _round(value, digits: int):
@@ -54,7 +58,7 @@ class FloorWatch:
     moved_height_cm, moved_angle_deg : float
         Tolerances of the check (`floors_disagree`).
     tracker : FloorTracker, optional
-        Default: `FloorTracker`'s defaults with `CONFIRM_FRAMES`.
+        Default: `FloorTracker`'s defaults with `CONFIRM_FRAMES` (and `CHECK_EVERY` with ``fixed``).
     """
 
     def __init__(
@@ -80,7 +84,10 @@ class FloorWatch:
         self.estimating = bool(estimate)
         self.moved_height_cm = float(moved_height_cm)
         self.moved_angle_deg = float(moved_angle_deg)
-        self.tracker = tracker or FloorTracker(confirm_frames=CONFIRM_FRAMES)
+        if tracker is None:
+            every = {"converged_every": CHECK_EVERY} if fixed is not None else {}
+            tracker = FloorTracker(confirm_frames=CONFIRM_FRAMES, **every)
+        self.tracker = tracker
         self.track: FloorTrack | None = None
         self.geometry: RigGeometry | None = fixed
         self.moved = False

@@ -6,14 +6,14 @@ step/2``), pixel coordinates of the left rectified view.
 
 - `grid_points`: the grid's obstacle points (`service.detect.obstacles.obstacle_points`: above
   the floor, in the height band, within range) — what both the objects and the sectors are made of;
-- `grid_obstacles`: those points clustered on the floor plane into separate objects
-  (`service.detect.obstacles.cluster_obstacles`; the colour detections' blocks left out, they are
-  measured on their own), each published as an `ObstacleEstimate` (`obstacle_estimate`: distance
-  to its nearest face, bearing, width and height);
+- `cluster`, `surfaces`, `grid_obstacles`: those points clustered on the floor plane, the
+  components that are surfaces, and of those the separate objects (the colour detections' blocks
+  left out, they are measured on their own), each published as an `ObstacleEstimate`
+  (`obstacle_estimate`: distance to its nearest face, bearing, width and height);
 - `too_close_cells` / `too_close_objects`: blocks nearer than the search range (the matcher
   flags them), one too-close obstacle per group (through the fusion, ``too_close``);
-- `scan`: the sector scan of the points — measured, clear (+inf: matched texture, no obstacle),
-  too close (−inf) or unknown (NaN).
+- `scan`: the sector scan of the surfaces' points — measured, clear (+inf: matched texture, no
+  obstacle), too close (−inf) or unknown (NaN).
 """
 
 from __future__ import annotations
@@ -29,6 +29,12 @@ from service.core.model import Detection, ObjectEstimate
 from service.detect import obstacles as detect_obstacles
 from service.fusion import estimate as fusion
 from service.fusion import sectors
+
+# Too-close blocks count (objects and sectors) in 8-connected groups of at least this many: on 24
+# rendered rigs × 30 pairs every phantom group of too-close blocks (a floor texture the matcher
+# takes for a nearer match past its range, 41 of them) held two blocks; a thing within the minimum
+# range covers many (3 blocks at 0.3 m are 3 cm at f = 400 px).
+TOO_CLOSE_MIN_CELLS = 3
 
 
 def _cells_bbox(
@@ -60,11 +66,11 @@ def _obstacle(bbox, u: float, v: float, score: float, disparity_px: float) -> fu
 def too_close_cells(
     near: np.ndarray, step: int, half: int, *, geometry, shape: tuple[int, int], max_disparity: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Grid cells nearer than the search range in 8-connected groups of at least two, less those
-    where the bare floor itself is that near.
+    """Grid cells nearer than the search range in 8-connected groups of at least `TOO_CLOSE_MIN_CELLS`,
+    less those where the bare floor itself is that near.
 
     A steeply pitched camera sees the floor at its feet nearer than the range: those blocks are
-    the floor, not an obstacle. A lone too-close block is the matcher's error more often than an
+    the floor, not an obstacle. A pair of too-close blocks is the matcher's error more often than an
     obstacle's edge: neither the sectors nor the objects take it.
 
     Parameters
@@ -94,12 +100,12 @@ def too_close_cells(
         u = np.clip(half + cols * step, 0, width - 1)
         keep = ~(floor_disparity_at(geometry, u, v) >= max_disparity - 2)
         rows, cols = rows[keep], cols[keep]
-    if rows.size < 2:
+    if rows.size < TOO_CLOSE_MIN_CELLS:
         return np.empty(0, np.int64), np.empty(0, np.int64)
     grid = np.zeros((rows.max() + 1, cols.max() + 1), np.uint8)
     grid[rows, cols] = 1
     _, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=8)
-    keep = stats[labels[rows, cols], cv2.CC_STAT_AREA] >= 2
+    keep = stats[labels[rows, cols], cv2.CC_STAT_AREA] >= TOO_CLOSE_MIN_CELLS
     return rows[keep].astype(np.int64), cols[keep].astype(np.int64)
 
 
@@ -121,7 +127,8 @@ def bearings_at(geometry: RigGeometry, u, v) -> np.ndarray:
 def too_close_objects(
     cells: tuple[np.ndarray, np.ndarray], step: int, half: int, *, shape: tuple[int, int], max_disparity: int
 ) -> list[fusion.ObjectInputs]:
-    """One obstacle per 8-connected group of ≥ 2 too-close cells, at the nearest measured disparity.
+    """One obstacle per 8-connected group of ≥ `TOO_CLOSE_MIN_CELLS` too-close cells, at the nearest
+    measured disparity.
 
     The distance is an upper bound (``max_disparity - 2``): the daemon flags these estimates
     ``too_close``.
@@ -150,7 +157,7 @@ def too_close_objects(
     out = []
     for k in range(1, count):
         gx0, gy0, gw, gh, area = (int(x) for x in stats[k])
-        if area < 2:
+        if area < TOO_CLOSE_MIN_CELLS:
             continue
         bbox = _cells_bbox(gx0, gy0, gx0 + gw, gy0 + gh, step, half, shape)
         u = half + float(centroids[k][0]) * step
@@ -205,33 +212,33 @@ def cluster(points: detect_obstacles.ObstaclePoints, geometry: RigGeometry, *, s
     return detect_obstacles.cluster_labels(points, geometry, spacing_px=float(step))
 
 
-def surface_points(
+def surfaces(
     points: detect_obstacles.ObstaclePoints,
     labels: np.ndarray,
     geometry: RigGeometry,
     *,
     step: int,
     settings: ObstacleSettings,
-) -> detect_obstacles.ObstaclePoints:
-    """The points of the components that are surfaces (`service.detect.obstacles.surface_groups`:
-    enough points, a square of consistent blocks): what the sectors measure. Scattered wild
-    matches — a far floor's texture matched at the wrong place floats above the floor — are not."""
-    groups = detect_obstacles.surface_groups(
+) -> np.ndarray:
+    """Whether each point is in a component that is a surface (`service.detect.obstacles.surface_mask`:
+    enough points, a square of consistent blocks): the points the sectors measure and the objects
+    are made of. Scattered wild matches — a far floor's texture matched at the wrong place floats
+    above the floor — are not."""
+    return detect_obstacles.surface_mask(
         points, labels, geometry, spacing_px=float(step), min_points=settings.min_points
     )
-    keep = np.concatenate(groups) if groups else np.empty(0, np.int64)
-    return _subset(points, keep)
 
 
-def _subset(points: detect_obstacles.ObstaclePoints, keep) -> detect_obstacles.ObstaclePoints:
-    return detect_obstacles.ObstaclePoints(
-        *(getattr(points, f)[keep] for f in ("index", "X", "Y", "Z", "z_cm", "u", "v"))
-    )
+def subset(points: detect_obstacles.ObstaclePoints, keep) -> detect_obstacles.ObstaclePoints:
+    """The points ``keep`` selects (a bool mask or indices; ``seen_bearings`` is the whole set's)."""
+    fields = ("index", "X", "Y", "Z", "z_cm", "u", "v")
+    return detect_obstacles.ObstaclePoints(*(getattr(points, f)[keep] for f in fields), points.seen_bearings)
 
 
 def grid_obstacles(
     points: detect_obstacles.ObstaclePoints,
     labels: np.ndarray,
+    surface: np.ndarray,
     dets,
     geometry: RigGeometry,
     *,
@@ -239,30 +246,22 @@ def grid_obstacles(
     shape: tuple[int, int],
     settings: ObstacleSettings,
 ) -> list[detect_obstacles.Obstacle]:
-    """Separate obstacles from the grid's obstacle points (`grid_points`) and their components
-    (`cluster`), nearest first.
+    """Separate obstacles, nearest first: the surfaces (``surface``, `surfaces`) among the grid's
+    obstacle points (`grid_points`) and their components (``labels``, `cluster`).
 
     The points in a colour detection's box grown by one block (the detections are measured on
-    their own) are left out; the components of the rest that are surfaces are the obstacles
-    (`service.detect.obstacles.obstacles_from_labels`), those whose nearest face is within
+    their own) are left out, then a component with ``settings.min_points`` left is an obstacle
+    (`service.detect.obstacles.obstacles_from_groups`); those whose nearest face is within
     ``settings.max_distance_cm`` are reported (an obstacle keeps its points beyond).
     """
-    if not points.count:
-        return []
-    keep = np.ones(points.count, bool)
+    keep = np.array(surface, bool, copy=True)
     for det in dets:
         x0, y0, x1, y1 = det.bbox
         keep &= ~((points.u >= x0 - step) & (points.u < x1 + step) & (points.v >= y0 - step) & (points.v < y1 + step))
-    if int(keep.sum()) < settings.min_points:
+    groups = detect_obstacles.groups_of(labels, keep, settings.min_points)
+    if not groups:
         return []
-    found = detect_obstacles.obstacles_from_labels(
-        _subset(points, keep),
-        labels[keep],
-        geometry,
-        spacing_px=float(step),
-        min_points=settings.min_points,
-        shape=shape,
-    )
+    found = detect_obstacles.obstacles_from_groups(points, groups, geometry, spacing_px=float(step), shape=shape)
     return [ob for ob in found if ob.distance_cm <= settings.max_distance_cm]
 
 
@@ -301,8 +300,6 @@ def obstacle_estimate(ob: detect_obstacles.Obstacle, geometry: RigGeometry, *, o
 
 def scan(
     points: detect_obstacles.ObstaclePoints,
-    pu,
-    pv,
     near_cells: tuple[np.ndarray, np.ndarray],
     *,
     geometry: RigGeometry,
@@ -314,7 +311,7 @@ def scan(
     max_distance_cm: float,
     extra: list[tuple[float, float]],
 ) -> sectors.SectorScan:
-    """The sector scan of the obstacle points (`surface_points`), the matched blocks (pu, pv: what the
+    """The sector scan of the surfaces' points (`surfaces`, `subset`; their ``seen_bearings``: what the
     matcher saw), the too-close cells and the colour objects ``extra`` ((distance_cm, bearing_rad))."""
     near_bearings = None
     if near_cells[0].size:
@@ -328,7 +325,7 @@ def scan(
         max_distance_cm=max_distance_cm,
         extra=extra,
         too_close_bearings=near_bearings,
-        seen_bearings=bearings_at(geometry, pu, pv) if np.size(pu) else None,
+        seen_bearings=points.seen_bearings,
     )
 
 

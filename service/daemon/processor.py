@@ -282,16 +282,24 @@ class FrameProcessor:
         if geometry is not None:  # the obstacle points, their components, the objects and the sectors' points
             points = obstacles_mod.grid_points(pu, pv, pd, geometry, self.shape, self.obstacle_settings)
             labels = obstacles_mod.cluster(points, geometry, step=step)
+            surface = obstacles_mod.surfaces(points, labels, geometry, step=step, settings=self.obstacle_settings)
             if self.obstacles:
                 found = obstacles_mod.grid_obstacles(
-                    points, labels, dets, geometry, step=step, shape=self.shape, settings=self.obstacle_settings
+                    points,
+                    labels,
+                    surface,
+                    dets,
+                    geometry,
+                    step=step,
+                    shape=self.shape,
+                    settings=self.obstacle_settings,
                 )
-            points = obstacles_mod.surface_points(points, labels, geometry, step=step, settings=self.obstacle_settings)
+            points = obstacles_mod.subset(points, surface)
         near_inputs = self._too_close_objects(near_cells, step, half) if self.obstacles else []
         t3 = time.perf_counter()
 
         estimates = self._estimates(inputs, near_inputs, found)
-        scan = self._sector_scan(points, pu, pv, near_cells, step, half, estimates)
+        scan = self._sector_scan(points, near_cells, step, half, estimates)
         t4 = time.perf_counter()
         result = FrameResult(
             pair=pair,
@@ -547,15 +555,13 @@ class FrameProcessor:
         estimates.sort(key=lambda e: e.distance_m)
         return estimates
 
-    def _sector_scan(self, points, pu, pv, near_cells, step: int, half: int, estimates) -> sectors.SectorScan | None:
+    def _sector_scan(self, points, near_cells, step: int, half: int, estimates) -> sectors.SectorScan | None:
         """The sector scan of the obstacle points, the matched blocks, the too-close blocks and the
         colour objects (None: no floor yet)."""
         if self.geometry is None or points is None:
             return None
         return obstacles_mod.scan(
             points,
-            pu,
-            pv,
             near_cells,
             geometry=self.geometry,
             step=step,

@@ -95,3 +95,108 @@ def cluster_labels(X, Y, z, col, row, f, fb, spacing_px, gap_cm, lateral_cells, 
         if not core[i] and best[i] >= 0:
             label[i] = label[best[i]]
     return label
+
+
+@njit(cache=True)
+def obstacle_points(u, v, d, c2w, f, cx, cy, fb, height_cm, margin_px, margin_rel, min_z, max_z, max_r, width, height):
+    """`service.detect.obstacles.obstacle_points` on arrays, and the bearing of every valid point.
+
+    ``u``, ``v``: float64 pixels; ``d``: float32 disparities; ``c2w``: the camera-to-world rotation
+    (3×3 float64); ``margin_px``, ``margin_rel``: float32 (the floor test in float32, as the sector
+    scan's). Returns (index, X, Y, Z, z_cam) of the obstacle points and the bearings (rad) of all
+    the points with a valid disparity (what the matcher saw: the sectors' clear test).
+    """
+    n = d.size
+    index = np.empty(n, np.int64)
+    X = np.empty(n)
+    Y = np.empty(n)
+    Z = np.empty(n)
+    zc = np.empty(n)
+    bearings = np.empty(n)
+    m = 0
+    nb = 0
+    for i in range(n):
+        di = d[i]
+        if not (math.isfinite(di) and di > 0 and math.isfinite(u[i]) and math.isfinite(v[i])):
+            continue
+        ui = np.rint(u[i])
+        vi = np.rint(v[i])
+        ui = 0.0 if ui < 0 else (width - 1.0 if ui > width - 1 else ui)
+        vi = 0.0 if vi < 0 else (height - 1.0 if vi > height - 1 else vi)
+        a = (ui - cx) / f
+        b = (vi - cy) / f
+        rx = a * c2w[0, 0] + b * c2w[0, 1] + c2w[0, 2]
+        ry = a * c2w[1, 0] + b * c2w[1, 1] + c2w[1, 2]
+        rz = a * c2w[2, 0] + b * c2w[2, 1] + c2w[2, 2]
+        bearings[nb] = math.atan2(rx, ry)
+        nb += 1
+        floor = np.float32(-fb * rz / height_cm) if rz < 0 else np.float32(0.0)
+        rel = margin_rel * di  # float32
+        margin = margin_px if margin_px >= rel else rel
+        if not di > floor + margin:
+            continue
+        z = fb / np.float64(di)
+        xw = z * rx
+        yw = z * ry
+        zw = height_cm + z * rz
+        if zw >= min_z and zw <= max_z and math.hypot(xw, yw) <= max_r and yw > 0:
+            index[m] = i
+            X[m] = xw
+            Y[m] = yw
+            Z[m] = zw
+            zc[m] = z
+            m += 1
+    return index[:m], X[:m], Y[:m], Z[:m], zc[:m], bearings[:nb]
+
+
+@njit(cache=True)
+def surface_mask(label, col, row, disp, k, tol_px, tol_rel, min_points):
+    """`service.detect.obstacles.surface_mask` on arrays: whether each point's component (``label``:
+    the smallest point index of it) has ``min_points`` points and a ``k`` × ``k`` square of
+    neighbouring sample cells (``col``, ``row``: int64, one point per cell) of its own whose
+    disparities ``disp`` agree within max(tol_px, tol_rel·largest)."""
+    n = label.size
+    keep = np.zeros(n, np.bool_)
+    if n == 0:
+        return keep
+    counts = np.zeros(n, np.int64)
+    for i in range(n):
+        counts[label[i]] += 1
+    square = np.zeros(n, np.bool_)
+    if k <= 1:
+        for i in range(n):
+            square[label[i]] = True
+    else:
+        c0 = col.min()
+        r0 = row.min()
+        w = col.max() - c0 + 1
+        h = row.max() - r0 + 1
+        grid = np.full((h, w), -1, np.int64)
+        for i in range(n):
+            grid[row[i] - r0, col[i] - c0] = i
+        for i in range(n):
+            lab = label[i]
+            if square[lab] or counts[lab] < min_points:
+                continue
+            r = row[i] - r0
+            c = col[i] - c0
+            if r + k > h or c + k > w:
+                continue
+            ok = True
+            lo = np.inf
+            hi = -np.inf
+            for dr in range(k):
+                for dc in range(k):
+                    j = grid[r + dr, c + dc]
+                    if j < 0 or label[j] != lab:
+                        ok = False
+                        break
+                    lo = min(lo, disp[j])
+                    hi = max(hi, disp[j])
+                if not ok:
+                    break
+            if ok and hi - lo <= max(tol_px, tol_rel * hi):
+                square[lab] = True
+    for i in range(n):
+        keep[i] = counts[label[i]] >= min_points and square[label[i]]
+    return keep

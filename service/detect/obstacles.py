@@ -56,12 +56,13 @@ Per object (`Obstacle`):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from service.core.geometry import RigGeometry
 from service.detect import obstacle_kernels as _kernels
+from service.detect.obstacle_tracker import ObstacleTrack, ObstacleTracker, ObstacleTracks
 
 __all__ = [
     "Obstacle",
@@ -73,8 +74,11 @@ __all__ = [
     "cluster_obstacles",
     "find_obstacles",
     "obstacle_points",
+    "groups_of",
+    "obstacles_from_groups",
     "obstacles_from_labels",
     "surface_groups",
+    "surface_mask",
     "warm_kernels",
 ]
 
@@ -82,7 +86,8 @@ __all__ = [
 @dataclass(frozen=True)
 class ObstaclePoints:
     """Obstacle points: ``index`` into the inputs (flattened), world ``X``, ``Y``, ``Z`` (cm), camera
-    depth ``z_cm``, pixels ``u``, ``v``."""
+    depth ``z_cm``, pixels ``u``, ``v``; ``seen_bearings`` (from `obstacle_points`): the bearings
+    (rad) of all the inputs with a valid disparity, obstacle or not."""
 
     index: np.ndarray
     X: np.ndarray
@@ -91,6 +96,7 @@ class ObstaclePoints:
     z_cm: np.ndarray
     u: np.ndarray
     v: np.ndarray
+    seen_bearings: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -153,6 +159,10 @@ def obstacle_points(
     Returns
     -------
     ObstaclePoints
+        With ``seen_bearings``: the bearings of all the points with a valid disparity.
+
+    The points' loop is compiled (`service.detect.obstacle_kernels`; the numpy code it replaced
+    is tests/oracles/obstacles_reference.py's).
     """
     if not (0 <= min_height_m < max_height_m):
         raise ValueError(f"need 0 ≤ min_height_m < max_height_m, got {min_height_m!r}, {max_height_m!r}")
@@ -163,31 +173,26 @@ def obstacle_points(
     d32 = np.asarray(d, np.float32).ravel()
     if not (u.shape == v.shape == d32.shape):
         raise ValueError(f"u, v and d must have one size, got {u.size}, {v.size}, {d32.size}")
-    height, width = (int(x) for x in shape)
-    ok = np.isfinite(d32) & (d32 > 0) & np.isfinite(u) & np.isfinite(v)
-    index = np.flatnonzero(ok)
-    dd = d32[index]
-    ui = np.clip(np.rint(u[index]).astype(np.int64), 0, width - 1)
-    vi = np.clip(np.rint(v[index]).astype(np.int64), 0, height - 1)
-    # the rays and the bare floor's disparity at the points' (rounded) pixels: what
-    # `RigGeometry.pixel_tables` / `floor_disparity` hold there, without building H×W maps for a
-    # geometry that may change every frame (the floor estimate)
-    rays = geometry.rays(ui.astype(np.float64), vi.astype(np.float64))
-    fb = float(geometry.focal_px) * float(geometry.baseline_cm)
-    h_cm = float(geometry.height_cm)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        floor = np.where(rays[:, 2] < 0, -fb * rays[:, 2] / h_cm, 0.0).astype(np.float32)
-    margin = np.maximum(np.float32(floor_margin_px), np.float32(floor_margin_rel) * dd)  # float32, as the sector scan
-    above = dd > floor + margin
-    index, dd, rays = index[above], dd[above], rays[above]
-    z = fb / dd.astype(np.float64)
-    X = z * rays[:, 0]
-    Y = z * rays[:, 1]
-    Z = h_cm + z * rays[:, 2]
-    keep = (Z >= 100.0 * min_height_m) & (Z <= 100.0 * max_height_m) & (np.hypot(X, Y) <= 100.0 * max_range_m)
-    keep &= Y > 0
-    index = index[keep]
-    return ObstaclePoints(index, X[keep], Y[keep], Z[keep], z[keep], u[index], v[index])
+    c2w = np.ascontiguousarray(geometry.camera_to_world_rotation, np.float64)
+    index, X, Y, Z, z, bearings = _kernels.obstacle_points(
+        np.ascontiguousarray(u),
+        np.ascontiguousarray(v),
+        np.ascontiguousarray(d32),
+        c2w,
+        float(geometry.focal_px),
+        float(geometry.cx),
+        float(geometry.cy),
+        float(geometry.focal_px) * float(geometry.baseline_cm),
+        float(geometry.height_cm),
+        np.float32(floor_margin_px),
+        np.float32(floor_margin_rel),
+        100.0 * float(min_height_m),
+        100.0 * float(max_height_m),
+        100.0 * float(max_range_m),
+        int(shape[1]),
+        int(shape[0]),
+    )
+    return ObstaclePoints(index, X, Y, Z, z, u[index], v[index], bearings)
 
 
 def _components(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
@@ -205,27 +210,6 @@ def _components(n: int, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         if np.array_equal(new, label):
             return label
         label = new
-
-
-def _has_square(col: np.ndarray, row: np.ndarray, disp: np.ndarray, k: int, tol_px: float, tol_rel: float) -> bool:
-    """Whether the sample cells (col, row) hold a k × k square of neighbours whose disparities
-    ``disp`` (px) agree within max(tol_px, tol_rel·d)."""
-    if k <= 1:
-        return col.size > 0
-    c0, r0 = int(col.min()), int(row.min())
-    shape = (int(row.max()) - r0 + 1, int(col.max()) - c0 + 1)
-    if shape[0] < k or shape[1] < k:
-        return False
-    grid = np.full(shape, np.nan)
-    grid[row - r0, col - c0] = disp
-    rows, cols = shape[0] - k + 1, shape[1] - k + 1
-    windows = np.stack([grid[i : i + rows, j : j + cols] for i in range(k) for j in range(k)])
-    full = np.all(np.isfinite(windows), axis=0)
-    if not full.any():
-        return False
-    windows = np.where(full[None], windows, 0.0)
-    lo, hi = windows.min(axis=0), windows.max(axis=0)
-    return bool(np.any(full & ((hi - lo) <= np.maximum(tol_px, tol_rel * hi))))
 
 
 def _spacing(points: ObstaclePoints, spacing_px: float | None) -> float:
@@ -364,6 +348,46 @@ def cluster_obstacles(
     )
 
 
+def surface_mask(
+    points: ObstaclePoints,
+    label: np.ndarray,
+    geometry: RigGeometry,
+    *,
+    spacing_px: float | None = None,
+    min_points: int = 4,
+    min_cells: int = 2,
+) -> np.ndarray:
+    """Whether each point belongs to a component of ``label`` (`cluster_labels`) that is an object: at
+    least ``min_points`` points holding a ``min_cells`` × ``min_cells`` square of neighbouring
+    samples whose disparities agree within max(1 px, 10 %) (see `cluster_obstacles`). Compiled
+    (`service.detect.obstacle_kernels`)."""
+    if points.count < min_points:
+        return np.zeros(points.count, bool)
+    fb = float(geometry.focal_px) * float(geometry.baseline_cm)
+    spacing_px = _spacing(points, spacing_px)
+    return _kernels.surface_mask(
+        np.ascontiguousarray(label, np.int64),
+        np.rint(points.u / spacing_px).astype(np.int64),
+        np.rint(points.v / spacing_px).astype(np.int64),
+        fb / np.asarray(points.z_cm, np.float64),
+        int(min_cells),
+        1.0,
+        0.1,
+        int(min_points),
+    )
+
+
+def groups_of(label: np.ndarray, keep: np.ndarray, min_points: int = 1) -> list[np.ndarray]:
+    """The indices of the points ``keep`` selects, per component of ``label`` with at least
+    ``min_points`` of them."""
+    sel = np.flatnonzero(keep)
+    if not sel.size:
+        return []
+    order = sel[np.argsort(label[sel], kind="stable")]
+    cuts = np.flatnonzero(np.diff(label[order])) + 1
+    return [g for g in np.split(order, cuts) if g.size >= min_points]
+
+
 def surface_groups(
     points: ObstaclePoints,
     label: np.ndarray,
@@ -373,22 +397,9 @@ def surface_groups(
     min_points: int = 4,
     min_cells: int = 2,
 ) -> list[np.ndarray]:
-    """The components of ``label`` (`cluster_labels`) that are objects: at least ``min_points``
-    points holding a ``min_cells`` × ``min_cells`` square of neighbouring samples of consistent
-    disparity (see `cluster_obstacles`); each as the indices of its points."""
-    if points.count < min_points:
-        return []
-    fb = float(geometry.focal_px) * float(geometry.baseline_cm)
-    spacing_px = _spacing(points, spacing_px)
-    _, inverse, counts = np.unique(label, return_inverse=True, return_counts=True)
-    col = np.rint(points.u / spacing_px).astype(np.int64)
-    row = np.rint(points.v / spacing_px).astype(np.int64)
-    out = []
-    for g in np.flatnonzero(counts >= min_points):
-        sel = np.flatnonzero(inverse == g)
-        if _has_square(col[sel], row[sel], fb / points.z_cm[sel], min_cells, 1.0, 0.1):
-            out.append(sel)
-    return out
+    """The components of ``label`` that are objects (`surface_mask`), each as the indices of its points."""
+    keep = surface_mask(points, label, geometry, spacing_px=spacing_px, min_points=min_points, min_cells=min_cells)
+    return groups_of(label, keep)
 
 
 def obstacles_from_labels(
@@ -404,9 +415,26 @@ def obstacles_from_labels(
 ) -> list[Obstacle]:
     """The obstacles of the components ``label`` (`cluster_labels`) that are objects
     (`surface_groups`), nearest first (parameters as in `cluster_obstacles`)."""
-    f = float(geometry.focal_px)
     spacing_px = _spacing(points, spacing_px)
     groups = surface_groups(points, label, geometry, spacing_px=spacing_px, min_points=min_points, min_cells=min_cells)
+    return obstacles_from_groups(
+        points, groups, geometry, spacing_px=spacing_px, nearest_rank=nearest_rank, shape=shape
+    )
+
+
+def obstacles_from_groups(
+    points: ObstaclePoints,
+    groups: list[np.ndarray],
+    geometry: RigGeometry,
+    *,
+    spacing_px: float | None = None,
+    nearest_rank: int | None = None,
+    shape: tuple[int, int] | None = None,
+) -> list[Obstacle]:
+    """One `Obstacle` per group of points (indices into ``points``), nearest first (see the module
+    docstring for its fields; parameters as in `cluster_obstacles`)."""
+    f = float(geometry.focal_px)
+    spacing_px = _spacing(points, spacing_px)
     r = np.hypot(points.X, points.Y)
     theta = np.arctan2(points.X, points.Y)
     z = points.z_cm
@@ -503,76 +531,3 @@ def find_obstacles(
         min_support=min_support,
         shape=shape,
     )
-
-
-# --------------------------------------------------------------------------------------------
-# ids across frames
-
-
-@dataclass(frozen=True)
-class ObstacleTrack:
-    """One tracked obstacle: its id, last floor position (lateral, forward cm) and frames unseen."""
-
-    id: int
-    lateral_cm: float
-    forward_cm: float
-    missed: int = 0
-
-
-@dataclass(frozen=True)
-class ObstacleTracks:
-    """The tracker's state: the tracks and the next id to give (1 … 65535, then around again)."""
-
-    tracks: tuple[ObstacleTrack, ...] = ()
-    next_id: int = 1
-
-
-@dataclass(frozen=True)
-class ObstacleTracker:
-    """Stable obstacle ids by nearest-neighbour association on the floor (pure: state in `ObstacleTracks`).
-
-    An obstacle takes the id of the nearest track whose last floor point is within
-    max(``gate_cm``, ``gate_rel`` × its distance) of its own (pairs taken nearest first, each
-    track and obstacle once), else a new id. A track unseen for more than ``max_missed`` frames
-    is dropped.
-    """
-
-    gate_cm: float = 25.0
-    gate_rel: float = 0.15
-    max_missed: int = 5
-
-    def update(self, state: ObstacleTracks | None, obstacles: list[Obstacle]) -> tuple[ObstacleTracks, list[Obstacle]]:
-        """Ids for this frame's ``obstacles`` → (next state, the obstacles with ``id`` set, same order)."""
-        state = ObstacleTracks() if state is None else state
-        tracks = list(state.tracks)
-        pairs = []
-        for i, ob in enumerate(obstacles):
-            gate = max(self.gate_cm, self.gate_rel * ob.distance_cm)
-            for j, tr in enumerate(tracks):
-                dist = math.hypot(ob.lateral_cm - tr.lateral_cm, ob.forward_cm - tr.forward_cm)
-                if dist <= gate:
-                    pairs.append((dist, i, j))
-        pairs.sort()
-        ids = [0] * len(obstacles)
-        used = set()
-        for _, i, j in pairs:
-            if ids[i] or j in used:
-                continue
-            ids[i] = tracks[j].id
-            used.add(j)
-        next_id = state.next_id
-        taken = {t.id for t in tracks}
-        for i in range(len(obstacles)):
-            if not ids[i]:
-                while next_id in taken:
-                    next_id = next_id % 0xFFFF + 1
-                ids[i] = next_id
-                taken.add(next_id)
-                next_id = next_id % 0xFFFF + 1
-        new_tracks = [ObstacleTrack(ids[i], ob.lateral_cm, ob.forward_cm, 0) for i, ob in enumerate(obstacles)] + [
-            replace(t, missed=t.missed + 1)
-            for j, t in enumerate(tracks)
-            if j not in used and t.missed < self.max_missed
-        ]
-        labelled = [replace(ob, id=ids[i]) for i, ob in enumerate(obstacles)]
-        return ObstacleTracks(tuple(new_tracks), next_id), labelled

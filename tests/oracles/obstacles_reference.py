@@ -1,5 +1,6 @@
-"""`service.detect.obstacles.cluster_labels` as it was before its compiled kernel (numpy), the
-reference tests/unit/detect/test_obstacles.py compares the kernel with. Verbatim, only renamed."""
+"""`service.detect.obstacles`' per-frame loops as they were before their compiled kernels (numpy):
+`cluster_labels`, `obstacle_points` and the surface test (`_has_square` per component), the
+references tests/unit/detect/test_obstacles.py compares the kernels with. Verbatim, only renamed."""
 
 from __future__ import annotations
 
@@ -74,3 +75,122 @@ def cluster_labels_reference(
         first[1:] = bi[order][1:] != bi[order][:-1]
         label[bi[order][first]] = label[ci[order][first]]
     return label
+
+
+def obstacle_points_reference(
+    u,
+    v,
+    d,
+    geometry: RigGeometry,
+    shape: tuple[int, int],
+    *,
+    min_height_m: float = 0.05,
+    max_height_m: float = 1.5,
+    max_range_m: float = 2.5,
+    floor_margin_px: float = 0.75,
+    floor_margin_rel: float = 0.06,
+) -> ObstaclePoints:
+    """The stereo points that are obstacles (see the module docstring).
+
+    Parameters
+    ----------
+    u, v, d : array_like
+        Pixels (column, row) and disparities (px) of the stereo points, one shape; non-finite or
+        non-positive disparities (NaN unknown, +inf too close) are never obstacle points.
+    geometry : RigGeometry
+        The rig over the floor (from a table, or `service.fusion.floor.FloorEstimate.geometry`).
+    shape : (H, W)
+        Image size, px.
+    min_height_m, max_height_m : float
+        Height band above the floor, m.
+    max_range_m : float
+        Largest ground distance kept, m.
+    floor_margin_px, floor_margin_rel : float
+        A point's disparity must exceed the floor's by max(floor_margin_px, floor_margin_rel·d).
+
+    Returns
+    -------
+    ObstaclePoints
+    """
+    if not (0 <= min_height_m < max_height_m):
+        raise ValueError(f"need 0 ≤ min_height_m < max_height_m, got {min_height_m!r}, {max_height_m!r}")
+    if not max_range_m > 0:
+        raise ValueError(f"max_range_m must be positive, got {max_range_m!r}")
+    u = np.asarray(u, np.float64).ravel()
+    v = np.asarray(v, np.float64).ravel()
+    d32 = np.asarray(d, np.float32).ravel()
+    if not (u.shape == v.shape == d32.shape):
+        raise ValueError(f"u, v and d must have one size, got {u.size}, {v.size}, {d32.size}")
+    height, width = (int(x) for x in shape)
+    ok = np.isfinite(d32) & (d32 > 0) & np.isfinite(u) & np.isfinite(v)
+    index = np.flatnonzero(ok)
+    dd = d32[index]
+    ui = np.clip(np.rint(u[index]).astype(np.int64), 0, width - 1)
+    vi = np.clip(np.rint(v[index]).astype(np.int64), 0, height - 1)
+    # the rays and the bare floor's disparity at the points' (rounded) pixels: what
+    # `RigGeometry.pixel_tables` / `floor_disparity` hold there, without building H×W maps for a
+    # geometry that may change every frame (the floor estimate)
+    rays = geometry.rays(ui.astype(np.float64), vi.astype(np.float64))
+    fb = float(geometry.focal_px) * float(geometry.baseline_cm)
+    h_cm = float(geometry.height_cm)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        floor = np.where(rays[:, 2] < 0, -fb * rays[:, 2] / h_cm, 0.0).astype(np.float32)
+    margin = np.maximum(np.float32(floor_margin_px), np.float32(floor_margin_rel) * dd)  # float32, as the sector scan
+    above = dd > floor + margin
+    index, dd, rays = index[above], dd[above], rays[above]
+    z = fb / dd.astype(np.float64)
+    X = z * rays[:, 0]
+    Y = z * rays[:, 1]
+    Z = h_cm + z * rays[:, 2]
+    keep = (Z >= 100.0 * min_height_m) & (Z <= 100.0 * max_height_m) & (np.hypot(X, Y) <= 100.0 * max_range_m)
+    keep &= Y > 0
+    index = index[keep]
+    return ObstaclePoints(index, X[keep], Y[keep], Z[keep], z[keep], u[index], v[index])
+
+
+def _has_square(col: np.ndarray, row: np.ndarray, disp: np.ndarray, k: int, tol_px: float, tol_rel: float) -> bool:
+    """Whether the sample cells (col, row) hold a k × k square of neighbours whose disparities
+    ``disp`` (px) agree within max(tol_px, tol_rel·d)."""
+    if k <= 1:
+        return col.size > 0
+    c0, r0 = int(col.min()), int(row.min())
+    shape = (int(row.max()) - r0 + 1, int(col.max()) - c0 + 1)
+    if shape[0] < k or shape[1] < k:
+        return False
+    grid = np.full(shape, np.nan)
+    grid[row - r0, col - c0] = disp
+    rows, cols = shape[0] - k + 1, shape[1] - k + 1
+    windows = np.stack([grid[i : i + rows, j : j + cols] for i in range(k) for j in range(k)])
+    full = np.all(np.isfinite(windows), axis=0)
+    if not full.any():
+        return False
+    windows = np.where(full[None], windows, 0.0)
+    lo, hi = windows.min(axis=0), windows.max(axis=0)
+    return bool(np.any(full & ((hi - lo) <= np.maximum(tol_px, tol_rel * hi))))
+
+
+def surface_groups_reference(
+    points: ObstaclePoints,
+    label: np.ndarray,
+    geometry: RigGeometry,
+    *,
+    spacing_px: float | None = None,
+    min_points: int = 4,
+    min_cells: int = 2,
+) -> list[np.ndarray]:
+    """The components of ``label`` (`cluster_labels`) that are objects: at least ``min_points``
+    points holding a ``min_cells`` × ``min_cells`` square of neighbouring samples of consistent
+    disparity (see `cluster_obstacles`); each as the indices of its points."""
+    if points.count < min_points:
+        return []
+    fb = float(geometry.focal_px) * float(geometry.baseline_cm)
+    spacing_px = _spacing(points, spacing_px)
+    _, inverse, counts = np.unique(label, return_inverse=True, return_counts=True)
+    col = np.rint(points.u / spacing_px).astype(np.int64)
+    row = np.rint(points.v / spacing_px).astype(np.int64)
+    out = []
+    for g in np.flatnonzero(counts >= min_points):
+        sel = np.flatnonzero(inverse == g)
+        if _has_square(col[sel], row[sel], fb / points.z_cm[sel], min_cells, 1.0, 0.1):
+            out.append(sel)
+    return out

@@ -19,7 +19,7 @@ within 3 %, sectors with nothing in them (`sector_truth`'s ``clear``, seen by bo
 clear (+inf), never a floor point. Measured (2026-12-18): known floor 948/979 found, distance
 median 0.27 %, p90 0.80 %, bearing 0.40°, 1 phantom in 720 pairs; estimated 899/930 (49 more in
 the pairs before the first floor: the first pair of every rig, 0.6 s on the rig whose floor is
-barely matchable), the same errors, floor within 0.37 cm and 0.33°; sectors holding a box 99.6 %
+barely matchable), the same errors, floor within 0.37 cm and 0.33°; sectors holding a box 99.8 %
 within 3 % (median 0.17 %), clear sectors 96 % clear, 4 % unknown, 1 in 2058 measured.
 """
 
@@ -145,6 +145,7 @@ def evaluate(mode: str) -> dict:
                     errors["height"].append(e.height_m * 100.0 / t["height_cm"] - 1)
             rest = [e for j, e in enumerate(found) if j not in used]
             r["phantoms"] += sum(not fs.object_near_a_box(e, lay["boxes"]) for e in rest)
+            r["phantoms"] += len(frame["too_close"])  # nothing stands within the minimum range here
             if lay["kind"] == "empty":
                 r["empty_frames"] += 1
                 r["empty_found"] += len(found)
@@ -260,8 +261,8 @@ def test_sectors_holding_a_box_report_its_nearest_face_within_3_percent(mode):
     print(text)
     assert len(err) >= 2000, text
     assert np.mean(err <= 0.03) >= 0.99 and np.nanmedian(err) <= 0.005, text
-    # a box is never reported clear nor unknown (a false too close is the matcher's rare flag)
-    assert not np.any(np.isposinf(r["value"]) | np.isnan(r["value"])), text
+    # a box is never reported clear, unknown or too close
+    assert np.all(np.isfinite(r["value"])), text
 
 
 @pytest.mark.slow

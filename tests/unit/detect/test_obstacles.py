@@ -205,6 +205,31 @@ def test_the_compiled_clustering_equals_the_reference(seed):
     assert compared > 1000
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_the_compiled_points_and_surfaces_equal_the_reference(seed):
+    from tests.oracles.obstacles_reference import obstacle_points_reference, surface_groups_reference
+
+    rng = np.random.default_rng(100 + seed)
+    boxes = [Box(-35.0, 120.0, 30.0, 25.0, 30.0, 1), Box(25.0, 200.0, 30.0, 25.0, 35.0, 2)]
+    u, v, d = exact_points(RIG, boxes)
+    g = RigGeometry(400.0, 159.5, 119.5, 8.0, 30.0, 15.0, float(rng.uniform(-3, 3)))
+    for _ in range(10):
+        noisy = (d + rng.normal(0, 0.4, d.shape)).astype(np.float32)
+        noisy[rng.random(d.shape) < 0.05] = np.nan
+        mine = ob.obstacle_points(u, v, noisy, g, (H, W), max_range_m=5.0)
+        ref = obstacle_points_reference(u, v, noisy, g, (H, W), max_range_m=5.0)
+        np.testing.assert_array_equal(mine.index, ref.index)
+        for name in ("X", "Y", "Z", "z_cm", "u", "v"):
+            np.testing.assert_allclose(getattr(mine, name), getattr(ref, name), rtol=1e-12, atol=1e-9)
+        valid = np.isfinite(noisy) & (noisy > 0)
+        rays = g.rays(u[valid], v[valid])
+        np.testing.assert_allclose(mine.seen_bearings, np.arctan2(rays[:, 0], rays[:, 1]), atol=1e-12)
+        label = ob.cluster_labels(mine, g, spacing_px=float(STEP))
+        groups = {tuple(x) for x in ob.surface_groups(mine, label, g, spacing_px=float(STEP))}
+        assert groups == {tuple(x) for x in surface_groups_reference(mine, label, g, spacing_px=float(STEP))}
+        assert groups  # the boxes
+
+
 # --------------------------------------------------------------------------------------------
 # ids
 
