@@ -151,7 +151,9 @@ def test_pymavlink_reads_obstacle_distance_at_frame_rate_and_heartbeats_at_1_hz(
     assert matched >= 100 and measured > 0, (matched, measured)
 
     # the autopilot's heartbeats reached the status
-    got = collector.wait_status(lambda s: s["serial"].get("peer") == "seen", 5.0)
+    # (the first status that saw the peer may predate its second heartbeat: wait for one that counts two)
+    seen_twice = lambda s: s["serial"].get("peer") == "seen" and s["serial"]["peer_heartbeats"] >= 2  # noqa: E731
+    got = collector.wait_status(seen_twice, 5.0)
     assert got, collector.last_status()
     serial = got[1]["serial"]
     assert serial["protocol"] == "mavlink" and serial["peer_heartbeats"] >= 2
