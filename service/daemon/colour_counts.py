@@ -69,9 +69,9 @@ class ColourCounts:
         """A new pair."""
         self._frame = {}
 
-    def add(self, label: str, what: str, hint: float | None = None) -> None:
-        """One of ``label``'s blobs counts as ``what`` (a `COUNTERS` name); ``hint``: the radius (cm)
-        an implausible ball would have."""
+    def add(self, label: str, what: str, hint=None) -> None:
+        """One of ``label``'s blobs counts as ``what`` (a `COUNTERS` name); ``hint``: a callable giving
+        the radius (cm) an implausible ball would have (called only for the log line)."""
         if label not in self.counts:
             return
         self.counts[label][what] += 1
@@ -95,7 +95,7 @@ class ColourCounts:
         key = f"detect.colours[{index}]"
         head = f"colour class {label!r}: {frame['blobs']} blob(s) seen, none published"
         if frame["implausible"] >= frame["no_stereo"]:
-            hints = sorted(frame["hints"])
+            hints = sorted(h for h in (f() for f in frame["hints"][:5]) if h is not None)
             guess = hints[len(hints) // 2] if hints else None
             size = f" (they look like balls of about {guess:.0f} cm radius)" if guess else ""
             value = f"{guess:.0f}" if guess else "R"

@@ -403,7 +403,7 @@ class FrameProcessor:
             if self._plausible(det):
                 dets.append(det)
             else:
-                self.colour_counts.add(det.label, "implausible", self._implied_radius(det))
+                self.colour_counts.add(det.label, "implausible", lambda det=det: self._implied_radius(det))
         # balls: disparity search ranges first, then the right view's HSV where they read it
         ranges = [
             self._ball_disparity_range(det, self.class_by_label[det.label])
@@ -545,7 +545,7 @@ class FrameProcessor:
                 self.colour_counts.add(est.label, "published")
             estimates.append(est)
         self.colour_counts.finish()
-        if found or self._obstacle_tracks is not None:
+        if found or (self._obstacle_tracks is not None and self._obstacle_tracks.tracks):
             self._obstacle_tracks, found = self.obstacle_tracker.update(self._obstacle_tracks, found)
             for ob in found:
                 estimates.append(
