@@ -16,7 +16,7 @@ to the nearest face median ≤ 2 % (3 % estimated), p90 ≤ 5 %, bearing median 
 phantom per 40 pairs, none on an empty floor; the estimated floor within 2 cm and 0.5° of the
 truth after 30 pairs; sectors holding a box (`floor_scenes.holds_a_box`) report its nearest face
 within 3 %, sectors with nothing in them (`sector_truth`'s ``clear``, seen by both cameras) are
-clear (+inf), never a floor point. Measured (2026-12-18): known floor 948/979 found, distance
+clear (+inf), never a floor point. Measured (2026-12-17): known floor 948/979 found, distance
 median 0.27 %, p90 0.80 %, bearing 0.40°, 1 phantom in 720 pairs; estimated 899/930 (49 more in
 the pairs before the first floor: the first pair of every rig, 0.6 s on the rig whose floor is
 barely matchable), the same errors, floor within 0.37 cm and 0.33°; sectors holding a box 99.8 %
