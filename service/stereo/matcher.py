@@ -51,8 +51,9 @@ import numpy as np
 
 from service.stereo.baselines import disparity_bm, disparity_sgbm
 from service.stereo.interpolation import _upsample_linear, _upsample_poly, measured_mask
-from service.stereo.kernels import _fill_grid, _median_grid, _refine_discontinuities
+from service.stereo.kernels import _fill_grid, _median_grid
 from service.stereo.prefilters import COSTS, _canny_into, _cost_views
+from service.stereo.refine_kernels import _refine_discontinuities
 from service.stereo.sad_kernels import _cbma_blocks
 
 METHODS = ("cbma", "cbma-adaptive", "bm", "sgbm")
@@ -205,18 +206,17 @@ class _Workspace(threading.local):
         return self.up, self.full
 
     def refine_buffers(self, step: int, radius: int):
-        """Integral-image and best-cost buffers of the refinement (a cell plus margins)."""
+        """The refinement's flat buffers over one cell plus margins (absd, vsum, cost, best, choice)."""
         height, width, _, nby, nbx = self.key[:5]
         key = (step, radius)
         if key != self.refine_key:
             # a cell spans step px, the last row/column of cells also takes the remainder
             side = 2 * step + 2 * radius + 2
-            shape = (side + height - nby * step + 2 * radius + 2, side + width - nbx * step)
-            self.absd = np.empty(shape, np.int32)
-            self.hsum = np.empty(shape, np.int32)
-            self.best = np.empty(shape, np.int32)
+            size = (side + height - nby * step) * (side + width - nbx * step)
+            dtype = np.uint16 if (2 * radius + 1) ** 2 * 255 <= 65535 else np.uint32
+            self.refine = tuple(np.empty(size, dtype) for _ in range(4)) + (np.empty(size, np.uint8),)
             self.refine_key = key
-        return self.absd, self.hsum, self.best
+        return self.refine
 
 
 _WORKSPACE = _Workspace()
@@ -389,7 +389,6 @@ def cbma_stages(
         timings["interpolation"] = t3 - t2
     if opts["refine"] and not np.isnan(result[0, 0]):
         radius = int(opts["refine_radius"])
-        absd, hsum, best = ws.refine_buffers(step, radius)
         result = np.empty_like(interpolated)
         _refine_discontinuities(
             left,
@@ -401,9 +400,7 @@ def cbma_stages(
             half0,
             radius,
             float(opts["refine_threshold"]),
-            absd,
-            hsum,
-            best,
+            *ws.refine_buffers(step, radius),
             result,
         )
     elif result is getattr(ws, "full", None):

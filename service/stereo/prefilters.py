@@ -36,6 +36,7 @@ class _CannyWorkspace(threading.local):
             self.dx = np.empty(shape, np.int16)
             self.dy = np.empty(shape, np.int16)
             self.mag = np.empty(shape, np.int32)
+            self.weak = np.zeros((shape[0], -(-shape[1] // 8) * 8), np.uint8)  # columns past W stay 0
             self.stack = np.empty(shape[0] * shape[1], np.int32)
             self.edges = np.empty(shape, np.uint8)
             self.shape = shape
@@ -77,7 +78,7 @@ def _canny_into(grey: np.ndarray, sigma: float, t_high: float) -> np.ndarray:
     cv2.GaussianBlur(grey, (size, size), sigma, dst=ws.blurred)
     cv2.Sobel(ws.blurred, cv2.CV_16S, 1, 0, dst=ws.dx)
     cv2.Sobel(ws.blurred, cv2.CV_16S, 0, 1, dst=ws.dy)
-    _canny_core(ws.dx, ws.dy, t_high, CANNY_MIN_GRADIENT, ws.mag, ws.stack, ws.edges)
+    _canny_core(ws.dx, ws.dy, t_high, CANNY_MIN_GRADIENT, ws.mag, ws.weak, ws.stack, ws.edges)
     return ws.edges
 
 
