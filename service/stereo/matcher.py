@@ -222,7 +222,24 @@ class _Workspace(threading.local):
 _WORKSPACE = _Workspace()
 
 
+_CHECKED: dict = {}  # (method, options) -> merged options: the checks cost ~20 µs a frame
+
+
 def _check_options(method: str, options: dict) -> dict:
+    """The options merged over the defaults, checked (a ValueError names a bad one); do not modify."""
+    try:
+        key = (method, tuple(sorted((name, type(value), value) for name, value in options.items())))
+        return _CHECKED[key]
+    except TypeError:  # an unhashable value: checked, not remembered
+        return _merge_options(method, options)
+    except KeyError:
+        merged = _merge_options(method, options)
+        if len(_CHECKED) < 256:
+            _CHECKED[key] = merged
+        return merged
+
+
+def _merge_options(method: str, options: dict) -> dict:
     known = dict(CBMA_DEFAULTS, step=None)
     if method == "cbma-adaptive":
         # edge_fraction: Canny edge pixels per block pixel that make an "edge region" block
@@ -415,8 +432,8 @@ def cbma_stages(
         sparse = np.full((height, width), np.nan, np.float32)  # a new array: the buffers stay intact
         cv2.copyTo(result, measured.view(np.uint8), sparse)  # 3x faster than np.where here
         result = sparse
-    if near.any():  # too close: +inf in the blocks' cells, whatever the filling put there
-        result[measured_mask(near.view(np.uint8), step=step, half=half0, shape=(height, width))] = np.inf
+    for by, bx in zip(*np.nonzero(near)):  # too close: +inf in the blocks' cells, whatever the filling put there
+        result[by * step : (by + 1) * step, bx * step : (bx + 1) * step] = np.inf
     if not keep:
         return CbmaResult(disparity=result, near=near, step=step, half=half0)
     if interpolated is getattr(ws, "full", None):

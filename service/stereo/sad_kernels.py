@@ -9,20 +9,22 @@ from numba import njit
 
 
 @njit(cache=True)
-def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1):
+def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1, row0=0, clear=True):
     """SAD of the (2·half+1)² window at (cx, cy) for d = d0..d1-1 into cost[d] (d beyond cx-half: garbage).
 
     ``right_rev`` is the right view mirrored (column W-1-x) with ≥ d1 + 3 spare columns, so
     the loop over d reads forward and vectorises; four pixels per pass halve the cost traffic.
     The loops index slices that start at d0 (indices from 0: no negative-index test, which
     would stop LLVM from vectorising). ``row_step`` 2 sums every other row of the window (about
-    half the cost: the look past the range only needs to tell a clear match).
+    half the cost: the look past the range only needs to tell a clear match); the rows summed
+    start ``row0`` rows below the window's top, and ``clear`` False adds them to ``cost``.
     """
     width = left.shape[1]
     n = d1 - d0
     out = cost[d0:d1]
-    out[:] = 0
-    for y in range(cy - half, cy + half + 1, row_step):
+    if clear:
+        out[:] = 0
+    for y in range(cy - half + row0, cy + half + 1, row_step):
         x = cx - half
         end = cx + half + 1
         while x + 4 <= end:
@@ -55,18 +57,19 @@ def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1):
 
 
 @njit(cache=True)
-def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1):
+def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1, row0=0, clear=True):
     """`_block_costs` for views whose values differ by at most 63 (the x-Sobel and rank
     transforms): the four differences of a pass (≤ 4·63 = 252) are summed in uint8, twice the
     SIMD lanes of uint16, before they are added to ``cost``."""
     width = left.shape[1]
     n = d1 - d0
     out = cost[d0:d1]
-    out[:] = 0
+    if clear:
+        out[:] = 0
     if half == 6:
-        _row_costs_13(left, right_rev, cx, cy, d0, n, out, row_step)
+        _row_costs_13(left, right_rev, cx, cy, d0, n, out, row_step, row0)
         return
-    for y in range(cy - half, cy + half + 1, row_step):
+    for y in range(cy - half + row0, cy + half + 1, row_step):
         x = cx - half
         end = cx + half + 1
         while x + 4 <= end:
@@ -99,12 +102,12 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1)
 
 
 @njit(cache=True)
-def _row_costs_13(left, right_rev, cx, cy, d0, n, out, row_step):
+def _row_costs_13(left, right_rev, cx, cy, d0, n, out, row_step, row0):
     """`_block_costs_narrow` of a 13×13 window (the default) with a whole window row per pass over d:
     three 4-pixel sums in uint8 and the 13th difference are added to ``out`` once per row
     instead of four times (the same sums: ≤ 169·63 fits uint16)."""
     width = left.shape[1]
-    for y in range(cy - 6, cy + 7, row_step):
+    for y in range(cy - 6 + row0, cy + 7, row_step):
         x = cx - 6
         lrow = left[y, x : x + 13]
         l0 = lrow[0]
@@ -154,18 +157,27 @@ def _pick(cost, nd, uniqueness, subpixel):
     1 equiangular fit (SAD costs are V-shaped near the minimum; a parabola pulls estimates
     towards integers), 2 parabola.
     """
-    best = 0
-    best_cost = cost[0]
+    # integer min/max reductions vectorise; a running argmin (a branch per disparity) does not
+    view = cost[:nd]
+    best_cost = view[0]
+    top = view[0]
     for d in range(1, nd):
-        if cost[d] < best_cost:  # ties keep the smaller d: a flat tail is not "still falling"
-            best_cost = cost[d]
-            best = d
+        best_cost = min(best_cost, view[d])
+        top = max(top, view[d])
+    best = 0
+    while view[best] != best_cost:  # the first minimum: a flat tail is not "still falling"
+        best += 1
     if best == nd - 1:
         return np.inf
-    second = np.inf
-    for d in range(nd):
-        if (d < best - 1 or d > best + 1) and cost[d] < second:
-            second = cost[d]
+    if best < 2 and best > nd - 3:
+        second = np.inf  # nothing beyond ±1 px of the minimum
+    else:
+        lowest = top
+        for d in range(0, best - 1):
+            lowest = min(lowest, view[d])
+        for d in range(best + 2, nd):
+            lowest = min(lowest, view[d])
+        second = np.float64(lowest)
     if second * 100.0 <= best_cost * (100.0 + uniqueness):
         return np.nan
     value = np.float64(best)
@@ -235,9 +247,12 @@ def _cbma_blocks(
                 continue
             if min_edges > 0:
                 count = 0  # edges are 0/255: a branch-free sum (a branch per pixel mispredicts)
+                x0 = max(cx - half0, 0)
+                x1 = min(cx + half0 + 1, width)
                 for y in range(max(cy - half0, 0), min(cy + half0 + 1, height)):
-                    for x in range(max(cx - half0, 0), min(cx + half0 + 1, width)):
-                        count += edges[y, x]
+                    row = edges[y, x0:x1]  # indexed from 0: no negative-index test, the sum vectorises
+                    for x in range(x1 - x0):
+                        count += row[x]
                 if count < 255 * min_edges:
                     continue
             nd = min(ndisp, cx - half + 1)  # right window stays inside the image
@@ -251,28 +266,44 @@ def _cbma_blocks(
             ambiguous = np.isnan(value)  # no unique minimum in the range
             at_end = np.isinf(value)  # the cost still falls at the last disparity
             far = min(beyond, cx - half + 1)
-            total = 0.0
+            total = 0  # an integer sum vectorises (a float one must keep its order) and is exact
             best_cost = cost[0]
             for d in range(nd):
-                total += cost[d]
+                total += np.int64(cost[d])
                 best_cost = min(best_cost, cost[d])
-            mean = total / nd
+            mean = np.float64(total) / nd
             if nd == ndisp and far > ndisp:
                 if ambiguous or at_end or best_cost > beyond_ratio * mean:  # not clearly a match: look past the range
-                    # every other row of the window: rows cy-half, cy-half+2, … (half + 1 of 2·half + 1)
+                    # every other row of the window: rows cy-half, cy-half+2, … (half + 1 of 2·half + 1),
+                    # every 4th first: their sums bound the look's from below, which often decides it
+                    scale = (2.0 * half + 1.0) / (half + 1.0)  # to the full window's scale
                     if narrow:
-                        _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost, 2)
+                        _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost, 4)
                     else:
-                        _block_costs(left, right_rev, cx, cy, half, ndisp, far, cost, 2)
-                    past = cost[ndisp]
+                        _block_costs(left, right_rev, cx, cy, half, ndisp, far, cost, 4)
+                    bound = cost[ndisp]
                     for d in range(ndisp + 1, far):
-                        past = min(past, cost[d])
-                    past = past * (2.0 * half + 1.0) / (half + 1.0)  # to the full window's scale
-                    if past < best_cost and past <= clear_ratio * mean:
-                        out[by, bx] = np.inf  # a clear match nearer than the range
-                        continue
-                    if ambiguous or at_end or past < best_cost:
-                        continue  # neither a measurement nor evidence of a near target: unknown
+                        bound = min(bound, cost[d])
+                    bound = bound * scale
+                    if bound >= best_cost:  # nothing past the range beats the match in it
+                        if ambiguous or at_end:
+                            continue
+                    elif (ambiguous or at_end) and bound > clear_ratio * mean:
+                        continue  # no clear match past the range either: unknown
+                    else:
+                        if narrow:
+                            _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost, 4, 2, False)
+                        else:
+                            _block_costs(left, right_rev, cx, cy, half, ndisp, far, cost, 4, 2, False)
+                        past = cost[ndisp]
+                        for d in range(ndisp + 1, far):
+                            past = min(past, cost[d])
+                        past = past * scale
+                        if past < best_cost and past <= clear_ratio * mean:
+                            out[by, bx] = np.inf  # a clear match nearer than the range
+                            continue
+                        if ambiguous or at_end or past < best_cost:
+                            continue  # neither a measurement nor evidence of a near target: unknown
             elif ambiguous:
                 continue
             elif at_end:
