@@ -10,9 +10,12 @@ from numba import njit
 
 
 @njit(cache=True)
-def _canny_core(dx, dy, t_high, min_gradient, mag, weak, stack, edges):
-    """Canny from Sobel derivatives: L2 magnitude, non-maximum suppression, hysteresis.
+def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
+    """Canny of a smoothed image: 3×3 Sobel, L2 magnitude, non-maximum suppression, hysteresis.
 
+    The Sobel derivatives are cv2.Sobel's (CV_16S, border reflected as BORDER_REFLECT_101), computed
+    with the magnitude in one pass: per row, the vertical 1-2-1 sums and differences go to buffers
+    with a reflected column at each end, then the x-differences of those (loops that vectorise).
     Thresholds are fractions of the largest magnitude (T_low = 0.4·T_high), compared squared;
     T_high is at least ``min_gradient`` (Sobel units), so sensor noise in a flat region is no edge.
     The suppression computes all four directions and selects one without branching (LLVM
@@ -23,12 +26,14 @@ def _canny_core(dx, dy, t_high, min_gradient, mag, weak, stack, edges):
 
     Parameters
     ----------
-    dx, dy : numpy.ndarray
-        int16 H×W Sobel derivatives.
+    blurred : numpy.ndarray
+        uint8 H×W smoothed image, H and W ≥ 3.
     t_high : float
         High threshold, fraction of the largest magnitude.
     min_gradient : float
         Least high threshold, Sobel units.
+    dx, dy : numpy.ndarray
+        int16 H×W workspaces (the Sobel derivatives).
     mag : numpy.ndarray
         int32 H×W workspace (squared magnitudes).
     weak : numpy.ndarray
@@ -43,13 +48,30 @@ def _canny_core(dx, dy, t_high, min_gradient, mag, weak, stack, edges):
     int
         The number of weak pixels kept.
     """
-    height, width = dx.shape
+    height, width = blurred.shape
+    smooth = np.empty(width + 2, np.int16)  # column x at index x + 1
+    diff = np.empty(width + 2, np.int16)
     peak = np.int32(0)
     for y in range(height):
+        above = blurred[1 if y == 0 else y - 1]
+        here = blurred[y]
+        below = blurred[height - 2 if y == height - 1 else y + 1]
+        for x in range(width):
+            smooth[x + 1] = np.int16(above[x]) + np.int16(here[x]) + np.int16(here[x]) + np.int16(below[x])
+        for x in range(width):
+            diff[x + 1] = np.int16(below[x]) - np.int16(above[x])
+        smooth[0] = smooth[2]
+        smooth[width + 1] = smooth[width - 1]
+        diff[0] = diff[2]
+        diff[width + 1] = diff[width - 1]
         gxr = dx[y]
         gyr = dy[y]
         mr = mag[y]
         for x in range(width):
+            gxr[x] = smooth[x + 2] - smooth[x]
+        for x in range(width):
+            gyr[x] = diff[x] + diff[x + 1] + diff[x + 1] + diff[x + 2]
+        for x in range(width):  # loops of their own: more stores in one would stop its vectorisation
             gx = np.int32(gxr[x])
             gy = np.int32(gyr[x])
             g = np.int32(gx * gx + gy * gy)  # int32, not numba's int64: twice the SIMD lanes

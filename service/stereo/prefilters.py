@@ -76,9 +76,7 @@ def _canny_into(grey: np.ndarray, sigma: float, t_high: float) -> np.ndarray:
     ws = _CANNY_WS.get(grey.shape)
     size = 2 * int(np.ceil(2.0 * sigma)) + 1  # ±2σ (OpenCV's default for 8-bit is ±3σ: 2x the work)
     cv2.GaussianBlur(grey, (size, size), sigma, dst=ws.blurred)
-    cv2.Sobel(ws.blurred, cv2.CV_16S, 1, 0, dst=ws.dx)
-    cv2.Sobel(ws.blurred, cv2.CV_16S, 0, 1, dst=ws.dy)
-    _canny_core(ws.dx, ws.dy, t_high, CANNY_MIN_GRADIENT, ws.mag, ws.weak, ws.stack, ws.edges)
+    _canny_core(ws.blurred, t_high, CANNY_MIN_GRADIENT, ws.dx, ws.dy, ws.mag, ws.weak, ws.stack, ws.edges)
     return ws.edges
 
 

@@ -183,6 +183,62 @@ def test_canny_matches_opencv_canny(texture):
     assert (canny_edges(texture, t_high=0.2) > 0).sum() < (edges > 0).sum()
 
 
+def reference_canny(dx: np.ndarray, dy: np.ndarray, t_high: float, min_gradient: float) -> np.ndarray:
+    """The kernel's Canny written plainly (numpy suppression, a Python flood): the oracle."""
+    gx, gy = dx.astype(np.int64), dy.astype(np.int64)
+    m = gx * gx + gy * gy
+    high_sq = max(t_high * t_high * m.max(), min_gradient * min_gradient)
+    high, low = int(min(high_sq, 2e9)), int(min(0.16 * high_sq, 2e9))
+    c, ax, ay = m[1:-1, 1:-1], np.abs(gx[1:-1, 1:-1]), np.abs(gy[1:-1, 1:-1])
+    up, down = m[:-2], m[2:]
+    horizontal = (c > m[1:-1, :-2]) & (c >= m[1:-1, 2:])
+    vertical = (c > up[:, 1:-1]) & (c >= down[:, 1:-1])
+    diagonal = (c > up[:, :-2]) & (c > down[:, 2:])
+    anti = (c > up[:, 2:]) & (c > down[:, :-2])
+    t = ax * 13573
+    is_h = (ay << 15) < t
+    is_v = ~is_h & ((ay << 15) > t + (ax << 16))
+    same = (gx[1:-1, 1:-1] ^ gy[1:-1, 1:-1]) >= 0
+    keep = (is_h & horizontal) | (is_v & vertical) | (~is_h & ~is_v & np.where(same, diagonal, anti))
+    strong = np.zeros(m.shape, bool)
+    weak = np.zeros(m.shape, bool)
+    strong[1:-1, 1:-1] = keep & (c > high)
+    weak[1:-1, 1:-1] = keep & (c > low) & (c <= high)
+    edges = strong.copy()
+    frontier = list(zip(*np.nonzero(strong)))
+    while frontier:
+        y, x = frontier.pop()
+        for j in range(y - 1, y + 2):
+            for i in range(x - 1, x + 2):
+                if 0 <= j < m.shape[0] and 0 <= i < m.shape[1] and weak[j, i] and not edges[j, i]:
+                    edges[j, i] = True
+                    frontier.append((j, i))
+    return np.where(edges, 255, 0).astype(np.uint8)
+
+
+@pytest.mark.parametrize("shape", [(3, 3), (5, 7), (17, 9), (60, 83), (240, 320)])
+def test_canny_kernel_equals_its_plain_reference(shape, tsukuba):
+    """The kernel's one-pass Sobel equals cv2.Sobel (CV_16S, reflected border) bit for bit, and its
+    vectorised suppression and 8-byte seed search give exactly the plain reference's edges."""
+    from service.stereo.kernels import _canny_core
+
+    rng = np.random.default_rng(shape[0] * 1000 + shape[1])
+    if shape == (240, 320):
+        blurred = cv2.GaussianBlur(cv2.resize(tsukuba.left, (320, 240)), (5, 5), 1.0)
+    else:
+        blurred = cv2.GaussianBlur(rng.integers(0, 256, shape, dtype=np.uint8), (3, 3), 0)
+    dx, dy = np.empty(shape, np.int16), np.empty(shape, np.int16)
+    mag = np.empty(shape, np.int32)
+    weak = np.zeros((shape[0], -(-shape[1] // 8) * 8), np.uint8)
+    stack = np.empty(shape[0] * shape[1], np.int32)
+    edges = np.empty(shape, np.uint8)
+    for t_high, min_gradient in ((0.02, 12.0), (0.3, 0.0)):
+        _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges)
+        assert np.array_equal(dx, cv2.Sobel(blurred, cv2.CV_16S, 1, 0))
+        assert np.array_equal(dy, cv2.Sobel(blurred, cv2.CV_16S, 0, 1))
+        assert np.array_equal(edges, reference_canny(dx, dy, t_high, min_gradient))
+
+
 def test_blocks_without_edges_are_not_matched_but_filled(texture):
     left, right = integer_pair(texture, 6, 280)
     left = left.copy()
