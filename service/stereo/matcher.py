@@ -41,6 +41,7 @@ a fresh install compiles once, later imports load it; `warm_up` does that before
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 import warnings
@@ -222,6 +223,14 @@ class _Workspace(threading.local):
 _WORKSPACE = _Workspace()
 
 
+@functools.lru_cache(maxsize=16)
+def _uniform_halves(nby: int, nbx: int, half: int) -> np.ndarray:
+    """The half window of every block when all are alike (read-only: shared between calls)."""
+    halves = np.full((nby, nbx), half, np.int32)
+    halves.flags.writeable = False
+    return halves
+
+
 _CHECKED: dict = {}  # (method, options) -> merged options: the checks cost ~20 µs a frame
 
 
@@ -343,7 +352,7 @@ def cbma_stages(
         widest = max(small, large)
         min_edges = 0
     else:
-        half_of = np.full((nby, nbx), window // 2, np.int32)
+        half_of = _uniform_halves(nby, nbx, window // 2)
         widest = window
         min_edges = int(opts["min_edges"])
 
