@@ -212,6 +212,23 @@ def cluster(points: detect_obstacles.ObstaclePoints, geometry: RigGeometry, *, s
     return detect_obstacles.cluster_labels(points, geometry, spacing_px=float(step))
 
 
+def below_band(
+    pu, pv, pd, geometry: RigGeometry, shape: tuple[int, int], settings: ObstacleSettings
+) -> detect_obstacles.ObstaclePoints:
+    """The matched blocks above the floor but under the height band (0..``settings.min_height_m``):
+    not obstacle points, but the foot of a face standing on the floor (`surfaces`)."""
+    return detect_obstacles.obstacle_points(
+        pu,
+        pv,
+        pd,
+        geometry,
+        shape,
+        min_height_m=0.0,
+        max_height_m=settings.min_height_m,
+        max_range_m=settings.max_range_m,
+    )
+
+
 def surfaces(
     points: detect_obstacles.ObstaclePoints,
     labels: np.ndarray,
@@ -219,13 +236,14 @@ def surfaces(
     *,
     step: int,
     settings: ObstacleSettings,
+    below: detect_obstacles.ObstaclePoints | None = None,
 ) -> np.ndarray:
     """Whether each point is in a component that is a surface (`service.detect.obstacles.surface_mask`:
-    enough points, a square of consistent blocks): the points the sectors measure and the objects
-    are made of. Scattered wild matches — a far floor's texture matched at the wrong place floats
-    above the floor — are not."""
+    enough points, a square of consistent blocks, which the blocks ``below`` the band (`below_band`)
+    may complete): the points the sectors measure and the objects are made of. Scattered wild
+    matches — a far floor's texture matched at the wrong place floats above the floor — are not."""
     return detect_obstacles.surface_mask(
-        points, labels, geometry, spacing_px=float(step), min_points=settings.min_points
+        points, labels, geometry, spacing_px=float(step), min_points=settings.min_points, below=below
     )
 
 
@@ -300,6 +318,7 @@ def obstacle_estimate(ob: detect_obstacles.Obstacle, geometry: RigGeometry, *, o
 
 def scan(
     points: detect_obstacles.ObstaclePoints,
+    labels: np.ndarray | None,
     near_cells: tuple[np.ndarray, np.ndarray],
     *,
     geometry: RigGeometry,
@@ -312,8 +331,18 @@ def scan(
     extra: list[tuple[float, float]],
 ) -> sectors.SectorScan:
     """The sector scan of the surfaces' points (`surfaces`, `subset`; their ``seen_bearings``: what the
-    matcher saw), the too-close cells and the colour objects ``extra`` ((distance_cm, bearing_rad))."""
+    matcher saw), the too-close cells and the colour objects ``extra`` ((distance_cm, bearing_rad)).
+
+    ``labels``: the points' components (`cluster`): a block whose window (``step`` px across)
+    straddles two sectors its component shows in counts in both (`sectors.sector_scan`'s
+    ``spans_rad``); None: each point in its own bearing's sector."""
     near_bearings = None
+    spans = None  # a block was measured over its whole window
+    if labels is not None and points.u.size:
+        spans = (
+            bearings_at(geometry, points.u - 0.5 * step, points.v),
+            bearings_at(geometry, points.u + 0.5 * step, points.v),
+        )
     if near_cells[0].size:
         near_bearings = bearings_at(geometry, half + near_cells[1] * step, half + near_cells[0] * step)
     return sectors.sector_scan(
@@ -326,6 +355,8 @@ def scan(
         extra=extra,
         too_close_bearings=near_bearings,
         seen_bearings=points.seen_bearings,
+        spans_rad=spans,
+        groups=None if spans is None else labels,
     )
 
 

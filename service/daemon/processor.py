@@ -278,11 +278,14 @@ class FrameProcessor:
 
         self.colour_counts.start()
         dets, inputs = self._colour_inputs(left, right, dense) if colour and self.classes else ([], [])
-        found, points = [], None
+        found, points, labels = [], None, None
         if geometry is not None:  # the obstacle points, their components, the objects and the sectors' points
             points = obstacles_mod.grid_points(pu, pv, pd, geometry, self.shape, self.obstacle_settings)
             labels = obstacles_mod.cluster(points, geometry, step=step)
-            surface = obstacles_mod.surfaces(points, labels, geometry, step=step, settings=self.obstacle_settings)
+            below = obstacles_mod.below_band(pu, pv, pd, geometry, self.shape, self.obstacle_settings)
+            surface = obstacles_mod.surfaces(
+                points, labels, geometry, step=step, settings=self.obstacle_settings, below=below
+            )
             if self.obstacles:
                 found = obstacles_mod.grid_obstacles(
                     points,
@@ -294,12 +297,12 @@ class FrameProcessor:
                     shape=self.shape,
                     settings=self.obstacle_settings,
                 )
-            points = obstacles_mod.subset(points, surface)
+            points, labels = obstacles_mod.subset(points, surface), labels[surface]
         near_inputs = self._too_close_objects(near_cells, step, half) if self.obstacles else []
         t3 = time.perf_counter()
 
         estimates = self._estimates(inputs, near_inputs, found)
-        scan = self._sector_scan(points, near_cells, step, half, estimates)
+        scan = self._sector_scan(points, labels, near_cells, step, half, estimates)
         t4 = time.perf_counter()
         result = FrameResult(
             pair=pair,
@@ -555,13 +558,14 @@ class FrameProcessor:
         estimates.sort(key=lambda e: e.distance_m)
         return estimates
 
-    def _sector_scan(self, points, near_cells, step: int, half: int, estimates) -> sectors.SectorScan | None:
-        """The sector scan of the obstacle points, the matched blocks, the too-close blocks and the
-        colour objects (None: no floor yet)."""
+    def _sector_scan(self, points, labels, near_cells, step: int, half: int, estimates) -> sectors.SectorScan | None:
+        """The sector scan of the obstacle points (``labels``: their components), the matched blocks,
+        the too-close blocks and the colour objects (None: no floor yet)."""
         if self.geometry is None or points is None:
             return None
         return obstacles_mod.scan(
             points,
+            labels,
             near_cells,
             geometry=self.geometry,
             step=step,

@@ -150,11 +150,16 @@ def obstacle_points(u, v, d, c2w, f, cx, cy, fb, height_cm, margin_px, margin_re
 
 
 @njit(cache=True)
-def surface_mask(label, col, row, disp, k, tol_px, tol_rel, min_points):
+def surface_mask(label, col, row, disp, k, tol_px, tol_rel, min_points, xcol, xrow, xdisp):
     """`service.detect.obstacles.surface_mask` on arrays: whether each point's component (``label``:
     the smallest point index of it) has ``min_points`` points and a ``k`` × ``k`` square of
     neighbouring sample cells (``col``, ``row``: int64, one point per cell) of its own whose
-    disparities ``disp`` agree within max(tol_px, tol_rel·largest)."""
+    disparities ``disp`` agree within max(tol_px, tol_rel·largest).
+
+    ``xcol``, ``xrow``, ``xdisp``: further cells (matched above the floor, but not points: e.g.
+    below the height band) that may complete a square in cells no point holds, as long as at
+    least half the square's cells are the component's own points (empty arrays: none).
+    """
     n = label.size
     keep = np.zeros(n, np.bool_)
     if n == 0:
@@ -169,11 +174,24 @@ def surface_mask(label, col, row, disp, k, tol_px, tol_rel, min_points):
     else:
         c0 = col.min()
         r0 = row.min()
-        w = col.max() - c0 + 1
-        h = row.max() - r0 + 1
-        grid = np.full((h, w), -1, np.int64)
+        c1 = col.max()
+        r1 = row.max()
+        # the further cells next to the points' box can complete a square too
+        for j in range(xcol.size):
+            if xcol[j] >= c0 - k and xcol[j] <= c1 + k and xrow[j] >= r0 - k and xrow[j] <= r1 + k:
+                c0, c1 = min(c0, xcol[j]), max(c1, xcol[j])
+                r0, r1 = min(r0, xrow[j]), max(r1, xrow[j])
+        w = c1 - c0 + 1
+        h = r1 - r0 + 1
+        grid = np.full((h, w), -1, np.int64)  # a point's index; -2 - j: further cell j
+        for j in range(xcol.size):
+            r = xrow[j] - r0
+            c = xcol[j] - c0
+            if r >= 0 and r < h and c >= 0 and c < w:
+                grid[r, c] = -2 - j
         for i in range(n):
             grid[row[i] - r0, col[i] - c0] = i
+        own_min = (k * k + 1) // 2
         for i in range(n):
             lab = label[i]
             if square[lab] or counts[lab] < min_points:
@@ -183,19 +201,25 @@ def surface_mask(label, col, row, disp, k, tol_px, tol_rel, min_points):
             if r + k > h or c + k > w:
                 continue
             ok = True
+            own = 0
             lo = np.inf
             hi = -np.inf
             for dr in range(k):
                 for dc in range(k):
                     j = grid[r + dr, c + dc]
-                    if j < 0 or label[j] != lab:
+                    if j >= 0 and label[j] == lab:
+                        own += 1
+                        dj = disp[j]
+                    elif j <= -2:
+                        dj = xdisp[-2 - j]
+                    else:
                         ok = False
                         break
-                    lo = min(lo, disp[j])
-                    hi = max(hi, disp[j])
+                    lo = min(lo, dj)
+                    hi = max(hi, dj)
                 if not ok:
                     break
-            if ok and hi - lo <= max(tol_px, tol_rel * hi):
+            if ok and own >= own_min and hi - lo <= max(tol_px, tol_rel * hi):
                 square[lab] = True
     for i in range(n):
         keep[i] = counts[label[i]] >= min_points and square[label[i]]

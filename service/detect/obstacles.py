@@ -356,15 +356,30 @@ def surface_mask(
     spacing_px: float | None = None,
     min_points: int = 4,
     min_cells: int = 2,
+    below: ObstaclePoints | None = None,
 ) -> np.ndarray:
     """Whether each point belongs to a component of ``label`` (`cluster_labels`) that is an object: at
     least ``min_points`` points holding a ``min_cells`` × ``min_cells`` square of neighbouring
     samples whose disparities agree within max(1 px, 10 %) (see `cluster_obstacles`). Compiled
-    (`service.detect.obstacle_kernels`)."""
+    (`service.detect.obstacle_kernels`).
+
+    ``below``: samples matched above the floor but under the height band (`obstacle_points` with
+    the band 0..min_height_m): they may complete a square where no point is, with at least half
+    its cells the component's points — a face standing on the floor shows an area of matched
+    blocks down to its foot, while only its blocks above the band are points (a box two blocks
+    tall whose top row the matcher half misses is still a surface). None: the points alone.
+    """
     if points.count < min_points:
         return np.zeros(points.count, bool)
     fb = float(geometry.focal_px) * float(geometry.baseline_cm)
     spacing_px = _spacing(points, spacing_px)
+    if below is None or below.count == 0:
+        xcol = xrow = np.empty(0, np.int64)
+        xdisp = np.empty(0, np.float64)
+    else:
+        xcol = np.rint(below.u / spacing_px).astype(np.int64)
+        xrow = np.rint(below.v / spacing_px).astype(np.int64)
+        xdisp = fb / np.asarray(below.z_cm, np.float64)
     return _kernels.surface_mask(
         np.ascontiguousarray(label, np.int64),
         np.rint(points.u / spacing_px).astype(np.int64),
@@ -374,6 +389,9 @@ def surface_mask(
         1.0,
         0.1,
         int(min_points),
+        xcol,
+        xrow,
+        xdisp,
     )
 
 

@@ -80,3 +80,62 @@ def nearest_per_sector(X, Y, lo, step_rad, count, max_distance_cm, min_points):
         if seen[k] >= min_points:
             out[k] = best[k, min_points - 1]
     return out
+
+
+@njit(cache=True)
+def nearest_per_sector_spans(X, Y, span_lo, span_hi, group, lo, step_rad, count, max_distance_cm, min_points):
+    """`nearest_per_sector` where point ``i`` also counts in the other sectors its bearing span
+    ``span_lo[i]``..``span_hi[i]`` (rad) overlaps, when one of them holds (by its own bearing) a
+    point of the same ``group`` (int64; e.g. its object)."""
+    n = X.size
+    dist = np.empty(n)
+    own = np.full(n, -1, np.int64)
+    for i in range(n):
+        dist[i] = math.hypot(X[i], Y[i])
+        b = (math.atan2(X[i], Y[i]) - lo) / step_rad
+        if b >= 0 and b < count and dist[i] <= max_distance_cm and Y[i] > 0:
+            own[i] = int(math.floor(b))
+    # the groups each sector holds: sorted (sector, group) keys
+    m = 0
+    for i in range(n):
+        if own[i] >= 0:
+            m += 1
+    keys = np.empty(m, np.int64)
+    gmax = 1
+    for i in range(n):
+        if group[i] + 1 > gmax:
+            gmax = group[i] + 1
+    m = 0
+    for i in range(n):
+        if own[i] >= 0:
+            keys[m] = own[i] * gmax + group[i]
+            m += 1
+    keys = np.sort(keys)
+    best = np.full((count, min_points), np.inf)
+    seen = np.zeros(count, np.int64)
+    for i in range(n):
+        if own[i] < 0:
+            continue
+        a = (span_lo[i] - lo) / step_rad
+        b = (span_hi[i] - lo) / step_rad
+        k0 = own[i] if not a < own[i] else (0 if a < 0 else int(math.floor(a)))
+        k1 = own[i] if not b >= own[i] + 1 else (count - 1 if b >= count else int(math.floor(b)))
+        for k in range(k0, k1 + 1):
+            if k != own[i]:
+                key = k * gmax + group[i]
+                j = np.searchsorted(keys, key)
+                if not (j < keys.size and keys[j] == key):
+                    continue
+            seen[k] += 1
+            row = best[k]
+            if dist[i] < row[min_points - 1]:
+                j = min_points - 1
+                while j > 0 and row[j - 1] > dist[i]:
+                    row[j] = row[j - 1]
+                    j -= 1
+                row[j] = dist[i]
+    out = np.full(count, np.nan)
+    for k in range(count):
+        if seen[k] >= min_points:
+            out[k] = best[k, min_points - 1]
+    return out

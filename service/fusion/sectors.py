@@ -113,6 +113,8 @@ def sector_scan(
     extra: list[tuple[float, float]] | None = None,
     too_close_bearings: np.ndarray | None = None,
     seen_bearings: np.ndarray | None = None,
+    spans_rad: tuple[np.ndarray, np.ndarray] | None = None,
+    groups: np.ndarray | None = None,
 ) -> SectorScan:
     """Nearest distance per sector from obstacle floor positions.
 
@@ -137,6 +139,15 @@ def sector_scan(
     seen_bearings : numpy.ndarray, optional
         Bearings (rad) of every matched stereo point (floor, obstacle or beyond): a sector with
         ``min_points`` of them and no obstacle is clear (+inf); without, such sectors stay NaN.
+    spans_rad : (numpy.ndarray, numpy.ndarray), optional
+        Per point the bearings (rad) of the two ends of what it was measured on (a matched block's
+        window): the point also counts in the other sectors that span overlaps where one holds
+        (by its own bearing) a point of its group — a block straddling two sectors of one object
+        measures both (the nearest corner of a box at a sector's edge), but never makes a clear
+        sector measured nor lends one object's distance to a sector only another shows in.
+        Needs ``groups``. Default: each point in its own bearing's sector only.
+    groups : numpy.ndarray, optional
+        Per point a non-negative integer: its object (e.g. its cluster label).
 
     Returns
     -------
@@ -153,9 +164,29 @@ def sector_scan(
     if X.shape != Y.shape:
         raise ValueError(f"X and Y must have one shape, got {X.shape} and {Y.shape}")
     lo = first_bearing_rad - 0.5 * step_rad
-    out = _kernels.nearest_per_sector(
-        X, Y, float(lo), float(step_rad), int(count), float(max_distance_cm), int(min_points)
-    )
+    if spans_rad is None:
+        out = _kernels.nearest_per_sector(
+            X, Y, float(lo), float(step_rad), int(count), float(max_distance_cm), int(min_points)
+        )
+    else:
+        span_lo, span_hi = (np.ascontiguousarray(a, np.float64).ravel() for a in spans_rad)
+        group = None if groups is None else np.ascontiguousarray(groups, np.int64).ravel()
+        if not (span_lo.shape == span_hi.shape == X.shape) or group is None or group.shape != X.shape:
+            raise ValueError("spans_rad needs one bearing pair and groups one integer per point")
+        if group.size and group.min() < 0:
+            raise ValueError("groups must be non-negative integers")
+        out = _kernels.nearest_per_sector_spans(
+            X,
+            Y,
+            np.minimum(span_lo, span_hi),
+            np.maximum(span_lo, span_hi),
+            group,
+            float(lo),
+            float(step_rad),
+            int(count),
+            float(max_distance_cm),
+            int(min_points),
+        )
     for distance_cm, bearing in extra or ():
         if not (math.isfinite(distance_cm) and distance_cm <= max_distance_cm):
             continue

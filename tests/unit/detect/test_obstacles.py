@@ -130,6 +130,38 @@ def test_a_line_of_edge_matches_is_no_object():
     assert len(ob.find_obstacles(u, v, d, g, (H, W), min_cells=1)) == 1
 
 
+def test_blocks_under_the_band_complete_a_faces_square():
+    """A face two blocks tall whose top row the matcher half missed holds no square of points; the
+    matched blocks at its foot, above the floor but under the height band, complete one (at
+    least half the square must be the face's own points). Without them it is no surface."""
+    g = geometry()
+    fb = g.focal_px * g.baseline_cm
+    d0 = fb / 150.0
+    # a T of four points (cells: one on top, three below) and the foot row under them
+    cells = [(10, 4), (9, 5), (10, 5), (11, 5)]
+    foot = [(9, 6), (10, 6), (11, 6)]
+
+    def pts(cs):
+        u = np.array([HALF + c * STEP for c, _ in cs], float)
+        v = np.array([HALF + r * STEP for _, r in cs], float)
+        n = len(cs)
+        z = np.full(n, 150.0)
+        return ob.ObstaclePoints(np.arange(n), u * 0, z, z * 0 + 20, z, u, v)
+
+    points, below = pts(cells), pts(foot)
+    label = np.zeros(points.count, np.int64)
+    assert not ob.surface_mask(points, label, g, spacing_px=float(STEP)).any()
+    assert ob.surface_mask(points, label, g, spacing_px=float(STEP), below=below).all()
+    # the foot must agree with the face: a floor-like foot at another disparity does not help
+    far = ob.ObstaclePoints(below.index, below.X, below.Y, below.Z, below.z_cm * 2.0, below.u, below.v)
+    assert not ob.surface_mask(points, label, g, spacing_px=float(STEP), below=far).any()
+    # nor can the foot alone make a square of one point
+    lone = pts([(10, 5), (2, 1), (3, 1), (4, 1)])
+    spread_foot = pts([(9, 6), (10, 6), (11, 6), (9, 5), (11, 5)])
+    assert not ob.surface_mask(lone, np.zeros(4, np.int64), g, spacing_px=float(STEP), below=spread_foot)[0]
+    assert d0 > 0
+
+
 def test_the_points_are_the_sector_scans_points():
     """The same rule as `sectors.obstacle_points` (the sector scan's points), so objects and sectors agree."""
     boxes = [Box(-35.0, 120.0, 30.0, 25.0, 30.0, 1), Box(25.0, 200.0, 30.0, 25.0, 35.0, 2)]

@@ -106,6 +106,31 @@ def test_sector_scan_takes_the_kth_nearest_and_the_detected_objects():
         sectors.sector_layout(setup_geometry(), (240, 320), 0)
 
 
+def test_a_block_straddling_two_sectors_of_its_object_counts_in_both():
+    """With ``spans_rad`` a point also counts in a neighbouring sector its measured window overlaps
+    when that sector shows its object (its group) too: a box's nearest corner at a sector's edge
+    is in both; a sector that shows nothing of it stays as it was (issue 11)."""
+    # sectors: [-0.4, -0.2), [-0.2, 0), [0, 0.2), [0.2, 0.4) rad
+    X = np.array([1.0, 2.0, -10.0, -12.0, 50.0])  # bearings 0.01, 0.02 (sector 2), -0.1, -0.1 (1), 0.46
+    Y = np.array([100.0, 100.0, 100.0, 120.0, 100.0])
+    kw = dict(first_bearing_rad=-0.3, step_rad=0.2, count=4, max_distance_cm=300.0, min_points=2)
+    own = sectors.sector_scan(X, Y, **kw)
+    assert own.distances_cm[1] == pytest.approx(math.hypot(12.0, 120.0))
+    spans = (np.arctan2(X, Y) - 0.015, np.arctan2(X, Y) + 0.015)
+    one = sectors.sector_scan(X, Y, spans_rad=spans, groups=np.array([0, 0, 0, 0, 1]), **kw)
+    # the first point's window reaches sector 1, which shows its object: it counts there too
+    assert one.distances_cm[1] == pytest.approx(math.hypot(10.0, 100.0))
+    assert one.distances_cm[2] == pytest.approx(math.hypot(2.0, 100.0))
+    assert math.isnan(one.distances_cm[0]) and math.isnan(one.distances_cm[3])
+    # another object in sector 1: nothing lent across
+    two = sectors.sector_scan(X, Y, spans_rad=spans, groups=np.array([0, 0, 1, 1, 2]), **kw)
+    np.testing.assert_array_equal(two.distances_cm, own.distances_cm)
+    with pytest.raises(ValueError):
+        sectors.sector_scan(X, Y, spans_rad=spans, **kw)  # needs the groups
+    with pytest.raises(ValueError):
+        sectors.sector_scan(X, Y, spans_rad=(spans[0][:2], spans[1]), groups=np.zeros(5, int), **kw)
+
+
 def setup_geometry():
     cal = ideal_calibration(f_px=300, baseline_cm=6, width=320, height=240)
     from service.core.geometry import RigGeometry
