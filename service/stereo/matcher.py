@@ -415,7 +415,7 @@ def cbma_stages(
         timings["interpolation"] = t3 - t2
     if opts["refine"] and not np.isnan(result[0, 0]):
         radius = int(opts["refine_radius"])
-        result = np.empty_like(interpolated)
+        result = np.empty(interpolated.shape, np.float32)  # C order: the kernel reads it flat
         _refine_discontinuities(
             left,
             right,

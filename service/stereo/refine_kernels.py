@@ -3,9 +3,11 @@ blocks of different depth, each pixel takes the corner disparity whose small-win
 Its own file, so that editing the Python around it keeps numba's on-disk cache;
 `service.stereo.matcher` is its one caller.
 
-A refined cell is about 13×13 pixels: loops over its rows are too short to fill SIMD lanes. The
-costs are therefore computed on the cell's buffers as flat arrays (row stride = the cell's width
-plus margins), where each pass is one long loop; the margin columns then hold sums nobody reads.
+A refined cell is about 13×13 pixels: loops over its rows are too short to fill SIMD lanes, and
+a numba slice per row costs more than the row's work. The costs are therefore computed on the
+cell's buffers as flat arrays (row stride = the cell's width plus margins), where each pass is one
+long loop (the margin columns then hold sums nobody reads), and the views are read through
+unsigned flat offsets. The views and the output must be C-contiguous.
 """
 
 import numpy as np
@@ -13,24 +15,29 @@ from numba import njit
 
 
 @njit(cache=True)
-def _cell_absdiff_flat(left, right, absd, rows, cols, xa, ya, shift, r_in0, r_in1, c_in0, c_r0, c_in1, clear):
+def _cell_absdiff_flat(left, right, width, absd, rows, cols, xa, ya, shift, r_in0, r_in1, c_in0, c_r0, c_in1, clear):
     """absd[r·cols + c] = |L(ya + r, xa + c) - R(ya + r, xa + c - shift)| over a cell and its
-    margins: 0 outside the image, 255 where the right view has no column."""
+    margins: 0 outside the image, 255 where the right view has no column.
+
+    ``left`` and ``right`` are the views flattened (row stride ``width``), indexed with unsigned
+    offsets: a slice per 17-pixel row costs more than the row, and an unsigned index needs no
+    negative-index test, which would stop LLVM from vectorising.
+    """
     if clear:
         for i in range(rows * cols):
             absd[i] = 0
-    n = c_in1 - c_r0
+    n = np.uint64(c_in1 - c_r0)
     for r in range(r_in0, r_in1):
         base = r * cols
         for c in range(c_in0, c_r0):
             absd[base + c] = 255
-        lrow = left[ya + r, xa + c_r0 : xa + c_r0 + n]
-        rrow = right[ya + r, xa + c_r0 - shift : xa + c_r0 - shift + n]
-        dst = absd[base + c_r0 : base + c_r0 + n]
+        lo = np.uint64((ya + r) * width + xa + c_r0)
+        ro = np.uint64((ya + r) * width + xa + c_r0 - shift)
+        do = np.uint64(base + c_r0)
         for c in range(n):
-            p = lrow[c]
-            q = rrow[c]
-            dst[c] = max(p, q) - min(p, q)
+            p = left[lo + c]
+            q = right[ro + c]
+            absd[do + c] = max(p, q) - min(p, q)
 
 
 @njit(cache=True)
@@ -76,6 +83,9 @@ def _refine_discontinuities(
     """
     height, width = left.shape
     nby, nbx = grid.shape
+    left_flat = left.reshape(-1)
+    right_flat = right.reshape(-1)
+    out_flat = out.reshape(-1)
     for y in range(height):  # row by row: numba's 2-D slice assignment is ~5x slower
         o = out[y]
         d = dense[y]
@@ -144,7 +154,21 @@ def _refine_discontinuities(
                 c_r0 = min(max(c_in0, shift - xa), c_in1)  # first column the right view sees
                 clear = border or c_r0 > c_in0
                 _cell_absdiff_flat(
-                    left, right, absd, rows, cols, xa, ya, shift, r_in0, r_in1, c_in0, c_r0, c_in1, clear
+                    left_flat,
+                    right_flat,
+                    width,
+                    absd,
+                    rows,
+                    cols,
+                    xa,
+                    ya,
+                    shift,
+                    r_in0,
+                    r_in1,
+                    c_in0,
+                    c_r0,
+                    c_in1,
+                    clear,
                 )
                 for q in range(count_v):
                     vsum[q] = absd[q]
@@ -170,9 +194,9 @@ def _refine_discontinuities(
                         better = np.uint8(cq < bq)
                         best[q] = min(cq, bq)
                         choice[q] = choice[q] + better * (kk - choice[q])
-            for y in range(ny):
-                o = out[y0 + y, x0 : x0 + nx]
-                chosen = choice[y * cols : y * cols + nx]
-                for c in range(nx):
-                    o[c] = cands[chosen[c]]
+            for y in range(ny):  # unsigned flat offsets: no slice per row (see `_cell_absdiff_flat`)
+                oo = np.uint64((y0 + y) * width + x0)
+                co = np.uint64(y * cols)
+                for c in range(np.uint64(nx)):
+                    out_flat[oo + c] = cands[choice[co + c]]
     return refined
