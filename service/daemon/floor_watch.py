@@ -93,6 +93,7 @@ class FloorWatch:
         self.moved = False
         self.fits = 0
         self._since_fit = 0
+        self._in_use = None  # the estimate or provisional fit `geometry` was made from
         self._fixed_plane = (
             None
             if fixed is None
@@ -118,7 +119,7 @@ class FloorWatch:
     def reset(self) -> None:
         """Forget the estimate (the warm-up's synthetic pair says nothing about the floor)."""
         self.track, self.moved, self.fits, self._since_fit = None, False, 0, 0
-        self.geometry = self.fixed
+        self.geometry, self._in_use = self.fixed, None
 
     def update(self, u, v, d) -> bool:
         """One pair's matched blocks (pixels u, v and disparities d, px): fit the floor when due.
@@ -146,31 +147,38 @@ class FloorWatch:
             prior=estimate if estimate is not None else self._fixed_plane,
         )
         self.track = self.tracker.update(self.track, fit)
-        new = self.track.estimate
         if self.fixed is not None:
+            new = self.track.estimate
             if new is not None and self.track.converged:
                 self.moved = floors_disagree(
                     new, self.fixed, self.moved_height_cm, self.moved_angle_deg, roll_tol_deg=self.moved_angle_deg
                 )
             return False
-        if new is None or new is estimate:
+        new = self.track.floor  # the estimate, or before it the provisional fit (warming up)
+        if new is self._in_use:
             return False
+        if new is None:  # a later fit contradicted the provisional one: no floor until one is seen again
+            self.geometry, self._in_use = None, None
+            return True
         try:
-            self.geometry = new.geometry()
+            geometry = new.geometry()
         except ValueError:  # not a floor below the camera (the tracker accepts plausible fits only)
             return False
+        self.geometry, self._in_use = geometry, new
         return True
 
     def status(self) -> dict:
         """The status message's ``floor``: the floor in use and the pair's estimate (cm, degrees, px).
 
         ``source``: table, mount, sim or estimate (``none``: no floor yet); ``state``: the
-        estimate's (none, settling, converged, held: the floor hidden, the last estimate kept;
-        ``off``); ``moved``: the estimate disagrees with the table's or the mount's floor.
+        estimate's (none, warming_up: one pair's fit in use until a second confirms it, settling,
+        converged, held: the floor hidden, the last estimate kept; ``off``); ``moved``: the
+        estimate disagrees with the table's or the mount's floor; ``residual_px``,
+        ``inlier_fraction`` and ``estimate``: the estimate's, or while warming up the provisional fit's.
         """
         g = self.geometry
         track = self.track
-        est = None if track is None else track.estimate
+        est = None if track is None else track.floor
         out = {
             "source": self.source if g is not None else "none",
             "state": ("off" if not self.estimating else "none" if track is None else track.state),

@@ -26,7 +26,9 @@ class FloorTrack:
     floor hidden: the estimate is held); ``rejected_frames``: consecutive fits refused as too far
     from the estimate; ``recent``: the last accepted fits' (height_cm, pitch_deg, roll_deg);
     ``rejected``: the refused ones since the last accepted (a restart starts from them);
-    ``converged``: the estimate is settled (see `FloorTracker`).
+    ``converged``: the estimate is settled (see `FloorTracker`); ``provisional``: before the
+    first estimate, the latest good fit still waiting for a second one to confirm it (``confirm_frames``
+    > 1): what the floor looks like now, to be used until confirmed or replaced (state ``warming_up``).
     """
 
     estimate: FloorEstimate | None = None
@@ -36,12 +38,19 @@ class FloorTrack:
     recent: tuple[tuple[float, float, float], ...] = ()
     rejected: tuple[tuple[float, float, float], ...] = ()
     converged: bool = False
+    provisional: FloorEstimate | None = None
+
+    @property
+    def floor(self) -> FloorEstimate | None:
+        """The floor to use now: the estimate, else the provisional fit (None: no floor seen yet)."""
+        return self.estimate if self.estimate is not None else self.provisional
 
     @property
     def state(self) -> str:
-        """``"none"`` (no floor yet), ``"held"`` (floor hidden now), ``"converged"`` or ``"settling"``."""
+        """``"none"`` (no floor yet), ``"warming_up"`` (only a provisional fit, not yet confirmed),
+        ``"held"`` (floor hidden now), ``"converged"`` or ``"settling"``."""
         if self.estimate is None:
-            return "none"
+            return "none" if self.provisional is None else "warming_up"
         if self.held_frames:
             return "held"
         return "converged" if self.converged else "settling"
@@ -80,7 +89,11 @@ class FloorTracker:
     ``gate_height_cm``, angles ``gate_angle_deg``) before a first estimate, and before a restart
     (the unconfirmed ones wait in ``rejected``); the warm-up's fits are then gated too. Where the
     matcher finds little floor (a camera low over it, a floor at a grazing angle), a single
-    plausible plane through a wall and a box top can pass for the floor; it does not recur.
+    plausible plane through a wall and a box top can pass for the floor; it does not recur. Until
+    confirmed, the latest good fit is kept as ``provisional`` (`FloorTrack.floor`): the floor is
+    usable from the first pair that shows it. It is dropped when a later fit, even one with too
+    few inliers to be used, puts the height or the pitch outside the gate around it: a wrong first fit (a wall
+    and box tops, where the matcher finds little floor) lasts until the next pair says otherwise.
     """
 
     warmup_frames: int = 5
@@ -115,6 +128,15 @@ class FloorTracker:
             and abs(a[2] - b[2]) <= self.gate_angle_deg
         )
 
+    def _contradicts(self, fit: FloorEstimate, floor: FloorEstimate) -> bool:
+        """Whether a fit (finite, usable or not) puts the height or the pitch outside the gate around
+        ``floor``'s. Not the roll: a weak fit's inliers lie in a narrow strip of the floor, whose
+        rows still give height and pitch but hardly the roll."""
+        h, p = float(fit.height_cm), float(fit.pitch_deg)
+        if not (math.isfinite(h) and math.isfinite(p)):
+            return False
+        return abs(h - floor.height_cm) > self.gate_height_cm or abs(p - floor.pitch_deg) > self.gate_angle_deg
+
     def due(self, track: FloorTrack | None, frames_since_fit: int) -> bool:
         """Whether to fit this frame: every frame until converged (and while the floor is hidden or
         fits are refused), then every ``converged_every``-th (the fit costs about a millisecond;
@@ -127,14 +149,17 @@ class FloorTracker:
         """The state after one frame's fit (None or ``fit.ok`` False: no floor seen this frame)."""
         track = FloorTrack() if track is None else track
         if fit is None or not fit.ok:
-            return replace(track, held_frames=track.held_frames + 1)
+            provisional = track.provisional
+            if provisional is not None and fit is not None and self._contradicts(fit, provisional):
+                provisional = None  # even a weak fit elsewhere says the provisional one was a fluke
+            return replace(track, held_frames=track.held_frames + 1, provisional=provisional)
         m = (float(fit.height_cm), float(fit.pitch_deg), float(fit.roll_deg))
         confirm = self.confirm_frames > 1
         if track.estimate is None and confirm:
             waiting = (*track.rejected, m)[-self.window :]
             agree = tuple(c for c in waiting if self._near(c, m))
             if len(agree) < self.confirm_frames:
-                return replace(track, held_frames=0, rejected=waiting)
+                return replace(track, held_frames=0, rejected=waiting, provisional=fit)
             return self._with(track, fit, _median3(agree), agree, len(agree), rejected=())
         est = track.estimate
         if est is None or track.good_frames < self.warmup_frames:

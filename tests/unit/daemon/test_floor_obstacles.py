@@ -11,16 +11,19 @@ sector settings, no colour class). Two floors:
 - ``mount``: the true pose given (what ``[rig] height_m / pitch_deg / roll_deg`` or a table give);
 - ``estimate``: none given: the processor estimates the floor from the pairs themselves.
 
-Targets: boxes ≥ 95 % found (those the block grid can see: `floor_scenes.detectable`), distance
-to the nearest face median ≤ 2 % (3 % estimated), p90 ≤ 5 %, bearing median ≤ 1.5°, at most one
-phantom per 40 pairs, none on an empty floor; the estimated floor within 2 cm and 0.5° of the
-truth after 30 pairs; sectors holding a box (`floor_scenes.holds_a_box`) report its nearest face
-within 3 %, sectors with nothing in them (`sector_truth`'s ``clear``, seen by both cameras) are
-clear (+inf), never a floor point. Measured (2026-12-17): known floor 948/979 found, distance
-median 0.27 %, p90 0.80 %, bearing 0.40°, 1 phantom in 720 pairs; estimated 899/930 (49 more in
-the pairs before the first floor: the first pair of every rig, 0.6 s on the rig whose floor is
-barely matchable), the same errors, floor within 0.37 cm and 0.33°; sectors holding a box 99.8 %
-within 3 % (median 0.17 %), clear sectors 96 % clear, 4 % unknown, 1 in 2058 measured.
+Targets: boxes ≥ 95 % found (those the block grid can see: `floor_scenes.detectable`; with the
+floor estimated, over every pair from the first), distance to the nearest face median ≤ 2 % (3 %
+estimated), p90 ≤ 5 %, bearing median ≤ 1.5°, at most one phantom per 40 pairs, none on an empty
+floor; the estimated floor within 2 cm and 0.5° of the truth after 30 pairs; every sector holding
+a box (`floor_scenes.holds_a_box`) reports its nearest face within 3 %, sectors with nothing in
+them (`sector_truth`'s ``clear``, seen by both cameras) are clear (+inf), never a floor point.
+Measured (2026-12-17, issue 11 session 5): known floor 954/979 found (97.4 %), distance median
+0.27 %, p90 0.81 %, bearing 0.40°, 1 phantom in 720 pairs; estimated 938/979 over every pair
+(95.8 %; the first pair's fit is used at once, ``warming_up`` until a second confirms it: 16 boxes
+are in pairs without a floor, all on rig 7 whose floor is barely matchable — before: 899/979,
+91.8 %, 49 boxes before the first floor), the same errors, floor within 0.37 cm and 0.33°;
+sectors holding a box 3049/3049 (estimated 2998/2998) within 3 % (median 0.19 %; before 99.8 %),
+clear sectors 96.2 % clear, 3.8 % unknown, 1 in 2058 measured.
 """
 
 from __future__ import annotations
@@ -121,14 +124,12 @@ def evaluate(mode: str) -> dict:
             r["frames"] += 1
             lay = layouts[frame["layout"]]
             found = frame["obstacles"]
-            if frame["geometry"] is None:
-                r["no_floor"] += sum(fs.detectable(t) for t in lay["truth"])
-                continue
             used = set()
             for t in lay["truth"]:
                 if not fs.detectable(t):
                     continue
-                r["expected"] += 1
+                r["expected"] += 1  # every pair counts, those before the first floor too
+                r["no_floor"] += frame["geometry"] is None
                 cands = [
                     (abs(100.0 * e.distance_m / t["distance_cm"] - 1), j)
                     for j, e in enumerate(found)
@@ -185,8 +186,8 @@ def test_boxes_are_found_apart_on_a_known_floor():
 @pytest.mark.slow
 def test_boxes_are_found_apart_with_no_table_the_floor_estimated():
     """No table, no mount: the floor from the pairs. The issue asks ≥ 95 % and median ≤ 3 %; p90,
-    bearing and phantoms as with a known floor. The pairs before the first floor give no obstacle:
-    their boxes are counted apart (`no_floor`; the first floor's delay is the next test's)."""
+    bearing and phantoms as with a known floor. Over every pair from the first: a pair without a
+    floor yet finds nothing, its boxes count as missed (`no_floor`: how many)."""
     r = evaluate("estimate")
     print(summary(r))
     check(r, median_rel=0.03)
@@ -194,13 +195,16 @@ def test_boxes_are_found_apart_with_no_table_the_floor_estimated():
 
 @pytest.mark.slow
 def test_the_floor_is_estimated_within_2_cm_and_half_a_degree_within_a_second():
-    """Every rig has its floor within 1 s (30 pairs): from the second pair (two fits must agree)
-    on all but a rig whose floor the matcher barely sees; then within 2 cm and 0.5° of the truth."""
+    """Every rig has its floor within 1 s (30 pairs): from the first pair (its fit used at once,
+    ``warming_up`` until a second agrees) on all but a rig whose floor the matcher barely sees;
+    then within 2 cm and 0.5° of the truth."""
     errors, first = [], []
     for index in range(len(fs.RIGS)):
         p = fs.rig_params(index)
         frames = run_rig(index, "estimate")
         first.append(next((k for k, f in enumerate(frames) if f["geometry"] is not None), FRAMES))
+        if first[-1] == 0:
+            assert frames[0]["floor"]["state"] == "warming_up", frames[0]["floor"]
         last = frames[-1]
         g = last["geometry"]
         assert g is not None, (index, last["floor"])
@@ -209,7 +213,7 @@ def test_the_floor_is_estimated_within_2_cm_and_half_a_degree_within_a_second():
         assert last["floor"]["height_cm"] == pytest.approx(g.height_cm, abs=0.01)
     errors = np.array(errors)
     print("first floor at pairs", first, "height error max %.2f cm, pitch error max %.3f°" % tuple(errors.max(axis=0)))
-    assert max(first) < FRAMES and sum(k > 1 for k in first) <= 1, first
+    assert max(first) < FRAMES and sum(k > 0 for k in first) <= 1, first
     assert errors[:, 0].max() <= 2.0 and errors[:, 1].max() <= 0.5, errors
 
 
@@ -250,6 +254,7 @@ def sector_results(mode: str) -> dict:
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["mount", "estimate"])
 def test_sectors_holding_a_box_report_its_nearest_face_within_3_percent(mode):
+    """Every one of them (`floor_scenes.holds_a_box`), in every pair that has a floor."""
     r = sector_results(mode)
     with np.errstate(invalid="ignore"):
         err = np.abs(r["value"] / r["truth"] - 1)
@@ -260,7 +265,7 @@ def test_sectors_holding_a_box_report_its_nearest_face_within_3_percent(mode):
     )
     print(text)
     assert len(err) >= 2000, text
-    assert np.mean(err <= 0.03) >= 0.99 and np.nanmedian(err) <= 0.005, text
+    assert np.all(err <= 0.03) and np.nanmedian(err) <= 0.005, text
     # a box is never reported clear, unknown or too close
     assert np.all(np.isfinite(r["value"])), text
 

@@ -177,6 +177,31 @@ def test_tracker_settles_on_the_median_then_refines_slowly_and_holds_when_the_fl
     assert track.state != "held" and track.held_frames == 0
 
 
+def test_before_a_second_fit_confirms_it_the_first_is_used_provisionally():
+    """With ``confirm_frames=2`` the first good fit is the floor at once, marked ``warming_up``
+    (`FloorTrack.floor`), until a second one agreeing confirms it; a later fit elsewhere — even
+    one too weak to be used — drops it (a wall and box tops taken for the floor, once)."""
+    tracker = ft.FloorTracker(confirm_frames=2)
+    first = _fit(30.0, 20.0)
+    track = tracker.update(None, first)
+    assert track.estimate is None and track.floor is first and track.state == "warming_up"
+    held = tracker.update(track, _fit(30.2, 20.1, ok=False))  # too weak, but agrees: kept
+    assert held.floor is first and held.state == "warming_up"
+    hidden = tracker.update(track, None)  # nothing seen: kept
+    assert hidden.floor is first
+    confirmed = tracker.update(held, _fit(30.1, 20.05))
+    assert confirmed.estimate is not None and confirmed.floor is confirmed.estimate
+    assert confirmed.state == "settling" and confirmed.provisional is None
+    # a fluke first: the next fit, weak as it is, puts the floor elsewhere: no floor until one agrees
+    fluke = tracker.update(None, _fit(270.0, 36.5))
+    dropped = tracker.update(fluke, _fit(21.0, 1.0, ok=False))
+    assert dropped.floor is None and dropped.state == "none"
+    # another fit that disagrees replaces the provisional one
+    other = _fit(31.0, 14.0)
+    replaced = tracker.update(fluke, other)
+    assert replaced.floor is other and replaced.estimate is None
+
+
 def test_tracker_asks_for_a_fit_every_frame_until_converged_then_every_tenth():
     tracker = ft.FloorTracker()
     assert tracker.due(None, 0)
