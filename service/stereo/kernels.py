@@ -112,10 +112,11 @@ def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
             vertical = (m > above[x]) & (m >= below[x])
             diagonal = (m > above[x - 1]) & (m > below[x + 1])
             anti = (m > above[x + 1]) & (m > below[x - 1])
-            t = ax * tg22
-            is_h = (ay << 15) < t
-            is_v = (ay << 15) > t + (ax << 16)
-            same = (gx ^ gy) >= 0
+            t = np.int32(ax * tg22)  # int32 throughout (numba would widen to int64: half the lanes)
+            ay15 = np.int32(ay << 15)
+            is_h = ay15 < t
+            is_v = ay15 > np.int32(t + np.int32(ax << 16))
+            same = np.int32(gx ^ gy) >= 0
             slanted = (same & diagonal) | (~same & anti)
             keep = (is_h & horizontal) | (~is_h & is_v & vertical) | (~is_h & ~is_v & slanted)
             out[x] = np.uint8(keep) * (np.uint8(m > low) + np.uint8(m > high) * np.uint8(253))  # 0, 1 weak, 254 strong
@@ -318,6 +319,8 @@ def _xsobel(image, cap, out):
     height, width = image.shape
     column = np.empty(width + 2, np.int16)
     c = np.int16(cap)
+    top = np.int16(2 * cap)
+    zero = np.int16(0)
     for y in range(height):
         above = image[max(y - 1, 0)]
         here = image[y]
@@ -328,5 +331,6 @@ def _xsobel(image, cap, out):
         column[width + 1] = column[width]
         row = out[y]
         for x in range(width):
-            g = column[x + 2] - column[x]
-            row[x] = np.uint8(min(max(g, -c), c) + c)
+            # every operand int16 (numba widens mixed or negated ones to int64: a quarter of the lanes)
+            g = np.int16(np.int16(column[x + 2] - column[x]) + c)
+            row[x] = np.uint8(min(max(g, zero), top))
