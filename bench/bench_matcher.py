@@ -3,11 +3,13 @@
     .venv/bin/python -m bench.bench_matcher [--scenes teddy,cones,...] [--repeat 30] [--batches 5]
 
 Real Middlebury scenes (../shared/data/middlebury, else the vendored Tsukuba) resized to 320×240
-(64 disparities) and 640×480 (128 disparities). Times are CPU time of this thread
-(`time.thread_time`: the daemon's budget is CPU, and other processes on a shared machine do not
-inflate it as much as wall time), the best of ``--batches`` batches of ``--repeat`` calls per
-scene, then the mean over the scenes. Ratios are against StereoBM(13) measured in the same run;
-the CBMA stages come from `service.stereo.matcher.cbma_stages(timings=...)`, the totals from
+(64 disparities) and 640×480 (128 disparities), and at 320×240 also ``--boards`` rendered textured
+boards (issue 9's rig, f = 293 px, B = 16 cm, webcam-degraded; `bench.depth_boards`) at 1-2.5 m.
+Times are CPU time of this thread (`time.thread_time`: the daemon's budget is CPU, and other
+processes on a shared machine do not inflate it as much as wall time), the best of
+``--batches`` batches of ``--repeat`` calls per scene, then the mean over the real scenes. Ratios
+are against StereoBM(13) measured in the same run; the CBMA stages come from
+`service.stereo.matcher.cbma_stages(timings=...)`, the totals from
 `service.stereo.matcher.disparity` (validation included).
 """
 
@@ -79,12 +81,29 @@ def sad_vectorised(left: np.ndarray, right: np.ndarray, ndisp: int, window: int 
     return costs.argmin(axis=0)
 
 
+def rendered_boards(count: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``count`` full frames of a textured board in front of a wall (issue 9's rig, 1-2.5 m)."""
+    if count <= 0:
+        return []
+    from bench import depth_boards
+
+    distances = np.linspace(100, 250, count).round().astype(int).tolist()
+    cases = depth_boards.board_cases(distances, poses=1, seed=3, rig=depth_boards.ISSUE9_RIG)
+    boards = []
+    for case in cases:
+        left, right, _, _ = depth_boards.render_case(case)
+        grey = [cv2.cvtColor(view, cv2.COLOR_BGR2GRAY) if view.ndim == 3 else view for view in (left, right)]
+        boards.append((f"board-{case.distance_cm:.0f}cm", *grey))
+    return boards
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", default=None, help="comma-separated scene names (default: all)")
     parser.add_argument("--repeat", type=int, default=20, help="calls per batch (default 20)")
     parser.add_argument("--batches", type=int, default=7, help="interleaved batches; the best counts (default 7)")
     parser.add_argument("--small", action="store_true", help="320×240 only")
+    parser.add_argument("--boards", type=int, default=3, help="rendered textured boards at 320×240 (default 3)")
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)
     folders = evaluation.default_scene_dirs()
@@ -98,14 +117,21 @@ def main(argv=None) -> int:
         f"{args.batches} interleaved batches of {args.repeat} calls; "
         f"numba {__import__('numba').__version__}, OpenCV {cv2.__version__}"
     )
+    scenes = [(folder.name, evaluation.load_scene(folder)) for folder in folders]
     for width, height, ndisp in SIZES[:1] if args.small else SIZES:
         rows: dict[str, list[float]] = {}
         per_scene = []
-        for folder in folders:
-            scene = evaluation.load_scene(folder)
-            left = cv2.resize(scene.left, (width, height), interpolation=cv2.INTER_AREA)
-            right = cv2.resize(scene.right, (width, height), interpolation=cv2.INTER_AREA)
-            print(f"  {width}x{height} {folder.name} ...", file=sys.stderr, flush=True)
+        pairs = [
+            (
+                name,
+                cv2.resize(scene.left, (width, height), interpolation=cv2.INTER_AREA),
+                cv2.resize(scene.right, (width, height), interpolation=cv2.INTER_AREA),
+            )
+            for name, scene in scenes
+        ]
+        boards = rendered_boards(args.boards) if width == 320 else []
+        for name, left, right in pairs + boards:
+            print(f"  {width}x{height} {name} ...", file=sys.stderr, flush=True)
             functions = {
                 "StereoBM(13)": lambda: stereo.disparity(left, right, method="bm", max_disparity=ndisp, window=13),
                 "StereoSGBM(5)": lambda: stereo.disparity(left, right, method="sgbm", max_disparity=ndisp, window=5),
@@ -137,13 +163,14 @@ def main(argv=None) -> int:
                 )
                 for name, values in stages.items()
             }
-            for name, seconds in raw.items():
-                measured[f"  CBMA {name}"] = seconds
-            for name, seconds in measured.items():
-                rows.setdefault(name, []).append(seconds)
+            for stage, seconds in raw.items():
+                measured[f"  CBMA {stage}"] = seconds
+            if not name.startswith("board"):  # the means are over the real scenes
+                for key, seconds in measured.items():
+                    rows.setdefault(key, []).append(seconds)
             per_scene.append(
                 (
-                    folder.name,
+                    name,
                     measured["StereoBM(13)"] / measured["CBMA(13) total"],
                     measured["StereoBM(13)"] / measured["CBMA(13) cost=sad"],
                 )
@@ -152,7 +179,7 @@ def main(argv=None) -> int:
         for name, ratio, ratio_sad in per_scene:
             print(f"  {name:<20} {ratio:5.2f}  {ratio_sad:5.2f}")
         reference = float(np.mean(rows["StereoBM(13)"]))
-        print(f"\n{width}x{height}, {ndisp} disparities (mean over {len(folders)} scenes)")
+        print(f"\n{width}x{height}, {ndisp} disparities (mean over the {len(folders)} real scenes)")
         print(f"{'':<22} {'ms/pair':>8} {'× StereoBM':>11} {'BM / this':>10}")
         order = (
             ["StereoBM(13)", "StereoSGBM(5)", "CBMA(13) total"]
