@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import logging
 import re
-import threading
 import time
 from pathlib import Path
 
@@ -21,7 +20,7 @@ import numpy as np
 from service.core.config import CamerasConfig, SimConfig
 from service.core.errors import CameraError
 from service.core.model import StereoPair
-from service.io.cameras.base import DEFAULT_FPS, Pacer, check_timeout, strip_scheme
+from service.io.cameras.base import DEFAULT_FPS, ReplaySource, check_timeout, strip_scheme
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +96,7 @@ def read_stamps(path: str | Path) -> dict[int, int]:
     return stamps
 
 
-class FileSource:
+class FileSource(ReplaySource):
     """Replays a ``file:DIR`` recording (see the module docstring)."""
 
     def __init__(
@@ -144,18 +143,13 @@ class FileSource:
         self._period_ns = span + (
             span // max(1, len(self._offsets) - 1) if len(self._offsets) > 1 else round(1e9 / DEFAULT_FPS)
         )
-        self._pacer = Pacer()
-        self._position = 0
-        self._loops = 0
-        self._counts = {"frames": 0, "wrong_size": 0, "unreadable": 0, "late": 0}
-        # more than one frame interval (at least 50 ms) behind schedule counts as late
-        self._late_ns = max(50_000_000, self._period_ns // max(1, len(self._offsets)))
-        self._ended = False
-        self._closed = False
-        self._last_good_ns = 0
-        self._last_drop_ns = 0
-        self._last_problem = ""
-        self._lock = threading.Lock()
+        self._start_replay(
+            f"file:{self.directory}",
+            len(self.indices),
+            # more than one frame interval (at least 50 ms) behind schedule counts as late
+            late_ns=max(50_000_000, self._period_ns // max(1, len(self._offsets))),
+            counts={"frames": 0, "wrong_size": 0, "unreadable": 0, "late": 0},
+        )
 
     def _load(self, index: int) -> tuple[np.ndarray, np.ndarray] | None:
         views = []
@@ -196,14 +190,8 @@ class FileSource:
                     self._position = 0
                     self._loops += 1
                 k = self._position
-                due = self._pacer.due_ns(self._loops * self._period_ns + self._offsets[k])
-                remaining = (deadline - time.monotonic_ns()) / 1e9
-                if not Pacer.wait_until(due, max(0.0, remaining)):
+                if not self._wait_due(self._loops * self._period_ns + self._offsets[k], deadline):
                     return None
-                late = time.monotonic_ns() - due
-                if late > self._late_ns:  # the reader fell behind: re-anchor, no burst of frames
-                    self._pacer.t0_ns += late  # type: ignore[operator]
-                    self._counts["late"] += 1
                 self._position += 1
                 index = self.indices[k]
                 views = self._load(index)
@@ -224,30 +212,8 @@ class FileSource:
                     frame=index,
                     skew_ns=0,
                 )
-        # ended (or closed): idle for the timeout so a caller's loop does not spin
-        time.sleep(max(0.0, (deadline - time.monotonic_ns()) / 1e9))
+        self._idle_until(deadline)
         return None
-
-    def status(self) -> dict:
-        """State, counters and position."""
-        if self._closed:
-            state, detail = "closed", ""
-        elif self._ended:
-            state, detail = "ended", f"end of file:{self.directory} after {len(self.indices)} pairs (loop off)"
-        elif self._last_drop_ns > self._last_good_ns:
-            state, detail = "degraded", self._last_problem
-        else:
-            state, detail = "ok", f"file:{self.directory} ({self.pacing})"
-        return {
-            "state": state,
-            "detail": detail,
-            "source": f"file:{self.directory}",
-            "pairs": len(self.indices),
-            "position": self._position,
-            "loops": self._loops,
-            "skew_ms": 0.0,
-            **self._counts,
-        }
 
     def close(self) -> None:
         """Stop replaying."""

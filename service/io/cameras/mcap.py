@@ -12,14 +12,13 @@ config's ``calibration`` / ``table`` are empty).
 
 from __future__ import annotations
 
-import threading
 import time
 from pathlib import Path
 
 from service.core.config import CamerasConfig, SimConfig
 from service.core.errors import CameraError
 from service.core.model import StereoPair
-from service.io.cameras.base import DEFAULT_FPS, Pacer, check_timeout, strip_scheme
+from service.io.cameras.base import DEFAULT_FPS, ReplaySource, check_timeout, strip_scheme
 from service.io.mcap_files import McapReplay
 
 __all__ = ["URL_FORM", "McapSource", "open_source", "recorded_calibration", "recorded_table", "recording_path"]
@@ -27,7 +26,7 @@ __all__ = ["URL_FORM", "McapSource", "open_source", "recorded_calibration", "rec
 URL_FORM = "mcap:FILE"
 
 
-class McapSource:
+class McapSource(ReplaySource):
     """Replays an ``mcap:FILE`` recording (see the module docstring)."""
 
     def __init__(
@@ -60,19 +59,16 @@ class McapSource:
         else:
             self.pacing = "unpaced" if fps == 0 else f"{fps:g} fps"
             interval = 0 if fps == 0 else round(1e9 / fps)
-        self._late_ns = max(50_000_000, interval)  # more than a frame (≥ 50 ms) behind counts as late
+        self._start_replay(
+            f"mcap:{self.path}",
+            self.count,
+            late_ns=max(50_000_000, interval),  # more than a frame (≥ 50 ms) behind counts as late
+            counts={"frames": 0, "wrong_size": 0, "late": 0},
+        )
         self._taken = 0  # pairs taken over all loops (the schedule at cameras.fps)
-        self._pacer = Pacer()
         self._pairs = None  # the replay's iterator of the current loop
         self._pending: tuple | None = None  # (left, right, stamp_ns) read, not yet due
         self._first_ns: int | None = None
-        self._position = 0  # pairs taken in this loop
-        self._loops = 0
-        self._counts = {"frames": 0, "wrong_size": 0, "late": 0}
-        self._ended = self._closed = False
-        self._last_good_ns = self._last_drop_ns = 0
-        self._last_problem = ""
-        self._lock = threading.Lock()
 
     def _next(self) -> tuple | None:
         """The next recorded pair (starting a loop over when asked to), or None at the end."""
@@ -107,13 +103,8 @@ class McapSource:
                         break
                     self._pending = (*item, self._offset_ns(item[2]))
                 left, right, stamp, offset = self._pending
-                due = self._pacer.due_ns(offset)
-                if not Pacer.wait_until(due, max(0.0, (deadline - time.monotonic_ns()) / 1e9)):
+                if not self._wait_due(offset, deadline):
                     return None
-                late = time.monotonic_ns() - due
-                if late > self._late_ns:  # the reader fell behind: re-anchor, no burst of frames
-                    self._pacer.t0_ns += late  # type: ignore[operator]
-                    self._counts["late"] += 1
                 self._pending = None
                 index = self._position
                 self._position += 1
@@ -138,31 +129,12 @@ class McapSource:
                     frame=index,
                     skew_ns=0,
                 )
-        # ended (or closed): idle for the timeout so a caller's loop does not spin
-        time.sleep(max(0.0, (deadline - time.monotonic_ns()) / 1e9))
+        self._idle_until(deadline)
         return None
 
-    def status(self) -> dict:
-        """State, counters and position (as ``file:``)."""
-        if self._closed:
-            state, detail = "closed", ""
-        elif self._ended:
-            state, detail = "ended", f"end of mcap:{self.path} after {self.count} pairs (loop off)"
-        elif self._last_drop_ns > self._last_good_ns:
-            state, detail = "degraded", self._last_problem
-        else:
-            state, detail = "ok", f"mcap:{self.path} ({self.pacing})"
-        return {
-            "state": state,
-            "detail": detail,
-            "source": f"mcap:{self.path}",
-            "pairs": self.count,
-            "position": self._position,
-            "loops": self._loops,
-            "skew_ms": 0.0,
-            "unreadable": int(self._replay.counts["unreadable"]),
-            **self._counts,
-        }
+    def _more_status(self) -> dict:
+        """The recording's unreadable pairs (counted by the replay)."""
+        return {"unreadable": int(self._replay.counts["unreadable"])}
 
     def close(self) -> None:
         """Stop replaying and close the file."""
