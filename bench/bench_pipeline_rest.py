@@ -9,10 +9,12 @@ times over (`bench.timing.ReplaySource`, as fast as it reads them) with CPU time
 ``FrameProcessor.process``, ``detect.detect_colour``, the matcher (`service.stereo.matcher`'s
 ``validate_pair`` + ``cbma_stages``, or ``disparity`` for OpenCV's), REST = process minus those
 two (rectify, colour conversions, rim match, fusion, obstacles, sectors), the loop minus
-``process`` (messages, Zenoh puts, serial frames; the 1 Hz status), and the functions inside
-REST ("other": the rest of it — rectification, colour conversions, the plausibility and
-disparity-range checks, the tracker). Timings depend on the machine's load: compare runs made
-one after the other.
+``process`` (messages, Zenoh puts, serial frames; the 1 Hz status), and the calls inside REST
+that ``process`` makes: the fusion's (``rim_disparity``, ``estimate_object``), the obstacles' and
+sectors' in `service.daemon.obstacles` (`INSIDE_REST`; ``scan`` holds ``sectors.sector_scan``) and
+``ObstacleTracker.update`` ("other": the rest of it — rectification, colour conversions, the
+plausibility and disparity-range checks, the colour objects' tracker). Timings depend on the
+machine's load: compare runs made one after the other.
 """
 
 from __future__ import annotations
@@ -22,7 +24,20 @@ import socket
 
 from bench.timing import CpuTimers, ReplaySource
 
-INSIDE_REST = ("grid_obstacles", "rim_disparity", "estimate_object", "obstacle_points", "sector_scan")
+# the public calls of `FrameProcessor.process` timed inside REST, by owner (none nested in another)
+OBSTACLE_CALLS = (
+    "too_close_cells",
+    "grid_points",
+    "cluster",
+    "below_band",
+    "surfaces",
+    "grid_obstacles",
+    "too_close_objects",
+    "obstacle_estimate",
+    "scan",
+)
+FUSION_CALLS = ("rim_disparity", "estimate_object")
+INSIDE_REST = (*FUSION_CALLS, *OBSTACLE_CALLS, "ObstacleTracker.update")
 
 
 def main() -> int:
@@ -38,8 +53,8 @@ def main() -> int:
     from service.daemon.loop import Daemon
     from service.daemon.processor import FrameProcessor
     from service.detect import colour as detect
+    from service.detect.obstacles import ObstacleTracker
     from service.fusion import estimate as fusion
-    from service.fusion import sectors
     from service.stereo import matcher as stereo
 
     cv2.setNumThreads(1)
@@ -53,13 +68,13 @@ def main() -> int:
     timers = CpuTimers()
     for owner, names in (
         (detect, ["detect_colour"]),
-        (fusion, ["rim_disparity", "estimate_object"]),
-        (sectors, ["obstacle_points", "sector_scan"]),
-        (obstacles, ["grid_obstacles"]),
+        (fusion, FUSION_CALLS),
+        (obstacles, OBSTACLE_CALLS),
         (FrameProcessor, ["process"]),
     ):
         for name in names:
             timers.wrap(owner, name)
+    timers.wrap(ObstacleTracker, "update", key="ObstacleTracker.update")
     for name in ("validate_pair", "cbma_stages", "disparity"):
         timers.wrap(stereo, name, key="matcher")
     n = len(pairs)
