@@ -20,8 +20,10 @@ import time
 import cv2
 import numpy as np
 
+from bench.timing import observe_calls
 from service.core.config import load_config
 from service.detect import colour as detect
+from service.detect import kernels
 from service.detect.classes import classes_from_config
 from service.sim.build import make_sim
 from tests.oracles import detect_reference as reference
@@ -30,23 +32,22 @@ from tests.oracles import detect_reference as reference
 def count_blob_paths(run):
     """``run()`` and how many ball blobs took the single-circle path and how many the RANSAC split.
 
-    Counted with `sys.setprofile` (an observer: the detector runs unchanged, only slower, so this
-    pass is not timed): every blob is one call of the detector's per-blob circle search, and a
-    blob that fails the single-circle test calls the RANSAC split once.
+    Counted on the detector's public kernels (`bench.timing.observe_calls`; this pass is not
+    timed): every ball blob's circle fit is one call of `service.detect.kernels.ball_geometry`, and
+    a blob that fails the single-circle test runs one or more rounds of
+    `service.detect.kernels.ransac_step` before the next blob's fit.
     """
-    per_blob, split = detect._balls_in_blob.__code__, detect._ransac_circles.__code__
-    calls = {per_blob: 0, split: 0}
+    split = []  # per ball blob, in order: whether it ran a RANSAC round
 
-    def profile(frame, event, arg):
-        if event == "call" and frame.f_code in calls:
-            calls[frame.f_code] += 1
+    def ransac_round() -> None:
+        split[-1] = True
 
-    sys.setprofile(profile)
-    try:
+    with (
+        observe_calls(kernels, "ball_geometry", lambda: split.append(False)),
+        observe_calls(kernels, "ransac_step", ransac_round),
+    ):
         result = run()
-    finally:
-        sys.setprofile(None)
-    return result, {"single circle": calls[per_blob] - calls[split], "RANSAC split": calls[split]}
+    return result, {"single circle": split.count(False), "RANSAC split": split.count(True)}
 
 
 def main(argv=None) -> int:

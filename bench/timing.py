@@ -4,7 +4,9 @@
 function, a class's or an instance's method) with one that adds the calling thread's CPU time
 (`time.thread_time`) to ``timers.seconds[key]``; a call nested in another timed call of the same
 key counts once. Private names (a leading underscore) are refused: the benches time what the
-service exposes.
+service exposes. `observe_calls(owner, name, on_call)` likewise calls ``on_call()`` before each
+call of a public ``owner.name`` while a ``with`` block runs (to count calls, untimed), then puts
+the original back.
 
 `CpuTimers.time_loop(source)` times a `Daemon.run` loop from its source's side (``read`` is the
 `PairSource` protocol, service.io.cameras.base): ``source.read`` is the reads themselves, ``loop``
@@ -18,11 +20,35 @@ the daemon to stop.
 from __future__ import annotations
 
 import collections
+import contextlib
 import functools
 import threading
 import time
 
 from service.core.model import StereoPair
+
+
+def _check_public(name: str) -> None:
+    if name.startswith("_"):
+        raise ValueError(f"{name}: a private name; time the public call that reaches it")
+
+
+@contextlib.contextmanager
+def observe_calls(owner, name: str, on_call):
+    """Within the block, ``on_call()`` runs before every call of the public ``owner.name``."""
+    _check_public(name)
+    inner = getattr(owner, name)
+
+    @functools.wraps(inner)
+    def observed(*args, **kwargs):
+        on_call()
+        return inner(*args, **kwargs)
+
+    setattr(owner, name, observed)
+    try:
+        yield
+    finally:
+        setattr(owner, name, inner)
 
 
 class CpuTimers:
@@ -44,8 +70,7 @@ class CpuTimers:
 
     def wrap(self, owner, name: str, key: str | None = None) -> None:
         """Time every call of the public ``owner.name`` under ``key`` (default: the name)."""
-        if name.startswith("_"):
-            raise ValueError(f"{name}: a private name; time the public call that reaches it")
+        _check_public(name)
         key = key or name
         inner = getattr(owner, name)
         active = self._active.__dict__  # per thread: the keys being timed, for nested calls
