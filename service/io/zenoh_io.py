@@ -179,6 +179,12 @@ class ZenohOutput:
 
     # -- session ------------------------------------------------------------------------------
 
+    @property
+    def session(self) -> zenoh.Session | None:
+        """The open session, None until it opens (a client's is retried in the background) and
+        after `close`; others may declare on it (ROS 2's topics), only `close` closes it."""
+        return self._session
+
     def _open(self) -> None:
         session = open_session(self._zc)
         try:
