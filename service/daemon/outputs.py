@@ -204,8 +204,8 @@ class MavlinkOutput:
 
 
 def _session_of(zenoh_output):
-    # ZenohOutput keeps its session private; it is None until a client session opens (then fixed)
-    return getattr(zenoh_output, "_session", None) if zenoh_output is not None else None
+    # None until the Zenoh output's session opens (then fixed)
+    return zenoh_output.session if zenoh_output is not None else None
 
 
 class Outputs:
