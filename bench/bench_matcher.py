@@ -4,7 +4,8 @@
 
 Real Middlebury scenes (../shared/data/middlebury, else the vendored Tsukuba) resized to 320×240
 (64 disparities) and 640×480 (128 disparities), and at 320×240 also ``--boards`` rendered textured
-boards (issue 9's rig, f = 293 px, B = 16 cm, webcam-degraded; `bench.depth_boards`) at 1-2.5 m.
+boards (issue 9's rig, f = 293 px, B = 16 cm, webcam-degraded; `bench.depth_boards`) at 1-2.5 m
+and the camera-captured pairs of ../shared/data (ETH3D, KITTI) when present, each listed apart.
 Times are CPU time of this thread (`time.thread_time`: the daemon's budget is CPU, and other
 processes on a shared machine do not inflate it as much as wall time), the best of
 ``--batches`` batches of ``--repeat`` calls per scene, then the mean over the real scenes. Ratios
@@ -81,6 +82,18 @@ def sad_vectorised(left: np.ndarray, right: np.ndarray, ndisp: int, window: int 
     return costs.argmin(axis=0)
 
 
+def captured_pairs(width: int, height: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The camera-captured scenes of ../shared/data (two real cameras: ETH3D, KITTI), resized."""
+    shared = evaluation.SHARED_MIDDLEBURY.parent
+    pairs = []
+    for folder in sorted(p for root in ("eth3d", "kitti") for p in (shared / root).glob("*") if p.is_dir()):
+        scene = evaluation.load_scene(folder)
+        views = [cv2.resize(v, (width, height), interpolation=cv2.INTER_AREA) for v in (scene.left, scene.right)]
+        views = [cv2.cvtColor(v, cv2.COLOR_BGR2GRAY) if v.ndim == 3 else v for v in views]
+        pairs.append((f"captured {folder.parent.name}/{folder.name}", *views))
+    return pairs
+
+
 def rendered_boards(count: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """``count`` full frames of a textured board in front of a wall (issue 9's rig, 1-2.5 m)."""
     if count <= 0:
@@ -129,8 +142,8 @@ def main(argv=None) -> int:
             )
             for name, scene in scenes
         ]
-        boards = rendered_boards(args.boards) if width == 320 else []
-        for name, left, right in pairs + boards:
+        extra = rendered_boards(args.boards) + captured_pairs(width, height) if width == 320 else []
+        for name, left, right in pairs + extra:
             print(f"  {width}x{height} {name} ...", file=sys.stderr, flush=True)
             functions = {
                 "StereoBM(13)": lambda: stereo.disparity(left, right, method="bm", max_disparity=ndisp, window=13),
@@ -165,7 +178,7 @@ def main(argv=None) -> int:
             }
             for stage, seconds in raw.items():
                 measured[f"  CBMA {stage}"] = seconds
-            if not name.startswith("board"):  # the means are over the real scenes
+            if not name.startswith(("board", "captured")):  # the means are over the Middlebury scenes
                 for key, seconds in measured.items():
                     rows.setdefault(key, []).append(seconds)
             per_scene.append(
@@ -177,9 +190,9 @@ def main(argv=None) -> int:
             )
         print(f"\n{width}x{height}: StereoBM(13) / CBMA(13) per scene (x-Sobel cost, the default; plain SAD)")
         for name, ratio, ratio_sad in per_scene:
-            print(f"  {name:<20} {ratio:5.2f}  {ratio_sad:5.2f}")
+            print(f"  {name:<34} {ratio:5.2f}  {ratio_sad:5.2f}")
         reference = float(np.mean(rows["StereoBM(13)"]))
-        print(f"\n{width}x{height}, {ndisp} disparities (mean over the {len(folders)} real scenes)")
+        print(f"\n{width}x{height}, {ndisp} disparities (mean over the {len(folders)} Middlebury scenes)")
         print(f"{'':<22} {'ms/pair':>8} {'× StereoBM':>11} {'BM / this':>10}")
         order = (
             ["StereoBM(13)", "StereoSGBM(5)", "CBMA(13) total"]
