@@ -3,8 +3,9 @@
 Pure functions on arrays: nothing here opens a device or a file. This module is the matcher's
 interface (`disparity`, `cbma_stages`, `validate_pair`) and CBMA's driver; the stages live beside
 it: `service.stereo.prefilters` (Canny, the cost views), `service.stereo.sad_kernels` (block SAD),
-`service.stereo.interpolation` (block grid to pixels, `measured_mask`), `service.stereo.kernels`
-(the other numba kernels), `service.stereo.baselines` (StereoBM / SGBM) and
+`service.stereo.interpolation` (block grid to pixels, `measured_mask`),
+`service.stereo.refine_kernels` (the discontinuity refinement), `service.stereo.kernels` (the other
+numba kernels), `service.stereo.baselines` (StereoBM / SGBM) and
 `service.stereo.rows` (the rectification drift watch, `row_misalignment`).
 
 CBMA (Thaher & Hussein 2015, ``../shared/papers/cbma-…txt``) in four stages:
