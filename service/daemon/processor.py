@@ -350,6 +350,7 @@ class FrameProcessor:
                 max_disparity=self.max_disparity,
                 window=self.window,
                 adaptive=self.method == "cbma-adaptive",
+                keep=False,  # the map and the measured grid only: no copies of the other stages
                 **self._hot_options,
             )
             return st.disparity, st.filtered, st.near, int(st.step), int(st.half)

@@ -138,7 +138,7 @@ class CbmaResult:
 
     Disparities are float32 px (left x minus right x). Block (by, bx) of the nby × nbx grids is
     centred at pixel (``half`` + bx·``step``, ``half`` + by·``step``) and was matched on its
-    ``step`` × ``step`` cell. With ``keep=False`` the stage fields are None.
+    ``step`` × ``step`` cell. With ``keep=False`` the stage fields but ``filtered`` are None.
 
     Attributes
     ----------
@@ -304,7 +304,8 @@ def cbma_stages(
     adaptive : bool
         ``cbma-adaptive``: the Canny map picks each block's window.
     keep : bool
-        False: only the fields `disparity` needs are set (its fast path), the stages are None.
+        False: only the map, the too-close blocks, the layout and ``filtered`` (the daemon's fast
+        path); the other stages are None.
     timings : dict, optional
         Receives the CPU time (s, this thread) of the stages ``canny``, ``cost`` (the views'
         transform), ``sad``, ``interpolation`` (median, fill, bilinear/polynomial) and ``refine``.
@@ -444,8 +445,8 @@ def cbma_stages(
         result = sparse
     for by, bx in zip(*np.nonzero(near)):  # too close: +inf in the blocks' cells, whatever the filling put there
         result[by * step : (by + 1) * step, bx * step : (bx + 1) * step] = np.inf
-    if not keep:
-        return CbmaResult(disparity=result, near=near, step=step, half=half0)
+    if not keep:  # the measured block grid is small (and what the daemon reads besides the map)
+        return CbmaResult(disparity=result, near=near, step=step, half=half0, filtered=filtered.copy())
     if interpolated is getattr(ws, "full", None):
         interpolated = interpolated.copy()
     return CbmaResult(

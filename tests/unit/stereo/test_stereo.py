@@ -239,6 +239,16 @@ def test_canny_kernel_equals_its_plain_reference(shape, tsukuba):
         assert np.array_equal(edges, reference_canny(dx, dy, t_high, min_gradient))
 
 
+def test_fast_path_gives_the_map_and_the_measured_grid_of_the_full_run(tsukuba):
+    """``keep=False`` (the daemon's path) returns the same map, too-close blocks and measured grid."""
+    full = stereo.cbma_stages(tsukuba.left, tsukuba.right, max_disparity=16, window=13)
+    fast = stereo.cbma_stages(tsukuba.left, tsukuba.right, max_disparity=16, window=13, keep=False)
+    assert np.array_equal(full.disparity, fast.disparity, equal_nan=True)
+    assert np.array_equal(full.filtered, fast.filtered, equal_nan=True)
+    assert np.array_equal(full.near, fast.near)
+    assert fast.edges is None and fast.blocks is None and fast.interpolated is None
+
+
 def test_blocks_without_edges_are_not_matched_but_filled(texture):
     left, right = integer_pair(texture, 6, 280)
     left = left.copy()
