@@ -11,9 +11,12 @@ import numpy as np
 class StereoPair:
     """Two views taken together.
 
-    ``stamp_ns``: capture time, UNIX ns (mean of the two grabs); ``mono_ns``: the same instant on
+    ``stamp_ns``: capture time, UNIX ns (the left view's); ``mono_ns``: the same instant on
     ``time.monotonic_ns()`` (latency and serial ``t_ms``); ``frame``: index at the source;
-    ``skew_ns``: |left grab - right grab|; ``truth``: the scene's true objects (sim only);
+    ``skew_ns``: signed, the right view's capture time minus the left's (``right_ns - left_ns``;
+    positive: the right view was taken later); ``left_ns`` / ``right_ns``: each view's own capture
+    time, UNIX ns (None: not known apart, both at ``stamp_ns``); ``truth``: the scene's true
+    objects (sim only);
     ``encoded``: the two views as the source delivered them (JPEG bytes) when it had them, so a
     recording keeps exactly what the pipeline saw instead of encoding the pixels again.
     """
@@ -24,6 +27,8 @@ class StereoPair:
     mono_ns: int
     frame: int
     skew_ns: int = 0
+    left_ns: int | None = None
+    right_ns: int | None = None
     truth: tuple["TruthObject", ...] | None = None
     encoded: tuple[bytes, bytes] | None = field(default=None, repr=False, compare=False)
 

@@ -230,7 +230,7 @@ class Daemon:
                         self._status(time.monotonic(), notify=True)
                         next_status_s = time.monotonic() + period_s
                     continue
-                if max_skew_ns and pair.skew_ns > max_skew_ns:
+                if max_skew_ns and abs(pair.skew_ns) > max_skew_ns:
                     self.health.skew_dropped()
                     continue
                 first = self.counts["frames"] == 0
