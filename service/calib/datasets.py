@@ -13,6 +13,10 @@ import numpy as np
 
 from service.core.errors import CalibrationError
 
+# keys of a Middlebury 2014 calib.txt that ETH3D's two-view calib.txt does not have
+_MIDDLEBURY_ONLY = {"isint", "vmin", "vmax", "dyavg", "dymax"}
+# how a message names each format
+FORMAT_NAMES = {"middlebury": "Middlebury 2014", "eth3d": "ETH3D", "kitti": "KITTI"}
 _NUMBER = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
 
 
@@ -28,7 +32,9 @@ def parse_dataset_calibration(text: str, *, source: str = "calib.txt") -> dict:
     Formats:
 
     * Middlebury 2014 / ETH3D two-view ``calib.txt``: ``cam0=[f 0 cx; 0 f cy; 0 0 1]``, ``cam1=[…]``,
-      ``baseline=`` (mm), ``width=``, ``height=`` (``doffs`` = cam1's cx − cam0's).
+      ``baseline=`` (mm), ``width=``, ``height=`` (``doffs`` = cam1's cx − cam0's). ``format`` is
+      ``"eth3d"`` for ETH3D's layout (``ndisp`` but none of Middlebury's ``isint``, ``vmin``, ``vmax``,
+      ``dyavg``, ``dymax``; cam0 = cam1), else ``"middlebury"``.
     * KITTI (``calib_cam_to_cam.txt`` or the per-frame ``calib.txt``): ``P_rect_02``, ``P_rect_03``
       (3×4, the baseline from their last columns: ``B = (P2[0,3] − P3[0,3]) / f``, metres), the
       size from ``S_rect_02`` when present.
@@ -36,7 +42,7 @@ def parse_dataset_calibration(text: str, *, source: str = "calib.txt") -> dict:
     `CalibrationError` naming ``source`` and what is missing.
     """
     entries = _entries(text)
-    if "cam0" in entries:
+    if "cam0" in entries:  # "middlebury" or "eth3d": the same layout, told apart by their keys
         info = _middlebury(entries, source)
     elif "P_rect_02" in entries or "P2" in entries:
         info = _kitti(entries, source)
@@ -95,8 +101,9 @@ def _middlebury(entries: dict[str, str], source: str) -> dict:
         or abs(k1[1, 2] - k0[1, 2]) > 1e-6
     ):
         raise CalibrationError(f"{source}: cam0 and cam1 differ in focal length or cy (not a rectified pair)")
+    eth3d = "ndisp" in entries and not _MIDDLEBURY_ONLY & entries.keys() and np.array_equal(k0, k1)
     return {
-        "format": "middlebury",
+        "format": "eth3d" if eth3d else "middlebury",
         "f_px": float(k0[0, 0]),
         "cx": float(k0[0, 2]),
         "cy": float(k0[1, 2]),

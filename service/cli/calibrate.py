@@ -29,7 +29,7 @@ import numpy as np
 
 from service.calib.calibration import UNITS_CM, rectified_calibration, save_calibration
 from service.calib.chessboard import Board, PairCorners, calibrate_stereo, find_corners, match_orientation, parse_board
-from service.calib.datasets import parse_dataset_calibration
+from service.calib.datasets import FORMAT_NAMES, parse_dataset_calibration
 from service.calib.ros import calibration_from_ros, load_ros_camera_info
 from service.cli import calibrate_regression
 from service.cli.calibrate_live import run_live
@@ -489,7 +489,7 @@ def _rig_from_file(args: argparse.Namespace, size: tuple[int, int] | None) -> Re
             (cy + 0.5) * sx - 0.5,
             (cx_right + 0.5) * sx - 0.5,
         )
-    return RectifiedRig(size, f_px, cx, cy, cx_right, baseline_cm, f"{info['format']} {path}")
+    return RectifiedRig(size, f_px, cx, cy, cx_right, baseline_cm, f"{FORMAT_NAMES[info['format']]} {path}")
 
 
 # -- ROS import ---------------------------------------------------------------------------------------

@@ -117,6 +117,7 @@ def test_eth3d_calib_txt(tmp_path):
     assert load_calibration(out).image_size == (713, 434)
     assert (rect.focal_px, rect.cx, rect.cy) == (711.499, 376.135, 227.447)
     assert rect.baseline_cm == pytest.approx(5.99432)
+    assert json.loads(proc.stdout)["from"] == f"ETH3D {CALIBS / 'eth3d_terrace_calib.txt'}"  # not "middlebury"
 
 
 def test_middlebury_calib_txt_with_doffs_shifts_the_right_view(tmp_path):
@@ -124,6 +125,7 @@ def test_middlebury_calib_txt_with_doffs_shifts_the_right_view(tmp_path):
     proc = ranging("calibrate", "ideal", "--from", CALIBS / "middlebury_sword_calib.txt", "--out", out)
     assert proc.returncode == 0, proc.stderr
     assert "+515.172 px" in proc.stdout
+    assert f"(Middlebury 2014 {CALIBS / 'middlebury_sword_calib.txt'})" in proc.stdout
     cal = load_calibration(out)
     rect = cal.rectification()
     assert cal.image_size == (2884, 1956) and not rect.identity
