@@ -54,7 +54,8 @@ def register(subparsers) -> None:
     """Add this group's sub-commands to the ``ranging`` parser."""
     parser = subparsers.add_parser(
         "calibrate",
-        help="stereo calibration: chessboard pairs, ROS import, distance regression",
+        help="stereo calibration: chessboard pairs or cameras, ROS import, ideal (already rectified), "
+        "distance regression",
         description="Calibrate a stereo rig and store the result as an OpenCV YAML calibration file.",
     )
     sub = parser.add_subparsers(dest="calibrate_command", metavar="KIND", parser_class=type(parser))

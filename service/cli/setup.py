@@ -29,7 +29,8 @@ def register(subparsers) -> None:
     """Add ``setup`` to the ``ranging`` parser."""
     setup = subparsers.add_parser(
         "setup",
-        help="a robot's set-up from files: calibrate stereo -> table build -> table report (resumable)",
+        help="a robot's set-up on the cameras or from files: calibrate stereo -> table build -> table report "
+        "(resumable)",
         description="Chain the set-up steps from files into --out-dir: 1. the stereo calibration from --pairs "
         "(rig.yaml), 2. the floor table from the ribbon photo(s) as grabbed by the left camera, rectified through "
         "it (left_WxH.npz), 3. with --truth, the table's report (report.txt, errors.png). Each step writes its file "
@@ -58,7 +59,12 @@ def register(subparsers) -> None:
         metavar="PHOTO[@OFFSET[,START]]",
         help="the ribbon as the left camera grabs it (see `ranging table build`); live: grabbed when not given",
     )
-    setup.add_argument("--ribbon", default="scale2", metavar="RIBBON.toml", help="the ribbon laid (default scale2)")
+    setup.add_argument(
+        "--ribbon",
+        default="scale2",
+        metavar="RIBBON.toml",
+        help="the ribbon laid: a file or a shipped name (default scale2)",
+    )
     setup.add_argument("--truth", metavar="FILE", help="floor points u,v,distance_cm in the raw photos, for the report")
     setup.add_argument("--camera-id", default="left", metavar="ID")
     setup.add_argument("--out-dir", required=True, metavar="DIR")

@@ -78,7 +78,9 @@ def _add_build(sub) -> None:
         "from the camera's foot point (default: the ribbon file's start_cm).",
     )
     p.add_argument("images", nargs="+", metavar="IMAGE[@OFFSET[,START]]")
-    p.add_argument("--ribbon", required=True, metavar="RIBBON.toml")
+    p.add_argument(
+        "--ribbon", required=True, metavar="RIBBON.toml", help="ribbon file (or a shipped name: scale1, scale2)"
+    )
     p.add_argument("--out", metavar="TABLE", help="table file (default calibration_tables/<camera-id>_<W>x<H>.npz)")
     p.add_argument("--camera-id", default="", metavar="ID", help="recorded in the table")
     p.add_argument(

@@ -168,7 +168,7 @@ def load_rig_calibration(config, sim=None) -> StereoCalibration:
     else:
         raise ConfigError(
             "calibration: a calibration file is needed for camera and file: sources "
-            "(`ranging calibrate stereo`), e.g. --set calibration=/etc/ranging/calibration.yaml"
+            "(`ranging calibrate stereo`), e.g. --set calibration=/var/lib/ranging/rig.yaml"
         )
     if tuple(calibration.image_size) != size:
         raise CalibrationError(

@@ -185,6 +185,8 @@ class Daemon:
         self.announce(
             f"zenoh: {cfg.zenoh.mode} on {endpoints}; keys ranging/{cfg.robot_id}/objects|sectors|status"
             + ("|sim/truth" if self.sim is not None else "")
+            + f", liveliness token ranging/{cfg.robot_id}/alive, queryable ranging/{cfg.robot_id}/range"
+            "?u=U;v=V or ?roi=X0,Y0,X1,Y1"
         )
         if cfg.zenoh.listen:
             self.announce(f"watch: {_ranging_command()} listen --robot {cfg.robot_id} --connect {cfg.zenoh.listen[0]}")

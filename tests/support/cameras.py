@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tests.conftest import shared_path
+from tests.conftest import VENDORED, shared_path
 
 SCENES = ("tsukuba", "venus", "teddy", "cones", "sawtooth", "bull", "poster", "barn1")
 
@@ -18,7 +18,9 @@ def real_views(count: int, *, grey: bool = False, size=(320, 240)) -> list[tuple
     """Distinct real stereo pairs: Middlebury scenes cropped to ``size`` (one scene per frame)."""
     out = []
     for k in range(count):
-        folder = shared_path("middlebury", SCENES[k % len(SCENES)])
+        name = SCENES[k % len(SCENES)]
+        vendored = VENDORED / "middlebury" / name  # Tsukuba is in every clone
+        folder = vendored if vendored.is_dir() else shared_path("middlebury", name)
         flag = cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR
         left = cv2.imread(str(folder / "left.png"), flag)
         right = cv2.imread(str(folder / "right.png"), flag)

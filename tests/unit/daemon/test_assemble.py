@@ -145,7 +145,11 @@ def test_a_calibration_without_a_table_gives_stereo_only_parts(tmp_path, no_devi
 
 def _bad_case(tmp_path, case: str):
     if case == "no calibration":
-        return _file_config(), ConfigError, "a calibration file is needed"
+        return (
+            _file_config(),
+            ConfigError,
+            "a calibration file is needed.*e.g. --set calibration=/var/lib/ranging/rig.yaml",
+        )
     if case == "missing calibration":
         return _file_config(f"calibration={tmp_path / 'missing.yaml'}"), CalibrationError, "calibration file not found"
     if case == "calibration of another size":
