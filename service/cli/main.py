@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "service.cli.table",  # table build | lookup | report | ribbon
     "service.cli.daemon",  # serve
     "service.cli.tools",  # listen, record
+    "service.cli.sim",  # sim chessboard
 )
 
 EXIT_USAGE = 2

@@ -20,9 +20,11 @@ from calibration_tables.table import DEFAULT_LATERAL_MARGIN_CM, load_table
 from service.calib.calibration import StereoCalibration, load_calibration
 from service.cli import setup_live
 from service.cli import table as table_cli
-from service.cli.calibrate import run_stereo
+from service.cli.calibrate import find_pair_files, run_stereo
 from service.core.errors import CameraError
 from service.core.fileio import atomic_write_text, check_writable
+
+SQUARE_NEEDED = "--square is needed to calibrate (the side of one chessboard square, in --units)"
 
 
 def register(subparsers) -> None:
@@ -112,7 +114,14 @@ def _check_args(args: argparse.Namespace, out_dir: Path, calib: Path) -> bool:
     if live and not args.right:
         raise ValueError("--left needs --right: the set-up runs on both cameras")
     if not live and args.pairs is None and not calib.exists():
-        raise ValueError("give the chessboard pairs (--pairs DIR) or the cameras (--left URL --right URL)")
+        raise ValueError(
+            f"give the chessboard pairs (--pairs DIR) or the cameras (--left URL --right URL), or put a "
+            f"calibration in {calib}; no pairs at hand: `ranging sim chessboard --out DIR` renders some"
+        )
+    if args.pairs is not None and not calib.exists():
+        if args.square is None:
+            raise ValueError(SQUARE_NEEDED)
+        find_pair_files(args.pairs)  # a missing or empty folder: one line before any step
     if not live and not args.ribbon_photo:
         raise ValueError("--ribbon-photo is needed without cameras (--left/--right grab it)")
     if not live and args.check_distance_cm is not None:
@@ -126,10 +135,11 @@ def _calibration_step(
     """1. The stereo calibration: ``rig.yaml`` as found, or calibrated from the pairs or the cameras."""
     if calib.exists():
         cal = load_calibration(calib)  # a broken file stops here, named
-        say(f"1/{steps} calibration: {calib} exists, skipped (delete it to calibrate again)")
+        unread = f"; --pairs {args.pairs} not read" if args.pairs is not None else ""
+        say(f"1/{steps} calibration: {calib} exists, skipped (delete it to calibrate again{unread})")
         return cal
     if args.square is None:
-        raise ValueError("--square is needed to calibrate (the side of one chessboard square, in --units)")
+        raise ValueError(SQUARE_NEEDED)
     where = f"chessboard pairs in {args.pairs}"
     if live:
         where = f"the chessboard live from {args.left} and {args.right} (20-30 poses over the whole view)"
