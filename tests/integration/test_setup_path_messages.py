@@ -99,37 +99,42 @@ def test_an_atomic_write_that_fails_names_the_folder_not_a_temp_file():
     assert ".rig.yaml." not in str(caught.value)
 
 
-def _as_nobody(cmd: list[str]) -> list[str] | None:
-    if os.geteuid() != 0:
-        return cmd
-    if shutil.which("setpriv") is None:
-        return None
-    return ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", *cmd]
+# The child imports the checkout while it may still read it, then gives up root: a clone inside a
+# 0700 folder (a home folder, a private temporary folder) is unreadable to `nobody`, so a child
+# started as `nobody` could not even import `service`. As another user it needs no file of the
+# checkout (check_writable runs before the inputs are read).
+_AS_NOBODY = """
+import os, sys
+from service.cli.main import build_parser, main
+build_parser()  # imports every command module
+if os.geteuid() == 0:
+    os.setgroups([])
+    os.setgid(65534)
+    os.setuid(65534)
+sys.exit(main(sys.argv[1:]))
+"""
 
 
 @pytest.mark.system
 def test_a_state_folder_of_another_user_fails_before_the_work_naming_it():
-    """/var/lib/ranging is ranging:ranging 0750: a user's --out there fails at once, naming it."""
-    state = Path(tempfile.mkdtemp(prefix="ranging-state-"))  # root-owned 0700, as a service's folder
-    state.chmod(0o750)
+    """/var/lib/ranging is ranging:ranging 0750: a user's --out there fails at once, naming it.
+
+    As root the child drops to `nobody` after its imports; as any other user the folder is made
+    read-only to its owner (0500), which the kernel refuses alike.
+    """
+    state = Path(tempfile.mkdtemp(prefix="ranging-state-"))  # 0700, as a service's folder
+    state.chmod(0o750 if os.geteuid() == 0 else 0o500)
     try:
-        cmd = _as_nobody(
-            [
-                sys.executable,
-                "-m",
-                "service",
-                "disparity",
-                str(TSUKUBA / "left.png"),
-                str(TSUKUBA / "right.png"),
-                "--out",
-                str(state / "d.png"),
-            ]
-        )
-        if cmd is None:
-            pytest.skip("root without setpriv")
+        args = ["disparity", str(TSUKUBA / "left.png"), str(TSUKUBA / "right.png"), "--out", str(state / "d.png")]
         env = dict(os.environ, PYTHONPATH=str(fk.ROOT), NUMBA_CACHE_DIR=tempfile.gettempdir(), HOME="/nonexistent")
         result = subprocess.run(
-            cmd, cwd="/", env=env, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL
+            [sys.executable, "-c", _AS_NOBODY, *args],
+            cwd="/",
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            stdin=subprocess.DEVNULL,
         )
         line = fk.one_clear_error(result)
         assert line == (
@@ -137,7 +142,9 @@ def test_a_state_folder_of_another_user_fails_before_the_work_naming_it():
             f"choose a folder you can write, e.g. --out ~/ranging/d.png"
         )
         assert "wrote" not in result.stdout  # the disparity was not computed
+        assert list(state.iterdir()) == []
     finally:
+        state.chmod(0o700)
         shutil.rmtree(state)
 
 
