@@ -16,7 +16,7 @@ from pathlib import Path
 
 from calibration_tables.table import save_table
 from service.calib.calibration import save_calibration
-from service.cli.tools import _check_limits
+from service.cli.limits import check_limits
 from service.core.errors import CameraError, ConfigError
 from service.core.fileio import check_writable
 from service.daemon.assemble import load_floor_table, load_rig_calibration
@@ -45,7 +45,7 @@ def record_mcap(
     Stops as `record` does; the file appears (renamed into place) when the recording ends, also
     on an error or Ctrl-C.
     """
-    _check_limits(count, seconds)
+    check_limits(count, seconds)
     out = Path(out)
     if out.exists():
         raise CameraError(f"{out}: already exists (choose a new file name)")

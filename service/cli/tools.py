@@ -41,6 +41,7 @@ from typing import Any, TextIO
 
 import cv2
 
+from service.cli.limits import check_limits
 from service.core.config import DEMO_ZENOH_ENDPOINT, ZenohConfig, load_config
 from service.core.errors import CameraError, ConfigError
 from service.core.fileio import atomic_write_bytes, atomic_write_text, check_writable
@@ -103,13 +104,6 @@ def register(subparsers) -> None:
 # record
 
 
-def _check_limits(count: int | None, seconds: float | None) -> None:
-    if count is not None and count < 1:
-        raise ValueError(f"--count must be >= 1, got {count}")
-    if seconds is not None and not (seconds > 0 and math.isfinite(seconds)):
-        raise ValueError(f"--seconds must be > 0, got {seconds}")
-
-
 def _stamps_text(rows: list[tuple[int, int]]) -> str:
     return "index,stamp_ns\n" + "".join(f"{i},{s}\n" for i, s in rows)
 
@@ -137,7 +131,7 @@ def record(
     set. Each PNG is written atomically; stamps.csv (and truth.csv) every STAMPS_EVERY pairs and
     at the end.
     """
-    _check_limits(count, seconds)
+    check_limits(count, seconds)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise CameraError(f"{out}: exists and is not a folder")
@@ -198,7 +192,7 @@ def run_record(args: argparse.Namespace) -> int:
     from service.cli.record_mcap import run_record_mcap
     from service.io.cameras import open_pair_source
 
-    _check_limits(args.count, args.seconds)
+    check_limits(args.count, args.seconds)
     config = _record_config(args)
     stop = threading.Event()
     if str(args.out).endswith(".mcap"):
@@ -461,7 +455,7 @@ def run_listen(args: argparse.Namespace) -> int:
     for endpoint in args.connect or ():
         if _check_endpoint(endpoint):
             raise ConfigError(f"--connect {endpoint!r}: must be {_check_endpoint(endpoint)}")
-    _check_limits(args.count, args.seconds)
+    check_limits(args.count, args.seconds)
     if not (args.wait >= 0 and math.isfinite(args.wait)):
         raise ValueError(f"--wait must be >= 0 seconds, got {args.wait}")
     zc = _listen_zenoh(args)

@@ -5,12 +5,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from service.detect.obstacles import Obstacle
+from typing import Protocol, TypeVar
 
 __all__ = ["ObstacleTrack", "ObstacleTracker", "ObstacleTracks"]
+
+
+class Placed(Protocol):
+    """What the tracker reads of an obstacle (`service.detect.obstacles.Obstacle`, a frozen dataclass
+    it copies with ``id`` set)."""
+
+    distance_cm: float
+    forward_cm: float
+    lateral_cm: float
+    id: int
+
+
+T = TypeVar("T", bound=Placed)  # an obstacle type
 
 
 @dataclass(frozen=True)
@@ -45,7 +55,7 @@ class ObstacleTracker:
     gate_rel: float = 0.15
     max_missed: int = 5
 
-    def update(self, state: ObstacleTracks | None, obstacles: list[Obstacle]) -> tuple[ObstacleTracks, list[Obstacle]]:
+    def update(self, state: ObstacleTracks | None, obstacles: list[T]) -> tuple[ObstacleTracks, list[T]]:
         """Ids for this frame's ``obstacles`` → (next state, the obstacles with ``id`` set, same order)."""
         state = ObstacleTracks() if state is None else state
         tracks = list(state.tracks)

@@ -41,8 +41,8 @@ def _unit(module: str) -> str | None:
     return parts[0] if parts[0] in SOURCE_PACKAGES else None
 
 
-def _module_name(path: Path) -> str:
-    rel = path.relative_to(ROOT).with_suffix("")
+def _module_name(path: Path, root: Path = ROOT) -> str:
+    rel = path.relative_to(root).with_suffix("")
     parts = list(rel.parts)
     if parts[-1] == "__init__":
         parts.pop()
@@ -138,3 +138,78 @@ def test_numba_kernels_live_in_kernel_files():
         if "kernels" not in p.stem and ("@njit" in (text := p.read_text()) or "@numba.njit" in text)
     ]
     assert not offenders, offenders
+
+
+def _imported_modules(path: Path, modules: set[str], root: Path) -> set[str]:
+    """The project modules ``path`` imports, by their dotted names: every import statement (module
+    level, in a function, under `if TYPE_CHECKING:`), relative ones resolved; ``from P import x``
+    counts as P.x when that is a module, else as P."""
+    name = _module_name(path, root)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names if alias.name in modules)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                parts = package.split(".")
+                base = parts[: len(parts) - node.level + 1]
+                source = ".".join(base + ([node.module] if node.module else []))
+            else:
+                source = node.module or ""
+            for alias in node.names:
+                if f"{source}.{alias.name}" in modules:
+                    found.add(f"{source}.{alias.name}")
+                elif source in modules:
+                    found.add(source)
+    found.discard(name)
+    return found
+
+
+def import_circles(paths, root: Path = ROOT) -> list[list[str]]:
+    """The import circles among the modules in ``paths`` (under ``root``): each strongly connected set
+    of two or more modules (Tarjan), sorted."""
+    files = {_module_name(p, root): p for p in paths}
+    graph = {name: sorted(_imported_modules(p, set(files), root)) for name, p in files.items()}
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    circles = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            members = stack[stack.index(v) :]
+            del stack[stack.index(v) :]
+            if len(members) > 1:
+                circles.append(sorted(members))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(circles)
+
+
+def test_no_import_circles_between_modules():
+    """Inside a package and across them: a circle works only by import order (or not at all)."""
+    circles = import_circles(_source_files())
+    assert not circles, "import circles:\n" + "\n".join(" ↔ ".join(c) for c in circles)
+
+
+def test_the_circle_finder_finds_a_circle(tmp_path):
+    """The finder itself, on a package written for it: a ↔ b (one import lazy, one for annotations
+    only, one relative) and c, which imports a but is in no circle."""
+    package = tmp_path / "pkg"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "a.py").write_text("def f():\n    from pkg.b import g\n")
+    (package / "b.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from . import a\n")
+    (package / "c.py").write_text("from pkg import a\n")
+    assert import_circles(sorted(package.glob("*.py")), tmp_path) == [["pkg.a", "pkg.b"]]
