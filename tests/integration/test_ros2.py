@@ -2,7 +2,8 @@
 
 Oracles, none of them the project's encoder: rmw_zenoh's own design doc (literal keys and
 tokens), rosbags (CDR decoding and RIHS01 hashes, from a typestore this file builds itself),
-zenoh-ext's serializer (the attachment), libxxhash (the GID hash) and hashes that rosidl generated.
+zenoh-ext's serializer (the attachment), xxHash's test vectors and libxxhash (the GID hash) and
+hashes that rosidl generated.
 Real Zenoh sessions: a router on 127.0.0.1 inside the test, scouting off.
 """
 
@@ -234,6 +235,29 @@ def test_xxh3_128_matches_libxxhash():
     for n in [*range(0, 260), 511, 512, 1023, 1024, 1025, 2048, 2049, 4100]:
         data = bytes(rng.randrange(256) for _ in range(n))
         assert rm.xxh3_128(data) == oracle(data), n
+
+
+def test_xxh3_128_known_vectors():
+    # xxHash's own sanity vector (xsum_sanity_check.c, XXH128 of the empty input, seed 0) and the
+    # `xxh128sum` of "abc": (low64, high64)
+    assert rm.xxh3_128(b"") == (0x6001C324468D497F, 0x99AA06D3014798D8)
+    assert rm.xxh3_128(b"abc") == (0x78AF5F94892F3950, 0x06B05AB6733A6185)
+
+
+def test_gid_of_a_publisher_token_is_the_known_one():
+    # the bytes libxxhash 0.8.1's XXH3_128bits gives for this token, low64 then high64 little endian
+    token = rm.publisher_token(
+        0,
+        "8b20917502ee955ac4476e0266340d5c",
+        0,
+        1,
+        "/robot1",
+        "ranging",
+        "/robot1/ranging/scan",
+        rm.LASER_SCAN,
+        "::,:,:,:,,",
+    )
+    assert rm.entity_gid(token).hex() == "518ffcfd6e6de0dc419b2ef402ed076c"
 
 
 def test_gid_is_rmw_zenohs_hash_of_the_token():
