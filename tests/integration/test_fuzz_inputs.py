@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import math
 import os
 import signal
 import string
@@ -210,14 +209,7 @@ TOML_VALUES = st.recursive(
 )
 
 
-def _toml(value) -> str:
-    if isinstance(value, float) and not math.isfinite(value):
-        return "nan"
-    if isinstance(value, str):
-        return '"' + value.encode("unicode_escape").decode("ascii").replace('"', '\\"') + '"'
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml(v) for v in value) + "]"
-    return fk.toml_value(value)
+_toml = fk.toml_value  # tomli-w (±inf as inf, -inf)
 
 
 CONFIG_TEXT = st.one_of(

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 import msgpack
+import tomli_w
 import zenoh
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -198,30 +199,20 @@ class NotifySocket:
 
 
 def toml_value(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(toml_value(v) for v in value) + "]"
-    raise TypeError(value)
+    """``value`` as TOML has it after ``key = `` (written by tomli-w)."""
+    return tomli_w.dumps({"v": value}).removeprefix("v = ").rstrip("\n")
 
 
 def write_config(path: Path, settings: dict) -> Path:
-    """A TOML file from ``{"section.key": value}`` / ``{"key": value}`` settings."""
-    top, sections = [], {}
+    """A TOML file (written by tomli-w) from ``{"section.key": value}`` / ``{"key": value}`` settings."""
+    document: dict = {}
     for key, value in settings.items():
-        if "." in key:
-            section, name = key.rsplit(".", 1)
-            sections.setdefault(section, []).append(f"{name} = {toml_value(value)}")
-        else:
-            top.append(f"{key} = {toml_value(value)}")
-    text = "\n".join(top) + "\n"
-    for section, lines in sections.items():
-        text += f"\n[{section}]\n" + "\n".join(lines) + "\n"
-    path.write_text(text)
+        *sections, name = key.split(".")
+        table = document
+        for section in sections:
+            table = table.setdefault(section, {})
+        table[name] = value
+    path.write_text(tomli_w.dumps(document))
     return path
 
 

@@ -6,6 +6,7 @@ import dataclasses
 import string
 
 import pytest
+import tomli_w
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -255,26 +256,13 @@ def test_garbage_files_are_config_errors_never_crashes(tmp_path_factory, data):
         assert isinstance(config, Config)
 
 
-def toml_value(value):
-    """A TOML inline value (None where TOML has no such value)."""
-    import json
-    import math
-
-    if value is None:
-        return None
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf") if math.isinf(value) else repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)
+def _has_none(value) -> bool:
+    """TOML has no null: such values are left out of the file."""
     if isinstance(value, list):
-        items = [toml_value(v) for v in value]
-        return None if None in items else "[" + ", ".join(items) + "]"
-    items = {k: toml_value(v) for k, v in value.items()}
-    return None if None in items.values() else "{" + ", ".join(f"{k} = {v}" for k, v in items.items()) + "}"
+        return any(_has_none(v) for v in value)
+    if isinstance(value, dict):
+        return any(_has_none(v) for v in value.values())
+    return value is None
 
 
 @settings(max_examples=150, deadline=None)
@@ -298,8 +286,7 @@ def toml_value(value):
 )
 def test_well_formed_toml_with_wrong_values_is_a_config_error(tmp_path_factory, table):
     path = tmp_path_factory.mktemp("cfg") / "typed.toml"
-    lines = [f"{key} = {toml_value(value)}" for key, value in table.items() if toml_value(value) is not None]
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text(tomli_w.dumps({key: value for key, value in table.items() if not _has_none(value)}))
     try:
         load_config(path)
     except ConfigError as exc:
