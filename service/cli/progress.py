@@ -6,7 +6,8 @@ import sys
 
 
 class Progress:
-    """One status line on stderr: rewritten in place on a terminal, else a line every few updates."""
+    """One status line on stderr: rewritten in place on a terminal, else a line every ``every``
+    updates (0: only the forced ones). The CLI's one progress line (set-up steps, ``evaluate``)."""
 
     def __init__(self, stream=None, *, every: int = 5) -> None:
         self.stream = stream if stream is not None else sys.stderr
@@ -20,7 +21,7 @@ class Progress:
         if self.tty:
             self.stream.write("\r\x1b[K" + text)
             self._open = True
-        elif force or self._n % self.every == 0:
+        elif force or (self.every and self._n % self.every == 0):
             self.stream.write(text + "\n")
         self.stream.flush()
 
@@ -32,8 +33,9 @@ class Progress:
         self.stream.write(text + "\n")
         self.stream.flush()
 
-    def done(self) -> None:
+    def done(self, *, clear: bool = False) -> None:
+        """Ends the status line: kept on its own line, or wiped (``clear``) on a terminal."""
         if self._open:
-            self.stream.write("\n")
+            self.stream.write("\r\x1b[K" if clear else "\n")
             self._open = False
         self.stream.flush()

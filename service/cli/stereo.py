@@ -19,13 +19,13 @@ import argparse
 import io
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from service.cli.progress import Progress
 from service.core.fileio import atomic_write_bytes, check_writable
 from service.stereo import evaluation
 from service.stereo import matcher as stereo
@@ -273,19 +273,15 @@ def run_evaluate(args: argparse.Namespace) -> int:
     folders = evaluation.find_scenes(args.scenes) if args.scenes else evaluation.default_scene_dirs()
     cv2.setNumThreads(1)  # one thread: the times compare like with like (and with the daemon's budget)
 
-    tty = sys.stderr.isatty()
+    line = Progress(every=0)  # on a terminal one self-overwriting line, in a log one line per job
 
     def progress(message: str, first: bool = True) -> None:
-        if tty:  # one self-overwriting line
-            print(f"\r\033[Kevaluate: {message}", end="", file=sys.stderr, flush=True)
-        elif first:  # a log: one line per job
-            print(f"evaluate: {message}", file=sys.stderr, flush=True)
+        line.update(f"evaluate: {message}", force=first)
 
     scenes = [evaluation.load_scene(folder) for folder in folders]
     progress(f"{len(scenes)} scene(s) loaded")
     report = evaluation.evaluate(scenes, method=args.method, windows=windows, progress=progress)
-    if tty:
-        print("\r\033[K", end="", file=sys.stderr, flush=True)
+    line.done(clear=True)
     if args.json:
         print(json.dumps(_json_safe(report), indent=1))
     else:

@@ -160,6 +160,41 @@ def test_cli_evaluate_text_table():
     proc = run_cli("evaluate", str(TSUKUBA), "--windows", "11,13", "--method", "cbma-adaptive")
     assert proc.returncode == 0, proc.stderr
     assert "bad>1px %" in proc.stdout and "cbma-adaptive" in proc.stdout and "sgbm" in proc.stdout
+    # in a log (stderr a pipe): one progress line per job, no terminal codes
+    lines = proc.stderr.splitlines()
+    assert lines[0] == "evaluate: 1 scene(s) loaded" and len(lines) >= 4, proc.stderr
+    assert all(line.startswith("evaluate: [") for line in lines[1:]) and "\x1b" not in proc.stderr
+
+
+def test_progress_line_on_a_terminal_and_in_a_log():
+    """service.cli.progress.Progress, the CLI's one progress line, on a real pseudo-terminal and a file."""
+    import io
+    import os
+    import pty
+
+    from service.cli.progress import Progress
+
+    master, slave = pty.openpty()
+    with open(slave, "w", closefd=True) as terminal:
+        line = Progress(terminal, every=0)
+        line.update("a")
+        line.update("b")
+        line.done(clear=True)
+        os.set_blocking(master, False)
+        shown = os.read(master, 1024).decode()
+    os.close(master)
+    assert shown == "\r\x1b[Ka\r\x1b[Kb\r\x1b[K"
+    log = io.StringIO()
+    line = Progress(log, every=0)
+    for text, force in (("a", True), ("b", False), ("c", True)):
+        line.update(text, force=force)
+    line.done(clear=True)
+    assert log.getvalue() == "a\nc\n"
+    log = io.StringIO()
+    line = Progress(log)  # every 5th update in a log
+    for k in range(11):
+        line.update(str(k))
+    assert log.getvalue() == "4\n9\n"
 
 
 @pytest.mark.system
