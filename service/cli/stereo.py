@@ -114,22 +114,21 @@ def read_image(path: str, name: str) -> np.ndarray:
 
 
 def encode_pfm(disparity: np.ndarray) -> bytes:
-    """PFM bytes of a float32 map: little-endian (scale -1), bottom row first, invalid = +inf."""
-    data = np.where(np.isfinite(disparity), disparity, np.inf).astype("<f4")
-    height, width = data.shape
-    return f"Pf\n{width} {height}\n-1.0\n".encode("ascii") + np.ascontiguousarray(data[::-1]).tobytes()
+    """PFM bytes of a float32 map, by OpenCV: this machine's byte order (scale -1 little endian),
+    bottom row first, invalid (NaN, -inf) = +inf."""
+    data = np.ascontiguousarray(np.where(np.isfinite(disparity), disparity, np.inf), dtype=np.float32)
+    ok, encoded = cv2.imencode(".pfm", data)
+    if not ok:  # pragma: no cover - OpenCV writes any 2-D float32 array
+        raise ValueError("OpenCV could not encode the PFM")
+    return encoded.tobytes()
 
 
 def decode_pfm(data: bytes) -> np.ndarray:
-    """A one-channel PFM back to float32 (inf stays inf); for tests and tools."""
-    parts = data.split(b"\n", 3)
-    if len(parts) < 4 or parts[0].strip() != b"Pf":
+    """A one-channel PFM (either byte order) back to float32 by OpenCV (inf stays inf); for tests and tools."""
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data[:2] == b"Pf" else None
+    if image is None or image.ndim != 2 or image.dtype != np.float32:
         raise ValueError("not a one-channel PFM")
-    width, height = (int(v) for v in parts[1].split())
-    scale = float(parts[2])
-    dtype = "<f4" if scale < 0 else ">f4"
-    values = np.frombuffer(parts[3][: width * height * 4], dtype=dtype).reshape(height, width)
-    return values[::-1].astype(np.float32)
+    return image
 
 
 def parse_range(text: str | None) -> tuple[float, float] | None:

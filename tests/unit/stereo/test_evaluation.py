@@ -135,10 +135,27 @@ def test_parse_windows():
 def test_pfm_round_trip():
     disp = np.array([[1.5, np.nan], [3.25, 4.0], [0.0, 7.0]], np.float32)
     data = encode_pfm(disp)
-    assert data.startswith(b"Pf\n2 3\n-1.0\n")
+    # read by hand as the PFM spec lays it out: "Pf", width height, scale < 0 = little endian,
+    # then the rows bottom first
+    kind, size, scale, body = data.split(b"\n", 3)
+    assert (kind, size, float(scale)) == (b"Pf", b"2 3", -1.0)
+    by_hand = np.frombuffer(body, "<f4").reshape(3, 2)[::-1]
+    np.testing.assert_array_equal(by_hand, np.where(np.isnan(disp), np.inf, disp))
     back = decode_pfm(data)
+    assert back.dtype == np.float32
     np.testing.assert_array_equal(back[np.isfinite(disp)], disp[np.isfinite(disp)])
     assert np.isinf(back[0, 1])
+
+
+def test_pfm_of_either_byte_order_reads_alike():
+    """OpenCV's reader: scale > 0 is big endian, < 0 little endian (the PFM spec); bottom row first."""
+    disp = np.array([[1.5, np.inf, 2.0], [3.25, 4.0, 60.125]], np.float32)
+    for scale, order in ((b"1.0", ">f4"), (b"-1.0", "<f4")):
+        data = b"Pf\n3 2\n" + scale + b"\n" + np.ascontiguousarray(disp[::-1]).astype(order).tobytes()
+        np.testing.assert_array_equal(decode_pfm(data), disp)
+    for bad in (b"PF\n1 1\n-1.0\n" + bytes(12), b"P5\n1 1\n255\n\x00", b"", b"Pf\n2 2\n-1.0\n"):
+        with pytest.raises(ValueError, match="not a one-channel PFM"):
+            decode_pfm(bad)
 
 
 # -- CLI ---------------------------------------------------------------------------------------
