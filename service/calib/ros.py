@@ -1,4 +1,4 @@
-"""ROS ``camera_info`` YAML files: parsed, turned into a `StereoCalibration` (a left/right pair), and
+"""ROS ``camera_info`` YAML files: parsed (ruamel.yaml), turned into a `StereoCalibration` (a left/right pair), and
 written from one (projection matrices in metres, as ROS expects)."""
 
 from __future__ import annotations
@@ -6,30 +6,41 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from service.calib.calibration import UNITS_CM, StereoCalibration, q_from_projections
-from service.calib.filestorage import cv_reason
 from service.core.errors import CalibrationError
 
 ROS_DISTORTION_MODELS = {"plumb_bob": (4, 5), "rational_polynomial": (8,)}
 
 
-def _ros_matrix(fs: cv2.FileStorage, key: str, shape: tuple[int, int] | None, where: str) -> np.ndarray:
-    node = fs.getNode(key)
-    if node.empty():
-        raise CalibrationError(f"{where}: missing {key}")
-    data_node = node.getNode("data") if node.isMap() else node
-    if not data_node.isSeq():
+def _line(container, key) -> str:
+    """`` line N`` of ``key`` (a mapping key or a sequence index) in the parsed YAML, 1-based; "" when unknown."""
+    try:
+        row = container.lc.key(key)[0] if isinstance(container, dict) else container.lc.item(key)[0]
+    except (AttributeError, KeyError, IndexError, TypeError):
+        return ""
+    return f" line {row + 1}"
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _ros_matrix(doc: dict, key: str, shape: tuple[int, int] | None, source: str) -> np.ndarray:
+    if key not in doc:
+        raise CalibrationError(f"{source}: missing {key}")
+    where = f"{source}{_line(doc, key)}"
+    node = doc[key]
+    data = node.get("data") if isinstance(node, dict) else node
+    if isinstance(node, dict) and "data" in node:
+        where = f"{source}{_line(node, 'data')}"
+    if not isinstance(data, list):
         raise CalibrationError(f"{where}: {key} has no data list")
-    values = []
-    for i in range(data_node.size()):
-        item = data_node.at(i)
-        if not (item.isReal() or item.isInt()):
-            raise CalibrationError(f"{where}: {key} data[{i}] is not a number")
-        values.append(item.real())
-    arr = np.array(values, dtype=np.float64)
+    for i, item in enumerate(data):
+        if not _number(item):
+            raise CalibrationError(f"{source}{_line(data, i) or _line(doc, key)}: {key} data[{i}] is not a number")
+    arr = np.array([float(v) for v in data], dtype=np.float64)
     if not np.all(np.isfinite(arr)):
         raise CalibrationError(f"{where}: {key} has non-finite values")
     if shape is None:
@@ -41,51 +52,70 @@ def _ros_matrix(fs: cv2.FileStorage, key: str, shape: tuple[int, int] | None, wh
     return arr.reshape(shape)
 
 
+def _load_yaml(text: str, source: str):
+    """The YAML document (ruamel.yaml's round-trip loader: block and flow style, anchors and aliases,
+    the line of every key kept); `CalibrationError` naming ``source`` and the line when it is not YAML."""
+    from ruamel.yaml import YAML
+    from ruamel.yaml.error import MarkedYAMLError, YAMLError
+
+    body = text.lstrip("\ufeff")
+    if body.startswith("%YAML:"):  # OpenCV FileStorage's directive, not YAML's: a comment (lines kept)
+        body = "#" + body
+    try:
+        return YAML(typ="rt", pure=True).load(body)
+    except MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        at = f" line {mark.line + 1}" if mark is not None else ""
+        raise CalibrationError(f"{source}{at}: not a readable YAML file ({exc.problem or exc.context})") from None
+    except (YAMLError, ValueError, RecursionError) as exc:
+        raise CalibrationError(
+            f"{source}: not a readable YAML file ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
+        ) from None
+
+
 def parse_ros_camera_info(text: str, *, source: str = "camera_info") -> dict:
-    """Parse a ROS ``camera_info`` YAML (as written by ``camera_calibration``).
+    """Parse a ROS ``camera_info`` YAML (as written by ``camera_calibration``, or any other YAML
+    writer: block-style sequences, anchors and aliases are fine).
 
     Returns ``{"width", "height", "K" (3×3), "D" (1×N), "R" (3×3), "P" (3×4), "distortion_model",
-    "camera_name"}``; `CalibrationError` naming ``source`` for anything missing or malformed.
+    "camera_name"}``; `CalibrationError` naming ``source`` (and the line, where there is one) for
+    anything missing or malformed.
     """
-    body = text.lstrip("\ufeff")
-    if not body.lstrip().startswith("%YAML"):
-        body = "%YAML:1.0\n" + body  # FileStorage needs the directive; ROS files have none
-    try:
-        fs = cv2.FileStorage(body, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
-    except (cv2.error, SystemError) as exc:
-        raise CalibrationError(f"{source}: not a readable YAML file ({cv_reason(exc.__cause__ or exc)})") from None
-    try:
-        if not fs.isOpened() or not fs.root().isMap():
-            raise CalibrationError(f"{source}: not a ROS camera_info file")
-        sizes = []
-        for key in ("image_width", "image_height"):
-            node = fs.getNode(key)
-            if not node.isInt() or node.real() <= 0:
-                raise CalibrationError(f"{source}: missing or bad {key}")
-            sizes.append(int(node.real()))
-        model_node = fs.getNode("distortion_model")
-        model = model_node.string() if model_node.isString() else "plumb_bob"
-        info = {
-            "width": sizes[0],
-            "height": sizes[1],
-            "K": _ros_matrix(fs, "camera_matrix", (3, 3), source),
-            "D": _ros_matrix(fs, "distortion_coefficients", None, source),
-            "R": _ros_matrix(fs, "rectification_matrix", (3, 3), source),
-            "P": _ros_matrix(fs, "projection_matrix", (3, 4), source),
-            "distortion_model": model,
-            "camera_name": fs.getNode("camera_name").string() if fs.getNode("camera_name").isString() else "",
-        }
-    finally:
-        fs.release()
+    doc = _load_yaml(text, source)
+    if not isinstance(doc, dict):
+        raise CalibrationError(f"{source}: not a ROS camera_info file")
+    sizes = []
+    for key in ("image_width", "image_height"):
+        value = doc.get(key)
+        if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
+            raise CalibrationError(f"{source}{_line(doc, key)}: missing or bad {key}")
+        sizes.append(int(value))
+    model = doc.get("distortion_model")
+    model = str(model) if isinstance(model, str) else "plumb_bob"
+    camera_name = doc.get("camera_name")
+    info = {
+        "width": sizes[0],
+        "height": sizes[1],
+        "K": _ros_matrix(doc, "camera_matrix", (3, 3), source),
+        "D": _ros_matrix(doc, "distortion_coefficients", None, source),
+        "R": _ros_matrix(doc, "rectification_matrix", (3, 3), source),
+        "P": _ros_matrix(doc, "projection_matrix", (3, 4), source),
+        "distortion_model": model,
+        "camera_name": str(camera_name) if isinstance(camera_name, str) else "",
+    }
     if model not in ROS_DISTORTION_MODELS:
         raise CalibrationError(
-            f"{source}: distortion_model {model!r} is not supported (use {' or '.join(ROS_DISTORTION_MODELS)})"
+            f"{source}{_line(doc, 'distortion_model')}: distortion_model {model!r} is not supported "
+            f"(use {' or '.join(ROS_DISTORTION_MODELS)})"
         )
     d = info["D"]
     if d.size == 0:
         d = np.zeros(5)
     if d.size not in ROS_DISTORTION_MODELS[model]:
-        raise CalibrationError(f"{source}: {model} needs {ROS_DISTORTION_MODELS[model]} coefficients, got {d.size}")
+        raise CalibrationError(
+            f"{source}{_line(doc, 'distortion_coefficients')}: {model} needs {ROS_DISTORTION_MODELS[model]} "
+            f"coefficients, got {d.size}"
+        )
     info["D"] = d.reshape(1, -1)
     return info
 

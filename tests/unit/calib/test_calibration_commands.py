@@ -231,12 +231,114 @@ def test_ros_handwritten_file_in_metres(tmp_path):
         calibration_from_ros(parse_ros_camera_info(info("r", -80.0)), parse_ros_camera_info(info("l", 0)))
     with pytest.raises(CalibrationError, match="no baseline"):
         calibration_from_ros(parse_ros_camera_info(info("l", 0)), parse_ros_camera_info(info("l", 0)))
-    with pytest.raises(CalibrationError, match="here.yaml: projection_matrix must have 12"):
+    with pytest.raises(CalibrationError, match="here.yaml line 20: projection_matrix must have 12"):
         parse_ros_camera_info(info("l", 0).replace(", 0, 0, 1, 0]", ", 0, 1, 0]"), source="here.yaml")
     with pytest.raises(CalibrationError, match="equidistant"):
         parse_ros_camera_info(info("l", 0).replace("plumb_bob", "equidistant"))
     with pytest.raises(CalibrationError, match="image_width"):
         parse_ros_camera_info(info("l", 0).replace("image_width: 640\n", ""))
+
+
+# A camera_info as a YAML library writes it (PyYAML's and ruamel's default block style: one number
+# a line), with an anchor and an alias; OpenCV's FileStorage rejected it ("incorrect indentation").
+BLOCK_STYLE = """\
+image_width: 640
+image_height: 480
+camera_name: narrow_stereo/left
+camera_matrix:
+  rows: 3
+  cols: 3
+  data:
+  - 500.0
+  - 0.0
+  - 320.0
+  - 0.0
+  - 500.0
+  - 240.0
+  - 0.0
+  - 0.0
+  - 1.0
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [0.0, 0.0, 0.0, 0.0, 0.0]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: &identity
+  - 1.0
+  - 0.0
+  - 0.0
+  - 0.0
+  - 1.0
+  - 0.0
+  - 0.0
+  - 0.0
+  - 1.0
+projection_matrix:
+  rows: 3
+  cols: 4
+  data: [500.0, 0.0, 320.0, 0.0, 0.0, 500.0, 240.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+"""
+
+
+def test_ros_block_style_file_with_an_anchor(tmp_path):
+    from service.calib.ros import load_ros_camera_info
+
+    path = tmp_path / "left.yaml"
+    path.write_text(BLOCK_STYLE)
+    info = load_ros_camera_info(path)
+    np.testing.assert_array_equal(info["K"], [[500, 0, 320], [0, 500, 240], [0, 0, 1]])
+    np.testing.assert_array_equal(info["R"], np.eye(3))
+    assert info["P"][1, 2] == 240.0 and info["D"].shape == (1, 5) and info["camera_name"] == "narrow_stereo/left"
+    # the same matrix given once, by an anchor, and used by an alias
+    start = BLOCK_STYLE.index("rectification_matrix:")
+    end = BLOCK_STYLE.index("projection_matrix:")
+    identity = "identity: &I\n  rows: 3\n  cols: 3\n  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]\n"
+    aliased = identity + BLOCK_STYLE[:start] + "rectification_matrix: *I\n" + BLOCK_STYLE[end:]
+    np.testing.assert_array_equal(parse_info(aliased)["R"], np.eye(3))
+
+
+def parse_info(text, source="left.yaml"):
+    from service.calib.ros import parse_ros_camera_info
+
+    return parse_ros_camera_info(text, source=source)
+
+
+@pytest.mark.parametrize(
+    "old, new, message",
+    [
+        ("  - 240.0", "  - x", "left.yaml line 13: camera_matrix data[5] is not a number"),
+        (
+            "  - 1.0\nprojection_matrix",
+            "projection_matrix",
+            "left.yaml line 25: rectification_matrix must have 9 values",
+        ),
+        (
+            "0.0, 0.0, 0.0, 0.0, 0.0]",
+            "0.0, .nan, 0.0, 0.0, 0.0]",
+            "left.yaml line 21: distortion_coefficients has non-fin",
+        ),
+        (
+            "image_height: 480",
+            "image_height: 480\nimage_height: 2",
+            "left.yaml line 3: not a readable YAML file (found dup",
+        ),
+        (
+            "0.0, 0.0, 0.0, 0.0, 0.0]",
+            "0.0, 0.0, 0.0, 0.0, 0.0",
+            "left.yaml line 22: not a readable YAML file (expected",
+        ),
+        ("image_width: 640", "image_width: -640", "left.yaml line 1: missing or bad image_width"),
+        ("plumb_bob", "equidistant", "left.yaml line 17: distortion_model 'equidistant' is not supported"),
+    ],
+)
+def test_ros_file_errors_name_the_file_and_line(old, new, message):
+    assert old in BLOCK_STYLE
+    with pytest.raises(CalibrationError) as caught:
+        parse_info(BLOCK_STYLE.replace(old, new, 1))
+    assert str(caught.value).startswith(message) and "\n" not in str(caught.value)
 
 
 # -- ranging calibrate regression -------------------------------------------------------------------------
