@@ -1,13 +1,26 @@
 """``v4l2:/dev/...``: two UVC webcams as a frame source (``cameras.left`` and ``cameras.right``).
 
-Through OpenCV's V4L2 backend, MJPG requested explicitly, buffer size 1, paired ``grab()`` on
-both then ``retrieve()``; every pair carries its capture time (UNIX ns and monotonic ns, the mean
-of the two grabs) and its skew ``|t_grab_left - t_grab_right|``. Capture runs in a thread; a
+Through OpenCV's V4L2 backend, MJPG requested explicitly, buffer size 1, ``grab()`` then
+``retrieve()`` of whichever camera is behind in time. Each frame's capture time is the driver's
+buffer timestamp (below), mapped from the monotonic clock to UNIX ns; the frames are paired by
+those times (`service.io.cameras.pairing.Pairer`: the nearer frames, |skew| within half a frame
+period, frames without a near partner counted as ``unpaired``), and every pair carries both
+(``left_ns``, ``right_ns``; ``stamp_ns`` and ``mono_ns`` are the left view's) and the signed skew
+``right_ns - left_ns``. Capture runs in a thread; a
 camera that vanishes makes the source ``degraded``, it is reopened with backoff and the pairs
 resume. Both devices are tried at each attempt and each one that cannot open is named
 (``left``/``right`` in the status: "ok" or the reason); when the cameras have not opened for
 ``cameras.fail_after_s`` the state is ``failed`` (still retried: a camera plugged in later resumes
 the pairs). Exposure, gain and white balance are locked and read back (`lock_controls`).
+
+The capture time: OpenCV's ``CAP_PROP_POS_MSEC``, which on the V4L2 backend is the dequeued
+``v4l2_buffer.timestamp`` (copied in ``read_frame_v4l2`` at each ``grab()``; µs resolution, on
+CLOCK_MONOTONIC for uvcvideo: the first USB packet of the frame), rather than our own
+``VIDIOC_DQBUF`` through ioctls: the same number with no second capture path beside OpenCV's
+(its buffer handling, MJPG decoding and the controls stay as they are). A timestamp that is not
+a plausible recent time on the monotonic (or the realtime) clock — a backend or driver without
+one, a video file standing in for a camera — falls back to the time ``grab()`` returned; the
+status says which (``clock``: ``driver`` or ``grab``).
 """
 
 from __future__ import annotations
@@ -23,6 +36,7 @@ from service.core.config import CamerasConfig, SimConfig
 from service.core.errors import CameraError
 from service.core.model import StereoPair
 from service.io.cameras.base import DEFAULT_FPS, check_timeout, strip_scheme
+from service.io.cameras.pairing import Pairer, TimedPair
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +75,35 @@ def lock_controls(cap, *, exposure: float | None, gain: float | None, white_bala
     return out
 
 
+def capture_time_ns(cap, grab_mono_ns: int, wall_minus_mono_ns: int) -> tuple[int, bool]:
+    """The frame just grabbed by ``cap``: its capture time on the monotonic clock (ns) and whether
+    it is the driver's buffer timestamp (``CAP_PROP_POS_MSEC``) or, when that is no plausible time
+    within 2 s before the grab on the monotonic or the realtime clock, ``grab_mono_ns``."""
+    try:
+        stamp = round(float(cap.get(cv2.CAP_PROP_POS_MSEC)) * 1e6)
+    except (AttributeError, TypeError, ValueError, OverflowError, cv2.error):
+        return grab_mono_ns, False
+    for clock_offset in (0, wall_minus_mono_ns):  # CLOCK_MONOTONIC, or CLOCK_REALTIME (old drivers)
+        mono = stamp - clock_offset
+        if stamp > 0 and -1_000_000 <= grab_mono_ns - mono <= 2_000_000_000:
+            return min(mono, grab_mono_ns), True
+    return grab_mono_ns, False
+
+
+def wall_minus_mono_ns() -> int:
+    """UNIX ns minus monotonic ns, now (maps the driver's timestamps to UNIX time): of three
+    readings the one whose two wall-clock reads bracket the monotonic one most tightly (a
+    preemption between the reads would shift it)."""
+    best = None
+    for _ in range(3):
+        before = time.time_ns()
+        mono = time.monotonic_ns()
+        after = time.time_ns()
+        if best is None or after - before < best[0]:
+            best = (after - before, (before + after) // 2 - mono)
+    return best[1]
+
+
 def _controls_text(controls: dict[str, str]) -> str:
     """``exposure locked 150, gain auto, …`` for the status (empty before the camera opened)."""
     return ", ".join(f"{name} {state}" for name, state in controls.items())
@@ -69,10 +112,11 @@ def _controls_text(controls: dict[str, str]) -> str:
 class V4L2Source:
     """Two V4L2 webcams, captured by a background thread (latest pair kept, one slot).
 
-    The thread opens both devices, grabs both (timestamps right after each grab), retrieves
-    (decodes) both, and hands the pair over; pairs whose skew exceeds ``max_skew_ms`` are dropped
-    and counted. Any failure closes both cameras, marks the source ``degraded`` and reopens them
-    with exponential backoff (0.25 s … ``max_backoff_s``); it never raises into the pipeline.
+    The thread opens both devices, grabs and retrieves (decodes) a frame of the camera that is
+    behind, pairs the frames by capture time (`Pairer`) and hands each pair over; pairs whose
+    |skew| exceeds ``max_skew_ms`` are dropped and counted. Any failure closes both cameras,
+    marks the source ``degraded`` and reopens them with exponential backoff (0.25 s …
+    ``max_backoff_s``); it never raises into the pipeline.
     """
 
     STALL_S = 0.5  # open but no pair for this long: "degraded" (reported within 1 s)
@@ -127,7 +171,10 @@ class V4L2Source:
             "grab_failures": 0,
             "reopens": 0,
             "overwritten": 0,
+            "unpaired": 0,
         }
+        self._pairer = Pairer(period_ns=round(1e9 / self.fps))
+        self._clock = "none yet"  # "driver" (buffer timestamps) or "grab" (the grab's return time)
         self._skew_ms = 0.0
         self._frame = 0
         self._last_pair_ns = time.monotonic_ns()
@@ -243,49 +290,96 @@ class V4L2Source:
                     self._closed_since_ns = time.monotonic_ns()
 
     def _capture(self, left: cv2.VideoCapture, right: cv2.VideoCapture) -> None:
+        """Grab, time, retrieve and pair frames until a failure (then return: the caller reopens).
+
+        With the driver's timestamps the camera behind in time is grabbed next and the frames are
+        paired by `Pairer`; once a frame comes without one (this open), the cameras are grabbed
+        left, right, left, ... and each right frame paired with the left one grabbed before it
+        (their grab times say nothing about when the cameras exposed: nothing to choose by).
+        """
+        caps = {"left": left, "right": right}
+        devices = dict(zip(("left", "right"), self.devices))
+        last: dict[str, int | None] = {"left": None, "right": None}
+        offset, offset_due = 0, 0
+        by_grab = False
+        held = None  # grab pairing: the left frame waiting for its right one
+        self._pairer.reset()
         while not self._stop.is_set():
-            ok_l = left.grab()
-            t_l, m_l = time.time_ns(), time.monotonic_ns()
-            ok_r = right.grab()
-            t_r, m_r = time.time_ns(), time.monotonic_ns()
-            if not (ok_l and ok_r):
+            if by_grab:
+                side = "left" if held is None else "right"
+            else:  # the camera behind in time next (left first): the frames arrive in capture order
+                behind = last["left"] is None or (last["right"] is not None and last["left"] <= last["right"])
+                side = "left" if behind else "right"
+            cap = caps[side]
+            ok = cap.grab()
+            grab_mono = time.monotonic_ns()
+            if not ok:
                 self._counts["grab_failures"] += 1
-                failed = [d for d, ok in zip(self.devices, (ok_l, ok_r)) if not ok]
-                for side, ok in zip(("left", "right"), (ok_l, ok_r)):
-                    if not ok:
-                        self._sides[side] = "grab failed"
-                self._set_state("degraded", f"{', '.join(failed)}: grab failed (unplugged?); reopening")
+                self._sides[side] = "grab failed"
+                self._set_state("degraded", f"{devices[side]}: grab failed (unplugged?); reopening")
                 return
-            ok_l, img_l = left.retrieve()
-            ok_r, img_r = right.retrieve()
-            if not (ok_l and ok_r) or img_l is None or img_r is None:
+            if grab_mono >= offset_due:  # the wall clock may be stepped or slewed: read again each second
+                offset, offset_due = wall_minus_mono_ns(), grab_mono + 1_000_000_000
+            t_mono, from_driver = capture_time_ns(cap, grab_mono, offset)
+            ok, image = cap.retrieve()
+            if not ok or image is None:
                 self._counts["grab_failures"] += 1
-                self._set_state("degraded", "retrieve failed; reopening")
+                self._set_state("degraded", f"{devices[side]}: retrieve failed; reopening")
                 return
-            skew = abs(t_l - t_r)
-            self._skew_ms = skew / 1e6
-            if skew > self.max_skew_ns:
-                self._counts["dropped_skew"] += 1
+            if not from_driver and not by_grab:
+                by_grab = True
+                self._pairer.reset()  # what it held is dropped: the next pair starts at a left frame
+                if side == "right":
+                    continue
+            self._clock = "grab" if by_grab else "driver"
+            last[side] = t_mono
+            if by_grab:
+                if side == "left":
+                    held = (t_mono, image)
+                else:
+                    self._deliver(TimedPair(held[0], held[1], t_mono, image), offset)
+                    held = None
                 continue
-            if any((img.shape[1], img.shape[0]) != self.size for img in (img_l, img_r)):
-                self._counts["wrong_size"] += 1
-                self._set_state(
-                    "degraded", f"frames are {img_l.shape[1]}x{img_l.shape[0]}, expected {self.size[0]}x{self.size[1]}"
-                )
-                continue
-            pair = StereoPair(
-                img_l, img_r, stamp_ns=(t_l + t_r) // 2, mono_ns=(m_l + m_r) // 2, frame=self._frame, skew_ns=skew
+            for pair in self._pairer.feed(side, t_mono, image):
+                self._deliver(pair, offset)
+            counts = self._pairer.counts
+            self._counts["unpaired"] = sum(counts[k] for k in counts if k != "paired")
+
+    def _deliver(self, timed: TimedPair, wall_minus_mono_ns: int) -> None:
+        """A pair of frames (monotonic capture times) handed over, unless over the skew bound or of the wrong size."""
+        img_l, img_r = timed.left, timed.right
+        skew = timed.skew_ns
+        self._skew_ms = skew / 1e6
+        if abs(skew) > self.max_skew_ns:
+            self._counts["dropped_skew"] += 1
+            return
+        if any((img.shape[1], img.shape[0]) != self.size for img in (img_l, img_r)):
+            self._counts["wrong_size"] += 1
+            self._set_state(
+                "degraded", f"frames are {img_l.shape[1]}x{img_l.shape[0]}, expected {self.size[0]}x{self.size[1]}"
             )
-            self._frame += 1
-            with self._cond:
-                if self._latest is not None:
-                    self._counts["overwritten"] += 1  # the pipeline was slower than the cameras
-                self._latest = pair
-                self._last_pair_ns = time.monotonic_ns()
-                self._counts["frames"] += 1
-                if self._state != "ok":
-                    self._state, self._detail = "ok", f"{self.devices[0]} + {self.devices[1]}"
-                self._cond.notify_all()
+            return
+        left_ns, right_ns = timed.left_ns + wall_minus_mono_ns, timed.right_ns + wall_minus_mono_ns
+        pair = StereoPair(
+            img_l,
+            img_r,
+            stamp_ns=left_ns,
+            mono_ns=timed.left_ns,
+            frame=self._frame,
+            skew_ns=skew,
+            left_ns=left_ns,
+            right_ns=right_ns,
+        )
+        self._frame += 1
+        with self._cond:
+            if self._latest is not None:
+                self._counts["overwritten"] += 1  # the pipeline was slower than the cameras
+            self._latest = pair
+            self._last_pair_ns = time.monotonic_ns()
+            self._counts["frames"] += 1
+            if self._state != "ok":
+                self._state, self._detail = "ok", f"{self.devices[0]} + {self.devices[1]}"
+            self._cond.notify_all()
 
     # -- PairSource -----------------------------------------------------------------------------
 
@@ -299,7 +393,7 @@ class V4L2Source:
         return pair
 
     def status(self) -> dict:
-        """State ("ok" / "degraded"), detail, skew of the last pair, counters.
+        """State ("ok" / "degraded"), detail, the last pair's signed skew, the capture times' clock, counters.
 
         Open cameras that delivered no pair for STALL_S (a stalled camera, or every pair over the
         skew bound) report "degraded" before the grab's own timeout fires.
@@ -326,6 +420,7 @@ class V4L2Source:
                 "controls_left": _controls_text(self._controls["left"]),
                 "controls_right": _controls_text(self._controls["right"]),
                 "skew_ms": round(self._skew_ms, 3),
+                "clock": self._clock,
                 **self._counts,
             }
 
