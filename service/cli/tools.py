@@ -10,7 +10,8 @@ plain lines (one per message) when the output is not a TTY. Without ``--connect`
 it connects to ``ranging serve --demo`` on this machine (tcp/127.0.0.1:7448).
 
 ``record`` writes the ``file:`` format (``DIR/NNNNNN_L.png``, ``DIR/NNNNNN_R.png`` from 000000,
-``DIR/stamps.csv`` with ``index,stamp_ns``; from a ``sim:`` source also ``DIR/truth.csv``) from any
+``DIR/stamps.csv`` with ``index,left_ns,right_ns``: each view's capture time, UNIX ns; from a ``sim:``
+source also ``DIR/truth.csv``) from any
 source: live cameras (``--left v4l2:/dev/ranging/left --right v4l2:/dev/ranging/right``), a
 ``sim:`` rig or another recording. It stops after ``--count`` pairs, ``--seconds``, at the end of
 a recording, when the cameras have not opened for ``cameras.fail_after_s``, or on Ctrl-C (what
@@ -110,8 +111,15 @@ def _check_limits(count: int | None, seconds: float | None) -> None:
         raise ValueError(f"--seconds must be > 0, got {seconds}")
 
 
-def _stamps_text(rows: list[tuple[int, int]]) -> str:
-    return "index,stamp_ns\n" + "".join(f"{i},{s}\n" for i, s in rows)
+def _stamps_text(rows: list[tuple[int, int, int]]) -> str:
+    return "index,left_ns,right_ns\n" + "".join(f"{i},{left},{right}\n" for i, left, right in rows)
+
+
+def capture_times(pair) -> tuple[int, int]:
+    """A pair's two capture times, UNIX ns: its ``left_ns``/``right_ns``, else ``stamp_ns`` and the skew."""
+    left = int(pair.stamp_ns if pair.left_ns is None else pair.left_ns)
+    right = int(left + pair.skew_ns if pair.right_ns is None else pair.right_ns)
+    return left, right
 
 
 def _truth_text(rows: list[tuple[int, Any]]) -> str:
@@ -145,7 +153,7 @@ def record(
         raise CameraError(f"{out}: already holds a recording (choose a new or empty folder)")
     out.mkdir(parents=True, exist_ok=True)
     stop = stop or threading.Event()
-    stamps: list[tuple[int, int]] = []
+    stamps: list[tuple[int, int, int]] = []
     truths: list[tuple[int, Any]] = []
     t_end = None if seconds is None else time.monotonic() + seconds
     waits = 0
@@ -176,7 +184,7 @@ def record(
                 if not ok:
                     raise CameraError(f"cannot encode frame {index} as PNG")
                 atomic_write_bytes(out / f"{index:06d}_{side}.png", png.tobytes())
-            stamps.append((index, int(pair.stamp_ns)))
+            stamps.append((index, *capture_times(pair)))
             if pair.truth is not None:
                 truths.append((index, pair.truth))
             if len(stamps) % STAMPS_EVERY == 0:

@@ -214,3 +214,80 @@ def test_record_cli_round_trip(tmp_path):
     assert bad.returncode == 2 and "not a directory" in bad.stderr and "Traceback" not in bad.stderr
     bad = run_cli("record", "--left", "rtsp://x", "--out", str(tmp_path / "o3"))
     assert bad.returncode == 2 and "cameras.left: must be a source URL" in bad.stderr
+
+
+# --------------------------------------------------------------------------------------------
+# each view's capture time (issue 18)
+
+
+def _two_view_recording(directory, count, *, start_ns=1_700_000_000_000_000_000, skews_ms=(12, -7, 0, 15, -16)):
+    """A recording whose stamps.csv gives each view's time: left every 33.3 ms, right a skew apart."""
+    write_recording(directory, real_views(count))
+    times = [
+        (start_ns + k * 33_333_333, start_ns + k * 33_333_333 + skews_ms[k % len(skews_ms)] * 1_000_000)
+        for k in range(count)
+    ]
+    text = "index,left_ns,right_ns\n" + "".join(f"{k},{left},{right}\n" for k, (left, right) in enumerate(times))
+    (directory / "stamps.csv").write_text(text)
+    return times
+
+
+def test_file_replay_carries_both_capture_times(tmp_path):
+    times = _two_view_recording(tmp_path / "rec", 5)
+    pairs = read_n(FileSource(tmp_path / "rec", fps=0), 5)
+    assert [(p.left_ns, p.right_ns) for p in pairs] == times
+    assert [p.stamp_ns for p in pairs] == [t[0] for t in times]
+    assert [p.skew_ns for p in pairs] == [right - left for left, right in times]
+
+
+def test_the_older_stamps_mean_both_views_at_once(tmp_path):
+    stamps = [1_000_000_000_000 + k * 40_000_000 for k in range(3)]
+    directory = write_recording(tmp_path / "rec", real_views(3), stamps=stamps)
+    pairs = read_n(FileSource(directory, fps=0), 3)
+    assert [(p.left_ns, p.right_ns, p.skew_ns) for p in pairs] == [(s, s, 0) for s in stamps]
+
+
+def test_time_between_pairs_comes_from_the_stamps_not_the_replay_pace(tmp_path):
+    """A 30 fps recording replayed at 5 fps, unpaced, or looped: the same times between pairs."""
+    times = _two_view_recording(tmp_path / "rec", 4)
+    slow = read_n(FileSource(tmp_path / "rec", fps=5.0), 4, timeout_s=1.0)
+    fast = read_n(FileSource(tmp_path / "rec", fps=0), 4)
+    assert [(p.left_ns, p.right_ns) for p in slow] == [(p.left_ns, p.right_ns) for p in fast] == times
+    looped = read_n(FileSource(tmp_path / "rec", fps=0, loop=True), 9)
+    gaps = np.diff([p.left_ns for p in looped])
+    assert np.all(gaps == 33_333_333)  # the second loop follows on one frame after the first's end
+    assert [p.skew_ns for p in looped[4:8]] == [p.skew_ns for p in looped[:4]]
+
+
+def test_without_stamps_the_pairs_are_stamped_a_30th_apart(tmp_path):
+    directory = write_recording(tmp_path / "rec", real_views(3))
+    pairs = read_n(FileSource(directory, fps=0, loop=True), 7)
+    assert np.all(np.abs(np.diff([p.stamp_ns for p in pairs]) - 33_333_333) <= 1)  # rounded to ns
+    assert all(p.left_ns is None and p.right_ns is None and p.skew_ns == 0 for p in pairs)
+
+
+def test_bad_two_view_stamps_are_one_clear_error(tmp_path):
+    _two_view_recording(tmp_path / "rec", 3)
+    (tmp_path / "rec" / "stamps.csv").write_text("index,left_ns,right_ns\n0,1,2\n1,3\n2,5,6\n")
+    with pytest.raises(CameraError, match=r"stamps.csv:3: expected index,left_ns,right_ns, got '1,3'"):
+        FileSource(tmp_path / "rec")
+
+
+def test_record_writes_and_replays_both_capture_times(tmp_path):
+    from service.cli.tools import record
+
+    times = _two_view_recording(tmp_path / "src", 6)
+    summary = record(FileSource(tmp_path / "src", fps=0), tmp_path / "out")
+    assert summary["pairs"] == 6
+    lines = (tmp_path / "out" / "stamps.csv").read_text().splitlines()
+    assert lines[0] == "index,left_ns,right_ns"
+    assert lines[1:] == [f"{k},{left},{right}" for k, (left, right) in enumerate(times)]
+    pairs = read_n(FileSource(tmp_path / "out", fps=0), 6)
+    assert [(p.left_ns, p.right_ns) for p in pairs] == times
+    # an older recording re-recorded: both views at its stamp
+    stamps = [5_000_000_000 + 50_000_000 * k for k in range(3)]
+    write_recording(tmp_path / "old", real_views(3), stamps=stamps)
+    record(FileSource(tmp_path / "old", fps=0), tmp_path / "out2")
+    assert (tmp_path / "out2" / "stamps.csv").read_text().splitlines()[1:] == [
+        f"{k},{s},{s}" for k, s in enumerate(stamps)
+    ]

@@ -22,7 +22,7 @@ import importlib
 from service.core.config import CamerasConfig, SimConfig
 from service.core.errors import CameraError
 from service.io.cameras.base import PairSource
-from service.io.cameras.file import FileSource, read_stamps, scan_recording
+from service.io.cameras.file import FileSource, read_capture_times, read_stamps, scan_recording
 from service.io.cameras.v4l2 import V4L2Source, lock_controls
 from service.sim.source import SimSource
 
@@ -35,6 +35,7 @@ __all__ = [
     "lock_controls",
     "open_pair_source",
     "scan_recording",
+    "read_capture_times",
     "read_stamps",
 ]
 

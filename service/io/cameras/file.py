@@ -1,9 +1,13 @@
 """``file:DIR``: a recording replayed as a frame source (one URL, both views).
 
 ``DIR/NNNNNN_L.png`` and ``DIR/NNNNNN_R.png`` (six-digit index from 000000, colour or grey),
-optionally ``DIR/stamps.csv`` (``index,stamp_ns`` lines, an optional header). Replayed at
-``cameras.fps`` (0 = as fast as read; None = the stamps, else 30); at the end it starts over
-(``cameras.loop``) or stays idle with state ``ended``.
+optionally ``DIR/stamps.csv``: ``index,left_ns,right_ns`` lines (each view's capture time, UNIX
+ns; what ``ranging record`` writes) or ``index,stamp_ns`` (both views at that time), an optional
+header naming the columns. Replayed at ``cameras.fps`` (0 = as fast as read; None = the stamps,
+else 30); at the end it starts over (``cameras.loop``: later loops' stamps move on by the
+recording's length) or stays idle with state ``ended``. The pairs carry the recorded times
+(``stamp_ns`` = ``left_ns``, ``skew_ns`` = ``right_ns - left_ns``) whatever the replay's pace;
+without ``stamps.csv`` they are stamped 1/30 s apart from the replay's start.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from service.io.cameras.base import DEFAULT_FPS, ReplaySource, check_timeout, st
 
 log = logging.getLogger(__name__)
 
-__all__ = ["URL_FORM", "FileSource", "open_source", "read_stamps", "scan_recording"]
+__all__ = ["URL_FORM", "FileSource", "open_source", "read_capture_times", "read_stamps", "scan_recording"]
 
 URL_FORM = "file:DIR"
 _NAME = re.compile(r"^(\d{6})_([LR])\.png$")
@@ -67,33 +71,52 @@ def scan_recording(directory: str | Path) -> list[int]:
     return indices
 
 
-def read_stamps(path: str | Path) -> dict[int, int]:
-    """``stamps.csv``: ``index,stamp_ns`` per line (an ``index,stamp_ns`` header allowed)."""
+_FORMS = {2: ("index", "stamp_ns"), 3: ("index", "left_ns", "right_ns")}
+
+
+def read_capture_times(path: str | Path) -> dict[int, tuple[int, int]]:
+    """``stamps.csv``: ``{index: (left_ns, right_ns)}``.
+
+    ``index,left_ns,right_ns`` lines, or the older ``index,stamp_ns`` (both views at that time);
+    an optional header naming the columns; the first line fixes the form for the whole file.
+    CameraError naming the file and line for anything else.
+    """
     path = Path(path)
-    stamps: dict[int, int] = {}
+    times: dict[int, tuple[int, int]] = {}
+    columns = None
     try:
         with open(path, newline="") as handle:
             for line_no, row in enumerate(csv.reader(handle), 1):
                 if not row or all(not cell.strip() for cell in row):
                     continue
-                if line_no == 1 and [c.strip() for c in row] == ["index", "stamp_ns"]:
+                cells = [c.strip() for c in row]
+                if line_no == 1 and tuple(cells) in _FORMS.values():
+                    columns = len(cells)
                     continue
-                if len(row) != 2:
-                    raise CameraError(f"{path}:{line_no}: expected index,stamp_ns, got {','.join(row)[:40]!r}")
+                if columns is None:
+                    columns = len(cells) if len(cells) in _FORMS else 2
+                names = _FORMS[columns]
+                text = ",".join(row)[:40]
+                if len(cells) != columns:
+                    raise CameraError(f"{path}:{line_no}: expected {','.join(names)}, got {text!r}")
                 try:
-                    index, stamp = int(row[0]), int(row[1])
+                    values = [int(c) for c in cells]
                 except ValueError:
-                    raise CameraError(
-                        f"{path}:{line_no}: index and stamp_ns must be integers, got {','.join(row)[:40]!r}"
-                    ) from None
-                if index < 0 or stamp < 0:
+                    listed = " and ".join((", ".join(names[:-1]), names[-1]))
+                    raise CameraError(f"{path}:{line_no}: {listed} must be integers, got {text!r}") from None
+                if any(v < 0 for v in values):
                     raise CameraError(f"{path}:{line_no}: negative index or stamp")
-                stamps[index] = stamp
+                times[values[0]] = (values[1], values[-1])
     except UnicodeDecodeError:
         raise CameraError(f"{path}: not a text file") from None
     except OSError as exc:
         raise CameraError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    return stamps
+    return times
+
+
+def read_stamps(path: str | Path) -> dict[int, int]:
+    """``stamps.csv``'s ``{index: stamp_ns}``: the left view's capture time (`read_capture_times`)."""
+    return {index: left for index, (left, _) in read_capture_times(path).items()}
 
 
 class FileSource(ReplaySource):
@@ -111,7 +134,8 @@ class FileSource(ReplaySource):
         self.directory = Path(directory)
         self.indices = scan_recording(self.directory)
         stamps_path = self.directory / "stamps.csv"
-        self.stamps = read_stamps(stamps_path) if stamps_path.exists() else {}
+        self.times = read_capture_times(stamps_path) if stamps_path.exists() else {}
+        self.stamps = {index: left for index, (left, _) in self.times.items()}
         missing = [i for i in self.indices if i not in self.stamps]
         if self.stamps and missing:
             # a recorder killed between two stamps.csv updates leaves its last frames unstamped:
@@ -143,6 +167,16 @@ class FileSource(ReplaySource):
         self._period_ns = span + (
             span // max(1, len(self._offsets) - 1) if len(self._offsets) > 1 else round(1e9 / DEFAULT_FPS)
         )
+        # the pairs' stamps: recorded, or 1/30 s apart; a later loop's move on by the recording's length
+        if self.stamps:
+            first = self.stamps[self.indices[0]]
+            recorded = [self.stamps[i] - first for i in self.indices]
+        else:
+            first, recorded = None, [round(k * 1e9 / DEFAULT_FPS) for k in range(len(self.indices))]
+        self._stamp_first = first
+        self._stamp_offsets = recorded
+        span = recorded[-1]
+        self._stamp_loop_ns = span + (span // (len(recorded) - 1) if len(recorded) > 1 else round(1e9 / DEFAULT_FPS))
         self._start_replay(
             f"file:{self.directory}",
             len(self.indices),
@@ -203,14 +237,22 @@ class FileSource(ReplaySource):
                     continue
                 self._counts["frames"] += 1
                 self._last_good_ns = now_ns
-                stamp = self.stamps.get(index) if self.stamps else None
+                if self._stamp_first is None:  # no stamps: from the replay's start
+                    self._stamp_first = time.time_ns() - self._stamp_offsets[k]
+                moved = self._loops * self._stamp_loop_ns
+                left_ns = self._stamp_first + moved + self._stamp_offsets[k]
+                right_ns = None
+                if index in self.times:
+                    right_ns = left_ns + self.times[index][1] - self.times[index][0]
                 return StereoPair(
                     views[0],
                     views[1],
-                    stamp_ns=stamp if stamp is not None else time.time_ns(),
+                    stamp_ns=left_ns,
                     mono_ns=now_ns,
                     frame=index,
-                    skew_ns=0,
+                    skew_ns=0 if right_ns is None else right_ns - left_ns,
+                    left_ns=left_ns if right_ns is not None else None,
+                    right_ns=right_ns,
                 )
         self._idle_until(deadline)
         return None
