@@ -115,13 +115,6 @@ def _stamps_text(rows: list[tuple[int, int, int]]) -> str:
     return "index,left_ns,right_ns\n" + "".join(f"{i},{left},{right}\n" for i, left, right in rows)
 
 
-def capture_times(pair) -> tuple[int, int]:
-    """A pair's two capture times, UNIX ns: its ``left_ns``/``right_ns``, else ``stamp_ns`` and the skew."""
-    left = int(pair.stamp_ns if pair.left_ns is None else pair.left_ns)
-    right = int(left + pair.skew_ns if pair.right_ns is None else pair.right_ns)
-    return left, right
-
-
 def _truth_text(rows: list[tuple[int, Any]]) -> str:
     lines = ["index,id,label,distance_m,x_cm,y_cm,radius_cm"]
     for index, truth in rows:
@@ -145,6 +138,8 @@ def record(
     set. Each PNG is written atomically; stamps.csv (and truth.csv) every STAMPS_EVERY pairs and
     at the end.
     """
+    from service.io.cameras.base import capture_times
+
     _check_limits(count, seconds)
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -184,7 +179,7 @@ def record(
                 if not ok:
                     raise CameraError(f"cannot encode frame {index} as PNG")
                 atomic_write_bytes(out / f"{index:06d}_{side}.png", png.tobytes())
-            stamps.append((index, *capture_times(pair)))
+            stamps.append((index, *capture_times(pair)))  # each view's own time
             if pair.truth is not None:
                 truths.append((index, pair.truth))
             if len(stamps) % STAMPS_EVERY == 0:

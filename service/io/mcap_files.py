@@ -15,7 +15,11 @@ topic                             schema                       what
 ``/<robot_id>/status``            JSON ``ranging.Status``      optional (`write_status`)
 ================================  ===========================  =====================================
 
-Both views of a pair carry the same log time and header stamp (the pair's ``stamp_ns``). Attachments:
+Each view's message carries its own capture time as log time and header stamp (the pair's
+``left_ns`` and ``right_ns``: two free-running cameras expose apart; both the pair's ``stamp_ns``
+when not known apart); the replay pairs the views again by those times
+(`service.io.cameras.pairing.Pairer`: the pairs as recorded, and the older recordings whose two
+views share one time). The calibration messages carry the left view's time. Attachments:
 the calibration file and the floor table file, each under its own file name; the metadata record
 ``ranging`` names them (``calibration``, ``table``) with ``robot_id`` and the image topics, so a
 replay needs no other file. The file is written under a temporary name and renamed at `close`.
@@ -38,6 +42,8 @@ from foxglove.messages import CameraCalibration, CompressedImage
 
 from service.calib.calibration import load_calibration
 from service.core.errors import CameraError
+from service.io.cameras.base import DEFAULT_FPS, capture_times
+from service.io.cameras.pairing import Pairer
 from service.wire.foxglove import STATUS_SCHEMA, compressed_image, json_payload, timestamp
 
 FORMAT = "ranging-mcap 1"
@@ -191,16 +197,21 @@ class McapRecorder:
         if self._closed:
             raise ValueError(f"{self.path}: the recorder is closed")
 
-    def write_pair(self, left: Any, right: np.ndarray | None = None, stamp_ns: int | None = None) -> None:
-        """Write both views of a pair (a `StereoPair`, or ``left, right, stamp_ns``), encoded here."""
+    def write_pair(
+        self, left: Any, right: np.ndarray | None = None, stamp_ns: int | None = None, *, right_ns: int | None = None
+    ) -> None:
+        """Write both views of a pair (a `StereoPair`, or ``left, right, stamp_ns`` with the right
+        view's ``right_ns``, default ``stamp_ns``), encoded here; each at its own capture time."""
         self._check_open()
         encoded = None
         if right is None:
             encoded = getattr(left, "encoded", None)  # the source's own JPEG: kept as it came
-            left, right, stamp_ns = left.left, left.right, left.stamp_ns
+            stamp_ns, right_ns = capture_times(left)
+            left, right = left.left, left.right
         if stamp_ns is None:
             raise ValueError("write_pair needs stamp_ns (or a StereoPair)")
         stamp_ns = int(stamp_ns)
+        times = (stamp_ns, stamp_ns if right_ns is None else int(right_ns))
         if self._calibration is not None and (
             self._next_calibration_ns is None or stamp_ns >= self._next_calibration_ns
         ):
@@ -214,17 +225,17 @@ class McapRecorder:
         ):
             if as_delivered is not None:
                 message = CompressedImage(
-                    timestamp=timestamp(stamp_ns), frame_id=frame_id, data=as_delivered[k], format="jpeg"
+                    timestamp=timestamp(times[k]), frame_id=frame_id, data=as_delivered[k], format="jpeg"
                 )
             else:
                 message = compressed_image(
                     image,
-                    stamp_ns=stamp_ns,
+                    stamp_ns=times[k],
                     frame_id=frame_id,
                     image_format=self.image_format,
                     quality=self.jpeg_quality,
                 )
-            self._channels[side].log(message, log_time=stamp_ns)
+            self._channels[side].log(message, log_time=times[k])
         self.pairs += 1
 
     def write_objects(self, update: Any, stamp_ns: int) -> None:
@@ -431,30 +442,36 @@ class McapReplay:
             return None
         return parse_calibration(data.decode("utf-8", "replace"), source=f"{self.path}:{name}")
 
-    def pairs(self) -> Iterator[tuple[np.ndarray, np.ndarray, int]]:
-        """Every pair in capture order, unpaced; views whose partner is missing or unreadable are skipped."""
-        pending: dict[int, dict[str, bytes]] = {}
+    def timed_pairs(self) -> Iterator[tuple[np.ndarray, np.ndarray, int, int]]:
+        """Every pair in capture order, unpaced, as ``(left, right, left_ns, right_ns)``: the views
+        paired by their log times (`Pairer`); views without a near partner, or unreadable, are skipped."""
         side_of = {self.topics["left"]: "left", self.topics["right"]: "right"}
-        try:
-            for _, channel, message in self._reader.iter_messages(topics=list(side_of), log_time_order=True):
-                stamp = int(message.log_time)
-                for old in [k for k in pending if k < stamp]:
-                    del pending[old]
-                    self.counts["unpaired"] += 1
-                views = pending.setdefault(stamp, {})
-                views[side_of[channel.topic]] = message.data
-                if len(views) < 2:
-                    continue
-                del pending[stamp]
-                images = [self._decode(views[side]) for side in ("left", "right")]
+        span = max(0, self.end_ns - self.start_ns)
+        period = span // (self.count - 1) if self.count > 1 and span else round(1e9 / DEFAULT_FPS)
+        pairer = Pairer(period_ns=max(1, period))
+
+        def decoded(pairs):
+            for pair in pairs:
+                images = [self._decode(pair.left), self._decode(pair.right)]
                 if images[0] is None or images[1] is None:
                     self.counts["unreadable"] += 1
                     continue
                 self.counts["pairs"] += 1
-                yield images[0], images[1], stamp
+                yield images[0], images[1], pair.left_ns, pair.right_ns
+
+        try:
+            for _, channel, message in self._reader.iter_messages(topics=list(side_of), log_time_order=True):
+                yield from decoded(pairer.feed(side_of[channel.topic], int(message.log_time), message.data))
+                self.counts["unpaired"] = sum(v for k, v in pairer.counts.items() if k != "paired")
         except (self._McapError, ValueError, EOFError) as exc:
             raise CameraError(f"{self.path}: corrupt recording ({exc})") from None
-        self.counts["unpaired"] += len(pending)
+        yield from decoded(pairer.flush())
+        self.counts["unpaired"] = sum(v for k, v in pairer.counts.items() if k != "paired")
+
+    def pairs(self) -> Iterator[tuple[np.ndarray, np.ndarray, int]]:
+        """Every pair in capture order, unpaced, as ``(left, right, stamp_ns)`` (the left view's time)."""
+        for left, right, left_ns, _ in self.timed_pairs():
+            yield left, right, left_ns
 
     @staticmethod
     def _decode(payload: bytes) -> np.ndarray | None:

@@ -214,3 +214,109 @@ def test_unreadable_recordings_are_camera_errors(tmp_path):
     McapRecorder(tmp_path / "empty.mcap", "robot1").close()
     with pytest.raises(CameraError, match="holds no stereo pairs"):
         McapReplay(tmp_path / "empty.mcap")
+
+
+# --------------------------------------------------------------------------------------------
+# each view's capture time (issue 18)
+
+SKEWS_NS = (12_000_000, -7_000_000, 0, 16_000_000, -16_000_000, 3_000_001)
+
+
+def _timed_pairs(count: int) -> list[StereoPair]:
+    """Pairs of two free-running cameras: the right view a signed skew from the left, up to half a frame."""
+    out = []
+    for k in range(count):
+        left, right = _pair(k)
+        left_ns = T0 + k * PERIOD_NS + (k % 3)
+        right_ns = left_ns + SKEWS_NS[k % len(SKEWS_NS)]
+        out.append(StereoPair(left, right, left_ns, 0, k, right_ns - left_ns, left_ns, right_ns))
+    return out
+
+
+def test_each_view_keeps_its_own_capture_time_as_log_time_and_header_stamp(tmp_path):
+    path = tmp_path / "run.mcap"
+    pairs = _timed_pairs(12)
+    with McapRecorder(path, "robot1", image_format="png") as recorder:
+        for pair in pairs:
+            recorder.write_pair(pair)
+    with open(path, "rb") as f:
+        messages = list(make_reader(f, validate_crcs=True).iter_messages(log_time_order=True))
+    for side in ("left", "right"):
+        images = [(s, m) for s, c, m in messages if c.topic == f"/robot1/{side}/image"]
+        assert [m.log_time for _, m in images] == [getattr(p, f"{side}_ns") for p in pairs]
+        for schema, message in images:
+            stamp = decode(message_types(schema.data), schema.name, message.data)["timestamp"]
+            assert stamp["seconds"] * 10**9 + stamp["nanos"] == message.log_time
+    with McapReplay(path, fps=0) as replay:
+        got = list(replay.timed_pairs())
+        assert replay.counts == {"pairs": 12, "unpaired": 0, "unreadable": 0}
+    assert [(g[2], g[3]) for g in got] == [(p.left_ns, p.right_ns) for p in pairs]
+    for (left, right, _, _), pair in zip(got, pairs):
+        assert np.array_equal(left, pair.left) and np.array_equal(right, pair.right)
+
+
+def test_a_view_lost_from_a_recording_costs_only_its_pair(tmp_path):
+    """A recording whose right view of pair 4 is missing (written by hand): the other pairs come
+    back as recorded, the lone left view counted unpaired."""
+    path = tmp_path / "gap.mcap"
+    pairs = _timed_pairs(9)
+    with McapRecorder(path, "robot1") as recorder:
+        for pair in pairs:
+            if pair.frame == 4:  # the left view alone
+                recorder._channels["left"].log(
+                    fm.compressed_image(pair.left, stamp_ns=pair.left_ns, frame_id="l"), log_time=pair.left_ns
+                )
+                continue
+            recorder.write_pair(pair)
+    with McapReplay(path, fps=0) as replay:
+        got = [(g[2], g[3]) for g in replay.timed_pairs()]
+        assert replay.counts["unpaired"] == 1
+    assert got == [(p.left_ns, p.right_ns) for p in pairs if p.frame != 4]
+
+
+def test_mcap_source_carries_both_times_whatever_the_pace(tmp_path):
+    from service.io.cameras.mcap import McapSource
+
+    path = tmp_path / "run.mcap"
+    pairs = _timed_pairs(4)
+    with McapRecorder(path, "robot1") as recorder:
+        for pair in pairs:
+            recorder.write_pair(pair)
+    want = [(p.left_ns, p.right_ns, p.skew_ns) for p in pairs]
+    for fps in (0, 5.0, None):
+        source = McapSource(path, fps=fps)
+        got = [source.read(1.0) for _ in range(4)]
+        source.close()
+        assert [(p.left_ns, p.right_ns, p.skew_ns) for p in got] == want, fps
+        assert [p.stamp_ns for p in got] == [p.left_ns for p in pairs]
+    source = McapSource(path, fps=0, loop=True)
+    looped = [source.read(1.0) for _ in range(8)]
+    source.close()
+    assert [p.skew_ns for p in looped[4:]] == [p.skew_ns for p in looped[:4]]
+    assert looped[4].left_ns - looped[3].left_ns == PERIOD_NS  # the next loop follows on
+
+
+def test_record_mcap_from_a_two_view_file_recording_round_trips(tmp_path):
+    """``ranging record --out FILE.mcap`` of a ``file:`` recording with index,left_ns,right_ns
+    stamps: the MCAP replays with the same two times (and back to a file: recording again)."""
+    from service.cli.record_mcap import record_mcap
+    from service.cli.tools import record
+    from service.io.cameras import FileSource
+    from service.io.cameras.mcap import McapSource
+
+    pairs = _timed_pairs(5)
+    src = tmp_path / "src"
+    src.mkdir()
+    for pair in pairs:
+        cv2.imwrite(str(src / f"{pair.frame:06d}_L.png"), pair.left)
+        cv2.imwrite(str(src / f"{pair.frame:06d}_R.png"), pair.right)
+    (src / "stamps.csv").write_text("".join(f"{p.frame},{p.left_ns},{p.right_ns}\n" for p in pairs))
+    summary = record_mcap(FileSource(src, fps=0), tmp_path / "run.mcap", robot_id="robot1")
+    assert summary["pairs"] == 5
+    want = [(p.left_ns, p.right_ns) for p in pairs]
+    source = McapSource(tmp_path / "run.mcap", fps=0)
+    assert [(p.left_ns, p.right_ns) for p in (source.read(1.0) for _ in range(5))] == want
+    source.close()
+    record(McapSource(tmp_path / "run.mcap", fps=0), tmp_path / "back")
+    back = FileSource(tmp_path / "back", fps=0)
+    assert [(p.left_ns, p.right_ns) for p in (back.read(1.0) for _ in range(5))] == want

@@ -15,13 +15,21 @@ from typing import Protocol
 from service.core.model import StereoPair
 from service.sim.pacing import DEFAULT_FPS, Pacer, check_timeout
 
-__all__ = ["DEFAULT_FPS", "Pacer", "PairSource", "ReplaySource", "check_timeout", "strip_scheme"]
+__all__ = ["DEFAULT_FPS", "Pacer", "PairSource", "ReplaySource", "capture_times", "check_timeout", "strip_scheme"]
 
 
 class PairSource(Protocol):
     def read(self, timeout_s: float) -> StereoPair | None: ...  # None: nothing within timeout
     def status(self) -> dict: ...  # {"state": "ok"|"degraded"|"ended"|"closed", "detail": str, ...}
     def close(self) -> None: ...
+
+
+def capture_times(pair: StereoPair) -> tuple[int, int]:
+    """A pair's two capture times, UNIX ns: its ``left_ns`` / ``right_ns``, else ``stamp_ns`` and
+    ``stamp_ns + skew_ns`` (what a recording keeps of each view)."""
+    left = int(pair.stamp_ns if pair.left_ns is None else pair.left_ns)
+    right = int(left + pair.skew_ns if pair.right_ns is None else pair.right_ns)
+    return left, right
 
 
 def strip_scheme(url: str, scheme: str) -> str:

@@ -2,7 +2,8 @@
 
 A recording of `service.io.mcap_files.McapRecorder` (``ranging record --out FILE.mcap``,
 ``ranging serve --record FILE.mcap``) read back by `service.io.mcap_files.McapReplay`: the pairs in
-capture order, each with its recorded capture time as ``stamp_ns``. Replayed at ``cameras.fps``
+capture order, each view with its recorded capture time (``left_ns``, ``right_ns``; ``stamp_ns``
+the left's, ``skew_ns`` the difference), whatever the replay's pace. Replayed at ``cameras.fps``
 (0 = as fast as read; None = the recorded rate, from the capture times); at the end it starts over
 (``cameras.loop``: later loops' stamps move on by the recording's length) or stays idle with state
 ``ended``, as ``file:``. The recording's attachments bring what a replay needs besides the
@@ -52,8 +53,10 @@ class McapSource(ReplaySource):
         span = max(0, self._replay.end_ns - self._replay.start_ns)
         recorded = span // max(1, self.count - 1) if self.count > 1 else round(1e9 / DEFAULT_FPS)
         # one loop of the recording lasts its span plus one mean frame interval (as file:): later
-        # loops' stamps move on by that
+        # loops' stamps move on by that; measured on the left views at the end of the first loop
+        # (the file's span also holds the right views, up to half a frame after the last left one)
         self._loop_ns = span + recorded
+        self._left_span: list[int] = []  # the first and the last left stamp of the first loop
         if fps is None:
             self.pacing, interval = "recorded rate", recorded
         else:
@@ -67,18 +70,23 @@ class McapSource(ReplaySource):
         )
         self._taken = 0  # pairs taken over all loops (the schedule at cameras.fps)
         self._pairs = None  # the replay's iterator of the current loop
-        self._pending: tuple | None = None  # (left, right, stamp_ns) read, not yet due
+        self._pending: tuple | None = None  # (left, right, left_ns, right_ns, due offset) read, not yet due
         self._first_ns: int | None = None
 
     def _next(self) -> tuple | None:
         """The next recorded pair (starting a loop over when asked to), or None at the end."""
         if self._pairs is None:
-            self._pairs = self._replay.pairs()
+            self._pairs = self._replay.timed_pairs()
         item = next(self._pairs, None)
+        if item is not None and self._loops == 0:
+            self._left_span = [self._left_span[0] if self._left_span else item[2], item[2]]
         if item is None and self.loop and self._position:
+            if self._loops == 0 and self._position > 1:
+                first, last = self._left_span
+                self._loop_ns = (last - first) + (last - first) // (self._position - 1)
             self._loops += 1
             self._position = 0
-            self._pairs = self._replay.pairs()
+            self._pairs = self._replay.timed_pairs()
             item = next(self._pairs, None)
         return item
 
@@ -102,7 +110,7 @@ class McapSource(ReplaySource):
                         self._ended = True
                         break
                     self._pending = (*item, self._offset_ns(item[2]))
-                left, right, stamp, offset = self._pending
+                left, right, stamp, right_stamp, offset = self._pending
                 if not self._wait_due(offset, deadline):
                     return None
                 self._pending = None
@@ -121,13 +129,16 @@ class McapSource(ReplaySource):
                     continue
                 self._counts["frames"] += 1
                 self._last_good_ns = now_ns
+                moved = self._loops * self._loop_ns
                 return StereoPair(
                     left,
                     right,
-                    stamp_ns=int(stamp) + self._loops * self._loop_ns,
+                    stamp_ns=int(stamp) + moved,
                     mono_ns=now_ns,
                     frame=index,
-                    skew_ns=0,
+                    skew_ns=int(right_stamp) - int(stamp),
+                    left_ns=int(stamp) + moved,
+                    right_ns=int(right_stamp) + moved,
                 )
         self._idle_until(deadline)
         return None
