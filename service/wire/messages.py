@@ -126,9 +126,11 @@ def status_message(
     """``ranging/<robot_id>/status`` at 1 Hz.
 
     ``latency_ms``: median capture→publish latency over the last second (``latency_p95_ms`` its
-    95th percentile); ``skew_ms``: median |left − right| grab time; ``counters``: at least
-    ``frames`` (pairs processed), ``dropped`` (pairs not processed: skew, overload, bad frames)
-    and ``bad_serial_frames`` (inbound frames dropped by the decoder). ``stereo``: the matcher's
+    95th percentile); ``skew_ms``: median signed skew, the right view's capture time minus the
+    left's (ms; each view's own time: the V4L2 driver's buffer timestamps, a recording's stamps;
+    positive: the right view taken later); ``counters``: at least ``frames`` (pairs processed),
+    ``dropped`` (pairs not processed: skew, overload, bad frames) and ``bad_serial_frames``
+    (inbound frames dropped by the decoder). ``stereo``: the matcher's
     ``row_error_px`` (measured vertical misalignment of the rectified pair, px; None before the
     first check), ``row_compensation_px`` (the shift applied to the right view), ``max_disparity``
     and ``nearest_m`` (the nearest distance measured: nearer is too close); ``row_error_px`` is

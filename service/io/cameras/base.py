@@ -42,8 +42,9 @@ class ReplaySource:
 
     A subclass calls `_start_replay` in its ``__init__`` and sets ``pacing`` (for the status); its
     ``read`` waits for each pair with `_wait_due`, marks a dropped pair's ``_last_drop_ns`` and a
-    good one's ``_last_good_ns``, sets ``_ended`` at the end (loop off) and then calls
-    `_idle_until`; ``_position`` (pairs taken in this loop) and ``_loops`` are its to advance.
+    good one's ``_last_good_ns`` and ``_skew_ns`` (its recorded signed skew), sets ``_ended`` at
+    the end (loop off) and then calls `_idle_until`; ``_position`` (pairs taken in this loop) and
+    ``_loops`` are its to advance.
     """
 
     pacing: str
@@ -63,6 +64,7 @@ class ReplaySource:
         self._last_good_ns = 0
         self._last_drop_ns = 0
         self._last_problem = ""
+        self._skew_ns = 0  # the last pair's signed skew (the status' skew_ms)
         self._lock = threading.Lock()
 
     def _wait_due(self, offset_ns: int, deadline_ns: int) -> bool:
@@ -102,7 +104,7 @@ class ReplaySource:
             "pairs": self._pair_count,
             "position": self._position,
             "loops": self._loops,
-            "skew_ms": 0.0,
+            "skew_ms": round(self._skew_ns / 1e6, 3),
             **self._more_status(),
             **self._counts,
         }

@@ -244,6 +244,7 @@ class FileSource(ReplaySource):
                 right_ns = None
                 if index in self.times:
                     right_ns = left_ns + self.times[index][1] - self.times[index][0]
+                self._skew_ns = 0 if right_ns is None else right_ns - left_ns
                 return StereoPair(
                     views[0],
                     views[1],

@@ -130,6 +130,7 @@ class McapSource(ReplaySource):
                 self._counts["frames"] += 1
                 self._last_good_ns = now_ns
                 moved = self._loops * self._loop_ns
+                self._skew_ns = int(right_stamp) - int(stamp)
                 return StereoPair(
                     left,
                     right,
