@@ -1,7 +1,7 @@
 """``ranging record --out FILE.mcap``: pairs from any source as one MCAP file (see `service.cli.tools`).
 
-The file is `service.io.mcap_files.McapRecorder`'s: both views as foxglove.CompressedImage with the
-capture times as log times, the calibration attached (and CameraCalibration channels) when there
+The file is `service.io.mcap_files.McapRecorder`'s: both views as foxglove.CompressedImage, each
+with its own capture time as log time, the calibration attached (and CameraCalibration channels) when there
 is one — the config's ``calibration``, else the sim's own or an ``mcap:`` source's — and the floor
 table likewise, so that ``cameras.left = "mcap:FILE"`` replays it with no other file.
 """

@@ -17,8 +17,8 @@ source: live cameras (``--left v4l2:/dev/ranging/left --right v4l2:/dev/ranging/
 a recording, when the cameras have not opened for ``cameras.fail_after_s``, or on Ctrl-C (what
 was written stays valid). It exits 1 when no pair was recorded, naming the source's problem.
 With ``--out FILE.mcap`` (a name ending in ``.mcap``) it writes one MCAP file instead (`service.cli.record_mcap`;
-`service.io.mcap_files.McapRecorder`: both views as foxglove.CompressedImage, capture times as log
-times; the calibration attached, and CameraCalibration channels, when there is one: the config's
+`service.io.mcap_files.McapRecorder`: both views as foxglove.CompressedImage, each view's own
+capture time as its log time; the calibration attached, and CameraCalibration channels, when there is one: the config's
 ``calibration``, the sim's own or an ``mcap:`` source's; the floor table likewise), which
 ``cameras.left = "mcap:FILE"`` replays with no other file and Foxglove opens as it is.
 

@@ -55,6 +55,12 @@ class Pairer:
     max_queue : int
         Frames held per camera at most; beyond, the other camera is taken as silent: the oldest
         frame is paired with what there is, or dropped.
+    history : int
+        Frame intervals the measured period is the median of.
+    tolerance : float
+        The slack, as a fraction of the period: a pair up to half a period plus the slack apart is
+        kept rather than a frame dropped for one at most the slack nearer (1 %: 0.33 ms at 30 fps,
+        so that |skew| stays within 17 ms there).
 
     Attributes
     ----------
