@@ -291,3 +291,15 @@ def test_record_writes_and_replays_both_capture_times(tmp_path):
     assert (tmp_path / "out2" / "stamps.csv").read_text().splitlines()[1:] == [
         f"{k},{s},{s}" for k, s in enumerate(stamps)
     ]
+
+
+@pytest.mark.system
+def test_record_cli_on_bad_two_view_stamps_is_one_line(tmp_path):
+    _two_view_recording(tmp_path / "src", 2)
+    (tmp_path / "src" / "stamps.csv").write_text("index,left_ns,right_ns\n0,1,2\n1,x,3\n")
+    bad = run_cli("record", "--left", f"file:{tmp_path / 'src'}", "--out", str(tmp_path / "out"), "--fps", "0")
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    where = tmp_path / "src" / "stamps.csv"
+    assert bad.stderr.strip().splitlines() == [
+        f"ranging: error: {where}:3: index, left_ns and right_ns must be integers, got '1,x,3'"
+    ]
