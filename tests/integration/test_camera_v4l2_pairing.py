@@ -88,7 +88,7 @@ def _read(source, n, timeout_s=10.0):
     return pairs
 
 
-@pytest.mark.parametrize("phase_ms", [0.0, 9.0, 16.0, 21.0, 31.0])
+@pytest.mark.parametrize("phase_ms", [float(p) for p in range(0, 34, 3)] + [16.0, 16.5, 17.0, 25.5, 32.9])
 def test_free_running_cameras_pair_the_nearer_frames(tmp_path, phase_ms):
     source = _source(tmp_path, phase_ms)
     try:
