@@ -6,11 +6,11 @@ buffer timestamp (below), mapped from the monotonic clock to UNIX ns; the frames
 those times (`service.io.cameras.pairing.Pairer`: the nearer frames, |skew| within half a frame
 period, frames without a near partner counted as ``unpaired``), and every pair carries both
 (``left_ns``, ``right_ns``; ``stamp_ns`` and ``mono_ns`` are the left view's) and the signed skew
-``right_ns - left_ns``. Capture runs in a thread; a
-camera that vanishes makes the source ``degraded``, it is reopened with backoff and the pairs
-resume. Both devices are tried at each attempt and each one that cannot open is named
-(``left``/``right`` in the status: "ok" or the reason); when the cameras have not opened for
-``cameras.fail_after_s`` the state is ``failed`` (still retried: a camera plugged in later resumes
+``right_ns - left_ns``. Capture runs in a thread; a camera that vanishes makes the source
+``degraded``, it is reopened with backoff and the pairs resume. Both devices are tried at each
+attempt and each one that cannot open is named (``left``/``right`` in the status: "ok" or the
+reason); when the cameras have not opened for ``cameras.fail_after_s`` the state is ``failed``
+(still retried: a camera plugged in later resumes
 the pairs). Exposure, gain and white balance are locked and read back (`lock_controls`).
 
 The capture time: OpenCV's ``CAP_PROP_POS_MSEC``, which on the V4L2 backend is the dequeued
