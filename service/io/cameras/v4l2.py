@@ -10,8 +10,8 @@ period, frames without a near partner counted as ``unpaired``), and every pair c
 ``degraded``, it is reopened with backoff and the pairs resume. Both devices are tried at each
 attempt and each one that cannot open is named (``left``/``right`` in the status: "ok" or the
 reason); when the cameras have not opened for ``cameras.fail_after_s`` the state is ``failed``
-(still retried: a camera plugged in later resumes
-the pairs). Exposure, gain and white balance are locked and read back (`lock_controls`).
+(still retried: a camera plugged in later resumes the pairs). Exposure, gain and white balance
+are locked and read back (`lock_controls`).
 
 The capture time: OpenCV's ``CAP_PROP_POS_MSEC``, which on the V4L2 backend is the dequeued
 ``v4l2_buffer.timestamp`` (copied in ``read_frame_v4l2`` at each ``grab()``; µs resolution, on
