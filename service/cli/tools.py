@@ -10,14 +10,15 @@ plain lines (one per message) when the output is not a TTY. Without ``--connect`
 it connects to ``ranging serve --demo`` on this machine (tcp/127.0.0.1:7448).
 
 ``record`` writes the ``file:`` format (``DIR/NNNNNN_L.png``, ``DIR/NNNNNN_R.png`` from 000000,
-``DIR/stamps.csv`` with ``index,stamp_ns``; from a ``sim:`` source also ``DIR/truth.csv``) from any
+``DIR/stamps.csv`` with ``index,left_ns,right_ns``: each view's capture time, UNIX ns; from a ``sim:``
+source also ``DIR/truth.csv``) from any
 source: live cameras (``--left v4l2:/dev/ranging/left --right v4l2:/dev/ranging/right``), a
 ``sim:`` rig or another recording. It stops after ``--count`` pairs, ``--seconds``, at the end of
 a recording, when the cameras have not opened for ``cameras.fail_after_s``, or on Ctrl-C (what
 was written stays valid). It exits 1 when no pair was recorded, naming the source's problem.
 With ``--out FILE.mcap`` (a name ending in ``.mcap``) it writes one MCAP file instead (`service.cli.record_mcap`;
-`service.io.mcap_files.McapRecorder`: both views as foxglove.CompressedImage, capture times as log
-times; the calibration attached, and CameraCalibration channels, when there is one: the config's
+`service.io.mcap_files.McapRecorder`: both views as foxglove.CompressedImage, each view's own
+capture time as its log time; the calibration attached, and CameraCalibration channels, when there is one: the config's
 ``calibration``, the sim's own or an ``mcap:`` source's; the floor table likewise), which
 ``cameras.left = "mcap:FILE"`` replays with no other file and Foxglove opens as it is.
 
@@ -104,8 +105,8 @@ def register(subparsers) -> None:
 # record
 
 
-def _stamps_text(rows: list[tuple[int, int]]) -> str:
-    return "index,stamp_ns\n" + "".join(f"{i},{s}\n" for i, s in rows)
+def _stamps_text(rows: list[tuple[int, int, int]]) -> str:
+    return "index,left_ns,right_ns\n" + "".join(f"{i},{left},{right}\n" for i, left, right in rows)
 
 
 def _truth_text(rows: list[tuple[int, Any]]) -> str:
@@ -131,6 +132,8 @@ def record(
     set. Each PNG is written atomically; stamps.csv (and truth.csv) every STAMPS_EVERY pairs and
     at the end.
     """
+    from service.io.cameras.base import capture_times
+
     check_limits(count, seconds)
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -139,7 +142,7 @@ def record(
         raise CameraError(f"{out}: already holds a recording (choose a new or empty folder)")
     out.mkdir(parents=True, exist_ok=True)
     stop = stop or threading.Event()
-    stamps: list[tuple[int, int]] = []
+    stamps: list[tuple[int, int, int]] = []
     truths: list[tuple[int, Any]] = []
     t_end = None if seconds is None else time.monotonic() + seconds
     waits = 0
@@ -170,7 +173,7 @@ def record(
                 if not ok:
                     raise CameraError(f"cannot encode frame {index} as PNG")
                 atomic_write_bytes(out / f"{index:06d}_{side}.png", png.tobytes())
-            stamps.append((index, int(pair.stamp_ns)))
+            stamps.append((index, *capture_times(pair)))  # each view's own time
             if pair.truth is not None:
                 truths.append((index, pair.truth))
             if len(stamps) % STAMPS_EVERY == 0:
