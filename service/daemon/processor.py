@@ -591,4 +591,11 @@ class FrameProcessor:
         result = self.latest
         if result is None:
             raise ValueError("no frame processed yet")
-        return query.answer(result, parameters, self._query_map, rect=self.rect, geometry=self.geometry)
+        return query.answer(
+            result,
+            parameters,
+            self._query_map,
+            rect=self.rect,
+            geometry=self.geometry,
+            max_disparity=self.max_disparity,
+        )

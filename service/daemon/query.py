@@ -18,6 +18,8 @@ from service.fusion.depth import measure_roi, parse_roi
 from service.stereo import matcher as stereo
 from service.wire.messages import range_reply
 
+DEFAULT_SEARCH_PX = 8  # a pixel query's reach without a block grid (the OpenCV matchers)
+
 
 def parse_range_parameters(text: str, shape: tuple[int, int]) -> tuple[str, tuple[int, int, int, int], float, float]:
     """Parse the ``range`` query: ``u=…;v=…`` (a pixel) or ``roi=x0,y0,x1,y1``.
@@ -111,8 +113,13 @@ class QueryMaps:
             return dense
 
 
-def answer(result, parameters: str, dense_of, *, rect, geometry) -> dict:
+def answer(result, parameters: str, dense_of, *, rect, geometry, max_disparity: int | None = None) -> dict:
     """The reply to a ``range`` query on ``result`` (a `FrameResult`); ValueError if malformed.
+
+    A pixel with no distance of its own (no matched block in its 5×5 neighbourhood) takes the
+    distance of the nearest matched block within one block step (`search_px`), and says where
+    (``measured_u``, ``measured_v``); with none there, or nearer than the search range, the reply
+    has no distance and ``reason`` says why.
 
     Parameters
     ----------
@@ -126,36 +133,56 @@ def answer(result, parameters: str, dense_of, *, rect, geometry) -> dict:
         The rectified camera (focal length, principal point, baseline).
     geometry : RigGeometry or None
         The floor model; None: no ground distance.
+    max_disparity : int, optional
+        The matcher's search range, px: the nearest measurable distance in a too-close reason.
 
     Returns
     -------
     dict
         `service.wire.messages.range_reply`: depth, 3-D range and ground distance of the
-        rectangle (a pixel: its 5×5 neighbourhood), its disparity and confidence.
+        rectangle (a pixel: its 5×5 neighbourhood), its disparity and confidence; ``reason``
+        (None when there is a distance), ``too_close``, ``measured_u``/``measured_v``.
     """
     kind, roi, u, v = parse_range_parameters(parameters, result.disparity.shape)
+    dense = dense_of(result)
+    measured = result.measured()
     # the hot-path grid is the query map's too: the two option sets differ only in `refine`,
     # which changes values near discontinuities, not which blocks matched
-    m = measure_roi(
-        dense_of(result),
-        roi,
-        focal_px=rect.focal_px,
-        baseline_cm=rect.baseline_cm,
-        cx=rect.cx,
-        cy=rect.cy,
-        measured_mask=result.measured(),
-    )
+    m = _measure(dense, roi, rect, measured)
+    at_u, at_v = u, v
+    reason = None
+    if not math.isfinite(m.depth_cm) and not m.too_close:
+        if kind == "pixel":
+            radius = search_px(result)
+            near = _nearest_matched(dense, measured, u, v, radius)
+            if near is None:
+                reason = f"no matched block within {radius} px (too little texture there)"
+            else:
+                at_u, at_v = near
+                height, width = dense.shape
+                roi = (max(0, at_u - 2), max(0, at_v - 2), min(width, at_u + 3), min(height, at_v + 3))
+                m = _measure(dense, roi, rect, measured)
+                if not math.isfinite(m.depth_cm) and not m.too_close:
+                    reason = f"the matched blocks within {radius} px disagree"
+        else:
+            reason = "no matched block in the rectangle (too little texture there)"
+    if m.too_close:
+        nearest = ""
+        if max_disparity:
+            nearest = f" ({rect.focal_px * rect.baseline_cm / max_disparity / 100.0:.2f} m, the search range)"
+        reason = f"too close: nearer than the nearest distance this rig measures{nearest}"
     ground = math.nan
     if geometry is not None and math.isfinite(m.depth_cm):
         cam = np.array(
             [
-                (u - rect.cx) * m.depth_cm / rect.focal_px,
-                (v - rect.cy) * m.depth_cm / rect.focal_px,
+                (at_u - rect.cx) * m.depth_cm / rect.focal_px,
+                (at_v - rect.cy) * m.depth_cm / rect.focal_px,
                 m.depth_cm,
             ]
         )
         p = geometry.camera_to_world(cam)
         ground = math.hypot(float(p[0]), float(p[1]))
+    found = math.isfinite(m.depth_cm)
     return range_reply(
         frame=result.pair.frame,
         stamp_ns=result.pair.stamp_ns,
@@ -169,4 +196,39 @@ def answer(result, parameters: str, dense_of, *, rect, geometry) -> dict:
             "disparity_px": m.disparity_px,
             "confidence": m.confidence,
         },
+        reason=reason,
+        too_close=m.too_close,
+        measured_at=(at_u, at_v) if found else None,
     )
+
+
+def search_px(result) -> int:
+    """How far a pixel query looks for a matched block: one block step (the blocks' spacing), px."""
+    return int(result.block_step) if getattr(result, "block_step", 0) else DEFAULT_SEARCH_PX
+
+
+def _measure(dense: np.ndarray, roi, rect, measured):
+    return measure_roi(
+        dense, roi, focal_px=rect.focal_px, baseline_cm=rect.baseline_cm, cx=rect.cx, cy=rect.cy, measured_mask=measured
+    )
+
+
+def _nearest_matched(dense: np.ndarray, measured, u: float, v: float, radius: int) -> tuple[int, int] | None:
+    """The matched pixel nearest to (u, v) within ``radius`` px (Euclidean), or None."""
+    height, width = dense.shape
+    ui, vi = int(round(u)), int(round(v))
+    x0, x1 = max(0, ui - radius), min(width, ui + radius + 1)
+    y0, y1 = max(0, vi - radius), min(height, vi + radius + 1)
+    patch = dense[y0:y1, x0:x1]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(patch) & (patch > 0)
+    if measured is not None:
+        ok &= measured[y0:y1, x0:x1]
+    ys, xs = np.nonzero(ok)
+    if xs.size == 0:
+        return None
+    d2 = (xs + x0 - u) ** 2 + (ys + y0 - v) ** 2
+    k = int(np.argmin(d2))
+    if d2[k] > radius * radius:
+        return None
+    return int(xs[k] + x0), int(ys[k] + y0)

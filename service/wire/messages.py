@@ -185,8 +185,24 @@ def truth_message(*, seq: int, truth: Iterable[TruthObject]) -> dict:
     }
 
 
-def range_reply(*, frame: int, stamp_ns: int, query: str, u: float, v: float, distance: dict) -> dict:
-    """Reply of the ``range`` queryable (``distance``: depth_cm, range_cm, disparity_px, confidence)."""
+def range_reply(
+    *,
+    frame: int,
+    stamp_ns: int,
+    query: str,
+    u: float,
+    v: float,
+    distance: dict,
+    reason: str | None = None,
+    too_close: bool = False,
+    measured_at: tuple[float, float] | None = None,
+) -> dict:
+    """Reply of the ``range`` queryable (``distance``: depth_cm, range_cm, disparity_px, confidence).
+
+    ``reason``: why there is no distance (None when there is one); ``too_close``: nearer than the
+    search range; ``measured_u``/``measured_v``: where the distance was measured (a pixel query
+    without a match of its own takes the nearest matched block's), None without a distance.
+    """
 
     def m(key):
         value = distance.get(key)
@@ -203,6 +219,10 @@ def range_reply(*, frame: int, stamp_ns: int, query: str, u: float, v: float, di
         "distance_m": m("ground_cm"),
         "disparity_px": _f(distance.get("disparity_px"), 3),
         "confidence": _f(distance.get("confidence"), 3),
+        "reason": reason,
+        "too_close": bool(too_close),
+        "measured_u": None if measured_at is None else _f(measured_at[0], 2),
+        "measured_v": None if measured_at is None else _f(measured_at[1], 2),
     }
 
 
