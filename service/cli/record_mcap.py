@@ -19,7 +19,7 @@ from service.calib.calibration import save_calibration
 from service.cli.tools import _check_limits
 from service.core.errors import CameraError, ConfigError
 from service.core.fileio import check_writable
-from service.daemon.assemble import load_floor_table, load_rig_calibration
+from service.daemon.assemble import load_floor_table, load_rig_calibration, sim_ball_radius
 from service.io.cameras import open_pair_source
 from service.io.mcap_files import McapRecorder
 from service.sim.build import make_sim
@@ -39,6 +39,7 @@ def record_mcap(
     seconds: float | None = None,
     stop: threading.Event | None = None,
     read_timeout_s: float = 0.5,
+    sim_ball_radius_cm: float | None = None,
 ) -> dict:
     """Write pairs from ``source`` to the MCAP file ``out`` (must not exist); a summary dict.
 
@@ -51,7 +52,14 @@ def record_mcap(
         raise CameraError(f"{out}: already exists (choose a new file name)")
     stop = stop or threading.Event()
     t_end = None if seconds is None else time.monotonic() + seconds
-    recorder = McapRecorder(out, robot_id, calibration=calibration, table=table, image_format=image_format)
+    recorder = McapRecorder(
+        out,
+        robot_id,
+        calibration=calibration,
+        table=table,
+        image_format=image_format,
+        sim_ball_radius_cm=sim_ball_radius_cm,
+    )
     try:
         while not stop.is_set():
             if count is not None and recorder.pairs >= count:
@@ -109,6 +117,7 @@ def run_record_mcap(args: argparse.Namespace, config, stop: threading.Event) -> 
                 count=args.count,
                 seconds=args.seconds,
                 stop=stop,
+                sim_ball_radius_cm=sim_ball_radius(config, sim),
             )
         except KeyboardInterrupt:  # Ctrl-C: record_mcap's finally closed the file
             return {"pairs": "?", "out": args.out, "source": source.status()}

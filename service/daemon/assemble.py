@@ -134,7 +134,7 @@ def assemble(config, *, sim=None, progress=None) -> Parts:
         rect=rect,
         table=table,
         geometry=geometry,
-        classes=detector_classes(config.detect.colours, sim),
+        classes=detector_classes(config.detect.colours, sim, recorded_ball_radius_cm=sim_ball_radius(config, sim)),
         settings=dataclasses.replace(settings, floor_source=source),
         sim=sim,
     )
@@ -277,14 +277,25 @@ def floor_geometry(table, rect: Rectification, sim=None, *, mount=None) -> tuple
     return None, None
 
 
-def detector_classes(colours, sim=None) -> tuple[ColourClass, ...]:
-    """The configured colour classes; with a sim, its balls' radius for the ball classes."""
+def detector_classes(colours, sim=None, *, recorded_ball_radius_cm: float | None = None) -> tuple[ColourClass, ...]:
+    """The configured colour classes; with a sim (or a replayed recording of one), its balls' radius for
+    the ball classes."""
     classes = classes_from_config(colours)
-    if sim is not None:  # the sim knows its balls' size
-        classes = tuple(
-            dataclasses.replace(c, radius_cm=float(sim.radius_cm)) if c.kind == "ball" else c for c in classes
-        )
+    radius = float(sim.radius_cm) if sim is not None else recorded_ball_radius_cm
+    if radius is not None:  # the sim knows its balls' size
+        classes = tuple(dataclasses.replace(c, radius_cm=radius) if c.kind == "ball" else c for c in classes)
     return classes
+
+
+def sim_ball_radius(config, sim=None) -> float | None:
+    """The sim's ball radius (cm): the sim's own, or an ``mcap:`` recording of the sim's; None otherwise."""
+    if sim is not None:
+        return float(sim.radius_cm)
+    if not config.cameras.left.startswith("mcap:"):
+        return None
+    from service.io.cameras import mcap  # as in _recorded: reading the recording opens no device
+
+    return mcap.recorded_sim_ball_radius(config.cameras)
 
 
 def stereo_search_range(stereo_config, rect, width: int) -> int:

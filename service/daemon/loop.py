@@ -24,7 +24,7 @@ import cv2
 from firmware_link.link import SerialLink, monotonic_ms
 from service.core.memory import drop_library_text, release_free_memory
 from service.core.model import StereoPair
-from service.daemon.assemble import assemble
+from service.daemon.assemble import assemble, sim_ball_radius
 from service.daemon.health import Health, heartbeat_state, serial_summary
 from service.daemon.outputs import Outputs
 from service.daemon.processor import FrameProcessor
@@ -129,6 +129,11 @@ class Daemon:
         steps = _SetupSteps(self.setup_timings_s, self.env)
         parts = assemble(self.config, progress=steps)
         self.sim = parts.sim
+        if parts.sim is None and (radius := sim_ball_radius(self.config)) is not None:
+            self.announce(
+                f"replay: {self.config.cameras.left} is a recording of the sim: its balls' radius {radius:g} cm for "
+                "the ball classes, as in the live run"
+            )
         self.processor = parts.processor()
         self.health.has_table = parts.table is not None
         steps.done("processor")
@@ -228,6 +233,8 @@ class Daemon:
                     next_status_s = max(next_status_s + period_s, now_s + 0.5 * period_s)
                 pair = self.source.read(timeout_s=min(0.1, max(0.0, next_status_s - now_s)))
                 if pair is None:
+                    if self._replay_over():
+                        break
                     if self.health.stalled(time.monotonic()):  # say so now, not at the next tick
                         self._status(time.monotonic(), notify=True)
                         next_status_s = time.monotonic() + period_s
@@ -248,6 +255,16 @@ class Daemon:
         finally:
             self._shutdown()
         return 0
+
+    def _replay_over(self) -> bool:
+        """The source is a recording that ended (``cameras.loop = false``): say so once; the loop then stops."""
+        status = self.source.status()
+        if status.get("state") != "ended":
+            return False
+        self.announce(
+            f"ranging: {status.get('detail')}: the recording is over, stopping (cameras.loop = true repeats it)"
+        )
+        return True
 
     def _handle(self, pair: StereoPair) -> None:
         """Process one pair and publish its objects and sectors (Zenoh, serial); a bad pair is counted."""

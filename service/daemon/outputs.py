@@ -31,6 +31,7 @@ from firmware_link import mavlink
 from service.calib.calibration import rectify_left, save_calibration
 from service.core.errors import ConfigError
 from service.core.fileio import check_writable
+from service.daemon.assemble import sim_ball_radius
 from service.fusion import depth
 
 if TYPE_CHECKING:  # the outputs' libraries (foxglove-sdk ~14 MB resident) load only when switched on
@@ -317,7 +318,12 @@ class Outputs:
             if table is None and parts.table is not None:
                 table = save_table(parts.table, Path(scratch) / "table.npz")
             return McapRecorder(
-                path, cfg.robot_id, calibration=calibration, table=table, image_format=cfg.record.image_format
+                path,
+                cfg.robot_id,
+                calibration=calibration,
+                table=table,
+                image_format=cfg.record.image_format,
+                sim_ball_radius_cm=sim_ball_radius(cfg, parts.sim),
             )
 
     # -- per pair, per status -------------------------------------------------------------------

@@ -18,11 +18,14 @@ topic                             schema                       what
 Both views of a pair carry the same log time and header stamp (the pair's ``stamp_ns``). Attachments:
 the calibration file and the floor table file, each under its own file name; the metadata record
 ``ranging`` names them (``calibration``, ``table``) with ``robot_id`` and the image topics, so a
-replay needs no other file. The file is written under a temporary name and renamed at `close`.
+replay needs no other file; a recording of the sim also has ``sim_ball_radius_cm`` (its balls' size,
+which the replay's ball classes take as the live run's did). The file is written under a temporary
+name and renamed at `close`.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 import time
@@ -42,6 +45,7 @@ from service.wire.foxglove import STATUS_SCHEMA, compressed_image, json_payload,
 
 FORMAT = "ranging-mcap 1"
 METADATA_NAME = "ranging"
+SIM_BALL_RADIUS_KEY = "sim_ball_radius_cm"  # metadata of a recording of the sim (its balls, cm)
 CALIBRATION_EVERY_NS = 1_000_000_000
 _UNITS_TO_M = {"mm": 0.001, "cm": 0.01, "m": 1.0}
 
@@ -114,6 +118,7 @@ class McapRecorder:
         image_format: str = "jpeg",
         jpeg_quality: int = 90,
         frame_ids: tuple[str, str] = ("left_camera", "right_camera"),
+        sim_ball_radius_cm: float | None = None,
     ):
         if not robot_id or "/" in robot_id:
             raise ValueError(f"robot id must be a non-empty name without '/', got {robot_id!r}")
@@ -159,6 +164,8 @@ class McapRecorder:
             "right": self.topics["right"],
             "image_format": image_format,
         }
+        if sim_ball_radius_cm is not None:  # a recording of the sim: its balls' size, for the replay's ball classes
+            metadata[SIM_BALL_RADIUS_KEY] = repr(float(sim_ball_radius_cm))
         for role, (name, media_type, data) in attachments.items():
             self._writer.attach(log_time=now, create_time=now, name=name, media_type=media_type, data=data)
             metadata[role] = name
@@ -397,6 +404,16 @@ class McapReplay:
         self.count = int(stats.channel_message_counts.get(channels[left].id, 0)) if stats else 0
         self.start_ns = int(stats.message_start_time) if stats else 0
         self.end_ns = int(stats.message_end_time) if stats else 0
+
+    @property
+    def sim_ball_radius_cm(self) -> float | None:
+        """The sim's ball radius (cm) of a recording of the sim, or None."""
+        text = self.metadata.get(SIM_BALL_RADIUS_KEY)
+        try:
+            value = float(text) if text is not None else None
+        except ValueError:
+            return None
+        return value if value is not None and math.isfinite(value) and value > 0 else None
 
     def _named(self, role: str) -> tuple[str | None, bytes | None]:
         name = self.metadata.get(role)

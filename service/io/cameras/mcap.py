@@ -7,7 +7,8 @@ capture order, each with its recorded capture time as ``stamp_ns``. Replayed at 
 (``cameras.loop``: later loops' stamps move on by the recording's length) or stays idle with state
 ``ended``, as ``file:``. The recording's attachments bring what a replay needs besides the
 frames: `recorded_calibration` and `recorded_table` (used by `service.daemon.assemble` when the
-config's ``calibration`` / ``table`` are empty).
+config's ``calibration`` / ``table`` are empty) and, for a recording of the sim,
+`recorded_sim_ball_radius` (the ball classes take it, as the live sim's did).
 """
 
 from __future__ import annotations
@@ -21,7 +22,15 @@ from service.core.model import StereoPair
 from service.io.cameras.base import DEFAULT_FPS, ReplaySource, check_timeout, strip_scheme
 from service.io.mcap_files import McapReplay
 
-__all__ = ["URL_FORM", "McapSource", "open_source", "recorded_calibration", "recorded_table", "recording_path"]
+__all__ = [
+    "URL_FORM",
+    "McapSource",
+    "open_source",
+    "recorded_calibration",
+    "recorded_sim_ball_radius",
+    "recorded_table",
+    "recording_path",
+]
 
 URL_FORM = "mcap:FILE"
 
@@ -172,6 +181,15 @@ def recorded_table(cameras: CamerasConfig) -> tuple[str, bytes] | None:
     with McapReplay(path) as replay:
         data = replay.table
         return None if data is None else (f"{path}:{replay.table_name}", data)
+
+
+def recorded_sim_ball_radius(cameras: CamerasConfig) -> float | None:
+    """The sim's ball radius (cm) of an ``mcap:`` recording of the sim, or None."""
+    path = recording_path(cameras)
+    if path is None:
+        return None
+    with McapReplay(path) as replay:
+        return replay.sim_ball_radius_cm
 
 
 def open_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig | None = None) -> McapSource:
