@@ -591,11 +591,5 @@ class FrameProcessor:
         result = self.latest
         if result is None:
             raise ValueError("no frame processed yet")
-        return query.answer(
-            result,
-            parameters,
-            self._query_map,
-            rect=self.rect,
-            geometry=self.geometry,
-            max_disparity=self.max_disparity,
-        )
+        where = dict(rect=self.rect, geometry=self.geometry, max_disparity=self.max_disparity)
+        return query.answer(result, parameters, self._query_map, **where)
