@@ -7,8 +7,9 @@ attachments) at the recorded rate, giving the same objects as the live run (dist
 (lossless) and with the default JPEG, which keeps the views as the source delivered them (the
 sim's own JPEG frames, ``StereoPair.encoded``) rather than encoding the pixels again. The files
 are read with the ``mcap`` library's own reader.
-The sim's balls are 10 cm: the live run knows it from the sim, the replay from the config's
-``detect.colours`` (a setting, not a file).
+The sim's balls are 10 cm: the live run knows it from the sim, the replay from the recording's
+``sim_ball_radius_cm`` (and the ``detect.colours`` given here says the same; without it:
+tests/system/test_serve_replay_end.py).
 """
 
 from __future__ import annotations
