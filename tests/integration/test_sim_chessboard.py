@@ -95,3 +95,13 @@ def test_sim_chessboard_refuses_a_folder_with_pairs_and_a_bad_count(pairs, tmp_p
     zero = run_cli(["sim", "chessboard", "--out", str(tmp_path / "x"), "--count", "0"])
     assert zero.returncode == 2 and "--count 0: must be 1 to 200" in zero.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_setup_needs_no_pairs_when_the_out_dir_has_rig_yaml(tmp_path):
+    out = tmp_path / "robot"
+    out.mkdir()
+    (out / "rig.yaml").write_bytes((EXAMPLES / "rig.yaml").read_bytes())
+    proc = run_cli(["setup", "--ribbon-photo", str(EXAMPLES / "ribbon_left_raw.png"), "--out-dir", str(out)])
+    assert proc.returncode == 0, proc.stderr
+    assert f"1/2 calibration: {out / 'rig.yaml'} exists, skipped (delete it to calibrate again)" in proc.stdout
+    assert (out / "left_320x240.npz").is_file()
