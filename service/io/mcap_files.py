@@ -283,53 +283,32 @@ class McapRecorder:
 # -- replay -------------------------------------------------------------------------------------
 
 
-def _varint(buf: bytes, pos: int) -> tuple[int, int]:
-    value = shift = 0
-    while True:
-        if pos >= len(buf):
-            raise ValueError("truncated varint")
-        byte = buf[pos]
-        pos += 1
-        value |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return value, pos
-        shift += 7
+def _image_class(schema: Any) -> type:
+    """The message class of an image channel's protobuf schema (its FileDescriptorSet), built by
+    Google's protobuf runtime; ValueError when it is no protobuf message with a ``data`` field."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from google.protobuf.message import DecodeError
 
-
-def _protobuf_fields(buf: bytes) -> Iterator[tuple[int, Any]]:
-    """(field number, value) of a protobuf message: int for varints, bytes otherwise."""
-    pos = 0
-    while pos < len(buf):
-        key, pos = _varint(buf, pos)
-        number, wire = key >> 3, key & 7
-        if wire == 0:
-            value, pos = _varint(buf, pos)
-        elif wire == 2:
-            size, pos = _varint(buf, pos)
-            value, pos = buf[pos : pos + size], pos + size
-        elif wire in (1, 5):
-            size = 8 if wire == 1 else 4
-            value, pos = buf[pos : pos + size], pos + size
-        else:
-            raise ValueError(f"unsupported protobuf wire type {wire}")
-        if pos > len(buf):
-            raise ValueError("truncated protobuf field")
-        yield number, value
-
-
-def decode_compressed_image(payload: bytes) -> tuple[bytes, str, int]:
-    """(data, format, stamp_ns) of a protobuf foxglove.CompressedImage (fields: timestamp 1, data 2,
-    format 3; Timestamp: seconds 1, nanos 2)."""
-    data, image_format, stamp_ns = b"", "", 0
-    for number, value in _protobuf_fields(payload):
-        if number == 1:
-            parts = dict(_protobuf_fields(value))
-            stamp_ns = int(parts.get(1, 0)) * 1_000_000_000 + int(parts.get(2, 0))
-        elif number == 2:
-            data = bytes(value)
-        elif number == 3:
-            image_format = bytes(value).decode("utf-8", "replace")
-    return data, image_format, stamp_ns
+    if schema is None or schema.encoding != "protobuf":
+        raise ValueError(f"not a protobuf schema ({getattr(schema, 'encoding', 'none')})")
+    try:
+        files = list(descriptor_pb2.FileDescriptorSet.FromString(schema.data).file)
+        pool = descriptor_pool.DescriptorPool()
+        added: set[str] = set()
+        while files:  # each file after the ones it imports
+            ready = [f for f in files if set(f.dependency) <= added]
+            if not ready:
+                raise ValueError(f"unresolved imports in {', '.join(f.name for f in files)}")
+            for f in ready:
+                pool.Add(f)
+                added.add(f.name)
+                files.remove(f)
+        descriptor = pool.FindMessageTypeByName(schema.name)
+    except (DecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"schema {schema.name!r} unusable ({exc})") from None
+    if "data" not in descriptor.fields_by_name:
+        raise ValueError(f"{schema.name} has no data field")
+    return message_factory.GetMessageClass(descriptor)
 
 
 class McapReplay:
@@ -392,6 +371,13 @@ class McapReplay:
                 raise CameraError(f"{self.path}: holds no stereo pairs")
             raise CameraError(f"{self.path}: no left/right image topics (has {', '.join(sorted(channels)) or 'none'})")
         self.topics = {"left": left, "right": right}
+        try:
+            self._classes = {
+                topic: _image_class(summary.schemas.get(channels[topic].schema_id)) for topic in (left, right)
+            }
+        except ValueError as exc:
+            self._file.close()
+            raise CameraError(f"{self.path}: the image topics are not foxglove.CompressedImage ({exc})") from None
         self.robot_id = self.metadata.get("robot_id") or left.split("/")[1]
         stats = summary.statistics
         self.count = int(stats.channel_message_counts.get(channels[left].id, 0)) if stats else 0
@@ -446,7 +432,7 @@ class McapReplay:
                 if len(views) < 2:
                     continue
                 del pending[stamp]
-                images = [self._decode(views[side]) for side in ("left", "right")]
+                images = [self._decode(self._classes[self.topics[side]], views[side]) for side in ("left", "right")]
                 if images[0] is None or images[1] is None:
                     self.counts["unreadable"] += 1
                     continue
@@ -457,10 +443,12 @@ class McapReplay:
         self.counts["unpaired"] += len(pending)
 
     @staticmethod
-    def _decode(payload: bytes) -> np.ndarray | None:
+    def _decode(image_class: type, payload: bytes) -> np.ndarray | None:
+        from google.protobuf.message import DecodeError
+
         try:
-            data = decode_compressed_image(payload)[0]
-        except ValueError:
+            data = image_class.FromString(bytes(payload)).data
+        except DecodeError:
             return None
         if not data:
             return None

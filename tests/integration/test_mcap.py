@@ -214,3 +214,22 @@ def test_unreadable_recordings_are_camera_errors(tmp_path):
     McapRecorder(tmp_path / "empty.mcap", "robot1").close()
     with pytest.raises(CameraError, match="holds no stereo pairs"):
         McapReplay(tmp_path / "empty.mcap")
+
+
+def test_image_topics_of_another_schema_are_a_camera_error(tmp_path):
+    """A recording whose image topics are not protobuf CompressedImage (here JSON): one message at open."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "json.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        schema = writer.register_schema("ranging.Image", "jsonschema", b"{}")
+        for side in ("left", "right"):
+            channel = writer.register_channel(f"/robot1/{side}/image", "json", schema)
+            writer.add_message(channel, log_time=1, data=b'{"data": ""}', publish_time=1)
+        writer.finish()
+    with pytest.raises(
+        CameraError, match=r"json.mcap: the image topics are not foxglove.CompressedImage \(not a protobuf"
+    ):
+        McapReplay(path)

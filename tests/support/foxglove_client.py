@@ -1,4 +1,4 @@
-"""A minimal Foxglove WebSocket client (RFC 6455 over a socket) and a protobuf decoder driven by the
+"""A minimal Foxglove WebSocket client (RFC 6455 over a socket) and Google's protobuf runtime on the
 schemas the server advertises: the tests read the live view with these, not with the project's encoder."""
 
 from __future__ import annotations
@@ -9,124 +9,47 @@ import os
 import socket
 import struct
 
-# -- protobuf from its descriptor (descriptor.proto's own field numbers) -------------------------
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+# -- protobuf: Google's runtime on the advertised descriptors ----------------------------------
 
 
-def _varint(buf, pos):
-    value = shift = 0
-    while True:
-        byte = buf[pos]
-        pos += 1
-        value |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return value, pos
-        shift += 7
+def message_types(descriptor_set: bytes) -> descriptor_pool.DescriptorPool:
+    """The message types of a FileDescriptorSet (a channel's advertised schema), in a pool of their own."""
+    files = list(descriptor_pb2.FileDescriptorSet.FromString(descriptor_set).file)
+    pool = descriptor_pool.DescriptorPool()
+    added: set[str] = set()
+    while files:  # each file after the ones it imports
+        ready = [f for f in files if set(f.dependency) <= added]
+        assert ready, f"unresolved imports in {[f.name for f in files]}"
+        for f in ready:
+            pool.Add(f)
+            added.add(f.name)
+            files.remove(f)
+    return pool
 
 
-def _raw_fields(buf):
-    pos = 0
-    while pos < len(buf):
-        key, pos = _varint(buf, pos)
-        number, wire = key >> 3, key & 7
-        if wire == 0:
-            value, pos = _varint(buf, pos)
-        elif wire == 1:
-            value, pos = buf[pos : pos + 8], pos + 8
-        elif wire == 5:
-            value, pos = buf[pos : pos + 4], pos + 4
-        elif wire == 2:
-            size, pos = _varint(buf, pos)
-            value, pos = buf[pos : pos + size], pos + size
+def _as_dict(message) -> dict:
+    """Every field of ``message`` (repeated ones as lists, messages as dicts; a message field only when set)."""
+    out = {}
+    for field in message.DESCRIPTOR.fields:
+        value = getattr(message, field.name)
+        if field.is_repeated:
+            out[field.name] = [_as_dict(v) if field.message_type else v for v in value]
+        elif field.message_type is not None:
+            if message.HasField(field.name):
+                out[field.name] = _as_dict(value)
         else:
-            raise AssertionError(f"wire type {wire}")
-        yield number, wire, value
-
-
-def message_types(descriptor_set: bytes) -> dict[str, list[dict]]:
-    """Full message name → fields (name, number, type, type_name, repeated) of a FileDescriptorSet."""
-    types = {}
-
-    def message(buf, scope):
-        name, fields, nested = "", [], []
-        for number, _, value in _raw_fields(buf):
-            if number == 1:
-                name = value.decode()
-            elif number == 2:  # FieldDescriptorProto: name 1, number 3, label 4, type 5, type_name 6
-                f = {n: v for n, _, v in _raw_fields(value)}
-                fields.append(
-                    {
-                        "name": f[1].decode(),
-                        "number": f[3],
-                        "repeated": f.get(4) == 3,
-                        "type": f[5],
-                        "type_name": f.get(6, b"").decode().lstrip("."),
-                    }
-                )
-            elif number == 3:
-                nested.append(value)
-        full = f"{scope}.{name}" if scope else name
-        types[full] = fields
-        for n in nested:
-            message(n, full)
-
-    for number, _, file in _raw_fields(descriptor_set):
-        assert number == 1
-        package = next((v.decode() for n, _, v in _raw_fields(file) if n == 2), "")
-        for n, _, value in _raw_fields(file):
-            if n == 4:
-                message(value, package)
-    return types
-
-
-_FIXED = {1: "<d", 2: "<f", 6: "<Q", 7: "<I", 15: "<i", 16: "<q"}
-
-
-def _scalar(kind, value):
-    if kind in _FIXED:
-        return struct.unpack(_FIXED[kind], value)[0]
-    if kind == 8:
-        return bool(value)
-    if kind in (3, 5):  # int64, int32: two's complement
-        return value - (1 << 64) if value >= 1 << 63 else value
-    if kind in (17, 18):
-        return (value >> 1) ^ -(value & 1)
-    return value
-
-
-def decode(types, name, buf) -> dict:
-    """A protobuf message as a dict (repeated fields as lists, messages as dicts)."""
-    fields = {f["number"]: f for f in types[name]}
-    out = {f["name"]: [] for f in types[name] if f["repeated"]}
-    for number, wire, value in _raw_fields(buf):
-        f = fields.get(number)
-        if f is None:
-            continue
-        kind = f["type"]
-        if kind == 11:
-            item = decode(types, f["type_name"], value)
-        elif kind == 9:
-            item = value.decode()
-        elif kind == 12:
-            item = bytes(value)
-        elif wire == 2:  # packed scalars
-            size = struct.calcsize(_FIXED[kind]) if kind in _FIXED else None
-            items = []
-            if size:
-                items = [_scalar(kind, value[i : i + size]) for i in range(0, len(value), size)]
-            else:
-                pos = 0
-                while pos < len(value):
-                    v, pos = _varint(value, pos)
-                    items.append(_scalar(kind, v))
-            out[f["name"]].extend(items)
-            continue
-        else:
-            item = _scalar(kind, value)
-        if f["repeated"]:
-            out[f["name"]].append(item)
-        else:
-            out[f["name"]] = item
+            out[field.name] = value
     return out
+
+
+def decode(types: descriptor_pool.DescriptorPool, name: str, buf: bytes) -> dict:
+    """A protobuf message of type ``name`` (google.protobuf's parser) as a dict (`_as_dict`)."""
+    cls = message_factory.GetMessageClass(types.FindMessageTypeByName(name))
+    message = cls()
+    message.ParseFromString(bytes(buf))
+    return _as_dict(message)
 
 
 # -- a WebSocket client (RFC 6455) speaking the Foxglove protocol -------------------------------
