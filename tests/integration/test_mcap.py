@@ -320,3 +320,22 @@ def test_record_mcap_from_a_two_view_file_recording_round_trips(tmp_path):
     record(McapSource(tmp_path / "run.mcap", fps=0), tmp_path / "back")
     back = FileSource(tmp_path / "back", fps=0)
     assert [(p.left_ns, p.right_ns) for p in (back.read(1.0) for _ in range(5))] == want
+
+
+def test_image_topics_of_another_schema_are_a_camera_error(tmp_path):
+    """A recording whose image topics are not protobuf CompressedImage (here JSON): one message at open."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "json.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        schema = writer.register_schema("ranging.Image", "jsonschema", b"{}")
+        for side in ("left", "right"):
+            channel = writer.register_channel(f"/robot1/{side}/image", "json", schema)
+            writer.add_message(channel, log_time=1, data=b'{"data": ""}', publish_time=1)
+        writer.finish()
+    with pytest.raises(
+        CameraError, match=r"json.mcap: the image topics are not foxglove.CompressedImage \(not a protobuf"
+    ):
+        McapReplay(path)
