@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 LINT_PATHS := service calibration_tables firmware_link tests bench
 
-.PHONY: demo test test-fast lint bench venv clean
+.PHONY: demo test test-fast lint bench venv clean arm64-check
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,13 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.bench_matcher
+
+# aarch64, emulated (qemu-user + proot, no root needed once the host tools are there): an arm64
+# Debian root cached in ~/.cache/ranging, the project installed there as above, its unit tests
+# for the matcher and wire formats, `ranging evaluate` against this host's figures, the demo
+# watched by `ranging listen`. Takes 30-60 min the first time, ~15 min after. By hand, not CI.
+arm64-check: $(STAMP)
+	HOST_PYTHON=$(abspath $(BIN)/python) deploy/arm64/check.sh
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -13,7 +13,8 @@
 # Idempotent: run it again after `git pull` to update. A file you edited (ranging.toml, the udev
 # rules, the unit, the zenoh samples) is never overwritten: the new default goes next to it as
 # <name>.dist for you to compare. A file you did not edit is updated.
-# Architectures: x86_64 (tested), aarch64 and armv7l (untested; see deploy/README.md).
+# Architectures: x86_64 (tested), aarch64 (checked emulated: make arm64-check); armv7l: PyPI has no
+# wheels of numpy, numba, opencv or msgpack for it (see deploy/README.md).
 set -euo pipefail
 
 ROOT=/
@@ -79,8 +80,9 @@ fi
 ARCH="$(uname -m)"
 case "$ARCH" in
     x86_64) ;;
-    aarch64|arm64|armv7l) echo "note: $ARCH is supported but untested (only x86_64 is tested); see $SRC/deploy/README.md" ;;
-    *) echo "warning: $ARCH is not a supported architecture (x86_64, aarch64, armv7l): pip may have to build numba/llvmlite, opencv or eclipse-zenoh from source" >&2 ;;
+    aarch64|arm64) echo "note: $ARCH is checked emulated (make arm64-check), not on a board; see $SRC/deploy/README.md" ;;
+    armv7l) echo "warning: 32-bit ARM: PyPI has no armv7l wheels of numpy, numba/llvmlite, opencv-python-headless or msgpack; pip takes them from piwheels (Raspberry Pi OS) or builds them (long; see $SRC/deploy/README.md). A 64-bit OS (aarch64) is the checked way" >&2 ;;
+    *) echo "warning: $ARCH is not a supported architecture (x86_64, aarch64): pip may have to build numba/llvmlite, opencv or eclipse-zenoh from source" >&2 ;;
 esac
 
 run() {  # print, then run unless --dry-run

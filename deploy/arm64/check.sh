@@ -1,0 +1,220 @@
+#!/usr/bin/env bash
+# The aarch64 check (issue 20): the project on 64-bit ARM, emulated on this machine.
+#
+#   deploy/arm64/check.sh            # or: make arm64-check
+#
+# 1. builds an arm64 Debian root (cached in ${XDG_CACHE_HOME:-~/.cache}/ranging/arm64-root):
+#    `debootstrap --foreign --arch=arm64`, then the second stage under `proot -q qemu-aarch64-static`
+#    (user-mode emulation, no binfmt_misc, no chroot privileges needed);
+# 2. copies this checkout into it (/root/ranging) and installs it the way the README says
+#    (`make venv`: python3 -m venv .venv, pip install -e '.[test]'; wheels from PyPI);
+# 3. runs there: the matcher's and the wire formats' unit tests, `ranging evaluate --windows 13`
+#    (its figures compared with the same command on this host), and `ranging serve --demo` for
+#    60 s watched by `ranging listen` (objects must arrive).
+#
+# Emulated: this checks that everything works on aarch64 (wheels, numba's code generation,
+# Zenoh, the pty, the results), not how fast it runs on a real board.
+#
+# Needs on the host: debootstrap, proot, qemu-user-static (Debian/Ubuntu packages; installed with
+# apt-get when missing and run as root), network access to deb.debian.org and PyPI, ~2 GB of disk.
+# Environment: ARM64_ROOT (the root's directory), ARM64_SUITE (Debian suite, default bookworm),
+# ARM64_MIRROR, HOST_PYTHON (the host interpreter for the reference `evaluate`; default
+# .venv/bin/python, made with `make venv` when missing), DEMO_SECONDS (default 60).
+# Exit 0 when every step passed; otherwise 1 with the failing step named.
+set -uo pipefail
+
+REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
+CACHE="${XDG_CACHE_HOME:-$HOME/.cache}/ranging"
+ROOT="${ARM64_ROOT:-$CACHE/arm64-root}"
+SUITE="${ARM64_SUITE:-bookworm}"
+MIRROR="${ARM64_MIRROR:-http://deb.debian.org/debian}"
+DEMO_SECONDS="${DEMO_SECONDS:-60}"
+QEMU=qemu-aarch64-static
+GUEST_PACKAGES=python3,python3-venv,make,ca-certificates,gcc,libc6-dev
+GUEST_DIR=/root/ranging
+LOG_DIR="$CACHE/arm64-logs"
+T0=$(date +%s)
+
+step() { printf '\n[arm64-check %4ds] %s\n' "$(($(date +%s) - T0))" "$*"; }
+fail() {
+    printf '\n[arm64-check] FAILED: %s\n' "$*" >&2
+    exit 1
+}
+
+# Run a command in the arm64 root: emulated, fake root (-0), the host's /dev, /proc, /sys and
+# name resolution; a clean environment so nothing of the host's Python leaks in.
+guest() {
+    proot -0 -q "$QEMU" -r "$ROOT" -b /dev -b /proc -b /sys -b /etc/resolv.conf -b /etc/hosts -w /root \
+        /usr/bin/env -i HOME=/root LANG=C.UTF-8 TERM=dumb \
+        PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
+        NUMBA_CACHE_DIR=/root/.cache/numba "$@"
+}
+
+# Run a command with its output in LOG, printing the log's last line every minute meanwhile.
+watch_run() {
+    local log=$1 t=0 pid
+    shift
+    "$@" >"$log" 2>&1 &
+    pid=$!
+    while kill -0 $pid 2>/dev/null; do
+        sleep 5
+        t=$((t + 5))
+        [ $((t % 60)) = 0 ] && printf '  ... %d min: %s\n' $((t / 60)) "$(tail -n 1 "$log" | cut -c1-110)"
+    done
+    wait $pid
+}
+
+# -- 0. the host's tools ----------------------------------------------------------------------
+step "host tools: debootstrap, proot, $QEMU"
+missing=()
+command -v debootstrap >/dev/null || [ -x /usr/sbin/debootstrap ] || missing+=(debootstrap)
+command -v proot >/dev/null || missing+=(proot)
+command -v "$QEMU" >/dev/null || missing+=(qemu-user-static)
+if [ ${#missing[@]} -gt 0 ]; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        echo "installing ${missing[*]} (apt-get)"
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -q "${missing[@]}" >/dev/null ||
+            fail "apt-get install ${missing[*]} failed (try: apt-get update)"
+    else
+        fail "needs ${missing[*]} on the host: sudo apt-get install ${missing[*]} (Debian/Ubuntu), then run again"
+    fi
+fi
+PATH="$PATH:/usr/sbin:/sbin"
+mkdir -p "$CACHE" "$LOG_DIR" || fail "cannot create $CACHE"
+
+# -- 1. the arm64 root (cached) ---------------------------------------------------------------
+if [ ! -e "$ROOT/.ranging-stage2-done" ]; then
+    if [ ! -e "$ROOT/.ranging-stage1-done" ]; then
+        step "arm64 root, first stage: debootstrap --foreign --arch=arm64 $SUITE → $ROOT (downloads ~100 MB)"
+        rm -rf "$ROOT"
+        debootstrap --foreign --arch=arm64 --variant=minbase --include="$GUEST_PACKAGES" \
+            "$SUITE" "$ROOT" "$MIRROR" >"$LOG_DIR/debootstrap-1.log" 2>&1 ||
+            fail "debootstrap (first stage) failed; see $LOG_DIR/debootstrap-1.log"
+        touch "$ROOT/.ranging-stage1-done"
+    fi
+    step "arm64 root, second stage under proot + $QEMU (emulated dpkg: ~10-20 min)"
+    watch_run "$LOG_DIR/debootstrap-2.log" guest /usr/bin/env DEBOOTSTRAP_DIR=/debootstrap /bin/sh /debootstrap/debootstrap --second-stage ||
+        fail "debootstrap --second-stage failed; see $LOG_DIR/debootstrap-2.log (or rm -rf $ROOT and retry)"
+    touch "$ROOT/.ranging-stage2-done"
+else
+    step "arm64 root: cached in $ROOT"
+fi
+arch=$(guest uname -m) || fail "cannot run programs in $ROOT under proot + $QEMU"
+[ "$arch" = aarch64 ] || fail "the root reports machine '$arch', expected aarch64"
+echo "guest: $(guest sh -c '. /etc/os-release; echo "$PRETTY_NAME"'), $(guest python3 --version), uname -m $arch"
+
+# -- 2. the project, installed as the README says ---------------------------------------------
+step "copying this checkout ($REPO) to $GUEST_DIR in the root"
+dest="$ROOT$GUEST_DIR"
+mkdir -p "$dest"
+# Everything but the venv (kept: make reinstalls when pyproject.toml changed) is replaced; tar
+# keeps the files' times, so numba's cache (NUMBA_CACHE_DIR, outside the tree) stays valid.
+find "$dest" -mindepth 1 -maxdepth 1 ! -name .venv -exec rm -rf {} + || fail "cannot clear $dest"
+(cd "$REPO" && git ls-files -co --exclude-standard -z | tar --null -T - -cf -) | tar -C "$dest" -xf - ||
+    fail "copying the checkout failed (is $REPO a git checkout?)"
+
+step "installing: make venv (python3 -m venv .venv; pip install -e '.[test]'; first time ~5-10 min emulated)"
+watch_run "$LOG_DIR/install.log" guest sh -c "cd $GUEST_DIR && make venv PYTHON=python3" ||
+    { tail -20 "$LOG_DIR/install.log"; fail "make venv failed in the arm64 root; see $LOG_DIR/install.log"; }
+guest "$GUEST_DIR/.venv/bin/python" -c \
+    'import platform, numpy, cv2, numba, zenoh; print(platform.machine(), "numpy", numpy.__version__, "opencv", cv2.__version__, "numba", numba.__version__, "zenoh", zenoh.__version__ if hasattr(zenoh, "__version__") else "?")' ||
+    fail "the installed packages do not import in the arm64 root"
+
+# -- 3a. unit tests ---------------------------------------------------------------------------
+TESTS="tests/unit/stereo tests/unit/wire tests/unit/firmware_link tests/unit/core/test_memory.py"
+# The C reference's sanitizer fuzz run is left out: AddressSanitizer's shadow memory and
+# LeakSanitizer's ptrace do not work under qemu-user (the C tests themselves run).
+SKIP=tests/unit/firmware_link/test_firmware_c.py::test_standalone_fuzz_under_sanitizers
+step "unit tests (matcher, wire formats, serial framing + its C reference, memory; ~30-60 min emulated): $TESTS"
+echo "left out: $SKIP (sanitizers need a real kernel, not qemu-user)"
+guest sh -c "cd $GUEST_DIR && .venv/bin/python -m pytest -q -rs -p no:cacheprovider --deselect $SKIP $TESTS" 2>&1 |
+    tee "$LOG_DIR/tests.log"
+[ "${PIPESTATUS[0]}" = 0 ] || fail "unit tests failed in the arm64 root; see $LOG_DIR/tests.log"
+
+# -- 3b. evaluate, against the host ------------------------------------------------------------
+step "ranging evaluate --windows 13 --json in the root, and the same on this host"
+watch_run "$LOG_DIR/evaluate-arm64.err" guest sh -c "cd $GUEST_DIR && .venv/bin/ranging evaluate --windows 13 --json >/root/evaluate.json" ||
+    fail "ranging evaluate failed in the arm64 root; see $LOG_DIR/evaluate-arm64.err"
+cp "$ROOT/root/evaluate.json" "$LOG_DIR/evaluate-arm64.json"
+HOST_PYTHON="${HOST_PYTHON:-$REPO/.venv/bin/python}"
+if [ ! -x "$HOST_PYTHON" ]; then
+    echo "no $HOST_PYTHON: make venv on the host first"
+    make -C "$REPO" venv >"$LOG_DIR/host-install.log" 2>&1 || fail "make venv on the host failed; see $LOG_DIR/host-install.log"
+fi
+(cd "$REPO" && "$HOST_PYTHON" -m service evaluate --windows 13 --json) >"$LOG_DIR/evaluate-host.json" \
+    2>"$LOG_DIR/evaluate-host.err" || fail "ranging evaluate failed on the host; see $LOG_DIR/evaluate-host.err"
+"$HOST_PYTHON" - "$LOG_DIR/evaluate-host.json" "$LOG_DIR/evaluate-arm64.json" <<'EOF' || fail "evaluate: the arm64 figures differ from the host's (above)"
+import json, sys
+
+def figures(value):  # everything but the timings (ms, ms_per_pair)
+    if isinstance(value, dict):
+        return {k: figures(v) for k, v in value.items() if not k.startswith("ms")}
+    if isinstance(value, list):
+        return [figures(v) for v in value]
+    return value
+
+def rounded(value):
+    if isinstance(value, float):
+        return round(value, 2)
+    if isinstance(value, dict):
+        return {k: rounded(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [rounded(v) for v in value]
+    return value
+
+host, arm = (figures(json.load(open(p))) for p in sys.argv[1:3])
+for h, a in zip(host["rows"], arm["rows"]):
+    print(f"  {h['method']:>5} w{h['window']:<3} bad1 {h['bad1']:6.2f} % (x86)  {a['bad1']:6.2f} % (aarch64)"
+          f"  mae {h['mae']:.3f} / {a['mae']:.3f}  density {h['density']:.2f} / {a['density']:.2f} %")
+if host == arm:
+    print("  every figure bit-identical to the host's")
+elif rounded(host) == rounded(arm):
+    print("  equal to the printed precision (2 decimals); not bit-identical")
+else:
+    sys.exit(1)
+EOF
+
+# -- 3c. the demo, watched ---------------------------------------------------------------------
+PORT=$("$HOST_PYTHON" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+ENDPOINT="tcp/127.0.0.1:$PORT"
+step "ranging serve --demo in the root (Zenoh on $ENDPOINT), watched for ${DEMO_SECONDS} s by ranging listen in the root"
+# The demo stops by itself (--duration: counted from the end of its set-up), DEMO_SECONDS + 30 s
+# after it came up, so listen sees it serving the whole time; a signal would stop proot, not it.
+guest sh -c "cd $GUEST_DIR && exec .venv/bin/ranging serve --demo --duration $((DEMO_SECONDS + 30)) --set 'zenoh.listen=[\"$ENDPOINT\"]'" \
+    >"$LOG_DIR/demo.log" 2>&1 &
+demo=$!
+trap 'kill $demo 2>/dev/null' EXIT
+ready=
+for t in $(seq 1 1200); do # set-up: the kernels compile on a first start (minutes, emulated)
+    if grep -q "ranging: serving robot" "$LOG_DIR/demo.log"; then
+        ready=1
+        break
+    fi
+    kill -0 $demo 2>/dev/null || break
+    [ $((t % 60)) = 0 ] && printf '  ... %d min: %s\n' $((t / 60)) "$(tail -n 1 "$LOG_DIR/demo.log" | cut -c1-110)"
+    sleep 1
+done
+[ -n "$ready" ] || { tail -20 "$LOG_DIR/demo.log"; fail "the demo did not come up in the arm64 root; see $LOG_DIR/demo.log"; }
+echo "demo up after $(($(date +%s) - T0)) s of the check; listening for ${DEMO_SECONDS} s"
+guest sh -c "cd $GUEST_DIR && .venv/bin/ranging listen --connect $ENDPOINT --seconds $DEMO_SECONDS --wait 30" \
+    >"$LOG_DIR/listen.log" 2>&1
+listen_rc=$?
+alive=$(kill -0 $demo 2>/dev/null && echo yes || echo no)
+for _ in $(seq 1 120); do kill -0 $demo 2>/dev/null || break; sleep 1; done
+kill -0 $demo 2>/dev/null && { kill -KILL $demo; echo "the demo did not stop within 120 s of its --duration (killed)"; }
+wait $demo
+demo_rc=$?
+trap - EXIT
+objects=$(grep -c " objects seq=" "$LOG_DIR/listen.log")
+with_ball=$(grep " objects seq=" "$LOG_DIR/listen.log" | grep -c "ball#")
+statuses=$(grep -c " status " "$LOG_DIR/listen.log")
+grep "ranging: stopped after" "$LOG_DIR/demo.log" || true
+echo "listen: $objects objects messages ($with_ball with a ball), $statuses status messages in ${DEMO_SECONDS} s; exit $listen_rc"
+grep " objects seq=" "$LOG_DIR/listen.log" | grep "ball#" | tail -1 | cut -c1-160
+grep " status " "$LOG_DIR/listen.log" | tail -1 | cut -c1-160
+[ "$alive" = yes ] || { tail -20 "$LOG_DIR/demo.log"; fail "the demo died while being watched (exit $demo_rc); see $LOG_DIR/demo.log"; }
+[ "$listen_rc" = 0 ] && [ "$objects" -gt 0 ] || fail "ranging listen received no objects (exit $listen_rc); see $LOG_DIR/listen.log"
+[ "$with_ball" -gt 0 ] || fail "no objects message named a ball; see $LOG_DIR/listen.log"
+[ "$demo_rc" = 0 ] || fail "the demo exited $demo_rc at the end of its --duration; see $LOG_DIR/demo.log"
+
+step "PASSED: aarch64 (emulated) — install, unit tests, evaluate = host, demo serving objects ($(date -u '+%Y-%m-%d %H:%M UTC'))"
