@@ -18,13 +18,15 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/ranging serve --demo
 
+# The whole suite, the CI gate (.ci/run), on both cores (pytest-xdist; the tests use free ports
+# and their own temporary folders, so they run side by side and beside `make demo`).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -rs
+	$(BIN)/python -m pytest -q -rs -n 2 --dist loadgroup
 
 # The inner loop, on both cores: everything but the tests that start real processes (marker
-# `system`). `make test` (the whole suite, one process) stays the CI gate.
+# `system`) and the accuracy sweeps over many rendered rigs (marker `slow`); `make test` runs those.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -rs -m "not system" -n 2
+	$(BIN)/python -m pytest -q -rs -m "not system and not slow" -n 2 --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check $(LINT_PATHS)

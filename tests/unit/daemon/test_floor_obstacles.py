@@ -47,6 +47,10 @@ from service.sim import render
 from service.sim.degrade import degrade_webcam
 from tests.support import floor_scenes as fs
 
+# The scenes of tests/support/floor_scenes.py are rendered and matched once per process (its caches):
+# under pytest-xdist (`make test`, `--dist loadgroup`) the modules using them share one worker.
+pytestmark = pytest.mark.xdist_group("floor_scenes")
+
 FRAMES = 30
 
 

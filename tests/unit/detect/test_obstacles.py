@@ -43,6 +43,10 @@ from tests.support.floor_scenes import (
     truth_geometry,
 )
 
+# The scenes of tests/support/floor_scenes.py are rendered and matched once per process (its caches):
+# under pytest-xdist (`make test`, `--dist loadgroup`) the modules using them share one worker.
+pytestmark = pytest.mark.xdist_group("floor_scenes")
+
 # --------------------------------------------------------------------------------------------
 # exact scenes: ray-cast disparities at the block centres
 

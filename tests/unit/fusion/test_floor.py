@@ -23,6 +23,10 @@ from service.sim.degrade import degrade_webcam
 from service.stereo import matcher
 from tests.support.floor_scenes import RIGS, H, W, fit_frame, rig_params, search_range, tracked_floors
 
+# The scenes of tests/support/floor_scenes.py are rendered and matched once per process (its caches):
+# under pytest-xdist (`make test`, `--dist loadgroup`) the modules using them share one worker.
+pytestmark = pytest.mark.xdist_group("floor_scenes")
+
 # --------------------------------------------------------------------------------------------
 # exact geometry
 

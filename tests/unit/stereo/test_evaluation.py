@@ -188,19 +188,24 @@ def test_progress_line_on_a_terminal_and_in_a_log():
     import io
     import os
     import pty
+    import select
+    import time
 
     from service.cli.progress import Progress
 
     master, slave = pty.openpty()
+    expected = "\r\x1b[Ka\r\x1b[Kb\r\x1b[K"
     with open(slave, "w", closefd=True) as terminal:
         line = Progress(terminal, every=0)
         line.update("a")
         line.update("b")
         line.done(clear=True)
-        os.set_blocking(master, False)
-        shown = os.read(master, 1024).decode()
+        shown, deadline = b"", time.monotonic() + 10.0
+        while len(shown) < len(expected) and time.monotonic() < deadline:  # the pty hands it over in pieces
+            if select.select([master], [], [], 0.5)[0]:
+                shown += os.read(master, 1024)
     os.close(master)
-    assert shown == "\r\x1b[Ka\r\x1b[Kb\r\x1b[K"
+    assert shown.decode() == expected
     log = io.StringIO()
     line = Progress(log, every=0)
     for text, force in (("a", True), ("b", False), ("c", True)):
