@@ -5,6 +5,7 @@ import against the layering fails here, not in a review.
 """
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -69,6 +70,7 @@ def _source_files():
         yield from sorted((ROOT / package).rglob("*.py"))
 
 
+@functools.cache  # read once for the tests that use it
 def _edges() -> dict[str, set[str]]:
     edges: dict[str, set[str]] = {}
     for path in _source_files():
