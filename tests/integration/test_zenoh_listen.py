@@ -14,7 +14,7 @@ from service.io.zenoh_io import (
     ZenohOutput,
     open_session,
 )
-from tests.support.faultkit import free_port
+from tests.support.faultkit import cache_dir, free_port
 from tests.support.zenoh_sessions import zc
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -142,7 +142,7 @@ def test_a_second_demo_on_the_same_port_stops_with_one_line(tmp_path):
     port = free_port()
     holder = open_session(zc("peer", listen=[f"tcp/127.0.0.1:{port}"]))  # the first demo's session
     try:
-        env = dict(os.environ, XDG_CACHE_HOME=str(Path(os.environ.get("XDG_CACHE_HOME", tmp_path / "cache"))))
+        env = dict(os.environ, XDG_CACHE_HOME=cache_dir())  # the sim's loop and table: built once per run
         env.pop("NOTIFY_SOCKET", None)
         result = subprocess.run(
             [
