@@ -8,9 +8,9 @@
 #    (user-mode emulation, no binfmt_misc, no chroot privileges needed);
 # 2. copies this checkout into it (/root/ranging) and installs it the way the README says
 #    (`make venv`: python3 -m venv .venv, pip install -e '.[test]'; wheels from PyPI);
-# 3. runs there: the matcher's and the wire formats' unit tests, `ranging evaluate --windows 13`
-#    (its figures compared with the same command on this host), and `ranging serve --demo` for
-#    60 s watched by `ranging listen` (objects must arrive).
+# 3. runs there: `ranging evaluate --windows 13` (its figures compared with the same command on
+#    this host), `ranging serve --demo` for 60 s watched by `ranging listen` (objects must arrive),
+#    and the matcher's and the wire formats' unit tests.
 #
 # Emulated: this checks that everything works on aarch64 (wheels, numba's code generation,
 # Zenoh, the pty, the results), not how fast it runs on a real board.
@@ -42,12 +42,16 @@ fail() {
 }
 
 # Run a command in the arm64 root: emulated, fake root (-0), the host's /dev, /proc, /sys and
-# name resolution; a clean environment so nothing of the host's Python leaks in.
+# name resolution; a clean environment so nothing of the host's Python leaks in. MAKEFLAGS: under
+# proot 5.1 + qemu-user, make's own direct exec (posix_spawn) of a symlinked program (the venv's
+# python, gcc) fails with ENOENT while /bin/sh's works, so make runs each recipe through the shell
+# (.ONESHELL, -e: stops at the first failing line, as make does). `ls`/`stat` fail there too
+# (proot 5.1 does not translate statx); Python, pip and gcc do not use it.
 guest() {
     proot -0 -q "$QEMU" -r "$ROOT" -b /dev -b /proc -b /sys -b /etc/resolv.conf -b /etc/hosts -w /root \
         /usr/bin/env -i HOME=/root LANG=C.UTF-8 TERM=dumb \
         PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
-        NUMBA_CACHE_DIR=/root/.cache/numba "$@"
+        NUMBA_CACHE_DIR=/root/.cache/numba "MAKEFLAGS=--eval=.ONESHELL: .SHELLFLAGS=-ec" "$@"
 }
 
 # Run a command with its output in LOG, printing the log's last line every minute meanwhile.
@@ -120,18 +124,19 @@ guest "$GUEST_DIR/.venv/bin/python" -c \
     'import platform, numpy, cv2, numba, zenoh; print(platform.machine(), "numpy", numpy.__version__, "opencv", cv2.__version__, "numba", numba.__version__, "zenoh", zenoh.__version__ if hasattr(zenoh, "__version__") else "?")' ||
     fail "the installed packages do not import in the arm64 root"
 
-# -- 3a. unit tests ---------------------------------------------------------------------------
+# -- 3. unit tests (in the background: the longest step), evaluate, the demo ------------------
 TESTS="tests/unit/stereo tests/unit/wire tests/unit/firmware_link tests/unit/core/test_memory.py"
 # The C reference's sanitizer fuzz run is left out: AddressSanitizer's shadow memory and
 # LeakSanitizer's ptrace do not work under qemu-user (the C tests themselves run).
 SKIP=tests/unit/firmware_link/test_firmware_c.py::test_standalone_fuzz_under_sanitizers
-step "unit tests (matcher, wire formats, serial framing + its C reference, memory; ~30-60 min emulated): $TESTS"
-echo "left out: $SKIP (sanitizers need a real kernel, not qemu-user)"
-guest sh -c "cd $GUEST_DIR && .venv/bin/python -m pytest -q -rs -p no:cacheprovider --deselect $SKIP $TESTS" 2>&1 |
-    tee "$LOG_DIR/tests.log"
-[ "${PIPESTATUS[0]}" = 0 ] || fail "unit tests failed in the arm64 root; see $LOG_DIR/tests.log"
+step "unit tests started beside the next steps (matcher, wire formats, serial framing + its C reference, memory; ~30-60 min emulated): $TESTS"
+echo "left out: $SKIP (sanitizers need a real kernel, not qemu-user); log: $LOG_DIR/tests.log"
+guest sh -c "cd $GUEST_DIR && .venv/bin/python -m pytest -q -rs -p no:cacheprovider --deselect $SKIP $TESTS" \
+    >"$LOG_DIR/tests.log" 2>&1 &
+tests_pid=$!
+trap 'kill $tests_pid 2>/dev/null' EXIT
 
-# -- 3b. evaluate, against the host ------------------------------------------------------------
+# -- 3a. evaluate, against the host ------------------------------------------------------------
 step "ranging evaluate --windows 13 --json in the root, and the same on this host"
 watch_run "$LOG_DIR/evaluate-arm64.err" guest sh -c "cd $GUEST_DIR && .venv/bin/ranging evaluate --windows 13 --json >/root/evaluate.json" ||
     fail "ranging evaluate failed in the arm64 root; see $LOG_DIR/evaluate-arm64.err"
@@ -174,7 +179,7 @@ else:
     sys.exit(1)
 EOF
 
-# -- 3c. the demo, watched ---------------------------------------------------------------------
+# -- 3b. the demo, watched ---------------------------------------------------------------------
 PORT=$("$HOST_PYTHON" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 ENDPOINT="tcp/127.0.0.1:$PORT"
 step "ranging serve --demo in the root (Zenoh on $ENDPOINT), watched for ${DEMO_SECONDS} s by ranging listen in the root"
@@ -183,7 +188,7 @@ step "ranging serve --demo in the root (Zenoh on $ENDPOINT), watched for ${DEMO_
 guest sh -c "cd $GUEST_DIR && exec .venv/bin/ranging serve --demo --duration $((DEMO_SECONDS + 30)) --set 'zenoh.listen=[\"$ENDPOINT\"]'" \
     >"$LOG_DIR/demo.log" 2>&1 &
 demo=$!
-trap 'kill $demo 2>/dev/null' EXIT
+trap 'kill $demo $tests_pid 2>/dev/null' EXIT
 ready=
 for t in $(seq 1 1200); do # set-up: the kernels compile on a first start (minutes, emulated)
     if grep -q "ranging: serving robot" "$LOG_DIR/demo.log"; then
@@ -204,7 +209,7 @@ for _ in $(seq 1 120); do kill -0 $demo 2>/dev/null || break; sleep 1; done
 kill -0 $demo 2>/dev/null && { kill -KILL $demo; echo "the demo did not stop within 120 s of its --duration (killed)"; }
 wait $demo
 demo_rc=$?
-trap - EXIT
+trap 'kill $tests_pid 2>/dev/null' EXIT
 objects=$(grep -c " objects seq=" "$LOG_DIR/listen.log")
 with_ball=$(grep " objects seq=" "$LOG_DIR/listen.log" | grep -c "ball#")
 statuses=$(grep -c " status " "$LOG_DIR/listen.log")
@@ -216,5 +221,18 @@ grep " status " "$LOG_DIR/listen.log" | tail -1 | cut -c1-160
 [ "$listen_rc" = 0 ] && [ "$objects" -gt 0 ] || fail "ranging listen received no objects (exit $listen_rc); see $LOG_DIR/listen.log"
 [ "$with_ball" -gt 0 ] || fail "no objects message named a ball; see $LOG_DIR/listen.log"
 [ "$demo_rc" = 0 ] || fail "the demo exited $demo_rc at the end of its --duration; see $LOG_DIR/demo.log"
+
+# -- 3c. the unit tests' outcome --------------------------------------------------------------
+step "waiting for the unit tests (log: $LOG_DIR/tests.log)"
+t=0
+while kill -0 $tests_pid 2>/dev/null; do
+    sleep 5
+    t=$((t + 5))
+    [ $((t % 60)) = 0 ] && printf '  ... %d min: %s\n' $((t / 60)) "$(tail -n 1 "$LOG_DIR/tests.log" | cut -c1-110)"
+done
+wait $tests_pid
+tests_rc=$?
+grep -E '^(SKIPPED|FAILED|ERROR)|[0-9]+ (passed|failed)' "$LOG_DIR/tests.log"
+[ "$tests_rc" = 0 ] || fail "unit tests failed in the arm64 root (exit $tests_rc); see $LOG_DIR/tests.log"
 
 step "PASSED: aarch64 (emulated) — install, unit tests, evaluate = host, demo serving objects ($(date -u '+%Y-%m-%d %H:%M UTC'))"
