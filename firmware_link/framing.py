@@ -106,6 +106,10 @@ OBJECT_RANGES = (
     ("bearing_cdeg", (-18000, 18000)),
     ("confidence_pct", (0, 100)),
 )
+# A marker's row (class_id MARKER_CLASS_ID) carries two fields more: its id in its dictionary and
+# the turn of its face, 0.01° (0: facing the camera squarely, positive clockwise seen from above)
+MARKER_CLASS_ID = 254
+MARKER_RANGES = (("marker_id", U16), ("yaw_cdeg", (-18000, 18000)))
 BEARING_RANGE = (-18000, 18000)
 STEP_RANGE = (1, 36000)
 MAX_SECTORS = 240  # more cannot fit in 244 payload bytes anyway
@@ -234,7 +238,9 @@ def pack_objects(objects: Iterable[Sequence[int]], *, max_payload: int = MAX_PAY
     objects
         ``[id, class_id, distance_mm, bearing_cdeg, confidence_pct]`` each: id 0..65535,
         class_id 0..255, distance in mm (saturated at 65535, i.e. >= 65.535 m),
-        bearing in 0.01 degree in [-18000, 18000], confidence in percent 0..100.
+        bearing in 0.01 degree in [-18000, 18000], confidence in percent 0..100; a marker's
+        (class_id `MARKER_CLASS_ID`) adds ``marker_id`` (0..65535) and ``yaw_cdeg``
+        ([-18000, 18000]).
     max_payload
         Payload budget in bytes (default: what a 254-byte packet leaves, 244).
 
@@ -245,15 +251,17 @@ def pack_objects(objects: Iterable[Sequence[int]], *, max_payload: int = MAX_PAY
     """
     rows = []
     for index, obj in enumerate(objects):
-        if len(obj) != 5:
-            raise ValueError(f"objects[{index}] must have 5 fields, got {len(obj)}")
+        marker = len(obj) >= 2 and obj[1] == MARKER_CLASS_ID
+        if len(obj) != (7 if marker else 5):
+            kind = "a marker's" if marker else "an object's"
+            raise ValueError(f"objects[{index}] must have {7 if marker else 5} fields ({kind} row), got {len(obj)}")
         values = list(obj)
         # distances saturate rather than raise: a far object is still an object
         distance = _check_int(f"objects[{index}].distance_mm", values[2], 0, 1 << 62)
         values[2] = min(distance, 0xFFFF)
         row = [
             _check_int(f"objects[{index}].{name}", values[k], lo, hi)
-            for k, (name, (lo, hi)) in enumerate(OBJECT_RANGES)
+            for k, (name, (lo, hi)) in enumerate(OBJECT_RANGES + (MARKER_RANGES if marker else ()))
         ]
         rows.append(row)
     rows.sort(key=lambda row: row[2])
@@ -381,11 +389,18 @@ def _ints(value: Any, name: str, ranges: Sequence[tuple[str, tuple[int, int]]]) 
     return value
 
 
+def _object_ranges(obj: Any) -> tuple:
+    """An object row's fields: a marker's (class_id `MARKER_CLASS_ID`) has `MARKER_RANGES` too."""
+    if isinstance(obj, tuple) and len(obj) >= 2 and obj[1] == MARKER_CLASS_ID and not isinstance(obj[1], bool):
+        return OBJECT_RANGES + MARKER_RANGES
+    return OBJECT_RANGES
+
+
 def _check_payload(ptype: int, value: Any) -> tuple:
     if ptype == TYPE_OBJECTS:
         if not isinstance(value, tuple) or len(value) > MAX_OBJECTS:
             raise PacketError("bad_payload", "objects: expected an array")
-        return tuple(_ints(obj, f"objects[{i}]", OBJECT_RANGES) for i, obj in enumerate(value))
+        return tuple(_ints(obj, f"objects[{i}]", _object_ranges(obj)) for i, obj in enumerate(value))
     if ptype == TYPE_HEARTBEAT:
         return _ints(value, "heartbeat", (("state", (0, 0xFF)), ("fps_x10", U16), ("health_bits", U16)))
     if ptype == TYPE_SECTORS:

@@ -119,6 +119,14 @@ def vectors() -> list[dict[str, str]]:
         ("ping_token_max", f.TYPE_PING, 2, 6000, f.pack_ping(0xFFFFFFFF)),
         ("select_objects", f.TYPE_SELECT, 3, 7000, f.pack_select(f.SELECT_OBJECTS)),
         ("select_all", f.TYPE_SELECT, 4, 7001, f.pack_select(f.SELECT_ALL)),
+        # a marker's row: two fields more (its marker id, its yaw)
+        (
+            "objects_with_marker",
+            f.TYPE_OBJECTS,
+            17,
+            130100,
+            f.pack_objects([[4, f.MARKER_CLASS_ID, 1520, -420, 97, 586, -3150], [2, 1, 900, 1000, 80]]),
+        ),
         # a decoder must take any msgpack int width and array form, not only the shortest
         (
             "objects_wide_ints",
@@ -178,6 +186,21 @@ def vectors() -> list[dict[str, str]]:
         (
             "object_distance_negative",
             _frame_from_packet(_packet(1, 1, 1, 2, msgpack.packb([[1, 1, -1, 0, 50]]))),
+            "bad_payload",
+        ),
+        (
+            "marker_five_fields",
+            _frame_from_packet(_packet(1, 1, 1, 2, msgpack.packb([[1, 254, 1000, 0, 50]]))),
+            "bad_payload",
+        ),
+        (
+            "object_seven_fields",
+            _frame_from_packet(_packet(1, 1, 1, 2, msgpack.packb([[1, 1, 1000, 0, 50, 3, 0]]))),
+            "bad_payload",
+        ),
+        (
+            "marker_yaw_18001",
+            _frame_from_packet(_packet(1, 1, 1, 2, msgpack.packb([[1, 254, 1000, 0, 50, 3, 18001]]))),
             "bad_payload",
         ),
         (

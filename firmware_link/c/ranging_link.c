@@ -206,7 +206,7 @@ static int rd_int(rl_reader_t *r, int64_t lo, int64_t hi, int64_t *out)
 static int decode_payload(uint8_t type, rl_reader_t *r, rl_packet_t *out)
 {
     uint32_t n, i;
-    int64_t v[5];
+    int64_t v[7];
     switch (type) {
     case RL_TYPE_OBJECTS:
         if (!rd_array(r, &n) || n > RL_MAX_OBJECTS) {
@@ -215,9 +215,16 @@ static int decode_payload(uint8_t type, rl_reader_t *r, rl_packet_t *out)
         for (i = 0; i < n; ++i) {
             uint32_t fields;
             rl_object_t *o = &out->u.objects.items[i];
-            if (!rd_array(r, &fields) || fields != 5u || !rd_int(r, 0, 0xFFFF, &v[0]) ||
-                !rd_int(r, 0, 0xFF, &v[1]) || !rd_int(r, 0, 0xFFFF, &v[2]) ||
-                !rd_int(r, -18000, 18000, &v[3]) || !rd_int(r, 0, 100, &v[4])) {
+            /* 5 fields; a marker's row (class RL_CLASS_MARKER) 7: its marker id and yaw */
+            if (!rd_array(r, &fields) || (fields != 5u && fields != 7u) || !rd_int(r, 0, 0xFFFF, &v[0]) ||
+                !rd_int(r, 0, 0xFF, &v[1]) || (fields == 7u) != (v[1] == RL_CLASS_MARKER) ||
+                !rd_int(r, 0, 0xFFFF, &v[2]) || !rd_int(r, -18000, 18000, &v[3]) ||
+                !rd_int(r, 0, 100, &v[4])) {
+                return 0;
+            }
+            v[5] = 0;
+            v[6] = 0;
+            if (fields == 7u && (!rd_int(r, 0, 0xFFFF, &v[5]) || !rd_int(r, -18000, 18000, &v[6]))) {
                 return 0;
             }
             o->id = (uint16_t)v[0];
@@ -225,6 +232,8 @@ static int decode_payload(uint8_t type, rl_reader_t *r, rl_packet_t *out)
             o->distance_mm = (uint16_t)v[2];
             o->bearing_cdeg = (int16_t)v[3];
             o->confidence_pct = (uint8_t)v[4];
+            o->marker_id = (uint16_t)v[5];
+            o->yaw_cdeg = (int16_t)v[6];
         }
         out->u.objects.count = (uint8_t)n;
         return 1;

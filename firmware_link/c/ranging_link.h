@@ -73,12 +73,17 @@ typedef enum {
     RL_ERR_BUFFER        /* caller's output buffer too small (encoders) */
 } rl_status_t;
 
+/* class_id of a fiducial marker: its row carries marker_id and yaw_cdeg too */
+#define RL_CLASS_MARKER 254u
+
 typedef struct {
     uint16_t id;
     uint8_t class_id;
     uint16_t distance_mm; /* 1 = too close (nearer than the minimum range) */
     int16_t bearing_cdeg; /* 0.01 degree, [-18000, 18000] */
     uint8_t confidence_pct;
+    uint16_t marker_id;   /* class RL_CLASS_MARKER: the marker's id in its dictionary; else 0 */
+    int16_t yaw_cdeg;     /* class RL_CLASS_MARKER: its face's turn, 0.01 degree; else 0 */
 } rl_object_t;
 
 typedef struct {

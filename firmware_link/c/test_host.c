@@ -46,7 +46,13 @@ static void describe(const rl_packet_t *p, char *out, size_t cap)
             append(out, cap, &len, ",%ld", (long)o->class_id);
             append(out, cap, &len, ",%ld", (long)o->distance_mm);
             append(out, cap, &len, ",%ld", (long)o->bearing_cdeg);
-            append(out, cap, &len, ",%ld]", (long)o->confidence_pct);
+            if (o->class_id == RL_CLASS_MARKER) { /* a marker's row: its id and yaw too */
+                append(out, cap, &len, ",%ld", (long)o->confidence_pct);
+                append(out, cap, &len, ",%ld", (long)o->marker_id);
+                append(out, cap, &len, ",%ld]", (long)o->yaw_cdeg);
+            } else {
+                append(out, cap, &len, ",%ld]", (long)o->confidence_pct);
+            }
         }
         break;
     case RL_TYPE_HEARTBEAT:

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+from service.core.config_markers import MarkerProblem, MarkersConfig
 from service.core.errors import ConfigError
 
 __all__ = [
@@ -228,10 +229,11 @@ class ObstaclesConfig:
 
 @dataclass(frozen=True)
 class DetectConfig:
-    """Detectors: colour classes and the disparity obstacle detector."""
+    """Detectors: colour classes, the disparity obstacle detector and fiducial markers."""
 
     colours: tuple[ColourConfig, ...] = _opt(factory=_default_colours)
     obstacles: ObstaclesConfig = _opt(factory=ObstaclesConfig)
+    markers: MarkersConfig = _opt(factory=MarkersConfig)
 
 
 @dataclass(frozen=True)
@@ -583,7 +585,7 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (), *
     try:
         config = _build(Config, data, "")
         _cross_checks(config)
-    except _Invalid as exc:
+    except (_Invalid, MarkerProblem) as exc:
         where = next(
             (
                 o

@@ -76,3 +76,19 @@ class ObjectEstimate:
     stereo_m: float | None = None
     table_m: float | None = None
     too_close: bool = False  # nearer than the matcher's search range: distance_m is an upper bound
+
+
+@dataclass(frozen=True)
+class MarkerEstimate(ObjectEstimate):
+    """A fiducial marker as published (label ``marker``): ``range_m`` to its centre; ``yaw_rad``
+    its face's turn (0: facing the robot squarely, positive clockwise seen from above, as
+    bearings); ``stereo_m`` / ``size_range_m`` the two ranges (None: not measured); ``agree``
+    whether they agree (None: only one); ``source`` "stereo", "size" or "both"; ``height_m`` its
+    centre above the floor (None: no floor known); ``side_m`` its printed side (None: unknown)."""
+
+    marker_id: int = 0
+    yaw_rad: float = 0.0
+    size_range_m: float | None = None
+    agree: bool | None = None
+    height_m: float | None = None
+    side_m: float | None = None

@@ -47,6 +47,7 @@ class ProcessorSettings:
     floor_moved_height_cm: float
     floor_moved_angle_deg: float
     floor_source: str | None = None  # where Parts.geometry came from (table, mount, sim; None: none)
+    markers: dict | None = None  # [detect.markers] when enabled (FrameProcessor's markers=)
 
     def kwargs(self) -> dict:
         """The settings as keyword arguments of `FrameProcessor`."""
@@ -353,4 +354,17 @@ def processor_settings(config, max_disparity: int) -> ProcessorSettings:
         sector_max_distance_cm=100.0 * cfg.sectors.max_distance_m,
         floor_moved_height_cm=100.0 * cfg.rig.moved_height_m,
         floor_moved_angle_deg=cfg.rig.moved_angle_deg,
+        markers=_marker_settings(cfg.detect.markers),
     )
+
+
+def _marker_settings(m) -> dict | None:
+    """`FrameProcessor`'s ``markers`` of ``[detect.markers]`` (None: off)."""
+    if not m.enabled:
+        return None
+    return {
+        "dictionary": m.dictionary,
+        "size_cm": m.size_cm,
+        "sizes_cm": {s.id: s.size_cm for s in m.sizes},
+        "scan_every": m.scan_every,
+    }

@@ -32,6 +32,7 @@ from service.daemon import obstacles as obstacles_mod
 from service.daemon import query
 from service.daemon.colour_counts import ColourCounts, expected_radius_px, implied_radius_cm
 from service.daemon.floor_watch import FloorWatch
+from service.daemon.markers import UNSCANNED, MarkerStage
 from service.daemon.tracker import Tracker
 from service.detect import colour as detect_mod
 from service.detect import obstacles as detect_obstacles
@@ -137,6 +138,7 @@ class FrameProcessor:
         floor_estimate: bool = True,
         floor_moved_height_cm: float = 4.0,
         floor_moved_angle_deg: float = 1.5,
+        markers: dict | None = None,  # fiducial markers: `service.daemon.markers.MarkerStage`'s options (None: off)
     ) -> None:
         self.calibration = calibration
         self.rect = calibration.rectification()
@@ -146,6 +148,7 @@ class FrameProcessor:
         self.class_by_label = {c.label: c for c in self.classes}
         self.class_ids = {c.label: int(c.class_id) for c in self.classes}
         self.class_ids["obstacle"] = OBSTACLE_CLASS_ID
+        self.markers = MarkerStage(markers, self.rect, self.width, self.class_ids)
         self.floor = FloorWatch(
             self.rect,
             self.shape,
@@ -247,6 +250,7 @@ class FrameProcessor:
         self._obstacle_tracks, self._ids = None, obstacles_mod.PublishedIds()
         self.colour_counts.reset()
         self.floor.reset()
+        self.markers.reset()
         self._sector_layout()
         self.row_error_px, self._pairs_since_row_check = None, None  # the synthetic pair's rows say nothing
 
@@ -299,9 +303,10 @@ class FrameProcessor:
                 )
             points, labels = obstacles_mod.subset(points, surface), labels[surface]
         near_inputs = self._too_close_objects(near_cells, step, half) if self.obstacles else []
+        marks = self.markers.detect(left_grey, right_grey)
         t3 = time.perf_counter()
 
-        estimates = self._estimates(inputs, near_inputs, found)
+        estimates = self._estimates(inputs, near_inputs, found, marks)
         scan = self._sector_scan(points, labels, near_cells, step, half, estimates)
         t4 = time.perf_counter()
         result = FrameResult(
@@ -517,11 +522,11 @@ class FrameProcessor:
 
     # -- estimates and the sector scan ----------------------------------------------------------
 
-    def _estimates(self, inputs: list, near_inputs: list, found: list) -> list[ObjectEstimate]:
+    def _estimates(self, inputs: list, near_inputs: list, found: list, marks=()) -> list[ObjectEstimate]:
         """Each object's estimate, nearest first: the colour objects' and the too-close obstacles'
         through the fusion (ids from `Tracker`, the too-close ones flagged), the obstacles'
         (`found`, `service.detect.obstacles.Obstacle`) from their points (ids from
-        `ObstacleTracker`); published ids unique over both (`obstacles.PublishedIds`)."""
+        `ObstacleTracker`), the markers'; published ids unique over all (`obstacles.PublishedIds`)."""
         inputs = inputs + near_inputs
         items = [
             (i.detection.label, i.detection.u, i.detection.v, 0.5 * max(8, i.detection.bbox[2] - i.detection.bbox[0]))
@@ -555,6 +560,7 @@ class FrameProcessor:
                 estimates.append(
                     obstacles_mod.obstacle_estimate(ob, self.geometry, object_id=self._ids.get("o", ob.id))
                 )
+        estimates += self.markers.estimates(marks, self.geometry, self._ids)
         self._ids.next_pair()
         estimates.sort(key=lambda e: e.distance_m)
         return estimates
@@ -576,7 +582,7 @@ class FrameProcessor:
             count=self.sector_count,
             max_distance_cm=self.sector_max_distance_cm,
             extra=[
-                (e.distance_m * 100.0, e.bearing_rad) for e in estimates if not e.too_close and e.label != "obstacle"
+                (e.distance_m * 100.0, e.bearing_rad) for e in estimates if not e.too_close and e.label not in UNSCANNED
             ],
         )
 

@@ -152,9 +152,15 @@ def _field(obj: Any, key: str, default: Any = None) -> Any:
     return obj.get(key, default) if isinstance(obj, dict) else getattr(obj, key, default)
 
 
+MARKER_METADATA = ("marker_id", "range_m", "yaw_rad", "agree")  # a marker's further metadata
+
+
 def object_label(obj: Any) -> str:
-    """``"ball 1.23 m"``; a too-close object (its distance an upper bound) ``"ball <0.30 m"``."""
+    """``"ball 1.23 m"``; a too-close object (its distance an upper bound) ``"ball <0.30 m"``; a
+    marker ``"marker 7 1.23 m"``."""
     label, distance = _field(obj, "label", "object"), _field(obj, "distance_m")
+    if label == "marker" and _field(obj, "marker_id") is not None:
+        label = f"marker {_field(obj, 'marker_id')}"
     if distance is None or not math.isfinite(distance):
         return f"{label} ? m"
     return f"{label} {'<' if _field(obj, 'too_close', False) else ''}{distance:.2f} m"
@@ -168,7 +174,7 @@ def scene_update(
     ``objects``: `ObjectEstimate`s or the objects message's entries (dicts). Each entity (id = the
     object's id) has a sphere of diameter ``size_m`` resting on the floor at its position and a
     billboard text `object_label` above it (orange; red when too close); metadata: confidence,
-    source, distance_m.
+    source, distance_m (a marker's also `MARKER_METADATA`).
     """
     stamp = timestamp(stamp_ns)
     entities = []
@@ -181,6 +187,7 @@ def scene_update(
         metadata = [
             KeyValuePair(key=key, value=str(_field(obj, key)))
             for key in ("confidence", "source", "distance_m")
+            + (MARKER_METADATA if _field(obj, "label") == "marker" else ())
             if _field(obj, key) is not None
         ]
         entities.append(

@@ -42,6 +42,10 @@ SERIAL_CLEAR_MM = U16_MAX
 # An obstacle's size (objects message, obstacles only): width across the line of sight and height
 # above the floor, m
 OBSTACLE_SIZE_KEYS = ("width_m", "height_m")
+# A marker's own keys (objects message, markers only): its dictionary id, its face's turn, the two
+# ranges (stereo, printed size; None: not measured) and whether they agree (None: only one)
+MARKER_KEYS = ("marker_id", "yaw_rad", "stereo_m", "size_range_m", "agree")
+MARKER_LABEL = "marker"
 
 
 def _f(value: float | None, digits: int = 4) -> float | None:
@@ -73,6 +77,12 @@ def object_entry(estimate: ObjectEstimate) -> dict:
         value = getattr(estimate, key, None)
         if value is not None:
             entry[key] = _f(value, 3)
+    if estimate.label == MARKER_LABEL and hasattr(estimate, "marker_id"):
+        entry["marker_id"] = int(estimate.marker_id)
+        entry["yaw_rad"] = _f(estimate.yaw_rad, 5)
+        entry["stereo_m"] = _f(estimate.stereo_m)
+        entry["size_range_m"] = _f(estimate.size_range_m)
+        entry["agree"] = None if estimate.agree is None else bool(estimate.agree)
     return entry
 
 
@@ -223,7 +233,8 @@ def bearing_cdeg(bearing_rad: float) -> int:
 def serial_objects(
     estimates: Iterable[ObjectEstimate], class_ids: dict[str, int], *, max_objects: int = 40
 ) -> list[list[int]]:
-    """``[id, class_id, distance_mm, bearing_cdeg, confidence_pct]`` rows, nearest first.
+    """``[id, class_id, distance_mm, bearing_cdeg, confidence_pct]`` rows, nearest first; a
+    marker's row adds ``marker_id, yaw_cdeg`` (7 fields, firmware_link/PROTOCOL.md).
 
     Distances saturate at 65535 mm; a too-close object is sent as 1 mm (`SERIAL_TOO_CLOSE_MM`),
     other distances are at least 2 mm; ids wrap at 16 bits; unknown labels get class 255.
@@ -242,6 +253,8 @@ def serial_objects(
                 _clamp(int(round(e.confidence * 100.0)), 0, 100),
             ]
         )
+        if e.label == MARKER_LABEL and hasattr(e, "marker_id"):
+            rows[-1] += [int(e.marker_id) & U16_MAX, bearing_cdeg(e.yaw_rad)]
     return rows[:max_objects]
 
 

@@ -514,16 +514,19 @@ def objects_message(
     for estimate in sorted(objects, key=lambda o: o.distance_m):
         r = float((radius_m or {}).get(estimate.label, 0.0) or 0.0)
         r = r if math.isfinite(r) and r > 0 else 0.0
-        position = t["geometry_msgs/msg/Point"](x=float(estimate.forward_m), y=-float(estimate.lateral_m), z=r)
-        pose = t["geometry_msgs/msg/Pose"](position=position, orientation=quaternion)
+        size = t["geometry_msgs/msg/Vector3"](x=2 * r, y=2 * r, z=2 * r)
+        class_id, z, orientation = str(estimate.label), r, quaternion
+        if estimate.label == "marker" and hasattr(estimate, "marker_id"):
+            class_id, z, orientation, size = _marker_pose(estimate, t)
+        position = t["geometry_msgs/msg/Point"](x=float(estimate.forward_m), y=-float(estimate.lateral_m), z=z)
+        pose = t["geometry_msgs/msg/Pose"](position=position, orientation=orientation)
         hypothesis = t["vision_msgs/msg/ObjectHypothesis"](
-            class_id=str(estimate.label), score=min(1.0, max(0.0, float(estimate.confidence)))
+            class_id=class_id, score=min(1.0, max(0.0, float(estimate.confidence)))
         )
         result = t["vision_msgs/msg/ObjectHypothesisWithPose"](
             hypothesis=hypothesis,
             pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36, np.float64)),
         )
-        size = t["geometry_msgs/msg/Vector3"](x=2 * r, y=2 * r, z=2 * r)
         detections.append(
             t["vision_msgs/msg/Detection3D"](
                 header=header,
@@ -534,3 +537,14 @@ def objects_message(
         )
     message = t[DETECTION_3D_ARRAY](header=header, detections=detections)
     return bytes(store.serialize_cdr(message, DETECTION_3D_ARRAY))
+
+
+def _marker_pose(estimate, t):
+    """A marker's ``class_id`` (``marker:<id>``), centre height (m; 0 without a floor), orientation
+    (a turn of −yaw_rad about z, REP 103's counter-clockwise: identity when it faces the robot
+    squarely, its face's normal along −x) and bbox size (0 thick, its printed side square; 0 unknown)."""
+    half = -0.5 * float(estimate.yaw_rad)
+    orientation = t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))
+    side = float(estimate.side_m or 0.0)
+    size = t["geometry_msgs/msg/Vector3"](x=0.0, y=side, z=side)
+    return f"marker:{int(estimate.marker_id)}", float(estimate.height_m or 0.0), orientation, size

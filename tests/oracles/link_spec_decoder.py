@@ -101,3 +101,27 @@ def spec_frame(ptype: int, seq: int, t_ms: int, payload: object, *, version: int
     out.append(len(block) + 1)
     out += block
     return bytes(out) + b"\x00"
+
+
+MARKER_CLASS = 254  # PROTOCOL.md: a fiducial marker; its row has 7 fields
+
+
+def object_rows(payload: object) -> list[dict]:
+    """The rows of an objects payload (0x01) as PROTOCOL.md names them; ValueError when a row is
+    not of its class's shape: 5 integers, or 7 for a marker (class 254: + marker_id, yaw_cdeg)."""
+    names = ["id", "class_id", "distance_mm", "bearing_cdeg", "confidence_pct"]
+    ranges = [(0, 65535), (0, 255), (0, 65535), (-18000, 18000), (0, 100)]
+    out = []
+    for row in payload:
+        marker = len(row) >= 2 and row[1] == MARKER_CLASS
+        keys = names + (["marker_id", "yaw_cdeg"] if marker else [])
+        limits = ranges + ([(0, 65535), (-18000, 18000)] if marker else [])
+        if len(row) != len(keys):
+            raise ValueError(
+                f"an objects row of class {row[1] if len(row) > 1 else '?'} has {len(keys)} fields, got {row}"
+            )
+        for value, (lo, hi) in zip(row, limits):
+            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+                raise ValueError(f"objects row {row}: {value!r} outside [{lo}, {hi}]")
+        out.append(dict(zip(keys, row)))
+    return out

@@ -74,6 +74,9 @@ def _python_stream(rng: random.Random, n_frames: int) -> bytes:
                 ]
                 for _ in range(rng.randrange(0, 25))
             ]
+            for row in objects:  # a marker's row (class 254) carries its marker id and yaw too
+                if row[1] == fr.MARKER_CLASS_ID:
+                    row += [rng.randrange(65536), rng.randrange(-18000, 18001)]
             frame = fr.encode_frame(fr.TYPE_OBJECTS, seq, t_ms, fr.pack_objects(objects))
         elif kind < 0.6:
             distances = [rng.choice([0, rng.randrange(65536)]) for _ in range(rng.randrange(0, 70))]

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from firmware_link import framing as fr
 from firmware_link import make_vectors
+from tests.oracles import link_spec_decoder
 from tests.oracles.link_spec_decoder import SpecDecoder, crc_ccitt_false_bitwise
 
 VECTORS = json.loads((Path(__file__).resolve().parents[3] / "firmware_link" / "test_vectors.json").read_text())[
@@ -180,6 +181,30 @@ def test_unit_conversions():
     assert fr.pack_objects([fr.object_row(k, 1, 0.3 * k, 0.7 * k - 3, 0.1 * k) for k in range(12)])
 
 
+def test_marker_rows_carry_their_id_and_yaw():
+    payload = fr.pack_objects([[4, fr.MARKER_CLASS_ID, 1520, -420, 97, 586, -3150], [2, 1, 900, 1000, 80]])
+    (packet,) = fr.FrameDecoder().feed(fr.encode_frame(fr.TYPE_OBJECTS, 1, 2, payload))
+    assert packet.payload == ((2, 1, 900, 1000, 80), (4, 254, 1520, -420, 97, 586, -3150))
+    with pytest.raises(ValueError, match="7 fields"):
+        fr.pack_objects([[4, fr.MARKER_CLASS_ID, 1520, -420, 97]])
+    with pytest.raises(ValueError, match="5 fields"):
+        fr.pack_objects([[4, 1, 1520, -420, 97, 3, 0]])
+    with pytest.raises(ValueError, match="yaw_cdeg"):
+        fr.pack_objects([[4, fr.MARKER_CLASS_ID, 1520, -420, 97, 3, 18001]])
+    # the spec's own decoder reads them alike
+    assert link_spec_decoder.object_rows(msgpack.unpackb(payload))[1] == {
+        "id": 4,
+        "class_id": 254,
+        "distance_mm": 1520,
+        "bearing_cdeg": -420,
+        "confidence_pct": 97,
+        "marker_id": 586,
+        "yaw_cdeg": -3150,
+    }
+    with pytest.raises(ValueError):
+        link_spec_decoder.object_rows([[4, 254, 1520, -420, 97]])
+
+
 def test_numpy_ints_accepted():
     np = pytest.importorskip("numpy")
     payload = fr.pack_objects([[np.int64(1), np.uint8(2), np.int32(900), np.int16(-5), np.int64(7)]])
@@ -218,8 +243,19 @@ def test_decoder_accept_filter_counts_unknown():
 # ----------------------------------------------------------------------------- properties
 
 u16 = st.integers(0, 0xFFFF)
+_row_st = st.tuples(u16, st.integers(0, 255), u16, st.integers(-18000, 18000), st.integers(0, 100))
+# a marker's row (class 254) has its marker id and yaw too (PROTOCOL.md)
+_marker_st = st.tuples(
+    u16,
+    st.just(fr.MARKER_CLASS_ID),
+    u16,
+    st.integers(-18000, 18000),
+    st.integers(0, 100),
+    u16,
+    st.integers(-18000, 18000),
+)
 objects_st = st.lists(
-    st.tuples(u16, st.integers(0, 255), u16, st.integers(-18000, 18000), st.integers(0, 100)),
+    st.one_of(_row_st.filter(lambda r: r[1] != fr.MARKER_CLASS_ID), _marker_st),
     max_size=50,
 )
 

@@ -1,0 +1,543 @@
+"""Fiducial markers (AprilTag, ArUco) found in the rectified pair and measured twice.
+
+`cv2.aruco` finds a marker's id and its four corners (sub-pixel) in the left rectified view; the
+same marker found again in the right view (in the strip its rows and the search range allow) gives
+each corner's disparity, so the corners are triangulated and the square's centre placed by stereo;
+the printed side (``size_cm``) gives a second range by PnP (``cv2.solvePnP`` IPPE_SQUARE). The two
+are combined by their expected errors, and a disagreement beyond them is flagged (a misprinted
+size, a bad calibration). The marker's facing (its normal) comes from the PnP pose, the one of
+IPPE's two solutions that agrees best with the stereo corners.
+
+`MarkerDetector.detect` scans the whole left view every ``scan_every`` pairs and, in between, only
+the neighbourhood of the markers it saw last (the detector's cost is mostly the contours of a
+busy scene).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import cv2
+import numpy as np
+
+from service.core.model import MarkerEstimate
+
+__all__ = [
+    "LABEL",
+    "DICTIONARIES",
+    "Marker",
+    "MarkerDetector",
+    "dictionary_size",
+    "marker_estimate",
+    "marker_image",
+    "refine_edges",
+    "size_range",
+    "stereo_corners",
+]
+
+# config name → cv2.aruco dictionary id
+DICTIONARIES = {
+    "apriltag_36h11": cv2.aruco.DICT_APRILTAG_36h11,
+    "apriltag_36h10": cv2.aruco.DICT_APRILTAG_36h10,
+    "apriltag_25h9": cv2.aruco.DICT_APRILTAG_25h9,
+    "apriltag_16h5": cv2.aruco.DICT_APRILTAG_16h5,
+    "aruco_original": cv2.aruco.DICT_ARUCO_ORIGINAL,
+    "aruco_mip_36h12": cv2.aruco.DICT_ARUCO_MIP_36h12,
+    **{f"{n}x{n}_{k}": getattr(cv2.aruco, f"DICT_{n}X{n}_{k}") for n in (4, 5, 6, 7) for k in (50, 100, 250, 1000)},
+}
+
+LABEL = "marker"  # the objects' label
+MIN_SIDE_PX = 12.0  # shorter sides are not looked for (a 20 px marker turned 50° is 13 px wide)
+# a corner's error on a webcam frame, px: the sides' crossing (`refine_edges`) for the size range
+# (renders: 0.1–0.3 px on 20–40 px squares), and the disparity's (the four corners' mean)
+SIZE_SIGMA_PX = 0.25
+DISPARITY_SIGMA_PX = 0.1
+AGREE_SIGMAS = 4.0  # stereo and size ranges farther apart than this many expected errors disagree
+AGREE_MIN_FRACTION = 0.03  # ... and farther than 3 % of the range
+ROW_TOLERANCE_PX = 2.0  # a corner's row in the right view vs the left (rectified: equal)
+ROI_MARGIN = 0.5  # a tracked marker's search window: its bbox grown by this fraction (and 8 px)
+LOST_AFTER = 2
+MATCH_HALF = 5  # a corner's patch: 11 × 11 px
+MATCH_MIN_SCORE = 0.8  # its normalised correlation with the right view at the match
+PLANE_TOLERANCE_PX = 0.5  # corners' disparities: d0 + d2 vs d1 + d3 (equal on a plane seen square-on)
+# pairs a tracked marker may be missed in its window before it is forgotten
+
+
+def dictionary_size(name: str) -> int:
+    """How many markers the dictionary ``name`` has (ValueError for an unknown name)."""
+    if name not in DICTIONARIES:
+        raise ValueError(f"unknown marker dictionary {name!r} (known: {', '.join(DICTIONARIES)})")
+    return int(cv2.aruco.getPredefinedDictionary(DICTIONARIES[name]).bytesList.shape[0])
+
+
+def marker_image(name: str, marker_id: int, *, pixels_per_bit: int = 16, border_bits: int = 2) -> np.ndarray:
+    """The printable marker ``marker_id`` of ``name`` (uint8, black square in a white margin).
+
+    The black square (what ``size_cm`` measures) is ``bits + 2`` cells of ``pixels_per_bit`` px;
+    the white margin ``border_bits`` cells.
+    """
+    d = cv2.aruco.getPredefinedDictionary(DICTIONARIES[name])
+    cells = int(d.markerSize) + 2
+    square = cv2.aruco.generateImageMarker(d, int(marker_id), cells * pixels_per_bit)
+    m = border_bits * pixels_per_bit
+    return cv2.copyMakeBorder(square, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
+
+
+@dataclass(frozen=True)
+class Marker:
+    """One marker measured (rectified left camera frame: x right, y down, z forward, cm).
+
+    ``corners``: (4, 2) float32 px in the left view, cv2.aruco's order (the printed top-left, then
+    clockwise); ``centre_cm``: the square's centre (from the range used); ``range_cm``: its
+    distance from the left optical centre; ``stereo_cm`` / ``size_cm_range``: the two ranges
+    (None: not measured); ``source``: "stereo", "size" or "both" (combined, agreeing);
+    ``agree``: whether the two agree (None: only one); ``normal``: unit normal out of the printed
+    face (towards the camera); ``size_cm``: the printed side used.
+    """
+
+    marker_id: int
+    corners: np.ndarray = field(repr=False)
+    u: float
+    v: float
+    centre_cm: tuple[float, float, float]
+    range_cm: float
+    sigma_cm: float
+    stereo_cm: float | None
+    size_cm_range: float | None
+    source: str
+    agree: bool | None
+    normal: tuple[float, float, float]
+    size_cm: float
+    side_px: float
+
+
+def _params(min_perimeter_rate: float) -> cv2.aruco.DetectorParameters:
+    p = cv2.aruco.DetectorParameters()
+    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    p.cornerRefinementWinSize = 3
+    p.cornerRefinementMinAccuracy = 0.01
+    p.cornerRefinementMaxIterations = 50
+    # one threshold window: markers of 12–300 px all have a dark border several px wide at 15
+    p.adaptiveThreshWinSizeMin = 15
+    p.adaptiveThreshWinSizeMax = 15
+    p.adaptiveThreshWinSizeStep = 10
+    p.minMarkerPerimeterRate = float(min_perimeter_rate)
+    p.maxMarkerPerimeterRate = 4.0
+    p.polygonalApproxAccuracyRate = 0.05
+    return p
+
+
+def refine_edges(grey: np.ndarray, corners: np.ndarray, *, reach_px: float = 3.0) -> np.ndarray:
+    """The square's corners as the crossings of its four sides, each side a line fitted through
+    the points where the dark-to-light step across it is half-way (sampled between its corners'
+    thirds). A blurred corner's own refinement leans into the dark square (a 20–40 px square
+    comes out 1–2 % small); the sides' middles do not. ``corners`` (4, 2) px in order around
+    the square; returned as float32 (4, 2) (the input when a side cannot be fitted).
+    """
+    c = np.asarray(corners, np.float64).reshape(4, 2)
+    centre = c.mean(axis=0)
+    lines = []
+    steps = np.arange(-reach_px, reach_px + 1e-9, 0.5)
+    for k in range(4):
+        a, b = c[k], c[(k + 1) % 4]
+        length = float(np.linalg.norm(b - a))
+        if length < 6.0:
+            return c.astype(np.float32)
+        t_hat = (b - a) / length
+        n_hat = np.array([t_hat[1], -t_hat[0]])
+        if np.dot(n_hat, 0.5 * (a + b) - centre) < 0:
+            n_hat = -n_hat  # outwards: from the dark square to the light margin
+        count = max(3, int(length * 0.6 / 1.5))
+        ts = np.linspace(0.2, 0.8, count)
+        base = a[None, :] + (ts[:, None] * length) * t_hat[None, :]
+        pts = base[:, None, :] + steps[None, :, None] * n_hat[None, None, :]
+        prof = cv2.remap(
+            grey,
+            pts[..., 0].astype(np.float32),
+            pts[..., 1].astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        ).astype(np.float64)
+        lo, hi = prof[:, :2].mean(axis=1), prof[:, -2:].mean(axis=1)
+        good = hi - lo > 20.0
+        half = 0.5 * (lo + hi)
+        above = prof >= half[:, None]
+        first = np.argmax(above, axis=1)  # first sample at or past half-way
+        ok = good & (first > 0)
+        idx = np.nonzero(ok)[0]
+        if idx.size < 3:
+            return c.astype(np.float32)
+        j = first[idx]
+        p0, p1 = prof[idx, j - 1], prof[idx, j]
+        frac = (half[idx] - p0) / np.maximum(1e-9, p1 - p0)
+        offset = steps[j - 1] + 0.5 * frac
+        edge = base[idx] + offset[:, None] * n_hat[None, :]
+        vx, vy, x0, y0 = cv2.fitLine(edge.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
+        lines.append((np.array([x0, y0], np.float64), np.array([vx, vy], np.float64)))
+    out = np.empty((4, 2), np.float64)
+    for k in range(4):  # corner k: where side k-1 (into it) meets side k (out of it)
+        (p, r), (q, s) = lines[k - 1], lines[k]
+        den = r[0] * s[1] - r[1] * s[0]
+        if abs(den) < 1e-6:
+            return c.astype(np.float32)
+        t = ((q[0] - p[0]) * s[1] - (q[1] - p[1]) * s[0]) / den
+        out[k] = p + t * r
+    if np.any(np.abs(out - c) > 2.0):
+        return c.astype(np.float32)  # a side fitted to something else
+    return out.astype(np.float32)
+
+
+def stereo_corners(
+    left: np.ndarray, right: np.ndarray, *, focal_px: float, baseline_cm: float, cx: float, cy: float
+) -> np.ndarray | None:
+    """The corners triangulated, (4, 3) cm in the left camera frame (None: a corner's disparity ≤ 0
+    or its rows differ by more than `ROW_TOLERANCE_PX`).
+
+    ``left``, ``right``: (4, 2) px of the same corners in the rectified views.
+    """
+    left = np.asarray(left, np.float64).reshape(4, 2)
+    right = np.asarray(right, np.float64).reshape(4, 2)
+    d = left[:, 0] - right[:, 0]
+    if np.any(d <= 0.05) or np.any(np.abs(left[:, 1] - right[:, 1]) > ROW_TOLERANCE_PX):
+        return None
+    z = focal_px * baseline_cm / d
+    x = (left[:, 0] - cx) * z / focal_px
+    y = (left[:, 1] - cy) * z / focal_px
+    return np.column_stack([x, y, z])
+
+
+def _object_points(size: float) -> np.ndarray:
+    h = 0.5 * size
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]], np.float64)
+
+
+def size_range(corners: np.ndarray, size_cm: float, *, focal_px: float, cx: float, cy: float):
+    """IPPE_SQUARE's poses of a square of side ``size_cm`` seen at ``corners`` (rectified, no
+    distortion): a list of ``(centre_cm (3,), normal (3,), reprojection error px)``, best first
+    (normals out of the printed face, towards the camera)."""
+    k = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
+    n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
+        _object_points(size_cm),
+        np.asarray(corners, np.float64).reshape(4, 1, 2),
+        k,
+        None,
+        flags=cv2.SOLVEPNP_IPPE_SQUARE,
+    )
+    out = []
+    for i in range(int(n)):
+        rot, _ = cv2.Rodrigues(rvecs[i])
+        out.append((tvecs[i].reshape(3), rot[:, 2].copy(), float(np.ravel(errs)[i]) if errs is not None else 0.0))
+    return out
+
+
+@dataclass
+class _Track:
+    bbox: tuple[int, int, int, int]
+    missed: int = 0
+
+
+class MarkerDetector:
+    """Markers of one dictionary in rectified pairs (see the module docstring).
+
+    Parameters
+    ----------
+    dictionary : str
+        A name of `DICTIONARIES` (``apriltag_36h11`` default).
+    size_cm : float
+        Printed side of the black square, cm (0: unknown, stereo range only).
+    sizes_cm : mapping of int to float, optional
+        Per-id sides overriding ``size_cm``.
+    focal_px, cx, cy, baseline_cm : float
+        The rectified left camera and the baseline.
+    max_disparity : int
+        How far left of a corner the right view is searched (px).
+    scan_every : int
+        Scan the whole left view every this many pairs (1: every pair); in between, only around
+        the markers seen.
+    """
+
+    def __init__(
+        self,
+        *,
+        dictionary: str = "apriltag_36h11",
+        size_cm: float = 0.0,
+        sizes_cm: Mapping[int, float] | None = None,
+        focal_px: float,
+        cx: float,
+        cy: float,
+        baseline_cm: float,
+        max_disparity: int,
+        scan_every: int = 1,
+    ) -> None:
+        if dictionary not in DICTIONARIES:
+            raise ValueError(f"unknown marker dictionary {dictionary!r} (known: {', '.join(DICTIONARIES)})")
+        if not (math.isfinite(size_cm) and size_cm >= 0):
+            raise ValueError(f"size_cm must be ≥ 0, got {size_cm!r}")
+        if int(scan_every) < 1:
+            raise ValueError(f"scan_every must be ≥ 1, got {scan_every!r}")
+        self.dictionary = dictionary
+        self.size_cm = float(size_cm)
+        self.sizes_cm = {int(k): float(v) for k, v in (sizes_cm or {}).items()}
+        self.focal_px, self.cx, self.cy = float(focal_px), float(cx), float(cy)
+        self.baseline_cm = float(baseline_cm)
+        self.max_disparity = int(max_disparity)
+        self.scan_every = int(scan_every)
+        self._dict = cv2.aruco.getPredefinedDictionary(DICTIONARIES[dictionary])
+        self._detector = cv2.aruco.ArucoDetector(self._dict, _params(0.1))
+        self._rate = None
+        self._pairs = 0
+        self._tracks: dict[int, _Track] = {}
+
+    @classmethod
+    def on(cls, rect, width: int, **options) -> "MarkerDetector":
+        """A detector for the rectified rig ``rect`` (`service.calib.calibration.Rectification`)
+        of images ``width`` px wide, searching its right views over the whole width's half;
+        ``options``: ``dictionary``, ``size_cm``, ``sizes_cm``, ``scan_every``."""
+        return cls(
+            focal_px=rect.focal_px,
+            cx=rect.cx,
+            cy=rect.cy,
+            baseline_cm=rect.baseline_cm,
+            max_disparity=int(width) // 2,
+            **options,
+        )
+
+    def reset(self) -> None:
+        """Forget the tracked markers (the next pair is scanned whole)."""
+        self._pairs = 0
+        self._tracks = {}
+
+    # -- finding ----------------------------------------------------------------------------------
+
+    def _find(self, grey: np.ndarray, x0: int = 0, y0: int = 0) -> tuple[list[int], list[np.ndarray]]:
+        """(ids, corners (4, 2) float32 in ``grey``'s parent image) of the markers in ``grey``."""
+        h, w = grey.shape[:2]
+        if h < 2 * MIN_SIDE_PX or w < 2 * MIN_SIDE_PX:
+            return [], []
+        rate = min(4.0, 4.0 * MIN_SIDE_PX / max(h, w))
+        if rate != self._rate:
+            self._detector.setDetectorParameters(_params(rate))
+            self._rate = rate
+        corners, ids, _ = self._detector.detectMarkers(grey)
+        if ids is None:
+            return [], []
+        out_c = []
+        for c in corners:
+            c = c.reshape(4, 2).astype(np.float32)
+            c[:, 0] += x0
+            c[:, 1] += y0
+            out_c.append(c)
+        return [int(i) for i in ids.ravel()], out_c
+
+    def _find_left(self, grey: np.ndarray) -> tuple[list[int], list[np.ndarray]]:
+        full = self._pairs % self.scan_every == 0 or self.scan_every == 1
+        self._pairs += 1
+        if full:
+            ids, corners = self._find(grey)
+        else:
+            ids, corners, seen = [], [], set()
+            h, w = grey.shape[:2]
+            for track in self._tracks.values():
+                x0, y0, x1, y1 = track.bbox
+                gx = int(ROI_MARGIN * (x1 - x0)) + 8
+                gy = int(ROI_MARGIN * (y1 - y0)) + 8
+                x0, y0, x1, y1 = max(0, x0 - gx), max(0, y0 - gy), min(w, x1 + gx), min(h, y1 + gy)
+                for i, c in zip(*self._find(grey[y0:y1, x0:x1], x0, y0)):
+                    if i not in seen:
+                        seen.add(i)
+                        ids.append(i)
+                        corners.append(c)
+        self._track(ids, corners, full)
+        return ids, corners
+
+    def _track(self, ids: list[int], corners: list[np.ndarray], full: bool) -> None:
+        for i, c in zip(ids, corners):
+            x0, y0 = np.floor(c.min(axis=0)).astype(int)
+            x1, y1 = np.ceil(c.max(axis=0)).astype(int) + 1
+            self._tracks[i] = _Track((int(x0), int(y0), int(x1), int(y1)))
+        for i in list(self._tracks):
+            if i not in ids:
+                self._tracks[i].missed += 1
+                if full or self._tracks[i].missed > LOST_AFTER:
+                    del self._tracks[i]
+
+    def _match_right(self, right: np.ndarray, left_grey: np.ndarray, corners: np.ndarray) -> np.ndarray | None:
+        """The four corners found again in the right view: each corner's patch of the left view
+        matched along its row over the search range (normalised correlation, the peak to a
+        parabola's vertex), then refined as the left ones are (`refine_edges`). None when
+        a corner has no clear match or the four disparities do not lie on a plane."""
+        h, w = right.shape[:2]
+        r = MATCH_HALF
+        out = np.empty((4, 2), np.float32)
+        for i, (u, v) in enumerate(corners.astype(np.float64)):
+            iu, iv = int(round(u)), int(round(v))
+            if iv - r < 0 or iv + r + 1 > h or iu - r < 0 or iu + r + 1 > w:
+                return None
+            patch = left_grey[iv - r : iv + r + 1, iu - r : iu + r + 1]
+            c0 = max(0, iu - r - self.max_disparity)
+            band = right[iv - r : iv + r + 1, c0 : iu + r + 1]
+            if band.shape[1] < patch.shape[1] + 2:
+                return None
+            score = cv2.matchTemplate(band, patch, cv2.TM_CCOEFF_NORMED)[0]
+            k = int(np.argmax(score))
+            if score[k] < MATCH_MIN_SCORE:
+                return None
+            dk = 0.0
+            if 0 < k < score.size - 1:
+                a, b, c = float(score[k - 1]), float(score[k]), float(score[k + 1])
+                den = a - 2.0 * b + c
+                dk = 0.5 * (a - c) / den if den < 0 else 0.0
+            # the best patch starts at column c0 + k: its centre (left column iu) at c0 + k + r
+            out[i] = (c0 + k + dk + r + (u - iu), v)
+        refined = refine_edges(right, out)
+        d = corners[:, 0] - refined[:, 0]  # (``corners``: the left view's, edge-refined)
+        if abs(d[0] + d[2] - d[1] - d[3]) > max(PLANE_TOLERANCE_PX, 0.1 * float(np.abs(d).mean())):
+            return None
+        return refined
+
+    # -- measuring --------------------------------------------------------------------------------
+
+    def detect(self, left: np.ndarray, right: np.ndarray) -> list[Marker]:
+        """The markers of the rectified grey pair ``left``, ``right`` (H×W uint8), measured."""
+        if left.ndim != 2 or right.shape != left.shape or left.dtype != np.uint8:
+            raise ValueError(f"markers need two H×W uint8 views of one shape, got {left.shape} and {right.shape}")
+        ids, corners = self._find_left(left)
+        out = []
+        for marker_id, c in zip(ids, corners):
+            m = self._measure(marker_id, c, left, right)
+            if m is not None:
+                out.append(m)
+        return out
+
+    def _measure(self, marker_id: int, corners: np.ndarray, left: np.ndarray, right: np.ndarray) -> Marker | None:
+        f, cx, cy, b = self.focal_px, self.cx, self.cy, self.baseline_cm
+        sides = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)
+        side_px = float(sides.mean())
+        if not np.all(np.isfinite(corners)):
+            return None
+        size = self.sizes_cm.get(marker_id, self.size_cm)
+        # stereo: the corners matched in the right view, triangulated
+        stereo_c = stereo_t = None
+        edges = refine_edges(left, corners)
+        rc = self._match_right(right, left, edges)
+        if rc is not None:
+            pts = stereo_corners(edges, rc, focal_px=f, baseline_cm=b, cx=cx, cy=cy)
+            if pts is not None:
+                stereo_c = pts.mean(axis=0)
+                d = float((edges[:, 0] - rc[:, 0]).mean())
+                rs = float(np.linalg.norm(stereo_c))
+                stereo_t = (pts, rs, rs * DISPARITY_SIGMA_PX / d)
+        # size: PnP with the printed side (a unit side when unknown: the facing only)
+        poses = size_range(edges, size if size > 0 else 1.0, focal_px=f, cx=cx, cy=cy)
+        if not poses:
+            return None
+        pose = poses[0]
+        if stereo_t is not None and len(poses) > 1:
+            pts = stereo_t[0]
+            normal_s = np.cross(pts[3] - pts[0], pts[1] - pts[0])  # out of the face: towards the camera
+            normal_s /= max(1e-9, float(np.linalg.norm(normal_s)))
+            pose = max(poses, key=lambda p: float(np.dot(p[1], normal_s)))
+        normal = pose[1] / max(1e-9, float(np.linalg.norm(pose[1])))
+        size_t = None
+        if size > 0:
+            r = float(np.linalg.norm(pose[0]))
+            size_t = (pose[0], r, r * SIZE_SIGMA_PX * math.sqrt(2.0) / max(1.0, side_px))
+        agree = None
+        if stereo_t is not None and size_t is not None:
+            rs, ss = stereo_t[1], stereo_t[2]
+            rp, sp = size_t[1], size_t[2]
+            gap = abs(rs - rp)
+            agree = gap <= max(AGREE_SIGMAS * math.hypot(ss, sp), AGREE_MIN_FRACTION * rs)
+            if agree:
+                ws, wp = 1.0 / ss**2, 1.0 / sp**2
+                centre = (ws * stereo_c + wp * size_t[0]) / (ws + wp)
+                sigma = 1.0 / math.sqrt(ws + wp)
+                source = "both"
+            elif ss <= sp:  # the one expected to be nearer the truth, flagged
+                centre, sigma, source = stereo_c, ss, "stereo"
+            else:
+                centre, sigma, source = size_t[0], sp, "size"
+        elif stereo_t is not None:
+            centre, sigma, source = stereo_c, stereo_t[2], "stereo"
+        elif size_t is not None:
+            centre, sigma, source = size_t[0], size_t[2], "size"
+        else:
+            return None
+        # the centre pixel: where the diagonals cross
+        u, v = _diagonals(corners)
+        return Marker(
+            marker_id=int(marker_id),
+            corners=corners,
+            u=u,
+            v=v,
+            centre_cm=(float(centre[0]), float(centre[1]), float(centre[2])),
+            range_cm=float(np.linalg.norm(centre)),
+            sigma_cm=float(sigma),
+            stereo_cm=None if stereo_t is None else stereo_t[1],
+            size_cm_range=None if size_t is None else size_t[1],
+            source=source,
+            agree=agree,
+            normal=(float(normal[0]), float(normal[1]), float(normal[2])),
+            size_cm=float(size),
+            side_px=side_px,
+        )
+
+
+def _diagonals(c: np.ndarray) -> tuple[float, float]:
+    """Where the square's diagonals (corners 0–2 and 1–3) cross, px."""
+    p, r = c[0].astype(np.float64), (c[2] - c[0]).astype(np.float64)
+    q, s = c[1].astype(np.float64), (c[3] - c[1]).astype(np.float64)
+    den = r[0] * s[1] - r[1] * s[0]
+    if abs(den) < 1e-9:
+        m = c.mean(axis=0)
+        return float(m[0]), float(m[1])
+    t = ((q[0] - p[0]) * s[1] - (q[1] - p[1]) * s[0]) / den
+    return float(p[0] + t * r[0]), float(p[1] + t * r[1])
+
+
+def marker_estimate(marker: Marker, geometry=None, *, object_id: int) -> MarkerEstimate:
+    """The published object of ``marker`` (metres, radians).
+
+    With the floor known (``geometry``: `service.core.geometry.RigGeometry`) ``distance_m`` /
+    ``bearing_rad`` / ``forward_m`` / ``lateral_m`` are on the floor from the point below the
+    left camera to the point below the marker's centre, and ``yaw_rad`` is the face's turn about
+    the vertical; without, the same in the camera's own horizontal plane (x right, z forward).
+    ``confidence``: 1 − 5 × the range's expected relative error, halved when the two ranges disagree.
+    """
+    x, y, z = marker.centre_cm
+    nx, ny, nz = marker.normal
+    height = None
+    if geometry is not None:
+        wx, wy, height = geometry.camera_to_world_point(x, y, z)
+        m = geometry.camera_to_world_rotation
+        n = m @ np.array([nx, ny, nz])
+        forward, lateral = wy, wx
+        yaw = math.atan2(-float(n[0]), -float(n[1]))
+    else:
+        forward, lateral = z, x
+        yaw = math.atan2(-nx, -nz)
+    confidence = 1.0 - 5.0 * marker.sigma_cm / max(1e-9, marker.range_cm)
+    if marker.agree is False:
+        confidence *= 0.5
+    return MarkerEstimate(
+        id=int(object_id),
+        label=LABEL,
+        distance_m=math.hypot(forward, lateral) / 100.0,
+        bearing_rad=math.atan2(lateral, forward),
+        forward_m=forward / 100.0,
+        lateral_m=lateral / 100.0,
+        u=float(marker.u),
+        v=float(marker.v),
+        confidence=min(1.0, max(0.0, confidence)),
+        source=marker.source,
+        range_m=marker.range_cm / 100.0,
+        stereo_m=None if marker.stereo_cm is None else marker.stereo_cm / 100.0,
+        marker_id=int(marker.marker_id),
+        yaw_rad=yaw,
+        size_range_m=None if marker.size_cm_range is None else marker.size_cm_range / 100.0,
+        agree=marker.agree,
+        height_m=None if height is None else height / 100.0,
+        side_m=marker.size_cm / 100.0 if marker.size_cm > 0 else None,
+    )
