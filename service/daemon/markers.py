@@ -22,6 +22,7 @@ class MarkerStage:
         self.detector = None if options is None else markers_mod.MarkerDetector.on(rect, width, **options)
         if self.detector is not None:
             class_ids[markers_mod.LABEL] = MARKER_CLASS_ID
+            markers_mod.warm_kernels()  # before the daemon reports ready, not on the first marker
 
     @property
     def enabled(self) -> bool:

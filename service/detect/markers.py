@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from service.core.model import MarkerEstimate
+from service.detect import marker_kernels as _kernels
 
 __all__ = [
     "LABEL",
@@ -33,6 +34,7 @@ __all__ = [
     "marker_estimate",
     "marker_image",
     "refine_edges",
+    "warm_kernels",
     "size_range",
     "stereo_corners",
 ]
@@ -132,61 +134,21 @@ def _params(min_perimeter_rate: float) -> cv2.aruco.DetectorParameters:
 def refine_edges(grey: np.ndarray, corners: np.ndarray, *, reach_px: float = 3.0) -> np.ndarray:
     """The square's corners as the crossings of its four sides, each side a line fitted through
     the points where the dark-to-light step across it is half-way (sampled between its corners'
-    thirds). A blurred corner's own refinement leans into the dark square (a 20–40 px square
-    comes out 1–2 % small); the sides' middles do not. ``corners`` (4, 2) px in order around
-    the square; returned as float32 (4, 2) (the input when a side cannot be fitted).
+    fifths, ``reach_px`` either side). A blurred corner's own refinement leans into the dark
+    square (a 20–40 px square comes out 1–2 % small); the sides' middles do not. ``corners``
+    (4, 2) px in order around the square; returned as float32 (4, 2) (the input when a side
+    cannot be fitted, or a crossing lies over 2 px away). Kernel: `marker_kernels.side_crossings`.
     """
-    c = np.asarray(corners, np.float64).reshape(4, 2)
-    centre = c.mean(axis=0)
-    lines = []
-    steps = np.arange(-reach_px, reach_px + 1e-9, 0.5)
-    for k in range(4):
-        a, b = c[k], c[(k + 1) % 4]
-        length = float(np.linalg.norm(b - a))
-        if length < 6.0:
-            return c.astype(np.float32)
-        t_hat = (b - a) / length
-        n_hat = np.array([t_hat[1], -t_hat[0]])
-        if np.dot(n_hat, 0.5 * (a + b) - centre) < 0:
-            n_hat = -n_hat  # outwards: from the dark square to the light margin
-        count = max(3, int(length * 0.6 / 1.5))
-        ts = np.linspace(0.2, 0.8, count)
-        base = a[None, :] + (ts[:, None] * length) * t_hat[None, :]
-        pts = base[:, None, :] + steps[None, :, None] * n_hat[None, None, :]
-        prof = cv2.remap(
-            grey,
-            pts[..., 0].astype(np.float32),
-            pts[..., 1].astype(np.float32),
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_REPLICATE,
-        ).astype(np.float64)
-        lo, hi = prof[:, :2].mean(axis=1), prof[:, -2:].mean(axis=1)
-        good = hi - lo > 20.0
-        half = 0.5 * (lo + hi)
-        above = prof >= half[:, None]
-        first = np.argmax(above, axis=1)  # first sample at or past half-way
-        ok = good & (first > 0)
-        idx = np.nonzero(ok)[0]
-        if idx.size < 3:
-            return c.astype(np.float32)
-        j = first[idx]
-        p0, p1 = prof[idx, j - 1], prof[idx, j]
-        frac = (half[idx] - p0) / np.maximum(1e-9, p1 - p0)
-        offset = steps[j - 1] + 0.5 * frac
-        edge = base[idx] + offset[:, None] * n_hat[None, :]
-        vx, vy, x0, y0 = cv2.fitLine(edge.astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
-        lines.append((np.array([x0, y0], np.float64), np.array([vx, vy], np.float64)))
-    out = np.empty((4, 2), np.float64)
-    for k in range(4):  # corner k: where side k-1 (into it) meets side k (out of it)
-        (p, r), (q, s) = lines[k - 1], lines[k]
-        den = r[0] * s[1] - r[1] * s[0]
-        if abs(den) < 1e-6:
-            return c.astype(np.float32)
-        t = ((q[0] - p[0]) * s[1] - (q[1] - p[1]) * s[0]) / den
-        out[k] = p + t * r
-    if np.any(np.abs(out - c) > 2.0):
-        return c.astype(np.float32)  # a side fitted to something else
+    c = np.ascontiguousarray(corners, np.float64).reshape(4, 2)
+    out, _ = _kernels.side_crossings(grey, c, float(reach_px), 20.0, 2.0)
     return out.astype(np.float32)
+
+
+def warm_kernels() -> None:
+    """Load (or compile, once) the corner kernel now rather than on the first marker."""
+    image = np.full((40, 40), 220, np.uint8)
+    image[10:30, 10:30] = 30
+    refine_edges(image, np.array([[10, 10], [29, 10], [29, 29], [10, 29]], np.float32))
 
 
 def stereo_corners(
