@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from service.core.config_markers import MarkerProblem, MarkersConfig
+from service.core.config_ros2 import Ros2Config
 from service.core.errors import ConfigError
 
 __all__ = [
@@ -262,15 +263,6 @@ class SimConfig:
     seed: int = _opt(0, min=0, max=2**31 - 1)
     balls: int = _opt(2, min=0, max=16)  # moving balls (all must fit in the view)
     noise: bool = True  # webcam degradation (noise, blur, JPEG)
-
-
-@dataclass(frozen=True)
-class Ros2Config:
-    """ROS 2 topics over rmw_zenoh on the service's Zenoh session (service/io/ros2.py, docs/ros2.md)."""
-
-    enabled: bool = False
-    domain_id: int = _opt(0, min=0, max=232)  # ROS_DOMAIN_ID of the ROS side
-    frame_id: str = ""  # header frame; "" = <robot_id>/ranging_floor
 
 
 @dataclass(frozen=True)

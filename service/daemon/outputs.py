@@ -1,9 +1,10 @@
 """The daemon's optional outputs (issue 12), each off by default and opened only when enabled.
 
 - ``[ros2]``: `service.io.ros2.Ros2Output` on the daemon's Zenoh session (the scan as LaserScan,
-  the objects as Detection3DArray; nothing encoded while no subscriber matches).
+  the objects as Detection3DArray, the matched blocks' points as PointCloud2; nothing built or
+  encoded while no subscriber matches).
 - ``[foxglove]``: `service.io.foxglove_view.FoxgloveView` (left rectified view, disparity, scan,
-  objects, status); every message is passed as a callable, built only while a client subscribes.
+  objects, points, status); every message is passed as a callable, built only while a client subscribes.
 - ``[record] mcap``: `service.io.mcap_files.McapRecorder` (both views as captured, then objects,
   scan and status; the calibration and the table attached).
 - ``serial.protocol = "mavlink"``: `MavlinkOutput`, MAVLink 2 on the serial link instead of the
@@ -32,6 +33,7 @@ from service.calib.calibration import rectify_left, save_calibration
 from service.core.errors import ConfigError
 from service.core.fileio import check_writable
 from service.fusion import depth
+from service.fusion import points as points_mod
 
 if TYPE_CHECKING:  # the outputs' libraries (foxglove-sdk ~14 MB resident) load only when switched on
     from service.io.foxglove_view import FoxgloveView
@@ -182,6 +184,35 @@ class MavlinkOutput:
             return
         self.link.send_raw(data)
 
+    def points(self, result):
+        """The matched blocks' points of ``result`` ((N, 3) m, left optical frame; at most
+        ``ros2.max_points``): CBMA's block grid, or an OpenCV matcher's map sampled on the same grid."""
+        grid, step, half = result.block_grid, max(1, result.block_step), result.block_half
+        if grid is None:
+            grid = result.disparity[half::step, half::step]
+        rect = self._calibration.rectification()
+        return points_mod.measured_points(
+            grid,
+            step=step,
+            half=half,
+            focal_px=rect.focal_px,
+            baseline_cm=rect.baseline_cm,
+            cx=rect.cx,
+            cy=rect.cy,
+            max_points=self.config.ros2.max_points,
+        )
+
+    def _foxglove_points(self, result, stamp: int):
+        """foxglove.PointCloud: in `FOXGLOVE_FRAME` (the floor's, REP 103) when the floor is known,
+        else in the left camera's optical frame (``left_camera_optical``)."""
+        from service.wire import foxglove as fm
+
+        pts = self.points(result)
+        geometry = getattr(self._processor, "geometry", None)
+        if geometry is None:
+            return fm.point_cloud(pts, stamp_ns=stamp, frame_id="left_camera_optical")
+        return fm.point_cloud(points_mod.floor_frame(pts, geometry), stamp_ns=stamp, frame_id=FOXGLOVE_FRAME)
+
     def tick(self, now_s: float) -> None:
         data = self.sender.poll(now_s)
         if data:
@@ -223,6 +254,7 @@ class Outputs:
         self._calibration = None
         self._max_disparity = 64
         self._size_m = 0.1
+        self._processor = None
         self._closed = False
 
     @property
@@ -243,6 +275,7 @@ class Outputs:
         """Open what the configuration enables (ConfigError when one cannot start)."""
         cfg = self.config
         self._calibration = parts.calibration
+        self._processor = processor
         self._max_disparity = max(1, int(processor.max_disparity))
         balls = [c for c in parts.classes if c.kind == "ball" and c.radius_cm]
         self._size_m = 0.02 * float(balls[0].radius_cm) if balls else 0.1
@@ -262,7 +295,7 @@ class Outputs:
             self._open_ros2()
             announce(
                 f"ros2: rmw_zenoh node /{cfg.robot_id}/ranging (domain {cfg.ros2.domain_id}), topics "
-                f"/{cfg.robot_id}/ranging/scan, /{cfg.robot_id}/ranging/objects"
+                f"/{cfg.robot_id}/ranging/scan, /{cfg.robot_id}/ranging/objects, /{cfg.robot_id}/ranging/points"
                 + ("" if self.ros2 is not None else " (once the Zenoh session is open)")
             )
         if cfg.foxglove.enabled:
@@ -337,6 +370,7 @@ class Outputs:
             if scan is not None:
                 self.ros2.publish_scan(scan, stamp)
             self.ros2.publish_objects(result.estimates, stamp)
+            self.ros2.publish_points(lambda: self.points(result), stamp)
         if self.mavlink is not None and scan is not None:
             self.mavlink.scan(scan, stamp)
         view, recorder = self.foxglove, self.recorder
@@ -357,6 +391,7 @@ class Outputs:
             view.publish_objects(
                 lambda: fm.scene_update(objects, stamp_ns=stamp, frame_id=FOXGLOVE_FRAME, size_m=size_m), stamp
             )
+            view.publish_points(lambda: self._foxglove_points(result, stamp), stamp)
         if recorder is not None:
             update = fm.scene_update(objects, stamp_ns=stamp, frame_id=FOXGLOVE_FRAME, size_m=size_m)
             recorder.write_objects(update, stamp)

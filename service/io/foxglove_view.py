@@ -9,6 +9,7 @@ topic                      schema                     what
 ``/<robot_id>/disparity``  foxglove.CompressedImage   the colour-mapped disparity (JPEG; PNG option)
 ``/<robot_id>/scan``       foxglove.LaserScan         the sector scan (REP 103 angles)
 ``/<robot_id>/objects``    foxglove.SceneUpdate       an entity per object: label, distance, sphere
+``/<robot_id>/points``     foxglove.PointCloud        the matched blocks' points (floor frame when known)
 ``/<robot_id>/status``     JSON (``ranging.Status``)  the status message
 =========================  =========================  ==============================================
 
@@ -27,13 +28,13 @@ from typing import Any
 
 import foxglove
 import numpy as np
-from foxglove.channels import CompressedImageChannel, LaserScanChannel, SceneUpdateChannel
+from foxglove.channels import CompressedImageChannel, LaserScanChannel, PointCloudChannel, SceneUpdateChannel
 from foxglove.messages import CompressedImage
 
 from service.core.errors import ConfigError
 from service.wire.foxglove import IMAGE_FORMATS, STATUS_SCHEMA, compressed_image, json_payload
 
-CHANNELS = ("left", "disparity", "scan", "objects", "status")
+CHANNELS = ("left", "disparity", "scan", "objects", "points", "status")
 
 
 def parse_listen(listen: str) -> tuple[str, int]:
@@ -101,6 +102,7 @@ class FoxgloveView:
             "disparity": CompressedImageChannel(self.topics["disparity"], context=ctx),
             "scan": LaserScanChannel(self.topics["scan"], context=ctx),
             "objects": SceneUpdateChannel(self.topics["objects"], context=ctx),
+            "points": PointCloudChannel(self.topics["points"], context=ctx),
             "status": foxglove.Channel(self.topics["status"], schema=STATUS_SCHEMA, context=ctx),
         }
         self._lock = threading.Lock()
@@ -178,6 +180,11 @@ class FoxgloveView:
         """Publish a foxglove.SceneUpdate (or a zero-argument callable returning one) when subscribed."""
         if self.subscribed("objects"):
             self._log("objects", _value(update), timestamp_ns)
+
+    def publish_points(self, cloud: Any, timestamp_ns: int | None = None) -> None:
+        """Publish a foxglove.PointCloud (or a callable building one) when subscribed."""
+        if self.subscribed("points"):
+            self._log("points", _value(cloud), timestamp_ns)
 
     def publish_status(self, status: Any, timestamp_ns: int | None = None) -> None:
         """Publish a JSON-able status dict (or a callable returning one) when subscribed."""

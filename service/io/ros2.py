@@ -1,10 +1,12 @@
 """ROS 2 without a bridge: the service as an rmw_zenoh node on an open Zenoh session.
 
 On the caller's session (``service.io.zenoh_io.open_session``) `Ros2Output` declares what an
-rmw_zenoh_cpp node publishing two topics would (see `service.wire.ros2` for the
+rmw_zenoh_cpp node publishing three topics would (see `service.wire.ros2` for the
 contract): a node ``/<robot_id>/ranging`` with its ``NN`` liveliness token, and for each of
-``/<robot_id>/ranging/scan`` (sensor_msgs/msg/LaserScan) and ``/<robot_id>/ranging/objects``
-(vision_msgs/msg/Detection3DArray) a Zenoh publisher on rmw_zenoh's key and an ``MP`` token.
+``/<robot_id>/ranging/scan`` (sensor_msgs/msg/LaserScan), ``/<robot_id>/ranging/objects``
+(vision_msgs/msg/Detection3DArray) and ``/<robot_id>/ranging/points`` (sensor_msgs/msg/PointCloud2,
+the matched blocks' points in the left optical frame) a Zenoh publisher on rmw_zenoh's key and
+an ``MP`` token.
 Each sample carries rmw_zenoh's attachment, sequence numbers counting from 1 per publisher.
 
 Nobody listening costs one matching-status read per frame: a topic without a subscriber anywhere
@@ -80,7 +82,8 @@ class Ros2Output:
     domain_id : int
         ``ROS_DOMAIN_ID`` of the ROS side (0 default).
     frame_id : str, optional
-        Header frame of both topics; default ``<robot_id>/ranging_floor``.
+        Header frame of the scan and the objects; default ``<robot_id>/ranging_floor`` (the points
+        are in ``<robot_id>/ranging_left_optical``).
     range_min_m, range_max_m : float
         The scan's LaserScan ``range_min``/``range_max`` (m).
     radius_m : mapping of str to float, optional
@@ -109,10 +112,15 @@ class Ros2Output:
         depth: int = 5,
     ):
         namespace = f"/{robot_id}"
-        topics = {"scan": rm.scan_topic(robot_id), "objects": rm.objects_topic(robot_id)}  # ValueError first
-        types = {"scan": rm.LASER_SCAN, "objects": rm.DETECTION_3D_ARRAY}
+        topics = {  # ValueError first
+            "scan": rm.scan_topic(robot_id),
+            "objects": rm.objects_topic(robot_id),
+            "points": rm.points_topic(robot_id),
+        }
+        types = {"scan": rm.LASER_SCAN, "objects": rm.DETECTION_3D_ARRAY, "points": rm.POINT_CLOUD2}
         qos = rm.qos_string(reliability=reliability, depth=depth)
         self.frame_id = frame_id or rm.default_frame_id(robot_id)
+        self.optical_frame_id = rm.optical_frame_id(robot_id)
         self.topics = topics
         self._range = (float(range_min_m), float(range_max_m))
         self._radius = dict(radius_m or {})
@@ -126,7 +134,7 @@ class Ros2Output:
         self._topics: dict[str, _Topic] = {}
         self._node = session.liveliness().declare_token(self.node_token)
         try:
-            for entity_id, name in enumerate(("scan", "objects"), start=1):
+            for entity_id, name in enumerate(("scan", "objects", "points"), start=1):
                 key = rm.topic_key(domain_id, topics[name], types[name])
                 token = rm.publisher_token(
                     domain_id, zid, node_id, entity_id, namespace, NODE_NAME, topics[name], types[name], qos
@@ -139,7 +147,7 @@ class Ros2Output:
 
     @property
     def keys(self) -> dict[str, str]:
-        """The data keys by topic kind ("scan", "objects")."""
+        """The data keys by topic kind ("scan", "objects", "points")."""
         return {name: topic.key for name, topic in self._topics.items()}
 
     @property
@@ -165,6 +173,14 @@ class Ros2Output:
         """Send the objects as Detection3DArray (``stamp_ns`` capture time, UNIX ns); False when not sent."""
         return self._publish(
             "objects", lambda: rm.objects_message(objects, stamp_ns, self.frame_id, radius_m=self._radius)
+        )
+
+    def publish_points(self, points, stamp_ns: int) -> bool:
+        """Send the measured points as PointCloud2 in the left optical frame; ``points``: (N, 3) m,
+        or a zero-argument callable giving them (called only when a subscriber matches)."""
+        return self._publish(
+            "points",
+            lambda: rm.points_message(points() if callable(points) else points, stamp_ns, self.optical_frame_id),
         )
 
     def _publish(self, name: str, encode) -> bool:

@@ -23,6 +23,9 @@ from foxglove.messages import (
     CompressedImage,
     KeyValuePair,
     LaserScan,
+    PackedElementField,
+    PackedElementFieldNumericType,
+    PointCloud,
     Pose,
     Quaternion,
     SceneEntity,
@@ -145,6 +148,23 @@ def laser_scan(scan: Any, *, stamp_ns: int, frame_id: str = "base_link") -> Lase
         end_angle=-float(first),
         ranges=ranges,
         intensities=[],
+    )
+
+
+def point_cloud(points: np.ndarray, *, stamp_ns: int, frame_id: str = "base_link") -> PointCloud:
+    """foxglove.PointCloud of ``points`` ((N, 3) metres in ``frame_id``): x, y, z float32, 12 bytes
+    a point, little endian."""
+    pts = np.ascontiguousarray(points, dtype="<f4")
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3), got shape {pts.shape}")
+    f32 = PackedElementFieldNumericType.Float32
+    return PointCloud(
+        timestamp=timestamp(stamp_ns),
+        frame_id=frame_id,
+        pose=_identity_pose(),
+        point_stride=12,
+        fields=[PackedElementField(name=n, offset=4 * k, type=f32) for k, n in enumerate("xyz")],
+        data=pts.tobytes(),
     )
 
 

@@ -40,6 +40,7 @@ if TYPE_CHECKING:  # (sectors pulls in numba's kernels: not needed to encode)
 __all__ = [
     "DETECTION_3D_ARRAY",
     "LASER_SCAN",
+    "POINT_CLOUD2",
     "QOS_RELIABLE",
     "QOS_SENSOR_DATA",
     "attachment",
@@ -51,6 +52,9 @@ __all__ = [
     "node_token",
     "objects_message",
     "objects_topic",
+    "optical_frame_id",
+    "points_message",
+    "points_topic",
     "publisher_token",
     "qos_string",
     "read_attachment",
@@ -63,6 +67,7 @@ __all__ = [
 ]
 
 LASER_SCAN = "sensor_msgs/msg/LaserScan"
+POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
 DETECTION_3D_ARRAY = "vision_msgs/msg/Detection3DArray"
 
 ADMIN_SPACE = "@ros2_lv"  # rmw_zenoh's hermetic prefix of graph tokens
@@ -124,6 +129,17 @@ def scan_topic(robot_id: str) -> str:
 def objects_topic(robot_id: str) -> str:
     """``/<robot_id>/ranging/objects``."""
     return check_ros_name(f"/{robot_id}/ranging/objects")
+
+
+def points_topic(robot_id: str) -> str:
+    """``/<robot_id>/ranging/points``."""
+    return check_ros_name(f"/{robot_id}/ranging/points")
+
+
+def optical_frame_id(robot_id: str) -> str:
+    """The left rectified camera's optical frame: ``<robot_id>/ranging_left_optical`` (REP 103's
+    ``_optical`` axes: x right, y down, z forward; origin the left camera's optical centre)."""
+    return f"{robot_id}/ranging_left_optical"
 
 
 def default_frame_id(robot_id: str) -> str:
@@ -548,3 +564,35 @@ def _marker_pose(estimate, t):
     side = float(estimate.side_m or 0.0)
     size = t["geometry_msgs/msg/Vector3"](x=0.0, y=side, z=side)
     return f"marker:{int(estimate.marker_id)}", float(estimate.height_m or 0.0), orientation, size
+
+
+_POINT_FIELDS = (("x", 0), ("y", 4), ("z", 8))
+_FLOAT32 = 7  # sensor_msgs/msg/PointField FLOAT32
+
+
+def points_message(points: np.ndarray, stamp_ns: int, frame_id: str) -> bytes:
+    """``sensor_msgs/msg/PointCloud2`` CDR bytes of ``points`` ((N, 3) metres in ``frame_id``).
+
+    One row (``height`` 1, ``width`` N), fields x, y, z float32 at offsets 0, 4, 8 (``point_step``
+    12), little endian, ``is_dense`` (no NaN: only measured points are sent). Header stamp =
+    ``stamp_ns`` (capture time, UNIX ns).
+    """
+    pts = np.ascontiguousarray(points, dtype="<f4")
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3), got shape {pts.shape}")
+    store = typestore()
+    t = store.types
+    fields = [t["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=_FLOAT32, count=1) for n, o in _POINT_FIELDS]
+    n = int(pts.shape[0])
+    message = t[POINT_CLOUD2](
+        header=_header(stamp_ns, frame_id),
+        height=1,
+        width=n,
+        fields=fields,
+        is_bigendian=False,
+        point_step=12,
+        row_step=12 * n,
+        data=pts.view(np.uint8).reshape(-1),
+        is_dense=True,
+    )
+    return bytes(store.serialize_cdr(message, POINT_CLOUD2))

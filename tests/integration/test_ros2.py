@@ -35,6 +35,11 @@ SCAN_KEY = (
     "0/robot1/ranging/scan/sensor_msgs::msg::dds_::LaserScan_/"
     "RIHS01_64c191398013af96509d518dac71d5164f9382553fce5c1f8cca5be7924bd828"
 )
+# /robot1/ranging/points: Jazzy's sensor_msgs/msg/PointCloud2 hash (rosbags' Jazzy typestore).
+POINTS_KEY = (
+    "0/robot1/ranging/points/sensor_msgs::msg::dds_::PointCloud2_/"
+    "RIHS01_9198cabf7da3796ae6fe19c4cb3bdd3525492988c70522628af5daa124bae2b5"
+)
 # Published vision_msgs 4.1.1 (Jazzy) hashes. Detection3D and the types it uses: rosidl_generator_c's
 # output for vision_msgs (github.com/borednuna/ipm-ws, build/vision_msgs/rosidl_generator_c/
 # vision_msgs/msg/detail/detection3_d__description.c: its get_type_hash and the EXPECTED_HASH of
@@ -465,10 +470,14 @@ def test_graph_tokens_are_present_then_gone(peer, listener):
         f"@ros2_lv/3/{zid}/0/2/MP/%/%robot1/ranging/%robot1%ranging%objects/"
         f"vision_msgs::msg::dds_::Detection3DArray_/{VISION_HASHES['vision_msgs/msg/Detection3DArray']}/2::,5:,:,:,,"
     )
+    points = (
+        f"@ros2_lv/3/{zid}/0/3/MP/%/%robot1/ranging/%robot1%ranging%points/sensor_msgs::msg::dds_::PointCloud2_/"
+        f"{POINTS_KEY.rsplit('/', 1)[1]}/2::,5:,:,:,,"
+    )
     try:
-        assert out.tokens == [node, scan, objects]
+        assert out.tokens == [node, scan, objects, points]
         assert out.keys["scan"] == SCAN_KEY.replace("0/", "3/", 1)
-        assert wait_for(lambda: _tokens(listener) == {node, scan, objects}, 5.0), _tokens(listener)
+        assert wait_for(lambda: _tokens(listener) == {node, scan, objects, points}, 5.0), _tokens(listener)
     finally:
         out.close()
     assert wait_for(lambda: not _tokens(listener), 5.0)
@@ -486,10 +495,12 @@ def test_nobody_listening_costs_no_encoding(peer, monkeypatch):
 
         monkeypatch.setattr(rm, "scan_message", boom)
         monkeypatch.setattr(rm, "objects_message", boom)
+        monkeypatch.setattr(rm, "points_message", boom)
         for _ in range(50):
             assert out.publish_scan(SectorScan(0.0, 0.1, np.array([1.0])), 1) is False
             assert out.publish_objects([], 1) is False
-        assert out.stats() == {"published": 0, "unmatched": 100, "dropped": 0}
+            assert out.publish_points(boom, 1) is False  # the points not even built
+        assert out.stats() == {"published": 0, "unmatched": 150, "dropped": 0}
     finally:
         out.close()
 
@@ -499,3 +510,28 @@ def test_bad_robot_id_declares_nothing(peer, listener):
         Ros2Output(peer, "robot-1", range_min_m=0.3, range_max_m=5.0)
     time.sleep(0.2)
     assert not _tokens(listener)
+
+
+def test_points_reach_a_subscriber_on_the_exact_key_as_pointcloud2(peer, listener, ros):
+    out = Ros2Output(peer, "robot1", range_min_m=0.3, range_max_m=5.0)
+    try:
+        assert out.keys["points"] == POINTS_KEY
+        got = Samples(listener, POINTS_KEY)
+        pts = np.array([[0.1, -0.2, 1.5], [-0.3, 0.25, 2.0], [0.0, 0.0, 0.8]], np.float32)
+        stamp = time.time_ns()
+        publish_until_received(lambda: out.publish_points(lambda: pts, stamp), got, 2)
+        key, payload, att = got.get()[-1]
+        assert key == POINTS_KEY and att is not None and len(att) == 33
+        msg = ros.deserialize_cdr(payload, "sensor_msgs/msg/PointCloud2")
+        assert msg.header.frame_id == "robot1/ranging_left_optical"
+        assert msg.header.stamp.sec == stamp // 10**9 and msg.header.stamp.nanosec == stamp % 10**9
+        assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields][:3] == [
+            ("x", 0, 7, 1),
+            ("y", 4, 7, 1),
+            ("z", 8, 7, 1),
+        ]
+        assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 3, 12, 36)
+        assert not msg.is_bigendian and msg.is_dense
+        assert np.array_equal(np.frombuffer(bytes(msg.data), "<f4").reshape(-1, 3), pts)
+    finally:
+        out.close()

@@ -104,9 +104,10 @@ def test_scan_and_objects_on_rmw_zenohs_keys_decode_to_the_msgpack_messages(runn
     node = [t for t in live if "/NN/" in t]
     pubs = [t for t in live if "/MP/" in t]
     assert len(node) == 1 and node[0].startswith("@ros2_lv/0/") and node[0].endswith("/NN/%/%robot1/ranging"), live
-    assert len(pubs) == 2, live
+    assert len(pubs) == 3, live
     assert any("/%robot1%ranging%scan/sensor_msgs::msg::dds_::LaserScan_/RIHS01_64c1913980" in t for t in pubs)
     assert any("/%robot1%ranging%objects/vision_msgs::msg::dds_::Detection3DArray_/RIHS01_793f5eab" in t for t in pubs)
+    assert any("/%robot1%ranging%points/sensor_msgs::msg::dds_::PointCloud2_/RIHS01_9198cabf7da3" in t for t in pubs)
 
     # every sample carries the attachment; sequence numbers count up by one per publisher
     for raw in (scans, objects):
