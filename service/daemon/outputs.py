@@ -184,35 +184,6 @@ class MavlinkOutput:
             return
         self.link.send_raw(data)
 
-    def points(self, result):
-        """The matched blocks' points of ``result`` ((N, 3) m, left optical frame; at most
-        ``ros2.max_points``): CBMA's block grid, or an OpenCV matcher's map sampled on the same grid."""
-        grid, step, half = result.block_grid, max(1, result.block_step), result.block_half
-        if grid is None:
-            grid = result.disparity[half::step, half::step]
-        rect = self._calibration.rectification()
-        return points_mod.measured_points(
-            grid,
-            step=step,
-            half=half,
-            focal_px=rect.focal_px,
-            baseline_cm=rect.baseline_cm,
-            cx=rect.cx,
-            cy=rect.cy,
-            max_points=self.config.ros2.max_points,
-        )
-
-    def _foxglove_points(self, result, stamp: int):
-        """foxglove.PointCloud: in `FOXGLOVE_FRAME` (the floor's, REP 103) when the floor is known,
-        else in the left camera's optical frame (``left_camera_optical``)."""
-        from service.wire import foxglove as fm
-
-        pts = self.points(result)
-        geometry = getattr(self._processor, "geometry", None)
-        if geometry is None:
-            return fm.point_cloud(pts, stamp_ns=stamp, frame_id="left_camera_optical")
-        return fm.point_cloud(points_mod.floor_frame(pts, geometry), stamp_ns=stamp, frame_id=FOXGLOVE_FRAME)
-
     def tick(self, now_s: float) -> None:
         data = self.sender.poll(now_s)
         if data:
@@ -397,6 +368,35 @@ class Outputs:
             recorder.write_objects(update, stamp)
             if scan is not None:
                 recorder.write_scan(fm.laser_scan(scan, stamp_ns=stamp, frame_id=FOXGLOVE_FRAME), stamp)
+
+    def points(self, result):
+        """The matched blocks' points of ``result`` ((N, 3) m, left optical frame; at most
+        ``ros2.max_points``): CBMA's block grid, or an OpenCV matcher's map sampled on the same grid."""
+        grid, step, half = result.block_grid, max(1, result.block_step), result.block_half
+        if grid is None:
+            grid = result.disparity[half::step, half::step]
+        rect = self._calibration.rectification()
+        return points_mod.measured_points(
+            grid,
+            step=step,
+            half=half,
+            focal_px=rect.focal_px,
+            baseline_cm=rect.baseline_cm,
+            cx=rect.cx,
+            cy=rect.cy,
+            max_points=self.config.ros2.max_points,
+        )
+
+    def _foxglove_points(self, result, stamp: int):
+        """foxglove.PointCloud: in `FOXGLOVE_FRAME` (the floor's, REP 103) when the floor is known,
+        else in the left camera's optical frame (``left_camera_optical``)."""
+        from service.wire import foxglove as fm
+
+        pts = self.points(result)
+        geometry = getattr(self._processor, "geometry", None)
+        if geometry is None:
+            return fm.point_cloud(pts, stamp_ns=stamp, frame_id="left_camera_optical")
+        return fm.point_cloud(points_mod.floor_frame(pts, geometry), stamp_ns=stamp, frame_id=FOXGLOVE_FRAME)
 
     def tick(self, now_s: float) -> None:
         """Each turn of the loop: a MAVLink heartbeat when one is due."""

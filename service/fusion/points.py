@@ -12,6 +12,8 @@ import numpy as np
 
 __all__ = ["floor_frame", "measured_points"]
 
+NEIGHBOUR_TOLERANCE = 0.05  # a block's disparity vs its neighbours', relative
+
 
 def measured_points(
     grid: np.ndarray,
@@ -30,7 +32,8 @@ def measured_points(
     ----------
     grid : (rows, cols) float array
         Disparity of each block, px (NaN: no match; ≤ 0 and infinite values are left out too:
-        no depth, or nearer than the search range); block (i, j) is centred on pixel
+        no depth, or nearer than the search range; so is a block fewer than two of whose four
+        neighbours agree with it, see `_consistent`); block (i, j) is centred on pixel
         ``(half + j·step, half + i·step)`` (u, v).
     step, half : int
         The grid's spacing and first centre, px.
@@ -44,7 +47,7 @@ def measured_points(
         raise ValueError(f"grid must be 2-D, got shape {grid.shape}")
     if int(max_points) < 1:
         raise ValueError(f"max_points must be ≥ 1, got {max_points!r}")
-    gy, gx = np.nonzero(np.isfinite(grid) & (grid > 0))
+    gy, gx = np.nonzero(_consistent(grid))
     if gy.size > max_points:
         keep = np.linspace(0, gy.size - 1, int(max_points)).round().astype(np.int64)
         gy, gx = gy[keep], gx[keep]
@@ -57,6 +60,22 @@ def measured_points(
     out[:, 1] = (v - cy) * z / focal_px
     out[:, 2] = z
     return out
+
+
+def _consistent(grid: np.ndarray) -> np.ndarray:
+    """Bool mask of the blocks with a disparity (finite, > 0) that lies on a surface with its
+    neighbours: along the row or the column, the mean of the two neighbours' disparities within
+    `NEIGHBOUR_TOLERANCE` of it (relative, 0.5 px at least; on a plane, disparity is affine in
+    the pixel, so the mean is exact). A lone block, or one straddling a depth edge (its centre
+    possibly on the far side), is no point of a surface."""
+    good = np.isfinite(grid) & (grid > 0)
+    d = np.where(good, grid, np.nan).astype(np.float64)
+    p = np.pad(d, 1, constant_values=np.nan)
+    tol = np.maximum(NEIGHBOUR_TOLERANCE * d, 0.5)
+    with np.errstate(invalid="ignore"):
+        rows = np.abs(0.5 * (p[:-2, 1:-1] + p[2:, 1:-1]) - d) <= tol
+        cols = np.abs(0.5 * (p[1:-1, :-2] + p[1:-1, 2:]) - d) <= tol
+    return good & (rows | cols)
 
 
 def floor_frame(points: np.ndarray, geometry) -> np.ndarray:
