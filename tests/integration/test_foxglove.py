@@ -49,7 +49,7 @@ def view():
     v.close()
 
 
-def test_five_channels_advertised_and_the_left_view_decodes_at_15_fps_or_more(view):
+def test_six_channels_advertised_and_the_left_view_decodes_at_15_fps_or_more(view):
     client = FoxgloveClient(view.port)
     try:
         client.handshake()
@@ -58,6 +58,7 @@ def test_five_channels_advertised_and_the_left_view_decodes_at_15_fps_or_more(vi
             "/robot1/disparity": "foxglove.CompressedImage",
             "/robot1/scan": "foxglove.LaserScan",
             "/robot1/objects": "foxglove.SceneUpdate",
+            "/robot1/points": "foxglove.PointCloud",
             "/robot1/status": "ranging.Status",
         }
         assert {t: c["schemaName"] for t, c in client.channels.items()} == expected
@@ -148,6 +149,7 @@ def test_without_a_client_nothing_is_built_or_encoded(view, monkeypatch):
         view.publish_frame(_image(k), lazy(_image(k)), stamp + k)
         view.publish_scan(lazy(None), stamp + k)
         view.publish_objects(lazy(None), stamp + k)
+        view.publish_points(lazy(None), stamp + k)
         view.publish_status(lazy({"state": "ok"}), stamp + k)
     assert encodes == [] and built == []
     stats = view.stats()
@@ -187,6 +189,29 @@ def test_scan_objects_and_status_decode_with_the_advertised_schemas(view):
         position = entity["spheres"][0]["pose"]["position"]
         assert position["x"] == pytest.approx(1.2) and position["y"] == pytest.approx(-0.3)
         assert json.loads(got[12][1]) == {"stamp_ns": stamp, "state": "ok", "fps": None, "n": 4}
+    finally:
+        client.close()
+
+
+def test_points_decode_with_the_advertised_schema(view):
+    client = FoxgloveClient(view.port)
+    try:
+        client.handshake()
+        client.subscribe("/robot1/points", 20)
+        assert _until(lambda: view.subscribed("points"))
+        stamp = 1_700_000_002_000_000_000
+        pts = np.array([[1.0, 0.2, 0.0], [2.5, -0.4, 0.1]], np.float32)
+        view.publish_points(lambda: fm.point_cloud(pts, stamp_ns=stamp, frame_id="base_link"), stamp)
+        sub, log_time, payload = client.message()
+        assert sub == 20 and log_time == stamp
+        cloud = decode(client.types("/robot1/points"), "foxglove.PointCloud", payload)
+        assert cloud["frame_id"] == "base_link" and cloud["point_stride"] == 12
+        assert [(f["name"], f.get("offset", 0), f["type"]) for f in cloud["fields"]] == [
+            ("x", 0, 7),
+            ("y", 4, 7),
+            ("z", 8, 7),
+        ]  # FLOAT32
+        assert np.array_equal(np.frombuffer(cloud["data"], "<f4").reshape(-1, 3), pts)
     finally:
         client.close()
 

@@ -29,6 +29,7 @@ CHANNELS = {
     f"/{ROBOT}/disparity": "foxglove.CompressedImage",
     f"/{ROBOT}/scan": "foxglove.LaserScan",
     f"/{ROBOT}/objects": "foxglove.SceneUpdate",
+    f"/{ROBOT}/points": "foxglove.PointCloud",
     f"/{ROBOT}/status": "ranging.Status",
 }
 
@@ -74,7 +75,7 @@ def test_the_live_view_of_the_running_daemon(rig):
         while time.monotonic() - t0 < 4.0:
             sub, log_time, payload = client.message()
             received[names[sub]].append((time.monotonic(), log_time, payload))
-        types = {name: client.types(f"/{ROBOT}/{name}") for name in ("left", "disparity", "scan", "objects")}
+        types = {name: client.types(f"/{ROBOT}/{name}") for name in ("left", "disparity", "scan", "objects", "points")}
     finally:
         client.close()
 
@@ -121,6 +122,13 @@ def test_the_live_view_of_the_running_daemon(rig):
             )
             seen += 1
     assert seen >= 20
+    # the points: the matched blocks in the floor frame (the sim's pose), most of them on the floor
+    assert len(received["points"]) >= 30
+    cloud = decode(types["points"], "foxglove.PointCloud", received["points"][-1][2])
+    assert cloud["frame_id"] == "base_link" and cloud["point_stride"] == 12
+    assert [(f["name"], f.get("offset", 0)) for f in cloud["fields"]] == [("x", 0), ("y", 4), ("z", 8)]
+    xyz = np.frombuffer(cloud["data"], "<f4").reshape(-1, 3)
+    assert len(xyz) > 40 and np.all(xyz[:, 0] > 0.5) and abs(float(np.median(xyz[:, 2]))) < 0.03
     status = json.loads(received["status"][-1][2])
     assert status["state"] in ("ok", "degraded") and status["outputs"]["foxglove"]["clients"] >= 1
     print(f"foxglove: left {fps:.1f} fps at 320x240 from the daemon; {len(updates)} updates matched ({seen} objects)")
