@@ -10,9 +10,9 @@ left view and the square spans ≥ 20 px (its largest image extent); range error
 the true range, yaw errors against the true turn (camera frame). Wrong ids are any id other than
 the one printed.
 
-CPU: the detector per pair on a stream of the 320×240 rig (the marker moving, every second pair
-without one), ``scan_every`` as configured by default, against one StereoBM(13) call on the same
-pairs in the same run (process time, one OpenCV thread).
+CPU: the detector per pair on a stream of the 320×240 rig (a marker in view for 30 pairs, then 30
+pairs without, and so on; ``--scan-every``, default the configuration's), against one StereoBM(13)
+call on the same pairs in the same run (process time, one OpenCV thread).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import time
 import cv2
 import numpy as np
 
+from service.core.config_markers import MarkersConfig
 from service.detect.markers import MarkerDetector
 from service.sim.degrade import degrade_webcam
 from service.sim.markers import marker_plane, yaw_of_normal
@@ -36,7 +37,7 @@ RIGS = [
     ("sim 320x240 f586 B16", 320, 240, 586.0, 16.0, 160),
     ("wide 480x360 f300 B10", 480, 360, 300.0, 10.0, 80),
 ]
-SCAN_EVERY = 4  # [detect.markers] scan_every's default
+SCAN_EVERY = MarkersConfig().scan_every  # [detect.markers] scan_every's default
 
 
 def _scene(left, rng, *, range_cm, bearing, yaw, marker_id):
@@ -123,7 +124,7 @@ def accuracy(cases: int, seed: int) -> None:
     )
 
 
-def cpu(pairs: int, seed: int) -> None:
+def cpu(pairs: int, seed: int, scan_every: int = SCAN_EVERY) -> None:
     cv2.setNumThreads(1)
     rng = np.random.default_rng(seed)
     w, h, f, b, dmax = 320, 240, 277.0, 6.0, 48
@@ -136,31 +137,30 @@ def cpu(pairs: int, seed: int) -> None:
         li = cv2.cvtColor(degrade_webcam(render(left, prims), rng=rng), cv2.COLOR_BGR2GRAY)
         ri = cv2.cvtColor(degrade_webcam(render(right, prims), rng=rng), cv2.COLOR_BGR2GRAY)
         views.append((li, ri))
-    # a stream: each rendered pair held for 5 pairs (a marker in view for 1/6 s at 30 fps, then none)
-    stream = [views[(i // 5) % len(views)] for i in range(pairs)]
+    # a stream: each rendered pair held for 30 pairs (a marker in view for 1 s at 30 fps, then 1 s none)
+    stream = [views[(i // 30) % len(views)] for i in range(pairs)]
     det = MarkerDetector(
-        focal_px=f, cx=left.cx, cy=left.cy, baseline_cm=b, max_disparity=dmax, size_cm=20.0, scan_every=SCAN_EVERY
+        focal_px=f, cx=left.cx, cy=left.cy, baseline_cm=b, max_disparity=dmax, size_cm=20.0, scan_every=scan_every
     )
     every = MarkerDetector(focal_px=f, cx=left.cx, cy=left.cy, baseline_cm=b, max_disparity=dmax, size_cm=20.0)
     bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
-    for li, ri in stream[:10]:
-        det.detect(li, ri), every.detect(li, ri), bm.compute(li, ri)
     t = {"markers": 0.0, "markers_every": 0.0, "bm": 0.0}
-    for li, ri in stream:
-        t0 = time.process_time()
-        det.detect(li, ri)
-        t1 = time.process_time()
-        every.detect(li, ri)
-        t2 = time.process_time()
-        bm.compute(li, ri)
-        t3 = time.process_time()
-        t["markers"] += t1 - t0
-        t["markers_every"] += t2 - t1
-        t["bm"] += t3 - t2
+    for detector, key in ((det, "markers"), (every, "markers_every")):  # one detector a pass, StereoBM in each
+        for li, ri in stream[:10]:
+            detector.detect(li, ri), bm.compute(li, ri)
+        detector.reset()
+        for li, ri in stream:
+            t0 = time.process_time()
+            detector.detect(li, ri)
+            t1 = time.process_time()
+            bm.compute(li, ri)
+            t2 = time.process_time()
+            t[key] += t1 - t0
+            t["bm"] += 0.5 * (t2 - t1)
     ms = {k: 1e3 * v / pairs for k, v in t.items()}
     print(
         f"CPU per pair, 320x240, {pairs} pairs (half with a marker): StereoBM(13) {ms['bm']:.3f} ms; "
-        f"markers (scan_every {SCAN_EVERY}) {ms['markers']:.3f} ms = {ms['markers'] / ms['bm']:.3f} × StereoBM; "
+        f"markers (scan_every {scan_every}) {ms['markers']:.3f} ms = {ms['markers'] / ms['bm']:.3f} × StereoBM; "
         f"markers (every pair scanned) {ms['markers_every']:.3f} ms = {ms['markers_every'] / ms['bm']:.3f} × StereoBM"
     )
 
@@ -171,11 +171,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cpu-pairs", type=int, default=200)
     ap.add_argument("--skip-accuracy", action="store_true")
+    ap.add_argument("--scan-every", type=int, default=SCAN_EVERY, help="the CPU run's scan_every")
     args = ap.parse_args()
     if not args.skip_accuracy:
         accuracy(args.cases, args.seed)
     if args.cpu_pairs:
-        cpu(args.cpu_pairs, args.seed)
+        cpu(args.cpu_pairs, args.seed, args.scan_every)
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ class MarkersConfig:
     dictionary: str = field(default="apriltag_36h11", metadata={"choices": tuple(MARKER_COUNTS)})
     size_cm: float = field(default=0.0, metadata={"min": 0.0, "max": 1000.0})  # the black square's side (0: unknown)
     sizes: tuple[MarkerSizeConfig, ...] = ()  # per-id sides overriding size_cm
-    scan_every: int = field(default=4, metadata={"min": 1, "max": 100})  # whole-view scans every N pairs
+    scan_every: int = field(default=8, metadata={"min": 1, "max": 100})  # whole-view scans every N pairs
 
     def __post_init__(self) -> None:
         """Each per-id size of a marker of the dictionary, given once (else `MarkerProblem`)."""

@@ -59,7 +59,8 @@ DISPARITY_SIGMA_PX = 0.1
 AGREE_SIGMAS = 4.0  # stereo and size ranges farther apart than this many expected errors disagree
 AGREE_MIN_FRACTION = 0.03  # ... and farther than 3 % of the range
 ROW_TOLERANCE_PX = 2.0  # a corner's row in the right view vs the left (rectified: equal)
-ROI_MARGIN = 0.5  # a tracked marker's search window: its bbox grown by this fraction (and 8 px)
+ROI_MARGIN = 0.25  # a tracked marker's search window: its bbox grown by this fraction (and 6 px)
+TRACK_MIN_SIZE = 0.6  # ... looking for squares of this fraction of its size at least
 LOST_AFTER = 2
 MATCH_HALF = 5  # a corner's patch: 11 × 11 px
 MATCH_MIN_SCORE = 0.8  # its normalised correlation with the right view at the match
@@ -273,12 +274,15 @@ class MarkerDetector:
 
     # -- finding ----------------------------------------------------------------------------------
 
-    def _find(self, grey: np.ndarray, x0: int = 0, y0: int = 0) -> tuple[list[int], list[np.ndarray]]:
-        """(ids, corners (4, 2) float32 in ``grey``'s parent image) of the markers in ``grey``."""
+    def _find(
+        self, grey: np.ndarray, x0: int = 0, y0: int = 0, min_side: float = MIN_SIDE_PX
+    ) -> tuple[list[int], list[np.ndarray]]:
+        """(ids, corners (4, 2) float32 in ``grey``'s parent image) of the markers in ``grey``
+        whose sides average ``min_side`` px at least."""
         h, w = grey.shape[:2]
         if h < 2 * MIN_SIDE_PX or w < 2 * MIN_SIDE_PX:
             return [], []
-        rate = min(4.0, 4.0 * MIN_SIDE_PX / max(h, w))
+        rate = min(4.0, 4.0 * min_side / max(h, w))
         if rate != self._rate:
             self._detector.setDetectorParameters(_params(rate))
             self._rate = rate
@@ -303,10 +307,12 @@ class MarkerDetector:
             h, w = grey.shape[:2]
             for track in self._tracks.values():
                 x0, y0, x1, y1 = track.bbox
-                gx = int(ROI_MARGIN * (x1 - x0)) + 8
-                gy = int(ROI_MARGIN * (y1 - y0)) + 8
+                bw, bh = x1 - x0, y1 - y0
+                gx, gy = int(ROI_MARGIN * bw) + 6, int(ROI_MARGIN * bh) + 6
                 x0, y0, x1, y1 = max(0, x0 - gx), max(0, y0 - gy), min(w, x1 + gx), min(h, y1 + gy)
-                for i, c in zip(*self._find(grey[y0:y1, x0:x1], x0, y0)):
+                # only squares of about its size (the contours of smaller things are not looked at)
+                smallest = max(MIN_SIDE_PX, TRACK_MIN_SIZE * 0.5 * (bw + bh))
+                for i, c in zip(*self._find(grey[y0:y1, x0:x1], x0, y0, smallest)):
                     if i not in seen:
                         seen.add(i)
                         ids.append(i)

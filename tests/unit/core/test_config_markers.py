@@ -28,7 +28,7 @@ def test_enabled_with_per_id_sizes(tmp_path):
         "dictionary": "4x4_50",
         "size_cm": 15.0,
         "sizes_cm": {3: 10.0, 49: 30.0},
-        "scan_every": 4,
+        "scan_every": 8,
     }
 
 
