@@ -264,6 +264,7 @@ def layout(robot_id: str = "robot1", frame_id: str = "base_link") -> dict:
         "topics": {
             f"{prefix}/scan": {"visible": True, "pointSize": 6, "colorMode": "flat", "flatColor": "#ff3b30ff"},
             f"{prefix}/objects": {"visible": True},
+            f"{prefix}/points": {"visible": True, "pointSize": 3, "colorMode": "flat", "flatColor": "#34c759ff"},
         },
         "layers": {
             "grid": {

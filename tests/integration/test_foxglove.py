@@ -241,7 +241,7 @@ def test_the_layout_file_is_the_layout_of_robot1():
     config = data["configById"]
     assert config["Image!left"]["imageMode"]["imageTopic"] == "/robot1/left"
     assert config["Image!disparity"]["imageMode"]["imageTopic"] == "/robot1/disparity"
-    assert set(config["3D!scene"]["topics"]) == {"/robot1/scan", "/robot1/objects"}
+    assert set(config["3D!scene"]["topics"]) == {"/robot1/scan", "/robot1/objects", "/robot1/points"}
     assert config["RawMessages!status"]["topicPath"] == "/robot1/status"
 
     def leaves(node):
