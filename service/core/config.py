@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+from service.core.config_markers import MarkerProblem, MarkersConfig
+from service.core.config_ros2 import Ros2Config
 from service.core.errors import ConfigError
 
 __all__ = [
@@ -228,10 +230,11 @@ class ObstaclesConfig:
 
 @dataclass(frozen=True)
 class DetectConfig:
-    """Detectors: colour classes and the disparity obstacle detector."""
+    """Detectors: colour classes, the disparity obstacle detector and fiducial markers."""
 
     colours: tuple[ColourConfig, ...] = _opt(factory=_default_colours)
     obstacles: ObstaclesConfig = _opt(factory=ObstaclesConfig)
+    markers: MarkersConfig = _opt(factory=MarkersConfig)
 
 
 @dataclass(frozen=True)
@@ -260,15 +263,6 @@ class SimConfig:
     seed: int = _opt(0, min=0, max=2**31 - 1)
     balls: int = _opt(2, min=0, max=16)  # moving balls (all must fit in the view)
     noise: bool = True  # webcam degradation (noise, blur, JPEG)
-
-
-@dataclass(frozen=True)
-class Ros2Config:
-    """ROS 2 topics over rmw_zenoh on the service's Zenoh session (service/io/ros2.py, docs/ros2.md)."""
-
-    enabled: bool = False
-    domain_id: int = _opt(0, min=0, max=232)  # ROS_DOMAIN_ID of the ROS side
-    frame_id: str = ""  # header frame; "" = <robot_id>/ranging_floor
 
 
 @dataclass(frozen=True)
@@ -583,7 +577,7 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (), *
     try:
         config = _build(Config, data, "")
         _cross_checks(config)
-    except _Invalid as exc:
+    except (_Invalid, MarkerProblem) as exc:
         where = next(
             (
                 o

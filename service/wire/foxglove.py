@@ -23,6 +23,9 @@ from foxglove.messages import (
     CompressedImage,
     KeyValuePair,
     LaserScan,
+    PackedElementField,
+    PackedElementFieldNumericType,
+    PointCloud,
     Pose,
     Quaternion,
     SceneEntity,
@@ -148,13 +151,36 @@ def laser_scan(scan: Any, *, stamp_ns: int, frame_id: str = "base_link") -> Lase
     )
 
 
+def point_cloud(points: np.ndarray, *, stamp_ns: int, frame_id: str = "base_link") -> PointCloud:
+    """foxglove.PointCloud of ``points`` ((N, 3) metres in ``frame_id``): x, y, z float32, 12 bytes
+    a point, little endian."""
+    pts = np.ascontiguousarray(points, dtype="<f4")
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3), got shape {pts.shape}")
+    f32 = PackedElementFieldNumericType.Float32
+    return PointCloud(
+        timestamp=timestamp(stamp_ns),
+        frame_id=frame_id,
+        pose=_identity_pose(),
+        point_stride=12,
+        fields=[PackedElementField(name=n, offset=4 * k, type=f32) for k, n in enumerate("xyz")],
+        data=pts.tobytes(),
+    )
+
+
 def _field(obj: Any, key: str, default: Any = None) -> Any:
     return obj.get(key, default) if isinstance(obj, dict) else getattr(obj, key, default)
 
 
+MARKER_METADATA = ("marker_id", "range_m", "yaw_rad", "agree")  # a marker's further metadata
+
+
 def object_label(obj: Any) -> str:
-    """``"ball 1.23 m"``; a too-close object (its distance an upper bound) ``"ball <0.30 m"``."""
+    """``"ball 1.23 m"``; a too-close object (its distance an upper bound) ``"ball <0.30 m"``; a
+    marker ``"marker 7 1.23 m"``."""
     label, distance = _field(obj, "label", "object"), _field(obj, "distance_m")
+    if label == "marker" and _field(obj, "marker_id") is not None:
+        label = f"marker {_field(obj, 'marker_id')}"
     if distance is None or not math.isfinite(distance):
         return f"{label} ? m"
     return f"{label} {'<' if _field(obj, 'too_close', False) else ''}{distance:.2f} m"
@@ -168,7 +194,7 @@ def scene_update(
     ``objects``: `ObjectEstimate`s or the objects message's entries (dicts). Each entity (id = the
     object's id) has a sphere of diameter ``size_m`` resting on the floor at its position and a
     billboard text `object_label` above it (orange; red when too close); metadata: confidence,
-    source, distance_m.
+    source, distance_m (a marker's also `MARKER_METADATA`).
     """
     stamp = timestamp(stamp_ns)
     entities = []
@@ -181,6 +207,7 @@ def scene_update(
         metadata = [
             KeyValuePair(key=key, value=str(_field(obj, key)))
             for key in ("confidence", "source", "distance_m")
+            + (MARKER_METADATA if _field(obj, "label") == "marker" else ())
             if _field(obj, key) is not None
         ]
         entities.append(
@@ -237,6 +264,7 @@ def layout(robot_id: str = "robot1", frame_id: str = "base_link") -> dict:
         "topics": {
             f"{prefix}/scan": {"visible": True, "pointSize": 6, "colorMode": "flat", "flatColor": "#ff3b30ff"},
             f"{prefix}/objects": {"visible": True},
+            f"{prefix}/points": {"visible": True, "pointSize": 3, "colorMode": "flat", "flatColor": "#34c759ff"},
         },
         "layers": {
             "grid": {
