@@ -381,10 +381,10 @@ class MarkerDetector:
 
     def _measure(self, marker_id: int, corners: np.ndarray, left: np.ndarray, right: np.ndarray) -> Marker | None:
         f, cx, cy, b = self.focal_px, self.cx, self.cy, self.baseline_cm
-        sides = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)
-        side_px = float(sides.mean())
-        if not np.all(np.isfinite(corners)):
+        c = corners.tolist()  # plain floats: a 3-vector numpy operation costs microseconds
+        if not all(math.isfinite(x) for xy in c for x in xy):
             return None
+        side_px = 0.25 * sum(math.dist(c[k], c[(k + 1) % 4]) for k in range(4))
         size = self.sizes_cm.get(marker_id, self.size_cm)
         # stereo: the corners matched in the right view, triangulated
         stereo_c = stereo_t = None
@@ -395,7 +395,7 @@ class MarkerDetector:
             if pts is not None:
                 stereo_c = pts.mean(axis=0)
                 d = float((edges[:, 0] - rc[:, 0]).mean())
-                rs = float(np.linalg.norm(stereo_c))
+                rs = math.hypot(*stereo_c.tolist())
                 stereo_t = (pts, rs, rs * DISPARITY_SIGMA_PX / d)
         # size: PnP with the printed side (a unit side when unknown: the facing only)
         poses = size_range(edges, size if size > 0 else 1.0, focal_px=f, cx=cx, cy=cy)
@@ -405,12 +405,12 @@ class MarkerDetector:
         if stereo_t is not None and len(poses) > 1:
             pts = stereo_t[0]
             normal_s = np.cross(pts[3] - pts[0], pts[1] - pts[0])  # out of the face: towards the camera
-            normal_s /= max(1e-9, float(np.linalg.norm(normal_s)))
-            pose = max(poses, key=lambda p: float(np.dot(p[1], normal_s)))
-        normal = pose[1] / max(1e-9, float(np.linalg.norm(pose[1])))
+            pose = max(poses, key=lambda p: float(p[1] @ normal_s))  # (its length does not matter here)
+        nx, ny, nz = pose[1].tolist()
+        n_len = max(1e-9, math.hypot(nx, ny, nz))
         size_t = None
         if size > 0:
-            r = float(np.linalg.norm(pose[0]))
+            r = math.hypot(*pose[0].tolist())
             size_t = (pose[0], r, r * SIZE_SIGMA_PX * math.sqrt(2.0) / max(1.0, side_px))
         agree = None
         if stereo_t is not None and size_t is not None:
@@ -434,20 +434,21 @@ class MarkerDetector:
         else:
             return None
         # the centre pixel: where the diagonals cross
-        u, v = _diagonals(corners)
+        u, v = _diagonals(edges)
+        cx_, cy_, cz_ = (float(x) for x in centre)
         return Marker(
             marker_id=int(marker_id),
             corners=corners,
             u=u,
             v=v,
-            centre_cm=(float(centre[0]), float(centre[1]), float(centre[2])),
-            range_cm=float(np.linalg.norm(centre)),
+            centre_cm=(cx_, cy_, cz_),
+            range_cm=math.hypot(cx_, cy_, cz_),
             sigma_cm=float(sigma),
             stereo_cm=None if stereo_t is None else stereo_t[1],
             size_cm_range=None if size_t is None else size_t[1],
             source=source,
             agree=agree,
-            normal=(float(normal[0]), float(normal[1]), float(normal[2])),
+            normal=(nx / n_len, ny / n_len, nz / n_len),
             size_cm=float(size),
             side_px=side_px,
         )
