@@ -18,8 +18,8 @@ class MarkerStage:
     ``class_ids``: the processor's label → serial class map, given the markers' class when on.
     """
 
-    def __init__(self, options: dict | None, rect, width: int, class_ids: dict) -> None:
-        self.detector = None if options is None else markers_mod.MarkerDetector.on(rect, width, **options)
+    def __init__(self, options: dict | None, rect, max_disparity: int, class_ids: dict) -> None:
+        self.detector = None if options is None else markers_mod.MarkerDetector.on(rect, max_disparity, **options)
         if self.detector is not None:
             class_ids[markers_mod.LABEL] = MARKER_CLASS_ID
             markers_mod.warm_kernels()  # before the daemon reports ready, not on the first marker

@@ -148,7 +148,6 @@ class FrameProcessor:
         self.class_by_label = {c.label: c for c in self.classes}
         self.class_ids = {c.label: int(c.class_id) for c in self.classes}
         self.class_ids["obstacle"] = OBSTACLE_CLASS_ID
-        self.markers = MarkerStage(markers, self.rect, self.width, self.class_ids)
         self.floor = FloorWatch(
             self.rect,
             self.shape,
@@ -161,6 +160,7 @@ class FrameProcessor:
         self.table = table
         self.method = method
         self.max_disparity = int(min(max_disparity, self.width - 1))
+        self.markers = MarkerStage(markers, self.rect, self.max_disparity, self.class_ids)
         self.window = int(window)
         self.stereo_options = dict(stereo_options or {})
         # Per pair only the block grid feeds obstacles and sectors, so CBMA's per-pixel refinement

@@ -254,16 +254,17 @@ class MarkerDetector:
         self._tracks: dict[int, _Track] = {}
 
     @classmethod
-    def on(cls, rect, width: int, **options) -> "MarkerDetector":
+    def on(cls, rect, max_disparity: int, **options) -> "MarkerDetector":
         """A detector for the rectified rig ``rect`` (`service.calib.calibration.Rectification`)
-        of images ``width`` px wide, searching its right views over the whole width's half;
-        ``options``: ``dictionary``, ``size_cm``, ``sizes_cm``, ``scan_every``."""
+        searching its right views over the matcher's range ``max_disparity`` (a marker nearer
+        than the stereo range is ranged by its size alone); ``options``: ``dictionary``,
+        ``size_cm``, ``sizes_cm``, ``scan_every``."""
         return cls(
             focal_px=rect.focal_px,
             cx=rect.cx,
             cy=rect.cy,
             baseline_cm=rect.baseline_cm,
-            max_disparity=int(width) // 2,
+            max_disparity=int(max_disparity),
             **options,
         )
 
