@@ -1,12 +1,13 @@
 """Fiducial markers (AprilTag, ArUco) found in the rectified pair and measured twice.
 
-`cv2.aruco` finds a marker's id and its four corners (sub-pixel) in the left rectified view; the
-same marker found again in the right view (in the strip its rows and the search range allow) gives
-each corner's disparity, so the corners are triangulated and the square's centre placed by stereo;
-the printed side (``size_cm``) gives a second range by PnP (``cv2.solvePnP`` IPPE_SQUARE). The two
-are combined by their expected errors, and a disagreement beyond them is flagged (a misprinted
-size, a bad calibration). The marker's facing (its normal) comes from the PnP pose, the one of
-IPPE's two solutions that agrees best with the stereo corners.
+`cv2.aruco` finds a marker's id and its four corners in the left rectified view; the corners are
+refined as the crossings of the square's sides (`refine_edges`, a numba kernel), each matched along
+its row in the right view over the search range and refined there alike, which gives its
+disparity: the corners are triangulated and the square's centre placed by stereo. The printed
+side (``size_cm``) gives a second range by PnP (``cv2.solvePnP`` IPPE_SQUARE). The two are
+combined by their expected errors, and a disagreement beyond them is flagged (a misprinted size,
+a bad calibration). The marker's facing (its normal) comes from the PnP pose, the one of IPPE's
+two solutions that agrees best with the stereo corners.
 
 `MarkerDetector.detect` scans the whole left view every ``scan_every`` pairs and, in between, only
 the neighbourhood of the markers it saw last (the detector's cost is mostly the contours of a
@@ -61,11 +62,10 @@ AGREE_MIN_FRACTION = 0.03  # ... and farther than 3 % of the range
 ROW_TOLERANCE_PX = 2.0  # a corner's row in the right view vs the left (rectified: equal)
 ROI_MARGIN = 0.25  # a tracked marker's search window: its bbox grown by this fraction (and 6 px)
 TRACK_MIN_SIZE = 0.6  # ... looking for squares of this fraction of its size at least
-LOST_AFTER = 2
+LOST_AFTER = 2  # pairs a tracked marker may be missed in its window before it is forgotten
 MATCH_HALF = 5  # a corner's patch: 11 × 11 px
 MATCH_MIN_SCORE = 0.8  # its normalised correlation with the right view at the match
 PLANE_TOLERANCE_PX = 0.5  # corners' disparities: d0 + d2 vs d1 + d3 (equal on a plane seen square-on)
-# pairs a tracked marker may be missed in its window before it is forgotten
 
 
 def dictionary_size(name: str) -> int:
