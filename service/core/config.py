@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+from service.core.config_sections import MotionConfig, SimConfig, _opt
 from service.core.errors import ConfigError
 
 __all__ = [
@@ -35,6 +36,7 @@ __all__ = [
     "Config",
     "DetectConfig",
     "FoxgloveConfig",
+    "MotionConfig",
     "ObstaclesConfig",
     "RecordConfig",
     "Ros2Config",
@@ -62,13 +64,6 @@ DEFAULT_ZENOH_LISTEN = "tcp/0.0.0.0:7447"
 
 _ROBOT_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # one Zenoh key chunk: no '/', '*', '$', '?', '#'
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|serial)/.+")
-
-
-def _opt(default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MISSING, **checks: Any):
-    """A field with validation metadata: ``min``, ``max`` (inclusive), ``choices``, ``check``."""
-    if factory is not dataclasses.MISSING:
-        return field(default_factory=factory, metadata=checks)
-    return field(default=default, metadata=checks)
 
 
 _PORTED = ("tcp", "udp", "tls", "quic", "ws")  # protocols whose address is host:port
@@ -254,15 +249,6 @@ class RigConfig:
 
 
 @dataclass(frozen=True)
-class SimConfig:
-    """The simulated rig of ``sim:`` sources (service/sim/rig.py)."""
-
-    seed: int = _opt(0, min=0, max=2**31 - 1)
-    balls: int = _opt(2, min=0, max=16)  # moving balls (all must fit in the view)
-    noise: bool = True  # webcam degradation (noise, blur, JPEG)
-
-
-@dataclass(frozen=True)
 class Ros2Config:
     """ROS 2 topics over rmw_zenoh on the service's Zenoh session (service/io/ros2.py, docs/ros2.md)."""
 
@@ -298,6 +284,7 @@ class Config:
     calibration: str = ""  # a calibration file ("" = none; the sim brings its own)
     table: str = ""  # an adapted-scale table file ("" = none)
     stereo: StereoConfig = _opt(factory=StereoConfig)
+    motion: MotionConfig = _opt(factory=MotionConfig)
     detect: DetectConfig = _opt(factory=DetectConfig)
     sectors: SectorsConfig = _opt(factory=SectorsConfig)
     rig: RigConfig = _opt(factory=RigConfig)
@@ -404,7 +391,7 @@ def _check(value: Any, meta: typing.Mapping[str, Any], key: str) -> None:
 
 def _build(cls: type, data: dict, prefix: str) -> Any:
     hints = typing.get_type_hints(cls)
-    names = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
+    names = {f.name: f for f in dataclasses.fields(cls) if not (cls is Config and f.name == "source")}
     for name in data:
         if name not in names:
             full = f"{prefix}.{name}" if prefix else name
@@ -524,7 +511,8 @@ def _merge(base: dict, layer: dict) -> dict:
 def to_dict(config: Any) -> Any:
     """The config as plain TOML-like data (tuples → lists, None kept); inverse of the loader."""
     if dataclasses.is_dataclass(config):
-        return {f.name: to_dict(getattr(config, f.name)) for f in dataclasses.fields(config) if f.name != "source"}
+        skip = "source" if isinstance(config, Config) else None  # where it came from, not a key
+        return {f.name: to_dict(getattr(config, f.name)) for f in dataclasses.fields(config) if f.name != skip}
     if isinstance(config, tuple):
         return [to_dict(v) for v in config]
     return config

@@ -76,3 +76,4 @@ class ObjectEstimate:
     stereo_m: float | None = None
     table_m: float | None = None
     too_close: bool = False  # nearer than the matcher's search range: distance_m is an upper bound
+    motion_flagged: bool = False  # the rig's motion over the pair's skew was not known: distance unsure

@@ -18,6 +18,7 @@ from calibration_tables.table import load_table, table_from_bytes
 from service.calib.calibration import Rectification, StereoCalibration, load_calibration
 from service.core.errors import CalibrationError, ConfigError
 from service.core.geometry import RigGeometry
+from service.daemon.motion import MotionSettings
 from service.daemon.processor import CBMA_METHODS, FrameProcessor
 from service.detect.classes import ColourClass, classes_from_config
 from service.fusion import depth
@@ -47,6 +48,7 @@ class ProcessorSettings:
     floor_moved_height_cm: float
     floor_moved_angle_deg: float
     floor_source: str | None = None  # where Parts.geometry came from (table, mount, sim; None: none)
+    motion: MotionSettings | None = None  # [motion] (None: off)
 
     def kwargs(self) -> dict:
         """The settings as keyword arguments of `FrameProcessor`."""
@@ -353,4 +355,5 @@ def processor_settings(config, max_disparity: int) -> ProcessorSettings:
         sector_max_distance_cm=100.0 * cfg.sectors.max_distance_m,
         floor_moved_height_cm=100.0 * cfg.rig.moved_height_m,
         floor_moved_angle_deg=cfg.rig.moved_angle_deg,
+        motion=MotionSettings.from_config(cfg.motion),
     )

@@ -32,6 +32,7 @@ from service.daemon import obstacles as obstacles_mod
 from service.daemon import query
 from service.daemon.colour_counts import ColourCounts, expected_radius_px, implied_radius_cm
 from service.daemon.floor_watch import FloorWatch
+from service.daemon.motion import MotionSettings, SkewCompensation
 from service.daemon.tracker import Tracker
 from service.detect import colour as detect_mod
 from service.detect import obstacles as detect_obstacles
@@ -111,6 +112,7 @@ class FrameProcessor:
         Measure the rows' misalignment every this many pairs (0: never).
     row_compensation : bool
         Shift the right view's maps by the measured misalignment.
+    motion : MotionSettings, optional: the rig's motion over each pair's skew removed from the right view (None: off)
     """
 
     def __init__(
@@ -137,6 +139,7 @@ class FrameProcessor:
         floor_estimate: bool = True,
         floor_moved_height_cm: float = 4.0,
         floor_moved_angle_deg: float = 1.5,
+        motion: MotionSettings | None = None,
     ) -> None:
         self.calibration = calibration
         self.rect = calibration.rectification()
@@ -202,6 +205,7 @@ class FrameProcessor:
         self.row_compensation_px = 0.0  # applied to the right view's maps
         self._right_maps = None
         self._pairs_since_row_check = None
+        self.motion = None if motion is None else SkewCompensation(motion, self.rect, (self.width, self.height))
 
     @property
     def geometry(self):
@@ -224,9 +228,10 @@ class FrameProcessor:
                 self.sector_first, self.sector_step = sectors.sector_layout(g, self.shape, self.sector_count)
 
     def status(self) -> dict:
-        """The processor's parts of the status message: ``floor`` (`FloorWatch.status`) and
-        ``colours`` (`ColourCounts.status`)."""
-        return {"floor": self.floor.status(), "colours": self.colour_counts.status()}
+        """The processor's parts of the status message: ``floor`` (`FloorWatch.status`), ``colours``
+        (`ColourCounts.status`) and, [motion] on, ``motion`` (`SkewCompensation.status_part`)."""
+        motion = SkewCompensation.status_part(self.motion)
+        return {"floor": self.floor.status(), "colours": self.colour_counts.status(), **motion}
 
     # -- set-up -----------------------------------------------------------------------------
 
@@ -249,6 +254,7 @@ class FrameProcessor:
         self.floor.reset()
         self._sector_layout()
         self.row_error_px, self._pairs_since_row_check = None, None  # the synthetic pair's rows say nothing
+        self.motion and self.motion.reset()
 
     # -- per pair ---------------------------------------------------------------------------
 
@@ -262,6 +268,8 @@ class FrameProcessor:
             right_grey = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
         else:
             left_grey, right_grey = left, right
+        if self.motion is not None:  # the right view as at the left's time ([motion]; self.motion.last: the pair's)
+            right, right_grey = self.motion.apply(pair, left_grey, right, right_grey, self._right_maps, self.geometry)
         t1 = time.perf_counter()
         dense, grid, near, step, half = self._disparity(left_grey, right_grey)
         self._watch_rows(left_grey, right_grey, grid, step, half)
@@ -301,7 +309,7 @@ class FrameProcessor:
         near_inputs = self._too_close_objects(near_cells, step, half) if self.obstacles else []
         t3 = time.perf_counter()
 
-        estimates = self._estimates(inputs, near_inputs, found)
+        estimates = SkewCompensation.flagged(self.motion, self._estimates(inputs, near_inputs, found))
         scan = self._sector_scan(points, labels, near_cells, step, half, estimates)
         t4 = time.perf_counter()
         result = FrameResult(
@@ -510,9 +518,7 @@ class FrameProcessor:
             near, step, half, geometry=self.geometry, shape=self.shape, max_disparity=self.max_disparity
         )
 
-    def _too_close_objects(
-        self, cells: tuple[np.ndarray, np.ndarray], step: int, half: int
-    ) -> list[fusion.ObjectInputs]:
+    def _too_close_objects(self, cells: tuple[np.ndarray, np.ndarray], step: int, half: int) -> list:
         return obstacles_mod.too_close_objects(cells, step, half, shape=self.shape, max_disparity=self.max_disparity)
 
     # -- estimates and the sector scan ----------------------------------------------------------

@@ -73,6 +73,8 @@ def object_entry(estimate: ObjectEstimate) -> dict:
         value = getattr(estimate, key, None)
         if value is not None:
             entry[key] = _f(value, 3)
+    if getattr(estimate, "motion_flagged", False):  # only when set (issue 18): the motion over the skew not known
+        entry["motion_flagged"] = True
     return entry
 
 
@@ -122,6 +124,7 @@ def status_message(
     stereo: dict | None = None,
     floor: dict | None = None,
     colours: dict | None = None,
+    motion: dict | None = None,
 ) -> dict:
     """``ranging/<robot_id>/status`` at 1 Hz.
 
@@ -135,7 +138,9 @@ def status_message(
     also at the top level. ``floor``: the floor in use and the pair's estimate of it
     (`service.daemon.floor_watch.FloorWatch.status`: source, state, height_cm, pitch_deg,
     roll_deg, residual_px, inlier_fraction, moved, fits, estimate); ``colours``: per colour class
-    its counters since the start (blobs, implausible, no_stereo, published).
+    its counters since the start (blobs, implausible, no_stereo, published). ``motion``: the rig's
+    motion over the skew (`service.daemon.motion.SkewCompensation.status`); its ``motion_px_s`` and
+    ``skew_compensation_px`` are also at the top level.
     """
     if state not in STATES:
         raise ValueError(f"state must be one of {', '.join(STATES)}, got {state!r}")
@@ -163,6 +168,10 @@ def status_message(
         message["floor"] = dict(floor)
     if colours is not None:
         message["colours"] = {str(k): {n: int(v) for n, v in c.items()} for k, c in colours.items()}
+    if motion is not None:
+        message["motion"] = dict(motion)
+        message["motion_px_s"] = motion.get("motion_px_s")
+        message["skew_compensation_px"] = motion.get("skew_compensation_px")
     return message
 
 

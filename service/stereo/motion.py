@@ -1,0 +1,264 @@
+"""The rig's motion over a pair's skew: the global image velocity of the left camera, removed from the right view.
+
+Two free-running webcams take a pair's views ``skew`` apart (right − left, signed); on a turning
+robot the right view then comes from a slightly turned camera, which adds f·ω·skew straight onto
+the disparity. `ImageMotion.update` measures the content's velocity (px/s, at the principal point)
+from consecutive left views: phase correlation (`cv2.phaseCorrelate`, Hann window) of views
+reduced ``scale`` times, its response the confidence, over the time between their capture stamps
+(never the replay clock). `compensation_homography` turns the displacement over the skew
+(velocity × skew) into the rotation of the rig about the floor's up axis (when the floor is known,
+else about the camera's own vertical axis) plus any residual vertical shift; `compensated_maps`
+folds it into the right view's rectification maps, so the right view is resampled once, as if
+taken at the left's time.
+
+Conventions: image ``u`` right, ``v`` down; a velocity ``(vx, vy)`` is the content's motion
+(positive ``vx``: the scene slides right, the robot turns left); the displacement over the skew is
+``velocity × skew_s`` (a right view taken later, positive skew, shows the content that much further
+along). A pair whose motion cannot be told (no previous view, a gap, a blank view, a cut, too fast,
+a low response) gets no velocity and a ``state`` that says why.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from service.core.geometry import rig_orientation
+
+__all__ = [
+    "MotionEstimate",
+    "ImageMotion",
+    "reduce_view",
+    "view_shift",
+    "compensation_homography",
+    "compensated_maps",
+    "turn_velocity_px_s",
+    "up_axis",
+    "STATES",
+]
+
+# ok: measured; first: no previous view; gap: views too far apart in time (or not in order);
+# blank: a view without texture; cut: the two views do not correlate (a scene change, a covered
+# lens); too_fast: the shift is beyond what the reduced views can tell; low_confidence: a weak peak
+STATES = ("ok", "first", "gap", "blank", "cut", "too_fast", "low_confidence")
+
+
+@dataclass(frozen=True)
+class MotionEstimate:
+    """One left view's motion estimate.
+
+    ``velocity_px_s``: the content's velocity at the principal point (vx, vy), px/s, None when
+    not known (``state`` says why); ``response``: phase correlation's peak (0–1, the confidence);
+    ``dt_s``: time since the previous view (s, NaN for the first).
+    """
+
+    velocity_px_s: tuple[float, float] | None
+    response: float
+    state: str
+    dt_s: float = math.nan
+
+    @property
+    def ok(self) -> bool:
+        return self.velocity_px_s is not None
+
+
+def reduce_view(grey: np.ndarray, scale: int) -> np.ndarray:
+    """``grey`` (H×W uint8) averaged over ``scale``×``scale`` blocks, float32 (H//scale × W//scale)."""
+    if not isinstance(grey, np.ndarray) or grey.ndim != 2:
+        raise ValueError(f"grey must be an H×W array, got {getattr(grey, 'shape', type(grey).__name__)}")
+    if scale < 1 or grey.shape[0] // scale < 8 or grey.shape[1] // scale < 8:
+        raise ValueError(f"scale {scale} leaves fewer than 8×8 pixels of a {grey.shape[1]}×{grey.shape[0]} view")
+    h, w = grey.shape[0] // scale, grey.shape[1] // scale
+    if scale == 1:
+        return grey.astype(np.float32)
+    return cv2.resize(grey[: h * scale, : w * scale], (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+def view_shift(previous: np.ndarray, current: np.ndarray, window: np.ndarray | None = None):
+    """The content's shift from ``previous`` to ``current`` (reduced float32 views of one shape).
+
+    Returns
+    -------
+    (dx, dy, response) : float
+        Pixels of the reduced views (positive dx: the content moved right) and the phase
+        correlation's peak response (near 1: one clean shift; near 0: nothing in common).
+    """
+    if previous.shape != current.shape:
+        raise ValueError(f"views differ in shape: {previous.shape} vs {current.shape}")
+    (dx, dy), response = cv2.phaseCorrelate(previous, current, window)
+    return float(dx), float(dy), float(response)
+
+
+class ImageMotion:
+    """The left camera's global image velocity from consecutive views (see the module docstring).
+
+    Parameters
+    ----------
+    scale : int
+        Views are reduced this many times before the correlation (4: 320×240 → 80×60).
+    min_response : float
+        Below this peak response the estimate is ``low_confidence`` (below a fifth of it: ``cut``).
+    max_shift_fraction : float
+        A shift beyond this fraction of the reduced view's width or height is ``too_fast``.
+    max_gap_s : float
+        Views further apart in time give no velocity (``gap``).
+    min_contrast : float
+        A view whose grey levels' standard deviation is below this is ``blank``.
+    """
+
+    def __init__(
+        self,
+        *,
+        scale: int = 4,
+        min_response: float = 0.1,
+        max_shift_fraction: float = 0.25,
+        max_gap_s: float = 0.25,
+        min_contrast: float = 4.0,
+    ) -> None:
+        if int(scale) < 1:
+            raise ValueError(f"scale must be >= 1, got {scale!r}")
+        self.scale = int(scale)
+        self.min_response = float(min_response)
+        self.max_shift_fraction = float(max_shift_fraction)
+        self.max_gap_s = float(max_gap_s)
+        self.min_contrast = float(min_contrast)
+        self._previous: np.ndarray | None = None
+        self._previous_ns: int | None = None
+        self._window: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the previous view (the next one is ``first``)."""
+        self._previous = self._previous_ns = None
+
+    def update(self, grey: np.ndarray, stamp_ns: int) -> MotionEstimate:
+        """The velocity between the previous view and ``grey`` (H×W uint8, captured at ``stamp_ns``)."""
+        small = reduce_view(grey, self.scale)
+        previous, previous_ns = self._previous, self._previous_ns
+        self._previous, self._previous_ns = small, int(stamp_ns)
+        if previous is None or previous.shape != small.shape:
+            return MotionEstimate(None, 0.0, "first")
+        dt_s = (int(stamp_ns) - previous_ns) * 1e-9
+        if not 0.0 < dt_s <= self.max_gap_s:
+            return MotionEstimate(None, 0.0, "gap", dt_s)
+        mean, std = cv2.meanStdDev(small)
+        if float(std[0, 0]) < self.min_contrast or float(np.std(previous)) < self.min_contrast:
+            return MotionEstimate(None, 0.0, "blank", dt_s)
+        if self._window is None or self._window.shape != small.shape:
+            self._window = cv2.createHanningWindow(small.shape[::-1], cv2.CV_32F)
+        dx, dy, response = view_shift(previous, small, self._window)
+        if response < 0.2 * self.min_response:
+            return MotionEstimate(None, response, "cut", dt_s)
+        if response < self.min_response:
+            return MotionEstimate(None, response, "low_confidence", dt_s)
+        h, w = small.shape
+        if abs(dx) > self.max_shift_fraction * w or abs(dy) > self.max_shift_fraction * h:
+            return MotionEstimate(None, response, "too_fast", dt_s)
+        return MotionEstimate((dx * self.scale / dt_s, dy * self.scale / dt_s), response, "ok", dt_s)
+
+
+def up_axis(*, pitch_deg: float, roll_deg: float = 0.0, rect_rotation: np.ndarray | None = None) -> np.ndarray:
+    """The floor's up direction in the (rectified) camera frame of a camera pitched and rolled so."""
+    w2c = rig_orientation(pitch_deg=pitch_deg, roll_deg=roll_deg)
+    if rect_rotation is not None:
+        w2c = np.asarray(rect_rotation, np.float64) @ w2c
+    return w2c @ np.array([0.0, 0.0, 1.0])
+
+
+def compensation_homography(
+    shift_px: tuple[float, float],
+    *,
+    focal_px: float,
+    cx: float,
+    cy: float,
+    size: tuple[int, int],
+    axis: np.ndarray | None = None,
+    vertical: bool = True,
+) -> np.ndarray:
+    """The homography from the right view as at the left's capture time to the right view taken.
+
+    Parameters
+    ----------
+    shift_px : (sx, sy)
+        The content's displacement over the skew (velocity × skew), px: as `ImageMotion` measures
+        it, the mean over the view under phase correlation's Hann window.
+    focal_px, cx, cy : float
+        The rectified camera, px.
+    size : (width, height)
+        The view's size, px.
+    axis : (3,) array, optional
+        The axis the rig turns about, in the camera frame (`up_axis`: the floor's up); None: the
+        camera's own vertical axis.
+    vertical : bool
+        Apply what the turn does not explain of ``sy`` as a vertical shift.
+
+    Returns
+    -------
+    (3, 3) float64 H with ``p_taken ~ H @ p_at_left_time`` (homogeneous pixels): the turn about
+    ``axis`` whose mean displacement under the window is ``sx`` along the rows, then the rest of
+    ``sy`` as a vertical shift. Zero shift gives the identity.
+    """
+    sx, sy = float(shift_px[0]), float(shift_px[1])
+    a = np.array([0.0, -1.0, 0.0]) if axis is None else np.asarray(axis, np.float64)
+    a = a / np.linalg.norm(a)
+    if abs(a[1]) < 0.3:  # looking along the axis (straight down): a turn is a roll; take the camera's vertical
+        a = np.array([0.0, -1.0, 0.0])
+    k = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
+    k_inv = np.linalg.inv(k)
+    gain_u, gain_v = _window_gain(k, k_inv, a, size)
+    beta = sx / gain_u if abs(gain_u) > 1e-9 else 0.0
+    rot, _ = cv2.Rodrigues(beta * a)
+    h = k @ rot @ k_inv
+    if vertical:
+        h = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, sy - beta * gain_v], [0.0, 0.0, 1.0]]) @ h
+    return h / h[2, 2]
+
+
+def _window_gain(k: np.ndarray, k_inv: np.ndarray, axis: np.ndarray, size: tuple[int, int]) -> tuple[float, float]:
+    """The Hann-weighted mean displacement (du, dv) per radian of a small turn about ``axis``."""
+    w, h = int(size[0]), int(size[1])
+    u = np.linspace(0.0, w - 1.0, 33)
+    v = np.linspace(0.0, h - 1.0, 25)
+    weight = np.outer(np.sin(np.linspace(0, np.pi, 25)) ** 2, np.sin(np.linspace(0, np.pi, 33)) ** 2).ravel()
+    uu, vv = np.meshgrid(u, v)
+    pts = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])
+    eps = 1e-4
+    rot, _ = cv2.Rodrigues(eps * axis)
+    moved = k @ rot @ k_inv @ pts
+    du = moved[0] / moved[2] - pts[0]
+    dv = moved[1] / moved[2] - pts[1]
+    total = weight.sum()
+    return float((weight * du).sum() / total / eps), float((weight * dv).sum() / total / eps)
+
+
+def turn_velocity_px_s(
+    yaw_rate_rad_s: float,
+    *,
+    focal_px: float,
+    cx: float,
+    cy: float,
+    size: tuple[int, int],
+    axis: np.ndarray | None = None,
+) -> tuple[float, float]:
+    """The content's velocity (px/s, as `ImageMotion` measures it: the mean under the Hann window)
+    of a rig turning at ``yaw_rate_rad_s`` about ``axis`` (positive: counter-clockwise seen from
+    above, REP 103; the scene then slides right, +u)."""
+    a = np.array([0.0, -1.0, 0.0]) if axis is None else np.asarray(axis, np.float64)
+    a = a / np.linalg.norm(a)
+    k = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
+    gain_u, gain_v = _window_gain(k, np.linalg.inv(k), a, size)
+    # the camera turning by +w·t about the up axis turns the scene's points by -w·t in its frame
+    return -float(yaw_rate_rad_s) * gain_u, -float(yaw_rate_rad_s) * gain_v
+
+
+def compensated_maps(map_x: np.ndarray, map_y: np.ndarray, homography: np.ndarray):
+    """The right view's rectification maps (float32 H×W, ``cv2.remap`` form) read through ``homography``
+    (`compensation_homography`): rectified pixel p takes what the maps give at H·p (outside: −1,
+    black)."""
+    size = (map_x.shape[1], map_x.shape[0])
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    out_x = cv2.warpPerspective(map_x, homography, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
+    out_y = cv2.warpPerspective(map_y, homography, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
+    return out_x, out_y
