@@ -82,14 +82,53 @@ def view_shift(previous: np.ndarray, current: np.ndarray, window: np.ndarray | N
 
     Returns
     -------
-    (dx, dy, response) : float
-        Pixels of the reduced views (positive dx: the content moved right) and the phase
-        correlation's peak response (near 1: one clean shift; near 0: nothing in common).
+    (dx, dy, response, match) : float
+        Pixels of the reduced views (positive dx: the content moved right), the phase
+        correlation's peak response (near 1: one clean shift; near 0: nothing in common) and, with
+        a ``window``, the normalised correlation of the two views once aligned (under the window,
+        views smoothed; near 1: the same scene moved, near 0: a cut; NaN without a window).
     """
     if previous.shape != current.shape:
         raise ValueError(f"views differ in shape: {previous.shape} vs {current.shape}")
     (dx, dy), response = cv2.phaseCorrelate(previous, current, window)
-    return float(dx), float(dy), float(response)
+    match = math.nan
+    if window is not None and math.isfinite(dx) and math.isfinite(dy):
+        dx, dy, match = _refine(previous, current, dx, dy, window)
+    return float(dx), float(dy), float(response), float(match)
+
+
+def _refine(previous: np.ndarray, current: np.ndarray, dx: float, dy: float, window: np.ndarray, steps: int = 2):
+    """Two Gauss-Newton steps of the global shift (phase correlation's peak centroid leans towards
+    whole pixels: up to a fifth of a pixel): the previous view moved by the estimate, the rest from
+    the brightness gradients under the window."""
+    h, w = current.shape
+    previous = cv2.GaussianBlur(previous, (0, 0), 1.5)  # smooth: the brightness nearer linear in the shift
+    current = cv2.GaussianBlur(current, (0, 0), 1.5)
+    for _ in range(steps):
+        m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
+        warped = cv2.warpAffine(previous, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        mean = 0.5 * (warped + current)
+        gx = cv2.Sobel(mean, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+        gy = cv2.Sobel(mean, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        r = current - warped
+        wgx, wgy = window * gx, window * gy
+        a = np.array([[float((wgx * gx).sum()), float((wgx * gy).sum())], [0.0, float((wgy * gy).sum())]])
+        a[1, 0] = a[0, 1]
+        b = np.array([float((wgx * r).sum()), float((wgy * r).sum())])
+        if abs(np.linalg.det(a)) < 1e-9 * max(1.0, a[0, 0] * a[1, 1]):
+            break
+        # current(x) = previous(x - d): r ≈ -∇·δ, δ the shift still to add
+        step = -np.linalg.solve(a, b)
+        if not np.all(np.isfinite(step)) or np.abs(step).max() > 2.0:
+            break
+        dx, dy = dx + float(step[0]), dy + float(step[1])
+    m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
+    warped = cv2.warpAffine(previous, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    total = float(window.sum())
+    a = warped - float((window * warped).sum()) / total
+    b = current - float((window * current).sum()) / total
+    denom = math.sqrt(float((window * a * a).sum()) * float((window * b * b).sum()))
+    return dx, dy, (float((window * a * b).sum()) / denom if denom > 0 else 0.0)
 
 
 class ImageMotion:
@@ -107,6 +146,8 @@ class ImageMotion:
         Views further apart in time give no velocity (``gap``).
     min_contrast : float
         A view whose grey levels' standard deviation is below this is ``blank``.
+    min_match : float
+        Two views whose normalised correlation once aligned is below this are a ``cut``.
     """
 
     def __init__(
@@ -117,6 +158,7 @@ class ImageMotion:
         max_shift_fraction: float = 0.25,
         max_gap_s: float = 0.25,
         min_contrast: float = 4.0,
+        min_match: float = 0.6,
     ) -> None:
         if int(scale) < 1:
             raise ValueError(f"scale must be >= 1, got {scale!r}")
@@ -125,6 +167,7 @@ class ImageMotion:
         self.max_shift_fraction = float(max_shift_fraction)
         self.max_gap_s = float(max_gap_s)
         self.min_contrast = float(min_contrast)
+        self.min_match = float(min_match)
         self._previous: np.ndarray | None = None
         self._previous_ns: int | None = None
         self._window: np.ndarray | None = None
@@ -148,8 +191,8 @@ class ImageMotion:
             return MotionEstimate(None, 0.0, "blank", dt_s)
         if self._window is None or self._window.shape != small.shape:
             self._window = cv2.createHanningWindow(small.shape[::-1], cv2.CV_32F)
-        dx, dy, response = view_shift(previous, small, self._window)
-        if response < 0.2 * self.min_response:
+        dx, dy, response, match = view_shift(previous, small, self._window)
+        if response < 0.2 * self.min_response or not match >= self.min_match:
             return MotionEstimate(None, response, "cut", dt_s)
         if response < self.min_response:
             return MotionEstimate(None, response, "low_confidence", dt_s)

@@ -1,0 +1,128 @@
+"""The motion estimator and the compensation's geometry (service/stereo/motion.py), on rendered views.
+
+Known answers: a rendered carpet view moved by a known sub-pixel shift gives that velocity over the
+stamps' interval (both signs, both axes); views of a rig turned by a known yaw give f·ω within a
+few per cent; the failure cases (no previous view, a gap, a blank view, a cut, too fast) give no
+velocity and say why.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from service.stereo import motion as mo
+from tests.support import turning_scenes as ts
+
+DT_NS = 33_333_333
+
+
+def grey(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+def carpet() -> np.ndarray:
+    return grey(ts.base_setup(0)["views"][0])
+
+
+def moved(image: np.ndarray, dx: float, dy: float) -> np.ndarray:
+    m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
+    return cv2.warpAffine(image, m, image.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+@pytest.mark.parametrize("dx, dy", [(6.4, 0.0), (-6.4, 0.0), (13.0, 1.5), (-2.3, -3.1), (0.0, 0.0)])
+def test_a_known_shift_gives_its_velocity_over_the_stamps(dx, dy):
+    view = carpet()
+    est = mo.ImageMotion()
+    assert est.update(view, 0).state == "first"
+    got = est.update(moved(view, dx, dy), DT_NS)
+    assert got.state == "ok" and got.response > 0.3
+    vx, vy = got.velocity_px_s
+    assert vx * DT_NS * 1e-9 == pytest.approx(dx, abs=0.25)
+    assert vy * DT_NS * 1e-9 == pytest.approx(dy, abs=0.25)
+    assert got.dt_s == pytest.approx(DT_NS * 1e-9)
+
+
+def test_the_time_comes_from_the_stamps_not_the_call_rate():
+    """The same two views 66 ms apart give half the velocity of 33 ms apart (a slow replay of a
+    30 fps recording keeps the stamps' interval)."""
+    view = carpet()
+    a, b = mo.ImageMotion(), mo.ImageMotion()
+    a.update(view, 0)
+    b.update(view, 0)
+    va = a.update(moved(view, 8.0, 0.0), DT_NS).velocity_px_s[0]
+    vb = b.update(moved(view, 8.0, 0.0), 2 * DT_NS).velocity_px_s[0]
+    assert vb == pytest.approx(va / 2, rel=1e-6)
+
+
+@pytest.mark.parametrize("yaw_rate", [1.2, -2.5])
+def test_a_turning_rig_gives_f_omega_and_the_yaw_rates_velocity_agrees(yaw_rate):
+    """Left views of the issue's rig (f 293 px, pitched 14°) turned by ω/30 s apart: the measured
+    velocity is `turn_velocity_px_s` of ω about the floor's up axis within 4 %; positive ω (turning
+    left) slides the scene right."""
+    p = ts.rig_params(0)
+    est = mo.ImageMotion()
+    est.update(grey(ts.view(0, "left", -yaw_rate * ts.FRAME_S, [])), 0)
+    got = est.update(grey(ts.view(0, "left", 0.0, [])), round(ts.FRAME_S * 1e9))
+    axis = mo.up_axis(pitch_deg=p["pitch_deg"])
+    expected = mo.turn_velocity_px_s(
+        yaw_rate, focal_px=p["f_px"], cx=(ts.W - 1) / 2, cy=(ts.H - 1) / 2, size=(ts.W, ts.H), axis=axis
+    )
+    assert math.copysign(1.0, got.velocity_px_s[0]) == math.copysign(1.0, yaw_rate)
+    assert got.velocity_px_s[0] == pytest.approx(expected[0], rel=0.04)
+    assert abs(expected[0]) == pytest.approx(p["f_px"] * abs(yaw_rate), rel=0.06)  # ~ f·ω
+
+
+def test_failures_give_no_velocity_and_say_why():
+    view = carpet()
+    est = mo.ImageMotion()
+    assert est.update(view, 0).state == "first"
+    assert est.update(view, 10**9).state == "gap"  # a second apart
+    assert est.update(view, 10**9 - DT_NS).state == "gap"  # back in time
+    blank = np.full_like(view, 128)
+    assert est.update(blank, 10**9).state == "blank"
+    assert est.update(view, 10**9 + DT_NS).state == "blank"  # the previous one was blank
+    est.update(view, 10**9 + 2 * DT_NS)
+    other = grey(ts.base_setup(2)["views"][0])  # another carpet: a cut
+    cut = est.update(np.ascontiguousarray(other[::-1]), 10**9 + 3 * DT_NS)
+    assert cut.state in ("cut", "low_confidence") and cut.velocity_px_s is None
+    est.reset()
+    est.update(view, 0)
+    fast = est.update(moved(view, 0.3 * view.shape[1], 0.0), DT_NS)
+    assert fast.state in ("too_fast", "cut", "low_confidence") and not fast.ok
+    for state in (cut.state, fast.state):
+        assert state in mo.STATES
+
+
+def test_reduce_view_checks_its_input():
+    with pytest.raises(ValueError, match="H×W"):
+        mo.reduce_view(np.zeros((10, 10, 3), np.uint8), 2)
+    with pytest.raises(ValueError, match="fewer than 8×8"):
+        mo.reduce_view(np.zeros((40, 40), np.uint8), 8)
+
+
+def test_the_homography_is_the_identity_without_shift_and_moves_the_windowed_mean_by_the_shift():
+    cam = dict(focal_px=293.0, cx=159.5, cy=119.5, size=(320, 240))
+    assert np.allclose(mo.compensation_homography((0.0, 0.0), **cam), np.eye(3))
+    for axis in (None, mo.up_axis(pitch_deg=14.0), mo.up_axis(pitch_deg=30.0, roll_deg=5.0)):
+        h = mo.compensation_homography((3.0, 0.0), axis=axis, vertical=False, **cam)
+        u, v = np.meshgrid(np.linspace(0, 319, 33), np.linspace(0, 239, 25))
+        w = np.outer(np.sin(np.linspace(0, np.pi, 25)) ** 2, np.sin(np.linspace(0, np.pi, 33)) ** 2)
+        p = h @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+        du = (p[0] / p[2]).reshape(u.shape) - u
+        assert float((w * du).sum() / w.sum()) == pytest.approx(3.0, rel=1e-3)
+    # the vertical part: what the turn does not explain is shifted
+    h = mo.compensation_homography((0.0, 1.5), vertical=True, **cam)
+    centre = h @ np.array([159.5, 119.5, 1.0])
+    assert centre[1] / centre[2] - 119.5 == pytest.approx(1.5, abs=1e-6)
+
+
+def test_compensated_maps_read_the_maps_through_the_homography():
+    mx, my = np.meshgrid(np.arange(320, dtype=np.float32), np.arange(240, dtype=np.float32))
+    h = np.array([[1.0, 0.0, 2.5], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    ox, oy = mo.compensated_maps(mx, my, h)
+    assert np.allclose(ox[:, :300], mx[:, :300] + 2.5) and np.allclose(oy[:, :300], my[:, :300])
+    assert (ox[:, -1] == -1).all()  # outside the view: black
