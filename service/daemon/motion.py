@@ -3,8 +3,9 @@
 Per pair: the left camera's velocity (`service.stereo.motion.ImageMotion` on the rectified left
 views, over their capture stamps; or the robot's yaw rate given on Zenoh, × f), times the pair's
 signed skew: the displacement the right view shows that the left does not; the processor reads the
-right view through `service.stereo.motion.compensation_homography` (a turn about the floor's up
-axis when the floor is known). A compensation under ``min_shift_px`` is not applied (the pair is
+rectified right view through `service.stereo.motion.compensation_homography` (a turn about the
+floor's up axis when the floor is known; `cv2.warpPerspective`, 0.2 ms at 320×240, only on the
+pairs it compensates). A compensation under ``min_shift_px`` is not applied (the pair is
 processed exactly as without), and a pair at least ``flag_skew_ms`` skewed whose motion is not
 known (no previous view, a gap, a blank view, a cut, too fast, a weak correlation, no recent rate)
 is flagged: its objects carry ``motion_flagged`` and half their confidence, and the status counts it.
@@ -73,7 +74,6 @@ class SkewCompensation:
         self.settings = settings
         self.rect = rect  # service.calib.calibration.Rectification
         self.camera = dict(focal_px=float(rect.focal_px), cx=float(rect.cx), cy=float(rect.cy), size=tuple(size))
-        self._float_maps = None  # (the 16-bit maps they come from, map_x, map_y)
         self._axis = (None, None)  # (the floor it belongs to, the floor's up in the camera frame)
         self.image = motion_mod.ImageMotion(
             scale=settings.scale,
@@ -111,33 +111,23 @@ class SkewCompensation:
             self._axis = (geometry, up)
         return self._axis[1]
 
-    def right_view(self, pair, motion: PairMotion, right_maps, geometry) -> tuple[np.ndarray, np.ndarray]:
-        """``pair``'s right view rectified through its maps (``right_maps``: the processor's 16-bit
-        maps with the rows' offset, None: the calibration's) read by ``motion``'s homography (one
-        resampling), and its grey levels."""
-        if self._float_maps is None or self._float_maps[0] is not right_maps:
-            w, h = self.camera["size"]
-            if right_maps is not None:
-                maps = cv2.convertMaps(*right_maps, cv2.CV_32FC1)
-            elif self.rect.identity:
-                maps = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-            else:
-                maps = cv2.convertMaps(*self.rect.maps2, cv2.CV_32FC1)
-            self._float_maps = (right_maps, *maps)
+    def right_view(self, right: np.ndarray, motion: PairMotion, geometry) -> tuple[np.ndarray, np.ndarray]:
+        """The rectified right view ``right`` read through ``motion``'s homography (as if taken at the
+        left's time; outside the view: black), and its grey levels."""
         homography = motion_mod.compensation_homography(
             motion.shift_px, axis=self.axis(geometry), vertical=False, **self.camera
         )
-        map_x, map_y = motion_mod.compensated_maps(*self._float_maps[1:], homography)
-        right = cv2.remap(pair.right, map_x, map_y, cv2.INTER_LINEAR)
-        return right, cv2.cvtColor(right, cv2.COLOR_BGR2GRAY) if right.ndim == 3 else right
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        out = cv2.warpPerspective(right, homography, self.camera["size"], flags=flags, borderMode=cv2.BORDER_CONSTANT)
+        return out, cv2.cvtColor(out, cv2.COLOR_BGR2GRAY) if out.ndim == 3 else out
 
-    def apply(self, pair, left_grey, right, right_grey, right_maps, geometry) -> tuple[np.ndarray, np.ndarray]:
+    def apply(self, pair, left_grey, right, right_grey, geometry) -> tuple[np.ndarray, np.ndarray]:
         """`for_pair`, then the rectified right view and its grey levels: compensated (`right_view`)
         when a shift is to be removed, else ``right`` and ``right_grey`` as they are."""
         motion = self.for_pair(pair, left_grey, geometry)
         if motion.shift_px is None:
             return right, right_grey
-        return self.right_view(pair, motion, right_maps, geometry)
+        return self.right_view(right, motion, geometry)
 
     @staticmethod
     def flagged(compensation: "SkewCompensation | None", estimates: list) -> list:

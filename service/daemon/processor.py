@@ -269,7 +269,7 @@ class FrameProcessor:
         else:
             left_grey, right_grey = left, right
         if self.motion is not None:  # the right view as at the left's time ([motion]; self.motion.last: the pair's)
-            right, right_grey = self.motion.apply(pair, left_grey, right, right_grey, self._right_maps, self.geometry)
+            right, right_grey = self.motion.apply(pair, left_grey, right, right_grey, self.geometry)
         t1 = time.perf_counter()
         dense, grid, near, step, half = self._disparity(left_grey, right_grey)
         self._watch_rows(left_grey, right_grey, grid, step, half)

@@ -7,9 +7,9 @@ from consecutive left views: phase correlation (`cv2.phaseCorrelate`, Hann windo
 reduced ``scale`` times, its response the confidence, over the time between their capture stamps
 (never the replay clock). `compensation_homography` turns the displacement over the skew
 (velocity × skew) into the rotation of the rig about the floor's up axis (when the floor is known,
-else about the camera's own vertical axis) plus any residual vertical shift; `compensated_maps`
-folds it into the right view's rectification maps, so the right view is resampled once, as if
-taken at the left's time.
+else about the camera's own vertical axis) plus any residual vertical shift, the homography the
+daemon reads the rectified right view through (`service.daemon.motion`), as if taken at the
+left's time.
 
 Conventions: image ``u`` right, ``v`` down; a velocity ``(vx, vy)`` is the content's motion
 (positive ``vx``: the scene slides right, the robot turns left); the displacement over the skew is
@@ -33,8 +33,8 @@ __all__ = [
     "ImageMotion",
     "reduce_view",
     "view_shift",
+    "smooth_view",
     "compensation_homography",
-    "compensated_maps",
     "turn_velocity_px_s",
     "up_axis",
     "STATES",
@@ -77,7 +77,7 @@ def reduce_view(grey: np.ndarray, scale: int) -> np.ndarray:
     return cv2.resize(grey[: h * scale, : w * scale], (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
 
 
-def view_shift(previous: np.ndarray, current: np.ndarray, window: np.ndarray | None = None):
+def view_shift(previous: np.ndarray, current: np.ndarray, window: np.ndarray | None = None, *, smoothed=None):
     """The content's shift from ``previous`` to ``current`` (reduced float32 views of one shape).
 
     Returns
@@ -87,48 +87,59 @@ def view_shift(previous: np.ndarray, current: np.ndarray, window: np.ndarray | N
         correlation's peak response (near 1: one clean shift; near 0: nothing in common) and, with
         a ``window``, the normalised correlation of the two views once aligned (under the window,
         views smoothed; near 1: the same scene moved, near 0: a cut; NaN without a window).
+    smoothed : (previous, current), optional
+        The two views already smoothed as `smooth_view` does (a stream smooths each view once).
     """
     if previous.shape != current.shape:
         raise ValueError(f"views differ in shape: {previous.shape} vs {current.shape}")
     (dx, dy), response = cv2.phaseCorrelate(previous, current, window)
     match = math.nan
     if window is not None and math.isfinite(dx) and math.isfinite(dy):
-        dx, dy, match = _refine(previous, current, dx, dy, window)
+        if smoothed is None:
+            smoothed = smooth_view(previous), smooth_view(current)
+        dx, dy, match = _refine(*smoothed, dx, dy, window)
     return float(dx), float(dy), float(response), float(match)
 
 
-def _refine(previous: np.ndarray, current: np.ndarray, dx: float, dy: float, window: np.ndarray, steps: int = 2):
+def smooth_view(small: np.ndarray) -> np.ndarray:
+    """A reduced view smoothed (Gaussian, σ 1.5 px) for `view_shift`'s refinement: the brightness
+    nearer linear in the shift."""
+    return cv2.GaussianBlur(small, (0, 0), 1.5)
+
+
+def _refine(previous: np.ndarray, current: np.ndarray, dx: float, dy: float, window: np.ndarray):
     """Two Gauss-Newton steps of the global shift (phase correlation's peak centroid leans towards
-    whole pixels: up to a fifth of a pixel): the previous view moved by the estimate, the rest from
-    the brightness gradients under the window."""
+    whole pixels, by up to a fifth of a pixel) on views smoothed to be nearer linear in the shift:
+    the previous view moved by the estimate, the rest from the brightness gradients under the
+    window; and the two views' normalised correlation as aligned before the last step."""
     h, w = current.shape
-    previous = cv2.GaussianBlur(previous, (0, 0), 1.5)  # smooth: the brightness nearer linear in the shift
-    current = cv2.GaussianBlur(current, (0, 0), 1.5)
-    for _ in range(steps):
+    wf, b = window.ravel(), current.ravel()
+    for _ in range(2):
         m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
         warped = cv2.warpAffine(previous, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-        mean = 0.5 * (warped + current)
-        gx = cv2.Sobel(mean, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-        gy = cv2.Sobel(mean, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-        r = current - warped
-        wgx, wgy = window * gx, window * gy
-        a = np.array([[float((wgx * gx).sum()), float((wgx * gy).sum())], [0.0, float((wgy * gy).sum())]])
-        a[1, 0] = a[0, 1]
-        b = np.array([float((wgx * r).sum()), float((wgy * r).sum())])
-        if abs(np.linalg.det(a)) < 1e-9 * max(1.0, a[0, 0] * a[1, 1]):
+        mean = cv2.addWeighted(warped, 0.5, current, 0.5, 0.0)
+        gx = cv2.Sobel(mean, cv2.CV_32F, 1, 0, ksize=3, scale=0.125).ravel()
+        gy = cv2.Sobel(mean, cv2.CV_32F, 0, 1, ksize=3, scale=0.125).ravel()
+        a = warped.ravel()
+        r = b - a
+        wgx, wgy = wf * gx, wf * gy
+        axx, axy, ayy = float(wgx @ gx), float(wgx @ gy), float(wgy @ gy)
+        bx, by = float(wgx @ r), float(wgy @ r)
+        det = axx * ayy - axy * axy
+        if not det > 1e-9 * max(1.0, axx * ayy):
             break
         # current(x) = previous(x - d): r ≈ -∇·δ, δ the shift still to add
-        step = -np.linalg.solve(a, b)
-        if not np.all(np.isfinite(step)) or np.abs(step).max() > 2.0:
+        sx = -(ayy * bx - axy * by) / det
+        sy = -(axx * by - axy * bx) / det
+        if max(abs(sx), abs(sy)) > 1.0:
             break
-        dx, dy = dx + float(step[0]), dy + float(step[1])
-    m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
-    warped = cv2.warpAffine(previous, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    total = float(window.sum())
-    a = warped - float((window * warped).sum()) / total
-    b = current - float((window * current).sum()) / total
-    denom = math.sqrt(float((window * a * a).sum()) * float((window * b * b).sum()))
-    return dx, dy, (float((window * a * b).sum()) / denom if denom > 0 else 0.0)
+        dx, dy = dx + sx, dy + sy
+    total = float(wf.sum())
+    a = a - float(wf @ a) / total
+    b = b - float(wf @ b) / total
+    wa = wf * a
+    denom = math.sqrt(float(wa @ a) * float((wf * b) @ b))
+    return dx, dy, (float(wa @ b) / denom if denom > 0 else 0.0)
 
 
 class ImageMotion:
@@ -179,19 +190,24 @@ class ImageMotion:
     def update(self, grey: np.ndarray, stamp_ns: int) -> MotionEstimate:
         """The velocity between the previous view and ``grey`` (H×W uint8, captured at ``stamp_ns``)."""
         small = reduce_view(grey, self.scale)
+        contrast = float(cv2.meanStdDev(small)[1][0, 0])
         previous, previous_ns = self._previous, self._previous_ns
-        self._previous, self._previous_ns = small, int(stamp_ns)
-        if previous is None or previous.shape != small.shape:
+        # (view, its contrast, smoothed: computed once, when it is the current one)
+        self._previous, self._previous_ns = [small, contrast, None], int(stamp_ns)
+        if previous is None or previous[0].shape != small.shape:
             return MotionEstimate(None, 0.0, "first")
         dt_s = (int(stamp_ns) - previous_ns) * 1e-9
         if not 0.0 < dt_s <= self.max_gap_s:
             return MotionEstimate(None, 0.0, "gap", dt_s)
-        mean, std = cv2.meanStdDev(small)
-        if float(std[0, 0]) < self.min_contrast or float(np.std(previous)) < self.min_contrast:
+        if contrast < self.min_contrast or previous[1] < self.min_contrast:
             return MotionEstimate(None, 0.0, "blank", dt_s)
         if self._window is None or self._window.shape != small.shape:
             self._window = cv2.createHanningWindow(small.shape[::-1], cv2.CV_32F)
-        dx, dy, response, match = view_shift(previous, small, self._window)
+        if previous[2] is None:
+            previous[2] = smooth_view(previous[0])
+        self._previous[2] = smooth_view(small)
+        smoothed = (previous[2], self._previous[2])
+        dx, dy, response, match = view_shift(previous[0], small, self._window, smoothed=smoothed)
         if response < 0.2 * self.min_response or not match >= self.min_match:
             return MotionEstimate(None, response, "cut", dt_s)
         if response < self.min_response:
@@ -261,6 +277,18 @@ def compensation_homography(
 
 def _window_gain(k: np.ndarray, k_inv: np.ndarray, axis: np.ndarray, size: tuple[int, int]) -> tuple[float, float]:
     """The Hann-weighted mean displacement (du, dv) per radian of a small turn about ``axis``."""
+    key = (*np.round(k[[0, 0, 1], [0, 2, 2]], 6), *np.round(axis, 9), int(size[0]), int(size[1]))
+    if key not in _GAINS:
+        if len(_GAINS) > 64:
+            _GAINS.clear()
+        _GAINS[key] = _window_gain_uncached(k, k_inv, axis, size)
+    return _GAINS[key]
+
+
+_GAINS: dict = {}
+
+
+def _window_gain_uncached(k, k_inv, axis, size) -> tuple[float, float]:
     w, h = int(size[0]), int(size[1])
     u = np.linspace(0.0, w - 1.0, 33)
     v = np.linspace(0.0, h - 1.0, 25)
@@ -294,14 +322,3 @@ def turn_velocity_px_s(
     gain_u, gain_v = _window_gain(k, np.linalg.inv(k), a, size)
     # the camera turning by +w·t about the up axis turns the scene's points by -w·t in its frame
     return -float(yaw_rate_rad_s) * gain_u, -float(yaw_rate_rad_s) * gain_v
-
-
-def compensated_maps(map_x: np.ndarray, map_y: np.ndarray, homography: np.ndarray):
-    """The right view's rectification maps (float32 H×W, ``cv2.remap`` form) read through ``homography``
-    (`compensation_homography`): rectified pixel p takes what the maps give at H·p (outside: −1,
-    black)."""
-    size = (map_x.shape[1], map_x.shape[0])
-    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-    out_x = cv2.warpPerspective(map_x, homography, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
-    out_y = cv2.warpPerspective(map_y, homography, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
-    return out_x, out_y

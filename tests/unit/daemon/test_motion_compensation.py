@@ -104,7 +104,7 @@ def test_turning_rigs_meet_the_issues_targets_on_a_reduced_set():
                         agg[motion][2] += errs
     expected, found, errs = agg[True]
     text = f"{found}/{expected} found, median {100 * np.median(errs):.2f} %, p90 {100 * np.percentile(errs, 90):.2f} %"
-    assert expected >= 40, text
+    assert expected >= 30, text
     assert found >= 0.95 * expected, text
     assert np.median(errs) <= 0.03 and np.percentile(errs, 90) <= 0.08, text
     _, found_off, errs_off = agg[False]

@@ -118,11 +118,3 @@ def test_the_homography_is_the_identity_without_shift_and_moves_the_windowed_mea
     h = mo.compensation_homography((0.0, 1.5), vertical=True, **cam)
     centre = h @ np.array([159.5, 119.5, 1.0])
     assert centre[1] / centre[2] - 119.5 == pytest.approx(1.5, abs=1e-6)
-
-
-def test_compensated_maps_read_the_maps_through_the_homography():
-    mx, my = np.meshgrid(np.arange(320, dtype=np.float32), np.arange(240, dtype=np.float32))
-    h = np.array([[1.0, 0.0, 2.5], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-    ox, oy = mo.compensated_maps(mx, my, h)
-    assert np.allclose(ox[:, :300], mx[:, :300] + 2.5) and np.allclose(oy[:, :300], my[:, :300])
-    assert (ox[:, -1] == -1).all()  # outside the view: black
