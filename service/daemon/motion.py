@@ -87,6 +87,7 @@ class SkewCompensation:
 
     def reset(self) -> None:
         self.image.reset()
+        self._previous_velocity = None  # (its time, UNIX ns; the velocity, px/s) of the last measurement
         self.counts = {"compensated": 0, "flagged": 0}
         self.states: collections.Counter = collections.Counter()
         self.last: PairMotion | None = None
@@ -141,6 +142,24 @@ class SkewCompensation:
         """``{"motion": compensation.status()}``, or ``{}`` without one ([motion] off)."""
         return {} if compensation is None else {"motion": compensation.status()}
 
+    def _predicted(self, est, stamp_ns: int, skew_ns: int):
+        """The measured velocity (the mean over the last two views, at their midpoint) carried to
+        the middle of the skew, from the change since the previous measurement (a turn speeding up
+        or slowing down); half the larger speed at most."""
+        if est.velocity_px_s is None:
+            self._previous_velocity = None
+            return None
+        mid_ns = stamp_ns - 0.5e9 * est.dt_s
+        previous, self._previous_velocity = self._previous_velocity, (mid_ns, est.velocity_px_s)
+        if previous is None or not 0 < mid_ns - previous[0] <= self.settings.max_gap_ms * 1e6:
+            return est.velocity_px_s
+        span = (stamp_ns + 0.5 * skew_ns - mid_ns) / (mid_ns - previous[0])
+        out = []
+        for v, pv in zip(est.velocity_px_s, previous[1]):
+            limit = 0.5 * max(abs(v), abs(pv))
+            out.append(v + min(limit, max(-limit, (v - pv) * span)))
+        return tuple(out)
+
     def _zenoh_velocity(self, axis) -> tuple[tuple[float, float] | None, str]:
         with self._lock:
             rate = self._rate
@@ -157,7 +176,7 @@ class SkewCompensation:
         if s.source == "image":
             stamp = pair.left_ns if pair.left_ns is not None else pair.stamp_ns
             est = self.image.update(left_grey, stamp)
-            velocity, state = est.velocity_px_s, est.state
+            velocity, state = self._predicted(est, stamp, pair.skew_ns), est.state
         else:
             velocity, state = self._zenoh_velocity(self.axis(geometry))
         skew_s = pair.skew_ns * 1e-9

@@ -38,6 +38,8 @@ def make_sim_rig(sim_config, *, width: int, height: int, fps: float | None, cach
         height=height,
         fps=fps if fps else 30.0,
         background_store=BackgroundCache(cache_dir()) if cache else None,
+        turn_rate_rad_s=getattr(sim_config, "turn_rate_rad_s", 0.0),
+        skew_ms=getattr(sim_config, "skew_ms", 0.0),
     )
     release_free_memory()  # rendering the backgrounds freed ~100 MB that glibc would keep (RSS)
     return rig

@@ -37,6 +37,7 @@ from service.sim.degrade import FastDegrader, StreamDegrader, _blur_shift
 from service.sim.lanes import GAP_CM, BallRoom
 from service.sim.render import Floor, Ribbon, Sphere, TexturedPlane, stereo_rig
 from service.sim.scene_renderer import SceneRenderer
+from service.sim.turning import TurnedViews, TurnSchedule, turned_truth
 
 __all__ = ["SimRig", "SCALE2_RIBBON", "SIM_VERSION"]
 
@@ -148,9 +149,14 @@ class SimRig:
         contact_shadows: float = 0.4,
         background_store=None,
         loop_s: float | None = 20.0,
+        turn_rate_rad_s: float = 0.0,
+        skew_ms: float = 0.0,
     ):
-        # every argument the frames depend on, first thing (the key of a stored loop, `frames_key`)
+        # every argument the frames depend on, first thing (the key of a stored loop, `frames_key`);
+        # the robot's turning only when asked (the stores of a still rig keep their keys)
         self._params = {k: v for k, v in locals().items() if k not in ("self", "background_store")}
+        if not turn_rate_rad_s and not skew_ms:
+            del self._params["turn_rate_rad_s"], self._params["skew_ms"]
         d_lo, d_hi = _check_counts_and_range(balls, seed, fps, distance_range_m)
         self.version = SIM_VERSION
         self.background_store = background_store
@@ -174,6 +180,12 @@ class SimRig:
         )
         self._lanes = self._room.make_lanes(int(balls))
         self._plan_paths(loop_s)
+        # turning now and then (service.sim.turning), the right view skew_ms after the left
+        self.schedule = TurnSchedule(float(turn_rate_rad_s)) if turn_rate_rad_s else None
+        self.skew_ns = round(float(skew_ms) * 1e6)
+        self._turn_args = dict(floor_style=floor_style, supersample=supersample, blur_sigma=bake_blur)
+        self._turn_args["contact_shadows"] = contact_shadows
+        self._turned: TurnedViews | None = None
 
     # ------------------------------------------------------------------ set-up steps
 
@@ -400,6 +412,9 @@ class SimRig:
         spheres = [
             Sphere(centre_cm=(o.x_cm, o.y_cm, o.radius_cm), radius_cm=o.radius_cm, colour_bgr=BALL_BGR) for o in truth
         ]
+        yaws = self.yaws(index)
+        if yaws != (0.0, 0.0):
+            return self._turned_pair(index, yaws, spheres, truth)
         left, left_changed = self._renderers[0].render_regions(spheres)
         right, right_changed = self._renderers[1].render_regions(spheres)
         if self.degrade:
@@ -412,6 +427,28 @@ class SimRig:
         elif self.row_shift_px:
             right = _shift_rows(right, self.row_shift_px)
         return left, right, truth
+
+    def yaws(self, index: int) -> tuple[float, float]:
+        """The rig's yaw (rad) when frame ``index``'s left and right views are taken (0, 0: still)."""
+        if self.schedule is None:
+            return 0.0, 0.0
+        t = (index % self.loop_frames if self.loop_frames else index) / self.fps
+        return self.schedule.yaw(t), self.schedule.yaw(t + self.skew_ns * 1e-9)
+
+    def _turned_pair(self, index: int, yaws, spheres, truth):
+        """Frame ``index`` of the turning rig: each view from the rig turned as at its capture time,
+        the truth in the left view's frame."""
+        if self._turned is None:
+            args = dict(self._turn_args)
+            static = self._static_scene(args.pop("floor_style"))
+            self._turned = TurnedViews(self.cameras, static, max_yaw_rad=self.schedule.max_yaw_rad, **args)
+        views = [self._turned.render(k, yaw, spheres) for k, yaw in enumerate(yaws)]
+        if self.degrade:
+            rng = np.random.default_rng([self.seed, index])
+            views = [self._degrader(v, rng, row_shift_px=self.row_shift_px if k else 0.0) for k, v in enumerate(views)]
+        elif self.row_shift_px:
+            views[1] = _shift_rows(views[1], self.row_shift_px)
+        return views[0], views[1], turned_truth(truth, yaws[0])
 
     def ribbon_image(self, *, degrade: bool | None = None) -> np.ndarray:
         """The left view of the empty floor with the ribbon (H×W×3 uint8 BGR), for the table builder.

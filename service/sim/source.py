@@ -378,16 +378,28 @@ class SimSource:
             self._counts["frames"] += 1
             self._last_good_ns = captured
             offset = captured - self._pacer.t0_ns  # type: ignore[operator]
+            stamps = self._stamps(k)
             return StereoPair(
                 left,
                 right,
-                stamp_ns=self._wall0_ns + offset,
+                stamp_ns=self._wall0_ns + offset if stamps is None else stamps[0],
                 mono_ns=captured,
                 frame=k,
-                skew_ns=0,
+                skew_ns=0 if stamps is None else stamps[1] - stamps[0],
+                left_ns=None if stamps is None else stamps[0],
+                right_ns=None if stamps is None else stamps[1],
                 truth=_truth_tuple(truth),
                 encoded=encoded,
             )
+
+    def _stamps(self, k: int) -> tuple[int, int] | None:
+        """A turning or skewed rig's capture times of frame ``k`` (UNIX ns: the scene's own time, as a
+        camera driver stamps its buffers; the right view its skew later); None for a still rig."""
+        skew_ns = int(getattr(self.sim, "skew_ns", 0) or 0)
+        if getattr(self.sim, "schedule", None) is None and not skew_ns:
+            return None
+        left_ns = self._wall0_ns + round(k * 1e9 / float(getattr(self.sim, "fps", self.fps or 30.0)))
+        return left_ns, left_ns + skew_ns
 
     def status(self) -> dict:
         """State and counters."""
@@ -397,7 +409,15 @@ class SimSource:
             state, detail = "degraded", self._last_problem
         else:
             state, detail = "ok", f"sim: at {self.fps:g} fps" if self.fps else "sim: unpaced"
-        return {"state": state, "detail": detail, "source": "sim:", "next": self._next, "skew_ms": 0.0, **self._counts}
+        skew_ms = int(getattr(self.sim, "skew_ns", 0) or 0) / 1e6
+        return {
+            "state": state,
+            "detail": detail,
+            "source": "sim:",
+            "next": self._next,
+            "skew_ms": skew_ms,
+            **self._counts,
+        }
 
     def close(self) -> None:
         """Stop (waits up to 1 s for a loop being stored, so no temporary file is left)."""
