@@ -153,7 +153,9 @@ class Daemon:
 
     def _open_zenoh(self, steps: _SetupSteps) -> None:
         steps.step("opening the Zenoh session")
-        self.zenoh = ZenohOutput(self.config.zenoh, self.config.robot_id, self._range_handler)
+        motion = self.processor.motion if self.processor is not None else None
+        rates = motion.yaw_rate if motion is not None and self.config.motion.source == "zenoh" else None
+        self.zenoh = ZenohOutput(self.config.zenoh, self.config.robot_id, self._range_handler, rates)
         steps.done("zenoh")
 
     def _open_serial(self, steps: _SetupSteps) -> None:

@@ -8,6 +8,9 @@ Keys (``<id>`` = ``Config.robot_id``)::
     ranging/<id>/sim/truth   the sim's truth (sim sources only)
     ranging/<id>/alive       liveliness token
     ranging/<id>/range       queryable: ``?u=…;v=…`` or ``?roi=x0,y0,x1,y1``
+    ranging/<id>/motion/in   subscribed with ``[motion] source = "zenoh"``: the robot's yaw rate,
+                             a msgpack (or JSON) map ``{"yaw_rate_rad_s": float}`` (REP 103:
+                             positive counter-clockwise seen from above)
 
 Payloads are msgpack maps (``use_bin_type=True``). Publishers are declared once and reused.
 
@@ -35,7 +38,16 @@ from service.core.errors import ConfigError, RangingError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ZenohOutput", "ZenohSubscriber", "build_zenoh_config", "keys", "open_session", "pack", "unpack"]
+__all__ = [
+    "ZenohOutput",
+    "ZenohSubscriber",
+    "build_zenoh_config",
+    "keys",
+    "motion_input",
+    "open_session",
+    "pack",
+    "unpack",
+]
 
 
 def keys(robot_id: str) -> dict[str, str]:
@@ -48,6 +60,7 @@ def keys(robot_id: str) -> dict[str, str]:
         "truth": f"{base}/sim/truth",
         "alive": f"{base}/alive",
         "range": f"{base}/range",
+        "motion_in": f"{base}/motion/in",
     }
 
 
@@ -70,6 +83,24 @@ def pack(message: dict) -> bytes:
 def unpack(data: bytes) -> Any:
     """Decode a msgpack payload (strings as str, bytes as bytes)."""
     return msgpack.unpackb(data, raw=False)
+
+
+def motion_input(payload: bytes) -> float:
+    """The yaw rate (rad/s) of a ``ranging/<id>/motion/in`` payload: a msgpack or JSON map with a
+    finite number ``yaw_rate_rad_s``; ValueError naming what is wrong."""
+    try:
+        message = unpack(payload)
+    except Exception:  # msgpack's errors are many; a JSON text is tried next
+        try:
+            message = json.loads(payload.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError):
+            raise ValueError("not a msgpack or JSON map") from None
+    if not isinstance(message, dict):
+        raise ValueError(f"expected a map with yaw_rate_rad_s, got {type(message).__name__}")
+    rate = message.get("yaw_rate_rad_s")
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not np.isfinite(rate):
+        raise ValueError(f"yaw_rate_rad_s must be a finite number, got {rate!r}")
+    return float(rate)
 
 
 def build_zenoh_config(zc: ZenohConfig, *, mode: str | None = None, connect=None, listen=None) -> zenoh.Config:
@@ -155,16 +186,25 @@ class ZenohOutput:
     and returns a dict (the msgpack reply); a ``ValueError`` becomes an error reply with its text.
     """
 
-    def __init__(self, zenoh_config: ZenohConfig, robot_id: str, range_handler: Callable[[str], dict] | None = None):
+    def __init__(
+        self,
+        zenoh_config: ZenohConfig,
+        robot_id: str,
+        range_handler: Callable[[str], dict] | None = None,
+        motion_handler: Callable[[float], None] | None = None,
+    ):
         self._zc = zenoh_config
         self._keys = keys(robot_id)
         self._handler = range_handler
+        self._motion_handler = motion_handler  # yaw rates from ranging/<id>/motion/in (None: not subscribed)
         self._lock = threading.Lock()
         self._closed = threading.Event()
         self._session: zenoh.Session | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
         self._counts = {"published": 0, "dropped": 0, "queries": 0, "query_errors": 0, "opens": 0}
+        if motion_handler is not None:
+            self._counts.update(motion_inputs=0, bad_motion_inputs=0)
         self._last_error = ""
         self._thread: threading.Thread | None = None
         try:
@@ -194,6 +234,9 @@ class ZenohOutput:
             }
             token = session.liveliness().declare_token(self._keys["alive"])
             queryable = session.declare_queryable(self._keys["range"], self._on_query)
+            inputs = []
+            if self._motion_handler is not None:
+                inputs.append(session.declare_subscriber(self._keys["motion_in"], self._on_motion))
         except Exception:
             session.close()
             raise
@@ -203,7 +246,7 @@ class ZenohOutput:
                 return
             self._session = session
             self._publishers = publishers
-            self._declared = [token, queryable]
+            self._declared = [token, queryable, *inputs]
             self._counts["opens"] += 1
             self._last_error = ""
         log.info(
@@ -298,6 +341,22 @@ class ZenohOutput:
             query.reply_err(pack(message))
         except zenoh.ZError as exc:
             log.warning("range error reply failed: %s", exc)
+
+    # -- inputs ---------------------------------------------------------------------------------
+
+    def _on_motion(self, sample: zenoh.Sample) -> None:
+        """A yaw rate from the robot: decoded, checked, handed on; a bad one counted and logged (rate-limited)."""
+        try:
+            rate = motion_input(sample.payload.to_bytes())
+            self._motion_handler(rate)
+        except ValueError as exc:
+            self._counts["bad_motion_inputs"] += 1
+            if self._counts["bad_motion_inputs"] in (1, 10, 100) or self._counts["bad_motion_inputs"] % 1000 == 0:
+                log.warning(
+                    "bad input on %s (%d so far): %s", self._keys["motion_in"], self._counts["bad_motion_inputs"], exc
+                )
+            return
+        self._counts["motion_inputs"] += 1
 
     # -- state ----------------------------------------------------------------------------------
 

@@ -73,6 +73,7 @@ def test_keys_are_exact():
         "truth": "ranging/r7/sim/truth",
         "alive": "ranging/r7/alive",
         "range": "ranging/r7/range",
+        "motion_in": "ranging/r7/motion/in",
     }
 
 
