@@ -9,6 +9,9 @@ pairs it compensates). A compensation under ``min_shift_px`` is not applied (the
 processed exactly as without), and a pair at least ``flag_skew_ms`` skewed whose motion is not
 known (no previous view, a gap, a blank view, a cut, too fast, a weak correlation, no recent rate)
 is flagged: its objects carry ``motion_flagged`` and half their confidence, and the status counts it.
+A pair whose views were taken together (skew 0) costs nothing: no estimate (state ``unskewed``).
+States: those of `service.stereo.motion.STATES`, ``unskewed``, and for the ``zenoh`` source
+``no_rate`` (none received yet) and ``stale_rate`` (none for ``zenoh_timeout_ms``).
 """
 
 from __future__ import annotations
@@ -173,6 +176,10 @@ class SkewCompensation:
         """The motion to remove from ``pair``'s right view (``left_grey``: its rectified left view;
         ``geometry``: the floor in use, None: not known)."""
         s = self.settings
+        if pair.skew_ns == 0:  # views taken together (synchronised cameras, a still sim): nothing to remove
+            self.states["unskewed"] += 1
+            self.last = PairMotion(None, None, False, "unskewed")
+            return self.last
         if s.source == "image":
             stamp = pair.left_ns if pair.left_ns is not None else pair.stamp_ns
             est = self.image.update(left_grey, stamp)

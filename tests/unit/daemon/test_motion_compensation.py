@@ -54,7 +54,7 @@ def test_standing_still_or_views_taken_together_are_bit_identical_to_no_compensa
     same(run(pairs, on), run(pairs, off))
     # nothing compensated; only the first pair, skewed with no previous view, is flagged
     assert on.motion.counts == {"compensated": 0, "flagged": int(skew_s != 0)}
-    assert on.motion.last.state == "ok"
+    assert on.motion.last.state == ("ok" if skew_s else "unskewed")  # unskewed pairs: no estimate at all
 
 
 def test_motion_off_in_the_config_gives_no_compensation():
@@ -149,7 +149,7 @@ def test_a_pair_whose_motion_is_not_known_is_flagged():
     assert status["flagged"] == 2 and status["compensated"] == 1 and status["states"]["blank"] == 1
     unskewed = dataclasses.replace(pairs[0], skew_ns=0, left_ns=blank.left_ns + 33_000_000)
     on.process(unskewed)
-    assert on.motion.last.state == "blank" and not on.motion.last.flagged
+    assert on.motion.last.state == "unskewed" and not on.motion.last.flagged
 
 
 def test_the_status_reports_the_motion():
