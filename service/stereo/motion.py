@@ -277,7 +277,8 @@ def compensation_homography(
 
 def _window_gain(k: np.ndarray, k_inv: np.ndarray, axis: np.ndarray, size: tuple[int, int]) -> tuple[float, float]:
     """The Hann-weighted mean displacement (du, dv) per radian of a small turn about ``axis``."""
-    key = (*np.round(k[[0, 0, 1], [0, 2, 2]], 6), *np.round(axis, 9), int(size[0]), int(size[1]))
+    # cached by the camera and the axis to 1e-4 (a floor estimate moves a little from pair to pair)
+    key = (*np.round(k[[0, 0, 1], [0, 2, 2]], 3), *np.round(axis, 4), int(size[0]), int(size[1]))
     if key not in _GAINS:
         if len(_GAINS) > 64:
             _GAINS.clear()
