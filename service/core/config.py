@@ -433,6 +433,8 @@ def _cross_checks(config: Config) -> None:
             f"must be a ROS name token with ros2.enabled (letters, digits and _, not starting with a digit; "
             f"it names /<robot_id>/ranging/scan), got {_describe(config.robot_id)}",
         )
+    if config.motion.twist_topic and (config.motion.source != "zenoh" or not config.ros2.enabled):
+        raise _Invalid("motion.twist_topic", 'needs motion.source = "zenoh" and ros2.enabled = true')
     labels = [k.label for k in config.detect.colours]
     for i, klass in enumerate(config.detect.colours):
         key = f"detect.colours.{i}"

@@ -31,6 +31,10 @@ class MotionConfig:
     min_shift_px: float = _opt(0.1, min=0.0, max=10.0)  # a smaller compensation is not applied
     flag_skew_ms: float = _opt(1.0, min=0.0, max=1000.0)  # a pair this skewed whose motion is not known is flagged
     zenoh_timeout_ms: float = _opt(500.0, min=1.0, max=60_000.0)  # source "zenoh": a rate older than this is not known
+    # source "zenoh" with [ros2] on: also geometry_msgs/msg/Twist (angular.z) on this ROS 2 topic ("" none)
+    twist_topic: str = _opt(
+        "", check=lambda v: None if v == "" or v.startswith("/") else 'an absolute ROS topic like "/cmd_vel"'
+    )
 
 
 @dataclass(frozen=True)

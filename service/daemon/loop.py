@@ -87,6 +87,7 @@ class Daemon:
         self.env = env
         self._stop = threading.Event()
         self.source = self.zenoh = self.link = self.relay = None
+        self.twist = None  # the ROS 2 Twist input of [motion] (service.io.ros2_motion), when configured
         self.sim = None
         self.processor: FrameProcessor | None = None
         self.outputs = Outputs(config)  # opens nothing until setup
@@ -156,7 +157,22 @@ class Daemon:
         motion = self.processor.motion if self.processor is not None else None
         rates = motion.yaw_rate if motion is not None and self.config.motion.source == "zenoh" else None
         self.zenoh = ZenohOutput(self.config.zenoh, self.config.robot_id, self._range_handler, rates)
+        if rates is not None and self.config.motion.twist_topic:  # [ros2] on (checked at load)
+            self._twist_input(rates)
         steps.done("zenoh")
+
+    def _twist_input(self, rates) -> None:
+        """The yaw rate from a ROS 2 Twist topic too, on the Zenoh session (open now: peer, router)."""
+        from service.io.ros2_motion import TwistInput
+
+        if self.zenoh.session is None:
+            log.warning("motion.twist_topic: the Zenoh session is not open yet; the Twist topic is not read")
+            return
+        cfg = self.config
+        self.twist = TwistInput(
+            self.zenoh.session, domain_id=cfg.ros2.domain_id, topic=cfg.motion.twist_topic, handler=rates
+        )
+        self.announce(f"motion: yaw rate from {cfg.motion.twist_topic} (geometry_msgs/msg/Twist, angular.z)")
 
     def _open_serial(self, steps: _SetupSteps) -> None:
         """The serial link on ``serial.url``; the demo without one makes a pseudo-terminal for it."""

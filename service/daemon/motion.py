@@ -41,6 +41,7 @@ class MotionSettings:
     min_shift_px: float = 0.1
     flag_skew_ms: float = 1.0
     zenoh_timeout_ms: float = 500.0
+    twist_topic: str = ""
 
     @classmethod
     def from_config(cls, config) -> "MotionSettings | None":

@@ -67,3 +67,49 @@ def test_yaw_rates_published_on_zenoh_reach_the_compensation(router, endpoint):
     finally:
         pub.close()
         out.close()
+
+
+def _twist_cdr(yaw_rate: float) -> bytes:
+    from service.wire.ros2 import typestore
+
+    store = typestore()
+    vector = store.types["geometry_msgs/msg/Vector3"]
+    twist = store.types["geometry_msgs/msg/Twist"](
+        linear=vector(x=0.2, y=0.0, z=0.0), angular=vector(x=0.0, y=0.0, z=yaw_rate)
+    )
+    return bytes(store.serialize_cdr(twist, "geometry_msgs/msg/Twist"))
+
+
+def test_a_ros2_twist_topic_gives_the_yaw_rate(router, endpoint):
+    """``motion.twist_topic`` with [ros2] on: a CDR Twist put on rmw_zenoh's key of the topic reaches
+    the handler (angular.z); a foreign payload is counted; the config refuses the topic without [ros2]."""
+    from service.core.config import load_config
+    from service.io.ros2_motion import TwistInput, twist_yaw_rate
+    from service.wire.ros2 import topic_key
+
+    assert twist_yaw_rate(_twist_cdr(-1.75)) == -1.75
+    with pytest.raises(ValueError, match="CDR"):
+        twist_yaw_rate(b"\x00\x01")
+    got = []
+    sub = open_session(zc("client", connect=[endpoint]))
+    pub = open_session(zc("client", connect=[endpoint]))
+    try:
+        twist = TwistInput(sub, domain_id=3, topic="/robot1/cmd_vel", handler=got.append)
+        key = topic_key(3, "/robot1/cmd_vel", "geometry_msgs/msg/Twist")
+        assert twist.key == key and key.startswith("3/robot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/RIHS01_")
+
+        def delivered():
+            pub.put(key, _twist_cdr(0.9))
+            time.sleep(0.05)
+            return bool(got)
+
+        assert wait_for(delivered, 10.0) and got[0] == 0.9
+        assert wait_for(lambda: (pub.put(key, b"junk"), time.sleep(0.05), twist.counts["bad_twists"] >= 1)[2], 10.0)
+        twist.close()
+    finally:
+        pub.close()
+        sub.close()
+    with pytest.raises(Exception, match="motion.twist_topic"):
+        load_config(overrides=["motion.twist_topic=/cmd_vel"])
+    ok = load_config(overrides=["motion.twist_topic=/cmd_vel", "motion.source=zenoh", "ros2.enabled=true"])
+    assert ok.motion.twist_topic == "/cmd_vel"
