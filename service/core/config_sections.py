@@ -28,7 +28,7 @@ class MotionConfig:
     min_response: float = _opt(0.1, min=0.0, max=1.0)  # phase correlation's peak below this: not known
     max_shift_fraction: float = _opt(0.25, min=0.01, max=0.5)  # a shift between views beyond this: too fast
     max_gap_ms: float = _opt(250.0, min=1.0, max=10_000.0)  # views further apart give no velocity
-    min_shift_px: float = _opt(0.1, min=0.0, max=10.0)  # a smaller compensation is not applied
+    min_shift_px: float = _opt(0.25, min=0.0, max=10.0)  # a smaller compensation is not applied
     flag_skew_ms: float = _opt(1.0, min=0.0, max=1000.0)  # a pair this skewed whose motion is not known is flagged
     zenoh_timeout_ms: float = _opt(500.0, min=1.0, max=60_000.0)  # source "zenoh": a rate older than this is not known
     # source "zenoh" with [ros2] on: also geometry_msgs/msg/Twist (angular.z) on this ROS 2 topic ("" none)

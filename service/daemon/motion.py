@@ -38,7 +38,7 @@ class MotionSettings:
     min_response: float = 0.1
     max_shift_fraction: float = 0.25
     max_gap_ms: float = 250.0
-    min_shift_px: float = 0.1
+    min_shift_px: float = 0.25
     flag_skew_ms: float = 1.0
     zenoh_timeout_ms: float = 500.0
     twist_topic: str = ""
