@@ -70,7 +70,7 @@ class PairMotion:
 class SkewCompensation:
     """The per-pair motion of the rig over the skew (see the module docstring).
 
-    ``yaw_rate(rate_rad_s, stamp_ns)`` feeds the ``zenoh`` source (any thread); ``for_pair`` runs in
+    ``yaw_rate(rate_rad_s)`` feeds the ``zenoh`` source (any thread: Zenoh, ROS 2); ``for_pair`` runs in
     the processing loop.
     """
 
