@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 LINT_PATHS := service calibration_tables firmware_link tests bench
 
-.PHONY: demo test test-fast lint bench venv clean
+.PHONY: demo test test-fast lint bench venv clean arm64-check
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,13 +18,15 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/ranging serve --demo
 
+# The whole suite, the CI gate (.ci/run), on both cores (pytest-xdist; the tests use free ports
+# and their own temporary folders, so they run side by side and beside `make demo`).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -rs
+	$(BIN)/python -m pytest -q -rs -n 2 --dist loadgroup
 
 # The inner loop, on both cores: everything but the tests that start real processes (marker
-# `system`). `make test` (the whole suite, one process) stays the CI gate.
+# `system`) and the accuracy sweeps over many rendered rigs (marker `slow`); `make test` runs those.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -rs -m "not system" -n 2
+	$(BIN)/python -m pytest -q -rs -m "not system and not slow" -n 2 --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check $(LINT_PATHS)
@@ -32,6 +34,13 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench.bench_matcher
+
+# aarch64, emulated (qemu-user + proot, no root needed once the host tools are there): an arm64
+# Debian root cached in ~/.cache/ranging, the project installed there as above, its unit tests
+# for the matcher and wire formats, `ranging evaluate` against this host's figures, the demo
+# watched by `ranging listen`. Takes 30-60 min the first time, ~15 min after. By hand, not CI.
+arm64-check: $(STAMP)
+	HOST_PYTHON=$(abspath $(BIN)/python) deploy/arm64/check.sh
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -20,16 +20,19 @@ from calibration_tables.table import DEFAULT_LATERAL_MARGIN_CM, load_table
 from service.calib.calibration import StereoCalibration, load_calibration
 from service.cli import setup_live
 from service.cli import table as table_cli
-from service.cli.calibrate import run_stereo
+from service.cli.calibrate import find_pair_files, run_stereo
 from service.core.errors import CameraError
 from service.core.fileio import atomic_write_text, check_writable
+
+SQUARE_NEEDED = "--square is needed to calibrate (the side of one chessboard square, in --units)"
 
 
 def register(subparsers) -> None:
     """Add ``setup`` to the ``ranging`` parser."""
     setup = subparsers.add_parser(
         "setup",
-        help="a robot's set-up from files: calibrate stereo -> table build -> table report (resumable)",
+        help="a robot's set-up on the cameras or from files: calibrate stereo -> table build -> table report "
+        "(resumable)",
         description="Chain the set-up steps from files into --out-dir: 1. the stereo calibration from --pairs "
         "(rig.yaml), 2. the floor table from the ribbon photo(s) as grabbed by the left camera, rectified through "
         "it (left_WxH.npz), 3. with --truth, the table's report (report.txt, errors.png). Each step writes its file "
@@ -58,7 +61,12 @@ def register(subparsers) -> None:
         metavar="PHOTO[@OFFSET[,START]]",
         help="the ribbon as the left camera grabs it (see `ranging table build`); live: grabbed when not given",
     )
-    setup.add_argument("--ribbon", default="scale2", metavar="RIBBON.toml", help="the ribbon laid (default scale2)")
+    setup.add_argument(
+        "--ribbon",
+        default="scale2",
+        metavar="RIBBON.toml",
+        help="the ribbon laid: a file or a shipped name (default scale2)",
+    )
     setup.add_argument("--truth", metavar="FILE", help="floor points u,v,distance_cm in the raw photos, for the report")
     setup.add_argument("--camera-id", default="left", metavar="ID")
     setup.add_argument("--out-dir", required=True, metavar="DIR")
@@ -106,7 +114,14 @@ def _check_args(args: argparse.Namespace, out_dir: Path, calib: Path) -> bool:
     if live and not args.right:
         raise ValueError("--left needs --right: the set-up runs on both cameras")
     if not live and args.pairs is None and not calib.exists():
-        raise ValueError("give the chessboard pairs (--pairs DIR) or the cameras (--left URL --right URL)")
+        raise ValueError(
+            f"give the chessboard pairs (--pairs DIR) or the cameras (--left URL --right URL), or put a "
+            f"calibration in {calib}; no pairs at hand: `ranging sim chessboard --out DIR` renders some"
+        )
+    if args.pairs is not None and not calib.exists():
+        if args.square is None:
+            raise ValueError(SQUARE_NEEDED)
+        find_pair_files(args.pairs)  # a missing or empty folder: one line before any step
     if not live and not args.ribbon_photo:
         raise ValueError("--ribbon-photo is needed without cameras (--left/--right grab it)")
     if not live and args.check_distance_cm is not None:
@@ -120,10 +135,11 @@ def _calibration_step(
     """1. The stereo calibration: ``rig.yaml`` as found, or calibrated from the pairs or the cameras."""
     if calib.exists():
         cal = load_calibration(calib)  # a broken file stops here, named
-        say(f"1/{steps} calibration: {calib} exists, skipped (delete it to calibrate again)")
+        unread = f"; --pairs {args.pairs} not read" if args.pairs is not None else ""
+        say(f"1/{steps} calibration: {calib} exists, skipped (delete it to calibrate again{unread})")
         return cal
     if args.square is None:
-        raise ValueError("--square is needed to calibrate (the side of one chessboard square, in --units)")
+        raise ValueError(SQUARE_NEEDED)
     where = f"chessboard pairs in {args.pairs}"
     if live:
         where = f"the chessboard live from {args.left} and {args.right} (20-30 poses over the whole view)"

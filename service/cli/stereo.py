@@ -19,13 +19,13 @@ import argparse
 import io
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from service.cli.progress import Progress
 from service.core.fileio import atomic_write_bytes, check_writable
 from service.stereo import evaluation
 from service.stereo import matcher as stereo
@@ -114,22 +114,21 @@ def read_image(path: str, name: str) -> np.ndarray:
 
 
 def encode_pfm(disparity: np.ndarray) -> bytes:
-    """PFM bytes of a float32 map: little-endian (scale -1), bottom row first, invalid = +inf."""
-    data = np.where(np.isfinite(disparity), disparity, np.inf).astype("<f4")
-    height, width = data.shape
-    return f"Pf\n{width} {height}\n-1.0\n".encode("ascii") + np.ascontiguousarray(data[::-1]).tobytes()
+    """PFM bytes of a float32 map, by OpenCV: this machine's byte order (scale -1 little endian),
+    bottom row first, invalid (NaN, -inf) = +inf."""
+    data = np.ascontiguousarray(np.where(np.isfinite(disparity), disparity, np.inf), dtype=np.float32)
+    ok, encoded = cv2.imencode(".pfm", data)
+    if not ok:  # pragma: no cover - OpenCV writes any 2-D float32 array
+        raise ValueError("OpenCV could not encode the PFM")
+    return encoded.tobytes()
 
 
 def decode_pfm(data: bytes) -> np.ndarray:
-    """A one-channel PFM back to float32 (inf stays inf); for tests and tools."""
-    parts = data.split(b"\n", 3)
-    if len(parts) < 4 or parts[0].strip() != b"Pf":
+    """A one-channel PFM (either byte order) back to float32 by OpenCV (inf stays inf); for tests and tools."""
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data[:2] == b"Pf" else None
+    if image is None or image.ndim != 2 or image.dtype != np.float32:
         raise ValueError("not a one-channel PFM")
-    width, height = (int(v) for v in parts[1].split())
-    scale = float(parts[2])
-    dtype = "<f4" if scale < 0 else ">f4"
-    values = np.frombuffer(parts[3][: width * height * 4], dtype=dtype).reshape(height, width)
-    return values[::-1].astype(np.float32)
+    return image
 
 
 def parse_range(text: str | None) -> tuple[float, float] | None:
@@ -273,19 +272,15 @@ def run_evaluate(args: argparse.Namespace) -> int:
     folders = evaluation.find_scenes(args.scenes) if args.scenes else evaluation.default_scene_dirs()
     cv2.setNumThreads(1)  # one thread: the times compare like with like (and with the daemon's budget)
 
-    tty = sys.stderr.isatty()
+    line = Progress(every=0)  # on a terminal one self-overwriting line, in a log one line per job
 
     def progress(message: str, first: bool = True) -> None:
-        if tty:  # one self-overwriting line
-            print(f"\r\033[Kevaluate: {message}", end="", file=sys.stderr, flush=True)
-        elif first:  # a log: one line per job
-            print(f"evaluate: {message}", file=sys.stderr, flush=True)
+        line.update(f"evaluate: {message}", force=first)
 
     scenes = [evaluation.load_scene(folder) for folder in folders]
     progress(f"{len(scenes)} scene(s) loaded")
     report = evaluation.evaluate(scenes, method=args.method, windows=windows, progress=progress)
-    if tty:
-        print("\r\033[K", end="", file=sys.stderr, flush=True)
+    line.done(clear=True)
     if args.json:
         print(json.dumps(_json_safe(report), indent=1))
     else:

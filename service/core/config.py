@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+from service.core.config_markers import MarkerProblem, MarkersConfig
+from service.core.config_ros2 import Ros2Config
 from service.core.config_sections import MotionConfig, SimConfig, _opt
 from service.core.errors import ConfigError
 
@@ -223,10 +225,11 @@ class ObstaclesConfig:
 
 @dataclass(frozen=True)
 class DetectConfig:
-    """Detectors: colour classes and the disparity obstacle detector."""
+    """Detectors: colour classes, the disparity obstacle detector and fiducial markers."""
 
     colours: tuple[ColourConfig, ...] = _opt(factory=_default_colours)
     obstacles: ObstaclesConfig = _opt(factory=ObstaclesConfig)
+    markers: MarkersConfig = _opt(factory=MarkersConfig)
 
 
 @dataclass(frozen=True)
@@ -246,15 +249,6 @@ class RigConfig:
     roll_deg: float = _opt(0.0, min=-45.0, max=45.0)
     moved_height_m: float = _opt(0.04, min=0.001, max=1.0)
     moved_angle_deg: float = _opt(1.5, min=0.05, max=45.0)
-
-
-@dataclass(frozen=True)
-class Ros2Config:
-    """ROS 2 topics over rmw_zenoh on the service's Zenoh session (service/io/ros2.py, docs/ros2.md)."""
-
-    enabled: bool = False
-    domain_id: int = _opt(0, min=0, max=232)  # ROS_DOMAIN_ID of the ROS side
-    frame_id: str = ""  # header frame; "" = <robot_id>/ranging_floor
 
 
 @dataclass(frozen=True)
@@ -573,7 +567,7 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (), *
     try:
         config = _build(Config, data, "")
         _cross_checks(config)
-    except _Invalid as exc:
+    except (_Invalid, MarkerProblem) as exc:
         where = next(
             (
                 o

@@ -49,6 +49,7 @@ class ProcessorSettings:
     floor_moved_angle_deg: float
     floor_source: str | None = None  # where Parts.geometry came from (table, mount, sim; None: none)
     motion: MotionSettings | None = None  # [motion] (None: off)
+    markers: dict | None = None  # [detect.markers] when enabled (FrameProcessor's markers=)
 
     def kwargs(self) -> dict:
         """The settings as keyword arguments of `FrameProcessor`."""
@@ -136,7 +137,7 @@ def assemble(config, *, sim=None, progress=None) -> Parts:
         rect=rect,
         table=table,
         geometry=geometry,
-        classes=detector_classes(config.detect.colours, sim),
+        classes=detector_classes(config.detect.colours, sim, recorded_ball_radius_cm=sim_ball_radius(config, sim)),
         settings=dataclasses.replace(settings, floor_source=source),
         sim=sim,
     )
@@ -170,7 +171,7 @@ def load_rig_calibration(config, sim=None) -> StereoCalibration:
     else:
         raise ConfigError(
             "calibration: a calibration file is needed for camera and file: sources "
-            "(`ranging calibrate stereo`), e.g. --set calibration=/etc/ranging/calibration.yaml"
+            "(`ranging calibrate stereo`), e.g. --set calibration=/var/lib/ranging/rig.yaml"
         )
     if tuple(calibration.image_size) != size:
         raise CalibrationError(
@@ -279,14 +280,25 @@ def floor_geometry(table, rect: Rectification, sim=None, *, mount=None) -> tuple
     return None, None
 
 
-def detector_classes(colours, sim=None) -> tuple[ColourClass, ...]:
-    """The configured colour classes; with a sim, its balls' radius for the ball classes."""
+def detector_classes(colours, sim=None, *, recorded_ball_radius_cm: float | None = None) -> tuple[ColourClass, ...]:
+    """The configured colour classes; with a sim (or a replayed recording of one), its balls' radius for
+    the ball classes."""
     classes = classes_from_config(colours)
-    if sim is not None:  # the sim knows its balls' size
-        classes = tuple(
-            dataclasses.replace(c, radius_cm=float(sim.radius_cm)) if c.kind == "ball" else c for c in classes
-        )
+    radius = float(sim.radius_cm) if sim is not None else recorded_ball_radius_cm
+    if radius is not None:  # the sim knows its balls' size
+        classes = tuple(dataclasses.replace(c, radius_cm=radius) if c.kind == "ball" else c for c in classes)
     return classes
+
+
+def sim_ball_radius(config, sim=None) -> float | None:
+    """The sim's ball radius (cm): the sim's own, or an ``mcap:`` recording of the sim's; None otherwise."""
+    if sim is not None:
+        return float(sim.radius_cm)
+    if not config.cameras.left.startswith("mcap:"):
+        return None
+    from service.io.cameras import mcap  # as in _recorded: reading the recording opens no device
+
+    return mcap.recorded_sim_ball_radius(config.cameras)
 
 
 def stereo_search_range(stereo_config, rect, width: int) -> int:
@@ -356,4 +368,17 @@ def processor_settings(config, max_disparity: int) -> ProcessorSettings:
         floor_moved_height_cm=100.0 * cfg.rig.moved_height_m,
         floor_moved_angle_deg=cfg.rig.moved_angle_deg,
         motion=MotionSettings.from_config(cfg.motion),
+        markers=_marker_settings(cfg.detect.markers),
     )
+
+
+def _marker_settings(m) -> dict | None:
+    """`FrameProcessor`'s ``markers`` of ``[detect.markers]`` (None: off)."""
+    if not m.enabled:
+        return None
+    return {
+        "dictionary": m.dictionary,
+        "size_cm": m.size_cm,
+        "sizes_cm": {s.id: s.size_cm for s in m.sizes},
+        "scan_every": m.scan_every,
+    }

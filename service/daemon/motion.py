@@ -135,6 +135,13 @@ class SkewCompensation:
         return self.right_view(right, motion, geometry)
 
     @staticmethod
+    def applied(compensation: "SkewCompensation | None", pair, left_grey, right, right_grey, geometry):
+        """`apply` with a compensation, else ``right`` and ``right_grey`` as they are ([motion] off)."""
+        if compensation is None:
+            return right, right_grey
+        return compensation.apply(pair, left_grey, right, right_grey, geometry)
+
+    @staticmethod
     def flagged(compensation: "SkewCompensation | None", estimates: list) -> list:
         """The last pair's object estimates, flagged when its motion was not known (`PairMotion.flag`)."""
         if compensation is None or compensation.last is None:
@@ -178,7 +185,6 @@ class SkewCompensation:
         ``geometry``: the floor in use, None: not known)."""
         s = self.settings
         if pair.skew_ns == 0:  # views taken together (synchronised cameras, a still sim): nothing to remove
-            self.states["unskewed"] += 1
             self.last = PairMotion(None, None, False, "unskewed")
             return self.last
         if s.source == "image":
@@ -218,3 +224,8 @@ class SkewCompensation:
             "flagged": int(self.counts["flagged"]),
             "states": {k: int(v) for k, v in sorted(self.states.items())},
         }
+
+
+def motion_status(compensation: SkewCompensation | None) -> dict:
+    """`SkewCompensation.status_part`: ``{"motion": …}``, or ``{}`` without one ([motion] off)."""
+    return SkewCompensation.status_part(compensation)

@@ -32,7 +32,8 @@ from service.daemon import obstacles as obstacles_mod
 from service.daemon import query
 from service.daemon.colour_counts import ColourCounts, expected_radius_px, implied_radius_cm
 from service.daemon.floor_watch import FloorWatch
-from service.daemon.motion import MotionSettings, SkewCompensation
+from service.daemon.markers import UNSCANNED, MarkerStage
+from service.daemon.motion import MotionSettings, SkewCompensation, motion_status
 from service.daemon.tracker import Tracker
 from service.detect import colour as detect_mod
 from service.detect import obstacles as detect_obstacles
@@ -112,7 +113,6 @@ class FrameProcessor:
         Measure the rows' misalignment every this many pairs (0: never).
     row_compensation : bool
         Shift the right view's maps by the measured misalignment.
-    motion : MotionSettings, optional: the rig's motion over each pair's skew removed from the right view (None: off)
     """
 
     def __init__(
@@ -139,7 +139,8 @@ class FrameProcessor:
         floor_estimate: bool = True,
         floor_moved_height_cm: float = 4.0,
         floor_moved_angle_deg: float = 1.5,
-        motion: MotionSettings | None = None,
+        motion: MotionSettings | None = None,  # the motion over the skew removed: `service.daemon.motion` (None: off)
+        markers: dict | None = None,  # fiducial markers: `service.daemon.markers.MarkerStage`'s options (None: off)
     ) -> None:
         self.calibration = calibration
         self.rect = calibration.rectification()
@@ -149,6 +150,7 @@ class FrameProcessor:
         self.class_by_label = {c.label: c for c in self.classes}
         self.class_ids = {c.label: int(c.class_id) for c in self.classes}
         self.class_ids["obstacle"] = OBSTACLE_CLASS_ID
+        self.markers = MarkerStage(markers, self.rect, self.width, self.class_ids)
         self.floor = FloorWatch(
             self.rect,
             self.shape,
@@ -230,8 +232,7 @@ class FrameProcessor:
     def status(self) -> dict:
         """The processor's parts of the status message: ``floor`` (`FloorWatch.status`), ``colours``
         (`ColourCounts.status`) and, [motion] on, ``motion`` (`SkewCompensation.status_part`)."""
-        motion = SkewCompensation.status_part(self.motion)
-        return {"floor": self.floor.status(), "colours": self.colour_counts.status(), **motion}
+        return {"floor": self.floor.status(), "colours": self.colour_counts.status(), **motion_status(self.motion)}
 
     # -- set-up -----------------------------------------------------------------------------
 
@@ -252,9 +253,9 @@ class FrameProcessor:
         self._obstacle_tracks, self._ids = None, obstacles_mod.PublishedIds()
         self.colour_counts.reset()
         self.floor.reset()
+        self.markers.reset()
         self._sector_layout()
         self.row_error_px, self._pairs_since_row_check = None, None  # the synthetic pair's rows say nothing
-        self.motion and self.motion.reset()
 
     # -- per pair ---------------------------------------------------------------------------
 
@@ -268,8 +269,7 @@ class FrameProcessor:
             right_grey = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
         else:
             left_grey, right_grey = left, right
-        if self.motion is not None:  # the right view as at the left's time ([motion]; self.motion.last: the pair's)
-            right, right_grey = self.motion.apply(pair, left_grey, right, right_grey, self.geometry)
+        right, right_grey = SkewCompensation.applied(self.motion, pair, left_grey, right, right_grey, self.geometry)
         t1 = time.perf_counter()
         dense, grid, near, step, half = self._disparity(left_grey, right_grey)
         self._watch_rows(left_grey, right_grey, grid, step, half)
@@ -281,7 +281,8 @@ class FrameProcessor:
         if self.floor.update(pu, pv, pd):
             self._sector_layout()
         geometry = self.floor.geometry
-        near_cells = self._too_close_cells(near, step, half)
+        limits = dict(shape=self.shape, max_disparity=self.max_disparity)  # of the too-close blocks
+        near_cells = obstacles_mod.too_close_cells(near, step, half, geometry=geometry, **limits)
         t_floor = time.perf_counter()
 
         self.colour_counts.start()
@@ -306,10 +307,11 @@ class FrameProcessor:
                     settings=self.obstacle_settings,
                 )
             points, labels = obstacles_mod.subset(points, surface), labels[surface]
-        near_inputs = self._too_close_objects(near_cells, step, half) if self.obstacles else []
+        near_inputs = obstacles_mod.too_close_objects(near_cells, step, half, **limits) if self.obstacles else []
+        marks = self.markers.detect(left_grey, right_grey)
         t3 = time.perf_counter()
 
-        estimates = SkewCompensation.flagged(self.motion, self._estimates(inputs, near_inputs, found))
+        estimates = SkewCompensation.flagged(self.motion, self._estimates(inputs, near_inputs, found, marks))
         scan = self._sector_scan(points, labels, near_cells, step, half, estimates)
         t4 = time.perf_counter()
         result = FrameResult(
@@ -511,23 +513,13 @@ class FrameProcessor:
             cv2.cvtColor(right[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
         return buf
 
-    # -- too-close blocks (service.daemon.obstacles) --------------------------------------------
-
-    def _too_close_cells(self, near: np.ndarray, step: int, half: int) -> tuple[np.ndarray, np.ndarray]:
-        return obstacles_mod.too_close_cells(
-            near, step, half, geometry=self.geometry, shape=self.shape, max_disparity=self.max_disparity
-        )
-
-    def _too_close_objects(self, cells: tuple[np.ndarray, np.ndarray], step: int, half: int) -> list:
-        return obstacles_mod.too_close_objects(cells, step, half, shape=self.shape, max_disparity=self.max_disparity)
-
     # -- estimates and the sector scan ----------------------------------------------------------
 
-    def _estimates(self, inputs: list, near_inputs: list, found: list) -> list[ObjectEstimate]:
+    def _estimates(self, inputs: list, near_inputs: list, found: list, marks=()) -> list[ObjectEstimate]:
         """Each object's estimate, nearest first: the colour objects' and the too-close obstacles'
         through the fusion (ids from `Tracker`, the too-close ones flagged), the obstacles'
         (`found`, `service.detect.obstacles.Obstacle`) from their points (ids from
-        `ObstacleTracker`); published ids unique over both (`obstacles.PublishedIds`)."""
+        `ObstacleTracker`), the markers'; published ids unique over all (`obstacles.PublishedIds`)."""
         inputs = inputs + near_inputs
         items = [
             (i.detection.label, i.detection.u, i.detection.v, 0.5 * max(8, i.detection.bbox[2] - i.detection.bbox[0]))
@@ -561,6 +553,7 @@ class FrameProcessor:
                 estimates.append(
                     obstacles_mod.obstacle_estimate(ob, self.geometry, object_id=self._ids.get("o", ob.id))
                 )
+        estimates += self.markers.estimates(marks, self.geometry, self._ids)
         self._ids.next_pair()
         estimates.sort(key=lambda e: e.distance_m)
         return estimates
@@ -582,7 +575,7 @@ class FrameProcessor:
             count=self.sector_count,
             max_distance_cm=self.sector_max_distance_cm,
             extra=[
-                (e.distance_m * 100.0, e.bearing_rad) for e in estimates if not e.too_close and e.label != "obstacle"
+                (e.distance_m * 100.0, e.bearing_rad) for e in estimates if not e.too_close and e.label not in UNSCANNED
             ],
         )
 
@@ -597,4 +590,5 @@ class FrameProcessor:
         result = self.latest
         if result is None:
             raise ValueError("no frame processed yet")
-        return query.answer(result, parameters, self._query_map, rect=self.rect, geometry=self.geometry)
+        where = dict(rect=self.rect, geometry=self.geometry, max_disparity=self.max_disparity)
+        return query.answer(result, parameters, self._query_map, **where)

@@ -15,14 +15,21 @@ topic                             schema                       what
 ``/<robot_id>/status``            JSON ``ranging.Status``      optional (`write_status`)
 ================================  ===========================  =====================================
 
-Both views of a pair carry the same log time and header stamp (the pair's ``stamp_ns``). Attachments:
+Each view's message carries its own capture time as log time and header stamp (the pair's
+``left_ns`` and ``right_ns``: two free-running cameras expose apart; both the pair's ``stamp_ns``
+when not known apart); the replay pairs the views again by those times
+(`service.io.cameras.pairing.Pairer`: the pairs as recorded, and the older recordings whose two
+views share one time). The calibration messages carry the left view's time. Attachments:
 the calibration file and the floor table file, each under its own file name; the metadata record
 ``ranging`` names them (``calibration``, ``table``) with ``robot_id`` and the image topics, so a
-replay needs no other file. The file is written under a temporary name and renamed at `close`.
+replay needs no other file; a recording of the sim also has ``sim_ball_radius_cm`` (its balls' size,
+which the replay's ball classes take as the live run's did). The file is written under a temporary
+name and renamed at `close`.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 import time
@@ -38,10 +45,13 @@ from foxglove.messages import CameraCalibration, CompressedImage
 
 from service.calib.calibration import load_calibration
 from service.core.errors import CameraError
+from service.io.cameras.base import DEFAULT_FPS, capture_times
+from service.io.cameras.pairing import Pairer
 from service.wire.foxglove import STATUS_SCHEMA, compressed_image, json_payload, timestamp
 
 FORMAT = "ranging-mcap 1"
 METADATA_NAME = "ranging"
+SIM_BALL_RADIUS_KEY = "sim_ball_radius_cm"  # metadata of a recording of the sim (its balls, cm)
 CALIBRATION_EVERY_NS = 1_000_000_000
 _UNITS_TO_M = {"mm": 0.001, "cm": 0.01, "m": 1.0}
 
@@ -114,6 +124,7 @@ class McapRecorder:
         image_format: str = "jpeg",
         jpeg_quality: int = 90,
         frame_ids: tuple[str, str] = ("left_camera", "right_camera"),
+        sim_ball_radius_cm: float | None = None,
     ):
         if not robot_id or "/" in robot_id:
             raise ValueError(f"robot id must be a non-empty name without '/', got {robot_id!r}")
@@ -159,6 +170,8 @@ class McapRecorder:
             "right": self.topics["right"],
             "image_format": image_format,
         }
+        if sim_ball_radius_cm is not None:  # a recording of the sim: its balls' size, for the replay's ball classes
+            metadata[SIM_BALL_RADIUS_KEY] = repr(float(sim_ball_radius_cm))
         for role, (name, media_type, data) in attachments.items():
             self._writer.attach(log_time=now, create_time=now, name=name, media_type=media_type, data=data)
             metadata[role] = name
@@ -191,16 +204,21 @@ class McapRecorder:
         if self._closed:
             raise ValueError(f"{self.path}: the recorder is closed")
 
-    def write_pair(self, left: Any, right: np.ndarray | None = None, stamp_ns: int | None = None) -> None:
-        """Write both views of a pair (a `StereoPair`, or ``left, right, stamp_ns``), encoded here."""
+    def write_pair(
+        self, left: Any, right: np.ndarray | None = None, stamp_ns: int | None = None, *, right_ns: int | None = None
+    ) -> None:
+        """Write both views of a pair (a `StereoPair`, or ``left, right, stamp_ns`` with the right
+        view's ``right_ns``, default ``stamp_ns``), encoded here; each at its own capture time."""
         self._check_open()
         encoded = None
         if right is None:
             encoded = getattr(left, "encoded", None)  # the source's own JPEG: kept as it came
-            left, right, stamp_ns = left.left, left.right, left.stamp_ns
+            stamp_ns, right_ns = capture_times(left)
+            left, right = left.left, left.right
         if stamp_ns is None:
             raise ValueError("write_pair needs stamp_ns (or a StereoPair)")
         stamp_ns = int(stamp_ns)
+        times = (stamp_ns, stamp_ns if right_ns is None else int(right_ns))
         if self._calibration is not None and (
             self._next_calibration_ns is None or stamp_ns >= self._next_calibration_ns
         ):
@@ -214,17 +232,17 @@ class McapRecorder:
         ):
             if as_delivered is not None:
                 message = CompressedImage(
-                    timestamp=timestamp(stamp_ns), frame_id=frame_id, data=as_delivered[k], format="jpeg"
+                    timestamp=timestamp(times[k]), frame_id=frame_id, data=as_delivered[k], format="jpeg"
                 )
             else:
                 message = compressed_image(
                     image,
-                    stamp_ns=stamp_ns,
+                    stamp_ns=times[k],
                     frame_id=frame_id,
                     image_format=self.image_format,
                     quality=self.jpeg_quality,
                 )
-            self._channels[side].log(message, log_time=stamp_ns)
+            self._channels[side].log(message, log_time=times[k])
         self.pairs += 1
 
     def write_objects(self, update: Any, stamp_ns: int) -> None:
@@ -283,53 +301,32 @@ class McapRecorder:
 # -- replay -------------------------------------------------------------------------------------
 
 
-def _varint(buf: bytes, pos: int) -> tuple[int, int]:
-    value = shift = 0
-    while True:
-        if pos >= len(buf):
-            raise ValueError("truncated varint")
-        byte = buf[pos]
-        pos += 1
-        value |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return value, pos
-        shift += 7
+def _image_class(schema: Any) -> type:
+    """The message class of an image channel's protobuf schema (its FileDescriptorSet), built by
+    Google's protobuf runtime; ValueError when it is no protobuf message with a ``data`` field."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from google.protobuf.message import DecodeError
 
-
-def _protobuf_fields(buf: bytes) -> Iterator[tuple[int, Any]]:
-    """(field number, value) of a protobuf message: int for varints, bytes otherwise."""
-    pos = 0
-    while pos < len(buf):
-        key, pos = _varint(buf, pos)
-        number, wire = key >> 3, key & 7
-        if wire == 0:
-            value, pos = _varint(buf, pos)
-        elif wire == 2:
-            size, pos = _varint(buf, pos)
-            value, pos = buf[pos : pos + size], pos + size
-        elif wire in (1, 5):
-            size = 8 if wire == 1 else 4
-            value, pos = buf[pos : pos + size], pos + size
-        else:
-            raise ValueError(f"unsupported protobuf wire type {wire}")
-        if pos > len(buf):
-            raise ValueError("truncated protobuf field")
-        yield number, value
-
-
-def decode_compressed_image(payload: bytes) -> tuple[bytes, str, int]:
-    """(data, format, stamp_ns) of a protobuf foxglove.CompressedImage (fields: timestamp 1, data 2,
-    format 3; Timestamp: seconds 1, nanos 2)."""
-    data, image_format, stamp_ns = b"", "", 0
-    for number, value in _protobuf_fields(payload):
-        if number == 1:
-            parts = dict(_protobuf_fields(value))
-            stamp_ns = int(parts.get(1, 0)) * 1_000_000_000 + int(parts.get(2, 0))
-        elif number == 2:
-            data = bytes(value)
-        elif number == 3:
-            image_format = bytes(value).decode("utf-8", "replace")
-    return data, image_format, stamp_ns
+    if schema is None or schema.encoding != "protobuf":
+        raise ValueError(f"not a protobuf schema ({getattr(schema, 'encoding', 'none')})")
+    try:
+        files = list(descriptor_pb2.FileDescriptorSet.FromString(schema.data).file)
+        pool = descriptor_pool.DescriptorPool()
+        added: set[str] = set()
+        while files:  # each file after the ones it imports
+            ready = [f for f in files if set(f.dependency) <= added]
+            if not ready:
+                raise ValueError(f"unresolved imports in {', '.join(f.name for f in files)}")
+            for f in ready:
+                pool.Add(f)
+                added.add(f.name)
+                files.remove(f)
+        descriptor = pool.FindMessageTypeByName(schema.name)
+    except (DecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"schema {schema.name!r} unusable ({exc})") from None
+    if "data" not in descriptor.fields_by_name:
+        raise ValueError(f"{schema.name} has no data field")
+    return message_factory.GetMessageClass(descriptor)
 
 
 class McapReplay:
@@ -392,11 +389,28 @@ class McapReplay:
                 raise CameraError(f"{self.path}: holds no stereo pairs")
             raise CameraError(f"{self.path}: no left/right image topics (has {', '.join(sorted(channels)) or 'none'})")
         self.topics = {"left": left, "right": right}
+        try:
+            self._classes = {
+                topic: _image_class(summary.schemas.get(channels[topic].schema_id)) for topic in (left, right)
+            }
+        except ValueError as exc:
+            self._file.close()
+            raise CameraError(f"{self.path}: the image topics are not foxglove.CompressedImage ({exc})") from None
         self.robot_id = self.metadata.get("robot_id") or left.split("/")[1]
         stats = summary.statistics
         self.count = int(stats.channel_message_counts.get(channels[left].id, 0)) if stats else 0
         self.start_ns = int(stats.message_start_time) if stats else 0
         self.end_ns = int(stats.message_end_time) if stats else 0
+
+    @property
+    def sim_ball_radius_cm(self) -> float | None:
+        """The sim's ball radius (cm) of a recording of the sim, or None."""
+        text = self.metadata.get(SIM_BALL_RADIUS_KEY)
+        try:
+            value = float(text) if text is not None else None
+        except ValueError:
+            return None
+        return value if value is not None and math.isfinite(value) and value > 0 else None
 
     def _named(self, role: str) -> tuple[str | None, bytes | None]:
         name = self.metadata.get(role)
@@ -431,36 +445,46 @@ class McapReplay:
             return None
         return parse_calibration(data.decode("utf-8", "replace"), source=f"{self.path}:{name}")
 
-    def pairs(self) -> Iterator[tuple[np.ndarray, np.ndarray, int]]:
-        """Every pair in capture order, unpaced; views whose partner is missing or unreadable are skipped."""
-        pending: dict[int, dict[str, bytes]] = {}
+    def timed_pairs(self) -> Iterator[tuple[np.ndarray, np.ndarray, int, int]]:
+        """Every pair in capture order, unpaced, as ``(left, right, left_ns, right_ns)``: the views
+        paired by their log times (`Pairer`); views without a near partner, or unreadable, are skipped."""
         side_of = {self.topics["left"]: "left", self.topics["right"]: "right"}
-        try:
-            for _, channel, message in self._reader.iter_messages(topics=list(side_of), log_time_order=True):
-                stamp = int(message.log_time)
-                for old in [k for k in pending if k < stamp]:
-                    del pending[old]
-                    self.counts["unpaired"] += 1
-                views = pending.setdefault(stamp, {})
-                views[side_of[channel.topic]] = message.data
-                if len(views) < 2:
-                    continue
-                del pending[stamp]
-                images = [self._decode(views[side]) for side in ("left", "right")]
+        span = max(0, self.end_ns - self.start_ns)
+        period = span // (self.count - 1) if self.count > 1 and span else round(1e9 / DEFAULT_FPS)
+        pairer = Pairer(period_ns=max(1, period))
+
+        def decoded(pairs):
+            for pair in pairs:
+                images = [
+                    self._decode(self._classes[self.topics[side]], getattr(pair, side)) for side in ("left", "right")
+                ]
                 if images[0] is None or images[1] is None:
                     self.counts["unreadable"] += 1
                     continue
                 self.counts["pairs"] += 1
-                yield images[0], images[1], stamp
+                yield images[0], images[1], pair.left_ns, pair.right_ns
+
+        try:
+            for _, channel, message in self._reader.iter_messages(topics=list(side_of), log_time_order=True):
+                yield from decoded(pairer.feed(side_of[channel.topic], int(message.log_time), message.data))
+                self.counts["unpaired"] = sum(v for k, v in pairer.counts.items() if k != "paired")
         except (self._McapError, ValueError, EOFError) as exc:
             raise CameraError(f"{self.path}: corrupt recording ({exc})") from None
-        self.counts["unpaired"] += len(pending)
+        yield from decoded(pairer.flush())
+        self.counts["unpaired"] = sum(v for k, v in pairer.counts.items() if k != "paired")
+
+    def pairs(self) -> Iterator[tuple[np.ndarray, np.ndarray, int]]:
+        """Every pair in capture order, unpaced, as ``(left, right, stamp_ns)`` (the left view's time)."""
+        for left, right, left_ns, _ in self.timed_pairs():
+            yield left, right, left_ns
 
     @staticmethod
-    def _decode(payload: bytes) -> np.ndarray | None:
+    def _decode(image_class: type, payload: bytes) -> np.ndarray | None:
+        from google.protobuf.message import DecodeError
+
         try:
-            data = decode_compressed_image(payload)[0]
-        except ValueError:
+            data = image_class.FromString(bytes(payload)).data
+        except DecodeError:
             return None
         if not data:
             return None

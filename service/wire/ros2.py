@@ -40,6 +40,7 @@ if TYPE_CHECKING:  # (sectors pulls in numba's kernels: not needed to encode)
 __all__ = [
     "DETECTION_3D_ARRAY",
     "LASER_SCAN",
+    "POINT_CLOUD2",
     "QOS_RELIABLE",
     "QOS_SENSOR_DATA",
     "attachment",
@@ -51,6 +52,9 @@ __all__ = [
     "node_token",
     "objects_message",
     "objects_topic",
+    "optical_frame_id",
+    "points_message",
+    "points_topic",
     "publisher_token",
     "qos_string",
     "read_attachment",
@@ -63,6 +67,7 @@ __all__ = [
 ]
 
 LASER_SCAN = "sensor_msgs/msg/LaserScan"
+POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
 DETECTION_3D_ARRAY = "vision_msgs/msg/Detection3DArray"
 
 ADMIN_SPACE = "@ros2_lv"  # rmw_zenoh's hermetic prefix of graph tokens
@@ -124,6 +129,17 @@ def scan_topic(robot_id: str) -> str:
 def objects_topic(robot_id: str) -> str:
     """``/<robot_id>/ranging/objects``."""
     return check_ros_name(f"/{robot_id}/ranging/objects")
+
+
+def points_topic(robot_id: str) -> str:
+    """``/<robot_id>/ranging/points``."""
+    return check_ros_name(f"/{robot_id}/ranging/points")
+
+
+def optical_frame_id(robot_id: str) -> str:
+    """The left rectified camera's optical frame: ``<robot_id>/ranging_left_optical`` (REP 103's
+    ``_optical`` axes: x right, y down, z forward; origin the left camera's optical centre)."""
+    return f"{robot_id}/ranging_left_optical"
 
 
 def default_frame_id(robot_id: str) -> str:
@@ -277,153 +293,12 @@ def entity_gid(token: str) -> bytes:
     return struct.pack("<QQ", low, high)
 
 
-# XXH3 (xxHash 0.8, seed 0, default secret), 128-bit variant: what rmw_zenoh's
-# simplified_xxhash3.cpp computes. Tested against libxxhash where the system has it.
-_M64 = (1 << 64) - 1
-_P32_1, _P32_2, _P32_3 = 0x9E3779B1, 0x85EBCA77, 0xC2B2AE3D
-_P64_1, _P64_2, _P64_3 = 0x9E3779B185EBCA87, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9
-_P64_4, _P64_5 = 0x85EBCA77C2B2AE63, 0x27D4EB2F165667C5
-_PMX1, _PMX2 = 0x165667919E3779F9, 0x9FB21C651E98DF25
-_SECRET = bytes.fromhex(
-    "b8fe6c3923a44bbe7c01812cf721ad1cded46de9839097db7240a4a4b7b3671f"
-    "cb79e64eccc0e578825ad07dccff7221b8084674f743248ee03590e6813a264c"
-    "3c2852bb91c300cb88d0658b1b532ea371644897a20df94e3819ef46a9deacd8"
-    "a8fa763fe39c343ff9dcbbc7c70b4f1d8a51e04bcdb45931c89f7ec9d9787364"
-    "eac5ac8334d3ebc3c581a0fffa1363eb170ddd51b7f0da49d316552629d4689e"
-    "2b16be587d47a1fc8ff8b8d17ad031ce45cb3a8f95160428afd7fbcabb4b407e"
-)
-
-
-def _r64(b: bytes, i: int) -> int:
-    return int.from_bytes(b[i : i + 8], "little")
-
-
-def _r32(b: bytes, i: int) -> int:
-    return int.from_bytes(b[i : i + 4], "little")
-
-
-def _avalanche(h: int) -> int:
-    h ^= h >> 37
-    h = (h * _PMX1) & _M64
-    return h ^ (h >> 32)
-
-
-def _avalanche64(h: int) -> int:
-    h ^= h >> 33
-    h = (h * _P64_2) & _M64
-    h ^= h >> 29
-    h = (h * _P64_3) & _M64
-    return h ^ (h >> 32)
-
-
-def _fold(a: int, b: int) -> int:
-    p = a * b
-    return (p & _M64) ^ (p >> 64)
-
-
-def _mix16(data: bytes, i: int, s: int) -> int:
-    return _fold(_r64(data, i) ^ _r64(_SECRET, s), _r64(data, i + 8) ^ _r64(_SECRET, s + 8))
-
-
-def _mix32(acc: list[int], data: bytes, i1: int, i2: int, s: int) -> None:
-    acc[0] = ((acc[0] + _mix16(data, i1, s)) & _M64) ^ ((_r64(data, i2) + _r64(data, i2 + 8)) & _M64)
-    acc[1] = ((acc[1] + _mix16(data, i2, s + 16)) & _M64) ^ ((_r64(data, i1) + _r64(data, i1 + 8)) & _M64)
-
-
-def _finish_mid(acc: list[int], n: int) -> tuple[int, int]:
-    low = _avalanche((acc[0] + acc[1]) & _M64)
-    high = (acc[0] * _P64_1 + acc[1] * _P64_4 + n * _P64_2) & _M64
-    return low, (-_avalanche(high)) & _M64
-
-
-def _xxh3_short(data: bytes, n: int) -> tuple[int, int]:
-    if n > 8:
-        lo = _r64(data, 0) ^ _r64(data, n - 8) ^ (_r64(_SECRET, 32) ^ _r64(_SECRET, 40))
-        hi_in = _r64(data, n - 8) ^ (_r64(_SECRET, 48) ^ _r64(_SECRET, 56))
-        p = lo * _P64_1
-        m_lo, m_hi = (p & _M64), p >> 64
-        m_lo = (m_lo + ((n - 1) << 54)) & _M64
-        m_hi = (m_hi + hi_in + (hi_in & 0xFFFFFFFF) * (_P32_2 - 1)) & _M64
-        m_lo ^= int.from_bytes(m_hi.to_bytes(8, "little"), "big")
-        p = m_lo * _P64_2
-        h_lo, h_hi = p & _M64, ((p >> 64) + m_hi * _P64_2) & _M64
-        return _avalanche(h_lo), _avalanche(h_hi)
-    if n >= 4:
-        x = _r32(data, 0) + (_r32(data, n - 4) << 32)
-        keyed = x ^ (_r64(_SECRET, 16) ^ _r64(_SECRET, 24))
-        p = keyed * ((_P64_1 + (n << 2)) & _M64)
-        m_lo, m_hi = p & _M64, p >> 64
-        m_hi = (m_hi + (m_lo << 1)) & _M64
-        m_lo ^= m_hi >> 3
-        m_lo ^= m_lo >> 35
-        m_lo = (m_lo * _PMX2) & _M64
-        m_lo ^= m_lo >> 28
-        return m_lo, _avalanche(m_hi)
-    if n > 0:
-        c1, c2, c3 = data[0], data[n >> 1], data[n - 1]
-        lo = (c1 << 16) | (c2 << 24) | c3 | (n << 8)
-        swapped = int.from_bytes(lo.to_bytes(4, "little"), "big")
-        hi = ((swapped << 13) | (swapped >> 19)) & 0xFFFFFFFF
-        flip_lo = _r32(_SECRET, 0) ^ _r32(_SECRET, 4)
-        flip_hi = _r32(_SECRET, 8) ^ _r32(_SECRET, 12)
-        return _avalanche64(lo ^ flip_lo), _avalanche64(hi ^ flip_hi)
-    return _avalanche64(_r64(_SECRET, 64) ^ _r64(_SECRET, 72)), _avalanche64(_r64(_SECRET, 80) ^ _r64(_SECRET, 88))
-
-
-def _accumulate512(acc: list[int], data: bytes, i: int, s: int) -> None:
-    for lane in range(8):
-        value = _r64(data, i + 8 * lane)
-        key = value ^ _r64(_SECRET, s + 8 * lane)
-        acc[lane ^ 1] = (acc[lane ^ 1] + value) & _M64
-        acc[lane] = (acc[lane] + (key & 0xFFFFFFFF) * (key >> 32)) & _M64
-
-
-def _xxh3_long(data: bytes, n: int) -> tuple[int, int]:
-    acc = [_P32_3, _P64_1, _P64_2, _P64_3, _P64_4, _P32_2, _P64_5, _P32_1]
-    stripes_per_block = (len(_SECRET) - 64) // 8
-    block = 64 * stripes_per_block
-    blocks = (n - 1) // block
-    for b in range(blocks):
-        for k in range(stripes_per_block):
-            _accumulate512(acc, data, b * block + 64 * k, 8 * k)
-        for lane in range(8):
-            a = acc[lane]
-            a ^= a >> 47
-            a ^= _r64(_SECRET, len(_SECRET) - 64 + 8 * lane)
-            acc[lane] = (a * _P32_1) & _M64
-    for k in range(((n - 1) - block * blocks) // 64):
-        _accumulate512(acc, data, blocks * block + 64 * k, 8 * k)
-    _accumulate512(acc, data, n - 64, len(_SECRET) - 64 - 7)
-
-    def merge(s: int, start: int) -> int:
-        total = start
-        for k in range(4):
-            total += _fold(acc[2 * k] ^ _r64(_SECRET, s + 16 * k), acc[2 * k + 1] ^ _r64(_SECRET, s + 16 * k + 8))
-        return _avalanche(total & _M64)
-
-    return merge(11, (n * _P64_1) & _M64), merge(len(_SECRET) - 64 - 11, ~(n * _P64_2) & _M64)
-
-
 def xxh3_128(data: bytes) -> tuple[int, int]:
-    """XXH3-128 (seed 0) of ``data`` → ``(low64, high64)``."""
-    data = bytes(data)
-    n = len(data)
-    if n <= 16:
-        return _xxh3_short(data, n)
-    if n <= 240:
-        acc = [(n * _P64_1) & _M64, 0]
-        if n <= 128:
-            for k in range((n - 1) // 32, -1, -1):  # 17..128: the pairs from the middle outwards
-                _mix32(acc, data, 16 * k, n - 16 * (k + 1), 32 * k)
-            return _finish_mid(acc, n)
-        for k in range(4):
-            _mix32(acc, data, 32 * k, 32 * k + 16, 32 * k)
-        acc = [_avalanche(acc[0]), _avalanche(acc[1])]
-        for k in range(4, n // 32):
-            _mix32(acc, data, 32 * k, 32 * k + 16, 3 + 32 * (k - 4))
-        _mix32(acc, data, n - 16, n - 32, 136 - 17 - 16)
-        return _finish_mid(acc, n)
-    return _xxh3_long(data, n)
+    """XXH3-128 (xxHash 0.8, seed 0; rmw_zenoh's simplified_xxhash3.cpp) of ``data`` → ``(low64, high64)``."""
+    import xxhash
+
+    value = xxhash.xxh3_128_intdigest(bytes(data))
+    return value & 0xFFFF_FFFF_FFFF_FFFF, value >> 64
 
 
 # -- payloads ---------------------------------------------------------------------------------
@@ -514,16 +389,19 @@ def objects_message(
     for estimate in sorted(objects, key=lambda o: o.distance_m):
         r = float((radius_m or {}).get(estimate.label, 0.0) or 0.0)
         r = r if math.isfinite(r) and r > 0 else 0.0
-        position = t["geometry_msgs/msg/Point"](x=float(estimate.forward_m), y=-float(estimate.lateral_m), z=r)
-        pose = t["geometry_msgs/msg/Pose"](position=position, orientation=quaternion)
+        size = t["geometry_msgs/msg/Vector3"](x=2 * r, y=2 * r, z=2 * r)
+        class_id, z, orientation = str(estimate.label), r, quaternion
+        if estimate.label == "marker" and hasattr(estimate, "marker_id"):
+            class_id, z, orientation, size = _marker_pose(estimate, t)
+        position = t["geometry_msgs/msg/Point"](x=float(estimate.forward_m), y=-float(estimate.lateral_m), z=z)
+        pose = t["geometry_msgs/msg/Pose"](position=position, orientation=orientation)
         hypothesis = t["vision_msgs/msg/ObjectHypothesis"](
-            class_id=str(estimate.label), score=min(1.0, max(0.0, float(estimate.confidence)))
+            class_id=class_id, score=min(1.0, max(0.0, float(estimate.confidence)))
         )
         result = t["vision_msgs/msg/ObjectHypothesisWithPose"](
             hypothesis=hypothesis,
             pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36, np.float64)),
         )
-        size = t["geometry_msgs/msg/Vector3"](x=2 * r, y=2 * r, z=2 * r)
         detections.append(
             t["vision_msgs/msg/Detection3D"](
                 header=header,
@@ -534,3 +412,46 @@ def objects_message(
         )
     message = t[DETECTION_3D_ARRAY](header=header, detections=detections)
     return bytes(store.serialize_cdr(message, DETECTION_3D_ARRAY))
+
+
+def _marker_pose(estimate, t):
+    """A marker's ``class_id`` (``marker:<id>``), centre height (m; 0 without a floor), orientation
+    (a turn of −yaw_rad about z, REP 103's counter-clockwise: identity when it faces the robot
+    squarely, its face's normal along −x) and bbox size (0 thick, its printed side square; 0 unknown)."""
+    half = -0.5 * float(estimate.yaw_rad)
+    orientation = t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))
+    side = float(estimate.side_m or 0.0)
+    size = t["geometry_msgs/msg/Vector3"](x=0.0, y=side, z=side)
+    return f"marker:{int(estimate.marker_id)}", float(estimate.height_m or 0.0), orientation, size
+
+
+_POINT_FIELDS = (("x", 0), ("y", 4), ("z", 8))
+_FLOAT32 = 7  # sensor_msgs/msg/PointField FLOAT32
+
+
+def points_message(points: np.ndarray, stamp_ns: int, frame_id: str) -> bytes:
+    """``sensor_msgs/msg/PointCloud2`` CDR bytes of ``points`` ((N, 3) metres in ``frame_id``).
+
+    One row (``height`` 1, ``width`` N), fields x, y, z float32 at offsets 0, 4, 8 (``point_step``
+    12), little endian, ``is_dense`` (no NaN: only measured points are sent). Header stamp =
+    ``stamp_ns`` (capture time, UNIX ns).
+    """
+    pts = np.ascontiguousarray(points, dtype="<f4")
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3), got shape {pts.shape}")
+    store = typestore()
+    t = store.types
+    fields = [t["sensor_msgs/msg/PointField"](name=n, offset=o, datatype=_FLOAT32, count=1) for n, o in _POINT_FIELDS]
+    n = int(pts.shape[0])
+    message = t[POINT_CLOUD2](
+        header=_header(stamp_ns, frame_id),
+        height=1,
+        width=n,
+        fields=fields,
+        is_bigendian=False,
+        point_step=12,
+        row_step=12 * n,
+        data=pts.view(np.uint8).reshape(-1),
+        is_dense=True,
+    )
+    return bytes(store.serialize_cdr(message, POINT_CLOUD2))
