@@ -29,6 +29,7 @@ from typing import Any, Iterable
 
 from service.core.config_markers import MarkerProblem, MarkersConfig
 from service.core.config_ros2 import Ros2Config
+from service.core.config_sections import MotionConfig, SimConfig, _opt
 from service.core.errors import ConfigError
 
 __all__ = [
@@ -37,6 +38,7 @@ __all__ = [
     "Config",
     "DetectConfig",
     "FoxgloveConfig",
+    "MotionConfig",
     "ObstaclesConfig",
     "RecordConfig",
     "Ros2Config",
@@ -64,13 +66,6 @@ DEFAULT_ZENOH_LISTEN = "tcp/0.0.0.0:7447"
 
 _ROBOT_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # one Zenoh key chunk: no '/', '*', '$', '?', '#'
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|serial)/.+")
-
-
-def _opt(default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MISSING, **checks: Any):
-    """A field with validation metadata: ``min``, ``max`` (inclusive), ``choices``, ``check``."""
-    if factory is not dataclasses.MISSING:
-        return field(default_factory=factory, metadata=checks)
-    return field(default=default, metadata=checks)
 
 
 _PORTED = ("tcp", "udp", "tls", "quic", "ws")  # protocols whose address is host:port
@@ -257,15 +252,6 @@ class RigConfig:
 
 
 @dataclass(frozen=True)
-class SimConfig:
-    """The simulated rig of ``sim:`` sources (service/sim/rig.py)."""
-
-    seed: int = _opt(0, min=0, max=2**31 - 1)
-    balls: int = _opt(2, min=0, max=16)  # moving balls (all must fit in the view)
-    noise: bool = True  # webcam degradation (noise, blur, JPEG)
-
-
-@dataclass(frozen=True)
 class FoxgloveConfig:
     """The Foxglove live view: a WebSocket server (service/io/foxglove_view.py)."""
 
@@ -292,6 +278,7 @@ class Config:
     calibration: str = ""  # a calibration file ("" = none; the sim brings its own)
     table: str = ""  # an adapted-scale table file ("" = none)
     stereo: StereoConfig = _opt(factory=StereoConfig)
+    motion: MotionConfig = _opt(factory=MotionConfig)
     detect: DetectConfig = _opt(factory=DetectConfig)
     sectors: SectorsConfig = _opt(factory=SectorsConfig)
     rig: RigConfig = _opt(factory=RigConfig)
@@ -398,7 +385,7 @@ def _check(value: Any, meta: typing.Mapping[str, Any], key: str) -> None:
 
 def _build(cls: type, data: dict, prefix: str) -> Any:
     hints = typing.get_type_hints(cls)
-    names = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
+    names = {f.name: f for f in dataclasses.fields(cls) if not (cls is Config and f.name == "source")}
     for name in data:
         if name not in names:
             full = f"{prefix}.{name}" if prefix else name
@@ -440,6 +427,8 @@ def _cross_checks(config: Config) -> None:
             f"must be a ROS name token with ros2.enabled (letters, digits and _, not starting with a digit; "
             f"it names /<robot_id>/ranging/scan), got {_describe(config.robot_id)}",
         )
+    if config.motion.twist_topic and (config.motion.source != "zenoh" or not config.ros2.enabled):
+        raise _Invalid("motion.twist_topic", 'needs motion.source = "zenoh" and ros2.enabled = true')
     labels = [k.label for k in config.detect.colours]
     for i, klass in enumerate(config.detect.colours):
         key = f"detect.colours.{i}"
@@ -518,7 +507,8 @@ def _merge(base: dict, layer: dict) -> dict:
 def to_dict(config: Any) -> Any:
     """The config as plain TOML-like data (tuples → lists, None kept); inverse of the loader."""
     if dataclasses.is_dataclass(config):
-        return {f.name: to_dict(getattr(config, f.name)) for f in dataclasses.fields(config) if f.name != "source"}
+        skip = "source" if isinstance(config, Config) else None  # where it came from, not a key
+        return {f.name: to_dict(getattr(config, f.name)) for f in dataclasses.fields(config) if f.name != skip}
     if isinstance(config, tuple):
         return [to_dict(v) for v in config]
     return config

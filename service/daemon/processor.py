@@ -33,6 +33,7 @@ from service.daemon import query
 from service.daemon.colour_counts import ColourCounts, expected_radius_px, implied_radius_cm
 from service.daemon.floor_watch import FloorWatch
 from service.daemon.markers import UNSCANNED, MarkerStage
+from service.daemon.motion import MotionSettings, SkewCompensation, motion_status
 from service.daemon.tracker import Tracker
 from service.detect import colour as detect_mod
 from service.detect import obstacles as detect_obstacles
@@ -138,6 +139,7 @@ class FrameProcessor:
         floor_estimate: bool = True,
         floor_moved_height_cm: float = 4.0,
         floor_moved_angle_deg: float = 1.5,
+        motion: MotionSettings | None = None,  # the motion over the skew removed: `service.daemon.motion` (None: off)
         markers: dict | None = None,  # fiducial markers: `service.daemon.markers.MarkerStage`'s options (None: off)
     ) -> None:
         self.calibration = calibration
@@ -205,6 +207,7 @@ class FrameProcessor:
         self.row_compensation_px = 0.0  # applied to the right view's maps
         self._right_maps = None
         self._pairs_since_row_check = None
+        self.motion = None if motion is None else SkewCompensation(motion, self.rect, (self.width, self.height))
 
     @property
     def geometry(self):
@@ -227,9 +230,9 @@ class FrameProcessor:
                 self.sector_first, self.sector_step = sectors.sector_layout(g, self.shape, self.sector_count)
 
     def status(self) -> dict:
-        """The processor's parts of the status message: ``floor`` (`FloorWatch.status`) and
-        ``colours`` (`ColourCounts.status`)."""
-        return {"floor": self.floor.status(), "colours": self.colour_counts.status()}
+        """The processor's parts of the status message: ``floor`` (`FloorWatch.status`), ``colours``
+        (`ColourCounts.status`) and, [motion] on, ``motion`` (`SkewCompensation.status_part`)."""
+        return {"floor": self.floor.status(), "colours": self.colour_counts.status(), **motion_status(self.motion)}
 
     # -- set-up -----------------------------------------------------------------------------
 
@@ -266,6 +269,7 @@ class FrameProcessor:
             right_grey = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
         else:
             left_grey, right_grey = left, right
+        right, right_grey = SkewCompensation.applied(self.motion, pair, left_grey, right, right_grey, self.geometry)
         t1 = time.perf_counter()
         dense, grid, near, step, half = self._disparity(left_grey, right_grey)
         self._watch_rows(left_grey, right_grey, grid, step, half)
@@ -277,7 +281,8 @@ class FrameProcessor:
         if self.floor.update(pu, pv, pd):
             self._sector_layout()
         geometry = self.floor.geometry
-        near_cells = self._too_close_cells(near, step, half)
+        limits = dict(shape=self.shape, max_disparity=self.max_disparity)  # of the too-close blocks
+        near_cells = obstacles_mod.too_close_cells(near, step, half, geometry=geometry, **limits)
         t_floor = time.perf_counter()
 
         self.colour_counts.start()
@@ -302,11 +307,11 @@ class FrameProcessor:
                     settings=self.obstacle_settings,
                 )
             points, labels = obstacles_mod.subset(points, surface), labels[surface]
-        near_inputs = self._too_close_objects(near_cells, step, half) if self.obstacles else []
+        near_inputs = obstacles_mod.too_close_objects(near_cells, step, half, **limits) if self.obstacles else []
         marks = self.markers.detect(left_grey, right_grey)
         t3 = time.perf_counter()
 
-        estimates = self._estimates(inputs, near_inputs, found, marks)
+        estimates = SkewCompensation.flagged(self.motion, self._estimates(inputs, near_inputs, found, marks))
         scan = self._sector_scan(points, labels, near_cells, step, half, estimates)
         t4 = time.perf_counter()
         result = FrameResult(
@@ -507,18 +512,6 @@ class FrameProcessor:
         if hi > lo and c1 > c0:
             cv2.cvtColor(right[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
         return buf
-
-    # -- too-close blocks (service.daemon.obstacles) --------------------------------------------
-
-    def _too_close_cells(self, near: np.ndarray, step: int, half: int) -> tuple[np.ndarray, np.ndarray]:
-        return obstacles_mod.too_close_cells(
-            near, step, half, geometry=self.geometry, shape=self.shape, max_disparity=self.max_disparity
-        )
-
-    def _too_close_objects(
-        self, cells: tuple[np.ndarray, np.ndarray], step: int, half: int
-    ) -> list[fusion.ObjectInputs]:
-        return obstacles_mod.too_close_objects(cells, step, half, shape=self.shape, max_disparity=self.max_disparity)
 
     # -- estimates and the sector scan ----------------------------------------------------------
 
