@@ -283,7 +283,7 @@ def format_status(robot: str, message: Any) -> str:
     if not isinstance(message, dict):
         return f"{robot} status: (not a map)"
     fields = [f"fps={_num(message.get('fps'))}"] if "fps" in message else []
-    for key in ("latency_ms", "skew_ms"):
+    for key in ("latency_ms", "skew_ms", "motion_px_s", "skew_compensation_px"):
         if message.get(key) is not None:
             fields.append(f"{key}={_num(message.get(key))}")
     for key in ("cameras", "serial", "zenoh"):
@@ -379,6 +379,11 @@ class ListenView:
                 f"{_num(status.get('fps'))} fps",
                 latency,
                 f"skew {_num(status.get('skew_ms'))} ms",
+                *(
+                    [f"turn {_num(status.get('motion_px_s'))} px/s → {_num(status.get('skew_compensation_px'))} px"]
+                    if status.get("motion_px_s") is not None
+                    else []
+                ),
                 f"pairs {counters.get('frames', '?')}",
                 f"dropped {counters.get('dropped', '?')}",
             ]

@@ -299,6 +299,9 @@ _DEMO_LAYER: dict[str, Any] = {
     "serial": {"url": ""},
     # the sim is the paper's rig (f = 586 px, B = 16 cm): at 320 px wide it measures from 0.59 m
     "stereo": {"min_range_m": 0.6},
+    # the simulated robot turns now and then, its two free-running cameras 10 ms apart, so that the
+    # live view shows the motion compensation at work (issue 18; 0 and 0 give a still, synchronised rig)
+    "sim": {"turn_rate_rad_s": 1.5, "skew_ms": 10.0},
 }
 
 _AUTO_KEYS = {"fps", "exposure", "gain", "white_balance"}  # "auto" in TOML → None

@@ -164,7 +164,8 @@ def test_serve_demo_end_to_end(tmp_path):
     assert stop_s < 2.0, f"took {stop_s:.2f} s to stop"
     # Zenoh: objects with exactly the documented keys, truth with matching seq
     assert len(got["objects"]) >= 60, f"{len(got['objects'])} objects messages"
-    msg = next(m for m in got["objects"] if m["objects"])
+    # (a pair whose motion is not known yet, the first, is flagged: `motion_flagged` only when set)
+    msg = next(m for m in got["objects"] if m["objects"] and not any("motion_flagged" in o for o in m["objects"]))
     assert set(msg) == {"seq", "frame", "stamp_ns", "objects"}
     assert set(msg["objects"][0]) == OBJECT_KEYS
     truth_by_seq = {t["seq"]: t for t in got["sim/truth"]}

@@ -49,3 +49,14 @@ def test_the_commands_table_lists_every_serve_option():
     serve = _subparsers(build_parser()).choices["serve"]
     options = [o for a in serve._actions for o in a.option_strings if o.startswith("--") and o != "--help"]
     assert options and all(f"[{o}" in row for o in options), (options, row)
+
+
+def test_the_status_line_shows_the_turn_and_its_compensation():
+    """`ranging listen` on a turning robot: the motion over the skew next to the skew (issue 18)."""
+    from service.cli.tools import format_status
+
+    still = {"state": "ok", "fps": 30.0, "skew_ms": 0.0, "counters": {"frames": 3}}
+    assert format_status("robot1", still) == "robot1 status ok fps=30.0 skew_ms=0.0 frames=3"
+    turning = dict(still, skew_ms=10.0, motion_px_s=-441.5, skew_compensation_px=-4.415)
+    line = format_status("robot1", turning)
+    assert "skew_ms=10.0 motion_px_s=-441.5 skew_compensation_px=-4.4 frames=3" in line
