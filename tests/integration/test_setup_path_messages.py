@@ -46,7 +46,7 @@ def test_an_even_window_in_a_file_names_the_file(tmp_path):
 @pytest.mark.system
 def test_the_unknown_key_list_does_not_offer_demo():
     line = fk.one_clear_error(fk.run_cli(["serve", "--set", "foo=4", "--duration", "1"]))
-    known = "calibration, cameras, detect, foxglove, record, rig, robot_id,"
+    known = "calibration, cameras, detect, foxglove, motion, record, rig, robot_id,"
     assert line.startswith(f"ranging: error: foo: unknown key (known here: {known}")
     assert "demo" not in line and line.endswith("(--set foo=4)")
 
