@@ -91,7 +91,13 @@ def _query(router, parameters: str):
     return out
 
 
+# The fuzzing and the check after it share the module's service: under pytest-xdist (make test) both
+# run on one worker, in file order.
+RANGE_QUERY_GROUP = pytest.mark.xdist_group("range_query_fuzz")
+
+
 @pytest.mark.system
+@RANGE_QUERY_GROUP
 @settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck))
 @given(parameters=PARAMETERS)
 def test_range_query_with_garbage_parameters(service, parameters):
@@ -111,6 +117,7 @@ def test_range_query_with_garbage_parameters(service, parameters):
 
 
 @pytest.mark.system
+@RANGE_QUERY_GROUP
 def test_service_survived_the_queries(service):
     """Runs after the fuzzing (file order): alive, still publishing at its rate, queries answered."""
     assert len(service["replies"]) >= 50
