@@ -18,15 +18,20 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/ranging serve --demo
 
+# Bytecode is cached even where PYTHONDONTWRITEBYTECODE is set: without it every run rewrites and
+# compiles the test modules again (~5 s of CPU a worker) and every `ranging` process the tests
+# start compiles the project's modules (~0.15 s each, ~200 of them).
+TEST_ENV := PYTHONDONTWRITEBYTECODE=
+
 # The whole suite, the CI gate (.ci/run), on both cores (pytest-xdist; the tests use free ports
 # and their own temporary folders, so they run side by side and beside `make demo`).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -rs -n 2 --dist loadgroup
+	$(TEST_ENV) $(BIN)/python -m pytest -q -rs -n 2 --dist loadgroup
 
 # The inner loop, on both cores: everything but the tests that start real processes (marker
 # `system`) and the accuracy sweeps over many rendered rigs (marker `slow`); `make test` runs those.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -rs -m "not system and not slow" -n 2 --dist loadgroup
+	$(TEST_ENV) $(BIN)/python -m pytest -q -rs -m "not system and not slow" -n 2 --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check $(LINT_PATHS)
