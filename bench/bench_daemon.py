@@ -6,10 +6,13 @@ Prints: objects messages/s received on Zenoh, pairs dropped (the status counters
 capture→publish latency (median / p95, from its status messages: monotonic capture stamp to after
 the publish calls), the distance error of the balls against the sim's truth (matched by seq),
 CPU of the daemon process (% of one core, from /proc/PID/stat) and its RSS (from
-/proc/PID/status). Targets (issue 4): ≥ 25 msg/s at 30 fps with no dropped pair, latency median
-≤ 10 ms, error median ≤ 2 %, CPU ≤ 30 % of one core, RSS ≤ 200 MB. The CPU figure includes the
-simulator rendering the frames in the same process. Timings depend on the machine's load: the
-same run also reports the time of one OpenCV StereoBM call on a demo frame for scale.
+/proc/PID/status). Targets (issue 4, tightened by issue 20): ≥ 25 msg/s at 30 fps with no dropped
+pair, latency median ≤ 5 ms, error median ≤ 0.6 %, CPU ≤ 12 % of one core, RSS ≤ 130 MB. The CPU
+figure includes the simulator serving the frames in the same process. Timings depend on the
+machine's load, so the budget is also printed in a form that travels: "StereoBM calls a pair",
+the daemon's CPU per pair (its /proc CPU over the window / the pairs its status counted) divided
+by one OpenCV StereoBM(13) 320×240/64 call on a rendered textured floor pair, timed in this
+process by thread CPU time, warm, best of batches taken every second during the same window.
 
 Start-up: the demo is started twice, first with an empty cache folder (``XDG_CACHE_HOME``: the
 sim's floor table and backgrounds are built, and its 20 s loop is rendered once in worker
@@ -62,6 +65,61 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
+def floor_pair() -> tuple[np.ndarray, np.ndarray]:
+    """The reference pair of "StereoBM calls a pair": a textured floor rendered at 320×240 (grey)."""
+    import cv2
+
+    from service.sim.render import Floor, render, stereo_rig
+
+    cams = stereo_rig(f_px=293.0, baseline_cm=16.0, camera_height_cm=30.0, pitch_deg=20.0)
+    views = [render(cam, [Floor(seed=1)], supersample=2) for cam in cams]
+    return tuple(cv2.cvtColor(v, cv2.COLOR_BGR2GRAY) for v in views)
+
+
+class StereoBMClock:
+    """One OpenCV StereoBM(13) 320×240/64 call, CPU time of this thread (`time.thread_time`),
+    warm, best of batches taken while the daemon is measured (``start``/``stop``: one batch every
+    ``period_s``, so the batches see the load the daemon sees)."""
+
+    def __init__(self, pair, *, batch: int = 10, period_s: float = 1.0) -> None:
+        import cv2
+
+        cv2.setNumThreads(1)  # one core, like the daemon's figures
+        self.left, self.right = pair
+        self.bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
+        for _ in range(3):  # warm: buffers allocated, code paged in
+            self.bm.compute(self.left, self.right)
+        self.batch, self.period_s = batch, period_s
+        self.batches: list[float] = []  # s per call of each batch
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def measure_batch(self) -> float:
+        t = time.thread_time()
+        for _ in range(self.batch):
+            self.bm.compute(self.left, self.right)
+        per_call = (time.thread_time() - t) / self.batch
+        self.batches.append(per_call)
+        return per_call
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self.measure_batch()
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        if not self.batches:
+            self.measure_batch()
+
+    @property
+    def best_ms(self) -> float:
+        return 1e3 * min(self.batches)
+
+
 def _cpu_breakdown(n: int = 60) -> dict:
     """CPU ms per frame (process time, this process) of the demo's parts, with StereoBM for scale.
 
@@ -92,13 +150,8 @@ def _cpu_breakdown(n: int = 60) -> dict:
     t = time.process_time()
     daemon.run(install_signals=False)  # closes the daemon's parts when the pairs are through
     handle_ms = (done["t"] - t) / n * 1000
-    gl, gr = cv2.cvtColor(pairs[0][0], cv2.COLOR_BGR2GRAY), cv2.cvtColor(pairs[0][1], cv2.COLOR_BGR2GRAY)
-    bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
-    bm.compute(gl, gr)
-    t = time.process_time()
-    for _ in range(n):
-        bm.compute(gl, gr)
-    bm_ms = (time.process_time() - t) / n * 1000
+    clock = StereoBMClock(floor_pair())
+    bm_ms = 1e3 * min(clock.measure_batch() for _ in range(5))
     stages = {}
     for i, (left, right, _) in enumerate(pairs[:20]):
         for k, v in proc.process(StereoPair(left, right, 0, 0, i)).timings_ms.items():
@@ -263,6 +316,7 @@ def main() -> int:
         elapsed_ = time.monotonic() - t0
         return 100.0 * (_cpu_ticks(p_.pid) - cpu0) / tick / elapsed_, rss_, elapsed_
 
+    bm_clock = StereoBMClock(floor_pair())
     proc = cold_proc = None
     first_pass = None
     try:
@@ -281,7 +335,9 @@ def main() -> int:
         received["objects"].clear()
         received["status"].clear()
         recording["on"] = True
+        bm_clock.start()
         cpu_pct, rss, elapsed = window(proc, args.seconds)
+        bm_clock.stop()
         recording["on"] = False
         proc.send_signal(signal.SIGTERM)
         t_stop = time.monotonic()
@@ -297,6 +353,10 @@ def main() -> int:
         for s_ in subs:
             s_.undeclare()
         session.close()
+    timed = received["status"]
+    fps = None
+    if len(timed) > 1 and timed[-1][0] > timed[0][0]:
+        fps = (timed[-1][1]["counters"]["frames"] - timed[0][1]["counters"]["frames"]) / (timed[-1][0] - timed[0][0])
     received["status"] = [m for _, m in received["status"]]
 
     objects = received["objects"]
@@ -332,16 +392,25 @@ def main() -> int:
     if lat:
         print(
             f"latency ms        median {np.median(lat):.2f}, p95 {np.median(p95):.2f}   "
-            "(per-second status values, median over the window; target median <= 10)"
+            "(per-second status values, median over the window; target median <= 5)"
         )
     if errors:
         print(
             f"distance error %  median {np.median(errors):.2f}, p90 {np.percentile(errors, 90):.2f}   "
             f"over {len(errors)} ball sightings; "
-            f"found {found}/{total} ({100.0 * found / max(1, total):.1f} %) (target median <= 2)"
+            f"found {found}/{total} ({100.0 * found / max(1, total):.1f} %) (target median <= 0.6)"
         )
     print(f"ball sources      {sources}")
-    print(f"CPU               {cpu_pct:.1f} % of one core (daemon + in-process sim; target <= 30)")
+    print(f"CPU               {cpu_pct:.1f} % of one core (daemon + in-process sim; target <= 12)")
+    if fps:
+        per_pair_ms = 10.0 * cpu_pct / fps
+        print(
+            f"StereoBM calls a pair  {per_pair_ms / bm_clock.best_ms:.2f}   (the daemon's CPU per pair "
+            f"{per_pair_ms:.2f} ms at {fps:.1f} pairs/s / one StereoBM(13) 320x240/64 call on a floor pair, "
+            f"{bm_clock.best_ms:.2f} ms thread CPU, best of {len(bm_clock.batches)} batches of "
+            f"{bm_clock.batch} during the window; median batch "
+            f"{1e3 * float(np.median(bm_clock.batches)):.2f} ms; target <= 1.0)"
+        )
     if first_pass is not None:
         print(
             f"first run         CPU {first_pass:.1f} % of one core, RSS {max(cold_rss):.0f} MB max "
@@ -357,7 +426,7 @@ def main() -> int:
             f"{cams1.get('stored', 0)} read from the store at start; "
             f"frames rendered in the window: {rendered} (0: every frame decoded from the loop's JPEG)"
         )
-    print(f"RSS               {max(rss):.0f} MB max   (target <= 200)")
+    print(f"RSS               {max(rss):.0f} MB max   (target <= 130)")
     print(f"SIGTERM → exit    {stop_s:.2f} s, code {code}")
     for name, t in (("cold", cold), ("warm", warm)):
         print(
@@ -370,7 +439,8 @@ def main() -> int:
         f"CPU per frame     pipeline (process + publish) {cpu['pipeline']:.2f} ms = "
         f"{3 * cpu['pipeline']:.0f} % of a core "
         f"at 30 fps; OpenCV StereoBM 320x240/64 {cpu['bm']:.2f} ms in the same run (pipeline/BM = "
-        f"{cpu['pipeline'] / cpu['bm']:.2f}); rendering a sim pair {cpu['sim']:.2f} ms (done once per loop frame, in "
+        f"{cpu['pipeline'] / cpu['bm']:.2f}: thread CPU, best of 5 batches on the floor pair); "
+        f"rendering a sim pair {cpu['sim']:.2f} ms (done once per loop frame, in "
         f"worker processes at a first start, never while serving)"
     )
     print("pipeline stages   " + ", ".join(f"{k} {v:.2f} ms" for k, v in cpu["stages"].items()) + " (wall, median)")
