@@ -170,7 +170,9 @@ class CamerasConfig:
     exposure: float | None = _opt(None, min=1.0, max=100_000.0)  # V4L2 exposure_absolute, 100 µs units
     gain: float | None = _opt(None, min=0.0, max=10_000.0)  # V4L2 gain, the driver's units
     white_balance: float | None = _opt(None, min=1000.0, max=12_000.0)  # kelvin
-    fourcc: str = _opt("MJPG", choices=("MJPG", "YUYV"))
+    # yuyv (raw; Y plane = grey view), mjpg (decoded per pair), auto: YUYV where offered, else MJPG
+    format: str = _opt("auto", choices=("auto", "yuyv", "mjpg"))
+    fourcc: str = _opt("MJPG", choices=("MJPG", "YUYV"))  # older key: "YUYV" with format "auto" = "yuyv"
     # a v4l2 camera that has not opened for this long makes the source (and the status) "failed";
     # it is still retried. 0 = never fail, stay "degraded".
     fail_after_s: float = _opt(30.0, min=0.0, max=86_400.0)

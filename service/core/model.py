@@ -18,7 +18,9 @@ class StereoPair:
     time, UNIX ns (None: not known apart, both at ``stamp_ns``); ``truth``: the scene's true
     objects (sim only);
     ``encoded``: the two views as the source delivered them (JPEG bytes) when it had them, so a
-    recording keeps exactly what the pipeline saw instead of encoding the pixels again.
+    recording keeps exactly what the pipeline saw instead of encoding the pixels again;
+    ``grey``: the two views' luma as delivered (a YUYV camera's Y plane, H×W uint8) when the
+    source had it, so the matcher's grey views need no colour conversion.
     """
 
     left: np.ndarray
@@ -31,6 +33,7 @@ class StereoPair:
     right_ns: int | None = None
     truth: tuple["TruthObject", ...] | None = None
     encoded: tuple[bytes, bytes] | None = field(default=None, repr=False, compare=False)
+    grey: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,8 @@ per class: `service.daemon.colour_counts`), separate obstacles from the block gr
 the floor (`service.daemon.obstacles`), stereo/table fusion, the sector scan of the same points;
 the ``range`` query is answered on the latest result.
 
-Hot path: one colour conversion per view (grey for the matcher, HSV of the left view for the
+Hot path: one colour conversion per view (grey for the matcher — none when the camera delivered
+its Y plane and the rig needs no rectification —, HSV of the left view for the
 colour classes; the right view's HSV only in the rectangle the balls' epipolar strips cover), maps
 computed once; the floor's disparity and rays are computed at the matched blocks only (the
 estimated floor changes, an H×W table would be rebuilt each time); the rim match, the floor-table
@@ -257,7 +258,9 @@ class FrameProcessor:
         t0 = time.perf_counter()
         left, right = self._rectify(pair)
         colour = left.ndim == 3
-        if colour:
+        if colour and pair.grey is not None and left is pair.left and right is pair.right:
+            left_grey, right_grey = pair.grey  # the camera's Y planes (YUYV), the views unrectified (identity)
+        elif colour:
             left_grey = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY)
             right_grey = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
         else:

@@ -38,8 +38,34 @@ def _as_bytes(view) -> bytes:
     return view if isinstance(view, bytes) else np.asarray(view, np.uint8).tobytes()
 
 
-def _encode_views(left: np.ndarray, right: np.ndarray, quality: int) -> tuple[bytes, bytes] | None:
-    """Both views as JPEG at ``quality`` (None when OpenCV cannot encode them)."""
+YUYV_MAX_PIXELS = 640 * 480  # the sim offers YUYV up to this size at up to 30 fps, as UVC webcams do
+YUYV_MAX_FPS = 30.0
+
+
+def offers_yuyv(width: int, height: int, fps: float | None) -> bool:
+    """Whether the sim's camera delivers YUYV at this size and rate (``cameras.format = "auto"``)."""
+    return width * height <= YUYV_MAX_PIXELS and (fps is None or fps <= YUYV_MAX_FPS)
+
+
+def to_yuyv(image: np.ndarray) -> bytes:
+    """A BGR view as a YUYV camera delivers it (4:2:2, two bytes a pixel: Y U Y V ...)."""
+    return cv2.cvtColor(image, cv2.COLOR_BGR2YUV_YUYV).tobytes()
+
+
+def from_yuyv(data, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(BGR view, its Y plane) of a YUYV buffer; None when the size does not match."""
+    raw = np.frombuffer(data, np.uint8)
+    if raw.size != 2 * width * height:
+        return None
+    yuyv = raw.reshape(height, width, 2)
+    return cv2.cvtColor(yuyv, cv2.COLOR_YUV2BGR_YUYV), cv2.extractChannel(yuyv, 0)
+
+
+def _encode_views(left: np.ndarray, right: np.ndarray, quality: int | str) -> tuple[bytes, bytes] | None:
+    """Both views as JPEG at ``quality``, or as YUYV (``quality == "yuyv"``); None when OpenCV
+    cannot encode them."""
+    if quality == "yuyv":
+        return to_yuyv(left), to_yuyv(right)
     params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
     ok_l, jl = cv2.imencode(".jpg", left, params)
     ok_r, jr = cv2.imencode(".jpg", right, params)
@@ -58,7 +84,7 @@ def _prerender_worker(conn, rig_type, rig_args: dict, store, quality: int, indic
                 left, right, _ = rig.pair(j)
                 views = _encode_views(left, right, quality)
                 if views is None:
-                    raise CameraError(f"sim loop frame {j}: JPEG encoding failed")
+                    raise CameraError(f"sim loop frame {j}: encoding failed")
                 batch.append((j, *views))
             conn.send(("frames", batch))
         conn.send(("done", None))
@@ -78,7 +104,9 @@ class SimSource:
     loop frame is rendered once and kept as two JPEG images at ``cache_quality`` (what a UVC
     webcam delivers in MJPG mode); later passes only decode them, which is much cheaper than
     rendering. Counters ``rendered`` and ``cached`` say which. ``cache_quality`` None: render
-    every frame.
+    every frame. ``pixel_format = "yuyv"``: the loop is kept as YUYV instead (what a UVC webcam
+    delivers uncompressed), served as the BGR view plus its Y plane (``StereoPair.grey``): nothing
+    is decoded per pair.
 
     ``store`` (default: the rig's ``background_store``) keeps the whole loop between runs: an
     object with ``load_arrays(key, prefix=...)`` and ``save_arrays(key, arrays, prefix=...)``
@@ -107,6 +135,7 @@ class SimSource:
         cache_quality: int | None = 90,
         store: Any = "rig",
         prerender: bool | int = False,
+        pixel_format: str = "jpeg",
     ):
         if not hasattr(sim, "pair"):
             raise CameraError("sim: the rig object has no pair(index) method")
@@ -129,7 +158,11 @@ class SimSource:
             raise ValueError(f"cache_quality must be an integer 1-100 or None, got {cache_quality!r}")
         loop = getattr(sim, "loop_frames", None)
         self._loop = int(loop) if cache_quality is not None and isinstance(loop, (int, np.integer)) and loop > 0 else 0
+        if pixel_format not in ("jpeg", "yuyv"):
+            raise ValueError(f"pixel_format must be 'jpeg' or 'yuyv', got {pixel_format!r}")
+        self.pixel_format = pixel_format
         self._quality = None if cache_quality is None else int(cache_quality)
+        self._encoding = "yuyv" if pixel_format == "yuyv" else self._quality  # what _encode_views makes
         self._cache: dict[
             int, tuple[Any, Any, Any]
         ] = {}  # loop index -> (left JPEG, right JPEG, truth); bytes or uint8 arrays
@@ -146,7 +179,9 @@ class SimSource:
             and hasattr(store, "save_arrays")
         )
         self._store = store if usable else None
-        self._store_key = f"{key}|jpeg{self._quality}|{width}x{height}" if usable else ""
+        kind = "yuyv" if pixel_format == "yuyv" else f"jpeg{self._quality}"
+        self._store_key = f"{key}|{kind}|{width}x{height}" if usable else ""
+        self._blob = "yuyv" if pixel_format == "yuyv" else "jpeg"  # the stored array's name
         self._complete = False  # every loop frame held
         self._saver: threading.Thread | None = None
         self._reader = None  # the stored loop's images, read when due (StoredBytes)
@@ -166,7 +201,7 @@ class SimSource:
 
         t0 = time.monotonic()
         context = multiprocessing.get_context("spawn")
-        args = (type(self.sim), self.sim.rebuild_args, self._store, self._quality)
+        args = (type(self.sim), self.sim.rebuild_args, self._store, self._encoding)
         log.info(
             "sim: rendering its %d-frame loop once in %d processes (first start; later starts read it)",
             self._loop,
@@ -235,7 +270,7 @@ class SimSource:
         the file and each is read when due (the page cache holds the loop, not this process)."""
         prefix = self._STORE_PREFIX
         reader = (
-            self._store.open_bytes(self._store_key, "jpeg", prefix=prefix)
+            self._store.open_bytes(self._store_key, self._blob, prefix=prefix)
             if hasattr(self._store, "open_bytes")
             else None
         )
@@ -247,7 +282,7 @@ class SimSource:
         try:
             offsets = data["offsets"]
             if reader is None:
-                blob = data["jpeg"]
+                blob = data[self._blob]
                 if blob.dtype != np.uint8 or blob.ndim != 1:
                     raise ValueError("the images are not a byte array")
             size = reader.size if reader is not None else blob.size
@@ -291,7 +326,7 @@ class SimSource:
             try:
                 store.save_arrays(
                     key,
-                    {"jpeg": np.frombuffer(b"".join(views), np.uint8), "offsets": offsets},
+                    {self._blob: np.frombuffer(b"".join(views), np.uint8), "offsets": offsets},
                     prefix=self._STORE_PREFIX,
                 )
             except Exception as exc:  # a cache: the frames are still served from memory
@@ -300,32 +335,35 @@ class SimSource:
         self._saver = threading.Thread(target=save, name="sim-loop-store", daemon=True)
         self._saver.start()
 
-    def _pair(self, k: int) -> tuple[np.ndarray, np.ndarray, Any, tuple[bytes, bytes] | None]:
+    def _pair(self, k: int) -> tuple[np.ndarray, np.ndarray, Any, tuple[bytes, bytes] | None, Any]:
         """Frame ``k``: from the loop cache when held, else rendered (and kept when periodic);
-        with its two JPEG views when the pixels are their decoding."""
+        with its two stored views when the pixels are their decoding, and the Y planes (YUYV)."""
         if not self._loop:
             self._counts["rendered"] += 1
-            return (*self.sim.pair(k), None)
+            left, right, truth = self.sim.pair(k)
+            if self.pixel_format == "yuyv" and left.shape == right.shape == (self.size[1], self.size[0], 3):
+                left, right, grey = self._decode((to_yuyv(left), to_yuyv(right)))  # as the camera delivers it
+                return left, right, truth, None, grey
+            return left, right, truth, None, None
         j = k % self._loop
         held = self._cache.get(j)
         if held is not None:
             try:
                 encoded = (_as_bytes(self._jpeg(held[0])), _as_bytes(self._jpeg(held[1])))
-                left = cv2.imdecode(np.frombuffer(encoded[0], np.uint8), cv2.IMREAD_COLOR)
-                right = cv2.imdecode(np.frombuffer(encoded[1], np.uint8), cv2.IMREAD_COLOR)
+                left, right, grey = self._decode(encoded)
             except OSError as exc:  # the stored file went away or cannot be read: render instead
                 log.warning("sim loop frame %d unreadable (%s): rendering it again", j, exc)
                 left = right = None
             if left is not None and right is not None:
                 self._counts["cached"] += 1
-                return left, right, held[2], encoded
+                return left, right, held[2], encoded, grey
             log.warning("sim loop frame %d does not decode: rendering it again", j)
             del self._cache[j]
         left, right, truth = self.sim.pair(k)
         self._counts["rendered"] += 1
-        views = _encode_views(left, right, self._quality)
+        views = _encode_views(left, right, self._encoding)
         if views is None:
-            return left, right, truth, None
+            return left, right, truth, None, None
         # what the pipeline sees is the same on every pass: the decoded JPEG
         self._cache[j] = (*views, truth)
         if len(self._cache) == self._loop and not self._complete:  # the first pass is over
@@ -333,12 +371,20 @@ class SimSource:
             if self._store is not None:
                 self._save_loop()
             release_free_memory()  # the render pass's temporaries (~90 MB glibc would keep: RSS)
-        return (
-            cv2.imdecode(np.frombuffer(views[0], np.uint8), cv2.IMREAD_COLOR),
-            cv2.imdecode(np.frombuffer(views[1], np.uint8), cv2.IMREAD_COLOR),
-            truth,
-            views,
-        )
+        left, right, grey = self._decode(views)
+        return left, right, truth, views, grey
+
+    def _decode(self, views: tuple[bytes, bytes]) -> tuple[Any, Any, Any]:
+        """(left, right, grey) of two stored views: JPEG decoded (grey None), or YUYV converted
+        (grey: its Y planes); None views when they do not decode."""
+        if self.pixel_format == "yuyv":
+            got = [from_yuyv(v, *self.size) for v in views]
+            if got[0] is None or got[1] is None:
+                return None, None, None
+            return got[0][0], got[1][0], (got[0][1], got[1][1])
+        left = cv2.imdecode(np.frombuffer(views[0], np.uint8), cv2.IMREAD_COLOR)
+        right = cv2.imdecode(np.frombuffer(views[1], np.uint8), cv2.IMREAD_COLOR)
+        return left, right, None
 
     def read(self, timeout_s: float) -> StereoPair | None:
         """The next simulated pair when due (None when not due within ``timeout_s``)."""
@@ -362,7 +408,7 @@ class SimSource:
                     self._counts["skipped"] += latest - k
                     k = int(latest)
             self._next = k + 1
-            left, right, truth, encoded = self._pair(k)
+            left, right, truth, encoded, grey = self._pair(k)
             if (left.shape[1], left.shape[0]) != self.size or left.shape[:2] != right.shape[:2]:
                 self._counts["wrong_size"] += 1
                 self._last_drop_ns = now
@@ -386,7 +432,8 @@ class SimSource:
                 frame=k,
                 skew_ns=0,
                 truth=_truth_tuple(truth),
-                encoded=encoded,
+                encoded=encoded if self.pixel_format == "jpeg" else None,
+                grey=grey,
             )
 
     def status(self) -> dict:

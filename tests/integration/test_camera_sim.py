@@ -307,3 +307,54 @@ def test_sim_prerender_failing_in_the_workers_falls_back_to_rendering_on_demand(
     source.close()
     assert source.status()["rendered"] == 6 and source.status()["cached"] == 1
     assert all(p is not None and p.left.shape == (240, 320, 3) for p in pairs)
+
+
+def test_sim_yuyv_serves_the_y_plane_and_stores_the_loop_uncompressed(tmp_path):
+    """``pixel_format="yuyv"``: the loop kept as a YUYV camera delivers it (two bytes a pixel);
+    each pair carries its BGR views and their Y planes (``StereoPair.grey``), nothing decoded."""
+    import cv2
+
+    from service.sim.cache import BackgroundCache
+    from service.sim.source import to_yuyv
+
+    store = BackgroundCache(tmp_path)
+    rig = SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3, background_store=store)
+    source = SimSource(rig, fps=0, prerender=2, pixel_format="yuyv")
+    assert source.status()["prerendered"] == 6 and source.status()["rendered"] == 0
+    pairs = [source.read(1.0) for _ in range(7)]
+    assert source.status()["cached"] == 7 and source.status()["rendered"] == 0
+    left, right, truth = SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3).pair(2)
+    p = pairs[2]
+    assert p.truth == tuple(truth) and p.encoded is None
+    for view, rendered, y in ((p.left, left, p.grey[0]), (p.right, right, p.grey[1])):
+        assert view.shape == (240, 320, 3) and y.shape == (240, 320) and y.dtype == np.uint8
+        expected_y = np.frombuffer(to_yuyv(rendered), np.uint8).reshape(240, 320, 2)[:, :, 0]
+        assert np.array_equal(y, expected_y)  # the camera's luma, exactly
+        grey = cv2.cvtColor(rendered, cv2.COLOR_BGR2GRAY).astype(float)
+        assert np.abs(y - (16.0 + 219.0 / 255.0 * grey)).max() <= 2  # BT.601 video range, as webcams send
+        assert np.abs(view.astype(int) - rendered).mean() < 2.0  # 4:2:2 chroma: close to the render
+    assert np.array_equal(pairs[6].grey[0], pairs[0].grey[0])  # the loop again
+    (stored,) = tmp_path.glob("sim_loop_*.npz")
+    with np.load(stored) as data:
+        assert "yuyv" in data.files and data["yuyv"].size == 6 * 2 * 2 * 320 * 240
+    again = SimSource(
+        SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3, background_store=store), fps=0, pixel_format="yuyv"
+    )
+    assert again.status()["stored"] == 6
+    assert np.array_equal(again.read(1.0).grey[1], pairs[0].grey[1])
+    # the JPEG loop of the same rig is another entry: not mistaken for this one
+    jpeg = SimSource(SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3, background_store=store), fps=0)
+    assert jpeg.status()["stored"] == 0 and jpeg.read(1.0).grey is None
+    with pytest.raises(ValueError, match="pixel_format"):
+        SimSource(rig, pixel_format="nv12")
+
+
+def test_sim_camera_format_auto_is_yuyv_where_a_webcam_offers_it():
+    from service.io.cameras.sim import pixel_format
+
+    assert pixel_format(CamerasConfig(left="sim:")) == "yuyv"  # 320x240, 30 fps
+    assert pixel_format(CamerasConfig(left="sim:", format="mjpg")) == "mjpg"
+    assert pixel_format(CamerasConfig(left="sim:", width=1280, height=720)) == "mjpg"
+    assert pixel_format(CamerasConfig(left="sim:", fps=60.0)) == "mjpg"
+    assert pixel_format(CamerasConfig(left="sim:", width=1280, height=720, format="yuyv")) == "yuyv"
+    assert pixel_format(CamerasConfig(left="sim:", fourcc="YUYV", width=1280, height=720)) == "yuyv"

@@ -304,3 +304,90 @@ def test_lock_controls_reports_what_the_driver_holds():
         "white_balance": "auto",
     }
     assert cap.values[cv2.CAP_PROP_AUTO_EXPOSURE] == 3 and cap.values[cv2.CAP_PROP_AUTO_WB] == 1
+
+
+class YuyvDriverCapture:
+    """A real capture (an MJPG file) behind a driver that offers YUYV up to ``yuyv_fps``: the
+    format, size and rate asked are read back as a UVC driver reports them, and with
+    ``CAP_PROP_CONVERT_RGB`` off ``retrieve()`` gives the raw YUYV buffer (1 × 2·W·H bytes, as
+    OpenCV's V4L2 backend does)."""
+
+    def __init__(self, path, yuyv_fps):
+        self.cap = cv2.VideoCapture(path)
+        self.yuyv_fps = yuyv_fps
+        self.props = {cv2.CAP_PROP_CONVERT_RGB: 1.0}
+
+    def isOpened(self):
+        return self.cap.isOpened()
+
+    def set(self, prop, value):
+        self.props[prop] = value
+        return True
+
+    def get(self, prop):
+        yuyv = self.props.get(cv2.CAP_PROP_FOURCC) == cv2.VideoWriter_fourcc(*"YUYV")
+        if prop == cv2.CAP_PROP_FPS:
+            return min(self.props.get(prop, 30.0), self.yuyv_fps) if yuyv else self.props.get(prop, 30.0)
+        return self.props.get(prop, 0.0)
+
+    def grab(self):
+        return self.cap.grab()
+
+    def retrieve(self):
+        ok, image = self.cap.retrieve()
+        raw = self.props.get(cv2.CAP_PROP_FOURCC) == cv2.VideoWriter_fourcc(*"YUYV")
+        if ok and raw and not self.props[cv2.CAP_PROP_CONVERT_RGB]:
+            return ok, cv2.cvtColor(image, cv2.COLOR_BGR2YUV_YUYV).reshape(1, -1)
+        return ok, image
+
+    def release(self):
+        self.cap.release()
+
+
+@pytest.mark.parametrize(
+    ("pixel_format", "yuyv_fps", "raw"),
+    [("auto", 30.0, True), ("auto", 10.0, False), ("yuyv", 10.0, True), ("mjpg", 30.0, False)],
+)
+def test_pixel_format_yuyv_gives_the_y_plane_and_auto_falls_back_to_mjpg(tmp_path, pixel_format, yuyv_fps, raw):
+    """``cameras.format``: YUYV kept raw (the BGR view converted, the Y plane as ``grey``);
+    ``auto`` takes MJPG when the driver gives YUYV only at a lower rate than asked."""
+    from service.sim.render import Floor, render, stereo_rig
+
+    views = [
+        tuple(render(cam, [Floor(seed=k)], supersample=1) for cam in stereo_rig(f_px=293.0, baseline_cm=16.0))
+        for k in range(2)
+    ]  # rendered textured floors
+    left = write_mjpg_video(tmp_path / "left.avi", [left_view for left_view, _ in views])
+    right = write_mjpg_video(tmp_path / "right.avi", [right_view for _, right_view in views])
+    source = V4L2Source(
+        str(left),
+        str(right),
+        max_skew_ms=1000.0,
+        pixel_format=pixel_format,
+        capture_factory=lambda d: YuyvDriverCapture(d, yuyv_fps),
+    )
+    try:
+        pair = source.read(5.0)
+        assert pair is not None, source.status()
+        status = source.status()
+        assert status["format_left"] == status["format_right"] == ("YUYV" if raw else "MJPG")
+        assert pair.left.shape == pair.right.shape == (240, 320, 3)
+        if raw:
+            for view, y in zip((pair.left, pair.right), pair.grey):
+                assert y.shape == (240, 320) and y.dtype == "uint8"
+                again = cv2.cvtColor(view, cv2.COLOR_BGR2YUV_YUYV)[:, :, 0]  # the view is the buffer's colour
+                assert abs(again.astype(int) - y).mean() < 1.5
+        else:
+            assert pair.grey is None
+    finally:
+        source.close()
+
+
+def test_camera_format_is_a_checked_config_key():
+    from service.core.config import load_config
+    from service.core.errors import ConfigError
+
+    assert load_config(None, ["cameras.format=yuyv"]).cameras.format == "yuyv"
+    assert load_config(None, []).cameras.format == "auto"
+    with pytest.raises(ConfigError, match="cameras.format"):
+        load_config(None, ["cameras.format=nv12"])

@@ -3,7 +3,9 @@
 The rig (`service.sim.rig.SimRig`, built by `service.sim.build.make_sim_rig` unless the caller
 passes one) is played by `service.sim.source.SimSource` at ``cameras.fps`` (None = 30), paced on
 the monotonic clock without drift, truth attached (``StereoPair.truth``); its loop is rendered
-once in worker processes at a first start and stored in the user's cache folder.
+once in worker processes at a first start and stored in the user's cache folder. It serves its
+frames as a camera of ``cameras.format`` would: YUYV (``auto``: up to 640×480 at 30 fps, as most
+UVC webcams) or MJPG (JPEG, decoded per pair).
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from __future__ import annotations
 from service.core.config import CamerasConfig, SimConfig
 from service.core.errors import CameraError
 from service.io.cameras.base import DEFAULT_FPS
-from service.sim.source import SimSource
+from service.sim.source import SimSource, offers_yuyv
 
 __all__ = ["URL_FORM", "SimSource", "open_source"]
 
@@ -30,4 +32,22 @@ def _make_sim(sim_config: SimConfig, width: int, height: int, fps: float | None)
 def open_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig | None = None) -> SimSource:
     """``sim`` (anything with ``pair(index) -> (left, right, truth)``) or the rig of ``sim_config``."""
     rig = sim if sim is not None else _make_sim(sim_config or SimConfig(), config.width, config.height, config.fps)
-    return SimSource(rig, fps=config.fps, width=config.width, height=config.height, prerender=True)
+    return SimSource(
+        rig,
+        fps=config.fps,
+        width=config.width,
+        height=config.height,
+        prerender=True,
+        pixel_format="yuyv" if pixel_format(config) == "yuyv" else "jpeg",
+    )
+
+
+def pixel_format(config: CamerasConfig) -> str:
+    """``yuyv`` or ``mjpg``: what the sim's camera delivers for ``cameras.format`` (and the older
+    ``cameras.fourcc``)."""
+    fmt = config.format
+    if fmt == "auto" and getattr(config, "fourcc", "MJPG") == "YUYV":
+        fmt = "yuyv"
+    if fmt == "auto":
+        fmt = "yuyv" if offers_yuyv(config.width, config.height, config.fps) else "mjpg"
+    return fmt

@@ -1,6 +1,8 @@
 """``v4l2:/dev/...``: two UVC webcams as a frame source (``cameras.left`` and ``cameras.right``).
 
-Through OpenCV's V4L2 backend, MJPG requested explicitly, buffer size 1, paired ``grab()`` on
+Through OpenCV's V4L2 backend, the pixel format of ``cameras.format`` requested explicitly (YUYV:
+the raw buffer kept, its Y plane the matcher's grey view, nothing decoded; ``auto``: YUYV when the
+driver gives it at the size and rate asked, else MJPG), buffer size 1, paired ``grab()`` on
 both then ``retrieve()``; every pair carries its capture time (UNIX ns and monotonic ns, the mean
 of the two grabs) and its skew ``|t_grab_left - t_grab_right|``. Capture runs in a thread; a
 camera that vanishes makes the source ``degraded``, it is reopened with backoff and the pairs
@@ -23,6 +25,7 @@ from service.core.config import CamerasConfig, SimConfig
 from service.core.errors import CameraError
 from service.core.model import StereoPair
 from service.io.cameras.base import DEFAULT_FPS, check_timeout, strip_scheme
+from service.sim.source import from_yuyv
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +93,7 @@ class V4L2Source:
         white_balance: float | None = None,
         gain: float | None = None,
         fourcc: str = "MJPG",
+        pixel_format: str | None = None,
         max_backoff_s: float = 5.0,
         read_timeout_ms: int = 1000,
         fail_after_s: float = 30.0,
@@ -109,7 +113,11 @@ class V4L2Source:
             "left": {},
             "right": {},
         }  # per camera: control -> "locked …" / "auto" / "refused …"
-        self.fourcc = fourcc
+        # pixel_format "auto" | "yuyv" | "mjpg" (None: from the older fourcc)
+        self.pixel_format = pixel_format or ("yuyv" if fourcc == "YUYV" else "mjpg")
+        self.fourcc = "MJPG" if self.pixel_format == "mjpg" else "YUYV"
+        self._raw = {"left": False, "right": False}  # per camera: delivering raw YUYV
+        self._formats = {"left": "", "right": ""}  # per camera: the fourcc the driver gives (status)
         self.max_backoff_s = max_backoff_s
         self.read_timeout_ms = read_timeout_ms
         if not fail_after_s >= 0:
@@ -145,22 +153,19 @@ class V4L2Source:
             cap = self._factory(device)
             if cap is None or not cap.isOpened():
                 raise CameraError(f"{device}: cannot open")
+            self._negotiate(cap, device)
             return cap
         cap = cv2.VideoCapture(device, cv2.CAP_V4L2)
         if not cap.isOpened():
             cap.release()
             raise CameraError(f"{device}: cannot open with V4L2")
-        # MJPG first: the format decides which sizes and rates the driver offers
-        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.fourcc))
-        cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.size[0])
-        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.size[1])
-        cap.set(cv2.CAP_PROP_FPS, self.fps)
+        fourcc = self._negotiate(cap, device)  # the format first: it decides the sizes and rates offered
+        side = "left" if device == self.devices[0] else "right"
         cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # the newest frame, not a queue of old ones
         # a hung camera should fail the grab; where the backend ignores this, the stall is still
         # reported ("degraded" after STALL_S) and the systemd watchdog restarts the service
         cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, self.read_timeout_ms)
         controls = lock_controls(cap, exposure=self.exposure, gain=self.gain, white_balance=self.white_balance)
-        side = "left" if device == self.devices[0] else "right"
         self._controls[side] = controls
         refused = {k: v for k, v in controls.items() if v.startswith("refused")}
         if refused:
@@ -171,11 +176,34 @@ class V4L2Source:
                 ", ".join(f"{k} ({v})" for k, v in refused.items()),
             )
         got = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
-        code = int(cap.get(cv2.CAP_PROP_FOURCC))
-        got_fourcc = "".join(chr((code >> 8 * i) & 0xFF) for i in range(4))
-        if got != self.size or got_fourcc != self.fourcc:
-            log.warning("%s: asked %dx%d %s, driver gives %dx%d %s", device, *self.size, self.fourcc, *got, got_fourcc)
+        if got != self.size or (fourcc != self.fourcc and self.pixel_format != "auto"):
+            log.warning("%s: asked %dx%d %s, driver gives %dx%d %s", device, *self.size, self.fourcc, *got, fourcc)
         return cap
+
+    def _negotiate(self, cap, device: str) -> str:
+        """Set the pixel format (``auto``: YUYV, else MJPG when YUYV is not offered at the size
+        and rate); with YUYV the raw buffer is kept (no conversion by OpenCV). The fourcc given."""
+        side = "left" if device == self.devices[0] else "right"
+        fourcc = self._set_format(cap, self.fourcc)
+        if fourcc != "YUYV" and self.pixel_format == "auto":
+            fourcc = self._set_format(cap, "MJPG")  # not offered at this size and rate
+        self._raw[side] = fourcc == "YUYV" and bool(cap.set(cv2.CAP_PROP_CONVERT_RGB, 0))
+        self._formats[side] = ("YUYV" if self._raw[side] else fourcc) or "?"
+        return fourcc
+
+    def _set_format(self, cap, fourcc: str) -> str:
+        """Ask ``fourcc`` at the configured size and rate; the fourcc the driver then gives
+        ("" when it gives a lower rate than asked: what ``auto`` takes as "not offered")."""
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.size[0])
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.size[1])
+        cap.set(cv2.CAP_PROP_FPS, self.fps)
+        code = int(cap.get(cv2.CAP_PROP_FOURCC))
+        got = "".join(chr((code >> 8 * i) & 0xFF) for i in range(4))
+        rate = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        if self.pixel_format == "auto" and got == "YUYV" and 0 < rate < self.fps - 0.5:
+            return ""
+        return got
 
     def _open(self) -> tuple[cv2.VideoCapture, cv2.VideoCapture]:
         """Both cameras, or CameraError naming each one that cannot open (both if both)."""
@@ -262,6 +290,17 @@ class V4L2Source:
                 self._counts["grab_failures"] += 1
                 self._set_state("degraded", "retrieve failed; reopening")
                 return
+            grey = None
+            if self._raw["left"] or self._raw["right"]:  # raw YUYV: the BGR view and its Y plane
+                views = [
+                    from_yuyv(img, *self.size) if self._raw[s] else (img, None)
+                    for s, img in (("left", img_l), ("right", img_r))
+                ]
+                if views[0] is None or views[1] is None:
+                    self._counts["wrong_size"] += 1
+                    continue
+                (img_l, y_l), (img_r, y_r) = views
+                grey = (y_l, y_r) if y_l is not None and y_r is not None else None
             skew = abs(t_l - t_r)
             self._skew_ms = skew / 1e6
             if skew > self.max_skew_ns:
@@ -274,7 +313,13 @@ class V4L2Source:
                 )
                 continue
             pair = StereoPair(
-                img_l, img_r, stamp_ns=(t_l + t_r) // 2, mono_ns=(m_l + m_r) // 2, frame=self._frame, skew_ns=skew
+                img_l,
+                img_r,
+                stamp_ns=(t_l + t_r) // 2,
+                mono_ns=(m_l + m_r) // 2,
+                frame=self._frame,
+                skew_ns=skew,
+                grey=grey,
             )
             self._frame += 1
             with self._cond:
@@ -325,6 +370,8 @@ class V4L2Source:
                 "right": self._sides["right"],
                 "controls_left": _controls_text(self._controls["left"]),
                 "controls_right": _controls_text(self._controls["right"]),
+                "format_left": self._formats["left"],
+                "format_right": self._formats["right"],
                 "skew_ms": round(self._skew_ms, 3),
                 **self._counts,
             }
@@ -356,5 +403,6 @@ def open_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig | None
         white_balance=config.white_balance,
         gain=config.gain,
         fourcc=config.fourcc,
+        pixel_format=config.format if config.format != "auto" or config.fourcc != "YUYV" else "yuyv",
         fail_after_s=config.fail_after_s,
     )
