@@ -23,10 +23,14 @@ def cache_dir() -> Path:
     return Path(base) / "ranging"
 
 
-def make_sim_rig(sim_config, *, width: int, height: int, fps: float | None, cache: bool = True):
+def make_sim_rig(
+    sim_config, *, width: int, height: int, fps: float | None, cache: bool = True, pixel_format: str = "mjpg"
+):
     """The simulated rig (`service.sim.rig.SimRig`) of ``sim_config`` (`service.core.config.SimConfig`).
 
     ``cache``: keep its rendered backgrounds in the user's cache folder (start-up time).
+    ``pixel_format``: the camera's (`service.sim.source.camera_format`): a YUYV camera's frames
+    carry no MJPEG artefacts.
     """
     from service.sim.rig import SimRig
 
@@ -37,6 +41,7 @@ def make_sim_rig(sim_config, *, width: int, height: int, fps: float | None, cach
         width=width,
         height=height,
         fps=fps if fps else 30.0,
+        jpeg_quality=None if pixel_format == "yuyv" else 75,
         background_store=BackgroundCache(cache_dir()) if cache else None,
     )
     release_free_memory()  # rendering the backgrounds freed ~100 MB that glibc would keep (RSS)
@@ -46,7 +51,11 @@ def make_sim_rig(sim_config, *, width: int, height: int, fps: float | None, cach
 def make_sim(config, *, cache: bool = True):
     """The demo's simulated rig from ``config.sim`` and ``config.cameras``."""
     cams = config.cameras
-    return make_sim_rig(config.sim, width=cams.width, height=cams.height, fps=cams.fps, cache=cache)
+    from service.sim.source import camera_format
+
+    return make_sim_rig(
+        config.sim, width=cams.width, height=cams.height, fps=cams.fps, cache=cache, pixel_format=camera_format(cams)
+    )
 
 
 def sim_table(sim, *, cache: bool = True):

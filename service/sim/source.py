@@ -20,6 +20,7 @@ import numpy as np
 from service.core.errors import CameraError
 from service.core.memory import release_free_memory
 from service.core.model import StereoPair, TruthObject
+from service.core.yuyv import from_yuyv, to_yuyv
 from service.sim.pacing import DEFAULT_FPS, Pacer, check_timeout
 
 log = logging.getLogger(__name__)
@@ -47,18 +48,15 @@ def offers_yuyv(width: int, height: int, fps: float | None) -> bool:
     return width * height <= YUYV_MAX_PIXELS and (fps is None or fps <= YUYV_MAX_FPS)
 
 
-def to_yuyv(image: np.ndarray) -> bytes:
-    """A BGR view as a YUYV camera delivers it (4:2:2, two bytes a pixel: Y U Y V ...)."""
-    return cv2.cvtColor(image, cv2.COLOR_BGR2YUV_YUYV).tobytes()
-
-
-def from_yuyv(data, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """(BGR view, its Y plane) of a YUYV buffer; None when the size does not match."""
-    raw = np.frombuffer(data, np.uint8)
-    if raw.size != 2 * width * height:
-        return None
-    yuyv = raw.reshape(height, width, 2)
-    return cv2.cvtColor(yuyv, cv2.COLOR_YUV2BGR_YUYV), cv2.extractChannel(yuyv, 0)
+def camera_format(cameras) -> str:
+    """``yuyv`` or ``mjpg``: what the sim's camera delivers for ``cameras.format`` (a
+    `service.core.config.CamerasConfig`; the older ``cameras.fourcc = "YUYV"`` counts as yuyv)."""
+    fmt = cameras.format
+    if fmt == "auto" and cameras.fourcc == "YUYV":
+        fmt = "yuyv"
+    if fmt == "auto":
+        fmt = "yuyv" if offers_yuyv(cameras.width, cameras.height, cameras.fps) else "mjpg"
+    return fmt
 
 
 def _encode_views(left: np.ndarray, right: np.ndarray, quality: int | str) -> tuple[bytes, bytes] | None:

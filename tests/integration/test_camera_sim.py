@@ -314,8 +314,8 @@ def test_sim_yuyv_serves_the_y_plane_and_stores_the_loop_uncompressed(tmp_path):
     each pair carries its BGR views and their Y planes (``StereoPair.grey``), nothing decoded."""
     import cv2
 
+    from service.core.yuyv import to_yuyv
     from service.sim.cache import BackgroundCache
-    from service.sim.source import to_yuyv
 
     store = BackgroundCache(tmp_path)
     rig = SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3, background_store=store)
@@ -350,7 +350,7 @@ def test_sim_yuyv_serves_the_y_plane_and_stores_the_loop_uncompressed(tmp_path):
 
 
 def test_sim_camera_format_auto_is_yuyv_where_a_webcam_offers_it():
-    from service.io.cameras.sim import pixel_format
+    from service.sim.source import camera_format as pixel_format
 
     assert pixel_format(CamerasConfig(left="sim:")) == "yuyv"  # 320x240, 30 fps
     assert pixel_format(CamerasConfig(left="sim:", format="mjpg")) == "mjpg"

@@ -13,41 +13,38 @@ from __future__ import annotations
 from service.core.config import CamerasConfig, SimConfig
 from service.core.errors import CameraError
 from service.io.cameras.base import DEFAULT_FPS
-from service.sim.source import SimSource, offers_yuyv
+from service.sim.source import SimSource, camera_format
 
 __all__ = ["URL_FORM", "SimSource", "open_source"]
 
 URL_FORM = "sim:"
 
 
-def _make_sim(sim_config: SimConfig, width: int, height: int, fps: float | None):
+def _make_sim(sim_config: SimConfig, config: CamerasConfig):
     from service.sim.build import make_sim_rig
 
+    fps = config.fps if config.fps else DEFAULT_FPS
     try:
-        return make_sim_rig(sim_config, width=width, height=height, fps=fps if fps else DEFAULT_FPS, cache=False)
+        return make_sim_rig(
+            sim_config,
+            width=config.width,
+            height=config.height,
+            fps=fps,
+            cache=False,
+            pixel_format=camera_format(config),
+        )
     except ValueError as exc:  # e.g. more balls than fit in the view
         raise CameraError(f"sim: {exc}") from None
 
 
 def open_source(config: CamerasConfig, *, sim=None, sim_config: SimConfig | None = None) -> SimSource:
     """``sim`` (anything with ``pair(index) -> (left, right, truth)``) or the rig of ``sim_config``."""
-    rig = sim if sim is not None else _make_sim(sim_config or SimConfig(), config.width, config.height, config.fps)
+    rig = sim if sim is not None else _make_sim(sim_config or SimConfig(), config)
     return SimSource(
         rig,
         fps=config.fps,
         width=config.width,
         height=config.height,
         prerender=True,
-        pixel_format="yuyv" if pixel_format(config) == "yuyv" else "jpeg",
+        pixel_format="yuyv" if camera_format(config) == "yuyv" else "jpeg",
     )
-
-
-def pixel_format(config: CamerasConfig) -> str:
-    """``yuyv`` or ``mjpg``: what the sim's camera delivers for ``cameras.format`` (and the older
-    ``cameras.fourcc``)."""
-    fmt = config.format
-    if fmt == "auto" and getattr(config, "fourcc", "MJPG") == "YUYV":
-        fmt = "yuyv"
-    if fmt == "auto":
-        fmt = "yuyv" if offers_yuyv(config.width, config.height, config.fps) else "mjpg"
-    return fmt

@@ -24,8 +24,8 @@ import cv2
 from service.core.config import CamerasConfig, SimConfig
 from service.core.errors import CameraError
 from service.core.model import StereoPair
+from service.core.yuyv import from_yuyv
 from service.io.cameras.base import DEFAULT_FPS, check_timeout, strip_scheme
-from service.sim.source import from_yuyv
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,27 @@
+"""The YUYV (YUY2) camera format: what a UVC webcam delivers uncompressed, two bytes a pixel.
+
+`to_yuyv` makes it from a BGR view (the sim's camera); `from_yuyv` gives the BGR view (OpenCV's
+BT.601 conversion, chroma repeated over each pixel pair) and the Y plane, the matcher's grey view
+as it came. Nothing is decoded: both views of a 320×240 pair cost ≈ 0.15 ms against ≈ 0.7 ms to
+decode two JPEG views (bench/bench_frame_path.py).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def to_yuyv(image: np.ndarray) -> bytes:
+    """A BGR view (H×W×3 uint8, W even) as YUYV bytes (BT.601 video range)."""
+    return cv2.cvtColor(image, cv2.COLOR_BGR2YUV_YUYV).tobytes()
+
+
+def from_yuyv(data, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(BGR view, Y plane) of a YUYV buffer (bytes or any uint8 array of 2·W·H bytes); None
+    when its size does not match."""
+    raw = np.frombuffer(data, np.uint8) if not isinstance(data, np.ndarray) else np.ascontiguousarray(data).reshape(-1)
+    if raw.dtype != np.uint8 or raw.size != 2 * width * height or width % 2:
+        return None
+    yuyv = raw.reshape(height, width, 2)
+    return cv2.cvtColor(yuyv, cv2.COLOR_YUV2BGR_YUYV), cv2.extractChannel(yuyv, 0)
