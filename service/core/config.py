@@ -170,8 +170,7 @@ class CamerasConfig:
     exposure: float | None = _opt(None, min=1.0, max=100_000.0)  # V4L2 exposure_absolute, 100 µs units
     gain: float | None = _opt(None, min=0.0, max=10_000.0)  # V4L2 gain, the driver's units
     white_balance: float | None = _opt(None, min=1000.0, max=12_000.0)  # kelvin
-    # yuyv (raw; Y plane = grey view), mjpg (decoded per pair), auto: YUYV where offered, else MJPG
-    format: str = _opt("auto", choices=("auto", "yuyv", "mjpg"))
+    format: str = _opt("auto", choices=("auto", "yuyv", "mjpg"))  # auto: YUYV where offered, else MJPG
     fourcc: str = _opt("MJPG", choices=("MJPG", "YUYV"))  # older key: "YUYV" with format "auto" = "yuyv"
     # a v4l2 camera that has not opened for this long makes the source (and the status) "failed";
     # it is still retried. 0 = never fail, stay "degraded".
@@ -195,6 +194,7 @@ class StereoConfig:
     row_check_frames: int = _opt(30, min=0, max=100_000)  # 0: off
     row_error_max_px: float = _opt(1.0, min=0.1, max=10.0)
     row_compensation: bool = False  # shift the right view by the measured whole-row offset
+    temporal: bool = True  # CBMA searches near the previous pair's disparities where nothing changed
 
 
 @dataclass(frozen=True)

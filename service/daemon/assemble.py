@@ -46,6 +46,7 @@ class ProcessorSettings:
     sector_max_distance_cm: float
     floor_moved_height_cm: float
     floor_moved_angle_deg: float
+    temporal: bool = True  # CBMA: the previous pair's disparities narrow the search
     floor_source: str | None = None  # where Parts.geometry came from (table, mount, sim; None: none)
 
     def kwargs(self) -> dict:
@@ -344,6 +345,7 @@ def processor_settings(config, max_disparity: int) -> ProcessorSettings:
         stereo_options={"cost": cfg.stereo.cost} if cfg.stereo.method in CBMA_METHODS else None,
         row_check_frames=cfg.stereo.row_check_frames,
         row_compensation=cfg.stereo.row_compensation,
+        temporal=cfg.stereo.temporal,
         obstacles=cfg.detect.obstacles.enabled,
         obstacle_max_distance_cm=100.0 * cfg.detect.obstacles.max_distance_m,
         obstacle_min_area_px=cfg.detect.obstacles.min_area_px,

@@ -43,6 +43,7 @@ from service.fusion.depth import measure_roi
 from service.stereo import matcher as stereo
 from service.stereo.interpolation import measured_mask
 from service.stereo.rows import row_misalignment
+from service.stereo.temporal import TemporalState
 
 # Obstacle class id on the serial link; colour classes are numbered from 1 in config order.
 OBSTACLE_CLASS_ID = detect_mod.OBSTACLE_CLASS_ID
@@ -112,6 +113,8 @@ class FrameProcessor:
         Measure the rows' misalignment every this many pairs (0: never).
     row_compensation : bool
         Shift the right view's maps by the measured misalignment.
+    temporal : bool
+        CBMA near the previous pair's disparities where nothing changed (`service.stereo.temporal`).
     """
 
     def __init__(
@@ -138,6 +141,7 @@ class FrameProcessor:
         floor_estimate: bool = True,
         floor_moved_height_cm: float = 4.0,
         floor_moved_angle_deg: float = 1.5,
+        temporal: bool = True,
     ) -> None:
         self.calibration = calibration
         self.rect = calibration.rectification()
@@ -203,6 +207,7 @@ class FrameProcessor:
         self.row_compensation_px = 0.0  # applied to the right view's maps
         self._right_maps = None
         self._pairs_since_row_check = None
+        self.temporal = TemporalState() if temporal and method in CBMA_METHODS else None
 
     @property
     def geometry(self):
@@ -241,7 +246,8 @@ class FrameProcessor:
         rng = np.random.default_rng(0)
         left = cv2.GaussianBlur(rng.integers(0, 256, (self.height, self.width, 3), dtype=np.uint8), (5, 5), 1.0)
         right = np.roll(left, -4, axis=1)
-        result = self.process(StereoPair(left, right, 0, 0, 0))
+        for _ in range(1 if self.temporal is None else 2):  # a second pair: temporal CBMA's kernels
+            result = self.process(StereoPair(left, right, 0, 0, 0))
         self._query_map(result)  # the range query's kernels too (else loaded by the first query)
         self.latest = None
         self.tracker = Tracker()
@@ -250,6 +256,8 @@ class FrameProcessor:
         self.floor.reset()
         self._sector_layout()
         self.row_error_px, self._pairs_since_row_check = None, None  # the synthetic pair's rows say nothing
+        if self.temporal is not None:
+            self.temporal.reset()
 
     # -- per pair ---------------------------------------------------------------------------
 
@@ -258,8 +266,8 @@ class FrameProcessor:
         t0 = time.perf_counter()
         left, right = self._rectify(pair)
         colour = left.ndim == 3
-        if colour and pair.grey is not None and left is pair.left and right is pair.right:
-            left_grey, right_grey = pair.grey  # the camera's Y planes (YUYV), the views unrectified (identity)
+        if colour and pair.grey is not None and left is pair.left and right is pair.right:  # an identity rig
+            left_grey, right_grey = pair.grey  # the camera's Y planes (YUYV)
         elif colour:
             left_grey = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY)
             right_grey = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
@@ -276,7 +284,9 @@ class FrameProcessor:
         if self.floor.update(pu, pv, pd):
             self._sector_layout()
         geometry = self.floor.geometry
-        near_cells = self._too_close_cells(near, step, half)
+        near_cells = obstacles_mod.too_close_cells(
+            near, step, half, geometry=geometry, shape=self.shape, max_disparity=self.max_disparity
+        )
         t_floor = time.perf_counter()
 
         self.colour_counts.start()
@@ -301,7 +311,11 @@ class FrameProcessor:
                     settings=self.obstacle_settings,
                 )
             points, labels = obstacles_mod.subset(points, surface), labels[surface]
-        near_inputs = self._too_close_objects(near_cells, step, half) if self.obstacles else []
+        near_inputs = (
+            obstacles_mod.too_close_objects(near_cells, step, half, shape=self.shape, max_disparity=self.max_disparity)
+            if self.obstacles
+            else []
+        )
         t3 = time.perf_counter()
 
         estimates = self._estimates(inputs, near_inputs, found)
@@ -354,6 +368,7 @@ class FrameProcessor:
                 window=self.window,
                 adaptive=self.method == "cbma-adaptive",
                 keep=False,  # the map and the measured grid only: no copies of the other stages
+                temporal=self.temporal,
                 **self._hot_options,
             )
             return st.disparity, st.filtered, st.near, int(st.step), int(st.half)
@@ -505,18 +520,6 @@ class FrameProcessor:
         if hi > lo and c1 > c0:
             cv2.cvtColor(right[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
         return buf
-
-    # -- too-close blocks (service.daemon.obstacles) --------------------------------------------
-
-    def _too_close_cells(self, near: np.ndarray, step: int, half: int) -> tuple[np.ndarray, np.ndarray]:
-        return obstacles_mod.too_close_cells(
-            near, step, half, geometry=self.geometry, shape=self.shape, max_disparity=self.max_disparity
-        )
-
-    def _too_close_objects(
-        self, cells: tuple[np.ndarray, np.ndarray], step: int, half: int
-    ) -> list[fusion.ObjectInputs]:
-        return obstacles_mod.too_close_objects(cells, step, half, shape=self.shape, max_disparity=self.max_disparity)
 
     # -- estimates and the sector scan ----------------------------------------------------------
 

@@ -291,6 +291,7 @@ def cbma_stages(
     adaptive: bool = False,
     keep: bool = True,
     timings: dict | None = None,
+    temporal=None,
     **options,
 ) -> CbmaResult:
     """Run CBMA on validated grey views and return every stage (the daemon, tests, the benchmark).
@@ -306,6 +307,9 @@ def cbma_stages(
     keep : bool
         False: only the map, the too-close blocks, the layout and ``filtered`` (the daemon's fast
         path); the other stages are None.
+    temporal : service.stereo.temporal.TemporalState, optional
+        A stream's previous pair: blocks are searched near their previous disparities where
+        nothing changed (temporal CBMA; not with ``lr_check``). None: the single-pair matcher.
     timings : dict, optional
         Receives the CPU time (s, this thread) of the stages ``canny``, ``cost`` (the views'
         transform), ``sad``, ``interpolation`` (median, fill, bilinear/polynomial) and ``refine``.
@@ -362,33 +366,54 @@ def cbma_stages(
     # too-close look past the range: up to twice it (a target down to half the minimum range)
     beyond = min(2 * max_disparity, width - 1) if opts["near_check"] else 0
     ws = _WORKSPACE.get(height, width, max_disparity, nby, nbx, wide, beyond)
+    grey = (left, right)
     left, right = _cost_views(left, right, opts["cost"])
     if clock:
         t_cost = clock()
         timings["cost"] = t_cost - t1
         t1 = t_cost
     cv2.flip(right, 1, dst=ws.right_rev[:, :width])  # mirrored: the SAD loop over d reads forward
-    _cbma_blocks(
-        left,
-        ws.right_rev,
-        right,
-        edges,
-        half_of,
-        step,
-        max_disparity,
-        min_edges,
-        float(opts["uniqueness"]),
-        SUBPIXEL[opts["subpixel"]],
-        bool(opts["lr_check"]),
-        float(opts["lr_tolerance"]),
-        opts["cost"] != "sad",
-        beyond,
-        NEAR_CHECK_RATIO,
-        CLEAR_MATCH_RATIO,
-        ws.cost,
-        ws.cost_r,
-        ws.grid,
-    )
+
+    def full_search(halves: np.ndarray, out: np.ndarray) -> None:
+        _cbma_blocks(
+            left,
+            ws.right_rev,
+            right,
+            edges,
+            halves,
+            step,
+            max_disparity,
+            min_edges,
+            float(opts["uniqueness"]),
+            SUBPIXEL[opts["subpixel"]],
+            bool(opts["lr_check"]),
+            float(opts["lr_tolerance"]),
+            opts["cost"] != "sad",
+            beyond,
+            NEAR_CHECK_RATIO,
+            CLEAR_MATCH_RATIO,
+            ws.cost,
+            ws.cost_r,
+            out,
+        )
+
+    if temporal is None or opts["lr_check"]:
+        full_search(half_of, ws.grid)
+    else:  # near the previous pair's disparities where nothing changed (service.stereo.temporal)
+        temporal.match(
+            grey,
+            (left, right),
+            ws.right_rev,
+            half_of,
+            step,
+            max_disparity,
+            full_search,
+            uniqueness=float(opts["uniqueness"]),
+            subpixel=SUBPIXEL[opts["subpixel"]],
+            narrow=opts["cost"] != "sad",
+            cost=ws.cost,
+            out=ws.grid,
+        )
     near = np.isposinf(ws.grid)  # blocks whose cost still falls at the last disparity
     blocks = ws.grid
     if near.any():

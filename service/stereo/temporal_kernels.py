@@ -1,0 +1,175 @@
+"""Temporal CBMA's kernels (numba): each block searched only near its disparity in the previous
+pair (`service.stereo.temporal`, their one caller); the full search stays `sad_kernels._cbma_blocks`."""
+
+import numpy as np
+from numba import njit
+
+from service.stereo.sad_kernels import _block_costs, _block_costs_narrow, _pick
+
+
+@njit(cache=True)
+def _window_cost(left, right_rev, cx, cy, half, d0, d1, narrow, cost):
+    """The lowest SAD of the block at (cx, cy) over d = d0..d1-1 (costs left in ``cost[d0:d1]``)."""
+    if narrow:
+        _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost)
+    else:
+        _block_costs(left, right_rev, cx, cy, half, d0, d1, cost)
+    best = cost[d0]
+    for d in range(d0 + 1, d1):
+        best = min(best, cost[d])
+    return np.float32(best)
+
+
+@njit(cache=True)
+def _temporal_blocks(
+    left,
+    right_rev,
+    half_of,
+    step,
+    ndisp,
+    prev,
+    prev_cost,
+    changed_left,
+    changed_right,
+    margin,
+    poor_ratio,
+    recheck,
+    phase,
+    uniqueness,
+    subpixel,
+    narrow,
+    cost,
+    out,
+    out_cost,
+    full_halves,
+    counts,
+):
+    """Plan and run the narrow searches of one pair.
+
+    Per block (``half_of`` > 0): where the left view changed around it, or the right view where
+    its previous match lay, or it was too close (+inf): ``full_halves`` = its half window (the
+    caller's full search). Unchanged and unmatched before (NaN): NaN (kept), but one block in
+    ``recheck`` (those with (by·nbx + bx) mod ``recheck`` = ``phase``) is searched in full. Else d over the
+    interval its and its eight neighbours' previous disparities span, ± ``margin``: the picked
+    minimum (sub-pixel, uniqueness inside the interval) into ``out`` and its cost into
+    ``out_cost``; when the interval reaches the range's end or the image border, the minimum is
+    not unique or sits at the interval's lower end, or the cost rose above ``poor_ratio`` × the
+    previous one (plus two grey levels a pixel): the full search instead. ``counts`` += [full,
+    narrow, kept, fallback].
+    """
+    height, width = left.shape
+    nby, nbx = out.shape
+    half0 = (step - 1) // 2
+    for by in range(nby):
+        cy = half0 + by * step
+        for bx in range(nbx):
+            out[by, bx] = np.nan
+            out_cost[by, bx] = np.nan
+            full_halves[by, bx] = 0
+            half = half_of[by, bx]
+            if half <= 0:
+                continue
+            cx = half0 + bx * step
+            p = prev[by, bx]
+            changed = changed_left[by, bx]
+            if not changed and np.isfinite(p):
+                xr = int((cx - p) // step)
+                changed = changed_right[by, min(max(xr, 0), nbx - 1)]
+            if changed or np.isposinf(p) or (np.isnan(p) and (by * nbx + bx) % recheck == phase):
+                full_halves[by, bx] = half
+                counts[0] += 1
+                continue
+            if np.isnan(p):
+                counts[2] += 1
+                continue
+            lo = np.inf
+            hi = -np.inf
+            for dy in range(max(by - 1, 0), min(by + 2, nby)):
+                for dx in range(max(bx - 1, 0), min(bx + 2, nbx)):
+                    q = prev[dy, dx]
+                    if np.isfinite(q):
+                        lo = min(lo, q)
+                        hi = max(hi, q)
+            d0 = max(0, int(np.floor(lo)) - margin)
+            d1 = int(np.ceil(hi)) + margin + 1
+            counts[1] += 1
+            if (
+                d1 >= ndisp - 1
+                or d1 > cx - half + 1
+                or cy - half < 0
+                or cy + half >= height
+                or cx - half < 0
+                or cx + half >= width
+            ):
+                full_halves[by, bx] = half
+                counts[3] += 1
+                continue
+            best = _window_cost(left, right_rev, cx, cy, half, d0, d1, narrow, cost)
+            value = _pick(cost[d0:d1], d1 - d0, uniqueness, subpixel)
+            limit = poor_ratio * prev_cost[by, bx] + 2.0 * (2 * half + 1) * (2 * half + 1)
+            if not np.isfinite(value) or (value < 1.0 and d0 > 0) or best > limit:
+                full_halves[by, bx] = half
+                counts[3] += 1
+                continue
+            out[by, bx] = d0 + value
+            out_cost[by, bx] = best
+
+
+@njit(cache=True)
+def _merge_full(left, right_rev, step, full_halves, full_out, narrow, cost, out, out_cost):
+    """The full search's blocks (``full_halves`` > 0) into ``out``; every matched block's cost at
+    its disparity (the lowest over ±1 px) into ``out_cost`` where the narrow search left none."""
+    height, width = left.shape
+    nby, nbx = out.shape
+    half0 = (step - 1) // 2
+    for by in range(nby):
+        cy = half0 + by * step
+        for bx in range(nbx):
+            half = full_halves[by, bx]
+            if half > 0:
+                out[by, bx] = full_out[by, bx]
+            else:
+                half = 0
+            v = out[by, bx]
+            if not np.isfinite(v) or np.isfinite(out_cost[by, bx]):
+                continue
+            if half == 0:
+                continue
+            cx = half0 + bx * step
+            c = int(v + 0.5)
+            d0 = max(0, c - 1)
+            d1 = min(c + 2, cx - half + 1)
+            if d1 <= d0 or cy - half < 0 or cy + half >= height or cx - half < 0 or cx + half >= width:
+                continue
+            out_cost[by, bx] = _window_cost(left, right_rev, cx, cy, half, d0, d1, narrow, cost)
+
+
+@njit(cache=True)
+def _changed_cells(now, before, step, threshold, columns, out):
+    """out[by, bx] = True where the mean absolute difference of ``now`` and ``before`` over the
+    step×step cell (by, bx) or one of its eight neighbours exceeds ``threshold`` (grey levels);
+    ``columns``: a uint16 buffer of at least nbx·step values (a column's sum over a cell row)."""
+    nby, nbx = out.shape
+    n = nbx * step
+    limit = threshold * step * step
+    hit = np.zeros((nby, nbx), np.bool_)
+    for by in range(nby):
+        col = columns[:n]
+        col[:] = 0
+        for y in range(by * step, (by + 1) * step):
+            a = now[y, :n]
+            b = before[y, :n]
+            for x in range(n):  # uint8 |a - b| summed in uint16: vectorises
+                col[x] += np.uint16(max(a[x], b[x]) - min(a[x], b[x]))
+        for bx in range(nbx):
+            total = 0
+            for x in range(bx * step, (bx + 1) * step):
+                total += np.int64(col[x])
+            hit[by, bx] = total > limit
+    for by in range(nby):
+        for bx in range(nbx):
+            any_hit = False
+            for dy in range(max(by - 1, 0), min(by + 2, nby)):
+                for dx in range(max(bx - 1, 0), min(bx + 2, nbx)):
+                    any_hit = any_hit or hit[dy, dx]
+            out[by, bx] = any_hit
