@@ -4,9 +4,10 @@ disparity in the previous pair (and its neighbours') instead of over the whole r
 `TemporalState` holds the previous pair (its grey views, the block grid, each block's cost) and
 plans each pair's search (`service.stereo.matcher.cbma_stages` with ``temporal=``): the full search
 (`sad_kernels._cbma_blocks`, the single-pair matcher with its look past the range) on the first
-pair, every ``full_every`` pairs, in the blocks where either view changed (the mean absolute
-difference over the block's cell or a neighbour's above ``change`` grey levels: a new object is
-measured in the first pair it appears in), for blocks that were too close, and where the narrow
+pair, every ``full_every`` pairs, in the blocks where either view changed (over the block's cell,
+its window: the mean absolute difference above ``change`` grey levels or a pixel's above
+``peak``; a new object is measured in the first pair it appears in), for blocks that were too
+close, and where the narrow
 search cannot tell or its cost rose (`temporal_kernels._temporal_blocks`); elsewhere the interval
 the block's and its neighbours' previous disparities span ± ``margin`` px. An unchanged block
 without a match is searched in full once in ``recheck`` pairs (in turns: a share each pair).
@@ -20,6 +21,7 @@ import numpy as np
 from service.stereo.temporal_kernels import _changed_cells, _merge_full, _temporal_blocks
 
 COUNTS = ("full", "narrow", "kept", "fallback")
+MIN_SPAN = 16  # disparities a narrow search covers at least (one SIMD pass of the SAD kernel)
 
 
 class TemporalState:
@@ -30,7 +32,14 @@ class TemporalState:
     """
 
     def __init__(
-        self, *, full_every: int = 15, change: float = 6.0, margin: int = 2, poor_ratio: float = 1.5, recheck: int = 2
+        self,
+        *,
+        full_every: int = 15,
+        change: float = 6.0,
+        peak: int = 40,
+        margin: int = 2,
+        poor_ratio: float = 1.5,
+        recheck: int = 2,
     ) -> None:
         if isinstance(full_every, bool) or not isinstance(full_every, (int, np.integer)) or full_every < 1:
             raise ValueError(f"full_every must be an integer >= 1 (pairs), got {full_every!r}")
@@ -47,6 +56,7 @@ class TemporalState:
         if isinstance(recheck, bool) or not isinstance(recheck, (int, np.integer)) or recheck < 1:
             raise ValueError(f"recheck must be an integer >= 1 (pairs), got {recheck!r}")
         self.recheck = int(recheck)
+        self.peak = np.uint8(min(255, max(1, int(peak))))
         self._counts = np.zeros(4, np.int64)
         self._sums = None
         self.reset()
@@ -62,11 +72,11 @@ class TemporalState:
         self.since_full = 0
 
     def _changed(self, now: np.ndarray, before: np.ndarray, step: int, nby: int, nbx: int) -> np.ndarray:
-        """Bool (nby, nbx): cells whose mean absolute difference exceeds ``change``, dilated by one cell."""
+        """Bool (nby, nbx): the cells that changed (`temporal_kernels._changed_cells`)."""
         if self._sums is None or self._sums.size < nbx * step:
-            self._sums = np.empty(nbx * step, np.uint16)
+            self._sums, self._peaks = np.empty(nbx * step, np.uint16), np.empty(nbx * step, np.uint8)
         out = np.empty((nby, nbx), np.bool_)
-        _changed_cells(now, before, step, self.change, self._sums, out)
+        _changed_cells(now, before, step, self.change, self.peak, self._sums, self._peaks, out)
         return out
 
     def match(
@@ -94,7 +104,7 @@ class TemporalState:
             out_cost = np.empty((nby, nbx), np.float32)
             _temporal_blocks(
                 views[0], right_rev, half_of, step, ndisp, self.grid, self.cost, changed_l, changed_r,
-                self.margin, self.poor_ratio, self.recheck, self.since_full % self.recheck,
+                self.margin, self.poor_ratio, self.recheck, self.since_full % self.recheck, MIN_SPAN,
                 uniqueness, subpixel, narrow, cost, out, out_cost, full_halves,
                 self._counts,
             )  # fmt: skip

@@ -35,6 +35,7 @@ def _temporal_blocks(
     poor_ratio,
     recheck,
     phase,
+    min_span,
     uniqueness,
     subpixel,
     narrow,
@@ -46,11 +47,12 @@ def _temporal_blocks(
 ):
     """Plan and run the narrow searches of one pair.
 
-    Per block (``half_of`` > 0): where the left view changed around it, or the right view where
-    its previous match lay, or it was too close (+inf): ``full_halves`` = its half window (the
-    caller's full search). Unchanged and unmatched before (NaN): NaN (kept), but one block in
-    ``recheck`` (those with (by·nbx + bx) mod ``recheck`` = ``phase``) is searched in full. Else d over the
-    interval its and its eight neighbours' previous disparities span, ± ``margin``: the picked
+    Per block (``half_of`` > 0): where the left view changed in its cell (the window, at the
+    default step = window), or the right view where its previous match lay, or it was too close
+    (+inf): ``full_halves`` = its half window (the caller's full search). Unchanged and unmatched
+    before (NaN): NaN (kept), but one block in ``recheck`` (those with (by·nbx + bx) mod
+    ``recheck`` = ``phase``) is searched in full. Else d over the interval its and its eight
+    neighbours' previous disparities span, ± ``margin`` (at least ``min_span`` wide): the picked
     minimum (sub-pixel, uniqueness inside the interval) into ``out`` and its cost into
     ``out_cost``; when the interval reaches the range's end or the image border, the minimum is
     not unique or sits at the interval's lower end, or the cost rose above ``poor_ratio`` × the
@@ -72,9 +74,10 @@ def _temporal_blocks(
             cx = half0 + bx * step
             p = prev[by, bx]
             changed = changed_left[by, bx]
-            if not changed and np.isfinite(p):
-                xr = int((cx - p) // step)
-                changed = changed_right[by, min(max(xr, 0), nbx - 1)]
+            if not changed and np.isfinite(p):  # the right cells the previous match's window covers
+                x0 = int(np.floor(cx - p)) - half
+                for xr in range(max(x0 // step, 0), min((x0 + 2 * half) // step + 1, nbx)):
+                    changed = changed or changed_right[by, xr]
             if changed or np.isposinf(p) or (np.isnan(p) and (by * nbx + bx) % recheck == phase):
                 full_halves[by, bx] = half
                 counts[0] += 1
@@ -92,6 +95,9 @@ def _temporal_blocks(
                         hi = max(hi, q)
             d0 = max(0, int(np.floor(lo)) - margin)
             d1 = int(np.ceil(hi)) + margin + 1
+            if d1 - d0 < min_span:  # a whole SIMD pass over d costs what fewer disparities cost
+                d0 = max(0, (d0 + d1 - min_span) // 2)
+                d1 = d0 + min_span
             counts[1] += 1
             if (
                 d1 >= ndisp - 1
@@ -145,31 +151,30 @@ def _merge_full(left, right_rev, step, full_halves, full_out, narrow, cost, out,
 
 
 @njit(cache=True)
-def _changed_cells(now, before, step, threshold, columns, out):
-    """out[by, bx] = True where the mean absolute difference of ``now`` and ``before`` over the
-    step×step cell (by, bx) or one of its eight neighbours exceeds ``threshold`` (grey levels);
-    ``columns``: a uint16 buffer of at least nbx·step values (a column's sum over a cell row)."""
+def _changed_cells(now, before, step, threshold, peak, columns, peaks, out):
+    """out[by, bx] = True where ``now`` and ``before`` differ over the step×step cell (by, bx):
+    their mean absolute difference above ``threshold`` or any pixel's above ``peak`` (grey
+    levels: a small object entering a cell). ``columns``, ``peaks``: uint16 / uint8 buffers of at
+    least nbx·step values (per column, over a row of cells)."""
     nby, nbx = out.shape
     n = nbx * step
     limit = threshold * step * step
-    hit = np.zeros((nby, nbx), np.bool_)
     for by in range(nby):
         col = columns[:n]
+        top = peaks[:n]
         col[:] = 0
+        top[:] = 0
         for y in range(by * step, (by + 1) * step):
             a = now[y, :n]
             b = before[y, :n]
-            for x in range(n):  # uint8 |a - b| summed in uint16: vectorises
-                col[x] += np.uint16(max(a[x], b[x]) - min(a[x], b[x]))
+            for x in range(n):  # uint8 |a - b| summed in uint16 and maxed: vectorises
+                d = max(a[x], b[x]) - min(a[x], b[x])
+                col[x] += np.uint16(d)
+                top[x] = max(top[x], d)
         for bx in range(nbx):
             total = 0
+            high = np.uint8(0)
             for x in range(bx * step, (bx + 1) * step):
                 total += np.int64(col[x])
-            hit[by, bx] = total > limit
-    for by in range(nby):
-        for bx in range(nbx):
-            any_hit = False
-            for dy in range(max(by - 1, 0), min(by + 2, nby)):
-                for dx in range(max(bx - 1, 0), min(bx + 2, nbx)):
-                    any_hit = any_hit or hit[dy, dx]
-            out[by, bx] = any_hit
+                high = max(high, top[x])
+            out[by, bx] = total > limit or high > peak
