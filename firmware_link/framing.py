@@ -212,14 +212,20 @@ def cobs_decode(data: bytes | bytearray | memoryview) -> bytes:
 # --------------------------------------------------------------------------- payloads
 
 
-def _check_int(name: str, value: Any, lo: int, hi: int) -> int:
-    # numbers.Integral admits numpy integers from the pipeline; bool is refused
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ValueError(f"{name} must be an int, got {type(value).__name__}")
-    value = int(value)
+def _check_int(name: str | tuple, value: Any, lo: int, hi: int) -> int:
+    # numbers.Integral admits numpy integers from the pipeline; bool is refused. ``name`` may be
+    # (template, index), formatted only for the error (the per-pair packets check ~30 values).
+    if type(value) is not int:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise ValueError(f"{_name(name)} must be an int, got {type(value).__name__}")
+        value = int(value)
     if not lo <= value <= hi:
-        raise ValueError(f"{name} = {value} outside [{lo}, {hi}]")
+        raise ValueError(f"{_name(name)} = {value} outside [{lo}, {hi}]")
     return value
+
+
+def _name(name: str | tuple) -> str:
+    return name if isinstance(name, str) else name[0].format(*name[1:])
 
 
 def _pack(obj: Any) -> bytes:
@@ -249,10 +255,10 @@ def pack_objects(objects: Iterable[Sequence[int]], *, max_payload: int = MAX_PAY
             raise ValueError(f"objects[{index}] must have 5 fields, got {len(obj)}")
         values = list(obj)
         # distances saturate rather than raise: a far object is still an object
-        distance = _check_int(f"objects[{index}].distance_mm", values[2], 0, 1 << 62)
+        distance = _check_int(("objects[{}].distance_mm", index), values[2], 0, 1 << 62)
         values[2] = min(distance, 0xFFFF)
         row = [
-            _check_int(f"objects[{index}].{name}", values[k], lo, hi)
+            _check_int(("objects[{}].{}", index, name), values[k], lo, hi)
             for k, (name, (lo, hi)) in enumerate(OBJECT_RANGES)
         ]
         rows.append(row)
@@ -289,7 +295,7 @@ def pack_sectors(first_bearing_cdeg: int, step_cdeg: int, distances_mm: Sequence
     """
     first = _check_int("first_bearing_cdeg", first_bearing_cdeg, *BEARING_RANGE)
     step = _check_int("step_cdeg", step_cdeg, *STEP_RANGE)
-    distances = [min(_check_int(f"distances_mm[{i}]", d, 0, 1 << 62), 0xFFFF) for i, d in enumerate(distances_mm)]
+    distances = [min(_check_int(("distances_mm[{}]", i), d, 0, 1 << 62), 0xFFFF) for i, d in enumerate(distances_mm)]
     if len(distances) > MAX_SECTORS:
         raise ValueError(f"{len(distances)} sectors: at most {MAX_SECTORS}")
     payload = _pack([first, step, distances])
