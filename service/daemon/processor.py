@@ -241,7 +241,7 @@ class FrameProcessor:
         before the daemon reports ready, not on the first camera frame."""
         fusion.warm_kernels(self.table)  # the rim match's kernels (the synthetic pair below has no ball)
         detect_mod.warm_kernels()  # the ball geometry's kernels, likewise (else loaded on the first balls, after READY)
-        detect_obstacles.warm_kernels()  # the clustering's (the synthetic pair below has no obstacle)
+        detect_obstacles.warm_kernels(), sectors.warm_kernels()  # the clustering's, the sectors' spans
         self.floor.warm_up()  # the floor fit's (the synthetic pair below is a wall)
         rng = np.random.default_rng(0)
         left = cv2.GaussianBlur(rng.integers(0, 256, (self.height, self.width, 3), dtype=np.uint8), (5, 5), 1.0)

@@ -265,6 +265,7 @@ def warm_kernels() -> None:
     z = np.array([100.0, 101.0, 102.0])
     cells = np.array([0, 1, 2], np.int64)
     _kernels.cluster_labels(z * 0.0, z, z, cells, cells, 300.0, 3000.0, 13.0, 8.0, 1.5, 0.75, 2)
+    _kernels.surface_mask(cells, cells, cells, z, 2, 1.0, 0.1, 4, cells, cells, z)  # else loaded on a later pair
 
 
 def cluster_obstacles(

@@ -101,6 +101,13 @@ def obstacle_points(
     )
 
 
+def warm_kernels() -> None:
+    """Load the spans kernel (compiled once, then from numba's cache) before the first frame: a
+    kernel first loaded on a later pair brings numba's LLVM pages back into the resident set."""
+    z = np.array([100.0, 120.0])
+    _kernels.nearest_per_sector_spans(z, z, z * 0.0, z * 0.0, np.zeros(2, np.int64), -0.5, 0.1, 10, 500.0, 1)
+
+
 def sector_scan(
     X: np.ndarray,
     Y: np.ndarray,
