@@ -114,7 +114,7 @@ class FrameProcessor:
     row_compensation : bool
         Shift the right view's maps by the measured misalignment.
     temporal : bool
-        CBMA near the previous pair's disparities where nothing changed (`service.stereo.temporal`).
+        CBMA near the previous pair's disparities (`service.stereo.temporal`; the daemon: on).
     """
 
     def __init__(
@@ -141,7 +141,7 @@ class FrameProcessor:
         floor_estimate: bool = True,
         floor_moved_height_cm: float = 4.0,
         floor_moved_angle_deg: float = 1.5,
-        temporal: bool = True,
+        temporal: bool = False,
     ) -> None:
         self.calibration = calibration
         self.rect = calibration.rectification()

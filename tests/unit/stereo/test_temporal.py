@@ -145,3 +145,19 @@ def test_a_still_view_is_searched_narrowly_and_the_state_resets():
     assert state.counts["full"] > before  # the first pair after a reset: a full search
     with pytest.raises(ValueError, match="full_every"):
         TemporalState(full_every=0)
+
+
+def test_the_daemon_matches_temporally_unless_switched_off():
+    from service.core.config import load_config
+    from service.daemon.assemble import processor_settings
+
+    on = processor_settings(load_config(None, []), 64)
+    off = processor_settings(load_config(None, ["stereo.temporal=false"]), 64)
+    assert on.temporal is True and off.temporal is False
+    from service.calib.calibration import ideal_calibration
+    from service.daemon.processor import FrameProcessor
+
+    calibration = ideal_calibration(f_px=F_PX, baseline_cm=BASELINE_CM, width=320, height=240)
+    assert isinstance(FrameProcessor(calibration, **on.kwargs()).temporal, TemporalState)
+    assert FrameProcessor(calibration, **off.kwargs()).temporal is None
+    assert FrameProcessor(calibration).temporal is None  # a bare processor: single pairs, as before
