@@ -10,14 +10,15 @@ plain lines (one per message) when the output is not a TTY. Without ``--connect`
 it connects to ``ranging serve --demo`` on this machine (tcp/127.0.0.1:7448).
 
 ``record`` writes the ``file:`` format (``DIR/NNNNNN_L.png``, ``DIR/NNNNNN_R.png`` from 000000,
-``DIR/stamps.csv`` with ``index,stamp_ns``; from a ``sim:`` source also ``DIR/truth.csv``) from any
+``DIR/stamps.csv`` with ``index,left_ns,right_ns``: each view's capture time, UNIX ns; from a ``sim:``
+source also ``DIR/truth.csv``) from any
 source: live cameras (``--left v4l2:/dev/ranging/left --right v4l2:/dev/ranging/right``), a
 ``sim:`` rig or another recording. It stops after ``--count`` pairs, ``--seconds``, at the end of
 a recording, when the cameras have not opened for ``cameras.fail_after_s``, or on Ctrl-C (what
 was written stays valid). It exits 1 when no pair was recorded, naming the source's problem.
 With ``--out FILE.mcap`` (a name ending in ``.mcap``) it writes one MCAP file instead (`service.cli.record_mcap`;
-`service.io.mcap_files.McapRecorder`: both views as foxglove.CompressedImage, capture times as log
-times; the calibration attached, and CameraCalibration channels, when there is one: the config's
+`service.io.mcap_files.McapRecorder`: both views as foxglove.CompressedImage, each view's own
+capture time as its log time; the calibration attached, and CameraCalibration channels, when there is one: the config's
 ``calibration``, the sim's own or an ``mcap:`` source's; the floor table likewise), which
 ``cameras.left = "mcap:FILE"`` replays with no other file and Foxglove opens as it is.
 
@@ -41,6 +42,7 @@ from typing import Any, TextIO
 
 import cv2
 
+from service.cli.limits import check_limits
 from service.core.config import DEMO_ZENOH_ENDPOINT, ZenohConfig, load_config
 from service.core.errors import CameraError, ConfigError
 from service.core.fileio import atomic_write_bytes, atomic_write_text, check_writable
@@ -103,15 +105,8 @@ def register(subparsers) -> None:
 # record
 
 
-def _check_limits(count: int | None, seconds: float | None) -> None:
-    if count is not None and count < 1:
-        raise ValueError(f"--count must be >= 1, got {count}")
-    if seconds is not None and not (seconds > 0 and math.isfinite(seconds)):
-        raise ValueError(f"--seconds must be > 0, got {seconds}")
-
-
-def _stamps_text(rows: list[tuple[int, int]]) -> str:
-    return "index,stamp_ns\n" + "".join(f"{i},{s}\n" for i, s in rows)
+def _stamps_text(rows: list[tuple[int, int, int]]) -> str:
+    return "index,left_ns,right_ns\n" + "".join(f"{i},{left},{right}\n" for i, left, right in rows)
 
 
 def _truth_text(rows: list[tuple[int, Any]]) -> str:
@@ -137,7 +132,9 @@ def record(
     set. Each PNG is written atomically; stamps.csv (and truth.csv) every STAMPS_EVERY pairs and
     at the end.
     """
-    _check_limits(count, seconds)
+    from service.io.cameras.base import capture_times
+
+    check_limits(count, seconds)
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise CameraError(f"{out}: exists and is not a folder")
@@ -145,7 +142,7 @@ def record(
         raise CameraError(f"{out}: already holds a recording (choose a new or empty folder)")
     out.mkdir(parents=True, exist_ok=True)
     stop = stop or threading.Event()
-    stamps: list[tuple[int, int]] = []
+    stamps: list[tuple[int, int, int]] = []
     truths: list[tuple[int, Any]] = []
     t_end = None if seconds is None else time.monotonic() + seconds
     waits = 0
@@ -176,7 +173,7 @@ def record(
                 if not ok:
                     raise CameraError(f"cannot encode frame {index} as PNG")
                 atomic_write_bytes(out / f"{index:06d}_{side}.png", png.tobytes())
-            stamps.append((index, int(pair.stamp_ns)))
+            stamps.append((index, *capture_times(pair)))  # each view's own time
             if pair.truth is not None:
                 truths.append((index, pair.truth))
             if len(stamps) % STAMPS_EVERY == 0:
@@ -198,7 +195,7 @@ def run_record(args: argparse.Namespace) -> int:
     from service.cli.record_mcap import run_record_mcap
     from service.io.cameras import open_pair_source
 
-    _check_limits(args.count, args.seconds)
+    check_limits(args.count, args.seconds)
     config = _record_config(args)
     stop = threading.Event()
     if str(args.out).endswith(".mcap"):
@@ -286,7 +283,7 @@ def format_status(robot: str, message: Any) -> str:
     if not isinstance(message, dict):
         return f"{robot} status: (not a map)"
     fields = [f"fps={_num(message.get('fps'))}"] if "fps" in message else []
-    for key in ("latency_ms", "skew_ms"):
+    for key in ("latency_ms", "skew_ms", "motion_px_s", "skew_compensation_px"):
         if message.get(key) is not None:
             fields.append(f"{key}={_num(message.get(key))}")
     for key in ("cameras", "serial", "zenoh"):
@@ -382,6 +379,11 @@ class ListenView:
                 f"{_num(status.get('fps'))} fps",
                 latency,
                 f"skew {_num(status.get('skew_ms'))} ms",
+                *(
+                    [f"turn {_num(status.get('motion_px_s'))} px/s → {_num(status.get('skew_compensation_px'))} px"]
+                    if status.get("motion_px_s") is not None
+                    else []
+                ),
                 f"pairs {counters.get('frames', '?')}",
                 f"dropped {counters.get('dropped', '?')}",
             ]
@@ -461,7 +463,7 @@ def run_listen(args: argparse.Namespace) -> int:
     for endpoint in args.connect or ():
         if _check_endpoint(endpoint):
             raise ConfigError(f"--connect {endpoint!r}: must be {_check_endpoint(endpoint)}")
-    _check_limits(args.count, args.seconds)
+    check_limits(args.count, args.seconds)
     if not (args.wait >= 0 and math.isfinite(args.wait)):
         raise ValueError(f"--wait must be >= 0 seconds, got {args.wait}")
     zc = _listen_zenoh(args)

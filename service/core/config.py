@@ -27,6 +27,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+from service.core.config_markers import MarkerProblem, MarkersConfig
+from service.core.config_ros2 import Ros2Config
+from service.core.config_sections import MotionConfig, SimConfig, _opt
 from service.core.errors import ConfigError
 
 __all__ = [
@@ -35,6 +38,7 @@ __all__ = [
     "Config",
     "DetectConfig",
     "FoxgloveConfig",
+    "MotionConfig",
     "ObstaclesConfig",
     "RecordConfig",
     "Ros2Config",
@@ -62,13 +66,6 @@ DEFAULT_ZENOH_LISTEN = "tcp/0.0.0.0:7447"
 
 _ROBOT_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # one Zenoh key chunk: no '/', '*', '$', '?', '#'
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|serial)/.+")
-
-
-def _opt(default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MISSING, **checks: Any):
-    """A field with validation metadata: ``min``, ``max`` (inclusive), ``choices``, ``check``."""
-    if factory is not dataclasses.MISSING:
-        return field(default_factory=factory, metadata=checks)
-    return field(default=default, metadata=checks)
 
 
 _PORTED = ("tcp", "udp", "tls", "quic", "ws")  # protocols whose address is host:port
@@ -230,10 +227,11 @@ class ObstaclesConfig:
 
 @dataclass(frozen=True)
 class DetectConfig:
-    """Detectors: colour classes and the disparity obstacle detector."""
+    """Detectors: colour classes, the disparity obstacle detector and fiducial markers."""
 
     colours: tuple[ColourConfig, ...] = _opt(factory=_default_colours)
     obstacles: ObstaclesConfig = _opt(factory=ObstaclesConfig)
+    markers: MarkersConfig = _opt(factory=MarkersConfig)
 
 
 @dataclass(frozen=True)
@@ -253,24 +251,6 @@ class RigConfig:
     roll_deg: float = _opt(0.0, min=-45.0, max=45.0)
     moved_height_m: float = _opt(0.04, min=0.001, max=1.0)
     moved_angle_deg: float = _opt(1.5, min=0.05, max=45.0)
-
-
-@dataclass(frozen=True)
-class SimConfig:
-    """The simulated rig of ``sim:`` sources (service/sim/rig.py)."""
-
-    seed: int = _opt(0, min=0, max=2**31 - 1)
-    balls: int = _opt(2, min=0, max=16)  # moving balls (all must fit in the view)
-    noise: bool = True  # webcam degradation (noise, blur, JPEG)
-
-
-@dataclass(frozen=True)
-class Ros2Config:
-    """ROS 2 topics over rmw_zenoh on the service's Zenoh session (service/io/ros2.py, docs/ros2.md)."""
-
-    enabled: bool = False
-    domain_id: int = _opt(0, min=0, max=232)  # ROS_DOMAIN_ID of the ROS side
-    frame_id: str = ""  # header frame; "" = <robot_id>/ranging_floor
 
 
 @dataclass(frozen=True)
@@ -300,6 +280,7 @@ class Config:
     calibration: str = ""  # a calibration file ("" = none; the sim brings its own)
     table: str = ""  # an adapted-scale table file ("" = none)
     stereo: StereoConfig = _opt(factory=StereoConfig)
+    motion: MotionConfig = _opt(factory=MotionConfig)
     detect: DetectConfig = _opt(factory=DetectConfig)
     sectors: SectorsConfig = _opt(factory=SectorsConfig)
     rig: RigConfig = _opt(factory=RigConfig)
@@ -320,6 +301,9 @@ _DEMO_LAYER: dict[str, Any] = {
     "serial": {"url": ""},
     # the sim is the paper's rig (f = 586 px, B = 16 cm): at 320 px wide it measures from 0.59 m
     "stereo": {"min_range_m": 0.6},
+    # the simulated robot turns now and then, its two free-running cameras 10 ms apart, so that the
+    # live view shows the motion compensation at work (issue 18; 0 and 0 give a still, synchronised rig)
+    "sim": {"turn_rate_rad_s": 1.5, "skew_ms": 10.0},
 }
 
 _AUTO_KEYS = {"fps", "exposure", "gain", "white_balance"}  # "auto" in TOML → None
@@ -406,7 +390,7 @@ def _check(value: Any, meta: typing.Mapping[str, Any], key: str) -> None:
 
 def _build(cls: type, data: dict, prefix: str) -> Any:
     hints = typing.get_type_hints(cls)
-    names = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
+    names = {f.name: f for f in dataclasses.fields(cls) if not (cls is Config and f.name == "source")}
     for name in data:
         if name not in names:
             full = f"{prefix}.{name}" if prefix else name
@@ -448,6 +432,8 @@ def _cross_checks(config: Config) -> None:
             f"must be a ROS name token with ros2.enabled (letters, digits and _, not starting with a digit; "
             f"it names /<robot_id>/ranging/scan), got {_describe(config.robot_id)}",
         )
+    if config.motion.twist_topic and (config.motion.source != "zenoh" or not config.ros2.enabled):
+        raise _Invalid("motion.twist_topic", 'needs motion.source = "zenoh" and ros2.enabled = true')
     labels = [k.label for k in config.detect.colours]
     for i, klass in enumerate(config.detect.colours):
         key = f"detect.colours.{i}"
@@ -526,7 +512,8 @@ def _merge(base: dict, layer: dict) -> dict:
 def to_dict(config: Any) -> Any:
     """The config as plain TOML-like data (tuples → lists, None kept); inverse of the loader."""
     if dataclasses.is_dataclass(config):
-        return {f.name: to_dict(getattr(config, f.name)) for f in dataclasses.fields(config) if f.name != "source"}
+        skip = "source" if isinstance(config, Config) else None  # where it came from, not a key
+        return {f.name: to_dict(getattr(config, f.name)) for f in dataclasses.fields(config) if f.name != skip}
     if isinstance(config, tuple):
         return [to_dict(v) for v in config]
     return config
@@ -585,7 +572,7 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (), *
     try:
         config = _build(Config, data, "")
         _cross_checks(config)
-    except _Invalid as exc:
+    except (_Invalid, MarkerProblem) as exc:
         where = next(
             (
                 o

@@ -24,7 +24,7 @@ import cv2
 from firmware_link.link import SerialLink, monotonic_ms
 from service.core.memory import drop_library_text, release_free_memory
 from service.core.model import StereoPair
-from service.daemon.assemble import assemble
+from service.daemon.assemble import assemble, sim_ball_radius
 from service.daemon.health import Health, heartbeat_state, serial_summary
 from service.daemon.outputs import Outputs
 from service.daemon.processor import FrameProcessor
@@ -87,6 +87,7 @@ class Daemon:
         self.env = env
         self._stop = threading.Event()
         self.source = self.zenoh = self.link = self.relay = None
+        self.twist = None  # the ROS 2 Twist input of [motion] (service.io.ros2_motion), when configured
         self.sim = None
         self.processor: FrameProcessor | None = None
         self.outputs = Outputs(config)  # opens nothing until setup
@@ -129,6 +130,11 @@ class Daemon:
         steps = _SetupSteps(self.setup_timings_s, self.env)
         parts = assemble(self.config, progress=steps)
         self.sim = parts.sim
+        if parts.sim is None and (radius := sim_ball_radius(self.config)) is not None:
+            self.announce(
+                f"replay: {self.config.cameras.left} is a recording of the sim: its balls' radius {radius:g} cm for "
+                "the ball classes, as in the live run"
+            )
         self.processor = parts.processor()
         self.health.has_table = parts.table is not None
         steps.done("processor")
@@ -153,8 +159,25 @@ class Daemon:
 
     def _open_zenoh(self, steps: _SetupSteps) -> None:
         steps.step("opening the Zenoh session")
-        self.zenoh = ZenohOutput(self.config.zenoh, self.config.robot_id, self._range_handler)
+        motion = self.processor.motion if self.processor is not None else None
+        rates = motion.yaw_rate if motion is not None and self.config.motion.source == "zenoh" else None
+        self.zenoh = ZenohOutput(self.config.zenoh, self.config.robot_id, self._range_handler, rates)
+        if rates is not None and self.config.motion.twist_topic:  # [ros2] on (checked at load)
+            self._twist_input(rates)
         steps.done("zenoh")
+
+    def _twist_input(self, rates) -> None:
+        """The yaw rate from a ROS 2 Twist topic too, on the Zenoh session (open now: peer, router)."""
+        from service.io.ros2_motion import TwistInput
+
+        if self.zenoh.session is None:
+            log.warning("motion.twist_topic: the Zenoh session is not open yet; the Twist topic is not read")
+            return
+        cfg = self.config
+        self.twist = TwistInput(
+            self.zenoh.session, domain_id=cfg.ros2.domain_id, topic=cfg.motion.twist_topic, handler=rates
+        )
+        self.announce(f"motion: yaw rate from {cfg.motion.twist_topic} (geometry_msgs/msg/Twist, angular.z)")
 
     def _open_serial(self, steps: _SetupSteps) -> None:
         """The serial link on ``serial.url``; the demo without one makes a pseudo-terminal for it."""
@@ -185,6 +208,8 @@ class Daemon:
         self.announce(
             f"zenoh: {cfg.zenoh.mode} on {endpoints}; keys ranging/{cfg.robot_id}/objects|sectors|status"
             + ("|sim/truth" if self.sim is not None else "")
+            + f", liveliness token ranging/{cfg.robot_id}/alive, queryable ranging/{cfg.robot_id}/range"
+            "?u=U;v=V or ?roi=X0,Y0,X1,Y1"
         )
         if cfg.zenoh.listen:
             self.announce(f"watch: {_ranging_command()} listen --robot {cfg.robot_id} --connect {cfg.zenoh.listen[0]}")
@@ -226,6 +251,8 @@ class Daemon:
                     next_status_s = max(next_status_s + period_s, now_s + 0.5 * period_s)
                 pair = self.source.read(timeout_s=min(0.1, max(0.0, next_status_s - now_s)))
                 if pair is None:
+                    if self._replay_over():
+                        break
                     if self.health.stalled(time.monotonic()):  # say so now, not at the next tick
                         self._status(time.monotonic(), notify=True)
                         next_status_s = time.monotonic() + period_s
@@ -246,6 +273,16 @@ class Daemon:
         finally:
             self._shutdown()
         return 0
+
+    def _replay_over(self) -> bool:
+        """The source is a recording that ended (``cameras.loop = false``): say so once; the loop then stops."""
+        status = self.source.status()
+        if status.get("state") != "ended":
+            return False
+        self.announce(
+            f"ranging: {status.get('detail')}: the recording is over, stopping (cameras.loop = true repeats it)"
+        )
+        return True
 
     def _handle(self, pair: StereoPair) -> None:
         """Process one pair and publish its objects and sectors (Zenoh, serial); a bad pair is counted."""

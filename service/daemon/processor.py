@@ -33,6 +33,8 @@ from service.daemon import obstacles as obstacles_mod
 from service.daemon import query
 from service.daemon.colour_counts import ColourCounts, expected_radius_px, implied_radius_cm
 from service.daemon.floor_watch import FloorWatch
+from service.daemon.markers import UNSCANNED, MarkerStage
+from service.daemon.motion import MotionSettings, SkewCompensation, motion_status
 from service.daemon.tracker import Tracker
 from service.detect import colour as detect_mod
 from service.detect import obstacles as detect_obstacles
@@ -142,6 +144,8 @@ class FrameProcessor:
         floor_moved_height_cm: float = 4.0,
         floor_moved_angle_deg: float = 1.5,
         temporal: bool = False,
+        motion: MotionSettings | None = None,  # the motion over the skew removed: `service.daemon.motion` (None: off)
+        markers: dict | None = None,  # fiducial markers: `service.daemon.markers.MarkerStage`'s options (None: off)
     ) -> None:
         self.calibration = calibration
         self.rect = calibration.rectification()
@@ -163,6 +167,7 @@ class FrameProcessor:
         self.table = table
         self.method = method
         self.max_disparity = int(min(max_disparity, self.width - 1))
+        self.markers = MarkerStage(markers, self.rect, self.max_disparity, self.class_ids)
         self.window = int(window)
         self.stereo_options = dict(stereo_options or {})
         # Per pair only the block grid feeds obstacles and sectors, so CBMA's per-pixel refinement
@@ -208,6 +213,7 @@ class FrameProcessor:
         self._right_maps = None
         self._pairs_since_row_check = None
         self.temporal = TemporalState() if temporal and method in CBMA_METHODS else None
+        self.motion = None if motion is None else SkewCompensation(motion, self.rect, (self.width, self.height))
 
     @property
     def geometry(self):
@@ -230,11 +236,9 @@ class FrameProcessor:
                 self.sector_first, self.sector_step = sectors.sector_layout(g, self.shape, self.sector_count)
 
     def status(self) -> dict:
-        """The processor's parts of the status message: ``floor`` (`FloorWatch.status`) and
-        ``colours`` (`ColourCounts.status`)."""
-        return {"floor": self.floor.status(), "colours": self.colour_counts.status()}
-
-    # -- set-up -----------------------------------------------------------------------------
+        """The processor's parts of the status message: ``floor`` (`FloorWatch.status`), ``colours``
+        (`ColourCounts.status`) and, [motion] on, ``motion`` (`SkewCompensation.status_part`)."""
+        return {"floor": self.floor.status(), "colours": self.colour_counts.status(), **motion_status(self.motion)}
 
     def warm_up(self) -> None:
         """Process one synthetic pair so one-off costs (the matcher's JIT code load, caches) are paid
@@ -248,12 +252,13 @@ class FrameProcessor:
         right = np.roll(left, -4, axis=1)
         for _ in range(1 if self.temporal is None else 2):  # a second pair: temporal CBMA's kernels
             result = self.process(StereoPair(left, right, 0, 0, 0))
-        self._query_map(result)  # the range query's kernels too (else loaded by the first query)
+        self._queries.dense(result)  # the range query's kernels too (else loaded by the first query)
         self.latest = None
         self.tracker = Tracker()
         self._obstacle_tracks, self._ids = None, obstacles_mod.PublishedIds()
         self.colour_counts.reset()
         self.floor.reset()
+        self.markers.reset()
         self._sector_layout()
         self.row_error_px, self._pairs_since_row_check = None, None  # the synthetic pair's rows say nothing
         if self.temporal is not None:
@@ -273,6 +278,7 @@ class FrameProcessor:
             right_grey = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
         else:
             left_grey, right_grey = left, right
+        right, right_grey = SkewCompensation.applied(self.motion, pair, left_grey, right, right_grey, self.geometry)
         t1 = time.perf_counter()
         dense, grid, near, step, half = self._disparity(left_grey, right_grey)
         self._watch_rows(left_grey, right_grey, grid, step, half)
@@ -284,9 +290,8 @@ class FrameProcessor:
         if self.floor.update(pu, pv, pd):
             self._sector_layout()
         geometry = self.floor.geometry
-        near_cells = obstacles_mod.too_close_cells(
-            near, step, half, geometry=geometry, shape=self.shape, max_disparity=self.max_disparity
-        )
+        limits = dict(shape=self.shape, max_disparity=self.max_disparity)  # of the too-close blocks
+        near_cells = obstacles_mod.too_close_cells(near, step, half, geometry=geometry, **limits)
         t_floor = time.perf_counter()
 
         self.colour_counts.start()
@@ -311,14 +316,11 @@ class FrameProcessor:
                     settings=self.obstacle_settings,
                 )
             points, labels = obstacles_mod.subset(points, surface), labels[surface]
-        near_inputs = (
-            obstacles_mod.too_close_objects(near_cells, step, half, shape=self.shape, max_disparity=self.max_disparity)
-            if self.obstacles
-            else []
-        )
+        near_inputs = obstacles_mod.too_close_objects(near_cells, step, half, **limits) if self.obstacles else []
+        marks = self.markers.detect(left_grey, right_grey)
         t3 = time.perf_counter()
 
-        estimates = self._estimates(inputs, near_inputs, found)
+        estimates = SkewCompensation.flagged(self.motion, self._estimates(inputs, near_inputs, found, marks))
         scan = self._sector_scan(points, labels, near_cells, step, half, estimates)
         t4 = time.perf_counter()
         result = FrameResult(
@@ -523,11 +525,11 @@ class FrameProcessor:
 
     # -- estimates and the sector scan ----------------------------------------------------------
 
-    def _estimates(self, inputs: list, near_inputs: list, found: list) -> list[ObjectEstimate]:
+    def _estimates(self, inputs: list, near_inputs: list, found: list, marks=()) -> list[ObjectEstimate]:
         """Each object's estimate, nearest first: the colour objects' and the too-close obstacles'
         through the fusion (ids from `Tracker`, the too-close ones flagged), the obstacles'
         (`found`, `service.detect.obstacles.Obstacle`) from their points (ids from
-        `ObstacleTracker`); published ids unique over both (`obstacles.PublishedIds`)."""
+        `ObstacleTracker`), the markers'; published ids unique over all (`obstacles.PublishedIds`)."""
         inputs = inputs + near_inputs
         items = [
             (i.detection.label, i.detection.u, i.detection.v, 0.5 * max(8, i.detection.bbox[2] - i.detection.bbox[0]))
@@ -561,6 +563,7 @@ class FrameProcessor:
                 estimates.append(
                     obstacles_mod.obstacle_estimate(ob, self.geometry, object_id=self._ids.get("o", ob.id))
                 )
+        estimates += self.markers.estimates(marks, self.geometry, self._ids)
         self._ids.next_pair()
         estimates.sort(key=lambda e: e.distance_m)
         return estimates
@@ -582,19 +585,16 @@ class FrameProcessor:
             count=self.sector_count,
             max_distance_cm=self.sector_max_distance_cm,
             extra=[
-                (e.distance_m * 100.0, e.bearing_rad) for e in estimates if not e.too_close and e.label != "obstacle"
+                (e.distance_m * 100.0, e.bearing_rad) for e in estimates if not e.too_close and e.label not in UNSCANNED
             ],
         )
 
     # -- the range queryable (service.daemon.query) --------------------------------------------
-
-    def _query_map(self, result: FrameResult) -> np.ndarray:
-        """The dense disparity of ``result``'s pair with the full options (computed once per pair)."""
-        return self._queries.dense(result)
 
     def range_query(self, parameters: str) -> dict:
         """Answer ``u=…;v=…`` or ``roi=x0,y0,x1,y1`` on the latest frame (ValueError if malformed)."""
         result = self.latest
         if result is None:
             raise ValueError("no frame processed yet")
-        return query.answer(result, parameters, self._query_map, rect=self.rect, geometry=self.geometry)
+        where = dict(rect=self.rect, geometry=self.geometry, max_disparity=self.max_disparity)
+        return query.answer(result, parameters, self._queries.dense, **where)  # the full-option map, once a pair

@@ -43,6 +43,8 @@ def make_sim_rig(
         fps=fps if fps else 30.0,
         jpeg_quality=None if pixel_format == "yuyv" else 75,
         background_store=BackgroundCache(cache_dir()) if cache else None,
+        turn_rate_rad_s=getattr(sim_config, "turn_rate_rad_s", 0.0),
+        skew_ms=getattr(sim_config, "skew_ms", 0.0),
     )
     release_free_memory()  # rendering the backgrounds freed ~100 MB that glibc would keep (RSS)
     return rig

@@ -42,6 +42,10 @@ SERIAL_CLEAR_MM = U16_MAX
 # An obstacle's size (objects message, obstacles only): width across the line of sight and height
 # above the floor, m
 OBSTACLE_SIZE_KEYS = ("width_m", "height_m")
+# A marker's own keys (objects message, markers only): its dictionary id, its face's turn, the two
+# ranges (stereo, printed size; None: not measured) and whether they agree (None: only one)
+MARKER_KEYS = ("marker_id", "yaw_rad", "stereo_m", "size_range_m", "agree")
+MARKER_LABEL = "marker"
 
 
 def _f(value: float | None, digits: int = 4) -> float | None:
@@ -73,6 +77,14 @@ def object_entry(estimate: ObjectEstimate) -> dict:
         value = getattr(estimate, key, None)
         if value is not None:
             entry[key] = _f(value, 3)
+    if getattr(estimate, "motion_flagged", False):  # only when set (issue 18): the motion over the skew not known
+        entry["motion_flagged"] = True
+    if estimate.label == MARKER_LABEL and hasattr(estimate, "marker_id"):
+        entry["marker_id"] = int(estimate.marker_id)
+        entry["yaw_rad"] = _f(estimate.yaw_rad, 5)
+        entry["stereo_m"] = _f(estimate.stereo_m)
+        entry["size_range_m"] = _f(estimate.size_range_m)
+        entry["agree"] = None if estimate.agree is None else bool(estimate.agree)
     return entry
 
 
@@ -122,20 +134,25 @@ def status_message(
     stereo: dict | None = None,
     floor: dict | None = None,
     colours: dict | None = None,
+    motion: dict | None = None,
 ) -> dict:
     """``ranging/<robot_id>/status`` at 1 Hz.
 
     ``latency_ms``: median capture→publish latency over the last second (``latency_p95_ms`` its
-    95th percentile); ``skew_ms``: median |left − right| grab time; ``counters``: at least
-    ``frames`` (pairs processed), ``dropped`` (pairs not processed: skew, overload, bad frames)
-    and ``bad_serial_frames`` (inbound frames dropped by the decoder). ``stereo``: the matcher's
+    95th percentile); ``skew_ms``: median signed skew, the right view's capture time minus the
+    left's (ms; each view's own time: the V4L2 driver's buffer timestamps, a recording's stamps;
+    positive: the right view taken later); ``counters``: at least ``frames`` (pairs processed),
+    ``dropped`` (pairs not processed: skew, overload, bad frames) and ``bad_serial_frames``
+    (inbound frames dropped by the decoder). ``stereo``: the matcher's
     ``row_error_px`` (measured vertical misalignment of the rectified pair, px; None before the
     first check), ``row_compensation_px`` (the shift applied to the right view), ``max_disparity``
     and ``nearest_m`` (the nearest distance measured: nearer is too close); ``row_error_px`` is
     also at the top level. ``floor``: the floor in use and the pair's estimate of it
     (`service.daemon.floor_watch.FloorWatch.status`: source, state, height_cm, pitch_deg,
     roll_deg, residual_px, inlier_fraction, moved, fits, estimate); ``colours``: per colour class
-    its counters since the start (blobs, implausible, no_stereo, published).
+    its counters since the start (blobs, implausible, no_stereo, published). ``motion``: the rig's
+    motion over the skew (`service.daemon.motion.SkewCompensation.status`); its ``motion_px_s`` and
+    ``skew_compensation_px`` are also at the top level.
     """
     if state not in STATES:
         raise ValueError(f"state must be one of {', '.join(STATES)}, got {state!r}")
@@ -163,6 +180,10 @@ def status_message(
         message["floor"] = dict(floor)
     if colours is not None:
         message["colours"] = {str(k): {n: int(v) for n, v in c.items()} for k, c in colours.items()}
+    if motion is not None:
+        message["motion"] = dict(motion)
+        message["motion_px_s"] = motion.get("motion_px_s")
+        message["skew_compensation_px"] = motion.get("skew_compensation_px")
     return message
 
 
@@ -185,8 +206,24 @@ def truth_message(*, seq: int, truth: Iterable[TruthObject]) -> dict:
     }
 
 
-def range_reply(*, frame: int, stamp_ns: int, query: str, u: float, v: float, distance: dict) -> dict:
-    """Reply of the ``range`` queryable (``distance``: depth_cm, range_cm, disparity_px, confidence)."""
+def range_reply(
+    *,
+    frame: int,
+    stamp_ns: int,
+    query: str,
+    u: float,
+    v: float,
+    distance: dict,
+    reason: str | None = None,
+    too_close: bool = False,
+    measured_at: tuple[float, float] | None = None,
+) -> dict:
+    """Reply of the ``range`` queryable (``distance``: depth_cm, range_cm, disparity_px, confidence).
+
+    ``reason``: why there is no distance (None when there is one); ``too_close``: nearer than the
+    search range; ``measured_u``/``measured_v``: where the distance was measured (a pixel query
+    without a match of its own takes the nearest matched block's), None without a distance.
+    """
 
     def m(key):
         value = distance.get(key)
@@ -203,6 +240,10 @@ def range_reply(*, frame: int, stamp_ns: int, query: str, u: float, v: float, di
         "distance_m": m("ground_cm"),
         "disparity_px": _f(distance.get("disparity_px"), 3),
         "confidence": _f(distance.get("confidence"), 3),
+        "reason": reason,
+        "too_close": bool(too_close),
+        "measured_u": None if measured_at is None else _f(measured_at[0], 2),
+        "measured_v": None if measured_at is None else _f(measured_at[1], 2),
     }
 
 
@@ -223,7 +264,8 @@ def bearing_cdeg(bearing_rad: float) -> int:
 def serial_objects(
     estimates: Iterable[ObjectEstimate], class_ids: dict[str, int], *, max_objects: int = 40
 ) -> list[list[int]]:
-    """``[id, class_id, distance_mm, bearing_cdeg, confidence_pct]`` rows, nearest first.
+    """``[id, class_id, distance_mm, bearing_cdeg, confidence_pct]`` rows, nearest first; a
+    marker's row adds ``marker_id, yaw_cdeg`` (7 fields, firmware_link/PROTOCOL.md).
 
     Distances saturate at 65535 mm; a too-close object is sent as 1 mm (`SERIAL_TOO_CLOSE_MM`),
     other distances are at least 2 mm; ids wrap at 16 bits; unknown labels get class 255.
@@ -242,6 +284,8 @@ def serial_objects(
                 _clamp(int(round(e.confidence * 100.0)), 0, 100),
             ]
         )
+        if e.label == MARKER_LABEL and hasattr(e, "marker_id"):
+            rows[-1] += [int(e.marker_id) & U16_MAX, bearing_cdeg(e.yaw_rad)]
     return rows[:max_objects]
 
 

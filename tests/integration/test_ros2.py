@@ -2,7 +2,8 @@
 
 Oracles, none of them the project's encoder: rmw_zenoh's own design doc (literal keys and
 tokens), rosbags (CDR decoding and RIHS01 hashes, from a typestore this file builds itself),
-zenoh-ext's serializer (the attachment), libxxhash (the GID hash) and hashes that rosidl generated.
+zenoh-ext's serializer (the attachment), xxHash's test vectors and libxxhash (the GID hash) and
+hashes that rosidl generated.
 Real Zenoh sessions: a router on 127.0.0.1 inside the test, scouting off.
 """
 
@@ -34,6 +35,11 @@ from tests.support.faultkit import free_port
 SCAN_KEY = (
     "0/robot1/ranging/scan/sensor_msgs::msg::dds_::LaserScan_/"
     "RIHS01_64c191398013af96509d518dac71d5164f9382553fce5c1f8cca5be7924bd828"
+)
+# /robot1/ranging/points: Jazzy's sensor_msgs/msg/PointCloud2 hash (rosbags' Jazzy typestore).
+POINTS_KEY = (
+    "0/robot1/ranging/points/sensor_msgs::msg::dds_::PointCloud2_/"
+    "RIHS01_9198cabf7da3796ae6fe19c4cb3bdd3525492988c70522628af5daa124bae2b5"
 )
 # Published vision_msgs 4.1.1 (Jazzy) hashes. Detection3D and the types it uses: rosidl_generator_c's
 # output for vision_msgs (github.com/borednuna/ipm-ws, build/vision_msgs/rosidl_generator_c/
@@ -234,6 +240,29 @@ def test_xxh3_128_matches_libxxhash():
     for n in [*range(0, 260), 511, 512, 1023, 1024, 1025, 2048, 2049, 4100]:
         data = bytes(rng.randrange(256) for _ in range(n))
         assert rm.xxh3_128(data) == oracle(data), n
+
+
+def test_xxh3_128_known_vectors():
+    # xxHash's own sanity vector (xsum_sanity_check.c, XXH128 of the empty input, seed 0) and the
+    # `xxh128sum` of "abc": (low64, high64)
+    assert rm.xxh3_128(b"") == (0x6001C324468D497F, 0x99AA06D3014798D8)
+    assert rm.xxh3_128(b"abc") == (0x78AF5F94892F3950, 0x06B05AB6733A6185)
+
+
+def test_gid_of_a_publisher_token_is_the_known_one():
+    # the bytes libxxhash 0.8.1's XXH3_128bits gives for this token, low64 then high64 little endian
+    token = rm.publisher_token(
+        0,
+        "8b20917502ee955ac4476e0266340d5c",
+        0,
+        1,
+        "/robot1",
+        "ranging",
+        "/robot1/ranging/scan",
+        rm.LASER_SCAN,
+        "::,:,:,:,,",
+    )
+    assert rm.entity_gid(token).hex() == "518ffcfd6e6de0dc419b2ef402ed076c"
 
 
 def test_gid_is_rmw_zenohs_hash_of_the_token():
@@ -465,10 +494,14 @@ def test_graph_tokens_are_present_then_gone(peer, listener):
         f"@ros2_lv/3/{zid}/0/2/MP/%/%robot1/ranging/%robot1%ranging%objects/"
         f"vision_msgs::msg::dds_::Detection3DArray_/{VISION_HASHES['vision_msgs/msg/Detection3DArray']}/2::,5:,:,:,,"
     )
+    points = (
+        f"@ros2_lv/3/{zid}/0/3/MP/%/%robot1/ranging/%robot1%ranging%points/sensor_msgs::msg::dds_::PointCloud2_/"
+        f"{POINTS_KEY.rsplit('/', 1)[1]}/2::,5:,:,:,,"
+    )
     try:
-        assert out.tokens == [node, scan, objects]
+        assert out.tokens == [node, scan, objects, points]
         assert out.keys["scan"] == SCAN_KEY.replace("0/", "3/", 1)
-        assert wait_for(lambda: _tokens(listener) == {node, scan, objects}, 5.0), _tokens(listener)
+        assert wait_for(lambda: _tokens(listener) == {node, scan, objects, points}, 5.0), _tokens(listener)
     finally:
         out.close()
     assert wait_for(lambda: not _tokens(listener), 5.0)
@@ -486,10 +519,12 @@ def test_nobody_listening_costs_no_encoding(peer, monkeypatch):
 
         monkeypatch.setattr(rm, "scan_message", boom)
         monkeypatch.setattr(rm, "objects_message", boom)
+        monkeypatch.setattr(rm, "points_message", boom)
         for _ in range(50):
             assert out.publish_scan(SectorScan(0.0, 0.1, np.array([1.0])), 1) is False
             assert out.publish_objects([], 1) is False
-        assert out.stats() == {"published": 0, "unmatched": 100, "dropped": 0}
+            assert out.publish_points(boom, 1) is False  # the points not even built
+        assert out.stats() == {"published": 0, "unmatched": 150, "dropped": 0}
     finally:
         out.close()
 
@@ -499,3 +534,28 @@ def test_bad_robot_id_declares_nothing(peer, listener):
         Ros2Output(peer, "robot-1", range_min_m=0.3, range_max_m=5.0)
     time.sleep(0.2)
     assert not _tokens(listener)
+
+
+def test_points_reach_a_subscriber_on_the_exact_key_as_pointcloud2(peer, listener, ros):
+    out = Ros2Output(peer, "robot1", range_min_m=0.3, range_max_m=5.0)
+    try:
+        assert out.keys["points"] == POINTS_KEY
+        got = Samples(listener, POINTS_KEY)
+        pts = np.array([[0.1, -0.2, 1.5], [-0.3, 0.25, 2.0], [0.0, 0.0, 0.8]], np.float32)
+        stamp = time.time_ns()
+        publish_until_received(lambda: out.publish_points(lambda: pts, stamp), got, 2)
+        key, payload, att = got.get()[-1]
+        assert key == POINTS_KEY and att is not None and len(att) == 33
+        msg = ros.deserialize_cdr(payload, "sensor_msgs/msg/PointCloud2")
+        assert msg.header.frame_id == "robot1/ranging_left_optical"
+        assert msg.header.stamp.sec == stamp // 10**9 and msg.header.stamp.nanosec == stamp % 10**9
+        assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields][:3] == [
+            ("x", 0, 7, 1),
+            ("y", 4, 7, 1),
+            ("z", 8, 7, 1),
+        ]
+        assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 3, 12, 36)
+        assert not msg.is_bigendian and msg.is_dense
+        assert np.array_equal(np.frombuffer(bytes(msg.data), "<f4").reshape(-1, 3), pts)
+    finally:
+        out.close()

@@ -15,13 +15,21 @@ from typing import Protocol
 from service.core.model import StereoPair
 from service.sim.pacing import DEFAULT_FPS, Pacer, check_timeout
 
-__all__ = ["DEFAULT_FPS", "Pacer", "PairSource", "ReplaySource", "check_timeout", "strip_scheme"]
+__all__ = ["DEFAULT_FPS", "Pacer", "PairSource", "ReplaySource", "capture_times", "check_timeout", "strip_scheme"]
 
 
 class PairSource(Protocol):
     def read(self, timeout_s: float) -> StereoPair | None: ...  # None: nothing within timeout
     def status(self) -> dict: ...  # {"state": "ok"|"degraded"|"ended"|"closed", "detail": str, ...}
     def close(self) -> None: ...
+
+
+def capture_times(pair: StereoPair) -> tuple[int, int]:
+    """A pair's two capture times, UNIX ns: its ``left_ns`` / ``right_ns``, else ``stamp_ns`` and
+    ``stamp_ns + skew_ns`` (what a recording keeps of each view)."""
+    left = int(pair.stamp_ns if pair.left_ns is None else pair.left_ns)
+    right = int(left + pair.skew_ns if pair.right_ns is None else pair.right_ns)
+    return left, right
 
 
 def strip_scheme(url: str, scheme: str) -> str:
@@ -34,8 +42,9 @@ class ReplaySource:
 
     A subclass calls `_start_replay` in its ``__init__`` and sets ``pacing`` (for the status); its
     ``read`` waits for each pair with `_wait_due`, marks a dropped pair's ``_last_drop_ns`` and a
-    good one's ``_last_good_ns``, sets ``_ended`` at the end (loop off) and then calls
-    `_idle_until`; ``_position`` (pairs taken in this loop) and ``_loops`` are its to advance.
+    good one's ``_last_good_ns`` and ``_skew_ns`` (its recorded signed skew), sets ``_ended`` at
+    the end (loop off) and then calls `_idle_until`; ``_position`` (pairs taken in this loop) and
+    ``_loops`` are its to advance.
     """
 
     pacing: str
@@ -55,6 +64,7 @@ class ReplaySource:
         self._last_good_ns = 0
         self._last_drop_ns = 0
         self._last_problem = ""
+        self._skew_ns = 0  # the last pair's signed skew (the status' skew_ms)
         self._lock = threading.Lock()
 
     def _wait_due(self, offset_ns: int, deadline_ns: int) -> bool:
@@ -94,7 +104,7 @@ class ReplaySource:
             "pairs": self._pair_count,
             "position": self._position,
             "loops": self._loops,
-            "skew_ms": 0.0,
+            "skew_ms": round(self._skew_ns / 1e6, 3),
             **self._more_status(),
             **self._counts,
         }

@@ -135,10 +135,27 @@ def test_parse_windows():
 def test_pfm_round_trip():
     disp = np.array([[1.5, np.nan], [3.25, 4.0], [0.0, 7.0]], np.float32)
     data = encode_pfm(disp)
-    assert data.startswith(b"Pf\n2 3\n-1.0\n")
+    # read by hand as the PFM spec lays it out: "Pf", width height, scale < 0 = little endian,
+    # then the rows bottom first
+    kind, size, scale, body = data.split(b"\n", 3)
+    assert (kind, size, float(scale)) == (b"Pf", b"2 3", -1.0)
+    by_hand = np.frombuffer(body, "<f4").reshape(3, 2)[::-1]
+    np.testing.assert_array_equal(by_hand, np.where(np.isnan(disp), np.inf, disp))
     back = decode_pfm(data)
+    assert back.dtype == np.float32
     np.testing.assert_array_equal(back[np.isfinite(disp)], disp[np.isfinite(disp)])
     assert np.isinf(back[0, 1])
+
+
+def test_pfm_of_either_byte_order_reads_alike():
+    """OpenCV's reader: scale > 0 is big endian, < 0 little endian (the PFM spec); bottom row first."""
+    disp = np.array([[1.5, np.inf, 2.0], [3.25, 4.0, 60.125]], np.float32)
+    for scale, order in ((b"1.0", ">f4"), (b"-1.0", "<f4")):
+        data = b"Pf\n3 2\n" + scale + b"\n" + np.ascontiguousarray(disp[::-1]).astype(order).tobytes()
+        np.testing.assert_array_equal(decode_pfm(data), disp)
+    for bad in (b"PF\n1 1\n-1.0\n" + bytes(12), b"P5\n1 1\n255\n\x00", b"", b"Pf\n2 2\n-1.0\n"):
+        with pytest.raises(ValueError, match="not a one-channel PFM"):
+            decode_pfm(bad)
 
 
 # -- CLI ---------------------------------------------------------------------------------------
@@ -160,6 +177,46 @@ def test_cli_evaluate_text_table():
     proc = run_cli("evaluate", str(TSUKUBA), "--windows", "11,13", "--method", "cbma-adaptive")
     assert proc.returncode == 0, proc.stderr
     assert "bad>1px %" in proc.stdout and "cbma-adaptive" in proc.stdout and "sgbm" in proc.stdout
+    # in a log (stderr a pipe): one progress line per job, no terminal codes
+    lines = proc.stderr.splitlines()
+    assert lines[0] == "evaluate: 1 scene(s) loaded" and len(lines) >= 4, proc.stderr
+    assert all(line.startswith("evaluate: [") for line in lines[1:]) and "\x1b" not in proc.stderr
+
+
+def test_progress_line_on_a_terminal_and_in_a_log():
+    """service.cli.progress.Progress, the CLI's one progress line, on a real pseudo-terminal and a file."""
+    import io
+    import os
+    import pty
+    import select
+    import time
+
+    from service.cli.progress import Progress
+
+    master, slave = pty.openpty()
+    expected = "\r\x1b[Ka\r\x1b[Kb\r\x1b[K"
+    with open(slave, "w", closefd=True) as terminal:
+        line = Progress(terminal, every=0)
+        line.update("a")
+        line.update("b")
+        line.done(clear=True)
+        shown, deadline = b"", time.monotonic() + 10.0
+        while len(shown) < len(expected) and time.monotonic() < deadline:  # the pty hands it over in pieces
+            if select.select([master], [], [], 0.5)[0]:
+                shown += os.read(master, 1024)
+    os.close(master)
+    assert shown.decode() == expected
+    log = io.StringIO()
+    line = Progress(log, every=0)
+    for text, force in (("a", True), ("b", False), ("c", True)):
+        line.update(text, force=force)
+    line.done(clear=True)
+    assert log.getvalue() == "a\nc\n"
+    log = io.StringIO()
+    line = Progress(log)  # every 5th update in a log
+    for k in range(11):
+        line.update(str(k))
+    assert log.getvalue() == "4\n9\n"
 
 
 @pytest.mark.system
