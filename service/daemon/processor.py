@@ -7,7 +7,8 @@ per class: `service.daemon.colour_counts`), separate obstacles from the block gr
 the floor (`service.daemon.obstacles`), stereo/table fusion, the sector scan of the same points;
 the ``range`` query is answered on the latest result.
 
-Hot path: one colour conversion per view (grey for the matcher, HSV of the left view for the
+Hot path: one colour conversion per view (grey for the matcher — none when the camera delivered
+its Y plane and the rig needs no rectification —, HSV of the left view for the
 colour classes; the right view's HSV only in the rectangle the balls' epipolar strips cover), maps
 computed once; the floor's disparity and rays are computed at the matched blocks only (the
 estimated floor changes, an H×W table would be rebuilt each time); the rim match, the floor-table
@@ -44,6 +45,7 @@ from service.fusion.depth import measure_roi
 from service.stereo import matcher as stereo
 from service.stereo.interpolation import measured_mask
 from service.stereo.rows import row_misalignment
+from service.stereo.temporal import TemporalState
 
 # Obstacle class id on the serial link; colour classes are numbered from 1 in config order.
 OBSTACLE_CLASS_ID = detect_mod.OBSTACLE_CLASS_ID
@@ -113,6 +115,8 @@ class FrameProcessor:
         Measure the rows' misalignment every this many pairs (0: never).
     row_compensation : bool
         Shift the right view's maps by the measured misalignment.
+    temporal : bool
+        CBMA near the previous pair's disparities (`service.stereo.temporal`; the daemon: on).
     """
 
     def __init__(
@@ -139,6 +143,7 @@ class FrameProcessor:
         floor_estimate: bool = True,
         floor_moved_height_cm: float = 4.0,
         floor_moved_angle_deg: float = 1.5,
+        temporal: bool = False,
         motion: MotionSettings | None = None,  # the motion over the skew removed: `service.daemon.motion` (None: off)
         markers: dict | None = None,  # fiducial markers: `service.daemon.markers.MarkerStage`'s options (None: off)
     ) -> None:
@@ -207,6 +212,7 @@ class FrameProcessor:
         self.row_compensation_px = 0.0  # applied to the right view's maps
         self._right_maps = None
         self._pairs_since_row_check = None
+        self.temporal = TemporalState() if temporal and method in CBMA_METHODS else None
         self.motion = None if motion is None else SkewCompensation(motion, self.rect, (self.width, self.height))
 
     @property
@@ -234,20 +240,19 @@ class FrameProcessor:
         (`ColourCounts.status`) and, [motion] on, ``motion`` (`SkewCompensation.status_part`)."""
         return {"floor": self.floor.status(), "colours": self.colour_counts.status(), **motion_status(self.motion)}
 
-    # -- set-up -----------------------------------------------------------------------------
-
     def warm_up(self) -> None:
         """Process one synthetic pair so one-off costs (the matcher's JIT code load, caches) are paid
         before the daemon reports ready, not on the first camera frame."""
         fusion.warm_kernels(self.table)  # the rim match's kernels (the synthetic pair below has no ball)
         detect_mod.warm_kernels()  # the ball geometry's kernels, likewise (else loaded on the first balls, after READY)
-        detect_obstacles.warm_kernels()  # the clustering's (the synthetic pair below has no obstacle)
+        detect_obstacles.warm_kernels(), sectors.warm_kernels()  # the clustering's, the sectors' spans
         self.floor.warm_up()  # the floor fit's (the synthetic pair below is a wall)
         rng = np.random.default_rng(0)
         left = cv2.GaussianBlur(rng.integers(0, 256, (self.height, self.width, 3), dtype=np.uint8), (5, 5), 1.0)
         right = np.roll(left, -4, axis=1)
-        result = self.process(StereoPair(left, right, 0, 0, 0))
-        self._query_map(result)  # the range query's kernels too (else loaded by the first query)
+        for _ in range(1 if self.temporal is None else 2):  # a second pair: temporal CBMA's kernels
+            result = self.process(StereoPair(left, right, 0, 0, 0))
+        self._queries.dense(result)  # the range query's kernels too (else loaded by the first query)
         self.latest = None
         self.tracker = Tracker()
         self._obstacle_tracks, self._ids = None, obstacles_mod.PublishedIds()
@@ -256,6 +261,8 @@ class FrameProcessor:
         self.markers.reset()
         self._sector_layout()
         self.row_error_px, self._pairs_since_row_check = None, None  # the synthetic pair's rows say nothing
+        if self.temporal is not None:
+            self.temporal.reset()
 
     # -- per pair ---------------------------------------------------------------------------
 
@@ -264,7 +271,9 @@ class FrameProcessor:
         t0 = time.perf_counter()
         left, right = self._rectify(pair)
         colour = left.ndim == 3
-        if colour:
+        if colour and pair.grey is not None and left is pair.left and right is pair.right:  # an identity rig
+            left_grey, right_grey = pair.grey  # the camera's Y planes (YUYV)
+        elif colour:
             left_grey = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY)
             right_grey = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
         else:
@@ -361,6 +370,7 @@ class FrameProcessor:
                 window=self.window,
                 adaptive=self.method == "cbma-adaptive",
                 keep=False,  # the map and the measured grid only: no copies of the other stages
+                temporal=self.temporal,
                 **self._hot_options,
             )
             return st.disparity, st.filtered, st.near, int(st.step), int(st.half)
@@ -581,14 +591,10 @@ class FrameProcessor:
 
     # -- the range queryable (service.daemon.query) --------------------------------------------
 
-    def _query_map(self, result: FrameResult) -> np.ndarray:
-        """The dense disparity of ``result``'s pair with the full options (computed once per pair)."""
-        return self._queries.dense(result)
-
     def range_query(self, parameters: str) -> dict:
         """Answer ``u=…;v=…`` or ``roi=x0,y0,x1,y1`` on the latest frame (ValueError if malformed)."""
         result = self.latest
         if result is None:
             raise ValueError("no frame processed yet")
         where = dict(rect=self.rect, geometry=self.geometry, max_disparity=self.max_disparity)
-        return query.answer(result, parameters, self._query_map, **where)
+        return query.answer(result, parameters, self._queries.dense, **where)  # the full-option map, once a pair
