@@ -57,7 +57,11 @@ def test_a_10_s_recording_of_the_sim_replays_with_the_same_objects(tmp_path, ima
     live, replay = fk.Collector(router, "mcaplive"), fk.Collector(router, "mcapreplay")
     compared_labels = None  # every object, in both formats
     try:
-        settings = fk.sim_settings("mcaplive", port, **{"record.image_format": image_format})
+        # the sim as an MJPG camera: a recording keeps the views exactly as the daemon read them (the
+        # JPEG bytes as delivered, or PNG of their decoded pixels); a YUYV camera's grey views are its
+        # Y planes, which a recording of the colour views does not keep (README, "Recording")
+        extra = {"record.image_format": image_format, "cameras.format": "mjpg"}
+        settings = fk.sim_settings("mcaplive", port, **extra)
         serve = fk.Serve(tmp_path / "live", settings, args=["--record", str(recording)])
         try:
             serve.wait_serving()
