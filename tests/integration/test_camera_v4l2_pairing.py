@@ -53,6 +53,9 @@ class FreeRunningCapture:
     def retrieve(self):
         return self.cap.retrieve()
 
+    def set(self, prop, value):  # the file's own answer (a file takes no camera settings)
+        return self.cap.set(prop, value)
+
     def get(self, prop):
         if prop == cv2.CAP_PROP_POS_MSEC:
             return (self.t0 + self.k * PERIOD_NS) / 1e6
