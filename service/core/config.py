@@ -191,7 +191,7 @@ class StereoConfig:
     row_check_frames: int = _opt(30, min=0, max=100_000)  # 0: off
     row_error_max_px: float = _opt(1.0, min=0.1, max=10.0)
     row_compensation: bool = False  # shift the right view by the measured whole-row offset
-    temporal: bool = True  # CBMA searches near the previous pair's disparities where nothing changed
+    temporal: bool = False  # CBMA searches near the previous pair's disparities where nothing changed (README)
 
 
 @dataclass(frozen=True)
