@@ -147,12 +147,12 @@ def test_a_still_view_is_searched_narrowly_and_the_state_resets():
         TemporalState(full_every=0)
 
 
-def test_the_daemon_matches_temporally_unless_switched_off():
+def test_the_daemon_matches_temporally_when_switched_on():
     from service.core.config import load_config
     from service.daemon.assemble import processor_settings
 
-    on = processor_settings(load_config(None, []), 64)
-    off = processor_settings(load_config(None, ["stereo.temporal=false"]), 64)
+    on = processor_settings(load_config(None, ["stereo.temporal=true"]), 64)
+    off = processor_settings(load_config(None, []), 64)  # the default (README: why)
     assert on.temporal is True and off.temporal is False
     from service.calib.calibration import ideal_calibration
     from service.daemon.processor import FrameProcessor
