@@ -47,9 +47,18 @@ fail() {
 # python, gcc) fails with ENOENT while /bin/sh's works, so make runs each recipe through the shell
 # (.ONESHELL, -e: stops at the first failing line, as make does). `ls`/`stat` fail there too
 # (proot 5.1 does not translate statx); Python, pip and gcc do not use it.
+# The host's CA bundle replaces the root's (and pip is pointed at it): a network whose TLS goes
+# through a local CA works in the root as it does on the host.
+HOST_CA=/etc/ssl/certs/ca-certificates.crt
+CA_BIND=()
+CA_ENV=()
+if [ -r "$HOST_CA" ]; then
+    CA_BIND=(-b "$HOST_CA")
+    CA_ENV=(PIP_CERT="$HOST_CA" SSL_CERT_FILE="$HOST_CA")
+fi
 guest() {
-    proot -0 -q "$QEMU" -r "$ROOT" -b /dev -b /proc -b /sys -b /etc/resolv.conf -b /etc/hosts -w /root \
-        /usr/bin/env -i HOME=/root LANG=C.UTF-8 TERM=dumb \
+    proot -0 -q "$QEMU" -r "$ROOT" -b /dev -b /proc -b /sys -b /etc/resolv.conf -b /etc/hosts "${CA_BIND[@]}" -w /root \
+        /usr/bin/env -i HOME=/root LANG=C.UTF-8 TERM=dumb "${CA_ENV[@]}" \
         PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
         NUMBA_CACHE_DIR=/root/.cache/numba "MAKEFLAGS=--eval=.ONESHELL: .SHELLFLAGS=-ec" "$@"
 }
@@ -120,8 +129,9 @@ find "$dest" -mindepth 1 -maxdepth 1 ! -name .venv -exec rm -rf {} + || fail "ca
 step "installing: make venv (python3 -m venv .venv; pip install -e '.[test]'; first time ~5-10 min emulated)"
 watch_run "$LOG_DIR/install.log" guest sh -c "cd $GUEST_DIR && make venv PYTHON=python3" ||
     { tail -20 "$LOG_DIR/install.log"; fail "make venv failed in the arm64 root; see $LOG_DIR/install.log"; }
-guest "$GUEST_DIR/.venv/bin/python" -c \
-    'import platform, numpy, cv2, numba, zenoh; print(platform.machine(), "numpy", numpy.__version__, "opencv", cv2.__version__, "numba", numba.__version__, "zenoh", zenoh.__version__ if hasattr(zenoh, "__version__") else "?")' ||
+guest "$GUEST_DIR/.venv/bin/python" -c 'import platform, cv2, numba, zenoh
+from importlib.metadata import version as v
+print(platform.machine(), ", ".join(f"{d} {v(d)}" for d in ("numpy", "numba", "opencv-python-headless", "eclipse-zenoh", "foxglove-sdk")))' ||
     fail "the installed packages do not import in the arm64 root"
 
 # -- 3. unit tests (in the background: the longest step), evaluate, the demo ------------------
@@ -174,7 +184,23 @@ for h, a in zip(host["rows"], arm["rows"]):
 if host == arm:
     print("  every figure bit-identical to the host's")
 elif rounded(host) == rounded(arm):
-    print("  equal to the printed precision (2 decimals); not bit-identical")
+    diffs = {}
+
+    def walk(h, a, method, key=""):  # the largest difference of each method's figure
+        if isinstance(h, dict):
+            method = h.get("method", method)
+            for k in h:
+                walk(h[k], a[k], method, key if k == "scenes" else k)
+        elif isinstance(h, list):
+            for u, v in zip(h, a):
+                walk(u, v, method, key)
+        elif h != a:
+            label = f"{method} {key}".strip()
+            diffs[label] = max(diffs.get(label, 0.0), abs(a - h))
+
+    walk(host, arm, "")
+    print("  equal to the printed precision (2 decimals); bit-identical but for "
+          + ", ".join(f"{k} (by {d:.1e})" for k, d in sorted(diffs.items())))
 else:
     sys.exit(1)
 EOF
