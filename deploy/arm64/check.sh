@@ -30,7 +30,7 @@ SUITE="${ARM64_SUITE:-bookworm}"
 MIRROR="${ARM64_MIRROR:-http://deb.debian.org/debian}"
 DEMO_SECONDS="${DEMO_SECONDS:-60}"
 QEMU=qemu-aarch64-static
-GUEST_PACKAGES=python3,python3-venv,make,ca-certificates,gcc,libc6-dev
+GUEST_PACKAGES=python3,python3-venv,make,ca-certificates
 GUEST_DIR=/root/ranging
 LOG_DIR="$CACHE/arm64-logs"
 T0=$(date +%s)
@@ -136,12 +136,12 @@ print(platform.machine(), ", ".join(f"{d} {v(d)}" for d in ("numpy", "numba", "o
 
 # -- 3. unit tests (in the background: the longest step), evaluate, the demo ------------------
 TESTS="tests/unit/stereo tests/unit/wire tests/unit/firmware_link tests/unit/core/test_memory.py"
-# The C reference's sanitizer fuzz run is left out: AddressSanitizer's shadow memory and
-# LeakSanitizer's ptrace do not work under qemu-user (the C tests themselves run).
-SKIP=tests/unit/firmware_link/test_firmware_c.py::test_standalone_fuzz_under_sanitizers
-step "unit tests started beside the next steps (matcher, wire formats, serial framing + its C reference, memory; ~30-60 min emulated): $TESTS"
-echo "left out: $SKIP (sanitizers need a real kernel, not qemu-user); log: $LOG_DIR/tests.log"
-guest sh -c "cd $GUEST_DIR && .venv/bin/python -m pytest -q -rs -p no:cacheprovider --deselect $SKIP $TESTS" \
+# The C reference's tests are left out: under proot 5.1 + qemu-user gcc cannot start its own
+# passes (vfork + exec of cc1 fails with ENOENT), so nothing compiles in the root.
+SKIP=tests/unit/firmware_link/test_firmware_c.py
+step "unit tests started beside the next steps (matcher, wire formats, serial framing, memory; ~30-60 min emulated): $TESTS"
+echo "left out: $SKIP (gcc cannot run its passes under proot + qemu-user); log: $LOG_DIR/tests.log"
+guest sh -c "cd $GUEST_DIR && .venv/bin/python -m pytest -q -rs -p no:cacheprovider --ignore=$SKIP $TESTS" \
     >"$LOG_DIR/tests.log" 2>&1 &
 tests_pid=$!
 trap 'kill $tests_pid 2>/dev/null' EXIT
@@ -208,37 +208,55 @@ EOF
 # -- 3b. the demo, watched ---------------------------------------------------------------------
 PORT=$("$HOST_PYTHON" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 ENDPOINT="tcp/127.0.0.1:$PORT"
-step "ranging serve --demo in the root (Zenoh on $ENDPOINT), watched for ${DEMO_SECONDS} s by ranging listen in the root"
-# The demo stops by itself (--duration: counted from the end of its set-up), DEMO_SECONDS + 30 s
-# after it came up, so listen sees it serving the whole time; a signal would stop proot, not it.
-guest sh -c "cd $GUEST_DIR && exec .venv/bin/ranging serve --demo --duration $((DEMO_SECONDS + 30)) --set 'zenoh.listen=[\"$ENDPOINT\"]'" \
-    >"$LOG_DIR/demo.log" 2>&1 &
-demo=$!
-trap 'kill $demo $tests_pid 2>/dev/null' EXIT
-ready=
-for t in $(seq 1 1200); do # set-up: the kernels compile on a first start (minutes, emulated)
-    if grep -q "ranging: serving robot" "$LOG_DIR/demo.log"; then
-        ready=1
-        break
-    fi
-    kill -0 $demo 2>/dev/null || break
-    [ $((t % 60)) = 0 ] && printf '  ... %d min: %s\n' $((t / 60)) "$(tail -n 1 "$LOG_DIR/demo.log" | cut -c1-110)"
+READY_WAIT=1200 # set-up and the first objects: a first start renders the sim's loop (many minutes, emulated)
+step "ranging serve --demo in the root (Zenoh on $ENDPOINT), watched for ${DEMO_SECONDS} s by ranging listen in the root, once objects flow"
+# One shell in the root runs all three, so the demo gets its SIGINT (a signal to proot would kill it).
+cat >"$ROOT/root/demo-check.sh" <<'EOF'
+cd /root/ranging || exit 9
+endpoint=$1 seconds=$2 ready_wait=$3
+rm -f /root/demo.log /root/listen-first.log /root/listen.log /root/demo-result
+.venv/bin/ranging serve --demo --set "zenoh.listen=[\"$endpoint\"]" >/root/demo.log 2>&1 &
+d=$!
+t=0
+until grep -q "ranging: serving robot" /root/demo.log; do
+    kill -0 $d 2>/dev/null || { echo "listen=- alive=no demo=died-in-set-up" >/root/demo-result; exit 0; }
+    t=$((t + 1))
+    [ $t -gt "$ready_wait" ] && { kill -INT $d; echo "listen=- alive=yes demo=not-up" >/root/demo-result; exit 0; }
     sleep 1
 done
-[ -n "$ready" ] || { tail -20 "$LOG_DIR/demo.log"; fail "the demo did not come up in the arm64 root; see $LOG_DIR/demo.log"; }
-echo "demo up after $(($(date +%s) - T0)) s of the check; listening for ${DEMO_SECONDS} s"
-guest sh -c "cd $GUEST_DIR && .venv/bin/ranging listen --connect $ENDPOINT --seconds $DEMO_SECONDS --wait 30" \
-    >"$LOG_DIR/listen.log" 2>&1
-listen_rc=$?
-alive=$(kill -0 $demo 2>/dev/null && echo yes || echo no)
-for _ in $(seq 1 120); do kill -0 $demo 2>/dev/null || break; sleep 1; done
-kill -0 $demo 2>/dev/null && { kill -KILL $demo; echo "the demo did not stop within 120 s of its --duration (killed)"; }
+echo "serving after $t s of set-up; waiting for the first objects"
+.venv/bin/ranging listen --connect "$endpoint" --count 1 --seconds "$ready_wait" --wait "$ready_wait" >/root/listen-first.log 2>&1
+echo "first objects received; watching for $seconds s"
+.venv/bin/ranging listen --connect "$endpoint" --seconds "$seconds" --wait 30 >/root/listen.log 2>&1
+rc=$?
+if kill -0 $d 2>/dev/null; then alive=yes; else alive=no; fi
+kill -INT $d 2>/dev/null
+wait $d
+echo "listen=$rc alive=$alive demo=$?" >/root/demo-result
+EOF
+guest sh /root/demo-check.sh "$ENDPOINT" "$DEMO_SECONDS" "$READY_WAIT" &
+demo=$!
+trap 'kill $demo $tests_pid 2>/dev/null' EXIT
+t=0
+while kill -0 $demo 2>/dev/null; do
+    sleep 5
+    t=$((t + 5))
+    [ $((t % 60)) = 0 ] && printf '  ... %d min: %s\n' $((t / 60)) "$(tail -n 1 "$ROOT/root/demo.log" 2>/dev/null | cut -c1-110)"
+done
 wait $demo
-demo_rc=$?
 trap 'kill $tests_pid 2>/dev/null' EXIT
-objects=$(grep -c " objects seq=" "$LOG_DIR/listen.log")
-with_ball=$(grep " objects seq=" "$LOG_DIR/listen.log" | grep -c "ball#")
-statuses=$(grep -c " status " "$LOG_DIR/listen.log")
+cp "$ROOT/root/demo.log" "$LOG_DIR/demo.log" 2>/dev/null
+cat "$ROOT/root/listen-first.log" "$ROOT/root/listen.log" >"$LOG_DIR/listen.log" 2>/dev/null
+result=$(cat "$ROOT/root/demo-result" 2>/dev/null)
+echo "demo: $result"
+listen_rc=$(echo "$result" | sed -n 's/.*listen=\([^ ]*\).*/\1/p')
+alive=$(echo "$result" | sed -n 's/.*alive=\([^ ]*\).*/\1/p')
+demo_rc=$(echo "$result" | sed -n 's/.*demo=\([^ ]*\).*/\1/p')
+[ "$demo_rc" = died-in-set-up ] && { tail -20 "$LOG_DIR/demo.log"; fail "the demo died during set-up in the arm64 root; see $LOG_DIR/demo.log"; }
+[ "$demo_rc" = not-up ] && fail "the demo was not serving after $READY_WAIT s; see $LOG_DIR/demo.log"
+objects=$(grep -c " objects seq=" "$ROOT/root/listen.log")
+with_ball=$(grep " objects seq=" "$ROOT/root/listen.log" | grep -c "ball#")
+statuses=$(grep -c " status " "$ROOT/root/listen.log")
 grep "ranging: stopped after" "$LOG_DIR/demo.log" || true
 echo "listen: $objects objects messages ($with_ball with a ball), $statuses status messages in ${DEMO_SECONDS} s; exit $listen_rc"
 grep " objects seq=" "$LOG_DIR/listen.log" | grep "ball#" | tail -1 | cut -c1-160
@@ -246,7 +264,7 @@ grep " status " "$LOG_DIR/listen.log" | tail -1 | cut -c1-160
 [ "$alive" = yes ] || { tail -20 "$LOG_DIR/demo.log"; fail "the demo died while being watched (exit $demo_rc); see $LOG_DIR/demo.log"; }
 [ "$listen_rc" = 0 ] && [ "$objects" -gt 0 ] || fail "ranging listen received no objects (exit $listen_rc); see $LOG_DIR/listen.log"
 [ "$with_ball" -gt 0 ] || fail "no objects message named a ball; see $LOG_DIR/listen.log"
-[ "$demo_rc" = 0 ] || fail "the demo exited $demo_rc at the end of its --duration; see $LOG_DIR/demo.log"
+[ "$demo_rc" = 0 ] || fail "the demo exited $demo_rc after SIGINT; see $LOG_DIR/demo.log"
 
 # -- 3c. the unit tests' outcome --------------------------------------------------------------
 step "waiting for the unit tests (log: $LOG_DIR/tests.log)"
