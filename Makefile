@@ -36,7 +36,7 @@ bench: $(STAMP)
 # aarch64, emulated (qemu-user + proot, no root needed once the host tools are there): an arm64
 # Debian root cached in ~/.cache/ranging, the project installed there as above, its unit tests
 # for the matcher and wire formats, `ranging evaluate` against this host's figures, the demo
-# watched by `ranging listen`. Takes 30-60 min the first time, ~15 min after. By hand, not CI.
+# watched by `ranging listen`. About 1.5 h the first time, ~5 min after (cached). By hand, not CI.
 arm64-check: $(STAMP)
 	HOST_PYTHON=$(abspath $(BIN)/python) deploy/arm64/check.sh
 
