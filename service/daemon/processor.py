@@ -43,7 +43,7 @@ from service.fusion import estimate as fusion
 from service.fusion import sectors
 from service.fusion.depth import measure_roi
 from service.stereo import matcher as stereo
-from service.stereo.interpolation import measured_mask
+from service.stereo.interpolation import LazyMap, measured_mask
 from service.stereo.rows import row_misalignment
 from service.stereo.temporal import TemporalState
 
@@ -60,7 +60,7 @@ class FrameResult:
     pair: StereoPair
     estimates: tuple[ObjectEstimate, ...]
     scan: sectors.SectorScan | None
-    disparity: np.ndarray  # float32 H×W, px, NaN invalid (left rectified view)
+    dense: LazyMap  # the dense map, made when first read (`disparity`)
     detections: tuple[Detection, ...] = ()
     timings_ms: dict = field(default_factory=dict)
     left_grey: np.ndarray | None = field(default=None, repr=False)  # rectified views (range queries)
@@ -71,11 +71,13 @@ class FrameResult:
     block_step: int = 0
     block_half: int = 0
 
+    disparity = property(lambda self: self.dense(), doc="float32 H×W, px, NaN invalid (left rectified view)")
+
     def measured(self) -> np.ndarray | None:
         """Bool H×W: pixels inside the cell of a matched block (None: every valid pixel counts)."""
         if self.block_grid is None:
             return None
-        return measured_mask(self.block_grid, step=self.block_step, half=self.block_half, shape=self.disparity.shape)
+        return measured_mask(self.block_grid, step=self.block_step, half=self.block_half, shape=self.left_grey.shape)
 
 
 class FrameProcessor:
@@ -327,7 +329,7 @@ class FrameProcessor:
             pair=pair,
             estimates=tuple(estimates),
             scan=scan,
-            disparity=dense,
+            dense=dense,
             detections=tuple(dets),
             left_grey=left_grey,
             right_grey=right_grey,
@@ -371,9 +373,10 @@ class FrameProcessor:
                 adaptive=self.method == "cbma-adaptive",
                 keep=False,  # the map and the measured grid only: no copies of the other stages
                 temporal=self.temporal,
+                lazy=True,  # the dense map only where something reads it
                 **self._hot_options,
             )
-            return st.disparity, st.filtered, st.near, int(st.step), int(st.half)
+            return st.later, st.filtered, st.near, int(st.step), int(st.half)
         dense = stereo.disparity(
             left_grey,
             right_grey,
@@ -385,7 +388,7 @@ class FrameProcessor:
         step = max(4, self.window // 2)
         half = step // 2
         grid = dense[half::step, half::step]
-        return dense, grid, np.zeros(grid.shape, bool), step, half
+        return LazyMap(array=dense), grid, np.zeros(grid.shape, bool), step, half
 
     def _watch_rows(
         self, left_grey: np.ndarray, right_grey: np.ndarray, grid: np.ndarray, step: int, half: int
@@ -415,7 +418,7 @@ class FrameProcessor:
     # -- colour objects ----------------------------------------------------------------------
 
     def _colour_inputs(
-        self, left: np.ndarray, right: np.ndarray, dense: np.ndarray
+        self, left: np.ndarray, right: np.ndarray, dense: LazyMap
     ) -> tuple[list[Detection], list[fusion.ObjectInputs]]:
         """The colour detections of the left view (plausible ones) and their fusion inputs: a ball's
         disparity from its rim in both views, else (and for other kinds) from the dense map."""
@@ -447,14 +450,8 @@ class FrameProcessor:
                 rows = max(1.0, det.bbox[3] - det.bbox[1])
                 sigma_d = max(0.12, 1.2 / math.sqrt(2.0 * rows))
             if not math.isfinite(d):
-                m = measure_roi(
-                    dense,
-                    det.bbox,
-                    focal_px=self.rect.focal_px,
-                    baseline_cm=self.rect.baseline_cm,
-                    cx=self.rect.cx,
-                    cy=self.rect.cy,
-                )
+                r = self.rect
+                m = measure_roi(dense(), det.bbox, focal_px=r.focal_px, baseline_cm=r.baseline_cm, cx=r.cx, cy=r.cy)
                 d = m.disparity_px
                 sigma_d = max(fusion.SIGMA_D_MAP_PX, m.spread_px)
             if not math.isfinite(d):

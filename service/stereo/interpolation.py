@@ -100,3 +100,18 @@ def measured_mask(grid: np.ndarray, *, step: int, half: int, shape: tuple[int, i
     mask = np.zeros((height, width), bool)
     mask[: nby * step, : nbx * step] = np.repeat(np.repeat(valid, step, axis=0), step, axis=1)
     return mask
+
+
+class LazyMap:
+    """A dense map made on its first call and kept (the daemon's outputs mostly read only the block
+    grid); ``LazyMap(array=...)`` holds one already made."""
+
+    __slots__ = ("_make", "_map")
+
+    def __init__(self, make=None, *, array: np.ndarray | None = None) -> None:
+        self._make, self._map = make, array
+
+    def __call__(self) -> np.ndarray:
+        if self._map is None:
+            self._map = self._make()
+        return self._map

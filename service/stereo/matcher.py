@@ -52,7 +52,7 @@ import cv2
 import numpy as np
 
 from service.stereo.baselines import disparity_bm, disparity_sgbm
-from service.stereo.interpolation import _upsample_linear, _upsample_poly, measured_mask
+from service.stereo.interpolation import LazyMap, _upsample_linear, _upsample_poly, measured_mask
 from service.stereo.kernels import _fill_grid, _median_grid
 from service.stereo.prefilters import COSTS, _canny_into, _cost_views
 from service.stereo.refine_kernels import _refine_discontinuities
@@ -176,6 +176,7 @@ class CbmaResult:
     grid: np.ndarray | None = None
     interpolated: np.ndarray | None = None
     measured: np.ndarray | None = None
+    later: LazyMap | None = None  # ``lazy``: makes ``disparity`` (the same map) when called
 
 
 class _Workspace(threading.local):
@@ -292,6 +293,7 @@ def cbma_stages(
     keep: bool = True,
     timings: dict | None = None,
     temporal=None,
+    lazy: bool = False,
     **options,
 ) -> CbmaResult:
     """Run CBMA on validated grey views and return every stage (the daemon, tests, the benchmark).
@@ -310,6 +312,9 @@ def cbma_stages(
     temporal : service.stereo.temporal.TemporalState, optional
         A stream's previous pair: blocks are searched near their previous disparities where
         nothing changed (temporal CBMA; not with ``lr_check``). None: the single-pair matcher.
+    lazy : bool
+        With ``keep=False``: ``disparity`` is None and ``later()`` makes the map when something
+        reads it (the daemon: most pairs' outputs read only the block grid).
     timings : dict, optional
         Receives the CPU time (s, this thread) of the stages ``canny``, ``cost`` (the views'
         transform), ``sad``, ``interpolation`` (median, fill, bilinear/polynomial) and ``refine``.
@@ -426,6 +431,44 @@ def cbma_stages(
         _median_grid(blocks, opts["median"] // 2, float(opts["median_threshold"]), filtered)
     else:
         filtered = blocks
+    shape, views = (height, width), (left, right, edges)
+    if lazy and not keep:  # the map only when read: own copies of what the refinement reads (buffers)
+        views = tuple(v.copy() for v in views) if opts["refine"] else (None,) * 3
+        own, key = filtered.copy(), (height, width, *ws.key[2:])
+        later = LazyMap(functools.partial(_dense_later, own, near, views, opts, step, half0, shape, key))
+        return CbmaResult(disparity=None, near=near, step=step, half=half0, filtered=own, later=later)
+    result, dense_grid, interpolated, measured = _dense_map(
+        filtered, near, views, opts, step, half0, shape, ws, keep=keep, timings=timings, t2=t2 if clock else 0.0
+    )
+    if not keep:  # the measured block grid is small (and what the daemon reads besides the map)
+        return CbmaResult(disparity=result, near=near, step=step, half=half0, filtered=filtered.copy())
+    if interpolated is getattr(ws, "full", None):
+        interpolated = interpolated.copy()
+    return CbmaResult(
+        disparity=result,
+        near=near,
+        step=step,
+        half=half0,
+        edges=edges.copy(),
+        blocks=blocks.copy(),
+        filtered=filtered.copy(),
+        grid=dense_grid,
+        interpolated=interpolated,
+        measured=measured,
+    )
+
+
+def _dense_later(filtered, near, views, opts, step, half0, shape, key) -> np.ndarray:
+    """`cbma_stages(lazy=True)`'s map, made when first read (in the reading thread's workspace)."""
+    return _dense_map(filtered, near, views, opts, step, half0, shape, _WORKSPACE.get(*key))[0]
+
+
+def _dense_map(filtered, near, views, opts, step, half0, shape, ws, *, keep=False, timings=None, t2=0.0):
+    """The dense map from the median-filtered block grid: fill, interpolate, refine, too-close
+    cells; returns (map, filled grid, the map before refinement, measured mask or None)."""
+    height, width = shape
+    left, right, edges = views
+    clock = time.thread_time if timings is not None else None
     dense_grid = filtered.copy()
     if not _fill_grid(dense_grid):
         result = np.full((height, width), np.nan, np.float32)
@@ -470,22 +513,7 @@ def cbma_stages(
         result = sparse
     for by, bx in zip(*np.nonzero(near)):  # too close: +inf in the blocks' cells, whatever the filling put there
         result[by * step : (by + 1) * step, bx * step : (bx + 1) * step] = np.inf
-    if not keep:  # the measured block grid is small (and what the daemon reads besides the map)
-        return CbmaResult(disparity=result, near=near, step=step, half=half0, filtered=filtered.copy())
-    if interpolated is getattr(ws, "full", None):
-        interpolated = interpolated.copy()
-    return CbmaResult(
-        disparity=result,
-        near=near,
-        step=step,
-        half=half0,
-        edges=edges.copy(),
-        blocks=blocks.copy(),
-        filtered=filtered.copy(),
-        grid=dense_grid,
-        interpolated=interpolated,
-        measured=measured,
-    )
+    return result, dense_grid, interpolated, measured
 
 
 def warm_up() -> None:

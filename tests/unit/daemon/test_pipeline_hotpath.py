@@ -1,7 +1,8 @@
 """FrameProcessor's shortcuts give what the plain computation gives, on rendered rigs.
 
 The right view's HSV is converted only in the rectangle the balls' rim matches read
-(`FrameProcessor._right_hsv`); the estimates must equal those from a full conversion.
+(`FrameProcessor._right_hsv`); the estimates must equal those from a full conversion. The dense
+map is made only when read (`cbma_stages(lazy=True)`): the same map as made at once.
 """
 
 from __future__ import annotations
@@ -72,3 +73,27 @@ def test_right_hsv_covers_what_the_rim_match_reads():
             if d_hi - d_lo < 3:
                 continue
             np.testing.assert_array_equal(buf[y0:y1, x0 - d_hi + 1 : x1 - d_lo], full[y0:y1, x0 - d_hi + 1 : x1 - d_lo])
+
+
+@pytest.mark.parametrize("options", [{"refine": False}, {}, {"fill": False}])
+def test_the_lazy_dense_map_is_the_one_made_at_once(options):
+    from service.stereo import matcher as stereo
+    from service.stereo.temporal import TemporalState
+
+    setup = scenes.rig(0)
+    rng = np.random.default_rng(72)
+    eager_state, lazy_state = TemporalState(), TemporalState()
+    for k in range(4):  # temporal CBMA over a sequence: the later pairs search narrowly
+        centres = scenes.ball_positions(setup["left"], rng, right=setup["right"], n=2)
+        left, right = (cv2.cvtColor(v, cv2.COLOR_BGR2GRAY) for v in scenes.render_pair(setup, centres, rng))
+        kw = dict(max_disparity=64, window=13, keep=False, **options)
+        eager = stereo.cbma_stages(left, right, temporal=eager_state, **kw)
+        lazy = stereo.cbma_stages(left, right, temporal=lazy_state, lazy=True, **kw)
+        assert lazy.disparity is None
+        np.testing.assert_array_equal(lazy.filtered, eager.filtered)
+        np.testing.assert_array_equal(lazy.near, eager.near)
+        stereo.cbma_stages(right, left, max_disparity=64, window=13, keep=False)  # reuses the buffers
+        made = lazy.later()
+        assert np.isfinite(made).mean() > 0.3
+        np.testing.assert_array_equal(made, eager.disparity)
+        assert lazy.later() is made  # made once
