@@ -1,6 +1,6 @@
 """Fiducial markers on rendered rigs: found rate, range and yaw errors; CPU against StereoBM.
 
-    .venv/bin/python -m bench.bench_markers [--cases 60] [--seed 0] [--cpu-pairs 200]
+    .venv/bin/python -m bench.bench_markers [--cases 60] [--seed 0] [--cpu-pairs 200] [--conditions webcam,dim,...]
 
 Accuracy: per rig, ``--cases`` renders of a 20 cm AprilTag 36h11 (random id, range 0.4–3.5 m,
 turned up to ±50°, bearing up to ±15°) in front of a textured wall, both views degraded as a
@@ -8,7 +8,11 @@ webcam's (`service.sim.degrade.degrade_webcam`); `service.detect.markers.MarkerD
 whole scan per pair) measures it. A case counts towards "found" when the whole board is in the
 left view and the square spans ≥ 20 px (its largest image extent); range errors are relative to
 the true range, yaw errors against the true turn (camera frame). Wrong ids are any id other than
-the one printed.
+the one printed. ``--conditions`` (default all of `CONDITIONS`): the light and optics before the
+webcam's degradation: ``webcam`` as is; ``dim`` a dim room (gain 0.4: 40 % of the light, the same
+sensor noise); ``gamma`` a dark, low-contrast exposure (gain 0.6, gamma 1.8, offset +25: the black
+square's contrast to its margin a fraction of the bright case's); ``blur`` soft optics (σ 1.4 px
+instead of 0.7).
 
 CPU: the detector per pair on a stream of the 320×240 rig (a marker in view for 30 pairs, then 30
 pairs without, and so on; ``--scan-every``, default the configuration's), against one StereoBM(13)
@@ -26,7 +30,7 @@ import numpy as np
 
 from service.core.config_markers import MarkersConfig
 from service.detect.markers import MarkerDetector
-from service.sim.degrade import degrade_webcam
+from service.sim.degrade import Exposure, apply_exposure, degrade_webcam
 from service.sim.markers import marker_plane, yaw_of_normal
 from service.sim.render import TexturedPlane, render, stereo_rig
 
@@ -38,6 +42,21 @@ RIGS = [
     ("wide 480x360 f300 B10", 480, 360, 300.0, 10.0, 80),
 ]
 SCAN_EVERY = MarkersConfig().scan_every  # [detect.markers] scan_every's default
+# name → (exposure before the webcam's degradation or None, the optics' blur σ px)
+CONDITIONS = {
+    "webcam": (None, 0.7),
+    "dim": (Exposure(gain=0.4), 0.7),
+    "gamma": (Exposure(gain=0.6, gamma=1.8, offset=25.0), 0.7),
+    "blur": (None, 1.4),
+}
+
+
+def _view(camera, prims, rng, condition):
+    exposure, blur = CONDITIONS[condition]
+    image = render(camera, prims)
+    if exposure is not None:
+        image = apply_exposure(image, exposure)
+    return cv2.cvtColor(degrade_webcam(image, rng=rng, blur_sigma=blur), cv2.COLOR_BGR2GRAY)
 
 
 def _scene(left, rng, *, range_cm, bearing, yaw, marker_id):
@@ -73,13 +92,13 @@ def _span_px(camera, truth):
     return float(max(u.max() - u.min(), v.max() - v.min()))
 
 
-def accuracy(cases: int, seed: int) -> None:
+def accuracy(cases: int, seed: int, conditions=tuple(CONDITIONS)) -> None:
     print(
-        f"{'rig':26s} {'cases':>5s} {'≥20px':>5s} {'found':>7s} {'wrong':>5s} {'range med':>9s} "
+        f"{'rig':26s} {'light':6s} {'cases':>5s} {'≥20px':>5s} {'found':>7s} {'wrong':>5s} {'range med':>9s} "
         f"{'p90':>6s} {'max':>6s} {'yaw med':>7s} {'both':>5s} {'stereo':>6s} {'size':>5s} {'disagree':>8s}"
     )
     all_err, all_yaw = [], []
-    for name, w, h, f, b, dmax in RIGS:
+    for (name, w, h, f, b, dmax), condition in ((r, c) for c in conditions for r in RIGS):
         rng = np.random.default_rng(seed)
         left, right = stereo_rig(f_px=f, baseline_cm=b, width=w, height=h, camera_height_cm=60.0, pitch_deg=0.0)
         det = MarkerDetector(focal_px=f, cx=left.cx, cy=left.cy, baseline_cm=b, max_disparity=dmax, size_cm=20.0)
@@ -94,10 +113,9 @@ def accuracy(cases: int, seed: int) -> None:
             if not _in_view(left, plane):
                 continue
             span = _span_px(left, (r, bearing, yaw))
-            li = degrade_webcam(render(left, prims), rng=rng)
-            ri = degrade_webcam(render(right, prims), rng=rng)
+            li, ri = _view(left, prims, rng, condition), _view(right, prims, rng, condition)
             det.reset()
-            got = det.detect(cv2.cvtColor(li, cv2.COLOR_BGR2GRAY), cv2.cvtColor(ri, cv2.COLOR_BGR2GRAY))
+            got = det.detect(li, ri)
             wrong += sum(m.marker_id != marker_id for m in got)
             hit = [m for m in got if m.marker_id == marker_id]
             if span >= 20.0:
@@ -113,13 +131,13 @@ def accuracy(cases: int, seed: int) -> None:
         all_yaw += yaws
         e = np.array(errs) * 100.0
         print(
-            f"{name:26s} {cases:5d} {counted:5d} {100.0 * found / max(1, counted):6.1f}% {wrong:5d} "
+            f"{name:26s} {condition:6s} {cases:5d} {counted:5d} {100.0 * found / max(1, counted):6.1f}% {wrong:5d} "
             f"{np.median(e):8.2f}% {np.percentile(e, 90):5.2f}% {e.max():5.2f}% {np.median(yaws):6.2f}° "
             f"{sources['both']:5d} {sources['stereo']:6d} {sources['size']:5d} {disagree:8d}"
         )
     e = np.array(all_err) * 100.0
     print(
-        f"{'all':26s} range median {np.median(e):.2f} %, p90 {np.percentile(e, 90):.2f} %, "
+        f"{'all':33s} range median {np.median(e):.2f} %, p90 {np.percentile(e, 90):.2f} %, "
         f"yaw median {np.median(all_yaw):.2f}° over {len(e)} markers measured"
     )
 
@@ -171,10 +189,15 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cpu-pairs", type=int, default=200)
     ap.add_argument("--skip-accuracy", action="store_true")
+    ap.add_argument("--conditions", default=",".join(CONDITIONS), help="the accuracy run's, comma-separated")
     ap.add_argument("--scan-every", type=int, default=SCAN_EVERY, help="the CPU run's scan_every")
     args = ap.parse_args()
     if not args.skip_accuracy:
-        accuracy(args.cases, args.seed)
+        conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
+        unknown = [c for c in conditions if c not in CONDITIONS]
+        if unknown:
+            ap.error(f"unknown condition(s) {', '.join(unknown)} (known: {', '.join(CONDITIONS)})")
+        accuracy(args.cases, args.seed, conditions)
     if args.cpu_pairs:
         cpu(args.cpu_pairs, args.seed, args.scan_every)
 

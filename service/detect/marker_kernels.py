@@ -103,3 +103,65 @@ def side_crossings(grey, corners, reach_px, min_step, max_move_px):
         if abs(out[k, 0] - corners[k, 0]) > max_move_px or abs(out[k, 1] - corners[k, 1]) > max_move_px:
             return corners.copy(), False  # a side fitted to something else
     return out, True
+
+
+@njit(cache=True)
+def row_match(left, right, corners, half, max_disparity, min_score):
+    """(right-view corners (4, 2) float64, found?) — see `service.detect.markers.MarkerDetector._match_right`:
+    each corner's (2·half+1)² patch of ``left`` matched along its row of ``right`` over
+    ``max_disparity`` px to its left (normalised correlation, as OpenCV's TM_CCOEFF_NORMED), the
+    peak refined to a parabola's vertex; not found when a patch leaves the view, the band is too
+    short or the best score is under ``min_score``."""
+    h, w = right.shape
+    size = 2 * half + 1
+    n = size * size
+    out = np.zeros((4, 2))
+    patch = np.empty((size, size))
+    for i in range(4):
+        u, v = corners[i, 0], corners[i, 1]
+        iu, iv = int(round(u)), int(round(v))
+        if iv - half < 0 or iv + half + 1 > h or iu - half < 0 or iu + half + 1 > w:
+            return out, False
+        c0 = max(0, iu - half - max_disparity)
+        positions = iu + half + 1 - c0 - size + 1  # patch starts c0 … iu - half
+        if positions < 3:
+            return out, False
+        mean = 0.0
+        for y in range(size):
+            for x in range(size):
+                mean += left[iv - half + y, iu - half + x]
+        mean /= n
+        tt = 0.0
+        for y in range(size):
+            for x in range(size):
+                t = left[iv - half + y, iu - half + x] - mean
+                patch[y, x] = t
+                tt += t * t
+        scores = np.zeros(positions)
+        for k in range(positions):
+            s = ss = st = 0.0
+            for y in range(size):
+                for x in range(size):
+                    p = float(right[iv - half + y, c0 + k + x])
+                    s += p
+                    ss += p * p
+                    st += p * patch[y, x]
+            var = ss - s * s / n  # Σ (I - Ī)²; Σ T'·(I - Ī) = Σ T'·I since Σ T' = 0
+            den = math.sqrt(max(0.0, var) * tt)
+            scores[k] = st / den if den > 1e-9 else 0.0
+        k = 0
+        for j in range(1, positions):
+            if scores[j] > scores[k]:
+                k = j
+        if scores[k] < min_score:
+            return out, False
+        dk = 0.0
+        if 0 < k < positions - 1:
+            a, b, c = scores[k - 1], scores[k], scores[k + 1]
+            den = a - 2.0 * b + c
+            if den < 0:
+                dk = 0.5 * (a - c) / den
+        # the best patch starts at column c0 + k: its centre (left column iu) at c0 + k + half
+        out[i, 0] = c0 + k + dk + half + (u - iu)
+        out[i, 1] = v
+    return out, True

@@ -146,10 +146,11 @@ def refine_edges(grey: np.ndarray, corners: np.ndarray, *, reach_px: float = 3.0
 
 
 def warm_kernels() -> None:
-    """Load (or compile, once) the corner kernel now rather than on the first marker."""
+    """Load (or compile, once) the corner and matching kernels now rather than on the first marker."""
     image = np.full((40, 40), 220, np.uint8)
     image[10:30, 10:30] = 30
-    refine_edges(image, np.array([[10, 10], [29, 10], [29, 29], [10, 29]], np.float32))
+    corners = refine_edges(image, np.array([[10, 10], [29, 10], [29, 29], [10, 29]], np.float32))
+    _kernels.row_match(image, image, corners.astype(np.float64), MATCH_HALF, 8, MATCH_MIN_SCORE)
 
 
 def stereo_corners(
@@ -335,31 +336,13 @@ class MarkerDetector:
     def _match_right(self, right: np.ndarray, left_grey: np.ndarray, corners: np.ndarray) -> np.ndarray | None:
         """The four corners found again in the right view: each corner's patch of the left view
         matched along its row over the search range (normalised correlation, the peak to a
-        parabola's vertex), then refined as the left ones are (`refine_edges`). None when
+        parabola's vertex: `marker_kernels.row_match`), then refined as the left ones are (`refine_edges`). None when
         a corner has no clear match or the four disparities do not lie on a plane."""
-        h, w = right.shape[:2]
-        r = MATCH_HALF
-        out = np.empty((4, 2), np.float32)
-        for i, (u, v) in enumerate(corners.astype(np.float64)):
-            iu, iv = int(round(u)), int(round(v))
-            if iv - r < 0 or iv + r + 1 > h or iu - r < 0 or iu + r + 1 > w:
-                return None
-            patch = left_grey[iv - r : iv + r + 1, iu - r : iu + r + 1]
-            c0 = max(0, iu - r - self.max_disparity)
-            band = right[iv - r : iv + r + 1, c0 : iu + r + 1]
-            if band.shape[1] < patch.shape[1] + 2:
-                return None
-            score = cv2.matchTemplate(band, patch, cv2.TM_CCOEFF_NORMED)[0]
-            k = int(np.argmax(score))
-            if score[k] < MATCH_MIN_SCORE:
-                return None
-            dk = 0.0
-            if 0 < k < score.size - 1:
-                a, b, c = float(score[k - 1]), float(score[k]), float(score[k + 1])
-                den = a - 2.0 * b + c
-                dk = 0.5 * (a - c) / den if den < 0 else 0.0
-            # the best patch starts at column c0 + k: its centre (left column iu) at c0 + k + r
-            out[i] = (c0 + k + dk + r + (u - iu), v)
+        out, found = _kernels.row_match(
+            left_grey, right, np.ascontiguousarray(corners, np.float64), MATCH_HALF, self.max_disparity, MATCH_MIN_SCORE
+        )
+        if not found:
+            return None
         refined = refine_edges(right, out)
         d = corners[:, 0] - refined[:, 0]  # (``corners``: the left view's, edge-refined)
         if abs(d[0] + d[2] - d[1] - d[3]) > max(PLANE_TOLERANCE_PX, 0.1 * float(np.abs(d).mean())):
