@@ -165,3 +165,166 @@ def row_match(left, right, corners, half, max_disparity, min_score):
         out[i, 0] = c0 + k + dk + half + (u - iu)
         out[i, 1] = v
     return out, True
+
+
+@njit(cache=True)
+def cell_errors(grey, hom, bits, contrast_min):
+    """How many of the square's cells disagree with ``bits`` ((n, n) uint8 of the marker's inner
+    cells, 1 white; the ring of cells around them black), the square seen through ``hom`` (3×3,
+    cell coordinates 0 … n + 2 to px): each cell's mean over 3 × 3 samples about its centre
+    against the half-way level between the expected-white and expected-black cells' means. All
+    cells disagree when those means differ by less than ``contrast_min`` grey levels."""
+    n = bits.shape[0]
+    cells = n + 2
+    means = np.empty((cells, cells))
+    for r in range(cells):
+        for c in range(cells):
+            s = 0.0
+            for dy in range(3):
+                for dx in range(3):
+                    x = c + 0.25 + 0.25 * dx
+                    y = r + 0.25 + 0.25 * dy
+                    q = hom[2, 0] * x + hom[2, 1] * y + hom[2, 2]
+                    if abs(q) < 1e-12:
+                        return cells * cells
+                    u = (hom[0, 0] * x + hom[0, 1] * y + hom[0, 2]) / q
+                    v = (hom[1, 0] * x + hom[1, 1] * y + hom[1, 2]) / q
+                    s += _sample(grey, u, v)
+            means[r, c] = s / 9.0
+    white = black = 0.0
+    n_white = 0
+    for r in range(cells):
+        for c in range(cells):
+            if 0 < r < cells - 1 and 0 < c < cells - 1 and bits[r - 1, c - 1] != 0:
+                white += means[r, c]
+                n_white += 1
+            else:
+                black += means[r, c]
+    if n_white == 0:
+        return cells * cells
+    white /= n_white
+    black /= cells * cells - n_white
+    if white - black < contrast_min:
+        return cells * cells
+    half = 0.5 * (white + black)
+    errors = 0
+    for r in range(cells):
+        for c in range(cells):
+            is_white = 0 < r < cells - 1 and 0 < c < cells - 1 and bits[r - 1, c - 1] != 0
+            if (means[r, c] > half) != is_white:
+                errors += 1
+    return errors
+
+
+@njit(cache=True)
+def square_homography(corners, n):
+    """The 3×3 homography from cell coordinates (the square 0 … ``n`` a side, corner k of
+    ``corners`` (4, 2) px at (0, 0), (n, 0), (n, n), (0, n) in turn) to px."""
+    src = ((0.0, 0.0), (n, 0.0), (n, n), (0.0, n))
+    a = np.zeros((8, 9))
+    for k in range(4):
+        x, y = src[k]
+        u, v = corners[k, 0], corners[k, 1]
+        a[2 * k, 0], a[2 * k, 1], a[2 * k, 2] = x, y, 1.0
+        a[2 * k, 6], a[2 * k, 7], a[2 * k, 8] = -u * x, -u * y, u
+        a[2 * k + 1, 3], a[2 * k + 1, 4], a[2 * k + 1, 5] = x, y, 1.0
+        a[2 * k + 1, 6], a[2 * k + 1, 7], a[2 * k + 1, 8] = -v * x, -v * y, v
+    for col in range(8):  # Gauss-Jordan, partial pivoting
+        piv = col
+        for r in range(col + 1, 8):
+            if abs(a[r, col]) > abs(a[piv, col]):
+                piv = r
+        if abs(a[piv, col]) < 1e-12:
+            return np.zeros((3, 3))
+        if piv != col:
+            for j in range(9):
+                a[col, j], a[piv, j] = a[piv, j], a[col, j]
+        for r in range(8):
+            if r != col:
+                f = a[r, col] / a[col, col]
+                for j in range(col, 9):
+                    a[r, j] -= f * a[col, j]
+    hom = np.ones((3, 3))
+    for i in range(8):
+        hom[i // 3, i % 3] = a[i, 8] / a[i, i]
+    return hom
+
+
+@njit(cache=True)
+def follow(grey, corners, bits, reach_px, min_step, max_move_px, contrast_min):
+    """(corners (4, 2) float64, cells wrong) of a tracked marker re-fitted at its last
+    ``corners`` (`side_crossings`) and read through them (`cell_errors`); all cells wrong when
+    the sides cannot be re-fitted."""
+    out, ok = side_crossings(grey, corners, reach_px, min_step, max_move_px)
+    cells = bits.shape[0] + 2
+    if not ok:
+        return out, cells * cells
+    hom = square_homography(out, float(cells))
+    if hom[2, 2] == 0.0:
+        return out, cells * cells
+    return out, cell_errors(grey, hom, bits, contrast_min)
+
+
+@njit(cache=True)
+def measure_square(
+    left,
+    right,
+    corners,
+    reach_px,
+    min_step,
+    max_move_px,
+    half,
+    max_disparity,
+    min_score,
+    plane_tol,
+    row_tol,
+    f,
+    b,
+    cx,
+    cy,
+):
+    """A marker's square measured in one call (`service.detect.markers.MarkerDetector._measure`):
+    ``(edges (4, 2), stereo (7,), stereo?, u, v)``: the left corners as the sides' crossings
+    (`side_crossings`), the diagonals' crossing (u, v) px, and when the four corners are matched
+    in ``right`` (`row_match`, then `side_crossings` there), on a plane (d0 + d2 vs d1 + d3 within
+    ``plane_tol`` px or a tenth of the mean disparity) and triangulated (every disparity > 0.05 px,
+    rows within ``row_tol``): ``stereo`` = the square's centre (3, cm), its mean disparity px, and
+    its face's normal unnormalised (3, towards the camera)."""
+    edges, _ = side_crossings(left, corners, reach_px, min_step, max_move_px)
+    # the centre pixel: where the diagonals (corners 0–2 and 1–3) cross
+    rx, ry = edges[2, 0] - edges[0, 0], edges[2, 1] - edges[0, 1]
+    sx, sy = edges[3, 0] - edges[1, 0], edges[3, 1] - edges[1, 1]
+    den = rx * sy - ry * sx
+    if abs(den) < 1e-9:
+        u = 0.25 * (edges[0, 0] + edges[1, 0] + edges[2, 0] + edges[3, 0])
+        v = 0.25 * (edges[0, 1] + edges[1, 1] + edges[2, 1] + edges[3, 1])
+    else:
+        t = ((edges[1, 0] - edges[0, 0]) * sy - (edges[1, 1] - edges[0, 1]) * sx) / den
+        u, v = edges[0, 0] + t * rx, edges[0, 1] + t * ry
+    stereo = np.zeros(7)
+    guess, found = row_match(left, right, edges, half, max_disparity, min_score)
+    if not found:
+        return edges, stereo, False, u, v
+    rc, _ = side_crossings(right, guess, reach_px, min_step, max_move_px)
+    d = np.empty(4)
+    mean_abs = 0.0
+    for k in range(4):
+        d[k] = edges[k, 0] - rc[k, 0]
+        mean_abs += 0.25 * abs(d[k])
+    if abs(d[0] + d[2] - d[1] - d[3]) > max(plane_tol, 0.1 * mean_abs):
+        return edges, stereo, False, u, v
+    pts = np.empty((4, 3))
+    for k in range(4):
+        if d[k] <= 0.05 or abs(edges[k, 1] - rc[k, 1]) > row_tol:
+            return edges, stereo, False, u, v
+        z = f * b / d[k]
+        pts[k, 0] = (edges[k, 0] - cx) * z / f
+        pts[k, 1] = (edges[k, 1] - cy) * z / f
+        pts[k, 2] = z
+    for j in range(3):
+        stereo[j] = 0.25 * (pts[0, j] + pts[1, j] + pts[2, j] + pts[3, j])
+    stereo[3] = 0.25 * (d[0] + d[1] + d[2] + d[3])
+    ax, ay, az = pts[3, 0] - pts[0, 0], pts[3, 1] - pts[0, 1], pts[3, 2] - pts[0, 2]
+    bx, by, bz = pts[1, 0] - pts[0, 0], pts[1, 1] - pts[0, 1], pts[1, 2] - pts[0, 2]
+    stereo[4], stereo[5], stereo[6] = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    return edges, stereo, True, u, v

@@ -10,8 +10,9 @@ a bad calibration). The marker's facing (its normal) comes from the PnP pose, th
 two solutions that agrees best with the stereo corners.
 
 `MarkerDetector.detect` scans the whole left view every ``scan_every`` pairs and, in between, only
-the neighbourhood of the markers it saw last (the detector's cost is mostly the contours of a
-busy scene).
+the markers it saw last (the detector's cost is mostly the contours of a busy scene): a marker
+that moved little is re-fitted at its last corners and its cells checked against its own code; one
+that moved more, or does not check, is looked for by `cv2.aruco` in its neighbourhood.
 """
 
 from __future__ import annotations
@@ -63,6 +64,8 @@ ROW_TOLERANCE_PX = 2.0  # a corner's row in the right view vs the left (rectifie
 ROI_MARGIN = 0.25  # a tracked marker's search window: its bbox grown by this fraction (and 6 px)
 TRACK_MIN_SIZE = 0.6  # ... looking for squares of this fraction of its size at least
 LOST_AFTER = 2  # pairs a tracked marker may be missed in its window before it is forgotten
+FOLLOW_MAX_ERRORS = 2  # a tracked marker re-fitted at its last corners: at most this many cells wrong
+FOLLOW_CONTRAST = 12.0  # ... its white and black cells' means this many grey levels apart at least
 MATCH_HALF = 5  # a corner's patch: 11 × 11 px
 MATCH_MIN_SCORE = 0.8  # its normalised correlation with the right view at the match
 PLANE_TOLERANCE_PX = 0.5  # corners' disparities: d0 + d2 vs d1 + d3 (equal on a plane seen square-on)
@@ -151,6 +154,7 @@ def warm_kernels() -> None:
     image[10:30, 10:30] = 30
     corners = refine_edges(image, np.array([[10, 10], [29, 10], [29, 29], [10, 29]], np.float32))
     _kernels.row_match(image, image, corners.astype(np.float64), MATCH_HALF, 8, MATCH_MIN_SCORE)
+    _kernels.follow(image, corners.astype(np.float64), np.ones((6, 6), np.uint8), 3.0, 20.0, 2.0, FOLLOW_CONTRAST)
 
 
 def stereo_corners(
@@ -191,14 +195,24 @@ def size_range(corners: np.ndarray, size_cm: float, *, focal_px: float, cx: floa
     )
     out = []
     for i in range(int(n)):
-        rot, _ = cv2.Rodrigues(rvecs[i])
-        out.append((tvecs[i].reshape(3), rot[:, 2].copy(), float(np.ravel(errs)[i]) if errs is not None else 0.0))
+        # the rotation's third column (Rodrigues' formula in plain floats: cv2.Rodrigues and a 3×3
+        # array cost more than the PnP itself)
+        kx, ky, kz = np.ravel(rvecs[i]).tolist()
+        theta = math.sqrt(kx * kx + ky * ky + kz * kz)
+        if theta < 1e-12:
+            normal = (0.0, 0.0, 1.0)
+        else:
+            kx, ky, kz = kx / theta, ky / theta, kz / theta
+            c, s = math.cos(theta), math.sin(theta)
+            normal = ((1.0 - c) * kx * kz + s * ky, (1.0 - c) * ky * kz - s * kx, c + (1.0 - c) * kz * kz)
+        out.append((tvecs[i].reshape(3), np.array(normal), float(np.ravel(errs)[i]) if errs is not None else 0.0))
     return out
 
 
 @dataclass
 class _Track:
     bbox: tuple[int, int, int, int]
+    corners: np.ndarray | None = None  # (4, 2) px where it was last seen
     missed: int = 0
 
 
@@ -253,6 +267,7 @@ class MarkerDetector:
         self._rate = None
         self._pairs = 0
         self._tracks: dict[int, _Track] = {}
+        self._bits: dict[int, np.ndarray] = {}
 
     @classmethod
     def on(cls, rect, max_disparity: int, **options) -> "MarkerDetector":
@@ -307,7 +322,13 @@ class MarkerDetector:
         else:
             ids, corners, seen = [], [], set()
             h, w = grey.shape[:2]
-            for track in self._tracks.values():
+            for marker_id, track in self._tracks.items():
+                c = self._follow(grey, marker_id, track.corners)
+                if c is not None:
+                    seen.add(marker_id)
+                    ids.append(marker_id)
+                    corners.append(c)
+                    continue
                 x0, y0, x1, y1 = track.bbox
                 bw, bh = x1 - x0, y1 - y0
                 gx, gy = int(ROI_MARGIN * bw) + 6, int(ROI_MARGIN * bh) + 6
@@ -322,11 +343,30 @@ class MarkerDetector:
         self._track(ids, corners, full)
         return ids, corners
 
+    def _follow(self, grey: np.ndarray, marker_id: int, corners: np.ndarray | None) -> np.ndarray | None:
+        """A tracked marker that has moved little (≤ 2 px a corner) found without a scan: its
+        sides re-fitted from its last corners (`refine_edges`), then its cells read through
+        those corners and checked against its own code (`marker_kernels.cell_errors`: at most
+        `FOLLOW_MAX_ERRORS` wrong, where another id's differ in 11 at least). None: not so found
+        (its window is then scanned)."""
+        if corners is None:
+            return None
+        bits = self._bits.get(marker_id)
+        if bits is None:
+            bits = cv2.aruco.Dictionary.getBitsFromByteList(
+                self._dict.bytesList[marker_id : marker_id + 1], int(self._dict.markerSize)
+            )
+            self._bits[marker_id] = bits
+        out, errors = _kernels.follow(grey, corners, bits, 3.0, 20.0, 2.0, FOLLOW_CONTRAST)
+        if errors > FOLLOW_MAX_ERRORS:
+            return None
+        return out.astype(np.float32)
+
     def _track(self, ids: list[int], corners: list[np.ndarray], full: bool) -> None:
         for i, c in zip(ids, corners):
-            x0, y0 = np.floor(c.min(axis=0)).astype(int)
-            x1, y1 = np.ceil(c.max(axis=0)).astype(int) + 1
-            self._tracks[i] = _Track((int(x0), int(y0), int(x1), int(y1)))
+            xs, ys = zip(*c.tolist())  # plain floats: numpy on 4 points costs more than the sums
+            bbox = (math.floor(min(xs)), math.floor(min(ys)), math.ceil(max(xs)) + 1, math.ceil(max(ys)) + 1)
+            self._tracks[i] = _Track(bbox, np.ascontiguousarray(c, np.float64))
         for i in list(self._tracks):
             if i not in ids:
                 self._tracks[i].missed += 1
@@ -370,26 +410,38 @@ class MarkerDetector:
             return None
         side_px = 0.25 * sum(math.dist(c[k], c[(k + 1) % 4]) for k in range(4))
         size = self.sizes_cm.get(marker_id, self.size_cm)
-        # stereo: the corners matched in the right view, triangulated
+        # stereo: the corners matched in the right view, triangulated (one kernel for the lot)
+        edges, st, stereo_ok, u, v = _kernels.measure_square(
+            left,
+            right,
+            np.ascontiguousarray(corners, np.float64),
+            3.0,
+            20.0,
+            2.0,
+            MATCH_HALF,
+            self.max_disparity,
+            MATCH_MIN_SCORE,
+            PLANE_TOLERANCE_PX,
+            ROW_TOLERANCE_PX,
+            f,
+            b,
+            cx,
+            cy,
+        )
         stereo_c = stereo_t = None
-        edges = refine_edges(left, corners)
-        rc = self._match_right(right, left, edges)
-        if rc is not None:
-            pts = stereo_corners(edges, rc, focal_px=f, baseline_cm=b, cx=cx, cy=cy)
-            if pts is not None:
-                stereo_c = pts.mean(axis=0)
-                d = float((edges[:, 0] - rc[:, 0]).mean())
-                rs = math.hypot(*stereo_c.tolist())
-                stereo_t = (pts, rs, rs * DISPARITY_SIGMA_PX / d)
+        if stereo_ok:
+            sx, sy, sz, d, nsx, nsy, nsz = st.tolist()
+            stereo_c = st[:3]
+            rs = math.hypot(sx, sy, sz)
+            stereo_t = ((nsx, nsy, nsz), rs, rs * DISPARITY_SIGMA_PX / d)
         # size: PnP with the printed side (a unit side when unknown: the facing only)
         poses = size_range(edges, size if size > 0 else 1.0, focal_px=f, cx=cx, cy=cy)
         if not poses:
             return None
         pose = poses[0]
         if stereo_t is not None and len(poses) > 1:
-            pts = stereo_t[0]
-            normal_s = np.cross(pts[3] - pts[0], pts[1] - pts[0])  # out of the face: towards the camera
-            pose = max(poses, key=lambda p: float(p[1] @ normal_s))  # (its length does not matter here)
+            nsx, nsy, nsz = stereo_t[0]  # out of the face: towards the camera (its length does not matter)
+            pose = max(poses, key=lambda p: float(p[1][0] * nsx + p[1][1] * nsy + p[1][2] * nsz))
         nx, ny, nz = pose[1].tolist()
         n_len = max(1e-9, math.hypot(nx, ny, nz))
         size_t = None
@@ -417,14 +469,12 @@ class MarkerDetector:
             centre, sigma, source = size_t[0], size_t[2], "size"
         else:
             return None
-        # the centre pixel: where the diagonals cross
-        u, v = _diagonals(edges)
         cx_, cy_, cz_ = (float(x) for x in centre)
         return Marker(
             marker_id=int(marker_id),
             corners=corners,
-            u=u,
-            v=v,
+            u=float(u),
+            v=float(v),
             centre_cm=(cx_, cy_, cz_),
             range_cm=math.hypot(cx_, cy_, cz_),
             sigma_cm=float(sigma),
@@ -436,18 +486,6 @@ class MarkerDetector:
             size_cm=float(size),
             side_px=side_px,
         )
-
-
-def _diagonals(c: np.ndarray) -> tuple[float, float]:
-    """Where the square's diagonals (corners 0–2 and 1–3) cross, px."""
-    p, r = c[0].astype(np.float64), (c[2] - c[0]).astype(np.float64)
-    q, s = c[1].astype(np.float64), (c[3] - c[1]).astype(np.float64)
-    den = r[0] * s[1] - r[1] * s[0]
-    if abs(den) < 1e-9:
-        m = c.mean(axis=0)
-        return float(m[0]), float(m[1])
-    t = ((q[0] - p[0]) * s[1] - (q[1] - p[1]) * s[0]) / den
-    return float(p[0] + t * r[0]), float(p[1] + t * r[1])
 
 
 def marker_estimate(marker: Marker, geometry=None, *, object_id: int) -> MarkerEstimate:
