@@ -102,6 +102,38 @@ def test_between_whole_scans_only_the_seen_markers_neighbourhood_is_searched():
     assert det.detect(left, right) != []  # whole again (the third pair after the first)
 
 
+class _CountingDetector(mk.MarkerDetector):
+    """Counts its cv2.aruco scans (whole view or window)."""
+
+    scans = 0
+
+    def _find(self, *args, **kw):
+        self.scans += 1
+        return super()._find(*args, **kw)
+
+
+def test_a_tracked_marker_is_followed_without_a_scan_and_never_as_another_id():
+    views, truth, _ = _pair(range_cm=150.0, yaw_deg=25.0, marker_id=7)
+    left, right = _grey(views)
+    det = _CountingDetector(
+        focal_px=F, cx=(W - 1) / 2, cy=(H - 1) / 2, baseline_cm=B, max_disparity=160, size_cm=20.0, scan_every=4
+    )
+    (whole,) = det.detect(left, right)
+    assert det.scans == 1
+    # the next pair (new sensor noise, same scene): re-fitted at its corners, no scan
+    views2, _, _ = _pair(range_cm=150.0, yaw_deg=25.0, marker_id=7, seed=1)
+    (followed,) = det.detect(*_grey(views2))
+    assert det.scans == 1
+    assert followed.marker_id == 7 and followed.source == whole.source
+    assert abs(followed.range_cm - truth.range_cm) / truth.range_cm < 0.01
+    assert abs(followed.range_cm - whole.range_cm) / whole.range_cm < 0.005
+    # another marker printed at the same place: its cells do not check, its window is scanned
+    other, _, _ = _pair(range_cm=150.0, yaw_deg=25.0, marker_id=8, seed=2)
+    got = det.detect(*_grey(other))
+    assert det.scans == 2
+    assert [m.marker_id for m in got] == [8]
+
+
 def test_dictionaries_and_marker_images():
     assert mk.dictionary_size("apriltag_36h11") == 587 and mk.dictionary_size("4x4_50") == 50
     img = mk.marker_image("apriltag_36h11", 5, pixels_per_bit=4, border_bits=1)
