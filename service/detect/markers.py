@@ -129,10 +129,6 @@ def _params(min_perimeter_rate: float) -> cv2.aruco.DetectorParameters:
     p.adaptiveThreshWinSizeMin = 15
     p.adaptiveThreshWinSizeMax = 15
     p.adaptiveThreshWinSizeStep = 10
-    # 4 grey levels under the window's mean (cv2's default 7): small markers in a dim room (gain 0.4)
-    # or a dark low-contrast exposure are found (bench_markers' dim/gamma: 532 → 536 of 576 squares
-    # ≥ 20 px found on three rigs), the whole scan ~10 % dearer
-    p.adaptiveThreshConstant = 4.0
     p.minMarkerPerimeterRate = float(min_perimeter_rate)
     p.maxMarkerPerimeterRate = 4.0
     p.polygonalApproxAccuracyRate = 0.05
