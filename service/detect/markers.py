@@ -130,7 +130,8 @@ def _params(min_perimeter_rate: float) -> cv2.aruco.DetectorParameters:
     p.adaptiveThreshWinSizeMax = 15
     p.adaptiveThreshWinSizeStep = 10
     # a cell's bit read from its middle 40 % on an 8 px cell (cv2: 74 % on 4 px): small blurred or
-    # dim squares' bits survive (bench_markers' blur and dim: 250 → 264 of 288 found, no wrong id)
+    # dim squares' bits survive (bench_markers' blur and dim renders, three rigs, cv2.aruco alone:
+    # 250 → 264 of 288 found, no wrong id)
     p.perspectiveRemovePixelPerCell = 8
     p.perspectiveRemoveIgnoredMarginPerCell = 0.3
     p.minMarkerPerimeterRate = float(min_perimeter_rate)
