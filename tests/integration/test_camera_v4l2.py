@@ -131,6 +131,12 @@ class StallingCapture:
     def retrieve(self):
         return self.cap.retrieve()
 
+    def set(self, prop, value):  # the file's own answer (a file takes no camera settings)
+        return self.cap.set(prop, value)
+
+    def get(self, prop):
+        return self.cap.get(prop)
+
     def release(self):
         self.cap.release()
 
