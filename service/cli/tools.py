@@ -247,6 +247,8 @@ NOTHING_WAIT_S = 10.0  # --wait default: give up (exit 1) when nothing arrives w
 
 
 def _num(value: Any, digits: int = 1) -> str:
+    if isinstance(value, (list, tuple)) and value:  # a vector (motion_px_s: [vx, vy]): its components
+        return ",".join(_num(v, digits) for v in value)
     return f"{value:.{digits}f}" if isinstance(value, (int, float)) and not isinstance(value, bool) else "?"
 
 

@@ -57,6 +57,6 @@ def test_the_status_line_shows_the_turn_and_its_compensation():
 
     still = {"state": "ok", "fps": 30.0, "skew_ms": 0.0, "counters": {"frames": 3}}
     assert format_status("robot1", still) == "robot1 status ok fps=30.0 skew_ms=0.0 frames=3"
-    turning = dict(still, skew_ms=10.0, motion_px_s=-441.5, skew_compensation_px=-4.415)
+    turning = dict(still, skew_ms=10.0, motion_px_s=[-441.5, 2.04], skew_compensation_px=-4.415)  # [vx, vy]
     line = format_status("robot1", turning)
-    assert "skew_ms=10.0 motion_px_s=-441.5 skew_compensation_px=-4.4 frames=3" in line
+    assert "skew_ms=10.0 motion_px_s=-441.5,2.0 skew_compensation_px=-4.4 frames=3" in line
