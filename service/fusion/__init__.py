@@ -4,8 +4,9 @@ The public names, imported on first use."""
 
 from __future__ import annotations
 
-from importlib import import_module
 from typing import TYPE_CHECKING
+
+import service  # the package root: its lazy_face (no stage of its own)
 
 if TYPE_CHECKING:
     from service.fusion.depth import (
@@ -36,14 +37,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str):
-    module = _PUBLIC.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = service.lazy_face(globals(), _PUBLIC)
