@@ -397,3 +397,41 @@ def test_camera_format_is_a_checked_config_key():
     assert load_config(None, []).cameras.format == "auto"
     with pytest.raises(ConfigError, match="cameras.format"):
         load_config(None, ["cameras.format=nv12"])
+
+
+class RaisingCapture(StallingCapture):
+    """A real capture (an MJPG file) whose retrieve() raises once, as OpenCV may on a corrupt buffer."""
+
+    raised = False  # one surprise across both cameras and every reopen
+
+    def retrieve(self):
+        if not RaisingCapture.raised and self.left < 8:
+            RaisingCapture.raised = True
+            raise cv2.error("corrupt buffer (a test's)")
+        return self.cap.retrieve()
+
+    def grab(self):
+        if not self.cap.grab():  # the file's end: loop it (a camera runs on)
+            self.cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+            return self.cap.grab()
+        self.left -= 1
+        return True
+
+
+def test_an_exception_in_the_capture_is_counted_and_the_cameras_reopened(tmp_path):
+    """An error no capture path expects ends neither the capture thread nor the pairs."""
+    views = real_views(6)
+    left = write_mjpg_video(tmp_path / "left.avi", [left_view for left_view, _ in views])
+    right = write_mjpg_video(tmp_path / "right.avi", [right_view for _, right_view in views])
+    RaisingCapture.raised = False
+    source = V4L2Source(
+        str(left), str(right), max_skew_ms=1000.0, capture_factory=lambda d: RaisingCapture(d, 10, None)
+    )
+    try:
+        assert wait_status(source, lambda s: s["grab_failures"] >= 1, 5.0), source.status()
+        assert RaisingCapture.raised
+        got = [source.read(3.0) for _ in range(3)]  # the thread lives on: the cameras reopened, pairs again
+        assert all(pair is not None for pair in got), source.status()
+        assert source.status()["state"] == "ok" and source._thread.is_alive()
+    finally:
+        source.close()

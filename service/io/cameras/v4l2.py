@@ -311,6 +311,15 @@ class V4L2Source:
             try:
                 self._capture(*caps)
                 backoff = 0.25
+            except (
+                Exception
+            ) as exc:  # a driver's or OpenCV's surprise: counted, reported, reopened — never the thread's end
+                self._counts["grab_failures"] += 1
+                self._set_state("degraded", f"capture failed ({type(exc).__name__}: {exc}); reopening")
+                log.warning("cameras: capture failed (%s: %s); reopening", type(exc).__name__, exc)
+                if self._stop.wait(backoff):
+                    break
+                backoff = min(backoff * 2, self.max_backoff_s)
             finally:
                 for cap in caps:
                     cap.release()
