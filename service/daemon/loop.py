@@ -22,7 +22,7 @@ import time
 import cv2
 
 from firmware_link.link import SerialLink, monotonic_ms
-from service.core.memory import drop_library_text, release_free_memory
+from service.core.memory import drop_idle_library_pages, drop_library_text, release_free_memory
 from service.core.model import StereoPair
 from service.daemon.assemble import assemble, sim_ball_radius
 from service.daemon.health import Health, heartbeat_state, serial_summary
@@ -299,7 +299,7 @@ class Daemon:
         done_ns = time.monotonic_ns()
         if self.counts["frames"] == 0:
             release_free_memory()  # after the first pair's one-off allocations (JIT code load, caches)
-            drop_library_text("libllvmlite")
+            drop_idle_library_pages()  # what start-up touched of the libraries (LLVM included), not the loop
         self.health.published(done_ns, pair.mono_ns, pair.skew_ns)
 
     def _publish(self, seq: int, pair: StereoPair, result) -> None:

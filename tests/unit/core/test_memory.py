@@ -294,3 +294,60 @@ def test_an_emulators_smaps_on_the_real_process_keeps_relro_and_llvm_keeps_worki
     if _emulated():
         return  # qemu-user: it ran and LLVM kept working; what is resident is the emulator's to say
     assert freed_mb >= 20, f"only {freed_mb} MB dropped"  # text and rodata still go
+
+
+# A fresh interpreter with the daemon's libraries loaded and used (OpenCV, numpy, a numba kernel, a
+# Zenoh session): every mapped file's idle pages dropped, then the same work gives the same results.
+_CHILD_ALL = r"""
+import sys
+sys.path.insert(0, sys.argv[1])
+import cv2, numpy as np, zenoh
+from service.stereo import matcher as stereo
+from service.core.memory import drop_idle_library_pages
+
+def status_kb(key):
+    return int(open('/proc/self/status').read().split(key)[1].split()[0])
+
+def work():
+    rng = np.random.default_rng(2)
+    left = cv2.GaussianBlur(rng.integers(0, 256, (240, 320), dtype=np.uint8), (5, 5), 1.0)
+    right = np.roll(left, -6, axis=1)
+    hsv = cv2.cvtColor(cv2.merge([left, right, left]), cv2.COLOR_BGR2HSV)
+    d = stereo.disparity(left, right, method="cbma")
+    return np.nan_to_num(d, nan=-1), hsv, np.fft.rfft(left.astype(np.float64), axis=1)
+
+config = zenoh.Config()
+config.insert_json5("mode", '"peer"')
+config.insert_json5("scouting/multicast/enabled", "false")
+config.insert_json5("listen/endpoints", '[]')
+session = zenoh.open(config)
+before = work()
+file0 = status_kb('RssFile:')
+freed = drop_idle_library_pages()
+file1 = status_kb('RssFile:')
+after = work()
+for a, b in zip(before, after):
+    assert np.array_equal(a, b), "results changed after the drop"
+got = []
+sub = session.declare_subscriber("t/drop", lambda s: got.append(bytes(s.payload.to_bytes())))
+session.put("t/drop", b"still here")
+import time
+t0 = time.monotonic()
+while not got and time.monotonic() - t0 < 5:
+    time.sleep(0.01)
+assert got == [b"still here"], got
+session.close()
+print(freed, file0, file1, status_kb('RssFile:'))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="madvise: Linux only")
+def test_dropping_every_librarys_idle_pages_keeps_opencv_numba_and_zenoh_working():
+    out = subprocess.run([sys.executable, "-c", _CHILD_ALL, str(ROOT)], capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-2000:]
+    freed_mb, file0, file1, file_end = (int(x) for x in out.stdout.split()[-4:])
+    if _emulated():  # qemu-user: the emulator's memory figures; what holds: the same results after the drop
+        return
+    assert freed_mb >= 10, f"only {freed_mb} MB of library pages dropped"  # ~45 MB measured (x86_64)
+    assert file1 < file0 - 10 * 1024
+    assert file_end < file0, "the pages the work reads came back, not all of them"
