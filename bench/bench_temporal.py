@@ -31,7 +31,7 @@ from service.stereo.temporal import TemporalState
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=300, help="loop frames played")
-    parser.add_argument("--recheck", type=int, default=2, help="TemporalState(recheck=...)")
+    parser.add_argument("--mostly", type=float, default=0.5, help="TemporalState(mostly=...)")
     parser.add_argument("--full-every", type=int, default=15, help="TemporalState(full_every=...)")
     args = parser.parse_args()
     cv2.setNumThreads(1)
@@ -41,14 +41,14 @@ def main() -> int:
     source.close()
     proc = parts.processor()
     hot = dict(max_disparity=proc.max_disparity, window=proc.window, keep=False, refine=False)
-    state = TemporalState(recheck=args.recheck, full_every=args.full_every)
+    state = TemporalState(mostly=args.mostly, full_every=args.full_every)
     warm = TemporalState()
     for left, right in pairs[:3]:  # kernels loaded (the temporal ones from the second pair on)
         cbma_stages(left, right, **hot)
         cbma_stages(left, right, temporal=warm, **hot)
     totals = {"single": 0.0, "temporal": 0.0}
     sad = {"single": 0.0, "temporal": 0.0}
-    differing = []
+    differing, lost, gained = [], 0, 0
     for left, right in pairs:
         grids = {}
         for name, temporal in (("single", None), ("temporal", state)):
@@ -61,6 +61,8 @@ def main() -> int:
         a, b = grids["single"], grids["temporal"]
         both = np.isfinite(a) & np.isfinite(b)
         differing.append(int((np.abs(a[both] - b[both]) > 1).sum() + (np.isfinite(a) != np.isfinite(b)).sum()))
+        lost += int((np.isfinite(a) & ~np.isfinite(b)).sum())
+        gained += int((~np.isfinite(a) & np.isfinite(b)).sum())
     bm_ms = 1e3 * min(StereoBMClock(floor_pair()).measure_batch() for _ in range(5))
     n = len(pairs)
     for name in totals:
@@ -72,6 +74,7 @@ def main() -> int:
     print(f"temporal / single: matcher {ratio['m']:.2f}, SAD {ratio['s']:.2f}")
     print("blocks per pair   " + ", ".join(f"{k} {v / n:.1f}" for k, v in state.counts.items()) + f" (of {a.size})")
     print(f"blocks differing  {np.mean(differing):.1f} a pair (>1 px or validity; median filter on)")
+    print(f"blocks lost       {lost / n:.2f} a pair (measured single-pair, not temporally); gained {gained / n:.2f}")
     print(f"StereoBM(13) 320x240/64 {bm_ms:.2f} ms (thread CPU, best of 5 batches of 10, same run)")
     return 0
 

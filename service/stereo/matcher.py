@@ -413,6 +413,8 @@ def cbma_stages(
             step,
             max_disparity,
             full_search,
+            edges=edges,
+            min_edges=min_edges,
             uniqueness=float(opts["uniqueness"]),
             subpixel=SUBPIXEL[opts["subpixel"]],
             narrow=opts["cost"] != "sad",

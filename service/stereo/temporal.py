@@ -1,16 +1,18 @@
-"""Temporal CBMA: at 30 fps consecutive pairs differ little, so a block is searched near its
-disparity in the previous pair (and its neighbours') instead of over the whole range.
+"""Temporal CBMA: at 30 fps consecutive pairs differ little, so a block the previous pair
+matched is searched near its disparity there (and its neighbours') instead of over the whole range.
 
 `TemporalState` holds the previous pair (its grey views, the block grid, each block's cost) and
 plans each pair's search (`service.stereo.matcher.cbma_stages` with ``temporal=``): the full search
 (`sad_kernels._cbma_blocks`, the single-pair matcher with its look past the range) on the first
-pair, every ``full_every`` pairs, in the blocks where either view changed (over the block's cell,
-its window: the mean absolute difference above ``change`` grey levels or a pixel's above
-``peak``; a new object is measured in the first pair it appears in), for blocks that were too
-close, and where the narrow
-search cannot tell or its cost rose (`temporal_kernels._temporal_blocks`); elsewhere the interval
-the block's and its neighbours' previous disparities span ± ``margin`` px. An unchanged block
-without a match is searched in full once in ``recheck`` pairs (in turns: a share each pair).
+pair, every ``full_every`` pairs, on a pair whose left view changed in more than ``mostly`` of its
+cells (a turn, a cut: the plan would only cost), and per block where it was unmatched or too close
+in the previous pair (so nothing the single-pair matcher measures is lost: an unmatched block is
+not kept unmatched), where either view changed (over the block's cell, its window: the mean
+absolute difference above ``change`` grey levels or a pixel's above ``peak``; a new object is
+measured in the first pair it appears in), and where the narrow search cannot tell or its cost rose
+(`temporal_kernels._temporal_blocks`); elsewhere the interval the block's and its neighbours'
+previous disparities span ± ``margin`` px. Blocks the full search leaves unmatched whatever the
+costs (no Canny edge in the cell, outside the image) are left so without a search.
 Single-pair calls (``ranging disparity``, ``evaluate``) have no state.
 """
 
@@ -39,7 +41,7 @@ class TemporalState:
         peak: int = 40,
         margin: int = 2,
         poor_ratio: float = 1.5,
-        recheck: int = 2,
+        mostly: float = 0.5,
     ) -> None:
         if isinstance(full_every, bool) or not isinstance(full_every, (int, np.integer)) or full_every < 1:
             raise ValueError(f"full_every must be an integer >= 1 (pairs), got {full_every!r}")
@@ -53,11 +55,11 @@ class TemporalState:
             int(margin),
             float(poor_ratio),
         )
-        if isinstance(recheck, bool) or not isinstance(recheck, (int, np.integer)) or recheck < 1:
-            raise ValueError(f"recheck must be an integer >= 1 (pairs), got {recheck!r}")
-        self.recheck = int(recheck)
+        if not 0 <= mostly <= 1:
+            raise ValueError(f"mostly must be a fraction in [0, 1], got {mostly!r}")
+        self.mostly = float(mostly)
         self.peak = np.uint8(min(255, max(1, int(peak))))
-        self._counts = np.zeros(4, np.int64)
+        self._counts = np.zeros(len(COUNTS), np.int64)
         self._sums = None
         self.reset()
 
@@ -80,7 +82,22 @@ class TemporalState:
         return out
 
     def match(
-        self, grey, views, right_rev, half_of, step, ndisp, full_search, *, uniqueness, subpixel, narrow, cost, out
+        self,
+        grey,
+        views,
+        right_rev,
+        half_of,
+        step,
+        ndisp,
+        full_search,
+        *,
+        edges,
+        min_edges,
+        uniqueness,
+        subpixel,
+        narrow,
+        cost,
+        out,
     ):
         """This pair's block grid into ``out`` (NaN no match, +inf too close).
 
@@ -90,7 +107,12 @@ class TemporalState:
         """
         nby, nbx = out.shape
         key = (grey[0].shape, ndisp, step, half_of.tobytes())
-        if self.key != key or self.since_full + 1 >= self.full_every:
+        changed_l = None
+        if self.key == key and self.since_full + 1 < self.full_every:
+            changed_l = self._changed(grey[0], self.left, step, nby, nbx)
+            if np.count_nonzero(changed_l) > self.mostly * changed_l.size:
+                changed_l = None  # the view moved (a turn, a cut): the full search, without the plan's cost
+        if changed_l is None:
             full_search(half_of, out)
             self._counts[0] += int(np.count_nonzero(half_of > 0))
             self.since_full = 0
@@ -98,13 +120,12 @@ class TemporalState:
             full_halves = half_of
         else:
             self.since_full += 1
-            changed_l = self._changed(grey[0], self.left, step, nby, nbx)
             changed_r = self._changed(grey[1], self.right, step, nby, nbx)
             full_halves = np.empty_like(half_of)
             out_cost = np.empty((nby, nbx), np.float32)
             _temporal_blocks(
                 views[0], right_rev, half_of, step, ndisp, self.grid, self.cost, changed_l, changed_r,
-                self.margin, self.poor_ratio, self.recheck, self.since_full % self.recheck, MIN_SPAN,
+                edges, min_edges, self.margin, self.poor_ratio, MIN_SPAN,
                 uniqueness, subpixel, narrow, cost, out, out_cost, full_halves,
                 self._counts,
             )  # fmt: skip

@@ -21,6 +21,20 @@ def _window_cost(left, right_rev, cx, cy, half, d0, d1, narrow, cost):
 
 
 @njit(cache=True)
+def _has_edges(edges, cx, cy, half0, min_edges):
+    """Whether the step×step cell at (cx, cy) holds ``min_edges`` Canny edge pixels (`_cbma_blocks`' test)."""
+    height, width = edges.shape
+    count = 0
+    x0 = max(cx - half0, 0)
+    x1 = min(cx + half0 + 1, width)
+    for y in range(max(cy - half0, 0), min(cy + half0 + 1, height)):
+        row = edges[y, x0:x1]
+        for x in range(x1 - x0):
+            count += row[x]
+    return count >= 255 * min_edges
+
+
+@njit(cache=True)
 def _temporal_blocks(
     left,
     right_rev,
@@ -31,10 +45,10 @@ def _temporal_blocks(
     prev_cost,
     changed_left,
     changed_right,
+    edges,
+    min_edges,
     margin,
     poor_ratio,
-    recheck,
-    phase,
     min_span,
     uniqueness,
     subpixel,
@@ -47,17 +61,17 @@ def _temporal_blocks(
 ):
     """Plan and run the narrow searches of one pair.
 
-    Per block (``half_of`` > 0): where the left view changed in its cell (the window, at the
-    default step = window), or the right view where its previous match lay, or it was too close
-    (+inf): ``full_halves`` = its half window (the caller's full search). Unchanged and unmatched
-    before (NaN): NaN (kept), but one block in ``recheck`` (those with (by·nbx + bx) mod
-    ``recheck`` = ``phase``) is searched in full. Else d over the interval its and its eight
-    neighbours' previous disparities span, ± ``margin`` (at least ``min_span`` wide): the picked
-    minimum (sub-pixel, uniqueness inside the interval) into ``out`` and its cost into
-    ``out_cost``; when the interval reaches the range's end or the image border, the minimum is
-    not unique or sits at the interval's lower end, or the cost rose above ``poor_ratio`` × the
-    previous one (plus two grey levels a pixel): the full search instead. ``counts`` += [full,
-    narrow, kept, fallback].
+    Per block (``half_of`` > 0): unmatched or too close in the previous pair (NaN, +inf), or its
+    cell changed in the left view (the window, at the default step = window), or the right view's
+    cells under its previous match: ``full_halves`` = its half window (the caller's full search,
+    so that no block the single-pair matcher measures is lost). Else, unmatched where the full
+    search leaves it so too (outside the image, or fewer than ``min_edges`` Canny edge pixels in
+    its cell: NaN, ``kept``); else d over the interval its and its eight neighbours' previous
+    disparities span, ± ``margin`` (at least ``min_span`` wide): the picked minimum (sub-pixel,
+    uniqueness inside the interval) into ``out`` and its cost into ``out_cost``; when the
+    interval reaches the range's end or the image border, the minimum is not unique or sits at
+    the interval's lower end, or the cost rose above ``poor_ratio`` × the previous one (plus two
+    grey levels a pixel): the full search instead. ``counts`` += [full, narrow, kept, fallback].
     """
     height, width = left.shape
     nby, nbx = out.shape
@@ -73,17 +87,23 @@ def _temporal_blocks(
                 continue
             cx = half0 + bx * step
             p = prev[by, bx]
-            changed = changed_left[by, bx]
-            if not changed and np.isfinite(p):  # the right cells the previous match's window covers
+            changed = changed_left[by, bx] or not np.isfinite(p)
+            if not changed:  # the right cells the previous match's window covers
                 x0 = int(np.floor(cx - p)) - half
                 for xr in range(max(x0 // step, 0), min((x0 + 2 * half) // step + 1, nbx)):
                     changed = changed or changed_right[by, xr]
-            if changed or np.isposinf(p) or (np.isnan(p) and (by * nbx + bx) % recheck == phase):
+            if changed:
                 full_halves[by, bx] = half
                 counts[0] += 1
                 continue
-            if np.isnan(p):
-                counts[2] += 1
+            if (
+                cy - half < 0
+                or cy + half >= height
+                or cx - half < 2
+                or cx + half >= width
+                or (min_edges > 0 and not _has_edges(edges, cx, cy, half0, min_edges))
+            ):
+                counts[2] += 1  # unmatched in the full search too
                 continue
             lo = np.inf
             hi = -np.inf
@@ -99,14 +119,7 @@ def _temporal_blocks(
                 d0 = max(0, (d0 + d1 - min_span) // 2)
                 d1 = d0 + min_span
             counts[1] += 1
-            if (
-                d1 >= ndisp - 1
-                or d1 > cx - half + 1
-                or cy - half < 0
-                or cy + half >= height
-                or cx - half < 0
-                or cx + half >= width
-            ):
+            if d1 >= ndisp - 1 or d1 > cx - half + 1:
                 full_halves[by, bx] = half
                 counts[3] += 1
                 continue
