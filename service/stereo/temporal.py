@@ -73,13 +73,15 @@ class TemporalState:
         self.left = self.right = self.grid = self.cost = None
         self.since_full = 0
 
-    def _changed(self, now: np.ndarray, before: np.ndarray, step: int, nby: int, nbx: int) -> np.ndarray:
-        """Bool (nby, nbx): the cells that changed (`temporal_kernels._changed_cells`)."""
+    def _changed(self, now, before, step: int, nby: int, nbx: int, stop: int | None = None):
+        """Bool (nby, nbx): the cells that changed (`temporal_kernels._changed_cells`); None when
+        more than ``stop`` did."""
         if self._sums is None or self._sums.size < nbx * step:
             self._sums, self._peaks = np.empty(nbx * step, np.uint16), np.empty(nbx * step, np.uint8)
         out = np.empty((nby, nbx), np.bool_)
-        _changed_cells(now, before, step, self.change, self.peak, self._sums, self._peaks, out)
-        return out
+        limit = nby * nbx if stop is None else stop
+        count = _changed_cells(now, before, step, self.change, self.peak, limit, self._sums, self._peaks, out)
+        return None if count > limit else out
 
     def match(
         self,
@@ -107,11 +109,10 @@ class TemporalState:
         """
         nby, nbx = out.shape
         key = (grey[0].shape, ndisp, step, half_of.tobytes())
-        changed_l = None
+        changed_l = moved = None
         if self.key == key and self.since_full + 1 < self.full_every:
-            changed_l = self._changed(grey[0], self.left, step, nby, nbx)
-            if np.count_nonzero(changed_l) > self.mostly * changed_l.size:
-                changed_l = None  # the view moved (a turn, a cut): the full search, without the plan's cost
+            changed_l = self._changed(grey[0], self.left, step, nby, nbx, int(self.mostly * nby * nbx))
+            moved = changed_l is None  # a turn, a cut: the full search, without the plan's cost
         if changed_l is None:
             full_search(half_of, out)
             self._counts[0] += int(np.count_nonzero(half_of > 0))
@@ -135,9 +136,10 @@ class TemporalState:
                 full_search(full_halves, full_out)
             else:
                 full_out = out
-        if full_halves is half_of:
-            full_out = out.copy()
-        _merge_full(views[0], right_rev, step, full_halves, full_out, narrow, cost, out, self.cost)
+        if not moved:  # else no costs kept: the next pair searches in full where it has none (a turn goes on)
+            if full_halves is half_of:
+                full_out = out.copy()
+            _merge_full(views[0], right_rev, step, full_halves, full_out, narrow, cost, out, self.cost)
         self.grid = out.copy()
         if self.left is None or self.left.shape != grey[0].shape:
             self.left, self.right = np.empty_like(grey[0]), np.empty_like(grey[1])

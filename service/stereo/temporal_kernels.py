@@ -61,17 +61,18 @@ def _temporal_blocks(
 ):
     """Plan and run the narrow searches of one pair.
 
-    Per block (``half_of`` > 0): unmatched or too close in the previous pair (NaN, +inf), or its
-    cell changed in the left view (the window, at the default step = window), or the right view's
-    cells under its previous match: ``full_halves`` = its half window (the caller's full search,
-    so that no block the single-pair matcher measures is lost). Else, unmatched where the full
-    search leaves it so too (outside the image, or fewer than ``min_edges`` Canny edge pixels in
-    its cell: NaN, ``kept``); else d over the interval its and its eight neighbours' previous
-    disparities span, ± ``margin`` (at least ``min_span`` wide): the picked minimum (sub-pixel,
-    uniqueness inside the interval) into ``out`` and its cost into ``out_cost``; when the
-    interval reaches the range's end or the image border, the minimum is not unique or sits at
-    the interval's lower end, or the cost rose above ``poor_ratio`` × the previous one (plus two
-    grey levels a pixel): the full search instead. ``counts`` += [full, narrow, kept, fallback].
+    Per block (``half_of`` > 0): unmatched or too close in the previous pair (NaN, +inf) or
+    without its cost there (that pair searched in full after a turn), or its cell changed in the
+    left view (the window, at the default step = window) or the right view's cells under its
+    previous match: ``full_halves`` = its half window (the caller's full search, so that no block
+    the single-pair matcher measures is lost). Else, unmatched where the full search leaves it so
+    too (outside the image, or fewer than ``min_edges`` Canny edge pixels in its cell: NaN,
+    ``kept``); else d over the interval its and its eight neighbours' previous disparities span,
+    ± ``margin`` (at least ``min_span`` wide): the picked minimum (sub-pixel, uniqueness inside the
+    interval) into ``out`` and its cost into ``out_cost``; when the interval reaches the range's
+    end or the image border, the minimum is not unique or sits at the interval's lower end, or the
+    cost rose above ``poor_ratio`` × the previous one (plus two grey levels a pixel): the full
+    search instead. ``counts`` += [full, narrow, kept, fallback].
     """
     height, width = left.shape
     nby, nbx = out.shape
@@ -87,7 +88,7 @@ def _temporal_blocks(
                 continue
             cx = half0 + bx * step
             p = prev[by, bx]
-            changed = changed_left[by, bx] or not np.isfinite(p)
+            changed = changed_left[by, bx] or not np.isfinite(p) or not np.isfinite(prev_cost[by, bx])
             if not changed:  # the right cells the previous match's window covers
                 x0 = int(np.floor(cx - p)) - half
                 for xr in range(max(x0 // step, 0), min((x0 + 2 * half) // step + 1, nbx)):
@@ -164,14 +165,16 @@ def _merge_full(left, right_rev, step, full_halves, full_out, narrow, cost, out,
 
 
 @njit(cache=True)
-def _changed_cells(now, before, step, threshold, peak, columns, peaks, out):
+def _changed_cells(now, before, step, threshold, peak, stop, columns, peaks, out):
     """out[by, bx] = True where ``now`` and ``before`` differ over the step×step cell (by, bx):
     their mean absolute difference above ``threshold`` or any pixel's above ``peak`` (grey
-    levels: a small object entering a cell). ``columns``, ``peaks``: uint16 / uint8 buffers of at
-    least nbx·step values (per column, over a row of cells)."""
+    levels: a small object entering a cell). Returns the number of changed cells, or stops once
+    it exceeds ``stop`` (≥ 0; the rest of ``out`` unset). ``columns``, ``peaks``: uint16 / uint8
+    buffers of at least nbx·step values (per column, over a row of cells)."""
     nby, nbx = out.shape
     n = nbx * step
     limit = threshold * step * step
+    changed = 0
     for by in range(nby):
         col = columns[:n]
         top = peaks[:n]
@@ -191,3 +194,7 @@ def _changed_cells(now, before, step, threshold, peak, columns, peaks, out):
                 total += np.int64(col[x])
                 high = max(high, top[x])
             out[by, bx] = total > limit or high > peak
+            changed += out[by, bx]
+        if changed > stop:
+            return changed
+    return changed
