@@ -1,7 +1,9 @@
 """Temporal CBMA (`service.stereo.temporal`) against the single-pair matcher on rendered sequences
 (textured boards before a wall): forward motion, turning, boards entering the view at 0.4-2 m, a
 sudden cut; per-pair bad pixels against the renderer's true disparity, entering objects measured
-in their first pair."""
+in their first pair, no block the single-pair matcher measures lost; and dataset pairs of
+../shared/data (Middlebury teddy, ETH3D playground, KITTI 2012) made sequences: the same pair
+with fresh camera noise, then its crop moving a pixel a pair."""
 
 from __future__ import annotations
 
@@ -11,8 +13,10 @@ import numpy as np
 import pytest
 
 from service.sim.render import board_facing, render, stereo_rig
+from service.stereo import evaluation
 from service.stereo.matcher import cbma_stages
 from service.stereo.temporal import TemporalState
+from tests.conftest import shared_path
 
 F_PX, BASELINE_CM, NDISP = 293.0, 16.0, 160  # the demo's rig and search range
 HOT = dict(max_disparity=NDISP, window=13, keep=False, refine=False)  # the daemon's per-pair call
@@ -112,6 +116,46 @@ def test_temporal_bad_pixels_stay_within_half_a_point_of_the_single_pair_matcher
         temporal = bad_percent(cbma_stages(left, right, temporal=state, **HOT).disparity, truth)
         assert temporal <= single + 0.5, (kind, k, temporal, single, state.counts)
     assert state.counts["narrow"] > 0 or kind in ("forward", "turning")  # a still view is searched narrowly
+
+
+def measured(result) -> np.ndarray:
+    """Bool block grid: the blocks a run measured (a disparity or too close)."""
+    return np.isfinite(result.filtered) | result.near
+
+
+def test_no_block_the_single_pair_matcher_measures_is_lost(seq):
+    kind, pairs = seq
+    state = TemporalState()
+    for k, (left, right, _, _) in enumerate(pairs):
+        single = measured(cbma_stages(left, right, **HOT))
+        temporal = measured(cbma_stages(left, right, temporal=state, **HOT))
+        assert not np.any(single & ~temporal), (kind, k, int(np.sum(single & ~temporal)), state.counts)
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("scene", ["middlebury/teddy", "eth3d/playground", "kitti/2012-000000_10"])
+def test_a_dataset_pair_made_a_sequence_matches_as_the_single_pair_matcher(scene):
+    """Four pairs of the same 320×240 crop with fresh noise (σ 2: the narrow search), then four
+    with the crop moved 1 px right and down a pair (every textured cell changes)."""
+    data = evaluation.load_scene(shared_path(scene))
+    rng = np.random.default_rng(3)
+    h, w = data.left.shape
+    x0, y0 = (w - 320) // 2, (h - 240) // 2
+    ndisp = max(64, data.max_disparity + 4)
+    hot = dict(HOT, max_disparity=ndisp)
+    state = TemporalState()
+    for k in range(8):
+        dx = dy = max(0, k - 3)
+        crop = np.s_[y0 + dy : y0 + dy + 240, x0 + dx : x0 + dx + 320]
+        noisy = [v[crop] + rng.normal(0.0, 2.0, (240, 320)) for v in (data.left, data.right)]
+        left, right = (np.clip(v, 0, 255).astype(np.uint8) for v in noisy)
+        single = cbma_stages(left, right, **hot)
+        temporal = cbma_stages(left, right, temporal=state, **hot)
+        truth, mask = data.truth[crop], data.mask[crop]
+        bad = [evaluation.metrics(r.disparity, truth, mask, bad_px=data.bad_px)["bad1"] for r in (single, temporal)]
+        assert bad[1] <= bad[0] + 0.5, (scene, k, bad, state.counts)
+        assert not np.any(measured(single) & ~measured(temporal)), (scene, k, state.counts)
+    assert state.counts["narrow"] > 100, state.counts  # the still pairs were searched narrowly
 
 
 def test_every_entering_object_is_measured_in_its_first_pair():
