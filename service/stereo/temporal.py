@@ -11,8 +11,12 @@ not kept unmatched), where either view changed (over the block's cell, its windo
 absolute difference above ``change`` grey levels or a pixel's above ``peak``; a new object is
 measured in the first pair it appears in), and where the narrow search cannot tell or its cost rose
 (`temporal_kernels._temporal_blocks`); elsewhere the interval the block's and its neighbours'
-previous disparities span ± ``margin`` px. Blocks the full search leaves unmatched whatever the
-costs (no Canny edge in the cell, outside the image) are left so without a search.
+previous disparities span ± ``margin`` px, for a block on a surface with its neighbours (at least
+``support`` of the eight within ``margin`` of it before; a lone match may be a wrong one, which the
+narrow search would keep over pairs where the single-pair matcher's errors come and go: without
+this, a phantom obstacle on an empty floor of tests/unit/daemon/test_floor_obstacles.py). Blocks
+the full search leaves unmatched whatever the costs (no Canny edge in the cell, outside the image)
+are left so without a search.
 Single-pair calls (``ranging disparity``, ``evaluate``) have no state.
 """
 
@@ -42,6 +46,7 @@ class TemporalState:
         margin: int = 2,
         poor_ratio: float = 1.5,
         mostly: float = 0.5,
+        support: int = 2,
     ) -> None:
         if isinstance(full_every, bool) or not isinstance(full_every, (int, np.integer)) or full_every < 1:
             raise ValueError(f"full_every must be an integer >= 1 (pairs), got {full_every!r}")
@@ -58,6 +63,9 @@ class TemporalState:
         if not 0 <= mostly <= 1:
             raise ValueError(f"mostly must be a fraction in [0, 1], got {mostly!r}")
         self.mostly = float(mostly)
+        if isinstance(support, bool) or not isinstance(support, (int, np.integer)) or not 0 <= support <= 8:
+            raise ValueError(f"support must be an integer in 0..8 (neighbours), got {support!r}")
+        self.support = int(support)
         self.peak = np.uint8(min(255, max(1, int(peak))))
         self._counts = np.zeros(len(COUNTS), np.int64)
         self._sums = None
@@ -126,7 +134,7 @@ class TemporalState:
             out_cost = np.empty((nby, nbx), np.float32)
             _temporal_blocks(
                 views[0], right_rev, half_of, step, ndisp, self.grid, self.cost, changed_l, changed_r,
-                edges, min_edges, self.margin, self.poor_ratio, MIN_SPAN,
+                edges, min_edges, self.margin, self.poor_ratio, self.support, MIN_SPAN,
                 uniqueness, subpixel, narrow, cost, out, out_cost, full_halves,
                 self._counts,
             )  # fmt: skip

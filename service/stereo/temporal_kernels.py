@@ -49,6 +49,7 @@ def _temporal_blocks(
     min_edges,
     margin,
     poor_ratio,
+    support,
     min_span,
     uniqueness,
     subpixel,
@@ -68,7 +69,9 @@ def _temporal_blocks(
     the single-pair matcher measures is lost). Else, unmatched where the full search leaves it so
     too (outside the image, or fewer than ``min_edges`` Canny edge pixels in its cell: NaN,
     ``kept``); else d over the interval its and its eight neighbours' previous disparities span,
-    ± ``margin`` (at least ``min_span`` wide): the picked minimum (sub-pixel, uniqueness inside the
+    ± ``margin`` (at least ``min_span`` wide), when at least ``support`` of those neighbours lay within
+    ``margin`` of the block (on a surface with it: a lone match may be a wrong one, which the
+    narrow search would keep over pairs): the picked minimum (sub-pixel, uniqueness inside the
     interval) into ``out`` and its cost into ``out_cost``; when the interval reaches the range's
     end or the image border, the minimum is not unique or sits at the interval's lower end, or the
     cost rose above ``poor_ratio`` × the previous one (plus two grey levels a pixel): the full
@@ -108,12 +111,18 @@ def _temporal_blocks(
                 continue
             lo = np.inf
             hi = -np.inf
+            agree = -1  # the neighbours whose previous disparity lies within margin of the block's
             for dy in range(max(by - 1, 0), min(by + 2, nby)):
                 for dx in range(max(bx - 1, 0), min(bx + 2, nbx)):
                     q = prev[dy, dx]
                     if np.isfinite(q):
                         lo = min(lo, q)
                         hi = max(hi, q)
+                        agree += abs(q - p) <= margin
+            if agree < support:  # not on a surface with its neighbours (a lone match may be a wrong one)
+                full_halves[by, bx] = half
+                counts[0] += 1
+                continue
             d0 = max(0, int(np.floor(lo)) - margin)
             d1 = int(np.ceil(hi)) + margin + 1
             if d1 - d0 < min_span:  # a whole SIMD pass over d costs what fewer disparities cost
