@@ -1,6 +1,6 @@
 """Temporal CBMA alone: the matcher's CPU per pair on the demo's loop, with and without the state.
 
-    .venv/bin/python -m bench.bench_temporal [--frames 300]
+    .venv/bin/python -m bench.bench_temporal [--frames 300] [--outputs]
 
 The demo's rig (`service.daemon.assemble`, its 160-disparity search range) played by `SimSource`
 (its camera format: YUYV, the grey views its Y planes); the daemon's per-pair call of the matcher
@@ -9,7 +9,8 @@ single-pair and temporal (`service.stereo.temporal.TemporalState`); the SAD stag
 call; blocks per pair by how they were searched; blocks whose measured disparity differs by more
 than 1 px or in validity from the single-pair matcher. The rendered sequences (forward motion,
 turning, boards entering, a cut) against their true disparity are the tests'
-(tests/unit/stereo/test_temporal.py). StereoBM(13) 320×240/64 for scale, same run.
+(tests/unit/stereo/test_temporal.py). StereoBM(13) 320×240/64 for scale, same run. ``--outputs``:
+the daemon's outputs on the same pairs with the switch off and on (`outputs`).
 """
 
 from __future__ import annotations
@@ -34,12 +35,14 @@ def main() -> int:
     parser.add_argument("--mostly", type=float, default=0.5, help="TemporalState(mostly=...)")
     parser.add_argument("--support", type=int, default=2, help="TemporalState(support=...)")
     parser.add_argument("--full-every", type=int, default=15, help="TemporalState(full_every=...)")
+    parser.add_argument("--outputs", action="store_true", help="also the daemon's outputs, stereo.temporal off / on")
     args = parser.parse_args()
     cv2.setNumThreads(1)
     parts = assemble(load_config(None, ["serial.url=loop://"], demo=True))
     source = SimSource(parts.sim, fps=0, store=None, pixel_format="yuyv")
-    pairs = [source.read(1.0).grey for _ in range(args.frames)]
+    stereo_pairs = [source.read(1.0) for _ in range(args.frames)]
     source.close()
+    pairs = [p.grey for p in stereo_pairs]
     proc = parts.processor()
     hot = dict(max_disparity=proc.max_disparity, window=proc.window, keep=False, refine=False)
     state = TemporalState(mostly=args.mostly, full_every=args.full_every, support=args.support)
@@ -77,7 +80,48 @@ def main() -> int:
     print(f"blocks differing  {np.mean(differing):.1f} a pair (>1 px or validity; median filter on)")
     print(f"blocks lost       {lost / n:.2f} a pair (measured single-pair, not temporally); gained {gained / n:.2f}")
     print(f"StereoBM(13) 320x240/64 {bm_ms:.2f} ms (thread CPU, best of 5 batches of 10, same run)")
+    if args.outputs:
+        outputs(stereo_pairs)
     return 0
+
+
+def outputs(pairs) -> None:
+    """The daemon's per-pair outputs on the same pairs, `FrameProcessor` with ``stereo.temporal``
+    off and on: measured blocks (those in the balls' boxes apart), the balls against the sim's
+    truth (found within 20 %, error median / p90, as bench_daemon), sectors measured, obstacles."""
+    procs = {}
+    for flag in ("false", "true"):
+        parts = assemble(load_config(None, ["serial.url=loop://", f"stereo.temporal={flag}"], demo=True))
+        procs[flag] = parts.processor()
+        procs[flag].warm_up()
+    stats = {k: dict(blocks=0, ball_blocks=0, errors=[], found=0, total=0, sectors=0, obstacles=0) for k in procs}
+    for pair in pairs:
+        results = {k: p.process(pair) for k, p in procs.items()}
+        boxes = [d.bbox for d in results["false"].detections if d.label == "ball"]
+        for k, r in results.items():
+            s, grid, step, half = stats[k], r.block_grid, r.block_step, r.block_half
+            s["blocks"] += int(np.isfinite(grid).sum())
+            for x0, y0, x1, y1 in boxes:  # blocks whose centre lies in the box
+                bx0, by0 = max(0, -(-(x0 - half) // step)), max(0, -(-(y0 - half) // step))
+                s["ball_blocks"] += int(
+                    np.isfinite(grid[by0 : (y1 - 1 - half) // step + 1, bx0 : (x1 - 1 - half) // step + 1]).sum()
+                )
+            balls = [e for e in r.estimates if e.label == "ball"]
+            for t in pair.truth or ():
+                s["total"] += 1
+                if balls:
+                    rel = min(abs(e.distance_m - t.distance_m) for e in balls) / t.distance_m
+                    s["found"] += rel < 0.2
+                    s["errors"].append(100.0 * rel)
+            s["obstacles"] += sum(e.label == "obstacle" for e in r.estimates)
+            s["sectors"] += 0 if r.scan is None else int(np.isfinite(r.scan.distances_cm).sum())
+    for k, s in stats.items():
+        e = np.array(s["errors"])
+        print(
+            f"stereo.temporal={k:5s} blocks {s['blocks']} (in ball boxes {s['ball_blocks']}), balls found "
+            f"{s['found']}/{s['total']}, error median {np.median(e):.3f} % p90 {np.percentile(e, 90):.3f} %, "
+            f"sectors measured {s['sectors']}, obstacles {s['obstacles']}"
+        )
 
 
 if __name__ == "__main__":
