@@ -232,6 +232,9 @@ class DetectConfig:
     colours: tuple[ColourConfig, ...] = _opt(factory=_default_colours)
     obstacles: ObstaclesConfig = _opt(factory=ObstaclesConfig)
     markers: MarkersConfig = _opt(factory=MarkersConfig)
+    # colour classes searched over the whole left view every N pairs, around the tracked objects
+    # between (service/daemon/colour_inputs.py; a new object is found within N pairs; 1: every pair)
+    colour_scan_every: int = _opt(8, min=1, max=100)
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,7 @@ class ProcessorSettings:
     floor_source: str | None = None  # where Parts.geometry came from (table, mount, sim; None: none)
     motion: MotionSettings | None = None  # [motion] (None: off)
     markers: dict | None = None  # [detect.markers] when enabled (FrameProcessor's markers=)
+    colour_scan_every: int = 1  # detect.colour_scan_every (FrameProcessor's colour_scan_every=)
 
     def kwargs(self) -> dict:
         """The settings as keyword arguments of `FrameProcessor`."""
@@ -371,6 +372,7 @@ def processor_settings(config, max_disparity: int) -> ProcessorSettings:
         floor_moved_angle_deg=cfg.rig.moved_angle_deg,
         motion=MotionSettings.from_config(cfg.motion),
         markers=_marker_settings(cfg.detect.markers),
+        colour_scan_every=cfg.detect.colour_scan_every,
     )
 
 

@@ -8,11 +8,12 @@ the floor (`service.daemon.obstacles`), stereo/table fusion, the sector scan of 
 the ``range`` query is answered on the latest result.
 
 Hot path: one colour conversion per view (grey for the matcher — none when the camera delivered
-its Y plane and the rig needs no rectification —, HSV of the left view for the
-colour classes; the right view's HSV only in the rectangle the balls' epipolar strips cover), maps
-computed once; the floor's disparity and rays are computed at the matched blocks only (the
-estimated floor changes, an H×W table would be rebuilt each time); the rim match, the floor-table
-lookups, the floor fit, the obstacle clustering and the sector scan are compiled kernels
+its Y plane and the rig needs no rectification —, HSV of the left view for the colour classes,
+only around the tracked objects between full passes (`service.daemon.colour_inputs`); the right
+view's HSV only in the rectangle the balls' epipolar strips cover), maps computed once; the
+floor's disparity and rays are computed at the matched blocks only (the estimated floor
+changes, an H×W table would be rebuilt each time); the rim match, the floor-table lookups, the
+floor fit, the obstacle clustering and the sector scan are compiled kernels
 (`service.fusion.kernels`, `floor_kernels`, `sector_kernels`, `service.detect.obstacle_kernels`),
 loaded in `FrameProcessor.warm_up`; per-object geometry is plain float arithmetic.
 """
@@ -31,17 +32,17 @@ from service.calib.calibration import StereoCalibration, rectify_left, rectify_p
 from service.core.model import Detection, ObjectEstimate, StereoPair
 from service.daemon import obstacles as obstacles_mod
 from service.daemon import query
-from service.daemon.colour_counts import ColourCounts, expected_radius_px, implied_radius_cm
+from service.daemon.colour_counts import ColourCounts
+from service.daemon.colour_inputs import ColourInputs
 from service.daemon.floor_watch import FloorWatch
 from service.daemon.markers import UNSCANNED, MarkerStage
 from service.daemon.motion import MotionSettings, SkewCompensation, motion_status
 from service.daemon.tracker import Tracker
 from service.detect import colour as detect_mod
 from service.detect import obstacles as detect_obstacles
-from service.detect.classes import DEFAULT_CLASSES, ColourClass
+from service.detect.classes import DEFAULT_CLASSES
 from service.fusion import estimate as fusion
 from service.fusion import sectors
-from service.fusion.depth import measure_roi
 from service.stereo import matcher as stereo
 from service.stereo.interpolation import LazyMap, measured_mask
 from service.stereo.rows import row_misalignment
@@ -119,6 +120,10 @@ class FrameProcessor:
         Shift the right view's maps by the measured misalignment.
     temporal : bool
         CBMA near the previous pair's disparities (`service.stereo.temporal`; the daemon: on).
+    colour_scan_every : int
+        Colour detection over the whole left view every this many pairs, in windows around the
+        tracked objects between (`service.daemon.colour_inputs`; 1: every pair in full, the default;
+        the daemon: ``detect.colour_scan_every``).
     """
 
     def __init__(
@@ -148,6 +153,7 @@ class FrameProcessor:
         temporal: bool = False,
         motion: MotionSettings | None = None,  # the motion over the skew removed: `service.daemon.motion` (None: off)
         markers: dict | None = None,  # fiducial markers: `service.daemon.markers.MarkerStage`'s options (None: off)
+        colour_scan_every: int = 1,  # colour: the whole view every N pairs, tracked windows between
     ) -> None:
         self.calibration = calibration
         self.rect = calibration.rectification()
@@ -206,7 +212,7 @@ class FrameProcessor:
         self._layout_geometry = None
         self._sector_layout()
         self.latest: FrameResult | None = None
-        self._right_hsv_buf = None
+        self.colour = ColourInputs(self.classes, self.rect, self.shape, scan_every=colour_scan_every)
         # rectification drift watch: rows measured every row_check_frames pairs (0: never)
         self.row_check_frames = int(row_check_frames)
         self.row_compensation = bool(row_compensation)
@@ -259,6 +265,7 @@ class FrameProcessor:
         self.tracker = Tracker()
         self._obstacle_tracks, self._ids = None, obstacles_mod.PublishedIds()
         self.colour_counts.reset()
+        self.colour.reset()
         self.floor.reset()
         self.markers.reset()
         self._sector_layout()
@@ -297,7 +304,11 @@ class FrameProcessor:
         t_floor = time.perf_counter()
 
         self.colour_counts.start()
-        dets, inputs = self._colour_inputs(left, right, dense) if colour and self.classes else ([], [])
+        dets, inputs = (
+            ([], [])
+            if not (colour and self.classes)
+            else self.colour.inputs(left, right, dense, geometry, self.colour_counts, pair.frame)
+        )
         found, points, labels = [], None, None
         if geometry is not None:  # the obstacle points, their components, the objects and the sectors' points
             points = obstacles_mod.grid_points(pu, pv, pd, geometry, self.shape, self.obstacle_settings)
@@ -414,111 +425,6 @@ class FrameProcessor:
             if abs(target - self.row_compensation_px) >= 0.1:
                 self.row_compensation_px = target
                 self._right_maps = right_maps_with_row_offset(self.calibration, target) if target else None
-
-    # -- colour objects ----------------------------------------------------------------------
-
-    def _colour_inputs(
-        self, left: np.ndarray, right: np.ndarray, dense: LazyMap
-    ) -> tuple[list[Detection], list[fusion.ObjectInputs]]:
-        """The colour detections of the left view (plausible ones) and their fusion inputs: a ball's
-        disparity from its rim in both views, else (and for other kinds) from the dense map."""
-        left_hsv = cv2.cvtColor(left, cv2.COLOR_BGR2HSV)
-        found = detect_mod.detect_colour(left, self.classes, hsv=left_hsv)
-        dets = []
-        for det in found:
-            self.colour_counts.add(det.label, "blobs")
-            if self._plausible(det):
-                dets.append(det)
-            else:
-                self.colour_counts.add(det.label, "implausible", lambda det=det: self._implied_radius(det))
-        # balls: disparity search ranges first, then the right view's HSV where they read it
-        ranges = [
-            self._ball_disparity_range(det, self.class_by_label[det.label])
-            if self.class_by_label[det.label].kind == "ball"
-            else None
-            for det in dets
-        ]
-        right_hsv = self._right_hsv(right, dets, ranges) if any(r is not None for r in ranges) else None
-        inputs: list[fusion.ObjectInputs] = []
-        for det, search in zip(dets, ranges):
-            klass = self.class_by_label[det.label]
-            d = math.nan
-            sigma_d = fusion.SIGMA_D_MAP_PX
-            if klass.kind == "ball":
-                lo, hi = search
-                d, quality = fusion.rim_disparity(left_hsv, right_hsv, det, klass, min_disparity=lo, max_disparity=hi)
-                rows = max(1.0, det.bbox[3] - det.bbox[1])
-                sigma_d = max(0.12, 1.2 / math.sqrt(2.0 * rows))
-            if not math.isfinite(d):
-                r = self.rect
-                m = measure_roi(dense(), det.bbox, focal_px=r.focal_px, baseline_cm=r.baseline_cm, cx=r.cx, cy=r.cy)
-                d = m.disparity_px
-                sigma_d = max(fusion.SIGMA_D_MAP_PX, m.spread_px)
-            if not math.isfinite(d):
-                self.colour_counts.add(det.label, "no_stereo")
-            inputs.append(
-                fusion.ObjectInputs(
-                    det,
-                    kind=klass.kind,
-                    radius_cm=klass.radius_cm,
-                    on_floor=klass.on_floor,
-                    disparity_px=d,
-                    sigma_d_px=sigma_d,
-                    detection_quality=det.score,
-                )
-            )
-        return dets, inputs
-
-    def _plausible(self, det: Detection) -> bool:
-        """A ball of known radius on the floor must look its size where it is (rejects specks of a
-        colour-cast floor, and reflections): image radius within 0.6–1.6× the expected."""
-        klass = self.class_by_label[det.label]
-        g = self.geometry
-        if g is None or klass.kind != "ball" or not klass.radius_cm:
-            return True
-        expected = expected_radius_px(g, det.u, det.v, float(klass.radius_cm))
-        if expected is None:
-            return False
-        measured = det.contact_v - det.v  # detect_colour: a ball's contact_v is v + its radius
-        return 0.6 * expected <= measured <= 1.6 * expected
-
-    def _implied_radius(self, det: Detection) -> float | None:
-        """The radius (cm) of a ball on the floor that would look like this implausible blob (a hint)."""
-        g = self.geometry
-        return None if g is None else implied_radius_cm(g, det.u, det.v, det.contact_v - det.v)
-
-    def _ball_disparity_range(self, det: Detection, colour_class: ColourClass) -> tuple[int, int]:
-        """Disparities where the object can be: around the floor model's prediction, else everything."""
-        top = self.width // 2
-        g = self.geometry
-        if g is not None and colour_class.kind == "ball" and colour_class.radius_cm:
-            centre = g.plane_point_at(float(det.u), float(det.v), float(colour_class.radius_cm))
-            if centre is not None:
-                _, _, z = g.world_to_pixel_point(*centre)
-                if z > 0:
-                    d = g.focal_px * g.baseline_cm / z
-                    return max(0, int(d / 1.35) - 1), min(top, int(math.ceil(d * 1.35)) + 2)
-        return 0, top
-
-    def _right_hsv(self, right: np.ndarray, dets: list[Detection], ranges) -> np.ndarray:
-        """HSV of the right view, converted only in the rectangle the balls' epipolar strips read
-        (rows: their bboxes plus `fusion.rim_disparity`'s margin; columns: from the leftmost
-        bbox less the margin and its largest searched disparity to the rightmost bbox plus the
-        margin); elsewhere stale. ``ranges``: (min, max) disparity per detection, None for
-        non-balls. A buffer reused every pair: valid until the next call."""
-        margin = 4  # rim_disparity's margin_px (3) + 1
-        balls = [(d.bbox, r[1]) for d, r in zip(dets, ranges) if r is not None]
-        lo = max(0, min(b[1] for b, _ in balls) - margin)
-        hi = min(self.height, max(b[3] for b, _ in balls) + margin)
-        # rim_disparity reads right columns x0 - d_hi + 1 .. x1 - d_lo with d_hi <= max disparity
-        c0 = max(0, min(b[0] - margin - int(d_max) for b, d_max in balls))
-        c1 = min(self.width, max(b[2] for b, _ in balls) + margin)
-        buf = self._right_hsv_buf
-        if buf is None or buf.shape != right.shape:
-            buf = self._right_hsv_buf = np.empty_like(right)
-        if hi > lo and c1 > c0:
-            cv2.cvtColor(right[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
-        return buf
 
     # -- estimates and the sector scan ----------------------------------------------------------
 

@@ -262,6 +262,7 @@ def detect_colour(
     hsv: np.ndarray | None = None,
     min_fill: float = 0.55,
     refine: bool = True,
+    windows=None,
 ) -> list[Detection]:
     """Colour blobs of the given classes in a BGR image.
 
@@ -278,6 +279,12 @@ def detect_colour(
     refine : bool
         Refine the circle of balls up to `REFINE_MAX_RADIUS_PX` to sub-pixel on a linear colour
         feature (`refine_circle`).
+    windows : sequence of (x0, y0, x1, y1), optional
+        Look only inside these rectangles (px, x1 and y1 exclusive; disjoint): ``hsv`` is read
+        only there. A blob whose pixels stay at least `_MORPH_PAD` px off a window's sides that
+        are not the image's gives exactly the detection of the whole image (the image arrays are
+        still whole-image: coordinates, the border rule and the refinement are the whole view's);
+        one cut by a window's side is seen cut (`service.daemon.colour_inputs` checks).
 
     Returns
     -------
@@ -294,8 +301,14 @@ def detect_colour(
         raise ValueError(f"hsv must match the image ({image.shape}, uint8), got {hsv.shape} {hsv.dtype}")
     detections: list[Detection] = []
     for colour_class in classes:
-        mask = colour_mask(hsv, colour_class)
-        contours = _blob_contours(mask)
+        if windows is None:
+            contours = _blob_contours(colour_mask(hsv, colour_class))
+        else:
+            contours = [
+                c
+                for x0, y0, x1, y1 in windows
+                for c in _blob_contours(colour_mask(hsv[y0:y1, x0:x1], colour_class), origin=(x0, y0))
+            ]
         # pixel area incl. the border ring; only the largest few candidates are examined further
         # (a colour-cast floor can give hundreds of specks: the frame time must stay bounded)
         sized = [(cv2.contourArea(c) + 0.5 * len(c), c) for c in contours]
@@ -370,8 +383,9 @@ _KERNEL3 = np.ones((3, 3), np.uint8)
 _MORPH_PAD = 4
 
 
-def _blob_contours(mask: np.ndarray) -> tuple:
-    """Outer contours (image coordinates) of ``mask`` after a 3×3 opening and closing.
+def _blob_contours(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> tuple:
+    """Outer contours (image coordinates; ``mask``'s pixel (0, 0) at ``origin`` there) of ``mask``
+    after a 3×3 opening and closing.
 
     One opening pixel removes salt noise from JPEG chroma; a closing joins a ball split by its
     specular highlight (desaturated) into one blob. Both run on the bbox of the mask's nonzero
@@ -387,7 +401,8 @@ def _blob_contours(mask: np.ndarray) -> tuple:
     x1, y1 = min(width, bx + bw + _MORPH_PAD), min(height, by + bh + _MORPH_PAD)
     sub = cv2.morphologyEx(mask[y0:y1, x0:x1], cv2.MORPH_OPEN, _KERNEL3)
     sub = cv2.morphologyEx(sub, cv2.MORPH_CLOSE, _KERNEL3)
-    contours, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
+    offset = (x0 + origin[0], y0 + origin[1])
+    contours, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=offset)
     return contours
 
 

@@ -1,7 +1,7 @@
 """FrameProcessor's shortcuts give what the plain computation gives, on rendered rigs.
 
 The right view's HSV is converted only in the rectangle the balls' rim matches read
-(`FrameProcessor._right_hsv`); the estimates must equal those from a full conversion. The dense
+(`ColourInputs._right_hsv`); the estimates must equal those from a full conversion. The dense
 map is made only when read (`cbma_stages(lazy=True)`): the same map as made at once.
 """
 
@@ -32,7 +32,7 @@ def test_partial_right_hsv_gives_the_full_conversions_estimates(rig_index):
     setup = scenes.rig(rig_index)
     rng = np.random.default_rng(70 + rig_index)
     fast, full = _processor(setup), _processor(setup)
-    full._right_hsv = lambda right, dets, ranges: cv2.cvtColor(right, cv2.COLOR_BGR2HSV)  # the reference
+    full.colour._right_hsv = lambda right, dets, ranges: cv2.cvtColor(right, cv2.COLOR_BGR2HSV)  # the reference
     compared = 0
     for k in range(8):
         centres = scenes.ball_positions(setup["left"], rng, right=setup["right"], n=1 + k % 3)
@@ -64,7 +64,7 @@ def test_right_hsv_covers_what_the_rim_match_reads():
             )
             lo = int(rng.integers(0, 60))
             ranges.append((lo, lo + int(rng.integers(3, 100))))
-        buf = proc._right_hsv(right, dets, ranges).copy()
+        buf = proc.colour._right_hsv(right, dets, ranges).copy()
         for det, (lo, hi) in zip(dets, ranges):
             # rim_disparity's ROI (margin 3) and strip: columns x0 - d_hi + 1 .. x1 - d_lo
             x0, y0, x1, y1 = det.bbox

@@ -1,0 +1,300 @@
+"""`ColourInputs`: a pair's colour detections and their fusion inputs, in tracked windows between
+full-frame passes.
+
+A full pass converts the whole left view to HSV and looks for every colour class everywhere
+(`service.detect.colour.detect_colour`). In between (``scan_every`` > 1), only windows around the
+objects of the previous pair are converted and searched: each object's bbox grown by its image
+motion since the pair before (1.5× the shift, `WINDOW_MARGIN_PX` more; `UNKNOWN_SHIFT_PX` when
+it has no predecessor), overlapping windows merged. The windows are unsure, and the same pair is
+searched again in full, when
+
+- a window has lost its object (no detection of its class has its centre there),
+- an object comes within `EDGE_PX` of a window's side that is not the image's (it may be cut),
+- an object moved more than `MAX_SHIFT_PX` between the two pairs before (the image moved a lot),
+- the pair is not the next frame of the one before (a frame dropped, a cut, a new stream).
+
+A full pass runs every ``scan_every`` pairs whatever the windows say: an object entering the view
+away from the tracked ones is found by the next full pass at the latest (``scan_every - 1`` pairs
+late; within a window at once). Inside a window the detection is the whole view's
+(`detect_colour(windows=)`: same coordinates, border rule and refinement), so the windowed passes
+give the full pass's detections of the tracked objects; ``scan_every = 1`` is the full pass on
+every pair, exactly as before windows existed.
+
+The right view's HSV is converted only in the rectangle the balls' epipolar strips cover
+(`ColourInputs._right_hsv`); the left view's, in a windowed pass, only in the windows (both
+buffers are reused: stale elsewhere, read only there).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from service.core.model import Detection
+from service.daemon.colour_counts import ColourCounts, expected_radius_px, implied_radius_cm
+from service.detect import colour as detect_mod
+from service.detect.classes import ColourClass
+from service.fusion import estimate as fusion
+from service.fusion.depth import measure_roi
+from service.stereo.interpolation import LazyMap
+
+WINDOW_MARGIN_PX = 12  # a window's reach beyond its object's bbox, besides the object's motion
+EDGE_PX = 5  # an object this close to a window's inner side may be cut by it (the blob's morphology
+# reaches 4 px: `detect_colour`'s _MORPH_PAD; the rim match's ROI 3 px)
+UNKNOWN_SHIFT_PX = 12  # the motion assumed for an object seen in one pair only
+MAX_SHIFT_PX = 40  # an object moving more than this a pair: the image moved a lot, a full pass
+
+
+class ColourInputs:
+    """Colour detections and fusion inputs per pair (see the module docstring).
+
+    Parameters
+    ----------
+    classes : sequence of ColourClass
+    rect : Rectification
+        The rectified rig (focal length, baseline, principal point).
+    shape : (height, width)
+    scan_every : int
+        A full-frame pass every this many pairs (1: every pair), windows in between.
+    """
+
+    def __init__(self, classes, rect, shape: tuple[int, int], *, scan_every: int = 1) -> None:
+        if int(scan_every) < 1:
+            raise ValueError(f"scan_every must be at least 1, got {scan_every!r}")
+        self.classes = tuple(classes)
+        self.class_by_label = {c.label: c for c in self.classes}
+        self.rect = rect
+        self.height, self.width = shape
+        self.scan_every = int(scan_every)
+        self.passes = {"full": 0, "windowed": 0, "unsure": 0}  # pairs searched each way (unsure: redone in full)
+        self._right_hsv_buf = None
+        self._left_hsv_buf = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the tracked objects: the next pair gets a full pass."""
+        self._since_full = None  # pairs since the last full pass (None: none yet)
+        self._frame = None  # the previous pair's frame index
+        self._last: list[Detection] = []  # the previous pair's detections (all of detect_colour's)
+        self._before: list[Detection] = []  # the pair's before that
+
+    # -- the left view's detections ----------------------------------------------------------
+
+    def detect(self, left: np.ndarray, frame: int | None = None) -> tuple[list[Detection], np.ndarray]:
+        """The colour detections of the left view and its HSV (valid where they read it)."""
+        windows = self._windows(frame)
+        found = hsv = None
+        if windows is not None:
+            hsv = self._left_hsv(left, windows)
+            found = detect_mod.detect_colour(left, self.classes, hsv=hsv, windows=windows)
+            if self._sure(found, windows):
+                self.passes["windowed"] += 1
+                self._since_full += 1
+            else:
+                self.passes["unsure"] += 1
+                found = None
+        if found is None:
+            hsv = cv2.cvtColor(left, cv2.COLOR_BGR2HSV)
+            found = detect_mod.detect_colour(left, self.classes, hsv=hsv)
+            self.passes["full"] += 1
+            self._since_full = 0
+        self._frame = frame
+        self._before, self._last = self._last, list(found)
+        return found, hsv
+
+    def _windows(self, frame: int | None) -> list[tuple[int, int, int, int]] | None:
+        """The windows of this pair, disjoint (None: a full pass is due)."""
+        if self.scan_every <= 1 or self._since_full is None or self._since_full + 1 >= self.scan_every:
+            return None
+        if frame is None or self._frame is None or frame != self._frame + 1:
+            return None
+        rects = []
+        for det in self._last:
+            shift = self._shift(det)
+            if shift is not None and max(abs(shift[0]), abs(shift[1])) > MAX_SHIFT_PX:
+                return None
+            gx, gy = (UNKNOWN_SHIFT_PX,) * 2 if shift is None else (math.ceil(1.5 * abs(s)) for s in shift)
+            x0, y0, x1, y1 = det.bbox
+            rects.append(
+                [
+                    max(0, int(x0) - WINDOW_MARGIN_PX - gx),
+                    max(0, int(y0) - WINDOW_MARGIN_PX - gy),
+                    min(self.width, int(x1) + WINDOW_MARGIN_PX + gx),
+                    min(self.height, int(y1) + WINDOW_MARGIN_PX + gy),
+                ]
+            )
+        self._tracked = [(det.label, tuple(r)) for det, r in zip(self._last, rects)]
+        return merged(rects)
+
+    def _shift(self, det: Detection) -> tuple[float, float] | None:
+        """``det``'s image motion from the pair before (its nearest detection of the class there)."""
+        best, dist = None, math.inf
+        for old in self._before:
+            if old.label == det.label:
+                d = math.hypot(det.u - old.u, det.v - old.v)
+                if d < dist:
+                    best, dist = old, d
+        reach = 2.0 * MAX_SHIFT_PX + max(det.bbox[2] - det.bbox[0], det.bbox[3] - det.bbox[1])
+        if best is None or dist > reach:
+            return None
+        return det.u - best.u, det.v - best.v
+
+    def _sure(self, found: list[Detection], windows) -> bool:
+        """Whether the windows saw all they had to: each tracked object found again, nothing near a
+        window's inner side."""
+        for label, (x0, y0, x1, y1) in self._tracked:
+            if not any(d.label == label and x0 <= d.u < x1 and y0 <= d.v < y1 for d in found):
+                return False  # a track lost
+        for det in found:
+            bx0, by0, bx1, by1 = det.bbox
+            win = next((w for w in windows if w[0] <= det.u < w[2] and w[1] <= det.v < w[3]), None)
+            if (
+                win is None
+                or (win[0] > 0 and bx0 - EDGE_PX < win[0])
+                or (win[1] > 0 and by0 - EDGE_PX < win[1])
+                or (win[2] < self.width and bx1 + EDGE_PX > win[2])
+                or (win[3] < self.height and by1 + EDGE_PX > win[3])
+            ):
+                return False
+        return True
+
+    def _left_hsv(self, left: np.ndarray, windows) -> np.ndarray:
+        """HSV of the left view in the windows only (a buffer reused every pair, stale elsewhere)."""
+        buf = self._left_hsv_buf
+        if buf is None or buf.shape != left.shape:
+            buf = self._left_hsv_buf = np.empty_like(left)
+        for x0, y0, x1, y1 in windows:
+            cv2.cvtColor(left[y0:y1, x0:x1], cv2.COLOR_BGR2HSV, dst=buf[y0:y1, x0:x1])
+        return buf
+
+    # -- the fusion inputs ---------------------------------------------------------------------
+
+    def inputs(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        dense: LazyMap,
+        geometry,
+        counts: ColourCounts,
+        frame: int | None = None,
+    ) -> tuple[list[Detection], list[fusion.ObjectInputs]]:
+        """The colour detections of the left view (plausible ones) and their fusion inputs: a ball's
+        disparity from its rim in both views, else (and for other kinds) from the dense map.
+        ``geometry``: the floor in use (None: none); ``counts``: told of each blob's fate."""
+        found, left_hsv = self.detect(left, frame)
+        dets = []
+        for det in found:
+            counts.add(det.label, "blobs")
+            if self._plausible(det, geometry):
+                dets.append(det)
+            else:
+                counts.add(det.label, "implausible", lambda det=det: self._implied_radius(det, geometry))
+        # balls: disparity search ranges first, then the right view's HSV where they read it
+        ranges = [
+            self._ball_disparity_range(det, self.class_by_label[det.label], geometry)
+            if self.class_by_label[det.label].kind == "ball"
+            else None
+            for det in dets
+        ]
+        right_hsv = self._right_hsv(right, dets, ranges) if any(r is not None for r in ranges) else None
+        inputs: list[fusion.ObjectInputs] = []
+        for det, search in zip(dets, ranges):
+            klass = self.class_by_label[det.label]
+            d = math.nan
+            sigma_d = fusion.SIGMA_D_MAP_PX
+            if klass.kind == "ball":
+                lo, hi = search
+                d, quality = fusion.rim_disparity(left_hsv, right_hsv, det, klass, min_disparity=lo, max_disparity=hi)
+                rows = max(1.0, det.bbox[3] - det.bbox[1])
+                sigma_d = max(0.12, 1.2 / math.sqrt(2.0 * rows))
+            if not math.isfinite(d):
+                r = self.rect
+                m = measure_roi(dense(), det.bbox, focal_px=r.focal_px, baseline_cm=r.baseline_cm, cx=r.cx, cy=r.cy)
+                d = m.disparity_px
+                sigma_d = max(fusion.SIGMA_D_MAP_PX, m.spread_px)
+            if not math.isfinite(d):
+                counts.add(det.label, "no_stereo")
+            inputs.append(
+                fusion.ObjectInputs(
+                    det,
+                    kind=klass.kind,
+                    radius_cm=klass.radius_cm,
+                    on_floor=klass.on_floor,
+                    disparity_px=d,
+                    sigma_d_px=sigma_d,
+                    detection_quality=det.score,
+                )
+            )
+        return dets, inputs
+
+    def _plausible(self, det: Detection, geometry) -> bool:
+        """A ball of known radius on the floor must look its size where it is (rejects specks of a
+        colour-cast floor, and reflections): image radius within 0.6–1.6× the expected."""
+        klass = self.class_by_label[det.label]
+        if geometry is None or klass.kind != "ball" or not klass.radius_cm:
+            return True
+        expected = expected_radius_px(geometry, det.u, det.v, float(klass.radius_cm))
+        if expected is None:
+            return False
+        measured = det.contact_v - det.v  # detect_colour: a ball's contact_v is v + its radius
+        return 0.6 * expected <= measured <= 1.6 * expected
+
+    @staticmethod
+    def _implied_radius(det: Detection, geometry) -> float | None:
+        """The radius (cm) of a ball on the floor that would look like this implausible blob (a hint)."""
+        return None if geometry is None else implied_radius_cm(geometry, det.u, det.v, det.contact_v - det.v)
+
+    def _ball_disparity_range(self, det: Detection, colour_class: ColourClass, geometry) -> tuple[int, int]:
+        """Disparities where the object can be: around the floor model's prediction, else everything."""
+        top = self.width // 2
+        g = geometry
+        if g is not None and colour_class.kind == "ball" and colour_class.radius_cm:
+            centre = g.plane_point_at(float(det.u), float(det.v), float(colour_class.radius_cm))
+            if centre is not None:
+                _, _, z = g.world_to_pixel_point(*centre)
+                if z > 0:
+                    d = g.focal_px * g.baseline_cm / z
+                    return max(0, int(d / 1.35) - 1), min(top, int(math.ceil(d * 1.35)) + 2)
+        return 0, top
+
+    def _right_hsv(self, right: np.ndarray, dets: list[Detection], ranges) -> np.ndarray:
+        """HSV of the right view, converted only in the rectangle the balls' epipolar strips read
+        (rows: their bboxes plus `fusion.rim_disparity`'s margin; columns: from the leftmost
+        bbox less the margin and its largest searched disparity to the rightmost bbox plus the
+        margin); elsewhere stale. ``ranges``: (min, max) disparity per detection, None for
+        non-balls. A buffer reused every pair: valid until the next call."""
+        margin = 4  # rim_disparity's margin_px (3) + 1
+        balls = [(d.bbox, r[1]) for d, r in zip(dets, ranges) if r is not None]
+        lo = max(0, min(b[1] for b, _ in balls) - margin)
+        hi = min(self.height, max(b[3] for b, _ in balls) + margin)
+        # rim_disparity reads right columns x0 - d_hi + 1 .. x1 - d_lo with d_hi <= max disparity
+        c0 = max(0, min(b[0] - margin - int(d_max) for b, d_max in balls))
+        c1 = min(self.width, max(b[2] for b, _ in balls) + margin)
+        buf = self._right_hsv_buf
+        if buf is None or buf.shape != right.shape:
+            buf = self._right_hsv_buf = np.empty_like(right)
+        if hi > lo and c1 > c0:
+            cv2.cvtColor(right[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
+        return buf
+
+
+def merged(rects) -> list[tuple[int, int, int, int]]:
+    """Rectangles (x0, y0, x1, y1) with the overlapping ones replaced by their bounding rectangle,
+    until none overlap."""
+    out = [list(r) for r in rects]
+    joined = True
+    while joined:
+        joined = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, b = out[i], out[j]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    out[i] = [min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])]
+                    del out[j]
+                    joined = True
+                    break
+            if joined:
+                break
+    return [tuple(r) for r in out]
