@@ -18,7 +18,9 @@ away from the tracked ones is found by the next full pass at the latest (``scan_
 late; within a window at once). Inside a window the detection is the whole view's
 (`detect_colour(windows=)`: same coordinates, border rule and refinement), so the windowed passes
 give the full pass's detections of the tracked objects; ``scan_every = 1`` is the full pass on
-every pair, exactly as before windows existed.
+every pair, exactly as before windows existed. A windowed pass also searches each ball's rim match
+(`fusion.rim_disparity`) first near its track's disparity in the previous pair (± `RIM_NEAR_PX`
+and `RIM_NEAR_FRACTION` of it), the ball's whole range only when the minimum is not inside that.
 
 The right view's HSV is converted only in the rectangle the balls' epipolar strips cover
 (`ColourInputs._right_hsv`); the left view's, in a windowed pass, only in the windows (both
@@ -45,6 +47,7 @@ EDGE_PX = 5  # an object this close to a window's inner side may be cut by it (t
 # reaches 4 px: `detect_colour`'s _MORPH_PAD; the rim match's ROI 3 px)
 UNKNOWN_SHIFT_PX = 12  # the motion assumed for an object seen in one pair only
 MAX_SHIFT_PX = 40  # an object moving more than this a pair: the image moved a lot, a full pass
+RIM_NEAR_PX, RIM_NEAR_FRACTION = 3.0, 0.08  # a windowed pass's rim match: ± this (px, and share of d)
 
 
 class ColourInputs:
@@ -69,6 +72,7 @@ class ColourInputs:
         self.height, self.width = shape
         self.scan_every = int(scan_every)
         self.passes = {"full": 0, "windowed": 0, "unsure": 0}  # pairs searched each way (unsure: redone in full)
+        self.rim_searches = {"near": 0, "whole": 0}  # balls' rim matches near their track's disparity or not
         self._right_hsv_buf = None
         self._left_hsv_buf = None
         self.reset()
@@ -79,6 +83,8 @@ class ColourInputs:
         self._frame = None  # the previous pair's frame index
         self._last: list[Detection] = []  # the previous pair's detections (all of detect_colour's)
         self._before: list[Detection] = []  # the pair's before that
+        self._windowed = False  # whether this pair's detections came from windows
+        self._rims: list[tuple[Detection, float]] = []  # the previous pair's balls and rim disparities
 
     # -- the left view's detections ----------------------------------------------------------
 
@@ -89,13 +95,15 @@ class ColourInputs:
         if windows is not None:
             hsv = self._left_hsv(left, windows)
             found = detect_mod.detect_colour(left, self.classes, hsv=hsv, windows=windows)
-            if self._sure(found, windows):
+            self._windowed = self._sure(found, windows)
+            if self._windowed:
                 self.passes["windowed"] += 1
                 self._since_full += 1
             else:
                 self.passes["unsure"] += 1
                 found = None
         if found is None:
+            self._windowed = False
             hsv = cv2.cvtColor(left, cv2.COLOR_BGR2HSV)
             found = detect_mod.detect_colour(left, self.classes, hsv=hsv)
             self.passes["full"] += 1
@@ -130,16 +138,8 @@ class ColourInputs:
 
     def _shift(self, det: Detection) -> tuple[float, float] | None:
         """``det``'s image motion from the pair before (its nearest detection of the class there)."""
-        best, dist = None, math.inf
-        for old in self._before:
-            if old.label == det.label:
-                d = math.hypot(det.u - old.u, det.v - old.v)
-                if d < dist:
-                    best, dist = old, d
-        reach = 2.0 * MAX_SHIFT_PX + max(det.bbox[2] - det.bbox[0], det.bbox[3] - det.bbox[1])
-        if best is None or dist > reach:
-            return None
-        return det.u - best.u, det.v - best.v
+        best = _nearest(det, self._before)
+        return None if best is None else (det.u - best.u, det.v - best.v)
 
     def _sure(self, found: list[Detection], windows) -> bool:
         """Whether the windows saw all they had to: each tracked object found again, nothing near a
@@ -200,13 +200,15 @@ class ColourInputs:
         ]
         right_hsv = self._right_hsv(right, dets, ranges) if any(r is not None for r in ranges) else None
         inputs: list[fusion.ObjectInputs] = []
+        rims = []
         for det, search in zip(dets, ranges):
             klass = self.class_by_label[det.label]
             d = math.nan
             sigma_d = fusion.SIGMA_D_MAP_PX
             if klass.kind == "ball":
-                lo, hi = search
-                d, quality = fusion.rim_disparity(left_hsv, right_hsv, det, klass, min_disparity=lo, max_disparity=hi)
+                d = self._rim_disparity(left_hsv, right_hsv, det, klass, search)
+                if math.isfinite(d):
+                    rims.append((det, d))
                 rows = max(1.0, det.bbox[3] - det.bbox[1])
                 sigma_d = max(0.12, 1.2 / math.sqrt(2.0 * rows))
             if not math.isfinite(d):
@@ -227,7 +229,28 @@ class ColourInputs:
                     detection_quality=det.score,
                 )
             )
+        self._rims = rims
         return dets, inputs
+
+    def _rim_disparity(self, left_hsv, right_hsv, det: Detection, klass: ColourClass, search) -> float:
+        """A ball's rim disparity (`fusion.rim_disparity`) in ``search`` (lo, hi); in a windowed pass
+        first near its track's disparity in the previous pair (± `RIM_NEAR_PX` and `RIM_NEAR_FRACTION`
+        of it), the whole range only when the minimum is not inside that."""
+        lo, hi = search
+        old = _nearest(det, [d for d, _ in self._rims]) if self._windowed else None
+        if old is not None:
+            before = next(d for o, d in self._rims if o is old)
+            reach = RIM_NEAR_PX + RIM_NEAR_FRACTION * before
+            near_lo, near_hi = max(lo, int(before - reach)), min(hi, int(math.ceil(before + reach)) + 1)
+            if near_hi - near_lo < hi - lo:
+                near = dict(min_disparity=near_lo, max_disparity=near_hi)
+                d, _ = fusion.rim_disparity(left_hsv, right_hsv, det, klass, **near)
+                if math.isfinite(d):
+                    self.rim_searches["near"] += 1
+                    return d
+        self.rim_searches["whole"] += 1
+        d, _ = fusion.rim_disparity(left_hsv, right_hsv, det, klass, min_disparity=lo, max_disparity=hi)
+        return d
 
     def _plausible(self, det: Detection, geometry) -> bool:
         """A ball of known radius on the floor must look its size where it is (rejects specks of a
@@ -278,6 +301,19 @@ class ColourInputs:
         if hi > lo and c1 > c0:
             cv2.cvtColor(right[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
         return buf
+
+
+def _nearest(det: Detection, others) -> Detection | None:
+    """The detection of ``det``'s class in ``others`` nearest to it, if within reach (its size and
+    twice `MAX_SHIFT_PX`)."""
+    best, dist = None, math.inf
+    for old in others:
+        if old.label == det.label:
+            d = math.hypot(det.u - old.u, det.v - old.v)
+            if d < dist:
+                best, dist = old, d
+    reach = 2.0 * MAX_SHIFT_PX + max(det.bbox[2] - det.bbox[0], det.bbox[3] - det.bbox[1])
+    return best if dist <= reach else None
 
 
 def merged(rects) -> list[tuple[int, int, int, int]]:

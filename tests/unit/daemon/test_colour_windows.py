@@ -185,3 +185,6 @@ def test_windows_on_the_demos_sim_give_the_full_passes_estimates():
     assert balls >= 80
     p = windowed.colour.passes
     assert p["full"] + p["windowed"] == 48 and p["windowed"] >= 30, p
+    # between full passes the balls' rim match searched near their disparity of the pair before
+    assert windowed.colour.rim_searches["near"] >= 50, windowed.colour.rim_searches
+    assert full.colour.rim_searches == {"near": 0, "whole": balls}
