@@ -235,6 +235,8 @@ class DetectConfig:
     # colour classes searched over the whole left view every N pairs, around the tracked objects
     # between (service/daemon/colour_inputs.py; a new object is found within N pairs; 1: every pair)
     colour_scan_every: int = _opt(8, min=1, max=100)
+    # YUYV cameras: the colour converted again where it is read, each pixel's chroma interpolated
+    colour_chroma: bool = False
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,10 @@ class StereoPair:
     ``encoded``: the two views as the source delivered them (JPEG bytes) when it had them, so a
     recording keeps exactly what the pipeline saw instead of encoding the pixels again;
     ``grey``: the two views' luma as delivered (a YUYV camera's Y plane, H×W uint8) when the
-    source had it, so the matcher's grey views need no colour conversion.
+    source had it, so the matcher's grey views need no colour conversion; ``yuyv``: the two
+    views as a YUYV camera delivered them (H×W×2 uint8: Y, then U or V by pixel pair) when the
+    source had them, so colour can be converted again where it is read (chroma interpolated:
+    `service.daemon.colour_inputs`).
     """
 
     left: np.ndarray
@@ -34,6 +37,7 @@ class StereoPair:
     truth: tuple["TruthObject", ...] | None = None
     encoded: tuple[bytes, bytes] | None = field(default=None, repr=False, compare=False)
     grey: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
+    yuyv: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass(frozen=True)

@@ -17,11 +17,19 @@ def to_yuyv(image: np.ndarray) -> bytes:
     return cv2.cvtColor(image, cv2.COLOR_BGR2YUV_YUYV).tobytes()
 
 
-def from_yuyv(data, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """(BGR view, Y plane) of a YUYV buffer (bytes or any uint8 array of 2·W·H bytes); None
-    when its size does not match."""
+def yuyv_planes(data, width: int, height: int) -> np.ndarray | None:
+    """A YUYV buffer (bytes or any uint8 array of 2·W·H bytes) as an H×W×2 uint8 array (no copy
+    when it is contiguous): channel 0 Y, channel 1 U at even columns and V at odd ones (each
+    pixel pair's); None when its size does not match."""
     raw = np.frombuffer(data, np.uint8) if not isinstance(data, np.ndarray) else np.ascontiguousarray(data).reshape(-1)
     if raw.dtype != np.uint8 or raw.size != 2 * width * height or width % 2:
         return None
-    yuyv = raw.reshape(height, width, 2)
+    return raw.reshape(height, width, 2)
+
+
+def from_yuyv(data, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(BGR view, Y plane) of a YUYV buffer (`yuyv_planes`); None when its size does not match."""
+    yuyv = yuyv_planes(data, width, height)
+    if yuyv is None:
+        return None
     return cv2.cvtColor(yuyv, cv2.COLOR_YUV2BGR_YUYV), cv2.extractChannel(yuyv, 0)

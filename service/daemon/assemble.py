@@ -52,6 +52,7 @@ class ProcessorSettings:
     motion: MotionSettings | None = None  # [motion] (None: off)
     markers: dict | None = None  # [detect.markers] when enabled (FrameProcessor's markers=)
     colour_scan_every: int = 1  # detect.colour_scan_every (FrameProcessor's colour_scan_every=)
+    colour_chroma: bool = False  # detect.colour_chroma
 
     def kwargs(self) -> dict:
         """The settings as keyword arguments of `FrameProcessor`."""
@@ -373,6 +374,7 @@ def processor_settings(config, max_disparity: int) -> ProcessorSettings:
         motion=MotionSettings.from_config(cfg.motion),
         markers=_marker_settings(cfg.detect.markers),
         colour_scan_every=cfg.detect.colour_scan_every,
+        colour_chroma=cfg.detect.colour_chroma,
     )
 
 

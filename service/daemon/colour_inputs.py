@@ -36,6 +36,7 @@ import numpy as np
 
 from service.core.model import Detection
 from service.daemon.colour_counts import ColourCounts, expected_radius_px, implied_radius_cm
+from service.detect import chroma_kernels
 from service.detect import colour as detect_mod
 from service.detect.classes import ColourClass
 from service.fusion import estimate as fusion
@@ -61,9 +62,12 @@ class ColourInputs:
     shape : (height, width)
     scan_every : int
         A full-frame pass every this many pairs (1: every pair), windows in between.
+    chroma : bool
+        With a pair's YUYV arrays, convert the views' colour again where it is read with each
+        pixel's chroma interpolated (`service.detect.chroma_kernels`; the module docstring).
     """
 
-    def __init__(self, classes, rect, shape: tuple[int, int], *, scan_every: int = 1) -> None:
+    def __init__(self, classes, rect, shape: tuple[int, int], *, scan_every: int = 1, chroma: bool = False) -> None:
         if int(scan_every) < 1:
             raise ValueError(f"scan_every must be at least 1, got {scan_every!r}")
         self.classes = tuple(classes)
@@ -71,10 +75,12 @@ class ColourInputs:
         self.rect = rect
         self.height, self.width = shape
         self.scan_every = int(scan_every)
+        self.chroma = bool(chroma)
         self.passes = {"full": 0, "windowed": 0, "unsure": 0}  # pairs searched each way (unsure: redone in full)
         self.rim_searches = {"near": 0, "whole": 0}  # balls' rim matches near their track's disparity or not
-        self._right_hsv_buf = None
-        self._left_hsv_buf = None
+        self._right_hsv_buf = self._left_hsv_buf = None
+        self._left_bgr_buf = self._right_bgr_buf = None  # the views with interpolated chroma (chroma on)
+        self._right_yuyv = None  # the right view's YUYV array this pair (chroma on), else None
         self.reset()
 
     def reset(self) -> None:
@@ -88,14 +94,18 @@ class ColourInputs:
 
     # -- the left view's detections ----------------------------------------------------------
 
-    def detect(self, left: np.ndarray, frame: int | None = None) -> tuple[list[Detection], np.ndarray]:
-        """The colour detections of the left view and its HSV (valid where they read it)."""
+    def detect(
+        self, left: np.ndarray, frame: int | None = None, yuyv: np.ndarray | None = None
+    ) -> tuple[list[Detection], np.ndarray]:
+        """The colour detections of the left view and its HSV (valid where they read it).
+        ``yuyv``: the view's YUYV array, with ``chroma`` on (the colour converted again where read)."""
         windows = self._windows(frame)
         found = hsv = None
         if windows is not None:
-            hsv = self._left_hsv(left, windows)
-            found = detect_mod.detect_colour(left, self.classes, hsv=hsv, windows=windows)
-            self._windowed = self._sure(found, windows)
+            view = left if yuyv is None else self._interpolated(left, yuyv, windows)
+            hsv = self._left_hsv(view, windows)
+            found = detect_mod.detect_colour(view, self.classes, hsv=hsv, windows=windows)
+            self._windowed = self._sure(found, windows, self._tracked)
             if self._windowed:
                 self.passes["windowed"] += 1
                 self._since_full += 1
@@ -108,9 +118,34 @@ class ColourInputs:
             found = detect_mod.detect_colour(left, self.classes, hsv=hsv)
             self.passes["full"] += 1
             self._since_full = 0
+            if yuyv is not None and found:
+                found = self._again_interpolated(left, yuyv, hsv, found)
         self._frame = frame
         self._before, self._last = self._last, list(found)
         return found, hsv
+
+    def _again_interpolated(self, left, yuyv, hsv, found: list[Detection]) -> list[Detection]:
+        """A full pass's detections found again in windows around them on the view with
+        interpolated chroma (``hsv`` converted again there); the first ones if that is unsure."""
+        rects = [_grown(d.bbox, WINDOW_MARGIN_PX, WINDOW_MARGIN_PX, self.width, self.height) for d in found]
+        windows = merged(rects)
+        view = self._interpolated(left, yuyv, windows)
+        for x0, y0, x1, y1 in windows:
+            cv2.cvtColor(view[y0:y1, x0:x1], cv2.COLOR_BGR2HSV, dst=hsv[y0:y1, x0:x1])
+        again = detect_mod.detect_colour(view, self.classes, hsv=hsv, windows=windows)
+        tracked = [(d.label, tuple(r)) for d, r in zip(found, rects)]
+        return again if self._sure(again, windows, tracked) else found
+
+    def _interpolated(self, left: np.ndarray, yuyv: np.ndarray, windows) -> np.ndarray:
+        """The left view with its colour converted again in the windows, chroma interpolated (a
+        buffer reused every pair)."""
+        buf = self._left_bgr_buf
+        if buf is None or buf.shape != left.shape:
+            buf = self._left_bgr_buf = np.empty_like(left)
+        np.copyto(buf, left)
+        for x0, y0, x1, y1 in windows:
+            chroma_kernels.yuyv_to_bgr_interpolated(yuyv, x0, y0, x1, y1, buf)
+        return buf
 
     def _windows(self, frame: int | None) -> list[tuple[int, int, int, int]] | None:
         """The windows of this pair, disjoint (None: a full pass is due)."""
@@ -124,15 +159,7 @@ class ColourInputs:
             if shift is not None and max(abs(shift[0]), abs(shift[1])) > MAX_SHIFT_PX:
                 return None
             gx, gy = (UNKNOWN_SHIFT_PX,) * 2 if shift is None else (math.ceil(1.5 * abs(s)) for s in shift)
-            x0, y0, x1, y1 = det.bbox
-            rects.append(
-                [
-                    max(0, int(x0) - WINDOW_MARGIN_PX - gx),
-                    max(0, int(y0) - WINDOW_MARGIN_PX - gy),
-                    min(self.width, int(x1) + WINDOW_MARGIN_PX + gx),
-                    min(self.height, int(y1) + WINDOW_MARGIN_PX + gy),
-                ]
-            )
+            rects.append(_grown(det.bbox, WINDOW_MARGIN_PX + gx, WINDOW_MARGIN_PX + gy, self.width, self.height))
         self._tracked = [(det.label, tuple(r)) for det, r in zip(self._last, rects)]
         return merged(rects)
 
@@ -141,10 +168,10 @@ class ColourInputs:
         best = _nearest(det, self._before)
         return None if best is None else (det.u - best.u, det.v - best.v)
 
-    def _sure(self, found: list[Detection], windows) -> bool:
-        """Whether the windows saw all they had to: each tracked object found again, nothing near a
-        window's inner side."""
-        for label, (x0, y0, x1, y1) in self._tracked:
+    def _sure(self, found: list[Detection], windows, tracked) -> bool:
+        """Whether the windows saw all they had to: each tracked object ((label, its window) in
+        ``tracked``) found again, nothing near a window's inner side."""
+        for label, (x0, y0, x1, y1) in tracked:
             if not any(d.label == label and x0 <= d.u < x1 and y0 <= d.v < y1 for d in found):
                 return False  # a track lost
         for det in found:
@@ -179,11 +206,15 @@ class ColourInputs:
         geometry,
         counts: ColourCounts,
         frame: int | None = None,
+        yuyv=None,
     ) -> tuple[list[Detection], list[fusion.ObjectInputs]]:
         """The colour detections of the left view (plausible ones) and their fusion inputs: a ball's
         disparity from its rim in both views, else (and for other kinds) from the dense map.
-        ``geometry``: the floor in use (None: none); ``counts``: told of each blob's fate."""
-        found, left_hsv = self.detect(left, frame)
+        ``geometry``: the floor in use (None: none); ``counts``: told of each blob's fate; ``yuyv``:
+        (left, right) YUYV arrays of the views as they are here (each None when not: the view was
+        rectified or warped), used with ``chroma`` on."""
+        left_yuyv, self._right_yuyv = yuyv if self.chroma and yuyv is not None else (None, None)
+        found, left_hsv = self.detect(left, frame, left_yuyv)
         dets = []
         for det in found:
             counts.add(det.label, "blobs")
@@ -299,8 +330,28 @@ class ColourInputs:
         if buf is None or buf.shape != right.shape:
             buf = self._right_hsv_buf = np.empty_like(right)
         if hi > lo and c1 > c0:
+            if self._right_yuyv is not None:  # the colour converted again there, chroma interpolated
+                if self._right_bgr_buf is None or self._right_bgr_buf.shape != right.shape:
+                    self._right_bgr_buf = np.empty_like(right)
+                chroma_kernels.yuyv_to_bgr_interpolated(self._right_yuyv, c0, lo, c1, hi, self._right_bgr_buf)
+                right = self._right_bgr_buf
             cv2.cvtColor(right[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
         return buf
+
+
+def delivered_yuyv(pair, left: np.ndarray, right: np.ndarray):
+    """(left, right) YUYV arrays of ``pair`` for the views ``left`` and ``right`` the processor
+    reads, each None unless that view is the one delivered (not rectified, not warped); None when
+    the pair has none."""
+    if pair.yuyv is None:
+        return None
+    return (pair.yuyv[0] if left is pair.left else None, pair.yuyv[1] if right is pair.right else None)
+
+
+def _grown(bbox, gx: int, gy: int, width: int, height: int) -> list[int]:
+    """``bbox`` (x0, y0, x1, y1) grown by gx, gy px each side, inside the image."""
+    x0, y0, x1, y1 = bbox
+    return [max(0, int(x0) - gx), max(0, int(y0) - gy), min(width, int(x1) + gx), min(height, int(y1) + gy)]
 
 
 def _nearest(det: Detection, others) -> Detection | None:

@@ -33,7 +33,7 @@ from service.core.model import Detection, ObjectEstimate, StereoPair
 from service.daemon import obstacles as obstacles_mod
 from service.daemon import query
 from service.daemon.colour_counts import ColourCounts
-from service.daemon.colour_inputs import ColourInputs
+from service.daemon.colour_inputs import ColourInputs, delivered_yuyv
 from service.daemon.floor_watch import FloorWatch
 from service.daemon.markers import UNSCANNED, MarkerStage
 from service.daemon.motion import MotionSettings, SkewCompensation, motion_status
@@ -124,6 +124,9 @@ class FrameProcessor:
         Colour detection over the whole left view every this many pairs, in windows around the
         tracked objects between (`service.daemon.colour_inputs`; 1: every pair in full, the default;
         the daemon: ``detect.colour_scan_every``).
+    colour_chroma : bool
+        With a YUYV pair, the colour read again from it with each pixel's chroma interpolated, only
+        where it is read (`service.daemon.colour_inputs`; the daemon: ``detect.colour_chroma``).
     """
 
     def __init__(
@@ -154,6 +157,7 @@ class FrameProcessor:
         motion: MotionSettings | None = None,  # the motion over the skew removed: `service.daemon.motion` (None: off)
         markers: dict | None = None,  # fiducial markers: `service.daemon.markers.MarkerStage`'s options (None: off)
         colour_scan_every: int = 1,  # colour: the whole view every N pairs, tracked windows between
+        colour_chroma: bool = False,  # colour: YUYV chroma interpolated where read (`colour_inputs`)
     ) -> None:
         self.calibration = calibration
         self.rect = calibration.rectification()
@@ -212,7 +216,9 @@ class FrameProcessor:
         self._layout_geometry = None
         self._sector_layout()
         self.latest: FrameResult | None = None
-        self.colour = ColourInputs(self.classes, self.rect, self.shape, scan_every=colour_scan_every)
+        self.colour = ColourInputs(
+            self.classes, self.rect, self.shape, scan_every=colour_scan_every, chroma=colour_chroma
+        )
         # rectification drift watch: rows measured every row_check_frames pairs (0: never)
         self.row_check_frames = int(row_check_frames)
         self.row_compensation = bool(row_compensation)
@@ -307,7 +313,9 @@ class FrameProcessor:
         dets, inputs = (
             ([], [])
             if not (colour and self.classes)
-            else self.colour.inputs(left, right, dense, geometry, self.colour_counts, pair.frame)
+            else self.colour.inputs(
+                left, right, dense, geometry, self.colour_counts, pair.frame, delivered_yuyv(pair, left, right)
+            )
         )
         found, points, labels = [], None, None
         if geometry is not None:  # the obstacle points, their components, the objects and the sectors' points

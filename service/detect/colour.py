@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from service.core.model import Detection
+from service.detect import chroma_kernels
 from service.detect import kernels as _kernels
 from service.detect.classes import DEFAULT_CLASSES, ORANGE_BGR, colour_mask
 
@@ -413,13 +414,15 @@ def warm_kernels() -> list[Detection]:
     pair ~20 ms in the daemon and the first touching pair ~10 ms more (measured on the demo; in a
     bare process with OpenCV cold too, the first call took ~0.2 s); a daemon calls this before it
     reports ready. Two overlapping discs exercise
-    every kernel (the single-circle fit, the disk support, the RANSAC split, the Kåsa fit).
+    every kernel (the single-circle fit, the disk support, the RANSAC split, the Kåsa fit); the
+    YUYV chroma interpolation (`chroma_kernels`) runs once on a tiny array.
     Returns the two discs' detections (r = 15 px, centres (30, 30) and (52, 30)).
     """
     image = np.zeros((60, 90, 3), np.uint8)
     for cx in (30, 52):
         cv2.circle(image, (cx, 30), 15, ORANGE_BGR, thickness=-1)
     fit_circle(np.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0], [0.7, 0.7]]))
+    chroma_kernels.yuyv_to_bgr_interpolated(np.zeros((2, 4, 2), np.uint8), 0, 0, 4, 2, np.empty((2, 4, 3), np.uint8))
     return detect_colour(image, DEFAULT_CLASSES, refine=True)
 
 

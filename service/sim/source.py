@@ -20,7 +20,7 @@ import numpy as np
 from service.core.errors import CameraError
 from service.core.memory import release_free_memory
 from service.core.model import StereoPair, TruthObject
-from service.core.yuyv import from_yuyv, to_yuyv
+from service.core.yuyv import from_yuyv, to_yuyv, yuyv_planes
 from service.sim.pacing import DEFAULT_FPS, Pacer, check_timeout
 
 log = logging.getLogger(__name__)
@@ -335,26 +335,27 @@ class SimSource:
 
     def _pair(self, k: int) -> tuple[np.ndarray, np.ndarray, Any, tuple[bytes, bytes] | None, Any]:
         """Frame ``k``: from the loop cache when held, else rendered (and kept when periodic);
-        with its two stored views when the pixels are their decoding, and the Y planes (YUYV)."""
+        with its two stored views when the pixels are their decoding, and the Y planes and YUYV
+        arrays (YUYV: `_decode`)."""
         if not self._loop:
             self._counts["rendered"] += 1
             left, right, truth = self.sim.pair(k)
             if self.pixel_format == "yuyv" and left.shape == right.shape == (self.size[1], self.size[0], 3):
-                left, right, grey = self._decode((to_yuyv(left), to_yuyv(right)))  # as the camera delivers it
-                return left, right, truth, None, grey
+                left, right, planes = self._decode((to_yuyv(left), to_yuyv(right)))  # as the camera delivers it
+                return left, right, truth, None, planes
             return left, right, truth, None, None
         j = k % self._loop
         held = self._cache.get(j)
         if held is not None:
             try:
                 encoded = (_as_bytes(self._jpeg(held[0])), _as_bytes(self._jpeg(held[1])))
-                left, right, grey = self._decode(encoded)
+                left, right, planes = self._decode(encoded)
             except OSError as exc:  # the stored file went away or cannot be read: render instead
                 log.warning("sim loop frame %d unreadable (%s): rendering it again", j, exc)
                 left = right = None
             if left is not None and right is not None:
                 self._counts["cached"] += 1
-                return left, right, held[2], encoded, grey
+                return left, right, held[2], encoded, planes
             log.warning("sim loop frame %d does not decode: rendering it again", j)
             del self._cache[j]
         left, right, truth = self.sim.pair(k)
@@ -369,17 +370,19 @@ class SimSource:
             if self._store is not None:
                 self._save_loop()
             release_free_memory()  # the render pass's temporaries (~90 MB glibc would keep: RSS)
-        left, right, grey = self._decode(views)
-        return left, right, truth, views, grey
+        left, right, planes = self._decode(views)
+        return left, right, truth, views, planes
 
     def _decode(self, views: tuple[bytes, bytes]) -> tuple[Any, Any, Any]:
-        """(left, right, grey) of two stored views: JPEG decoded (grey None), or YUYV converted
-        (grey: its Y planes); None views when they do not decode."""
+        """(left, right, planes) of two stored views: JPEG decoded (planes None), or YUYV converted
+        (planes: the Y planes and the two YUYV arrays, ``StereoPair.grey`` and ``.yuyv``); None
+        views when they do not decode."""
         if self.pixel_format == "yuyv":
             got = [from_yuyv(v, *self.size) for v in views]
             if got[0] is None or got[1] is None:
                 return None, None, None
-            return got[0][0], got[1][0], (got[0][1], got[1][1])
+            raw = tuple(yuyv_planes(v, *self.size) for v in views)
+            return got[0][0], got[1][0], ((got[0][1], got[1][1]), raw)
         left = cv2.imdecode(np.frombuffer(views[0], np.uint8), cv2.IMREAD_COLOR)
         right = cv2.imdecode(np.frombuffer(views[1], np.uint8), cv2.IMREAD_COLOR)
         return left, right, None
@@ -406,7 +409,7 @@ class SimSource:
                     self._counts["skipped"] += latest - k
                     k = int(latest)
             self._next = k + 1
-            left, right, truth, encoded, grey = self._pair(k)
+            left, right, truth, encoded, planes = self._pair(k)
             if (left.shape[1], left.shape[0]) != self.size or left.shape[:2] != right.shape[:2]:
                 self._counts["wrong_size"] += 1
                 self._last_drop_ns = now
@@ -434,7 +437,8 @@ class SimSource:
                 right_ns=None if stamps is None else stamps[1],
                 truth=_truth_tuple(truth),
                 encoded=encoded if self.pixel_format == "jpeg" else None,
-                grey=grey,
+                grey=None if planes is None else planes[0],
+                yuyv=None if planes is None else planes[1],
             )
 
     def _stamps(self, k: int) -> tuple[int, int] | None:

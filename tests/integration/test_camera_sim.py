@@ -333,6 +333,10 @@ def test_sim_yuyv_serves_the_y_plane_and_stores_the_loop_uncompressed(tmp_path):
         grey = cv2.cvtColor(rendered, cv2.COLOR_BGR2GRAY).astype(float)
         assert np.abs(y - (16.0 + 219.0 / 255.0 * grey)).max() <= 2  # BT.601 video range, as webcams send
         assert np.abs(view.astype(int) - rendered).mean() < 2.0  # 4:2:2 chroma: close to the render
+    for view, y, raw_view, rendered in zip((p.left, p.right), p.grey, p.yuyv, (left, right)):
+        assert raw_view.shape == (240, 320, 2) and np.array_equal(raw_view[:, :, 0], y)  # the camera's buffer
+        assert np.array_equal(raw_view.reshape(-1), np.frombuffer(to_yuyv(rendered), np.uint8))
+        assert np.array_equal(cv2.cvtColor(raw_view, cv2.COLOR_YUV2BGR_YUYV), view)
     assert np.array_equal(pairs[6].grey[0], pairs[0].grey[0])  # the loop again
     (stored,) = tmp_path.glob("sim_loop_*.npz")
     with np.load(stored) as data:

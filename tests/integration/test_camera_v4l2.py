@@ -383,8 +383,11 @@ def test_pixel_format_yuyv_gives_the_y_plane_and_auto_falls_back_to_mjpg(tmp_pat
                 assert y.shape == (240, 320) and y.dtype == "uint8"
                 again = cv2.cvtColor(view, cv2.COLOR_BGR2YUV_YUYV)[:, :, 0]  # the view is the buffer's colour
                 assert abs(again.astype(int) - y).mean() < 1.5
+            for view, y, raw_view in zip((pair.left, pair.right), pair.grey, pair.yuyv):  # the buffers as delivered
+                assert raw_view.shape == (240, 320, 2) and (raw_view[:, :, 0] == y).all()
+                assert (cv2.cvtColor(raw_view, cv2.COLOR_YUV2BGR_YUYV) == view).all()
         else:
-            assert pair.grey is None
+            assert pair.grey is None and pair.yuyv is None
     finally:
         source.close()
 

@@ -37,7 +37,7 @@ import cv2
 from service.core.config import CamerasConfig, SimConfig
 from service.core.errors import CameraError
 from service.core.model import StereoPair
-from service.core.yuyv import from_yuyv
+from service.core.yuyv import from_yuyv, yuyv_planes
 from service.io.cameras.base import DEFAULT_FPS, check_timeout, strip_scheme
 from service.io.cameras.pairing import Pairer, TimedPair
 
@@ -390,8 +390,11 @@ class V4L2Source:
         if abs(skew) > self.max_skew_ns:
             self._counts["dropped_skew"] += 1
             return
-        grey = None
-        if self._raw["left"] or self._raw["right"]:  # raw YUYV: the BGR view and its Y plane
+        grey = yuyv = None
+        if self._raw["left"] or self._raw["right"]:  # raw YUYV: the BGR view, its Y plane, the buffer
+            raw = [
+                yuyv_planes(img, *self.size) if self._raw[s] else None for s, img in (("left", img_l), ("right", img_r))
+            ]
             views = [
                 from_yuyv(img, *self.size) if self._raw[s] else (img, None)
                 for s, img in (("left", img_l), ("right", img_r))
@@ -401,6 +404,7 @@ class V4L2Source:
                 return
             (img_l, y_l), (img_r, y_r) = views
             grey = (y_l, y_r) if y_l is not None and y_r is not None else None
+            yuyv = (raw[0], raw[1]) if grey is not None else None
         if any((img.shape[1], img.shape[0]) != self.size for img in (img_l, img_r)):
             self._counts["wrong_size"] += 1
             self._set_state(
@@ -418,6 +422,7 @@ class V4L2Source:
             left_ns=left_ns,
             right_ns=right_ns,
             grey=grey,
+            yuyv=yuyv,
         )
         self._frame += 1
         with self._cond:

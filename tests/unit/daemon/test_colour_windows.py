@@ -188,3 +188,59 @@ def test_windows_on_the_demos_sim_give_the_full_passes_estimates():
     # between full passes the balls' rim match searched near their disparity of the pair before
     assert windowed.colour.rim_searches["near"] >= 50, windowed.colour.rim_searches
     assert full.colour.rim_searches == {"near": 0, "whole": balls}
+
+
+def _demo_yuyv_pairs(n: int):
+    from service.sim.source import SimSource
+
+    parts = assemble(load_config(None, ["serial.url=loop://"], demo=True))
+    source = SimSource(parts.sim, fps=0, store=None, pixel_format="yuyv")
+    pairs = [source.read(5.0) for _ in range(n)]
+    source.close()
+    assert all(p.yuyv is not None for p in pairs)
+
+    def processor(scan_every: int, chroma: bool) -> FrameProcessor:
+        settings = dataclasses.replace(parts.settings, colour_scan_every=scan_every, colour_chroma=chroma)
+        return dataclasses.replace(parts, settings=settings).processor()
+
+    return pairs, processor
+
+
+def _errors(result, truth) -> list[float]:
+    balls = [e for e in result.estimates if e.label == "ball"]
+    return [min(abs(e.distance_m - t.distance_m) / t.distance_m for e in balls) for t in truth if balls]
+
+
+def test_interpolated_chroma_on_the_demos_yuyv_pairs():
+    from service.daemon.colour_inputs import delivered_yuyv
+
+    pairs, processor = _demo_yuyv_pairs(60)
+    ways = {(1, False): processor(1, False), (1, True): processor(1, True), (8, True): processor(8, True)}
+    moved = 0
+    for pair in pairs:
+        got = {w: p.process(pair) for w, p in ways.items()}
+        _same_detections(got[8, True].detections, got[1, True].detections)  # windows: as the full pass
+        _same_balls(got[8, True].estimates, got[1, True].estimates)
+        moved += any(abs(a.u - b.u) > 1e-3 for a, b in zip(got[1, True].detections, got[1, False].detections))
+    assert moved >= 40  # the colour read again: the balls' circles move
+    assert ways[8, True].colour.passes["windowed"] >= 40
+    # a pair without YUYV, or views not as delivered (rectified, warped): the colour as it is
+    plain = dataclasses.replace(pairs[0], yuyv=None)
+    a, b = processor(1, True).process(plain), processor(1, False).process(plain)
+    _same_detections(a.detections, b.detections, 0.0)
+    assert delivered_yuyv(pairs[0], pairs[0].left, pairs[0].right.copy()) == (pairs[0].yuyv[0], None)
+    assert delivered_yuyv(plain, plain.left, plain.right) is None
+
+
+@pytest.mark.slow
+def test_interpolated_chroma_lowers_the_demos_distance_error_over_its_loop():
+    pairs, processor = _demo_yuyv_pairs(600)  # the demo's whole 20 s loop, 1200 ball sightings
+    ways = {False: processor(8, False), True: processor(8, True)}
+    errors = {w: [] for w in ways}
+    for pair in pairs:
+        for w, p in ways.items():
+            errors[w] += _errors(p.process(pair), pair.truth)
+    assert len(errors[False]) == len(errors[True]) == 1200
+    # measured: median 0.664 → 0.604 %, p90 1.57 → 1.49 % (a 90-pair stretch alone can go either way)
+    assert np.median(errors[True]) < np.median(errors[False]) - 0.0004
+    assert np.percentile(errors[True], 90) < np.percentile(errors[False], 90)
