@@ -314,28 +314,34 @@ class ColourInputs:
         return 0, top
 
     def _right_hsv(self, right: np.ndarray, dets: list[Detection], ranges) -> np.ndarray:
-        """HSV of the right view, converted only in the rectangle the balls' epipolar strips read
-        (rows: their bboxes plus `fusion.rim_disparity`'s margin; columns: from the leftmost
-        bbox less the margin and its largest searched disparity to the rightmost bbox plus the
-        margin); elsewhere stale. ``ranges``: (min, max) disparity per detection, None for
-        non-balls. A buffer reused every pair: valid until the next call."""
+        """HSV of the right view, converted only in the rectangles the balls' epipolar strips read
+        (per ball: its bbox's rows plus `fusion.rim_disparity`'s margin; the columns its strip
+        reads over its disparity range, plus the margin; overlapping ones merged); elsewhere stale.
+        ``ranges``: (min, max) disparity per detection, None for non-balls. A buffer reused every
+        pair: valid until the next call."""
         margin = 4  # rim_disparity's margin_px (3) + 1
-        balls = [(d.bbox, r[1]) for d, r in zip(dets, ranges) if r is not None]
-        lo = max(0, min(b[1] for b, _ in balls) - margin)
-        hi = min(self.height, max(b[3] for b, _ in balls) + margin)
-        # rim_disparity reads right columns x0 - d_hi + 1 .. x1 - d_lo with d_hi <= max disparity
-        c0 = max(0, min(b[0] - margin - int(d_max) for b, d_max in balls))
-        c1 = min(self.width, max(b[2] for b, _ in balls) + margin)
+        # rim_disparity reads right columns x0 - d_hi + 1 .. x1 - d_lo, d_lo = max(0, min - 1), d_hi <= max
+        rects = [
+            [
+                max(0, int(b[0]) - margin - int(r[1])),
+                max(0, int(b[1]) - margin),
+                min(self.width, int(b[2]) + margin - max(0, int(r[0]) - 1)),
+                min(self.height, int(b[3]) + margin),
+            ]
+            for b, r in ((d.bbox, r) for d, r in zip(dets, ranges) if r is not None)
+        ]
         buf = self._right_hsv_buf
         if buf is None or buf.shape != right.shape:
             buf = self._right_hsv_buf = np.empty_like(right)
-        if hi > lo and c1 > c0:
-            if self._right_yuyv is not None:  # the colour converted again there, chroma interpolated
-                if self._right_bgr_buf is None or self._right_bgr_buf.shape != right.shape:
-                    self._right_bgr_buf = np.empty_like(right)
-                chroma_kernels.yuyv_to_bgr_interpolated(self._right_yuyv, c0, lo, c1, hi, self._right_bgr_buf)
-                right = self._right_bgr_buf
-            cv2.cvtColor(right[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
+        view = right
+        if self._right_yuyv is not None:  # the colour converted again there, chroma interpolated
+            if self._right_bgr_buf is None or self._right_bgr_buf.shape != right.shape:
+                self._right_bgr_buf = np.empty_like(right)
+            view = self._right_bgr_buf
+        for c0, lo, c1, hi in merged([r for r in rects if r[2] > r[0] and r[3] > r[1]]):
+            if view is not right:
+                chroma_kernels.yuyv_to_bgr_interpolated(self._right_yuyv, c0, lo, c1, hi, view)
+            cv2.cvtColor(view[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
         return buf
 
 
