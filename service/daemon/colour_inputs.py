@@ -13,6 +13,12 @@ searched again in full, when
 - an object moved more than `MAX_SHIFT_PX` between the two pairs before (the image moved a lot),
 - the pair is not the next frame of the one before (a frame dropped, a cut, a new stream).
 
+After an object was lost (a window's or a full pass's: not seen again near where it was, or fewer
+of its class) the next ``scan_every`` pairs are searched in full too: an object hidden for a moment
+(behind another, out of the view and back) is found again as soon as it shows. When the tracked
+objects all move one way (the view pans), a band along the side the view brings things in from is
+searched too (`ENTERING_PX` plus twice their shift): an object entering there is found at once.
+
 A full pass runs every ``scan_every`` pairs whatever the windows say: an object entering the view
 away from the tracked ones is found by the next full pass at the latest (``scan_every - 1`` pairs
 late; within a window at once). Inside a window the detection is the whole view's
@@ -48,6 +54,8 @@ EDGE_PX = 5  # an object this close to a window's inner side may be cut by it (t
 # reaches 4 px: `detect_colour`'s _MORPH_PAD; the rim match's ROI 3 px)
 UNKNOWN_SHIFT_PX = 12  # the motion assumed for an object seen in one pair only
 MAX_SHIFT_PX = 40  # an object moving more than this a pair: the image moved a lot, a full pass
+ENTERING_MIN_SHIFT_PX = 2.0  # tracked objects all moving more than this a pair one way: the view pans
+ENTERING_PX = 40  # the band searched along the side the view brings things in from, besides the shift
 RIM_NEAR_PX, RIM_NEAR_FRACTION = 3.0, 0.08  # a windowed pass's rim match: ± this (px, and share of d)
 
 
@@ -86,6 +94,7 @@ class ColourInputs:
     def reset(self) -> None:
         """Forget the tracked objects: the next pair gets a full pass."""
         self._since_full = None  # pairs since the last full pass (None: none yet)
+        self._lost_ago = None  # pairs since an object was last lost (None: never)
         self._frame = None  # the previous pair's frame index
         self._last: list[Detection] = []  # the previous pair's detections (all of detect_colour's)
         self._before: list[Detection] = []  # the pair's before that
@@ -121,6 +130,12 @@ class ColourInputs:
             if yuyv is not None and found:
                 found = self._again_interpolated(left, yuyv, hsv, found)
         self._frame = frame
+        if any(_nearest(d, found) is None for d in self._last) or any(
+            sum(d.label == c.label for d in found) < sum(d.label == c.label for d in self._last) for c in self.classes
+        ):
+            self._lost_ago = 0  # an object gone (or hidden): full passes a while, it may come back
+        elif self._lost_ago is not None:
+            self._lost_ago += 1
         self._before, self._last = self._last, list(found)
         return found, hsv
 
@@ -153,15 +168,36 @@ class ColourInputs:
             return None
         if frame is None or self._frame is None or frame != self._frame + 1:
             return None
-        rects = []
+        if self._lost_ago is not None and self._lost_ago < self.scan_every:
+            return None
+        rects, shifts = [], []
         for det in self._last:
             shift = self._shift(det)
             if shift is not None and max(abs(shift[0]), abs(shift[1])) > MAX_SHIFT_PX:
                 return None
             gx, gy = (UNKNOWN_SHIFT_PX,) * 2 if shift is None else (math.ceil(1.5 * abs(s)) for s in shift)
             rects.append(_grown(det.bbox, WINDOW_MARGIN_PX + gx, WINDOW_MARGIN_PX + gy, self.width, self.height))
+            if shift is not None:
+                shifts.append(shift)
         self._tracked = [(det.label, tuple(r)) for det, r in zip(self._last, rects)]
-        return merged(rects)
+        return merged(rects + self._entering(shifts))
+
+    def _entering(self, shifts) -> list[list[int]]:
+        """Bands along the image's sides where the view brings new things in: when the tracked
+        objects all move one way (the camera turning or moving), the side they move away from,
+        as wide as twice their shift plus `ENTERING_PX`."""
+        bands = []
+        for axis, size in ((0, self.width), (1, self.height)):
+            moves = [s[axis] for s in shifts]
+            if not moves or not (
+                all(m > ENTERING_MIN_SHIFT_PX for m in moves) or all(m < -ENTERING_MIN_SHIFT_PX for m in moves)
+            ):
+                continue
+            step = float(np.median(moves))
+            reach = min(size, ENTERING_PX + math.ceil(2.0 * abs(step)))
+            lo, hi = (0, reach) if step > 0 else (size - reach, size)  # moving right: new things on the left
+            bands.append([lo, 0, hi, self.height] if axis == 0 else [0, lo, self.width, hi])
+        return bands
 
     def _shift(self, det: Detection) -> tuple[float, float] | None:
         """``det``'s image motion from the pair before (its nearest detection of the class there)."""
@@ -361,15 +397,15 @@ def _grown(bbox, gx: int, gy: int, width: int, height: int) -> list[int]:
 
 
 def _nearest(det: Detection, others) -> Detection | None:
-    """The detection of ``det``'s class in ``others`` nearest to it, if within reach (its size and
-    twice `MAX_SHIFT_PX`)."""
+    """The detection of ``det``'s class in ``others`` nearest to it, if within reach (half its size
+    and `MAX_SHIFT_PX`)."""
     best, dist = None, math.inf
     for old in others:
         if old.label == det.label:
             d = math.hypot(det.u - old.u, det.v - old.v)
             if d < dist:
                 best, dist = old, d
-    reach = 2.0 * MAX_SHIFT_PX + max(det.bbox[2] - det.bbox[0], det.bbox[3] - det.bbox[1])
+    reach = MAX_SHIFT_PX + 0.5 * max(det.bbox[2] - det.bbox[0], det.bbox[3] - det.bbox[1])
     return best if dist <= reach else None
 
 

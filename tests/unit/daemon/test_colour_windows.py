@@ -129,10 +129,13 @@ def test_a_lost_track_a_dropped_frame_and_a_ball_at_a_windows_side_give_a_full_p
     got = proc.process(StereoPair(*one, 0, 0, 2))  # ball b gone: the windows are redone in full
     assert proc.colour.passes == {"full": 2, "windowed": 1, "unsure": 1}
     assert len(got.detections) == 1
-    proc.process(StereoPair(*one, 0, 0, 3))
+    for k in range(3, 11):  # after a loss, 8 pairs in full (b may come back)
+        proc.process(StereoPair(*one, 0, 0, k))
+    assert proc.colour.passes == {"full": 10, "windowed": 1, "unsure": 1}
+    proc.process(StereoPair(*one, 0, 0, 11))
     assert proc.colour.passes["windowed"] == 2
-    proc.process(StereoPair(*one, 0, 0, 5))  # frame 4 dropped: a full pass, no windows tried
-    assert proc.colour.passes == {"full": 3, "windowed": 2, "unsure": 1}
+    proc.process(StereoPair(*one, 0, 0, 13))  # frame 12 dropped: a full pass, no windows tried
+    assert proc.colour.passes == {"full": 11, "windowed": 2, "unsure": 1}
 
     # a ball that jumps to a window's side (within the windows' reach, not inside their margin)
     colour = ColourInputs((scenes.BALL_CLASS,), setup["calibration"].rectification(), (240, 320), scan_every=8)
@@ -244,3 +247,20 @@ def test_interpolated_chroma_lowers_the_demos_distance_error_over_its_loop():
     # measured: median 0.664 → 0.604 %, p90 1.57 → 1.49 % (a 90-pair stretch alone can go either way)
     assert np.median(errors[True]) < np.median(errors[False]) - 0.0004
     assert np.percentile(errors[True], 90) < np.percentile(errors[False], 90)
+
+
+def test_when_the_view_pans_a_ball_entering_from_the_side_it_brings_in_is_found_at_once():
+    setup = scenes.rig(0)
+    rect = setup["calibration"].rectification()
+    colour, full = (ColourInputs((scenes.BALL_CLASS,), rect, (240, 320), scan_every=n) for n in (8, 1))
+    counts = []
+    for k in range(8):  # ball A drifts right 6 px a pair (the camera turning left); B comes in on the left at 3
+        frame = np.full((240, 320, 3), 90, np.uint8)
+        cv2.circle(frame, (100 + 6 * k, 120), 12, scenes.BALL_BGR, thickness=-1)
+        if k >= 3:
+            cv2.circle(frame, (-6 + 6 * (k - 3), 60), 12, scenes.BALL_BGR, thickness=-1)
+        found, _ = colour.detect(frame, k)
+        _same_detections(found, full.detect(frame, k)[0])
+        counts.append(len(found))
+    assert counts[0] == 1 and counts[-1] == 2
+    assert colour.passes["full"] == 1 and colour.passes["windowed"] == 7, colour.passes  # B found in the band
