@@ -1,6 +1,6 @@
 """CPU per demo pair of the daemon's per-pair work outside colour detection and the matcher.
 
-    .venv/bin/python -m bench.bench_pipeline_rest [--pairs 200] [--repeats 3]
+    .venv/bin/python -m bench.bench_pipeline_rest [--pairs 200] [--repeats 3] [--set key=value ...]
 
 Sets the demo daemon up (``serial.url=loop://``, Zenoh on a free loopback port), renders
 ``--pairs`` sim pairs first, then runs the daemon's loop (`Daemon.run`) on them ``--repeats``
@@ -44,6 +44,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pairs", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], help="extra --set for the demo")
     args = parser.parse_args()
 
     import cv2
@@ -61,7 +62,8 @@ def main() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    config = load_config(None, [f'zenoh.listen=["tcp/127.0.0.1:{port}"]', "serial.url=loop://"], demo=True)
+    overrides = [f'zenoh.listen=["tcp/127.0.0.1:{port}"]', "serial.url=loop://", *args.overrides]
+    config = load_config(None, overrides, demo=True)
     daemon = Daemon(config, announce=lambda line: None)
     daemon.setup()
     pairs = [daemon.sim.pair(i) for i in range(args.pairs)]
