@@ -1,14 +1,17 @@
-"""Shared fixtures: where the real data lives, and a clear skip when it is absent."""
+"""Shared fixtures: where the real data lives, and a clear skip when it is absent; how pytest-xdist
+shares the work (`make test`, `--dist loadgroup`)."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 VENDORED = ROOT / "tests" / "data"
-SHARED_DATA = (ROOT.parent / "shared" / "data").resolve()
+# ../shared/data beside the checkout; RANGING_SHARED_DATA names it for a checkout elsewhere (a worktree).
+SHARED_DATA = Path(os.environ.get("RANGING_SHARED_DATA") or ROOT.parent / "shared" / "data").resolve()
 
 
 def shared_path(*parts: str) -> Path:
@@ -22,3 +25,29 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture
 def shared_data() -> Path:
     return shared_path()
+
+
+def pytest_configure(config):
+    if os.environ.get("RANGING_SHARED_DATA"):  # the library's own default (evaluate's scenes) follows
+        from service.stereo import evaluation
+
+        evaluation.SHARED_MIDDLEBURY = SHARED_DATA / "middlebury"
+
+
+def pytest_collection_modifyitems(items):
+    """A module whose tests share a module-scoped fixture (a rendered scene, a built library, a
+    running service) runs on one xdist worker, so that the fixture is made once, not once a worker.
+    Under `--dist loadgroup` the groups are dealt out first (the most tests first), then the
+    single tests: the long units start early and the short ones fill the end."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is not None:
+            continue
+        info = getattr(item, "_fixtureinfo", None)
+        if info is None:
+            continue
+        if any(
+            fixturedef.scope in ("module", "class", "package")
+            for name in item.fixturenames
+            for fixturedef in info.name2fixturedefs.get(name, ())
+        ):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))

@@ -22,10 +22,11 @@ from service.daemon.loop import Daemon
 from service.stereo import evaluation
 from service.stereo import matcher as stereo
 from service.stereo.rows import row_misalignment
+from tests.conftest import SHARED_DATA
 from tests.support.faultkit import free_port, router
 
 ROOT = Path(__file__).resolve().parents[2]
-SHARED = ROOT.parent / "shared" / "data"
+SHARED = SHARED_DATA
 SCENES = [ROOT / "tests" / "data" / "middlebury" / "tsukuba"] + [
     SHARED / name for name in ("middlebury/cones", "middlebury/venus", "eth3d/playground", "kitti/2012-000000_10")
 ]

@@ -20,9 +20,10 @@ import numpy as np
 import pytest
 
 from service.cli.setup_live import board_disparity, swapped_by_calibration
+from tests.conftest import SHARED_DATA
 
 ROOT = Path(__file__).resolve().parents[2]
-RIG1 = ROOT.parent / "shared" / "data" / "calibration" / "rig1" / "pairs"
+RIG1 = SHARED_DATA / "calibration" / "rig1" / "pairs"
 EXAMPLES = ROOT / "calibration_tables" / "examples"
 
 pytestmark = pytest.mark.system
