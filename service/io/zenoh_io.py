@@ -130,6 +130,9 @@ def build_zenoh_config(zc: ZenohConfig, *, mode: str | None = None, connect=None
         ("connect/retry", retry),
         ("listen/retry", retry),
     ]
+    if mode == "router" and not zc.multicast_scouting:
+        # nothing to scout for: open at once (zenoh waits scouting/delay, 500 ms, otherwise)
+        settings.append(("scouting/delay", 0))
     if mode != "client":
         # bounded wait at open (0 would mean "try once and never retry"; -1 "block forever")
         settings.append(("connect/timeout_ms", max(zc.retry_min_ms, 100)))

@@ -261,6 +261,7 @@ ROUTER_SCRIPT = textwrap.dedent(
     c.insert_json5("mode", '"router"')
     c.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
     c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/delay", "0")
     s = zenoh.open(c)
     print("up", flush=True)
     signal.sigwait({signal.SIGTERM})

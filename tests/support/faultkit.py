@@ -77,6 +77,7 @@ def router(port: int) -> zenoh.Session:
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/delay", "0")  # nothing to scout: open at once, not after 500 ms
     return zenoh.open(conf)
 
 
@@ -407,6 +408,7 @@ conf = zenoh.Config()
 conf.insert_json5("mode", '"router"')
 conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:%d"]' % int(sys.argv[1]))
 conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("scouting/delay", "0")
 session = zenoh.open(conf)
 print("router ready", flush=True)
 while True:
