@@ -25,7 +25,7 @@ def test_v4l2_missing_device_degraded_and_retrying(tmp_path):
         t0 = time.monotonic()
         assert source.read(0.3) is None  # no raise, just nothing
         assert 0.25 < time.monotonic() - t0 < 1.0
-        time.sleep(0.6)
+        assert wait_status(source, lambda s: s["reopens"] >= 2, 0.6), source.status()  # by the former fixed wait
         status = source.status()
         assert status["state"] == "degraded"
         assert str(left) in status["detail"] and "no such device" in status["detail"] and "retry in" in status["detail"]
@@ -33,7 +33,7 @@ def test_v4l2_missing_device_degraded_and_retrying(tmp_path):
         # a device node that exists but is not a camera: still degraded, still retrying
         left.write_bytes(b"")
         right.write_bytes(b"")
-        time.sleep(1.2)
+        assert wait_status(source, lambda s: "cannot open" in s["detail"], 1.2), source.status()
         status = source.status()
         assert status["state"] == "degraded" and "cannot open" in status["detail"]
     finally:

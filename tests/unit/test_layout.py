@@ -50,13 +50,29 @@ def _module_name(path: Path, root: Path = ROOT) -> str:
     return ".".join(parts)
 
 
-def _imports(path: Path) -> set[str]:
+@functools.cache  # each file parsed once for the tests that read it; only its imports are kept
+def _import_statements(path: Path) -> tuple[tuple[ast.Import | ast.ImportFrom, bool], ...]:
+    """Every import statement of ``path`` and whether it is under `if TYPE_CHECKING:`."""
     tree = ast.parse(path.read_text(), filename=str(path))
-    for node in ast.walk(tree):  # `if TYPE_CHECKING:` imports are for annotations only
-        if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING":
-            node.body = []
+    annotations_only = {
+        id(inner)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING"
+        for statement in node.body
+        for inner in ast.walk(statement)
+    }
+    return tuple(
+        (node, id(node) in annotations_only)
+        for node in ast.walk(tree)
+        if isinstance(node, (ast.Import, ast.ImportFrom))
+    )
+
+
+def _imports(path: Path) -> set[str]:
     found = set()
-    for node in ast.walk(tree):
+    for node, annotations_only in _import_statements(path):
+        if annotations_only:  # `if TYPE_CHECKING:` imports are for annotations only
+            continue
         if isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
@@ -149,7 +165,7 @@ def _imported_modules(path: Path, modules: set[str], root: Path) -> set[str]:
     name = _module_name(path, root)
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found = set()
-    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+    for node, _ in _import_statements(path):
         if isinstance(node, ast.Import):
             found.update(alias.name for alias in node.names if alias.name in modules)
         elif isinstance(node, ast.ImportFrom):
