@@ -60,3 +60,28 @@ def test_the_status_line_shows_the_turn_and_its_compensation():
     turning = dict(still, skew_ms=10.0, motion_px_s=[-441.5, 2.04], skew_compensation_px=-4.415)  # [vx, vy]
     line = format_status("robot1", turning)
     assert "skew_ms=10.0 motion_px_s=-441.5,2.0 skew_compensation_px=-4.4 frames=3" in line
+
+
+def test_a_command_alone_gives_the_same_parser_and_imports_only_its_module():
+    """`ranging CMD` registers only CMD's module (`COMMANDS`): each module's commands are the ones
+    mapped to it, each gets the help of the full parser, and `record` runs without the matcher."""
+    import subprocess
+    import sys
+
+    from service.cli.main import COMMAND_MODULES, COMMANDS
+
+    full = _subparsers(build_parser()).choices
+    assert sorted(full) == sorted(COMMANDS) and set(COMMANDS.values()) == set(COMMAND_MODULES)
+    for command, module in COMMANDS.items():
+        alone = _subparsers(build_parser(command)).choices
+        assert sorted(alone) == sorted(c for c, m in COMMANDS.items() if m == module), command
+        assert alone[command].format_help() == full[command].format_help(), command
+    probe = (
+        "import contextlib, sys\n"
+        "from service.cli.main import main\n"
+        "with contextlib.suppress(SystemExit):\n"
+        "    main(['-v', 'record', '--help'])\n"
+        "print('loaded:', sorted(m for m in ('numba', 'service.stereo.matcher') if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert "usage: ranging record" in out.stdout and "loaded: []" in out.stdout, out.stdout + out.stderr
