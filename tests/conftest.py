@@ -38,7 +38,30 @@ def pytest_collection_modifyitems(items):
     """A module whose tests share a module-scoped fixture (a rendered scene, a built library, a
     running service) runs on one xdist worker, so that the fixture is made once, not once a worker.
     Under `--dist loadgroup` the groups are dealt out first (the most tests first), then the
-    single tests: the long units start early and the short ones fill the end."""
+    single tests in collection order: the `slow` ones first, then the `system` ones, so that the
+    long tests start early and the short ones fill the end (a group keeps its order)."""
+    _group_modules_with_shared_fixtures(items)
+    rank: dict[str, int] = {}  # per unit of work (a group or a single test): its first kind
+    for item in items:
+        unit = _group_of(item) or item.nodeid
+        rank[unit] = min(_kind(item), rank.get(unit, 3))
+    items.sort(key=lambda item: rank[_group_of(item) or item.nodeid])  # stable: groups keep their order
+
+
+def _kind(item) -> int:
+    if item.get_closest_marker("slow") is not None:
+        return 0
+    if item.get_closest_marker("system") is not None or "tests/system/" in item.nodeid:
+        return 1
+    return 2
+
+
+def _group_of(item) -> str | None:
+    group = item.get_closest_marker("xdist_group")
+    return group.args[0] if group is not None and group.args else None
+
+
+def _group_modules_with_shared_fixtures(items) -> None:
     for item in items:
         if item.get_closest_marker("xdist_group") is not None:
             continue
