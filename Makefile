@@ -23,15 +23,21 @@ demo: $(STAMP)
 # start compiles the project's modules (~0.15 s each, ~200 of them).
 TEST_ENV := PYTHONDONTWRITEBYTECODE=
 
-# The whole suite, the CI gate (.ci/run), on both cores (pytest-xdist; the tests use free ports
-# and their own temporary folders, so they run side by side and beside `make demo`).
+# pytest-xdist workers: three on the two cores of the machine we measure on. A third of the suite's
+# time is waiting, not computing (scenarios in real time, paced sources, processes starting, Zenoh
+# sessions): a third worker computes meanwhile (README, Quick start: the figures). The tests use free
+# ports and their own temporary folders, so they run side by side and beside `make demo`; the
+# modules sharing a module-scoped fixture, and the `xdist_group`s, each run on one worker.
+JOBS ?= 3
+
+# The whole suite, the CI gate (.ci/run), on both cores.
 test: $(STAMP)
-	$(TEST_ENV) $(BIN)/python -m pytest -q -rs -n 2 --dist loadgroup
+	$(TEST_ENV) $(BIN)/python -m pytest -q -rs -n $(JOBS) --dist loadgroup
 
 # The inner loop, on both cores: everything but the tests that start real processes (marker
 # `system`) and the accuracy sweeps over many rendered rigs (marker `slow`); `make test` runs those.
 test-fast: $(STAMP)
-	$(TEST_ENV) $(BIN)/python -m pytest -q -rs -m "not system and not slow" -n 2 --dist loadgroup
+	$(TEST_ENV) $(BIN)/python -m pytest -q -rs -m "not system and not slow" -n $(JOBS) --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check $(LINT_PATHS)
