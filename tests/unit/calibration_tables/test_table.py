@@ -87,6 +87,9 @@ POSES += [
 ]
 _cache: dict[int, tuple] = {}
 _cache_plain: dict[str, np.ndarray] = {}
+# The pose tables are built once per process (the caches above): under pytest-xdist (`make test`,
+# `--dist loadgroup`) the module runs on one worker, so each is built once.
+pytestmark = pytest.mark.xdist_group("tests/unit/calibration_tables/test_table.py")
 
 
 def _pose_table(i: int):

@@ -25,6 +25,10 @@ from service.wire import messages
 from tests.support import daemon_scenes as ds
 from tests.support import turning_scenes as ts
 
+# The cases are rendered once per process (box_case's cache; several tests share one): under
+# pytest-xdist (`make test`, `--dist loadgroup`) the module runs on one worker.
+pytestmark = pytest.mark.xdist_group("tests/unit/daemon/test_motion_compensation.py")
+
 
 @functools.lru_cache(maxsize=None)
 def box_case(index: int, seed: int, kind: str, yaw_rate: float, skew_s: float, exposure: bool = False):
