@@ -3,6 +3,7 @@ without the motion compensation (`service.daemon.motion`), and the estimator's C
 
     .venv/bin/python -m bench.bench_motion                  # the full set (~25 min on 2 cores)
     .venv/bin/python -m bench.bench_motion --quick          # one rig, 1.2 and 2.5 rad/s, ±12 ms
+    .venv/bin/python -m bench.bench_motion --only demo      # the cost over the demo's pairs (~1 min)
 
 Renders of rigs turning in place (tests/support/turning_scenes.py: four rigs, f 264–420 px,
 baselines 7–15 cm, heights 25–55 cm, pitches 10–24°, the issue's 293 px / 12 cm / 38 cm / 14°
@@ -16,7 +17,12 @@ camera-captured scenes (ETH3D, KITTI: ../shared/data) through the processor with
 off, skew 0 and standing still with skew 12 ms: the outputs compared bit for bit. Then the CPU
 (thread time) of `ImageMotion.update` per pair, and of the compensated right view, against
 OpenCV's StereoBM(15, 64 disparities) on the same 320×240 views in alternating batches
-(bench/timing.py's convention: ratios in the same run).
+(bench/timing.py's convention: ratios in the same run). ``demo``: the demo daemon's processor
+(`Daemon.setup`, the demo's config: turning now and then, cameras 10 ms apart) on ``--demo-pairs``
+sim pairs as its source delivers them (capture stamps, YUYV grey planes), ``--passes`` passes; the
+CPU of `SkewCompensation.apply` (the estimate, ``for_pair``, and the compensated right view,
+``right_view``) averaged over all the pairs, against StereoBM(13, 64) on the same views in
+batches between the passes; the best pass counts.
 """
 
 from __future__ import annotations
@@ -205,11 +211,88 @@ def timing(args) -> None:
     )
 
 
+def demo_pairs(daemon, count: int) -> list[StereoPair]:
+    """The demo sim's first ``count`` pairs as its source delivers them (stamps, YUYV's Y planes)."""
+    from service.core.yuyv import from_yuyv, to_yuyv
+    from service.sim.source import camera_format
+
+    sim, cams = daemon.sim, daemon.config.cameras
+    yuyv = camera_format(cams) == "yuyv"
+    period_ns = round(1e9 / float(getattr(sim, "fps", 30.0)))
+    out = []
+    for k in range(count):
+        left, right, _ = sim.pair(k)
+        grey = None
+        if yuyv:
+            (left, lg), (right, rg) = (
+                from_yuyv(to_yuyv(left), *left.shape[1::-1]),
+                from_yuyv(to_yuyv(right), *right.shape[1::-1]),
+            )
+            grey = (lg, rg)
+        left_ns = 1_700_000_000_000_000_000 + k * period_ns
+        skew = int(sim.skew_ns)
+        out.append(StereoPair(left, right, left_ns, left_ns, k, skew, left_ns, left_ns + skew, grey=grey))
+    return out
+
+
+def demo(args) -> None:
+    import socket
+
+    from bench.timing import CpuTimers, ReplaySource
+    from service.core.config import load_config
+    from service.daemon.loop import Daemon
+    from service.daemon.motion import SkewCompensation
+
+    cv2.setNumThreads(1)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    config = load_config(None, [f'zenoh.listen=["tcp/127.0.0.1:{port}"]', "serial.url=loop://"], demo=True)
+    daemon = Daemon(config, announce=lambda line: None)
+    daemon.setup()
+    try:
+        pairs = demo_pairs(daemon, args.demo_pairs)
+        proc = daemon.processor
+        timers = CpuTimers()
+        for name in ("apply", "for_pair", "right_view"):
+            timers.wrap(SkewCompensation, name)
+        bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
+        greys = [(cv2.cvtColor(p.left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(p.right, cv2.COLOR_BGR2GRAY)) for p in pairs]
+        best = None
+        for rep in range(args.passes):
+            proc.motion.reset()
+            timers.clear()
+            for pair in pairs:
+                proc.process(pair)
+            t0 = time.thread_time()
+            for i in range(60):
+                bm.compute(*greys[(37 * i) % len(greys)])
+            bm_s = (time.thread_time() - t0) / 60
+            n = len(pairs)
+            row = {k: timers.seconds[k] / n / bm_s for k in ("apply", "for_pair", "right_view")}
+            row["bm_ms"], row["compensated"] = 1e3 * bm_s, timers.calls["right_view"]
+            row["apply_ms"] = 1e3 * timers.seconds["apply"] / n
+            if best is None or row["apply"] < best["apply"]:
+                best = row
+        print(
+            f"demo ({len(pairs)} pairs, {best['compensated']} compensated; best of {args.passes} passes): "
+            f"SkewCompensation.apply {best['apply_ms']:.3f} ms a pair = {best['apply']:.3f} StereoBM calls a pair "
+            f"(estimate {best['for_pair']:.3f}, compensated right view {best['right_view']:.3f}); "
+            f"StereoBM(13, 64) {best['bm_ms']:.3f} ms; states {dict(sorted(proc.motion.states.items()))}"
+        )
+    finally:  # the daemon's parts closed as at the end of a run: a source that has nothing
+        daemon.source.close()
+        daemon.source = ReplaySource([], repeats=0, stop=daemon.request_stop)
+        daemon.run(install_signals=False)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one rig, 1.2 and 2.5 rad/s, ±12 ms, two layouts")
     parser.add_argument("--batches", type=int, default=7)
-    parser.add_argument("--only", choices=("boxes", "balls", "captured", "timing"), default=None)
+    parser.add_argument("--only", choices=("boxes", "balls", "captured", "timing", "demo"), default=None)
+    parser.add_argument("--demo-pairs", type=int, default=360, help="demo: sim pairs (12 s: two turns)")
+    parser.add_argument("--passes", type=int, default=3, help="demo: passes over the pairs")
     args = parser.parse_args(argv)
     if args.quick:
         args.rigs, args.layouts, args.rates, args.skews = [0], 2, [0.0, 1.2, 2.5], [12, -12]
@@ -217,7 +300,8 @@ def main(argv=None) -> int:
         args.rigs, args.layouts = list(range(len(ts.RIGS))), 3
         args.rates, args.skews = [0.0, 0.6, 1.2, 2.5, 3.0], [0, 4, -4, 8, -8, 12, -12, 16, -16]
     start = time.monotonic()
-    for name, step in (("boxes", boxes), ("balls", balls), ("captured", captured), ("timing", timing)):
+    steps = (("boxes", boxes), ("balls", balls), ("captured", captured), ("timing", timing), ("demo", demo))
+    for name, step in steps:
         if args.only in (None, name):
             step(args)
     print(f"({math.ceil(time.monotonic() - start)} s)")
