@@ -85,6 +85,7 @@ class SkewCompensation:
             max_shift_fraction=settings.max_shift_fraction,
             max_gap_s=settings.max_gap_ms / 1e3,
         )
+        motion_mod.warm_kernels()
         self._lock = threading.Lock()
         self._rate: tuple[float, int] | None = None  # (yaw rate rad/s, time.monotonic_ns() received)
         self.reset()

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from service.core.geometry import rig_orientation
+from service.stereo.motion_kernels import gauss_newton_shift
 
 __all__ = [
     "MotionEstimate",
@@ -37,6 +38,7 @@ __all__ = [
     "compensation_homography",
     "turn_velocity_px_s",
     "up_axis",
+    "warm_kernels",
     "STATES",
 ]
 
@@ -111,35 +113,16 @@ def _refine(previous: np.ndarray, current: np.ndarray, dx: float, dy: float, win
     """Two Gauss-Newton steps of the global shift (phase correlation's peak centroid leans towards
     whole pixels, by up to a fifth of a pixel) on views smoothed to be nearer linear in the shift:
     the previous view moved by the estimate, the rest from the brightness gradients under the
-    window; and the two views' normalised correlation as aligned before the last step."""
-    h, w = current.shape
-    wf, b = window.ravel(), current.ravel()
-    for _ in range(2):
-        m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
-        warped = cv2.warpAffine(previous, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-        mean = cv2.addWeighted(warped, 0.5, current, 0.5, 0.0)
-        gx = cv2.Sobel(mean, cv2.CV_32F, 1, 0, ksize=3, scale=0.125).ravel()
-        gy = cv2.Sobel(mean, cv2.CV_32F, 0, 1, ksize=3, scale=0.125).ravel()
-        a = warped.ravel()
-        r = b - a
-        wgx, wgy = wf * gx, wf * gy
-        axx, axy, ayy = float(wgx @ gx), float(wgx @ gy), float(wgy @ gy)
-        bx, by = float(wgx @ r), float(wgy @ r)
-        det = axx * ayy - axy * axy
-        if not det > 1e-9 * max(1.0, axx * ayy):
-            break
-        # current(x) = previous(x - d): r ≈ -∇·δ, δ the shift still to add
-        sx = -(ayy * bx - axy * by) / det
-        sy = -(axx * by - axy * bx) / det
-        if max(abs(sx), abs(sy)) > 1.0:
-            break
-        dx, dy = dx + sx, dy + sy
-    total = float(wf.sum())
-    a = a - float(wf @ a) / total
-    b = b - float(wf @ b) / total
-    wa = wf * a
-    denom = math.sqrt(float(wa @ a) * float((wf * b) @ b))
-    return dx, dy, (float(wa @ b) / denom if denom > 0 else 0.0)
+    window; and the two views' normalised correlation as aligned before the last step
+    (`service.stereo.motion_kernels.gauss_newton_shift`)."""
+    dx, dy, match, _, _ = gauss_newton_shift(previous, current, window, float(dx), float(dy), 2, 0.0)
+    return dx, dy, match
+
+
+def warm_kernels() -> None:
+    """Load the compiled kernel (numba's cache) now rather than on the first skewed pair."""
+    view = np.zeros((8, 8), np.float32)
+    gauss_newton_shift(view, view, view, 0.0, 0.0, 1, 0.0)
 
 
 class ImageMotion:
@@ -159,6 +142,14 @@ class ImageMotion:
         A view whose grey levels' standard deviation is below this is ``blank``.
     min_match : float
         Two views whose normalised correlation once aligned is below this are a ``cut``.
+    still_shift : float
+        Near-still views: when the previous estimate moved at most this much (px of the reduced
+        views), the shift is first sought by Gauss-Newton steps from zero alone; kept (without the
+        phase correlation, its ``response`` then the views' aligned correlation) when it converges
+        within this bound, the views once aligned differ by no more than ``still_residual`` px² of
+        misalignment would explain, and they match; else measured as any other.
+    still_residual : float
+        See ``still_shift``.
     """
 
     def __init__(
@@ -170,6 +161,8 @@ class ImageMotion:
         max_gap_s: float = 0.25,
         min_contrast: float = 4.0,
         min_match: float = 0.6,
+        still_shift: float = 0.5,
+        still_residual: float = 0.3,
     ) -> None:
         if int(scale) < 1:
             raise ValueError(f"scale must be >= 1, got {scale!r}")
@@ -179,6 +172,9 @@ class ImageMotion:
         self.max_gap_s = float(max_gap_s)
         self.min_contrast = float(min_contrast)
         self.min_match = float(min_match)
+        self.still_shift = float(still_shift)
+        self.still_residual = float(still_residual)
+        self._moving = True  # the last estimate moved more than still_shift (or none was made)
         self._previous: np.ndarray | None = None
         self._previous_ns: int | None = None
         self._window: np.ndarray | None = None
@@ -186,6 +182,15 @@ class ImageMotion:
     def reset(self) -> None:
         """Forget the previous view (the next one is ``first``)."""
         self._previous = self._previous_ns = None
+        self._moving = True
+
+    def _still_shift(self, previous: np.ndarray, current: np.ndarray):
+        """(dx, dy, response, match) of near-still smoothed views by Gauss-Newton steps from zero
+        (``still_shift``), or None when they do not settle it."""
+        dx, dy, match, last_step, residual = gauss_newton_shift(previous, current, self._window, 0.0, 0.0, 2, 0.01)
+        if last_step <= 0.05 and residual <= self.still_residual and math.hypot(dx, dy) <= self.still_shift:
+            return dx, dy, match, match
+        return None
 
     def update(self, grey: np.ndarray, stamp_ns: int) -> MotionEstimate:
         """The velocity between the previous view and ``grey`` (H×W uint8, captured at ``stamp_ns``)."""
@@ -207,7 +212,12 @@ class ImageMotion:
             previous[2] = smooth_view(previous[0])
         self._previous[2] = smooth_view(small)
         smoothed = (previous[2], self._previous[2])
-        dx, dy, response, match = view_shift(previous[0], small, self._window, smoothed=smoothed)
+        still = None if self._moving else self._still_shift(*smoothed)
+        if still is not None:
+            dx, dy, response, match = still
+        else:
+            dx, dy, response, match = view_shift(previous[0], small, self._window, smoothed=smoothed)
+        self._moving = not (math.isfinite(dx) and math.isfinite(dy) and math.hypot(dx, dy) <= self.still_shift)
         if response < 0.2 * self.min_response or not match >= self.min_match:
             return MotionEstimate(None, response, "cut", dt_s)
         if response < self.min_response:

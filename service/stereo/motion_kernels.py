@@ -1,0 +1,116 @@
+"""Compiled kernel of `service.stereo.motion` (numba ``@njit(cache=True)``, single-threaded).
+
+`gauss_newton_shift`: `motion._refine`'s Gauss-Newton steps of a global shift between two reduced,
+smoothed views in one pass per step instead of a dozen OpenCV and numpy calls (their call overheads
+were most of its ~0.1 ms at 80×60): the previous view moved by the estimate (bilinear, exact; as
+``cv2.warpAffine`` with ``BORDER_REFLECT``, which rounds the position to 1/32 px), the mean view's
+Sobel gradients (3×3, ``BORDER_REFLECT_101``), the windowed normal equations, and the two views'
+windowed normalised correlation as aligned, all in float64. Kept apart from motion.py so that
+editing it does not invalidate numba's on-disk cache.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _reflect(i, n):
+    """BORDER_REFLECT (…, 1, 0 | 0, 1, …, n-1 | n-1, n-2, …) for |overshoot| < n."""
+    if i < 0:
+        i = -i - 1
+    if i >= n:
+        i = 2 * n - i - 1
+    return min(max(i, 0), n - 1)
+
+
+@njit(cache=True)
+def gauss_newton_shift(previous, current, window, dx, dy, steps, tol):
+    """Up to ``steps`` Gauss-Newton steps of the shift (dx, dy) taking ``previous`` onto ``current``
+    (H×W float32, smoothed), weighted by ``window`` (H×W float32, zero on the border); stepping
+    ends early after a step smaller than ``tol`` (px; 0: all the steps).
+
+    Returns (dx, dy, match, last_step, residual): the shift after the steps (stepping stops when the
+    system is singular or a step exceeds a pixel: then ``last_step`` is inf), the largest component
+    of the last step added, and, with the two views aligned by the shift before that step (as
+    `motion._refine`), their windowed normalised correlation and the windowed residual energy over
+    the normal matrix's smaller eigenvalue (px²: the squared misalignment that would explain it).
+    """
+    h, w = current.shape
+    warped = np.empty((h, w), np.float64)
+    mean = np.empty((h, w), np.float64)
+    xs0, xs1 = np.empty(w, np.int64), np.empty(w, np.int64)
+    match, last_step, residual = 0.0, math.inf, math.inf
+    for _ in range(steps):
+        # current(x) = previous(x - d): sample previous at (x - dx, y - dy)
+        ix, iy = math.floor(-dx), math.floor(-dy)
+        ax, ay = -dx - ix, -dy - iy
+        w00, w01, w10, w11 = (1 - ay) * (1 - ax), (1 - ay) * ax, ay * (1 - ax), ay * ax
+        for x in range(w):
+            xs0[x], xs1[x] = _reflect(x + ix, w), _reflect(x + ix + 1, w)
+        for y in range(h):
+            y0, y1 = _reflect(y + iy, h), _reflect(y + iy + 1, h)
+            for x in range(w):
+                x0, x1 = xs0[x], xs1[x]
+                a = w00 * previous[y0, x0] + w01 * previous[y0, x1] + w10 * previous[y1, x0] + w11 * previous[y1, x1]
+                warped[y, x] = a
+                mean[y, x] = 0.5 * a + 0.5 * current[y, x]
+        axx = axy = ayy = bx = by = 0.0
+        sw = swa = swb = swaa = swbb = swab = 0.0
+        for y in range(1, h - 1):  # the window is zero on the border rows and columns
+            for x in range(1, w - 1):
+                wt = float(window[y, x])
+                gx = 0.125 * (
+                    mean[y - 1, x + 1]
+                    - mean[y - 1, x - 1]
+                    + 2.0 * (mean[y, x + 1] - mean[y, x - 1])
+                    + mean[y + 1, x + 1]
+                    - mean[y + 1, x - 1]
+                )
+                gy = 0.125 * (
+                    mean[y + 1, x - 1]
+                    - mean[y - 1, x - 1]
+                    + 2.0 * (mean[y + 1, x] - mean[y - 1, x])
+                    + mean[y + 1, x + 1]
+                    - mean[y - 1, x + 1]
+                )
+                a = warped[y, x]
+                b = float(current[y, x])
+                r = b - a
+                wgx, wgy = wt * gx, wt * gy
+                axx += wgx * gx
+                axy += wgx * gy
+                ayy += wgy * gy
+                bx += wgx * r
+                by += wgy * r
+                sw += wt
+                swa += wt * a
+                swb += wt * b
+                swaa += wt * a * a
+                swbb += wt * b * b
+                swab += wt * a * b
+        if sw > 0.0:
+            va = swaa - swa * swa / sw
+            vb = swbb - swb * swb / sw
+            cov = swab - swa * swb / sw
+            denom = math.sqrt(max(va, 0.0) * max(vb, 0.0))
+            match = cov / denom if denom > 0.0 else 0.0
+        # sum w r² = (swbb - 2 swab + swaa); the smaller eigenvalue of [[axx, axy], [axy, ayy]]
+        lmin = 0.5 * (axx + ayy) - math.sqrt(0.25 * (axx - ayy) ** 2 + axy * axy)
+        residual = (swbb - 2.0 * swab + swaa) / lmin if lmin > 0.0 else math.inf
+        last_step = math.inf
+        det = axx * ayy - axy * axy
+        if not det > 1e-9 * max(1.0, axx * ayy):
+            break
+        sx = -(ayy * bx - axy * by) / det
+        sy = -(axx * by - axy * bx) / det
+        if max(abs(sx), abs(sy)) > 1.0:
+            break
+        dx, dy = dx + sx, dy + sy
+        last_step = max(abs(sx), abs(sy))
+        if last_step < tol:
+            break
+    return dx, dy, match, last_step, residual
