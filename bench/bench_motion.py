@@ -15,14 +15,16 @@ obstacles are matched with the boxes' truth (tests/support/floor_scenes.py: with
 visible bearings). Then orange balls (two per layout, 0.6–2.5 m). Then the shared
 camera-captured scenes (ETH3D, KITTI: ../shared/data) through the processor with [motion] on and
 off, skew 0 and standing still with skew 12 ms: the outputs compared bit for bit. Then the CPU
-(thread time) of `ImageMotion.update` per pair, and of the compensated right view, against
+(thread time) of `ImageMotion.update` per pair (turning; standing still with a webcam's noise), and
+of the compensated right view (the grey view, the colour in a ball's rectangle), against
 OpenCV's StereoBM(15, 64 disparities) on the same 320×240 views in alternating batches
 (bench/timing.py's convention: ratios in the same run). ``demo``: the demo daemon's processor
 (`Daemon.setup`, the demo's config: turning now and then, cameras 10 ms apart) on ``--demo-pairs``
 sim pairs as its source delivers them (capture stamps, YUYV grey planes), ``--passes`` passes; the
 CPU of `SkewCompensation.apply` (the estimate, ``for_pair``, and the compensated right view,
-``right_view``) averaged over all the pairs, against StereoBM(13, 64) on the same views in
-batches between the passes; the best pass counts.
+``right_view``, with its colour warped later where the rim match reads it: `WarpedColour`)
+averaged over all the pairs, against StereoBM(13, 64) on the same views in batches between the
+passes; the best pass counts.
 """
 
 from __future__ import annotations
@@ -180,22 +182,30 @@ def timing(args) -> None:
     rate = 2.5
     pairs = ts.pairs(0, [], yaw_rate_rad_s=rate, skew_s=0.012, seed=1, frames=8)
     views = [cv2.cvtColor(p.left, cv2.COLOR_BGR2GRAY) for p in pairs]
+    rng = np.random.default_rng(3)  # standing still: one view with a webcam's noise (σ 2 levels) per frame
+    still = [np.clip(views[0] + rng.normal(0.0, 2.0, views[0].shape), 0, 255).astype(np.uint8) for _ in range(8)]
     bm = cv2.StereoBM_create(numDisparities=64, blockSize=15)
-    est = mo.ImageMotion()
+    est, est_still = mo.ImageMotion(), mo.ImageMotion()
     settings = MotionSettings()
     proc = ts.processor(0, motion=True)
     comp = proc.motion
     pair = pairs[-1]
     motion = PairMotion((700.0, 0.0), (8.4, 0.0), False, "ok")
-    times = {"estimate": [], "compensated right": [], "bm": []}
+    right_grey = cv2.cvtColor(pair.right, cv2.COLOR_BGR2GRAY)
+    ball_rows, ball_cols = slice(100, 160), slice(60, 200)  # a ball's rectangle, as the rim match reads it
+    times = {"estimate": [], "still": [], "compensated right": [], "bm": []}
     for batch in range(args.batches):
         t0 = time.thread_time()
         for i in range(200):
             est.update(views[i % len(views)], i * 33_333_333)
         times["estimate"].append((time.thread_time() - t0) / 200)
         t0 = time.thread_time()
+        for i in range(200):
+            est_still.update(still[i % len(still)], (200 * batch + i) * 33_333_333)
+        times["still"].append((time.thread_time() - t0) / 200)
+        t0 = time.thread_time()
         for _ in range(100):
-            comp.right_view(pair.right, motion, proc.geometry)
+            comp.right_view(pair.right, right_grey, motion, proc.geometry)[0][ball_rows, ball_cols]
         times["compensated right"].append((time.thread_time() - t0) / 100)
         t0 = time.thread_time()
         for _ in range(30):
@@ -204,7 +214,8 @@ def timing(args) -> None:
     best = {k: 1e3 * min(v) for k, v in times.items()}
     print(
         f"CPU (thread time, best of {args.batches} batches, 320×240, scale {settings.scale}): "
-        f"ImageMotion.update {best['estimate']:.3f} ms/pair ({best['estimate'] / best['bm']:.3f} × StereoBM); "
+        f"ImageMotion.update {best['estimate']:.3f} ms/pair ({best['estimate'] / best['bm']:.3f} × StereoBM) "
+        f"turning at {rate} rad/s, {best['still']:.3f} ms ({best['still'] / best['bm']:.3f} ×) standing still; "
         f"the compensated right view {best['compensated right']:.3f} ms "
         f"({best['compensated right'] / best['bm']:.3f} × StereoBM, only on compensated pairs); "
         f"StereoBM(15, 64) {best['bm']:.3f} ms"
@@ -241,7 +252,7 @@ def demo(args) -> None:
     from bench.timing import CpuTimers, ReplaySource
     from service.core.config import load_config
     from service.daemon.loop import Daemon
-    from service.daemon.motion import SkewCompensation
+    from service.daemon.motion import SkewCompensation, WarpedColour
 
     cv2.setNumThreads(1)
     with socket.socket() as s:
@@ -256,6 +267,8 @@ def demo(args) -> None:
         timers = CpuTimers()
         for name in ("apply", "for_pair", "right_view"):
             timers.wrap(SkewCompensation, name)
+        for name in ("region", "whole"):  # the colour warped where the rim match reads it, later
+            timers.wrap(WarpedColour, name, key="colour")
         bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
         greys = [(cv2.cvtColor(p.left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(p.right, cv2.COLOR_BGR2GRAY)) for p in pairs]
         best = None
@@ -269,6 +282,8 @@ def demo(args) -> None:
                 bm.compute(*greys[(37 * i) % len(greys)])
             bm_s = (time.thread_time() - t0) / 60
             n = len(pairs)
+            timers.seconds["apply"] += timers.seconds["colour"]
+            timers.seconds["right_view"] += timers.seconds["colour"]
             row = {k: timers.seconds[k] / n / bm_s for k in ("apply", "for_pair", "right_view")}
             row["bm_ms"], row["compensated"] = 1e3 * bm_s, timers.calls["right_view"]
             row["apply_ms"] = 1e3 * timers.seconds["apply"] / n

@@ -118,3 +118,62 @@ def test_the_homography_is_the_identity_without_shift_and_moves_the_windowed_mea
     h = mo.compensation_homography((0.0, 1.5), vertical=True, **cam)
     centre = h @ np.array([159.5, 119.5, 1.0])
     assert centre[1] / centre[2] - 119.5 == pytest.approx(1.5, abs=1e-6)
+
+
+def test_near_still_views_are_settled_without_the_phase_correlation_and_a_sudden_turn_is_not_missed():
+    """Standing still with a webcam's noise, then sub-pixel drifts, then a sudden fast shift (a turn
+    starting at full rate): each estimate within a quarter pixel of the truth; the near-still
+    ones answered by the Gauss-Newton steps from zero (`ImageMotion._still_shift`, cheaper: no phase
+    correlation), the sudden one, and the one after it, measured by the phase correlation."""
+    view = carpet().astype(np.float64)
+    rng = np.random.default_rng(5)
+    est = mo.ImageMotion()
+    shifts = [0.0, 0.0, 0.0, 0.6, -1.2, 0.0, 14.0, 14.0, 0.0]  # px a frame (full size), along x
+    position, seen = 0.0, []
+    calls = []
+    original = mo.view_shift
+    try:
+        mo.view_shift = lambda *a, **k: calls.append(True) or original(*a, **k)
+        for k, step in enumerate(shifts):
+            position += step
+            noisy = np.clip(moved(view, position, 0.0) + rng.normal(0.0, 2.0, view.shape), 0, 255)
+            calls.clear()
+            got = est.update(noisy.astype(np.uint8), k * DT_NS)
+            seen.append((got.state, bool(calls)))
+            if k:
+                assert got.state == "ok"
+                assert got.velocity_px_s[0] * DT_NS * 1e-9 == pytest.approx(step, abs=0.25)
+                assert abs(got.velocity_px_s[1]) * DT_NS * 1e-9 < 0.25
+    finally:
+        mo.view_shift = original
+    phase = [c for _, c in seen]
+    assert phase[1]  # the first estimate: in full (nothing known yet)
+    assert not (phase[2] or phase[3] or phase[5])  # near still after a near-still estimate: no phase correlation
+    assert phase[6] and phase[7]  # the sudden shift and the next (still moving fast): measured in full
+
+
+def test_the_gauss_newton_kernel_agrees_with_opencvs_steps():
+    """`motion_kernels.gauss_newton_shift` against the same two steps written with OpenCV (warpAffine,
+    Sobel): the shift within 0.01 px (warpAffine rounds the position to 1/32 px), the match within 1e-3."""
+    a = mo.reduce_view(carpet(), 4)
+    b = mo.reduce_view(moved(carpet(), 5.3, -2.1), 4)
+    window = cv2.createHanningWindow(a.shape[::-1], cv2.CV_32F)
+    sa, sb = mo.smooth_view(a), mo.smooth_view(b)
+    dx, dy, match = 1.1, -0.4, 0.0
+    for _ in range(2):
+        m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
+        warped = cv2.warpAffine(sa, m, a.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        mean = 0.5 * warped + 0.5 * sb
+        gx = cv2.Sobel(mean, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+        gy = cv2.Sobel(mean, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        r = sb - warped
+        lhs = np.array([[(window * gx * gx).sum(), (window * gx * gy).sum()], [0.0, (window * gy * gy).sum()]])
+        lhs[1, 0] = lhs[0, 1]
+        step = -np.linalg.solve(lhs, [(window * gx * r).sum(), (window * gy * r).sum()])
+        wa, wb = warped - (window * warped).sum() / window.sum(), sb - (window * sb).sum() / window.sum()
+        match = (window * wa * wb).sum() / math.sqrt((window * wa * wa).sum() * (window * wb * wb).sum())
+        dx, dy = dx + step[0], dy + step[1]
+    got = mo._refine(sa, sb, 1.1, -0.4, window)
+    assert got[0] == pytest.approx(dx, abs=0.01) and got[1] == pytest.approx(dy, abs=0.01)
+    assert got[2] == pytest.approx(match, abs=1e-3)
+    assert got[0] == pytest.approx(5.3 / 4, abs=0.05) and got[1] == pytest.approx(-2.1 / 4, abs=0.05)
