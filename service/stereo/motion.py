@@ -20,6 +20,7 @@ a low response) gets no velocity and a ``state`` that says why.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -68,7 +69,8 @@ class MotionEstimate:
 
 
 def reduce_view(grey: np.ndarray, scale: int) -> np.ndarray:
-    """``grey`` (H×W uint8) averaged over ``scale``×``scale`` blocks, float32 (H//scale × W//scale)."""
+    """``grey`` (H×W uint8) averaged over ``scale``×``scale`` blocks, float32 (H//scale × W//scale);
+    a power of two in halving steps (the exact block means, not rounded to whole levels)."""
     if not isinstance(grey, np.ndarray) or grey.ndim != 2:
         raise ValueError(f"grey must be an H×W array, got {getattr(grey, 'shape', type(grey).__name__)}")
     if scale < 1 or grey.shape[0] // scale < 8 or grey.shape[1] // scale < 8:
@@ -76,7 +78,13 @@ def reduce_view(grey: np.ndarray, scale: int) -> np.ndarray:
     h, w = grey.shape[0] // scale, grey.shape[1] // scale
     if scale == 1:
         return grey.astype(np.float32)
-    return cv2.resize(grey[: h * scale, : w * scale], (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    view = grey[: h * scale, : w * scale].astype(np.float32)
+    while scale % 2 == 0:  # halving steps: OpenCV's 2×2 area path is ~2× faster than its 4×4 one
+        view = cv2.resize(view, (view.shape[1] // 2, view.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        scale //= 2
+    if scale > 1:
+        view = cv2.resize(view, (w, h), interpolation=cv2.INTER_AREA)
+    return view
 
 
 def view_shift(previous: np.ndarray, current: np.ndarray, window: np.ndarray | None = None, *, smoothed=None):
@@ -275,7 +283,7 @@ def compensation_homography(
     if abs(a[1]) < 0.3:  # looking along the axis (straight down): a turn is a roll; take the camera's vertical
         a = np.array([0.0, -1.0, 0.0])
     k = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
-    k_inv = np.linalg.inv(k)
+    k_inv = np.array([[1.0 / focal_px, 0.0, -cx / focal_px], [0.0, 1.0 / focal_px, -cy / focal_px], [0.0, 0.0, 1.0]])
     gain_u, gain_v = _window_gain(k, k_inv, a, size)
     beta = sx / gain_u if abs(gain_u) > 1e-9 else 0.0
     rot, _ = cv2.Rodrigues(beta * a)
@@ -286,33 +294,29 @@ def compensation_homography(
 
 
 def _window_gain(k: np.ndarray, k_inv: np.ndarray, axis: np.ndarray, size: tuple[int, int]) -> tuple[float, float]:
-    """The Hann-weighted mean displacement (du, dv) per radian of a small turn about ``axis``."""
-    # cached by the camera and the axis to 1e-4 (a floor estimate moves a little from pair to pair)
-    key = (*np.round(k[[0, 0, 1], [0, 2, 2]], 3), *np.round(axis, 4), int(size[0]), int(size[1]))
-    if key not in _GAINS:
-        if len(_GAINS) > 64:
-            _GAINS.clear()
-        _GAINS[key] = _window_gain_uncached(k, k_inv, axis, size)
-    return _GAINS[key]
+    """The Hann-weighted mean displacement (du, dv) per radian of a small turn about ``axis``.
+
+    A turn ε about the unit axis a moves the ray r = (x, y, 1) by ε a×r, the pixel by
+    du = f (a_y (1 + x²) - a_z y - a_x x y), dv = f (a_z x - a_x (1 + y²) + a_y x y) per radian:
+    linear in the axis, so the mean under the window is the window's moments of x, y (cached by
+    the camera) against the axis.
+    """
+    f = float(k[0, 0])
+    mx, my, mxx, myy, mxy = _window_moments(round(f, 3), round(float(k[0, 2]), 3), round(float(k[1, 2]), 3), *size)
+    ax, ay, az = (float(c) for c in axis)
+    return f * (ay * (1.0 + mxx) - az * my - ax * mxy), f * (az * mx - ax * (1.0 + myy) + ay * mxy)
 
 
-_GAINS: dict = {}
-
-
-def _window_gain_uncached(k, k_inv, axis, size) -> tuple[float, float]:
-    w, h = int(size[0]), int(size[1])
-    u = np.linspace(0.0, w - 1.0, 33)
-    v = np.linspace(0.0, h - 1.0, 25)
-    weight = np.outer(np.sin(np.linspace(0, np.pi, 25)) ** 2, np.sin(np.linspace(0, np.pi, 33)) ** 2).ravel()
-    uu, vv = np.meshgrid(u, v)
-    pts = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])
-    eps = 1e-4
-    rot, _ = cv2.Rodrigues(eps * axis)
-    moved = k @ rot @ k_inv @ pts
-    du = moved[0] / moved[2] - pts[0]
-    dv = moved[1] / moved[2] - pts[1]
+@functools.lru_cache(maxsize=64)
+def _window_moments(f: float, cx: float, cy: float, width: int, height: int) -> tuple[float, ...]:
+    """Means of x, y, x², y², x·y (normalised image coordinates) under the Hann window, sampled on
+    a 33 × 25 grid over the view."""
+    x = (np.linspace(0.0, width - 1.0, 33) - cx) / f
+    y = (np.linspace(0.0, height - 1.0, 25) - cy) / f
+    weight = np.outer(np.sin(np.linspace(0, np.pi, 25)) ** 2, np.sin(np.linspace(0, np.pi, 33)) ** 2)
+    xx, yy = np.meshgrid(x, y)
     total = weight.sum()
-    return float((weight * du).sum() / total / eps), float((weight * dv).sum() / total / eps)
+    return tuple(float((weight * m).sum() / total) for m in (xx, yy, xx * xx, yy * yy, xx * yy))
 
 
 def turn_velocity_px_s(
