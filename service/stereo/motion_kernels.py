@@ -5,8 +5,9 @@ smoothed views in one pass per step instead of a dozen OpenCV and numpy calls (t
 were most of its ~0.1 ms at 80×60): the previous view moved by the estimate (bilinear, exact; as
 ``cv2.warpAffine`` with ``BORDER_REFLECT``, which rounds the position to 1/32 px), the mean view's
 Sobel gradients (3×3, ``BORDER_REFLECT_101``), the windowed normal equations, and the two views'
-windowed normalised correlation as aligned, all in float64. Kept apart from motion.py so that
-editing it does not invalidate numba's on-disk cache.
+windowed normalised correlation as aligned, all in float64; the sums may be reordered (fastmath
+``reassoc``/``contract`` only: vectorised, ~2.5× faster; results change in the 12th digit). Kept
+apart from motion.py so that editing it does not invalidate numba's on-disk cache.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import math
 
 import numpy as np
 from numba import njit
+
+FLAGS = {"reassoc", "contract"}  # the sums vectorised (reordered); no assumption about NaN or inf
 
 
 @njit(cache=True)
@@ -27,7 +30,7 @@ def _reflect(i, n):
     return min(max(i, 0), n - 1)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FLAGS)
 def gauss_newton_shift(previous, current, window, dx, dy, steps, tol):
     """Up to ``steps`` Gauss-Newton steps of the shift (dx, dy) taking ``previous`` onto ``current``
     (H×W float32, smoothed), weighted by ``window`` (H×W float32, zero on the border); stepping
