@@ -20,7 +20,8 @@ of the compensated right view (the grey view, the colour in a ball's rectangle),
 OpenCV's StereoBM(15, 64 disparities) on the same 320×240 views in alternating batches
 (bench/timing.py's convention: ratios in the same run). ``demo``: the demo daemon's processor
 (`Daemon.setup`, the demo's config: turning now and then, cameras 10 ms apart) on ``--demo-pairs``
-sim pairs as its source delivers them (capture stamps, YUYV grey planes), ``--passes`` passes; the
+sim pairs as its source delivers them (capture stamps; YUYV converted just before each pair is
+processed, its grey planes), ``--passes`` passes; the
 CPU of `SkewCompensation.apply` (the estimate, ``for_pair``, and the compensated right view,
 ``right_view``, with its colour warped later where the rim match reads it: `WarpedColour`)
 averaged over all the pairs, against StereoBM(13, 64) on the same views in batches between the
@@ -222,28 +223,39 @@ def timing(args) -> None:
     )
 
 
-def demo_pairs(daemon, count: int) -> list[StereoPair]:
-    """The demo sim's first ``count`` pairs as its source delivers them (stamps, YUYV's Y planes)."""
-    from service.core.yuyv import from_yuyv, to_yuyv
-    from service.sim.source import camera_format
+class DemoFrames:
+    """The demo sim's first ``count`` pairs, handed out as its source delivers them: each view
+    converted from its YUYV bytes (or copied, for MJPEG) when the pair is asked for, as the camera's
+    frame is just before the daemon processes it (in the CPU's caches, not cold from memory)."""
 
-    sim, cams = daemon.sim, daemon.config.cameras
-    yuyv = camera_format(cams) == "yuyv"
-    period_ns = round(1e9 / float(getattr(sim, "fps", 30.0)))
-    out = []
-    for k in range(count):
-        left, right, _ = sim.pair(k)
+    def __init__(self, daemon, count: int) -> None:
+        from service.core.yuyv import to_yuyv
+        from service.sim.source import camera_format
+
+        sim = daemon.sim
+        self.yuyv = camera_format(daemon.config.cameras) == "yuyv"
+        self.period_ns, self.skew_ns = round(1e9 / float(getattr(sim, "fps", 30.0))), int(sim.skew_ns)
+        self.frames = []
+        for k in range(count):
+            left, right, _ = sim.pair(k)
+            self.size = left.shape[1::-1]
+            self.frames.append((to_yuyv(left), to_yuyv(right)) if self.yuyv else (left, right))
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def pair(self, k: int) -> StereoPair:
+        from service.core.yuyv import from_yuyv
+
+        left, right = self.frames[k]
         grey = None
-        if yuyv:
-            (left, lg), (right, rg) = (
-                from_yuyv(to_yuyv(left), *left.shape[1::-1]),
-                from_yuyv(to_yuyv(right), *right.shape[1::-1]),
-            )
+        if self.yuyv:
+            (left, lg), (right, rg) = from_yuyv(left, *self.size), from_yuyv(right, *self.size)
             grey = (lg, rg)
-        left_ns = 1_700_000_000_000_000_000 + k * period_ns
-        skew = int(sim.skew_ns)
-        out.append(StereoPair(left, right, left_ns, left_ns, k, skew, left_ns, left_ns + skew, grey=grey))
-    return out
+        else:
+            left, right = left.copy(), right.copy()
+        left_ns = 1_700_000_000_000_000_000 + k * self.period_ns
+        return StereoPair(left, right, left_ns, left_ns, k, self.skew_ns, left_ns, left_ns + self.skew_ns, grey=grey)
 
 
 def demo(args) -> None:
@@ -262,7 +274,7 @@ def demo(args) -> None:
     daemon = Daemon(config, announce=lambda line: None)
     daemon.setup()
     try:
-        pairs = demo_pairs(daemon, args.demo_pairs)
+        pairs = DemoFrames(daemon, args.demo_pairs)
         proc = daemon.processor
         timers = CpuTimers()
         for name in ("apply", "for_pair", "right_view"):
@@ -270,13 +282,16 @@ def demo(args) -> None:
         for name in ("region", "whole"):  # the colour warped where the rim match reads it, later
             timers.wrap(WarpedColour, name, key="colour")
         bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
-        greys = [(cv2.cvtColor(p.left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(p.right, cv2.COLOR_BGR2GRAY)) for p in pairs]
+        greys = []
+        for k in range(0, len(pairs), 6):
+            p = pairs.pair(k)
+            greys.append((cv2.cvtColor(p.left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(p.right, cv2.COLOR_BGR2GRAY)))
         best = None
         for rep in range(args.passes):
             proc.motion.reset()
             timers.clear()
-            for pair in pairs:
-                proc.process(pair)
+            for k in range(len(pairs)):
+                proc.process(pairs.pair(k))
             t0 = time.thread_time()
             for i in range(60):
                 bm.compute(*greys[(37 * i) % len(greys)])
