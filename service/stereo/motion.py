@@ -195,7 +195,7 @@ class ImageMotion:
     def _still_shift(self, previous: np.ndarray, current: np.ndarray):
         """(dx, dy, response, match) of near-still smoothed views by Gauss-Newton steps from zero
         (``still_shift``), or None when they do not settle it."""
-        dx, dy, match, last_step, residual = gauss_newton_shift(previous, current, self._window, 0.0, 0.0, 2, 0.01)
+        dx, dy, match, last_step, residual = gauss_newton_shift(previous, current, self._window, 0.0, 0.0, 2, 0.05)
         if last_step <= 0.05 and residual <= self.still_residual and math.hypot(dx, dy) <= self.still_shift:
             return dx, dy, match, match
         return None
