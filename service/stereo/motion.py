@@ -4,12 +4,14 @@ Two free-running webcams take a pair's views ``skew`` apart (right − left, sig
 robot the right view then comes from a slightly turned camera, which adds f·ω·skew straight onto
 the disparity. `ImageMotion.update` measures the content's velocity (px/s, at the principal point)
 from consecutive left views: phase correlation (`cv2.phaseCorrelate`, Hann window) of views
-reduced ``scale`` times, its response the confidence, over the time between their capture stamps
-(never the replay clock). `compensation_homography` turns the displacement over the skew
-(velocity × skew) into the rotation of the rig about the floor's up axis (when the floor is known,
-else about the camera's own vertical axis) plus any residual vertical shift, the homography the
-daemon reads the rectified right view through (`service.daemon.motion`), as if taken at the
-left's time.
+reduced ``scale`` times, its response the confidence, refined by Gauss-Newton steps
+(`service.stereo.motion_kernels`), over the time between their capture stamps (never the replay
+clock); after a near-still estimate, the Gauss-Newton steps from zero alone when they settle it
+(no phase correlation: most pairs of a robot that is not turning). `compensation_homography`
+turns the displacement over the skew (velocity × skew) into the rotation of the rig about the
+floor's up axis (when the floor is known, else about the camera's own vertical axis) plus any
+residual vertical shift, the homography the daemon reads the rectified right view through
+(`service.daemon.motion`), as if taken at the left's time.
 
 Conventions: image ``u`` right, ``v`` down; a velocity ``(vx, vy)`` is the content's motion
 (positive ``vx``: the scene slides right, the robot turns left); the displacement over the skew is
