@@ -16,15 +16,14 @@ visible bearings). Then orange balls (two per layout, 0.6–2.5 m). Then the sha
 camera-captured scenes (ETH3D, KITTI: ../shared/data) through the processor with [motion] on and
 off, skew 0 and standing still with skew 12 ms: the outputs compared bit for bit. Then the CPU
 (thread time) of `ImageMotion.update` per pair (turning; standing still with a webcam's noise), and
-of the compensated right view (the grey view, the colour in a ball's rectangle), against
+of the compensated right view, against
 OpenCV's StereoBM(15, 64 disparities) on the same 320×240 views in alternating batches
 (bench/timing.py's convention: ratios in the same run). ``demo``: the demo daemon's processor
 (`Daemon.setup`, the demo's config: turning now and then, cameras 10 ms apart) on ``--demo-pairs``
 sim pairs as its source delivers them (capture stamps; YUYV converted just before each pair is
 processed, its grey planes), ``--passes`` passes; the
 CPU of `SkewCompensation.apply` (the estimate, ``for_pair``, and the compensated right view,
-``right_view``, with its colour warped later where the rim match reads it: `WarpedColour`)
-averaged over all the pairs, against StereoBM(13, 64) on the same views in batches between the
+``right_view``) averaged over all the pairs, against StereoBM(13, 64) on the same views in batches between the
 passes; the best pass counts.
 """
 
@@ -192,8 +191,6 @@ def timing(args) -> None:
     comp = proc.motion
     pair = pairs[-1]
     motion = PairMotion((700.0, 0.0), (8.4, 0.0), False, "ok")
-    right_grey = cv2.cvtColor(pair.right, cv2.COLOR_BGR2GRAY)
-    ball_rows, ball_cols = slice(100, 160), slice(60, 200)  # a ball's rectangle, as the rim match reads it
     times = {"estimate": [], "still": [], "compensated right": [], "bm": []}
     for batch in range(args.batches):
         t0 = time.thread_time()
@@ -206,7 +203,7 @@ def timing(args) -> None:
         times["still"].append((time.thread_time() - t0) / 200)
         t0 = time.thread_time()
         for _ in range(100):
-            comp.right_view(pair.right, right_grey, motion, proc.geometry)[0][ball_rows, ball_cols]
+            comp.right_view(pair.right, motion, proc.geometry)
         times["compensated right"].append((time.thread_time() - t0) / 100)
         t0 = time.thread_time()
         for _ in range(30):
@@ -264,7 +261,7 @@ def demo(args) -> None:
     from bench.timing import CpuTimers, ReplaySource
     from service.core.config import load_config
     from service.daemon.loop import Daemon
-    from service.daemon.motion import SkewCompensation, WarpedColour
+    from service.daemon.motion import SkewCompensation
 
     cv2.setNumThreads(1)
     with socket.socket() as s:
@@ -279,8 +276,6 @@ def demo(args) -> None:
         timers = CpuTimers()
         for name in ("apply", "for_pair", "right_view"):
             timers.wrap(SkewCompensation, name)
-        for name in ("region", "whole"):  # the colour warped where the rim match reads it, later
-            timers.wrap(WarpedColour, name, key="colour")
         bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
         greys = []
         for k in range(0, len(pairs), 6):
@@ -297,8 +292,6 @@ def demo(args) -> None:
                 bm.compute(*greys[(37 * i) % len(greys)])
             bm_s = (time.thread_time() - t0) / 60
             n = len(pairs)
-            timers.seconds["apply"] += timers.seconds["colour"]
-            timers.seconds["right_view"] += timers.seconds["colour"]
             row = {k: timers.seconds[k] / n / bm_s for k in ("apply", "for_pair", "right_view")}
             row["bm_ms"], row["compensated"] = 1e3 * bm_s, timers.calls["right_view"]
             row["apply_ms"] = 1e3 * timers.seconds["apply"] / n

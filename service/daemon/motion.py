@@ -4,10 +4,9 @@ Per pair: the left camera's velocity (`service.stereo.motion.ImageMotion` on the
 views, over their capture stamps; or the robot's yaw rate given on Zenoh, × f), times the pair's
 signed skew: the displacement the right view shows that the left does not; the processor reads the
 rectified right view through `service.stereo.motion.compensation_homography` (a turn about the
-floor's up axis when the floor is known; `cv2.warpPerspective` of the grey view, ~0.1 ms at
-320×240, only on the pairs it compensates; the colour view, which only the balls' rim match reads,
-warped only in the rectangle it reads: `WarpedColour`). A compensation under ``min_shift_px`` is
-not applied (the pair is processed exactly as without), and a pair at least ``flag_skew_ms`` skewed whose motion is not
+floor's up axis when the floor is known; `cv2.warpPerspective`, 0.2 ms at 320×240, only on the
+pairs it compensates). A compensation under ``min_shift_px`` is not applied (the pair is
+processed exactly as without), and a pair at least ``flag_skew_ms`` skewed whose motion is not
 known (no previous view, a gap, a blank view, a cut, too fast, a weak correlation, no recent rate)
 is flagged: its objects carry ``motion_flagged`` and half their confidence, and the status counts it.
 A pair whose views were taken together (skew 0) costs nothing: no estimate (state ``unskewed``).
@@ -86,7 +85,7 @@ class SkewCompensation:
             max_shift_fraction=settings.max_shift_fraction,
             max_gap_s=settings.max_gap_ms / 1e3,
         )
-        motion_mod.warm_kernels()
+        motion_mod.warm_kernels()  # the estimate's kernel, loaded now rather than on the first skewed pair
         self._lock = threading.Lock()
         self._rate: tuple[float, int] | None = None  # (yaw rate rad/s, time.monotonic_ns() received)
         self.reset()
@@ -118,16 +117,15 @@ class SkewCompensation:
             self._axis = (geometry, up)
         return self._axis[1]
 
-    def right_view(self, right: np.ndarray, right_grey: np.ndarray, motion: PairMotion, geometry):
-        """The rectified right view ``right`` and its grey levels ``right_grey`` read through
-        ``motion``'s homography (as if taken at the left's time; outside the view: black): the grey
-        view warped (the matcher reads all of it), the colour one a `WarpedColour` (warped where it
-        is read: the balls' rectangle)."""
+    def right_view(self, right: np.ndarray, motion: PairMotion, geometry) -> tuple[np.ndarray, np.ndarray]:
+        """The rectified right view ``right`` read through ``motion``'s homography (as if taken at the
+        left's time; outside the view: black), and its grey levels."""
         homography = motion_mod.compensation_homography(
             motion.shift_px, axis=self.axis(geometry), vertical=False, **self.camera
         )
-        grey = warp_view(right_grey, homography, self.camera["size"])
-        return (grey if right.ndim == 2 else WarpedColour(right, homography, self.camera["size"])), grey
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        out = cv2.warpPerspective(right, homography, self.camera["size"], flags=flags, borderMode=cv2.BORDER_CONSTANT)
+        return out, cv2.cvtColor(out, cv2.COLOR_BGR2GRAY) if out.ndim == 3 else out
 
     def apply(self, pair, left_grey, right, right_grey, geometry) -> tuple[np.ndarray, np.ndarray]:
         """`for_pair`, then the rectified right view and its grey levels: compensated (`right_view`)
@@ -135,7 +133,7 @@ class SkewCompensation:
         motion = self.for_pair(pair, left_grey, geometry)
         if motion.shift_px is None:
             return right, right_grey
-        return self.right_view(right, right_grey, motion, geometry)
+        return self.right_view(right, motion, geometry)
 
     @staticmethod
     def applied(compensation: "SkewCompensation | None", pair, left_grey, right, right_grey, geometry):
@@ -227,55 +225,6 @@ class SkewCompensation:
             "flagged": int(self.counts["flagged"]),
             "states": {k: int(v) for k, v in sorted(self.states.items())},
         }
-
-
-def warp_view(view: np.ndarray, homography: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """``view`` read through ``homography`` (``p_taken ~ H @ p``; bilinear, outside the view black),
-    ``size`` (width, height)."""
-    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-    return cv2.warpPerspective(view, homography, size, flags=flags, borderMode=cv2.BORDER_CONSTANT)
-
-
-class WarpedColour:
-    """A colour view read through a homography (`warp_view`), warped only where it is read.
-
-    ``view[r0:r1, c0:c1]`` (slices without steps) warps that rectangle alone (`region`: the rim
-    match reads the right view's colour in the balls' rectangle only); any other index, and
-    ``np.asarray(view)``, warp the whole view once (`whole`). Has ``shape``, ``dtype``, ``ndim`` of
-    the view; OpenCV calls need an array: index it or convert it.
-    """
-
-    def __init__(self, view: np.ndarray, homography: np.ndarray, size: tuple[int, int]) -> None:
-        self._view, self._homography, self._size = view, np.asarray(homography, np.float64), tuple(size)
-        self.shape, self.dtype, self.ndim = (size[1], size[0], *view.shape[2:]), view.dtype, view.ndim
-        self._whole: np.ndarray | None = None
-
-    def whole(self) -> np.ndarray:
-        """The whole view warped (once)."""
-        if self._whole is None:
-            self._whole = warp_view(self._view, self._homography, self._size)
-        return self._whole
-
-    def region(self, rows: slice, cols: slice) -> np.ndarray:
-        """The rectangle ``rows`` × ``cols`` (slices without steps) of the warped view."""
-        if self._whole is not None:
-            return self._whole[rows, cols]
-        r0, r1, _ = rows.indices(self.shape[0])
-        c0, c1, _ = cols.indices(self.shape[1])
-        r1, c1 = max(r0, r1), max(c0, c1)
-        if r1 == r0 or c1 == c0:
-            return np.empty((r1 - r0, c1 - c0, *self.shape[2:]), self.dtype)
-        offset = np.array([[1.0, 0.0, c0], [0.0, 1.0, r0], [0.0, 0.0, 1.0]])
-        return warp_view(self._view, self._homography @ offset, (c1 - c0, r1 - r0))
-
-    def __getitem__(self, key):
-        if isinstance(key, tuple) and len(key) == 2 and all(isinstance(k, slice) and k.step in (None, 1) for k in key):
-            return self.region(*key)
-        return self.whole()[key]
-
-    def __array__(self, dtype=None, copy=None):
-        out = self.whole()
-        return out if dtype is None else out.astype(dtype)
 
 
 def motion_status(compensation: SkewCompensation | None) -> dict:

@@ -71,8 +71,8 @@ class MotionEstimate:
 
 
 def reduce_view(grey: np.ndarray, scale: int) -> np.ndarray:
-    """``grey`` (H×W uint8) averaged over ``scale``×``scale`` blocks, float32 (H//scale × W//scale);
-    a power of two in halving steps (the exact block means, not rounded to whole levels)."""
+    """``grey`` (H×W uint8) averaged over ``scale``×``scale`` blocks and rounded to whole levels
+    (``cv2.INTER_AREA``), float32 (H//scale × W//scale)."""
     if not isinstance(grey, np.ndarray) or grey.ndim != 2:
         raise ValueError(f"grey must be an H×W array, got {getattr(grey, 'shape', type(grey).__name__)}")
     if scale < 1 or grey.shape[0] // scale < 8 or grey.shape[1] // scale < 8:
@@ -80,13 +80,15 @@ def reduce_view(grey: np.ndarray, scale: int) -> np.ndarray:
     h, w = grey.shape[0] // scale, grey.shape[1] // scale
     if scale == 1:
         return grey.astype(np.float32)
+    if scale < 4 or scale & (scale - 1):
+        return cv2.resize(grey[: h * scale, : w * scale], (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    # 4, 8, …: exact float halvings (OpenCV's 2×2 area path, ~2× faster than its 4×4 one on uint8),
+    # then rounded half to even as that one rounds: the same values (its 2×2 one rounds half up)
     view = grey[: h * scale, : w * scale].astype(np.float32)
-    while scale % 2 == 0:  # halving steps: OpenCV's 2×2 area path is ~2× faster than its 4×4 one
+    while scale > 1:
         view = cv2.resize(view, (view.shape[1] // 2, view.shape[0] // 2), interpolation=cv2.INTER_AREA)
         scale //= 2
-    if scale > 1:
-        view = cv2.resize(view, (w, h), interpolation=cv2.INTER_AREA)
-    return view
+    return np.rint(view, out=view)
 
 
 def view_shift(previous: np.ndarray, current: np.ndarray, window: np.ndarray | None = None, *, smoothed=None):

@@ -192,36 +192,3 @@ def test_a_yaw_rate_from_the_robot_compensates_like_the_images():
     assert f == e > 0 and max(errs) < 0.03
     with pytest.raises(ValueError):
         proc.motion.yaw_rate(float("nan"))
-
-
-def test_the_compensated_colour_view_is_warped_where_it_is_read():
-    """`SkewCompensation.right_view`: the grey view warped in full; the colour one (`WarpedColour`)
-    warped in a rectangle alone when indexed so, the same pixels (within one level: the rectangle's
-    own sampling positions) as the whole view warped, which `np.asarray` gives; its grey levels those
-    of the grey view warped (within a level or two: grey of interpolated colour vs interpolated grey)."""
-    import cv2
-
-    from service.daemon.motion import PairMotion, WarpedColour
-
-    pairs, _ = box_case(0, 101, "side", 2.5, 0.012)
-    proc = ts.processor(0, motion=True)
-    run(pairs, proc)
-    right = pairs[-1].right
-    right_grey = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
-    motion = PairMotion((700.0, 0.0), (8.4, 0.0), False, "ok")
-    colour, grey = proc.motion.right_view(right, right_grey, motion, proc.geometry)
-    assert isinstance(colour, WarpedColour) and colour.shape == right.shape and colour.dtype == right.dtype
-    region = colour[100:160, 60:200]
-    assert region.shape == (60, 140, 3)
-    whole = np.asarray(colour)
-    assert whole.shape == right.shape and not np.array_equal(whole, right)  # moved
-    assert np.abs(region.astype(int) - whole[100:160, 60:200]).max() <= 1
-    assert np.array_equal(colour[5], whole[5])  # any other index: the whole view
-    assert np.abs(cv2.cvtColor(whole, cv2.COLOR_BGR2GRAY).astype(int) - grey).max() <= 2
-    # the content moved by the shift: the warped view matches the right view 8 px along (mid rows)
-    band = slice(90, 150)
-    err = [np.abs(grey[band, 40:280].astype(int) - right_grey[band, 40 + s : 280 + s]).mean() for s in range(4, 13)]
-    assert 7 <= 4 + int(np.argmin(err)) <= 10
-    # grey input: the grey view alone
-    g, g2 = proc.motion.right_view(right_grey, right_grey, motion, proc.geometry)
-    assert g is g2 and g.shape == right_grey.shape

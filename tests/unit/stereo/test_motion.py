@@ -177,3 +177,16 @@ def test_the_gauss_newton_kernel_agrees_with_opencvs_steps():
     assert got[0] == pytest.approx(dx, abs=0.01) and got[1] == pytest.approx(dy, abs=0.01)
     assert got[2] == pytest.approx(match, abs=1e-3)
     assert got[0] == pytest.approx(5.3 / 4, abs=0.05) and got[1] == pytest.approx(-2.1 / 4, abs=0.05)
+
+
+@pytest.mark.parametrize("scale", [2, 3, 4, 8, 16])
+def test_reduce_view_is_opencvs_area_reduction(scale):
+    """The halving steps give exactly ``cv2.INTER_AREA``'s values (rounded half to even), on a real
+    view and on noise, any scale (a power of two or not)."""
+    rng = np.random.default_rng(scale)
+    for grey_view in (carpet(), rng.integers(0, 256, (243, 322), dtype=np.uint8)):
+        h, w = grey_view.shape[0] // scale, grey_view.shape[1] // scale
+        expected = cv2.resize(grey_view[: h * scale, : w * scale], (w, h), interpolation=cv2.INTER_AREA)
+        got = mo.reduce_view(grey_view, scale)
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got, expected.astype(np.float32))
