@@ -4,12 +4,14 @@ Two free-running webcams take a pair's views ``skew`` apart (right − left, sig
 robot the right view then comes from a slightly turned camera, which adds f·ω·skew straight onto
 the disparity. `ImageMotion.update` measures the content's velocity (px/s, at the principal point)
 from consecutive left views: phase correlation (`cv2.phaseCorrelate`, Hann window) of views
-reduced ``scale`` times, its response the confidence, over the time between their capture stamps
-(never the replay clock). `compensation_homography` turns the displacement over the skew
-(velocity × skew) into the rotation of the rig about the floor's up axis (when the floor is known,
-else about the camera's own vertical axis) plus any residual vertical shift, the homography the
-daemon reads the rectified right view through (`service.daemon.motion`), as if taken at the
-left's time.
+reduced ``scale`` times, its response the confidence, refined by Gauss-Newton steps
+(`service.stereo.motion_kernels`), over the time between their capture stamps (never the replay
+clock); after a near-still estimate, the Gauss-Newton steps from zero alone when they settle it
+(no phase correlation: most pairs of a robot that is not turning). `compensation_homography`
+turns the displacement over the skew (velocity × skew) into the rotation of the rig about the
+floor's up axis (when the floor is known, else about the camera's own vertical axis) plus any
+residual vertical shift, the homography the daemon reads the rectified right view through
+(`service.daemon.motion`), as if taken at the left's time.
 
 Conventions: image ``u`` right, ``v`` down; a velocity ``(vx, vy)`` is the content's motion
 (positive ``vx``: the scene slides right, the robot turns left); the displacement over the skew is
@@ -20,6 +22,7 @@ a low response) gets no velocity and a ``state`` that says why.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -27,6 +30,7 @@ import cv2
 import numpy as np
 
 from service.core.geometry import rig_orientation
+from service.stereo.motion_kernels import gauss_newton_shift
 
 __all__ = [
     "MotionEstimate",
@@ -37,6 +41,7 @@ __all__ = [
     "compensation_homography",
     "turn_velocity_px_s",
     "up_axis",
+    "warm_kernels",
     "STATES",
 ]
 
@@ -66,7 +71,8 @@ class MotionEstimate:
 
 
 def reduce_view(grey: np.ndarray, scale: int) -> np.ndarray:
-    """``grey`` (H×W uint8) averaged over ``scale``×``scale`` blocks, float32 (H//scale × W//scale)."""
+    """``grey`` (H×W uint8) averaged over ``scale``×``scale`` blocks and rounded to whole levels
+    (``cv2.INTER_AREA``), float32 (H//scale × W//scale)."""
     if not isinstance(grey, np.ndarray) or grey.ndim != 2:
         raise ValueError(f"grey must be an H×W array, got {getattr(grey, 'shape', type(grey).__name__)}")
     if scale < 1 or grey.shape[0] // scale < 8 or grey.shape[1] // scale < 8:
@@ -74,7 +80,15 @@ def reduce_view(grey: np.ndarray, scale: int) -> np.ndarray:
     h, w = grey.shape[0] // scale, grey.shape[1] // scale
     if scale == 1:
         return grey.astype(np.float32)
-    return cv2.resize(grey[: h * scale, : w * scale], (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    if scale < 4 or scale & (scale - 1):
+        return cv2.resize(grey[: h * scale, : w * scale], (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+    # 4, 8, …: exact float halvings (OpenCV's 2×2 area path, ~2× faster than its 4×4 one on uint8),
+    # then rounded half to even as that one rounds: the same values (its 2×2 one rounds half up)
+    view = grey[: h * scale, : w * scale].astype(np.float32)
+    while scale > 1:
+        view = cv2.resize(view, (view.shape[1] // 2, view.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        scale //= 2
+    return np.rint(view, out=view)
 
 
 def view_shift(previous: np.ndarray, current: np.ndarray, window: np.ndarray | None = None, *, smoothed=None):
@@ -111,35 +125,16 @@ def _refine(previous: np.ndarray, current: np.ndarray, dx: float, dy: float, win
     """Two Gauss-Newton steps of the global shift (phase correlation's peak centroid leans towards
     whole pixels, by up to a fifth of a pixel) on views smoothed to be nearer linear in the shift:
     the previous view moved by the estimate, the rest from the brightness gradients under the
-    window; and the two views' normalised correlation as aligned before the last step."""
-    h, w = current.shape
-    wf, b = window.ravel(), current.ravel()
-    for _ in range(2):
-        m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]])
-        warped = cv2.warpAffine(previous, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-        mean = cv2.addWeighted(warped, 0.5, current, 0.5, 0.0)
-        gx = cv2.Sobel(mean, cv2.CV_32F, 1, 0, ksize=3, scale=0.125).ravel()
-        gy = cv2.Sobel(mean, cv2.CV_32F, 0, 1, ksize=3, scale=0.125).ravel()
-        a = warped.ravel()
-        r = b - a
-        wgx, wgy = wf * gx, wf * gy
-        axx, axy, ayy = float(wgx @ gx), float(wgx @ gy), float(wgy @ gy)
-        bx, by = float(wgx @ r), float(wgy @ r)
-        det = axx * ayy - axy * axy
-        if not det > 1e-9 * max(1.0, axx * ayy):
-            break
-        # current(x) = previous(x - d): r ≈ -∇·δ, δ the shift still to add
-        sx = -(ayy * bx - axy * by) / det
-        sy = -(axx * by - axy * bx) / det
-        if max(abs(sx), abs(sy)) > 1.0:
-            break
-        dx, dy = dx + sx, dy + sy
-    total = float(wf.sum())
-    a = a - float(wf @ a) / total
-    b = b - float(wf @ b) / total
-    wa = wf * a
-    denom = math.sqrt(float(wa @ a) * float((wf * b) @ b))
-    return dx, dy, (float(wa @ b) / denom if denom > 0 else 0.0)
+    window; and the two views' normalised correlation as aligned before the last step
+    (`service.stereo.motion_kernels.gauss_newton_shift`)."""
+    dx, dy, match, _, _ = gauss_newton_shift(previous, current, window, float(dx), float(dy), 2, 0.0)
+    return dx, dy, match
+
+
+def warm_kernels() -> None:
+    """Load the compiled kernel (numba's cache) now rather than on the first skewed pair."""
+    view = np.zeros((8, 8), np.float32)
+    gauss_newton_shift(view, view, view, 0.0, 0.0, 1, 0.0)
 
 
 class ImageMotion:
@@ -159,6 +154,14 @@ class ImageMotion:
         A view whose grey levels' standard deviation is below this is ``blank``.
     min_match : float
         Two views whose normalised correlation once aligned is below this are a ``cut``.
+    still_shift : float
+        Near-still views: when the previous estimate moved at most this much (px of the reduced
+        views), the shift is first sought by Gauss-Newton steps from zero alone; kept (without the
+        phase correlation, its ``response`` then the views' aligned correlation) when it converges
+        within this bound, the views once aligned differ by no more than ``still_residual`` px² of
+        misalignment would explain, and they match; else measured as any other.
+    still_residual : float
+        See ``still_shift``.
     """
 
     def __init__(
@@ -170,6 +173,8 @@ class ImageMotion:
         max_gap_s: float = 0.25,
         min_contrast: float = 4.0,
         min_match: float = 0.6,
+        still_shift: float = 0.5,
+        still_residual: float = 0.3,
     ) -> None:
         if int(scale) < 1:
             raise ValueError(f"scale must be >= 1, got {scale!r}")
@@ -179,6 +184,9 @@ class ImageMotion:
         self.max_gap_s = float(max_gap_s)
         self.min_contrast = float(min_contrast)
         self.min_match = float(min_match)
+        self.still_shift = float(still_shift)
+        self.still_residual = float(still_residual)
+        self._moving = True  # the last estimate moved more than still_shift (or none was made)
         self._previous: np.ndarray | None = None
         self._previous_ns: int | None = None
         self._window: np.ndarray | None = None
@@ -186,6 +194,15 @@ class ImageMotion:
     def reset(self) -> None:
         """Forget the previous view (the next one is ``first``)."""
         self._previous = self._previous_ns = None
+        self._moving = True
+
+    def _still_shift(self, previous: np.ndarray, current: np.ndarray):
+        """(dx, dy, response, match) of near-still smoothed views by Gauss-Newton steps from zero
+        (``still_shift``), or None when they do not settle it."""
+        dx, dy, match, last_step, residual = gauss_newton_shift(previous, current, self._window, 0.0, 0.0, 2, 0.05)
+        if last_step <= 0.05 and residual <= self.still_residual and math.hypot(dx, dy) <= self.still_shift:
+            return dx, dy, match, match
+        return None
 
     def update(self, grey: np.ndarray, stamp_ns: int) -> MotionEstimate:
         """The velocity between the previous view and ``grey`` (H×W uint8, captured at ``stamp_ns``)."""
@@ -207,7 +224,12 @@ class ImageMotion:
             previous[2] = smooth_view(previous[0])
         self._previous[2] = smooth_view(small)
         smoothed = (previous[2], self._previous[2])
-        dx, dy, response, match = view_shift(previous[0], small, self._window, smoothed=smoothed)
+        still = None if self._moving else self._still_shift(*smoothed)
+        if still is not None:
+            dx, dy, response, match = still
+        else:
+            dx, dy, response, match = view_shift(previous[0], small, self._window, smoothed=smoothed)
+        self._moving = not (math.isfinite(dx) and math.isfinite(dy) and math.hypot(dx, dy) <= self.still_shift)
         if response < 0.2 * self.min_response or not match >= self.min_match:
             return MotionEstimate(None, response, "cut", dt_s)
         if response < self.min_response:
@@ -265,7 +287,7 @@ def compensation_homography(
     if abs(a[1]) < 0.3:  # looking along the axis (straight down): a turn is a roll; take the camera's vertical
         a = np.array([0.0, -1.0, 0.0])
     k = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
-    k_inv = np.linalg.inv(k)
+    k_inv = np.array([[1.0 / focal_px, 0.0, -cx / focal_px], [0.0, 1.0 / focal_px, -cy / focal_px], [0.0, 0.0, 1.0]])
     gain_u, gain_v = _window_gain(k, k_inv, a, size)
     beta = sx / gain_u if abs(gain_u) > 1e-9 else 0.0
     rot, _ = cv2.Rodrigues(beta * a)
@@ -276,33 +298,29 @@ def compensation_homography(
 
 
 def _window_gain(k: np.ndarray, k_inv: np.ndarray, axis: np.ndarray, size: tuple[int, int]) -> tuple[float, float]:
-    """The Hann-weighted mean displacement (du, dv) per radian of a small turn about ``axis``."""
-    # cached by the camera and the axis to 1e-4 (a floor estimate moves a little from pair to pair)
-    key = (*np.round(k[[0, 0, 1], [0, 2, 2]], 3), *np.round(axis, 4), int(size[0]), int(size[1]))
-    if key not in _GAINS:
-        if len(_GAINS) > 64:
-            _GAINS.clear()
-        _GAINS[key] = _window_gain_uncached(k, k_inv, axis, size)
-    return _GAINS[key]
+    """The Hann-weighted mean displacement (du, dv) per radian of a small turn about ``axis``.
+
+    A turn ε about the unit axis a moves the ray r = (x, y, 1) by ε a×r, the pixel by
+    du = f (a_y (1 + x²) - a_z y - a_x x y), dv = f (a_z x - a_x (1 + y²) + a_y x y) per radian:
+    linear in the axis, so the mean under the window is the window's moments of x, y (cached by
+    the camera) against the axis.
+    """
+    f = float(k[0, 0])
+    mx, my, mxx, myy, mxy = _window_moments(round(f, 3), round(float(k[0, 2]), 3), round(float(k[1, 2]), 3), *size)
+    ax, ay, az = (float(c) for c in axis)
+    return f * (ay * (1.0 + mxx) - az * my - ax * mxy), f * (az * mx - ax * (1.0 + myy) + ay * mxy)
 
 
-_GAINS: dict = {}
-
-
-def _window_gain_uncached(k, k_inv, axis, size) -> tuple[float, float]:
-    w, h = int(size[0]), int(size[1])
-    u = np.linspace(0.0, w - 1.0, 33)
-    v = np.linspace(0.0, h - 1.0, 25)
-    weight = np.outer(np.sin(np.linspace(0, np.pi, 25)) ** 2, np.sin(np.linspace(0, np.pi, 33)) ** 2).ravel()
-    uu, vv = np.meshgrid(u, v)
-    pts = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])
-    eps = 1e-4
-    rot, _ = cv2.Rodrigues(eps * axis)
-    moved = k @ rot @ k_inv @ pts
-    du = moved[0] / moved[2] - pts[0]
-    dv = moved[1] / moved[2] - pts[1]
+@functools.lru_cache(maxsize=64)
+def _window_moments(f: float, cx: float, cy: float, width: int, height: int) -> tuple[float, ...]:
+    """Means of x, y, x², y², x·y (normalised image coordinates) under the Hann window, sampled on
+    a 33 × 25 grid over the view."""
+    x = (np.linspace(0.0, width - 1.0, 33) - cx) / f
+    y = (np.linspace(0.0, height - 1.0, 25) - cy) / f
+    weight = np.outer(np.sin(np.linspace(0, np.pi, 25)) ** 2, np.sin(np.linspace(0, np.pi, 33)) ** 2)
+    xx, yy = np.meshgrid(x, y)
     total = weight.sum()
-    return float((weight * du).sum() / total / eps), float((weight * dv).sum() / total / eps)
+    return tuple(float((weight * m).sum() / total) for m in (xx, yy, xx * xx, yy * yy, xx * yy))
 
 
 def turn_velocity_px_s(
