@@ -32,12 +32,12 @@ JOBS ?= 3
 
 # The whole suite, the CI gate (.ci/run), on both cores.
 test: $(STAMP)
-	$(TEST_ENV) $(BIN)/python -m pytest -q -rs -n $(JOBS) --dist loadgroup
+	$(TEST_ENV) $(BIN)/python -m pytest -q -rfEs -n $(JOBS) --dist loadgroup
 
 # The inner loop, on both cores: everything but the tests that start real processes (marker
 # `system`) and the accuracy sweeps over many rendered rigs (marker `slow`); `make test` runs those.
 test-fast: $(STAMP)
-	$(TEST_ENV) $(BIN)/python -m pytest -q -rs -m "not system and not slow" -n $(JOBS) --dist loadgroup
+	$(TEST_ENV) $(BIN)/python -m pytest -q -rfEs -m "not system and not slow" -n $(JOBS) --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check $(LINT_PATHS)
