@@ -23,12 +23,15 @@ demo: $(STAMP)
 # start compiles the project's modules (~0.15 s each, ~200 of them).
 TEST_ENV := PYTHONDONTWRITEBYTECODE=
 
-# pytest-xdist workers: three on the two cores of the machine we measure on. A third of the suite's
-# time is waiting, not computing (scenarios in real time, paced sources, processes starting, Zenoh
-# sessions): a third worker computes meanwhile (README, Quick start: the figures). The tests use free
-# ports and their own temporary folders, so they run side by side and beside `make demo`; the
-# modules sharing a module-scoped fixture, and the `xdist_group`s, each run on one worker.
-JOBS ?= 3
+# pytest-xdist workers. The tests use free ports and their own temporary folders, so they run side
+# by side and beside `make demo`; the modules sharing a module-scoped fixture, and the
+# `xdist_group`s, each run on one worker. The whole suite runs on two (one a core): its system tests
+# run the real daemon in real time (a replay must process every recorded pair at 30 fps), and with a
+# third worker on two cores two of three idle runs here had a test fail, one of them such a replay
+# losing a pair (README, Quick start: the figures). The inner loop has no such test and runs on three: a third of its time is waiting,
+# which the third worker fills.
+JOBS ?= 2
+FAST_JOBS ?= 3
 
 # The whole suite, the CI gate (.ci/run), on both cores.
 test: $(STAMP)
@@ -37,7 +40,7 @@ test: $(STAMP)
 # The inner loop, on both cores: everything but the tests that start real processes (marker
 # `system`) and the accuracy sweeps over many rendered rigs (marker `slow`); `make test` runs those.
 test-fast: $(STAMP)
-	$(TEST_ENV) $(BIN)/python -m pytest -q -rfEs -m "not system and not slow" -n $(JOBS) --dist loadgroup
+	$(TEST_ENV) $(BIN)/python -m pytest -q -rfEs -m "not system and not slow" -n $(FAST_JOBS) --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check $(LINT_PATHS)
