@@ -7,8 +7,8 @@ not glibc.
 
 `drop_library_text` also hands back the resident pages of a library that idles after start-up
 (numba's LLVM), dropping only pages whose bytes are the file's, so they are read in again as they
-were; `drop_idle_library_pages` does so for every mapped file once the daemon runs its loop, so
-that only the code a pair uses comes back (OpenCV, Zenoh, libpython: ≈ 25 of their ≈ 50 MB).
+were; `drop_idle_library_pages` does so for every mapped file at the end of the daemon's set-up,
+so that only the code its loop uses comes back (OpenCV, Zenoh, libpython: ≈ 25 of their ≈ 50 MB).
 """
 
 from __future__ import annotations
@@ -309,9 +309,10 @@ def drop_idle_library_pages() -> int:
     """Drop the resident pages of every mapped file that the file restores (`drop_library_text` of all).
 
     At start a process touches far more of its libraries than its steady work does (OpenCV's,
-    Zenoh's and numpy's initialisation, numba's compiler); called once the daemon's loop has run a
-    pair, this leaves resident what the loop reads again (a minor fault per page from the page
-    cache, once). Returns the MB no longer resident at the call.
+    Zenoh's and numpy's initialisation, numba's compiler); called at the end of the daemon's
+    set-up (≈ 0.1 s of CPU, which in the loop would make a paced source skip pairs), it leaves
+    resident what the loop reads again (a minor fault per page from the page cache, once).
+    Returns the MB no longer resident at the call.
     """
     freed = drop_library_text("/")  # every mapped file's path holds a "/"
     release_free_memory()  # the comparison's file reads went through the heap

@@ -146,8 +146,11 @@ class Daemon:
         self._open_serial(steps)
         self._open_outputs(steps, parts)
         release_free_memory()
-        freed = drop_library_text("libllvmlite")  # the kernels are loaded (warm-up): LLVM is idle from now on
-        log.info("JIT compiler pages handed back: %d MB", freed)
+        # what set-up touched of the libraries (LLVM's compiler, OpenCV's, Zenoh's, numpy's start):
+        # dropped here, not in the loop (≈ 0.1 s of CPU: a paced source would skip pairs meanwhile);
+        # the loop reads its part back, a page at a time
+        freed = drop_idle_library_pages()
+        log.info("library pages handed back after set-up: %d MB", freed)
         log.info("set-up: %s", ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in self.setup_timings_s.items()))
         self._announce_endpoints()
 
@@ -299,7 +302,7 @@ class Daemon:
         done_ns = time.monotonic_ns()
         if self.counts["frames"] == 0:
             release_free_memory()  # after the first pair's one-off allocations (JIT code load, caches)
-            drop_idle_library_pages()  # what start-up touched of the libraries (LLVM included), not the loop
+            drop_library_text("libllvmlite")
         self.health.published(done_ns, pair.mono_ns, pair.skew_ns)
 
     def _publish(self, seq: int, pair: StereoPair, result) -> None:

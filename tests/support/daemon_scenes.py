@@ -80,6 +80,22 @@ def rig(index: int, floor_style: str = "carpet") -> dict:
     )
 
 
+def processor(setup: dict, **options):
+    """A `FrameProcessor` for a `rig` setup: its calibration, floor and table, the ball class, a search
+    reaching 60 cm (at most 160 disparities); ``options``: more of its keyword arguments."""
+    from service.daemon.processor import FrameProcessor
+
+    p = setup["params"]
+    return FrameProcessor(
+        setup["calibration"],
+        classes=(BALL_CLASS,),
+        geometry=setup["geometry"],
+        table=setup["table"],
+        max_disparity=min(160, int(p["f_px"] * p["baseline_cm"] / 60.0) + 2),
+        **options,
+    )
+
+
 def nearest_floor_cm(camera) -> float:
     """Ground distance of the floor seen at the bottom row's centre."""
     ray = camera.pixel_rays(np.array([camera.cx]), np.array([camera.height - 1.0]))[0]

@@ -25,15 +25,7 @@ from tests.support import daemon_scenes as scenes
 
 
 def _processor(setup, scan_every: int) -> FrameProcessor:
-    p = setup["params"]
-    return FrameProcessor(
-        setup["calibration"],
-        classes=(scenes.BALL_CLASS,),
-        geometry=setup["geometry"],
-        table=setup["table"],
-        max_disparity=min(160, int(p["f_px"] * p["baseline_cm"] / 60.0) + 2),
-        colour_scan_every=scan_every,
-    )
+    return scenes.processor(setup, colour_scan_every=scan_every)
 
 
 def _track(setup, rng, n: int, frames: int) -> list[list[np.ndarray]]:

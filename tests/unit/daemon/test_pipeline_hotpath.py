@@ -16,15 +16,8 @@ from service.daemon.processor import FrameProcessor
 from tests.support import daemon_scenes as scenes
 
 
-def _processor(setup):
-    p = setup["params"]
-    return FrameProcessor(
-        setup["calibration"],
-        classes=(scenes.BALL_CLASS,),
-        geometry=setup["geometry"],
-        table=setup["table"],
-        max_disparity=min(160, int(p["f_px"] * p["baseline_cm"] / 60.0) + 2),
-    )
+def _processor(setup) -> FrameProcessor:
+    return scenes.processor(setup)
 
 
 @pytest.mark.parametrize("rig_index", range(len(scenes.RIGS)))
