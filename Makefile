@@ -27,8 +27,8 @@ TEST_ENV := PYTHONDONTWRITEBYTECODE=
 # by side and beside `make demo`; the modules sharing a module-scoped fixture, and the
 # `xdist_group`s, each run on one worker. The whole suite runs on two (one a core): its system tests
 # run the real daemon in real time (a replay must process every recorded pair at 30 fps), and with a
-# third worker on two cores two of three idle runs here had a test fail, one of them such a replay
-# losing a pair (README, Quick start: the figures). The inner loop has no such test and runs on three: a third of its time is waiting,
+# third worker on two cores two of five idle runs here had a test fail (one such a replay losing
+# pairs, before a fix of the daemon's first pair; README, Quick start: the figures). The inner loop has no such test and runs on three: a third of its time is waiting,
 # which the third worker fills.
 JOBS ?= 2
 FAST_JOBS ?= 3
