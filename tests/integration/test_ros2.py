@@ -23,12 +23,12 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from zenoh.ext import Int64, z_deserialize, z_serialize
 
 from service.core.config import ZenohConfig
-from service.core.model import ObjectEstimate
 from service.fusion.sectors import SectorScan
 from service.io.ros2 import Ros2Output
 from service.io.zenoh_io import open_session, wait_for
 from service.wire import messages
 from service.wire import ros2 as rm
+from tests.support.estimates import estimate
 from tests.support.faultkit import free_port
 
 # The exact key of the issue (robot1, domain 0); its hash is Jazzy's sensor_msgs/msg/LaserScan.
@@ -83,22 +83,6 @@ def ros():
         types.update(get_types_from_msg(text, name))
     store.register(types)
     return store
-
-
-def estimate(i, label, forward_m, lateral_m, confidence=0.9, too_close=False) -> ObjectEstimate:
-    return ObjectEstimate(
-        id=i,
-        label=label,
-        distance_m=math.hypot(forward_m, lateral_m),
-        bearing_rad=math.atan2(lateral_m, forward_m),
-        forward_m=forward_m,
-        lateral_m=lateral_m,
-        u=160.0,
-        v=200.0,
-        confidence=confidence,
-        source="fused",
-        too_close=too_close,
-    )
 
 
 # -- keys, hashes, names ----------------------------------------------------------------------

@@ -6,7 +6,6 @@ project's `service.wire.ros2.typestore()` decodes the same bytes."""
 
 from __future__ import annotations
 
-import math
 import re
 import subprocess
 import sys
@@ -17,10 +16,10 @@ import pytest
 from rosbags.typesys import Stores, get_typestore
 
 from service.core.config import ZenohConfig
-from service.core.model import ObjectEstimate
 from service.io.ros2 import Ros2Output
 from service.io.zenoh_io import open_session
 from service.wire import ros2 as rm
+from tests.support.estimates import estimate
 from tests.support.faultkit import ROOT, free_port
 
 DOC = ROOT / "docs" / "ros2.md"
@@ -33,22 +32,7 @@ def _snippet() -> str:
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
 
-def _estimate(i, label, forward_m, lateral_m, confidence) -> ObjectEstimate:
-    return ObjectEstimate(
-        id=i,
-        label=label,
-        distance_m=math.hypot(forward_m, lateral_m),
-        bearing_rad=math.atan2(lateral_m, forward_m),
-        forward_m=forward_m,
-        lateral_m=lateral_m,
-        u=160.0,
-        v=200.0,
-        confidence=confidence,
-        source="fused",
-    )
-
-
-OBJECTS = [_estimate(4, "ball", 1.25, 0.3, 0.9), _estimate(7, "obstacle", 2.5, -0.75, 0.5)]
+OBJECTS = [estimate(4, "ball", 1.25, 0.3, 0.9), estimate(7, "obstacle", 2.5, -0.75, 0.5)]
 
 
 def test_the_stock_typestore_lacks_vision_msgs_and_the_projects_has_them():
