@@ -56,7 +56,7 @@ from service.stereo.interpolation import LazyMap, _upsample_linear, _upsample_po
 from service.stereo.kernels import _fill_grid, _median_grid
 from service.stereo.prefilters import COSTS, _canny_into, _cost_views
 from service.stereo.refine_kernels import _refine_discontinuities
-from service.stereo.sad_kernels import _cbma_blocks
+from service.stereo.sad_kernels import D_CHUNK, _cbma_blocks
 
 METHODS = ("cbma", "cbma-adaptive", "bm", "sgbm")
 INTERPOLATIONS = ("linear", "poly1", "poly2")
@@ -189,9 +189,10 @@ class _Workspace(threading.local):
         key = (height, width, ndisp, nby, nbx, wide, beyond)
         if key != self.key:
             reach = max(ndisp, beyond)
-            self.right_rev = np.zeros((height, width + reach + 4), np.uint8)  # zero tail: d beyond x
+            # zero tail: d beyond x; D_CHUNK spare columns and costs: the kernels' loops over d in whole chunks
+            self.right_rev = np.zeros((height, width + reach + 4 + D_CHUNK), np.uint8)
             cost_dtype = np.uint32 if wide else np.uint16
-            self.cost = np.empty(reach, cost_dtype)
+            self.cost = np.empty(reach + D_CHUNK, cost_dtype)
             self.cost_r = np.empty(ndisp, cost_dtype)
             self.grid = np.empty((nby, nbx), np.float32)
             self.refine_key = None

@@ -7,10 +7,26 @@ Their own file, so that editing the Python around them keeps numba's on-disk cac
 import numpy as np
 from numba import njit
 
+# The loops over d vectorise in chunks of up to 32 lanes (AVX-512: 32 uint16 costs) and LLVM leaves
+# the remainder to a scalar loop: 159 disparities cost 2.5x what 160 do. The kernels compute
+# whole chunks (the extra costs are garbage past d1, never read) where the caller's buffers have
+# room (`service.stereo.matcher`'s workspace leaves D_CHUNK spare costs and columns).
+D_CHUNK = 32
+
+
+@njit(cache=True)
+def _chunked(n, d0, cx, half, width, cost, right_rev):
+    """n rounded up to whole D_CHUNKs where ``cost`` (from d0) and ``right_rev`` (the columns the
+    window at cx reads at d0 + n - 1) hold them, else n."""
+    padded = (n + D_CHUNK - 1) // D_CHUNK * D_CHUNK
+    room = min(cost.shape[0] - d0, right_rev.shape[1] - width + 1 + cx - half - d0)
+    return padded if padded <= room else n
+
 
 @njit(cache=True)
 def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1, row0=0, clear=True):
-    """SAD of the (2·half+1)² window at (cx, cy) for d = d0..d1-1 into cost[d] (d beyond cx-half: garbage).
+    """SAD of the (2·half+1)² window at (cx, cy) for d = d0..d1-1 into cost[d] (d beyond cx-half: garbage;
+    cost[d1:] up to the next whole `D_CHUNK` too, `_chunked`).
 
     ``right_rev`` is the right view mirrored (column W-1-x) with ≥ d1 + 3 spare columns, so
     the loop over d reads forward and vectorises; four pixels per pass halve the cost traffic.
@@ -20,8 +36,8 @@ def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1, row0=0
     start ``row0`` rows below the window's top, and ``clear`` False adds them to ``cost``.
     """
     width = left.shape[1]
-    n = d1 - d0
-    out = cost[d0:d1]
+    n = _chunked(d1 - d0, d0, cx, half, width, cost, right_rev)
+    out = cost[d0 : d0 + n]
     if clear:
         out[:] = 0
     for y in range(cy - half + row0, cy + half + 1, row_step):
@@ -62,8 +78,8 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1,
     transforms): the four differences of a pass (≤ 4·63 = 252) are summed in uint8, twice the
     SIMD lanes of uint16, before they are added to ``cost``."""
     width = left.shape[1]
-    n = d1 - d0
-    out = cost[d0:d1]
+    n = _chunked(d1 - d0, d0, cx, half, width, cost, right_rev)
+    out = cost[d0 : d0 + n]
     if clear:
         out[:] = 0
     if half == 6:
