@@ -72,6 +72,15 @@ def _block_costs(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1, row0=0
             x += 1
 
 
+@njit(cache=True, inline="always")
+def _absdiff_narrow(a, b):
+    """|a - b| of two uint8 values at most 127 apart (the narrow views: 63): the difference wraps
+    into int8 and its absolute value is one SIMD instruction (vpabsb / abs), two instead of
+    max - min's three."""
+    t = np.int8(np.int16(a) - np.int16(b))
+    return np.uint8(max(t, np.int8(-t)))
+
+
 @njit(cache=True)
 def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1, row0=0, clear=True):
     """`_block_costs` for views whose values differ by at most 63 (the x-Sobel and rank
@@ -101,10 +110,10 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1,
                 r1 = rights[j + 2]
                 r0 = rights[j + 3]
                 out[j] += np.uint8(
-                    (max(l0, r0) - min(l0, r0))
-                    + (max(l1, r1) - min(l1, r1))
-                    + (max(l2, r2) - min(l2, r2))
-                    + (max(l3, r3) - min(l3, r3))
+                    _absdiff_narrow(l0, r0)
+                    + _absdiff_narrow(l1, r1)
+                    + _absdiff_narrow(l2, r2)
+                    + _absdiff_narrow(l3, r3)
                 )
             x += 4
         while x < end:
@@ -113,7 +122,7 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1,
             rights = right_rev[y, base : base + n]
             for j in range(n):
                 rv = rights[j]
-                out[j] += max(lv, rv) - min(lv, rv)
+                out[j] += _absdiff_narrow(lv, rv)
             x += 1
 
 
@@ -143,24 +152,24 @@ def _row_costs_13(left, right_rev, cx, cy, d0, n, out, row_step, row0):
         rights = right_rev[y, base : base + n + 12]
         for j in range(n):
             q0 = np.uint8(
-                (max(l0, rights[j + 12]) - min(l0, rights[j + 12]))
-                + (max(l1, rights[j + 11]) - min(l1, rights[j + 11]))
-                + (max(l2, rights[j + 10]) - min(l2, rights[j + 10]))
-                + (max(l3, rights[j + 9]) - min(l3, rights[j + 9]))
+                _absdiff_narrow(l0, rights[j + 12])
+                + _absdiff_narrow(l1, rights[j + 11])
+                + _absdiff_narrow(l2, rights[j + 10])
+                + _absdiff_narrow(l3, rights[j + 9])
             )
             q1 = np.uint8(
-                (max(l4, rights[j + 8]) - min(l4, rights[j + 8]))
-                + (max(l5, rights[j + 7]) - min(l5, rights[j + 7]))
-                + (max(l6, rights[j + 6]) - min(l6, rights[j + 6]))
-                + (max(l7, rights[j + 5]) - min(l7, rights[j + 5]))
+                _absdiff_narrow(l4, rights[j + 8])
+                + _absdiff_narrow(l5, rights[j + 7])
+                + _absdiff_narrow(l6, rights[j + 6])
+                + _absdiff_narrow(l7, rights[j + 5])
             )
             q2 = np.uint8(
-                (max(l8, rights[j + 4]) - min(l8, rights[j + 4]))
-                + (max(l9, rights[j + 3]) - min(l9, rights[j + 3]))
-                + (max(l10, rights[j + 2]) - min(l10, rights[j + 2]))
-                + (max(l11, rights[j + 1]) - min(l11, rights[j + 1]))
+                _absdiff_narrow(l8, rights[j + 4])
+                + _absdiff_narrow(l9, rights[j + 3])
+                + _absdiff_narrow(l10, rights[j + 2])
+                + _absdiff_narrow(l11, rights[j + 1])
             )
-            q3 = np.uint8(max(l12, rights[j]) - min(l12, rights[j]))
+            q3 = _absdiff_narrow(l12, rights[j])
             out[j] += np.uint16(q0) + np.uint16(q1) + np.uint16(q2) + np.uint16(q3)
 
 
