@@ -422,7 +422,7 @@ def cbma_stages(
             cost=ws.cost,
             out=ws.grid,
         )
-    near = np.isposinf(ws.grid)  # blocks whose cost still falls at the last disparity
+    near = ws.grid == np.inf  # blocks whose cost still falls at the last disparity (np.isposinf: 4 us more)
     blocks = ws.grid
     if near.any():
         blocks[near] = np.nan
