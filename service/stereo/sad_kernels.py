@@ -182,22 +182,26 @@ def _pick(cost, nd, uniqueness, subpixel):
     1 equiangular fit (SAD costs are V-shaped near the minimum; a parabola pulls estimates
     towards integers), 2 parabola.
     """
-    # integer min/max reductions vectorise; a running argmin (a branch per disparity) does not
+    # the first minimum as one vectorised min over (cost << bits) | d (a running argmin, a branch per
+    # disparity, does not vectorise; a min then a scan for its first place costs twice this)
     view = cost[:nd]
-    best_cost = view[0]
-    top = view[0]
-    for d in range(1, nd):
-        best_cost = min(best_cost, view[d])
-        top = max(top, view[d])
-    best = 0
-    while view[best] != best_cost:  # the first minimum: a flat tail is not "still falling"
-        best += 1
+    if view.itemsize <= 2 and nd <= 65536:  # uint16 costs: 32-bit keys, twice the lanes of 64-bit ones
+        key32 = np.uint32(view[0]) << np.uint32(16)
+        for d in range(1, nd):
+            key32 = min(key32, (np.uint32(view[d]) << np.uint32(16)) | np.uint32(d))
+        best = np.int64(key32 & np.uint32(0xFFFF))
+    else:
+        key64 = np.uint64(view[0]) << np.uint64(32)
+        for d in range(1, nd):
+            key64 = min(key64, (np.uint64(view[d]) << np.uint64(32)) | np.uint64(d))
+        best = np.int64(key64 & np.uint64(0xFFFFFFFF))
+    best_cost = view[best]
     if best == nd - 1:
         return np.inf
     if best < 2 and best > nd - 3:
         second = np.inf  # nothing beyond ±1 px of the minimum
     else:
-        lowest = top
+        lowest = view[0] if best >= 2 else view[nd - 1]  # a value of the ranges below
         for d in range(0, best - 1):
             lowest = min(lowest, view[d])
         for d in range(best + 2, nd):
