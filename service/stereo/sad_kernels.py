@@ -128,49 +128,130 @@ def _block_costs_narrow(left, right_rev, cx, cy, half, d0, d1, cost, row_step=1,
 
 @njit(cache=True)
 def _row_costs_13(left, right_rev, cx, cy, d0, n, out, row_step, row0):
-    """`_block_costs_narrow` of a 13×13 window (the default) with a whole window row per pass over d:
-    three 4-pixel sums in uint8 and the 13th difference are added to ``out`` once per row
-    instead of four times (the same sums: ≤ 169·63 fits uint16)."""
+    """`_block_costs_narrow` of a 13×13 window (the default) with whole window rows per pass over d,
+    two at a time (y and y + row_step): a row's three 4-pixel sums in uint8 and the
+    13th difference are added to ``out`` once per row instead of four times, two rows' sums once
+    per pass (a fifth faster than a row a pass; the same sums: ≤ 169·63 fits uint16)."""
     width = left.shape[1]
-    for y in range(cy - 6 + row0, cy + 7, row_step):
-        x = cx - 6
-        lrow = left[y, x : x + 13]
-        l0 = lrow[0]
-        l1 = lrow[1]
-        l2 = lrow[2]
-        l3 = lrow[3]
-        l4 = lrow[4]
-        l5 = lrow[5]
-        l6 = lrow[6]
-        l7 = lrow[7]
-        l8 = lrow[8]
-        l9 = lrow[9]
-        l10 = lrow[10]
-        l11 = lrow[11]
-        l12 = lrow[12]
-        base = width - 13 - x + d0  # mirrored column of x + 12, at d0
-        rights = right_rev[y, base : base + n + 12]
+    x = cx - 6
+    base = width - 13 - x + d0  # mirrored column of x + 12, at d0
+    y = cy - 6 + row0
+    while y + row_step <= cy + 6:  # rows y and y + row_step
+        la = left[y, x : x + 13]
+        lb = left[y + row_step, x : x + 13]
+        a0 = la[0]
+        a1 = la[1]
+        a2 = la[2]
+        a3 = la[3]
+        a4 = la[4]
+        a5 = la[5]
+        a6 = la[6]
+        a7 = la[7]
+        a8 = la[8]
+        a9 = la[9]
+        a10 = la[10]
+        a11 = la[11]
+        a12 = la[12]
+        b0 = lb[0]
+        b1 = lb[1]
+        b2 = lb[2]
+        b3 = lb[3]
+        b4 = lb[4]
+        b5 = lb[5]
+        b6 = lb[6]
+        b7 = lb[7]
+        b8 = lb[8]
+        b9 = lb[9]
+        b10 = lb[10]
+        b11 = lb[11]
+        b12 = lb[12]
+        ra = right_rev[y, base : base + n + 12]
+        rb = right_rev[y + row_step, base : base + n + 12]
         for j in range(n):
-            q0 = np.uint8(
-                _absdiff_narrow(l0, rights[j + 12])
-                + _absdiff_narrow(l1, rights[j + 11])
-                + _absdiff_narrow(l2, rights[j + 10])
-                + _absdiff_narrow(l3, rights[j + 9])
+            aq0 = np.uint8(
+                _absdiff_narrow(a0, ra[j + 12])
+                + _absdiff_narrow(a1, ra[j + 11])
+                + _absdiff_narrow(a2, ra[j + 10])
+                + _absdiff_narrow(a3, ra[j + 9])
             )
-            q1 = np.uint8(
-                _absdiff_narrow(l4, rights[j + 8])
-                + _absdiff_narrow(l5, rights[j + 7])
-                + _absdiff_narrow(l6, rights[j + 6])
-                + _absdiff_narrow(l7, rights[j + 5])
+            aq1 = np.uint8(
+                _absdiff_narrow(a4, ra[j + 8])
+                + _absdiff_narrow(a5, ra[j + 7])
+                + _absdiff_narrow(a6, ra[j + 6])
+                + _absdiff_narrow(a7, ra[j + 5])
             )
-            q2 = np.uint8(
-                _absdiff_narrow(l8, rights[j + 4])
-                + _absdiff_narrow(l9, rights[j + 3])
-                + _absdiff_narrow(l10, rights[j + 2])
-                + _absdiff_narrow(l11, rights[j + 1])
+            aq2 = np.uint8(
+                _absdiff_narrow(a8, ra[j + 4])
+                + _absdiff_narrow(a9, ra[j + 3])
+                + _absdiff_narrow(a10, ra[j + 2])
+                + _absdiff_narrow(a11, ra[j + 1])
             )
-            q3 = _absdiff_narrow(l12, rights[j])
-            out[j] += np.uint16(q0) + np.uint16(q1) + np.uint16(q2) + np.uint16(q3)
+            bq0 = np.uint8(
+                _absdiff_narrow(b0, rb[j + 12])
+                + _absdiff_narrow(b1, rb[j + 11])
+                + _absdiff_narrow(b2, rb[j + 10])
+                + _absdiff_narrow(b3, rb[j + 9])
+            )
+            bq1 = np.uint8(
+                _absdiff_narrow(b4, rb[j + 8])
+                + _absdiff_narrow(b5, rb[j + 7])
+                + _absdiff_narrow(b6, rb[j + 6])
+                + _absdiff_narrow(b7, rb[j + 5])
+            )
+            bq2 = np.uint8(
+                _absdiff_narrow(b8, rb[j + 4])
+                + _absdiff_narrow(b9, rb[j + 3])
+                + _absdiff_narrow(b10, rb[j + 2])
+                + _absdiff_narrow(b11, rb[j + 1])
+            )
+            q3 = np.uint8(_absdiff_narrow(a12, ra[j]) + _absdiff_narrow(b12, rb[j]))
+            out[j] += (
+                np.uint16(aq0)
+                + np.uint16(aq1)
+                + np.uint16(aq2)
+                + np.uint16(bq0)
+                + np.uint16(bq1)
+                + np.uint16(bq2)
+                + np.uint16(q3)
+            )
+        y += 2 * row_step
+    while y <= cy + 6:
+        la = left[y, x : x + 13]
+        a0 = la[0]
+        a1 = la[1]
+        a2 = la[2]
+        a3 = la[3]
+        a4 = la[4]
+        a5 = la[5]
+        a6 = la[6]
+        a7 = la[7]
+        a8 = la[8]
+        a9 = la[9]
+        a10 = la[10]
+        a11 = la[11]
+        a12 = la[12]
+        ra = right_rev[y, base : base + n + 12]
+        for j in range(n):
+            aq0 = np.uint8(
+                _absdiff_narrow(a0, ra[j + 12])
+                + _absdiff_narrow(a1, ra[j + 11])
+                + _absdiff_narrow(a2, ra[j + 10])
+                + _absdiff_narrow(a3, ra[j + 9])
+            )
+            aq1 = np.uint8(
+                _absdiff_narrow(a4, ra[j + 8])
+                + _absdiff_narrow(a5, ra[j + 7])
+                + _absdiff_narrow(a6, ra[j + 6])
+                + _absdiff_narrow(a7, ra[j + 5])
+            )
+            aq2 = np.uint8(
+                _absdiff_narrow(a8, ra[j + 4])
+                + _absdiff_narrow(a9, ra[j + 3])
+                + _absdiff_narrow(a10, ra[j + 2])
+                + _absdiff_narrow(a11, ra[j + 1])
+            )
+            out[j] += np.uint16(aq0) + np.uint16(aq1) + np.uint16(aq2) + np.uint16(_absdiff_narrow(a12, ra[j]))
+        y += row_step
 
 
 @njit(cache=True)
