@@ -334,3 +334,54 @@ def _xsobel(image, cap, out):
             # every operand int16 (numba widens mixed or negated ones to int64: a quarter of the lanes)
             g = np.int16(np.int16(column[x + 2] - column[x]) + c)
             row[x] = np.uint8(min(max(g, zero), top))
+
+
+# cv2.GaussianBlur(ksize 5, sigma 1) of uint8 in OpenCV's bit-exact fixed point: the taps in 8 fraction
+# bits, summed across then down, rounded once (found equal on random and the demo's images, tested)
+GAUSS5_TAPS = (14, 62, 104)
+
+
+@njit(cache=True)
+def _gauss5_sigma1(src, tmp, out):
+    """``out`` = cv2.GaussianBlur(src, (5, 5), 1.0) (BORDER_REFLECT_101), bit for bit: each row
+    filtered with the taps 14, 62, 104, 62, 14 into ``tmp`` (uint16: ≤ 255·256), the columns of
+    that in uint32, + 2^15 >> 16. H and W ≥ 5; half OpenCV's single-threaded time here. Each
+    operation cast to its width (numba would widen to int64: a quarter of the lanes); the loops
+    index slices from 0 (no negative-index test, which stops LLVM from vectorising)."""
+    u16 = np.uint16
+    u32 = np.uint32
+    height, width = src.shape
+    w1 = width - 1
+    for y in range(height):
+        s = src[y]
+        t = tmp[y]
+        a0 = s[0 : width - 4]
+        a1 = s[1 : width - 3]
+        a2 = s[2 : width - 2]
+        a3 = s[3:w1]
+        a4 = s[4:width]
+        inner = t[2 : width - 2]
+        for x in range(width - 4):
+            outer = u16(u16(a0[x]) + u16(a4[x]))
+            near = u16(u16(a1[x]) + u16(a3[x]))
+            inner[x] = u16(u16(u16(14) * outer) + u16(u16(62) * near) + u16(u16(104) * u16(a2[x])))
+        # the border columns, reflected: -1 -> 1, -2 -> 2, W -> W-2, W+1 -> W-3
+        t[0] = 28 * np.int64(s[2]) + 124 * np.int64(s[1]) + 104 * np.int64(s[0])
+        t[1] = 14 * (np.int64(s[1]) + s[3]) + 62 * (np.int64(s[0]) + s[2]) + 104 * np.int64(s[1])
+        t[w1] = 28 * np.int64(s[w1 - 2]) + 124 * np.int64(s[w1 - 1]) + 104 * np.int64(s[w1])
+        t[w1 - 1] = (
+            14 * (np.int64(s[w1 - 3]) + s[w1 - 1]) + 62 * (np.int64(s[w1 - 2]) + s[w1]) + 104 * np.int64(s[w1 - 1])
+        )
+    last = height - 1
+    for y in range(height):
+        r0 = tmp[y - 2 if y >= 2 else 2 - y]
+        r1 = tmp[y - 1 if y >= 1 else 1]
+        r2 = tmp[y]
+        r3 = tmp[y + 1 if y + 1 <= last else 2 * last - y - 1]
+        r4 = tmp[y + 2 if y + 2 <= last else 2 * last - y - 2]
+        o = out[y]
+        for x in range(width):
+            outer = u32(u32(r0[x]) + u32(r4[x]))
+            near = u32(u32(r1[x]) + u32(r3[x]))
+            v = u32(u32(u32(14) * outer) + u32(u32(62) * near) + u32(u32(104) * u32(r2[x])) + u32(32768))
+            o[x] = np.uint8(v >> u32(16))

@@ -13,7 +13,7 @@ import threading
 import cv2
 import numpy as np
 
-from service.stereo.kernels import _canny_core, _rank_padded, _xsobel
+from service.stereo.kernels import _canny_core, _gauss5_sigma1, _rank_padded, _xsobel
 
 COSTS = ("xsobel", "rank", "sad")
 # Canny's T_high is at least this Sobel magnitude (a 3-grey-level step; the 3×3 Sobel gains 4):
@@ -33,6 +33,7 @@ class _CannyWorkspace(threading.local):
     def get(self, shape):
         if shape != self.shape:
             self.blurred = np.empty(shape, np.uint8)
+            self.rows = np.empty(shape, np.uint16)  # the 5x5 Gaussian's row pass (`_gauss5_sigma1`)
             self.dx = np.empty(shape, np.int16)
             self.dy = np.empty(shape, np.int16)
             self.mag = np.empty(shape, np.int32)
@@ -75,7 +76,10 @@ def _canny_into(grey: np.ndarray, sigma: float, t_high: float) -> np.ndarray:
     """`canny_edges` into this thread's workspace (valid until the next call of the thread)."""
     ws = _CANNY_WS.get(grey.shape)
     size = 2 * int(np.ceil(2.0 * sigma)) + 1  # ±2σ (OpenCV's default for 8-bit is ±3σ: 2x the work)
-    cv2.GaussianBlur(grey, (size, size), sigma, dst=ws.blurred)
+    if size == 5 and sigma == 1.0 and min(grey.shape) >= 5:  # the default: OpenCV's result in half its time
+        _gauss5_sigma1(grey, ws.rows, ws.blurred)
+    else:
+        cv2.GaussianBlur(grey, (size, size), sigma, dst=ws.blurred)
     _canny_core(ws.blurred, t_high, CANNY_MIN_GRADIENT, ws.dx, ws.dy, ws.mag, ws.weak, ws.stack, ws.edges)
     return ws.edges
 

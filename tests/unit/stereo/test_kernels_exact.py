@@ -1,0 +1,95 @@
+"""The matcher's faster kernels give what the plain arithmetic gives (issue 20: half the matcher's
+CPU, single-pair results unchanged): the 5x5 Gaussian against cv2.GaussianBlur, the block SAD
+computed in whole 32-disparity chunks against numpy's sums, the minimum's pick against a plain
+scan (first minimum, second beyond ±1 px, the sub-pixel fit)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from service.stereo.kernels import _gauss5_sigma1
+from service.stereo.sad_kernels import D_CHUNK, _block_costs, _block_costs_narrow, _pick
+
+
+@pytest.mark.parametrize("shape", [(5, 5), (6, 7), (31, 17), (240, 320), (121, 163)])
+def test_the_gaussian_is_opencvs_bit_for_bit(shape):
+    rng = np.random.default_rng(shape[0] * 1000 + shape[1])
+    images = [
+        rng.integers(0, 256, shape, dtype=np.uint8),
+        np.where(rng.random(shape) < 0.5, 0, 255).astype(np.uint8),  # the extremes: no overflow
+        np.full(shape, 255, np.uint8),
+        cv2.GaussianBlur(rng.integers(0, 256, shape, dtype=np.uint8), (3, 3), 0),
+    ]
+    for image in images:
+        rows, out = np.empty(shape, np.uint16), np.empty(shape, np.uint8)
+        _gauss5_sigma1(image, rows, out)
+        assert np.array_equal(out, cv2.GaussianBlur(image, (5, 5), 1.0))
+
+
+def sad_reference(left, right, cx, cy, half, d0, d1, rows=None):
+    """SAD of the window at (cx, cy) (only its ``rows``, offsets from the top, if given) for d0..d1-1."""
+    rows = range(2 * half + 1) if rows is None else rows
+    sums = np.zeros(d1 - d0, np.int64)
+    for row in rows:
+        y = cy - half + row
+        for x in range(cx - half, cx + half + 1):
+            sums += np.abs(int(left[y, x]) - right[y, x - np.arange(d0, d1)].astype(np.int64))
+    return sums
+
+
+@pytest.mark.parametrize("narrow", [True, False])
+@pytest.mark.parametrize("half", [6, 4])
+def test_the_block_costs_in_whole_chunks_are_the_sads(narrow, half):
+    rng = np.random.default_rng(half)
+    height, width, reach = 40, 260, 200
+    top = 63 if narrow else 256
+    left = rng.integers(0, top, (height, width), dtype=np.uint8)
+    right = rng.integers(0, top, (height, width), dtype=np.uint8)
+    right_rev = np.zeros((height, width + reach + 4 + D_CHUNK), np.uint8)  # the matcher's workspace layout
+    right_rev[:, :width] = right[:, ::-1]
+    cx, cy = 240, 20
+    kernel = _block_costs_narrow if narrow else _block_costs
+    for d0, d1 in [(0, 1), (0, 31), (0, 32), (0, 33), (0, 159), (0, 160), (5, 21), (159, 200), (120, 200), (100, 171)]:
+        cost = np.full(reach + D_CHUNK, 7, np.uint16)
+        kernel(left, right_rev, cx, cy, half, d0, d1, cost)
+        assert np.array_equal(cost[d0:d1], sad_reference(left, right, cx, cy, half, d0, d1)), (d0, d1)
+        if d1 - d0 > 8:  # the sampled rows of the look past the range, added in two passes
+            kernel(left, right_rev, cx, cy, half, d0, d1, cost, 4)
+            kernel(left, right_rev, cx, cy, half, d0, d1, cost, 4, 2, False)
+            rows = sad_reference(left, right, cx, cy, half, d0, d1, range(0, 2 * half + 1, 2))
+            assert np.array_equal(cost[d0:d1], rows), (d0, d1)
+
+
+def pick_reference(cost, nd, uniqueness, subpixel):
+    view = [int(c) for c in cost[:nd]]
+    best_cost = min(view)
+    best = view.index(best_cost)
+    if best == nd - 1:
+        return np.inf
+    rest = [c for d, c in enumerate(view) if abs(d - best) > 1]
+    second = min(rest) if rest else np.inf
+    if second * 100.0 <= best_cost * (100.0 + uniqueness):
+        return np.nan
+    value = float(best)
+    if subpixel == 1 and 0 < best < nd - 1:
+        cm, cp = view[best - 1], view[best + 1]
+        slope = max(cm, cp) - best_cost
+        if slope > 0:
+            value += 0.5 * (cm - cp) / slope
+    return value
+
+
+@pytest.mark.parametrize("dtype", [np.uint16, np.uint32])
+def test_the_pick_is_the_first_minimum_of_a_plain_scan(dtype):
+    rng = np.random.default_rng(5)
+    for k in range(400):
+        nd = int(rng.choice([3, 4, 5, 17, 64, 159, 160, 300]))
+        cost = rng.integers(800, 1000 if k % 3 else 802, nd + 40).astype(dtype)  # ties in a third
+        if k % 2:
+            cost[rng.integers(0, nd, 2)] = rng.integers(100, 120)
+        if dtype == np.uint32 and k % 5 == 0:
+            cost[:nd] += np.uint32(200000)  # costs past 16 bits
+        got, want = _pick(cost, nd, 10.0, 1), pick_reference(cost, nd, 10.0, 1)
+        assert got == want or (np.isnan(got) and np.isnan(want)), (k, nd, got, want)
