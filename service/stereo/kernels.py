@@ -206,37 +206,47 @@ def _median_grid(grid, radius, threshold, out):
 
 @njit(cache=True)
 def _fill_grid(grid):
-    """Fill NaN blocks in place from the mean of valid 8-neighbours, ring by ring; False if none valid."""
+    """Fill NaN blocks in place from the mean of valid 8-neighbours, ring by ring; False if none valid.
+
+    Each ring reads the grid as the previous ring left it; only the blocks still missing are
+    visited (a list of them, shortened ring by ring: a ring of the whole grid, a grid copy each,
+    cost 3x this)."""
     nby, nbx = grid.shape
-    any_valid = False
+    todo = np.empty(nby * nbx, np.int64)  # flat indices of the NaN blocks
+    count = 0
     for by in range(nby):
         for bx in range(nbx):
-            if not np.isnan(grid[by, bx]):
-                any_valid = True
-    if not any_valid:
+            if np.isnan(grid[by, bx]):
+                todo[count] = by * nbx + bx
+                count += 1
+    if count == nby * nbx:
         return False
-    work = grid.copy()
-    while True:
-        missing = 0
-        for by in range(nby):
-            for bx in range(nbx):
-                if not np.isnan(grid[by, bx]):
-                    continue
-                total = 0.0
-                n = 0
-                for y in range(max(by - 1, 0), min(by + 2, nby)):
-                    for x in range(max(bx - 1, 0), min(bx + 2, nbx)):
-                        v = grid[y, x]
-                        if not np.isnan(v):
-                            total += v
-                            n += 1
-                if n > 0:
-                    work[by, bx] = total / n
-                else:
-                    missing += 1
-        grid[:, :] = work
-        if missing == 0:
-            return True
+    values = np.empty(count, np.float32)
+    filled = np.empty(count, np.bool_)
+    while count > 0:
+        for k in range(count):
+            by = todo[k] // nbx
+            bx = todo[k] - by * nbx
+            total = 0.0
+            n = 0
+            for y in range(max(by - 1, 0), min(by + 2, nby)):
+                for x in range(max(bx - 1, 0), min(bx + 2, nbx)):
+                    v = grid[y, x]
+                    if not np.isnan(v):
+                        total += v
+                        n += 1
+            filled[k] = n > 0
+            if n > 0:
+                values[k] = total / n
+        left = 0
+        for k in range(count):  # this ring's values in, the rest kept for the next ring
+            if filled[k]:
+                grid[todo[k] // nbx, todo[k] % nbx] = values[k]
+            else:
+                todo[left] = todo[k]
+                left += 1
+        count = left
+    return True
 
 
 @njit(cache=True)

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service.stereo.kernels import _gauss5_sigma1
+from service.stereo.kernels import _fill_grid, _gauss5_sigma1
 from service.stereo.sad_kernels import D_CHUNK, _block_costs, _block_costs_narrow, _pick
 
 
@@ -93,3 +93,36 @@ def test_the_pick_is_the_first_minimum_of_a_plain_scan(dtype):
             cost[:nd] += np.uint32(200000)  # costs past 16 bits
         got, want = _pick(cost, nd, 10.0, 1), pick_reference(cost, nd, 10.0, 1)
         assert got == want or (np.isnan(got) and np.isnan(want)), (k, nd, got, want)
+
+
+def fill_reference(grid):
+    """Ring by ring: every NaN block with a valid 8-neighbour takes their mean (float64 sum, in
+    row order), all of a ring from the grid the ring before left."""
+    grid = grid.copy()
+    if np.isnan(grid).all():
+        return None
+    while np.isnan(grid).any():
+        before = grid.copy()
+        for by, bx in zip(*np.nonzero(np.isnan(before))):
+            near = [float(v) for v in before[max(by - 1, 0) : by + 2, max(bx - 1, 0) : bx + 2].ravel()]
+            near = [v for v in near if not np.isnan(v)]
+            if near:
+                total = 0.0
+                for v in near:
+                    total += v
+                grid[by, bx] = np.float32(total / len(near))
+    return grid
+
+
+def test_the_grid_fill_visits_only_the_missing_blocks_and_fills_as_ring_by_ring():
+    rng = np.random.default_rng(11)
+    for k in range(300):
+        shape = tuple(int(n) for n in rng.integers(1, 25, 2))
+        grid = rng.normal(50.0, 20.0, shape).astype(np.float32)
+        grid[rng.random(shape) < rng.random()] = np.nan
+        if k % 10 == 0:
+            grid[:, : shape[1] // 2] = np.nan  # a wide unmatched strip: many rings
+        want = fill_reference(grid)
+        got = grid.copy()
+        assert _fill_grid(got) == (want is not None)
+        assert np.array_equal(got, grid if want is None else want, equal_nan=True), k
