@@ -1,13 +1,14 @@
 """Temporal CBMA alone: the matcher's CPU per pair on the demo's loop, with and without the state.
 
-    .venv/bin/python -m bench.bench_temporal [--frames 300] [--outputs]
+    .venv/bin/python -m bench.bench_temporal [--frames 300] [--outputs] [--lazy]
 
 The demo's rig (`service.daemon.assemble`, its 160-disparity search range) played by `SimSource`
 (its camera format: YUYV, the grey views its Y planes); the daemon's per-pair call of the matcher
 (`cbma_stages`, ``keep=False``, no refinement) timed by thread CPU on the same pairs, alternately
 single-pair and temporal (`service.stereo.temporal.TemporalState`); the SAD stage and the whole
-call; blocks per pair by how they were searched; blocks whose measured disparity differs by more
-than 1 px or in validity from the single-pair matcher. The rendered sequences (forward motion,
+call (``--lazy``: the daemon's own call, ``lazy=True``, the dense map not made); blocks per pair
+by how they were searched; blocks whose measured disparity differs by more than 1 px or in
+validity from the single-pair matcher. The rendered sequences (forward motion,
 turning, boards entering, a cut) against their true disparity are the tests'
 (tests/unit/stereo/test_temporal.py). StereoBM(13) 320×240/64 for scale, same run. ``--outputs``:
 the daemon's outputs on the same pairs with the switch off and on (`outputs`).
@@ -36,6 +37,7 @@ def main() -> int:
     parser.add_argument("--support", type=int, default=2, help="TemporalState(support=...)")
     parser.add_argument("--full-every", type=int, default=15, help="TemporalState(full_every=...)")
     parser.add_argument("--outputs", action="store_true", help="also the daemon's outputs, stereo.temporal off / on")
+    parser.add_argument("--lazy", action="store_true", help="lazy=True, the daemon's call (the dense map never read)")
     args = parser.parse_args()
     cv2.setNumThreads(1)
     parts = assemble(load_config(None, ["serial.url=loop://"], demo=True))
@@ -44,7 +46,7 @@ def main() -> int:
     source.close()
     pairs = [p.grey for p in stereo_pairs]
     proc = parts.processor()
-    hot = dict(max_disparity=proc.max_disparity, window=proc.window, keep=False, refine=False)
+    hot = dict(max_disparity=proc.max_disparity, window=proc.window, keep=False, refine=False, lazy=args.lazy)
     state = TemporalState(mostly=args.mostly, full_every=args.full_every, support=args.support)
     warm = TemporalState()
     for left, right in pairs[:3]:  # kernels loaded (the temporal ones from the second pair on)
