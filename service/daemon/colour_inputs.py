@@ -193,7 +193,7 @@ class ColourInputs:
                 all(m > ENTERING_MIN_SHIFT_PX for m in moves) or all(m < -ENTERING_MIN_SHIFT_PX for m in moves)
             ):
                 continue
-            step = float(np.median(moves))
+            step = _median(moves)
             reach = min(size, ENTERING_PX + math.ceil(2.0 * abs(step)))
             lo, hi = (0, reach) if step > 0 else (size - reach, size)  # moving right: new things on the left
             bands.append([lo, 0, hi, self.height] if axis == 0 else [0, lo, self.width, hi])
@@ -407,6 +407,14 @@ def _nearest(det: Detection, others) -> Detection | None:
                 best, dist = old, d
     reach = MAX_SHIFT_PX + 0.5 * max(det.bbox[2] - det.bbox[0], det.bbox[3] - det.bbox[1])
     return best if dist <= reach else None
+
+
+def _median(values) -> float:
+    """``np.median`` of a short list of floats, exactly (its mean of the two middle values), without
+    numpy's ~10 µs of dispatch."""
+    ordered = sorted(float(x) for x in values)
+    mid = len(ordered) // 2
+    return ordered[mid] if len(ordered) % 2 else (ordered[mid - 1] + ordered[mid]) / 2.0
 
 
 def merged(rects) -> list[tuple[int, int, int, int]]:

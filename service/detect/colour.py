@@ -26,6 +26,7 @@ numba kernels (`service.detect.kernels`); `warm_kernels` loads them before the f
 from __future__ import annotations
 
 import math
+import threading
 
 import cv2
 import numpy as np
@@ -33,6 +34,7 @@ import numpy as np
 from service.core.model import Detection
 from service.detect import chroma_kernels
 from service.detect import kernels as _kernels
+from service.detect import mask_kernels as _mask_kernels
 from service.detect.classes import DEFAULT_CLASSES, ORANGE_BGR, colour_mask
 
 # Balls up to this radius (px) get the sub-pixel circle refinement (see detect_colour).
@@ -213,6 +215,26 @@ def refine_circle(image: np.ndarray, u: float, v: float, r: float, *, blob=None)
     return fit
 
 
+_RNG_STATES: dict[int, dict] = {}  # np.random.default_rng(seed)'s initial state per seed
+_RNG_LOCAL = threading.local()
+
+
+def _seeded_rng(seed: int) -> np.random.Generator:
+    """A generator in the state of ``np.random.default_rng(seed)`` (its draws the same), without
+    its ~10 µs of seeding: the state is kept per seed and loaded into this thread's one generator
+    (valid until this thread's next call)."""
+    state = _RNG_STATES.get(seed)
+    if state is None:
+        if len(_RNG_STATES) > 4096:
+            _RNG_STATES.clear()
+        state = _RNG_STATES[seed] = np.random.default_rng(seed).bit_generator.state
+    rng = getattr(_RNG_LOCAL, "rng", None)
+    if rng is None:
+        rng = _RNG_LOCAL.rng = np.random.Generator(np.random.PCG64(0))
+    rng.bit_generator.state = state
+    return rng
+
+
 def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, max_count, n_px=None):
     """Balls in one colour blob: one circle, or several when balls touch or hide each other.
 
@@ -237,7 +259,7 @@ def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, ma
         return [(u, v, r, fill, bbox, mask)]
     inner = pts[(pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < width - 1) & (pts[:, 1] < height - 1)]
     r_min = max(2.0, math.sqrt(min_area / math.pi))
-    rng = np.random.default_rng(len(pts))  # deterministic per blob
+    rng = _seeded_rng(len(pts))  # deterministic per blob
     found = []
     for cu, cv_, cr, _ in _ransac_circles(
         inner, r_min=r_min, r_max=0.75 * max(blob.shape), max_count=max_count, rng=rng
@@ -378,7 +400,6 @@ def detect_colour(
     return detections
 
 
-_KERNEL3 = np.ones((3, 3), np.uint8)
 # Margin (px) around the mask's nonzero pixels inside which the opening and closing run: both
 # reach 1 px per step, so beyond 3 px the result is zero either way (see `_blob_contours`).
 _MORPH_PAD = 4
@@ -386,13 +407,14 @@ _MORPH_PAD = 4
 
 def _blob_contours(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> tuple:
     """Outer contours (image coordinates; ``mask``'s pixel (0, 0) at ``origin`` there) of ``mask``
-    after a 3×3 opening and closing.
+    (uint8, 0 or 255: `colour_mask`'s) after a 3×3 opening and closing.
 
     One opening pixel removes salt noise from JPEG chroma; a closing joins a ball split by its
     specular highlight (desaturated) into one blob. Both run on the bbox of the mask's nonzero
     pixels grown by `_MORPH_PAD` only: the opening never grows the mask and the closing grows it
     by at most 1 px before it erodes, so the pixels the crop leaves out are zero either way and
     the contours are those of the whole-image operations (tests/unit/detect/test_detect_kernels.py checks).
+    The opening and closing are one compiled call (`mask_kernels.open_close`: OpenCV's, bit for bit).
     """
     bx, by, bw, bh = cv2.boundingRect(mask)
     if bw == 0 or bh == 0:
@@ -400,8 +422,7 @@ def _blob_contours(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> tuple:
     height, width = mask.shape
     x0, y0 = max(0, bx - _MORPH_PAD), max(0, by - _MORPH_PAD)
     x1, y1 = min(width, bx + bw + _MORPH_PAD), min(height, by + bh + _MORPH_PAD)
-    sub = cv2.morphologyEx(mask[y0:y1, x0:x1], cv2.MORPH_OPEN, _KERNEL3)
-    sub = cv2.morphologyEx(sub, cv2.MORPH_CLOSE, _KERNEL3)
+    sub = _mask_kernels.open_close(mask, x0, y0, x1, y1)  # OpenCV's MORPH_OPEN then MORPH_CLOSE, exactly
     offset = (x0 + origin[0], y0 + origin[1])
     contours, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=offset)
     return contours

@@ -297,3 +297,12 @@ def test_kernels_take_contour_and_mask_types_as_given():
 def test_fit_circle_refuses_points_that_are_not_n_by_2(points):
     with pytest.raises(ValueError, match="N×2"):
         detect.fit_circle(points)
+
+
+def test_seeded_rng_draws_as_default_rng():
+    """The RANSAC split's generator (`colour._seeded_rng`, a cached state) draws what
+    ``np.random.default_rng(seed)`` draws, seed after seed and again."""
+    for seed in (12, 480, 12, 7, 480):
+        expected, got = np.random.default_rng(seed), detect._seeded_rng(seed)
+        for n in (160, 97, 12):
+            np.testing.assert_array_equal(got.integers(0, n, size=(64, 3)), expected.integers(0, n, size=(64, 3)))
