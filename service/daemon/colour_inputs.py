@@ -146,7 +146,7 @@ class ColourInputs:
         windows = merged(rects)
         view = self._interpolated(left, yuyv, windows)
         for x0, y0, x1, y1 in windows:
-            cv2.cvtColor(view[y0:y1, x0:x1], cv2.COLOR_BGR2HSV, dst=hsv[y0:y1, x0:x1])
+            hsv_into(view, hsv, x0, y0, x1, y1)
         again = detect_mod.detect_colour(view, self.classes, hsv=hsv, windows=windows)
         tracked = [(d.label, tuple(r)) for d, r in zip(found, rects)]
         return again if self._sure(again, windows, tracked) else found
@@ -229,7 +229,7 @@ class ColourInputs:
         if buf is None or buf.shape != left.shape:
             buf = self._left_hsv_buf = np.empty_like(left)
         for x0, y0, x1, y1 in windows:
-            cv2.cvtColor(left[y0:y1, x0:x1], cv2.COLOR_BGR2HSV, dst=buf[y0:y1, x0:x1])
+            hsv_into(left, buf, x0, y0, x1, y1)
         return buf
 
     # -- the fusion inputs ---------------------------------------------------------------------
@@ -377,8 +377,20 @@ class ColourInputs:
         for c0, lo, c1, hi in merged([r for r in rects if r[2] > r[0] and r[3] > r[1]]):
             if view is not right:
                 chroma_kernels.yuyv_to_bgr_interpolated(self._right_yuyv, c0, lo, c1, hi, view)
-            cv2.cvtColor(view[lo:hi, c0:c1], cv2.COLOR_BGR2HSV, dst=buf[lo:hi, c0:c1])
+            hsv_into(view, buf, c0, lo, c1, hi)
         return buf
+
+
+def hsv_into(bgr: np.ndarray, hsv: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> None:
+    """``hsv[y0:y1, x0:x1]`` = OpenCV's HSV of ``bgr[y0:y1, x0:x1]``, converted as one row.
+
+    OpenCV's BGR→HSV costs ~0.25 µs a row on top of its pixels when the rows are narrow (a 40 px
+    wide band of 240 rows: 62 µs in place, 15 µs as a contiguous copy of one row and back); the
+    result is the same, pixel for pixel (the conversion is per pixel)."""
+    if x1 <= x0 or y1 <= y0:
+        return
+    block = np.ascontiguousarray(bgr[y0:y1, x0:x1])
+    hsv[y0:y1, x0:x1] = cv2.cvtColor(block.reshape(1, -1, 3), cv2.COLOR_BGR2HSV).reshape(block.shape)
 
 
 def delivered_yuyv(pair, left: np.ndarray, right: np.ndarray):

@@ -18,7 +18,7 @@ import pytest
 from service.core.config import load_config
 from service.core.model import StereoPair
 from service.daemon.assemble import assemble
-from service.daemon.colour_inputs import ColourInputs, merged
+from service.daemon.colour_inputs import ColourInputs, hsv_into, merged
 from service.daemon.processor import FrameProcessor
 from service.detect import colour as detect_mod
 from tests.support import daemon_scenes as scenes
@@ -256,3 +256,19 @@ def test_when_the_view_pans_a_ball_entering_from_the_side_it_brings_in_is_found_
         counts.append(len(found))
     assert counts[0] == 1 and counts[-1] == 2
     assert colour.passes["full"] == 1 and colour.passes["windowed"] == 7, colour.passes  # B found in the band
+
+
+def test_hsv_into_equals_opencv_in_the_rectangle_only():
+    """`colour_inputs.hsv_into` (one-row conversion of a copy) writes OpenCV's HSV of the rectangle
+    and nothing else: narrow bands, windows, one pixel, an empty rectangle."""
+    rng = np.random.default_rng(4)
+    bgr = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    expected = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+    rects = ((0, 0, 40, 240), (280, 0, 320, 240), (17, 33, 150, 161), (5, 5, 6, 6), (0, 0, 320, 240), (9, 9, 9, 20))
+    for x0, y0, x1, y1 in rects:
+        out = np.full_like(bgr, 7)
+        hsv_into(bgr, out, x0, y0, x1, y1)
+        np.testing.assert_array_equal(out[y0:y1, x0:x1], expected[y0:y1, x0:x1])
+        outside = np.ones(bgr.shape[:2], bool)
+        outside[y0:y1, x0:x1] = False
+        assert (out[outside] == 7).all()
