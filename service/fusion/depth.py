@@ -14,6 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
+from service.fusion.kernels import band_counts
 from service.fusion.regression import DistanceRegression
 
 __all__ = [
@@ -191,6 +192,18 @@ def _clip_roi(roi: Sequence, shape: tuple[int, int]) -> tuple:
 _MODE_CANDIDATES = 2048
 
 
+def _sorted_median(a: np.ndarray, *, scalar: bool = False):
+    """``np.median`` of a sorted 1-D array, without its partition and checks (~15 µs a call): the
+    middle value, or the mean of the two middle ones in the array's dtype, exactly as np.median
+    computes it; NaN when empty. A float, or with ``scalar`` the array's scalar type."""
+    n = a.size
+    if n == 0:
+        return a.dtype.type(np.nan) if scalar else math.nan
+    m = n // 2
+    value = a[m] if n % 2 else (a[m - 1] + a[m]) / 2
+    return value if scalar else float(value)
+
+
 def _band(d: float | np.ndarray, abs_tol_px: float, rel_tol: float):
     return np.maximum(abs_tol_px, rel_tol * d)
 
@@ -281,7 +294,7 @@ def measure_roi(
 
     patch = disparity[y0:y1, x0:x1]
     n_roi = patch.size
-    too_close_fraction = float(np.count_nonzero(np.isposinf(patch))) / n_roi
+    too_close_fraction = float(np.count_nonzero(patch == np.inf)) / n_roi
     with np.errstate(invalid="ignore"):
         ok = np.isfinite(patch) & (patch > 0)
     if measured_mask is not None:
@@ -300,28 +313,28 @@ def measure_roi(
     # evenly spaced order statistics of a large ROI — the band is far wider than their spacing)
     candidates = values[:: max(1, values.size // _MODE_CANDIDATES)]
     half = _band(candidates, abs_tol_px, rel_tol)
-    counts = np.searchsorted(values, candidates + half, side="right") - np.searchsorted(
-        values, candidates - half, side="left"
-    )
+    counts = band_counts(values, candidates - half, candidates + half)
     best = np.flatnonzero(counts == counts.max())
-    centre = float(np.median(candidates[best]))  # several equal modes: their middle (plateau centre)
+    centre = _sorted_median(candidates[best])  # several equal modes: their middle (plateau centre)
     for _ in range(3):
         h = float(_band(centre, abs_tol_px, rel_tol))
         lo, hi = np.searchsorted(values, centre - h, side="left"), np.searchsorted(values, centre + h, side="right")
-        new_centre = float(np.median(values[lo:hi]))
+        new_centre = _sorted_median(values[lo:hi])
         if new_centre == centre:
             break
         centre = new_centre
     h = float(_band(centre, abs_tol_px, rel_tol))
     lo, hi = np.searchsorted(values, centre - h, side="left"), np.searchsorted(values, centre + h, side="right")
     inliers = values[lo:hi]
-    estimate = float(np.median(inliers))
-    spread = float(1.4826 * np.median(np.abs(inliers - estimate)))
+    estimate = _sorted_median(inliers)
+    deviations = np.abs(inliers - estimate)
+    deviations.sort()
+    spread = float(1.4826 * _sorted_median(deviations, scalar=True))
     inlier_fraction = inliers.size / n_roi
     if too_close_fraction >= inlier_fraction:
         return RoiMeasurement(nan, nan, nan, 0.0, valid_fraction, nan, inlier_fraction, too_close_fraction)
     sharpness = 1.0 / (1.0 + (spread / (0.5 * h)) ** 2)
-    confidence = float(np.clip(inlier_fraction * sharpness, 0.0, 1.0))
+    confidence = min(max(float(inlier_fraction * sharpness), 0.0), 1.0)
 
     if regression is not None:
         depth = float(regression.predict(estimate))

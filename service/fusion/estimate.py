@@ -39,7 +39,7 @@ import numpy as np
 
 from service.core.geometry import RigGeometry
 from service.core.model import Detection, ObjectEstimate
-from service.fusion.kernels import floor_table_distance, pick_minimum, rim_costs
+from service.fusion.kernels import band_counts, floor_table_distance, pick_minimum, rim_costs
 
 # Expected errors (defaults; see the module docstring).
 SIGMA_D_RIM_PX = 0.2  # rim match disparity error, px (sub-pixel SAD on a silhouette)
@@ -187,11 +187,14 @@ def _check_hsv_pair(left_hsv: np.ndarray, right_hsv: np.ndarray) -> None:
 
 
 def warm_kernels(table=None) -> None:
-    """Load (or compile, once) the compiled kernels now, not on the first ball: the rim match's
-    and, given the floor table, its point lookup (for the table's own array types)."""
+    """Load (or compile, once) the compiled kernels now, not on the first ball: the rim match's,
+    `depth.measure_roi`'s band counts and, given the floor table, its point lookup (for the
+    table's own array types)."""
     hsv = np.zeros((8, 8, 3), np.uint8)
     luts = np.zeros((1, 3, 256), np.uint8)
     pick_minimum(rim_costs(hsv, hsv, luts, 0, 4, 4, 8, 0, 4))
+    values = np.zeros(3, np.float32)
+    band_counts(values, values[:1], values[:1])
     if table is not None:
         table_distances(table, [0.0], [0.0])
 

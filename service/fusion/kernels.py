@@ -8,6 +8,7 @@
 - `pick_minimum`: the sub-pixel minimum and the match quality of a cost curve (the rules of
   `fusion.rim_disparity`).
 - `floor_table_distance`: one point of a floor table (`fusion.table_distances`' fast path).
+- `band_counts`: how many sorted values each band holds (`depth.measure_roi`'s mode search).
 
 Kept apart from fusion.py so that editing fusion.py does not invalidate numba's on-disk cache.
 """
@@ -162,3 +163,27 @@ def floor_table_distance(forward, lateral, valid, u, v):
     if not (math.isfinite(f) and math.isfinite(lat)):
         return np.nan
     return math.hypot(f, lat)
+
+
+@njit(cache=True)
+def band_counts(values, lo, hi):
+    """int64 counts[k] = #{i: lo[k] <= values[i] <= hi[k]} of sorted ``values``: exactly
+    ``searchsorted(values, hi, "right") - searchsorted(values, lo, "left")``, each bound found by
+    walking from the previous key's (a few steps for sorted keys, any order correct)."""
+    n = values.size
+    out = np.empty(lo.size, np.int64)
+    i = 0
+    j = 0
+    for k in range(lo.size):
+        a = lo[k]
+        while i < n and values[i] < a:
+            i += 1
+        while i > 0 and values[i - 1] >= a:
+            i -= 1
+        b = hi[k]
+        while j < n and values[j] <= b:
+            j += 1
+        while j > 0 and values[j - 1] > b:
+            j -= 1
+        out[k] = j - i
+    return out
