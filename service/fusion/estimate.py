@@ -356,6 +356,21 @@ def _clip01(x: float) -> float:
     return x if x != x else (0.0 if x < 0.0 else 1.0 if x > 1.0 else x)
 
 
+def _sphere_depth(z_outline: float, inputs: ObjectInputs, focal_px: float) -> float:
+    """A ball's centre depth (cm) from the depth ``z_outline`` = f·B/d of its outline's disparity.
+
+    A sphere's outline in a pinhole image is an ellipse centred at f·(X, Y)·Z/(Z² - R²) (centre
+    (X, Y, Z), radius R), not at its centre's image f·(X, Y)/Z: the outlines' disparity is
+    f·B·Z/(Z² - R²), so f·B/d = Z - R²/Z (1 % short at 10 radii), while (u - cx)·(f·B/d)/f is X
+    exactly. Z solves Z² - z·Z - R² = 0; without a known radius R²/(Z² - R²) is the silhouette's
+    (r/f)² (r its image radius: detect_colour's contact_v - v), Z = z·(1 + (r/f)²)."""
+    radius = inputs.radius_cm
+    if radius is not None and radius > 0:
+        return 0.5 * (z_outline + math.sqrt(z_outline * z_outline + 4.0 * float(radius) ** 2))
+    r_px = float(inputs.detection.contact_v) - float(inputs.detection.v)
+    return z_outline * (1.0 + (r_px / focal_px) ** 2) if r_px > 0 else z_outline
+
+
 def _stereo_position(
     inputs: ObjectInputs,
     u: float,
@@ -381,6 +396,8 @@ def _stereo_position(
         return math.nan, math.inf, math.nan, math.nan, math.nan
     z = focal_px * baseline_cm / d
     x_cam, y_cam = (u - cx) * z / focal_px, (v - cy) * z / focal_px
+    if inputs.kind == "ball":
+        z = _sphere_depth(z, inputs, focal_px)  # x, y above are already the centre's (see `_sphere_depth`)
     range_cm = math.sqrt(x_cam * x_cam + y_cam * y_cam + z * z)
     sigma_z = z * z * inputs.sigma_d_px / (focal_px * baseline_cm)
     if geometry is not None:
@@ -416,6 +433,19 @@ def _contact_point(
     if radius is None:
         return None
     centre = geometry.plane_point_at(u, v, float(radius))
+    # the outline's centre (u, v) lies off the centre's image by the factor Z²/(Z² - R²) (see
+    # `_sphere_depth`): the ray through the image point c + (1 - R²/Z²)(u - c) instead, Z the
+    # camera depth of the centre found so far (twice: the factor is within 1e-4 then)
+    for _ in range(2):
+        if centre is None:
+            return None
+        z_cam = geometry.world_to_pixel_point(*centre)[2]
+        if not z_cam > radius:
+            break
+        k = 1.0 - (radius / z_cam) ** 2
+        centre = geometry.plane_point_at(
+            geometry.cx + k * (u - geometry.cx), geometry.cy + k * (v - geometry.cy), radius
+        )
     if centre is None:
         return None
     return (centre[0], centre[1], 0.0)

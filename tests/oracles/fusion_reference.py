@@ -123,6 +123,13 @@ def estimate_object_reference(
     if math.isfinite(d) and d > 0:
         z = focal_px * baseline_cm / d
         cam = np.array([(u - cx) * z / focal_px, (v - cy) * z / focal_px, z])
+        if inputs.kind == "ball":
+            # the outlines' disparity gives z = Z - R²/Z (centre depth Z); x, y are the centre's
+            if inputs.radius_cm is not None and inputs.radius_cm > 0:
+                z = float(np.roots([1.0, -z, -(float(inputs.radius_cm) ** 2)]).max())
+            elif det.contact_v > det.v:
+                z = z * (1.0 + ((det.contact_v - det.v) / focal_px) ** 2)
+            cam[2] = z
         range_cm = float(np.linalg.norm(cam))
         sigma_z = z * z * inputs.sigma_d_px / (focal_px * baseline_cm)
         if geometry is not None:
@@ -148,6 +155,16 @@ def estimate_object_reference(
                     radius = range_cm * r_px / focal_px
             if radius is not None:
                 centre = geometry.plane_point(u, v, float(radius))
+                for _ in range(2):  # the ray through the centre's image, not the outline's centre
+                    if not np.all(np.isfinite(centre)):
+                        break
+                    z_cam = float(geometry.world_to_pixel(centre)[2])
+                    if not z_cam > radius:
+                        break
+                    k = 1.0 - (radius / z_cam) ** 2
+                    centre = geometry.plane_point(
+                        geometry.cx + k * (u - geometry.cx), geometry.cy + k * (v - geometry.cy), float(radius)
+                    )
                 if np.all(np.isfinite(centre)):
                     contact = np.array([centre[0], centre[1], 0.0])
         else:
