@@ -17,11 +17,13 @@ Distances of one object
   ball has: the ball's ROI is block-matched between the two rectified views on its colour
   membership image (soft 0..1: 1 inside the colour class, 0 outside, so the rim is the ROI's one
   edge and the textured background cannot pull the match), SSD over the disparity range,
-  parabolic sub-pixel minimum. The disparity is that of the sphere's centre (both silhouettes are
-  centred on its projections), so z = f·B/d is the centre's depth. Other objects use the CBMA map's
+  parabolic sub-pixel minimum. The outlines are ellipses centred at f·(X, Y)·Z/(Z² − R²), not at
+  the centre's images, so f·B/d = Z − R²/Z: the centre's depth Z solves Z² − (f·B/d)·Z − R² = 0
+  (`_sphere_depth`; 1 % at ten radii, the demo's near balls). Other objects use the CBMA map's
   robust ROI disparity (`service.fusion.depth.measure_roi`). Expected error σ_z = z²·σ_d/(f·B).
 - **table**: the floor contact point's pixel looked up in the floor table. A ball's contact point
-  is the floor point below its centre: the ray through the circle's centre meets the plane
+  is the floor point below its centre: the ray through the centre's image (the outline's centre
+  moved towards the principal point by 1 − R²/Z²) meets the plane
   Z = radius at the centre, the contact point is straight below, and it is projected back into the
   image. The table holds only for points on the floor inside its field; its expected error is
   |∂D/∂v|·σ_v (σ_v the contact row's uncertainty) plus the table's own relative error.
@@ -416,7 +418,7 @@ def _contact_point(
 ) -> tuple[float, float, float] | None:
     """The object's floor contact point, world (X, Y, 0) cm; None when it cannot be placed.
 
-    A ball's is the floor point below its centre (the ray through the circle's centre meets the
+    A ball's is the floor point below its centre (the ray through the centre's image meets the
     plane Z = radius; a radius not given comes from the stereo range and the silhouette's
     angular radius); any other object's is the ray through its contact row meeting the floor.
     """
