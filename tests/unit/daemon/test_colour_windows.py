@@ -236,7 +236,9 @@ def test_interpolated_chroma_lowers_the_demos_distance_error_over_its_loop():
         for w, p in ways.items():
             errors[w] += _errors(p.process(pair), pair.truth)
     assert len(errors[False]) == len(errors[True]) == 1200
-    # measured: median 0.664 → 0.604 %, p90 1.57 → 1.49 % (a 90-pair stretch alone can go either way)
+    # measured: median 0.466 → 0.106 %, p90 1.14 → 1.05 % (before the balls' centre depth from their
+    # outlines, 0.664 → 0.604 %; a 90-pair stretch alone can go either way)
+    assert np.median(errors[False]) <= 0.006  # issue 20: the demo's error median ≤ 0.6 % (chroma off)
     assert np.median(errors[True]) < np.median(errors[False]) - 0.0004
     assert np.percentile(errors[True], 90) < np.percentile(errors[False], 90)
 
@@ -272,3 +274,37 @@ def test_hsv_into_equals_opencv_in_the_rectangle_only():
         outside = np.ones(bgr.shape[:2], bool)
         outside[y0:y1, x0:x1] = False
         assert (out[outside] == 7).all()
+
+
+def test_rim_matches_read_the_right_views_hsv_only_where_converted():
+    """The right view's HSV is converted lazily, per rim search (`ColourInputs._right_strip`): every
+    rim match equals `fusion.rim_disparity` on both whole views' HSV, near and whole searches."""
+    from service.daemon import colour_inputs
+
+    pairs, processor = _demo_yuyv_pairs(60)
+    proc = processor(8, False)
+    whole = {}
+    calls = []
+    rim_disparity = colour_inputs.fusion.rim_disparity
+
+    def checked(left_hsv, right_hsv, det, klass, **kw):
+        got = rim_disparity(left_hsv, right_hsv, det, klass, **kw)
+        expected = rim_disparity(whole["left"], whole["right"], det, klass, **kw)
+        calls.append(kw)
+        np.testing.assert_array_equal(np.array(got), np.array(expected))
+        return got
+
+    inputs = proc.colour.inputs
+
+    def watched(left, right, *args, **kwargs):
+        whole["left"], whole["right"] = cv2.cvtColor(left, cv2.COLOR_BGR2HSV), cv2.cvtColor(right, cv2.COLOR_BGR2HSV)
+        return inputs(left, right, *args, **kwargs)
+
+    proc.colour.inputs = watched
+    colour_inputs.fusion.rim_disparity = checked
+    try:
+        for pair in pairs:
+            proc.process(pair)
+    finally:
+        colour_inputs.fusion.rim_disparity = rim_disparity
+    assert len(calls) >= 110 and proc.colour.rim_searches["near"] >= 60 and proc.colour.rim_searches["whole"] >= 10
