@@ -28,8 +28,8 @@ every pair, exactly as before windows existed. A windowed pass also searches eac
 (`fusion.rim_disparity`) first near its track's disparity in the previous pair (± `RIM_NEAR_PX`
 and `RIM_NEAR_FRACTION` of it), the ball's whole range only when the minimum is not inside that.
 
-The right view's HSV is converted only in the rectangles the balls' rim matches read, the near
-search's first (`ColourInputs._right_strip`); the left view's, in a windowed pass, only in the windows (both
+The right view's HSV is converted only in the rectangle the balls' epipolar strips cover
+(`ColourInputs._right_hsv`); the left view's, in a windowed pass, only in the windows (both
 buffers are reused: stale elsewhere, read only there).
 """
 
@@ -89,8 +89,6 @@ class ColourInputs:
         self._right_hsv_buf = self._left_hsv_buf = None
         self._left_bgr_buf = self._right_bgr_buf = None  # the views with interpolated chroma (chroma on)
         self._right_yuyv = None  # the right view's YUYV array this pair (chroma on), else None
-        self._right_view = self._right_bgr = None  # the view the right HSV is converted from; the pair's
-        self._right_done: list[tuple[int, int, int, int]] = []  # rectangles converted this pair
         self.reset()
 
     def reset(self) -> None:
@@ -267,7 +265,7 @@ class ColourInputs:
             else None
             for det in dets
         ]
-        right_hsv = self._right_hsv(right) if any(r is not None for r in ranges) else None
+        right_hsv = self._right_hsv(right, dets, ranges) if any(r is not None for r in ranges) else None
         inputs: list[fusion.ObjectInputs] = []
         rims = []
         for det, search in zip(dets, ranges):
@@ -313,13 +311,11 @@ class ColourInputs:
             near_lo, near_hi = max(lo, int(before - reach)), min(hi, int(math.ceil(before + reach)) + 1)
             if near_hi - near_lo < hi - lo:
                 near = dict(min_disparity=near_lo, max_disparity=near_hi)
-                self._right_strip(det, near_lo, near_hi)
                 d, _ = fusion.rim_disparity(left_hsv, right_hsv, det, klass, **near)
                 if math.isfinite(d):
                     self.rim_searches["near"] += 1
                     return d
         self.rim_searches["whole"] += 1
-        self._right_strip(det, lo, hi)
         d, _ = fusion.rim_disparity(left_hsv, right_hsv, det, klass, min_disparity=lo, max_disparity=hi)
         return d
 
@@ -353,10 +349,23 @@ class ColourInputs:
                     return max(0, int(d / 1.35) - 1), min(top, int(math.ceil(d * 1.35)) + 2)
         return 0, top
 
-    def _right_hsv(self, right: np.ndarray) -> np.ndarray:
-        """The right view's HSV buffer for this pair, converted later only where the balls' rim
-        matches read (`_right_strip`); elsewhere stale. A buffer reused every pair: valid until
-        the next call."""
+    def _right_hsv(self, right: np.ndarray, dets: list[Detection], ranges) -> np.ndarray:
+        """HSV of the right view, converted only in the rectangles the balls' epipolar strips read
+        (per ball: its bbox's rows plus `fusion.rim_disparity`'s margin; the columns its strip
+        reads over its disparity range, plus the margin; overlapping ones merged); elsewhere stale.
+        ``ranges``: (min, max) disparity per detection, None for non-balls. A buffer reused every
+        pair: valid until the next call."""
+        margin = 4  # rim_disparity's margin_px (3) + 1
+        # rim_disparity reads right columns x0 - d_hi + 1 .. x1 - d_lo, d_lo = max(0, min - 1), d_hi <= max
+        rects = [
+            [
+                max(0, int(b[0]) - margin - int(r[1])),
+                max(0, int(b[1]) - margin),
+                min(self.width, int(b[2]) + margin - max(0, int(r[0]) - 1)),
+                min(self.height, int(b[3]) + margin),
+            ]
+            for b, r in ((d.bbox, r) for d, r in zip(dets, ranges) if r is not None)
+        ]
         buf = self._right_hsv_buf
         if buf is None or buf.shape != right.shape:
             buf = self._right_hsv_buf = np.empty_like(right)
@@ -365,29 +374,11 @@ class ColourInputs:
             if self._right_bgr_buf is None or self._right_bgr_buf.shape != right.shape:
                 self._right_bgr_buf = np.empty_like(right)
             view = self._right_bgr_buf
-        self._right_view, self._right_done = view, []
-        self._right_bgr = right
+        for c0, lo, c1, hi in merged([r for r in rects if r[2] > r[0] and r[3] > r[1]]):
+            if view is not right:
+                chroma_kernels.yuyv_to_bgr_interpolated(self._right_yuyv, c0, lo, c1, hi, view)
+            hsv_into(view, buf, c0, lo, c1, hi)
         return buf
-
-    def _right_strip(self, det: Detection, lo: int, hi: int) -> None:
-        """Convert the right view's HSV (`_right_hsv`'s buffer) where `fusion.rim_disparity` reads
-        for ``det`` over disparities ``lo`` .. ``hi`` - 1: the bbox's rows plus its margin, the
-        columns its strip reads plus the margin; nothing when a rectangle converted this pair
-        holds it (a near search first, the ball's whole range only if that fails)."""
-        margin = 4  # rim_disparity's margin_px (3) + 1
-        b = det.bbox
-        # rim_disparity reads right columns x0 - d_hi + 1 .. x1 - d_lo, d_lo = max(0, min - 1), d_hi <= max
-        c0, r0 = max(0, int(b[0]) - margin - int(hi)), max(0, int(b[1]) - margin)
-        c1, r1 = min(self.width, int(b[2]) + margin - max(0, int(lo) - 1)), min(self.height, int(b[3]) + margin)
-        if c1 <= c0 or r1 <= r0:
-            return
-        if any(d[0] <= c0 and d[1] <= r0 and c1 <= d[2] and r1 <= d[3] for d in self._right_done):
-            return
-        view = self._right_view
-        if view is not self._right_bgr:
-            chroma_kernels.yuyv_to_bgr_interpolated(self._right_yuyv, c0, r0, c1, r1, view)
-        hsv_into(view, self._right_hsv_buf, c0, r0, c1, r1)
-        self._right_done.append((c0, r0, c1, r1))
 
 
 def hsv_into(bgr: np.ndarray, hsv: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> None:
