@@ -17,11 +17,13 @@ Distances of one object
   ball has: the ball's ROI is block-matched between the two rectified views on its colour
   membership image (soft 0..1: 1 inside the colour class, 0 outside, so the rim is the ROI's one
   edge and the textured background cannot pull the match), SSD over the disparity range,
-  parabolic sub-pixel minimum. The disparity is that of the sphere's centre (both silhouettes are
-  centred on its projections), so z = f·B/d is the centre's depth. Other objects use the CBMA map's
+  parabolic sub-pixel minimum. The outlines are ellipses centred at f·(X, Y)·Z/(Z² − R²), not at
+  the centre's images, so f·B/d = Z − R²/Z: the centre's depth Z solves Z² − (f·B/d)·Z − R² = 0
+  (`_sphere_depth`; 1 % at ten radii, the demo's near balls). Other objects use the CBMA map's
   robust ROI disparity (`service.fusion.depth.measure_roi`). Expected error σ_z = z²·σ_d/(f·B).
 - **table**: the floor contact point's pixel looked up in the floor table. A ball's contact point
-  is the floor point below its centre: the ray through the circle's centre meets the plane
+  is the floor point below its centre: the ray through the centre's image (the outline's centre
+  moved towards the principal point by 1 − R²/Z²) meets the plane
   Z = radius at the centre, the contact point is straight below, and it is projected back into the
   image. The table holds only for points on the floor inside its field; its expected error is
   |∂D/∂v|·σ_v (σ_v the contact row's uncertainty) plus the table's own relative error.
@@ -39,7 +41,7 @@ import numpy as np
 
 from service.core.geometry import RigGeometry
 from service.core.model import Detection, ObjectEstimate
-from service.fusion.kernels import floor_table_distance, pick_minimum, rim_costs
+from service.fusion.kernels import band_counts, floor_table_distance, pick_minimum, rim_costs
 
 # Expected errors (defaults; see the module docstring).
 SIGMA_D_RIM_PX = 0.2  # rim match disparity error, px (sub-pixel SAD on a silhouette)
@@ -187,11 +189,14 @@ def _check_hsv_pair(left_hsv: np.ndarray, right_hsv: np.ndarray) -> None:
 
 
 def warm_kernels(table=None) -> None:
-    """Load (or compile, once) the compiled kernels now, not on the first ball: the rim match's
-    and, given the floor table, its point lookup (for the table's own array types)."""
+    """Load (or compile, once) the compiled kernels now, not on the first ball: the rim match's,
+    `depth.measure_roi`'s band counts and, given the floor table, its point lookup (for the
+    table's own array types)."""
     hsv = np.zeros((8, 8, 3), np.uint8)
     luts = np.zeros((1, 3, 256), np.uint8)
     pick_minimum(rim_costs(hsv, hsv, luts, 0, 4, 4, 8, 0, 4))
+    values = np.zeros(3, np.float32)
+    band_counts(values, values[:1], values[:1])
     if table is not None:
         table_distances(table, [0.0], [0.0])
 
@@ -353,6 +358,21 @@ def _clip01(x: float) -> float:
     return x if x != x else (0.0 if x < 0.0 else 1.0 if x > 1.0 else x)
 
 
+def _sphere_depth(z_outline: float, inputs: ObjectInputs, focal_px: float) -> float:
+    """A ball's centre depth (cm) from the depth ``z_outline`` = f·B/d of its outline's disparity.
+
+    A sphere's outline in a pinhole image is an ellipse centred at f·(X, Y)·Z/(Z² - R²) (centre
+    (X, Y, Z), radius R), not at its centre's image f·(X, Y)/Z: the outlines' disparity is
+    f·B·Z/(Z² - R²), so f·B/d = Z - R²/Z (1 % short at 10 radii), while (u - cx)·(f·B/d)/f is X
+    exactly. Z solves Z² - z·Z - R² = 0; without a known radius R²/(Z² - R²) is the silhouette's
+    (r/f)² (r its image radius: detect_colour's contact_v - v), Z = z·(1 + (r/f)²)."""
+    radius = inputs.radius_cm
+    if radius is not None and radius > 0:
+        return 0.5 * (z_outline + math.sqrt(z_outline * z_outline + 4.0 * float(radius) ** 2))
+    r_px = float(inputs.detection.contact_v) - float(inputs.detection.v)
+    return z_outline * (1.0 + (r_px / focal_px) ** 2) if r_px > 0 else z_outline
+
+
 def _stereo_position(
     inputs: ObjectInputs,
     u: float,
@@ -378,6 +398,8 @@ def _stereo_position(
         return math.nan, math.inf, math.nan, math.nan, math.nan
     z = focal_px * baseline_cm / d
     x_cam, y_cam = (u - cx) * z / focal_px, (v - cy) * z / focal_px
+    if inputs.kind == "ball":
+        z = _sphere_depth(z, inputs, focal_px)  # x, y above are already the centre's (see `_sphere_depth`)
     range_cm = math.sqrt(x_cam * x_cam + y_cam * y_cam + z * z)
     sigma_z = z * z * inputs.sigma_d_px / (focal_px * baseline_cm)
     if geometry is not None:
@@ -396,7 +418,7 @@ def _contact_point(
 ) -> tuple[float, float, float] | None:
     """The object's floor contact point, world (X, Y, 0) cm; None when it cannot be placed.
 
-    A ball's is the floor point below its centre (the ray through the circle's centre meets the
+    A ball's is the floor point below its centre (the ray through the centre's image meets the
     plane Z = radius; a radius not given comes from the stereo range and the silhouette's
     angular radius); any other object's is the ray through its contact row meeting the floor.
     """
@@ -413,6 +435,19 @@ def _contact_point(
     if radius is None:
         return None
     centre = geometry.plane_point_at(u, v, float(radius))
+    # the outline's centre (u, v) lies off the centre's image by the factor Z²/(Z² - R²) (see
+    # `_sphere_depth`): the ray through the image point c + (1 - R²/Z²)(u - c) instead, Z the
+    # camera depth of the centre found so far (twice: the factor is within 1e-4 then)
+    for _ in range(2):
+        if centre is None:
+            return None
+        z_cam = geometry.world_to_pixel_point(*centre)[2]
+        if not z_cam > radius:
+            break
+        k = 1.0 - (radius / z_cam) ** 2
+        centre = geometry.plane_point_at(
+            geometry.cx + k * (u - geometry.cx), geometry.cy + k * (v - geometry.cy), radius
+        )
     if centre is None:
         return None
     return (centre[0], centre[1], 0.0)
