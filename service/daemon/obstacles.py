@@ -93,12 +93,9 @@ def too_close_cells(
     """
     if not near.any():
         return np.empty(0, np.int64), np.empty(0, np.int64)
-    height, width = shape
     rows, cols = np.nonzero(near)
     if geometry is not None:
-        v = np.clip(half + rows * step, 0, height - 1)
-        u = np.clip(half + cols * step, 0, width - 1)
-        keep = ~(floor_disparity_at(geometry, u, v) >= max_disparity - 2)
+        keep = ~_floor_too_near(geometry, near.shape, step, half, shape, max_disparity)[rows, cols]
         rows, cols = rows[keep], cols[keep]
     if rows.size < TOO_CLOSE_MIN_CELLS:
         return np.empty(0, np.int64), np.empty(0, np.int64)
@@ -107,6 +104,29 @@ def too_close_cells(
     _, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=8)
     keep = stats[labels[rows, cols], cv2.CC_STAT_AREA] >= TOO_CLOSE_MIN_CELLS
     return rows[keep].astype(np.int64), cols[keep].astype(np.int64)
+
+
+# the last floor's `_floor_too_near` table: (geometry, its layout, the table); one floor is in use
+# at a time and it changes seldom (a fixed one never), so per pair the check is one lookup
+_FLOOR_NEAR: list = [None]
+
+
+def _floor_too_near(
+    geometry: RigGeometry, grid_shape: tuple[int, int], step: int, half: int, shape: tuple[int, int], max_disparity: int
+) -> np.ndarray:
+    """Bool block grid: the cells whose centre (clipped to the image) the bare floor holds at the end
+    of the search range or nearer (`floor_disparity_at` ≥ ``max_disparity - 2``), cached per floor."""
+    key = (tuple(grid_shape), int(step), int(half), tuple(shape), int(max_disparity))
+    cached = _FLOOR_NEAR[0]
+    if cached is not None and cached[0] is geometry and cached[1] == key:
+        return cached[2]
+    height, width = shape
+    rows, cols = np.indices(grid_shape).reshape(2, -1)
+    v = np.clip(half + rows * step, 0, height - 1)
+    u = np.clip(half + cols * step, 0, width - 1)
+    table = (floor_disparity_at(geometry, u, v) >= max_disparity - 2).reshape(grid_shape)
+    _FLOOR_NEAR[0] = (geometry, key, table)
+    return table
 
 
 def floor_disparity_at(geometry: RigGeometry, u, v) -> np.ndarray:
