@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from service.core.geometry import rig_orientation
-from service.stereo.motion_kernels import gauss_newton_shift
+from service.stereo.motion_kernels import gauss_newton_shift, reduce_blocks
 
 __all__ = [
     "MotionEstimate",
@@ -82,8 +82,11 @@ def reduce_view(grey: np.ndarray, scale: int) -> np.ndarray:
         return grey.astype(np.float32)
     if scale < 4 or scale & (scale - 1):
         return cv2.resize(grey[: h * scale, : w * scale], (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
-    # 4, 8, …: exact float halvings (OpenCV's 2×2 area path, ~2× faster than its 4×4 one on uint8),
-    # then rounded half to even as that one rounds: the same values (its 2×2 one rounds half up)
+    # 4, 8, …: the block means rounded half to even, as OpenCV's 4×4 area path on uint8 rounds
+    # (every partial sum exact in float32, so exact halvings give the same values); for uint8 in
+    # one compiled pass (`reduce_blocks`: no float32 copy of the view)
+    if grey.dtype == np.uint8:
+        return reduce_blocks(grey, scale)
     view = grey[: h * scale, : w * scale].astype(np.float32)
     while scale > 1:
         view = cv2.resize(view, (view.shape[1] // 2, view.shape[0] // 2), interpolation=cv2.INTER_AREA)
@@ -135,6 +138,7 @@ def warm_kernels() -> None:
     """Load the compiled kernel (numba's cache) now rather than on the first skewed pair."""
     view = np.zeros((8, 8), np.float32)
     gauss_newton_shift(view, view, view, 0.0, 0.0, 1, 0.0)
+    reduce_blocks(np.zeros((32, 32), np.uint8), 4)
 
 
 class ImageMotion:

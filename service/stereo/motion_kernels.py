@@ -117,3 +117,27 @@ def gauss_newton_shift(previous, current, window, dx, dy, steps, tol):
         if last_step < tol:
             break
     return dx, dy, match, last_step, residual
+
+
+@njit(cache=True)
+def reduce_blocks(grey, scale):
+    """``grey`` (H×W uint8) averaged over ``scale``×``scale`` blocks (a power of two) and rounded
+    half to even, float32 (H//scale × W//scale): `motion.reduce_view`'s exact halvings (every
+    partial sum and the quotient are exact in float32, so the order of the sums does not matter)
+    in one pass over the view, without its float32 copy."""
+    h, w = grey.shape[0] // scale, grey.shape[1] // scale
+    out = np.empty((h, w), np.float32)
+    row = np.empty(w * scale, np.int32)
+    inv = 1.0 / (scale * scale)
+    for y in range(h):
+        row[:] = 0
+        for dy in range(scale):
+            src = grey[y * scale + dy]
+            for x in range(w * scale):
+                row[x] += src[x]
+        for x in range(w):
+            s = 0
+            for dx in range(scale):
+                s += row[x * scale + dx]
+            out[y, x] = np.rint(s * inv)
+    return out
