@@ -358,13 +358,19 @@ def scan(
     ``spans_rad``); None: each point in its own bearing's sector."""
     near_bearings = None
     spans = None  # a block was measured over its whole window
-    if labels is not None and points.u.size:
-        spans = (
-            bearings_at(geometry, points.u - 0.5 * step, points.v),
-            bearings_at(geometry, points.u + 0.5 * step, points.v),
+    n, rows, cols = points.u.size if labels is not None else 0, near_cells[0], near_cells[1]
+    if n or rows.size:  # the spans' two ends and the too-close cells: the bearings in one call
+        u, v = points.u, points.v
+        ends_u, ends_v = ((u - 0.5 * step, u + 0.5 * step), (v, v)) if n else ((), ())
+        bearings = bearings_at(
+            geometry,
+            np.concatenate((*ends_u, half + cols * step), dtype=np.float64),
+            np.concatenate((*ends_v, half + rows * step), dtype=np.float64),
         )
-    if near_cells[0].size:
-        near_bearings = bearings_at(geometry, half + near_cells[1] * step, half + near_cells[0] * step)
+        if n:
+            spans = (bearings[:n], bearings[n : 2 * n])
+        if rows.size:
+            near_bearings = bearings[2 * n :]
     return sectors.sector_scan(
         points.X,
         points.Y,
