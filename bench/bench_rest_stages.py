@@ -125,15 +125,15 @@ def main() -> int:
     daemon.source = Source()
     timers.time_loop(daemon.source)
     daemon.run(install_signals=False)
-    seconds, bm_s = min(runs, key=lambda run: run[0]["process"] / run[1])  # the least loaded pass
+    seconds, bm_s = min(runs, key=lambda run: run[0]["FrameProcessor.process"] / run[1])  # the least loaded pass
     rows = dict(seconds)
-    rows["REST"] = seconds["process"] - seconds["matcher"] - seconds["ColourInputs.inputs"]
-    rows["publish (loop - process)"] = seconds["loop"] - seconds["process"]
+    rows["REST"] = seconds["FrameProcessor.process"] - seconds["matcher"] - seconds["ColourInputs.inputs"]
+    rows["publish (loop - process)"] = seconds["loop"] - seconds["FrameProcessor.process"]
     print(f"{len(runs)} passes of {n} pairs, the best; StereoBM(13) {1e3 * bm_s:.3f} ms")
-    for key in ("loop", "process", "matcher", "ColourInputs.inputs", "REST", "publish (loop - process)"):
+    for key in ("loop", "FrameProcessor.process", "matcher", "ColourInputs.inputs", "REST", "publish (loop - process)"):
         print(f"  {key:34s} {1e3 * rows[key] / n:6.3f} ms/pair  {rows[key] / n / bm_s:6.3f} × StereoBM")
     for key, value in sorted(seconds.items(), key=lambda kv: -kv[1]):
-        if key in ("loop", "process", "matcher", "ColourInputs.inputs"):
+        if key in ("loop", "FrameProcessor.process", "matcher", "ColourInputs.inputs"):
             continue
         print(f"    {key:32s} {1e3 * value / n:6.3f} ms/pair  {value / n / bm_s:6.3f} × StereoBM")
     os._exit(0)  # zenoh's runtime can take seconds to tear down

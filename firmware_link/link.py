@@ -3,7 +3,10 @@
 One reader thread owns the connection (open, read, decode, reconnect with backoff); one
 writer thread drains a bounded queue of ready frames through one locked write path.  The
 callers' ``send_*`` methods only encode and enqueue: they never block on the port, and when
-the port is slower than the data the oldest queued frame is dropped and counted.
+the port is slower than the data the oldest queued frame is dropped and counted.  On a posix
+port (opened non-blocking) the caller's thread writes the queue itself when nothing is in
+flight, without blocking (what the port does not take at once stays queued for the writer
+thread): no thread wake-up a frame; `SerialLink.batch` sends a pair's frames in one write.
 
 Inbound controller frames can change nothing but the stream selection: a ping is answered
 with a pong, a select sets which of objects / sectors are streamed; anything else (unknown
@@ -13,7 +16,12 @@ types, bad CRCs, broken frames, replayed or out-of-order seq) is counted and dro
 from __future__ import annotations
 
 import collections
+import contextlib
+import errno
+import fcntl
 import logging
+import os
+import select
 import threading
 import time
 from typing import Callable, Sequence
@@ -40,6 +48,18 @@ def line_load(frames_per_s: float, frame_len: int, baud: int, *, bits_per_byte: 
     30 * 65 = 1950 bytes/s of 11520, a load of 0.17.
     """
     return frames_per_s * frame_len * bits_per_byte / baud
+
+
+def _nonblocking_fd(port) -> int | None:
+    """The file descriptor of a posix port opened non-blocking (pyserial's `serial.Serial` on
+    posix), which the callers may write without blocking; None for any other port."""
+    fd = getattr(port, "fd", None)
+    if not isinstance(port, serial.Serial) or not isinstance(fd, int) or fd < 0:
+        return None
+    try:
+        return fd if fcntl.fcntl(fd, fcntl.F_GETFL) & os.O_NONBLOCK else None
+    except OSError:
+        return None
 
 
 class SerialLink:
@@ -108,6 +128,10 @@ class SerialLink:
         self._queue: collections.deque[bytes] = collections.deque()
         self._write_lock = threading.Lock()  # the one path to port.write (and port swaps)
         self._port: serial.SerialBase | None = None
+        self._direct_fd: int | None = None  # the port's fd when the callers may write it (posix, non-blocking)
+        self._inflight = False  # the writer thread took frames it has not written yet
+        self._partial = False  # the queue's head is the rest of a frame partly written
+        self._batching = 0  # `batch` blocks open: frames wait for its end
         self._stop = threading.Event()
         self._write_failed = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -277,13 +301,63 @@ class SerialLink:
             self._seq = (self._seq + 1) & 0xFFFF
             self._push(frame)
 
+    @contextlib.contextmanager
+    def batch(self):
+        """Frames sent inside the block go out together when it ends, in one write (a pair's
+        objects and sectors: one wake-up of the port's reader, not two)."""
+        with self._lock:
+            self._batching += 1
+        try:
+            yield self
+        finally:
+            with self._lock:
+                self._batching -= 1
+                if not self._batching and self._queue:
+                    self._send_queued()
+
     def _push(self, frame: bytes) -> None:
         # under self._lock
         if len(self._queue) >= self.queue_frames:
-            self._queue.popleft()
-            self._counts["frames_dropped"] += 1
+            if not self._partial:
+                self._queue.popleft()
+                self._counts["frames_dropped"] += 1
+            elif len(self._queue) > 1:  # never the rest of a frame partly written: the next one
+                del self._queue[1]
+                self._counts["frames_dropped"] += 1
         self._queue.append(frame)
-        self._queue_ready.notify_all()
+        if not self._batching:
+            self._send_queued()
+
+    def _send_queued(self) -> None:
+        """Under self._lock: write the queue from this thread when the port takes bytes without
+        blocking and nothing is in flight (whatever it does not take stays queued), else wake the
+        writer thread."""
+        fd = self._direct_fd
+        if fd is not None and not self._inflight and self._write_lock.acquire(blocking=False):
+            try:
+                if self._direct_fd == fd and self._port is not None:
+                    self._write_direct(fd)
+            finally:
+                self._write_lock.release()
+        if self._queue:
+            self._queue_ready.notify_all()
+
+    def _write_direct(self, fd: int) -> None:
+        # under self._lock and self._write_lock
+        data = self._queue[0] if len(self._queue) == 1 else b"".join(self._queue)
+        try:
+            written = os.write(fd, data)
+        except OSError as exc:
+            if exc.errno not in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
+                self._direct_fd = None  # the writer thread meets the error and reconnects
+            return
+        self._counts["bytes_sent"] += written
+        while self._queue and written >= len(self._queue[0]):
+            written -= len(self._queue.popleft())
+            self._counts["frames_sent"] += 1
+        self._partial = written > 0
+        if written:
+            self._queue[0] = self._queue[0][written:]
 
     def _set_state(self, state: str) -> None:
         with self._lock:
@@ -335,8 +409,11 @@ class SerialLink:
         self._decoder.reset()
         self._window.reset()
         self._write_failed.clear()
+        direct_fd = _nonblocking_fd(port)
         with self._write_lock, self._lock:
             self._port = port
+            self._direct_fd = direct_fd
+            self._partial = False
             self._selection = fr.SELECT_ALL
         self._ever_connected = True
         self._set_state("connected")
@@ -352,8 +429,10 @@ class SerialLink:
         with self._write_lock:
             with self._lock:
                 self._port = None
+                self._direct_fd = None
                 self._counts["frames_discarded"] += len(self._queue)
                 self._queue.clear()
+                self._partial = False
             try:
                 port.close()
             except (OSError, serial.SerialException):
@@ -425,6 +504,17 @@ class SerialLink:
                 self._selection = packet.payload[0] & fr.SELECT_ALL
             log.info("serial %s: controller selected streams 0x%02x", self.url, self._selection)
 
+    def _writable(self, port) -> bool:
+        """Wait until a non-blocking posix port takes bytes (False: its write was cancelled,
+        `close`): pyserial's write spins on a full port without looking at its cancel pipe, and
+        the callers' own writes (`_send_queued`) may have filled it. Other ports: True."""
+        fd = _nonblocking_fd(port)
+        abort = getattr(port, "pipe_abort_write_r", None)
+        if fd is None or not isinstance(abort, int):
+            return True
+        cancelled, _, _ = select.select([abort], [fd], [], None)
+        return not cancelled
+
     def _run_writer(self) -> None:
         while True:
             with self._lock:
@@ -437,26 +527,36 @@ class SerialLink:
                 # wake-up and one write per pair cost half of two
                 frames = list(self._queue)
                 self._queue.clear()
+                self._partial = False
+                self._inflight = True  # the callers' writes wait until these are out
                 self._queue_ready.notify_all()  # close() waits for an empty queue
-            with self._write_lock:
-                port = self._port
-                if port is None:
-                    with self._lock:
-                        self._counts["frames_discarded"] += len(frames)
-                    continue
-                data = frames[0] if len(frames) == 1 else b"".join(frames)
-                try:
-                    port.write(data)
-                except Exception as exc:  # SerialException, OSError, or a URL handler's own
-                    with self._lock:
-                        self._counts["frames_dropped"] += len(frames)
-                    self._note_error(f"write {self.url}: {exc}")
-                    self._write_failed.set()
-                    try:  # wake the reader now (it reconnects), not at its read timeout
-                        getattr(port, "cancel_read", lambda: None)()
-                    except Exception:  # best effort: the reader's timeout catches it anyway
-                        pass
-                    continue
-            with self._lock:
-                self._counts["frames_sent"] += len(frames)
-                self._counts["bytes_sent"] += len(data)
+            try:
+                with self._write_lock:
+                    port = self._port
+                    if port is None:
+                        with self._lock:
+                            self._counts["frames_discarded"] += len(frames)
+                        continue
+                    data = frames[0] if len(frames) == 1 else b"".join(frames)
+                    if not self._writable(port):
+                        with self._lock:
+                            self._counts["frames_dropped"] += len(frames)
+                        continue
+                    try:
+                        port.write(data)
+                    except Exception as exc:  # SerialException, OSError, or a URL handler's own
+                        with self._lock:
+                            self._counts["frames_dropped"] += len(frames)
+                        self._note_error(f"write {self.url}: {exc}")
+                        self._write_failed.set()
+                        try:  # wake the reader now (it reconnects), not at its read timeout
+                            getattr(port, "cancel_read", lambda: None)()
+                        except Exception:  # best effort: the reader's timeout catches it anyway
+                            pass
+                        continue
+                with self._lock:
+                    self._counts["frames_sent"] += len(frames)
+                    self._counts["bytes_sent"] += len(data)
+            finally:
+                with self._lock:
+                    self._inflight = False

@@ -325,11 +325,13 @@ class Daemon:
         self.outputs.frame(seq, pair, result)
         if self.link is not None and self.outputs.mavlink is None:
             t_ms = (pair.mono_ns // 1_000_000) & 0xFFFFFFFF
-            self.link.send_objects(messages.serial_objects(result.estimates, self.processor.class_ids), t_ms)
-            if scan is not None:
-                self.link.send_sectors(
-                    *messages.serial_sectors(scan.first_bearing_rad, scan.step_rad, scan.distances_cm.tolist()), t_ms
-                )
+            with self.link.batch():  # the pair's frames in one write
+                self.link.send_objects(messages.serial_objects(result.estimates, self.processor.class_ids), t_ms)
+                if scan is not None:
+                    self.link.send_sectors(
+                        *messages.serial_sectors(scan.first_bearing_rad, scan.step_rad, scan.distances_cm.tolist()),
+                        t_ms,
+                    )
 
     # -- status -----------------------------------------------------------------------------
 

@@ -131,6 +131,30 @@ def _stream_at_30_fps(port, link):
     )
 
 
+def test_a_pair_goes_out_from_the_callers_thread_in_one_write(port, link_on):
+    """On a posix port the caller writes what the port takes at once: the frame is sent when
+    ``send_*`` returns (no writer thread woken); in a `batch` the pair's frames wait for its end,
+    then go out together, in order."""
+    link = link_on()
+    assert port.wait_for(lambda: link.state == "connected", 2.0)
+    before = link.stats()["frames_sent"]
+    link.send_heartbeat(fr.STATE_OK, 300, 0, 1)
+    assert link.stats()["frames_sent"] == before + 1 and link.stats()["queue_depth"] == 0
+    for k in range(20):
+        with link.batch():
+            link.send_objects(WIDEST_OBJECTS, 100 + k)
+            link.send_sectors(-3000, 400, [1000 + k] * 16, 100 + k)
+            inside = link.stats()
+            assert inside["queue_depth"] == 2 and inside["frames_sent"] == before + 1 + 2 * k
+        assert link.stats()["frames_sent"] == before + 3 + 2 * k and link.stats()["queue_depth"] == 0
+    assert port.wait_for(lambda: len(port.packets()) == 41, 2.0)
+    packets = port.packets()
+    assert port.decoder.bad == 0
+    assert [p.type for p in packets[1:]] == [fr.TYPE_OBJECTS, fr.TYPE_SECTORS] * 20
+    assert _seqs(packets) == sorted(_seqs(packets)) and packets[-1].t_ms == 119
+    assert packets[-1].payload[2] == [1019] * 16
+
+
 def test_ping_gets_pong_with_the_token(port, link_on):
     link = link_on()
     link.send_heartbeat(fr.STATE_OK, 300, 0, 1)
