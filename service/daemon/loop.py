@@ -243,6 +243,8 @@ class Daemon:
         next_status_s = time.monotonic()
         period_s = 1.0 / float(self.config.status_hz)
         max_skew_ns = int(self.config.cameras.max_skew_ms * 1e6)
+        # no rate-limited watchdog: WATCHDOG=1 after every pair, when a service manager listens
+        watchdog_each_pair = notifier.period_s is None and systemd.listening(env=self.env)
         try:
             while not self._stop.is_set():
                 now_s = time.monotonic()
@@ -267,7 +269,7 @@ class Daemon:
                 self._handle(pair)
                 if notifier.period_s is not None:
                     notifier.ping()
-                else:
+                elif watchdog_each_pair:
                     systemd.watchdog(env=self.env)
                 if first and self.counts["frames"] == 1:
                     # the first pair is through: say so now (healthy), not up to a second later

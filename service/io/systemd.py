@@ -51,6 +51,11 @@ def notify(state: str, *, env: Mapping[str, str] | None = None) -> bool:
     return True
 
 
+def listening(*, env: Mapping[str, str] | None = None) -> bool:
+    """Whether a service manager listens (``NOTIFY_SOCKET`` names a socket `notify` can send to)."""
+    return _address(os.environ if env is None else env) is not None
+
+
 def ready(*, env: Mapping[str, str] | None = None) -> bool:
     """``READY=1``: cameras, Zenoh and serial are up."""
     return notify("READY=1", env=env)
