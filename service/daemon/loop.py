@@ -243,6 +243,8 @@ class Daemon:
         next_status_s = time.monotonic()
         period_s = 1.0 / float(self.config.status_hz)
         max_skew_ns = int(self.config.cameras.max_skew_ms * 1e6)
+        # no rate-limited watchdog: WATCHDOG=1 after every pair, when a service manager listens
+        watchdog_each_pair = notifier.period_s is None and systemd.listening(env=self.env)
         try:
             while not self._stop.is_set():
                 now_s = time.monotonic()
@@ -267,7 +269,7 @@ class Daemon:
                 self._handle(pair)
                 if notifier.period_s is not None:
                     notifier.ping()
-                else:
+                elif watchdog_each_pair:
                     systemd.watchdog(env=self.env)
                 if first and self.counts["frames"] == 1:
                     # the first pair is through: say so now (healthy), not up to a second later
@@ -325,11 +327,13 @@ class Daemon:
         self.outputs.frame(seq, pair, result)
         if self.link is not None and self.outputs.mavlink is None:
             t_ms = (pair.mono_ns // 1_000_000) & 0xFFFFFFFF
-            self.link.send_objects(messages.serial_objects(result.estimates, self.processor.class_ids), t_ms)
-            if scan is not None:
-                self.link.send_sectors(
-                    *messages.serial_sectors(scan.first_bearing_rad, scan.step_rad, scan.distances_cm.tolist()), t_ms
-                )
+            with self.link.batch():  # the pair's frames in one write
+                self.link.send_objects(messages.serial_objects(result.estimates, self.processor.class_ids), t_ms)
+                if scan is not None:
+                    self.link.send_sectors(
+                        *messages.serial_sectors(scan.first_bearing_rad, scan.step_rad, scan.distances_cm.tolist()),
+                        t_ms,
+                    )
 
     # -- status -----------------------------------------------------------------------------
 
