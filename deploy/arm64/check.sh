@@ -8,7 +8,7 @@
 #    (user-mode emulation, no binfmt_misc, no chroot privileges needed);
 # 2. copies this checkout into it (/root/ranging) and installs it the way the README says
 #    (`make venv`: python3 -m venv .venv, pip install -e '.[test]'; wheels from PyPI);
-# 3. runs there: `ranging evaluate --windows 13` (its figures compared with the same command on
+# 3. runs there: `ranging evaluate --windows 13 tests/data/middlebury` (its figures compared with the same command on
 #    this host), `ranging serve --demo` for 60 s watched by `ranging listen` (objects must arrive),
 #    and the matcher's and the wire formats' unit tests.
 #
@@ -147,8 +147,11 @@ tests_pid=$!
 trap 'kill $tests_pid 2>/dev/null' EXIT
 
 # -- 3a. evaluate, against the host ------------------------------------------------------------
-step "ranging evaluate --windows 13 --json in the root, and the same on this host"
-watch_run "$LOG_DIR/evaluate-arm64.err" guest sh -c "cd $GUEST_DIR && .venv/bin/ranging evaluate --windows 13 --json >/root/evaluate.json" ||
+# The same scenes on both sides: the vendored ones (the host alone may also see ../shared's,
+# which the root has not: evaluate's default would then compare different scene sets).
+EVAL_SCENES=tests/data/middlebury
+step "ranging evaluate --windows 13 --json $EVAL_SCENES in the root, and the same on this host"
+watch_run "$LOG_DIR/evaluate-arm64.err" guest sh -c "cd $GUEST_DIR && .venv/bin/ranging evaluate --windows 13 --json $EVAL_SCENES >/root/evaluate.json" ||
     fail "ranging evaluate failed in the arm64 root; see $LOG_DIR/evaluate-arm64.err"
 cp "$ROOT/root/evaluate.json" "$LOG_DIR/evaluate-arm64.json"
 HOST_PYTHON="${HOST_PYTHON:-$REPO/.venv/bin/python}"
@@ -156,7 +159,7 @@ if [ ! -x "$HOST_PYTHON" ]; then
     echo "no $HOST_PYTHON: make venv on the host first"
     make -C "$REPO" venv >"$LOG_DIR/host-install.log" 2>&1 || fail "make venv on the host failed; see $LOG_DIR/host-install.log"
 fi
-(cd "$REPO" && "$HOST_PYTHON" -m service evaluate --windows 13 --json) >"$LOG_DIR/evaluate-host.json" \
+(cd "$REPO" && "$HOST_PYTHON" -m service evaluate --windows 13 --json $EVAL_SCENES) >"$LOG_DIR/evaluate-host.json" \
     2>"$LOG_DIR/evaluate-host.err" || fail "ranging evaluate failed on the host; see $LOG_DIR/evaluate-host.err"
 "$HOST_PYTHON" - "$LOG_DIR/evaluate-host.json" "$LOG_DIR/evaluate-arm64.json" <<'EOF' || fail "evaluate: the arm64 figures differ from the host's (above)"
 import json, sys
