@@ -210,7 +210,25 @@ def render_case(
     webcam: dict | None = None,
     right_exposure: Exposure | None = None,
 ):
-    """Render and degrade one case; returns (left, right, roi, row_offset).
+    """Render and degrade one case; returns (left, right, roi, row_offset). Each case is rendered
+    once and kept between runs (tests/support/scene_cache.py; the same bytes as `_render_case`).
+    """
+    from tests.support import scene_cache
+
+    options = dict(strip=strip, contrast=contrast, webcam=webcam, right_exposure=right_exposure)
+    code = ("bench.depth_boards",)
+    return scene_cache.cached("board case", (case, options), lambda: _render_case(case, **options), code=code)
+
+
+def _render_case(
+    case: BoardCase,
+    *,
+    strip: bool = False,
+    contrast: float = 0.45,
+    webcam: dict | None = None,
+    right_exposure: Exposure | None = None,
+):
+    """Render and degrade one case (`render_case`).
 
     With ``strip`` only ``STRIP_ROWS`` rows around the ROI are rendered (top on a JPEG block
     boundary); ``roi`` is in the rendered image's coordinates and ``row_offset`` is the first

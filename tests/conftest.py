@@ -34,6 +34,14 @@ def pytest_configure(config):
         evaluation.SHARED_MIDDLEBURY = SHARED_DATA / "middlebury"
 
 
+def pytest_sessionfinish(session):
+    """The rendered scenes' cache (tests/support/scene_cache.py) drops what no run used for a week."""
+    if not hasattr(session.config, "workerinput"):  # once, in the controller (or a run without xdist)
+        from tests.support import scene_cache
+
+        scene_cache.prune()
+
+
 def pytest_collection_modifyitems(items):
     """A module whose tests share a module-scoped fixture (a rendered scene, a built library, a
     running service) runs on one xdist worker, so that the fixture is made once, not once a worker.

@@ -13,6 +13,7 @@ textures are `service.sim.textures`.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Protocol, Sequence
@@ -143,7 +144,6 @@ class TexturedPlane:
     texel_cm: float = 0.25
     colour_bgr: tuple[float, float, float] = (128.0, 128.0, 128.0)
     contrast: float = 0.45
-    _tex: np.ndarray = field(init=False, repr=False)
     _axis_v: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -164,19 +164,22 @@ class TexturedPlane:
             size = (float(self.size_cm[0]), float(self.size_cm[1]))
             if not all(math.isfinite(s) and s > 0 for s in size):
                 raise ValueError(f"size_cm must be two positive numbers or None, got {self.size_cm!r}")
-        if self.texture is not None:
-            tex = _as_bgr_texture(self.texture)
-        elif size is None:
-            tex = procedural_texture((1024, 1024), seed=self.seed, colour_bgr=self.colour_bgr, contrast=self.contrast)
-        else:
-            shape = (max(4, math.ceil(size[1] / self.texel_cm)), max(4, math.ceil(size[0] / self.texel_cm)))
-            tex = procedural_texture(shape, seed=self.seed, colour_bgr=self.colour_bgr, contrast=self.contrast)
+        if self.texture is not None:  # checked now; a procedural texture is made when first shaded
+            object.__setattr__(self, "_tex", _as_bgr_texture(self.texture))
         object.__setattr__(self, "centre_cm", centre)
         object.__setattr__(self, "normal", normal)
         object.__setattr__(self, "axis_u", axis_u)
         object.__setattr__(self, "size_cm", size)
         object.__setattr__(self, "_axis_v", np.cross(normal, axis_u))
-        object.__setattr__(self, "_tex", tex)
+
+    @functools.cached_property
+    def _tex(self) -> np.ndarray:
+        """The procedural texture (cached and shared: read-only), made at the first use."""
+        size = self.size_cm
+        shape = (1024, 1024)
+        if size is not None:
+            shape = (max(4, math.ceil(size[1] / self.texel_cm)), max(4, math.ceil(size[0] / self.texel_cm)))
+        return procedural_texture(shape, seed=self.seed, colour_bgr=self.colour_bgr, contrast=self.contrast)
 
     def corners_cm(self) -> np.ndarray:
         """(4, 3) world corners (top-left, top-right, bottom-right, bottom-left), cm."""
@@ -378,7 +381,6 @@ class Floor:
     contrast: float = 0.3
     texel_cm: float = 0.5
     ribbon: Ribbon | None = None
-    _tex: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.style not in ("carpet", "wood"):
@@ -389,10 +391,13 @@ class Floor:
         if colour is None:
             colour = (78.0, 118.0, 88.0) if self.style == "carpet" else (130.0, 158.0, 178.0)  # pale oak, S ~ 0.27
         object.__setattr__(self, "colour_bgr", tuple(float(c) for c in colour))
-        tex = procedural_texture(
+
+    @functools.cached_property
+    def _tex(self) -> np.ndarray:
+        """The tiled texture (cached and shared: read-only), made when the floor is first shaded."""
+        return procedural_texture(
             (1024, 1024), seed=self.seed, kind=self.style, colour_bgr=self.colour_bgr, contrast=self.contrast
         )
-        object.__setattr__(self, "_tex", tex)
 
     def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         if origin[2] <= 0:

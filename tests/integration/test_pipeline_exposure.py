@@ -21,6 +21,7 @@ from service.sim import render
 from service.sim.degrade import apply_exposure, degrade_webcam, random_exposure
 from service.wire import messages
 from tests.support import daemon_scenes as scenes
+from tests.support import scene_cache
 
 pytestmark = pytest.mark.slow
 
@@ -54,8 +55,8 @@ def _box(x_cm: float, y_cm: float, *, seed: int, size_cm: float = 30.0) -> rende
 
 def _pair(setup: dict, boxes, rng: np.random.Generator, *, exposure: bool) -> StereoPair:
     floor = render.Floor(style=setup["floor_style"], seed=5 + setup["index"])
-    left = render.render(setup["left"], [floor, *boxes])
-    right = render.render(setup["right"], [floor, *boxes])
+    left = scene_cache.render(setup["left"], [floor, *boxes])  # rendered once (tests/support/scene_cache.py)
+    right = scene_cache.render(setup["right"], [floor, *boxes])
     if exposure:
         right = apply_exposure(right, random_exposure(rng))
     return StereoPair(degrade_webcam(left, rng=rng), degrade_webcam(right, rng=rng), 0, 0, 0)

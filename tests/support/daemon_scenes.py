@@ -19,7 +19,8 @@ from service.detect.classes import ColourClass
 from service.fusion import estimate as fusion
 from service.sim import render
 from service.sim.degrade import degrade_webcam
-from service.sim.scene_renderer import SceneRenderer, sphere_bbox
+from service.sim.scene_renderer import sphere_bbox
+from tests.support import scene_cache
 
 # Several heights, pitches, baselines and focal lengths (the paper's 586 px / 16 cm among them).
 RIGS = (
@@ -51,7 +52,7 @@ def _table_parts(setup: dict) -> dict:
     ribbon = render.Ribbon.from_spec(spec.to_dict(), start_cm=start)
     # The table belongs to the camera's pose, not to the floor it later sees: it is built from the
     # ribbon on a carpet (the builder refuses a ribbon on high-contrast wood planks).
-    ribbon_view = render.render(left, [render.Floor(style="carpet", seed=11, ribbon=ribbon)], supersample=3)
+    ribbon_view = scene_cache.render(left, [render.Floor(style="carpet", seed=11, ribbon=ribbon)], supersample=3)
     table = build_table([ribbon_view], spec, starts_cm=[start], camera_id=f"rig{setup['index']}")
     rect = setup["calibration"].rectification()
     geometry, rms = fusion.geometry_from_table(
@@ -68,7 +69,7 @@ def rig(index: int, floor_style: str = "carpet") -> dict:
     left, right = render.stereo_rig(width=WIDTH, height=HEIGHT, **params)
     calibration = ideal_calibration(f_px=params["f_px"], baseline_cm=params["baseline_cm"], width=WIDTH, height=HEIGHT)
     floor = render.Floor(style=floor_style, seed=5 + index)
-    renderers = tuple(SceneRenderer(cam, [floor], supersample=2, blur_sigma=0.7) for cam in (left, right))
+    renderers = tuple(scene_cache.scene_renderer(cam, [floor], supersample=2, blur_sigma=0.7) for cam in (left, right))
     return _Rig(
         index=index,
         floor_style=floor_style,
@@ -144,10 +145,16 @@ def ball_positions(
 def render_pair(
     setup: dict, centres, rng: np.random.Generator, *, radius_cm=RADIUS_CM
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Left and right webcam-like views of balls at ``centres``."""
+    """Left and right webcam-like views of balls at ``centres`` (kept between runs: scene_cache)."""
     spheres = [render.Sphere(c, radius_cm, colour_bgr=BALL_BGR) for c in centres]
-    views = [r.render(spheres) for r in setup["renderers"]]
-    return tuple(degrade_webcam(v, rng=rng, blur_sigma=0.0) for v in views)
+    renderers = setup["renderers"]
+
+    def make():
+        views = [r.render(spheres) for r in renderers]
+        return tuple(degrade_webcam(v, rng=rng, blur_sigma=0.0) for v in views)
+
+    scene = (spheres, [(r.camera, r.background, r.blur_sigma, r.contact_shadows) for r in renderers])
+    return scene_cache.cached("ball pair", scene, make, code=("service.sim.scene_renderer",), rng=rng)
 
 
 def ground_distance_cm(centre) -> float:

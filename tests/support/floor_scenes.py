@@ -1,6 +1,7 @@
 """Rendered floors with upright textured boxes for the floor and obstacle tests (issue 11).
 
-Upright boxes on a floor, rendered with the ray-caster (`service.sim.render`, exact geometry),
+Upright boxes on a floor, rendered with the ray-caster (`service.sim.render`, exact geometry; each
+render kept between runs, tests/support/scene_cache.py),
 degraded like webcams (`service.sim.degrade`), matched with the CBMA matcher
 (`service.stereo.matcher.disparity`, the daemon's settings: no per-pixel refinement; its block
 centres are the points, as the daemon's block grid), over 24 rigs and six frames each (one to
@@ -32,6 +33,7 @@ from service.fusion import floor_track as ft
 from service.sim import render
 from service.sim.degrade import degrade_webcam
 from service.stereo import matcher
+from tests.support import scene_cache
 
 W, H = 320, 240
 STEP, HALF = 13, 6  # the matcher's block step (= window) and block-centre offset: the daemon's grid
@@ -161,7 +163,7 @@ def setup_for(params: dict, index: int) -> dict:
                 texel_cm=1.0,
             )
         )
-    views = tuple(render.render(cam, background) for cam in (left, right))
+    views = tuple(scene_cache.render(cam, background) for cam in (left, right))
     return dict(index=index, params=params, left=left, right=right, background=background, views=views)
 
 
@@ -229,7 +231,7 @@ def render_view(setup: dict, which: str, boxes) -> np.ndarray:
         u0, v0, u1, v1 = _crop(cam, boxes)
         if u1 > u0 and v1 > v0:
             prims = [*setup["background"], *(f for b in boxes for f in box_faces(b))]
-            image[v0:v1, u0:u1] = render.render(cam.crop(u0, v0, u1 - u0, v1 - v0), prims)
+            image[v0:v1, u0:u1] = scene_cache.render(cam.crop(u0, v0, u1 - u0, v1 - v0), prims)
     return image
 
 

@@ -27,6 +27,7 @@ from service.sim import render
 from service.sim.degrade import apply_exposure, degrade_webcam, random_exposure
 from tests.support import daemon_scenes as ds
 from tests.support import floor_scenes as fs
+from tests.support import scene_cache
 
 W, H = fs.W, fs.H
 FRAME_S = 1.0 / 30.0
@@ -56,7 +57,7 @@ def base_setup(index: int) -> dict:
     params = rig_params(index)
     left, right = render.stereo_rig(width=W, height=H, **params)
     bg = list(background(index))
-    views = tuple(render.render(cam, bg) for cam in (left, right))
+    views = tuple(scene_cache.render(cam, bg) for cam in (left, right))
     return dict(index=index, params=params, left=left, right=right, background=bg, views=views)
 
 
@@ -67,8 +68,9 @@ def camera(index: int, which: str, yaw_rad: float):
 
 
 def view(index: int, which: str, yaw_rad: float, objects) -> np.ndarray:
-    """The clean view of the rig turned by ``yaw_rad`` with ``objects`` (primitives) on its carpet."""
-    return render.render(camera(index, which, yaw_rad), [*background(index), *objects])
+    """The clean view of the rig turned by ``yaw_rad`` with ``objects`` (primitives) on its carpet
+    (rendered once: tests/support/scene_cache.py)."""
+    return scene_cache.render(camera(index, which, yaw_rad), [*background(index), *objects])
 
 
 def box_layout(index: int, seed: int, kind: str = "side") -> tuple[list, list[dict]] | None:

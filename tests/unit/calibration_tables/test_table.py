@@ -25,6 +25,7 @@ from service.core.errors import CalibrationError
 from service.sim.degrade import degrade_webcam
 from service.sim.render import Floor, Ribbon, TexturedPlane, render, stereo_rig
 from tests.conftest import ROOT
+from tests.support import scene_cache
 
 SPEC = load_ribbon("scale2")
 WIDTH, HEIGHT = 320, 240
@@ -45,7 +46,15 @@ def _camera(*, f_px=205.0, height=50.0, pitch=20.0, yaw=0.0, roll=0.0):
     return left
 
 
-def _scene(camera, *, spec: RibbonSpec | None = SPEC, offset_cm=0.0, start_cm=None, seed=0, style="carpet", extra=()):
+def _scene(camera, **scene):
+    """`_render_scene`'s view, kept between runs (tests/support/scene_cache.py)."""
+    code = ("service.sim.render", "service.sim.degrade", "calibration_tables.ribbon")
+    return scene_cache.cached("table scene", (camera, scene), lambda: _render_scene(camera, **scene), code=code)
+
+
+def _render_scene(
+    camera, *, spec: RibbonSpec | None = SPEC, offset_cm=0.0, start_cm=None, seed=0, style="carpet", extra=()
+):
     ribbon = None
     if spec is not None:
         d = spec.to_dict()

@@ -46,6 +46,7 @@ from service.daemon.processor import FrameProcessor
 from service.sim import render
 from service.sim.degrade import degrade_webcam
 from tests.support import floor_scenes as fs
+from tests.support import scene_cache
 
 # The scenes of tests/support/floor_scenes.py are rendered and matched once per process (its caches):
 # under pytest-xdist (`make test`, `--dist loadgroup`) the modules using them share one worker.
@@ -303,7 +304,7 @@ def rig_table(index: int):
     spec = load_ribbon(PACKAGE_DIR / "scale2.toml")
     start = max(spec.start_cm, fs.nearest_floor_cm(left) + 5.0)
     ribbon = render.Ribbon.from_spec(spec.to_dict(), start_cm=start)
-    view = render.render(left, [render.Floor(style="carpet", seed=11, ribbon=ribbon)], supersample=3)
+    view = scene_cache.render(left, [render.Floor(style="carpet", seed=11, ribbon=ribbon)], supersample=3)
     return build_table([view], spec, starts_cm=[start], camera_id=f"rig{index}")
 
 

@@ -11,7 +11,8 @@ from service.core.config import load_config
 from service.core.model import StereoPair
 from service.daemon.assemble import assemble
 from service.daemon.outputs import Outputs
-from service.sim.render import board_facing, render, stereo_rig
+from service.sim.render import board_facing, stereo_rig
+from tests.support import scene_cache
 
 F, B, W, H = 300.0, 10.0, 320, 240
 
@@ -33,7 +34,7 @@ def test_a_wall_gives_its_depth(tmp_path, method, cap):
     processor = parts.processor()
     left, right = stereo_rig(f_px=F, baseline_cm=B, width=W, height=H, pitch_deg=0.0)
     wall = board_facing(left, 150.0, (400.0, 300.0), seed=3, texel_cm=0.5)
-    pair = StereoPair(render(left, [wall]), render(right, [wall]), 1, 1, 0)
+    pair = StereoPair(scene_cache.render(left, [wall]), scene_cache.render(right, [wall]), 1, 1, 0)
     result = processor.process(pair)
     outputs = Outputs(config)
     outputs.open(parts, processor)  # every output off: nothing opened, the calibration kept

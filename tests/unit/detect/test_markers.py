@@ -16,11 +16,18 @@ from service.detect import markers as mk
 from service.sim.degrade import degrade_webcam
 from service.sim.markers import marker_plane, yaw_of_normal
 from service.sim.render import TexturedPlane, render, stereo_rig
+from tests.support import scene_cache
 
 F, B, W, H = 420.0, 8.0, 320, 240
 
 
-def _pair(*, range_cm, yaw_deg=0.0, bearing_deg=0.0, marker_id=7, seed=0, f=F, b=B, pitch_deg=0.0):
+def _pair(**scene):
+    """`_render_pair`'s views, truth and left camera, kept between runs (tests/support/scene_cache.py)."""
+    code = ("service.sim.markers", "service.sim.degrade", "service.sim.render")
+    return scene_cache.cached("markers pair", scene, lambda: _render_pair(**scene), code=code)
+
+
+def _render_pair(*, range_cm, yaw_deg=0.0, bearing_deg=0.0, marker_id=7, seed=0, f=F, b=B, pitch_deg=0.0):
     left, right = stereo_rig(f_px=f, baseline_cm=b, width=W, height=H, camera_height_cm=60.0, pitch_deg=pitch_deg)
     plane, truth = marker_plane(left, range_cm=range_cm, yaw_deg=yaw_deg, bearing_deg=bearing_deg, marker_id=marker_id)
     c2w = left.camera_to_world

@@ -21,6 +21,7 @@ from service.fusion import floor_track as ft
 from service.sim import render
 from service.sim.degrade import degrade_webcam
 from service.stereo import matcher
+from tests.support import scene_cache
 from tests.support.floor_scenes import RIGS, H, W, fit_frame, rig_params, search_range, tracked_floors
 
 # The scenes of tests/support/floor_scenes.py are rendered and matched once per process (its caches):
@@ -329,7 +330,7 @@ def test_a_floor_too_slanted_for_the_matcher_is_reported_hidden_not_wrong():
     left, right = render.stereo_rig(width=W, height=H, **params)
     floor = [render.Floor(style="carpet", seed=3)]
     rng = np.random.default_rng(2)
-    views = [degrade_webcam(render.render(cam, floor), rng=rng) for cam in (left, right)]
+    views = [degrade_webcam(scene_cache.render(cam, floor), rng=rng) for cam in (left, right)]
     disp = matcher.disparity(views[0], views[1], max_disparity=search_range(params), refine=False, fill=False)
     fit = fit_frame(params, disp)
     assert not fit.ok or (abs(fit.height_cm - 10.0) <= 2.0 and abs(fit.pitch_deg - 15.0) <= 0.5), fit

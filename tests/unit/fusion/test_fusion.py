@@ -16,6 +16,7 @@ from service.detect.classes import ColourClass
 from service.fusion import estimate as fusion
 from service.sim import render
 from tests.support import daemon_scenes as scenes
+from tests.support import scene_cache
 
 
 @pytest.mark.parametrize("pitch, roll", [(0.0, 0.0), (20.0, 0.0), (35.0, 4.0), (12.0, -6.0)])
@@ -119,7 +120,7 @@ def test_a_table_that_disagrees_is_outvoted():
     moved, _ = render.stereo_rig(width=scenes.WIDTH, height=scenes.HEIGHT, **p)
     spec = load_ribbon(PACKAGE_DIR / "scale2.toml")
     start = max(spec.start_cm, scenes.nearest_floor_cm(moved) + 5.0)
-    view = render.render(
+    view = scene_cache.render(
         moved, [render.Floor(seed=11, ribbon=render.Ribbon.from_spec(spec.to_dict(), start_cm=start))], supersample=2
     )
     stale = dict(setup, table=build_table([view], spec, starts_cm=[start]))

@@ -14,6 +14,7 @@ from service.fusion import sectors
 from service.sim import render
 from service.sim.degrade import degrade_webcam
 from tests.support import daemon_scenes as scenes
+from tests.support import scene_cache
 
 
 def _processor(setup, count=16):
@@ -42,10 +43,12 @@ def _board(x_cm, y_cm, width_cm=40.0, height_cm=40.0, seed=3):
 
 
 def _scan(setup, primitives, rng):
-    views = [
-        degrade_webcam(render.render(cam, primitives, supersample=2), rng=rng)
-        for cam in (setup["left"], setup["right"])
-    ]
+    cams = (setup["left"], setup["right"])
+
+    def make():  # the views, kept between runs (tests/support/scene_cache.py)
+        return [degrade_webcam(render.render(cam, primitives, supersample=2), rng=rng) for cam in cams]
+
+    views = scene_cache.cached("sector views", (cams, primitives), make, code=("service.sim.degrade",), rng=rng)
     return _processor(setup).process(StereoPair(views[0], views[1], 0, 0, 0)).scan
 
 

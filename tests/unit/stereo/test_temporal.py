@@ -12,11 +12,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from service.sim.render import board_facing, render, stereo_rig
+from service.sim.render import board_facing, stereo_rig
 from service.stereo import evaluation
 from service.stereo.matcher import cbma_stages
 from service.stereo.temporal import TemporalState
 from tests.conftest import shared_path
+from tests.support import scene_cache
 
 F_PX, BASELINE_CM, NDISP = 293.0, 16.0, 160  # the demo's rig and search range
 HOT = dict(max_disparity=NDISP, window=13, keep=False, refine=False)  # the daemon's per-pair call
@@ -37,7 +38,7 @@ def frame(cams, primitives, rng):
     """Grey views with camera noise (σ 2) and the left view's true disparity."""
     views = []
     for cam in cams:
-        grey = render(cam, primitives, supersample=1).mean(axis=2)
+        grey = scene_cache.render(cam, primitives, supersample=1).mean(axis=2)  # rendered once
         views.append(np.clip(grey + rng.normal(0.0, 2.0, grey.shape), 0, 255).astype(np.uint8))
     return views[0], views[1], true_disparity(cams[0], primitives)
 
