@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 
@@ -22,12 +23,20 @@ def real_views(count: int, *, grey: bool = False, size=(320, 240)) -> list[tuple
         vendored = VENDORED / "middlebury" / name  # Tsukuba is in every clone
         folder = vendored if vendored.is_dir() else shared_path("middlebury", name)
         flag = cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR
-        left = cv2.imread(str(folder / "left.png"), flag)
-        right = cv2.imread(str(folder / "right.png"), flag)
+        left = _read(str(folder / "left.png"), flag)
+        right = _read(str(folder / "right.png"), flag)
         w, h = size
         y0 = (k // len(SCENES)) * 4  # later laps: shifted crops, still distinct
-        out.append((np.ascontiguousarray(left[y0 : y0 + h, :w]), np.ascontiguousarray(right[y0 : y0 + h, :w])))
+        out.append((left[y0 : y0 + h, :w].copy(), right[y0 : y0 + h, :w].copy()))  # the caller's own arrays
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _read(path: str, flag: int) -> np.ndarray:
+    """A PNG decoded once per process (many tests read the same few scenes); read-only."""
+    image = cv2.imread(path, flag)
+    image.setflags(write=False)
+    return image
 
 
 def write_recording(directory: Path, views, *, stamps=None, start=0) -> Path:

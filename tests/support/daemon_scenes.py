@@ -39,8 +39,12 @@ class _Rig(dict):
     """A rig's parts; the table and the geometry fitted to it are built on first use."""
 
     def __missing__(self, key):
-        if key in ("table", "geometry", "fit_rms", "ribbon_view"):
-            self.update(_table_parts(self))
+        if key in ("table", "geometry", "fit_rms", "ribbon_view"):  # built once, kept between runs
+            ribbon = (PACKAGE_DIR / "scale2.toml").read_bytes()
+            code = ("calibration_tables.table", "service.fusion.estimate", "service.calib.calibration")
+            code += ("service.sim.render",)
+            params = (self["index"], self["params"], WIDTH, HEIGHT, ribbon)
+            self.update(scene_cache.cached("rig table", params, lambda: _table_parts(self), code=code))
             return self[key]
         raise KeyError(key)
 

@@ -188,8 +188,13 @@ def _code_hash(modules: tuple[str, ...], caller: str) -> str:
         files.add(Path(caller).resolve())
     for path in sorted(files):
         digest.update(str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path).encode())
-        digest.update(path.read_bytes())
+        digest.update(_file_digest(path))
     return digest.hexdigest()
+
+
+@functools.lru_cache(maxsize=None)
+def _file_digest(path: Path) -> bytes:
+    return hashlib.sha256(path.read_bytes()).digest()
 
 
 def _closure(modules: Iterable[str]) -> list[Path]:
@@ -221,7 +226,8 @@ def _module_file(name: str) -> Path | None:
     return None
 
 
-def _imports(path: Path, package: str) -> list[str]:
+@functools.lru_cache(maxsize=None)
+def _imports(path: Path, package: str) -> tuple[str, ...]:
     names = []
     for node in ast.walk(ast.parse(path.read_bytes(), str(path))):
         if isinstance(node, ast.Import):
@@ -235,4 +241,4 @@ def _imports(path: Path, package: str) -> list[str]:
                 module = node.module or ""
             names.append(module)
             names.extend(f"{module}.{alias.name}" for alias in node.names)  # `from pkg import module`
-    return names
+    return tuple(names)

@@ -31,6 +31,9 @@ ALLOWED["firmware_link"] = set()  # a standalone package: nothing of the project
 for stage in ("service.stereo", "service.calib", "calibration_tables"):
     ALLOWED[stage] = {"service.core"}
 SOURCE_PACKAGES = ("service", "calibration_tables", "firmware_link")
+# Each source file is parsed once per process for the tests that read it (`_import_statements`): under
+# pytest-xdist the module runs on one worker, so the ~1 s of parsing is done once, not once a worker.
+pytestmark = pytest.mark.xdist_group("tests/unit/test_layout.py")
 
 
 def _unit(module: str) -> str | None:
