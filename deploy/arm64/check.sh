@@ -144,7 +144,14 @@ echo "left out: $SKIP (gcc cannot run its passes under proot + qemu-user); log: 
 guest sh -c "cd $GUEST_DIR && .venv/bin/python -m pytest -q -rs -p no:cacheprovider --ignore=$SKIP $TESTS" \
     >"$LOG_DIR/tests.log" 2>&1 &
 tests_pid=$!
-trap 'kill $tests_pid 2>/dev/null' EXIT
+# A failed step must not leave the emulated tests running (proot's children are this shell's
+# grandchildren): they would go on writing into the next run's tests.log, on a tree it replaces.
+kill_tree() {
+    local child
+    for child in $(pgrep -P "$1" 2>/dev/null); do kill_tree "$child"; done
+    kill "$1" 2>/dev/null
+}
+trap 'kill_tree $tests_pid' EXIT
 
 # -- 3a. evaluate, against the host ------------------------------------------------------------
 # The same scenes on both sides: the vendored ones (the host alone may also see ../shared's,
@@ -239,7 +246,7 @@ echo "listen=$rc alive=$alive demo=$?" >/root/demo-result
 EOF
 guest sh /root/demo-check.sh "$ENDPOINT" "$DEMO_SECONDS" "$READY_WAIT" &
 demo=$!
-trap 'kill $demo $tests_pid 2>/dev/null' EXIT
+trap 'kill $demo 2>/dev/null; kill_tree $tests_pid' EXIT
 t=0
 while kill -0 $demo 2>/dev/null; do
     sleep 5
@@ -247,7 +254,7 @@ while kill -0 $demo 2>/dev/null; do
     [ $((t % 60)) = 0 ] && printf '  ... %d min: %s\n' $((t / 60)) "$(tail -n 1 "$ROOT/root/demo.log" 2>/dev/null | cut -c1-110)"
 done
 wait $demo
-trap 'kill $tests_pid 2>/dev/null' EXIT
+trap 'kill_tree $tests_pid' EXIT
 cp "$ROOT/root/demo.log" "$LOG_DIR/demo.log" 2>/dev/null
 cat "$ROOT/root/listen-first.log" "$ROOT/root/listen.log" >"$LOG_DIR/listen.log" 2>/dev/null
 result=$(cat "$ROOT/root/demo-result" 2>/dev/null)
