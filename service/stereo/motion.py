@@ -286,6 +286,20 @@ def compensation_homography(
     ``sy`` as a vertical shift. Zero shift gives the identity.
     """
     sx, sy = float(shift_px[0]), float(shift_px[1])
+    axis_key = None if axis is None else tuple(float(c) for c in np.asarray(axis, np.float64).ravel())
+    a, k, k_inv, gain_u, gain_v = _turn_constants(float(focal_px), float(cx), float(cy), tuple(size), axis_key)
+    beta = sx / gain_u if abs(gain_u) > 1e-9 else 0.0
+    rot, _ = cv2.Rodrigues(beta * a)
+    h = k @ rot @ k_inv
+    if vertical:
+        h = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, sy - beta * gain_v], [0.0, 0.0, 1.0]]) @ h
+    return h / h[2, 2]
+
+
+@functools.lru_cache(maxsize=64)
+def _turn_constants(focal_px: float, cx: float, cy: float, size: tuple[int, int], axis: tuple | None):
+    """What `compensation_homography` needs of the camera and the axis alone (the same each pair
+    until the floor changes; cached: read-only arrays): the unit axis, K, K⁻¹ and `_window_gain`."""
     a = np.array([0.0, -1.0, 0.0]) if axis is None else np.asarray(axis, np.float64)
     a = a / np.linalg.norm(a)
     if abs(a[1]) < 0.3:  # looking along the axis (straight down): a turn is a roll; take the camera's vertical
@@ -293,12 +307,9 @@ def compensation_homography(
     k = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
     k_inv = np.array([[1.0 / focal_px, 0.0, -cx / focal_px], [0.0, 1.0 / focal_px, -cy / focal_px], [0.0, 0.0, 1.0]])
     gain_u, gain_v = _window_gain(k, k_inv, a, size)
-    beta = sx / gain_u if abs(gain_u) > 1e-9 else 0.0
-    rot, _ = cv2.Rodrigues(beta * a)
-    h = k @ rot @ k_inv
-    if vertical:
-        h = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, sy - beta * gain_v], [0.0, 0.0, 1.0]]) @ h
-    return h / h[2, 2]
+    for array in (a, k, k_inv):
+        array.flags.writeable = False
+    return a, k, k_inv, gain_u, gain_v
 
 
 def _window_gain(k: np.ndarray, k_inv: np.ndarray, axis: np.ndarray, size: tuple[int, int]) -> tuple[float, float]:

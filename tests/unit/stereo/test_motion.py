@@ -190,3 +190,37 @@ def test_reduce_view_is_opencvs_area_reduction(scale):
         got = mo.reduce_view(grey_view, scale)
         assert got.dtype == np.float32
         np.testing.assert_array_equal(got, expected.astype(np.float32))
+
+
+def _homography_uncached(shift_px, *, focal_px, cx, cy, size, axis=None, vertical=True):
+    """`compensation_homography` as it was before its camera and axis constants were cached."""
+    sx, sy = float(shift_px[0]), float(shift_px[1])
+    a = np.array([0.0, -1.0, 0.0]) if axis is None else np.asarray(axis, np.float64)
+    a = a / np.linalg.norm(a)
+    if abs(a[1]) < 0.3:
+        a = np.array([0.0, -1.0, 0.0])
+    k = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
+    k_inv = np.array([[1.0 / focal_px, 0.0, -cx / focal_px], [0.0, 1.0 / focal_px, -cy / focal_px], [0.0, 0.0, 1.0]])
+    gain_u, gain_v = mo._window_gain(k, k_inv, a, size)
+    beta = sx / gain_u if abs(gain_u) > 1e-9 else 0.0
+    rot, _ = cv2.Rodrigues(beta * a)
+    h = k @ rot @ k_inv
+    if vertical:
+        h = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, sy - beta * gain_v], [0.0, 0.0, 1.0]]) @ h
+    return h / h[2, 2]
+
+
+def test_the_cached_homography_is_bit_for_bit_the_uncached_one():
+    rng = np.random.default_rng(7)
+    axes = (None, mo.up_axis(pitch_deg=14.0), mo.up_axis(pitch_deg=30.0, roll_deg=5.0), np.array([0.0, 0.0, 1.0]))
+    for cam in (
+        dict(focal_px=293.0, cx=159.5, cy=119.5, size=(320, 240)),
+        dict(focal_px=420.0, cx=300.2, cy=231.7, size=(640, 480)),
+    ):
+        for axis in axes:
+            for _ in range(20):
+                shift = tuple(rng.normal(0.0, 3.0, 2))
+                for vertical in (False, True):
+                    got = mo.compensation_homography(shift, axis=axis, vertical=vertical, **cam)
+                    want = _homography_uncached(shift, axis=axis, vertical=vertical, **cam)
+                    assert got.tobytes() == want.tobytes()
