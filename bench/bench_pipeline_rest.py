@@ -28,7 +28,6 @@ from bench.timing import CpuTimers, ReplaySource
 OBSTACLE_CALLS = (
     "too_close_cells",
     "grid_points",
-    "grid_points_and_below",
     "cluster",
     "below_band",
     "surfaces",

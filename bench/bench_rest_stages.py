@@ -29,7 +29,6 @@ from bench.timing import CpuTimers
 OBSTACLE_CALLS = (
     "too_close_cells",
     "grid_points",
-    "grid_points_and_below",
     "cluster",
     "below_band",
     "surfaces",

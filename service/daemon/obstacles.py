@@ -268,7 +268,7 @@ def grid_points_and_below(
         max_range_m=settings.max_range_m,
     )
     foot_cm = 100.0 * float(settings.min_height_m)  # as `obstacle_points` compares the height (cm)
-    return _subset(both, both.Z >= foot_cm), _subset(both, both.Z <= foot_cm)
+    return subset(both, both.Z >= foot_cm), subset(both, both.Z <= foot_cm)
 
 
 def surfaces(
@@ -291,10 +291,6 @@ def surfaces(
 
 def subset(points: detect_obstacles.ObstaclePoints, keep) -> detect_obstacles.ObstaclePoints:
     """The points ``keep`` selects (a bool mask or indices; ``seen_bearings`` is the whole set's)."""
-    return _subset(points, keep)
-
-
-def _subset(points: detect_obstacles.ObstaclePoints, keep) -> detect_obstacles.ObstaclePoints:
     fields = ("index", "X", "Y", "Z", "z_cm", "u", "v")
     return detect_obstacles.ObstaclePoints(*(getattr(points, f)[keep] for f in fields), points.seen_bearings)
 
