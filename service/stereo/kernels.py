@@ -283,6 +283,10 @@ def _row_offset_costs(left, right, cys, cxs, ds, half, radius, out):
     (the disparity may be a pixel off). Means are removed per window, so a gain or offset
     between the cameras does not bias the rows. ``out[i, k]``: cost at dy = k - radius; +inf
     where a window leaves the image.
+
+    The three windows of one ``dy`` are summed side by side when all three are inside (each its
+    own sums, in the plain order: row by row, left to right; the same bits as one window after
+    the other, tests/oracles/rows_reference.py), else one at a time (`_row_window_cost`).
     """
     height, width = left.shape
     side = 2 * half + 1
@@ -297,25 +301,52 @@ def _row_offset_costs(left, right, cys, cxs, ds, half, radius, out):
                 lsum += left[y, x]
         lmean = lsum / area
         for k in range(2 * radius + 1):
-            dy = k - radius
-            best = np.inf
-            for dd in range(-1, 2):
-                xr = xr0 + dd
-                if cy + dy - half < 0 or cy + dy + half >= height or xr - half < 0 or xr + half >= width:
-                    continue
-                rsum = 0.0
-                for y in range(cy + dy - half, cy + dy + half + 1):
-                    for x in range(xr - half, xr + half + 1):
-                        rsum += right[y, x]
-                rmean = rsum / area
-                total = 0.0
-                for j in range(side):
-                    for q in range(side):
-                        a = left[cy - half + j, cx - half + q] - lmean
-                        b = right[cy + dy - half + j, xr - half + q] - rmean
-                        total += abs(a - b)
-                best = min(best, total)
-            out[i, k] = best
+            y0 = cy + k - radius - half
+            x0 = xr0 - 1 - half  # the first window's left column
+            if y0 < 0 or y0 + side > height or x0 < 0 or x0 + 2 + side > width:
+                best = np.inf
+                for dd in range(-1, 2):
+                    xr = xr0 + dd
+                    if y0 < 0 or y0 + side > height or xr - half < 0 or xr + half >= width:
+                        continue
+                    best = min(best, _row_window_cost(left, right, cy - half, cx - half, y0, xr - half, side, lmean))
+                out[i, k] = best
+                continue
+            s0 = s1 = s2 = 0.0
+            for j in range(side):
+                for q in range(side):
+                    s0 += right[y0 + j, x0 + q]
+                    s1 += right[y0 + j, x0 + 1 + q]
+                    s2 += right[y0 + j, x0 + 2 + q]
+            m0, m1, m2 = s0 / area, s1 / area, s2 / area
+            t0 = t1 = t2 = 0.0
+            for j in range(side):
+                for q in range(side):
+                    a = left[cy - half + j, cx - half + q] - lmean
+                    b0 = right[y0 + j, x0 + q] - m0
+                    b1 = right[y0 + j, x0 + 1 + q] - m1
+                    b2 = right[y0 + j, x0 + 2 + q] - m2
+                    t0 += abs(a - b0)
+                    t1 += abs(a - b1)
+                    t2 += abs(a - b2)
+            out[i, k] = min(min(min(np.inf, t0), t1), t2)
+
+
+@njit(cache=True)
+def _row_window_cost(left, right, ly, lx, ry, rx, side, lmean):
+    """One right window's zero-mean SAD against the left window (tops-left ``ly, lx`` and ``ry, rx``)."""
+    rsum = 0.0
+    for y in range(ry, ry + side):
+        for x in range(rx, rx + side):
+            rsum += right[y, x]
+    rmean = rsum / (side * side)
+    total = 0.0
+    for j in range(side):
+        for q in range(side):
+            a = left[ly + j, lx + q] - lmean
+            b = right[ry + j, rx + q] - rmean
+            total += abs(a - b)
+    return total
 
 
 @njit(cache=True)

@@ -126,3 +126,29 @@ def test_the_grid_fill_visits_only_the_missing_blocks_and_fills_as_ring_by_ring(
         got = grid.copy()
         assert _fill_grid(got) == (want is not None)
         assert np.array_equal(got, grid if want is None else want, equal_nan=True), k
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_rows_costs_are_the_one_window_at_a_time_oracles_bit_for_bit(seed):
+    from service.stereo.kernels import _row_offset_costs
+    from tests.oracles.rows_reference import row_offset_costs_reference
+
+    rng = np.random.default_rng(seed)
+    shape = (240, 320)
+    grey = cv2.GaussianBlur(rng.integers(0, 256, shape, dtype=np.uint8), (5, 5), 1.0)
+    left = grey.astype(np.float32)
+    whole = np.roll(grey, (1, -7), axis=(0, 1)).astype(np.float32)  # whole levels (the first pass)
+    moved = cv2.warpAffine(whole, np.float32([[1, 0, 0], [0, 1, -0.37]]), shape[::-1], flags=cv2.INTER_LINEAR)
+    n = 64
+    half, radius = (6, 3) if seed % 2 == 0 else (2, 1 + seed)
+    # block centres anywhere the left window fits, some whose right windows leave the view (+inf)
+    cys = rng.integers(half, shape[0] - half, n).astype(np.int64)
+    cxs = rng.integers(half, shape[1] - half, n).astype(np.int64)
+    ds = rng.integers(0, 40, n).astype(np.int64)
+    for right in (whole, moved):
+        got = np.empty((n, 2 * radius + 1))
+        want = np.empty((n, 2 * radius + 1))
+        _row_offset_costs(left, right, cys, cxs, ds, half, radius, got)
+        row_offset_costs_reference(left, right, cys, cxs, ds, half, radius, want)
+        assert np.isinf(want).any() and np.isfinite(want).any()
+        assert got.tobytes() == want.tobytes()
