@@ -249,28 +249,6 @@ def below_band(
     )
 
 
-def grid_points_and_below(
-    pu, pv, pd, geometry: RigGeometry, shape: tuple[int, int], settings: ObstacleSettings
-) -> tuple[detect_obstacles.ObstaclePoints, detect_obstacles.ObstaclePoints]:
-    """`grid_points` and `below_band` of the same blocks from one pass over them (the points from 0 up
-    to the band's top, split at ``settings.min_height_m``: each point's coordinates do not depend on
-    the band, so both sets are exactly the two calls'; a point at the band's foot is in both)."""
-    if not 0 < settings.min_height_m < settings.max_height_m:  # no band below, or none at all: as the two calls do
-        return grid_points(pu, pv, pd, geometry, shape, settings), below_band(pu, pv, pd, geometry, shape, settings)
-    both = detect_obstacles.obstacle_points(
-        pu,
-        pv,
-        pd,
-        geometry,
-        shape,
-        min_height_m=0.0,
-        max_height_m=settings.max_height_m,
-        max_range_m=settings.max_range_m,
-    )
-    foot_cm = 100.0 * float(settings.min_height_m)  # as `obstacle_points` compares the height (cm)
-    return subset(both, both.Z >= foot_cm), subset(both, both.Z <= foot_cm)
-
-
 def surfaces(
     points: detect_obstacles.ObstaclePoints,
     labels: np.ndarray,

@@ -319,10 +319,9 @@ class FrameProcessor:
         )
         found, points, labels = [], None, None
         if geometry is not None:  # the obstacle points, their components, the objects and the sectors' points
-            points, below = obstacles_mod.grid_points_and_below(
-                pu, pv, pd, geometry, self.shape, self.obstacle_settings
-            )
+            points = obstacles_mod.grid_points(pu, pv, pd, geometry, self.shape, self.obstacle_settings)
             labels = obstacles_mod.cluster(points, geometry, step=step)
+            below = obstacles_mod.below_band(pu, pv, pd, geometry, self.shape, self.obstacle_settings)
             surface = obstacles_mod.surfaces(
                 points, labels, geometry, step=step, settings=self.obstacle_settings, below=below
             )
