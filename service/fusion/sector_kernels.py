@@ -139,3 +139,19 @@ def nearest_per_sector_spans(X, Y, span_lo, span_hi, group, lo, step_rad, count,
         if seen[k] >= min_points:
             out[k] = best[k, min_points - 1]
     return out
+
+
+@njit(cache=True)
+def mark_sectors(out, bearings, lo, step_rad, count, min_points, value, only_unknown):
+    """`service.fusion.sectors.sector_scan`'s marks: ``out[i] = value`` where sector ``i`` holds at
+    least ``min_points`` of ``bearings`` (float64 rad; sector floor((b - lo) / step), as numpy
+    computes it; NaN and out-of-range bearings count nowhere), only where ``out[i]`` is NaN with
+    ``only_unknown``."""
+    counts = np.zeros(count, np.int64)
+    for b in bearings:
+        index = np.floor((b - lo) / step_rad)
+        if index >= 0 and index < count:
+            counts[int(index)] += 1
+    for i in range(count):
+        if counts[i] >= min_points and (not only_unknown or math.isnan(out[i])):
+            out[i] = value

@@ -106,6 +106,7 @@ def warm_kernels() -> None:
     kernel first loaded on a later pair brings numba's LLVM pages back into the resident set."""
     z = np.array([100.0, 120.0])
     _kernels.nearest_per_sector_spans(z, z, z * 0.0, z * 0.0, np.zeros(2, np.int64), -0.5, 0.1, 10, 500.0, 1)
+    _kernels.mark_sectors(np.full(2, np.nan), z, -0.5, 0.1, 2, 1, np.inf, True)
 
 
 def sector_scan(
@@ -200,15 +201,8 @@ def sector_scan(
         i = int(math.floor((bearing - lo) / step_rad))
         if 0 <= i < count and not (out[i] <= distance_cm):
             out[i] = distance_cm
-    if seen_bearings is not None and np.size(seen_bearings):
-        out[np.isnan(out) & (_per_sector(seen_bearings, lo, step_rad, count) >= min_points)] = np.inf
-    if too_close_bearings is not None and np.size(too_close_bearings):
-        out[_per_sector(too_close_bearings, lo, step_rad, count) >= min_points] = -np.inf
+    for bearings, value, only_unknown in ((seen_bearings, np.inf, True), (too_close_bearings, -np.inf, False)):
+        if bearings is not None and np.size(bearings):  # clear where only seen, then too close whatever it held
+            b = np.ascontiguousarray(bearings, np.float64).ravel()
+            _kernels.mark_sectors(out, b, float(lo), float(step_rad), int(count), int(min_points), value, only_unknown)
     return SectorScan(float(first_bearing_rad), float(step_rad), out)
-
-
-def _per_sector(bearings, lo: float, step_rad: float, count: int) -> np.ndarray:
-    """How many of ``bearings`` (rad) fall in each sector."""
-    index = np.floor((np.asarray(bearings, np.float64).ravel() - lo) / step_rad)
-    index = index[(index >= 0) & (index < count)].astype(np.int64)
-    return np.bincount(index, minlength=count)[:count]

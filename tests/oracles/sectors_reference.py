@@ -115,3 +115,20 @@ def sector_scan_reference(
         if 0 <= i < count and not (out[i] <= distance_cm):
             out[i] = distance_cm
     return SectorScan(float(first_bearing_rad), float(step_rad), out)
+
+
+def marks_reference(out, lo, step_rad, count, min_points, seen_bearings=None, too_close_bearings=None):
+    """`sector_scan`'s clear (+inf) and too-close (-inf) marks as numpy did them (before
+    `service.fusion.sector_kernels.mark_sectors`), on a copy of ``out``."""
+
+    def per_sector(bearings):
+        index = np.floor((np.asarray(bearings, np.float64).ravel() - lo) / step_rad)
+        index = index[(index >= 0) & (index < count)].astype(np.int64)
+        return np.bincount(index, minlength=count)[:count]
+
+    out = np.array(out, np.float64)
+    if seen_bearings is not None and np.size(seen_bearings):
+        out[np.isnan(out) & (per_sector(seen_bearings) >= min_points)] = np.inf
+    if too_close_bearings is not None and np.size(too_close_bearings):
+        out[per_sector(too_close_bearings) >= min_points] = -np.inf
+    return out

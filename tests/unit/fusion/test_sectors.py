@@ -210,3 +210,30 @@ def test_sector_scan_equals_the_reference():
         np.testing.assert_allclose(fast.distances_cm, ref.distances_cm, rtol=1e-12, equal_nan=True)
         known += int(np.isfinite(ref.distances_cm).sum())
     assert known > 1000
+
+
+def test_the_clear_and_too_close_marks_equal_numpys():
+    from tests.oracles.sectors_reference import marks_reference
+
+    rng = np.random.default_rng(67)
+    marked = 0
+    for trial in range(300):
+        n = int(rng.integers(0, 200))
+        X, Y = rng.uniform(-300, 300, n), rng.uniform(-50, 500, n)
+        count, step, first = int(rng.integers(1, 40)), float(rng.uniform(0.01, 0.2)), float(rng.uniform(-1.2, 0.2))
+        kwargs = dict(first_bearing_rad=first, step_rad=step, count=count, max_distance_cm=float(rng.uniform(100, 600)))
+        kwargs["min_points"] = int(rng.integers(1, 5))
+
+        def bearings():
+            b = rng.uniform(-1.6, 1.6, int(rng.integers(0, 300)))
+            b[rng.random(b.size) < 0.05] = np.nan
+            b[rng.random(b.size) < 0.02] = np.inf
+            return b if trial % 7 else None
+
+        seen, near = bearings(), bearings()
+        plain = sectors.sector_scan(X, Y, **kwargs).distances_cm
+        got = sectors.sector_scan(X, Y, seen_bearings=seen, too_close_bearings=near, **kwargs).distances_cm
+        want = marks_reference(plain, first - 0.5 * step, step, count, kwargs["min_points"], seen, near)
+        assert got.tobytes() == want.tobytes()
+        marked += int(np.isinf(want).sum())
+    assert marked > 500
