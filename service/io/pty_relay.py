@@ -38,6 +38,9 @@ class PtyRelay:
         self.bytes_to_user = 0
         self.bytes_from_user = 0
         self.discarded = 0
+        # An upper bound of what waits unread on the user's side: only what this relay wrote there
+        # adds to it, so while it stays within stale_bytes the FIONREAD ioctl is not needed.
+        self._unread_bound = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="pty-relay", daemon=True)
         self._thread.start()
@@ -49,13 +52,15 @@ class PtyRelay:
             return 0
 
     def _run(self) -> None:
-        fds = [self._service_master, self._user_master]
+        poller = select.poll()  # registered once: one poll(2) a wake, no fd lists built
+        for fd in (self._service_master, self._user_master):
+            poller.register(fd, select.POLLIN)
         while not self._stop.is_set():
             try:
-                ready, _, _ = select.select(fds, [], [], 0.1)
+                ready = poller.poll(100)
             except (OSError, ValueError):
                 return
-            for fd in ready:
+            for fd, _ in ready:
                 try:
                     data = os.read(fd, 4096)
                 except OSError as exc:
@@ -65,10 +70,14 @@ class PtyRelay:
                 if not data:
                     continue
                 if fd == self._service_master:
-                    if self._pending_for_user() > self._stale:  # nobody is reading: drop the backlog
-                        termios.tcflush(self._user_slave, termios.TCIFLUSH)
-                        self.discarded += 1
+                    if self._unread_bound > self._stale:
+                        self._unread_bound = self._pending_for_user()
+                        if self._unread_bound > self._stale:  # nobody is reading: drop the backlog
+                            termios.tcflush(self._user_slave, termios.TCIFLUSH)
+                            self.discarded += 1
+                            self._unread_bound = 0
                     self._write(self._user_master, data)
+                    self._unread_bound += len(data)
                     self.bytes_to_user += len(data)
                 else:
                     self._write(self._service_master, data)
