@@ -1,15 +1,18 @@
 """The YUYV (YUY2) camera format: what a UVC webcam delivers uncompressed, two bytes a pixel.
 
 `to_yuyv` makes it from a BGR view (the sim's camera); `from_yuyv` gives the BGR view (OpenCV's
-BT.601 conversion, chroma repeated over each pixel pair) and the Y plane, the matcher's grey view
-as it came. Nothing is decoded: both views of a 320×240 pair cost ≈ 0.15 ms against ≈ 0.7 ms to
-decode two JPEG views (bench/bench_frame_path.py).
+BT.601 conversion, chroma repeated over each pixel pair, bit for bit) and the Y plane, the
+matcher's grey view as it came, in one numba pass (`service.core.yuyv_kernels`). Nothing is
+decoded: both views of a 320×240 pair cost ≈ 0.06 ms against ≈ 0.7 ms to decode two JPEG views
+(bench/bench_frame_path.py).
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+
+from service.core.yuyv_kernels import yuyv_to_bgr_grey
 
 
 def to_yuyv(image: np.ndarray) -> bytes:
@@ -32,4 +35,7 @@ def from_yuyv(data, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | 
     yuyv = yuyv_planes(data, width, height)
     if yuyv is None:
         return None
-    return cv2.cvtColor(yuyv, cv2.COLOR_YUV2BGR_YUYV), cv2.extractChannel(yuyv, 0)
+    bgr = np.empty((height, width, 3), np.uint8)
+    grey = np.empty((height, width), np.uint8)
+    yuyv_to_bgr_grey(yuyv.reshape(-1), bgr.reshape(-1), grey.reshape(-1))  # cv2.cvtColor's pixels
+    return bgr, grey
