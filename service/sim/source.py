@@ -20,7 +20,7 @@ import numpy as np
 from service.core.errors import CameraError
 from service.core.memory import release_free_memory
 from service.core.model import StereoPair, TruthObject
-from service.core.yuyv import from_yuyv, to_yuyv, yuyv_planes
+from service.core.yuyv import from_yuyv, from_yuyv_joined, to_yuyv, yuyv_planes
 from service.sim.pacing import DEFAULT_FPS, Pacer, check_timeout
 
 log = logging.getLogger(__name__)
@@ -348,8 +348,12 @@ class SimSource:
         held = self._cache.get(j)
         if held is not None:
             try:
-                encoded = (_as_bytes(self._jpeg(held[0])), _as_bytes(self._jpeg(held[1])))
-                left, right, planes = self._decode(encoded)
+                if self._joined(held):  # both views back to back in the file: one read, one conversion pass
+                    encoded = None
+                    left, right, planes = self._decode_joined(self._reader.read(held[0].start, held[1].stop))
+                else:
+                    encoded = (_as_bytes(self._jpeg(held[0])), _as_bytes(self._jpeg(held[1])))
+                    left, right, planes = self._decode(encoded)
             except OSError as exc:  # the stored file went away or cannot be read: render instead
                 log.warning("sim loop frame %d unreadable (%s): rendering it again", j, exc)
                 left = right = None
@@ -372,6 +376,20 @@ class SimSource:
             release_free_memory()  # the render pass's temporaries (~90 MB glibc would keep: RSS)
         left, right, planes = self._decode(views)
         return left, right, truth, views, planes
+
+    def _joined(self, held) -> bool:
+        """Whether a cache entry's two YUYV views are equal ranges of the stored file, one after
+        the other."""
+        if self.pixel_format != "yuyv" or not isinstance(held[0], slice) or not isinstance(held[1], slice):
+            return False
+        return held[0].stop == held[1].start and held[0].stop - held[0].start == held[1].stop - held[1].start
+
+    def _decode_joined(self, data: bytes) -> tuple[Any, Any, Any]:
+        """`_decode` of two YUYV views stored back to back (`from_yuyv_joined`)."""
+        got = from_yuyv_joined(data, *self.size)
+        if got is None:
+            return None, None, None
+        return got[0][0], got[0][1], (got[1], got[2])
 
     def _decode(self, views: tuple[bytes, bytes]) -> tuple[Any, Any, Any]:
         """(left, right, planes) of two stored views: JPEG decoded (planes None), or YUYV converted

@@ -362,3 +362,28 @@ def test_sim_camera_format_auto_is_yuyv_where_a_webcam_offers_it():
     assert pixel_format(CamerasConfig(left="sim:", fps=60.0)) == "mjpg"
     assert pixel_format(CamerasConfig(left="sim:", width=1280, height=720, format="yuyv")) == "yuyv"
     assert pixel_format(CamerasConfig(left="sim:", fourcc="YUYV", width=1280, height=720)) == "yuyv"
+
+
+def test_sim_yuyv_pairs_read_from_the_stored_file_are_the_rendered_pairs_bit_for_bit(tmp_path):
+    """A stored YUYV loop is read a pair at a time (both views in one read and one conversion):
+    every array of its pairs is what the pass that rendered them served."""
+    from service.sim.cache import BackgroundCache
+
+    store = BackgroundCache(tmp_path)
+    first = SimSource(
+        SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=5, background_store=store), fps=0, pixel_format="yuyv"
+    )
+    rendered = [first.read(1.0) for _ in range(6)]
+    assert first.status()["rendered"] == 6
+    first.close()
+    again = SimSource(
+        SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=5, background_store=store), fps=0, pixel_format="yuyv"
+    )
+    assert again.status()["stored"] == 6
+    for old, new in zip(rendered, [again.read(1.0) for _ in range(6)]):
+        assert old.frame == new.frame and new.encoded is None
+        for a, b in ((old.left, new.left), (old.right, new.right), *zip(old.grey, new.grey), *zip(old.yuyv, new.yuyv)):
+            assert a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b)
+        assert new.left.flags.c_contiguous and new.right.flags.c_contiguous and new.grey[1].flags.c_contiguous
+    assert again.status()["cached"] == 6 and again.status()["rendered"] == 0
+    again.close()

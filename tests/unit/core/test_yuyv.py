@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from service.core.yuyv import from_yuyv, to_yuyv, yuyv_planes
+from service.core.yuyv import from_yuyv, from_yuyv_joined, to_yuyv, yuyv_planes
 
 
 def test_every_y_u_v_converts_as_opencv_does():
@@ -37,3 +37,16 @@ def test_a_camera_frame_round_trips_as_opencv_does():
 def test_a_wrong_size_is_none():
     assert from_yuyv(b"\0" * 100, 320, 240) is None
     assert from_yuyv(b"\0" * (2 * 3 * 2), 3, 2) is None  # odd width: no whole pixel pairs
+
+
+def test_a_joined_pair_is_each_view_converted_alone():
+    rng = np.random.default_rng(4)
+    left, right = (cv2.GaussianBlur(rng.integers(0, 256, (240, 320, 3), dtype=np.uint8), (5, 5), 1.5) for _ in "lr")
+    data_l, data_r = to_yuyv(left), to_yuyv(right)
+    (bgr_l, bgr_r), (grey_l, grey_r), (raw_l, raw_r) = from_yuyv_joined(data_l + data_r, 320, 240)
+    for bgr, grey, raw, data in ((bgr_l, grey_l, raw_l, data_l), (bgr_r, grey_r, raw_r, data_r)):
+        alone = from_yuyv(data, 320, 240)
+        assert np.array_equal(bgr, alone[0]) and np.array_equal(grey, alone[1])
+        assert np.array_equal(raw, yuyv_planes(data, 320, 240))
+        assert bgr.flags.c_contiguous and grey.flags.c_contiguous and raw.shape == (240, 320, 2)
+    assert from_yuyv_joined(data_l + data_r[:-2], 320, 240) is None
