@@ -58,3 +58,11 @@ def from_yuyv_joined(data, width: int, height: int):
         (grey[:height], grey[height:]),
         (raw[:n].reshape(height, width, 2), raw[n:].reshape(height, width, 2)),
     )
+
+
+def warm_kernels() -> None:
+    """Load the conversion's compiled code (from numba's disk cache, else compiled) for both kinds of
+    buffer a source hands it (bytes read from a file; a capture's writable array), so that a YUYV
+    source's first pair does not pay it."""
+    from_yuyv_joined(bytes(8), 2, 1)
+    from_yuyv(np.zeros(4, np.uint8), 2, 1)

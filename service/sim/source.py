@@ -20,7 +20,7 @@ import numpy as np
 from service.core.errors import CameraError
 from service.core.memory import release_free_memory
 from service.core.model import StereoPair, TruthObject
-from service.core.yuyv import from_yuyv, from_yuyv_joined, to_yuyv, yuyv_planes
+from service.core.yuyv import from_yuyv, from_yuyv_joined, to_yuyv, warm_kernels, yuyv_planes
 from service.sim.pacing import DEFAULT_FPS, Pacer, check_timeout
 
 log = logging.getLogger(__name__)
@@ -159,6 +159,8 @@ class SimSource:
         if pixel_format not in ("jpeg", "yuyv"):
             raise ValueError(f"pixel_format must be 'jpeg' or 'yuyv', got {pixel_format!r}")
         self.pixel_format = pixel_format
+        if pixel_format == "yuyv":
+            warm_kernels()  # the conversion's compiled code loaded now, not on the first pair
         self._quality = None if cache_quality is None else int(cache_quality)
         self._encoding = "yuyv" if pixel_format == "yuyv" else self._quality  # what _encode_views makes
         self._cache: dict[

@@ -37,7 +37,7 @@ import cv2
 from service.core.config import CamerasConfig, SimConfig
 from service.core.errors import CameraError
 from service.core.model import StereoPair
-from service.core.yuyv import from_yuyv, yuyv_planes
+from service.core.yuyv import from_yuyv, warm_kernels, yuyv_planes
 from service.io.cameras.base import DEFAULT_FPS, check_timeout, strip_scheme
 from service.io.cameras.pairing import Pairer, TimedPair
 
@@ -236,6 +236,8 @@ class V4L2Source:
             fourcc = self._set_format(cap, "MJPG")  # not offered at this size and rate
         self._raw[side] = fourcc == "YUYV" and bool(cap.set(cv2.CAP_PROP_CONVERT_RGB, 0))
         self._formats[side] = ("YUYV" if self._raw[side] else fourcc) or "?"
+        if self._raw[side]:
+            warm_kernels()  # the conversion's compiled code loaded now, not on the first pair
         return fourcc
 
     def _set_format(self, cap, fourcc: str) -> str:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from service.core.yuyv import from_yuyv, from_yuyv_joined, to_yuyv, yuyv_planes
+from service.core.yuyv import from_yuyv, from_yuyv_joined, to_yuyv, warm_kernels, yuyv_planes
 
 
 def test_every_y_u_v_converts_as_opencv_does():
@@ -50,3 +50,11 @@ def test_a_joined_pair_is_each_view_converted_alone():
         assert np.array_equal(raw, yuyv_planes(data, 320, 240))
         assert bgr.flags.c_contiguous and grey.flags.c_contiguous and raw.shape == (240, 320, 2)
     assert from_yuyv_joined(data_l + data_r[:-2], 320, 240) is None
+
+
+def test_after_warm_kernels_a_pixel_pair_of_either_buffer_kind_converts_as_opencv_does():
+    warm_kernels()
+    pixel_pair = np.array([100, 50, 200, 180], np.uint8)
+    expected = cv2.cvtColor(pixel_pair.reshape(1, 2, 2), cv2.COLOR_YUV2BGR_YUYV)
+    assert np.array_equal(from_yuyv(pixel_pair, 2, 1)[0], expected)
+    assert np.array_equal(from_yuyv_joined(pixel_pair.tobytes() * 2, 2, 1)[0][1], expected)
