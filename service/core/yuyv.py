@@ -1,15 +1,18 @@
 """The YUYV (YUY2) camera format: what a UVC webcam delivers uncompressed, two bytes a pixel.
 
 `to_yuyv` makes it from a BGR view (the sim's camera); `from_yuyv` gives the BGR view (OpenCV's
-BT.601 conversion, chroma repeated over each pixel pair) and the Y plane, the matcher's grey view
-as it came. Nothing is decoded: both views of a 320×240 pair cost ≈ 0.15 ms against ≈ 0.7 ms to
-decode two JPEG views (bench/bench_frame_path.py).
+BT.601 conversion, chroma repeated over each pixel pair, bit for bit) and the Y plane, the
+matcher's grey view as it came, in one numba pass (`service.core.yuyv_kernels`). Nothing is
+decoded: both views of a 320×240 pair cost ≈ 0.06 ms against ≈ 0.7 ms to decode two JPEG views
+(bench/bench_frame_path.py).
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+
+from service.core.yuyv_kernels import yuyv_to_bgr_grey
 
 
 def to_yuyv(image: np.ndarray) -> bytes:
@@ -32,4 +35,34 @@ def from_yuyv(data, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | 
     yuyv = yuyv_planes(data, width, height)
     if yuyv is None:
         return None
-    return cv2.cvtColor(yuyv, cv2.COLOR_YUV2BGR_YUYV), cv2.extractChannel(yuyv, 0)
+    bgr = np.empty((height, width, 3), np.uint8)
+    grey = np.empty((height, width), np.uint8)
+    yuyv_to_bgr_grey(yuyv.reshape(-1), bgr.reshape(-1), grey.reshape(-1))  # cv2.cvtColor's pixels
+    return bgr, grey
+
+
+def from_yuyv_joined(data, width: int, height: int):
+    """Both views of a pair stored back to back (left then right, 2·W·H bytes each) in one pass:
+    ``((left BGR, right BGR), (left Y, right Y), (left YUYV, right YUYV))``, each what `from_yuyv`
+    and `yuyv_planes` give for its half (C-contiguous halves of one array each); None when the
+    size does not match."""
+    raw = np.frombuffer(data, np.uint8) if not isinstance(data, np.ndarray) else np.ascontiguousarray(data).reshape(-1)
+    n = 2 * width * height
+    if raw.dtype != np.uint8 or raw.size != 2 * n or width % 2:
+        return None
+    bgr = np.empty((2 * height, width, 3), np.uint8)
+    grey = np.empty((2 * height, width), np.uint8)
+    yuyv_to_bgr_grey(raw, bgr.reshape(-1), grey.reshape(-1))
+    return (
+        (bgr[:height], bgr[height:]),
+        (grey[:height], grey[height:]),
+        (raw[:n].reshape(height, width, 2), raw[n:].reshape(height, width, 2)),
+    )
+
+
+def warm_kernels() -> None:
+    """Load the conversion's compiled code (from numba's disk cache, else compiled) for both kinds of
+    buffer a source hands it (bytes read from a file; a capture's writable array), so that a YUYV
+    source's first pair does not pay it."""
+    from_yuyv_joined(bytes(8), 2, 1)
+    from_yuyv(np.zeros(4, np.uint8), 2, 1)
