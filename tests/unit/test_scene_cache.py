@@ -74,7 +74,7 @@ def test_a_generators_draws_after_a_stored_result_are_the_same(store):
     assert len(_entries(store)) == 2
 
 
-def test_the_key_holds_the_code_it_names_and_what_that_imports():
+def test_the_key_holds_the_code_it_names_and_what_that_imports(store):
     files = {p.relative_to(scene_cache.ROOT).as_posix() for p in scene_cache._closure(["service.sim.degrade"])}
     assert {"service/sim/degrade.py", "service/sim/render.py", "service/sim/textures.py"} <= files
     assert {"service/core/geometry.py", "service/__init__.py", "service/sim/__init__.py"} <= files
