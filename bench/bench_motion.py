@@ -256,20 +256,11 @@ class DemoFrames:
 
 
 def demo(args) -> None:
-    import socket
 
-    from bench.timing import CpuTimers, ReplaySource
-    from service.core.config import load_config
-    from service.daemon.loop import Daemon
+    from bench.timing import CpuTimers, ReplaySource, demo_daemon
     from service.daemon.motion import SkewCompensation
 
-    cv2.setNumThreads(1)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    config = load_config(None, [f'zenoh.listen=["tcp/127.0.0.1:{port}"]', "serial.url=loop://"], demo=True)
-    daemon = Daemon(config, announce=lambda line: None)
-    daemon.setup()
+    daemon = demo_daemon()
     try:
         pairs = DemoFrames(daemon, args.demo_pairs)
         proc = daemon.processor

@@ -21,10 +21,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import time
 
-from bench.timing import CpuTimers
+from bench.timing import CpuTimers, demo_daemon
 
 OBSTACLE_CALLS = (
     "too_close_cells",
@@ -42,18 +41,18 @@ OBSTACLE_CALLS = (
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pairs", type=int, default=360)
-    parser.add_argument("--repeats", type=int, default=4)
+    parser.add_argument("--repeats", type=int, default=4, help="passes over the pairs, the first a warm-up (>= 2)")
     args = parser.parse_args()
+    if args.repeats < 2 or args.pairs < 1:
+        parser.error("--repeats must be >= 2 (the first pass only warms up) and --pairs >= 1")
 
     import cv2
 
     from bench.bench_motion import DemoFrames
     from firmware_link.link import SerialLink
-    from service.core.config import load_config
     from service.daemon import obstacles
     from service.daemon.colour_inputs import ColourInputs
     from service.daemon.floor_watch import FloorWatch
-    from service.daemon.loop import Daemon
     from service.daemon.motion import SkewCompensation
     from service.daemon.processor import FrameProcessor
     from service.fusion import estimate, sectors
@@ -61,13 +60,7 @@ def main() -> int:
     from service.stereo import matcher
     from service.wire import messages
 
-    cv2.setNumThreads(1)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    config = load_config(None, [f'zenoh.listen=["tcp/127.0.0.1:{port}"]', "serial.url=loop://"], demo=True)
-    daemon = Daemon(config, announce=lambda line: None)
-    daemon.setup()
+    daemon = demo_daemon()
     frames = DemoFrames(daemon, args.pairs)
     timers = CpuTimers()
     for owner, names in (

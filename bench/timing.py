@@ -14,7 +14,7 @@ the main thread's CPU from a read's return to the next read — per pair the pro
 messages, the Zenoh puts and serial frames, and the 1 Hz status when it falls due.
 
 `ReplaySource` is a `PairSource` handing out prepared pairs as fast as the loop asks, then asking
-the daemon to stop.
+the daemon to stop. `demo_daemon()` is the demo's `Daemon`, set up in this process.
 """
 
 from __future__ import annotations
@@ -141,3 +141,24 @@ class ReplaySource:
 
     def close(self) -> None:
         pass
+
+
+def demo_daemon(*overrides: str):
+    """The `ranging serve --demo` daemon set up in this process (`Daemon.setup` done): Zenoh
+    listening on a free loopback port, the serial link on ``loop://``, OpenCV on one thread,
+    ``overrides`` as ``--set`` values."""
+    import socket
+
+    import cv2
+
+    from service.core.config import load_config
+    from service.daemon.loop import Daemon
+
+    cv2.setNumThreads(1)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    sets = [f'zenoh.listen=["tcp/127.0.0.1:{port}"]', "serial.url=loop://", *overrides]
+    daemon = Daemon(load_config(None, sets, demo=True), announce=lambda line: None)
+    daemon.setup()
+    return daemon
