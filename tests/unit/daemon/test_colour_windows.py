@@ -41,6 +41,19 @@ def _same_detections(a, b, tol: float = 1e-6) -> None:
         assert abs(da.u - db.u) <= tol and abs(da.v - db.v) <= tol and abs(da.contact_v - db.contact_v) <= tol
 
 
+def _same_outputs(windowed, full, views) -> int:
+    """Both processors on each (left, right) of ``views`` (pair k is frame k): the same detections
+    and balls; returns how many detections the full passes made."""
+    balls = 0
+    for k, (left, right) in enumerate(views):
+        a = windowed.process(StereoPair(left, right, 0, 0, k))
+        b = full.process(StereoPair(left, right, 0, 0, k))
+        _same_detections(a.detections, b.detections)
+        _same_balls(a.estimates, b.estimates)
+        balls += len(b.detections)
+    return balls
+
+
 def _same_balls(a, b, rel: float = 1e-6) -> None:
     balls_a = sorted((e for e in a if e.label == "ball"), key=lambda e: e.u)
     balls_b = sorted((e for e in b if e.label == "ball"), key=lambda e: e.u)
@@ -55,14 +68,8 @@ def test_windows_give_the_full_passes_detections_on_the_rendered_rigs(rig_index)
     setup = scenes.rig(rig_index)
     rng = np.random.default_rng(300 + rig_index)
     windowed, full = _processor(setup, 8), _processor(setup, 1)
-    balls = 0
-    for k, centres in enumerate(_track(setup, rng, 2, 12)):
-        left, right = scenes.render_pair(setup, centres, rng)
-        a = windowed.process(StereoPair(left, right, 0, 0, k))
-        b = full.process(StereoPair(left, right, 0, 0, k))
-        _same_detections(a.detections, b.detections)
-        _same_balls(a.estimates, b.estimates)
-        balls += len(b.detections)
+    views = (scenes.render_pair(setup, centres, rng) for centres in _track(setup, rng, 2, 12))
+    balls = _same_outputs(windowed, full, views)
     assert balls >= 18
     assert full.colour.passes == {"full": 12, "windowed": 0, "unsure": 0}
     p = windowed.colour.passes
@@ -169,14 +176,7 @@ def test_windows_on_the_demos_sim_give_the_full_passes_estimates():
     settings = dataclasses.replace(parts.settings, colour_scan_every=8)
     windowed = dataclasses.replace(parts, settings=settings).processor()
     full = dataclasses.replace(parts, settings=dataclasses.replace(settings, colour_scan_every=1)).processor()
-    balls = 0
-    for k in range(48):
-        left, right, _ = parts.sim.pair(k)
-        a = windowed.process(StereoPair(left, right, 0, 0, k))
-        b = full.process(StereoPair(left, right, 0, 0, k))
-        _same_detections(a.detections, b.detections)
-        _same_balls(a.estimates, b.estimates)
-        balls += len(b.detections)
+    balls = _same_outputs(windowed, full, (parts.sim.pair(k)[:2] for k in range(48)))
     assert balls >= 80
     p = windowed.colour.passes
     assert p["full"] + p["windowed"] == 48 and p["windowed"] >= 30, p
