@@ -1,0 +1,98 @@
+"""The daemon's per-pair processing run back to back and paced as the daemon runs it (a sleep of
+one frame period between pairs), with OpenCV StereoBM timed the same two ways.
+
+    .venv/bin/python -m bench.bench_paced [--pairs 300] [--gap-ms 30]
+
+Why: the daemon works ≈ 3 ms and then sleeps ≈ 30 ms until the next pair. On this machine (a KVM
+guest whose idle vCPU halts) the caches and TLBs are cold again after each sleep, so the same
+`FrameProcessor.process` costs much more CPU paced than back to back, while one StereoBM call,
+whose working set is small, costs about the same both ways. Benchmarks that time the stages
+back to back therefore understate what the daemon pays; this one shows both, per stage
+(``FrameResult.timings_ms``, wall time of each stage, means) and in total (``time.thread_time``
+around each call, means), as ms and as StereoBM(13) 320×240/64 calls (the warm figure, as
+`bench.bench_daemon` uses it). The demo daemon is set up in this process (`bench.timing.demo_daemon`);
+its sim serves the first ``--pairs`` pairs once, and each pass runs them in order after
+`ColourInputs.reset` (the same windows and full passes each time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+from bench.timing import demo_daemon
+
+
+def _stereobm(pair, gap_s: float, n: int) -> float:
+    """Mean thread CPU (ms) of one StereoBM(13) 320×240/64 call, ``gap_s`` of sleep before each."""
+    import cv2
+
+    bm = cv2.StereoBM_create(numDisparities=64, blockSize=13)
+    for _ in range(3):
+        bm.compute(*pair)
+    total = 0.0
+    for _ in range(n):
+        if gap_s:
+            time.sleep(gap_s)
+        t = time.thread_time()
+        bm.compute(*pair)
+        total += time.thread_time() - t
+    return 1e3 * total / n
+
+
+def _pass(processor, pairs, gap_s: float) -> tuple[float, dict]:
+    processor.colour.reset()
+    cpu, stages = [], []
+    for pair in pairs:
+        if gap_s:
+            time.sleep(gap_s)
+        t = time.thread_time()
+        result = processor.process(pair)
+        cpu.append(time.thread_time() - t)
+        stages.append(result.timings_ms)
+    means = {k: float(np.mean([s[k] for s in stages])) for k in stages[0]}
+    return 1e3 * float(np.mean(cpu)), means
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--pairs", type=int, default=300)
+    parser.add_argument("--gap-ms", type=float, default=30.0, help="sleep before each paced pair (ms)")
+    args = parser.parse_args()
+    if args.pairs < 10 or not args.gap_ms > 0:
+        parser.error("--pairs must be >= 10 and --gap-ms > 0")
+    from bench.bench_daemon import floor_pair
+
+    daemon = demo_daemon()
+    pairs = []
+    while len(pairs) < args.pairs:
+        pair = daemon.source.read(1.0)
+        if pair is not None:
+            pairs.append(pair)
+    daemon.source.close()
+    processor = daemon.processor
+    for pair in pairs[: min(60, len(pairs))]:  # warm-up: numba, buffers, the floor estimate
+        processor.process(pair)
+    floor = floor_pair()
+    gap = args.gap_ms / 1e3
+    rows = []
+    for label, gap_s in (("back to back", 0.0), ("paced", gap), ("back to back", 0.0), ("paced", gap)):
+        bm = _stereobm(floor, gap_s, 100)
+        ms, stages = _pass(processor, pairs, gap_s)
+        rows.append((label, ms, stages, bm))
+    bm_warm = min(r[3] for r in rows if r[0] == "back to back")
+    print(f"{len(pairs)} demo pairs; StereoBM(13) 320x240/64 back to back {bm_warm:.3f} ms (the unit below)")
+    for label, ms, stages, bm in rows:
+        parts = ", ".join(f"{k} {v:.3f}" for k, v in stages.items())
+        print(
+            f"  {label:<13} process {ms:.3f} ms = {ms / bm_warm:.2f} StereoBM calls   "
+            f"StereoBM itself {bm:.3f} ms ({bm / bm_warm:.2f})   stages (wall ms): {parts}"
+        )
+    os._exit(0)  # the daemon's serial and Zenoh threads are not ours to join here
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
