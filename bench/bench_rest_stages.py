@@ -50,7 +50,7 @@ def main() -> int:
 
     from bench.bench_motion import DemoFrames
     from firmware_link.link import SerialLink
-    from service.daemon import obstacles
+    from service.daemon import obstacle_chain, obstacles
     from service.daemon.colour_inputs import ColourInputs
     from service.daemon.floor_watch import FloorWatch
     from service.daemon.motion import SkewCompensation
@@ -65,6 +65,7 @@ def main() -> int:
     timers = CpuTimers()
     for owner, names in (
         (obstacles, OBSTACLE_CALLS),
+        (obstacle_chain, ("matched_blocks", "points_chain")),
         (sectors, ("sector_scan",)),
         (estimate, ("estimate_object",)),
         (SkewCompensation, ("apply", "for_pair", "right_view")),

@@ -30,8 +30,8 @@ import numpy as np
 
 from service.calib.calibration import StereoCalibration, rectify_left, rectify_pair, right_maps_with_row_offset
 from service.core.model import Detection, ObjectEstimate, StereoPair
+from service.daemon import obstacle_chain, query
 from service.daemon import obstacles as obstacles_mod
-from service.daemon import query
 from service.daemon.colour_counts import ColourCounts
 from service.daemon.colour_inputs import ColourInputs, delivered_yuyv
 from service.daemon.floor_watch import FloorWatch
@@ -260,6 +260,7 @@ class FrameProcessor:
         fusion.warm_kernels(self.table)  # the rim match's kernels (the synthetic pair below has no ball)
         detect_mod.warm_kernels()  # the ball geometry's kernels, likewise (else loaded on the first balls, after READY)
         detect_obstacles.warm_kernels(), sectors.warm_kernels()  # the clustering's, the sectors' spans
+        obstacle_chain.warm_kernels()  # the matched blocks' and the obstacle chain's
         self.floor.warm_up()  # the floor fit's (the synthetic pair below is a wall)
         rng = np.random.default_rng(0)
         left = cv2.GaussianBlur(rng.integers(0, 256, (self.height, self.width, 3), dtype=np.uint8), (5, 5), 1.0)
@@ -297,10 +298,7 @@ class FrameProcessor:
         t1 = time.perf_counter()
         dense, grid, near, step, half = self._disparity(left_grey, right_grey)
         self._watch_rows(left_grey, right_grey, grid, step, half)
-        gy, gx = np.nonzero(np.isfinite(grid) & (grid > 0))
-        pu = (half + gx * step).astype(np.float32)
-        pv = (half + gy * step).astype(np.float32)
-        pd = grid[gy, gx].astype(np.float32)
+        pu, pv, pd = obstacle_chain.matched_blocks(grid, step, half)
         t2 = time.perf_counter()
         if self.floor.update(pu, pv, pd):
             self._sector_layout()
@@ -319,24 +317,19 @@ class FrameProcessor:
         )
         found, points, labels = [], None, None
         if geometry is not None:  # the obstacle points, their components, the objects and the sectors' points
-            points = obstacles_mod.grid_points(pu, pv, pd, geometry, self.shape, self.obstacle_settings)
-            labels = obstacles_mod.cluster(points, geometry, step=step)
-            below = obstacles_mod.below_band(pu, pv, pd, geometry, self.shape, self.obstacle_settings)
-            surface = obstacles_mod.surfaces(
-                points, labels, geometry, step=step, settings=self.obstacle_settings, below=below
-            )
+            chain = obstacle_chain.points_chain(pu, pv, pd, geometry, self.shape, self.obstacle_settings, step=step)
             if self.obstacles:
                 found = obstacles_mod.grid_obstacles(
-                    points,
-                    labels,
-                    surface,
+                    chain.points,
+                    chain.labels,
+                    chain.surface,
                     dets,
                     geometry,
                     step=step,
                     shape=self.shape,
                     settings=self.obstacle_settings,
                 )
-            points, labels = obstacles_mod.subset(points, surface), labels[surface]
+            points, labels = chain.surface_points, chain.surface_labels
         near_inputs = obstacles_mod.too_close_objects(near_cells, step, half, **limits) if self.obstacles else []
         marks = self.markers.detect(left_grey, right_grey)
         t3 = time.perf_counter()

@@ -1,0 +1,131 @@
+"""Compiled kernels of `service.daemon.obstacle_chain` (numba ``@njit(cache=True)``, single-threaded).
+
+`matched_blocks`: the block grid's matched cells (finite, positive) as the pixels and disparities
+the floor and the obstacles read, in one pass (was ``np.nonzero`` and five numpy temporaries).
+`points_chain`: the obstacle chain of one pair — the obstacle points and the blocks under the
+band (`service.detect.obstacle_kernels.obstacle_points`, twice), their components
+(``cluster_labels``), the components that are surfaces (``surface_mask``) and the surfaces'
+points — in one dispatch: the same kernels called with the same arguments as the numpy wrappers
+of `service.detect.obstacles` and `service.daemon.obstacles` pass them (the sample cells
+``rint(u / spacing)``, the disparities ``f·B / z``), so the results are the same bits
+(tests/unit/daemon/test_obstacle_chain.py). Kept apart so that editing the Python side does not
+invalidate numba's on-disk cache.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from service.detect.obstacle_kernels import cluster_labels, obstacle_points, surface_mask
+
+
+@njit(cache=True)
+def matched_blocks(grid, step, half):
+    """(pu, pv, pd) float32: the pixel column, row and disparity of each finite, positive cell of
+    ``grid`` (row-major order, as ``np.nonzero``); cell (gy, gx) is pixel (half + gx·step, half + gy·step)."""
+    h, w = grid.shape
+    n = 0
+    for y in range(h):
+        for x in range(w):
+            g = grid[y, x]
+            if math.isfinite(g) and g > 0:
+                n += 1
+    pu = np.empty(n, np.float32)
+    pv = np.empty(n, np.float32)
+    pd = np.empty(n, np.float32)
+    k = 0
+    for y in range(h):
+        for x in range(w):
+            g = grid[y, x]
+            if math.isfinite(g) and g > 0:
+                pu[k] = np.float32(half + x * step)
+                pv[k] = np.float32(half + y * step)
+                pd[k] = np.float32(g)
+                k += 1
+    return pu, pv, pd
+
+
+@njit(cache=True)
+def _cells(values, spacing):
+    out = np.empty(values.size, np.int64)
+    for i in range(values.size):
+        out[i] = np.int64(np.rint(values[i] / spacing))
+    return out
+
+
+@njit(cache=True)
+def points_chain(
+    pu,
+    pv,
+    pd,
+    c2w,
+    f,
+    cx,
+    cy,
+    fb,
+    height_cm,
+    margin_px,
+    margin_rel,
+    min_z,
+    max_z,
+    max_r,
+    width,
+    height,
+    spacing,
+    gap_cm,
+    lateral_cells,
+    depth_tol_px,
+    min_support,
+    min_cells,
+    min_points,
+):
+    """The obstacle points of the matched blocks (pu, pv, pd: float32), their components and the
+    surface mask, and the surfaces' subset (see the module docstring).
+
+    Returns (index, X, Y, Z, z, u, v, bearings, labels, surface, keep): the points as
+    `service.detect.obstacles.ObstaclePoints` holds them, their labels, the surface mask, and the
+    indices of the surface points (``np.flatnonzero(surface)``).
+    """
+    n = pd.size
+    u = np.empty(n)
+    v = np.empty(n)
+    for i in range(n):
+        u[i] = np.float64(pu[i])
+        v[i] = np.float64(pv[i])
+    index, X, Y, Z, z, bearings = obstacle_points(
+        u, v, pd, c2w, f, cx, cy, fb, height_cm, margin_px, margin_rel, min_z, max_z, max_r, width, height
+    )
+    m = index.size
+    pu_pts = np.empty(m)
+    pv_pts = np.empty(m)
+    for i in range(m):
+        pu_pts[i] = u[index[i]]
+        pv_pts[i] = v[index[i]]
+    col = _cells(pu_pts, spacing)
+    row = _cells(pv_pts, spacing)
+    labels = cluster_labels(X, Y, z, col, row, f, fb, spacing, gap_cm, lateral_cells, depth_tol_px, min_support)
+    if m < min_points:
+        surface = np.zeros(m, np.bool_)
+    else:
+        bindex, _, _, _, bz, _ = obstacle_points(
+            u, v, pd, c2w, f, cx, cy, fb, height_cm, margin_px, margin_rel, 0.0, min_z, max_r, width, height
+        )
+        nb = bindex.size
+        bu = np.empty(nb)
+        bv = np.empty(nb)
+        xdisp = np.empty(nb)
+        for j in range(nb):
+            bu[j] = u[bindex[j]]
+            bv[j] = v[bindex[j]]
+            xdisp[j] = fb / bz[j]
+        disp = np.empty(m)
+        for i in range(m):
+            disp[i] = fb / z[i]
+        surface = surface_mask(
+            labels, col, row, disp, min_cells, 1.0, 0.1, min_points, _cells(bu, spacing), _cells(bv, spacing), xdisp
+        )
+    keep = np.flatnonzero(surface)
+    return index, X, Y, Z, z, pu_pts, pv_pts, bearings, labels, surface, keep

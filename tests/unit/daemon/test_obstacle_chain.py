@@ -1,0 +1,97 @@
+"""`service.daemon.obstacle_chain`: the matched blocks and the obstacle chain in two compiled
+dispatches give the same bits as the numpy code and the chain of calls they replace
+(``np.nonzero`` and its temporaries; `service.daemon.obstacles` ``grid_points`` → ``cluster`` →
+``below_band`` → ``surfaces`` → ``subset``), on block grids of a floor with boxes standing on it,
+holes, too-close and wild blocks, seen by rigs of several poses."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.core.geometry import RigGeometry
+from service.daemon import obstacle_chain, obstacles
+
+SHAPE = (240, 320)
+FIELDS = ("index", "X", "Y", "Z", "z_cm", "u", "v", "seen_bearings")
+
+
+def _grid(rng, geometry: RigGeometry, step: int, half: int) -> np.ndarray:
+    """A block grid: the floor's disparity with noise, one to three boxes (a face of near-constant
+    disparity standing on the floor), holes (NaN), too-close (+inf), zeros and wild matches."""
+    gh, gw = (SHAPE[0] - half) // step + 1, (SHAPE[1] - half) // step + 1
+    rows, cols = np.indices((gh, gw))
+    grid = obstacles.floor_disparity_at(geometry, half + cols * step, half + rows * step).astype(np.float32)
+    grid += rng.normal(0.0, 0.3, grid.shape).astype(np.float32)
+    for _ in range(rng.integers(1, 4)):
+        r1 = rng.integers(gh // 3, gh)
+        r0, c0 = max(0, r1 - rng.integers(2, 8)), rng.integers(0, gw - 2)
+        c1 = min(gw, c0 + rng.integers(2, 8))
+        grid[r0:r1, c0:c1] = grid[r1 - 1, c0] + rng.normal(0.0, 0.2, (r1 - r0, c1 - c0))
+    grid[rng.random(grid.shape) < 0.15] = np.nan
+    grid[rng.random(grid.shape) < 0.02] = np.inf
+    grid[rng.random(grid.shape) < 0.02] = 0.0
+    wild = rng.random(grid.shape) < 0.05
+    grid[wild] = rng.uniform(1.0, 60.0, int(wild.sum()))
+    return grid
+
+
+def _reference(pu, pv, pd, geometry, settings, step):
+    points = obstacles.grid_points(pu, pv, pd, geometry, SHAPE, settings)
+    labels = obstacles.cluster(points, geometry, step=step)
+    below = obstacles.below_band(pu, pv, pd, geometry, SHAPE, settings)
+    surface = obstacles.surfaces(points, labels, geometry, step=step, settings=settings, below=below)
+    return points, labels, surface, obstacles.subset(points, surface), labels[surface]
+
+
+def _same(a, b) -> None:
+    assert a.dtype == b.dtype and a.shape == b.shape
+    assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+
+
+def test_the_chain_gives_the_same_bits_as_the_calls_it_replaces():
+    rng = np.random.default_rng(20)
+    rigs = [
+        RigGeometry(300.0, 159.5, 119.5, 12.0, 38.0, 14.0, 0.0),
+        RigGeometry(264.0, 161.0, 118.0, 7.0, 25.0, 24.0, -3.0),
+        RigGeometry(420.0, 158.0, 121.5, 15.0, 55.0, 10.0, 2.0),
+    ]
+    surfaces = objects = 0
+    for geometry in rigs:
+        for step, half, min_points in ((13, 6, 4), (7, 3, 4), (13, 6, 1)):
+            settings = obstacles.ObstacleSettings(min_points=min_points)
+            for _ in range(12):
+                grid = _grid(rng, geometry, step, half)
+                gy, gx = np.nonzero(np.isfinite(grid) & (grid > 0))
+                expected = ((half + gx * step).astype(np.float32), (half + gy * step).astype(np.float32))
+                pu, pv, pd = obstacle_chain.matched_blocks(grid, step, half)
+                for got, want in zip((pu, pv, pd), (*expected, grid[gy, gx].astype(np.float32))):
+                    _same(got, want)
+                chain = obstacle_chain.points_chain(pu, pv, pd, geometry, SHAPE, settings, step=step)
+                points, labels, surface, kept, kept_labels = _reference(pu, pv, pd, geometry, settings, step)
+                for name in FIELDS:
+                    _same(getattr(chain.points, name), getattr(points, name))
+                    _same(getattr(chain.surface_points, name), getattr(kept, name))
+                _same(chain.labels, labels)
+                _same(chain.surface, surface)
+                _same(chain.surface_labels, kept_labels)
+                surfaces += int(surface.sum())
+                found = obstacles.grid_obstacles(
+                    chain.points, chain.labels, chain.surface, [], geometry, step=step, shape=SHAPE, settings=settings
+                )
+                objects += len(found)
+    assert surfaces > 1000 and objects > 50  # the boxes are surfaces and objects: the chain's every part ran
+
+
+def test_a_strided_float64_grid_and_an_empty_one():
+    """OpenCV's matchers give the grid as a strided view of their map; no match at all gives nothing."""
+    geometry = RigGeometry(300.0, 159.5, 119.5, 12.0, 38.0, 14.0, 0.0)
+    dense = np.random.default_rng(1).uniform(-5.0, 40.0, SHAPE)
+    grid = dense[3::7, 3::7]
+    gy, gx = np.nonzero(np.isfinite(grid) & (grid > 0))
+    pu, pv, pd = obstacle_chain.matched_blocks(grid, 7, 3)
+    _same(pd, grid[gy, gx].astype(np.float32))
+    _same(pu, (3 + gx * 7).astype(np.float32))
+    empty = obstacle_chain.matched_blocks(np.full((4, 5), np.nan, np.float32), 13, 6)
+    assert all(a.size == 0 and a.dtype == np.float32 for a in empty)
+    chain = obstacle_chain.points_chain(*empty, geometry, SHAPE, obstacles.ObstacleSettings(), step=13)
+    assert chain.points.count == 0 and chain.surface.size == 0 and chain.surface_points.count == 0
