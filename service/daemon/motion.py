@@ -79,6 +79,7 @@ class SkewCompensation:
         self.rect = rect  # service.calib.calibration.Rectification
         self.camera = dict(focal_px=float(rect.focal_px), cx=float(rect.cx), cy=float(rect.cy), size=tuple(size))
         self._axis = (None, None)  # (the floor it belongs to, the floor's up in the camera frame)
+        self._constants = (None, None)  # (the floor they belong to, `turn_constants` of its axis)
         self.image = motion_mod.ImageMotion(
             scale=settings.scale,
             min_response=settings.min_response,
@@ -120,9 +121,9 @@ class SkewCompensation:
     def right_view(self, right: np.ndarray, motion: PairMotion, geometry) -> tuple[np.ndarray, np.ndarray]:
         """The rectified right view ``right`` read through ``motion``'s homography (as if taken at the
         left's time; outside the view: black), and its grey levels."""
-        homography = motion_mod.compensation_homography(
-            motion.shift_px, axis=self.axis(geometry), vertical=False, **self.camera
-        )
+        if self._constants[0] is not geometry or self._constants[1] is None:  # once per floor
+            self._constants = (geometry, motion_mod.turn_constants(axis=self.axis(geometry), **self.camera))
+        homography = motion_mod.turn_homography(motion.shift_px, self._constants[1], vertical=False)
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
         out = cv2.warpPerspective(right, homography, self.camera["size"], flags=flags, borderMode=cv2.BORDER_CONSTANT)
         return out, cv2.cvtColor(out, cv2.COLOR_BGR2GRAY) if out.ndim == 3 else out

@@ -40,6 +40,8 @@ __all__ = [
     "view_shift",
     "smooth_view",
     "compensation_homography",
+    "turn_constants",
+    "turn_homography",
     "turn_velocity_px_s",
     "up_axis",
     "warm_kernels",
@@ -303,9 +305,20 @@ def compensation_homography(
     ``axis`` whose mean displacement under the window is ``sx`` along the rows, then the rest of
     ``sy`` as a vertical shift. Zero shift gives the identity.
     """
-    sx, sy = float(shift_px[0]), float(shift_px[1])
+    return turn_homography(shift_px, turn_constants(focal_px=focal_px, cx=cx, cy=cy, size=size, axis=axis), vertical)
+
+
+def turn_constants(*, focal_px: float, cx: float, cy: float, size: tuple[int, int], axis: np.ndarray | None = None):
+    """What `compensation_homography` needs of the camera and the axis alone (its parameters;
+    read-only, cached): for `turn_homography`, once per floor rather than once per pair."""
     axis_key = None if axis is None else tuple(float(c) for c in np.asarray(axis, np.float64).ravel())
-    a, k, k_inv, gain_u, gain_v = _turn_constants(float(focal_px), float(cx), float(cy), tuple(size), axis_key)
+    return _turn_constants(float(focal_px), float(cx), float(cy), tuple(size), axis_key)
+
+
+def turn_homography(shift_px: tuple[float, float], constants, vertical: bool = True) -> np.ndarray:
+    """`compensation_homography` of ``shift_px`` with the camera's and the axis' `turn_constants`."""
+    sx, sy = float(shift_px[0]), float(shift_px[1])
+    a, k, k_inv, gain_u, gain_v = constants
     beta = sx / gain_u if abs(gain_u) > 1e-9 else 0.0
     rot, _ = cv2.Rodrigues(beta * a)
     h = k @ rot @ k_inv
