@@ -76,6 +76,8 @@ def points_chain(pu, pv, pd, geometry, shape: tuple[int, int], settings, *, step
 
 def warm_kernels() -> None:
     """Load the kernels (compiled once, then from numba's cache) before the first frame."""
+    near = np.ones((3, 3), np.bool_)
+    _kernels.too_close_cells(near, near, True, 3)  # `service.daemon.obstacles.too_close_cells`'
     grid = np.full((3, 3), 2.0, np.float32)
     pu, pv, pd = matched_blocks(grid, 13, 6)
     c2w = np.eye(3)

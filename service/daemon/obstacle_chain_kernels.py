@@ -129,3 +129,54 @@ def points_chain(
         )
     keep = np.flatnonzero(surface)
     return index, X, Y, Z, z, pu_pts, pv_pts, bearings, labels, surface, keep
+
+
+@njit(cache=True)
+def _find(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@njit(cache=True)
+def too_close_cells(near, floor_near, use_floor, min_cells):
+    """`service.daemon.obstacles.too_close_cells` on arrays: the cells of the bool grid ``near``
+    (less those ``floor_near`` holds, with ``use_floor``) in 8-connected groups of at least
+    ``min_cells``, as (rows, cols) int64 in row-major order (``np.nonzero``'s)."""
+    h, w = near.shape
+    n = 0
+    for y in range(h):
+        for x in range(w):
+            if near[y, x] and not (use_floor and floor_near[y, x]):
+                n += 1
+    rows = np.empty(n, np.int64)
+    cols = np.empty(n, np.int64)
+    if n < min_cells:
+        return rows[:0], cols[:0]
+    at = np.full((h, w), -1, np.int64)
+    k = 0
+    for y in range(h):
+        for x in range(w):
+            if near[y, x] and not (use_floor and floor_near[y, x]):
+                rows[k], cols[k] = y, x
+                at[y, x] = k
+                k += 1
+    parent = np.arange(n)
+    for k in range(n):
+        y, x = rows[k], cols[k]
+        for dy, dx in ((-1, -1), (-1, 0), (-1, 1), (0, -1)):  # the neighbours met before this cell
+            yy, xx = y + dy, x + dx
+            if yy >= 0 and 0 <= xx < w and at[yy, xx] >= 0:
+                a, b = _find(parent, k), _find(parent, at[yy, xx])
+                if a != b:
+                    parent[max(a, b)] = min(a, b)
+    size = np.zeros(n, np.int64)
+    for k in range(n):
+        size[_find(parent, k)] += 1
+    m = 0
+    for k in range(n):
+        if size[_find(parent, k)] >= min_cells:
+            rows[m], cols[m] = rows[k], cols[k]
+            m += 1
+    return rows[:m], cols[:m]

@@ -26,6 +26,7 @@ import numpy as np
 
 from service.core.geometry import RigGeometry
 from service.core.model import Detection, ObjectEstimate
+from service.daemon import obstacle_chain_kernels as _chain_kernels
 from service.detect import obstacles as detect_obstacles
 from service.fusion import estimate as fusion
 from service.fusion import sectors
@@ -93,17 +94,11 @@ def too_close_cells(
     """
     if not near.any():
         return np.empty(0, np.int64), np.empty(0, np.int64)
-    rows, cols = np.nonzero(near)
-    if geometry is not None:
-        keep = ~_floor_too_near(geometry, near.shape, step, half, shape, max_disparity)[rows, cols]
-        rows, cols = rows[keep], cols[keep]
-    if rows.size < TOO_CLOSE_MIN_CELLS:
-        return np.empty(0, np.int64), np.empty(0, np.int64)
-    grid = np.zeros((rows.max() + 1, cols.max() + 1), np.uint8)
-    grid[rows, cols] = 1
-    _, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=8)
-    keep = stats[labels[rows, cols], cv2.CC_STAT_AREA] >= TOO_CLOSE_MIN_CELLS
-    return rows[keep].astype(np.int64), cols[keep].astype(np.int64)
+    floor = None if geometry is None else _floor_too_near(geometry, near.shape, step, half, shape, max_disparity)
+    # one compiled pass (was np.nonzero, the floor's cells left out, cv2.connectedComponentsWithStats)
+    near = np.ascontiguousarray(near, np.bool_)
+    floor_cells = near if floor is None else floor
+    return _chain_kernels.too_close_cells(near, floor_cells, floor is not None, TOO_CLOSE_MIN_CELLS)
 
 
 # the last floor's `_floor_too_near` table: (geometry, its layout, the table); one floor is in use

@@ -6,6 +6,7 @@ holes, too-close and wild blocks, seen by rigs of several poses."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from service.core.geometry import RigGeometry
@@ -95,3 +96,37 @@ def test_a_strided_float64_grid_and_an_empty_one():
     assert all(a.size == 0 and a.dtype == np.float32 for a in empty)
     chain = obstacle_chain.points_chain(*empty, geometry, SHAPE, obstacles.ObstacleSettings(), step=13)
     assert chain.points.count == 0 and chain.surface.size == 0 and chain.surface_points.count == 0
+
+
+def _too_close_before(near, geometry, step, half, max_disparity):
+    """`obstacles.too_close_cells` as it was before its compiled pass."""
+    if not near.any():
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    rows, cols = np.nonzero(near)
+    if geometry is not None:
+        keep = ~obstacles._floor_too_near(geometry, near.shape, step, half, SHAPE, max_disparity)[rows, cols]
+        rows, cols = rows[keep], cols[keep]
+    if rows.size < obstacles.TOO_CLOSE_MIN_CELLS:
+        return np.empty(0, np.int64), np.empty(0, np.int64)
+    grid = np.zeros((rows.max() + 1, cols.max() + 1), np.uint8)
+    grid[rows, cols] = 1
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=8)
+    keep = stats[labels[rows, cols], cv2.CC_STAT_AREA] >= obstacles.TOO_CLOSE_MIN_CELLS
+    return rows[keep].astype(np.int64), cols[keep].astype(np.int64)
+
+
+def test_too_close_cells_in_one_pass_are_the_cells_as_before():
+    rng = np.random.default_rng(11)
+    steep = RigGeometry(300.0, 159.5, 119.5, 16.0, 40.0, 45.0, 2.0)
+    level = RigGeometry(300.0, 159.5, 119.5, 16.0, 40.0, 5.0, 0.0)
+    kept = 0
+    for geometry in (steep, level, None):
+        for density in (0.0, 0.02, 0.1, 0.3, 0.6, 1.0):
+            for _ in range(8):
+                near = rng.random((18, 24)) < density
+                got = obstacles.too_close_cells(near, 13, 6, geometry=geometry, shape=SHAPE, max_disparity=64)
+                want = _too_close_before(near, geometry, 13, 6, 64)
+                for a, b in zip(got, want):
+                    _same(a, b)
+                kept += got[0].size
+    assert kept > 1000
