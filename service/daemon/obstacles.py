@@ -366,6 +366,20 @@ def scan(
             spans = (bearings[:n], bearings[n : 2 * n])
         if rows.size:
             near_bearings = bearings[2 * n :]
+    if spans is not None:  # one compiled pass, the same result (`sectors.sector_scan_spans`)
+        return sectors.sector_scan_spans(
+            points.X,
+            points.Y,
+            bearings[: 2 * n],
+            labels,
+            first_bearing_rad=first_bearing_rad,
+            step_rad=step_rad,
+            count=count,
+            max_distance_cm=max_distance_cm,
+            extra=extra,
+            too_close_bearings=near_bearings,
+            seen_bearings=points.seen_bearings,
+        )
     return sectors.sector_scan(
         points.X,
         points.Y,

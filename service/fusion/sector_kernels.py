@@ -155,3 +155,37 @@ def mark_sectors(out, bearings, lo, step_rad, count, min_points, value, only_unk
     for i in range(count):
         if counts[i] >= min_points and (not only_unknown or math.isnan(out[i])):
             out[i] = value
+
+
+@njit(cache=True)
+def scan_spans(X, Y, ends, group, lo, step_rad, count, max_distance_cm, min_points, extra, seen, near):
+    """`service.fusion.sectors.sector_scan` with spans, in one dispatch: the spans from their two
+    ends (``ends``: the n points' one end, then their other, rad; low and high as ``np.minimum`` /
+    ``np.maximum``), `nearest_per_sector_spans`, the objects ``extra`` ((k, 2): distance cm,
+    bearing rad, finite bearings), then `mark_sectors` clear where ``seen`` and too close where
+    ``near`` hold ``min_points`` bearings."""
+    n = X.size
+    span_lo = np.empty(n)
+    span_hi = np.empty(n)
+    for i in range(n):
+        a, b = ends[i], ends[n + i]
+        span_lo[i] = a if (a <= b or a != a) else b  # NaN propagates, as in np.minimum
+        span_hi[i] = a if (a >= b or a != a) else b
+    for i in range(n):
+        if group[i] < 0:
+            raise ValueError("groups must be non-negative integers")
+    out = nearest_per_sector_spans(X, Y, span_lo, span_hi, group, lo, step_rad, count, max_distance_cm, min_points)
+    for j in range(extra.shape[0]):
+        distance_cm, bearing = extra[j, 0], extra[j, 1]
+        if not (math.isfinite(distance_cm) and distance_cm <= max_distance_cm):
+            continue
+        q = math.floor((bearing - lo) / step_rad)
+        if 0 <= q < count:
+            i = int(q)
+            if not (out[i] <= distance_cm):
+                out[i] = distance_cm
+    if seen.size:
+        mark_sectors(out, seen, lo, step_rad, count, min_points, np.inf, True)
+    if near.size:
+        mark_sectors(out, near, lo, step_rad, count, min_points, -np.inf, False)
+    return out

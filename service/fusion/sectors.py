@@ -107,6 +107,8 @@ def warm_kernels() -> None:
     z = np.array([100.0, 120.0])
     _kernels.nearest_per_sector_spans(z, z, z * 0.0, z * 0.0, np.zeros(2, np.int64), -0.5, 0.1, 10, 500.0, 1)
     _kernels.mark_sectors(np.full(2, np.nan), z, -0.5, 0.1, 2, 1, np.inf, True)
+    ends, extra = np.zeros(4), np.zeros((1, 2))
+    _kernels.scan_spans(z, z, ends, np.zeros(2, np.int64), -0.5, 0.1, 10, 500.0, 1, extra, z, z)
 
 
 def sector_scan(
@@ -205,4 +207,70 @@ def sector_scan(
         if bearings is not None and np.size(bearings):  # clear where only seen, then too close whatever it held
             b = np.ascontiguousarray(bearings, np.float64).ravel()
             _kernels.mark_sectors(out, b, float(lo), float(step_rad), int(count), int(min_points), value, only_unknown)
+    return SectorScan(float(first_bearing_rad), float(step_rad), out)
+
+
+def sector_scan_spans(
+    X: np.ndarray,
+    Y: np.ndarray,
+    ends_rad: np.ndarray,
+    groups: np.ndarray,
+    *,
+    first_bearing_rad: float,
+    step_rad: float,
+    count: int,
+    max_distance_cm: float,
+    min_points: int = 2,
+    extra: list[tuple[float, float]] | None = None,
+    too_close_bearings: np.ndarray | None = None,
+    seen_bearings: np.ndarray | None = None,
+) -> SectorScan:
+    """`sector_scan` with ``spans_rad`` and ``groups``, in one compiled pass (`sector_kernels.scan_spans`):
+    ``ends_rad`` holds the points' spans as their one end's bearings, then their other end's (2n
+    values, either order); the same result, bit for bit. An object ``extra`` of non-finite
+    bearing takes `sector_scan` (its error)."""
+    X = np.ascontiguousarray(X, np.float64).ravel()
+    Y = np.ascontiguousarray(Y, np.float64).ravel()
+    ends = np.ascontiguousarray(ends_rad, np.float64).ravel()
+    group = np.ascontiguousarray(groups, np.int64).ravel()
+    extra = list(extra or ())
+    shapes_ok = X.shape == Y.shape == group.shape and ends.size == 2 * X.size
+    if not (shapes_ok and all(math.isfinite(b) for _, b in extra)):
+        return sector_scan(
+            X,
+            Y,
+            first_bearing_rad=first_bearing_rad,
+            step_rad=step_rad,
+            count=count,
+            max_distance_cm=max_distance_cm,
+            min_points=min_points,
+            extra=extra,
+            too_close_bearings=too_close_bearings,
+            seen_bearings=seen_bearings,
+            spans_rad=(ends[: X.size], ends[X.size :]),
+            groups=group,
+        )
+    if not isinstance(count, (int, np.integer)) or count < 1:
+        raise ValueError(f"sector count must be a positive integer, got {count!r}")
+    if not (step_rad > 0):
+        raise ValueError(f"step_rad must be positive, got {step_rad!r}")
+    if min_points < 1:
+        raise ValueError(f"min_points must be ≥ 1, got {min_points!r}")
+    empty = np.empty(0)
+    seen = empty if seen_bearings is None else np.ascontiguousarray(seen_bearings, np.float64).ravel()
+    near = empty if too_close_bearings is None else np.ascontiguousarray(too_close_bearings, np.float64).ravel()
+    out = _kernels.scan_spans(
+        X,
+        Y,
+        ends,
+        group,
+        float(first_bearing_rad - 0.5 * step_rad),
+        float(step_rad),
+        int(count),
+        float(max_distance_cm),
+        int(min_points),
+        np.array(extra, np.float64).reshape(-1, 2),
+        seen,
+        near,
+    )
     return SectorScan(float(first_bearing_rad), float(step_rad), out)
