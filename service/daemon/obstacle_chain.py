@@ -78,6 +78,8 @@ def warm_kernels() -> None:
     """Load the kernels (compiled once, then from numba's cache) before the first frame."""
     near = np.ones((3, 3), np.bool_)
     _kernels.too_close_cells(near, near, True, 3)  # `service.daemon.obstacles.too_close_cells`'
+    cells = np.zeros(2, np.int64)  # `service.daemon.obstacles.grid_obstacles`'
+    _kernels.object_groups(cells, np.ones(2, np.bool_), np.zeros(2), np.zeros(2), np.zeros((1, 4)), 1)
     grid = np.full((3, 3), 2.0, np.float32)
     pu, pv, pd = matched_blocks(grid, 13, 6)
     c2w = np.eye(3)

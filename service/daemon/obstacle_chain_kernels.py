@@ -180,3 +180,53 @@ def too_close_cells(near, floor_near, use_floor, min_cells):
             rows[m], cols[m] = rows[k], cols[k]
             m += 1
     return rows[:m], cols[:m]
+
+
+@njit(cache=True)
+def object_groups(labels, surface, u, v, boxes, min_points):
+    """`service.daemon.obstacles.grid_obstacles`' groups in one pass: the surface points outside
+    every box (``boxes``: (k, 4) float64 x0, y0, x1, y1, already grown by a block: a point is
+    inside when x0 ≤ u < x1 and y0 ≤ v < y1) per component of ``labels`` with at least
+    ``min_points`` of them, as ``groups_of`` gives them (components in label order, each point
+    index ascending): (order, starts, True), group g being ``order[starts[g]:starts[g + 1]]``;
+    (…, False) when a label is not a point index (the caller takes ``groups_of``)."""
+    n = labels.size
+    for i in range(n):
+        if labels[i] < 0 or labels[i] >= n:
+            return np.empty(0, np.int64), np.zeros(1, np.int64), False
+    keep = np.empty(n, np.bool_)
+    for i in range(n):
+        ok = surface[i]
+        if ok:
+            for b in range(boxes.shape[0]):
+                if u[i] >= boxes[b, 0] and u[i] < boxes[b, 2] and v[i] >= boxes[b, 1] and v[i] < boxes[b, 3]:
+                    ok = False
+                    break
+        keep[i] = ok
+    counts = np.zeros(n + 1, np.int64)  # labels are point indices
+    for i in range(n):
+        if keep[i]:
+            counts[labels[i]] += 1
+    first = np.zeros(n + 1, np.int64)  # where each label's points go, over the labels kept
+    total = 0
+    groups = 0
+    for lab in range(n):
+        first[lab] = total
+        if counts[lab] >= min_points and counts[lab] > 0:
+            total += counts[lab]
+            groups += 1
+    order = np.empty(total, np.int64)
+    fill = first.copy()
+    for i in range(n):
+        lab = labels[i]
+        if keep[i] and counts[lab] >= min_points:
+            order[fill[lab]] = i
+            fill[lab] += 1
+    starts = np.empty(groups + 1, np.int64)
+    g = 0
+    for lab in range(n):
+        if counts[lab] >= min_points and counts[lab] > 0:
+            starts[g] = first[lab]
+            g += 1
+    starts[groups] = total
+    return order, starts, True

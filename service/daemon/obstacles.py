@@ -287,11 +287,22 @@ def grid_obstacles(
     (`service.detect.obstacles.obstacles_from_groups`); those whose nearest face is within
     ``settings.max_distance_cm`` are reported (an obstacle keeps its points beyond).
     """
-    keep = np.array(surface, bool, copy=True)
-    for det in dets:
-        x0, y0, x1, y1 = det.bbox
-        keep &= ~((points.u >= x0 - step) & (points.u < x1 + step) & (points.v >= y0 - step) & (points.v < y1 + step))
-    groups = detect_obstacles.groups_of(labels, keep, settings.min_points)
+    boxes = [(x0 - step, y0 - step, x1 + step, y1 + step) for x0, y0, x1, y1 in (det.bbox for det in dets)]
+    order, starts, ok = _chain_kernels.object_groups(  # one compiled pass: the boxes' points out, the groups
+        np.ascontiguousarray(labels, np.int64),
+        np.ascontiguousarray(surface, np.bool_),
+        np.ascontiguousarray(points.u, np.float64),
+        np.ascontiguousarray(points.v, np.float64),
+        np.array(boxes, np.float64).reshape(-1, 4),
+        int(settings.min_points),
+    )
+    if ok:
+        groups = [order[a:b] for a, b in zip(starts[:-1].tolist(), starts[1:].tolist())]
+    else:  # labels that are not point indices: as before
+        keep = np.array(surface, bool, copy=True)
+        for x0, y0, x1, y1 in boxes:
+            keep &= ~((points.u >= x0) & (points.u < x1) & (points.v >= y0) & (points.v < y1))
+        groups = detect_obstacles.groups_of(labels, keep, settings.min_points)
     if not groups:
         return []
     found = detect_obstacles.obstacles_from_groups(points, groups, geometry, spacing_px=float(step), shape=shape)

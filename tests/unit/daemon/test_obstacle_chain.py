@@ -10,7 +10,9 @@ import cv2
 import numpy as np
 
 from service.core.geometry import RigGeometry
+from service.core.model import Detection
 from service.daemon import obstacle_chain, obstacles
+from service.detect import obstacles as detect_obstacles
 
 SHAPE = (240, 320)
 FIELDS = ("index", "X", "Y", "Z", "z_cm", "u", "v", "seen_bearings")
@@ -130,3 +132,38 @@ def test_too_close_cells_in_one_pass_are_the_cells_as_before():
                     _same(a, b)
                 kept += got[0].size
     assert kept > 1000
+
+
+def _grid_obstacles_before(points, labels, surface, dets, geometry, *, step, shape, settings):
+    """`obstacles.grid_obstacles` as it was before its compiled groups."""
+    keep = np.array(surface, bool, copy=True)
+    for det in dets:
+        x0, y0, x1, y1 = det.bbox
+        keep &= ~((points.u >= x0 - step) & (points.u < x1 + step) & (points.v >= y0 - step) & (points.v < y1 + step))
+    groups = detect_obstacles.groups_of(labels, keep, settings.min_points)
+    if not groups:
+        return []
+    found = detect_obstacles.obstacles_from_groups(points, groups, geometry, spacing_px=float(step), shape=shape)
+    return [ob for ob in found if ob.distance_cm <= settings.max_distance_cm]
+
+
+def test_grid_obstacles_with_compiled_groups_are_the_obstacles_as_before():
+    rng = np.random.default_rng(21)
+    geometry = RigGeometry(300.0, 159.5, 119.5, 12.0, 38.0, 14.0, 0.0)
+    found = 0
+    for step, half, min_points in ((13, 6, 4), (7, 3, 4), (13, 6, 1), (13, 6, 9)):
+        settings = obstacles.ObstacleSettings(min_points=min_points)
+        for _ in range(20):
+            pu, pv, pd = obstacle_chain.matched_blocks(_grid(rng, geometry, step, half), step, half)
+            chain = obstacle_chain.points_chain(pu, pv, pd, geometry, SHAPE, settings, step=step)
+            dets = []
+            for _ in range(rng.integers(0, 3)):
+                x0, y0 = int(rng.integers(0, 300)), int(rng.integers(0, 220))
+                box = (x0, y0, x0 + int(rng.integers(5, 80)), y0 + int(rng.integers(5, 60)))
+                dets.append(Detection("ball", box, 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3]), box[3], None, 1.0))
+            args = (chain.points, chain.labels, chain.surface, dets, geometry)
+            got = obstacles.grid_obstacles(*args, step=step, shape=SHAPE, settings=settings)
+            want = _grid_obstacles_before(*args, step=step, shape=SHAPE, settings=settings)
+            assert repr(got) == repr(want)
+            found += len(got)
+    assert found > 50
