@@ -76,15 +76,17 @@ def row_misalignment(
     )
     cys, cxs, ds = cys[inside], cxs[inside], ds[inside]
     left_f = left_grey.astype(np.float32)
-    right_f = right_grey.astype(np.float32)
+    right_f = right_float = right_grey.astype(np.float32)
     total, count = 0.0, 0
-    for _ in range(iterations):  # re-measured on the right view moved back: the fit is exact near 0
+    for iteration in range(iterations):  # re-measured on the right view moved back: the fit is exact near 0
         offset, count = _row_offset(left_f, right_f, cys, cxs, ds, wh, radius)
         if count == 0:
             return (math.nan, 0) if total == 0.0 else (total, count)
         total += offset
+        if iteration == iterations - 1:
+            break  # the last measurement: no view to move back for another
         right_f = cv2.warpAffine(
-            right_grey.astype(np.float32),
+            right_float,
             np.float32([[1, 0, 0], [0, 1, -total]]),
             (right_grey.shape[1], right_grey.shape[0]),
             flags=cv2.INTER_LINEAR,
