@@ -25,6 +25,8 @@ FLOOR_MARGIN_PX, FLOOR_MARGIN_REL = np.float32(0.75), np.float32(0.06)
 def matched_blocks(grid: np.ndarray, step: int, half: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(pu, pv, pd), float32: pixel column, row and disparity of each finite, positive cell of the
     block grid (row-major), cell (gy, gx) at pixel (half + gx·step, half + gy·step)."""
+    if grid.dtype == np.float32:  # OpenCV's matchers' grid is a strided view: the kernel warmed up on C order
+        grid = np.ascontiguousarray(grid)
     return _kernels.matched_blocks(grid, int(step), int(half))
 
 
