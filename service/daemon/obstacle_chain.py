@@ -82,6 +82,7 @@ def warm_kernels() -> None:
     _kernels.too_close_cells(near, near, True, 3)  # `service.daemon.obstacles.too_close_cells`'
     cells = np.zeros(2, np.int64)  # `service.daemon.obstacles.grid_obstacles`'
     _kernels.object_groups(cells, np.ones(2, np.bool_), np.zeros(2), np.zeros(2), np.zeros((1, 4)), 1)
+    _kernels.scan_camera_rays(np.zeros(2), np.zeros(2), 2, 13, 6, cells, cells, 160.0, 120.0, 300.0)  # `scan`'s
     grid = np.full((3, 3), 2.0, np.float32)
     pu, pv, pd = matched_blocks(grid, 13, 6)
     c2w = np.eye(3)

@@ -230,3 +230,28 @@ def object_groups(labels, surface, u, v, boxes, min_points):
             g += 1
     starts[groups] = total
     return order, starts, True
+
+
+@njit(cache=True)
+def scan_camera_rays(u, v, n, step, half, rows, cols, cx, cy, f):
+    """The camera-frame rays (x, y, 1) `service.daemon.obstacles.scan` turns into bearings, in the
+    order it builds them: the ``n`` points' left window ends (u − step/2, v), their right ends
+    (u + step/2, v), then the too-close cells' centres (half + col·step, half + row·step); the
+    same arithmetic as ``RigGeometry.rays`` before its rotation ((u − cx) / f, (v − cy) / f), without
+    the concatenations and the stack."""
+    m = rows.size
+    cam = np.empty((2 * n + m, 3))
+    for i in range(n):
+        y = (v[i] - cy) / f
+        cam[i, 0] = (u[i] - 0.5 * step - cx) / f
+        cam[n + i, 0] = (u[i] + 0.5 * step - cx) / f
+        cam[i, 1] = y
+        cam[n + i, 1] = y
+        cam[i, 2] = 1.0
+        cam[n + i, 2] = 1.0
+    for j in range(m):
+        k = 2 * n + j
+        cam[k, 0] = (np.float64(half + cols[j] * step) - cx) / f
+        cam[k, 1] = (np.float64(half + rows[j] * step) - cy) / f
+        cam[k, 2] = 1.0
+    return cam

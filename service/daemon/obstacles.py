@@ -366,13 +366,22 @@ def scan(
     spans = None  # a block was measured over its whole window
     n, rows, cols = points.u.size if labels is not None else 0, near_cells[0], near_cells[1]
     if n or rows.size:  # the spans' two ends and the too-close cells: the bearings in one call
-        u, v = points.u, points.v
-        ends_u, ends_v = ((u - 0.5 * step, u + 0.5 * step), (v, v)) if n else ((), ())
-        bearings = bearings_at(
-            geometry,
-            np.concatenate((*ends_u, half + cols * step), dtype=np.float64),
-            np.concatenate((*ends_v, half + rows * step), dtype=np.float64),
+        # `bearings_at` of the ends and cells: their rays built in one compiled pass, rotated and
+        # turned into bearings by the same numpy calls (the same bits)
+        cam = _chain_kernels.scan_camera_rays(
+            np.ascontiguousarray(points.u, np.float64),
+            np.ascontiguousarray(points.v, np.float64),
+            int(n),
+            int(step),
+            int(half),
+            np.ascontiguousarray(rows, np.int64),
+            np.ascontiguousarray(cols, np.int64),
+            float(geometry.cx),
+            float(geometry.cy),
+            float(geometry.focal_px),
         )
+        rays = cam @ geometry.camera_to_world_rotation.T
+        bearings = np.arctan2(rays[..., 0], rays[..., 1])
         if n:
             spans = (bearings[:n], bearings[n : 2 * n])
         if rows.size:

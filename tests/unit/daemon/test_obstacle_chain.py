@@ -11,8 +11,9 @@ import numpy as np
 
 from service.core.geometry import RigGeometry
 from service.core.model import Detection
-from service.daemon import obstacle_chain, obstacles
+from service.daemon import obstacle_chain, obstacle_chain_kernels, obstacles
 from service.detect import obstacles as detect_obstacles
+from service.fusion import sectors
 
 SHAPE = (240, 320)
 FIELDS = ("index", "X", "Y", "Z", "z_cm", "u", "v", "seen_bearings")
@@ -167,3 +168,59 @@ def test_grid_obstacles_with_compiled_groups_are_the_obstacles_as_before():
             assert repr(got) == repr(want)
             found += len(got)
     assert found > 50
+
+
+def _scan_before(points, labels, near_cells, *, geometry, step, half, **layout):
+    """`obstacles.scan` as it was before its rays were built in one compiled pass."""
+    near_bearings = spans = None
+    n, rows, cols = points.u.size if labels is not None else 0, near_cells[0], near_cells[1]
+    if n or rows.size:
+        u, v = points.u, points.v
+        ends_u, ends_v = ((u - 0.5 * step, u + 0.5 * step), (v, v)) if n else ((), ())
+        bearings = obstacles.bearings_at(
+            geometry,
+            np.concatenate((*ends_u, half + cols * step), dtype=np.float64),
+            np.concatenate((*ends_v, half + rows * step), dtype=np.float64),
+        )
+        spans = (bearings[:n], bearings[n : 2 * n]) if n else None
+        near_bearings = bearings[2 * n :] if rows.size else None
+    return sectors.sector_scan(
+        points.X, points.Y, **layout, too_close_bearings=near_bearings, seen_bearings=points.seen_bearings,
+        spans_rad=spans, groups=None if spans is None else labels,
+    )  # fmt: skip
+
+
+def test_the_scan_with_compiled_rays_is_the_scan_as_before():
+    rng = np.random.default_rng(22)
+    kinds = 0
+    for geometry in (
+        RigGeometry(300.0, 159.5, 119.5, 12.0, 38.0, 14.0, 0.0),
+        RigGeometry(264.0, 161.0, 118.0, 7.0, 25.0, 24.0, -3.0),
+    ):
+        first, step_rad = sectors.sector_layout(geometry, SHAPE, 16)
+        for _ in range(25):
+            settings = obstacles.ObstacleSettings()
+            pu, pv, pd = obstacle_chain.matched_blocks(_grid(rng, geometry, 13, 6), 13, 6)
+            chain = obstacle_chain.points_chain(pu, pv, pd, geometry, SHAPE, settings, step=13)
+            near = rng.random((18, 24)) < rng.choice([0.0, 0.05, 0.3])
+            cells = obstacles.too_close_cells(near, 13, 6, geometry=None, shape=SHAPE, max_disparity=64)
+            u, v, (rows, cols) = chain.surface_points.u, chain.surface_points.v, cells
+            cam = obstacle_chain_kernels.scan_camera_rays(
+                u, v, u.size, 13, 6, rows, cols, geometry.cx, geometry.cy, geometry.focal_px
+            )
+            rays = cam @ geometry.camera_to_world_rotation.T
+            want_bearings = obstacles.bearings_at(
+                geometry,
+                np.concatenate((u - 6.5, u + 6.5, 6 + cols * 13), dtype=np.float64),
+                np.concatenate((v, v, 6 + rows * 13), dtype=np.float64),
+            )
+            _same(np.arctan2(rays[..., 0], rays[..., 1]), want_bearings)  # the bearings themselves, bit for bit
+            for labels in (chain.surface_labels, None):
+                layout = dict(first_bearing_rad=first, step_rad=step_rad, count=16, max_distance_cm=500.0)
+                got = obstacles.scan(
+                    chain.surface_points, labels, cells, geometry=geometry, step=13, half=6, extra=[], **layout
+                )
+                want = _scan_before(chain.surface_points, labels, cells, geometry=geometry, step=13, half=6, **layout)
+                assert np.array_equal(got.distances_cm, want.distances_cm, equal_nan=True)
+                kinds += int(np.isfinite(want.distances_cm).any()) + int(np.isneginf(want.distances_cm).any())
+    assert kinds > 40
