@@ -51,6 +51,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from service.stereo import fused
 from service.stereo.baselines import disparity_bm, disparity_sgbm
 from service.stereo.interpolation import LazyMap, _upsample_linear, _upsample_poly, measured_mask
 from service.stereo.kernels import _fill_grid, _median_grid
@@ -343,7 +344,8 @@ def cbma_stages(
         raise ValueError(f"sigma must be > 0 px, got {opts['sigma']!r}")
     if not 0 < opts["t_high"] < 1:
         raise ValueError(f"t_high must be a fraction in (0, 1), got {opts['t_high']!r}")
-    edges = _canny_into(left, float(opts["sigma"]), float(opts["t_high"]))
+    fast = not adaptive and temporal is None and fused.applies(opts, left.shape)  # one pass: service.stereo.fused
+    edges = None if fast else _canny_into(left, float(opts["sigma"]), float(opts["t_high"]))
     if clock:
         t1 = clock()
         timings["canny"] = t1 - t0
@@ -373,71 +375,77 @@ def cbma_stages(
     beyond = min(2 * max_disparity, width - 1) if opts["near_check"] else 0
     ws = _WORKSPACE.get(height, width, max_disparity, nby, nbx, wide, beyond)
     grey = (left, right)
-    left, right = _cost_views(left, right, opts["cost"])
-    if clock:
-        t_cost = clock()
-        timings["cost"] = t_cost - t1
-        t1 = t_cost
-    cv2.flip(right, 1, dst=ws.right_rev[:, :width])  # mirrored: the SAD loop over d reads forward
-
-    def full_search(halves: np.ndarray, out: np.ndarray) -> None:
-        _cbma_blocks(
-            left,
-            ws.right_rev,
-            right,
-            edges,
-            halves,
-            step,
-            max_disparity,
-            min_edges,
-            float(opts["uniqueness"]),
-            SUBPIXEL[opts["subpixel"]],
-            bool(opts["lr_check"]),
-            float(opts["lr_tolerance"]),
-            opts["cost"] != "sad",
-            beyond,
-            NEAR_CHECK_RATIO,
-            CLEAR_MATCH_RATIO,
-            ws.cost,
-            ws.cost_r,
-            out,
-        )
-
-    if temporal is None or opts["lr_check"]:
-        full_search(half_of, ws.grid)
-    else:  # near the previous pair's disparities where nothing changed (service.stereo.temporal)
-        temporal.match(
-            grey,
-            (left, right),
-            ws.right_rev,
-            half_of,
-            step,
-            max_disparity,
-            full_search,
-            edges=edges,
-            min_edges=min_edges,
-            uniqueness=float(opts["uniqueness"]),
-            subpixel=SUBPIXEL[opts["subpixel"]],
-            narrow=opts["cost"] != "sad",
-            cost=ws.cost,
-            out=ws.grid,
-        )
-    near = ws.grid == np.inf  # blocks whose cost still falls at the last disparity (np.isposinf: 4 us more)
-    blocks = ws.grid
-    if near.any():
-        blocks[near] = np.nan
-    if clock:
-        t2 = clock()
-        timings["sad"] = t2 - t1
-    if opts["median"] > 1:
-        filtered = np.empty_like(blocks)
-        _median_grid(blocks, opts["median"] // 2, float(opts["median_threshold"]), filtered)
+    if fast:  # Canny, the views, the SAD, the too-close blocks and the median in two compiled calls
+        args = (opts, ws, half_of, step, max_disparity, min_edges, SUBPIXEL[opts["subpixel"]], beyond)
+        ratios, whole_right = (NEAR_CHECK_RATIO, CLEAR_MATCH_RATIO), bool(opts["refine"])  # the right view: refine's
+        left, right, edges, near, filtered = fused.match(left, right, *args, ratios, whole_right, timings)
+        blocks, t2 = ws.grid, clock() if clock else 0.0
     else:
-        filtered = blocks
+        left, right = _cost_views(left, right, opts["cost"])
+        if clock:
+            t_cost = clock()
+            timings["cost"] = t_cost - t1
+            t1 = t_cost
+        cv2.flip(right, 1, dst=ws.right_rev[:, :width])  # mirrored: the SAD loop over d reads forward
+
+        def full_search(halves: np.ndarray, out: np.ndarray) -> None:
+            _cbma_blocks(
+                left,
+                ws.right_rev,
+                right,
+                edges,
+                halves,
+                step,
+                max_disparity,
+                min_edges,
+                float(opts["uniqueness"]),
+                SUBPIXEL[opts["subpixel"]],
+                bool(opts["lr_check"]),
+                float(opts["lr_tolerance"]),
+                opts["cost"] != "sad",
+                beyond,
+                NEAR_CHECK_RATIO,
+                CLEAR_MATCH_RATIO,
+                ws.cost,
+                ws.cost_r,
+                out,
+            )
+
+        if temporal is None or opts["lr_check"]:
+            full_search(half_of, ws.grid)
+        else:  # near the previous pair's disparities where nothing changed (service.stereo.temporal)
+            temporal.match(
+                grey,
+                (left, right),
+                ws.right_rev,
+                half_of,
+                step,
+                max_disparity,
+                full_search,
+                edges=edges,
+                min_edges=min_edges,
+                uniqueness=float(opts["uniqueness"]),
+                subpixel=SUBPIXEL[opts["subpixel"]],
+                narrow=opts["cost"] != "sad",
+                cost=ws.cost,
+                out=ws.grid,
+            )
+        near = ws.grid == np.inf  # blocks whose cost still falls at the last disparity (np.isposinf: 4 us more)
+        blocks = ws.grid
+        if near.any():
+            blocks[near] = np.nan
+        if clock:
+            t2 = clock()
+            timings["sad"] = t2 - t1
+        if opts["median"] > 1:
+            filtered = np.empty_like(blocks)
+            _median_grid(blocks, opts["median"] // 2, float(opts["median_threshold"]), filtered)
+        else:
+            filtered = blocks
     shape, views = (height, width), (left, right, edges)
     if lazy and not keep:  # the map only when read: own copies of what the refinement reads (buffers)
         views = tuple(v.copy() for v in views) if opts["refine"] else (None,) * 3
-        own, key = filtered.copy(), (height, width, *ws.key[2:])
+        own, key = filtered if filtered is not blocks else filtered.copy(), (height, width, *ws.key[2:])
         later = LazyMap(functools.partial(_dense_later, own, near, views, opts, step, half0, shape, key))
         return CbmaResult(disparity=None, near=near, step=step, half=half0, filtered=own, later=later)
     result, dense_grid, interpolated, measured = _dense_map(
