@@ -375,10 +375,9 @@ def cbma_stages(
     beyond = min(2 * max_disparity, width - 1) if opts["near_check"] else 0
     ws = _WORKSPACE.get(height, width, max_disparity, nby, nbx, wide, beyond)
     grey = (left, right)
-    if fast:  # Canny, the views, the SAD, the too-close blocks and the median in two compiled calls
-        args = (opts, ws, half_of, step, max_disparity, min_edges, SUBPIXEL[opts["subpixel"]], beyond)
-        ratios, whole_right = (NEAR_CHECK_RATIO, CLEAR_MATCH_RATIO), bool(opts["refine"])  # the right view: refine's
-        left, right, edges, near, filtered = fused.match(left, right, *args, ratios, whole_right, timings)
+    if fast:  # Canny, the views, the SAD, the too-close blocks and the median in one compiled call
+        args = (ws, half_of, step, max_disparity, min_edges, SUBPIXEL[opts["subpixel"]], beyond, NEAR_CHECK_RATIO)
+        left, right, edges, near, filtered = fused.match(left, right, opts, *args, CLEAR_MATCH_RATIO, timings)
         blocks, t2 = ws.grid, clock() if clock else 0.0
     else:
         left, right = _cost_views(left, right, opts["cost"])
