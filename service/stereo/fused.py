@@ -8,17 +8,53 @@ sleep pays for.
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
 
-from service.stereo.fused_kernels import _cbma_xsobel_pass
-from service.stereo.prefilters import _CANNY_WS, _COST_WS, CANNY_MIN_GRADIENT, XSOBEL_CAP
+from service.stereo.fused_kernels import MAX_T_HIGH, _cbma_xsobel_pass
+from service.stereo.prefilters import CANNY_MIN_GRADIENT, XSOBEL_CAP
 
 
 def applies(opts: dict, shape: tuple[int, int]) -> bool:
     """Whether `match` gives the stages' results for these (checked) options and view size."""
-    return opts["cost"] == "xsobel" and opts["sigma"] == 1.0 and not opts["lr_check"] and min(shape) >= 5
+    return (
+        opts["cost"] == "xsobel"
+        and opts["sigma"] == 1.0
+        and opts["t_high"] < MAX_T_HIGH
+        and not opts["lr_check"]
+        and min(shape) >= 5
+    )
+
+
+class _Streamed(threading.local):
+    """Per-thread buffers of `_prepare_streamed`: its rings of rows and whole images."""
+
+    def __init__(self) -> None:
+        self.key = None
+
+    def get(self, shape: tuple[int, int], whole_right: bool):
+        if (shape, whole_right) != self.key:
+            height, width = shape
+            ring = (3, width)
+            self.rings = (
+                np.empty((5, width), np.uint16),
+                np.empty(ring, np.uint8),
+                np.empty(ring, np.int16),
+                np.empty(ring, np.int16),
+                np.empty(ring, np.int32),
+            )
+            self.nms = np.empty(shape, np.uint16)
+            self.weak = np.zeros((height, -(-width // 8) * 8), np.uint8)  # columns past W stay 0
+            self.stack = np.empty(height * width, np.int32)
+            self.edges = np.empty(shape, np.uint8)
+            self.views = (np.empty(shape, np.uint8), np.empty(shape if whole_right else (1, width), np.uint8))
+            self.key = (shape, whole_right)
+        return self
+
+
+_STREAMED = _Streamed()
 
 
 def match(left, right, opts, ws, half_of, step, ndisp, min_edges, subpixel, beyond, near_ratio, clear_ratio, timings):
@@ -26,13 +62,14 @@ def match(left, right, opts, ws, half_of, step, ndisp, min_edges, subpixel, beyo
     workspace: ``right_rev``, ``cost``, ``cost_r``, ``grid``), the too-close blocks, the median;
     the ratios and ``subpixel`` (its code) as `_cbma_blocks` takes them.
 
-    Returns (left view, right view, edges, near, filtered): the views and edges in this thread's
-    buffers (valid until its next call), ``near`` and ``filtered`` new arrays. ``timings`` (a
-    dict or None) gets the whole call as ``sad`` (``canny`` and ``cost`` 0).
+    Returns (left view, right view (None without ``refine``, its one reader), edges, near,
+    filtered): the views and edges in this thread's buffers (valid until its next call), ``near``
+    and ``filtered`` new arrays. ``timings`` (a dict or None) gets the whole call as ``sad``
+    (``canny`` and ``cost`` 0).
     """
+    whole_right = bool(opts["refine"])
     t0 = time.thread_time() if timings is not None else 0.0
-    c = _CANNY_WS.get(left.shape)
-    v = _COST_WS.get(left.shape)
+    b = _STREAMED.get(left.shape, whole_right)
     near = np.empty(ws.grid.shape, np.bool_)
     filtered = np.empty(ws.grid.shape, np.float32)
     median = int(opts["median"])
@@ -42,8 +79,12 @@ def match(left, right, opts, ws, half_of, step, ndisp, min_edges, subpixel, beyo
         float(opts["t_high"]),
         CANNY_MIN_GRADIENT,
         XSOBEL_CAP,
-        (c.rows, c.blurred, c.dx, c.dy, c.mag, c.weak, c.stack, c.edges),
-        (v.view_left, v.view_right),
+        b.rings,
+        b.nms,
+        b.weak,
+        b.stack,
+        b.edges,
+        b.views,
         ws.right_rev,
         half_of,
         step,
@@ -62,4 +103,4 @@ def match(left, right, opts, ws, half_of, step, ndisp, min_edges, subpixel, beyo
     )
     if timings is not None:
         timings.update(canny=0.0, cost=0.0, sad=time.thread_time() - t0)
-    return v.view_left, v.view_right, c.edges, near, filtered
+    return b.views[0], b.views[1] if whole_right else None, b.edges, near, filtered

@@ -13,15 +13,65 @@ import numpy as np
 import pytest
 
 from service.stereo import fused, matcher
-from service.stereo.fused_kernels import _mirror
+from service.stereo.fused_kernels import MAX_T_HIGH, _prepare_streamed
+from service.stereo.kernels import _canny_core, _gauss5_sigma1, _xsobel
+from service.stereo.prefilters import CANNY_MIN_GRADIENT, XSOBEL_CAP
 
 
-@pytest.mark.parametrize("shape", [(1, 1), (5, 7), (240, 320), (33, 161)])
-def test_the_mirror_is_cv2_flip(shape):
-    view = np.random.default_rng(shape[1]).integers(0, 256, shape, dtype=np.uint8)
-    out = np.full((shape[0], shape[1] + 37), 9, np.uint8)  # the workspace's spare columns
-    _mirror(view, out)
-    assert np.array_equal(out[:, : shape[1]], cv2.flip(view, 1)) and (out[:, shape[1] :] == 9).all()
+def separate(left, right, t_high):
+    """The stages' kernels one after the other: (edges, weak pixels kept, left view, right view)."""
+    shape = left.shape
+    rows, blurred = np.empty(shape, np.uint16), np.empty(shape, np.uint8)
+    _gauss5_sigma1(left, rows, blurred)
+    dx, dy, mag = np.empty(shape, np.int16), np.empty(shape, np.int16), np.empty(shape, np.int32)
+    weak = np.zeros((shape[0], -(-shape[1] // 8) * 8), np.uint8)
+    stack, edges = np.empty(left.size, np.int32), np.empty(shape, np.uint8)
+    count = _canny_core(blurred, t_high, CANNY_MIN_GRADIENT, dx, dy, mag, weak, stack, edges)
+    views = np.empty(shape, np.uint8), np.empty(shape, np.uint8)
+    _xsobel(left, XSOBEL_CAP, views[0])
+    _xsobel(right, XSOBEL_CAP, views[1])
+    return edges, count, *views
+
+
+def streamed(left, right, t_high, whole_right=True):
+    """`_prepare_streamed` into the buffers `service.stereo.fused` gives it."""
+    height, width = left.shape
+    ws = fused._Streamed().get(left.shape, whole_right)
+    right_rev = np.full((height, width + 40), 9, np.uint8)
+    count = _prepare_streamed(
+        left, right, t_high, CANNY_MIN_GRADIENT, XSOBEL_CAP, ws.rings, ws.nms, ws.weak, ws.stack, ws.edges,
+        ws.views, right_rev,
+    )  # fmt: skip
+    assert (right_rev[:, width:] == 9).all()  # the spare columns untouched
+    return ws.edges, count, ws.views[0], ws.views[1], right_rev[:, :width]
+
+
+def textures(shape, seed):
+    rng = np.random.default_rng(seed)
+    noise = rng.integers(0, 256, shape, dtype=np.uint8)
+    yield noise
+    yield cv2.GaussianBlur(noise, (0, 0), 2.0)
+    yield np.where(rng.random(shape) < 0.5, 0, 255).astype(np.uint8)  # the extremes
+    yield np.full(shape, 77, np.uint8)  # blank: no gradient
+    steps = np.zeros(shape, np.uint8)
+    steps[:, shape[1] // 3 :] = 200
+    steps[shape[0] // 2 :, :] //= 2
+    yield steps + rng.integers(0, 3, shape, dtype=np.uint8)  # edges in faint noise
+
+
+@pytest.mark.parametrize("shape", [(5, 5), (6, 9), (31, 17), (121, 163), (240, 320)])
+@pytest.mark.parametrize("t_high", [0.02, 0.005, 0.1, MAX_T_HIGH - 1e-6])
+def test_the_streamed_pass_gives_the_stages_kernels_results(shape, t_high):
+    for index, left in enumerate(textures(shape, shape[0] * 7 + shape[1])):
+        right = np.roll(left, -3, axis=1) if index % 2 else left[::-1].copy()
+        edges, count, view_left, view_right = separate(left, right, t_high)
+        got = streamed(left, right, t_high)
+        assert np.array_equal(got[0], edges), index
+        assert got[1] == count
+        assert np.array_equal(got[2], view_left) and np.array_equal(got[3], view_right)
+        assert np.array_equal(got[4], view_right[:, ::-1])  # cv2.flip(view, 1)
+        scratch = streamed(left, right, t_high, whole_right=False)  # the right view in a scratch row
+        assert np.array_equal(scratch[0], edges) and np.array_equal(scratch[4], view_right[:, ::-1])
 
 
 def pairs():
