@@ -44,6 +44,7 @@ from service.detect.classes import DEFAULT_CLASSES
 from service.fusion import estimate as fusion
 from service.fusion import sectors
 from service.stereo import matcher as stereo
+from service.stereo.fused import block_points
 from service.stereo.interpolation import LazyMap, measured_mask
 from service.stereo.rows import row_misalignment
 from service.stereo.temporal import TemporalState
@@ -297,10 +298,7 @@ class FrameProcessor:
         t1 = time.perf_counter()
         dense, grid, near, step, half = self._disparity(left_grey, right_grey)
         self._watch_rows(left_grey, right_grey, grid, step, half)
-        gy, gx = np.nonzero(np.isfinite(grid) & (grid > 0))
-        pu = (half + gx * step).astype(np.float32)
-        pv = (half + gy * step).astype(np.float32)
-        pd = grid[gy, gx].astype(np.float32)
+        pu, pv, pd = block_points(grid, step, half)  # the measured blocks' centres and disparities
         t2 = time.perf_counter()
         if self.floor.update(pu, pv, pd):
             self._sector_layout()

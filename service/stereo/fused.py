@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from service.stereo.fused_kernels import MAX_T_HIGH, _cbma_xsobel_pass
+from service.stereo.fused_kernels import MAX_T_HIGH, _block_points, _cbma_xsobel_pass
 from service.stereo.prefilters import CANNY_MIN_GRADIENT, XSOBEL_CAP
 
 
@@ -104,3 +104,9 @@ def match(left, right, opts, ws, half_of, step, ndisp, min_edges, subpixel, beyo
     if timings is not None:
         timings.update(canny=0.0, cost=0.0, sad=time.thread_time() - t0)
     return b.views[0], b.views[1] if whole_right else None, b.edges, near, filtered
+
+
+def block_points(grid: np.ndarray, step: int, half: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The measured blocks of a block grid (finite, > 0), row-major: centres' x, y and disparities
+    (float32, px), in one compiled call (the same arrays as ``np.nonzero`` and three casts)."""
+    return _block_points(grid, int(step), int(half))

@@ -326,3 +326,29 @@ def _cbma_xsobel_pass(
         _median_grid(grid, radius, threshold, filtered)
     else:
         filtered[:] = grid
+
+
+@njit(cache=True)
+def _block_points(grid, step, half):
+    """The blocks with a finite positive disparity, in row-major order: their centres' x and y
+    (``half`` + index·``step``) and disparities, float32 (what np.nonzero and three casts give)."""
+    nby, nbx = grid.shape
+    count = 0
+    for by in range(nby):
+        for bx in range(nbx):
+            v = grid[by, bx]
+            if v > 0 and v < np.inf:
+                count += 1
+    pu = np.empty(count, np.float32)
+    pv = np.empty(count, np.float32)
+    pd = np.empty(count, np.float32)
+    n = 0
+    for by in range(nby):
+        for bx in range(nbx):
+            v = grid[by, bx]
+            if v > 0 and v < np.inf:
+                pu[n] = half + bx * step
+                pv[n] = half + by * step
+                pd[n] = v
+                n += 1
+    return pu, pv, pd

@@ -538,6 +538,7 @@ def warm_up() -> None:
     left, right = base[:, :96], base[:, 4:100]
     for window in (13, 17):
         disparity(left, right, method="cbma", max_disparity=16, window=window, lr_check=True)
+    disparity(left, right, method="cbma", max_disparity=16, window=13)  # the fused path (service.stereo.fused)
     disparity(left, right, method="cbma-adaptive", max_disparity=16, window=13)
 
 

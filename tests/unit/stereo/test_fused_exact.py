@@ -125,3 +125,16 @@ def test_the_matcher_gives_the_same_results_either_way(options, monkeypatch):
 
 def _cbma(options):
     return {k: v for k, v in options.items() if k not in ("max_disparity", "window")}
+
+
+def test_the_block_points_are_numpys():
+    rng = np.random.default_rng(3)
+    grid = rng.normal(20, 30, (18, 24)).astype(np.float32)
+    grid[rng.random(grid.shape) < 0.2] = np.nan
+    grid[0, :3] = np.inf, -np.inf, 0.0
+    dense = rng.normal(20, 30, (240, 320)).astype(np.float32)
+    for g, step, half in ((grid, 13, 6), (np.full((3, 4), np.nan, np.float32), 13, 6), (dense[3::6, 3::6], 6, 3)):
+        gy, gx = np.nonzero(np.isfinite(g) & (g > 0))
+        want = (half + gx * step).astype(np.float32), (half + gy * step).astype(np.float32), g[gy, gx]
+        got = fused.block_points(g, step, half)
+        assert all(a.dtype == np.float32 and np.array_equal(a, b) for a, b in zip(got, want))
