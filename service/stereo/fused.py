@@ -70,10 +70,8 @@ def match(left, right, opts, ws, half_of, step, ndisp, min_edges, subpixel, beyo
     whole_right = bool(opts["refine"])
     t0 = time.thread_time() if timings is not None else 0.0
     b = _STREAMED.get(left.shape, whole_right)
-    near = np.empty(ws.grid.shape, np.bool_)
-    filtered = np.empty(ws.grid.shape, np.float32)
     median = int(opts["median"])
-    _cbma_xsobel_pass(
+    near, filtered = _cbma_xsobel_pass(
         left,
         right,
         float(opts["t_high"]),
@@ -98,8 +96,6 @@ def match(left, right, opts, ws, half_of, step, ndisp, min_edges, subpixel, beyo
         ws.cost_r,
         ws.grid,
         (median // 2 if median > 1 else -1, float(opts["median_threshold"])),
-        near,
-        filtered,
     )
     if timings is not None:
         timings.update(canny=0.0, cost=0.0, sad=time.thread_time() - t0)

@@ -284,14 +284,12 @@ def _cbma_xsobel_pass(
     cost_r,
     grid,
     median,
-    near,
-    filtered,
 ):
     """`_prepare_streamed` (Canny of ``left`` into ``edges``, both x-Sobel views into ``views``, the
     right one mirrored into ``right_rev``; its buffers), `_cbma_blocks` of those
     (narrow, no left-right check; ``ratios``: beyond, clear) into ``grid``; the too-close blocks
     (+inf) into ``near`` and NaN in ``grid``; `_median_grid` of ``grid`` into ``filtered``
-    (``median``: radius and threshold; radius < 0: a copy)."""
+    (``median``: radius and threshold; radius < 0: a copy); returns (near, filtered), new arrays."""
     _prepare_streamed(left, right, t_high, min_gradient, cap, rings, nms, weak, stack, edges, views, right_rev)
     _cbma_blocks(
         views[0],
@@ -315,6 +313,8 @@ def _cbma_xsobel_pass(
         grid,
     )
     nby, nbx = grid.shape
+    near = np.empty((nby, nbx), np.bool_)
+    filtered = np.empty((nby, nbx), np.float32)
     for by in range(nby):
         for bx in range(nbx):
             close = grid[by, bx] == np.inf
@@ -326,6 +326,7 @@ def _cbma_xsobel_pass(
         _median_grid(grid, radius, threshold, filtered)
     else:
         filtered[:] = grid
+    return near, filtered
 
 
 @njit(cache=True)

@@ -241,7 +241,7 @@ _CHECKED: dict = {}  # (method, options) -> merged options: the checks cost ~20 
 def _check_options(method: str, options: dict) -> dict:
     """The options merged over the defaults, checked (a ValueError names a bad one); do not modify."""
     try:
-        key = (method, tuple(sorted((name, type(value), value) for name, value in options.items())))
+        key = (method, tuple([(name, type(value), value) for name, value in options.items()]))  # a caller's order
         return _CHECKED[key]
     except TypeError:  # an unhashable value: checked, not remembered
         return _merge_options(method, options)
