@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from service.stereo.fused_kernels import MAX_T_HIGH, _block_points, _cbma_xsobel_pass
+from service.stereo.fused_kernels import MAX_T_HIGH, _block_points, _cbma_xsobel_pass, _prepare_streamed
 from service.stereo.prefilters import CANNY_MIN_GRADIENT, XSOBEL_CAP
 
 
@@ -64,17 +64,23 @@ def match(left, right, opts, ws, half_of, step, ndisp, min_edges, subpixel, beyo
 
     Returns (left view, right view (None without ``refine``, its one reader), edges, near,
     filtered): the views and edges in this thread's buffers (valid until its next call), ``near``
-    and ``filtered`` new arrays. ``timings`` (a dict or None) gets the whole call as ``sad``
-    (``canny`` and ``cost`` 0).
+    and ``filtered`` new arrays. ``timings`` (a dict or None): ``canny`` gets Canny and both
+    views (``cost`` 0), ``sad`` the block SAD, the too-close blocks and the median.
     """
     whole_right = bool(opts["refine"])
-    t0 = time.thread_time() if timings is not None else 0.0
     b = _STREAMED.get(left.shape, whole_right)
+    t_high = float(opts["t_high"])
+    if timings is not None:  # the Canny and views apart (two calls), as the stages report them
+        t0 = time.thread_time()
+        buffers = (b.rings, b.nms, b.weak, b.stack, b.edges, b.views, ws.right_rev)
+        _prepare_streamed(left, right, t_high, CANNY_MIN_GRADIENT, XSOBEL_CAP, *buffers)
+        t1 = time.thread_time()
+        timings.update(canny=timings.get("canny", 0.0) + t1 - t0, cost=0.0)
     median = int(opts["median"])
     near, filtered = _cbma_xsobel_pass(
         left,
         right,
-        float(opts["t_high"]),
+        t_high,
         CANNY_MIN_GRADIENT,
         XSOBEL_CAP,
         b.rings,
@@ -96,9 +102,10 @@ def match(left, right, opts, ws, half_of, step, ndisp, min_edges, subpixel, beyo
         ws.cost_r,
         ws.grid,
         (median // 2 if median > 1 else -1, float(opts["median_threshold"])),
+        timings is None,
     )
     if timings is not None:
-        timings.update(canny=0.0, cost=0.0, sad=time.thread_time() - t0)
+        timings["sad"] = time.thread_time() - t1
     return b.views[0], b.views[1] if whole_right else None, b.edges, near, filtered
 
 

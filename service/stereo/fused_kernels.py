@@ -284,13 +284,16 @@ def _cbma_xsobel_pass(
     cost_r,
     grid,
     median,
+    prepare,
 ):
-    """`_prepare_streamed` (Canny of ``left`` into ``edges``, both x-Sobel views into ``views``, the
-    right one mirrored into ``right_rev``; its buffers), `_cbma_blocks` of those
+    """``prepare`` True: `_prepare_streamed` first (Canny of ``left`` into ``edges``, both x-Sobel
+    views into ``views``, the right one mirrored into ``right_rev``; its buffers); then
+    `_cbma_blocks` of those
     (narrow, no left-right check; ``ratios``: beyond, clear) into ``grid``; the too-close blocks
     (+inf) into ``near`` and NaN in ``grid``; `_median_grid` of ``grid`` into ``filtered``
     (``median``: radius and threshold; radius < 0: a copy); returns (near, filtered), new arrays."""
-    _prepare_streamed(left, right, t_high, min_gradient, cap, rings, nms, weak, stack, edges, views, right_rev)
+    if prepare:
+        _prepare_streamed(left, right, t_high, min_gradient, cap, rings, nms, weak, stack, edges, views, right_rev)
     _cbma_blocks(
         views[0],
         right_rev,

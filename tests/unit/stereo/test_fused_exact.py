@@ -107,20 +107,23 @@ def test_the_matcher_gives_the_same_results_either_way(options, monkeypatch):
                     left, right, max_disparity=options["max_disparity"], window=options.get("window", 13)
                 )
             runs = []
-            for path in ("fused", "stages"):
+            for path in ("stages", "fused", "fused, timed"):  # timed: Canny and the views a call apart
                 if path == "stages":
                     monkeypatch.setattr(fused, "applies", lambda opts, shape: False)
                 else:
                     monkeypatch.undo()
                     assert fused.applies(matcher._check_options("cbma", _cbma(options)), left.shape)
-                result = matcher.cbma_stages(left, right, keep=keep, lazy=lazy, **options)
+                timings = {} if path.endswith("timed") else None
+                result = matcher.cbma_stages(left, right, keep=keep, lazy=lazy, timings=timings, **options)
                 dense = result.later() if lazy else result.disparity
                 runs.append((dense.copy(), result.filtered.copy(), result.near.copy(), result.edges))
+                assert timings is None or {"canny", "cost", "sad"} <= set(timings)
             monkeypatch.undo()
-            (a, fa, na, ea), (b, fb, nb, eb) = runs
-            assert np.array_equal(a, b, equal_nan=True)
-            assert np.array_equal(fa, fb, equal_nan=True) and np.array_equal(na, nb)
-            assert (ea is None and eb is None) or np.array_equal(ea, eb)
+            (a, fa, na, ea) = runs[0]
+            for b, fb, nb, eb in runs[1:]:
+                assert np.array_equal(a, b, equal_nan=True)
+                assert np.array_equal(fa, fb, equal_nan=True) and np.array_equal(na, nb)
+                assert (ea is None and eb is None) or np.array_equal(ea, eb)
 
 
 def _cbma(options):
