@@ -356,3 +356,16 @@ def _block_points(grid, step, half):
                 pd[n] = v
                 n += 1
     return pu, pv, pd
+
+
+@njit(cache=True)
+def _one_grey_level(image):
+    """Whether every pixel of a 2-D image equals the first (cv2.minMaxLoc's low == high), stopping at
+    the first that differs: on a real view after a few pixels, not a pass over the image."""
+    first = image[0, 0]
+    height, width = image.shape
+    for y in range(height):
+        for x in range(width):
+            if image[y, x] != first:
+                return False
+    return True

@@ -53,6 +53,7 @@ import numpy as np
 
 from service.stereo import fused
 from service.stereo.baselines import disparity_bm, disparity_sgbm
+from service.stereo.fused_kernels import _one_grey_level
 from service.stereo.interpolation import LazyMap, _upsample_linear, _upsample_poly, measured_mask
 from service.stereo.kernels import _fill_grid, _median_grid
 from service.stereo.prefilters import COSTS, _canny_into, _cost_views
@@ -123,8 +124,7 @@ def validate_pair(
         raise ValueError(f"max_disparity ({max_disparity}) must be smaller than the image width ({width})")
     if window > min(height, width):
         raise ValueError(f"window ({window}) is larger than the image ({width}×{height})")
-    low, high, _, _ = cv2.minMaxLoc(left_grey)
-    if low == high:
+    if _one_grey_level(left_grey):  # cv2.minMaxLoc's low == high, stopping at the first other level
         warnings.warn("left image is blank (one grey level): no disparity can be found", RuntimeWarning, stacklevel=3)
     return np.ascontiguousarray(left_grey), np.ascontiguousarray(right_grey)
 

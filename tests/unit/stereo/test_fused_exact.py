@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from service.stereo import fused, matcher
-from service.stereo.fused_kernels import MAX_T_HIGH, _prepare_streamed
+from service.stereo.fused_kernels import MAX_T_HIGH, _one_grey_level, _prepare_streamed
 from service.stereo.kernels import _canny_core, _gauss5_sigma1, _xsobel
 from service.stereo.prefilters import CANNY_MIN_GRADIENT, XSOBEL_CAP
 
@@ -141,3 +141,15 @@ def test_the_block_points_are_numpys():
         want = (half + gx * step).astype(np.float32), (half + gy * step).astype(np.float32), g[gy, gx]
         got = fused.block_points(g, step, half)
         assert all(a.dtype == np.float32 and np.array_equal(a, b) for a, b in zip(got, want))
+
+
+def test_one_grey_level_is_minmaxlocs_low_equal_high():
+    rng = np.random.default_rng(4)
+    flat = np.full((240, 320), 17, np.uint8)
+    last = flat.copy()
+    last[-1, -1] = 18  # the only other level, the last pixel read
+    colour = rng.integers(0, 256, (60, 80, 3), dtype=np.uint8)
+    colour[..., 1] = 5
+    for image in (flat, last, rng.integers(0, 256, (13, 13), dtype=np.uint8), colour[:, :, 1], flat[::2, 3:]):
+        low, high, _, _ = cv2.minMaxLoc(image)
+        assert _one_grey_level(image) == (low == high)
