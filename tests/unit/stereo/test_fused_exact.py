@@ -1,8 +1,9 @@
 """CBMA's single-pair path in one compiled call (`service.stereo.fused`, issue 20: fewer calls per
 pair for a daemon whose caches are cold after each sleep) gives what the separate stages give: the
-mirror is cv2.flip's, and the matcher's Canny map, block grids, too-close blocks and maps are
-equal either way on textured, binary, faint, blank and odd-sized pairs, with the daemon's options
-and others."""
+Canny map, both views and the mirror (cv2.flip's) of its first part, and the matcher's Canny map,
+block grids, too-close blocks and maps either way on textured, binary, faint, blank and
+odd-sized pairs, with the daemon's options and others; the block points and the blank test are
+numpy's and OpenCV's answers."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from service.stereo import fused, matcher
-from service.stereo.fused_kernels import MAX_T_HIGH, _one_grey_level, _prepare_streamed
+from service.stereo.fused_kernels import _one_grey_level, _prepare_views
 from service.stereo.kernels import _canny_core, _gauss5_sigma1, _xsobel
 from service.stereo.prefilters import CANNY_MIN_GRADIENT, XSOBEL_CAP
 
@@ -33,17 +34,23 @@ def separate(left, right, t_high):
     return edges, count, *views
 
 
-def streamed(left, right, t_high, whole_right=True):
-    """`_prepare_streamed` into the buffers `service.stereo.fused` gives it."""
+def in_one_call(left, right, t_high):
+    """`_prepare_views` into buffers as `service.stereo.fused` gives them, the mirror's spare columns."""
     height, width = left.shape
-    ws = fused._Streamed().get(left.shape, whole_right)
+    shape = left.shape
+    canny = (
+        np.empty(shape, np.uint16),
+        np.empty(shape, np.uint8),
+        np.empty(shape, np.int16),
+        np.empty(shape, np.int16),
+    )
+    canny += (np.empty(shape, np.int32), np.zeros((height, -(-width // 8) * 8), np.uint8))
+    canny += (np.empty(left.size, np.int32), np.empty(shape, np.uint8))
+    views = (np.empty(shape, np.uint8), np.empty(shape, np.uint8))
     right_rev = np.full((height, width + 40), 9, np.uint8)
-    count = _prepare_streamed(
-        left, right, t_high, CANNY_MIN_GRADIENT, XSOBEL_CAP, ws.rings, ws.nms, ws.weak, ws.stack, ws.edges,
-        ws.views, right_rev,
-    )  # fmt: skip
+    count = _prepare_views(left, right, t_high, CANNY_MIN_GRADIENT, XSOBEL_CAP, canny, views, right_rev)
     assert (right_rev[:, width:] == 9).all()  # the spare columns untouched
-    return ws.edges, count, ws.views[0], ws.views[1], right_rev[:, :width]
+    return canny[7], count, views[0], views[1], right_rev[:, :width]
 
 
 def textures(shape, seed):
@@ -60,18 +67,16 @@ def textures(shape, seed):
 
 
 @pytest.mark.parametrize("shape", [(5, 5), (6, 9), (31, 17), (121, 163), (240, 320)])
-@pytest.mark.parametrize("t_high", [0.02, 0.005, 0.1, MAX_T_HIGH - 1e-6])
-def test_the_streamed_pass_gives_the_stages_kernels_results(shape, t_high):
+@pytest.mark.parametrize("t_high", [0.02, 0.005, 0.3])
+def test_the_one_call_gives_the_stages_kernels_results(shape, t_high):
     for index, left in enumerate(textures(shape, shape[0] * 7 + shape[1])):
         right = np.roll(left, -3, axis=1) if index % 2 else left[::-1].copy()
         edges, count, view_left, view_right = separate(left, right, t_high)
-        got = streamed(left, right, t_high)
+        got = in_one_call(left, right, t_high)
         assert np.array_equal(got[0], edges), index
         assert got[1] == count
         assert np.array_equal(got[2], view_left) and np.array_equal(got[3], view_right)
-        assert np.array_equal(got[4], view_right[:, ::-1])  # cv2.flip(view, 1)
-        scratch = streamed(left, right, t_high, whole_right=False)  # the right view in a scratch row
-        assert np.array_equal(scratch[0], edges) and np.array_equal(scratch[4], view_right[:, ::-1])
+        assert np.array_equal(got[4], cv2.flip(view_right, 1))
 
 
 def pairs():
