@@ -8,6 +8,11 @@ called from compiled code instead of eight Python-level steps; the measured bloc
 
 Why: the daemon sleeps between pairs and its caches are cold after each sleep (bench/bench_paced.py):
 each numpy, OpenCV or numba call it makes per pair costs several times its back-to-back time.
+
+numba's on-disk cache of these functions does not follow edits of the kernels they call (its
+index stamps this file only; `service.stereo.temporal_kernels` is alike): after editing
+`kernels.py` or `sad_kernels.py`, a stale cache here makes test_fused_exact fail; delete
+``service/stereo/__pycache__/fused_kernels.*.nbi``/``.nbc`` (or the ``NUMBA_CACHE_DIR``).
 """
 
 import numpy as np
