@@ -11,7 +11,7 @@ each numpy, OpenCV or numba call it makes per pair costs several times its back-
 
 numba's on-disk cache of these functions does not follow edits of the kernels they call (its
 index stamps this file only; `service.stereo.temporal_kernels` is alike): after editing
-`kernels.py` or `sad_kernels.py`, a stale cache here makes test_fused_exact fail; delete
+`kernels.py` or `sad_kernels.py`, a stale cache here fails test_fused_exact where results change; delete
 ``service/stereo/__pycache__/fused_kernels.*.nbi``/``.nbc`` (or the ``NUMBA_CACHE_DIR``).
 """
 
