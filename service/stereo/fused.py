@@ -65,4 +65,3 @@ def match(left, right, opts, ws, half_of, step, ndisp, min_edges, subpixel, beyo
     if timings is not None:
         timings["sad"] = time.thread_time() - t1
     return v.view_left, v.view_right, c.edges, near, filtered
-

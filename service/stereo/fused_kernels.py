@@ -117,8 +117,6 @@ def _cbma_xsobel_pass(
     return near, filtered
 
 
-
-
 @njit(cache=True)
 def _one_grey_level(image):
     """Whether every pixel of a 2-D image equals the first (cv2.minMaxLoc's low == high), stopping at
