@@ -111,12 +111,30 @@ ORANGE_BGR = (20, 120, 235)
 def colour_mask(hsv: np.ndarray, colour_class: ColourClass) -> np.ndarray:
     """uint8 mask (255 inside) of the pixels of ``hsv`` (H×W×3, OpenCV HSV) in the class's ranges."""
     mask = None
-    for lo, hi in colour_class.hsv_ranges:
-        if lo[0] <= hi[0]:
-            parts = [(lo, hi)]
-        else:  # hue wraps around 179 → 0
-            parts = [(lo, (179, hi[1], hi[2])), ((0, lo[1], lo[2]), hi)]
-        for a, b in parts:
-            m = cv2.inRange(hsv, np.array(a, np.uint8), np.array(b, np.uint8))
-            mask = m if mask is None else cv2.bitwise_or(mask, m)
+    for a, b in _range_parts(colour_class.hsv_ranges):
+        m = cv2.inRange(hsv, a, b)
+        mask = m if mask is None else cv2.bitwise_or(mask, m)
     return mask
+
+
+_PARTS: dict = {}
+
+
+def _range_parts(ranges) -> list:
+    """``inRange`` bounds (uint8 arrays) of the HSV boxes ``ranges``, a hue wrap (179 → 0) split in
+    two; made once per ranges (not twice a box on every call)."""
+    key = ranges
+    try:
+        parts = _PARTS.get(key)
+    except TypeError:  # unhashable (not a ColourClass's normalised tuples): made every call
+        key = parts = None
+    if parts is None:
+        parts = []
+        for lo, hi in ranges:
+            pairs = [(lo, hi)] if lo[0] <= hi[0] else [(lo, (179, hi[1], hi[2])), ((0, lo[1], lo[2]), hi)]
+            parts += [(np.array(a, np.uint8), np.array(b, np.uint8)) for a, b in pairs]
+        if key is not None:
+            if len(_PARTS) > 256:
+                _PARTS.clear()
+            _PARTS[key] = parts
+    return parts

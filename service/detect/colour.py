@@ -249,8 +249,16 @@ def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, ma
         n_px = cv2.countNonZero(blob)
     n_px = float(n_px)
     pts = _contour_points(contour)
-    u, v, r = _ball_geometry(contour, n_px, width, height)
-    fill, bbox, mask, n_in = _disk_support_counts(blob, x, y, u, v, r, width, height)
+    moments = cv2.moments(contour)  # the centroid: `_ball_geometry`'s fallback
+    if moments["m00"] > 0:
+        mx, my = moments["m10"] / moments["m00"], moments["m01"] / moments["m00"]
+    else:
+        mx, my = float(pts[:, 0].mean()), float(pts[:, 1].mean())
+    # `_ball_geometry` then `_disk_support_counts`, in one compiled call
+    u, v, r, n_disk, n_in, x0, y0, x1, y1, mask = _kernels.ball_fit(
+        pts, np.ascontiguousarray(blob), x, y, n_px, float(mx), float(my), int(width), int(height)
+    )
+    fill, bbox = (n_in / n_disk if n_disk else 0.0), (x0, y0, x1, y1)
     coverage = n_in / n_px if n_px else 0.0
     # One round blob: the circle is mostly blob and holds nearly all of it. Touching or
     # overlapping balls fail this (fill ~0.7 and coverage ~0.8 for two overlapping balls in the

@@ -10,6 +10,7 @@ pass each:
 - `disk_support`: the share of a circle's pixels that are blob pixels and the mask of those
   (`service.detect.colour._disk_support`); the disk test is the same IEEE expression, so the masks are
   bit-identical for the same circle.
+- `ball_fit`: `ball_geometry` and `disk_support` of its circle in one call (a ball blob's first fit).
 - `ransac_step`: one round of `service.detect.colour._ransac_circles` (score the hypotheses drawn by the
   caller's generator, refine the best twice, accept or stop).
 
@@ -168,6 +169,15 @@ def disk_support(blob, x, y, cx, cy, r, width, height):
                     mask[yy - y0, xx - x0] = True
                     n_in += 1
     return n_disk, n_in, x0, y0, x1, y1, mask
+
+
+@njit(cache=True)
+def ball_fit(pts, blob, x, y, area, mx, my, width, height):
+    """`ball_geometry` then `disk_support` of its circle against ``blob`` in one call (one
+    dispatch): (cx, cy, r, n_disk, n_in, x0, y0, x1, y1, mask)."""
+    cx, cy, r, _ = ball_geometry(pts, area, mx, my, width, height)
+    n_disk, n_in, x0, y0, x1, y1, mask = disk_support(blob, x, y, cx, cy, r, width, height)
+    return cx, cy, r, n_disk, n_in, x0, y0, x1, y1, mask
 
 
 @njit(cache=True)

@@ -41,7 +41,7 @@ import numpy as np
 
 from service.core.geometry import RigGeometry
 from service.core.model import Detection, ObjectEstimate
-from service.fusion.kernels import band_counts, floor_table_distance, pick_minimum, rim_costs
+from service.fusion.kernels import band_counts, floor_table_distance, pick_minimum, rim_costs, rim_match
 
 # Expected errors (defaults; see the module docstring).
 SIGMA_D_RIM_PX = 0.2  # rim match disparity error, px (sub-pixel SAD on a silhouette)
@@ -195,6 +195,7 @@ def warm_kernels(table=None) -> None:
     hsv = np.zeros((8, 8, 3), np.uint8)
     luts = np.zeros((1, 3, 256), np.uint8)
     pick_minimum(rim_costs(hsv, hsv, luts, 0, 4, 4, 8, 0, 4))
+    rim_match(hsv, hsv, luts, 0, 4, 4, 8, 0, 4)
     values = np.zeros(3, np.float32)
     band_counts(values, values[:1], values[:1])
     if table is not None:
@@ -234,7 +235,8 @@ def rim_disparity(
 
     Notes
     -----
-    One compiled pass (`service.fusion.kernels.rim_costs`): memberships and exact integer SSD.
+    One compiled pass (`service.fusion.kernels.rim_match`: `rim_costs`, memberships and exact integer
+    SSD, and `pick_minimum`).
     tests/oracles/fusion_reference.py keeps the OpenCV version it replaced (float32 SSD), the reference
     it is tested against.
     """
@@ -247,7 +249,7 @@ def rim_disparity(
     d_hi = min(int(max_disparity), x0 + 1)  # the right ROI must stay in the image: x0 - d >= 0
     if d_hi - d_lo < 3 or x1 - x0 < 3 or y1 - y0 < 3:
         return float("nan"), 0.0
-    costs = rim_costs(
+    index, quality = rim_match(  # rim_costs, then pick_minimum, in one call
         np.ascontiguousarray(left_hsv),
         np.ascontiguousarray(right_hsv),
         _lut_array(colour_class),
@@ -258,7 +260,6 @@ def rim_disparity(
         d_lo,
         d_hi,
     )
-    index, quality = pick_minimum(costs)
     if not math.isfinite(index):
         return float("nan"), 0.0  # minimum at a range end: not found inside the range
     return d_lo + float(index), float(quality)

@@ -5,6 +5,7 @@
   saturating sums, max over boxes: exactly `fusion.colour_membership`), then the SSD of the ROI
   at every disparity, exact (integer-valued float32 partial sums below 2²⁴; OpenCV's
   ``matchTemplate(TM_SQDIFF)`` that it replaces rounds in float32).
+- `rim_match`: `pick_minimum` of `rim_costs` in one call.
 - `pick_minimum`: the sub-pixel minimum and the match quality of a cost curve (the rules of
   `fusion.rim_disparity`).
 - `floor_table_distance`: one point of a floor table (`fusion.table_distances`' fast path).
@@ -29,6 +30,15 @@ def _membership(hsv, luts, y0, y1, x0, x1, out):
     w = x1 - x0
     for r in range(y1 - y0):
         o = out[r]
+        src = hsv[y0 + r, x0:x1]  # one row's pixels: no 3-D index arithmetic per pixel
+        if nbox == 1:  # one box: its membership (never below 0, the maximum's start)
+            lut_h = luts[0, 0]
+            lut_s = luts[0, 1]
+            lut_v = luts[0, 2]
+            for c in range(w):
+                p = np.int32(lut_h[src[c, 0]]) + np.int32(lut_s[src[c, 1]]) + np.int32(lut_v[src[c, 2]])
+                o[c] = np.float32(255 - min(p, 255))
+            continue
         for c in range(w):
             o[c] = 0.0
         for b in range(nbox):
@@ -36,11 +46,7 @@ def _membership(hsv, luts, y0, y1, x0, x1, out):
             lut_s = luts[b, 1]
             lut_v = luts[b, 2]
             for c in range(w):
-                p = (
-                    np.int32(lut_h[hsv[y0 + r, x0 + c, 0]])
-                    + np.int32(lut_s[hsv[y0 + r, x0 + c, 1]])
-                    + np.int32(lut_v[hsv[y0 + r, x0 + c, 2]])
-                )
+                p = np.int32(lut_h[src[c, 0]]) + np.int32(lut_s[src[c, 1]]) + np.int32(lut_v[src[c, 2]])
                 m = np.float32(255 - min(p, 255))
                 if m > o[c]:
                     o[c] = m
@@ -187,3 +193,10 @@ def band_counts(values, lo, hi):
             j -= 1
         out[k] = j - i
     return out
+
+
+@njit(cache=True)
+def rim_match(left_hsv, right_hsv, luts, y0, y1, x0, x1, d_lo, d_hi):
+    """`pick_minimum` of `rim_costs` in one compiled call (one dispatch, the cost curve never
+    leaves the kernel): (index + sub-pixel offset, quality), (NaN, 0) at a range end."""
+    return pick_minimum(rim_costs(left_hsv, right_hsv, luts, y0, y1, x0, x1, d_lo, d_hi))
