@@ -123,7 +123,8 @@ class ColourInputs:
                 found = None
         if found is None:
             self._windowed = False
-            hsv = cv2.cvtColor(left, cv2.COLOR_BGR2HSV)
+            hsv = self._hsv_buffer(left)
+            hsv = cv2.cvtColor(left, cv2.COLOR_BGR2HSV, dst=hsv)  # into the reused buffer
             found = detect_mod.detect_colour(left, self.classes, hsv=hsv)
             self.passes["full"] += 1
             self._since_full = 0
@@ -225,11 +226,16 @@ class ColourInputs:
 
     def _left_hsv(self, left: np.ndarray, windows) -> np.ndarray:
         """HSV of the left view in the windows only (a buffer reused every pair, stale elsewhere)."""
+        buf = self._hsv_buffer(left)
+        for x0, y0, x1, y1 in windows:
+            hsv_into(left, buf, x0, y0, x1, y1)
+        return buf
+
+    def _hsv_buffer(self, left: np.ndarray) -> np.ndarray:
+        """The left view's HSV buffer (reused every pair: a full pass converts into it too)."""
         buf = self._left_hsv_buf
         if buf is None or buf.shape != left.shape:
             buf = self._left_hsv_buf = np.empty_like(left)
-        for x0, y0, x1, y1 in windows:
-            hsv_into(left, buf, x0, y0, x1, y1)
         return buf
 
     # -- the fusion inputs ---------------------------------------------------------------------
