@@ -239,25 +239,19 @@ def _balls_in_blob(contour, blob, x, y, width, height, *, min_area, min_fill, ma
     """Balls in one colour blob: one circle, or several when balls touch or hide each other.
 
     ``blob``: the blob's bbox-sized mask (bool, or uint8 nonzero inside) at origin ``x, y``;
-    ``n_px``: its pixel count when the caller has it. Yields (u, v, radius, score, bbox, mask);
-    score = the share of the circle that is blob. Radii get +0.5 px: contour pixels are the
-    outermost inside pixels, the silhouette lies half a pixel further out.
+    ``n_px``: ignored (the blob's pixel count is counted with the fit, `kernels.ball_blob`).
+    Yields (u, v, radius, score, bbox, mask); score = the share of the circle that is blob. Radii
+    get +0.5 px: contour pixels are the outermost inside pixels, the silhouette lies half a pixel further out.
     """
     if blob.dtype != np.uint8:
         blob = blob.view(np.uint8) if blob.dtype == np.bool_ else blob.astype(np.uint8)
-    if n_px is None:
-        n_px = cv2.countNonZero(blob)
-    n_px = float(n_px)
     pts = _contour_points(contour)
-    moments = cv2.moments(contour)  # the centroid: `_ball_geometry`'s fallback
-    if moments["m00"] > 0:
-        mx, my = moments["m10"] / moments["m00"], moments["m01"] / moments["m00"]
-    else:
-        mx, my = float(pts[:, 0].mean()), float(pts[:, 1].mean())
-    # `_ball_geometry` then `_disk_support_counts`, in one compiled call
-    u, v, r, n_disk, n_in, x0, y0, x1, y1, mask = _kernels.ball_fit(
-        pts, np.ascontiguousarray(blob), x, y, n_px, float(mx), float(my), int(width), int(height)
+    # the pixel count, the centroid (cv2.moments' m10/m00, m01/m00), `_ball_geometry` and
+    # `_disk_support_counts`, in one compiled call
+    n_px, u, v, r, n_disk, n_in, x0, y0, x1, y1, mask = _kernels.ball_blob(
+        pts, np.ascontiguousarray(blob), int(x), int(y), int(width), int(height)
     )
+    n_px = float(n_px)
     fill, bbox = (n_in / n_disk if n_disk else 0.0), (x0, y0, x1, y1)
     coverage = n_in / n_px if n_px else 0.0
     # One round blob: the circle is mostly blob and holds nearly all of it. Touching or
@@ -350,7 +344,6 @@ def detect_colour(
             x, y, w, h = cv2.boundingRect(contour)
             blob = np.zeros((h, w), np.uint8)
             cv2.drawContours(blob, [contour], -1, 255, thickness=cv2.FILLED, offset=(-x, -y))
-            n_px = float(cv2.countNonZero(blob))
             if colour_class.kind == "ball":
                 for u, v, r, score, bbox, mask in _balls_in_blob(
                     contour,
@@ -362,7 +355,6 @@ def detect_colour(
                     min_area=colour_class.min_area_px,
                     min_fill=min_fill,
                     max_count=colour_class.max_count,
-                    n_px=n_px,
                 ):
                     # the mask's shading bias (~0.4 px) matters for small, far balls (the floor
                     # table's slope is steep there); a near ball's large radius makes it negligible
@@ -379,6 +371,7 @@ def detect_colour(
                     )
                 continue
             else:
+                n_px = float(cv2.countNonZero(blob))
                 filled = blob.astype(bool)
                 ys, xs = np.nonzero(filled)
                 u = float(xs.mean() + x)

@@ -11,6 +11,8 @@ pass each:
   (`service.detect.colour._disk_support`); the disk test is the same IEEE expression, so the masks are
   bit-identical for the same circle.
 - `ball_fit`: `ball_geometry` and `disk_support` of its circle in one call (a ball blob's first fit).
+- `contour_moments`, `ball_blob`: OpenCV's contour moments (m00, m10, m01), and a ball blob's pixel
+  count, centroid and `ball_fit` in one call.
 - `ransac_step`: one round of `service.detect.colour._ransac_circles` (score the hypotheses drawn by the
   caller's generator, refine the best twice, accept or stop).
 
@@ -178,6 +180,63 @@ def ball_fit(pts, blob, x, y, area, mx, my, width, height):
     cx, cy, r, _ = ball_geometry(pts, area, mx, my, width, height)
     n_disk, n_in, x0, y0, x1, y1, mask = disk_support(blob, x, y, cx, cy, r, width, height)
     return cx, cy, r, n_disk, n_in, x0, y0, x1, y1, mask
+
+
+@njit(cache=True)
+def contour_moments(pts):
+    """(m00, m10, m01) of a contour's polygon (int32 N×2): OpenCV's ``moments(contour)``, its
+    arithmetic (contourMoments: Green's sums over the edges from the last point, then ×±1/2 and
+    ×±1/6). The sums of integer points are integers in float64, exact in any order."""
+    n = pts.shape[0]
+    if n == 0:
+        return 0.0, 0.0, 0.0
+    a00 = 0.0
+    a10 = 0.0
+    a01 = 0.0
+    xi_1 = float(pts[n - 1, 0])
+    yi_1 = float(pts[n - 1, 1])
+    for i in range(n):
+        xi = float(pts[i, 0])
+        yi = float(pts[i, 1])
+        dxy = xi_1 * yi - xi * yi_1
+        a00 += dxy
+        a10 += dxy * (xi_1 + xi)
+        a01 += dxy * (yi_1 + yi)
+        xi_1 = xi
+        yi_1 = yi
+    if not abs(a00) > 1.1920928955078125e-07:  # FLT_EPSILON: OpenCV's moments stay 0
+        return 0.0, 0.0, 0.0
+    if a00 > 0:
+        db1_2, db1_6 = 0.5, 0.16666666666666666666666666666667
+    else:
+        db1_2, db1_6 = -0.5, -0.16666666666666666666666666666667
+    return a00 * db1_2, a10 * db1_6, a01 * db1_6
+
+
+@njit(cache=True)
+def ball_blob(pts, blob, x, y, width, height):
+    """A ball blob's first fit in one call: its pixel count (``blob``'s nonzero pixels: OpenCV's
+    ``countNonZero``), its centroid (`contour_moments`; the points' mean when m00 is 0) and
+    `ball_fit`. Returns (n_px, cx, cy, r, n_disk, n_in, x0, y0, x1, y1, mask)."""
+    bh, bw = blob.shape
+    n_px = 0
+    for r in range(bh):
+        for c in range(bw):
+            if blob[r, c] != 0:
+                n_px += 1
+    m00, m10, m01 = contour_moments(pts)
+    if m00 > 0:
+        mx, my = m10 / m00, m01 / m00
+    else:
+        n = pts.shape[0]
+        sx = 0.0
+        sy = 0.0
+        for i in range(n):
+            sx += pts[i, 0]
+            sy += pts[i, 1]
+        mx, my = sx / n, sy / n
+    cx, cy, r, n_disk, n_in, x0, y0, x1, y1, mask = ball_fit(pts, blob, x, y, float(n_px), mx, my, width, height)
+    return n_px, cx, cy, r, n_disk, n_in, x0, y0, x1, y1, mask
 
 
 @njit(cache=True)

@@ -70,3 +70,37 @@ def test_ball_fit_is_ball_geometry_then_disk_support():
             np.testing.assert_array_equal(got[9], expected[6])
             compared += 1
     assert compared >= 30
+
+
+def test_contour_moments_and_ball_blob_equal_opencv():
+    """`kernels.contour_moments` is cv2.moments' m00, m10, m01 bit for bit (speckles with m00 = 0
+    too), and `kernels.ball_blob` is countNonZero, the centroid and `ball_fit`."""
+    rng = np.random.default_rng(9)
+    compared = zero = 0
+    for _ in range(300):
+        img = np.zeros((120, 160), np.uint8)
+        for _ in range(int(rng.integers(1, 4))):
+            c = (int(rng.integers(-20, 180)), int(rng.integers(-20, 140)))
+            axes = (int(rng.integers(0, 40)), int(rng.integers(0, 40)))
+            cv2.ellipse(img, c, axes, float(rng.uniform(0, 180)), 0, 360, 255, -1)
+        img[rng.random(img.shape) < 0.02] = 255
+        contours, _ = cv2.findContours(img, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        for contour in contours:
+            pts = np.ascontiguousarray(contour.reshape(-1, 2), dtype=np.int32)
+            m = cv2.moments(contour)
+            assert detect_kernels.contour_moments(pts) == (m["m00"], m["m10"], m["m01"])
+            zero += m["m00"] == 0
+            x, y, w, h = cv2.boundingRect(contour)
+            blob = np.zeros((h, w), np.uint8)
+            cv2.drawContours(blob, [contour], -1, 255, thickness=cv2.FILLED, offset=(-x, -y))
+            if m["m00"] > 0:
+                mx, my = m["m10"] / m["m00"], m["m01"] / m["m00"]
+            else:
+                mx, my = float(pts[:, 0].mean()), float(pts[:, 1].mean())
+            n_px = cv2.countNonZero(blob)
+            expected = detect_kernels.ball_fit(pts, blob, x, y, float(n_px), mx, my, 160, 120)
+            got = detect_kernels.ball_blob(pts, blob, x, y, 160, 120)
+            assert got[0] == n_px and got[1:10] == expected[:9]
+            np.testing.assert_array_equal(got[10], expected[9])
+            compared += 1
+    assert compared >= 1000 and zero >= 50
