@@ -415,14 +415,15 @@ def _blob_contours(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> tuple:
     pixels grown by `_MORPH_PAD` only: the opening never grows the mask and the closing grows it
     by at most 1 px before it erodes, so the pixels the crop leaves out are zero either way and
     the contours are those of the whole-image operations (tests/unit/detect/test_detect_kernels.py checks).
-    The bbox, the opening and the closing are one compiled call (`mask_kernels.open_close_bbox`: OpenCV's,
-    bit for bit).
+    The opening and closing are one compiled call (`mask_kernels.open_close`: OpenCV's, bit for bit).
     """
-    # the mask's boundingRect grown by _MORPH_PAD, then OpenCV's MORPH_OPEN and MORPH_CLOSE there,
-    # exactly, in one compiled call
-    sub, x0, y0 = _mask_kernels.open_close_bbox(mask, _MORPH_PAD)
-    if sub.shape[0] == 0:
+    bx, by, bw, bh = cv2.boundingRect(mask)
+    if bw == 0 or bh == 0:
         return ()
+    height, width = mask.shape
+    x0, y0 = max(0, bx - _MORPH_PAD), max(0, by - _MORPH_PAD)
+    x1, y1 = min(width, bx + bw + _MORPH_PAD), min(height, by + bh + _MORPH_PAD)
+    sub = _mask_kernels.open_close(mask, x0, y0, x1, y1)  # OpenCV's MORPH_OPEN then MORPH_CLOSE, exactly
     offset = (x0 + origin[0], y0 + origin[1])
     contours, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=offset)
     return contours

@@ -1,6 +1,5 @@
 """Compiled kernels of `service.detect.colour`'s class masks (numba ``@njit(cache=True)``, single-threaded).
 
-- `open_close_bbox`: `open_close` of the crop around a mask's set pixels (its boundingRect grown), one call.
 - `open_close`: the 3×3 opening then closing of a mask's crop in one call, exactly OpenCV's
   ``morphologyEx(MORPH_OPEN)`` then ``(MORPH_CLOSE)`` with a 3×3 rectangle on that crop (outside
   the crop counts as neither set nor clear: OpenCV's default border of erosion and dilation).
@@ -89,37 +88,3 @@ def open_close(mask, x0, y0, x1, y1):
     _erode_rows(a, b)
     _erode_cols(b, a)
     return a
-
-
-@njit(cache=True)
-def open_close_bbox(mask, pad):
-    """`open_close` of ``mask``'s crop around its set pixels in one call: the bbox of the nonzero
-    pixels (OpenCV's ``boundingRect`` of the mask) grown by ``pad`` inside the mask, then the
-    opening and closing there. Returns (crop, cx, cy): the crop's pixel (0, 0) at (cx, cy) of
-    ``mask``; a 0×0 crop when no pixel is set."""
-    h, w = mask.shape
-    bx0, by0, bx1, by1 = w, h, -1, -1
-    for r in range(h):
-        row = mask[r]
-        first = -1
-        for c in range(w):
-            if row[c] != 0:
-                first = c
-                break
-        if first < 0:
-            continue
-        last = first
-        for c in range(w - 1, first, -1):
-            if row[c] != 0:
-                last = c
-                break
-        if by1 < 0:
-            by0 = r
-        by1 = r
-        bx0 = min(bx0, first)
-        bx1 = max(bx1, last)
-    if by1 < 0:
-        return np.zeros((0, 0), np.uint8), 0, 0
-    cx0, cy0 = max(0, bx0 - pad), max(0, by0 - pad)
-    cx1, cy1 = min(w, bx1 + 1 + pad), min(h, by1 + 1 + pad)
-    return open_close(mask, cx0, cy0, cx1, cy1), cx0, cy0

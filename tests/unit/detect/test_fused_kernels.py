@@ -104,22 +104,3 @@ def test_contour_moments_and_ball_blob_equal_opencv():
             np.testing.assert_array_equal(got[10], expected[9])
             compared += 1
     assert compared >= 1000 and zero >= 50
-
-
-def test_open_close_bbox_is_boundingrect_then_open_close():
-    """`mask_kernels.open_close_bbox` crops where OpenCV's boundingRect (grown by the pad) says and
-    opens/closes there as `open_close` does; an empty mask gives a 0×0 crop."""
-    from service.detect import mask_kernels
-
-    rng = np.random.default_rng(13)
-    for k in range(200):
-        h, w = int(rng.integers(1, 90)), int(rng.integers(1, 90))
-        mask = np.where(rng.random((h, w)) < rng.choice([0.0, 0.01, 0.2, 0.7]), 255, 0).astype(np.uint8)
-        sub, cx, cy = mask_kernels.open_close_bbox(mask, 4)
-        bx, by, bw, bh = cv2.boundingRect(mask)
-        if bw == 0 or bh == 0:
-            assert sub.shape == (0, 0)
-            continue
-        x0, y0, x1, y1 = max(0, bx - 4), max(0, by - 4), min(w, bx + bw + 4), min(h, by + bh + 4)
-        assert (cx, cy) == (x0, y0)
-        np.testing.assert_array_equal(sub, mask_kernels.open_close(mask, x0, y0, x1, y1))
