@@ -33,7 +33,7 @@ def count_blob_paths(run):
     """``run()`` and how many ball blobs took the single-circle path and how many the RANSAC split.
 
     Counted on the detector's public kernels (`bench.timing.observe_calls`; this pass is not
-    timed): every ball blob's circle fit is one call of `service.detect.kernels.ball_geometry`, and
+    timed): every ball blob's circle fit is one call of `service.detect.kernels.ball_blob`, and
     a blob that fails the single-circle test runs one or more rounds of
     `service.detect.kernels.ransac_step` before the next blob's fit.
     """
@@ -43,7 +43,7 @@ def count_blob_paths(run):
         split[-1] = True
 
     with (
-        observe_calls(kernels, "ball_geometry", lambda: split.append(False)),
+        observe_calls(kernels, "ball_blob", lambda: split.append(False)),
         observe_calls(kernels, "ransac_step", ransac_round),
     ):
         result = run()

@@ -221,9 +221,11 @@ def ball_blob(pts, blob, x, y, width, height):
     bh, bw = blob.shape
     n_px = 0
     for r in range(bh):
-        for c in range(bw):
-            if blob[r, c] != 0:
-                n_px += 1
+        row = blob[r]
+        n_row = np.int32(0)
+        for c in range(bw):  # branch-free: vectorised
+            n_row += np.int32(row[c] != 0)
+        n_px += n_row
     m00, m10, m01 = contour_moments(pts)
     if m00 > 0:
         mx, my = m10 / m00, m01 / m00
