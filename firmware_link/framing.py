@@ -19,6 +19,7 @@ import binascii
 import math
 import numbers
 import struct
+import threading
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
@@ -232,8 +233,13 @@ def _name(name: str | tuple) -> str:
     return name if isinstance(name, str) else name[0].format(*name[1:])
 
 
+_PACKER = msgpack.Packer(use_bin_type=True)  # packb's bytes without a new Packer (and buffer) a call
+_PACKER_LOCK = threading.Lock()  # the link's reader thread packs pongs while the caller packs pairs
+
+
 def _pack(obj: Any) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)
+    with _PACKER_LOCK:
+        return _PACKER.pack(obj)
 
 
 def pack_objects(objects: Iterable[Sequence[int]], *, max_payload: int = MAX_PAYLOAD) -> bytes:

@@ -8,9 +8,8 @@ rows' alignment, the floor's check); the health bits are those of the heartbeat
 
 from __future__ import annotations
 
+import math
 import time
-
-import numpy as np
 
 from firmware_link import framing as fr
 
@@ -31,10 +30,25 @@ SERIAL_STATUS_KEYS = (
 
 
 def percentile(values, q: float) -> float | None:
-    """The ``q``-th percentile of ``values`` (None when there are none)."""
+    """The ``q``-th percentile of ``values`` (None when there are none): ``np.percentile``'s
+    default ("linear") to the bit, in plain Python (numpy's costs ≈ 0.1 ms a call on the status's
+    few dozen values with cold caches; tests/unit/daemon/test_health_percentile.py compares them)."""
     if not values:
         return None
-    return float(np.percentile(np.asarray(values, np.float64), q))
+    ordered = [float(x) for x in values]
+    if any(x != x for x in ordered):
+        return math.nan  # numpy: a NaN anywhere makes the percentile NaN
+    ordered.sort()
+    index = (len(ordered) - 1) * (q / 100)  # numpy's virtual index (n - 1)·q
+    below = math.floor(index)
+    if index >= len(ordered) - 1:
+        return ordered[-1]
+    if index < 0:
+        return ordered[0]
+    gamma = index - below
+    a, b = ordered[below], ordered[below + 1]
+    diff = b - a
+    return b - diff * (1 - gamma) if gamma >= 0.5 else a + diff * gamma  # numpy's _lerp
 
 
 def serial_summary(link_stats: dict | None) -> dict:

@@ -201,6 +201,7 @@ class ZenohOutput:
         self._handler = range_handler
         self._motion_handler = motion_handler  # yaw rates from ranging/<id>/motion/in (None: not subscribed)
         self._lock = threading.Lock()
+        self._packer = msgpack.Packer(use_bin_type=True, default=_default)  # `pack`'s, under the lock
         self._closed = threading.Event()
         self._session: zenoh.Session | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -273,10 +274,12 @@ class ZenohOutput:
     # -- publishing -----------------------------------------------------------------------------
 
     def _publish(self, name: str, message: dict) -> bool:
-        payload = pack(message)  # encoding errors are programming errors: raise
         # under the lock: a put must not race close()'s undeclare (zenoh objects are not
-        # re-entrant: "Already borrowed"); puts drop rather than block (CongestionControl.DROP)
+        # re-entrant: "Already borrowed"); puts drop rather than block (CongestionControl.DROP).
+        # The packer is this output's own (`pack`'s bytes; msgpack.packb would make a new Packer,
+        # its buffer allocated, each call) and is used under the lock only.
         with self._lock:
+            payload = self._packer.pack(message)  # encoding errors are programming errors: raise
             publisher = self._publishers.get(name)
             if publisher is None:
                 self._counts["dropped"] += 1
