@@ -240,6 +240,45 @@ class SerialLink:
         if self._selected(fr.SELECT_SECTORS):
             self._enqueue(fr.TYPE_SECTORS, t_ms, fr.pack_sectors(first_bearing_cdeg, step_cdeg, distances_mm))
 
+    def send_pair(
+        self,
+        objects: Sequence[Sequence[int]],
+        sectors: tuple[int, int, Sequence[int]] | None,
+        t_ms: int,
+    ) -> None:
+        """A pair's objects frame and its sector scan (``(first_bearing_cdeg, step_cdeg,
+        distances_mm)``, None: none) in one write: the frames, seqs and counters of `send_objects`
+        then `send_sectors` inside one `batch`, with one lock taken and no context manager. A
+        sector scan that cannot be packed raises its ValueError after the objects frame is sent."""
+        selection = self._selection
+        payload = fr.pack_objects(objects) if selection & fr.SELECT_OBJECTS else None
+        failure = scan = None
+        if sectors is not None and selection & fr.SELECT_SECTORS:
+            try:
+                scan = fr.pack_sectors(*sectors)
+            except ValueError as exc:
+                failure = exc
+        with self._lock:
+            counts = self._counts
+            deselected = sectors is not None and scan is None and failure is None
+            counts["frames_suppressed"] += (payload is None) + deselected
+            for ptype, body in ((fr.TYPE_OBJECTS, payload), (fr.TYPE_SECTORS, scan)):
+                if body is None:
+                    continue
+                if self._port is None:
+                    counts["frames_discarded"] += 1
+                    continue
+                self._batching += 1  # `_push` queues; one `_send_queued` below writes both
+                try:
+                    self._push(fr.encode_frame(ptype, self._seq, t_ms, body))
+                finally:
+                    self._batching -= 1
+                self._seq = (self._seq + 1) & 0xFFFF
+            if not self._batching and self._queue:
+                self._send_queued()
+        if failure is not None:
+            raise failure
+
     def send_raw(self, data: bytes) -> None:
         """Queue ready bytes as one item (another protocol's whole frames: sent as they are, or
         dropped whole when the queue is full)."""

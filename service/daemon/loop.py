@@ -311,6 +311,7 @@ class Daemon:
         objects = messages.objects_message(seq=seq, frame=pair.frame, stamp_ns=pair.stamp_ns, objects=result.estimates)
         self.zenoh.publish_objects(objects)
         scan = result.scan
+        distances = None if scan is None else scan.distances_cm.tolist()  # for both the message and the frame
         if scan is not None:
             self.zenoh.publish_sectors(
                 messages.sectors_message(
@@ -319,7 +320,7 @@ class Daemon:
                     stamp_ns=pair.stamp_ns,
                     first_bearing_rad=scan.first_bearing_rad,
                     step_rad=scan.step_rad,
-                    distances_cm=scan.distances_cm.tolist(),
+                    distances_cm=distances,
                 )
             )
         if pair.truth is not None:
@@ -327,13 +328,11 @@ class Daemon:
         self.outputs.frame(seq, pair, result)
         if self.link is not None and self.outputs.mavlink is None:
             t_ms = (pair.mono_ns // 1_000_000) & 0xFFFFFFFF
-            with self.link.batch():  # the pair's frames in one write
-                self.link.send_objects(messages.serial_objects(result.estimates, self.processor.class_ids), t_ms)
-                if scan is not None:
-                    self.link.send_sectors(
-                        *messages.serial_sectors(scan.first_bearing_rad, scan.step_rad, scan.distances_cm.tolist()),
-                        t_ms,
-                    )
+            self.link.send_pair(  # the pair's frames in one write
+                messages.serial_objects(result.estimates, self.processor.class_ids),
+                None if scan is None else messages.serial_sectors(scan.first_bearing_rad, scan.step_rad, distances),
+                t_ms,
+            )
 
     # -- status -----------------------------------------------------------------------------
 

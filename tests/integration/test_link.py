@@ -326,3 +326,57 @@ def test_close_returns_while_a_write_is_blocked(tmp_path):
         assert link.state == "disconnected"
     finally:
         port.close()
+
+
+def test_send_pair_sends_what_a_batch_of_send_objects_and_send_sectors_does(tmp_path):
+    """`SerialLink.send_pair` (the daemon's per-pair call) against `batch` + `send_objects` +
+    `send_sectors` on a second pty: the same packets (types, seqs, stamps, payloads) and counters,
+    with both streams, with either deselected by the controller, without a scan, and with a scan
+    that cannot be packed (the objects frame still sent, the ValueError raised)."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    ports = [PtyPort(tmp_path / "a"), PtyPort(tmp_path / "b")]
+    links = [SerialLink(p.path) for p in ports]
+    try:
+        for link, port in zip(links, ports):
+            link.start()
+            assert port.wait_for(lambda: link.state == "connected", 2.0)
+
+        def by_batch(link, objects, sectors, t_ms):
+            with link.batch():
+                link.send_objects(objects, t_ms)
+                if sectors is not None:
+                    link.send_sectors(*sectors, t_ms)
+
+        sends = (by_batch, lambda link, *args: link.send_pair(*args))
+        k = 0
+        for seq, mask in enumerate((fr.SELECT_ALL, fr.SELECT_SECTORS, fr.SELECT_OBJECTS, 0, fr.SELECT_ALL), start=1):
+            for port in ports:
+                port.write(spec_frame(fr.TYPE_SELECT, seq, 0, [mask]))
+            assert all(port.wait_for(lambda: link.stats()["selects"] == seq, 2.0) for link, port in zip(links, ports))
+            for case in range(6):
+                k += 1
+                objects = [[k % 5, 1, 900 + 37 * k, -17000 + 911 * k, 80], [7, 254, 65535, 12, 100, 3, -5]][: case % 3]
+                sectors = None if case == 4 else (-3000, 400, [k, 0, 1, 65535, 70000] * 3)
+                if case == 5:
+                    sectors = (-3000, 400, [1000] * (fr.MAX_SECTORS + 1))  # too many: ValueError
+                for link, send in zip(links, sends):
+                    if case == 5 and mask & fr.SELECT_SECTORS:
+                        with pytest.raises(ValueError, match="sectors"):
+                            send(link, objects, sectors, 1000 + k)
+                    else:
+                        send(link, objects, sectors, 1000 + k)
+                time.sleep(0.005)
+        for link, port in zip(links, ports):
+            link.send_heartbeat(fr.STATE_OK, 300, 0, 99999)  # the last frame: everything before it is in
+            assert port.wait_for(lambda: any(p.t_ms == 99999 for p in port.packets()), 2.0)
+        packets = [[(p.type, p.seq, p.t_ms, p.payload) for p in port.packets()] for port in ports]
+        assert packets[0] == packets[1] and len(packets[0]) == 31
+        assert all(port.decoder.bad == 0 for port in ports)
+        keys = ("frames_sent", "bytes_sent", "frames_suppressed", "frames_dropped", "frames_discarded")
+        stats = [{key: link.stats()[key] for key in keys} for link in links]
+        assert stats[0] == stats[1] and stats[0]["frames_suppressed"] > 0
+    finally:
+        for link, port in zip(links, ports):
+            link.close()
+            port.close()
