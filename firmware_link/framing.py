@@ -263,6 +263,23 @@ def pack_objects(objects: Iterable[Sequence[int]], *, max_payload: int = MAX_PAY
     """
     rows = []
     for index, obj in enumerate(objects):
+        if len(obj) == 5:  # the common row, plain ints in range: as checked below, in one test
+            i, c, d, b, p = obj
+            if (
+                type(i) is int
+                and type(c) is int
+                and type(d) is int
+                and type(b) is int
+                and type(p) is int
+                and 0 <= i <= 0xFFFF
+                and 0 <= c <= 0xFF
+                and c != MARKER_CLASS_ID
+                and 0 <= d <= 1 << 62
+                and -18000 <= b <= 18000
+                and 0 <= p <= 100
+            ):
+                rows.append([i, c, d if d <= 0xFFFF else 0xFFFF, b, p])
+                continue
         marker = len(obj) >= 2 and obj[1] == MARKER_CLASS_ID
         if len(obj) != (7 if marker else 5):
             kind = "a marker's" if marker else "an object's"
@@ -309,7 +326,14 @@ def pack_sectors(first_bearing_cdeg: int, step_cdeg: int, distances_mm: Sequence
     """
     first = _check_int("first_bearing_cdeg", first_bearing_cdeg, *BEARING_RANGE)
     step = _check_int("step_cdeg", step_cdeg, *STEP_RANGE)
-    distances = [min(_check_int(("distances_mm[{}]", i), d, 0, 1 << 62), 0xFFFF) for i, d in enumerate(distances_mm)]
+    distances = list(distances_mm)
+    for d in distances:
+        if type(d) is not int or not 0 <= d <= 1 << 62:  # checked one by one (named in the error)
+            name = "distances_mm[{}]"
+            distances = [min(_check_int((name, i), d, 0, 1 << 62), 0xFFFF) for i, d in enumerate(distances)]
+            break
+    else:
+        distances = [d if d <= 0xFFFF else 0xFFFF for d in distances]
     if len(distances) > MAX_SECTORS:
         raise ValueError(f"{len(distances)} sectors: at most {MAX_SECTORS}")
     payload = _pack([first, step, distances])
@@ -384,12 +408,22 @@ def encode_packet(ptype: int, seq: int, t_ms: int, payload: bytes) -> bytes:
     if len(payload) > MAX_PAYLOAD:
         raise ValueError(f"payload of {len(payload)} bytes > {MAX_PAYLOAD}")
     body = HEADER.pack(VERSION, ptype, int(seq) & 0xFFFF, int(t_ms) & 0xFFFFFFFF) + bytes(payload)
-    return body + struct.pack("<H", crc16_ccitt_false(body))
+    return body + struct.pack("<H", binascii.crc_hqx(body, 0xFFFF))  # crc16_ccitt_false(body)
 
 
 def encode_frame(ptype: int, seq: int, t_ms: int, payload: bytes) -> bytes:
     """A frame on the wire: ``COBS(packet) + b"\\x00"`` (at most 256 bytes)."""
-    return cobs_encode(encode_packet(ptype, seq, t_ms, payload)) + b"\x00"
+    packet = encode_packet(ptype, seq, t_ms, payload)
+    if len(packet) > MAX_PACKET:  # never (encode_packet refuses such payloads); the general encoder
+        return cobs_encode(packet) + b"\x00"
+    # at most 254 bytes: every zero-free run is shorter than 255, so each is one COBS block
+    # (`cobs_encode`'s canonical form, a 254-byte run at the end included)
+    out = bytearray()
+    for part in packet.split(b"\x00"):
+        out.append(len(part) + 1)
+        out += part
+    out.append(0)
+    return bytes(out)
 
 
 def _ints(value: Any, name: str, ranges: Sequence[tuple[str, tuple[int, int]]]) -> tuple[int, ...]:
