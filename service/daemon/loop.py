@@ -309,22 +309,22 @@ class Daemon:
 
     def _publish(self, seq: int, pair: StereoPair, result) -> None:
         objects = messages.objects_message(seq=seq, frame=pair.frame, stamp_ns=pair.stamp_ns, objects=result.estimates)
-        self.zenoh.publish_objects(objects)
         scan = result.scan
         distances = None if scan is None else scan.distances_cm.tolist()  # for both the message and the frame
-        if scan is not None:
-            self.zenoh.publish_sectors(
-                messages.sectors_message(
-                    seq=seq,
-                    frame=pair.frame,
-                    stamp_ns=pair.stamp_ns,
-                    first_bearing_rad=scan.first_bearing_rad,
-                    step_rad=scan.step_rad,
-                    distances_cm=distances,
-                )
+        sectors = (
+            None
+            if scan is None
+            else messages.sectors_message(
+                seq=seq,
+                frame=pair.frame,
+                stamp_ns=pair.stamp_ns,
+                first_bearing_rad=scan.first_bearing_rad,
+                step_rad=scan.step_rad,
+                distances_cm=distances,
             )
-        if pair.truth is not None:
-            self.zenoh.publish_truth(messages.truth_message(seq=seq, truth=pair.truth))
+        )
+        truth = None if pair.truth is None else messages.truth_message(seq=seq, truth=pair.truth)
+        self.zenoh.publish_pair(objects, sectors, truth)  # objects, sectors, sim/truth: back to back
         self.outputs.frame(seq, pair, result)
         if self.link is not None and self.outputs.mavlink is None:
             t_ms = (pair.mono_ns // 1_000_000) & 0xFFFFFFFF

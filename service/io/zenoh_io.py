@@ -293,6 +293,34 @@ class ZenohOutput:
             self._counts["published"] += 1
             return True
 
+    def publish_pair(self, objects: dict, sectors: dict | None = None, truth: dict | None = None) -> int:
+        """A pair's messages on ``objects``, ``sectors`` and ``sim/truth`` (None: not sent), in that
+        order, as `publish_objects`, `publish_sectors` and `publish_truth` would (the same payloads
+        and counters): all packed first, then put back to back, so that Zenoh's transmit thread
+        takes them in one wake-up rather than one each. Returns how many were published."""
+        with self._lock:
+            packer = self._packer
+            puts = [("objects", packer.pack(objects))]
+            if sectors is not None:
+                puts.append(("sectors", packer.pack(sectors)))
+            if truth is not None:
+                puts.append(("truth", packer.pack(truth)))
+            sent = 0
+            for name, payload in puts:
+                publisher = self._publishers.get(name)
+                if publisher is None:
+                    self._counts["dropped"] += 1
+                    continue
+                try:
+                    publisher.put(payload)
+                except (zenoh.ZError, RuntimeError) as exc:
+                    self._counts["dropped"] += 1
+                    self._last_error = str(exc)
+                    continue
+                self._counts["published"] += 1
+                sent += 1
+            return sent
+
     def publish_objects(self, message: dict) -> bool:
         """Publish on ``ranging/<id>/objects``; False when dropped (no session yet)."""
         return self._publish("objects", message)

@@ -20,6 +20,7 @@ from service.io.zenoh_io import (
     build_zenoh_config,
     keys,
     open_session,
+    pack,
     query_range,
     wait_for,
 )
@@ -420,3 +421,39 @@ def test_close_while_another_thread_publishes(router, endpoint):
     assert results and results[-1] is False  # after close: dropped, not raised
     assert out.stats()["state"] == "closed"
     out.close()  # idempotent
+
+
+def test_publish_pair_sends_what_the_three_publishes_send(router, endpoint):
+    """`ZenohOutput.publish_pair` (the daemon's per-pair call): on each key the payload bytes of
+    `pack` of its message, in the order objects, sectors, sim/truth, a None one left out; the same
+    counters as three `publish_*` calls."""
+    import numpy as np
+
+    collector = Collector(endpoint)
+    out = ZenohOutput(zc("peer", connect=[endpoint]), "r1", lambda p: {})
+    try:
+        assert publish_until(out, collector, "ranging/r1/objects", 5.0) is not None
+        time.sleep(0.2)  # a late probe
+        collector.clear()
+        before = out.stats()["published"]
+        pairs = []
+        for seq in range(40):
+            objects = {"seq": seq, "frame": seq, "stamp_ns": 17 + seq, "objects": [{"id": seq, "u": np.float32(seq)}]}
+            sectors = None if seq % 3 == 0 else {"seq": seq, "distances_m": [None, float("inf"), -float("inf"), 1.5]}
+            truth = None if seq % 4 == 1 else {"seq": seq, "objects": [{"id": 1, "distance_m": 1.26 + seq}]}
+            pairs.append((objects, sectors, truth))
+            assert out.publish_pair(objects, sectors, truth) == 1 + (sectors is not None) + (truth is not None)
+        expected = [
+            (f"ranging/r1/{key}", pack(message))
+            for triple in pairs
+            for key, message in zip(("objects", "sectors", "sim/truth"), triple)
+            if message is not None
+        ]
+        assert wait_for(lambda: len(collector.samples) >= len(expected), 5.0)
+        with collector.lock:
+            got = list(collector.samples)
+        assert got == expected  # bytes, keys and order
+        assert out.stats()["published"] == before + len(expected)
+    finally:
+        out.close()
+        collector.close()
