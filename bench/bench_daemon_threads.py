@@ -11,7 +11,8 @@ by Python's thread names (native threads by their ``comm``: Zenoh's ``tx-0``/``n
 unnamed ``python`` one is a library's pool), and in the main thread the CPU of
 ``FrameProcessor.process``, the source's ``read`` (the sim's JPEG decode) and the loop's work on
 each pair between two reads (the processor, messages, Zenoh puts and serial frames, the 1 Hz
-status: `bench.timing.CpuTimers.time_loop`).
+status: `bench.timing.CpuTimers.time_loop`). Each figure also as a ratio to one OpenCV StereoBM(13)
+320×240/64 call timed in the same run, after the window.
 """
 
 from __future__ import annotations
@@ -100,6 +101,9 @@ def main() -> int:
     daemon.run(install_signals=False)
     frames = result["f1"] - result["f0"]
     elapsed = result["t1"] - result["t0"]
+    from bench.bench_daemon import StereoBMClock, floor_pair
+
+    bm_ms = 1e3 * min(StereoBMClock(floor_pair()).measure_batch() for _ in range(5))  # the scale, same run
     print(f"window {elapsed:.1f} s, {frames} pairs ({frames / elapsed:.1f} per s)")
     rows, total = [], 0.0
     for tid, ns in result["b"].items():
@@ -113,15 +117,18 @@ def main() -> int:
         if name != "bench-controller" and ms >= 0.005:
             rows.append((ms, name))
     for ms, name in sorted(rows, reverse=True):
-        print(f"  {name:30s} {ms:6.3f} ms/pair")
+        print(f"  {name:30s} {ms:6.3f} ms/pair ({ms / bm_ms:.3f} StereoBM)")
     print(
         f"  all threads                    {total:6.3f} ms/pair = "
-        f"{100 * total * frames / elapsed / 1e3:.1f} % of a core"
+        f"{100 * total * frames / elapsed / 1e3:.1f} % of a core ({total / bm_ms:.3f} StereoBM calls a pair)"
     )
     acc, calls = timers.seconds, timers.calls
     for key in ("loop", "process", "source.read"):
-        print(f"  main: {key:12s} {1e3 * acc[key] / max(frames, 1):6.3f} ms/pair ({calls[key]} calls)")
-    print(f"  main: loop - process {1e3 * (acc['loop'] - acc['process']) / max(frames, 1):6.3f} ms/pair")
+        ms = 1e3 * acc[key] / max(frames, 1)
+        print(f"  main: {key:12s} {ms:6.3f} ms/pair ({calls[key]} calls; {ms / bm_ms:.3f} StereoBM)")
+    ms = 1e3 * (acc["loop"] - acc["process"]) / max(frames, 1)
+    print(f"  main: loop - process {ms:6.3f} ms/pair ({ms / bm_ms:.3f} StereoBM)")
+    print(f"StereoBM(13) 320x240/64 {bm_ms:.2f} ms (thread CPU, best of 5 batches of 10, after the window)")
     sys.stdout.flush()
     sub.wait(timeout=30)
     os._exit(0)  # Zenoh's and numba's teardown is slow; everything is closed
