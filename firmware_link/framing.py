@@ -265,19 +265,8 @@ def pack_objects(objects: Iterable[Sequence[int]], *, max_payload: int = MAX_PAY
     for index, obj in enumerate(objects):
         if len(obj) == 5:  # the common row, plain ints in range: as checked below, in one test
             i, c, d, b, p = obj
-            if (
-                type(i) is int
-                and type(c) is int
-                and type(d) is int
-                and type(b) is int
-                and type(p) is int
-                and 0 <= i <= 0xFFFF
-                and 0 <= c <= 0xFF
-                and c != MARKER_CLASS_ID
-                and 0 <= d <= 1 << 62
-                and -18000 <= b <= 18000
-                and 0 <= p <= 100
-            ):
+            ok = type(i) is type(c) is type(d) is type(b) is type(p) is int and 0 <= i <= 0xFFFF and 0 <= c <= 0xFF
+            if ok and c != MARKER_CLASS_ID and 0 <= d <= 1 << 62 and -18000 <= b <= 18000 and 0 <= p <= 100:
                 rows.append([i, c, d if d <= 0xFFFF else 0xFFFF, b, p])
                 continue
         marker = len(obj) >= 2 and obj[1] == MARKER_CLASS_ID
@@ -416,8 +405,7 @@ def encode_frame(ptype: int, seq: int, t_ms: int, payload: bytes) -> bytes:
     packet = encode_packet(ptype, seq, t_ms, payload)
     if len(packet) > MAX_PACKET:  # never (encode_packet refuses such payloads); the general encoder
         return cobs_encode(packet) + b"\x00"
-    # at most 254 bytes: every zero-free run is shorter than 255, so each is one COBS block
-    # (`cobs_encode`'s canonical form, a 254-byte run at the end included)
+    # <= 254 bytes: each zero-free run is one COBS block (`cobs_encode`'s form, a 254-byte end run too)
     out = bytearray()
     for part in packet.split(b"\x00"):
         out.append(len(part) + 1)

@@ -246,10 +246,9 @@ class SerialLink:
         sectors: tuple[int, int, Sequence[int]] | None,
         t_ms: int,
     ) -> None:
-        """A pair's objects frame and its sector scan (``(first_bearing_cdeg, step_cdeg,
-        distances_mm)``, None: none) in one write: the frames, seqs and counters of `send_objects`
-        then `send_sectors` inside one `batch`, with one lock taken and no context manager. A
-        sector scan that cannot be packed raises its ValueError after the objects frame is sent."""
+        """A pair's objects frame and sector scan (``(first_bearing_cdeg, step_cdeg, distances_mm)``
+        or None) in one write: `send_objects` then `send_sectors` in one `batch` (the same frames,
+        seqs, counters; a scan's ValueError raised once the objects are sent), with one lock."""
         selection = self._selection
         payload = fr.pack_objects(objects) if selection & fr.SELECT_OBJECTS else None
         failure = scan = None
