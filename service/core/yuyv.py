@@ -41,17 +41,20 @@ def from_yuyv(data, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | 
     return bgr, grey
 
 
-def from_yuyv_joined(data, width: int, height: int):
+def from_yuyv_joined(data, width: int, height: int, out=None):
     """Both views of a pair stored back to back (left then right, 2·W·H bytes each) in one pass:
     ``((left BGR, right BGR), (left Y, right Y), (left YUYV, right YUYV))``, each what `from_yuyv`
     and `yuyv_planes` give for its half (C-contiguous halves of one array each); None when the
-    size does not match."""
+    size does not match. ``out``: ``(bgr, grey)`` arrays to write (2H×W×3 and 2H×W uint8)."""
     raw = np.frombuffer(data, np.uint8) if not isinstance(data, np.ndarray) else np.ascontiguousarray(data).reshape(-1)
     n = 2 * width * height
     if raw.dtype != np.uint8 or raw.size != 2 * n or width % 2:
         return None
-    bgr = np.empty((2 * height, width, 3), np.uint8)
-    grey = np.empty((2 * height, width), np.uint8)
+    if out is None:
+        bgr = np.empty((2 * height, width, 3), np.uint8)
+        grey = np.empty((2 * height, width), np.uint8)
+    else:
+        bgr, grey = out
     yuyv_to_bgr_grey(raw, bgr.reshape(-1), grey.reshape(-1))
     return (
         (bgr[:height], bgr[height:]),

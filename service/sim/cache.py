@@ -141,6 +141,19 @@ class StoredBytes:
             raise OSError(f"{self.path}: short read at {start}")
         return data
 
+    def read_into(self, start: int, out: np.ndarray) -> None:
+        """Bytes ``start:start + out.size`` of the array into ``out`` (1-D uint8, writable: `read`
+        without a new buffer); OSError when the file cannot be read."""
+        stop = start + out.size
+        if not 0 <= start <= stop <= self.size:
+            raise ValueError(f"range {start}:{stop} outside 0:{self.size}")
+        with self._lock:
+            if self._fd < 0:
+                raise OSError(f"{self.path}: closed")
+            got = os.preadv(self._fd, [out], self._base + start)
+        if got != out.size:
+            raise OSError(f"{self.path}: short read at {start}")
+
     def close(self) -> None:
         """Close the file (reads raise OSError afterwards)."""
         with self._lock:

@@ -17,10 +17,12 @@ from typing import Any
 import cv2
 import numpy as np
 
+from service.core.buffers import BufferPool
 from service.core.errors import CameraError
 from service.core.memory import release_free_memory
 from service.core.model import StereoPair, TruthObject
 from service.core.yuyv import from_yuyv, from_yuyv_joined, to_yuyv, warm_kernels, yuyv_planes
+from service.core.yuyv_kernels import yuyv_to_bgr_grey
 from service.sim.pacing import DEFAULT_FPS, Pacer, check_timeout
 
 log = logging.getLogger(__name__)
@@ -90,6 +92,18 @@ def _prerender_worker(conn, rig_type, rig_args: dict, store, quality: int, indic
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
     finally:
         conn.close()
+
+
+def _joined_buffers(w: int, h: int) -> tuple:
+    """A stored YUYV pair's buffers (raw, flat BGR, flat Y) and `from_yuyv_joined`'s views of them
+    (the YUYV ones read-only, as when read into new bytes)."""
+    raw = np.empty(4 * w * h, np.uint8)
+    bgr, grey = np.empty((2 * h, w, 3), np.uint8), np.empty((2 * h, w), np.uint8)
+    views, greys, yuyv = from_yuyv_joined(raw, w, h, out=(bgr, grey))  # (converts the zeros once)
+    for view in yuyv:
+        view.flags.writeable = False
+    # the owners too: numpy's views (and views of views) refer to the array that owns the memory
+    return (raw, bgr.reshape(-1), grey.reshape(-1), *views, *greys, *yuyv, bgr, grey)
 
 
 class SimSource:
@@ -185,6 +199,7 @@ class SimSource:
         self._complete = False  # every loop frame held
         self._saver: threading.Thread | None = None
         self._reader = None  # the stored loop's images, read when due (StoredBytes)
+        self._buffers: BufferPool | None = None  # the stored YUYV pairs' memory (`_read_joined`)
         if self._store is not None:
             self._load_loop()
             if prerender and not self._complete and isinstance(getattr(sim, "rebuild_args", None), dict):
@@ -352,7 +367,7 @@ class SimSource:
             try:
                 if self._joined(held):  # both views back to back in the file: one read, one conversion pass
                     encoded = None
-                    left, right, planes = self._decode_joined(self._reader.read(held[0].start, held[1].stop))
+                    left, right, planes = self._read_joined(held[0].start, held[1].stop)
                 else:
                     encoded = (_as_bytes(self._jpeg(held[0])), _as_bytes(self._jpeg(held[1])))
                     left, right, planes = self._decode(encoded)
@@ -385,6 +400,19 @@ class SimSource:
         if self.pixel_format != "yuyv" or not isinstance(held[0], slice) or not isinstance(held[1], slice):
             return False
         return held[0].stop == held[1].start and held[0].stop - held[0].start == held[1].stop - held[1].start
+
+    def _read_joined(self, start: int, stop: int) -> tuple[Any, Any, Any]:
+        """`_decode_joined` of the file's bytes ``start:stop``, read and converted into buffers and
+        views made once and reused once the pairs holding them are gone (`BufferPool`)."""
+        w, h = self.size
+        if stop - start != 4 * w * h:
+            return self._decode_joined(self._reader.read(start, stop))
+        if self._buffers is None:
+            self._buffers = BufferPool(lambda: _joined_buffers(w, h))
+        raw, bgr, grey, left, right, grey_l, grey_r, yuyv_l, yuyv_r, _, _ = self._buffers.take()
+        self._reader.read_into(start, raw)
+        yuyv_to_bgr_grey(raw, bgr, grey)  # what from_yuyv_joined does, into the kept views
+        return left, right, ((grey_l, grey_r), (yuyv_l, yuyv_r))
 
     def _decode_joined(self, data: bytes) -> tuple[Any, Any, Any]:
         """`_decode` of two YUYV views stored back to back (`from_yuyv_joined`)."""

@@ -387,3 +387,37 @@ def test_sim_yuyv_pairs_read_from_the_stored_file_are_the_rendered_pairs_bit_for
         assert new.left.flags.c_contiguous and new.right.flags.c_contiguous and new.grey[1].flags.c_contiguous
     assert again.status()["cached"] == 6 and again.status()["rendered"] == 0
     again.close()
+
+
+def test_stored_yuyv_pairs_reuse_their_buffers_only_once_nobody_holds_them(tmp_path):
+    """The stored YUYV loop is read into buffers kept by the source (`service.core.buffers.BufferPool`):
+    every pair equals the conversion of the file's bytes into new arrays (`from_yuyv_joined`), a
+    pair dropped lends its memory to a later one, a pair (or a view of it) still held keeps its
+    pixels while many more are read; the YUYV views stay read-only."""
+    from service.core.yuyv import from_yuyv_joined
+    from service.sim.cache import BackgroundCache
+
+    store = BackgroundCache(tmp_path)
+    rig = SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3, background_store=store)
+    SimSource(rig, fps=0, prerender=2, pixel_format="yuyv").close()  # renders and stores the loop
+    source = SimSource(
+        SimRig(supersample=1, loop_s=0.2, fps=30.0, seed=3, background_store=store), fps=0, pixel_format="yuyv"
+    )
+    assert source.status()["stored"] == 6
+    held = source.read(1.0)
+    held_copy = [a.copy() for a in (held.left, held.right, *held.grey, *held.yuyv)]
+    kept_view = source.read(1.0).grey[1][10:20]  # a view of a pair otherwise dropped
+    kept_copy = kept_view.copy()
+    for k in range(2, 20):
+        pair = source.read(1.0)
+        entry = source._cache[k % 6]
+        (left, right), greys, yuyv = from_yuyv_joined(source._reader.read(entry[0].start, entry[1].stop), 320, 240)
+        for got, want in zip((pair.left, pair.right, *pair.grey, *pair.yuyv), (left, right, *greys, *yuyv)):
+            assert got.shape == want.shape and got.dtype == want.dtype and np.array_equal(got, want)
+        assert not pair.yuyv[0].flags.writeable and not pair.yuyv[1].flags.writeable
+        del pair, got  # (the loop variable held its last view)
+    assert source._buffers.reused >= 15 and source._buffers.made == 3  # the held pair's, the view's, one in turn
+    for got, want in zip((held.left, held.right, *held.grey, *held.yuyv), held_copy):
+        assert np.array_equal(got, want)
+    assert np.array_equal(kept_view, kept_copy)
+    source.close()
