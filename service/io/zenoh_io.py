@@ -201,6 +201,7 @@ class ZenohOutput:
         self._handler = range_handler
         self._motion_handler = motion_handler  # yaw rates from ranging/<id>/motion/in (None: not subscribed)
         self._lock = threading.Lock()
+        self._packer = msgpack.Packer(use_bin_type=True, default=_default)  # `pack`'s, under the lock
         self._closed = threading.Event()
         self._session: zenoh.Session | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -273,10 +274,12 @@ class ZenohOutput:
     # -- publishing -----------------------------------------------------------------------------
 
     def _publish(self, name: str, message: dict) -> bool:
-        payload = pack(message)  # encoding errors are programming errors: raise
         # under the lock: a put must not race close()'s undeclare (zenoh objects are not
-        # re-entrant: "Already borrowed"); puts drop rather than block (CongestionControl.DROP)
+        # re-entrant: "Already borrowed"); puts drop rather than block (CongestionControl.DROP).
+        # The packer is this output's own (`pack`'s bytes; msgpack.packb would make a new Packer,
+        # its buffer allocated, each call) and is used under the lock only.
         with self._lock:
+            payload = self._packer.pack(message)  # encoding errors are programming errors: raise
             publisher = self._publishers.get(name)
             if publisher is None:
                 self._counts["dropped"] += 1
@@ -289,6 +292,34 @@ class ZenohOutput:
                 return False
             self._counts["published"] += 1
             return True
+
+    def publish_pair(self, objects: dict, sectors: dict | None = None, truth: dict | None = None) -> int:
+        """A pair's messages on ``objects``, ``sectors`` and ``sim/truth`` (None: not sent), in that
+        order, as `publish_objects`, `publish_sectors` and `publish_truth` would (the same payloads
+        and counters): all packed first, then put back to back, so that Zenoh's transmit thread
+        takes them in one wake-up rather than one each. Returns how many were published."""
+        with self._lock:
+            packer = self._packer
+            puts = [("objects", packer.pack(objects))]
+            if sectors is not None:
+                puts.append(("sectors", packer.pack(sectors)))
+            if truth is not None:
+                puts.append(("truth", packer.pack(truth)))
+            sent = 0
+            for name, payload in puts:
+                publisher = self._publishers.get(name)
+                if publisher is None:
+                    self._counts["dropped"] += 1
+                    continue
+                try:
+                    publisher.put(payload)
+                except (zenoh.ZError, RuntimeError) as exc:
+                    self._counts["dropped"] += 1
+                    self._last_error = str(exc)
+                    continue
+                self._counts["published"] += 1
+                sent += 1
+            return sent
 
     def publish_objects(self, message: dict) -> bool:
         """Publish on ``ranging/<id>/objects``; False when dropped (no session yet)."""
