@@ -19,7 +19,11 @@ import math
 import numpy as np
 from numba import njit
 
+from service.core import numba_cache
 from service.detect.obstacle_kernels import cluster_labels, obstacle_points, surface_mask
+
+# numba's cache of this file stamps this file only: drop it when the kernels above change.
+numba_cache.follow(__file__, ("service.detect.obstacle_kernels",))
 
 
 @njit(cache=True)

@@ -9,17 +9,21 @@ called from compiled code instead of eight Python-level steps; a blank-view test
 Why: the daemon sleeps between pairs and its caches are cold after each sleep (bench/bench_paced.py):
 each numpy, OpenCV or numba call it makes per pair costs several times its back-to-back time.
 
-numba's on-disk cache of these functions does not follow edits of the kernels they call (its
-index stamps this file only; `service.stereo.temporal_kernels` is alike): after editing
-`kernels.py` or `sad_kernels.py`, a stale cache here fails test_fused_exact where results change; delete
-``service/stereo/__pycache__/fused_kernels.*.nbi``/``.nbc`` (or the ``NUMBA_CACHE_DIR``).
+numba's on-disk index of these functions stamps this file only, not the kernels of `kernels.py`
+and `sad_kernels.py` compiled into them: `service.core.numba_cache.follow`, called below before
+the definitions, drops this module's cached files when those sources change (a stamp beside
+them; tests/unit/core/test_numba_cache.py), so an edit there never runs stale code here.
 """
 
 import numpy as np
 from numba import njit
 
+from service.core import numba_cache
 from service.stereo.kernels import _canny_core, _gauss5_sigma1, _median_grid, _xsobel
 from service.stereo.sad_kernels import _cbma_blocks
+
+# numba's cache of this file stamps this file only: drop it when the kernels above change.
+numba_cache.follow(__file__, ("service.stereo.kernels", "service.stereo.sad_kernels"))
 
 
 @njit(cache=True)

@@ -1,10 +1,17 @@
 """Temporal CBMA's kernels (numba): each block searched only near its disparity in the previous
-pair (`service.stereo.temporal`, their one caller); the full search stays `sad_kernels._cbma_blocks`."""
+pair (`service.stereo.temporal`, their one caller); the full search stays `sad_kernels._cbma_blocks`.
+
+numba's on-disk index stamps this file only: `service.core.numba_cache.follow` below drops this
+module's cached files when `sad_kernels.py` (compiled into them) changes."""
 
 import numpy as np
 from numba import njit
 
+from service.core import numba_cache
 from service.stereo.sad_kernels import _block_costs, _block_costs_narrow, _pick
+
+# numba's cache of this file stamps this file only: drop it when the kernels above change.
+numba_cache.follow(__file__, ("service.stereo.sad_kernels",))
 
 
 @njit(cache=True)
