@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from numba.core import config as numba_config
 from numba.core.caching import _CacheLocator
 
 from service.core import numba_cache
@@ -134,16 +135,60 @@ def test_follow_never_raises(tmp_path):
     numba_cache.follow(str(tmp_path / "missing" / "y_kernels.py"), ())
 
 
-def test_the_service_kernels_that_call_other_modules_kernels_follow_them():
-    import service.daemon.obstacle_chain_kernels as chain
-    import service.stereo.fused_kernels as fused
-    import service.stereo.temporal_kernels as temporal
+def _compiled_in_dependencies(module) -> set[str]:
+    """The project modules whose numba dispatchers ``module``'s globals hold (by name or module)."""
+    from numba.core.registry import CPUDispatcher
 
-    expected = {
-        fused: {"kernels.py", "sad_kernels.py"},
-        temporal: {"sad_kernels.py"},
-        chain: {"obstacle_kernels.py"},
-    }
-    for module, files in expected.items():
-        followed = numba_cache._FOLLOWED[os.path.abspath(module.__file__)]
-        assert {os.path.basename(path) for path in followed} == files
+    found = set()
+    for value in vars(module).values():
+        if isinstance(value, CPUDispatcher) and value.__module__ != module.__name__:
+            found.add(value.__module__)
+        elif isinstance(value, type(os)) and value.__name__.startswith(("service.", "firmware_link.")):
+            if any(isinstance(v, CPUDispatcher) for v in vars(value).values()):
+                found.add(value.__name__)
+    return found
+
+
+def test_every_cached_kernels_module_follows_the_kernels_it_compiles_in():
+    # Found, not listed: a new kernels file that calls another file's kernels fails here until it
+    # calls numba_cache.follow with them (fused_kernels, temporal_kernels, obstacle_chain_kernels).
+    import importlib
+
+    from numba.core.registry import CPUDispatcher
+
+    checked = []
+    for path in sorted([*ROOT.glob("service/**/*.py"), *ROOT.glob("firmware_link/**/*.py")]):
+        if "cache=True" not in path.read_text():
+            continue
+        name = ".".join(path.relative_to(ROOT).with_suffix("").parts)
+        module = importlib.import_module(name)
+        own = [v for v in vars(module).values() if isinstance(v, CPUDispatcher) and v.__module__ == name]
+        deps = _compiled_in_dependencies(module)
+        if not own or not deps:
+            continue
+        followed = numba_cache._FOLLOWED.get(os.path.abspath(module.__file__), ())
+        want = {os.path.abspath(sys.modules[dep].__file__) for dep in deps}
+        assert want <= set(followed), (name, sorted(deps))
+        checked.append(name)
+    assert {"service.stereo.fused_kernels", "service.stereo.temporal_kernels"} <= set(checked)
+    assert "service.daemon.obstacle_chain_kernels" in checked
+
+
+def test_dependencies_of_dependencies_are_followed(tmp_path, monkeypatch):
+    pkg = tmp_path / "tpkg2"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    for stem in ("a_kernels", "b_kernels", "c_kernels"):
+        (pkg / f"{stem}.py").write_text(f"# {stem}\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(numba_config, "CACHE_DIR", "")  # the in-tree __pycache__ first
+    numba_cache.follow(str(pkg / "b_kernels.py"), ("tpkg2.c_kernels",))
+    numba_cache.follow(str(pkg / "a_kernels.py"), ("tpkg2.b_kernels",))
+    followed = numba_cache._FOLLOWED[str(pkg / "a_kernels.py")]
+    assert [os.path.basename(p) for p in followed] == ["b_kernels.py", "c_kernels.py"]
+    stamp = (pkg / "__pycache__" / "a_kernels.deps-stamp").read_text().strip()
+    (pkg / "c_kernels.py").write_text("# c_kernels, edited\n")
+    (pkg / "__pycache__" / "a_kernels.call-3.py311.nbi").write_bytes(b"stale")
+    numba_cache.follow(str(pkg / "a_kernels.py"), ("tpkg2.b_kernels",))
+    assert (pkg / "__pycache__" / "a_kernels.deps-stamp").read_text().strip() != stamp
+    assert not (pkg / "__pycache__" / "a_kernels.call-3.py311.nbi").exists()
