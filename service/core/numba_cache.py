@@ -12,7 +12,11 @@ locators): ``$NUMBA_CACHE_DIR/<parent>_<sha1 of the folder>`` when set, the ``__
 beside the file, the user-wide cache folder. It never fails an import: an unreadable source or
 a read-only folder is logged at debug level and left alone.
 
-Cost at import: the stat, read and SHA-256 of a few small files (tens of microseconds).
+Cost at import: the read and SHA-256 of a few small files, ~0.1-0.2 ms a module. The stamp is
+the content, so any edit of a dependency (a comment too) recompiles the module once, as numba does
+for the module's own file. Not covered: a process that imported the OLD dependency and compiles a
+new signature after a newer process re-stamped the folder writes old code under the new stamp
+(numba's own index has the same blind spot for its file); the daemon compiles at its warm-up.
 """
 
 from __future__ import annotations
