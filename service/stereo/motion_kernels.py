@@ -141,22 +141,3 @@ def reduce_blocks(grey, scale):
                 s += row[x * scale + dx]
             out[y, x] = np.rint(s * inv)
     return out
-
-
-@njit(cache=True)
-def reduce_blocks_contrast(grey, scale):
-    """`reduce_blocks` and the reduced view's standard deviation as ``cv2.meanStdDev`` gives it
-    (sum and sum of squares over n, ``sqrt(max(sq/n − mean², 0))``: the reduced levels are whole
-    numbers, so both sums are exact integers and the order of the sums does not matter), in one
-    dispatch: (view, contrast)."""
-    out = reduce_blocks(grey, scale)
-    s = 0
-    sq = 0
-    for y in range(out.shape[0]):
-        for x in range(out.shape[1]):
-            level = np.int64(out[y, x])
-            s += level
-            sq += level * level
-    scale_n = 1.0 / out.size
-    mean = np.float64(s) * scale_n
-    return out, math.sqrt(max(np.float64(sq) * scale_n - mean * mean, 0.0))
