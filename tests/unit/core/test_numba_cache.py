@@ -88,6 +88,7 @@ def _run(tmp_path: Path, cache_dir: str | None) -> dict[str, list[int]]:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # compiles a tiny package in subprocesses, ~5 s each
 @pytest.mark.parametrize("where", ["NUMBA_CACHE_DIR", "__pycache__"])
 def test_caller_follows_an_edited_dependency_and_keeps_its_cache_otherwise(tmp_path, where):
     cache_dir = str(tmp_path / "numba-cache") if where == "NUMBA_CACHE_DIR" else None
