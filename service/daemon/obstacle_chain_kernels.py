@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 
 from service.core import numba_cache
-from service.detect.obstacle_kernels import cluster_labels, obstacle_points, surface_mask
+from service.detect.obstacle_kernels import _root, cluster_labels, obstacle_points, surface_mask
 
 # numba's cache of this file stamps this file only: drop it when the kernels above change.
 numba_cache.follow(__file__, ("service.detect.obstacle_kernels",))
@@ -136,14 +136,6 @@ def points_chain(
 
 
 @njit(cache=True)
-def _find(parent, i):
-    while parent[i] != i:
-        parent[i] = parent[parent[i]]
-        i = parent[i]
-    return i
-
-
-@njit(cache=True)
 def too_close_cells(near, floor_near, use_floor, min_cells):
     """`service.daemon.obstacles.too_close_cells` on arrays: the cells of the bool grid ``near``
     (less those ``floor_near`` holds, with ``use_floor``) in 8-connected groups of at least
@@ -172,15 +164,15 @@ def too_close_cells(near, floor_near, use_floor, min_cells):
         for dy, dx in ((-1, -1), (-1, 0), (-1, 1), (0, -1)):  # the neighbours met before this cell
             yy, xx = y + dy, x + dx
             if yy >= 0 and 0 <= xx < w and at[yy, xx] >= 0:
-                a, b = _find(parent, k), _find(parent, at[yy, xx])
+                a, b = _root(parent, k), _root(parent, at[yy, xx])
                 if a != b:
                     parent[max(a, b)] = min(a, b)
     size = np.zeros(n, np.int64)
     for k in range(n):
-        size[_find(parent, k)] += 1
+        size[_root(parent, k)] += 1
     m = 0
     for k in range(n):
-        if size[_find(parent, k)] >= min_cells:
+        if size[_root(parent, k)] >= min_cells:
             rows[m], cols[m] = rows[k], cols[k]
             m += 1
     return rows[:m], cols[:m]
