@@ -74,6 +74,15 @@ def _package(tmp_path: Path, value: int) -> Path:
     return pkg
 
 
+def _edit(path: Path, text: str) -> None:
+    """Rewrite ``path`` with a modification time clearly past the old one: the edits here keep the
+    size, and Python's bytecode check (whole seconds) or numba's index (the file system's coarse
+    clock) could otherwise take the edited file for the old one."""
+    old = path.stat().st_mtime_ns
+    path.write_text(text)
+    os.utime(path, ns=(old + 2_000_000_000, old + 2_000_000_000))
+
+
 def _run(tmp_path: Path, cache_dir: str | None) -> dict[str, list[int]]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(tmp_path), str(ROOT)])
@@ -102,7 +111,7 @@ def test_caller_follows_an_edited_dependency_and_keeps_its_cache_otherwise(tmp_p
     assert again["caller"] == [20, 1, 0]  # unchanged sources: loaded from the cache, no compile
     assert again["plain"] == [20, 1, 0]
 
-    (pkg / "dep_kernels.py").write_text(DEP.format(value=2))
+    _edit(pkg / "dep_kernels.py", DEP.format(value=2))
     edited = _run(tmp_path, cache_dir)
     assert edited["caller"] == [30, 0, 1]  # the new dependency, compiled afresh
     # Without follow() numba runs the old compiled-in dependency (why the helper exists).
@@ -125,9 +134,11 @@ def test_an_unwritable_cache_dir_never_fails_the_import(tmp_path):
     blocker = tmp_path / "not-a-folder"
     blocker.write_text("")
     pkg = _package(tmp_path, value=1)
-    assert _run(tmp_path, str(blocker))["caller"][0] == 20
-    (pkg / "dep_kernels.py").write_text(DEP.format(value=3))
-    assert _run(tmp_path, str(blocker))["caller"][0] == 40
+    first = _run(tmp_path, str(blocker))
+    assert first["caller"][0] == 20, first
+    _edit(pkg / "dep_kernels.py", DEP.format(value=3))
+    edited = _run(tmp_path, str(blocker))
+    assert edited["caller"][0] == 40, edited  # [result, cache hits, misses]
     assert blocker.read_text() == ""
 
 
