@@ -393,31 +393,13 @@ def holds_a_box(truth: dict) -> np.ndarray:
     )
 
 
-def sector_truth(
-    setup: dict,
-    boxes,
-    *,
-    first_rad: float,
-    step_rad: float,
-    count: int,
-    min_height_cm: float = 5.0,
-    max_height_cm: float = 150.0,
-    max_distance_cm: float = 500.0,
-    bins: int = 8,
+def ray_cast(
+    setup: dict, boxes, *, min_height_cm: float = 5.0, max_height_cm: float = 150.0, max_distance_cm: float = 500.0
 ) -> dict:
-    """What each sector holds, from an exact ray cast of the whole left view (obstacle points: the
-    boxes' and the far wall's within the height band and the range, seen by the right camera too
-    — not hidden from it behind a nearer box, nor outside its view: what stereo can measure):
-
-    - ``nearest_cm``: the ground distance of the sector's nearest obstacle point (inf: none);
-    - ``box``: that point is a box's; ``box_cover``: the largest fraction of the sector's ``bins``
-      bearing bins in which one box shows; ``box_rows``: the image rows that box spans in the sector,
-      ``box_nearest_cm``: its nearest point there;
-    - ``clear``: no obstacle point in the sector nor within one block (`STEP` px) of its edges
-      (a block straddling an edge takes the nearer side's disparity);
-    - ``stereo``: the fraction of the sector's pixels whose point the right camera sees too (the
-      left view's first columns near the floor it does not: nothing to match there, unknown).
-    """
+    """The exact ray cast of the whole left view that `sector_truth` bins: per pixel (row-major)
+    its point ``pts`` (cm, world), ground distance ``r``, whether it is an obstacle point the right
+    camera sees too (``obstacle``), a box's (``is_box``, ``box_of``: which box, -1 none), seen by the
+    right camera (``in_right``) and its image row (``rows``)."""
     cam = setup["left"]
     prims = [*setup["background"], *(f for b in boxes for f in box_faces(b))]
     vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
@@ -433,10 +415,6 @@ def sector_truth(
     r = np.hypot(pts[:, 0], pts[:, 1])
     obstacle = (owner >= 1) & (pts[:, 2] >= min_height_cm) & (pts[:, 2] <= max_height_cm) & (r <= max_distance_cm)
     is_box = obstacle & (owner >= len(setup["background"]))
-    pos = (np.arctan2(pts[:, 0], pts[:, 1]) - (first_rad - 0.5 * step_rad)) / step_rad
-    sector = np.floor(pos).astype(np.int64)
-    sub = np.floor((pos - sector) * bins).astype(np.int64)
-    margin = (STEP / cam.f_px) / step_rad  # one block, in sectors
     rows = vv.ravel()
     right = setup["right"]
     ur, vr, zr = right.project(np.where(np.isfinite(nearest)[:, None], pts, np.nan))
@@ -454,6 +432,50 @@ def sector_truth(
     box_of = np.array([-1] * len(setup["background"]) + [i for i, b in enumerate(boxes) for _ in box_faces(b)])[
         np.maximum(owner, 0)
     ]
+    return dict(pts=pts, r=r, obstacle=obstacle, is_box=is_box, box_of=box_of, in_right=in_right, rows=rows)
+
+
+def sector_truth(
+    setup: dict,
+    boxes,
+    *,
+    first_rad: float,
+    step_rad: float,
+    count: int,
+    min_height_cm: float = 5.0,
+    max_height_cm: float = 150.0,
+    max_distance_cm: float = 500.0,
+    bins: int = 8,
+    cast: dict | None = None,
+) -> dict:
+    """What each sector holds, from an exact ray cast of the whole left view (obstacle points: the
+    boxes' and the far wall's within the height band and the range, seen by the right camera too
+    — not hidden from it behind a nearer box, nor outside its view: what stereo can measure):
+
+    - ``nearest_cm``: the ground distance of the sector's nearest obstacle point (inf: none);
+    - ``box``: that point is a box's; ``box_cover``: the largest fraction of the sector's ``bins``
+      bearing bins in which one box shows; ``box_rows``: the image rows that box spans in the sector,
+      ``box_nearest_cm``: its nearest point there;
+    - ``clear``: no obstacle point in the sector nor within one block (`STEP` px) of its edges
+      (a block straddling an edge takes the nearer side's disparity);
+    - ``stereo``: the fraction of the sector's pixels whose point the right camera sees too (the
+      left view's first columns near the floor it does not: nothing to match there, unknown).
+
+    ``cast``: `ray_cast` of the same scene and band, when the caller keeps it (one scene's cast
+    serves every sector layout).
+    """
+    if cast is None:
+        cast = ray_cast(
+            setup, boxes, min_height_cm=min_height_cm, max_height_cm=max_height_cm, max_distance_cm=max_distance_cm
+        )
+    pts, r, obstacle, is_box, box_of, in_right, rows = (
+        cast[k] for k in ("pts", "r", "obstacle", "is_box", "box_of", "in_right", "rows")
+    )
+    cam = setup["left"]
+    pos = (np.arctan2(pts[:, 0], pts[:, 1]) - (first_rad - 0.5 * step_rad)) / step_rad
+    sector = np.floor(pos).astype(np.int64)
+    sub = np.floor((pos - sector) * bins).astype(np.int64)
+    margin = (STEP / cam.f_px) / step_rad  # one block, in sectors
     out = dict(
         stereo=np.zeros(count),
         nearest_cm=np.full(count, np.inf),

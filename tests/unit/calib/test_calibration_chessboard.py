@@ -48,6 +48,12 @@ def rig1_corners() -> list[PairCorners]:
     return pairs
 
 
+@pytest.fixture(scope="module")
+def rig1_fit(rig1_corners):
+    """All 30 rig1 pairs calibrated once for the module (cm)."""
+    return calibrate_stereo(rig1_corners, BOARD, (1280, 720))
+
+
 def _assert_matches_reference(cal: StereoCalibration, rms: float, *, fx_rel: float = 0.01) -> None:
     _, ref = reference_rig1()
     ref_baseline_cm = np.linalg.norm(ref["T"]) / 10.0
@@ -61,8 +67,8 @@ def _assert_matches_reference(cal: StereoCalibration, rms: float, *, fx_rel: flo
     assert cal.rectification().baseline_cm == pytest.approx(ref_baseline_cm, rel=0.01)
 
 
-def test_rig1_stereo_calibration_meets_target(rig1_corners):
-    fit = calibrate_stereo(rig1_corners, BOARD, (1280, 720))
+def test_rig1_stereo_calibration_meets_target(rig1_fit):
+    fit = rig1_fit
     _assert_matches_reference(fit.calibration, fit.rms_px)
     assert len(fit.pairs_used) == 30 and not fit.pairs_dropped
     assert not fit.poorly_constrained and fit.coverage > 0.5
@@ -235,8 +241,8 @@ def test_cli_stereo_pairs_with_skips(tmp_path):
     _assert_matches_reference(cal, result["rms_px"], fx_rel=0.025)
 
 
-def test_square_in_mm_gives_T_in_mm(rig1_corners):
-    fit_cm = calibrate_stereo(rig1_corners, BOARD, (1280, 720))
+def test_square_in_mm_gives_T_in_mm(rig1_corners, rig1_fit):
+    fit_cm = rig1_fit
     fit_mm = calibrate_stereo(rig1_corners, Board(7, 6, 60.5, "mm"), (1280, 720))
     cal, mm = fit_cm.calibration, fit_mm.calibration
     assert mm.units == "mm" and mm.baseline == pytest.approx(10 * cal.baseline, rel=1e-5)

@@ -227,6 +227,12 @@ def test_the_floor_is_estimated_within_2_cm_and_half_a_degree_within_a_second():
 
 
 @functools.lru_cache(maxsize=None)
+def layout_cast(index: int, layout: int) -> dict:
+    """`floor_scenes.ray_cast` of one rig's layout (both floors' sector layouts bin the same cast)."""
+    return fs.ray_cast(fs.rig_setup(index), rig_layouts(index)[layout]["boxes"])
+
+
+@functools.lru_cache(maxsize=None)
 def sector_results(mode: str) -> dict:
     """Over all rigs' pairs: the sectors holding a box (true nearest face, value) and the clear
     sectors seen by both cameras (values)."""
@@ -246,6 +252,7 @@ def sector_results(mode: str) -> dict:
                     first_rad=scan.first_bearing_rad,
                     step_rad=scan.step_rad,
                     count=scan.count,
+                    cast=layout_cast(index, key[0]),
                 )
             truth = truths[key]
             d = scan.distances_cm
