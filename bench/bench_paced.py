@@ -1,7 +1,7 @@
 """The daemon's per-pair processing run back to back and paced as the daemon runs it (a sleep of
 one frame period between pairs), with OpenCV StereoBM timed the same two ways.
 
-    .venv/bin/python -m bench.bench_paced [--pairs 300] [--gap-ms 30]
+    .venv/bin/python -m bench.bench_paced [--pairs 300] [--gap-ms 30] [--spin]
 
 Why: the daemon works ≈ 3 ms and then sleeps ≈ 30 ms until the next pair. On this machine (a KVM
 guest whose idle vCPU halts) the caches and TLBs are cold again after each sleep, so the same
@@ -10,7 +10,9 @@ whose working set is small, costs about the same both ways. Benchmarks that time
 back to back therefore understate what the daemon pays; this one shows both, per stage
 (``FrameResult.timings_ms``, wall time of each stage, means) and in total (``time.thread_time``
 around each call, means), as ms and as StereoBM(13) 320×240/64 calls (the warm figure, as
-`bench.bench_daemon` uses it). The demo daemon is set up in this process (`bench.timing.demo_daemon`);
+`bench.bench_daemon` uses it). ``--spin``: the gap is a busy wait on the clock instead of a sleep
+(the CPU never idles: whether the cost comes from the idle vCPU's halt or from the time between
+pairs; it comes from the time, see the README). The demo daemon is set up in this process (`bench.timing.demo_daemon`);
 its sim serves the first ``--pairs`` pairs once, and each pass runs them in order after
 `ColourInputs.reset` (the same windows and full passes each time).
 """
@@ -26,7 +28,17 @@ import numpy as np
 from bench.timing import demo_daemon
 
 
-def _stereobm(pair, gap_s: float, n: int) -> float:
+def _wait(gap_s: float, spin: bool) -> None:
+    """``gap_s`` of sleep, or of a busy wait on the clock (``spin``)."""
+    if not spin:
+        time.sleep(gap_s)
+        return
+    end = time.perf_counter() + gap_s
+    while time.perf_counter() < end:
+        pass
+
+
+def _stereobm(pair, gap_s: float, n: int, spin: bool = False) -> float:
     """Mean thread CPU (ms) of one StereoBM(13) 320×240/64 call, ``gap_s`` of sleep before each."""
     import cv2
 
@@ -36,19 +48,19 @@ def _stereobm(pair, gap_s: float, n: int) -> float:
     total = 0.0
     for _ in range(n):
         if gap_s:
-            time.sleep(gap_s)
+            _wait(gap_s, spin)
         t = time.thread_time()
         bm.compute(*pair)
         total += time.thread_time() - t
     return 1e3 * total / n
 
 
-def _pass(processor, pairs, gap_s: float) -> tuple[float, dict]:
+def _pass(processor, pairs, gap_s: float, spin: bool = False) -> tuple[float, dict]:
     processor.colour.reset()
     cpu, stages = [], []
     for pair in pairs:
         if gap_s:
-            time.sleep(gap_s)
+            _wait(gap_s, spin)
         t = time.thread_time()
         result = processor.process(pair)
         cpu.append(time.thread_time() - t)
@@ -61,6 +73,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pairs", type=int, default=300)
     parser.add_argument("--gap-ms", type=float, default=30.0, help="sleep before each paced pair (ms)")
+    parser.add_argument("--spin", action="store_true", help="busy-wait the gap instead of sleeping")
     args = parser.parse_args()
     if args.pairs < 10 or not args.gap_ms > 0:
         parser.error("--pairs must be >= 10 and --gap-ms > 0")
@@ -79,9 +92,10 @@ def main() -> int:
     floor = floor_pair()
     gap = args.gap_ms / 1e3
     rows = []
-    for label, gap_s in (("back to back", 0.0), ("paced", gap), ("back to back", 0.0), ("paced", gap)):
-        bm = _stereobm(floor, gap_s, 100)
-        ms, stages = _pass(processor, pairs, gap_s)
+    paced = "spun" if args.spin else "paced"
+    for label, gap_s in (("back to back", 0.0), (paced, gap), ("back to back", 0.0), (paced, gap)):
+        bm = _stereobm(floor, gap_s, 100, args.spin)
+        ms, stages = _pass(processor, pairs, gap_s, args.spin)
         rows.append((label, ms, stages, bm))
     bm_warm = min(r[3] for r in rows if r[0] == "back to back")
     print(f"{len(pairs)} demo pairs; StereoBM(13) 320x240/64 back to back {bm_warm:.3f} ms (the unit below)")
