@@ -3,8 +3,9 @@ one frame period between pairs), with OpenCV StereoBM timed the same two ways.
 
     .venv/bin/python -m bench.bench_paced [--pairs 300] [--gap-ms 30] [--spin]
 
-Why: the daemon works ≈ 3 ms and then sleeps ≈ 30 ms until the next pair. On this machine (a KVM
-guest whose idle vCPU halts) the caches and TLBs are cold again after each sleep, so the same
+Why: the daemon works ≈ 3 ms and then sleeps ≈ 30 ms until the next pair. After that time the
+pipeline's code, branch history and data are cold again (other work ran on the core and its shared
+caches meanwhile; a busy wait instead of the sleep gives the same, ``--spin``), so the same
 `FrameProcessor.process` costs much more CPU paced than back to back, while one StereoBM call,
 whose working set is small, costs about the same both ways. Benchmarks that time the stages
 back to back therefore understate what the daemon pays; this one shows both, per stage
