@@ -38,15 +38,10 @@ def main(argv=None) -> int:
     import numpy as np
 
     from bench.bench_daemon import StereoBMClock, floor_pair
-    from service.core.config import load_config
-    from service.daemon.assemble import assemble
-    from service.sim.source import SimSource
+    from bench.timing import demo_sim_pairs
 
     cv2.setNumThreads(1)
-    parts = assemble(load_config(None, ["serial.url=loop://"], demo=True))
-    source = SimSource(parts.sim, fps=0, store=None, pixel_format="yuyv")
-    pairs = [source.read(5.0) for _ in range(args.pairs)]
-    source.close()
+    parts, pairs = demo_sim_pairs(args.pairs, timeout_s=5.0)
     ways = [(1, False), (args.scan_every, False), (1, True), (args.scan_every, True)]
     procs = {}
     for n, chroma in ways:

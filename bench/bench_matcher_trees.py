@@ -77,14 +77,9 @@ def save_pairs(path: Path, frames: int) -> None:
     """The demo's first ``frames`` pairs, grey as the daemon matches them, and its search range."""
     import numpy as np
 
-    from service.core.config import load_config
-    from service.daemon.assemble import assemble
-    from service.sim.source import SimSource
+    from bench.timing import demo_sim_pairs
 
-    parts = assemble(load_config(None, ["serial.url=loop://"], demo=True))
-    source = SimSource(parts.sim, fps=0, store=None, pixel_format="yuyv")
-    pairs = [source.read(1.0) for _ in range(frames)]
-    source.close()
+    parts, pairs = demo_sim_pairs(frames)
     processor = parts.processor()
     np.savez(
         path,

@@ -23,9 +23,9 @@ import cv2
 import numpy as np
 
 from bench.bench_daemon import StereoBMClock, floor_pair
+from bench.timing import demo_sim_pairs
 from service.core.config import load_config
 from service.daemon.assemble import assemble
-from service.sim.source import SimSource
 from service.stereo.matcher import cbma_stages
 from service.stereo.temporal import TemporalState
 
@@ -40,10 +40,7 @@ def main() -> int:
     parser.add_argument("--lazy", action="store_true", help="lazy=True, the daemon's call (the dense map never read)")
     args = parser.parse_args()
     cv2.setNumThreads(1)
-    parts = assemble(load_config(None, ["serial.url=loop://"], demo=True))
-    source = SimSource(parts.sim, fps=0, store=None, pixel_format="yuyv")
-    stereo_pairs = [source.read(1.0) for _ in range(args.frames)]
-    source.close()
+    parts, stereo_pairs = demo_sim_pairs(args.frames)
     pairs = [p.grey for p in stereo_pairs]
     proc = parts.processor()
     hot = dict(max_disparity=proc.max_disparity, window=proc.window, keep=False, refine=False, lazy=args.lazy)

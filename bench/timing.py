@@ -143,6 +143,22 @@ class ReplaySource:
         pass
 
 
+def demo_sim_pairs(frames: int, timeout_s: float = 1.0):
+    """The demo's assembled parts (`service.daemon.assemble.assemble`, serial on ``loop://``) and the
+    first ``frames`` pairs its sim camera serves (YUYV, unpaced, not stored): ``(parts, pairs)``."""
+    from service.core.config import load_config
+    from service.daemon.assemble import assemble
+    from service.sim.source import SimSource
+
+    parts = assemble(load_config(None, ["serial.url=loop://"], demo=True))
+    source = SimSource(parts.sim, fps=0, store=None, pixel_format="yuyv")
+    try:
+        pairs = [source.read(timeout_s) for _ in range(frames)]
+    finally:
+        source.close()
+    return parts, pairs
+
+
 def demo_daemon(*overrides: str):
     """The `ranging serve --demo` daemon set up in this process (`Daemon.setup` done): Zenoh
     listening on a free loopback port, the serial link on ``loop://``, OpenCV on one thread,
