@@ -442,9 +442,6 @@ def sector_truth(
     first_rad: float,
     step_rad: float,
     count: int,
-    min_height_cm: float = 5.0,
-    max_height_cm: float = 150.0,
-    max_distance_cm: float = 500.0,
     bins: int = 8,
     cast: dict | None = None,
 ) -> dict:
@@ -461,13 +458,11 @@ def sector_truth(
     - ``stereo``: the fraction of the sector's pixels whose point the right camera sees too (the
       left view's first columns near the floor it does not: nothing to match there, unknown).
 
-    ``cast``: `ray_cast` of the same scene and band, when the caller keeps it (one scene's cast
-    serves every sector layout).
+    ``cast``: `ray_cast` of the same scene (its height band and range are the obstacle points'),
+    when the caller keeps it: one scene's cast serves every sector layout.
     """
     if cast is None:
-        cast = ray_cast(
-            setup, boxes, min_height_cm=min_height_cm, max_height_cm=max_height_cm, max_distance_cm=max_distance_cm
-        )
+        cast = ray_cast(setup, boxes)
     pts, r, obstacle, is_box, box_of, in_right, rows = (
         cast[k] for k in ("pts", "r", "obstacle", "is_box", "box_of", "in_right", "rows")
     )
