@@ -135,7 +135,7 @@ print(platform.machine(), ", ".join(f"{d} {v(d)}" for d in ("numpy", "numba", "o
     fail "the installed packages do not import in the arm64 root"
 
 # -- 3. unit tests (in the background: the longest step), evaluate, the demo ------------------
-TESTS="tests/unit/stereo tests/unit/wire tests/unit/firmware_link tests/unit/core/test_memory.py tests/unit/detect/test_fused_kernels.py tests/unit/fusion/test_sector_scan_spans.py tests/unit/daemon/test_obstacle_chain.py"
+TESTS="tests/unit/stereo tests/unit/wire tests/unit/firmware_link tests/unit/core/test_memory.py tests/unit/detect/test_fused_kernels.py tests/unit/detect/test_hsv_kernels.py tests/unit/detect/test_mask_kernels.py tests/unit/fusion/test_sector_scan_spans.py tests/unit/daemon/test_obstacle_chain.py"
 # The C reference's tests are left out: under proot 5.1 + qemu-user gcc cannot start its own
 # passes (vfork + exec of cc1 fails with ENOENT), so nothing compiles in the root.
 SKIP=tests/unit/firmware_link/test_firmware_c.py

@@ -42,7 +42,7 @@ import numpy as np
 
 from service.core.model import Detection
 from service.daemon.colour_counts import ColourCounts, expected_radius_px, implied_radius_cm
-from service.detect import chroma_kernels
+from service.detect import chroma_kernels, hsv_kernels
 from service.detect import colour as detect_mod
 from service.detect.classes import ColourClass
 from service.fusion import estimate as fusion
@@ -388,15 +388,19 @@ class ColourInputs:
 
 
 def hsv_into(bgr: np.ndarray, hsv: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> None:
-    """``hsv[y0:y1, x0:x1]`` = OpenCV's HSV of ``bgr[y0:y1, x0:x1]``, converted as one row.
-
-    OpenCV's BGR→HSV costs ~0.25 µs a row on top of its pixels when the rows are narrow (a 40 px
-    wide band of 240 rows: 62 µs in place, 15 µs as a contiguous copy of one row and back); the
-    result is the same, pixel for pixel (the conversion is per pixel)."""
+    """``hsv[y0:y1, x0:x1]`` = OpenCV's HSV of ``bgr[y0:y1, x0:x1]``, pixel for pixel
+    (`service.detect.hsv_kernels.bgr_to_hsv_rect`: ``cv2.cvtColor``'s values; a cvtColor call costs
+    ~40 µs of set-up a rectangle on a cold cache, the kernel what its pixels do). The rectangle is
+    clipped to the views; ``hsv`` must be a C-contiguous buffer of ``bgr``'s shape."""
+    if bgr.shape != hsv.shape or bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8 or hsv.dtype != np.uint8:
+        raise ValueError(f"hsv_into needs two H×W×3 uint8 arrays of one shape, got {bgr.shape} and {hsv.shape}")
+    if not hsv.flags.c_contiguous:
+        raise ValueError("hsv_into writes a C-contiguous buffer")
+    x0, y0 = max(0, int(x0)), max(0, int(y0))
+    x1, y1 = min(bgr.shape[1], int(x1)), min(bgr.shape[0], int(y1))
     if x1 <= x0 or y1 <= y0:
         return
-    block = np.ascontiguousarray(bgr[y0:y1, x0:x1])
-    hsv[y0:y1, x0:x1] = cv2.cvtColor(block.reshape(1, -1, 3), cv2.COLOR_BGR2HSV).reshape(block.shape)
+    hsv_kernels.bgr_to_hsv_rect(bgr if bgr.flags.c_contiguous else np.ascontiguousarray(bgr), hsv, x0, y0, x1, y1)
 
 
 def delivered_yuyv(pair, left: np.ndarray, right: np.ndarray):

@@ -79,7 +79,7 @@ def points_chain(pu, pv, pd, geometry, shape: tuple[int, int], settings, *, step
 def warm_kernels() -> None:
     """Load the kernels (compiled once, then from numba's cache) before the first frame."""
     near = np.ones((3, 3), np.bool_)
-    _kernels.too_close_cells(near, near, True, 3)  # `service.daemon.obstacles.too_close_cells`'
+    _kernels.any_set(near), _kernels.too_close_cells(near, near, True, 3)  # `obstacles.too_close_cells`'
     cells = np.zeros(2, np.int64)  # `service.daemon.obstacles.grid_obstacles`'
     _kernels.object_groups(cells, np.ones(2, np.bool_), np.zeros(2), np.zeros(2), np.zeros((1, 4)), 1)
     _kernels.scan_camera_rays(np.zeros(2), np.zeros(2), 2, 13, 6, cells, cells, 160.0, 120.0, 300.0)  # `scan`'s

@@ -136,6 +136,16 @@ def points_chain(
 
 
 @njit(cache=True)
+def any_set(grid):
+    """Whether any cell of the bool grid is set (``grid.any()``, whose reduction costs ~45 µs on a
+    cold cache for a block grid's few hundred cells)."""
+    for value in grid.flat:
+        if value:
+            return True
+    return False
+
+
+@njit(cache=True)
 def too_close_cells(near, floor_near, use_floor, min_cells):
     """`service.daemon.obstacles.too_close_cells` on arrays: the cells of the bool grid ``near``
     (less those ``floor_near`` holds, with ``use_floor``) in 8-connected groups of at least

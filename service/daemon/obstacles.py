@@ -92,11 +92,11 @@ def too_close_cells(
     (numpy.ndarray, numpy.ndarray)
         Rows and columns (int64) of the kept cells.
     """
-    if not near.any():
+    near = np.ascontiguousarray(near, np.bool_)
+    if not _chain_kernels.any_set(near):
         return np.empty(0, np.int64), np.empty(0, np.int64)
     floor = None if geometry is None else _floor_too_near(geometry, near.shape, step, half, shape, max_disparity)
     # one compiled pass (was np.nonzero, the floor's cells left out, cv2.connectedComponentsWithStats)
-    near = np.ascontiguousarray(near, np.bool_)
     floor_cells = near if floor is None else floor
     return _chain_kernels.too_close_cells(near, floor_cells, floor is not None, TOO_CLOSE_MIN_CELLS)
 

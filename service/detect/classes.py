@@ -138,3 +138,27 @@ def _range_parts(ranges) -> list:
                 _PARTS.clear()
             _PARTS[key] = parts
     return parts
+
+
+_BOUNDS: dict = {}
+
+
+def range_bounds(colour_class: ColourClass) -> tuple[np.ndarray, np.ndarray]:
+    """The class's `_range_parts` as two K×3 uint8 arrays (lows, highs): the compiled mask's
+    (`service.detect.mask_kernels.class_mask_crop`) bounds, made once per ranges."""
+    key = colour_class.hsv_ranges
+    try:
+        bounds = _BOUNDS.get(key)
+    except TypeError:  # unhashable ranges: made every call
+        key = bounds = None
+    if bounds is None:
+        parts = _range_parts(colour_class.hsv_ranges)
+        bounds = (
+            np.array([a for a, _ in parts], np.uint8).reshape(-1, 3),
+            np.array([b for _, b in parts], np.uint8).reshape(-1, 3),
+        )
+        if key is not None:
+            if len(_BOUNDS) > 256:
+                _BOUNDS.clear()
+            _BOUNDS[key] = bounds
+    return bounds

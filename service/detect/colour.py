@@ -32,10 +32,10 @@ import cv2
 import numpy as np
 
 from service.core.model import Detection
-from service.detect import chroma_kernels
+from service.detect import chroma_kernels, hsv_kernels
 from service.detect import kernels as _kernels
 from service.detect import mask_kernels as _mask_kernels
-from service.detect.classes import DEFAULT_CLASSES, ORANGE_BGR, colour_mask
+from service.detect.classes import DEFAULT_CLASSES, ORANGE_BGR, colour_mask, range_bounds
 
 # Balls up to this radius (px) get the sub-pixel circle refinement (see detect_colour).
 REFINE_MAX_RADIUS_PX = 20.0
@@ -329,11 +329,7 @@ def detect_colour(
         if windows is None:
             contours = _blob_contours(colour_mask(hsv, colour_class))
         else:
-            contours = [
-                c
-                for x0, y0, x1, y1 in windows
-                for c in _blob_contours(colour_mask(hsv[y0:y1, x0:x1], colour_class), origin=(x0, y0))
-            ]
+            contours = [c for window in windows for c in _window_contours(hsv, colour_class, window)]
         # pixel area incl. the border ring; only the largest few candidates are examined further
         # (a colour-cast floor can give hundreds of specks: the frame time must stay bounded)
         sized = [(cv2.contourArea(c) + 0.5 * len(c), c) for c in contours]
@@ -429,6 +425,20 @@ def _blob_contours(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> tuple:
     return contours
 
 
+def _window_contours(hsv: np.ndarray, colour_class, window) -> tuple:
+    """`_blob_contours` of the class's `colour_mask` in ``window`` (x0, y0, x1, y1 of ``hsv``, image
+    coordinates), the mask, its bounding box and the opening and closing in one compiled call
+    (`mask_kernels.class_mask_crop`: the same crop, three calls fewer a window)."""
+    x0, y0, x1, y1 = window
+    lows, highs = range_bounds(colour_class)
+    hsv = hsv if hsv.flags.c_contiguous else np.ascontiguousarray(hsv)  # the kernel reads it flat
+    crop, cx, cy = _mask_kernels.class_mask_crop(hsv, lows, highs, int(x0), int(y0), int(x1), int(y1), _MORPH_PAD)
+    if crop.size == 0:
+        return ()
+    contours, _ = cv2.findContours(crop, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(x0 + cx, y0 + cy))
+    return contours
+
+
 def warm_kernels() -> list[Detection]:
     """Load (or, on a fresh install, compile: ~6 s) the ball kernels of `service.detect.kernels` now.
 
@@ -437,7 +447,7 @@ def warm_kernels() -> list[Detection]:
     bare process with OpenCV cold too, the first call took ~0.2 s); a daemon calls this before it
     reports ready. Two overlapping discs exercise
     every kernel (the single-circle fit, the disk support, the RANSAC split, the Kåsa fit); the
-    YUYV chroma interpolation (`chroma_kernels`) runs once on a tiny array.
+    YUYV chroma interpolation (`chroma_kernels`) and the rectangles' HSV (`hsv_kernels`) run once on tiny arrays.
     Returns the two discs' detections (r = 15 px, centres (30, 30) and (52, 30)).
     """
     image = np.zeros((60, 90, 3), np.uint8)
@@ -445,7 +455,11 @@ def warm_kernels() -> list[Detection]:
         cv2.circle(image, (cx, 30), 15, ORANGE_BGR, thickness=-1)
     fit_circle(np.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0], [0.7, 0.7]]))
     chroma_kernels.yuyv_to_bgr_interpolated(np.zeros((2, 4, 2), np.uint8), 0, 0, 4, 2, np.empty((2, 4, 3), np.uint8))
-    return detect_colour(image, DEFAULT_CLASSES, refine=True)
+    pixel = np.zeros((1, 1, 3), np.uint8)  # the windows' and strips' HSV (`hsv_kernels`)
+    hsv_kernels.bgr_to_hsv_rect(pixel, pixel.copy(), 0, 0, 1, 1)
+    found = detect_colour(image, DEFAULT_CLASSES, refine=True)
+    detect_colour(image, DEFAULT_CLASSES, refine=True, windows=[(0, 0, 90, 60)])  # the windows' mask kernel
+    return found
 
 
 def detect_obstacles(

@@ -88,3 +88,69 @@ def open_close(mask, x0, y0, x1, y1):
     _erode_rows(a, b)
     _erode_cols(b, a)
     return a
+
+
+@njit(cache=True)
+def _box_mask_row(flat, start, lo, hi, row):
+    """row[c] = 255 where ``lo <= flat[start + 3c : start + 3c + 3] <= hi`` in all three channels
+    (``cv2.inRange`` of one row of pixels), else 0; a branch-free loop over a contiguous 1-D
+    array that vectorises. Returns the row's largest value."""
+    l0, l1, l2 = lo[0], lo[1], lo[2]
+    h0, h1, h2 = hi[0], hi[1], hi[2]
+    px = flat[start : start + 3 * row.size]
+    top = np.uint8(0)
+    for c in range(row.size):
+        a = px[3 * c]
+        b = px[3 * c + 1]
+        v = px[3 * c + 2]
+        inside = np.uint8((a >= l0) & (a <= h0) & (b >= l1) & (b <= h1) & (v >= l2) & (v <= h2))
+        value = inside * np.uint8(255)
+        row[c] = value
+        top = max(top, value)
+    return top
+
+
+@njit(cache=True)
+def class_mask_crop(hsv, lows, highs, x0, y0, x1, y1, pad):
+    """A colour class's blobs in the window ``hsv[y0:y1, x0:x1]`` in one call: the mask of the
+    pixels inside any of the boxes ``lows[k] <= (h, s, v) <= highs[k]`` (``cv2.inRange`` of each,
+    or-ed: `service.detect.classes.colour_mask`), the bounding box of its set pixels grown by
+    ``pad`` inside the window, and `open_close` of that crop.
+
+    Returns ``(crop, cx, cy)``: the opened and closed crop (uint8 0/255) and its top-left corner
+    in window coordinates; a 0×0 crop when no pixel is set. The same crop as `open_close` of
+    `colour_mask`'s window mask over ``cv2.boundingRect`` grown by ``pad`` (what
+    `service.detect.colour._blob_contours` does with three calls, ``cv2.inRange``'s alone ~50 µs on
+    a cold cache).
+    """
+    h, w = max(y1 - y0, 0), max(x1 - x0, 0)
+    mask = np.empty((h, w), np.uint8)
+    extra = np.empty(w, np.uint8)
+    top, bottom, left, right = h, -1, w, -1
+    flat = hsv.reshape(-1)  # C-contiguous H×W×3: rows of pixels at unit stride (a view)
+    width = hsv.shape[1]
+    for r in range(h):
+        start = 3 * ((y0 + r) * width + x0)
+        row = mask[r]
+        peak = _box_mask_row(flat, start, lows[0], highs[0], row)
+        for k in range(1, lows.shape[0]):  # a hue range across 179 → 0: two boxes, or-ed
+            peak = max(peak, _box_mask_row(flat, start, lows[k], highs[k], extra))
+            for c in range(w):
+                row[c] |= extra[c]
+        if peak == 0:
+            continue
+        for c in range(w):
+            if row[c]:
+                left = min(left, c)
+                break
+        for c in range(w - 1, -1, -1):
+            if row[c]:
+                right = max(right, c)
+                break
+        top = min(top, r)
+        bottom = r
+    if bottom < 0:
+        return np.empty((0, 0), np.uint8), 0, 0
+    cx0, cy0 = max(0, left - pad), max(0, top - pad)
+    cx1, cy1 = min(w, right + 1 + pad), min(h, bottom + 1 + pad)
+    return open_close(mask, cx0, cy0, cx1, cy1), cx0, cy0

@@ -30,12 +30,13 @@ import cv2
 import numpy as np
 
 from service.core.geometry import rig_orientation
-from service.stereo.motion_kernels import gauss_newton_shift, reduce_blocks
+from service.stereo.motion_kernels import gauss_newton_shift, reduce_blocks, reduce_blocks_contrast
 
 __all__ = [
     "MotionEstimate",
     "ImageMotion",
     "reduce_view",
+    "reduce_view_contrast",
     "view_shift",
     "smooth_view",
     "compensation_homography",
@@ -96,6 +97,25 @@ def reduce_view(grey: np.ndarray, scale: int) -> np.ndarray:
     return np.rint(view, out=view)
 
 
+def reduce_view_contrast(grey: np.ndarray, scale: int) -> tuple[np.ndarray, float]:
+    """`reduce_view` of ``grey`` and the reduced view's standard deviation (grey levels, as
+    ``cv2.meanStdDev``): for uint8 views and scales of 4, 8, … one compiled pass
+    (`motion_kernels.reduce_blocks_contrast`: exact sums, the same value on any machine)."""
+    if (
+        isinstance(grey, np.ndarray)
+        and grey.ndim == 2
+        and grey.dtype == np.uint8
+        and scale >= 4
+        and not scale & (scale - 1)
+        and grey.shape[0] // scale >= 8
+        and grey.shape[1] // scale >= 8
+    ):
+        small, contrast = reduce_blocks_contrast(grey, scale)
+        return small, float(contrast)
+    small = reduce_view(grey, scale)
+    return small, float(cv2.meanStdDev(small)[1][0, 0])
+
+
 def view_shift(previous: np.ndarray, current: np.ndarray, window: np.ndarray | None = None, *, smoothed=None):
     """The content's shift from ``previous`` to ``current`` (reduced float32 views of one shape).
 
@@ -140,7 +160,7 @@ def warm_kernels() -> None:
     """Load the compiled kernel (numba's cache) now rather than on the first skewed pair."""
     view = np.zeros((8, 8), np.float32)
     gauss_newton_shift(view, view, view, 0.0, 0.0, 1, 0.0)
-    reduce_blocks(np.zeros((32, 32), np.uint8), 4)
+    reduce_blocks(np.zeros((32, 32), np.uint8), 4), reduce_blocks_contrast(np.zeros((32, 32), np.uint8), 4)
 
 
 class ImageMotion:
@@ -212,8 +232,7 @@ class ImageMotion:
 
     def update(self, grey: np.ndarray, stamp_ns: int) -> MotionEstimate:
         """The velocity between the previous view and ``grey`` (H×W uint8, captured at ``stamp_ns``)."""
-        small = reduce_view(grey, self.scale)
-        contrast = float(cv2.meanStdDev(small)[1][0, 0])
+        small, contrast = reduce_view_contrast(grey, self.scale)
         previous, previous_ns = self._previous, self._previous_ns
         # (view, its contrast, smoothed: computed once, when it is the current one)
         self._previous, self._previous_ns = [small, contrast, None], int(stamp_ns)

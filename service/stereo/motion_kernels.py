@@ -141,3 +141,22 @@ def reduce_blocks(grey, scale):
                 s += row[x * scale + dx]
             out[y, x] = np.rint(s * inv)
     return out
+
+
+@njit(cache=True)
+def reduce_blocks_contrast(grey, scale):
+    """`reduce_blocks` and the reduced view's standard deviation in one call: ``cv2.meanStdDev``'s
+    formula (sums times 1/n, sqrt(max(E[v²] − mean², 0))) on sums that are exact (whole grey
+    levels: int64), so the same value on any machine (OpenCV's own accumulation differs between
+    builds). Returns (view, std)."""
+    out = reduce_blocks(grey, scale)
+    total = 0
+    squares = 0
+    for v in out.flat:
+        level = np.int64(v)
+        total += level
+        squares += level * level
+    n = out.size
+    scale_n = 1.0 / n if n else 0.0
+    mean = np.float64(total) * scale_n
+    return out, np.sqrt(max(np.float64(squares) * scale_n - mean * mean, 0.0))

@@ -118,6 +118,15 @@ def _too_close_before(near, geometry, step, half, max_disparity):
     return rows[keep].astype(np.int64), cols[keep].astype(np.int64)
 
 
+def test_any_set_is_numpy_any():
+    rng = np.random.default_rng(5)
+    for shape in ((18, 24), (1, 1), (0, 5), (3, 7)):
+        for density in (0.0, 0.01, 0.5):
+            grid = rng.random(shape) < density
+            assert obstacle_chain_kernels.any_set(grid) == bool(grid.any())
+    assert obstacle_chain_kernels.any_set(np.eye(4, dtype=np.bool_)[:, ::2])  # a strided grid too
+
+
 def test_too_close_cells_in_one_pass_are_the_cells_as_before():
     rng = np.random.default_rng(11)
     steep = RigGeometry(300.0, 159.5, 119.5, 16.0, 40.0, 45.0, 2.0)

@@ -306,3 +306,18 @@ def test_seeded_rng_draws_as_default_rng():
         expected, got = np.random.default_rng(seed), detect._seeded_rng(seed)
         for n in (160, 97, 12):
             np.testing.assert_array_equal(got.integers(0, n, size=(64, 3)), expected.integers(0, n, size=(64, 3)))
+
+
+def test_window_contours_equal_the_masks_contours(scenes_all):
+    """`colour._window_contours` gives `_blob_contours(colour_mask(window))`'s contours, point for
+    point, on the rendered ball scenes in windows of every kind (whole, around, cut, empty)."""
+    for image, _ in scenes_all:
+        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+        h, w = hsv.shape[:2]
+        for window in ((0, 0, w, h), (w // 4, h // 4, 3 * w // 4, 3 * h // 4), (0, 0, w // 2, h), (w - 3, 0, w, 4)):
+            x0, y0, x1, y1 = window
+            expected = detect._blob_contours(colour_mask(hsv[y0:y1, x0:x1], scenes.BALL_CLASS), origin=(x0, y0))
+            got = detect._window_contours(hsv, scenes.BALL_CLASS, window)
+            assert len(got) == len(expected)
+            for a, b in zip(got, expected):
+                np.testing.assert_array_equal(a, b)

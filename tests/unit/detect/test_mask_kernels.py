@@ -1,4 +1,5 @@
-"""`service.detect.mask_kernels.open_close` against OpenCV's 3×3 opening then closing, bit for bit."""
+"""`service.detect.mask_kernels`: `open_close` against OpenCV's 3×3 opening then closing, bit for bit;
+`class_mask_crop` against ``cv2.inRange``, ``cv2.boundingRect`` and that."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from service.detect.mask_kernels import open_close
+from service.detect.classes import ColourClass, colour_mask, range_bounds
+from service.detect.mask_kernels import class_mask_crop, open_close
 
 KERNEL3 = np.ones((3, 3), np.uint8)
 
@@ -46,3 +48,50 @@ def test_open_close_equals_opencv_on_discs_and_edges():
     ):
         np.testing.assert_array_equal(open_close(mask, x0, y0, x1, y1), _opencv(mask[y0:y1, x0:x1]))
     assert open_close(mask, 0, 0, 160, 120).sum() > 0
+
+
+# -- class_mask_crop: the window's class mask, its bounding box and open_close in one call ------
+
+
+def _window_reference(hsv, colour_class, window, pad):
+    """What `_blob_contours(colour_mask(window))` computes before findContours: the opened and
+    closed crop over the mask's bounding box grown by ``pad``, and its corner in the window."""
+    x0, y0, x1, y1 = window
+    mask = colour_mask(hsv[y0:y1, x0:x1], colour_class)
+    bx, by, bw, bh = cv2.boundingRect(mask)
+    if bw == 0 or bh == 0:
+        return None
+    cx0, cy0 = max(0, bx - pad), max(0, by - pad)
+    cx1, cy1 = min(mask.shape[1], bx + bw + pad), min(mask.shape[0], by + bh + pad)
+    return _opencv(np.ascontiguousarray(mask[cy0:cy1, cx0:cx1])), cx0, cy0
+
+
+@pytest.mark.parametrize(
+    "colour_class",
+    [
+        ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), kind="ball"),
+        ColourClass(label="red", hsv_ranges=(((170, 100, 60), (8, 255, 255)),), kind="ball"),  # across 179 → 0
+        ColourClass(label="two", hsv_ranges=(((30, 40, 40), (60, 255, 255)), ((100, 50, 50), (130, 255, 255)))),
+    ],
+    ids=["orange", "red-wrap", "two-boxes"],
+)
+def test_class_mask_crop_equals_inrange_boundingrect_open_close(colour_class):
+    rng = np.random.default_rng(11)
+    lows, highs = range_bounds(colour_class)
+    for trial in range(150):
+        bgr = cv2.GaussianBlur(rng.integers(0, 256, (60, 80, 3), np.uint8), (5, 5), float(rng.uniform(0.5, 3)))
+        for _ in range(int(rng.integers(0, 3))):  # discs of the class's colours
+            hue = int(rng.integers(0, 180))
+            colour = cv2.cvtColor(np.uint8([[[hue, 220, 200]]]), cv2.COLOR_HSV2BGR)[0, 0].tolist()
+            cv2.circle(bgr, tuple(int(v) for v in rng.integers(0, 80, 2)), int(rng.integers(2, 15)), colour, -1)
+        hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+        x0, y0 = (int(v) for v in rng.integers(0, 40, 2))
+        x1, y1 = x0 + int(rng.integers(1, 80 - x0 + 1)), y0 + int(rng.integers(1, 60 - y0 + 1))
+        pad = int(rng.integers(0, 6))
+        crop, cx, cy = class_mask_crop(hsv, lows, highs, x0, y0, x1, y1, pad)
+        expected = _window_reference(hsv, colour_class, (x0, y0, x1, y1), pad)
+        if expected is None:
+            assert crop.shape == (0, 0), trial
+        else:
+            np.testing.assert_array_equal(crop, expected[0], err_msg=f"trial {trial}")
+            assert (cx, cy) == expected[1:], trial

@@ -224,3 +224,21 @@ def test_the_cached_homography_is_bit_for_bit_the_uncached_one():
                     got = mo.compensation_homography(shift, axis=axis, vertical=vertical, **cam)
                     want = _homography_uncached(shift, axis=axis, vertical=vertical, **cam)
                     assert got.tobytes() == want.tobytes()
+
+
+def test_reduce_view_contrast_equals_reduce_view_and_meanstddev():
+    """The fused reduction and contrast: `reduce_view`'s view and ``cv2.meanStdDev``'s deviation of
+    it, exactly (whole grey levels: the sums are exact either way), on textured, smooth, blank and
+    odd-sized views and every path (scales 4 and 8 compiled; 2 and 3 through OpenCV)."""
+    rng = np.random.default_rng(21)
+    views = [rng.integers(0, 256, (240, 320), np.uint8), carpet()]
+    views += [cv2.GaussianBlur(views[0], (0, 0), 6), np.full((240, 320), 93, np.uint8)]
+    views += [rng.integers(0, 256, (123, 201), np.uint8)]
+    for view in views:
+        for scale in (2, 3, 4, 8):
+            small, contrast = mo.reduce_view_contrast(view, scale)
+            expected = mo.reduce_view(view, scale)
+            np.testing.assert_array_equal(small, expected)
+            assert contrast == float(cv2.meanStdDev(expected)[1][0, 0]), (view.shape, scale)
+    with pytest.raises(ValueError, match="H×W"):
+        mo.reduce_view_contrast(np.zeros((40, 40, 3), np.uint8), 4)
