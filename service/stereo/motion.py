@@ -30,13 +30,20 @@ import cv2
 import numpy as np
 
 from service.core.geometry import rig_orientation
-from service.stereo.motion_kernels import gauss_newton_shift, reduce_blocks, reduce_blocks_contrast
+from service.stereo.motion_kernels import (
+    gauss_newton_shift,
+    gauss_smooth,
+    reduce_blocks,
+    reduce_blocks_contrast,
+    reduce_contrast_smooth,
+)
 
 __all__ = [
     "MotionEstimate",
     "ImageMotion",
     "reduce_view",
     "reduce_view_contrast",
+    "motion_views",
     "view_shift",
     "smooth_view",
     "compensation_homography",
@@ -97,11 +104,9 @@ def reduce_view(grey: np.ndarray, scale: int) -> np.ndarray:
     return np.rint(view, out=view)
 
 
-def reduce_view_contrast(grey: np.ndarray, scale: int) -> tuple[np.ndarray, float]:
-    """`reduce_view` of ``grey`` and the reduced view's standard deviation (grey levels, as
-    ``cv2.meanStdDev``): for uint8 views and scales of 4, 8, … one compiled pass
-    (`motion_kernels.reduce_blocks_contrast`: exact sums, the same value on any machine)."""
-    if (
+def _compiled_reduction(grey, scale: int) -> bool:
+    """Whether `reduce_view` of ``grey`` is `motion_kernels.reduce_blocks` (uint8, scale 4, 8, …)."""
+    return (
         isinstance(grey, np.ndarray)
         and grey.ndim == 2
         and grey.dtype == np.uint8
@@ -109,11 +114,29 @@ def reduce_view_contrast(grey: np.ndarray, scale: int) -> tuple[np.ndarray, floa
         and not scale & (scale - 1)
         and grey.shape[0] // scale >= 8
         and grey.shape[1] // scale >= 8
-    ):
+    )
+
+
+def reduce_view_contrast(grey: np.ndarray, scale: int) -> tuple[np.ndarray, float]:
+    """`reduce_view` of ``grey`` and the reduced view's standard deviation (grey levels, as
+    ``cv2.meanStdDev``): for uint8 views and scales of 4, 8, … one compiled pass
+    (`motion_kernels.reduce_blocks_contrast`: exact sums, the same value on any machine)."""
+    if _compiled_reduction(grey, scale):
         small, contrast = reduce_blocks_contrast(grey, scale)
         return small, float(contrast)
     small = reduce_view(grey, scale)
     return small, float(cv2.meanStdDev(small)[1][0, 0])
+
+
+def motion_views(grey: np.ndarray, scale: int) -> tuple[np.ndarray, float, np.ndarray]:
+    """`reduce_view_contrast` of ``grey`` and `smooth_view` of the reduced view: (view, contrast,
+    smoothed view), for uint8 views and scales of 4, 8, … in one compiled call
+    (`motion_kernels.reduce_contrast_smooth`; a stream's view needs all three)."""
+    if _compiled_reduction(grey, scale):
+        small, contrast, smoothed = reduce_contrast_smooth(grey, scale, SMOOTH_TAPS)
+        return small, float(contrast), smoothed
+    small, contrast = reduce_view_contrast(grey, scale)
+    return small, contrast, smooth_view(small)
 
 
 def view_shift(previous: np.ndarray, current: np.ndarray, window: np.ndarray | None = None, *, smoothed=None):
@@ -140,10 +163,20 @@ def view_shift(previous: np.ndarray, current: np.ndarray, window: np.ndarray | N
     return float(dx), float(dy), float(response), float(match)
 
 
+# σ 1.5 px: OpenCV's taps for it (float32, its size for float images: 2·round(4σ) + 1 = 13)
+SMOOTH_SIGMA = 1.5
+SMOOTH_TAPS = cv2.getGaussianKernel(13, SMOOTH_SIGMA, cv2.CV_32F).ravel()
+
+
 def smooth_view(small: np.ndarray) -> np.ndarray:
     """A reduced view smoothed (Gaussian, σ 1.5 px) for `view_shift`'s refinement: the brightness
-    nearer linear in the shift."""
-    return cv2.GaussianBlur(small, (0, 0), 1.5)
+    nearer linear in the shift. float32; ``cv2.GaussianBlur(small, (0, 0), 1.5)`` within a few
+    units in the last place, computed in a fixed order (`motion_kernels.gauss_smooth`: the same
+    value on every machine, one compiled call)."""
+    view = np.ascontiguousarray(small, np.float32)
+    if view.ndim != 2 or min(view.shape) <= SMOOTH_TAPS.size // 2:  # smaller than the taps' reach
+        return cv2.GaussianBlur(view, (0, 0), SMOOTH_SIGMA)
+    return gauss_smooth(view, SMOOTH_TAPS, np.empty_like(view))
 
 
 def _refine(previous: np.ndarray, current: np.ndarray, dx: float, dy: float, window: np.ndarray):
@@ -161,6 +194,7 @@ def warm_kernels() -> None:
     view = np.zeros((8, 8), np.float32)
     gauss_newton_shift(view, view, view, 0.0, 0.0, 1, 0.0)
     reduce_blocks(np.zeros((32, 32), np.uint8), 4), reduce_blocks_contrast(np.zeros((32, 32), np.uint8), 4)
+    reduce_contrast_smooth(np.zeros((32, 32), np.uint8), 4, SMOOTH_TAPS), smooth_view(np.zeros((8, 8), np.float32))
 
 
 class ImageMotion:
@@ -232,10 +266,10 @@ class ImageMotion:
 
     def update(self, grey: np.ndarray, stamp_ns: int) -> MotionEstimate:
         """The velocity between the previous view and ``grey`` (H×W uint8, captured at ``stamp_ns``)."""
-        small, contrast = reduce_view_contrast(grey, self.scale)
+        small, contrast, smoothed_now = motion_views(grey, self.scale)
         previous, previous_ns = self._previous, self._previous_ns
-        # (view, its contrast, smoothed: computed once, when it is the current one)
-        self._previous, self._previous_ns = [small, contrast, None], int(stamp_ns)
+        # (view, its contrast, smoothed: all three in one compiled call)
+        self._previous, self._previous_ns = [small, contrast, smoothed_now], int(stamp_ns)
         if previous is None or previous[0].shape != small.shape:
             return MotionEstimate(None, 0.0, "first")
         dt_s = (int(stamp_ns) - previous_ns) * 1e-9
@@ -245,10 +279,7 @@ class ImageMotion:
             return MotionEstimate(None, 0.0, "blank", dt_s)
         if self._window is None or self._window.shape != small.shape:
             self._window = cv2.createHanningWindow(small.shape[::-1], cv2.CV_32F)
-        if previous[2] is None:
-            previous[2] = smooth_view(previous[0])
-        self._previous[2] = smooth_view(small)
-        smoothed = (previous[2], self._previous[2])
+        smoothed = (previous[2], smoothed_now)
         still = None if self._moving else self._still_shift(*smoothed)
         if still is not None:
             dx, dy, response, match = still

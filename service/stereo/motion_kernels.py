@@ -160,3 +160,51 @@ def reduce_blocks_contrast(grey, scale):
     scale_n = 1.0 / n if n else 0.0
     mean = np.float64(total) * scale_n
     return out, np.sqrt(max(np.float64(squares) * scale_n - mean * mean, 0.0))
+
+
+@njit(cache=True)
+def gauss_smooth(src, taps, out):
+    """``out`` = ``src`` (H×W float32, H and W > the taps' half) filtered by the odd symmetric
+    ``taps`` (float32) along the rows, then the columns, the border reflected (OpenCV's
+    BORDER_REFLECT_101): each output a plain float32 sum in tap order, so the same value on every
+    machine (cv2.GaussianBlur's own order, fused multiply-adds and IPP paths vary between builds
+    and differ from it by a few units in the last place)."""
+    height, width = src.shape
+    half = taps.size // 2
+    rows = np.empty((height, width), np.float32)
+    line = np.empty(width + 2 * half, np.float32)
+    for y in range(height):
+        s = src[y]
+        for x in range(width):
+            line[half + x] = s[x]
+        for k in range(1, half + 1):  # reflected: -k -> k, W-1+k -> W-1-k
+            line[half - k] = s[k]
+            line[half + width - 1 + k] = s[width - 1 - k]
+        r = rows[y]
+        for x in range(width):
+            r[x] = np.float32(0.0)
+        for k in range(taps.size):  # tap by tap over the row (vectorises), each sum in tap order
+            tap = taps[k]
+            part = line[k : k + width]
+            for x in range(width):
+                r[x] += tap * part[x]
+    for y in range(height):
+        o = out[y]
+        for x in range(width):
+            o[x] = np.float32(0.0)
+        for k in range(taps.size):
+            yy = y + k - half
+            yy = -yy if yy < 0 else (2 * (height - 1) - yy if yy >= height else yy)
+            src_row = rows[yy]
+            tap = taps[k]
+            for x in range(width):
+                o[x] += tap * src_row[x]
+    return out
+
+
+@njit(cache=True)
+def reduce_contrast_smooth(grey, scale, taps):
+    """`reduce_blocks_contrast` and `gauss_smooth` of its view with ``taps``, in one call: (view,
+    std, smoothed view)."""
+    small, std = reduce_blocks_contrast(grey, scale)
+    return small, std, gauss_smooth(small, taps, np.empty_like(small))

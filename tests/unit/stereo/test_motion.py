@@ -242,3 +242,23 @@ def test_reduce_view_contrast_equals_reduce_view_and_meanstddev():
             assert contrast == float(cv2.meanStdDev(expected)[1][0, 0]), (view.shape, scale)
     with pytest.raises(ValueError, match="H×W"):
         mo.reduce_view_contrast(np.zeros((40, 40, 3), np.uint8), 4)
+
+
+def test_smooth_view_is_opencvs_gaussian_in_a_fixed_order():
+    """`smooth_view` (and `motion_views`' smoothed view, the same call) against
+    ``cv2.GaussianBlur(view, (0, 0), 1.5)``: within 4 units in the last place of the grey levels
+    (OpenCV's own order and fused multiply-adds differ by build), the border reflected alike."""
+    rng = np.random.default_rng(8)
+    for shape in ((60, 80), (30, 40), (8, 8), (61, 83)):
+        view = np.rint(rng.random(shape) * 255).astype(np.float32)
+        got = mo.smooth_view(view)
+        want = cv2.GaussianBlur(view, (0, 0), 1.5)
+        assert got.dtype == np.float32 and got.shape == shape
+        np.testing.assert_allclose(got, want, rtol=0, atol=4 * np.spacing(np.float32(255)))
+    grey = rng.integers(0, 256, (240, 320), np.uint8)
+    small, contrast, smoothed = mo.motion_views(grey, 4)
+    np.testing.assert_array_equal(small, mo.reduce_view(grey, 4))
+    np.testing.assert_array_equal(smoothed, mo.smooth_view(small))
+    assert contrast == mo.reduce_view_contrast(grey, 4)[1]
+    tiny = np.ones((5, 5), np.float32)  # smaller than the taps' reach: OpenCV's
+    np.testing.assert_array_equal(mo.smooth_view(tiny), cv2.GaussianBlur(tiny, (0, 0), 1.5))
