@@ -35,7 +35,7 @@ from service.core.model import Detection
 from service.detect import chroma_kernels, hsv_kernels
 from service.detect import kernels as _kernels
 from service.detect import mask_kernels as _mask_kernels
-from service.detect.classes import DEFAULT_CLASSES, ORANGE_BGR, colour_mask, range_bounds
+from service.detect.classes import DEFAULT_CLASSES, ORANGE_BGR, range_bounds
 
 # Balls up to this radius (px) get the sub-pixel circle refinement (see detect_colour).
 REFINE_MAX_RADIUS_PX = 20.0
@@ -326,8 +326,8 @@ def detect_colour(
         raise ValueError(f"hsv must match the image ({image.shape}, uint8), got {hsv.shape} {hsv.dtype}")
     detections: list[Detection] = []
     for colour_class in classes:
-        if windows is None:
-            contours = _blob_contours(colour_mask(hsv, colour_class))
+        if windows is None:  # the whole view: one window (`_blob_contours` of `colour_mask`'s contours)
+            contours = _window_contours(hsv, colour_class, (0, 0, width, height))
         else:
             contours = [c for window in windows for c in _window_contours(hsv, colour_class, window)]
         # pixel area incl. the border ring; only the largest few candidates are examined further
@@ -457,9 +457,7 @@ def warm_kernels() -> list[Detection]:
     chroma_kernels.yuyv_to_bgr_interpolated(np.zeros((2, 4, 2), np.uint8), 0, 0, 4, 2, np.empty((2, 4, 3), np.uint8))
     pixel = np.zeros((1, 1, 3), np.uint8)  # the windows' and strips' HSV (`hsv_kernels`)
     hsv_kernels.bgr_to_hsv_rect(pixel, pixel.copy(), 0, 0, 1, 1)
-    found = detect_colour(image, DEFAULT_CLASSES, refine=True)
-    detect_colour(image, DEFAULT_CLASSES, refine=True, windows=[(0, 0, 90, 60)])  # the windows' mask kernel
-    return found
+    return detect_colour(image, DEFAULT_CLASSES, refine=True)
 
 
 def detect_obstacles(

@@ -190,11 +190,12 @@ def _refine(previous: np.ndarray, current: np.ndarray, dx: float, dy: float, win
 
 
 def warm_kernels() -> None:
-    """Load the compiled kernel (numba's cache) now rather than on the first skewed pair."""
+    """Load the compiled kernels `ImageMotion` calls (numba's cache) now rather than on the first
+    skewed pair."""
     view = np.zeros((8, 8), np.float32)
     gauss_newton_shift(view, view, view, 0.0, 0.0, 1, 0.0)
-    reduce_blocks(np.zeros((32, 32), np.uint8), 4), reduce_blocks_contrast(np.zeros((32, 32), np.uint8), 4)
-    reduce_contrast_smooth(np.zeros((32, 32), np.uint8), 4, SMOOTH_TAPS), smooth_view(np.zeros((8, 8), np.float32))
+    # only the stream's kernel (`motion_views`): each kernel loaded costs the daemon's RSS ~0.3-1 MB
+    reduce_contrast_smooth(np.zeros((32, 32), np.uint8), 4, SMOOTH_TAPS)
 
 
 class ImageMotion:
