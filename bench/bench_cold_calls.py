@@ -22,7 +22,7 @@ calls (timed in the same run, back to back: `bench.bench_daemon.StereoBMClock`).
   ``cv2.boundingRect`` and `mask_kernels.open_close`;
 - ``motion``: the motion view, its contrast and its smoothed view, `motion.motion_views`
   (`motion_kernels.reduce_contrast_smooth`) against `reduce_view`, ``cv2.meanStdDev`` and
-  ``cv2.GaussianBlur`` (the smoothing within 4 ulp: not bit for bit);
+  ``cv2.GaussianBlur`` (the smoothing within a few ulp: not bit for bit);
 - ``near``: the too-close test, `obstacles.too_close_cells` with `any_set` against ``ndarray.any``;
 - ``all``: the four together.
 """

@@ -171,7 +171,7 @@ SMOOTH_TAPS = cv2.getGaussianKernel(13, SMOOTH_SIGMA, cv2.CV_32F).ravel()
 def smooth_view(small: np.ndarray) -> np.ndarray:
     """A reduced view smoothed (Gaussian, σ 1.5 px) for `view_shift`'s refinement: the brightness
     nearer linear in the shift. float32; ``cv2.GaussianBlur(small, (0, 0), 1.5)`` within a few
-    units in the last place, computed in a fixed order (`motion_kernels.gauss_smooth`: the same
+    units in the last place (3 at 255 here), computed in a fixed order (`motion_kernels.gauss_smooth`: the same
     value on every machine, one compiled call)."""
     view = np.ascontiguousarray(small, np.float32)
     if view.ndim != 2 or min(view.shape) <= SMOOTH_TAPS.size // 2:  # smaller than the taps' reach

@@ -168,7 +168,7 @@ def gauss_smooth(src, taps, out):
     ``taps`` (float32) along the rows, then the columns, the border reflected (OpenCV's
     BORDER_REFLECT_101): each output a plain float32 sum in tap order, so the same value on every
     machine (cv2.GaussianBlur's own order, fused multiply-adds and IPP paths vary between builds
-    and differ from it by a few units in the last place)."""
+    and differ from it by a few units in the last place: 3 at 255 here)."""
     height, width = src.shape
     half = taps.size // 2
     rows = np.empty((height, width), np.float32)

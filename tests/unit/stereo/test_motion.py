@@ -227,9 +227,11 @@ def test_the_cached_homography_is_bit_for_bit_the_uncached_one():
 
 
 def test_reduce_view_contrast_equals_reduce_view_and_meanstddev():
-    """The fused reduction and contrast: `reduce_view`'s view and ``cv2.meanStdDev``'s deviation of
-    it, exactly (whole grey levels: the sums are exact either way), on textured, smooth, blank and
-    odd-sized views and every path (scales 4 and 8 compiled; 2 and 3 through OpenCV)."""
+    """The fused reduction and contrast: `reduce_view`'s view exactly, and its deviation from exact
+    integer sums with ``cv2.meanStdDev``'s formula (the same on every machine), which is
+    ``cv2.meanStdDev``'s value up to its own accumulation (equal on x86; aarch64's OpenCV differs in
+    the last bits), on textured, smooth, blank and odd-sized views and every path (scales 4 and 8
+    compiled; 2 and 3 through OpenCV)."""
     rng = np.random.default_rng(21)
     views = [rng.integers(0, 256, (240, 320), np.uint8), carpet()]
     views += [cv2.GaussianBlur(views[0], (0, 0), 6), np.full((240, 320), 93, np.uint8)]
@@ -239,22 +241,29 @@ def test_reduce_view_contrast_equals_reduce_view_and_meanstddev():
             small, contrast = mo.reduce_view_contrast(view, scale)
             expected = mo.reduce_view(view, scale)
             np.testing.assert_array_equal(small, expected)
-            assert contrast == float(cv2.meanStdDev(expected)[1][0, 0]), (view.shape, scale)
+            opencv = float(cv2.meanStdDev(expected)[1][0, 0])
+            assert abs(contrast - opencv) <= 1e-9 * max(1.0, opencv), (view.shape, scale)
+            if scale in (4, 8):
+                levels = expected.astype(np.int64)
+                inv = 1.0 / levels.size
+                mean = float(levels.sum()) * inv
+                assert contrast == math.sqrt(max(float((levels * levels).sum()) * inv - mean * mean, 0.0))
     with pytest.raises(ValueError, match="H×W"):
         mo.reduce_view_contrast(np.zeros((40, 40, 3), np.uint8), 4)
 
 
 def test_smooth_view_is_opencvs_gaussian_in_a_fixed_order():
     """`smooth_view` (and `motion_views`' smoothed view, the same call) against
-    ``cv2.GaussianBlur(view, (0, 0), 1.5)``: within 4 units in the last place of the grey levels
-    (OpenCV's own order and fused multiply-adds differ by build), the border reflected alike."""
+    ``cv2.GaussianBlur(view, (0, 0), 1.5)``: within 16 units in the last place at 255 (2.4e-4 grey
+    levels: OpenCV's own order, fused multiply-adds and SIMD paths differ by build and machine;
+    3 units measured here), the border reflected alike."""
     rng = np.random.default_rng(8)
     for shape in ((60, 80), (30, 40), (8, 8), (61, 83)):
         view = np.rint(rng.random(shape) * 255).astype(np.float32)
         got = mo.smooth_view(view)
         want = cv2.GaussianBlur(view, (0, 0), 1.5)
         assert got.dtype == np.float32 and got.shape == shape
-        np.testing.assert_allclose(got, want, rtol=0, atol=4 * np.spacing(np.float32(255)))
+        np.testing.assert_allclose(got, want, rtol=0, atol=16 * np.spacing(np.float32(255)))
     grey = rng.integers(0, 256, (240, 320), np.uint8)
     small, contrast, smoothed = mo.motion_views(grey, 4)
     np.testing.assert_array_equal(small, mo.reduce_view(grey, 4))
