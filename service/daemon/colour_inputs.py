@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import math
 
-import cv2
 import numpy as np
 
 from service.core.model import Detection
@@ -123,8 +122,7 @@ class ColourInputs:
                 found = None
         if found is None:
             self._windowed = False
-            hsv = self._hsv_buffer(left)
-            hsv = cv2.cvtColor(left, cv2.COLOR_BGR2HSV, dst=hsv)  # into the reused buffer
+            hsv = hsv_kernels.bgr_to_hsv(left, self._hsv_buffer(left))  # into the reused buffer
             found = detect_mod.detect_colour(left, self.classes, hsv=hsv)
             self.passes["full"] += 1
             self._since_full = 0
@@ -389,7 +387,7 @@ class ColourInputs:
 
 def hsv_into(bgr: np.ndarray, hsv: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> None:
     """``hsv[y0:y1, x0:x1]`` = OpenCV's HSV of ``bgr[y0:y1, x0:x1]``, pixel for pixel
-    (`service.detect.hsv_kernels.bgr_to_hsv_rect`: ``cv2.cvtColor``'s values; a cvtColor call costs
+    (`service.detect.hsv_kernels.bgr_to_hsv_rect`: OpenCV's reference values; a cvtColor call costs
     ~40 µs of set-up a rectangle on a cold cache, the kernel what its pixels do). The rectangle is
     clipped to the views; ``hsv`` must be a C-contiguous buffer of ``bgr``'s shape."""
     if bgr.shape != hsv.shape or bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8 or hsv.dtype != np.uint8:

@@ -298,7 +298,8 @@ def detect_colour(
     classes : sequence of ColourClass
         What to look for.
     hsv : numpy.ndarray, optional
-        The image already converted with ``cv2.COLOR_BGR2HSV`` (saves a conversion).
+        The image already converted (`service.detect.hsv_kernels.bgr_to_hsv`, or ``cv2.COLOR_BGR2HSV``:
+        the same values on x86; saves a conversion).
     min_fill : float
         A ``ball`` blob must fill at least this fraction of its fitted circle (rejects streaks).
     refine : bool
@@ -321,7 +322,7 @@ def detect_colour(
     image = _as_bgr(image)
     height, width = image.shape[:2]
     if hsv is None:
-        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+        hsv = hsv_kernels.bgr_to_hsv(image)  # OpenCV's values, the same on every machine
     elif hsv.shape != image.shape or hsv.dtype != np.uint8:
         raise ValueError(f"hsv must match the image ({image.shape}, uint8), got {hsv.shape} {hsv.dtype}")
     detections: list[Detection] = []

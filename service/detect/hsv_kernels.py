@@ -1,4 +1,5 @@
-"""BGR to HSV in a rectangle (numba): OpenCV's ``COLOR_BGR2HSV`` of uint8, bit for bit.
+"""BGR to HSV (numba): OpenCV's ``COLOR_BGR2HSV`` of uint8 as its reference (scalar) code computes
+it, bit for bit, on every machine.
 
 OpenCV's integer formulae (``RGB2HSV_b``: ``hsv_shift`` 12; H in 0..179): its two division
 tables (255·2^12 / V and 180·2^12 / 6·(V − min), rounded as ``cvRound``) are, for every entry,
@@ -6,8 +7,14 @@ float32 quotients rounded to the nearest integer (`tables_from_division` checks 
 so the loop computes them per pixel instead of looking them up and vectorises. Why: the daemon
 converts a few small rectangles a pair (the tracked balls' windows in the left view, the balls'
 epipolar strips in the right), and a ``cv2.cvtColor`` call costs ~40 µs of set-up on a cold
-cache whatever its size. Equal to OpenCV on all 2^24 colours (tests/unit/detect/test_hsv_kernels.py).
-Its own file so that editing the Python around it keeps numba's on-disk cache.
+cache whatever its size; and the values are the same on every machine, which OpenCV's are not:
+on x86 its SIMD code equals its scalar code, on aarch64 (OpenCV 5.1.0, NEON) it gives S one
+lower for 0.045 % of the colours (e.g. BGR 3, 8, 18: S 212 against 213; `make arm64-check`
+measures it), so a view converted by OpenCV and one converted here would not give the same
+masks there. The daemon converts every view it reads colour from here (`bgr_to_hsv`), windows
+and full passes alike. Equal to tests/oracles/hsv_reference.py on all 2^24 colours, and to
+``cv2.cvtColor`` on x86 (tests/unit/detect/test_hsv_kernels.py). Its own file so that editing the
+Python around it keeps numba's on-disk cache.
 """
 
 from __future__ import annotations
@@ -77,3 +84,17 @@ def bgr_to_hsv_rect(bgr, hsv, x0, y0, x1, y1):
             o[3 * c] = np.uint8(h)
             o[3 * c + 1] = np.uint8(s)
             o[3 * c + 2] = np.uint8(v)
+
+
+def bgr_to_hsv(bgr: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """The HSV of a whole BGR view (H×W×3 uint8) as `bgr_to_hsv_rect` computes it, into ``out``
+    (a C-contiguous array of its shape, e.g. a reused buffer) or a new array."""
+    if not isinstance(bgr, np.ndarray) or bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
+        raise ValueError(f"bgr_to_hsv needs an H×W×3 uint8 image, got {getattr(bgr, 'shape', type(bgr).__name__)}")
+    src = bgr if bgr.flags.c_contiguous else np.ascontiguousarray(bgr)
+    if out is None:
+        out = np.empty_like(src)
+    elif out.shape != src.shape or out.dtype != np.uint8 or not out.flags.c_contiguous:
+        raise ValueError(f"out must be a C-contiguous uint8 array of shape {src.shape}")
+    bgr_to_hsv_rect(src, out, 0, 0, src.shape[1], src.shape[0])
+    return out

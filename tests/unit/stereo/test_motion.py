@@ -229,8 +229,8 @@ def test_the_cached_homography_is_bit_for_bit_the_uncached_one():
 def test_reduce_view_contrast_equals_reduce_view_and_meanstddev():
     """The fused reduction and contrast: `reduce_view`'s view exactly, and its deviation from exact
     integer sums with ``cv2.meanStdDev``'s formula (the same on every machine), which is
-    ``cv2.meanStdDev``'s value up to its own accumulation (equal on x86; aarch64's OpenCV differs in
-    the last bits), on textured, smooth, blank and odd-sized views and every path (scales 4 and 8
+    ``cv2.meanStdDev``'s value up to its own accumulation (equal on x86; aarch64's OpenCV gives
+    7e-7 for a blank view's 0), on textured, smooth, blank and odd-sized views and every path (scales 4 and 8
     compiled; 2 and 3 through OpenCV)."""
     rng = np.random.default_rng(21)
     views = [rng.integers(0, 256, (240, 320), np.uint8), carpet()]
@@ -242,7 +242,7 @@ def test_reduce_view_contrast_equals_reduce_view_and_meanstddev():
             expected = mo.reduce_view(view, scale)
             np.testing.assert_array_equal(small, expected)
             opencv = float(cv2.meanStdDev(expected)[1][0, 0])
-            assert abs(contrast - opencv) <= 1e-9 * max(1.0, opencv), (view.shape, scale)
+            assert abs(contrast - opencv) <= 1e-5, (view.shape, scale)  # aarch64: 7e-7 on a blank view
             if scale in (4, 8):
                 levels = expected.astype(np.int64)
                 inv = 1.0 / levels.size
