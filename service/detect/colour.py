@@ -430,10 +430,14 @@ def _window_contours(hsv: np.ndarray, colour_class, window) -> tuple:
     """`_blob_contours` of the class's `colour_mask` in ``window`` (x0, y0, x1, y1 of ``hsv``, image
     coordinates), the mask, its bounding box and the opening and closing in one compiled call
     (`mask_kernels.class_mask_crop`: the same crop, three calls fewer a window)."""
-    x0, y0, x1, y1 = window
+    height, width = hsv.shape[:2]
+    x0, y0 = max(0, int(window[0])), max(0, int(window[1]))  # inside the view, as a slice would be
+    x1, y1 = min(width, int(window[2])), min(height, int(window[3]))
+    if x1 <= x0 or y1 <= y0:
+        return ()
     lows, highs = range_bounds(colour_class)
     hsv = hsv if hsv.flags.c_contiguous else np.ascontiguousarray(hsv)  # the kernel reads it flat
-    crop, cx, cy = _mask_kernels.class_mask_crop(hsv, lows, highs, int(x0), int(y0), int(x1), int(y1), _MORPH_PAD)
+    crop, cx, cy = _mask_kernels.class_mask_crop(hsv, lows, highs, x0, y0, x1, y1, _MORPH_PAD)
     if crop.size == 0:
         return ()
     contours, _ = cv2.findContours(crop, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(x0 + cx, y0 + cy))

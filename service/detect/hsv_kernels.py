@@ -55,7 +55,9 @@ if not tables_from_division():  # pragma: no cover - arithmetic, the same on eve
 @njit(cache=True, nogil=True)
 def bgr_to_hsv_rect(bgr, hsv, x0, y0, x1, y1):
     """``hsv[y0:y1, x0:x1]`` = OpenCV's HSV of ``bgr[y0:y1, x0:x1]`` (both C-contiguous H×W×3
-    uint8 of one shape; the rectangle inside them)."""
+    uint8 of one shape; the rectangle inside them, else ValueError)."""
+    if bgr.shape != hsv.shape or x0 < 0 or y0 < 0 or x1 > bgr.shape[1] or y1 > bgr.shape[0]:
+        raise ValueError("bgr_to_hsv_rect: two views of one shape, the rectangle inside them")
     width = bgr.shape[1]
     src = bgr.reshape(-1)
     dst = hsv.reshape(-1)

@@ -171,6 +171,8 @@ def gauss_smooth(src, taps, out):
     and differ from it by a few units in the last place: 3 at 255 here)."""
     height, width = src.shape
     half = taps.size // 2
+    if height <= half or width <= half or out.shape != src.shape or taps.size % 2 == 0:
+        raise ValueError("gauss_smooth: odd taps, a view larger than their half, out of its shape")
     rows = np.empty((height, width), np.float32)
     line = np.empty(width + 2 * half, np.float32)
     for y in range(height):

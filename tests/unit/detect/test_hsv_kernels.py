@@ -89,3 +89,12 @@ def test_whole_views_and_hsv_into_clip_and_reject_bad_buffers():
         hsv_kernels.bgr_to_hsv(bgr, np.zeros((40, 100, 3), np.uint8)[:, ::2])
     with pytest.raises(ValueError, match="H×W×3"):
         hsv_kernels.bgr_to_hsv(bgr[..., 0])
+
+
+def test_the_kernel_refuses_rectangles_outside_the_views():
+    bgr = np.zeros((10, 12, 3), np.uint8)
+    for rect in ((-1, 0, 5, 5), (0, 0, 13, 5), (0, 0, 5, 11)):
+        with pytest.raises(ValueError, match="inside them"):
+            hsv_kernels.bgr_to_hsv_rect(bgr, np.zeros_like(bgr), *rect)
+    with pytest.raises(ValueError, match="one shape"):
+        hsv_kernels.bgr_to_hsv_rect(bgr, np.zeros((10, 13, 3), np.uint8), 0, 0, 5, 5)

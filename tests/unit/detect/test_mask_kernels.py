@@ -95,3 +95,29 @@ def test_class_mask_crop_equals_inrange_boundingrect_open_close(colour_class):
         else:
             np.testing.assert_array_equal(crop, expected[0], err_msg=f"trial {trial}")
             assert (cx, cy) == expected[1:], trial
+
+
+def test_class_mask_crop_refuses_a_window_outside_the_view():
+    """The kernel reads the view flat: a window past its sides would read other rows or memory."""
+    klass = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), kind="ball")
+    lows, highs = range_bounds(klass)
+    hsv = np.zeros((20, 30, 3), np.uint8)
+    for window in ((-1, 0, 10, 10), (0, -1, 10, 10), (0, 0, 31, 10), (0, 0, 10, 21)):
+        with pytest.raises(ValueError, match="inside the view"):
+            class_mask_crop(hsv, lows, highs, *window, 4)
+
+
+def test_window_contours_clip_a_window_to_the_view():
+    """`colour._window_contours` treats a window past the view's sides as a slice would (clipped)."""
+    from service.detect import colour
+
+    klass = ColourClass(label="ball", hsv_ranges=(((4, 140, 50), (24, 255, 255)),), kind="ball")
+    bgr = np.full((40, 60, 3), 30, np.uint8)
+    cv2.circle(bgr, (3, 20), 8, (20, 120, 235), -1)  # cut by the left side
+    hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV)
+    whole = colour._window_contours(hsv, klass, (0, 0, 60, 40))
+    assert len(whole) == 1
+    for window in ((-5, -5, 65, 45), (-20, 0, 30, 40)):
+        got = colour._window_contours(hsv, klass, window)
+        assert len(got) == 1 and np.array_equal(got[0], whole[0])
+    assert colour._window_contours(hsv, klass, (70, 0, 90, 40)) == ()

@@ -271,3 +271,13 @@ def test_smooth_view_is_opencvs_gaussian_in_a_fixed_order():
     assert contrast == mo.reduce_view_contrast(grey, 4)[1]
     tiny = np.ones((5, 5), np.float32)  # smaller than the taps' reach: OpenCV's
     np.testing.assert_array_equal(mo.smooth_view(tiny), cv2.GaussianBlur(tiny, (0, 0), 1.5))
+
+
+def test_gauss_smooth_refuses_what_it_cannot_reflect():
+    from service.stereo.motion_kernels import gauss_smooth
+
+    taps = mo.SMOOTH_TAPS
+    with pytest.raises(ValueError, match="larger than their half"):
+        gauss_smooth(np.zeros((6, 40), np.float32), taps, np.zeros((6, 40), np.float32))
+    with pytest.raises(ValueError, match="out of its shape"):
+        gauss_smooth(np.zeros((20, 40), np.float32), taps, np.zeros((20, 41), np.float32))
