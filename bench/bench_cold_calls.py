@@ -8,7 +8,7 @@ and then a library call costs its set-up far more than its pixels: ``cv2.inRange
 the gap, bench/README.md). Each of 2026-12-25's replacements gives the same values (tested) with
 one compiled call instead of one or several library calls; this measures each against the calls it
 replaced where the daemon makes them. The demo daemon is set up in this process
-(`bench.timing.demo_daemon`); its first ``--pairs`` pairs are processed in order ``--passes`` times
+(`bench.timing.demo_daemon_pairs`); its first ``--pairs`` pairs are processed in order ``--passes`` times
 with ``--gap-ms`` of sleep before each, the replacement and the calls it replaced alternating pair by
 pair (the other one on the next pair, swapped every pass), so that the machine's drift, larger
 here than the differences, falls on both alike. Printed: mean and median thread CPU of
@@ -19,7 +19,7 @@ calls (timed in the same run, back to back: `bench.bench_daemon.StereoBMClock`).
   against ``cv2.cvtColor`` of the rectangle as one row;
 - ``mask``: a window's class mask, bounding box and opening/closing,
   `colour._window_contours` (`mask_kernels.class_mask_crop`) against ``cv2.inRange``,
-  ``cv2.boundingRect`` and `mask_kernels.open_close`;
+  ``cv2.boundingRect`` and `mask_kernels.open_close` (tests/oracles/detect_reference.py's `_blob_contours`);
 - ``motion``: the motion view, its contrast and its smoothed view, `motion.motion_views`
   (`motion_kernels.reduce_contrast_smooth`) against `reduce_view`, ``cv2.meanStdDev`` and
   ``cv2.GaussianBlur`` (the smoothing within a few ulp: not bit for bit);
@@ -36,7 +36,7 @@ import time
 import cv2
 import numpy as np
 
-from bench.timing import demo_daemon
+from bench.timing import demo_daemon_pairs
 
 
 def _replaced() -> dict:
@@ -46,6 +46,7 @@ def _replaced() -> dict:
     import service.detect.colour as colour
     import service.stereo.motion as motion
     from service.detect.classes import colour_mask
+    from tests.oracles import detect_reference
 
     def hsv_before(bgr, hsv, x0, y0, x1, y1):
         x0, y0 = max(0, int(x0)), max(0, int(y0))
@@ -57,7 +58,7 @@ def _replaced() -> dict:
 
     def mask_before(hsv, colour_class, window):
         x0, y0, x1, y1 = window
-        return colour._blob_contours(colour_mask(hsv[y0:y1, x0:x1], colour_class), origin=(x0, y0))
+        return detect_reference._blob_contours(colour_mask(hsv[y0:y1, x0:x1], colour_class), origin=(x0, y0))
 
     def motion_before(grey, scale):
         small = motion.reduce_view(grey, scale)
@@ -90,13 +91,7 @@ def main(argv=None) -> int:
     parser.add_argument("--gap-ms", type=float, default=30.0)
     parser.add_argument("--only", nargs="+", choices=("hsv", "mask", "motion", "near", "all"), default=None)
     args = parser.parse_args(argv)
-    daemon = demo_daemon()
-    pairs = []
-    while len(pairs) < args.pairs:
-        pair = daemon.source.read(1.0)
-        if pair is not None:
-            pairs.append(pair)
-    daemon.source.close()
+    daemon, pairs = demo_daemon_pairs(args.pairs)
     processor = daemon.processor
     table = _replaced()
     now = {name: getattr(module, attr) for name, (module, attr, _) in table.items()}

@@ -13,9 +13,9 @@ back to back therefore understate what the daemon pays; this one shows both, per
 around each call, means), as ms and as StereoBM(13) 320×240/64 calls (the warm figure, as
 `bench.bench_daemon` uses it). ``--spin``: the gap is a busy wait on the clock instead of a sleep
 (the CPU never idles: whether the cost comes from the idle vCPU's halt or from the time between
-pairs; it comes from the time, see the README). The demo daemon is set up in this process (`bench.timing.demo_daemon`);
-its sim serves the first ``--pairs`` pairs once, and each pass runs them in order after
-`ColourInputs.reset` (the same windows and full passes each time).
+pairs; it comes from the time, see the README). The demo daemon is set up in this process
+(`bench.timing.demo_daemon_pairs`); its sim serves the first ``--pairs`` pairs once, and each pass
+runs them in order after `ColourInputs.reset` (the same windows and full passes each time).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from bench.timing import demo_daemon
+from bench.timing import demo_daemon_pairs
 
 
 def _wait(gap_s: float, spin: bool) -> None:
@@ -80,13 +80,7 @@ def main() -> int:
         parser.error("--pairs must be >= 10 and --gap-ms > 0")
     from bench.bench_daemon import floor_pair
 
-    daemon = demo_daemon()
-    pairs = []
-    while len(pairs) < args.pairs:
-        pair = daemon.source.read(1.0)
-        if pair is not None:
-            pairs.append(pair)
-    daemon.source.close()
+    daemon, pairs = demo_daemon_pairs(args.pairs)
     processor = daemon.processor
     for pair in pairs[: min(60, len(pairs))]:  # warm-up: numba, buffers, the floor estimate
         processor.process(pair)

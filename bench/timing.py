@@ -178,3 +178,18 @@ def demo_daemon(*overrides: str):
     daemon = Daemon(load_config(None, sets, demo=True), announce=lambda line: None)
     daemon.setup()
     return daemon
+
+
+def demo_daemon_pairs(count: int, *overrides: str):
+    """`demo_daemon` and the first ``count`` pairs its sim source serves as the daemon reads them
+    (paced, YUYV; the source closed after): ``(daemon, pairs)``."""
+    daemon = demo_daemon(*overrides)
+    pairs = []
+    try:
+        while len(pairs) < count:
+            pair = daemon.source.read(1.0)
+            if pair is not None:
+                pairs.append(pair)
+    finally:
+        daemon.source.close()
+    return daemon, pairs

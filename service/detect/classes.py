@@ -117,48 +117,44 @@ def colour_mask(hsv: np.ndarray, colour_class: ColourClass) -> np.ndarray:
     return mask
 
 
-_PARTS: dict = {}
+_PARTS: dict = {}  # per HSV ranges (and kind of bounds): what `_range_parts` and `range_bounds` made
+
+
+def _cached(key, build):
+    """``build()``, kept in `_PARTS` under ``key`` (made every call when the key is unhashable)."""
+    try:
+        value = _PARTS.get(key)
+    except TypeError:  # unhashable (not a ColourClass's normalised tuples)
+        return build()
+    if value is None:
+        if len(_PARTS) > 256:
+            _PARTS.clear()
+        value = _PARTS[key] = build()
+    return value
 
 
 def _range_parts(ranges) -> list:
     """``inRange`` bounds (uint8 arrays) of the HSV boxes ``ranges``, a hue wrap (179 → 0) split in
     two; made once per ranges (not twice a box on every call)."""
-    key = ranges
-    try:
-        parts = _PARTS.get(key)
-    except TypeError:  # unhashable (not a ColourClass's normalised tuples): made every call
-        key = parts = None
-    if parts is None:
+
+    def build() -> list:
         parts = []
         for lo, hi in ranges:
             pairs = [(lo, hi)] if lo[0] <= hi[0] else [(lo, (179, hi[1], hi[2])), ((0, lo[1], lo[2]), hi)]
             parts += [(np.array(a, np.uint8), np.array(b, np.uint8)) for a, b in pairs]
-        if key is not None:
-            if len(_PARTS) > 256:
-                _PARTS.clear()
-            _PARTS[key] = parts
-    return parts
+        return parts
 
-
-_BOUNDS: dict = {}
+    return _cached(ranges, build)
 
 
 def range_bounds(colour_class: ColourClass) -> tuple[np.ndarray, np.ndarray]:
     """The class's `_range_parts` as two K×3 uint8 arrays (lows, highs): the compiled mask's
     (`service.detect.mask_kernels.class_mask_crop`) bounds, made once per ranges."""
-    key = colour_class.hsv_ranges
-    try:
-        bounds = _BOUNDS.get(key)
-    except TypeError:  # unhashable ranges: made every call
-        key = bounds = None
-    if bounds is None:
-        parts = _range_parts(colour_class.hsv_ranges)
-        bounds = (
-            np.array([a for a, _ in parts], np.uint8).reshape(-1, 3),
-            np.array([b for _, b in parts], np.uint8).reshape(-1, 3),
-        )
-        if key is not None:
-            if len(_BOUNDS) > 256:
-                _BOUNDS.clear()
-            _BOUNDS[key] = bounds
-    return bounds
+    ranges = colour_class.hsv_ranges
+
+    def build() -> tuple[np.ndarray, np.ndarray]:
+        parts = _range_parts(ranges)
+        lows = np.array([a for a, _ in parts], np.uint8).reshape(-1, 3)
+        return lows, np.array([b for _, b in parts], np.uint8).reshape(-1, 3)
+
+    return _cached(("bounds", ranges), build)

@@ -327,7 +327,7 @@ def detect_colour(
         raise ValueError(f"hsv must match the image ({image.shape}, uint8), got {hsv.shape} {hsv.dtype}")
     detections: list[Detection] = []
     for colour_class in classes:
-        if windows is None:  # the whole view: one window (`_blob_contours` of `colour_mask`'s contours)
+        if windows is None:  # the whole view: one window
             contours = _window_contours(hsv, colour_class, (0, 0, width, height))
         else:
             contours = [c for window in windows for c in _window_contours(hsv, colour_class, window)]
@@ -399,37 +399,22 @@ def detect_colour(
 
 
 # Margin (px) around the mask's nonzero pixels inside which the opening and closing run: both
-# reach 1 px per step, so beyond 3 px the result is zero either way (see `_blob_contours`).
+# reach 1 px per step, so beyond 3 px the result is zero either way (see `_window_contours`).
 _MORPH_PAD = 4
 
 
-def _blob_contours(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> tuple:
-    """Outer contours (image coordinates; ``mask``'s pixel (0, 0) at ``origin`` there) of ``mask``
-    (uint8, 0 or 255: `colour_mask`'s) after a 3×3 opening and closing.
+def _window_contours(hsv: np.ndarray, colour_class, window) -> tuple:
+    """Outer contours (image coordinates) of the class's blobs in ``window`` (x0, y0, x1, y1 of
+    ``hsv``; clipped to it) after a 3×3 opening and closing.
 
     One opening pixel removes salt noise from JPEG chroma; a closing joins a ball split by its
-    specular highlight (desaturated) into one blob. Both run on the bbox of the mask's nonzero
-    pixels grown by `_MORPH_PAD` only: the opening never grows the mask and the closing grows it
-    by at most 1 px before it erodes, so the pixels the crop leaves out are zero either way and
-    the contours are those of the whole-image operations (tests/unit/detect/test_detect_kernels.py checks).
-    The opening and closing are one compiled call (`mask_kernels.open_close`: OpenCV's, bit for bit).
-    """
-    bx, by, bw, bh = cv2.boundingRect(mask)
-    if bw == 0 or bh == 0:
-        return ()
-    height, width = mask.shape
-    x0, y0 = max(0, bx - _MORPH_PAD), max(0, by - _MORPH_PAD)
-    x1, y1 = min(width, bx + bw + _MORPH_PAD), min(height, by + bh + _MORPH_PAD)
-    sub = _mask_kernels.open_close(mask, x0, y0, x1, y1)  # OpenCV's MORPH_OPEN then MORPH_CLOSE, exactly
-    offset = (x0 + origin[0], y0 + origin[1])
-    contours, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=offset)
-    return contours
-
-
-def _window_contours(hsv: np.ndarray, colour_class, window) -> tuple:
-    """`_blob_contours` of the class's `colour_mask` in ``window`` (x0, y0, x1, y1 of ``hsv``, image
-    coordinates), the mask, its bounding box and the opening and closing in one compiled call
-    (`mask_kernels.class_mask_crop`: the same crop, three calls fewer a window)."""
+    specular highlight (desaturated) into one blob. Both run on the bbox of the mask's set pixels
+    grown by `_MORPH_PAD` only: the opening never grows the mask and the closing grows it by at
+    most 1 px before it erodes, so the pixels the crop leaves out are zero either way and the
+    contours are those of the whole-image operations (tests/unit/detect/test_detect_kernels.py
+    checks). The mask, its bounding box and the opening and closing are one compiled call
+    (`mask_kernels.class_mask_crop`: OpenCV's ``inRange``, ``boundingRect`` and morphology, bit
+    for bit; tests/oracles/detect_reference.py keeps the three calls it replaced)."""
     height, width = hsv.shape[:2]
     x0, y0 = max(0, int(window[0])), max(0, int(window[1]))  # inside the view, as a slice would be
     x1, y1 = min(width, int(window[2])), min(height, int(window[3]))
@@ -452,7 +437,8 @@ def warm_kernels() -> list[Detection]:
     bare process with OpenCV cold too, the first call took ~0.2 s); a daemon calls this before it
     reports ready. Two overlapping discs exercise
     every kernel (the single-circle fit, the disk support, the RANSAC split, the Kåsa fit); the
-    YUYV chroma interpolation (`chroma_kernels`) and the rectangles' HSV (`hsv_kernels`) run once on tiny arrays.
+    YUYV chroma interpolation (`chroma_kernels`) runs once on a tiny array; the discs' HSV, converted
+    by `hsv_kernels` as every view is, loads that kernel.
     Returns the two discs' detections (r = 15 px, centres (30, 30) and (52, 30)).
     """
     image = np.zeros((60, 90, 3), np.uint8)
@@ -460,8 +446,6 @@ def warm_kernels() -> list[Detection]:
         cv2.circle(image, (cx, 30), 15, ORANGE_BGR, thickness=-1)
     fit_circle(np.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0], [0.7, 0.7]]))
     chroma_kernels.yuyv_to_bgr_interpolated(np.zeros((2, 4, 2), np.uint8), 0, 0, 4, 2, np.empty((2, 4, 3), np.uint8))
-    pixel = np.zeros((1, 1, 3), np.uint8)  # the windows' and strips' HSV (`hsv_kernels`)
-    hsv_kernels.bgr_to_hsv_rect(pixel, pixel.copy(), 0, 0, 1, 1)
     return detect_colour(image, DEFAULT_CLASSES, refine=True)
 
 

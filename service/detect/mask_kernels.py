@@ -121,8 +121,8 @@ def class_mask_crop(hsv, lows, highs, x0, y0, x1, y1, pad):
     Returns ``(crop, cx, cy)``: the opened and closed crop (uint8 0/255) and its top-left corner
     in window coordinates; a 0×0 crop when no pixel is set. The same crop as `open_close` of
     `colour_mask`'s window mask over ``cv2.boundingRect`` grown by ``pad`` (what
-    `service.detect.colour._blob_contours` does with three calls, ``cv2.inRange``'s alone ~50 µs on
-    a cold cache).
+    tests/oracles/detect_reference.py's `_blob_contours` does with three calls, ``cv2.inRange``'s
+    alone ~50 µs on a cold cache).
     """
     if x0 < 0 or y0 < 0 or x1 > hsv.shape[1] or y1 > hsv.shape[0]:
         raise ValueError("class_mask_crop: the window must lie inside the view")

@@ -15,7 +15,9 @@ import numpy as np
 
 from service.core.model import Detection
 from service.detect.classes import DEFAULT_CLASSES, colour_mask
+from service.detect.colour import _MORPH_PAD as MORPH_PAD
 from service.detect.colour import REFINE_MAX_RADIUS_PX, _as_bgr, refine_circle
+from service.detect.mask_kernels import open_close
 
 _KERNEL3 = np.ones((3, 3), np.uint8)
 
@@ -302,3 +304,28 @@ def detect_colour(
         found.sort(key=lambda item: -item[0])
         detections.extend(det for _, det in found[: colour_class.max_count])
     return detections
+
+
+def _blob_contours(mask: np.ndarray, origin: tuple[int, int] = (0, 0)) -> tuple:
+    """Outer contours (image coordinates; ``mask``'s pixel (0, 0) at ``origin`` there) of ``mask``
+    (uint8, 0 or 255: `colour_mask`'s) after a 3×3 opening and closing.
+
+    One opening pixel removes salt noise from JPEG chroma; a closing joins a ball split by its
+    specular highlight (desaturated) into one blob. Both run on the bbox of the mask's nonzero
+    pixels grown by `MORPH_PAD` only: the opening never grows the mask and the closing grows it
+    by at most 1 px before it erodes, so the pixels the crop leaves out are zero either way and
+    the contours are those of the whole-image operations (tests/unit/detect/test_detect_kernels.py checks).
+    The opening and closing are one compiled call (`mask_kernels.open_close`: OpenCV's, bit for bit).
+    `service.detect.colour._window_contours` as it was before `mask_kernels.class_mask_crop`
+    (with `colour_mask` of the window), copied from colour.py at 6f7e449.
+    """
+    bx, by, bw, bh = cv2.boundingRect(mask)
+    if bw == 0 or bh == 0:
+        return ()
+    height, width = mask.shape
+    x0, y0 = max(0, bx - MORPH_PAD), max(0, by - MORPH_PAD)
+    x1, y1 = min(width, bx + bw + MORPH_PAD), min(height, by + bh + MORPH_PAD)
+    sub = open_close(mask, x0, y0, x1, y1)  # OpenCV's MORPH_OPEN then MORPH_CLOSE, exactly
+    offset = (x0 + origin[0], y0 + origin[1])
+    contours, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=offset)
+    return contours

@@ -133,7 +133,7 @@ def _blobs(image: np.ndarray, klass=scenes.BALL_CLASS):
     """The candidate blobs detect_colour examines: (contour, bool blob, x, y)."""
     hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
     out = []
-    for contour in detect._blob_contours(colour_mask(hsv, klass)):
+    for contour in detect._window_contours(hsv, klass, (0, 0, hsv.shape[1], hsv.shape[0])):
         if cv2.contourArea(contour) + 0.5 * len(contour) < klass.min_area_px:
             continue
         x, y, w, h = cv2.boundingRect(contour)
@@ -161,7 +161,12 @@ def test_scenes_cover_the_hard_cases(scenes_all):
     assert n_border >= 8 and n_split >= 12 and n_holes >= 10, (n_border, n_split, n_holes)
 
 
-def test_blob_contours_equal_whole_image_morphology(scenes_all):
+def _hsv_of(mask: np.ndarray) -> np.ndarray:
+    """An HSV view whose ball-class mask is ``mask``: orange (H 14, S 230, V 230) where set, grey elsewhere."""
+    return np.where(mask[..., None] > 0, np.uint8([14, 230, 230]), np.uint8([0, 0, 120])).astype(np.uint8)
+
+
+def test_window_contours_equal_whole_image_morphology(scenes_all):
     rng = np.random.default_rng(5)
     masks = [colour_mask(cv2.cvtColor(image, cv2.COLOR_BGR2HSV), scenes.BALL_CLASS) for image, _ in scenes_all]
     # and salt-and-pepper masks touching every border, and empty / full ones
@@ -171,7 +176,9 @@ def test_blob_contours_equal_whole_image_morphology(scenes_all):
     for mask in masks:
         whole = cv2.morphologyEx(cv2.morphologyEx(mask, cv2.MORPH_OPEN, ref._KERNEL3), cv2.MORPH_CLOSE, ref._KERNEL3)
         expected, _ = cv2.findContours(whole, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        got = detect._blob_contours(mask)
+        hsv = _hsv_of(mask)
+        assert np.array_equal(colour_mask(hsv, scenes.BALL_CLASS), mask)
+        got = detect._window_contours(hsv, scenes.BALL_CLASS, (0, 0, WIDTH, HEIGHT))
         assert len(got) == len(expected)
         for a, b in zip(got, expected):
             np.testing.assert_array_equal(a, b)
@@ -309,14 +316,15 @@ def test_seeded_rng_draws_as_default_rng():
 
 
 def test_window_contours_equal_the_masks_contours(scenes_all):
-    """`colour._window_contours` gives `_blob_contours(colour_mask(window))`'s contours, point for
-    point, on the rendered ball scenes in windows of every kind (whole, around, cut, empty)."""
+    """`colour._window_contours` gives the contours of the three calls it replaced (the oracle's
+    `_blob_contours` of `colour_mask` of the window), point for point, on the rendered ball scenes
+    in windows of every kind (whole, around, cut, empty)."""
     for image, _ in scenes_all:
         hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
         h, w = hsv.shape[:2]
         for window in ((0, 0, w, h), (w // 4, h // 4, 3 * w // 4, 3 * h // 4), (0, 0, w // 2, h), (w - 3, 0, w, 4)):
             x0, y0, x1, y1 = window
-            expected = detect._blob_contours(colour_mask(hsv[y0:y1, x0:x1], scenes.BALL_CLASS), origin=(x0, y0))
+            expected = ref._blob_contours(colour_mask(hsv[y0:y1, x0:x1], scenes.BALL_CLASS), origin=(x0, y0))
             got = detect._window_contours(hsv, scenes.BALL_CLASS, window)
             assert len(got) == len(expected)
             for a, b in zip(got, expected):

@@ -54,8 +54,9 @@ def test_open_close_equals_opencv_on_discs_and_edges():
 
 
 def _window_reference(hsv, colour_class, window, pad):
-    """What `_blob_contours(colour_mask(window))` computes before findContours: the opened and
-    closed crop over the mask's bounding box grown by ``pad``, and its corner in the window."""
+    """What tests/oracles/detect_reference.py's `_blob_contours(colour_mask(window))` computes before
+    findContours: the opened and closed crop over the mask's bounding box grown by ``pad``, and its
+    corner in the window."""
     x0, y0, x1, y1 = window
     mask = colour_mask(hsv[y0:y1, x0:x1], colour_class)
     bx, by, bw, bh = cv2.boundingRect(mask)
