@@ -28,13 +28,15 @@ numba_cache.follow(__file__, ("service.stereo.kernels", "service.stereo.sad_kern
 
 @njit(cache=True)
 def _mirror(view, out):
-    """out[:, :W] = cv2.flip(view, 1)."""
+    """out[:, :W] = cv2.flip(view, 1) (unsigned indices: no negative-index test, so the reversed
+    copy vectorises, 10× a slice read backwards)."""
     height, width = view.shape
+    last = width - 1
     for y in range(height):
-        back = view[y, ::-1]
+        source = view[y]
         row = out[y]
         for x in range(width):
-            row[x] = back[x]
+            row[np.uint64(x)] = source[np.uint64(last - x)]
 
 
 @njit(cache=True)

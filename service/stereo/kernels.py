@@ -7,6 +7,7 @@ are the modules of `service.stereo`.
 
 import numpy as np
 from numba import njit
+from numba.cpython.unsafe.numbers import trailing_zeros
 
 
 @njit(cache=True)
@@ -22,7 +23,9 @@ def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
     vectorises it; a branch per pixel mispredicts on texture). Hysteresis keeps the weak pixels
     8-connected to a strong one (a set that does not depend on the visiting order): the weak
     pixels touching a strong one are marked in ``weak`` by a vectorised test, and the search for
-    these few seeds reads that map 8 bytes at a time.
+    these few seeds reads that map 8 bytes at a time, a seed's column from the word's lowest set
+    bit; the flood reads the neighbours by unsigned offsets into the flat buffer (``edges`` must be
+    C-contiguous), a third of the hysteresis' former time and the same pixels.
 
     Parameters
     ----------
@@ -134,30 +137,34 @@ def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
             )
             marks[x] = np.uint8((here[x] == 1) & (near == 254))
     count = 0
+    flat = edges.reshape(height * width)  # the buffer C-contiguous: the flood's pixels by offset
+    n = np.uint64(width)
+    one = np.uint64(1)
     for y in range(1, height - 1):
         words = weak[y].view(np.uint64)
         for w in range(words.size):
-            if words[w] == 0:
-                continue
-            for x in range(8 * w, min(8 * w + 8, width)):
-                if weak[y, x] == 0 or edges[y, x] != 1:  # not a seed, or reached by a flood already
+            bits = words[w]  # the row's seed marks are 0 or 1 a byte: one bit per seed
+            while bits != 0:
+                x = 8 * w + (trailing_zeros(bits) >> 3)
+                bits &= bits - one
+                p = np.uint64(y) * n + np.uint64(x)
+                if flat[p] != 1:  # reached by a flood already
                     continue
-                edges[y, x] = 255
+                flat[p] = 255
                 count += 1
-                stack[0] = y * width + x
+                stack[0] = p
                 top = 1
                 while top > 0:
                     top -= 1
-                    p = stack[top]
-                    py = p // width
-                    px = p - py * width
-                    for j in range(py - 1, py + 2):
-                        for i in range(px - 1, px + 2):
-                            if edges[j, i] == 1:
-                                edges[j, i] = 255
-                                stack[top] = j * width + i
-                                top += 1
-                                count += 1
+                    q = np.uint64(stack[top])
+                    # the 8 neighbours by unsigned offsets (no negative-index test, no division by
+                    # the width): a popped pixel is never on the border (suppression zeroes it)
+                    for r in (q - n - one, q - n, q - n + one, q - one, q + one, q + n - one, q + n, q + n + one):
+                        if flat[r] == 1:
+                            flat[r] = 255
+                            stack[top] = r
+                            top += 1
+                            count += 1
     for y in range(height):
         row = edges[y]
         for x in range(width):

@@ -216,7 +216,7 @@ def reference_canny(dx: np.ndarray, dy: np.ndarray, t_high: float, min_gradient:
     return np.where(edges, 255, 0).astype(np.uint8)
 
 
-@pytest.mark.parametrize("shape", [(3, 3), (5, 7), (17, 9), (60, 83), (240, 320)])
+@pytest.mark.parametrize("shape", [(3, 3), (5, 7), (17, 9), (60, 83), (31, 329), (240, 320)])
 def test_canny_kernel_equals_its_plain_reference(shape, tsukuba):
     """The kernel's one-pass Sobel equals cv2.Sobel (CV_16S, reflected border) bit for bit, and its
     vectorised suppression and 8-byte seed search give exactly the plain reference's edges."""
