@@ -24,8 +24,9 @@ def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
     8-connected to a strong one (a set that does not depend on the visiting order): the weak
     pixels touching a strong one are marked in ``weak`` by a vectorised test, and the search for
     these few seeds reads that map 8 bytes at a time, a seed's column from the word's lowest set
-    bit; the flood reads the neighbours by unsigned offsets into the flat buffer (``edges`` must be
-    C-contiguous), a third of the hysteresis' former time and the same pixels.
+    bit, all of them on the flood's stack first; the flood reads the neighbours by unsigned offsets
+    into the flat buffer (``edges`` must be C-contiguous): half the hysteresis' former time, the
+    same pixels (the kept set does not depend on the order).
 
     Parameters
     ----------
@@ -140,7 +141,8 @@ def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
     flat = edges.reshape(height * width)  # the buffer C-contiguous: the flood's pixels by offset
     n = np.uint64(width)
     one = np.uint64(1)
-    for y in range(1, height - 1):
+    top = 0
+    for y in range(1, height - 1):  # every seed kept and on the stack first: one flood from all
         words = weak[y].view(np.uint64)
         for w in range(words.size):
             bits = words[w]  # the row's seed marks are 0 or 1 a byte: one bit per seed
@@ -148,23 +150,21 @@ def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
                 x = 8 * w + (trailing_zeros(bits) >> 3)
                 bits &= bits - one
                 p = np.uint64(y) * n + np.uint64(x)
-                if flat[p] != 1:  # reached by a flood already
-                    continue
-                flat[p] = 255
+                flat[p] = 255  # a seed is weak (its mark says so) and not yet reached
+                stack[top] = p
+                top += 1
                 count += 1
-                stack[0] = p
-                top = 1
-                while top > 0:
-                    top -= 1
-                    q = np.uint64(stack[top])
-                    # the 8 neighbours by unsigned offsets (no negative-index test, no division by
-                    # the width): a popped pixel is never on the border (suppression zeroes it)
-                    for r in (q - n - one, q - n, q - n + one, q - one, q + one, q + n - one, q + n, q + n + one):
-                        if flat[r] == 1:
-                            flat[r] = 255
-                            stack[top] = r
-                            top += 1
-                            count += 1
+    while top > 0:
+        top -= 1
+        q = np.uint64(stack[top])
+        # the 8 neighbours by unsigned offsets (no negative-index test, no division by the width):
+        # a weak pixel is never on the border (the suppression zeroes it)
+        for r in (q - n - one, q - n, q - n + one, q - one, q + one, q + n - one, q + n, q + n + one):
+            if flat[r] == 1:
+                flat[r] = 255
+                stack[top] = r
+                top += 1
+                count += 1
     for y in range(height):
         row = edges[y]
         for x in range(width):
