@@ -183,8 +183,11 @@ def test_canny_matches_opencv_canny(texture):
     assert (canny_edges(texture, t_high=0.2) > 0).sum() < (edges > 0).sum()
 
 
-def reference_canny(dx: np.ndarray, dy: np.ndarray, t_high: float, min_gradient: float) -> np.ndarray:
-    """The kernel's Canny written plainly (numpy suppression, a Python flood): the oracle."""
+def reference_canny(
+    dx: np.ndarray, dy: np.ndarray, t_high: float, min_gradient: float, *, hysteresis: bool = True
+) -> np.ndarray:
+    """The kernel's Canny written plainly (numpy suppression, a Python flood): the oracle
+    (``hysteresis`` False: the strong pixels only)."""
     gx, gy = dx.astype(np.int64), dy.astype(np.int64)
     m = gx * gx + gy * gy
     high_sq = max(t_high * t_high * m.max(), min_gradient * min_gradient)
@@ -205,7 +208,7 @@ def reference_canny(dx: np.ndarray, dy: np.ndarray, t_high: float, min_gradient:
     strong[1:-1, 1:-1] = keep & (c > high)
     weak[1:-1, 1:-1] = keep & (c > low) & (c <= high)
     edges = strong.copy()
-    frontier = list(zip(*np.nonzero(strong)))
+    frontier = list(zip(*np.nonzero(strong))) if hysteresis else []
     while frontier:
         y, x = frontier.pop()
         for j in range(y - 1, y + 2):
@@ -219,7 +222,8 @@ def reference_canny(dx: np.ndarray, dy: np.ndarray, t_high: float, min_gradient:
 @pytest.mark.parametrize("shape", [(3, 3), (5, 7), (17, 9), (60, 83), (31, 329), (240, 320)])
 def test_canny_kernel_equals_its_plain_reference(shape, tsukuba):
     """The kernel's one-pass Sobel equals cv2.Sobel (CV_16S, reflected border) bit for bit, and its
-    vectorised suppression and 8-byte seed search give exactly the plain reference's edges."""
+    vectorised suppression, 8-byte seed search and flood give exactly the plain reference's edges
+    and count of weak pixels kept."""
     from service.stereo.kernels import _canny_core
 
     rng = np.random.default_rng(shape[0] * 1000 + shape[1])
@@ -233,10 +237,13 @@ def test_canny_kernel_equals_its_plain_reference(shape, tsukuba):
     stack = np.empty(shape[0] * shape[1], np.int32)
     edges = np.empty(shape, np.uint8)
     for t_high, min_gradient in ((0.02, 12.0), (0.3, 0.0)):
-        _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges)
+        count = _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges)
         assert np.array_equal(dx, cv2.Sobel(blurred, cv2.CV_16S, 1, 0))
         assert np.array_equal(dy, cv2.Sobel(blurred, cv2.CV_16S, 0, 1))
-        assert np.array_equal(edges, reference_canny(dx, dy, t_high, min_gradient))
+        expected = reference_canny(dx, dy, t_high, min_gradient)
+        assert np.array_equal(edges, expected)
+        strong = reference_canny(dx, dy, t_high, min_gradient, hysteresis=False)
+        assert count == int((expected > 0).sum() - (strong > 0).sum())  # the weak pixels kept
 
 
 def test_fast_path_gives_the_map_and_the_measured_grid_of_the_full_run(tsukuba):
