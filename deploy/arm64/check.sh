@@ -135,6 +135,11 @@ print(platform.machine(), ", ".join(f"{d} {v(d)}" for d in ("numpy", "numba", "o
     fail "the installed packages do not import in the arm64 root"
 
 # -- 3. unit tests (in the background: the longest step), evaluate, the demo ------------------
+# The matcher's kernels compiled into numba's cache first, alone: after a change to them the
+# steps below would each compile them at once, emulated, and the CLI tests' 120 s run out.
+step "the matcher's kernels into numba's cache (after a change to them: minutes emulated, else seconds)"
+watch_run "$LOG_DIR/warm.log" guest sh -c "cd $GUEST_DIR && .venv/bin/python -c 'from service.stereo.matcher import warm_up; warm_up()'" ||
+    { tail -20 "$LOG_DIR/warm.log"; fail "compiling the matcher's kernels failed in the arm64 root; see $LOG_DIR/warm.log"; }
 TESTS="tests/unit/stereo tests/unit/wire tests/unit/firmware_link tests/unit/core/test_memory.py tests/unit/detect/test_fused_kernels.py tests/unit/detect/test_hsv_kernels.py tests/unit/detect/test_mask_kernels.py tests/unit/fusion/test_sector_scan_spans.py tests/unit/daemon/test_obstacle_chain.py"
 # The C reference's tests are left out: under proot 5.1 + qemu-user gcc cannot start its own
 # passes (vfork + exec of cc1 fails with ENOENT), so nothing compiles in the root.

@@ -10,6 +10,15 @@ from numba import njit
 from numba.cpython.unsafe.numbers import trailing_zeros
 
 
+@njit(cache=True, inline="always")
+def _squared_magnitude(gxr, gyr, out):
+    """out = gx² + gy² of one row of derivatives (int32: twice numba's int64 lanes)."""
+    for x in range(gxr.size):
+        gx = np.int32(gxr[x])
+        gy = np.int32(gyr[x])
+        out[x] = np.int32(gx * gx + gy * gy)
+
+
 @njit(cache=True)
 def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
     """Canny of a smoothed image: 3×3 Sobel, L2 magnitude, non-maximum suppression, hysteresis.
@@ -39,7 +48,9 @@ def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
     dx, dy : numpy.ndarray
         int16 H×W workspaces (the Sobel derivatives).
     mag : numpy.ndarray
-        int32 H×W workspace (squared magnitudes).
+        int32 workspace of ≥ 3 rows of W: a ring of squared magnitudes, rows y - 1 .. y + 1 for
+        the suppression of row y (the first pass keeps only their largest: a full-size array
+        is 307 kB more to write, read and keep resident at 320×240).
     weak : numpy.ndarray
         uint8 H×W8 workspace, W8 ≥ W a multiple of 8, columns W.. zero.
     stack : numpy.ndarray
@@ -70,7 +81,6 @@ def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
         diff[width + 1] = diff[width - 1]
         gxr = dx[y]
         gyr = dy[y]
-        mr = mag[y]
         for x in range(width):
             gxr[x] = smooth[x + 2] - smooth[x]
         for x in range(width):
@@ -78,9 +88,7 @@ def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
         for x in range(width):  # loops of their own: more stores in one would stop its vectorisation
             gx = np.int32(gxr[x])
             gy = np.int32(gyr[x])
-            g = np.int32(gx * gx + gy * gy)  # int32, not numba's int64: twice the SIMD lanes
-            mr[x] = g
-            peak = max(peak, g)
+            peak = max(peak, np.int32(gx * gx + gy * gy))  # int32, not numba's int64: twice the SIMD lanes
     for y in (0, height - 1):  # the suppression writes rows and columns 1 .. n-2
         edges[y, :] = 0
         weak[y, :] = 0
@@ -99,10 +107,13 @@ def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
     high = np.int32(min(high_sq, 2.0e9))
     low = np.int32(min(0.16 * high_sq, 2.0e9))  # (0.4·T_high)²
     tg22 = np.int32(13573)  # tan(22.5°)·2^15, as OpenCV
+    _squared_magnitude(dx[0], dy[0], mag[0])
+    _squared_magnitude(dx[1], dy[1], mag[1])
     for y in range(1, height - 1):
-        above = mag[y - 1]
-        here = mag[y]
-        below = mag[y + 1]
+        below = mag[(y + 1) % 3]
+        _squared_magnitude(dx[y + 1], dy[y + 1], below)
+        above = mag[(y - 1) % 3]
+        here = mag[y % 3]
         gxr = dx[y]
         gyr = dy[y]
         out = edges[y]

@@ -36,7 +36,7 @@ class _CannyWorkspace(threading.local):
             self.rows = np.empty(shape, np.uint16)  # the 5x5 Gaussian's row pass (`_gauss5_sigma1`)
             self.dx = np.empty(shape, np.int16)
             self.dy = np.empty(shape, np.int16)
-            self.mag = np.empty(shape, np.int32)
+            self.mag = np.empty((3, shape[1]), np.int32)  # `_canny_core`'s ring of magnitudes
             self.weak = np.zeros((shape[0], -(-shape[1] // 8) * 8), np.uint8)  # columns past W stay 0
             self.stack = np.empty(shape[0] * shape[1], np.int32)
             self.edges = np.empty(shape, np.uint8)

@@ -385,31 +385,16 @@ def _cbma_blocks(
             if nd == ndisp and far > ndisp:
                 if ambiguous or at_end or best_cost > beyond_ratio * mean:  # not clearly a match: look past the range
                     # every other row of the window: rows cy-half, cy-half+2, … (half + 1 of 2·half + 1),
-                    # every 8th first, then every 4th: their sums bound the look's from below, which
-                    # often decides it (costs are sums of non-negative terms: fewer rows, a lower
-                    # bound; a decision the every-8th bound takes is the one the every-4th would take)
+                    # every 4th first: their sums bound the look's from below, which often decides it
                     scale = (2.0 * half + 1.0) / (half + 1.0)  # to the full window's scale
                     if narrow:
-                        _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost, 8)
+                        _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost, 4)
                     else:
-                        _block_costs(left, right_rev, cx, cy, half, ndisp, far, cost, 8)
+                        _block_costs(left, right_rev, cx, cy, half, ndisp, far, cost, 4)
                     bound = cost[ndisp]
                     for d in range(ndisp + 1, far):
                         bound = min(bound, cost[d])
                     bound = bound * scale
-                    if bound >= best_cost or ((ambiguous or at_end) and bound > clear_ratio * mean):
-                        if ambiguous or at_end:  # either way below: unknown
-                            continue
-                        bound = best_cost  # nothing past the range beats the match in it: kept
-                    else:
-                        if narrow:
-                            _block_costs_narrow(left, right_rev, cx, cy, half, ndisp, far, cost, 8, 4, False)
-                        else:
-                            _block_costs(left, right_rev, cx, cy, half, ndisp, far, cost, 8, 4, False)
-                        bound = cost[ndisp]
-                        for d in range(ndisp + 1, far):
-                            bound = min(bound, cost[d])
-                        bound = bound * scale
                     if bound >= best_cost:  # nothing past the range beats the match in it
                         if ambiguous or at_end:
                             continue

@@ -220,7 +220,8 @@ def reference_canny(
 
 
 @pytest.mark.parametrize("shape", [(3, 3), (5, 7), (17, 9), (60, 83), (31, 329), (240, 320)])
-def test_canny_kernel_equals_its_plain_reference(shape, tsukuba):
+@pytest.mark.parametrize("ring", [True, False], ids=["magnitude-ring", "full-magnitude"])
+def test_canny_kernel_equals_its_plain_reference(shape, ring, tsukuba):
     """The kernel's one-pass Sobel equals cv2.Sobel (CV_16S, reflected border) bit for bit, and its
     vectorised suppression, 8-byte seed search and flood give exactly the plain reference's edges
     and count of weak pixels kept."""
@@ -232,7 +233,7 @@ def test_canny_kernel_equals_its_plain_reference(shape, tsukuba):
     else:
         blurred = cv2.GaussianBlur(rng.integers(0, 256, shape, dtype=np.uint8), (3, 3), 0)
     dx, dy = np.empty(shape, np.int16), np.empty(shape, np.int16)
-    mag = np.empty(shape, np.int32)
+    mag = np.empty((3, shape[1]) if ring else shape, np.int32)  # the workspace's 3-row ring, or a whole image
     weak = np.zeros((shape[0], -(-shape[1] // 8) * 8), np.uint8)
     stack = np.empty(shape[0] * shape[1], np.int32)
     edges = np.empty(shape, np.uint8)
