@@ -24,8 +24,9 @@ def _canny_core(blurred, t_high, min_gradient, dx, dy, mag, weak, stack, edges):
     """Canny of a smoothed image: 3×3 Sobel, L2 magnitude, non-maximum suppression, hysteresis.
 
     The Sobel derivatives are cv2.Sobel's (CV_16S, border reflected as BORDER_REFLECT_101), computed
-    with the magnitude in one pass: per row, the vertical 1-2-1 sums and differences go to buffers
-    with a reflected column at each end, then the x-differences of those (loops that vectorise).
+    in one pass with the largest magnitude: per row, the vertical 1-2-1 sums and differences go to
+    buffers with a reflected column at each end, then the x-differences of those (loops that
+    vectorise); the suppression computes each row's magnitudes again into a ring of three.
     Thresholds are fractions of the largest magnitude (T_low = 0.4·T_high), compared squared;
     T_high is at least ``min_gradient`` (Sobel units), so sensor noise in a flat region is no edge.
     The suppression computes all four directions and selects one without branching (LLVM
