@@ -10,7 +10,9 @@ page, so also one TLB entry each) of an 8 MB buffer is read after a gap of 0.1�
 slept (``time.sleep``: the vCPU may halt) or busy-waited (the core never idles, nothing else of
 ours runs), and the same read back to back; then a 1 MB streaming update (prefetchers help). The
 same on a buffer advised ``MADV_HUGEPAGE`` (2 MB pages: if the cost were the page walk, it would
-fall there). Medians of ``--repeats`` reads, ns per line.
+fall there). Medians of ``--repeats`` reads, ns per line. Last, what the first call of a few
+trivial things costs after 30 ms of sleep against back to back: a Python function, a numba kernel
+that reads one element, ``np.zeros(10)``.
 
 Reading it: where the per-line cost after a gap approaches the memory latency (≈ 100–250 ns) and
 does so whether the gap is slept or spun, whatever else shares the core and its caches evicted
@@ -112,7 +114,34 @@ def main() -> int:
                 per_mb = _median_ns(update, gap_ms / 1e3, spin, args.repeats) / 1e3
                 row.append(f"{per_line:7.1f} ns {per_mb:7.1f} µs")
             print(f"  after {gap_ms:5.1f} ms  slept {row[0]}   spun {row[1]}")
+    _first_calls(args.repeats)
     return 0
+
+
+def _first_calls(repeats: int) -> None:
+    """The first call of a few trivial things after 30 ms of sleep, and back to back (µs, medians)."""
+    from numba import njit
+
+    @njit(cache=False)
+    def first_element(a):
+        return a[0] + 1
+
+    one = np.zeros(4, np.int64)
+    first_element(one)
+
+    def python_call(x):
+        return x + 1
+
+    calls = {
+        "a Python function": lambda: python_call(1),
+        "a numba kernel reading one element": lambda: first_element(one),
+        "np.zeros(10)": lambda: np.zeros(10),
+    }
+    print("first call after 30 ms of sleep / back to back, µs (median)")
+    for name, call in calls.items():
+        after = _median_ns(call, 0.03, False, repeats) / 1e3
+        back = _median_ns(call, 0.0, False, repeats) / 1e3
+        print(f"  {name:36s} {after:7.1f} / {back:5.2f}")
 
 
 if __name__ == "__main__":
