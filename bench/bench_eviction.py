@@ -30,6 +30,8 @@ import time
 
 import numpy as np
 
+from bench.timing import wait_gap
+
 MADV_HUGEPAGE = 14
 HUGE = 2 << 20
 
@@ -62,20 +64,11 @@ def _anon_huge_kb() -> int:
     return 0
 
 
-def _wait(gap_s: float, spin: bool) -> None:
-    if not spin:
-        time.sleep(gap_s)
-        return
-    end = time.perf_counter() + gap_s
-    while time.perf_counter() < end:
-        pass
-
-
 def _median_ns(work, gap_s: float, spin: bool, repeats: int) -> float:
     times = []
     for _ in range(repeats):
         if gap_s:
-            _wait(gap_s, spin)
+            wait_gap(gap_s, spin)
         t = time.perf_counter_ns()
         work()
         times.append(time.perf_counter_ns() - t)

@@ -26,17 +26,7 @@ import time
 
 import numpy as np
 
-from bench.timing import demo_daemon_pairs
-
-
-def _wait(gap_s: float, spin: bool) -> None:
-    """``gap_s`` of sleep, or of a busy wait on the clock (``spin``)."""
-    if not spin:
-        time.sleep(gap_s)
-        return
-    end = time.perf_counter() + gap_s
-    while time.perf_counter() < end:
-        pass
+from bench.timing import demo_daemon_pairs, wait_gap
 
 
 def _stereobm(pair, gap_s: float, n: int, spin: bool = False) -> float:
@@ -49,7 +39,7 @@ def _stereobm(pair, gap_s: float, n: int, spin: bool = False) -> float:
     total = 0.0
     for _ in range(n):
         if gap_s:
-            _wait(gap_s, spin)
+            wait_gap(gap_s, spin)
         t = time.thread_time()
         bm.compute(*pair)
         total += time.thread_time() - t
@@ -61,7 +51,7 @@ def _pass(processor, pairs, gap_s: float, spin: bool = False) -> tuple[float, di
     cpu, stages = [], []
     for pair in pairs:
         if gap_s:
-            _wait(gap_s, spin)
+            wait_gap(gap_s, spin)
         t = time.thread_time()
         result = processor.process(pair)
         cpu.append(time.thread_time() - t)

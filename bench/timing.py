@@ -28,6 +28,17 @@ import time
 from service.core.model import StereoPair
 
 
+def wait_gap(gap_s: float, spin: bool = False) -> None:
+    """``gap_s`` of sleep, or of a busy wait on the clock (``spin``: the CPU never idles), as a
+    daemon waits between two pairs."""
+    if not spin:
+        time.sleep(gap_s)
+        return
+    end = time.perf_counter() + gap_s
+    while time.perf_counter() < end:
+        pass
+
+
 def _check_public(name: str) -> None:
     if name.startswith("_"):
         raise ValueError(f"{name}: a private name; time the public call that reaches it")
