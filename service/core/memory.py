@@ -114,15 +114,16 @@ def parse_smaps(text: str) -> list[Mapping]:
 def candidate_mappings(mappings: list[Mapping], name: str) -> list[Mapping]:
     """The mappings of files whose path contains ``name`` that may hold droppable pages.
 
-    Private, never-writable file mappings that the kernel reports with no dirty and no anonymous
-    (copied-on-write) page. What the kernel reports is not trusted further: an emulator (qemu-user
-    reports ``Private_Dirty: 0`` for every mapping) or a sandbox may say so of relocated read-only
-    data (RELRO) too, so every page is compared with the file before it is dropped
-    (`pages_to_drop`).
+    Private, never-writable file mappings that the kernel reports with no anonymous
+    (copied-on-write) page. Dirty pages without anonymous ones are the page cache's, dirty because
+    the file itself was just written (pip installing it, not yet on disk): they are the file's
+    bytes as a read returns them, so they count too (excluding them kept numba's LLVM, ≈ 110 MB,
+    resident in a daemon restarted within half a minute of an upgrade). What the kernel reports is
+    not trusted further: an emulator (qemu-user reports ``Private_Dirty: 0`` and no anonymous page
+    for every mapping) or a sandbox may say so of relocated read-only data (RELRO) too, so every
+    page is compared with the file before it is dropped (`pages_to_drop`).
     """
-    return [
-        m for m in mappings if name in m.path and m.droppable_kind and not m.private_dirty_kb and not m.anonymous_kb
-    ]
+    return [m for m in mappings if name in m.path and m.droppable_kind and not m.anonymous_kb]
 
 
 def pages_to_drop(

@@ -351,3 +351,46 @@ def test_dropping_every_librarys_idle_pages_keeps_opencv_numba_and_zenoh_working
     assert freed_mb >= 10, f"only {freed_mb} MB of library pages dropped"  # ~45 MB measured (x86_64)
     assert file1 < file0 - 10 * 1024
     assert file_end < file0, "the pages the work reads came back, not all of them"
+
+
+def _mapping_rss_kb(path: str) -> int:
+    """Resident kB of this process's mappings of ``path`` (``/proc/self/smaps``)."""
+    total, inside = 0, False
+    with open("/proc/self/smaps") as smaps:
+        for line in smaps:
+            if line[:1] in "0123456789abcdef" and "-" in line.split(" ", 1)[0]:
+                inside = line.rstrip("\n").endswith(" " + path)
+            elif inside and line.startswith("Rss:"):
+                total += int(line.split()[1])
+    return total
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="madvise and /proc/self/smaps: Linux only")
+def test_a_library_file_just_written_is_dropped_and_reads_back_the_same(tmp_path):
+    """A library pip has just written: its page-cache pages are dirty (``Private_Dirty``, no
+    anonymous page) until the kernel writes them back, yet they are the file's bytes: dropped like
+    any other (before, a daemon restarted right after an upgrade kept numba's LLVM resident), and
+    read back unchanged."""
+    import mmap
+
+    from service.core.memory import drop_library_text
+
+    lib = tmp_path / "libranging-just-written.so"
+    data = np.random.default_rng(3).integers(0, 256, 64 * mmap.PAGESIZE, dtype=np.uint8).tobytes()
+    lib.write_bytes(data)
+    with open(lib, "rb") as f:
+        view = mmap.mmap(f.fileno(), len(data), flags=mmap.MAP_PRIVATE, prot=mmap.PROT_READ)
+    try:
+        assert view[:] == data  # every page read: resident
+        (mapping,) = [m for m in parse_smaps(Path("/proc/self/smaps").read_text()) if m.path == str(lib)]
+        assert not mapping.anonymous_kb
+        emulated = _emulated()  # qemu-user reports no dirty page and its own resident figures
+        if not emulated and not mapping.private_dirty_kb:
+            pytest.skip("the kernel wrote the file back before the check (its pages are clean)")
+        assert candidate_mappings([mapping], "libranging-just-written") == [mapping]
+        assert emulated or _mapping_rss_kb(str(lib)) >= 64 * mmap.PAGESIZE // 1024
+        drop_library_text("libranging-just-written")
+        assert emulated or _mapping_rss_kb(str(lib)) == 0
+        assert view[:] == data  # read in again from the page cache: the same bytes
+    finally:
+        view.close()
