@@ -44,6 +44,8 @@ import msgpack
 import numpy as np
 import zenoh
 
+from bench.timing import interpreter
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -445,6 +447,7 @@ def main() -> int:
     )
     print("pipeline stages   " + ", ".join(f"{k} {v:.2f} ms" for k, v in cpu["stages"].items()) + " (wall, median)")
     print(f"load average      {os.getloadavg()[0]:.2f} (2-core machine shared with others: timings inflate with load)")
+    print(f"interpreter       {interpreter()} (the daemon's too)")
     return 0
 
 

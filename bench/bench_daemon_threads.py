@@ -26,7 +26,7 @@ import threading
 import time
 from pathlib import Path
 
-from bench.timing import CpuTimers
+from bench.timing import CpuTimers, interpreter
 
 SUBSCRIBER = """
 import os, sys, time, zenoh
@@ -129,6 +129,7 @@ def main() -> int:
     ms = 1e3 * (acc["loop"] - acc["process"]) / max(frames, 1)
     print(f"  main: loop - process {ms:6.3f} ms/pair ({ms / bm_ms:.3f} StereoBM)")
     print(f"StereoBM(13) 320x240/64 {bm_ms:.2f} ms (thread CPU, best of 5 batches of 10, after the window)")
+    print(f"interpreter {interpreter()}")
     sys.stdout.flush()
     sub.wait(timeout=30)
     os._exit(0)  # Zenoh's and numba's teardown is slow; everything is closed

@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from bench.timing import demo_daemon_pairs, wait_gap
+from bench.timing import demo_daemon_pairs, interpreter, wait_gap
 
 
 def _stereobm(pair, gap_s: float, n: int, spin: bool = False) -> float:
@@ -90,6 +90,7 @@ def main() -> int:
             f"  {label:<13} process {ms:.3f} ms = {ms / bm_warm:.2f} StereoBM calls   "
             f"StereoBM itself {bm:.3f} ms ({bm / bm_warm:.2f})   stages (wall ms): {parts}"
         )
+    print(f"interpreter {interpreter()}", flush=True)
     os._exit(0)  # the daemon's serial and Zenoh threads are not ours to join here
 
 

@@ -28,6 +28,23 @@ import time
 from service.core.model import StereoPair
 
 
+def interpreter() -> str:
+    """Which Python runs this process (a figure's Python parts depend on its build): the executable,
+    its version and compiler, and whether libpython is a shared library (``--enable-shared``, as
+    pyenv builds it; Debian's ``/usr/bin/python3``, built with profile-guided and link-time
+    optimisation, has it linked in). Both measured here: README, "Which Python"."""
+    import platform
+    import sys
+
+    try:
+        with open("/proc/self/maps") as maps:
+            shared = any("libpython" in line for line in maps)
+        linkage = "libpython shared" if shared else "libpython linked in"
+    except OSError:
+        linkage = "libpython linkage unknown"
+    return f"{sys.executable} (CPython {platform.python_version()}, {platform.python_compiler()}, {linkage})"
+
+
 def wait_gap(gap_s: float, spin: bool = False) -> None:
     """``gap_s`` of sleep, or of a busy wait on the clock (``spin``: the CPU never idles), as a
     daemon waits between two pairs."""
