@@ -257,9 +257,11 @@ left = rng.integers(0, 256, (240, 320), dtype=np.uint8)
 right = np.roll(left, -5, axis=1)
 before = stereo.disparity(left, right, method="cbma")
 real = open('/proc/self/smaps').read()
-relro = [m for m in candidate_mappings(parse_smaps(real), "libllvmlite") if m.private_dirty_kb]
-assert not relro
-dirty = [m for m in parse_smaps(real) if "libllvmlite" in m.path and "w" not in m.perms and m.private_dirty_kb]
+copied = [m for m in candidate_mappings(parse_smaps(real), "libllvmlite") if m.anonymous_kb]
+assert not copied  # a real kernel's view: no mapping with copied-on-write pages is a candidate
+# its relocated read-only data (RELRO): pages copied on write (a just-installed file's text may be
+# dirty too, in the page cache, and is a candidate: its bytes are the file's)
+dirty = [m for m in parse_smaps(real) if "libllvmlite" in m.path and "w" not in m.perms and m.anonymous_kb]
 any_dirty = sum(m.private_dirty_kb or 0 for m in parse_smaps(real))  # 0: smaps is an emulator's already
 emulated = re.sub(r"^(Private_Dirty|Anonymous):\s+\d+", r"\1:      0", real, flags=re.M)
 assert all(m.private_dirty_kb == 0 for m in parse_smaps(emulated))
@@ -290,7 +292,7 @@ def test_an_emulators_smaps_on_the_real_process_keeps_relro_and_llvm_keeps_worki
     )
     assert out.returncode == 0, f"exit {out.returncode}: {out.stderr[-2000:]}"
     freed_mb, n_relro, any_dirty = (int(x) for x in out.stdout.split()[-3:])
-    assert n_relro >= 1 or any_dirty == 0  # a kernel reports libllvmlite's RELRO dirty; qemu-user reports nothing dirty
+    assert n_relro >= 1 or any_dirty == 0  # a kernel reports libllvmlite's RELRO copied on write; qemu-user nothing dirty
     if _emulated():
         return  # qemu-user: it ran and LLVM kept working; what is resident is the emulator's to say
     assert freed_mb >= 20, f"only {freed_mb} MB dropped"  # text and rodata still go
@@ -382,15 +384,16 @@ def test_a_library_file_just_written_is_dropped_and_reads_back_the_same(tmp_path
         view = mmap.mmap(f.fileno(), len(data), flags=mmap.MAP_PRIVATE, prot=mmap.PROT_READ)
     try:
         assert view[:] == data  # every page read: resident
+        if _emulated():  # qemu-user's smaps is its own (no dirty page; its emulated test is the one above)
+            pytest.skip("under qemu-user /proc/self/smaps is the emulator's view, without page cache state")
         (mapping,) = [m for m in parse_smaps(Path("/proc/self/smaps").read_text()) if m.path == str(lib)]
         assert not mapping.anonymous_kb
-        emulated = _emulated()  # qemu-user reports no dirty page and its own resident figures
-        if not emulated and not mapping.private_dirty_kb:
+        if not mapping.private_dirty_kb:
             pytest.skip("the kernel wrote the file back before the check (its pages are clean)")
         assert candidate_mappings([mapping], "libranging-just-written") == [mapping]
-        assert emulated or _mapping_rss_kb(str(lib)) >= 64 * mmap.PAGESIZE // 1024
+        assert _mapping_rss_kb(str(lib)) >= 64 * mmap.PAGESIZE // 1024
         drop_library_text("libranging-just-written")
-        assert emulated or _mapping_rss_kb(str(lib)) == 0
+        assert _mapping_rss_kb(str(lib)) == 0
         assert view[:] == data  # read in again from the page cache: the same bytes
     finally:
         view.close()
