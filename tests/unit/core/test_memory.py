@@ -292,7 +292,7 @@ def test_an_emulators_smaps_on_the_real_process_keeps_relro_and_llvm_keeps_worki
     )
     assert out.returncode == 0, f"exit {out.returncode}: {out.stderr[-2000:]}"
     freed_mb, n_relro, any_dirty = (int(x) for x in out.stdout.split()[-3:])
-    assert n_relro >= 1 or any_dirty == 0  # a kernel reports libllvmlite's RELRO copied on write; qemu-user nothing dirty
+    assert n_relro >= 1 or any_dirty == 0  # a kernel: libllvmlite's RELRO copied on write; qemu-user: nothing dirty
     if _emulated():
         return  # qemu-user: it ran and LLVM kept working; what is resident is the emulator's to say
     assert freed_mb >= 20, f"only {freed_mb} MB dropped"  # text and rodata still go
