@@ -14,7 +14,8 @@ the main thread's CPU from a read's return to the next read — per pair the pro
 messages, the Zenoh puts and serial frames, and the 1 Hz status when it falls due.
 
 `ReplaySource` is a `PairSource` handing out prepared pairs as fast as the loop asks, then asking
-the daemon to stop. `demo_daemon()` is the demo's `Daemon`, set up in this process.
+the daemon to stop. `demo_daemon()` is the demo's `Daemon`, set up in this process. `interpreter()`
+names the Python running the bench (its build moves the figures' Python parts).
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from __future__ import annotations
 import collections
 import contextlib
 import functools
+import platform
+import sys
 import threading
 import time
 
@@ -33,9 +36,6 @@ def interpreter() -> str:
     its version and compiler, and whether libpython is a shared library (``--enable-shared``, as
     pyenv builds it; Debian's ``/usr/bin/python3``, built with profile-guided and link-time
     optimisation, has it linked in). Both measured here: README, "Which Python"."""
-    import platform
-    import sys
-
     try:
         with open("/proc/self/maps") as maps:
             shared = any("libpython" in line for line in maps)
