@@ -65,6 +65,7 @@ class Mapping:
     path: str
     private_dirty_kb: int | None = None  # None: the field is absent
     anonymous_kb: int | None = None
+    rss_kb: int | None = None  # resident
 
     @property
     def droppable_kind(self) -> bool:
@@ -92,6 +93,7 @@ def parse_smaps(text: str) -> list[Mapping]:
                     " ".join(head[5:]),
                     fields.get("Private_Dirty"),
                     fields.get("Anonymous"),
+                    fields.get("Rss"),
                 )
             )
 

@@ -126,7 +126,8 @@ def test_parse_smaps_reads_each_mapping_and_its_counts():
     ]
     assert len(maps) == 9
     relro = maps[3]
-    assert (relro.dev, relro.inode, relro.path, relro.private_dirty_kb, relro.anonymous_kb) == ("fe:00", 77, LIB, 8, 8)
+    assert (relro.dev, relro.inode, relro.path) == ("fe:00", 77, LIB)
+    assert (relro.private_dirty_kb, relro.anonymous_kb, relro.rss_kb) == (8, 8, 8)
     assert maps[5].path == "[heap]" and maps[6].path == "" and maps[6].inode == 0
 
 
@@ -357,14 +358,7 @@ def test_dropping_every_librarys_idle_pages_keeps_opencv_numba_and_zenoh_working
 
 def _mapping_rss_kb(path: str) -> int:
     """Resident kB of this process's mappings of ``path`` (``/proc/self/smaps``)."""
-    total, inside = 0, False
-    with open("/proc/self/smaps") as smaps:
-        for line in smaps:
-            if line[:1] in "0123456789abcdef" and "-" in line.split(" ", 1)[0]:
-                inside = line.rstrip("\n").endswith(" " + path)
-            elif inside and line.startswith("Rss:"):
-                total += int(line.split()[1])
-    return total
+    return sum(m.rss_kb or 0 for m in parse_smaps(Path("/proc/self/smaps").read_text()) if m.path == path)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="madvise and /proc/self/smaps: Linux only")
