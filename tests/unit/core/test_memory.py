@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mmap
 import subprocess
 import sys
 from pathlib import Path
@@ -9,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.core.memory import Mapping, candidate_mappings, pages_to_drop, parse_smaps
+from service.core.memory import Mapping, candidate_mappings, drop_library_text, pages_to_drop, parse_smaps
 
 ROOT = Path(__file__).resolve().parents[3]
 
@@ -262,11 +263,11 @@ copied = [m for m in candidate_mappings(parse_smaps(real), "libllvmlite") if m.a
 assert not copied  # a real kernel's view: no mapping with copied-on-write pages is a candidate
 # its relocated read-only data (RELRO): pages copied on write (a just-installed file's text may be
 # dirty too, in the page cache, and is a candidate: its bytes are the file's)
-dirty = [m for m in parse_smaps(real) if "libllvmlite" in m.path and "w" not in m.perms and m.anonymous_kb]
+relro = [m for m in parse_smaps(real) if "libllvmlite" in m.path and "w" not in m.perms and m.anonymous_kb]
 any_dirty = sum(m.private_dirty_kb or 0 for m in parse_smaps(real))  # 0: smaps is an emulator's already
 emulated = re.sub(r"^(Private_Dirty|Anonymous):\s+\d+", r"\1:      0", real, flags=re.M)
 assert all(m.private_dirty_kb == 0 for m in parse_smaps(emulated))
-assert {m.start for m in dirty} <= {m.start for m in candidate_mappings(parse_smaps(emulated), "libllvmlite")}
+assert {m.start for m in relro} <= {m.start for m in candidate_mappings(parse_smaps(emulated), "libllvmlite")}
 freed_mb = drop_library_text("libllvmlite", smaps=emulated)
 gc.collect()
 after = stereo.disparity(left, right, method="cbma")
@@ -282,7 +283,7 @@ def shifted(a, k):
 
 assert shifted(np.arange(5), 2).tolist() == [2, 3, 4, 0, 1]  # LLVM compiles again: its relocated data is intact
 gc.collect()
-print(freed_mb, len(dirty), any_dirty)
+print(freed_mb, len(relro), any_dirty)
 """
 
 
@@ -367,10 +368,6 @@ def test_a_library_file_just_written_is_dropped_and_reads_back_the_same(tmp_path
     anonymous page) until the kernel writes them back, yet they are the file's bytes: dropped like
     any other (before, a daemon restarted right after an upgrade kept numba's LLVM resident), and
     read back unchanged."""
-    import mmap
-
-    from service.core.memory import drop_library_text
-
     lib = tmp_path / "libranging-just-written.so"
     data = np.random.default_rng(3).integers(0, 256, 64 * mmap.PAGESIZE, dtype=np.uint8).tobytes()
     lib.write_bytes(data)
